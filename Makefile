@@ -1,0 +1,41 @@
+# The README's commands. `serve` and `test` depend on `setup`, so each works first on a fresh machine.
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-slt-hts
+
+.PHONY: setup serve test bench debs clean
+
+setup: $(STAMP)
+
+# Speech synthesisers from Debian main; only installed when missing.
+debs:
+	@if ! command -v espeak-ng >/dev/null || ! command -v festival >/dev/null || ! command -v flite >/dev/null \
+	   || [ ! -d /usr/share/festival/voices/english/kal_diphone ] || [ ! -d /usr/share/festival/voices/us/cmu_us_slt_arctic_hts ]; then \
+	  echo "installing Debian packages: $(DEBS)"; \
+	  (apt-get update -q || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $(DEBS); \
+	fi
+
+$(STAMP): pyproject.toml requirements-lock.txt
+	@$(MAKE) --no-print-directory debs
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip setuptools wheel
+	# torch==2.13.0 CPU build is pinned in the lock (plain `torch` would pull a multi-GB CUDA build).
+	$(BIN)/pip install -q -r requirements-lock.txt
+	# mediapipe 0.10.14 needs protobuf<5 and pulls jax; install it without deps (its real deps are in the lock).
+	$(BIN)/pip install -q --no-deps mediapipe==0.10.14
+	$(BIN)/pip install -q --no-deps -e .
+	touch $(STAMP)
+
+serve: setup
+	$(BIN)/imitator serve
+
+test: setup
+	$(BIN)/python -m pytest -q -x tests
+
+bench: setup
+	$(BIN)/imitator bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info
