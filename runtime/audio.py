@@ -1,0 +1,210 @@
+"""Audio decoding for the runtime: any common upload format -> float32 mono 16 kHz.
+
+Uses PyAV (bundled ffmpeg) only; never imports torch. `decode_audio` accepts raw bytes or a path and
+raises an `AudioError` subclass, whose message a person can act on, for anything it cannot use.
+
+Decoding is bounded: the container must be one of the accepted formats, decoding stops as soon as
+the decoded audio exceeds the length limit (or `HARD_LIMIT_SECONDS`), after `MAX_DECODE_ERRORS`
+undecodable packets, or after `DECODE_DEADLINE_S` seconds of wall-clock time.
+"""
+from __future__ import annotations
+
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+
+SAMPLE_RATE = 16000
+ACCEPTED_FORMATS = "WAV, FLAC, MP3, Ogg (Opus/Vorbis/FLAC), M4A/MP4 (AAC), raw AAC (ADTS), WebM/MKV (Opus/Vorbis), AIFF"
+# ffmpeg demuxer names (container.format.name is a comma-separated list of aliases).
+_ACCEPTED_DEMUXERS = {"wav", "w64", "flac", "mp3", "ogg", "mov", "mp4", "m4a", "3gp", "matroska", "webm", "aac",
+                      "aiff"}
+SILENCE_PEAK = 1e-3          # -60 dBFS: a peak below this is treated as silence
+SILENCE_RMS = 1e-4           # -80 dBFS RMS
+HARD_LIMIT_SECONDS = 3600.0  # absolute cap when no max_seconds is given (bounded memory on hostile input)
+MAX_DECODE_ERRORS = 50
+DECODE_DEADLINE_S = 120.0
+AAC_ADTS_PRIMING = 1024      # encoder delay of AAC-LC in a raw ADTS stream (mp4/m4a carry it in the edit list)
+
+
+class AudioError(ValueError):
+    """Base class: the audio cannot be used. `str(err)` is a message for the person who sent it."""
+    code = "audio_error"
+
+
+class CorruptAudio(AudioError):
+    code = "corrupt_audio"
+
+
+class EmptyAudio(AudioError):
+    code = "empty_audio"
+
+
+class NonFiniteAudio(AudioError):
+    code = "non_finite_audio"
+
+
+class SilentAudio(AudioError):
+    code = "silent_audio"
+
+
+class TooLongAudio(AudioError):
+    code = "too_long_audio"
+
+
+def _too_long(seconds: float, limit: float) -> TooLongAudio:
+    return TooLongAudio(f"The audio is {seconds:.1f} s long; the limit is {limit:g} s. "
+                        f"Trim it or split it into parts of at most {limit:g} s.")
+
+
+def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds: float | None = None) -> np.ndarray:
+    """Decode `data` (file bytes or a path) to float32 mono audio at 16 kHz.
+
+    Stereo/multichannel audio is downmixed by averaging the channels; any sample rate is resampled.
+    AAC encoder priming/padding is trimmed (via the container's edit list / duration, or the standard
+    1024-sample delay for raw ADTS streams).
+    Raises CorruptAudio, EmptyAudio, NonFiniteAudio, SilentAudio or TooLongAudio (all `AudioError`).
+    """
+    import av  # PyAV; imported lazily so `import runtime` stays light
+
+    if isinstance(data, (str, Path)):
+        path = Path(data)
+        if not path.is_file():
+            raise FileNotFoundError(f"audio file not found: {path}")
+        data = path.read_bytes()
+    data = bytes(data)
+    if len(data) == 0:
+        raise EmptyAudio("The audio file is empty (0 bytes). Upload a recording in one of: " + ACCEPTED_FORMATS + ".")
+    limit = float(max_seconds) if max_seconds is not None else None
+    hard_limit = min(limit + 1.0, HARD_LIMIT_SECONDS) if limit is not None else HARD_LIMIT_SECONDS
+
+    try:
+        container = av.open(io.BytesIO(data), mode="r", options={"probesize": "5000000", "analyzeduration": "5000000"})
+    except Exception as e:  # av.error.FFmpegError and friends
+        raise CorruptAudio("The file could not be read as audio (it is damaged or not an audio file). "
+                           f"Accepted formats: {ACCEPTED_FORMATS}.") from e
+    try:
+        demuxers = set(container.format.name.split(","))
+        if not demuxers & _ACCEPTED_DEMUXERS:
+            raise CorruptAudio(f"Unsupported file type ({container.format.long_name or container.format.name}). "
+                               f"Accepted formats: {ACCEPTED_FORMATS}.")
+        if not container.streams.audio:
+            raise EmptyAudio("The file contains no audio track. Upload a recording with sound in one of: "
+                             + ACCEPTED_FORMATS + ".")
+        stream = container.streams.audio[0]
+        # Declared length (may be missing or an estimate); used to trim encoder padding.
+        declared = None
+        if stream.duration is not None and stream.time_base is not None:
+            declared = float(stream.duration * stream.time_base)
+        elif container.duration is not None:
+            declared = container.duration / 1e6
+        is_adts = "aac" in demuxers
+        if is_adts:
+            declared = None  # ADTS durations are bitrate estimates
+        if limit is not None and declared is not None and declared > limit + 1.0:
+            raise _too_long(declared, limit)
+        audio = _decode_stream(av, container, stream, hard_limit, limit)
+    finally:
+        container.close()
+
+    if is_adts and stream.codec_context.name == "aac":
+        audio = audio[int(round(AAC_ADTS_PRIMING * SAMPLE_RATE / max(stream.rate or 44100, 1))):]
+    if declared is not None and declared > 0:
+        n = int(round(declared * SAMPLE_RATE))
+        if 0 < n < audio.shape[0]:
+            audio = audio[:n]
+    if audio.shape[0] == 0:
+        raise EmptyAudio("The audio track contains no samples. Upload a recording with sound in one of: "
+                         + ACCEPTED_FORMATS + ".")
+    if not np.all(np.isfinite(audio)):
+        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
+                             "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
+    seconds = audio.shape[0] / SAMPLE_RATE
+    if limit is not None and seconds > limit + 0.01:
+        raise _too_long(seconds, limit)
+    peak = float(np.max(np.abs(audio)))
+    rms = float(np.sqrt(np.mean(np.square(audio, dtype=np.float64))))
+    if peak < SILENCE_PEAK or rms < SILENCE_RMS:
+        raise SilentAudio(f"The audio is silent (peak level {20 * np.log10(max(peak, 1e-12)):.0f} dBFS). "
+                          "Check the microphone and upload a recording with audible speech.")
+    return np.ascontiguousarray(audio, dtype=np.float32)
+
+
+def _decode_stream(av, container, stream, hard_limit: float, limit: float | None) -> np.ndarray:
+    stream.thread_type = "SLICE"
+    resampler = None
+    layout_key = None
+    chunks: list[np.ndarray] = []
+    total = 0
+    errors = 0
+    decoded_any = False
+    t0 = time.monotonic()
+    max_samples = int(hard_limit * SAMPLE_RATE)
+
+    def push(frames):
+        nonlocal total
+        for f in frames:
+            a = f.to_ndarray()  # fltp: (C, N)
+            a = a.reshape(a.shape[0], -1).mean(axis=0, dtype=np.float32) if a.ndim == 2 else a.reshape(-1)
+            chunks.append(a.astype(np.float32, copy=False))
+            total += a.shape[0]
+
+    def check_budget():
+        if total > max_samples:
+            secs = total / SAMPLE_RATE
+            if limit is not None:
+                raise _too_long(secs, limit)
+            raise TooLongAudio(f"The audio is longer than {HARD_LIMIT_SECONDS:g} s, which is not supported.")
+        if time.monotonic() - t0 > DECODE_DEADLINE_S:
+            raise CorruptAudio(f"Decoding took longer than {DECODE_DEADLINE_S:g} s; the file is probably damaged. "
+                               f"Accepted formats: {ACCEPTED_FORMATS}.")
+
+    try:
+        packets = container.demux(stream)
+        while True:
+            try:
+                packet = next(packets)
+            except StopIteration:
+                break
+            except Exception:  # demuxer error mid-file: keep what decoded so far
+                errors += 1
+                if errors > MAX_DECODE_ERRORS or not decoded_any:
+                    raise
+                break
+            try:
+                frames = packet.decode()
+            except Exception:
+                errors += 1
+                if errors > MAX_DECODE_ERRORS:
+                    raise
+                continue
+            for frame in frames:
+                decoded_any = True
+                if frame.format.name in ("flt", "fltp", "dbl", "dblp"):
+                    raw = frame.to_ndarray()
+                    if not np.all(np.isfinite(raw)):
+                        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens "
+                                             "with broken floating-point WAV files. Re-export it as 16-bit PCM WAV, "
+                                             "FLAC or MP3.")
+                key = (frame.layout.name, frame.rate, frame.format.name)
+                if resampler is None or key != layout_key:
+                    if resampler is not None:
+                        push(resampler.resample(None))
+                    resampler = av.AudioResampler(format="fltp", layout=frame.layout, rate=SAMPLE_RATE)
+                    layout_key = key
+                frame.pts = None  # let the resampler count samples; avoids gaps/duplicates on odd timestamps
+                push(resampler.resample(frame))
+            check_budget()
+        if resampler is not None:
+            push(resampler.resample(None))
+    except AudioError:
+        raise
+    except Exception as e:
+        if not decoded_any:
+            raise CorruptAudio("The audio track could not be decoded (the file is damaged or uses an unsupported "
+                               f"codec). Accepted formats: {ACCEPTED_FORMATS}.") from e
+    check_budget()
+    if not chunks:
+        return np.zeros(0, np.float32)
+    return np.concatenate(chunks)
