@@ -1,0 +1,137 @@
+"""Animation -> binary glTF (GLB) with morph targets, written with pygltflib.
+
+Layout: one mesh whose base POSITION is `anim.base` (template + basis bias), K POSITION morph
+targets = `anim.basis` (K,V,3), target names in `mesh.extras.targetNames`, and one animation whose
+channel drives the node's `weights` with LINEAR interpolation sampled at `anim.fps`
+(input: times in seconds; output: frames x K scalars). three.js maps this onto
+`morphTargetInfluences`, Blender imports the targets as shape keys.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pygltflib as g
+
+from .animation import Animation
+
+_ALIGN = 4
+
+
+def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
+    base = np.ascontiguousarray(anim.base, np.float32)
+    basis = np.ascontiguousarray(anim.basis, np.float32)
+    weights = np.ascontiguousarray(anim.weights, np.float32)
+    faces = np.asarray(anim.faces)
+    V = base.shape[0]
+    K = basis.shape[0]
+    T = weights.shape[0]
+    if basis.shape != (K, V, 3) or (T and weights.shape[1] != K):
+        raise ValueError(f"inconsistent shapes: base {base.shape}, basis {basis.shape}, weights {weights.shape}")
+
+    blob = bytearray()
+    views: list[g.BufferView] = []
+
+    def add_view(arr: np.ndarray, target: int | None, stride: int | None = None) -> int:
+        while len(blob) % _ALIGN:
+            blob.append(0)
+        data = np.ascontiguousarray(arr).tobytes()
+        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target,
+                                   byteStride=stride))
+        blob.extend(data)
+        return len(views) - 1
+
+    accessors: list[g.Accessor] = []
+
+    def add_accessor(**kw) -> int:
+        accessors.append(g.Accessor(**kw))
+        return len(accessors) - 1
+
+    # indices
+    if V <= 65535:
+        idx = faces.astype(np.uint16).reshape(-1)
+        ctype = g.UNSIGNED_SHORT
+    else:
+        idx = faces.astype(np.uint32).reshape(-1)
+        ctype = g.UNSIGNED_INT
+    iv = add_view(idx, g.ELEMENT_ARRAY_BUFFER)
+    ia = add_accessor(bufferView=iv, componentType=ctype, count=int(idx.size), type=g.SCALAR,
+                      min=[int(idx.min())] if idx.size else [0], max=[int(idx.max())] if idx.size else [0])
+    # base positions
+    pv = add_view(base, g.ARRAY_BUFFER)
+    pa = add_accessor(bufferView=pv, componentType=g.FLOAT, count=V, type=g.VEC3,
+                      min=[float(x) for x in base.min(axis=0)], max=[float(x) for x in base.max(axis=0)])
+    # morph targets: one buffer view, one accessor per target
+    tv = add_view(basis, g.ARRAY_BUFFER, stride=12)  # shared by K accessors -> stride required
+    targets = []
+    for k in range(K):
+        d = basis[k]
+        a = add_accessor(bufferView=tv, byteOffset=k * V * 12, componentType=g.FLOAT, count=V, type=g.VEC3,
+                         min=[float(x) for x in d.min(axis=0)], max=[float(x) for x in d.max(axis=0)])
+        targets.append({"POSITION": a})
+
+    names = [f"basis_{k:02d}" for k in range(K)]
+    material = g.Material(name="skin", doubleSided=True,
+                          pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorFactor=[0.8, 0.62, 0.55, 1.0],
+                                                                      metallicFactor=0.0, roughnessFactor=0.7))
+    prim = g.Primitive(attributes=g.Attributes(POSITION=pa), indices=ia, material=0, mode=g.TRIANGLES,
+                       targets=targets)
+    mesh = g.Mesh(name=name, primitives=[prim], weights=[0.0] * K, extras={"targetNames": names})
+
+    animations = []
+    if T > 0 and K > 0:
+        times = (np.arange(T, dtype=np.float64) / float(anim.fps)).astype(np.float32)
+        inv = add_view(times, None)
+        ina = add_accessor(bufferView=inv, componentType=g.FLOAT, count=T, type=g.SCALAR,
+                           min=[float(times[0])], max=[float(times[-1])])
+        outv = add_view(weights.reshape(-1), None)
+        outa = add_accessor(bufferView=outv, componentType=g.FLOAT, count=T * K, type=g.SCALAR)
+        animations.append(g.Animation(
+            name="speech",
+            samplers=[g.AnimationSampler(input=ina, output=outa, interpolation="LINEAR")],
+            channels=[g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=0, path="weights"))]))
+    while len(blob) % _ALIGN:
+        blob.append(0)
+
+    gltf = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="imitator runtime"),
+        scene=0,
+        scenes=[g.Scene(nodes=[0])],
+        nodes=[g.Node(name=name, mesh=0)],
+        meshes=[mesh],
+        materials=[material],
+        accessors=accessors,
+        bufferViews=views,
+        buffers=[g.Buffer(byteLength=len(blob))],
+        animations=animations,
+        extras={"fps": int(anim.fps), "frames": int(T), "units": "metres"},
+    )
+    gltf.set_binary_blob(bytes(blob))
+    return b"".join(gltf.save_to_bytes())
+
+
+def read_glb_animation(data: bytes) -> dict:
+    """Parse a GLB written by `write_glb` back into numpy arrays (for tests and tools):
+    {"base", "targets", "times", "weights", "faces", "target_names"}."""
+    gltf = g.GLTF2.load_from_bytes(data)
+    blob = gltf.binary_blob()
+
+    def arr(i: int) -> np.ndarray:
+        acc = gltf.accessors[i]
+        bv = gltf.bufferViews[acc.bufferView]
+        dt = {g.FLOAT: np.float32, g.UNSIGNED_SHORT: np.uint16, g.UNSIGNED_INT: np.uint32}[acc.componentType]
+        n = {g.SCALAR: 1, g.VEC3: 3}[acc.type]
+        off = (bv.byteOffset or 0) + (acc.byteOffset or 0)
+        return np.frombuffer(blob, dtype=dt, count=acc.count * n, offset=off).reshape(acc.count, n) if n > 1 else \
+            np.frombuffer(blob, dtype=dt, count=acc.count, offset=off)
+
+    mesh = gltf.meshes[0]
+    prim = mesh.primitives[0]
+    base = arr(prim.attributes.POSITION)
+    targets = np.stack([arr(t["POSITION"]) for t in prim.targets]) if prim.targets else np.zeros((0,) + base.shape, np.float32)
+    faces = arr(prim.indices).reshape(-1, 3).astype(np.int32)
+    times = weights = None
+    if gltf.animations:
+        s = gltf.animations[0].samplers[0]
+        times = arr(s.input)
+        weights = arr(s.output).reshape(times.shape[0], -1)
+    return {"base": base, "targets": targets, "times": times, "weights": weights, "faces": faces,
+            "target_names": (mesh.extras or {}).get("targetNames")}

@@ -1,0 +1,26 @@
+"""Animation -> .npz bytes (numpy arrays for downstream tools)."""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from .animation import Animation
+
+
+def write_npz(anim: Animation) -> bytes:
+    """Keys: vertices (T,V,3) f32, faces (F,3) i32, fps (int), template (V,3) f32, base (V,3) f32,
+    weights (T,K) f32, basis (K,V,3) f32, inner_lip_pair (2,) i32."""
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        vertices=np.asarray(anim.vertices, np.float32),
+        faces=np.asarray(anim.faces, np.int32),
+        fps=np.asarray(anim.fps, np.int32),
+        template=np.asarray(anim.template, np.float32),
+        base=np.asarray(anim.base, np.float32),
+        weights=np.asarray(anim.weights, np.float32),
+        basis=np.asarray(anim.basis, np.float32),
+        inner_lip_pair=np.asarray(anim.inner_lip_pair, np.int32),
+    )
+    return buf.getvalue()
