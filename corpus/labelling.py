@@ -71,11 +71,18 @@ _DECODERS: dict[str, object] = {}
 
 
 def _decoder(kind: str):
-    """Per-process cached decoders: 'align' (no LM, cheap) and 'asr' (default en-us LM)."""
+    """Per-process cached decoders: 'align' (no LM, default beams); 'align_wide' / 'align_full' (no LM, wider /
+    no beams: the retries when the default beams prune the only path through the grammar, which happens on
+    espeak-ng audio); 'asr' (default en-us LM, for recognition without a transcript)."""
     if kind not in _DECODERS:
         from pocketsphinx import Decoder
         if kind == "align":
             _DECODERS[kind] = Decoder(lm=None, bestpath=False, loglevel="FATAL")
+        elif kind == "align_wide":
+            _DECODERS[kind] = Decoder(lm=None, bestpath=False, loglevel="FATAL", beam=1e-80, wbeam=1e-60, pbeam=1e-80)
+        elif kind == "align_full":   # practically no pruning: the grammar is one linear word sequence
+            _DECODERS[kind] = Decoder(lm=None, bestpath=False, loglevel="FATAL", beam=1e-300, wbeam=1e-300,
+                                      pbeam=1e-300)
         else:
             _DECODERS[kind] = Decoder(loglevel="FATAL")
     return _DECODERS[kind]
@@ -128,19 +135,30 @@ class Alignment:
 
 
 def _force_align(pcm: bytes, words: str):
-    d = _decoder("align")
+    """Two-pass forced alignment, default beams first, then wider ones; None if all fail."""
+    for kind in ("align", "align_wide", "align_full"):
+        got = _force_align_with(_decoder(kind), pcm, words)
+        if got is not None:
+            return got
+    return None
+
+
+def _force_align_with(d, pcm: bytes, words: str):
     try:
         d.set_align_text(words)
         _run(d, pcm)
+        if d.hyp() is None:
+            return None
         d.set_alignment()
         _run(d, pcm)
         al = d.get_alignment()
-    except RuntimeError:
-        return None
-    if al is None:
+        if al is None:
+            return None
+        segs = list(al.phones())
+    except (RuntimeError, TypeError):
         return None
     phones, times = [], []
-    for p in al.phones():
+    for p in segs:
         phones.append(normalise_phone(p.name))
         times.append((p.start * PS_FRAME_S, (p.start + p.duration) * PS_FRAME_S))
     if not any(ph != "sil" for ph in phones):
