@@ -114,10 +114,16 @@ def normalise_text(text: str, decoder=None) -> tuple[list[str], list[str]]:
 
 def recognise(audio: np.ndarray) -> str:
     """Best hypothesis of the default en-us recogniser (alternate-pronunciation marks and fillers removed)."""
+    if np.asarray(audio).size < SAMPLE_RATE // 10:
+        return ""
     d = _decoder("asr")
-    _run(d, _pcm16(audio))
+    try:
+        _run(d, _pcm16(audio))
+        segs = list(d.seg() or [])
+    except RuntimeError:
+        return ""
     words = []
-    for seg in d.seg():
+    for seg in segs:
         w = re.sub(r"\(\d+\)$", "", seg.word)
         if not w or w[0] in "<[+":
             continue
@@ -172,8 +178,10 @@ def align(audio: np.ndarray, text: str | None) -> Alignment:
     With a transcript: forced alignment of its in-dictionary words (out-of-vocabulary words are dropped and
     listed in ``oov``). Without one, or if that alignment fails: recognise, then align the hypothesis.
     """
-    pcm = _pcm16(audio)
     oov: list[str] = []
+    if np.asarray(audio).size < SAMPLE_RATE // 10:      # under 100 ms: nothing to align
+        return Alignment([], np.zeros((0, 2)), "", "none", oov)
+    pcm = _pcm16(audio)
     if text and text.strip():
         words, oov = normalise_text(text, _decoder("align"))
         if words:

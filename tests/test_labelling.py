@@ -132,3 +132,11 @@ def test_label_corpus_writes_labels_and_report(tmp_path):
     assert set(saved["by_family"]) == {"flite"}
     assert report["overall"]["median_onset_err_ms"] < 25
     assert report["align_source"] == {"transcript": 1, "recognised": 1, "none": 0}
+
+
+def test_label_sequence_degenerate_audio():
+    v = np.zeros((15, 2, 3), np.float32)
+    res = L.label_sequence(v, np.zeros(0, np.float32), "hello world", [0, 1])
+    assert res.source == "none" and res.closure_frames.size == 0 and res.weights.shape == (15,)
+    res = L.label_sequence(v, np.zeros(8000, np.float32), None, [0, 1])   # silence, no transcript
+    assert res.weights.shape == (15,) and np.all((res.weights >= 0) & (res.weights <= 1))
