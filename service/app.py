@@ -1,0 +1,81 @@
+"""Application factory: ``create_app(settings)`` wires settings, storage, auth, engine, jobs and routes.
+Nothing is module-global, so tests can run several apps side by side."""
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Optional
+
+from fastapi import FastAPI
+
+from .auth import load_keyring
+from .deps import Services
+from .engine import Engine
+from .jobs import JobDispatcher
+from .limits import BodyLimitMiddleware, route_limits
+from .metrics import Metrics, MetricsMiddleware
+from .problems import Problem, install_handlers
+from .routes import animations, health, jobs, profiles
+from .settings import Settings
+from .storage import LocalBlobStore, SQLiteStore
+
+log = logging.getLogger("imitator.service")
+
+API_DESCRIPTION = """Speech-driven 3D facial animation.
+
+Authenticate with `Authorization: Bearer <API key>`. Profiles, jobs and animations belong to the key
+that created them. Errors are RFC 9457 problem details (`application/problem+json`).
+"""
+
+
+def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
+    settings = settings or Settings()
+    data_dir = Path(settings.data_dir)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    keyring = load_keyring(settings, announce=announce)  # raises ConfigurationError on unsafe setups
+    store = SQLiteStore(settings.db_path)
+    blobs = LocalBlobStore(data_dir / "blobs")
+    metrics = Metrics(store)
+    engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations)
+    dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        blobs.clean_staging()
+        dispatcher.recover()
+        engine.load()
+        metrics.model_loaded.set(1 if engine.ready else 0)
+        dispatcher.start()
+        try:
+            yield
+        finally:
+            dispatcher.stop()
+
+    app = FastAPI(title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.keyring = keyring
+    app.state.services = Services(settings, store, blobs, engine, dispatcher, metrics)
+    install_handlers(app)
+    app.include_router(health.router)
+    app.include_router(profiles.router)
+    app.include_router(jobs.router)
+    app.include_router(animations.router)
+    app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings))
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+
+    original_openapi = app.openapi
+
+    def openapi():
+        if app.openapi_schema is None:
+            schema = original_openapi()
+            schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = Problem.model_json_schema()
+        return app.openapi_schema
+
+    app.openapi = openapi
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """uvicorn factory: ``uvicorn --factory service.app:app_from_env``."""
+    return create_app(Settings())

@@ -1,0 +1,31 @@
+"""`imitator serve`: run the API with uvicorn (one process; enrolment runs in worker subprocesses)."""
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+from .settings import ConfigurationError, Settings
+
+
+def serve(host: Optional[str] = None, port: Optional[int] = None, data_dir: Optional[Path] = None,
+          model_dir: Optional[Path] = None) -> None:
+    import uvicorn
+
+    overrides = {k: v for k, v in dict(host=host, port=port, data_dir=data_dir, model_dir=model_dir).items()
+                 if v is not None}
+    try:
+        settings = Settings(**overrides)
+        logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+        from .app import create_app
+        app = create_app(settings)
+    except ConfigurationError as e:
+        print(f"imitator serve: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    except Exception as e:  # invalid settings values, unwritable data dir, ...
+        print(f"imitator serve: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    print(f"Imitator API on http://{settings.host}:{settings.port} (docs: /docs); data in {settings.data_dir}",
+          file=sys.stderr, flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1)

@@ -1,0 +1,78 @@
+"""The inference side of the service: loads the exported model with runtime.Animator (numpy +
+onnxruntime only) and runs animations with bounded concurrency."""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .problems import ProblemError
+
+log = logging.getLogger("imitator.service")
+
+
+class Engine:
+    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1):
+        self.model_dir = Path(model_dir)
+        self.threads = threads
+        self.animator = None
+        self.num_vertices: Optional[int] = None
+        self.fps = 30
+        self.model_version: Optional[str] = None
+        self.error: Optional[str] = None
+        self._slots = threading.BoundedSemaphore(max_concurrent)
+
+    @property
+    def ready(self) -> bool:
+        return self.animator is not None
+
+    def load(self) -> None:
+        try:
+            if not (self.model_dir / "metadata.json").exists():
+                raise FileNotFoundError(f"no exported model at {self.model_dir} (metadata.json missing); "
+                                        "set IMITATOR_MODEL_DIR or run `imitator export`")
+            meta = json.loads((self.model_dir / "metadata.json").read_text())
+            self.fps = int(meta.get("fps", 30))
+            self.model_version = str(meta.get("model_version", "unknown"))
+            from face.topology import Topology
+            self.num_vertices = Topology.load(self.model_dir / "topology.npz").num_vertices
+        except Exception as e:
+            self.animator, self.num_vertices = None, None
+            self.error = f"{type(e).__name__}: {e}"
+            log.error("model not loaded: %s", self.error)
+            return
+        try:
+            from runtime.animator import Animator
+            self.animator = Animator(self.model_dir, threads=self.threads)
+            self.error = None
+            log.info("model %s loaded from %s (%d vertices)", self.model_version, self.model_dir, self.num_vertices)
+        except Exception as e:  # the API still starts; /readyz says why it is not ready
+            self.animator = None
+            self.error = f"{type(e).__name__}: {e}"
+            log.error("model not loaded: %s", self.error)
+
+    def require_topology(self) -> int:
+        """Enrolment validation only needs the model's vertex count."""
+        if self.num_vertices is None:
+            raise ProblemError(503, "model-not-loaded", f"the model is not loaded: {self.error}",
+                               headers={"Retry-After": "30"})
+        return self.num_vertices
+
+    def require_ready(self) -> None:
+        if not self.ready:
+            raise ProblemError(503, "model-not-loaded", f"the animation model is not loaded: {self.error}",
+                               headers={"Retry-After": "30"})
+
+    def animate(self, audio: np.ndarray, profile_dir: Optional[Path], wait_s: float = 120.0):
+        self.require_ready()
+        if not self._slots.acquire(timeout=wait_s):
+            raise ProblemError(503, "busy", "all inference slots are busy; retry shortly",
+                               headers={"Retry-After": "5"})
+        try:
+            return self.animator.animate(audio, profile_dir=profile_dir)
+        finally:
+            self._slots.release()

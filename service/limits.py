@@ -1,0 +1,95 @@
+"""Request-body size limits enforced at the ASGI level, before and while the body streams in.
+
+* A declared ``Content-Length`` above the route's limit is answered 413 at once; the body is never read.
+* A chunked body is counted as it arrives; the moment it passes the limit the app sees a client
+  disconnect, anything it tries to send is dropped, and the client gets 413 (uvicorn then closes the
+  connection instead of draining the rest).
+"""
+from __future__ import annotations
+
+import json
+import re
+from typing import Callable
+
+from .problems import PROBLEM_MEDIA_TYPE, problem_body
+
+MULTIPART_OVERHEAD = 1024 * 1024  # form boundaries, small fields
+
+
+class BodyLimitMiddleware:
+    def __init__(self, app, limit_for: Callable[[str, str], int]):
+        self.app = app
+        self.limit_for = limit_for
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit = self.limit_for(scope["method"], scope["path"])
+        declared = None
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = None
+        if declared is not None and declared > limit:
+            return await _send_413(send, limit, declared)
+
+        state = {"received": 0, "exceeded": False, "started": False}
+
+        async def limited_receive():
+            if state["exceeded"]:
+                return {"type": "http.disconnect"}
+            message = await receive()
+            if message["type"] == "http.request":
+                state["received"] += len(message.get("body", b""))
+                if state["received"] > limit:
+                    state["exceeded"] = True
+                    return {"type": "http.disconnect"}
+            return message
+
+        async def guarded_send(message):
+            if state["exceeded"]:
+                return
+            if message["type"] == "http.response.start":
+                state["started"] = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, guarded_send)
+        except Exception:
+            if not state["exceeded"]:
+                raise
+        if state["exceeded"] and not state["started"]:
+            await _send_413(send, limit, None)
+
+
+async def _send_413(send, limit: int, declared: int | None) -> None:
+    mb = limit / (1024 * 1024)
+    detail = f"request body is larger than this endpoint's limit of {mb:.2f} MB"
+    if declared is not None:
+        detail += f" (Content-Length: {declared} bytes)"
+    body = json.dumps(problem_body(413, "payload-too-large", detail)).encode()
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", PROBLEM_MEDIA_TYPE.encode()),
+                            (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+_ENROL = re.compile(r"^/v1/profiles/[^/]+/enrolment/?$")
+
+
+def route_limits(settings) -> Callable[[str, str], int]:
+    small = 64 * 1024
+    enrol = settings.max_clip_bytes + settings.max_audio_bytes + MULTIPART_OVERHEAD
+    anim = settings.max_audio_bytes + MULTIPART_OVERHEAD
+
+    def limit_for(method: str, path: str) -> int:
+        if method == "POST":
+            if _ENROL.match(path):
+                return enrol
+            if path.rstrip("/") == "/v1/animations":
+                return anim
+        return small
+
+    return limit_for

@@ -1,0 +1,108 @@
+from __future__ import annotations
+
+import time
+from typing import Literal, Optional
+
+from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
+from fastapi.responses import FileResponse
+
+from ..auth import require_owner
+from ..deps import Services, services
+from ..problems import ProblemError, not_found, problem_responses
+from ..routes.profiles import _read_upload
+from ..schemas import AnimationOut
+from ..storage import AnimationRecord, new_id, now_iso
+from ..validation import SAMPLE_RATE, decode_audio_checked
+
+router = APIRouter(prefix="/v1/animations", tags=["animations"], responses=problem_responses(401))
+
+MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream"}
+
+
+def animation_out(a: AnimationRecord) -> AnimationOut:
+    return AnimationOut(id=a.id, profile_id=a.profile_id, profile_version=a.profile_version, format=a.format,
+                        frames=a.frames, fps=a.fps, duration_s=a.duration_s,
+                        urls={a.format: f"/v1/animations/{a.id}.{a.format}"}, created_at=a.created_at)
+
+
+@router.post("", status_code=201, response_model=AnimationOut, summary="Animate speech audio",
+             description="`audio`: any format the decoder reads (WAV, FLAC, MP3, OGG, M4A, ...), at most "
+                         "MAX_AUDIO_SECONDS. `profile_id`: omit for the shipped generic style. `format`: glb "
+                         "(morph-target animation) or npz (vertices, weights, basis).",
+             responses=problem_responses(404, 413, 422, 503))
+def create_animation(response: Response,
+                     audio: UploadFile = File(..., description="speech audio"),
+                     profile_id: Optional[str] = Form(None, description="profile; omit for the generic style"),
+                     format: Literal["glb", "npz"] = Form("glb"),
+                     owner: str = Depends(require_owner), svc: Services = Depends(services)) -> AnimationOut:
+    s = svc.settings
+    profile_dir, version, pid = None, 0, None
+    if profile_id:
+        p = svc.store.get_profile(owner, profile_id)
+        if p is None:
+            raise ProblemError(404, "unknown-profile", f"unknown profile {profile_id!r}", "Unknown profile")
+        pid, version = p.id, p.version
+        if p.version_key:
+            profile_dir = svc.blobs.local_path(p.version_key)
+    samples = decode_audio_checked(_read_upload(audio, s.max_audio_bytes, "audio"), s.max_audio_seconds)
+    svc.engine.require_ready()
+    t0 = time.perf_counter()
+    anim = svc.engine.animate(samples, profile_dir)
+    svc.metrics.animation_seconds.observe(time.perf_counter() - t0)
+    if format == "glb":
+        from runtime.gltf import write_glb
+        data = write_glb(anim)
+    else:
+        from runtime.npz import write_npz
+        data = write_npz(anim)
+    aid = new_id()
+    key = f"animations/{aid}.{format}"
+    svc.blobs.put_bytes(key, data)
+    frames = int(anim.vertices.shape[0])
+    fps = int(getattr(anim, "fps", 30))
+    rec = svc.store.create_animation(AnimationRecord(
+        id=aid, owner=owner, profile_id=pid, profile_version=version, format=format, frames=frames, fps=fps,
+        duration_s=round(samples.size / SAMPLE_RATE, 4), blob_key=key, created_at=now_iso()))
+    svc.metrics.animations.labels(format, "profile" if profile_dir else "generic").inc()
+    svc.metrics.audio_seconds.inc(samples.size / SAMPLE_RATE)
+    response.headers["Location"] = f"/v1/animations/{aid}"
+    return animation_out(rec)
+
+
+def _download(animation_id: str, fmt: str, owner: str, svc: Services):
+    a = svc.store.get_animation(owner, animation_id)
+    if a is None or a.format != fmt:
+        raise not_found(f"{fmt} animation")
+    path = svc.blobs.local_path(a.blob_key)
+    if not path.exists():
+        raise not_found(f"{fmt} animation")
+    return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=f"animation-{a.id}.{fmt}")
+
+
+@router.get("/{animation_id}.glb", response_class=FileResponse, summary="Download a GLB animation",
+            responses={**problem_responses(404), 200: {"content": {"model/gltf-binary": {}}}})
+def get_glb(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    return _download(animation_id, "glb", owner, svc)
+
+
+@router.get("/{animation_id}.npz", response_class=FileResponse, summary="Download an NPZ animation",
+            responses={**problem_responses(404), 200: {"content": {"application/octet-stream": {}}}})
+def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    return _download(animation_id, "npz", owner, svc)
+
+
+@router.get("/{animation_id}", response_model=AnimationOut, responses=problem_responses(404))
+def get_animation(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    a = svc.store.get_animation(owner, animation_id)
+    if a is None:
+        raise not_found("animation")
+    return animation_out(a)
+
+
+@router.delete("/{animation_id}", status_code=204, response_class=Response, responses=problem_responses(404))
+def delete_animation(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    a = svc.store.delete_animation(owner, animation_id)
+    if a is None:
+        raise not_found("animation")
+    svc.blobs.delete(a.blob_key)
+    return Response(status_code=204)

@@ -1,0 +1,72 @@
+"""Request/response models (the public API's JSON shapes)."""
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ProfileStatus = Literal["generic", "enrolling", "ready", "failed"]
+JobStatus = Literal["queued", "running", "succeeded", "failed"]
+AnimationFormat = Literal["glb", "npz"]
+
+
+class ProfileCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(..., min_length=1, max_length=200, pattern=r"\S", examples=["Ada"])
+
+
+class ProfileOut(BaseModel):
+    id: str
+    name: str
+    status: ProfileStatus = Field(description="generic: never enrolled (generic style); enrolling: a job is "
+                                  "queued or running; ready: an enrolment succeeded; failed: the latest "
+                                  "enrolment failed (the previous version, or the generic style, keeps serving)")
+    version: int = Field(description="serving version; 0 = generic style")
+    created_at: str
+    updated_at: str
+
+
+class ProfileList(BaseModel):
+    profiles: list[ProfileOut]
+
+
+class EnrolmentAccepted(BaseModel):
+    job_id: str
+    profile_id: str
+    status: JobStatus = "queued"
+
+
+class JobOut(BaseModel):
+    id: str
+    profile_id: str
+    kind: str
+    status: JobStatus
+    progress: float = Field(ge=0, le=1)
+    stage: str
+    error: Optional[str] = None
+    created_at: str
+    updated_at: str
+
+
+class AnimationOut(BaseModel):
+    id: str
+    profile_id: Optional[str]
+    profile_version: int
+    format: AnimationFormat
+    frames: int
+    fps: int
+    duration_s: float
+    urls: dict[str, str]
+    created_at: str
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Ready(BaseModel):
+    status: Literal["ready", "not ready"]
+    model_loaded: bool
+    model_dir: str
+    model_version: Optional[str] = None
+    detail: Optional[str] = None

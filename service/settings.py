@@ -1,0 +1,84 @@
+"""Service settings, read from the environment (prefix ``IMITATOR_``) or a ``.env`` file.
+
+Every value has a default that works for a local ``make serve`` on the shipped model."""
+from __future__ import annotations
+
+import ipaddress
+import os
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from typing_extensions import Annotated
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_RUN_DIR = REPO_ROOT / "assets" / "default_model"
+DEFAULT_MODEL_DIR = DEFAULT_RUN_DIR / "export"
+
+
+def default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "imitator"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="IMITATOR_", env_file=".env", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Field(default_factory=default_data_dir)
+    # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    # Exported model directory served by the runtime (metadata.json, *.onnx, basis.npz, topology.npz).
+    model_dir: Path = DEFAULT_MODEL_DIR
+    # Training run directory the enrolment worker adapts from (torch checkpoint); only the worker reads it.
+    run_dir: Path = DEFAULT_RUN_DIR
+    max_audio_mb: float = Field(50, gt=0)
+    max_clip_mb: float = Field(200, gt=0)
+    max_audio_seconds: float = Field(300, gt=0)
+    min_clip_seconds: float = Field(3, ge=0)
+    max_clip_seconds: float = Field(300, gt=0)
+    workers: int = Field(1, ge=0, description="Concurrent enrolment worker processes (0: jobs stay queued).")
+    job_timeout_s: float = Field(3600, gt=0)
+    threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
+    max_concurrent_animations: int = Field(1, ge=1)
+    log_level: str = "info"
+    # Advanced: "module:function" run by the enrolment worker (adapt + export). Tests swap in a fast one.
+    enrolment_pipeline: str = "service.worker:adapt_and_export"
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v):
+        if v is None:
+            return []
+        if isinstance(v, str):
+            return [k.strip() for k in v.split(",") if k.strip()]
+        return [str(k).strip() for k in v if str(k).strip()]
+
+    @property
+    def max_audio_bytes(self) -> int:
+        return int(self.max_audio_mb * 1024 * 1024)
+
+    @property
+    def max_clip_bytes(self) -> int:
+        return int(self.max_clip_mb * 1024 * 1024)
+
+    @property
+    def db_path(self) -> Path:
+        return Path(self.data_dir) / "imitator.sqlite3"
+
+    def host_is_loopback(self) -> bool:
+        return is_loopback(self.host)
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class ConfigurationError(RuntimeError):
+    """A setting combination the service refuses to start with."""

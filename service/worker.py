@@ -1,0 +1,161 @@
+"""Enrolment worker: ``python -m service.worker --job ID --data-dir D --run-dir R --model-dir M``.
+
+Runs in its own process (started by service.jobs.JobDispatcher), so it is the only place torch is
+imported. Steps: load the validated job input -> adapt (model.adapt.adapt_profile) -> export the
+profile (motion_decoder.onnx + basis.npz) into a staging directory -> smoke-test it with the runtime
+-> publish the directory under a new key -> swap the profile's current version in one transaction.
+Until that transaction commits, the profile's previous version keeps serving; any failure (or a kill)
+leaves it untouched.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import shutil
+import sys
+import traceback
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .storage import LocalBlobStore, SQLiteStore
+
+log = logging.getLogger("imitator.worker")
+
+Progress = Callable[[str, float], None]
+
+
+class UserFacingError(Exception):
+    """A failure whose message is safe and useful to show in GET /v1/jobs/{id}."""
+
+
+class JobCancelled(Exception):
+    pass
+
+
+def _find_export_profile():
+    for mod in ("export.onnx_export", "export.profile"):
+        try:
+            m = importlib.import_module(mod)
+        except ImportError:
+            continue
+        if hasattr(m, "export_profile"):
+            return m.export_profile
+    raise UserFacingError("profile export is not available in this installation (export.export_profile missing)")
+
+
+def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio: np.ndarray,
+                     template: np.ndarray | None, out_dir: Path, progress: Progress) -> None:
+    """The real pipeline: torch adaptation, then ONNX export of the profile into out_dir."""
+    from model.adapt import ReferenceClip, adapt_profile  # torch
+
+    clip = ReferenceClip(vertices=vertices, audio=audio, template=template)
+    # adapt_profile writes style.npy, basis.npz, template.npy, profile.json into out_dir ...
+    adapt_profile(Path(run_dir), [clip], out_dir,
+                  progress=lambda stage, frac: progress(f"adapting: {stage}", 0.05 + 0.75 * float(frac)))
+    progress("exporting", 0.82)
+    # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
+    _find_export_profile()(Path(run_dir), out_dir)
+
+
+def _load_pipeline(spec: str) -> Callable:
+    mod, _, fn = spec.partition(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def _smoke_test(model_dir: Path, profile_dir: Path, audio: np.ndarray) -> None:
+    """Load the new profile with the runtime and animate a second of the clip's audio."""
+    for name in ("motion_decoder.onnx", "basis.npz"):
+        if not (profile_dir / name).exists():
+            raise UserFacingError(f"adaptation produced no {name}")
+    from runtime.animator import Animator
+    anim = Animator(model_dir, threads=1).animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
+    if not np.all(np.isfinite(anim.vertices)):
+        raise UserFacingError("the adapted profile produces non-finite vertices; try a different clip")
+
+
+def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str) -> int:
+    store = SQLiteStore(Path(data_dir) / "imitator.sqlite3")
+    blobs = LocalBlobStore(Path(data_dir) / "blobs")
+    job = store.get_job(job_id)
+    if job is None or job.status != "running":
+        log.error("job %s is not running (%s); nothing to do", job_id, job and job.status)
+        return 0
+
+    def progress(stage: str, frac: float) -> None:
+        if not store.update_job_progress(job_id, stage, frac):
+            raise JobCancelled()
+
+    staging = None
+    try:
+        progress("loading input", 0.01)
+        with np.load(blobs.local_path(job.input_key), allow_pickle=False) as z:
+            vertices = z["vertices"].astype(np.float32)
+            audio = z["audio"].astype(np.float32)
+            template = z["template"].astype(np.float32) if "template" in z.files else None
+        previous = store.get_profile(job.owner, job.profile_id)
+        if previous is None:
+            raise JobCancelled()
+        staging = blobs.new_staging_dir(job.profile_id)
+        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, progress)
+        progress("verifying", 0.92)
+        _smoke_test(Path(model_dir), staging, audio)
+        (staging / "profile.json").exists() or (staging / "profile.json").write_text(
+            json.dumps({"profile_id": job.profile_id, "job_id": job_id}))
+        progress("publishing", 0.97)
+        key = f"profiles/{job.profile_id}/versions/{job_id}"
+        blobs.publish_dir(staging, key)
+        staging = None
+        version = store.complete_enrolment(job_id, key)
+        if version is None:  # cancelled or profile deleted while we worked
+            blobs.delete(key)
+            return 0
+        _prune_versions(blobs, job.profile_id, keep={key, previous.version_key})
+        log.info("job %s: profile %s now at version %d", job_id, job.profile_id, version)
+        return 0
+    except JobCancelled:
+        log.info("job %s cancelled", job_id)
+        return 0
+    except UserFacingError as e:
+        store.fail_job(job_id, str(e))
+        return 0
+    except (ValueError, RuntimeError) as e:
+        traceback.print_exc()
+        store.fail_job(job_id, f"enrolment failed: {e}"[:500])
+        return 0
+    except BaseException as e:
+        traceback.print_exc()
+        store.fail_job(job_id, f"enrolment failed with an internal error ({type(e).__name__}); see the server log")
+        return 1
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        blobs.delete(f"jobs/{job_id}")  # the user's clip and speech are not kept after the job
+
+
+def _prune_versions(blobs: LocalBlobStore, profile_id: str, keep: set) -> None:
+    root = blobs.local_path(f"profiles/{profile_id}/versions")
+    if not root.is_dir():
+        return
+    for d in root.iterdir():
+        if f"profiles/{profile_id}/versions/{d.name}" not in keep:
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m service.worker")
+    ap.add_argument("--job", required=True)
+    ap.add_argument("--data-dir", required=True, type=Path)
+    ap.add_argument("--run-dir", required=True, type=Path)
+    ap.add_argument("--model-dir", required=True, type=Path)
+    ap.add_argument("--pipeline", default="service.worker:adapt_and_export")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
+    return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,402 @@
+"""REST service against a real uvicorn server (loopback, free port) with httpx."""
+from __future__ import annotations
+
+import os
+import socket
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from test_service_support import (KEY_A, KEY_B, FAKE_V, auth, clip_npz, float_wav_bytes, make_fake_model_dir,
+                                  running_server, settings_for, speech_like, wav_bytes)
+
+PROBLEM = "application/problem+json"
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("svc")
+    model_dir = make_fake_model_dir(tmp)
+    settings = settings_for(tmp, model_dir, workers=0, max_clip_seconds=20, max_audio_seconds=20,
+                            max_audio_mb=1, max_clip_mb=2)
+    with running_server(settings) as url:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            yield {"url": url, "client": c, "settings": settings}
+
+
+def assert_problem(r: httpx.Response, status: int, slug: str | None = None) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith(PROBLEM), r.headers
+    body = r.json()
+    assert {"type", "title", "status", "detail"} <= set(body), body
+    assert body["status"] == status
+    if slug:
+        assert body["type"].endswith(":" + slug), body
+    return body
+
+
+def new_profile(c, key=KEY_A, name="Ada") -> dict:
+    r = c.post("/v1/profiles", json={"name": name}, headers=auth(key))
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def stored_jobs(settings) -> list:
+    import sqlite3
+    with sqlite3.connect(settings.db_path) as con:
+        return con.execute("SELECT id, status FROM jobs").fetchall()
+
+
+def job_blobs(settings) -> list:
+    d = Path(settings.data_dir) / "blobs" / "jobs"
+    return list(d.rglob("*")) if d.exists() else []
+
+
+# ---------------------------------------------------------------- operations
+def test_health_ready_metrics_docs(env):
+    c = env["client"]
+    assert c.get("/healthz").json() == {"status": "ok"}
+    r = c.get("/readyz")          # the fake model dir has no ONNX graphs: not ready, and says why
+    assert r.status_code == 503 and r.json()["model_loaded"] is False and r.json()["detail"]
+    assert c.get("/docs").status_code == 200
+    spec = c.get("/openapi.json").json()
+    assert "/v1/profiles/{profile_id}/enrolment" in spec["paths"] and "Problem" in spec["components"]["schemas"]
+    m = c.get("/metrics")
+    assert m.status_code == 200
+    assert 'imitator_http_requests_total{method="GET",route="/healthz",status="200"}' in m.text
+    assert "imitator_http_request_duration_seconds_bucket" in m.text and "imitator_jobs{" in m.text
+
+
+def test_unknown_route_is_problem(env):
+    assert_problem(env["client"].get("/nope"), 404, "not-found")
+    assert_problem(env["client"].put("/healthz"), 405)
+
+
+# ---------------------------------------------------------------- auth and ownership
+def test_auth_required(env):
+    c = env["client"]
+    r = c.get("/v1/profiles")
+    assert_problem(r, 401, "unauthorized")
+    assert r.headers["www-authenticate"] == "Bearer"
+    assert_problem(c.get("/v1/profiles", headers=auth("wrong")), 401)
+    assert_problem(c.get("/v1/profiles", headers={"Authorization": "Basic abc"}), 401)
+
+
+def test_profiles_crud_and_isolation(env):
+    c = env["client"]
+    p = new_profile(c, name="  Grace ")
+    assert p["name"] == "Grace" and p["status"] == "generic" and p["version"] == 0
+    assert set(p) >= {"id", "name", "status", "version", "created_at", "updated_at"}
+    assert c.get(f"/v1/profiles/{p['id']}", headers=auth()).json() == p
+    assert p["id"] in [x["id"] for x in c.get("/v1/profiles", headers=auth()).json()["profiles"]]
+    # another key sees nothing
+    assert p["id"] not in [x["id"] for x in c.get("/v1/profiles", headers=auth(KEY_B)).json()["profiles"]]
+    assert_problem(c.get(f"/v1/profiles/{p['id']}", headers=auth(KEY_B)), 404)
+    assert_problem(c.delete(f"/v1/profiles/{p['id']}", headers=auth(KEY_B)), 404)
+    files = {"clip": ("c.npz", clip_npz()), "audio": ("a.wav", wav_bytes(speech_like(4)))}
+    assert_problem(c.post(f"/v1/profiles/{p['id']}/enrolment", files=files, headers=auth(KEY_B)), 404)
+    r = c.post("/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1)))},
+               data={"profile_id": p["id"]}, headers=auth(KEY_B))
+    assert_problem(r, 404, "unknown-profile")
+    # delete
+    assert c.delete(f"/v1/profiles/{p['id']}", headers=auth()).status_code == 204
+    assert_problem(c.get(f"/v1/profiles/{p['id']}", headers=auth()), 404)
+
+
+@pytest.mark.parametrize("body", [{}, {"name": ""}, {"name": "   "}, {"name": "x" * 201}, {"name": 3},
+                                  {"name": "a", "extra": 1}])
+def test_profile_bad_body(env, body):
+    assert_problem(env["client"].post("/v1/profiles", json=body, headers=auth()), 422, "validation-error")
+
+
+def test_profile_malformed_json(env):
+    r = env["client"].post("/v1/profiles", content=b"{not json", headers={**auth(), "content-type": "application/json"})
+    assert_problem(r, 422)
+
+
+def test_generated_key_and_loopback_guard(tmp_path):
+    from service.app import create_app
+    from service.settings import ConfigurationError, Settings
+
+    model_dir = make_fake_model_dir(tmp_path)
+    said = []
+    s = Settings(data_dir=tmp_path / "d", model_dir=model_dir, api_keys=[])
+    app = create_app(s, announce=said.append)
+    key_file = tmp_path / "d" / "api_key"
+    key = key_file.read_text().strip()
+    assert stat.S_IMODE(key_file.stat().st_mode) == 0o600
+    assert len(said) == 1 and key in said[0]
+    create_app(s, announce=said.append)          # second start: same key, not printed again
+    assert len(said) == 1 and key_file.read_text().strip() == key
+    assert app.state.keyring.owner_for(key) is not None
+    with pytest.raises(ConfigurationError, match="IMITATOR_API_KEYS"):
+        create_app(Settings(data_dir=tmp_path / "e", model_dir=model_dir, host="0.0.0.0", api_keys=[]))
+    create_app(Settings(data_dir=tmp_path / "f", model_dir=model_dir, host="0.0.0.0", api_keys=["k"]))
+
+
+def test_cli_refuses_public_bind_without_keys(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IMITATOR_")}
+    env.update(IMITATOR_HOST="0.0.0.0", IMITATOR_DATA_DIR=str(tmp_path))
+    r = subprocess.run([sys.executable, "-m", "imitator_cli.main", "serve"], env=env, capture_output=True,
+                       text=True, timeout=60, cwd=str(Path(__file__).resolve().parent.parent))
+    assert r.returncode == 2, r.stderr
+    assert "non-loopback" in r.stderr and "IMITATOR_API_KEYS" in r.stderr
+
+
+# ---------------------------------------------------------------- enrolment validation
+def enrol(c, pid, clip=None, audio=None, key=KEY_A):
+    files = {"clip": ("clip.npz", clip if clip is not None else clip_npz()),
+             "audio": ("a.wav", audio if audio is not None else wav_bytes(speech_like(4)))}
+    return c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth(key))
+
+
+BAD_CLIPS = {
+    "not-npz": (b"this is not a zip file", "invalid-clip"),
+    "empty": (b"", "empty-clip"),
+    "no-vertices": (clip_npz(drop=("vertices",)), "invalid-clip"),
+    "wrong-topology": (clip_npz(num_vertices=FAKE_V + 5, template=False), "wrong-topology"),
+    "wrong-template": (clip_npz(template=False, template_bad=None) if False else None, None),
+    "nan": (clip_npz(nan=True), "non-finite-clip"),
+    "too-short": (clip_npz(seconds=2.0), "clip-too-short"),
+    "too-long": (clip_npz(seconds=21.0), "clip-too-long"),
+    "millimetres": (clip_npz(scale=1000.0), "invalid-units"),
+    "bad-fps": (clip_npz(fps=0.5), "invalid-clip"),
+    "int-vertices": (None, "invalid-clip"),
+}
+
+
+def _special(name):
+    import io
+    buf = io.BytesIO()
+    if name == "wrong-template":
+        np.savez(buf, vertices=np.zeros((120, FAKE_V, 3), np.float32), template=np.zeros((FAKE_V - 1, 3), np.float32))
+        return buf.getvalue(), "wrong-topology"
+    if name == "int-vertices":
+        np.savez(buf, vertices=np.zeros((120, FAKE_V, 3), np.int16))
+        return buf.getvalue(), "invalid-clip"
+    return BAD_CLIPS[name]
+
+
+@pytest.mark.parametrize("name", sorted(BAD_CLIPS))
+def test_enrolment_rejects_bad_clip(env, name):
+    c, s = env["client"], env["settings"]
+    data, slug = _special(name) if name in ("wrong-template", "int-vertices") else BAD_CLIPS[name]
+    pid = new_profile(c)["id"]
+    before = stored_jobs(s)
+    audio = wav_bytes(speech_like(21.0 if name == "too-long" else 2.0 if name == "too-short" else 4.0))
+    assert_problem(enrol(c, pid, clip=data, audio=audio), 422, slug)
+    assert stored_jobs(s) == before and job_blobs(s) == []
+    assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "generic"
+
+
+BAD_AUDIO = {
+    "corrupt": (b"\x00\x01garbage" * 100, "unsupported-audio"),
+    "empty": (b"", "empty-audio"),
+    "silent": (wav_bytes(np.zeros(4 * 16000, np.float32)), "silent-audio"),
+    "nan": (float_wav_bytes(np.where(np.arange(64000) % 100 == 0, np.nan, 0.1).astype(np.float32)),
+            "non-finite-audio"),
+    "mismatch": (wav_bytes(speech_like(9.0)), "clip-audio-mismatch"),
+    "too-long": (wav_bytes(speech_like(21.0)), "audio-too-long"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_AUDIO))
+def test_enrolment_rejects_bad_audio(env, name):
+    c, s = env["client"], env["settings"]
+    data, slug = BAD_AUDIO[name]
+    pid = new_profile(c)["id"]
+    before = stored_jobs(s)
+    body = assert_problem(enrol(c, pid, audio=data), 422, slug)
+    if name == "silent":
+        assert "silent" in body["detail"].lower()
+    assert stored_jobs(s) == before and job_blobs(s) == []
+
+
+def test_enrolment_unknown_profile_and_missing_parts(env):
+    c = env["client"]
+    assert_problem(enrol(c, "0" * 32), 404)
+    pid = new_profile(c)["id"]
+    r = c.post(f"/v1/profiles/{pid}/enrolment", files={"clip": ("c.npz", clip_npz())}, headers=auth())
+    assert_problem(r, 422, "validation-error")
+    r = c.post(f"/v1/profiles/{pid}/enrolment", json={"clip": 1}, headers=auth())
+    assert_problem(r, 422)
+
+
+def test_enrolment_accepted_queued_conflict_and_delete(env):
+    c, s = env["client"], env["settings"]
+    pid = new_profile(c)["id"]
+    # 60 fps input is resampled to 30 fps
+    r = enrol(c, pid, clip=clip_npz(seconds=4.0, fps=60))
+    assert r.status_code == 202, r.text
+    job_id = r.json()["job_id"]
+    assert r.headers["location"] == f"/v1/jobs/{job_id}"
+    j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
+    assert j["status"] == "queued" and j["progress"] == 0 and j["error"] is None   # WORKERS=0 here
+    assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "enrolling"
+    assert_problem(c.get(f"/v1/jobs/{job_id}", headers=auth(KEY_B)), 404)
+    assert_problem(enrol(c, pid), 409, "enrolment-in-progress")
+    with np.load(Path(s.data_dir) / "blobs" / "jobs" / job_id / "input.npz") as z:
+        assert z["vertices"].shape == (120, FAKE_V, 3) and z["audio"].shape == (64000,)
+    assert c.delete(f"/v1/profiles/{pid}", headers=auth()).status_code == 204
+    j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
+    assert j["status"] == "failed" and j["error"] == "profile deleted"
+
+
+# ---------------------------------------------------------------- animations: input errors
+def test_animation_input_errors(env):
+    c = env["client"]
+    good = wav_bytes(speech_like(1.0))
+    assert_problem(c.post("/v1/animations", files={"audio": ("a.wav", good)}, data={"format": "fbx"},
+                          headers=auth()), 422, "validation-error")
+    assert_problem(c.post("/v1/animations", files={"audio": ("a.wav", good)}, data={"profile_id": "nope"},
+                          headers=auth()), 404, "unknown-profile")
+    for name, (data, slug) in BAD_AUDIO.items():
+        if name == "mismatch":
+            continue
+        assert_problem(c.post("/v1/animations", files={"audio": ("a", data)}, headers=auth()), 422, slug)
+    assert_problem(c.post("/v1/animations", data={"format": "glb"}, headers=auth()), 422)
+    assert_problem(c.get("/v1/animations/" + "0" * 32 + ".glb", headers=auth()), 404)
+    assert_problem(c.get("/v1/animations/" + "0" * 32 + ".npz", headers=auth()), 404)
+
+
+def test_animation_without_model_is_503_not_500(env):
+    r = env["client"].post("/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))}, headers=auth())
+    assert_problem(r, 503, "model-not-loaded")
+
+
+# ---------------------------------------------------------------- streaming body limit
+def _raw_request(url: str, head: bytes, body_chunks, total_declared: int | None):
+    host, port = url.removeprefix("http://").split(":")
+    s = socket.create_connection((host, int(port)), timeout=10)
+    sent = 0
+    try:
+        s.sendall(head)
+        s.settimeout(0.05)
+        response = b""
+        for chunk in body_chunks:
+            try:
+                s.sendall(chunk)
+                sent += len(chunk)
+            except (BrokenPipeError, ConnectionResetError):
+                break
+            try:
+                got = s.recv(65536)
+                if got:
+                    response += got
+                    break
+            except socket.timeout:
+                pass
+        s.settimeout(10)
+        try:
+            while b"\r\n\r\n" not in response:
+                got = s.recv(65536)
+                if not got:
+                    break
+                response += got
+        except (ConnectionResetError, socket.timeout):
+            pass
+        return response, sent
+    finally:
+        s.close()
+
+
+def test_declared_oversize_body_rejected_before_reading(env):
+    url = env["url"]
+    big = 500 * 1024 * 1024
+    head = (f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+            f"Content-Type: multipart/form-data; boundary=b\r\nContent-Length: {big}\r\n\r\n").encode()
+    t0 = time.time()
+    resp, sent = _raw_request(url, head, [b"x" * 65536] * 4, big)
+    assert resp.startswith(b"HTTP/1.1 413"), resp[:200]
+    assert b"application/problem+json" in resp
+    assert sent < 1024 * 1024 and time.time() - t0 < 10
+
+
+def test_chunked_oversize_body_cut_off_at_limit(env):
+    url = env["url"]                      # MAX_AUDIO_MB = 1 here: limit = 2 MB on /v1/animations
+    head = (f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+            f"Content-Type: multipart/form-data; boundary=b\r\nTransfer-Encoding: chunked\r\n\r\n").encode()
+    piece = b"y" * 65536
+    chunk = f"{len(piece):x}\r\n".encode() + piece + b"\r\n"
+    n_chunks = 400                         # 25 MB offered, as a well-formed multipart file part
+    part = b'--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n'
+    first = f"{len(part):x}\r\n".encode() + part + b"\r\n"
+    resp, sent = _raw_request(url, head, [first] + [chunk] * n_chunks, None)
+    assert resp.startswith(b"HTTP/1.1 413"), resp[:200]
+    assert sent < n_chunks * len(chunk) / 2, sent   # answered long before the body was all sent
+
+
+def test_small_json_endpoint_limit(env):
+    r = env["client"].post("/v1/profiles", content=b'{"name": "' + b"a" * 200_000 + b'"}',
+                           headers={**auth(), "content-type": "application/json"})
+    assert_problem(r, 413, "payload-too-large")
+
+
+# ---------------------------------------------------------------- jobs: worker failure, restart
+def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monkeypatch):
+    tests_dir = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]))
+    model_dir = make_fake_model_dir(tmp_path)
+    s = settings_for(tmp_path, model_dir, workers=1, enrolment_pipeline="test_service_support:fail_pipeline")
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
+        pid = new_profile(c)["id"]
+        job_id = enrol(c, pid).json()["job_id"]
+        deadline = time.time() + 90
+        while True:
+            j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
+            if j["status"] in ("succeeded", "failed") or time.time() > deadline:
+                break
+            time.sleep(0.2)
+        assert j["status"] == "failed" and "too static" in j["error"], j
+        p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
+        assert p["status"] == "failed" and p["version"] == 0
+        assert job_blobs(s) == []         # the user's clip/speech is not kept
+        assert "imitator_jobs_finished_total" in c.get("/metrics").text
+
+    # a job left 'running' by a dead server is failed at the next start; queued jobs stay queued
+    s0 = settings_for(tmp_path, model_dir, workers=0)
+    with running_server(s0) as url, httpx.Client(base_url=url, timeout=30) as c:
+        pid = new_profile(c)["id"]
+        job_id = enrol(c, pid).json()["job_id"]
+        pid2 = new_profile(c)["id"]
+        job2 = enrol(c, pid2).json()["job_id"]
+    from service.storage import SQLiteStore
+    store = SQLiteStore(s0.db_path)
+    claimed = store.claim_next_job()
+    assert claimed.id == job_id
+    store.update_job_progress(job_id, "adapting: stage1", 0.4)
+    with running_server(s0) as url, httpx.Client(base_url=url, timeout=30) as c:
+        j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
+        assert j["status"] == "failed" and j["error"] == "interrupted by a server restart; please resubmit"
+        assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "failed"
+        assert c.get(f"/v1/jobs/{job2}", headers=auth()).json()["status"] == "queued"
+        # the profile can be enrolled again
+        assert enrol(c, pid).status_code == 202
+
+
+def test_service_never_imports_torch(tmp_path):
+    model_dir = make_fake_model_dir(tmp_path)
+    code = f"""
+import sys
+from starlette.testclient import TestClient
+from service.app import create_app
+from service.settings import Settings
+app = create_app(Settings(data_dir={str(tmp_path / 'd')!r}, model_dir={str(model_dir)!r}, api_keys=['k'], workers=0))
+with TestClient(app) as c:
+    assert c.get('/healthz').status_code == 200
+    c.get('/readyz'); c.get('/metrics')
+    c.post('/v1/animations', headers={{'Authorization': 'Bearer k'}}, files={{'audio': ('a', b'junk')}})
+import service.worker, service.cli
+bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))
+print('TORCH' if bad else 'CLEAN')
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=str(Path(__file__).resolve().parent.parent))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith("CLEAN"), r.stdout

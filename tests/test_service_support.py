@@ -1,0 +1,133 @@
+"""Shared helpers for the service tests (no tests here): a real uvicorn server on a free loopback
+port in a background thread, a fake exported-model directory, and audio/clip generators."""
+from __future__ import annotations
+
+import io
+import json
+import socket
+import struct
+import threading
+import time
+import wave
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+SR = 16000
+KEY_A = "test-key-alpha"
+KEY_B = "test-key-bravo"
+FAKE_V = 30
+
+
+def make_fake_model_dir(root: Path, num_vertices: int = FAKE_V) -> Path:
+    """metadata.json + topology.npz only: enough for enrolment validation; not loadable by the Animator."""
+    from model.testing import fake_topology
+
+    d = Path(root) / "fake_model"
+    d.mkdir(parents=True, exist_ok=True)
+    fake_topology(num_vertices).save(d / "topology.npz")
+    (d / "metadata.json").write_text(json.dumps({"model_version": "fake", "fps": 30, "sample_rate": SR,
+                                                 "topology": "fake", "num_basis": 64, "files": {}}))
+    return d
+
+
+def settings_for(tmp: Path, model_dir: Path, **kw):
+    from service.settings import Settings
+
+    base = dict(data_dir=tmp / "data", model_dir=model_dir, api_keys=[KEY_A, KEY_B], workers=1)
+    base.update(kw)
+    return Settings(**base)
+
+
+@contextmanager
+def running_server(settings, announce=None):
+    """Start the real app under uvicorn on 127.0.0.1:<free port>; yields the base URL."""
+    import uvicorn
+    from service.app import create_app
+
+    app = create_app(settings, announce=announce or (lambda m: None))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    t = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    t.start()
+    deadline = time.time() + 30
+    while not server.started:
+        if not t.is_alive() or time.time() > deadline:
+            raise RuntimeError("server did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        t.join(timeout=20)
+        sock.close()
+
+
+def auth(key: str = KEY_A) -> dict:
+    return {"Authorization": f"Bearer {key}"}
+
+
+def wav_bytes(samples: np.ndarray, sr: int = SR) -> bytes:
+    pcm = (np.clip(samples, -1, 1) * 32767).astype("<i2")
+    buf = io.BytesIO()
+    with wave.open(buf, "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(sr)
+        w.writeframes(pcm.tobytes())
+    return buf.getvalue()
+
+
+def float_wav_bytes(samples: np.ndarray, sr: int = SR) -> bytes:
+    """IEEE-float WAV (format 3): can carry NaN."""
+    data = np.asarray(samples, "<f4").tobytes()
+    fmt = struct.pack("<HHIIHH", 3, 1, sr, sr * 4, 4, 32)
+    body = b"WAVE" + b"fmt " + struct.pack("<I", len(fmt)) + fmt + b"data" + struct.pack("<I", len(data)) + data
+    return b"RIFF" + struct.pack("<I", len(body)) + body
+
+
+def speech_like(seconds: float, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * SR)) / SR
+    env = 0.5 + 0.5 * np.sin(2 * np.pi * 3 * t)
+    x = env * (np.sin(2 * np.pi * 150 * t) + 0.4 * np.sin(2 * np.pi * 450 * t)) + 0.02 * rng.standard_normal(t.size)
+    return (0.4 * x).astype(np.float32)
+
+
+def clip_npz(seconds: float = 4.0, fps: float = 30, num_vertices: int = FAKE_V, template: bool = True,
+             scale: float = 1.0, nan: bool = False, seed: int = 0, drop=(), **extra) -> bytes:
+    rng = np.random.default_rng(seed)
+    T = int(round(seconds * fps))
+    tpl = (rng.standard_normal((num_vertices, 3)) * 0.03).astype(np.float32)
+    verts = tpl[None] + 0.002 * rng.standard_normal((T, num_vertices, 3)).astype(np.float32)
+    verts = (verts * scale).astype(np.float32)
+    if nan:
+        verts[T // 2, 3, 1] = np.nan
+    arrays = {"vertices": verts, "fps": np.float32(fps)}
+    if template:
+        arrays["template"] = tpl
+    arrays.update(extra)
+    for k in drop:
+        arrays.pop(k, None)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def fail_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress):
+    """Enrolment pipeline for tests: reports progress, then fails like a bad adaptation would."""
+    progress("adapting: stage1", 0.3)
+    raise ValueError("reference clip too static to adapt (test pipeline)")
+
+
+def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress):
+    """Enrolment pipeline for tests: 'adapts' by copying the generic motion decoder and basis."""
+    import shutil
+    progress("adapting: stage1", 0.5)
+    for name in ("motion_decoder.onnx", "basis.npz"):
+        shutil.copy(Path(model_dir) / name, Path(out_dir) / name)
+    progress("exporting", 0.9)
