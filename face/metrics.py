@@ -42,7 +42,7 @@ CLOSURE_THRESHOLD_MM = 2.0
 CLOSURE_TOLERANCE_FRAMES = 2
 
 __all__ = ["l2_face_mm", "l2_lip_mm", "lipsync_mm", "dtw_mm", "f_dtw_mm", "lip_dtw_mm", "fdd_mm",
-           "lip_distance_curve_mm", "closure_recall", "evaluate_sequence", "upper_face_vertices",
+           "lip_distance_curve_mm", "lip_distance_error_mm", "closure_recall", "evaluate_sequence", "upper_face_vertices",
            "CLOSURE_THRESHOLD_MM"]
 
 
@@ -180,6 +180,13 @@ def lip_distance_curve_mm(verts: np.ndarray, inner_lip_pair) -> np.ndarray:
     return np.linalg.norm(verts[..., up, :] - verts[..., low, :], axis=-1) * MM
 
 
+def lip_distance_error_mm(pred: np.ndarray, gt: np.ndarray, inner_lip_pair) -> float:
+    """Mean absolute difference of the predicted and true lip distance curves, mm (common prefix)."""
+    a, b = lip_distance_curve_mm(pred, inner_lip_pair), lip_distance_curve_mm(gt, inner_lip_pair)
+    t = min(a.shape[0], b.shape[0])
+    return float(np.abs(a[:t] - b[:t]).mean())
+
+
 def closure_recall(pred_verts: np.ndarray, closure_frames, inner_lip_pair,
                    threshold_mm: float = CLOSURE_THRESHOLD_MM,
                    tolerance_frames: int = CLOSURE_TOLERANCE_FRAMES) -> float:
@@ -188,6 +195,9 @@ def closure_recall(pred_verts: np.ndarray, closure_frames, inner_lip_pair,
     A closure at frame c counts when min(lip distance of ``pred_verts`` over frames
     [c - tolerance, c + tolerance], clipped to the sequence) <= ``threshold_mm``. Closure frames
     outside the sequence are ignored. Returns NaN when there is no closure to score.
+
+    Caveat: a mouth that never opens scores 1.0 (our neutral template's lips are 0.16 mm apart), so report it
+    next to a metric that punishes a static mouth, e.g. ``lip_distance_error_mm`` or Lip-DTW.
     """
     curve = lip_distance_curve_mm(pred_verts, inner_lip_pair)
     t = curve.shape[0]

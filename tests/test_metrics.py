@@ -111,3 +111,8 @@ def test_evaluate_sequence_keys():
     assert out["lip_dtw_mm"] <= out["l2_lip_mm"] + 1e-12
     assert out["l2_lip_mm"] <= out["lipsync_mm"] + 1e-12
     assert 0.0 <= out["closure_recall"] <= 1.0
+
+
+def test_lip_distance_error():
+    a, b = _lips([1, 2, 3]), _lips([1, 4, 0])
+    assert M.lip_distance_error_mm(a, b, [0, 1]) == pytest.approx((0 + 2 + 3) / 3)
