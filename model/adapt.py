@@ -1,0 +1,211 @@
+"""Two-stage style adaptation (paper Sec. 3.3): personalise the motion decoder from a few
+reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz ... --out PROFILE`).
+
+1. Viseme features are computed once per clip (no gradient through the audio encoder or the
+   transformer: the decoder is style-free, so they do not depend on the style being fitted).
+2. Initial style: every training style is tried on the adaptation frames; the lowest-loss one
+   is the start point (and the "generic model" baseline reported in profile.json).
+3. Stage 1 trains only the 64-d style vector; stage 2 trains the style and the final basis
+   Linear(64 -> V*3) (weight + bias). Everything else is frozen. Loss: MSE + 10 * velocity
+   (no lip term), errors in mm. Full-batch Adam steps over all adaptation clips.
+4. Early stopping on held-out frames: with >= 2 clips the last clip is held out, with one clip
+   the last 25% of its frames. The best held-out state of each stage is kept.
+
+Learning rates: the paper uses 1e-4 for both stages over 300 epochs of batch-1 steps. We take
+300 full-batch steps per stage (the 30 s budget), where 1e-4 moves a style code of magnitude
+~0.3 by at most 0.03; the style therefore uses 1e-3 (AdaptConfig.lr_style). The basis keeps
+1e-4: its weights are metres per unit coefficient (~1e-3), so 1e-4 is already a large step.
+
+Missing templates: if a clip has no neutral template, the per-vertex median over its frames is
+used (robust to the open-mouth frames, which are a minority in speech); profile.json records it.
+
+Output (PROFILE/): style.npy (64,), basis.npz {basis (64,V,3) = refined weight reshaped,
+bias (V,3), template (V,3), weight (V*3,64)}, template.npy (V,3), profile.json.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import soundfile as sf
+import torch
+import torch.nn.functional as F
+
+from model.config import AdaptConfig
+from model.data import fit_audio
+from model.imitator import load_run
+from model.losses import imitator_loss
+
+
+@dataclass
+class ReferenceClip:
+    vertices: np.ndarray               # (T,V,3) m, 30 fps, model topology
+    audio: np.ndarray                  # 16 kHz float32
+    template: np.ndarray | None = None
+
+
+def load_reference(path: Path) -> ReferenceClip:
+    """A reference sequence in corpus format: SEQ.npz (vertices, optional template) + SEQ.wav beside it."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        vertices = z["vertices"].astype(np.float32)
+        template = z["template"].astype(np.float32) if "template" in z else None
+    wav = path.with_suffix(".wav")
+    if not wav.exists():
+        raise FileNotFoundError(f"{wav} not found: a reference {path.name} needs its audio beside it")
+    audio, sr = sf.read(wav, dtype="float32", always_2d=False)
+    if audio.ndim > 1:
+        audio = audio.mean(1)
+    if sr != 16000:
+        raise ValueError(f"{wav} is {sr} Hz; 16 kHz is required")
+    return ReferenceClip(vertices=vertices, audio=audio, template=template)
+
+
+def estimate_template(vertices: np.ndarray) -> np.ndarray:
+    """Neutral-face estimate when none is given: per-vertex median over frames."""
+    return np.median(np.asarray(vertices, np.float32), axis=0).astype(np.float32)
+
+
+def _pad(segments):
+    """segments: list of (vis (T,64), y (T,V,3), tpl (V,3)) -> batch tensors with a mask."""
+    T = max(s[0].shape[0] for s in segments)
+    B, V = len(segments), segments[0][1].shape[1]
+    vis, y = torch.zeros(B, T, segments[0][0].shape[1]), torch.zeros(B, T, V, 3)
+    mask = torch.zeros(B, T, dtype=torch.bool)
+    for i, (v, yy, _) in enumerate(segments):
+        vis[i, :len(v)], y[i, :len(v)], mask[i, :len(v)] = v, torch.as_tensor(yy), True
+    tpl = torch.stack([torch.as_tensor(s[2]) for s in segments])
+    return vis, y, tpl, mask
+
+
+def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
+                  progress: Callable[[str, float], None] | None = None, config: AdaptConfig | None = None) -> Path:
+    cfg = config or AdaptConfig()
+    progress = progress or (lambda stage, frac: None)
+    if not clips:
+        raise ValueError("adaptation needs at least one reference clip")
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    t_start = time.time()
+    model, meta = load_run(run_dir)
+    md = model.motion_decoder
+    for p in model.parameters():
+        p.requires_grad_(False)
+    V = md.num_vertices
+    sr, fps = model.cfg.sample_rate, model.cfg.fps
+
+    # 1. viseme features, once
+    segs, template_source, seconds = [], [], 0.0
+    with torch.no_grad():
+        for i, c in enumerate(clips):
+            verts = np.asarray(c.vertices, np.float32)
+            if verts.ndim != 3 or verts.shape[1:] != (V, 3):
+                raise ValueError(f"clip {i}: vertices {verts.shape} do not match the model topology ({V}, 3)")
+            T = verts.shape[0]
+            tpl = np.asarray(c.template, np.float32) if c.template is not None else estimate_template(verts)
+            template_source.append("given" if c.template is not None else "median")
+            audio = torch.from_numpy(fit_audio(c.audio, T, sr, fps))[None]
+            segs.append((model.visemes(audio, T)[0], verts, tpl))
+            seconds += T / fps
+            progress("visemes", (i + 1) / len(clips))
+    t_vis = time.time() - t_start
+
+    if len(segs) >= 2:
+        fit, held = segs[:-1], segs[-1:]
+        holdout = "last clip"
+    else:
+        v, y, tpl = segs[0]
+        cut = max(2, int(round(v.shape[0] * (1 - cfg.holdout_fraction))))
+        if v.shape[0] - cut < 2:
+            fit, held = segs, segs
+            holdout = "none (clip too short; early stopping on the fitting frames)"
+        else:
+            fit, held = [(v[:cut], y[:cut], tpl)], [(v[cut:], y[cut:], tpl)]
+            holdout = f"last {cfg.holdout_fraction:.0%} of frames"
+    fit_b, held_b = _pad(fit), _pad(held)
+
+    def loss_on(batch, style, weight, bias):
+        vis, y, tpl, mask = batch
+        coef = md.coefficients(vis, style)
+        disp = F.linear(coef, weight, bias).view(*coef.shape[:2], V, 3)
+        pred = tpl.unsqueeze(1) + disp
+        return imitator_loss(pred, y, mask, None, cfg.w_mse, cfg.w_vel, 0.0, cfg.loss_scale)["total"]
+
+    W0, b0 = md.basis.weight.detach().clone(), md.basis.bias.detach().clone()
+    # 2. initial style: the training style that fits the reference best
+    with torch.no_grad():
+        eye = torch.eye(md.n_styles)
+        init_losses = [float(loss_on(fit_b, md.style(eye[k]), W0, b0)) for k in range(md.n_styles)]
+        k0 = int(np.argmin(init_losses))
+        style0 = md.style(eye[k0]).clone()
+        generic = {"fit": init_losses[k0], "holdout": float(loss_on(held_b, style0, W0, b0))}
+
+    def run_stage(name, params, groups, steps):
+        opt = torch.optim.Adam(groups)
+        best = (float(loss_on(held_b, *params)), [p.detach().clone() for p in params], 0)
+        last_fit, since = float("nan"), 0
+        for s in range(steps):
+            opt.zero_grad(set_to_none=True)
+            loss = loss_on(fit_b, *params)
+            loss.backward()
+            opt.step()
+            last_fit = float(loss.detach())
+            with torch.no_grad():
+                h = float(loss_on(held_b, *params))
+            if h < best[0]:
+                best, since = (h, [p.detach().clone() for p in params], s + 1), 0
+            else:
+                since += 1
+            if (s + 1) % 10 == 0 or s + 1 == steps:
+                progress(name, (s + 1) / steps)
+            if since >= cfg.patience:
+                break
+        with torch.no_grad():
+            fit_loss = float(loss_on(fit_b, *best[1]))
+        return best[1], {"fit": fit_loss, "holdout": best[0], "best_step": best[2], "steps_run": s + 1,
+                         "last_fit": last_fit}
+
+    # 3. stage 1: style only
+    t1 = time.time()
+    style = style0.clone().requires_grad_(True)
+    (style_1, _, _), st1 = run_stage("stage1", [style, W0, b0], [{"params": [style], "lr": cfg.lr_style}],
+                                     cfg.stage1_steps)
+    t_stage1 = time.time() - t1
+    # 4. stage 2: style + basis
+    t2 = time.time()
+    style = style_1.clone().requires_grad_(True)
+    W, b = W0.clone().requires_grad_(True), b0.clone().requires_grad_(True)
+    (style_2, W2, b2), st2 = run_stage("stage2", [style, W, b],
+                                       [{"params": [style], "lr": cfg.lr_style},
+                                        {"params": [W, b], "lr": cfg.lr_basis}], cfg.stage2_steps)
+    t_stage2 = time.time() - t2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    template = segs[0][2].astype(np.float32)
+    weight = W2.numpy().astype(np.float32)
+    np.save(out_dir / "style.npy", style_2.numpy().astype(np.float32))
+    np.save(out_dir / "template.npy", template)
+    np.savez(out_dir / "basis.npz", basis=weight.T.reshape(-1, V, 3), bias=b2.numpy().reshape(V, 3).astype(np.float32),
+             template=template, weight=weight)
+    styles = meta.get("styles", [])
+    info = {
+        "source_model": str(run_dir.resolve()), "model_version": meta.get("model_version"),
+        "topology": meta.get("topology"), "num_vertices": V,
+        "n_clips": len(clips), "seconds": round(seconds, 3), "holdout": holdout,
+        "template_source": template_source,
+        "init_style": {"index": k0, "name": styles[k0] if k0 < len(styles) else str(k0),
+                       "losses": init_losses},
+        "losses": {"generic": generic, "stage1": st1, "stage2": st2,
+                   "units": "total = MSE + 10 * velocity, errors in mm (mm^2)"},
+        "timings": {"visemes_s": round(t_vis, 3), "stage1_s": round(t_stage1, 3), "stage2_s": round(t_stage2, 3),
+                    "total_s": round(time.time() - t_start, 3)},
+        "config": cfg.to_dict(),
+    }
+    (out_dir / "profile.json").write_text(json.dumps(info, indent=2))
+    progress("done", 1.0)
+    return out_dir

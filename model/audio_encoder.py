@@ -1,0 +1,225 @@
+"""Audio encoders: 16 kHz waveform (B,S) -> per-motion-frame features (B,T,64).
+
+Two encoders share one interface, `forward(audio, num_frames, audio_lengths=None)`:
+
+* `MelEncoder` (shipped default, trained from scratch): log-mel front end (80 mel, 25 ms
+  Hann window, 10 ms hop) computed with a conv1d holding fixed DFT weights (exports to ONNX
+  as a plain Conv), per-utterance mean/variance normalisation, a few Conv1d layers at 100 Hz,
+  linear interpolation to the T motion frames, a depthwise-conv positional embedding and a
+  small TransformerEncoder, then Linear(-> 64). It carries an optional phone-classification
+  head (auxiliary loss) on the pre-projection features.
+* `Wav2Vec2Encoder`: the paper's encoder. The frozen CNN feature extractor runs at 50 Hz; its
+  features are linearly interpolated to T frames *before* the wav2vec2 transformer (as in the
+  reference implementation), then Linear(hidden -> 64).
+
+`resample_linear` is a gather-based linear interpolation (align_corners=False semantics, like
+F.interpolate's default) with a data-dependent output length that exports to ONNX cleanly.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from model.config import ModelConfig
+
+
+def resample_linear(x: torch.Tensor, num_frames: int | torch.Tensor, ratio: float | None = None,
+                    offset: float = 0.0) -> torch.Tensor:
+    """(B,N,C) -> (B,T,C) by linear interpolation along time (clamped at the ends).
+    ratio None: stretch to fit, position (t + 0.5) * N / T - 0.5 (= F.interpolate(mode='linear')).
+    ratio r: fixed rate, position t * r + offset (source frames per output frame), so the
+    alignment does not depend on how much padding the batch has."""
+    # sizes are kept as tensors (arange of the runtime length) so ONNX tracing keeps them dynamic
+    last = torch.arange(x.shape[1], device=x.device)[-1]
+    t = torch.arange(num_frames, device=x.device).to(x.dtype)
+    if ratio is None:
+        pos = (t + 0.5) * ((last + 1).to(x.dtype) / (t[-1] + 1)) - 0.5
+    else:
+        pos = t * ratio + offset
+    pos = torch.minimum(pos.clamp(min=0.0), last.to(x.dtype))
+    i0 = pos.floor().long()
+    i1 = torch.minimum(i0 + 1, last)
+    w = (pos - i0.to(x.dtype)).view(1, -1, 1)
+    return x[:, i0] * (1.0 - w) + x[:, i1] * w
+
+
+def mel_filterbank(n_mels: int, n_fft: int, sample_rate: int, fmin: float = 0.0, fmax: float | None = None) -> np.ndarray:
+    """HTK-style triangular mel filterbank (n_mels, n_fft//2+1), Slaney-style area normalisation."""
+    fmax = fmax or sample_rate / 2
+    def hz2mel(f): return 2595.0 * np.log10(1.0 + np.asarray(f) / 700.0)
+    def mel2hz(m): return 700.0 * (10 ** (np.asarray(m) / 2595.0) - 1.0)
+    freqs = np.linspace(0, sample_rate / 2, n_fft // 2 + 1)
+    edges = mel2hz(np.linspace(hz2mel(fmin), hz2mel(fmax), n_mels + 2))
+    fb = np.zeros((n_mels, len(freqs)), np.float64)
+    for m in range(n_mels):
+        lo, c, hi = edges[m], edges[m + 1], edges[m + 2]
+        fb[m] = np.clip(np.minimum((freqs - lo) / (c - lo), (hi - freqs) / (hi - c)), 0, None)
+        fb[m] *= 2.0 / (hi - lo)
+    return fb.astype(np.float32)
+
+
+class LogMel(nn.Module):
+    """Waveform (B,S) -> log-mel (B,n_mels,N), N = S // hop + 1 (zero 'center' padding).
+    STFT = conv1d with fixed windowed-DFT weights; no torch.stft, so ONNX export is trivial."""
+
+    def __init__(self, n_mels=80, n_fft=400, hop=160, sample_rate=16000):
+        super().__init__()
+        self.n_fft, self.hop = n_fft, hop
+        n_bins = n_fft // 2 + 1
+        n = np.arange(n_fft)
+        window = 0.5 - 0.5 * np.cos(2 * np.pi * n / n_fft)            # periodic Hann
+        k = np.arange(n_bins)[:, None]
+        ang = 2 * np.pi * k * n[None, :] / n_fft
+        w = np.concatenate([np.cos(ang) * window, -np.sin(ang) * window], 0)[:, None, :]
+        self.register_buffer("dft", torch.tensor(w, dtype=torch.float32), persistent=False)
+        self.register_buffer("fb", torch.tensor(mel_filterbank(n_mels, n_fft, sample_rate)), persistent=False)
+
+    def forward(self, audio: torch.Tensor) -> torch.Tensor:
+        x = F.pad(audio.unsqueeze(1), (self.n_fft // 2, self.n_fft // 2))
+        spec = F.conv1d(x, self.dft, stride=self.hop)                    # (B, 2*bins, N)
+        re, im = spec.chunk(2, dim=1)
+        power = re * re + im * im
+        mel = torch.matmul(self.fb, power)                               # (B, n_mels, N)
+        return torch.log(mel + 1e-6)
+
+
+def _frame_mask(lengths: torch.Tensor | None, n: int, total: int) -> torch.Tensor | None:
+    """Valid-frame mask (B,n) from per-item sample counts (lengths) given `total` padded samples."""
+    if lengths is None:
+        return None
+    valid = torch.ceil(lengths.to(torch.float32) / total * n).long().clamp(1, n)
+    return torch.arange(n, device=lengths.device)[None, :] < valid[:, None]
+
+
+class EncoderLayer(nn.Module):
+    """Pre-norm transformer encoder layer with hand-written attention (reshapes use -1, so the
+    legacy ONNX exporter keeps the time axis dynamic; nn.MultiheadAttention bakes it in)."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.h, self.dh = heads, d // heads
+        self.qkv, self.out = nn.Linear(d, 3 * d), nn.Linear(d, d)
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.ff = nn.Sequential(nn.Linear(d, ff), nn.GELU(), nn.Dropout(dropout), nn.Linear(ff, d))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
+        B, d = x.shape[0], x.shape[2]
+        q, k, v = self.qkv(self.norm1(x)).view(B, -1, 3, self.h, self.dh).permute(2, 0, 3, 1, 4)
+        s = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(self.dh)              # (B,H,T,T)
+        if pad is not None:
+            s = s.masked_fill(pad[:, None, None, :], float("-inf"))
+        a = torch.matmul(self.drop(torch.softmax(s, -1)), v).transpose(1, 2).reshape(B, -1, d)
+        x = x + self.drop(self.out(a))
+        return x + self.drop(self.ff(self.norm2(x)))
+
+
+class MelEncoder(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.mel_channels
+        self.logmel = LogMel(cfg.n_mels, cfg.n_fft, cfg.hop, cfg.sample_rate)
+        self.convs = nn.ModuleList(
+            nn.Conv1d(cfg.n_mels if i == 0 else c, c, cfg.mel_kernel, padding=cfg.mel_kernel // 2)
+            for i in range(cfg.mel_conv_layers))
+        self.conv_norms = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.mel_conv_layers))   # per frame
+        self.frames_per_motion_frame = cfg.sample_rate / cfg.hop / cfg.fps   # 100 Hz mel -> 30 fps
+        self.pos_conv = nn.Conv1d(c, c, 9, padding=4, groups=c)         # length-agnostic positional embedding
+        self.layers = nn.ModuleList(EncoderLayer(c, cfg.mel_heads, cfg.mel_ff, cfg.mel_dropout)
+                                    for _ in range(cfg.mel_transformer_layers))
+        self.norm = nn.LayerNorm(c)
+        self.proj = nn.Linear(c, cfg.d_model)
+        self.phone_head = nn.Linear(c, cfg.n_phones) if cfg.n_phones > 0 else None
+        self.spec_augment: Callable[[torch.Tensor], torch.Tensor] | None = None   # set by the trainer
+        self.last_phone_logits: torch.Tensor | None = None
+
+    def features(self, audio: torch.Tensor, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised log-mel (B, n_mels, N): per-utterance, per-bin mean/variance over valid frames."""
+        mel = self.logmel(audio)
+        mask = _frame_mask(audio_lengths, mel.shape[-1], audio.shape[-1])
+        if mask is None:
+            mean = mel.mean(-1, keepdim=True)
+            std = mel.std(-1, keepdim=True)
+        else:
+            m = mask[:, None, :].to(mel.dtype)
+            cnt = m.sum(-1, keepdim=True).clamp(min=2)
+            mean = (mel * m).sum(-1, keepdim=True) / cnt
+            std = (((mel - mean) ** 2 * m).sum(-1, keepdim=True) / (cnt - 1)).sqrt()
+        mel = (mel - mean) / (std + 1e-3)
+        if mask is not None:
+            mel = mel * mask[:, None, :].to(mel.dtype)
+        return mel
+
+    def forward(self, audio: torch.Tensor, num_frames: int, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        mel = self.features(audio, audio_lengths)
+        if self.training and self.spec_augment is not None:
+            mel = self.spec_augment(mel)
+        fmask = _frame_mask(audio_lengths, mel.shape[-1], audio.shape[-1])
+        h = mel
+        for conv, norm in zip(self.convs, self.conv_norms):              # local context at 100 Hz
+            h = F.gelu(norm(conv(h).transpose(1, 2))).transpose(1, 2)
+            if fmask is not None:                                        # keep padding at zero
+                h = h * fmask[:, None, :].to(h.dtype)
+        # frame t (time t/fps) reads mel frame t * 100/30 (mel frame k is centred at k * 10 ms)
+        h = resample_linear(h.transpose(1, 2), num_frames, self.frames_per_motion_frame)   # (B,T,C)
+        pad = None
+        if audio_lengths is not None:
+            T = num_frames if isinstance(num_frames, int) else h.shape[1]
+            valid = torch.round(audio_lengths.to(torch.float32) * self.cfg.fps / self.cfg.sample_rate).long()
+            pad = torch.arange(T, device=h.device)[None, :] >= valid[:, None]
+            h = h.masked_fill(pad.unsqueeze(-1), 0.0)
+        h = h + self.pos_conv(h.transpose(1, 2)).transpose(1, 2)
+        for layer in self.layers:
+            h = layer(h, pad)
+        h = self.norm(h)
+        self.last_phone_logits = self.phone_head(h) if self.phone_head is not None else None
+        return self.proj(h)
+
+
+class Wav2Vec2Encoder(nn.Module):
+    """Wav2Vec2Model from a local directory; CNN frozen; interpolation to T before the transformer."""
+
+    def __init__(self, cfg: ModelConfig, path: str | None = None):
+        super().__init__()
+        from transformers import Wav2Vec2Config, Wav2Vec2Model
+        path = path or cfg.wav2vec2_path
+        if path is None:
+            raise ValueError("Wav2Vec2Encoder needs ModelConfig.wav2vec2_path (a local model directory)")
+        self.wav2vec2 = Wav2Vec2Model.from_pretrained(str(path), local_files_only=True)
+        self.wav2vec2.freeze_feature_encoder()
+        if cfg.freeze_wav2vec2_transformer:
+            for p in self.wav2vec2.parameters():
+                p.requires_grad_(False)
+        self.sample_rate, self.fps = cfg.sample_rate, cfg.fps
+        hidden = self.wav2vec2.config.hidden_size
+        cfg.wav2vec2_hidden = hidden
+        self.proj = nn.Linear(hidden, cfg.d_model)
+        self.phone_head = None
+        self.last_phone_logits = None
+        self.spec_augment = None
+
+    def forward(self, audio: torch.Tensor, num_frames: int, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        w = self.wav2vec2
+        feats = w.feature_extractor(audio).transpose(1, 2)               # (B, N50, 512), frozen CNN
+        # CNN frame k covers samples [320k, 320k + 400): centre (320k + 200) / 16000 s
+        feats = resample_linear(feats, num_frames, self.sample_rate / 320 / self.fps, -200 / 320)  # (B,T,512)
+        hidden, _ = w.feature_projection(feats)
+        mask = None
+        if audio_lengths is not None:
+            mask = _frame_mask(audio_lengths, hidden.shape[1], audio.shape[-1]).long()
+        hidden = w.encoder(hidden, attention_mask=mask).last_hidden_state
+        return self.proj(hidden)
+
+
+def build_audio_encoder(cfg: ModelConfig) -> nn.Module:
+    if cfg.encoder == "mel":
+        return MelEncoder(cfg)
+    if cfg.encoder == "wav2vec2":
+        return Wav2Vec2Encoder(cfg)
+    raise ValueError(f"unknown encoder {cfg.encoder!r} (expected 'mel' or 'wav2vec2')")

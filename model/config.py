@@ -1,0 +1,110 @@
+"""Typed configuration for the Imitator model, its training and its style adaptation.
+
+Every config is a plain dataclass that round-trips through JSON (`to_dict` / `from_dict`),
+so a run directory's `config.json` fully describes how to rebuild the model.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+
+def _from_dict(cls, d: dict[str, Any] | None):
+    d = dict(d or {})
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass
+class ModelConfig:
+    num_vertices: int = 468            # V of the face topology
+    n_styles: int = 8                  # number of training speakers (one-hot size)
+    # viseme decoder (paper: one decoder layer, d 64, 4 heads, ff 128, dropout 0.1)
+    d_model: int = 64
+    heads: int = 4
+    ff: int = 128
+    dropout: float = 0.1
+    # motion decoder: n_motion_layers x [Linear + LeakyReLU(0.01)], then the basis Linear(64 -> V*3)
+    n_motion_layers: int = 4
+    leaky_slope: float = 0.01
+    # audio encoder
+    encoder: str = "mel"               # "mel" (trained from scratch, shipped default) | "wav2vec2"
+    wav2vec2_path: str | None = None   # local directory for Wav2Vec2Model.from_pretrained(local_files_only=True)
+    wav2vec2_hidden: int = 768         # overwritten from the wav2vec2 config when it is loaded
+    freeze_wav2vec2_transformer: bool = False
+    # mel encoder
+    n_mels: int = 80
+    n_fft: int = 400                   # 25 ms at 16 kHz
+    hop: int = 160                     # 10 ms
+    mel_channels: int = 128
+    mel_conv_layers: int = 3
+    mel_kernel: int = 5
+    mel_transformer_layers: int = 3
+    mel_heads: int = 4
+    mel_ff: int = 256
+    mel_dropout: float = 0.1
+    n_phones: int = 40                 # auxiliary phone head (39 CMU phones + sil); 0 disables it
+    sample_rate: int = 16000
+    fps: int = 30
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "ModelConfig":
+        return _from_dict(cls, d)
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 1e-4                   # Adam, as in the paper
+    batch_size: int = 4                # the reference uses 1; see model/train.py docstring
+    epochs: int = 300                  # upper bound; the time budget usually ends training first
+    minutes: float = 55.0              # total wall-clock budget across resumes (training + validation)
+    seed: int = 0
+    w_mse: float = 1.0
+    w_vel: float = 10.0
+    w_lip: float = 5.0
+    use_lip_loss: bool = True
+    w_phone: float = 0.1               # auxiliary phone cross-entropy (mel encoder only); 0 disables it
+    loss_scale: float = 1000.0         # losses are computed on errors in mm (m * 1000): keeps Adam's eps irrelevant
+    grad_clip: float = 1.0
+    threads: int = 2
+    augment: bool = True               # audio augmentation (model/augment.py) for transfer to real voices
+    speed_range: tuple[float, float] = (0.9, 1.1)
+    max_frames: int = 0                # >0: random crop of longer training sequences (frames); 0 = whole sequences
+    val_every: int = 1                 # epochs between validations
+    val_max_sequences: int = 0         # >0: cap on validation sequences per evaluation (speed)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["speed_range"] = list(self.speed_range)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "TrainConfig":
+        c = _from_dict(cls, d)
+        c.speed_range = tuple(c.speed_range)
+        return c
+
+
+@dataclass
+class AdaptConfig:
+    stage1_steps: int = 300            # paper: 300 epochs for the style code ...
+    stage2_steps: int = 300            # ... and 300 more for style + motion basis
+    lr_style: float = 1e-3             # see model/adapt.py: 1e-4 barely moves a 64-d code in 300 full-batch steps
+    lr_basis: float = 1e-4             # paper's lr for the basis (weights are in metres per coefficient)
+    w_mse: float = 1.0
+    w_vel: float = 10.0
+    loss_scale: float = 1000.0         # errors in mm, like training
+    holdout_fraction: float = 0.25     # with a single clip: last 25% of its frames are held out
+    patience: int = 60                 # early-stopping patience (steps without held-out improvement)
+    threads: int = 2
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "AdaptConfig":
+        return _from_dict(cls, d)
