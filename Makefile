@@ -17,7 +17,7 @@ debs:
 	  (apt-get update -q || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $(DEBS); \
 	fi
 
-$(STAMP): pyproject.toml requirements-lock.txt
+$(STAMP): pyproject.toml requirements-lock.txt package.json
 	@$(MAKE) --no-print-directory debs
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
@@ -26,6 +26,8 @@ $(STAMP): pyproject.toml requirements-lock.txt
 	# mediapipe 0.10.14 needs protobuf<5 and pulls jax; install it without deps (its real deps are in the lock).
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.14
 	$(BIN)/pip install -q --no-deps -e .
+	# The Khronos glTF validator (tests check every GLB we write) and, later, three.js for the web page.
+	npm install --no-audit --no-fund --loglevel=error
 	touch $(STAMP)
 
 serve: setup
