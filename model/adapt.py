@@ -147,8 +147,9 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
 
     def run_stage(name, params, groups, steps):
         opt = torch.optim.Adam(groups)
-        best = (float(loss_on(held_b, *params)), [p.detach().clone() for p in params], 0)
-        last_fit, since = float("nan"), 0
+        with torch.no_grad():
+            best = (float(loss_on(held_b, *params)), [p.detach().clone() for p in params], 0)
+        last_fit, since, s = float("nan"), 0, -1
         for s in range(steps):
             opt.zero_grad(set_to_none=True)
             loss = loss_on(fit_b, *params)

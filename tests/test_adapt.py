@@ -1,0 +1,109 @@
+"""Style adaptation tests: stage 1 changes only the style, stage 2 also the basis and beats the
+generic model on the reference; templates, reference loading, CLI, timing."""
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from model.adapt import ReferenceClip, adapt_profile, estimate_template, load_reference
+from model.config import AdaptConfig, ModelConfig, TrainConfig
+from model.imitator import load_run
+from model.testing import make_fake_corpus
+from model.train import train
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("adapt")
+    corpus = make_fake_corpus(root / "corpus", n_train=3, n_val=1, n_test=1, seqs_per_speaker=4, seconds=(3.5, 4.5))
+    train(corpus, root / "run", TrainConfig(epochs=6, minutes=1, threads=1, lr=2e-3, batch_size=4),
+          ModelConfig(mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2),
+          progress=False, log=lambda *a: None)
+    refs = sorted(p for p in (corpus / "test0").glob("seq*.npz") if ".labels" not in p.name)
+    return root / "run", refs
+
+
+def test_stage1_changes_only_style(run, tmp_path):
+    run_dir, refs = run
+    clips = [load_reference(p) for p in refs]
+    out = adapt_profile(run_dir, clips, tmp_path / "p1", config=AdaptConfig(stage2_steps=0, threads=1))
+    model, _ = load_run(run_dir)
+    md = model.motion_decoder
+    info = json.loads((out / "profile.json").read_text())
+    k0 = info["init_style"]["index"]
+    assert k0 == int(np.argmin(info["init_style"]["losses"]))
+    style = np.load(out / "style.npy")
+    assert style.shape == (64,)
+    init = md.style.weight[:, k0].detach().numpy()
+    assert np.abs(style - init).max() > 1e-4                        # style moved
+    z = np.load(out / "basis.npz")
+    V = md.num_vertices
+    assert np.array_equal(z["weight"], md.basis.weight.detach().numpy())   # basis untouched
+    assert np.array_equal(z["bias"], md.basis.bias.detach().numpy().reshape(V, 3))
+    assert z["basis"].shape == (64, V, 3)
+    assert np.allclose(z["basis"][5], md.basis.weight.detach().numpy()[:, 5].reshape(V, 3))
+    assert info["losses"]["stage1"]["holdout"] <= info["losses"]["generic"]["holdout"]
+
+
+def test_two_stage_adaptation_beats_generic_model(run, tmp_path):
+    run_dir, refs = run
+    clips = [load_reference(p) for p in refs]
+    steps = []
+    t = time.time()
+    out = adapt_profile(run_dir, clips, tmp_path / "p2", progress=lambda s, f: steps.append(s),
+                        config=AdaptConfig(threads=1))
+    elapsed = time.time() - t
+    info = json.loads((out / "profile.json").read_text())
+    L = info["losses"]
+    assert L["stage2"]["fit"] < 0.5 * L["generic"]["fit"]
+    assert L["stage2"]["holdout"] < L["stage1"]["holdout"] <= L["generic"]["holdout"]
+    model, _ = load_run(run_dir)
+    assert not np.array_equal(np.load(out / "basis.npz")["weight"], model.motion_decoder.basis.weight.detach().numpy())
+    assert info["n_clips"] == 4 and info["holdout"] == "last clip" and info["template_source"] == ["given"] * 4
+    assert {"visemes", "stage1", "stage2", "done"} <= set(steps)
+    assert np.allclose(np.load(out / "template.npy"), clips[0].template)
+    assert elapsed < 60, elapsed
+    # the refined profile reproduces a reference clip better than the generic model
+    c = clips[0]
+    z = np.load(out / "basis.npz")
+    md = model.motion_decoder
+    md.basis.weight.data = torch.from_numpy(z["weight"])
+    md.basis.bias.data = torch.from_numpy(z["bias"].reshape(-1))
+    y = model.generate(c.audio, c.template, style_vec=np.load(out / "style.npy"), num_frames=len(c.vertices))
+    generic, _ = load_run(run_dir)
+    y0 = generic.generate(c.audio, c.template, style=info["init_style"]["index"], num_frames=len(c.vertices))
+    assert np.mean((y - c.vertices) ** 2) < np.mean((y0 - c.vertices) ** 2)
+
+
+def test_single_clip_without_template(run, tmp_path):
+    run_dir, refs = run
+    c = load_reference(refs[0])
+    out = adapt_profile(run_dir, [ReferenceClip(vertices=c.vertices, audio=c.audio)], tmp_path / "p3",
+                        config=AdaptConfig(stage1_steps=20, stage2_steps=20, threads=1))
+    info = json.loads((out / "profile.json").read_text())
+    assert info["template_source"] == ["median"] and info["holdout"].startswith("last 25%")
+    assert np.allclose(np.load(out / "template.npy"), estimate_template(c.vertices))
+
+
+def test_bad_topology_is_rejected(run, tmp_path):
+    run_dir, refs = run
+    with pytest.raises(ValueError, match="topology"):
+        adapt_profile(run_dir, [ReferenceClip(np.zeros((30, 7, 3), np.float32), np.zeros(16000, np.float32))],
+                      tmp_path / "bad")
+
+
+def test_cli_adapt(run, tmp_path):
+    from typer.testing import CliRunner
+
+    from imitator_cli.main import app
+    run_dir, refs = run
+    res = CliRunner().invoke(app, ["adapt", "--model", str(run_dir), "--reference", str(refs[0]), str(refs[1]),
+                                   "--out", str(tmp_path / "prof"), "--threads", "1", "--stage1-steps", "10",
+                                   "--stage2-steps", "10"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "prof" / "profile.json").read_text())
+    assert info["n_clips"] == 2
