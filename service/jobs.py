@@ -12,6 +12,7 @@ marks a job failed if its worker exits without finishing it.
 """
 from __future__ import annotations
 
+import json
 import logging
 import os
 import subprocess
@@ -133,7 +134,8 @@ class JobDispatcher:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         cmd = [sys.executable, "-m", "service.worker", "--job", job_id, "--data-dir", str(s.data_dir),
-               "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline]
+               "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
+               "--adapt-config", json.dumps(s.adapt_config)]
         with open(log_path, "ab") as logf:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=env, cwd=str(REPO_ROOT), start_new_session=True)

@@ -45,6 +45,8 @@ class Settings(BaseSettings):
     log_level: str = "info"
     # Advanced: "module:function" run by the enrolment worker (adapt + export). Tests swap in a fast one.
     enrolment_pipeline: str = "service.worker:adapt_and_export"
+    # Advanced: model.config.AdaptConfig overrides as JSON, e.g. '{"stage1_steps": 100, "threads": 1}'.
+    adapt_config: dict = Field(default_factory=dict)
 
     @field_validator("api_keys", mode="before")
     @classmethod

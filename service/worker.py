@@ -48,13 +48,16 @@ def _find_export_profile():
 
 
 def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio: np.ndarray,
-                     template: np.ndarray | None, out_dir: Path, progress: Progress) -> None:
+                     template: np.ndarray | None, out_dir: Path, progress: Progress,
+                     adapt_config: dict | None = None) -> None:
     """The real pipeline: torch adaptation, then ONNX export of the profile into out_dir."""
     from model.adapt import ReferenceClip, adapt_profile  # torch
+    from model.config import AdaptConfig
 
     clip = ReferenceClip(vertices=vertices, audio=audio, template=template)
     # adapt_profile writes style.npy, basis.npz, template.npy, profile.json into out_dir ...
-    adapt_profile(Path(run_dir), [clip], out_dir,
+    cfg = AdaptConfig.from_dict(adapt_config) if adapt_config else None
+    adapt_profile(Path(run_dir), [clip], out_dir, config=cfg,
                   progress=lambda stage, frac: progress(f"adapting: {stage}", 0.05 + 0.75 * float(frac)))
     progress("exporting", 0.82)
     # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
@@ -77,7 +80,8 @@ def _smoke_test(model_dir: Path, profile_dir: Path, audio: np.ndarray) -> None:
         raise UserFacingError("the adapted profile produces non-finite vertices; try a different clip")
 
 
-def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str) -> int:
+def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str,
+            adapt_config: dict | None = None) -> int:
     store = SQLiteStore(Path(data_dir) / "imitator.sqlite3")
     blobs = LocalBlobStore(Path(data_dir) / "blobs")
     job = store.get_job(job_id)
@@ -100,7 +104,8 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         if previous is None:
             raise JobCancelled()
         staging = blobs.new_staging_dir(job.profile_id)
-        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, progress)
+        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, progress,
+                                adapt_config=adapt_config or {})
         progress("verifying", 0.92)
         _smoke_test(Path(model_dir), staging, audio)
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
@@ -152,9 +157,10 @@ def main(argv=None) -> int:
     ap.add_argument("--run-dir", required=True, type=Path)
     ap.add_argument("--model-dir", required=True, type=Path)
     ap.add_argument("--pipeline", default="service.worker:adapt_and_export")
+    ap.add_argument("--adapt-config", default="{}", help="AdaptConfig overrides (JSON)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
-    return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline)
+    return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config))
 
 
 if __name__ == "__main__":

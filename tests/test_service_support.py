@@ -118,16 +118,50 @@ def clip_npz(seconds: float = 4.0, fps: float = 30, num_vertices: int = FAKE_V, 
     return buf.getvalue()
 
 
-def fail_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress):
+def fail_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
     """Enrolment pipeline for tests: reports progress, then fails like a bad adaptation would."""
     progress("adapting: stage1", 0.3)
     raise ValueError("reference clip too static to adapt (test pipeline)")
 
 
-def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress):
+def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
     """Enrolment pipeline for tests: 'adapts' by copying the generic motion decoder and basis."""
     import shutil
     progress("adapting: stage1", 0.5)
     for name in ("motion_decoder.onnx", "basis.npz"):
         shutil.copy(Path(model_dir) / name, Path(out_dir) / name)
     progress("exporting", 0.9)
+
+
+TINY_MODEL_CONFIG = dict(n_styles=2, d_model=32, heads=2, ff=32, n_motion_layers=1, n_mels=40, mel_channels=32,
+                         mel_conv_layers=1, mel_transformer_layers=1, mel_heads=2, mel_ff=32, n_phones=0)
+TINY_ADAPT_CONFIG = {"stage1_steps": 6, "stage2_steps": 6, "threads": 1, "patience": 100}
+
+
+def build_tiny_model(root: Path, num_vertices: int = FAKE_V) -> tuple[Path, Path]:
+    """A random-init run (export.random_run) exported with export.onnx_export: (run_dir, model_dir).
+    Built in a subprocess so the test process itself does not need torch loaded."""
+    import subprocess
+    import sys
+    root = Path(root)
+    code = f"""
+from pathlib import Path
+from model.config import ModelConfig
+from model.testing import fake_topology
+from export.random_run import make_random_run
+from export.onnx_export import export_model
+run = make_random_run(Path({str(root / 'run')!r}), ModelConfig(**{TINY_MODEL_CONFIG!r}),
+                      topology=fake_topology({num_vertices}))
+export_model(run, Path({str(root / 'export')!r}), progress=lambda *a, **k: None)
+"""
+    repo = Path(__file__).resolve().parent.parent
+    r = subprocess.run([sys.executable, "-c", code], cwd=str(repo), capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        raise RuntimeError(f"tiny model build failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")
+    return root / "run", root / "export"
+
+
+def runtime_available() -> bool:
+    import importlib.util
+    return all(importlib.util.find_spec(m) is not None
+               for m in ("runtime.animator", "export.onnx_export", "export.random_run", "model.adapt"))

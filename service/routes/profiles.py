@@ -47,6 +47,8 @@ def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Se
     p = svc.store.delete_profile(owner, profile_id)
     if p is None:
         raise not_found("profile")
+    if p.version_key and svc.engine.animator is not None and hasattr(svc.engine.animator, "evict_profile"):
+        svc.engine.animator.evict_profile(svc.blobs.local_path(p.version_key))
     svc.blobs.delete(f"profiles/{p.id}")
     svc.dispatcher.wake()  # stops a running enrolment worker for this profile
     return Response(status_code=204)
