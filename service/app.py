@@ -37,7 +37,8 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     store = SQLiteStore(settings.db_path)
     blobs = LocalBlobStore(data_dir / "blobs")
     metrics = Metrics(store)
-    engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations)
+    engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,
+                    run_dir=settings.run_dir)
     dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
 
     @asynccontextmanager

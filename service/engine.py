@@ -16,8 +16,9 @@ log = logging.getLogger("imitator.service")
 
 
 class Engine:
-    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1):
+    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1, run_dir: Optional[Path] = None):
         self.model_dir = Path(model_dir)
+        self.run_dir = Path(run_dir) if run_dir is not None else None
         self.threads = threads
         self.animator = None
         self.num_vertices: Optional[int] = None
@@ -55,11 +56,20 @@ class Engine:
             self.error = f"{type(e).__name__}: {e}"
             log.error("model not loaded: %s", self.error)
 
-    def require_topology(self) -> int:
-        """Enrolment validation only needs the model's vertex count."""
+    @property
+    def enrolment_available(self) -> bool:
+        """Adaptation needs the training run (torch checkpoint) the exported model came from."""
+        return self.run_dir is not None and (self.run_dir / "config.json").exists()
+
+    def require_enrolment(self) -> int:
+        """Enrolment validation needs the model's vertex count; the worker needs the training run."""
         if self.num_vertices is None:
             raise ProblemError(503, "model-not-loaded", f"the model is not loaded: {self.error}",
                                headers={"Retry-After": "30"})
+        if not self.enrolment_available:
+            raise ProblemError(503, "enrolment-unavailable",
+                               f"enrolment is not available: no training run at {self.run_dir} "
+                               "(set IMITATOR_RUN_DIR to the run the model was exported from)")
         return self.num_vertices
 
     def require_ready(self) -> None:

@@ -69,4 +69,5 @@ class Ready(BaseModel):
     model_loaded: bool
     model_dir: str
     model_version: Optional[str] = None
+    enrolment_available: bool = False
     detail: Optional[str] = None

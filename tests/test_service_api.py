@@ -380,6 +380,27 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
         assert enrol(c, pid).status_code == 202
 
 
+def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatch):
+    tests_dir = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]))
+    model_dir = make_fake_model_dir(tmp_path)
+    s = settings_for(tmp_path, model_dir, enrolment_pipeline="test_service_support:crash_pipeline")
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
+        pid = new_profile(c)["id"]
+        job_id = enrol(c, pid).json()["job_id"]
+        deadline = time.time() + 90
+        while (j := c.get(f"/v1/jobs/{job_id}", headers=auth()).json())["status"] not in ("succeeded", "failed"):
+            assert time.time() < deadline, j
+            time.sleep(0.2)
+        assert j["status"] == "failed" and "exited unexpectedly (exit code 3)" in j["error"]
+        assert job_blobs(s) == [] and not list((Path(s.data_dir) / "blobs" / "profiles").glob("*/versions/*"))
+    s2 = settings_for(tmp_path, model_dir, run_dir=tmp_path / "missing_run")
+    with running_server(s2) as url, httpx.Client(base_url=url, timeout=30) as c:
+        assert c.get("/readyz").json()["enrolment_available"] is False
+        pid = new_profile(c)["id"]
+        assert_problem(enrol(c, pid), 503, "enrolment-unavailable")
+
+
 def test_service_never_imports_torch(tmp_path):
     model_dir = make_fake_model_dir(tmp_path)
     code = f"""

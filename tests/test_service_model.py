@@ -12,16 +12,15 @@ import httpx
 import numpy as np
 import pytest
 
-from test_service_support import (KEY_B, TINY_ADAPT_CONFIG, auth, build_tiny_model, clip_npz, runtime_available,
-                                  running_server, settings_for, speech_like, wav_bytes)
+from test_service_support import (KEY_B, TINY_ADAPT_CONFIG, auth, clip_npz, runtime_available,
+                                  running_server, settings_for, speech_like, tiny_model, wav_bytes)
 
 pytestmark = pytest.mark.skipif(not runtime_available(), reason="runtime/export/adapt not installed")
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny_model")
-    return build_tiny_model(root)
+def tiny():
+    return tiny_model()
 
 
 def wait_job(c, job_id, timeout=240):
@@ -46,7 +45,8 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]))
     s = settings_for(tmp_path, model_dir, run_dir=run_dir, adapt_config=TINY_ADAPT_CONFIG)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=120) as c:
-        assert c.get("/readyz").json()["model_loaded"] is True
+        ready = c.get("/readyz").json()
+        assert ready["model_loaded"] is True and ready["enrolment_available"] is True
         speech = wav_bytes(speech_like(2.0))
         # generic style, GLB
         r = animate(c, speech)

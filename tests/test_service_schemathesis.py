@@ -9,7 +9,8 @@ schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from schemathesis import GenerationMode  # noqa: E402
 
-from test_service_support import KEY_A, auth, make_fake_model_dir, running_server, settings_for  # noqa: E402
+from test_service_support import (KEY_A, auth, make_fake_model_dir, running_server, runtime_available,  # noqa: E402
+                                  settings_for, tiny_model)
 
 EXAMPLES = 25
 
@@ -28,7 +29,12 @@ def _check(case, response, failures):
 
 
 def test_api_never_5xx(tmp_path):
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, max_audio_mb=1, max_clip_mb=1)
+    # the real (tiny) exported model when the runtime is installed, so animations really run
+    if runtime_available():
+        run_dir, model_dir = tiny_model()
+        s = settings_for(tmp_path, model_dir, run_dir=run_dir, workers=0, max_audio_mb=1, max_clip_mb=1)
+    else:
+        s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, max_audio_mb=1, max_clip_mb=1)
     failures: list[str] = []
     calls = {"n": 0}
     with running_server(s) as url:

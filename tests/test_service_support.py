@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import socket
 import struct
 import threading
@@ -35,7 +36,10 @@ def make_fake_model_dir(root: Path, num_vertices: int = FAKE_V) -> Path:
 def settings_for(tmp: Path, model_dir: Path, **kw):
     from service.settings import Settings
 
-    base = dict(data_dir=tmp / "data", model_dir=model_dir, api_keys=[KEY_A, KEY_B], workers=1)
+    run_dir = Path(tmp) / "fake_run"      # enrolment needs a training run dir; the test pipelines never read it
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text("{}")
+    base = dict(data_dir=tmp / "data", model_dir=model_dir, api_keys=[KEY_A, KEY_B], workers=1, run_dir=run_dir)
     base.update(kw)
     return Settings(**base)
 
@@ -124,6 +128,12 @@ def fail_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progre
     raise ValueError("reference clip too static to adapt (test pipeline)")
 
 
+def crash_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
+    """Enrolment pipeline for tests: the worker process dies mid-adaptation."""
+    progress("adapting: stage1", 0.2)
+    os._exit(3)
+
+
 def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
     """Enrolment pipeline for tests: 'adapts' by copying the generic motion decoder and basis."""
     import shutil
@@ -136,6 +146,21 @@ def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir
 TINY_MODEL_CONFIG = dict(n_styles=2, d_model=32, heads=2, ff=32, n_motion_layers=1, n_mels=40, mel_channels=32,
                          mel_conv_layers=1, mel_transformer_layers=1, mel_heads=2, mel_ff=32, n_phones=0)
 TINY_ADAPT_CONFIG = {"stage1_steps": 6, "stage2_steps": 6, "threads": 1, "patience": 100}
+
+
+_TINY: dict = {}
+
+
+def tiny_model() -> tuple[Path, Path]:
+    """build_tiny_model once per test session (in a temp dir removed at exit)."""
+    if "paths" not in _TINY:
+        import atexit
+        import shutil
+        import tempfile
+        root = Path(tempfile.mkdtemp(prefix="imitator-tiny-model-"))
+        atexit.register(shutil.rmtree, root, True)
+        _TINY["paths"] = build_tiny_model(root)
+    return _TINY["paths"]
 
 
 def build_tiny_model(root: Path, num_vertices: int = FAKE_V) -> tuple[Path, Path]:

@@ -20,7 +20,8 @@ def healthz() -> Health:
 def readyz(svc: Services = Depends(services)):
     e = svc.engine
     body = Ready(status="ready" if e.ready else "not ready", model_loaded=e.ready, model_dir=str(e.model_dir),
-                 model_version=e.model_version, detail=e.error)
+                 model_version=e.model_version, enrolment_available=e.enrolment_available,
+                 detail=e.error)
     return JSONResponse(body.model_dump(), status_code=200 if e.ready else 503)
 
 

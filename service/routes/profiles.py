@@ -77,7 +77,7 @@ def enrol(profile_id: str, response: Response,
     p = svc.store.get_profile(owner, profile_id)
     if p is None:
         raise not_found("profile")
-    num_vertices = svc.engine.require_topology()
+    num_vertices = svc.engine.require_enrolment()
     if svc.store.active_job_for_profile(p.id) is not None:
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
     clip_bytes = _read_upload(clip, s.max_clip_bytes, "clip")
