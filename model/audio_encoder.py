@@ -183,15 +183,23 @@ class MelEncoder(nn.Module):
 
 
 class Wav2Vec2Encoder(nn.Module):
-    """Wav2Vec2Model from a local directory; CNN frozen; interpolation to T before the transformer."""
+    """Wav2Vec2Model from a local directory; CNN frozen; interpolation to T before the transformer.
+
+    Padding caveat: wav2vec2-base's CNN uses GroupNorm over time and its positional conv spans
+    the padding, so a zero-padded item does not encode exactly as it would alone (the reference
+    trains with batch 1). Use batch_size 1 for exactness with this encoder."""
 
     def __init__(self, cfg: ModelConfig, path: str | None = None):
         super().__init__()
         from transformers import Wav2Vec2Config, Wav2Vec2Model
         path = path or cfg.wav2vec2_path
-        if path is None:
+        if cfg.wav2vec2_config is not None:         # rebuilding a trained run: weights come from its checkpoint
+            self.wav2vec2 = Wav2Vec2Model(Wav2Vec2Config.from_dict(cfg.wav2vec2_config))
+        elif path is not None:
+            self.wav2vec2 = Wav2Vec2Model.from_pretrained(str(path), local_files_only=True)
+            cfg.wav2vec2_config = self.wav2vec2.config.to_dict()
+        else:
             raise ValueError("Wav2Vec2Encoder needs ModelConfig.wav2vec2_path (a local model directory)")
-        self.wav2vec2 = Wav2Vec2Model.from_pretrained(str(path), local_files_only=True)
         self.wav2vec2.freeze_feature_encoder()
         if cfg.freeze_wav2vec2_transformer:
             for p in self.wav2vec2.parameters():
@@ -206,13 +214,23 @@ class Wav2Vec2Encoder(nn.Module):
 
     def forward(self, audio: torch.Tensor, num_frames: int, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
         w = self.wav2vec2
+        # zero-mean / unit-variance per utterance over the valid samples (Wav2Vec2FeatureExtractor's do_normalize)
+        if audio_lengths is None:
+            valid = torch.ones_like(audio)
+        else:
+            valid = (torch.arange(audio.shape[1], device=audio.device)[None, :] < audio_lengths[:, None]).to(audio.dtype)
+        n = valid.sum(1, keepdim=True).clamp(min=1.0)
+        mean = (audio * valid).sum(1, keepdim=True) / n
+        var = (((audio - mean) * valid) ** 2).sum(1, keepdim=True) / n
+        audio = (audio - mean) / torch.sqrt(var + 1e-7) * valid
         feats = w.feature_extractor(audio).transpose(1, 2)               # (B, N50, 512), frozen CNN
         # CNN frame k covers samples [320k, 320k + 400): centre (320k + 200) / 16000 s
         feats = resample_linear(feats, num_frames, self.sample_rate / 320 / self.fps, -200 / 320)  # (B,T,512)
         hidden, _ = w.feature_projection(feats)
         mask = None
         if audio_lengths is not None:
-            mask = _frame_mask(audio_lengths, hidden.shape[1], audio.shape[-1]).long()
+            valid_frames = torch.round(audio_lengths.to(torch.float32) * self.fps / self.sample_rate).long()
+            mask = torch.arange(hidden.shape[1], device=audio.device)[None, :] < valid_frames[:, None]   # bool
         hidden = w.encoder(hidden, attention_mask=mask).last_hidden_state
         return self.proj(hidden)
 

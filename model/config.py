@@ -31,6 +31,7 @@ class ModelConfig:
     encoder: str = "mel"               # "mel" (trained from scratch, shipped default) | "wav2vec2"
     wav2vec2_path: str | None = None   # local directory for Wav2Vec2Model.from_pretrained(local_files_only=True)
     wav2vec2_hidden: int = 768         # overwritten from the wav2vec2 config when it is loaded
+    wav2vec2_config: dict | None = None  # saved by training; when set the model is built from it (no weights needed)
     freeze_wav2vec2_transformer: bool = False
     # mel encoder
     n_mels: int = 80

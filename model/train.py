@@ -100,6 +100,8 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
     model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles
     model_cfg.fps, model_cfg.sample_rate = data.fps, data.sample_rate
     model = Imitator(model_cfg)
+    if model_cfg.encoder == "wav2vec2" and cfg.batch_size > 1:
+        log("note: wav2vec2-base does not encode zero-padded items exactly; the reference uses batch_size 1")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     aug = AugmentConfig(speed_range=tuple(cfg.speed_range))
     if cfg.augment and hasattr(model.audio_encoder, "spec_augment"):

@@ -176,6 +176,17 @@ def test_wav2vec2_encoder_from_tiny_local_config(tmp_path):
     assert out.shape == (2, 30, 64)
     y = m.forward_autoregressive(torch.randn(1, 8000), 15, torch.tensor([1]), torch.zeros(30, 3))
     assert y["vertices"].shape == (1, 15, 30, 3)
+    # a trained run rebuilds from config.json alone (the wav2vec2 directory is not needed any more)
+    import json
+    import shutil
+    d = json.loads(json.dumps(cfg.to_dict()))
+    shutil.rmtree(tmp_path / "w2v")
+    m2 = Imitator(ModelConfig.from_dict(d))
+    m2.load_state_dict(m.state_dict())
+    a = torch.randn(1, 8000) * 0.1
+    m.eval(), m2.eval()
+    with torch.no_grad():
+        assert torch.allclose(m.audio_encoder(a, 15), m2.audio_encoder(a, 15), atol=1e-6)
 
 
 def test_augmentation_keeps_alignment():
