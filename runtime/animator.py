@@ -1,0 +1,297 @@
+"""The fast runtime: audio -> Animation with onnxruntime on CPU (numpy + onnxruntime only, no torch).
+
+Pipeline (files from `imitator export`, see export/onnx_export.py):
+
+    audio (S,) --audio_frontend.onnx (chunked, exact)--> log-mel (n_mels,N) --global mean/std--> normalised mel
+      --audio_encoder.onnx (per window, with context)--> features (T,64)
+      --viseme_loop.onnx | viseme_step.onnx (per window, KV cache)--> visemes (T,64)
+      --motion_decoder.onnx--> coefficients (T,64), vertices (T,V,3)
+
+Long audio, bounded memory and time: encoder windows + a rolling KV cache
+-------------------------------------------------------------------------
+* log-mel is computed in exact chunks (the front end is a local convolution) and normalised with the
+  mean/std of the *whole* clip, exactly as the model normalises a clip;
+* the audio encoder runs on windows of `encoder_window_frames` (default 600 = 20 s) motion frames with
+  `context_frames` (default 90 = 3 s) of extra audio on each side, on the same global sampling grid.
+  A clip that fits in one window is encoded exactly as the torch model encodes it. Otherwise the
+  encoder's convolutions are still exact (local, inside the context) and only its transformer
+  attention is truncated to window + context; neighbouring windows overlap by
+  `encoder_overlap_frames` (default 30 = 1 s) and their features are crossfaded with a raised cosine;
+* the viseme decoder runs once over the whole clip, continuously (no restarts, hence no seams), in
+  Loop calls of `decoder_chunk_frames` that hand the state (previous output, KV cache, position) on.
+  Positions keep growing like in the torch model (the sinusoidal PE has no length cap). The KV cache
+  is rolling: after each step it keeps the first `cache_sink` positions (default 4; the start token
+  acts as an attention sink, which is why they are kept, as in StreamingLLM) and the most recent
+  `max_cache_frames - cache_sink` (default 1800 = 60 s in all). Up to `max_cache_frames` frames it is the
+  full cache, so decoding is *exact* (== torch's O(T^2) full-prefix recompute, <= 1e-5); beyond it a
+  frame no longer attends to frames more than ~60 s back (not exact, but every frame still sees 60 s
+  of history, far more than the training clips, and per-frame cost and cache memory stay bounded);
+* the motion decoder is per frame and runs in chunks (exact).
+
+Memory is O(window) for the models plus the O(T) feature/output arrays (300 s: 9000 x 468 x 3 float32
+vertices = 50 MB).
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .animation import Animation
+
+
+def _session(path: Path, threads: int):
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = max(1, int(threads))
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads <= 1:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def mel_positions(num_mel: int, num_frames: int, grid: dict | None = None) -> np.ndarray:
+    """Fractional mel-frame index sampled by each motion frame (model.audio_encoder.resample_linear):
+    t*ratio + offset for a fixed-rate grid, (t+0.5)*N/T-0.5 for stretch-to-fit; clamped to [0, N-1]."""
+    grid = grid or {"ratio": None}
+    t = np.arange(num_frames, dtype=np.float32)
+    if grid.get("ratio") is None:
+        pos = (t + np.float32(0.5)) * np.float32(num_mel / num_frames) - np.float32(0.5)
+    else:
+        pos = t * np.float32(grid["ratio"]) + np.float32(grid.get("offset", 0.0))
+    return np.clip(pos, 0.0, float(num_mel - 1)).astype(np.float32)
+
+
+def num_frames_for(num_samples: int, sample_rate: int = 16000, fps: int = 30) -> int:
+    return max(1, int(round(num_samples / sample_rate * fps)))
+
+
+@dataclass
+class _Motion:
+    session: object
+    basis: np.ndarray       # (K,V,3)
+    bias: np.ndarray        # (V,3)
+    template: np.ndarray    # (V,3)
+    key: tuple
+
+
+class Animator:
+    """Sessions are created once; `animate` is thread-safe (ORT sessions allow concurrent `run`)."""
+
+    def __init__(self, model_dir: Path, threads: int = 1, encoder_window_frames: int = 600,
+                 encoder_overlap_frames: int = 30, context_frames: int = 90, max_cache_frames: int = 1800,
+                 cache_sink: int = 4, decoder_chunk_frames: int = 600, motion_chunk_frames: int = 600,
+                 decoder_mode: str | None = None, profile_cache_size: int = 8, mel_chunk_frames: int = 6000):
+        self.model_dir = Path(model_dir)
+        meta_path = self.model_dir / "metadata.json"
+        if not meta_path.exists():
+            raise FileNotFoundError(f"{meta_path} not found: export a model with `imitator export RUN --out DIR`")
+        self.meta = json.loads(meta_path.read_text())
+        self.threads = threads
+        self.fps = int(self.meta.get("fps", 30))
+        self.sample_rate = int(self.meta.get("sample_rate", 16000))
+        self.hop = int(self.meta.get("hop", 160))
+        self.n_fft = int(self.meta.get("n_fft", 400))
+        self.heads, self.head_dim, self.d = int(self.meta["heads"]), int(self.meta["head_dim"]), int(self.meta["d_model"])
+        if not 0 < encoder_overlap_frames < encoder_window_frames // 2:
+            raise ValueError("need 0 < encoder_overlap_frames < encoder_window_frames / 2")
+        if not 0 <= cache_sink < max_cache_frames:
+            raise ValueError("need 0 <= cache_sink < max_cache_frames")
+        self.encoder_window_frames, self.encoder_overlap_frames = int(encoder_window_frames), int(encoder_overlap_frames)
+        self.context_frames = int(context_frames)
+        self.max_cache_frames, self.cache_sink = int(max_cache_frames), int(cache_sink)
+        self.decoder_chunk_frames, self.motion_chunk_frames = int(decoder_chunk_frames), int(motion_chunk_frames)
+        self.mel_chunk_frames = int(mel_chunk_frames)
+        self.decoder_mode = decoder_mode or self.meta.get("decoder_mode", "loop")
+        d = self.model_dir
+        self.frontend = _session(d / "audio_frontend.onnx", threads)
+        self.encoder = _session(d / "audio_encoder.onnx", threads)
+        self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
+        self.generic = self._load_motion(d)
+        from face.topology import Topology
+        self.topology = Topology.load(d / "topology.npz")
+        self._profiles: OrderedDict[str, _Motion] = OrderedDict()
+        self._profile_cache_size = int(profile_cache_size)
+        self._lock = threading.Lock()
+    # -- motion decoders (generic + LRU of profiles) -----------------------------------------------
+    def _load_motion(self, directory: Path) -> _Motion:
+        directory = Path(directory)
+        onnx_path, basis_path = directory / "motion_decoder.onnx", directory / "basis.npz"
+        for p in (onnx_path, basis_path):
+            if not p.exists():
+                raise FileNotFoundError(f"{p} not found (profile not exported? run export_profile)")
+        key = tuple((p.stat().st_mtime_ns, p.stat().st_size) for p in (onnx_path, basis_path))
+        with np.load(basis_path, allow_pickle=False) as z:
+            basis, bias, template = (z["basis"].astype(np.float32), z["bias"].astype(np.float32),
+                                     z["template"].astype(np.float32))
+        return _Motion(_session(onnx_path, self.threads), basis, bias, template, key)
+
+    def motion_for(self, profile_dir: Path | None) -> _Motion:
+        if profile_dir is None:
+            return self.generic
+        name = str(Path(profile_dir).resolve())
+        with self._lock:
+            m = self._profiles.get(name)
+            if m is not None:
+                p = Path(name)
+                key = tuple(((p / f).stat().st_mtime_ns, (p / f).stat().st_size)
+                            for f in ("motion_decoder.onnx", "basis.npz"))
+                if key == m.key:
+                    self._profiles.move_to_end(name)
+                    return m
+        m = self._load_motion(Path(name))
+        with self._lock:
+            self._profiles[name] = m
+            self._profiles.move_to_end(name)
+            while len(self._profiles) > self._profile_cache_size:
+                self._profiles.popitem(last=False)
+        return m
+
+    def evict_profile(self, profile_dir: Path) -> None:
+        with self._lock:
+            self._profiles.pop(str(Path(profile_dir).resolve()), None)
+
+    # -- stages ----------------------------------------------------------------------------------
+    def logmel(self, audio: np.ndarray) -> np.ndarray:
+        """(S,) -> un-normalised log-mel (n_mels, N), N = S//hop + 1, computed in exact chunks."""
+        S = audio.shape[0]
+        N = S // self.hop + 1
+        half = self.n_fft // 2
+        ctx = -(-half // self.hop)             # context in whole hops (>= n_fft/2 samples)
+        out = None
+        for n0 in range(0, N, self.mel_chunk_frames):
+            n1 = min(N, n0 + self.mel_chunk_frames)
+            a = (n0 - ctx) * self.hop                      # first sample fed (may be < 0: zero padding)
+            b = (n1 - 1 + ctx) * self.hop + 1              # one past the last sample fed
+            seg = np.zeros(b - a, np.float32)
+            lo, hi = max(a, 0), min(b, S)
+            if hi > lo:
+                seg[lo - a:hi - a] = audio[lo:hi]
+            mel = self.frontend.run(None, {"audio": seg[None]})[0][0]   # frames centred at a + j*hop
+            part = mel[:, ctx:ctx + (n1 - n0)]
+            if out is None:
+                out = np.empty((part.shape[0], N), np.float32)
+            out[:, n0:n1] = part
+        return out
+
+    @staticmethod
+    def normalise(mel: np.ndarray) -> np.ndarray:
+        mean = mel.mean(axis=1, keepdims=True, dtype=np.float64)
+        std = mel.std(axis=1, keepdims=True, ddof=1 if mel.shape[1] > 1 else 0, dtype=np.float64)
+        return ((mel - mean) / (std + 1e-3)).astype(np.float32)
+
+    def encode(self, mel: np.ndarray, positions: np.ndarray, f0: int, f1: int) -> np.ndarray:
+        """Audio features for motion frames [f0,f1) (global indices) with context; (f1-f0, 64)."""
+        T = positions.shape[0]
+        c0, c1 = max(0, f0 - self.context_frames), min(T, f1 + self.context_frames)
+        pos = positions[c0:c1]
+        margin = 16                                        # mel frames beyond the sampled range (conv receptive field)
+        m0 = max(0, int(np.floor(pos[0])) - margin)
+        m1 = min(mel.shape[1], int(np.ceil(pos[-1])) + margin + 2)
+        if c0 == 0 and c1 == T:
+            m0, m1 = 0, mel.shape[1]                       # whole clip: exactly the torch computation
+        feats = self.encoder.run(None, {"mel": np.ascontiguousarray(mel[None, :, m0:m1]),
+                                        "positions": (pos - np.float32(m0)).astype(np.float32)})[0][0]
+        return feats[f0 - c0:f1 - c0]
+
+    def encoder_windows(self, T: int) -> list[tuple[int, int]]:
+        W, O = self.encoder_window_frames, self.encoder_overlap_frames
+        if T <= W:
+            return [(0, T)]
+        out, s = [], 0
+        while True:
+            e = min(T, s + W)
+            out.append((s, e))
+            if e == T:
+                return out
+            s = e - O
+
+    def encode_all(self, mel: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """(T,64) features: windows with context, raised-cosine crossfade over the overlaps."""
+        T = positions.shape[0]
+        feats = np.empty((T, self.d), np.float32)
+        wins = self.encoder_windows(T)
+        O = self.encoder_overlap_frames
+        ramp = (0.5 - 0.5 * np.cos(np.pi * (np.arange(O) + 0.5) / O)).astype(np.float32)[:, None]
+        for i, (s, e) in enumerate(wins):
+            f = self.encode(mel, positions, s, e)
+            if i == 0:
+                feats[s:e] = f
+            else:
+                feats[s:s + O] = (1 - ramp) * feats[s:s + O] + ramp * f[:O]
+                feats[s + O:e] = f[O:]
+        return feats, wins
+
+    def decode_visemes(self, feats: np.ndarray) -> np.ndarray:
+        """(T,64) audio features -> (T,64) visemes, from the start token, rolling KV cache."""
+        T = feats.shape[0]
+        out = np.empty((T, self.d), np.float32)
+        k = np.zeros((1, self.heads, 0, self.head_dim), np.float32)
+        v = k.copy()
+        p = np.zeros((1, self.d), np.float32)
+        N, sink = self.max_cache_frames, self.cache_sink
+        if self.decoder_mode == "loop":
+            C = self.decoder_chunk_frames
+            for c0 in range(0, T, C):
+                c1 = min(T, c0 + C)
+                vis, p, k, v = self.decoder.run(None, {
+                    "audio": np.ascontiguousarray(feats[None, c0:c1], np.float32), "prev": p, "k_cache": k,
+                    "v_cache": v, "start": np.array(c0, np.int64), "max_cache": np.array(N, np.int64),
+                    "sink": np.array(sink, np.int64)})
+                out[c0:c1] = vis[0]
+            return out
+        for i in range(T):
+            p, k, v = self.decoder.run(None, {"prev": p, "audio_t": feats[i:i + 1], "t": np.array(i, np.float32),
+                                              "k_cache": k, "v_cache": v})
+            if k.shape[2] > N:                      # same rolling rule as the Loop graph
+                k = np.concatenate([k[:, :, :sink], k[:, :, k.shape[2] - (N - sink):]], axis=2)
+                v = np.concatenate([v[:, :, :sink], v[:, :, v.shape[2] - (N - sink):]], axis=2)
+            out[i] = p[0]
+        return out
+
+    # -- main entry ------------------------------------------------------------------------------
+    def animate(self, audio: np.ndarray, profile_dir: Path | None = None) -> Animation:
+        """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length."""
+        t_start = time.perf_counter()
+        audio = np.ascontiguousarray(np.asarray(audio, np.float32).reshape(-1))
+        if audio.shape[0] == 0:
+            raise ValueError("empty audio")
+        if not np.all(np.isfinite(audio)):
+            raise ValueError("audio contains NaN or infinite samples")
+        motion = self.motion_for(profile_dir)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        mel = self.normalise(self.logmel(audio))
+        T = num_frames_for(audio.shape[0], self.sample_rate, self.fps)
+        positions = mel_positions(mel.shape[1], T, self.meta.get("mel_grid"))
+        t1 = time.perf_counter()
+        feats, wins = self.encode_all(mel, positions)
+        del mel
+        t2 = time.perf_counter()
+        vis = self.decode_visemes(feats)
+        t3 = time.perf_counter()
+        V, K = motion.template.shape[0], motion.basis.shape[0]
+        weights = np.empty((T, K), np.float32)
+        vertices = np.empty((T, V, 3), np.float32)
+        for c0 in range(0, T, self.motion_chunk_frames):
+            c1 = min(T, c0 + self.motion_chunk_frames)
+            coef, verts = motion.session.run(None, {"visemes": np.ascontiguousarray(vis[None, c0:c1])})
+            weights[c0:c1], vertices[c0:c1] = coef[0], verts[0]
+        t4 = time.perf_counter()
+        timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
+                       motion_ms=(t4 - t3) * 1e3, total_ms=(t4 - t_start) * 1e3)
+        topo = self.topology
+        return Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.template + motion.bias,
+                         template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
+                         info={"timings": timings, "encoder_windows": wins, "frames": T,
+                               "exact": len(wins) == 1 and T <= self.max_cache_frames,
+                               "model_version": self.meta.get("model_version"),
+                               "profile": None if profile_dir is None else str(profile_dir),
+                               "decoder_mode": self.decoder_mode})
