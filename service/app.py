@@ -32,7 +32,9 @@ that created them. Errors are RFC 9457 problem details (`application/problem+jso
 def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     settings = settings or Settings()
     data_dir = Path(settings.data_dir)
-    data_dir.mkdir(parents=True, exist_ok=True)
+    if not data_dir.exists():
+        data_dir.mkdir(parents=True, exist_ok=True)
+        data_dir.chmod(0o700)   # profiles, speech, key hashes: not for other local users
     keyring = load_keyring(settings, announce=announce)  # raises ConfigurationError on unsafe setups
     store = SQLiteStore(settings.db_path)
     blobs = LocalBlobStore(data_dir / "blobs")

@@ -47,6 +47,15 @@ def _find_export_profile():
     raise UserFacingError("profile export is not available in this installation (export.export_profile missing)")
 
 
+# adapt_profile reports each of its stages from 0 to 1; map them onto the job's overall 0.05..0.80.
+ADAPT_STAGE_SPANS = {"visemes": (0.05, 0.10), "stage1": (0.10, 0.45), "stage2": (0.45, 0.80)}
+
+
+def adapt_progress(stage: str, frac: float) -> float:
+    lo, hi = ADAPT_STAGE_SPANS.get(stage, (0.05, 0.80))
+    return lo + (hi - lo) * min(1.0, max(0.0, float(frac)))
+
+
 def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio: np.ndarray,
                      template: np.ndarray | None, out_dir: Path, progress: Progress,
                      adapt_config: dict | None = None) -> None:
@@ -58,7 +67,7 @@ def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio
     # adapt_profile writes style.npy, basis.npz, template.npy, profile.json into out_dir ...
     cfg = AdaptConfig.from_dict(adapt_config) if adapt_config else None
     adapt_profile(Path(run_dir), [clip], out_dir, config=cfg,
-                  progress=lambda stage, frac: progress(f"adapting: {stage}", 0.05 + 0.75 * float(frac)))
+                  progress=lambda stage, frac: progress(f"adapting: {stage}", adapt_progress(stage, frac)))
     progress("exporting", 0.82)
     # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
     _find_export_profile()(Path(run_dir), out_dir)
