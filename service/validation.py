@@ -180,7 +180,8 @@ def resample(verts: np.ndarray, fps_in: float, fps_out: float) -> np.ndarray:
     return (verts[i0] * (1 - w) + verts[i1] * w).astype(np.float32)
 
 
-def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray,
+                         min_seconds: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Check the audio belongs to the clip (durations agree within a second), then crop both to the
     common length so that frames = round(samples / 16000 * 30)."""
     audio_s = audio.size / SAMPLE_RATE
@@ -189,5 +190,8 @@ def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray) -> tuple[np.nda
         raise _unprocessable("clip-audio-mismatch", f"the audio is {audio_s:.2f} s long but the clip is "
                              f"{clip_s:.2f} s; send the speech recorded with the clip", "Clip and audio disagree")
     frames = min(clip.vertices.shape[0], int(audio_s * MODEL_FPS))
+    if frames / MODEL_FPS < min_seconds:
+        raise _unprocessable("clip-too-short", f"clip and audio overlap for only {frames / MODEL_FPS:.2f} s; "
+                             f"at least {min_seconds:g} s of speech with motion is needed", "Clip too short")
     samples = int(round(frames / MODEL_FPS * SAMPLE_RATE))
     return clip.vertices[:frames], audio[:samples]

@@ -161,19 +161,30 @@ BAD_CLIPS = {
     "empty": (b"", "empty-clip"),
     "no-vertices": (clip_npz(drop=("vertices",)), "invalid-clip"),
     "wrong-topology": (clip_npz(num_vertices=FAKE_V + 5, template=False), "wrong-topology"),
-    "wrong-template": (clip_npz(template=False, template_bad=None) if False else None, None),
+    "wrong-template": (None, "wrong-topology"),
     "nan": (clip_npz(nan=True), "non-finite-clip"),
     "too-short": (clip_npz(seconds=2.0), "clip-too-short"),
     "too-long": (clip_npz(seconds=21.0), "clip-too-long"),
     "millimetres": (clip_npz(scale=1000.0), "invalid-units"),
     "bad-fps": (clip_npz(fps=0.5), "invalid-clip"),
     "int-vertices": (None, "invalid-clip"),
+    "pickled-vertices": (None, "invalid-clip"),
+    "garbage-member": (None, "invalid-clip"),
 }
+SPECIAL = ("wrong-template", "int-vertices", "pickled-vertices", "garbage-member")
 
 
 def _special(name):
     import io
+    import zipfile
     buf = io.BytesIO()
+    if name == "pickled-vertices":
+        np.savez(buf, vertices=np.array([{"a": 1}] * 3, dtype=object))
+        return buf.getvalue(), "invalid-clip"
+    if name == "garbage-member":
+        with zipfile.ZipFile(buf, "w") as zf:
+            zf.writestr("vertices.npy", b"definitely not an npy header")
+        return buf.getvalue(), "invalid-clip"
     if name == "wrong-template":
         np.savez(buf, vertices=np.zeros((120, FAKE_V, 3), np.float32), template=np.zeros((FAKE_V - 1, 3), np.float32))
         return buf.getvalue(), "wrong-topology"
@@ -186,7 +197,7 @@ def _special(name):
 @pytest.mark.parametrize("name", sorted(BAD_CLIPS))
 def test_enrolment_rejects_bad_clip(env, name):
     c, s = env["client"], env["settings"]
-    data, slug = _special(name) if name in ("wrong-template", "int-vertices") else BAD_CLIPS[name]
+    data, slug = _special(name) if name in SPECIAL else BAD_CLIPS[name]
     pid = new_profile(c)["id"]
     before = stored_jobs(s)
     audio = wav_bytes(speech_like(21.0 if name == "too-long" else 2.0 if name == "too-short" else 4.0))
@@ -332,6 +343,12 @@ def test_chunked_oversize_body_cut_off_at_limit(env):
     assert sent < n_chunks * len(chunk) / 2, sent   # answered long before the body was all sent
 
 
+def test_oversize_part_within_body_limit_is_413(env):
+    big = b"RIFF" + b"\0" * int(1.2 * 1024 * 1024)     # MAX_AUDIO_MB = 1; body limit is audio + 1 MB
+    r = env["client"].post("/v1/animations", files={"audio": ("a.wav", big)}, headers=auth())
+    assert_problem(r, 413, "payload-too-large")
+
+
 def test_small_json_endpoint_limit(env):
     r = env["client"].post("/v1/profiles", content=b'{"name": "' + b"a" * 200_000 + b'"}',
                            headers={**auth(), "content-type": "application/json"})
@@ -402,22 +419,38 @@ def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatc
 
 
 def test_service_never_imports_torch(tmp_path):
-    model_dir = make_fake_model_dir(tmp_path)
+    """The API process (app, routes, runtime, a real animation when the runtime is installed) has no torch."""
+    from test_service_support import runtime_available, tiny_model
+    if runtime_available():
+        run_dir, model_dir = tiny_model()
+    else:
+        run_dir, model_dir = tmp_path, make_fake_model_dir(tmp_path)
+    audio_path = tmp_path / "speech.wav"
+    audio_path.write_bytes(wav_bytes(speech_like(1.0)))
     code = f"""
 import sys
 from starlette.testclient import TestClient
 from service.app import create_app
 from service.settings import Settings
-app = create_app(Settings(data_dir={str(tmp_path / 'd')!r}, model_dir={str(model_dir)!r}, api_keys=['k'], workers=0))
+app = create_app(Settings(data_dir={str(tmp_path / 'd')!r}, model_dir={str(model_dir)!r}, run_dir={str(run_dir)!r},
+                          api_keys=['k'], workers=0))
+h = {{'Authorization': 'Bearer k'}}
 with TestClient(app) as c:
     assert c.get('/healthz').status_code == 200
-    c.get('/readyz'); c.get('/metrics')
-    c.post('/v1/animations', headers={{'Authorization': 'Bearer k'}}, files={{'audio': ('a', b'junk')}})
+    ready = c.get('/readyz').json()['model_loaded']
+    c.get('/metrics')
+    c.post('/v1/animations', headers=h, files={{'audio': ('a', b'junk')}})
+    for fmt in ('glb', 'npz'):
+        r = c.post('/v1/animations', headers=h, data={{'format': fmt}},
+                   files={{'audio': ('a.wav', open({str(audio_path)!r}, 'rb').read())}})
+        assert r.status_code == (201 if ready else 503), r.text
 import service.worker, service.cli
 bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))
-print('TORCH' if bad else 'CLEAN')
+print('READY' if ready else 'NOT-READY', 'TORCH' if bad else 'CLEAN')
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        cwd=str(Path(__file__).resolve().parent.parent))
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith("CLEAN"), r.stdout
+    if runtime_available():
+        assert "NOT-READY" not in r.stdout

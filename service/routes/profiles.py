@@ -86,7 +86,7 @@ def enrol(profile_id: str, response: Response,
                    max_array_bytes=4 * s.max_clip_bytes + 2**26)
     del clip_bytes
     samples = decode_audio_checked(audio_bytes, s.max_audio_seconds, what="audio")
-    verts, samples = match_clip_and_audio(vc, samples)
+    verts, samples = match_clip_and_audio(vc, samples, s.min_clip_seconds)
     job_id = new_id()
     input_key = f"jobs/{job_id}/input.npz"
     buf = io.BytesIO()
