@@ -116,5 +116,60 @@ def adapt(model: Path = typer.Option(..., "--model", help="Trained run directory
                f"({info['timings']['total_s']:.1f} s)")
 
 
+# --- runtime / export / bench (owner: runtime) -------------------------------------------------
+@app.command("export")
+def export_cmd(src: Path = typer.Argument(..., help="Trained run directory (config.json, best.pt), or an adapted profile directory."),
+               out: Optional[Path] = typer.Option(None, "--out", help="Model directory to write (runs only; a profile is exported in place)."),
+               run: Optional[Path] = typer.Option(None, "--run", help="For a profile: the run it was adapted from (default: profile.json's source_model)."),
+               which: str = typer.Option("best", help="Checkpoint: best or last."),
+               style: Optional[str] = typer.Option(None, help="Bake this training style (index or name) instead of the mean style."),
+               decoder_mode: Optional[str] = typer.Option(None, help="Force 'loop' or 'step' (default: the faster one, measured).")):
+    """Export to ONNX for the runtime: a run -> DIR (encoder, viseme decoder step + Loop, motion decoder, basis,
+    topology, metadata.json); a profile -> its motion_decoder.onnx + basis.npz."""
+    import json as _json
+    from export.onnx_export import export_model, export_profile
+    if (src / "style.npy").exists():                       # an adapted profile
+        if run is None:
+            info = _json.loads((src / "profile.json").read_text()) if (src / "profile.json").exists() else {}
+            if not info.get("source_model"):
+                raise typer.BadParameter("profile.json has no source_model; pass --run RUN")
+            run = Path(info["source_model"])
+        export_profile(run, src, which)
+        typer.echo(f"profile {src} exported (motion_decoder.onnx, basis.npz) from {run}")
+        return
+    if out is None:
+        raise typer.BadParameter("--out DIR is required when exporting a run")
+    st = int(style) if style is not None and style.isdigit() else style
+    export_model(src, out, which=which, style=st, decoder_mode=decoder_mode, progress=typer.echo)
+
+
+@app.command()
+def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Exported model directory (default: assets/default_model, else a random-init model)."),
+          out: Path = typer.Option(Path("benchmarks/results"), help="Directory for speed.json and speed.md."),
+          threads: int = typer.Option(2, help="onnxruntime / torch threads."),
+          long: bool = typer.Option(True, help="Also time 60 s and 300 s clips."),
+          wav2vec2: bool = typer.Option(True, help="Also time a wav2vec2-base-sized encoder (random init) for context.")):
+    """Speed benchmark: end-to-end ms for 10 s (decode + models + GLB), naive torch baseline, speedup, 60/300 s, RSS."""
+    from benchmarks.speed import run_benchmark
+    res = run_benchmark(model_dir=model_dir, out_dir=out, threads=threads, long=long, wav2vec2=wav2vec2, log=typer.echo)
+    typer.echo(f"e2e_ms_10s {res['e2e_ms_10s']:.1f}  naive_ms_10s {res['naive_ms_10s']:.1f}  "
+               f"speedup {res['speedup_vs_naive']:.1f}x  -> {out / 'speed.json'}")
+# --- end runtime / export / bench -------------------------------------------------------------
+
+
+@app.command()
+def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers (and labels)."),
+             model: Path = typer.Option(..., "--model", help="Trained run (with the lip loss)."),
+             model_no_lip: Optional[Path] = typer.Option(None, "--model-no-lip", help="Run trained without the lip term."),
+             out: Path = typer.Option(Path("benchmarks/results"), help="Where quality.json/.md and the figure go."),
+             pool: int = typer.Option(20, help="Reference pool per test speaker (the rest is evaluation)."),
+             threads: int = typer.Option(2, help="torch threads.")):
+    """Quality benchmark: generic vs adapted (1/4/10/20 refs), style-only and no-lip-loss ablations."""
+    from model.evaluate import EvalConfig, run_evaluation
+    res = run_evaluation(EvalConfig(corpus=corpus, run=model, run_no_lip=model_no_lip, out_dir=out, pool=pool,
+                                    threads=threads))
+    print((out / "quality.md").read_text())
+
+
 if __name__ == "__main__":
     app()

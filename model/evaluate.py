@@ -1,0 +1,234 @@
+"""`imitator evaluate`: the quality benchmark (paper Table 1 and the supplement's reference-count
+table), on the held-out test speakers of a corpus, whose voices and synthesiser family are
+unheard in training.
+
+Protocol per test speaker (40 sequences): the first `pool` sequences (default 20) are the
+reference pool for adaptation, the remaining ones are the evaluation sentences (>= 10). Rows:
+
+- `generic-best-style`: the generic model with *one* training style for all test speakers, the
+  one with the lowest mean L2 lip over the test set (as the paper does for VOCA/FaceFormer);
+- `imitator-{1,4,10,20}ref`: two-stage adaptation on the first n reference sequences;
+- `imitator-4ref-style-only`: stage 1 only;
+- `imitator-4ref-no-lip-loss`: the 4-reference protocol on a model trained without the lip term.
+
+Metrics (face/metrics.py) are averaged over every evaluation sequence of every test speaker.
+Viseme features depend only on the audio (the decoder is style-free), so they are computed
+once per model and sequence and reused by every row.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from corpus import format as cf
+from face.metrics import evaluate_sequence
+from model.adapt import ReferenceClip, adapt_profile
+from model.config import AdaptConfig
+from model.data import fit_audio
+from model.imitator import load_run
+
+METRICS = ("l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall")
+
+
+@dataclass
+class EvalConfig:
+    corpus: Path
+    run: Path
+    run_no_lip: Path | None = None
+    out_dir: Path = Path("benchmarks/results")
+    pool: int = 20
+    ref_counts: tuple[int, ...] = (1, 4, 10, 20)
+    max_eval_per_speaker: int = 20
+    threads: int = 2
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
+
+
+@dataclass
+class _Seq:
+    speaker: str
+    name: str
+    vertices: np.ndarray
+    template: np.ndarray
+    audio: np.ndarray
+    closure_frames: np.ndarray | None
+    phones: np.ndarray
+    phone_times: np.ndarray
+
+
+def _load_test_speakers(corpus: Path, pool: int, max_eval: int):
+    manifest = cf.read_manifest(corpus)
+    speakers = {}
+    for spk in manifest.speakers_in("test"):
+        seqs = [cf.read_sequence(corpus, spk.id, n) for n in cf.sequence_names(corpus, spk.id)]
+        items = [_Seq(s.speaker, s.name, s.vertices, s.template, s.audio, s.closure_frames, s.phones, s.phone_times)
+                 for s in seqs]
+        if len(items) < pool + 1:
+            raise ValueError(f"test speaker {spk.id} has {len(items)} sequences; need more than the pool of {pool}")
+        speakers[spk.id] = (items[:pool], items[pool:pool + max_eval])
+    if not speakers:
+        raise ValueError(f"{corpus} has no test speakers")
+    return manifest, speakers
+
+
+class _Predictor:
+    """Caches viseme features per sequence for one trained model."""
+
+    def __init__(self, run: Path):
+        self.model, self.meta = load_run(run)
+        self.md = self.model.motion_decoder
+        self._vis: dict[tuple[str, str], torch.Tensor] = {}
+
+    @torch.no_grad()
+    def visemes(self, s: _Seq) -> torch.Tensor:
+        key = (s.speaker, s.name)
+        if key not in self._vis:
+            T = s.vertices.shape[0]
+            audio = torch.from_numpy(fit_audio(s.audio, T, self.model.cfg.sample_rate, self.model.cfg.fps))[None]
+            self._vis[key] = self.model.visemes(audio, T)
+        return self._vis[key]
+
+    @torch.no_grad()
+    def predict(self, s: _Seq, style_vec: torch.Tensor, weight=None, bias=None) -> np.ndarray:
+        coef = self.md.coefficients(self.visemes(s), style_vec)
+        W = self.md.basis.weight if weight is None else torch.as_tensor(weight)
+        b = self.md.basis.bias if bias is None else torch.as_tensor(bias).reshape(-1)
+        disp = F.linear(coef, W, b).view(coef.shape[0], coef.shape[1], -1, 3)
+        return (torch.as_tensor(s.template)[None, None] + disp)[0].numpy()
+
+    def training_style(self, k: int) -> torch.Tensor:
+        return self.md.style(torch.eye(self.md.n_styles)[k])
+
+
+def _score(predictor: _Predictor, seqs: list[_Seq], topo, style_vec, weight=None, bias=None) -> dict:
+    rows = []
+    for s in seqs:
+        pred = predictor.predict(s, style_vec, weight, bias)
+        rows.append(evaluate_sequence(pred, s.vertices, topo, s.closure_frames))
+    return {m: float(np.nanmean([r[m] for r in rows])) for m in METRICS}
+
+
+def _mean_rows(per_speaker: list[dict]) -> dict:
+    return {m: float(np.nanmean([r[m] for r in per_speaker])) for m in METRICS}
+
+
+def _adapt_and_score(predictor: _Predictor, run: Path, refs: list[_Seq], evals: list[_Seq], topo,
+                     cfg: AdaptConfig, workdir: Path) -> tuple[dict, dict, np.ndarray, np.ndarray, np.ndarray]:
+    clips = [ReferenceClip(vertices=r.vertices, audio=r.audio, template=r.template) for r in refs]
+    prof = adapt_profile(run, clips, workdir, config=cfg)
+    style = torch.from_numpy(np.load(prof / "style.npy"))
+    with np.load(prof / "basis.npz") as z:
+        weight, bias = z["weight"], z["bias"]
+    info = json.loads((prof / "profile.json").read_text())
+    return _score(predictor, evals, topo, style, weight, bias), info, style.numpy(), weight, bias
+
+
+def run_evaluation(cfg: EvalConfig, log=print) -> dict:
+    import tempfile
+
+    torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    manifest, speakers = _load_test_speakers(cfg.corpus, cfg.pool, cfg.max_eval_per_speaker)
+    topo = cf.read_topology(cfg.corpus)
+    main = _Predictor(cfg.run)
+    rows: list[dict] = []
+    adapt_seconds: dict[int, list[float]] = {}
+
+    # Generic model: one training style for the whole test set, the best by mean L2 lip.
+    per_style = []
+    for k in range(main.md.n_styles):
+        sv = main.training_style(k)
+        per_style.append(_mean_rows([_score(main, ev, topo, sv) for _, ev in speakers.values()]))
+    best_k = int(np.argmin([r["l2_lip_mm"] for r in per_style]))
+    rows.append({"method": "generic-best-style", "refs": 0, **per_style[best_k],
+                 "style": main.meta.get("styles", [str(best_k)])[best_k] if main.meta.get("styles") else best_k})
+    log(f"generic-best-style: {rows[-1]}")
+
+    figure_curves = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        by_refs: dict[int, list[dict]] = {n: [] for n in cfg.ref_counts}
+        style_only: list[dict] = []
+        for si, (spk, (pool, evals)) in enumerate(speakers.items()):
+            for n in cfg.ref_counts:
+                scores, info, style, W, b = _adapt_and_score(main, cfg.run, pool[:n], evals, topo, cfg.adapt,
+                                                             tmp / f"{spk}_{n}")
+                by_refs[n].append(scores)
+                adapt_seconds.setdefault(n, []).append(info["timings"]["total_s"])
+                log(f"{spk} {n} refs: l2_lip {scores['l2_lip_mm']:.3f} lipsync {scores['lipsync_mm']:.3f} "
+                    f"({info['timings']['total_s']:.1f} s)")
+                if si == 0 and n == 4:
+                    figure_curves["full adaptation (4 refs)"] = main.predict(evals[0], torch.from_numpy(style), W, b)
+            so_cfg = AdaptConfig(**{**cfg.adapt.to_dict(), "stage2_steps": 0})
+            scores, info, style, W, b = _adapt_and_score(main, cfg.run, pool[:4], evals, topo, so_cfg,
+                                                         tmp / f"{spk}_styleonly")
+            style_only.append(scores)
+            if si == 0:
+                figure_curves["style code only (stage 1)"] = main.predict(evals[0], torch.from_numpy(style), W, b)
+                figure_curves["generic (best training style)"] = main.predict(evals[0], main.training_style(best_k))
+        for n in cfg.ref_counts:
+            rows.append({"method": f"imitator-{n}ref", "refs": n, **_mean_rows(by_refs[n]),
+                         "adapt_seconds_mean": float(np.mean(adapt_seconds[n]))})
+        rows.append({"method": "imitator-4ref-style-only", "refs": 4, **_mean_rows(style_only)})
+        if cfg.run_no_lip is not None:
+            nolip = _Predictor(cfg.run_no_lip)
+            scores = []
+            for spk, (pool, evals) in speakers.items():
+                s, *_ = _adapt_and_score(nolip, cfg.run_no_lip, pool[:4], evals, topo, cfg.adapt, tmp / f"{spk}_nolip")
+                scores.append(s)
+            rows.append({"method": "imitator-4ref-no-lip-loss", "refs": 4, **_mean_rows(scores)})
+
+    first_spk = next(iter(speakers))
+    ev0 = speakers[first_spk][1][0]
+    result = {
+        "rows": rows,
+        "corpus": {"path": str(cfg.corpus), "synthetic": manifest.synthetic,
+                   "test_speakers": {s: {"voice": next(x.voice for x in manifest.speakers if x.id == s),
+                                         "n_reference_pool": len(p), "n_eval": len(e)}
+                                     for s, (p, e) in speakers.items()},
+                   "n_train_speakers": len(manifest.speakers_in("train"))},
+        "models": {"run": str(cfg.run), "run_no_lip": str(cfg.run_no_lip) if cfg.run_no_lip else None},
+        "protocol": {"pool": cfg.pool, "ref_counts": list(cfg.ref_counts),
+                     "generic_style_selection": "single training style with the lowest mean l2_lip_mm on the test set",
+                     "closure_recall": "share of labelled closures with predicted inner-lip distance <= 2 mm within +-2 frames",
+                     "units": "mm; lipsync = mean over frames of max lip-vertex L2 error (not squared)"},
+        "commit": _git_commit(),
+        "seconds": round(time.time() - t0, 1),
+    }
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    (cfg.out_dir / "quality.json").write_text(json.dumps(result, indent=2))
+    (cfg.out_dir / "quality.md").write_text(_markdown(result))
+    from benchmarks.figures import plot_lip_distance
+    from face.metrics import lip_distance_curve_mm
+    curves = {"ground truth": lip_distance_curve_mm(ev0.vertices, topo.inner_lip_pair)}
+    for label in ("generic (best training style)", "style code only (stage 1)", "full adaptation (4 refs)"):
+        if label in figure_curves:
+            curves[label] = lip_distance_curve_mm(figure_curves[label], topo.inner_lip_pair)
+    plot_lip_distance(curves, 30, cfg.out_dir / "lip_distance_adaptation.png", ev0.phones, ev0.phone_times,
+                      title=f"Style adaptation, test speaker {first_spk} / {ev0.name} (synthetic corpus)")
+    return result
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except Exception:
+        return None
+
+
+def _markdown(result: dict) -> str:
+    cols = ["l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall"]
+    lines = ["# Quality benchmark (synthetic corpus, held-out test speakers)", "",
+             "Lower is better except closure_recall. Units: mm. All numbers are on the project's synthetic "
+             "talking-face corpus, not on real faces.", "",
+             "| method | refs | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for r in result["rows"]:
+        lines.append(f"| {r['method']} | {r['refs']} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " |")
+    lines += ["", f"commit: {result['commit']}", ""]
+    return "\n".join(lines)
