@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 from typing import Callable
@@ -17,9 +18,13 @@ MULTIPART_OVERHEAD = 1024 * 1024  # form boundaries, small fields
 
 
 class BodyLimitMiddleware:
-    def __init__(self, app, limit_for: Callable[[str, str], int]):
+    """Also bounds how long the server waits for the next piece of a body (``read_timeout_s``): a client
+    that stalls mid-upload gets 408 instead of holding a worker thread forever."""
+
+    def __init__(self, app, limit_for: Callable[[str, str], int], read_timeout_s: float = 60.0):
         self.app = app
         self.limit_for = limit_for
+        self.read_timeout_s = read_timeout_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -35,12 +40,16 @@ class BodyLimitMiddleware:
         if declared is not None and declared > limit:
             return await _send_413(send, limit, declared)
 
-        state = {"received": 0, "exceeded": False, "started": False}
+        state = {"received": 0, "exceeded": False, "started": False, "timed_out": False}
 
         async def limited_receive():
-            if state["exceeded"]:
+            if state["exceeded"] or state["timed_out"]:
                 return {"type": "http.disconnect"}
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), self.read_timeout_s)
+            except asyncio.TimeoutError:
+                state["timed_out"] = True
+                return {"type": "http.disconnect"}
             if message["type"] == "http.request":
                 state["received"] += len(message.get("body", b""))
                 if state["received"] > limit:
@@ -49,7 +58,7 @@ class BodyLimitMiddleware:
             return message
 
         async def guarded_send(message):
-            if state["exceeded"]:
+            if state["exceeded"] or state["timed_out"]:
                 return
             if message["type"] == "http.response.start":
                 state["started"] = True
@@ -58,10 +67,15 @@ class BodyLimitMiddleware:
         try:
             await self.app(scope, limited_receive, guarded_send)
         except Exception:
-            if not state["exceeded"]:
+            if not (state["exceeded"] or state["timed_out"]):
                 raise
-        if state["exceeded"] and not state["started"]:
+        if state["started"]:
+            return
+        if state["exceeded"]:
             await _send_413(send, limit, None)
+        elif state["timed_out"]:
+            await _send_problem(send, 408, "request-timeout",
+                                f"the request body stalled for more than {self.read_timeout_s:g} s")
 
 
 async def _send_413(send, limit: int, declared: int | None) -> None:
@@ -69,8 +83,12 @@ async def _send_413(send, limit: int, declared: int | None) -> None:
     detail = f"request body is larger than this endpoint's limit of {mb:.2f} MB"
     if declared is not None:
         detail += f" (Content-Length: {declared} bytes)"
-    body = json.dumps(problem_body(413, "payload-too-large", detail)).encode()
-    await send({"type": "http.response.start", "status": 413,
+    await _send_problem(send, 413, "payload-too-large", detail)
+
+
+async def _send_problem(send, status: int, slug: str, detail: str) -> None:
+    body = json.dumps(problem_body(status, slug, detail)).encode()
+    await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", PROBLEM_MEDIA_TYPE.encode()),
                             (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
     await send({"type": "http.response.body", "body": body})

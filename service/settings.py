@@ -42,6 +42,7 @@ class Settings(BaseSettings):
     job_timeout_s: float = Field(3600, gt=0)
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)
+    body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
     log_level: str = "info"
     # Advanced: "module:function" run by the enrolment worker (adapt + export). Tests swap in a fast one.
     enrolment_pipeline: str = "service.worker:adapt_and_export"

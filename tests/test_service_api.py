@@ -24,7 +24,7 @@ def env(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("svc")
     model_dir = make_fake_model_dir(tmp)
     settings = settings_for(tmp, model_dir, workers=0, max_clip_seconds=20, max_audio_seconds=20,
-                            max_audio_mb=1, max_clip_mb=2)
+                            max_audio_mb=1, max_clip_mb=2, body_read_timeout_s=1.0)
     with running_server(settings) as url:
         with httpx.Client(base_url=url, timeout=30) as c:
             yield {"url": url, "client": c, "settings": settings}
@@ -347,6 +347,17 @@ def test_oversize_part_within_body_limit_is_413(env):
     big = b"RIFF" + b"\0" * int(1.2 * 1024 * 1024)     # MAX_AUDIO_MB = 1; body limit is audio + 1 MB
     r = env["client"].post("/v1/animations", files={"audio": ("a.wav", big)}, headers=auth())
     assert_problem(r, 413, "payload-too-large")
+
+
+def test_stalled_body_times_out_with_408(env):
+    host, port = env["url"].removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=15) as s:
+        s.sendall((f"POST /v1/profiles HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+                   "Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{\"name\": ").encode())
+        t0 = time.time()
+        resp = s.recv(65536)
+    assert resp.startswith(b"HTTP/1.1 408"), resp[:200]
+    assert time.time() - t0 < 10
 
 
 def test_small_json_endpoint_limit(env):
