@@ -465,3 +465,20 @@ print('READY' if ready else 'NOT-READY', 'TORCH' if bad else 'CLEAN')
     assert r.stdout.strip().endswith("CLEAN"), r.stdout
     if runtime_available():
         assert "NOT-READY" not in r.stdout
+
+
+def test_unexpected_error_is_logged_problem_500(tmp_path, caplog):
+    from starlette.testclient import TestClient
+    from service.app import create_app
+
+    app = create_app(settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0))
+
+    def boom():
+        raise RuntimeError("kaboom")
+
+    app.add_api_route("/boom", boom)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        r = c.get("/boom")
+    body = assert_problem(r, 500, "internal-error")
+    assert "kaboom" not in body["detail"]          # no internals leak to the client ...
+    assert "kaboom" in caplog.text                  # ... but they are logged
