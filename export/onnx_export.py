@@ -159,14 +159,13 @@ def _export(module: nn.Module, args: tuple, path: Path, input_names, output_name
 # the Loop graph
 # ------------------------------------------------------------------------------------------------
 def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int, d: int) -> None:
-    """Wrap the exported step graph in an ONNX Loop with a rolling ("attention sink" + recent) KV cache.
+    """Wrap the exported step graph in an ONNX Loop: the whole autoregressive loop in one call.
 
     Inputs:  audio (1,T,d) features; prev (1,d) previous output (zeros at the start); k_cache, v_cache
-             (1,H,L,dh) (L=0 at the start); start () int64 position of the first frame; max_cache () int64
-             cache size limit N; sink () int64 number of first positions always kept.
-    Outputs: visemes (1,T,d), prev_out, k_cache_out, v_cache_out (to continue with the next chunk).
-    After each step the cache keeps positions [0, sink) and the most recent N - sink, so with
-    T_total <= N it is the full cache (exact) and the cost per step stays bounded for long audio.
+             (1,H,L,dh) (L=0 at the start); start () int64 position of the first frame.
+    Outputs: visemes (1,T,d), prev_out, k_cache_out, v_cache_out (L+T), to continue with the next chunk.
+    The runtime calls it in chunks and trims the cache between chunks (rolling cache, see
+    runtime/animator.py); inside a call the cache only grows, so the body is exactly the step graph.
     The step's weights become initializers of the outer graph (read from the body by outer scope)."""
     import onnx
     from onnx import TensorProto as TP
@@ -194,23 +193,6 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
         del m.output[:]
         m.output.extend([rn(x) for x in n.output])
         nodes.append(m)
-    # rolling cache: keep [0, sink) and [max(sink, L' - (N - sink)), L')
-    nodes += [
-        oh.make_node("Shape", [P + "k_cache_out"], ["kshape"]),
-        oh.make_node("Gather", ["kshape", "c_two"], ["klen"], axis=0),
-        oh.make_node("Sub", ["max_cache", "sink"], ["keep"]),
-        oh.make_node("Sub", ["klen", "keep"], ["tail0"]),
-        oh.make_node("Max", ["tail0", "sink"], ["tail_start"]),
-        oh.make_node("Unsqueeze", ["tail_start", "c_axes0"], ["tail_start1"]),
-        oh.make_node("Unsqueeze", ["sink", "c_axes0"], ["sink1"]),
-    ]
-    for kv in ("k", "v"):
-        src = P + f"{kv}_cache_out"
-        nodes += [
-            oh.make_node("Slice", [src, "c_zero1", "sink1", "c_axis2"], [f"{kv}_head"]),
-            oh.make_node("Slice", [src, "tail_start1", "c_big1", "c_axis2"], [f"{kv}_tail"]),
-            oh.make_node("Concat", [f"{kv}_head", f"{kv}_tail"], [f"{kv}_out"], axis=2),
-        ]
     nodes += [oh.make_node("Identity", ["cond_in"], ["cond_out"]),
               oh.make_node("Identity", [P + "out"], ["scan_out"])]
     cache = [1, heads, None, head_dim]
@@ -220,7 +202,8 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
          oh.make_tensor_value_info("prev_in", TP.FLOAT, [1, d]), oh.make_tensor_value_info("k_in", TP.FLOAT, cache),
          oh.make_tensor_value_info("v_in", TP.FLOAT, cache)],
         [oh.make_tensor_value_info("cond_out", TP.BOOL, []), oh.make_tensor_value_info(P + "out", TP.FLOAT, [1, d]),
-         oh.make_tensor_value_info("k_out", TP.FLOAT, cache), oh.make_tensor_value_info("v_out", TP.FLOAT, cache),
+         oh.make_tensor_value_info(P + "k_cache_out", TP.FLOAT, cache),
+         oh.make_tensor_value_info(P + "v_cache_out", TP.FLOAT, cache),
          oh.make_tensor_value_info("scan_out", TP.FLOAT, [1, d])])
     main_nodes = [
         oh.make_node("Shape", ["audio"], ["audio_shape"]),
@@ -230,19 +213,14 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
         oh.make_node("Transpose", ["scan"], ["visemes_tbd"], perm=[1, 0, 2]),
         oh.make_node("Reshape", ["visemes_tbd", "c_vis_shape"], ["visemes"]),
     ]
-    consts = [oh.make_tensor("c_one", TP.INT64, [], [1]), oh.make_tensor("c_two", TP.INT64, [], [2]),
-              oh.make_tensor("c_true", TP.BOOL, [], [True]),
-              oh.make_tensor("c_axes0", TP.INT64, [1], [0]), oh.make_tensor("c_axis2", TP.INT64, [1], [2]),
-              oh.make_tensor("c_zero1", TP.INT64, [1], [0]), oh.make_tensor("c_big1", TP.INT64, [1], [2 ** 62]),
+    consts = [oh.make_tensor("c_one", TP.INT64, [], [1]), oh.make_tensor("c_true", TP.BOOL, [], [True]),
               oh.make_tensor("c_vis_shape", TP.INT64, [3], [1, -1, d])]
     graph = oh.make_graph(main_nodes, "viseme_loop",
                           [oh.make_tensor_value_info("audio", TP.FLOAT, [1, "T", d]),
                            oh.make_tensor_value_info("prev", TP.FLOAT, [1, d]),
                            oh.make_tensor_value_info("k_cache", TP.FLOAT, [1, heads, "L", head_dim]),
                            oh.make_tensor_value_info("v_cache", TP.FLOAT, [1, heads, "L", head_dim]),
-                           oh.make_tensor_value_info("start", TP.INT64, []),
-                           oh.make_tensor_value_info("max_cache", TP.INT64, []),
-                           oh.make_tensor_value_info("sink", TP.INT64, [])],
+                           oh.make_tensor_value_info("start", TP.INT64, [])],
                           [oh.make_tensor_value_info("visemes", TP.FLOAT, [1, "T", d]),
                            oh.make_tensor_value_info("prev_out", TP.FLOAT, [1, d]),
                            oh.make_tensor_value_info("k_cache_out", TP.FLOAT, [1, heads, "L2", head_dim]),
@@ -254,11 +232,11 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
     onnx.save(model, str(out_path))
 
 
-def loop_feeds(feats: np.ndarray, heads: int, head_dim: int, d: int, max_cache: int = 1 << 30, sink: int = 4) -> dict:
+def loop_feeds(feats: np.ndarray, heads: int, head_dim: int, d: int) -> dict:
     """Inputs for viseme_loop.onnx decoding `feats` (1,T,d) from the start token."""
     z = np.zeros((1, heads, 0, head_dim), np.float32)
     return {"audio": feats, "prev": np.zeros((1, d), np.float32), "k_cache": z, "v_cache": z.copy(),
-            "start": np.array(0, np.int64), "max_cache": np.array(max_cache, np.int64), "sink": np.array(sink, np.int64)}
+            "start": np.array(0, np.int64)}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -18,14 +18,15 @@ Long audio, bounded memory and time: encoder windows + a rolling KV cache
   attention is truncated to window + context; neighbouring windows overlap by
   `encoder_overlap_frames` (default 30 = 1 s) and their features are crossfaded with a raised cosine;
 * the viseme decoder runs once over the whole clip, continuously (no restarts, hence no seams), in
-  Loop calls of `decoder_chunk_frames` that hand the state (previous output, KV cache, position) on.
-  Positions keep growing like in the torch model (the sinusoidal PE has no length cap). The KV cache
-  is rolling: after each step it keeps the first `cache_sink` positions (default 4; the start token
-  acts as an attention sink, which is why they are kept, as in StreamingLLM) and the most recent
-  `max_cache_frames - cache_sink` (default 1800 = 60 s in all). Up to `max_cache_frames` frames it is the
-  full cache, so decoding is *exact* (== torch's O(T^2) full-prefix recompute, <= 1e-5); beyond it a
-  frame no longer attends to frames more than ~60 s back (not exact, but every frame still sees 60 s
-  of history, far more than the training clips, and per-frame cost and cache memory stay bounded);
+  Loop calls of `decoder_chunk_frames` (default 300 = 10 s) that hand the state (previous output, KV
+  cache, position) on. Positions keep growing like in the torch model (the sinusoidal PE has no length
+  cap). The KV cache is rolling: between chunks it is trimmed to the first `cache_sink` positions
+  (default 4; the start token acts as an attention sink, which is why they are kept, as in
+  StreamingLLM) plus the most recent ones, `max_cache_frames` in all (default 1800 = 60 s), so a frame
+  attends to the sink plus the last 60-70 s. Up to `max_cache_frames` frames nothing is trimmed and
+  decoding is *exact* (== torch's O(T^2) full-prefix recompute, <= 1e-5); beyond, frames no longer
+  attend to audio more than ~60 s back (not exact, but far more history than any training clip has),
+  and per-frame cost and cache memory stay bounded (linear total time);
 * the motion decoder is per frame and runs in chunks (exact).
 
 Memory is O(window) for the models plus the O(T) feature/output arrays (300 s: 9000 x 468 x 3 float32
@@ -87,7 +88,7 @@ class Animator:
 
     def __init__(self, model_dir: Path, threads: int = 1, encoder_window_frames: int = 600,
                  encoder_overlap_frames: int = 30, context_frames: int = 90, max_cache_frames: int = 1800,
-                 cache_sink: int = 4, decoder_chunk_frames: int = 600, motion_chunk_frames: int = 600,
+                 cache_sink: int = 4, decoder_chunk_frames: int = 300, motion_chunk_frames: int = 600,
                  decoder_mode: str | None = None, profile_cache_size: int = 8, mel_chunk_frames: int = 6000):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / "metadata.json"
@@ -229,31 +230,37 @@ class Animator:
                 feats[s + O:e] = f[O:]
         return feats, wins
 
+    def _trim(self, k: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rolling cache: keep the first `cache_sink` positions and the most recent ones, N in all."""
+        N, sink = self.max_cache_frames, self.cache_sink
+        L = k.shape[2]
+        if L <= N:
+            return k, v
+        keep = np.r_[0:sink, L - (N - sink):L]
+        return np.ascontiguousarray(k[:, :, keep]), np.ascontiguousarray(v[:, :, keep])
+
     def decode_visemes(self, feats: np.ndarray) -> np.ndarray:
-        """(T,64) audio features -> (T,64) visemes, from the start token, rolling KV cache."""
+        """(T,64) audio features -> (T,64) visemes, from the start token, in chunks of
+        `decoder_chunk_frames` with the rolling cache trimmed between chunks."""
         T = feats.shape[0]
         out = np.empty((T, self.d), np.float32)
         k = np.zeros((1, self.heads, 0, self.head_dim), np.float32)
         v = k.copy()
         p = np.zeros((1, self.d), np.float32)
-        N, sink = self.max_cache_frames, self.cache_sink
-        if self.decoder_mode == "loop":
-            C = self.decoder_chunk_frames
-            for c0 in range(0, T, C):
-                c1 = min(T, c0 + C)
+        C = self.decoder_chunk_frames
+        for c0 in range(0, T, C):
+            c1 = min(T, c0 + C)
+            if self.decoder_mode == "loop":
                 vis, p, k, v = self.decoder.run(None, {
                     "audio": np.ascontiguousarray(feats[None, c0:c1], np.float32), "prev": p, "k_cache": k,
-                    "v_cache": v, "start": np.array(c0, np.int64), "max_cache": np.array(N, np.int64),
-                    "sink": np.array(sink, np.int64)})
+                    "v_cache": v, "start": np.array(c0, np.int64)})
                 out[c0:c1] = vis[0]
-            return out
-        for i in range(T):
-            p, k, v = self.decoder.run(None, {"prev": p, "audio_t": feats[i:i + 1], "t": np.array(i, np.float32),
-                                              "k_cache": k, "v_cache": v})
-            if k.shape[2] > N:                      # same rolling rule as the Loop graph
-                k = np.concatenate([k[:, :, :sink], k[:, :, k.shape[2] - (N - sink):]], axis=2)
-                v = np.concatenate([v[:, :, :sink], v[:, :, v.shape[2] - (N - sink):]], axis=2)
-            out[i] = p[0]
+            else:
+                for i in range(c0, c1):
+                    p, k, v = self.decoder.run(None, {"prev": p, "audio_t": feats[i:i + 1],
+                                                      "t": np.array(i, np.float32), "k_cache": k, "v_cache": v})
+                    out[i] = p[0]
+            k, v = self._trim(k, v)
         return out
 
     # -- main entry ------------------------------------------------------------------------------

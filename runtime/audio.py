@@ -80,7 +80,7 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
     hard_limit = min(limit + 1.0, HARD_LIMIT_SECONDS) if limit is not None else HARD_LIMIT_SECONDS
 
     try:
-        container = av.open(io.BytesIO(data), mode="r", options={"probesize": "5000000", "analyzeduration": "5000000"})
+        container = av.open(io.BytesIO(data), mode="r", options={"probesize": "131072"})
     except Exception as e:  # av.error.FFmpegError and friends
         raise CorruptAudio("The file could not be read as audio (it is damaged or not an audio file). "
                            f"Accepted formats: {ACCEPTED_FORMATS}.") from e
@@ -104,7 +104,8 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
             declared = None  # ADTS durations are bitrate estimates
         if limit is not None and declared is not None and declared > limit + 1.0:
             raise _too_long(declared, limit)
-        audio = _decode_stream(av, container, stream, hard_limit, limit)
+        expected = declared if declared is not None else None
+        audio = _decode_stream(av, container, stream, hard_limit, limit, expected)
     finally:
         container.close()
 
@@ -117,25 +118,27 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
     if audio.shape[0] == 0:
         raise EmptyAudio("The audio track contains no samples. Upload a recording with sound in one of: "
                          + ACCEPTED_FORMATS + ".")
-    if not np.all(np.isfinite(audio)):
+    if not np.isfinite(np.sum(audio, dtype=np.float64)):   # NaN/inf anywhere makes the sum non-finite
         raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
                              "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
     seconds = audio.shape[0] / SAMPLE_RATE
     if limit is not None and seconds > limit + 0.01:
         raise _too_long(seconds, limit)
-    peak = float(np.max(np.abs(audio)))
-    rms = float(np.sqrt(np.mean(np.square(audio, dtype=np.float64))))
+    peak = float(max(audio.max(), -audio.min()))
+    rms = float(np.sqrt(np.dot(audio, audio) / audio.shape[0]))
     if peak < SILENCE_PEAK or rms < SILENCE_RMS:
         raise SilentAudio(f"The audio is silent (peak level {20 * np.log10(max(peak, 1e-12)):.0f} dBFS). "
                           "Check the microphone and upload a recording with audible speech.")
     return np.ascontiguousarray(audio, dtype=np.float32)
 
 
-def _decode_stream(av, container, stream, hard_limit: float, limit: float | None) -> np.ndarray:
-    stream.thread_type = "SLICE"
+def _decode_stream(av, container, stream, hard_limit: float, limit: float | None,
+                   expected_seconds: float | None = None) -> np.ndarray:
     resampler = None
     layout_key = None
-    chunks: list[np.ndarray] = []
+    # one growing output buffer (sized from the declared duration when known): peak memory ~1x the output
+    cap = int(((expected_seconds if expected_seconds else 30.0) + 1.0) * SAMPLE_RATE)
+    buf = np.empty(min(cap, int(hard_limit * SAMPLE_RATE) + SAMPLE_RATE), np.float32)
     total = 0
     errors = 0
     decoded_any = False
@@ -143,12 +146,17 @@ def _decode_stream(av, container, stream, hard_limit: float, limit: float | None
     max_samples = int(hard_limit * SAMPLE_RATE)
 
     def push(frames):
-        nonlocal total
+        nonlocal total, buf
         for f in frames:
             a = f.to_ndarray()  # fltp: (C, N)
-            a = a.reshape(a.shape[0], -1).mean(axis=0, dtype=np.float32) if a.ndim == 2 else a.reshape(-1)
-            chunks.append(a.astype(np.float32, copy=False))
-            total += a.shape[0]
+            a = a.mean(axis=0, dtype=np.float32) if a.shape[0] > 1 else a[0]
+            n = a.shape[0]
+            if total + n > buf.shape[0]:
+                grown = np.empty(max(total + n, int(buf.shape[0] * 1.5)), np.float32)
+                grown[:total] = buf[:total]
+                buf = grown
+            buf[total:total + n] = a
+            total += n
 
     def check_budget():
         if total > max_samples:
@@ -205,6 +213,4 @@ def _decode_stream(av, container, stream, hard_limit: float, limit: float | None
             raise CorruptAudio("The audio track could not be decoded (the file is damaged or uses an unsupported "
                                f"codec). Accepted formats: {ACCEPTED_FORMATS}.") from e
     check_budget()
-    if not chunks:
-        return np.zeros(0, np.float32)
-    return np.concatenate(chunks)
+    return buf[:total]

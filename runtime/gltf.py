@@ -8,6 +8,11 @@ channel drives the node's `weights` with LINEAR interpolation sampled at `anim.f
 """
 from __future__ import annotations
 
+import json
+import struct
+import threading
+from collections import OrderedDict
+
 import numpy as np
 import pygltflib as g
 
@@ -16,16 +21,16 @@ from .animation import Animation
 _ALIGN = 4
 
 
-def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
+def _static_part(anim: Animation, name: str) -> tuple[dict, bytes]:
+    """The clip-independent part of the GLB (mesh, morph targets, material, scene), built with pygltflib:
+    (glTF JSON as a dict, binary blob padded to 4 bytes)."""
     base = np.ascontiguousarray(anim.base, np.float32)
     basis = np.ascontiguousarray(anim.basis, np.float32)
-    weights = np.ascontiguousarray(anim.weights, np.float32)
     faces = np.asarray(anim.faces)
     V = base.shape[0]
     K = basis.shape[0]
-    T = weights.shape[0]
-    if basis.shape != (K, V, 3) or (T and weights.shape[1] != K):
-        raise ValueError(f"inconsistent shapes: base {base.shape}, basis {basis.shape}, weights {weights.shape}")
+    if basis.shape != (K, V, 3):
+        raise ValueError(f"inconsistent shapes: base {base.shape}, basis {basis.shape}")
 
     blob = bytearray()
     views: list[g.BufferView] = []
@@ -35,7 +40,7 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
             blob.append(0)
         data = np.ascontiguousarray(arr).tobytes()
         views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target,
-                                   byteStride=stride))
+                                  byteStride=stride))
         blob.extend(data)
         return len(views) - 1
 
@@ -45,7 +50,6 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
         accessors.append(g.Accessor(**kw))
         return len(accessors) - 1
 
-    # indices
     if V <= 65535:
         idx = faces.astype(np.uint16).reshape(-1)
         ctype = g.UNSIGNED_SHORT
@@ -55,18 +59,18 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
     iv = add_view(idx, g.ELEMENT_ARRAY_BUFFER)
     ia = add_accessor(bufferView=iv, componentType=ctype, count=int(idx.size), type=g.SCALAR,
                       min=[int(idx.min())] if idx.size else [0], max=[int(idx.max())] if idx.size else [0])
-    # base positions
     pv = add_view(base, g.ARRAY_BUFFER)
     pa = add_accessor(bufferView=pv, componentType=g.FLOAT, count=V, type=g.VEC3,
                       min=[float(x) for x in base.min(axis=0)], max=[float(x) for x in base.max(axis=0)])
-    # morph targets: one buffer view, one accessor per target
     tv = add_view(basis, g.ARRAY_BUFFER, stride=12)  # shared by K accessors -> stride required
+    tmin, tmax = basis.min(axis=1), basis.max(axis=1)  # (K,3)
     targets = []
     for k in range(K):
-        d = basis[k]
         a = add_accessor(bufferView=tv, byteOffset=k * V * 12, componentType=g.FLOAT, count=V, type=g.VEC3,
-                         min=[float(x) for x in d.min(axis=0)], max=[float(x) for x in d.max(axis=0)])
+                         min=[float(x) for x in tmin[k]], max=[float(x) for x in tmax[k]])
         targets.append({"POSITION": a})
+    while len(blob) % _ALIGN:
+        blob.append(0)
 
     names = [f"basis_{k:02d}" for k in range(K)]
     material = g.Material(name="skin", doubleSided=True,
@@ -75,22 +79,6 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
     prim = g.Primitive(attributes=g.Attributes(POSITION=pa), indices=ia, material=0, mode=g.TRIANGLES,
                        targets=targets)
     mesh = g.Mesh(name=name, primitives=[prim], weights=[0.0] * K, extras={"targetNames": names})
-
-    animations = []
-    if T > 0 and K > 0:
-        times = (np.arange(T, dtype=np.float64) / float(anim.fps)).astype(np.float32)
-        inv = add_view(times, None)
-        ina = add_accessor(bufferView=inv, componentType=g.FLOAT, count=T, type=g.SCALAR,
-                           min=[float(times[0])], max=[float(times[-1])])
-        outv = add_view(weights.reshape(-1), None)
-        outa = add_accessor(bufferView=outv, componentType=g.FLOAT, count=T * K, type=g.SCALAR)
-        animations.append(g.Animation(
-            name="speech",
-            samplers=[g.AnimationSampler(input=ina, output=outa, interpolation="LINEAR")],
-            channels=[g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=0, path="weights"))]))
-    while len(blob) % _ALIGN:
-        blob.append(0)
-
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator="imitator runtime"),
         scene=0,
@@ -101,11 +89,69 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
         accessors=accessors,
         bufferViews=views,
         buffers=[g.Buffer(byteLength=len(blob))],
-        animations=animations,
-        extras={"fps": int(anim.fps), "frames": int(T), "units": "metres"},
     )
-    gltf.set_binary_blob(bytes(blob))
-    return b"".join(gltf.save_to_bytes())
+    return json.loads(gltf.gltf_to_json()), bytes(blob)
+
+
+# (base, basis, faces, name) -> static part; keyed by object identity, holding the arrays so ids stay valid.
+_STATIC_CACHE: "OrderedDict[tuple, tuple]" = OrderedDict()
+_STATIC_CACHE_SIZE = 16
+_STATIC_LOCK = threading.Lock()
+
+
+def _cached_static(anim: Animation, name: str) -> tuple[dict, bytes]:
+    key = (id(anim.base), id(anim.basis), id(anim.faces), name)
+    with _STATIC_LOCK:
+        hit = _STATIC_CACHE.get(key)
+        if hit is not None and hit[0] is anim.base and hit[1] is anim.basis and hit[2] is anim.faces:
+            _STATIC_CACHE.move_to_end(key)
+            return hit[3], hit[4]
+    doc, blob = _static_part(anim, name)
+    with _STATIC_LOCK:
+        _STATIC_CACHE[key] = (anim.base, anim.basis, anim.faces, doc, blob)
+        while len(_STATIC_CACHE) > _STATIC_CACHE_SIZE:
+            _STATIC_CACHE.popitem(last=False)
+    return doc, blob
+
+
+def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
+    """GLB bytes: the static mesh part (pygltflib, cached per base/basis/faces) plus this clip's
+    `weights` animation (LINEAR, times in seconds)."""
+    doc, static_blob = _cached_static(anim, name)
+    weights = np.ascontiguousarray(anim.weights, np.float32)
+    K = len(doc["meshes"][0]["primitives"][0].get("targets", []))
+    T = int(weights.shape[0])
+    if T and weights.shape[1] != K:
+        raise ValueError(f"weights {weights.shape} do not match {K} morph targets")
+    doc = dict(doc)
+    doc["bufferViews"] = list(doc["bufferViews"])
+    doc["accessors"] = list(doc["accessors"])
+    doc["extras"] = {"fps": int(anim.fps), "frames": T, "units": "metres"}
+    parts = [static_blob]
+    offset = len(static_blob)
+    if T > 0 and K > 0:
+        times = (np.arange(T, dtype=np.float64) / float(anim.fps)).astype(np.float32)
+        tb, wb = times.tobytes(), weights.tobytes()
+        nv = len(doc["bufferViews"])
+        doc["bufferViews"] += [{"buffer": 0, "byteOffset": offset, "byteLength": len(tb)},
+                               {"buffer": 0, "byteOffset": offset + len(tb), "byteLength": len(wb)}]
+        na = len(doc["accessors"])
+        doc["accessors"] += [{"bufferView": nv, "componentType": g.FLOAT, "count": T, "type": g.SCALAR,
+                              "min": [float(times[0])], "max": [float(times[-1])]},
+                             {"bufferView": nv + 1, "componentType": g.FLOAT, "count": T * K, "type": g.SCALAR}]
+        doc["animations"] = [{"name": "speech",
+                              "samplers": [{"input": na, "output": na + 1, "interpolation": "LINEAR"}],
+                              "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
+        parts += [tb, wb]
+        offset += len(tb) + len(wb)
+    blob = b"".join(parts)
+    blob += b"\x00" * (-len(blob) % 4)
+    doc["buffers"] = [{"byteLength": len(blob)}]
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    return b"".join([b"glTF", struct.pack("<II", 2, total), struct.pack("<I", len(js)), b"JSON", js,
+                     struct.pack("<I", len(blob)), b"BIN\x00", blob])
 
 
 def read_glb_animation(data: bytes) -> dict:

@@ -104,3 +104,14 @@ def test_npz_contents():
     assert int(z["fps"]) == 30 and z["faces"].dtype == np.int32
     np.testing.assert_array_equal(z["inner_lip_pair"], [10, 30])
     np.testing.assert_allclose(z["template"], anim.template)
+
+
+def test_static_part_cache_keeps_each_clip_correct():
+    a = make_animation(T=20, seed=1)
+    b = make_animation(T=33, seed=1)
+    b.base, b.basis, b.faces = a.base, a.basis, a.faces            # same mesh objects -> cached static part
+    b.weights = (b.weights * 0.5).astype(np.float32)
+    ra, rb = read_glb_animation(write_glb(a)), read_glb_animation(write_glb(b))
+    assert ra["weights"].shape == (20, 64) and rb["weights"].shape == (33, 64)
+    np.testing.assert_array_equal(rb["weights"], b.weights)
+    np.testing.assert_array_equal(ra["targets"], rb["targets"])

@@ -90,22 +90,23 @@ def test_step_graph_equals_loop_graph_and_full_recompute(exported, animator):
 
 
 def test_rolling_cache_matches_torch_with_the_same_rule(exported):
-    """Beyond max_cache_frames the Loop graph keeps the first `sink` + the most recent positions;
-    the step graph (numpy trimming) and torch's step with the same trimming agree."""
+    """Beyond max_cache_frames the cache is trimmed between decoder chunks to the first `sink` + the most
+    recent positions; Loop graph, step graph and torch's step with the same rule agree."""
     model = exported["model"]
     dec = model.viseme_decoder
     feats = np.random.default_rng(2).standard_normal((90, 64)).astype(np.float32)
-    N, sink = 25, 4
+    N, sink, C = 25, 4, 10
     loop = Animator(exported["model_dir"], decoder_mode="loop", max_cache_frames=N, cache_sink=sink,
-                    decoder_chunk_frames=40)                # chunks hand the state on
-    step = Animator(exported["model_dir"], decoder_mode="step", max_cache_frames=N, cache_sink=sink)
+                    decoder_chunk_frames=C)                 # chunks hand the state on
+    step = Animator(exported["model_dir"], decoder_mode="step", max_cache_frames=N, cache_sink=sink,
+                    decoder_chunk_frames=C)
     with torch.no_grad():
         k, v = dec.empty_cache(1)
         p = torch.zeros(1, 64)
         ref = []
         for t in range(90):
             p, k, v = dec.step(p, torch.from_numpy(feats[t:t + 1]), t, k, v)
-            if k.shape[2] > N:
+            if (t + 1) % C == 0 and k.shape[2] > N:
                 k = torch.cat([k[:, :, :sink], k[:, :, -(N - sink):]], 2)
                 v = torch.cat([v[:, :, :sink], v[:, :, -(N - sink):]], 2)
             ref.append(p[0].numpy())
@@ -141,14 +142,17 @@ def test_no_seams_at_encoder_window_boundaries(exported):
 
 
 def test_rolling_cache_is_continuous(exported):
-    N = 200
-    audio = speechlike(12.0, seed=7)
-    anim = Animator(exported["model_dir"], max_cache_frames=N).animate(audio)
+    N, C = 200, 100
+    audio = speechlike(20.0, seed=7)
+    anim = Animator(exported["model_dir"], max_cache_frames=N, decoder_chunk_frames=C).animate(audio)
     whole = Animator(exported["model_dir"], max_cache_frames=10_000).animate(audio)
-    assert np.abs(anim.vertices[:N] - whole.vertices[:N]).max() <= 1e-6   # exact until the cache is full
+    # nothing is trimmed before the cache exceeds N at a chunk boundary (after frame 299 here)
+    assert np.abs(anim.vertices[:300] - whole.vertices[:300]).max() <= 1e-6
+    assert np.abs(anim.vertices[300:] - whole.vertices[300:]).max() > 0
     jumps = _frame_jumps(anim.vertices)
     at = np.zeros_like(jumps, bool)
-    at[N - 2:N + 2] = True
+    for c0 in range(300, 600, C):                   # frames right after each trim
+        at[c0 - 1:c0 + 1] = True
     assert jumps[at].max() <= np.percentile(jumps[~at], 99)
 
 
