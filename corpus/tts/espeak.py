@@ -1,13 +1,14 @@
 """espeak-ng through libespeak-ng (ctypes), with sample-exact phone timings.
 
-The library is initialised once per process with ``AUDIO_OUTPUT_SYNCHRONOUS`` and
-``espeakINITIALIZE_PHONEME_EVENTS``; the synth callback collects the 22.05 kHz samples and the
+The library is initialised (in a worker process, see below) with ``AUDIO_OUTPUT_SYNCHRONOUS`` and
+``espeakINITIALIZE_PHONEME_EVENTS``; voices are chosen with ``espeak_SetVoiceByName`` (e.g. "en-us+m3",
+"en+f2", "en-gb-scotland"); the synth callback collects the 22.05 kHz samples and the
 PHONEME events (type 7), whose ``sample`` field is the exact sample position of the phone onset.
 Phone i spans [onset_i, onset_{i+1}); a leading 'sil' covers the audio before the first event and the
 last phone is extended to the end of the audio.
 
-Stop consonants.  espeak-ng places a stop's PHONEME event at the *release burst*; the closure (digital
-silence for p/t/k, a low-energy voice bar for b/d/g) is synthesised at the end of the previous phone.
+Stop consonants.  espeak-ng usually places a stop's PHONEME event at the *release burst*; the closure
+(digital silence) is synthesised at the end of the previous phone.
 The corpus convention is that P B T D K G span closure + release, so each stop's onset is moved back
 over the closure: walking back from the burst in 5 ms frames (10 ms RMS window) while the energy stays
 12 dB below the peak of the previous phone (and below -18 dB re. the utterance peak), at most 150 ms, and
@@ -21,11 +22,11 @@ same bound.
 Rate: ``espeakRATE`` = round(175 wpm * voice.rate).  Pitch: ``espeakPITCH`` (0-100, default 50),
 calibrated here by measuring median f0 on en-us / en+f2 / en-us+m3 (all three gave the same ratio curve):
 param 20/35/50/65/80 -> -4.2/-2.0/0/+2.6/+5.2 semitones; interpolated piecewise-linearly, extrapolated
-to 0 (-7.0 st) and 100 (+8.6 st), clamped beyond.
+to 0 (-7.0 st) and 100 (+8.6 st); shifts beyond that range are clamped (the native pitch is always used).
 
 Each synthesis runs the library in a fresh ``python -I -S`` worker process (about 30-60 ms): libespeak-ng
-keeps global state that cannot be reset (pitch flutter phase; re-initialising hangs), which made repeated
-in-process syntheses differ by a few samples.  With a fresh process the output is bit-identical.
+keeps global state that cannot be reset (probably the pitch-flutter phase; espeak_Terminate followed by
+espeak_Initialize hangs), which made repeated in-process syntheses differ by up to ~20 samples.  With a fresh process the output is bit-identical.
 """
 from __future__ import annotations
 
@@ -53,9 +54,7 @@ CLOSURE_DEFAULT_S = 0.070
 CLOSURE_MAX_S = 0.150
 
 
-# The worker runs in a fresh interpreter per synthesis: libespeak-ng keeps un-resettable global state
-# (the pitch "flutter" phase advances across calls and espeak_Terminate + espeak_Initialize hangs), so
-# two syntheses in one process differ by a few samples.  A fresh process gives bit-identical output.
+# The worker runs in a fresh interpreter per synthesis (see the module docstring): bit-identical output.
 _WORKER = r"""
 import ctypes, ctypes.util, json, sys
 class Id(ctypes.Union):
