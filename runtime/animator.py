@@ -81,6 +81,7 @@ class _Motion:
     bias: np.ndarray        # (V,3)
     template: np.ndarray    # (V,3)
     key: tuple
+    base: np.ndarray | None = None   # template + bias, one object per motion (the GLB writer caches on it)
 
 
 class Animator:
@@ -132,7 +133,7 @@ class Animator:
         with np.load(basis_path, allow_pickle=False) as z:
             basis, bias, template = (z["basis"].astype(np.float32), z["bias"].astype(np.float32),
                                      z["template"].astype(np.float32))
-        return _Motion(_session(onnx_path, self.threads), basis, bias, template, key)
+        return _Motion(_session(onnx_path, self.threads), basis, bias, template, key, base=template + bias)
 
     def motion_for(self, profile_dir: Path | None) -> _Motion:
         if profile_dir is None:
@@ -295,7 +296,7 @@ class Animator:
         timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
                        motion_ms=(t4 - t3) * 1e3, total_ms=(t4 - t_start) * 1e3)
         topo = self.topology
-        return Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.template + motion.bias,
+        return Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
                          template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
                          info={"timings": timings, "encoder_windows": wins, "frames": T,
                                "exact": len(wins) == 1 and T <= self.max_cache_frames,

@@ -132,33 +132,85 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
     return np.ascontiguousarray(audio, dtype=np.float32)
 
 
+_SCALE = {"s16": 1 / 32768.0, "s16p": 1 / 32768.0, "s32": 1 / 2147483648.0, "s32p": 1 / 2147483648.0,
+          "s64": 1 / 9223372036854775808.0, "s64p": 1 / 9223372036854775808.0}
+_FLOAT_FORMATS = ("flt", "fltp", "dbl", "dblp")
+_BLOCK = 1 << 17   # native-rate samples gathered before one resampler call (~3 s at 44.1 kHz)
+
+
+def _frame_mono(frame) -> np.ndarray:
+    """A decoded frame -> float32 mono at its native rate (channel average)."""
+    a = frame.to_ndarray()
+    fmt = frame.format.name
+    ch = max(1, frame.layout.nb_channels)
+    if fmt in _FLOAT_FORMATS and not np.isfinite(np.sum(a, dtype=np.float64)):
+        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
+                             "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
+    if fmt in ("u8", "u8p"):
+        scale, offset = 1 / 128.0, -128.0
+    elif fmt in _SCALE:
+        scale, offset = _SCALE[fmt], 0.0
+    elif fmt in _FLOAT_FORMATS:
+        scale, offset = 1.0, 0.0
+    else:
+        raise CorruptAudio(f"Unsupported sample format {fmt!r}. Accepted formats: {ACCEPTED_FORMATS}.")
+    if frame.format.is_planar:
+        chans = [a[c] for c in range(a.shape[0])]
+    else:
+        flat = a.reshape(-1)
+        chans = [flat[c::ch] for c in range(ch)]           # packed L R L R ... -> strided views
+    x = chans[0].astype(np.float32)
+    for c in chans[1:]:
+        x += c
+    if offset:
+        x += np.float32(offset * len(chans))
+    x *= np.float32(scale / len(chans))
+    return x
+
+
 def _decode_stream(av, container, stream, hard_limit: float, limit: float | None,
                    expected_seconds: float | None = None) -> np.ndarray:
-    resampler = None
-    layout_key = None
+    """Decode, downmix at the native rate (numpy channel average), then resample mono blocks to 16 kHz
+    with one stateful ffmpeg resampler per input rate (seamless across blocks)."""
     # one growing output buffer (sized from the declared duration when known): peak memory ~1x the output
     cap = int(((expected_seconds if expected_seconds else 30.0) + 1.0) * SAMPLE_RATE)
-    buf = np.empty(min(cap, int(hard_limit * SAMPLE_RATE) + SAMPLE_RATE), np.float32)
-    total = 0
+    out = {"buf": np.empty(min(cap, int(hard_limit * SAMPLE_RATE) + SAMPLE_RATE), np.float32), "n": 0}
     errors = 0
     decoded_any = False
     t0 = time.monotonic()
     max_samples = int(hard_limit * SAMPLE_RATE)
+    state = {"rate": None, "resampler": None, "pending": [], "pending_n": 0, "native_total": 0}
 
-    def push(frames):
-        nonlocal total, buf
-        for f in frames:
-            a = f.to_ndarray()  # fltp: (C, N)
-            a = a.mean(axis=0, dtype=np.float32) if a.shape[0] > 1 else a[0]
-            n = a.shape[0]
-            if total + n > buf.shape[0]:
-                grown = np.empty(max(total + n, int(buf.shape[0] * 1.5)), np.float32)
-                grown[:total] = buf[:total]
-                buf = grown
-            buf[total:total + n] = a
-            total += n
+    def append(a: np.ndarray):
+        n, buf = a.shape[0], out["buf"]
+        if out["n"] + n > buf.shape[0]:
+            grown = np.empty(max(out["n"] + n, int(buf.shape[0] * 1.5)), np.float32)
+            grown[:out["n"]] = buf[:out["n"]]
+            out["buf"] = buf = grown
+        buf[out["n"]:out["n"] + n] = a
+        out["n"] += n
+
+    def flush(final: bool):
+        rate = state["rate"]
+        if state["pending"]:
+            x = np.concatenate(state["pending"]) if len(state["pending"]) > 1 else state["pending"][0]
+            state["pending"], state["pending_n"] = [], 0
+            if rate == SAMPLE_RATE:
+                append(x)
+            else:
+                if state["resampler"] is None:
+                    state["resampler"] = av.AudioResampler(format="fltp", layout="mono", rate=SAMPLE_RATE)
+                fr = av.AudioFrame.from_ndarray(x[None], format="fltp", layout="mono")
+                fr.rate = rate
+                for o in state["resampler"].resample(fr):
+                    append(o.to_ndarray()[0])
+        if final and state["resampler"] is not None:
+            for o in state["resampler"].resample(None):
+                append(o.to_ndarray()[0])
+            state["resampler"] = None
 
     def check_budget():
+        total = out["n"] + state["pending_n"] * SAMPLE_RATE / max(state["rate"] or SAMPLE_RATE, 1)
         if total > max_samples:
             secs = total / SAMPLE_RATE
             if limit is not None:
@@ -189,28 +241,22 @@ def _decode_stream(av, container, stream, hard_limit: float, limit: float | None
                 continue
             for frame in frames:
                 decoded_any = True
-                if frame.format.name in ("flt", "fltp", "dbl", "dblp"):
-                    raw = frame.to_ndarray()
-                    if not np.all(np.isfinite(raw)):
-                        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens "
-                                             "with broken floating-point WAV files. Re-export it as 16-bit PCM WAV, "
-                                             "FLAC or MP3.")
-                key = (frame.layout.name, frame.rate, frame.format.name)
-                if resampler is None or key != layout_key:
-                    if resampler is not None:
-                        push(resampler.resample(None))
-                    resampler = av.AudioResampler(format="fltp", layout=frame.layout, rate=SAMPLE_RATE)
-                    layout_key = key
-                frame.pts = None  # let the resampler count samples; avoids gaps/duplicates on odd timestamps
-                push(resampler.resample(frame))
+                if frame.rate != state["rate"]:
+                    flush(final=True)
+                    state["rate"] = frame.rate
+                x = _frame_mono(frame)
+                state["pending"].append(x)
+                state["pending_n"] += x.shape[0]
+                if state["pending_n"] >= _BLOCK:
+                    flush(final=False)
             check_budget()
-        if resampler is not None:
-            push(resampler.resample(None))
+        flush(final=True)
     except AudioError:
         raise
     except Exception as e:
         if not decoded_any:
             raise CorruptAudio("The audio track could not be decoded (the file is damaged or uses an unsupported "
                                f"codec). Accepted formats: {ACCEPTED_FORMATS}.") from e
+        flush(final=True)
     check_budget()
-    return buf[:total]
+    return out["buf"][:out["n"]]

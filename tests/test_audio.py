@@ -61,6 +61,10 @@ FORMATS = [
     ("ipod", "aac", 44100, 2, 0.03),     # .m4a
     ("webm", "libopus", 48000, 1, 0.03),
     ("adts", "aac", 32000, 1, 0.07),     # raw .aac: no container duration, tail padding remains
+    ("wav", "pcm_u8", 8000, 1, 0.002),
+    ("wav", "pcm_s32le", 48000, 2, 0.002),
+    ("wav", "pcm_f32le", 16000, 1, 0.0),  # already 16 kHz mono float: no resampling
+    ("wav", "pcm_s24le", 96000, 2, 0.002),
 ]
 
 
