@@ -202,7 +202,7 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
                 if improved:
                     _save(out / "best.pt", **state)
                 _save(out / "last.pt", **state)
-                (bar.console.log if progress else log)(f"epoch {epoch}: train {rec.get('train_total', float('nan')):.4f}  "
+                (bar.console.log if progress else log)(f"epoch {epoch}{' + partial (time budget)' if stop else ''}: train {rec.get('train_total', float('nan')):.4f}  "
                                 f"val_recon {ev['val_recon']:.4f} mm^2 (best {best_val:.4f} @ {best_epoch})")
                 summary = rec
     if not (out / "best.pt").exists():          # budget ended before the first validation
