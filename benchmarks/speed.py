@@ -101,6 +101,7 @@ def child_e2e(model_dir: Path, threads: int, seconds_list: list[float], repeats:
         reps = repeats if seconds <= 10 else max(1, repeats // 3 if seconds <= 60 else 1)
         rows = []
         for r in range(reps + 1):                  # first run is a warm-up
+            c0 = time.process_time()
             t0 = time.perf_counter()
             audio = decode_audio(data)
             t1 = time.perf_counter()
@@ -108,10 +109,11 @@ def child_e2e(model_dir: Path, threads: int, seconds_list: list[float], repeats:
             t2 = time.perf_counter()
             glb = write_glb(anim)
             t3 = time.perf_counter()
+            cpu = (time.process_time() - c0) * 1e3
             st = anim.info["timings"]
             rows.append({"decode_ms": (t1 - t0) * 1e3, "frontend_ms": st["frontend_ms"], "encoder_ms": st["encoder_ms"],
                          "decoder_ms": st["decoder_ms"], "motion_ms": st["motion_ms"], "glb_ms": (t3 - t2) * 1e3,
-                         "total_ms": (t3 - t0) * 1e3})
+                         "total_ms": (t3 - t0) * 1e3, "cpu_ms": cpu})
             del anim
         rows = rows[1:] if len(rows) > 1 else rows
         med = {k: _median([r[k] for r in rows]) for k in rows[0]}
@@ -214,7 +216,9 @@ def naive_torch(run_dir: Path, threads: int, seconds: float = 10.0, repeats: int
     data = wav_bytes(seconds)
     rows, light = [], []
     with torch.no_grad():
+        decode_audio(data)                       # warm-up
         for r in range(repeats):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             audio = torch.from_numpy(decode_audio(data))[None]
             T = num_frames_for(audio.shape[1])
@@ -231,7 +235,8 @@ def naive_torch(run_dir: Path, threads: int, seconds: float = 10.0, repeats: int
             write_glb(anim)
             t5 = time.perf_counter()
             rows.append({"decode_ms": (t1 - t0) * 1e3, "encoder_ms": (t2 - t1) * 1e3, "decoder_ms": (t3 - t2) * 1e3,
-                         "motion_ms": (t4 - t3) * 1e3, "glb_ms": (t5 - t4) * 1e3, "total_ms": (t5 - t0) * 1e3})
+                         "motion_ms": (t4 - t3) * 1e3, "glb_ms": (t5 - t4) * 1e3, "total_ms": (t5 - t0) * 1e3,
+                         "cpu_ms": (time.process_time() - c0) * 1e3})
             if r == 0:                       # same weights: the reference procedure reproduces the model's output
                 own = dec.generate(feats)
                 same = float((own - vis).abs().max())
@@ -328,6 +333,7 @@ def run_benchmark(model_dir: Path | None = None, out_dir: Path = ROOT / "benchma
     import torch
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    load_start = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         m = resolve_model(model_dir, Path(tmp), log)
         seconds = [10.0] + ([60.0, 300.0] if long else [])
@@ -365,6 +371,11 @@ def run_benchmark(model_dir: Path | None = None, out_dir: Path = ROOT / "benchma
         "naive_light_decoder_ms_10s": naive["light_decoder_ms"],
         "naive_light_note": "decoder only: our decoder's teacher-forced forward over the prefix at every frame (O(T^2), no mask loops)",
         "speedup_vs_naive": naive["total_ms"] / e2e["total_ms"],
+        "e2e_cpu_ms_10s": e2e["cpu_ms"],
+        "naive_cpu_ms_10s": naive["cpu_ms"],
+        "speedup_vs_naive_cpu": naive["cpu_ms"] / e2e["cpu_ms"],
+        "cpu_note": ("process CPU time of the same runs; with 1 thread it is what the wall clock shows on an idle "
+                     "core, so it is the stable number when other jobs share the cores (see load_average)"),
         "torch_kv_cache_ms_10s": kv["total_ms"],
         "wav2vec2_base_10s": w2v,
         "e2e_ms_60s": child["runs"].get("60", {}).get("total_ms"),
@@ -383,7 +394,7 @@ def run_benchmark(model_dir: Path | None = None, out_dir: Path = ROOT / "benchma
         "threads": threads,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "onnxruntime": onnxruntime.__version__, "torch": torch.__version__,
-                    "load_average_at_end": os.getloadavg()},
+                    "load_average_at_start": load_start, "load_average_at_end": os.getloadavg()},
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out_dir / "speed.json").write_text(json.dumps(res, indent=2))
@@ -397,11 +408,14 @@ def render_md(r: dict) -> str:
     lines = [
         "# Speed benchmark", "",
         f"Model: {r['model']} ({r['model_version']}); decoder mode `{r['decoder_mode']}`; {r['threads']} thread(s); "
-        f"{r['machine']['cpus']} CPUs; {r['date_utc']}.", "",
+        f"{r['machine']['cpus']} CPUs; load average {r['machine']['load_average_at_start'][0]:.1f} at the start, "
+        f"{r['machine']['load_average_at_end'][0]:.1f} at the end (other jobs share the cores); {r['date_utc']}.", "",
         "| | ms (10 s of audio) |", "|---|---|",
         f"| **end to end (decode WAV + ONNX models + GLB)** | **{r['e2e_ms_10s']:.1f}** |",
         f"| naive torch, full prefix recomputed per frame (same weights) | {r['naive_ms_10s']:.1f} |",
         f"| speedup vs naive | **{r['speedup_vs_naive']:.1f}x** |",
+        f"| CPU time: end to end / naive / speedup | {r['e2e_cpu_ms_10s']:.1f} / {r['naive_cpu_ms_10s']:.1f} / "
+        f"{r['speedup_vs_naive_cpu']:.1f}x |",
         f"| torch with KV cache (`Imitator.generate`, models only) | {r['torch_kv_cache_ms_10s']:.1f} |",
         f"| decoder only, lighter O(T^2) variant (own forward over the prefix per frame) | {r['naive_light_decoder_ms_10s']:.1f} |",
     ]
@@ -417,9 +431,9 @@ def render_md(r: dict) -> str:
               f"| viseme decoder | {s['decoder_ms']:.1f} | {n['decoder_ms']:.1f} |",
               f"| motion decoder | {s['motion_ms']:.1f} | {n['motion_ms']:.1f} |",
               f"| GLB write | {s['glb_ms']:.1f} | {n['glb_ms']:.1f} |", "",
-              "Length scaling (runtime end to end):", "", "| audio | ms | ms per audio second |", "|---|---|---|"]
+              "Length scaling (runtime end to end):", "", "| audio | wall ms | CPU ms | wall ms per audio second |", "|---|---|---|---|"]
     for k, v in r["runs"].items():
-        lines.append(f"| {k} s | {v['total_ms']:.1f} | {v['ms_per_audio_second']:.2f} |")
+        lines.append(f"| {k} s | {v['total_ms']:.1f} | {v['cpu_ms']:.1f} | {v['ms_per_audio_second']:.2f} |")
     lines += ["", f"MP3 decode of 10 s: {r['decode_mp3_ms_10s']:.1f} ms. Peak RSS of the runtime process: "
               f"{r['peak_rss_mb']:.0f} MB. Session load: {r['session_load_ms']:.0f} ms.", "",
               f"Targets: speedup >= 20 ({'met' if r['targets_met']['speedup_vs_naive'] else 'NOT met'}), "

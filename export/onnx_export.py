@@ -176,15 +176,46 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
     P = "step/"
     inits = {i.name for i in g.initializer}
     rn = lambda x: x if (x == "" or x in inits) else P + x
+    # Hoist the audio-only part of the step (the diagonal cross-attention, Gemms on audio_t) out of the
+    # loop: it is computed for all frames at once and gathered per iteration.
+    cone, known = [], {"audio_t"}
+    for n in g.node:
+        if n.input and any(x in known for x in n.input) and all(x in known or x in inits for x in n.input):
+            cone.append(n)
+            known.update(n.output)
+    if not cone or any(n.op_type != "Gemm" for n in cone):
+        cone = []
+    cone_ids = {id(n) for n in cone}
+    produced = {o for n in cone for o in n.output}
+    used_outside = {x for n in g.node if id(n) not in cone_ids for x in n.input if x in produced}
+    pre_nodes = []
+    if cone:
+        pre_nodes.append(oh.make_node("Reshape", ["audio", "c_rows_shape"], ["pre/audio_t"]))
+        for n in cone:
+            m = onnx.NodeProto()
+            m.CopyFrom(n)
+            m.name = "pre/" + (n.name or n.op_type)
+            del m.input[:]
+            m.input.extend([x if x in inits else "pre/" + x for x in n.input])
+            del m.output[:]
+            m.output.extend(["pre/" + x for x in n.output])
+            pre_nodes.append(m)
     nodes = [
         oh.make_node("Add", ["iter", "start"], ["pos_i"]),
         oh.make_node("Cast", ["pos_i"], [P + "t"], to=TP.FLOAT),
-        oh.make_node("Gather", ["audio", "iter"], [P + "audio_t"], axis=1),
         oh.make_node("Identity", ["prev_in"], [P + "prev"]),
         oh.make_node("Identity", ["k_in"], [P + "k_cache"]),
         oh.make_node("Identity", ["v_in"], [P + "v_cache"]),
     ]
+    if cone:
+        nodes.append(oh.make_node("Unsqueeze", ["iter", "c_axes0"], ["iter1"]))
+        for x in sorted(used_outside):
+            nodes.append(oh.make_node("Gather", ["pre/" + x, "iter1"], [P + x], axis=0))
+    else:
+        nodes.append(oh.make_node("Gather", ["audio", "iter"], [P + "audio_t"], axis=1))
     for n in g.node:
+        if id(n) in cone_ids:
+            continue
         m = onnx.NodeProto()
         m.CopyFrom(n)
         m.name = P + (n.name or n.op_type)
@@ -205,7 +236,7 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
          oh.make_tensor_value_info(P + "k_cache_out", TP.FLOAT, cache),
          oh.make_tensor_value_info(P + "v_cache_out", TP.FLOAT, cache),
          oh.make_tensor_value_info("scan_out", TP.FLOAT, [1, d])])
-    main_nodes = [
+    main_nodes = pre_nodes + [
         oh.make_node("Shape", ["audio"], ["audio_shape"]),
         oh.make_node("Gather", ["audio_shape", "c_one"], ["num_frames"], axis=0),
         oh.make_node("Loop", ["num_frames", "c_true", "prev", "k_cache", "v_cache"],
@@ -214,7 +245,8 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
         oh.make_node("Reshape", ["visemes_tbd", "c_vis_shape"], ["visemes"]),
     ]
     consts = [oh.make_tensor("c_one", TP.INT64, [], [1]), oh.make_tensor("c_true", TP.BOOL, [], [True]),
-              oh.make_tensor("c_vis_shape", TP.INT64, [3], [1, -1, d])]
+              oh.make_tensor("c_vis_shape", TP.INT64, [3], [1, -1, d]),
+              oh.make_tensor("c_rows_shape", TP.INT64, [2], [-1, d]), oh.make_tensor("c_axes0", TP.INT64, [1], [0])]
     graph = oh.make_graph(main_nodes, "viseme_loop",
                           [oh.make_tensor_value_info("audio", TP.FLOAT, [1, "T", d]),
                            oh.make_tensor_value_info("prev", TP.FLOAT, [1, d]),
