@@ -9,7 +9,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from corpus.visemes import BLEND_CONTROLS, blend_controls, closure_curve, closure_intervals
+from corpus.visemes import (BLEND_CONTROLS, blend_controls, closure_curve, closure_intervals, open_vowel_frames,
+                            open_vowel_jaw_floor)
 from face import mediapipe_mesh as mm
 from face.rig import CONTROL_INDEX, CONTROLS, Rig
 
@@ -112,13 +113,21 @@ def control_curves(phones, phone_times: np.ndarray, num_frames: int, fps: int, s
                 C[:, CONTROL_INDEX[f"{name}_{side}"]] = v * asym[side]
         else:
             C[:, CONTROL_INDEX[name]] = v
+    # Open vowels open the mouth, however short: a floor on the jaw (anchored to the audio).
+    vowels = open_vowel_frames(phones, phone_times, times)
+    C[:, CONTROL_INDEX["jaw"]] = np.maximum(C[:, CONTROL_INDEX["jaw"]], open_vowel_jaw_floor(vowels, times, fps))
     # Speech-coupled smile: speakers with a smile gain smile a little more on open vowels.
     C[:, CONTROL_INDEX["smile_l"]] += 0.3 * style.gains["smile"] * blended[:, 0] * asym["l"]
     C[:, CONTROL_INDEX["smile_r"]] += 0.3 * style.gains["smile"] * blended[:, 0] * asym["r"]
     jaw = C[:, CONTROL_INDEX["jaw"]]
     C[:, CONTROL_INDEX[f"corner_pull_{style.corner_pull_side}"]] = style.corner_pull_gain * np.clip(jaw, 0, None)
     # Closure is anchored to the audio: a seal must hold during the actual closure, whatever the lead.
-    C[:, CONTROL_INDEX["close"]] = closure_curve(closure_intervals(phones, phone_times), times)
+    close = closure_curve(closure_intervals(phones, phone_times), times)
+    sealed = close >= 1.0
+    for k, _, _ in vowels:  # a neighbouring closure's ramp must not swallow the vowel's middle frame
+        if not sealed[k]:
+            close[k] = 0.0
+    C[:, CONTROL_INDEX["close"]] = close
     return C
 
 

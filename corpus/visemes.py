@@ -93,15 +93,44 @@ def closure_intervals(phones, phone_times: np.ndarray) -> list[tuple[float, floa
 
 
 def closure_curve(intervals, times: np.ndarray) -> np.ndarray:
-    """1 inside closures, raised-cosine ramps before (anticipation) and after (release)."""
+    """1 inside closures, raised-cosine ramps before (anticipation) and after (release).
+
+    A closure shorter than a frame period still seals the frame nearest its middle, so every
+    bilabial is visible at the motion frame rate."""
     c = np.zeros(len(times))
     for t0, t1, _ in intervals:
         inside = (times >= t0) & (times <= t1)
+        if not inside.any() and len(times):
+            inside[int(np.argmin(np.abs(times - 0.5 * (t0 + t1))))] = True
         before = (times < t0) & (times > t0 - CLOSURE_RAMP_IN_S)
         after = (times > t1) & (times < t1 + CLOSURE_RAMP_OUT_S)
         r = np.zeros(len(times))
-        r[inside] = 1.0
         r[before] = 0.5 * (1 + np.cos(np.pi * (t0 - times[before]) / CLOSURE_RAMP_IN_S))
         r[after] = 0.5 * (1 + np.cos(np.pi * (times[after] - t1) / CLOSURE_RAMP_OUT_S))
+        r[inside] = 1.0
         c = np.maximum(c, r)
     return c
+
+
+OPEN_VOWEL_MIN_JAW = 0.42   # ~7 mm inner-lip gap: an open vowel opens the mouth even when it is short
+
+
+def open_vowel_frames(phones, phone_times: np.ndarray, times: np.ndarray) -> list[tuple[int, float, float]]:
+    """(frame nearest the vowel's middle, start, end) for each open vowel."""
+    from corpus.phones import OPEN_VOWELS
+    out = []
+    for p, (t0, t1) in zip(phones, phone_times):
+        if p in OPEN_VOWELS and len(times):
+            out.append((int(np.argmin(np.abs(times - 0.5 * (t0 + t1)))), float(t0), float(t1)))
+    return out
+
+
+def open_vowel_jaw_floor(vowels, times: np.ndarray, fps: int) -> np.ndarray:
+    """A lower bound on the jaw: flat at OPEN_VOWEL_MIN_JAW over each open vowel (and at least its
+    middle frame), decaying with a 30 ms Gaussian outside it."""
+    floor = np.zeros(len(times))
+    for k, t0, t1 in vowels:
+        a, b = min(t0, times[k]), max(t1, times[k])
+        d = np.maximum(np.maximum(a - times, times - b), 0.0)
+        floor = np.maximum(floor, OPEN_VOWEL_MIN_JAW * np.exp(-(d / 0.03) ** 2))
+    return floor

@@ -62,10 +62,12 @@ def test_ground_truth_bilabials_close_and_open_vowels_open(small_corpus):
                 end = b if p == "M" else a + CLOSURE_SHARE_STOP * (b - a)
                 fr = np.arange(int(np.ceil(a * 30)), int(np.floor(end * 30)) + 1)
                 fr = fr if len(fr) else np.array([int(round(0.5 * (a + end) * 30))])
+                fr = fr[fr < len(gap_mm)]
                 assert gap_mm[fr].max() <= 1.0, (seq.speaker, seq.name, p, a, gap_mm[fr])
                 n_bilabial += 1
             if p in OPEN_VOWELS:
                 fr = np.arange(int(np.floor(a * 30)), int(np.ceil(b * 30)) + 1)
+                fr = fr[fr < len(gap_mm)]
                 assert gap_mm[fr].max() > 5.0, (seq.speaker, seq.name, p, a, gap_mm[fr])
                 n_open += 1
     assert n_bilabial >= 3 and n_open >= 3
