@@ -85,8 +85,6 @@ def _median(xs):
 # child: runtime only (no torch)
 # ------------------------------------------------------------------------------------------------
 def child_e2e(model_dir: Path, threads: int, seconds_list: list[float], repeats: int, audio_dir: Path) -> dict:
-    import resource
-
     from runtime.animator import Animator
     from runtime.audio import decode_audio
     from runtime.gltf import write_glb
@@ -127,8 +125,21 @@ def child_e2e(model_dir: Path, threads: int, seconds_list: list[float], repeats:
         decode_audio(mp3)
         ts.append((time.perf_counter() - t0) * 1e3)
     out["decode_mp3_ms_10s"] = _median(ts)
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out["peak_rss_mb"] = peak_rss_mb()
     return out
+
+
+def peak_rss_mb() -> float:
+    """This process's peak RSS (VmHWM: belongs to the current image, unlike ru_maxrss, which a child started
+    with fork+exec inherits from its parent)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 # ------------------------------------------------------------------------------------------------

@@ -146,7 +146,7 @@ def export_cmd(src: Path = typer.Argument(..., help="Trained run directory (conf
 @app.command()
 def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Exported model directory (default: assets/default_model, else a random-init model)."),
           out: Path = typer.Option(Path("benchmarks/results"), help="Directory for speed.json and speed.md."),
-          threads: int = typer.Option(2, help="onnxruntime / torch threads."),
+          threads: int = typer.Option(1, help="onnxruntime / torch threads (1: one request per core)."),
           long: bool = typer.Option(True, help="Also time 60 s and 300 s clips."),
           wav2vec2: bool = typer.Option(True, help="Also time a wav2vec2-base-sized encoder (random init) for context.")):
     """Speed benchmark: end-to-end ms for 10 s (decode + models + GLB), naive torch baseline, speedup, 60/300 s, RSS."""

@@ -10,6 +10,7 @@ undecodable packets, or after `DECODE_DEADLINE_S` seconds of wall-clock time.
 from __future__ import annotations
 
 import io
+import struct
 import time
 from pathlib import Path
 
@@ -79,6 +80,27 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
     limit = float(max_seconds) if max_seconds is not None else None
     hard_limit = min(limit + 1.0, HARD_LIMIT_SECONDS) if limit is not None else HARD_LIMIT_SECONDS
 
+    audio = _decode_pcm_wav(av, data, limit, hard_limit)       # fast path for plain PCM/float WAV
+    if audio is None:
+        audio = _decode_container(av, data, limit, hard_limit)
+    if audio.shape[0] == 0:
+        raise EmptyAudio("The audio track contains no samples. Upload a recording with sound in one of: "
+                         + ACCEPTED_FORMATS + ".")
+    if not np.isfinite(np.sum(audio, dtype=np.float64)):   # NaN/inf anywhere makes the sum non-finite
+        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
+                             "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
+    seconds = audio.shape[0] / SAMPLE_RATE
+    if limit is not None and seconds > limit + 0.01:
+        raise _too_long(seconds, limit)
+    peak = float(max(audio.max(), -audio.min()))
+    rms = float(np.sqrt(np.dot(audio, audio) / audio.shape[0]))
+    if peak < SILENCE_PEAK or rms < SILENCE_RMS:
+        raise SilentAudio(f"The audio is silent (peak level {20 * np.log10(max(peak, 1e-12)):.0f} dBFS). "
+                          "Check the microphone and upload a recording with audible speech.")
+    return np.ascontiguousarray(audio, dtype=np.float32)
+
+
+def _decode_container(av, data: bytes, limit: float | None, hard_limit: float) -> np.ndarray:
     try:
         container = av.open(io.BytesIO(data), mode="r", options={"probesize": "131072"})
     except Exception as e:  # av.error.FFmpegError and friends
@@ -115,21 +137,88 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
         n = int(round(declared * SAMPLE_RATE))
         if 0 < n < audio.shape[0]:
             audio = audio[:n]
-    if audio.shape[0] == 0:
-        raise EmptyAudio("The audio track contains no samples. Upload a recording with sound in one of: "
-                         + ACCEPTED_FORMATS + ".")
-    if not np.isfinite(np.sum(audio, dtype=np.float64)):   # NaN/inf anywhere makes the sum non-finite
+    return audio
+
+
+def _pcm_wav_info(data: bytes):
+    """(channels, rate, bits, is_float, data_offset, data_bytes) for a plain RIFF/WAVE PCM or IEEE-float file, else None."""
+    if len(data) < 44 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
+        return None
+    pos, fmt = 12, None
+    while pos + 8 <= len(data):
+        cid = data[pos:pos + 4]
+        size = struct.unpack_from("<I", data, pos + 4)[0]
+        body = pos + 8
+        if cid == b"fmt " and size >= 16:
+            tag, ch, rate, _, _, bits = struct.unpack_from("<HHIIHH", data, body)
+            if tag == 0xFFFE and size >= 40:                      # WAVE_FORMAT_EXTENSIBLE: sub-format GUID
+                tag = struct.unpack_from("<H", data, body + 24)[0]
+            fmt = (tag, ch, rate, bits)
+        elif cid == b"data":
+            if fmt is None:
+                return None
+            tag, ch, rate, bits = fmt
+            ok = (tag == 1 and bits in (8, 16, 24, 32)) or (tag == 3 and bits in (32, 64))
+            if not ok or ch < 1 or rate < 1000:
+                return None
+            avail = len(data) - body
+            n = avail if size in (0, 0xFFFFFFFF) or size > avail else size
+            frame = ch * bits // 8
+            return ch, rate, bits, tag == 3, body, n - n % frame
+        pos = body + size + (size & 1)
+    return None
+
+
+def _decode_pcm_wav(av, data: bytes, limit: float | None, hard_limit: float) -> np.ndarray | None:
+    """Plain PCM / float WAV without PyAV's per-packet overhead (numpy view of the samples; PyAV's resampler).
+    None when the file is anything else (then the general PyAV path decodes it)."""
+    info = _pcm_wav_info(data)
+    if info is None:
+        return None
+    ch, rate, bits, is_float, off, nbytes = info
+    frames = nbytes // (ch * bits // 8)
+    seconds = frames / rate
+    if seconds > hard_limit:
+        if limit is not None:
+            raise _too_long(seconds, limit)
+        raise TooLongAudio(f"The audio is longer than {HARD_LIMIT_SECONDS:g} s, which is not supported.")
+    raw = memoryview(data)[off:off + nbytes]
+    if bits == 24:
+        b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
+        x = (b[:, 0].astype(np.int32) | (b[:, 1].astype(np.int32) << 8) | (b[:, 2].astype(np.int8).astype(np.int32) << 16))
+        x, scale, offset = x, 1 / 8388608.0, 0.0
+    else:
+        dt = {(8, False): np.uint8, (16, False): "<i2", (32, False): "<i4", (32, True): "<f4", (64, True): "<f8"}[(bits, is_float)]
+        x = np.frombuffer(raw, dt)
+        scale = {8: 1 / 128.0, 16: 1 / 32768.0, 32: 1 / 2147483648.0}.get(bits, 1.0) if not is_float else 1.0
+        offset = -128.0 if bits == 8 else 0.0
+    if is_float and not np.isfinite(np.sum(x, dtype=np.float64)):
         raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
                              "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
-    seconds = audio.shape[0] / SAMPLE_RATE
-    if limit is not None and seconds > limit + 0.01:
-        raise _too_long(seconds, limit)
-    peak = float(max(audio.max(), -audio.min()))
-    rms = float(np.sqrt(np.dot(audio, audio) / audio.shape[0]))
-    if peak < SILENCE_PEAK or rms < SILENCE_RMS:
-        raise SilentAudio(f"The audio is silent (peak level {20 * np.log10(max(peak, 1e-12)):.0f} dBFS). "
-                          "Check the microphone and upload a recording with audible speech.")
-    return np.ascontiguousarray(audio, dtype=np.float32)
+    x = x.reshape(-1, ch) if ch > 1 else x
+    mono = x[:, 0].astype(np.float32) if ch > 1 else x.astype(np.float32)
+    for c in range(1, ch):
+        mono += x[:, c]
+    if offset:
+        mono += np.float32(offset * ch)
+    mono *= np.float32(scale / ch)
+    if rate == SAMPLE_RATE:
+        return mono
+    out = np.empty(int(np.ceil(frames * SAMPLE_RATE / rate)) + SAMPLE_RATE, np.float32)
+    n = 0
+    resampler = av.AudioResampler(format="fltp", layout="mono", rate=SAMPLE_RATE)
+    for i in range(0, frames, _BLOCK):
+        fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(mono[None, i:i + _BLOCK]), format="fltp", layout="mono")
+        fr.rate = rate
+        for o in resampler.resample(fr):
+            a = o.to_ndarray()[0]
+            out[n:n + a.shape[0]] = a
+            n += a.shape[0]
+    for o in resampler.resample(None):
+        a = o.to_ndarray()[0]
+        out[n:n + a.shape[0]] = a
+        n += a.shape[0]
+    return out[:min(n, int(round(frames * SAMPLE_RATE / rate)))]
 
 
 _SCALE = {"s16": 1 / 32768.0, "s16p": 1 / 32768.0, "s32": 1 / 2147483648.0, "s32p": 1 / 2147483648.0,

@@ -173,3 +173,22 @@ def test_too_long():
     data = encode("adts", "aac", 16000, speechlike(16000, 4.0))
     with pytest.raises(TooLongAudio):
         decode_audio(data, max_seconds=2)
+
+
+@pytest.mark.parametrize("codec,rate,channels", [("pcm_u8", 8000, 1), ("pcm_s16le", 44100, 2), ("pcm_s24le", 48000, 2),
+                                                 ("pcm_s32le", 22050, 1), ("pcm_f32le", 16000, 2),
+                                                 ("pcm_f64le", 32000, 1)])
+def test_wav_fast_path_matches_pyav_path(codec, rate, channels):
+    from runtime import audio as ra
+    data = encode("wav", codec, rate, speechlike(rate, 1.0, channels))
+    assert ra._pcm_wav_info(data) is not None
+    fast = decode_audio(data)
+    slow = ra._decode_container(av, data, None, ra.HARD_LIMIT_SECONDS)
+    assert fast.shape == slow.shape
+    assert np.abs(fast - slow).max() <= 1e-6
+
+
+def test_truncated_wav_header_claims_more_than_present():
+    data = encode("wav", "pcm_s16le", 16000, speechlike(16000, 2.0))
+    y = decode_audio(data[: len(data) // 2])
+    assert abs(y.shape[0] / 16000 - 1.0) < 0.01
