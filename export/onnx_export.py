@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -100,6 +101,18 @@ class Step(nn.Module):
         return self.dec.step(prev, audio_t, t, k_cache, v_cache)
 
 
+class PositionalEncoding(nn.Module):
+    """The viseme decoder's sinusoidal encoding for a vector of positions (T,) -> (T,d)."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.d = d
+
+    def forward(self, positions):
+        from model.viseme_decoder import sinusoidal_pe
+        return sinusoidal_pe(positions, self.d).to(torch.float32)
+
+
 class BakedMotion(nn.Module):
     def __init__(self, md, style_vec: torch.Tensor, template: torch.Tensor):
         super().__init__()
@@ -158,7 +171,8 @@ def _export(module: nn.Module, args: tuple, path: Path, input_names, output_name
 # ------------------------------------------------------------------------------------------------
 # the Loop graph
 # ------------------------------------------------------------------------------------------------
-def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int, d: int) -> None:
+def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int, d: int,
+                     pe_path: Path | None = None) -> None:
     """Wrap the exported step graph in an ONNX Loop: the whole autoregressive loop in one call.
 
     Inputs:  audio (1,T,d) features; prev (1,d) previous output (zeros at the start); k_cache, v_cache
@@ -166,7 +180,10 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
     Outputs: visemes (1,T,d), prev_out, k_cache_out, v_cache_out (L+T), to continue with the next chunk.
     The runtime calls it in chunks and trims the cache between chunks (rolling cache, see
     runtime/animator.py); inside a call the cache only grows, so the body is exactly the step graph.
-    The step's weights become initializers of the outer graph (read from the body by outer scope)."""
+    The step's weights become initializers of the outer graph (read from the body by outer scope).
+    With `pe_path` (positions (T,) float32 -> encodings (T,d), exported from the model's sinusoidal_pe),
+    the position-only part of the step is hoisted too: the encodings of all T positions are computed
+    before the loop and gathered per iteration."""
     import onnx
     from onnx import TensorProto as TP
     from onnx import helper as oh
@@ -200,21 +217,63 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
             del m.output[:]
             m.output.extend(["pre/" + x for x in n.output])
             pre_nodes.append(m)
+    # position-only cone (the sinusoidal encoding of t), replaced by a precomputed table when pe_path is given
+    const_outs = {o for n in g.node if n.op_type == "Constant" for o in n.output}
+    t_cone, t_known = [], {"t"}
+    for n in g.node:
+        if n.op_type != "Constant" and n.input and any(x in t_known for x in n.input) \
+                and all(x in t_known or x in inits or x in const_outs for x in n.input):
+            t_cone.append(n)
+            t_known.update(n.output)
+    t_ids = {id(n) for n in t_cone}
+    t_prod = {o for n in t_cone for o in n.output}
+    t_out = {x for n in g.node if id(n) not in t_ids for x in n.input if x in t_prod} | \
+        {o.name for o in g.output if o.name in t_prod}
+    hoist_pe = pe_path is not None and len(t_out) == 1 and "t" not in {x for n in g.node if id(n) not in t_ids
+                                                                       for x in n.input}
+    pe_inits = []
+    if hoist_pe:
+        pe = onnx.load(str(pe_path)).graph
+        pe_init_names = {i.name for i in pe.initializer}
+        for i in pe.initializer:
+            j = onnx.TensorProto()
+            j.CopyFrom(i)
+            j.name = "pe/" + i.name
+            pe_inits.append(j)
+        pre_nodes += [oh.make_node("Add", ["c_zero", "num_frames"], ["pe/T"]),
+                      oh.make_node("Add", ["start", "pe/T"], ["pe/end"]),
+                      oh.make_node("Range", ["start", "pe/end", "c_one"], ["pe/pos_i"]),
+                      oh.make_node("Cast", ["pe/pos_i"], ["pe/" + pe.input[0].name], to=TP.FLOAT)]
+        for n in pe.node:
+            m = onnx.NodeProto()
+            m.CopyFrom(n)
+            m.name = "pe/" + (n.name or n.op_type)
+            del m.input[:]
+            m.input.extend(["" if x == "" else "pe/" + x for x in n.input])
+            del m.output[:]
+            m.output.extend(["pe/" + x for x in n.output])
+            pre_nodes.append(m)
+        pe_table = "pe/" + pe.output[0].name
+    else:
+        t_ids = set()
     nodes = [
-        oh.make_node("Add", ["iter", "start"], ["pos_i"]),
-        oh.make_node("Cast", ["pos_i"], [P + "t"], to=TP.FLOAT),
         oh.make_node("Identity", ["prev_in"], [P + "prev"]),
         oh.make_node("Identity", ["k_in"], [P + "k_cache"]),
         oh.make_node("Identity", ["v_in"], [P + "v_cache"]),
     ]
+    nodes.append(oh.make_node("Unsqueeze", ["iter", "c_axes0"], ["iter1"]))
     if cone:
-        nodes.append(oh.make_node("Unsqueeze", ["iter", "c_axes0"], ["iter1"]))
         for x in sorted(used_outside):
             nodes.append(oh.make_node("Gather", ["pre/" + x, "iter1"], [P + x], axis=0))
     else:
         nodes.append(oh.make_node("Gather", ["audio", "iter"], [P + "audio_t"], axis=1))
+    if hoist_pe:
+        nodes.append(oh.make_node("Gather", [pe_table, "iter1"], [P + next(iter(t_out))], axis=0))
+    else:
+        nodes += [oh.make_node("Add", ["iter", "start"], ["pos_i"]),
+                  oh.make_node("Cast", ["pos_i"], [P + "t"], to=TP.FLOAT)]
     for n in g.node:
-        if id(n) in cone_ids:
+        if id(n) in cone_ids or id(n) in t_ids:
             continue
         m = onnx.NodeProto()
         m.CopyFrom(n)
@@ -226,6 +285,13 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
         nodes.append(m)
     nodes += [oh.make_node("Identity", ["cond_in"], ["cond_out"]),
               oh.make_node("Identity", [P + "out"], ["scan_out"])]
+    body_outputs = {"cond_out", P + "out", P + "k_cache_out", P + "v_cache_out", "scan_out"}
+    while True:                                   # drop nodes left without consumers by the hoisting
+        used = {x for n in nodes for x in n.input} | body_outputs
+        keep = [n for n in nodes if any(o in used for o in n.output)]
+        if len(keep) == len(nodes):
+            break
+        nodes = keep
     cache = [1, heads, None, head_dim]
     body = oh.make_graph(
         nodes, "viseme_step_body",
@@ -236,9 +302,9 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
          oh.make_tensor_value_info(P + "k_cache_out", TP.FLOAT, cache),
          oh.make_tensor_value_info(P + "v_cache_out", TP.FLOAT, cache),
          oh.make_tensor_value_info("scan_out", TP.FLOAT, [1, d])])
-    main_nodes = pre_nodes + [
+    main_nodes = [
         oh.make_node("Shape", ["audio"], ["audio_shape"]),
-        oh.make_node("Gather", ["audio_shape", "c_one"], ["num_frames"], axis=0),
+        oh.make_node("Gather", ["audio_shape", "c_one"], ["num_frames"], axis=0)] + pre_nodes + [
         oh.make_node("Loop", ["num_frames", "c_true", "prev", "k_cache", "v_cache"],
                      ["prev_out", "k_cache_out", "v_cache_out", "scan"], body=body, name="viseme_loop"),
         oh.make_node("Transpose", ["scan"], ["visemes_tbd"], perm=[1, 0, 2]),
@@ -246,7 +312,8 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
     ]
     consts = [oh.make_tensor("c_one", TP.INT64, [], [1]), oh.make_tensor("c_true", TP.BOOL, [], [True]),
               oh.make_tensor("c_vis_shape", TP.INT64, [3], [1, -1, d]),
-              oh.make_tensor("c_rows_shape", TP.INT64, [2], [-1, d]), oh.make_tensor("c_axes0", TP.INT64, [1], [0])]
+              oh.make_tensor("c_rows_shape", TP.INT64, [2], [-1, d]), oh.make_tensor("c_axes0", TP.INT64, [1], [0]),
+              oh.make_tensor("c_zero", TP.INT64, [], [0])]
     graph = oh.make_graph(main_nodes, "viseme_loop",
                           [oh.make_tensor_value_info("audio", TP.FLOAT, [1, "T", d]),
                            oh.make_tensor_value_info("prev", TP.FLOAT, [1, d]),
@@ -257,7 +324,7 @@ def build_loop_model(step_path: Path, out_path: Path, heads: int, head_dim: int,
                            oh.make_tensor_value_info("prev_out", TP.FLOAT, [1, d]),
                            oh.make_tensor_value_info("k_cache_out", TP.FLOAT, [1, heads, "L2", head_dim]),
                            oh.make_tensor_value_info("v_cache_out", TP.FLOAT, [1, heads, "L2", head_dim])],
-                          initializer=list(g.initializer) + consts)
+                          initializer=list(g.initializer) + consts + pe_inits)
     model = oh.make_model(graph, opset_imports=list(step.opset_import), producer_name="imitator-export")
     model.ir_version = step.ir_version
     onnx.checker.check_model(model)
@@ -386,7 +453,11 @@ def export_model(run_dir: Path, out: Path, which: str = "best", style: int | str
             out / "viseme_step.onnx", ["prev", "audio_t", "t", "k_cache", "v_cache"],
             ["out", "k_cache_out", "v_cache_out"],
             {"k_cache": {2: "L"}, "v_cache": {2: "L"}, "k_cache_out": {2: "L1"}, "v_cache_out": {2: "L1"}})
-    build_loop_model(out / "viseme_step.onnx", out / "viseme_loop.onnx", H, dh, d)
+    with tempfile.TemporaryDirectory() as tmp:
+        pe_path = Path(tmp) / "pe.onnx"
+        _export(PositionalEncoding(d), (torch.arange(5, dtype=torch.float32),), pe_path, ["positions"], ["pe"],
+                {"positions": {0: "T"}, "pe": {0: "T"}})
+        build_loop_model(out / "viseme_step.onnx", out / "viseme_loop.onnx", H, dh, d, pe_path=pe_path)
     progress(f"viseme decoder exported (step + loop) ({time.perf_counter() - t0:.1f} s)")
 
     style_vec = generic_style(model, meta, style)
