@@ -424,7 +424,11 @@ def time_decoder_modes(out: Path, heads: int, head_dim: int, d: int, frames: int
 def export_model(run_dir: Path, out: Path, which: str = "best", style: int | str | None = None,
                  decoder_mode: str | None = None, progress=print) -> Path:
     """Export a run directory to an ONNX model directory `out`. Returns `out`."""
-    torch.set_grad_enabled(False)
+    with torch.no_grad():
+        return _export_model(run_dir, out, which, style, decoder_mode, progress)
+
+
+def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
     run_dir, out = Path(run_dir), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model, meta, topo = load_run_for_export(run_dir, which)
@@ -526,8 +530,12 @@ def _load_profile(profile_dir: Path) -> tuple[torch.Tensor, np.ndarray | None, d
 def export_profile(run_dir: Path, profile_dir: Path, which: str = "best") -> Path:
     """Write motion_decoder.onnx (profile style baked in, refined basis, the user's template) and basis.npz
     into `profile_dir`; update profile.json with their sha256 and the model version."""
+    with torch.no_grad():
+        return _export_profile(run_dir, profile_dir, which)
+
+
+def _export_profile(run_dir, profile_dir, which) -> Path:
     import copy
-    torch.set_grad_enabled(False)
     run_dir, profile_dir = Path(run_dir), Path(profile_dir)
     model, meta, topo = load_run_for_export(run_dir, which)
     style_vec, template, state = _load_profile(profile_dir)

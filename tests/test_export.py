@@ -59,3 +59,50 @@ def test_dynamic_lengths(model_dir):
     f = ort.InferenceSession(str(out / "audio_frontend.onnx"), providers=["CPUExecutionProvider"])
     for S in (400, 16000, 16123):
         assert f.run(None, {"audio": np.zeros((1, S), np.float32)})[0].shape[2] == S // 160 + 1
+
+
+def test_real_training_run_and_adapted_profile(tmp_path):
+    """A (tiny) real model/train.py run and a real model/adapt.py profile export and run in the runtime."""
+    from typer.testing import CliRunner
+
+    from corpus import format as cf
+    from imitator_cli.main import app
+    from model.adapt import ReferenceClip, adapt_profile
+    from model.config import AdaptConfig, ModelConfig, TrainConfig
+    from model.imitator import load_run
+    from model.testing import make_fake_corpus
+    from model.train import train
+    from runtime.animator import Animator
+
+    corpus = make_fake_corpus(tmp_path / "corpus", num_vertices=30)
+    run = tmp_path / "run"
+    train(corpus, run, TrainConfig(epochs=1, minutes=1.0, threads=1, augment=False),
+          ModelConfig(mel_transformer_layers=1, mel_channels=32), progress=False, log=lambda *a: None)
+    res = CliRunner().invoke(app, ["export", str(run), "--out", str(tmp_path / "model")])
+    assert res.exit_code == 0, res.output
+    seqs = [cf.read_sequence(corpus, "test0", f"seq{j:02d}") for j in range(2)]
+    clips = [ReferenceClip(vertices=s.vertices, audio=s.audio, template=s.template) for s in seqs]
+    prof = adapt_profile(run, clips, tmp_path / "profile", config=AdaptConfig(stage1_steps=5, stage2_steps=5, threads=1))
+    res = CliRunner().invoke(app, ["export", str(prof)])
+    assert res.exit_code == 0, res.output
+    info = json.loads((prof / "profile.json").read_text())
+    assert set(info["files"]) == {"motion_decoder.onnx", "basis.npz"}
+    assert info["model_version"] == json.loads((tmp_path / "model" / "metadata.json").read_text())["model_version"]
+
+    audio = seqs[0].audio
+    anim = Animator(tmp_path / "model").animate(audio, profile_dir=prof)
+    model, _ = load_run(run)
+    z = np.load(prof / "basis.npz")
+    with torch.no_grad():
+        a = torch.from_numpy(audio)[None]
+        vis = model.visemes(a, anim.num_frames)
+        coef = model.motion_decoder.coefficients(vis, torch.from_numpy(np.load(prof / "style.npy")))
+        disp = torch.nn.functional.linear(coef, torch.from_numpy(z["weight"]), torch.from_numpy(z["bias"].reshape(-1)))
+        ref = (torch.from_numpy(np.load(prof / "template.npy"))[None] + disp.view(anim.num_frames, -1, 3)).numpy()
+    assert np.abs(anim.vertices - ref).max() <= 1e-5
+
+
+def test_export_leaves_grad_mode_alone(tmp_path):
+    assert torch.is_grad_enabled()
+    export_model(make_random_run(tmp_path / "run", seed=2), tmp_path / "m", progress=lambda *_: None)
+    assert torch.is_grad_enabled()
