@@ -6,18 +6,22 @@ Files written to DIR (the runtime contract, docs/contracts.md "Runtime"):
                           a fixed-DFT Conv, local, so the runtime can run it in exact chunks)
     audio_encoder.onnx    normalised log-mel (1,n_mels,N), positions (T,) float32 -> features (1,T,64).
                           `positions` are the fractional mel-frame indices the motion frames sample
-                          ((t+0.5)*N/T-0.5, clamped), so a window of a long clip uses the same sampling
-                          grid as the whole clip; it is the rest of MelEncoder.forward (convs, linear
-                          interpolation, conv positional embedding, transformer, projection).
+                          (metadata mel_grid: t*ratio+offset, or (t+0.5)*N/T-0.5; clamped), so a window of
+                          a long clip uses the same sampling grid as the whole clip; the graph is the
+                          encoder's own forward after the normalisation (traced with two hooks).
     viseme_step.onnx      one KV-cache step: prev (1,64), audio_t (1,64), t () float32, k_cache, v_cache
                           (1,H,L,dh) with dynamic L -> out (1,64), k_cache_out, v_cache_out (1,H,L+1,dh)
-    viseme_loop.onnx      the whole autoregressive loop as one ONNX Loop around the step graph:
-                          audio features (1,T,64) -> visemes (1,T,64)
+    viseme_loop.onnx      the whole autoregressive loop as one ONNX Loop around the step graph (the diagonal
+                          cross-attention and the position encodings are computed for all frames before it):
+                          audio (1,T,64), prev (1,64), k_cache, v_cache (1,H,L,dh), start () int64 ->
+                          visemes (1,T,64), prev_out, k_cache_out, v_cache_out (to continue with the next chunk)
     motion_decoder.onnx   visemes (1,T,64) -> coefficients (1,T,64), vertices (1,T,V,3); style + template baked in
-    basis.npz             basis (64,V,3) (final Linear weight reshaped), bias (V,3), template (V,3), style (64,)
+    basis.npz             basis (64,V,3) (final Linear weight reshaped), bias (V,3), template (V,3), style (64,),
+                          weight (V*3,64)
     topology.npz          face.topology.Topology of the run
     metadata.json         model_version, fps, sample_rate, topology, num_basis, heads, head_dim, decoder_mode
-                          ("loop" | "step", whichever measured faster here), files {name: sha256}, ...
+                          ("loop" unless per-frame step calls measured clearly faster), mel_grid,
+                          files {name: sha256}, ...
 
 `export_profile(run_dir, profile_dir)` writes only motion_decoder.onnx + basis.npz (with the profile's
 style, refined basis and template) into an adapted profile directory.
