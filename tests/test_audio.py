@@ -192,3 +192,12 @@ def test_truncated_wav_header_claims_more_than_present():
     data = encode("wav", "pcm_s16le", 16000, speechlike(16000, 2.0))
     y = decode_audio(data[: len(data) // 2])
     assert abs(y.shape[0] / 16000 - 1.0) < 0.01
+
+
+def test_too_long_wav_fast_path():
+    data = encode("wav", "pcm_s16le", 16000, speechlike(16000, 3.0))
+    with pytest.raises(TooLongAudio, match="limit is 2 s"):
+        decode_audio(data, max_seconds=2)
+    with pytest.raises(TooLongAudio):
+        decode_audio(data, max_seconds=2.9)
+    assert decode_audio(data, max_seconds=3).shape[0] == 48000
