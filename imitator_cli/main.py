@@ -72,6 +72,7 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
           batch_size: int = typer.Option(4, help="Sequences per batch (the reference uses 1)."),
           epochs: int = typer.Option(300, help="Upper bound on epochs."),
           lr: float = typer.Option(1e-4, help="Adam learning rate."),
+          lr_final_ratio: float = typer.Option(1.0, help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
           encoder: str = typer.Option("mel", help="Audio encoder: mel (from scratch) | wav2vec2 (needs --wav2vec2-path)."),
           wav2vec2_path: Optional[Path] = typer.Option(None, help="Local wav2vec2 model directory (no download)."),
           augment: bool = typer.Option(True, "--augment/--no-augment", help="Audio augmentation for real voices."),
@@ -81,7 +82,7 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
     from model.config import ModelConfig, TrainConfig
     from model.train import train as run_train
     cfg = TrainConfig(minutes=minutes, use_lip_loss=not no_lip_loss, threads=threads, batch_size=batch_size,
-                      epochs=epochs, lr=lr, augment=augment, seed=seed)
+                      epochs=epochs, lr=lr, lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
     mcfg = ModelConfig(encoder=encoder, wav2vec2_path=str(wav2vec2_path) if wav2vec2_path else None)
     run_train(corpus, out, cfg, mcfg, resume=resume, progress=progress)
 

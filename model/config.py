@@ -59,6 +59,7 @@ class ModelConfig:
 @dataclass
 class TrainConfig:
     lr: float = 1e-4                   # Adam, as in the paper
+    lr_final_ratio: float = 1.0        # <1: cosine decay over the time budget to lr * ratio (1.0 = constant lr)
     batch_size: int = 4                # the reference uses 1; see model/train.py docstring
     epochs: int = 300                  # upper bound; the time budget usually ends training first
     minutes: float = 55.0              # total wall-clock budget across resumes (training + validation)

@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -170,6 +171,11 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
                     losses["phone"] = F.cross_entropy(logits.reshape(-1, logits.shape[-1]),
                                                       b["phones"].reshape(-1), ignore_index=IGNORE)
                     total = total + cfg.w_phone * losses["phone"]
+                if cfg.lr_final_ratio < 1.0:  # cosine decay over the wall-clock budget, which is what ends training
+                    frac = min(1.0, (time.time() - t_start) / budget)
+                    r = cfg.lr_final_ratio + (1 - cfg.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
+                    for g in opt.param_groups:
+                        g["lr"] = cfg.lr * r
                 opt.zero_grad(set_to_none=True)
                 total.backward()
                 if cfg.grad_clip > 0:
