@@ -210,3 +210,13 @@ def test_runtime_never_imports_torch():
     code = ("import sys; import runtime.animator, runtime.audio, runtime.gltf, runtime.npz; "
             "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
+
+
+def test_concurrent_animate_is_consistent(animator):
+    from concurrent.futures import ThreadPoolExecutor
+    clips = [speechlike(2.0 + i, seed=10 + i) for i in range(4)]
+    serial = [animator.animate(c).vertices for c in clips]
+    with ThreadPoolExecutor(4) as ex:
+        parallel = list(ex.map(lambda c: animator.animate(c).vertices, clips))
+    for a, b in zip(serial, parallel):
+        assert np.array_equal(a, b)
