@@ -172,5 +172,37 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
     print((out / "quality.md").read_text())
 
 
+@app.command()
+def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
+            out: Path = typer.Option(..., "--out", help="Output file: .glb or .npz."),
+            profile: Optional[Path] = typer.Option(None, "--profile", help="Exported profile directory (default: the generic style)."),
+            model_dir: Path = typer.Option(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export",
+                                           "--model", help="Exported model directory."),
+            threads: int = typer.Option(1, help="onnxruntime threads.")):
+    """Audio -> 3D face animation offline, on the same onnxruntime runtime as the service (no torch)."""
+    from runtime.animator import Animator
+    from runtime.audio import AudioError, decode_audio
+    from runtime.gltf import write_glb
+    from runtime.npz import write_npz
+    suffix = out.suffix.lower()
+    if suffix not in (".glb", ".npz"):
+        raise typer.BadParameter("--out must end in .glb or .npz")
+    if not (model_dir / "metadata.json").exists():
+        raise typer.BadParameter(f"{model_dir} is not an exported model (no metadata.json); run `imitator export RUN --out DIR`")
+    if profile is not None and not (profile / "motion_decoder.onnx").exists():
+        raise typer.BadParameter(f"{profile} has no motion_decoder.onnx; run `imitator export {profile} --run RUN` first")
+    try:
+        samples = decode_audio(audio, max_seconds=None)
+    except AudioError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    anim = Animator(model_dir, threads=threads).animate(samples, profile_dir=profile)
+    data = write_glb(anim) if suffix == ".glb" else write_npz(anim)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(out)
+    typer.echo(f"wrote {out}: {anim.vertices.shape[0]} frames at {anim.fps} fps ({len(data) / 1e6:.2f} MB)")
+
+
 if __name__ == "__main__":
     app()
