@@ -215,7 +215,7 @@ class Animator:
                 return out
             s = e - O
 
-    def encode_all(self, mel: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    def encode_all(self, mel: np.ndarray, positions: np.ndarray, progress=None) -> tuple[np.ndarray, list[tuple[int, int]]]:
         """(T,64) features: windows with context, raised-cosine crossfade over the overlaps."""
         T = positions.shape[0]
         feats = np.empty((T, self.d), np.float32)
@@ -224,6 +224,8 @@ class Animator:
         ramp = (0.5 - 0.5 * np.cos(np.pi * (np.arange(O) + 0.5) / O)).astype(np.float32)[:, None]
         for i, (s, e) in enumerate(wins):
             f = self.encode(mel, positions, s, e)
+            if progress is not None:
+                progress("encoder", e / T)
             if i == 0:
                 feats[s:e] = f
             else:
@@ -240,7 +242,7 @@ class Animator:
         keep = np.r_[0:sink, L - (N - sink):L]
         return np.ascontiguousarray(k[:, :, keep]), np.ascontiguousarray(v[:, :, keep])
 
-    def decode_visemes(self, feats: np.ndarray) -> np.ndarray:
+    def decode_visemes(self, feats: np.ndarray, progress=None) -> np.ndarray:
         """(T,64) audio features -> (T,64) visemes, from the start token, in chunks of
         `decoder_chunk_frames` with the rolling cache trimmed between chunks."""
         T = feats.shape[0]
@@ -262,11 +264,14 @@ class Animator:
                                                       "t": np.array(i, np.float32), "k_cache": k, "v_cache": v})
                     out[i] = p[0]
             k, v = self._trim(k, v)
+            if progress is not None:
+                progress("decoder", c1 / T)
         return out
 
     # -- main entry ------------------------------------------------------------------------------
-    def animate(self, audio: np.ndarray, profile_dir: Path | None = None) -> Animation:
-        """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length."""
+    def animate(self, audio: np.ndarray, profile_dir: Path | None = None, progress=None) -> Animation:
+        """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length.
+        progress: optional callable(stage, fraction) with stage "encoder" | "decoder" | "motion"."""
         t_start = time.perf_counter()
         audio = np.ascontiguousarray(np.asarray(audio, np.float32).reshape(-1))
         if audio.shape[0] == 0:
@@ -280,10 +285,10 @@ class Animator:
         T = num_frames_for(audio.shape[0], self.sample_rate, self.fps)
         positions = mel_positions(mel.shape[1], T, self.meta.get("mel_grid"))
         t1 = time.perf_counter()
-        feats, wins = self.encode_all(mel, positions)
+        feats, wins = self.encode_all(mel, positions, progress)
         del mel
         t2 = time.perf_counter()
-        vis = self.decode_visemes(feats)
+        vis = self.decode_visemes(feats, progress)
         t3 = time.perf_counter()
         V, K = motion.template.shape[0], motion.basis.shape[0]
         weights = np.empty((T, K), np.float32)
@@ -292,6 +297,8 @@ class Animator:
             c1 = min(T, c0 + self.motion_chunk_frames)
             coef, verts = motion.session.run(None, {"visemes": np.ascontiguousarray(vis[None, c0:c1])})
             weights[c0:c1], vertices[c0:c1] = coef[0], verts[0]
+            if progress is not None:
+                progress("motion", c1 / T)
         t4 = time.perf_counter()
         timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
                        motion_ms=(t4 - t3) * 1e3, total_ms=(t4 - t_start) * 1e3)

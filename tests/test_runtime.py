@@ -158,11 +158,14 @@ def test_rolling_cache_is_continuous(exported):
 
 def test_300s_audio_runs_in_bounded_windows(animator):
     audio = speechlike(300.0, seed=4)
+    seen = []
     t0 = time.perf_counter()
-    anim = animator.animate(audio)
+    anim = animator.animate(audio, progress=lambda stage, frac: seen.append((stage, frac)))
     dt = time.perf_counter() - t0
     assert anim.vertices.shape[0] == 9000 and np.isfinite(anim.vertices).all()
     assert max(e - s for s, e in anim.info["encoder_windows"]) <= animator.encoder_window_frames
+    assert [st for st, _ in seen][0] == "encoder" and seen[-1] == ("motion", 1.0)
+    assert all(0 < f <= 1 for _, f in seen)
     assert dt < 60
 
 
