@@ -1,0 +1,268 @@
+"""Synthetic talking videos with known ground truth, made from a real photo.
+
+The photo is ``skimage.data.astronaut()`` (the same face the model template was built from), cropped
+around the face and scaled to ``size`` px. mediapipe gives the photo's 468 landmark pixels; a similarity
+fitted on the rigid vertices maps template space (metres) into the image. Each frame's ground-truth mesh
+(the articulatory rig driven by a corpus sentence's phones in a speaker's style, on the default template),
+plus a mild head motion, is projected into the image, and the photo is warped piecewise-affinely over the
+mesh triangles (one dense cv2.remap per frame; outside the face the head motion's global affine). The
+mouth opening (not triangulated) is painted as a dark mouth interior. Muxed with the sentence's speech
+by PyAV: h264 + aac, 30 fps.
+
+    video_bytes, truth = make_fixture(seconds=4.0)      # truth.vertices (T,468,3) m, truth.audio 16 kHz
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from face import mediapipe_mesh as mm
+from tracking.video import FPS, SAMPLE_RATE, image_to_model_axes, umeyama
+
+MOUTH_COLOUR = (52, 18, 24)
+DEFAULT_CORPUS = Path(__file__).resolve().parent.parent / "data" / "corpus"
+
+
+@dataclass
+class Truth:
+    vertices: np.ndarray     # (T,468,3) float32 m, template space, pose-free
+    audio: np.ndarray        # (S,) float32 16 kHz
+    template: np.ndarray     # (468,3) the neutral face the motion was made on
+    text: str
+    source: str
+
+
+@lru_cache(maxsize=4)
+def photo(size: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """(image (size,size,3) uint8, landmarks (478,3) pixels) of the astronaut's face, cropped and scaled."""
+    import cv2
+    import skimage.data
+    from tracking.video import FaceTracker
+
+    img = skimage.data.astronaut()
+    with FaceTracker(static=True, max_faces=1) as tr:
+        lm = tr.process(img)[0]
+    x0, x1 = lm[:, 0].min(), lm[:, 0].max()
+    y0, y1 = lm[:, 1].min(), lm[:, 1].max()
+    cx, cy, half = (x0 + x1) / 2, (y0 + y1) / 2 + 0.05 * (y1 - y0), 0.95 * max(x1 - x0, y1 - y0)
+    M = np.array([[size / (2 * half), 0, -(cx - half) * size / (2 * half)],
+                  [0, size / (2 * half), -(cy - half) * size / (2 * half)]])
+    crop = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    with FaceTracker(static=True, max_faces=1) as tr:
+        lm = tr.process(crop)[0]
+    return crop, lm
+
+
+def projection(template: np.ndarray, landmarks: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity template space -> model-axis image space (x px right, y px up), fitted on rigid vertices."""
+    pts = image_to_model_axes(landmarks[: mm.NUM_VERTICES])
+    r = np.asarray(mm.RIGID_VERTICES)
+    return umeyama(template[r].astype(np.float64), pts[r])
+
+
+def _rot(yaw, pitch, roll):
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+    Rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def head_motion(num_frames: int, seed: int = 0, degrees: float = 3.0, pixels: float = 6.0):
+    """Per-frame (R (3,3), t (2,) px): slow sinusoids, a few degrees and pixels."""
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(0.15, 0.5, 5)
+    ph = rng.uniform(0, 2 * np.pi, 5)
+    t = np.arange(num_frames) / FPS
+    a = np.deg2rad(degrees) * np.sin(2 * np.pi * f[:3, None] * t + ph[:3, None])
+    tr = pixels * np.sin(2 * np.pi * f[3:, None] * t + ph[3:, None])
+    return [(_rot(a[0, k], 0.7 * a[1, k], 0.7 * a[2, k]), tr[:, k]) for k in range(num_frames)]
+
+
+class Warper:
+    """Piecewise-affine warp of one source image over fixed source triangles, dense per frame."""
+
+    def __init__(self, image: np.ndarray, src_points: np.ndarray, faces: np.ndarray):
+        self.image = image
+        self.src = np.asarray(src_points, dtype=np.float64)[:, :2]
+        self.faces = np.asarray(faces, dtype=np.int32)
+        h, w = image.shape[:2]
+        self.grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1)
+
+    def warp(self, dst_points: np.ndarray, background: np.ndarray) -> np.ndarray:
+        """dst_points (V,2) pixels; background (2,3) affine dst -> src for pixels outside the mesh."""
+        import cv2
+        h, w = self.image.shape[:2]
+        dst = np.asarray(dst_points, dtype=np.float64)[:, :2]
+        tri_d = dst[self.faces]                                   # (F,3,2)
+        tri_s = self.src[self.faces]
+        D = np.concatenate([tri_d, np.ones(tri_d.shape[:2] + (1,))], axis=2)   # (F,3,3)
+        Mt = np.linalg.pinv(D) @ tri_s                            # (F,3,2): src = [x y 1] @ Mt
+        ids = np.zeros((h, w), np.uint16)
+        pts = np.round(tri_d * 16).astype(np.int32)
+        for k in range(len(self.faces)):
+            cv2.fillConvexPoly(ids, pts[k], k + 1, lineType=cv2.LINE_8, shift=4)
+        Mall = np.concatenate([np.asarray(background, np.float64).T[None], Mt], axis=0)   # (F+1,3,2)
+        M = Mall[ids]                                              # (h,w,3,2)
+        g = self.grid
+        mx = g[..., 0] * M[..., 0, 0] + g[..., 1] * M[..., 1, 0] + M[..., 2, 0]
+        my = g[..., 0] * M[..., 0, 1] + g[..., 1] * M[..., 1, 1] + M[..., 2, 1]
+        return cv2.remap(self.image, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT)
+
+
+def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0,
+                  motion: bool = True):
+    """Yield RGB frames (size,size,3) uint8 of the photo performing ``vertices`` (T,468,3)."""
+    import cv2
+    from face.topology import default_topology
+
+    img, lm = photo(size)
+    s, R, t = projection(template, lm)
+    warper = Warper(img, lm[: mm.NUM_VERTICES], default_topology().faces)
+    centre = template[mm.RIGID_VERTICES].mean(0)
+    moves = head_motion(len(vertices), seed) if motion else [(np.eye(3), np.zeros(2))] * len(vertices)
+    src_xy = lm[: mm.NUM_VERTICES, :2]
+    lip_poly = np.array(mm.INNER_UPPER + mm.INNER_LOWER[::-1][1:-1])
+    for k, v in enumerate(vertices):
+        Rh, th = moves[k]
+        vm = (v - centre) @ Rh.T + centre
+        q = s * vm @ R.T + t                               # model axes, pixel units
+        dst = np.stack([q[:, 0] + th[0], -q[:, 1] + th[1]], axis=1)
+        # global affine dst -> src for the background (least squares on all vertices)
+        A = np.concatenate([dst, np.ones((len(dst), 1))], 1)
+        bg = np.linalg.lstsq(A, src_xy, rcond=None)[0].T    # (2,3)
+        frame = warper.warp(dst, bg)
+        cv2.fillPoly(frame, [np.round(dst[lip_poly] * 16).astype(np.int32)], MOUTH_COLOUR, cv2.LINE_AA, shift=4)
+        yield frame
+
+
+def write_video(frames, audio: Optional[np.ndarray], fps: int = FPS, container: str = "mp4",
+                crf: int = 18) -> bytes:
+    """Frames (iterable of HxWx3 uint8) + optional 16 kHz mono audio -> h264/aac (mp4, mov, mkv) or
+    vp8... no: h264 + opus for webm is not allowed, so webm uses vp9 if available else vp8 (+ opus)."""
+    import av
+    buf = io.BytesIO()
+    fmt = {"mp4": "mp4", "mov": "mov", "mkv": "matroska", "webm": "webm"}[container]
+    out = av.open(buf, mode="w", format=fmt)
+    vcodec = "libvpx" if container == "webm" else "libx264"
+    it = iter(frames)
+    first = next(it)
+    vs = out.add_stream(vcodec, rate=fps)
+    vs.width, vs.height = first.shape[1], first.shape[0]
+    vs.pix_fmt = "yuv420p"
+    if vcodec == "libx264":
+        vs.options = {"crf": str(crf), "preset": "veryfast"}
+    else:
+        vs.options = {"crf": "10", "b": "2M", "deadline": "realtime", "cpu-used": "8"}
+    as_ = None
+    if audio is not None:
+        acodec = "libopus" if container == "webm" else "aac"
+        rate = 48000 if acodec == "libopus" else SAMPLE_RATE
+        as_ = out.add_stream(acodec, rate=rate)
+        as_.layout = "mono"
+
+    def vframes():
+        yield first
+        yield from it
+
+    for img in vframes():
+        f = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+        for p in vs.encode(f):
+            out.mux(p)
+    for p in vs.encode(None):
+        out.mux(p)
+    if as_ is not None:
+        from av.audio.resampler import AudioResampler
+        a = np.clip(np.asarray(audio, np.float32), -1, 1).reshape(1, -1)
+        src = av.AudioFrame.from_ndarray(a, format="flt", layout="mono")
+        src.sample_rate = SAMPLE_RATE
+        src.pts = 0
+        rs = AudioResampler(format=as_.codec_context.format.name if as_.codec_context.format else "fltp",
+                            layout="mono", rate=as_.codec_context.sample_rate)
+        frames_a = rs.resample(src) + rs.resample(None)
+        for fa in frames_a:
+            fa.pts = None
+            for p in as_.encode(fa):
+                out.mux(p)
+        for p in as_.encode(None):
+            out.mux(p)
+    out.close()
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------- ground-truth motion
+def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, name: str = "seq000",
+                 seconds: Optional[float] = None) -> Truth:
+    """A corpus sentence's phones + speech, re-animated by the rig in its speaker's style on the default
+    template (the photo's own face), optionally cut to ``seconds``."""
+    from corpus import format as cf
+    from corpus.style import SpeakingStyle, animate
+    from face.rig import Rig
+    from face.topology import default_topology
+
+    man = cf.read_manifest(corpus)
+    spk = next(s for s in man.speakers if speaker is None or s.id == speaker)
+    seq = cf.read_sequence(corpus, spk.id, name)
+    style = SpeakingStyle(**spk.extra["style"])
+    tpl = default_topology().template
+    frames = int(round(seq.audio.size / SAMPLE_RATE * FPS))
+    verts = animate(Rig(tpl), tpl, list(seq.phones), np.asarray(seq.phone_times), frames, FPS, style)
+    audio = seq.audio.astype(np.float32)
+    if seconds is not None:
+        frames = min(frames, int(round(seconds * FPS)))
+        verts, audio = verts[:frames], audio[: int(round(frames / FPS * SAMPLE_RATE))]
+    return Truth(verts.astype(np.float32), audio, tpl.astype(np.float32), seq.text, f"{spk.id}/{name}")
+
+
+def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the window.", seed: int = 0,
+              seconds: Optional[float] = None) -> Truth:
+    """Without a corpus: synthesise the sentence (first available voice) and animate a sampled style."""
+    from corpus.style import animate, sample_style
+    from corpus.tts.synthesize import synthesize
+    from corpus.tts.voice import Voice
+    from face.rig import Rig
+    from face.topology import default_topology
+
+    utt = synthesize(text, Voice("espeak", "en-us+m3"))
+    tpl = default_topology().template
+    frames = int(round(utt.audio.size / SAMPLE_RATE * FPS))
+    verts = animate(Rig(tpl), tpl, utt.phones, utt.phone_times, frames, FPS, sample_style(np.random.default_rng(seed)))
+    audio = utt.audio.astype(np.float32)
+    if seconds is not None:
+        frames = min(frames, int(round(seconds * FPS)))
+        verts, audio = verts[:frames], audio[: int(round(frames / FPS * SAMPLE_RATE))]
+    return Truth(verts.astype(np.float32), audio, tpl.astype(np.float32), text, "tts")
+
+
+def default_truth(seconds: Optional[float] = 4.0, **kw) -> Truth:
+    if (DEFAULT_CORPUS / "manifest.json").exists():
+        return corpus_truth(seconds=seconds, **kw)
+    return tts_truth(seconds=seconds)
+
+
+def make_fixture(seconds: Optional[float] = 4.0, truth: Optional[Truth] = None, size: int = 512, seed: int = 0,
+                 motion: bool = True, audio: bool = True, container: str = "mp4", faces: int = 1,
+                 blank_share: float = 0.0) -> tuple[bytes, Truth]:
+    """(video bytes, Truth). ``faces=2`` shows the face twice side by side; ``blank_share`` blanks that
+    share of the frames (face lost); ``audio=False`` writes no audio track."""
+    truth = truth or default_truth(seconds)
+    frames = render_frames(truth.vertices, truth.template, size=size, seed=seed, motion=motion)
+    T = len(truth.vertices)
+    blank = set(range(int(T * 0.3), int(T * 0.3) + int(round(blank_share * T)))) if blank_share > 0 else set()
+
+    def post(it):
+        for k, f in enumerate(it):
+            if k in blank:
+                f = np.full_like(f, 128)
+            if faces == 2:
+                f = np.concatenate([f[:, size // 4: 3 * size // 4]] * 2, axis=1)
+            yield f
+
+    data = write_video(post(frames), truth.audio if audio else None, container=container)
+    return data, truth
