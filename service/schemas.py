@@ -44,6 +44,9 @@ class JobOut(BaseModel):
     progress: float = Field(ge=0, le=1)
     stage: str
     error: Optional[str] = None
+    problem: Optional[dict] = Field(None, description="for a failed video enrolment whose video was unusable "
+                                    "(no-face, multiple-faces, face-lost, no-audio-track, clip-too-short, ...): "
+                                    "the RFC 9457 problem (status 422)")
     created_at: str
     updated_at: str
 

@@ -73,6 +73,35 @@ def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio
     _find_export_profile()(Path(run_dir), out_dir)
 
 
+class VideoProblem(Exception):
+    """The uploaded video is unusable (no face, several faces, face lost, no audio, too short ...)."""
+
+    def __init__(self, code: str, title: str, message: str):
+        super().__init__(message)
+        self.code, self.title = code, title
+
+
+def _track_video(path: Path, model_dir: Path, progress: Progress):
+    """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
+    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24."""
+    from face.topology import Topology
+    from tracking.video import VideoError, track_video
+
+    template = Topology.load(model_dir / "topology.npz").template
+    progress("decoding", 0.02)
+
+    def on_progress(stage: str, frac: float) -> None:
+        progress(stage, 0.02 + 0.22 * float(frac) if stage == "tracking" else 0.02)
+
+    try:
+        clip = track_video(path, template=template, progress=on_progress)
+    except VideoError as e:
+        raise VideoProblem(e.code, e.title, str(e))
+    log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
+    progress("tracking", 0.25)
+    return clip.vertices, clip.audio, clip.template
+
+
 def _load_pipeline(spec: str) -> Callable:
     mod, _, fn = spec.partition(":")
     return getattr(importlib.import_module(mod), fn)
@@ -105,15 +134,20 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
     staging = None
     try:
         progress("loading input", 0.01)
-        with np.load(blobs.local_path(job.input_key), allow_pickle=False) as z:
-            vertices = z["vertices"].astype(np.float32)
-            audio = z["audio"].astype(np.float32)
-            template = z["template"].astype(np.float32) if "template" in z.files else None
+        pipeline_progress = progress
+        if job.input_key.endswith("/input.video"):   # video enrolment: track the face here, not in the API
+            vertices, audio, template = _track_video(blobs.local_path(job.input_key), Path(model_dir), progress)
+            pipeline_progress = lambda stage, frac: progress(stage, min(0.9, 0.25 + 0.7 * float(frac)))  # noqa: E731
+        else:
+            with np.load(blobs.local_path(job.input_key), allow_pickle=False) as z:
+                vertices = z["vertices"].astype(np.float32)
+                audio = z["audio"].astype(np.float32)
+                template = z["template"].astype(np.float32) if "template" in z.files else None
         previous = store.get_profile(job.owner, job.profile_id)
         if previous is None:
             raise JobCancelled()
         staging = blobs.new_staging_dir(job.profile_id)
-        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, progress,
+        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, pipeline_progress,
                                 adapt_config=adapt_config or {})
         progress("verifying", 0.92)
         _smoke_test(Path(model_dir), staging, audio)
@@ -135,6 +169,10 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         return 0
     except UserFacingError as e:
         store.fail_job(job_id, str(e))
+        return 0
+    except VideoProblem as e:
+        from .video_enrolment import encode_job_problem
+        store.fail_job(job_id, encode_job_problem(e.code, e.title, str(e)))
         return 0
     except (ValueError, RuntimeError) as e:
         traceback.print_exc()

@@ -197,10 +197,11 @@ def write_video(frames, audio: Optional[np.ndarray], fps: int = FPS, container: 
 
 
 # ---------------------------------------------------------------- ground-truth motion
-def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, name: str = "seq000",
-                 seconds: Optional[float] = None) -> Truth:
-    """A corpus sentence's phones + speech, re-animated by the rig in its speaker's style on the default
-    template (the photo's own face), optionally cut to ``seconds``."""
+def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, names: Optional[list] = None,
+                 seconds: Optional[float] = None, name: Optional[str] = None) -> Truth:
+    """Corpus sentences' phones + speech, re-animated by the rig in their speaker's style on the default
+    template (the photo's own face). Sentences (``names``, default seq000, seq001, ... of the speaker)
+    are joined until ``seconds`` is reached, then cut to it."""
     from corpus import format as cf
     from corpus.style import SpeakingStyle, animate
     from face.rig import Rig
@@ -208,16 +209,25 @@ def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, n
 
     man = cf.read_manifest(corpus)
     spk = next(s for s in man.speakers if speaker is None or s.id == speaker)
-    seq = cf.read_sequence(corpus, spk.id, name)
     style = SpeakingStyle(**spk.extra["style"])
     tpl = default_topology().template
-    frames = int(round(seq.audio.size / SAMPLE_RATE * FPS))
-    verts = animate(Rig(tpl), tpl, list(seq.phones), np.asarray(seq.phone_times), frames, FPS, style)
-    audio = seq.audio.astype(np.float32)
+    rig = Rig(tpl)
+    names = [name] if name else (names or cf.sequence_names(corpus, spk.id))
+    verts, audio, texts, used = [], [], [], []
+    for nm in names:
+        seq = cf.read_sequence(corpus, spk.id, nm)
+        frames = int(seq.audio.size / SAMPLE_RATE * FPS)
+        verts.append(animate(rig, tpl, list(seq.phones), np.asarray(seq.phone_times), frames, FPS, style))
+        audio.append(seq.audio[: int(round(frames / FPS * SAMPLE_RATE))].astype(np.float32))
+        texts.append(seq.text)
+        used.append(nm)
+        if seconds is not None and sum(len(v) for v in verts) >= seconds * FPS:
+            break
+    v, a = np.concatenate(verts), np.concatenate(audio)
     if seconds is not None:
-        frames = min(frames, int(round(seconds * FPS)))
-        verts, audio = verts[:frames], audio[: int(round(frames / FPS * SAMPLE_RATE))]
-    return Truth(verts.astype(np.float32), audio, tpl.astype(np.float32), seq.text, f"{spk.id}/{name}")
+        frames = min(len(v), int(round(seconds * FPS)))
+        v, a = v[:frames], a[: int(round(frames / FPS * SAMPLE_RATE))]
+    return Truth(v.astype(np.float32), a, tpl.astype(np.float32), " ".join(texts), f"{spk.id}/{'+'.join(used)}")
 
 
 def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the window.", seed: int = 0,

@@ -66,11 +66,15 @@ def _read_upload(f: UploadFile, limit: int, what: str) -> bytes:
              description="`clip`: NPZ with `vertices` (T,V,3) metres in the model topology, optional `fps` "
                          "(default 30; other rates are resampled) and `template` (V,3). `audio`: the clip's "
                          "speech, any format the decoder reads. Validated completely before anything is stored; "
-                         "the adaptation runs in a background job (poll GET /v1/jobs/{job_id}).",
+                         "the adaptation runs in a background job (poll GET /v1/jobs/{job_id}). Or `clip` = a talking-head "
+                         "video with its audio track (mp4, mov, webm, mkv; no `audio` part): the API checks the "
+                         "container, streams and duration; face tracking runs in the job (stages decoding, tracking, "
+                         "adapting, exporting; face problems fail the job with a `problem`).",
              responses=problem_responses(404, 409, 413, 503))
 def enrol(profile_id: str, response: Response,
-          clip: UploadFile = File(..., description="NPZ reference clip"),
-          audio: UploadFile = File(..., description="the clip's speech"),
+          clip: UploadFile = File(..., description="NPZ reference clip, or a video with sound (mp4, mov, webm, mkv)"),
+          audio: Optional[UploadFile] = File(None, description="the clip's speech (required with an NPZ clip; "
+                                             "a video's own audio track is used)"),
           transcript: Optional[str] = Form(None, max_length=20000),
           owner: str = Depends(require_owner), svc: Services = Depends(services)) -> EnrolmentAccepted:
     s = svc.settings
@@ -81,6 +85,14 @@ def enrol(profile_id: str, response: Response,
     if svc.store.active_job_for_profile(p.id) is not None:
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
     clip_bytes = _read_upload(clip, s.max_clip_bytes, "clip")
+    from ..video_enrolment import is_video_upload, queue_video_enrolment  # numpy + PyAV only
+    if is_video_upload(clip_bytes, clip.filename):
+        job_id = queue_video_enrolment(svc, owner, p, clip_bytes, clip.filename, num_vertices, transcript)
+        response.headers["Location"] = f"/v1/jobs/{job_id}"
+        return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
+    if audio is None:
+        raise ProblemError(422, "validation-error", "audio: the clip's speech is required with an NPZ clip "
+                           "(send a video with sound to use its own audio track)", "Invalid request")
     audio_bytes = _read_upload(audio, s.max_audio_bytes, "audio")
     vc = load_clip(clip_bytes, num_vertices, s.min_clip_seconds, s.max_clip_seconds,
                    max_array_bytes=4 * s.max_clip_bytes + 2**26)

@@ -1,0 +1,74 @@
+"""Video enrolment in the API process: a cheap probe (container, streams, duration) and the job's input.
+Tracking itself (mediapipe) runs in the enrolment worker (service.worker -> tracking.video.track_video);
+nothing here imports mediapipe or torch."""
+from __future__ import annotations
+
+import json
+from typing import Optional
+
+from .problems import ProblemError
+from .storage import new_id
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".webm", ".mkv", ".m4v")
+INPUT_NAME = "input.video"
+MODEL_VERTICES = 468
+
+
+def is_video_upload(data: bytes, filename: Optional[str]) -> bool:
+    from tracking.video import looks_like_video
+    if data[:2] == b"PK":  # NPZ (zip)
+        return False
+    return looks_like_video(data) or (filename or "").lower().endswith(VIDEO_SUFFIXES)
+
+
+def problem_from_video_error(e) -> ProblemError:
+    return ProblemError(422, e.code, str(e), e.title)
+
+
+def job_problem(error: Optional[str]) -> tuple[Optional[str], Optional[dict]]:
+    """A job error stored by the worker as JSON {"problem": {...}} -> (detail, problem body)."""
+    if not error or not error.startswith('{"problem"'):
+        return error, None
+    try:
+        p = json.loads(error)["problem"]
+        return p["detail"], p
+    except (ValueError, KeyError, TypeError):
+        return error, None
+
+
+def encode_job_problem(slug: str, title: str, detail: str) -> str:
+    from .problems import problem_body
+    return json.dumps({"problem": problem_body(422, slug, detail, title)})
+
+
+def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optional[str], num_vertices: int,
+                          transcript: Optional[str]) -> str:
+    from tracking.video import VideoError, probe
+    s = svc.settings
+    if num_vertices != MODEL_VERTICES:
+        raise ProblemError(422, "wrong-topology", f"video enrolment tracks the {MODEL_VERTICES}-vertex MediaPipe "
+                           f"face mesh, but this model's topology has {num_vertices} vertices; send an NPZ clip "
+                           "in the model topology", "Wrong topology")
+    if not data:
+        raise ProblemError(422, "empty-clip", "the clip upload is empty (0 bytes)", "Empty clip")
+    try:
+        probe(data, min_seconds=s.min_clip_seconds, max_seconds=s.max_clip_seconds)
+    except VideoError as e:
+        raise problem_from_video_error(e)
+    except Exception as e:  # anything PyAV did not wrap: still the client's file
+        raise ProblemError(422, "invalid-video", f"the video could not be read ({type(e).__name__})",
+                           "Unreadable video")
+    job_id = new_id()
+    svc.blobs.put_bytes(f"jobs/{job_id}/{INPUT_NAME}", data)
+    meta = {"kind": "video", "filename": filename or "", "transcript": transcript or ""}
+    svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
+    job = svc.store.create_enrolment_job(owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
+    if job is None:
+        svc.blobs.delete(f"jobs/{job_id}")
+        if svc.store.get_profile(owner, profile.id) is None:
+            from .problems import not_found
+            raise not_found("profile")
+        raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
+    svc.metrics.jobs_submitted.inc()
+    svc.dispatcher.wake()
+    return job_id

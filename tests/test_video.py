@@ -1,0 +1,182 @@
+"""Video enrolment: tracking accuracy on the synthetic astronaut fixture (known ground truth), the
+API's probe (4xx before queueing), and the worker's tracking stage with problem details for bad videos."""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+pytest.importorskip("mediapipe")
+pytest.importorskip("cv2")
+
+from face.topology import lip_distance  # noqa: E402
+from test_service_support import KEY_A, auth, running_server, settings_for, wav_bytes, speech_like  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def truth():
+    from tracking.fixture import default_truth
+    return default_truth(seconds=4.0)
+
+
+@pytest.fixture(scope="module")
+def video(truth):
+    from tracking.fixture import make_fixture
+    t = time.perf_counter()
+    data, _ = make_fixture(truth=truth)
+    return data, time.perf_counter() - t
+
+
+def test_fixture_is_fast_and_decodable(video, truth):
+    import av
+    data, seconds = video
+    assert seconds < 20, seconds       # a few seconds unloaded; generous for a busy CI box
+    with av.open(__import__("io").BytesIO(data)) as c:
+        assert c.streams.video[0].codec_context.name == "h264" and c.streams.audio[0].codec_context.name == "aac"
+        assert (c.streams.video[0].codec_context.width, c.streams.video[0].codec_context.height) == (512, 512)
+        assert sum(1 for _ in c.decode(video=0)) == len(truth.vertices)
+
+
+def test_tracking_recovers_lip_motion(video, truth):
+    from tracking.video import track_video
+    clip = track_video(video[0])
+    T = len(truth.vertices)
+    assert abs(clip.vertices.shape[0] - T) <= 1 and clip.vertices.shape[1:] == (468, 3)
+    assert abs(clip.audio.size - clip.vertices.shape[0] / 30 * 16000) <= 1
+    n = min(T, clip.vertices.shape[0])
+    r = np.corrcoef(lip_distance(clip.vertices[:n], (13, 14)), lip_distance(truth.vertices[:n], (13, 14)))[0, 1]
+    assert r >= 0.9, r
+    # pose removed, metric: the rigid points sit on the template's within a few millimetres
+    rigid = np.array([10, 151, 9, 8, 168, 6, 197])
+    err = np.linalg.norm(clip.vertices[:, rigid] - truth.template[rigid], axis=-1).mean()
+    assert err < 4e-3, err
+    # neutral template: mouth (nearly) closed
+    assert np.linalg.norm(clip.template[13] - clip.template[14]) < 4e-3
+    assert clip.info["lost_share"] == 0.0
+
+
+def test_umeyama_exact():
+    from tracking.video import umeyama
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((20, 3))
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    b = 1.7 * a @ q.T + [1, 2, 3]
+    s, R, t = umeyama(a, b)
+    np.testing.assert_allclose(s * a @ R.T + t, b, atol=1e-9)
+
+
+def _bad_video(truth, kind):
+    from tracking.fixture import make_fixture, write_video
+    short = type(truth)(truth.vertices[:105], truth.audio[:56000], truth.template, truth.text, truth.source)
+    if kind == "two_faces":
+        return make_fixture(truth=short, faces=2)[0]
+    if kind == "lost":
+        return make_fixture(truth=short, blank_share=0.3)[0]
+    if kind == "blank":
+        return write_video((np.full((256, 256, 3), 90, np.uint8) for _ in range(105)), short.audio)
+    if kind == "no_audio":
+        return make_fixture(truth=short, audio=False)[0]
+    if kind == "short":
+        tiny = type(truth)(truth.vertices[:45], truth.audio[:24000], truth.template, truth.text, truth.source)
+        return make_fixture(truth=tiny)[0]
+    raise ValueError(kind)
+
+
+@pytest.fixture(scope="module")
+def bad_videos(truth):
+    return {k: _bad_video(truth, k) for k in ("two_faces", "lost", "blank", "no_audio", "short")}
+
+
+@pytest.mark.parametrize("kind,slug", [("two_faces", "multiple-faces"), ("lost", "face-lost"), ("blank", "no-face"),
+                                       ("no_audio", "no-audio-track"), ("short", "clip-too-short")])
+def test_tracking_rejects(bad_videos, kind, slug):
+    from tracking.video import VideoError, track_video
+    with pytest.raises(VideoError) as e:
+        track_video(bad_videos[kind])
+    assert e.value.code == slug, str(e.value)
+
+
+# ---------------------------------------------------------------- through the service
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    from test_service_support import make_fake_model_dir
+    tmp = tmp_path_factory.mktemp("vid")
+    model_dir = make_fake_model_dir(tmp, num_vertices=468)
+    tests_dir = str(Path(__file__).resolve().parent)
+    old = os.environ.get("PYTHONPATH", "")
+    os.environ["PYTHONPATH"] = os.pathsep.join([tests_dir, old])
+    s = settings_for(tmp, model_dir, enrolment_pipeline="video_support:record_pipeline", max_clip_seconds=30)
+    try:
+        with running_server(s) as url, httpx.Client(base_url=url, timeout=60) as c:
+            yield c
+    finally:
+        os.environ["PYTHONPATH"] = old
+
+
+def _profile(c):
+    r = c.post("/v1/profiles", json={"name": "Vid"}, headers=auth(KEY_A))
+    assert r.status_code == 201
+    return r.json()["id"]
+
+
+def _wait(c, job_id, timeout=120):
+    seen, deadline = [], time.time() + timeout
+    while time.time() < deadline:
+        j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
+        seen.append(j["stage"])
+        if j["status"] in ("succeeded", "failed"):
+            return j, seen
+        time.sleep(0.1)
+    raise AssertionError(seen[-5:])
+
+
+def test_service_video_enrolment_tracks_in_worker(server, video, truth):
+    c = server
+    pid = _profile(c)
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("me.mp4", video[0], "video/mp4")})
+    assert r.status_code == 202, r.text
+    j, seen = _wait(c, r.json()["job_id"])
+    assert j["status"] == "failed" and "RECORDED" in j["error"], j     # the recording pipeline ran
+    assert "ok=True" in j["error"] and f"frames={len(truth.vertices)}" in j["error"], j["error"]
+    assert j["problem"] is None
+    stages = [s.split(":")[0] for s in seen]
+    assert {"decoding", "tracking", "adapting"} <= set(stages), sorted(set(stages))
+
+
+@pytest.mark.parametrize("kind,slug", [("two_faces", "multiple-faces"), ("blank", "no-face")])
+def test_service_face_problems_fail_the_job(server, bad_videos, kind, slug):
+    c = server
+    pid = _profile(c)
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("x.mp4", bad_videos[kind])})
+    assert r.status_code == 202, r.text
+    j, _ = _wait(c, r.json()["job_id"])
+    assert j["status"] == "failed" and j["problem"]["type"].endswith(":" + slug), j
+    assert j["problem"]["status"] == 422 and j["error"] == j["problem"]["detail"]
+
+
+@pytest.mark.parametrize("kind,slug", [("no_audio", "no-audio-track"), ("short", "clip-too-short")])
+def test_service_probe_rejects_before_queueing(server, bad_videos, kind, slug):
+    c = server
+    pid = _profile(c)
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("x.mp4", bad_videos[kind])})
+    assert r.status_code == 422 and r.json()["type"].endswith(":" + slug), r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "generic"
+
+
+def test_service_garbage_video_and_npz_needs_audio(server):
+    c = server
+    pid = _profile(c)
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("x.webm", b"\x1a\x45\xdf\xa3junk")})
+    assert r.status_code == 422 and r.json()["type"].endswith(":invalid-video"), r.text
+    from test_service_support import clip_npz
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("c.npz", clip_npz(num_vertices=468))})
+    assert r.status_code == 422 and "audio" in r.json()["detail"], r.text
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={
+        "clip": ("c.npz", clip_npz(num_vertices=468)), "audio": ("a.wav", wav_bytes(speech_like(4)))})
+    assert r.status_code == 202, r.text
