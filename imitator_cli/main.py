@@ -87,6 +87,32 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
     run_train(corpus, out, cfg, mcfg, resume=resume, progress=progress)
 
 
+@app.command("train-baseline")
+def train_baseline_cmd(kind: str = typer.Argument(..., help="faceformer | voca"),
+                       corpus: Path = typer.Argument(..., help="Corpus directory (corpus/format.py layout)."),
+                       out: Path = typer.Option(..., "--out", help="Run directory (config.json with kind, best.pt, last.pt, ...)."),
+                       minutes: float = typer.Option(55.0, help="Total wall-clock budget in minutes (counted across --resume)."),
+                       resume: bool = typer.Option(False, "--resume", help="Continue from RUN/last.pt."),
+                       threads: int = typer.Option(2, help="torch.set_num_threads."),
+                       batch_size: int = typer.Option(4, help="Sequences per batch."),
+                       epochs: int = typer.Option(300, help="Upper bound on epochs."),
+                       lr: float = typer.Option(1e-4, help="Adam learning rate."),
+                       lr_final_ratio: float = typer.Option(1.0, help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
+                       w_vel: Optional[float] = typer.Option(None, help="Velocity-loss weight (default: faceformer 0, voca 10)."),
+                       augment: bool = typer.Option(True, "--augment/--no-augment", help="Audio augmentation (as imitator train)."),
+                       seed: int = typer.Option(0, help="Random seed."),
+                       progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
+    """Train a FaceFormer-style or VOCA-style baseline on the same audio encoder type and recipe (model/baselines)."""
+    from model.baselines.config import KINDS
+    if kind not in KINDS:
+        raise typer.BadParameter(f"kind must be one of {', '.join(KINDS)}")
+    from model.baselines.train import train_baseline
+    from model.config import TrainConfig
+    cfg = TrainConfig(minutes=minutes, threads=threads, batch_size=batch_size, epochs=epochs, lr=lr,
+                      lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
+    train_baseline(kind, corpus, out, cfg, resume=resume, progress=progress, w_vel=w_vel)
+
+
 @app.command()
 def adapt(model: Path = typer.Option(..., "--model", help="Trained run directory."),
           reference: list[Path] = typer.Option(..., "--reference", help="Reference SEQ.npz (corpus format, .wav beside it); repeatable."),
@@ -164,11 +190,14 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
              model_no_lip: Optional[Path] = typer.Option(None, "--model-no-lip", help="Run trained without the lip term."),
              out: Path = typer.Option(Path("benchmarks/results"), help="Where quality.json/.md and the figure go."),
              pool: int = typer.Option(20, help="Reference pool per test speaker (the rest is evaluation)."),
-             threads: int = typer.Option(2, help="torch threads.")):
+             threads: int = typer.Option(2, help="torch threads."),
+             voca: Optional[Path] = typer.Option(None, "--voca", help="VOCA baseline run (imitator train-baseline voca)."),
+             faceformer: Optional[Path] = typer.Option(None, "--faceformer", help="FaceFormer baseline run.")):
     """Quality benchmark: generic vs adapted (1/4/10/20 refs), style-only and no-lip-loss ablations."""
     from model.evaluate import EvalConfig, run_evaluation
+    baselines = {k: v for k, v in (("voca", voca), ("faceformer", faceformer)) if v is not None}
     res = run_evaluation(EvalConfig(corpus=corpus, run=model, run_no_lip=model_no_lip, out_dir=out, pool=pool,
-                                    threads=threads))
+                                    threads=threads, baseline_runs=baselines))
     print((out / "quality.md").read_text())
 
 

@@ -9,7 +9,9 @@ reference pool for adaptation, the remaining ones are the evaluation sentences (
   one with the lowest mean L2 lip over the test set (as the paper does for VOCA/FaceFormer);
 - `imitator-{1,4,10,20}ref`: two-stage adaptation on the first n reference sequences;
 - `imitator-4ref-style-only`: stage 1 only;
-- `imitator-4ref-no-lip-loss`: the 4-reference protocol on a model trained without the lip term.
+- `imitator-4ref-no-lip-loss`: the 4-reference protocol on a model trained without the lip term;
+- `voca-best-style` / `faceformer-best-style` (with `baseline_runs`): the baselines of
+  model/baselines/, each with its single best training style by mean L2 lip, like the generic row.
 
 Metrics (face/metrics.py) are averaged over every evaluation sequence of every test speaker.
 Viseme features depend only on the audio (the decoder is style-free), so they are computed
@@ -48,6 +50,7 @@ class EvalConfig:
     max_eval_per_speaker: int = 20
     threads: int = 2
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
+    baseline_runs: dict[str, Path] = field(default_factory=dict)   # {"voca": RUN, "faceformer": RUN}
 
 
 @dataclass
@@ -129,6 +132,27 @@ def _adapt_and_score(predictor: _Predictor, run: Path, refs: list[_Seq], evals: 
     return _score(predictor, evals, topo, style, weight, bias), info, style.numpy(), weight, bias
 
 
+def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
+    """`{kind}-best-style`: a trained baseline (model/baselines) with the one training style that has the
+    lowest mean l2_lip_mm over the test set (the protocol of `generic-best-style`). Each sequence's
+    audio is encoded once and all styles are decoded together."""
+    from model.baselines import load_baseline
+    bl = load_baseline(run)
+    per_style: list[list[dict]] = [[] for _ in range(bl.n_styles)]          # [style][speaker] -> scores
+    for _, evals in speakers.values():
+        rows_k: list[list[dict]] = [[] for _ in range(bl.n_styles)]
+        for s in evals:
+            preds = bl.predict_styles(s.audio, s.template, num_frames=s.vertices.shape[0])
+            for k in range(bl.n_styles):
+                rows_k[k].append(evaluate_sequence(preds[k], s.vertices, topo, s.closure_frames))
+        for k in range(bl.n_styles):
+            per_style[k].append({m: float(np.nanmean([r[m] for r in rows_k[k]])) for m in METRICS})
+    means = [_mean_rows(p) for p in per_style]
+    best_k = int(np.argmin([r["l2_lip_mm"] for r in means]))
+    return {"method": f"{kind}-best-style", "refs": 0, **means[best_k],
+            "style": bl.styles[best_k] if bl.styles else best_k, "run": str(run)}
+
+
 def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     import tempfile
 
@@ -149,6 +173,9 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     rows.append({"method": "generic-best-style", "refs": 0, **per_style[best_k],
                  "style": main.meta.get("styles", [str(best_k)])[best_k] if main.meta.get("styles") else best_k})
     log(f"generic-best-style: {rows[-1]}")
+    for kind, brun in cfg.baseline_runs.items():
+        rows.append(baseline_best_style_row(kind, Path(brun), speakers, topo))
+        log(f"{kind}-best-style: {rows[-1]}")
 
     figure_curves = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -193,7 +220,8 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
                                          "n_reference_pool": len(p), "n_eval": len(e)}
                                      for s, (p, e) in speakers.items()},
                    "n_train_speakers": len(manifest.speakers_in("train"))},
-        "models": {"run": str(cfg.run), "run_no_lip": str(cfg.run_no_lip) if cfg.run_no_lip else None},
+        "models": {"run": str(cfg.run), "run_no_lip": str(cfg.run_no_lip) if cfg.run_no_lip else None,
+                   **{kind: str(r) for kind, r in cfg.baseline_runs.items()}},
         "protocol": {"pool": cfg.pool, "ref_counts": list(cfg.ref_counts),
                      "generic_style_selection": "single training style with the lowest mean l2_lip_mm on the test set",
                      "closure_recall": "share of labelled closures with predicted inner-lip distance <= 2 mm within +-2 frames",
