@@ -1,0 +1,77 @@
+"""The web page in a real headless Chromium (playwright-core from npm, Debian `chromium`): create a
+profile, upload speech, wait for the animation, the canvas renders a non-blank face, playback advances."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from test_service_support import KEY_A, running_server, runtime_available, settings_for, speech_like, tiny_model, wav_bytes
+
+REPO = Path(__file__).resolve().parent.parent
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+pytestmark = [
+    pytest.mark.skipif(CHROMIUM is None, reason="Debian package chromium not installed"),
+    pytest.mark.skipif(shutil.which("node") is None or not (REPO / "node_modules" / "playwright-core").exists(),
+                       reason="npm install (playwright-core) not run"),
+    pytest.mark.skipif(not (REPO / "node_modules" / "three" / "build" / "three.module.js").exists(),
+                       reason="npm install (three) not run"),
+    pytest.mark.skipif(not runtime_available(), reason="runtime/export not installed"),
+]
+
+
+def _png(path: Path) -> np.ndarray:
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None, path
+    return img.astype(np.float64)
+
+
+def test_page_assets_served_locally(tmp_path):
+    from test_service_support import make_fake_model_dir
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
+    with running_server(s) as url, httpx.Client(base_url=url) as c:
+        r = c.get("/")
+        assert r.status_code == 200 and "text/html" in r.headers["content-type"] and "importmap" in r.text
+        assert "http://" not in r.text.replace("http://127.0.0.1", "") and "https://" not in r.text
+        assert c.get("/web/app.js").status_code == 200
+        assert c.get("/vendor/three/build/three.module.js").status_code == 200
+        assert c.get("/vendor/three/examples/jsm/loaders/GLTFLoader.js").status_code == 200
+        assert c.get("/vendor/three/package.json").status_code == 404   # only build/ and examples/jsm/
+        assert "/" not in c.get("/openapi.json").json()["paths"]
+
+
+def test_browser_create_profile_animate_play(tmp_path):
+    run_dir, model_dir = tiny_model()
+    s = settings_for(tmp_path, model_dir, run_dir=run_dir, workers=0)
+    audio = tmp_path / "speech.wav"
+    audio.write_bytes(wav_bytes(speech_like(3.0)))
+    out = Path(os.environ.get("IMITATOR_WEB_SHOTS", tmp_path / "shots"))
+    out.mkdir(parents=True, exist_ok=True)
+    with running_server(s) as url:
+        r = subprocess.run(["node", str(REPO / "tests" / "web_smoke.mjs"), url, KEY_A, str(audio), CHROMIUM, str(out)],
+                           capture_output=True, text=True, timeout=240, cwd=str(REPO))
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+    assert lines, f"no result: {r.stdout[-2000:]} {r.stderr[-2000:]}"
+    res = json.loads(lines[-1])
+    print(json.dumps(res, indent=1))
+    assert res["ok"], res
+    assert res["error"] is None, res
+    assert res["session_key"] == KEY_A
+    assert res["external"] == [], res["external"]            # nothing fetched from outside the service
+    assert abs(res["duration"] - 3.0) < 0.1 and res["morph_targets"] > 0, res
+    t0, t1 = res["playhead"]
+    assert t1 - t0 > 0.3 and res["renders"] > 5, res             # playback advances, frames are drawn
+    assert res["weights_change"] > 0, res                        # the animation drives the morph targets
+    still, playing = _png(out / "still.png"), _png(out / "playing.png")
+    bg = np.array([0x30, 0x22, 0x1c], np.float64)                # the viewer's background (BGR)
+    face = np.abs(still - bg).sum(axis=2) > 30
+    assert 0.005 < face.mean() < 0.9, face.mean()                 # something drawn, not everything
+    assert still.std() > 5, still.std()
+    assert np.abs(playing - still).mean() > 0 or res["weights_change"] > 0

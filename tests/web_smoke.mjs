@@ -1,0 +1,57 @@
+// Headless Chromium drives the web page (tests/test_web.py starts the server):
+// node tests/web_smoke.mjs URL KEY AUDIO_PATH CHROMIUM OUT_DIR  -> prints one JSON line.
+import { chromium } from 'playwright-core';
+
+const [url, key, audioPath, chromePath, outDir] = process.argv.slice(2);
+const logs = [];
+const result = { ok: false, logs };
+const browser = await chromium.launch({
+  executablePath: chromePath, headless: true,
+  args: ['--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist',
+         '--autoplay-policy=no-user-gesture-required'],
+});
+try {
+  const page = await browser.newPage({ viewport: { width: 1000, height: 1500 } });
+  page.on('console', (m) => logs.push(`${m.type()}: ${m.text()}`));
+  page.on('pageerror', (e) => logs.push(`pageerror: ${e.message}`));
+  page.on('response', (r) => { if (r.status() >= 400) logs.push(`http ${r.status()} ${r.url()}`); });
+  const external = [];
+  page.on('request', (r) => { if (!r.url().startsWith(url) && !r.url().startsWith('blob:') && !r.url().startsWith('data:')) external.push(r.url()); });
+  await page.goto(url + '/');
+  await page.fill('#api-key', key);
+  await page.click('#save-key');
+  await page.waitForFunction(() => document.getElementById('key-status').textContent.includes('accepted'), null, { timeout: 20000 });
+  result.session_key = await page.evaluate(() => sessionStorage.getItem('imitatorApiKey'));
+  await page.fill('#profile-name', 'Browser');
+  await page.click('#create-profile');
+  await page.waitForFunction(() => document.getElementById('profile-select').value !== '', null, { timeout: 20000 });
+  result.profile = await page.evaluate(() => document.getElementById('profile-select').value);
+  await page.setInputFiles('#speech-file', audioPath);
+  await page.click('#animate');
+  await page.waitForFunction(() => (window.__imitator.mixer && window.__imitator.duration > 0) || window.__imitator.error,
+    null, { timeout: 90000 });
+  result.error = await page.evaluate(() => window.__imitator.error);
+  result.duration = await page.evaluate(() => window.__imitator.duration);
+  result.anim_status = await page.textContent('#anim-status');
+  result.morph_targets = await page.evaluate(() => (window.__imitator.mesh?.morphTargetInfluences || []).length);
+  await page.waitForTimeout(500);
+  await page.locator('#viewer canvas').screenshot({ path: `${outDir}/still.png` });
+  const w0 = await page.evaluate(() => Array.from(window.__imitator.mesh.morphTargetInfluences));
+  const r0 = await page.evaluate(() => window.__imitator.renders);
+  await page.click('#play');
+  const t0 = await page.evaluate(() => window.__imitator.playhead);
+  await page.waitForTimeout(800);
+  const t1 = await page.evaluate(() => window.__imitator.playhead);
+  await page.locator('#viewer canvas').screenshot({ path: `${outDir}/playing.png` });
+  const w1 = await page.evaluate(() => Array.from(window.__imitator.mesh.morphTargetInfluences));
+  const r1 = await page.evaluate(() => window.__imitator.renders);
+  Object.assign(result, {
+    playhead: [t0, t1], renders: r1 - r0, audio_clock: await page.evaluate(() => window.__imitator.usingAudioClock),
+    weights_change: w0.reduce((s, v, i) => s + Math.abs(v - w1[i]), 0), external, ok: true,
+  });
+} catch (e) {
+  result.exception = String(e && e.stack || e);
+} finally {
+  await browser.close();
+}
+console.log(JSON.stringify(result));
