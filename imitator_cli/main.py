@@ -184,6 +184,31 @@ def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Export
 # --- end runtime / export / bench -------------------------------------------------------------
 
 
+# --- video enrolment (owner: tracking) --------------------------------------------------------
+@app.command("bench-video")
+def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", help="Trained run (config.json + best.pt) for the profile comparison and the upload-to-ready time; skipped (and said so) when missing."),
+                out: Path = typer.Option(Path("benchmarks/results"), help="Directory for video.json and video.md."),
+                seconds: float = typer.Option(20.0, help="Length of the synthetic enrolment clip."),
+                corpus: Path = typer.Option(Path("data/corpus"), help="Corpus whose first test speaker provides the sentences."),
+                n_eval: int = typer.Option(8, help="Held-out sentences for the profile comparison."),
+                stage1_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage1_steps (smoke runs only)."),
+                stage2_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage2_steps (smoke runs only).")):
+    """Video enrolment benchmark on the synthetic astronaut video (known ground truth): lip-gap correlation,
+    mediapipe cost, profile from video vs from the true mesh (l2_lip_mm, lipsync_mm), upload-to-ready time."""
+    from benchmarks.video import run_benchmark
+    cfg = None
+    if stage1_steps is not None or stage2_steps is not None:
+        from model.config import AdaptConfig
+        over = {k: v for k, v in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps)) if v is not None}
+        cfg = AdaptConfig.from_dict(over)
+    res = run_benchmark(run=run, out_dir=out, seconds=seconds, corpus=corpus, n_eval=n_eval, log=typer.echo,
+                        adapt_config=cfg)
+    t = res["tracking"]
+    typer.echo(f"lip-gap r {t['lip_gap_correlation']:.3f}  mediapipe {t['mediapipe_ms_per_frame']:.1f} ms/frame  "
+               f"profile: {'measured' if res['profile'].get('available') else 'not measured'}  -> {out / 'video.json'}")
+# --- end video enrolment ----------------------------------------------------------------------
+
+
 @app.command()
 def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers (and labels)."),
              model: Path = typer.Option(..., "--model", help="Trained run (with the lip loss)."),
