@@ -413,6 +413,7 @@ def label_corpus(corpus: Path, workers: int = 2, report_path: Path | None = None
         report_path = Path(report_path)
         report_path.parent.mkdir(parents=True, exist_ok=True)
         report_path.write_text(json.dumps(report, indent=2))
+        report_path.with_suffix(".md").write_text(report_markdown(report))
     _print_report(console, report)
     return report
 
@@ -434,3 +435,18 @@ def _print_report(console, report: dict) -> None:
     for name, s in rows:
         tab.add_row(name, *["-" if s[k] is None else f"{s[k]:.3g}" for k, _ in cols])
     console.print(tab)
+
+
+def report_markdown(report: dict) -> str:
+    """The aligner report as a markdown table (pocketsphinx vs the synthesisers' own phone timings)."""
+    lines = ["# Lip-closure labelling: pocketsphinx alignment vs synthesiser timings", "",
+             f"{report['sequences']} sequences, {report['closures_per_4s']:.2f} labelled closures per 4 s; "
+             f"alignment source {report['align_source']}. Window: {report['window']}.", "",
+             "| family | median onset err (ms) | m/b/p onset err (ms) | onsets <= 20 ms | m/b/p found | "
+             "closure frame = rig closure (+-1 frame) |", "|---|---|---|---|---|---|"]
+    rows = [("all", report["overall"])] + sorted(report.get("by_family", {}).items())
+    for name, r in rows:
+        lines.append(f"| {name} | {r['median_onset_err_ms']:.1f} | {r['median_bilabial_onset_err_ms']:.1f} | "
+                     f"{r['share_within_20ms']:.3f} | {r['bilabials_found_share']:.3f} | "
+                     f"{r['closure_frame_match_share']:.3f} |")
+    return "\n".join(lines) + "\n"
