@@ -180,3 +180,22 @@ def test_service_garbage_video_and_npz_needs_audio(server):
     r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={
         "clip": ("c.npz", clip_npz(num_vertices=468)), "audio": ("a.wav", wav_bytes(speech_like(4)))})
     assert r.status_code == 202, r.text
+
+
+@pytest.mark.parametrize("container", ["webm", "mkv", "mov"])
+def test_other_containers(truth, container):
+    """webm (vp8 + opus, what a browser's MediaRecorder writes), mkv and mov (h264 + aac)."""
+    from tracking.fixture import make_fixture
+    from tracking.video import probe, track_video
+    short = type(truth)(truth.vertices[:105], truth.audio[:56000], truth.template, truth.text, truth.source)
+    data, _ = make_fixture(truth=short, container=container)
+    assert probe(data).duration_s == pytest.approx(3.5, abs=0.15)
+    clip = track_video(data)
+    assert clip.vertices.shape == (105, 468, 3) and clip.audio.size == 56000
+    r = np.corrcoef(lip_distance(clip.vertices, (13, 14)), lip_distance(short.vertices, (13, 14)))[0, 1]
+    assert r >= 0.85, r
+    # audio on the video's time line (encoder priming / pre-skip handled): within 2 ms
+    n = 48000
+    a, b = clip.audio[:n], short.audio[:n]
+    lag = max(range(-96, 97, 4), key=lambda L: float(np.dot(a[max(0, L):n + min(0, L)], b[max(0, -L):n + min(0, -L)])))
+    assert abs(lag) <= 32, lag

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
+from fractions import Fraction
 from functools import lru_cache
 from pathlib import Path
 from typing import Optional
@@ -186,8 +187,10 @@ def write_video(frames, audio: Optional[np.ndarray], fps: int = FPS, container: 
         rs = AudioResampler(format=as_.codec_context.format.name if as_.codec_context.format else "fltp",
                             layout="mono", rate=as_.codec_context.sample_rate)
         frames_a = rs.resample(src) + rs.resample(None)
-        for fa in frames_a:
-            fa.pts = None
+        pos = 0
+        for fa in frames_a:      # explicit pts (samples): the encoder's priming is then signalled properly
+            fa.pts, fa.time_base = pos, Fraction(1, fa.sample_rate)
+            pos += fa.samples
             for p in as_.encode(fa):
                 out.mux(p)
         for p in as_.encode(None):

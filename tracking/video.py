@@ -6,9 +6,9 @@
 1. decode with PyAV in one pass: video frames (downscaled to <= 720 px) and audio (16 kHz mono float32);
 2. mediapipe FaceMesh(refine_landmarks=True, max_num_faces=2) in tracking mode on every frame
    (offline; legacy ``mediapipe.solutions``), image -> our axes (+x subject's left, +y up, +z to camera);
-3. head pose removed per frame by a similarity (Umeyama) fit of the rigid vertices onto the model
-   template; metric scale fixed once for the clip from the inter-pupillary distance (63 mm, as the
-   template was built);
+3. head pose removed per frame by a similarity (Umeyama) fit of the rigid vertices onto the (metric)
+   model template, the pose smoothed over time (it changes slowly; the per-frame fit jitters); the
+   inter-pupillary-distance scale (63 mm) is measured and optional (``ipd_scale``);
 4. frames without a face are interpolated (more than 20 % lost is an error);
 5. resampled to 30 fps from the frame timestamps, audio cut to the video's time line;
 6. the person's neutral template: per-vertex median of the frames with the smallest inner-lip gap.
@@ -34,6 +34,7 @@ MAX_LOST_SHARE = 0.20
 MAX_MULTI_FACE_SHARE = 0.10
 MAX_SIDE = 720
 NEUTRAL_SHARE = 0.15
+POSE_SIGMA = 0.0     # frames (source rate) of temporal smoothing of the head-pose fit (measured: no gain on the fixture)
 VIDEO_FORMATS = {"mp4", "mov", "webm", "mkv"}
 # ffmpeg demuxer names for those containers
 _ACCEPTED_DEMUXERS = ("mov", "mp4", "matroska", "webm")
@@ -148,11 +149,17 @@ def image_to_model_axes(lm: np.ndarray) -> np.ndarray:
     return np.stack([lm[..., 0], -lm[..., 1], -lm[..., 2]], axis=-1)
 
 
-def normalise_pose(points: np.ndarray, template: np.ndarray, rigid=mm.RIGID_VERTICES) -> np.ndarray:
-    """(478 or 468,3) model-axis points -> the same, similarity-aligned onto template's rigid vertices."""
+def pose_matrix(points: np.ndarray, template: np.ndarray, rigid=mm.RIGID_VERTICES) -> np.ndarray:
+    """(3,4) similarity [sR | t] taking model-axis points' rigid vertices onto the template's."""
     rigid = np.asarray(rigid)
     s, R, t = umeyama(points[rigid].astype(np.float64), template[rigid].astype(np.float64))
-    return (s * points @ R.T + t).astype(np.float64)
+    return np.concatenate([s * R, t[:, None]], axis=1)
+
+
+def normalise_pose(points: np.ndarray, template: np.ndarray, rigid=mm.RIGID_VERTICES) -> np.ndarray:
+    """(478 or 468,3) model-axis points -> the same, similarity-aligned onto template's rigid vertices."""
+    A = pose_matrix(points, template, rigid)
+    return points @ A[:, :3].T + A[:, 3]
 
 
 def resample_times(values: np.ndarray, times: np.ndarray, out_times: np.ndarray) -> np.ndarray:
@@ -287,7 +294,7 @@ def _largest(faces: list[np.ndarray]) -> np.ndarray:
 
 def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[Progress] = None,
                 min_seconds: float = 3.0, max_seconds: float = 300.0, smooth_sigma: float = 0.0,
-                max_side: int = MAX_SIDE) -> TrackedClip:
+                pose_sigma: float = POSE_SIGMA, ipd_scale: bool = False, max_side: int = MAX_SIDE) -> TrackedClip:
     """Video bytes (or a path) -> TrackedClip in the model topology; raises VideoError."""
     if template is None:
         from face.topology import default_topology
@@ -320,11 +327,17 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
                          "Face lost")
     # pose removal per frame (468 mesh + 10 iris points), metric scale once per clip
     idx = np.flatnonzero(found)
-    norm = np.stack([normalise_pose(image_to_model_axes(lms[i]), template) for i in idx])  # (K,478,3)
+    pts = np.stack([image_to_model_axes(lms[i]) for i in idx])                       # (K,478,3)
+    poses = np.stack([pose_matrix(p, template) for p in pts])                      # (K,3,4)
+    if pose_sigma > 0 and len(idx) > 3:  # head pose changes slowly; the per-frame fit jitters with the landmarks
+        from scipy.ndimage import gaussian_filter1d
+        poses = gaussian_filter1d(poses, pose_sigma, axis=0, mode="nearest")
+    norm = np.einsum("kvj,kij->kvi", pts, poses[:, :, :3]) + poses[:, None, :, 3]
     iris = np.linalg.norm(norm[:, mm.IRIS_CENTRES[0]] - norm[:, mm.IRIS_CENTRES[1]], axis=-1)
-    scale = INTERPUPILLARY_M / float(np.median(iris))
-    if not (0.75 < scale < 1.33):  # implausible iris geometry (glasses glare, profile view): keep the template's
-        scale = 1.0
+    ipd_ratio = INTERPUPILLARY_M / float(np.median(iris))
+    # Metric scale: the similarity onto the (metric) template's rigid points. The iris-distance estimate is
+    # recorded but only applied on request: mediapipe's iris depth is biased by ~5% on our fixture.
+    scale = ipd_ratio if ipd_scale and 0.75 < ipd_ratio < 1.33 else 1.0
     norm = norm[:, : mm.NUM_VERTICES] * scale
     # 30 fps on the video's own clock (lost frames interpolated between their neighbours)
     t0 = times[0]
@@ -349,7 +362,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
         audio = np.pad(audio, (0, int(round(frames / FPS * SAMPLE_RATE)) - audio.size))
     tpl = neutral_template(verts)
     info_d = {"source": info.__dict__, "frames_in": n, "frames_out": frames, "lost_share": lost,
-              "multi_face_share": multi, "metric_scale": scale, "tracked_size": stats.get("size"),
+              "multi_face_share": multi, "metric_scale": scale, "ipd_ratio": ipd_ratio, "tracked_size": stats.get("size"),
               "track_ms_per_frame": stats["track_ms"] / n, "decode_ms_per_frame": stats["decode_ms"] / n,
               "total_s": time.perf_counter() - t_start}
     if "truncated" in stats:
