@@ -107,13 +107,34 @@ def _profile_comparison(run: Path, tracked, truth, corpus: Path, speaker: str, u
 
 
 def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
-    """The worker's steps, timed: tracking -> adapt + export -> smoke test (if an exported model exists)."""
+    """The worker's steps in a fresh interpreter (cold imports of mediapipe and torch, as the worker
+    process has them): tracking -> adapt + export -> smoke test (if an exported model exists)."""
+    import subprocess
+    import sys
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "input.video"
+        src.write_bytes(video)
+        cfg = json.dumps(adapt_config.to_dict() if adapt_config else None)
+        code = ("import json, sys; from pathlib import Path; from benchmarks.video import _worker_steps; "
+                f"print('RESULT ' + json.dumps(_worker_steps(Path({str(run)!r}), Path({str(src)!r}), json.loads({cfg!r}))))")
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT), timeout=1800)
+        wall = time.perf_counter() - t0
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+    if r.returncode != 0 or not line:
+        return {"available": False, "reason": f"worker steps failed: {r.stderr[-500:]}", "target_s": 30.0}
+    res = json.loads(line[-1][7:])
+    log(f"upload -> ready: {wall:.1f} s (process wall), {res['stages']}")
+    return {"available": True, "seconds": wall, "target_s": 30.0, "meets_target": wall <= 30.0, **res,
+            "note": "the enrolment worker's steps (service.worker._track_video, adapt_and_export, _smoke_test) in a "
+                    "fresh Python process, wall clock including its imports; no HTTP upload / DB (milliseconds)"}
+
+
+def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
     from service import worker
     model_dir = next((p for p in (run / "export", run) if (p / "metadata.json").exists()), None)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        src = tmp / "input.video"
-        src.write_bytes(video)
         stages = {}
         t0 = time.perf_counter()
         topo_dir = model_dir if model_dir is not None else run
@@ -123,17 +144,14 @@ def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
         out = tmp / "profile"
         out.mkdir()
         worker.adapt_and_export(run, model_dir or run, verts, audio, tpl, out, lambda s, f: None,
-                                adapt_config=adapt_config.to_dict() if adapt_config else None)
+                                adapt_config=adapt_config)
         stages["adapt_export_s"] = time.perf_counter() - t1
         if model_dir is not None:
             t2 = time.perf_counter()
             worker._smoke_test(model_dir, out, audio)
             stages["smoke_test_s"] = time.perf_counter() - t2
-        total = time.perf_counter() - t0
-    log(f"upload -> ready: {total:.1f} s {stages}")
-    return {"available": True, "seconds": total, "target_s": 30.0, "meets_target": total <= 30.0, "stages": stages,
-            "smoke_test": model_dir is not None,
-            "note": "worker steps in-process (no HTTP upload / DB); adaptation with the default AdaptConfig"}
+        stages["steps_total_s"] = time.perf_counter() - t0
+    return {"stages": stages, "smoke_test": model_dir is not None}
 
 
 def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" / "results", seconds: float = 20.0,
@@ -157,13 +175,23 @@ def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" /
     from face.topology import default_topology
     lips = default_topology().lip_vertices
     corr = _lip_corr(tracked.vertices, truth.vertices)
+    d_t = (tracked.vertices[:n] - tracked.template)[:, lips]
+    d_g = (truth.vertices[:n] - truth.template)[:, lips]
+    axes = {}
+    for k, ax in enumerate("xyz"):
+        x, y = d_g[..., k].ravel(), d_t[..., k].ravel()
+        axes[ax] = {"error_mm": float(np.abs(x - y).mean() * 1000), "true_std_mm": float(x.std() * 1000),
+                    "slope": float(x @ y / max(x @ x, 1e-18)), "corr": float(np.corrcoef(x, y)[0, 1])}
     tracking = {"lip_gap_correlation": corr, "target": 0.9, "meets_target": corr >= 0.9,
                 "mediapipe_ms_per_frame": tracked.info["track_ms_per_frame"],
                 "decode_ms_per_frame": tracked.info["decode_ms_per_frame"],
                 "tracking_s": track_s, "frames": int(len(tracked.vertices)),
                 "mean_vertex_error_mm": float(err.mean()), "lip_vertex_error_mm": float(err[:, lips].mean()),
                 "template_error_mm": float(np.linalg.norm(tracked.template - truth.template, axis=-1).mean() * 1000),
-                "lost_share": tracked.info["lost_share"], "metric_scale": tracked.info["metric_scale"]}
+                "lost_share": tracked.info["lost_share"], "metric_scale": tracked.info["metric_scale"],
+                "ipd_ratio": tracked.info.get("ipd_ratio"),
+                "lip_displacement_by_axis": axes,
+                "lip_displacement_error_mm": float(np.linalg.norm(d_t - d_g, axis=-1).mean() * 1000)}
     log(f"tracking: lip-gap r = {corr:.3f}, mediapipe {tracking['mediapipe_ms_per_frame']:.1f} ms/frame")
     run = Path(run)
     if _is_run(run) and speaker:
@@ -202,7 +230,13 @@ def _markdown(r: dict) -> str:
              f"| tracking total ({t['frames']} frames) | {t['tracking_s']:.1f} s | |",
              f"| mean vertex error after pose removal | {t['mean_vertex_error_mm']:.2f} mm | |",
              f"| lip vertex error | {t['lip_vertex_error_mm']:.2f} mm | |",
-             f"| neutral template error | {t['template_error_mm']:.2f} mm | |", ""]
+             f"| neutral template error | {t['template_error_mm']:.2f} mm | |",
+             f"| lip displacement error (motion only) | {t['lip_displacement_error_mm']:.2f} mm | |", "",
+             "Lip displacement (frame minus template) tracked vs true, per axis: " + ", ".join(
+                 f"{a}: error {v['error_mm']:.2f} mm, true std {v['true_std_mm']:.2f} mm, slope {v['slope']:.2f}, "
+                 f"r {v['corr']:.2f}" for a, v in t["lip_displacement_by_axis"].items()) +
+             ". The fixture is a 2D warp of a photo, so depth (z: protrusion) is not visible in it; mediapipe's z "
+             "there is its learned prior.", ""]
     if p.get("available"):
         lines += ["| profile learned from | l2_lip_mm | lipsync_mm |", "|---|---|---|"]
         for tname in ("own_template", "gt_template"):
