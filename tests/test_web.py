@@ -54,8 +54,11 @@ def test_browser_create_profile_animate_play(tmp_path):
     audio.write_bytes(wav_bytes(speech_like(3.0)))
     out = Path(os.environ.get("IMITATOR_WEB_SHOTS", tmp_path / "shots"))
     out.mkdir(parents=True, exist_ok=True)
+    video = tmp_path / "me.mp4"
+    video.write_bytes(_small_video())
     with running_server(s) as url:
-        r = subprocess.run(["node", str(REPO / "tests" / "web_smoke.mjs"), url, KEY_A, str(audio), CHROMIUM, str(out)],
+        r = subprocess.run(["node", str(REPO / "tests" / "web_smoke.mjs"), url, KEY_A, str(audio), CHROMIUM, str(out),
+                            str(video)],
                            capture_output=True, text=True, timeout=240, cwd=str(REPO))
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"no result: {r.stdout[-2000:]} {r.stderr[-2000:]}"
@@ -75,3 +78,13 @@ def test_browser_create_profile_animate_play(tmp_path):
     assert 0.005 < face.mean() < 0.9, face.mean()                 # something drawn, not everything
     assert still.std() > 5, still.std()
     assert np.abs(playing - still).mean() > 0 or res["weights_change"] > 0
+    # the tiny test model has a 30-vertex topology: the page shows the API's 422 for a video enrolment
+    assert "topology" in res["enrol_status"], res["enrol_status"]
+
+
+def _small_video() -> bytes:
+    """3.5 s of a grey frame with a tone (h264 + aac): enough for the API's probe."""
+    from tracking.fixture import write_video
+    t = np.arange(56000) / 16000
+    return write_video((np.full((64, 64, 3), 120, np.uint8) for _ in range(105)),
+                       (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))

@@ -2,7 +2,7 @@
 // node tests/web_smoke.mjs URL KEY AUDIO_PATH CHROMIUM OUT_DIR  -> prints one JSON line.
 import { chromium } from 'playwright-core';
 
-const [url, key, audioPath, chromePath, outDir] = process.argv.slice(2);
+const [url, key, audioPath, chromePath, outDir, videoPath] = process.argv.slice(2);
 const logs = [];
 const result = { ok: false, logs };
 const browser = await chromium.launch({
@@ -47,8 +47,16 @@ try {
   const r1 = await page.evaluate(() => window.__imitator.renders);
   Object.assign(result, {
     playhead: [t0, t1], renders: r1 - r0, audio_clock: await page.evaluate(() => window.__imitator.usingAudioClock),
-    weights_change: w0.reduce((s, v, i) => s + Math.abs(v - w1[i]), 0), external, ok: true,
+    weights_change: w0.reduce((s, v, i) => s + Math.abs(v - w1[i]), 0),
   });
+  if (videoPath) {   // enrolment upload from the page: the answer (here a problem) is shown to the user
+    await page.setInputFiles('#enrol-file', videoPath);
+    await page.click('#upload-enrol');
+    await page.waitForFunction(() => document.getElementById('job-status').classList.contains('error') ||
+      /done|failed/.test(document.getElementById('job-status').textContent), null, { timeout: 30000 });
+    result.enrol_status = await page.textContent('#job-status');
+  }
+  Object.assign(result, { external, ok: true });
 } catch (e) {
   result.exception = String(e && e.stack || e);
 } finally {
