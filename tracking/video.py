@@ -263,8 +263,10 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                     times.append(float(t))
                     nfaces.append(len(faces))
                     lms.append(_largest(faces) if faces else None)
-                    if progress is not None and np.isfinite(expected_duration) and expected_duration > 0:
-                        frac = min(1.0, (t - times[0]) / expected_duration)
+                    if progress is not None:
+                        # browser recordings often have no duration in the header: assume ~30 s
+                        expect = expected_duration if np.isfinite(expected_duration) and expected_duration > 0 else 30.0
+                        frac = min(0.95, (t - times[0]) / expect)
                         if frac - last_report > 0.05:
                             last_report = frac
                             progress("tracking", frac)
