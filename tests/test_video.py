@@ -199,3 +199,32 @@ def test_other_containers(truth, container):
     a, b = clip.audio[:n], short.audio[:n]
     lag = max(range(-96, 97, 4), key=lambda L: float(np.dot(a[max(0, L):n + min(0, L)], b[max(0, -L):n + min(0, -L)])))
     assert abs(lag) <= 32, lag
+
+
+def test_api_process_stays_light(tmp_path):
+    """A video enrolment request (probe + queue) imports neither mediapipe, cv2 nor torch in the API process."""
+    import subprocess
+    import sys
+    code = f"""
+import sys
+sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
+import numpy as np
+from pathlib import Path
+from starlette.testclient import TestClient
+from service.app import create_app
+from test_service_support import make_fake_model_dir, settings_for
+from tracking.fixture import write_video
+tmp = Path({str(tmp_path)!r})
+app = create_app(settings_for(tmp, make_fake_model_dir(tmp, num_vertices=468), workers=0))
+t = np.arange(56000) / 16000
+vid = write_video((np.full((64, 64, 3), 120, np.uint8) for _ in range(105)), (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))
+with TestClient(app) as c:
+    h = {{'Authorization': 'Bearer test-key-alpha'}}
+    pid = c.post('/v1/profiles', json={{'name': 'x'}}, headers=h).json()['id']
+    assert c.post(f'/v1/profiles/{{pid}}/enrolment', headers=h, files={{'clip': ('a.mp4', vid)}}).status_code == 202
+    assert c.get('/').status_code == 200
+heavy = sorted(m for m in ('mediapipe', 'cv2', 'torch') if m in sys.modules)
+print('HEAVY', heavy)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "HEAVY []" in r.stdout, r.stdout[-2000:] + r.stderr[-3000:]
