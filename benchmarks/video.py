@@ -12,6 +12,8 @@ h264 + aac, 30 fps, 512 px, muxed with the sentences' synthesised speech. A 20 s
   face/metrics.py l2_lip_mm and lipsync_mm (target: the video profile within 25 % of the ground-truth
   one). Predictions use each profile's own template (what the runtime serves) and, as a second row,
   the ground-truth template (motion style only).
+  A third profile, `video_flat_depth`, is adapted from the tracked clip with its depth (z) motion removed
+  (the fixture cannot show depth), as a diagnostic.
 * upload_to_ready_s for the 20 s clip: the enrolment worker's own steps (service.worker: tracking, adapt
   + export of the profile, runtime smoke test when an exported model exists), on this machine.
 
@@ -72,8 +74,11 @@ def _profile_comparison(run: Path, tracked, truth, corpus: Path, speaker: str, u
     pred = _Predictor(run)
     rows, timings = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
+        flat = tracked.vertices.copy()
+        flat[..., 2] = tracked.template[None, :, 2]   # depth motion dropped (not visible in a 2D-warped fixture)
         for label, clip in (("video", ReferenceClip(tracked.vertices, tracked.audio, tracked.template)),
-                            ("ground_truth", ReferenceClip(truth.vertices, truth.audio, truth.template))):
+                            ("ground_truth", ReferenceClip(truth.vertices, truth.audio, truth.template)),
+                            ("video_flat_depth", ReferenceClip(flat, tracked.audio, tracked.template))):
             t0 = time.perf_counter()
             prof = adapt_profile(run, [clip], Path(tmp) / label, config=adapt_config)
             timings[label] = time.perf_counter() - t0
@@ -101,7 +106,8 @@ def _profile_comparison(run: Path, tracked, truth, corpus: Path, speaker: str, u
     out = {"available": True, "run": str(run), "eval_sentences": names, "generic": generic_row, "adapt_s": timings}
     for tname, r in rows.items():
         ratio = {m: r["video"][m] / r["ground_truth"][m] for m in ("l2_lip_mm", "lipsync_mm")}
-        out[tname] = {**r, "ratio_video_over_gt": ratio,
+        ratio_flat = {m: r["video_flat_depth"][m] / r["ground_truth"][m] for m in ("l2_lip_mm", "lipsync_mm")}
+        out[tname] = {**r, "ratio_video_over_gt": ratio, "ratio_video_flat_depth_over_gt": ratio_flat,
                       "within_25pct": bool(all(v <= 1.25 for v in ratio.values()))}
     return out
 
@@ -240,7 +246,7 @@ def _markdown(r: dict) -> str:
     if p.get("available"):
         lines += ["| profile learned from | l2_lip_mm | lipsync_mm |", "|---|---|---|"]
         for tname in ("own_template", "gt_template"):
-            for label in ("video", "ground_truth"):
+            for label in ("video", "video_flat_depth", "ground_truth"):
                 row = p[tname][label]
                 lines.append(f"| {label} ({tname}) | {row['l2_lip_mm']:.3f} | {row['lipsync_mm']:.3f} |")
         lines.append(f"| generic style | {p['generic']['l2_lip_mm']:.3f} | {p['generic']['lipsync_mm']:.3f} |")
