@@ -56,6 +56,7 @@ try {
       /done|failed/.test(document.getElementById('job-status').textContent), null, { timeout: 30000 });
     result.enrol_status = await page.textContent('#job-status');
   }
+  await page.screenshot({ path: `${outDir}/page.png`, fullPage: true });
   Object.assign(result, { external, ok: true });
 } catch (e) {
   result.exception = String(e && e.stack || e);
