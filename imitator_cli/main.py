@@ -258,5 +258,14 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
     typer.echo(f"wrote {out}: {anim.vertices.shape[0]} frames at {anim.fps} fps ({len(data) / 1e6:.2f} MB)")
 
 
+@app.command()
+def ship(run: Path = typer.Argument(..., help="Trained run directory."),
+         corpus: Path = typer.Option(..., "--corpus", help="The corpus it was trained on (its val speakers pick the generic style)."),
+         out: Path = typer.Option(Path("assets/default_model"), "--out", help="Where the shipped model goes.")):
+    """Package a run as the shipped default model: slim checkpoint, generic style chosen on val, ONNX export."""
+    from model.ship import ship as run_ship
+    run_ship(run, corpus, out, log=typer.echo)
+
+
 if __name__ == "__main__":
     app()
