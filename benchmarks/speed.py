@@ -305,6 +305,38 @@ def wav2vec2_cost(threads: int, seconds: float = 10.0, repeats: int = 2) -> dict
             "hidden_size": cfg.hidden_size, "layers": cfg.num_hidden_layers, "repeats": repeats}
 
 
+def baseline_costs(runs: dict[str, Path], threads: int, seconds: float = 10.0, repeats: int = 3) -> dict:
+    """Torch inference time of the peer baselines on the same 10 s (issue 7): FaceFormer both as published
+    (whole prefix recomputed per frame) and with its exact KV cache; VOCA is a single feed-forward pass."""
+    import torch
+    from model.baselines import load_baseline
+    torch.set_num_threads(threads)
+    audio = speechlike(seconds, 16000)
+    out = {}
+    for kind, run in runs.items():
+        if not (Path(run) / "best.pt").exists():
+            out[kind] = {"skipped": f"no trained run at {run}"}
+            continue
+        b = load_baseline(run)
+        with np.load(Path(run) / "topology.npz") as z:
+            tpl = z["template"].astype(np.float32)
+        def timed(fn):
+            fn()
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fn()
+                ts.append((time.perf_counter() - t0) * 1e3)
+            return _median(ts)
+        row = {"torch_ms_10s": timed(lambda: b.predict(audio, tpl, 0))}
+        if kind == "faceformer":
+            row["torch_naive_ms_10s"] = timed(lambda: b.predict_naive(audio, tpl, 0))
+            row["note"] = ("torch_ms_10s uses the KV cache, which is exact for FaceFormer (causal mask, ALiBi bias "
+                           "depends only on i-j, one layer); torch_naive_ms_10s recomputes the prefix as published")
+        out[kind] = row
+    return out
+
+
 def resolve_model(model_dir: Path | None, work: Path, log=print) -> dict:
     """-> {"model_dir": exported dir, "run_dir": torch run for the baselines, "source": description}."""
     from export.onnx_export import export_model
@@ -367,6 +399,8 @@ def run_benchmark(model_dir: Path | None = None, out_dir: Path = ROOT / "benchma
         log("torch cached inference (Imitator.generate) ...")
         kv = kv_torch(m["run_dir"], threads)
         w2v = wav2vec2_cost(threads) if wav2vec2 else None
+        log("peer baselines (torch) ...")
+        peers = baseline_costs({"faceformer": ROOT / "runs" / "faceformer", "voca": ROOT / "runs" / "voca"}, threads)
         meta = json.loads((Path(m["model_dir"]) / "metadata.json").read_text())
     e2e = child["runs"]["10"]
     res = {
@@ -389,6 +423,7 @@ def run_benchmark(model_dir: Path | None = None, out_dir: Path = ROOT / "benchma
                      "core, so it is the stable number when other jobs share the cores (see load_average)"),
         "torch_kv_cache_ms_10s": kv["total_ms"],
         "wav2vec2_base_10s": w2v,
+        "baselines_10s": peers,
         "e2e_ms_60s": child["runs"].get("60", {}).get("total_ms"),
         "e2e_ms_300s": child["runs"].get("300", {}).get("total_ms"),
         "ms_per_audio_second": {k: v["ms_per_audio_second"] for k, v in child["runs"].items()},
@@ -434,6 +469,11 @@ def render_md(r: dict) -> str:
         w = r["wav2vec2_base_10s"]
         lines.append(f"| wav2vec2-base-sized encoder alone (torch eager, {w['parameters_m']:.0f} M params), for context "
                      f"| {w['torch_eager_ms']:.1f} |")
+    for kind, row in (r.get("baselines_10s") or {}).items():
+        if "torch_ms_10s" in row:
+            lines.append(f"| peer baseline {kind} (torch{', KV cache' if kind == 'faceformer' else ''}) | {row['torch_ms_10s']:.1f} |")
+        if "torch_naive_ms_10s" in row:
+            lines.append(f"| peer baseline {kind}, whole prefix recomputed per frame (as published) | {row['torch_naive_ms_10s']:.1f} |")
     lines += ["", "Naive = " + r["naive_note"] + f" (its output equals the model's to {r['naive_reproduces_model_max_abs_diff']:.1e}).",
               "", "Per stage, 10 s:", "", "| stage | runtime ms | naive ms |", "|---|---|---|",
               f"| decode audio | {s['decode_ms']:.1f} | {n['decode_ms']:.1f} |",
