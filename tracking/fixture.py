@@ -200,8 +200,23 @@ def write_video(frames, audio: Optional[np.ndarray], fps: int = FPS, container: 
 
 
 # ---------------------------------------------------------------- ground-truth motion
+@lru_cache(maxsize=1)
+def photo_template() -> np.ndarray:
+    """The photo's own face as a template: build_template's steps (frontalise, 63 mm IPD) without the
+    neutralisation, i.e. smiling with the mouth slightly open. Animating this face makes the rest frame
+    of the fixture the unwarped photo (no warp artefacts from closing a smiling mouth)."""
+    import skimage.data
+    from face.build_template import INTERPUPILLARY_M as IPD, detect_landmarks, frontalise
+    lm = detect_landmarks(skimage.data.astronaut())
+    pts = np.stack([lm[:, 0], -lm[:, 1], -lm[:, 2]], axis=1)
+    allp = frontalise(np.concatenate([pts[: mm.NUM_VERTICES], pts[list(mm.IRIS_CENTRES)]]))
+    p, iris = allp[: mm.NUM_VERTICES], allp[mm.NUM_VERTICES:]
+    return (p * (IPD / np.linalg.norm(iris[0] - iris[1]))).astype(np.float32)
+
+
 def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, names: Optional[list] = None,
-                 seconds: Optional[float] = None, name: Optional[str] = None) -> Truth:
+                 seconds: Optional[float] = None, name: Optional[str] = None,
+                 template: Optional[np.ndarray] = None) -> Truth:
     """Corpus sentences' phones + speech, re-animated by the rig in their speaker's style on the default
     template (the photo's own face). Sentences (``names``, default seq000, seq001, ... of the speaker)
     are joined until ``seconds`` is reached, then cut to it."""
@@ -213,7 +228,7 @@ def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, n
     man = cf.read_manifest(corpus)
     spk = next(s for s in man.speakers if speaker is None or s.id == speaker)
     style = SpeakingStyle(**spk.extra["style"])
-    tpl = default_topology().template
+    tpl = default_topology().template if template is None else np.asarray(template, np.float32)
     rig = Rig(tpl)
     names = [name] if name else (names or cf.sequence_names(corpus, spk.id))
     verts, audio, texts, used = [], [], [], []
