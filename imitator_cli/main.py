@@ -209,6 +209,31 @@ def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", 
 # --- end video enrolment ----------------------------------------------------------------------
 
 
+# --- service benchmark (owner: deploy) -------------------------------------------------------
+@app.command("bench-service")
+def bench_service(requests: int = typer.Option(20, "--requests", min=1, help="Sequential POST /v1/animations requests (after one warm-up)."),
+                  concurrency: int = typer.Option(32, "--concurrency", min=1, help="Concurrent requests from the load generator."),
+                  seconds: float = typer.Option(10.0, "--seconds", min=0.5, help="Length of the speech audio per request."),
+                  threads: int = typer.Option(1, help="IMITATOR_THREADS for the service (onnxruntime threads per animation)."),
+                  max_concurrent: int = typer.Option(1, help="IMITATOR_MAX_CONCURRENT_ANIMATIONS for the service."),
+                  model_dir: Path = typer.Option(Path("assets/default_model/export"), "--model", help="Exported model directory."),
+                  out: Path = typer.Option(Path("benchmarks/results"), help="Directory for service.json and service.md.")):
+    """Service benchmark: starts the real API on loopback; idle RSS, torch-not-loaded check, sequential
+    10 s audio -> GLB latency (p50/p90/p99), and concurrent requests (all must succeed)."""
+    from benchmarks.service import run_benchmark
+    res = run_benchmark(out_dir=out, requests=requests, concurrency=concurrency, seconds=seconds,
+                        model_dir=model_dir, threads=threads, max_concurrent=max_concurrent, log=typer.echo)
+    s, c = res["sequential"]["post_ms"], res["concurrent"]
+    typer.echo(f"idle RSS {res['rss']['after_warmup']['rss_mb']} MB  sequential p50 {s['p50']} ms  "
+               f"concurrent {c['ok']}/{c['requests']} ok, p99 {c['latency_ms'].get('p99')} ms  -> {out / 'service.json'}")
+    missed = [k for k, v in res["checks"].items() if not v]
+    if missed:
+        typer.echo(f"not met: {missed}", err=True)
+    if not (res["checks"]["torch_not_loaded"] and res["checks"]["concurrent_all_ok"]):
+        raise typer.Exit(1)   # correctness failures; missed performance targets are only reported
+# --- end service benchmark --------------------------------------------------------------------
+
+
 @app.command()
 def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers (and labels)."),
              model: Path = typer.Option(..., "--model", help="Trained run (with the lip loss)."),

@@ -1,0 +1,275 @@
+"""Dockerfile, docker-compose.yml and .dockerignore: there is no Docker engine on these machines, so these
+tests check the files against the project they package (Makefile DEBS, requirements-lock.txt pins,
+service settings, package.json) and fail when either side drifts. `docker compose config` (or the
+v1 `docker-compose config`) is run when a compose CLI is installed; skipped otherwise."""
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+yaml = pytest.importorskip("yaml")
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCKERFILE = ROOT / "Dockerfile"
+COMPOSE = ROOT / "docker-compose.yml"
+DOCKERIGNORE = ROOT / ".dockerignore"
+
+
+# --- helpers ------------------------------------------------------------------------------------
+
+def dockerfile_instructions(text: str) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) in order; comment lines dropped (also inside continuations, as Docker
+    does), backslash continuations joined."""
+    out, buf = [], ""
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.endswith("\\"):
+            buf += line[:-1] + " "
+            continue
+        buf += line
+        word, _, rest = buf.strip().partition(" ")
+        out.append((word.upper(), rest.strip()))
+        buf = ""
+    assert not buf, "Dockerfile ends inside a line continuation"
+    return out
+
+
+def final_stage(ins: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    last = max(i for i, (k, _) in enumerate(ins) if k == "FROM")
+    return ins[last:]
+
+
+def arg_value(ins, name: str) -> str:
+    for k, v in ins:
+        if k == "ARG" and v.startswith(name + "="):
+            return shlex.split(v[len(name) + 1:])[0]
+    raise AssertionError(f"no ARG {name}= in the Dockerfile")
+
+
+def env_values(ins) -> dict[str, str]:
+    env = {}
+    for k, v in ins:
+        if k == "ENV":
+            for tok in shlex.split(v):
+                key, eq, val = tok.partition("=")
+                assert eq, f"ENV uses the legacy 'ENV key value' form: {v}"
+                env[key] = val
+    return env
+
+
+def makefile_var(name: str) -> str:
+    m = re.search(rf"^{name}\s*:?=\s*(.+)$", (ROOT / "Makefile").read_text(), re.M)
+    assert m, f"no {name} in the Makefile"
+    return m.group(1).strip()
+
+
+def lock_pin(pkg: str) -> str:
+    for line in (ROOT / "requirements-lock.txt").read_text().splitlines():
+        m = re.match(rf"^{re.escape(pkg)}==(\S+)", line.strip(), re.I)
+        if m:
+            return m.group(1)
+    raise AssertionError(f"{pkg} is not pinned in requirements-lock.txt")
+
+
+@pytest.fixture(scope="module")
+def ins():
+    return dockerfile_instructions(DOCKERFILE.read_text())
+
+
+@pytest.fixture(scope="module")
+def compose():
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def settings_fields() -> set[str]:
+    from service.settings import Settings
+    return {f"IMITATOR_{n.upper()}" for n in Settings.model_fields}
+
+
+# --- Dockerfile ---------------------------------------------------------------------------------
+
+def test_base_images_pinned(ins):
+    froms = [v.split()[0] for k, v in ins if k == "FROM"]
+    assert froms
+    for image in froms:
+        name, _, tag = image.partition(":")
+        assert tag and tag != "latest", f"FROM {image}: pin a tag"
+    final = final_stage(ins)[0][1].split()[0]
+    assert final == "python:3.11-slim-bookworm", final
+    # the image's Python must be the one pyproject allows
+    req = re.search(r'requires-python\s*=\s*"([^"]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
+    assert ">=3.11" in req and "<3.12" in req, req
+
+
+def test_debian_packages_equal_makefile_debs(ins):
+    assert arg_value(ins, "DEBS").split() == makefile_var("DEBS").split()
+    run = " ".join(v for k, v in final_stage(ins) if k == "RUN" and "apt-get install" in v)
+    assert "$DEBS" in run or "${DEBS}" in run, "the apt-get install line must install $DEBS"
+    assert "rm -rf /var/lib/apt/lists" in run
+
+
+def test_python_dependencies_from_the_lock(ins):
+    runs = [v for k, v in final_stage(ins) if k == "RUN"]
+    pip = " ".join(r for r in runs if "pip install" in r)
+    assert "-r requirements-lock.txt" in pip
+    torch = lock_pin("torch")
+    assert torch == "2.13.0+cpu", f"the lock pins torch=={torch}; update the Dockerfile's index if that changed"
+    if torch.endswith("+cpu"):  # local version: only on the PyTorch CPU index
+        assert "--extra-index-url https://download.pytorch.org/whl/cpu" in pip
+    for pinned in re.findall(r"torch==(\S+)", pip):   # no second, different torch pin
+        assert pinned == torch
+    mp = re.search(r"mediapipe==(\S+)", (ROOT / "Makefile").read_text()).group(1)
+    assert re.search(rf"--no-deps mediapipe=={re.escape(mp)}\b", pip), "mediapipe pin/--no-deps differs from the Makefile"
+    assert re.search(r"pip install --no-deps (-e )?\.", pip), "the project itself is installed with --no-deps"
+    copies = [v for k, v in final_stage(ins) if k == "COPY"]
+    assert any(c.split()[0] == "requirements-lock.txt" for c in copies)
+
+
+def test_runs_as_non_root_user(ins):
+    stage = final_stage(ins)
+    users = [(i, v) for i, (k, v) in enumerate(stage) if k == "USER"]
+    assert users, "no USER: the image would run as root"
+    i, user = users[-1]
+    assert user.split(":")[0] not in ("root", "0"), user
+    cmd_at = max(j for j, (k, _) in enumerate(stage) if k == "CMD")
+    assert i < cmd_at
+    # the data directory is created for that user
+    uid = user.split(":")[0]
+    assert any(k == "RUN" and re.search(rf"chown {re.escape(uid)}(:\S+)? /data", v) for k, v in stage)
+
+
+def test_service_settings_port_healthcheck_cmd(ins):
+    stage = final_stage(ins)
+    env = env_values(stage)
+    fields = settings_fields()
+    for k in env:
+        if k.startswith("IMITATOR_"):
+            assert k in fields, f"Dockerfile sets {k}, which service.settings.Settings does not read"
+    assert env["IMITATOR_HOST"] == "0.0.0.0"
+    assert env["IMITATOR_DATA_DIR"] == "/data"
+    assert "IMITATOR_API_KEYS" not in env, "keys must come from the run time environment, not the image"
+    workdir = [v for k, v in stage if k == "WORKDIR"][-1]
+    for var, rel in (("IMITATOR_MODEL_DIR", "assets/default_model/export"), ("IMITATOR_RUN_DIR", "assets/default_model")):
+        assert env[var] == f"{workdir}/{rel}"
+        assert (ROOT / rel).is_dir(), f"{rel} is missing from the repository"
+    assert (ROOT / "assets/default_model/export/metadata.json").exists()
+    expose = [v for k, v in stage if k == "EXPOSE"]
+    assert expose and expose[-1].split("/")[0] == env["IMITATOR_PORT"] == "8000"
+    hc = [v for k, v in stage if k == "HEALTHCHECK"]
+    assert hc and "/healthz" in hc[-1] and "CMD" in hc[-1]
+    cmd = [v for k, v in stage if k == "CMD"][-1]
+    assert cmd.replace(" ", "") == '["imitator","serve"]'
+    assert 'imitator = "imitator_cli.main:app"' in (ROOT / "pyproject.toml").read_text()
+
+
+def test_three_js_for_the_web_page(ins):
+    import json
+    pkg = json.loads((ROOT / "package.json").read_text())
+    assert "three" in pkg.get("dependencies", {}), "three must stay a runtime (non-dev) dependency"
+    webui = (ROOT / "service" / "webui.py").read_text()
+    assert '"node_modules" / "three"' in webui
+    assert any(k == "RUN" and "npm ci --omit=dev" in v for k, v in ins)
+    workdir = [v for k, v in final_stage(ins) if k == "WORKDIR"][-1]
+    assert any(k == "COPY" and v.startswith("--from=") and v.split()[-1] in ("./node_modules", f"{workdir}/node_modules")
+               for k, v in final_stage(ins))
+
+
+# --- .dockerignore ------------------------------------------------------------------------------
+
+def test_dockerignore():
+    pats = [p.strip() for p in DOCKERIGNORE.read_text().splitlines() if p.strip() and not p.startswith("#")]
+    for must in (".venv", "node_modules", "data", "runs", ".git", ".env"):
+        assert must in pats, f".dockerignore must exclude {must}"
+    needed = ["assets", "requirements-lock.txt", "package.json", "package-lock.json", "pyproject.toml",
+              "service", "runtime", "imitator_cli"]
+    for p in pats:
+        for n in needed:
+            assert p.lstrip("/").rstrip("/") != n and not n.startswith(p.rstrip("*").rstrip("/") + "/"), \
+                f".dockerignore pattern {p!r} excludes {n}, which the image needs"
+    for n in needed:
+        assert (ROOT / n).exists()
+
+
+# --- docker-compose.yml -------------------------------------------------------------------------
+
+def _volume_targets(svc: dict) -> dict[str, str]:
+    out = {}
+    for v in svc.get("volumes", []):
+        src, _, rest = v.partition(":")
+        out[rest.split(":")[0]] = src
+    return out
+
+
+def test_compose_services_share_the_data_volume(compose):
+    services = compose["services"]
+    assert {"api", "worker"} <= set(services)
+    named = set(compose.get("volumes") or {})
+    for name in ("api", "worker"):
+        svc = services[name]
+        data_dir = svc["environment"]["IMITATOR_DATA_DIR"]
+        vol = _volume_targets(svc).get(data_dir)
+        assert vol in named, f"{name}: IMITATOR_DATA_DIR {data_dir} is not on a named volume"
+        assert svc["build"]["context"] == "." and svc["build"]["dockerfile"] == "Dockerfile"
+    assert _volume_targets(services["api"])[services["api"]["environment"]["IMITATOR_DATA_DIR"]] == \
+        _volume_targets(services["worker"])[services["worker"]["environment"]["IMITATOR_DATA_DIR"]]
+
+
+def test_compose_api(compose):
+    api = compose["services"]["api"]
+    env = api["environment"]
+    fields = settings_fields()
+    for k in env:
+        assert k in fields, f"compose sets {k}, which service.settings.Settings does not read"
+    assert env["IMITATOR_HOST"] == "0.0.0.0"
+    # the key is required from the environment / .env (`:?` makes compose refuse to start without it)
+    assert re.fullmatch(r"\$\{IMITATOR_API_KEYS:\?[^}]+\}", env["IMITATOR_API_KEYS"]), env["IMITATOR_API_KEYS"]
+    port = str(env.get("IMITATOR_PORT", "8000"))
+    assert any(str(p).split(":")[-1].split("/")[0] == port for p in api["ports"])
+    assert "/healthz" in " ".join(api["healthcheck"]["test"])
+    assert api["command"] == ["imitator", "serve"]
+
+
+def test_compose_worker_is_honest(compose):
+    """The API process dispatches enrolment subprocesses itself (service/jobs.py) and fails 'running' jobs
+    when it starts, so a standalone worker container cannot run jobs yet: the `worker` service must stay
+    profile-gated until service.worker grows a polling mode (then update docker-compose.yml and this test)."""
+    worker = compose["services"]["worker"]
+    api_env = compose["services"]["api"]["environment"]
+    assert "service.worker" in (ROOT / "service" / "jobs.py").read_text()
+    assert "IMITATOR_WORKERS" in api_env and not str(api_env["IMITATOR_WORKERS"]).startswith("0")
+    if "--poll" not in (ROOT / "service" / "worker.py").read_text():
+        assert worker.get("profiles"), "worker must not start by default: there is no standalone worker mode"
+        assert "exit" in " ".join(worker["command"])
+
+
+def _compose_cli() -> list[str] | None:
+    if shutil.which("docker"):
+        r = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=30)
+        if r.returncode == 0:
+            return ["docker", "compose"]
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    return None
+
+
+def test_compose_config_cli():
+    cli = _compose_cli()
+    if cli is None:
+        pytest.skip("no docker compose / docker-compose CLI installed")
+    base = cli + ["-f", str(COMPOSE), "--project-directory", str(ROOT)]
+    env = {k: v for k, v in os.environ.items() if k != "IMITATOR_API_KEYS"}
+    r = subprocess.run(base + ["config", "-q"], capture_output=True, text=True, timeout=60,
+                       env={**env, "IMITATOR_API_KEYS": "test-key"})
+    assert r.returncode == 0, r.stderr
+    if (ROOT / ".env").exists():   # a local .env may hold the key; the missing-key check would not apply
+        return
+    r = subprocess.run(base + ["config", "-q"], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode != 0 and "IMITATOR_API_KEYS" in (r.stderr + r.stdout)
