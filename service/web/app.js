@@ -161,7 +161,7 @@ function showGlb(arrayBuffer) {
     const c = box.getCenter(new THREE.Vector3()), size = box.getSize(new THREE.Vector3()).length();
     controls.target.copy(c);
     camera.near = size / 100; camera.far = size * 100;
-    camera.position.set(c.x, c.y, c.z + 1.9 * size);
+    camera.position.set(c.x, c.y, c.z + 1.1 * size);   // the face fills most of the view
     camera.updateProjectionMatrix();
     state.mixer = new THREE.AnimationMixer(faceRoot);
     const clip = gltf.animations[0];
