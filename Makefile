@@ -4,6 +4,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-slt-hts
+# Only for the tests: the web page is driven in a real headless browser.
+TEST_DEBS := chromium
 
 .PHONY: setup serve test bench debs clean
 
@@ -12,12 +14,13 @@ setup: $(STAMP)
 # Speech synthesisers from Debian main; only installed when missing.
 debs:
 	@if ! command -v espeak-ng >/dev/null || ! command -v festival >/dev/null || ! command -v flite >/dev/null \
-	   || [ ! -d /usr/share/festival/voices/english/kal_diphone ] || [ ! -d /usr/share/festival/voices/us/cmu_us_slt_arctic_hts ]; then \
-	  echo "installing Debian packages: $(DEBS)"; \
-	  (apt-get update -q || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $(DEBS); \
+	   || [ ! -d /usr/share/festival/voices/english/kal_diphone ] || [ ! -d /usr/share/festival/voices/us/cmu_us_slt_arctic_hts ] \
+	   || ! command -v chromium >/dev/null; then \
+	  echo "installing Debian packages: $(DEBS) $(TEST_DEBS)"; \
+	  (apt-get update -q || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $(DEBS) $(TEST_DEBS); \
 	fi
 
-$(STAMP): pyproject.toml requirements-lock.txt package.json
+$(STAMP): pyproject.toml requirements-lock.txt package.json package-lock.json
 	@$(MAKE) --no-print-directory debs
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
@@ -27,7 +30,7 @@ $(STAMP): pyproject.toml requirements-lock.txt package.json
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.14
 	$(BIN)/pip install -q --no-deps -e .
 	# The Khronos glTF validator (tests check every GLB we write) and, later, three.js for the web page.
-	npm install --no-audit --no-fund --loglevel=error
+	npm ci --no-audit --no-fund --loglevel=error
 	touch $(STAMP)
 
 serve: setup
