@@ -242,12 +242,19 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
              pool: int = typer.Option(20, help="Reference pool per test speaker (the rest is evaluation)."),
              threads: int = typer.Option(2, help="torch threads."),
              voca: Optional[Path] = typer.Option(None, "--voca", help="VOCA baseline run (imitator train-baseline voca)."),
-             faceformer: Optional[Path] = typer.Option(None, "--faceformer", help="FaceFormer baseline run.")):
+             faceformer: Optional[Path] = typer.Option(None, "--faceformer", help="FaceFormer baseline run."),
+             baselines_only: bool = typer.Option(False, "--baselines-only", help="Only score --voca/--faceformer and merge their rows into the existing quality.json.")):
     """Quality benchmark: generic vs adapted (1/4/10/20 refs), style-only and no-lip-loss ablations."""
-    from model.evaluate import EvalConfig, run_evaluation
+    from model.evaluate import EvalConfig, add_baseline_rows, run_evaluation
     baselines = {k: v for k, v in (("voca", voca), ("faceformer", faceformer)) if v is not None}
-    res = run_evaluation(EvalConfig(corpus=corpus, run=model, run_no_lip=model_no_lip, out_dir=out, pool=pool,
-                                    threads=threads, baseline_runs=baselines))
+    cfg = EvalConfig(corpus=corpus, run=model, run_no_lip=model_no_lip, out_dir=out, pool=pool,
+                     threads=threads, baseline_runs=baselines)
+    if baselines_only:
+        if not baselines:
+            raise typer.BadParameter("--baselines-only needs --voca and/or --faceformer")
+        add_baseline_rows(cfg)
+    else:
+        run_evaluation(cfg)
     print((out / "quality.md").read_text())
 
 

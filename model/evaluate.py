@@ -153,6 +153,28 @@ def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
             "style": bl.styles[best_k] if bl.styles else best_k, "run": str(run)}
 
 
+def add_baseline_rows(cfg: EvalConfig, log=print) -> dict:
+    """Score only the baselines and merge their rows into an existing quality.json (same corpus and
+    protocol), so baselines trained later do not force re-running every adaptation."""
+    path = cfg.out_dir / "quality.json"
+    result = json.loads(path.read_text())
+    if result.get("corpus", {}).get("path") != str(cfg.corpus):
+        raise ValueError(f"{path} was computed on {result.get('corpus', {}).get('path')}, not {cfg.corpus}")
+    torch.set_num_threads(cfg.threads)
+    _, speakers = _load_test_speakers(cfg.corpus, cfg.pool, cfg.max_eval_per_speaker)
+    topo = cf.read_topology(cfg.corpus)
+    new = {f"{k}-best-style": baseline_best_style_row(k, Path(r), speakers, topo) for k, r in cfg.baseline_runs.items()}
+    for row in new.values():
+        log(f"{row['method']}: {row}")
+    rows = [r for r in result["rows"] if r["method"] not in new]
+    result["rows"] = rows[:1] + list(new.values()) + rows[1:]
+    result["models"].update({k: str(r) for k, r in cfg.baseline_runs.items()})
+    result["commit_baselines"] = _git_commit()
+    path.write_text(json.dumps(result, indent=2))
+    (cfg.out_dir / "quality.md").write_text(_markdown(result))
+    return result
+
+
 def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     import tempfile
 
