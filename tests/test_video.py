@@ -187,15 +187,17 @@ def test_other_containers(truth, container):
     """webm (vp8 + opus, what a browser's MediaRecorder writes), mkv and mov (h264 + aac)."""
     from tracking.fixture import make_fixture
     from tracking.video import probe, track_video
-    short = type(truth)(truth.vertices[:105], truth.audio[:56000], truth.template, truth.text, truth.source)
+    frames = min(105, len(truth.vertices))         # the truth's length depends on whether a corpus exists
+    samples = frames * 16000 // 30
+    short = type(truth)(truth.vertices[:frames], truth.audio[:samples], truth.template, truth.text, truth.source)
     data, _ = make_fixture(truth=short, container=container)
-    assert probe(data).duration_s == pytest.approx(3.5, abs=0.15)
+    assert probe(data).duration_s == pytest.approx(frames / 30, abs=0.15)
     clip = track_video(data)
-    assert clip.vertices.shape == (105, 468, 3) and clip.audio.size == 56000
+    assert clip.vertices.shape == (frames, 468, 3) and clip.audio.size == samples
     r = np.corrcoef(lip_distance(clip.vertices, (13, 14)), lip_distance(short.vertices, (13, 14)))[0, 1]
     assert r >= 0.85, r
     # audio on the video's time line (encoder priming / pre-skip handled): within 2 ms
-    n = 48000
+    n = min(48000, samples - 96)
     a, b = clip.audio[:n], short.audio[:n]
     lag = max(range(-96, 97, 4), key=lambda L: float(np.dot(a[max(0, L):n + min(0, L)], b[max(0, -L):n + min(0, -L)])))
     assert abs(lag) <= 32, lag

@@ -248,7 +248,8 @@ def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, n
     return Truth(v.astype(np.float32), a, tpl.astype(np.float32), " ".join(texts), f"{spk.id}/{'+'.join(used)}")
 
 
-def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the window.", seed: int = 0,
+def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the window, before Pam came back home.",
+              seed: int = 0,
               seconds: Optional[float] = None) -> Truth:
     """Without a corpus: synthesise the sentence (first available voice) and animate a sampled style."""
     from corpus.style import animate, sample_style
