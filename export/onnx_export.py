@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+from runtime.animator import mel_positions  # the runtime's exact sampling grid (numpy only)
 
 OPSET = 17
 MODEL_FILES = ("audio_frontend.onnx", "audio_encoder.onnx", "viseme_step.onnx", "viseme_loop.onnx",
@@ -135,16 +136,6 @@ def mel_grid(encoder) -> dict:
     (t+0.5)*N/T-0.5; positions are clamped to [0, N-1]. Stored in metadata.json for the runtime."""
     r = getattr(encoder, "frames_per_motion_frame", None)
     return {"ratio": None if r is None else float(r), "offset": 0.0}
-
-
-def mel_positions(num_mel: int, num_frames: int, grid: dict) -> np.ndarray:
-    """(T,) float32 fractional mel-frame positions (same formula as runtime.animator.mel_positions)."""
-    t = np.arange(num_frames, dtype=np.float32)
-    if grid.get("ratio") is None:
-        pos = (t + np.float32(0.5)) * np.float32(num_mel / num_frames) - np.float32(0.5)
-    else:
-        pos = t * np.float32(grid["ratio"]) + np.float32(grid.get("offset", 0.0))
-    return np.clip(pos, 0.0, float(num_mel - 1)).astype(np.float32)
 
 
 def check_mel_grid(grid: dict) -> None:

@@ -71,6 +71,21 @@ def evaluate(model: Imitator, examples, batch_size: int = 4, scale: float = 1000
             "val_styles": chosen, "n_val": len(best)}
 
 
+def optimizer_step(model, opt, total, cfg: TrainConfig, budget_fraction: float) -> None:
+    """One Adam step: lr schedule (cosine decay over the wall-clock budget, which is what ends
+    training, when cfg.lr_final_ratio < 1), backward, gradient clipping. Shared with the baselines."""
+    if cfg.lr_final_ratio < 1.0:
+        frac = min(1.0, budget_fraction)
+        r = cfg.lr_final_ratio + (1 - cfg.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * r
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+
+
 def _save(path: Path, **state):
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
@@ -171,16 +186,7 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
                     losses["phone"] = F.cross_entropy(logits.reshape(-1, logits.shape[-1]),
                                                       b["phones"].reshape(-1), ignore_index=IGNORE)
                     total = total + cfg.w_phone * losses["phone"]
-                if cfg.lr_final_ratio < 1.0:  # cosine decay over the wall-clock budget, which is what ends training
-                    frac = min(1.0, (time.time() - t_start) / budget)
-                    r = cfg.lr_final_ratio + (1 - cfg.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
-                    for g in opt.param_groups:
-                        g["lr"] = cfg.lr * r
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
+                optimizer_step(model, opt, total, cfg, (time.time() - t_start) / budget)
                 step += 1
                 n += 1
                 for k, v in losses.items():

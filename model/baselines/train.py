@@ -18,7 +18,6 @@ topology.npz, best.pt, last.pt (with optimizer state, for --resume), train_log.j
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
@@ -33,7 +32,7 @@ from model.config import ModelConfig, TrainConfig
 from model.data import CorpusData, batch_indices, collate, random_crop
 from model.losses import imitator_loss
 from model.phones import IGNORE, PHONES
-from model.train import _progress, _save
+from model.train import _progress, _save, optimizer_step
 
 DEFAULT_W_VEL = {"faceformer": 0.0, "voca": 10.0}
 
@@ -171,16 +170,7 @@ def train_baseline(kind: str, corpus: Path, out: Path, cfg: TrainConfig | None =
                                                       b["phones"].reshape(-1), ignore_index=IGNORE)
                     total = total + cfg.w_phone * losses["phone"]
                 losses["total"] = total
-                if cfg.lr_final_ratio < 1.0:      # cosine decay over the wall-clock budget (as model/train.py)
-                    frac = min(1.0, (time.time() - t_start) / budget)
-                    r = cfg.lr_final_ratio + (1 - cfg.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
-                    for g in opt.param_groups:
-                        g["lr"] = cfg.lr * r
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
+                optimizer_step(model, opt, total, cfg, (time.time() - t_start) / budget)
                 step += 1
                 n += 1
                 for k, v in losses.items():
