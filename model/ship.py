@@ -68,6 +68,7 @@ def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
     md_path = out / "export" / "metadata.json"   # it named the staging directory
     md = json.loads(md_path.read_text())
     md["source_run"] = str(out)
+    md["model_version"] = str(md.get("model_version", "")).replace(tmp.name, out.name)
     md_path.write_text(json.dumps(md, indent=2))
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     log(f"shipped {out} ({size / 1e6:.1f} MB)")
