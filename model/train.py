@@ -71,6 +71,24 @@ def evaluate(model: Imitator, examples, batch_size: int = 4, scale: float = 1000
             "val_styles": chosen, "n_val": len(best)}
 
 
+def prepare_optimizer(model, cfg: TrainConfig, ckpt: dict | None, out: Path, log):
+    """Adam, augmentation (SpecAugment on the encoder when it has the hook) and, on --resume, the
+    model/optimizer state and counters from the checkpoint. Shared with the baselines.
+    Returns (optimizer, AugmentConfig, (epoch, step, elapsed_s, best_val, best_epoch))."""
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    aug = AugmentConfig(speed_range=tuple(cfg.speed_range))
+    if cfg.augment and hasattr(model.audio_encoder, "spec_augment"):
+        model.audio_encoder.spec_augment = SpecAugment(aug, seed=cfg.seed)
+    if ckpt is None:
+        (out / "train_log.jsonl").write_text("")
+        return opt, aug, (0, 0, 0.0, float("inf"), -1)
+    model.load_state_dict(ckpt["model"])
+    opt.load_state_dict(ckpt["optimizer"])
+    counters = (ckpt["epoch"], ckpt["step"], ckpt["elapsed_s"], ckpt["best_val"], ckpt["best_epoch"])
+    log(f"resumed from {out / 'last.pt'}: epoch {counters[0]}, step {counters[1]}, {counters[2] / 60:.1f} min used")
+    return opt, aug, counters
+
+
 def optimizer_step(model, opt, total, cfg: TrainConfig, budget_fraction: float) -> None:
     """One Adam step: lr schedule (cosine decay over the wall-clock budget, which is what ends
     training, when cfg.lr_final_ratio < 1), backward, gradient clipping. Shared with the baselines."""
@@ -118,20 +136,7 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
     model = Imitator(model_cfg)
     if model_cfg.encoder == "wav2vec2" and cfg.batch_size > 1:
         log("note: wav2vec2-base does not encode zero-padded items exactly; the reference uses batch_size 1")
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
-    aug = AugmentConfig(speed_range=tuple(cfg.speed_range))
-    if cfg.augment and hasattr(model.audio_encoder, "spec_augment"):
-        model.audio_encoder.spec_augment = SpecAugment(aug, seed=cfg.seed)
-
-    epoch, step, elapsed, best_val, best_epoch = 0, 0, 0.0, float("inf"), -1
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        epoch, step, elapsed = ckpt["epoch"], ckpt["step"], ckpt["elapsed_s"]
-        best_val, best_epoch = ckpt["best_val"], ckpt["best_epoch"]
-        log(f"resumed from {out / 'last.pt'}: epoch {epoch}, step {step}, {elapsed / 60:.1f} min used")
-    else:
-        (out / "train_log.jsonl").write_text("")
+    opt, aug, (epoch, step, elapsed, best_val, best_epoch) = prepare_optimizer(model, cfg, ckpt, out, log)
 
     data.topology.save(out / "topology.npz")
     meta = {"model": model_cfg.to_dict(), "train": cfg.to_dict(), "styles": data.style_names,

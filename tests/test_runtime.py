@@ -21,17 +21,10 @@ from runtime.animator import Animator  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def speechlike(seconds: float, seed: int = 0, sr: int = 16000) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    n = int(seconds * sr)
-    t = np.arange(n) / sr
-    f0 = 130 + 25 * np.sin(2 * np.pi * 0.4 * t)
-    ph = 2 * np.pi * np.cumsum(f0) / sr
-    voiced = sum(np.sin(k * ph) / k for k in range(1, 10))
-    rate = 4 + np.sin(2 * np.pi * 0.13 * t)
-    env = np.clip(np.sin(2 * np.pi * np.cumsum(rate) / sr), 0, None) ** 1.5
-    x = 0.3 * voiced * env + 0.01 * rng.standard_normal(n)
-    return x.astype(np.float32)
+def speechlike(seconds: float, seed: int = 0) -> np.ndarray:
+    """The speed benchmark's speech-like test signal, at 16 kHz."""
+    from benchmarks.speed import speechlike as bench_speechlike
+    return bench_speechlike(seconds, sr=16000, seed=seed)
 
 
 @pytest.fixture(scope="module")

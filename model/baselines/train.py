@@ -25,14 +25,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model.augment import AugmentConfig, SpecAugment, augment_example
+from model.augment import augment_example
 from model.baselines import build_baseline, decode_styles
 from model.baselines.config import BaselineConfig
 from model.config import ModelConfig, TrainConfig
 from model.data import CorpusData, batch_indices, collate, random_crop
 from model.losses import imitator_loss
 from model.phones import IGNORE, PHONES
-from model.train import _progress, _save, optimizer_step
+from model.train import _progress, _save, optimizer_step, prepare_optimizer
 
 DEFAULT_W_VEL = {"faceformer": 0.0, "voca": 10.0}
 
@@ -100,20 +100,7 @@ def train_baseline(kind: str, corpus: Path, out: Path, cfg: TrainConfig | None =
     model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles
     model_cfg.fps, model_cfg.sample_rate = data.fps, data.sample_rate
     model = build_baseline(model_cfg, baseline_cfg)
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
-    aug = AugmentConfig(speed_range=tuple(cfg.speed_range))
-    if cfg.augment and hasattr(model.audio_encoder, "spec_augment"):
-        model.audio_encoder.spec_augment = SpecAugment(aug, seed=cfg.seed)
-
-    epoch, step, elapsed, best_val, best_epoch = 0, 0, 0.0, float("inf"), -1
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        epoch, step, elapsed = ckpt["epoch"], ckpt["step"], ckpt["elapsed_s"]
-        best_val, best_epoch = ckpt["best_val"], ckpt["best_epoch"]
-        log(f"resumed from {out / 'last.pt'}: epoch {epoch}, step {step}, {elapsed / 60:.1f} min used")
-    else:
-        (out / "train_log.jsonl").write_text("")
+    opt, aug, (epoch, step, elapsed, best_val, best_epoch) = prepare_optimizer(model, cfg, ckpt, out, log)
 
     data.topology.save(out / "topology.npz")
     meta = {"kind": kind, "model": model_cfg.to_dict(), "baseline": baseline_cfg.to_dict(), "train": cfg.to_dict(),
