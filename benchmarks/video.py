@@ -2,20 +2,24 @@
 
 Ground truth: tracking/fixture.py renders the real astronaut photo (skimage) performing a test speaker's
 sentences (the articulatory rig in that speaker's style, on the default template) with mild head motion,
-h264 + aac, 30 fps, 512 px, muxed with the sentences' synthesised speech. A 20 s clip (sentences joined).
+h264 + aac, 30 fps, 512 px, muxed with the sentences' synthesised speech. A 20 s clip (sentences joined)
+per test speaker (``speakers``: how many of the corpus's test speakers, default all four).
 
 * tracking: correlation between the tracked and the known inner-lip gap (13-14) per frame (target >= 0.9),
-  mediapipe ms per frame, decode ms per frame, vertex errors after pose removal.
-* profile (only with a trained run at --run, default assets/default_model): adapt a profile from the
-  tracked video clip and one from the ground-truth mesh sequence of the same 20 s (model.adapt, default
-  AdaptConfig); score both on held-out sentences of the same speaker (re-animated the same way) with
-  face/metrics.py l2_lip_mm and lipsync_mm (target: the video profile within 25 % of the ground-truth
-  one). Predictions use each profile's own template (what the runtime serves) and, as a second row,
-  the ground-truth template (motion style only).
-  A third profile, `video_flat_depth`, is adapted from the tracked clip with its depth (z) motion removed
-  (the fixture cannot show depth), as a diagnostic.
-* upload_to_ready_s for the 20 s clip: the enrolment worker's own steps (service.worker: tracking, adapt
-  + export of the profile, runtime smoke test when an exported model exists), on this machine.
+  mediapipe ms per frame, flow ms per frame, vertex errors after pose removal, per axis. Two geometries:
+  ``lifted`` (what the service runs when the model ships an expression basis: 2-D pose, optical flow,
+  expression fit; tracking/lift.py) and ``mediapipe_3d`` (mediapipe's own 3-D landmarks, pose removed:
+  the service's fallback, and the first version of this pipeline).
+* profile (only with a trained run at --run, default assets/default_model): profiles adapted (model.adapt,
+  default AdaptConfig) from the tracked clip (both geometries) and from the ground-truth mesh of the same
+  20 s, scored on held-out sentences of the same speaker (re-animated the same way) with face/metrics.py
+  l2_lip_mm and lipsync_mm. Target: the video profile within 25 % of the ground-truth one.
+  Predictions use each profile's own template (what the runtime serves) and, as a second row, the
+  ground-truth template (motion style only). A diagnostic profile, ``true_motion_on_video_template``,
+  adapts from the *true* motion placed on the video's neutral-face estimate: how far the template
+  estimate alone keeps any motion tracker from the target.
+* upload_to_ready_s for the first speaker's clip: the enrolment worker's own steps (service.worker:
+  tracking, adapt + export of the profile, runtime smoke test when an exported model exists).
 
 Without a trained run those fields say so; no numbers are made up.
 """
@@ -36,14 +40,6 @@ DEFAULT_RUN = ROOT / "assets" / "default_model"
 CORPUS = ROOT / "data" / "corpus"
 
 
-def _test_speaker(corpus: Path) -> Optional[str]:
-    from corpus import format as cf
-    if not (corpus / "manifest.json").exists():
-        return None
-    test = cf.read_manifest(corpus).speakers_in("test")
-    return test[0].id if test else None
-
-
 def _is_run(path: Path) -> bool:
     return (path / "config.json").exists() and ((path / "best.pt").exists() or (path / "last.pt").exists())
 
@@ -54,15 +50,16 @@ def _lip_corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(lip_distance(a[:n], (13, 14)), lip_distance(b[:n], (13, 14)))[0, 1])
 
 
-def _profile_comparison(run: Path, tracked, truth, corpus: Path, speaker: str, used: list[str],
+def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: str, used: list[str],
                         n_eval: int, log, adapt_config=None) -> dict:
+    """clips: label -> (vertices, template) adapted with truth.audio; returns rows per template mode."""
     import torch
 
     from corpus import format as cf
+    from face.metrics import l2_lip_mm, lipsync_mm
     from face.topology import default_topology
     from model.adapt import ReferenceClip, adapt_profile
     from model.evaluate import _Predictor, _Seq
-    from face.metrics import l2_lip_mm, lipsync_mm
     from tracking.fixture import corpus_truth
 
     topo = default_topology()
@@ -72,44 +69,63 @@ def _profile_comparison(run: Path, tracked, truth, corpus: Path, speaker: str, u
         t = corpus_truth(corpus, speaker=speaker, names=[nm])
         evals.append(_Seq(speaker, nm, t.vertices, t.template, t.audio, None, np.zeros(0), np.zeros((0, 2))))
     pred = _Predictor(run)
-    rows, timings = {}, {}
-    with tempfile.TemporaryDirectory() as tmp:
-        flat = tracked.vertices.copy()
-        flat[..., 2] = tracked.template[None, :, 2]   # depth motion dropped (not visible in a 2D-warped fixture)
-        for label, clip in (("video", ReferenceClip(tracked.vertices, tracked.audio, tracked.template)),
-                            ("ground_truth", ReferenceClip(truth.vertices, truth.audio, truth.template)),
-                            ("video_flat_depth", ReferenceClip(flat, tracked.audio, tracked.template))):
-            t0 = time.perf_counter()
-            prof = adapt_profile(run, [clip], Path(tmp) / label, config=adapt_config)
-            timings[label] = time.perf_counter() - t0
-            style = torch.from_numpy(np.load(prof / "style.npy"))
-            tpl = np.load(prof / "template.npy")
-            with np.load(prof / "basis.npz") as z:
-                w, b = z["weight"], z["bias"]
-            for tname, use_own in (("own_template", True), ("gt_template", False)):
-                l2, ls = [], []
-                for s in evals:
-                    s2 = _Seq(s.speaker, s.name, s.vertices, tpl if use_own else s.template, s.audio, None,
-                              s.phones, s.phone_times)
-                    p = pred.predict(s2, style, w, b)
-                    l2.append(l2_lip_mm(p, s.vertices[: len(p)], topo.lip_vertices))
-                    ls.append(lipsync_mm(p, s.vertices[: len(p)], topo.lip_vertices))
-                rows.setdefault(tname, {})[label] = {"l2_lip_mm": float(np.mean(l2)), "lipsync_mm": float(np.mean(ls))}
-            log(f"profile from {label}: {rows['own_template'][label]} ({timings[label]:.1f} s)")
-        generic = pred.md.style(torch.full((pred.md.n_styles,), 1.0 / pred.md.n_styles))
+
+    def score(style, tpl=None, w=None, b=None):
         l2, ls = [], []
         for s in evals:
-            p = pred.predict(s, generic)
+            s2 = s if tpl is None else _Seq(s.speaker, s.name, s.vertices, tpl, s.audio, None, s.phones, s.phone_times)
+            p = pred.predict(s2, style, w, b)
             l2.append(l2_lip_mm(p, s.vertices[: len(p)], topo.lip_vertices))
             ls.append(lipsync_mm(p, s.vertices[: len(p)], topo.lip_vertices))
-        generic_row = {"l2_lip_mm": float(np.mean(l2)), "lipsync_mm": float(np.mean(ls))}
-    out = {"available": True, "run": str(run), "eval_sentences": names, "generic": generic_row, "adapt_s": timings}
+        return {"l2_lip_mm": float(np.mean(l2)), "lipsync_mm": float(np.mean(ls))}
+
+    rows, timings = {"own_template": {}, "gt_template": {}}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, (verts, tpl) in clips.items():
+            n = min(len(verts), len(truth.audio) * 30 // 16000)
+            t0 = time.perf_counter()
+            prof = adapt_profile(run, [ReferenceClip(verts[:n], truth.audio[: n * 16000 // 30], tpl)],
+                                 Path(tmp) / label, config=adapt_config)
+            timings[label] = time.perf_counter() - t0
+            style = torch.from_numpy(np.load(prof / "style.npy"))
+            own = np.load(prof / "template.npy")
+            with np.load(prof / "basis.npz") as z:
+                w, b = z["weight"], z["bias"]
+            rows["own_template"][label] = score(style, own, w, b)
+            rows["gt_template"][label] = score(style, None, w, b)
+            log(f"  profile from {label}: {rows['own_template'][label]} ({timings[label]:.1f} s)")
+        generic = score(pred.md.style(torch.full((pred.md.n_styles,), 1.0 / pred.md.n_styles)))
+    out = {"eval_sentences": names, "generic": generic, "adapt_s": timings}
     for tname, r in rows.items():
-        ratio = {m: r["video"][m] / r["ground_truth"][m] for m in ("l2_lip_mm", "lipsync_mm")}
-        ratio_flat = {m: r["video_flat_depth"][m] / r["ground_truth"][m] for m in ("l2_lip_mm", "lipsync_mm")}
-        out[tname] = {**r, "ratio_video_over_gt": ratio, "ratio_video_flat_depth_over_gt": ratio_flat,
-                      "within_25pct": bool(all(v <= 1.25 for v in ratio.values()))}
+        gt = r["ground_truth"]
+        out[tname] = {"rows": r, "ratio_over_ground_truth": {
+            label: {m: r[label][m] / gt[m] for m in ("l2_lip_mm", "lipsync_mm")} for label in r if label != "ground_truth"}}
     return out
+
+
+def _tracking_metrics(tracked, truth, lips) -> dict:
+    n = min(len(tracked.vertices), len(truth.vertices))
+    err = np.linalg.norm(tracked.vertices[:n] - truth.vertices[:n], axis=-1) * 1000
+    d_t = (tracked.vertices[:n] - tracked.template)[:, lips]
+    d_g = (truth.vertices[:n] - truth.template)[:, lips]
+    axes = {}
+    for k, ax in enumerate("xyz"):
+        x, y = d_g[..., k].ravel(), d_t[..., k].ravel()
+        axes[ax] = {"error_mm": float(np.abs(x - y).mean() * 1000), "true_std_mm": float(x.std() * 1000),
+                    "slope": float(x @ y / max(x @ x, 1e-18)), "corr": float(np.corrcoef(x, y)[0, 1])}
+    corr = _lip_corr(tracked.vertices, truth.vertices)
+    return {"lip_gap_correlation": corr, "meets_target": corr >= 0.9,
+            "mediapipe_ms_per_frame": tracked.info["track_ms_per_frame"],
+            "flow_ms_per_frame": tracked.info.get("flow_ms_per_frame", 0.0),
+            "decode_ms_per_frame": tracked.info["decode_ms_per_frame"],
+            "tracking_s": tracked.info["total_s"], "frames": int(len(tracked.vertices)),
+            "geometry": tracked.info.get("geometry"),
+            "mean_vertex_error_mm": float(err.mean()), "lip_vertex_error_mm": float(err[:, lips].mean()),
+            "template_error_mm": float(np.linalg.norm(tracked.template - truth.template, axis=-1).mean() * 1000),
+            "template_lip_error_mm": float(np.linalg.norm(tracked.template - truth.template, axis=-1)[lips].mean() * 1000),
+            "lost_share": tracked.info["lost_share"], "ipd_ratio": tracked.info.get("ipd_ratio"),
+            "lip_displacement_by_axis": axes,
+            "lip_displacement_error_mm": float(np.linalg.norm(d_t - d_g, axis=-1).mean() * 1000)}
 
 
 def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
@@ -138,7 +154,7 @@ def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
 
 def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
     from service import worker
-    model_dir = next((p for p in (run / "export", run) if (p / "metadata.json").exists()), None)
+    model_dir = _model_dir(run)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stages = {}
@@ -160,50 +176,79 @@ def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
     return {"stages": stages, "smoke_test": model_dir is not None}
 
 
+def _test_speakers(corpus: Path) -> list[str]:
+    from corpus import format as cf
+    if not (corpus / "manifest.json").exists():
+        return []
+    return [s.id for s in cf.read_manifest(corpus).speakers_in("test")]
+
+
+def _model_dir(run: Path) -> Optional[Path]:
+    return next((p for p in (run / "export", run) if (p / "metadata.json").exists()), None)
+
+
 def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" / "results", seconds: float = 20.0,
-                  corpus: Path = CORPUS, n_eval: int = 8, log=print, adapt_config=None) -> dict:
+                  corpus: Path = CORPUS, n_eval: int = 8, log=print, adapt_config=None, speakers: int = 4) -> dict:
+    from face.topology import default_topology
     from tracking.fixture import corpus_truth, make_fixture, tts_truth
+    from tracking.lift import load_basis
     from tracking.video import track_video
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    speaker = _test_speaker(corpus)
-    truth = corpus_truth(corpus, speaker=speaker, seconds=seconds) if speaker else tts_truth(seconds=seconds)
-    t0 = time.perf_counter()
-    video, _ = make_fixture(truth=truth)
-    gen_s = time.perf_counter() - t0
-    log(f"fixture {truth.source}: {len(truth.vertices) / 30:.1f} s, {len(video) / 1e6:.2f} MB in {gen_s:.1f} s")
-    t0 = time.perf_counter()
-    tracked = track_video(video)
-    track_s = time.perf_counter() - t0
-    n = min(len(tracked.vertices), len(truth.vertices))
-    err = np.linalg.norm(tracked.vertices[:n] - truth.vertices[:n], axis=-1) * 1000
-    from face.topology import default_topology
-    lips = default_topology().lip_vertices
-    corr = _lip_corr(tracked.vertices, truth.vertices)
-    d_t = (tracked.vertices[:n] - tracked.template)[:, lips]
-    d_g = (truth.vertices[:n] - truth.template)[:, lips]
-    axes = {}
-    for k, ax in enumerate("xyz"):
-        x, y = d_g[..., k].ravel(), d_t[..., k].ravel()
-        axes[ax] = {"error_mm": float(np.abs(x - y).mean() * 1000), "true_std_mm": float(x.std() * 1000),
-                    "slope": float(x @ y / max(x @ x, 1e-18)), "corr": float(np.corrcoef(x, y)[0, 1])}
-    tracking = {"lip_gap_correlation": corr, "target": 0.9, "meets_target": corr >= 0.9,
-                "mediapipe_ms_per_frame": tracked.info["track_ms_per_frame"],
-                "decode_ms_per_frame": tracked.info["decode_ms_per_frame"],
-                "tracking_s": track_s, "frames": int(len(tracked.vertices)),
-                "mean_vertex_error_mm": float(err.mean()), "lip_vertex_error_mm": float(err[:, lips].mean()),
-                "template_error_mm": float(np.linalg.norm(tracked.template - truth.template, axis=-1).mean() * 1000),
-                "lost_share": tracked.info["lost_share"], "metric_scale": tracked.info["metric_scale"],
-                "ipd_ratio": tracked.info.get("ipd_ratio"),
-                "lip_displacement_by_axis": axes,
-                "lip_displacement_error_mm": float(np.linalg.norm(d_t - d_g, axis=-1).mean() * 1000)}
-    log(f"tracking: lip-gap r = {corr:.3f}, mediapipe {tracking['mediapipe_ms_per_frame']:.1f} ms/frame")
     run = Path(run)
-    if _is_run(run) and speaker:
-        used = truth.source.split("/", 1)[1].split("+")
-        profile = _profile_comparison(run, tracked, truth, corpus, speaker, used, n_eval, log, adapt_config)
-        ready = _upload_to_ready(run, video, log, adapt_config)
+    model_dir = _model_dir(run)
+    basis = load_basis(model_dir) if model_dir is not None else None
+    lips = default_topology().lip_vertices
+    ids = _test_speakers(corpus)[:max(1, speakers)] or [None]
+    trained = _is_run(run) and ids[0] is not None
+    per_speaker, first_video, fixture = [], None, None
+    for spk in ids:
+        truth = corpus_truth(corpus, speaker=spk, seconds=seconds) if spk else tts_truth(seconds=seconds)
+        t0 = time.perf_counter()
+        video, _ = make_fixture(truth=truth)
+        gen_s = time.perf_counter() - t0
+        log(f"fixture {truth.source}: {len(truth.vertices) / 30:.1f} s, {len(video) / 1e6:.2f} MB in {gen_s:.1f} s")
+        if first_video is None:
+            first_video = video
+            fixture = {"source": truth.source, "seconds": len(truth.vertices) / 30, "size_px": 512, "fps": 30,
+                       "codec": "h264+aac", "head_motion": True, "generation_s": gen_s, "bytes": len(video)}
+        tracked = {"mediapipe_3d": track_video(video)}
+        if basis is not None:
+            tracked["lifted"] = track_video(video, basis=basis)
+        tracking = {k: _tracking_metrics(c, truth, lips) for k, c in tracked.items()}
+        for k, t in tracking.items():
+            log(f"  tracking ({k}): lip-gap r {t['lip_gap_correlation']:.3f}, lip error {t['lip_vertex_error_mm']:.2f} mm, "
+                f"motion error {t['lip_displacement_error_mm']:.2f} mm, template lips {t['template_lip_error_mm']:.2f} mm")
+        row = {"speaker": spk, "source": truth.source, "tracking": tracking}
+        if trained:
+            used = truth.source.split("/", 1)[1].split("+")
+            main = "lifted" if "lifted" in tracked else "mediapipe_3d"
+            n = min(len(tracked[main].vertices), len(truth.vertices))
+            clips = {"ground_truth": (truth.vertices, truth.template),
+                     **{f"video_{k}": (c.vertices, c.template) for k, c in tracked.items()},
+                     "true_motion_on_video_template": (truth.vertices[:n] - truth.template + tracked[main].template,
+                                                       tracked[main].template)}
+            row["profile"] = _profile_comparison(run, clips, truth, corpus, spk, used, n_eval, log, adapt_config)
+        per_speaker.append(row)
+
+    if trained:
+        labels = list(per_speaker[0]["profile"]["own_template"]["rows"])
+        summary = {}
+        for tname in ("own_template", "gt_template"):
+            mean_rows = {lab: {m: float(np.mean([r["profile"][tname]["rows"][lab][m] for r in per_speaker]))
+                               for m in ("l2_lip_mm", "lipsync_mm")} for lab in labels}
+            ratios = {lab: {m: mean_rows[lab][m] / mean_rows["ground_truth"][m] for m in ("l2_lip_mm", "lipsync_mm")}
+                      for lab in labels if lab != "ground_truth"}
+            summary[tname] = {"mean_rows": mean_rows, "ratio_of_means": ratios}
+        main_label = "video_lifted" if basis is not None else "video_mediapipe_3d"
+        r = summary["own_template"]["ratio_of_means"][main_label]
+        profile = {"available": True, "run": str(run), "main": main_label, "speakers": len(per_speaker),
+                   "summary": summary, "within_25pct": bool(all(v <= 1.25 for v in r.values())),
+                   "within_25pct_per_speaker": [bool(all(v <= 1.25 for v in
+                                                          p["profile"]["own_template"]["ratio_over_ground_truth"][main_label].values()))
+                                                for p in per_speaker]}
+        ready = _upload_to_ready(run, first_video, log, adapt_config)
         if adapt_config is not None:
             profile["adapt_config"] = ready["adapt_config"] = adapt_config.to_dict()
     else:
@@ -212,9 +257,10 @@ def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" /
         profile = {"available": False, "reason": why}
         ready = {"available": False, "reason": why, "target_s": 30.0}
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    res = {"fixture": {"source": truth.source, "seconds": len(truth.vertices) / 30, "size_px": 512, "fps": 30,
-                       "codec": "h264+aac", "head_motion": True, "generation_s": gen_s, "bytes": len(video)},
-           "tracking": tracking, "profile": profile, "upload_to_ready": ready,
+    first = per_speaker[0]["tracking"]
+    res = {"fixture": fixture, "tracking": first.get("lifted", first["mediapipe_3d"]),
+           "tracking_target": 0.9, "per_speaker": per_speaker, "profile": profile, "upload_to_ready": ready,
+           "expression_basis": None if basis is None else {"components": int(len(basis.std)), "source": basis.source},
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "loadavg_1m": load[0] if load else None,
                        "note": "timings on a shared machine are upper bounds when loadavg_1m exceeds the core count"},
            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -224,38 +270,43 @@ def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" /
 
 
 def _markdown(r: dict) -> str:
-    t, p, u, f = r["tracking"], r["profile"], r["upload_to_ready"], r["fixture"]
+    p, u, f = r["profile"], r["upload_to_ready"], r["fixture"]
     lines = ["# Video enrolment benchmark", "",
-             f"Fixture: `{f['source']}`, {f['seconds']:.1f} s, {f['size_px']} px, {f['fps']} fps, {f['codec']}, "
-             f"mild head motion (generated in {f['generation_s']:.1f} s). Machine: {r['machine']['cpus']} CPUs, "
-             f"load {r['machine']['loadavg_1m']}.", "",
-             "| tracking | value | target |", "|---|---|---|",
-             f"| inner-lip gap correlation (tracked vs known) | {t['lip_gap_correlation']:.3f} | >= 0.9 |",
-             f"| mediapipe per frame | {t['mediapipe_ms_per_frame']:.1f} ms | |",
-             f"| decode per frame | {t['decode_ms_per_frame']:.1f} ms | |",
-             f"| tracking total ({t['frames']} frames) | {t['tracking_s']:.1f} s | |",
-             f"| mean vertex error after pose removal | {t['mean_vertex_error_mm']:.2f} mm | |",
-             f"| lip vertex error | {t['lip_vertex_error_mm']:.2f} mm | |",
-             f"| neutral template error | {t['template_error_mm']:.2f} mm | |",
-             f"| lip displacement error (motion only) | {t['lip_displacement_error_mm']:.2f} mm | |", "",
-             "Lip displacement (frame minus template) tracked vs true, per axis: " + ", ".join(
-                 f"{a}: error {v['error_mm']:.2f} mm, true std {v['true_std_mm']:.2f} mm, slope {v['slope']:.2f}, "
-                 f"r {v['corr']:.2f}" for a, v in t["lip_displacement_by_axis"].items()) +
-             ". The fixture is a 2D warp of a photo, so depth (z: protrusion) is not visible in it; mediapipe's z "
-             "there is its learned prior.", ""]
+             f"Synthetic fixture: the astronaut photo warped by the rig's known motion, {f['seconds']:.1f} s per test "
+             f"speaker, {f['size_px']} px, {f['fps']} fps, {f['codec']}, mild head motion. Machine: "
+             f"{r['machine']['cpus']} CPUs, load {r['machine']['loadavg_1m']}. The fixture is a 2-D warp: depth is not "
+             "visible in it, and its motion is the same rig family the expression basis was learned from.", "",
+             "| speaker | geometry | lip-gap r | lip error mm | motion error mm | template lips mm | x slope | y slope | z slope | mediapipe ms/f | flow ms/f |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for row in r["per_speaker"]:
+        for g, t in row["tracking"].items():
+            a = t["lip_displacement_by_axis"]
+            lines.append(f"| {row['speaker']} | {g} | {t['lip_gap_correlation']:.3f} | {t['lip_vertex_error_mm']:.2f} | "
+                         f"{t['lip_displacement_error_mm']:.2f} | {t['template_lip_error_mm']:.2f} | {a['x']['slope']:.2f} | "
+                         f"{a['y']['slope']:.2f} | {a['z']['slope']:.2f} | {t['mediapipe_ms_per_frame']:.1f} | "
+                         f"{t['flow_ms_per_frame']:.1f} |")
+    lines += ["", "Slopes: tracked lip displacement regressed on the true one, per axis (1 = full motion seen).", ""]
     if p.get("available"):
-        lines += ["| profile learned from | l2_lip_mm | lipsync_mm |", "|---|---|---|"]
-        for tname in ("own_template", "gt_template"):
-            for label in ("video", "video_flat_depth", "ground_truth"):
-                row = p[tname][label]
-                lines.append(f"| {label} ({tname}) | {row['l2_lip_mm']:.3f} | {row['lipsync_mm']:.3f} |")
-        lines.append(f"| generic style | {p['generic']['l2_lip_mm']:.3f} | {p['generic']['lipsync_mm']:.3f} |")
-        lines += ["", f"Video within 25 % of ground truth (own template): {p['own_template']['within_25pct']} "
-                      f"(ratios {p['own_template']['ratio_video_over_gt']})", ""]
+        for tname, title in (("own_template", "each profile's own template (what the service serves)"),
+                             ("gt_template", "the true template (motion style only)")):
+            s = p["summary"][tname]
+            lines += [f"Profiles, predictions on {title}; mean over {p['speakers']} speakers, 8 held-out sentences each:", "",
+                      "| profile learned from | l2_lip_mm | lipsync_mm | ratio to ground truth (l2 / lipsync) |",
+                      "|---|---|---|---|"]
+            for lab, m in s["mean_rows"].items():
+                ratio = s["ratio_of_means"].get(lab)
+                rt = f"{ratio['l2_lip_mm']:.2f} / {ratio['lipsync_mm']:.2f}" if ratio else "1"
+                lines.append(f"| {lab} | {m['l2_lip_mm']:.3f} | {m['lipsync_mm']:.3f} | {rt} |")
+            lines.append("")
+        per = ", ".join(f"{row['speaker']}: " + " / ".join(
+            f"{v:.2f}" for v in row["profile"]["own_template"]["ratio_over_ground_truth"][p["main"]].values())
+            for row in r["per_speaker"])
+        lines += [f"Target (the {p['main']} profile within 25 % of the ground-truth one, own template, mean over "
+                  f"speakers): **{'met' if p['within_25pct'] else 'not met'}**. Per speaker (l2 / lipsync ratio): {per}.", ""]
     else:
         lines += [f"Profile comparison: not measured ({p['reason']}).", ""]
     if u.get("available"):
-        lines += [f"Upload to ready profile (20 s clip): {u['seconds']:.1f} s (target <= 30 s) {u['stages']}", ""]
+        lines += [f"Upload to ready profile ({f['seconds']:.0f} s clip): {u['seconds']:.1f} s (target <= 30 s) {u['stages']}", ""]
     else:
         lines += [f"Upload to ready profile: not measured ({u['reason']}).", ""]
     return "\n".join(lines)

@@ -189,12 +189,14 @@ def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Export
 def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", help="Trained run (config.json + best.pt) for the profile comparison and the upload-to-ready time; skipped (and said so) when missing."),
                 out: Path = typer.Option(Path("benchmarks/results"), help="Directory for video.json and video.md."),
                 seconds: float = typer.Option(20.0, help="Length of the synthetic enrolment clip."),
-                corpus: Path = typer.Option(Path("data/corpus"), help="Corpus whose first test speaker provides the sentences."),
+                corpus: Path = typer.Option(Path("data/corpus"), help="Corpus whose test speakers provide the sentences."),
+                speakers: int = typer.Option(4, min=1, help="How many of the corpus's test speakers get a fixture clip."),
                 n_eval: int = typer.Option(8, help="Held-out sentences for the profile comparison."),
                 stage1_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage1_steps (smoke runs only)."),
                 stage2_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage2_steps (smoke runs only).")):
-    """Video enrolment benchmark on the synthetic astronaut video (known ground truth): lip-gap correlation,
-    mediapipe cost, profile from video vs from the true mesh (l2_lip_mm, lipsync_mm), upload-to-ready time."""
+    """Video enrolment benchmark on synthetic astronaut videos (known ground truth), one per test speaker:
+    tracking accuracy (lifted and mediapipe-3-D geometry), profiles from video vs from the true mesh
+    (l2_lip_mm, lipsync_mm), upload-to-ready time."""
     from benchmarks.video import run_benchmark
     cfg = None
     if stage1_steps is not None or stage2_steps is not None:
@@ -202,7 +204,7 @@ def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", 
         over = {k: v for k, v in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps)) if v is not None}
         cfg = AdaptConfig.from_dict(over)
     res = run_benchmark(run=run, out_dir=out, seconds=seconds, corpus=corpus, n_eval=n_eval, log=typer.echo,
-                        adapt_config=cfg)
+                        adapt_config=cfg, speakers=speakers)
     t = res["tracking"]
     typer.echo(f"lip-gap r {t['lip_gap_correlation']:.3f}  mediapipe {t['mediapipe_ms_per_frame']:.1f} ms/frame  "
                f"profile: {'measured' if res['profile'].get('available') else 'not measured'}  -> {out / 'video.json'}")
@@ -297,6 +299,17 @@ def ship(run: Path = typer.Argument(..., help="Trained run directory."),
     """Package a run as the shipped default model: slim checkpoint, generic style chosen on val, ONNX export."""
     from model.ship import ship as run_ship
     run_ship(run, corpus, out, log=typer.echo)
+
+
+@app.command("expression-basis")
+def expression_basis(corpus: Path = typer.Option(..., "--corpus", help="Corpus whose training speakers' motion spans the basis."),
+                     model: Path = typer.Option(Path("assets/default_model/export"), "--model", help="Exported model directory to add expression_basis.npz to."),
+                     components: int = typer.Option(40, min=1, help="Principal components kept.")):
+    """Add the expression basis that video enrolment's 2-D -> 3-D lift uses to an exported model (`ship` does this)."""
+    from model.ship import add_expression_basis
+    if not (model / "metadata.json").exists():
+        raise typer.BadParameter(f"{model} is not an exported model directory (no metadata.json)")
+    add_expression_basis(model, corpus, components, log=typer.echo)
 
 
 if __name__ == "__main__":

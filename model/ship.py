@@ -6,6 +6,8 @@ shipped default model.
   reconstruction error on the *validation* speakers, whose voices are unheard in training; the test
   speakers are never looked at here.
 * The run is then exported to ONNX under OUT/export for the service and `imitator animate`.
+* The corpus's expression basis (PCA of the training speakers' motion, tracking/lift.py) goes beside
+  the ONNX files: video enrolment lifts 2-D landmarks to 3-D with it.
 """
 from __future__ import annotations
 
@@ -40,6 +42,27 @@ def best_generic_style(run: Path, corpus: Path, max_sequences: int = 80) -> tupl
     return int(np.argmin(errs)), errs.tolist()
 
 
+def add_expression_basis(model_dir: Path, corpus: Path, components: int = 40, log=print) -> Path:
+    """Write MODEL_DIR/expression_basis.npz from the corpus's training speakers and list its sha256 in
+    metadata.json, so video enrolment with this model uses the model-based lift."""
+    from export.onnx_export import sha256_file
+    from tracking.lift import BASIS_FILE, corpus_expression_basis
+
+    model_dir = Path(model_dir)
+    basis = corpus_expression_basis(corpus, components)
+    path = model_dir / BASIS_FILE
+    basis.save(path)
+    md_path = model_dir / "metadata.json"
+    if md_path.exists():
+        md = json.loads(md_path.read_text())
+        md.setdefault("files", {})[BASIS_FILE] = sha256_file(path)
+        md_path.write_text(json.dumps(md, indent=2))
+    var = basis.std ** 2
+    log(f"expression basis: {len(var)} components from {corpus} (train split), first 20 explain "
+        f"{var[:20].sum() / var.sum():.5f} of their variance -> {path}")
+    return path
+
+
 def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
     from export.onnx_export import export_model
 
@@ -62,6 +85,7 @@ def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
     (tmp / "config.json").write_text(json.dumps(meta, indent=2))
     log(f"generic style: {meta['styles'][k]} (val MSE {errs[k]:.3f} mm^2; mean over styles {np.mean(errs):.3f})")
     export_model(tmp, tmp / "export", which="best", style=k, progress=log)
+    add_expression_basis(tmp / "export", corpus, log=log)
     if out.exists():
         shutil.rmtree(out)
     tmp.replace(out)

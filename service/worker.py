@@ -85,16 +85,18 @@ def _track_video(path: Path, model_dir: Path, progress: Progress):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
     (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24."""
     from face.topology import Topology
+    from tracking.lift import load_basis
     from tracking.video import VideoError, track_video
 
     template = Topology.load(model_dir / "topology.npz").template
+    basis = load_basis(model_dir)   # absent (older models): mediapipe's own 3-D landmarks are used
     progress("decoding", 0.02)
 
     def on_progress(stage: str, frac: float) -> None:
         progress(stage, 0.02 + 0.22 * float(frac) if stage == "tracking" else 0.02)
 
     try:
-        clip = track_video(path, template=template, progress=on_progress)
+        clip = track_video(path, template=template, progress=on_progress, basis=basis)
     except VideoError as e:
         raise VideoProblem(e.code, e.title, str(e))
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})

@@ -59,6 +59,54 @@ def test_tracking_recovers_lip_motion(video, truth):
     assert clip.info["lost_share"] == 0.0
 
 
+def _lip_motion_error(clip, truth):
+    from face.topology import default_topology
+    lips = default_topology().lip_vertices
+    n = min(len(clip.vertices), len(truth.vertices))
+    d_t = (clip.vertices[:n] - clip.template)[:, lips]
+    d_g = (truth.vertices[:n] - truth.template)[:, lips]
+    return float(np.linalg.norm(d_t - d_g, axis=-1).mean())
+
+
+def test_lifted_geometry_follows_the_lips_better(video, truth):
+    """The shipped expression basis switches tracking to the model-based lift (2-D pose, optical flow,
+    expression fit), which must follow the known lip motion better than mediapipe's own 3-D landmarks."""
+    from face.topology import default_topology
+    from tracking.lift import load_basis
+    from tracking.video import track_video
+    basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
+    assert basis is not None, "the shipped model has no expression_basis.npz (imitator expression-basis)"
+    plain, lifted = track_video(video[0]), track_video(video[0], basis=basis)
+    assert "optical flow" in lifted.info["geometry"]["method"] and lifted.info["geometry"]["flow_accepted_share"] > 0.3
+    assert "mediapipe" in plain.info["geometry"]["method"]
+    n = min(len(truth.vertices), len(lifted.vertices))
+    r = np.corrcoef(lip_distance(lifted.vertices[:n], (13, 14)), lip_distance(truth.vertices[:n], (13, 14)))[0, 1]
+    assert r >= 0.9, r
+    e_plain, e_lifted = _lip_motion_error(plain, truth), _lip_motion_error(lifted, truth)
+    assert e_lifted < 0.9 * e_plain, (e_lifted, e_plain)
+    # depth of the neutral face is the model template's (a monocular video does not show it)
+    np.testing.assert_allclose(lifted.template[:, 2], default_topology().template[:, 2], atol=1e-6)
+
+
+def test_worker_uses_the_models_expression_basis(tmp_path, video):
+    import shutil
+    from face.topology import default_topology
+    from service.worker import _track_video
+    shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
+    src = tmp_path / "clip.video"
+    src.write_bytes(video[0])
+    with_basis, without = tmp_path / "with", tmp_path / "without"
+    for d in (with_basis, without):
+        d.mkdir()
+        shutil.copy2(shipped / "topology.npz", d / "topology.npz")
+    shutil.copy2(shipped / "expression_basis.npz", with_basis / "expression_basis.npz")
+    z_prior = default_topology().template[:, 2]
+    _, _, tpl_lifted = _track_video(src, with_basis, lambda s, f: None)
+    _, _, tpl_plain = _track_video(src, without, lambda s, f: None)
+    np.testing.assert_allclose(tpl_lifted[:, 2], z_prior, atol=1e-6)
+    assert np.abs(tpl_plain[:, 2] - z_prior).mean() > 1e-4     # mediapipe's own depth: not the template's
+
+
 def test_umeyama_exact():
     from tracking.video import umeyama
     rng = np.random.default_rng(0)

@@ -217,9 +217,10 @@ def _scaled_size(w: int, h: int, max_side: int) -> tuple[int, int]:
 
 
 def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = MAX_SIDE,
-                     max_seconds: float = 300.0, expected_duration: float = float("nan")):
+                     max_seconds: float = 300.0, expected_duration: float = float("nan"), flow=None):
     """One pass over the file: (times (N,), landmarks list (None where no face), faces per frame (N,),
-    audio 16 kHz (from the video's first frame), stats)."""
+    audio 16 kHz (from the video's first frame), stats). ``flow`` (a tracking.lift.FlowTracker) is fed
+    every frame's grey image and landmarks, so optical flow needs no second decoding pass."""
     import av
     from av.audio.resampler import AudioResampler
 
@@ -263,6 +264,10 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                     times.append(float(t))
                     nfaces.append(len(faces))
                     lms.append(_largest(faces) if faces else None)
+                    if flow is not None:
+                        t2 = time.perf_counter()
+                        flow.push(len(times) - 1, _grey(rgb), lms[-1])
+                        stats["flow_ms"] = stats.get("flow_ms", 0.0) + 1000 * (time.perf_counter() - t2)
                     if progress is not None:
                         # browser recordings often have no duration in the header: assume ~30 s
                         expect = expected_duration if np.isfinite(expected_duration) and expected_duration > 0 else 30.0
@@ -279,13 +284,22 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                 raise VideoError("invalid-video", f"the video could not be decoded ({e})", "Unreadable video")
             # a truncated tail (e.g. an interrupted browser recording): keep what decoded
             stats["truncated"] = str(e)
-        stats["decode_ms"] = 1000 * (time.perf_counter() - t_dec) - stats["track_ms"]
+        if flow is not None:
+            t2 = time.perf_counter()
+            flow.finish()
+            stats["flow_ms"] = stats.get("flow_ms", 0.0) + 1000 * (time.perf_counter() - t2)
+        stats["decode_ms"] = 1000 * (time.perf_counter() - t_dec) - stats["track_ms"] - stats.get("flow_ms", 0.0)
         stats["size"] = size
     audio = np.concatenate(audio_chunks).astype(np.float32) if audio_chunks else np.zeros(0, np.float32)
     if times and audio_t0 is not None:  # put the audio on the video's time line
         shift = int(round((times[0] - audio_t0) * SAMPLE_RATE))
         audio = audio[shift:] if shift >= 0 else np.concatenate([np.zeros(-shift, np.float32), audio])
     return np.asarray(times), lms, np.asarray(nfaces), audio, stats
+
+
+def _grey(rgb: np.ndarray) -> np.ndarray:
+    import cv2
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
 def _largest(faces: list[np.ndarray]) -> np.ndarray:
@@ -296,8 +310,13 @@ def _largest(faces: list[np.ndarray]) -> np.ndarray:
 
 def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[Progress] = None,
                 min_seconds: float = 3.0, max_seconds: float = 300.0, smooth_sigma: float = 0.0,
-                pose_sigma: float = POSE_SIGMA, ipd_scale: bool = False, max_side: int = MAX_SIDE) -> TrackedClip:
-    """Video bytes (or a path) -> TrackedClip in the model topology; raises VideoError."""
+                pose_sigma: float = POSE_SIGMA, ipd_scale: bool = False, max_side: int = MAX_SIDE,
+                basis=None, lift_config=None) -> TrackedClip:
+    """Video bytes (or a path) -> TrackedClip in the model topology; raises VideoError.
+
+    With an expression ``basis`` (tracking.lift.ExpressionBasis, shipped with the model) the 3-D motion
+    is the model-based lift (2-D pose, optical flow, expression fit: tracking/lift.py); without one it
+    is mediapipe's own 3-D landmarks after pose removal (``info["geometry"]`` says which)."""
     if template is None:
         from face.topology import default_topology
         template = default_topology().template
@@ -309,8 +328,13 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     if progress:
         progress("decoding", 0.0)
     info = probe(data, min_seconds=min_seconds, max_seconds=max_seconds)
+    flow = None
+    if basis is not None:
+        from tracking.lift import FlowTracker, LiftConfig
+        lift_config = lift_config or LiftConfig()
+        flow = FlowTracker(lift_config)
     times, lms, nfaces, audio, stats = decode_and_track(data, progress, max_side=max_side, max_seconds=max_seconds,
-                                                        expected_duration=info.duration_s)
+                                                        expected_duration=info.duration_s, flow=flow)
     n = len(times)
     if n == 0:
         raise VideoError("invalid-video", "the video has no decodable frames", "Unreadable video")
@@ -341,6 +365,19 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     # recorded but only applied on request: mediapipe's iris depth is biased by ~5% on our fixture.
     scale = ipd_ratio if ipd_scale and 0.75 < ipd_ratio < 1.33 else 1.0
     norm = norm[:, : mm.NUM_VERTICES] * scale
+    lifted = None
+    if basis is not None:
+        from tracking.lift import lift
+        t_lift = time.perf_counter()
+        k_of = {int(i): k for k, i in enumerate(idx)}
+        own = [lms[i][: mm.NUM_VERTICES, :2] for i in idx]
+        flow_xy = np.stack([flow.points.get(int(i), own[k]) for k, i in enumerate(idx)])
+        flow_ok = np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
+        flip = np.array([1.0, -1.0])          # image y down -> model axes y up (as image_to_model_axes)
+        lifted = lift(pts[:, : mm.NUM_VERTICES, :2], poses, template, basis, flow_xy * flip, flow_ok,
+                      k_of.get(int(flow.reference[0])) if flow.reference is not None else None, lift_config)
+        norm = lifted.vertices.astype(np.float64)
+        stats["lift_s"] = time.perf_counter() - t_lift
     # 30 fps on the video's own clock (lost frames interpolated between their neighbours)
     t0 = times[0]
     duration = float(times[-1] - t0) + (float(np.median(np.diff(times))) if n > 1 else 1.0 / FPS)
@@ -362,8 +399,10 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     audio = audio[: int(round(frames / FPS * SAMPLE_RATE))]
     if audio.size < frames / FPS * SAMPLE_RATE:
         audio = np.pad(audio, (0, int(round(frames / FPS * SAMPLE_RATE)) - audio.size))
-    tpl = neutral_template(verts)
+    tpl = lifted.template if lifted is not None else neutral_template(verts)
     info_d = {"source": info.__dict__, "frames_in": n, "frames_out": frames, "lost_share": lost,
+              "geometry": lifted.info if lifted is not None else {"method": "mediapipe 3-D landmarks, pose removed"},
+              "flow_ms_per_frame": stats.get("flow_ms", 0.0) / n, "lift_s": stats.get("lift_s", 0.0),
               "multi_face_share": multi, "metric_scale": scale, "ipd_ratio": ipd_ratio, "tracked_size": stats.get("size"),
               "track_ms_per_frame": stats["track_ms"] / n, "decode_ms_per_frame": stats["decode_ms"] / n,
               "total_s": time.perf_counter() - t_start}

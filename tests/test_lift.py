@@ -1,0 +1,177 @@
+"""tracking/lift.py: expression basis, 2-D pose, optical flow and the model-based lift, on data with
+known answers (rig motion projected into an image with a known pose)."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from face import mediapipe_mesh as mm
+from face.topology import default_topology
+from tracking.lift import (INNER_LIP, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
+                           fit_pose_2d, lift, upper_face_vertices)
+
+TOPO = default_topology()
+TPL = TOPO.template.astype(np.float64)
+LIPS = TOPO.lip_vertices
+
+
+def _rotation(yaw, pitch, roll):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_euler("yxz", [yaw, pitch, roll], degrees=True).as_matrix()
+
+
+def _image_pose(R, scale, shift):
+    """(3,4) image->template similarity for template->image p = scale R X + [shift, 0]."""
+    M = scale * R
+    Minv = np.linalg.inv(M)
+    t = np.array([shift[0], shift[1], 0.0])
+    return np.concatenate([Minv, (-Minv @ t)[:, None]], 1)
+
+
+def _project(X, pose):
+    Ai = np.linalg.inv(pose[:, :3])
+    return (X @ Ai.T - Ai @ pose[:, 3])[..., :2]
+
+
+@pytest.fixture(scope="module")
+def rig_motion():
+    """Random articulations of the rig: a training set for the basis and a separate test sequence."""
+    from face.rig import CONTROLS, Rig
+    rng = np.random.default_rng(0)
+    rig = Rig(TOPO.template)
+
+    def sample(n):
+        c = np.zeros((n, len(CONTROLS)))
+        c[:, :] = rng.uniform(-0.4, 0.8, c.shape) * (rng.random(c.shape) < 0.5)
+        return rig.deform(c).astype(np.float64) - TPL
+
+    return sample(400), sample(60)
+
+
+def test_expression_basis_is_the_pca_and_round_trips(tmp_path):
+    rng = np.random.default_rng(1)
+    dirs = np.linalg.qr(rng.normal(size=(30, 3)))[0].T            # 3 orthonormal directions in R^30
+    coef = rng.normal(size=(500, 3)) * np.array([3.0, 2.0, 0.5])
+    coef -= coef.mean(0)
+    d = (coef @ dirs).reshape(500, 10, 3) + 0.1
+    b = fit_expression_basis(d, components=5, source="unit")
+    assert b.components.shape == (5, 10, 3) and b.mean.shape == (10, 3)
+    np.testing.assert_allclose(b.mean, 0.1, atol=1e-9)
+    flat = b.components.reshape(5, -1)
+    np.testing.assert_allclose(flat @ flat.T, np.eye(5), atol=1e-9)
+    # the first three span the data; the last two carry (numerically) nothing
+    resid = (d.reshape(500, -1) - 0.1) - (d.reshape(500, -1) - 0.1) @ flat[:3].T @ flat[:3]
+    assert np.abs(resid).max() < 1e-9
+    assert b.std[0] > b.std[1] > b.std[2] > 100 * b.std[3]
+    b.save(tmp_path / "b.npz")
+    c = ExpressionBasis.load(tmp_path / "b.npz")
+    np.testing.assert_allclose(c.components, b.components, atol=1e-6)
+    assert c.source == "unit"
+
+
+def test_pose_from_2d_points_alone():
+    R = _rotation(8.0, -5.0, 3.0)
+    truth = _image_pose(R, 1800.0, (250.0, -260.0))
+    up = upper_face_vertices(TPL)
+    assert 150 < len(up) < 400 and TPL[up, 1].min() > TPL[2, 1]
+    rng = np.random.default_rng(2)
+    pts = _project(TPL, truth) + rng.normal(0, 0.3, (len(TPL), 2))
+    init = _image_pose(_rotation(0, 0, 0), 1700.0, (240.0, -250.0))       # a rough start
+    fitted = fit_pose_2d(pts[up], TPL[up], init)
+    reproj = np.linalg.norm(_project(TPL, fitted) - _project(TPL, truth), axis=-1)
+    assert reproj.max() < 0.5, reproj.max()                                  # pixels
+    # back-projection with the right depth returns the template's x/y
+    xy = back_project(_project(TPL, truth), truth, TPL[:, 2])
+    np.testing.assert_allclose(xy, TPL[:, :2], atol=1e-9)
+
+
+def _frames(motion, seed=0):
+    """Template + motion seen through slowly changing poses; landmarks = exact 2-D projections."""
+    rng = np.random.default_rng(seed)
+    poses, pts = [], []
+    for k, d in enumerate(motion):
+        R = _rotation(3 * np.sin(k / 9), 2 * np.sin(k / 13), np.sin(k / 7))
+        pose = _image_pose(R, 1800.0, (250 + 4 * np.sin(k / 5), -260.0))
+        poses.append(pose)
+        pts.append(_project(TPL + d, pose))
+    init = [p.copy() for p in poses]
+    for p in init:   # the 3-D similarity fit the lift starts from is only roughly right
+        p[:, 3] += rng.normal(0, 2e-4, 3)
+    return np.stack(pts), np.stack(init), np.stack(poses)
+
+
+def _closed_first(motion):
+    """Put a closed-mouth rest frame first, as the neutral-frame selection expects some."""
+    return np.concatenate([np.zeros((12,) + motion.shape[1:]), motion])
+
+
+def test_lift_recovers_depth_from_exact_landmarks(rig_motion):
+    train, test = rig_motion
+    basis = fit_expression_basis(train, components=20)
+    motion = _closed_first(test)
+    pts, init, _ = _frames(motion)
+    res = lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2))
+    got = res.vertices - res.template
+    err = np.linalg.norm(got[:, LIPS] - motion[:, LIPS], axis=-1).mean()
+    assert err < 0.3e-3, err                                   # < 0.3 mm, depth included
+    z_true, z_got = motion[:, LIPS, 2].ravel(), got[:, LIPS, 2].ravel()
+    assert np.corrcoef(z_true, z_got)[0, 1] > 0.95              # depth motion came from 2-D evidence
+    # the neutral face: x/y observed, depth from the prior template
+    np.testing.assert_allclose(res.template[:, 2], TPL[:, 2], atol=1e-7)
+    assert np.linalg.norm(res.template - TPL, axis=-1).mean() < 0.3e-3
+
+
+def test_flow_points_correct_under_read_landmarks(rig_motion):
+    """Landmarks that follow only 40 % of the motion (as mediapipe does at the mouth corners) plus exact
+    flow tracks for part of the vertices: the fit follows the flow, and the reference frame does not matter."""
+    train, test = rig_motion
+    basis = fit_expression_basis(train, components=20)
+    motion = _closed_first(test)
+    pts_true, init, poses = _frames(motion)
+    rest = np.stack([_project(TPL, p) for p in poses])
+    under = rest + 0.4 * (pts_true - rest)
+    rng = np.random.default_rng(3)
+    ok = rng.random(pts_true.shape[:2]) < 0.6
+    ok[:, INNER_LIP] = False
+    cfg = LiftConfig()
+
+    def lip_error(res):
+        return float(np.linalg.norm((res.vertices - res.template)[:, LIPS] - motion[:, LIPS], axis=-1).mean())
+
+    without = lip_error(lift(under, init, TPL, basis, config=cfg))
+    errors = []
+    for ref in (0, 30):      # a rest frame and an articulated one
+        flow = pts_true + (under[ref] - pts_true[ref])   # flow starts at the reference's (biased) landmarks
+        errors.append(lip_error(lift(under, init, TPL, basis, flow, ok, ref, cfg)))
+    assert max(errors) < 0.35 * without, (errors, without)
+    assert abs(errors[0] - errors[1]) < 0.3 * without, errors
+
+
+def test_flow_tracker_follows_texture_and_skips_the_inner_lip():
+    import cv2
+    rng = np.random.default_rng(4)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 2.0)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    base = rng.uniform(60, 196, (mm.NUM_VERTICES, 2)).astype(np.float32)
+    cfg = LiftConfig(reference_window=3)
+    tr = FlowTracker(cfg)
+    shifts = [(0.0, 0.0), (1.3, -0.7), (2.6, 1.9), (-3.2, 0.4)]
+    for k, (dx, dy) in enumerate(shifts):
+        M = np.float32([[1, 0, dx], [0, 1, dy]])
+        img = cv2.warpAffine(tex, M, (256, 256), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        lm = base + np.float32([dx, dy]) + rng.normal(0, 1.0, base.shape).astype(np.float32)   # noisy landmarks
+        if k == 0:       # the most closed frame becomes the reference
+            lm[mm.INNER_LIP_PAIR[1]] = lm[mm.INNER_LIP_PAIR[0]]
+        tr.push(k, img, lm)
+    tr.finish()
+    assert tr.reference[0] == 0 and set(tr.points) == {0, 1, 2, 3}
+    ref_lm = tr.reference[2]
+    for k, (dx, dy) in enumerate(shifts):
+        ok = tr.ok[k]
+        assert not ok[INNER_LIP].any()
+        assert ok.mean() > 0.8
+        err = np.linalg.norm(tr.points[k][ok] - (ref_lm[ok] + np.float32([dx, dy])), axis=-1)
+        # sub-pixel, while the landmarks handed in are 1 px noisy
+        assert np.median(err) < 0.1 and err.max() < 0.5, (k, np.median(err), err.max())

@@ -1,0 +1,292 @@
+"""Model-based lift of 2-D face landmarks to 3-D motion (the video enrolment's geometry step).
+
+mediapipe's landmarks are good in the image plane and poor in depth, and even in the image plane they
+follow the mouth's motion only partly (on the benchmark fixture its right mouth corner moves 0.14 of
+the true distance). Reading 3-D vertices straight off mediapipe therefore hands the adaptation the
+tracker's errors as "style". This module treats the video the way a 3DMM face tracker does:
+
+1. **Head pose from 2-D only.** A weak-perspective pose (rotation, scale, 2-D shift) fitted to the
+   upper face (everything above the nose base), with depth taken from the model's template, not from
+   mediapipe's z. Initialised from the 3-D similarity fit.
+2. **Neutral face.** x/y of the back-projected landmarks in the most-closed frames, depth from the
+   template (monocular video carries no usable depth for it).
+3. **Photometric motion (optical flow).** Pyramidal Lucas-Kanade from one closed-mouth reference
+   frame to every frame, forward-backward checked, at the landmark positions; the inner-lip contour is
+   left out (its texture vanishes when the mouth opens). Flow measures where texture moved, which the
+   landmark regressor does not.
+4. **Expression fit.** Per frame, the coefficients of a linear expression basis (PCA of the training
+   corpus's motion, shipped with the model as ``expression_basis.npz``) are the MAP fit to both the
+   landmarks (loose, sigma ~9 mm) and the accepted flow points (tight, ~0.35 mm) under a Gaussian
+   prior with the basis's variances. The output is template + basis motion: depth and the untracked
+   inner lip come from what the basis has learned goes with the observed motion.
+
+Honest limits: the basis spans the *synthetic* corpus's rig motion. On the fixture (also rig motion)
+that is a perfect fit; a real person's motion outside that span is lost, and a FLAME-based model would
+ship FLAME's expression basis instead. Flow on the fixture (a pure image warp) is close to ideal; on
+real skin and lips (shading, lip rolling) it is noisier, and the forward-backward check drops what it
+cannot follow.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from face import mediapipe_mesh as mm
+
+BASIS_FILE = "expression_basis.npz"
+
+
+@dataclass(frozen=True)
+class LiftConfig:
+    components: int = 20             # expression components used (99.99% of the corpus's motion variance)
+    landmark_sigma_mm: float = 9.0   # mediapipe landmarks: loose (systematic errors of several mm)
+    flow_sigma_mm: float = 0.35      # accepted flow points: tight
+    flow_window_px: int = 15
+    flow_max_fb_px: float = 1.0      # forward-backward disagreement above this: the point is not used
+    flow_min_eigen: float = 1e-3     # LK's texture test (cv2 minEigThreshold): flat skin is not tracked
+    neutral_share: float = 0.15      # share of most-closed frames that make the neutral face
+    reference_window: int = 30       # the flow reference is the most closed frame among the first ones
+
+
+@dataclass
+class ExpressionBasis:
+    mean: np.ndarray         # (V,3) mean displacement from the neutral template, metres
+    components: np.ndarray   # (K,V,3) orthonormal (flattened) directions
+    std: np.ndarray          # (K,) standard deviation of each coefficient, metres
+    source: str = ""
+
+    @property
+    def num_vertices(self) -> int:
+        return self.mean.shape[0]
+
+    def save(self, path: Path) -> None:
+        np.savez(path, mean=self.mean.astype(np.float32), components=self.components.astype(np.float32),
+                 std=self.std.astype(np.float32), source=np.array(self.source))
+
+    @classmethod
+    def load(cls, path: Path) -> "ExpressionBasis":
+        with np.load(path, allow_pickle=False) as z:
+            return cls(z["mean"].astype(np.float64), z["components"].astype(np.float64),
+                       z["std"].astype(np.float64), str(z["source"]) if "source" in z.files else "")
+
+
+def fit_expression_basis(displacements: np.ndarray, components: int = 40, source: str = "") -> ExpressionBasis:
+    """PCA of (N,V,3) displacements (frames minus their speaker's neutral template)."""
+    d = np.asarray(displacements, np.float64)
+    n, V = d.shape[:2]
+    flat = d.reshape(n, -1)
+    mean = flat.mean(0)
+    _, S, Vt = np.linalg.svd(flat - mean, full_matrices=False)
+    k = min(components, len(S))
+    return ExpressionBasis(mean.reshape(V, 3), Vt[:k].reshape(k, V, 3), S[:k] / np.sqrt(n), source)
+
+
+def corpus_expression_basis(corpus: Path, components: int = 40, stride: int = 3) -> ExpressionBasis:
+    """The expression basis of a corpus's *training* speakers (every ``stride``-th frame)."""
+    from corpus import format as cf
+    parts = [seq.vertices[::stride] - seq.template
+             for seq in cf.iter_sequences(Path(corpus), split="train", load_audio=False)]
+    if not parts:
+        raise ValueError(f"{corpus} has no training sequences to build an expression basis from")
+    return fit_expression_basis(np.concatenate(parts), components, source=f"{Path(corpus).name}: train split, PCA")
+
+
+def load_basis(model_dir: Path) -> Optional[ExpressionBasis]:
+    path = Path(model_dir) / BASIS_FILE
+    return ExpressionBasis.load(path) if path.exists() else None
+
+
+# ---------------------------------------------------------------- pose
+def upper_face_vertices(template: np.ndarray) -> np.ndarray:
+    """Vertices above the nose base (mediapipe vertex 2): rigid while speaking, and many of them."""
+    return np.flatnonzero(template[:, 1] > template[2, 1])
+
+
+def fit_pose_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarray) -> np.ndarray:
+    """Weak-perspective pose: the (3,4) similarity P with image point ~ (P^-1 applied to a template point)
+    [:2], fitted to 2-D points only. ``init`` is a (3,4) image->template similarity (the 3-D fit)."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    Ai = np.linalg.inv(init[:, :3])                 # template -> image
+    s0 = float(np.cbrt(np.linalg.det(Ai)))
+    t0 = -(Ai @ init[:, 3])
+    x0 = np.concatenate([Rotation.from_matrix(Ai / s0).as_rotvec(), [np.log(s0)], t0[:2]])
+    X = np.asarray(model_points, np.float64)
+    p = np.asarray(points_2d, np.float64)
+
+    def residual(x):
+        q = np.exp(x[3]) * X @ Rotation.from_rotvec(x[:3]).as_matrix().T
+        return (q[:, :2] + x[4:6] - p).ravel()
+
+    x = least_squares(residual, x0, method="lm").x
+    M = np.exp(x[3]) * Rotation.from_rotvec(x[:3]).as_matrix()
+    t = np.array([x[4], x[5], t0[2]])              # depth offset: unobservable, kept from the 3-D fit
+    Minv = np.linalg.inv(M)
+    return np.concatenate([Minv, (-Minv @ t)[:, None]], axis=1)
+
+
+def _projection(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(2,3) matrix and (2,) offset taking template points to image points for an image->template pose."""
+    Ai = np.linalg.inv(pose[:, :3])
+    return Ai[:2], -(Ai @ pose[:, 3])[:2]
+
+
+def back_project(points_2d: np.ndarray, pose: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Template-space x/y of image points given their template-space depth."""
+    M, o = _projection(pose)
+    rhs = points_2d - np.outer(depth, M[:, 2]) - o
+    return np.linalg.solve(M[:, :2], rhs.T).T
+
+
+# ---------------------------------------------------------------- optical flow
+class FlowTracker:
+    """Lucas-Kanade from one reference frame to every frame, at that frame's landmark positions.
+
+    Streaming: the first ``reference_window`` frames with a face are buffered, the most closed one
+    becomes the reference, then each frame is tracked as it arrives (nothing else is kept)."""
+
+    def __init__(self, config: LiftConfig):
+        self.cfg = config
+        self._buffer: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.reference: Optional[tuple[int, np.ndarray, np.ndarray]] = None
+        self.points: dict[int, np.ndarray] = {}      # frame index -> (468,2) tracked positions
+        self.ok: dict[int, np.ndarray] = {}          # frame index -> (468,) accepted
+
+    def push(self, index: int, gray: np.ndarray, landmarks: Optional[np.ndarray]) -> None:
+        if landmarks is None:
+            return
+        lm = np.asarray(landmarks[: mm.NUM_VERTICES, :2], np.float32)
+        if self.reference is None:
+            self._buffer.append((index, gray, lm))
+            if len(self._buffer) >= self.cfg.reference_window:
+                self._start()
+            return
+        self._track(index, gray, lm)
+
+    def finish(self) -> None:
+        if self.reference is None and self._buffer:
+            self._start()
+
+    def _start(self) -> None:
+        def gap(item):
+            lm = item[2]
+            width = np.linalg.norm(lm[mm.MOUTH_CORNERS[0]] - lm[mm.MOUTH_CORNERS[1]]) + 1e-6
+            return float(np.linalg.norm(lm[mm.INNER_LIP_PAIR[0]] - lm[mm.INNER_LIP_PAIR[1]]) / width)
+        self.reference = min(self._buffer, key=gap)
+        for index, gray, lm in self._buffer:
+            self._track(index, gray, lm)
+        self._buffer = []
+
+    def _track(self, index: int, gray: np.ndarray, lm: np.ndarray) -> None:
+        import cv2
+        _, ref_gray, ref_lm = self.reference
+        w = self.cfg.flow_window_px
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        p0 = ref_lm.reshape(-1, 1, 2)
+        # the frame's own landmarks are the initial guess: head motion and large openings stay in reach
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref_gray, gray, p0, lm.reshape(-1, 1, 2).copy(), winSize=(w, w),
+                                              maxLevel=3, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                              minEigThreshold=self.cfg.flow_min_eigen)
+        pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray, ref_gray, p1, p0.copy(), winSize=(w, w), maxLevel=3,
+                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                              minEigThreshold=self.cfg.flow_min_eigen)
+        fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=-1)
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.flow_max_fb_px)
+        ok[INNER_LIP] = False
+        self.points[index] = p1.reshape(-1, 2)
+        self.ok[index] = ok
+
+
+INNER_LIP = np.array(sorted(set(mm.INNER_UPPER + mm.INNER_LOWER)))
+
+
+# ---------------------------------------------------------------- the fit
+@dataclass
+class LiftResult:
+    vertices: np.ndarray    # (K,V,3) per tracked frame, template space, metres
+    template: np.ndarray    # (V,3) neutral face
+    poses: np.ndarray       # (K,3,4) image->template similarity per frame
+    info: dict
+
+
+def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray, basis: ExpressionBasis,
+         flow_points: Optional[np.ndarray] = None, flow_ok: Optional[np.ndarray] = None,
+         reference: Optional[int] = None, config: LiftConfig = LiftConfig()) -> LiftResult:
+    """points (K,V,2) landmark pixels in model axes (+y up) per tracked frame; init_poses (K,3,4) 3-D
+    similarity fits; flow_points/flow_ok (K,V,2)/(K,V) the flow tracks (same axes) from frame
+    ``reference`` (an index into the K frames)."""
+    cfg = config
+    T0 = np.asarray(prior_template, np.float64)
+    K, V = points.shape[:2]
+    if basis.num_vertices != V:
+        raise ValueError(f"expression basis has {basis.num_vertices} vertices, the landmarks {V}")
+    upper = upper_face_vertices(T0)
+    poses = np.stack([fit_pose_2d(points[k, upper], T0[upper], init_poses[k]) for k in range(K)])
+    proj = [_projection(p) for p in poses]
+    px_per_m = np.array([np.sqrt(abs(np.linalg.det(M[:, :2]))) for M, _ in proj])
+
+    # neutral face: x/y from the most closed frames, depth from the template
+    depth = T0[:, 2]
+    xy = np.stack([back_project(points[k], poses[k], depth) for k in range(K)])
+    gap = np.linalg.norm(xy[:, mm.INNER_LIP_PAIR[0]] - xy[:, mm.INNER_LIP_PAIR[1]], axis=-1)
+    closed = np.argsort(gap, kind="stable")[: max(1, int(round(cfg.neutral_share * K)))]
+    template = np.concatenate([np.median(xy[closed], axis=0), depth[:, None]], axis=1)
+
+    n = min(cfg.components, len(basis.std))
+    B = np.moveaxis(basis.components[:n], 0, -1)           # (V,3,n)
+    prior = np.diag(1.0 / basis.std[:n] ** 2)
+    base = template + basis.mean
+
+    def normal_equations(k, flow_mask=None, flow_target=None, anchor=None):
+        """Per frame: landmark system (A, a) incl. the prior, and the flow system (F, b) for the
+        motion relative to the reference frame."""
+        M, o = proj[k]
+        J = np.einsum("ij,vjn->vin", M, B)                  # (V,2,n) pixels per unit coefficient
+        s2 = (cfg.landmark_sigma_mm * 1e-3 * px_per_m[k]) ** 2
+        r = points[k] - (base @ M.T + o)
+        A = np.einsum("vin,vim->nm", J, J) / s2 + prior
+        a = np.einsum("vin,vi->n", J, r) / s2
+        if flow_mask is None:
+            return A, a, None, None
+        m = flow_mask
+        f2 = (cfg.flow_sigma_mm * 1e-3 * px_per_m[k]) ** 2
+        rf = flow_target[m] - (anchor[m] @ M.T + o)
+        return A, a, np.einsum("vin,vim->nm", J[m], J[m]) / f2, np.einsum("vin,vi->n", J[m], rf) / f2
+
+    use_flow = flow_points is not None and flow_ok is not None and reference is not None
+    coeffs = np.zeros((K, n))
+    if not use_flow:
+        for k in range(K):
+            A, a, _, _ = normal_equations(k)
+            coeffs[k] = np.linalg.solve(A, a)
+    else:
+        # A flow point is the texture under the reference frame's landmark: it starts where that landmark
+        # back-projects and moves by B (c_k - c_ref). c_ref (the reference frame's own expression) is
+        # solved jointly with the most closed frames (those the neutral face is made of) rather than from
+        # the reference's landmarks alone: one frame's landmark error would otherwise shift every frame's
+        # motion (measured: a bilabial-closure reference made the lip motion error 2.2x worse). Not from
+        # all frames either: mediapipe under-reads large motion, which would bias c_ref by the mean
+        # motion; near-closed frames have little motion to under-read.
+        anchor = np.concatenate([back_project(points[reference], poses[reference], depth), depth[:, None]], 1)
+        U, G, lhs, rhs = np.zeros((K, n)), np.zeros((K, n, n)), np.zeros((n, n)), np.zeros(n)
+        eye = np.eye(n)
+        closed_set = set(closed.tolist())
+        for k in range(K):
+            A, a, Fk, bk = normal_equations(k, flow_ok[k], flow_points[k], anchor)
+            H = A + Fk
+            U[k] = np.linalg.solve(H, a + bk)                # c_k = U_k + G_k c_ref
+            G[k] = np.linalg.solve(H, Fk)
+            if k in closed_set:
+                lhs += Fk @ (G[k] - eye)
+                rhs += bk - Fk @ U[k]
+        c_ref = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+        coeffs = U + np.einsum("knm,m->kn", G, c_ref)
+    verts = base[None] + np.einsum("vjn,kn->kvj", B, coeffs)
+    info = {"method": "2-D pose + expression-basis fit" + (" + optical flow" if use_flow else ""),
+            "components": n, "flow_accepted_share": float(np.mean(flow_ok)) if use_flow else 0.0,
+            "basis_source": basis.source}
+    return LiftResult(verts.astype(np.float32), template.astype(np.float32), poses, info)
