@@ -9,7 +9,7 @@ import pytest
 
 from face import mediapipe_mesh as mm
 from face.topology import default_topology
-from tracking.lift import (INNER_LIP, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
+from tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
                            fit_pose_2d, lift, upper_face_vertices)
 
 TOPO = default_topology()
@@ -149,7 +149,7 @@ def test_flow_points_correct_under_read_landmarks(rig_motion):
     assert abs(errors[0] - errors[1]) < 0.3 * without, errors
 
 
-def test_flow_tracker_follows_texture_and_skips_the_inner_lip():
+def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():
     import cv2
     rng = np.random.default_rng(4)
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 2.0)
@@ -170,7 +170,7 @@ def test_flow_tracker_follows_texture_and_skips_the_inner_lip():
     ref_lm = tr.reference[2]
     for k, (dx, dy) in enumerate(shifts):
         ok = tr.ok[k]
-        assert not ok[INNER_LIP].any()
+        assert not ok[NO_FLOW].any() and set(INNER_LIP) <= set(NO_FLOW) and 10 in NO_FLOW and 152 in NO_FLOW
         assert ok.mean() > 0.8
         err = np.linalg.norm(tr.points[k][ok] - (ref_lm[ok] + np.float32([dx, dy])), axis=-1)
         # sub-pixel, while the landmarks handed in are 1 px noisy

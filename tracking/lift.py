@@ -11,9 +11,11 @@ tracker's errors as "style". This module treats the video the way a 3DMM face tr
 2. **Neutral face.** x/y of the back-projected landmarks in the most-closed frames, depth from the
    template (monocular video carries no usable depth for it).
 3. **Photometric motion (optical flow).** Pyramidal Lucas-Kanade from one closed-mouth reference
-   frame to every frame, forward-backward checked, at the landmark positions; the inner-lip contour is
-   left out (its texture vanishes when the mouth opens). Flow measures where texture moved, which the
-   landmark regressor does not.
+   frame to every frame, forward-backward checked, at the landmark positions; the inner-lip contour
+   (its texture vanishes when the mouth opens) and the face's outline (the window straddles the
+   silhouette) are left out. Flow measures where texture moved, which the landmark regressor does not.
+   The head pose is refitted to the flow-tracked upper face (mediapipe's upper-face landmarks shift a
+   little with the jaw).
 4. **Expression fit.** Per frame, the coefficients of a linear expression basis (PCA of the training
    corpus's motion, shipped with the model as ``expression_basis.npz``) are the MAP fit to both the
    landmarks (loose, sigma ~9 mm) and the accepted flow points (tight, ~0.35 mm) under a Gaussian
@@ -49,6 +51,8 @@ class LiftConfig:
     flow_min_eigen: float = 1e-3     # LK's texture test (cv2 minEigThreshold): flat skin is not tracked
     neutral_share: float = 0.15      # share of most-closed frames that make the neutral face
     reference_window: int = 30       # the flow reference is the most closed frame among the first ones
+    pose_from_flow: bool = True      # head pose from the flow-tracked upper face where enough of it is tracked
+    min_pose_flow_points: int = 30
 
 
 @dataclass
@@ -105,28 +109,57 @@ def upper_face_vertices(template: np.ndarray) -> np.ndarray:
     return np.flatnonzero(template[:, 1] > template[2, 1])
 
 
-def fit_pose_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarray) -> np.ndarray:
-    """Weak-perspective pose: the (3,4) similarity P with image point ~ (P^-1 applied to a template point)
-    [:2], fitted to 2-D points only. ``init`` is a (3,4) image->template similarity (the 3-D fit)."""
-    from scipy.optimize import least_squares
+def fit_poses_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarray,
+                 weights: Optional[np.ndarray] = None, iterations: int = 10) -> np.ndarray:
+    """Weak-perspective head poses fitted to 2-D points only, all frames at once (damped Gauss-Newton).
+
+    points_2d (K,N,2) image points (model axes); model_points (N,3) or (K,N,3) template-space points;
+    init (K,3,4) image->template similarities (the 3-D fits); weights (K,N) (0 = unused point).
+    Returns (K,3,4) image->template similarities whose projection of the model points fits best."""
     from scipy.spatial.transform import Rotation
 
-    Ai = np.linalg.inv(init[:, :3])                 # template -> image
-    s0 = float(np.cbrt(np.linalg.det(Ai)))
-    t0 = -(Ai @ init[:, 3])
-    x0 = np.concatenate([Rotation.from_matrix(Ai / s0).as_rotvec(), [np.log(s0)], t0[:2]])
-    X = np.asarray(model_points, np.float64)
     p = np.asarray(points_2d, np.float64)
+    K, N = p.shape[:2]
+    X = np.broadcast_to(np.asarray(model_points, np.float64), (K, N, 3))
+    w = np.ones((K, N)) if weights is None else np.asarray(weights, np.float64)
+    w2 = np.repeat(w, 2, axis=1)                                      # (K,2N)
+    Ai = np.linalg.inv(init[:, :, :3])                               # template -> image
+    s0 = np.cbrt(np.linalg.det(Ai))
+    t0 = -np.einsum("kij,kj->ki", Ai, init[:, :, 3])
+    x = np.concatenate([Rotation.from_matrix(Ai / s0[:, None, None]).as_rotvec(), np.log(s0)[:, None],
+                        t0[:, :2]], axis=1)                          # (K,6)
 
     def residual(x):
-        q = np.exp(x[3]) * X @ Rotation.from_rotvec(x[:3]).as_matrix().T
-        return (q[:, :2] + x[4:6] - p).ravel()
+        R = Rotation.from_rotvec(x[:, :3]).as_matrix()
+        q = np.exp(x[:, 3])[:, None, None] * (X @ R[:, :2].transpose(0, 2, 1))
+        return (q + x[:, None, 4:6] - p).reshape(K, -1)
 
-    x = least_squares(residual, x0, method="lm").x
-    M = np.exp(x[3]) * Rotation.from_rotvec(x[:3]).as_matrix()
-    t = np.array([x[4], x[5], t0[2]])              # depth offset: unobservable, kept from the 3-D fit
+    eps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-3, 1e-3])
+    lam = np.full(K, 1e-3)
+    r = residual(x)
+    cost = (w2 * r ** 2).sum(1)
+    for _ in range(iterations):
+        J = np.stack([(residual(x + np.eye(6)[j] * eps[j]) - r) / eps[j] for j in range(6)], axis=-1)
+        Jw = J * w2[:, :, None]
+        H = Jw.transpose(0, 2, 1) @ J
+        g = (Jw.transpose(0, 2, 1) @ r[:, :, None])[..., 0]
+        H = H + lam[:, None, None] * np.diagonal(H, axis1=1, axis2=2)[:, :, None] * np.eye(6) + 1e-12 * np.eye(6)
+        x_new = x - np.linalg.solve(H, g[..., None])[..., 0]
+        r_new = residual(x_new)
+        c_new = (w2 * r_new ** 2).sum(1)
+        better = c_new < cost
+        x[better], r[better], cost[better] = x_new[better], r_new[better], c_new[better]
+        lam = np.where(better, lam * 0.3, lam * 10.0)
+    R = Rotation.from_rotvec(x[:, :3]).as_matrix()
+    M = np.exp(x[:, 3])[:, None, None] * R
+    t = np.concatenate([x[:, 4:6], t0[:, 2:]], axis=1)              # depth offset: unobservable, kept
     Minv = np.linalg.inv(M)
-    return np.concatenate([Minv, (-Minv @ t)[:, None]], axis=1)
+    return np.concatenate([Minv, -np.einsum("kij,kj->ki", Minv, t)[:, :, None]], axis=2)
+
+
+def fit_pose_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarray) -> np.ndarray:
+    """One frame of fit_poses_2d: (N,2) points, (N,3) model points, (3,4) initial pose."""
+    return fit_poses_2d(points_2d[None], model_points, init[None])[0]
 
 
 def _projection(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,12 +229,22 @@ class FlowTracker:
                                               minEigThreshold=self.cfg.flow_min_eigen)
         fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=-1)
         ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.flow_max_fb_px)
-        ok[INNER_LIP] = False
+        ok[NO_FLOW] = False
         self.points[index] = p1.reshape(-1, 2)
         self.ok[index] = ok
 
 
+def _mesh_outline() -> np.ndarray:
+    from collections import Counter
+    tris = mm.tessellation_triangles()
+    edges = Counter(tuple(sorted(e)) for t in tris for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])))
+    return np.array(sorted({v for e, c in edges.items() if c == 1 for v in e}))
+
+
 INNER_LIP = np.array(sorted(set(mm.INNER_UPPER + mm.INNER_LOWER)))
+# Not flow-tracked: the inner-lip contour (its texture vanishes when the mouth opens) and the mesh's
+# outline (a window there straddles the face's silhouette and follows the background half-way).
+NO_FLOW = np.union1d(INNER_LIP, _mesh_outline())
 
 
 # ---------------------------------------------------------------- the fit
@@ -225,7 +268,18 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
     if basis.num_vertices != V:
         raise ValueError(f"expression basis has {basis.num_vertices} vertices, the landmarks {V}")
     upper = upper_face_vertices(T0)
-    poses = np.stack([fit_pose_2d(points[k, upper], T0[upper], init_poses[k]) for k in range(K)])
+    poses = fit_poses_2d(points[:, upper], T0[upper], np.asarray(init_poses, np.float64))
+    use_flow = flow_points is not None and flow_ok is not None and reference is not None
+    if use_flow and cfg.pose_from_flow:
+        # mediapipe's upper-face landmarks shift a little with the jaw, and a pose fitted to them soaks
+        # up part of the mouth's motion; the texture there (flow) moves with the head only.
+        ref_points = np.concatenate([back_project(points[reference], poses[reference], T0[:, 2]),
+                                     T0[:, 2:]], axis=1)
+        ok = flow_ok[:, upper]
+        enough = ok.sum(1) >= cfg.min_pose_flow_points
+        if enough.any():
+            poses[enough] = fit_poses_2d(flow_points[enough][:, upper], ref_points[upper], poses[enough],
+                                         weights=ok[enough].astype(np.float64))
     proj = [_projection(p) for p in poses]
     px_per_m = np.array([np.sqrt(abs(np.linalg.det(M[:, :2]))) for M, _ in proj])
 
@@ -257,7 +311,6 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
         rf = flow_target[m] - (anchor[m] @ M.T + o)
         return A, a, np.einsum("vin,vim->nm", J[m], J[m]) / f2, np.einsum("vin,vi->n", J[m], rf) / f2
 
-    use_flow = flow_points is not None and flow_ok is not None and reference is not None
     coeffs = np.zeros((K, n))
     if not use_flow:
         for k in range(K):
