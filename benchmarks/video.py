@@ -297,6 +297,10 @@ def _markdown(r: dict) -> str:
                 ratio = s["ratio_of_means"].get(lab)
                 rt = f"{ratio['l2_lip_mm']:.2f} / {ratio['lipsync_mm']:.2f}" if ratio else "1"
                 lines.append(f"| {lab} | {m['l2_lip_mm']:.3f} | {m['lipsync_mm']:.3f} | {rt} |")
+            if tname == "gt_template":   # the generic style is scored on the true template
+                g = [row["profile"]["generic"] for row in r["per_speaker"]]
+                lines.append(f"| generic style (no enrolment) | {np.mean([x['l2_lip_mm'] for x in g]):.3f} | "
+                             f"{np.mean([x['lipsync_mm'] for x in g]):.3f} | |")
             lines.append("")
         per = ", ".join(f"{row['speaker']}: " + " / ".join(
             f"{v:.2f}" for v in row["profile"]["own_template"]["ratio_over_ground_truth"][p["main"]].values())

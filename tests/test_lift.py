@@ -175,3 +175,32 @@ def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():
         err = np.linalg.norm(tr.points[k][ok] - (ref_lm[ok] + np.float32([dx, dy])), axis=-1)
         # sub-pixel, while the landmarks handed in are 1 px noisy
         assert np.median(err) < 0.1 and err.max() < 0.5, (k, np.median(err), err.max())
+
+
+def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
+    """`imitator ship` / `imitator expression-basis`: the train split's motion PCA lands beside the ONNX
+    files with its sha256 in metadata.json, and the worker's loader finds it."""
+    import hashlib
+    import json
+
+    from corpus import format as cf
+    from model.ship import add_expression_basis
+    from model.testing import make_fake_corpus
+    from tracking.lift import BASIS_FILE, load_basis
+
+    corpus = make_fake_corpus(tmp_path / "corpus", n_train=2, n_val=1, n_test=1, seqs_per_speaker=2)
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    (model_dir / "metadata.json").write_text(json.dumps({"files": {}}))
+    path = add_expression_basis(model_dir, corpus, components=6, log=lambda *a: None)
+    meta = json.loads((model_dir / "metadata.json").read_text())
+    assert meta["files"][BASIS_FILE] == hashlib.sha256(path.read_bytes()).hexdigest()
+    basis = load_basis(model_dir)
+    train = [s for s in cf.iter_sequences(corpus, split="train", load_audio=False)]
+    assert basis.components.shape == (6,) + train[0].template.shape
+    # it spans the training motion (every 3rd frame was used; all frames are reconstructed closely)
+    d = np.concatenate([s.vertices - s.template for s in train]).reshape(-1, basis.components[0].size)
+    flat = basis.components.reshape(6, -1)
+    resid = (d - basis.mean.ravel()) - (d - basis.mean.ravel()) @ flat.T @ flat
+    assert np.abs(resid).mean() < 0.25 * np.abs(d - basis.mean.ravel()).mean()
+    assert load_basis(tmp_path) is None
