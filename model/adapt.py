@@ -7,7 +7,13 @@ reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz
    is the start point (and the "generic model" baseline reported in profile.json).
 3. Stage 1 trains only the 64-d style vector; stage 2 trains the style and the final basis
    Linear(64 -> V*3) (weight + bias). Everything else is frozen. Loss: MSE + 10 * velocity
-   (no lip term), errors in mm. Full-batch Adam steps over all adaptation clips.
+   + w_lip * lip term, errors in mm. Full-batch Adam steps over all adaptation clips.
+   The lip term is ours, not the paper's (its adaptation has none): training's lip term (Gaussian
+   weights around closures), on closures found in the reference mesh itself (`reference_closures`:
+   local minima of the inner-lip gap <= 1.5 mm). Without it, stage 2 trades closure frames for the
+   average fit and closure recall *falls* with more references (4 test speakers, 20 held-out sentences
+   each: 0.74 / 0.64 / 0.45 with 1 / 4 / 20 references); with w_lip = 10 it is 0.78 / 0.78 / 0.78, L2 lip
+   1.686 -> 1.680 (1 ref), 1.455 -> 1.446 (4), 1.410 -> 1.434 (20). `AdaptConfig(w_lip=0)` is the paper.
 4. Early stopping on held-out frames: with >= 2 clips the last clip is held out, with one clip
    the last 25% of its frames. The best held-out state of each stage is kept.
 
@@ -65,21 +71,44 @@ def load_reference(path: Path) -> ReferenceClip:
     return ReferenceClip(vertices=vertices, audio=audio, template=template)
 
 
+def _inner_lip_pair(run_dir: Path, meta: dict):
+    from face.topology import Topology
+    topo = run_dir / "topology.npz"
+    if not topo.exists():
+        raise ValueError(f"{run_dir} has no topology.npz; the adaptation lip term needs the inner-lip pair")
+    return Topology.load(topo).inner_lip_pair
+
+
 def estimate_template(vertices: np.ndarray) -> np.ndarray:
     """Neutral-face estimate when none is given: per-vertex median over frames."""
     return np.median(np.asarray(vertices, np.float32), axis=0).astype(np.float32)
 
 
+def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float = 1.5) -> np.ndarray:
+    """Closure frames of a reference clip from its own mesh: local minima (+-2 frames) of the inner-lip
+    gap that are at most ``max_gap_mm``. The reference shows where this person's lips meet, so no
+    aligner is needed (the training labels come from pocketsphinx because the *prediction* must learn
+    closures from audio; here the target is already there)."""
+    from face.topology import lip_distance
+    gap = lip_distance(np.asarray(vertices), tuple(int(i) for i in inner_lip_pair)) * 1000.0
+    T = len(gap)
+    padded = np.pad(gap, 2, mode="edge")
+    local_min = np.array([gap[t] <= padded[t:t + 5].min() for t in range(T)])
+    return np.flatnonzero(local_min & (gap <= max_gap_mm))
+
+
 def _pad(segments):
-    """segments: list of (vis (T,64), y (T,V,3), tpl (V,3)) -> batch tensors with a mask."""
+    """segments: list of (vis (T,64), y (T,V,3), tpl (V,3), lip weights (T,)) -> batch tensors with a mask."""
     T = max(s[0].shape[0] for s in segments)
     B, V = len(segments), segments[0][1].shape[1]
     vis, y = torch.zeros(B, T, segments[0][0].shape[1]), torch.zeros(B, T, V, 3)
     mask = torch.zeros(B, T, dtype=torch.bool)
-    for i, (v, yy, _) in enumerate(segments):
+    lip_w = torch.zeros(B, T)
+    for i, (v, yy, _, w) in enumerate(segments):
         vis[i, :len(v)], y[i, :len(v)], mask[i, :len(v)] = v, torch.as_tensor(yy), True
+        lip_w[i, :len(v)] = torch.as_tensor(w)
     tpl = torch.stack([torch.as_tensor(s[2]) for s in segments])
-    return vis, y, tpl, mask
+    return vis, y, tpl, mask, lip_w
 
 
 def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
@@ -99,8 +128,9 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
     V = md.num_vertices
     sr, fps = model.cfg.sample_rate, model.cfg.fps
 
-    # 1. viseme features, once
-    segs, template_source, seconds = [], [], 0.0
+    # 1. viseme features (once) and, with a lip term, the references' own closures
+    inner_pair = _inner_lip_pair(run_dir, meta) if cfg.w_lip > 0 else None
+    segs, template_source, seconds, n_closures = [], [], 0.0, 0
     with torch.no_grad():
         for i, c in enumerate(clips):
             verts = np.asarray(c.vertices, np.float32)
@@ -110,7 +140,12 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             tpl = np.asarray(c.template, np.float32) if c.template is not None else estimate_template(verts)
             template_source.append("given" if c.template is not None else "median")
             audio = torch.from_numpy(fit_audio(c.audio, T, sr, fps))[None]
-            segs.append((model.visemes(audio, T)[0], verts, tpl))
+            lip_w = np.zeros(T, np.float32)
+            if inner_pair is not None:
+                from corpus.labelling import gaussian_weights
+                closures = reference_closures(verts, inner_pair, cfg.closure_gap_mm)
+                lip_w, n_closures = gaussian_weights(T, closures), n_closures + len(closures)
+            segs.append((model.visemes(audio, T)[0], verts, tpl, lip_w))
             seconds += T / fps
             progress("visemes", (i + 1) / len(clips))
     t_vis = time.time() - t_start
@@ -119,22 +154,23 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
         fit, held = segs[:-1], segs[-1:]
         holdout = "last clip"
     else:
-        v, y, tpl = segs[0]
+        v, y, tpl, w = segs[0]
         cut = max(2, int(round(v.shape[0] * (1 - cfg.holdout_fraction))))
         if v.shape[0] - cut < 2:
             fit, held = segs, segs
             holdout = "none (clip too short; early stopping on the fitting frames)"
         else:
-            fit, held = [(v[:cut], y[:cut], tpl)], [(v[cut:], y[cut:], tpl)]
+            fit, held = [(v[:cut], y[:cut], tpl, w[:cut])], [(v[cut:], y[cut:], tpl, w[cut:])]
             holdout = f"last {cfg.holdout_fraction:.0%} of frames"
     fit_b, held_b = _pad(fit), _pad(held)
 
     def loss_on(batch, style, weight, bias):
-        vis, y, tpl, mask = batch
+        vis, y, tpl, mask, lip_w = batch
         coef = md.coefficients(vis, style)
         disp = F.linear(coef, weight, bias).view(*coef.shape[:2], V, 3)
         pred = tpl.unsqueeze(1) + disp
-        return imitator_loss(pred, y, mask, None, cfg.w_mse, cfg.w_vel, 0.0, cfg.loss_scale)["total"]
+        return imitator_loss(pred, y, mask, lip_w if cfg.w_lip > 0 else None, cfg.w_mse, cfg.w_vel, cfg.w_lip,
+                             cfg.loss_scale)["total"]
 
     W0, b0 = md.basis.weight.detach().clone(), md.basis.bias.detach().clone()
     # 2. initial style: the training style that fits the reference best
@@ -199,10 +235,12 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
         "topology": meta.get("topology"), "num_vertices": V,
         "n_clips": len(clips), "seconds": round(seconds, 3), "holdout": holdout,
         "template_source": template_source,
+        "lip_term": {"weight": cfg.w_lip, "reference_closures": n_closures} if cfg.w_lip > 0 else None,
         "init_style": {"index": k0, "name": styles[k0] if k0 < len(styles) else str(k0),
                        "losses": init_losses},
         "losses": {"generic": generic, "stage1": st1, "stage2": st2,
-                   "units": "total = MSE + 10 * velocity, errors in mm (mm^2)"},
+                   "units": f"total = MSE + {cfg.w_vel:g} * velocity" + (f" + {cfg.w_lip:g} * lip" if cfg.w_lip > 0 else "")
+                            + ", errors in mm (mm^2)"},
         "timings": {"visemes_s": round(t_vis, 3), "stage1_s": round(t_stage1, 3), "stage2_s": round(t_stage2, 3),
                     "total_s": round(time.time() - t_start, 3)},
         "config": cfg.to_dict(),
