@@ -107,3 +107,34 @@ def test_cli_adapt(run, tmp_path):
     assert res.exit_code == 0, res.output
     info = json.loads((tmp_path / "prof" / "profile.json").read_text())
     assert info["n_clips"] == 2
+
+
+def test_reference_closures_are_the_low_local_minima_of_the_lip_gap():
+    from model.adapt import reference_closures
+    T, pair = 40, (0, 1)
+    gap_mm = np.full(T, 8.0)
+    for c, g in ((5, 0.2), (14, 1.4), (25, 3.0), (33, 0.0)):      # 25 is a minimum but not closed
+        gap_mm[c - 2:c + 3] = [6.0, 4.5, g, 4.5, 6.0]
+    v = np.zeros((T, 2, 3))
+    v[:, 1, 1] = gap_mm / 1000.0
+    assert reference_closures(v, pair, max_gap_mm=1.5).tolist() == [5, 14, 33]
+    assert reference_closures(v, pair, max_gap_mm=3.5).tolist() == [5, 14, 25, 33]
+
+
+def test_lip_term_uses_the_references_closures(run, tmp_path):
+    from face.topology import Topology
+    from model.adapt import reference_closures
+    run_dir, refs = run
+    clips = [load_reference(p) for p in refs]
+    pair = Topology.load(run_dir / "topology.npz").inner_lip_pair
+    gap = 1000.0      # the fake corpus's lips need not seal: count every local minimum of the gap
+    expected = sum(len(reference_closures(c.vertices, pair, gap)) for c in clips)
+    assert expected > 0
+    base = dict(threads=1, stage1_steps=40, stage2_steps=40, closure_gap_mm=gap)
+    with_lip = adapt_profile(run_dir, clips, tmp_path / "lip", config=AdaptConfig(w_lip=50.0, **base))
+    without = adapt_profile(run_dir, clips, tmp_path / "nolip", config=AdaptConfig(w_lip=0.0, **base))
+    info = json.loads((with_lip / "profile.json").read_text())
+    assert info["lip_term"] == {"weight": 50.0, "reference_closures": expected}
+    assert "50 * lip" in info["losses"]["units"]
+    assert json.loads((without / "profile.json").read_text())["lip_term"] is None
+    assert np.abs(np.load(with_lip / "style.npy") - np.load(without / "style.npy")).max() > 1e-5
