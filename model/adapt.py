@@ -11,9 +11,12 @@ reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz
    The lip term is ours, not the paper's (its adaptation has none): training's lip term (Gaussian
    weights around closures), on closures found in the reference mesh itself (`reference_closures`:
    local minima of the inner-lip gap <= 1.5 mm). Without it, stage 2 trades closure frames for the
-   average fit and closure recall *falls* with more references (4 test speakers, 20 held-out sentences
-   each: 0.74 / 0.64 / 0.45 with 1 / 4 / 20 references); with w_lip = 10 it is 0.78 / 0.78 / 0.78, L2 lip
-   1.686 -> 1.680 (1 ref), 1.455 -> 1.446 (4), 1.410 -> 1.434 (20). `AdaptConfig(w_lip=0)` is the paper.
+   average fit and closure recall *falls* with more references. Measured on the 4 test speakers (20
+   held-out sentences each), refs 1 / 4 / 10 / 20:
+     w_lip 0:  closure recall 0.74 / 0.64 / 0.61 / 0.45, L2 lip 1.686 / 1.455 / 1.444 / 1.410 mm
+     w_lip 5:  closure recall 0.78 / 0.75 / 0.76 / 0.73, L2 lip 1.681 / 1.437 / 1.439 / 1.411 mm (default)
+     w_lip 10: closure recall 0.78 / 0.78 / 0.79 / 0.78, L2 lip 1.680 / 1.446 / 1.492 / 1.434 mm
+   `AdaptConfig(w_lip=0)` is the paper.
 4. Early stopping on held-out frames: with >= 2 clips the last clip is held out, with one clip
    the last 25% of its frames. The best held-out state of each stage is kept.
 

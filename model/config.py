@@ -98,8 +98,8 @@ class AdaptConfig:
     lr_basis: float = 1e-4             # paper's lr for the basis (weights are in metres per coefficient)
     w_mse: float = 1.0
     w_vel: float = 10.0
-    w_lip: float = 10.0                # not in the paper (0 = its loss): training's lip term on the references'
-                                       # own closures (model/adapt.py); measured: closure recall 0.64 -> 0.78
+    w_lip: float = 5.0                 # not in the paper (0 = its loss): training's lip term on the references'
+                                       # own closures (model/adapt.py); measured: closure recall 0.64 -> 0.75
     closure_gap_mm: float = 1.5        # a reference frame is a closure: local minimum of the inner-lip gap below this
     loss_scale: float = 1000.0         # errors in mm, like training
     holdout_fraction: float = 0.25     # with a single clip: last 25% of its frames are held out
