@@ -82,6 +82,16 @@ def test_pose_from_2d_points_alone():
     fitted = fit_pose_2d(pts[up], TPL[up], init)
     reproj = np.linalg.norm(_project(TPL, fitted) - _project(TPL, truth), axis=-1)
     assert reproj.max() < 0.5, reproj.max()                                  # pixels
+    # many frames at once (chunked) give the same poses as one at a time
+    import tracking.lift as lift_module
+    many = np.repeat(pts[up][None], 5, axis=0)
+    old_chunk = lift_module.POSE_CHUNK
+    try:
+        lift_module.POSE_CHUNK = 2
+        chunked = lift_module.fit_poses_2d(many, TPL[up], np.repeat(init[None], 5, axis=0))
+    finally:
+        lift_module.POSE_CHUNK = old_chunk
+    np.testing.assert_allclose(chunked, np.repeat(fitted[None], 5, axis=0), atol=1e-9)
     # back-projection with the right depth returns the template's x/y
     xy = back_project(_project(TPL, truth), truth, TPL[:, 2])
     np.testing.assert_allclose(xy, TPL[:, :2], atol=1e-9)

@@ -39,6 +39,7 @@ import numpy as np
 from face import mediapipe_mesh as mm
 
 BASIS_FILE = "expression_basis.npz"
+POSE_CHUNK = 1024   # frames per batched pose fit
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,12 @@ def fit_poses_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarr
 
     p = np.asarray(points_2d, np.float64)
     K, N = p.shape[:2]
+    if K > POSE_CHUNK:   # bounded memory for long clips (the Jacobian is K x 2N x 6)
+        X_all = np.asarray(model_points, np.float64)
+        return np.concatenate([
+            fit_poses_2d(p[i:i + POSE_CHUNK], X_all if X_all.ndim == 2 else X_all[i:i + POSE_CHUNK],
+                         init[i:i + POSE_CHUNK], None if weights is None else weights[i:i + POSE_CHUNK], iterations)
+            for i in range(0, K, POSE_CHUNK)])
     X = np.broadcast_to(np.asarray(model_points, np.float64), (K, N, 3))
     w = np.ones((K, N)) if weights is None else np.asarray(weights, np.float64)
     w2 = np.repeat(w, 2, axis=1)                                      # (K,2N)
