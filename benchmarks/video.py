@@ -13,7 +13,8 @@ per test speaker (``speakers``: how many of the corpus's test speakers, default 
 * profile (only with a trained run at --run, default assets/default_model): profiles adapted (model.adapt,
   default AdaptConfig) from the tracked clip (both geometries) and from the ground-truth mesh of the same
   20 s, scored on held-out sentences of the same speaker (re-animated the same way) with face/metrics.py
-  l2_lip_mm and lipsync_mm. Target: the video profile within 25 % of the ground-truth one.
+  l2_lip_mm and lipsync_mm (and closure recall against the sentences' pocketsphinx labels). Target: the
+  video profile within 25 % of the ground-truth one.
   Predictions use each profile's own template (what the runtime serves) and, as a second row, the
   ground-truth template (motion style only). A diagnostic profile, ``true_motion_on_video_template``,
   adapts from the *true* motion placed on the video's neutral-face estimate: how far the template
@@ -56,7 +57,7 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
     import torch
 
     from corpus import format as cf
-    from face.metrics import l2_lip_mm, lipsync_mm
+    from face.metrics import closure_recall, l2_lip_mm, lipsync_mm
     from face.topology import default_topology
     from model.adapt import ReferenceClip, adapt_profile
     from model.evaluate import _Predictor, _Seq
@@ -67,17 +68,22 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
     evals = []
     for nm in names:
         t = corpus_truth(corpus, speaker=speaker, names=[nm])
-        evals.append(_Seq(speaker, nm, t.vertices, t.template, t.audio, None, np.zeros(0), np.zeros((0, 2))))
+        # the re-animation keeps the sentence's phone timing, so its pocketsphinx closure labels still apply
+        labels = cf.read_sequence(corpus, speaker, nm, load_audio=False).closure_frames
+        evals.append(_Seq(speaker, nm, t.vertices, t.template, t.audio, labels, np.zeros(0), np.zeros((0, 2))))
     pred = _Predictor(run)
 
     def score(style, tpl=None, w=None, b=None):
-        l2, ls = [], []
+        l2, ls, cr = [], [], []
         for s in evals:
             s2 = s if tpl is None else _Seq(s.speaker, s.name, s.vertices, tpl, s.audio, None, s.phones, s.phone_times)
             p = pred.predict(s2, style, w, b)
             l2.append(l2_lip_mm(p, s.vertices[: len(p)], topo.lip_vertices))
             ls.append(lipsync_mm(p, s.vertices[: len(p)], topo.lip_vertices))
-        return {"l2_lip_mm": float(np.mean(l2)), "lipsync_mm": float(np.mean(ls))}
+            if s.closure_frames is not None and len(s.closure_frames):
+                cr.append(closure_recall(p, s.closure_frames, topo.inner_lip_pair))
+        return {"l2_lip_mm": float(np.mean(l2)), "lipsync_mm": float(np.mean(ls)),
+                "closure_recall": float(np.nanmean(cr)) if cr else None}
 
     rows, timings = {"own_template": {}, "gt_template": {}}, {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -101,6 +107,11 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
         out[tname] = {"rows": r, "ratio_over_ground_truth": {
             label: {m: r[label][m] / gt[m] for m in ("l2_lip_mm", "lipsync_mm")} for label in r if label != "ground_truth"}}
     return out
+
+
+def _mean_or_none(values):
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
 
 
 def _tracking_metrics(tracked, truth, lips) -> dict:
@@ -236,8 +247,8 @@ def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" /
         labels = list(per_speaker[0]["profile"]["own_template"]["rows"])
         summary = {}
         for tname in ("own_template", "gt_template"):
-            mean_rows = {lab: {m: float(np.mean([r["profile"][tname]["rows"][lab][m] for r in per_speaker]))
-                               for m in ("l2_lip_mm", "lipsync_mm")} for lab in labels}
+            mean_rows = {lab: {m: _mean_or_none([r["profile"][tname]["rows"][lab].get(m) for r in per_speaker])
+                               for m in ("l2_lip_mm", "lipsync_mm", "closure_recall")} for lab in labels}
             ratios = {lab: {m: mean_rows[lab][m] / mean_rows["ground_truth"][m] for m in ("l2_lip_mm", "lipsync_mm")}
                       for lab in labels if lab != "ground_truth"}
             summary[tname] = {"mean_rows": mean_rows, "ratio_of_means": ratios}
@@ -290,17 +301,22 @@ def _markdown(r: dict) -> str:
         for tname, title in (("own_template", "each profile's own template (what the service serves)"),
                              ("gt_template", "the true template (motion style only)")):
             s = p["summary"][tname]
-            lines += [f"Profiles, predictions on {title}; mean over {p['speakers']} speakers, 8 held-out sentences each:", "",
-                      "| profile learned from | l2_lip_mm | lipsync_mm | ratio to ground truth (l2 / lipsync) |",
-                      "|---|---|---|---|"]
+            n_sent = len(r["per_speaker"][0]["profile"]["eval_sentences"])
+            lines += [f"Profiles, predictions on {title}; mean over {p['speakers']} speakers, {n_sent} held-out "
+                      "sentences each:", "",
+                      "| profile learned from | l2_lip_mm | lipsync_mm | ratio to ground truth (l2 / lipsync) | closure recall |",
+                      "|---|---|---|---|---|"]
             for lab, m in s["mean_rows"].items():
                 ratio = s["ratio_of_means"].get(lab)
                 rt = f"{ratio['l2_lip_mm']:.2f} / {ratio['lipsync_mm']:.2f}" if ratio else "1"
-                lines.append(f"| {lab} | {m['l2_lip_mm']:.3f} | {m['lipsync_mm']:.3f} | {rt} |")
+                cr = f"{m['closure_recall']:.2f}" if m.get("closure_recall") is not None else "-"
+                lines.append(f"| {lab} | {m['l2_lip_mm']:.3f} | {m['lipsync_mm']:.3f} | {rt} | {cr} |")
             if tname == "gt_template":   # the generic style is scored on the true template
                 g = [row["profile"]["generic"] for row in r["per_speaker"]]
+                gcr = _mean_or_none([x.get("closure_recall") for x in g])
                 lines.append(f"| generic style (no enrolment) | {np.mean([x['l2_lip_mm'] for x in g]):.3f} | "
-                             f"{np.mean([x['lipsync_mm'] for x in g]):.3f} | |")
+                             f"{np.mean([x['lipsync_mm'] for x in g]):.3f} | | "
+                             f"{'-' if gcr is None else f'{gcr:.2f}'} |")
             lines.append("")
         per = ", ".join(f"{row['speaker']}: " + " / ".join(
             f"{v:.2f}" for v in row["profile"]["own_template"]["ratio_over_ground_truth"][p["main"]].values())

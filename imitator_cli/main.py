@@ -193,15 +193,17 @@ def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", 
                 speakers: int = typer.Option(4, min=1, help="How many of the corpus's test speakers get a fixture clip."),
                 n_eval: int = typer.Option(8, help="Held-out sentences for the profile comparison."),
                 stage1_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage1_steps (smoke runs only)."),
-                stage2_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage2_steps (smoke runs only).")):
+                stage2_steps: Optional[int] = typer.Option(None, help="Override AdaptConfig.stage2_steps (smoke runs only)."),
+                w_lip: Optional[float] = typer.Option(None, "--w-lip", help="Override AdaptConfig.w_lip (0: the paper's adaptation loss).")):
     """Video enrolment benchmark on synthetic astronaut videos (known ground truth), one per test speaker:
     tracking accuracy (lifted and mediapipe-3-D geometry), profiles from video vs from the true mesh
     (l2_lip_mm, lipsync_mm), upload-to-ready time."""
     from benchmarks.video import run_benchmark
     cfg = None
-    if stage1_steps is not None or stage2_steps is not None:
+    if stage1_steps is not None or stage2_steps is not None or w_lip is not None:
         from model.config import AdaptConfig
-        over = {k: v for k, v in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps)) if v is not None}
+        over = {k: v for k, v in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps), ("w_lip", w_lip))
+                if v is not None}
         cfg = AdaptConfig.from_dict(over)
     res = run_benchmark(run=run, out_dir=out, seconds=seconds, corpus=corpus, n_eval=n_eval, log=typer.echo,
                         adapt_config=cfg, speakers=speakers)
