@@ -9,11 +9,12 @@ import socket
 import struct
 import threading
 import time
-import wave
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.service import wav_bytes  # noqa: E402,F401  (16-bit PCM WAV; shared with the service benchmark)
 
 SR = 16000
 KEY_A = "test-key-alpha"
@@ -73,17 +74,6 @@ def running_server(settings, announce=None):
 
 def auth(key: str = KEY_A) -> dict:
     return {"Authorization": f"Bearer {key}"}
-
-
-def wav_bytes(samples: np.ndarray, sr: int = SR) -> bytes:
-    pcm = (np.clip(samples, -1, 1) * 32767).astype("<i2")
-    buf = io.BytesIO()
-    with wave.open(buf, "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(sr)
-        w.writeframes(pcm.tobytes())
-    return buf.getvalue()
 
 
 def float_wav_bytes(samples: np.ndarray, sr: int = SR) -> bytes:
