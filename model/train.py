@@ -110,6 +110,120 @@ def _save(path: Path, **state):
     tmp.replace(path)
 
 
+def training_data(corpus: Path, model_cfg: ModelConfig | None) -> tuple[CorpusData, ModelConfig]:
+    """The corpus's train and val splits, and the model config completed from them (vertices, styles,
+    rates). Shared with the baselines."""
+    data = CorpusData(corpus, splits=("train", "val"))
+    if not data.examples["train"]:
+        raise ValueError(f"{corpus} has no training sequences")
+    model_cfg = model_cfg or ModelConfig()
+    model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles
+    model_cfg.fps, model_cfg.sample_rate = data.fps, data.sample_rate
+    return data, model_cfg
+
+
+def validation_examples(data: CorpusData, cfg: TrainConfig, log) -> tuple[list, list, bool]:
+    """(train examples, validation examples, own_style). Without val speakers the training sequences
+    are validated with their own styles. Shared with the baselines."""
+    train_ex, val_ex = data.examples["train"], data.examples["val"]
+    if cfg.val_max_sequences > 0:
+        val_ex = val_ex[:cfg.val_max_sequences]
+    own_style = not val_ex
+    if own_style:
+        log("no val speakers: validating on training sequences with their own styles")
+        val_ex = train_ex[:max(1, cfg.val_max_sequences or 16)]
+    return train_ex, val_ex, own_style
+
+
+def phone_loss(out_d: dict, batch: dict, cfg: TrainConfig):
+    """The auxiliary phone cross-entropy on the encoder's phone head, or None (no head, w_phone 0, or
+    no labelled frame in the batch)."""
+    logits = out_d["phone_logits"]
+    if logits is None or cfg.w_phone <= 0 or not (batch["phones"] != IGNORE).any():
+        return None
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["phones"].reshape(-1), ignore_index=IGNORE)
+
+
+def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusData, train_ex, val_ex,
+               own_style: bool, rng, out: Path, counters: tuple, compute_loss, evaluate_fn, extra_state: dict,
+               progress: bool, log, name: str = "") -> dict:
+    """The training loop shared by Imitator and the baselines: length-bucketed batches with crops and
+    augmentation, `compute_loss(model, batch) -> (total, losses to log)`, an optimizer step, and every
+    `val_every` epochs (or when the wall-clock budget ends) validation with `evaluate_fn`, a
+    train_log.jsonl line and the best/last checkpoints (model, optimizer, counters, ``extra_state``).
+    Returns the last validation record."""
+    epoch, step, elapsed, best_val, best_epoch = counters
+    budget = cfg.minutes * 60.0
+    lengths = [e.num_frames for e in train_ex]
+    n_batches = len(batch_indices(lengths, cfg.batch_size, np.random.default_rng(0)))
+    t_start = time.time() - elapsed
+    val_time = 0.0
+    stop = False
+    summary = {}
+    prefix = f"{name} " if name else ""
+
+    def checkpoint(best_val, best_epoch):
+        return dict(model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch, step=step,
+                    elapsed_s=time.time() - t_start, best_val=best_val, best_epoch=best_epoch, **extra_state)
+
+    def validate():
+        return evaluate_fn(model, val_ex, cfg.batch_size, cfg.loss_scale, own_style, data.sample_rate, data.fps)
+
+    with _progress(progress) as bar:
+        task = bar.add_task(name or "train", total=n_batches, info="")
+        while epoch < cfg.epochs and not stop:
+            model.train()
+            bar.reset(task, total=n_batches, description=f"{prefix}epoch {epoch + 1}")
+            sums, n = {}, 0
+            for idx in batch_indices(lengths, cfg.batch_size, rng):
+                if time.time() - t_start + val_time > budget:
+                    stop = True
+                    break
+                items = []
+                for i in idx:
+                    ex = random_crop(train_ex[i].as_dict(), cfg.max_frames, rng, data.sample_rate, data.fps)
+                    if cfg.augment:
+                        ex = augment_example(ex, rng, aug, data.sample_rate, data.fps)
+                    items.append(ex)
+                total, losses = compute_loss(model, collate(items, data.sample_rate, data.fps))
+                optimizer_step(model, opt, total, cfg, (time.time() - t_start) / budget)
+                step += 1
+                n += 1
+                for k, v in losses.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+                bar.update(task, advance=1, info=f"loss {float(total.detach()):.4f}")
+            if n == 0 and stop:
+                break
+            epoch += 1 if not stop else 0
+            if stop or epoch % cfg.val_every == 0 or epoch >= cfg.epochs:
+                t0 = time.time()
+                ev = validate()
+                val_time = time.time() - t0
+                rec = {"epoch": epoch, "step": step, "elapsed_s": round(time.time() - t_start, 1),
+                       "partial_epoch": stop, "val_s": round(val_time, 1),
+                       **{f"train_{k}": v / max(n, 1) for k, v in sums.items()}, **ev}
+                improved = ev["val_recon"] < best_val
+                if improved:
+                    best_val, best_epoch = ev["val_recon"], epoch
+                rec["best_val"] = best_val
+                with open(out / "train_log.jsonl", "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+                state = checkpoint(best_val, best_epoch)
+                if improved:
+                    _save(out / "best.pt", **state)
+                _save(out / "last.pt", **state)
+                (bar.console.log if progress else log)(
+                    f"{prefix}epoch {epoch}{' + partial (time budget)' if stop else ''}: "
+                    f"train {rec.get('train_total', float('nan')):.4f}  val_recon {ev['val_recon']:.4f} mm^2 "
+                    f"(best {best_val:.4f} @ {best_epoch})")
+                summary = rec
+    if not (out / "best.pt").exists():          # budget ended before the first validation
+        state = checkpoint(validate()["val_recon"], epoch)
+        _save(out / "best.pt", **state)
+        _save(out / "last.pt", **state)
+    return summary
+
+
 def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: ModelConfig | None = None,
           resume: bool = False, progress: bool = True, log=print) -> dict:
     corpus, out = Path(corpus), Path(out)
@@ -127,16 +241,11 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed if ckpt is None else cfg.seed + 1000 + int(ckpt["epoch"]))
 
-    data = CorpusData(corpus, splits=("train", "val"))
-    if not data.examples["train"]:
-        raise ValueError(f"{corpus} has no training sequences")
-    model_cfg = model_cfg or ModelConfig()
-    model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles
-    model_cfg.fps, model_cfg.sample_rate = data.fps, data.sample_rate
+    data, model_cfg = training_data(corpus, model_cfg)
     model = Imitator(model_cfg)
     if model_cfg.encoder == "wav2vec2" and cfg.batch_size > 1:
         log("note: wav2vec2-base does not encode zero-padded items exactly; the reference uses batch_size 1")
-    opt, aug, (epoch, step, elapsed, best_val, best_epoch) = prepare_optimizer(model, cfg, ckpt, out, log)
+    opt, aug, counters = prepare_optimizer(model, cfg, ckpt, out, log)
 
     data.topology.save(out / "topology.npz")
     meta = {"model": model_cfg.to_dict(), "train": cfg.to_dict(), "styles": data.style_names,
@@ -145,88 +254,25 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
             "num_parameters": model.num_parameters()}
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
-    train_ex, val_ex = data.examples["train"], data.examples["val"]
-    if cfg.val_max_sequences > 0:
-        val_ex = val_ex[:cfg.val_max_sequences]
-    own_style = not val_ex
-    if own_style:
-        log("no val speakers: validating on training sequences with their own styles")
-        val_ex = train_ex[:max(1, cfg.val_max_sequences or 16)]
-    budget = cfg.minutes * 60.0
+    train_ex, val_ex, own_style = validation_examples(data, cfg, log)
     use_lip = cfg.use_lip_loss and any(e.has_labels for e in train_ex)
     if cfg.use_lip_loss and not use_lip:
         log("warning: no <seq>.labels.npz in the corpus; the lip loss is inactive (run `imitator label`)")
-    lengths = [e.num_frames for e in train_ex]
-    n_batches = len(batch_indices(lengths, cfg.batch_size, np.random.default_rng(0)))
-    t_start = time.time() - elapsed
-    val_time = 0.0
-    stop = False
-    summary = {}
 
-    with _progress(progress) as bar:
-        task = bar.add_task("train", total=n_batches, info="")
-        while epoch < cfg.epochs and not stop:
-            model.train()
-            bar.reset(task, total=n_batches, description=f"epoch {epoch + 1}")
-            sums, n = {}, 0
-            for idx in batch_indices(lengths, cfg.batch_size, rng):
-                if time.time() - t_start + val_time > budget:
-                    stop = True
-                    break
-                items = []
-                for i in idx:
-                    ex = random_crop(train_ex[i].as_dict(), cfg.max_frames, rng, data.sample_rate, data.fps)
-                    if cfg.augment:
-                        ex = augment_example(ex, rng, aug, data.sample_rate, data.fps)
-                    items.append(ex)
-                b = collate(items, data.sample_rate, data.fps)
-                out_d = model.forward_autoregressive(b["audio"], b["num_frames"], b["style"], b["template"],
-                                                     audio_lengths=b["audio_lengths"])
-                losses = imitator_loss(out_d["vertices"], b["vertices"], b["mask"],
-                                       b["lip_weights"] if use_lip else None,
-                                       cfg.w_mse, cfg.w_vel, cfg.w_lip if use_lip else 0.0, cfg.loss_scale)
-                total = losses["total"]
-                logits = out_d["phone_logits"]
-                if logits is not None and cfg.w_phone > 0 and (b["phones"] != IGNORE).any():
-                    losses["phone"] = F.cross_entropy(logits.reshape(-1, logits.shape[-1]),
-                                                      b["phones"].reshape(-1), ignore_index=IGNORE)
-                    total = total + cfg.w_phone * losses["phone"]
-                optimizer_step(model, opt, total, cfg, (time.time() - t_start) / budget)
-                step += 1
-                n += 1
-                for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                bar.update(task, advance=1, info=f"loss {float(total.detach()):.4f}")
-            if n == 0 and stop:
-                break
-            epoch += 1 if not stop else 0
-            if stop or epoch % cfg.val_every == 0 or epoch >= cfg.epochs:
-                t0 = time.time()
-                ev = evaluate(model, val_ex, cfg.batch_size, cfg.loss_scale, own_style, data.sample_rate, data.fps)
-                val_time = time.time() - t0
-                elapsed = time.time() - t_start
-                rec = {"epoch": epoch, "step": step, "elapsed_s": round(elapsed, 1), "partial_epoch": stop,
-                       **{f"train_{k}": v / max(n, 1) for k, v in sums.items()}, **ev}
-                improved = ev["val_recon"] < best_val
-                if improved:
-                    best_val, best_epoch = ev["val_recon"], epoch
-                rec["best_val"] = best_val
-                with open(out / "train_log.jsonl", "a") as f:
-                    f.write(json.dumps(rec) + "\n")
-                state = dict(model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch, step=step,
-                             elapsed_s=elapsed, best_val=best_val, best_epoch=best_epoch,
-                             model_config=model_cfg.to_dict(), train_config=cfg.to_dict(), styles=data.style_names)
-                if improved:
-                    _save(out / "best.pt", **state)
-                _save(out / "last.pt", **state)
-                (bar.console.log if progress else log)(f"epoch {epoch}{' + partial (time budget)' if stop else ''}: train {rec.get('train_total', float('nan')):.4f}  "
-                                f"val_recon {ev['val_recon']:.4f} mm^2 (best {best_val:.4f} @ {best_epoch})")
-                summary = rec
-    if not (out / "best.pt").exists():          # budget ended before the first validation
-        ev = evaluate(model, val_ex, cfg.batch_size, cfg.loss_scale, own_style, data.sample_rate, data.fps)
-        state = dict(model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch, step=step,
-                     elapsed_s=time.time() - t_start, best_val=ev["val_recon"], best_epoch=epoch,
-                     model_config=model_cfg.to_dict(), train_config=cfg.to_dict(), styles=data.style_names)
-        _save(out / "best.pt", **state)
-        _save(out / "last.pt", **state)
-    return summary
+    def compute_loss(model, b):
+        out_d = model.forward_autoregressive(b["audio"], b["num_frames"], b["style"], b["template"],
+                                             audio_lengths=b["audio_lengths"])
+        losses = imitator_loss(out_d["vertices"], b["vertices"], b["mask"],
+                               b["lip_weights"] if use_lip else None,
+                               cfg.w_mse, cfg.w_vel, cfg.w_lip if use_lip else 0.0, cfg.loss_scale)
+        total = losses["total"]           # logged as train_total: the motion loss, without the phone term
+        phone = phone_loss(out_d, b, cfg)
+        if phone is not None:
+            losses["phone"] = phone
+            total = total + cfg.w_phone * phone
+        return total, losses
+
+    return run_epochs(model, opt, aug, cfg, data, train_ex, val_ex, own_style, rng, out,
+                      counters, compute_loss, evaluate,
+                      dict(model_config=model_cfg.to_dict(), train_config=cfg.to_dict(), styles=data.style_names),
+                      progress, log)
