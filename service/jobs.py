@@ -23,10 +23,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+from .problems import ProblemError, not_found
 from .settings import REPO_ROOT, Settings
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
 log = logging.getLogger("imitator.service")
+
+
+def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: str) -> None:
+    """Queue an enrolment job whose input is already stored under jobs/<job_id>/, and wake the
+    dispatcher. Nothing is left behind on refusal: the input is deleted, then 404 (the profile is
+    gone) or 409 (it already has a queued or running enrolment)."""
+    if svc.store.create_enrolment_job(owner, profile_id, job_id, input_key) is None:
+        svc.blobs.delete(f"jobs/{job_id}")
+        if svc.store.get_profile(owner, profile_id) is None:
+            raise not_found("profile")
+        raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
+    svc.metrics.jobs_submitted.inc()
+    svc.dispatcher.wake()
 
 
 @dataclass

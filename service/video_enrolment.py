@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from typing import Optional
 
+from .jobs import queue_enrolment
 from .problems import ProblemError
 from .storage import new_id
 
@@ -62,13 +63,5 @@ def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optio
     svc.blobs.put_bytes(f"jobs/{job_id}/{INPUT_NAME}", data)
     meta = {"kind": "video", "filename": filename or "", "transcript": transcript or ""}
     svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
-    job = svc.store.create_enrolment_job(owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
-    if job is None:
-        svc.blobs.delete(f"jobs/{job_id}")
-        if svc.store.get_profile(owner, profile.id) is None:
-            from .problems import not_found
-            raise not_found("profile")
-        raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
-    svc.metrics.jobs_submitted.inc()
-    svc.dispatcher.wake()
+    queue_enrolment(svc, owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
     return job_id

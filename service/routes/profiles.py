@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 
 from ..auth import require_owner
 from ..deps import Services, services
+from ..jobs import queue_enrolment
 from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import EnrolmentAccepted, ProfileCreate, ProfileList, ProfileOut
 from ..storage import ProfileRecord, new_id
@@ -109,13 +110,6 @@ def enrol(profile_id: str, response: Response,
         arrays["transcript"] = np.array(transcript)
     np.savez(buf, **arrays)
     svc.blobs.put_bytes(input_key, buf.getvalue())
-    job = svc.store.create_enrolment_job(owner, p.id, job_id, input_key)
-    if job is None:
-        svc.blobs.delete(f"jobs/{job_id}")
-        if svc.store.get_profile(owner, p.id) is None:
-            raise not_found("profile")
-        raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
-    svc.metrics.jobs_submitted.inc()
-    svc.dispatcher.wake()
+    queue_enrolment(svc, owner, p.id, job_id, input_key)
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
