@@ -74,7 +74,7 @@ def load_reference(path: Path) -> ReferenceClip:
     return ReferenceClip(vertices=vertices, audio=audio, template=template)
 
 
-def _inner_lip_pair(run_dir: Path, meta: dict):
+def _inner_lip_pair(run_dir: Path):
     from face.topology import Topology
     topo = run_dir / "topology.npz"
     if not topo.exists():
@@ -94,10 +94,8 @@ def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float =
     closures from audio; here the target is already there)."""
     from face.topology import lip_distance
     gap = lip_distance(np.asarray(vertices), tuple(int(i) for i in inner_lip_pair)) * 1000.0
-    T = len(gap)
-    padded = np.pad(gap, 2, mode="edge")
-    local_min = np.array([gap[t] <= padded[t:t + 5].min() for t in range(T)])
-    return np.flatnonzero(local_min & (gap <= max_gap_mm))
+    window_min = np.lib.stride_tricks.sliding_window_view(np.pad(gap, 2, mode="edge"), 5).min(axis=1)
+    return np.flatnonzero((gap <= window_min) & (gap <= max_gap_mm))
 
 
 def _pad(segments):
@@ -132,7 +130,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
     sr, fps = model.cfg.sample_rate, model.cfg.fps
 
     # 1. viseme features (once) and, with a lip term, the references' own closures
-    inner_pair = _inner_lip_pair(run_dir, meta) if cfg.w_lip > 0 else None
+    inner_pair = _inner_lip_pair(run_dir) if cfg.w_lip > 0 else None
     segs, template_source, seconds, n_closures = [], [], 0.0, 0
     with torch.no_grad():
         for i, c in enumerate(clips):

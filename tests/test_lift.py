@@ -10,7 +10,7 @@ import pytest
 from face import mediapipe_mesh as mm
 from face.topology import default_topology
 from tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
-                           fit_pose_2d, lift, upper_face_vertices)
+                           fit_poses_2d, lift, upper_face_vertices)
 
 TOPO = default_topology()
 TPL = TOPO.template.astype(np.float64)
@@ -79,7 +79,7 @@ def test_pose_from_2d_points_alone():
     rng = np.random.default_rng(2)
     pts = _project(TPL, truth) + rng.normal(0, 0.3, (len(TPL), 2))
     init = _image_pose(_rotation(0, 0, 0), 1700.0, (240.0, -250.0))       # a rough start
-    fitted = fit_pose_2d(pts[up], TPL[up], init)
+    fitted = fit_poses_2d(pts[up][None], TPL[up], init[None])[0]
     reproj = np.linalg.norm(_project(TPL, fitted) - _project(TPL, truth), axis=-1)
     assert reproj.max() < 0.5, reproj.max()                                  # pixels
     # many frames at once (chunked) give the same poses as one at a time

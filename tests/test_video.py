@@ -60,12 +60,10 @@ def test_tracking_recovers_lip_motion(video, truth):
 
 
 def _lip_motion_error(clip, truth):
+    """The video benchmark's lip motion error (frame minus neutral face, tracked vs true), in mm."""
+    from benchmarks.video import _tracking_metrics
     from face.topology import default_topology
-    lips = default_topology().lip_vertices
-    n = min(len(clip.vertices), len(truth.vertices))
-    d_t = (clip.vertices[:n] - clip.template)[:, lips]
-    d_g = (truth.vertices[:n] - truth.template)[:, lips]
-    return float(np.linalg.norm(d_t - d_g, axis=-1).mean())
+    return _tracking_metrics(clip, truth, default_topology().lip_vertices)["lip_displacement_error_mm"]
 
 
 def test_lifted_geometry_follows_the_lips_better(video, truth):

@@ -164,11 +164,6 @@ def fit_poses_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarr
     return np.concatenate([Minv, -np.einsum("kij,kj->ki", Minv, t)[:, :, None]], axis=2)
 
 
-def fit_pose_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarray) -> np.ndarray:
-    """One frame of fit_poses_2d: (N,2) points, (N,3) model points, (3,4) initial pose."""
-    return fit_poses_2d(points_2d[None], model_points, init[None])[0]
-
-
 def _projection(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(2,3) matrix and (2,) offset taking template points to image points for an image->template pose."""
     Ai = np.linalg.inv(pose[:, :3])
