@@ -1,7 +1,7 @@
 # syntax=docker/dockerfile:1
 # Imitator API image: `docker build -t imitator .`; run with docker-compose.yml (api + data volume).
 # The API process never imports torch; torch (CPU build) is installed for the enrolment worker
-# subprocesses (`python -m service.worker`) that the API starts inside this same container.
+# subprocesses (`python -m imitator.service.worker`) that the API starts inside this same container.
 
 # --- three.js for the web page at / (service/webui.py serves node_modules/three; no CDN) -----------
 FROM node:20-bookworm-slim AS web

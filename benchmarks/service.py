@@ -1,6 +1,6 @@
 """Service benchmark (`imitator bench-service`): writes benchmarks/results/service.json and service.md.
 
-Runs the REAL service (`python -m imitator_cli.main serve`, one uvicorn process) as a subprocess on a
+Runs the REAL service (`python -m imitator serve`, one uvicorn process) as a subprocess on a
 free loopback port, with a temporary IMITATOR_DATA_DIR and a generated IMITATOR_API_KEYS key, on the
 shipped default model (assets/default_model/export), and measures over HTTP on loopback:
 
@@ -66,7 +66,7 @@ def speech_audio(seconds: float) -> tuple[np.ndarray, str]:
     short pauses; a speech-like synthetic signal if no synthesiser is installed. Returns (audio, source)."""
     n = int(round(seconds * SAMPLE_RATE))
     try:
-        from corpus.tts import Voice, synthesize
+        from imitator.corpus.tts import Voice, synthesize
         voice = Voice("espeak", "en-us")
         pause = np.zeros(int(0.15 * SAMPLE_RATE), np.float32)
         parts, total, i = [], 0, 0
@@ -229,14 +229,14 @@ def run_benchmark(out_dir: Path = ROOT / "benchmarks" / "results", requests: int
                     "IMITATOR_WORKERS": "0", "IMITATOR_LOG_LEVEL": "warning"})
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         log_path = tmp / "server.log"
-        cmd = [sys.executable, "-m", "imitator_cli.main", "serve"]
+        cmd = [sys.executable, "-m", "imitator", "serve"]
         t_spawn = time.perf_counter()
         with open(log_path, "wb") as logf:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=env, cwd=str(ROOT))
         try:
             res["startup_s"] = round(wait_ready(base, proc, log_path), 2)
-            res["server"] = {"command": "python -m imitator_cli.main serve", "pid_is_api_process": True}
+            res["server"] = {"command": "python -m imitator serve", "pid_is_api_process": True}
             log(f"service ready on {base} after {res['startup_s']} s (pid {proc.pid})")
             time.sleep(1.0)
             rss = {"after_startup": proc_status_mb(proc.pid)}
@@ -335,7 +335,7 @@ def render_md(r: dict) -> str:
     la = r["machine"].get("loadavg_at_start")
     lines = [
         "# Service benchmark", "",
-        f"`imitator bench-service` on {r['started_utc']}: the real service (`python -m imitator_cli.main serve`, "
+        f"`imitator bench-service` on {r['started_utc']}: the real service (`python -m imitator serve`, "
         f"1 uvicorn process) on loopback, {r['machine']['cpus']} CPUs (load average at start: {la}).",
         f"Model `{st['IMITATOR_MODEL_DIR']}`; IMITATOR_THREADS={st['IMITATOR_THREADS']}, "
         f"IMITATOR_MAX_CONCURRENT_ANIMATIONS={st['IMITATOR_MAX_CONCURRENT_ANIMATIONS']}, IMITATOR_WORKERS=0 "

@@ -85,9 +85,9 @@ def _median(xs):
 # child: runtime only (no torch)
 # ------------------------------------------------------------------------------------------------
 def child_e2e(model_dir: Path, threads: int, seconds_list: list[float], repeats: int, audio_dir: Path) -> dict:
-    from runtime.animator import Animator
-    from runtime.audio import decode_audio
-    from runtime.gltf import write_glb
+    from imitator.runtime.animator import Animator
+    from imitator.runtime.audio import decode_audio
+    from imitator.runtime.gltf import write_glb
 
     assert "torch" not in sys.modules
     t0 = time.perf_counter()
@@ -207,15 +207,15 @@ def naive_torch(run_dir: Path, threads: int, seconds: float = 10.0, repeats: int
     """Reference-style inference in torch eager with our weights: full-prefix recompute at every frame."""
     import torch
 
-    from model.imitator import load_run, num_frames_for
-    from runtime.animation import Animation
-    from runtime.audio import decode_audio
-    from runtime.gltf import write_glb
+    from imitator.model.imitator import load_run, num_frames_for
+    from imitator.runtime.animation import Animation
+    from imitator.runtime.audio import decode_audio
+    from imitator.runtime.gltf import write_glb
 
     torch.set_num_threads(threads)
     model, meta = load_run(run_dir)
     model.eval()
-    from face.topology import Topology
+    from imitator.face.topology import Topology
     topo = Topology.load(run_dir / "topology.npz")
     md, dec = model.motion_decoder, model.viseme_decoder
     ref = reference_decoder_layer(dec)
@@ -267,8 +267,8 @@ def kv_torch(run_dir: Path, threads: int, seconds: float = 10.0, repeats: int = 
     """The torch model's own cached inference (Imitator.generate), for reference."""
     import torch
 
-    from face.topology import Topology
-    from model.imitator import load_run
+    from imitator.face.topology import Topology
+    from imitator.model.imitator import load_run
     torch.set_num_threads(threads)
     model, _ = load_run(run_dir)
     topo = Topology.load(run_dir / "topology.npz")
@@ -309,7 +309,7 @@ def baseline_costs(runs: dict[str, Path], threads: int, seconds: float = 10.0, r
     """Torch inference time of the peer baselines on the same 10 s (issue 7): FaceFormer both as published
     (whole prefix recomputed per frame) and with its exact KV cache; VOCA is a single feed-forward pass."""
     import torch
-    from model.baselines import load_baseline
+    from imitator.model.baselines import load_baseline
     torch.set_num_threads(threads)
     audio = speechlike(seconds, 16000)
     out = {}
@@ -339,7 +339,7 @@ def baseline_costs(runs: dict[str, Path], threads: int, seconds: float = 10.0, r
 
 def resolve_model(model_dir: Path | None, work: Path, log=print) -> dict:
     """-> {"model_dir": exported dir, "run_dir": torch run for the baselines, "source": description}."""
-    from export.onnx_export import export_model
+    from imitator.export.model import export_model
     if model_dir is not None:
         model_dir = Path(model_dir)
         meta = json.loads((model_dir / "metadata.json").read_text())
@@ -364,7 +364,7 @@ def resolve_model(model_dir: Path | None, work: Path, log=print) -> dict:
             return {"model_dir": export_model(run, work / "model", progress=lambda *_: None), "run_dir": run,
                     "source": "shipped default model (assets/default_model), exported for the benchmark"}
         log("assets/default_model has no torch weights; using a random-init model of the same config")
-    from export.random_run import make_random_run
+    from tests.support.random_run import make_random_run
     run = make_random_run(work / "run", seed=0)
     return {"model_dir": export_model(run, work / "model", progress=lambda *_: None), "run_dir": run,
             "source": "random-init model, default ModelConfig (no shipped default model found)"}

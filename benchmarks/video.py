@@ -46,7 +46,7 @@ def _is_run(path: Path) -> bool:
 
 
 def _lip_corr(a: np.ndarray, b: np.ndarray) -> float:
-    from face.topology import lip_distance
+    from imitator.face.topology import lip_distance
     n = min(len(a), len(b))
     return float(np.corrcoef(lip_distance(a[:n], (13, 14)), lip_distance(b[:n], (13, 14)))[0, 1])
 
@@ -56,12 +56,12 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
     """clips: label -> (vertices, template) adapted with truth.audio; returns rows per template mode."""
     import torch
 
-    from corpus import format as cf
-    from face.metrics import closure_recall, l2_lip_mm, lipsync_mm
-    from face.topology import default_topology
-    from model.adapt import ReferenceClip, adapt_profile
-    from model.evaluate import _Predictor, _Seq
-    from tracking.fixture import corpus_truth
+    from imitator.corpus import format as cf
+    from imitator.face.metrics import closure_recall, l2_lip_mm, lipsync_mm
+    from imitator.face.topology import default_topology
+    from imitator.model.adapt import ReferenceClip, adapt_profile
+    from imitator.model.evaluate import _Predictor, _Seq
+    from tests.support.video_fixture import corpus_truth
 
     topo = default_topology()
     names = [n for n in cf.sequence_names(corpus, speaker) if n not in used][:n_eval]
@@ -159,19 +159,19 @@ def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
     res = json.loads(line[-1][7:])
     log(f"upload -> ready: {wall:.1f} s (process wall), {res['stages']}")
     return {"available": True, "seconds": wall, "target_s": 30.0, "meets_target": wall <= 30.0, **res,
-            "note": "the enrolment worker's steps (service.worker._track_video, adapt_and_export, _smoke_test) in a "
+            "note": "the enrolment worker's steps (service.worker.track_video_clip, adapt_and_export, smoke_test_profile) in a "
                     "fresh Python process, wall clock including its imports; no HTTP upload / DB (milliseconds)"}
 
 
 def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
-    from service import worker
+    from imitator.service import worker
     model_dir = _model_dir(run)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stages = {}
         t0 = time.perf_counter()
         topo_dir = model_dir if model_dir is not None else run
-        verts, audio, tpl = worker._track_video(src, topo_dir, lambda s, f: None)
+        verts, audio, tpl = worker.track_video_clip(src, topo_dir, lambda s, f: None)
         stages["tracking_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         out = tmp / "profile"
@@ -181,14 +181,14 @@ def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
         stages["adapt_export_s"] = time.perf_counter() - t1
         if model_dir is not None:
             t2 = time.perf_counter()
-            worker._smoke_test(model_dir, out, audio)
+            worker.smoke_test_profile(model_dir, out, audio)
             stages["smoke_test_s"] = time.perf_counter() - t2
         stages["steps_total_s"] = time.perf_counter() - t0
     return {"stages": stages, "smoke_test": model_dir is not None}
 
 
 def _test_speakers(corpus: Path) -> list[str]:
-    from corpus import format as cf
+    from imitator.corpus import format as cf
     if not (corpus / "manifest.json").exists():
         return []
     return [s.id for s in cf.read_manifest(corpus).speakers_in("test")]
@@ -200,10 +200,10 @@ def _model_dir(run: Path) -> Optional[Path]:
 
 def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" / "results", seconds: float = 20.0,
                   corpus: Path = CORPUS, n_eval: int = 8, log=print, adapt_config=None, speakers: int = 4) -> dict:
-    from face.topology import default_topology
-    from tracking.fixture import corpus_truth, make_fixture, tts_truth
-    from tracking.lift import load_basis
-    from tracking.video import track_video
+    from imitator.face.topology import default_topology
+    from tests.support.video_fixture import corpus_truth, make_fixture, tts_truth
+    from imitator.tracking.lift import load_basis
+    from imitator.tracking.video import track_video
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

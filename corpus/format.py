@@ -19,7 +19,7 @@ from typing import Iterator
 import numpy as np
 import soundfile as sf
 
-from face.topology import Topology
+from imitator.face.topology import Topology
 
 FPS = 30
 SAMPLE_RATE = 16000

@@ -31,7 +31,7 @@ from typing import Iterable
 
 import numpy as np
 
-from face.topology import lip_distance
+from imitator.face.topology import lip_distance
 
 BILABIALS = ("M", "B", "P")
 WINDOW_BEFORE_S = 0.100
@@ -341,7 +341,7 @@ def _init_worker(pair) -> None:
 
 def _label_one(args) -> dict:
     root, spk, name, fps = args
-    from corpus.format import read_sequence, write_labels
+    from imitator.corpus.format import read_sequence, write_labels
     seq = read_sequence(Path(root), spk, name)
     res = label_sequence(seq.vertices, seq.audio, seq.text or None, _WORKER_PAIR, fps=fps)
     write_labels(Path(root), spk, name, res.weights, res.closure_frames, **res.to_arrays())
@@ -363,7 +363,7 @@ def label_corpus(corpus: Path, workers: int = 2, report_path: Path | None = None
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
-    from corpus.format import read_manifest, read_topology, sequence_names
+    from imitator.corpus.format import read_manifest, read_topology, sequence_names
 
     root = Path(corpus)
     manifest = read_manifest(root)

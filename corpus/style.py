@@ -9,10 +9,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from corpus.visemes import (BLEND_CONTROLS, blend_controls, closure_curve, closure_intervals, open_vowel_frames,
+from imitator.corpus.visemes import (BLEND_CONTROLS, blend_controls, closure_curve, closure_intervals, open_vowel_frames,
                             open_vowel_jaw_floor)
-from face import mediapipe_mesh as mm
-from face.rig import CONTROL_INDEX, CONTROLS, Rig
+from imitator.face import mediapipe_mesh as mm
+from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
 
 MM = 1e-3
 

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus import format as cf
-from corpus.sentences import generate_sentences
-from corpus.style import SpeakingStyle, animate, identity_template, sample_identity, sample_style
-from corpus.tts.synthesize import synthesize
-from corpus.tts.voice import Voice
-from face.rig import Rig
-from face.topology import default_topology
+from imitator.corpus import format as cf
+from imitator.corpus.sentences import generate_sentences
+from imitator.corpus.style import SpeakingStyle, animate, identity_template, sample_identity, sample_style
+from imitator.corpus.tts.synthesize import synthesize
+from imitator.corpus.tts.voice import Voice
+from imitator.face.rig import Rig
+from imitator.face.topology import default_topology
 
 TRAIN_ESPEAK = ["en-us+m3", "en-us+f2", "en+m1", "en+f3", "en-gb-scotland+m2", "en-gb-x-rp+f4",
                 "en-029+m4", "en-us-nyc+f1", "en-gb-x-gbclan+m5", "en+f5", "en-us+m6", "en-gb-x-gbcwmd+f2"]

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from corpus.phones import BILABIALS
+from imitator.corpus.phones import BILABIALS
 
 # Blended controls (the rig's `close` and the left/right splits are handled by the caller).
 BLEND_CONTROLS = ("jaw", "round", "spread", "funnel", "upper_raise", "lower_depress", "lower_tuck", "smile")
@@ -117,7 +117,7 @@ OPEN_VOWEL_MIN_JAW = 0.42   # ~7 mm inner-lip gap: an open vowel opens the mouth
 
 def open_vowel_frames(phones, phone_times: np.ndarray, times: np.ndarray) -> list[tuple[int, float, float]]:
     """(frame nearest the vowel's middle, start, end) for each open vowel."""
-    from corpus.phones import OPEN_VOWELS
+    from imitator.corpus.phones import OPEN_VOWELS
     out = []
     for p, (t0, t1) in zip(phones, phone_times):
         if p in OPEN_VOWELS and len(times):

@@ -36,9 +36,9 @@ from typing import Iterator
 
 import numpy as np
 
-from corpus.format import FPS, SAMPLE_RATE, Manifest, Sequence, SpeakerInfo, write_manifest, write_sequence, \
+from imitator.corpus.format import FPS, SAMPLE_RATE, Manifest, Sequence, SpeakerInfo, write_manifest, write_sequence, \
     write_topology
-from face.topology import Topology
+from imitator.face.topology import Topology
 
 VOCASET_FPS = 60
 NUM_VERTICES = 5023

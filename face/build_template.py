@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from face import mediapipe_mesh as mm
-from face.topology import Topology
+from imitator.face import mediapipe_mesh as mm
+from imitator.face.topology import Topology
 
 INTERPUPILLARY_M = 0.063
 
@@ -64,7 +64,7 @@ def frontalise(points: np.ndarray) -> np.ndarray:
 
 
 def neutralise(template: np.ndarray) -> np.ndarray:
-    from face.rig import CONTROL_INDEX, CONTROLS, Rig
+    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
     out = template.astype(np.float64)
     for _ in range(3):  # the rig's fields depend on the shape; iterate to a fixed point
         rig = Rig(out)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from face import mediapipe_mesh as mm
+from imitator.face import mediapipe_mesh as mm
 
 CONTROLS = ("jaw", "close", "round_l", "round_r", "spread_l", "spread_r", "funnel", "upper_raise",
             "lower_depress", "lower_tuck", "smile_l", "smile_r", "corner_pull_l", "corner_pull_r")

@@ -11,8 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
-DEFAULT_TOPOLOGY_PATH = ASSETS_DIR / "topology_mediapipe.npz"
 
 
 @dataclass(frozen=True)
@@ -56,9 +54,11 @@ class Topology:
 
 def default_topology() -> Topology:
     """The shipped MediaPipe-topology template (468 vertices), built by `imitator build-template`."""
-    if not DEFAULT_TOPOLOGY_PATH.exists():
-        raise FileNotFoundError(f"{DEFAULT_TOPOLOGY_PATH} is missing; run `imitator build-template`.")
-    return Topology.load(DEFAULT_TOPOLOGY_PATH)
+    from imitator.assets import default_topology_path
+    path = default_topology_path()
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing; run `imitator build-template`.")
+    return Topology.load(path)
 
 
 def lip_distance(vertices: np.ndarray, inner_lip_pair) -> np.ndarray:

@@ -28,12 +28,10 @@ Learning rates: the paper uses 1e-4 for both stages over 300 epochs of batch-1 s
 Missing templates: if a clip has no neutral template, the per-vertex median over its frames is
 used (robust to the open-mouth frames, which are a minority in speech); profile.json records it.
 
-Output (PROFILE/): style.npy (64,), basis.npz {basis (64,V,3) = refined weight reshaped,
-bias (V,3), template (V,3), weight (V*3,64)}, template.npy (V,3), profile.json.
+Output: a `runtime.profile.Profile` saved in PROFILE/ (style, refined basis, template, profile.json).
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,10 +42,11 @@ import soundfile as sf
 import torch
 import torch.nn.functional as F
 
-from model.config import AdaptConfig
-from model.data import fit_audio
-from model.imitator import load_run
-from model.losses import imitator_loss
+from imitator.model.config import AdaptConfig
+from imitator.model.data import fit_audio
+from imitator.model.imitator import load_run
+from imitator.model.losses import imitator_loss
+from imitator.runtime.profile import Profile
 
 
 @dataclass
@@ -75,7 +74,7 @@ def load_reference(path: Path) -> ReferenceClip:
 
 
 def _inner_lip_pair(run_dir: Path):
-    from face.topology import Topology
+    from imitator.face.topology import Topology
     topo = run_dir / "topology.npz"
     if not topo.exists():
         raise ValueError(f"{run_dir} has no topology.npz; the adaptation lip term needs the inner-lip pair")
@@ -92,7 +91,7 @@ def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float =
     gap that are at most ``max_gap_mm``. The reference shows where this person's lips meet, so no
     aligner is needed (the training labels come from pocketsphinx because the *prediction* must learn
     closures from audio; here the target is already there)."""
-    from face.topology import lip_distance
+    from imitator.face.topology import lip_distance
     gap = lip_distance(np.asarray(vertices), tuple(int(i) for i in inner_lip_pair)) * 1000.0
     window_min = np.lib.stride_tricks.sliding_window_view(np.pad(gap, 2, mode="edge"), 5).min(axis=1)
     return np.flatnonzero((gap <= window_min) & (gap <= max_gap_mm))
@@ -143,7 +142,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             audio = torch.from_numpy(fit_audio(c.audio, T, sr, fps))[None]
             lip_w = np.zeros(T, np.float32)
             if inner_pair is not None:
-                from corpus.labelling import gaussian_weights
+                from imitator.corpus.labelling import gaussian_weights
                 closures = reference_closures(verts, inner_pair, cfg.closure_gap_mm)
                 lip_w, n_closures = gaussian_weights(T, closures), n_closures + len(closures)
             segs.append((model.visemes(audio, T)[0], verts, tpl, lip_w))
@@ -223,13 +222,6 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
                                         {"params": [W, b], "lr": cfg.lr_basis}], cfg.stage2_steps)
     t_stage2 = time.time() - t2
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    template = segs[0][2].astype(np.float32)
-    weight = W2.numpy().astype(np.float32)
-    np.save(out_dir / "style.npy", style_2.numpy().astype(np.float32))
-    np.save(out_dir / "template.npy", template)
-    np.savez(out_dir / "basis.npz", basis=weight.T.reshape(-1, V, 3), bias=b2.numpy().reshape(V, 3).astype(np.float32),
-             template=template, weight=weight)
     styles = meta.get("styles", [])
     info = {
         "source_model": str(run_dir.resolve()), "model_version": meta.get("model_version"),
@@ -246,6 +238,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
                     "total_s": round(time.time() - t_start, 3)},
         "config": cfg.to_dict(),
     }
-    (out_dir / "profile.json").write_text(json.dumps(info, indent=2))
+    Profile(style=style_2.numpy(), weight=W2.numpy(), bias=b2.numpy().reshape(V, 3), template=segs[0][2],
+            info=info).save(out_dir)
     progress("done", 1.0)
     return out_dir

@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.config import ModelConfig
+from imitator.model.config import ModelConfig
 
 
 def resample_linear(x: torch.Tensor, num_frames: int | torch.Tensor, ratio: float | None = None,

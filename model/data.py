@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from corpus import format as cf
-from model.phones import IGNORE, frame_phones
+from imitator.corpus import format as cf
+from imitator.model.phones import IGNORE, frame_phones
 
 
 @dataclass

@@ -29,12 +29,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from corpus import format as cf
-from face.metrics import evaluate_sequence
-from model.adapt import ReferenceClip, adapt_profile
-from model.config import AdaptConfig
-from model.data import fit_audio
-from model.imitator import load_run
+from imitator.corpus import format as cf
+from imitator.face.metrics import evaluate_sequence
+from imitator.model.adapt import ReferenceClip, adapt_profile
+from imitator.model.config import AdaptConfig
+from imitator.model.data import fit_audio
+from imitator.model.imitator import load_run
 
 METRICS = ("l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall")
 
@@ -136,7 +136,7 @@ def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
     """`{kind}-best-style`: a trained baseline (model/baselines) with the one training style that has the
     lowest mean l2_lip_mm over the test set (the protocol of `generic-best-style`). Each sequence's
     audio is encoded once and all styles are decoded together."""
-    from model.baselines import load_baseline
+    from imitator.model.baselines import load_baseline
     bl = load_baseline(run)
     per_style: list[list[dict]] = [[] for _ in range(bl.n_styles)]          # [style][speaker] -> scores
     for _, evals in speakers.values():
@@ -255,7 +255,7 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     (cfg.out_dir / "quality.json").write_text(json.dumps(result, indent=2))
     (cfg.out_dir / "quality.md").write_text(_markdown(result))
     from benchmarks.figures import plot_lip_distance
-    from face.metrics import lip_distance_curve_mm
+    from imitator.face.metrics import lip_distance_curve_mm
     curves = {"ground truth": lip_distance_curve_mm(ev0.vertices, topo.inner_lip_pair)}
     for label in ("generic (best training style)", "style code only (stage 1)", "full adaptation (4 refs)"):
         if label in figure_curves:

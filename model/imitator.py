@@ -12,10 +12,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from model.audio_encoder import build_audio_encoder
-from model.config import ModelConfig
-from model.motion_decoder import MotionDecoder
-from model.viseme_decoder import VisemeDecoder
+from imitator.model.audio_encoder import build_audio_encoder
+from imitator.model.config import ModelConfig
+from imitator.model.motion_decoder import MotionDecoder
+from imitator.model.viseme_decoder import VisemeDecoder
 
 
 def num_frames_for(num_samples: int, sample_rate: int = 16000, fps: int = 30) -> int:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from model.config import ModelConfig
+from imitator.model.config import ModelConfig
 
 
 class MotionDecoder(nn.Module):

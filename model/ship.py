@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.data import CorpusData
-from model.imitator import load_run
+from imitator.model.data import CorpusData
+from imitator.model.imitator import load_run
 
 
 @torch.no_grad()
@@ -45,8 +45,8 @@ def best_generic_style(run: Path, corpus: Path, max_sequences: int = 80) -> tupl
 def add_expression_basis(model_dir: Path, corpus: Path, components: int = 40, log=print) -> Path:
     """Write MODEL_DIR/expression_basis.npz from the corpus's training speakers and list its sha256 in
     metadata.json, so video enrolment with this model uses the model-based lift."""
-    from export.onnx_export import sha256_file
-    from tracking.lift import BASIS_FILE, corpus_expression_basis
+    from imitator.export.wrappers import sha256_file
+    from imitator.tracking.lift import BASIS_FILE, corpus_expression_basis
 
     model_dir = Path(model_dir)
     basis = corpus_expression_basis(corpus, components)
@@ -64,7 +64,7 @@ def add_expression_basis(model_dir: Path, corpus: Path, components: int = 40, lo
 
 
 def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
-    from export.onnx_export import export_model
+    from imitator.export.model import export_model
 
     run, out = Path(run), Path(out)
     tmp = out.with_name(out.name + ".tmp")

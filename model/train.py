@@ -28,12 +28,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model.augment import AugmentConfig, SpecAugment, augment_example
-from model.config import ModelConfig, TrainConfig
-from model.data import CorpusData, batch_indices, collate, random_crop
-from model.imitator import Imitator
-from model.losses import imitator_loss
-from model.phones import IGNORE, PHONES
+from imitator.model.augment import AugmentConfig, SpecAugment, augment_example
+from imitator.model.config import ModelConfig, TrainConfig
+from imitator.model.data import CorpusData, batch_indices, collate, random_crop
+from imitator.model.imitator import Imitator
+from imitator.model.losses import imitator_loss
+from imitator.model.phones import IGNORE, PHONES
 
 
 def _progress(enabled: bool):

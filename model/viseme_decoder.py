@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.config import ModelConfig
+from imitator.model.config import ModelConfig
 
 
 def sinusoidal_pe(positions: torch.Tensor, d: int) -> torch.Tensor:

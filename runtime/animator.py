@@ -1,6 +1,6 @@
 """The fast runtime: audio -> Animation with onnxruntime on CPU (numpy + onnxruntime only, no torch).
 
-Pipeline (files from `imitator export`, see export/onnx_export.py):
+Pipeline (files from `imitator export`, see export/model.py):
 
     audio (S,) --audio_frontend.onnx (chunked, exact)--> log-mel (n_mels,N) --global mean/std--> normalised mel
       --audio_encoder.onnx (per window, with context)--> features (T,64)
@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .animation import Animation
+from .profile import BASIS_FILE, MOTION_FILE, Profile
 
 
 def _session(path: Path, threads: int):
@@ -117,7 +118,7 @@ class Animator:
         self.encoder = _session(d / "audio_encoder.onnx", threads)
         self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
         self.generic = self._load_motion(d)
-        from face.topology import Topology
+        from imitator.face.topology import Topology
         self.topology = Topology.load(d / "topology.npz")
         self._profiles: OrderedDict[str, _Motion] = OrderedDict()
         self._profile_cache_size = int(profile_cache_size)
@@ -125,15 +126,14 @@ class Animator:
     # -- motion decoders (generic + LRU of profiles) -----------------------------------------------
     def _load_motion(self, directory: Path) -> _Motion:
         directory = Path(directory)
-        onnx_path, basis_path = directory / "motion_decoder.onnx", directory / "basis.npz"
+        onnx_path, basis_path = directory / MOTION_FILE, directory / BASIS_FILE
         for p in (onnx_path, basis_path):
             if not p.exists():
                 raise FileNotFoundError(f"{p} not found (profile not exported? run export_profile)")
         key = tuple((p.stat().st_mtime_ns, p.stat().st_size) for p in (onnx_path, basis_path))
-        with np.load(basis_path, allow_pickle=False) as z:
-            basis, bias, template = (z["basis"].astype(np.float32), z["bias"].astype(np.float32),
-                                     z["template"].astype(np.float32))
-        return _Motion(_session(onnx_path, self.threads), basis, bias, template, key, base=template + bias)
+        prof = Profile.load(directory)
+        return _Motion(_session(onnx_path, self.threads), prof.basis, prof.bias, prof.template, key,
+                       base=prof.template + prof.bias)
 
     def motion_for(self, profile_dir: Path | None) -> _Motion:
         if profile_dir is None:
@@ -144,7 +144,7 @@ class Animator:
             if m is not None:
                 p = Path(name)
                 key = tuple(((p / f).stat().st_mtime_ns, (p / f).stat().st_size)
-                            for f in ("motion_decoder.onnx", "basis.npz"))
+                            for f in (MOTION_FILE, BASIS_FILE))
                 if key == m.key:
                     self._profiles.move_to_end(name)
                     return m

@@ -65,7 +65,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     app.include_router(profiles.router)
     app.include_router(jobs.router)
     app.include_router(animations.router)
-    install_web(app)   # the web page at / (static files)
+    install_web(app, settings)   # the web page at / (static files)
     app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings),
                        read_timeout_s=settings.body_read_timeout_s)
     app.add_middleware(MetricsMiddleware, metrics=metrics)

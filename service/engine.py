@@ -39,7 +39,7 @@ class Engine:
             meta = json.loads((self.model_dir / "metadata.json").read_text())
             self.fps = int(meta.get("fps", 30))
             self.model_version = str(meta.get("model_version", "unknown"))
-            from face.topology import Topology
+            from imitator.face.topology import Topology
             self.num_vertices = Topology.load(self.model_dir / "topology.npz").num_vertices
         except Exception as e:
             self.animator, self.num_vertices = None, None
@@ -47,7 +47,7 @@ class Engine:
             log.error("model not loaded: %s", self.error)
             return
         try:
-            from runtime.animator import Animator
+            from imitator.runtime.animator import Animator
             self.animator = Animator(self.model_dir, threads=self.threads)
             self.error = None
             log.info("model %s loaded from %s (%d vertices)", self.model_version, self.model_dir, self.num_vertices)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import subprocess
 import sys
 import threading
@@ -24,7 +23,7 @@ from pathlib import Path
 from typing import Optional
 
 from .problems import ProblemError, not_found
-from .settings import REPO_ROOT, Settings
+from .settings import Settings
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
 log = logging.getLogger("imitator.service")
@@ -145,14 +144,12 @@ class JobDispatcher:
     def _spawn(self, job_id: str) -> None:
         s = self.settings
         log_path = self.log_dir / f"{job_id}.log"
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-        cmd = [sys.executable, "-m", "service.worker", "--job", job_id, "--data-dir", str(s.data_dir),
+        cmd = [sys.executable, "-m", "imitator.service.worker", "--job", job_id, "--data-dir", str(s.data_dir),
                "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
                "--adapt-config", json.dumps(s.adapt_config)]
         with open(log_path, "ab") as logf:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    env=env, cwd=str(REPO_ROOT), start_new_session=True)
+                                    cwd=str(s.data_dir), start_new_session=True)
         self._running[job_id] = _Running(job_id, proc, time.monotonic(), log_path)
         log.info("job %s: started enrolment worker pid %d", job_id, proc.pid)
 

@@ -11,9 +11,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from typing import Annotated
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_RUN_DIR = REPO_ROOT / "assets" / "default_model"
-DEFAULT_MODEL_DIR = DEFAULT_RUN_DIR / "export"
+from imitator.assets import default_model_dir, default_run_dir
 
 
 def default_data_dir() -> Path:
@@ -30,9 +28,9 @@ class Settings(BaseSettings):
     # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # Exported model directory served by the runtime (metadata.json, *.onnx, basis.npz, topology.npz).
-    model_dir: Path = DEFAULT_MODEL_DIR
+    model_dir: Path = Field(default_factory=default_model_dir)
     # Training run directory the enrolment worker adapts from (torch checkpoint); only the worker reads it.
-    run_dir: Path = DEFAULT_RUN_DIR
+    run_dir: Path = Field(default_factory=default_run_dir)
     max_audio_mb: float = Field(50, gt=0)
     max_clip_mb: float = Field(200, gt=0)
     max_audio_seconds: float = Field(300, gt=0)
@@ -44,8 +42,10 @@ class Settings(BaseSettings):
     max_concurrent_animations: int = Field(1, ge=1)
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
     log_level: str = "info"
+    # npm's node_modules with three.js for the web page (`make setup` / `npm ci` installs it in the checkout).
+    node_modules_dir: Path = Path("node_modules")
     # Advanced: "module:function" run by the enrolment worker (adapt + export). Tests swap in a fast one.
-    enrolment_pipeline: str = "service.worker:adapt_and_export"
+    enrolment_pipeline: str = "imitator.service.worker:adapt_and_export"
     # Advanced: model.config.AdaptConfig overrides as JSON, e.g. '{"stage1_steps": 100, "threads": 1}'.
     adapt_config: dict = Field(default_factory=dict)
 

@@ -27,7 +27,7 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
     """Decode with runtime.audio.decode_audio; map its errors (and NaN / silent output) to 4xx."""
     if not data:
         raise _unprocessable("empty-audio", f"the {what} upload is empty (0 bytes)", "Empty audio")
-    from runtime import audio as rta  # numpy + PyAV only
+    from imitator.runtime import audio as rta  # numpy + PyAV only
 
     try:
         samples = rta.decode_audio(data, max_seconds=max_seconds)

@@ -16,7 +16,7 @@ MODEL_VERTICES = 468
 
 
 def is_video_upload(data: bytes, filename: Optional[str]) -> bool:
-    from tracking.video import looks_like_video
+    from imitator.tracking.video import looks_like_video
     if data[:2] == b"PK":  # NPZ (zip)
         return False
     return looks_like_video(data) or (filename or "").lower().endswith(VIDEO_SUFFIXES)
@@ -44,7 +44,7 @@ def encode_job_problem(slug: str, title: str, detail: str) -> str:
 
 def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optional[str], num_vertices: int,
                           transcript: Optional[str]) -> str:
-    from tracking.video import VideoError, probe
+    from imitator.tracking.video import VideoError, probe
     s = svc.settings
     if num_vertices != MODEL_VERTICES:
         raise ProblemError(422, "wrong-topology", f"video enrolment tracks the {MODEL_VERTICES}-vertex MediaPipe "

@@ -36,17 +36,6 @@ class JobCancelled(Exception):
     pass
 
 
-def _find_export_profile():
-    for mod in ("export.onnx_export", "export.profile"):
-        try:
-            m = importlib.import_module(mod)
-        except ImportError:
-            continue
-        if hasattr(m, "export_profile"):
-            return m.export_profile
-    raise UserFacingError("profile export is not available in this installation (export.export_profile missing)")
-
-
 # adapt_profile reports each of its stages from 0 to 1; map them onto the job's overall 0.05..0.80.
 ADAPT_STAGE_SPANS = {"visemes": (0.05, 0.10), "stage1": (0.10, 0.45), "stage2": (0.45, 0.80)}
 
@@ -60,17 +49,18 @@ def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio
                      template: np.ndarray | None, out_dir: Path, progress: Progress,
                      adapt_config: dict | None = None) -> None:
     """The real pipeline: torch adaptation, then ONNX export of the profile into out_dir."""
-    from model.adapt import ReferenceClip, adapt_profile  # torch
-    from model.config import AdaptConfig
+    from imitator.model.adapt import ReferenceClip, adapt_profile  # torch
+    from imitator.model.config import AdaptConfig
 
     clip = ReferenceClip(vertices=vertices, audio=audio, template=template)
-    # adapt_profile writes style.npy, basis.npz, template.npy, profile.json into out_dir ...
+    # adapt_profile writes the Profile (runtime/profile.py) into out_dir ...
     cfg = AdaptConfig.from_dict(adapt_config) if adapt_config else None
     adapt_profile(Path(run_dir), [clip], out_dir, config=cfg,
                   progress=lambda stage, frac: progress(f"adapting: {stage}", adapt_progress(stage, frac)))
     progress("exporting", 0.82)
     # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
-    _find_export_profile()(Path(run_dir), out_dir)
+    from imitator.export.profile import export_profile  # torch
+    export_profile(Path(run_dir), out_dir)
 
 
 class VideoProblem(Exception):
@@ -81,12 +71,12 @@ class VideoProblem(Exception):
         self.code, self.title = code, title
 
 
-def _track_video(path: Path, model_dir: Path, progress: Progress):
+def track_video_clip(path: Path, model_dir: Path, progress: Progress):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
     (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24."""
-    from face.topology import Topology
-    from tracking.lift import load_basis
-    from tracking.video import VideoError, track_video
+    from imitator.face.topology import Topology
+    from imitator.tracking.lift import load_basis
+    from imitator.tracking.video import VideoError, track_video
 
     template = Topology.load(model_dir / "topology.npz").template
     basis = load_basis(model_dir)   # absent (older models): mediapipe's own 3-D landmarks are used
@@ -109,12 +99,13 @@ def _load_pipeline(spec: str) -> Callable:
     return getattr(importlib.import_module(mod), fn)
 
 
-def _smoke_test(model_dir: Path, profile_dir: Path, audio: np.ndarray) -> None:
+def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray) -> None:
     """Load the new profile with the runtime and animate a second of the clip's audio."""
-    for name in ("motion_decoder.onnx", "basis.npz"):
+    from imitator.runtime.profile import BASIS_FILE, MOTION_FILE
+    for name in (MOTION_FILE, BASIS_FILE):
         if not (profile_dir / name).exists():
             raise UserFacingError(f"adaptation produced no {name}")
-    from runtime.animator import Animator
+    from imitator.runtime.animator import Animator
     anim = Animator(model_dir, threads=1).animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
     if not np.all(np.isfinite(anim.vertices)):
         raise UserFacingError("the adapted profile produces non-finite vertices; try a different clip")
@@ -138,7 +129,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         progress("loading input", 0.01)
         pipeline_progress = progress
         if job.input_key.endswith("/input.video"):   # video enrolment: track the face here, not in the API
-            vertices, audio, template = _track_video(blobs.local_path(job.input_key), Path(model_dir), progress)
+            vertices, audio, template = track_video_clip(blobs.local_path(job.input_key), Path(model_dir), progress)
             pipeline_progress = lambda stage, frac: progress(stage, min(0.9, 0.25 + 0.7 * float(frac)))  # noqa: E731
         else:
             with np.load(blobs.local_path(job.input_key), allow_pickle=False) as z:
@@ -152,7 +143,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, pipeline_progress,
                                 adapt_config=adapt_config or {})
         progress("verifying", 0.92)
-        _smoke_test(Path(model_dir), staging, audio)
+        smoke_test_profile(Path(model_dir), staging, audio)
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id}))
         progress("publishing", 0.97)
@@ -205,7 +196,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data-dir", required=True, type=Path)
     ap.add_argument("--run-dir", required=True, type=Path)
     ap.add_argument("--model-dir", required=True, type=Path)
-    ap.add_argument("--pipeline", default="service.worker:adapt_and_export")
+    ap.add_argument("--pipeline", default="imitator.service.worker:adapt_and_export")
     ap.add_argument("--adapt-config", default="{}", help="AdaptConfig overrides (JSON)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")

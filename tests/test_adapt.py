@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from model.adapt import ReferenceClip, adapt_profile, estimate_template, load_reference
-from model.config import AdaptConfig, ModelConfig, TrainConfig
-from model.imitator import load_run
-from model.testing import make_fake_corpus
-from model.train import train
+from imitator.model.adapt import ReferenceClip, adapt_profile, estimate_template, load_reference
+from imitator.model.config import AdaptConfig, ModelConfig, TrainConfig
+from imitator.model.imitator import load_run
+from support.fake_corpus import make_fake_corpus
+from imitator.model.train import train
 
 torch.set_num_threads(1)
 
@@ -99,7 +99,7 @@ def test_bad_topology_is_rejected(run, tmp_path):
 def test_cli_adapt(run, tmp_path):
     from typer.testing import CliRunner
 
-    from imitator_cli.main import app
+    from imitator.cli import app
     run_dir, refs = run
     res = CliRunner().invoke(app, ["adapt", "--model", str(run_dir), "--reference", str(refs[0]), str(refs[1]),
                                    "--out", str(tmp_path / "prof"), "--threads", "1", "--stage1-steps", "10",
@@ -110,7 +110,7 @@ def test_cli_adapt(run, tmp_path):
 
 
 def test_reference_closures_are_the_low_local_minima_of_the_lip_gap():
-    from model.adapt import reference_closures
+    from imitator.model.adapt import reference_closures
     T, pair = 40, (0, 1)
     gap_mm = np.full(T, 8.0)
     for c, g in ((5, 0.2), (14, 1.4), (25, 3.0), (33, 0.0)):      # 25 is a minimum but not closed
@@ -122,8 +122,8 @@ def test_reference_closures_are_the_low_local_minima_of_the_lip_gap():
 
 
 def test_lip_term_uses_the_references_closures(run, tmp_path):
-    from face.topology import Topology
-    from model.adapt import reference_closures
+    from imitator.face.topology import Topology
+    from imitator.model.adapt import reference_closures
     run_dir, refs = run
     clips = [load_reference(p) for p in refs]
     pair = Topology.load(run_dir / "topology.npz").inner_lip_pair

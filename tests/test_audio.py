@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from runtime.audio import (CorruptAudio, EmptyAudio, NonFiniteAudio, SilentAudio, TooLongAudio, AudioError,
+from imitator.runtime.audio import (CorruptAudio, EmptyAudio, NonFiniteAudio, SilentAudio, TooLongAudio, AudioError,
                            decode_audio)
 
 av = pytest.importorskip("av")
@@ -179,7 +179,7 @@ def test_too_long():
                                                  ("pcm_s32le", 22050, 1), ("pcm_f32le", 16000, 2),
                                                  ("pcm_f64le", 32000, 1)])
 def test_wav_fast_path_matches_pyav_path(codec, rate, channels):
-    from runtime import audio as ra
+    from imitator.runtime import audio as ra
     data = encode("wav", codec, rate, speechlike(rate, 1.0, channels))
     assert ra._pcm_wav_info(data) is not None
     fast = decode_audio(data)

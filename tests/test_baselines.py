@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from model.baselines import Baseline, build_baseline, decode_styles, load_baseline
-from model.baselines.config import BaselineConfig
-from model.baselines.faceformer import FaceFormer, alibi_slopes, periodic_bias
-from model.baselines.train import evaluate_baseline, train_baseline
-from model.config import ModelConfig, TrainConfig
-from model.data import CorpusData, collate
-from model.losses import imitator_loss
-from model.testing import make_fake_corpus
+from imitator.model.baselines import Baseline, build_baseline, decode_styles, load_baseline
+from imitator.model.baselines.config import BaselineConfig
+from imitator.model.baselines.faceformer import FaceFormer, alibi_slopes, periodic_bias
+from imitator.model.baselines.train import evaluate_baseline, train_baseline
+from imitator.model.config import ModelConfig, TrainConfig
+from imitator.model.data import CorpusData, collate
+from imitator.model.losses import imitator_loss
+from support.fake_corpus import make_fake_corpus
 
 torch.set_num_threads(1)
 
@@ -157,9 +157,9 @@ def test_training_reduces_loss_writes_run_and_loads(kind, corpus, tmp_path):
 def test_cli_train_baseline_and_evaluate_row(corpus, tmp_path):
     from typer.testing import CliRunner
 
-    from corpus import format as cf
-    from imitator_cli.main import app
-    from model.evaluate import _load_test_speakers, baseline_best_style_row
+    from imitator.corpus import format as cf
+    from imitator.cli import app
+    from imitator.model.evaluate import _load_test_speakers, baseline_best_style_row
     run = tmp_path / "voca"
     res = CliRunner().invoke(app, ["train-baseline", "voca", str(corpus), "--out", str(run), "--minutes", "0.2",
                                    "--epochs", "1", "--threads", "1", "--lr", "1e-3", "--lr-final-ratio", "0.1",

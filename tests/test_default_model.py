@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from corpus.phones import BILABIALS, OPEN_VOWELS
-from corpus.tts import Voice, synthesize
-from face.metrics import lip_distance_curve_mm
-from runtime.animator import Animator
+from imitator.corpus.phones import BILABIALS, OPEN_VOWELS
+from imitator.corpus.tts import Voice, synthesize
+from imitator.face.metrics import lip_distance_curve_mm
+from imitator.runtime.animator import Animator
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "assets" / "default_model"

@@ -90,7 +90,7 @@ def compose():
 
 
 def settings_fields() -> set[str]:
-    from service.settings import Settings
+    from imitator.service.settings import Settings
     return {f"IMITATOR_{n.upper()}" for n in Settings.model_fields}
 
 
@@ -167,15 +167,16 @@ def test_service_settings_port_healthcheck_cmd(ins):
     assert hc and "/healthz" in hc[-1] and "CMD" in hc[-1]
     cmd = [v for k, v in stage if k == "CMD"][-1]
     assert cmd.replace(" ", "") == '["imitator","serve"]'
-    assert 'imitator = "imitator_cli.main:app"' in (ROOT / "pyproject.toml").read_text()
+    assert 'imitator = "imitator.cli:app"' in (ROOT / "pyproject.toml").read_text()
 
 
 def test_three_js_for_the_web_page(ins):
     import json
     pkg = json.loads((ROOT / "package.json").read_text())
     assert "three" in pkg.get("dependencies", {}), "three must stay a runtime (non-dev) dependency"
-    webui = (ROOT / "service" / "webui.py").read_text()
-    assert '"node_modules" / "three"' in webui
+    from imitator.service.settings import Settings
+    # the service serves three.js from ./node_modules (relative to its working directory, the image's WORKDIR)
+    assert Settings(_env_file=None).node_modules_dir == Path("node_modules")
     assert any(k == "RUN" and "npm ci --omit=dev" in v for k, v in ins)
     workdir = [v for k, v in final_stage(ins) if k == "WORKDIR"][-1]
     assert any(k == "COPY" and v.startswith("--from=") and v.split()[-1] in ("./node_modules", f"{workdir}/node_modules")
@@ -189,7 +190,7 @@ def test_dockerignore():
     for must in (".venv", "node_modules", "data", "runs", ".git", ".env"):
         assert must in pats, f".dockerignore must exclude {must}"
     needed = ["assets", "requirements-lock.txt", "package.json", "package-lock.json", "pyproject.toml",
-              "service", "runtime", "imitator_cli"]
+              "service", "runtime", "imitator"]
     for p in pats:
         for n in needed:
             assert p.lstrip("/").rstrip("/") != n and not n.startswith(p.rstrip("*").rstrip("/") + "/"), \
@@ -243,7 +244,7 @@ def test_compose_worker_is_honest(compose):
     profile-gated until service.worker grows a polling mode (then update docker-compose.yml and this test)."""
     worker = compose["services"]["worker"]
     api_env = compose["services"]["api"]["environment"]
-    assert "service.worker" in (ROOT / "service" / "jobs.py").read_text()
+    assert "imitator.service.worker" in (ROOT / "service" / "jobs.py").read_text()
     assert "IMITATOR_WORKERS" in api_env and not str(api_env["IMITATOR_WORKERS"]).startswith("0")
     if "--poll" not in (ROOT / "service" / "worker.py").read_text():
         assert worker.get("profiles"), "worker must not start by default: there is no standalone worker mode"

@@ -1,4 +1,4 @@
-"""export.onnx_export: the model directory's files, metadata and hashes."""
+"""export.model: the model directory's files, metadata and hashes."""
 from __future__ import annotations
 
 import json
@@ -9,8 +9,9 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
-from export.onnx_export import MODEL_FILES, export_model, sha256_file  # noqa: E402
-from export.random_run import make_random_run  # noqa: E402
+from imitator.export.model import MODEL_FILES, export_model
+from imitator.export.wrappers import sha256_file  # noqa: E402
+from support.random_run import make_random_run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +39,7 @@ def test_files_and_metadata(model_dir):
 
 def test_basis_is_the_final_linear(model_dir):
     run, out = model_dir
-    from model.imitator import load_run
+    from imitator.model.imitator import load_run
     model, _ = load_run(run)
     z = np.load(out / "basis.npz")
     W = model.motion_decoder.basis.weight.detach().numpy()
@@ -65,14 +66,14 @@ def test_real_training_run_and_adapted_profile(tmp_path):
     """A (tiny) real model/train.py run and a real model/adapt.py profile export and run in the runtime."""
     from typer.testing import CliRunner
 
-    from corpus import format as cf
-    from imitator_cli.main import app
-    from model.adapt import ReferenceClip, adapt_profile
-    from model.config import AdaptConfig, ModelConfig, TrainConfig
-    from model.imitator import load_run
-    from model.testing import make_fake_corpus
-    from model.train import train
-    from runtime.animator import Animator
+    from imitator.corpus import format as cf
+    from imitator.cli import app
+    from imitator.model.adapt import ReferenceClip, adapt_profile
+    from imitator.model.config import AdaptConfig, ModelConfig, TrainConfig
+    from imitator.model.imitator import load_run
+    from support.fake_corpus import make_fake_corpus
+    from imitator.model.train import train
+    from imitator.runtime.animator import Animator
 
     corpus = make_fake_corpus(tmp_path / "corpus", num_vertices=30)
     run = tmp_path / "run"

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.animation import Animation
-from runtime.gltf import read_glb_animation, write_glb
-from runtime.npz import write_npz
+from imitator.runtime.animation import Animation
+from imitator.runtime.gltf import read_glb_animation, write_glb
+from imitator.runtime.npz import write_npz
 
 ROOT = Path(__file__).resolve().parent.parent
 

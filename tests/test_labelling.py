@@ -8,7 +8,7 @@ import pytest
 import soundfile as sf
 
 pytest.importorskip("pocketsphinx")
-from corpus import labelling as L  # noqa: E402
+from imitator.corpus import labelling as L  # noqa: E402
 
 needs_flite = pytest.mark.skipif(shutil.which("flite") is None, reason="flite not installed")
 SENTENCE = "My mother bought a big blue map."
@@ -107,9 +107,9 @@ def test_label_sequence_without_transcript(tmp_path):
 
 @needs_flite
 def test_label_corpus_writes_labels_and_report(tmp_path):
-    from corpus.format import Manifest, Sequence, SpeakerInfo, write_manifest, write_sequence, write_topology, \
+    from imitator.corpus.format import Manifest, Sequence, SpeakerInfo, write_manifest, write_sequence, write_topology, \
         read_sequence
-    from face.topology import Topology
+    from imitator.face.topology import Topology
 
     root = tmp_path / "corpus"
     tpl = np.array([[0, 0, 0], [0, -0.01, 0]], np.float32)

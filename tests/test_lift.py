@@ -7,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from face import mediapipe_mesh as mm
-from face.topology import default_topology
-from tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
+from imitator.face import mediapipe_mesh as mm
+from imitator.face.topology import default_topology
+from imitator.tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
                            fit_poses_2d, lift, upper_face_vertices)
 
 TOPO = default_topology()
@@ -38,7 +38,7 @@ def _project(X, pose):
 @pytest.fixture(scope="module")
 def rig_motion():
     """Random articulations of the rig: a training set for the basis and a separate test sequence."""
-    from face.rig import CONTROLS, Rig
+    from imitator.face.rig import CONTROLS, Rig
     rng = np.random.default_rng(0)
     rig = Rig(TOPO.template)
 
@@ -83,7 +83,7 @@ def test_pose_from_2d_points_alone():
     reproj = np.linalg.norm(_project(TPL, fitted) - _project(TPL, truth), axis=-1)
     assert reproj.max() < 0.5, reproj.max()                                  # pixels
     # many frames at once (chunked) give the same poses as one at a time
-    import tracking.lift as lift_module
+    import imitator.tracking.lift as lift_module
     many = np.repeat(pts[up][None], 5, axis=0)
     old_chunk = lift_module.POSE_CHUNK
     try:
@@ -193,10 +193,10 @@ def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
     import hashlib
     import json
 
-    from corpus import format as cf
-    from model.ship import add_expression_basis
-    from model.testing import make_fake_corpus
-    from tracking.lift import BASIS_FILE, load_basis
+    from imitator.corpus import format as cf
+    from imitator.model.ship import add_expression_basis
+    from support.fake_corpus import make_fake_corpus
+    from imitator.tracking.lift import BASIS_FILE, load_basis
 
     corpus = make_fake_corpus(tmp_path / "corpus", n_train=2, n_val=1, n_test=1, seqs_per_speaker=2)
     model_dir = tmp_path / "model"

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from face import metrics as M
+from imitator.face import metrics as M
 
 MMt = 1e-3  # one millimetre in metres
 

@@ -4,12 +4,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from model.audio_encoder import LogMel, MelEncoder, resample_linear
-from model.augment import AugmentConfig, SpecAugment, augment_example, augment_waveform
-from model.config import ModelConfig
-from model.imitator import Imitator
-from model.losses import imitator_loss
-from model.viseme_decoder import VisemeDecoder, sinusoidal_pe
+from imitator.model.audio_encoder import LogMel, MelEncoder, resample_linear
+from imitator.model.augment import AugmentConfig, SpecAugment, augment_example, augment_waveform
+from imitator.model.config import ModelConfig
+from imitator.model.imitator import Imitator
+from imitator.model.losses import imitator_loss
+from imitator.model.viseme_decoder import VisemeDecoder, sinusoidal_pe
 
 torch.set_num_threads(1)
 

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from corpus.style import animate, identity_template, sample_identity, sample_style
-from face import mediapipe_mesh as mm
-from face.rig import CONTROL_INDEX, CONTROLS, Rig
-from face.topology import default_topology
+from imitator.corpus.style import animate, identity_template, sample_identity, sample_style
+from imitator.face import mediapipe_mesh as mm
+from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+from imitator.face.topology import default_topology
 
 
 @pytest.fixture(scope="module")

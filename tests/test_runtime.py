@@ -1,7 +1,7 @@
 """runtime.animator.Animator (onnxruntime) against the torch model it was exported from.
 
 The model is randomly initialised (with a random, non-zero motion basis) and saved as a run
-directory in model/train.py's format, then exported with export.onnx_export."""
+directory in model/train.py's format, then exported with export.model."""
 from __future__ import annotations
 
 import subprocess
@@ -14,9 +14,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.onnx_export import export_model, export_profile  # noqa: E402
-from export.random_run import make_random_run  # noqa: E402
-from runtime.animator import Animator  # noqa: E402
+from imitator.export.model import export_model
+from imitator.export.profile import export_profile  # noqa: E402
+from support.random_run import make_random_run  # noqa: E402
+from imitator.runtime.animator import Animator  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,7 +34,7 @@ def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("rt")
     run = make_random_run(root / "run", seed=0)
     model_dir = export_model(run, root / "model", progress=lambda *_: None)
-    from model.imitator import load_run
+    from imitator.model.imitator import load_run
     model, meta = load_run(run)
     return {"run": run, "model_dir": model_dir, "model": model, "root": root}
 

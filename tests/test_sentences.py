@@ -4,8 +4,8 @@ import shutil
 import numpy as np
 import pytest
 
-from corpus.phones import BILABIALS
-from corpus.sentences import bilabial_letters, generate_sentences, word_count
+from imitator.corpus.phones import BILABIALS
+from imitator.corpus.sentences import bilabial_letters, generate_sentences, word_count
 
 
 def test_deterministic_distinct_and_lengths():
@@ -32,7 +32,7 @@ def test_not_copied_from_harvard():
 
 @pytest.mark.skipif(not (glob.glob("/usr/lib/*/libespeak-ng.so*")), reason="espeak-ng not installed")
 def test_bilabial_phones_and_duration_through_espeak():
-    from corpus.tts import Voice, synthesize
+    from imitator.corpus.tts import Voice, synthesize
     s = generate_sentences(24, seed=11)
     durs, two = [], []
     for x in s:
@@ -46,6 +46,6 @@ def test_bilabial_phones_and_duration_through_espeak():
 
 @pytest.mark.skipif(shutil.which("flite") is None, reason="flite not installed")
 def test_duration_through_flite():
-    from corpus.tts import Voice, synthesize
+    from imitator.corpus.tts import Voice, synthesize
     durs = [synthesize(x, Voice("flite", "slt")).duration for x in generate_sentences(8, seed=5)]
     assert 3.0 <= np.mean(durs) <= 5.0, durs

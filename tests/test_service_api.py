@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from test_service_support import (KEY_A, KEY_B, FAKE_V, auth, clip_npz, float_wav_bytes, make_fake_model_dir,
+from support.service import (KEY_A, KEY_B, FAKE_V, auth, clip_npz, float_wav_bytes, make_fake_model_dir,
                                   running_server, settings_for, speech_like, wav_bytes)
 
 PROBLEM = "application/problem+json"
@@ -121,8 +121,8 @@ def test_profile_malformed_json(env):
 
 
 def test_generated_key_and_loopback_guard(tmp_path):
-    from service.app import create_app
-    from service.settings import ConfigurationError, Settings
+    from imitator.service.app import create_app
+    from imitator.service.settings import ConfigurationError, Settings
 
     model_dir = make_fake_model_dir(tmp_path)
     said = []
@@ -143,7 +143,7 @@ def test_generated_key_and_loopback_guard(tmp_path):
 def test_cli_refuses_public_bind_without_keys(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("IMITATOR_")}
     env.update(IMITATOR_HOST="0.0.0.0", IMITATOR_DATA_DIR=str(tmp_path))
-    r = subprocess.run([sys.executable, "-m", "imitator_cli.main", "serve"], env=env, capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "imitator", "serve"], env=env, capture_output=True,
                        text=True, timeout=60, cwd=str(Path(__file__).resolve().parent.parent))
     assert r.returncode == 2, r.stderr
     assert "non-loopback" in r.stderr and "IMITATOR_API_KEYS" in r.stderr
@@ -368,10 +368,8 @@ def test_small_json_endpoint_limit(env):
 
 # ---------------------------------------------------------------- jobs: worker failure, restart
 def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monkeypatch):
-    tests_dir = str(Path(__file__).resolve().parent)
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]))
     model_dir = make_fake_model_dir(tmp_path)
-    s = settings_for(tmp_path, model_dir, workers=1, enrolment_pipeline="test_service_support:fail_pipeline")
+    s = settings_for(tmp_path, model_dir, workers=1, enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)["id"]
         job_id = enrol(c, pid).json()["job_id"]
@@ -394,7 +392,7 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
         job_id = enrol(c, pid).json()["job_id"]
         pid2 = new_profile(c)["id"]
         job2 = enrol(c, pid2).json()["job_id"]
-    from service.storage import SQLiteStore
+    from imitator.service.storage import SQLiteStore
     store = SQLiteStore(s0.db_path)
     claimed = store.claim_next_job()
     assert claimed.id == job_id
@@ -409,10 +407,8 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
 
 
 def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatch):
-    tests_dir = str(Path(__file__).resolve().parent)
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]))
     model_dir = make_fake_model_dir(tmp_path)
-    s = settings_for(tmp_path, model_dir, enrolment_pipeline="test_service_support:crash_pipeline")
+    s = settings_for(tmp_path, model_dir, enrolment_pipeline="support.service:crash_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)["id"]
         job_id = enrol(c, pid).json()["job_id"]
@@ -431,7 +427,7 @@ def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatc
 
 def test_service_never_imports_torch(tmp_path):
     """The API process (app, routes, runtime, a real animation when the runtime is installed) has no torch."""
-    from test_service_support import runtime_available, tiny_model
+    from support.service import runtime_available, tiny_model
     if runtime_available():
         run_dir, model_dir = tiny_model()
     else:
@@ -441,8 +437,8 @@ def test_service_never_imports_torch(tmp_path):
     code = f"""
 import sys
 from starlette.testclient import TestClient
-from service.app import create_app
-from service.settings import Settings
+from imitator.service.app import create_app
+from imitator.service.settings import Settings
 app = create_app(Settings(data_dir={str(tmp_path / 'd')!r}, model_dir={str(model_dir)!r}, run_dir={str(run_dir)!r},
                           api_keys=['k'], workers=0))
 h = {{'Authorization': 'Bearer k'}}
@@ -455,7 +451,7 @@ with TestClient(app) as c:
         r = c.post('/v1/animations', headers=h, data={{'format': fmt}},
                    files={{'audio': ('a.wav', open({str(audio_path)!r}, 'rb').read())}})
         assert r.status_code == (201 if ready else 503), r.text
-import service.worker, service.cli
+import imitator.service.worker, imitator.service.cli
 bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))
 print('READY' if ready else 'NOT-READY', 'TORCH' if bad else 'CLEAN')
 """
@@ -469,7 +465,7 @@ print('READY' if ready else 'NOT-READY', 'TORCH' if bad else 'CLEAN')
 
 def test_unexpected_error_is_logged_problem_500(tmp_path, caplog):
     from starlette.testclient import TestClient
-    from service.app import create_app
+    from imitator.service.app import create_app
 
     app = create_app(settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0))
 

@@ -4,15 +4,13 @@ re-enrolment leaving the previous version serving."""
 from __future__ import annotations
 
 import io
-import os
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from test_service_support import (KEY_B, TINY_ADAPT_CONFIG, auth, clip_npz, runtime_available,
+from support.service import (KEY_B, TINY_ADAPT_CONFIG, auth, clip_npz, runtime_available,
                                   running_server, settings_for, speech_like, tiny_model, wav_bytes)
 
 pytestmark = pytest.mark.skipif(not runtime_available(), reason="runtime/export/adapt not installed")
@@ -41,8 +39,6 @@ def animate(c, audio, **data):
 
 def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
     run_dir, model_dir = tiny
-    tests_dir = str(Path(__file__).resolve().parent)
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]))
     s = settings_for(tmp_path, model_dir, run_dir=run_dir, adapt_config=TINY_ADAPT_CONFIG)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=120) as c:
         ready = c.get("/readyz").json()
@@ -88,7 +84,7 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         assert not np.allclose(profile_vertices, generic_vertices)   # the user's template + refined basis
 
     # a failing re-enrolment leaves version 1 serving
-    s2 = settings_for(tmp_path, model_dir, run_dir=run_dir, enrolment_pipeline="test_service_support:fail_pipeline")
+    s2 = settings_for(tmp_path, model_dir, run_dir=run_dir, enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s2) as url, httpx.Client(base_url=url, timeout=120) as c:
         r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
                    files={"clip": ("c.npz", clip), "audio": ("a.wav", wav_bytes(speech_like(4.0, seed=3)))})

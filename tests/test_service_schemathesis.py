@@ -9,7 +9,7 @@ schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from schemathesis import GenerationMode  # noqa: E402
 
-from test_service_support import (KEY_A, auth, make_fake_model_dir, running_server, runtime_available,  # noqa: E402
+from support.service import (KEY_A, auth, make_fake_model_dir, running_server, runtime_available,  # noqa: E402
                                   settings_for, tiny_model)
 
 EXAMPLES = 25

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from corpus import format as cf
-from corpus.phones import BILABIALS, OPEN_VOWELS, PHONES
-from corpus.synth import assign_voices, split_counts
-from corpus.visemes import CLOSURE_SHARE_STOP
+from imitator.corpus import format as cf
+from imitator.corpus.phones import BILABIALS, OPEN_VOWELS, PHONES
+from imitator.corpus.synth import assign_voices, split_counts
+from imitator.corpus.visemes import CLOSURE_SHARE_STOP
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def small_corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("corpus")
     t0 = time.time()
-    subprocess.run([sys.executable, "-m", "imitator_cli.main", "synth", str(out), "--speakers", "2",
+    subprocess.run([sys.executable, "-m", "imitator", "synth", str(out), "--speakers", "2",
                     "--sequences", "3", "--seed", "1"], check=True, cwd=ROOT)
     return out, time.time() - t0
 

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from model.config import ModelConfig, TrainConfig
-from model.data import CorpusData, batch_indices, collate
-from model.imitator import Imitator, load_run
-from model.losses import imitator_loss
-from model.testing import make_fake_corpus
-from model.train import evaluate, train
+from imitator.model.config import ModelConfig, TrainConfig
+from imitator.model.data import CorpusData, batch_indices, collate
+from imitator.model.imitator import Imitator, load_run
+from imitator.model.losses import imitator_loss
+from support.fake_corpus import make_fake_corpus
+from imitator.model.train import evaluate, train
 
 torch.set_num_threads(1)
 
@@ -102,7 +102,7 @@ def test_evaluate_picks_best_training_style(corpus, tmp_path):
 def test_cli_train(corpus, tmp_path):
     from typer.testing import CliRunner
 
-    from imitator_cli.main import app
+    from imitator.cli import app
     res = CliRunner().invoke(app, ["train", str(corpus), "--out", str(tmp_path / "run"), "--minutes", "0.1",
                                    "--epochs", "1", "--no-lip-loss", "--threads", "1", "--no-progress"])
     assert res.exit_code == 0, res.output

@@ -7,9 +7,9 @@ import tempfile
 import numpy as np
 import pytest
 
-from corpus import phones as P
-from corpus.tts import TTSError, Utterance, Voice, base_voices, synthesize
-from corpus.tts.synthesize import pitch_shift
+from imitator.corpus import phones as P
+from imitator.corpus.tts import TTSError, Utterance, Voice, base_voices, synthesize
+from imitator.corpus.tts.synthesize import pitch_shift
 
 HAVE = {"espeak": bool(glob.glob("/usr/lib/*/libespeak-ng.so*") or glob.glob("/usr/lib/libespeak-ng.so*")),
         "festival": shutil.which("festival") is not None,
@@ -86,7 +86,7 @@ def test_mapping_rules():
 
 @need("espeak")
 def test_every_espeak_symbol_maps():
-    from corpus.tts import espeak
+    from imitator.corpus.tts import espeak
     text = " ".join(SAMPLES)
     for acc in espeak.ACCENTS:
         _, _, events = espeak._raw(text, Voice("espeak", acc))

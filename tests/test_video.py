@@ -2,7 +2,6 @@
 API's probe (4xx before queueing), and the worker's tracking stage with problem details for bad videos."""
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -13,19 +12,19 @@ import pytest
 pytest.importorskip("mediapipe")
 pytest.importorskip("cv2")
 
-from face.topology import lip_distance  # noqa: E402
-from test_service_support import KEY_A, auth, running_server, settings_for, wav_bytes, speech_like  # noqa: E402
+from imitator.face.topology import lip_distance  # noqa: E402
+from support.service import KEY_A, auth, running_server, settings_for, wav_bytes, speech_like  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def truth():
-    from tracking.fixture import default_truth
+    from support.video_fixture import default_truth
     return default_truth(seconds=4.0)
 
 
 @pytest.fixture(scope="module")
 def video(truth):
-    from tracking.fixture import make_fixture
+    from support.video_fixture import make_fixture
     t = time.perf_counter()
     data, _ = make_fixture(truth=truth)
     return data, time.perf_counter() - t
@@ -42,7 +41,7 @@ def test_fixture_is_fast_and_decodable(video, truth):
 
 
 def test_tracking_recovers_lip_motion(video, truth):
-    from tracking.video import track_video
+    from imitator.tracking.video import track_video
     clip = track_video(video[0])
     T = len(truth.vertices)
     assert abs(clip.vertices.shape[0] - T) <= 1 and clip.vertices.shape[1:] == (468, 3)
@@ -62,16 +61,16 @@ def test_tracking_recovers_lip_motion(video, truth):
 def _lip_motion_error(clip, truth):
     """The video benchmark's lip motion error (frame minus neutral face, tracked vs true), in mm."""
     from benchmarks.video import _tracking_metrics
-    from face.topology import default_topology
+    from imitator.face.topology import default_topology
     return _tracking_metrics(clip, truth, default_topology().lip_vertices)["lip_displacement_error_mm"]
 
 
 def test_lifted_geometry_follows_the_lips_better(video, truth):
     """The shipped expression basis switches tracking to the model-based lift (2-D pose, optical flow,
     expression fit), which must follow the known lip motion better than mediapipe's own 3-D landmarks."""
-    from face.topology import default_topology
-    from tracking.lift import load_basis
-    from tracking.video import track_video
+    from imitator.face.topology import default_topology
+    from imitator.tracking.lift import load_basis
+    from imitator.tracking.video import track_video
     basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
     assert basis is not None, "the shipped model has no expression_basis.npz (imitator expression-basis)"
     plain, lifted = track_video(video[0]), track_video(video[0], basis=basis)
@@ -88,8 +87,8 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
 
 def test_worker_uses_the_models_expression_basis(tmp_path, video):
     import shutil
-    from face.topology import default_topology
-    from service.worker import _track_video
+    from imitator.face.topology import default_topology
+    from imitator.service.worker import _track_video
     shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
     src = tmp_path / "clip.video"
     src.write_bytes(video[0])
@@ -106,7 +105,7 @@ def test_worker_uses_the_models_expression_basis(tmp_path, video):
 
 
 def test_umeyama_exact():
-    from tracking.video import umeyama
+    from imitator.tracking.video import umeyama
     rng = np.random.default_rng(0)
     a = rng.standard_normal((20, 3))
     q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
@@ -117,7 +116,7 @@ def test_umeyama_exact():
 
 
 def _bad_video(truth, kind):
-    from tracking.fixture import make_fixture, write_video
+    from support.video_fixture import make_fixture, write_video
     short = type(truth)(truth.vertices[:105], truth.audio[:56000], truth.template, truth.text, truth.source)
     if kind == "two_faces":
         return make_fixture(truth=short, faces=2)[0]
@@ -141,7 +140,7 @@ def bad_videos(truth):
 @pytest.mark.parametrize("kind,slug", [("two_faces", "multiple-faces"), ("lost", "face-lost"), ("blank", "no-face"),
                                        ("no_audio", "no-audio-track"), ("short", "clip-too-short")])
 def test_tracking_rejects(bad_videos, kind, slug):
-    from tracking.video import VideoError, track_video
+    from imitator.tracking.video import VideoError, track_video
     with pytest.raises(VideoError) as e:
         track_video(bad_videos[kind])
     assert e.value.code == slug, str(e.value)
@@ -150,18 +149,12 @@ def test_tracking_rejects(bad_videos, kind, slug):
 # ---------------------------------------------------------------- through the service
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    from test_service_support import make_fake_model_dir
+    from support.service import make_fake_model_dir
     tmp = tmp_path_factory.mktemp("vid")
     model_dir = make_fake_model_dir(tmp, num_vertices=468)
-    tests_dir = str(Path(__file__).resolve().parent)
-    old = os.environ.get("PYTHONPATH", "")
-    os.environ["PYTHONPATH"] = os.pathsep.join([tests_dir, old])
-    s = settings_for(tmp, model_dir, enrolment_pipeline="video_support:record_pipeline", max_clip_seconds=30)
-    try:
-        with running_server(s) as url, httpx.Client(base_url=url, timeout=60) as c:
-            yield c
-    finally:
-        os.environ["PYTHONPATH"] = old
+    s = settings_for(tmp, model_dir, enrolment_pipeline="support.video:record_pipeline", max_clip_seconds=30)
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=60) as c:
+        yield c
 
 
 def _profile(c):
@@ -220,7 +213,7 @@ def test_service_garbage_video_and_npz_needs_audio(server):
     pid = _profile(c)
     r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("x.webm", b"\x1a\x45\xdf\xa3junk")})
     assert r.status_code == 422 and r.json()["type"].endswith(":invalid-video"), r.text
-    from test_service_support import clip_npz
+    from support.service import clip_npz
     r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={"clip": ("c.npz", clip_npz(num_vertices=468))})
     assert r.status_code == 422 and "audio" in r.json()["detail"], r.text
     r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files={
@@ -231,8 +224,8 @@ def test_service_garbage_video_and_npz_needs_audio(server):
 @pytest.mark.parametrize("container", ["webm", "mkv", "mov"])
 def test_other_containers(truth, container):
     """webm (vp8 + opus, what a browser's MediaRecorder writes), mkv and mov (h264 + aac)."""
-    from tracking.fixture import make_fixture
-    from tracking.video import probe, track_video
+    from support.video_fixture import make_fixture
+    from imitator.tracking.video import probe, track_video
     frames = min(105, len(truth.vertices))         # the truth's length depends on whether a corpus exists
     samples = frames * 16000 // 30
     short = type(truth)(truth.vertices[:frames], truth.audio[:samples], truth.template, truth.text, truth.source)
@@ -259,9 +252,9 @@ sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
 import numpy as np
 from pathlib import Path
 from starlette.testclient import TestClient
-from service.app import create_app
-from test_service_support import make_fake_model_dir, settings_for
-from tracking.fixture import write_video
+from imitator.service.app import create_app
+from support.service import make_fake_model_dir, settings_for
+from support.video_fixture import write_video
 tmp = Path({str(tmp_path)!r})
 app = create_app(settings_for(tmp, make_fake_model_dir(tmp, num_vertices=468), workers=0))
 t = np.arange(56000) / 16000

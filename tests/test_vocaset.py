@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from corpus import vocaset as VS
-from corpus.format import iter_sequences, read_manifest, read_sequence, read_topology, sequence_names
+from imitator.corpus import vocaset as VS
+from imitator.corpus.format import iter_sequences, read_manifest, read_sequence, read_topology, sequence_names
 
 V = 50
 N60 = 20                     # frames per clip at 60 fps
@@ -157,7 +157,7 @@ def test_restricted_unpickler_refuses_code(tmp_path):
 def test_cli_vocaset(raw, lip_mask, tmp_path):
     from typer.testing import CliRunner
 
-    from imitator_cli.main import app
+    from imitator.cli import app
     out = tmp_path / "cli_out"
     r = CliRunner().invoke(app, ["vocaset", str(raw), str(out), "--lip-mask", str(lip_mask),
                                  "--inner-lip-pair", "14,15"])

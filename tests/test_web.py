@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
-from test_service_support import KEY_A, running_server, runtime_available, settings_for, speech_like, tiny_model, wav_bytes
+from support.service import KEY_A, running_server, runtime_available, settings_for, speech_like, tiny_model, wav_bytes
 
 REPO = Path(__file__).resolve().parent.parent
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -34,7 +34,7 @@ def _png(path: Path) -> np.ndarray:
 
 
 def test_page_assets_served_locally(tmp_path):
-    from test_service_support import make_fake_model_dir
+    from support.service import make_fake_model_dir
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
     with running_server(s) as url, httpx.Client(base_url=url) as c:
         r = c.get("/")
@@ -84,7 +84,7 @@ def test_browser_create_profile_animate_play(tmp_path):
 
 def _small_video() -> bytes:
     """3.5 s of a grey frame with a tone (h264 + aac): enough for the API's probe."""
-    from tracking.fixture import write_video
+    from support.video_fixture import write_video
     t = np.arange(56000) / 16000
     return write_video((np.full((64, 64, 3), 120, np.uint8) for _ in range(105)),
                        (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))

@@ -36,7 +36,7 @@ from typing import Optional
 
 import numpy as np
 
-from face import mediapipe_mesh as mm
+from imitator.face import mediapipe_mesh as mm
 
 BASIS_FILE = "expression_basis.npz"
 POSE_CHUNK = 1024   # frames per batched pose fit
@@ -91,7 +91,7 @@ def fit_expression_basis(displacements: np.ndarray, components: int = 40, source
 
 def corpus_expression_basis(corpus: Path, components: int = 40, stride: int = 3) -> ExpressionBasis:
     """The expression basis of a corpus's *training* speakers (every ``stride``-th frame)."""
-    from corpus import format as cf
+    from imitator.corpus import format as cf
     parts = [seq.vertices[::stride] - seq.template
              for seq in cf.iter_sequences(Path(corpus), split="train", load_audio=False)]
     if not parts:

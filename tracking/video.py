@@ -25,7 +25,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from face import mediapipe_mesh as mm
+from imitator.face import mediapipe_mesh as mm
 
 FPS = 30
 SAMPLE_RATE = 16000
@@ -318,7 +318,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     is the model-based lift (2-D pose, optical flow, expression fit: tracking/lift.py); without one it
     is mediapipe's own 3-D landmarks after pose removal (``info["geometry"]`` says which)."""
     if template is None:
-        from face.topology import default_topology
+        from imitator.face.topology import default_topology
         template = default_topology().template
     template = np.asarray(template, dtype=np.float64)
     if template.shape != (mm.NUM_VERTICES, 3):
@@ -330,7 +330,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     info = probe(data, min_seconds=min_seconds, max_seconds=max_seconds)
     flow = None
     if basis is not None:
-        from tracking.lift import FlowTracker, LiftConfig
+        from imitator.tracking.lift import FlowTracker, LiftConfig
         lift_config = lift_config or LiftConfig()
         flow = FlowTracker(lift_config)
     times, lms, nfaces, audio, stats = decode_and_track(data, progress, max_side=max_side, max_seconds=max_seconds,
@@ -367,7 +367,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     norm = norm[:, : mm.NUM_VERTICES] * scale
     lifted = None
     if basis is not None:
-        from tracking.lift import lift
+        from imitator.tracking.lift import lift
         t_lift = time.perf_counter()
         k_of = {int(i): k for k, i in enumerate(idx)}
         own = [lms[i][: mm.NUM_VERTICES, :2] for i in idx]

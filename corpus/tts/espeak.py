@@ -36,8 +36,8 @@ import sys
 
 import numpy as np
 
-from corpus.phones import STOPS, to_arpabet
-from corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_from_ends
+from imitator.corpus.phones import STOPS, to_arpabet
+from imitator.corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_from_ends
 
 SAMPLE_RATE = 22050
 DEFAULT_WPM = 175

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from corpus.phones import to_arpabet
-from corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_from_ends
+from imitator.corpus.phones import to_arpabet
+from imitator.corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_from_ends
 
 VOICES = ("kal_diphone", "cmu_us_slt_arctic_hts")
 TIMEOUT_S = 60.0

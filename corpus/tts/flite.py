@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from corpus.phones import to_arpabet
-from corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_from_ends
+from imitator.corpus.phones import to_arpabet
+from imitator.corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_from_ends
 
 VOICES = ("kal", "kal16", "awb", "rms", "slt")
 DEFAULT_STRETCH = {"kal": 1.1, "kal16": 1.1, "awb": 1.0, "rms": 1.0, "slt": 1.0}

@@ -17,7 +17,7 @@ from fractions import Fraction
 import numpy as np
 from scipy.signal import resample_poly
 
-from corpus.tts.voice import TTSError, Utterance, Voice
+from imitator.corpus.tts.voice import TTSError, Utterance, Voice
 
 SAMPLE_RATE = 16000
 PEAK = 0.9
@@ -27,11 +27,11 @@ __all__ = ["synthesize", "base_voices", "pitch_shift", "wsola_stretch", "resampl
 
 def _backend(family: str):
     if family == "espeak":
-        from corpus.tts import espeak as m
+        from imitator.corpus.tts import espeak as m
     elif family == "festival":
-        from corpus.tts import festival as m
+        from imitator.corpus.tts import festival as m
     elif family == "flite":
-        from corpus.tts import flite as m
+        from imitator.corpus.tts import flite as m
     else:
         raise TTSError(f"unknown TTS family {family!r}")
     return m

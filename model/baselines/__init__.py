@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.baselines.config import KINDS, BaselineConfig
-from model.config import ModelConfig
+from imitator.model.baselines.config import KINDS, BaselineConfig
+from imitator.model.config import ModelConfig
 
 
 def build_baseline(cfg: ModelConfig, bcfg: BaselineConfig) -> torch.nn.Module:
     if bcfg.kind == "faceformer":
-        from model.baselines.faceformer import FaceFormer
+        from imitator.model.baselines.faceformer import FaceFormer
         return FaceFormer(cfg, bcfg)
     if bcfg.kind == "voca":
-        from model.baselines.voca import VOCA
+        from imitator.model.baselines.voca import VOCA
         return VOCA(cfg, bcfg)
     raise ValueError(f"unknown baseline kind {bcfg.kind!r} (expected one of {KINDS})")
 
@@ -53,10 +53,10 @@ class Baseline:
         self.sample_rate, self.fps = model.cfg.sample_rate, model.cfg.fps
 
     def _inputs(self, audio, template, num_frames):
-        from model.imitator import num_frames_for
+        from imitator.model.imitator import num_frames_for
         a = torch.as_tensor(np.asarray(audio, np.float32)).reshape(1, -1)
         T = num_frames or num_frames_for(a.shape[1], self.sample_rate, self.fps)
-        from model.data import fit_audio
+        from imitator.model.data import fit_audio
         a = torch.from_numpy(fit_audio(a[0].numpy(), T, self.sample_rate, self.fps))[None]
         return a, torch.as_tensor(np.asarray(template, np.float32))[None], T
 

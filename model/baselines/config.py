@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from model.config import _from_dict
+from imitator.model.config import _from_dict
 
 KINDS = ("faceformer", "voca")
 

@@ -29,10 +29,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.audio_encoder import build_audio_encoder
-from model.baselines.config import BaselineConfig
-from model.config import ModelConfig
-from model.viseme_decoder import sinusoidal_pe
+from imitator.model.audio_encoder import build_audio_encoder
+from imitator.model.baselines.config import BaselineConfig
+from imitator.model.config import ModelConfig
+from imitator.model.viseme_decoder import sinusoidal_pe
 
 
 def alibi_slopes(heads: int) -> torch.Tensor:

@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.baselines import build_baseline, decode_styles
-from model.baselines.config import BaselineConfig
-from model.config import ModelConfig, TrainConfig
-from model.data import collate
-from model.losses import imitator_loss
-from model.phones import PHONES
-from model.train import phone_loss, prepare_optimizer, run_epochs, training_data, validation_examples
+from imitator.model.baselines import build_baseline, decode_styles
+from imitator.model.baselines.config import BaselineConfig
+from imitator.model.config import ModelConfig, TrainConfig
+from imitator.model.data import collate
+from imitator.model.losses import imitator_loss
+from imitator.model.phones import PHONES
+from imitator.model.train import phone_loss, prepare_optimizer, run_epochs, training_data, validation_examples
 
 DEFAULT_W_VEL = {"faceformer": 0.0, "voca": 10.0}
 

@@ -21,9 +21,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.audio_encoder import build_audio_encoder
-from model.baselines.config import BaselineConfig
-from model.config import ModelConfig
+from imitator.model.audio_encoder import build_audio_encoder
+from imitator.model.baselines.config import BaselineConfig
+from imitator.model.config import ModelConfig
 
 
 class VOCA(nn.Module):

@@ -50,10 +50,10 @@ def create_animation(response: Response,
     anim = svc.engine.animate(samples, profile_dir)
     svc.metrics.animation_seconds.observe(time.perf_counter() - t0)
     if format == "glb":
-        from runtime.gltf import write_glb
+        from imitator.runtime.gltf import write_glb
         data = write_glb(anim)
     else:
-        from runtime.npz import write_npz
+        from imitator.runtime.npz import write_npz
         data = write_npz(anim)
     aid = new_id()
     key = f"animations/{aid}.{format}"

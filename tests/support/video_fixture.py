@@ -22,8 +22,8 @@ from typing import Optional
 
 import numpy as np
 
-from face import mediapipe_mesh as mm
-from tracking.video import FPS, SAMPLE_RATE, image_to_model_axes, umeyama
+from imitator.face import mediapipe_mesh as mm
+from imitator.tracking.video import FPS, SAMPLE_RATE, image_to_model_axes, umeyama
 
 MOUTH_COLOUR = (52, 18, 24)
 DEFAULT_CORPUS = Path(__file__).resolve().parent.parent / "data" / "corpus"
@@ -43,7 +43,7 @@ def photo(size: int = 512) -> tuple[np.ndarray, np.ndarray]:
     """(image (size,size,3) uint8, landmarks (478,3) pixels) of the astronaut's face, cropped and scaled."""
     import cv2
     import skimage.data
-    from tracking.video import FaceTracker
+    from imitator.tracking.video import FaceTracker
 
     img = skimage.data.astronaut()
     with FaceTracker(static=True, max_faces=1) as tr:
@@ -121,7 +121,7 @@ def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, s
                   motion: bool = True):
     """Yield RGB frames (size,size,3) uint8 of the photo performing ``vertices`` (T,468,3)."""
     import cv2
-    from face.topology import default_topology
+    from imitator.face.topology import default_topology
 
     img, lm = photo(size)
     s, R, t = projection(template, lm)
@@ -206,7 +206,7 @@ def photo_template() -> np.ndarray:
     neutralisation, i.e. smiling with the mouth slightly open. Animating this face makes the rest frame
     of the fixture the unwarped photo (no warp artefacts from closing a smiling mouth)."""
     import skimage.data
-    from face.build_template import INTERPUPILLARY_M as IPD, detect_landmarks, frontalise
+    from imitator.face.build_template import INTERPUPILLARY_M as IPD, detect_landmarks, frontalise
     lm = detect_landmarks(skimage.data.astronaut())
     pts = np.stack([lm[:, 0], -lm[:, 1], -lm[:, 2]], axis=1)
     allp = frontalise(np.concatenate([pts[: mm.NUM_VERTICES], pts[list(mm.IRIS_CENTRES)]]))
@@ -220,10 +220,10 @@ def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, n
     """Corpus sentences' phones + speech, re-animated by the rig in their speaker's style on the default
     template (the photo's own face). Sentences (``names``, default seq000, seq001, ... of the speaker)
     are joined until ``seconds`` is reached, then cut to it."""
-    from corpus import format as cf
-    from corpus.style import SpeakingStyle, animate
-    from face.rig import Rig
-    from face.topology import default_topology
+    from imitator.corpus import format as cf
+    from imitator.corpus.style import SpeakingStyle, animate
+    from imitator.face.rig import Rig
+    from imitator.face.topology import default_topology
 
     man = cf.read_manifest(corpus)
     spk = next(s for s in man.speakers if speaker is None or s.id == speaker)
@@ -252,11 +252,11 @@ def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the
               seed: int = 0,
               seconds: Optional[float] = None) -> Truth:
     """Without a corpus: synthesise the sentence (first available voice) and animate a sampled style."""
-    from corpus.style import animate, sample_style
-    from corpus.tts.synthesize import synthesize
-    from corpus.tts.voice import Voice
-    from face.rig import Rig
-    from face.topology import default_topology
+    from imitator.corpus.style import animate, sample_style
+    from imitator.corpus.tts.synthesize import synthesize
+    from imitator.corpus.tts.voice import Voice
+    from imitator.face.rig import Rig
+    from imitator.face.topology import default_topology
 
     utt = synthesize(text, Voice("espeak", "en-us+m3"))
     tpl = default_topology().template

@@ -24,7 +24,7 @@ FAKE_V = 30
 
 def make_fake_model_dir(root: Path, num_vertices: int = FAKE_V) -> Path:
     """metadata.json + topology.npz only: enough for enrolment validation; not loadable by the Animator."""
-    from model.testing import fake_topology
+    from .fake_corpus import fake_topology
 
     d = Path(root) / "fake_model"
     d.mkdir(parents=True, exist_ok=True)
@@ -35,7 +35,7 @@ def make_fake_model_dir(root: Path, num_vertices: int = FAKE_V) -> Path:
 
 
 def settings_for(tmp: Path, model_dir: Path, **kw):
-    from service.settings import Settings
+    from imitator.service.settings import Settings
 
     run_dir = Path(tmp) / "fake_run"      # enrolment needs a training run dir; the test pipelines never read it
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -49,7 +49,7 @@ def settings_for(tmp: Path, model_dir: Path, **kw):
 def running_server(settings, announce=None):
     """Start the real app under uvicorn on 127.0.0.1:<free port>; yields the base URL."""
     import uvicorn
-    from service.app import create_app
+    from imitator.service.app import create_app
 
     app = create_app(settings, announce=announce or (lambda m: None))
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -154,23 +154,22 @@ def tiny_model() -> tuple[Path, Path]:
 
 
 def build_tiny_model(root: Path, num_vertices: int = FAKE_V) -> tuple[Path, Path]:
-    """A random-init run (export.random_run) exported with export.onnx_export: (run_dir, model_dir).
+    """A random-init run (export.random_run) exported with export.model: (run_dir, model_dir).
     Built in a subprocess so the test process itself does not need torch loaded."""
     import subprocess
     import sys
     root = Path(root)
     code = f"""
 from pathlib import Path
-from model.config import ModelConfig
-from model.testing import fake_topology
-from export.random_run import make_random_run
-from export.onnx_export import export_model
+from imitator.model.config import ModelConfig
+from support.fake_corpus import fake_topology
+from support.random_run import make_random_run
+from imitator.export.model import export_model
 run = make_random_run(Path({str(root / 'run')!r}), ModelConfig(**{TINY_MODEL_CONFIG!r}),
                       topology=fake_topology({num_vertices}))
 export_model(run, Path({str(root / 'export')!r}), progress=lambda *a, **k: None)
 """
-    repo = Path(__file__).resolve().parent.parent
-    r = subprocess.run([sys.executable, "-c", code], cwd=str(repo), capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     if r.returncode != 0:
         raise RuntimeError(f"tiny model build failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")
     return root / "run", root / "export"
@@ -179,4 +178,4 @@ export_model(run, Path({str(root / 'export')!r}), progress=lambda *a, **k: None)
 def runtime_available() -> bool:
     import importlib.util
     return all(importlib.util.find_spec(m) is not None
-               for m in ("runtime.animator", "export.onnx_export", "export.random_run", "model.adapt"))
+               for m in ("imitator.runtime.animator", "imitator.export.model", "imitator.model.adapt"))

@@ -14,7 +14,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 @app.command("build-template")
 def build_template(out: Path = typer.Option(Path("assets/topology_mediapipe.npz"), help="Where to write the topology asset.")):
     """Rebuild the default face topology/template from mediapipe on skimage's astronaut photo."""
-    from face.build_template import build_and_save
+    from imitator.face.build_template import build_and_save
     build_and_save(out)
 
 
@@ -25,7 +25,7 @@ def synth(out: Path = typer.Argument(..., help="Output corpus directory."),
           seed: int = typer.Option(0, help="Random seed; the same seed gives the same corpus."),
           workers: int = typer.Option(2, help="Parallel worker processes.")):
     """Generate the synthetic talking-face corpus (real TTS audio + articulatory rig motion)."""
-    from corpus.synth import SynthConfig, generate_corpus
+    from imitator.corpus.synth import SynthConfig, generate_corpus
     generate_corpus(SynthConfig(out=out, speakers=speakers, sequences=sequences, seed=seed, workers=workers))
 
 
@@ -34,7 +34,7 @@ def label(corpus: Path = typer.Argument(..., help="Corpus directory (synthetic o
           workers: int = typer.Option(2, help="Parallel worker processes."),
           report: Optional[Path] = typer.Option(None, help="Write the aligner-accuracy report (JSON) here.")):
     """Automatic lip-closure labelling: pocketsphinx alignment + minimum lip distance before each m/b/p."""
-    from corpus.labelling import label_corpus
+    from imitator.corpus.labelling import label_corpus
     label_corpus(corpus, workers=workers, report_path=report)
 
 
@@ -44,7 +44,7 @@ def serve(host: Optional[str] = typer.Option(None, help="Bind address (default: 
           data_dir: Optional[Path] = typer.Option(None, help="Data directory (default: IMITATOR_DATA_DIR)."),
           model_dir: Optional[Path] = typer.Option(None, help="Exported model directory (default: IMITATOR_MODEL_DIR).")):
     """Run the REST API (uvicorn). Settings come from IMITATOR_* environment variables; see the README."""
-    from service.cli import serve as run_server
+    from imitator.service.cli import serve as run_server
     run_server(host=host, port=port, data_dir=data_dir, model_dir=model_dir)
 
 
@@ -55,7 +55,7 @@ def vocaset(src: Path = typer.Argument(..., help="VOCASET directory: raw (data_v
             mesh: Optional[Path] = typer.Option(None, "--mesh", help="FLAME mesh (.obj) for the triangles; without it faces are empty."),
             inner_lip_pair: Optional[str] = typer.Option(None, "--inner-lip-pair", help="UPPER,LOWER inner-lip vertex indices (default: guessed from the lip mask).")):
     """Convert VOCASET to the corpus format: 30 fps, 16 kHz, standard split, synthetic=False."""
-    from corpus.vocaset import convert_vocaset
+    from imitator.corpus.vocaset import convert_vocaset
     pair = [int(x) for x in inner_lip_pair.split(",")] if inner_lip_pair else None
     m = convert_vocaset(src, out, lip_mask_path=lip_mask, mesh_path=mesh, inner_lip_pair=pair)
     typer.echo(f"wrote {m.extra.get('sequences', 0)} sequences of {len(m.speakers)} subjects to {out}")
@@ -79,8 +79,8 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
           seed: int = typer.Option(0, help="Random seed."),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
     """Train the Imitator prior autoregressively (best checkpoint by validation reconstruction)."""
-    from model.config import ModelConfig, TrainConfig
-    from model.train import train as run_train
+    from imitator.model.config import ModelConfig, TrainConfig
+    from imitator.model.train import train as run_train
     cfg = TrainConfig(minutes=minutes, use_lip_loss=not no_lip_loss, threads=threads, batch_size=batch_size,
                       epochs=epochs, lr=lr, lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
     mcfg = ModelConfig(encoder=encoder, wav2vec2_path=str(wav2vec2_path) if wav2vec2_path else None)
@@ -103,11 +103,11 @@ def train_baseline_cmd(kind: str = typer.Argument(..., help="faceformer | voca")
                        seed: int = typer.Option(0, help="Random seed."),
                        progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
     """Train a FaceFormer-style or VOCA-style baseline on the same audio encoder type and recipe (model/baselines)."""
-    from model.baselines.config import KINDS
+    from imitator.model.baselines.config import KINDS
     if kind not in KINDS:
         raise typer.BadParameter(f"kind must be one of {', '.join(KINDS)}")
-    from model.baselines.train import train_baseline
-    from model.config import TrainConfig
+    from imitator.model.baselines.train import train_baseline
+    from imitator.model.config import TrainConfig
     cfg = TrainConfig(minutes=minutes, threads=threads, batch_size=batch_size, epochs=epochs, lr=lr,
                       lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
     train_baseline(kind, corpus, out, cfg, resume=resume, progress=progress, w_vel=w_vel)
@@ -126,8 +126,8 @@ def adapt(model: Path = typer.Option(..., "--model", help="Trained run directory
 
     from rich.progress import Progress
 
-    from model.adapt import adapt_profile, load_reference
-    from model.config import AdaptConfig
+    from imitator.model.adapt import adapt_profile, load_reference
+    from imitator.model.config import AdaptConfig
     paths = list(reference) + list(more or [])
     clips = [load_reference(p) for p in paths]
     cfg = AdaptConfig(threads=threads, stage1_steps=stage1_steps, stage2_steps=stage2_steps)
@@ -154,7 +154,8 @@ def export_cmd(src: Path = typer.Argument(..., help="Trained run directory (conf
     """Export to ONNX for the runtime: a run -> DIR (encoder, viseme decoder step + Loop, motion decoder, basis,
     topology, metadata.json); a profile -> its motion_decoder.onnx + basis.npz."""
     import json as _json
-    from export.onnx_export import export_model, export_profile
+    from imitator.export.model import export_model
+    from imitator.export.profile import export_profile
     if (src / "style.npy").exists():                       # an adapted profile
         if run is None:
             info = _json.loads((src / "profile.json").read_text()) if (src / "profile.json").exists() else {}
@@ -201,7 +202,7 @@ def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", 
     from benchmarks.video import run_benchmark
     cfg = None
     if stage1_steps is not None or stage2_steps is not None or w_lip is not None:
-        from model.config import AdaptConfig
+        from imitator.model.config import AdaptConfig
         over = {k: v for k, v in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps), ("w_lip", w_lip))
                 if v is not None}
         cfg = AdaptConfig.from_dict(over)
@@ -249,7 +250,7 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
              faceformer: Optional[Path] = typer.Option(None, "--faceformer", help="FaceFormer baseline run."),
              baselines_only: bool = typer.Option(False, "--baselines-only", help="Only score --voca/--faceformer and merge their rows into the existing quality.json.")):
     """Quality benchmark: generic vs adapted (1/4/10/20 refs), style-only and no-lip-loss ablations."""
-    from model.evaluate import EvalConfig, add_baseline_rows, run_evaluation
+    from imitator.model.evaluate import EvalConfig, add_baseline_rows, run_evaluation
     baselines = {k: v for k, v in (("voca", voca), ("faceformer", faceformer)) if v is not None}
     cfg = EvalConfig(corpus=corpus, run=model, run_no_lip=model_no_lip, out_dir=out, pool=pool,
                      threads=threads, baseline_runs=baselines)
@@ -270,10 +271,10 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
                                            "--model", help="Exported model directory."),
             threads: int = typer.Option(1, help="onnxruntime threads.")):
     """Audio -> 3D face animation offline, on the same onnxruntime runtime as the service (no torch)."""
-    from runtime.animator import Animator
-    from runtime.audio import AudioError, decode_audio
-    from runtime.gltf import write_glb
-    from runtime.npz import write_npz
+    from imitator.runtime.animator import Animator
+    from imitator.runtime.audio import AudioError, decode_audio
+    from imitator.runtime.gltf import write_glb
+    from imitator.runtime.npz import write_npz
     suffix = out.suffix.lower()
     if suffix not in (".glb", ".npz"):
         raise typer.BadParameter("--out must end in .glb or .npz")
@@ -299,7 +300,7 @@ def ship(run: Path = typer.Argument(..., help="Trained run directory."),
          corpus: Path = typer.Option(..., "--corpus", help="The corpus it was trained on (its val speakers pick the generic style)."),
          out: Path = typer.Option(Path("assets/default_model"), "--out", help="Where the shipped model goes.")):
     """Package a run as the shipped default model: slim checkpoint, generic style chosen on val, ONNX export."""
-    from model.ship import ship as run_ship
+    from imitator.model.ship import ship as run_ship
     run_ship(run, corpus, out, log=typer.echo)
 
 
@@ -308,7 +309,7 @@ def expression_basis(corpus: Path = typer.Option(..., "--corpus", help="Corpus w
                      model: Path = typer.Option(Path("assets/default_model/export"), "--model", help="Exported model directory to add expression_basis.npz to."),
                      components: int = typer.Option(40, min=1, help="Principal components kept.")):
     """Add the expression basis that video enrolment's 2-D -> 3-D lift uses to an exported model (`ship` does this)."""
-    from model.ship import add_expression_basis
+    from imitator.model.ship import add_expression_basis
     if not (model / "metadata.json").exists():
         raise typer.BadParameter(f"{model} is not an exported model directory (no metadata.json)")
     add_expression_basis(model, corpus, components, log=typer.echo)

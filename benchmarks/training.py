@@ -17,11 +17,11 @@ import torch
 
 
 def bench_train_step(batch=4, seconds=4.0, V=468, n_styles=16, threads=2, steps=8, augment=True) -> dict:
-    from model.augment import AugmentConfig, SpecAugment, augment_example
-    from model.config import ModelConfig
-    from model.data import collate
-    from model.imitator import Imitator
-    from model.losses import imitator_loss
+    from imitator.model.augment import AugmentConfig, SpecAugment, augment_example
+    from imitator.model.config import ModelConfig
+    from imitator.model.data import collate
+    from imitator.model.imitator import Imitator
+    from imitator.model.losses import imitator_loss
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -59,10 +59,10 @@ def bench_train_step(batch=4, seconds=4.0, V=468, n_styles=16, threads=2, steps=
 
 
 def bench_adapt(V=468, threads=2) -> dict:
-    from model.adapt import adapt_profile, load_reference
-    from model.config import AdaptConfig, TrainConfig
-    from model.testing import make_fake_corpus
-    from model.train import train
+    from imitator.model.adapt import adapt_profile, load_reference
+    from imitator.model.config import AdaptConfig, TrainConfig
+    from tests.support.fake_corpus import make_fake_corpus
+    from imitator.model.train import train
     d = Path(tempfile.mkdtemp())
     corpus = make_fake_corpus(d / "c", n_train=3, n_val=1, n_test=1, seqs_per_speaker=4, num_vertices=V,
                               seconds=(3.5, 4.5))

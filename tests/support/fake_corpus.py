@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus import format as cf
-from face.topology import Topology
+from imitator.corpus import format as cf
+from imitator.face.topology import Topology
 
 SR, FPS = 16000, 30
 

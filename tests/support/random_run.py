@@ -10,20 +10,20 @@ from pathlib import Path
 
 import torch
 
-from model.config import ModelConfig
-from model.imitator import Imitator
+from imitator.model.config import ModelConfig
+from imitator.model.imitator import Imitator
 
 
 def make_random_run(run_dir: Path, cfg: ModelConfig | None = None, topology=None, seed: int = 0,
                     basis_scale: float = 2e-3) -> Path:
-    from face.topology import default_topology
+    from imitator.face.topology import default_topology
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if topology is None:
         try:
             topology = default_topology()
         except FileNotFoundError:
-            from model.testing import fake_topology
+            from .fake_corpus import fake_topology
             topology = fake_topology(468, seed)
     cfg = cfg or ModelConfig()
     cfg.num_vertices = topology.num_vertices

@@ -1,0 +1,143 @@
+"""Torch modules and helpers that turn the model's parts into ONNX graphs (eval mode, pure functions of
+tensors). export/model.py and export/profile.py call these; the runtime never sees them."""
+from __future__ import annotations
+
+import hashlib
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from imitator.runtime.animator import mel_positions  # the runtime's exact sampling grid (numpy only)
+
+OPSET = 17
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def model_version(run_dir: Path, which: str = "best") -> str:
+    """RUN-<first 12 hex of the checkpoint's sha256>: names the exported model and every profile made from it."""
+    run_dir = Path(run_dir)
+    ckpt = run_dir / f"{which}.pt"
+    return f"{run_dir.name}-{sha256_file(ckpt)[:12]}" if ckpt.exists() else run_dir.name
+
+
+class Frontend(nn.Module):
+    def __init__(self, encoder):
+        super().__init__()
+        self.logmel = encoder.logmel
+
+    def forward(self, audio):
+        return self.logmel(audio)
+
+
+class EncoderBody(nn.Module):
+    """MelEncoder.forward after the per-utterance normalisation, with explicit sampling positions.
+
+    It runs the encoder's own `forward` with two hooks: `features` returns the given (already
+    normalised) log-mel, and `model.audio_encoder.resample_linear` samples the given positions. So the
+    convolutions, norms, positional conv, transformer layers and projection are the model's code."""
+
+    def __init__(self, encoder):
+        super().__init__()
+        self.enc = encoder
+
+    def forward(self, mel, positions):
+        import imitator.model.audio_encoder as ae
+        enc = self.enc
+
+        def gather(x, num_frames, *args, **kwargs):                    # x (B,N,C) -> (B,T,C)
+            xp = torch.cat([x, x[:, -1:]], dim=1)                       # so i0+1 is always valid (w=0 at the end)
+            i0 = positions.floor().long()
+            w = (positions - i0.to(x.dtype)).view(1, -1, 1)
+            return xp[:, i0] * (1.0 - w) + xp[:, i0 + 1] * w
+
+        orig_resample, had_features = ae.resample_linear, "features" in enc.__dict__
+        enc.features = lambda audio, audio_lengths=None: audio
+        ae.resample_linear = gather
+        try:
+            return enc.forward(mel, int(positions.shape[0]), None)
+        finally:
+            ae.resample_linear = orig_resample
+            if not had_features:
+                del enc.features
+
+
+class Step(nn.Module):
+    def __init__(self, dec):
+        super().__init__()
+        self.dec = dec
+
+    def forward(self, prev, audio_t, t, k_cache, v_cache):
+        return self.dec.step(prev, audio_t, t, k_cache, v_cache)
+
+
+class PositionalEncoding(nn.Module):
+    """The viseme decoder's sinusoidal encoding for a vector of positions (T,) -> (T,d)."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.d = d
+
+    def forward(self, positions):
+        from imitator.model.viseme_decoder import sinusoidal_pe
+        return sinusoidal_pe(positions, self.d).to(torch.float32)
+
+
+class BakedMotion(nn.Module):
+    def __init__(self, md, style_vec: torch.Tensor, template: torch.Tensor):
+        super().__init__()
+        self.md = md
+        self.register_buffer("style_vec", style_vec.reshape(1, -1).float())
+        self.register_buffer("template", template.reshape(1, 1, -1, 3).float())
+
+    def forward(self, visemes):
+        coef = self.md.coefficients(visemes, self.style_vec)
+        return coef, self.template + self.md.displacement(coef)
+
+
+def mel_grid(encoder) -> dict:
+    """How motion frame t samples the 100 Hz mel features: {"ratio": r, "offset": o} means position
+    t*r + o (fixed rate; MelEncoder.frames_per_motion_frame), {"ratio": None} means stretch-to-fit
+    (t+0.5)*N/T-0.5; positions are clamped to [0, N-1]. Stored in metadata.json for the runtime."""
+    r = getattr(encoder, "frames_per_motion_frame", None)
+    return {"ratio": None if r is None else float(r), "offset": 0.0}
+
+
+def check_mel_grid(grid: dict) -> None:
+    """The runtime's positions must be the ones model.audio_encoder.resample_linear uses."""
+    from imitator.model.audio_encoder import resample_linear
+    for N, T in ((101, 30), (1001, 300), (997, 301), (55, 17)):
+        ramp = torch.arange(N, dtype=torch.float32).view(1, N, 1)
+        ref = resample_linear(ramp, T, grid["ratio"]) if grid["ratio"] is not None else resample_linear(ramp, T)
+        err = float(np.abs(ref[0, :, 0].numpy() - mel_positions(N, T, grid)).max())
+        if err > 1e-3:
+            raise RuntimeError(f"runtime mel sampling grid differs from the model's resample_linear by {err}")
+
+
+def export_onnx(module: nn.Module, args: tuple, path: Path, input_names, output_names, dynamic_axes):
+    module.eval()
+    fast = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)   # the fused encoder-layer kernel has no ONNX symbolic
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(module, args, str(path), dynamo=False, opset_version=OPSET, input_names=input_names,
+                              output_names=output_names, dynamic_axes=dynamic_axes, do_constant_folding=True)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fast)
+    module.eval()  # export restores the wrapper's (train) mode on the children; keep everything in eval
+
+
+def export_motion(md, style_vec: torch.Tensor, template: np.ndarray, out: Path) -> None:
+    baked = BakedMotion(md, style_vec, torch.as_tensor(np.asarray(template, np.float32))).eval()
+    export_onnx(baked, (torch.zeros(1, 7, md.style.weight.shape[0]),), out, ["visemes"], ["coefficients", "vertices"],
+            {"visemes": {1: "T"}, "coefficients": {1: "T"}, "vertices": {1: "T"}})
