@@ -44,7 +44,7 @@ RSS_TARGET_MB = 300.0
 P50_TARGET_MS = 200.0
 REQUEST_TIMEOUT_S = 300.0   # per request (a queued request may wait up to 120 s server-side)
 READY_TIMEOUT_S = 120.0
-SAMPLE_RATE = 16000
+from imitator.constants import SAMPLE_RATE
 
 SENTENCES = [
     "The quick brown fox jumps over the lazy dog near the river bank.",

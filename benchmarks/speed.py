@@ -207,7 +207,8 @@ def naive_torch(run_dir: Path, threads: int, seconds: float = 10.0, repeats: int
     """Reference-style inference in torch eager with our weights: full-prefix recompute at every frame."""
     import torch
 
-    from imitator.model.imitator import load_run, num_frames_for
+    from imitator.constants import num_frames_for
+    from imitator.model.imitator import load_run
     from imitator.runtime.animation import Animation
     from imitator.runtime.audio import decode_audio
     from imitator.runtime.gltf import write_glb

@@ -60,7 +60,8 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
     from imitator.face.metrics import closure_recall, l2_lip_mm, lipsync_mm
     from imitator.face.topology import default_topology
     from imitator.model.adapt import ReferenceClip, adapt_profile
-    from imitator.model.evaluate import _Predictor, _Seq
+    from imitator.model.predict import Predictor
+    from imitator.runtime.profile import Profile
     from tests.support.video_fixture import corpus_truth
 
     topo = default_topology()
@@ -70,14 +71,14 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
         t = corpus_truth(corpus, speaker=speaker, names=[nm])
         # the re-animation keeps the sentence's phone timing, so its pocketsphinx closure labels still apply
         labels = cf.read_sequence(corpus, speaker, nm, load_audio=False).closure_frames
-        evals.append(_Seq(speaker, nm, t.vertices, t.template, t.audio, labels, np.zeros(0), np.zeros((0, 2))))
-    pred = _Predictor(run)
+        evals.append(cf.Sequence(speaker=speaker, name=nm, vertices=t.vertices, template=t.template, audio=t.audio,
+                                 phones=np.zeros(0), phone_times=np.zeros((0, 2)), text="", closure_frames=labels))
+    pred = Predictor(run)
 
     def score(style, tpl=None, w=None, b=None):
         l2, ls, cr = [], [], []
         for s in evals:
-            s2 = s if tpl is None else _Seq(s.speaker, s.name, s.vertices, tpl, s.audio, None, s.phones, s.phone_times)
-            p = pred.predict(s2, style, w, b)
+            p = pred.predict(s, style, w, b, template=tpl)
             l2.append(l2_lip_mm(p, s.vertices[: len(p)], topo.lip_vertices))
             ls.append(lipsync_mm(p, s.vertices[: len(p)], topo.lip_vertices))
             if s.closure_frames is not None and len(s.closure_frames):
@@ -93,14 +94,12 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
             prof = adapt_profile(run, [ReferenceClip(verts[:n], truth.audio[: n * 16000 // 30], tpl)],
                                  Path(tmp) / label, config=adapt_config)
             timings[label] = time.perf_counter() - t0
-            style = torch.from_numpy(np.load(prof / "style.npy"))
-            own = np.load(prof / "template.npy")
-            with np.load(prof / "basis.npz") as z:
-                w, b = z["weight"], z["bias"]
+            p = Profile.load(prof)
+            style, own, w, b = torch.from_numpy(p.style), p.template, p.weight, p.bias
             rows["own_template"][label] = score(style, own, w, b)
             rows["gt_template"][label] = score(style, None, w, b)
             log(f"  profile from {label}: {rows['own_template'][label]} ({timings[label]:.1f} s)")
-        generic = score(pred.md.style(torch.full((pred.md.n_styles,), 1.0 / pred.md.n_styles)))
+        generic = score(pred.mean_style())
     out = {"eval_sentences": names, "generic": generic, "adapt_s": timings}
     for tname, r in rows.items():
         gt = r["ground_truth"]

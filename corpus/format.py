@@ -19,10 +19,9 @@ from typing import Iterator
 import numpy as np
 import soundfile as sf
 
+from imitator.constants import FPS, SAMPLE_RATE  # noqa: F401  (part of the format's contract)
 from imitator.face.topology import Topology
 
-FPS = 30
-SAMPLE_RATE = 16000
 
 
 @dataclass

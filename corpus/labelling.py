@@ -31,6 +31,7 @@ from typing import Iterable
 
 import numpy as np
 
+from imitator.constants import SAMPLE_RATE
 from imitator.face.topology import lip_distance
 
 BILABIALS = ("M", "B", "P")
@@ -38,7 +39,6 @@ WINDOW_BEFORE_S = 0.100
 GAUSS_HALF_WIDTH = 2
 GAUSS_SIGMA = 1.0
 PS_FRAME_S = 0.01          # pocketsphinx frame rate 100/s
-SAMPLE_RATE = 16000
 
 _PHONE_MAP = {"AX": "AH", "AXR": "ER", "IX": "IH", "UX": "UW", "EL": "L", "EM": "M", "EN": "N", "NX": "N",
               "DX": "T", "PAU": "sil", "SIL": "sil", "H#": "sil", "SP": "sil", "<SIL>": "sil", "#": "sil"}

@@ -21,12 +21,18 @@ from __future__ import annotations
 
 import re
 
-CANONICAL: tuple[str, ...] = (
-    "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY", "F", "G", "HH", "IH", "IY",
+import numpy as np
+
+# The one phone inventory, in a pinned order: it is also the class order of the model's phone head, so a
+# trained checkpoint depends on it (tests/test_tts.py pins it). Never reorder; append only with a new model.
+PHONES: tuple[str, ...] = (
+    "sil", "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY", "F", "G", "HH", "IH", "IY",
     "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R", "S", "SH", "T", "TH", "UH", "UW", "V", "W", "Y",
-    "Z", "ZH", "sil",
+    "Z", "ZH",
 )
-PHONES = frozenset(CANONICAL)
+PHONE_SET = frozenset(PHONES)
+PHONE_INDEX = {p: i for i, p in enumerate(PHONES)}
+IGNORE = -100   # torch cross-entropy ignore_index: a frame no phone covers
 VOWELS = frozenset({"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH", "UW"})
 BILABIALS = frozenset({"M", "B", "P"})
 LABIODENTALS = frozenset({"F", "V"})
@@ -40,7 +46,7 @@ class UnknownPhoneError(KeyError):
     """A synthesiser emitted a symbol that has no explicit ARPAbet mapping."""
 
 
-_CMU_PLAIN = {p.lower(): p for p in CANONICAL if p != "sil"}
+_CMU_PLAIN = {p.lower(): p for p in PHONES if p != "sil"}
 
 # festival "radio" phone set == flite "cmu" phone set (lower-case ARPAbet plus a few extras)
 RADIO: dict[str, str] = {
@@ -86,7 +92,7 @@ ESPEAK: dict[str, str] = {
 }
 
 PHONE_SETS: dict[str, dict[str, str]] = {"espeak": ESPEAK, "radio": RADIO, "cmu": RADIO, "mrpa": MRPA,
-                                         "arpabet": {**{p: p for p in CANONICAL}}}
+                                         "arpabet": {**{p: p for p in PHONES}}}
 
 _STRESS = re.compile(r"(?<=[A-Za-z])[0-2]$")
 
@@ -115,4 +121,24 @@ def normalise(symbols, phoneset: str) -> list[str]:
 
 
 def is_canonical(phone: str) -> bool:
-    return phone in PHONES
+    return phone in PHONE_SET
+
+
+def phone_id(p: str) -> int:
+    """Class index of a phone label (stress digits and aligner silence names accepted); IGNORE if unknown."""
+    p = str(p).strip().rstrip("012")
+    if p in ("", "sp", "spn", "pau", "SIL", "h#"):
+        return PHONE_INDEX["sil"]
+    return PHONE_INDEX.get(p.upper(), IGNORE)
+
+
+def frame_phones(phones, phone_times, num_frames: int, fps: int = 30) -> np.ndarray:
+    """Phone id per motion frame (frame t at t/fps seconds); IGNORE where no phone covers the frame."""
+    out = np.full(num_frames, IGNORE, np.int64)
+    phone_times = np.asarray(phone_times, dtype=np.float64).reshape(-1, 2)
+    if len(phones) == 0:
+        return out
+    t = np.arange(num_frames) / fps
+    for p, (a, b) in zip(phones, phone_times):
+        out[(t >= a) & (t < b)] = phone_id(p)
+    return out

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from imitator.corpus import format as cf
+from imitator.corpus.config import SynthConfig
 from imitator.corpus.sentences import generate_sentences
 from imitator.corpus.style import SpeakingStyle, animate, identity_template, sample_identity, sample_style
 from imitator.corpus.tts.synthesize import synthesize
@@ -32,16 +33,6 @@ TRAIN_ESPEAK = ["en-us+m3", "en-us+f2", "en+m1", "en+f3", "en-gb-scotland+m2", "
 TRAIN_FLITE = ["awb", "rms"]
 VAL_VOICES = [("flite", "kal"), ("flite", "slt"), ("flite", "kal16"), ("espeak", "en-us+m7")]
 TEST_FESTIVAL = ["kal_diphone", "cmu_us_slt_arctic_hts"]
-
-
-@dataclass
-class SynthConfig:
-    out: Path
-    speakers: int = 24
-    sequences: int = 40
-    seed: int = 0
-    workers: int = 2
-    fps: int = cf.FPS
 
 
 def split_counts(n: int) -> tuple[int, int, int]:

@@ -2,17 +2,58 @@
 `imitator --help` stays fast and commands that only need the runtime never import torch."""
 from __future__ import annotations
 
+import dataclasses
+import importlib
+import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from imitator import __version__
+from imitator.assets import default_model_dir, default_run_dir, default_topology_path
+from imitator.corpus.config import SynthConfig               # plain dataclasses: no torch, no TTS
+from imitator.model.config import AdaptConfig, TrainConfig
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Imitator: personalised speech-driven 3D facial animation.")
 
 
+def _default(config_cls, name: str):
+    """A config dataclass's default, so an option's default is never a copy that can drift."""
+    f = next(f for f in dataclasses.fields(config_cls) if f.name == name)
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
+def _benchmark(name: str):
+    """benchmarks.<name>. The benchmarks are developer tools that live in the source checkout and are
+    not installed; run these commands from the checkout's root."""
+    try:
+        return importlib.import_module(f"benchmarks.{name}")
+    except ModuleNotFoundError as e:
+        if e.name not in ("benchmarks", f"benchmarks.{name}"):
+            raise
+        if (Path.cwd() / "benchmarks" / f"{name}.py").exists():
+            sys.path.insert(0, str(Path.cwd()))
+            return importlib.import_module(f"benchmarks.{name}")
+        raise typer.BadParameter("the benchmarks are not installed: run this command from the root of a source "
+                                 "checkout (the folder with benchmarks/)") from None
+
+
+def _version(value: bool):
+    if value:
+        typer.echo(f"imitator {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="Print the version and exit.")):
+    """Imitator: personalised speech-driven 3D facial animation."""
+
+
 @app.command("build-template")
-def build_template(out: Path = typer.Option(Path("assets/topology_mediapipe.npz"), help="Where to write the topology asset.")):
+def build_template(out: Path = typer.Option(default_topology_path(), help="Where to write the topology asset.")):
     """Rebuild the default face topology/template from mediapipe on skimage's astronaut photo."""
     from imitator.face.build_template import build_and_save
     build_and_save(out)
@@ -20,12 +61,12 @@ def build_template(out: Path = typer.Option(Path("assets/topology_mediapipe.npz"
 
 @app.command()
 def synth(out: Path = typer.Argument(..., help="Output corpus directory."),
-          speakers: int = typer.Option(24, help="Number of synthetic speakers (split 2/3 train, 1/6 val, 1/6 test)."),
-          sequences: int = typer.Option(40, help="Sequences per speaker."),
-          seed: int = typer.Option(0, help="Random seed; the same seed gives the same corpus."),
-          workers: int = typer.Option(2, help="Parallel worker processes.")):
+          speakers: int = typer.Option(_default(SynthConfig, "speakers"), min=2, help="Number of synthetic speakers (split 2/3 train, 1/6 val, 1/6 test; at least 2: one train, one test)."),
+          sequences: int = typer.Option(_default(SynthConfig, "sequences"), min=1, help="Sequences per speaker."),
+          seed: int = typer.Option(_default(SynthConfig, "seed"), help="Random seed; the same seed gives the same corpus."),
+          workers: int = typer.Option(_default(SynthConfig, "workers"), min=1, help="Parallel worker processes.")):
     """Generate the synthetic talking-face corpus (real TTS audio + articulatory rig motion)."""
-    from imitator.corpus.synth import SynthConfig, generate_corpus
+    from imitator.corpus.synth import generate_corpus
     generate_corpus(SynthConfig(out=out, speakers=speakers, sequences=sequences, seed=seed, workers=workers))
 
 
@@ -65,21 +106,21 @@ def vocaset(src: Path = typer.Argument(..., help="VOCASET directory: raw (data_v
 @app.command()
 def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/format.py layout)."),
           out: Path = typer.Option(..., "--out", help="Run directory (config.json, best.pt, last.pt, ...)."),
-          minutes: float = typer.Option(55.0, help="Total wall-clock budget in minutes (counted across --resume)."),
+          minutes: float = typer.Option(_default(TrainConfig, "minutes"), help="Total wall-clock budget in minutes (counted across --resume)."),
           no_lip_loss: bool = typer.Option(False, "--no-lip-loss", help="Train without the lip-contact loss."),
           resume: bool = typer.Option(False, "--resume", help="Continue from RUN/last.pt (optimizer state included)."),
-          threads: int = typer.Option(2, help="torch.set_num_threads."),
-          batch_size: int = typer.Option(4, help="Sequences per batch (the reference uses 1)."),
-          epochs: int = typer.Option(300, help="Upper bound on epochs."),
-          lr: float = typer.Option(1e-4, help="Adam learning rate."),
-          lr_final_ratio: float = typer.Option(1.0, help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
+          threads: int = typer.Option(_default(TrainConfig, "threads"), help="torch.set_num_threads."),
+          batch_size: int = typer.Option(_default(TrainConfig, "batch_size"), help="Sequences per batch (the reference uses 1)."),
+          epochs: int = typer.Option(_default(TrainConfig, "epochs"), help="Upper bound on epochs."),
+          lr: float = typer.Option(_default(TrainConfig, "lr"), help="Adam learning rate."),
+          lr_final_ratio: float = typer.Option(_default(TrainConfig, "lr_final_ratio"), help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
           encoder: str = typer.Option("mel", help="Audio encoder: mel (from scratch) | wav2vec2 (needs --wav2vec2-path)."),
           wav2vec2_path: Optional[Path] = typer.Option(None, help="Local wav2vec2 model directory (no download)."),
-          augment: bool = typer.Option(True, "--augment/--no-augment", help="Audio augmentation for real voices."),
-          seed: int = typer.Option(0, help="Random seed."),
+          augment: bool = typer.Option(_default(TrainConfig, "augment"), "--augment/--no-augment", help="Audio augmentation for real voices."),
+          seed: int = typer.Option(_default(TrainConfig, "seed"), help="Random seed."),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
     """Train the Imitator prior autoregressively (best checkpoint by validation reconstruction)."""
-    from imitator.model.config import ModelConfig, TrainConfig
+    from imitator.model.config import ModelConfig
     from imitator.model.train import train as run_train
     cfg = TrainConfig(minutes=minutes, use_lip_loss=not no_lip_loss, threads=threads, batch_size=batch_size,
                       epochs=epochs, lr=lr, lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
@@ -91,23 +132,22 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
 def train_baseline_cmd(kind: str = typer.Argument(..., help="faceformer | voca"),
                        corpus: Path = typer.Argument(..., help="Corpus directory (corpus/format.py layout)."),
                        out: Path = typer.Option(..., "--out", help="Run directory (config.json with kind, best.pt, last.pt, ...)."),
-                       minutes: float = typer.Option(55.0, help="Total wall-clock budget in minutes (counted across --resume)."),
+                       minutes: float = typer.Option(_default(TrainConfig, "minutes"), help="Total wall-clock budget in minutes (counted across --resume)."),
                        resume: bool = typer.Option(False, "--resume", help="Continue from RUN/last.pt."),
-                       threads: int = typer.Option(2, help="torch.set_num_threads."),
-                       batch_size: int = typer.Option(4, help="Sequences per batch."),
-                       epochs: int = typer.Option(300, help="Upper bound on epochs."),
-                       lr: float = typer.Option(1e-4, help="Adam learning rate."),
-                       lr_final_ratio: float = typer.Option(1.0, help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
+                       threads: int = typer.Option(_default(TrainConfig, "threads"), help="torch.set_num_threads."),
+                       batch_size: int = typer.Option(_default(TrainConfig, "batch_size"), help="Sequences per batch."),
+                       epochs: int = typer.Option(_default(TrainConfig, "epochs"), help="Upper bound on epochs."),
+                       lr: float = typer.Option(_default(TrainConfig, "lr"), help="Adam learning rate."),
+                       lr_final_ratio: float = typer.Option(_default(TrainConfig, "lr_final_ratio"), help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
                        w_vel: Optional[float] = typer.Option(None, help="Velocity-loss weight (default: faceformer 0, voca 10)."),
-                       augment: bool = typer.Option(True, "--augment/--no-augment", help="Audio augmentation (as imitator train)."),
-                       seed: int = typer.Option(0, help="Random seed."),
+                       augment: bool = typer.Option(_default(TrainConfig, "augment"), "--augment/--no-augment", help="Audio augmentation (as imitator train)."),
+                       seed: int = typer.Option(_default(TrainConfig, "seed"), help="Random seed."),
                        progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
     """Train a FaceFormer-style or VOCA-style baseline on the same audio encoder type and recipe (model/baselines)."""
     from imitator.model.baselines.config import KINDS
     if kind not in KINDS:
         raise typer.BadParameter(f"kind must be one of {', '.join(KINDS)}")
     from imitator.model.baselines.train import train_baseline
-    from imitator.model.config import TrainConfig
     cfg = TrainConfig(minutes=minutes, threads=threads, batch_size=batch_size, epochs=epochs, lr=lr,
                       lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
     train_baseline(kind, corpus, out, cfg, resume=resume, progress=progress, w_vel=w_vel)
@@ -118,16 +158,15 @@ def adapt(model: Path = typer.Option(..., "--model", help="Trained run directory
           reference: list[Path] = typer.Option(..., "--reference", help="Reference SEQ.npz (corpus format, .wav beside it); repeatable."),
           more: Optional[list[Path]] = typer.Argument(None, help="More reference SEQ.npz files."),
           out: Path = typer.Option(..., "--out", help="Profile directory to write."),
-          threads: int = typer.Option(2, help="torch.set_num_threads."),
-          stage1_steps: int = typer.Option(300, help="Style-only steps."),
-          stage2_steps: int = typer.Option(300, help="Style + basis steps.")):
+          threads: int = typer.Option(_default(AdaptConfig, "threads"), help="torch.set_num_threads."),
+          stage1_steps: int = typer.Option(_default(AdaptConfig, "stage1_steps"), help="Style-only steps."),
+          stage2_steps: int = typer.Option(_default(AdaptConfig, "stage2_steps"), help="Style + basis steps.")):
     """Two-stage style adaptation from reference clips: writes style.npy, basis.npz, template.npy, profile.json."""
     import json as _json
 
     from rich.progress import Progress
 
     from imitator.model.adapt import adapt_profile, load_reference
-    from imitator.model.config import AdaptConfig
     paths = list(reference) + list(more or [])
     clips = [load_reference(p) for p in paths]
     cfg = AdaptConfig(threads=threads, stage1_steps=stage1_steps, stage2_steps=stage2_steps)
@@ -178,8 +217,7 @@ def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Export
           long: bool = typer.Option(True, help="Also time 60 s and 300 s clips."),
           wav2vec2: bool = typer.Option(True, help="Also time a wav2vec2-base-sized encoder (random init) for context.")):
     """Speed benchmark: end-to-end ms for 10 s (decode + models + GLB), naive torch baseline, speedup, 60/300 s, RSS."""
-    from benchmarks.speed import run_benchmark
-    res = run_benchmark(model_dir=model_dir, out_dir=out, threads=threads, long=long, wav2vec2=wav2vec2, log=typer.echo)
+    res = _benchmark("speed").run_benchmark(model_dir=model_dir, out_dir=out, threads=threads, long=long, wav2vec2=wav2vec2, log=typer.echo)
     typer.echo(f"e2e_ms_10s {res['e2e_ms_10s']:.1f}  naive_ms_10s {res['naive_ms_10s']:.1f}  "
                f"speedup {res['speedup_vs_naive']:.1f}x  -> {out / 'speed.json'}")
 # --- end runtime / export / bench -------------------------------------------------------------
@@ -187,7 +225,7 @@ def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Export
 
 # --- video enrolment (owner: tracking) --------------------------------------------------------
 @app.command("bench-video")
-def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", help="Trained run (config.json + best.pt) for the profile comparison and the upload-to-ready time; skipped (and said so) when missing."),
+def bench_video(run: Path = typer.Option(default_run_dir(), "--run", help="Trained run (config.json + best.pt) for the profile comparison and the upload-to-ready time; skipped (and said so) when missing."),
                 out: Path = typer.Option(Path("benchmarks/results"), help="Directory for video.json and video.md."),
                 seconds: float = typer.Option(20.0, help="Length of the synthetic enrolment clip."),
                 corpus: Path = typer.Option(Path("data/corpus"), help="Corpus whose test speakers provide the sentences."),
@@ -199,10 +237,9 @@ def bench_video(run: Path = typer.Option(Path("assets/default_model"), "--run", 
     """Video enrolment benchmark on synthetic astronaut videos (known ground truth), one per test speaker:
     tracking accuracy (lifted and mediapipe-3-D geometry), profiles from video vs from the true mesh
     (l2_lip_mm, lipsync_mm), upload-to-ready time."""
-    from benchmarks.video import run_benchmark
+    run_benchmark = _benchmark("video").run_benchmark
     cfg = None
     if stage1_steps is not None or stage2_steps is not None or w_lip is not None:
-        from imitator.model.config import AdaptConfig
         over = {k: v for k, v in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps), ("w_lip", w_lip))
                 if v is not None}
         cfg = AdaptConfig.from_dict(over)
@@ -221,12 +258,11 @@ def bench_service(requests: int = typer.Option(20, "--requests", min=1, help="Se
                   seconds: float = typer.Option(10.0, "--seconds", min=0.5, help="Length of the speech audio per request."),
                   threads: int = typer.Option(1, help="IMITATOR_THREADS for the service (onnxruntime threads per animation)."),
                   max_concurrent: int = typer.Option(1, help="IMITATOR_MAX_CONCURRENT_ANIMATIONS for the service."),
-                  model_dir: Path = typer.Option(Path("assets/default_model/export"), "--model", help="Exported model directory."),
+                  model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
                   out: Path = typer.Option(Path("benchmarks/results"), help="Directory for service.json and service.md.")):
     """Service benchmark: starts the real API on loopback; idle RSS, torch-not-loaded check, sequential
     10 s audio -> GLB latency (p50/p90/p99), and concurrent requests (all must succeed)."""
-    from benchmarks.service import run_benchmark
-    res = run_benchmark(out_dir=out, requests=requests, concurrency=concurrency, seconds=seconds,
+    res = _benchmark("service").run_benchmark(out_dir=out, requests=requests, concurrency=concurrency, seconds=seconds,
                         model_dir=model_dir, threads=threads, max_concurrent=max_concurrent, log=typer.echo)
     s, c = res["sequential"]["post_ms"], res["concurrent"]
     typer.echo(f"idle RSS {res['rss']['after_warmup']['rss_mb']} MB  sequential p50 {s['p50']} ms  "
@@ -250,7 +286,8 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
              faceformer: Optional[Path] = typer.Option(None, "--faceformer", help="FaceFormer baseline run."),
              baselines_only: bool = typer.Option(False, "--baselines-only", help="Only score --voca/--faceformer and merge their rows into the existing quality.json.")):
     """Quality benchmark: generic vs adapted (1/4/10/20 refs), style-only and no-lip-loss ablations."""
-    from imitator.model.evaluate import EvalConfig, add_baseline_rows, run_evaluation
+    quality = _benchmark("quality")
+    EvalConfig, add_baseline_rows, run_evaluation = quality.EvalConfig, quality.add_baseline_rows, quality.run_evaluation
     baselines = {k: v for k, v in (("voca", voca), ("faceformer", faceformer)) if v is not None}
     cfg = EvalConfig(corpus=corpus, run=model, run_no_lip=model_no_lip, out_dir=out, pool=pool,
                      threads=threads, baseline_runs=baselines)
@@ -267,8 +304,7 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
 def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
             out: Path = typer.Option(..., "--out", help="Output file: .glb or .npz."),
             profile: Optional[Path] = typer.Option(None, "--profile", help="Exported profile directory (default: the generic style)."),
-            model_dir: Path = typer.Option(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export",
-                                           "--model", help="Exported model directory."),
+            model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
             threads: int = typer.Option(1, help="onnxruntime threads.")):
     """Audio -> 3D face animation offline, on the same onnxruntime runtime as the service (no torch)."""
     from imitator.runtime.animator import Animator
@@ -298,7 +334,7 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
 @app.command()
 def ship(run: Path = typer.Argument(..., help="Trained run directory."),
          corpus: Path = typer.Option(..., "--corpus", help="The corpus it was trained on (its val speakers pick the generic style)."),
-         out: Path = typer.Option(Path("assets/default_model"), "--out", help="Where the shipped model goes.")):
+         out: Path = typer.Option(default_run_dir(), "--out", help="Where the shipped model goes.")):
     """Package a run as the shipped default model: slim checkpoint, generic style chosen on val, ONNX export."""
     from imitator.model.ship import ship as run_ship
     run_ship(run, corpus, out, log=typer.echo)
@@ -306,7 +342,7 @@ def ship(run: Path = typer.Argument(..., help="Trained run directory."),
 
 @app.command("expression-basis")
 def expression_basis(corpus: Path = typer.Option(..., "--corpus", help="Corpus whose training speakers' motion spans the basis."),
-                     model: Path = typer.Option(Path("assets/default_model/export"), "--model", help="Exported model directory to add expression_basis.npz to."),
+                     model: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory to add expression_basis.npz to."),
                      components: int = typer.Option(40, min=1, help="Principal components kept.")):
     """Add the expression basis that video enrolment's 2-D -> 3-D lift uses to an exported model (`ship` does this)."""
     from imitator.model.ship import add_expression_basis

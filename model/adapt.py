@@ -47,6 +47,7 @@ from imitator.model.data import fit_audio
 from imitator.model.imitator import load_run
 from imitator.model.losses import imitator_loss
 from imitator.runtime.profile import Profile
+from imitator.constants import SAMPLE_RATE
 
 
 @dataclass
@@ -68,7 +69,7 @@ def load_reference(path: Path) -> ReferenceClip:
     audio, sr = sf.read(wav, dtype="float32", always_2d=False)
     if audio.ndim > 1:
         audio = audio.mean(1)
-    if sr != 16000:
+    if sr != SAMPLE_RATE:
         raise ValueError(f"{wav} is {sr} Hz; 16 kHz is required")
     return ReferenceClip(vertices=vertices, audio=audio, template=template)
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy import signal
+from imitator.constants import SAMPLE_RATE, FPS
 
 
 @dataclass
@@ -64,7 +65,7 @@ def add_noise(audio: np.ndarray, snr_db: float, beta: float, rng) -> np.ndarray:
     return audio + coloured_noise(len(audio), beta, rng) * np.sqrt(p / 10 ** (snr_db / 10))
 
 
-def reverb(audio: np.ndarray, rt60: float, wet: float, rng, sr: int = 16000) -> np.ndarray:
+def reverb(audio: np.ndarray, rt60: float, wet: float, rng, sr: int = SAMPLE_RATE) -> np.ndarray:
     n = max(int(rt60 * sr), 16)
     t = np.arange(n) / sr
     ir = rng.standard_normal(n) * np.exp(-6.9 * t / rt60)
@@ -76,7 +77,7 @@ def reverb(audio: np.ndarray, rt60: float, wet: float, rng, sr: int = 16000) -> 
     return (out * peak / (np.max(np.abs(out)) + 1e-9)).astype(np.float32)
 
 
-def band_limit(audio: np.ndarray, low_cut: float | None, high_cut: float | None, sr: int = 16000) -> np.ndarray:
+def band_limit(audio: np.ndarray, low_cut: float | None, high_cut: float | None, sr: int = SAMPLE_RATE) -> np.ndarray:
     out = audio
     if high_cut is not None:
         out = signal.sosfilt(signal.butter(6, high_cut, "lowpass", fs=sr, output="sos"), out)
@@ -86,7 +87,7 @@ def band_limit(audio: np.ndarray, low_cut: float | None, high_cut: float | None,
 
 
 def augment_waveform(audio: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig | None = None,
-                     sr: int = 16000) -> np.ndarray:
+                     sr: int = SAMPLE_RATE) -> np.ndarray:
     """Everything except speed (which also changes the motion): reverb, band limit, noise, gain."""
     cfg = cfg or AugmentConfig()
     x = audio.astype(np.float32)
@@ -103,7 +104,7 @@ def augment_waveform(audio: np.ndarray, rng: np.random.Generator, cfg: AugmentCo
 
 
 def augment_example(ex: dict, rng: np.random.Generator, cfg: AugmentConfig | None = None,
-                    sr: int = 16000, fps: int = 30) -> dict:
+                    sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
     """ex: {'audio' (S,), 'vertices' (T,V,3), 'lip_weights' (T,), 'phones' (T,) int, ...} -> augmented copy."""
     cfg = cfg or AugmentConfig()
     ex = dict(ex)

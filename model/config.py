@@ -1,22 +1,18 @@
 """Typed configuration for the Imitator model, its training and its style adaptation.
 
-Every config is a plain dataclass that round-trips through JSON (`to_dict` / `from_dict`),
-so a run directory's `config.json` fully describes how to rebuild the model.
+Every config is a plain dataclass that round-trips through JSON (`to_dict` / `from_dict`, strict:
+model/config_io.py), so a run directory's `config.json` fully describes how to rebuild the model.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass
 
-
-def _from_dict(cls, d: dict[str, Any] | None):
-    d = dict(d or {})
-    names = {f.name for f in fields(cls)}
-    return cls(**{k: v for k, v in d.items() if k in names})
+from imitator.constants import FPS, SAMPLE_RATE
+from imitator.model.config_io import JsonConfig
 
 
 @dataclass
-class ModelConfig:
+class ModelConfig(JsonConfig):
     num_vertices: int = 468            # V of the face topology
     n_styles: int = 8                  # number of training speakers (one-hot size)
     # viseme decoder (paper: one decoder layer, d 64, 4 heads, ff 128, dropout 0.1)
@@ -45,19 +41,12 @@ class ModelConfig:
     mel_ff: int = 256
     mel_dropout: float = 0.1
     n_phones: int = 40                 # auxiliary phone head (39 CMU phones + sil); 0 disables it
-    sample_rate: int = 16000
-    fps: int = 30
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "ModelConfig":
-        return _from_dict(cls, d)
+    sample_rate: int = SAMPLE_RATE
+    fps: int = FPS
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(JsonConfig):
     lr: float = 1e-4                   # Adam, as in the paper
     lr_final_ratio: float = 1.0        # <1: cosine decay over the time budget to lr * ratio (1.0 = constant lr)
     batch_size: int = 4                # the reference uses 1; see model/train.py docstring
@@ -78,20 +67,9 @@ class TrainConfig:
     val_every: int = 1                 # epochs between validations
     val_max_sequences: int = 0         # >0: cap on validation sequences per evaluation (speed)
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["speed_range"] = list(self.speed_range)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "TrainConfig":
-        c = _from_dict(cls, d)
-        c.speed_range = tuple(c.speed_range)
-        return c
-
 
 @dataclass
-class AdaptConfig:
+class AdaptConfig(JsonConfig):
     stage1_steps: int = 300            # paper: 300 epochs for the style code ...
     stage2_steps: int = 300            # ... and 300 more for style + motion basis
     lr_style: float = 1e-3             # see model/adapt.py: 1e-4 barely moves a 64-d code in 300 full-batch steps
@@ -107,9 +85,3 @@ class AdaptConfig:
     threads: int = 2
     seed: int = 0
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "AdaptConfig":
-        return _from_dict(cls, d)

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from imitator.corpus import format as cf
-from imitator.model.phones import IGNORE, frame_phones
+from imitator.corpus.phones import IGNORE, frame_phones
+from imitator.constants import SAMPLE_RATE, FPS
 
 
 @dataclass
@@ -41,7 +42,7 @@ class Example:
                 "lip_weights": self.lip_weights, "phones": self.phones, "style": self.style}
 
 
-def fit_audio(audio: np.ndarray, num_frames: int, sr: int = 16000, fps: int = 30) -> np.ndarray:
+def fit_audio(audio: np.ndarray, num_frames: int, sr: int = SAMPLE_RATE, fps: int = FPS) -> np.ndarray:
     n = int(round(num_frames * sr / fps))
     audio = np.asarray(audio, np.float32)[:n]
     return np.pad(audio, (0, n - len(audio))) if len(audio) < n else audio
@@ -81,7 +82,7 @@ class CorpusData:
         return self.topology.num_vertices
 
 
-def random_crop(ex: dict, max_frames: int, rng: np.random.Generator, sr=16000, fps=30) -> dict:
+def random_crop(ex: dict, max_frames: int, rng: np.random.Generator, sr=SAMPLE_RATE, fps=FPS) -> dict:
     T = ex["vertices"].shape[0]
     if max_frames <= 0 or T <= max_frames:
         return ex
@@ -94,7 +95,7 @@ def random_crop(ex: dict, max_frames: int, rng: np.random.Generator, sr=16000, f
     return ex
 
 
-def collate(items: list[dict], sr: int = 16000, fps: int = 30) -> dict:
+def collate(items: list[dict], sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
     """Pad a list of example dicts into a batch of tensors with masks."""
     B = len(items)
     T = max(it["vertices"].shape[0] for it in items)

@@ -12,15 +12,11 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from imitator.constants import num_frames_for
 from imitator.model.audio_encoder import build_audio_encoder
 from imitator.model.config import ModelConfig
 from imitator.model.motion_decoder import MotionDecoder
 from imitator.model.viseme_decoder import VisemeDecoder
-
-
-def num_frames_for(num_samples: int, sample_rate: int = 16000, fps: int = 30) -> int:
-    """Motion frames for an audio clip, T = round(S / sr * fps) (the runtime contract)."""
-    return max(1, int(round(num_samples / sample_rate * fps)))
 
 
 class Imitator(nn.Module):

@@ -33,7 +33,8 @@ from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import CorpusData, batch_indices, collate, random_crop
 from imitator.model.imitator import Imitator
 from imitator.model.losses import imitator_loss
-from imitator.model.phones import IGNORE, PHONES
+from imitator.corpus.phones import IGNORE, PHONES
+from imitator.constants import SAMPLE_RATE, FPS
 
 
 def _progress(enabled: bool):
@@ -44,7 +45,7 @@ def _progress(enabled: bool):
 
 @torch.no_grad()
 def evaluate(model: Imitator, examples, batch_size: int = 4, scale: float = 1000.0, own_style: bool = False,
-             sr: int = 16000, fps: int = 30) -> dict:
+             sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
     """Reconstruction MSE (mm^2) per sequence with the best-fitting training style (or its own style)."""
     model.eval()
     md = model.motion_decoder

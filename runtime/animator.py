@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from imitator.constants import num_frames_for
+
 from .animation import Animation
 from .profile import BASIS_FILE, MOTION_FILE, Profile
 
@@ -69,10 +71,6 @@ def mel_positions(num_mel: int, num_frames: int, grid: dict | None = None) -> np
     else:
         pos = t * np.float32(grid["ratio"]) + np.float32(grid.get("offset", 0.0))
     return np.clip(pos, 0.0, float(num_mel - 1)).astype(np.float32)
-
-
-def num_frames_for(num_samples: int, sample_rate: int = 16000, fps: int = 30) -> int:
-    return max(1, int(round(num_samples / sample_rate * fps)))
 
 
 @dataclass

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-SAMPLE_RATE = 16000
+from imitator.constants import SAMPLE_RATE
+
 ACCEPTED_FORMATS = "WAV, FLAC, MP3, Ogg (Opus/Vorbis/FLAC), M4A/MP4 (AAC), raw AAC (ADTS), WebM/MKV (Opus/Vorbis), AIFF"
 # ffmpeg demuxer names (container.format.name is a comma-separated list of aliases).
 _ACCEPTED_DEMUXERS = {"wav", "w64", "flac", "mp3", "ogg", "mov", "mp4", "m4a", "3gp", "matroska", "webm", "aac",

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-from .settings import ConfigurationError, Settings
+from .settings import Settings
 
 
 def serve(host: Optional[str] = None, port: Optional[int] = None, data_dir: Optional[Path] = None,
@@ -20,10 +20,7 @@ def serve(host: Optional[str] = None, port: Optional[int] = None, data_dir: Opti
         logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
         from .app import create_app
         app = create_app(settings)
-    except ConfigurationError as e:
-        print(f"imitator serve: error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    except Exception as e:  # invalid settings values, unwritable data dir, ...
+    except Exception as e:  # ConfigurationError, invalid settings values (IMITATOR_ADAPT_CONFIG ...), unwritable data dir
         print(f"imitator serve: error: {e}", file=sys.stderr)
         raise SystemExit(2)
     print(f"Imitator API on http://{settings.host}:{settings.port} (docs: /docs); data in {settings.data_dir}",

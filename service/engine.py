@@ -11,6 +11,7 @@ from typing import Optional
 import numpy as np
 
 from .problems import ProblemError
+from imitator.constants import FPS
 
 log = logging.getLogger("imitator.service")
 
@@ -22,7 +23,7 @@ class Engine:
         self.threads = threads
         self.animator = None
         self.num_vertices: Optional[int] = None
-        self.fps = 30
+        self.fps = FPS
         self.model_version: Optional[str] = None
         self.error: Optional[str] = None
         self._slots = threading.BoundedSemaphore(max_concurrent)

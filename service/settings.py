@@ -49,6 +49,17 @@ class Settings(BaseSettings):
     # Advanced: model.config.AdaptConfig overrides as JSON, e.g. '{"stage1_steps": 100, "threads": 1}'.
     adapt_config: dict = Field(default_factory=dict)
 
+    @field_validator("adapt_config")
+    @classmethod
+    def _strict_adapt_config(cls, v):
+        from imitator.model.config import AdaptConfig   # a plain dataclass module: no torch
+        from imitator.model.config_io import ConfigError
+        try:
+            AdaptConfig.from_dict(v)
+        except ConfigError as e:
+            raise ValueError(f"IMITATOR_ADAPT_CONFIG: {e}") from None
+        return v
+
     @field_validator("api_keys", mode="before")
     @classmethod
     def _split_keys(cls, v):

@@ -9,10 +9,11 @@ from typing import Optional
 
 import numpy as np
 
+from imitator.constants import SAMPLE_RATE
+
 from .problems import ProblemError
 
 MODEL_FPS = 30
-SAMPLE_RATE = 16000
 SILENCE_PEAK = 1e-4          # fallback check when the decoder does not flag silence itself
 MAX_PLAUSIBLE_METRES = 5.0   # a face larger than this is almost surely in millimetres/centimetres
 AUDIO_CLIP_TOLERANCE_S = 1.0

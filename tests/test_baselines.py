@@ -159,7 +159,7 @@ def test_cli_train_baseline_and_evaluate_row(corpus, tmp_path):
 
     from imitator.corpus import format as cf
     from imitator.cli import app
-    from imitator.model.evaluate import _load_test_speakers, baseline_best_style_row
+    from benchmarks.quality import _load_test_speakers, baseline_best_style_row
     run = tmp_path / "voca"
     res = CliRunner().invoke(app, ["train-baseline", "voca", str(corpus), "--out", str(run), "--minutes", "0.2",
                                    "--epochs", "1", "--threads", "1", "--lr", "1e-3", "--lr-final-ratio", "0.1",

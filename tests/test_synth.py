@@ -10,7 +10,7 @@ import pytest
 import soundfile as sf
 
 from imitator.corpus import format as cf
-from imitator.corpus.phones import BILABIALS, OPEN_VOWELS, PHONES
+from imitator.corpus.phones import BILABIALS, OPEN_VOWELS, PHONE_SET as PHONES
 from imitator.corpus.synth import assign_voices, split_counts
 from imitator.corpus.visemes import CLOSURE_SHARE_STOP
 

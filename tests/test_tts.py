@@ -55,19 +55,28 @@ def check_utterance(u: Utterance):
     assert t[0, 0] == 0.0 and abs(t[-1, 1] - len(u.audio) / 16000) < 1e-9
     assert np.allclose(t[1:, 0], t[:-1, 1])
     assert (t[:, 1] > t[:, 0]).all()
-    assert set(u.phones) <= P.PHONES
+    assert set(u.phones) <= P.PHONE_SET
     assert not any(a == b == "sil" for a, b in zip(u.phones, u.phones[1:]))
 
 
 # -- phones ------------------------------------------------------------------------------------------
 
+def test_phone_order_is_pinned():
+    """The phone head's class order lives in every trained checkpoint: it must never change silently."""
+    assert P.PHONES == ("sil", "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY", "F",
+                        "G", "HH", "IH", "IY", "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R", "S", "SH", "T",
+                        "TH", "UH", "UW", "V", "W", "Y", "Z", "ZH")
+    assert [P.phone_id(p) for p in P.PHONES[1:]] == list(range(1, 40))
+    assert P.phone_id("AH0") == P.PHONE_INDEX["AH"] and P.phone_id("SIL") == 0 and P.phone_id("XX") == P.IGNORE
+
+
 def test_canonical_set():
-    assert len(P.PHONES) == 40 and "sil" in P.PHONES
+    assert len(P.PHONE_SET) == 40 and "sil" in P.PHONE_SET
     assert P.BILABIALS == {"M", "B", "P"} and P.LABIODENTALS == {"F", "V"} and P.STOPS == {"P", "B", "T", "D", "K", "G"}
     for s in (P.BILABIALS, P.LABIODENTALS, P.OPEN_VOWELS, P.ROUNDED, P.STOPS, P.VOWELS):
-        assert s <= P.PHONES
+        assert s <= P.PHONE_SET
     for table in P.PHONE_SETS.values():
-        assert set(table.values()) <= P.PHONES
+        assert set(table.values()) <= P.PHONE_SET
 
 
 def test_mapping_rules():
@@ -92,7 +101,7 @@ def test_every_espeak_symbol_maps():
         _, _, events = espeak._raw(text, Voice("espeak", acc))
         assert events
         for _, sym in events:
-            assert P.to_arpabet(sym, "espeak") in P.PHONES, (acc, sym)
+            assert P.to_arpabet(sym, "espeak") in P.PHONE_SET, (acc, sym)
 
 
 @need("flite")
@@ -103,7 +112,7 @@ def test_every_flite_symbol_maps(name):
     syms = [tok.rpartition(":")[0] for tok in out.split() if ":" in tok]
     assert len(syms) > 100
     for s in syms:
-        assert P.to_arpabet(s, "cmu") in P.PHONES, s
+        assert P.to_arpabet(s, "cmu") in P.PHONE_SET, s
 
 
 # -- synthesis per family ------------------------------------------------------------------------------

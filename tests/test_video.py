@@ -88,7 +88,7 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
 def test_worker_uses_the_models_expression_basis(tmp_path, video):
     import shutil
     from imitator.face.topology import default_topology
-    from imitator.service.worker import _track_video
+    from imitator.service.worker import track_video_clip
     shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
     src = tmp_path / "clip.video"
     src.write_bytes(video[0])
@@ -98,8 +98,8 @@ def test_worker_uses_the_models_expression_basis(tmp_path, video):
         shutil.copy2(shipped / "topology.npz", d / "topology.npz")
     shutil.copy2(shipped / "expression_basis.npz", with_basis / "expression_basis.npz")
     z_prior = default_topology().template[:, 2]
-    _, _, tpl_lifted = _track_video(src, with_basis, lambda s, f: None)
-    _, _, tpl_plain = _track_video(src, without, lambda s, f: None)
+    _, _, tpl_lifted = track_video_clip(src, with_basis, lambda s, f: None)
+    _, _, tpl_plain = track_video_clip(src, without, lambda s, f: None)
     np.testing.assert_allclose(tpl_lifted[:, 2], z_prior, atol=1e-6)
     assert np.abs(tpl_plain[:, 2] - z_prior).mean() > 1e-4     # mediapipe's own depth: not the template's
 

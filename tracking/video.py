@@ -25,10 +25,9 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from imitator.constants import FPS, SAMPLE_RATE
 from imitator.face import mediapipe_mesh as mm
 
-FPS = 30
-SAMPLE_RATE = 16000
 INTERPUPILLARY_M = 0.063
 MAX_LOST_SHARE = 0.20
 MAX_MULTI_FACE_SHARE = 0.10

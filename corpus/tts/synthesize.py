@@ -17,9 +17,9 @@ from fractions import Fraction
 import numpy as np
 from scipy.signal import resample_poly
 
+from imitator.constants import SAMPLE_RATE
 from imitator.corpus.tts.voice import TTSError, Utterance, Voice
 
-SAMPLE_RATE = 16000
 PEAK = 0.9
 
 __all__ = ["synthesize", "base_voices", "pitch_shift", "wsola_stretch", "resample", "TTSError"]

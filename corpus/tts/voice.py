@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from imitator.constants import SAMPLE_RATE
 
 FAMILIES = ("espeak", "festival", "flite")
 
@@ -45,7 +46,7 @@ class Utterance:
 
     @property
     def duration(self) -> float:
-        return len(self.audio) / 16000.0
+        return len(self.audio) / SAMPLE_RATE
 
 
 class TTSError(RuntimeError):

@@ -53,7 +53,7 @@ class Baseline:
         self.sample_rate, self.fps = model.cfg.sample_rate, model.cfg.fps
 
     def _inputs(self, audio, template, num_frames):
-        from imitator.model.imitator import num_frames_for
+        from imitator.constants import num_frames_for
         a = torch.as_tensor(np.asarray(audio, np.float32)).reshape(1, -1)
         T = num_frames or num_frames_for(a.shape[1], self.sample_rate, self.fps)
         from imitator.model.data import fit_audio

@@ -1,15 +1,15 @@
 """Configuration of the baseline decoders (the audio encoder is configured by `ModelConfig`)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-from imitator.model.config import _from_dict
+from imitator.model.config_io import JsonConfig
 
 KINDS = ("faceformer", "voca")
 
 
 @dataclass
-class BaselineConfig:
+class BaselineConfig(JsonConfig):
     kind: str = "faceformer"           # "faceformer" | "voca"
     # FaceFormer (d, heads, ff and dropout come from ModelConfig: d 64, 4 heads, ff 128 = 2d, dropout 0.1)
     period: int = 30                   # periodic positional encoding and ALiBi period (FaceFormer: 30 on VOCASET)
@@ -23,12 +23,3 @@ class BaselineConfig:
         if self.kind not in KINDS:
             raise ValueError(f"unknown baseline kind {self.kind!r} (expected one of {KINDS})")
         self.voca_channels = tuple(self.voca_channels)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["voca_channels"] = list(self.voca_channels)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "BaselineConfig":
-        return _from_dict(cls, d)

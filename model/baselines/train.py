@@ -28,8 +28,9 @@ from imitator.model.baselines.config import BaselineConfig
 from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import collate
 from imitator.model.losses import imitator_loss
-from imitator.model.phones import PHONES
+from imitator.corpus.phones import PHONES
 from imitator.model.train import phone_loss, prepare_optimizer, run_epochs, training_data, validation_examples
+from imitator.constants import SAMPLE_RATE, FPS
 
 DEFAULT_W_VEL = {"faceformer": 0.0, "voca": 10.0}
 
@@ -41,7 +42,7 @@ def frame_mask(audio_lengths: torch.Tensor, T: int, sr: int, fps: int) -> torch.
 
 @torch.no_grad()
 def evaluate_baseline(model, examples, batch_size: int = 4, scale: float = 1000.0, own_style: bool = False,
-                      sr: int = 16000, fps: int = 30) -> dict:
+                      sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
     """Reconstruction MSE (mm^2) per sequence with the best-fitting training style (or its own style).
     The encoder runs once per batch; all styles are decoded together (`decode_styles`)."""
     model.eval()

@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from imitator.corpus import format as cf
+from imitator.corpus.format import Sequence
 from imitator.face.metrics import evaluate_sequence
 from imitator.model.adapt import ReferenceClip, adapt_profile
 from imitator.model.config import AdaptConfig
-from imitator.model.data import fit_audio
-from imitator.model.imitator import load_run
+from imitator.model.predict import Predictor
+from imitator.runtime.profile import Profile
 
 METRICS = ("l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall")
 
@@ -53,25 +53,12 @@ class EvalConfig:
     baseline_runs: dict[str, Path] = field(default_factory=dict)   # {"voca": RUN, "faceformer": RUN}
 
 
-@dataclass
-class _Seq:
-    speaker: str
-    name: str
-    vertices: np.ndarray
-    template: np.ndarray
-    audio: np.ndarray
-    closure_frames: np.ndarray | None
-    phones: np.ndarray
-    phone_times: np.ndarray
-
-
 def _load_test_speakers(corpus: Path, pool: int, max_eval: int):
     manifest = cf.read_manifest(corpus)
     speakers = {}
     for spk in manifest.speakers_in("test"):
         seqs = [cf.read_sequence(corpus, spk.id, n) for n in cf.sequence_names(corpus, spk.id)]
-        items = [_Seq(s.speaker, s.name, s.vertices, s.template, s.audio, s.closure_frames, s.phones, s.phone_times)
-                 for s in seqs]
+        items = seqs
         if len(items) < pool + 1:
             raise ValueError(f"test speaker {spk.id} has {len(items)} sequences; need more than the pool of {pool}")
         speakers[spk.id] = (items[:pool], items[pool:pool + max_eval])
@@ -80,36 +67,7 @@ def _load_test_speakers(corpus: Path, pool: int, max_eval: int):
     return manifest, speakers
 
 
-class _Predictor:
-    """Caches viseme features per sequence for one trained model."""
-
-    def __init__(self, run: Path):
-        self.model, self.meta = load_run(run)
-        self.md = self.model.motion_decoder
-        self._vis: dict[tuple[str, str], torch.Tensor] = {}
-
-    @torch.no_grad()
-    def visemes(self, s: _Seq) -> torch.Tensor:
-        key = (s.speaker, s.name)
-        if key not in self._vis:
-            T = s.vertices.shape[0]
-            audio = torch.from_numpy(fit_audio(s.audio, T, self.model.cfg.sample_rate, self.model.cfg.fps))[None]
-            self._vis[key] = self.model.visemes(audio, T)
-        return self._vis[key]
-
-    @torch.no_grad()
-    def predict(self, s: _Seq, style_vec: torch.Tensor, weight=None, bias=None) -> np.ndarray:
-        coef = self.md.coefficients(self.visemes(s), style_vec)
-        W = self.md.basis.weight if weight is None else torch.as_tensor(weight)
-        b = self.md.basis.bias if bias is None else torch.as_tensor(bias).reshape(-1)
-        disp = F.linear(coef, W, b).view(coef.shape[0], coef.shape[1], -1, 3)
-        return (torch.as_tensor(s.template)[None, None] + disp)[0].numpy()
-
-    def training_style(self, k: int) -> torch.Tensor:
-        return self.md.style(torch.eye(self.md.n_styles)[k])
-
-
-def _score(predictor: _Predictor, seqs: list[_Seq], topo, style_vec, weight=None, bias=None) -> dict:
+def _score(predictor: Predictor, seqs: list[Sequence], topo, style_vec, weight=None, bias=None) -> dict:
     rows = []
     for s in seqs:
         pred = predictor.predict(s, style_vec, weight, bias)
@@ -121,15 +79,12 @@ def _mean_rows(per_speaker: list[dict]) -> dict:
     return {m: float(np.nanmean([r[m] for r in per_speaker])) for m in METRICS}
 
 
-def _adapt_and_score(predictor: _Predictor, run: Path, refs: list[_Seq], evals: list[_Seq], topo,
+def _adapt_and_score(predictor: Predictor, run: Path, refs: list[Sequence], evals: list[Sequence], topo,
                      cfg: AdaptConfig, workdir: Path) -> tuple[dict, dict, np.ndarray, np.ndarray, np.ndarray]:
     clips = [ReferenceClip(vertices=r.vertices, audio=r.audio, template=r.template) for r in refs]
-    prof = adapt_profile(run, clips, workdir, config=cfg)
-    style = torch.from_numpy(np.load(prof / "style.npy"))
-    with np.load(prof / "basis.npz") as z:
-        weight, bias = z["weight"], z["bias"]
-    info = json.loads((prof / "profile.json").read_text())
-    return _score(predictor, evals, topo, style, weight, bias), info, style.numpy(), weight, bias
+    prof = Profile.load(adapt_profile(run, clips, workdir, config=cfg))
+    style = torch.from_numpy(prof.style)
+    return _score(predictor, evals, topo, style, prof.weight, prof.bias), prof.info, prof.style, prof.weight, prof.bias
 
 
 def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
@@ -182,13 +137,13 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     t0 = time.time()
     manifest, speakers = _load_test_speakers(cfg.corpus, cfg.pool, cfg.max_eval_per_speaker)
     topo = cf.read_topology(cfg.corpus)
-    main = _Predictor(cfg.run)
+    main = Predictor(cfg.run)
     rows: list[dict] = []
     adapt_seconds: dict[int, list[float]] = {}
 
     # Generic model: one training style for the whole test set, the best by mean L2 lip.
     per_style = []
-    for k in range(main.md.n_styles):
+    for k in range(main.n_styles):
         sv = main.training_style(k)
         per_style.append(_mean_rows([_score(main, ev, topo, sv) for _, ev in speakers.values()]))
     best_k = int(np.argmin([r["l2_lip_mm"] for r in per_style]))
@@ -226,7 +181,7 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
                          "adapt_seconds_mean": float(np.mean(adapt_seconds[n]))})
         rows.append({"method": "imitator-4ref-style-only", "refs": 4, **_mean_rows(style_only)})
         if cfg.run_no_lip is not None:
-            nolip = _Predictor(cfg.run_no_lip)
+            nolip = Predictor(cfg.run_no_lip)
             scores = []
             for spk, (pool, evals) in speakers.items():
                 s, *_ = _adapt_and_score(nolip, cfg.run_no_lip, pool[:4], evals, topo, cfg.adapt, tmp / f"{spk}_nolip")
