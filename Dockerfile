@@ -37,11 +37,11 @@ COPY requirements-lock.txt ./
 RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -r requirements-lock.txt \
  && pip install --no-deps mediapipe==0.10.14
 
-# The project itself. Editable on purpose: the service finds assets/ and node_modules/ relative to
-# the source tree (service/settings.py REPO_ROOT), so the code stays in /app.
+# The project itself, as one installed package `imitator` (the shipped model inside it, found through
+# importlib.resources). The web page's three.js is served from ./node_modules: WORKDIR /app.
 COPY . .
 COPY --from=web /app/node_modules ./node_modules
-RUN pip install --no-deps -e . \
+RUN pip install --no-deps . \
  && groupadd --system --gid 10001 imitator \
  && useradd --system --uid 10001 --gid 10001 --home-dir /home/imitator --create-home imitator \
  && mkdir -p /data \

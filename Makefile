@@ -7,7 +7,7 @@ DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-s
 # Only for the tests: the web page is driven in a real headless browser.
 TEST_DEBS := chromium
 
-.PHONY: setup serve test bench debs clean
+.PHONY: setup serve test test-fast bench debs clean
 
 setup: $(STAMP)
 
@@ -38,6 +38,10 @@ serve: setup
 
 test: setup
 	$(BIN)/python -m pytest -q -x tests
+
+# The edit loop (< 90 s): everything but the tests marked slow, browser or tts (tests/conftest.py).
+test-fast: setup
+	$(BIN)/python -m pytest -q -x -m "not slow and not browser and not tts" tests
 
 bench: setup
 	$(BIN)/imitator bench

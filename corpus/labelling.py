@@ -16,7 +16,7 @@
 3. Lip-loss weights: w_t = exp(-(t - c)^2 / 2) (sigma 1 frame) for |t - c| <= 2 around every
    closure frame c, i.e. {1, 0.6065, 0.1353}; max over overlapping closures, 0 elsewhere.
 
-``label_sequence`` works on one (vertices, audio, text) triple (the service uses it on uploads);
+``label_sequence`` works on one (vertices, audio, text) triple (for a single clip, e.g. a user's own VOCASET-format data);
 ``label_corpus`` labels a whole corpus directory in parallel, writes ``<spk>/<seq>.labels.npz``
 and an aligner-accuracy report against the corpus's own ground-truth phone timings.
 """

@@ -42,8 +42,7 @@ def encode_job_problem(slug: str, title: str, detail: str) -> str:
     return json.dumps({"problem": problem_body(422, slug, detail, title)})
 
 
-def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optional[str], num_vertices: int,
-                          transcript: Optional[str]) -> str:
+def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optional[str], num_vertices: int) -> str:
     from imitator.tracking.video import VideoError, probe
     s = svc.settings
     if num_vertices != MODEL_VERTICES:
@@ -61,7 +60,7 @@ def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optio
                            "Unreadable video")
     job_id = new_id()
     svc.blobs.put_bytes(f"jobs/{job_id}/{INPUT_NAME}", data)
-    meta = {"kind": "video", "filename": filename or "", "transcript": transcript or ""}
+    meta = {"kind": "video", "filename": filename or ""}
     svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
     queue_enrolment(svc, owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
     return job_id

@@ -10,6 +10,8 @@ import soundfile as sf
 pytest.importorskip("pocketsphinx")
 from imitator.corpus import labelling as L  # noqa: E402
 
+pytestmark = pytest.mark.tts
+
 needs_flite = pytest.mark.skipif(shutil.which("flite") is None, reason="flite not installed")
 SENTENCE = "My mother bought a big blue map."
 FPS = 30

@@ -14,6 +14,8 @@ from imitator.corpus.phones import BILABIALS, OPEN_VOWELS, PHONE_SET as PHONES
 from imitator.corpus.synth import assign_voices, split_counts
 from imitator.corpus.visemes import CLOSURE_SHARE_STOP
 
+pytestmark = pytest.mark.tts
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

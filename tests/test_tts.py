@@ -11,6 +11,8 @@ from imitator.corpus import phones as P
 from imitator.corpus.tts import TTSError, Utterance, Voice, base_voices, synthesize
 from imitator.corpus.tts.synthesize import pitch_shift
 
+pytestmark = pytest.mark.tts
+
 HAVE = {"espeak": bool(glob.glob("/usr/lib/*/libespeak-ng.so*") or glob.glob("/usr/lib/libespeak-ng.so*")),
         "festival": shutil.which("festival") is not None,
         "flite": shutil.which("flite") is not None}

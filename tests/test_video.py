@@ -15,6 +15,8 @@ pytest.importorskip("cv2")
 from imitator.face.topology import lip_distance  # noqa: E402
 from support.service import KEY_A, auth, running_server, settings_for, wav_bytes, speech_like  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def truth():

@@ -47,6 +47,7 @@ def test_page_assets_served_locally(tmp_path):
         assert "/" not in c.get("/openapi.json").json()["paths"]
 
 
+@pytest.mark.browser
 def test_browser_create_profile_animate_play(tmp_path):
     run_dir, model_dir = tiny_model()
     s = settings_for(tmp_path, model_dir, run_dir=run_dir, workers=0)

@@ -40,7 +40,10 @@ try {
   const r0 = await page.evaluate(() => window.__imitator.renders);
   await page.click('#play');
   const t0 = await page.evaluate(() => window.__imitator.playhead);
-  await page.waitForTimeout(800);
+  // Wait on the playback itself, not on wall-clock time: on a loaded machine the audio clock can take a
+  // while to start. Time out (and report what was reached) after 30 s.
+  await page.waitForFunction(([p0, n0]) => window.__imitator.playhead - p0 > 0.35 && window.__imitator.renders - n0 > 6,
+                             [t0, r0], { timeout: 30000, polling: 50 }).catch(() => {});
   const t1 = await page.evaluate(() => window.__imitator.playhead);
   await page.locator('#viewer canvas').screenshot({ path: `${outDir}/playing.png` });
   const w1 = await page.evaluate(() => Array.from(window.__imitator.mesh.morphTargetInfluences));

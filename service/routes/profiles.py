@@ -4,7 +4,7 @@ import io
 from typing import Optional
 
 import numpy as np
-from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Response, UploadFile
 
 from ..auth import require_owner
 from ..deps import Services, services
@@ -76,7 +76,6 @@ def enrol(profile_id: str, response: Response,
           clip: UploadFile = File(..., description="NPZ reference clip, or a video with sound (mp4, mov, webm, mkv)"),
           audio: Optional[UploadFile] = File(None, description="the clip's speech (required with an NPZ clip; "
                                              "a video's own audio track is used)"),
-          transcript: Optional[str] = Form(None, max_length=20000),
           owner: str = Depends(require_owner), svc: Services = Depends(services)) -> EnrolmentAccepted:
     s = svc.settings
     p = svc.store.get_profile(owner, profile_id)
@@ -88,7 +87,7 @@ def enrol(profile_id: str, response: Response,
     clip_bytes = _read_upload(clip, s.max_clip_bytes, "clip")
     from ..video_enrolment import is_video_upload, queue_video_enrolment  # numpy + PyAV only
     if is_video_upload(clip_bytes, clip.filename):
-        job_id = queue_video_enrolment(svc, owner, p, clip_bytes, clip.filename, num_vertices, transcript)
+        job_id = queue_video_enrolment(svc, owner, p, clip_bytes, clip.filename, num_vertices)
         response.headers["Location"] = f"/v1/jobs/{job_id}"
         return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
     if audio is None:
@@ -106,8 +105,6 @@ def enrol(profile_id: str, response: Response,
     arrays = {"vertices": verts, "audio": samples, "source_fps": np.float32(vc.source_fps)}
     if vc.template is not None:
         arrays["template"] = vc.template
-    if transcript:
-        arrays["transcript"] = np.array(transcript)
     np.savez(buf, **arrays)
     svc.blobs.put_bytes(input_key, buf.getvalue())
     queue_enrolment(svc, owner, p.id, job_id, input_key)
