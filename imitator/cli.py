@@ -300,6 +300,27 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
     print((out / "quality.md").read_text())
 
 
+@app.command("evaluate-speech")
+def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of real clips: X.wav + X.json phones (e.g. ../shared/real-speech-dev)."),
+                    model: Optional[list[str]] = typer.Option(None, "--model", help="LABEL=DIR or DIR of an exported model; repeatable (default: the shipped model)."),
+                    out: Path = typer.Option(Path("benchmarks/results"), help="Where real_speech.json/.md go."),
+                    festival: int = typer.Option(16, min=0, help="Fresh festival sentences (the held-out synthesiser family); 0 skips them."),
+                    threads: int = typer.Option(2, min=1, help="onnxruntime threads."),
+                    name: str = typer.Option("real_speech", help="Result file name (without extension).")):
+    """Real-speech benchmark: closure recall at m/b/p, open-vowel rate and contrast on real clips, and the
+    held-out festival family, for each model variant (runtime/ONNX path)."""
+    variants = {}
+    for spec in model or [f"shipped={default_model_dir()}"]:
+        label, _, d = spec.rpartition("=")
+        d = Path(d)
+        if not (d / "metadata.json").exists():
+            raise typer.BadParameter(f"{d} is not an exported model directory (no metadata.json)")
+        variants[label or d.name] = d
+    _benchmark("real_speech").run(speech_dir, variants, out_dir=out, festival=festival, threads=threads,
+                                        log=typer.echo, name=name)
+    typer.echo((out / f"{name}.md").read_text())
+
+
 @app.command()
 def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
             out: Path = typer.Option(..., "--out", help="Output file: .glb or .npz."),

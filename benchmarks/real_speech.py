@@ -1,0 +1,258 @@
+"""`imitator evaluate-speech DIR`: do the lips close on m/b/p and open on open vowels, for real voices?
+
+Real speech has no ground-truth face, but it has phones: DIR holds clips `X.wav` with `X.json`
+(`{"text", "phones": [[ARPAbet, start_s, end_s], ...]}`, pocketsphinx forced alignment of the
+transcript; `../shared/real-speech-dev/` is the dev set). Every model variant animates every clip
+through the runtime (the ONNX path the service uses), and the inner-lip gap (vertices 13/14 of the
+MediaPipe mesh, mm) is scored against the phones:
+
+* closure hit: the minimum gap over [start - 40 ms, end + 20 ms] of an M/B/P phone is
+  <= max(1 mm, 12 % of the clip's 95th-percentile gap);
+* open-vowel hit: the maximum gap during an AA/AE/AO/AW/AY phone of >= 50 ms is >= 35 % of the
+  same percentile;
+* contrast: median bilabial minimum over median open-vowel maximum (lower is better).
+
+Pooled over all phones of all clips, plus per clip. The held-out synthesiser family (festival, never
+used in training) is scored the same way on fresh sentences, with phones from the same pocketsphinx
+forced alignment, so both sets share one timing convention.
+
+This measures on real speech what a user sees; it does not use the clips for anything else.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from imitator.constants import FPS
+
+BILABIALS = frozenset({"M", "B", "P"})
+OPEN_VOWELS = frozenset({"AA", "AE", "AO", "AW", "AY"})
+CLOSURE_PRE_S, CLOSURE_POST_S = 0.040, 0.020
+CLOSURE_FLOOR_MM, CLOSURE_SHARE = 1.0, 0.12
+OPEN_MIN_S, OPEN_SHARE = 0.050, 0.35
+PERCENTILE = 95
+
+TARGETS = {"closure_recall": 0.90, "open_vowel_rate": 0.90, "contrast": 0.15, "festival_closure_recall": 0.90}
+
+
+@dataclass
+class Clip:
+    name: str
+    audio: np.ndarray                          # float32 16 kHz
+    phones: list[tuple[str, float, float]]     # (ARPAbet, start_s, end_s)
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class ClipScore:
+    name: str
+    p95_mm: float
+    closures: int
+    closures_hit: int
+    open_vowels: int
+    open_vowels_hit: int
+    bilabial_minima_mm: list[float]
+    open_maxima_mm: list[float]
+    meta: dict = field(default_factory=dict)
+
+
+def _frames(lo_s: float, hi_s: float, n: int, fps: int) -> np.ndarray:
+    """Frames whose time t/fps lies in [lo, hi]; the nearest frame when none does (very short phones)."""
+    t = np.arange(n) / fps
+    idx = np.flatnonzero((t >= lo_s) & (t <= hi_s))
+    if idx.size == 0:
+        idx = np.array([int(np.clip(round((lo_s + hi_s) / 2 * fps), 0, n - 1))])
+    return idx
+
+
+def score_clip(name: str, gap_mm: np.ndarray, phones: Iterable[tuple[str, float, float]], fps: int = FPS,
+               meta: dict | None = None) -> ClipScore:
+    """Score one clip's inner-lip gap curve (mm per frame) against its phones (definitions above)."""
+    gap = np.asarray(gap_mm, np.float64).reshape(-1)
+    p95 = float(np.percentile(gap, PERCENTILE)) if gap.size else 0.0
+    close_thr = max(CLOSURE_FLOOR_MM, CLOSURE_SHARE * p95)
+    open_thr = OPEN_SHARE * p95
+    minima, maxima = [], []
+    hits_c = hits_o = 0
+    for ph, a, b in phones:
+        ph = str(ph).upper().rstrip("012")
+        if ph in BILABIALS:
+            m = float(gap[_frames(a - CLOSURE_PRE_S, b + CLOSURE_POST_S, gap.size, fps)].min())
+            minima.append(m)
+            hits_c += m <= close_thr
+        elif ph in OPEN_VOWELS and b - a >= OPEN_MIN_S - 1e-9:
+            m = float(gap[_frames(a, b, gap.size, fps)].max())
+            maxima.append(m)
+            hits_o += m >= open_thr
+    return ClipScore(name, p95, len(minima), int(hits_c), len(maxima), int(hits_o), minima, maxima, meta or {})
+
+
+def summarise(scores: list[ClipScore]) -> dict:
+    closures = sum(s.closures for s in scores)
+    opens = sum(s.open_vowels for s in scores)
+    minima = [m for s in scores for m in s.bilabial_minima_mm]
+    maxima = [m for s in scores for m in s.open_maxima_mm]
+    med_min = float(np.median(minima)) if minima else float("nan")
+    med_max = float(np.median(maxima)) if maxima else float("nan")
+    return {
+        "clips": len(scores), "closures": closures, "open_vowels": opens,
+        "closure_recall": sum(s.closures_hit for s in scores) / closures if closures else float("nan"),
+        "open_vowel_rate": sum(s.open_vowels_hit for s in scores) / opens if opens else float("nan"),
+        "median_bilabial_min_mm": med_min, "median_open_max_mm": med_max,
+        "contrast": med_min / med_max if maxima and med_max > 0 else float("nan"),
+        "median_p95_gap_mm": float(np.median([s.p95_mm for s in scores])) if scores else float("nan"),
+    }
+
+
+# ----------------------------------------------------------------------------- data
+
+def load_speech_dir(directory: Path) -> list[Clip]:
+    """Clips of a directory in the dev set's layout (X.wav + X.json), sorted by name; index.json adds
+    accent / gender / age when present."""
+    from imitator.runtime.audio import decode_audio
+    directory = Path(directory)
+    index = {}
+    if (directory / "index.json").exists():
+        index = {Path(e["file"]).stem: e for e in json.loads((directory / "index.json").read_text())}
+    clips = []
+    for js in sorted(directory.glob("*.json")):
+        if js.name == "index.json" or not js.with_suffix(".wav").exists():
+            continue
+        d = json.loads(js.read_text())
+        phones = [(str(p), float(a), float(b)) for p, a, b in d["phones"]]
+        meta = {k: v for k, v in index.get(js.stem, {}).items() if k in ("accent", "gender", "age")}
+        meta["text"] = d.get("text", "")
+        clips.append(Clip(js.stem, decode_audio(js.with_suffix(".wav"), max_seconds=None), phones, meta))
+    if not clips:
+        raise FileNotFoundError(f"{directory} has no X.wav + X.json clips")
+    return clips
+
+
+def festival_clips(n: int = 16, seed: int = 9001, log: Callable[[str], None] = print) -> list[Clip]:
+    """Fresh sentences spoken by the festival voices (the synthesiser family no training speaker uses),
+    phones from pocketsphinx forced alignment of the text: the dev set's timing convention."""
+    from imitator.corpus.labelling import align
+    from imitator.corpus.sentences import generate_sentences
+    from imitator.corpus.synth import TEST_FESTIVAL
+    from imitator.corpus.tts.synthesize import synthesize
+    from imitator.corpus.tts.voice import Voice
+    clips = []
+    for i, text in enumerate(generate_sentences(n, seed=seed)):
+        voice = Voice("festival", TEST_FESTIVAL[i % len(TEST_FESTIVAL)])
+        utt = synthesize(text, voice)
+        al = align(utt.audio, text)
+        if al.source != "transcript":
+            log(f"festival clip {i}: forced alignment failed; skipped")
+            continue
+        phones = [(p, float(a), float(b)) for p, (a, b) in zip(al.phones, al.phone_times)]
+        clips.append(Clip(f"festival_{i:02d}", utt.audio, phones, {"voice": voice.id, "text": text}))
+    return clips
+
+
+# ----------------------------------------------------------------------------- scoring a model
+
+def gap_curves(model_dir: Path, clips: list[Clip], threads: int = 2) -> tuple[list[np.ndarray], dict]:
+    """Inner-lip gap (mm per frame) of the runtime's animation of each clip, and the timing."""
+    from imitator.face.topology import lip_distance
+    from imitator.runtime.animator import Animator
+    anim = Animator(model_dir, threads=threads)
+    curves, seconds, t0 = [], 0.0, time.perf_counter()
+    for c in clips:
+        a = anim.animate(c.audio)
+        curves.append(lip_distance(a.vertices, a.inner_lip_pair) * 1000.0)
+        seconds += c.audio.size / 16000
+    wall = time.perf_counter() - t0
+    return curves, {"audio_s": round(seconds, 2), "wall_s": round(wall, 2), "rtf": round(wall / max(seconds, 1e-9), 4)}
+
+
+def evaluate_variant(label: str, model_dir: Path, dev: list[Clip], festival: list[Clip], threads: int = 2) -> dict:
+    curves, timing = gap_curves(model_dir, dev, threads)
+    scores = [score_clip(c.name, g, c.phones, meta=c.meta) for c, g in zip(dev, curves)]
+    row = {"variant": label, "model_dir": str(model_dir), "dev": summarise(scores), "timing": timing,
+           "per_clip": [{k: v for k, v in asdict(s).items()} for s in scores]}
+    meta = json.loads((Path(model_dir) / "metadata.json").read_text())
+    row["model_version"] = meta.get("model_version")
+    row["encoder"] = meta.get("encoder")
+    if festival:
+        fcurves, _ = gap_curves(model_dir, festival, threads)
+        fscores = [score_clip(c.name, g, c.phones, meta=c.meta) for c, g in zip(festival, fcurves)]
+        row["festival"] = summarise(fscores)
+    return row
+
+
+def run(dev_dir: Path, variants: dict[str, Path], out_dir: Path = Path("benchmarks/results"),
+        festival: int = 16, threads: int = 2, log: Callable[[str], None] = print, name: str = "real_speech") -> dict:
+    t0 = time.time()
+    dev = load_speech_dir(dev_dir)
+    log(f"{len(dev)} clips from {dev_dir}")
+    fest = festival_clips(festival, log=log) if festival > 0 else []
+    rows = []
+    for label, model_dir in variants.items():
+        row = evaluate_variant(label, Path(model_dir), dev, fest, threads)
+        d = row["dev"]
+        log(f"{label}: closure recall {d['closure_recall']:.3f} ({d['closures']}), open-vowel rate "
+            f"{d['open_vowel_rate']:.3f} ({d['open_vowels']}), contrast {d['contrast']:.3f}"
+            + (f"; festival closure recall {row['festival']['closure_recall']:.3f}" if fest else ""))
+        rows.append(row)
+    result = {
+        "benchmark": "real speech: lip closure at m/b/p, opening at open vowels",
+        "dev_dir": str(dev_dir), "dev_clips": len(dev), "festival_clips": len(fest),
+        "definitions": {
+            "closure_hit": f"min inner-lip gap over [start-{CLOSURE_PRE_S*1e3:.0f} ms, end+{CLOSURE_POST_S*1e3:.0f} ms] "
+                           f"of an M/B/P phone <= max({CLOSURE_FLOOR_MM:g} mm, {CLOSURE_SHARE:.0%} of the clip's "
+                           f"p{PERCENTILE} gap)",
+            "open_vowel_hit": f"max gap during an AA/AE/AO/AW/AY phone of >= {OPEN_MIN_S*1e3:.0f} ms >= "
+                              f"{OPEN_SHARE:.0%} of the clip's p{PERCENTILE} gap",
+            "contrast": "median bilabial minimum / median open-vowel maximum",
+            "phones": "pocketsphinx 5.1.1 forced alignment of the transcript (dev set as shipped; festival aligned here)",
+        },
+        "targets": TARGETS, "rows": rows, "machine": {"cpus": _cpus(), "python": platform.python_version()},
+        "commit": _git_commit(), "seconds": round(time.time() - t0, 1),
+        "note": "Real speech from Common Voice (CC0); the models are trained only on synthetic speech.",
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out_dir / f"{name}.md").write_text(markdown(result))
+    return result
+
+
+def markdown(r: dict) -> str:
+    lines = [f"# Real speech: lips at m/b/p and open vowels ({r['dev_clips']} real clips; "
+             f"{r['festival_clips']} festival clips)", "",
+             "Real clips: Common Voice (CC0), phones by pocketsphinx forced alignment. The models never trained on "
+             "real speech. Definitions:", ""]
+    lines += [f"- **{k}**: {v}" for k, v in r["definitions"].items()]
+    t = r["targets"]
+    lines += ["", f"Targets: closure recall >= {t['closure_recall']}, open-vowel rate >= {t['open_vowel_rate']}, "
+                  f"contrast <= {t['contrast']}, festival closure recall >= {t['festival_closure_recall']}.", "",
+              "| variant | encoder | closure recall | open-vowel rate | contrast | median bilabial min (mm) | "
+              "median open max (mm) | festival closure recall | festival open-vowel rate | s per s audio |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in r["rows"]:
+        d, f = row["dev"], row.get("festival", {})
+        lines.append(f"| {row['variant']} | {row.get('encoder')} | {d['closure_recall']:.3f} ({d['closures']}) | "
+                     f"{d['open_vowel_rate']:.3f} ({d['open_vowels']}) | {d['contrast']:.3f} | "
+                     f"{d['median_bilabial_min_mm']:.2f} | {d['median_open_max_mm']:.2f} | "
+                     f"{f.get('closure_recall', float('nan')):.3f} | {f.get('open_vowel_rate', float('nan')):.3f} | "
+                     f"{row['timing']['rtf']:.3f} |")
+    lines += ["", f"commit {r['commit']}, {r['seconds']} s", ""]
+    return "\n".join(lines)
+
+
+def _cpus() -> int:
+    import os
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except Exception:
+        return None
