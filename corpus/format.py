@@ -6,7 +6,7 @@ writes it, labelling/training/benchmarks read it.
     CORPUS/topology.npz      template (V,3) m, faces (F,3) int32, lip_vertices (L,) int32, inner_lip_pair [up, low]
     CORPUS/<spk>/<seq>.wav   16 kHz mono
     CORPUS/<spk>/<seq>.npz   vertices (T,V,3) float32 m @30fps, template (V,3), phones (N,) str ARPAbet,
-                             phone_times (N,2) s, text
+                             phone_times (N,2) s, text, voice (synthetic: Voice.id), timing (phone-time source)
     CORPUS/<spk>/<seq>.labels.npz   (written by `imitator label`) weights (T,) float32, closure_frames (K,) int32
 """
 from __future__ import annotations
@@ -73,6 +73,8 @@ class Sequence:
     text: str
     lip_weights: np.ndarray | None = None      # (T,)
     closure_frames: np.ndarray | None = None   # (K,)
+    voice: str = ""                            # the synthesiser voice id (Voice.id), for synthetic corpora
+    timing: str = ""                           # where phone_times come from (tts.voice.Utterance.timing)
 
     @property
     def num_frames(self) -> int:
@@ -117,7 +119,7 @@ def write_sequence(root: Path, seq: Sequence) -> None:
     _atomic_write_npz(d / f"{seq.name}.npz", vertices=seq.vertices.astype(np.float32),
                       template=seq.template.astype(np.float32), phones=np.asarray(seq.phones, dtype=str),
                       phone_times=np.asarray(seq.phone_times, dtype=np.float64).reshape(-1, 2),
-                      text=np.array(seq.text))
+                      text=np.array(seq.text), voice=np.array(seq.voice), timing=np.array(seq.timing))
 
 
 def write_labels(root: Path, speaker: str, name: str, weights: np.ndarray, closure_frames: np.ndarray, **extra) -> None:
@@ -137,6 +139,8 @@ def read_sequence(root: Path, speaker: str, name: str, load_audio: bool = True) 
         phones = z["phones"] if "phones" in z else np.zeros(0, dtype=str)
         phone_times = z["phone_times"] if "phone_times" in z else np.zeros((0, 2))
         text = str(z["text"]) if "text" in z else ""
+        voice = str(z["voice"]) if "voice" in z else ""
+        timing = str(z["timing"]) if "timing" in z else ""
     audio = np.zeros(0, np.float32)
     if load_audio:
         audio, sr = sf.read(d / f"{name}.wav", dtype="float32", always_2d=False)
@@ -148,7 +152,8 @@ def read_sequence(root: Path, speaker: str, name: str, load_audio: bool = True) 
         with np.load(lab, allow_pickle=False) as z:
             weights, closure = z["weights"], z["closure_frames"]
     return Sequence(speaker=speaker, name=name, vertices=vertices, template=template, audio=audio,
-                    phones=phones, phone_times=phone_times, text=text, lip_weights=weights, closure_frames=closure)
+                    phones=phones, phone_times=phone_times, text=text, lip_weights=weights, closure_frames=closure,
+                    voice=voice, timing=timing)
 
 
 def iter_sequences(root: Path, split: str | None = None, load_audio: bool = True) -> Iterator[Sequence]:

@@ -32,11 +32,13 @@ import numpy as np
 import torch
 
 from imitator.export.loop_graph import build_loop_model, loop_feeds
-from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, check_mel_grid,
-                                      export_motion, export_onnx, mel_grid, model_version, sha256_file)
+from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, WhisperEncoderBody,
+                                      check_mel_grid, export_motion, export_onnx, mel_grid, model_version,
+                                      sha256_file)
 from imitator.runtime.animator import mel_positions
 from imitator.runtime.profile import Profile
 
+# audio_frontend.onnx belongs to the mel encoder only (Whisper's front end is numpy in the runtime)
 MODEL_FILES = ("audio_frontend.onnx", "audio_encoder.onnx", "viseme_step.onnx", "viseme_loop.onnx",
                "motion_decoder.onnx", "basis.npz", "topology.npz")
 
@@ -112,23 +114,31 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     model, meta, topo = load_run_for_export(run_dir, which)
     cfg = model.cfg
-    if cfg.encoder != "mel":
-        raise NotImplementedError(f"ONNX export supports the 'mel' audio encoder (this run uses {cfg.encoder!r})")
+    if cfg.encoder not in ("mel", "whisper"):
+        raise NotImplementedError(f"ONNX export supports the 'mel' and 'whisper' audio encoders (this run uses "
+                                  f"{cfg.encoder!r})")
     enc, dec, md = model.audio_encoder, model.viseme_decoder, model.motion_decoder
     H, dh, d = dec.h, dec.dh, dec.d
     t0 = time.perf_counter()
 
-    S = 16000
-    audio = torch.randn(1, S) * 0.1
-    export_onnx(Frontend(enc), (audio,), out / "audio_frontend.onnx", ["audio"], ["logmel"],
-            {"audio": {1: "S"}, "logmel": {2: "N"}})
+    audio = torch.randn(1, 16000) * 0.1
     grid = mel_grid(enc)
     check_mel_grid(grid)
-    mel = enc.features(audio)
-    N, T = mel.shape[-1], 30
-    pos = torch.from_numpy(mel_positions(N, T, grid))
-    export_onnx(EncoderBody(enc), (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"], ["features"],
-            {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}})
+    if cfg.encoder == "mel":
+        frontend = "logmel"
+        export_onnx(Frontend(enc), (audio,), out / "audio_frontend.onnx", ["audio"], ["logmel"],
+                    {"audio": {1: "S"}, "logmel": {2: "N"}})
+        mel = enc.features(audio)
+        body, N = EncoderBody(enc), mel.shape[-1]
+    else:                      # Whisper's log-mel is computed by the runtime in numpy (runtime/whisper_mel.py)
+        from imitator.model.whisper import log_mel_torch
+        frontend = "whisper_mel"
+        (out / "audio_frontend.onnx").unlink(missing_ok=True)     # a stale mel front end must not look current
+        mel = log_mel_torch(audio)
+        body, N = WhisperEncoderBody(enc), -(-mel.shape[-1] // 2)
+    pos = torch.from_numpy(mel_positions(N, 30, grid))
+    export_onnx(body, (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"], ["features"],
+                {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}})
     progress(f"audio encoder exported ({time.perf_counter() - t0:.1f} s)")
 
     k = torch.randn(1, H, 3, dh)
@@ -161,8 +171,10 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "num_vertices": int(topo.num_vertices),
         "num_basis": int(md.basis.weight.shape[1]),
         "d_model": int(d), "heads": int(H), "head_dim": int(dh),
-        "n_fft": int(cfg.n_fft), "hop": int(cfg.hop), "n_mels": int(cfg.n_mels),
+        "n_fft": int(cfg.n_fft), "hop": int(cfg.hop), "n_mels": int(cfg.n_mels) if frontend == "logmel" else 80,
         "encoder": cfg.encoder,
+        "frontend": frontend,                     # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
+        "max_source_frames": 1500 if frontend == "whisper_mel" else None,   # Whisper's positional table: 30 s
         "mel_grid": grid,
         "decoder_mode": mode,
         "decoder_timing_ms": timing,
@@ -172,7 +184,7 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "checkpoint": which,
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "opset": OPSET,
-        "files": {name: sha256_file(out / name) for name in MODEL_FILES},
+        "files": {name: sha256_file(out / name) for name in MODEL_FILES if (out / name).exists()},
     }
     (out / "metadata.json").write_text(json.dumps(metadata, indent=2))
     progress(f"wrote {out} (decoder_mode={mode}: loop {timing['loop_ms']:.1f} ms vs step {timing['step_ms']:.1f} ms "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +40,31 @@ class Frontend(nn.Module):
         return self.logmel(audio)
 
 
+@contextmanager
+def sampling_at(positions: torch.Tensor):
+    """Inside: model.audio_encoder.resample_linear samples exactly `positions` (fractional source-frame
+    indices, computed by the runtime's `mel_positions`), so a traced encoder takes them as an input."""
+    import imitator.model.audio_encoder as ae
+
+    def gather(x, num_frames, *args, **kwargs):                        # x (B,N,C) -> (B,T,C)
+        xp = torch.cat([x, x[:, -1:]], dim=1)                           # so i0+1 is always valid (w=0 at the end)
+        i0 = positions.floor().long()
+        w = (positions - i0.to(x.dtype)).view(1, -1, 1)
+        return xp[:, i0] * (1.0 - w) + xp[:, i0 + 1] * w
+
+    orig = ae.resample_linear
+    ae.resample_linear = gather
+    try:
+        yield
+    finally:
+        ae.resample_linear = orig
+
+
 class EncoderBody(nn.Module):
     """MelEncoder.forward after the per-utterance normalisation, with explicit sampling positions.
 
     It runs the encoder's own `forward` with two hooks: `features` returns the given (already
-    normalised) log-mel, and `model.audio_encoder.resample_linear` samples the given positions. So the
+    normalised) log-mel, and resample_linear samples the given positions (`sampling_at`). So the
     convolutions, norms, positional conv, transformer layers and projection are the model's code."""
 
     def __init__(self, encoder):
@@ -51,24 +72,30 @@ class EncoderBody(nn.Module):
         self.enc = encoder
 
     def forward(self, mel, positions):
-        import imitator.model.audio_encoder as ae
         enc = self.enc
-
-        def gather(x, num_frames, *args, **kwargs):                    # x (B,N,C) -> (B,T,C)
-            xp = torch.cat([x, x[:, -1:]], dim=1)                       # so i0+1 is always valid (w=0 at the end)
-            i0 = positions.floor().long()
-            w = (positions - i0.to(x.dtype)).view(1, -1, 1)
-            return xp[:, i0] * (1.0 - w) + xp[:, i0 + 1] * w
-
-        orig_resample, had_features = ae.resample_linear, "features" in enc.__dict__
+        had_features = "features" in enc.__dict__
         enc.features = lambda audio, audio_lengths=None: audio
-        ae.resample_linear = gather
         try:
-            return enc.forward(mel, int(positions.shape[0]), None)
+            with sampling_at(positions):
+                return enc.forward(mel, int(positions.shape[0]), None)
         finally:
-            ae.resample_linear = orig_resample
             if not had_features:
                 del enc.features
+
+
+class WhisperEncoderBody(nn.Module):
+    """WhisperAdapterEncoder after the front end: Whisper's normalised log-mel (1,80,N), positions (T,)
+    (fractional Whisper-frame indices) -> (1,T,64). The frozen Whisper encoder and the adapter's own
+    `adapt` are traced as they are."""
+
+    def __init__(self, encoder):
+        super().__init__()
+        self.enc = encoder
+        self.whisper = encoder.whisper          # registered here, so its weights become the graph's initializers
+
+    def forward(self, mel, positions):
+        with sampling_at(positions):
+            return self.enc.adapt(self.whisper(mel), int(positions.shape[0]), None)
 
 
 class Step(nn.Module):
@@ -105,9 +132,10 @@ class BakedMotion(nn.Module):
 
 
 def mel_grid(encoder) -> dict:
-    """How motion frame t samples the 100 Hz mel features: {"ratio": r, "offset": o} means position
-    t*r + o (fixed rate; MelEncoder.frames_per_motion_frame), {"ratio": None} means stretch-to-fit
-    (t+0.5)*N/T-0.5; positions are clamped to [0, N-1]. Stored in metadata.json for the runtime."""
+    """How motion frame t samples the encoder's source frames (100 Hz mel features, or 50 Hz Whisper
+    frames): {"ratio": r, "offset": o} means position t*r + o (fixed rate; the encoder's
+    frames_per_motion_frame), {"ratio": None} means stretch-to-fit (t+0.5)*N/T-0.5; positions are clamped
+    to [0, N-1]. Stored in metadata.json for the runtime."""
     r = getattr(encoder, "frames_per_motion_frame", None)
     return {"ratio": None if r is None else float(r), "offset": 0.0}
 

@@ -64,10 +64,21 @@ def synth(out: Path = typer.Argument(..., help="Output corpus directory."),
           speakers: int = typer.Option(_default(SynthConfig, "speakers"), min=2, help="Number of synthetic speakers (split 2/3 train, 1/6 val, 1/6 test; at least 2: one train, one test)."),
           sequences: int = typer.Option(_default(SynthConfig, "sequences"), min=1, help="Sequences per speaker."),
           seed: int = typer.Option(_default(SynthConfig, "seed"), help="Random seed; the same seed gives the same corpus."),
-          workers: int = typer.Option(_default(SynthConfig, "workers"), min=1, help="Parallel worker processes.")):
+          workers: int = typer.Option(_default(SynthConfig, "workers"), min=1, help="Parallel worker processes."),
+          kokoro_speakers: int = typer.Option(_default(SynthConfig, "kokoro_speakers"), min=0, help="Extra training speakers with Kokoro neural voices (0: none)."),
+          kokoro_val_speakers: int = typer.Option(_default(SynthConfig, "kokoro_val_speakers"), min=0, help="Extra validation speakers with held-out Kokoro voices."),
+          rates: str = typer.Option(",".join(f"{r:g}" for r in _default(SynthConfig, "train_rate_range")), help="LO,HI speaking-rate range of training sequences (1,1: each speaker's base rate).")):
     """Generate the synthetic talking-face corpus (real TTS audio + articulatory rig motion)."""
     from imitator.corpus.synth import generate_corpus
-    generate_corpus(SynthConfig(out=out, speakers=speakers, sequences=sequences, seed=seed, workers=workers))
+    try:
+        lo, hi = (float(x) for x in rates.split(","))
+    except ValueError:
+        raise typer.BadParameter("--rates must be LO,HI, e.g. 0.6,1.5") from None
+    if not 0.3 <= lo <= hi <= 3.0:
+        raise typer.BadParameter("--rates must satisfy 0.3 <= LO <= HI <= 3.0")
+    generate_corpus(SynthConfig(out=out, speakers=speakers, sequences=sequences, seed=seed, workers=workers,
+                                kokoro_speakers=kokoro_speakers, kokoro_val_speakers=kokoro_val_speakers,
+                                train_rate_range=(lo, hi)))
 
 
 @app.command()
@@ -104,6 +115,18 @@ def vocaset(src: Path = typer.Argument(..., help="VOCASET directory: raw (data_v
 
 # --- model: training and adaptation (torch; imported lazily) ---------------------------------
 @app.command()
+def features(corpus: Path = typer.Argument(..., help="Corpus directory."),
+             variants: int = typer.Option(_default(TrainConfig, "feature_variants"), min=0, help="Channel-augmented copies per sequence (codecs, telephone, reverb, noise, gain)."),
+             seed: int = typer.Option(_default(TrainConfig, "seed"), help="Augmentation seed (part of the cache key)."),
+             workers: int = typer.Option(2, min=1, help="Parallel worker processes (one torch thread each).")):
+    """Cache the frozen Whisper encoder's features of every sequence once (training reads them; `train`
+    builds the cache itself when it is missing)."""
+    from imitator.model.features import build
+    build(corpus, variants=variants, seed=seed, workers=workers, log=typer.echo)
+
+
+
+@app.command()
 def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/format.py layout)."),
           out: Path = typer.Option(..., "--out", help="Run directory (config.json, best.pt, last.pt, ...)."),
           minutes: float = typer.Option(_default(TrainConfig, "minutes"), help="Total wall-clock budget in minutes (counted across --resume)."),
@@ -114,7 +137,7 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
           epochs: int = typer.Option(_default(TrainConfig, "epochs"), help="Upper bound on epochs."),
           lr: float = typer.Option(_default(TrainConfig, "lr"), help="Adam learning rate."),
           lr_final_ratio: float = typer.Option(_default(TrainConfig, "lr_final_ratio"), help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
-          encoder: str = typer.Option("mel", help="Audio encoder: mel (from scratch) | wav2vec2 (needs --wav2vec2-path)."),
+          encoder: str = typer.Option("whisper", help="Audio encoder: whisper (frozen Whisper tiny.en + adapter; features cached once) | mel (from scratch) | wav2vec2 (needs --wav2vec2-path)."),
           wav2vec2_path: Optional[Path] = typer.Option(None, help="Local wav2vec2 model directory (no download)."),
           augment: bool = typer.Option(_default(TrainConfig, "augment"), "--augment/--no-augment", help="Audio augmentation for real voices."),
           seed: int = typer.Option(_default(TrainConfig, "seed"), help="Random seed."),

@@ -8,6 +8,11 @@ Two encoders share one interface, `forward(audio, num_frames, audio_lengths=None
   linear interpolation to the T motion frames, a depthwise-conv positional embedding and a
   small TransformerEncoder, then Linear(-> 64). It carries an optional phone-classification
   head (auxiliary loss) on the pre-projection features.
+* `WhisperAdapterEncoder`: the frozen Whisper tiny.en encoder (model/whisper.py; 680k hours of real
+  speech) at 50 Hz, then a small trainable adapter: Linear(384 -> C), resampling to the motion frames
+  on a fixed grid, residual Conv1d blocks, Linear(C -> 64), and the phone head. The frozen part is not
+  a submodule (its weights are not in checkpoints: they come from the pinned package), and training
+  runs the adapter alone on features cached once per corpus (model/features.py).
 * `Wav2Vec2Encoder`: the paper's encoder. The frozen CNN feature extractor runs at 50 Hz; its
   features are linearly interpolated to T frames *before* the wav2vec2 transformer (as in the
   reference implementation), then Linear(hidden -> 64).
@@ -235,9 +240,79 @@ class Wav2Vec2Encoder(nn.Module):
         return self.proj(hidden)
 
 
+class WhisperAdapterEncoder(nn.Module):
+    """audio (B,S) -> (B,T,64): frozen Whisper features (50 Hz, 384-d), then the trainable adapter.
+
+    Whisper output frame k is centred at 20k ms and motion frame t at t/30 s, so frame t samples
+    Whisper position t * 5/3 (`frames_per_motion_frame`, a fixed grid: a window of a long clip samples
+    the same positions as the whole clip). Each item is encoded alone, unpadded, at its own length
+    (Whisper attends over the whole input, so padding would change its features)."""
+
+    def __init__(self, cfg: ModelConfig, whisper: nn.Module | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self._frozen = [whisper]          # a list, not a submodule: not in state_dict, never trained
+        c = cfg.adapter_channels
+        self.frames_per_motion_frame = 1.0 / (0.02 * cfg.fps)          # 50 Hz -> 30 fps: 5/3
+        self.drop = nn.Dropout(cfg.adapter_dropout)
+        self.proj_in = nn.Linear(cfg.whisper_dim, c)
+        self.norm_in = nn.LayerNorm(c)
+        self.convs = nn.ModuleList(nn.Conv1d(c, c, cfg.adapter_kernel, padding=cfg.adapter_kernel // 2)
+                                   for _ in range(cfg.adapter_layers))
+        self.conv_norms = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.adapter_layers))
+        self.norm = nn.LayerNorm(c)
+        self.proj = nn.Linear(c, cfg.d_model)
+        self.phone_head = nn.Linear(c, cfg.n_phones) if cfg.n_phones > 0 else None
+        self.spec_augment = None          # no spectrogram augmentation: the channel is augmented before caching
+        self.last_phone_logits: torch.Tensor | None = None
+
+    @property
+    def whisper(self) -> nn.Module:
+        if self._frozen[0] is None:        # loaded on first use: building a run from config.json needs no weights
+            from imitator.model.whisper import WhisperEncoder
+            self._frozen[0] = WhisperEncoder.from_ct2(self.cfg.whisper_path)
+        return self._frozen[0]
+
+    @torch.no_grad()
+    def whisper_features(self, audio: torch.Tensor, audio_lengths: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,S) -> Whisper features (B,N,384) and valid lengths (B,): each item alone, unpadded."""
+        from imitator.model.whisper import log_mel_torch
+        lengths = audio_lengths if audio_lengths is not None else torch.full((audio.shape[0],), audio.shape[1])
+        feats = [self.whisper(log_mel_torch(audio[i, :int(n)])[None])[0] for i, n in enumerate(lengths.tolist())]
+        n = torch.tensor([f.shape[0] for f in feats])
+        out = torch.zeros(len(feats), int(n.max()), feats[0].shape[1])
+        for i, f in enumerate(feats):
+            out[i, :f.shape[0]] = f
+        return out, n
+
+    def adapt(self, feats: torch.Tensor, num_frames: int, feature_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """The trainable part: Whisper features (B,N,384) -> (B,T,64) at the motion rate."""
+        h = F.gelu(self.norm_in(self.proj_in(self.drop(feats))))        # (B,N,C)
+        h = resample_linear(h, num_frames, self.frames_per_motion_frame)  # (B,T,C)
+        pad = None
+        if feature_lengths is not None:
+            T = num_frames if isinstance(num_frames, int) else h.shape[1]
+            valid = torch.ceil(feature_lengths.to(torch.float32) / self.frames_per_motion_frame).long()
+            pad = torch.arange(T, device=h.device)[None, :] >= valid[:, None]
+            h = h.masked_fill(pad.unsqueeze(-1), 0.0)
+        for conv, norm in zip(self.convs, self.conv_norms):
+            h = h + F.gelu(norm(conv(self.drop(h).transpose(1, 2)).transpose(1, 2)))
+            if pad is not None:
+                h = h.masked_fill(pad.unsqueeze(-1), 0.0)
+        h = self.norm(h)
+        self.last_phone_logits = self.phone_head(h) if self.phone_head is not None else None
+        return self.proj(h)
+
+    def forward(self, audio: torch.Tensor, num_frames: int, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        feats, n = self.whisper_features(audio, audio_lengths)
+        return self.adapt(feats, num_frames, n if audio_lengths is not None else None)
+
+
 def build_audio_encoder(cfg: ModelConfig) -> nn.Module:
     if cfg.encoder == "mel":
         return MelEncoder(cfg)
+    if cfg.encoder == "whisper":
+        return WhisperAdapterEncoder(cfg)
     if cfg.encoder == "wav2vec2":
         return Wav2Vec2Encoder(cfg)
-    raise ValueError(f"unknown encoder {cfg.encoder!r} (expected 'mel' or 'wav2vec2')")
+    raise ValueError(f"unknown encoder {cfg.encoder!r} (expected 'mel', 'whisper' or 'wav2vec2')")

@@ -18,6 +18,7 @@ import torch
 
 from imitator.corpus import format as cf
 from imitator.corpus.phones import IGNORE, frame_phones
+from imitator.model.features import load as load_features
 from imitator.constants import SAMPLE_RATE, FPS
 
 
@@ -32,14 +33,23 @@ class Example:
     lip_weights: np.ndarray    # (T,) float32 (zeros when the sequence has no labels)
     phones: np.ndarray         # (T,) int64 phone ids, IGNORE where unknown
     has_labels: bool
+    features: np.ndarray | None = None   # (1 + variants, N, 384) cached frozen-encoder features (model/features.py)
 
     @property
     def num_frames(self) -> int:
         return int(self.vertices.shape[0])
 
-    def as_dict(self) -> dict:
-        return {"audio": self.audio, "vertices": self.vertices, "template": self.template,
-                "lip_weights": self.lip_weights, "phones": self.phones, "style": self.style}
+    def as_dict(self, variant: int = 0) -> dict:
+        """The example as collate's input; with cached features, those of channel variant `variant` (0: clean)."""
+        d = {"audio": self.audio, "vertices": self.vertices, "template": self.template,
+             "lip_weights": self.lip_weights, "phones": self.phones, "style": self.style}
+        if self.features is not None:
+            d["features"] = np.asarray(self.features[variant], np.float32)
+        return d
+
+    @property
+    def variants(self) -> int:
+        return 0 if self.features is None else int(self.features.shape[0]) - 1
 
 
 def fit_audio(audio: np.ndarray, num_frames: int, sr: int = SAMPLE_RATE, fps: int = FPS) -> np.ndarray:
@@ -49,7 +59,8 @@ def fit_audio(audio: np.ndarray, num_frames: int, sr: int = SAMPLE_RATE, fps: in
 
 
 class CorpusData:
-    def __init__(self, root, splits=("train", "val", "test")):
+    def __init__(self, root, splits=("train", "val", "test"), features_dir=None):
+        """features_dir: a model/features.py cache; its features ride along with every example."""
         self.root = root
         self.manifest = cf.read_manifest(root)
         self.topology = cf.read_topology(root)
@@ -71,7 +82,8 @@ class CorpusData:
                     audio=fit_audio(seq.audio, T, self.sample_rate, self.fps),
                     vertices=seq.vertices.astype(np.float32), template=seq.template.astype(np.float32),
                     lip_weights=w, phones=frame_phones(seq.phones, seq.phone_times, T, self.fps),
-                    has_labels=seq.lip_weights is not None))
+                    has_labels=seq.lip_weights is not None,
+                    features=None if features_dir is None else load_features(features_dir, spk.id, name)))
 
     @property
     def n_styles(self) -> int:
@@ -86,6 +98,8 @@ def random_crop(ex: dict, max_frames: int, rng: np.random.Generator, sr=SAMPLE_R
     T = ex["vertices"].shape[0]
     if max_frames <= 0 or T <= max_frames:
         return ex
+    if "features" in ex:
+        raise ValueError("max_frames crops need the waveform: cached encoder features cannot be cropped exactly")
     a = int(rng.integers(0, T - max_frames + 1))
     ex = dict(ex)
     for k in ("vertices", "lip_weights", "phones"):
@@ -117,7 +131,14 @@ def collate(items: list[dict], sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
         mask[i, :t] = True
         lipw[i, :t] = it["lip_weights"]
         phones[i, :t] = it["phones"]
-    return {"audio": torch.from_numpy(audio), "audio_lengths": torch.from_numpy(lengths),
+    extra = {}
+    if all("features" in it for it in items):
+        n = np.array([it["features"].shape[0] for it in items])
+        feats = np.zeros((B, int(n.max()), items[0]["features"].shape[1]), np.float32)
+        for i, it in enumerate(items):
+            feats[i, :n[i]] = it["features"]
+        extra = {"features": torch.from_numpy(feats), "feature_lengths": torch.from_numpy(n)}
+    return {**extra, "audio": torch.from_numpy(audio), "audio_lengths": torch.from_numpy(lengths),
             "vertices": torch.from_numpy(verts), "mask": torch.from_numpy(mask),
             "template": torch.from_numpy(np.stack([it["template"] for it in items]).astype(np.float32)),
             "lip_weights": torch.from_numpy(lipw), "phones": torch.from_numpy(phones),

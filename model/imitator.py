@@ -30,16 +30,26 @@ class Imitator(nn.Module):
     def style_vector(self, style: torch.Tensor) -> torch.Tensor:
         return self.motion_decoder.style_vector(style)
 
-    def visemes(self, audio: torch.Tensor, num_frames: int, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """Style-agnostic viseme features (B,T,64), cached incremental decoding."""
-        return self.viseme_decoder.generate(self.audio_encoder(audio, num_frames, audio_lengths))
+    def encode(self, audio: torch.Tensor | None, num_frames: int, audio_lengths: torch.Tensor | None = None,
+               features: torch.Tensor | None = None, feature_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Audio features (B,T,64): from the waveform, or (Whisper encoder) from its cached frozen features."""
+        if features is not None:
+            return self.audio_encoder.adapt(features, num_frames, feature_lengths)
+        return self.audio_encoder(audio, num_frames, audio_lengths)
 
-    def forward_autoregressive(self, audio: torch.Tensor, num_frames: int, style: torch.Tensor | None,
+    def visemes(self, audio: torch.Tensor | None, num_frames: int, audio_lengths: torch.Tensor | None = None,
+                features: torch.Tensor | None = None, feature_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Style-agnostic viseme features (B,T,64), cached incremental decoding."""
+        return self.viseme_decoder.generate(self.encode(audio, num_frames, audio_lengths, features, feature_lengths))
+
+    def forward_autoregressive(self, audio: torch.Tensor | None, num_frames: int, style: torch.Tensor | None,
                                template: torch.Tensor, audio_lengths: torch.Tensor | None = None,
-                               style_vec: torch.Tensor | None = None) -> dict:
-        """audio (B,S); style: one-hot (B,n_styles) or ids (B,), or pass style_vec (B,64)/(64,) instead;
-        template (B,V,3) or (V,3). No teacher forcing. Returns vertices, visemes, coefficients, phone_logits."""
-        vis = self.visemes(audio, num_frames, audio_lengths)
+                               style_vec: torch.Tensor | None = None, features: torch.Tensor | None = None,
+                               feature_lengths: torch.Tensor | None = None) -> dict:
+        """audio (B,S) (or cached Whisper `features`); style: one-hot (B,n_styles) or ids (B,), or pass
+        style_vec (B,64)/(64,) instead; template (B,V,3) or (V,3). No teacher forcing. Returns vertices,
+        visemes, coefficients, phone_logits."""
+        vis = self.visemes(audio, num_frames, audio_lengths, features, feature_lengths)
         if style_vec is None:
             style_vec = self.style_vector(style)
         coef = self.motion_decoder.coefficients(vis, style_vec)

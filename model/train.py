@@ -54,7 +54,7 @@ def evaluate(model: Imitator, examples, batch_size: int = 4, scale: float = 1000
     for s in range(0, len(examples), batch_size):
         part = examples[s:s + batch_size]
         b = collate([e.as_dict() for e in part], sr, fps)
-        vis = model.visemes(b["audio"], b["num_frames"], b["audio_lengths"])
+        vis = model.visemes(b["audio"], b["num_frames"], b["audio_lengths"], b.get("features"), b.get("feature_lengths"))
         m = b["mask"].float()
         def per_seq(sv):
             y = md(vis, sv, b["template"])
@@ -111,13 +111,21 @@ def _save(path: Path, **state):
     tmp.replace(path)
 
 
-def training_data(corpus: Path, model_cfg: ModelConfig | None) -> tuple[CorpusData, ModelConfig]:
+def training_data(corpus: Path, model_cfg: ModelConfig | None, cfg: TrainConfig | None = None,
+                  log=print) -> tuple[CorpusData, ModelConfig]:
     """The corpus's train and val splits, and the model config completed from them (vertices, styles,
-    rates). Shared with the baselines."""
-    data = CorpusData(corpus, splits=("train", "val"))
+    rates). With the frozen Whisper encoder, its features are cached first (once; model/features.py).
+    Shared with the baselines."""
+    model_cfg = model_cfg or ModelConfig()
+    features_dir = None
+    if model_cfg.encoder == "whisper":
+        from imitator.model import features
+        cfg = cfg or TrainConfig()
+        features_dir = features.build(corpus, variants=cfg.feature_variants if cfg.augment else 0, seed=cfg.seed,
+                                      workers=max(1, cfg.threads), log=log)
+    data = CorpusData(corpus, splits=("train", "val"), features_dir=features_dir)
     if not data.examples["train"]:
         raise ValueError(f"{corpus} has no training sequences")
-    model_cfg = model_cfg or ModelConfig()
     model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles
     model_cfg.fps, model_cfg.sample_rate = data.fps, data.sample_rate
     return data, model_cfg
@@ -182,7 +190,11 @@ def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusDat
                     break
                 items = []
                 for i in idx:
-                    ex = random_crop(train_ex[i].as_dict(), cfg.max_frames, rng, data.sample_rate, data.fps)
+                    e = train_ex[i]
+                    if e.features is not None:   # channel augmentation was done when the features were cached
+                        items.append(e.as_dict(int(rng.integers(0, e.variants + 1)) if cfg.augment else 0))
+                        continue
+                    ex = random_crop(e.as_dict(), cfg.max_frames, rng, data.sample_rate, data.fps)
                     if cfg.augment:
                         ex = augment_example(ex, rng, aug, data.sample_rate, data.fps)
                     items.append(ex)
@@ -242,7 +254,7 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed if ckpt is None else cfg.seed + 1000 + int(ckpt["epoch"]))
 
-    data, model_cfg = training_data(corpus, model_cfg)
+    data, model_cfg = training_data(corpus, model_cfg, cfg, log)
     model = Imitator(model_cfg)
     if model_cfg.encoder == "wav2vec2" and cfg.batch_size > 1:
         log("note: wav2vec2-base does not encode zero-padded items exactly; the reference uses batch_size 1")
@@ -262,7 +274,8 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
 
     def compute_loss(model, b):
         out_d = model.forward_autoregressive(b["audio"], b["num_frames"], b["style"], b["template"],
-                                             audio_lengths=b["audio_lengths"])
+                                             audio_lengths=b["audio_lengths"], features=b.get("features"),
+                                             feature_lengths=b.get("feature_lengths"))
         losses = imitator_loss(out_d["vertices"], b["vertices"], b["mask"],
                                b["lip_weights"] if use_lip else None,
                                cfg.w_mse, cfg.w_vel, cfg.w_lip if use_lip else 0.0, cfg.loss_scale)

@@ -112,7 +112,14 @@ class Animator:
         self.mel_chunk_frames = int(mel_chunk_frames)
         self.decoder_mode = decoder_mode or self.meta.get("decoder_mode", "loop")
         d = self.model_dir
-        self.frontend = _session(d / "audio_frontend.onnx", threads)
+        # "logmel": the mel encoder's ONNX front end at 100 Hz; "whisper_mel": Whisper's log-mel in numpy,
+        # whose encoder halves the rate (its source frames are 50 Hz, two mel frames each)
+        self.frontend_kind = self.meta.get("frontend", "logmel")
+        if self.frontend_kind not in ("logmel", "whisper_mel"):
+            raise ValueError(f"{meta_path}: unknown frontend {self.frontend_kind!r}")
+        self.mel_per_source = 2 if self.frontend_kind == "whisper_mel" else 1
+        self.max_source_frames = self.meta.get("max_source_frames")
+        self.frontend = _session(d / "audio_frontend.onnx", threads) if self.frontend_kind == "logmel" else None
         self.encoder = _session(d / "audio_encoder.onnx", threads)
         self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
         self.generic = self._load_motion(d)
@@ -187,17 +194,32 @@ class Animator:
         std = mel.std(axis=1, keepdims=True, ddof=1 if mel.shape[1] > 1 else 0, dtype=np.float64)
         return ((mel - mean) / (std + 1e-3)).astype(np.float32)
 
+    def encoder_input(self, audio: np.ndarray) -> tuple[np.ndarray, int]:
+        """The encoder's input for the whole clip, normalised as the model normalises a clip, and the
+        number of source frames its positions index (mel frames, or Whisper's 50 Hz frames)."""
+        if self.frontend_kind == "whisper_mel":
+            from .whisper_mel import log_mel
+            mel = log_mel(audio)                           # floored at the whole clip's maximum
+            return mel, -(-mel.shape[1] // 2)
+        mel = self.normalise(self.logmel(audio))
+        return mel, mel.shape[1]
+
     def encode(self, mel: np.ndarray, positions: np.ndarray, f0: int, f1: int) -> np.ndarray:
         """Audio features for motion frames [f0,f1) (global indices) with context; (f1-f0, 64)."""
         T = positions.shape[0]
         c0, c1 = max(0, f0 - self.context_frames), min(T, f1 + self.context_frames)
         pos = positions[c0:c1]
-        margin = 16                                        # mel frames beyond the sampled range (conv receptive field)
+        k = self.mel_per_source
+        n_source = -(-mel.shape[1] // k)
+        margin = 16                                        # source frames beyond the sampled range (conv receptive field)
         m0 = max(0, int(np.floor(pos[0])) - margin)
-        m1 = min(mel.shape[1], int(np.ceil(pos[-1])) + margin + 2)
+        m1 = min(n_source, int(np.ceil(pos[-1])) + margin + 2)
         if c0 == 0 and c1 == T:
-            m0, m1 = 0, mel.shape[1]                       # whole clip: exactly the torch computation
-        feats = self.encoder.run(None, {"mel": np.ascontiguousarray(mel[None, :, m0:m1]),
+            m0, m1 = 0, n_source                           # whole clip: exactly the torch computation
+        if self.max_source_frames and m1 - m0 > self.max_source_frames:
+            raise ValueError(f"encoder window of {m1 - m0} source frames exceeds the model's {self.max_source_frames}: "
+                             "use a smaller encoder_window_frames / context_frames")
+        feats = self.encoder.run(None, {"mel": np.ascontiguousarray(mel[None, :, m0 * k:m1 * k]),
                                         "positions": (pos - np.float32(m0)).astype(np.float32)})[0][0]
         return feats[f0 - c0:f1 - c0]
 
@@ -279,9 +301,9 @@ class Animator:
         motion = self.motion_for(profile_dir)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        mel = self.normalise(self.logmel(audio))
+        mel, n_source = self.encoder_input(audio)
         T = num_frames_for(audio.shape[0], self.sample_rate, self.fps)
-        positions = mel_positions(mel.shape[1], T, self.meta.get("mel_grid"))
+        positions = mel_positions(n_source, T, self.meta.get("mel_grid"))
         t1 = time.perf_counter()
         feats, wins = self.encode_all(mel, positions, progress)
         del mel

@@ -32,6 +32,8 @@ def _backend(family: str):
         from imitator.corpus.tts import festival as m
     elif family == "flite":
         from imitator.corpus.tts import flite as m
+    elif family == "kokoro":
+        from imitator.corpus.tts import kokoro as m
     else:
         raise TTSError(f"unknown TTS family {family!r}")
     return m
@@ -111,13 +113,13 @@ def synthesize(text: str, voice: Voice) -> Utterance:
     times[1:, 0] = times[:-1, 1]
     times[0, 0] = 0.0
     times[-1, 1] = total
-    return Utterance(audio=audio, phones=phones, phone_times=times)
+    return Utterance(audio=audio, phones=phones, phone_times=times, timing=raw.timing)
 
 
 def base_voices() -> list[Voice]:
     """Every base voice (rate 1, pitch 0) available on this machine, per family."""
     out: list[Voice] = []
-    for fam in ("espeak", "festival", "flite"):
+    for fam in ("espeak", "festival", "flite", "kokoro"):
         try:
             names = _backend(fam).voices()
         except Exception:  # a missing synthesiser contributes no voices

@@ -6,13 +6,13 @@ from dataclasses import dataclass
 import numpy as np
 from imitator.constants import SAMPLE_RATE
 
-FAMILIES = ("espeak", "festival", "flite")
+FAMILIES = ("espeak", "festival", "flite", "kokoro")
 
 
 @dataclass(frozen=True)
 class Voice:
     """One synthetic speaker's voice configuration."""
-    family: str         # "espeak" | "festival" | "flite"
+    family: str         # "espeak" | "festival" | "flite" | "kokoro"
     name: str           # e.g. "en-us+m3", "kal_diphone", "slt"
     rate: float = 1.0   # speaking-rate factor (1.0 = synthesiser default; >1 is faster)
     pitch: float = 0.0  # pitch shift in semitones
@@ -43,6 +43,7 @@ class Utterance:
     audio: np.ndarray          # float32 mono, 16 kHz, peak-normalised to ~0.9
     phones: list[str]          # ARPAbet, 'sil' for silence
     phone_times: np.ndarray    # (N,2) seconds, contiguous, covering the whole audio
+    timing: str = "synthesiser"  # where phone_times come from: "synthesiser" | "pocketsphinx" | "kokoro-shifted"
 
     @property
     def duration(self) -> float:
@@ -61,6 +62,7 @@ class RawSynthesis:
     phones: list[str]          # ARPAbet
     phone_times: np.ndarray    # (N,2) s, contiguous, covering audio
     pitch_applied: bool        # True when the backend applied voice.pitch natively
+    timing: str = "synthesiser"  # see Utterance.timing
 
 
 def intervals_from_ends(phones: list[str], ends: list[float], total: float) -> tuple[list[str], np.ndarray]:

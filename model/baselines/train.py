@@ -91,7 +91,7 @@ def train_baseline(kind: str, corpus: Path, out: Path, cfg: TrainConfig | None =
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed if ckpt is None else cfg.seed + 1000 + int(ckpt["epoch"]))
 
-    data, model_cfg = training_data(corpus, model_cfg)
+    data, model_cfg = training_data(corpus, model_cfg, cfg, log)
     model = build_baseline(model_cfg, baseline_cfg)
     opt, aug, counters = prepare_optimizer(model, cfg, ckpt, out, log)
 
