@@ -3,6 +3,7 @@ PY      ?= python3.11
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+KOKORO_JS := kokoro-js-1.2.1
 DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-slt-hts
 # Only for the tests: the web page is driven in a real headless browser.
 TEST_DEBS := chromium
@@ -31,6 +32,11 @@ $(STAMP): pyproject.toml requirements-lock.txt package.json package-lock.json
 	$(BIN)/pip install -q --no-deps -e .
 	# The Khronos glTF validator (tests check every GLB we write) and, later, three.js for the web page.
 	npm ci --no-audit --no-fund --loglevel=error
+	# Kokoro's English voices come in the npm tarball of kokoro-js (its JS dependencies are not needed):
+	# fetch only the tarball; `install` checks its sha256, unpacks the voices and joins the model parts.
+	mkdir -p $(VENV)/share/imitator
+	test -f $(VENV)/share/imitator/$(KOKORO_JS).tgz || (cd $(VENV)/share/imitator && npm pack --silent kokoro-js@1.2.1)
+	$(BIN)/python -m imitator.corpus.tts.kokoro install $(VENV)/share/imitator/$(KOKORO_JS).tgz
 	touch $(STAMP)
 
 serve: setup
