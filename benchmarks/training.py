@@ -25,7 +25,7 @@ def bench_train_step(batch=4, seconds=4.0, V=468, n_styles=16, threads=2, steps=
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    model = Imitator(ModelConfig(num_vertices=V, n_styles=n_styles)).train()
+    model = Imitator(ModelConfig(encoder="mel", num_vertices=V, n_styles=n_styles)).train()
     if augment:
         model.audio_encoder.spec_augment = SpecAugment()
     opt = torch.optim.Adam(model.parameters(), 1e-4)

@@ -125,9 +125,10 @@ def is_canonical(phone: str) -> bool:
 
 
 def phone_id(p: str) -> int:
-    """Class index of a phone label (stress digits and aligner silence names accepted); IGNORE if unknown."""
+    """Class index of a phone label (stress digits and aligner silence names accepted); IGNORE if unknown.
+    (Models trained before 2026-12-16 saw the corpus's own "sil" as IGNORE: that lookup upper-cased it.)"""
     p = str(p).strip().rstrip("012")
-    if p in ("", "sp", "spn", "pau", "SIL", "h#"):
+    if p in ("", "sil", "sp", "spn", "pau", "SIL", "h#"):
         return PHONE_INDEX["sil"]
     return PHONE_INDEX.get(p.upper(), IGNORE)
 

@@ -13,7 +13,7 @@ import typer
 from imitator import __version__
 from imitator.assets import default_model_dir, default_run_dir, default_topology_path
 from imitator.corpus.config import SynthConfig               # plain dataclasses: no torch, no TTS
-from imitator.model.config import AdaptConfig, TrainConfig
+from imitator.model.config import AdaptConfig, ModelConfig, TrainConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Imitator: personalised speech-driven 3D facial animation.")
@@ -137,16 +137,18 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
           epochs: int = typer.Option(_default(TrainConfig, "epochs"), help="Upper bound on epochs."),
           lr: float = typer.Option(_default(TrainConfig, "lr"), help="Adam learning rate."),
           lr_final_ratio: float = typer.Option(_default(TrainConfig, "lr_final_ratio"), help="Cosine-decay the lr over the time budget to lr * this (1 = constant)."),
-          encoder: str = typer.Option("whisper", help="Audio encoder: whisper (frozen Whisper tiny.en + adapter; features cached once) | mel (from scratch) | wav2vec2 (needs --wav2vec2-path)."),
+          encoder: str = typer.Option(_default(ModelConfig, "encoder"), help="Audio encoder: whisper (frozen Whisper tiny.en + adapter; features cached once) | mel (from scratch) | wav2vec2 (needs --wav2vec2-path)."),
           wav2vec2_path: Optional[Path] = typer.Option(None, help="Local wav2vec2 model directory (no download)."),
           augment: bool = typer.Option(_default(TrainConfig, "augment"), "--augment/--no-augment", help="Audio augmentation for real voices."),
           seed: int = typer.Option(_default(TrainConfig, "seed"), help="Random seed."),
+          feature_variants: int = typer.Option(_default(TrainConfig, "feature_variants"), min=0, help="Whisper encoder: channel-augmented copies per sequence in the feature cache."),
+          exclude_family: Optional[list[str]] = typer.Option(None, "--exclude-family", help="Leave out speakers of this synthesiser family (e.g. kokoro); repeatable."),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
     """Train the Imitator prior autoregressively (best checkpoint by validation reconstruction)."""
-    from imitator.model.config import ModelConfig
     from imitator.model.train import train as run_train
     cfg = TrainConfig(minutes=minutes, use_lip_loss=not no_lip_loss, threads=threads, batch_size=batch_size,
-                      epochs=epochs, lr=lr, lr_final_ratio=lr_final_ratio, augment=augment, seed=seed)
+                      epochs=epochs, lr=lr, lr_final_ratio=lr_final_ratio, augment=augment, seed=seed,
+                      feature_variants=feature_variants, exclude_families=tuple(exclude_family or ()))
     mcfg = ModelConfig(encoder=encoder, wav2vec2_path=str(wav2vec2_path) if wav2vec2_path else None)
     run_train(corpus, out, cfg, mcfg, resume=resume, progress=progress)
 

@@ -24,7 +24,7 @@ class ModelConfig(JsonConfig):
     n_motion_layers: int = 4
     leaky_slope: float = 0.01
     # audio encoder
-    encoder: str = "mel"               # "mel" (trained from scratch) | "whisper" (frozen Whisper tiny.en + adapter) | "wav2vec2"
+    encoder: str = "whisper"           # "whisper" (frozen Whisper tiny.en + adapter; shipped) | "mel" (from scratch) | "wav2vec2"
     wav2vec2_path: str | None = None   # local directory for Wav2Vec2Model.from_pretrained(local_files_only=True)
     wav2vec2_hidden: int = 768         # overwritten from the wav2vec2 config when it is loaded
     wav2vec2_config: dict | None = None  # saved by training; when set the model is built from it (no weights needed)
@@ -70,6 +70,7 @@ class TrainConfig(JsonConfig):
     threads: int = 2
     augment: bool = True               # audio augmentation (model/augment.py) for transfer to real voices
     feature_variants: int = 3          # whisper encoder: channel-augmented copies cached per sequence (model/features.py)
+    exclude_families: tuple[str, ...] = ()   # leave out train/val speakers of these synthesiser families (ablations)
     speed_range: tuple[float, float] = (0.9, 1.1)
     max_frames: int = 0                # >0: random crop of longer training sequences (frames); 0 = whole sequences
     val_every: int = 1                 # epochs between validations

@@ -59,12 +59,16 @@ def fit_audio(audio: np.ndarray, num_frames: int, sr: int = SAMPLE_RATE, fps: in
 
 
 class CorpusData:
-    def __init__(self, root, splits=("train", "val", "test"), features_dir=None):
-        """features_dir: a model/features.py cache; its features ride along with every example."""
+    def __init__(self, root, splits=("train", "val", "test"), features_dir=None, exclude_families=()):
+        """features_dir: a model/features.py cache; its features ride along with every example.
+        exclude_families: synthesiser families (the voice id's prefix) whose speakers are left out."""
         self.root = root
         self.manifest = cf.read_manifest(root)
         self.topology = cf.read_topology(root)
         self.fps, self.sample_rate = self.manifest.fps, self.manifest.sample_rate
+        if exclude_families:
+            self.manifest.speakers = [s for s in self.manifest.speakers
+                                      if s.voice.split(":", 1)[0] not in set(exclude_families)]
         self.style_names = [s.id for s in self.manifest.speakers_in("train")]
         style_of = {n: i for i, n in enumerate(self.style_names)}
         self.examples: dict[str, list[Example]] = {s: [] for s in splits}

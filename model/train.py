@@ -121,9 +121,11 @@ def training_data(corpus: Path, model_cfg: ModelConfig | None, cfg: TrainConfig 
     if model_cfg.encoder == "whisper":
         from imitator.model import features
         cfg = cfg or TrainConfig()
-        features_dir = features.build(corpus, variants=cfg.feature_variants if cfg.augment else 0, seed=cfg.seed,
+        # one cache whatever `augment` says: without augmentation training reads its clean variant (0)
+        features_dir = features.build(corpus, variants=cfg.feature_variants, seed=cfg.seed,
                                       workers=max(1, cfg.threads), log=log)
-    data = CorpusData(corpus, splits=("train", "val"), features_dir=features_dir)
+    data = CorpusData(corpus, splits=("train", "val"), features_dir=features_dir,
+                      exclude_families=tuple(cfg.exclude_families) if cfg is not None else ())
     if not data.examples["train"]:
         raise ValueError(f"{corpus} has no training sequences")
     model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles

@@ -2,18 +2,23 @@
 
 Pipeline (files from `imitator export`, see export/model.py):
 
-    audio (S,) --audio_frontend.onnx (chunked, exact)--> log-mel (n_mels,N) --global mean/std--> normalised mel
+    audio (S,) --front end--> normalised features of the whole clip
+        whisper encoder (shipped): Whisper's log-mel in numpy (runtime/whisper_mel.py), floored at the
+                                   clip's maximum; source frames at 50 Hz (two mel frames each)
+        mel encoder:               audio_frontend.onnx (chunked, exact) -> log-mel -> global mean/std; 100 Hz
       --audio_encoder.onnx (per window, with context)--> features (T,64)
       --viseme_loop.onnx | viseme_step.onnx (per window, KV cache)--> visemes (T,64)
       --motion_decoder.onnx--> coefficients (T,64), vertices (T,V,3)
 
 Long audio, bounded memory and time: encoder windows + a rolling KV cache
 -------------------------------------------------------------------------
-* log-mel is computed in exact chunks (the front end is a local convolution) and normalised with the
-  mean/std of the *whole* clip, exactly as the model normalises a clip;
+* the front end is computed in exact chunks (it is local) and normalised over the *whole* clip, exactly
+  as the model normalises a clip (Whisper: the floor 8 below the clip's maximum; mel: mean/std);
 * the audio encoder runs on windows of `encoder_window_frames` (default 600 = 20 s) motion frames with
   `context_frames` (default 90 = 3 s) of extra audio on each side, on the same global sampling grid.
-  A clip that fits in one window is encoded exactly as the torch model encodes it. Otherwise the
+  A clip that fits in one window is encoded exactly as the torch model encodes it (never padded: a 10 s
+  clip costs 10 s of Whisper, not its 30 s window). Whisper's positional table ends at 30 s, and a
+  window with its context is at most 26 s. Otherwise the
   encoder's convolutions are still exact (local, inside the context) and only its transformer
   attention is truncated to window + context; neighbouring windows overlap by
   `encoder_overlap_frames` (default 30 = 1 s) and their features are crossfaded with a raised cosine;

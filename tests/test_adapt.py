@@ -21,7 +21,7 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("adapt")
     corpus = make_fake_corpus(root / "corpus", n_train=3, n_val=1, n_test=1, seqs_per_speaker=4, seconds=(3.5, 4.5))
     train(corpus, root / "run", TrainConfig(epochs=6, minutes=1, threads=1, lr=2e-3, batch_size=4),
-          ModelConfig(mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2),
+          ModelConfig(encoder="mel", mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2),
           progress=False, log=lambda *a: None)
     refs = sorted(p for p in (corpus / "test0").glob("seq*.npz") if ".labels" not in p.name)
     return root / "run", refs

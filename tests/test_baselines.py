@@ -18,7 +18,7 @@ from support.fake_corpus import make_fake_corpus
 
 torch.set_num_threads(1)
 
-SMALL = dict(mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
+SMALL = dict(encoder="mel", mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
 
 
 def small_cfg(**kw):

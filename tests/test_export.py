@@ -78,7 +78,7 @@ def test_real_training_run_and_adapted_profile(tmp_path):
     corpus = make_fake_corpus(tmp_path / "corpus", num_vertices=30)
     run = tmp_path / "run"
     train(corpus, run, TrainConfig(epochs=1, minutes=1.0, threads=1, augment=False),
-          ModelConfig(mel_transformer_layers=1, mel_channels=32), progress=False, log=lambda *a: None)
+          ModelConfig(encoder="mel", mel_transformer_layers=1, mel_channels=32), progress=False, log=lambda *a: None)
     res = CliRunner().invoke(app, ["export", str(run), "--out", str(tmp_path / "model")])
     assert res.exit_code == 0, res.output
     seqs = [cf.read_sequence(corpus, "test0", f"seq{j:02d}") for j in range(2)]

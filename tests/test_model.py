@@ -15,7 +15,7 @@ torch.set_num_threads(1)
 
 
 def small_cfg(**kw):
-    base = dict(num_vertices=30, n_styles=3, mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
+    base = dict(encoder="mel", num_vertices=30, n_styles=3, mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
     base.update(kw)
     return ModelConfig(**base)
 

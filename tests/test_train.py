@@ -14,7 +14,7 @@ from imitator.model.train import evaluate, train
 
 torch.set_num_threads(1)
 
-SMALL = dict(mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
+SMALL = dict(encoder="mel", mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
 
 
 @pytest.fixture(scope="module")

@@ -69,7 +69,8 @@ def test_phone_order_is_pinned():
                         "G", "HH", "IH", "IY", "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R", "S", "SH", "T",
                         "TH", "UH", "UW", "V", "W", "Y", "Z", "ZH")
     assert [P.phone_id(p) for p in P.PHONES[1:]] == list(range(1, 40))
-    assert P.phone_id("AH0") == P.PHONE_INDEX["AH"] and P.phone_id("SIL") == 0 and P.phone_id("XX") == P.IGNORE
+    assert P.phone_id("AH0") == P.PHONE_INDEX["AH"] and P.phone_id("XX") == P.IGNORE
+    assert P.phone_id("SIL") == P.phone_id("sil") == P.phone_id("pau") == 0      # the corpus's own silence too
 
 
 def test_canonical_set():

@@ -25,7 +25,7 @@ def make_random_run(run_dir: Path, cfg: ModelConfig | None = None, topology=None
         except FileNotFoundError:
             from .fake_corpus import fake_topology
             topology = fake_topology(468, seed)
-    cfg = cfg or ModelConfig()
+    cfg = cfg or ModelConfig(encoder="mel")   # the fast from-scratch encoder; pass a config for others
     cfg.num_vertices = topology.num_vertices
     torch.manual_seed(seed)
     model = Imitator(cfg).eval()

@@ -133,7 +133,7 @@ def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir
     progress("exporting", 0.9)
 
 
-TINY_MODEL_CONFIG = dict(n_styles=2, d_model=32, heads=2, ff=32, n_motion_layers=1, n_mels=40, mel_channels=32,
+TINY_MODEL_CONFIG = dict(encoder="mel", n_styles=2, d_model=32, heads=2, ff=32, n_motion_layers=1, n_mels=40, mel_channels=32,
                          mel_conv_layers=1, mel_transformer_layers=1, mel_heads=2, mel_ff=32, n_phones=0)
 TINY_ADAPT_CONFIG = {"stage1_steps": 6, "stage2_steps": 6, "threads": 1, "patience": 100}
 
