@@ -35,6 +35,7 @@ from imitator.export.loop_graph import build_loop_model, loop_feeds
 from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, WhisperEncoderBody,
                                       check_mel_grid, export_motion, export_onnx, mel_grid, model_version,
                                       sha256_file)
+from imitator.corpus.phones import PHONES
 from imitator.runtime.animator import mel_positions
 from imitator.runtime.profile import Profile
 
@@ -137,8 +138,8 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         mel = log_mel_torch(audio)
         body, N = WhisperEncoderBody(enc), -(-mel.shape[-1] // 2)
     pos = torch.from_numpy(mel_positions(N, 30, grid))
-    export_onnx(body, (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"], ["features"],
-                {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}})
+    export_onnx(body, (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"], ["features", "phone_probs"],
+                {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
     progress(f"audio encoder exported ({time.perf_counter() - t0:.1f} s)")
 
     k = torch.randn(1, H, 3, dh)
@@ -173,7 +174,8 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "d_model": int(d), "heads": int(H), "head_dim": int(dh),
         "n_fft": int(cfg.n_fft), "hop": int(cfg.hop), "n_mels": int(cfg.n_mels) if frontend == "logmel" else 80,
         "encoder": cfg.encoder,
-        "frontend": frontend,                     # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
+        "frontend": frontend,
+        "phones": list(PHONES) if cfg.n_phones > 0 else [],   # audio_encoder.onnx's phone_probs columns                     # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
         "max_source_frames": 1500 if frontend == "whisper_mel" else None,   # Whisper's positional table: 30 s
         "mel_grid": grid,
         "decoder_mode": mode,

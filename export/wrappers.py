@@ -60,6 +60,16 @@ def sampling_at(positions: torch.Tensor):
         ae.resample_linear = orig
 
 
+def with_phone_probs(encoder, features):
+    """(features, phone probabilities (1,T,n_phones)) from the encoder's phone head (the class order is
+    corpus.phones.PHONES); a zero-width placeholder when the encoder has no head. The runtime uses them for
+    phone timings without a transcript and for visemes."""
+    logits = encoder.last_phone_logits
+    if logits is None:
+        return features, features[..., :0]
+    return features, torch.softmax(logits, -1)
+
+
 class EncoderBody(nn.Module):
     """MelEncoder.forward after the per-utterance normalisation, with explicit sampling positions.
 
@@ -77,7 +87,7 @@ class EncoderBody(nn.Module):
         enc.features = lambda audio, audio_lengths=None: audio
         try:
             with sampling_at(positions):
-                return enc.forward(mel, int(positions.shape[0]), None)
+                return with_phone_probs(enc, enc.forward(mel, int(positions.shape[0]), None))
         finally:
             if not had_features:
                 del enc.features
@@ -95,7 +105,7 @@ class WhisperEncoderBody(nn.Module):
 
     def forward(self, mel, positions):
         with sampling_at(positions):
-            return self.enc.adapt(self.whisper(mel), int(positions.shape[0]), None)
+            return with_phone_probs(self.enc, self.enc.adapt(self.whisper(mel), int(positions.shape[0]), None))
 
 
 class Step(nn.Module):

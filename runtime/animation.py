@@ -17,6 +17,8 @@ class Animation:
     inner_lip_pair: np.ndarray  # (2,) int32 [upper, lower] inner-lip midpoints
     fps: int = 30
     info: dict = field(default_factory=dict)  # timings and provenance (not serialised into the GLB geometry)
+    phone_probs: np.ndarray | None = None     # (T,P) the audio encoder's phone probabilities, when it has a head
+    phone_names: tuple[str, ...] = ()         # their columns (corpus.phones.PHONES)
 
     @property
     def num_frames(self) -> int:

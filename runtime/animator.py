@@ -224,9 +224,11 @@ class Animator:
         if self.max_source_frames and m1 - m0 > self.max_source_frames:
             raise ValueError(f"encoder window of {m1 - m0} source frames exceeds the model's {self.max_source_frames}: "
                              "use a smaller encoder_window_frames / context_frames")
-        feats = self.encoder.run(None, {"mel": np.ascontiguousarray(mel[None, :, m0 * k:m1 * k]),
-                                        "positions": (pos - np.float32(m0)).astype(np.float32)})[0][0]
-        return feats[f0 - c0:f1 - c0]
+        outs = self.encoder.run(None, {"mel": np.ascontiguousarray(mel[None, :, m0 * k:m1 * k]),
+                                       "positions": (pos - np.float32(m0)).astype(np.float32)})
+        feats = outs[0][0]
+        probs = outs[1][0] if len(outs) > 1 else np.zeros((feats.shape[0], 0), np.float32)   # older exports: none
+        return np.concatenate([feats, probs], axis=1)[f0 - c0:f1 - c0]
 
     def encoder_windows(self, T: int) -> list[tuple[int, int]]:
         W, O = self.encoder_window_frames, self.encoder_overlap_frames
@@ -241,9 +243,10 @@ class Animator:
             s = e - O
 
     def encode_all(self, mel: np.ndarray, positions: np.ndarray, progress=None) -> tuple[np.ndarray, list[tuple[int, int]]]:
-        """(T,64) features: windows with context, raised-cosine crossfade over the overlaps."""
+        """(T, 64 + n_phones): features and the phone head's probabilities, windows with context,
+        raised-cosine crossfade over the overlaps."""
         T = positions.shape[0]
-        feats = np.empty((T, self.d), np.float32)
+        feats = None
         wins = self.encoder_windows(T)
         O = self.encoder_overlap_frames
         ramp = (0.5 - 0.5 * np.cos(np.pi * (np.arange(O) + 0.5) / O)).astype(np.float32)[:, None]
@@ -252,6 +255,7 @@ class Animator:
             if progress is not None:
                 progress("encoder", e / T)
             if i == 0:
+                feats = np.empty((T, f.shape[1]), np.float32)
                 feats[s:e] = f
             else:
                 feats[s:s + O] = (1 - ramp) * feats[s:s + O] + ramp * f[:O]
@@ -310,8 +314,9 @@ class Animator:
         T = num_frames_for(audio.shape[0], self.sample_rate, self.fps)
         positions = mel_positions(n_source, T, self.meta.get("mel_grid"))
         t1 = time.perf_counter()
-        feats, wins = self.encode_all(mel, positions, progress)
+        encoded, wins = self.encode_all(mel, positions, progress)
         del mel
+        feats, phone_probs = np.ascontiguousarray(encoded[:, :self.d]), encoded[:, self.d:]
         t2 = time.perf_counter()
         vis = self.decode_visemes(feats, progress)
         t3 = time.perf_counter()
@@ -330,6 +335,8 @@ class Animator:
         topo = self.topology
         return Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
                          template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
+                         phone_probs=phone_probs if phone_probs.shape[1] else None,
+                         phone_names=tuple(self.meta.get("phones", ())),
                          info={"timings": timings, "encoder_windows": wins, "frames": T,
                                "exact": len(wins) == 1 and T <= self.max_cache_frames,
                                "model_version": self.meta.get("model_version"),

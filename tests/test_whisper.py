@@ -105,6 +105,14 @@ def test_runtime_matches_torch(whisper_model):
     assert np.abs(ref - ref[:1]).max() > 1e-4                    # there is motion to compare
     assert np.abs(got.vertices - ref).max() <= 1e-5
     assert got.info["exact"] and len(got.info["encoder_windows"]) == 1
+    # the phone head's probabilities come out too (for phone timings without a transcript, and visemes)
+    from imitator.corpus.phones import PHONES
+    assert got.phone_probs.shape == (180, 40) and got.phone_names == PHONES
+    assert np.allclose(got.phone_probs.sum(1), 1.0, atol=1e-4)
+    with torch.no_grad():
+        model.visemes(torch.from_numpy(audio)[None], 180)
+        ref_p = torch.softmax(model.audio_encoder.last_phone_logits[0], -1).numpy()
+    assert np.abs(got.phone_probs - ref_p).max() < 1e-4
 
 
 def test_long_audio_runs_in_windows_within_whispers_30s(whisper_model):
