@@ -26,18 +26,12 @@ import subprocess
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 
-from imitator.constants import FPS
-
-BILABIALS = frozenset({"M", "B", "P"})
-OPEN_VOWELS = frozenset({"AA", "AE", "AO", "AW", "AY"})
-CLOSURE_PRE_S, CLOSURE_POST_S = 0.040, 0.020
-CLOSURE_FLOOR_MM, CLOSURE_SHARE = 1.0, 0.12
-OPEN_MIN_S, OPEN_SHARE = 0.050, 0.35
-PERCENTILE = 95
+from imitator.face.lip_phones import (CLOSURE_FLOOR_MM, CLOSURE_POST_S, CLOSURE_PRE_S, CLOSURE_SHARE, OPEN_MIN_S,
+                                      OPEN_SHARE, PERCENTILE, score_clip, summarise)
 
 TARGETS = {"closure_recall": 0.90, "open_vowel_rate": 0.90, "contrast": 0.15, "festival_closure_recall": 0.90}
 
@@ -48,67 +42,6 @@ class Clip:
     audio: np.ndarray                          # float32 16 kHz
     phones: list[tuple[str, float, float]]     # (ARPAbet, start_s, end_s)
     meta: dict = field(default_factory=dict)
-
-
-@dataclass
-class ClipScore:
-    name: str
-    p95_mm: float
-    closures: int
-    closures_hit: int
-    open_vowels: int
-    open_vowels_hit: int
-    bilabial_minima_mm: list[float]
-    open_maxima_mm: list[float]
-    meta: dict = field(default_factory=dict)
-
-
-def _frames(lo_s: float, hi_s: float, n: int, fps: int) -> np.ndarray:
-    """Frames whose time t/fps lies in [lo, hi]; the nearest frame when none does (very short phones)."""
-    t = np.arange(n) / fps
-    idx = np.flatnonzero((t >= lo_s) & (t <= hi_s))
-    if idx.size == 0:
-        idx = np.array([int(np.clip(round((lo_s + hi_s) / 2 * fps), 0, n - 1))])
-    return idx
-
-
-def score_clip(name: str, gap_mm: np.ndarray, phones: Iterable[tuple[str, float, float]], fps: int = FPS,
-               meta: dict | None = None) -> ClipScore:
-    """Score one clip's inner-lip gap curve (mm per frame) against its phones (definitions above)."""
-    gap = np.asarray(gap_mm, np.float64).reshape(-1)
-    p95 = float(np.percentile(gap, PERCENTILE)) if gap.size else 0.0
-    close_thr = max(CLOSURE_FLOOR_MM, CLOSURE_SHARE * p95)
-    open_thr = OPEN_SHARE * p95
-    minima, maxima = [], []
-    hits_c = hits_o = 0
-    for ph, a, b in phones:
-        ph = str(ph).upper().rstrip("012")
-        if ph in BILABIALS:
-            m = float(gap[_frames(a - CLOSURE_PRE_S, b + CLOSURE_POST_S, gap.size, fps)].min())
-            minima.append(m)
-            hits_c += m <= close_thr
-        elif ph in OPEN_VOWELS and b - a >= OPEN_MIN_S - 1e-9:
-            m = float(gap[_frames(a, b, gap.size, fps)].max())
-            maxima.append(m)
-            hits_o += m >= open_thr
-    return ClipScore(name, p95, len(minima), int(hits_c), len(maxima), int(hits_o), minima, maxima, meta or {})
-
-
-def summarise(scores: list[ClipScore]) -> dict:
-    closures = sum(s.closures for s in scores)
-    opens = sum(s.open_vowels for s in scores)
-    minima = [m for s in scores for m in s.bilabial_minima_mm]
-    maxima = [m for s in scores for m in s.open_maxima_mm]
-    med_min = float(np.median(minima)) if minima else float("nan")
-    med_max = float(np.median(maxima)) if maxima else float("nan")
-    return {
-        "clips": len(scores), "closures": closures, "open_vowels": opens,
-        "closure_recall": sum(s.closures_hit for s in scores) / closures if closures else float("nan"),
-        "open_vowel_rate": sum(s.open_vowels_hit for s in scores) / opens if opens else float("nan"),
-        "median_bilabial_min_mm": med_min, "median_open_max_mm": med_max,
-        "contrast": med_min / med_max if maxima and med_max > 0 else float("nan"),
-        "median_p95_gap_mm": float(np.median([s.p95_mm for s in scores])) if scores else float("nan"),
-    }
 
 
 # ----------------------------------------------------------------------------- data
@@ -156,6 +89,46 @@ def festival_clips(n: int = 16, seed: int = 9001, log: Callable[[str], None] = p
     return clips
 
 
+# ----------------------------------------------------------------------------- degraded channels
+
+def _cond_opus(a, rng):
+    from imitator.model.augment import codec_round_trip
+    return codec_round_trip(a, "opus", 12)
+
+
+def _cond_mp3(a, rng):
+    from imitator.model.augment import codec_round_trip
+    return codec_round_trip(a, "mp3", 16)
+
+
+def _cond_phone(a, rng):
+    from imitator.model.augment import telephone
+    return telephone(a, law="mu")
+
+
+def _cond_noise(a, rng):
+    from imitator.model.augment import make_noise, mix_at_snr
+    return np.clip(mix_at_snr(a, make_noise("pink", a.size, rng), 10.0), -1, 1).astype(np.float32)
+
+
+def _cond_room(a, rng):
+    from imitator.model.augment import room_reverb
+    return room_reverb(a, rng, rt60=0.6, drr_db=0.0)
+
+
+# The same real clips through channels users record with (fixed settings, seeded): does the audio side
+# still hear m/b/p? The augmentation that trained the model draws its settings at random; these are fixed.
+CONDITIONS: dict[str, Callable] = {
+    "opus 12 kbit/s": _cond_opus, "mp3 16 kbit/s": _cond_mp3, "telephone (300-3400 Hz, 8 kHz mu-law)": _cond_phone,
+    "pink noise 10 dB SNR": _cond_noise, "room reverb RT60 0.6 s": _cond_room,
+}
+
+
+def degraded(clips: list[Clip], name: str) -> list[Clip]:
+    rng = np.random.default_rng(1234)
+    return [Clip(c.name, CONDITIONS[name](c.audio, rng), c.phones, c.meta) for c in clips]
+
+
 # ----------------------------------------------------------------------------- scoring a model
 
 def gap_curves(model_dir: Path, clips: list[Clip], threads: int = 2) -> tuple[list[np.ndarray], dict]:
@@ -172,7 +145,8 @@ def gap_curves(model_dir: Path, clips: list[Clip], threads: int = 2) -> tuple[li
     return curves, {"audio_s": round(seconds, 2), "wall_s": round(wall, 2), "rtf": round(wall / max(seconds, 1e-9), 4)}
 
 
-def evaluate_variant(label: str, model_dir: Path, dev: list[Clip], festival: list[Clip], threads: int = 2) -> dict:
+def evaluate_variant(label: str, model_dir: Path, dev: list[Clip], festival: list[Clip], threads: int = 2,
+                     conditions: dict[str, list[Clip]] | None = None) -> dict:
     curves, timing = gap_curves(model_dir, dev, threads)
     scores = [score_clip(c.name, g, c.phones, meta=c.meta) for c, g in zip(dev, curves)]
     row = {"variant": label, "model_dir": str(model_dir), "dev": summarise(scores), "timing": timing,
@@ -184,18 +158,24 @@ def evaluate_variant(label: str, model_dir: Path, dev: list[Clip], festival: lis
         fcurves, _ = gap_curves(model_dir, festival, threads)
         fscores = [score_clip(c.name, g, c.phones, meta=c.meta) for c, g in zip(festival, fcurves)]
         row["festival"] = summarise(fscores)
+    for name, clips in (conditions or {}).items():
+        ccurves, _ = gap_curves(model_dir, clips, threads)
+        row.setdefault("conditions", {})[name] = summarise(
+            [score_clip(c.name, g, c.phones) for c, g in zip(clips, ccurves)])
     return row
 
 
 def run(dev_dir: Path, variants: dict[str, Path], out_dir: Path = Path("benchmarks/results"),
-        festival: int = 16, threads: int = 2, log: Callable[[str], None] = print, name: str = "real_speech") -> dict:
+        festival: int = 16, threads: int = 2, log: Callable[[str], None] = print, name: str = "real_speech",
+        channels: bool = True) -> dict:
     t0 = time.time()
     dev = load_speech_dir(dev_dir)
     log(f"{len(dev)} clips from {dev_dir}")
     fest = festival_clips(festival, log=log) if festival > 0 else []
+    conds = {c: degraded(dev, c) for c in CONDITIONS} if channels else {}
     rows = []
     for label, model_dir in variants.items():
-        row = evaluate_variant(label, Path(model_dir), dev, fest, threads)
+        row = evaluate_variant(label, Path(model_dir), dev, fest, threads, conds)
         d = row["dev"]
         log(f"{label}: closure recall {d['closure_recall']:.3f} ({d['closures']}), open-vowel rate "
             f"{d['open_vowel_rate']:.3f} ({d['open_vowels']}), contrast {d['contrast']:.3f}"
@@ -242,6 +222,16 @@ def markdown(r: dict) -> str:
                      f"{d['median_bilabial_min_mm']:.2f} | {d['median_open_max_mm']:.2f} | "
                      f"{f.get('closure_recall', float('nan')):.3f} | {f.get('open_vowel_rate', float('nan')):.3f} | "
                      f"{row['timing']['rtf']:.3f} |")
+    if any("conditions" in row for row in r["rows"]):
+        names = list(next(row for row in r["rows"] if "conditions" in row)["conditions"])
+        lines += ["", "The same real clips through degraded channels (fixed settings): closure recall / open-vowel "
+                      "rate / contrast", "", "| variant | " + " | ".join(names) + " |",
+                  "|---|" + "---|" * len(names)]
+        for row in r["rows"]:
+            cs = row.get("conditions", {})
+            lines.append(f"| {row['variant']} | " + " | ".join(
+                f"{cs[n]['closure_recall']:.3f} / {cs[n]['open_vowel_rate']:.2f} / {cs[n]['contrast']:.3f}"
+                if n in cs else "-" for n in names) + " |")
     lines += ["", f"commit {r['commit']}, {r['seconds']} s", ""]
     return "\n".join(lines)
 

@@ -32,16 +32,22 @@ import numpy as np
 import torch
 
 from imitator.export.loop_graph import build_loop_model, loop_feeds
-from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, WhisperEncoderBody,
-                                      check_mel_grid, export_motion, export_onnx, mel_grid, model_version,
-                                      sha256_file)
+from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, WhisperAdapterBody,
+                                      WhisperFrozen, check_mel_grid, export_motion, export_onnx, mel_grid,
+                                      model_version, sha256_file)
 from imitator.corpus.phones import PHONES
 from imitator.runtime.animator import mel_positions
 from imitator.runtime.profile import Profile
 
-# audio_frontend.onnx belongs to the mel encoder only (Whisper's front end is numpy in the runtime)
-MODEL_FILES = ("audio_frontend.onnx", "audio_encoder.onnx", "viseme_step.onnx", "viseme_loop.onnx",
-               "motion_decoder.onnx", "basis.npz", "topology.npz")
+MODEL_FILES = ("audio_encoder.onnx", "viseme_step.onnx", "viseme_loop.onnx", "motion_decoder.onnx", "basis.npz",
+               "topology.npz")
+# the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graph (then audio_encoder.onnx is
+# the adapter; Whisper's front end is numpy in the runtime)
+FRONTEND_FILES = {"logmel": ("audio_frontend.onnx",), "whisper_mel": ("whisper_encoder.onnx",)}
+
+
+def model_files(frontend: str) -> tuple[str, ...]:
+    return FRONTEND_FILES[frontend] + MODEL_FILES
 
 
 def load_run_for_export(run_dir: Path, which: str = "best"):
@@ -127,19 +133,26 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
     check_mel_grid(grid)
     if cfg.encoder == "mel":
         frontend = "logmel"
+        (out / "whisper_encoder.onnx").unlink(missing_ok=True)     # stale files must not look current
         export_onnx(Frontend(enc), (audio,), out / "audio_frontend.onnx", ["audio"], ["logmel"],
                     {"audio": {1: "S"}, "logmel": {2: "N"}})
         mel = enc.features(audio)
-        body, N = EncoderBody(enc), mel.shape[-1]
+        pos = torch.from_numpy(mel_positions(mel.shape[-1], 30, grid))
+        export_onnx(EncoderBody(enc), (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"],
+                    ["features", "phone_probs"],
+                    {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
     else:                      # Whisper's log-mel is computed by the runtime in numpy (runtime/whisper_mel.py)
         from imitator.model.whisper import log_mel_torch
         frontend = "whisper_mel"
         (out / "audio_frontend.onnx").unlink(missing_ok=True)     # a stale mel front end must not look current
         mel = log_mel_torch(audio)
-        body, N = WhisperEncoderBody(enc), -(-mel.shape[-1] // 2)
-    pos = torch.from_numpy(mel_positions(N, 30, grid))
-    export_onnx(body, (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"], ["features", "phone_probs"],
-                {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
+        export_onnx(WhisperFrozen(enc), (mel,), out / "whisper_encoder.onnx", ["mel"], ["whisper"],
+                    {"mel": {2: "N"}, "whisper": {1: "N2"}})
+        feats = enc.whisper(mel)
+        pos = torch.from_numpy(mel_positions(feats.shape[1], 30, grid))
+        export_onnx(WhisperAdapterBody(enc), (feats, pos), out / "audio_encoder.onnx", ["whisper", "positions"],
+                    ["features", "phone_probs"],
+                    {"whisper": {1: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
     progress(f"audio encoder exported ({time.perf_counter() - t0:.1f} s)")
 
     k = torch.randn(1, H, 3, dh)
@@ -186,7 +199,7 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "checkpoint": which,
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "opset": OPSET,
-        "files": {name: sha256_file(out / name) for name in MODEL_FILES if (out / name).exists()},
+        "files": {name: sha256_file(out / name) for name in model_files(frontend)},
     }
     (out / "metadata.json").write_text(json.dumps(metadata, indent=2))
     progress(f"wrote {out} (decoder_mode={mode}: loop {timing['loop_ms']:.1f} ms vs step {timing['step_ms']:.1f} ms "

@@ -93,19 +93,29 @@ class EncoderBody(nn.Module):
                 del enc.features
 
 
-class WhisperEncoderBody(nn.Module):
-    """WhisperAdapterEncoder after the front end: Whisper's normalised log-mel (1,80,N), positions (T,)
-    (fractional Whisper-frame indices) -> (1,T,64). The frozen Whisper encoder and the adapter's own
-    `adapt` are traced as they are."""
+class WhisperFrozen(nn.Module):
+    """The frozen Whisper encoder alone: normalised log-mel (1,80,N) -> (1, ceil(N/2), 384). Its file is the
+    same for every model trained on this encoder, so re-shipping a model does not re-ship 33 MB."""
+
+    def __init__(self, encoder):
+        super().__init__()
+        self.whisper = encoder.whisper          # registered here, so its weights become the graph's initializers
+
+    def forward(self, mel):
+        return self.whisper(mel)
+
+
+class WhisperAdapterBody(nn.Module):
+    """The trainable adapter: Whisper features (1,N,384), positions (T,) (fractional Whisper-frame
+    indices) -> features (1,T,64), phone probabilities (1,T,P); the encoder's own `adapt`, traced."""
 
     def __init__(self, encoder):
         super().__init__()
         self.enc = encoder
-        self.whisper = encoder.whisper          # registered here, so its weights become the graph's initializers
 
-    def forward(self, mel, positions):
+    def forward(self, feats, positions):
         with sampling_at(positions):
-            return with_phone_probs(self.enc, self.enc.adapt(self.whisper(mel), int(positions.shape[0]), None))
+            return with_phone_probs(self.enc, self.enc.adapt(feats, int(positions.shape[0]), None))
 
 
 class Step(nn.Module):

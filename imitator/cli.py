@@ -331,6 +331,7 @@ def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of re
                     out: Path = typer.Option(Path("benchmarks/results"), help="Where real_speech.json/.md go."),
                     festival: int = typer.Option(16, min=0, help="Fresh festival sentences (the held-out synthesiser family); 0 skips them."),
                     threads: int = typer.Option(2, min=1, help="onnxruntime threads."),
+                    channels: bool = typer.Option(True, "--channels/--no-channels", help="Also score the clips through degraded channels (codecs, telephone, noise, reverb)."),
                     name: str = typer.Option("real_speech", help="Result file name (without extension).")):
     """Real-speech benchmark: closure recall at m/b/p, open-vowel rate and contrast on real clips, and the
     held-out festival family, for each model variant (runtime/ONNX path)."""
@@ -342,7 +343,7 @@ def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of re
             raise typer.BadParameter(f"{d} is not an exported model directory (no metadata.json)")
         variants[label or d.name] = d
     _benchmark("real_speech").run(speech_dir, variants, out_dir=out, festival=festival, threads=threads,
-                                        log=typer.echo, name=name)
+                                  log=typer.echo, name=name, channels=channels)
     typer.echo((out / f"{name}.md").read_text())
 
 

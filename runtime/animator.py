@@ -6,7 +6,7 @@ Pipeline (files from `imitator export`, see export/model.py):
         whisper encoder (shipped): Whisper's log-mel in numpy (runtime/whisper_mel.py), floored at the
                                    clip's maximum; source frames at 50 Hz (two mel frames each)
         mel encoder:               audio_frontend.onnx (chunked, exact) -> log-mel -> global mean/std; 100 Hz
-      --audio_encoder.onnx (per window, with context)--> features (T,64)
+      --[whisper_encoder.onnx: frozen Whisper] audio_encoder.onnx (per window, with context)--> features (T,64)
       --viseme_loop.onnx | viseme_step.onnx (per window, KV cache)--> visemes (T,64)
       --motion_decoder.onnx--> coefficients (T,64), vertices (T,V,3)
 
@@ -126,6 +126,8 @@ class Animator:
         self.max_source_frames = self.meta.get("max_source_frames")
         self.frontend = _session(d / "audio_frontend.onnx", threads) if self.frontend_kind == "logmel" else None
         self.encoder = _session(d / "audio_encoder.onnx", threads)
+        # the frozen Whisper encoder is a graph of its own (the same file for every model on it)
+        self.whisper = _session(d / "whisper_encoder.onnx", threads) if self.frontend_kind == "whisper_mel" else None
         self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
         self.generic = self._load_motion(d)
         from imitator.face.topology import Topology
@@ -224,8 +226,12 @@ class Animator:
         if self.max_source_frames and m1 - m0 > self.max_source_frames:
             raise ValueError(f"encoder window of {m1 - m0} source frames exceeds the model's {self.max_source_frames}: "
                              "use a smaller encoder_window_frames / context_frames")
-        outs = self.encoder.run(None, {"mel": np.ascontiguousarray(mel[None, :, m0 * k:m1 * k]),
-                                       "positions": (pos - np.float32(m0)).astype(np.float32)})
+        x = np.ascontiguousarray(mel[None, :, m0 * k:m1 * k])
+        rel = (pos - np.float32(m0)).astype(np.float32)
+        if self.whisper is not None:
+            outs = self.encoder.run(None, {"whisper": self.whisper.run(None, {"mel": x})[0], "positions": rel})
+        else:
+            outs = self.encoder.run(None, {"mel": x, "positions": rel})
         feats = outs[0][0]
         probs = outs[1][0] if len(outs) > 1 else np.zeros((feats.shape[0], 0), np.float32)   # older exports: none
         return np.concatenate([feats, probs], axis=1)[f0 - c0:f1 - c0]

@@ -9,7 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
-from imitator.export.model import MODEL_FILES, export_model
+from imitator.export.model import export_model, model_files
 from imitator.export.wrappers import sha256_file  # noqa: E402
 from support.random_run import make_random_run  # noqa: E402
 
@@ -29,10 +29,10 @@ def test_files_and_metadata(model_dir):
         assert key in meta
     assert meta["fps"] == 30 and meta["sample_rate"] == 16000 and meta["num_basis"] == 64
     assert meta["decoder_mode"] in ("loop", "step")
-    assert set(meta["files"]) == set(MODEL_FILES)
+    assert meta["frontend"] == "logmel" and set(meta["files"]) == set(model_files("logmel"))
     for name, digest in meta["files"].items():
         assert sha256_file(out / name) == digest
-    for name in MODEL_FILES:
+    for name in model_files("logmel"):
         if name.endswith(".onnx"):
             onnx.checker.check_model(str(out / name))
 

@@ -1,0 +1,70 @@
+"""Phone-guided lips: with the phone timing of a known transcript, every m/b/p closes on time.
+
+The mechanism is a constraint on the motion coefficients, in the person's own motion basis: at each
+frame of a bilabial phone, the coefficients are moved by the smallest change of the lip region that
+brings the inner-lip midpoints to where they are in the person's own neutral face (closed, relaxed
+lips), blended in and out over a few frames. Because the change is made of that profile's basis
+vectors (its adapted final Linear), the closure is the person's own way of closing: their lip shapes
+and their jaw, not a generic closed mouth pasted in. Frames that already close are left as they are.
+
+    d_t(w) = (base_u - base_l) + A w,      A = (basis[:, u] - basis[:, l])^T          (3 x K)
+    minimise  |L dw|^2 + eps |dw|^2   subject to   A (w + dw) + c = g_rest           (L: the lip vertices)
+    dw = M^-1 A^T (A M^-1 A^T)^-1 r,   M = L^T L + eps I,   r = g_rest - d_t(w)
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from .animation import Animation
+
+BILABIALS = frozenset({"M", "B", "P"})
+RAMP_FRAMES = 2           # blended in and out over this many frames on each side
+CLOSED_MM = 0.6           # a frame with the inner lips within this of the rest gap counts as closed already
+
+
+def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int) -> np.ndarray:
+    """(T,) in [0,1]: 1 on the frames inside an M/B/P phone (at least its nearest frame), raised-cosine
+    ramps of RAMP_FRAMES on each side."""
+    w = np.zeros(num_frames)
+    t = np.arange(num_frames) / fps
+    ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, RAMP_FRAMES + 1) / (RAMP_FRAMES + 1))
+    for p, (a, b) in zip(phones, np.asarray(phone_times).reshape(-1, 2)):
+        if str(p) not in BILABIALS:
+            continue
+        inside = np.flatnonzero((t >= a) & (t <= b))
+        if inside.size == 0:
+            inside = np.array([int(np.clip(round((a + b) / 2 * fps), 0, num_frames - 1))])
+        lo, hi = int(inside[0]), int(inside[-1])
+        w[lo:hi + 1] = 1.0
+        for k, r in enumerate(ramp[::-1]):
+            for i in (lo - 1 - k, hi + 1 + k):
+                if 0 <= i < num_frames:
+                    w[i] = max(w[i], r)
+    return w
+
+
+def close_bilabials(anim: Animation, phones, phone_times: np.ndarray, lip_vertices: np.ndarray,
+                    eps: float = 1e-6) -> Animation:
+    """A copy of `anim` whose lips close at every M/B/P of the given phone timing (see the module docstring)."""
+    u, lo = (int(i) for i in anim.inner_lip_pair)
+    K = anim.basis.shape[0]
+    basis = anim.basis.astype(np.float64)
+    A = (basis[:, u] - basis[:, lo]).T                                    # (3,K)
+    L = basis[:, np.asarray(lip_vertices, int)].reshape(K, -1)             # (K, 3*lips)
+    M = L @ L.T + eps * np.trace(L @ L.T) / K * np.eye(K)
+    Minv_At = np.linalg.solve(M, A.T)                                      # (K,3)
+    gain = Minv_At @ np.linalg.inv(A @ Minv_At)                            # (K,3): dw = gain @ r
+    base = anim.base.astype(np.float64)
+    g_rest = anim.template[u].astype(np.float64) - anim.template[lo].astype(np.float64)
+    w = anim.weights.astype(np.float64)
+    d = (base[u] - base[lo])[None, :] + w @ A.T                            # (T,3) current lip-pair offsets
+    alpha = bilabial_weights(phones, phone_times, anim.num_frames, anim.fps)
+    open_mm = (np.linalg.norm(d, axis=1) - np.linalg.norm(g_rest)) * 1000.0
+    alpha[open_mm <= CLOSED_MM] = 0.0                                      # already closed: untouched
+    dw = ((g_rest[None, :] - d) @ gain.T) * alpha[:, None]
+    weights = (w + dw).astype(np.float32)
+    out = replace(anim, weights=weights, info={**anim.info, "guided_frames": int((alpha > 0).sum())})
+    out.vertices = out.reconstruct()
+    return out
