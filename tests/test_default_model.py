@@ -29,7 +29,7 @@ CASES = [(Voice("festival", "kal_diphone"), "My brother bought a bamboo lamp in 
 
 def test_shipped_weights_are_small_and_match_their_hashes():
     total = sum(p.stat().st_size for p in SHIPPED.rglob("*") if p.is_file())
-    assert total < 25e6
+    assert total < 100e6          # the project's budget for shipped weights (Whisper tiny.en's encoder is 33 MB of it)
     meta = json.loads((EXPORT / "metadata.json").read_text())
     assert meta["files"], "metadata lists no files"
     for name, digest in meta["files"].items():

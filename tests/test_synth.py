@@ -12,6 +12,7 @@ import soundfile as sf
 from imitator.corpus import format as cf
 from imitator.corpus.phones import BILABIALS, OPEN_VOWELS, PHONE_SET as PHONES
 from imitator.corpus.synth import assign_voices, split_counts
+from imitator.corpus.tts.voice import Voice
 from imitator.corpus.visemes import CLOSURE_SHARE_STOP
 
 pytestmark = pytest.mark.tts
@@ -24,7 +25,8 @@ def small_corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("corpus")
     t0 = time.time()
     subprocess.run([sys.executable, "-m", "imitator", "synth", str(out), "--speakers", "2",
-                    "--sequences", "3", "--seed", "1"], check=True, cwd=ROOT)
+                    "--sequences", "3", "--seed", "1", "--kokoro-speakers", "1", "--kokoro-val-speakers", "0"],
+                   check=True, cwd=ROOT)
     return out, time.time() - t0
 
 
@@ -52,6 +54,16 @@ def test_small_corpus_is_fast_and_in_format(small_corpus):
                 assert set(z["phones"]) <= PHONES
                 assert pt.shape == (len(z["phones"]), 2) and np.all(np.diff(pt[:, 0]) >= 0)
                 assert str(z["text"])
+            seq = cf.read_sequence(root, spk["id"], n, load_audio=False)
+            family, _, _ = seq.voice.partition(":")
+            assert family == spk["voice"].split(":")[0]
+            if spk["split"] == "train":          # training rates are drawn from 0.6x-1.5x
+                assert 0.6 <= Voice.from_id(seq.voice).rate <= 1.5
+            # Kokoro's phone times come from pocketsphinx (its own spans run late), the others' from the synthesiser
+            assert seq.timing == ("pocketsphinx" if family == "kokoro" else "synthesiser"), (spk["id"], seq.timing)
+    assert any(s["voice"].startswith("kokoro:") for s in man["speakers"])
+    base_test = [s for s in man["speakers"] if s["split"] == "test"]
+    assert [s["voice"].split(":")[0] for s in base_test] == ["festival"]
 
 
 def test_ground_truth_bilabials_close_and_open_vowels_open(small_corpus):
