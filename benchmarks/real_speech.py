@@ -165,9 +165,68 @@ def evaluate_variant(label: str, model_dir: Path, dev: list[Clip], festival: lis
     return row
 
 
+def evaluate_text(model_dir: Path, dev: list[Clip], corpus: Path | None = None, threads: int = 2,
+                  wrong_offset: int = 7, max_synthetic: int = 40) -> dict:
+    """Transcript-assisted animation (runtime/text_alignment.py) on the real clips: with the correct
+    transcript (lips, and the time added over audio only, measured in the same loop), and with another
+    clip's transcript (it must be refused, and the result must equal the audio-only animation). With a
+    corpus, also the L2 lip error of the synthetic test speakers with and without their text."""
+    from imitator.face.topology import lip_distance
+    from imitator.runtime.animator import Animator
+    from imitator.runtime.text_alignment import TranscriptAligner, animate_with_text
+    anim = Animator(model_dir, threads=threads)
+    aligner = TranscriptAligner()
+    aligner.align(dev[0].audio, dev[0].meta["text"])          # warm the decoders (first use loads the model)
+    audio_only, guided, t_audio, t_text, refused, equal, used = [], [], 0.0, 0.0, 0, 0, 0
+    for i, c in enumerate(dev):
+        t0 = time.perf_counter()
+        a = anim.animate(c.audio)
+        t1 = time.perf_counter()
+        g, al = animate_with_text(anim, aligner, c.audio, c.meta["text"])
+        t2 = time.perf_counter()
+        t_audio, t_text = t_audio + (t1 - t0), t_text + (t2 - t1)
+        used += al.used
+        audio_only.append(score_clip(c.name, lip_distance(a.vertices, a.inner_lip_pair) * 1000.0, c.phones))
+        guided.append(score_clip(c.name, lip_distance(g.vertices, g.inner_lip_pair) * 1000.0, c.phones))
+        w, wal = animate_with_text(anim, aligner, c.audio, dev[(i + wrong_offset) % len(dev)].meta["text"])
+        refused += not wal.used
+        equal += (not wal.used) and bool(np.array_equal(w.vertices, a.vertices))
+    seconds = sum(c.audio.size for c in dev) / 16000
+    out = {"audio_only": summarise(audio_only), "with_transcript": summarise(guided),
+           "correct_transcripts_used": used,
+           "wrong_transcript": {"clips": len(dev), "refused": refused, "refused_and_equal_to_audio_only": equal,
+                                "rule": f"clip i gets clip i+{wrong_offset}'s transcript"},
+           "ms_per_10s": {"audio_only": round(t_audio / seconds * 1e4, 1), "with_transcript": round(t_text / seconds * 1e4, 1),
+                          "added": round((t_text - t_audio) / seconds * 1e4, 1)}}
+    if corpus is not None:
+        out["synthetic_test_l2_lip_mm"] = _synthetic_text_l2(anim, aligner, Path(corpus), max_synthetic)
+    return out
+
+
+def _synthetic_text_l2(anim, aligner, corpus: Path, max_sequences: int) -> dict:
+    """L2 lip error (mm) of the generic model on the test speakers' sentences, with and without their text:
+    displacements from each template are compared (the generic model animates its own template)."""
+    from imitator.corpus import format as cf
+    from imitator.face.metrics import l2_lip_mm
+    from imitator.runtime.text_alignment import animate_with_text
+    manifest = cf.read_manifest(corpus)
+    topo = cf.read_topology(corpus)
+    rows = {"audio_only": [], "with_text": []}
+    seqs = [cf.read_sequence(corpus, s.id, n) for s in manifest.speakers_in("test") for n in cf.sequence_names(corpus, s.id)]
+    for seq in seqs[::max(1, len(seqs) // max_sequences)][:max_sequences]:
+        a = anim.animate(seq.audio)
+        g, _ = animate_with_text(anim, aligner, seq.audio, seq.text)
+        n = min(len(a.vertices), seq.num_frames)
+        # the generic model animates its own template: compare displacements from each template
+        gt = seq.vertices[:n] - seq.template[None]
+        rows["audio_only"].append(l2_lip_mm(a.vertices[:n] - a.template[None], gt, topo.lip_vertices))
+        rows["with_text"].append(l2_lip_mm(g.vertices[:n] - g.template[None], gt, topo.lip_vertices))
+    return {k: round(float(np.mean(v)), 4) for k, v in rows.items()} | {"sequences": len(rows["audio_only"])}
+
+
 def run(dev_dir: Path, variants: dict[str, Path], out_dir: Path = Path("benchmarks/results"),
         festival: int = 16, threads: int = 2, log: Callable[[str], None] = print, name: str = "real_speech",
-        channels: bool = True) -> dict:
+        channels: bool = True, text: bool = False, corpus: Path | None = None) -> dict:
     t0 = time.time()
     dev = load_speech_dir(dev_dir)
     log(f"{len(dev)} clips from {dev_dir}")
@@ -180,6 +239,13 @@ def run(dev_dir: Path, variants: dict[str, Path], out_dir: Path = Path("benchmar
         log(f"{label}: closure recall {d['closure_recall']:.3f} ({d['closures']}), open-vowel rate "
             f"{d['open_vowel_rate']:.3f} ({d['open_vowels']}), contrast {d['contrast']:.3f}"
             + (f"; festival closure recall {row['festival']['closure_recall']:.3f}" if fest else ""))
+        if text:
+            row["text"] = evaluate_text(Path(model_dir), dev, corpus, threads)
+            t = row["text"]
+            log(f"{label} with transcripts: closure recall {t['with_transcript']['closure_recall']:.3f}, open-vowel "
+                f"rate {t['with_transcript']['open_vowel_rate']:.3f}; wrong transcripts refused "
+                f"{t['wrong_transcript']['refused']}/{t['wrong_transcript']['clips']}; added "
+                f"{t['ms_per_10s']['added']} ms per 10 s")
         rows.append(row)
     result = {
         "benchmark": "real speech: lip closure at m/b/p, opening at open vowels",
@@ -222,6 +288,22 @@ def markdown(r: dict) -> str:
                      f"{d['median_bilabial_min_mm']:.2f} | {d['median_open_max_mm']:.2f} | "
                      f"{f.get('closure_recall', float('nan')):.3f} | {f.get('open_vowel_rate', float('nan')):.3f} | "
                      f"{row['timing']['rtf']:.3f} |")
+    if any("text" in row for row in r["rows"]):
+        lines += ["", "With the transcript (pocketsphinx forced alignment guiding the m/b/p closures; "
+                      "runtime/text_alignment.py):", "",
+                  "| variant | closure recall | open-vowel rate | contrast | wrong transcripts refused (= audio-only) | "
+                  "ms per 10 s: audio only / with text / added | synthetic test L2 lip (mm): audio only / with text |",
+                  "|---|---|---|---|---|---|---|"]
+        for row in r["rows"]:
+            if "text" not in row:
+                continue
+            t = row["text"]
+            w, ms, syn = t["wrong_transcript"], t["ms_per_10s"], t.get("synthetic_test_l2_lip_mm")
+            d = t["with_transcript"]
+            lines.append(f"| {row['variant']} | {d['closure_recall']:.3f} | {d['open_vowel_rate']:.3f} | "
+                         f"{d['contrast']:.3f} | {w['refused']}/{w['clips']} ({w['refused_and_equal_to_audio_only']}) | "
+                         f"{ms['audio_only']} / {ms['with_transcript']} / {ms['added']} | "
+                         + (f"{syn['audio_only']:.3f} / {syn['with_text']:.3f} |" if syn else "- |"))
     if any("conditions" in row for row in r["rows"]):
         names = list(next(row for row in r["rows"] if "conditions" in row)["conditions"])
         lines += ["", "The same real clips through degraded channels (fixed settings): closure recall / open-vowel "

@@ -131,6 +131,7 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
           out: Path = typer.Option(..., "--out", help="Run directory (config.json, best.pt, last.pt, ...)."),
           minutes: float = typer.Option(_default(TrainConfig, "minutes"), help="Total wall-clock budget in minutes (counted across --resume)."),
           no_lip_loss: bool = typer.Option(False, "--no-lip-loss", help="Train without the lip-contact loss."),
+          w_lip: float = typer.Option(_default(TrainConfig, "w_lip"), "--w-lip", min=0.0, help="Weight of the lip-contact loss (the paper: 5)."),
           resume: bool = typer.Option(False, "--resume", help="Continue from RUN/last.pt (optimizer state included)."),
           threads: int = typer.Option(_default(TrainConfig, "threads"), help="torch.set_num_threads."),
           batch_size: int = typer.Option(_default(TrainConfig, "batch_size"), help="Sequences per batch (the reference uses 1)."),
@@ -146,7 +147,7 @@ def train(corpus: Path = typer.Argument(..., help="Corpus directory (corpus/form
           progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar.")):
     """Train the Imitator prior autoregressively (best checkpoint by validation reconstruction)."""
     from imitator.model.train import train as run_train
-    cfg = TrainConfig(minutes=minutes, use_lip_loss=not no_lip_loss, threads=threads, batch_size=batch_size,
+    cfg = TrainConfig(minutes=minutes, use_lip_loss=not no_lip_loss, w_lip=w_lip, threads=threads, batch_size=batch_size,
                       epochs=epochs, lr=lr, lr_final_ratio=lr_final_ratio, augment=augment, seed=seed,
                       feature_variants=feature_variants, exclude_families=tuple(exclude_family or ()))
     mcfg = ModelConfig(encoder=encoder, wav2vec2_path=str(wav2vec2_path) if wav2vec2_path else None)
@@ -332,6 +333,8 @@ def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of re
                     festival: int = typer.Option(16, min=0, help="Fresh festival sentences (the held-out synthesiser family); 0 skips them."),
                     threads: int = typer.Option(2, min=1, help="onnxruntime threads."),
                     channels: bool = typer.Option(True, "--channels/--no-channels", help="Also score the clips through degraded channels (codecs, telephone, noise, reverb)."),
+                    text: bool = typer.Option(False, "--text", help="Also score transcript-assisted animation (each clip's .txt / json text; and another clip's, which must be refused)."),
+                    corpus: Optional[Path] = typer.Option(None, "--corpus", help="With --text: the corpus whose test speakers give the synthetic L2 lip with and without text."),
                     name: str = typer.Option("real_speech", help="Result file name (without extension).")):
     """Real-speech benchmark: closure recall at m/b/p, open-vowel rate and contrast on real clips, and the
     held-out festival family, for each model variant (runtime/ONNX path)."""
@@ -343,24 +346,39 @@ def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of re
             raise typer.BadParameter(f"{d} is not an exported model directory (no metadata.json)")
         variants[label or d.name] = d
     _benchmark("real_speech").run(speech_dir, variants, out_dir=out, festival=festival, threads=threads,
-                                  log=typer.echo, name=name, channels=channels)
+                                  log=typer.echo, name=name, channels=channels, text=text, corpus=corpus)
     typer.echo((out / f"{name}.md").read_text())
+
+
+OUTPUT_FORMATS = {".glb": "glb", ".npz": "npz", ".json": "phones"}
 
 
 @app.command()
 def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
-            out: Path = typer.Option(..., "--out", help="Output file: .glb or .npz."),
+            out: Path = typer.Option(..., "--out", help="Output file: .glb, .npz, or .json (phones and words with times)."),
+            fmt: Optional[str] = typer.Option(None, "--format", help="glb | npz | phones (default: from --out's extension)."),
             profile: Optional[Path] = typer.Option(None, "--profile", help="Exported profile directory (default: the generic style)."),
+            text: Optional[str] = typer.Option(None, "--text", help="The transcript: every m/b/p then closes on its aligned phones."),
+            text_file: Optional[Path] = typer.Option(None, "--text-file", help="Read the transcript from this UTF-8 file."),
             model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
             threads: int = typer.Option(1, help="onnxruntime threads.")):
     """Audio -> 3D face animation offline, on the same onnxruntime runtime as the service (no torch)."""
+    import json as _json
+
     from imitator.runtime.animator import Animator
     from imitator.runtime.audio import AudioError, decode_audio
     from imitator.runtime.gltf import write_glb
     from imitator.runtime.npz import write_npz
-    suffix = out.suffix.lower()
-    if suffix not in (".glb", ".npz"):
-        raise typer.BadParameter("--out must end in .glb or .npz")
+    fmt = fmt or OUTPUT_FORMATS.get(out.suffix.lower())
+    if fmt not in ("glb", "npz", "phones"):
+        raise typer.BadParameter("--out must end in .glb, .npz or .json, or pass --format glb|npz|phones")
+    if text is not None and text_file is not None:
+        raise typer.BadParameter("give --text or --text-file, not both")
+    if text_file is not None:
+        try:
+            text = text_file.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise typer.BadParameter(f"--text-file: {e}") from None
     if not (model_dir / "metadata.json").exists():
         raise typer.BadParameter(f"{model_dir} is not an exported model (no metadata.json); run `imitator export RUN --out DIR`")
     if profile is not None and not (profile / "motion_decoder.onnx").exists():
@@ -370,12 +388,31 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
     except AudioError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
-    anim = Animator(model_dir, threads=threads).animate(samples, profile_dir=profile)
-    data = write_glb(anim) if suffix == ".glb" else write_npz(anim)
+    animator = Animator(model_dir, threads=threads)
+    alignment = None
+    if text is None:
+        anim = animator.animate(samples, profile_dir=profile)
+    else:
+        from imitator.runtime.text_alignment import TranscriptAligner, TranscriptError, animate_with_text
+        try:
+            anim, alignment = animate_with_text(animator, TranscriptAligner(), samples, text, profile_dir=profile)
+        except TranscriptError as e:
+            raise typer.BadParameter(f"--text: {e}") from None
+    used = alignment is not None and alignment.used
+    if fmt == "glb":
+        data = write_glb(anim)
+    elif fmt == "npz":
+        data = write_npz(anim, phones=alignment.phones if used else None,
+                         phone_times=alignment.phone_times if used else None)
+    else:
+        from imitator.runtime.text_alignment import phones_document
+        data = _json.dumps(phones_document(anim, alignment), indent=1).encode()
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(out)
     typer.echo(f"wrote {out}: {anim.vertices.shape[0]} frames at {anim.fps} fps ({len(data) / 1e6:.2f} MB)")
+    if alignment is not None:
+        typer.echo(f"text alignment: {_json.dumps(alignment.summary())}")
 
 
 @app.command()

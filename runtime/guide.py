@@ -20,19 +20,23 @@ import numpy as np
 from .animation import Animation
 
 BILABIALS = frozenset({"M", "B", "P"})
-RAMP_FRAMES = 2           # blended in and out over this many frames on each side
+STOPS = frozenset({"B", "P"})
+STOP_CLOSURE_SHARE = 0.75  # a stop's lips part at its release: closed for the first 75 % (the rig's convention)
+RAMP_FRAMES = 1           # blended in and out over this many frames on each side
 CLOSED_MM = 0.6           # a frame with the inner lips within this of the rest gap counts as closed already
 
 
 def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int) -> np.ndarray:
-    """(T,) in [0,1]: 1 on the frames inside an M/B/P phone (at least its nearest frame), raised-cosine
-    ramps of RAMP_FRAMES on each side."""
+    """(T,) in [0,1]: 1 on the frames inside an M (a B/P: its closure, the first 75 %), at least the nearest
+    frame, raised-cosine ramps of RAMP_FRAMES on each side."""
     w = np.zeros(num_frames)
     t = np.arange(num_frames) / fps
     ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, RAMP_FRAMES + 1) / (RAMP_FRAMES + 1))
     for p, (a, b) in zip(phones, np.asarray(phone_times).reshape(-1, 2)):
         if str(p) not in BILABIALS:
             continue
+        if str(p) in STOPS:
+            b = a + STOP_CLOSURE_SHARE * (b - a)
         inside = np.flatnonzero((t >= a) & (t <= b))
         if inside.size == 0:
             inside = np.array([int(np.clip(round((a + b) / 2 * fps), 0, num_frames - 1))])

@@ -8,10 +8,13 @@ import numpy as np
 from .animation import Animation
 
 
-def write_npz(anim: Animation) -> bytes:
+def write_npz(anim: Animation, phones=None, phone_times=None) -> bytes:
     """Keys: vertices (T,V,3) f32, faces (F,3) i32, fps (int), template (V,3) f32, base (V,3) f32,
-    weights (T,K) f32, basis (K,V,3) f32, inner_lip_pair (2,) i32."""
+    weights (T,K) f32, basis (K,V,3) f32, inner_lip_pair (2,) i32; with a used transcript also phones (N,)
+    str (ARPAbet, 'sil') and phone_times (N,2) f64 seconds."""
     buf = io.BytesIO()
+    extra = {} if phones is None else {"phones": np.asarray(list(phones), dtype=str),
+                                       "phone_times": np.asarray(phone_times, np.float64).reshape(-1, 2)}
     np.savez_compressed(
         buf,
         vertices=np.asarray(anim.vertices, np.float32),
@@ -22,5 +25,6 @@ def write_npz(anim: Animation) -> bytes:
         weights=np.asarray(anim.weights, np.float32),
         basis=np.asarray(anim.basis, np.float32),
         inner_lip_pair=np.asarray(anim.inner_lip_pair, np.int32),
+        **extra,
     )
     return buf.getvalue()

@@ -25,9 +25,10 @@ from imitator.constants import SAMPLE_RATE
 
 MAX_CHARS = 5000
 PS_FRAME_S = 0.01
-# Fit threshold on the mean log-probability of the aligned viseme classes: chosen on the real-speech dev set
-# (correct transcripts vs another clip's transcript), see docs/transcripts.md.
-MIN_FIT = -1.6
+# Fit threshold on the mean log-probability of the aligned viseme classes. Measured with the shipped model on
+# the real-speech dev set: the 41 correct transcripts score -1.84 .. -0.43; of 123 wrong ones (other clips'
+# text) 56 fail to align at all and the rest score -4.8 .. -1.13, only 2 of them above -1.7 (docs/transcripts.md).
+MIN_FIT = -1.7
 
 # Viseme classes for the fit score: phones that look alike on the lips are one class, so the score asks
 # "is this the mouth shape the words need?", not "is this exactly that phone?".
@@ -201,3 +202,61 @@ def viseme_fit(alignment: TextAlignment, phone_probs: np.ndarray, phone_names, f
     idx = np.searchsorted(alignment.phone_times[:, 1], t, side="right").clip(0, len(alignment.phones) - 1)
     target = np.array([classes.index(VISEME_CLASSES.get(alignment.phones[i], "sil")) for i in idx])
     return float(np.mean(np.log(probs[np.arange(len(t)), target] + 1e-4)))
+
+
+def animate_with_text(animator, aligner: TranscriptAligner, audio: np.ndarray, text: str, profile_dir=None,
+                      progress=None):
+    """The audio-only animation, then, if the transcript aligns and fits, its m/b/p closed on the aligned
+    phones (runtime/guide.py). Returns (Animation, TextAlignment); TranscriptError for unusable text."""
+    from .guide import close_bilabials
+    words = transcript_words(text)                    # reject bad text before any work
+    anim = animator.animate(audio, profile_dir=profile_dir, progress=progress)
+    alignment = aligner.align(audio, " ".join(words))
+    if alignment.used and anim.phone_probs is not None:
+        alignment.fit = viseme_fit(alignment, anim.phone_probs, anim.phone_names, anim.fps)
+        if alignment.fit < MIN_FIT:
+            alignment.used = False
+            alignment.reason = (f"transcript does not match the audio (fit {alignment.fit:.2f} < {MIN_FIT}: the "
+                                "aligned phones are not what the audio model hears)")
+    if alignment.used:
+        anim = close_bilabials(anim, alignment.phones, alignment.phone_times, animator.topology.lip_vertices)
+        anim.info["text_alignment"] = alignment.summary()
+    return anim, alignment
+
+
+def model_phones(anim, min_frames: int = 2) -> tuple[list[str], np.ndarray]:
+    """Phone segments from the audio model's own phone probabilities (argmax per frame, runs shorter than
+    `min_frames` merged into their neighbours): the phone timing when no transcript is given."""
+    if anim.phone_probs is None:
+        return [], np.zeros((0, 2))
+    ids = np.argmax(anim.phone_probs, axis=1)
+    runs = []
+    start = 0
+    for t in range(1, len(ids) + 1):
+        if t == len(ids) or ids[t] != ids[start]:
+            runs.append([int(ids[start]), start, t])
+            start = t
+    merged: list[list[int]] = []
+    for r in runs:
+        if merged and (r[2] - r[1] < min_frames or merged[-1][0] == r[0]):
+            merged[-1][2] = r[2]
+        else:
+            merged.append(r)
+    names = list(anim.phone_names)
+    phones = [names[r[0]] for r in merged]
+    times = np.array([(r[1] / anim.fps, r[2] / anim.fps) for r in merged], np.float64).reshape(-1, 2)
+    return phones, times
+
+
+def phones_document(anim, alignment: TextAlignment | None) -> dict:
+    """`format=phones`: words and phones with times, from the transcript when it was used, else from the
+    audio model's phone predictions (then there are no words)."""
+    if alignment is not None and alignment.used:
+        phones, times, words, source = alignment.phones, alignment.phone_times, alignment.words, "transcript"
+    else:
+        (phones, times), words, source = model_phones(anim), [], "audio model"
+    return {"source": source, "fps": anim.fps, "duration_s": round(anim.duration, 4),
+            "words": [{"word": w, "start": round(float(a), 3), "end": round(float(b), 3)} for w, a, b in words],
+            "phones": [{"phone": p, "start": round(float(a), 3), "end": round(float(b), 3)}
+                       for p, (a, b) in zip(phones, np.asarray(times).reshape(-1, 2))],
+            "text_alignment": alignment.summary() if alignment is not None else None}

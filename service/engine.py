@@ -27,6 +27,7 @@ class Engine:
         self.model_version: Optional[str] = None
         self.error: Optional[str] = None
         self._slots = threading.BoundedSemaphore(max_concurrent)
+        self._aligner = None          # the transcript aligner (pocketsphinx), made on first use
 
     @property
     def ready(self) -> bool:
@@ -78,12 +79,28 @@ class Engine:
             raise ProblemError(503, "model-not-loaded", f"the animation model is not loaded: {self.error}",
                                headers={"Retry-After": "30"})
 
-    def animate(self, audio: np.ndarray, profile_dir: Optional[Path], wait_s: float = 120.0):
+    def animate(self, audio: np.ndarray, profile_dir: Optional[Path], wait_s: float = 120.0, text: Optional[str] = None):
+        """-> (Animation, TextAlignment or None). With `text`, the transcript is aligned and, when it fits the
+        audio, guides the lips (runtime/text_alignment.py); an unusable transcript is a 422."""
         self.require_ready()
+        if text is not None:
+            from imitator.runtime.text_alignment import TranscriptError, transcript_words
+            try:
+                transcript_words(text)
+            except TranscriptError as e:
+                raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
         if not self._slots.acquire(timeout=wait_s):
             raise ProblemError(503, "busy", "all inference slots are busy; retry shortly",
                                headers={"Retry-After": "5"})
         try:
-            return self.animator.animate(audio, profile_dir=profile_dir)
+            if text is None:
+                return self.animator.animate(audio, profile_dir=profile_dir), None
+            from imitator.runtime.text_alignment import TranscriptAligner, TranscriptError, animate_with_text
+            if self._aligner is None:
+                self._aligner = TranscriptAligner()
+            try:
+                return animate_with_text(self.animator, self._aligner, audio, text, profile_dir=profile_dir)
+            except TranscriptError as e:
+                raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
         finally:
             self._slots.release()

@@ -7,7 +7,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 ProfileStatus = Literal["generic", "enrolling", "ready", "failed"]
 JobStatus = Literal["queued", "running", "succeeded", "failed"]
-AnimationFormat = Literal["glb", "npz"]
+AnimationFormat = Literal["glb", "npz", "phones"]
 
 
 class ProfileCreate(BaseModel):
@@ -61,6 +61,8 @@ class AnimationOut(BaseModel):
     duration_s: float
     urls: dict[str, str]
     created_at: str
+    text_alignment: Optional[dict] = Field(None, description='with `text`: {"used": true, "phones": N, "score": s} '
+                                           'or {"used": false, "reason": "..."} (then the animation is audio-only)')
 
 
 class Health(BaseModel):

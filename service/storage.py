@@ -81,6 +81,7 @@ class AnimationRecord:
     duration_s: float
     blob_key: str
     created_at: str
+    info: Optional[str] = None      # JSON: what the request did beyond the audio (e.g. the transcript alignment)
 
 
 class MetadataStore(abc.ABC):
@@ -162,8 +163,11 @@ CREATE UNIQUE INDEX IF NOT EXISTS jobs_one_active_per_profile ON jobs(profile_id
 CREATE TABLE IF NOT EXISTS animations (
     id TEXT PRIMARY KEY, owner TEXT NOT NULL, profile_id TEXT, profile_version INTEGER NOT NULL,
     format TEXT NOT NULL, frames INTEGER NOT NULL, fps INTEGER NOT NULL, duration_s REAL NOT NULL,
-    blob_key TEXT NOT NULL, created_at TEXT NOT NULL);
+    blob_key TEXT NOT NULL, created_at TEXT NOT NULL, info TEXT);
 """
+# Columns added after a table first shipped: (table, column, declaration). Databases made before them are
+# upgraded in place when a store opens them.
+_ADDED_COLUMNS = [("animations", "info", "TEXT")]
 
 
 class SQLiteStore(MetadataStore):
@@ -173,6 +177,9 @@ class SQLiteStore(MetadataStore):
         with self._conn() as c:
             c.execute("PRAGMA journal_mode=WAL")
             c.executescript(_SCHEMA)
+            for table, column, decl in _ADDED_COLUMNS:
+                if column not in {r[1] for r in c.execute(f"PRAGMA table_info({table})")}:
+                    c.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
 
     @contextmanager
     def _conn(self) -> Iterator[sqlite3.Connection]:
@@ -324,9 +331,10 @@ class SQLiteStore(MetadataStore):
     # animations
     def create_animation(self, rec: AnimationRecord) -> AnimationRecord:
         with self._tx() as c:
-            c.execute("INSERT INTO animations VALUES (?,?,?,?,?,?,?,?,?,?)",
+            c.execute("INSERT INTO animations (id, owner, profile_id, profile_version, format, frames, fps, duration_s,"
+                      " blob_key, created_at, info) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
                       (rec.id, rec.owner, rec.profile_id, rec.profile_version, rec.format, rec.frames, rec.fps,
-                       rec.duration_s, rec.blob_key, rec.created_at))
+                       rec.duration_s, rec.blob_key, rec.created_at, rec.info))
         return rec
 
     def get_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import time
 from typing import Literal, Optional
 
@@ -16,24 +17,34 @@ from ..validation import SAMPLE_RATE, decode_audio_checked
 
 router = APIRouter(prefix="/v1/animations", tags=["animations"], responses=problem_responses(401))
 
-MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream"}
+MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream", "phones": "application/json"}
+EXTENSIONS = {"glb": "glb", "npz": "npz", "phones": "json"}
+MAX_TEXT_CHARS = 5000
 
 
 def animation_out(a: AnimationRecord) -> AnimationOut:
+    info = json.loads(a.info) if a.info else {}
+    ext = EXTENSIONS[a.format]
     return AnimationOut(id=a.id, profile_id=a.profile_id, profile_version=a.profile_version, format=a.format,
                         frames=a.frames, fps=a.fps, duration_s=a.duration_s,
-                        urls={a.format: f"/v1/animations/{a.id}.{a.format}"}, created_at=a.created_at)
+                        urls={a.format: f"/v1/animations/{a.id}.{ext}"}, created_at=a.created_at,
+                        text_alignment=info.get("text_alignment"))
 
 
 @router.post("", status_code=201, response_model=AnimationOut, summary="Animate speech audio",
              description="`audio`: any format the decoder reads (WAV, FLAC, MP3, OGG, M4A, ...), at most "
                          "MAX_AUDIO_SECONDS. `profile_id`: omit for the shipped generic style. `format`: glb "
-                         "(morph-target animation) or npz (vertices, weights, basis).",
+                         "(morph-target animation), npz (vertices, weights, basis; with `text`, the aligned "
+                         "phones) or phones (JSON words and phones with times). `text`: the transcript, if known "
+                         "(English, up to 5000 characters): it is force-aligned to the audio and every m/b/p "
+                         "closes on its phones; a transcript that does not match the audio is not used (the "
+                         "response's `text_alignment` says so) and the animation is the audio-only one.",
              responses=problem_responses(404, 413, 422, 503))
 def create_animation(response: Response,
                      audio: UploadFile = File(..., description="speech audio"),
                      profile_id: Optional[str] = Form(None, description="profile; omit for the generic style"),
-                     format: Literal["glb", "npz"] = Form("glb"),
+                     format: Literal["glb", "npz", "phones"] = Form("glb"),
+                     text: Optional[str] = Form(None, description="the transcript (optional)"),
                      owner: str = Depends(require_owner), svc: Services = Depends(services)) -> AnimationOut:
     s = svc.settings
     profile_dir, version, pid = None, 0, None
@@ -44,25 +55,34 @@ def create_animation(response: Response,
         pid, version = p.id, p.version
         if p.version_key:
             profile_dir = svc.blobs.local_path(p.version_key)
+    if text is not None and len(text) > MAX_TEXT_CHARS:      # before the audio is decoded
+        raise ProblemError(422, "invalid-text", f"text: the transcript has {len(text)} characters; at most "
+                           f"{MAX_TEXT_CHARS} are accepted", "Unusable transcript")
     samples = decode_audio_checked(_read_upload(audio, s.max_audio_bytes, "audio"), s.max_audio_seconds)
     svc.engine.require_ready()
     t0 = time.perf_counter()
-    anim = svc.engine.animate(samples, profile_dir)
+    anim, alignment = svc.engine.animate(samples, profile_dir, text=text)
     svc.metrics.animation_seconds.observe(time.perf_counter() - t0)
+    used = alignment is not None and alignment.used
     if format == "glb":
         from imitator.runtime.gltf import write_glb
         data = write_glb(anim)
-    else:
+    elif format == "npz":
         from imitator.runtime.npz import write_npz
-        data = write_npz(anim)
+        data = write_npz(anim, phones=alignment.phones if used else None,
+                         phone_times=alignment.phone_times if used else None)
+    else:
+        from imitator.runtime.text_alignment import phones_document
+        data = json.dumps(phones_document(anim, alignment)).encode()
     aid = new_id()
-    key = f"animations/{aid}.{format}"
+    key = f"animations/{aid}.{EXTENSIONS[format]}"
     svc.blobs.put_bytes(key, data)
     frames = int(anim.vertices.shape[0])
     fps = int(getattr(anim, "fps", 30))
     rec = svc.store.create_animation(AnimationRecord(
         id=aid, owner=owner, profile_id=pid, profile_version=version, format=format, frames=frames, fps=fps,
-        duration_s=round(samples.size / SAMPLE_RATE, 4), blob_key=key, created_at=now_iso()))
+        duration_s=round(samples.size / SAMPLE_RATE, 4), blob_key=key, created_at=now_iso(),
+        info=json.dumps({"text_alignment": alignment.summary()}) if alignment is not None else None))
     svc.metrics.animations.labels(format, "profile" if profile_dir else "generic").inc()
     svc.metrics.audio_seconds.inc(samples.size / SAMPLE_RATE)
     response.headers["Location"] = f"/v1/animations/{aid}"
@@ -76,7 +96,7 @@ def _download(animation_id: str, fmt: str, owner: str, svc: Services):
     path = svc.blobs.local_path(a.blob_key)
     if not path.exists():
         raise not_found(f"{fmt} animation")
-    return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=f"animation-{a.id}.{fmt}")
+    return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=f"animation-{a.id}.{EXTENSIONS[fmt]}")
 
 
 @router.get("/{animation_id}.glb", response_class=FileResponse, summary="Download a GLB animation",
@@ -89,6 +109,12 @@ def get_glb(animation_id: str, owner: str = Depends(require_owner), svc: Service
             responses={**problem_responses(404), 200: {"content": {"application/octet-stream": {}}}})
 def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
     return _download(animation_id, "npz", owner, svc)
+
+
+@router.get("/{animation_id}.json", response_class=FileResponse, summary="Download the phones JSON",
+            responses={**problem_responses(404), 200: {"content": {"application/json": {}}}})
+def get_phones(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    return _download(animation_id, "phones", owner, svc)
 
 
 @router.get("/{animation_id}", response_model=AnimationOut, responses=problem_responses(404))
