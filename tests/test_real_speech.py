@@ -64,4 +64,19 @@ def test_shipped_model_floors_on_real_speech():
     assert d["contrast"] <= FLOORS["contrast"], d
 
 
-FLOORS = {"closure_recall": 0.0, "open_vowel_rate": 0.0, "contrast": 1.0}   # set from the shipped model's numbers
+# The shipped model measures 0.900 / 1.000 / 0.020 (benchmarks/results/real_speech.md); floors a little under.
+FLOORS = {"closure_recall": 0.87, "open_vowel_rate": 0.95, "contrast": 0.06}
+# With the correct transcript it measures 1.000 / 1.000 (docs/transcripts.md).
+TEXT_FLOORS = {"closure_recall": 0.97, "open_vowel_rate": 0.95}
+
+
+@pytest.mark.slow
+def test_shipped_model_with_transcripts_floors_on_real_speech():
+    from benchmarks.real_speech import evaluate_text
+    from imitator.assets import default_model_dir
+    t = evaluate_text(default_model_dir(), load_speech_dir(DEV), threads=2)
+    d = t["with_transcript"]
+    assert d["closure_recall"] >= TEXT_FLOORS["closure_recall"], d
+    assert d["open_vowel_rate"] >= TEXT_FLOORS["open_vowel_rate"], d
+    w = t["wrong_transcript"]
+    assert w["refused"] >= 38 and w["refused_and_equal_to_audio_only"] == w["refused"], w
