@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import json
 import multiprocessing as mp
+import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -76,7 +77,7 @@ def _encode(job: tuple) -> tuple[str, str, int]:
     arr = np.stack(feats).astype(np.float16)
     path = Path(out) / speaker / f"{name}.npy"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npy")
+    tmp = path.with_name(f"{name}.{os.getpid()}.tmp.npy")     # two builders of one cache never share a temp file
     np.save(tmp, arr)
     tmp.replace(path)
     return speaker, name, arr.shape[1]
@@ -115,7 +116,7 @@ def build(corpus: Path, variants: int = 3, seed: int = 0, workers: int = 2, thre
         task = bar.add_task("features", total=len(todo))
         for _ in procs.imap_unordered(_encode, todo, chunksize=4):
             bar.advance(task)
-    meta = {**recipe, "corpus": str(corpus), "sequences": sum(1 for _ in out.glob("*/*.npy")),
+    meta = {**recipe, "corpus": str(corpus), "sequences": sum(1 for p in out.glob("*/*.npy") if not p.name.endswith(".tmp.npy")),
             "seconds": round(time.time() - t0, 1), "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     meta_path.write_text(json.dumps(meta, indent=2))
     log(f"feature cache ready: {meta['sequences']} sequences in {meta['seconds']} s")
