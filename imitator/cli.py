@@ -350,13 +350,14 @@ def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of re
     typer.echo((out / f"{name}.md").read_text())
 
 
-OUTPUT_FORMATS = {".glb": "glb", ".npz": "npz", ".json": "phones"}
+OUTPUT_FORMATS = {".glb": "glb", ".npz": "npz", ".json": "phones", ".csv": "livelink"}
 
 
 @app.command()
 def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
-            out: Path = typer.Option(..., "--out", help="Output file: .glb, .npz, or .json (phones and words with times)."),
-            fmt: Optional[str] = typer.Option(None, "--format", help="glb | npz | phones (default: from --out's extension)."),
+            out: Path = typer.Option(..., "--out", help="Output file: .glb, .npz, .json (phones and words with times) or .csv (Live Link Face)."),
+            fmt: Optional[str] = typer.Option(None, "--format", help="glb | npz | phones | arkit | livelink | visemes (default: from --out's extension)."),
+            targets: str = typer.Option("basis", "--targets", help="GLB morph targets: basis (exact) or arkit (the 52 ARKit-named shapes)."),
             profile: Optional[Path] = typer.Option(None, "--profile", help="Exported profile directory (default: the generic style)."),
             text: Optional[str] = typer.Option(None, "--text", help="The transcript: every m/b/p then closes on its aligned phones."),
             text_file: Optional[Path] = typer.Option(None, "--text-file", help="Read the transcript from this UTF-8 file."),
@@ -367,11 +368,12 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
 
     from imitator.runtime.animator import Animator
     from imitator.runtime.audio import AudioError, decode_audio
-    from imitator.runtime.gltf import write_glb
-    from imitator.runtime.npz import write_npz
+    from imitator.runtime.outputs import FORMATS, TARGETS, render
     fmt = fmt or OUTPUT_FORMATS.get(out.suffix.lower())
-    if fmt not in ("glb", "npz", "phones"):
-        raise typer.BadParameter("--out must end in .glb, .npz or .json, or pass --format glb|npz|phones")
+    if fmt not in FORMATS:
+        raise typer.BadParameter(f"--out must end in .glb, .npz, .json or .csv, or pass --format {'|'.join(FORMATS)}")
+    if targets not in TARGETS:
+        raise typer.BadParameter(f"--targets must be one of {', '.join(TARGETS)}")
     if text is not None and text_file is not None:
         raise typer.BadParameter("give --text or --text-file, not both")
     if text_file is not None:
@@ -398,15 +400,7 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
             anim, alignment = animate_with_text(animator, TranscriptAligner(), samples, text, profile_dir=profile)
         except TranscriptError as e:
             raise typer.BadParameter(f"--text: {e}") from None
-    used = alignment is not None and alignment.used
-    if fmt == "glb":
-        data = write_glb(anim)
-    elif fmt == "npz":
-        data = write_npz(anim, phones=alignment.phones if used else None,
-                         phone_times=alignment.phone_times if used else None)
-    else:
-        from imitator.runtime.text_alignment import phones_document
-        data = _json.dumps(phones_document(anim, alignment), indent=1).encode()
+    data = render(fmt, anim, alignment, targets=targets)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(out)

@@ -64,3 +64,78 @@ def rebuild(weights: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """(T,K) weights -> (T,V,3) displacements."""
     K = basis.shape[0]
     return (np.asarray(weights, np.float32) @ np.asarray(basis, np.float32).reshape(K, -1)).reshape(len(weights), -1, 3)
+
+
+# ----------------------------------------------------------------------------- the animation as ARKit weights
+
+OCULUS_VISEMES = ("sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh", "ou")
+# ARPAbet -> Oculus viseme (its documented groups; HH and NG, which it does not list, go with the velars)
+PHONE_VISEME = {
+    "sil": "sil", "P": "PP", "B": "PP", "M": "PP", "F": "FF", "V": "FF", "TH": "TH", "DH": "TH",
+    "T": "DD", "D": "DD", "K": "kk", "G": "kk", "NG": "kk", "HH": "kk", "CH": "CH", "JH": "CH", "SH": "CH",
+    "ZH": "CH", "S": "SS", "Z": "SS", "N": "nn", "L": "nn", "R": "RR", "ER": "RR", "AA": "aa", "AE": "aa",
+    "AH": "aa", "AY": "aa", "AW": "aa", "EH": "E", "EY": "E", "IH": "ih", "IY": "ih", "Y": "ih", "AO": "oh",
+    "OW": "oh", "OY": "oh", "UH": "ou", "UW": "ou", "W": "ou",
+}
+
+
+class ArkitSolver:
+    """ARKit weights for animations of one model: the targets are built per template (12 ms) and cached."""
+
+    def __init__(self, lip_weighted: bool = True, smooth: float = 0.02, cache_size: int = 8):
+        import threading
+        from collections import OrderedDict
+        self.smooth, self.lip_weighted = smooth, lip_weighted
+        self._cache: OrderedDict = OrderedDict()
+        self._size = cache_size
+        self._lock = threading.Lock()        # the service solves in several threads
+
+    def basis(self, template: np.ndarray) -> np.ndarray:
+        from imitator.face.arkit import build_arkit_basis
+        key = np.asarray(template, np.float32).tobytes()
+        with self._lock:
+            hit = self._cache.get(key)
+        if hit is None:
+            hit = build_arkit_basis(template)
+            with self._lock:
+                self._cache[key] = hit
+                while len(self._cache) > self._size:
+                    self._cache.popitem(last=False)
+        return hit
+
+    def weights(self, anim) -> tuple[np.ndarray, np.ndarray]:
+        """(weights (T,52), targets (52,V,3)) rebuilding anim.vertices from anim.template."""
+        from imitator.face.arkit import fit_region
+        B = self.basis(anim.template)
+        _, sw = fit_region(B.shape[1])
+        d = np.asarray(anim.vertices, np.float32) - np.asarray(anim.template, np.float32)[None]
+        return solve_weights(d, B, sw if self.lip_weighted else None, smooth=self.smooth), B
+
+
+def viseme_weights(phone_probs: np.ndarray, phone_names) -> np.ndarray:
+    """(T,15) Oculus viseme probabilities from the audio model's phone probabilities."""
+    cols = np.array([OCULUS_VISEMES.index(PHONE_VISEME.get(p, "sil")) for p in phone_names])
+    out = np.zeros((phone_probs.shape[0], len(OCULUS_VISEMES)), np.float32)
+    np.add.at(out.T, cols, np.asarray(phone_probs, np.float32).T)
+    return out
+
+
+def viseme_segments(weights: np.ndarray, fps: int, min_frames: int = 2) -> list[dict]:
+    """The dominant viseme's segments (for 2-D mouth charts, as Rhubarb gives them); runs shorter than
+    `min_frames` are merged into the previous segment."""
+    ids = np.argmax(weights, axis=1)
+    segs: list[list] = []
+    for t, v in enumerate(ids):
+        if segs and segs[-1][0] == v:
+            segs[-1][2] = t + 1
+        elif segs and segs[-1][2] - segs[-1][1] < min_frames:
+            segs[-1][0], segs[-1][2] = int(v), t + 1
+        else:
+            segs.append([int(v), t, t + 1])
+    merged: list[list] = []
+    for s in segs:
+        if merged and merged[-1][0] == s[0]:
+            merged[-1][2] = s[2]
+        else:
+            merged.append(s)
+    return [{"viseme": OCULUS_VISEMES[v], "start": round(a / fps, 3), "end": round(b / fps, 3)} for v, a, b in merged]

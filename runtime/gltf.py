@@ -5,6 +5,11 @@ targets = `anim.basis` (K,V,3), target names in `mesh.extras.targetNames`, and o
 channel drives the node's `weights` with LINEAR interpolation sampled at `anim.fps`
 (input: times in seconds; output: frames x K scalars). three.js maps this onto
 `morphTargetInfluences`, Blender imports the targets as shape keys.
+
+With `targets="arkit"` the morph targets are the 52 ARKit blendshapes on the template (face/arkit.py),
+named as ARKit names them, and the animation drives their solved weights: a user retargets by name.
+The base mesh and every target carry NORMAL (vertex normals; for targets the normal deltas), so the mask
+renders smooth. The frame rate is in `asset.extras.fps` and the animation's name.
 """
 from __future__ import annotations
 
@@ -21,7 +26,23 @@ from .animation import Animation
 _ALIGN = 4
 
 
-def _static_part(anim: Animation, name: str) -> tuple[dict, bytes]:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,3) or (N,V,3) -> area-weighted unit vertex normals (zero for vertices in no face)."""
+    v = np.asarray(vertices, np.float64)
+    single = v.ndim == 2
+    v = v[None] if single else v
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    n = np.zeros_like(v)
+    if f.size:
+        fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])      # (N,F,3), |.| = 2 area
+        for k in range(3):
+            np.add.at(n, (slice(None), f[:, k]), fn)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    out = np.where(norm > 0, n / np.maximum(norm, 1e-30), 0.0).astype(np.float32)
+    return out[0] if single else out
+
+
+def _static_part(anim: Animation, name: str, target_names: list[str] | None = None) -> tuple[dict, bytes]:
     """The clip-independent part of the GLB (mesh, morph targets, material, scene), built with pygltflib:
     (glTF JSON as a dict, binary blob padded to 4 bytes)."""
     base = np.ascontiguousarray(anim.base, np.float32)
@@ -62,21 +83,30 @@ def _static_part(anim: Animation, name: str) -> tuple[dict, bytes]:
     pv = add_view(base, g.ARRAY_BUFFER)
     pa = add_accessor(bufferView=pv, componentType=g.FLOAT, count=V, type=g.VEC3,
                       min=[float(x) for x in base.min(axis=0)], max=[float(x) for x in base.max(axis=0)])
+    base_n = vertex_normals(base, faces)
+    nv = add_view(base_n, g.ARRAY_BUFFER)
+    na = add_accessor(bufferView=nv, componentType=g.FLOAT, count=V, type=g.VEC3)
     tv = add_view(basis, g.ARRAY_BUFFER, stride=12)  # shared by K accessors -> stride required
     tmin, tmax = basis.min(axis=1), basis.max(axis=1)  # (K,3)
+    # each target's normal delta: the normals of base + target (at weight 1) minus the base's
+    dn = np.ascontiguousarray(vertex_normals(base[None] + basis, faces) - base_n[None], np.float32) if K else basis
+    dv = add_view(dn, g.ARRAY_BUFFER, stride=12)
     targets = []
     for k in range(K):
         a = add_accessor(bufferView=tv, byteOffset=k * V * 12, componentType=g.FLOAT, count=V, type=g.VEC3,
                          min=[float(x) for x in tmin[k]], max=[float(x) for x in tmax[k]])
-        targets.append({"POSITION": a})
+        b = add_accessor(bufferView=dv, byteOffset=k * V * 12, componentType=g.FLOAT, count=V, type=g.VEC3)
+        targets.append({"POSITION": a, "NORMAL": b})
     while len(blob) % _ALIGN:
         blob.append(0)
 
-    names = [f"basis_{k:02d}" for k in range(K)]
+    names = list(target_names) if target_names is not None else [f"basis_{k:02d}" for k in range(K)]
+    if len(names) != K:
+        raise ValueError(f"{len(names)} target names for {K} morph targets")
     material = g.Material(name="skin", doubleSided=True,
                           pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorFactor=[0.8, 0.62, 0.55, 1.0],
                                                                       metallicFactor=0.0, roughnessFactor=0.7))
-    prim = g.Primitive(attributes=g.Attributes(POSITION=pa), indices=ia, material=0, mode=g.TRIANGLES,
+    prim = g.Primitive(attributes=g.Attributes(POSITION=pa, NORMAL=na), indices=ia, material=0, mode=g.TRIANGLES,
                        targets=targets)
     mesh = g.Mesh(name=name, primitives=[prim], weights=[0.0] * K, extras={"targetNames": names})
     gltf = g.GLTF2(
@@ -99,14 +129,14 @@ _STATIC_CACHE_SIZE = 16
 _STATIC_LOCK = threading.Lock()
 
 
-def _cached_static(anim: Animation, name: str) -> tuple[dict, bytes]:
-    key = (id(anim.base), id(anim.basis), id(anim.faces), name)
+def _cached_static(anim: Animation, name: str, target_names: list[str] | None = None) -> tuple[dict, bytes]:
+    key = (id(anim.base), id(anim.basis), id(anim.faces), name, tuple(target_names or ()))
     with _STATIC_LOCK:
         hit = _STATIC_CACHE.get(key)
         if hit is not None and hit[0] is anim.base and hit[1] is anim.basis and hit[2] is anim.faces:
             _STATIC_CACHE.move_to_end(key)
             return hit[3], hit[4]
-    doc, blob = _static_part(anim, name)
+    doc, blob = _static_part(anim, name, target_names)
     with _STATIC_LOCK:
         _STATIC_CACHE[key] = (anim.base, anim.basis, anim.faces, doc, blob)
         while len(_STATIC_CACHE) > _STATIC_CACHE_SIZE:
@@ -114,10 +144,23 @@ def _cached_static(anim: Animation, name: str) -> tuple[dict, bytes]:
     return doc, blob
 
 
-def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
+def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basis", arkit=None) -> bytes:
     """GLB bytes: the static mesh part (pygltflib, cached per base/basis/faces) plus this clip's
-    `weights` animation (LINEAR, times in seconds)."""
-    doc, static_blob = _cached_static(anim, name)
+    `weights` animation (LINEAR, times in seconds). targets="arkit": `arkit` = (weights (T,52), targets
+    (52,V,3)) from runtime.blendshapes.ArkitSolver, on the template as the base mesh."""
+    names = None
+    if targets == "arkit":
+        from dataclasses import replace
+
+        from imitator.face.arkit import ARKIT_NAMES
+        if arkit is None:
+            raise ValueError('targets="arkit" needs arkit=(weights, targets)')
+        w, B = arkit
+        anim = replace(anim, weights=np.asarray(w, np.float32), basis=B, base=anim.template)
+        names = list(ARKIT_NAMES)
+    elif targets != "basis":
+        raise ValueError(f"targets must be 'basis' or 'arkit', not {targets!r}")
+    doc, static_blob = _cached_static(anim, name, names)
     weights = np.ascontiguousarray(anim.weights, np.float32)
     K = len(doc["meshes"][0]["primitives"][0].get("targets", []))
     T = int(weights.shape[0])
@@ -127,6 +170,8 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
     doc["bufferViews"] = list(doc["bufferViews"])
     doc["accessors"] = list(doc["accessors"])
     doc["extras"] = {"fps": int(anim.fps), "frames": T, "units": "metres"}
+    doc["asset"] = {**doc.get("asset", {}), "extras": {"fps": int(anim.fps), "frames": T,
+                                                       "targets": "arkit" if names else "basis"}}
     parts = [static_blob]
     offset = len(static_blob)
     if T > 0 and K > 0:
@@ -139,7 +184,7 @@ def write_glb(anim: Animation, name: str = "imitator_face") -> bytes:
         doc["accessors"] += [{"bufferView": nv, "componentType": g.FLOAT, "count": T, "type": g.SCALAR,
                               "min": [float(times[0])], "max": [float(times[-1])]},
                              {"bufferView": nv + 1, "componentType": g.FLOAT, "count": T * K, "type": g.SCALAR}]
-        doc["animations"] = [{"name": "speech",
+        doc["animations"] = [{"name": f"speech@{int(anim.fps)}fps",
                               "samplers": [{"input": na, "output": na + 1, "interpolation": "LINEAR"}],
                               "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
         parts += [tb, wb]

@@ -28,6 +28,8 @@ class Engine:
         self.error: Optional[str] = None
         self._slots = threading.BoundedSemaphore(max_concurrent)
         self._aligner = None          # the transcript aligner (pocketsphinx), made on first use
+        from imitator.runtime.blendshapes import ArkitSolver
+        self.arkit_solver = ArkitSolver()   # caches the ARKit targets per template
 
     @property
     def ready(self) -> bool:

@@ -7,7 +7,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 ProfileStatus = Literal["generic", "enrolling", "ready", "failed"]
 JobStatus = Literal["queued", "running", "succeeded", "failed"]
-AnimationFormat = Literal["glb", "npz", "phones"]
+AnimationFormat = Literal["glb", "npz", "phones", "arkit", "livelink", "visemes"]
 
 
 class ProfileCreate(BaseModel):

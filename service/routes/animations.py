@@ -17,8 +17,8 @@ from ..validation import SAMPLE_RATE, decode_audio_checked
 
 router = APIRouter(prefix="/v1/animations", tags=["animations"], responses=problem_responses(401))
 
-MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream", "phones": "application/json"}
-EXTENSIONS = {"glb": "glb", "npz": "npz", "phones": "json"}
+from imitator.runtime.outputs import EXTENSIONS, MEDIA_TYPES  # noqa: E402  (numpy only)
+
 MAX_TEXT_CHARS = 5000
 
 
@@ -34,8 +34,11 @@ def animation_out(a: AnimationRecord) -> AnimationOut:
 @router.post("", status_code=201, response_model=AnimationOut, summary="Animate speech audio",
              description="`audio`: any format the decoder reads (WAV, FLAC, MP3, OGG, M4A, ...), at most "
                          "MAX_AUDIO_SECONDS. `profile_id`: omit for the shipped generic style. `format`: glb "
-                         "(morph-target animation), npz (vertices, weights, basis; with `text`, the aligned "
-                         "phones) or phones (JSON words and phones with times). `text`: the transcript, if known "
+                         "(morph-target animation; `targets=arkit` for the 52 ARKit-named shapes instead of the "
+                         "exact basis), npz (vertices, weights, basis, ARKit weights; with `text`, the aligned "
+                         "phones), phones (JSON words and phones with times), arkit (JSON ARKit-52 weights per "
+                         "frame), livelink (Live Link Face CSV) or visemes (15 Oculus visemes per frame and "
+                         "segments). `text`: the transcript, if known "
                          "(English, up to 5000 characters): it is force-aligned to the audio and every m/b/p "
                          "closes on its phones; a transcript that does not match the audio is not used (the "
                          "response's `text_alignment` says so) and the animation is the audio-only one.",
@@ -43,7 +46,8 @@ def animation_out(a: AnimationRecord) -> AnimationOut:
 def create_animation(response: Response,
                      audio: UploadFile = File(..., description="speech audio"),
                      profile_id: Optional[str] = Form(None, description="profile; omit for the generic style"),
-                     format: Literal["glb", "npz", "phones"] = Form("glb"),
+                     format: Literal["glb", "npz", "phones", "arkit", "livelink", "visemes"] = Form("glb"),
+                     targets: Literal["basis", "arkit"] = Form("basis", description="glb morph targets"),
                      text: Optional[str] = Form(None, description="the transcript (optional)"),
                      owner: str = Depends(require_owner), svc: Services = Depends(services)) -> AnimationOut:
     s = svc.settings
@@ -63,17 +67,8 @@ def create_animation(response: Response,
     t0 = time.perf_counter()
     anim, alignment = svc.engine.animate(samples, profile_dir, text=text)
     svc.metrics.animation_seconds.observe(time.perf_counter() - t0)
-    used = alignment is not None and alignment.used
-    if format == "glb":
-        from imitator.runtime.gltf import write_glb
-        data = write_glb(anim)
-    elif format == "npz":
-        from imitator.runtime.npz import write_npz
-        data = write_npz(anim, phones=alignment.phones if used else None,
-                         phone_times=alignment.phone_times if used else None)
-    else:
-        from imitator.runtime.text_alignment import phones_document
-        data = json.dumps(phones_document(anim, alignment)).encode()
+    from imitator.runtime.outputs import render
+    data = render(format, anim, alignment, svc.engine.arkit_solver, targets)
     aid = new_id()
     key = f"animations/{aid}.{EXTENSIONS[format]}"
     svc.blobs.put_bytes(key, data)
@@ -111,10 +106,17 @@ def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Service
     return _download(animation_id, "npz", owner, svc)
 
 
-@router.get("/{animation_id}.json", response_class=FileResponse, summary="Download the phones JSON",
+@router.get("/{animation_id}.json", response_class=FileResponse, summary="Download a JSON animation (phones, arkit, visemes)",
             responses={**problem_responses(404), 200: {"content": {"application/json": {}}}})
-def get_phones(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
-    return _download(animation_id, "phones", owner, svc)
+def get_json(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    a = svc.store.get_animation(owner, animation_id)
+    return _download(animation_id, a.format if a is not None and EXTENSIONS[a.format] == "json" else "json", owner, svc)
+
+
+@router.get("/{animation_id}.csv", response_class=FileResponse, summary="Download a Live Link Face CSV",
+            responses={**problem_responses(404), 200: {"content": {"text/csv": {}}}})
+def get_csv(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    return _download(animation_id, "livelink", owner, svc)
 
 
 @router.get("/{animation_id}", response_model=AnimationOut, responses=problem_responses(404))

@@ -1,0 +1,50 @@
+"""Every output format of an animation, from one place (the CLI and the service both call `render`).
+
+    glb       binary glTF: morph targets = our exact basis (default) or, targets="arkit", the 52 ARKit shapes
+    npz       arrays: vertices, weights, basis, ..., the ARKit weights, and (with a used transcript) phones
+    phones    JSON words and phones with times (transcript, else the audio model's phones)
+    arkit     JSON: the 52 ARKit names in Apple's order, fps, frames x 52 weights, timecodes
+    livelink  Live Link Face CSV
+    visemes   JSON: 15 Oculus visemes per frame and the dominant viseme's segments
+"""
+from __future__ import annotations
+
+import json
+
+FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes")
+EXTENSIONS = {"glb": "glb", "npz": "npz", "phones": "json", "arkit": "json", "livelink": "csv", "visemes": "json"}
+MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream", "phones": "application/json",
+               "arkit": "application/json", "livelink": "text/csv", "visemes": "application/json"}
+TARGETS = ("basis", "arkit")
+
+
+def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") -> bytes:
+    """The animation in `fmt`. `alignment`: a runtime.text_alignment.TextAlignment (or None); `solver`: a
+    runtime.blendshapes.ArkitSolver (made here when None; reuse one to cache its targets)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    if targets not in TARGETS:
+        raise ValueError(f"targets must be one of {', '.join(TARGETS)}")
+    used = alignment is not None and alignment.used
+    needs_arkit = fmt in ("npz", "arkit", "livelink") or (fmt == "glb" and targets == "arkit")
+    arkit = None
+    if needs_arkit:
+        from .blendshapes import ArkitSolver
+        arkit = (solver or ArkitSolver()).weights(anim)
+    if fmt == "glb":
+        from .gltf import write_glb
+        return write_glb(anim, targets=targets, arkit=arkit)
+    if fmt == "npz":
+        from .npz import write_npz
+        return write_npz(anim, phones=alignment.phones if used else None,
+                         phone_times=alignment.phone_times if used else None, arkit=arkit[0])
+    if fmt == "phones":
+        from .text_alignment import phones_document
+        return json.dumps(phones_document(anim, alignment)).encode()
+    from . import formats
+    if fmt == "arkit":
+        return formats.to_json_bytes(formats.arkit_document(arkit[0], anim.fps))
+    if fmt == "livelink":
+        return formats.livelink_csv(arkit[0], anim.fps).encode()
+    return formats.to_json_bytes(formats.visemes_document(anim, alignment.phones if used else None,
+                                                          alignment.phone_times if used else None))
