@@ -3,7 +3,7 @@
 # The API process never imports torch; torch (CPU build) is installed for the enrolment worker
 # subprocesses (`python -m imitator.service.worker`) that the API starts inside this same container.
 
-# --- three.js for the web page at / (service/webui.py serves node_modules/three; no CDN) -----------
+# --- three.js for the web page at / and Swagger UI for /docs (service/webui.py serves them from node_modules; no CDN) -----------
 FROM node:20-bookworm-slim AS web
 WORKDIR /app
 COPY package.json package-lock.json ./

@@ -326,6 +326,17 @@ def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers 
     print((out / "quality.md").read_text())
 
 
+@app.command("bench-arkit")
+def bench_arkit(model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
+                corpus: Optional[Path] = typer.Option(Path("data/corpus"), help="Corpus whose test speakers are animated (skipped if missing)."),
+                speech_dir: Optional[Path] = typer.Option(Path("tests/data/real_speech_dev"), "--speech", help="Real clips with phones (skipped if missing)."),
+                out: Path = typer.Option(Path("benchmarks/results"), help="Where arkit.json/.md go.")):
+    """ARKit-52 weights: reconstruction error of the lips, closures kept, solve time (300 s under 1 s)."""
+    res = _benchmark("arkit").run(model_dir, corpus if corpus and corpus.exists() else None,
+                                  speech_dir if speech_dir and speech_dir.exists() else None, out_dir=out, log=typer.echo)
+    typer.echo(_benchmark("arkit").markdown(res))
+
+
 @app.command("evaluate-speech")
 def evaluate_speech(speech_dir: Path = typer.Argument(..., help="Directory of real clips: X.wav + X.json phones (e.g. ../shared/real-speech-dev)."),
                     model: Optional[list[str]] = typer.Option(None, "--model", help="LABEL=DIR or DIR of an exported model; repeatable (default: the shipped model)."),

@@ -56,7 +56,9 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
         finally:
             dispatcher.stop()
 
-    app = FastAPI(title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan)
+    # /docs is served from npm's swagger-ui-dist (service/webui.py), not FastAPI's CDN default
+    app = FastAPI(title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.keyring = keyring
     app.state.services = Services(settings, store, blobs, engine, dispatcher, metrics)

@@ -89,3 +89,20 @@ def _small_video() -> bytes:
     t = np.arange(56000) / 16000
     return write_video((np.full((64, 64, 3), 120, np.uint8) for _ in range(105)),
                        (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))
+
+
+@pytest.mark.browser
+def test_api_docs_work_offline(tmp_path):
+    """/docs renders Swagger UI from npm's swagger-ui-dist with every non-local request blocked."""
+    from support.service import make_fake_model_dir
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
+    with running_server(s) as url:
+        with httpx.Client(base_url=url) as c:
+            html = c.get("/docs").text
+            assert "/vendor/swagger/swagger-ui-bundle.js" in html and "cdn" not in html.lower()
+        r = subprocess.run(["node", str(REPO / "tests" / "docs_offline.mjs"), url, CHROMIUM],
+                           capture_output=True, text=True, timeout=120, cwd=str(REPO))
+    res = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1])
+    assert res["error"] is None, res
+    assert res["external"] == [], res["external"]
+    assert res["title"].startswith("Imitator") and res["operations"] >= 10, res
