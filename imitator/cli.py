@@ -411,7 +411,11 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
             anim, alignment = animate_with_text(animator, TranscriptAligner(), samples, text, profile_dir=profile)
         except TranscriptError as e:
             raise typer.BadParameter(f"--text: {e}") from None
-    data = render(fmt, anim, alignment, targets=targets)
+    from imitator.runtime.outputs import FormatUnavailable
+    try:
+        data = render(fmt, anim, alignment, targets=targets)
+    except FormatUnavailable as e:
+        raise typer.BadParameter(str(e)) from None
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(out)

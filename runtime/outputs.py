@@ -18,6 +18,16 @@ MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream", "p
 TARGETS = ("basis", "arkit")
 
 
+class FormatUnavailable(ValueError):
+    """This model cannot give that format (e.g. ARKit targets need the MediaPipe face mesh)."""
+
+
+def arkit_available(anim) -> bool:
+    """The ARKit targets are built on the 468-vertex MediaPipe mesh (face/arkit.py)."""
+    from imitator.face import mediapipe_mesh as mm
+    return anim.vertices.shape[1] == mm.NUM_VERTICES
+
+
 def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") -> bytes:
     """The animation in `fmt`. `alignment`: a runtime.text_alignment.TextAlignment (or None); `solver`: a
     runtime.blendshapes.ArkitSolver (made here when None; reuse one to cache its targets)."""
@@ -26,9 +36,12 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
     if targets not in TARGETS:
         raise ValueError(f"targets must be one of {', '.join(TARGETS)}")
     used = alignment is not None and alignment.used
-    needs_arkit = fmt in ("npz", "arkit", "livelink") or (fmt == "glb" and targets == "arkit")
+    needs_arkit = fmt in ("arkit", "livelink") or (fmt == "glb" and targets == "arkit")
+    if needs_arkit and not arkit_available(anim):
+        raise FormatUnavailable(f"ARKit output needs the 468-vertex MediaPipe face mesh; this model's topology has "
+                                f"{anim.vertices.shape[1]} vertices (use format=glb, npz, phones or visemes)")
     arkit = None
-    if needs_arkit:
+    if needs_arkit or (fmt == "npz" and arkit_available(anim)):
         from .blendshapes import ArkitSolver
         arkit = (solver or ArkitSolver()).weights(anim)
     if fmt == "glb":
@@ -37,7 +50,8 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
     if fmt == "npz":
         from .npz import write_npz
         return write_npz(anim, phones=alignment.phones if used else None,
-                         phone_times=alignment.phone_times if used else None, arkit=arkit[0])
+                         phone_times=alignment.phone_times if used else None,
+                         arkit=arkit[0] if arkit is not None else None)
     if fmt == "phones":
         from .text_alignment import phones_document
         return json.dumps(phones_document(anim, alignment)).encode()
@@ -46,5 +60,8 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
         return formats.to_json_bytes(formats.arkit_document(arkit[0], anim.fps))
     if fmt == "livelink":
         return formats.livelink_csv(arkit[0], anim.fps).encode()
-    return formats.to_json_bytes(formats.visemes_document(anim, alignment.phones if used else None,
-                                                          alignment.phone_times if used else None))
+    try:
+        return formats.to_json_bytes(formats.visemes_document(anim, alignment.phones if used else None,
+                                                              alignment.phone_times if used else None))
+    except ValueError as e:
+        raise FormatUnavailable(str(e)) from None

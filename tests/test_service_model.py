@@ -55,6 +55,11 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         assert glb.headers["content-type"] == "model/gltf-binary"
         assert c.get(f"/v1/animations/{a['id']}.npz", headers=auth()).status_code == 404
         assert c.get(a["urls"]["glb"], headers=auth(KEY_B)).status_code == 404
+        # ARKit needs the MediaPipe mesh: this tiny model has 30 vertices -> a clear 422, nothing stored
+        for fmt, extra in (("arkit", {}), ("livelink", {}), ("glb", {"targets": "arkit"})):
+            r = animate(c, speech, format=fmt, **extra)
+            assert r.status_code == 422 and r.json()["type"].endswith("format-unavailable"), r.text
+            assert "468-vertex MediaPipe" in r.json()["detail"]
         # NPZ
         r = animate(c, speech, format="npz")
         assert r.status_code == 201, r.text

@@ -67,8 +67,11 @@ def create_animation(response: Response,
     t0 = time.perf_counter()
     anim, alignment = svc.engine.animate(samples, profile_dir, text=text)
     svc.metrics.animation_seconds.observe(time.perf_counter() - t0)
-    from imitator.runtime.outputs import render
-    data = render(format, anim, alignment, svc.engine.arkit_solver, targets)
+    from imitator.runtime.outputs import FormatUnavailable, render
+    try:
+        data = render(format, anim, alignment, svc.engine.arkit_solver, targets)
+    except FormatUnavailable as e:
+        raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model")
     aid = new_id()
     key = f"animations/{aid}.{EXTENSIONS[format]}"
     svc.blobs.put_bytes(key, data)
