@@ -187,7 +187,8 @@ def adapt(model: Path = typer.Option(..., "--model", help="Trained run directory
           threads: int = typer.Option(_default(AdaptConfig, "threads"), help="torch.set_num_threads."),
           stage1_steps: int = typer.Option(_default(AdaptConfig, "stage1_steps"), help="Style-only steps."),
           stage2_steps: int = typer.Option(_default(AdaptConfig, "stage2_steps"), help="Style + basis steps.")):
-    """Two-stage style adaptation from reference clips: writes style.npy, basis.npz, template.npy, profile.json."""
+    """Two-stage style adaptation from reference clips: writes the profile (style, basis, template,
+    profile.json) and its ONNX motion decoder, so `imitator animate --profile OUT` uses it directly."""
     import json as _json
 
     from rich.progress import Progress
@@ -201,6 +202,9 @@ def adapt(model: Path = typer.Option(..., "--model", help="Trained run directory
         def cb(stage: str, frac: float):
             bar.update(task, description=stage, completed=frac)
         adapt_profile(model, clips, out, progress=cb, config=cfg)
+        bar.update(task, description="exporting", completed=1.0)
+        from imitator.export.profile import export_profile
+        export_profile(model, out)
     info = _json.loads((out / "profile.json").read_text())
     typer.echo(f"profile written to {out}: {info['n_clips']} clips, {info['seconds']:.1f} s; "
                f"holdout loss generic {info['losses']['generic']['holdout']:.4f} -> "

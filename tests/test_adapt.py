@@ -107,6 +107,14 @@ def test_cli_adapt(run, tmp_path):
     assert res.exit_code == 0, res.output
     info = json.loads((tmp_path / "prof" / "profile.json").read_text())
     assert info["n_clips"] == 2
+    # the profile is usable at once: `imitator animate --profile` needs no separate export step
+    assert (tmp_path / "prof" / "motion_decoder.onnx").exists() and info["model_version"]
+    from imitator.export.model import export_model
+    model_dir = export_model(run_dir, tmp_path / "model", progress=lambda *a: None)
+    res = CliRunner().invoke(app, ["animate", str(refs[0].with_suffix(".wav")), "--out", str(tmp_path / "a.glb"),
+                                   "--model", str(model_dir), "--profile", str(tmp_path / "prof")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "a.glb").read_bytes()[:4] == b"glTF"
 
 
 def test_reference_closures_are_the_low_local_minima_of_the_lip_gap():
