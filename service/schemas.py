@@ -19,11 +19,13 @@ class ProfileOut(BaseModel):
     id: str
     name: str
     status: ProfileStatus = Field(description="generic: never enrolled (generic style); enrolling: a job is "
-                                  "queued or running; ready: an enrolment succeeded; failed: the latest "
-                                  "enrolment failed (the previous version, or the generic style, keeps serving)")
+                                  "queued or running; ready: an enrolment succeeded and its version serves (a "
+                                  "later failed attempt shows in last_enrolment); failed: no enrolment has "
+                                  "succeeded yet and the latest failed (the generic style serves)")
     version: int = Field(description="serving version; 0 = generic style")
     created_at: str
     updated_at: str
+    last_enrolment: Optional[dict] = Field(None, description="the latest enrolment job: {job_id, status, error}")
 
 
 class ProfileList(BaseModel):

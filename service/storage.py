@@ -100,6 +100,8 @@ class MetadataStore(abc.ABC):
     def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> Optional[JobRecord]:
         """Queue a job and mark the profile enrolling in one transaction; None if one is already active."""
     @abc.abstractmethod
+    def latest_jobs(self, profile_ids: list[str]) -> dict[str, "JobRecord"]: ...
+    @abc.abstractmethod
     def get_job(self, job_id: str, owner: Optional[str] = None) -> Optional[JobRecord]: ...
     @abc.abstractmethod
     def claim_next_job(self) -> Optional[JobRecord]:
@@ -308,8 +310,20 @@ class SQLiteStore(MetadataStore):
 
     @staticmethod
     def _profile_after_failure(c: sqlite3.Connection, profile_id: str, t: str) -> None:
-        # The previous version (if any) keeps serving; status says the latest enrolment failed.
-        c.execute("UPDATE profiles SET status='failed', updated_at=? WHERE id=?", (t, profile_id))
+        # A profile that has a version stays 'ready' and keeps serving it (the failed attempt shows in its
+        # last_enrolment); one that never had a version is 'failed' (it serves the generic style).
+        c.execute("UPDATE profiles SET status=CASE WHEN version > 0 THEN 'ready' ELSE 'failed' END, updated_at=? "
+                  "WHERE id=?", (t, profile_id))
+
+    def latest_jobs(self, profile_ids: list[str]) -> dict[str, JobRecord]:
+        """The most recent enrolment job of each profile (for its last_enrolment)."""
+        if not profile_ids:
+            return {}
+        marks = ",".join("?" * len(profile_ids))
+        with self._conn() as c:
+            rows = c.execute(f"SELECT * FROM jobs WHERE profile_id IN ({marks}) ORDER BY created_at, id",
+                             list(profile_ids)).fetchall()
+        return {r["profile_id"]: JobRecord(**dict(r)) for r in rows}
 
     def fail_running_jobs(self, error: str) -> list[str]:
         t = now_iso()

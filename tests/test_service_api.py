@@ -381,7 +381,8 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
             time.sleep(0.2)
         assert j["status"] == "failed" and "too static" in j["error"], j
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
-        assert p["status"] == "failed" and p["version"] == 0
+        assert p["status"] == "failed" and p["version"] == 0          # never enrolled: failed, generic style serves
+        assert p["last_enrolment"]["status"] == "failed" and "too static" in p["last_enrolment"]["error"]
         assert job_blobs(s) == []         # the user's clip/speech is not kept
         assert "imitator_jobs_finished_total" in c.get("/metrics").text
 

@@ -96,7 +96,11 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         j, _ = wait_job(c, r.json()["job_id"])
         assert j["status"] == "failed"
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
-        assert p["status"] == "failed" and p["version"] == 1
+        # a ready profile stays ready and serving; the failed attempt shows in last_enrolment
+        assert p["status"] == "ready" and p["version"] == 1
+        assert p["last_enrolment"] == {"job_id": j["id"], "status": "failed", "error": j["error"]}
+        listed = c.get("/v1/profiles", headers=auth()).json()["profiles"]
+        assert [x["last_enrolment"]["status"] for x in listed if x["id"] == pid] == ["failed"]
         r = animate(c, wav_bytes(speech_like(2.0)), profile_id=pid, format="npz")
         assert r.status_code == 201 and r.json()["profile_version"] == 1
         with np.load(io.BytesIO(c.get(r.json()["urls"]["npz"], headers=auth()).content), allow_pickle=False) as z:

@@ -17,9 +17,10 @@ from ..validation import decode_audio_checked, load_clip, match_clip_and_audio
 router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_responses(401, 422))
 
 
-def profile_out(p: ProfileRecord) -> ProfileOut:
+def profile_out(p: ProfileRecord, job=None) -> ProfileOut:
+    last = None if job is None else {"job_id": job.id, "status": job.status, "error": job.error}
     return ProfileOut(id=p.id, name=p.name, status=p.status, version=p.version,
-                      created_at=p.created_at, updated_at=p.updated_at)
+                      created_at=p.created_at, updated_at=p.updated_at, last_enrolment=last)
 
 
 @router.post("", status_code=201, response_model=ProfileOut, summary="Create a profile (generic style until enrolled)")
@@ -27,12 +28,14 @@ def create_profile(body: ProfileCreate, response: Response, owner: str = Depends
                    svc: Services = Depends(services)) -> ProfileOut:
     p = svc.store.create_profile(owner, body.name.strip())
     response.headers["Location"] = f"/v1/profiles/{p.id}"
-    return profile_out(p)
+    return profile_out(p, svc.store.latest_jobs([p.id]).get(p.id))
 
 
 @router.get("", response_model=ProfileList, summary="List your profiles")
 def list_profiles(owner: str = Depends(require_owner), svc: Services = Depends(services)) -> ProfileList:
-    return ProfileList(profiles=[profile_out(p) for p in svc.store.list_profiles(owner)])
+    profiles = svc.store.list_profiles(owner)
+    jobs = svc.store.latest_jobs([p.id for p in profiles])
+    return ProfileList(profiles=[profile_out(p, jobs.get(p.id)) for p in profiles])
 
 
 @router.get("/{profile_id}", response_model=ProfileOut, responses=problem_responses(404))
@@ -40,7 +43,7 @@ def get_profile(profile_id: str, owner: str = Depends(require_owner), svc: Servi
     p = svc.store.get_profile(owner, profile_id)
     if p is None:
         raise not_found("profile")
-    return profile_out(p)
+    return profile_out(p, svc.store.latest_jobs([p.id]).get(p.id))
 
 
 @router.delete("/{profile_id}", status_code=204, response_class=Response, responses=problem_responses(404))
