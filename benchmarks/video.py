@@ -175,7 +175,7 @@ def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
         t1 = time.perf_counter()
         out = tmp / "profile"
         out.mkdir()
-        worker.adapt_and_export(run, model_dir or run, verts, audio, tpl, out, lambda s, f: None,
+        worker.adapt_and_export(run, model_dir or run, [worker.EnrolmentClip(verts, audio, tpl)], out, lambda s, f: None,
                                 adapt_config=adapt_config)
         stages["adapt_export_s"] = time.perf_counter() - t1
         if model_dir is not None:

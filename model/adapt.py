@@ -78,13 +78,50 @@ def _inner_lip_pair(run_dir: Path):
     from imitator.face.topology import Topology
     topo = run_dir / "topology.npz"
     if not topo.exists():
-        raise ValueError(f"{run_dir} has no topology.npz; the adaptation lip term needs the inner-lip pair")
+        raise ValueError(f"{run_dir} has no topology.npz; the adaptation lip term and the template sealing "
+                         "need the inner-lip pair (AdaptConfig w_lip=0, seal_template=False go without)")
     return Topology.load(topo).inner_lip_pair
 
 
 def estimate_template(vertices: np.ndarray) -> np.ndarray:
     """Neutral-face estimate when none is given: per-vertex median over frames."""
     return np.median(np.asarray(vertices, np.float32), axis=0).astype(np.float32)
+
+
+def seal_template(template: np.ndarray, inner_lip_pair) -> tuple[np.ndarray, dict]:
+    """The profile's neutral face with closed, relaxed lips: the rig neutralisation that made the
+    default template (face/build_template.neutralise: smile off, corners relaxed, jaw and lips
+    closed to a ~0.4 mm inner gap), applied to the estimated or given neutral. A tracked neutral of
+    a smiling person keeps its lips apart; animations add displacements to this template, so an
+    unsealed one would never close at m/b/p. Only for the MediaPipe mesh the rig is built on;
+    other topologies keep their template."""
+    from imitator.face import mediapipe_mesh as mm
+    tpl = np.asarray(template, np.float32)
+    gap_before = float(np.linalg.norm(tpl[inner_lip_pair[0]] - tpl[inner_lip_pair[1]]) * 1000)
+    if tpl.shape[0] != mm.NUM_VERTICES:
+        return tpl, {"sealed": False, "reason": f"the rig is for the {mm.NUM_VERTICES}-vertex mesh",
+                     "inner_gap_mm": round(gap_before, 3)}
+    from imitator.face.build_template import neutralise
+    sealed = neutralise(tpl)
+    gap_after = float(np.linalg.norm(sealed[inner_lip_pair[0]] - sealed[inner_lip_pair[1]]) * 1000)
+    moved = float(np.abs(sealed - tpl).max() * 1000)
+    return sealed, {"sealed": True, "inner_gap_mm_before": round(gap_before, 3),
+                    "inner_gap_mm_after": round(gap_after, 3), "max_vertex_shift_mm": round(moved, 3)}
+
+
+def split_long_clip(clip: ReferenceClip, fps: int, sample_rate: int, rule=None) -> list[ReferenceClip]:
+    """One long clip -> sentence-sized clips cut at its pauses (model/split.py); the template is shared."""
+    from imitator.model.split import SplitRule, pause_centres, split_frames, split_points
+    rule = rule or SplitRule()
+    T = int(np.asarray(clip.vertices).shape[0])
+    cuts = split_points(T / fps, pause_centres(clip.audio, sample_rate, rule), rule)
+    if not cuts:
+        return [clip]
+    pieces = []
+    for a, b in split_frames(T, fps, cuts):
+        s0, s1 = int(round(a / fps * sample_rate)), int(round(b / fps * sample_rate))
+        pieces.append(ReferenceClip(vertices=clip.vertices[a:b], audio=clip.audio[s0:s1], template=clip.template))
+    return pieces
 
 
 def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float = 1.5) -> np.ndarray:
@@ -96,6 +133,19 @@ def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float =
     gap = lip_distance(np.asarray(vertices), tuple(int(i) for i in inner_lip_pair)) * 1000.0
     window_min = np.lib.stride_tricks.sliding_window_view(np.pad(gap, 2, mode="edge"), 5).min(axis=1)
     return np.flatnonzero((gap <= window_min) & (gap <= max_gap_mm))
+
+
+def enrolment_gain(generic_holdout: float, profile_holdout: float, holdout: str, adapted: bool) -> dict:
+    """What the user gets from the enrolment, on the references' held-out part (the adaptation loss)."""
+    change = (profile_holdout - generic_holdout) / generic_holdout if generic_holdout > 0 else 0.0
+    out = {"holdout_loss_generic": round(float(generic_holdout), 6),
+           "holdout_loss_profile": round(float(profile_holdout if adapted else generic_holdout), 6),
+           "relative_change": round(float(change if adapted else 0.0), 4), "holdout": holdout,
+           "adapted": bool(adapted), "basis": "adapted" if adapted else "generic"}
+    if not adapted:
+        out["note"] = ("adaptation did not lower the held-out loss; the profile keeps the generic style and "
+                       "basis (its closest training style)")
+    return out
 
 
 def _pad(segments):
@@ -129,9 +179,13 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
     V = md.num_vertices
     sr, fps = model.cfg.sample_rate, model.cfg.fps
 
+    # 0. a single long clip becomes sentence-sized references, cut at its pauses
+    n_uploaded = len(clips)
+    if len(clips) == 1 and cfg.split_long_clip:
+        clips = split_long_clip(clips[0], fps, sr)
     # 1. viseme features (once) and, with a lip term, the references' own closures
-    inner_pair = _inner_lip_pair(run_dir) if cfg.w_lip > 0 else None
-    segs, template_source, seconds, n_closures = [], [], 0.0, 0
+    inner_pair = _inner_lip_pair(run_dir) if (cfg.w_lip > 0 or cfg.seal_template) else None
+    segs, template_source, seconds, n_closures, sealing = [], [], 0.0, 0, []
     with torch.no_grad():
         for i, c in enumerate(clips):
             verts = np.asarray(c.vertices, np.float32)
@@ -140,9 +194,15 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             T = verts.shape[0]
             tpl = np.asarray(c.template, np.float32) if c.template is not None else estimate_template(verts)
             template_source.append("given" if c.template is not None else "median")
+            if cfg.seal_template and inner_pair is not None:
+                # The whole clip moves with its template, so its displacements (what adaptation fits)
+                # are unchanged; only the face they are added to now closes.
+                sealed, how = seal_template(tpl, inner_pair)
+                verts, tpl = verts + (sealed - tpl)[None], sealed
+                sealing.append(how)
             audio = torch.from_numpy(fit_audio(c.audio, T, sr, fps))[None]
             lip_w = np.zeros(T, np.float32)
-            if inner_pair is not None:
+            if cfg.w_lip > 0:
                 from imitator.corpus.labelling import gaussian_weights
                 closures = reference_closures(verts, inner_pair, cfg.closure_gap_mm)
                 lip_w, n_closures = gaussian_weights(T, closures), n_closures + len(closures)
@@ -223,12 +283,22 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
                                         {"params": [W, b], "lr": cfg.lr_basis}], cfg.stage2_steps)
     t_stage2 = time.time() - t2
 
+    # 5. the gain, on the held-out part: each stage keeps its best held-out state, so the profile is
+    # never worse there than the generic style; when neither stage improved it, the profile *is* the
+    # generic style (its basis untouched) and says so.
+    gain = enrolment_gain(generic["holdout"], st2["holdout"], holdout,
+                          adapted=st1["best_step"] > 0 or st2["best_step"] > 0)
+    if not gain["adapted"]:
+        style_2, W2, b2 = style0, W0, b0
+
     styles = meta.get("styles", [])
     info = {
         "source_model": str(run_dir.resolve()), "model_version": meta.get("model_version"),
         "topology": meta.get("topology"), "num_vertices": V,
-        "n_clips": len(clips), "seconds": round(seconds, 3), "holdout": holdout,
-        "template_source": template_source,
+        "n_clips": len(clips), "n_uploaded_clips": n_uploaded, "seconds": round(seconds, 3), "holdout": holdout,
+        "clip_seconds": [round(s[0].shape[0] / fps, 3) for s in segs],
+        "template_source": template_source, "template_sealing": sealing or None,
+        "gain": gain,
         "lip_term": {"weight": cfg.w_lip, "reference_closures": n_closures} if cfg.w_lip > 0 else None,
         "init_style": {"index": k0, "name": styles[k0] if k0 < len(styles) else str(k0),
                        "losses": init_losses},

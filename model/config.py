@@ -89,7 +89,9 @@ class AdaptConfig(JsonConfig):
                                        # own closures (model/adapt.py); measured: closure recall 0.64 -> 0.75
     closure_gap_mm: float = 1.5        # a reference frame is a closure: local minimum of the inner-lip gap below this
     loss_scale: float = 1000.0         # errors in mm, like training
-    holdout_fraction: float = 0.25     # with a single clip: last 25% of its frames are held out
+    holdout_fraction: float = 0.25     # with a single unsplit clip: last 25% of its frames are held out
+    split_long_clip: bool = True       # one long clip -> sentence-sized references cut at pauses (model/split.py)
+    seal_template: bool = True         # the profile's neutral gets closed, relaxed lips (adapt.seal_template)
     patience: int = 60                 # early-stopping patience (steps without held-out improvement)
     threads: int = 2
     seed: int = 0

@@ -26,6 +26,9 @@ class ProfileOut(BaseModel):
     created_at: str
     updated_at: str
     last_enrolment: Optional[dict] = Field(None, description="the latest enrolment job: {job_id, status, error}")
+    gain: Optional[dict] = Field(None, description="the serving version's enrolment gain on the references' held-out "
+                                 "part: holdout_loss_generic, holdout_loss_profile, relative_change, basis "
+                                 "(adapted, or generic when adaptation did not help)")
 
 
 class ProfileList(BaseModel):
@@ -49,6 +52,9 @@ class JobOut(BaseModel):
     problem: Optional[dict] = Field(None, description="for a failed video enrolment whose video was unusable "
                                     "(no-face, multiple-faces, face-lost, no-audio-track, clip-too-short, ...): "
                                     "the RFC 9457 problem (status 422)")
+    result: Optional[dict] = Field(None, description="a succeeded enrolment: {gain: {holdout_loss_generic, "
+                                   "holdout_loss_profile, relative_change, basis, ...}, n_clips (references after "
+                                   "splitting at pauses), n_uploaded_clips, clip_seconds, template_sealing}")
     created_at: str
     updated_at: str
 

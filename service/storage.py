@@ -52,6 +52,7 @@ class ProfileRecord:
     version_key: Optional[str]  # blob prefix of the serving version directory
     created_at: str
     updated_at: str
+    gain: Optional[str] = None  # JSON: the serving version's enrolment gain (held-out losses), from its job
 
 
 @dataclass
@@ -67,6 +68,7 @@ class JobRecord:
     input_key: str
     created_at: str
     updated_at: str
+    result: Optional[str] = None    # JSON: what a finished enrolment reports (gain on the held-out references)
 
 
 @dataclass
@@ -110,7 +112,7 @@ class MetadataStore(abc.ABC):
     def update_job_progress(self, job_id: str, stage: str, progress: float) -> bool:
         """False when the job is no longer running (deleted profile, failed): the worker should stop."""
     @abc.abstractmethod
-    def complete_enrolment(self, job_id: str, version_key: str) -> Optional[int]:
+    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None) -> Optional[int]:
         """Swap in the new version and mark the job succeeded, in one transaction. Returns the new
         version number, or None if the job is no longer running or the profile is gone."""
     @abc.abstractmethod
@@ -169,7 +171,7 @@ CREATE TABLE IF NOT EXISTS animations (
 """
 # Columns added after a table first shipped: (table, column, declaration). Databases made before them are
 # upgraded in place when a store opens them.
-_ADDED_COLUMNS = [("animations", "info", "TEXT")]
+_ADDED_COLUMNS = [("animations", "info", "TEXT"), ("jobs", "result", "TEXT"), ("profiles", "gain", "TEXT")]
 
 
 class SQLiteStore(MetadataStore):
@@ -210,7 +212,8 @@ class SQLiteStore(MetadataStore):
         t = now_iso()
         rec = ProfileRecord(new_id(), owner, name, "generic", 0, None, t, t)
         with self._tx() as c:
-            c.execute("INSERT INTO profiles VALUES (?,?,?,?,?,?,?,?)",
+            c.execute("INSERT INTO profiles (id, owner, name, status, version, version_key, created_at, updated_at)"
+                      " VALUES (?,?,?,?,?,?,?,?)",
                       (rec.id, rec.owner, rec.name, rec.status, rec.version, rec.version_key, t, t))
         return rec
 
@@ -242,7 +245,8 @@ class SQLiteStore(MetadataStore):
             if not p:
                 return None
             try:
-                c.execute("INSERT INTO jobs VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                c.execute("INSERT INTO jobs (id, owner, profile_id, kind, status, progress, stage, error, input_key,"
+                          " created_at, updated_at) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
                           (job_id, owner, profile_id, "enrolment", "queued", 0.0, "queued", None, input_key, t, t))
             except sqlite3.IntegrityError:
                 return None
@@ -279,8 +283,11 @@ class SQLiteStore(MetadataStore):
                             "WHERE id=? AND status='running'", (stage, progress, now_iso(), job_id))
             return cur.rowcount == 1
 
-    def complete_enrolment(self, job_id: str, version_key: str) -> Optional[int]:
+    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None) -> Optional[int]:
+        import json
         t = now_iso()
+        result_json = json.dumps(result) if result else None
+        gain_json = json.dumps(result["gain"]) if result and "gain" in result else None
         with self._tx() as c:
             j = c.execute("SELECT * FROM jobs WHERE id=? AND status='running'", (job_id,)).fetchone()
             if not j:
@@ -291,10 +298,10 @@ class SQLiteStore(MetadataStore):
                           "WHERE id=?", (t, job_id))
                 return None
             version = int(p["version"]) + 1
-            c.execute("UPDATE profiles SET version=?, version_key=?, status='ready', updated_at=? WHERE id=?",
-                      (version, version_key, t, p["id"]))
-            c.execute("UPDATE jobs SET status='succeeded', stage='done', progress=1.0, error=NULL, updated_at=? "
-                      "WHERE id=?", (t, job_id))
+            c.execute("UPDATE profiles SET version=?, version_key=?, status='ready', gain=?, updated_at=? WHERE id=?",
+                      (version, version_key, gain_json, t, p["id"]))
+            c.execute("UPDATE jobs SET status='succeeded', stage='done', progress=1.0, error=NULL, result=?, "
+                      "updated_at=? WHERE id=?", (result_json, t, job_id))
         return version
 
     def fail_job(self, job_id: str, error: str) -> bool:

@@ -42,25 +42,42 @@ def encode_job_problem(slug: str, title: str, detail: str) -> str:
     return json.dumps({"problem": problem_body(422, slug, detail, title)})
 
 
-def queue_video_enrolment(svc, owner: str, profile, data: bytes, filename: Optional[str], num_vertices: int) -> str:
+def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenames: list[Optional[str]],
+                          num_vertices: int) -> str:
+    """Probe every video (container, streams, duration) and queue one job for all of them."""
     from imitator.tracking.video import VideoError, probe
     s = svc.settings
     if num_vertices != MODEL_VERTICES:
         raise ProblemError(422, "wrong-topology", f"video enrolment tracks the {MODEL_VERTICES}-vertex MediaPipe "
                            f"face mesh, but this model's topology has {num_vertices} vertices; send an NPZ clip "
                            "in the model topology", "Wrong topology")
-    if not data:
-        raise ProblemError(422, "empty-clip", "the clip upload is empty (0 bytes)", "Empty clip")
-    try:
-        probe(data, min_seconds=s.min_clip_seconds, max_seconds=s.max_clip_seconds)
-    except VideoError as e:
-        raise problem_from_video_error(e)
-    except Exception as e:  # anything PyAV did not wrap: still the client's file
-        raise ProblemError(422, "invalid-video", f"the video could not be read ({type(e).__name__})",
-                           "Unreadable video")
+    n = len(videos)
+    where = (lambda i: f"clip {i + 1} of {n}: ") if n > 1 else (lambda i: "")
+    for i, data in enumerate(videos):
+        if not data:
+            raise ProblemError(422, "empty-clip", f"{where(i)}the clip upload is empty (0 bytes)", "Empty clip")
+        try:
+            probe(data, min_seconds=s.min_clip_seconds, max_seconds=s.max_clip_seconds)
+        except VideoError as e:
+            raise ProblemError(422, e.code, f"{where(i)}{e}", e.title)
+        except Exception as e:  # anything PyAV did not wrap: still the client's file
+            raise ProblemError(422, "invalid-video", f"{where(i)}the video could not be read ({type(e).__name__})",
+                               "Unreadable video")
     job_id = new_id()
-    svc.blobs.put_bytes(f"jobs/{job_id}/{INPUT_NAME}", data)
-    meta = {"kind": "video", "filename": filename or ""}
+    names = [INPUT_NAME] + [f"input.{i}.video" for i in range(1, n)]
+    for name, data in zip(names, videos):
+        svc.blobs.put_bytes(f"jobs/{job_id}/{name}", data)
+    meta = {"kind": "video", "filenames": [f or "" for f in filenames], "inputs": names}
     svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
     queue_enrolment(svc, owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
     return job_id
+
+
+def video_inputs(meta_json: Optional[bytes]) -> list[str]:
+    """The job's video file names, in upload order (jobs queued before several clips: one)."""
+    if not meta_json:
+        return [INPUT_NAME]
+    try:
+        return list(json.loads(meta_json).get("inputs") or [INPUT_NAME])
+    except (ValueError, AttributeError):
+        return [INPUT_NAME]

@@ -16,6 +16,7 @@ import logging
 import shutil
 import sys
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -45,22 +46,51 @@ def adapt_progress(stage: str, frac: float) -> float:
     return lo + (hi - lo) * min(1.0, max(0.0, float(frac)))
 
 
-def adapt_and_export(run_dir: Path, model_dir: Path, vertices: np.ndarray, audio: np.ndarray,
-                     template: np.ndarray | None, out_dir: Path, progress: Progress,
-                     adapt_config: dict | None = None) -> None:
+@dataclass
+class EnrolmentClip:
+    """One validated reference clip of a job (numpy only): the worker's pipelines take a list of them."""
+    vertices: np.ndarray            # (T,V,3) m, 30 fps
+    audio: np.ndarray               # 16 kHz float32
+    template: np.ndarray | None = None
+
+
+def adapt_and_export(run_dir: Path, model_dir: Path, clips: list[EnrolmentClip], out_dir: Path,
+                     progress: Progress, adapt_config: dict | None = None) -> None:
     """The real pipeline: torch adaptation, then ONNX export of the profile into out_dir."""
     from imitator.model.adapt import ReferenceClip, adapt_profile  # torch
     from imitator.model.config import AdaptConfig
 
-    clip = ReferenceClip(vertices=vertices, audio=audio, template=template)
+    refs = [ReferenceClip(vertices=c.vertices, audio=c.audio, template=c.template) for c in clips]
     # adapt_profile writes the Profile (runtime/profile.py) into out_dir ...
     cfg = AdaptConfig.from_dict(adapt_config) if adapt_config else None
-    adapt_profile(Path(run_dir), [clip], out_dir, config=cfg,
+    adapt_profile(Path(run_dir), refs, out_dir, config=cfg,
                   progress=lambda stage, frac: progress(f"adapting: {stage}", adapt_progress(stage, frac)))
     progress("exporting", 0.82)
     # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
     from imitator.export.profile import export_profile  # torch
     export_profile(Path(run_dir), out_dir)
+
+
+def load_npz_clips(path: Path) -> list[EnrolmentClip]:
+    """The API's validated job input: n_clips + vertices_i/audio_i[/template_i] (older jobs: one clip,
+    vertices/audio[/template])."""
+    with np.load(path, allow_pickle=False) as z:
+        if "n_clips" not in z.files:
+            return [EnrolmentClip(z["vertices"].astype(np.float32), z["audio"].astype(np.float32),
+                                  z["template"].astype(np.float32) if "template" in z.files else None)]
+        return [EnrolmentClip(z[f"vertices_{i}"].astype(np.float32), z[f"audio_{i}"].astype(np.float32),
+                              z[f"template_{i}"].astype(np.float32) if f"template_{i}" in z.files else None)
+                for i in range(int(z["n_clips"]))]
+
+
+def enrolment_result(profile_dir: Path) -> dict | None:
+    """What the finished job reports: the profile's gain on the references' held-out part."""
+    try:
+        info = json.loads((profile_dir / "profile.json").read_text())
+    except (OSError, ValueError):
+        return None
+    keys = ("gain", "n_clips", "n_uploaded_clips", "clip_seconds", "seconds", "template_sealing")
+    return {k: info[k] for k in keys if k in info} or None
 
 
 class VideoProblem(Exception):
@@ -128,29 +158,41 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
     try:
         progress("loading input", 0.01)
         pipeline_progress = progress
-        if job.input_key.endswith("/input.video"):   # video enrolment: track the face here, not in the API
-            vertices, audio, template = track_video_clip(blobs.local_path(job.input_key), Path(model_dir), progress)
+        if job.input_key.endswith("/input.video"):   # video enrolment: track the faces here, not in the API
+            from .video_enrolment import video_inputs
+            names = video_inputs(blobs.get_bytes(f"jobs/{job_id}/input.json"))
+            clips = []
+            for i, name in enumerate(names):
+                span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
+                clip_progress = lambda stage, frac, lo=span[0], hi=span[1]: progress(  # noqa: E731
+                    stage if len(names) == 1 else f"{stage} (clip {i + 1} of {len(names)})",
+                    lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)))
+                try:
+                    clips.append(EnrolmentClip(*track_video_clip(blobs.local_path(f"jobs/{job_id}/{name}"),
+                                                                 Path(model_dir), clip_progress)))
+                except VideoProblem as e:
+                    if len(names) > 1:
+                        raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}")
+                    raise
             pipeline_progress = lambda stage, frac: progress(stage, min(0.9, 0.25 + 0.7 * float(frac)))  # noqa: E731
         else:
-            with np.load(blobs.local_path(job.input_key), allow_pickle=False) as z:
-                vertices = z["vertices"].astype(np.float32)
-                audio = z["audio"].astype(np.float32)
-                template = z["template"].astype(np.float32) if "template" in z.files else None
+            clips = load_npz_clips(blobs.local_path(job.input_key))
         previous = store.get_profile(job.owner, job.profile_id)
         if previous is None:
             raise JobCancelled()
         staging = blobs.new_staging_dir(job.profile_id)
-        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), vertices, audio, template, staging, pipeline_progress,
+        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
                                 adapt_config=adapt_config or {})
         progress("verifying", 0.92)
-        smoke_test_profile(Path(model_dir), staging, audio)
+        smoke_test_profile(Path(model_dir), staging, clips[0].audio)
+        result = enrolment_result(staging)
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id}))
         progress("publishing", 0.97)
         key = f"profiles/{job.profile_id}/versions/{job_id}"
         blobs.publish_dir(staging, key)
         staging = None
-        version = store.complete_enrolment(job_id, key)
+        version = store.complete_enrolment(job_id, key, result=result)
         if version is None:  # cancelled or profile deleted while we worked
             blobs.delete(key)
             return 0

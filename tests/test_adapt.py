@@ -146,3 +146,101 @@ def test_lip_term_uses_the_references_closures(run, tmp_path):
     assert "50 * lip" in info["losses"]["units"]
     assert json.loads((without / "profile.json").read_text())["lip_term"] is None
     assert np.abs(np.load(with_lip / "style.npy") - np.load(without / "style.npy")).max() > 1e-5
+
+
+def _sentences_with_pauses(seconds=(2.5, 3.0, 2.2), pause=0.4, sr=16000, seed=0):
+    """Noise 'sentences' with short word gaps inside, separated by real pauses."""
+    rng = np.random.default_rng(seed)
+    parts, starts = [np.zeros(int(0.3 * sr), np.float32)], []
+    for s in seconds:
+        n = int(s * sr)
+        x = (0.1 * rng.standard_normal(n)).astype(np.float32)
+        for g in range(1, int(s / 0.5)):                      # 60 ms word gaps are not pauses
+            x[int(g * 0.5 * sr): int((g * 0.5 + 0.06) * sr)] = 0
+        starts.append(sum(map(len, parts)) / sr)
+        parts += [x, np.zeros(int(pause * sr), np.float32)]
+    return np.concatenate(parts), starts
+
+
+def test_pauses_found_and_long_clip_split_into_sentences():
+    from imitator.model.adapt import split_long_clip
+    from imitator.model.split import SplitRule, pause_centres, split_points
+    audio, starts = _sentences_with_pauses()
+    sr, fps = 16000, 30
+    pauses = pause_centres(audio, sr)
+    assert len(pauses) == 2                                 # between the sentences; not leading/trailing, not word gaps
+    for p, nxt in zip(pauses, starts[1:]):
+        assert nxt - 0.4 < p < nxt                          # inside the pause before the next sentence
+    T = int(round(len(audio) / sr * fps))
+    verts = np.random.default_rng(1).standard_normal((T, 5, 3)).astype(np.float32)
+    pieces = split_long_clip(ReferenceClip(verts, audio, template=verts[0]), fps, sr)
+    assert len(pieces) == 3
+    assert sum(len(p.vertices) for p in pieces) == T
+    np.testing.assert_array_equal(np.concatenate([p.vertices for p in pieces]), verts)
+    for p in pieces:
+        assert abs(len(p.audio) / sr - len(p.vertices) / fps) < 1.5 / fps and p.template is not None
+    # pieces never shorter than the rule's minimum; short clips stay whole
+    assert split_points(8.0, np.array([0.5, 4.0, 7.6]), SplitRule(min_piece_s=2.0)) == [4.0]
+    assert split_points(5.0, np.array([2.5]), SplitRule(only_longer_than_s=6.0)) == []
+    short = ReferenceClip(verts[:120], audio[: 4 * sr])
+    assert split_long_clip(short, fps, sr) == [short]
+
+
+def test_one_long_clip_is_adapted_as_sentence_references(run, tmp_path):
+    run_dir, refs = run
+    clips = [load_reference(p) for p in refs[:3]]
+    gap = np.zeros(int(0.4 * 16000), np.float32)
+    joined = ReferenceClip(np.concatenate([c.vertices for c in clips]),
+                           np.concatenate([np.concatenate([c.audio[: round(len(c.vertices) / 30 * 16000)], gap])
+                                           for c in clips])[: round(sum(len(c.vertices) for c in clips) / 30 * 16000)],
+                           template=clips[0].template)
+    out = adapt_profile(run_dir, [joined], tmp_path / "joined", config=AdaptConfig(threads=1, stage1_steps=10,
+                                                                                  stage2_steps=10))
+    info = json.loads((out / "profile.json").read_text())
+    assert info["n_uploaded_clips"] == 1 and info["n_clips"] >= 2 and info["holdout"] == "last clip"
+    assert abs(sum(info["clip_seconds"]) - len(joined.vertices) / 30) < 5e-3     # rounded to ms
+    unsplit = adapt_profile(run_dir, [joined], tmp_path / "unsplit",
+                            config=AdaptConfig(threads=1, stage1_steps=10, stage2_steps=10, split_long_clip=False))
+    assert json.loads((unsplit / "profile.json").read_text())["n_clips"] == 1
+
+
+def test_gain_is_reported_and_a_useless_adaptation_keeps_the_generic_basis(run, tmp_path):
+    run_dir, refs = run
+    clips = [load_reference(p) for p in refs]
+    out = adapt_profile(run_dir, clips, tmp_path / "g", config=AdaptConfig(threads=1, stage1_steps=30, stage2_steps=30))
+    gain = json.loads((out / "profile.json").read_text())["gain"]
+    assert gain["adapted"] and gain["basis"] == "adapted"
+    assert gain["holdout_loss_profile"] < gain["holdout_loss_generic"] and gain["relative_change"] < 0
+    # zero learning rates: neither stage can improve the held-out loss -> the profile is the generic style
+    out = adapt_profile(run_dir, clips, tmp_path / "z", config=AdaptConfig(threads=1, stage1_steps=5, stage2_steps=5,
+                                                                          lr_style=0.0, lr_basis=0.0))
+    info = json.loads((out / "profile.json").read_text())
+    assert info["gain"]["basis"] == "generic" and "generic style" in info["gain"]["note"]
+    model, _ = load_run(run_dir)
+    md = model.motion_decoder
+    assert np.array_equal(np.load(out / "basis.npz")["weight"], md.basis.weight.detach().numpy())
+    k0 = info["init_style"]["index"]
+    np.testing.assert_allclose(np.load(out / "style.npy"), md.style.weight[:, k0].detach().numpy(), atol=1e-7)
+
+
+def test_template_sealing_closes_an_open_neutral_and_keeps_the_rest():
+    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+    from imitator.face.topology import default_topology
+    from imitator.model.adapt import seal_template
+    topo = default_topology()
+    pair = topo.inner_lip_pair
+    c = np.zeros(len(CONTROLS))
+    c[CONTROL_INDEX["jaw"]], c[CONTROL_INDEX["smile_l"]], c[CONTROL_INDEX["smile_r"]] = 0.5, 0.6, 0.6
+    smiling = Rig(topo.template).deform(c[None])[0].astype(np.float32)   # lips ~9 mm apart at rest
+    assert np.linalg.norm(smiling[pair[0]] - smiling[pair[1]]) > 8e-3
+    sealed, how = seal_template(smiling, pair)
+    assert how["sealed"] and how["inner_gap_mm_before"] > 8 and how["inner_gap_mm_after"] < 1.0
+    assert np.linalg.norm(sealed[pair[0]] - sealed[pair[1]]) < 1e-3
+    assert np.abs(sealed - smiling)[topo.rigid_vertices].max() < 1e-4    # the skull does not move
+    # an already neutral face barely changes
+    again, _ = seal_template(topo.template, pair)
+    assert np.abs(again - topo.template).max() < 0.5e-3
+    # other topologies are left alone (the rig is built on the MediaPipe mesh)
+    odd = np.random.default_rng(0).standard_normal((30, 3)).astype(np.float32)
+    same, how = seal_template(odd, (0, 1))
+    assert not how["sealed"] and np.array_equal(same, odd)

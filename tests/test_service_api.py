@@ -253,7 +253,8 @@ def test_enrolment_accepted_queued_conflict_and_delete(env):
     assert_problem(c.get(f"/v1/jobs/{job_id}", headers=auth(KEY_B)), 404)
     assert_problem(enrol(c, pid), 409, "enrolment-in-progress")
     with np.load(Path(s.data_dir) / "blobs" / "jobs" / job_id / "input.npz") as z:
-        assert z["vertices"].shape == (120, FAKE_V, 3) and z["audio"].shape == (64000,)
+        assert int(z["n_clips"]) == 1
+        assert z["vertices_0"].shape == (120, FAKE_V, 3) and z["audio_0"].shape == (64000,)
     assert c.delete(f"/v1/profiles/{pid}", headers=auth()).status_code == 204
     j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
     assert j["status"] == "failed" and j["error"] == "profile deleted"
@@ -479,3 +480,48 @@ def test_unexpected_error_is_logged_problem_500(tmp_path, caplog):
     body = assert_problem(r, 500, "internal-error")
     assert "kaboom" not in body["detail"]          # no internals leak to the client ...
     assert "kaboom" in caplog.text                  # ... but they are logged
+
+
+def test_enrolment_with_several_clips_pairs_clips_and_audio(env):
+    c, s = env["client"], env["settings"]
+    pid = new_profile(c)["id"]
+    files = [("clip", ("a.npz", clip_npz(seconds=4.0, seed=1))), ("clip", ("b.npz", clip_npz(seconds=5.0, seed=2))),
+             ("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(5))))]
+    r = c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth())
+    assert r.status_code == 202, r.text
+    job_id = r.json()["job_id"]
+    with np.load(Path(s.data_dir) / "blobs" / "jobs" / job_id / "input.npz") as z:
+        assert int(z["n_clips"]) == 2
+        assert z["vertices_0"].shape == (120, FAKE_V, 3) and z["audio_0"].shape == (64000,)
+        assert z["vertices_1"].shape == (150, FAKE_V, 3) and z["audio_1"].shape == (80000,)
+    assert c.delete(f"/v1/profiles/{pid}", headers=auth()).status_code == 204
+
+
+def test_enrolment_with_several_clips_rejects_mismatches_and_stores_nothing(env):
+    c, s = env["client"], env["settings"]
+    pid = new_profile(c)["id"]
+    jobs_dir = Path(s.data_dir) / "blobs" / "jobs"
+    before = set(jobs_dir.iterdir()) if jobs_dir.exists() else set()
+    two_clips = [("clip", ("a.npz", clip_npz(seconds=4.0))), ("clip", ("b.npz", clip_npz(seconds=4.0)))]
+    # one audio for two clips
+    r = c.post(f"/v1/profiles/{pid}/enrolment", files=two_clips + [("audio", ("a.wav", wav_bytes(speech_like(4))))],
+               headers=auth())
+    assert_problem(r, 422, "validation-error")
+    assert "2 clip(s) and 1 audio part(s)" in r.json()["detail"]
+    # the second pair does not belong together: the error names the clip
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files=two_clips + [
+        ("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(9))))])
+    assert r.status_code == 422 and r.json()["detail"].startswith("clip 2 of 2: "), r.text
+    # a broken second clip
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files=[
+        ("clip", ("a.npz", clip_npz(seconds=4.0))), ("clip", ("b.npz", b"not a zip")),
+        ("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(4))))])
+    assert_problem(r, 422, "invalid-clip")
+    assert r.json()["detail"].startswith("clip 2 of 2: ")
+    # too many clips
+    many = [("clip", (f"{i}.npz", clip_npz(seconds=3.5))) for i in range(17)]
+    assert_problem(c.post(f"/v1/profiles/{pid}/enrolment", files=many, headers=auth()), 422, "too-many-clips")
+    after = set(jobs_dir.iterdir()) if jobs_dir.exists() else set()
+    assert after == before                                              # nothing stored half-way
+    p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
+    assert p["status"] == "generic" and p["last_enrolment"] is None

@@ -77,9 +77,14 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         j, seen = wait_job(c, r.json()["job_id"])
         assert j["status"] == "succeeded", j
         assert j["progress"] == 1.0 and j["error"] is None
+        # the job reports the held-out losses of the generic style and of the profile, and the profile keeps them
+        gain = j["result"]["gain"]
+        assert gain["holdout_loss_profile"] <= gain["holdout_loss_generic"]
+        assert gain["basis"] in ("adapted", "generic") and j["result"]["n_uploaded_clips"] == 1
         assert any(stage.startswith("adapting") for stage, _ in seen) or len(seen) < 3
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         assert p["status"] == "ready" and p["version"] == 1
+        assert p["gain"] == gain
         r = animate(c, speech, profile_id=pid, format="npz")
         assert r.status_code == 201, r.text
         assert r.json()["profile_version"] == 1
@@ -97,7 +102,7 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         assert j["status"] == "failed"
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         # a ready profile stays ready and serving; the failed attempt shows in last_enrolment
-        assert p["status"] == "ready" and p["version"] == 1
+        assert p["status"] == "ready" and p["version"] == 1 and p["gain"] == gain   # version 1's gain
         assert p["last_enrolment"] == {"job_id": j["id"], "status": "failed", "error": j["error"]}
         listed = c.get("/v1/profiles", headers=auth()).json()["profiles"]
         assert [x["last_enrolment"]["status"] for x in listed if x["id"] == pid] == ["failed"]

@@ -271,3 +271,23 @@ print('HEAVY', heavy)
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "HEAVY []" in r.stdout, r.stdout[-2000:] + r.stderr[-3000:]
+
+
+def test_service_video_enrolment_with_several_videos(server, video, truth):
+    c = server
+    pid = _profile(c)
+    files = [("clip", ("one.mp4", video[0], "video/mp4")), ("clip", ("two.mp4", video[0], "video/mp4"))]
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files=files)
+    assert r.status_code == 202, r.text
+    j, seen = _wait(c, r.json()["job_id"])
+    n = len(truth.vertices)
+    assert f"RECORDED clips=2 frames={n},{n}" in j["error"] and "ok=True" in j["error"], j["error"]
+    assert any("(clip 2 of 2)" in s for s in seen), sorted(set(seen))   # progress names the clip being tracked
+    # videos carry their own sound; an extra audio part, or a video mixed with an NPZ clip, is refused
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
+               files=[("clip", ("one.mp4", video[0], "video/mp4")), ("audio", ("a.wav", b"RIFF"))])
+    assert r.status_code == 422 and "own audio track" in r.json()["detail"], r.text
+    from support.service import clip_npz
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
+               files=[("clip", ("one.mp4", video[0], "video/mp4")), ("clip", ("c.npz", clip_npz(num_vertices=468)))])
+    assert r.status_code == 422 and r.json()["type"].endswith("mixed-clips"), r.text

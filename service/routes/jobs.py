@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import json
+
 from fastapi import APIRouter, Depends
 
 from ..auth import require_owner
@@ -15,7 +17,8 @@ def job_out(j: JobRecord) -> JobOut:
     from ..video_enrolment import job_problem
     error, problem = job_problem(j.error)
     return JobOut(id=j.id, profile_id=j.profile_id, kind=j.kind, status=j.status, progress=j.progress,
-                  stage=j.stage, error=error, problem=problem, created_at=j.created_at, updated_at=j.updated_at)
+                  stage=j.stage, error=error, problem=problem, result=json.loads(j.result) if j.result else None,
+                  created_at=j.created_at, updated_at=j.updated_at)
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="Enrolment job status")

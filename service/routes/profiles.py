@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import io
+import json
 from typing import Optional
 
 import numpy as np
@@ -20,7 +21,8 @@ router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_r
 def profile_out(p: ProfileRecord, job=None) -> ProfileOut:
     last = None if job is None else {"job_id": job.id, "status": job.status, "error": job.error}
     return ProfileOut(id=p.id, name=p.name, status=p.status, version=p.version,
-                      created_at=p.created_at, updated_at=p.updated_at, last_enrolment=last)
+                      created_at=p.created_at, updated_at=p.updated_at, last_enrolment=last,
+                      gain=json.loads(p.gain) if p.gain else None)
 
 
 @router.post("", status_code=201, response_model=ProfileOut, summary="Create a profile (generic style until enrolled)")
@@ -65,20 +67,34 @@ def _read_upload(f: UploadFile, limit: int, what: str) -> bytes:
     return data
 
 
+MAX_ENROLMENT_CLIPS = 16
+
+
+def _for_clip(i: int, n: int, e: ProblemError) -> ProblemError:
+    """Name the clip in the detail when there are several."""
+    if n > 1:
+        e.detail = f"clip {i + 1} of {n}: {e.detail}"
+    return e
+
+
 @router.post("/{profile_id}/enrolment", status_code=202, response_model=EnrolmentAccepted,
-             summary="Enrol a profile from a reference clip and its speech",
-             description="`clip`: NPZ with `vertices` (T,V,3) metres in the model topology, optional `fps` "
-                         "(default 30; other rates are resampled) and `template` (V,3). `audio`: the clip's "
-                         "speech, any format the decoder reads. Validated completely before anything is stored; "
-                         "the adaptation runs in a background job (poll GET /v1/jobs/{job_id}). Or `clip` = a talking-head "
-                         "video with its audio track (mp4, mov, webm, mkv; no `audio` part): the API checks the "
-                         "container, streams and duration; face tracking runs in the job (stages decoding, tracking, "
-                         "adapting, exporting; face problems fail the job with a `problem`).",
+             summary="Enrol a profile from reference clips and their speech",
+             description="`clip` (repeatable, up to 16): NPZ with `vertices` (T,V,3) metres in the model topology, "
+                         "optional `fps` (default 30; other rates are resampled) and `template` (V,3); `audio` "
+                         "(repeatable): each NPZ clip's speech, any format the decoder reads, paired with the clips "
+                         "in order. Or every `clip` a talking-head video with its audio track (mp4, mov, webm, mkv; "
+                         "no `audio` parts). Several clips of one person adapt better than one; one long clip is "
+                         "split at its pauses into sentence-sized references. Everything is validated before "
+                         "anything is stored; the adaptation runs in a background job (poll GET /v1/jobs/{job_id}; "
+                         "video stages decoding, tracking, adapting, exporting; face problems fail the job with a "
+                         "`problem`). The finished job reports the held-out loss of the generic style and of the "
+                         "profile (`result.gain`).",
              responses=problem_responses(404, 409, 413, 503))
 def enrol(profile_id: str, response: Response,
-          clip: UploadFile = File(..., description="NPZ reference clip, or a video with sound (mp4, mov, webm, mkv)"),
-          audio: Optional[UploadFile] = File(None, description="the clip's speech (required with an NPZ clip; "
-                                             "a video's own audio track is used)"),
+          clip: list[UploadFile] = File(..., description="NPZ reference clips, or videos with sound (mp4, mov, webm, "
+                                        "mkv); repeat the field for several clips"),
+          audio: Optional[list[UploadFile]] = File(None, description="each NPZ clip's speech, in the clips' order "
+                                                  "(a video's own audio track is used)"),
           owner: str = Depends(require_owner), svc: Services = Depends(services)) -> EnrolmentAccepted:
     s = svc.settings
     p = svc.store.get_profile(owner, profile_id)
@@ -87,27 +103,54 @@ def enrol(profile_id: str, response: Response,
     num_vertices = svc.engine.require_enrolment()
     if svc.store.active_job_for_profile(p.id) is not None:
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
-    clip_bytes = _read_upload(clip, s.max_clip_bytes, "clip")
+    audio = audio or []
+    n = len(clip)
+    if n > MAX_ENROLMENT_CLIPS:
+        raise ProblemError(422, "too-many-clips", f"{n} clips were sent; at most {MAX_ENROLMENT_CLIPS} per "
+                           "enrolment", "Too many clips")
+    clips_bytes = [_read_upload(f, s.max_clip_bytes, "clip") for f in clip]
+    if sum(map(len, clips_bytes)) > s.max_clip_bytes:
+        raise ProblemError(413, "payload-too-large", f"the clips together are larger than "
+                           f"{s.max_clip_bytes / 2**20:.2f} MB")
     from ..video_enrolment import is_video_upload, queue_video_enrolment  # numpy + PyAV only
-    if is_video_upload(clip_bytes, clip.filename):
-        job_id = queue_video_enrolment(svc, owner, p, clip_bytes, clip.filename, num_vertices)
+    is_video = [is_video_upload(b, f.filename) for b, f in zip(clips_bytes, clip)]
+    if any(is_video):
+        if not all(is_video):
+            raise ProblemError(422, "mixed-clips", "send either videos or NPZ clips in one enrolment, not both",
+                               "Mixed clip kinds")
+        if audio:
+            raise ProblemError(422, "validation-error", "audio: video clips carry their own audio track; send "
+                               "no `audio` parts with videos", "Invalid request")
+        job_id = queue_video_enrolment(svc, owner, p, clips_bytes, [f.filename for f in clip], num_vertices)
         response.headers["Location"] = f"/v1/jobs/{job_id}"
         return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
-    if audio is None:
-        raise ProblemError(422, "validation-error", "audio: the clip's speech is required with an NPZ clip "
-                           "(send a video with sound to use its own audio track)", "Invalid request")
-    audio_bytes = _read_upload(audio, s.max_audio_bytes, "audio")
-    vc = load_clip(clip_bytes, num_vertices, s.min_clip_seconds, s.max_clip_seconds,
-                   max_array_bytes=4 * s.max_clip_bytes + 2**26)
-    del clip_bytes
-    samples = decode_audio_checked(audio_bytes, s.max_audio_seconds, what="audio")
-    verts, samples = match_clip_and_audio(vc, samples, s.min_clip_seconds)
+    if len(audio) != n:
+        what = "the clip's speech is required with an NPZ clip (send a video with sound to use its own audio track)" \
+            if not audio and n == 1 else f"each NPZ clip needs its own audio, paired in order: got {n} clip(s) " \
+                                         f"and {len(audio)} audio part(s)"
+        raise ProblemError(422, "validation-error", f"audio: {what}", "Invalid request")
+    arrays: dict[str, np.ndarray] = {"n_clips": np.int32(n)}
+    audio_total = 0
+    for i, (clip_bytes, a) in enumerate(zip(clips_bytes, audio)):
+        try:
+            audio_bytes = _read_upload(a, s.max_audio_bytes, "audio")
+            audio_total += len(audio_bytes)
+            if audio_total > s.max_audio_bytes:
+                raise ProblemError(413, "payload-too-large", f"the audio parts together are larger than "
+                                   f"{s.max_audio_bytes / 2**20:.2f} MB")
+            vc = load_clip(clip_bytes, num_vertices, s.min_clip_seconds, s.max_clip_seconds,
+                           max_array_bytes=4 * s.max_clip_bytes + 2**26)
+            samples = decode_audio_checked(audio_bytes, s.max_audio_seconds, what="audio")
+            verts, samples = match_clip_and_audio(vc, samples, s.min_clip_seconds)
+        except ProblemError as e:
+            raise _for_clip(i, n, e)
+        clips_bytes[i] = b""
+        arrays.update({f"vertices_{i}": verts, f"audio_{i}": samples, f"source_fps_{i}": np.float32(vc.source_fps)})
+        if vc.template is not None:
+            arrays[f"template_{i}"] = vc.template
     job_id = new_id()
     input_key = f"jobs/{job_id}/input.npz"
     buf = io.BytesIO()
-    arrays = {"vertices": verts, "audio": samples, "source_fps": np.float32(vc.source_fps)}
-    if vc.template is not None:
-        arrays["template"] = vc.template
     np.savez(buf, **arrays)
     svc.blobs.put_bytes(input_key, buf.getvalue())
     queue_enrolment(svc, owner, p.id, job_id, input_key)

@@ -112,19 +112,19 @@ def clip_npz(seconds: float = 4.0, fps: float = 30, num_vertices: int = FAKE_V, 
     return buf.getvalue()
 
 
-def fail_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
+def fail_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
     """Enrolment pipeline for tests: reports progress, then fails like a bad adaptation would."""
     progress("adapting: stage1", 0.3)
     raise ValueError("reference clip too static to adapt (test pipeline)")
 
 
-def crash_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
+def crash_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
     """Enrolment pipeline for tests: the worker process dies mid-adaptation."""
     progress("adapting: stage1", 0.2)
     os._exit(3)
 
 
-def copy_generic_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
+def copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
     """Enrolment pipeline for tests: 'adapts' by copying the generic motion decoder and basis."""
     import shutil
     progress("adapting: stage1", 0.5)

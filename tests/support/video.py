@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def record_pipeline(run_dir, model_dir, vertices, audio, template, out_dir, progress, **kw):
+def record_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
     import time
     progress("adapting: stage1", 0.5)
     time.sleep(0.6)   # let the test's poll see the stage
-    ok = (vertices.ndim == 3 and vertices.shape[1:] == (468, 3) and template is not None
-          and template.shape == (468, 3) and np.isfinite(vertices).all())
-    frames_from_audio = int(round(audio.size / 16000 * 30))
-    raise ValueError(f"RECORDED frames={vertices.shape[0]} audio_frames={frames_from_audio} ok={ok}")
+    ok = all(c.vertices.ndim == 3 and c.vertices.shape[1:] == (468, 3) and c.template is not None
+             and c.template.shape == (468, 3) and np.isfinite(c.vertices).all() for c in clips)
+    frames = ",".join(str(c.vertices.shape[0]) for c in clips)
+    audio_frames = ",".join(str(int(round(c.audio.size / 16000 * 30))) for c in clips)
+    raise ValueError(f"RECORDED clips={len(clips)} frames={frames} audio_frames={audio_frames} ok={ok}")
