@@ -1,0 +1,305 @@
+"""Enrolment benchmark (`imitator bench-enrol`): personalisation as a user gets it, through the real HTTP
+service. Writes benchmarks/results/enrol.json and enrol.md.
+
+Speakers: fresh synthetic speakers made here (their own seed, not the corpus's): a speaking style and an
+identity (face shape) drawn as `imitator synth` draws them, speaking sentences the training corpus never
+had, with voices of several synthesiser families: festival (the family no training speaker uses), espeak
+and flite voices of the validation split, and held-out Kokoro neural voices (not used for training). The
+ground-truth motion is the articulatory rig driven by the synthesiser's exact phone timings. One more
+speaker has a **smiling identity**: the same kind of motion on a neutral whose lips stay ~9 mm apart, so
+the reference mesh never closes at m/b/p (what a tracker gives for a person who smiles as they talk).
+
+Per speaker: `refs` sentences enrol a profile (POST /v1/profiles/{id}/enrolment), once as separate
+clips and once as one concatenated clip (the service splits it at its pauses); `held_out` other
+sentences are animated (POST /v1/animations, NPZ) with the default generic style and with each
+profile, and scored against the ground truth, each prediction against its own template (the motion,
+not the face shape): L2 lip and lip-sync error (face/metrics.py), closure recall at the synthesiser's
+own M/B/P phones (face/lip_phones.py, the real-speech definitions), and upload-to-ready time.
+
+Everything here is synthetic (TTS audio, rig motion): it measures how well adaptation recovers a rig
+speaker's style, not real faces.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import secrets
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGETS = {"l2_lip_cut_min": 0.30, "lipsync_cut_min": 0.30, "closure_recall_min": 0.90, "upload_to_ready_s_max": 30.0}
+# (family, voice): festival is the family no training speaker uses; espeak/flite voices are the corpus's
+# validation voices; the Kokoro voices are its held-out (validation) voices.
+VOICES = [("festival", "kal_diphone"), ("kokoro", "af_nicole"), ("espeak", "en-us+m7"),
+          ("festival", "cmu_us_slt_arctic_hts"), ("kokoro", "am_puck"), ("flite", "kal16"), ("kokoro", "bf_lily"),
+          ("festival", "kal_diphone")]
+SMILE_JAW, SMILE_GAIN = 0.5, 0.6
+
+
+@dataclass
+class Utt:
+    vertices: np.ndarray      # (T,V,3) ground truth on the speaker's neutral
+    audio: np.ndarray         # 16 kHz
+    phones: list              # [(ARPAbet, start_s, end_s)]
+
+
+@dataclass
+class Speaker:
+    id: str
+    voice: str
+    template: np.ndarray
+    refs: list[Utt]
+    held_out: list[Utt]
+    smiling: bool = False
+    info: dict = field(default_factory=dict)
+
+
+def make_speakers(n: int, refs: int, held_out: int, seed: int, log: Callable[[str], None]) -> list[Speaker]:
+    from imitator.corpus.sentences import generate_sentences
+    from imitator.corpus.style import animate, identity_template, sample_identity, sample_style
+    from imitator.corpus.tts.voice import Voice
+    from imitator.corpus.tts.synthesize import synthesize
+    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+    from imitator.face.topology import default_topology
+    topo = default_topology()
+    voices = VOICES
+    per = refs + held_out
+    # sentences of their own seed; the corpus's seed-0 sentences are for training
+    sentences = generate_sentences(n * per, seed=seed)
+    rng = np.random.default_rng(seed)
+    speakers = []
+    for i in range(n):
+        fam, name = voices[i % len(voices)]
+        smiling = i == n - 1            # the last speaker: a neutral whose lips never meet
+        style, ident = sample_style(rng), sample_identity(rng)
+        tpl = identity_template(topo.template, ident)
+        rig = Rig(tpl)
+        shown_tpl = tpl
+        if smiling:
+            c = np.zeros(len(CONTROLS))
+            c[CONTROL_INDEX["jaw"]] = SMILE_JAW
+            c[CONTROL_INDEX["smile_l"]] = c[CONTROL_INDEX["smile_r"]] = SMILE_GAIN
+            shown_tpl = rig.deform(c[None])[0].astype(np.float32)
+        voice = Voice(fam, name)
+        utts = []
+        t0 = time.time()
+        for j in range(per):
+            u = synthesize(sentences[i * per + j], voice)
+            T = int(round(u.duration * 30))
+            verts = animate(rig, tpl, u.phones, u.phone_times, T, 30, style)
+            verts = verts - tpl[None] + shown_tpl[None]        # smiling: the motion on the parted neutral
+            utts.append(Utt(verts.astype(np.float32), u.audio.astype(np.float32),
+                            [(p, float(a), float(b)) for p, (a, b) in zip(u.phones, u.phone_times)]))
+        sid = f"enrol{i:02d}_{fam}" + ("_smiling" if smiling else "")
+        speakers.append(Speaker(sid, voice.id, shown_tpl, utts[:refs], utts[refs:], smiling,
+                                {"ref_seconds": round(sum(len(u.audio) for u in utts[:refs]) / 16000, 2)}))
+        log(f"{sid}: {voice.id}, {per} sentences in {time.time() - t0:.1f} s")
+    return speakers
+
+
+# ------------------------------------------------------------------ service client
+
+def _npz(vertices: np.ndarray, template: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, vertices=vertices.astype(np.float32), template=template.astype(np.float32), fps=30)
+    return buf.getvalue()
+
+
+def _wav(x: np.ndarray) -> bytes:
+    import soundfile as sf
+    buf = io.BytesIO()
+    sf.write(buf, x, 16000, format="WAV", subtype="PCM_16")
+    return buf.getvalue()
+
+
+def _join(utts: list[Utt]) -> Utt:
+    """One clip of several sentences: vertices and audio end to end, each sentence trimmed to its frames."""
+    verts, audio = [], []
+    for u in utts:
+        n = round(len(u.vertices) / 30 * 16000)
+        a = np.zeros(n, np.float32)
+        a[: min(n, len(u.audio))] = u.audio[:n]
+        verts.append(u.vertices)
+        audio.append(a)
+    return Utt(np.concatenate(verts), np.concatenate(audio), [])
+
+
+class Client:
+    def __init__(self, base: str, key: str):
+        import httpx
+        self.http = httpx.Client(base_url=base, timeout=300, headers={"Authorization": f"Bearer {key}"})
+
+    def enrol(self, name: str, clips: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict:
+        pid = self.http.post("/v1/profiles", json={"name": name}).raise_for_status().json()["id"]
+        files = [("clip", (f"c{i}.npz", _npz(v, t))) for i, (v, _, t) in enumerate(clips)]
+        files += [("audio", (f"a{i}.wav", _wav(a))) for i, (_, a, _) in enumerate(clips)]
+        t0 = time.perf_counter()
+        r = self.http.post(f"/v1/profiles/{pid}/enrolment", files=files)
+        if r.status_code != 202:
+            raise RuntimeError(f"enrolment refused: {r.status_code} {r.text[:300]}")
+        job_id = r.json()["job_id"]
+        while True:
+            j = self.http.get(f"/v1/jobs/{job_id}").json()
+            if j["status"] in ("succeeded", "failed"):
+                break
+            time.sleep(0.2)
+        ready_s = time.perf_counter() - t0
+        if j["status"] != "succeeded":
+            raise RuntimeError(f"enrolment failed: {j.get('error')}")
+        return {"profile_id": pid, "upload_to_ready_s": round(ready_s, 2), "result": j.get("result")}
+
+    def animate(self, audio: np.ndarray, profile_id: Optional[str]) -> tuple[np.ndarray, np.ndarray]:
+        data = {"format": "npz"} | ({"profile_id": profile_id} if profile_id else {})
+        r = self.http.post("/v1/animations", files={"audio": ("s.wav", _wav(audio))}, data=data)
+        if r.status_code != 201:
+            raise RuntimeError(f"animation refused: {r.status_code} {r.text[:300]}")
+        z = np.load(io.BytesIO(self.http.get(r.json()["urls"]["npz"]).raise_for_status().content))
+        return z["vertices"], z["template"]
+
+
+def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
+    from imitator.face import mediapipe_mesh as mm
+    from imitator.face.lip_phones import score_clip, summarise
+    from imitator.face.metrics import l2_lip_mm, lipsync_mm
+    from imitator.face.topology import lip_distance
+    lip = mm.lip_contour_vertices()
+    l2, ls, clip_scores = [], [], []
+    for k, u in enumerate(spk.held_out):
+        pred, tpl = client.animate(u.audio, profile_id)
+        n = min(len(pred), len(u.vertices))
+        # each against its own template: the prediction's motion on the speaker's neutral
+        moved = pred[:n] - tpl[None] + spk.template[None]
+        l2.append(l2_lip_mm(moved, u.vertices[:n], lip))
+        ls.append(lipsync_mm(moved, u.vertices[:n], lip))
+        # closures are judged on the face the user sees: the prediction as served
+        clip_scores.append(score_clip(f"{spk.id}/{k}", lip_distance(pred, mm.INNER_LIP_PAIR) * 1000, u.phones))
+    s = summarise(clip_scores)
+    return {"l2_lip_mm": float(np.mean(l2)), "lipsync_mm": float(np.mean(ls)),
+            "closure_recall": s["closure_recall"], "closures": s["closures"],
+            "open_vowel_rate": s["open_vowel_rate"]}
+
+
+# ------------------------------------------------------------------ the run
+
+def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs: int = 4, held_out: int = 6,
+        seed: int = 7717, model_dir: Optional[Path] = None, run_dir: Optional[Path] = None, threads: int = 2,
+        log: Callable[[str], None] = print) -> dict:
+    from benchmarks.service import free_port, stop_server, wait_ready
+    t_start = time.time()
+    spk_list = make_speakers(speakers, refs, held_out, seed, log)
+    key = "bench-" + secrets.token_hex(12)
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="imitator-bench-enrol-") as tmp:
+        tmp = Path(tmp)
+        env = dict(os.environ)
+        env.update({"IMITATOR_DATA_DIR": str(tmp / "data"), "IMITATOR_API_KEYS": key, "IMITATOR_HOST": "127.0.0.1",
+                    "IMITATOR_PORT": str(port), "IMITATOR_THREADS": str(threads), "IMITATOR_WORKERS": "1",
+                    "IMITATOR_LOG_LEVEL": "warning"})
+        if model_dir:
+            env["IMITATOR_MODEL_DIR"] = str(model_dir)
+        if run_dir:
+            env["IMITATOR_RUN_DIR"] = str(run_dir)
+        log_path = tmp / "server.log"
+        with open(log_path, "wb") as logf:
+            proc = subprocess.Popen([sys.executable, "-m", "imitator", "serve"], stdout=logf, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=env, cwd=str(ROOT))
+        try:
+            wait_ready(base, proc, log_path)
+            client = Client(base, key)
+            for spk in spk_list:
+                row = {"speaker": spk.id, "voice": spk.voice, "smiling_identity": spk.smiling, **spk.info,
+                       "generic": score(client, spk, None)}
+                separate = client.enrol(spk.id + "-separate", [(u.vertices, u.audio, spk.template) for u in spk.refs])
+                joined_utt = _join(spk.refs)
+                joined = client.enrol(spk.id + "-joined", [(joined_utt.vertices, joined_utt.audio, spk.template)])
+                for label, enr in (("separate", separate), ("joined", joined)):
+                    s = score(client, spk, enr["profile_id"])
+                    g = row["generic"]
+                    s.update({"l2_lip_cut": 1 - s["l2_lip_mm"] / g["l2_lip_mm"],
+                              "lipsync_cut": 1 - s["lipsync_mm"] / g["lipsync_mm"],
+                              "upload_to_ready_s": enr["upload_to_ready_s"],
+                              "references": (enr["result"] or {}).get("n_clips"),
+                              "gain": (enr["result"] or {}).get("gain")})
+                    row[label] = s
+                rows.append(row)
+                log(f"{spk.id}: generic {row['generic']['l2_lip_mm']:.3f} mm, separate "
+                    f"{row['separate']['l2_lip_mm']:.3f} ({row['separate']['l2_lip_cut']:+.0%}), joined "
+                    f"{row['joined']['l2_lip_mm']:.3f} ({row['joined']['l2_lip_cut']:+.0%}); closure "
+                    f"{row['generic']['closure_recall']:.2f} / {row['separate']['closure_recall']:.2f} / "
+                    f"{row['joined']['closure_recall']:.2f}; ready {row['separate']['upload_to_ready_s']} s / "
+                    f"{row['joined']['upload_to_ready_s']} s")
+        finally:
+            stop_server(proc)
+    summary = {}
+    for label in ("separate", "joined"):
+        summary[label] = {
+            "mean_l2_lip_cut": float(np.mean([1 - np.mean([r[label]["l2_lip_mm"] for r in rows])
+                                               / np.mean([r["generic"]["l2_lip_mm"] for r in rows])])),
+            "mean_lipsync_cut": float(1 - np.mean([r[label]["lipsync_mm"] for r in rows])
+                                      / np.mean([r["generic"]["lipsync_mm"] for r in rows])),
+            "speakers_worse_than_generic": [r["speaker"] for r in rows if r[label]["l2_lip_mm"] > r["generic"]["l2_lip_mm"]],
+            "min_closure_recall": float(min(r[label]["closure_recall"] for r in rows)),
+            "max_upload_to_ready_s": float(max(r[label]["upload_to_ready_s"] for r in rows)),
+        }
+    result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
+              "rows": rows, "summary": summary, "targets": TARGETS,
+              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                          "loadavg": list(os.getloadavg())},
+              "model_dir": str(model_dir or "shipped default"), "commit": _git_commit(),
+              "seconds": round(time.time() - t_start, 1)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "enrol.json").write_text(json.dumps(result, indent=2))
+    (out_dir / "enrol.md").write_text(markdown(result))
+    return result
+
+
+def markdown(r: dict) -> str:
+    t = r["targets"]
+    lines = ["# Enrolment through the service (synthetic speakers)", "",
+             f"{len(r['rows'])} fresh synthetic speakers (seed {r['seed']}; TTS audio, rig motion), {r['refs']} "
+             f"reference sentences each, {r['held_out']} held-out sentences scored against the ground truth (each "
+             "prediction's motion on the speaker's own neutral). Closure recall: the real-speech definition at the "
+             "synthesiser's own M/B/P phones, on the face as served. Machine: "
+             f"{r['machine']['cpus']} CPUs, load {r['machine']['loadavg'][0]:.1f}.", "",
+             f"Targets: L2 lip and lip-sync cut >= {t['l2_lip_cut_min']:.0%} against the generic style, no speaker "
+             f"worse, closure recall >= {t['closure_recall_min']}, upload to ready <= {t['upload_to_ready_s_max']:.0f} s.", "",
+             "| speaker | voice | generic L2 lip / lip-sync mm | separate clips: L2 lip (cut) / lip-sync (cut) | "
+             "one joined clip: L2 lip (cut) / lip-sync (cut) | closure recall generic / separate / joined | "
+             "references after splitting | upload to ready s (separate / joined) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in r["rows"]:
+        g, s, j = row["generic"], row["separate"], row["joined"]
+        lines.append(f"| {row['speaker']} | {row['voice']} | {g['l2_lip_mm']:.3f} / {g['lipsync_mm']:.3f} | "
+                     f"{s['l2_lip_mm']:.3f} ({s['l2_lip_cut']:+.0%}) / {s['lipsync_mm']:.3f} ({s['lipsync_cut']:+.0%}) | "
+                     f"{j['l2_lip_mm']:.3f} ({j['l2_lip_cut']:+.0%}) / {j['lipsync_mm']:.3f} ({j['lipsync_cut']:+.0%}) | "
+                     f"{g['closure_recall']:.2f} / {s['closure_recall']:.2f} / {j['closure_recall']:.2f} | "
+                     f"{s['references']} / {j['references']} | {s['upload_to_ready_s']} / {j['upload_to_ready_s']} |")
+    lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
+              "max upload to ready s |", "|---|---|---|---|---|---|"]
+    for label, s in r["summary"].items():
+        lines.append(f"| {label} | {s['mean_l2_lip_cut']:.1%} | {s['mean_lipsync_cut']:.1%} | "
+                     f"{', '.join(s['speakers_worse_than_generic']) or 'none'} | {s['min_closure_recall']:.2f} | "
+                     f"{s['max_upload_to_ready_s']:.1f} |")
+    lines += ["", "The cut is 1 - mean(profile) / mean(generic) over the speakers. The video path is not in this table "
+              "yet (see benchmarks/results/video.md).", "", f"commit {r['commit']}, {r['seconds']} s"]
+    return "\n".join(lines) + "\n"
+
+
+def _git_commit() -> Optional[str]:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
