@@ -182,7 +182,8 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
     # 0. a single long clip becomes sentence-sized references, cut at its pauses
     n_uploaded = len(clips)
     if len(clips) == 1 and cfg.split_long_clip:
-        clips = split_long_clip(clips[0], fps, sr)
+        from imitator.model.split import SplitRule
+        clips = split_long_clip(clips[0], fps, sr, SplitRule(min_piece_s=cfg.split_min_piece_s))
     # 1. viseme features (once) and, with a lip term, the references' own closures
     inner_pair = _inner_lip_pair(run_dir) if (cfg.w_lip > 0 or cfg.seal_template) else None
     segs, template_source, seconds, n_closures, sealing = [], [], 0.0, 0, []

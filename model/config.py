@@ -91,8 +91,10 @@ class AdaptConfig(JsonConfig):
     loss_scale: float = 1000.0         # errors in mm, like training
     holdout_fraction: float = 0.25     # with a single unsplit clip: last 25% of its frames are held out
     split_long_clip: bool = True       # one long clip -> sentence-sized references cut at pauses (model/split.py)
+    split_min_piece_s: float = 2.0     # shortest reference a split makes (measured: docs/enrolment.md)
     seal_template: bool = True         # the profile's neutral gets closed, relaxed lips (adapt.seal_template)
     patience: int = 60                 # early-stopping patience (steps without held-out improvement)
-    threads: int = 2
+    threads: int = 1                   # measured: 26 ms per step on 1 thread, 330 ms on 2 threads when the cores are
+                                       # busy (an API animating beside the worker); a small problem gains little from 2
     seed: int = 0
 
