@@ -61,6 +61,7 @@ class Speaker:
     refs: list[Utt]
     held_out: list[Utt]
     smiling: bool = False
+    motion_template: np.ndarray | None = None   # the closed-lip neutral the rig motion was made on
     info: dict = field(default_factory=dict)
 
 
@@ -101,7 +102,7 @@ def make_speakers(n: int, refs: int, held_out: int, seed: int, log: Callable[[st
             utts.append(Utt(verts.astype(np.float32), u.audio.astype(np.float32),
                             [(p, float(a), float(b)) for p, (a, b) in zip(u.phones, u.phone_times)]))
         sid = f"enrol{i:02d}_{fam}" + ("_smiling" if smiling else "")
-        speakers.append(Speaker(sid, voice.id, shown_tpl, utts[:refs], utts[refs:], smiling,
+        speakers.append(Speaker(sid, voice.id, shown_tpl, utts[:refs], utts[refs:], smiling, tpl,
                                 {"ref_seconds": round(sum(len(u.audio) for u in utts[:refs]) / 16000, 2)}))
         log(f"{sid}: {voice.id}, {per} sentences in {time.time() - t0:.1f} s")
     return speakers
@@ -139,10 +140,14 @@ class Client:
         import httpx
         self.http = httpx.Client(base_url=base, timeout=300, headers={"Authorization": f"Bearer {key}"})
 
-    def enrol(self, name: str, clips: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict:
+    def enrol(self, name: str, clips: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+              videos: list[bytes] | None = None) -> dict:
         pid = self.http.post("/v1/profiles", json={"name": name}).raise_for_status().json()["id"]
-        files = [("clip", (f"c{i}.npz", _npz(v, t))) for i, (v, _, t) in enumerate(clips)]
-        files += [("audio", (f"a{i}.wav", _wav(a))) for i, (_, a, _) in enumerate(clips)]
+        if videos is not None:
+            files = [("clip", (f"v{i}.mp4", v, "video/mp4")) for i, v in enumerate(videos)]
+        else:
+            files = [("clip", (f"c{i}.npz", _npz(v, t))) for i, (v, _, t) in enumerate(clips)]
+            files += [("audio", (f"a{i}.wav", _wav(a))) for i, (_, a, _) in enumerate(clips)]
         t0 = time.perf_counter()
         r = self.http.post(f"/v1/profiles/{pid}/enrolment", files=files)
         if r.status_code != 202:
@@ -165,6 +170,19 @@ class Client:
             raise RuntimeError(f"animation refused: {r.status_code} {r.text[:300]}")
         z = np.load(io.BytesIO(self.http.get(r.json()["urls"]["npz"]).raise_for_status().content))
         return z["vertices"], z["template"]
+
+
+def _video_of(spk: Speaker, clip: Utt) -> bytes:
+    """The joined reference clip as a talking video: the real astronaut photo (tests/support/video_fixture)
+    warped by this speaker's motion, h264 + aac. The photo's face is the default template's, so the motion is
+    moved onto it; the smiling speaker keeps its parted lips (its neutral's offset rides along)."""
+    from imitator.face.topology import default_topology
+    from tests.support.video_fixture import Truth, make_fixture
+    base = default_topology().template
+    truth = Truth(vertices=(clip.vertices - spk.motion_template[None] + base[None]).astype(np.float32),
+                  audio=clip.audio, template=base, text="", source=spk.id)
+    data, _ = make_fixture(truth=truth)
+    return data
 
 
 def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
@@ -193,7 +211,7 @@ def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
 
 def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs: int = 4, held_out: int = 6,
         seed: int = 7717, model_dir: Optional[Path] = None, run_dir: Optional[Path] = None, threads: int = 2,
-        log: Callable[[str], None] = print) -> dict:
+        video: bool = True, log: Callable[[str], None] = print) -> dict:
     from benchmarks.service import free_port, stop_server, wait_ready
     t_start = time.time()
     spk_list = make_speakers(speakers, refs, held_out, seed, log)
@@ -233,6 +251,21 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
                               "references": (enr["result"] or {}).get("n_clips"),
                               "gain": (enr["result"] or {}).get("gain")})
                     row[label] = s
+                if video:
+                    vid = _video_of(spk, joined_utt)
+                    enr = client.enrol(spk.id + "-video", videos=[vid])
+                    sc = score(client, spk, enr["profile_id"])
+                    g = row["generic"]
+                    sc.update({"l2_lip_cut": 1 - sc["l2_lip_mm"] / g["l2_lip_mm"],
+                               "lipsync_cut": 1 - sc["lipsync_mm"] / g["lipsync_mm"],
+                               "upload_to_ready_s": enr["upload_to_ready_s"], "video_mb": round(len(vid) / 1e6, 2),
+                               "references": (enr["result"] or {}).get("n_clips"),
+                               "gain": (enr["result"] or {}).get("gain"),
+                               "template_sealing": (enr["result"] or {}).get("template_sealing"),
+                               "ratio_to_mesh": sc["l2_lip_mm"] / row["joined"]["l2_lip_mm"]})
+                    row["video"] = sc
+                    log(f"{spk.id} video: {sc['l2_lip_mm']:.3f} mm ({sc['l2_lip_cut']:+.0%}, {sc['ratio_to_mesh']:.2f}x "
+                        f"the mesh profile), closure {sc['closure_recall']:.2f}, ready {sc['upload_to_ready_s']} s")
                 rows.append(row)
                 log(f"{spk.id}: generic {row['generic']['l2_lip_mm']:.3f} mm, separate "
                     f"{row['separate']['l2_lip_mm']:.3f} ({row['separate']['l2_lip_cut']:+.0%}), joined "
@@ -243,7 +276,7 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
         finally:
             stop_server(proc)
     summary = {}
-    for label in ("separate", "joined"):
+    for label in ("separate", "joined") + (("video",) if video else ()):
         summary[label] = {
             "mean_l2_lip_cut": float(np.mean([1 - np.mean([r[label]["l2_lip_mm"] for r in rows])
                                                / np.mean([r["generic"]["l2_lip_mm"] for r in rows])])),
@@ -253,6 +286,9 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
             "min_closure_recall": float(min(r[label]["closure_recall"] for r in rows)),
             "max_upload_to_ready_s": float(max(r[label]["upload_to_ready_s"] for r in rows)),
         }
+    if video:
+        summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])
+                                                       / np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
     result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
               "rows": rows, "summary": summary, "targets": TARGETS,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -286,14 +322,26 @@ def markdown(r: dict) -> str:
                      f"{j['l2_lip_mm']:.3f} ({j['l2_lip_cut']:+.0%}) / {j['lipsync_mm']:.3f} ({j['lipsync_cut']:+.0%}) | "
                      f"{g['closure_recall']:.2f} / {s['closure_recall']:.2f} / {j['closure_recall']:.2f} | "
                      f"{s['references']} / {j['references']} | {s['upload_to_ready_s']} / {j['upload_to_ready_s']} |")
+    if any("video" in row for row in r["rows"]):
+        lines += ["", "Video enrolment: the joined reference clip rendered as a talking video (the real astronaut photo "
+                  "warped by the speaker's motion; tests/support/video_fixture.py), tracked by the service's worker:", "",
+                  "| speaker | L2 lip mm (cut) | lip-sync mm (cut) | ratio to the mesh profile | closure recall | "
+                  "tracked neutral inner gap before / after sealing mm | upload to ready s |", "|---|---|---|---|---|---|---|"]
+        for row in r["rows"]:
+            v = row["video"]
+            seal = (v.get("template_sealing") or [{}])[0]
+            lines.append(f"| {row['speaker']} | {v['l2_lip_mm']:.3f} ({v['l2_lip_cut']:+.0%}) | {v['lipsync_mm']:.3f} "
+                         f"({v['lipsync_cut']:+.0%}) | {v['ratio_to_mesh']:.2f} | {v['closure_recall']:.2f} | "
+                         f"{seal.get('inner_gap_mm_before', float('nan')):.2f} / {seal.get('inner_gap_mm_after', float('nan')):.2f} | "
+                         f"{v['upload_to_ready_s']} |")
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
               "max upload to ready s |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():
         lines.append(f"| {label} | {s['mean_l2_lip_cut']:.1%} | {s['mean_lipsync_cut']:.1%} | "
                      f"{', '.join(s['speakers_worse_than_generic']) or 'none'} | {s['min_closure_recall']:.2f} | "
                      f"{s['max_upload_to_ready_s']:.1f} |")
-    lines += ["", "The cut is 1 - mean(profile) / mean(generic) over the speakers. The video path is not in this table "
-              "yet (see benchmarks/results/video.md).", "", f"commit {r['commit']}, {r['seconds']} s"]
+    lines += ["", "The cut is 1 - mean(profile) / mean(generic) over the speakers.", "",
+              f"commit {r['commit']}, {r['seconds']} s"]
     return "\n".join(lines) + "\n"
 
 

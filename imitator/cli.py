@@ -286,12 +286,13 @@ def bench_enrol(out: Path = typer.Option(Path("benchmarks/results"), help="Direc
                 refs: int = typer.Option(4, min=1, help="Reference sentences per enrolment."),
                 held_out: int = typer.Option(6, min=1, help="Held-out sentences scored per speaker."),
                 seed: int = typer.Option(7717, help="Seed of the fresh speakers and their sentences (the corpus uses 0)."),
-                threads: int = typer.Option(2, help="IMITATOR_THREADS for the service.")):
+                threads: int = typer.Option(2, help="IMITATOR_THREADS for the service."),
+                video: bool = typer.Option(True, "--video/--no-video", help="Also enrol each speaker from a rendered talking video.")):
     """Personalisation through the real HTTP service: fresh synthetic speakers enrolled from separate clips
     and from one joined clip, held-out sentences scored against the generic style (L2 lip, lip-sync,
     closure recall), upload-to-ready time."""
     res = _benchmark("enrol").run(out_dir=out, speakers=speakers, refs=refs, held_out=held_out, seed=seed,
-                                  threads=threads, log=typer.echo)
+                                  threads=threads, video=video, log=typer.echo)
     for label, s in res["summary"].items():
         typer.echo(f"{label}: L2 lip cut {s['mean_l2_lip_cut']:.1%}, lip-sync cut {s['mean_lipsync_cut']:.1%}, "
                    f"min closure recall {s['min_closure_recall']:.2f}, max ready {s['max_upload_to_ready_s']:.1f} s")

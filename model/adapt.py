@@ -20,6 +20,11 @@ reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz
 4. Early stopping on held-out frames: with >= 2 clips the last clip is held out, with one clip
    the last 25% of its frames. The best held-out state of each stage is kept.
 
+5. Before all this, one long clip is split at its pauses into sentence-sized references (model/split.py),
+   and every clip's neutral is sealed (seal_template; the clip moves with it, so its displacements stay).
+6. The gain (enrolment_gain): held-out loss of the generic start and of the profile; when adaptation did
+   not lower it, the profile is the generic style and basis. See docs/enrolment.md.
+
 Learning rates: the paper uses 1e-4 for both stages over 300 epochs of batch-1 steps. We take
 300 full-batch steps per stage (the 30 s budget), where 1e-4 moves a style code of magnitude
 ~0.3 by at most 0.03; the style therefore uses 1e-3 (AdaptConfig.lr_style). The basis keeps
