@@ -47,23 +47,26 @@ def mel_filterbank(sr: int = SAMPLE_RATE, n_fft: int = N_FFT, n_mels: int = N_ME
 
 _FILTERS = mel_filterbank()
 _WINDOW = (0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(N_FFT) / N_FFT))
+_WINDOW32 = _WINDOW.astype(np.float32)
 
 
 def log10_mel(audio: np.ndarray, chunk_frames: int = 6000) -> np.ndarray:
     """(S,) 16 kHz -> log10 mel power (80, S // 160), before the floor and scaling. Computed in chunks of
     frames (bounded memory for 300 s clips), identical to one pass."""
-    x = np.asarray(audio, np.float64).reshape(-1)
+    # float32 like openai-whisper's torch STFT; frames are strided views of the padded signal (no copy)
+    x = np.asarray(audio, np.float32).reshape(-1)
     half = N_FFT // 2
     if x.size <= half:
         raise ValueError(f"audio too short for the Whisper front end ({x.size} samples; need > {half})")
     xp = np.pad(x, (half, half), mode="reflect")
     n = x.size // HOP                                   # frames kept (the last STFT frame is dropped)
+    frames = np.lib.stride_tricks.sliding_window_view(xp, N_FFT)[::HOP][:n]
     out = np.empty((N_MELS, n), np.float32)
     for f0 in range(0, n, chunk_frames):
         f1 = min(n, f0 + chunk_frames)
-        idx = np.arange(N_FFT)[None, :] + HOP * np.arange(f0, f1)[:, None]
-        power = np.abs(np.fft.rfft(xp[idx] * _WINDOW, axis=-1)) ** 2
-        out[:, f0:f1] = np.log10(np.maximum(_FILTERS.astype(np.float64) @ power.T, 1e-10))
+        spec = np.fft.rfft(frames[f0:f1] * _WINDOW32, axis=-1)
+        power = (spec.real ** 2 + spec.imag ** 2).astype(np.float32)
+        out[:, f0:f1] = np.log10(np.maximum(_FILTERS @ power.T, 1e-10))
     return out
 
 
