@@ -115,9 +115,11 @@ class TranscriptAligner:
     def _decoders(self):
         if not hasattr(self._local, "decoders"):
             from pocketsphinx import Decoder
-            self._local.decoders = [Decoder(lm=None, bestpath=False, loglevel="FATAL"),
-                                    Decoder(lm=None, bestpath=False, loglevel="FATAL", beam=1e-80, wbeam=1e-60,
-                                            pbeam=1e-80)]
+            # topn=2 Gaussians per frame instead of 4: ~20 % faster alignment; closure recall with text and the
+            # wrong-transcript refusals were measured unchanged on the dev set (docs/transcripts.md)
+            self._local.decoders = [Decoder(lm=None, bestpath=False, loglevel="FATAL", topn=2),
+                                    Decoder(lm=None, bestpath=False, loglevel="FATAL", topn=2, beam=1e-80,
+                                            wbeam=1e-60, pbeam=1e-80)]
         return self._local.decoders
 
     def _pronounce(self, words: list[str]) -> list[str]:
@@ -211,6 +213,8 @@ def animate_with_text(animator, aligner: TranscriptAligner, audio: np.ndarray, t
     from .guide import close_bilabials
     words = transcript_words(text)                    # reject bad text before any work
     anim = animator.animate(audio, profile_dir=profile_dir, progress=progress)
+    # Not in a thread beside the animation: pocketsphinx keeps the GIL while it decodes, so a thread ran
+    # after the animation anyway (measured), and a helper process only competed for the same 2 cores.
     alignment = aligner.align(audio, " ".join(words))
     if alignment.used and anim.phone_probs is not None:
         alignment.fit = viseme_fit(alignment, anim.phone_probs, anim.phone_names, anim.fps)
