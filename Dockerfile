@@ -42,6 +42,7 @@ RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -r requir
 COPY . .
 COPY --from=web /app/node_modules ./node_modules
 RUN pip install --no-deps . \
+ && python -m imitator.export.whisper /app/assets/default_model/export \
  && groupadd --system --gid 10001 imitator \
  && useradd --system --uid 10001 --gid 10001 --home-dir /home/imitator --create-home imitator \
  && mkdir -p /data \

@@ -4,13 +4,18 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 KOKORO_JS := kokoro-js-1.2.1
+WHISPER_ONNX := assets/default_model/export/whisper_encoder.onnx
 DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-slt-hts
 # Only for the tests: the web page is driven in a real headless browser.
 TEST_DEBS := chromium
 
 .PHONY: setup serve test test-fast bench debs clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(WHISPER_ONNX)
+
+# The frozen Whisper encoder's ONNX file (33 MB) is not in git: made from the pinned weights (same bytes each time).
+$(WHISPER_ONNX): | $(STAMP)
+	$(BIN)/python -m imitator.export.whisper $(dir $@)
 
 # Speech synthesisers from Debian main; only installed when missing.
 debs:

@@ -33,7 +33,7 @@ import torch
 
 from imitator.export.loop_graph import build_loop_model, loop_feeds
 from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, WhisperAdapterBody,
-                                      WhisperFrozen, check_mel_grid, export_motion, export_onnx, mel_grid,
+                                      check_mel_grid, export_motion, export_onnx, mel_grid,
                                       model_version, sha256_file)
 from imitator.corpus.phones import PHONES
 from imitator.runtime.animator import mel_positions
@@ -142,12 +142,12 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
                     ["features", "phone_probs"],
                     {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
     else:                      # Whisper's log-mel is computed by the runtime in numpy (runtime/whisper_mel.py)
+        from imitator.export.whisper import export_whisper_encoder
         from imitator.model.whisper import log_mel_torch
         frontend = "whisper_mel"
         (out / "audio_frontend.onnx").unlink(missing_ok=True)     # a stale mel front end must not look current
         mel = log_mel_torch(audio)
-        export_onnx(WhisperFrozen(enc), (mel,), out / "whisper_encoder.onnx", ["mel"], ["whisper"],
-                    {"mel": {2: "N"}, "whisper": {1: "N2"}})
+        export_whisper_encoder(out, enc.whisper)
         feats = enc.whisper(mel)
         pos = torch.from_numpy(mel_positions(feats.shape[1], 30, grid))
         export_onnx(WhisperAdapterBody(enc), (feats, pos), out / "audio_encoder.onnx", ["whisper", "positions"],

@@ -127,7 +127,12 @@ class Animator:
         self.frontend = _session(d / "audio_frontend.onnx", threads) if self.frontend_kind == "logmel" else None
         self.encoder = _session(d / "audio_encoder.onnx", threads)
         # the frozen Whisper encoder is a graph of its own (the same file for every model on it)
-        self.whisper = _session(d / "whisper_encoder.onnx", threads) if self.frontend_kind == "whisper_mel" else None
+        self.whisper = None
+        if self.frontend_kind == "whisper_mel":
+            if not (d / "whisper_encoder.onnx").exists():   # not in git: set-up writes it from the pinned weights
+                raise FileNotFoundError(f"{d / 'whisper_encoder.onnx'} is missing: run `python -m "
+                                        f"imitator.export.whisper {d}` (make setup does)")
+            self.whisper = _session(d / "whisper_encoder.onnx", threads)
         self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
         self.generic = self._load_motion(d)
         from imitator.face.topology import Topology
