@@ -212,6 +212,7 @@ def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
 def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs: int = 4, held_out: int = 6,
         seed: int = 7717, model_dir: Optional[Path] = None, run_dir: Optional[Path] = None, threads: int = 2,
         video: bool = True, log: Callable[[str], None] = print) -> dict:
+    from benchmarks.real_speech import _git_commit
     from benchmarks.service import free_port, stop_server, wait_ready
     t_start = time.time()
     spk_list = make_speakers(speakers, refs, held_out, seed, log)
@@ -343,11 +344,3 @@ def markdown(r: dict) -> str:
     lines += ["", "The cut is 1 - mean(profile) / mean(generic) over the speakers.", "",
               f"commit {r['commit']}, {r['seconds']} s"]
     return "\n".join(lines) + "\n"
-
-
-def _git_commit() -> Optional[str]:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              timeout=5).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None

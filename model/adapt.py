@@ -193,6 +193,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
     inner_pair = _inner_lip_pair(run_dir) if (cfg.w_lip > 0 or cfg.seal_template) else None
     segs, template_source, seconds, n_closures, sealing = [], [], 0.0, 0, []
     with torch.no_grad():
+        sealed_by_template: dict = {}
         for i, c in enumerate(clips):
             verts = np.asarray(c.vertices, np.float32)
             if verts.ndim != 3 or verts.shape[1:] != (V, 3):
@@ -203,7 +204,10 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             if cfg.seal_template and inner_pair is not None:
                 # The whole clip moves with its template, so its displacements (what adaptation fits)
                 # are unchanged; only the face they are added to now closes.
-                sealed, how = seal_template(tpl, inner_pair)
+                key = id(c.template) if c.template is not None else None   # pieces of a split clip share one
+                if key is None or key not in sealed_by_template:
+                    sealed_by_template[key] = seal_template(tpl, inner_pair)
+                sealed, how = sealed_by_template[key]
                 verts, tpl = verts + (sealed - tpl)[None], sealed
                 sealing.append(how)
             audio = torch.from_numpy(fit_audio(c.audio, T, sr, fps))[None]
