@@ -64,10 +64,16 @@ def log10_mel(audio: np.ndarray, chunk_frames: int = 6000) -> np.ndarray:
     out = np.empty((N_MELS, n), np.float32)
     for f0 in range(0, n, chunk_frames):
         f1 = min(n, f0 + chunk_frames)
-        spec = np.fft.rfft(frames[f0:f1] * _WINDOW32, axis=-1)
-        power = (spec.real ** 2 + spec.imag ** 2).astype(np.float32)
-        out[:, f0:f1] = np.log10(np.maximum(_FILTERS @ power.T, 1e-10))
+        out[:, f0:f1] = log10_frames(frames[f0:f1])
     return out
+
+
+def log10_frames(frames: np.ndarray) -> np.ndarray:
+    """(n, N_FFT) windows of the padded signal -> log10 mel power (80, n) (the streaming path computes
+    frames as their samples arrive; runtime/streaming.py)."""
+    spec = np.fft.rfft(frames * _WINDOW32, axis=-1)
+    power = (spec.real ** 2 + spec.imag ** 2).astype(np.float32)
+    return np.log10(np.maximum(_FILTERS @ power.T, 1e-10))
 
 
 def normalise(log_spec: np.ndarray, clip_max: float | None = None) -> np.ndarray:

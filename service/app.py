@@ -16,9 +16,10 @@ from .jobs import JobDispatcher
 from .limits import BodyLimitMiddleware, route_limits
 from .metrics import Metrics, MetricsMiddleware
 from .problems import Problem, install_handlers
-from .routes import animations, health, jobs, profiles
+from .routes import animations, health, jobs, profiles, stream
 from .settings import Settings
 from .storage import LocalBlobStore, SQLiteStore
+from .streams import StreamHub
 from .webui import install_web
 
 log = logging.getLogger("imitator.service")
@@ -43,6 +44,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,
                     run_dir=settings.run_dir)
     dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
+    streams = StreamHub(settings.max_streams, settings.stream_threads, metrics)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -55,18 +57,20 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
             yield
         finally:
             dispatcher.stop()
+            streams.close()
 
     # /docs is served from npm's swagger-ui-dist (service/webui.py), not FastAPI's CDN default
     app = FastAPI(title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan,
                   docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.keyring = keyring
-    app.state.services = Services(settings, store, blobs, engine, dispatcher, metrics)
+    app.state.services = Services(settings, store, blobs, engine, dispatcher, metrics, streams)
     install_handlers(app)
     app.include_router(health.router)
     app.include_router(profiles.router)
     app.include_router(jobs.router)
     app.include_router(animations.router)
+    app.include_router(stream.router)
     install_web(app, settings)   # the web page at / (static files)
     app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings),
                        read_timeout_s=settings.body_read_timeout_s)

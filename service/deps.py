@@ -10,6 +10,7 @@ from .jobs import JobDispatcher
 from .metrics import Metrics
 from .settings import Settings
 from .storage import BlobStore, MetadataStore
+from .streams import StreamHub
 
 
 @dataclass
@@ -20,6 +21,7 @@ class Services:
     engine: Engine
     dispatcher: JobDispatcher
     metrics: Metrics
+    streams: StreamHub
 
 
 def services(request: Request) -> Services:

@@ -38,6 +38,11 @@ class Metrics:
         self.audio_seconds = Counter("imitator_animated_audio_seconds", "Seconds of audio animated", registry=r)
         self.jobs_finished = Counter("imitator_jobs_finished", "Enrolment jobs finished", ["status"], registry=r)
         self.jobs_submitted = Counter("imitator_jobs_submitted", "Enrolment jobs submitted", registry=r)
+        self.streams_active = Gauge("imitator_streams_active", "Live streams (/v1/stream) running", registry=r)
+        self.stream_frames = Counter("imitator_stream_frames", "Frames sent on live streams", registry=r)
+        self.stream_late_frames = Counter("imitator_stream_late_frames",
+                                          "Stream frames sent more than 100 ms after the audio that made them final",
+                                          registry=r)
         self.model_loaded = Gauge("imitator_model_loaded", "1 when the exported model is loaded", registry=r)
         r.register(_JobGauge(store))
 

@@ -41,6 +41,12 @@ class Settings(BaseSettings):
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
+    # Live streams (GET /v1/stream, a WebSocket): admission, compute pool, and when a silent client is dropped.
+    max_streams: int = Field(64, ge=1, description="streams served at once (more get a 'busy' error)")
+    stream_threads: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
+                                description="threads computing stream frames (one onnxruntime thread each)")
+    stream_idle_timeout_s: float = Field(10, gt=0, description="longest wait for a stream's next message")
+    stream_slow_timeout_s: float = Field(10, gt=0, description="how far behind real time a stream's audio may fall")
     log_level: str = "info"
     # npm's node_modules with three.js for the web page (`make setup` / `npm ci` installs it in the checkout).
     node_modules_dir: Path = Path("node_modules")

@@ -1,0 +1,162 @@
+"""`GET /v1/stream`, upgraded to a WebSocket: speech in as it is spoken, animation frames out as soon as
+they are final (docs/streaming.md has the protocol).
+
+    client: {"type": "start", ...}  then binary PCM frames (10 ms .. 1 s)  then {"type": "end"}
+    server: {"type": "header", ...} then {"type": "frames", ...} ...       then {"type": "end", ...}
+
+Errors are an `{"type": "error", "code", "detail"}` frame, then a close: 4401 for a missing or bad key,
+4404 for a profile the key does not own, 1008 for a protocol error, 1009 for a stream over the audio
+limit, 1013 when the server is full.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from ..streams import ENCODINGS, LiveStream, StreamError, decode_pcm, parse_start
+
+router = APIRouter(tags=["streaming"])
+log = logging.getLogger("imitator.service")
+
+MAX_CHUNK_S = 1.0
+
+
+def _bearer(websocket: WebSocket) -> str | None:
+    header = websocket.headers.get("authorization")
+    if header is None:
+        return None
+    scheme, _, token = header.partition(" ")
+    return token if scheme.lower() == "bearer" else ""
+
+
+async def _fail(websocket: WebSocket, err: StreamError) -> None:
+    try:
+        await websocket.send_text(json.dumps({"type": "error", "code": err.code, "detail": err.detail}))
+        await websocket.close(code=err.close_code, reason=err.code[:120])
+    except (WebSocketDisconnect, RuntimeError):      # the client is already gone
+        pass
+
+
+@router.websocket("/v1/stream")
+async def stream(websocket: WebSocket):
+    svc = websocket.app.state.services
+    settings, hub, metrics = svc.settings, svc.streams, svc.metrics
+    await websocket.accept()
+    admitted = False
+    try:
+        header_token = _bearer(websocket)
+        keyring = websocket.app.state.keyring
+        if header_token is not None and keyring.owner_for(header_token) is None:
+            raise StreamError("unauthorized", "unknown API key", close_code=4401)
+        try:
+            raw = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
+        except asyncio.TimeoutError:
+            raise StreamError("timeout", f"no start message within {settings.stream_idle_timeout_s:g} s") from None
+        if raw["type"] == "websocket.disconnect":
+            return
+        if raw.get("text") is None:
+            raise StreamError("bad-message", 'the first message must be the JSON start message, not audio')
+        start = parse_start(raw["text"])
+        token = header_token if header_token is not None else start.token
+        if not token:
+            raise StreamError("unauthorized", "missing API key: send the Authorization: Bearer header with the "
+                              "upgrade request, or a \"token\" field in the start message", close_code=4401)
+        owner = keyring.owner_for(token)
+        if owner is None:
+            raise StreamError("unauthorized", "unknown API key", close_code=4401)
+        profile_dir, version = None, 0
+        if start.profile_id:
+            p = svc.store.get_profile(owner, start.profile_id)
+            if p is None:
+                raise StreamError("unknown-profile", f"unknown profile {start.profile_id!r}", close_code=4404)
+            version = p.version
+            if p.version_key:
+                profile_dir = svc.blobs.local_path(p.version_key)
+        if not svc.engine.ready:
+            raise StreamError("model-not-loaded", f"the animation model is not loaded: {svc.engine.error}",
+                              close_code=1013)
+        hub.admit()
+        admitted = True
+        try:
+            live = await hub.run(LiveStream, svc.engine.animator, svc.engine.arkit_solver, profile_dir, start,
+                                 settings.max_audio_seconds)
+        except FileNotFoundError:                       # deleted between the lookup and the load
+            raise StreamError("unknown-profile", f"unknown profile {start.profile_id!r}", close_code=4404) from None
+        await websocket.send_text(json.dumps({
+            "type": "header", "fps": live.fps, "names": live.names(), "lookahead_ms": start.lookahead_ms,
+            "block_frames": live.stream.config.block_frames, "sample_rate": start.sample_rate,
+            "model_version": svc.engine.model_version, "profile_id": start.profile_id,
+            "profile_version": version if start.profile_id else None}))
+        await _run_stream(websocket, live, start, settings, hub, metrics)
+    except StreamError as e:
+        await _fail(websocket, e)
+    except WebSocketDisconnect:
+        pass
+    except Exception:                       # a bug, not the client's fault: say so, never hang
+        log.exception("stream failed")
+        await _fail(websocket, StreamError("internal-error", "the stream failed on the server (logged)", 1011))
+    finally:
+        if admitted:
+            hub.release()
+
+
+async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, hub, metrics) -> None:
+    from ..streams import StreamStats
+    stats = StreamStats()
+    width = ENCODINGS[start.encoding]
+    max_bytes = int(MAX_CHUNK_S * start.sample_rate * width)
+    while True:
+        try:
+            msg = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
+        except asyncio.TimeoutError:
+            raise StreamError("timeout", f"no audio for {settings.stream_idle_timeout_s:g} s; "
+                              'send {"type": "end"} to finish a stream') from None
+        if msg["type"] == "websocket.disconnect":
+            raise WebSocketDisconnect(msg.get("code", 1000))
+        arrived = time.perf_counter()
+        if msg.get("bytes") is not None:
+            data = msg["bytes"]
+            if len(data) > max_bytes:
+                raise StreamError("chunk-too-large", f"an audio frame of {len(data)} bytes is over {MAX_CHUNK_S:g} s "
+                                  f"({max_bytes} bytes); send smaller frames")
+            samples = decode_pcm(data, start.encoding)
+            if stats.first_audio is None:
+                stats.first_audio = arrived
+            stats.audio_samples += samples.size
+            # the client must keep up with real time (after a grace period): a stalled sender is dropped
+            behind = (arrived - stats.first_audio) - stats.audio_samples / start.sample_rate
+            if behind > settings.stream_slow_timeout_s:
+                raise StreamError("too-slow", f"audio is arriving {behind:.1f} s behind real time (limit "
+                                  f"{settings.stream_slow_timeout_s:g} s)")
+            frames = await hub.run(live.push, samples)
+            await _send_frames(websocket, frames, arrived, stats, metrics)
+            continue
+        try:
+            body = json.loads(msg.get("text") or "")
+        except ValueError:
+            body = None
+        if not isinstance(body, dict) or body.get("type") != "end":
+            raise StreamError("bad-message", 'expected binary audio frames or {"type": "end"}')
+        frames = await hub.run(live.finish)
+        await _send_frames(websocket, frames, arrived, stats, metrics)
+        await websocket.send_text(json.dumps({"type": "end", "frames": stats.frames_sent, "stats": stats.summary()}))
+        await websocket.close(code=1000)
+        return
+
+
+async def _send_frames(websocket, frames: list[dict], arrived: float, stats, metrics) -> None:
+    for f in frames:
+        await websocket.send_text(json.dumps(f, separators=(",", ":")))
+        n = len(f["t"])
+        stats.frames_sent += n
+        metrics.stream_frames.inc(n)
+    ms = (time.perf_counter() - arrived) * 1e3
+    stats.compute_ms.append(ms)
+    if frames and ms > 100.0:           # final frames that left more than 100 ms after their audio came
+        late = sum(len(f["t"]) for f in frames)
+        stats.late_frames += late
+        metrics.stream_late_frames.inc(late)

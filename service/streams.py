@@ -1,0 +1,179 @@
+"""Live streams behind `GET /v1/stream` (routes/stream.py): the start message's schema, the per-stream
+state (runtime.streaming.AnimationStream plus the outputs it sends) and the hub that bounds how many
+run and where their compute goes.
+
+Compute runs in the hub's own thread pool (`IMITATOR_STREAM_THREADS`, one onnxruntime thread per
+step), never on the event loop and never in the pool that request/response animations wait in, so a
+stream's frames do not queue behind a 5-minute upload.
+"""
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from imitator.constants import SAMPLE_RATE
+
+OUTPUTS = ("arkit", "basis")
+ENCODINGS = {"pcm_s16le": 2, "pcm_f32le": 4}     # bytes per sample
+
+
+class StreamError(Exception):
+    """Ends a stream with an error frame, then a close with `close_code`."""
+
+    def __init__(self, code: str, detail: str, close_code: int = 1008):
+        super().__init__(detail)
+        self.code, self.detail, self.close_code = code, detail, close_code
+
+
+class StartMessage(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    type: Literal["start"]
+    profile_id: Optional[str] = Field(None, max_length=64)
+    sample_rate: int = SAMPLE_RATE
+    encoding: Literal["pcm_s16le", "pcm_f32le"] = "pcm_s16le"
+    outputs: list[Literal["arkit", "basis"]] = Field(default_factory=lambda: ["basis"], min_length=1, max_length=2)
+    lookahead_ms: int = Field(300, ge=100, le=1000)
+    token: Optional[str] = Field(None, max_length=512)
+
+
+def parse_start(raw: str) -> StartMessage:
+    import json
+    try:
+        data = json.loads(raw)
+    except ValueError:
+        raise StreamError("bad-message", "the first message must be a JSON text frame: "
+                          '{"type": "start", "sample_rate": 16000, "encoding": "pcm_s16le", ...}') from None
+    if not isinstance(data, dict) or data.get("type") != "start":
+        raise StreamError("bad-message", 'the first message must be {"type": "start", ...}')
+    try:
+        msg = StartMessage.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "message"
+        raise StreamError("bad-start", f"start message: {where}: {first['msg']}") from None
+    if msg.sample_rate != SAMPLE_RATE:
+        raise StreamError("unsupported-sample-rate", f"sample_rate {msg.sample_rate} is not supported: send "
+                          f"{SAMPLE_RATE} Hz mono (browsers: AudioContext({{sampleRate: {SAMPLE_RATE}}}))")
+    if len(set(msg.outputs)) != len(msg.outputs):
+        raise StreamError("bad-start", "start message: outputs: each output at most once")
+    return msg
+
+
+def decode_pcm(data: bytes, encoding: str) -> np.ndarray:
+    width = ENCODINGS[encoding]
+    if len(data) % width:
+        raise StreamError("bad-audio", f"a {encoding} audio frame must hold whole samples "
+                          f"({width} bytes each); got {len(data)} bytes")
+    if encoding == "pcm_s16le":
+        return np.frombuffer(data, "<i2").astype(np.float32) / 32768.0
+    x = np.frombuffer(data, "<f4").astype(np.float32)
+    if not np.all(np.isfinite(x)):
+        raise StreamError("bad-audio", "the audio frame holds NaN or infinite samples")
+    return x
+
+
+@dataclass
+class StreamStats:
+    started: float = field(default_factory=time.perf_counter)
+    first_audio: Optional[float] = None
+    audio_samples: int = 0
+    frames_sent: int = 0
+    late_frames: int = 0
+    compute_ms: list = field(default_factory=list)     # per audio message: push + outputs
+
+    def summary(self) -> dict:
+        c = np.asarray(self.compute_ms or [0.0])
+        return {"audio_s": round(self.audio_samples / SAMPLE_RATE, 3), "frames": self.frames_sent,
+                "late_frames": self.late_frames, "compute_ms_p50": round(float(np.percentile(c, 50)), 2),
+                "compute_ms_p99": round(float(np.percentile(c, 99)), 2),
+                "wall_s": round(time.perf_counter() - self.started, 3)}
+
+
+class LiveStream:
+    """One client's stream: audio in, the frames it made final out (as JSON-ready dicts)."""
+
+    def __init__(self, animator, arkit_solver, profile_dir: Optional[Path], start: StartMessage, max_seconds: float):
+        from imitator.runtime.streaming import AnimationStream, StreamConfig
+        self.start = start
+        self.stream = AnimationStream(animator, profile_dir,
+                                      StreamConfig(lookahead_ms=start.lookahead_ms, max_seconds=max_seconds))
+        self.fps = animator.fps
+        self._arkit = None
+        if "arkit" in start.outputs:
+            from imitator.face.arkit import fit_region
+            targets = arkit_solver.basis(self.stream.motion.template)
+            self._arkit = (targets, fit_region(targets.shape[1])[1])
+
+    def names(self) -> dict:
+        out = {}
+        if "arkit" in self.start.outputs:
+            from imitator.face.arkit import ARKIT_NAMES
+            out["arkit"] = list(ARKIT_NAMES)
+        if "basis" in self.start.outputs:
+            out["basis"] = [f"basis_{k:02d}" for k in range(self.stream.motion.basis.shape[0])]
+        return out
+
+    def push(self, samples: np.ndarray) -> list[dict]:
+        from imitator.runtime.streaming import StreamTooLong
+        try:
+            return [self._message(b) for b in self.stream.push(samples)]
+        except StreamTooLong as e:
+            raise StreamError("audio-too-long", f"{e}; end it and start another", close_code=1009) from None
+
+    def finish(self) -> list[dict]:
+        try:
+            return [self._message(b) for b in self.stream.finish()]
+        except ValueError as e:
+            raise StreamError("audio-too-short", str(e)) from None
+
+    def _message(self, block) -> dict:
+        n = block.count
+        msg = {"type": "frames", "start": block.start,
+               "t": [round((block.start + i) / self.fps, 4) for i in range(n)],
+               "audio_s": round(block.audio_samples / SAMPLE_RATE, 5)}     # the audio these frames waited for
+        if self._arkit is not None:
+            from imitator.runtime.blendshapes import solve_weights
+            targets, vertex_weights = self._arkit
+            d = block.vertices - self.stream.motion.template[None]
+            msg["arkit"] = np.round(solve_weights(d, targets, vertex_weights), 4).tolist()
+        if "basis" in self.start.outputs:
+            msg["basis"] = np.round(block.weights, 5).tolist()
+        return msg
+
+
+class StreamHub:
+    """Admission (at most `max_streams` at once) and the compute pool shared by every stream."""
+
+    def __init__(self, max_streams: int, threads: int, metrics):
+        self.max_streams = int(max_streams)
+        self.metrics = metrics
+        self._pool = ThreadPoolExecutor(max_workers=max(1, int(threads)), thread_name_prefix="imitator-stream")
+        self._lock = threading.Lock()
+        self.active = 0
+
+    def admit(self) -> None:
+        with self._lock:
+            if self.active >= self.max_streams:
+                raise StreamError("busy", f"{self.active} streams are running, the most this server takes; "
+                                  "retry shortly", close_code=1013)
+            self.active += 1
+        self.metrics.streams_active.set(self.active)
+
+    def release(self) -> None:
+        with self._lock:
+            self.active -= 1
+        self.metrics.streams_active.set(self.active)
+
+    async def run(self, fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
