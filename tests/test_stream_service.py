@@ -1,0 +1,217 @@
+"""`GET /v1/stream` through a real uvicorn server and a real WebSocket client (websockets), on the shipped
+model: the protocol, chunking, auth and isolation, malformed input, disconnects and timeouts."""
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from benchmarks.real_speech import load_speech_dir
+from imitator.constants import num_frames_for
+from imitator.runtime.animator import Animator
+from imitator.runtime.streaming import AnimationStream
+from support.service import KEY_A, KEY_B, auth, running_server, settings_for
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPORT = ROOT / "assets" / "default_model" / "export"
+
+
+@pytest.fixture(scope="module")
+def speech():
+    return load_speech_dir(ROOT / "tests" / "data" / "real_speech_dev")[3].audio
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = settings_for(tmp_path_factory.mktemp("stream"), EXPORT, max_streams=3, stream_idle_timeout_s=2.0,
+                     stream_slow_timeout_s=1.0)
+    with running_server(s) as url:
+        yield url
+
+
+def ws_url(url: str) -> str:
+    return url.replace("http://", "ws://") + "/v1/stream"
+
+
+def pcm(x: np.ndarray) -> bytes:
+    return (np.clip(x, -1, 1) * 32767).astype("<i2").tobytes()
+
+
+def start_msg(**kw) -> str:
+    m = {"type": "start", "profile_id": None, "sample_rate": 16000, "encoding": "pcm_s16le",
+         "outputs": ["arkit", "basis"], "lookahead_ms": 300}
+    m.update(kw)
+    return json.dumps(m)
+
+
+def run_stream(url, audio, chunk, key=KEY_A, token_in_message=False, **start):
+    headers = {} if token_in_message else auth(key)
+    extra = {"token": key} if token_in_message else {}
+    with connect(ws_url(url), additional_headers=headers, max_size=None) as ws:
+        ws.send(start_msg(**start, **extra))
+        header = json.loads(ws.recv())
+        assert header["type"] == "header", header
+        data = pcm(audio)
+        for i in range(0, len(data), 2 * chunk):
+            ws.send(data[i:i + 2 * chunk])
+        ws.send(json.dumps({"type": "end"}))
+        msgs = [json.loads(m) for m in ws]
+    return header, msgs
+
+
+def expect_error(url, messages, code, close_code, headers=None):
+    """Send `messages` (str/bytes), expect an error frame with `code`, then a close with `close_code`."""
+    got = []
+    try:
+        with connect(ws_url(url), additional_headers=headers if headers is not None else auth(), max_size=None) as ws:
+            try:
+                for m in messages:
+                    ws.send(m)
+            except ConnectionClosed:           # the server may close before the last message goes out
+                pass
+            with pytest.raises(ConnectionClosed) as e:
+                while True:
+                    got.append(json.loads(ws.recv(timeout=30)))
+    except ConnectionClosed:                   # leaving the block after a non-1000 close
+        pass
+    errors = [g for g in got if g["type"] == "error"]
+    assert errors and errors[-1]["code"] == code and errors[-1]["detail"], got
+    assert e.value.rcvd is not None and e.value.rcvd.code == close_code, e.value
+    return errors[-1]
+
+
+def test_stream_protocol_and_frames(server, speech):
+    header, msgs = run_stream(server, speech, 1600)
+    assert header["fps"] == 30 and header["lookahead_ms"] == 300 and header["model_version"]
+    assert len(header["names"]["arkit"]) == 52 and "jawOpen" in header["names"]["arkit"]
+    assert header["names"]["basis"][:2] == ["basis_00", "basis_01"]
+    frames = [m for m in msgs if m["type"] == "frames"]
+    end = msgs[-1]
+    assert end["type"] == "end" and msgs[:-1] == frames
+    T = num_frames_for(speech.size)
+    assert end["frames"] == T and end["stats"]["audio_s"] == pytest.approx(speech.size / 16000, abs=1e-3)
+    starts = [f["start"] for f in frames]
+    assert starts == sorted(starts) and starts[0] == 0
+    t = np.concatenate([f["t"] for f in frames])
+    np.testing.assert_allclose(t, np.arange(T) / 30, atol=1e-4)
+    basis = np.concatenate([f["basis"] for f in frames])
+    arkit = np.concatenate([f["arkit"] for f in frames])
+    assert basis.shape == (T, len(header["names"]["basis"])) and arkit.shape == (T, 52)
+    assert arkit.min() >= 0 and arkit.max() <= 1
+    jaw = arkit[:, header["names"]["arkit"].index("jawOpen")]
+    assert jaw.max() > 0.05                       # the mouth moves with the speech
+    # the very frames the engine makes, run directly
+    st = AnimationStream(Animator(EXPORT, threads=1))
+    heard = np.frombuffer(pcm(speech), "<i2").astype(np.float32) / 32768.0     # what the server received
+    direct = st.push(heard) + st.finish()
+    np.testing.assert_allclose(basis, np.concatenate([b.weights for b in direct]), atol=2e-5)
+
+
+def test_chunk_sizes_give_the_same_frames_over_the_wire(server, speech):
+    _, ref = run_stream(server, speech, 16000, outputs=["basis"])        # 1 s chunks
+    for chunk in (160, 3200):                                           # 10 ms, 200 ms
+        _, got = run_stream(server, speech, chunk, outputs=["basis"])
+        a = np.concatenate([m["basis"] for m in ref if m["type"] == "frames"])
+        b = np.concatenate([m["basis"] for m in got if m["type"] == "frames"])
+        np.testing.assert_allclose(a, b, atol=2e-5)
+
+
+def test_auth_and_isolation(server, speech):
+    expect_error(server, [start_msg()], "unauthorized", 4401, headers={"Authorization": "Bearer nope"})
+    expect_error(server, [start_msg()], "unauthorized", 4401, headers={})          # no key anywhere
+    expect_error(server, [start_msg(token="nope")], "unauthorized", 4401, headers={})
+    header, msgs = run_stream(server, speech[:16000], 1600, token_in_message=True)    # the browser way
+    assert msgs[-1]["type"] == "end"
+    with httpx.Client(base_url=server, timeout=30) as c:
+        pid = c.post("/v1/profiles", json={"name": "alice"}, headers=auth(KEY_A)).json()["id"]
+    expect_error(server, [start_msg(profile_id=pid)], "unknown-profile", 4404, headers=auth(KEY_B))
+    expect_error(server, [start_msg(profile_id="nope")], "unknown-profile", 4404)
+    header, msgs = run_stream(server, speech[:16000], 1600, profile_id=pid)          # the owner may
+    assert header["profile_id"] == pid and msgs[-1]["type"] == "end"
+
+
+@pytest.mark.parametrize("messages, code", [
+    ([b"\x00\x01" * 100], "bad-message"),                                    # audio before the start message
+    (["not json"], "bad-message"),
+    ([json.dumps({"type": "hello"})], "bad-message"),
+    ([start_msg(sample_rate=44100)], "unsupported-sample-rate"),
+    ([start_msg(encoding="mp3")], "bad-start"),
+    ([start_msg(outputs=["vertices"])], "bad-start"),
+    ([start_msg(outputs=[])], "bad-start"),
+    ([start_msg(lookahead_ms=5)], "bad-start"),
+    ([start_msg(surprise=1)], "bad-start"),
+    ([start_msg(), b"\x00\x01\x02"], "bad-audio"),                           # half a sample
+    ([start_msg(), b"\x00" * 64000], "chunk-too-large"),                      # 2 s in one frame
+    ([start_msg(), json.dumps({"type": "pause"})], "bad-message"),
+    ([start_msg(), json.dumps({"type": "end"})], "audio-too-short"),          # nothing to animate
+    ([start_msg(encoding="pcm_f32le"), np.array([np.nan] * 8, "<f4").tobytes()], "bad-audio"),
+])
+def test_malformed_messages_get_error_frames(server, messages, code):
+    expect_error(server, messages, code, 1008)
+    assert httpx.get(server + "/healthz", timeout=10).status_code == 200
+
+
+def active_streams(url) -> float:
+    text = httpx.get(url + "/metrics", timeout=10).text
+    return float(re.search(r"^imitator_streams_active (\S+)$", text, re.M).group(1))
+
+
+def test_disconnect_mid_stream_frees_the_stream(server, speech):
+    for _ in range(4):                             # more than max_streams: each must be given back
+        try:
+            with connect(ws_url(server), additional_headers=auth(), max_size=None) as ws:
+                ws.send(start_msg())
+                assert json.loads(ws.recv())["type"] == "header"
+                ws.send(pcm(speech[:8000]))
+                ws.socket.close()                  # gone without a close handshake
+        except (ConnectionClosed, OSError):
+            pass
+    deadline = time.time() + 20
+    while active_streams(server) != 0 and time.time() < deadline:
+        time.sleep(0.1)
+    assert active_streams(server) == 0
+    header, msgs = run_stream(server, speech[:16000], 1600)
+    assert msgs[-1]["type"] == "end"
+
+
+def test_busy_idle_and_slow_streams(server, speech):
+    with contextlib.ExitStack() as held:
+        for _ in range(3):                          # max_streams = 3
+            ws = held.enter_context(connect(ws_url(server), additional_headers=auth(), max_size=None))
+            ws.send(start_msg())
+            assert json.loads(ws.recv())["type"] == "header"
+        expect_error(server, [start_msg()], "busy", 1013)
+    # no message for stream_idle_timeout_s (2 s)
+    t0 = time.time()
+    expect_error(server, [start_msg(), pcm(speech[:1600])], "timeout", 1008)
+    assert 1.5 < time.time() - t0 < 15
+    # audio trickling in: 10 ms every 0.25 s falls behind real time by more than 1 s
+    got = []
+    with connect(ws_url(server), additional_headers=auth(), max_size=None) as ws:
+        ws.send(start_msg())
+        ws.recv()
+        try:
+            for i in range(40):
+                ws.send(pcm(speech[i * 160:(i + 1) * 160]))
+                time.sleep(0.25)
+        except ConnectionClosed:
+            pass
+        try:
+            while True:
+                got.append(json.loads(ws.recv(timeout=10)))
+        except ConnectionClosed:
+            pass
+    assert [g["code"] for g in got if g["type"] == "error"] == ["too-slow"]
+    assert ws.close_code == 1008
+    deadline = time.time() + 10
+    while active_streams(server) != 0 and time.time() < deadline:
+        time.sleep(0.1)
+    assert active_streams(server) == 0
