@@ -250,6 +250,16 @@ def bench(model_dir: Optional[Path] = typer.Option(None, "--model", help="Export
     res = _benchmark("speed").run_benchmark(model_dir=model_dir, out_dir=out, threads=threads, long=long, wav2vec2=wav2vec2, log=typer.echo)
     typer.echo(f"e2e_ms_10s {res['e2e_ms_10s']:.1f}  naive_ms_10s {res['naive_ms_10s']:.1f}  "
                f"speedup {res['speedup_vs_naive']:.1f}x  -> {out / 'speed.json'}")
+
+
+@app.command("bench-stream")
+def bench_stream(model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
+                 speech_dir: Path = typer.Option(Path("tests/data/real_speech_dev"), "--speech", help="Real clips with phones (X.wav + X.json)."),
+                 out: Path = typer.Option(Path("benchmarks/results"), help="Directory for stream.json and stream.md."),
+                 threads: int = typer.Option(2, min=1, help="The server's stream threads.")):
+    """Live streaming: stream-vs-offline quality on real speech, latency per chunk size, concurrent real-time streams, memory."""
+    res = _benchmark("stream").run(model_dir, speech_dir, out_dir=out, threads=threads, log=typer.echo)
+    typer.echo(_benchmark("stream").markdown(res))
 # --- end runtime / export / bench -------------------------------------------------------------
 
 

@@ -106,3 +106,28 @@ def test_api_docs_work_offline(tmp_path):
     assert res["error"] is None, res
     assert res["external"] == [], res["external"]
     assert res["title"].startswith("Imitator") and res["operations"] >= 10, res
+
+
+@pytest.mark.browser
+def test_browser_live_mode_streams_the_microphone(tmp_path):
+    """Live mode with the shipped model: Chromium's fake microphone plays a real-speech clip, the page
+    streams it over /v1/stream and the face's basis morph targets follow the frames that come back."""
+    from benchmarks.real_speech import load_speech_dir
+    clip = load_speech_dir(REPO / "tests" / "data" / "real_speech_dev")[3].audio
+    wav = tmp_path / "mic.wav"
+    wav.write_bytes(wav_bytes(np.tile(clip, 3)))                 # the fake device loops it anyway
+    s = settings_for(tmp_path, REPO / "assets" / "default_model" / "export", workers=0)
+    with running_server(s) as url:
+        r = subprocess.run(["node", str(REPO / "tests" / "web_live.mjs"), url, KEY_A, str(wav), CHROMIUM],
+                           capture_output=True, text=True, timeout=180, cwd=str(REPO))
+        metrics = httpx.get(url + "/metrics").text
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+    assert lines, f"no result: {r.stdout[-2000:]} {r.stderr[-2000:]}"
+    res = json.loads(lines[-1])
+    print(json.dumps(res, indent=1))
+    assert res["ok"] and res["error"] is None, res
+    assert res["names"] == 64 and res["morph_targets"] >= 64, res
+    assert res["frames"] >= 60 and res["shown"] > 10, res        # frames arrived and were put on the face
+    assert res["weights_change"] > 0.01, res                     # the face moves with the speech
+    assert res["stopped"], res
+    assert "imitator_stream_frames_total" in metrics

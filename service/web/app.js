@@ -180,7 +180,9 @@ function currentTime() {
 
 function frame() {
   requestAnimationFrame(frame);
-  if (state.mixer) {
+  if (state.live) {
+    applyLiveFrames();
+  } else if (state.mixer) {
     let t = currentTime();
     if (state.playing && t >= state.duration) { t = state.duration; stop(); }
     state.playhead = t;
@@ -240,6 +242,105 @@ $('download-npz').onclick = async () => {
     const a = await (await api('/v1/animations', { method: 'POST', body: speechForm('npz') })).json();
     download(await (await api(a.urls.npz)).blob(), `${a.id}.npz`);
   } catch (e) { say('anim-status', e.message, true); }
+};
+
+// ------------------------------------------------------------------ live (microphone -> /v1/stream)
+// The mesh and its basis morph targets come from a GLB of this profile (a one-second animation of quiet
+// noise made here when none is loaded yet); the stream's "basis" weights drive those targets by name.
+function quietNoiseWav(seconds = 1, rate = 16000) {
+  const n = seconds * rate, buf = new ArrayBuffer(44 + 2 * n), v = new DataView(buf);
+  const str = (o, s) => { for (let i = 0; i < s.length; i++) v.setUint8(o + i, s.charCodeAt(i)); };
+  str(0, 'RIFF'); v.setUint32(4, 36 + 2 * n, true); str(8, 'WAVE'); str(12, 'fmt ');
+  v.setUint32(16, 16, true); v.setUint16(20, 1, true); v.setUint16(22, 1, true); v.setUint32(24, rate, true);
+  v.setUint32(28, 2 * rate, true); v.setUint16(32, 2, true); v.setUint16(34, 16, true); str(36, 'data');
+  v.setUint32(40, 2 * n, true);
+  for (let i = 0; i < n; i++) v.setInt16(44 + 2 * i, Math.round((Math.random() - 0.5) * 400), true);
+  return new Blob([buf], { type: 'audio/wav' });
+}
+
+async function ensureFaceFor(pid) {
+  if (state.glb && state.animation && (state.animation.profile_id || '') === pid) return;
+  const fd = new FormData();
+  fd.append('audio', quietNoiseWav(), 'quiet.wav');
+  fd.append('format', 'glb');
+  if (pid) fd.append('profile_id', pid);
+  const a = await (await api('/v1/animations', { method: 'POST', body: fd })).json();
+  state.animation = a;
+  state.glb = await (await api(a.urls.glb)).arrayBuffer();
+  await showGlb(state.glb);
+}
+
+function applyLiveFrames() {
+  const L = state.live, mesh = state.mesh;
+  if (!mesh || !L.queue.length) return;
+  const now = performance.now() / 1000;
+  let f = null;
+  while (L.queue.length && L.queue[0].due <= now) f = L.queue.shift();
+  if (!f) return;
+  const dict = mesh.morphTargetDictionary, infl = mesh.morphTargetInfluences;
+  L.names.forEach((name, k) => { const i = dict[name]; if (i !== undefined) infl[i] = f.w[k]; });
+  L.shown++;
+  $('clock').textContent = `live ${f.t.toFixed(2)} s`;
+}
+
+async function startLive() {
+  const pid = $('profile-select').value;
+  say('live-status', 'preparing the face...');
+  await ensureFaceFor(pid);
+  stop();
+  state.mixer = null;                       // the stream drives the morph targets, not the GLB's clip
+  const media = await navigator.mediaDevices.getUserMedia({ audio: { channelCount: 1, echoCancellation: true } });
+  const ctx = new AudioContext({ sampleRate: 16000 });
+  await ctx.audioWorklet.addModule('/web/pcm-worklet.js');
+  const src = ctx.createMediaStreamSource(media), tap = new AudioWorkletNode(ctx, 'pcm-tap');
+  src.connect(tap);
+  const ws = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/v1/stream`);
+  ws.binaryType = 'arraybuffer';
+  const L = state.live = { ws, ctx, media, queue: [], names: [], shown: 0, frames: 0, offset: null, pending: [], pendingN: 0 };
+  ws.onopen = () => ws.send(JSON.stringify({ type: 'start', token: state.key, profile_id: pid || null,
+    sample_rate: 16000, encoding: 'pcm_s16le', outputs: ['basis'], lookahead_ms: 300 }));
+  ws.onmessage = (ev) => {
+    const m = JSON.parse(ev.data);
+    if (m.type === 'header') { L.names = m.names.basis; say('live-status', 'live: speak now'); return; }
+    if (m.type === 'frames') {
+      const now = performance.now() / 1000;
+      // frame times on the wall clock: the first frame shows on arrival, the rest at the stream's pace
+      if (L.offset === null) L.offset = now - m.t[0];
+      m.t.forEach((t, i) => L.queue.push({ t, due: Math.max(now, L.offset + t), w: m.basis[i] }));
+      L.frames += m.t.length;
+      return;
+    }
+    if (m.type === 'end') { say('live-status', `stream ended: ${m.frames} frames`); return; }
+    if (m.type === 'error') say('live-status', `${m.code}: ${m.detail}`, true);
+  };
+  ws.onclose = (ev) => { if (state.live === L) stopLive(false); if (ev.code !== 1000 && !state.error) say('live-status', `stream closed (${ev.code})`, true); };
+  tap.port.onmessage = (ev) => {
+    if (ws.readyState !== WebSocket.OPEN || !L.names.length) return;
+    L.pending.push(ev.data); L.pendingN += ev.data.length;
+    if (L.pendingN < 1600) return;           // 100 ms frames
+    const pcm = new Int16Array(L.pendingN);
+    let o = 0;
+    for (const part of L.pending) for (let i = 0; i < part.length; i++) pcm[o++] = Math.max(-32768, Math.min(32767, Math.round(part[i] * 32767)));
+    L.pending = []; L.pendingN = 0;
+    ws.send(pcm.buffer);
+  };
+  $('live').textContent = 'Stop live';
+}
+
+function stopLive(sendEnd = true) {
+  const L = state.live;
+  if (!L) return;
+  if (sendEnd && L.ws.readyState === WebSocket.OPEN) L.ws.send(JSON.stringify({ type: 'end' }));
+  L.media.getTracks().forEach((t) => t.stop());
+  L.ctx.close();
+  state.live = null;
+  state.lastLive = { frames: L.frames, shown: L.shown };
+  $('live').textContent = 'Start live';
+}
+
+$('live').onclick = async () => {
+  if (state.live) { stopLive(); return; }
+  try { await startLive(); } catch (e) { say('live-status', e.message, true); stopLive(false); }
 };
 
 if (state.key) refreshProfiles().catch(() => {});
