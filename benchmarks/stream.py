@@ -41,7 +41,8 @@ KEY = "bench-stream-key"
 
 # ----------------------------------------------------------------------------- quality (in process)
 
-def quality(model_dir: Path, clips, lookaheads=(300, 600), log: Callable[[str], None] = print) -> dict:
+def quality(model_dir: Path, clips, variants=((300, 3), (600, 3), (300, 15)), log: Callable[[str], None] = print) -> dict:
+    """variants: (lookahead_ms, block_frames) pairs."""
     from imitator.face.lip_phones import score_clip, summarise
     from imitator.face.topology import lip_distance
     from imitator.runtime.animator import Animator
@@ -51,8 +52,8 @@ def quality(model_dir: Path, clips, lookaheads=(300, 600), log: Callable[[str], 
     offline = [an.animate(c.audio).vertices for c in clips]
     out = {"offline": summarise([score_clip(c.name, lip_distance(v, pair) * 1000, c.phones)
                                  for c, v in zip(clips, offline)])}
-    for la in lookaheads:
-        cfg = StreamConfig(lookahead_ms=la)
+    for la, block in variants:
+        cfg = StreamConfig(lookahead_ms=la, block_frames=block)
         scores, diffs, t_compute, seconds = [], [], 0.0, 0.0
         for c, off in zip(clips, offline):
             st = AnimationStream(an, None, cfg)
@@ -67,12 +68,12 @@ def quality(model_dir: Path, clips, lookaheads=(300, 600), log: Callable[[str], 
             diffs.append(float(np.linalg.norm(v - off, axis=-1)[:, lips].mean()) * 1000)
             scores.append(score_clip(c.name, lip_distance(v, pair) * 1000, c.phones))
         s = summarise(scores)
-        out[f"stream_{la}ms"] = {**s, "lookahead_ms": la, "left_context_ms": cfg.left_context_ms,
+        out[f"stream_{la}ms_{block}f"] = {**s, "lookahead_ms": la, "left_context_ms": cfg.left_context_ms,
                                  "block_frames": cfg.block_frames,
                                  "lip_vertex_diff_mm_mean": round(float(np.mean(diffs)), 3),
                                  "lip_vertex_diff_mm_max_clip": round(float(np.max(diffs)), 3),
                                  "compute_rtf_1_thread": round(t_compute / seconds, 4)}
-        log(f"lookahead {la} ms: closure {s['closure_recall']:.3f} (offline {out['offline']['closure_recall']:.3f}), "
+        log(f"lookahead {la} ms, blocks of {block}: closure {s['closure_recall']:.3f} (offline {out['offline']['closure_recall']:.3f}), "
             f"lip diff {np.mean(diffs):.3f} mm, {t_compute / seconds:.3f} s compute per s of audio")
     return out
 
@@ -103,7 +104,8 @@ class Server:
         stop_server(self.proc)
 
 
-async def one_stream(url: str, audio: np.ndarray, chunk_ms: int, outputs, delay_s: float = 0.0) -> dict:
+async def one_stream(url: str, audio: np.ndarray, chunk_ms: int, outputs, delay_s: float = 0.0,
+                     block_ms: int = 100) -> dict:
     """A client at 1x pace; per frames message, the time from sending the chunk that completed it to receipt."""
     import websockets
     await asyncio.sleep(delay_s)
@@ -113,7 +115,7 @@ async def one_stream(url: str, audio: np.ndarray, chunk_ms: int, outputs, delay_
     lateness, n_frames = [], 0
     async with websockets.connect(url, additional_headers={"Authorization": f"Bearer {KEY}"}, max_size=None) as ws:
         await ws.send(json.dumps({"type": "start", "sample_rate": 16000, "encoding": "pcm_s16le",
-                                  "outputs": list(outputs), "lookahead_ms": 300}))
+                                  "outputs": list(outputs), "lookahead_ms": 300, "block_ms": block_ms}))
         header = json.loads(await ws.recv())
         assert header["type"] == "header", header
 
@@ -155,7 +157,7 @@ def latency(server: Server, audio: np.ndarray, chunks=(20, 100, 500), log=print)
 
 
 def concurrency(server: Server, clips, seconds: float = 8.0, levels=(1, 2, 4, 6, 8, 10, 12, 16, 20, 24, 32, 40, 50),
-                log=print) -> dict:
+                block_ms: int = 100, log=print) -> dict:
     rng = np.random.default_rng(0)
     audios = []
     for i in range(max(levels)):
@@ -166,7 +168,7 @@ def concurrency(server: Server, clips, seconds: float = 8.0, levels=(1, 2, 4, 6,
     rows, best = [], 0
     for n in levels:
         async def trial():
-            tasks = [one_stream(server.ws, audios[i], 100, ("arkit", "basis"), float(rng.uniform(0, 1.0)))
+            tasks = [one_stream(server.ws, audios[i], 100, ("arkit", "basis"), float(rng.uniform(0, 1.0)), block_ms)
                      for i in range(n)]
             async def sample_rss():
                 await asyncio.sleep(1.0 + seconds / 2)
@@ -184,13 +186,13 @@ def concurrency(server: Server, clips, seconds: float = 8.0, levels=(1, 2, 4, 6,
                "rss_per_stream_mb": round((rss - rss_idle) / n, 2) if not isinstance(rss, BaseException) else None,
                "wall_s": round(time.perf_counter() - t0, 1), "loadavg": list(os.getloadavg())}
         rows.append(row)
-        log(f"{n} streams: lateness p50 {p.get('p50')} p99 {p.get('p99')} ms, errors {len(errors)}, "
+        log(f"blocks of {block_ms} ms, {n} streams: lateness p50 {p.get('p50')} p99 {p.get('p99')} ms, errors {len(errors)}, "
             f"rss {row['rss_mb']} MB -> {'on time' if ok else 'LATE'}")
         if ok:
             best = n
         else:
             break
-    return {"rss_idle_mb": rss_idle, "levels": rows, "max_on_time_streams": best, "chunk_ms": 100,
+    return {"rss_idle_mb": rss_idle, "levels": rows, "max_on_time_streams": best, "chunk_ms": 100, "block_ms": block_ms,
             "audio_s_per_stream": seconds}
 
 
@@ -210,7 +212,9 @@ def run(model_dir: Path, speech_dir: Path, out_dir: Path = ROOT / "benchmarks" /
             res["startup_s"] = round(server.startup_s, 2)
             ten = np.concatenate([c.audio for c in clips[:3]])
             res["latency"] = latency(server, ten, log=log)
+            # the default blocks (100 ms: lowest latency) and 500 ms blocks (fewer encoder runs per second)
             res["concurrency"] = concurrency(server, clips, log=log)
+            res["concurrency_500ms_blocks"] = concurrency(server, clips, block_ms=500, log=log)
         finally:
             server.stop()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -245,14 +249,17 @@ def markdown(r: dict) -> str:
     for k, s in lat.items():
         lines.append(f"| {s['chunk_ms']} ms | {s['latency_ms']['p50']} ms | {s['latency_ms']['p99']} ms | "
                      f"{s['server_compute_ms_p50']} / {s['server_compute_ms_p99']} ms |")
-    lines += ["", f"## Concurrency (streams at 1x, {con['chunk_ms']} ms chunks, ARKit + basis outputs, "
-              f"{con['audio_s_per_stream']:.0f} s each)", "",
-              f"Most streams with every stream's frames on time (p99 lateness < {t['lateness_p99_ms_max']:.0f} ms): "
-              f"**{con['max_on_time_streams']}** (target {t['concurrent_streams_min']}). The clients share the 2 cores.", "",
-              "| streams | lateness p50 | p99 | errors | server RSS | RSS per stream |", "|---|---|---|---|---|---|"]
-    for row in con["levels"]:
-        p = row["lateness_ms"]
-        lines.append(f"| {row['streams']} | {p.get('p50')} ms | {p.get('p99')} ms | {len(row['errors'])} | "
-                     f"{row['rss_mb']} MB | {row['rss_per_stream_mb']} MB |")
-    lines += ["", f"Server RSS idle: {con['rss_idle_mb']} MB.", ""]
+    for con in (r["concurrency"], r.get("concurrency_500ms_blocks")):
+        if con is None:
+            continue
+        lines += ["", f"## Concurrency: blocks of {con.get('block_ms', 100)} ms (streams at 1x, {con['chunk_ms']} ms chunks, "
+                  f"ARKit + basis outputs, {con['audio_s_per_stream']:.0f} s each)", "",
+                  f"Most streams with every stream's frames on time (p99 lateness < {t['lateness_p99_ms_max']:.0f} ms): "
+                  f"**{con['max_on_time_streams']}** (target {t['concurrent_streams_min']}). The clients share the 2 cores.", "",
+                  "| streams | lateness p50 | p99 | errors | server RSS | RSS per stream |", "|---|---|---|---|---|---|"]
+        for row in con["levels"]:
+            p = row["lateness_ms"]
+            lines.append(f"| {row['streams']} | {p.get('p50')} ms | {p.get('p99')} ms | {len(row['errors'])} | "
+                         f"{row['rss_mb']} MB | {row['rss_per_stream_mb']} MB |")
+        lines += ["", f"Server RSS idle: {con['rss_idle_mb']} MB.", ""]
     return "\n".join(lines)

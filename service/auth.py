@@ -62,10 +62,20 @@ def load_keyring(settings: Settings, announce=None) -> KeyRing:
 _bearer = HTTPBearer(auto_error=False, description="API key from IMITATOR_API_KEYS (or DATA_DIR/api_key)")
 
 
+def bearer_token(header: str | None) -> str:
+    """The key of an `Authorization: Bearer <key>` header, exactly as sent: only the one space after the
+    scheme is removed, so "Bearer  key", "key<TAB>" or "key<NBSP>" are other keys, not this one."""
+    if not header:
+        return ""
+    scheme, sep, token = header.partition(" ")
+    return token if sep and scheme.lower() == "bearer" else ""
+
+
 def require_owner(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
-    """FastAPI dependency: the owner hash of the presented bearer key, or 401."""
+    """FastAPI dependency: the owner hash of the presented bearer key, or 401. (`creds` only declares the
+    scheme in the OpenAPI schema; the header is parsed exactly by bearer_token.)"""
     keyring: KeyRing = request.app.state.keyring
-    token = (creds.credentials.strip() if creds and creds.scheme.lower() == "bearer" else "")
+    token = bearer_token(request.headers.get("authorization"))
     if not token:
         raise ProblemError(401, "unauthorized", "missing bearer API key (Authorization: Bearer <key>)",
                            headers={"WWW-Authenticate": "Bearer"})

@@ -104,5 +104,11 @@ class Engine:
                 return animate_with_text(self.animator, self._aligner, audio, text, profile_dir=profile_dir)
             except TranscriptError as e:
                 raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
+        except FileNotFoundError:
+            if profile_dir is not None and not Path(profile_dir).exists():
+                # the profile (or this version of it) was deleted after the request looked it up
+                raise ProblemError(404, "unknown-profile", "the profile was deleted while this animation was "
+                                   "being prepared", "Unknown profile") from None
+            raise
         finally:
             self._slots.release()

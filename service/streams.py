@@ -41,6 +41,9 @@ class StartMessage(BaseModel):
     encoding: Literal["pcm_s16le", "pcm_f32le"] = "pcm_s16le"
     outputs: list[Literal["arkit", "basis"]] = Field(default_factory=lambda: ["basis"], min_length=1, max_length=2)
     lookahead_ms: int = Field(300, ge=100, le=1000)
+    # frames are finalised in blocks: one encoder run per block, so larger blocks cost less per second of
+    # audio (more streams per core) and add up to one block of latency
+    block_ms: int = Field(100, ge=33, le=1000)
     token: Optional[str] = Field(None, max_length=512)
 
 
@@ -103,8 +106,10 @@ class LiveStream:
     def __init__(self, animator, arkit_solver, profile_dir: Optional[Path], start: StartMessage, max_seconds: float):
         from imitator.runtime.streaming import AnimationStream, StreamConfig
         self.start = start
+        block_frames = max(1, round(start.block_ms * animator.fps / 1000))
         self.stream = AnimationStream(animator, profile_dir,
-                                      StreamConfig(lookahead_ms=start.lookahead_ms, max_seconds=max_seconds))
+                                      StreamConfig(lookahead_ms=start.lookahead_ms, block_frames=block_frames,
+                                                   max_seconds=max_seconds))
         self.fps = animator.fps
         self._arkit = None
         if "arkit" in start.outputs:

@@ -10,14 +10,16 @@ from ..schemas import Health, Ready
 router = APIRouter(tags=["operations"])
 
 
+# healthz and readyz are coroutines: they answer on the event loop, never queued behind the worker
+# threads that long animations hold (a liveness probe must not time out because the server is busy)
 @router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
-def healthz() -> Health:
+async def healthz() -> Health:
     return Health()
 
 
 @router.get("/readyz", response_model=Ready, summary="Readiness: the exported model is loaded",
             responses={503: {"model": Ready, "description": "model not loaded"}})
-def readyz(svc: Services = Depends(services)):
+async def readyz(svc: Services = Depends(services)):
     e = svc.engine
     body = Ready(status="ready" if e.ready else "not ready", model_loaded=e.ready, model_dir=str(e.model_dir),
                  model_version=e.model_version, enrolment_available=e.enrolment_available,

@@ -17,6 +17,7 @@ import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
+from ..auth import bearer_token
 from ..streams import ENCODINGS, LiveStream, StreamError, decode_pcm, parse_start
 
 router = APIRouter(tags=["streaming"])
@@ -27,10 +28,7 @@ MAX_CHUNK_S = 1.0
 
 def _bearer(websocket: WebSocket) -> str | None:
     header = websocket.headers.get("authorization")
-    if header is None:
-        return None
-    scheme, _, token = header.partition(" ")
-    return token if scheme.lower() == "bearer" else ""
+    return None if header is None else bearer_token(header)
 
 
 async def _fail(websocket: WebSocket, err: StreamError) -> None:

@@ -1,0 +1,77 @@
+"""Failures found by probing the service (issue 17's list), each reproduced against a real server."""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from support.service import KEY_A, auth, make_fake_model_dir, running_server, settings_for, speech_like, wav_bytes
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPORT = ROOT / "assets" / "default_model" / "export"
+
+
+def test_keys_are_compared_exactly(tmp_path):
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=10) as c:
+        assert c.get("/v1/profiles", headers=auth()).status_code == 200
+        assert c.get("/v1/profiles", headers={"Authorization": f"bearer {KEY_A}"}).status_code == 200   # scheme: any case
+        for header in (f"Bearer  {KEY_A}",                       # two spaces
+                       f"Bearer {KEY_A}".encode() + b"\xc2\xa0",  # a trailing non-breaking space
+                       f"Bearer {KEY_A}x", f"Bearer {KEY_A[:-1]}", f"Basic {KEY_A}", "Bearer", "Bearer "):
+            r = c.get("/v1/profiles", headers={"Authorization": header})
+            assert r.status_code == 401, (header, r.status_code)
+            assert r.json()["type"] == "urn:imitator:problem:unauthorized"
+
+
+def test_liveness_does_not_wait_behind_busy_animations(tmp_path):
+    """48 animations queue for one inference slot (they hold every worker thread); /healthz still answers."""
+    s = settings_for(tmp_path, EXPORT, workers=0, max_concurrent_animations=1)
+    audio = wav_bytes(speech_like(10.0))
+    with running_server(s) as url:
+        statuses = []
+
+        def post():
+            try:
+                r = httpx.post(url + "/v1/animations", files={"audio": ("a.wav", audio)}, data={"format": "npz"},
+                               headers=auth(), timeout=300)
+                statuses.append(r.status_code)
+            except httpx.HTTPError as e:
+                statuses.append(repr(e))
+
+        threads = [threading.Thread(target=post, daemon=True) for _ in range(48)]
+        for t in threads:
+            t.start()
+        time.sleep(2.0)
+        waits = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            assert httpx.get(url + "/healthz", timeout=30).status_code == 200
+            waits.append(time.perf_counter() - t0)
+            r = httpx.get(url + "/readyz", timeout=30)
+            assert r.status_code == 200
+            time.sleep(0.2)
+        busy = sum(t.is_alive() for t in threads)
+        for t in threads:
+            t.join(timeout=300)
+    assert busy > 8, busy                       # the probe really ran while the animations were queued
+    assert max(waits) < 1.0, waits
+    assert statuses.count(201) + statuses.count(503) == 48, statuses
+
+
+def test_profile_deleted_mid_animation_is_a_404_not_a_500(tmp_path):
+    from imitator.service.engine import Engine
+    from imitator.service.problems import ProblemError
+    engine = Engine(EXPORT)
+    engine.load()
+    assert engine.ready, engine.error
+    with pytest.raises(ProblemError) as e:
+        engine.animate(speech_like(1.0), tmp_path / "deleted-version")
+    assert e.value.status == 404 and e.value.slug == "unknown-profile"
+    # the slot was given back: the next animation runs
+    anim, _ = engine.animate(speech_like(1.0), None)
+    assert anim.vertices.shape[0] == 30
