@@ -9,7 +9,7 @@ from typing import Optional
 
 from fastapi import FastAPI
 
-from .auth import load_keyring
+from .auth import bearer_token, load_keyring
 from .deps import Services
 from .engine import Engine
 from .jobs import JobDispatcher
@@ -73,7 +73,9 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     app.include_router(stream.router)
     install_web(app, settings)   # the web page at / (static files)
     app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings),
-                       read_timeout_s=settings.body_read_timeout_s)
+                       read_timeout_s=settings.body_read_timeout_s,
+                       authorised=lambda header: keyring.owner_for(bearer_token(header)) is not None
+                       if bearer_token(header) else False)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 
     original_openapi = app.openapi

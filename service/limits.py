@@ -21,10 +21,14 @@ class BodyLimitMiddleware:
     """Also bounds how long the server waits for the next piece of a body (``read_timeout_s``): a client
     that stalls mid-upload gets 408 instead of holding a worker thread forever."""
 
-    def __init__(self, app, limit_for: Callable[[str, str], int], read_timeout_s: float = 60.0):
+    def __init__(self, app, limit_for: Callable[[str, str], int], read_timeout_s: float = 60.0,
+                 authorised: Callable[[str | None], bool] | None = None):
         self.app = app
         self.limit_for = limit_for
         self.read_timeout_s = read_timeout_s
+        # uploads under /v1/ need a key: a request without a valid one is answered 401 before its body is
+        # read (an anonymous 245 MB upload must not be spooled to disk first)
+        self.authorised = authorised
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -37,6 +41,16 @@ class BodyLimitMiddleware:
                     declared = int(value)
                 except ValueError:
                     declared = None
+        if (self.authorised is not None and scope["method"] in ("POST", "PUT", "PATCH")
+                and scope["path"].startswith("/v1/")):
+            auth = None
+            for name, value in scope.get("headers", ()):
+                if name == b"authorization":
+                    auth = value.decode("latin-1")
+            if not self.authorised(auth):
+                return await _send_problem(send, 401, "unauthorized",
+                                           "missing or unknown bearer API key (Authorization: Bearer <key>)",
+                                           extra_headers=[(b"www-authenticate", b"Bearer")])
         if declared is not None and declared > limit:
             return await _send_413(send, limit, declared)
 
@@ -86,11 +100,12 @@ async def _send_413(send, limit: int, declared: int | None) -> None:
     await _send_problem(send, 413, "payload-too-large", detail)
 
 
-async def _send_problem(send, status: int, slug: str, detail: str) -> None:
+async def _send_problem(send, status: int, slug: str, detail: str, extra_headers=()) -> None:
     body = json.dumps(problem_body(status, slug, detail)).encode()
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", PROBLEM_MEDIA_TYPE.encode()),
-                            (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
+                            (b"content-length", str(len(body)).encode()), (b"connection", b"close"),
+                            *extra_headers]})
     await send({"type": "http.response.body", "body": body})
 
 

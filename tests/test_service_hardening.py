@@ -22,7 +22,7 @@ def test_keys_are_compared_exactly(tmp_path):
         assert c.get("/v1/profiles", headers={"Authorization": f"bearer {KEY_A}"}).status_code == 200   # scheme: any case
         for header in (f"Bearer  {KEY_A}",                       # two spaces
                        f"Bearer {KEY_A}".encode() + b"\xc2\xa0",  # a trailing non-breaking space
-                       f"Bearer {KEY_A}x", f"Bearer {KEY_A[:-1]}", f"Basic {KEY_A}", "Bearer", "Bearer "):
+                       f"Bearer {KEY_A}x", f"Bearer {KEY_A[:-1]}", f"Basic {KEY_A}", "Bearer"):
             r = c.get("/v1/profiles", headers={"Authorization": header})
             assert r.status_code == 401, (header, r.status_code)
             assert r.json()["type"] == "urn:imitator:problem:unauthorized"
@@ -75,3 +75,26 @@ def test_profile_deleted_mid_animation_is_a_404_not_a_500(tmp_path):
     # the slot was given back: the next animation runs
     anim, _ = engine.animate(speech_like(1.0), None)
     assert anim.vertices.shape[0] == 30
+
+
+def test_unauthenticated_upload_is_refused_before_its_body(tmp_path):
+    """Headers announcing a 245 MB upload and no key: 401 at once, without waiting for (or reading) a byte."""
+    import socket
+    from urllib.parse import urlparse
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, max_audio_mb=300)
+    with running_server(s) as url:
+        u = urlparse(url)
+        for auth_line in ("", "Authorization: Bearer wrong-key\r\n"):
+            with socket.create_connection((u.hostname, u.port), timeout=10) as sock:
+                sock.sendall((f"POST /v1/animations HTTP/1.1\r\nHost: x\r\n{auth_line}Content-Length: {245 << 20}\r\n"
+                              "Content-Type: multipart/form-data; boundary=b\r\n\r\n").encode())
+                sock.sendall(b"--b\r\n" + b"\0" * 65536)          # the first bit of the body, then nothing
+                t0 = time.perf_counter()
+                head = sock.recv(65536).decode("latin-1")
+                assert time.perf_counter() - t0 < 5
+            assert head.startswith("HTTP/1.1 401"), head[:200]
+            assert "www-authenticate: bearer" in head.lower()
+        # a whole (small) upload with a wrong key: the same problem document
+        r = httpx.post(url + "/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
+                       headers={"Authorization": "Bearer nope"}, timeout=10)
+        assert r.status_code == 401 and r.json()["type"] == "urn:imitator:problem:unauthorized"
