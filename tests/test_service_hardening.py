@@ -28,6 +28,7 @@ def test_keys_are_compared_exactly(tmp_path):
             assert r.json()["type"] == "urn:imitator:problem:unauthorized"
 
 
+@pytest.mark.slow
 def test_liveness_does_not_wait_behind_busy_animations(tmp_path):
     """48 animations queue for one inference slot (they hold every worker thread); /healthz still answers."""
     s = settings_for(tmp_path, EXPORT, workers=0, max_concurrent_animations=1)

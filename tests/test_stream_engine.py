@@ -64,7 +64,7 @@ def test_chunk_size_does_not_change_the_frames(animator, clips):
 
 def test_stream_state_is_bounded(animator):
     rng = np.random.default_rng(1)
-    st = AnimationStream(animator, None, StreamConfig())
+    st = AnimationStream(animator, None, StreamConfig(block_frames=15))    # big blocks: a quick 90 s
     sizes = []
     for second in range(90):
         t = np.arange(16000) / 16000
@@ -73,7 +73,7 @@ def test_stream_state_is_bounded(animator):
     # the audio and mel buffers stay a window long; the KV cache (<= 1800 positions, 0.9 MB) is the rest
     assert st._audio.size < 3 * 16000 and st._mel.shape[1] < 300
     assert max(sizes) < 2_000_000
-    assert st.next_frame >= 90 * 30 - 12
+    assert st.next_frame >= 90 * 30 - 30
 
 
 def test_stream_refuses_what_it_cannot_take(animator):

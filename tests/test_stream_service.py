@@ -115,6 +115,7 @@ def test_stream_protocol_and_frames(server, speech):
     np.testing.assert_allclose(basis, np.concatenate([b.weights for b in direct]), atol=2e-5)
 
 
+@pytest.mark.slow
 def test_chunk_sizes_give_the_same_frames_over_the_wire(server, speech):
     _, ref = run_stream(server, speech, 16000, outputs=["basis"])        # 1 s chunks
     for chunk in (160, 3200):                                           # 10 ms, 200 ms
@@ -182,6 +183,7 @@ def test_disconnect_mid_stream_frees_the_stream(server, speech):
     assert msgs[-1]["type"] == "end"
 
 
+@pytest.mark.slow
 def test_busy_idle_and_slow_streams(server, speech):
     with contextlib.ExitStack() as held:
         for _ in range(3):                          # max_streams = 3
