@@ -106,8 +106,6 @@ class AnimationStream:
         self._v = self._k.copy()
         self._prev = np.zeros((1, d), np.float32)
         self.finished = False
-        self.total_frames: int | None = None
-        self.encoder_calls = 0
 
     # -- audio in ----------------------------------------------------------------------------------
     def push(self, samples: np.ndarray) -> list[FrameBlock]:
@@ -148,7 +146,6 @@ class AnimationStream:
         n_mel = self.received // wm.HOP
         self._extend_mel(n_mel, at_end=True)
         T = num_frames_for(self.received, self.sr, self.fps)
-        self.total_frames = T
         n_source = -(-n_mel // 2)
         out = []
         while self.next_frame < T:
@@ -212,7 +209,6 @@ class AnimationStream:
         pos = (np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset))
         rel = np.clip(pos - np.float32(s0), 0.0, float(n_src - 1)).astype(np.float32)
         feats = an.encoder.run(None, {"whisper": whisper, "positions": rel})[0][0][f0 - c0:f1 - c0]
-        self.encoder_calls += 1
         vis, self._prev, k, v = an.decoder.run(None, {
             "audio": np.ascontiguousarray(feats[None, :, :an.d], np.float32), "prev": self._prev,
             "k_cache": self._k, "v_cache": self._v, "start": np.array(f0, np.int64)})

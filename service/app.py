@@ -9,7 +9,7 @@ from typing import Optional
 
 from fastapi import FastAPI
 
-from .auth import bearer_token, load_keyring
+from .auth import load_keyring
 from .deps import Services
 from .engine import Engine
 from .jobs import JobDispatcher
@@ -74,8 +74,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     install_web(app, settings)   # the web page at / (static files)
     app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings),
                        read_timeout_s=settings.body_read_timeout_s,
-                       authorised=lambda header: keyring.owner_for(bearer_token(header)) is not None
-                       if bearer_token(header) else False)
+                       authorised=lambda header: keyring.owner_for_header(header) is not None)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 
     original_openapi = app.openapi

@@ -34,6 +34,11 @@ class KeyRing:
                 ok = known
         return ok
 
+    def owner_for_header(self, header: str | None) -> str | None:
+        """The owner of an Authorization header's bearer key; None when there is none or it is unknown."""
+        token = bearer_token(header)
+        return self.owner_for(token) if token else None
+
 
 def load_keyring(settings: Settings, announce=None) -> KeyRing:
     """Keys from IMITATOR_API_KEYS; if none, the key in DATA_DIR/api_key, generated (0600) and

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from fastapi import Request
 
@@ -9,7 +10,7 @@ from .engine import Engine
 from .jobs import JobDispatcher
 from .metrics import Metrics
 from .settings import Settings
-from .storage import BlobStore, MetadataStore
+from .storage import BlobStore, MetadataStore, ProfileRecord
 from .streams import StreamHub
 
 
@@ -22,6 +23,15 @@ class Services:
     dispatcher: JobDispatcher
     metrics: Metrics
     streams: StreamHub
+
+
+    def serving_profile(self, owner: str, profile_id: str) -> tuple[ProfileRecord, Path | None] | None:
+        """The key's profile and the directory of its serving version (None while it has none: the generic
+        style serves); None when the key owns no such profile."""
+        p = self.store.get_profile(owner, profile_id)
+        if p is None:
+            return None
+        return p, (self.blobs.local_path(p.version_key) if p.version_key else None)
 
 
 def services(request: Request) -> Services:

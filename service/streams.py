@@ -9,6 +9,7 @@ stream's frames do not queue behind a 5-minute upload.
 from __future__ import annotations
 
 import asyncio
+import json
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -48,7 +49,6 @@ class StartMessage(BaseModel):
 
 
 def parse_start(raw: str) -> StartMessage:
-    import json
     try:
         data = json.loads(raw)
     except ValueError:

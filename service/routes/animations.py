@@ -53,12 +53,11 @@ def create_animation(response: Response,
     s = svc.settings
     profile_dir, version, pid = None, 0, None
     if profile_id:
-        p = svc.store.get_profile(owner, profile_id)
-        if p is None:
+        found = svc.serving_profile(owner, profile_id)
+        if found is None:
             raise ProblemError(404, "unknown-profile", f"unknown profile {profile_id!r}", "Unknown profile")
+        p, profile_dir = found
         pid, version = p.id, p.version
-        if p.version_key:
-            profile_dir = svc.blobs.local_path(p.version_key)
     if text is not None and len(text) > MAX_TEXT_CHARS:      # before the audio is decoded
         raise ProblemError(422, "invalid-text", f"text: the transcript has {len(text)} characters; at most "
                            f"{MAX_TEXT_CHARS} are accepted", "Unusable transcript")

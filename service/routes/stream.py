@@ -17,18 +17,12 @@ import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from ..auth import bearer_token
-from ..streams import ENCODINGS, LiveStream, StreamError, decode_pcm, parse_start
+from ..streams import ENCODINGS, LiveStream, StreamError, StreamStats, decode_pcm, parse_start
 
 router = APIRouter(tags=["streaming"])
 log = logging.getLogger("imitator.service")
 
 MAX_CHUNK_S = 1.0
-
-
-def _bearer(websocket: WebSocket) -> str | None:
-    header = websocket.headers.get("authorization")
-    return None if header is None else bearer_token(header)
 
 
 async def _fail(websocket: WebSocket, err: StreamError) -> None:
@@ -46,9 +40,10 @@ async def stream(websocket: WebSocket):
     await websocket.accept()
     admitted = False
     try:
-        header_token = _bearer(websocket)
         keyring = websocket.app.state.keyring
-        if header_token is not None and keyring.owner_for(header_token) is None:
+        header = websocket.headers.get("authorization")
+        owner = keyring.owner_for_header(header) if header is not None else None
+        if header is not None and owner is None:
             raise StreamError("unauthorized", "unknown API key", close_code=4401)
         try:
             raw = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
@@ -59,21 +54,20 @@ async def stream(websocket: WebSocket):
         if raw.get("text") is None:
             raise StreamError("bad-message", 'the first message must be the JSON start message, not audio')
         start = parse_start(raw["text"])
-        token = header_token if header_token is not None else start.token
-        if not token:
-            raise StreamError("unauthorized", "missing API key: send the Authorization: Bearer header with the "
-                              "upgrade request, or a \"token\" field in the start message", close_code=4401)
-        owner = keyring.owner_for(token)
-        if owner is None:
-            raise StreamError("unauthorized", "unknown API key", close_code=4401)
+        if owner is None:                       # no header: the browser way, a token in the start message
+            if not start.token:
+                raise StreamError("unauthorized", "missing API key: send the Authorization: Bearer header with the "
+                                  "upgrade request, or a \"token\" field in the start message", close_code=4401)
+            owner = keyring.owner_for(start.token)
+            if owner is None:
+                raise StreamError("unauthorized", "unknown API key", close_code=4401)
         profile_dir, version = None, 0
         if start.profile_id:
-            p = svc.store.get_profile(owner, start.profile_id)
-            if p is None:
+            found = svc.serving_profile(owner, start.profile_id)
+            if found is None:
                 raise StreamError("unknown-profile", f"unknown profile {start.profile_id!r}", close_code=4404)
+            p, profile_dir = found
             version = p.version
-            if p.version_key:
-                profile_dir = svc.blobs.local_path(p.version_key)
         if not svc.engine.ready:
             raise StreamError("model-not-loaded", f"the animation model is not loaded: {svc.engine.error}",
                               close_code=1013)
@@ -103,7 +97,6 @@ async def stream(websocket: WebSocket):
 
 
 async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, hub, metrics) -> None:
-    from ..streams import StreamStats
     stats = StreamStats()
     width = ENCODINGS[start.encoding]
     max_bytes = int(MAX_CHUNK_S * start.sample_rate * width)
