@@ -2,7 +2,10 @@
 with ``type``, ``title``, ``status`` and ``detail`` (plus ``errors`` for request validation)."""
 from __future__ import annotations
 
+import errno
 import logging
+import os
+import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -65,6 +68,20 @@ def problem_response(status: int, slug: str, detail: str, title: str | None = No
                         media_type=PROBLEM_MEDIA_TYPE, headers=headers)
 
 
+# A read-only or full data directory, or a failing disk: the server's storage, not the request, is at fault
+STORAGE_ERRNOS = {errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.EIO}
+SQLITE_STORAGE_MESSAGES = ("readonly", "disk is full", "disk i/o error", "unable to open database")
+
+
+def storage_failure(exc: BaseException) -> str | None:
+    """Why storage failed, when `exc` is a storage fault (then the answer is 503, not 500); else None."""
+    if isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS:
+        return os.strerror(exc.errno)
+    if isinstance(exc, sqlite3.OperationalError) and any(m in str(exc).lower() for m in SQLITE_STORAGE_MESSAGES):
+        return f"database: {exc}"
+    return None
+
+
 def not_found(what: str) -> ProblemError:
     return ProblemError(404, "not-found", f"{what} not found")
 
@@ -103,6 +120,20 @@ def install_handlers(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else _TITLES.get(exc.status_code, "error")
         return problem_response(exc.status_code, slug, detail, headers=getattr(exc, "headers", None),
                                 instance=request.url.path)
+
+    # OSError and sqlite3.Error get handlers of their own (not only the catch-all below, which Starlette
+    # runs in its outermost middleware and then re-raises, resetting a keep-alive connection)
+    @app.exception_handler(OSError)
+    @app.exception_handler(sqlite3.Error)
+    async def _storage(request: Request, exc: Exception):
+        why = storage_failure(exc)
+        if why is None:
+            log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+            return problem_response(500, "internal-error", "an unexpected error occurred; it has been logged",
+                                    instance=request.url.path)
+        log.error("storage failure on %s %s: %s", request.method, request.url.path, why)
+        return problem_response(503, "storage-unavailable", f"the server cannot write its data ({why}); nothing "
+                                "was stored, retry later", headers={"Retry-After": "30"}, instance=request.url.path)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):

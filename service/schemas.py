@@ -83,4 +83,5 @@ class Ready(BaseModel):
     model_dir: str
     model_version: Optional[str] = None
     enrolment_available: bool = False
+    storage_writable: bool = True
     detail: Optional[str] = None

@@ -1,5 +1,10 @@
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
+import anyio
+
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -21,10 +26,33 @@ async def healthz() -> Health:
             responses={503: {"model": Ready, "description": "model not loaded"}})
 async def readyz(svc: Services = Depends(services)):
     e = svc.engine
-    body = Ready(status="ready" if e.ready else "not ready", model_loaded=e.ready, model_dir=str(e.model_dir),
+    # its own one-thread limiter: a stalled disk holds the probe, not the pool animations run in
+    storage_error = await anyio.to_thread.run_sync(_storage_error, Path(svc.settings.data_dir), limiter=_PROBE_LIMITER)
+    ready = e.ready and storage_error is None
+    body = Ready(status="ready" if ready else "not ready", model_loaded=e.ready, model_dir=str(e.model_dir),
                  model_version=e.model_version, enrolment_available=e.enrolment_available,
-                 detail=e.error)
-    return JSONResponse(body.model_dump(), status_code=200 if e.ready else 503)
+                 storage_writable=storage_error is None, detail=e.error or storage_error)
+    return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
+
+
+_PROBE_LIMITER = anyio.CapacityLimiter(1)
+
+
+def _storage_error(data_dir: Path) -> str | None:
+    """Write, sync and remove a small file in the data directory (where the database and blobs live):
+    None when that works, else why not."""
+    probe = data_dir / f".readyz-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.write(fd, b"ok")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        probe.unlink()
+        return None
+    except OSError as exc:
+        return f"storage not writable: {os.strerror(exc.errno) if exc.errno else exc}"
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response,
