@@ -73,7 +73,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     app.include_router(stream.router)
     install_web(app, settings)   # the web page at / (static files)
     app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings),
-                       read_timeout_s=settings.body_read_timeout_s,
+                       read_timeout_s=settings.body_read_timeout_s, total_timeout_s=settings.body_total_timeout_s,
                        authorised=lambda header: keyring.owner_for_header(header) is not None)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 

@@ -25,4 +25,15 @@ def serve(host: Optional[str] = None, port: Optional[int] = None, data_dir: Opti
         raise SystemExit(2)
     print(f"Imitator API on http://{settings.host}:{settings.port} (docs: /docs); data in {settings.data_dir}",
           file=sys.stderr, flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1)
+    uvicorn.Server(uvicorn_config(app, settings)).run()
+
+
+def uvicorn_config(app, settings: Settings, **kw):
+    """The server's uvicorn settings (also used by the tests' in-process server): one process, and
+    request headers that must arrive within IMITATOR_HEADER_TIMEOUT_S (service/http_protocol.py)."""
+    import uvicorn
+    from .http_protocol import header_deadline_protocol
+    base = dict(host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
+                http=header_deadline_protocol(settings.header_timeout_s))
+    base.update(kw)
+    return uvicorn.Config(app, **base)

@@ -22,10 +22,13 @@ class BodyLimitMiddleware:
     that stalls mid-upload gets 408 instead of holding a worker thread forever."""
 
     def __init__(self, app, limit_for: Callable[[str, str], int], read_timeout_s: float = 60.0,
-                 authorised: Callable[[str | None], bool] | None = None):
+                 authorised: Callable[[str | None], bool] | None = None, total_timeout_s: float = 900.0):
         self.app = app
         self.limit_for = limit_for
         self.read_timeout_s = read_timeout_s
+        # the idle timeout alone lets a client send one byte just inside it forever: the body as a whole
+        # has a deadline too
+        self.total_timeout_s = total_timeout_s
         # uploads under /v1/ need a key: a request without a valid one is answered 401 before its body is
         # read (an anonymous 245 MB upload must not be spooled to disk first)
         self.authorised = authorised
@@ -54,15 +57,18 @@ class BodyLimitMiddleware:
         if declared is not None and declared > limit:
             return await _send_413(send, limit, declared)
 
-        state = {"received": 0, "exceeded": False, "started": False, "timed_out": False}
+        state = {"received": 0, "exceeded": False, "started": False, "timed_out": None}
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.total_timeout_s
 
         async def limited_receive():
             if state["exceeded"] or state["timed_out"]:
                 return {"type": "http.disconnect"}
+            left = deadline - loop.time()
             try:
-                message = await asyncio.wait_for(receive(), self.read_timeout_s)
+                message = await asyncio.wait_for(receive(), min(self.read_timeout_s, max(left, 0.0)))
             except asyncio.TimeoutError:
-                state["timed_out"] = True
+                state["timed_out"] = "total" if left <= self.read_timeout_s else "idle"
                 return {"type": "http.disconnect"}
             if message["type"] == "http.request":
                 state["received"] += len(message.get("body", b""))
@@ -87,9 +93,12 @@ class BodyLimitMiddleware:
             return
         if state["exceeded"]:
             await _send_413(send, limit, None)
-        elif state["timed_out"]:
+        elif state["timed_out"] == "idle":
             await _send_problem(send, 408, "request-timeout",
                                 f"the request body stalled for more than {self.read_timeout_s:g} s")
+        elif state["timed_out"]:
+            await _send_problem(send, 408, "request-timeout",
+                                f"the request body took longer than {self.total_timeout_s:g} s in all")
 
 
 async def _send_413(send, limit: int, declared: int | None) -> None:

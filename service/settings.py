@@ -41,6 +41,8 @@ class Settings(BaseSettings):
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
+    body_total_timeout_s: float = Field(900, gt=0, description="longest time a whole request body may take")
+    header_timeout_s: float = Field(10, gt=0, description="longest time a request's headers may take to arrive")
     # Live streams (GET /v1/stream, a WebSocket): admission, compute pool, and when a silent client is dropped.
     max_streams: int = Field(64, ge=1, description="streams served at once (more get a 'busy' error)")
     stream_threads: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,

@@ -99,3 +99,65 @@ def test_unauthenticated_upload_is_refused_before_its_body(tmp_path):
         r = httpx.post(url + "/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
                        headers={"Authorization": "Bearer nope"}, timeout=10)
         assert r.status_code == 401 and r.json()["type"] == "urn:imitator:problem:unauthorized"
+
+
+def _raw(url):
+    import socket
+    from urllib.parse import urlparse
+    u = urlparse(url)
+    return socket.create_connection((u.hostname, u.port), timeout=15)
+
+
+def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, body_read_timeout_s=1.0,
+                     body_total_timeout_s=2.5, header_timeout_s=1.5)
+    with running_server(s) as url:
+        # a body that trickles in just inside the idle timeout: cut off by the total deadline
+        with _raw(url) as sock:
+            sock.sendall((f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+                          "Content-Length: 100000\r\nContent-Type: multipart/form-data; boundary=b\r\n\r\n"
+                          '--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n').encode())
+            t0 = time.perf_counter()
+            head = b""
+            sock.settimeout(0.4)
+            while time.perf_counter() - t0 < 10 and not head:
+                try:
+                    sock.sendall(b"x")
+                    head = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    break
+            took = time.perf_counter() - t0
+        assert head.startswith(b"HTTP/1.1 408"), head[:300]
+        assert b"in all" in head and 2.0 < took < 6.0, (took, head[-300:])
+        # headers sent a byte at a time: the connection is closed after header_timeout_s
+        with _raw(url) as sock:
+            t0 = time.perf_counter()
+            closed = False
+            for ch in "GET /healthz HTTP/1.1\r\nHost: localhost\r\nX-Slow: " + "a" * 200:
+                try:
+                    sock.sendall(ch.encode())
+                    sock.settimeout(0.3)
+                    if sock.recv(1024) == b"":
+                        closed = True
+                        break
+                except TimeoutError:
+                    continue
+                except OSError:
+                    closed = True
+                    break
+            took = time.perf_counter() - t0
+        assert closed and 1.2 < took < 5.0, (closed, took)
+        # a normal keep-alive client is not affected: requests on one connection spaced under the deadline
+        with httpx.Client(base_url=url, timeout=10) as c:
+            for _ in range(3):
+                assert c.get("/healthz").status_code == 200
+                time.sleep(1.0)
+        # nor is a WebSocket that stays open longer than the header deadline
+        from websockets.sync.client import connect
+        with connect(url.replace("http://", "ws://") + "/v1/stream", additional_headers=auth()) as ws:
+            time.sleep(2.0)
+            ws.send('{"type": "start"}')
+            msg = ws.recv(timeout=10)
+        assert '"type": "error"' in msg and "model-not-loaded" in msg    # the fake model: a clean error, not a cut

@@ -56,7 +56,8 @@ def running_server(settings, announce=None):
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    from imitator.service.cli import uvicorn_config
+    server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning", lifespan="on"))
     t = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     t.start()
     deadline = time.time() + 30
