@@ -10,6 +10,7 @@ from typing import Optional
 from fastapi import FastAPI
 
 from .auth import load_keyring
+from .datadir import DataDirLock
 from .deps import Services
 from .engine import Engine
 from .jobs import JobDispatcher
@@ -17,7 +18,7 @@ from .limits import BodyLimitMiddleware, route_limits
 from .metrics import Metrics, MetricsMiddleware
 from .problems import Problem, install_handlers
 from .routes import animations, health, jobs, profiles, stream
-from .settings import Settings
+from .settings import ConfigurationError, Settings
 from .storage import LocalBlobStore, SQLiteStore
 from .streams import StreamHub
 from .webui import install_web
@@ -46,8 +47,15 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
     streams = StreamHub(settings.max_streams, settings.stream_threads, metrics)
 
+    data_lock = DataDirLock(data_dir)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        try:
+            data_lock.acquire()                  # before recovery touches another server's jobs
+        except ConfigurationError as e:
+            log.error("%s", e)
+            raise
         blobs.clean_staging()
         dispatcher.recover()
         engine.load()
@@ -58,6 +66,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
         finally:
             dispatcher.stop()
             streams.close()
+            data_lock.release()
 
     # /docs is served from npm's swagger-ui-dist (service/webui.py), not FastAPI's CDN default
     app = FastAPI(title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan,

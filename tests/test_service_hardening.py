@@ -161,3 +161,22 @@ def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
             ws.send('{"type": "start"}')
             msg = ws.recv(timeout=10)
         assert '"type": "error"' in msg and "model-not-loaded" in msg    # the fake model: a clean error, not a cut
+
+
+def test_a_second_server_on_the_same_data_dir_refuses_to_start(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from benchmarks.service import free_port
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
+    env = dict(os.environ, IMITATOR_DATA_DIR=str(s.data_dir), IMITATOR_MODEL_DIR=str(s.model_dir),
+               IMITATOR_API_KEYS=KEY_A, IMITATOR_PORT=str(free_port()), IMITATOR_LOG_LEVEL="warning")
+    with running_server(s) as url:
+        r = subprocess.run([sys.executable, "-m", "imitator", "serve"], env=env, capture_output=True, text=True,
+                           timeout=120, cwd=str(ROOT))
+        assert r.returncode != 0
+        assert "in use by another Imitator server" in r.stdout + r.stderr, (r.stdout + r.stderr)[-2000:]
+        assert f"pid {os.getpid()}" in r.stdout + r.stderr                 # it names the holder
+        assert httpx.get(url + "/v1/profiles", headers=auth(), timeout=10).status_code == 200   # the first one is unharmed
+    with running_server(s) as url:                                         # released on stop: a restart works
+        assert httpx.get(url + "/healthz", timeout=10).status_code == 200

@@ -1,0 +1,38 @@
+"""One server per data directory (the embedded mode): an exclusive lock on DATA_DIR/server.lock, taken
+before start-up recovery. Without it a second server on the same directory took the first one's running
+enrolment for an interrupted one and failed it."""
+from __future__ import annotations
+
+import fcntl
+import os
+from pathlib import Path
+
+from .settings import ConfigurationError
+
+LOCK_NAME = "server.lock"
+
+
+class DataDirLock:
+    def __init__(self, data_dir: Path):
+        self.data_dir = Path(data_dir)
+        self.path = self.data_dir / LOCK_NAME
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)     # not inherited by worker processes
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode("ascii", "replace").strip() or "unknown"
+            os.close(fd)
+            raise ConfigurationError(
+                f"the data directory {self.data_dir} is in use by another Imitator server (pid {holder}); "
+                "stop that server, or give this one another IMITATOR_DATA_DIR") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)                   # closing the descriptor drops the lock
+            self._fd = None
