@@ -19,7 +19,9 @@ class DataDirLock:
         self._fd: int | None = None
 
     def acquire(self) -> None:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)     # not inherited by worker processes
+        # held read-only (flock does not need write access): an open writable file would keep the data
+        # directory's file system from being remounted read-only; not inherited by worker processes
+        fd = os.open(self.path, os.O_RDONLY | os.O_CREAT, 0o600)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -28,9 +30,9 @@ class DataDirLock:
             raise ConfigurationError(
                 f"the data directory {self.data_dir} is in use by another Imitator server (pid {holder}); "
                 "stop that server, or give this one another IMITATOR_DATA_DIR") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
+        with open(self.path, "w") as f:                            # the holder's pid, for the message above
+            f.write(f"{os.getpid()}\n")
 
     def release(self) -> None:
         if self._fd is not None:
