@@ -3,6 +3,8 @@ Every rejection is a ProblemError (4xx) with a message a user can act on."""
 from __future__ import annotations
 
 import io
+import math
+import struct
 import zipfile
 from dataclasses import dataclass
 from typing import Optional
@@ -65,6 +67,18 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
 
 
 # ---------------------------------------------------------------- reference clip
+# An NPZ is a zip of .npy members, and a few hundred KB of deflated zeros can inflate to gigabytes.
+# So nothing but the zip directory and each member's .npy header (shape, dtype: a few KB inflated) is
+# read before the declared shape is checked against the limits, and each member's zip-declared size
+# must equal header + declared data (zipfile never inflates past it). The vertices are then inflated
+# a block at a time straight into the 30 fps float32 result: a request holds at most that result
+# (max_clip_seconds x 30 x V x 12 bytes, 50 MB at the defaults) whatever the source fps and dtype.
+MAX_NPZ_MEMBERS = 8              # a clip has vertices, fps and template; a few spare for tools' extras
+MAX_NPZ_DIRECTORY = 64 * 1024    # bytes of zip central directory zipfile may parse
+MAX_FPS = 240.0
+READ_BLOCK = 4 * 2**20           # source bytes inflated per read
+
+
 @dataclass
 class ValidatedClip:
     vertices: np.ndarray          # (T,V,3) float32, 30 fps
@@ -73,112 +87,208 @@ class ValidatedClip:
     duration_s: float
 
 
-def _npy_header(z: np.lib.npyio.NpzFile, key: str):
-    """(shape, dtype) of a member without decompressing it (guards against zip bombs)."""
-    with z.zip.open(key + ".npy") as f:
-        version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
-        else:
-            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
-    return shape, dtype
+def _invalid(detail: str) -> ProblemError:
+    return _unprocessable("invalid-clip", detail, "Invalid reference clip")
 
 
-def load_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds: float,
-              max_array_bytes: int) -> ValidatedClip:
-    title = "Invalid reference clip"
+def _too_large(detail: str) -> ProblemError:
+    return _unprocessable("clip-too-large", detail, "Clip too large")
+
+
+def _open_zip(data: bytes) -> zipfile.ZipFile:
+    """Check the end-of-central-directory record before zipfile parses the directory: a small upload
+    can list millions of members, and zipfile builds an object for every one."""
+    eocd = data.rfind(b"PK\x05\x06", max(0, len(data) - 22 - 65535))
+    if eocd < 0 or len(data) < eocd + 22:
+        raise _invalid("the clip is not an NPZ file (np.savez / np.savez_compressed) with a 'vertices' array")
+    members, directory = struct.unpack_from("<HI", data, eocd + 10)
+    zip64 = data[max(0, eocd - 20):eocd].startswith(b"PK\x06\x07")  # zipfile would take the counts from there
+    if zip64 or members > MAX_NPZ_MEMBERS or directory > MAX_NPZ_DIRECTORY:
+        what = "a ZIP64 directory" if zip64 else f"{members} members ({_size(directory)} of directory)"
+        raise _invalid(f"the clip NPZ lists {what}; a clip holds at most {MAX_NPZ_MEMBERS} arrays "
+                       "('vertices', optional 'fps' and 'template')")
+    try:
+        return zipfile.ZipFile(io.BytesIO(data))
+    except Exception as e:
+        raise _invalid(f"the clip NPZ could not be read: {e}")
+
+
+def _size(n: int) -> str:
+    return f"{n / 2**20:.1f} MB" if n >= 2**20 else f"{n / 2**10:.1f} KB" if n >= 2**10 else f"{n} bytes"
+
+
+class _Member:
+    """One .npy member, opened without inflating its data: only the header is read, and the zip's
+    declared size must agree with it, so checking the declared shape bounds what can be inflated;
+    the data is then read only through read_exact, never more than the header declares."""
+
+    def __init__(self, zf: zipfile.ZipFile, info: zipfile.ZipInfo, key: str):
+        self.key = key
+        try:
+            self.f = zf.open(info)
+            version = np.lib.format.read_magic(self.f)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            self.shape, self.fortran, self.dtype = read(self.f)
+            self.shape = tuple(int(n) for n in self.shape)
+            self.nbytes = math.prod(self.shape) * self.dtype.itemsize   # Python ints: no overflow
+            header = self.f.tell()
+        except ProblemError:
+            raise
+        except Exception as e:
+            raise _invalid(f"the clip's '{key}' could not be read: {e}")
+        # a header that lies about its data (object arrays are pickles of any size: refused by dtype)
+        if info.file_size != header + self.nbytes and not self.dtype.hasobject:
+            raise _invalid(f"the clip's '{key}' holds {_size(info.file_size - header)} of data but its header "
+                           f"declares {_size(self.nbytes)} ({self.shape} {self.dtype}); write it with np.savez")
+
+    def read_exact(self, n: int) -> bytes:
+        try:
+            data = self.f.read(n)
+        except Exception as e:   # bad CRC, corrupt deflate stream
+            raise _invalid(f"the clip's '{self.key}' could not be read: {e}")
+        if len(data) != n:
+            raise _invalid(f"the clip's '{self.key}' is truncated ({_size(n)} expected, {_size(len(data))} there)")
+        return data
+
+    def array(self) -> np.ndarray:
+        """The whole (small) array: fps, template."""
+        data = np.frombuffer(self.read_exact(self.nbytes), self.dtype)
+        return data.reshape(self.shape, order="F" if self.fortran else "C")
+
+
+def inspect_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds: float,
+                 max_array_bytes: int) -> "ClipUpload":
+    """Every check that needs no vertex data (zip directory, headers, fps, duration, sizes): a bad
+    clip fails here cheaply, and so can a wrong audio pairing (check_clip_audio) before load()."""
     if not data:
         raise _unprocessable("empty-clip", "the clip upload is empty (0 bytes)", "Empty clip")
-    if not zipfile.is_zipfile(io.BytesIO(data)):
-        raise _unprocessable("invalid-clip", "the clip is not an NPZ file (np.savez / np.savez_compressed) "
-                             "with a 'vertices' array", title)
-    try:
-        z = np.load(io.BytesIO(data), allow_pickle=False)
-    except Exception as e:
-        raise _unprocessable("invalid-clip", f"the clip NPZ could not be read: {e}", title)
-    with z:
-        names = set(z.files)
-        if "vertices" not in names:
-            raise _unprocessable("invalid-clip", f"the clip NPZ has no 'vertices' array (found: "
-                                 f"{', '.join(sorted(names)) or 'nothing'})", title)
-        fps = float(MODEL_FPS)
-        try:
-            if "fps" in names:
-                shape, dtype = _npy_header(z, "fps")
-                if int(np.prod(shape)) != 1 or dtype.kind not in "iuf":
-                    raise ValueError
-                fps = float(np.asarray(z["fps"]).reshape(-1)[0])
-                if not np.isfinite(fps) or not (1.0 <= fps <= 240.0):
-                    raise ValueError
-        except ValueError:
-            raise _unprocessable("invalid-clip", "'fps' must be one number between 1 and 240", title)
-        except Exception as e:
-            raise _unprocessable("invalid-clip", f"the clip's 'fps' could not be read: {e}", title)
-        try:
-            shape, dtype = _npy_header(z, "vertices")
-        except Exception as e:
-            raise _unprocessable("invalid-clip", f"the clip's 'vertices' could not be read: {e}", title)
-        if dtype.kind != "f":
-            raise _unprocessable("invalid-clip", f"'vertices' must be floating point (got {dtype})", title)
-        if len(shape) != 3 or shape[2] != 3:
-            raise _unprocessable("invalid-clip", f"'vertices' must have shape (T, V, 3); got {tuple(shape)}", title)
-        if shape[1] != num_vertices:
-            raise _unprocessable("wrong-topology", f"'vertices' has {shape[1]} vertices per frame but the model's "
-                                 f"topology has {num_vertices}; send the clip in the model topology",
-                                 "Wrong topology")
-        frames = int(shape[0])
-        duration = frames / fps
-        if duration < min_seconds:
-            raise _unprocessable("clip-too-short", f"the clip is {duration:.2f} s long ({frames} frames at "
-                                 f"{fps:g} fps); at least {min_seconds:g} s is needed", "Clip too short")
-        if duration > max_seconds:
-            raise _unprocessable("clip-too-long", f"the clip is {duration:.1f} s long; the limit is "
-                                 f"{max_seconds:g} s", "Clip too long")
-        if frames * num_vertices * 3 * dtype.itemsize > max_array_bytes:
-            raise _unprocessable("clip-too-large", "the clip's 'vertices' array is too large once decompressed",
-                                 "Clip too large")
-        try:
-            verts = np.asarray(z["vertices"], dtype=np.float32)
-        except Exception as e:
-            raise _unprocessable("invalid-clip", f"the clip's 'vertices' could not be read: {e}", title)
+    zf = _open_zip(data)
+    infos = {}
+    for info in zf.infolist():    # np.load's names: 'vertices.npy' (np.savez) or 'vertices'
+        infos[info.filename[:-4] if info.filename.endswith(".npy") else info.filename] = info
+    if "vertices" not in infos:
+        raise _invalid(f"the clip NPZ has no 'vertices' array (found: {', '.join(sorted(infos)) or 'nothing'})")
+    fps = float(MODEL_FPS)
+    if "fps" in infos:
+        m = _Member(zf, infos["fps"], "fps")
+        if math.prod(m.shape) != 1 or m.dtype.kind not in "iuf":
+            raise _invalid(f"'fps' must be one number between 1 and {MAX_FPS:g}; got {m.shape} {m.dtype}")
+        fps = float(m.array().reshape(-1)[0])
+        if not np.isfinite(fps) or not (1.0 <= fps <= MAX_FPS):
+            raise _invalid(f"'fps' must be one number between 1 and {MAX_FPS:g}; got {fps:g}")
+    # float16/32/64 (converted to float32), (T, V, 3) and T <= max_seconds x fps: these checks bound
+    # the zip-declared size to max_seconds x fps x V x 3 x 8 bytes before anything is inflated
+    m = _Member(zf, infos["vertices"], "vertices")
+    shape, dtype = m.shape, m.dtype
+    if dtype.kind != "f" or dtype.itemsize > 8:
+        raise _invalid(f"'vertices' must be float16, float32 or float64 (got {dtype})")
+    if len(shape) != 3 or shape[2] != 3:
+        raise _invalid(f"'vertices' must have shape (T, V, 3); got {shape}")
+    if shape[1] != num_vertices:
+        raise _unprocessable("wrong-topology", f"'vertices' has {shape[1]} vertices per frame but the model's "
+                             f"topology has {num_vertices}; send the clip in the model topology", "Wrong topology")
+    frames = shape[0]
+    duration = frames / fps
+    if frames == 0 or duration < min_seconds:
+        raise _unprocessable("clip-too-short", f"the clip is {duration:.2f} s long ({frames} frames at "
+                             f"{fps:g} fps); at least {min_seconds:g} s is needed", "Clip too short")
+    if duration > max_seconds:
+        raise _unprocessable("clip-too-long", f"the clip is {duration:.1f} s long ({frames} frames at {fps:g} "
+                             f"fps); the limit is {max_seconds:g} s", "Clip too long")
+    if m.nbytes > max_array_bytes:
+        raise _too_large(f"the clip's 'vertices' declare {m.nbytes / 2**20:.1f} MB ({shape} {dtype}) once "
+                         f"decompressed; the limit is {max_array_bytes / 2**20:.1f} MB (send float32, or fewer frames)")
+    template = None
+    if "template" in infos:
+        template = _Member(zf, infos["template"], "template")
+        if template.shape != (num_vertices, 3) or template.dtype.kind != "f":
+            raise _unprocessable("wrong-topology", f"'template' must have shape ({num_vertices}, 3) floats; got "
+                                 f"{template.shape} {template.dtype}", "Invalid reference clip")
+    return ClipUpload(m, template, fps, duration)
+
+
+@dataclass
+class ClipUpload:
+    """A clip whose headers passed inspect_clip; load() inflates and checks the data."""
+    vertices: _Member
+    template: Optional[_Member]
+    fps: float
+    duration_s: float
+
+    def load(self) -> ValidatedClip:
         template = None
-        if "template" in names:
-            try:
-                tshape, tdtype = _npy_header(z, "template")
-                if tuple(tshape) != (num_vertices, 3) or tdtype.kind != "f":
-                    raise ValueError(f"'template' must have shape ({num_vertices}, 3) floats; got "
-                                     f"{tuple(tshape)} {tdtype}")
-                template = np.asarray(z["template"], dtype=np.float32)
-            except ValueError as e:
-                raise _unprocessable("wrong-topology" if "shape" in str(e) else "invalid-clip", str(e), title)
-            except Exception as e:
-                raise _unprocessable("invalid-clip", f"the clip's 'template' could not be read: {e}", title)
+        if self.template is not None:
+            template = self.template.array().astype(np.float32)
             if not np.all(np.isfinite(template)):
-                raise _unprocessable("non-finite-clip", "'template' contains NaN or infinite values", title)
-    bad = ~np.isfinite(verts)
-    if bad.any():
-        first = int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])
-        raise _unprocessable("non-finite-clip", f"'vertices' contains {int(bad.sum())} NaN or infinite values "
-                             f"(first in frame {first})", title)
-    peak = float(np.max(np.abs(verts))) if verts.size else 0.0
-    if peak > MAX_PLAUSIBLE_METRES:
-        raise _unprocessable("invalid-units", f"'vertices' reaches {peak:g}; coordinates must be metres "
-                             "(millimetre or centimetre data must be scaled)", title)
-    if fps != MODEL_FPS:
-        verts = resample(verts, fps, MODEL_FPS)
-    return ValidatedClip(verts, template, fps, duration)
+                raise _unprocessable("non-finite-clip", "'template' contains NaN or infinite values",
+                                     "Invalid reference clip")
+        verts = _resampled(_checked_blocks(self.vertices), self.vertices.shape, self.fps)
+        if self.vertices.f.read(1):   # cannot happen once the zip size matched the header; cheap to make sure
+            raise _invalid("the clip's 'vertices' hold more data than their header declares")
+        return ValidatedClip(verts, template, self.fps, self.duration_s)
 
 
-def resample(verts: np.ndarray, fps_in: float, fps_out: float) -> np.ndarray:
-    """Linear interpolation in time, (T,V,3) at fps_in -> (T',V,3) at fps_out."""
-    t_in = verts.shape[0]
-    duration = t_in / fps_in
-    t_out = max(1, int(round(duration * fps_out)))
-    pos = np.minimum(np.arange(t_out) * (fps_in / fps_out), t_in - 1)
+def _checked_blocks(m: _Member):
+    """(first frame, float32 block) of the vertices, a few MB of source at a time, each checked for
+    NaN and for units as it arrives."""
+    frames, v, _ = m.shape
+    per_frame = v * 3
+    if m.fortran:   # frames are not contiguous in a Fortran-ordered file: gather all of them first, as
+        # float32 (at most max_clip_seconds x fps x V x 12 bytes), read a block at a time
+        flat = np.empty(frames * per_frame, np.float32)
+        step = max(1, READ_BLOCK // m.dtype.itemsize)
+        for i in range(0, flat.size, step):
+            n = min(step, flat.size - i)
+            flat[i:i + n] = np.frombuffer(m.read_exact(n * m.dtype.itemsize), m.dtype)
+        whole = flat.reshape(3, v, frames).T
+        blocks = ((i, np.ascontiguousarray(whole[i:i + 256])) for i in range(0, frames, 256))
+    else:
+        step = max(1, READ_BLOCK // (per_frame * m.dtype.itemsize))
+        blocks = ((i, np.frombuffer(m.read_exact(min(step, frames - i) * per_frame * m.dtype.itemsize),
+                                    m.dtype).reshape(-1, v, 3).astype(np.float32))
+                  for i in range(0, frames, step))
+    for start, block in blocks:
+        bad = ~np.isfinite(block)
+        if bad.any():
+            first = start + int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])
+            raise _unprocessable("non-finite-clip", f"'vertices' contains NaN or infinite values (first in "
+                                 f"frame {first})", "Invalid reference clip")
+        peak = float(np.max(np.abs(block)))
+        if peak > MAX_PLAUSIBLE_METRES:
+            raise _unprocessable("invalid-units", f"'vertices' reaches {peak:g}; coordinates must be metres "
+                                 "(millimetre or centimetre data must be scaled)", "Invalid reference clip")
+        yield start, block
+
+
+def _resampled(blocks, shape: tuple, fps_in: float) -> np.ndarray:
+    """Linear interpolation in time to MODEL_FPS, fed block by block: output frame j lies between
+    source frames i0[j] and i1[j] = i0[j] + 1, and is written once the block holding i1[j] is in."""
+    t_in = shape[0]
+    t_out = max(1, int(round(t_in / fps_in * MODEL_FPS)))
+    pos = np.minimum(np.arange(t_out) * (fps_in / MODEL_FPS), t_in - 1)
     i0 = np.floor(pos).astype(np.int64)
     i1 = np.minimum(i0 + 1, t_in - 1)
     w = (pos - i0).astype(np.float32)[:, None, None]
-    return (verts[i0] * (1 - w) + verts[i1] * w).astype(np.float32)
+    out = np.empty((t_out,) + tuple(shape[1:]), np.float32)
+    done, prev = 0, None
+    for start, block in blocks:
+        src = block if prev is None else np.concatenate([prev, block])   # prev: the frame before start
+        first = start - (prev is not None)
+        end = int(np.searchsorted(i1, start + len(block)))               # outputs whose i1 is in by now
+        if end > done:
+            a, b = src[i0[done:end] - first], src[i1[done:end] - first]
+            out[done:end] = a * (1 - w[done:end]) + b * w[done:end]
+            done = end
+        prev = block[-1:]
+    return out
+
+
+def check_clip_audio(clip_seconds: float, audio: np.ndarray) -> None:
+    """The audio belongs to the clip: their durations agree within AUDIO_CLIP_TOLERANCE_S."""
+    audio_s = audio.size / SAMPLE_RATE
+    if abs(audio_s - clip_seconds) > AUDIO_CLIP_TOLERANCE_S:
+        raise _unprocessable("clip-audio-mismatch", f"the audio is {audio_s:.2f} s long but the clip is "
+                             f"{clip_seconds:.2f} s; send the speech recorded with the clip", "Clip and audio disagree")
 
 
 def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray,
@@ -186,10 +296,7 @@ def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray,
     """Check the audio belongs to the clip (durations agree within a second), then crop both to the
     common length so that frames = round(samples / 16000 * 30)."""
     audio_s = audio.size / SAMPLE_RATE
-    clip_s = clip.vertices.shape[0] / MODEL_FPS
-    if abs(audio_s - clip_s) > AUDIO_CLIP_TOLERANCE_S:
-        raise _unprocessable("clip-audio-mismatch", f"the audio is {audio_s:.2f} s long but the clip is "
-                             f"{clip_s:.2f} s; send the speech recorded with the clip", "Clip and audio disagree")
+    check_clip_audio(clip.vertices.shape[0] / MODEL_FPS, audio)
     frames = min(clip.vertices.shape[0], int(audio_s * MODEL_FPS))
     if frames / MODEL_FPS < min_seconds:
         raise _unprocessable("clip-too-short", f"clip and audio overlap for only {frames / MODEL_FPS:.2f} s; "

@@ -13,7 +13,7 @@ from ..jobs import queue_enrolment
 from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import EnrolmentAccepted, ProfileCreate, ProfileList, ProfileOut
 from ..storage import ProfileRecord, new_id
-from ..validation import decode_audio_checked, load_clip, match_clip_and_audio
+from ..validation import check_clip_audio, decode_audio_checked, inspect_clip, match_clip_and_audio
 
 router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_responses(401, 422))
 
@@ -138,9 +138,13 @@ def enrol(profile_id: str, response: Response,
             if audio_total > s.max_audio_bytes:
                 raise ProblemError(413, "payload-too-large", f"the audio parts together are larger than "
                                    f"{s.max_audio_bytes / 2**20:.2f} MB")
-            vc = load_clip(clip_bytes, num_vertices, s.min_clip_seconds, s.max_clip_seconds,
-                           max_array_bytes=4 * s.max_clip_bytes + 2**26)
+            # headers first, then the (bounded) audio, and only then the vertices are inflated:
+            # a clip too long, too large or not matching its audio fails before costing memory
+            clip_upload = inspect_clip(clip_bytes, num_vertices, s.min_clip_seconds, s.max_clip_seconds,
+                                       max_array_bytes=4 * s.max_clip_bytes + 2**26)
             samples = decode_audio_checked(audio_bytes, s.max_audio_seconds, what="audio")
+            check_clip_audio(clip_upload.duration_s, samples)
+            vc = clip_upload.load()
             verts, samples = match_clip_and_audio(vc, samples, s.min_clip_seconds)
         except ProblemError as e:
             raise _for_clip(i, n, e)
