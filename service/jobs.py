@@ -9,11 +9,17 @@ Each job runs in its own ``python -m service.worker`` subprocess (the only place
 imported). The worker reports stage/progress straight into the store; the dispatcher only starts
 processes, enforces the timeout, stops workers whose job was cancelled (profile deleted), and
 marks a job failed if its worker exits without finishing it.
+
+A job the dispatcher claimed stays in ``_running`` until the store says it has ended: a failure
+while reaping one (a short storage outage) is retried on the next tick instead of forgetting the
+job, which would leave it ``running`` (and its profile refusing enrolments) until a restart. The
+user's inputs and the job's staging directory are deleted whenever a job ends, however it ends.
 """
 from __future__ import annotations
 
 import json
 import logging
+import os
 import subprocess
 import sys
 import threading
@@ -45,9 +51,10 @@ def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: st
 @dataclass
 class _Running:
     job_id: str
-    proc: subprocess.Popen
+    proc: Optional[subprocess.Popen]    # None: no worker process (it could not be started, or was lost)
     started: float
     log_path: Path
+    reason: Optional[str] = None        # why the dispatcher ended the job; None: the worker exited by itself
 
 
 def _tail(path: Path, n: int = 800) -> str:
@@ -75,6 +82,13 @@ class JobDispatcher:
         ids = self.store.fail_running_jobs(INTERRUPTED_ERROR)
         for j in ids:
             log.warning("job %s was running when the server stopped; marked failed", j)
+        # Inputs of every job that will not run again (interrupted now, or ended while its cleanup failed or
+        # the server was killed) go; queued jobs keep theirs. Nothing is uploading yet at start-up.
+        root = self.blobs.local_path("jobs") if self.blobs is not None else None
+        for d in (root.iterdir() if root is not None and root.is_dir() else ()):
+            job = self.store.get_job(d.name)
+            if job is None or job.status != "queued":
+                self._discard_inputs(d.name)
         return ids
 
     def start(self) -> None:
@@ -88,8 +102,13 @@ class JobDispatcher:
         if self._thread:
             self._thread.join(timeout=grace_s + 5)
         for r in list(self._running.values()):
-            self._terminate(r, grace_s)
-            self.store.fail_job(r.job_id, INTERRUPTED_ERROR)
+            try:
+                if self._alive(r):
+                    r.reason = r.reason or INTERRUPTED_ERROR
+                    self._terminate(r, grace_s)
+                self._finish(r)
+            except Exception:   # the next start's recover() fails the job and deletes its inputs
+                log.exception("job %s: could not end it at shutdown", r.job_id)
         self._running.clear()
 
     def wake(self) -> None:
@@ -106,33 +125,54 @@ class JobDispatcher:
             self._wake.clear()
 
     def _tick(self) -> None:
-        now = time.monotonic()
-        for job_id, r in list(self._running.items()):
-            rc = r.proc.poll()
-            if rc is not None:
-                del self._running[job_id]
-                job = self.store.get_job(job_id)
-                if job and job.status in ("queued", "running"):
-                    tail = _tail(r.log_path)
-                    log.error("enrolment worker for job %s exited with %s without finishing:\n%s", job_id, rc, tail)
-                    self.store.fail_job(job_id, f"enrolment worker exited unexpectedly (exit code {rc})")
-                self._count_finished(job_id)
-                if self.blobs is not None:
-                    self.blobs.delete(f"jobs/{job_id}")  # inputs are not kept once a job has ended
-                continue
-            if now - r.started > self.settings.job_timeout_s:
-                log.error("job %s exceeded %ss; stopping its worker", job_id, self.settings.job_timeout_s)
-                self._terminate(r)
-                self.store.fail_job(job_id, f"enrolment took longer than {self.settings.job_timeout_s:g} s")
-                continue
-            job = self.store.get_job(job_id)
-            if job is None or job.status != "running":  # cancelled, e.g. profile deleted
-                self._terminate(r)
+        for r in list(self._running.values()):
+            try:
+                self._check(r)
+            except Exception:   # the job stays in _running: the next tick tries again
+                log.exception("job %s: dispatcher check failed; retrying", r.job_id)
+        self._adopt_orphans()
         while len(self._running) < self.settings.workers and not self._stop.is_set():
             job = self.store.claim_next_job()
             if job is None:
                 break
             self._spawn(job.id)
+
+    def _check(self, r: _Running) -> None:
+        if self._alive(r):
+            if time.monotonic() - r.started > self.settings.job_timeout_s:   # before any store access: always fires
+                r.reason = f"enrolment took longer than {self.settings.job_timeout_s:g} s"
+                log.error("job %s exceeded %ss; stopping its worker", r.job_id, self.settings.job_timeout_s)
+                self._terminate(r)
+            else:
+                job = self.store.get_job(r.job_id)
+                if job is not None and job.status == "running":
+                    return
+                self._terminate(r)   # cancelled, e.g. profile deleted
+        self._finish(r)
+
+    def _finish(self, r: _Running) -> None:
+        """The worker is gone: delete the job's inputs (first, so a job seen ended has none left), fail the job
+        unless it ended itself, forget it. Each step can be repeated, so when the store raises half-way the
+        next tick simply runs this again."""
+        self._discard_inputs(r.job_id)
+        reason = r.reason or f"enrolment worker exited unexpectedly (exit code {r.proc.returncode})"
+        if self.store.fail_job(r.job_id, reason):
+            log.error("job %s failed: %s\n%s", r.job_id, reason, _tail(r.log_path))
+        self._count_finished(r.job_id)
+        self._running.pop(r.job_id, None)
+
+    def _adopt_orphans(self) -> None:
+        """A job the store has running that no worker of ours is running (claimed, then the store failed before
+        the worker started) is failed through _finish like any other."""
+        for job_id in self.store.running_job_ids():
+            if job_id not in self._running:
+                self._running[job_id] = _Running(job_id, None, time.monotonic(), self.log_dir / f"{job_id}.log",
+                                                 reason="the enrolment worker was lost; please resubmit")
+
+    def _discard_inputs(self, job_id: str) -> None:
+        if self.blobs is not None:
+            self.blobs.delete(f"jobs/{job_id}")       # the user's clip and speech are not kept once a job has ended
+            self.blobs.clean_staging(job_id)          # what a killed worker was exporting
 
     def _count_finished(self, job_id: str) -> None:
         if self.metrics is None:
@@ -144,18 +184,29 @@ class JobDispatcher:
     def _spawn(self, job_id: str) -> None:
         s = self.settings
         log_path = self.log_dir / f"{job_id}.log"
+        # --parent-pid: the worker stops itself when this process dies, even by SIGKILL (worker.stop_with_parent)
         cmd = [sys.executable, "-m", "imitator.service.worker", "--job", job_id, "--data-dir", str(s.data_dir),
                "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
-               "--adapt-config", json.dumps(s.adapt_config)]
-        with open(log_path, "ab") as logf:
-            proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    cwd=str(s.data_dir), start_new_session=True)
+               "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
+        try:
+            with open(log_path, "ab") as logf:
+                proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                        cwd=str(s.data_dir), start_new_session=True)
+        except Exception as e:   # the job is already claimed: record it without a worker, so _finish fails it
+            log.exception("job %s: could not start its enrolment worker", job_id)
+            self._running[job_id] = _Running(job_id, None, time.monotonic(), log_path,
+                                             reason=f"could not start the enrolment worker: {e}"[:500])
+            return
         self._running[job_id] = _Running(job_id, proc, time.monotonic(), log_path)
         log.info("job %s: started enrolment worker pid %d", job_id, proc.pid)
 
     @staticmethod
+    def _alive(r: _Running) -> bool:
+        return r.proc is not None and r.proc.poll() is None
+
+    @staticmethod
     def _terminate(r: _Running, grace_s: float = 5.0) -> None:
-        if r.proc.poll() is not None:
+        if not JobDispatcher._alive(r):
             return
         r.proc.terminate()
         try:

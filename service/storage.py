@@ -120,6 +120,8 @@ class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def fail_running_jobs(self, error: str) -> list[str]: ...
     @abc.abstractmethod
+    def running_job_ids(self) -> list[str]: ...
+    @abc.abstractmethod
     def job_counts(self) -> dict[str, int]: ...
 
     # animations
@@ -342,6 +344,10 @@ class SQLiteStore(MetadataStore):
                 self._profile_after_failure(c, r["profile_id"], t)
         return [r["id"] for r in rows]
 
+    def running_job_ids(self) -> list[str]:
+        with self._conn() as c:
+            return [r["id"] for r in c.execute("SELECT id FROM jobs WHERE status='running'")]
+
     def job_counts(self) -> dict[str, int]:
         with self._conn() as c:
             rows = c.execute("SELECT status, COUNT(*) AS n FROM jobs GROUP BY status").fetchall()
@@ -435,6 +441,11 @@ class LocalBlobStore(BlobStore):
             except FileNotFoundError:
                 pass
 
-    def clean_staging(self) -> None:
+    def clean_staging(self, prefix: str = "") -> None:
+        """Remove the staging directories made with ``new_staging_dir(prefix)``; all of them without a prefix."""
+        if prefix:
+            for d in (self.root / ".staging").glob(f"{prefix}.*"):
+                shutil.rmtree(d, ignore_errors=True)
+            return
         shutil.rmtree(self.root / ".staging", ignore_errors=True)
         (self.root / ".staging").mkdir(exist_ok=True)

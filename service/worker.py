@@ -5,16 +5,22 @@ imported. Steps: load the validated job input -> adapt (model.adapt.adapt_profil
 profile (motion_decoder.onnx + basis.npz) into a staging directory -> smoke-test it with the runtime
 -> publish the directory under a new key -> swap the profile's current version in one transaction.
 Until that transaction commits, the profile's previous version keeps serving; any failure (or a kill)
-leaves it untouched.
+leaves it untouched. Started with ``--parent-pid`` (as the dispatcher does), the worker stops when that
+process dies, even by SIGKILL, rather than run on without a server (``stop_with_parent``).
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib
 import json
 import logging
+import os
 import shutil
+import signal
 import sys
+import threading
+import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +41,37 @@ class UserFacingError(Exception):
 
 class JobCancelled(Exception):
     pass
+
+
+class Stopped(BaseException):
+    """SIGTERM: the dispatcher stopped the job (timeout, cancel, shutdown) and records why, or the server died
+    and its next start does. Either way the worker only cleans up."""
+
+
+PR_SET_PDEATHSIG = 1   # linux/prctl.h
+
+
+def stop_with_parent(parent_pid: int) -> None:
+    """Turn SIGTERM into Stopped (so the finally blocks delete the user's inputs and the staging directory),
+    and get SIGTERM when the server process parent_pid dies: from the kernel on Linux, else from a watcher."""
+    def on_term(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # one clean-up, not cut short by a second SIGTERM
+        raise Stopped()
+
+    signal.signal(signal.SIGTERM, on_term)
+    if sys.platform.startswith("linux"):
+        # Strictly the *thread* that started us: the dispatcher's, which lives as long as the dispatcher.
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    # Elsewhere than Linux, and for a parent that died before prctl: once reparented, the server is gone.
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(10)   # a main thread stuck in native code never runs the clean-up: do not linger regardless
+    os._exit(1)
 
 
 # adapt_profile reports each of its stages from 0 to 1; map them onto the job's overall 0.05..0.80.
@@ -180,7 +217,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         previous = store.get_profile(job.owner, job.profile_id)
         if previous is None:
             raise JobCancelled()
-        staging = blobs.new_staging_dir(job.profile_id)
+        staging = blobs.new_staging_dir(job_id)   # named after the job: the dispatcher removes it if we are killed
         _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
                                 adapt_config=adapt_config or {})
         progress("verifying", 0.92)
@@ -202,6 +239,9 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
     except JobCancelled:
         log.info("job %s cancelled", job_id)
         return 0
+    except Stopped:
+        log.info("job %s: worker stopped (SIGTERM)", job_id)
+        return 128 + signal.SIGTERM
     except UserFacingError as e:
         store.fail_job(job_id, str(e))
         return 0
@@ -240,8 +280,11 @@ def main(argv=None) -> int:
     ap.add_argument("--model-dir", required=True, type=Path)
     ap.add_argument("--pipeline", default="imitator.service.worker:adapt_and_export")
     ap.add_argument("--adapt-config", default="{}", help="AdaptConfig overrides (JSON)")
+    ap.add_argument("--parent-pid", type=int, help="stop when this process (the API server) dies")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
+    if a.parent_pid is not None:
+        stop_with_parent(a.parent_pid)
     return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config))
 
 
