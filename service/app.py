@@ -40,6 +40,9 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
         data_dir.chmod(0o700)   # profiles, speech, key hashes: not for other local users
     keyring = load_keyring(settings, announce=announce)  # raises ConfigurationError on unsafe setups
     store = SQLiteStore(settings.db_path)
+    upgraded = keyring.upgrade_owners(store)      # databases from before keyed owner ids
+    if upgraded:
+        log.info("moved %d stored rows to keyed owner ids", upgraded)
     blobs = LocalBlobStore(data_dir / "blobs")
     metrics = Metrics(store)
     engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,

@@ -15,19 +15,31 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from .problems import ProblemError
 from .settings import ConfigurationError, Settings
-from .storage import atomic_write_bytes, hash_key
+from .storage import atomic_write_bytes, hash_key, legacy_hash_key
 
 log = logging.getLogger("imitator.service")
 KEY_FILE_NAME = "api_key"
+SECRET_FILE_NAME = "owner_secret"
 
 
 @dataclass(frozen=True)
 class KeyRing:
+    secret: bytes
     hashes: tuple[str, ...]
     generated_key_file: Path | None = None
+    legacy: tuple[tuple[str, str], ...] = ()      # (unsalted id, keyed id) of each key, to upgrade old databases
+
+    @classmethod
+    def of(cls, keys, secret: bytes, generated_key_file: Path | None = None) -> "KeyRing":
+        return cls(secret, tuple(hash_key(k, secret) for k in keys), generated_key_file,
+                   tuple((legacy_hash_key(k), hash_key(k, secret)) for k in keys))
+
+    def upgrade_owners(self, store) -> int:
+        """Rows stored under the old unsalted owner ids move to the keyed ones (idempotent)."""
+        return sum(store.rename_owner(old, new) for old, new in self.legacy)
 
     def owner_for(self, presented: str) -> str | None:
-        h = hash_key(presented)
+        h = hash_key(presented, self.secret)
         ok = None
         for known in self.hashes:   # constant-time compare against every key
             if hmac.compare_digest(h, known):
@@ -40,11 +52,27 @@ class KeyRing:
         return self.owner_for(token) if token else None
 
 
+def load_owner_secret(settings: Settings) -> bytes:
+    """The key of the owner-id HMAC: IMITATOR_OWNER_SECRET, else DATA_DIR/owner_secret (generated, 0600).
+    Servers sharing one database must share it; changing it orphans every stored resource."""
+    if settings.owner_secret:
+        return settings.owner_secret.get_secret_value().encode("utf-8")
+    path = Path(settings.data_dir) / SECRET_FILE_NAME
+    if path.exists():
+        secret = path.read_text().strip()
+        if secret:
+            return secret.encode("ascii")
+    secret = secrets.token_hex(32)
+    atomic_write_bytes(path, (secret + "\n").encode(), mode=0o600)
+    os.chmod(path, 0o600)
+    return secret.encode("ascii")
+
+
 def load_keyring(settings: Settings, announce=None) -> KeyRing:
     """Keys from IMITATOR_API_KEYS; if none, the key in DATA_DIR/api_key, generated (0600) and
     announced once on first start. A non-loopback host without configured keys is refused."""
     if settings.api_keys:
-        return KeyRing(tuple(hash_key(k) for k in settings.api_keys))
+        return KeyRing.of(settings.api_keys, load_owner_secret(settings))
     if not settings.host_is_loopback():
         raise ConfigurationError(
             f"refusing to listen on non-loopback host {settings.host!r} without API keys: "
@@ -53,7 +81,7 @@ def load_keyring(settings: Settings, announce=None) -> KeyRing:
     if path.exists():
         key = path.read_text().strip()
         if key:
-            return KeyRing((hash_key(key),), path)
+            return KeyRing.of([key], load_owner_secret(settings), path)
     path.parent.mkdir(parents=True, exist_ok=True)
     key = "imk_" + secrets.token_urlsafe(32)
     atomic_write_bytes(path, (key + "\n").encode(), mode=0o600)
@@ -61,7 +89,7 @@ def load_keyring(settings: Settings, announce=None) -> KeyRing:
     msg = (f"Generated an API key (shown once; stored in {path}, mode 0600):\n    {key}\n"
            f"Use it as: Authorization: Bearer <key>. Set IMITATOR_API_KEYS to manage keys yourself.")
     (announce or (lambda m: print(m, file=sys.stderr, flush=True)))(msg)
-    return KeyRing((hash_key(key),), path)
+    return KeyRing.of([key], load_owner_secret(settings), path)
 
 
 _bearer = HTTPBearer(auto_error=False, description="API key from IMITATOR_API_KEYS (or DATA_DIR/api_key)")

@@ -7,9 +7,9 @@ import ipaddress
 import os
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
-from typing import Annotated
+from typing import Annotated, Optional
 
 from imitator.assets import default_model_dir, default_run_dir
 
@@ -27,6 +27,8 @@ class Settings(BaseSettings):
     data_dir: Path = Field(default_factory=default_data_dir)
     # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    # The key of the HMAC that turns API keys into stored owner ids. Empty: DATA_DIR/owner_secret, made once.
+    owner_secret: Optional[SecretStr] = None
     # Exported model directory served by the runtime (metadata.json, *.onnx, basis.npz, topology.npz).
     model_dir: Path = Field(default_factory=default_model_dir)
     # Training run directory the enrolment worker adapts from (torch checkpoint); only the worker reads it.

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import abc
 import hashlib
+import hmac
 import os
 import shutil
 import sqlite3
@@ -37,8 +38,14 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
-def hash_key(api_key: str) -> str:
-    """Owner id stored in the database: never the key itself."""
+def hash_key(api_key: str, secret: bytes) -> str:
+    """Owner id stored in the database: never the key itself, and keyed with the server's secret, so a
+    leaked database cannot be matched against guessed keys offline."""
+    return hmac.new(secret, api_key.encode("utf-8"), hashlib.sha256).hexdigest()
+
+
+def legacy_hash_key(api_key: str) -> str:
+    """The owner id databases before the keyed one stored (unsalted SHA-256); only to upgrade them."""
     return hashlib.sha256(api_key.encode("utf-8")).hexdigest()
 
 
@@ -87,6 +94,10 @@ class AnimationRecord:
 
 
 class MetadataStore(abc.ABC):
+    @abc.abstractmethod
+    def rename_owner(self, old: str, new: str) -> int:
+        """Give everything `old` owns to `new` (the owner-id upgrade); returns the rows changed."""
+
     # profiles
     @abc.abstractmethod
     def create_profile(self, owner: str, name: str) -> ProfileRecord: ...
@@ -208,6 +219,11 @@ class SQLiteStore(MetadataStore):
                 c.execute("ROLLBACK")
                 raise
             c.execute("COMMIT")
+
+    def rename_owner(self, old: str, new: str) -> int:
+        with self._tx() as c:
+            return sum(c.execute(f"UPDATE {t} SET owner=? WHERE owner=?", (new, old)).rowcount
+                       for t in ("profiles", "jobs", "animations"))
 
     # profiles
     def create_profile(self, owner: str, name: str) -> ProfileRecord:

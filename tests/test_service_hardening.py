@@ -180,3 +180,35 @@ def test_a_second_server_on_the_same_data_dir_refuses_to_start(tmp_path):
         assert httpx.get(url + "/v1/profiles", headers=auth(), timeout=10).status_code == 200   # the first one is unharmed
     with running_server(s) as url:                                         # released on stop: a restart works
         assert httpx.get(url + "/healthz", timeout=10).status_code == 200
+
+
+def test_owner_ids_are_keyed_and_old_databases_upgrade_in_place(tmp_path):
+    import hashlib
+    import hmac
+    import sqlite3
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
+    with running_server(s) as url:
+        pid = httpx.post(url + "/v1/profiles", json={"name": "a"}, headers=auth(), timeout=10).json()["id"]
+    secret_file = s.data_dir / "owner_secret"
+    assert secret_file.stat().st_mode & 0o777 == 0o600
+    secret = secret_file.read_text().strip().encode()
+    db = sqlite3.connect(s.db_path)
+    (owner,) = db.execute("SELECT owner FROM profiles WHERE id=?", (pid,)).fetchone()
+    unsalted = hashlib.sha256(KEY_A.encode()).hexdigest()
+    assert owner != unsalted and owner == hmac.new(secret, KEY_A.encode(), hashlib.sha256).hexdigest()
+    # a database written before keyed ids (unsalted SHA-256 owners) keeps working after the upgrade
+    db.execute("UPDATE profiles SET owner=?", (unsalted,))
+    db.commit()
+    with running_server(s) as url:
+        got = httpx.get(url + f"/v1/profiles/{pid}", headers=auth(), timeout=10)
+        assert got.status_code == 200, got.text
+    assert db.execute("SELECT owner FROM profiles WHERE id=?", (pid,)).fetchone()[0] == owner
+    db.close()
+    # the secret can come from the environment instead (servers sharing a database share it)
+    s2 = settings_for(tmp_path / "other", make_fake_model_dir(tmp_path / "other"), workers=0, owner_secret="shared-secret")
+    with running_server(s2) as url:
+        httpx.post(url + "/v1/profiles", json={"name": "b"}, headers=auth(), timeout=10)
+    assert not (s2.data_dir / "owner_secret").exists()
+    with sqlite3.connect(s2.db_path) as db2:
+        assert db2.execute("SELECT owner FROM profiles").fetchone()[0] == \
+            hmac.new(b"shared-secret", KEY_A.encode(), hashlib.sha256).hexdigest()
