@@ -47,7 +47,9 @@ $(STAMP): pyproject.toml requirements-lock.txt package.json package-lock.json
 serve: setup
 	$(BIN)/imitator serve
 
+# The servers the tests use (PostgreSQL) are checked first, and started when down (.ci/services).
 test: setup
+	bash .ci/services
 	$(BIN)/python -m pytest -q -x tests
 
 # The edit loop (< 90 s): everything but the tests marked slow, browser or tts (tests/conftest.py).
