@@ -19,7 +19,8 @@ from .metrics import Metrics, MetricsMiddleware
 from .problems import Problem, install_handlers
 from .routes import animations, health, jobs, profiles, stream
 from .settings import ConfigurationError, Settings
-from .storage import LocalBlobStore, SQLiteStore
+from .sql_store import open_store
+from .storage import LocalBlobStore
 from .streams import StreamHub
 from .webui import install_web
 
@@ -39,7 +40,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
         data_dir.mkdir(parents=True, exist_ok=True)
         data_dir.chmod(0o700)   # profiles, speech, key hashes: not for other local users
     keyring = load_keyring(settings, announce=announce)  # raises ConfigurationError on unsafe setups
-    store = SQLiteStore(settings.db_path)
+    store = open_store(settings.database_url, settings.db_path)
     upgraded = keyring.upgrade_owners(store)      # databases from before keyed owner ids
     if upgraded:
         log.info("moved %d stored rows to keyed owner ids", upgraded)

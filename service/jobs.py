@@ -188,10 +188,14 @@ class JobDispatcher:
         cmd = [sys.executable, "-m", "imitator.service.worker", "--job", job_id, "--data-dir", str(s.data_dir),
                "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
                "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
+        # the worker opens this server's database: its URL in the environment (not argv: it may hold a password)
+        env = {k: v for k, v in os.environ.items() if k != "IMITATOR_DATABASE_URL"}
+        if s.database_url:
+            env["IMITATOR_DATABASE_URL"] = s.database_url
         try:
             with open(log_path, "ab") as logf:
                 proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                        cwd=str(s.data_dir), start_new_session=True)
+                                        cwd=str(s.data_dir), start_new_session=True, env=env)
         except Exception as e:   # the job is already claimed: record it without a worker, so _finish fails it
             log.exception("job %s: could not start its enrolment worker", job_id)
             self._running[job_id] = _Running(job_id, None, time.monotonic(), log_path,

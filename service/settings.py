@@ -25,6 +25,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     data_dir: Path = Field(default_factory=default_data_dir)
+    # Metadata database, e.g. postgresql://user:pass@host/db (psycopg 3) for servers sharing one database.
+    # None: SQLite in DATA_DIR/imitator.sqlite3 (no database server).
+    database_url: Optional[str] = None
     # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # The key of the HMAC that turns API keys into stored owner ids. Empty: DATA_DIR/owner_secret, made once.

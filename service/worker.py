@@ -28,7 +28,8 @@ from typing import Callable
 
 import numpy as np
 
-from .storage import LocalBlobStore, SQLiteStore
+from .sql_store import open_store
+from .storage import LocalBlobStore
 
 log = logging.getLogger("imitator.worker")
 
@@ -180,7 +181,8 @@ def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray) ->
 
 def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str,
             adapt_config: dict | None = None) -> int:
-    store = SQLiteStore(Path(data_dir) / "imitator.sqlite3")
+    # the server's database: its IMITATOR_DATABASE_URL (the dispatcher sets it for us), else its SQLite file
+    store = open_store(os.environ.get("IMITATOR_DATABASE_URL"), Path(data_dir) / "imitator.sqlite3")
     blobs = LocalBlobStore(Path(data_dir) / "blobs")
     job = store.get_job(job_id)
     if job is None or job.status != "running":

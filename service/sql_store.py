@@ -1,0 +1,345 @@
+"""The metadata store on SQLAlchemy Core: one implementation for SQLite (the default, no server) and PostgreSQL.
+
+``open_store(url, sqlite_path)`` picks the backend: a ``postgresql://`` URL (IMITATOR_DATABASE_URL) or, when there
+is none, the SQLite file in the data directory. The schema is versioned with Alembic (service/migrations/); a store
+brings its database to the newest revision when it opens it, databases from before the migrations included.
+
+Transactions keep the semantics the SQLite-only store had: on SQLite every write transaction is ``BEGIN IMMEDIATE``
+(writers take turns); on PostgreSQL the rows a transaction reads before writing are locked (``FOR UPDATE``; job
+claiming skips rows another server holds, ``SKIP LOCKED``), always a profile before its jobs, so two transactions
+never wait on each other in a circle.
+"""
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Optional
+
+import sqlalchemy as sa
+from sqlalchemy.exc import DBAPIError, IntegrityError
+
+from .storage import JOB_STATUSES, AnimationRecord, JobRecord, MetadataStore, ProfileRecord, new_id, now_iso
+
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+ACTIVE = ("queued", "running")
+
+# The schema as of the newest migration (the migrations keep their own frozen copies; tests compare the two).
+# Times are ISO-8601 text, as the SQLite store always stored them. REAL on SQLite as before; double precision on
+# PostgreSQL, whose REAL is single precision.
+REAL = sa.Double().with_variant(sa.REAL(), "sqlite")
+metadata = sa.MetaData()
+profiles = sa.Table(
+    "profiles", metadata,
+    sa.Column("id", sa.Text, primary_key=True), sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("name", sa.Text, nullable=False), sa.Column("status", sa.Text, nullable=False),
+    sa.Column("version", sa.Integer, nullable=False, server_default=sa.text("0")),
+    sa.Column("version_key", sa.Text),
+    sa.Column("created_at", sa.Text, nullable=False), sa.Column("updated_at", sa.Text, nullable=False),
+    sa.Column("gain", sa.Text),
+    sa.Index("profiles_owner", "owner", "created_at"))
+jobs = sa.Table(
+    "jobs", metadata,
+    sa.Column("id", sa.Text, primary_key=True), sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("profile_id", sa.Text, nullable=False), sa.Column("kind", sa.Text, nullable=False),
+    sa.Column("status", sa.Text, nullable=False),
+    sa.Column("progress", REAL, nullable=False, server_default=sa.text("0")),
+    sa.Column("stage", sa.Text, nullable=False, server_default="queued"), sa.Column("error", sa.Text),
+    sa.Column("input_key", sa.Text, nullable=False), sa.Column("created_at", sa.Text, nullable=False),
+    sa.Column("updated_at", sa.Text, nullable=False), sa.Column("result", sa.Text),
+    sa.Index("jobs_status", "status", "created_at"))
+# One queued or running enrolment per profile, enforced by the database (a second insert is an IntegrityError).
+_active = jobs.c.status.in_(ACTIVE)
+sa.Index("jobs_one_active_per_profile", jobs.c.profile_id, unique=True, sqlite_where=_active, postgresql_where=_active)
+animations = sa.Table(
+    "animations", metadata,
+    sa.Column("id", sa.Text, primary_key=True), sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("profile_id", sa.Text), sa.Column("profile_version", sa.Integer, nullable=False),
+    sa.Column("format", sa.Text, nullable=False), sa.Column("frames", sa.Integer, nullable=False),
+    sa.Column("fps", sa.Integer, nullable=False), sa.Column("duration_s", REAL, nullable=False),
+    sa.Column("blob_key", sa.Text, nullable=False), sa.Column("created_at", sa.Text, nullable=False),
+    sa.Column("info", sa.Text))
+
+
+def normalise_url(url: str | sa.URL) -> sa.URL:
+    """``postgresql://`` means psycopg 3 here (SQLAlchemy's default driver for it, psycopg2, is not installed)."""
+    u = sa.make_url(url)
+    if u.drivername in ("postgresql", "postgres"):
+        u = u.set(drivername="postgresql+psycopg")
+    return u
+
+
+def _sqlite_engine(url: sa.URL) -> sa.Engine:
+    if url.database:
+        Path(url.database).parent.mkdir(parents=True, exist_ok=True)
+    # NullPool: one short connection per operation, as before, so the API threads and the worker processes share
+    # the file and a remounted or replaced file is picked up at once.
+    engine = sa.create_engine(url, poolclass=sa.NullPool, connect_args={"timeout": 30})
+
+    @sa.event.listens_for(engine, "connect")
+    def _connect(dbapi_conn, _record):
+        dbapi_conn.isolation_level = None   # pysqlite must not begin transactions itself: _begin below does
+        for pragma in ("journal_mode=WAL", "busy_timeout=30000", "synchronous=NORMAL"):
+            dbapi_conn.execute(f"PRAGMA {pragma}")
+
+    @sa.event.listens_for(engine, "begin")
+    def _begin(conn):
+        # writes: BEGIN IMMEDIATE takes the write lock up front, so two read-then-write transactions cannot both
+        # read and then fail to upgrade their locks; reads: a plain (deferred) BEGIN, a snapshot that blocks no one
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("sqlite_immediate") else "BEGIN")
+
+    return engine
+
+
+class SqlStore(MetadataStore):
+    def __init__(self, url: str | sa.URL):
+        u = normalise_url(url)
+        # pre-ping: a pooled connection to a restarted or failed-over server is replaced, not handed out dead
+        self.engine = _sqlite_engine(u) if u.get_backend_name() == "sqlite" else sa.create_engine(u, pool_pre_ping=True)
+        self._writer = self.engine.execution_options(sqlite_immediate=True)
+        self.migrate()
+
+    def migrate(self) -> None:
+        """Bring the database to the newest schema revision (see service/migrations/)."""
+        from alembic import command
+        from alembic.config import Config
+
+        cfg = Config()
+        cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+        with self._tx() as c:
+            if c.dialect.name == "postgresql":   # servers starting together migrate one after the other
+                c.execute(sa.text("SELECT pg_advisory_xact_lock(7310624471)"))
+            cfg.attributes["connection"] = c     # migrations/env.py runs on this connection, in this transaction
+            command.upgrade(cfg, "head")
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+    # One connection per operation. Driver errors reach the callers unwrapped (sqlite3.OperationalError, psycopg's
+    # errors), as they did from the SQLite-only store: problems.storage_failure turns the storage faults among them
+    # (a read-only or full disk) into 503s.
+    @contextmanager
+    def _conn(self) -> Iterator[sa.Connection]:
+        try:
+            with self.engine.connect() as c:
+                yield c
+        except DBAPIError as e:
+            raise e.orig from e
+
+    @contextmanager
+    def _tx(self) -> Iterator[sa.Connection]:
+        try:
+            with self._writer.begin() as c:
+                yield c
+        except DBAPIError as e:
+            raise e.orig from e
+
+    @staticmethod
+    def _first(c: sa.Connection, stmt, record):
+        r = c.execute(stmt).mappings().first()
+        return record(**r) if r else None
+
+    def rename_owner(self, old: str, new: str) -> int:
+        with self._tx() as c:
+            return sum(c.execute(sa.update(t).where(t.c.owner == old).values(owner=new)).rowcount
+                       for t in (profiles, jobs, animations))
+
+    # profiles
+    def create_profile(self, owner: str, name: str) -> ProfileRecord:
+        t = now_iso()
+        rec = ProfileRecord(new_id(), owner, name, "generic", 0, None, t, t)
+        with self._tx() as c:
+            c.execute(sa.insert(profiles).values(id=rec.id, owner=owner, name=name, status=rec.status, version=0,
+                                                 version_key=None, created_at=t, updated_at=t))
+        return rec
+
+    def get_profile(self, owner: str, profile_id: str) -> Optional[ProfileRecord]:
+        with self._conn() as c:
+            return self._first(c, sa.select(profiles).where(profiles.c.id == profile_id, profiles.c.owner == owner),
+                               ProfileRecord)
+
+    def list_profiles(self, owner: str) -> list[ProfileRecord]:
+        with self._conn() as c:
+            rows = c.execute(sa.select(profiles).where(profiles.c.owner == owner)
+                             .order_by(profiles.c.created_at, profiles.c.id)).mappings().all()
+        return [ProfileRecord(**r) for r in rows]
+
+    def delete_profile(self, owner: str, profile_id: str) -> Optional[ProfileRecord]:
+        with self._tx() as c:
+            rec = self._first(c, sa.select(profiles).where(profiles.c.id == profile_id, profiles.c.owner == owner)
+                              .with_for_update(), ProfileRecord)
+            if rec is None:
+                return None
+            c.execute(sa.delete(profiles).where(profiles.c.id == profile_id))
+            c.execute(sa.update(jobs).where(jobs.c.profile_id == profile_id, jobs.c.status.in_(ACTIVE))
+                      .values(status="failed", error="profile deleted", stage="failed", updated_at=now_iso()))
+        return rec
+
+    # jobs
+    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> Optional[JobRecord]:
+        t = now_iso()
+        with self._tx() as c:
+            if c.execute(sa.select(profiles.c.id).where(profiles.c.id == profile_id, profiles.c.owner == owner)
+                         .with_for_update()).first() is None:
+                return None
+            try:
+                # a savepoint: on PostgreSQL a failed statement spoils its whole transaction, not only itself
+                with c.begin_nested():
+                    c.execute(sa.insert(jobs).values(
+                        id=job_id, owner=owner, profile_id=profile_id, kind="enrolment", status="queued", progress=0.0,
+                        stage="queued", error=None, input_key=input_key, created_at=t, updated_at=t))
+            except IntegrityError:   # jobs_one_active_per_profile: one is already queued or running
+                return None
+            c.execute(sa.update(profiles).where(profiles.c.id == profile_id).values(status="enrolling", updated_at=t))
+        return self.get_job(job_id)
+
+    def active_job_for_profile(self, profile_id: str) -> Optional[JobRecord]:
+        with self._conn() as c:
+            return self._first(c, sa.select(jobs).where(jobs.c.profile_id == profile_id, jobs.c.status.in_(ACTIVE)),
+                               JobRecord)
+
+    def get_job(self, job_id: str, owner: Optional[str] = None) -> Optional[JobRecord]:
+        q = sa.select(jobs).where(jobs.c.id == job_id)
+        if owner is not None:
+            q = q.where(jobs.c.owner == owner)
+        with self._conn() as c:
+            return self._first(c, q, JobRecord)
+
+    def claim_next_job(self) -> Optional[JobRecord]:
+        with self._tx() as c:
+            # SKIP LOCKED: another server claiming at the same moment takes the next job instead of waiting for
+            # this one (SQLite ignores it: BEGIN IMMEDIATE already lets one claimer in at a time)
+            job_id = c.execute(sa.select(jobs.c.id).where(jobs.c.status == "queued")
+                               .order_by(jobs.c.created_at, jobs.c.id).limit(1)
+                               .with_for_update(skip_locked=True)).scalar()
+            if job_id is None:
+                return None
+            c.execute(sa.update(jobs).where(jobs.c.id == job_id)
+                      .values(status="running", stage="starting", updated_at=now_iso()))
+        return self.get_job(job_id)
+
+    def update_job_progress(self, job_id: str, stage: str, progress: float) -> bool:
+        progress = min(1.0, max(0.0, float(progress)))
+        with self._tx() as c:
+            never_back = sa.case((jobs.c.progress > progress, jobs.c.progress), else_=progress)  # MAX / GREATEST
+            cur = c.execute(sa.update(jobs).where(jobs.c.id == job_id, jobs.c.status == "running")
+                            .values(stage=stage, progress=never_back, updated_at=now_iso()))
+            return cur.rowcount == 1
+
+    def _lock_job(self, c: sa.Connection, job_id: str, statuses) -> Optional[JobRecord]:
+        """Lock a job's profile, then the job (the order every transaction keeps); None unless it is in statuses."""
+        profile_id = c.execute(sa.select(jobs.c.profile_id).where(jobs.c.id == job_id)).scalar()
+        if profile_id is None:
+            return None
+        c.execute(sa.select(profiles.c.id).where(profiles.c.id == profile_id).with_for_update())
+        return self._first(c, sa.select(jobs).where(jobs.c.id == job_id, jobs.c.status.in_(statuses))
+                           .with_for_update(), JobRecord)
+
+    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None) -> Optional[int]:
+        t = now_iso()
+        result_json = json.dumps(result) if result else None
+        gain_json = json.dumps(result["gain"]) if result and "gain" in result else None
+        with self._tx() as c:
+            j = self._lock_job(c, job_id, ("running",))
+            if j is None:
+                return None
+            version = c.execute(sa.select(profiles.c.version).where(profiles.c.id == j.profile_id)).scalar()
+            if version is None:
+                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                    status="failed", stage="failed", error="profile deleted", updated_at=t))
+                return None
+            version = int(version) + 1
+            c.execute(sa.update(profiles).where(profiles.c.id == j.profile_id).values(
+                version=version, version_key=version_key, status="ready", gain=gain_json, updated_at=t))
+            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                status="succeeded", stage="done", progress=1.0, error=None, result=result_json, updated_at=t))
+        return version
+
+    def fail_job(self, job_id: str, error: str) -> bool:
+        t = now_iso()
+        with self._tx() as c:
+            j = self._lock_job(c, job_id, ACTIVE)
+            if j is None:
+                return False
+            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                status="failed", stage="failed", error=error, updated_at=t))
+            self._profile_after_failure(c, j.profile_id, t)
+        return True
+
+    @staticmethod
+    def _profile_after_failure(c: sa.Connection, profile_id: str, t: str) -> None:
+        # A profile that has a version stays 'ready' and keeps serving it (the failed attempt shows in its
+        # last_enrolment); one that never had a version is 'failed' (it serves the generic style).
+        c.execute(sa.update(profiles).where(profiles.c.id == profile_id).values(
+            status=sa.case((profiles.c.version > 0, "ready"), else_="failed"), updated_at=t))
+
+    def latest_jobs(self, profile_ids: list[str]) -> dict[str, JobRecord]:
+        """The most recent enrolment job of each profile (for its last_enrolment)."""
+        if not profile_ids:
+            return {}
+        with self._conn() as c:
+            rows = c.execute(sa.select(jobs).where(jobs.c.profile_id.in_(list(profile_ids)))
+                             .order_by(jobs.c.created_at, jobs.c.id)).mappings().all()
+        return {r["profile_id"]: JobRecord(**r) for r in rows}
+
+    def fail_running_jobs(self, error: str) -> list[str]:
+        t = now_iso()
+        with self._tx() as c:
+            running = c.execute(sa.select(jobs.c.profile_id).where(jobs.c.status == "running")).scalars().all()
+            # profiles first, in one order, then their jobs: the lock order of every other transaction
+            c.execute(sa.select(profiles.c.id).where(profiles.c.id.in_(running)).order_by(profiles.c.id)
+                      .with_for_update())
+            rows = c.execute(sa.select(jobs.c.id, jobs.c.profile_id).where(jobs.c.status == "running")
+                             .with_for_update()).all()
+            for job_id, profile_id in rows:
+                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                    status="failed", stage="failed", error=error, updated_at=t))
+                self._profile_after_failure(c, profile_id, t)
+        return [r[0] for r in rows]
+
+    def running_job_ids(self) -> list[str]:
+        with self._conn() as c:
+            return list(c.execute(sa.select(jobs.c.id).where(jobs.c.status == "running")).scalars())
+
+    def job_counts(self) -> dict[str, int]:
+        with self._conn() as c:
+            rows = c.execute(sa.select(jobs.c.status, sa.func.count()).group_by(jobs.c.status)).all()
+        counts = {s: 0 for s in JOB_STATUSES}
+        counts.update({status: int(n) for status, n in rows})
+        return counts
+
+    # animations
+    def create_animation(self, rec: AnimationRecord) -> AnimationRecord:
+        with self._tx() as c:
+            c.execute(sa.insert(animations).values(
+                id=rec.id, owner=rec.owner, profile_id=rec.profile_id, profile_version=rec.profile_version,
+                format=rec.format, frames=rec.frames, fps=rec.fps, duration_s=rec.duration_s, blob_key=rec.blob_key,
+                created_at=rec.created_at, info=rec.info))
+        return rec
+
+    def get_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]:
+        with self._conn() as c:
+            return self._first(c, sa.select(animations).where(animations.c.id == animation_id,
+                                                               animations.c.owner == owner), AnimationRecord)
+
+    def delete_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]:
+        with self._tx() as c:
+            rec = self._first(c, sa.select(animations).where(animations.c.id == animation_id,
+                                                              animations.c.owner == owner).with_for_update(),
+                              AnimationRecord)
+            if rec is not None:
+                c.execute(sa.delete(animations).where(animations.c.id == animation_id))
+        return rec
+
+
+class SQLiteStore(SqlStore):
+    """The store on a SQLite file: the default, no database server."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        super().__init__(sa.URL.create("sqlite", database=str(self.path)))
+
+
+def open_store(url: Optional[str], sqlite_path: Path) -> SqlStore:
+    """The store for IMITATOR_DATABASE_URL when it is set, else the SQLite file at sqlite_path."""
+    return SqlStore(url) if url else SQLiteStore(sqlite_path)
