@@ -12,6 +12,7 @@ never wait on each other in a circle.
 from __future__ import annotations
 
 import json
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator, Optional
@@ -22,6 +23,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError
 from .storage import JOB_STATUSES, AnimationRecord, JobRecord, MetadataStore, ProfileRecord, new_id, now_iso
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+_MIGRATING = threading.Lock()
 ACTIVE = ("queued", "running")
 
 # The schema as of the newest migration (the migrations keep their own frozen copies; tests compare the two).
@@ -106,7 +108,8 @@ class SqlStore(MetadataStore):
 
         cfg = Config()
         cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
-        with self._tx() as c:
+        # Alembic's `context` and `op` are module globals: one migration at a time in this process
+        with _MIGRATING, self._tx() as c:
             if c.dialect.name == "postgresql":   # servers starting together migrate one after the other
                 c.execute(sa.text("SELECT pg_advisory_xact_lock(7310624471)"))
             cfg.attributes["connection"] = c     # migrations/env.py runs on this connection, in this transaction
@@ -115,9 +118,9 @@ class SqlStore(MetadataStore):
     def dispose(self) -> None:
         self.engine.dispose()
 
-    # One connection per operation. Driver errors reach the callers unwrapped (sqlite3.OperationalError, psycopg's
-    # errors), as they did from the SQLite-only store: problems.storage_failure turns the storage faults among them
-    # (a read-only or full disk) into 503s.
+    # A connection per operation (SQLite: a new one; PostgreSQL: from the pool). Driver errors reach the callers
+    # unwrapped (sqlite3.OperationalError, psycopg's errors), as they did from the SQLite-only store:
+    # problems.storage_failure turns the storage faults among them (a read-only or full disk) into 503s.
     @contextmanager
     def _conn(self) -> Iterator[sa.Connection]:
         try:
