@@ -93,6 +93,17 @@ def _sqlite_engine(url: sa.URL) -> sa.Engine:
     return engine
 
 
+@contextmanager
+def _driver_errors(open_connection) -> Iterator[sa.Connection]:
+    """The connection `open_connection()` gives, with SQLAlchemy's DBAPIError unwrapped to the driver's own
+    exception (opening it included: connect() is eager, and a full disk can fail it)."""
+    try:
+        with open_connection() as c:
+            yield c
+    except DBAPIError as e:
+        raise e.orig from e
+
+
 class SqlStore(MetadataStore):
     def __init__(self, url: str | sa.URL):
         u = normalise_url(url)
@@ -121,21 +132,11 @@ class SqlStore(MetadataStore):
     # A connection per operation (SQLite: a new one; PostgreSQL: from the pool). Driver errors reach the callers
     # unwrapped (sqlite3.OperationalError, psycopg's errors), as they did from the SQLite-only store:
     # problems.storage_failure turns the storage faults among them (a read-only or full disk) into 503s.
-    @contextmanager
-    def _conn(self) -> Iterator[sa.Connection]:
-        try:
-            with self.engine.connect() as c:
-                yield c
-        except DBAPIError as e:
-            raise e.orig from e
+    def _conn(self):
+        return _driver_errors(self.engine.connect)
 
-    @contextmanager
-    def _tx(self) -> Iterator[sa.Connection]:
-        try:
-            with self._writer.begin() as c:
-                yield c
-        except DBAPIError as e:
-            raise e.orig from e
+    def _tx(self):
+        return _driver_errors(self._writer.begin)
 
     @staticmethod
     def _first(c: sa.Connection, stmt, record):
