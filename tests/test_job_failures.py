@@ -153,6 +153,7 @@ def test_worker_that_cannot_start_fails_its_job(tmp_path):
         assert enrol(c, pid).status_code == 202
 
 
+@pytest.mark.slow
 def test_timeout_kills_a_stubborn_worker_even_when_the_store_fails_once(tmp_path, monkeypatch):
     raised = fail_once_in_dispatcher(monkeypatch, "fail_job")
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), job_timeout_s=3,
@@ -241,6 +242,7 @@ def stored_job(s, job_id) -> tuple:
         return con.execute("SELECT status, error FROM jobs WHERE id=?", (job_id,)).fetchone()
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_worker_fails_the_job_and_deletes_its_inputs(server_and_worker, tmp_path):
     s, proc, job_id, worker = server_and_worker
     proc.send_signal(signal.SIGTERM)
@@ -250,6 +252,7 @@ def test_sigterm_stops_the_worker_fails_the_job_and_deletes_its_inputs(server_an
     assert leftovers(s.data_dir) == []
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_server_takes_its_worker_with_it(server_and_worker, tmp_path):
     s, proc, job_id, worker = server_and_worker
     proc.kill()

@@ -96,6 +96,7 @@ def stored_inputs(settings) -> list:
 
 
 # ---------------------------------------------------------------- zip bombs
+@pytest.mark.slow
 def test_bomb_declaring_over_the_limit_is_refused_unread(env):
     c, s = env
     clip = zeros_npz((108_000, V, 3))           # an hour at 30 fps: 606 MB of zeros in ~600 KB
@@ -108,6 +109,7 @@ def test_bomb_declaring_over_the_limit_is_refused_unread(env):
     assert stored_inputs(s) == before
 
 
+@pytest.mark.slow
 def test_reported_bomb_fails_on_its_audio_before_inflating(env):
     c, s = env
     clip = zeros_npz((72_000, V, 3), "<f8", fps=240)   # 300 s at 240 fps float64: 808 MB, within the limits
@@ -119,6 +121,7 @@ def test_reported_bomb_fails_on_its_audio_before_inflating(env):
     assert stored_inputs(s) == before
 
 
+@pytest.mark.slow
 def test_reported_bomb_with_its_audio_holds_only_the_30fps_result(env):
     c, s = env
     clip = zeros_npz((72_000, V, 3), "<f8", fps=240)

@@ -108,6 +108,7 @@ def _raw(url):
     return socket.create_connection((u.hostname, u.port), timeout=15)
 
 
+@pytest.mark.slow
 def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, body_read_timeout_s=1.0,
                      body_total_timeout_s=2.5, header_timeout_s=1.5)
@@ -163,6 +164,7 @@ def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
         assert '"type": "error"' in msg and "model-not-loaded" in msg    # the fake model: a clean error, not a cut
 
 
+@pytest.mark.slow
 def test_a_second_server_on_the_same_data_dir_refuses_to_start(tmp_path):
     import os
     import subprocess

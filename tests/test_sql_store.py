@@ -378,6 +378,7 @@ def test_a_database_with_only_some_of_the_tables_gets_the_rest(tmp_path):
 
 
 # ---------------------------------------------------------------- the server on PostgreSQL
+@pytest.mark.slow
 def test_an_enrolment_through_the_server_with_postgresql(tmp_path, pg_database):
     """The API server and its enrolment worker process both on the PostgreSQL database; nothing in SQLite."""
     url = new_pg_schema(pg_database)
