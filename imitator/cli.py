@@ -101,6 +101,13 @@ def serve(host: Optional[str] = typer.Option(None, help="Bind address (default: 
 
 
 @app.command()
+def worker(threads: Optional[int] = typer.Option(None, min=1, help="Jobs run at once (default: IMITATOR_WORKERS).")):
+    """Fleet mode: run enrolment jobs from the queue (IMITATOR_QUEUE_URL, IMITATOR_DATABASE_URL; docs/fleet.md)."""
+    from imitator.service.fleet_worker import main as run_worker
+    raise typer.Exit(run_worker(threads))
+
+
+@app.command()
 def vocaset(src: Path = typer.Argument(..., help="VOCASET directory: raw (data_verts.npy, *.pkl) or processed (vertices_npy/, wav/)."),
             out: Path = typer.Argument(..., help="Output corpus directory."),
             lip_mask: Optional[Path] = typer.Option(None, "--lip-mask", help="FLAME_masks.pkl (its 'lips' set becomes the lip vertices)."),

@@ -48,19 +48,28 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     metrics = Metrics(store)
     engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,
                     run_dir=settings.run_dir)
-    dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
+    fleet = bool(settings.queue_url)
+    if fleet:   # fleet mode: jobs go to the queue; `imitator worker` processes run them (docs/fleet.md)
+        from .leases import FleetDispatcher
+        dispatcher = FleetDispatcher(settings, store, metrics, blobs=blobs)
+    else:
+        dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
     streams = StreamHub(settings.max_streams, settings.stream_threads, metrics)
 
     data_lock = DataDirLock(data_dir)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        try:
-            data_lock.acquire()                  # before recovery touches another server's jobs
-        except ConfigurationError as e:
-            log.error("%s", e)
-            raise
-        blobs.clean_staging()
+        # Embedded: one server per data directory, which owns every job in it. Fleet mode: replicas and workers share
+        # the data directory by design; leases in the database say who runs what, so no lock, and no sweep of
+        # staging directories that a worker elsewhere is exporting into.
+        if not fleet:
+            try:
+                data_lock.acquire()              # before recovery touches another server's jobs
+            except ConfigurationError as e:
+                log.error("%s", e)
+                raise
+            blobs.clean_staging()
         dispatcher.recover()
         engine.load()
         metrics.model_loaded.set(1 if engine.ready else 0)

@@ -20,7 +20,7 @@ class Services:
     store: MetadataStore
     blobs: BlobStore
     engine: Engine
-    dispatcher: JobDispatcher
+    dispatcher: JobDispatcher      # or, in fleet mode, service.leases.FleetDispatcher (same interface)
     metrics: Metrics
     streams: StreamHub
 

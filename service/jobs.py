@@ -45,7 +45,7 @@ def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: st
             raise not_found("profile")
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
     svc.metrics.jobs_submitted.inc()
-    svc.dispatcher.wake()
+    svc.dispatcher.submit(job_id)   # embedded: wakes the dispatcher; fleet mode: sends it to the queue
 
 
 @dataclass
@@ -113,6 +113,9 @@ class JobDispatcher:
 
     def wake(self) -> None:
         self._wake.set()
+
+    def submit(self, job_id: str) -> None:
+        self._wake.set()   # the job is in the store: the loop claims it
 
     # loop
     def _loop(self) -> None:

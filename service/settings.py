@@ -7,7 +7,7 @@ import ipaddress
 import os
 from pathlib import Path
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from typing import Annotated, Optional
 
@@ -28,6 +28,16 @@ class Settings(BaseSettings):
     # Metadata database, e.g. postgresql://user:pass@host/db (psycopg 3) for servers sharing one database.
     # None: SQLite in DATA_DIR/imitator.sqlite3 (no database server).
     database_url: Optional[str] = None
+    # Fleet mode (docs/fleet.md): enrolment jobs go to this RabbitMQ (amqp://user:pass@host:5672/vhost) and separate
+    # `imitator worker` processes run them. None: the API runs them itself in worker subprocesses (embedded mode).
+    queue_url: Optional[str] = None
+    queue_name: str = Field("imitator-enrolment", min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:-]+$")
+    # A worker renews its claim on a running job this often x3; one that stops renewing (killed, host lost) has its
+    # job claimed again after this long, up to job_max_attempts claims, then the job fails with the reason.
+    lease_s: float = Field(30, gt=0)
+    job_max_attempts: int = Field(3, ge=1)
+    # A queued job whose message has been on the broker this long is sent again (a message lost by the broker).
+    queue_resend_s: float = Field(900, gt=0)
     # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # The key of the HMAC that turns API keys into stored owner ids. Empty: DATA_DIR/owner_secret, made once.
@@ -72,6 +82,17 @@ class Settings(BaseSettings):
         except ConfigError as e:
             raise ValueError(f"IMITATOR_ADAPT_CONFIG: {e}") from None
         return v
+
+    @model_validator(mode="after")
+    def _fleet_needs_postgresql(self):
+        if self.queue_url:
+            scheme = self.queue_url.split("://", 1)[0].lower() if "://" in self.queue_url else ""
+            if scheme not in ("amqp", "amqps"):
+                raise ValueError("IMITATOR_QUEUE_URL must be a RabbitMQ URL (amqp://user:password@host:5672/vhost)")
+            # workers on other hosts share the jobs table: SQLite in one host's data directory cannot be it
+            if not (self.database_url or "").lower().startswith(("postgresql", "postgres")):
+                raise ValueError("IMITATOR_QUEUE_URL (fleet mode) needs IMITATOR_DATABASE_URL=postgresql://...")
+        return self
 
     @field_validator("api_keys", mode="before")
     @classmethod

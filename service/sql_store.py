@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator, Optional
@@ -49,6 +50,10 @@ jobs = sa.Table(
     sa.Column("stage", sa.Text, nullable=False, server_default="queued"), sa.Column("error", sa.Text),
     sa.Column("input_key", sa.Text, nullable=False), sa.Column("created_at", sa.Text, nullable=False),
     sa.Column("updated_at", sa.Text, nullable=False), sa.Column("result", sa.Text),
+    # fleet mode (revision 0002): the lease of the worker running the job, its attempts, the version it made
+    sa.Column("attempts", sa.Integer, nullable=False, server_default=sa.text("0")),
+    sa.Column("lease_owner", sa.Text), sa.Column("lease_expires", REAL), sa.Column("started_at", REAL),
+    sa.Column("enqueued_at", REAL), sa.Column("version", sa.Integer),
     sa.Index("jobs_status", "status", "created_at"))
 # One queued or running enrolment per profile, enforced by the database (a second insert is an IntegrityError).
 _active = jobs.c.status.in_(ACTIVE)
@@ -239,13 +244,16 @@ class SqlStore(MetadataStore):
         return self._first(c, sa.select(jobs).where(jobs.c.id == job_id, jobs.c.status.in_(statuses))
                            .with_for_update(), JobRecord)
 
-    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None) -> Optional[int]:
+    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None,
+                           lease_owner: Optional[str] = None) -> Optional[int]:
+        """Idempotent: a job that has already completed (a second delivery, a worker that lost its lease) makes no
+        second version; with lease_owner, only the worker holding the job's lease completes it."""
         t = now_iso()
         result_json = json.dumps(result) if result else None
         gain_json = json.dumps(result["gain"]) if result and "gain" in result else None
         with self._tx() as c:
             j = self._lock_job(c, job_id, ("running",))
-            if j is None:
+            if j is None or (lease_owner is not None and j.lease_owner != lease_owner):
                 return None
             version = c.execute(sa.select(profiles.c.version).where(profiles.c.id == j.profile_id)).scalar()
             if version is None:
@@ -256,17 +264,19 @@ class SqlStore(MetadataStore):
             c.execute(sa.update(profiles).where(profiles.c.id == j.profile_id).values(
                 version=version, version_key=version_key, status="ready", gain=gain_json, updated_at=t))
             c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                status="succeeded", stage="done", progress=1.0, error=None, result=result_json, updated_at=t))
+                status="succeeded", stage="done", progress=1.0, error=None, result=result_json, version=version,
+                lease_owner=None, lease_expires=None, updated_at=t))
         return version
 
-    def fail_job(self, job_id: str, error: str) -> bool:
+    def fail_job(self, job_id: str, error: str, lease_owner: Optional[str] = None) -> bool:
+        """With lease_owner: only while that worker holds the job (not one that took it over since)."""
         t = now_iso()
         with self._tx() as c:
             j = self._lock_job(c, job_id, ACTIVE)
-            if j is None:
+            if j is None or (lease_owner is not None and j.lease_owner != lease_owner):
                 return False
             c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                status="failed", stage="failed", error=error, updated_at=t))
+                status="failed", stage="failed", error=error, lease_owner=None, lease_expires=None, updated_at=t))
             self._profile_after_failure(c, j.profile_id, t)
         return True
 
@@ -334,6 +344,98 @@ class SqlStore(MetadataStore):
             if rec is not None:
                 c.execute(sa.delete(animations).where(animations.c.id == animation_id))
         return rec
+
+
+    # fleet mode: leases (service/leases.py drives these)
+    def claim_job(self, job_id: str, worker: str, lease_s: float, max_attempts: int,
+                  now: Optional[float] = None) -> tuple[str, Optional[JobRecord]]:
+        """Claim one delivered job for `worker`: ('claimed', job) for a queued job or one whose lease expired (its
+        worker vanished), ('busy', job) while another worker's lease holds, ('failed', job) when a vanished worker's
+        job has had its max_attempts, ('ended', job or None) when there is nothing to run."""
+        now = time.time() if now is None else now
+        t = now_iso()
+        with self._tx() as c:
+            j = self._lock_job(c, job_id, ACTIVE)
+            if j is None:
+                return "ended", None
+            if j.status == "running" and j.lease_expires is not None and j.lease_expires > now:
+                return "busy", j
+            if j.status == "running" and j.attempts >= max_attempts:
+                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                    status="failed", stage="failed", error=lost_error(j.attempts), lease_owner=None,
+                    lease_expires=None, updated_at=t))
+                self._profile_after_failure(c, j.profile_id, t)
+                return "failed", None
+            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                status="running", stage="starting", attempts=j.attempts + 1, lease_owner=worker,
+                lease_expires=now + lease_s, started_at=now, updated_at=t))
+        return "claimed", self.get_job(job_id)
+
+    def renew_lease(self, job_id: str, worker: str, lease_s: float) -> bool:
+        """False when the job is no longer this worker's (ended, cancelled, taken over): it must stop."""
+        with self._tx() as c:
+            return c.execute(sa.update(jobs).where(jobs.c.id == job_id, jobs.c.status == "running",
+                                                   jobs.c.lease_owner == worker)
+                             .values(lease_expires=time.time() + lease_s)).rowcount == 1
+
+    def release_job(self, job_id: str, worker: str) -> bool:
+        """A worker that stops (SIGTERM) hands its job back: queued again, for another worker, at no attempt's cost."""
+        with self._tx() as c:
+            return c.execute(sa.update(jobs).where(jobs.c.id == job_id, jobs.c.status == "running",
+                                                   jobs.c.lease_owner == worker)
+                             .values(status="queued", stage="queued", attempts=jobs.c.attempts - 1, lease_owner=None,
+                                     lease_expires=None, enqueued_at=None, updated_at=now_iso())).rowcount == 1
+
+    def mark_enqueued(self, job_id: str, at: Optional[float] = None) -> None:
+        with self._tx() as c:
+            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(enqueued_at=time.time() if at is None else at))
+
+    def expired_leases(self, now: Optional[float] = None) -> list[str]:
+        """Running jobs whose worker stopped renewing its lease."""
+        now = time.time() if now is None else now
+        with self._conn() as c:
+            return list(c.execute(sa.select(jobs.c.id).where(jobs.c.status == "running",
+                                                             jobs.c.lease_expires < now)).scalars())
+
+    def overdue_jobs(self, timeout_s: float, now: Optional[float] = None) -> list[str]:
+        """Running jobs whose current attempt started more than timeout_s ago."""
+        now = time.time() if now is None else now
+        with self._conn() as c:
+            return list(c.execute(sa.select(jobs.c.id).where(jobs.c.status == "running",
+                                                             jobs.c.started_at < now - timeout_s)).scalars())
+
+    def requeue_expired(self, job_id: str, max_attempts: int, now: Optional[float] = None) -> str:
+        """A job whose lease expired: back to 'queued' for another worker ('requeued'), or failed once it has had
+        max_attempts ('failed'); 'skipped' when it no longer is expired (renewed, ended, taken over)."""
+        now = time.time() if now is None else now
+        t = now_iso()
+        with self._tx() as c:
+            j = self._lock_job(c, job_id, ("running",))
+            if j is None or j.lease_expires is None or j.lease_expires >= now:
+                return "skipped"
+            if j.attempts >= max_attempts:
+                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                    status="failed", stage="failed", error=lost_error(j.attempts), lease_owner=None,
+                    lease_expires=None, updated_at=t))
+                self._profile_after_failure(c, j.profile_id, t)
+                return "failed"
+            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
+                status="queued", stage="queued", lease_owner=None, lease_expires=None, enqueued_at=None, updated_at=t))
+        return "requeued"
+
+    def unsent_jobs(self, older_than_s: float, now: Optional[float] = None) -> list[str]:
+        """Queued jobs whose message never reached the broker, or did so more than older_than_s ago (lost there)."""
+        now = time.time() if now is None else now
+        with self._conn() as c:
+            return list(c.execute(sa.select(jobs.c.id).where(
+                jobs.c.status == "queued",
+                sa.or_(jobs.c.enqueued_at.is_(None), jobs.c.enqueued_at < now - older_than_s))
+                .order_by(jobs.c.created_at)).scalars())
+
+
+def lost_error(attempts: int) -> str:
+    return (f"the enrolment worker was lost {attempts} time{'s' if attempts != 1 else ''} "
+            "(its process or host stopped mid-job); please resubmit")
 
 
 class SQLiteStore(SqlStore):

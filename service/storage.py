@@ -74,6 +74,13 @@ class JobRecord:
     created_at: str
     updated_at: str
     result: Optional[str] = None    # JSON: what a finished enrolment reports (gain on the held-out references)
+    # fleet mode (service/leases.py): claims by `imitator worker` processes
+    attempts: int = 0
+    lease_owner: Optional[str] = None
+    lease_expires: Optional[float] = None   # epoch seconds
+    started_at: Optional[float] = None      # the current attempt's start, epoch seconds
+    enqueued_at: Optional[float] = None     # when its message last reached the broker
+    version: Optional[int] = None           # the profile version this job made (at most one)
 
 
 @dataclass
@@ -121,11 +128,13 @@ class MetadataStore(abc.ABC):
     def update_job_progress(self, job_id: str, stage: str, progress: float) -> bool:
         """False when the job is no longer running (deleted profile, failed): the worker should stop."""
     @abc.abstractmethod
-    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None) -> Optional[int]:
+    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None,
+                           lease_owner: Optional[str] = None) -> Optional[int]:
         """Swap in the new version and mark the job succeeded, in one transaction. Returns the new
-        version number, or None if the job is no longer running or the profile is gone."""
+        version number, or None if the job is no longer running (so a second completion makes no second
+        version), the profile is gone, or (with lease_owner) another worker holds the job now."""
     @abc.abstractmethod
-    def fail_job(self, job_id: str, error: str) -> bool: ...
+    def fail_job(self, job_id: str, error: str, lease_owner: Optional[str] = None) -> bool: ...
     @abc.abstractmethod
     def fail_running_jobs(self, error: str) -> list[str]: ...
     @abc.abstractmethod

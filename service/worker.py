@@ -180,14 +180,18 @@ def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray) ->
 
 
 def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str,
-            adapt_config: dict | None = None) -> int:
+            adapt_config: dict | None = None, lease_owner: str | None = None, attempt: int = 1) -> int:
+    """lease_owner: fleet mode (service/fleet_worker.py started us for that worker's claim, attempt `attempt`).
+    Then a stop keeps the job's inputs (the job may be claimed again, by any worker) and every write to the job
+    is conditional on still holding it."""
     # the server's database: its IMITATOR_DATABASE_URL (the dispatcher sets it for us), else its SQLite file
     store = open_store(os.environ.get("IMITATOR_DATABASE_URL"), Path(data_dir) / "imitator.sqlite3")
     blobs = LocalBlobStore(Path(data_dir) / "blobs")
     job = store.get_job(job_id)
-    if job is None or job.status != "running":
-        log.error("job %s is not running (%s); nothing to do", job_id, job and job.status)
+    if job is None or job.status != "running" or (lease_owner is not None and job.lease_owner != lease_owner):
+        log.error("job %s is not running (%s) for us; nothing to do", job_id, job and job.status)
         return 0
+    fail = lambda error: store.fail_job(job_id, error, lease_owner=lease_owner)  # noqa: E731
 
     def progress(stage: str, frac: float) -> None:
         if not store.update_job_progress(job_id, stage, frac):
@@ -228,11 +232,12 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id}))
         progress("publishing", 0.97)
-        key = f"profiles/{job.profile_id}/versions/{job_id}"
+        # one directory per attempt: a redelivered job never publishes over what an earlier attempt left
+        key = f"profiles/{job.profile_id}/versions/{job_id}" + (f".{attempt}" if attempt > 1 else "")
         blobs.publish_dir(staging, key)
         staging = None
-        version = store.complete_enrolment(job_id, key, result=result)
-        if version is None:  # cancelled or profile deleted while we worked
+        version = store.complete_enrolment(job_id, key, result=result, lease_owner=lease_owner)
+        if version is None:  # cancelled, profile deleted, or (fleet) completed or taken over by another attempt
             blobs.delete(key)
             return 0
         _prune_versions(blobs, job.profile_id, keep={key, previous.version_key})
@@ -245,24 +250,26 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         log.info("job %s: worker stopped (SIGTERM)", job_id)
         return 128 + signal.SIGTERM
     except UserFacingError as e:
-        store.fail_job(job_id, str(e))
+        fail(str(e))
         return 0
     except VideoProblem as e:
         from .video_enrolment import encode_job_problem
-        store.fail_job(job_id, encode_job_problem(e.code, e.title, str(e)))
+        fail(encode_job_problem(e.code, e.title, str(e)))
         return 0
     except (ValueError, RuntimeError) as e:
         traceback.print_exc()
-        store.fail_job(job_id, f"enrolment failed: {e}"[:500])
+        fail(f"enrolment failed: {e}"[:500])
         return 0
     except BaseException as e:
         traceback.print_exc()
-        store.fail_job(job_id, f"enrolment failed with an internal error ({type(e).__name__}); see the server log")
+        fail(f"enrolment failed with an internal error ({type(e).__name__}); see the server log")
         return 1
     finally:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
-        blobs.delete(f"jobs/{job_id}")  # the user's clip and speech are not kept after the job
+        if lease_owner is None:
+            blobs.delete(f"jobs/{job_id}")  # the user's clip and speech are not kept after the job
+        # fleet mode: the worker that started us deletes them once the job has ended (a stopped attempt needs them)
 
 
 def _prune_versions(blobs: LocalBlobStore, profile_id: str, keep: set) -> None:
@@ -283,11 +290,14 @@ def main(argv=None) -> int:
     ap.add_argument("--pipeline", default="imitator.service.worker:adapt_and_export")
     ap.add_argument("--adapt-config", default="{}", help="AdaptConfig overrides (JSON)")
     ap.add_argument("--parent-pid", type=int, help="stop when this process (the API server) dies")
+    ap.add_argument("--lease-owner", help="fleet mode: the `imitator worker` whose claim this is")
+    ap.add_argument("--attempt", type=int, default=1, help="fleet mode: which claim of the job this is")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
     if a.parent_pid is not None:
         stop_with_parent(a.parent_pid)
-    return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config))
+    return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config),
+                   lease_owner=a.lease_owner, attempt=a.attempt)
 
 
 if __name__ == "__main__":

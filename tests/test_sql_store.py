@@ -26,7 +26,7 @@ from support.service import auth, clip_npz, running_server, settings_for, speech
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
 PG = "postgresql://postgres@127.0.0.1:5432"
-HEAD = "0001"
+HEAD = "0002"
 
 
 # ---------------------------------------------------------------- the two backends

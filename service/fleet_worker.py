@@ -1,0 +1,213 @@
+"""`imitator worker`: fleet mode's enrolment worker (docs/fleet.md). Consumes the job queue (service/broker.py) and
+runs each job it claims in a ``python -m imitator.service.worker`` child, as the embedded dispatcher does, so the
+adaptation (torch) and its crashes stay out of this process.
+
+Delivery is at least once and the store makes it safe:
+
+* a delivered job is *claimed* in the database with a lease (``SqlStore.claim_job``) that this process renews every
+  lease_s / 3 while the child runs; a second delivery of a job whose lease still holds waits for the lease to
+  lapse, and is dropped if it is renewed meanwhile (its worker is alive): no job runs twice at once;
+* this process killed (SIGKILL, host lost): RabbitMQ requeues the unacknowledged message at once, the child stops
+  with us (PR_SET_PDEATHSIG), and once the lease lapses another worker claims the job again (attempt 2, up to
+  IMITATOR_JOB_MAX_ATTEMPTS); the reaper (service/leases.py) does the same if the message is gone;
+* each attempt publishes its own version directory and completes only while it holds the lease, and a job completes
+  once (``complete_enrolment`` needs it running): exactly one new version, however often it was delivered;
+* the job timeout is enforced here (the child is stopped) and by every reaper (the lease is then refused);
+* the child exiting by itself without ending the job (a crash in the adaptation) fails it with its exit code: a
+  job that kills its worker is not handed to the next one;
+* SIGTERM (scale-down, deploy): the running job is handed back (queued again, the attempt not counted) and re-sent.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Optional
+
+from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
+from .settings import Settings
+
+log = logging.getLogger("imitator.fleet")
+ALIVE_FILE = Path("/tmp/imitator-worker.alive")   # touched on every reaper tick: the container's health check
+
+
+class FleetWorker:
+    def __init__(self, settings: Settings, store=None, blobs=None, broker=None):
+        from .broker import JobBroker
+        from .sql_store import open_store
+        from .storage import LocalBlobStore
+        self.settings = settings
+        self.store = store or open_store(settings.database_url, settings.db_path)
+        # the shared data directory (an NFS / ReadWriteMany volume): job inputs and profile versions, through the
+        # BlobStore interface, so an object-store backend can replace it without touching this module
+        self.blobs = blobs or LocalBlobStore(Path(settings.data_dir) / "blobs")
+        self.sender = broker or JobBroker(settings.queue_url, settings.queue_name)
+        self.reaper = Reaper(settings, self.store, self.sender, self.blobs)
+        self.worker_id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.stopping = threading.Event()
+        self.log_dir = Path(settings.data_dir) / "logs"
+
+    # ---------------------------------------------------------------- one delivery
+    def handle(self, job_id: str) -> None:
+        """The actor: run one delivered job to its end (or hand it back), then return, which acknowledges it."""
+        job = self._claim(job_id)
+        if job is None:
+            return
+        log.info("job %s: claimed (attempt %d)", job_id, job.attempts)
+        reason, released = self._run(job)
+        self._settle(job, reason, released)
+
+    def _claim(self, job_id: str):
+        s = self.settings
+        seen_expiry: Optional[float] = None
+        while not self.stopping.is_set():
+            state, job = self.store.claim_job(job_id, self.worker_id, s.lease_s, s.job_max_attempts)
+            if state == "claimed":
+                return job
+            if state == "failed":
+                log.error("job %s: its worker was lost %d times; failed", job_id, s.job_max_attempts)
+                discard_inputs(self.blobs, job_id)
+                return None
+            if state == "ended":
+                return None          # done, failed, cancelled, or not ours (another database): nothing to run
+            # busy: another worker's lease holds. Renewed since we last looked: it is alive, this is a duplicate.
+            if seen_expiry is not None and job.lease_expires > seen_expiry:
+                log.info("job %s: running on %s; duplicate delivery dropped", job_id, job.lease_owner)
+                return None
+            seen_expiry = job.lease_expires
+            self.stopping.wait(max(0.05, job.lease_expires - time.time() + 0.05))
+        return None
+
+    def _spawn(self, job) -> subprocess.Popen:
+        s = self.settings
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "imitator.service.worker", "--job", job.id, "--data-dir", str(s.data_dir),
+               "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
+               "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid()),
+               "--lease-owner", self.worker_id, "--attempt", str(job.attempts)]
+        env = dict(os.environ, IMITATOR_DATABASE_URL=s.database_url)   # not argv: it may hold a password
+        with open(self.log_dir / f"{job.id}.{job.attempts}.log", "ab") as logf:
+            return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    cwd=str(s.data_dir), start_new_session=True, env=env)
+
+    def _run(self, job) -> tuple[Optional[str], bool]:
+        """Run the child, renewing the lease; returns (why we stopped it, or None; whether the job was handed back)."""
+        s = self.settings
+        try:
+            proc = self._spawn(job)
+        except Exception as e:
+            log.exception("job %s: could not start its enrolment worker", job.id)
+            return f"could not start the enrolment worker: {e}"[:500], False
+        started = renewed = time.monotonic()
+        reason, released = None, False
+        while proc.poll() is None:
+            now = time.monotonic()
+            if now - started > s.job_timeout_s:            # before any store access: it always fires
+                reason = timeout_error(s)
+                log.error("job %s exceeded %ss; stopping its worker", job.id, s.job_timeout_s)
+                _terminate(proc)
+                break
+            if self.stopping.is_set():
+                released = True
+                _terminate(proc)
+                break
+            if now - renewed >= s.lease_s / 3:
+                try:
+                    if not self.store.renew_lease(job.id, self.worker_id, s.lease_s):
+                        log.warning("job %s: no longer ours (ended, cancelled or taken over); stopping it", job.id)
+                        _terminate(proc)
+                        break
+                    renewed = now
+                except Exception:       # a database outage: keep the child going and try again
+                    log.exception("job %s: could not renew its lease", job.id)
+            self.stopping.wait(0.1)
+        proc.wait()
+        if reason is None and not released and proc.returncode != 0:
+            reason = f"enrolment worker exited unexpectedly (exit code {proc.returncode})"
+        return reason, released
+
+    def _settle(self, job, reason: Optional[str], released: bool, tries: int = 60) -> None:
+        """Record how the attempt ended, retrying through a short storage outage; if it never gets through, the
+        lease lapses and the reaper queues the job again."""
+        for i in range(tries):
+            try:
+                if released:
+                    if self.store.release_job(job.id, self.worker_id):
+                        log.info("job %s: handed back (worker stopping)", job.id)
+                        self.reaper.send(job.id)
+                    return
+                if reason is not None and self.store.fail_job(job.id, reason, lease_owner=self.worker_id):
+                    log.error("job %s failed: %s", job.id, reason)
+                elif reason is None:
+                    # the child ended it (succeeded, or failed with its reason); a child that exited 0 without
+                    # ending it (it was cancelled) leaves nothing to do
+                    self.store.fail_job(job.id, "enrolment worker exited without finishing the job",
+                                        lease_owner=self.worker_id)
+                current = self.store.get_job(job.id)
+                if current is None or current.status not in ("queued", "running"):
+                    discard_inputs(self.blobs, job.id)
+                return
+            except Exception:
+                log.exception("job %s: could not record its end; retrying", job.id)
+                time.sleep(min(5.0, 0.2 * (i + 1)))
+
+    # ---------------------------------------------------------------- the process
+    def run_forever(self, threads: int = 1) -> int:
+        import dramatiq
+        from .broker import ACTOR, rabbitmq
+
+        broker = rabbitmq(self.settings.queue_url)
+        dramatiq.Actor(self.handle, broker=broker, actor_name=ACTOR, queue_name=self.settings.queue_name,
+                       priority=0, options={})
+        worker = dramatiq.Worker(broker, worker_threads=threads)
+        worker.queue_prefetch = threads   # no job waits prefetched behind a running one while another worker idles
+        reaper = ReaperThread(self.reaper, reap_every(self.settings), on_tick=lambda: ALIVE_FILE.touch())
+
+        def on_signal(signum, frame):
+            self.stopping.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        worker.start()
+        reaper.start()
+        print(f"imitator worker {self.worker_id}: consuming {self.settings.queue_name!r}", file=sys.stderr, flush=True)
+        while not self.stopping.wait(0.5):
+            pass
+        log.info("stopping: handing back running jobs")
+        worker.stop(timeout=30_000)
+        reaper.stop()
+        broker.close()
+        return 0
+
+
+def _terminate(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
+def main(threads: Optional[int] = None) -> int:
+    try:
+        settings = Settings()
+    except Exception as e:
+        print(f"imitator worker: error: {e}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    if not settings.queue_url:
+        print("imitator worker: error: IMITATOR_QUEUE_URL is not set; without it the API runs enrolments itself "
+              "(embedded mode) and needs no worker", file=sys.stderr)
+        return 2
+    return FleetWorker(settings).run_forever(threads or max(1, settings.workers))
