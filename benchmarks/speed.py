@@ -433,8 +433,11 @@ def run_benchmark(model_dir: Path | None = None, out_dir: Path = ROOT / "benchma
         "peak_rss_mb": child["peak_rss_mb"],
         "peak_rss_note": "runtime child process (onnxruntime + numpy + PyAV, no torch), after the longest clip",
         "session_load_ms": child["load_ms"],
-        "targets": {"speedup_vs_naive": ">= 20", "e2e_ms_10s": "<= 100"},
-        "targets_met": {"speedup_vs_naive": naive["total_ms"] / e2e["total_ms"] >= 20, "e2e_ms_10s": e2e["total_ms"] <= 100},
+        # The 100 ms / 20x targets date from the mel-encoder model; issue 12 (the frozen Whisper encoder)
+        # set 150 ms for 10 s with 2 threads, which is only judged on a 2-thread run.
+        "targets": {"speedup_vs_naive": ">= 20", "e2e_ms_10s": "<= 100", "e2e_ms_10s_2_threads": "<= 150"},
+        "targets_met": {"speedup_vs_naive": naive["total_ms"] / e2e["total_ms"] >= 20, "e2e_ms_10s": e2e["total_ms"] <= 100,
+                        "e2e_ms_10s_2_threads": (e2e["total_ms"] <= 150) if threads == 2 else None},
         "model": m["source"],
         "model_version": meta.get("model_version"),
         "decoder_mode": child["decoder_mode"],
@@ -489,7 +492,9 @@ def render_md(r: dict) -> str:
     lines += ["", f"MP3 decode of 10 s: {r['decode_mp3_ms_10s']:.1f} ms. Peak RSS of the runtime process: "
               f"{r['peak_rss_mb']:.0f} MB. Session load: {r['session_load_ms']:.0f} ms.", "",
               f"Targets: speedup >= 20 ({'met' if r['targets_met']['speedup_vs_naive'] else 'NOT met'}), "
-              f"e2e <= 100 ms ({'met' if r['targets_met']['e2e_ms_10s'] else 'NOT met'}).", ""]
+              f"e2e <= 100 ms ({'met' if r['targets_met']['e2e_ms_10s'] else 'NOT met'}) (both from the mel-encoder era); "
+              f"issue 12, e2e <= 150 ms with 2 threads: " + {True: "met", False: "NOT met", None: "not judged (run with --threads 2)"}[
+                  r["targets_met"].get("e2e_ms_10s_2_threads")] + ".", ""]
     return "\n".join(lines)
 
 

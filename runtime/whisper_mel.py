@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.fft
 
 from imitator.constants import SAMPLE_RATE
 
@@ -71,8 +72,9 @@ def log10_mel(audio: np.ndarray, chunk_frames: int = 6000) -> np.ndarray:
 def log10_frames(frames: np.ndarray) -> np.ndarray:
     """(n, N_FFT) windows of the padded signal -> log10 mel power (80, n) (the streaming path computes
     frames as their samples arrive; runtime/streaming.py)."""
-    spec = np.fft.rfft(frames * _WINDOW32, axis=-1)
-    power = (spec.real ** 2 + spec.imag ** 2).astype(np.float32)
+    # scipy's rfft keeps float32 (numpy 1.x's computes in float64): 3x faster, within 2e-6 log10 units
+    spec = scipy.fft.rfft(frames * _WINDOW32, axis=-1)
+    power = spec.real ** 2 + spec.imag ** 2
     return np.log10(np.maximum(_FILTERS @ power.T, 1e-10))
 
 
