@@ -39,6 +39,10 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     if not data_dir.exists():
         data_dir.mkdir(parents=True, exist_ok=True)
         data_dir.chmod(0o700)   # profiles, speech, key hashes: not for other local users
+    if settings.queue_url and not settings.owner_secret:
+        # replicas each making their own DATA_DIR/owner_secret (two first starts at once) would hash keys apart
+        raise ConfigurationError("fleet mode (IMITATOR_QUEUE_URL) needs IMITATOR_OWNER_SECRET, the same on every API "
+                                 "replica, so that they all map a key to the same owner")
     keyring = load_keyring(settings, announce=announce)  # raises ConfigurationError on unsafe setups
     store = open_store(settings.database_url, settings.db_path)
     upgraded = keyring.upgrade_owners(store)      # databases from before keyed owner ids

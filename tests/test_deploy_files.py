@@ -210,17 +210,19 @@ def _volume_targets(svc: dict) -> dict[str, str]:
 
 
 def test_compose_services_share_the_data_volume(compose):
+    """Each mode's API and its workers on one data volume; the two modes on different ones (the embedded API
+    sweeps its data directory's staging at start, which would cut a fleet worker's export short)."""
     services = compose["services"]
-    assert {"api", "worker"} <= set(services)
+    assert {"api", "api-scale", "worker"} <= set(services)
     named = set(compose.get("volumes") or {})
-    for name in ("api", "worker"):
+    for name in ("api", "api-scale", "worker"):
         svc = services[name]
         data_dir = svc["environment"]["IMITATOR_DATA_DIR"]
         vol = _volume_targets(svc).get(data_dir)
         assert vol in named, f"{name}: IMITATOR_DATA_DIR {data_dir} is not on a named volume"
         assert svc["build"]["context"] == "." and svc["build"]["dockerfile"] == "Dockerfile"
-    assert _volume_targets(services["api"])[services["api"]["environment"]["IMITATOR_DATA_DIR"]] == \
-        _volume_targets(services["worker"])[services["worker"]["environment"]["IMITATOR_DATA_DIR"]]
+    data_volume = lambda name: _volume_targets(services[name])[services[name]["environment"]["IMITATOR_DATA_DIR"]]  # noqa: E731
+    assert data_volume("api-scale") == data_volume("worker") != data_volume("api")
 
 
 def test_compose_api(compose):
@@ -238,17 +240,53 @@ def test_compose_api(compose):
     assert api["command"] == ["imitator", "serve"]
 
 
-def test_compose_worker_is_honest(compose):
-    """The API process dispatches enrolment subprocesses itself (service/jobs.py) and fails 'running' jobs
-    when it starts, so a standalone worker container cannot run jobs yet: the `worker` service must stay
-    profile-gated until service.worker grows a polling mode (then update docker-compose.yml and this test)."""
-    worker = compose["services"]["worker"]
-    api_env = compose["services"]["api"]["environment"]
+def test_compose_default_is_embedded(compose):
+    """A plain `docker compose up` starts only the embedded API: no profile, no database or queue server."""
+    services = compose["services"]
+    default = {n for n, svc in services.items() if not svc.get("profiles")}
+    assert default == {"api"}, default
+    env = services["api"]["environment"]
+    assert "IMITATOR_QUEUE_URL" not in env and "IMITATOR_DATABASE_URL" not in env
+    assert "IMITATOR_WORKERS" in env and not str(env["IMITATOR_WORKERS"]).startswith("0")
     assert "imitator.service.worker" in (ROOT / "service" / "jobs.py").read_text()
-    assert "IMITATOR_WORKERS" in api_env and not str(api_env["IMITATOR_WORKERS"]).startswith("0")
-    if "--poll" not in (ROOT / "service" / "worker.py").read_text():
-        assert worker.get("profiles"), "worker must not start by default: there is no standalone worker mode"
-        assert "exit" in " ".join(worker["command"])
+
+
+def test_compose_scale_profile(compose):
+    """`--profile scale`: postgres, rabbitmq, API x2, worker x2, each with a health check; the API replicas and
+    workers on that PostgreSQL and that RabbitMQ, started once both are healthy."""
+    services = compose["services"]
+    scale = {n for n, svc in services.items() if "scale" in (svc.get("profiles") or [])}
+    assert scale == {"postgres", "rabbitmq", "api-scale", "worker"}, scale
+    for name in scale:
+        assert services[name].get("healthcheck", {}).get("test"), f"{name} has no health check"
+    assert services["api-scale"]["deploy"]["replicas"] == 2 and services["worker"]["deploy"]["replicas"] == 2
+    assert services["worker"]["command"] == ["imitator", "worker"]
+    assert services["api-scale"]["command"] == ["imitator", "serve"]
+    assert "def worker(" in (ROOT / "imitator" / "cli.py").read_text()       # the command exists
+    fields = settings_fields()
+    pg_user = services["postgres"]["environment"]["POSTGRES_USER"]
+    mq_user = services["rabbitmq"]["environment"]["RABBITMQ_DEFAULT_USER"]
+    for name in ("api-scale", "worker"):
+        svc, env = services[name], services[name]["environment"]
+        for k in env:
+            assert k in fields, f"{name} sets {k}, which service.settings.Settings does not read"
+        assert re.match(rf"postgresql://{pg_user}:[^@]+@postgres:5432/", env["IMITATOR_DATABASE_URL"]), env
+        assert re.match(rf"amqp://{mq_user}:[^@]+@rabbitmq:5672/", env["IMITATOR_QUEUE_URL"]), env
+        assert svc["depends_on"] == {"postgres": {"condition": "service_healthy"},
+                                     "rabbitmq": {"condition": "service_healthy"}}
+        for image_name in (services["postgres"]["image"], services["rabbitmq"]["image"]):
+            tag = image_name.partition(":")[2]
+            assert tag and tag != "latest", image_name
+    api_env = services["api-scale"]["environment"]
+    assert re.fullmatch(r"\$\{IMITATOR_API_KEYS:\?[^}]+\}", api_env["IMITATOR_API_KEYS"])
+    assert "IMITATOR_OWNER_SECRET" in api_env                  # the replicas refuse fleet mode without it
+    assert "/healthz" in " ".join(services["api-scale"]["healthcheck"]["test"])
+    # the worker's health check reads the file the worker touches
+    from imitator.service.fleet_worker import ALIVE_FILE
+    assert str(ALIVE_FILE) in " ".join(services["worker"]["healthcheck"]["test"])
+    # RabbitMQ must not take a running job's message back before the job timeout (its default is 30 min)
+    m = re.search(r"consumer_timeout (\d+)", services["rabbitmq"]["environment"]["RABBITMQ_SERVER_ADDITIONAL_ERL_ARGS"])
+    assert m and int(m.group(1)) / 1000 > 3600
 
 
 def _compose_cli() -> list[str] | None:

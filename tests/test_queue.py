@@ -92,7 +92,7 @@ def store(pg_url):
 
 def fleet_settings(tmp_path: Path, pg_url: str, queue_name: str, **kw) -> Settings:
     base = dict(database_url=pg_url, queue_url=AMQP, queue_name=queue_name, lease_s=2.0,
-                enrolment_pipeline="support.service:copy_generic_pipeline")
+                owner_secret="fleet-test-owner-secret", enrolment_pipeline="support.service:copy_generic_pipeline")
     base.update(kw)
     return settings_for(tmp_path, EXPORT, **base)
 
@@ -223,6 +223,14 @@ def test_fleet_mode_needs_postgresql_and_a_rabbitmq_url():
     with pytest.raises(ValueError):
         Settings(queue_url=AMQP, database_url="postgresql://x/y", queue_name="no spaces please")
     assert Settings().queue_url is None                         # embedded by default
+
+
+def test_api_replicas_must_share_an_owner_secret(tmp_path):
+    from imitator.service.app import create_app
+    from imitator.service.settings import ConfigurationError
+    s = settings_for(tmp_path, EXPORT, database_url="postgresql://postgres@127.0.0.1:5432/test", queue_url=AMQP)
+    with pytest.raises(ConfigurationError, match="IMITATOR_OWNER_SECRET"):
+        create_app(s)
 
 
 def test_worker_command_without_a_queue_says_why(tmp_path):
