@@ -358,6 +358,7 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_p
         first.wait(timeout=10)
         j = wait_job(c, job_id, timeout_s=60, logs=w.logs)
         recovered_s = time.time() - t_kill
+        print(f"killed worker's job succeeded {recovered_s:.1f} s after the kill (lease {s.lease_s:g} s)")
         assert j["status"] == "succeeded", (j, w.logs())
         assert recovered_s < 30, recovered_s                         # lease 2 s, then the adaptation
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
