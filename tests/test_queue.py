@@ -440,3 +440,31 @@ def test_an_enrolment_submitted_while_the_broker_is_unreachable_stays_queued(tmp
     finally:
         store.dispose()
     shutil.rmtree(Path(s.data_dir) / "blobs" / "jobs", ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_a_worker_stopped_by_sigterm_hands_its_job_back(tmp_path, pg_url, queue_name, workers):
+    """Scale-down: SIGTERM stops the child, the job is queued again at no attempt's cost, another worker runs it."""
+    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline="test_queue:slow_first_attempt_pipeline")
+    w = workers(s)
+    first = w.start()
+    with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
+        pid, job_id = enrol(c)
+        wait_job(c, job_id, stage="adapting", logs=w.logs)
+        child = int((Path(s.run_dir) / "first_attempt.pid").read_text())
+        first.terminate()
+        assert first.wait(timeout=40) == 0, w.logs()
+        assert not alive(child)
+        assert c.get(f"/v1/jobs/{job_id}", headers=auth()).json()["status"] == "queued"
+        w.start()
+        j = wait_job(c, job_id, timeout_s=60, logs=w.logs)
+        assert j["status"] == "succeeded", (j, w.logs())
+        assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["version"] == 1
+    assert f"job {job_id}: handed back" in first.log.read_text()
+    store = SqlStore(pg_url)
+    try:
+        job = store.get_job(job_id)
+        assert (job.attempts, job.version) == (1, 1)
+    finally:
+        store.dispose()
+    assert versions_on_disk(s, pid) == [job_id] and no_leftovers(s) == []
