@@ -63,6 +63,12 @@ def _session(path: Path, threads: int):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if threads <= 1:
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    else:
+        # Spinning speeds up a run's parallel sections, but by default the pool's threads go on spinning after
+        # the run returns: with five sessions (five pools) and 2 cores, each one's spinning stole the cores from
+        # the next model and from the transcript aligner (measured: alignment 169 ms alone, 621 ms right after
+        # an animation). Stop spinning when a run ends.
+        so.add_session_config_entry("session.force_spinning_stop", "1")
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 

@@ -17,8 +17,8 @@ from imitator.face.topology import lip_distance
 from imitator.runtime.animator import Animator
 from imitator.runtime.audio import decode_audio
 from imitator.runtime.guide import bilabial_weights, close_bilabials
-from imitator.runtime.text_alignment import (TranscriptAligner, TranscriptError, animate_with_text, letter_to_sound,
-                                             phones_document, transcript_words)
+from imitator.runtime.text_alignment import (MIN_FIT, MIN_SPEECH_FIT, TranscriptAligner, TranscriptError,
+                                             animate_with_text, letter_to_sound, phones_document, transcript_words)
 from support.service import KEY_A, auth, running_server, settings_for
 
 DEV = Path(__file__).resolve().parent / "data" / "real_speech_dev"
@@ -58,7 +58,7 @@ def test_correct_transcript_aligns_and_closes_every_bilabial(animator, aligner):
     audio, text = clip(CLIP)
     plain = animator.animate(audio)
     guided, al = animate_with_text(animator, aligner, audio, text)
-    assert al.used and al.fit is not None and al.fit > -1.7
+    assert al.used and al.fit is not None and al.fit >= MIN_FIT and al.speech_fit >= MIN_SPEECH_FIT
     assert [w for w, _, _ in al.words] == transcript_words(text)
     assert al.phones.count("M") + al.phones.count("B") + al.phones.count("P") >= 3
     rest = float(lip_distance(plain.template[None], plain.inner_lip_pair)[0]) * 1000
