@@ -7,6 +7,12 @@ lips), blended in and out over a few frames. Because the change is made of that 
 vectors (its adapted final Linear), the closure is the person's own way of closing: their lip shapes
 and their jaw, not a generic closed mouth pasted in. Frames that already close are left as they are.
 
+Only the core of each aligned phone is constrained (the middle of an M, the early closure of a B/P), with
+no ramp: forced alignment is off by a frame or two at phone edges, and on synthetic speech, where the true
+closure is known, 18 % of the frames inside the aligned bilabials were open in the ground truth. Forcing
+whole phones plus a one-frame ramp raised the test speakers' L2 lip by 0.16 %; the core only, by 0.01 %,
+with closure recall with text still 1.000 on the real dev set (docs/transcripts.md).
+
     d_t(w) = (base_u - base_l) + A w,      A = (basis[:, u] - basis[:, l])^T          (3 x K)
     minimise  |L dw|^2 + eps |dw|^2   subject to   A (w + dw) + c = g_rest           (L: the lip vertices)
     dw = M^-1 A^T (A M^-1 A^T)^-1 r,   M = L^T L + eps I,   r = g_rest - d_t(w)
@@ -21,22 +27,23 @@ from .animation import Animation
 
 BILABIALS = frozenset({"M", "B", "P"})
 STOPS = frozenset({"B", "P"})
-STOP_CLOSURE_SHARE = 0.75  # a stop's lips part at its release: closed for the first 75 % (the rig's convention)
-RAMP_FRAMES = 1           # blended in and out over this many frames on each side
+M_CORE = (0.2, 0.8)       # share of an M's aligned span that is constrained
+STOP_CORE = (0.1, 0.6)    # a B/P: its lips part at the release (the rig closes the first 75 %); the core of that
+RAMP_FRAMES = 0           # blended in and out over this many frames on each side
 CLOSED_MM = 0.6           # a frame with the inner lips within this of the rest gap counts as closed already
 
 
 def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int) -> np.ndarray:
-    """(T,) in [0,1]: 1 on the frames inside an M (a B/P: its closure, the first 75 %), at least the nearest
-    frame, raised-cosine ramps of RAMP_FRAMES on each side."""
+    """(T,) in [0,1]: 1 on the frames inside the core of an M or a B/P (M_CORE, STOP_CORE), at least the
+    nearest frame, raised-cosine ramps of RAMP_FRAMES on each side."""
     w = np.zeros(num_frames)
     t = np.arange(num_frames) / fps
     ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, RAMP_FRAMES + 1) / (RAMP_FRAMES + 1))
     for p, (a, b) in zip(phones, np.asarray(phone_times).reshape(-1, 2)):
         if str(p) not in BILABIALS:
             continue
-        if str(p) in STOPS:
-            b = a + STOP_CLOSURE_SHARE * (b - a)
+        lo_share, hi_share = STOP_CORE if str(p) in STOPS else M_CORE
+        a, b = a + lo_share * (b - a), a + hi_share * (b - a)
         inside = np.flatnonzero((t >= a) & (t <= b))
         if inside.size == 0:
             inside = np.array([int(np.clip(round((a + b) / 2 * fps), 0, num_frames - 1))])

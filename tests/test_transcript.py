@@ -102,7 +102,8 @@ def test_closure_constraint_uses_the_profiles_own_basis():
                   basis=basis, base=base, template=template, faces=np.zeros((0, 3), np.int32),
                   inner_lip_pair=np.array([0, 1], np.int32))
     g = close_bilabials(a, ["sil", "M", "sil"], np.array([[0, 0.1], [0.1, 0.2], [0.2, 0.34]]), np.arange(4))
-    closed = (np.arange(T) >= 3) & (np.arange(T) <= 6)
+    closed = bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) >= 1.0
+    assert closed.sum() >= 1
     d = g.vertices[:, 0] - g.vertices[:, 1]
     assert np.allclose(d[closed], template[0] - template[1], atol=1e-6)
     assert np.array_equal(g.weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)],
