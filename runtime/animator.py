@@ -84,6 +84,26 @@ def mel_positions(num_mel: int, num_frames: int, grid: dict | None = None) -> np
     return np.clip(pos, 0.0, float(num_mel - 1)).astype(np.float32)
 
 
+def _file_stats(directory: Path) -> tuple:
+    return tuple(((directory / f).stat().st_mtime_ns, (directory / f).stat().st_size) for f in (MOTION_FILE, BASIS_FILE))
+
+
+@dataclass(frozen=True)
+class VersionedProfile:
+    """A profile's serving version as the metadata store names it: its directory, the profile's id and the version
+    number. Passed wherever a profile directory goes (it is os.PathLike), it makes the motion-decoder cache key on
+    the version the database serves, not only on what the files look like: in fleet mode another host's enrolment
+    swaps the version, and every replica reads the new number from the shared database on its next request, so
+    its next animation loads the new decoder, even where file metadata is cached (NFS) and whatever the mtimes say.
+    The profile id is the cache slot: a new version replaces the old one instead of sitting beside it."""
+    directory: Path
+    profile_id: str
+    version: int
+
+    def __fspath__(self) -> str:
+        return str(self.directory)
+
+
 @dataclass
 class _Motion:
     session: object
@@ -143,7 +163,8 @@ class Animator:
         self.generic = self._load_motion(d)
         from imitator.face.topology import Topology
         self.topology = Topology.load(d / "topology.npz")
-        self._profiles: OrderedDict[str, _Motion] = OrderedDict()
+        # slot -> ((directory, version, file stats), motion): see motion_for
+        self._profiles: OrderedDict[str, tuple[tuple, _Motion]] = OrderedDict()
         self._profile_cache_size = int(profile_cache_size)
         self._lock = threading.Lock()
     # -- motion decoders (generic + LRU of profiles) -----------------------------------------------
@@ -153,35 +174,47 @@ class Animator:
         for p in (onnx_path, basis_path):
             if not p.exists():
                 raise FileNotFoundError(f"{p} not found (profile not exported? run export_profile)")
-        key = tuple((p.stat().st_mtime_ns, p.stat().st_size) for p in (onnx_path, basis_path))
+        key = _file_stats(directory)
         prof = Profile.load(directory)
         return _Motion(_session(onnx_path, self.threads), prof.basis, prof.bias, prof.template, key,
                        base=prof.template + prof.bias)
 
-    def motion_for(self, profile_dir: Path | None) -> _Motion:
+    def motion_for(self, profile_dir: "Path | VersionedProfile | None") -> _Motion:
+        """The profile's motion decoder, from the LRU cache when nothing about its version changed. The cache key is
+        (directory, version, the files' mtimes and sizes); the version is None for a plain directory."""
         if profile_dir is None:
             return self.generic
-        name = str(Path(profile_dir).resolve())
+        path = str(Path(profile_dir).resolve())
+        versioned = isinstance(profile_dir, VersionedProfile)
+        slot = f"profile:{profile_dir.profile_id}" if versioned else path
+        version = profile_dir.version if versioned else None
         with self._lock:
-            m = self._profiles.get(name)
-            if m is not None:
-                p = Path(name)
-                key = tuple(((p / f).stat().st_mtime_ns, (p / f).stat().st_size)
-                            for f in (MOTION_FILE, BASIS_FILE))
-                if key == m.key:
-                    self._profiles.move_to_end(name)
+            hit = self._profiles.get(slot)
+            if hit is not None:
+                ident, m = hit
+                if ident == (path, version, _file_stats(Path(path))):
+                    self._profiles.move_to_end(slot)
                     return m
-        m = self._load_motion(Path(name))
+        m = self._load_motion(Path(path))
         with self._lock:
-            self._profiles[name] = m
-            self._profiles.move_to_end(name)
+            self._profiles[slot] = ((path, version, m.key), m)   # replaces this profile's older version
+            self._profiles.move_to_end(slot)
             while len(self._profiles) > self._profile_cache_size:
                 self._profiles.popitem(last=False)
         return m
 
-    def evict_profile(self, profile_dir: Path) -> None:
+    def evict_profile(self, profile_dir: "Path | VersionedProfile") -> None:
+        """Drop a profile's cached decoder (it was deleted): by its slot, or by its directory."""
+        path = str(Path(profile_dir).resolve())
         with self._lock:
-            self._profiles.pop(str(Path(profile_dir).resolve()), None)
+            for slot in [s for s, (ident, _) in self._profiles.items() if s == path or ident[0] == path
+                         or (isinstance(profile_dir, VersionedProfile) and s == f"profile:{profile_dir.profile_id}")]:
+                del self._profiles[slot]
+
+    def cached_profiles(self) -> dict:
+        """slot -> (directory, version) of the cached profile decoders (for tests and diagnostics)."""
+        with self._lock:
+            return {s: ident[:2] for s, (ident, _) in self._profiles.items()}
 
     # -- stages ----------------------------------------------------------------------------------
     def logmel(self, audio: np.ndarray) -> np.ndarray:

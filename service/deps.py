@@ -25,13 +25,18 @@ class Services:
     streams: StreamHub
 
 
-    def serving_profile(self, owner: str, profile_id: str) -> tuple[ProfileRecord, Path | None] | None:
+    def serving_profile(self, owner: str, profile_id: str) -> tuple[ProfileRecord, "Path | VersionedProfile | None"] | None:
         """The key's profile and the directory of its serving version (None while it has none: the generic
         style serves); None when the key owns no such profile."""
         p = self.store.get_profile(owner, profile_id)
         if p is None:
             return None
-        return p, (self.blobs.local_path(p.version_key) if p.version_key else None)
+        if not p.version_key:
+            return p, None
+        # the version read from the (shared) database on every request keys the replica's decoder cache: a version
+        # another host published is used by this replica's next animation (runtime.animator.VersionedProfile)
+        from imitator.runtime.animator import VersionedProfile
+        return p, VersionedProfile(self.blobs.local_path(p.version_key), p.id, p.version)
 
 
 def services(request: Request) -> Services:

@@ -79,6 +79,25 @@ def storage_failure(exc: BaseException) -> str | None:
         return os.strerror(exc.errno)
     if isinstance(exc, sqlite3.OperationalError) and any(m in str(exc).lower() for m in SQLITE_STORAGE_MESSAGES):
         return f"database: {exc}"
+    return database_failure(exc)
+
+
+def database_failure(exc: BaseException) -> str | None:
+    """Why the database server could not be used, when `exc` says it is unreachable, restarting or out of
+    connections (psycopg's OperationalError / InterfaceError, SQLAlchemy's pool timeout); else None. Errors that
+    mean a bug (a bad query, a constraint) stay 500s."""
+    import sqlalchemy.exc as sa_exc
+    if isinstance(exc, sa_exc.DBAPIError) and exc.orig is not None:
+        exc = exc.orig
+    if isinstance(exc, sa_exc.TimeoutError):
+        return "database: no connection free in the pool"
+    try:
+        import psycopg
+    except ImportError:   # SQLite-only install
+        return None
+    if isinstance(exc, (psycopg.OperationalError, psycopg.InterfaceError)):
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        return f"database unavailable: {first[:300]}"
     return None
 
 
@@ -134,6 +153,26 @@ def install_handlers(app: FastAPI) -> None:
         log.error("storage failure on %s %s: %s", request.method, request.url.path, why)
         return problem_response(503, "storage-unavailable", f"the server cannot write its data ({why}); nothing "
                                 "was stored, retry later", headers={"Retry-After": "30"}, instance=request.url.path)
+
+    # the database server (PostgreSQL): unreachable or restarting is 503 with Retry-After, like a full disk
+    import sqlalchemy.exc as sa_exc
+    db_errors: list[type] = [sa_exc.SQLAlchemyError]
+    try:
+        import psycopg
+        db_errors.append(psycopg.Error)
+    except ImportError:
+        pass
+    for cls in db_errors:
+        @app.exception_handler(cls)
+        async def _database(request: Request, exc: Exception):
+            why = database_failure(exc)
+            if why is None:
+                log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+                return problem_response(500, "internal-error", "an unexpected error occurred; it has been logged",
+                                        instance=request.url.path)
+            log.error("database failure on %s %s: %s", request.method, request.url.path, why)
+            return problem_response(503, "database-unavailable", f"the server cannot reach its database ({why}); "
+                                    "retry later", headers={"Retry-After": "5"}, instance=request.url.path)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):

@@ -84,4 +84,7 @@ class Ready(BaseModel):
     model_version: Optional[str] = None
     enrolment_available: bool = False
     storage_writable: bool = True
+    # fleet mode / a database server: None where there is none to check (SQLite; embedded jobs)
+    database_reachable: Optional[bool] = None
+    broker_reachable: Optional[bool] = None
     detail: Optional[str] = None

@@ -113,7 +113,10 @@ class SqlStore(MetadataStore):
     def __init__(self, url: str | sa.URL):
         u = normalise_url(url)
         # pre-ping: a pooled connection to a restarted or failed-over server is replaced, not handed out dead
-        self.engine = _sqlite_engine(u) if u.get_backend_name() == "sqlite" else sa.create_engine(u, pool_pre_ping=True)
+        # connect_timeout: a database host that stopped answering fails a request (503) in seconds, not minutes
+        self.engine = (_sqlite_engine(u) if u.get_backend_name() == "sqlite" else
+                       sa.create_engine(u, pool_pre_ping=True,
+                                        connect_args={} if "connect_timeout" in u.query else {"connect_timeout": 10}))
         self._writer = self.engine.execution_options(sqlite_immediate=True)
         self.migrate()
 
@@ -133,6 +136,11 @@ class SqlStore(MetadataStore):
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+    def ping(self) -> None:
+        """One round trip to the database (the readiness probe); raises the driver's error when it is unreachable."""
+        with self._conn() as c:
+            c.execute(sa.text("SELECT 1"))
 
     # A connection per operation (SQLite: a new one; PostgreSQL: from the pool). Driver errors reach the callers
     # unwrapped (sqlite3.OperationalError, psycopg's errors), as they did from the SQLite-only store:

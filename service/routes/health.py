@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from .. import readiness
 from ..deps import Services, services
 from ..schemas import Health, Ready
 
@@ -22,16 +23,28 @@ async def healthz() -> Health:
     return Health()
 
 
-@router.get("/readyz", response_model=Ready, summary="Readiness: the exported model is loaded",
-            responses={503: {"model": Ready, "description": "model not loaded"}})
+@router.get("/readyz", response_model=Ready, summary="Readiness: the model is loaded, storage is writable, and the "
+            "database and broker (fleet mode) answer",
+            responses={503: {"model": Ready, "description": "not ready (the reason is in detail)"}})
 async def readyz(svc: Services = Depends(services)):
     e = svc.engine
     # its own one-thread limiter: a stalled disk holds the probe, not the pool animations run in
     storage_error = await anyio.to_thread.run_sync(_storage_error, Path(svc.settings.data_dir), limiter=_PROBE_LIMITER)
-    ready = e.ready and storage_error is None
+    # a database server (IMITATOR_DATABASE_URL) and, in fleet mode, the broker: a replica that cannot reach them
+    # cannot serve, so it is taken out of the load balancer until they are back (service/readiness.py)
+    db_error = broker_error = None
+    if svc.settings.database_url:
+        db_error = await anyio.to_thread.run_sync(readiness.database_error, svc.store, limiter=_PROBE_LIMITER)
+    if svc.settings.queue_url:
+        broker_error = await anyio.to_thread.run_sync(readiness.broker_error, svc.settings.queue_url,
+                                                      limiter=_PROBE_LIMITER)
+    ready = e.ready and storage_error is None and db_error is None and broker_error is None
+    reasons = "; ".join(r for r in (e.error, storage_error, db_error, broker_error) if r) or None
     body = Ready(status="ready" if ready else "not ready", model_loaded=e.ready, model_dir=str(e.model_dir),
                  model_version=e.model_version, enrolment_available=e.enrolment_available,
-                 storage_writable=storage_error is None, detail=e.error or storage_error)
+                 storage_writable=storage_error is None,
+                 database_reachable=None if not svc.settings.database_url else db_error is None,
+                 broker_reachable=None if not svc.settings.queue_url else broker_error is None, detail=reasons)
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 
