@@ -20,7 +20,7 @@ from .problems import Problem, install_handlers
 from .routes import animations, health, jobs, profiles, stream
 from .settings import ConfigurationError, Settings
 from .sql_store import open_store
-from .storage import LocalBlobStore
+from .blobs import open_blob_store
 from .streams import StreamHub
 from .webui import install_web
 
@@ -48,7 +48,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     upgraded = keyring.upgrade_owners(store)      # databases from before keyed owner ids
     if upgraded:
         log.info("moved %d stored rows to keyed owner ids", upgraded)
-    blobs = LocalBlobStore(data_dir / "blobs")
+    blobs = open_blob_store(data_dir, settings.blob_config)   # files under DATA_DIR/blobs unless IMITATOR_BLOB_URL
     metrics = Metrics(store)
     engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,
                     run_dir=settings.run_dir)

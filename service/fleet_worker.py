@@ -32,6 +32,7 @@ import uuid
 from pathlib import Path
 from typing import Optional
 
+from .blobs import blob_env
 from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
 from .settings import Settings
 
@@ -43,12 +44,12 @@ class FleetWorker:
     def __init__(self, settings: Settings, store=None, blobs=None, broker=None):
         from .broker import JobBroker
         from .sql_store import open_store
-        from .storage import LocalBlobStore
+        from .blobs import open_blob_store
         self.settings = settings
         self.store = store or open_store(settings.database_url, settings.db_path)
-        # the shared data directory (an NFS / ReadWriteMany volume): job inputs and profile versions, through the
-        # BlobStore interface, so an object-store backend can replace it without touching this module
-        self.blobs = blobs or LocalBlobStore(Path(settings.data_dir) / "blobs")
+        # job inputs and profile versions: the shared data directory (an NFS / ReadWriteMany volume) or, with
+        # IMITATOR_BLOB_URL=s3://..., an object store (service/blobs.py)
+        self.blobs = blobs or open_blob_store(Path(settings.data_dir), settings.blob_config)
         self.sender = broker or JobBroker(settings.queue_url, settings.queue_name)
         self.reaper = Reaper(settings, self.store, self.sender, self.blobs)
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
@@ -93,7 +94,7 @@ class FleetWorker:
                "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
                "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid()),
                "--lease-owner", self.worker_id, "--attempt", str(job.attempts)]
-        env = dict(os.environ, IMITATOR_DATABASE_URL=s.database_url)   # not argv: it may hold a password
+        env = blob_env(dict(os.environ, IMITATOR_DATABASE_URL=s.database_url), s)   # not argv: it may hold a password
         with open(self.log_dir / f"{job.id}.{job.attempts}.log", "ab") as logf:
             return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     cwd=str(s.data_dir), start_new_session=True, env=env)

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Optional
 
 from .problems import ProblemError, not_found
+from .blobs import blob_env, leftover_job_ids
 from .settings import Settings
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
@@ -84,11 +85,10 @@ class JobDispatcher:
             log.warning("job %s was running when the server stopped; marked failed", j)
         # Inputs of every job that will not run again (interrupted now, or ended while its cleanup failed or
         # the server was killed) go; queued jobs keep theirs. Nothing is uploading yet at start-up.
-        root = self.blobs.local_path("jobs") if self.blobs is not None else None
-        for d in (root.iterdir() if root is not None and root.is_dir() else ()):
-            job = self.store.get_job(d.name)
+        for job_id in leftover_job_ids(self.blobs):
+            job = self.store.get_job(job_id)
             if job is None or job.status != "queued":
-                self._discard_inputs(d.name)
+                self._discard_inputs(job_id)
         return ids
 
     def start(self) -> None:
@@ -195,6 +195,7 @@ class JobDispatcher:
         env = {k: v for k, v in os.environ.items() if k != "IMITATOR_DATABASE_URL"}
         if s.database_url:
             env["IMITATOR_DATABASE_URL"] = s.database_url
+        env = blob_env(env, s)   # and this server's blob store (settings may come from a .env the child never reads)
         try:
             with open(log_path, "ab") as logf:
                 proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

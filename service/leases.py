@@ -11,6 +11,7 @@ import logging
 import threading
 from typing import Optional
 
+from .blobs import leftover_job_ids
 from .settings import Settings
 from .storage import BlobStore
 
@@ -105,11 +106,10 @@ class FleetDispatcher:
     def recover(self) -> list[str]:
         """Nothing is failed at start-up: other replicas' workers may be running jobs. Only the inputs of jobs that
         have ended and were left behind (a replica or worker killed while cleaning up) go."""
-        root = self.blobs.local_path("jobs") if self.blobs is not None else None
-        for d in (root.iterdir() if root is not None and root.is_dir() else ()):
-            job = self.store.get_job(d.name)
+        for job_id in leftover_job_ids(self.blobs):
+            job = self.store.get_job(job_id)
             if job is not None and job.status in ("succeeded", "failed"):
-                discard_inputs(self.blobs, d.name)
+                discard_inputs(self.blobs, job_id)
         return []
 
     def start(self) -> None:

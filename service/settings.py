@@ -38,6 +38,12 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(3, ge=1)
     # A queued job whose message has been on the broker this long is sent again (a message lost by the broker).
     queue_resend_s: float = Field(900, gt=0)
+    # Blobs (job inputs, profile versions, animations; service/blobs.py). None: files under DATA_DIR/blobs (in fleet
+    # mode a directory every replica and worker mounts). s3://bucket/prefix: an S3-compatible store through boto3,
+    # credentials from the standard AWS variables; s3_endpoint_url for MinIO & co (docs/fleet.md).
+    blob_url: Optional[str] = None
+    s3_endpoint_url: Optional[str] = None
+    s3_region: Optional[str] = None
     # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # The key of the HMAC that turns API keys into stored owner ids. Empty: DATA_DIR/owner_secret, made once.
@@ -93,6 +99,16 @@ class Settings(BaseSettings):
             if not (self.database_url or "").lower().startswith(("postgresql", "postgres")):
                 raise ValueError("IMITATOR_QUEUE_URL (fleet mode) needs IMITATOR_DATABASE_URL=postgresql://...")
         return self
+
+    @model_validator(mode="after")
+    def _blob_config(self):
+        self.blob_config   # the URL's and endpoint's checks, at start-up rather than at the first upload
+        return self
+
+    @property
+    def blob_config(self):
+        from .blobs import BlobConfig
+        return BlobConfig(url=self.blob_url, s3_endpoint_url=self.s3_endpoint_url, s3_region=self.s3_region)
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -2,26 +2,23 @@
 
 * ``MetadataStore``: profiles, jobs, animations. Implemented on SQLAlchemy for SQLite (the default) and PostgreSQL
   in ``service/sql_store.py`` (``SqlStore``, ``SQLiteStore``, ``open_store``), with the schema migrations.
-* ``BlobStore``: named files (local implementation: ``LocalBlobStore``; every write is a temp file
-  in the same directory + ``os.replace``, so readers never see a half-written file).
+* ``BlobStore``: named files and published directories, on a (shared) directory or an S3-compatible store:
+  ``service/blobs.py`` (re-exported here: ``BlobStore``, ``LocalBlobStore``, ``atomic_write_bytes``).
 
 A profile version is a *directory* the runtime loads by path (``motion_decoder.onnx``, ``basis.npz``,
-``profile.json``); ``BlobStore.local_path`` gives that path (an object-store backend would keep a
-local cache there).
+``profile.json``); ``BlobStore.local_path`` gives that path (the S3 backend keeps a local copy there).
 """
 from __future__ import annotations
 
 import abc
 import hashlib
 import hmac
-import os
-import shutil
-import tempfile
 import uuid
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Optional
+
+from .blobs import BlobStore, LocalBlobStore, atomic_write_bytes  # noqa: F401  (their old home)
 
 PROFILE_STATUSES = ("generic", "enrolling", "ready", "failed")
 JOB_STATUSES = ("queued", "running", "succeeded", "failed")
@@ -149,101 +146,6 @@ class MetadataStore(abc.ABC):
     def get_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]: ...
     @abc.abstractmethod
     def delete_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]: ...
-
-
-class BlobStore(abc.ABC):
-    @abc.abstractmethod
-    def put_bytes(self, key: str, data: bytes) -> None: ...
-    @abc.abstractmethod
-    def get_bytes(self, key: str) -> Optional[bytes]: ...
-    @abc.abstractmethod
-    def exists(self, key: str) -> bool: ...
-    @abc.abstractmethod
-    def local_path(self, key: str) -> Path:
-        """A local filesystem path for key (file or directory)."""
-    @abc.abstractmethod
-    def new_staging_dir(self, prefix: str) -> Path:
-        """An empty directory on the same filesystem, to be published with ``publish_dir``."""
-    @abc.abstractmethod
-    def publish_dir(self, staging: Path, key: str) -> None:
-        """Atomically make a finished staging directory visible under key."""
-    @abc.abstractmethod
-    def delete(self, key: str) -> None:
-        """Delete a file or a whole directory prefix; missing keys are fine."""
-
-
-def atomic_write_bytes(path: Path, data: bytes, mode: int = 0o644) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-class LocalBlobStore(BlobStore):
-    def __init__(self, root: Path):
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
-        (self.root / ".staging").mkdir(exist_ok=True)
-
-    def _path(self, key: str) -> Path:
-        p = (self.root / key).resolve()
-        if self.root.resolve() not in p.parents:
-            raise ValueError(f"bad blob key {key!r}")
-        return p
-
-    def put_bytes(self, key: str, data: bytes) -> None:
-        atomic_write_bytes(self._path(key), data)
-
-    def get_bytes(self, key: str) -> Optional[bytes]:
-        try:
-            return self._path(key).read_bytes()
-        except (FileNotFoundError, IsADirectoryError):
-            return None
-
-    def exists(self, key: str) -> bool:
-        return self._path(key).exists()
-
-    def local_path(self, key: str) -> Path:
-        return self._path(key)
-
-    def new_staging_dir(self, prefix: str) -> Path:
-        return Path(tempfile.mkdtemp(prefix=prefix + ".", dir=self.root / ".staging"))
-
-    def publish_dir(self, staging: Path, key: str) -> None:
-        dest = self._path(key)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(staging, dest)  # same filesystem: atomic; fails if dest exists and is non-empty
-
-    def delete(self, key: str) -> None:
-        p = self._path(key)
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            try:
-                p.unlink()
-            except FileNotFoundError:
-                pass
-
-    def clean_staging(self, prefix: str = "") -> None:
-        """Remove the staging directories made with ``new_staging_dir(prefix)``; all of them without a prefix."""
-        if prefix:
-            for d in (self.root / ".staging").glob(f"{prefix}.*"):
-                shutil.rmtree(d, ignore_errors=True)
-            return
-        shutil.rmtree(self.root / ".staging", ignore_errors=True)
-        (self.root / ".staging").mkdir(exist_ok=True)
 
 
 def __getattr__(name: str):

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .sql_store import open_store
-from .storage import LocalBlobStore
+from .blobs import BlobConfig, BlobStore, open_blob_store
 
 log = logging.getLogger("imitator.worker")
 
@@ -186,7 +186,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
     is conditional on still holding it."""
     # the server's database: its IMITATOR_DATABASE_URL (the dispatcher sets it for us), else its SQLite file
     store = open_store(os.environ.get("IMITATOR_DATABASE_URL"), Path(data_dir) / "imitator.sqlite3")
-    blobs = LocalBlobStore(Path(data_dir) / "blobs")
+    blobs = open_blob_store(Path(data_dir), BlobConfig.from_env())   # the server's store (blobs.blob_env)
     job = store.get_job(job_id)
     if job is None or job.status != "running" or (lease_owner is not None and job.lease_owner != lease_owner):
         log.error("job %s is not running (%s) for us; nothing to do", job_id, job and job.status)
@@ -272,13 +272,10 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         # fleet mode: the worker that started us deletes them once the job has ended (a stopped attempt needs them)
 
 
-def _prune_versions(blobs: LocalBlobStore, profile_id: str, keep: set) -> None:
-    root = blobs.local_path(f"profiles/{profile_id}/versions")
-    if not root.is_dir():
-        return
-    for d in root.iterdir():
-        if f"profiles/{profile_id}/versions/{d.name}" not in keep:
-            shutil.rmtree(d, ignore_errors=True)
+def _prune_versions(blobs: BlobStore, profile_id: str, keep: set) -> None:
+    for name in blobs.children(f"profiles/{profile_id}/versions"):
+        if f"profiles/{profile_id}/versions/{name}" not in keep:
+            blobs.delete(f"profiles/{profile_id}/versions/{name}")
 
 
 def main(argv=None) -> int:

@@ -5,9 +5,10 @@ import time
 from typing import Literal, Optional
 
 from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, StreamingResponse
 
 from ..auth import require_owner
+from ..blobs import BlobNotFound, LocalBlobStore
 from ..deps import Services, services
 from ..problems import ProblemError, not_found, problem_responses
 from ..routes.profiles import _read_upload
@@ -90,10 +91,24 @@ def _download(animation_id: str, fmt: str, owner: str, svc: Services):
     a = svc.store.get_animation(owner, animation_id)
     if a is None or a.format != fmt:
         raise not_found(f"{fmt} animation")
-    path = svc.blobs.local_path(a.blob_key)
-    if not path.exists():
+    filename = f"animation-{a.id}.{EXTENSIONS[fmt]}"
+    if isinstance(svc.blobs, LocalBlobStore):   # a file on this host (or the shared directory): sendfile, ranges
+        path = svc.blobs.local_path(a.blob_key)
+        if not path.exists():
+            raise not_found(f"{fmt} animation")
+        return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=filename)
+    try:                                         # an object store: streamed through, nothing kept on this replica
+        body = svc.blobs.open(a.blob_key)
+    except BlobNotFound:
         raise not_found(f"{fmt} animation")
-    return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=f"animation-{a.id}.{EXTENSIONS[fmt]}")
+    return StreamingResponse(_chunks(body), media_type=MEDIA_TYPES[fmt],
+                             headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+def _chunks(body, size: int = 1 << 20):
+    with body:
+        while chunk := body.read(size):
+            yield chunk
 
 
 @router.get("/{animation_id}.glb", response_class=FileResponse, summary="Download a GLB animation",
