@@ -1,7 +1,12 @@
 # syntax=docker/dockerfile:1
-# Imitator API image: `docker build -t imitator .`; run with docker-compose.yml (api + data volume).
-# The API process never imports torch; torch (CPU build) is installed for the enrolment worker
-# subprocesses (`python -m imitator.service.worker`) that the API starts inside this same container.
+# Imitator image: `docker build -t imitator .`. One image, two roles (docs/fleet.md):
+# * embedded (default, `imitator serve` with no IMITATOR_QUEUE_URL): one API container with SQLite and files on its
+#   /data volume, which runs enrolments in worker subprocesses (`python -m imitator.service.worker`) inside this
+#   same container; docker-compose.yml's `api`;
+# * fleet mode: API replicas (`imitator serve` with IMITATOR_DATABASE_URL=postgresql://..., IMITATOR_QUEUE_URL=amqp://...)
+#   and separate `imitator worker` containers that consume the queue, all on one shared /data volume (or blobs on S3
+#   with IMITATOR_BLOB_URL); docker-compose.yml's `scale` profile and deploy/k8s/.
+# The API process never imports torch; torch (CPU build) is installed for the enrolment workers.
 
 # --- three.js for the web page at / and Swagger UI for /docs (service/webui.py serves them from node_modules; no CDN) -----------
 FROM node:20-bookworm-slim AS web

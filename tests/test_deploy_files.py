@@ -312,3 +312,157 @@ def test_compose_config_cli():
         return
     r = subprocess.run(base + ["config", "-q"], capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode != 0 and "IMITATOR_API_KEYS" in (r.stderr + r.stdout)
+
+
+# --- deploy/k8s (plain Kubernetes manifests) ----------------------------------------------------
+# No cluster here: the manifests are parsed with PyYAML and checked against the project (settings, the image's
+# user, the worker's liveness file and SIGTERM hand-back), and validated against the Kubernetes 1.37 OpenAPI
+# schemas that the kubernetes-validate package ships (offline, strict: unknown fields are errors).
+
+K8S = ROOT / "deploy" / "k8s"
+
+
+@pytest.fixture(scope="module")
+def k8s() -> dict[tuple[str, str], dict]:
+    docs = {}
+    for path in sorted(K8S.glob("*.yaml")):
+        for doc in yaml.safe_load_all(path.read_text()):
+            if doc:
+                key = (doc["kind"], doc["metadata"]["name"])
+                assert key not in docs, f"{key} defined twice"
+                docs[key] = doc
+    return docs
+
+
+def _container(dep: dict) -> dict:
+    containers = dep["spec"]["template"]["spec"]["containers"]
+    assert len(containers) == 1
+    return containers[0]
+
+
+def _secret_refs(c: dict) -> dict[str, tuple[str, str]]:
+    return {e["name"]: (e["valueFrom"]["secretKeyRef"]["name"], e["valueFrom"]["secretKeyRef"]["key"])
+            for e in c.get("env", []) if "secretKeyRef" in e.get("valueFrom", {})}
+
+
+def test_k8s_objects_and_namespace_agnostic(k8s):
+    assert set(k8s) == {("ConfigMap", "imitator-config"), ("PersistentVolumeClaim", "imitator-data"),
+                        ("Deployment", "imitator-api"), ("Deployment", "imitator-worker"), ("Service", "imitator-api")}
+    for key, doc in k8s.items():
+        assert "namespace" not in doc["metadata"], f"{key}: `kubectl apply -n` picks the namespace"
+    secret = yaml.safe_load((K8S / "examples" / "secret.yaml").read_text())
+    assert secret["kind"] == "Secret" and "namespace" not in secret["metadata"]
+
+
+def test_k8s_schema_validation(k8s):
+    import kubernetes_validate
+    version = "1.37.0"
+    docs = list(k8s.values()) + [yaml.safe_load((K8S / "examples" / "secret.yaml").read_text())]
+    for doc in docs:
+        kubernetes_validate.validate(doc, version, strict=True)     # raises ValidationError
+    broken = yaml.safe_load((K8S / "api.yaml").read_text())
+    broken["spec"]["replicas"] = "two"                               # the validator does catch a bad manifest
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(broken, version, strict=True)
+    broken = yaml.safe_load((K8S / "worker.yaml").read_text())
+    broken["spec"]["template"]["spec"]["containers"][0]["livenessprobe"] = {}   # a misspelt field (strict)
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(broken, version, strict=True)
+
+
+def test_k8s_settings_and_secrets(k8s):
+    fields = settings_fields()
+    config = k8s[("ConfigMap", "imitator-config")]["data"]
+    for k in config:
+        assert k in fields, f"the ConfigMap sets {k}, which service.settings.Settings does not read"
+    secret_keys = set(yaml.safe_load((K8S / "examples" / "secret.yaml").read_text())["stringData"])
+    api, worker = (_container(k8s[("Deployment", n)]) for n in ("imitator-api", "imitator-worker"))
+    need = {"imitator-api": {"IMITATOR_DATABASE_URL", "IMITATOR_QUEUE_URL", "IMITATOR_OWNER_SECRET", "IMITATOR_API_KEYS"},
+            "imitator-worker": {"IMITATOR_DATABASE_URL", "IMITATOR_QUEUE_URL"}}
+    for name, c in (("imitator-api", api), ("imitator-worker", worker)):
+        assert c["envFrom"] == [{"configMapRef": {"name": "imitator-config"}}]
+        refs = _secret_refs(c)
+        assert need[name] <= set(refs), (name, refs)
+        for var, (secret, key) in refs.items():
+            assert var in fields and secret == "imitator-secrets" and key in secret_keys, (name, var)
+        plain = {e["name"] for e in c.get("env", []) if "value" in e}
+        assert not plain & {"IMITATOR_API_KEYS", "IMITATOR_OWNER_SECRET", "IMITATOR_DATABASE_URL"}, plain
+        assert not set(config) & need[name], "secrets belong in the Secret, not the ConfigMap"
+    assert config["IMITATOR_HOST"] == "0.0.0.0"
+
+
+def test_k8s_api_deployment_and_service(k8s, compose):
+    dep = k8s[("Deployment", "imitator-api")]
+    c = _container(dep)
+    config = k8s[("ConfigMap", "imitator-config")]["data"]
+    assert dep["spec"]["replicas"] == 2
+    assert c["command"] == ["imitator", "serve"]
+    assert c["image"] == compose["services"]["api-scale"]["image"]
+    labels = dep["spec"]["template"]["metadata"]["labels"]
+    assert dep["spec"]["selector"]["matchLabels"].items() <= labels.items()
+    ports = {p["name"]: p["containerPort"] for p in c["ports"]}
+    assert ports["http"] == int(config["IMITATOR_PORT"])
+    live, ready = c["livenessProbe"]["httpGet"], c["readinessProbe"]["httpGet"]
+    assert live["path"] == "/healthz" and ready["path"] == "/readyz"
+    assert live["port"] in ("http", ports["http"]) and ready["port"] in ("http", ports["http"])
+    routes = (ROOT / "service" / "routes" / "health.py").read_text()
+    assert '"/healthz"' in routes and '"/readyz"' in routes
+    svc = k8s[("Service", "imitator-api")]
+    assert svc["spec"]["selector"].items() <= labels.items()
+    worker_labels = k8s[("Deployment", "imitator-worker")]["spec"]["template"]["metadata"]["labels"]
+    assert not svc["spec"]["selector"].items() <= worker_labels.items(), "the Service must not select workers"
+    assert [p["targetPort"] for p in svc["spec"]["ports"]] in (["http"], [ports["http"]])
+
+
+def test_k8s_worker_deployment(k8s, compose):
+    dep = k8s[("Deployment", "imitator-worker")]
+    c = _container(dep)
+    assert dep["spec"]["replicas"] == 2
+    assert c["command"] == ["imitator", "worker"]
+    assert c["image"] == compose["services"]["worker"]["image"]
+    assert "ports" not in c and "readinessProbe" not in c
+    from imitator.service.fleet_worker import ALIVE_FILE
+    probe = " ".join(c["livenessProbe"]["exec"]["command"])
+    assert str(ALIVE_FILE) in probe and "getmtime" in probe
+    # the probe's own script works: fresh file -> 0, stale -> 1 (run here against a temp file)
+    script = c["livenessProbe"]["exec"]["command"][-1]
+    import sys
+    import tempfile
+    import time as _time
+    with tempfile.NamedTemporaryFile() as f:
+        probe_code = script.replace(str(ALIVE_FILE), f.name)
+        assert subprocess.run([sys.executable, "-c", probe_code], timeout=30).returncode == 0
+        os.utime(f.name, (_time.time() - 120, _time.time() - 120))
+        assert subprocess.run([sys.executable, "-c", probe_code], timeout=30).returncode == 1
+    # SIGTERM hand-back: the child's terminate grace (5 s + 5 s after SIGKILL) and dramatiq's worker.stop timeout
+    src = (ROOT / "service" / "fleet_worker.py").read_text()
+    stop_ms = int(re.search(r"worker\.stop\(timeout=([\d_]+)\)", src).group(1).replace("_", ""))
+    grace = float(re.search(r"def _terminate\(proc: subprocess\.Popen, grace_s: float = ([\d.]+)\)", src).group(1))
+    hand_back_s = stop_ms / 1000 + grace + 5
+    assert dep["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > hand_back_s
+    compose_grace = int(str(compose["services"]["worker"]["stop_grace_period"]).rstrip("s"))
+    assert dep["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] >= compose_grace > hand_back_s - 5
+
+
+def test_k8s_shared_volume_resources_and_security(k8s, ins):
+    pvc = k8s[("PersistentVolumeClaim", "imitator-data")]
+    assert pvc["spec"]["accessModes"] == ["ReadWriteMany"]
+    assert pvc["spec"]["resources"]["requests"]["storage"]
+    data_dir = k8s[("ConfigMap", "imitator-config")]["data"]["IMITATOR_DATA_DIR"]
+    user = [v for k, v in final_stage(ins) if k == "USER"][-1]
+    uid, gid = (int(x) for x in user.split(":"))
+    for name in ("imitator-api", "imitator-worker"):
+        pod = k8s[("Deployment", name)]["spec"]["template"]["spec"]
+        c = _container(k8s[("Deployment", name)])
+        vols = {v["name"]: v for v in pod["volumes"]}
+        mounts = {m["mountPath"]: m["name"] for m in c["volumeMounts"]}
+        assert vols[mounts[data_dir]]["persistentVolumeClaim"]["claimName"] == "imitator-data", name
+        sc = pod["securityContext"]
+        assert sc["runAsNonRoot"] is True and (sc["runAsUser"], sc["runAsGroup"]) == (uid, gid) and uid != 0
+        assert sc["fsGroup"] == gid
+        assert c["securityContext"]["allowPrivilegeEscalation"] is False
+        assert c["securityContext"]["capabilities"]["drop"] == ["ALL"]
+        req = c["resources"]["requests"]
+        assert req.get("cpu") and req.get("memory"), name
+        assert c["resources"]["limits"].get("memory"), name
+        assert pod["terminationGracePeriodSeconds"] >= 20
