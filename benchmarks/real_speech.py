@@ -166,7 +166,7 @@ def evaluate_variant(label: str, model_dir: Path, dev: list[Clip], festival: lis
 
 
 def evaluate_text(model_dir: Path, dev: list[Clip], corpus: Path | None = None, threads: int = 2,
-                  wrong_offset: int = 7, max_synthetic: int = 40) -> dict:
+                  wrong_offsets: tuple[int, ...] = (7, 3, 13, 20, 29), max_synthetic: int = 40) -> dict:
     """Transcript-assisted animation (runtime/text_alignment.py) on the real clips: with the correct
     transcript (lips, and the time added over audio only, measured in the same loop), and with another
     clip's transcript (it must be refused, and the result must equal the audio-only animation). With a
@@ -188,14 +188,16 @@ def evaluate_text(model_dir: Path, dev: list[Clip], corpus: Path | None = None, 
         used += al.used
         audio_only.append(score_clip(c.name, lip_distance(a.vertices, a.inner_lip_pair) * 1000.0, c.phones))
         guided.append(score_clip(c.name, lip_distance(g.vertices, g.inner_lip_pair) * 1000.0, c.phones))
-        w, wal = animate_with_text(anim, aligner, c.audio, dev[(i + wrong_offset) % len(dev)].meta["text"])
-        refused += not wal.used
-        equal += (not wal.used) and bool(np.array_equal(w.vertices, a.vertices))
+        for off in wrong_offsets:      # outside the timed part: the refusals, not their cost, are measured here
+            w, wal = animate_with_text(anim, aligner, c.audio, dev[(i + off) % len(dev)].meta["text"])
+            refused += not wal.used
+            equal += (not wal.used) and bool(np.array_equal(w.vertices, a.vertices))
     seconds = sum(c.audio.size for c in dev) / 16000
     out = {"audio_only": summarise(audio_only), "with_transcript": summarise(guided),
            "correct_transcripts_used": used,
-           "wrong_transcript": {"clips": len(dev), "refused": refused, "refused_and_equal_to_audio_only": equal,
-                                "rule": f"clip i gets clip i+{wrong_offset}'s transcript"},
+           "wrong_transcript": {"clips": len(dev) * len(wrong_offsets), "refused": refused,
+                                "refused_and_equal_to_audio_only": equal,
+                                "rule": "clip i gets clip i+k's transcript, k in " + ", ".join(map(str, wrong_offsets))},
            "ms_per_10s": {"audio_only": round(t_audio / seconds * 1e4, 1), "with_transcript": round(t_text / seconds * 1e4, 1),
                           "added": round((t_text - t_audio) / seconds * 1e4, 1)}}
     if corpus is not None:

@@ -32,7 +32,12 @@ PS_FRAME_S = 0.01
 # clips' texts) 111 fail to align and 1 of the other 94 passes both; 1 of the 41 correct ones falls back to
 # audio only. The single score at -1.7 let 3 wrong ones through and refused 2 correct (docs/transcripts.md).
 MIN_FIT = -2.0
-MIN_SPEECH_FIT = -2.95
+MIN_SPEECH_FIT = -3.4
+# Order check, independent of timing: the aligned phones' viseme classes against the classes the audio model
+# hears (its own phone segments, `model_phones`), runs collapsed, silence dropped; edit distance over the
+# transcript's length. On the dev set the correct transcripts score 0.09 .. 0.67 (median 0.38; all but one
+# <= 0.5) and the 94 wrong ones that align 0.64 .. 1.6 (median 0.95).
+MAX_MISMATCH = 0.6
 
 # Viseme classes for the fit score: phones that look alike on the lips are one class, so the score asks
 # "is this the mouth shape the words need?", not "is this exactly that phone?".
@@ -94,6 +99,7 @@ class TextAlignment:
     words: list[tuple[str, float, float]] = field(default_factory=list)
     fit: float | None = None                                    # mean log-probability of the aligned visemes
     speech_fit: float | None = None                             # the same over the frames of speech phones
+    mismatch: float | None = None                               # viseme-sequence edit distance per aligned phone
     letter_to_sound: list[str] = field(default_factory=list)    # words not in the dictionary
 
     def summary(self) -> dict:
@@ -102,6 +108,7 @@ class TextAlignment:
             return {"used": True, "phones": sum(p != "sil" for p in self.phones), "words": len(self.words),
                     "score": round(float(self.fit), 3) if self.fit is not None else None,
                     "speech_score": round(float(self.speech_fit), 3) if self.speech_fit is not None else None,
+                    "mismatch": round(float(self.mismatch), 3) if self.mismatch is not None else None,
                     "letter_to_sound": self.letter_to_sound}
         return {"used": False, "reason": self.reason,
                 **({"score": round(float(self.fit), 3)} if self.fit is not None else {})}
@@ -216,6 +223,39 @@ def viseme_fit(alignment: TextAlignment, phone_probs: np.ndarray, phone_names, f
     return float(logp.mean()), float(logp[speech].mean() if speech.any() else logp.mean())
 
 
+def _viseme_runs(phones) -> list[str]:
+    out: list[str] = []
+    for p in phones:
+        c = VISEME_CLASSES.get(p, "sil")
+        if c != "sil" and (not out or out[-1] != c):
+            out.append(c)
+    return out
+
+
+def edit_distance(a: list, b: list) -> int:
+    """Levenshtein distance, one numpy row per element of `a` (insertions along the row are a running
+    minimum: cur[j] = min_k<=j (sub_del[k] + j - k))."""
+    if not a or not b:
+        return max(len(a), len(b))
+    codes = {x: i for i, x in enumerate(dict.fromkeys([*a, *b]))}
+    bb = np.array([codes[x] for x in b])
+    idx = np.arange(len(b) + 1)
+    prev = idx.copy()
+    for i, x in enumerate(a, 1):
+        sub_del = np.empty(len(b) + 1, np.int64)
+        sub_del[0] = i
+        sub_del[1:] = np.minimum(prev[1:] + 1, prev[:-1] + (bb != codes[x]))
+        prev = np.minimum.accumulate(sub_del - idx) + idx
+    return int(prev[-1])
+
+
+def viseme_mismatch(aligned_phones, heard_phones) -> float:
+    """Edit distance between the viseme-class runs of the aligned phones and of the phones the audio model
+    heard, over the aligned runs' count (0: the same mouth-shape sequence)."""
+    want, heard = _viseme_runs(aligned_phones), _viseme_runs(heard_phones)
+    return edit_distance(want, heard) / max(len(want), 1)
+
+
 def animate_with_text(animator, aligner: TranscriptAligner, audio: np.ndarray, text: str, profile_dir=None,
                       progress=None):
     """The audio-only animation, then, if the transcript aligns and fits, its m/b/p closed on the aligned
@@ -228,11 +268,16 @@ def animate_with_text(animator, aligner: TranscriptAligner, audio: np.ndarray, t
     alignment = aligner.align(audio, " ".join(words))
     if alignment.used and anim.phone_probs is not None:
         alignment.fit, alignment.speech_fit = viseme_fit(alignment, anim.phone_probs, anim.phone_names, anim.fps)
+        alignment.mismatch = viseme_mismatch(alignment.phones, model_phones(anim)[0])
         if alignment.fit < MIN_FIT or alignment.speech_fit < MIN_SPEECH_FIT:
             alignment.used = False
             alignment.reason = (f"transcript does not match the audio (fit {alignment.fit:.2f}, on speech "
                                 f"{alignment.speech_fit:.2f}; needed {MIN_FIT} and {MIN_SPEECH_FIT}: the aligned "
                                 "phones are not what the audio model hears)")
+        elif alignment.mismatch > MAX_MISMATCH:
+            alignment.used = False
+            alignment.reason = (f"transcript does not match the audio (the mouth shapes it needs differ from those "
+                                f"heard in {alignment.mismatch:.0%} of its phones; at most {MAX_MISMATCH:.0%})")
     if alignment.used:
         anim = close_bilabials(anim, alignment.phones, alignment.phone_times, animator.topology.lip_vertices)
         anim.info["text_alignment"] = alignment.summary()

@@ -79,4 +79,6 @@ def test_shipped_model_with_transcripts_floors_on_real_speech():
     assert d["closure_recall"] >= TEXT_FLOORS["closure_recall"], d
     assert d["open_vowel_rate"] >= TEXT_FLOORS["open_vowel_rate"], d
     w = t["wrong_transcript"]
-    assert w["refused"] >= 38 and w["refused_and_equal_to_audio_only"] == w["refused"], w
+    # 205 of 205 wrong pairs are refused and 40 of 41 correct transcripts used (docs/transcripts.md)
+    assert w["refused"] >= 0.98 * w["clips"] and w["refused_and_equal_to_audio_only"] == w["refused"], w
+    assert t["correct_transcripts_used"] >= 39, t

@@ -17,8 +17,9 @@ from imitator.face.topology import lip_distance
 from imitator.runtime.animator import Animator
 from imitator.runtime.audio import decode_audio
 from imitator.runtime.guide import bilabial_weights, close_bilabials
-from imitator.runtime.text_alignment import (MIN_FIT, MIN_SPEECH_FIT, TranscriptAligner, TranscriptError,
-                                             animate_with_text, letter_to_sound, phones_document, transcript_words)
+from imitator.runtime.text_alignment import (MAX_MISMATCH, MIN_FIT, MIN_SPEECH_FIT, TranscriptAligner, TranscriptError,
+                                             animate_with_text, edit_distance, letter_to_sound, phones_document,
+                                             transcript_words, viseme_mismatch)
 from support.service import KEY_A, auth, running_server, settings_for
 
 DEV = Path(__file__).resolve().parent / "data" / "real_speech_dev"
@@ -59,6 +60,7 @@ def test_correct_transcript_aligns_and_closes_every_bilabial(animator, aligner):
     plain = animator.animate(audio)
     guided, al = animate_with_text(animator, aligner, audio, text)
     assert al.used and al.fit is not None and al.fit >= MIN_FIT and al.speech_fit >= MIN_SPEECH_FIT
+    assert al.mismatch is not None and al.mismatch <= MAX_MISMATCH and al.summary()["mismatch"] is not None
     assert [w for w, _, _ in al.words] == transcript_words(text)
     assert al.phones.count("M") + al.phones.count("B") + al.phones.count("P") >= 3
     rest = float(lip_distance(plain.template[None], plain.inner_lip_pair)[0]) * 1000
@@ -186,3 +188,25 @@ def test_an_old_database_gains_the_info_column(tmp_path):
     assert store.get_animation("o", "a1").info is None
     store.create_animation(AnimationRecord("a2", "o", None, 0, "npz", 3, 30, 0.1, "k2", "t", info='{"x": 1}'))
     assert json.loads(store.get_animation("o", "a2").info) == {"x": 1}
+
+
+def _levenshtein_by_definition(a, b):
+    if not a or not b:
+        return max(len(a), len(b))
+    return min(_levenshtein_by_definition(a[1:], b) + 1, _levenshtein_by_definition(a, b[1:]) + 1,
+               _levenshtein_by_definition(a[1:], b[1:]) + (a[0] != b[0]))
+
+
+def test_edit_distance_is_levenshtein():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a = list(rng.choice(list("abc"), rng.integers(0, 6)))
+        b = list(rng.choice(list("abc"), rng.integers(0, 6)))
+        assert edit_distance(a, b) == _levenshtein_by_definition(a, b), (a, b)
+    assert edit_distance(list("kitten"), list("sitting")) == 3
+
+
+def test_viseme_mismatch_compares_mouth_shapes_not_phones():
+    # B and M look alike (one class), silence and repeats are ignored: the same mouth-shape sequence
+    assert viseme_mismatch(["sil", "M", "AA", "AA", "P", "sil"], ["B", "sil", "AA", "M"]) == 0.0
+    assert viseme_mismatch(["M", "AA", "P"], ["F", "IY", "S"]) == 1.0
