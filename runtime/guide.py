@@ -31,17 +31,24 @@ M_CORE = (0.2, 0.8)       # share of an M's aligned span that is constrained
 STOP_CORE = (0.1, 0.6)    # a B/P: its lips part at the release (the rig closes the first 75 %); the core of that
 RAMP_FRAMES = 0           # blended in and out over this many frames on each side
 CLOSED_MM = 0.6           # a frame with the inner lips within this of the rest gap counts as closed already
+CLOSED_WINDOW_S = (0.04, 0.02)   # a bilabial the face already closes within [start - 40 ms, end + 20 ms] is left alone
 
 
-def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int) -> np.ndarray:
+def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int,
+                     closed: np.ndarray | None = None) -> np.ndarray:
     """(T,) in [0,1]: 1 on the frames inside the core of an M or a B/P (M_CORE, STOP_CORE), at least the
-    nearest frame, raised-cosine ramps of RAMP_FRAMES on each side."""
+    nearest frame, raised-cosine ramps of RAMP_FRAMES on each side. With `closed` ((T,) bool: frames whose
+    lips are closed already), a bilabial with a closed frame within CLOSED_WINDOW_S of it is skipped."""
     w = np.zeros(num_frames)
     t = np.arange(num_frames) / fps
     ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, RAMP_FRAMES + 1) / (RAMP_FRAMES + 1))
     for p, (a, b) in zip(phones, np.asarray(phone_times).reshape(-1, 2)):
         if str(p) not in BILABIALS:
             continue
+        if closed is not None:
+            near = (t >= a - CLOSED_WINDOW_S[0]) & (t <= b + CLOSED_WINDOW_S[1])
+            if closed[near].any():
+                continue
         lo_share, hi_share = STOP_CORE if str(p) in STOPS else M_CORE
         a, b = a + lo_share * (b - a), a + hi_share * (b - a)
         inside = np.flatnonzero((t >= a) & (t <= b))
@@ -71,8 +78,8 @@ def close_bilabials(anim: Animation, phones, phone_times: np.ndarray, lip_vertic
     g_rest = anim.template[u].astype(np.float64) - anim.template[lo].astype(np.float64)
     w = anim.weights.astype(np.float64)
     d = (base[u] - base[lo])[None, :] + w @ A.T                            # (T,3) current lip-pair offsets
-    alpha = bilabial_weights(phones, phone_times, anim.num_frames, anim.fps)
     open_mm = (np.linalg.norm(d, axis=1) - np.linalg.norm(g_rest)) * 1000.0
+    alpha = bilabial_weights(phones, phone_times, anim.num_frames, anim.fps, closed=open_mm <= CLOSED_MM)
     alpha[open_mm <= CLOSED_MM] = 0.0                                      # already closed: untouched
     dw = ((g_rest[None, :] - d) @ gain.T) * alpha[:, None]
     weights = (w + dw).astype(np.float32)
