@@ -40,7 +40,8 @@ def log(msg: str) -> None:
 
 
 def run(out_dir: Path = OUT, animations: int = 200, enrolments: int = 16, profiles: int = 8,
-        throughput_requests: int = 60, concurrency: int = 4, enrol_jobs: int = 8, work_s: float = 1.5) -> dict:
+        throughput_requests: int = 100, concurrency: int = 4, enrol_jobs: int = 8, work_s: float = 1.5,
+        rounds: int = 3) -> dict:
     res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "load_avg_at_start": [round(x, 2) for x in os.getloadavg()]},
                  "settings": {"lease_s": 2.0, "imitator_threads": 1, "max_concurrent_animations": 1,
@@ -50,16 +51,21 @@ def run(out_dir: Path = OUT, animations: int = 200, enrolments: int = 16, profil
         fleet = Fleet(Path(tmp), db, q, lease_s=2.0, work_s=work_s)
         try:
             fleet.start_api()
-            fleet.start_worker()
-            log("animations, 1 replica")
-            one = animation_throughput(fleet, [0], throughput_requests, concurrency)
             fleet.start_api()
-            log("animations, 2 replicas")
-            two = animation_throughput(fleet, [0, 1], throughput_requests, concurrency)
+            fleet.start_worker()
+            # 1 and 2 replicas alternately, `rounds` times each, so drifting background load (other work on these
+            # cores) hits both alike; the idle second replica costs next to nothing while one replica is measured
+            rounds_1, rounds_2 = [], []
+            for k in range(rounds):
+                log(f"animations, round {k + 1} of {rounds}: 1 replica, then 2")
+                rounds_1.append(animation_throughput(fleet, [0], throughput_requests, concurrency))
+                rounds_2.append(animation_throughput(fleet, [0, 1], throughput_requests, concurrency))
+            one, two = pooled(rounds_1), pooled(rounds_2)
             res["animation_throughput"] = {"one_replica": one, "two_replicas": two,
-                                           "speedup": round(two["rps"] / one["rps"], 2)}
+                                           "speedup": round(two["rps"] / one["rps"], 2),
+                                           "rounds": {"one_replica": rounds_1, "two_replicas": rounds_2}}
             log(json.dumps(res["animation_throughput"]))
-            log("enrolments, 1 worker")
+            log("enrolments, 1 worker")   # the second worker is started after this measurement
             e1 = enrolment_throughput(fleet, enrol_jobs, "tp1")
             fleet.start_worker()
             log("enrolments, 2 workers")
@@ -86,6 +92,22 @@ def run(out_dir: Path = OUT, animations: int = 200, enrolments: int = 16, profil
     return res
 
 
+def pooled(rounds: list[dict]) -> dict:
+    """Rounds of one setting taken together: total requests over total wall time; the latency percentiles of the
+    rounds' requests (from their per-round p50/p99, which is what is kept: the median of the rounds' values)."""
+    import statistics
+    out = dict(rounds[0])
+    out["requests"] = sum(r["requests"] for r in rounds)
+    out["ok"] = sum(r["ok"] for r in rounds)
+    out["wall_s"] = round(sum(r["wall_s"] for r in rounds), 2)
+    out["rps"] = round(out["ok"] / out["wall_s"], 2)
+    for k in ("p50_ms", "p99_ms", "mean_ms", "max_ms"):
+        out[k] = round(statistics.median(r[k] for r in rounds), 1)
+    out["rps_per_round"] = [r["rps"] for r in rounds]
+    out["per_replica"] = {k: sum(r["per_replica"][k] for r in rounds) for k in rounds[0]["per_replica"]}
+    return out
+
+
 def markdown(res: dict) -> str:
     a, e, f = res["animation_throughput"], res["enrolment_throughput"], res["fault_run"]
     ev = f["run"]["events"]
@@ -104,16 +126,20 @@ def markdown(res: dict) -> str:
         "",
         "## Animation throughput, 1 vs 2 API replicas (same run, same client)",
         "",
-        f"{a['one_replica']['requests']} `POST /v1/animations` (GLB, {a['one_replica']['audio_s']:g} s of speech), "
+        f"{a['rounds']['one_replica'][0]['requests']} `POST /v1/animations` per round (GLB, {a['one_replica']['audio_s']:g} s of speech), "
         f"{a['one_replica']['concurrency']} concurrent clients, alternating over the replicas; each replica "
         "`IMITATOR_THREADS=1`, `IMITATOR_MAX_CONCURRENT_ANIMATIONS=1`.",
         "",
-        "| replicas | ok | requests/s | p50 ms | p99 ms | per replica |",
-        "|---|---|---|---|---|---|",
+        f"1 and 2 replicas measured alternately, {len(a['rounds']['one_replica'])} rounds each (both replicas run "
+        "throughout); requests/s = all rounds' requests over their wall time; p50 / p99 = the median of the "
+        "rounds' values.",
+        "",
+        "| replicas | ok | requests/s | requests/s per round | p50 ms | p99 ms | per replica |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in (a["one_replica"], a["two_replicas"]):
-        lines.append(f"| {r['replicas']} | {r['ok']}/{r['requests']} | {r['rps']} | {r['p50_ms']} | {r['p99_ms']} | "
-                     f"{r['per_replica']} |")
+        lines.append(f"| {r['replicas']} | {r['ok']}/{r['requests']} | {r['rps']} | {r['rps_per_round']} | "
+                     f"{r['p50_ms']} | {r['p99_ms']} | {r['per_replica']} |")
     lines += [
         "", f"2 replicas / 1 replica: **{a['speedup']}x** requests per second.", "",
         "## Enrolment throughput, 1 vs 2 workers",
@@ -131,7 +157,11 @@ def markdown(res: dict) -> str:
                      f"{r['p50_ms'] / 1000:.2f} | {r['p99_ms'] / 1000:.2f} |")
     an, en = f["animations"], f["enrolments"]
     lines += [
-        "", f"2 workers / 1 worker: **{e['speedup']}x** jobs per minute.", "",
+        "", f"2 workers / 1 worker: **{e['speedup']}x** jobs per minute. With 1 worker a job took "
+        f"{e['one_worker']['wall_s'] / e['one_worker']['jobs']:.2f} s of wall time, of which "
+        f"{res['settings']['stand_in_adaptation_cpu_s']} s is the stand-in's CPU; the rest is the worker's child "
+        "process (Python start-up, reading the clips, the smoke test that animates the clip with the new version "
+        "on onnxruntime), the publish and swap, and the queue.", "",
         "## Fault run",
         "",
         f"{an['requests']} animations and {en['submitted']} enrolments (on {f['profiles']['count']} profiles) "
@@ -164,7 +194,9 @@ def markdown(res: dict) -> str:
         f"| broker stopped for | {br['outage_s']} |",
         f"| `start_app` -> broker accepting connections | {br['broker_accepting_after_start_s']} |",
         f"| `start_app` -> both replicas' /readyz 200 | {br['replicas_ready_after_start_s']} |",
-        f"| `start_app` -> the enrolments submitted during the outage ended | "
+        f"| `start_app` -> a worker claimed a job again (consumers reconnected; Dramatiq restarts a consumer "
+        f"after 3 s) | {br.get('first_job_claimed_after_start_s')} |",
+        f"| `start_app` -> the enrolments submitted during the outage ended (they queue behind the others) | "
         f"{br.get('outage_enrolments_ended_after_start_s', 'n/a')} |",
         "",
         f"During the outage both replicas' `/readyz` answered {[r['status'] for r in br['readyz_during_outage']]} "
@@ -180,13 +212,14 @@ def main(argv=None) -> int:
     ap.add_argument("--animations", type=int, default=200)
     ap.add_argument("--enrolments", type=int, default=16)
     ap.add_argument("--profiles", type=int, default=8)
-    ap.add_argument("--throughput-requests", type=int, default=60)
+    ap.add_argument("--throughput-requests", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--concurrency", type=int, default=4)
     ap.add_argument("--enrol-jobs", type=int, default=8)
     ap.add_argument("--work-s", type=float, default=1.5)
     a = ap.parse_args(argv)
     res = run(a.out, a.animations, a.enrolments, a.profiles, a.throughput_requests, a.concurrency, a.enrol_jobs,
-              a.work_s)
+              a.work_s, a.rounds)
     print(markdown(res))
     return 0 if all(res["fault_run"]["checks"].values()) else 1
 

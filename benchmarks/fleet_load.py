@@ -270,6 +270,19 @@ class FaultRun:
         self.events["worker_kill"] = {"job_id": job_id, "killed_pid": int(pid), "job_status": j["status"],
                                       "job_ended_after_kill_s": round(t_end - t0, 2)}
 
+    def _first_claim_after(self, wall: float, timeout_s: float = 60) -> Optional[float]:
+        """Seconds from `wall` (time.time()) until a worker claimed a job (workers consuming again), None if no
+        job was claimed in timeout_s (nothing was queued)."""
+        import psycopg
+        deadline = time.monotonic() + timeout_s
+        with psycopg.connect(self.fleet.database_url, autocommit=True) as c:
+            while time.monotonic() < deadline:
+                t = c.execute("SELECT min(started_at) FROM jobs WHERE started_at > %s", (wall,)).fetchone()[0]
+                if t is not None:
+                    return round(t - wall, 2)
+                time.sleep(0.05)
+        return None
+
     def _kill_replica(self, index: int = 1) -> None:
         victim = self.fleet.apis[index]
         before = self.client.failovers
@@ -302,7 +315,7 @@ class FaultRun:
                 time.sleep(0.1)
         finally:
             self.broker_down.clear()
-            t1 = time.monotonic()
+            t1, t1_wall = time.monotonic(), time.time()
             rabbitmq_start_app()
         ev["outage_s"] = round(t1 - t0, 2)
         ev["start_app_s"] = round(time.monotonic() - t1, 2)
@@ -311,6 +324,7 @@ class FaultRun:
         for a in self.fleet.apis:
             self.fleet.wait_ready(a, 60)    # /readyz checks the broker too
         ev["replicas_ready_after_start_s"] = round(time.monotonic() - t1, 2)
+        ev["first_job_claimed_after_start_s"] = self._first_claim_after(t1_wall)
         during = [j["job_id"] for j in self.jobs if j["during_broker_outage"]]
         ev["enrolments_submitted_during_outage"] = len(during)
         if during:

@@ -341,6 +341,22 @@ def bench_service(requests: int = typer.Option(20, "--requests", min=1, help="Se
 # --- end service benchmark --------------------------------------------------------------------
 
 
+@app.command("bench-fleet")
+def bench_fleet(out: Path = typer.Option(Path("benchmarks/results"), help="Directory for fleet.json and fleet.md."),
+                animations: int = typer.Option(200, min=4, help="Animations in the fault run."),
+                enrolments: int = typer.Option(16, min=2, help="Enrolments in the fault run."),
+                profiles: int = typer.Option(8, min=1, help="Profiles the fault run's enrolments go to."),
+                concurrency: int = typer.Option(4, min=1, help="Concurrent animation clients.")):
+    """Fleet mode on real PostgreSQL, RabbitMQ, `imitator serve` replicas and `imitator worker`s: animation
+    throughput with 1 and 2 replicas, enrolment throughput with 1 and 2 workers, and the fault run (a worker and a
+    replica kill -9'd, the broker restarted with rabbitmqctl) with its checks, counts and recovery times."""
+    fleet = _benchmark("fleet")
+    res = fleet.run(out, animations=animations, enrolments=enrolments, profiles=profiles, concurrency=concurrency)
+    typer.echo(fleet.markdown(res))
+    if not all(res["fault_run"]["checks"].values()):
+        raise typer.Exit(1)
+
+
 @app.command()
 def evaluate(corpus: Path = typer.Argument(..., help="Corpus with test speakers (and labels)."),
              model: Path = typer.Option(..., "--model", help="Trained run (with the lip loss)."),
