@@ -179,7 +179,10 @@ class FaultRun:
     """Animations and enrolments alternating across both replicas while a worker is killed mid-job (kill -9), a
     replica is killed (kill -9; the load goes on on the other one; the replica is restarted) and the broker is
     restarted (rabbitmqctl stop_app / start_app; started again in a finally). The animations are released in four
-    quotas, one per phase, so each fault happens with load in flight; the k-th enrolment waits for k/n of them."""
+    quotas, one per phase, so each fault happens with load in flight; the enrolments are spread over them, the last
+    one submitted during the broker outage."""
+
+    OUTAGE_AT = 0.55      # the broker is restarted once this fraction of the animations is done
 
     def __init__(self, fleet: Fleet, animations: int, enrolments: int, profiles: int, concurrency: int = 3,
                  audio_s: float = 1.0, broker_outage_s: float = 3.0):
@@ -215,13 +218,20 @@ class FaultRun:
                 self.cv.notify_all()
 
     def _enrolment_driver(self, profiles: list[str]) -> None:
+        """All but the last enrolment spread over the animations before the broker restart (the k-th waits for its
+        share of them); the last one is submitted while the broker is down, to a profile with no active job."""
         try:
             last: dict[str, str] = {}
+            before_outage = max(1, self.n_enrol - 1)
             for k in range(self.n_enrol):
-                with self.cv:   # spread over the animations: the k-th waits for k/n of them
-                    while len(self.anims) < k * self.n_anim // self.n_enrol:
-                        self.cv.wait(0.5)
-                p = profiles[k % len(profiles)]
+                if k == self.n_enrol - 1 and self.n_enrol > 1:
+                    self.broker_down.wait(timeout=300)
+                    p = self._idle_profile(profiles, last, k)
+                else:
+                    with self.cv:
+                        while len(self.anims) < k * int(self.n_anim * self.OUTAGE_AT) // before_outage:
+                            self.cv.wait(0.5)
+                    p = profiles[k % len(profiles)]
                 if p in last:   # one enrolment per profile at a time (else 409)
                     wait_jobs(self.client, [last[p]], timeout_s=300)
                     if job_status(self.client, k, last[p])["status"] == "succeeded":
@@ -232,6 +242,17 @@ class FaultRun:
                                   "during_broker_outage": self.broker_down.is_set()})
         except Exception as e:     # reported by run(); the test fails on it
             self.errors.append(f"enrolment driver: {type(e).__name__}: {e}")
+
+    def _idle_profile(self, profiles: list[str], last: dict[str, str], k: int, timeout_s: float = 10) -> str:
+        """A profile whose enrolments have all ended (jobs already on a worker go on during a broker outage)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for p in profiles:
+                if p not in last or job_status(self.client, k, last[p])["status"] in TERMINAL:
+                    return p
+            if time.monotonic() > deadline:
+                return profiles[k % len(profiles)]
+            time.sleep(0.1)
 
     def _release(self, fraction: float) -> None:
         with self.cv:
@@ -351,7 +372,7 @@ class FaultRun:
         self._kill_replica(1)
         self._wait_anims(int(self.n_anim * 0.5))
         self._release(0.75)
-        self._wait_anims(int(self.n_anim * 0.55))
+        self._wait_anims(int(self.n_anim * self.OUTAGE_AT))
         self._restart_broker()
         self._release(1.0)
         for t in threads:
