@@ -199,6 +199,7 @@ class FaultRun:
         self.events: dict = {}
         self.errors: list[str] = []
         self.broker_down = threading.Event()
+        self.outage_over = threading.Event()
 
     # load threads --------------------------------------------------------------------------
     def _animation_worker(self, profiles: list[str]) -> None:
@@ -225,7 +226,9 @@ class FaultRun:
             before_outage = max(1, self.n_enrol - 1)
             for k in range(self.n_enrol):
                 if k == self.n_enrol - 1 and self.n_enrol > 1:
-                    self.broker_down.wait(timeout=300)
+                    deadline = time.monotonic() + 300       # (or after it, should the run not get that far)
+                    while not (self.broker_down.is_set() or self.outage_over.is_set()) and time.monotonic() < deadline:
+                        time.sleep(0.05)
                     p = self._idle_profile(profiles, last, k)
                 else:
                     with self.cv:
@@ -242,6 +245,12 @@ class FaultRun:
                                   "during_broker_outage": self.broker_down.is_set()})
         except Exception as e:     # reported by run(); the test fails on it
             self.errors.append(f"enrolment driver: {type(e).__name__}: {e}")
+
+    def _wait_submitted(self, count: int, timeout_s: float = 600) -> None:
+        deadline = time.monotonic() + timeout_s
+        while len(self.jobs) < count and not self.errors:
+            assert time.monotonic() < deadline, f"{len(self.jobs)} of {count} enrolments submitted after {timeout_s} s"
+            time.sleep(0.1)
 
     def _idle_profile(self, profiles: list[str], last: dict[str, str], k: int, timeout_s: float = 10) -> str:
         """A profile whose enrolments have all ended (jobs already on a worker go on during a broker outage)."""
@@ -336,6 +345,7 @@ class FaultRun:
                 time.sleep(0.1)
         finally:
             self.broker_down.clear()
+            self.outage_over.set()
             t1, t1_wall = time.monotonic(), time.time()
             rabbitmq_start_app()
         ev["outage_s"] = round(t1 - t0, 2)
@@ -373,6 +383,7 @@ class FaultRun:
         self._wait_anims(int(self.n_anim * 0.5))
         self._release(0.75)
         self._wait_anims(int(self.n_anim * self.OUTAGE_AT))
+        self._wait_submitted(self.n_enrol - 1)    # the last enrolment is the outage's
         self._restart_broker()
         self._release(1.0)
         for t in threads:
