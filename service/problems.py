@@ -120,6 +120,17 @@ def _jsonable_errors(errors) -> list[dict[str, Any]]:
     return out
 
 
+def _unavailable_or_internal(request: Request, exc: Exception, why: str | None, what: str, slug: str, detail: str,
+                             retry_after_s: int) -> JSONResponse:
+    """503 `slug` with Retry-After when `why` names an outage of `what`; otherwise the error is a bug: logged, 500."""
+    if why is None:
+        log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+        return problem_response(500, "internal-error", "an unexpected error occurred; it has been logged",
+                                instance=request.url.path)
+    log.error("%s failure on %s %s: %s", what, request.method, request.url.path, why)
+    return problem_response(503, slug, detail, headers={"Retry-After": str(retry_after_s)}, instance=request.url.path)
+
+
 def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ProblemError)
     async def _problem(request: Request, exc: ProblemError):
@@ -146,13 +157,9 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(sqlite3.Error)
     async def _storage(request: Request, exc: Exception):
         why = storage_failure(exc)
-        if why is None:
-            log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
-            return problem_response(500, "internal-error", "an unexpected error occurred; it has been logged",
-                                    instance=request.url.path)
-        log.error("storage failure on %s %s: %s", request.method, request.url.path, why)
-        return problem_response(503, "storage-unavailable", f"the server cannot write its data ({why}); nothing "
-                                "was stored, retry later", headers={"Retry-After": "30"}, instance=request.url.path)
+        return _unavailable_or_internal(request, exc, why, "storage", "storage-unavailable",
+                                        f"the server cannot write its data ({why}); nothing was stored, retry later",
+                                        retry_after_s=30)
 
     # the database server (PostgreSQL): unreachable or restarting is 503 with Retry-After, like a full disk
     import sqlalchemy.exc as sa_exc
@@ -166,13 +173,9 @@ def install_handlers(app: FastAPI) -> None:
         @app.exception_handler(cls)
         async def _database(request: Request, exc: Exception):
             why = database_failure(exc)
-            if why is None:
-                log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
-                return problem_response(500, "internal-error", "an unexpected error occurred; it has been logged",
-                                        instance=request.url.path)
-            log.error("database failure on %s %s: %s", request.method, request.url.path, why)
-            return problem_response(503, "database-unavailable", f"the server cannot reach its database ({why}); "
-                                    "retry later", headers={"Retry-After": "5"}, instance=request.url.path)
+            return _unavailable_or_internal(request, exc, why, "database", "database-unavailable",
+                                            f"the server cannot reach its database ({why}); retry later",
+                                            retry_after_s=5)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):

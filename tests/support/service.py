@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.service import wav_bytes  # noqa: E402,F401  (16-bit PCM WAV; shared with the service benchmark)
+from benchmarks.fleet_harness import speech as speech_like  # noqa: E402,F401  (speech-like audio; shared with the fleet benchmark)
 
 SR = 16000
 KEY_A = "test-key-alpha"
@@ -83,14 +84,6 @@ def float_wav_bytes(samples: np.ndarray, sr: int = SR) -> bytes:
     fmt = struct.pack("<HHIIHH", 3, 1, sr, sr * 4, 4, 32)
     body = b"WAVE" + b"fmt " + struct.pack("<I", len(fmt)) + fmt + b"data" + struct.pack("<I", len(data)) + data
     return b"RIFF" + struct.pack("<I", len(body)) + body
-
-
-def speech_like(seconds: float, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = np.arange(int(seconds * SR)) / SR
-    env = 0.5 + 0.5 * np.sin(2 * np.pi * 3 * t)
-    x = env * (np.sin(2 * np.pi * 150 * t) + 0.4 * np.sin(2 * np.pi * 450 * t)) + 0.02 * rng.standard_normal(t.size)
-    return (0.4 * x).astype(np.float32)
 
 
 def clip_npz(seconds: float = 4.0, fps: float = 30, num_vertices: int = FAKE_V, template: bool = True,
