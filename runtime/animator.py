@@ -120,13 +120,17 @@ class Animator:
     def __init__(self, model_dir: Path, threads: int = 1, encoder_window_frames: int = 600,
                  encoder_overlap_frames: int = 30, context_frames: int = 90, max_cache_frames: int = 1800,
                  cache_sink: int = 4, decoder_chunk_frames: int = 300, motion_chunk_frames: int = 600,
-                 decoder_mode: str | None = None, profile_cache_size: int = 8, mel_chunk_frames: int = 6000):
+                 decoder_mode: str | None = None, profile_cache_size: int = 8, mel_chunk_frames: int = 6000,
+                 close_heard_bilabials: bool = True):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / "metadata.json"
         if not meta_path.exists():
             raise FileNotFoundError(f"{meta_path} not found: export a model with `imitator export RUN --out DIR`")
         self.meta = json.loads(meta_path.read_text())
         self.threads = threads
+        # Close the lips where the audio model's phone head hears an m/b/p the motion left open
+        # (runtime/guide.py). False gives the models' raw output (the export parity tests compare that).
+        self.close_heard_bilabials = bool(close_heard_bilabials)
         self.fps = int(self.meta.get("fps", 30))
         self.sample_rate = int(self.meta.get("sample_rate", 16000))
         self.hop = int(self.meta.get("hop", 160))
@@ -381,9 +385,9 @@ class Animator:
                 progress("motion", c1 / T)
         t4 = time.perf_counter()
         timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
-                       motion_ms=(t4 - t3) * 1e3, total_ms=(t4 - t_start) * 1e3)
+                       motion_ms=(t4 - t3) * 1e3)
         topo = self.topology
-        return Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
+        anim = Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
                          template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
                          phone_probs=phone_probs if phone_probs.shape[1] else None,
                          phone_names=tuple(self.meta.get("phones", ())),
@@ -392,3 +396,8 @@ class Animator:
                                "model_version": self.meta.get("model_version"),
                                "profile": None if profile_dir is None else str(profile_dir),
                                "decoder_mode": self.decoder_mode})
+        if self.close_heard_bilabials and anim.phone_probs is not None:
+            from .guide import close_heard_bilabials
+            anim = close_heard_bilabials(anim, topo.lip_vertices)
+        timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
+        return anim

@@ -84,5 +84,42 @@ def close_bilabials(anim: Animation, phones, phone_times: np.ndarray, lip_vertic
     dw = ((g_rest[None, :] - d) @ gain.T) * alpha[:, None]
     weights = (w + dw).astype(np.float32)
     out = replace(anim, weights=weights, info={**anim.info, "guided_frames": int((alpha > 0).sum())})
-    out.vertices = out.reconstruct()
+    changed = np.flatnonzero(alpha > 0)
+    if changed.size:                                    # only those frames move: base + weights @ basis there
+        vertices = anim.vertices.copy()
+        vertices[changed] = (anim.base.reshape(1, -1) + weights[changed] @ anim.basis.reshape(K, -1)).reshape(
+            changed.size, -1, 3)
+        out.vertices = vertices
+    return out
+
+
+# A frame whose summed M/B/P probability from the audio model's phone head is at least this counts as a
+# bilabial heard. On the real-speech dev set, closing the heard bilabials the motion left open raised closure
+# recall from 0.900 to 0.927 while the lips closed on 52 instead of 51 of 3290 frames away from any m/b/p
+# (0.5: 0.936 and 62; 0.3: 0.964 and 85). The synthetic test speakers' L2 lip did not change (2.4695 mm).
+HEARD_BILABIAL_P = 0.7
+
+
+def heard_bilabials(phone_probs: np.ndarray, phone_names, fps: int,
+                    threshold: float = HEARD_BILABIAL_P) -> tuple[list[str], np.ndarray]:
+    """Runs of frames where the phone head hears a bilabial (P(M)+P(B)+P(P) >= threshold), as M segments."""
+    names = list(phone_names)
+    cols = [names.index(p) for p in sorted(BILABIALS) if p in names]
+    if phone_probs is None or not cols:
+        return [], np.zeros((0, 2))
+    on = np.r_[False, phone_probs[:, cols].sum(axis=1) >= threshold, False]
+    edges = np.flatnonzero(on[1:] != on[:-1])              # starts and ends, alternating
+    starts, ends = edges[0::2], edges[1::2]
+    return ["M"] * len(starts), np.stack([starts / fps, ends / fps], axis=1).astype(np.float64).reshape(-1, 2)
+
+
+def close_heard_bilabials(anim: Animation, lip_vertices: np.ndarray,
+                          threshold: float = HEARD_BILABIAL_P) -> Animation:
+    """`anim` with its lips closed (in the profile's own basis, like a transcript's) at the bilabials its audio
+    model heard but its motion left open; the same object when there is nothing to close."""
+    phones, times = heard_bilabials(anim.phone_probs, anim.phone_names, anim.fps, threshold)
+    if not phones:
+        return anim
+    out = close_bilabials(anim, phones, times, lip_vertices)
+    out.info["heard_bilabial_frames"] = out.info.pop("guided_frames")
     return out

@@ -208,15 +208,32 @@ class AnimationStream:
         c1 = max(f1, min(c1, int(math.floor((s0 + n_src - 1 - self.offset) / self.ratio)) + 1))
         pos = (np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset))
         rel = np.clip(pos - np.float32(s0), 0.0, float(n_src - 1)).astype(np.float32)
-        feats = an.encoder.run(None, {"whisper": whisper, "positions": rel})[0][0][f0 - c0:f1 - c0]
+        outs = an.encoder.run(None, {"whisper": whisper, "positions": rel})
+        feats = outs[0][0][f0 - c0:f1 - c0]
         vis, self._prev, k, v = an.decoder.run(None, {
             "audio": np.ascontiguousarray(feats[None, :, :an.d], np.float32), "prev": self._prev,
             "k_cache": self._k, "v_cache": self._v, "start": np.array(f0, np.int64)})
         self._k, self._v = an._trim(k, v)
         coef, verts = self.motion.session.run(None, {"visemes": np.ascontiguousarray(vis)})
+        coef, verts = coef[0], verts[0]
+        if an.close_heard_bilabials and len(outs) > 1:
+            coef, verts = self._close_heard_bilabials(coef, verts, outs[1][0][f0 - c0:f1 - c0])
         self.next_frame = f1
         self._forget_before(max(0, self._source_end(f1 + cfg.block_frames) - self.window_source))
-        return FrameBlock(f0, coef[0], verts[0], int(needed))
+        return FrameBlock(f0, coef, verts, int(needed))
+
+    def _close_heard_bilabials(self, coef: np.ndarray, verts: np.ndarray, probs: np.ndarray):
+        """The offline runtime's closure of heard bilabials (runtime/guide.py), within this block: a bilabial
+        heard across a block edge is judged on each side's frames alone, so it can differ there."""
+        from .animation import Animation
+        from .guide import close_heard_bilabials
+        an, m = self.animator, self.motion
+        topo = an.topology
+        block = Animation(vertices=verts, weights=coef, basis=m.basis, base=m.base, template=m.template,
+                          faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=an.fps, phone_probs=probs,
+                          phone_names=tuple(an.meta.get("phones", ())))
+        block = close_heard_bilabials(block, topo.lip_vertices)
+        return block.weights, block.vertices
 
     def _forget_before(self, s0: int) -> None:
         """Drop mel frames and audio no later window needs (windows only move right)."""

@@ -64,8 +64,9 @@ def test_shipped_model_floors_on_real_speech():
     assert d["contrast"] <= FLOORS["contrast"], d
 
 
-# The shipped model measures 0.900 / 1.000 / 0.020 (benchmarks/results/real_speech.md); floors a little under.
-FLOORS = {"closure_recall": 0.87, "open_vowel_rate": 0.95, "contrast": 0.06}
+# The shipped model measures 0.927 / 1.000 / 0.019 (benchmarks/results/real_speech.md; 0.900 before the heard
+# bilabials were closed, runtime/guide.py); floors a little under.
+FLOORS = {"closure_recall": 0.90, "open_vowel_rate": 0.95, "contrast": 0.06}
 # With the correct transcript it measures 1.000 / 1.000 (docs/transcripts.md).
 TEXT_FLOORS = {"closure_recall": 0.97, "open_vowel_rate": 0.95}
 

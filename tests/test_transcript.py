@@ -16,7 +16,7 @@ from imitator.assets import default_model_dir
 from imitator.face.topology import lip_distance
 from imitator.runtime.animator import Animator
 from imitator.runtime.audio import decode_audio
-from imitator.runtime.guide import bilabial_weights, close_bilabials
+from imitator.runtime.guide import bilabial_weights, close_bilabials, close_heard_bilabials, heard_bilabials
 from imitator.runtime.text_alignment import (MAX_MISMATCH, MIN_FIT, MIN_SPEECH_FIT, TranscriptAligner, TranscriptError,
                                              animate_with_text, edit_distance, letter_to_sound, phones_document,
                                              transcript_words, viseme_mismatch)
@@ -110,6 +110,59 @@ def test_closure_constraint_uses_the_profiles_own_basis():
     assert np.allclose(d[closed], template[0] - template[1], atol=1e-6)
     assert np.array_equal(g.weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)],
                           weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)])
+
+
+
+def _random_animation(T=12, V=12, K=6, seed=0, phone_probs=None, phone_names=()):
+    from imitator.runtime.animation import Animation
+    rng = np.random.default_rng(seed)
+    template = rng.normal(0, 0.01, (V, 3)).astype(np.float32)
+    template[1] = template[0] + [0, -0.0002, 0]
+    basis = rng.normal(0, 0.002, (K, V, 3)).astype(np.float32)
+    weights = rng.normal(0, 1, (T, K)).astype(np.float32)
+    return Animation(vertices=(template + np.einsum("tk,kvc->tvc", weights, basis)).astype(np.float32),
+                     weights=weights, basis=basis, base=template.copy(), template=template,
+                     faces=np.zeros((0, 3), np.int32), inner_lip_pair=np.array([0, 1], np.int32),
+                     phone_probs=phone_probs, phone_names=phone_names)
+
+
+def test_heard_bilabials_are_runs_of_confident_frames():
+    names = ("sil", "AA", "B", "M", "P")
+    probs = np.zeros((10, 5), np.float32)
+    probs[:, 1] = 1.0
+    probs[3:6] = [0, 0.2, 0.3, 0.3, 0.2]          # M+B+P = 0.8: heard
+    probs[8] = [0, 0.4, 0.2, 0.2, 0.2]            # 0.6: below HEARD_BILABIAL_P
+    phones, times = heard_bilabials(probs, names, 30)
+    assert phones == ["M"] and np.allclose(times, [[3 / 30, 6 / 30]])
+    assert heard_bilabials(probs, ("sil", "AA", "X", "Y", "Z"), 30)[0] == []      # a head without bilabials
+
+
+def test_close_heard_bilabials_closes_only_what_the_phone_head_hears():
+    names = ("sil", "AA", "M")
+    probs = np.zeros((12, 3), np.float32)
+    probs[:, 1] = 1.0
+    probs[4:8] = [0, 0, 1]
+    a = _random_animation(phone_probs=probs, phone_names=names)
+    g = close_heard_bilabials(a, np.arange(4))
+    core = bilabial_weights(["M"], np.array([[4 / 30, 8 / 30]]), 12, 30) >= 1.0
+    d = g.vertices[:, 0] - g.vertices[:, 1]
+    assert core.any() and np.allclose(d[core], a.template[0] - a.template[1], atol=1e-6)
+    assert np.array_equal(g.weights[~core], a.weights[~core]) and np.array_equal(g.vertices[~core], a.vertices[~core])
+    assert np.allclose(g.vertices, g.reconstruct(), atol=1e-6)
+    assert g.info["heard_bilabial_frames"] == int(core.sum())
+    plain = _random_animation()                                          # no phone head: untouched
+    assert close_heard_bilabials(plain, np.arange(4)) is plain
+
+
+def test_the_runtime_closes_heard_bilabials_unless_asked_for_the_raw_output(animator):
+    from imitator.runtime.animator import Animator
+    audio, _ = clip("common_voice_en_19691296")     # its raw motion leaves 2 heard-bilabial frames open
+    raw = Animator(animator.model_dir, close_heard_bilabials=False).animate(audio)
+    got = animator.animate(audio)
+    assert animator.close_heard_bilabials
+    want = close_heard_bilabials(raw, animator.topology.lip_vertices)
+    assert want.info["heard_bilabial_frames"] >= 1 and not np.array_equal(want.weights, raw.weights)
+    assert np.array_equal(got.weights, want.weights) and np.allclose(got.vertices, want.vertices, atol=1e-6)
 
 
 # ---------------------------------------------------------------- through the service
