@@ -130,6 +130,15 @@ def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
                 except OSError:
                     break
             took = time.perf_counter() - t0
+            sock.settimeout(2.0)
+            while head and b"in all" not in head:       # the body can come in a later segment than the head
+                try:
+                    more = sock.recv(65536)
+                except OSError:
+                    break
+                if not more:
+                    break
+                head += more
         assert head.startswith(b"HTTP/1.1 408"), head[:300]
         assert b"in all" in head and 2.0 < took < 6.0, (took, head[-300:])
         # headers sent a byte at a time: the connection is closed after header_timeout_s
