@@ -52,9 +52,10 @@ test: setup
 	bash .ci/services
 	$(BIN)/python -m pytest -q -x tests
 
-# The edit loop (< 90 s): everything but the tests marked slow, browser or tts (tests/conftest.py).
+# The edit loop (< 90 s): everything but the tests marked slow, browser or tts (tests/conftest.py), on both
+# cores (pytest-xdist; a file's tests stay in one worker, so module fixtures are built once).
 test-fast: setup
-	$(BIN)/python -m pytest -q -x -m "not slow and not browser and not tts" tests
+	$(BIN)/python -m pytest -q -x -n 2 --dist loadfile -m "not slow and not browser and not tts" tests
 
 bench: setup
 	$(BIN)/imitator bench

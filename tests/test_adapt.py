@@ -96,6 +96,7 @@ def test_bad_topology_is_rejected(run, tmp_path):
                       tmp_path / "bad")
 
 
+@pytest.mark.slow
 def test_cli_adapt(run, tmp_path):
     from typer.testing import CliRunner
 

@@ -123,6 +123,7 @@ def _loss(model, corpus):
 
 
 @pytest.mark.parametrize("kind", ["faceformer", "voca"])
+@pytest.mark.slow
 def test_training_reduces_loss_writes_run_and_loads(kind, corpus, tmp_path):
     # zero-init output = the template, already a good fit of the fake corpus's ~1 mm motion; the first
     # Adam steps overshoot (the output layer is in metres), so the test checks the descent after that
@@ -154,6 +155,7 @@ def test_training_reduces_loss_writes_run_and_loads(kind, corpus, tmp_path):
     assert ev["n_val"] == 3 and all(0 <= k < 3 for k in ev["val_styles"])
 
 
+@pytest.mark.slow
 def test_cli_train_baseline_and_evaluate_row(corpus, tmp_path):
     from typer.testing import CliRunner
 

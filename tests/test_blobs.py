@@ -68,7 +68,9 @@ def s3_store(endpoint, bucket, cache: Path, prefix="imitator/test", **kw):
     return S3BlobStore(bucket, prefix, cache_dir=cache, endpoint_url=endpoint, region=REGION, **kw)
 
 
-@pytest.fixture(params=["shared-dir", "s3"])
+# The S3 half of the contract is slow-marked (a boto3 client per store costs ~0.5 s): make test runs it,
+# make test-fast runs the shared-directory half and the S3 fault tests.
+@pytest.fixture(params=["shared-dir", pytest.param("s3", marks=pytest.mark.slow)])
 def backend(request, tmp_path):
     """(store, another_host): two stores on the same backing."""
     if request.param == "shared-dir":
@@ -379,6 +381,7 @@ def test_service_answers_503_when_the_bucket_is_missing(aws_env, s3_endpoint, tm
         assert c.get("/healthz").status_code == 200
 
 
+@pytest.mark.slow
 def test_enrolment_and_animation_through_s3(aws_env, s3_endpoint, tmp_path):
     """The embedded service on S3: the upload goes to the bucket, the worker subprocess reads it from there and
     publishes the version there, the API animates with that version and streams the animation from the bucket;

@@ -62,6 +62,7 @@ def test_dynamic_lengths(model_dir):
         assert f.run(None, {"audio": np.zeros((1, S), np.float32)})[0].shape[2] == S // 160 + 1
 
 
+@pytest.mark.slow
 def test_real_training_run_and_adapted_profile(tmp_path):
     """A (tiny) real model/train.py run and a real model/adapt.py profile export and run in the runtime."""
     from typer.testing import CliRunner

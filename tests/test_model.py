@@ -159,6 +159,7 @@ def test_mel_encoder_shapes_padding_and_onnx_export(tmp_path):
         assert got.shape == ref.shape and np.abs(got - ref).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_wav2vec2_encoder_from_tiny_local_config(tmp_path):
     from transformers import Wav2Vec2Config, Wav2Vec2Model
     torch.manual_seed(0)

@@ -150,6 +150,7 @@ def test_rolling_cache_is_continuous(exported):
     assert jumps[at].max() <= np.percentile(jumps[~at], 99)
 
 
+@pytest.mark.slow
 def test_300s_audio_runs_in_bounded_windows(animator):
     audio = speechlike(300.0, seed=4)
     seen = []

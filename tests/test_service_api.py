@@ -427,6 +427,7 @@ def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatc
         assert_problem(enrol(c, pid), 503, "enrolment-unavailable")
 
 
+@pytest.mark.slow
 def test_service_never_imports_torch(tmp_path):
     """The API process (app, routes, runtime, a real animation when the runtime is installed) has no torch."""
     from support.service import runtime_available, tiny_model

@@ -37,6 +37,7 @@ def animate(c, audio, **data):
     return c.post("/v1/animations", files={"audio": ("speech.wav", audio)}, data=data, headers=auth())
 
 
+@pytest.mark.slow
 def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
     run_dir, model_dir = tiny
     s = settings_for(tmp_path, model_dir, run_dir=run_dir, adapt_config=TINY_ADAPT_CONFIG)

@@ -28,6 +28,7 @@ def _check(case, response, failures):
         failures.append(f"{case.method} {case.formatted_path} -> {code} without problem+json")
 
 
+@pytest.mark.slow
 def test_api_never_5xx(tmp_path):
     # the real (tiny) exported model when the runtime is installed, so animations really run
     if runtime_available():

@@ -40,6 +40,7 @@ def stream_all(animator, audio, sizes, config=StreamConfig()):
     return blocks, st
 
 
+@pytest.mark.slow
 def test_chunk_size_does_not_change_the_frames(animator, clips):
     audio = clips[3].audio
     ref, st = stream_all(animator, audio, [160])                          # 10 ms chunks
@@ -62,6 +63,7 @@ def test_chunk_size_does_not_change_the_frames(animator, clips):
         assert last_t + la <= b.audio_samples / 16000 <= last_t + la + 0.05
 
 
+@pytest.mark.slow
 def test_stream_state_is_bounded(animator):
     rng = np.random.default_rng(1)
     st = AnimationStream(animator, None, StreamConfig(block_frames=15))    # big blocks: a quick 90 s

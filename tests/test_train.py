@@ -77,6 +77,7 @@ def test_training_reduces_loss_and_writes_run(corpus, tmp_path):
     assert last["train_config"]["lr"] == 2e-3 and "state" in last["optimizer"]
 
 
+@pytest.mark.slow
 def test_time_budget_stops_training(corpus, tmp_path):
     train(corpus, tmp_path / "run", TrainConfig(epochs=1000, minutes=0.05, threads=1), ModelConfig(**SMALL),
           progress=False, log=lambda *a: None)
@@ -99,6 +100,7 @@ def test_evaluate_picks_best_training_style(corpus, tmp_path):
         assert ev["val_recon"] <= evaluate(m, data.examples["val"], own_style=True)["val_recon"] + 1e-6
 
 
+@pytest.mark.slow
 def test_cli_train(corpus, tmp_path):
     from typer.testing import CliRunner
 

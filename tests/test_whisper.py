@@ -117,6 +117,7 @@ def test_runtime_matches_torch(whisper_model):
     assert np.abs(got.phone_probs - ref_p).max() < 1e-4
 
 
+@pytest.mark.slow
 def test_long_audio_runs_in_windows_within_whispers_30s(whisper_model):
     from imitator.runtime.animator import Animator
     _, model_dir, _ = whisper_model
