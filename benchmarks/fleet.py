@@ -146,8 +146,9 @@ def markdown(res: dict) -> str:
         "",
         f"{e['one_worker']['jobs']} enrolments on fresh profiles submitted at once. The workers run a stand-in for the "
         f"adaptation ({res['settings']['stand_in_adaptation_cpu_s']} s of CPU time in the worker's child, then the "
-        "generic decoder published through the real publish / version swap), because the real adaptation takes "
-        "minutes of torch per job: this measures the queue, leases, child processes and cores.",
+        "generic decoder published through the real publish / version swap), because the real adaptation (10-25 s "
+        "of torch per job on these cores, benchmarks/results/enrol.md) would dominate the run: this "
+        "measures the queue, leases, child processes and cores, not the adaptation.",
         "",
         "| workers | succeeded | jobs/min | submit-to-end p50 s | p99 s |",
         "|---|---|---|---|---|",
