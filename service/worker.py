@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 import traceback
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -52,14 +53,64 @@ class Stopped(BaseException):
 PR_SET_PDEATHSIG = 1   # linux/prctl.h
 
 
-def stop_with_parent(parent_pid: int) -> None:
-    """Turn SIGTERM into Stopped (so the finally blocks delete the user's inputs and the staging directory),
-    and get SIGTERM when the server process parent_pid dies: from the kernel on Linux, else from a watcher."""
-    def on_term(signum, frame):
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # one clean-up, not cut short by a second SIGTERM
+class StopSignal:
+    """SIGTERM as Stopped, raised in the main thread wherever it is, except inside a store or blob call (``guard``):
+    a query cut off half-way leaves the driver's connection broken, and the error that then surfaces (psycopg's
+    ProgrammingError, seen in CI when a fleet worker was killed) would be taken for the job's own failure and fail a
+    job another worker was about to take over. Such a call finishes first; Stopped is raised as it returns."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._depth = 0
+        self._pending = False
+
+    def install(self) -> None:
+        signal.signal(signal.SIGTERM, self._on_term)
+
+    def _on_term(self, signum, frame) -> None:
+        if self.requested:          # one clean-up, not cut short by a second SIGTERM
+            return
+        self.requested = True
+        if self._depth:
+            self._pending = True
+            return
         raise Stopped()
 
-    signal.signal(signal.SIGTERM, on_term)
+    @contextmanager
+    def shielded(self):
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+        if self._pending and not self._depth:
+            self._pending = False
+            raise Stopped()
+
+    def guard(self, target):
+        """target (a store, a blob store) with every method call shielded."""
+        return _Shielded(target, self)
+
+
+class _Shielded:
+    def __init__(self, target, stop: StopSignal) -> None:
+        self._target, self._stop = target, stop
+
+    def __getattr__(self, name):
+        attr = getattr(self._target, name)
+        if not callable(attr):
+            return attr
+
+        def call(*args, **kwargs):
+            with self._stop.shielded():
+                return attr(*args, **kwargs)
+        return call
+
+
+def stop_with_parent(parent_pid: int, stop: StopSignal) -> None:
+    """Turn SIGTERM into Stopped (so the finally blocks delete the user's inputs and the staging directory),
+    and get SIGTERM when the server process parent_pid dies: from the kernel on Linux, else from a watcher."""
+    stop.install()
     if sys.platform.startswith("linux"):
         # Strictly the *thread* that started us: the dispatcher's, which lives as long as the dispatcher.
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -180,13 +231,15 @@ def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray) ->
 
 
 def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str,
-            adapt_config: dict | None = None, lease_owner: str | None = None, attempt: int = 1) -> int:
+            adapt_config: dict | None = None, lease_owner: str | None = None, attempt: int = 1,
+            stop: StopSignal | None = None) -> int:
     """lease_owner: fleet mode (service/fleet_worker.py started us for that worker's claim, attempt `attempt`).
     Then a stop keeps the job's inputs (the job may be claimed again, by any worker) and every write to the job
-    is conditional on still holding it."""
+    is conditional on still holding it. stop: the installed SIGTERM handler (stop_with_parent), if any."""
+    stop = stop or StopSignal()
     # the server's database: its IMITATOR_DATABASE_URL (the dispatcher sets it for us), else its SQLite file
-    store = open_store(os.environ.get("IMITATOR_DATABASE_URL"), Path(data_dir) / "imitator.sqlite3")
-    blobs = open_blob_store(Path(data_dir), BlobConfig.from_env())   # the server's store (blobs.blob_env)
+    store = stop.guard(open_store(os.environ.get("IMITATOR_DATABASE_URL"), Path(data_dir) / "imitator.sqlite3"))
+    blobs = stop.guard(open_blob_store(Path(data_dir), BlobConfig.from_env()))   # the server's (blobs.blob_env)
     job = store.get_job(job_id)
     if job is None or job.status != "running" or (lease_owner is not None and job.lease_owner != lease_owner):
         log.error("job %s is not running (%s) for us; nothing to do", job_id, job and job.status)
@@ -249,27 +302,34 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
     except Stopped:
         log.info("job %s: worker stopped (SIGTERM)", job_id)
         return 128 + signal.SIGTERM
-    except UserFacingError as e:
-        fail(str(e))
-        return 0
-    except VideoProblem as e:
-        from .video_enrolment import encode_job_problem
-        fail(encode_job_problem(e.code, e.title, str(e)))
-        return 0
-    except (ValueError, RuntimeError) as e:
-        traceback.print_exc()
-        fail(f"enrolment failed: {e}"[:500])
-        return 0
     except BaseException as e:
-        traceback.print_exc()
-        fail(f"enrolment failed with an internal error ({type(e).__name__}); see the server log")
-        return 1
+        if stop.requested:   # whatever the stop broke on its way out is not the job's failure: the stopper records it
+            log.info("job %s: worker stopped (SIGTERM; then %s)", job_id, type(e).__name__)
+            return 128 + signal.SIGTERM
+        return _fail_for(e, fail)
     finally:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
         if lease_owner is None:
             blobs.delete(f"jobs/{job_id}")  # the user's clip and speech are not kept after the job
         # fleet mode: the worker that started us deletes them once the job has ended (a stopped attempt needs them)
+
+
+def _fail_for(e: BaseException, fail: Callable[[str], object]) -> int:
+    """Record why the job failed: the message a user can act on where there is one."""
+    if isinstance(e, UserFacingError):
+        fail(str(e))
+        return 0
+    if isinstance(e, VideoProblem):
+        from .video_enrolment import encode_job_problem
+        fail(encode_job_problem(e.code, e.title, str(e)))
+        return 0
+    traceback.print_exc()
+    if isinstance(e, (ValueError, RuntimeError)):
+        fail(f"enrolment failed: {e}"[:500])
+        return 0
+    fail(f"enrolment failed with an internal error ({type(e).__name__}); see the server log")
+    return 1
 
 
 def _prune_versions(blobs: BlobStore, profile_id: str, keep: set) -> None:
@@ -291,10 +351,11 @@ def main(argv=None) -> int:
     ap.add_argument("--attempt", type=int, default=1, help="fleet mode: which claim of the job this is")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker %(levelname)s %(message)s")
+    stop = StopSignal()
     if a.parent_pid is not None:
-        stop_with_parent(a.parent_pid)
+        stop_with_parent(a.parent_pid, stop)
     return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config),
-                   lease_owner=a.lease_owner, attempt=a.attempt)
+                   lease_owner=a.lease_owner, attempt=a.attempt, stop=stop)
 
 
 if __name__ == "__main__":

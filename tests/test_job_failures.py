@@ -140,6 +140,40 @@ def test_store_failure_right_after_a_claim_fails_the_orphaned_job(tmp_path, monk
         assert enrol(c, pid).status_code == 202
 
 
+class _SignalsItself:
+    """Stands in for a store whose call is under way when SIGTERM arrives."""
+    def __init__(self):
+        self.calls_finished = 0
+
+    def update(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)            # the handler runs in here
+        self.calls_finished += 1
+        return True
+
+
+def test_a_stop_waits_for_the_store_call_it_lands_in_and_is_raised_after():
+    from imitator.service.worker import StopSignal, Stopped
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        stop = StopSignal()
+        stop.install()
+        target = _SignalsItself()
+        with pytest.raises(Stopped):
+            stop.guard(target).update()
+        assert target.calls_finished == 1 and stop.requested   # the call ran to its end, then the stop came
+        # outside a store call the stop is immediate, and a second SIGTERM does not cut the clean-up short
+        stop = StopSignal()
+        stop.install()
+        with pytest.raises(Stopped):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def test_worker_that_cannot_start_fails_its_job(tmp_path):
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:crash_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:

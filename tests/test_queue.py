@@ -45,6 +45,22 @@ def slow_first_attempt_pipeline(run_dir, model_dir, clips, out_dir, progress, **
     copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress)
 
 
+def broken_by_the_stop_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
+    """Attempt 1 turns the stop into an unrelated error on its way out, as a library cut off half-way may: that
+    error is not the job's failure (the job is another worker's to finish)."""
+    marker = Path(run_dir) / "first_attempt.pid"
+    if not marker.exists():
+        marker.write_text(str(os.getpid()))
+        try:
+            for _ in range(600):
+                progress("adapting: stage1", 0.2)
+                time.sleep(0.1)
+        except BaseException as e:
+            raise RuntimeError("connection left in a bad state") from e
+    from support.service import copy_generic_pipeline
+    copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress)
+
+
 def three_second_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
     for _ in range(30):
         progress("adapting: stage1", 0.3)
@@ -282,6 +298,42 @@ def test_a_job_whose_workers_keep_vanishing_fails_with_the_reason(store):
     assert store.create_enrolment_job("alice", pid, "again", "k") is not None    # the profile is not blocked
 
 
+def test_a_sigterm_never_lands_inside_a_store_call(store):
+    """The enrolment child reports progress to the store many times a second, so its worker's death (SIGTERM, by
+    PR_SET_PDEATHSIG) often arrives mid-query. Raised there, the stop left psycopg's connection half-way and surfaced
+    as "ProgrammingError: can't change 'autocommit' now", which failed a job another worker was about to take over
+    (seen in CI). With StopSignal's guard every one of these stops arrives as Stopped, after the call, and the store
+    keeps working. Real signals at random moments against the real PostgreSQL store."""
+    import random
+    import threading
+    from imitator.service.worker import StopSignal, Stopped
+    _, job_id = queued_job(store)
+    store.claim_job(job_id, "w1", 600, 2)
+    previous = signal.getsignal(signal.SIGTERM)
+    rng, outcomes = random.Random(0), []
+    try:
+        for _ in range(120):
+            stop = StopSignal()
+            stop.install()
+            guarded = stop.guard(store)
+            timer = threading.Timer(rng.uniform(0.001, 0.02), os.kill, (os.getpid(), signal.SIGTERM))
+            timer.start()
+            try:
+                while True:
+                    guarded.update_job_progress(job_id, "adapting: stage1", 0.2)
+            except Stopped:
+                outcomes.append("Stopped")
+            except BaseException as e:
+                outcomes.append(f"{type(e).__name__}: {e}")
+            finally:
+                timer.join()
+            assert store.update_job_progress(job_id, "adapting: stage1", 0.2)   # the connection pool is sound
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert set(outcomes) == {"Stopped"}, sorted(set(outcomes))
+    assert store.get_job(job_id).status == "running"
+
+
 def test_a_stopping_worker_hands_its_job_back(store):
     _, job_id = queued_job(store)
     store.claim_job(job_id, "w1", 30, 3)
@@ -344,8 +396,10 @@ def test_an_enrolment_through_the_server_runs_on_an_imitator_worker(tmp_path, pg
 
 
 @pytest.mark.slow
-def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_path, pg_url, queue_name, workers):
-    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline="test_queue:slow_first_attempt_pipeline")
+@pytest.mark.parametrize("pipeline", ["slow_first_attempt_pipeline", "broken_by_the_stop_pipeline"])
+def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_path, pg_url, queue_name, workers,
+                                                                           pipeline):
+    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline=f"test_queue:{pipeline}")
     w = workers(s)
     first = w.start()
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
