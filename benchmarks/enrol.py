@@ -185,6 +185,25 @@ def _video_of(spk: Speaker, clip: Utt) -> bytes:
     return data
 
 
+def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[Path]) -> dict:
+    """The tracked motion itself against the true motion (L2 lip, lip-sync; each on its own neutral): the worker's
+    tracking (service.worker.track_video_clip) run here on the same video. A profile learned from the video can at
+    best reproduce what the tracker saw, so this is the floor under the video profile's error."""
+    from imitator.face import mediapipe_mesh as mm
+    from imitator.face.metrics import l2_lip_mm, lipsync_mm
+    from imitator.service.worker import track_video_clip
+    lip = mm.lip_contour_vertices()
+    with tempfile.TemporaryDirectory(prefix="imitator-bench-track-") as tmp:
+        path = Path(tmp) / "clip.mp4"
+        path.write_bytes(video)
+        verts, _, tpl = track_video_clip(path, Path(model_dir or ROOT / "assets" / "default_model" / "export"),
+                                         lambda stage, frac: None)
+    n = min(len(verts), len(joined.vertices))
+    tracked = verts[:n] - tpl[None] + spk.template[None]
+    truth = joined.vertices[:n]                      # the motion on the speaker's own (shown) neutral
+    return {"l2_lip_mm": float(l2_lip_mm(tracked, truth, lip)), "lipsync_mm": float(lipsync_mm(tracked, truth, lip))}
+
+
 def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
     from imitator.face import mediapipe_mesh as mm
     from imitator.face.lip_phones import score_clip, summarise
@@ -263,7 +282,9 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
                                "references": (enr["result"] or {}).get("n_clips"),
                                "gain": (enr["result"] or {}).get("gain"),
                                "template_sealing": (enr["result"] or {}).get("template_sealing"),
-                               "ratio_to_mesh": sc["l2_lip_mm"] / row["joined"]["l2_lip_mm"]})
+                               "ratio_to_mesh": sc["l2_lip_mm"] / row["joined"]["l2_lip_mm"],
+                               "tracking_floor": tracking_floor(spk, vid, joined_utt, model_dir)})
+                    sc["tracking_floor"]["ratio_to_mesh"] = sc["tracking_floor"]["l2_lip_mm"] / row["joined"]["l2_lip_mm"]
                     row["video"] = sc
                     log(f"{spk.id} video: {sc['l2_lip_mm']:.3f} mm ({sc['l2_lip_cut']:+.0%}, {sc['ratio_to_mesh']:.2f}x "
                         f"the mesh profile), closure {sc['closure_recall']:.2f}, ready {sc['upload_to_ready_s']} s")
@@ -290,6 +311,12 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
     if video:
         summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])
                                                        / np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
+        if all("tracking_floor" in r["video"] for r in rows):
+            summary["video"]["tracking_floor_mean_l2_lip_mm"] = float(np.mean([r["video"]["tracking_floor"]["l2_lip_mm"]
+                                                                               for r in rows]))
+            summary["video"]["tracking_floor_mean_ratio_to_mesh"] = float(
+                np.mean([r["video"]["tracking_floor"]["l2_lip_mm"] for r in rows])
+                / np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
     result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
               "rows": rows, "summary": summary, "targets": TARGETS,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -326,15 +353,27 @@ def markdown(r: dict) -> str:
     if any("video" in row for row in r["rows"]):
         lines += ["", "Video enrolment: the joined reference clip rendered as a talking video (the real astronaut photo "
                   "warped by the speaker's motion; tests/support/video_fixture.py), tracked by the service's worker:", "",
-                  "| speaker | L2 lip mm (cut) | lip-sync mm (cut) | ratio to the mesh profile | closure recall | "
-                  "tracked neutral inner gap before / after sealing mm | upload to ready s |", "|---|---|---|---|---|---|---|"]
+                  "| speaker | L2 lip mm (cut) | lip-sync mm (cut) | ratio to the mesh profile | tracked motion itself: "
+                  "L2 lip / lip-sync mm (ratio to the mesh profile) | closure recall | "
+                  "tracked neutral inner gap before / after sealing mm | upload to ready s |",
+                  "|---|---|---|---|---|---|---|---|"]
         for row in r["rows"]:
             v = row["video"]
             seal = (v.get("template_sealing") or [{}])[0]
+            fl = v.get("tracking_floor")
+            floor = (f"{fl['l2_lip_mm']:.3f} / {fl['lipsync_mm']:.3f} ({fl['ratio_to_mesh']:.2f})" if fl else "-")
             lines.append(f"| {row['speaker']} | {v['l2_lip_mm']:.3f} ({v['l2_lip_cut']:+.0%}) | {v['lipsync_mm']:.3f} "
-                         f"({v['lipsync_cut']:+.0%}) | {v['ratio_to_mesh']:.2f} | {v['closure_recall']:.2f} | "
+                         f"({v['lipsync_cut']:+.0%}) | {v['ratio_to_mesh']:.2f} | {floor} | {v['closure_recall']:.2f} | "
                          f"{seal.get('inner_gap_mm_before', float('nan')):.2f} / {seal.get('inner_gap_mm_after', float('nan')):.2f} | "
                          f"{v['upload_to_ready_s']} |")
+        sv = r["summary"].get("video", {})
+        if "tracking_floor_mean_l2_lip_mm" in sv:
+            lines += ["", f"The tracked motion is what a video profile learns from: its own error against the true motion "
+                      f"(mean {sv['tracking_floor_mean_l2_lip_mm']:.3f} mm L2 lip, "
+                      f"{sv['tracking_floor_mean_ratio_to_mesh']:.2f}x the mesh profile's) is the floor under the video "
+                      f"profile's (mean ratio {sv['mean_ratio_to_mesh']:.2f}x). The 1.25x target needs a tracker whose lip "
+                      "error is within 1.25x of the mesh profile's; adaptation cannot get below what the tracker saw, and a "
+                      "speaker whose generic style already beats the tracked motion gets a worse profile from it."]
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
               "max upload to ready s |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():

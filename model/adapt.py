@@ -25,10 +25,13 @@ reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz
 6. The gain (enrolment_gain): held-out loss of the generic start and of the profile; when adaptation did
    not lower it, the profile is the generic style and basis. See docs/enrolment.md.
 
-Learning rates: the paper uses 1e-4 for both stages over 300 epochs of batch-1 steps. We take
-300 full-batch steps per stage (the 30 s budget), where 1e-4 moves a style code of magnitude
-~0.3 by at most 0.03; the style therefore uses 1e-3 (AdaptConfig.lr_style). The basis keeps
-1e-4: its weights are metres per unit coefficient (~1e-3), so 1e-4 is already a large step.
+Learning rates and steps: the paper uses 1e-4 for both stages over 300 epochs of batch-1 steps. We
+take full-batch steps, where 1e-4 moves a style code of magnitude ~0.3 by at most 0.03 in 300 steps.
+The defaults are 60 style steps at 5e-3, then 100 style + basis steps with the basis at 2e-4 (its
+weights are metres per unit coefficient, ~1e-3), the held-out loss checked every 5 steps. Through
+bench-enrol's 8 speakers this gives the same held-out L2 lip as 300 + 300 steps at 1e-3 / 1e-4 checked
+every step (separate clips 0.674 vs 0.670 mm, video 1.903 vs 1.904) and halves upload-to-ready
+(docs/enrolment.md).
 
 Missing templates: if a clip has no neutral template, the per-vertex median over its frames is
 used (robust to the open-mouth frames, which are a minority in speech); profile.json records it.
@@ -263,12 +266,12 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             loss.backward()
             opt.step()
             last_fit = float(loss.detach())
-            with torch.no_grad():
-                h = float(loss_on(held_b, *params))
-            if h < best[0]:
-                best, since = (h, [p.detach().clone() for p in params], s + 1), 0
-            else:
-                since += 1
+            since += 1
+            if (s + 1) % cfg.holdout_every == 0 or s + 1 == steps:
+                with torch.no_grad():
+                    h = float(loss_on(held_b, *params))
+                if h < best[0]:
+                    best, since = (h, [p.detach().clone() for p in params], s + 1), 0
             if (s + 1) % 10 == 0 or s + 1 == steps:
                 progress(name, (s + 1) / steps)
             if since >= cfg.patience:

@@ -79,10 +79,13 @@ class TrainConfig(JsonConfig):
 
 @dataclass
 class AdaptConfig(JsonConfig):
-    stage1_steps: int = 300            # paper: 300 epochs for the style code ...
-    stage2_steps: int = 300            # ... and 300 more for style + motion basis
-    lr_style: float = 1e-3             # see model/adapt.py: 1e-4 barely moves a 64-d code in 300 full-batch steps
-    lr_basis: float = 1e-4             # paper's lr for the basis (weights are in metres per coefficient)
+    # The paper: 300 + 300 epochs at lr 1e-4 for both. Measured through bench-enrol's 8 speakers (docs/enrolment.md):
+    # 300 + 300 steps at 1e-3 / 1e-4 and 60 + 100 at 5e-3 / 2e-4 give the same held-out L2 lip (0.670 vs 0.674 mm
+    # for separate clips; video 1.904 vs 1.903) in under half the time.
+    stage1_steps: int = 60             # the style code ...
+    stage2_steps: int = 100            # ... then style + motion basis
+    lr_style: float = 5e-3             # see model/adapt.py: 1e-4 barely moves a 64-d code in a few hundred steps
+    lr_basis: float = 2e-4             # the basis's weights are metres per coefficient (~1e-3): still a small step
     w_mse: float = 1.0
     w_vel: float = 10.0
     w_lip: float = 5.0                 # not in the paper (0 = its loss): training's lip term on the references'
@@ -94,6 +97,8 @@ class AdaptConfig(JsonConfig):
     split_min_piece_s: float = 2.0     # shortest reference a split makes (measured: docs/enrolment.md)
     seal_template: bool = True         # the profile's neutral gets closed, relaxed lips (adapt.seal_template)
     patience: int = 60                 # early-stopping patience (steps without held-out improvement)
+    holdout_every: int = 5             # steps between held-out evaluations (early stopping, the best state): each
+                                       # costs a forward pass; every step gave the same profiles (docs/enrolment.md)
     threads: int = 1                   # measured: 26 ms per step on 1 thread, 330 ms on 2 threads when the cores are
                                        # busy (an API animating beside the worker); a small problem gains little from 2
     seed: int = 0
