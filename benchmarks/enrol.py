@@ -368,12 +368,14 @@ def markdown(r: dict) -> str:
                          f"{v['upload_to_ready_s']} |")
         sv = r["summary"].get("video", {})
         if "tracking_floor_mean_l2_lip_mm" in sv:
-            lines += ["", f"The tracked motion is what a video profile learns from: its own error against the true motion "
+            to_floor = [row["video"]["l2_lip_mm"] / row["video"]["tracking_floor"]["l2_lip_mm"] for row in r["rows"]]
+            lines += ["", f"The tracked motion is what a video profile learns from. Its own error against the true motion "
                       f"(mean {sv['tracking_floor_mean_l2_lip_mm']:.3f} mm L2 lip, "
-                      f"{sv['tracking_floor_mean_ratio_to_mesh']:.2f}x the mesh profile's) is the floor under the video "
-                      f"profile's (mean ratio {sv['mean_ratio_to_mesh']:.2f}x). The 1.25x target needs a tracker whose lip "
-                      "error is within 1.25x of the mesh profile's; adaptation cannot get below what the tracker saw, and a "
-                      "speaker whose generic style already beats the tracked motion gets a worse profile from it."]
+                      f"{sv['tracking_floor_mean_ratio_to_mesh']:.2f}x the mesh profile's) is where the video profiles land: "
+                      f"each is {min(to_floor):.2f}-{max(to_floor):.2f}x its tracked motion's error (mean ratio to the mesh "
+                      f"profile {sv['mean_ratio_to_mesh']:.2f}x), whatever the generic style's error. Adaptation reproduces "
+                      "what the tracker saw, so the 1.25x target needs a tracker whose lip error is near the mesh profile's, "
+                      "and a speaker whose generic style already beats the tracked motion gets a worse profile from it."]
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
               "max upload to ready s |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():
