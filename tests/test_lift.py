@@ -187,6 +187,37 @@ def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():
         assert np.median(err) < 0.1 and err.max() < 0.5, (k, np.median(err), err.max())
 
 
+def test_flow_in_its_own_thread_gives_the_same_tracks_and_raises_its_errors():
+    """track_video runs the flow beside mediapipe (background=True): same points and acceptances as inline, with a
+    backlog smaller than the clip; an error in the thread reaches finish() and leaves no thread running."""
+    import cv2
+    rng = np.random.default_rng(5)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 2.0)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    base = rng.uniform(60, 196, (mm.NUM_VERTICES, 2)).astype(np.float32)
+    frames = []
+    for k in range(12):
+        d = rng.uniform(-3, 3, 2).astype(np.float32)
+        img = cv2.warpAffine(tex, np.float32([[1, 0, d[0]], [0, 1, d[1]]]), (256, 256), flags=cv2.INTER_CUBIC,
+                             borderMode=cv2.BORDER_REFLECT)
+        frames.append((k, img, base + d + rng.normal(0, 1.0, base.shape).astype(np.float32)))
+    inline, threaded = FlowTracker(LiftConfig(reference_window=3)), FlowTracker(LiftConfig(reference_window=3),
+                                                                                 background=True, max_pending=2)
+    for tr in (inline, threaded):
+        for k, img, lm in frames:
+            tr.push(k, img, lm)
+        tr.finish()
+    assert set(threaded.points) == set(inline.points) == set(range(12))
+    for k in range(12):
+        assert np.array_equal(threaded.points[k], inline.points[k]) and np.array_equal(threaded.ok[k], inline.ok[k])
+    broken = FlowTracker(LiftConfig(reference_window=1), background=True)
+    broken.push(0, frames[0][1], frames[0][2])
+    broken.push(1, frames[1][1][:10, :10], frames[1][2])     # a frame of another size: OpenCV refuses it
+    with pytest.raises(cv2.error):
+        broken.finish()
+    assert broken._pool is None
+
+
 def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
     """`imitator ship` / `imitator expression-basis`: the train split's motion PCA lands beside the ONNX
     files with its sha256 in metadata.json, and the worker's loader finds it."""

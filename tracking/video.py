@@ -287,6 +287,8 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
             t2 = time.perf_counter()
             flow.finish()
             stats["flow_ms"] = stats.get("flow_ms", 0.0) + 1000 * (time.perf_counter() - t2)
+        # flow_ms: what the loop waited for the flow (all of its time when inline; with the flow in its own
+        # thread, only the waits for its backlog and its end)
         stats["decode_ms"] = 1000 * (time.perf_counter() - t_dec) - stats["track_ms"] - stats.get("flow_ms", 0.0)
         stats["size"] = size
     audio = np.concatenate(audio_chunks).astype(np.float32) if audio_chunks else np.zeros(0, np.float32)
@@ -331,9 +333,14 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     if basis is not None:
         from imitator.tracking.lift import FlowTracker, LiftConfig
         lift_config = lift_config or LiftConfig()
-        flow = FlowTracker(lift_config)
-    times, lms, nfaces, audio, stats = decode_and_track(data, progress, max_side=max_side, max_seconds=max_seconds,
-                                                        expected_duration=info.duration_s, flow=flow)
+        flow = FlowTracker(lift_config, background=True)   # beside mediapipe, on the other core
+    try:
+        times, lms, nfaces, audio, stats = decode_and_track(data, progress, max_side=max_side,
+                                                            max_seconds=max_seconds, expected_duration=info.duration_s,
+                                                            flow=flow)
+    finally:
+        if flow is not None:
+            flow.close()      # a failed decoding leaves no thread behind; after finish() this does nothing
     n = len(times)
     if n == 0:
         raise VideoError("invalid-video", "the video has no decodable frames", "Unreadable video")
