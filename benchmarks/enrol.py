@@ -307,6 +307,9 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
             "speakers_worse_than_generic": [r["speaker"] for r in rows if r[label]["l2_lip_mm"] > r["generic"]["l2_lip_mm"]],
             "min_closure_recall": float(min(r[label]["closure_recall"] for r in rows)),
             "max_upload_to_ready_s": float(max(r[label]["upload_to_ready_s"] for r in rows)),
+            # the target is for 20 s of clips: the speakers whose 4 sentences last longer are reported, not judged
+            "max_upload_to_ready_s_20s_clips": max([r[label]["upload_to_ready_s"] for r in rows
+                                                    if r.get("ref_seconds", 0) <= 20.0] or [float("nan")]),
         }
     if video:
         summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])
@@ -341,14 +344,15 @@ def markdown(r: dict) -> str:
              f"worse, closure recall >= {t['closure_recall_min']}, upload to ready <= {t['upload_to_ready_s_max']:.0f} s.", "",
              "| speaker | voice | generic L2 lip / lip-sync mm | separate clips: L2 lip (cut) / lip-sync (cut) | "
              "one joined clip: L2 lip (cut) / lip-sync (cut) | closure recall generic / separate / joined | "
-             "references after splitting | upload to ready s (separate / joined) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "clips s | references after splitting | upload to ready s (separate / joined) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
         g, s, j = row["generic"], row["separate"], row["joined"]
         lines.append(f"| {row['speaker']} | {row['voice']} | {g['l2_lip_mm']:.3f} / {g['lipsync_mm']:.3f} | "
                      f"{s['l2_lip_mm']:.3f} ({s['l2_lip_cut']:+.0%}) / {s['lipsync_mm']:.3f} ({s['lipsync_cut']:+.0%}) | "
                      f"{j['l2_lip_mm']:.3f} ({j['l2_lip_cut']:+.0%}) / {j['lipsync_mm']:.3f} ({j['lipsync_cut']:+.0%}) | "
                      f"{g['closure_recall']:.2f} / {s['closure_recall']:.2f} / {j['closure_recall']:.2f} | "
+                     f"{row.get('ref_seconds', float('nan')):.1f} | "
                      f"{s['references']} / {j['references']} | {s['upload_to_ready_s']} / {j['upload_to_ready_s']} |")
     if any("video" in row for row in r["rows"]):
         lines += ["", "Video enrolment: the joined reference clip rendered as a talking video (the real astronaut photo "
@@ -377,11 +381,11 @@ def markdown(r: dict) -> str:
                       "what the tracker saw, so the 1.25x target needs a tracker whose lip error is near the mesh profile's, "
                       "and a speaker whose generic style already beats the tracked motion gets a worse profile from it."]
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
-              "max upload to ready s |", "|---|---|---|---|---|---|"]
+              "max upload to ready s: all / speakers with <= 20 s of clips |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():
         lines.append(f"| {label} | {s['mean_l2_lip_cut']:.1%} | {s['mean_lipsync_cut']:.1%} | "
                      f"{', '.join(s['speakers_worse_than_generic']) or 'none'} | {s['min_closure_recall']:.2f} | "
-                     f"{s['max_upload_to_ready_s']:.1f} |")
+                     f"{s['max_upload_to_ready_s']:.1f} / {s.get('max_upload_to_ready_s_20s_clips', float('nan')):.1f} |")
     lines += ["", "The cut is 1 - mean(profile) / mean(generic) over the speakers.", "",
               f"commit {r['commit']}, {r['seconds']} s"]
     return "\n".join(lines) + "\n"
