@@ -146,7 +146,7 @@ def markdown(res: dict) -> str:
         "",
         f"{e['one_worker']['jobs']} enrolments on fresh profiles submitted at once. The workers run a stand-in for the "
         f"adaptation ({res['settings']['stand_in_adaptation_cpu_s']} s of CPU time in the worker's child, then the "
-        "generic decoder published through the real publish / version swap), because the real adaptation (10-25 s "
+        "generic decoder published through the real publish / version swap), because the real adaptation (about 5-20 s "
         "of torch per job on these cores, benchmarks/results/enrol.md) would dominate the run: this "
         "measures the queue, leases, child processes and cores, not the adaptation.",
         "",
