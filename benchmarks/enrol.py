@@ -187,8 +187,8 @@ def _video_of(spk: Speaker, clip: Utt) -> bytes:
 
 def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[Path]) -> dict:
     """The tracked motion itself against the true motion (L2 lip, lip-sync; each on its own neutral): the worker's
-    tracking (service.worker.track_video_clip) run here on the same video. A profile learned from the video can at
-    best reproduce what the tracker saw, so this is the floor under the video profile's error."""
+    tracking (service.worker.track_video_clip) run again here, since the service does not return the tracked mesh.
+    A profile learned from the video reproduces what the tracker saw, so its error lands near this one."""
     from imitator.face import mediapipe_mesh as mm
     from imitator.face.metrics import l2_lip_mm, lipsync_mm
     from imitator.service.worker import track_video_clip
@@ -315,11 +315,10 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
         summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])
                                                        / np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
         if all("tracking_floor" in r["video"] for r in rows):
-            summary["video"]["tracking_floor_mean_l2_lip_mm"] = float(np.mean([r["video"]["tracking_floor"]["l2_lip_mm"]
-                                                                               for r in rows]))
-            summary["video"]["tracking_floor_mean_ratio_to_mesh"] = float(
-                np.mean([r["video"]["tracking_floor"]["l2_lip_mm"] for r in rows])
-                / np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
+            floor = float(np.mean([r["video"]["tracking_floor"]["l2_lip_mm"] for r in rows]))
+            summary["video"]["tracking_floor_mean_l2_lip_mm"] = floor
+            summary["video"]["tracking_floor_mean_ratio_to_mesh"] = floor / float(np.mean([r["joined"]["l2_lip_mm"]
+                                                                                           for r in rows]))
     result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
               "rows": rows, "summary": summary, "targets": TARGETS,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
