@@ -317,8 +317,8 @@ def test_a_sigterm_never_lands_inside_a_store_call(store):
             stop.install()
             guarded = stop.guard(store)
             timer = threading.Timer(rng.uniform(0.001, 0.02), os.kill, (os.getpid(), signal.SIGTERM))
-            timer.start()
             try:
+                timer.start()      # a loaded machine can deliver the signal before start() returns: a Stopped too
                 while True:
                     guarded.update_job_progress(job_id, "adapting: stage1", 0.2)
             except Stopped:
