@@ -41,9 +41,9 @@ from imitator.runtime.profile import Profile
 
 MODEL_FILES = ("audio_encoder.onnx", "viseme_step.onnx", "viseme_loop.onnx", "motion_decoder.onnx", "basis.npz",
                "topology.npz")
-# the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graph (then audio_encoder.onnx is
-# the adapter; Whisper's front end is numpy in the runtime)
-FRONTEND_FILES = {"logmel": ("audio_frontend.onnx",), "whisper_mel": ("whisper_encoder.onnx",)}
+# the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graphs, offline and the streaming
+# step (then audio_encoder.onnx is the adapter; Whisper's front end is numpy in the runtime)
+FRONTEND_FILES = {"logmel": ("audio_frontend.onnx",), "whisper_mel": ("whisper_encoder.onnx", "whisper_stream.onnx")}
 
 
 def model_files(frontend: str) -> tuple[str, ...]:

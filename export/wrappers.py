@@ -105,6 +105,18 @@ class WhisperFrozen(nn.Module):
         return self.whisper(mel)
 
 
+class WhisperStreamStep(nn.Module):
+    """The frozen Whisper encoder as a streaming step (WhisperEncoder.forward_cached): new frames attend to
+    the keys/values kept for earlier ones. Its own file beside whisper_encoder.onnx (same weights)."""
+
+    def __init__(self, whisper):
+        super().__init__()
+        self.whisper = whisper
+
+    def forward(self, mel, take, positions, past_k, past_v):
+        return self.whisper.forward_cached(mel, take, positions, past_k, past_v)
+
+
 class WhisperAdapterBody(nn.Module):
     """The trainable adapter: Whisper features (1,N,384), positions (T,) (fractional Whisper-frame
     indices) -> features (1,T,64), phone probabilities (1,T,P); the encoder's own `adapt`, traced."""

@@ -139,6 +139,18 @@ class _Block(nn.Module):
         x = x + self.out(torch.matmul(a, v).transpose(1, 2).reshape(b, -1, d))
         return x + self.fc2(F.gelu(self.fc1(self.ffn_ln(x))))
 
+    def forward_cached(self, x: torch.Tensor, past_k: torch.Tensor, past_v: torch.Tensor):
+        """x (B,n,d) new frames; past_k/past_v (B,h,P,dh) earlier frames' keys and values at this layer ->
+        (x out, k, v of the new frames). The new frames attend to the past ones and to each other.
+        (`forward` is kept as it was, op for op, so whisper_encoder.onnx keeps its pinned bytes.)"""
+        b, t, d = x.shape
+        h, dh = self.heads, d // self.heads
+        q, k, v = self.qkv(self.attn_ln(x)).view(b, -1, 3, h, dh).permute(2, 0, 3, 1, 4)
+        keys, values = torch.cat([past_k, k], 2), torch.cat([past_v, v], 2)
+        a = torch.softmax(torch.matmul(q, keys.transpose(-1, -2)) / math.sqrt(dh), -1)
+        x = x + self.out(torch.matmul(a, values).transpose(1, 2).reshape(b, -1, d))
+        return x + self.fc2(F.gelu(self.fc1(self.ffn_ln(x)))), k, v
+
 
 class WhisperEncoder(nn.Module):
     """Whisper's audio encoder for unpadded input: mel (B,80,N), N <= 3000 -> (B, ceil(N/2), d)."""
@@ -197,3 +209,27 @@ class WhisperEncoder(nn.Module):
         for blk in self.blocks:
             x = blk(x)
         return self.ln_post(x)
+
+    def forward_cached(self, mel: torch.Tensor, take: torch.Tensor, positions: torch.Tensor,
+                       past_k: torch.Tensor, past_v: torch.Tensor):
+        """One step of the streaming encoder (runtime/streaming.py): only the new frames are computed, and
+        they attend to the keys and values that earlier steps kept for the frames before them.
+
+        mel (1,80,M): the normalised mel frames around the new frames (their convolutions' context);
+        take (n,): the new frames' indices among the ceil(M/2) convolution outputs; positions (n,): their
+        positional-table rows; past_k/past_v (P,L,h,dh): the kept frames' keys/values per layer (frames
+        first, so a runtime appends and trims them as one contiguous array).
+        -> features (1,n,d), keys and values (n,L,h,dh) of the new frames.
+
+        With nothing kept (P=0), every frame taken and positions 0..n-1, this is `forward` exactly."""
+        x = F.gelu(self.conv1(mel))
+        x = F.gelu(self.conv2(x)).transpose(1, 2)
+        x = x[:, take] + self.pos[positions]
+        ks, vs = [], []
+        for i, blk in enumerate(self.blocks):
+            pk = past_k[:, i].permute(1, 0, 2).unsqueeze(0)          # (1,h,P,dh)
+            pv = past_v[:, i].permute(1, 0, 2).unsqueeze(0)
+            x, k, v = blk.forward_cached(x, pk, pv)
+            ks.append(k[0].permute(1, 0, 2))                          # (n,h,dh)
+            vs.append(v[0].permute(1, 0, 2))
+        return self.ln_post(x), torch.stack(ks, 1), torch.stack(vs, 1)

@@ -163,6 +163,7 @@ class Animator:
                 raise FileNotFoundError(f"{d / 'whisper_encoder.onnx'} is missing: run `python -m "
                                         f"imitator.export.whisper {d}` (make setup does)")
             self.whisper = _session(d / "whisper_encoder.onnx", threads)
+        self._whisper_stream = None                 # whisper_stream.onnx, loaded by the first stream
         self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
         self.generic = self._load_motion(d)
         from imitator.face.topology import Topology
@@ -171,6 +172,18 @@ class Animator:
         self._profiles: OrderedDict[str, tuple[tuple, _Motion]] = OrderedDict()
         self._profile_cache_size = int(profile_cache_size)
         self._lock = threading.Lock()
+    def whisper_stream(self):
+        """The streaming step of the frozen Whisper encoder (runtime/whisper_stream.py), loaded on first use:
+        only streams need it."""
+        with self._lock:
+            if self._whisper_stream is None:
+                path = self.model_dir / "whisper_stream.onnx"
+                if not path.exists():          # not in git: set-up writes it beside whisper_encoder.onnx
+                    raise FileNotFoundError(f"{path} is missing: run `python -m imitator.export.whisper "
+                                            f"{self.model_dir}` (make setup does)")
+                self._whisper_stream = _session(path, self.threads)
+            return self._whisper_stream
+
     # -- motion decoders (generic + LRU of profiles) -----------------------------------------------
     def _load_motion(self, directory: Path) -> _Motion:
         directory = Path(directory)

@@ -42,9 +42,13 @@ ADAPTER_CONTEXT = 6          # motion frames of context each side for the adapte
 @dataclass(frozen=True)
 class StreamConfig:
     lookahead_ms: int = 300          # audio past a frame needed before the frame is final (the algorithmic latency)
-    left_context_ms: int = 1000      # audio before a block that the encoder still sees
     block_frames: int = 3            # frames finalised together (one encoder call); 3 = 100 ms at 30 fps
     max_seconds: float = 300.0       # longest stream
+    # "cached": the encoder keeps each layer's keys/values of the frames it has finalised and computes only
+    # new frames (runtime/whisper_stream.py); "window": it re-runs on a sliding window of audio per block
+    encoder: str = "cached"
+    cache_ms: int = 5000             # cached: how far back the kept keys/values reach (10 s measured no better)
+    left_context_ms: int = 1000      # window: audio before a block that the encoder still sees
 
     def __post_init__(self):
         if not 0 <= self.lookahead_ms <= 2000:
@@ -53,6 +57,10 @@ class StreamConfig:
             raise ValueError("left_context_ms must be within 100..20000")
         if not 1 <= self.block_frames <= 30:
             raise ValueError("block_frames must be within 1..30")
+        if self.encoder not in ("cached", "window"):
+            raise ValueError("encoder must be 'cached' or 'window'")
+        if not 5000 <= self.cache_ms <= 29000:
+            raise ValueError("cache_ms must be within 5000..29000")
 
 
 @dataclass
@@ -91,6 +99,15 @@ class AnimationStream:
         # a fixed window length (in source frames) keeps every encoder call the same shape once warm
         self.window_source = int(math.ceil((config.left_context_ms / 1000.0 + B / self.fps + self.lookahead_s)
                                            / SOURCE_HOP_S)) + 2
+        self._whisper = None
+        if config.encoder == "cached":
+            from .whisper_stream import StreamingWhisper
+            session = animator.whisper_stream()
+            _, layers, heads, head_dim = session.get_inputs()[3].shape      # past_k: (P, L, h, dh)
+            cache = int(round(config.cache_ms / 1000.0 / SOURCE_HOP_S))
+            self._whisper = StreamingWhisper(session, layers, heads, head_dim, heads * head_dim,
+                                             n_ctx=int(animator.max_source_frames or 1500), max_cache=cache,
+                                             rebase_keep=cache // 2)
         self.received = 0                                   # samples received
         self._audio = np.zeros(0, np.float32)               # samples [_audio_off, received)
         self._audio_off = 0
@@ -191,14 +208,24 @@ class AnimationStream:
 
     def _block(self, f0: int, f1: int, s_end: int, total: int | None, needed: int) -> FrameBlock:
         an, cfg = self.animator, self.config
-        # (at the clip's end s_end is clipped to the last frame; the window never reaches back past
-        # what an earlier block let go)
-        s0 = max(-(-self._mel_off // 2), s_end - self.window_source)
-        m0, m1 = 2 * s0, min(2 * s_end, self._mel_next)
-        # the floor: 8 below the loudest frame heard up to this window's end (offline: the whole clip's)
+        m1 = min(2 * s_end, self._mel_next)
+        # the floor: 8 below the loudest frame heard up to this block's audio (offline: the whole clip's)
         peak = float(self._peak[m1 - 1 - self._mel_off])
-        mel = wm.normalise(self._mel[:, m0 - self._mel_off:m1 - self._mel_off], clip_max=peak)
-        whisper = an.whisper.run(None, {"mel": np.ascontiguousarray(mel[None])})[0]
+        if self._whisper is not None:
+            # commit the encoder frames before the next block's first motion frame; the rest is lookahead
+            s_commit = int(math.floor(f1 * self.ratio + self.offset)) - 1
+            m0, m_end = self._whisper.mel_span(s_end)
+            mel = wm.normalise(self._mel[:, m0 - self._mel_off:min(m_end, self._mel_next) - self._mel_off],
+                               clip_max=peak)
+            feats, s0 = self._whisper.step(mel, s_end, s_commit)
+            whisper = feats[None]
+        else:
+            # (at the clip's end s_end is clipped to the last frame; the window never reaches back past
+            # what an earlier block let go)
+            s0 = max(-(-self._mel_off // 2), s_end - self.window_source)
+            m0 = 2 * s0
+            mel = wm.normalise(self._mel[:, m0 - self._mel_off:m1 - self._mel_off], clip_max=peak)
+            whisper = an.whisper.run(None, {"mel": np.ascontiguousarray(mel[None])})[0]
         # the adapter's frames: the block plus convolution context, within what the window covers
         n_src = whisper.shape[1]
         c0 = max(0, f0 - ADAPTER_CONTEXT)
@@ -219,7 +246,10 @@ class AnimationStream:
         if an.close_heard_bilabials and len(outs) > 1:
             coef, verts = self._close_heard_bilabials(coef, verts, outs[1][0][f0 - c0:f1 - c0])
         self.next_frame = f1
-        self._forget_before(max(0, self._source_end(f1 + cfg.block_frames) - self.window_source))
+        if self._whisper is not None:
+            self._forget_before(self._whisper.mel_needed_from() // 2)
+        else:
+            self._forget_before(max(0, self._source_end(f1 + cfg.block_frames) - self.window_source))
         return FrameBlock(f0, coef, verts, int(needed))
 
     def _close_heard_bilabials(self, coef: np.ndarray, verts: np.ndarray, probs: np.ndarray):
@@ -252,4 +282,4 @@ class AnimationStream:
     @property
     def state_bytes(self) -> int:
         return int(self._audio.nbytes + self._mel.nbytes + self._peak.nbytes + self._k.nbytes + self._v.nbytes
-                   + self._head.nbytes)
+                   + self._head.nbytes + (self._whisper.state_bytes if self._whisper is not None else 0))

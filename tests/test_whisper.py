@@ -90,6 +90,7 @@ def test_export_has_no_frontend_and_no_frozen_weights_in_the_checkpoint(whisper_
     assert not (model_dir / "audio_frontend.onnx").exists() and "audio_frontend.onnx" not in meta["files"]
     # the frozen encoder is a file of its own, identical for every model on this encoder; the adapter is small
     assert (model_dir / "whisper_encoder.onnx").stat().st_size > 30e6 > (model_dir / "audio_encoder.onnx").stat().st_size * 20
+    assert (model_dir / "whisper_stream.onnx").stat().st_size > 30e6 and "whisper_stream.onnx" in meta["files"]
     state = torch.load(run / "best.pt", weights_only=False)["model"]
     assert not any("whisper" in k or k.startswith("audio_encoder.blocks") for k in state)
     assert sum(v.numel() for k, v in state.items() if k.startswith("audio_encoder.")) < 400_000

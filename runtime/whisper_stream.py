@@ -1,0 +1,117 @@
+"""The frozen Whisper encoder, run incrementally for one stream (whisper_stream.onnx, a step of
+model.whisper.WhisperEncoder.forward_cached).
+
+Offline, every encoder frame attends to the whole clip. A stream cannot wait for the whole clip, and
+re-running the encoder on a sliding window (the other mode of runtime/streaming.py) recomputes the same
+left context for every block and still cuts the attention off one window back. Here each step computes
+only the frames that are new or still provisional and lets them attend to the keys and values *kept*
+from earlier steps, at every layer, as a decoder's KV cache does:
+
+* frames up to the block's end are *committed*: their keys/values (and outputs, for the adapter's
+  convolution context) are kept and never recomputed. They were computed hearing the block and its
+  lookahead, not the rest of the clip; that is the approximation (offline they hear everything);
+* frames in the lookahead are computed, used, and recomputed by the next step, when more audio is there;
+* the convolutions are exact on the left (the step gets the mel frames before the new ones) and, as
+  in the sliding window, zero-padded past the last frame wanted; frames keep their offline positional rows, so attention up to `max_cache` frames back is what the offline encoder sees
+  but for the staleness above.
+
+Whisper's positional table has 1500 rows (30 s). When a stream reaches it, the encoder *rebases*: the
+cache is dropped and the last `rebase_keep` frames are recomputed from row 0 (one longer step, about
+every 25 s of audio), which is why the stream keeps their mel frames.
+
+Cost per second of audio: about the frames of a second plus the lookahead's recomputation, against the
+sliding window's whole window per block (measured in docs/streaming.md).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# room past `max_cache` before the kept frames are moved to the front (a copy every SLACK committed frames)
+SLACK = 64
+
+
+class StreamingWhisper:
+    """One stream's encoder state. `step` returns the encoder outputs for source frames [first, s_end)."""
+
+    def __init__(self, session, layers: int, heads: int, head_dim: int, d: int, n_ctx: int = 1500,
+                 max_cache: int = 500, rebase_keep: int = 250, context: int = 16):
+        if not 0 < rebase_keep < n_ctx - 200 or max_cache < rebase_keep:
+            raise ValueError("need 0 < rebase_keep < n_ctx - 200 and max_cache >= rebase_keep")
+        self.session, self.n_ctx = session, int(n_ctx)
+        self.max_cache, self.rebase_keep, self.context = int(max_cache), int(rebase_keep), int(context)
+        # frames first, so the kept frames buf[lo:hi] are one contiguous input; grown as a stream lengthens
+        self._k = np.zeros((64, layers, heads, head_dim), np.float32)
+        self._v = np.zeros_like(self._k)
+        self._lo = self._hi = 0
+        self._out = np.zeros((0, d), np.float32)      # outputs of committed frames [_out_off, committed)
+        self._out_off = 0
+        self.committed = 0                            # source frames [0, committed) are final
+        self.shift = 0                                # a frame's positional row is its index - shift
+
+    def mel_needed_from(self) -> int:
+        """The first mel frame a later step may read (its convolution context, or a rebase)."""
+        return max(0, 2 * (self.committed - self.rebase_keep) - 4)
+
+    def mel_span(self, s_end: int) -> tuple[int, int]:
+        """The mel frames [a, b) that `step(..., s_end, ...)` reads: the new frames' convolution context on
+        the left; on the right, exactly the frames of [.., s_end) (never what else has arrived, so the
+        result does not depend on how the audio was chunked; b may pass the frames there are at the clip's
+        end, where offline pads too)."""
+        start = self._start(s_end)
+        return max(0, 2 * start - 4), 2 * s_end
+
+    def _start(self, s_end: int) -> int:
+        """The first frame a step computes: the first not committed, or, past the positional table, the
+        first of the frames a rebase recomputes."""
+        if s_end - self.shift > self.n_ctx:
+            return max(0, self.committed - self.rebase_keep)
+        return self.committed
+
+    def step(self, mel: np.ndarray, s_end: int, s_commit: int) -> tuple[np.ndarray, int]:
+        """mel: the normalised mel frames of `mel_span(s_end)` (fewer at the clip's end); s_end: one past
+        the last source frame wanted; s_commit: frames before it become final.
+        -> (outputs (n, d) of source frames [first, s_end), first)."""
+        s_commit = max(self.committed, min(s_commit, s_end))
+        start = self._start(s_end)
+        if start < self.committed:                    # a rebase: recompute from positional row 0
+            self.shift, self._lo, self._hi = start, 0, 0
+        m_a = max(0, 2 * start - 4)                   # even, so conv output i is source frame m_a/2 + i
+        x = np.ascontiguousarray(mel[None], np.float32)
+        take = np.arange(start - m_a // 2, s_end - m_a // 2, dtype=np.int64)
+        feats, k, v = self.session.run(None, {
+            "mel": x, "take": take, "positions": np.arange(start, s_end, dtype=np.int64) - self.shift,
+            "past_k": self._k[self._lo:self._hi], "past_v": self._v[self._lo:self._hi]})
+        feats = feats[0]
+        n = s_commit - start
+        self._keep(k[:n], v[:n])
+        # outputs: committed ones before `start` stay as they were (a rebase recomputes and replaces them)
+        kept = self._out[:max(0, start - self._out_off)]
+        out_from = self._out_off if kept.shape[0] else start
+        self._out = np.concatenate([kept, feats[:n]])
+        self._out_off = out_from
+        self.committed = s_commit
+        first = max(self._out_off, start - self.context)
+        result = np.concatenate([self._out[first - self._out_off:start - self._out_off], feats])
+        cut = max(0, self.committed - self.context - self._out_off)   # the next step's context only
+        self._out, self._out_off = self._out[cut:], self._out_off + cut
+        return result, first
+
+    def _keep(self, k: np.ndarray, v: np.ndarray) -> None:
+        n = k.shape[0]
+        if self._hi + n > self._k.shape[0]:
+            m = self._hi - self._lo
+            cap = self._k.shape[0]
+            if m + n > cap // 2 and cap < self.max_cache + SLACK:        # grow (doubling), up to a bound
+                cap = min(2 * cap + n, self.max_cache + SLACK)
+            k_buf = np.zeros((max(cap, m + n),) + self._k.shape[1:], np.float32)
+            v_buf = np.zeros_like(k_buf)
+            k_buf[:m], v_buf[:m] = self._k[self._lo:self._hi], self._v[self._lo:self._hi]   # the kept frames to the front
+            self._k, self._v, self._lo, self._hi = k_buf, v_buf, 0, m
+        self._k[self._hi:self._hi + n], self._v[self._hi:self._hi + n] = k, v
+        self._hi += n
+        self._lo = max(self._lo, self._hi - self.max_cache)
+
+    @property
+    def state_bytes(self) -> int:
+        """Bytes this stream holds (the preallocated cache, mostly)."""
+        return int(self._k.nbytes + self._v.nbytes + self._out.nbytes)
