@@ -54,6 +54,10 @@ from .animation import Animation
 from .profile import BASIS_FILE, MOTION_FILE, Profile
 
 
+class ModelFileMissing(RuntimeError):
+    """A file the model directory should hold is not there (a set-up step was skipped)."""
+
+
 def _session(path: Path, threads: int):
     import onnxruntime as ort
     so = ort.SessionOptions()
@@ -179,8 +183,8 @@ class Animator:
             if self._whisper_stream is None:
                 path = self.model_dir / "whisper_stream.onnx"
                 if not path.exists():          # not in git: set-up writes it beside whisper_encoder.onnx
-                    raise FileNotFoundError(f"{path} is missing: run `python -m imitator.export.whisper "
-                                            f"{self.model_dir}` (make setup does)")
+                    raise ModelFileMissing(f"{path} is missing: run `python -m imitator.export.whisper "
+                                           f"{self.model_dir}` (make setup does)")
                 self._whisper_stream = _session(path, self.threads)
             return self._whisper_stream
 

@@ -20,44 +20,82 @@ def solve_weights(displacements: np.ndarray, basis: np.ndarray, vertex_weights: 
                   smooth: float = 0.02, iterations: int = 60, rho: float = 1.0) -> np.ndarray:
     """displacements (T,V,3) m, basis (K,V,3) m -> weights (T,K) in [0,1]. Targets that are all zero get 0.
     `smooth` is relative to the data term's scale (the mean diagonal of B S B^T)."""
-    d = np.asarray(displacements, np.float64)
-    B = np.asarray(basis, np.float64)
-    T, K = d.shape[0], B.shape[0]
-    active = np.flatnonzero(np.abs(B).reshape(K, -1).max(1) > 0)
-    out = np.zeros((T, K), np.float32)
-    if T == 0 or active.size == 0:
+    return WeightFit(basis, vertex_weights, smooth).solve(displacements, iterations, rho)
+
+
+# Up to this many frames the DCT along time is a matrix product: a stream solves a block of 3-30 frames
+# 60 times over, where scipy's per-call overhead is most of the cost.
+DENSE_DCT_MAX = 64
+
+
+class WeightFit:
+    """The part of the solve that depends only on the targets, done once: a stream solves every block against
+    the same targets, and G, its eigenvectors and the initial least squares' inverse are the same each time."""
+
+    def __init__(self, basis: np.ndarray, vertex_weights: np.ndarray | None = None, smooth: float = 0.02):
+        B = np.asarray(basis, np.float64)
+        self.K = B.shape[0]
+        self.active = np.flatnonzero(np.abs(B).reshape(self.K, -1).max(1) > 0)
+        self.smooth = float(smooth)
+        if self.active.size == 0:
+            return
+        s = np.ones(B.shape[1]) if vertex_weights is None else np.asarray(vertex_weights, np.float64)
+        Ba = B[self.active].reshape(self.active.size, -1)                   # (k, 3V)
+        sw = np.repeat(s, 3)[None, :]
+        G = (Ba * sw) @ Ba.T                                                 # (k,k)
+        scale = float(np.mean(np.diag(G)))
+        self.G = G / scale                                                   # the data term's scale set to ~1
+        self.project = (Ba * sw).T / scale                                   # (3V,k): displacements -> H
+        self.evals, self.Q = np.linalg.eigh(self.G)
+        k = self.active.size
+        self.G_inv = np.linalg.lstsq(self.G + 1e-6 * np.eye(k), np.eye(k), rcond=None)[0]
+        self._dct: dict[int, np.ndarray] = {}
+
+    def _dct_matrix(self, T: int) -> np.ndarray:
+        """The orthonormal DCT-II along T frames as a (T,T) matrix (its inverse is its transpose)."""
+        C = self._dct.get(T)
+        if C is None:
+            n = np.arange(T)
+            C = np.cos(np.pi * (n[None, :] + 0.5) * n[:, None] / T) * np.sqrt(2.0 / T)
+            C[0] /= np.sqrt(2.0)
+            self._dct[T] = C
+        return C
+
+    def solve(self, displacements: np.ndarray, iterations: int = 60, rho: float = 1.0) -> np.ndarray:
+        d = np.asarray(displacements, np.float64)
+        T = d.shape[0]
+        out = np.zeros((T, self.K), np.float32)
+        if T == 0 or self.active.size == 0:
+            return out
+        H = d.reshape(T, -1) @ self.project                                  # (T,k)
+        Q = self.Q
+        # The linear step of ADMM solves (I_T (x) G + lam L_T (x) I_k + rho I) x = r. L_T, the path graph's
+        # Laplacian (the smoothness term), is diagonalised by the orthonormal DCT-II along time, and G by its
+        # eigenvectors Q, so the solve is: rotate by Q, DCT, divide by the eigenvalues, invert both.
+        mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)                     # L_T's eigenvalues
+        denom = self.evals[None, :] + self.smooth * mu[:, None] + rho        # (T,k)
+        if T <= DENSE_DCT_MAX:
+            C = self._dct_matrix(T)
+            inv_denom = 1.0 / denom
+
+            def solve(r: np.ndarray) -> np.ndarray:                          # r (T,k)
+                return C.T @ ((C @ (r @ Q)) * inv_denom) @ Q.T
+        else:
+            def solve(r: np.ndarray) -> np.ndarray:
+                return idct(dct(r @ Q, type=2, norm="ortho", axis=0) / denom, type=2, norm="ortho", axis=0) @ Q.T
+
+        z = np.clip(H @ self.G_inv.T, 0.0, 1.0)
+        u = np.zeros_like(z)
+        for _ in range(iterations):
+            x = solve(H + rho * (z - u))
+            z_new = np.clip(x + u, 0.0, 1.0)
+            u += x - z_new
+            done = np.max(np.abs(z_new - z)) < 1e-7
+            z = z_new
+            if done:
+                break
+        out[:, self.active] = z.astype(np.float32)
         return out
-    s = np.ones(B.shape[1]) if vertex_weights is None else np.asarray(vertex_weights, np.float64)
-    Ba = B[active].reshape(active.size, -1)                              # (k, 3V)
-    sw = np.repeat(s, 3)[None, :]
-    G = (Ba * sw) @ Ba.T                                                 # (k,k)
-    H = d.reshape(T, -1) @ (Ba * sw).T                                   # (T,k)
-    scale = float(np.mean(np.diag(G)))
-    G, H = G / scale, H / scale                                          # the data term's scale set to ~1
-    k = active.size
-    lam = float(smooth)
-    # The linear step of ADMM solves (I_T (x) G + lam L_T (x) I_k + rho I) x = r. L_T, the path graph's
-    # Laplacian (the smoothness term), is diagonalised by the orthonormal DCT-II along time, and G by its
-    # eigenvectors Q, so the solve is: rotate by Q, DCT, divide by the eigenvalues, invert both.
-    evals, Q = np.linalg.eigh(G)
-    mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)                     # L_T's eigenvalues
-    denom = evals[None, :] + lam * mu[:, None] + rho                     # (T,k)
-
-    def solve(r: np.ndarray) -> np.ndarray:                              # r (T,k)
-        return idct(dct(r @ Q, type=2, norm="ortho", axis=0) / denom, type=2, norm="ortho", axis=0) @ Q.T
-
-    z = np.clip(np.linalg.lstsq(G + 1e-6 * np.eye(k), H.T, rcond=None)[0].T, 0.0, 1.0)
-    u = np.zeros_like(z)
-    for _ in range(iterations):
-        x = solve(H + rho * (z - u))
-        z_new = np.clip(x + u, 0.0, 1.0)
-        u += x - z_new
-        done = np.max(np.abs(z_new - z)) < 1e-7
-        z = z_new
-        if done:
-            break
-    out[:, active] = z.astype(np.float32)
-    return out
 
 
 def rebuild(weights: np.ndarray, basis: np.ndarray) -> np.ndarray:
@@ -87,6 +125,7 @@ class ArkitSolver:
         from collections import OrderedDict
         self.smooth, self.lip_weighted = smooth, lip_weighted
         self._cache: OrderedDict = OrderedDict()
+        self._fits: OrderedDict = OrderedDict()
         self._size = cache_size
         self._lock = threading.Lock()        # the service solves in several threads
 
@@ -103,13 +142,26 @@ class ArkitSolver:
                     self._cache.popitem(last=False)
         return hit
 
+    def fit(self, template: np.ndarray) -> WeightFit:
+        """The prepared solve against this template's targets (lip-weighted unless told not), cached beside
+        them: a stream solves every block with it."""
+        from imitator.face.arkit import fit_region
+        key = np.asarray(template, np.float32).tobytes()
+        with self._lock:
+            hit = self._fits.get(key)
+        if hit is None:
+            B = self.basis(template)
+            hit = WeightFit(B, fit_region(B.shape[1])[1] if self.lip_weighted else None, self.smooth)
+            with self._lock:
+                self._fits[key] = hit
+                while len(self._fits) > self._size:
+                    self._fits.popitem(last=False)
+        return hit
+
     def weights(self, anim) -> tuple[np.ndarray, np.ndarray]:
         """(weights (T,52), targets (52,V,3)) rebuilding anim.vertices from anim.template."""
-        from imitator.face.arkit import fit_region
-        B = self.basis(anim.template)
-        _, sw = fit_region(B.shape[1])
         d = np.asarray(anim.vertices, np.float32) - np.asarray(anim.template, np.float32)[None]
-        return solve_weights(d, B, sw if self.lip_weighted else None, smooth=self.smooth), B
+        return self.fit(anim.template).solve(d), self.basis(anim.template)
 
 
 def viseme_weights(phone_probs: np.ndarray, phone_names) -> np.ndarray:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 from imitator.assets import default_model_dir, default_run_dir
 
@@ -68,6 +68,9 @@ class Settings(BaseSettings):
     max_streams: int = Field(64, ge=1, description="streams served at once (more get a 'busy' error)")
     stream_threads: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
                                 description="threads computing stream frames (one onnxruntime thread each)")
+    stream_encoder: Literal["cached", "window"] = Field(
+        "cached", description="how a stream runs the Whisper encoder: 'cached' keeps each layer's keys/values "
+        "(closer to offline, less compute, about 4 MB per stream); 'window' re-runs it on a sliding window per block")
     stream_idle_timeout_s: float = Field(10, gt=0, description="longest wait for a stream's next message")
     stream_slow_timeout_s: float = Field(10, gt=0, description="how far behind real time a stream's audio may fall")
     log_level: str = "info"

@@ -103,19 +103,17 @@ class StreamStats:
 class LiveStream:
     """One client's stream: audio in, the frames it made final out (as JSON-ready dicts)."""
 
-    def __init__(self, animator, arkit_solver, profile_dir: Optional[Path], start: StartMessage, max_seconds: float):
+    def __init__(self, animator, arkit_solver, profile_dir: Optional[Path], start: StartMessage, max_seconds: float,
+                 encoder: str = "cached"):
         from imitator.runtime.streaming import AnimationStream, StreamConfig
         self.start = start
         block_frames = max(1, round(start.block_ms * animator.fps / 1000))
         self.stream = AnimationStream(animator, profile_dir,
                                       StreamConfig(lookahead_ms=start.lookahead_ms, block_frames=block_frames,
-                                                   max_seconds=max_seconds))
+                                                   max_seconds=max_seconds, encoder=encoder))
         self.fps = animator.fps
-        self._arkit = None
-        if "arkit" in start.outputs:
-            from imitator.face.arkit import fit_region
-            targets = arkit_solver.basis(self.stream.motion.template)
-            self._arkit = (targets, fit_region(targets.shape[1])[1])
+        # the ARKit solve against this profile's targets, prepared once for every block (runtime/blendshapes.py)
+        self._arkit = arkit_solver.fit(self.stream.motion.template) if "arkit" in start.outputs else None
 
     def names(self) -> dict:
         out = {}
@@ -145,10 +143,8 @@ class LiveStream:
                "t": [round((block.start + i) / self.fps, 4) for i in range(n)],
                "audio_s": round(block.audio_samples / SAMPLE_RATE, 5)}     # the audio these frames waited for
         if self._arkit is not None:
-            from imitator.runtime.blendshapes import solve_weights
-            targets, vertex_weights = self._arkit
             d = block.vertices - self.stream.motion.template[None]
-            msg["arkit"] = np.round(solve_weights(d, targets, vertex_weights), 4).tolist()
+            msg["arkit"] = np.round(self._arkit.solve(d), 4).tolist()
         if "basis" in self.start.outputs:
             msg["basis"] = np.round(block.weights, 5).tolist()
         return msg

@@ -64,6 +64,27 @@ def test_solver_recovers_known_weights_within_bounds():
     assert solve_weights(rebuild(np.full((5, 20), 2.0), B), B).max() <= 1.0
 
 
+def test_the_prepared_solve_gives_the_same_weights_with_either_dct(monkeypatch):
+    """A stream's blocks (3-30 frames) take the DCT along time as a matrix product, long clips through
+    scipy: the same transform, so the same weights; and a solver prepares each template's solve once."""
+    import imitator.runtime.blendshapes as bs
+    rng = np.random.default_rng(2)
+    B = rng.normal(0, 1e-3, (12, 50, 3))
+    fit = bs.WeightFit(B, rng.uniform(0.5, 2.0, 50))
+    for T in (1, 3, 15, 40):
+        d = rebuild(rng.uniform(0, 1, (T, 12)), B) + rng.normal(0, 2e-4, (T, 50, 3))
+        dense = fit.solve(d)
+        monkeypatch.setattr(bs, "DENSE_DCT_MAX", 0)
+        through_scipy = fit.solve(d)
+        monkeypatch.undo()
+        assert dense.shape == (T, 12) and np.abs(dense - through_scipy).max() < 1e-6, T
+        assert np.abs(dense).max() > 0.1
+    template = default_topology().template
+    solver = ArkitSolver()
+    assert solver.fit(template) is solver.fit(template.copy())
+    assert solver.fit(template) is not solver.fit(template + 1e-3)
+
+
 def test_solver_smooths_in_time():
     rng = np.random.default_rng(1)
     B = rng.normal(0, 1e-3, (6, 40, 3))

@@ -217,3 +217,28 @@ def test_busy_idle_and_slow_streams(server, speech):
     while active_streams(server) != 0 and time.time() < deadline:
         time.sleep(0.1)
     assert active_streams(server) == 0
+
+
+def test_a_model_without_the_streaming_encoder_says_how_to_make_it(tmp_path, speech):
+    """A model directory whose set-up skipped whisper_stream.onnx: streams are refused with the command that
+    writes it (1013), and the request/response API still animates."""
+    model = tmp_path / "model"
+    model.mkdir()
+    for f in EXPORT.iterdir():
+        if f.name != "whisper_stream.onnx":
+            (model / f.name).symlink_to(f)
+    with running_server(settings_for(tmp_path / "data", model)) as url:
+        err = expect_error(url, [start_msg()], "model-not-loaded", 1013)
+        assert "imitator.export.whisper" in err["detail"], err
+        r = httpx.post(url + "/v1/animations", headers=auth(), data={"format": "npz"},
+                       files={"audio": ("a.wav", _wav_bytes(speech[:16000]), "audio/wav")}, timeout=60)
+        assert r.status_code == 201 and r.json()["frames"] == 30, r.text
+
+
+def _wav_bytes(x: np.ndarray) -> bytes:
+    import io
+
+    import soundfile as sf
+    buf = io.BytesIO()
+    sf.write(buf, x, 16000, format="WAV", subtype="PCM_16")
+    return buf.getvalue()

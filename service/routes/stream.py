@@ -17,6 +17,8 @@ import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
+from imitator.runtime.animator import ModelFileMissing
+
 from ..streams import ENCODINGS, LiveStream, StreamError, StreamStats, decode_pcm, parse_start
 
 router = APIRouter(tags=["streaming"])
@@ -75,7 +77,9 @@ async def stream(websocket: WebSocket):
         admitted = True
         try:
             live = await hub.run(LiveStream, svc.engine.animator, svc.engine.arkit_solver, profile_dir, start,
-                                 settings.max_audio_seconds)
+                                 settings.max_audio_seconds, settings.stream_encoder)
+        except ModelFileMissing as e:                   # the model directory lacks the streaming encoder
+            raise StreamError("model-not-loaded", str(e), close_code=1013) from None
         except FileNotFoundError:                       # deleted between the lookup and the load
             raise StreamError("unknown-profile", f"unknown profile {start.profile_id!r}", close_code=4404) from None
         await websocket.send_text(json.dumps({
