@@ -41,8 +41,14 @@ KEY = "bench-stream-key"
 
 # ----------------------------------------------------------------------------- quality (in process)
 
-def quality(model_dir: Path, clips, variants=((300, 3), (600, 3), (300, 15)), log: Callable[[str], None] = print) -> dict:
-    """variants: (lookahead_ms, block_frames) pairs."""
+# (encoder, lookahead_ms, block_frames): the default, 500 ms blocks, the setting that meets the issue's quality
+# targets, and the sliding window (the encoder before the cache) at the first two as the baseline
+QUALITY_VARIANTS = (("cached", 300, 3), ("cached", 300, 15), ("cached", 700, 15), ("cached", 1000, 15),
+                    ("window", 300, 3), ("window", 300, 15))
+
+
+def quality(model_dir: Path, clips, variants=QUALITY_VARIANTS, log: Callable[[str], None] = print) -> dict:
+    """variants: (encoder, lookahead_ms, block_frames)."""
     from imitator.face.lip_phones import score_clip, summarise
     from imitator.face.topology import lip_distance
     from imitator.runtime.animator import Animator
@@ -52,8 +58,8 @@ def quality(model_dir: Path, clips, variants=((300, 3), (600, 3), (300, 15)), lo
     offline = [an.animate(c.audio).vertices for c in clips]
     out = {"offline": summarise([score_clip(c.name, lip_distance(v, pair) * 1000, c.phones)
                                  for c, v in zip(clips, offline)])}
-    for la, block in variants:
-        cfg = StreamConfig(lookahead_ms=la, block_frames=block)
+    for encoder, la, block in variants:
+        cfg = StreamConfig(lookahead_ms=la, block_frames=block, encoder=encoder)
         scores, diffs, t_compute, seconds = [], [], 0.0, 0.0
         for c, off in zip(clips, offline):
             st = AnimationStream(an, None, cfg)
@@ -68,12 +74,13 @@ def quality(model_dir: Path, clips, variants=((300, 3), (600, 3), (300, 15)), lo
             diffs.append(float(np.linalg.norm(v - off, axis=-1)[:, lips].mean()) * 1000)
             scores.append(score_clip(c.name, lip_distance(v, pair) * 1000, c.phones))
         s = summarise(scores)
-        out[f"stream_{la}ms_{block}f"] = {**s, "lookahead_ms": la, "left_context_ms": cfg.left_context_ms,
-                                 "block_frames": cfg.block_frames,
+        out[f"stream_{encoder}_{la}ms_{block}f"] = {
+                                 **s, "encoder": encoder, "lookahead_ms": la, "block_frames": cfg.block_frames,
+                                 "left_context_ms": cfg.cache_ms if encoder == "cached" else cfg.left_context_ms,
                                  "lip_vertex_diff_mm_mean": round(float(np.mean(diffs)), 3),
                                  "lip_vertex_diff_mm_max_clip": round(float(np.max(diffs)), 3),
                                  "compute_rtf_1_thread": round(t_compute / seconds, 4)}
-        log(f"lookahead {la} ms, blocks of {block}: closure {s['closure_recall']:.3f} (offline {out['offline']['closure_recall']:.3f}), "
+        log(f"{encoder}, lookahead {la} ms, blocks of {block}: closure {s['closure_recall']:.3f} (offline {out['offline']['closure_recall']:.3f}), "
             f"lip diff {np.mean(diffs):.3f} mm, {t_compute / seconds:.3f} s compute per s of audio")
     return out
 
@@ -81,14 +88,15 @@ def quality(model_dir: Path, clips, variants=((300, 3), (600, 3), (300, 15)), lo
 # ----------------------------------------------------------------------------- the real server
 
 class Server:
-    def __init__(self, model_dir: Path, tmp: Path, threads: int):
+    def __init__(self, model_dir: Path, tmp: Path, threads: int, encoder: str = "cached"):
+        tmp.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         env = dict(os.environ)
         env.update({"IMITATOR_DATA_DIR": str(tmp / "data"), "IMITATOR_API_KEYS": KEY, "IMITATOR_PORT": str(self.port),
                     "IMITATOR_MODEL_DIR": str(model_dir), "IMITATOR_WORKERS": "0", "IMITATOR_LOG_LEVEL": "warning",
                     "IMITATOR_MAX_STREAMS": "256", "IMITATOR_STREAM_THREADS": str(threads),
-                    "IMITATOR_STREAM_SLOW_TIMEOUT_S": "60"})
+                    "IMITATOR_STREAM_SLOW_TIMEOUT_S": "60", "IMITATOR_STREAM_ENCODER": encoder})
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         self.log_path = tmp / "server.log"
         with open(self.log_path, "wb") as logf:
@@ -207,7 +215,7 @@ def run(model_dir: Path, speech_dir: Path, out_dir: Path = ROOT / "benchmarks" /
            "stream_threads": threads}
     res["quality"] = quality(model_dir, clips, log=log)
     with tempfile.TemporaryDirectory(prefix="imitator-bench-stream-") as tmp:
-        server = Server(model_dir, Path(tmp), threads)
+        server = Server(model_dir, Path(tmp) / "cached", threads)
         try:
             res["startup_s"] = round(server.startup_s, 2)
             ten = np.concatenate([c.audio for c in clips[:3]])
@@ -215,6 +223,12 @@ def run(model_dir: Path, speech_dir: Path, out_dir: Path = ROOT / "benchmarks" /
             # the default blocks (100 ms: lowest latency) and 500 ms blocks (fewer encoder runs per second)
             res["concurrency"] = concurrency(server, clips, log=log)
             res["concurrency_500ms_blocks"] = concurrency(server, clips, block_ms=500, log=log)
+        finally:
+            server.stop()
+        # the baseline in the same run: the sliding-window encoder (IMITATOR_STREAM_ENCODER=window)
+        server = Server(model_dir, Path(tmp) / "window", threads, encoder="window")
+        try:
+            res["concurrency_500ms_blocks_window"] = concurrency(server, clips, block_ms=500, log=log)
         finally:
             server.stop()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -236,8 +250,9 @@ def markdown(r: dict) -> str:
     for k, s in q.items():
         if k == "offline":
             continue
-        lines.append(f"| stream, lookahead {s['lookahead_ms']} ms (left context {s['left_context_ms']} ms, blocks of "
-                     f"{s['block_frames']} frames) | {s['closure_recall']:.3f} | {s['open_vowel_rate']:.3f} | "
+        reach = "kept keys/values" if s.get("encoder", "window") == "cached" else "sliding window"
+        lines.append(f"| stream, {s.get('encoder', 'window')} encoder, lookahead {s['lookahead_ms']} ms ({reach} "
+                     f"{s['left_context_ms']} ms back, blocks of {s['block_frames']} frames) | {s['closure_recall']:.3f} | {s['open_vowel_rate']:.3f} | "
                      f"{s['contrast']:.3f} | {s['lip_vertex_diff_mm_mean']:.3f} / {s['lip_vertex_diff_mm_max_clip']:.3f} | "
                      f"{s['compute_rtf_1_thread'] * 1000:.0f} ms |")
     lines += ["", f"Targets: lip-vertex difference <= {t['lip_vertex_diff_mm_max']} mm, closure recall within "
@@ -249,10 +264,11 @@ def markdown(r: dict) -> str:
     for k, s in lat.items():
         lines.append(f"| {s['chunk_ms']} ms | {s['latency_ms']['p50']} ms | {s['latency_ms']['p99']} ms | "
                      f"{s['server_compute_ms_p50']} / {s['server_compute_ms_p99']} ms |")
-    for con in (r["concurrency"], r.get("concurrency_500ms_blocks")):
+    for con, encoder in ((r["concurrency"], "cached"), (r.get("concurrency_500ms_blocks"), "cached"),
+                         (r.get("concurrency_500ms_blocks_window"), "window (the baseline)")):
         if con is None:
             continue
-        lines += ["", f"## Concurrency: blocks of {con.get('block_ms', 100)} ms (streams at 1x, {con['chunk_ms']} ms chunks, "
+        lines += ["", f"## Concurrency: {encoder} encoder, blocks of {con.get('block_ms', 100)} ms (streams at 1x, {con['chunk_ms']} ms chunks, "
                   f"ARKit + basis outputs, {con['audio_s_per_stream']:.0f} s each)", "",
                   f"Most streams with every stream's frames on time (p99 lateness < {t['lateness_p99_ms_max']:.0f} ms): "
                   f"**{con['max_on_time_streams']}** (target {t['concurrent_streams_min']}). The clients share the 2 cores.", "",

@@ -7,9 +7,13 @@ arrived, so three things change, each kept as close to the offline computation a
   computed once the 200 samples past its centre have arrived; the clip's start is reflect-padded as
   offline, and so is its end when the stream ends). Only the floor differs: offline floors at 8 below
   the whole clip's maximum, a stream at 8 below the maximum of what it has heard so far;
-* the frozen Whisper encoder attends over the whole clip offline. A stream runs it on a sliding window:
-  `left_context_ms` of audio before the frames being finalised and `lookahead_ms` after them. Its
-  convolutions are exact inside the window; only the attention is truncated;
+* the frozen Whisper encoder attends over the whole clip offline. A stream hears only up to the
+  lookahead. By default ("cached", runtime/whisper_stream.py) it runs incrementally: each block computes
+  the new encoder frames and the lookahead's, attending to the keys/values kept at every layer for the
+  frames already finalised (`cache_ms` back). The other mode ("window") re-runs it per block on a
+  sliding window, `left_context_ms` of audio before the block and `lookahead_ms` after it: more compute
+  per block, and farther from offline (docs/streaming.md). In both the convolutions are exact but at the
+  right edge, and the attention is what is truncated;
 * frames are finalised in blocks of `block_frames` on a fixed grid: block j (frames [jB, (j+1)B)) is
   final once the audio `lookahead_ms` past its last frame has arrived, and is computed from exactly
   that audio. So the frames do not depend on how the audio was chunked (10 ms or 1 s pieces give
@@ -20,8 +24,8 @@ offline Loop calls do (a rolling cache, runtime/animator.py), and the motion dec
 motion decoder (the profile's style) is fixed when the stream starts: a profile re-enrolled or deleted
 mid-stream does not change a stream already running.
 
-Memory per stream is bounded: only the audio and mel frames the next window needs are kept, plus the
-KV cache (at most `max_cache_frames` positions).
+Memory per stream is bounded: only the audio and mel frames the next step needs are kept, plus the
+viseme decoder's KV cache (at most `max_cache_frames` positions) and, cached, the encoder's (`cache_ms`).
 """
 from __future__ import annotations
 

@@ -144,10 +144,10 @@ def test_stream_refuses_what_it_cannot_take(animator):
 @pytest.mark.slow
 def test_stream_matches_offline_on_the_real_speech_dev_set(animator, clips):
     """Floors pinned a little under the measured values (benchmarks/results/stream.md, docs/streaming.md):
-    * the default (300 ms lookahead, 100 ms blocks): closure recall within 0.03 of offline (measured: equal,
-      0.927), mean lip-vertex difference to offline <= 0.65 mm (measured 0.605; the sliding window 0.685);
-    * 700 ms lookahead, 500 ms blocks: the issue's targets, <= 0.3 mm (measured 0.267) with closure recall
-      within 0.03 of offline (measured 0.900 against 0.927)."""
+    * the default (300 ms lookahead, 100 ms blocks): closure recall within 0.03 of offline (measured 0.909
+      against 0.927), mean lip-vertex difference to offline <= 0.6 mm (measured 0.557; the sliding window 0.685);
+    * 700 ms lookahead, 500 ms blocks: the issue's targets, <= 0.3 mm (measured 0.264) with closure recall
+      within 0.03 of offline (measured 0.909)."""
     lips, pair = animator.topology.lip_vertices, animator.topology.inner_lip_pair
     settings = {"default": StreamConfig(), "700ms": StreamConfig(lookahead_ms=700, block_frames=15)}
     off_scores, st_scores, diffs = [], {k: [] for k in settings}, {k: [] for k in settings}
@@ -161,7 +161,7 @@ def test_stream_matches_offline_on_the_real_speech_dev_set(animator, clips):
             diffs[name].append(float(np.linalg.norm(v - off, axis=-1)[:, lips].mean()) * 1000)
             st_scores[name].append(score_clip(c.name, lip_distance(v, pair) * 1000, c.phones))
     off_recall = summarise(off_scores)["closure_recall"]
-    for name, limit in (("default", 0.65), ("700ms", 0.3)):
+    for name, limit in (("default", 0.6), ("700ms", 0.3)):
         recall = summarise(st_scores[name])["closure_recall"]
         assert recall >= off_recall - 0.03, (name, recall, off_recall)
         assert recall >= 0.87, (name, recall)
