@@ -219,6 +219,7 @@ def test_busy_idle_and_slow_streams(server, speech):
     assert active_streams(server) == 0
 
 
+@pytest.mark.slow
 def test_a_model_without_the_streaming_encoder_says_how_to_make_it(tmp_path, speech):
     """A model directory whose set-up skipped whisper_stream.onnx: streams are refused with the command that
     writes it (1013), and the request/response API still animates."""
