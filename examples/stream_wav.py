@@ -2,6 +2,7 @@
 
     python examples/stream_wav.py speech.wav --key "$(cat ~/.local/share/imitator/api_key)"
     python examples/stream_wav.py speech.wav --url ws://127.0.0.1:8000/v1/stream --chunk-ms 20 --outputs arkit basis
+    python examples/stream_wav.py speech.wav --key KEY --lookahead-ms 700 --block-ms 500   # closest to offline
 
 The file is decoded with soundfile and must be mono or stereo at 16 kHz (resample it first otherwise,
 e.g. `ffmpeg -i in.mp3 -ac 1 -ar 16000 out.wav`). Each audio chunk is sent when its audio would have been
@@ -21,7 +22,8 @@ import numpy as np
 
 
 async def stream_file(url: str, key: str, samples: np.ndarray, chunk_ms: int = 100, speed: float = 1.0,
-                      outputs=("basis",), profile_id=None, lookahead_ms: int = 300, quiet: bool = False) -> dict:
+                      outputs=("basis",), profile_id=None, lookahead_ms: int = 300, quiet: bool = False,
+                      block_ms: int = 100) -> dict:
     """Send `samples` (float32 16 kHz) in chunks, paced at `speed` x real time; returns the frames and timings."""
     import websockets
     sr = 16000
@@ -32,7 +34,8 @@ async def stream_file(url: str, key: str, samples: np.ndarray, chunk_ms: int = 1
     async with websockets.connect(url, additional_headers={"Authorization": f"Bearer {key}"},
                                   max_size=None) as ws:
         await ws.send(json.dumps({"type": "start", "profile_id": profile_id, "sample_rate": sr,
-                                  "encoding": "pcm_s16le", "outputs": list(outputs), "lookahead_ms": lookahead_ms}))
+                                  "encoding": "pcm_s16le", "outputs": list(outputs), "lookahead_ms": lookahead_ms,
+                                  "block_ms": block_ms}))
         header = json.loads(await ws.recv())
         if header.get("type") != "header":
             raise RuntimeError(f"server refused the stream: {header}")
@@ -76,7 +79,8 @@ def main() -> int:
     ap.add_argument("--profile", default=None, help="profile id (default: the generic style)")
     ap.add_argument("--chunk-ms", type=int, default=100)
     ap.add_argument("--speed", type=float, default=1.0, help="pace: 1 = real time, 0 = as fast as possible")
-    ap.add_argument("--lookahead-ms", type=int, default=300)
+    ap.add_argument("--lookahead-ms", type=int, default=300, help="how far past a frame the model listens")
+    ap.add_argument("--block-ms", type=int, default=100, help="frames are finalised in blocks this long")
     ap.add_argument("--outputs", nargs="+", default=["basis"], choices=["arkit", "basis"])
     a = ap.parse_args()
     import soundfile as sf
@@ -85,7 +89,7 @@ def main() -> int:
         print(f"{a.wav} is {sr} Hz; resample it to 16000 Hz first", file=sys.stderr)
         return 2
     r = asyncio.run(stream_file(a.url, a.key, x.mean(axis=1), a.chunk_ms, a.speed, a.outputs, a.profile,
-                                a.lookahead_ms))
+                                a.lookahead_ms, block_ms=a.block_ms))
     lat = np.asarray(r["latency_ms"] or [0.0])
     print(f"{r['end']['frames']} frames; latency after the audio that completed them: p50 {np.percentile(lat, 50):.1f} ms, "
           f"p99 {np.percentile(lat, 99):.1f} ms (plus the {r['header']['lookahead_ms']} ms lookahead itself)")

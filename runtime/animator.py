@@ -176,6 +176,7 @@ class Animator:
         self._profiles: OrderedDict[str, tuple[tuple, _Motion]] = OrderedDict()
         self._profile_cache_size = int(profile_cache_size)
         self._lock = threading.Lock()
+
     def whisper_stream(self):
         """The streaming step of the frozen Whisper encoder (runtime/whisper_stream.py), loaded on first use:
         only streams need it."""

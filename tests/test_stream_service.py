@@ -219,6 +219,22 @@ def test_busy_idle_and_slow_streams(server, speech):
     assert active_streams(server) == 0
 
 
+def test_the_example_client_streams_at_the_setting_closest_to_offline(server, speech):
+    """examples/stream_wav.py's client at 700 ms lookahead and 500 ms blocks (the setting that meets the
+    offline-match targets, docs/streaming.md): the header says so, and every frame comes back once, in order."""
+    import asyncio
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("stream_wav", ROOT / "examples" / "stream_wav.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    r = asyncio.run(example.stream_file(ws_url(server), KEY_A, speech, chunk_ms=100, speed=0.0, lookahead_ms=700,
+                                        block_ms=500, quiet=True))
+    assert r["header"]["lookahead_ms"] == 700 and r["header"]["block_frames"] == 15
+    starts = [m["start"] for m in r["frames"]]
+    assert starts == list(range(0, num_frames_for(speech.size), 15))
+    assert r["end"]["frames"] == num_frames_for(speech.size)
+
+
 @pytest.mark.slow
 def test_a_model_without_the_streaming_encoder_says_how_to_make_it(tmp_path, speech):
     """A model directory whose set-up skipped whisper_stream.onnx: streams are refused with the command that

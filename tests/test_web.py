@@ -109,16 +109,19 @@ def test_api_docs_work_offline(tmp_path):
 
 
 @pytest.mark.browser
-def test_browser_live_mode_streams_the_microphone(tmp_path):
+@pytest.mark.parametrize("latency, lookahead_ms, block_frames", [(None, 300, 3), ("700,500", 700, 15)])
+def test_browser_live_mode_streams_the_microphone(tmp_path, latency, lookahead_ms, block_frames):
     """Live mode with the shipped model: Chromium's fake microphone plays a real-speech clip, the page
-    streams it over /v1/stream and the face's basis morph targets follow the frames that come back."""
+    streams it over /v1/stream and the face's basis morph targets follow the frames that come back; at the
+    quick default and at the setting closest to the offline animation."""
     from benchmarks.real_speech import load_speech_dir
     clip = load_speech_dir(REPO / "tests" / "data" / "real_speech_dev")[3].audio
     wav = tmp_path / "mic.wav"
     wav.write_bytes(wav_bytes(np.tile(clip, 3)))                 # the fake device loops it anyway
     s = settings_for(tmp_path, REPO / "assets" / "default_model" / "export", workers=0)
     with running_server(s) as url:
-        r = subprocess.run(["node", str(REPO / "tests" / "web_live.mjs"), url, KEY_A, str(wav), CHROMIUM],
+        r = subprocess.run(["node", str(REPO / "tests" / "web_live.mjs"), url, KEY_A, str(wav), CHROMIUM]
+                           + ([latency] if latency else []),
                            capture_output=True, text=True, timeout=180, cwd=str(REPO))
         metrics = httpx.get(url + "/metrics").text
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
@@ -127,6 +130,7 @@ def test_browser_live_mode_streams_the_microphone(tmp_path):
     print(json.dumps(res, indent=1))
     assert res["ok"] and res["error"] is None, res
     assert res["names"] == 64 and res["morph_targets"] >= 64, res
+    assert res["header"] == {"lookahead_ms": lookahead_ms, "block_frames": block_frames}, res
     assert res["frames"] >= 60 and res["shown"] > 10, res        # frames arrived and were put on the face
     assert res["weights_change"] > 0.01, res                     # the face moves with the speech
     assert res["stopped"], res

@@ -297,11 +297,17 @@ async function startLive() {
   const ws = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/v1/stream`);
   ws.binaryType = 'arraybuffer';
   const L = state.live = { ws, ctx, media, queue: [], names: [], shown: 0, frames: 0, offset: null, pending: [], pendingN: 0 };
+  const [lookahead, block] = $('live-latency').value.split(',').map(Number);
   ws.onopen = () => ws.send(JSON.stringify({ type: 'start', token: state.key, profile_id: pid || null,
-    sample_rate: 16000, encoding: 'pcm_s16le', outputs: ['basis'], lookahead_ms: 300 }));
+    sample_rate: 16000, encoding: 'pcm_s16le', outputs: ['basis'], lookahead_ms: lookahead, block_ms: block }));
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
-    if (m.type === 'header') { L.names = m.names.basis; say('live-status', 'live: speak now'); return; }
+    if (m.type === 'header') {
+      L.names = m.names.basis;
+      L.header = { lookahead_ms: m.lookahead_ms, block_frames: m.block_frames };
+      say('live-status', 'live: speak now');
+      return;
+    }
     if (m.type === 'frames') {
       const now = performance.now() / 1000;
       // frame times on the wall clock: the first frame shows on arrival, the rest at the stream's pace
