@@ -11,9 +11,9 @@ from earlier steps, at every layer, as a decoder's KV cache does:
   convolution context) are kept and never recomputed. They were computed hearing the block and its
   lookahead, not the rest of the clip; that is the approximation (offline they hear everything);
 * frames in the lookahead are computed, used, and recomputed by the next step, when more audio is there;
-* the convolutions are exact on the left (the step gets the mel frames before the new ones) and, as
-  in the sliding window, zero-padded past the last frame wanted; frames keep their offline positional rows, so attention up to `max_cache` frames back is what the offline encoder sees
-  but for the staleness above.
+* the convolutions are exact on the left (the step gets the mel frames before the new ones) and, as in
+  the sliding window, zero-padded past the last frame wanted. Frames keep their offline positional rows,
+  so attention up to `max_cache` frames back is what the offline encoder sees but for the staleness above.
 
 Whisper's positional table has 1500 rows (30 s). When a stream reaches it, the encoder *rebases*: the
 cache is dropped and the last `rebase_keep` frames are recomputed from row 0 (one longer step, about
