@@ -312,13 +312,12 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
                                                     if r.get("ref_seconds", 0) <= 20.0] or [float("nan")]),
         }
     if video:
-        summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])
-                                                       / np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
+        mesh = float(np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
+        summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])) / mesh
         if all("tracking_floor" in r["video"] for r in rows):
             floor = float(np.mean([r["video"]["tracking_floor"]["l2_lip_mm"] for r in rows]))
             summary["video"]["tracking_floor_mean_l2_lip_mm"] = floor
-            summary["video"]["tracking_floor_mean_ratio_to_mesh"] = floor / float(np.mean([r["joined"]["l2_lip_mm"]
-                                                                                           for r in rows]))
+            summary["video"]["tracking_floor_mean_ratio_to_mesh"] = floor / mesh
     result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
               "rows": rows, "summary": summary, "targets": TARGETS,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),

@@ -49,17 +49,35 @@ class WeightFit:
         self.evals, self.Q = np.linalg.eigh(self.G)
         k = self.active.size
         self.G_inv = np.linalg.lstsq(self.G + 1e-6 * np.eye(k), np.eye(k), rcond=None)[0]
-        self._dct: dict[int, np.ndarray] = {}
+        self._steps: dict[tuple[int, float], object] = {}
 
-    def _dct_matrix(self, T: int) -> np.ndarray:
-        """The orthonormal DCT-II along T frames as a (T,T) matrix (its inverse is its transpose)."""
-        C = self._dct.get(T)
-        if C is None:
+    def _linear_step(self, T: int, rho: float):
+        """ADMM's linear step for T frames, r (T,k) -> x (T,k). Short ones (a stream's blocks, all of one
+        length) are kept per (T, rho); long clips' are not (each would keep a (T,k) array).
+
+        It solves (I_T (x) G + lam L_T (x) I_k + rho I) x = r. L_T, the path graph's Laplacian (the
+        smoothness term), is diagonalised by the orthonormal DCT-II along time, and G by its eigenvectors Q,
+        so the solve is: rotate by Q, DCT, divide by the eigenvalues, invert both."""
+        step = self._steps.get((T, rho))
+        if step is not None:
+            return step
+        Q = self.Q
+        mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)                     # L_T's eigenvalues
+        denom = self.evals[None, :] + self.smooth * mu[:, None] + rho        # (T,k)
+        if T <= DENSE_DCT_MAX:
             n = np.arange(T)
-            C = np.cos(np.pi * (n[None, :] + 0.5) * n[:, None] / T) * np.sqrt(2.0 / T)
+            C = np.cos(np.pi * (n[None, :] + 0.5) * n[:, None] / T) * np.sqrt(2.0 / T)   # the DCT as a matrix
             C[0] /= np.sqrt(2.0)
-            self._dct[T] = C
-        return C
+            inv_denom = 1.0 / denom
+
+            def step(r: np.ndarray) -> np.ndarray:
+                return C.T @ ((C @ (r @ Q)) * inv_denom) @ Q.T
+            self._steps[(T, rho)] = step
+            return step
+
+        def step(r: np.ndarray) -> np.ndarray:
+            return idct(dct(r @ Q, type=2, norm="ortho", axis=0) / denom, type=2, norm="ortho", axis=0) @ Q.T
+        return step
 
     def solve(self, displacements: np.ndarray, iterations: int = 60, rho: float = 1.0) -> np.ndarray:
         d = np.asarray(displacements, np.float64)
@@ -68,22 +86,7 @@ class WeightFit:
         if T == 0 or self.active.size == 0:
             return out
         H = d.reshape(T, -1) @ self.project                                  # (T,k)
-        Q = self.Q
-        # The linear step of ADMM solves (I_T (x) G + lam L_T (x) I_k + rho I) x = r. L_T, the path graph's
-        # Laplacian (the smoothness term), is diagonalised by the orthonormal DCT-II along time, and G by its
-        # eigenvectors Q, so the solve is: rotate by Q, DCT, divide by the eigenvalues, invert both.
-        mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)                     # L_T's eigenvalues
-        denom = self.evals[None, :] + self.smooth * mu[:, None] + rho        # (T,k)
-        if T <= DENSE_DCT_MAX:
-            C = self._dct_matrix(T)
-            inv_denom = 1.0 / denom
-
-            def solve(r: np.ndarray) -> np.ndarray:                          # r (T,k)
-                return C.T @ ((C @ (r @ Q)) * inv_denom) @ Q.T
-        else:
-            def solve(r: np.ndarray) -> np.ndarray:
-                return idct(dct(r @ Q, type=2, norm="ortho", axis=0) / denom, type=2, norm="ortho", axis=0) @ Q.T
-
+        solve = self._linear_step(T, float(rho))
         z = np.clip(H @ self.G_inv.T, 0.0, 1.0)
         u = np.zeros_like(z)
         for _ in range(iterations):

@@ -106,12 +106,9 @@ class AnimationStream:
         self._whisper = None
         if config.encoder == "cached":
             from .whisper_stream import StreamingWhisper
-            session = animator.whisper_stream()
-            _, layers, heads, head_dim = session.get_inputs()[3].shape      # past_k: (P, L, h, dh)
             cache = int(round(config.cache_ms / 1000.0 / SOURCE_HOP_S))
-            self._whisper = StreamingWhisper(session, layers, heads, head_dim, heads * head_dim,
-                                             n_ctx=int(animator.max_source_frames or 1500), max_cache=cache,
-                                             rebase_keep=cache // 2)
+            self._whisper = StreamingWhisper(animator.whisper_stream(), n_ctx=int(animator.max_source_frames or 1500),
+                                             max_cache=cache, rebase_keep=cache // 2)
         self.received = 0                                   # samples received
         self._audio = np.zeros(0, np.float32)               # samples [_audio_off, received)
         self._audio_off = 0

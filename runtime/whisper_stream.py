@@ -33,10 +33,11 @@ SLACK = 64
 class StreamingWhisper:
     """One stream's encoder state. `step` returns the encoder outputs for source frames [first, s_end)."""
 
-    def __init__(self, session, layers: int, heads: int, head_dim: int, d: int, n_ctx: int = 1500,
-                 max_cache: int = 500, rebase_keep: int = 250, context: int = 16):
+    def __init__(self, session, n_ctx: int = 1500, max_cache: int = 500, rebase_keep: int = 250, context: int = 16):
         if not 0 < rebase_keep < n_ctx - 200 or max_cache < rebase_keep:
             raise ValueError("need 0 < rebase_keep < n_ctx - 200 and max_cache >= rebase_keep")
+        _, layers, heads, head_dim = session.get_inputs()[3].shape      # past_k: (P, L, h, dh)
+        d = heads * head_dim
         self.session, self.n_ctx = session, int(n_ctx)
         self.max_cache, self.rebase_keep, self.context = int(max_cache), int(rebase_keep), int(context)
         # frames first, so the kept frames buf[lo:hi] are one contiguous input; grown as a stream lengthens
@@ -103,8 +104,12 @@ class StreamingWhisper:
             cap = self._k.shape[0]
             if m + n > cap // 2 and cap < self.max_cache + SLACK:        # grow (doubling), up to a bound
                 cap = min(2 * cap + n, self.max_cache + SLACK)
-            k_buf = np.zeros((max(cap, m + n),) + self._k.shape[1:], np.float32)
-            v_buf = np.zeros_like(k_buf)
+            cap = max(cap, m + n)
+            if cap > self._k.shape[0]:
+                k_buf = np.zeros((cap,) + self._k.shape[1:], np.float32)
+                v_buf = np.zeros_like(k_buf)
+            else:                                     # full size already: move the kept frames in place
+                k_buf, v_buf = self._k, self._v
             k_buf[:m], v_buf[:m] = self._k[self._lo:self._hi], self._v[self._lo:self._hi]   # the kept frames to the front
             self._k, self._v, self._lo, self._hi = k_buf, v_buf, 0, m
         self._k[self._hi:self._hi + n], self._v[self._hi:self._hi + n] = k, v

@@ -70,12 +70,13 @@ def test_the_prepared_solve_gives_the_same_weights_with_either_dct(monkeypatch):
     import imitator.runtime.blendshapes as bs
     rng = np.random.default_rng(2)
     B = rng.normal(0, 1e-3, (12, 50, 3))
-    fit = bs.WeightFit(B, rng.uniform(0.5, 2.0, 50))
+    fit_weights = rng.uniform(0.5, 2.0, 50)
+    fit = bs.WeightFit(B, fit_weights)
     for T in (1, 3, 15, 40):
         d = rebuild(rng.uniform(0, 1, (T, 12)), B) + rng.normal(0, 2e-4, (T, 50, 3))
         dense = fit.solve(d)
         monkeypatch.setattr(bs, "DENSE_DCT_MAX", 0)
-        through_scipy = fit.solve(d)
+        through_scipy = bs.WeightFit(B, fit_weights).solve(d)   # a fresh fit: the dense step is kept per length
         monkeypatch.undo()
         assert dense.shape == (T, 12) and np.abs(dense - through_scipy).max() < 1e-6, T
         assert np.abs(dense).max() > 0.1
