@@ -194,7 +194,7 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
     (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24."""
     from imitator.face.topology import Topology
-    from imitator.tracking.lift import load_basis
+    from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
     from imitator.tracking.video import VideoError, track_video
 
     template = Topology.load(model_dir / "topology.npz").template
@@ -209,8 +209,16 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress):
     except VideoError as e:
         raise VideoProblem(e.code, e.title, str(e))
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
+    neutral = clip.template
+    share = LiftConfig().generic_level_share
+    if basis is not None and share > 0:
+        # The video never shows the neutral face: part of where it lies is taken from what the generic style
+        # does on this clip's speech (tracking.lift.LiftConfig.generic_level_share).
+        from imitator.runtime.animator import Animator
+        generic = Animator(model_dir, threads=1).animate(clip.audio)
+        neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
-    return clip.vertices, clip.audio, clip.template
+    return clip.vertices, clip.audio, neutral
 
 
 def _load_pipeline(spec: str) -> Callable:

@@ -122,7 +122,8 @@ def test_lift_recovers_depth_from_exact_landmarks(rig_motion):
     basis = fit_expression_basis(train, components=20)
     motion = _closed_first(test)
     pts, init, _ = _frames(motion)
-    res = lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2))
+    # the motion starts from a closed rest frame, so the most closed frames' face is the neutral here
+    res = lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2, neutral_level="closed"))
     got = res.vertices - res.template
     err = np.linalg.norm(got[:, LIPS] - motion[:, LIPS], axis=-1).mean()
     assert err < 0.3e-3, err                                   # < 0.3 mm, depth included
@@ -145,7 +146,7 @@ def test_flow_points_correct_under_read_landmarks(rig_motion):
     rng = np.random.default_rng(3)
     ok = rng.random(pts_true.shape[:2]) < 0.6
     ok[:, INNER_LIP] = False
-    cfg = LiftConfig()
+    cfg = LiftConfig(neutral_level="closed")      # the motion starts from a closed rest frame
 
     def lip_error(res):
         return float(np.linalg.norm((res.vertices - res.template)[:, LIPS] - motion[:, LIPS], axis=-1).mean())
@@ -157,6 +158,41 @@ def test_flow_points_correct_under_read_landmarks(rig_motion):
         errors.append(lip_error(lift(under, init, TPL, basis, flow, ok, ref, cfg)))
     assert max(errors) < 0.35 * without, (errors, without)
     assert abs(errors[0] - errors[1]) < 0.3 * without, errors
+
+
+def test_neutral_level_from_the_expression_prior():
+    """Speakers who never show their neutral face: they hold a rest posture (jaw a little open, lips rounded) while
+    they talk, as the rig's speakers do. Taking the most closed frames as the neutral puts their posture into the
+    neutral and leaves it out of every frame's motion; the prior's level (the clip's mean expression = the basis
+    mean, the corpus's mean posture) keeps it. The vertices are the same either way: only their split into neutral
+    face and motion differs."""
+    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+    rng = np.random.default_rng(7)
+    rig = Rig(TOPO.template)
+    rest = np.zeros(len(CONTROLS))
+    rest[CONTROL_INDEX["jaw"]], rest[CONTROL_INDEX["round_l"]], rest[CONTROL_INDEX["round_r"]] = 0.15, 0.3, 0.3
+
+    def sample(n):
+        c = rng.uniform(-0.4, 0.8, (n, len(CONTROLS))) * (rng.random((n, len(CONTROLS))) < 0.5)
+        return rig.deform(c + rest).astype(np.float64) - TPL
+
+    basis = fit_expression_basis(sample(400), components=20)
+    motion = sample(150)                       # a fresh clip of the same speakers' motion
+    pts, init, _ = _frames(motion)
+    results = {level: lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2,
+                                                                  neutral_level=level))
+               for level in ("closed", "prior")}
+    np.testing.assert_allclose(results["closed"].vertices, results["prior"].vertices, atol=1e-9)
+
+    def lip_error(res):
+        return float(np.linalg.norm((res.vertices - res.template)[:, LIPS] - motion[:, LIPS], axis=-1).mean())
+
+    closed, prior = lip_error(results["closed"]), lip_error(results["prior"])
+    assert prior < 0.5 * closed, (prior, closed)
+    mean_motion = (results["prior"].vertices - results["prior"].template).mean(0)
+    np.testing.assert_allclose(mean_motion, basis.mean, atol=1e-6)
+    with pytest.raises(ValueError, match="neutral_level"):
+        lift(pts, init, TPL, basis, config=replace(LiftConfig(), neutral_level="median"))
 
 
 def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():

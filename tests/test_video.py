@@ -83,27 +83,50 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
     assert r >= 0.9, r
     e_plain, e_lifted = _lip_motion_error(plain, truth), _lip_motion_error(lifted, truth)
     assert e_lifted < 0.9 * e_plain, (e_lifted, e_plain)
-    # depth of the neutral face is the model template's (a monocular video does not show it)
-    np.testing.assert_allclose(lifted.template[:, 2], default_topology().template[:, 2], atol=1e-6)
+    # depth of the neutral face is the model template's (a monocular video does not show it), moved only by the
+    # expression prior's level: the change lies in the expression basis's span
+    _assert_depth_is_template_plus_basis(lifted.template, basis)
+
+
+def _assert_depth_is_template_plus_basis(template, basis, tol_m=1e-6):
+    from imitator.face.topology import default_topology
+    from imitator.tracking.lift import LiftConfig
+    dz = template[:, 2].astype(np.float64) - default_topology().template[:, 2]
+    Bz = basis.components[:LiftConfig().components, :, 2].T                        # (V, n)
+    level = np.linalg.lstsq(Bz, dz, rcond=None)[0]
+    assert np.abs(dz).max() > 1e-5                     # the level moved it ...
+    assert np.abs(Bz @ level - dz).max() < tol_m       # ... within the basis, nowhere else
 
 
 def test_worker_uses_the_models_expression_basis(tmp_path, video):
     import shutil
     from imitator.face.topology import default_topology
+    from imitator.runtime.animator import Animator
     from imitator.service.worker import track_video_clip
+    from imitator.tracking.lift import LiftConfig, load_basis
+    from imitator.tracking.video import track_video
     shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
     src = tmp_path / "clip.video"
     src.write_bytes(video[0])
-    with_basis, without = tmp_path / "with", tmp_path / "without"
-    for d in (with_basis, without):
-        d.mkdir()
-        shutil.copy2(shipped / "topology.npz", d / "topology.npz")
-    shutil.copy2(shipped / "expression_basis.npz", with_basis / "expression_basis.npz")
+    without = tmp_path / "without"
+    without.mkdir()
+    shutil.copy2(shipped / "topology.npz", without / "topology.npz")
     z_prior = default_topology().template[:, 2]
-    _, _, tpl_lifted = track_video_clip(src, with_basis, lambda s, f: None)
+    verts, audio, tpl_lifted = track_video_clip(src, shipped, lambda s, f: None)
     _, _, tpl_plain = track_video_clip(src, without, lambda s, f: None)
-    np.testing.assert_allclose(tpl_lifted[:, 2], z_prior, atol=1e-6)
-    assert np.abs(tpl_plain[:, 2] - z_prior).mean() > 1e-4     # mediapipe's own depth: not the template's
+    lifted = track_video(src, basis=load_basis(shipped))
+    # the worker's neutral: the lift's, moved half-way (generic_level_share) to the generic style's level
+    generic = Animator(shipped, threads=1).animate(audio)
+    expected = generic.vertices - generic.template[None]
+    n = min(len(verts), len(expected))
+    share = LiftConfig().generic_level_share
+    assert 0 < share < 1
+    mean_motion = lambda tpl: (verts[:n].astype(np.float64) - tpl).mean(0)   # noqa: E731
+    np.testing.assert_allclose(mean_motion(tpl_lifted), (1 - share) * mean_motion(lifted.template)
+                               + share * expected[:n].mean(0), atol=1e-6)
+    assert np.abs(mean_motion(lifted.template) - expected[:n].mean(0)).max() > 1e-4   # the two levels differ
+    # depth: the template's plus level shifts, far from mediapipe's own depth
+    assert np.abs(tpl_lifted[:, 2] - z_prior).mean() < 0.3 * np.abs(tpl_plain[:, 2] - z_prior).mean()
 
 
 def test_umeyama_exact():

@@ -56,6 +56,15 @@ class LiftConfig:
     reference_window: int = 30       # the flow reference is the most closed frame among the first ones
     pose_from_flow: bool = True      # head pose from the flow-tracked upper face where enough of it is tracked
     min_pose_flow_points: int = 30
+    # Where zero displacement is: a speaking video never shows the neutral face, so how much of the face's
+    # constant posture is "neutral" and how much is motion is not observable. "closed": the most closed
+    # frames' face is the neutral (they then have no motion; but pressed lips, a resting jaw and a habitual
+    # smile are motion). "prior": the clip's mean expression is the prior's mean (the MAP level).
+    neutral_level: str = "prior"
+    # Share of that level then taken from what the generic style does on the clip's own speech instead
+    # (blend_neutral_level; the enrolment worker applies it): two estimates of an unobservable quantity with
+    # different errors. Measured in docs/video.md.
+    generic_level_share: float = 0.5
 
 
 @dataclass
@@ -278,6 +287,18 @@ INNER_LIP = np.array(sorted(set(mm.INNER_UPPER + mm.INNER_LOWER)))
 NO_FLOW = np.union1d(INNER_LIP, _mesh_outline())
 
 
+def blend_neutral_level(vertices: np.ndarray, template: np.ndarray, expected: np.ndarray,
+                        share: float) -> np.ndarray:
+    """A new neutral face for tracked ``vertices`` (T,V,3): moved so that the clip's mean displacement goes
+    ``share`` of the way from its current value to the mean of ``expected`` (T',V,3) displacements (the generic
+    style's animation of the clip's speech). The vertices stay; only the split into neutral and motion moves."""
+    n = min(len(vertices), len(expected))
+    if n == 0 or share == 0:
+        return np.asarray(template, np.float32)
+    now = (np.asarray(vertices[:n], np.float64) - template).mean(0)
+    return (template + share * (now - np.asarray(expected[:n], np.float64).mean(0))).astype(np.float32)
+
+
 # ---------------------------------------------------------------- the fit
 @dataclass
 class LiftResult:
@@ -370,6 +391,11 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
         c_ref = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
         coeffs = U + np.einsum("knm,m->kn", G, c_ref)
     verts = base[None] + np.einsum("vjn,kn->kvj", B, coeffs)
+    if cfg.neutral_level == "prior":
+        level = coeffs.mean(0)
+        template = template + B @ level        # the same vertices, a different split into neutral + motion
+    elif cfg.neutral_level != "closed":
+        raise ValueError(f"neutral_level must be 'closed' or 'prior', not {cfg.neutral_level!r}")
     info = {"method": "2-D pose + expression-basis fit" + (" + optical flow" if use_flow else ""),
             "components": n, "flow_accepted_share": float(np.mean(flow_ok)) if use_flow else 0.0,
             "basis_source": basis.source}
