@@ -205,6 +205,19 @@ def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[
 
 
 def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
+    return score_predictions(spk, lambda audio: client.animate(audio, profile_id))
+
+
+def score_in_process(animator, spk: Speaker, profile_dir: Optional[Path]) -> dict:
+    """As score, with a runtime Animator in this process instead of the HTTP service."""
+    def predict(audio):
+        a = animator.animate(audio, profile_dir)
+        return a.vertices, a.template
+    return score_predictions(spk, predict)
+
+
+def score_predictions(spk: Speaker, predict: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Held-out sentences: predict(audio) -> (vertices, template) scored against the ground truth."""
     from imitator.face import mediapipe_mesh as mm
     from imitator.face.lip_phones import score_clip, summarise
     from imitator.face.metrics import l2_lip_mm, lipsync_mm
@@ -212,7 +225,7 @@ def score(client: Client, spk: Speaker, profile_id: Optional[str]) -> dict:
     lip = mm.lip_contour_vertices()
     l2, ls, clip_scores = [], [], []
     for k, u in enumerate(spk.held_out):
-        pred, tpl = client.animate(u.audio, profile_id)
+        pred, tpl = predict(u.audio)
         n = min(len(pred), len(u.vertices))
         # each against its own template: the prediction's motion on the speaker's neutral
         moved = pred[:n] - tpl[None] + spk.template[None]
@@ -376,8 +389,9 @@ def markdown(r: dict) -> str:
                       f"{sv['tracking_floor_mean_ratio_to_mesh']:.2f}x the mesh profile's) is where the video profiles land: "
                       f"each is {min(to_floor):.2f}-{max(to_floor):.2f}x its tracked motion's error (mean ratio to the mesh "
                       f"profile {sv['mean_ratio_to_mesh']:.2f}x), whatever the generic style's error. Adaptation reproduces "
-                      "what the tracker saw, so the 1.25x target needs a tracker whose lip error is near the mesh profile's, "
-                      "and a speaker whose generic style already beats the tracked motion gets a worse profile from it."]
+                      "what the tracker saw, so the 1.25x target needs tracked motion whose lip error is near the mesh "
+                      "profile's. Part of that error is not tracking: a speaking video never shows the neutral face, so "
+                      "how much of the face's constant posture is motion is estimated (docs/video.md, the neutral level)."]
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
               "max upload to ready s: all / speakers with <= 20 s of clips |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():

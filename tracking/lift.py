@@ -287,6 +287,17 @@ INNER_LIP = np.array(sorted(set(mm.INNER_UPPER + mm.INNER_LOWER)))
 NO_FLOW = np.union1d(INNER_LIP, _mesh_outline())
 
 
+def neutral_at_prior_level(vertices: np.ndarray, template: np.ndarray, basis: ExpressionBasis,
+                           components: int) -> np.ndarray:
+    """The neutral face moved, within the span of the first ``components`` basis directions, to where the clip's
+    mean displacement is the basis mean (the prior's mean expression). The vertices stay; only the split into
+    neutral face and motion moves."""
+    V = template.shape[0]
+    B = basis.components[:components].reshape(components, -1)          # orthonormal rows
+    offset = ((np.asarray(vertices, np.float64) - template).mean(0) - basis.mean).reshape(-1)
+    return template + (B.T @ (B @ offset)).reshape(V, 3)
+
+
 def blend_neutral_level(vertices: np.ndarray, template: np.ndarray, expected: np.ndarray,
                         share: float) -> np.ndarray:
     """A new neutral face for tracked ``vertices`` (T,V,3): moved so that the clip's mean displacement goes
@@ -392,8 +403,7 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
         coeffs = U + np.einsum("knm,m->kn", G, c_ref)
     verts = base[None] + np.einsum("vjn,kn->kvj", B, coeffs)
     if cfg.neutral_level == "prior":
-        level = coeffs.mean(0)
-        template = template + B @ level        # the same vertices, a different split into neutral + motion
+        template = neutral_at_prior_level(verts, template, basis, n)
     elif cfg.neutral_level != "closed":
         raise ValueError(f"neutral_level must be 'closed' or 'prior', not {cfg.neutral_level!r}")
     info = {"method": "2-D pose + expression-basis fit" + (" + optical flow" if use_flow else ""),
