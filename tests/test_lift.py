@@ -191,8 +191,11 @@ def test_neutral_level_from_the_expression_prior():
     assert prior < 0.5 * closed, (prior, closed)
     mean_motion = (results["prior"].vertices - results["prior"].template).mean(0)
     np.testing.assert_allclose(mean_motion, basis.mean, atol=1e-6)
+    assert results["prior"].info["neutral_level"] == "prior"
     with pytest.raises(ValueError, match="neutral_level"):
-        lift(pts, init, TPL, basis, config=replace(LiftConfig(), neutral_level="median"))
+        LiftConfig(neutral_level="median")
+    with pytest.raises(ValueError, match="generic_level_share"):
+        LiftConfig(generic_level_share=1.5)
 
 
 def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():

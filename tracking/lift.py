@@ -63,8 +63,14 @@ class LiftConfig:
     neutral_level: str = "prior"
     # Share of that level then taken from what the generic style does on the clip's own speech instead
     # (blend_neutral_level; the enrolment worker applies it): two estimates of an unobservable quantity with
-    # different errors. Measured in docs/video.md.
+    # different errors. Measured in docs/enrolment.md ("The neutral level of a video").
     generic_level_share: float = 0.5
+
+    def __post_init__(self):
+        if self.neutral_level not in ("closed", "prior"):
+            raise ValueError(f"neutral_level must be 'closed' or 'prior', not {self.neutral_level!r}")
+        if not 0.0 <= self.generic_level_share <= 1.0:
+            raise ValueError(f"generic_level_share must be within [0, 1], not {self.generic_level_share}")
 
 
 @dataclass
@@ -404,9 +410,7 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
     verts = base[None] + np.einsum("vjn,kn->kvj", B, coeffs)
     if cfg.neutral_level == "prior":
         template = neutral_at_prior_level(verts, template, basis, n)
-    elif cfg.neutral_level != "closed":
-        raise ValueError(f"neutral_level must be 'closed' or 'prior', not {cfg.neutral_level!r}")
     info = {"method": "2-D pose + expression-basis fit" + (" + optical flow" if use_flow else ""),
-            "components": n, "flow_accepted_share": float(np.mean(flow_ok)) if use_flow else 0.0,
+            "components": n, "neutral_level": cfg.neutral_level, "flow_accepted_share": float(np.mean(flow_ok)) if use_flow else 0.0,
             "basis_source": basis.source}
     return LiftResult(verts.astype(np.float32), template.astype(np.float32), poses, info)
