@@ -190,9 +190,10 @@ class VideoProblem(Exception):
         self.code, self.title = code, title
 
 
-def track_video_clip(path: Path, model_dir: Path, progress: Progress):
+def track_video_clip(path: Path, model_dir: Path, progress: Progress, animator=None):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
-    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24."""
+    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``animator``: a runtime Animator of
+    model_dir for the generic style's level (one is loaded when not given; a job with several clips shares one)."""
     from imitator.face.topology import Topology
     from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
     from imitator.tracking.video import VideoError, track_video
@@ -214,8 +215,10 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress):
     if basis is not None and share > 0:
         # The video never shows the neutral face: part of where it lies is taken from what the generic style
         # does on this clip's speech (tracking.lift.LiftConfig.generic_level_share).
-        from imitator.runtime.animator import Animator
-        generic = Animator(model_dir, threads=1).animate(clip.audio)
+        if animator is None:
+            from imitator.runtime.animator import Animator
+            animator = Animator(model_dir, threads=1)
+        generic = animator.animate(clip.audio)
         neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
     return clip.vertices, clip.audio, neutral
@@ -265,6 +268,8 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         if job.input_key.endswith("/input.video"):   # video enrolment: track the faces here, not in the API
             from .video_enrolment import video_inputs
             names = video_inputs(blobs.get_bytes(f"jobs/{job_id}/input.json"))
+            from imitator.runtime.animator import Animator
+            generic_animator = Animator(Path(model_dir), threads=1)   # the generic style's level, for every clip
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
@@ -273,7 +278,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
                     lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)))
                 try:
                     clips.append(EnrolmentClip(*track_video_clip(blobs.local_path(f"jobs/{job_id}/{name}"),
-                                                                 Path(model_dir), clip_progress)))
+                                                                 Path(model_dir), clip_progress, generic_animator)))
                 except VideoProblem as e:
                     if len(names) > 1:
                         raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}")
