@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import functools
 import importlib
 import json
 import logging
@@ -190,10 +191,11 @@ class VideoProblem(Exception):
         self.code, self.title = code, title
 
 
-def track_video_clip(path: Path, model_dir: Path, progress: Progress, animator=None):
+def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_animator: Callable | None = None):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
-    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``animator``: a runtime Animator of
-    model_dir for the generic style's level (one is loaded when not given; a job with several clips shares one)."""
+    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
+    Animator of model_dir, for the generic style's level; called only when the model has an expression basis
+    (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed)."""
     from imitator.face.topology import Topology
     from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
     from imitator.tracking.video import VideoError, track_video
@@ -215,9 +217,11 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, animator=N
     if basis is not None and share > 0:
         # The video never shows the neutral face: part of where it lies is taken from what the generic style
         # does on this clip's speech (tracking.lift.LiftConfig.generic_level_share).
-        if animator is None:
+        if generic_animator is None:
             from imitator.runtime.animator import Animator
             animator = Animator(model_dir, threads=1)
+        else:
+            animator = generic_animator()
         generic = animator.animate(clip.audio)
         neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
@@ -269,7 +273,8 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
             from .video_enrolment import video_inputs
             names = video_inputs(blobs.get_bytes(f"jobs/{job_id}/input.json"))
             from imitator.runtime.animator import Animator
-            generic_animator = Animator(Path(model_dir), threads=1)   # the generic style's level, for every clip
+            # the generic style's level, for every clip; loaded on first use (models without a basis never need it)
+            generic_animator = functools.cache(lambda: Animator(Path(model_dir), threads=1))
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
