@@ -28,39 +28,76 @@ def test_keys_are_compared_exactly(tmp_path):
             assert r.json()["type"] == "urn:imitator:problem:unauthorized"
 
 
+# The liveness test's 48 clients and its probe each run in a process of their own, as real clients do. With them
+# in the test's process (which hosts the server's threads too), they fought the server for one GIL and the probe
+# measured that: 1.0-2.5 s for its first request, while the server answered curl in under 0.1 s at that moment.
+_CLIENTS = """
+import json, sys, threading, httpx
+url, key, path, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+audio = open(path, "rb").read()
+statuses = []
+def post():
+    try:
+        r = httpx.post(url + "/v1/animations", files={"audio": ("a.wav", audio)}, data={"format": "npz"},
+                       headers={"Authorization": "Bearer " + key}, timeout=300)
+        statuses.append(r.status_code)
+    except httpx.HTTPError as e:
+        statuses.append(repr(e))
+threads = [threading.Thread(target=post) for _ in range(n)]
+for t in threads:
+    t.start()
+print("started", flush=True)
+for t in threads:
+    t.join()
+print(json.dumps(statuses), flush=True)
+"""
+_PROBE = """
+import http.client, json, sys, time, urllib.parse
+u = urllib.parse.urlsplit(sys.argv[1])
+def get(path):
+    c = http.client.HTTPConnection(u.hostname, u.port, timeout=30)
+    c.request("GET", path)
+    r = c.getresponse()
+    body = r.read().decode()
+    c.close()
+    return r.status, body
+out = {"waits": [], "statuses": []}
+for _ in range(3):
+    t0 = time.perf_counter()
+    status, _ = get("/healthz")
+    out["waits"].append(time.perf_counter() - t0)
+    out["statuses"] += [status, get("/readyz")[0]]
+    time.sleep(0.2)
+metrics = get("/metrics")[1]
+out["done"] = sum(float(line.rsplit(" ", 1)[1]) for line in metrics.splitlines()
+                  if line.startswith("imitator_animations_total"))
+print(json.dumps(out))
+"""
+
+
 @pytest.mark.slow
 def test_liveness_does_not_wait_behind_busy_animations(tmp_path):
     """48 animations queue for one inference slot (they hold every worker thread); /healthz still answers."""
+    import json
+    import subprocess
+    import sys
     s = settings_for(tmp_path, EXPORT, workers=0, max_concurrent_animations=1)
-    audio = wav_bytes(speech_like(10.0))
+    (tmp_path / "a.wav").write_bytes(wav_bytes(speech_like(10.0)))
     with running_server(s) as url:
-        statuses = []
-
-        def post():
-            try:
-                r = httpx.post(url + "/v1/animations", files={"audio": ("a.wav", audio)}, data={"format": "npz"},
-                               headers=auth(), timeout=300)
-                statuses.append(r.status_code)
-            except httpx.HTTPError as e:
-                statuses.append(repr(e))
-
-        threads = [threading.Thread(target=post, daemon=True) for _ in range(48)]
-        for t in threads:
-            t.start()
-        time.sleep(2.0)
-        waits = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            assert httpx.get(url + "/healthz", timeout=30).status_code == 200
-            waits.append(time.perf_counter() - t0)
-            r = httpx.get(url + "/readyz", timeout=30)
-            assert r.status_code == 200
-            time.sleep(0.2)
-        busy = sum(t.is_alive() for t in threads)
-        for t in threads:
-            t.join(timeout=300)
-    assert busy > 8, busy                       # the probe really ran while the animations were queued
-    assert max(waits) < 1.0, waits
+        clients = subprocess.Popen([sys.executable, "-c", _CLIENTS, url, KEY_A, str(tmp_path / "a.wav"), "48"],
+                                   stdout=subprocess.PIPE, text=True)
+        try:
+            assert clients.stdout.readline().strip() == "started"
+            time.sleep(2.0)
+            probe = json.loads(subprocess.run([sys.executable, "-c", _PROBE, url], capture_output=True, text=True,
+                                              timeout=120, check=True).stdout)
+            out, _ = clients.communicate(timeout=300)
+        finally:
+            clients.kill()
+    statuses = json.loads(out.strip().splitlines()[-1])
+    assert probe["statuses"] == [200] * 6, probe
+    assert 48 - probe["done"] > 8, probe         # the probe really ran while the animations were queued
+    assert max(probe["waits"]) < 1.0, probe
     assert statuses.count(201) + statuses.count(503) == 48, statuses
 
 
