@@ -132,8 +132,9 @@ class Animator:
             raise FileNotFoundError(f"{meta_path} not found: export a model with `imitator export RUN --out DIR`")
         self.meta = json.loads(meta_path.read_text())
         self.threads = threads
-        # Close the lips where the audio model's phone head hears an m/b/p the motion left open
-        # (runtime/guide.py). False gives the models' raw output (the export parity tests compare that).
+        # Close the lips where the audio model's phone head hears an m/b/p the motion left open, and, for a
+        # profile, where the generic style closes them (runtime/guide.py). False gives the models' raw output
+        # (the export parity tests compare that).
         self.close_heard_bilabials = bool(close_heard_bilabials)
         self.fps = int(self.meta.get("fps", 30))
         self.sample_rate = int(self.meta.get("sample_rate", 16000))
@@ -369,6 +370,19 @@ class Animator:
                 progress("decoder", c1 / T)
         return out
 
+    def run_motion(self, motion: _Motion, vis: np.ndarray, progress=None) -> tuple[np.ndarray, np.ndarray]:
+        """(T,64) visemes -> coefficients (T,K) and vertices (T,V,3) of one motion decoder, in chunks."""
+        T = vis.shape[0]
+        weights = np.empty((T, motion.basis.shape[0]), np.float32)
+        vertices = np.empty((T, motion.template.shape[0], 3), np.float32)
+        for c0 in range(0, T, self.motion_chunk_frames):
+            c1 = min(T, c0 + self.motion_chunk_frames)
+            coef, verts = motion.session.run(None, {"visemes": np.ascontiguousarray(vis[None, c0:c1])})
+            weights[c0:c1], vertices[c0:c1] = coef[0], verts[0]
+            if progress is not None:
+                progress("motion", c1 / T)
+        return weights, vertices
+
     # -- main entry ------------------------------------------------------------------------------
     def animate(self, audio: np.ndarray, profile_dir: Path | None = None, progress=None) -> Animation:
         """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length.
@@ -392,15 +406,7 @@ class Animator:
         t2 = time.perf_counter()
         vis = self.decode_visemes(feats, progress)
         t3 = time.perf_counter()
-        V, K = motion.template.shape[0], motion.basis.shape[0]
-        weights = np.empty((T, K), np.float32)
-        vertices = np.empty((T, V, 3), np.float32)
-        for c0 in range(0, T, self.motion_chunk_frames):
-            c1 = min(T, c0 + self.motion_chunk_frames)
-            coef, verts = motion.session.run(None, {"visemes": np.ascontiguousarray(vis[None, c0:c1])})
-            weights[c0:c1], vertices[c0:c1] = coef[0], verts[0]
-            if progress is not None:
-                progress("motion", c1 / T)
+        weights, vertices = self.run_motion(motion, vis, progress)
         t4 = time.perf_counter()
         timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
                        motion_ms=(t4 - t3) * 1e3)
@@ -414,8 +420,11 @@ class Animator:
                                "model_version": self.meta.get("model_version"),
                                "profile": None if profile_dir is None else str(profile_dir),
                                "decoder_mode": self.decoder_mode})
-        if self.close_heard_bilabials and anim.phone_probs is not None:
-            from .guide import close_heard_bilabials
-            anim = close_heard_bilabials(anim, topo.lip_vertices)
+        if self.close_heard_bilabials:
+            # a profile also closes wherever the generic style does (runtime/guide.py: closures are content)
+            generic = None if motion is self.generic else (self.run_motion(self.generic, vis)[1], self.generic.template)
+            if anim.phone_probs is not None or generic is not None:
+                from .guide import close_heard_bilabials
+                anim = close_heard_bilabials(anim, topo.lip_vertices, generic=generic)
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return anim

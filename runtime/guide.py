@@ -66,6 +66,18 @@ def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int,
 def close_bilabials(anim: Animation, phones, phone_times: np.ndarray, lip_vertices: np.ndarray,
                     eps: float = 1e-6) -> Animation:
     """A copy of `anim` whose lips close at every M/B/P of the given phone timing (see the module docstring)."""
+    return _close(anim, lip_vertices, eps, lambda open_mm: bilabial_weights(
+        phones, phone_times, anim.num_frames, anim.fps, closed=open_mm <= CLOSED_MM))
+
+
+def close_frames(anim: Animation, frames: np.ndarray, lip_vertices: np.ndarray, eps: float = 1e-6) -> Animation:
+    """A copy of `anim` whose lips close on every frame of the (T,) bool mask `frames` (same constraint)."""
+    return _close(anim, lip_vertices, eps, lambda open_mm: np.asarray(frames, bool).astype(np.float64))
+
+
+def _close(anim: Animation, lip_vertices: np.ndarray, eps: float, weights_for) -> Animation:
+    """The closure constraint on the frames weights_for(open_mm) -> (T,) in [0,1] asks for; frames whose lips are
+    within CLOSED_MM of the rest gap already are left as they are."""
     u, lo = (int(i) for i in anim.inner_lip_pair)
     K = anim.basis.shape[0]
     basis = anim.basis.astype(np.float64)
@@ -79,7 +91,7 @@ def close_bilabials(anim: Animation, phones, phone_times: np.ndarray, lip_vertic
     w = anim.weights.astype(np.float64)
     d = (base[u] - base[lo])[None, :] + w @ A.T                            # (T,3) current lip-pair offsets
     open_mm = (np.linalg.norm(d, axis=1) - np.linalg.norm(g_rest)) * 1000.0
-    alpha = bilabial_weights(phones, phone_times, anim.num_frames, anim.fps, closed=open_mm <= CLOSED_MM)
+    alpha = weights_for(open_mm)
     alpha[open_mm <= CLOSED_MM] = 0.0                                      # already closed: untouched
     dw = ((g_rest[None, :] - d) @ gain.T) * alpha[:, None]
     weights = (w + dw).astype(np.float32)
@@ -113,13 +125,49 @@ def heard_bilabials(phone_probs: np.ndarray, phone_names, fps: int,
     return ["M"] * len(starts), np.stack([starts / fps, ends / fps], axis=1).astype(np.float64).reshape(-1, 2)
 
 
-def close_heard_bilabials(anim: Animation, lip_vertices: np.ndarray,
-                          threshold: float = HEARD_BILABIAL_P) -> Animation:
+# The generic style's closures are speech content, not style. The viseme transformer is style-agnostic, and the
+# generic motion decoder was trained on every training style at once: where it brings the lips together, the
+# speech has a closure. An adapted profile learns its basis from a few seconds of one person, and on real voices
+# it leaves more of those closures open. On the real-speech dev set, bench-enrol's 8 speakers of seeds 7717 and
+# 4242 (32 mesh profiles: joined and separate clips) closed 0.910 and 0.907 of the 110 m/b/p on average with the
+# heard bilabials closed, 26 of 32 under the generic style's 0.927. Closing a profile's lips also on every frame
+# where the generic lips are within GENERIC_CLOSED_MM of their rest gap: 0.929 and 0.928, none under, with the
+# lips closed away from any m/b/p on 54.0 and 59.0 of 3290 speech frames (41.3 and 46.8 before; the generic
+# style: 52). Constraining only the core of each such run, as for an aligned phone, left 1 and 3 under (by one
+# frame at a scoring window's edge). 1 mm is the closure metric's own floor. docs/enrolment.md has the numbers.
+GENERIC_CLOSED_MM = 1.0
+
+
+def generic_closed_frames(generic_vertices: np.ndarray, generic_template: np.ndarray, inner_lip_pair,
+                          threshold_mm: float = GENERIC_CLOSED_MM) -> np.ndarray:
+    """(T,) bool: the frames where the generic style's lips are within `threshold_mm` of its neutral's gap."""
+    u, lo = (int(i) for i in inner_lip_pair)
+    gap = np.linalg.norm(generic_vertices[:, u] - generic_vertices[:, lo], axis=1)
+    rest = np.linalg.norm(generic_template[u] - generic_template[lo])
+    return (gap - rest) * 1000.0 <= threshold_mm
+
+
+def close_heard_bilabials(anim: Animation, lip_vertices: np.ndarray, threshold: float = HEARD_BILABIAL_P,
+                          generic: tuple[np.ndarray, np.ndarray] | None = None) -> Animation:
     """`anim` with its lips closed (in the profile's own basis, like a transcript's) at the bilabials its audio
-    model heard but its motion left open; the same object when there is nothing to close."""
+    model heard but its motion left open; the same object when there is nothing to close. `generic`: the
+    generic style's (vertices, template) on the same audio, for a profile: the profile's lips also close on
+    every frame where the generic lips are closed (GENERIC_CLOSED_MM)."""
     phones, times = heard_bilabials(anim.phone_probs, anim.phone_names, anim.fps, threshold)
-    if not phones:
+    out, closed = anim, {}
+    if phones:
+        out = close_bilabials(anim, phones, times, lip_vertices)
+        closed["heard"] = out.info.pop("guided_frames")
+    if generic is not None:
+        frames = generic_closed_frames(generic[0], generic[1], anim.inner_lip_pair)
+        if frames.any():
+            candidate = close_frames(out, frames, lip_vertices)
+            more = candidate.info.pop("guided_frames")
+            if more:
+                out, closed["generic_style"] = candidate, more
+    if out is anim:
         return anim
-    out = close_bilabials(anim, phones, times, lip_vertices)
-    out.info["heard_bilabial_frames"] = out.info.pop("guided_frames")
+    out.info["closed_bilabial_frames"] = sum(closed.values())
+    if generic is not None:
+        out.info["closed_frames"] = closed
     return out

@@ -244,8 +244,11 @@ class AnimationStream:
         self._k, self._v = an._trim(k, v)
         coef, verts = self.motion.session.run(None, {"visemes": np.ascontiguousarray(vis)})
         coef, verts = coef[0], verts[0]
-        if an.close_heard_bilabials and len(outs) > 1:
-            coef, verts = self._close_heard_bilabials(coef, verts, outs[1][0][f0 - c0:f1 - c0])
+        if an.close_heard_bilabials:
+            probs = outs[1][0][f0 - c0:f1 - c0] if len(outs) > 1 else None
+            generic = None if self.motion is an.generic else (an.run_motion(an.generic, vis[0])[1], an.generic.template)
+            if probs is not None or generic is not None:
+                coef, verts = self._close_heard_bilabials(coef, verts, probs, generic)
         self.next_frame = f1
         if self._whisper is not None:
             self._forget_before(self._whisper.mel_needed_from() // 2)
@@ -253,9 +256,10 @@ class AnimationStream:
             self._forget_before(max(0, self._source_end(f1 + cfg.block_frames) - self.window_source))
         return FrameBlock(f0, coef, verts, int(needed))
 
-    def _close_heard_bilabials(self, coef: np.ndarray, verts: np.ndarray, probs: np.ndarray):
-        """The offline runtime's closure of heard bilabials (runtime/guide.py), within this block: a bilabial
-        heard across a block edge is judged on each side's frames alone, so it can differ there."""
+    def _close_heard_bilabials(self, coef: np.ndarray, verts: np.ndarray, probs: np.ndarray | None, generic=None):
+        """The offline runtime's closure of heard bilabials and, for a profile, of the generic style's closures
+        (runtime/guide.py), within this block: a closure across a block edge is judged on each side's frames
+        alone, so it can differ there."""
         from .animation import Animation
         from .guide import close_heard_bilabials
         an, m = self.animator, self.motion
@@ -263,7 +267,7 @@ class AnimationStream:
         block = Animation(vertices=verts, weights=coef, basis=m.basis, base=m.base, template=m.template,
                           faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=an.fps, phone_probs=probs,
                           phone_names=tuple(an.meta.get("phones", ())))
-        block = close_heard_bilabials(block, topo.lip_vertices)
+        block = close_heard_bilabials(block, topo.lip_vertices, generic=generic)
         return block.weights, block.vertices
 
     def _forget_before(self, s0: int) -> None:

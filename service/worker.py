@@ -233,14 +233,17 @@ def _load_pipeline(spec: str) -> Callable:
     return getattr(importlib.import_module(mod), fn)
 
 
-def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray) -> None:
-    """Load the new profile with the runtime and animate a second of the clip's audio."""
+def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray, animator=None) -> None:
+    """Load the new profile with the runtime and animate a second of the clip's audio. ``animator``: a runtime
+    Animator of model_dir already loaded by the job (None: one is loaded here)."""
     from imitator.runtime.profile import BASIS_FILE, MOTION_FILE
     for name in (MOTION_FILE, BASIS_FILE):
         if not (profile_dir / name).exists():
             raise UserFacingError(f"adaptation produced no {name}")
-    from imitator.runtime.animator import Animator
-    anim = Animator(model_dir, threads=1).animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
+    if animator is None:
+        from imitator.runtime.animator import Animator
+        animator = Animator(model_dir, threads=1)
+    anim = animator.animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
     if not np.all(np.isfinite(anim.vertices)):
         raise UserFacingError("the adapted profile produces non-finite vertices; try a different clip")
 
@@ -269,12 +272,13 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
     try:
         progress("loading input", 0.01)
         pipeline_progress = progress
+        from imitator.runtime.animator import Animator
+        # the runtime, loaded once on first use: the generic style's level of every video clip (models without
+        # an expression basis never need it) and the new profile's smoke test
+        runtime_animator = functools.cache(lambda: Animator(Path(model_dir), threads=1))
         if job.input_key.endswith("/input.video"):   # video enrolment: track the faces here, not in the API
             from .video_enrolment import video_inputs
             names = video_inputs(blobs.get_bytes(f"jobs/{job_id}/input.json"))
-            from imitator.runtime.animator import Animator
-            # the generic style's level, for every clip; loaded on first use (models without a basis never need it)
-            generic_animator = functools.cache(lambda: Animator(Path(model_dir), threads=1))
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
@@ -283,7 +287,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
                     lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)))
                 try:
                     clips.append(EnrolmentClip(*track_video_clip(blobs.local_path(f"jobs/{job_id}/{name}"),
-                                                                 Path(model_dir), clip_progress, generic_animator)))
+                                                                 Path(model_dir), clip_progress, runtime_animator)))
                 except VideoProblem as e:
                     if len(names) > 1:
                         raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}")
@@ -298,7 +302,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
                                 adapt_config=adapt_config or {})
         progress("verifying", 0.92)
-        smoke_test_profile(Path(model_dir), staging, clips[0].audio)
+        smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator())
         result = enrolment_result(staging)
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id}))

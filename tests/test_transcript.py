@@ -149,9 +149,32 @@ def test_close_heard_bilabials_closes_only_what_the_phone_head_hears():
     assert core.any() and np.allclose(d[core], a.template[0] - a.template[1], atol=1e-6)
     assert np.array_equal(g.weights[~core], a.weights[~core]) and np.array_equal(g.vertices[~core], a.vertices[~core])
     assert np.allclose(g.vertices, g.reconstruct(), atol=1e-6)
-    assert g.info["heard_bilabial_frames"] == int(core.sum())
+    assert g.info["closed_bilabial_frames"] == int(core.sum())
     plain = _random_animation()                                          # no phone head: untouched
     assert close_heard_bilabials(plain, np.arange(4)) is plain
+
+
+def test_a_profile_also_closes_where_the_generic_style_closes():
+    from imitator.runtime.guide import CLOSED_MM, GENERIC_CLOSED_MM, generic_closed_frames
+    a = _random_animation(T=20)
+    gen_template = a.template.copy()
+    gen = np.repeat(gen_template[None], 20, axis=0)
+    gen[:, 1, 1] -= 0.005                                  # the generic style's lips 5 mm apart ...
+    gen[8:13, 1, 1] = gen_template[1, 1] - GENERIC_CLOSED_MM * 0.5e-3   # ... except frames 8-12: closed
+    frames = generic_closed_frames(gen, gen_template, a.inner_lip_pair)
+    assert np.array_equal(np.flatnonzero(frames), np.arange(8, 13))
+    g = close_heard_bilabials(a, np.arange(4), generic=(gen, gen_template))
+    rest = a.template[0] - a.template[1]
+    before = (np.linalg.norm(a.vertices[:, 0] - a.vertices[:, 1], axis=1) - np.linalg.norm(rest)) * 1000
+    moved = frames & (before > CLOSED_MM)                  # closed frames of the profile are left alone
+    assert moved.sum() >= 3
+    assert np.allclose(g.vertices[moved, 0] - g.vertices[moved, 1], rest, atol=1e-6)
+    assert np.array_equal(g.vertices[~moved], a.vertices[~moved]) and np.array_equal(g.weights[~moved], a.weights[~moved])
+    assert np.allclose(g.vertices, g.reconstruct(), atol=1e-6)
+    assert g.info["closed_frames"] == {"generic_style": int(moved.sum())} and g.info["closed_bilabial_frames"] == moved.sum()
+    open_generic = gen.copy()
+    open_generic[8:13, 1, 1] = gen_template[1, 1] - 2 * GENERIC_CLOSED_MM * 1e-3   # 2 mm: not a closure
+    assert close_heard_bilabials(a, np.arange(4), generic=(open_generic, gen_template)) is a
 
 
 def test_the_runtime_closes_heard_bilabials_unless_asked_for_the_raw_output(animator):
@@ -161,7 +184,7 @@ def test_the_runtime_closes_heard_bilabials_unless_asked_for_the_raw_output(anim
     got = animator.animate(audio)
     assert animator.close_heard_bilabials
     want = close_heard_bilabials(raw, animator.topology.lip_vertices)
-    assert want.info["heard_bilabial_frames"] >= 1 and not np.array_equal(want.weights, raw.weights)
+    assert want.info["closed_bilabial_frames"] >= 1 and not np.array_equal(want.weights, raw.weights)
     assert np.array_equal(got.weights, want.weights) and np.allclose(got.vertices, want.vertices, atol=1e-6)
 
 
