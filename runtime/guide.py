@@ -133,8 +133,9 @@ def heard_bilabials(phone_probs: np.ndarray, phone_names, fps: int,
 # heard bilabials closed, 26 of 32 under the generic style's 0.927. Closing a profile's lips also on every frame
 # where the generic lips are within GENERIC_CLOSED_MM of their rest gap: 0.929 and 0.928, none under, with the
 # lips closed away from any m/b/p on 54.0 and 59.0 of 3290 speech frames (41.3 and 46.8 before; the generic
-# style: 52). Constraining only the core of each such run, as for an aligned phone, left 1 and 3 under (by one
-# frame at a scoring window's edge). 1 mm is the closure metric's own floor. docs/enrolment.md has the numbers.
+# style: 52); on synthetic speech the profiles' held-out lip-sync rose 0.6-1.1 % and L2 lip did not move.
+# Constraining only the core of each such run, as for an aligned phone, left 1 and 3 under (by one frame at a
+# scoring window's edge). 1 mm is the closure metric's own floor. docs/enrolment.md has the numbers.
 GENERIC_CLOSED_MM = 1.0
 
 
