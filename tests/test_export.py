@@ -92,7 +92,8 @@ def test_real_training_run_and_adapted_profile(tmp_path):
     assert info["model_version"] == json.loads((tmp_path / "model" / "metadata.json").read_text())["model_version"]
 
     audio = seqs[0].audio
-    anim = Animator(tmp_path / "model").animate(audio, profile_dir=prof)
+    # the raw output: the runtime would also close the profile where the generic style closes (runtime/guide.py)
+    anim = Animator(tmp_path / "model", close_heard_bilabials=False).animate(audio, profile_dir=prof)
     model, _ = load_run(run)
     z = np.load(prof / "basis.npz")
     with torch.no_grad():

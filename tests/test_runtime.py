@@ -180,7 +180,7 @@ def test_profile_export_and_lru(exported, tmp_path):
     (prof / "profile.json").write_text("{}")
     export_profile(exported["run"], prof)
     assert (prof / "motion_decoder.onnx").exists()
-    a = Animator(exported["model_dir"], profile_cache_size=1)
+    a = Animator(exported["model_dir"], profile_cache_size=1, close_heard_bilabials=False)   # the raw output
     audio = speechlike(3.0, seed=6)
     anim = a.animate(audio, profile_dir=prof)
     import copy
