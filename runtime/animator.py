@@ -383,6 +383,13 @@ class Animator:
                 progress("motion", c1 / T)
         return weights, vertices
 
+    def generic_style_for(self, motion: _Motion, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """For a profile's motion: the generic style's (vertices, template) on the same visemes, whose closures the
+        profile closes too (runtime/guide.py); None for the generic style itself."""
+        if motion is self.generic:
+            return None
+        return self.run_motion(self.generic, vis)[1], self.generic.template
+
     # -- main entry ------------------------------------------------------------------------------
     def animate(self, audio: np.ndarray, profile_dir: Path | None = None, progress=None) -> Animation:
         """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length.
@@ -422,7 +429,7 @@ class Animator:
                                "decoder_mode": self.decoder_mode})
         if self.close_heard_bilabials:
             # a profile also closes wherever the generic style does (runtime/guide.py: closures are content)
-            generic = None if motion is self.generic else (self.run_motion(self.generic, vis)[1], self.generic.template)
+            generic = self.generic_style_for(motion, vis)
             if anim.phone_probs is not None or generic is not None:
                 from .guide import close_heard_bilabials
                 anim = close_heard_bilabials(anim, topo.lip_vertices, generic=generic)

@@ -246,7 +246,7 @@ class AnimationStream:
         coef, verts = coef[0], verts[0]
         if an.close_heard_bilabials:
             probs = outs[1][0][f0 - c0:f1 - c0] if len(outs) > 1 else None
-            generic = None if self.motion is an.generic else (an.run_motion(an.generic, vis[0])[1], an.generic.template)
+            generic = an.generic_style_for(self.motion, vis[0])
             if probs is not None or generic is not None:
                 coef, verts = self._close_heard_bilabials(coef, verts, probs, generic)
         self.next_frame = f1

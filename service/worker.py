@@ -217,12 +217,7 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
     if basis is not None and share > 0:
         # The video never shows the neutral face: part of where it lies is taken from what the generic style
         # does on this clip's speech (tracking.lift.LiftConfig.generic_level_share).
-        if generic_animator is None:
-            from imitator.runtime.animator import Animator
-            animator = Animator(model_dir, threads=1)
-        else:
-            animator = generic_animator()
-        generic = animator.animate(clip.audio)
+        generic = _runtime(model_dir, generic_animator).animate(clip.audio)
         neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
     return clip.vertices, clip.audio, neutral
@@ -233,17 +228,22 @@ def _load_pipeline(spec: str) -> Callable:
     return getattr(importlib.import_module(mod), fn)
 
 
-def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray, animator=None) -> None:
-    """Load the new profile with the runtime and animate a second of the clip's audio. ``animator``: a runtime
-    Animator of model_dir already loaded by the job (None: one is loaded here)."""
+def _runtime(model_dir: Path, provider: Callable | None):
+    """The job's runtime Animator of model_dir from ``provider`` (run_job's cached loader), or a new one."""
+    if provider is not None:
+        return provider()
+    from imitator.runtime.animator import Animator
+    return Animator(model_dir, threads=1)
+
+
+def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray, runtime: Callable | None = None) -> None:
+    """Load the new profile with the runtime and animate a second of the clip's audio. ``runtime``: returns the
+    job's runtime Animator of model_dir (None: one is loaded here)."""
     from imitator.runtime.profile import BASIS_FILE, MOTION_FILE
     for name in (MOTION_FILE, BASIS_FILE):
         if not (profile_dir / name).exists():
             raise UserFacingError(f"adaptation produced no {name}")
-    if animator is None:
-        from imitator.runtime.animator import Animator
-        animator = Animator(model_dir, threads=1)
-    anim = animator.animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
+    anim = _runtime(model_dir, runtime).animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
     if not np.all(np.isfinite(anim.vertices)):
         raise UserFacingError("the adapted profile produces non-finite vertices; try a different clip")
 
@@ -302,7 +302,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
                                 adapt_config=adapt_config or {})
         progress("verifying", 0.92)
-        smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator())
+        smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator)
         result = enrolment_result(staging)
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id}))

@@ -1,12 +1,13 @@
 """Failures found by probing the service (issue 17's list), each reproduced against a real server."""
 from __future__ import annotations
 
-import threading
+import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 
 from support.service import KEY_A, auth, make_fake_model_dir, running_server, settings_for, speech_like, wav_bytes
@@ -78,9 +79,6 @@ print(json.dumps(out))
 @pytest.mark.slow
 def test_liveness_does_not_wait_behind_busy_animations(tmp_path):
     """48 animations queue for one inference slot (they hold every worker thread); /healthz still answers."""
-    import json
-    import subprocess
-    import sys
     s = settings_for(tmp_path, EXPORT, workers=0, max_concurrent_animations=1)
     (tmp_path / "a.wav").write_bytes(wav_bytes(speech_like(10.0)))
     with running_server(s) as url:
