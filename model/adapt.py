@@ -7,7 +7,10 @@ reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz
    is the start point (and the "generic model" baseline reported in profile.json).
 3. Stage 1 trains only the 64-d style vector; stage 2 trains the style and the final basis
    Linear(64 -> V*3) (weight + bias). Everything else is frozen. Loss: MSE + 10 * velocity
-   + w_lip * lip term, errors in mm. Full-batch Adam steps over all adaptation clips.
+   + w_lip * lip term, errors in mm. Full-batch Adam steps over all adaptation clips. The loss is
+   computed in coefficient space (model/basis_loss.py: the same value, without building the (B,T,V,3)
+   prediction) and the Adam is model/adam.py (torch.optim's first step imports torch._dynamo): measured
+   through the service on a 17.3 s clip, NPZ upload-to-ready 6.2-6.4 s -> 3.4-3.6 s, video 13.8-15.2 s -> 11.0 s.
    The lip term is ours, not the paper's (its adaptation has none): training's lip term (Gaussian
    weights around closures), on closures found in the reference mesh itself (`reference_closures`:
    local minima of the inner-lip gap <= 1.5 mm). Without it, stage 2 trades closure frames for the
@@ -48,12 +51,12 @@ from typing import Callable
 import numpy as np
 import soundfile as sf
 import torch
-import torch.nn.functional as F
 
 from imitator.model.config import AdaptConfig
 from imitator.model.data import fit_audio
 from imitator.model.imitator import load_run
-from imitator.model.losses import imitator_loss
+from imitator.model.adam import Adam
+from imitator.model.basis_loss import BasisLoss
 from imitator.runtime.profile import Profile
 from imitator.constants import SAMPLE_RATE
 
@@ -170,6 +173,14 @@ def _pad(segments):
     return vis, y, tpl, mask, lip_w
 
 
+def _batch(padded, cfg: AdaptConfig) -> tuple[torch.Tensor, BasisLoss]:
+    """(visemes, the loss of that batch's targets): imitator_loss in coefficient space (model/basis_loss.py),
+    the same value without building the (B,T,V,3) prediction at every step."""
+    vis, y, tpl, mask, lip_w = padded
+    return vis, BasisLoss(y, tpl, mask, lip_w if cfg.w_lip > 0 else None, cfg.w_mse, cfg.w_vel, cfg.w_lip,
+                          cfg.loss_scale)
+
+
 def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
                   progress: Callable[[str, float], None] | None = None, config: AdaptConfig | None = None) -> Path:
     cfg = config or AdaptConfig()
@@ -236,15 +247,11 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
         else:
             fit, held = [(v[:cut], y[:cut], tpl, w[:cut])], [(v[cut:], y[cut:], tpl, w[cut:])]
             holdout = f"last {cfg.holdout_fraction:.0%} of frames"
-    fit_b, held_b = _pad(fit), _pad(held)
+    fit_b, held_b = _batch(_pad(fit), cfg), _batch(_pad(held), cfg)
 
     def loss_on(batch, style, weight, bias):
-        vis, y, tpl, mask, lip_w = batch
-        coef = md.coefficients(vis, style)
-        disp = F.linear(coef, weight, bias).view(*coef.shape[:2], V, 3)
-        pred = tpl.unsqueeze(1) + disp
-        return imitator_loss(pred, y, mask, lip_w if cfg.w_lip > 0 else None, cfg.w_mse, cfg.w_vel, cfg.w_lip,
-                             cfg.loss_scale)["total"]
+        vis, loss = batch
+        return loss(md.coefficients(vis, style), weight, bias)
 
     W0, b0 = md.basis.weight.detach().clone(), md.basis.bias.detach().clone()
     # 2. initial style: the training style that fits the reference best
@@ -256,12 +263,12 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
         generic = {"fit": init_losses[k0], "holdout": float(loss_on(held_b, style0, W0, b0))}
 
     def run_stage(name, params, groups, steps):
-        opt = torch.optim.Adam(groups)
+        opt = Adam(groups)
         with torch.no_grad():
             best = (float(loss_on(held_b, *params)), [p.detach().clone() for p in params], 0)
         last_fit, since, s = float("nan"), 0, -1
         for s in range(steps):
-            opt.zero_grad(set_to_none=True)
+            opt.zero_grad()
             loss = loss_on(fit_b, *params)
             loss.backward()
             opt.step()

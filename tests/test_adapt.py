@@ -245,3 +245,64 @@ def test_template_sealing_closes_an_open_neutral_and_keeps_the_rest():
     odd = np.random.default_rng(0).standard_normal((30, 3)).astype(np.float32)
     same, how = seal_template(odd, (0, 1))
     assert not how["sealed"] and np.array_equal(same, odd)
+
+
+@pytest.mark.parametrize("w_lip", [0.0, 5.0])
+def test_basis_loss_equals_the_loss_on_the_built_prediction(w_lip):
+    """model/basis_loss.py is the training loss rewritten in coefficient space: the same value and the same
+    gradients as imitator_loss on template + basis(coef), with padding masked out and uneven clip lengths."""
+    import torch.nn.functional as F
+    from imitator.model.basis_loss import BasisLoss
+    from imitator.model.losses import imitator_loss
+    g = torch.Generator().manual_seed(3)
+    B, T, V, K = 3, 23, 40, 8
+    y = torch.randn(B, T, V, 3, generator=g) * 4e-3
+    tpl = torch.randn(B, V, 3, generator=g) * 0.05
+    y = y + tpl.unsqueeze(1)
+    mask = torch.ones(B, T, dtype=torch.bool)
+    mask[1, 17:] = False                                   # a shorter clip, padded
+    mask[2, 5:] = False
+    lip_w = torch.rand(B, T, generator=g) * mask
+    coef = (torch.randn(B, T, K, generator=g)).requires_grad_(True)
+    W = (torch.randn(3 * V, K, generator=g) * 1e-3).requires_grad_(True)
+    b = (torch.randn(3 * V, generator=g) * 1e-3).requires_grad_(True)
+
+    def reference():
+        pred = tpl.unsqueeze(1) + F.linear(coef, W, b).view(B, T, V, 3)
+        return imitator_loss(pred, y, mask, lip_w, 1.0, 10.0, w_lip, 1000.0)["total"]
+
+    want = reference()
+    grads_want = torch.autograd.grad(want, [coef, W, b])
+    loss = BasisLoss(y, tpl, mask, lip_w, 1.0, 10.0, w_lip, 1000.0)
+    got = loss(coef, W, b)
+    grads_got = torch.autograd.grad(got, [coef, W, b])
+    assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+    for gw, gg in zip(grads_want, grads_got):
+        assert torch.allclose(gg, gw, rtol=1e-4, atol=1e-6 * float(gw.abs().max()))
+    # a basis that is not trained (stage 1) reuses its projection and still gives the same loss
+    W_fixed, b_fixed = W.detach().clone(), b.detach().clone()
+    first, second = loss(coef, W_fixed, b_fixed), loss(coef * 0.5, W_fixed, b_fixed)
+    pred2 = tpl.unsqueeze(1) + F.linear(coef * 0.5, W_fixed, b_fixed).view(B, T, V, 3)
+    assert float(first.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+    assert float(second.detach()) == pytest.approx(float(imitator_loss(pred2, y, mask, lip_w, 1.0, 10.0, w_lip, 1000.0)["total"].detach()),
+                                          rel=1e-5)
+
+
+def test_adaptation_adam_matches_torch_adam():
+    """model/adam.py (used so that an enrolment does not import torch._dynamo) takes torch.optim.Adam's steps."""
+    from imitator.model.adam import Adam
+    g = torch.Generator().manual_seed(5)
+    target = torch.randn(16, 8, generator=g)
+    ours = [torch.randn(16, 8, generator=g).requires_grad_(True), torch.randn(8, generator=g).requires_grad_(True)]
+    theirs = [p.detach().clone().requires_grad_(True) for p in ours]
+    start = [p.detach().clone() for p in ours]
+    opt_ours = Adam([{"params": [ours[0]], "lr": 5e-3}, {"params": [ours[1]], "lr": 2e-4}])
+    opt_theirs = torch.optim.Adam([{"params": [theirs[0]], "lr": 5e-3}, {"params": [theirs[1]], "lr": 2e-4}])
+    for _ in range(30):
+        for params, opt in ((ours, opt_ours), (theirs, opt_theirs)):
+            opt.zero_grad()
+            (((params[0] + params[1]) - target) ** 4).sum().backward()
+            opt.step()
+    assert all(float((p - p0).abs().max()) > 1e-3 for p, p0 in zip(ours, start))   # the steps did something ...
+    for a, b in zip(ours, theirs):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-7)          # ... and the same thing
