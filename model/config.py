@@ -99,7 +99,8 @@ class AdaptConfig(JsonConfig):
     patience: int = 60                 # early-stopping patience (steps without held-out improvement)
     holdout_every: int = 5             # steps between held-out evaluations (early stopping, the best state): each
                                        # costs a forward pass; every step gave the same profiles (docs/enrolment.md)
-    threads: int = 1                   # measured: 26 ms per step on 1 thread, 330 ms on 2 threads when the cores are
-                                       # busy (an API animating beside the worker); a small problem gains little from 2
+    threads: int = 1                   # measured (before model/basis_loss.py): 26 ms per step on 1 thread, 330 ms on 2
+                                       # when the cores are busy (an API animating beside the worker); now 3 ms per style
+                                       # step and 7-10 ms per basis step on 1 thread, 3 / 7 ms on 2 of an idle machine
     seed: int = 0
 

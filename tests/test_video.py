@@ -60,6 +60,28 @@ def test_tracking_recovers_lip_motion(video, truth):
     assert clip.info["lost_share"] == 0.0
 
 
+def test_high_frame_rate_video_is_tracked_at_30_fps(video, truth):
+    """A 60 fps recording (phones offer it) is decoded whole but only every second frame is tracked: the
+    clip is resampled to 30 fps anyway, and face tracking is most of an enrolment's time."""
+    from support.video_fixture import render_frames, write_video
+    from imitator.tracking.video import track_video
+    T = len(truth.vertices)
+    t60 = np.arange(2 * T) / 60.0
+    src = np.clip(t60 * 30.0, 0, T - 1)
+    lo = np.floor(src).astype(int)
+    hi, w = np.minimum(lo + 1, T - 1), (src - lo)[:, None, None]
+    v60 = (truth.vertices[lo] * (1 - w) + truth.vertices[hi] * w).astype(np.float32)
+    data = write_video(render_frames(v60, truth.template), truth.audio, fps=60)
+    clip, at30 = track_video(data), track_video(video[0])
+    assert clip.info["frames_skipped"] >= 2 * T // 2 - 2                 # every second frame ...
+    assert abs(clip.info["frames_in"] - T) <= 2                          # ... so the 30 fps clip's tracking work
+    assert at30.info["frames_skipped"] == 0                              # a 30 fps video loses none
+    assert abs(clip.vertices.shape[0] - T) <= 1 and abs(clip.audio.size - clip.vertices.shape[0] / 30 * 16000) <= 1
+    n = min(T, clip.vertices.shape[0])
+    r = np.corrcoef(lip_distance(clip.vertices[:n], (13, 14)), lip_distance(truth.vertices[:n], (13, 14)))[0, 1]
+    assert r >= 0.9, r
+
+
 def _lip_motion_error(clip, truth):
     """The video benchmark's lip motion error (frame minus neutral face, tracked vs true), in mm."""
     from benchmarks.video import _tracking_metrics

@@ -10,7 +10,8 @@
    model template, the pose smoothed over time (it changes slowly; the per-frame fit jitters); the
    inter-pupillary-distance scale (63 mm) is measured and optional (``ipd_scale``);
 4. frames without a face are interpolated (more than 20 % lost is an error);
-5. resampled to 30 fps from the frame timestamps, audio cut to the video's time line;
+5. resampled to 30 fps from the frame timestamps, audio cut to the video's time line (a source above
+   ~40 fps is tracked on every second frame: MIN_TRACKED_INTERVAL_S);
 6. the person's neutral template: per-vertex median of the frames with the smallest inner-lip gap.
 
 Errors are ``VideoError`` with a stable ``code`` (= the service's problem slug) and a user message.
@@ -34,6 +35,11 @@ MAX_MULTI_FACE_SHARE = 0.10
 MAX_SIDE = 720
 NEUTRAL_SHARE = 0.15
 POSE_SIGMA = 0.0     # frames (source rate) of temporal smoothing of the head-pose fit (measured: no gain on the fixture)
+# Frames closer than this to the last tracked one are decoded but not tracked: the clip is resampled to 30 fps,
+# so a 60 fps phone video would cost twice the face tracking (most of an enrolment's time) for nothing.
+# 0.75 / FPS keeps every frame of a 30 fps video with timestamp jitter (browser recordings) and every
+# second one at 50-60 fps (25-30 fps tracked).
+MIN_TRACKED_INTERVAL_S = 0.75 / FPS
 VIDEO_FORMATS = {"mp4", "mov", "webm", "mkv"}
 # ffmpeg demuxer names for those containers
 _ACCEPTED_DEMUXERS = ("mov", "mp4", "matroska", "webm")
@@ -216,15 +222,17 @@ def _scaled_size(w: int, h: int, max_side: int) -> tuple[int, int]:
 
 
 def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = MAX_SIDE,
-                     max_seconds: float = 300.0, expected_duration: float = float("nan"), flow=None):
+                     max_seconds: float = 300.0, expected_duration: float = float("nan"), flow=None,
+                     min_interval_s: float = MIN_TRACKED_INTERVAL_S):
     """One pass over the file: (times (N,), landmarks list (None where no face), faces per frame (N,),
     audio 16 kHz (from the video's first frame), stats). ``flow`` (a tracking.lift.FlowTracker) is fed
-    every frame's grey image and landmarks, so optical flow needs no second decoding pass."""
+    every tracked frame's grey image and landmarks, so optical flow needs no second decoding pass. Frames
+    less than ``min_interval_s`` after the last tracked one are skipped (``stats["skipped_frames"]``)."""
     import av
     from av.audio.resampler import AudioResampler
 
     c = _open(data)
-    stats = {"track_ms": 0.0, "decode_ms": 0.0}
+    stats = {"track_ms": 0.0, "decode_ms": 0.0, "skipped_frames": 0}
     times, lms, nfaces, audio_chunks = [], [], [], []
     audio_t0 = None
     with c, FaceTracker() as tracker:
@@ -251,6 +259,9 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                     t = frame.time if frame.time is not None else len(times) / float(vs.average_rate or FPS)
                     if times and t <= times[-1]:
                         continue  # duplicate / out-of-order timestamp
+                    if times and t - times[-1] < min_interval_s:
+                        stats["skipped_frames"] += 1
+                        continue
                     if t - (times[0] if times else t) > max_seconds + 1.0:
                         raise VideoError("clip-too-long", f"the video is longer than {max_seconds:g} s",
                                          "Clip too long")
@@ -406,7 +417,8 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     if audio.size < frames / FPS * SAMPLE_RATE:
         audio = np.pad(audio, (0, int(round(frames / FPS * SAMPLE_RATE)) - audio.size))
     tpl = lifted.template if lifted is not None else neutral_template(verts)
-    info_d = {"source": info.__dict__, "frames_in": n, "frames_out": frames, "lost_share": lost,
+    info_d = {"source": info.__dict__, "frames_in": n, "frames_skipped": stats["skipped_frames"], "frames_out": frames,
+              "lost_share": lost,
               "geometry": lifted.info if lifted is not None else {"method": "mediapipe 3-D landmarks, pose removed"},
               "flow_ms_per_frame": stats.get("flow_ms", 0.0) / n, "lift_s": stats.get("lift_s", 0.0),
               "multi_face_share": multi, "metric_scale": scale, "ipd_ratio": ipd_ratio, "tracked_size": stats.get("size"),
