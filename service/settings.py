@@ -58,6 +58,9 @@ class Settings(BaseSettings):
     min_clip_seconds: float = Field(3, ge=0)
     max_clip_seconds: float = Field(300, gt=0)
     workers: int = Field(1, ge=0, description="Concurrent enrolment worker processes (0: jobs stay queued).")
+    standby_worker: bool = Field(True, description="Keep one enrolment worker started ahead, its imports (torch, "
+                                 "mediapipe) done, waiting for the next job: a few seconds less to ready per "
+                                 "enrolment, for ~350 MB of memory while idle.")
     job_timeout_s: float = Field(3600, gt=0)
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)

@@ -1,4 +1,5 @@
-"""Enrolment worker: ``python -m service.worker --job ID --data-dir D --run-dir R --model-dir M``.
+"""Enrolment worker: ``python -m service.worker --job ID --data-dir D --run-dir R --model-dir M``
+(or ``--standby``: started ahead by the dispatcher, it does its imports, then reads the job id from stdin).
 
 Runs in its own process (started by service.jobs.JobDispatcher), so it is the only place torch is
 imported. Steps: load the validated job input -> adapt (model.adapt.adapt_profile) -> export the
@@ -159,6 +160,22 @@ def adapt_and_export(run_dir: Path, model_dir: Path, clips: list[EnrolmentClip],
     # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
     from imitator.export.profile import export_profile  # torch
     export_profile(Path(run_dir), out_dir)
+
+
+def _import_adaptation() -> None:
+    """What adapt_and_export and a video job import, done by a standby worker before its job arrives (torch alone
+    is ~1 s on a fast 2-core VM, 3 s on a slow one)."""
+    import imitator.export.profile  # noqa: F401  torch
+    import imitator.model.adapt  # noqa: F401
+    import imitator.tracking.lift  # noqa: F401
+    import imitator.tracking.video  # noqa: F401
+    try:
+        import mediapipe  # noqa: F401  video jobs only; a broken install fails those jobs, not the standby
+    except Exception:
+        log.warning("standby: mediapipe could not be imported; video enrolments will fail", exc_info=True)
+
+
+adapt_and_export.warm_up = _import_adaptation
 
 
 def load_npz_clips(path: Path) -> list[EnrolmentClip]:
@@ -360,9 +377,23 @@ def _prune_versions(blobs: BlobStore, profile_id: str, keep: set) -> None:
             blobs.delete(f"profiles/{profile_id}/versions/{name}")
 
 
+def wait_for_job(pipeline: str, stream=None) -> str | None:
+    """Standby: do the imports the job will need, then wait for its id, one line on stdin (the dispatcher's
+    handover). None when stdin closes first (the server stopped or no longer wants a standby)."""
+    from imitator.runtime.animator import Animator  # noqa: F401  onnxruntime, for every job
+    warm_up = getattr(_load_pipeline(pipeline), "warm_up", None)
+    if warm_up is not None:
+        warm_up()
+    line = (stream or sys.stdin).readline().strip()
+    return line or None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m service.worker")
-    ap.add_argument("--job", required=True)
+    job = ap.add_mutually_exclusive_group(required=True)
+    job.add_argument("--job")
+    job.add_argument("--standby", action="store_true",
+                     help="import what a job needs, then read its id from stdin (service.jobs.JobDispatcher)")
     ap.add_argument("--data-dir", required=True, type=Path)
     ap.add_argument("--run-dir", required=True, type=Path)
     ap.add_argument("--model-dir", required=True, type=Path)
@@ -376,7 +407,17 @@ def main(argv=None) -> int:
     stop = StopSignal()
     if a.parent_pid is not None:
         stop_with_parent(a.parent_pid, stop)
-    return run_job(a.job, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config),
+    job_id = a.job
+    if a.standby:
+        try:
+            job_id = wait_for_job(a.pipeline)
+        except Stopped:
+            return 128 + signal.SIGTERM
+        if job_id is None:
+            log.info("standby: no job came (stdin closed)")
+            return 0
+        log.info("standby: took job %s", job_id)
+    return run_job(job_id, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config),
                    lease_owner=a.lease_owner, attempt=a.attempt, stop=stop)
 
 

@@ -175,7 +175,9 @@ def test_a_stop_waits_for_the_store_call_it_lands_in_and_is_raised_after():
 
 
 def test_worker_that_cannot_start_fails_its_job(tmp_path):
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:crash_pipeline")
+    # a worker started for the job (a standby, started before the log directory broke, would take it instead)
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:crash_pipeline",
+                     standby_worker=False)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         logs = Path(s.data_dir) / "logs"
         logs.rmdir()
@@ -203,6 +205,77 @@ def test_timeout_kills_a_stubborn_worker_even_when_the_store_fails_once(tmp_path
         assert not alive(worker)
         assert leftovers(s.data_dir) == []                # the killed worker's staging directory too
         assert enrol(c, pid).status_code == 202
+
+
+# ---------------------------------------------------------------- the standby worker
+def standby_pids(data_dir: Path) -> list[int]:
+    """Live standby enrolment workers of the server with this data directory."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"imitator.service.worker" in argv and b"--standby" in argv and str(data_dir).encode() in argv \
+                and alive(int(proc.name)):
+            found.append(int(proc.name))
+    return found
+
+
+def wait_for(fn, timeout_s: float = 30.0):
+    deadline = time.time() + timeout_s
+    while not (got := fn()):
+        assert time.time() < deadline, f"not within {timeout_s} s"
+        time.sleep(0.1)
+    return got
+
+
+# support.service:fail_pipeline: the job reaches the pipeline, which fails it with its own message
+PIPELINE_ERROR = "reference clip too static to adapt (test pipeline)"
+
+
+def test_a_standby_worker_takes_the_next_job_and_another_starts_after_it(tmp_path):
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:fail_pipeline")
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
+        first = wait_for(lambda: standby_pids(s.data_dir))        # started while nothing runs
+        assert len(first) == 1
+        job_id = enrol(c, new_profile(c)).json()["job_id"]
+        job = wait_job(c, job_id)
+        assert job["status"] == "failed" and PIPELINE_ERROR in job["error"], job
+        log = (Path(s.data_dir) / "logs" / f"{job_id}.log").read_text()
+        assert f"standby: took job {job_id}" in log                # it ran in the process started ahead ...
+        assert wait_gone(first[0], 10)                              # ... which ended with it, one process per job
+        second = wait_for(lambda: standby_pids(s.data_dir))
+        assert second != first and len(second) == 1                # the next one waits already
+    assert wait_gone(second[0], 10)                                 # a stopped server leaves no idle worker behind
+    assert not list((Path(s.data_dir) / "logs").glob("standby-*.log"))
+
+
+def test_a_standby_worker_that_died_does_not_cost_the_job(tmp_path):
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:fail_pipeline")
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
+        (standby,) = wait_for(lambda: standby_pids(s.data_dir))
+        os.kill(standby, signal.SIGKILL)
+        assert wait_gone(standby, 5)
+        job_id = enrol(c, new_profile(c)).json()["job_id"]
+        job = wait_job(c, job_id)
+        assert PIPELINE_ERROR in job["error"], job                  # it ran, in a worker started for it instead
+        assert "standby: took job" not in (Path(s.data_dir) / "logs" / f"{job_id}.log").read_text()
+
+
+@pytest.mark.slow
+def test_sigkill_of_the_server_takes_its_idle_standby_worker_with_it(tmp_path):
+    s, proc, base = start_server(tmp_path, "support.service:fail_pipeline")
+    try:
+        (standby,) = wait_for(lambda: standby_pids(s.data_dir))
+        proc.kill()
+        proc.wait(timeout=10)
+        assert wait_gone(standby, 5), "the standby enrolment worker outlived its killed server"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in standby_pids(s.data_dir):
+            os.kill(p, signal.SIGKILL)
 
 
 # ---------------------------------------------------------------- restart: inputs of ended jobs go
