@@ -169,10 +169,15 @@ def _import_adaptation() -> None:
     import imitator.model.adapt  # noqa: F401
     import imitator.tracking.lift  # noqa: F401
     import imitator.tracking.video  # noqa: F401
-    try:
-        import mediapipe  # noqa: F401  video jobs only; a broken install fails those jobs, not the standby
+    try:   # video jobs only (tracking.video imports these where it uses them); a broken install fails those jobs
+        import av  # noqa: F401
+        import cv2  # noqa: F401
+        import mediapipe.python.solutions.face_mesh  # noqa: F401
+        import scipy.ndimage  # noqa: F401
+        import scipy.spatial.transform  # noqa: F401
     except Exception:
-        log.warning("standby: mediapipe could not be imported; video enrolments will fail", exc_info=True)
+        log.warning("standby: the video tracking libraries could not be imported; video enrolments will fail",
+                    exc_info=True)
 
 
 adapt_and_export.warm_up = _import_adaptation
