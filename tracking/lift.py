@@ -162,6 +162,7 @@ def fit_poses_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarr
     lam = np.full(K, 1e-3)
     r = residual(x)
     cost = (w2 * r ** 2).sum(1)
+    total = float(cost.sum())
     for _ in range(iterations):
         J = np.stack([(residual(x + np.eye(6)[j] * eps[j]) - r) / eps[j] for j in range(6)], axis=-1)
         Jw = J * w2[:, :, None]
@@ -174,6 +175,11 @@ def fit_poses_2d(points_2d: np.ndarray, model_points: np.ndarray, init: np.ndarr
         better = c_new < cost
         x[better], r[better], cost[better] = x_new[better], r_new[better], c_new[better]
         lam = np.where(better, lam * 0.3, lam * 10.0)
+        # converged (measured: 3-4 iterations on a 17 s clip; the rest moved the cost by < 1e-12 relative, half
+        # of the lift's time)
+        previous, total = total, float(cost.sum())
+        if previous - total <= 1e-10 * total:
+            break
     R = Rotation.from_rotvec(x[:, :3]).as_matrix()
     M = np.exp(x[:, 3])[:, None, None] * R
     t = np.concatenate([x[:, 4:6], t0[:, 2:]], axis=1)              # depth offset: unobservable, kept
