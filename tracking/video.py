@@ -4,8 +4,9 @@
 ``track_video(data)`` (enrolment worker) does the work:
 
 1. decode with PyAV in one pass: video frames (downscaled to <= 720 px) and audio (16 kHz mono float32);
-2. mediapipe FaceMesh(refine_landmarks=True, max_num_faces=2) in tracking mode on every frame
+2. mediapipe FaceMesh(refine_landmarks=True, max_num_faces=1) in tracking mode on every frame
    (offline; legacy ``mediapipe.solutions``), image -> our axes (+x subject's left, +y up, +z to camera);
+   its face detector counts the faces on every 10th frame (another person in the picture is an error);
 3. head pose removed per frame by a similarity (Umeyama) fit of the rigid vertices onto the (metric)
    model template, the pose smoothed over time (it changes slowly; the per-frame fit jitters); the
    inter-pupillary-distance scale (63 mm) is measured and optional (``ipd_scale``);
@@ -40,6 +41,11 @@ POSE_SIGMA = 0.0     # frames (source rate) of temporal smoothing of the head-po
 # 0.75 / FPS keeps every frame of a 30 fps video with timestamp jitter (browser recordings) and every
 # second one at 50-60 fps (25-30 fps tracked).
 MIN_TRACKED_INTERVAL_S = 0.75 / FPS
+# Another face in the picture is looked for by a face detector on every FACE_COUNT_EVERY-th tracked frame, not
+# by the face mesh: FaceMesh(max_num_faces=2) runs its face detector on every frame while it tracks only one
+# face (it keeps looking for the second). Measured on a 17.3 s 512 px clip: 7.5-8.2 -> 4.9-5.3 ms a frame with
+# max_num_faces=1, the same landmarks (0.0 px apart), for a detector call of 3 ms every 10 frames.
+FACE_COUNT_EVERY = 10
 VIDEO_FORMATS = {"mp4", "mov", "webm", "mkv"}
 # ffmpeg demuxer names for those containers
 _ACCEPTED_DEMUXERS = ("mov", "mp4", "matroska", "webm")
@@ -192,7 +198,7 @@ def neutral_template(vertices: np.ndarray, share: float = NEUTRAL_SHARE) -> np.n
 class FaceTracker:
     """mediapipe FaceMesh in tracking mode; ``process(rgb)`` -> list of (478,3) pixel landmark arrays."""
 
-    def __init__(self, static: bool = False, max_faces: int = 2):
+    def __init__(self, static: bool = False, max_faces: int = 1):
         import mediapipe as mp  # heavy: imported only where tracking runs (the enrolment worker)
         self._fm = mp.solutions.face_mesh.FaceMesh(static_image_mode=static, refine_landmarks=True,
                                                    max_num_faces=max_faces, min_detection_confidence=0.5,
@@ -216,6 +222,26 @@ class FaceTracker:
         self.close()
 
 
+class FaceCounter:
+    """mediapipe's short-range face detector (the one FaceMesh uses to find faces): ``count(rgb)`` -> faces seen."""
+
+    def __init__(self, min_confidence: float = 0.5):
+        import mediapipe as mp
+        self._fd = mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=min_confidence)
+
+    def count(self, rgb: np.ndarray) -> int:
+        return len(self._fd.process(np.ascontiguousarray(rgb)).detections or [])
+
+    def close(self):
+        self._fd.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def _scaled_size(w: int, h: int, max_side: int) -> tuple[int, int]:
     s = min(1.0, max_side / max(w, h))
     return max(2, int(round(w * s / 2)) * 2), max(2, int(round(h * s / 2)) * 2)
@@ -224,8 +250,8 @@ def _scaled_size(w: int, h: int, max_side: int) -> tuple[int, int]:
 def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = MAX_SIDE,
                      max_seconds: float = 300.0, expected_duration: float = float("nan"), flow=None,
                      min_interval_s: float = MIN_TRACKED_INTERVAL_S):
-    """One pass over the file: (times (N,), landmarks list (None where no face), faces per frame (N,),
-    audio 16 kHz (from the video's first frame), stats). ``flow`` (a tracking.lift.FlowTracker) is fed
+    """One pass over the file: (times (N,), landmarks list (None where no face), faces counted on every
+    FACE_COUNT_EVERY-th tracked frame, audio 16 kHz (from the video's first frame), stats). ``flow`` (a tracking.lift.FlowTracker) is fed
     every tracked frame's grey image and landmarks, so optical flow needs no second decoding pass. Frames
     less than ``min_interval_s`` after the last tracked one are skipped (``stats["skipped_frames"]``)."""
     import av
@@ -233,9 +259,9 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
 
     c = _open(data)
     stats = {"track_ms": 0.0, "decode_ms": 0.0, "skipped_frames": 0}
-    times, lms, nfaces, audio_chunks = [], [], [], []
+    times, lms, face_counts, audio_chunks = [], [], [], []
     audio_t0 = None
-    with c, FaceTracker() as tracker:
+    with c, FaceTracker() as tracker, FaceCounter() as counter:
         if not c.streams.video:
             raise VideoError("invalid-video", "the file has no video stream", "No video")
         if not c.streams.audio:
@@ -270,9 +296,10 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                     rgb = frame.to_ndarray(format="rgb24", width=size[0], height=size[1])
                     t1 = time.perf_counter()
                     faces = tracker.process(rgb)
+                    if len(times) % FACE_COUNT_EVERY == 0:
+                        face_counts.append(counter.count(rgb))
                     stats["track_ms"] += 1000 * (time.perf_counter() - t1)
                     times.append(float(t))
-                    nfaces.append(len(faces))
                     lms.append(_largest(faces) if faces else None)
                     if flow is not None:
                         t2 = time.perf_counter()
@@ -306,7 +333,7 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
     if times and audio_t0 is not None:  # put the audio on the video's time line
         shift = int(round((times[0] - audio_t0) * SAMPLE_RATE))
         audio = audio[shift:] if shift >= 0 else np.concatenate([np.zeros(-shift, np.float32), audio])
-    return np.asarray(times), lms, np.asarray(nfaces), audio, stats
+    return np.asarray(times), lms, np.asarray(face_counts, dtype=int), audio, stats
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -346,7 +373,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
         lift_config = lift_config or LiftConfig()
         flow = FlowTracker(lift_config, background=True)   # beside mediapipe, on the other core
     try:
-        times, lms, nfaces, audio, stats = decode_and_track(data, progress, max_side=max_side,
+        times, lms, face_counts, audio, stats = decode_and_track(data, progress, max_side=max_side,
                                                             max_seconds=max_seconds, expected_duration=info.duration_s,
                                                             flow=flow)
     finally:
@@ -359,7 +386,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     if not found.any():
         raise VideoError("no-face", "no face was found in the video; film your face from the front, well lit, "
                          "filling a good part of the frame", "No face")
-    multi = float(np.mean(nfaces >= 2))
+    multi = float(np.mean(face_counts >= 2)) if face_counts.size else 0.0
     if multi > MAX_MULTI_FACE_SHARE:
         raise VideoError("multiple-faces", f"more than one face is visible in {100 * multi:.0f}% of the frames; "
                          "only the person enrolling may be in the picture", "More than one face")
