@@ -201,6 +201,9 @@ def back_project(points_2d: np.ndarray, pose: np.ndarray, depth: np.ndarray) -> 
 
 
 # ---------------------------------------------------------------- optical flow
+FLOW_LEVELS = 3      # Lucas-Kanade pyramid levels above the image
+
+
 class FlowTracker:
     """Lucas-Kanade from one reference frame to every frame, at that frame's landmark positions.
 
@@ -271,18 +274,27 @@ class FlowTracker:
         _, ref_gray, ref_lm = self.reference
         w = self.cfg.flow_window_px
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-        p0 = ref_lm.reshape(-1, 1, 2)
+        # Both images cut to the face (both frames' landmarks, plus the coarsest pyramid level's window): the
+        # four image pyramids each call pair builds are most of the flow's time, and the rest of the frame is
+        # background the points never reach.
+        margin = (w // 2 + 1) * 2 ** FLOW_LEVELS
+        both = np.concatenate([ref_lm, lm])
+        x0, y0 = np.maximum(np.floor(both.min(0)).astype(int) - margin, 0)
+        x1, y1 = np.minimum(np.ceil(both.max(0)).astype(int) + margin + 1, gray.shape[::-1])
+        off = np.array([x0, y0], np.float32)
+        ref_c, cur_c = ref_gray[y0:y1, x0:x1], gray[y0:y1, x0:x1]
+        p0 = (ref_lm - off).reshape(-1, 1, 2)
         # the frame's own landmarks are the initial guess: head motion and large openings stay in reach
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref_gray, gray, p0, lm.reshape(-1, 1, 2).copy(), winSize=(w, w),
-                                              maxLevel=3, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref_c, cur_c, p0, (lm - off).reshape(-1, 1, 2), winSize=(w, w),
+                                              maxLevel=FLOW_LEVELS, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                               minEigThreshold=self.cfg.flow_min_eigen)
-        pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray, ref_gray, p1, p0.copy(), winSize=(w, w), maxLevel=3,
+        pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur_c, ref_c, p1, p0.copy(), winSize=(w, w), maxLevel=FLOW_LEVELS,
                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                               minEigThreshold=self.cfg.flow_min_eigen)
         fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=-1)
         ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.flow_max_fb_px)
         ok[NO_FLOW] = False
-        self.points[index] = p1.reshape(-1, 2)
+        self.points[index] = p1.reshape(-1, 2) + off
         self.ok[index] = ok
 
 
