@@ -251,8 +251,8 @@ def test_flow_in_its_own_thread_gives_the_same_tracks_and_raises_its_errors():
         assert np.array_equal(threaded.points[k], inline.points[k]) and np.array_equal(threaded.ok[k], inline.ok[k])
     broken = FlowTracker(LiftConfig(reference_window=1), background=True)
     broken.push(0, frames[0][1], frames[0][2])
-    broken.push(1, frames[1][1][:10, :10], frames[1][2])     # a frame of another size: OpenCV refuses it
-    with pytest.raises(cv2.error):
+    broken.push(1, frames[1][1][:10, :10], frames[1][2])     # a frame of another size is refused
+    with pytest.raises(ValueError, match="one size"):
         broken.finish()
     assert broken._pool is None
 

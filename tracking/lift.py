@@ -272,6 +272,9 @@ class FlowTracker:
     def _track(self, index: int, gray: np.ndarray, lm: np.ndarray) -> None:
         import cv2
         _, ref_gray, ref_lm = self.reference
+        if gray.shape != ref_gray.shape:
+            raise ValueError(f"frame {index} is {gray.shape[1]}x{gray.shape[0]}, the flow reference "
+                             f"{ref_gray.shape[1]}x{ref_gray.shape[0]}: every frame must have one size")
         w = self.cfg.flow_window_px
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         # Both images cut to the face (both frames' landmarks, plus the coarsest pyramid level's window): the
