@@ -12,9 +12,10 @@ marks a job failed if its worker exits without finishing it.
 
 With ``standby_worker`` (the default) one worker is started ahead (``--standby``) while no job runs: it does
 its imports (torch, mediapipe, onnxruntime: seconds on 2 cores) while there is nothing to do, and the next
-job is handed to it as one line on its stdin; a new standby starts once no job is running. Each job still has a process of its own, so a
-stop, a timeout or a crash ends that job only. A standby that dies while idle is replaced at most every
-``STANDBY_RETRY_S``; a job that finds none (or one that died) gets a worker started for it as before.
+job is handed to it as one line on its stdin; a new standby starts once no job is running. Each job still
+has a process of its own, so a stop, a timeout or a crash ends that job only. A standby that dies while idle
+is replaced at most every ``STANDBY_RETRY_S``; a job that finds none (or one that died) gets a worker started
+for it as before.
 
 A job the dispatcher claimed stays in ``_running`` until the store says it has ended: a failure
 while reaping one (a short storage outage) is retried on the next tick instead of forgetting the
@@ -106,6 +107,8 @@ class JobDispatcher:
             job = self.store.get_job(job_id)
             if job is None or job.status != "queued":
                 self._discard_inputs(job_id)
+        for stale in self.log_dir.glob("standby-*.log"):   # of standbys a killed server left (they died with it)
+            stale.unlink(missing_ok=True)
         return ids
 
     def start(self) -> None:
@@ -243,16 +246,14 @@ class JobDispatcher:
         started it."""
         if not self.settings.standby_worker or self.settings.workers < 1 or self._stop.is_set():
             return
-        if self._running and self._standby is None:
-            return
         sb = self._standby
+        if sb is not None and sb.proc.poll() is None:
+            return
         if sb is not None:
-            if sb.proc.poll() is None:
-                return
             log.error("the standby enrolment worker exited by itself (code %s); next try in %g s\n%s",
                       sb.proc.returncode, STANDBY_RETRY_S, _tail(sb.log_path))
             self._standby, self._standby_not_before = None, time.monotonic() + STANDBY_RETRY_S
-        if time.monotonic() < self._standby_not_before:
+        if self._running or time.monotonic() < self._standby_not_before:
             return
         log_path = self.log_dir / f"standby-{os.getpid()}-{time.monotonic_ns()}.log"
         try:
