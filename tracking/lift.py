@@ -286,18 +286,21 @@ class FlowTracker:
         x1, y1 = np.minimum(np.ceil(both.max(0)).astype(int) + margin + 1, gray.shape[::-1])
         off = np.array([x0, y0], np.float32)
         ref_c, cur_c = ref_gray[y0:y1, x0:x1], gray[y0:y1, x0:x1]
-        p0 = (ref_lm - off).reshape(-1, 1, 2)
+        tracked = FLOW_POINTS                          # the NO_FLOW points' tracks would be thrown away
+        p0 = (ref_lm[tracked] - off).reshape(-1, 1, 2)
         # the frame's own landmarks are the initial guess: head motion and large openings stay in reach
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref_c, cur_c, p0, (lm - off).reshape(-1, 1, 2), winSize=(w, w),
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref_c, cur_c, p0, (lm[tracked] - off).reshape(-1, 1, 2), winSize=(w, w),
                                               maxLevel=FLOW_LEVELS, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                               minEigThreshold=self.cfg.flow_min_eigen)
         pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur_c, ref_c, p1, p0.copy(), winSize=(w, w), maxLevel=FLOW_LEVELS,
                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                               minEigThreshold=self.cfg.flow_min_eigen)
         fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=-1)
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.flow_max_fb_px)
-        ok[NO_FLOW] = False
-        self.points[index] = p1.reshape(-1, 2) + off
+        ok = np.zeros(len(lm), bool)
+        ok[tracked] = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.flow_max_fb_px)
+        points = lm.copy()                             # untracked points: the landmarks (never used: not ok)
+        points[tracked] = p1.reshape(-1, 2) + off
+        self.points[index] = points
         self.ok[index] = ok
 
 
@@ -312,6 +315,7 @@ INNER_LIP = np.array(sorted(set(mm.INNER_UPPER + mm.INNER_LOWER)))
 # Not flow-tracked: the inner-lip contour (its texture vanishes when the mouth opens) and the mesh's
 # outline (a window there straddles the face's silhouette and follows the background half-way).
 NO_FLOW = np.union1d(INNER_LIP, _mesh_outline())
+FLOW_POINTS = np.setdiff1d(np.arange(mm.NUM_VERTICES), NO_FLOW)
 
 
 def neutral_at_prior_level(vertices: np.ndarray, template: np.ndarray, basis: ExpressionBasis,
