@@ -247,6 +247,7 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
     from benchmarks.real_speech import _git_commit
     from benchmarks.service import free_port, stop_server, wait_ready
     t_start = time.time()
+    machine_speed = python_loop_seconds()
     spk_list = make_speakers(speakers, refs, held_out, seed, log)
     key = "bench-" + secrets.token_hex(12)
     port = free_port()
@@ -334,13 +335,22 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
     result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
               "rows": rows, "summary": summary, "targets": TARGETS,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                          "loadavg": list(os.getloadavg())},
+                          "loadavg": list(os.getloadavg()), "python_loop_10m_s": machine_speed},
               "model_dir": str(model_dir or "shipped default"), "commit": _git_commit(),
               "seconds": round(time.time() - t_start, 1)}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "enrol.json").write_text(json.dumps(result, indent=2))
     (out_dir / "enrol.md").write_text(markdown(result))
     return result
+
+
+def python_loop_seconds() -> float:
+    """Seconds for a plain 10 M-step Python loop at module level (as the closing notes have timed it: 2.3-4.5 s
+    in one session, 0.67 s in the next): how fast this VM ran, so that upload-to-ready times of runs on
+    different machines can be put side by side."""
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "s = 0\nfor i in range(10_000_000):\n    s += i"], check=True)
+    return round(time.perf_counter() - t, 3)
 
 
 def markdown(r: dict) -> str:
@@ -350,7 +360,9 @@ def markdown(r: dict) -> str:
              f"reference sentences each, {r['held_out']} held-out sentences scored against the ground truth (each "
              "prediction's motion on the speaker's own neutral). Closure recall: the real-speech definition at the "
              "synthesiser's own M/B/P phones, on the face as served. Machine: "
-             f"{r['machine']['cpus']} CPUs, load {r['machine']['loadavg'][0]:.1f}.", "",
+             f"{r['machine']['cpus']} CPUs, load {r['machine']['loadavg'][0]:.1f}"
+             + (f", a 10 M-step Python loop in {r['machine']['python_loop_10m_s']:.2f} s (the VM's speed: times of runs "
+                "are comparable only at a similar value)" if r['machine'].get('python_loop_10m_s') else "") + ".", "",
              f"Targets: L2 lip and lip-sync cut >= {t['l2_lip_cut_min']:.0%} against the generic style, no speaker "
              f"worse, closure recall >= {t['closure_recall_min']}, upload to ready <= {t['upload_to_ready_s_max']:.0f} s.", "",
              "| speaker | voice | generic L2 lip / lip-sync mm | separate clips: L2 lip (cut) / lip-sync (cut) | "
