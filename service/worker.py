@@ -382,14 +382,14 @@ def _prune_versions(blobs: BlobStore, profile_id: str, keep: set) -> None:
             blobs.delete(f"profiles/{profile_id}/versions/{name}")
 
 
-def wait_for_job(pipeline: str, stream=None) -> str | None:
+def wait_for_job(pipeline: str) -> str | None:
     """Standby: do the imports the job will need, then wait for its id, one line on stdin (the dispatcher's
     handover). None when stdin closes first (the server stopped or no longer wants a standby)."""
     from imitator.runtime.animator import Animator  # noqa: F401  onnxruntime, for every job
     warm_up = getattr(_load_pipeline(pipeline), "warm_up", None)
     if warm_up is not None:
         warm_up()
-    line = (stream or sys.stdin).readline().strip()
+    line = sys.stdin.readline().strip()
     return line or None
 
 

@@ -4,6 +4,7 @@ re-enrolment leaving the previous version serving."""
 from __future__ import annotations
 
 import io
+import sqlite3
 import time
 
 import httpx
@@ -69,7 +70,12 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
             generic_vertices = z["vertices"]
         assert generic_vertices.shape == (60, 30, 3) and np.isfinite(generic_vertices).all()
 
-        # enrolment through the real worker (torch adaptation + ONNX export)
+        # enrolment through the real worker (torch adaptation + ONNX export); every stage it writes is logged by a
+        # trigger in the server's own database (polling alone can miss stages that take a fraction of a second)
+        with sqlite3.connect(s.db_path) as db:
+            db.executescript("CREATE TABLE stage_log (stage TEXT);"
+                             "CREATE TRIGGER log_stage AFTER UPDATE OF stage ON jobs "
+                             "BEGIN INSERT INTO stage_log VALUES (NEW.stage); END;")
         pid = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth()).json()["id"]
         clip = clip_npz(seconds=4.0, seed=3)
         r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
@@ -82,7 +88,13 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         gain = j["result"]["gain"]
         assert gain["holdout_loss_profile"] <= gain["holdout_loss_generic"]
         assert gain["basis"] in ("adapted", "generic") and j["result"]["n_uploaded_clips"] == 1
-        assert any(stage.startswith("adapting") for stage, _ in seen) or len(seen) < 3
+        with sqlite3.connect(s.db_path) as db:
+            stages = [row[0] for row in db.execute("SELECT stage FROM stage_log ORDER BY rowid")]
+        order = ["loading input", "adapting: visemes", "adapting: stage1", "adapting: stage2", "exporting", "verifying",
+                 "publishing", "done"]
+        assert [st for st in order if st in stages] == order, stages             # each stage reported ...
+        assert [st for st in stages if st in order] == sorted((st for st in stages if st in order), key=order.index)
+        assert [p for _, p in seen] == sorted(p for _, p in seen)                # ... in order, progress never back
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         assert p["status"] == "ready" and p["version"] == 1
         assert p["gain"] == gain

@@ -195,51 +195,50 @@ def neutral_template(vertices: np.ndarray, share: float = NEUTRAL_SHARE) -> np.n
 
 
 # ---------------------------------------------------------------- tracking
-class FaceTracker:
+class _Graph:
+    """A mediapipe solution (a graph with its own threads), closed on exit."""
+
+    def __init__(self, graph):
+        self._graph = graph
+
+    def close(self):
+        self._graph.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class FaceTracker(_Graph):
     """mediapipe FaceMesh in tracking mode; ``process(rgb)`` -> list of (478,3) pixel landmark arrays."""
 
     def __init__(self, static: bool = False, max_faces: int = 1):
         import mediapipe as mp  # heavy: imported only where tracking runs (the enrolment worker)
-        self._fm = mp.solutions.face_mesh.FaceMesh(static_image_mode=static, refine_landmarks=True,
-                                                   max_num_faces=max_faces, min_detection_confidence=0.5,
-                                                   min_tracking_confidence=0.5)
+        super().__init__(mp.solutions.face_mesh.FaceMesh(static_image_mode=static, refine_landmarks=True,
+                                                         max_num_faces=max_faces, min_detection_confidence=0.5,
+                                                         min_tracking_confidence=0.5))
 
     def process(self, rgb: np.ndarray) -> list[np.ndarray]:
         h, w = rgb.shape[:2]
-        res = self._fm.process(np.ascontiguousarray(rgb))
+        res = self._graph.process(np.ascontiguousarray(rgb))
         out = []
         for f in res.multi_face_landmarks or []:
             out.append(np.array([[p.x * w, p.y * h, p.z * w] for p in f.landmark], dtype=np.float64))
         return out
 
-    def close(self):
-        self._fm.close()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-class FaceCounter:
+class FaceCounter(_Graph):
     """mediapipe's short-range face detector (the one FaceMesh uses to find faces): ``count(rgb)`` -> faces seen."""
 
     def __init__(self, min_confidence: float = 0.5):
         import mediapipe as mp
-        self._fd = mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=min_confidence)
+        super().__init__(mp.solutions.face_detection.FaceDetection(model_selection=0,
+                                                                  min_detection_confidence=min_confidence))
 
     def count(self, rgb: np.ndarray) -> int:
-        return len(self._fd.process(np.ascontiguousarray(rgb)).detections or [])
-
-    def close(self):
-        self._fd.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+        return len(self._graph.process(np.ascontiguousarray(rgb)).detections or [])
 
 
 def _scaled_size(w: int, h: int, max_side: int) -> tuple[int, int]:
