@@ -35,6 +35,7 @@ from typing import Optional
 from .blobs import blob_env
 from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
 from .settings import Settings
+from .standby import Standby
 
 log = logging.getLogger("imitator.fleet")
 ALIVE_FILE = Path("/tmp/imitator-worker.alive")   # touched on every reaper tick: the container's health check
@@ -55,6 +56,9 @@ class FleetWorker:
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.stopping = threading.Event()
         self.log_dir = Path(settings.data_dir) / "logs"
+        # one child started ahead while no job runs here (service/standby.py); the attempt comes with the job
+        self._standby = Standby(self.log_dir, self._start_child, ["--lease-owner", self.worker_id])
+        self._active, self._active_lock = 0, threading.Lock()
 
     # ---------------------------------------------------------------- one delivery
     def handle(self, job_id: str) -> None:
@@ -87,20 +91,37 @@ class FleetWorker:
             self.stopping.wait(max(0.05, job.lease_expires - time.time() + 0.05))
         return None
 
-    def _spawn(self, job) -> subprocess.Popen:
+    def _start_child(self, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
         s = self.settings
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "imitator.service.worker", "--job", job.id, "--data-dir", str(s.data_dir),
+        cmd = [sys.executable, "-m", "imitator.service.worker", *which, "--data-dir", str(s.data_dir),
                "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
-               "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid()),
-               "--lease-owner", self.worker_id, "--attempt", str(job.attempts)]
+               "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
         env = blob_env(dict(os.environ, IMITATOR_DATABASE_URL=s.database_url), s)   # not argv: it may hold a password
-        with open(self.log_dir / f"{job.id}.{job.attempts}.log", "ab") as logf:
-            return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        with open(log_path, "ab") as logf:
+            return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=stdin,
                                     cwd=str(s.data_dir), start_new_session=True, env=env)
+
+    def _spawn(self, job) -> subprocess.Popen:
+        log_path = self.log_dir / f"{job.id}.{job.attempts}.log"
+        handed = self._standby.take(f"{job.id} {job.attempts}", log_path)
+        if handed is not None:
+            log.info("job %s: handed to the standby enrolment worker pid %d", job.id, handed[0].pid)
+            return handed[0]
+        return self._start_child(["--job", job.id, "--lease-owner", self.worker_id, "--attempt", str(job.attempts)],
+                                 log_path, subprocess.DEVNULL)
 
     def _run(self, job) -> tuple[Optional[str], bool]:
         """Run the child, renewing the lease; returns (why we stopped it, or None; whether the job was handed back)."""
+        with self._active_lock:
+            self._active += 1
+        try:
+            return self._run_child(job)
+        finally:
+            with self._active_lock:
+                self._active -= 1
+
+    def _run_child(self, job) -> tuple[Optional[str], bool]:
         s = self.settings
         try:
             proc = self._spawn(job)
@@ -181,8 +202,12 @@ class FleetWorker:
         reaper.start()
         print(f"imitator worker {self.worker_id}: consuming {self.settings.queue_name!r}", file=sys.stderr, flush=True)
         while not self.stopping.wait(0.5):
-            pass
+            if self.settings.standby_worker:
+                with self._active_lock:
+                    idle = self._active == 0
+                self._standby.keep(idle)    # from the main thread: it lives as long as this process
         log.info("stopping: handing back running jobs")
+        self._standby.drop()
         worker.stop(timeout=30_000)
         reaper.stop()
         broker.close()

@@ -10,12 +10,8 @@ imported). The worker reports stage/progress straight into the store; the dispat
 processes, enforces the timeout, stops workers whose job was cancelled (profile deleted), and
 marks a job failed if its worker exits without finishing it.
 
-With ``standby_worker`` (the default) one worker is started ahead (``--standby``) while no job runs: it does
-its imports (torch, mediapipe, onnxruntime: seconds on 2 cores) while there is nothing to do, and the next
-job is handed to it as one line on its stdin; a new standby starts once no job is running. Each job still
-has a process of its own, so a stop, a timeout or a crash ends that job only. A standby that dies while idle
-is replaced at most every ``STANDBY_RETRY_S``; a job that finds none (or one that died) gets a worker started
-for it as before.
+With ``standby_worker`` (the default) one worker is started ahead while no job runs and takes the next
+job (service/standby.py).
 
 A job the dispatcher claimed stays in ``_running`` until the store says it has ended: a failure
 while reaping one (a short storage outage) is retried on the next tick instead of forgetting the
@@ -38,6 +34,7 @@ from typing import Optional
 from .problems import ProblemError, not_found
 from .blobs import blob_env, leftover_job_ids
 from .settings import Settings
+from .standby import Standby
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
 log = logging.getLogger("imitator.service")
@@ -65,15 +62,6 @@ class _Running:
     reason: Optional[str] = None        # why the dispatcher ended the job; None: the worker exited by itself
 
 
-@dataclass
-class _Standby:
-    proc: subprocess.Popen
-    log_path: Path
-
-
-STANDBY_RETRY_S = 30.0    # a standby that died by itself (a broken install?) is not restarted in a loop
-
-
 def _tail(path: Path, n: int = 800) -> str:
     try:
         return path.read_text(errors="replace")[-n:].strip()
@@ -93,8 +81,7 @@ class JobDispatcher:
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self.log_dir = Path(settings.data_dir) / "logs"
-        self._standby: Optional[_Standby] = None
-        self._standby_not_before = 0.0
+        self._standby = Standby(self.log_dir, self._start_worker)
 
     # lifecycle
     def recover(self) -> list[str]:
@@ -107,8 +94,7 @@ class JobDispatcher:
             job = self.store.get_job(job_id)
             if job is None or job.status != "queued":
                 self._discard_inputs(job_id)
-        for stale in self.log_dir.glob("standby-*.log"):   # of standbys a killed server left (they died with it)
-            stale.unlink(missing_ok=True)
+        self._standby.remove_stale_logs()
         return ids
 
     def start(self) -> None:
@@ -130,7 +116,7 @@ class JobDispatcher:
             except Exception:   # the next start's recover() fails the job and deletes its inputs
                 log.exception("job %s: could not end it at shutdown", r.job_id)
         self._running.clear()
-        self._drop_standby()
+        self._standby.drop()
 
     def wake(self) -> None:
         self._wake.set()
@@ -160,7 +146,8 @@ class JobDispatcher:
             if job is None:
                 break
             self._spawn(job.id)
-        self._keep_standby()
+        if self.settings.standby_worker and self.settings.workers >= 1 and not self._stop.is_set():
+            self._standby.keep(idle=not self._running)   # from this long-lived thread (Standby.keep says why)
 
     def _check(self, r: _Running) -> None:
         if self._alive(r):
@@ -223,7 +210,7 @@ class JobDispatcher:
 
     def _spawn(self, job_id: str) -> None:
         log_path = self.log_dir / f"{job_id}.log"
-        handed = self._hand_to_standby(job_id, log_path)
+        handed = self._standby.take(job_id, log_path)
         if handed is not None:
             self._running[job_id] = _Running(job_id, handed[0], time.monotonic(), handed[1])
             log.info("job %s: handed to the standby enrolment worker pid %d", job_id, handed[0].pid)
@@ -237,71 +224,6 @@ class JobDispatcher:
             return
         self._running[job_id] = _Running(job_id, proc, time.monotonic(), log_path)
         log.info("job %s: started enrolment worker pid %d", job_id, proc.pid)
-
-    # the standby worker
-    def _keep_standby(self) -> None:
-        """One worker started ahead, only while no job runs: its imports take both cores for seconds, which a
-        running job would pay for (measured: a video enrolment 11 s -> 14-18 s with the next standby starting beside
-        it). Called from the dispatcher thread only: the worker's parent-death signal is tied to the thread that
-        started it."""
-        if not self.settings.standby_worker or self.settings.workers < 1 or self._stop.is_set():
-            return
-        sb = self._standby
-        if sb is not None and sb.proc.poll() is None:
-            return
-        if sb is not None:
-            log.error("the standby enrolment worker exited by itself (code %s); next try in %g s\n%s",
-                      sb.proc.returncode, STANDBY_RETRY_S, _tail(sb.log_path))
-            self._standby, self._standby_not_before = None, time.monotonic() + STANDBY_RETRY_S
-        if self._running or time.monotonic() < self._standby_not_before:
-            return
-        log_path = self.log_dir / f"standby-{os.getpid()}-{time.monotonic_ns()}.log"
-        try:
-            proc = self._start_worker(["--standby"], log_path, subprocess.PIPE)
-        except Exception:
-            log.exception("could not start a standby enrolment worker; next try in %g s", STANDBY_RETRY_S)
-            self._standby_not_before = time.monotonic() + STANDBY_RETRY_S
-            return
-        self._standby = _Standby(proc, log_path)
-
-    def _hand_to_standby(self, job_id: str, log_path: Path) -> Optional[tuple[subprocess.Popen, Path]]:
-        """(the standby's process, now running job_id; its log, renamed to the job's), or None when there is none."""
-        sb, self._standby = self._standby, None
-        if sb is None:
-            return None
-        try:
-            if sb.proc.poll() is not None:
-                raise BrokenPipeError(f"exited with code {sb.proc.returncode}")
-            sb.proc.stdin.write(f"{job_id}\n".encode())
-            sb.proc.stdin.close()
-        except (OSError, ValueError) as e:   # it died while idle: the job gets a worker of its own
-            log.warning("job %s: the standby enrolment worker was gone (%s); starting one\n%s", job_id, e,
-                        _tail(sb.log_path))
-            self._end_standby(sb)
-            return None
-        try:
-            os.replace(sb.log_path, log_path)
-        except OSError:
-            log.warning("job %s: its worker log stays at %s", job_id, sb.log_path)
-            return sb.proc, sb.log_path
-        return sb.proc, log_path
-
-    def _drop_standby(self) -> None:
-        sb, self._standby = self._standby, None
-        if sb is not None:
-            self._end_standby(sb)
-
-    @staticmethod
-    def _end_standby(sb: _Standby) -> None:
-        try:
-            sb.proc.stdin.close()            # EOF: an idle standby exits by itself
-        except OSError:
-            pass
-        JobDispatcher._terminate(_Running("standby", sb.proc, 0.0, sb.log_path), grace_s=5.0)
-        try:
-            sb.log_path.unlink()
-        except OSError:
-            pass
 
     @staticmethod
     def _alive(r: _Running) -> bool:

@@ -382,15 +382,17 @@ def _prune_versions(blobs: BlobStore, profile_id: str, keep: set) -> None:
             blobs.delete(f"profiles/{profile_id}/versions/{name}")
 
 
-def wait_for_job(pipeline: str) -> str | None:
-    """Standby: do the imports the job will need, then wait for its id, one line on stdin (the dispatcher's
-    handover). None when stdin closes first (the server stopped or no longer wants a standby)."""
+def wait_for_job(pipeline: str) -> tuple[str, int | None] | None:
+    """Standby: do the imports the job will need, then wait for the job, one line on stdin (service/standby.py):
+    "JOB_ID" or, from a fleet worker, "JOB_ID ATTEMPT". None when stdin closes first (the dispatcher stopped)."""
     from imitator.runtime.animator import Animator  # noqa: F401  onnxruntime, for every job
     warm_up = getattr(_load_pipeline(pipeline), "warm_up", None)
     if warm_up is not None:
         warm_up()
-    line = sys.stdin.readline().strip()
-    return line or None
+    parts = sys.stdin.readline().split()
+    if not parts:
+        return None
+    return parts[0], int(parts[1]) if len(parts) > 1 else None
 
 
 def main(argv=None) -> int:
@@ -412,18 +414,19 @@ def main(argv=None) -> int:
     stop = StopSignal()
     if a.parent_pid is not None:
         stop_with_parent(a.parent_pid, stop)
-    job_id = a.job
+    job_id, attempt = a.job, a.attempt
     if a.standby:
         try:
-            job_id = wait_for_job(a.pipeline)
+            handed = wait_for_job(a.pipeline)
         except Stopped:
             return 128 + signal.SIGTERM
-        if job_id is None:
+        if handed is None:
             log.info("standby: no job came (stdin closed)")
             return 0
+        job_id, attempt = handed[0], handed[1] or a.attempt
         log.info("standby: took job %s", job_id)
     return run_job(job_id, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config),
-                   lease_owner=a.lease_owner, attempt=a.attempt, stop=stop)
+                   lease_owner=a.lease_owner, attempt=attempt, stop=stop)
 
 
 if __name__ == "__main__":

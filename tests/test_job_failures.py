@@ -20,7 +20,7 @@ import httpx
 import pytest
 
 from support.service import (KEY_A, auth, clip_npz, make_fake_model_dir, running_server, settings_for, speech_like,
-                             wav_bytes)
+                             standby_pids, wav_bytes)
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
@@ -208,20 +208,6 @@ def test_timeout_kills_a_stubborn_worker_even_when_the_store_fails_once(tmp_path
 
 
 # ---------------------------------------------------------------- the standby worker
-def standby_pids(data_dir: Path) -> list[int]:
-    """Live standby enrolment workers of the server with this data directory."""
-    found = []
-    for proc in Path("/proc").iterdir():
-        try:
-            argv = (proc / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"imitator.service.worker" in argv and b"--standby" in argv and str(data_dir).encode() in argv \
-                and alive(int(proc.name)):
-            found.append(int(proc.name))
-    return found
-
-
 def wait_for(fn, timeout_s: float = 30.0):
     deadline = time.time() + timeout_s
     while not (got := fn()):

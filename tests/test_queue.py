@@ -24,7 +24,7 @@ from imitator.service.broker import ACTOR, JobBroker
 from imitator.service.leases import Reaper
 from imitator.service.settings import Settings
 from imitator.service.sql_store import SqlStore
-from support.service import auth, clip_npz, running_server, settings_for, speech_like, wav_bytes
+from support.service import auth, clip_npz, running_server, settings_for, speech_like, standby_pids, wav_bytes
 from test_sql_store import new_pg_schema, pg_database  # noqa: F401  (the module's PostgreSQL database)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -381,10 +381,16 @@ def test_an_enrolment_through_the_server_runs_on_an_imitator_worker(tmp_path, pg
     s = fleet_settings(tmp_path, pg_url, queue_name)
     w = workers(s)
     w.start()
+    deadline = time.time() + 30
+    while not standby_pids(s.data_dir):            # the worker keeps a child started ahead while idle ...
+        assert time.time() < deadline, w.logs()
+        time.sleep(0.1)
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
         pid, job_id = enrol(c)
         j = wait_job(c, job_id, logs=w.logs)
         assert j["status"] == "succeeded", (j, w.logs())
+        child_log = (Path(s.data_dir) / "logs" / f"{job_id}.1.log").read_text()
+        assert f"standby: took job {job_id}" in child_log, child_log   # ... which ran the job, as attempt 1
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         assert (p["status"], p["version"]) == ("ready", 1), p
         r = c.post("/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
@@ -393,6 +399,8 @@ def test_an_enrolment_through_the_server_runs_on_an_imitator_worker(tmp_path, pg
     assert f"job {job_id}: claimed (attempt 1)" in w.logs()            # the worker ran it ...
     assert not (Path(s.data_dir) / "logs" / f"{job_id}.log").exists()  # ... not an embedded dispatcher
     assert versions_on_disk(s, pid) == [job_id] and no_leftovers(s) == []
+    w.stop()
+    assert standby_pids(s.data_dir) == []                              # a stopped worker leaves no idle child
 
 
 @pytest.mark.slow

@@ -173,3 +173,18 @@ def runtime_available() -> bool:
     import importlib.util
     return all(importlib.util.find_spec(m) is not None
                for m in ("imitator.runtime.animator", "imitator.export.model", "imitator.model.adapt"))
+
+
+def standby_pids(data_dir: Path) -> list[int]:
+    """Live standby enrolment workers (service/standby.py) of the dispatcher with this data directory."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        if b"imitator.service.worker" in argv and b"--standby" in argv and str(data_dir).encode() in argv \
+                and state != "Z":
+            found.append(int(proc.name))
+    return found
