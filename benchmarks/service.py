@@ -151,13 +151,8 @@ def _loadavg() -> Optional[list[float]]:
 
 
 def stop_server(proc: subprocess.Popen, grace_s: float = 10.0) -> Optional[int]:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+    from imitator.service.processes import terminate
+    terminate(proc, grace_s)
     return proc.returncode
 
 

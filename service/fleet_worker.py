@@ -35,6 +35,7 @@ from typing import Optional
 from .blobs import blob_env
 from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
 from .settings import Settings
+from .processes import terminate
 from .standby import Standby
 
 log = logging.getLogger("imitator.fleet")
@@ -135,17 +136,17 @@ class FleetWorker:
             if now - started > s.job_timeout_s:            # before any store access: it always fires
                 reason = timeout_error(s)
                 log.error("job %s exceeded %ss; stopping its worker", job.id, s.job_timeout_s)
-                _terminate(proc)
+                terminate(proc)
                 break
             if self.stopping.is_set():
                 released = True
-                _terminate(proc)
+                terminate(proc)
                 break
             if now - renewed >= s.lease_s / 3:
                 try:
                     if not self.store.renew_lease(job.id, self.worker_id, s.lease_s):
                         log.warning("job %s: no longer ours (ended, cancelled or taken over); stopping it", job.id)
-                        _terminate(proc)
+                        terminate(proc)
                         break
                     renewed = now
                 except Exception:       # a database outage: keep the child going and try again
@@ -212,17 +213,6 @@ class FleetWorker:
         reaper.stop()
         broker.close()
         return 0
-
-
-def _terminate(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    if proc.poll() is not None:
-        return
-    proc.terminate()
-    try:
-        proc.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=5)
 
 
 def main(threads: Optional[int] = None) -> int:

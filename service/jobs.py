@@ -34,6 +34,7 @@ from typing import Optional
 from .problems import ProblemError, not_found
 from .blobs import blob_env, leftover_job_ids
 from .settings import Settings
+from .processes import log_tail, terminate
 from .standby import Standby
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
@@ -60,13 +61,6 @@ class _Running:
     started: float
     log_path: Path
     reason: Optional[str] = None        # why the dispatcher ended the job; None: the worker exited by itself
-
-
-def _tail(path: Path, n: int = 800) -> str:
-    try:
-        return path.read_text(errors="replace")[-n:].strip()
-    except OSError:
-        return ""
 
 
 class JobDispatcher:
@@ -169,7 +163,7 @@ class JobDispatcher:
         self._discard_inputs(r.job_id)
         reason = r.reason or f"enrolment worker exited unexpectedly (exit code {r.proc.returncode})"
         if self.store.fail_job(r.job_id, reason):
-            log.error("job %s failed: %s\n%s", r.job_id, reason, _tail(r.log_path))
+            log.error("job %s failed: %s\n%s", r.job_id, reason, log_tail(r.log_path))
         self._count_finished(r.job_id)
         self._running.pop(r.job_id, None)
 
@@ -231,11 +225,5 @@ class JobDispatcher:
 
     @staticmethod
     def _terminate(r: _Running, grace_s: float = 5.0) -> None:
-        if not JobDispatcher._alive(r):
-            return
-        r.proc.terminate()
-        try:
-            r.proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            r.proc.kill()
-            r.proc.wait(timeout=5)
+        if r.proc is not None:
+            terminate(r.proc, grace_s)

@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Callable, Optional
 
+from .processes import log_tail, terminate
+
 log = logging.getLogger("imitator.service")
 
 RETRY_S = 30.0
@@ -27,13 +29,6 @@ LOG_GLOB = "standby-*.log"
 
 # (worker argv after the module, log file, stdin) -> the started worker
 StartWorker = Callable[[list[str], Path, int], subprocess.Popen]
-
-
-def _tail(path: Path, n: int = 800) -> str:
-    try:
-        return path.read_text(errors="replace")[-n:].strip()
-    except OSError:
-        return ""
 
 
 class Standby:
@@ -56,7 +51,7 @@ class Standby:
                 return
             if self._proc is not None:
                 log.error("the standby enrolment worker exited by itself (code %s); next try in %g s\n%s",
-                          self._proc.returncode, RETRY_S, _tail(self._log))
+                          self._proc.returncode, RETRY_S, log_tail(self._log))
                 self._forget_log()
                 self._proc, self._not_before = None, time.monotonic() + RETRY_S
             if not idle or time.monotonic() < self._not_before:
@@ -81,7 +76,7 @@ class Standby:
                 proc.stdin.write(f"{line}\n".encode())
                 proc.stdin.close()
             except (OSError, ValueError) as e:   # it died while idle
-                log.warning("the standby enrolment worker was gone (%s)\n%s", e, _tail(path))
+                log.warning("the standby enrolment worker was gone (%s)\n%s", e, log_tail(path))
                 _end(proc)
                 self._forget_log(path)
                 return None
@@ -112,15 +107,9 @@ class Standby:
             path.unlink(missing_ok=True)
 
 
-def _end(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+def _end(proc: subprocess.Popen) -> None:
     try:
         proc.stdin.close()                   # EOF: an idle standby exits by itself
     except OSError:
         pass
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+    terminate(proc)
