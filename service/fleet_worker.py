@@ -208,8 +208,8 @@ class FleetWorker:
                     idle = self._active == 0
                 self._standby.keep(idle)    # from the main thread: it lives as long as this process
         log.info("stopping: handing back running jobs")
-        self._standby.drop()
         worker.stop(timeout=30_000)
+        self._standby.drop()            # idle: it exits at once (after the running jobs' hand-back, not before it)
         reaper.stop()
         broker.close()
         return 0

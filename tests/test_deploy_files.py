@@ -437,7 +437,10 @@ def test_k8s_worker_deployment(k8s, compose):
     # SIGTERM hand-back: the child's terminate grace (5 s + 5 s after SIGKILL) and dramatiq's worker.stop timeout
     src = (ROOT / "service" / "fleet_worker.py").read_text()
     stop_ms = int(re.search(r"worker\.stop\(timeout=([\d_]+)\)", src).group(1).replace("_", ""))
-    grace = float(re.search(r"def _terminate\(proc: subprocess\.Popen, grace_s: float = ([\d.]+)\)", src).group(1))
+    import inspect
+    from imitator.service.processes import terminate
+    assert "terminate(proc)" in src                                   # the children are stopped with its default grace
+    grace = float(inspect.signature(terminate).parameters["grace_s"].default)
     hand_back_s = stop_ms / 1000 + grace + 5
     assert dep["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > hand_back_s
     compose_grace = int(str(compose["services"]["worker"]["stop_grace_period"]).rstrip("s"))
