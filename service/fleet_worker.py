@@ -19,7 +19,6 @@ Delivery is at least once and the store makes it safe:
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -32,10 +31,9 @@ import uuid
 from pathlib import Path
 from typing import Optional
 
-from .blobs import blob_env
 from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
 from .settings import Settings
-from .processes import terminate
+from .processes import start_worker, terminate
 from .standby import Standby
 
 log = logging.getLogger("imitator.fleet")
@@ -93,15 +91,7 @@ class FleetWorker:
         return None
 
     def _start_child(self, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
-        s = self.settings
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "imitator.service.worker", *which, "--data-dir", str(s.data_dir),
-               "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
-               "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
-        env = blob_env(dict(os.environ, IMITATOR_DATABASE_URL=s.database_url), s)   # not argv: it may hold a password
-        with open(log_path, "ab") as logf:
-            return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=stdin,
-                                    cwd=str(s.data_dir), start_new_session=True, env=env)
+        return start_worker(self.settings, which, log_path, stdin)
 
     def _spawn(self, job) -> subprocess.Popen:
         log_path = self.log_dir / f"{job.id}.{job.attempts}.log"

@@ -20,11 +20,8 @@ user's inputs and the job's staging directory are deleted whenever a job ends, h
 """
 from __future__ import annotations
 
-import json
 import logging
-import os
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -32,9 +29,9 @@ from pathlib import Path
 from typing import Optional
 
 from .problems import ProblemError, not_found
-from .blobs import blob_env, leftover_job_ids
+from .blobs import leftover_job_ids
 from .settings import Settings
-from .processes import log_tail, terminate
+from .processes import log_tail, start_worker, terminate
 from .standby import Standby
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
@@ -188,19 +185,7 @@ class JobDispatcher:
             self.metrics.jobs_finished.labels(job.status).inc()
 
     def _start_worker(self, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
-        s = self.settings
-        # --parent-pid: the worker stops itself when this process dies, even by SIGKILL (worker.stop_with_parent)
-        cmd = [sys.executable, "-m", "imitator.service.worker", *which, "--data-dir", str(s.data_dir),
-               "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
-               "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
-        # the worker opens this server's database: its URL in the environment (not argv: it may hold a password)
-        env = {k: v for k, v in os.environ.items() if k != "IMITATOR_DATABASE_URL"}
-        if s.database_url:
-            env["IMITATOR_DATABASE_URL"] = s.database_url
-        env = blob_env(env, s)   # and this server's blob store (settings may come from a .env the child never reads)
-        with open(log_path, "ab") as logf:
-            return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=stdin,
-                                    cwd=str(s.data_dir), start_new_session=True, env=env)
+        return start_worker(self.settings, which, log_path, stdin)
 
     def _spawn(self, job_id: str) -> None:
         log_path = self.log_dir / f"{job_id}.log"

@@ -248,7 +248,9 @@ def test_compose_default_is_embedded(compose):
     env = services["api"]["environment"]
     assert "IMITATOR_QUEUE_URL" not in env and "IMITATOR_DATABASE_URL" not in env
     assert "IMITATOR_WORKERS" in env and not str(env["IMITATOR_WORKERS"]).startswith("0")
-    assert "imitator.service.worker" in (ROOT / "service" / "jobs.py").read_text()
+    # the embedded dispatcher starts the enrolment workers itself (service/processes.py builds their command)
+    assert "start_worker(" in (ROOT / "service" / "jobs.py").read_text()
+    assert "imitator.service.worker" in (ROOT / "service" / "processes.py").read_text()
 
 
 def test_compose_scale_profile(compose):

@@ -250,9 +250,10 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                      max_seconds: float = 300.0, expected_duration: float = float("nan"), flow=None,
                      min_interval_s: float = MIN_TRACKED_INTERVAL_S):
     """One pass over the file: (times (N,), landmarks list (None where no face), faces counted on every
-    FACE_COUNT_EVERY-th tracked frame, audio 16 kHz (from the video's first frame), stats). ``flow`` (a tracking.lift.FlowTracker) is fed
-    every tracked frame's grey image and landmarks, so optical flow needs no second decoding pass. Frames
-    less than ``min_interval_s`` after the last tracked one are skipped (``stats["skipped_frames"]``)."""
+    FACE_COUNT_EVERY-th tracked frame, audio 16 kHz (from the video's first frame), stats). ``flow`` (a
+    tracking.lift.FlowTracker) is fed every tracked frame's grey image and landmarks, so optical flow needs no
+    second decoding pass. Frames less than ``min_interval_s`` after the last tracked one are skipped
+    (``stats["skipped_frames"]``)."""
     import av
     from av.audio.resampler import AudioResampler
 
@@ -299,7 +300,7 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                         face_counts.append(counter.count(rgb))
                     stats["track_ms"] += 1000 * (time.perf_counter() - t1)
                     times.append(float(t))
-                    lms.append(_largest(faces) if faces else None)
+                    lms.append(faces[0] if faces else None)     # FaceTracker(max_faces=1): one at most
                     if flow is not None:
                         t2 = time.perf_counter()
                         flow.push(len(times) - 1, _grey(rgb), lms[-1])
@@ -338,12 +339,6 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
 def _grey(rgb: np.ndarray) -> np.ndarray:
     import cv2
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-
-
-def _largest(faces: list[np.ndarray]) -> np.ndarray:
-    def area(f):
-        return float(np.ptp(f[:, 0]) * np.ptp(f[:, 1]))
-    return max(faces, key=area)
 
 
 def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[Progress] = None,
