@@ -110,6 +110,27 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
     _assert_depth_is_template_plus_basis(lifted.template, basis)
 
 
+def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, truth):
+    """LiftConfig.lip_dense_flow (the default): DIS flow around the lips, where LK's windows straddle the opening
+    mouth. Measured here: the lips' time-varying error 0.813 -> 0.690 mm on this 4 s fixture."""
+    from dataclasses import replace
+    from imitator.face.metrics import l2_lip_mm
+    from imitator.tracking.lift import LIP_CONTOUR, LiftConfig, load_basis
+    from imitator.tracking.video import track_video
+    assert LiftConfig().lip_dense_flow
+    basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
+
+    def varying_error(dense: bool) -> tuple[float, float]:
+        clip = track_video(video[0], basis=basis, lift_config=replace(LiftConfig(), lip_dense_flow=dense))
+        n = min(len(clip.vertices), len(truth.vertices))
+        tracked, true = clip.vertices[:n].astype(np.float64), truth.vertices[:n].astype(np.float64)
+        # each vertex's mean over the clip removed from both: where zero motion lies is not the flow's job
+        return l2_lip_mm(tracked - tracked.mean(0) + true.mean(0), true, LIP_CONTOUR), clip.info["geometry"]["flow_accepted_share"]
+
+    (lk, lk_share), (dense, dense_share) = varying_error(False), varying_error(True)
+    assert dense < 0.92 * lk, (dense, lk)
+    assert dense_share > lk_share, (dense_share, lk_share)     # the lip points LK refused are now tracked
+
 def _assert_depth_is_template_plus_basis(template, basis, tol_m=1e-6):
     from imitator.face.topology import default_topology
     from imitator.tracking.lift import LiftConfig

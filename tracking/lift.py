@@ -52,6 +52,11 @@ class LiftConfig:
     flow_window_px: int = 15
     flow_max_fb_px: float = 1.0      # forward-backward disagreement above this: the point is not used
     flow_min_eigen: float = 1e-3     # LK's texture test (cv2 minEigThreshold): flat skin is not tracked
+    # Dense (DIS, OpenCV's medium preset) flow on a box around the lips, forward-backward checked like LK's, in
+    # place of LK's tracks there. LK's 15 px windows straddle the opening mouth and are refused in most frames
+    # of speech; measured on bench-enrol's 8 fixture videos (docs/enrolment.md, "Dense flow on the lips").
+    lip_dense_flow: bool = True
+    lip_box_margin: float = 0.45     # the dense box: the lips' extent plus this share of the mouth's width
     neutral_share: float = 0.15      # share of most-closed frames that make the neutral face
     reference_window: int = 30       # the flow reference is the most closed frame among the first ones
     pose_from_flow: bool = True      # head pose from the flow-tracked upper face where enough of it is tracked
@@ -225,6 +230,7 @@ class FlowTracker:
         self._max_pending = max(1, int(max_pending))
         self._pending: deque = deque()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="imitator-flow") if background else None
+        self._dense = None                           # the DIS object, made on first use (one thread uses it)
 
     def push(self, index: int, gray: np.ndarray, landmarks: Optional[np.ndarray]) -> None:
         if landmarks is None:
@@ -300,8 +306,45 @@ class FlowTracker:
         ok[tracked] = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.flow_max_fb_px)
         points = lm.copy()                             # untracked points: the landmarks (never used: not ok)
         points[tracked] = p1.reshape(-1, 2) + off
+        if self.cfg.lip_dense_flow:
+            self._track_lips_densely(ref_gray, ref_lm, gray, lm, points, ok)
         self.points[index] = points
         self.ok[index] = ok
+
+    def _track_lips_densely(self, ref_gray, ref_lm, gray, lm, points, ok) -> None:
+        """DIS flow from the reference to this frame on a box around both frames' lips; its forward-backward
+        checked tracks replace LK's at the flow points around the reference's lips."""
+        import cv2
+        if self._dense is None:
+            self._dense = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        lips = LIP_CONTOUR
+        margin = self.cfg.lip_box_margin * float(np.linalg.norm(ref_lm[mm.MOUTH_CORNERS[0]] - ref_lm[mm.MOUTH_CORNERS[1]]))
+        both = np.concatenate([ref_lm[lips], lm[lips]])
+        x0, y0 = np.maximum(np.floor(both.min(0) - margin).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(both.max(0) + margin).astype(int) + 1, gray.shape[::-1])
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return
+        ref_c = np.ascontiguousarray(ref_gray[y0:y1, x0:x1])
+        cur_c = np.ascontiguousarray(gray[y0:y1, x0:x1])
+        off = np.array([x0, y0], np.float32)
+        p0 = ref_lm - off
+        lo, hi = ref_lm[lips].min(0) - margin / 2, ref_lm[lips].max(0) + margin / 2
+        near = ((ref_lm >= lo) & (ref_lm <= hi)).all(1) & (p0 >= 0).all(1) & (p0[:, 0] < x1 - x0 - 1) & (p0[:, 1] < y1 - y0 - 1)
+        sel = np.intersect1d(np.flatnonzero(near), FLOW_POINTS)
+        if len(sel) == 0:
+            return
+
+        def sample(flow, at):
+            xy = [cv2.remap(flow[..., c], at[:, :1], at[:, 1:], cv2.INTER_LINEAR).ravel() for c in (0, 1)]
+            return np.stack(xy, axis=1)
+
+        start = np.ascontiguousarray(p0[sel], np.float32)
+        moved = start + sample(self._dense.calc(ref_c, cur_c, None), start)
+        back = sample(self._dense.calc(cur_c, ref_c, None), np.ascontiguousarray(moved, np.float32))
+        inside = (moved >= 0).all(1) & (moved[:, 0] < x1 - x0 - 1) & (moved[:, 1] < y1 - y0 - 1)
+        good = inside & (np.linalg.norm(moved + back - start, axis=1) < self.cfg.flow_max_fb_px)
+        points[sel[good]] = moved[good] + off      # where DIS is refused, LK's track (if accepted) stays
+        ok[sel[good]] = True
 
 
 def _mesh_outline() -> np.ndarray:
@@ -312,6 +355,7 @@ def _mesh_outline() -> np.ndarray:
 
 
 INNER_LIP = np.array(sorted(set(mm.INNER_UPPER + mm.INNER_LOWER)))
+LIP_CONTOUR = mm.lip_contour_vertices()
 # Not flow-tracked: the inner-lip contour (its texture vanishes when the mouth opens) and the mesh's
 # outline (a window there straddles the face's silhouette and follows the background half-way).
 NO_FLOW = np.union1d(INNER_LIP, _mesh_outline())
