@@ -42,9 +42,26 @@ def encode_job_problem(slug: str, title: str, detail: str) -> str:
     return json.dumps({"problem": problem_body(422, slug, detail, title)})
 
 
+MAX_NEUTRAL_SECONDS = 3.0
+
+
+def check_neutral_seconds(neutral_seconds: float) -> float:
+    """The enrolment's ``neutral_seconds`` form field: each video starts with that long a relaxed, silent face."""
+    import math
+    if not math.isfinite(neutral_seconds) or not 0.0 <= neutral_seconds <= MAX_NEUTRAL_SECONDS:
+        raise ProblemError(422, "validation-error", f"neutral_seconds: {neutral_seconds:g} is outside 0 to "
+                           f"{MAX_NEUTRAL_SECONDS:g} s (the relaxed face held at the start of each video; 0: none)",
+                           "Invalid request")
+    if 0.0 < neutral_seconds < 0.5:
+        raise ProblemError(422, "validation-error", f"neutral_seconds: {neutral_seconds:g} s is too short to measure "
+                           "the face; hold it for at least 0.5 s, or send 0 (no hold)", "Invalid request")
+    return float(neutral_seconds)
+
+
 def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenames: list[Optional[str]],
-                          num_vertices: int) -> str:
-    """Probe every video (container, streams, duration) and queue one job for all of them."""
+                          num_vertices: int, neutral_seconds: float = 0.0) -> str:
+    """Probe every video (container, streams, duration) and queue one job for all of them. ``neutral_seconds``:
+    each video starts with that long a hold of the person's relaxed, silent face (checked: 0 or 0.5-3 s)."""
     from imitator.tracking.video import VideoError, probe
     s = svc.settings
     if num_vertices != MODEL_VERTICES:
@@ -57,20 +74,34 @@ def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenam
         if not data:
             raise ProblemError(422, "empty-clip", f"{where(i)}the clip upload is empty (0 bytes)", "Empty clip")
         try:
-            probe(data, min_seconds=s.min_clip_seconds, max_seconds=s.max_clip_seconds)
+            info = probe(data, min_seconds=s.min_clip_seconds, max_seconds=s.max_clip_seconds)
         except VideoError as e:
             raise ProblemError(422, e.code, f"{where(i)}{e}", e.title)
         except Exception as e:  # anything PyAV did not wrap: still the client's file
             raise ProblemError(422, "invalid-video", f"{where(i)}the video could not be read ({type(e).__name__})",
                                "Unreadable video")
+        # a duration of 0: not in the header (browser recordings); the worker checks what is left after the hold
+        if neutral_seconds and 0 < info.duration_s < neutral_seconds + max(s.min_clip_seconds, 2.0):
+            raise ProblemError(422, "clip-too-short", f"{where(i)}the video is {info.duration_s:.1f} s long: after "
+                               f"its {neutral_seconds:g} s neutral hold that leaves too little speech (at least "
+                               f"{max(s.min_clip_seconds, 2.0):g} s)", "Clip too short")
     job_id = new_id()
     names = [INPUT_NAME] + [f"input.{i}.video" for i in range(1, n)]
     for name, data in zip(names, videos):
         svc.blobs.put_bytes(f"jobs/{job_id}/{name}", data)
-    meta = {"kind": "video", "filenames": [f or "" for f in filenames], "inputs": names}
+    meta = {"kind": "video", "filenames": [f or "" for f in filenames], "inputs": names,
+            "neutral_seconds": float(neutral_seconds)}
     svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
     queue_enrolment(svc, owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
     return job_id
+
+
+def video_neutral_seconds(meta_json: Optional[bytes]) -> float:
+    """The job's neutral hold at the start of each video (jobs queued before holds existed: none)."""
+    try:
+        return float(json.loads(meta_json or b"{}").get("neutral_seconds") or 0.0)
+    except (ValueError, AttributeError, TypeError):
+        return 0.0
 
 
 def video_inputs(meta_json: Optional[bytes]) -> list[str]:

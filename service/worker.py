@@ -213,11 +213,14 @@ class VideoProblem(Exception):
         self.code, self.title = code, title
 
 
-def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_animator: Callable | None = None):
+def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_animator: Callable | None = None,
+                     neutral_seconds: float = 0.0):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
     (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
     Animator of model_dir, for the generic style's level; called only when the model has an expression basis
-    (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed)."""
+    (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed).
+    ``neutral_seconds``: the clip starts with that long a hold of the person's relaxed, silent face
+    (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated."""
     from imitator.face.topology import Topology
     from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
     from imitator.tracking.video import VideoError, track_video
@@ -234,6 +237,13 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
     except VideoError as e:
         raise VideoProblem(e.code, e.title, str(e))
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
+    if neutral_seconds > 0:
+        try:
+            vertices, audio, neutral = neutral_from_hold(clip.vertices, clip.audio, neutral_seconds)
+        except NeutralHoldError as e:
+            raise VideoProblem(e.code, e.title, str(e))
+        progress("tracking", 0.25)
+        return vertices, audio, neutral
     neutral = clip.template
     share = LiftConfig().generic_level_share
     if basis is not None and share > 0:
@@ -243,6 +253,47 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
         neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
     return clip.vertices, clip.audio, neutral
+
+
+class NeutralHoldError(ValueError):
+    def __init__(self, code: str, title: str, message: str):
+        super().__init__(message)
+        self.code, self.title = code, title
+
+
+HOLD_EDGE_SHARE = 1 / 6        # of the hold, left out at each end: the recording's start, the move to speech
+HOLD_SPEECH_RATIO = 0.25       # hold loudness over the speech's (90th percentiles of 20 ms RMS): speech heard
+
+
+def neutral_from_hold(vertices: np.ndarray, audio: np.ndarray, seconds: float, fps: int = 30,
+                      sr: int = 16000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A clip that starts with ``seconds`` of the person's relaxed, silent face -> (speech part's vertices, its
+    audio, neutral face). A speaking video never shows the neutral face, and where it lies was estimated
+    (tracking.lift's neutral level) with errors of about 1 mm on the lips; a calibration hold shows it, as
+    face-capture apps calibrate a neutral pose. Measured in docs/enrolment.md ("A neutral hold")."""
+    hold = int(round(seconds * fps))
+    edge = max(2, int(round(hold * HOLD_EDGE_SHARE)))
+    if hold - 2 * edge < 5:
+        raise NeutralHoldError("neutral-hold-too-short", "Neutral hold too short",
+                               f"a neutral hold of {seconds:g} s is too short to measure the face; hold it for "
+                               "at least 0.5 s")
+    if len(vertices) - hold < 2 * fps:
+        raise NeutralHoldError("clip-too-short", "Clip too short",
+                               f"after the {seconds:g} s neutral hold the video has "
+                               f"{max(0, len(vertices) - hold) / fps:.1f} s of speech; record more speech")
+    split = int(round(hold * sr / fps))
+    frame = sr // 50
+    rms = lambda x: np.sqrt(np.mean(x[: len(x) // frame * frame].reshape(-1, frame).astype(np.float64) ** 2, axis=1))  # noqa: E731
+    held, spoken = rms(audio[:split]), rms(audio[split:])
+    loud = float(np.percentile(spoken, 90)) if len(spoken) else 0.0
+    if loud > 0 and len(held) and float(np.percentile(held, 90)) > HOLD_SPEECH_RATIO * loud:
+        at = float(np.argmax(held > HOLD_SPEECH_RATIO * loud)) * frame / sr
+        raise NeutralHoldError("speech-in-neutral-hold", "Speech during the neutral hold",
+                               f"speech was heard at {at:.2f} s, inside the {seconds:g} s neutral hold at the "
+                               "start: hold a relaxed, closed mouth in silence that long before speaking, or "
+                               "send a shorter neutral_seconds (0: no hold)")
+    neutral = np.asarray(vertices[edge: hold - edge], np.float64).mean(0).astype(np.float32)
+    return vertices[hold:], audio[split:], neutral
 
 
 def _load_pipeline(spec: str) -> Callable:
@@ -299,8 +350,9 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         # an expression basis never need it) and the new profile's smoke test
         runtime_animator = functools.cache(lambda: Animator(Path(model_dir), threads=1))
         if job.input_key.endswith("/input.video"):   # video enrolment: track the faces here, not in the API
-            from .video_enrolment import video_inputs
-            names = video_inputs(blobs.get_bytes(f"jobs/{job_id}/input.json"))
+            from .video_enrolment import video_inputs, video_neutral_seconds
+            meta = blobs.get_bytes(f"jobs/{job_id}/input.json")
+            names, neutral_seconds = video_inputs(meta), video_neutral_seconds(meta)
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
@@ -309,7 +361,8 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
                     lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)))
                 try:
                     clips.append(EnrolmentClip(*track_video_clip(blobs.local_path(f"jobs/{job_id}/{name}"),
-                                                                 Path(model_dir), clip_progress, runtime_animator)))
+                                                                 Path(model_dir), clip_progress, runtime_animator,
+                                                                 neutral_seconds=neutral_seconds)))
                 except VideoProblem as e:
                     if len(names) > 1:
                         raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}")
@@ -326,6 +379,10 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         progress("verifying", 0.92)
         smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator)
         result = enrolment_result(staging)
+        if job.input_key.endswith("/input.video") and result is not None:
+            # where each video's neutral face came from (docs/video.md, the neutral level)
+            result["neutral_face"] = (f"the first {neutral_seconds:g} s of each video (a neutral hold)"
+                                      if neutral_seconds > 0 else "estimated (the video shows no neutral hold)")
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id}))
         progress("publishing", 0.97)

@@ -357,3 +357,74 @@ def test_service_video_enrolment_with_several_videos(server, video, truth):
     r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
                files=[("clip", ("one.mp4", video[0], "video/mp4")), ("clip", ("c.npz", clip_npz(num_vertices=468)))])
     assert r.status_code == 422 and r.json()["type"].endswith("mixed-clips"), r.text
+
+
+# ---------------------------------------------------------------- the neutral hold
+HOLD_FRAMES = 30
+
+
+@pytest.fixture(scope="module")
+def hold_video(truth):
+    """1 s of the truth's neutral face in silence, then the 4 s clip: a user who holds a relaxed face first."""
+    from support.video_fixture import make_fixture
+    held = type(truth)(np.concatenate([np.repeat(truth.template[None], HOLD_FRAMES, 0), truth.vertices]),
+                       np.concatenate([np.zeros(HOLD_FRAMES * 16000 // 30, np.float32), truth.audio]),
+                       truth.template, truth.text, truth.source)
+    return make_fixture(truth=held)[0]
+
+
+def test_neutral_hold_is_the_neutral_face(tmp_path, hold_video, truth):
+    """With neutral_seconds the worker's neutral face is the hold's and the clip is what follows it. Measured on
+    this fixture: the lips' motion error 1.84 mm with the neutral estimated, 1.21 mm from the hold."""
+    from imitator.face.metrics import l2_lip_mm
+    from imitator.tracking.lift import LIP_CONTOUR
+    from imitator.service.worker import track_video_clip
+    shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
+    src = tmp_path / "held.mp4"
+    src.write_bytes(hold_video)
+    T = len(truth.vertices)
+
+    def motion_error(vertices, neutral):
+        n = min(len(vertices), T)
+        return l2_lip_mm(vertices[:n] - neutral[None] + truth.template[None], truth.vertices[:n], LIP_CONTOUR)
+
+    verts, audio, neutral = track_video_clip(src, shipped, lambda s, f: None, neutral_seconds=1.0)
+    assert abs(len(verts) - T) <= 1 and abs(len(audio) - len(verts) / 30 * 16000) <= 1
+    est_verts, _, est_neutral = track_video_clip(src, shipped, lambda s, f: None)
+    assert len(est_verts) == len(verts) + HOLD_FRAMES
+    held, estimated = motion_error(verts, neutral), motion_error(est_verts[HOLD_FRAMES:], est_neutral)
+    assert held < 0.8 * estimated, (held, estimated)
+
+
+def test_service_neutral_hold_cuts_the_hold_and_refuses_speech_in_it(server, hold_video, video, truth):
+    c = server
+    pid = _profile(c)
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), data={"neutral_seconds": "1"},
+               files={"clip": ("me.mp4", hold_video, "video/mp4")})
+    assert r.status_code == 202, r.text
+    j, _ = _wait(c, r.json()["job_id"])
+    # the recording pipeline saw the speech only: the hold's 30 frames are not a reference
+    assert j["status"] == "failed" and "RECORDED" in j["error"] and f"frames={len(truth.vertices)}" in j["error"], j
+    # the plain fixture speaks from its start: a hold was promised and not kept
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), data={"neutral_seconds": "1"},
+               files={"clip": ("me.mp4", video[0], "video/mp4")})
+    assert r.status_code == 202, r.text
+    j, _ = _wait(c, r.json()["job_id"])
+    assert j["status"] == "failed" and j["problem"]["type"].endswith(":speech-in-neutral-hold"), j
+    assert "neutral_seconds" in j["problem"]["detail"]
+
+
+@pytest.mark.parametrize("value,kind,slug", [("5", "video", "validation-error"), ("0.2", "video", "validation-error"),
+                                             ("nan", "video", "validation-error"), ("3", "video", "clip-too-short"),
+                                             ("1", "npz", "validation-error")])
+def test_service_neutral_seconds_is_checked_before_queueing(server, video, value, kind, slug):
+    from support.service import clip_npz
+    c = server
+    pid = _profile(c)
+    files = {"clip": ("me.mp4", video[0], "video/mp4")} if kind == "video" else {
+        "clip": ("c.npz", clip_npz(num_vertices=468)), "audio": ("a.wav", wav_bytes(speech_like(4)))}
+    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), data={"neutral_seconds": value}, files=files)
+    assert r.status_code == 422 and r.json()["type"].endswith(":" + slug), r.text
+    assert "neutral" in r.json()["detail"], r.text
+    assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "generic"
+    assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["last_enrolment"] is None

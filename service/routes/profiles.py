@@ -5,7 +5,7 @@ import json
 from typing import Optional
 
 import numpy as np
-from fastapi import APIRouter, Depends, File, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 
 from ..auth import require_owner
 from ..deps import Services, services
@@ -95,6 +95,10 @@ def enrol(profile_id: str, response: Response,
                                         "mkv); repeat the field for several clips"),
           audio: Optional[list[UploadFile]] = File(None, description="each NPZ clip's speech, in the clips' order "
                                                   "(a video's own audio track is used)"),
+          neutral_seconds: float = Form(0.0, description="videos only: each video starts with this many seconds "
+                                        "(0.5-3) of the person's relaxed face, lips closed, silent, before speaking; "
+                                        "its mean is the profile's neutral face. 0 (default): no hold, the neutral "
+                                        "face is estimated from the speech, less accurately"),
           owner: str = Depends(require_owner), svc: Services = Depends(services)) -> EnrolmentAccepted:
     s = svc.settings
     p = svc.store.get_profile(owner, profile_id)
@@ -112,7 +116,7 @@ def enrol(profile_id: str, response: Response,
     if sum(map(len, clips_bytes)) > s.max_clip_bytes:
         raise ProblemError(413, "payload-too-large", f"the clips together are larger than "
                            f"{s.max_clip_bytes / 2**20:.2f} MB")
-    from ..video_enrolment import is_video_upload, queue_video_enrolment  # numpy + PyAV only
+    from ..video_enrolment import check_neutral_seconds, is_video_upload, queue_video_enrolment  # numpy + PyAV
     is_video = [is_video_upload(b, f.filename) for b, f in zip(clips_bytes, clip)]
     if any(is_video):
         if not all(is_video):
@@ -121,9 +125,13 @@ def enrol(profile_id: str, response: Response,
         if audio:
             raise ProblemError(422, "validation-error", "audio: video clips carry their own audio track; send "
                                "no `audio` parts with videos", "Invalid request")
-        job_id = queue_video_enrolment(svc, owner, p, clips_bytes, [f.filename for f in clip], num_vertices)
+        job_id = queue_video_enrolment(svc, owner, p, clips_bytes, [f.filename for f in clip], num_vertices,
+                                       check_neutral_seconds(neutral_seconds))
         response.headers["Location"] = f"/v1/jobs/{job_id}"
         return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
+    if neutral_seconds != 0:
+        raise ProblemError(422, "validation-error", "neutral_seconds: only video clips have a neutral hold; an NPZ "
+                           "clip gives its neutral face as `template`", "Invalid request")
     if len(audio) != n:
         what = "the clip's speech is required with an NPZ clip (send a video with sound to use its own audio track)" \
             if not audio and n == 1 else f"each NPZ clip needs its own audio, paired in order: got {n} clip(s) " \
