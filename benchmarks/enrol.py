@@ -141,7 +141,7 @@ class Client:
         self.http = httpx.Client(base_url=base, timeout=300, headers={"Authorization": f"Bearer {key}"})
 
     def enrol(self, name: str, clips: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
-              videos: list[bytes] | None = None) -> dict:
+              videos: list[bytes] | None = None, neutral_seconds: float = 0.0) -> dict:
         pid = self.http.post("/v1/profiles", json={"name": name}).raise_for_status().json()["id"]
         if videos is not None:
             files = [("clip", (f"v{i}.mp4", v, "video/mp4")) for i, v in enumerate(videos)]
@@ -149,7 +149,8 @@ class Client:
             files = [("clip", (f"c{i}.npz", _npz(v, t))) for i, (v, _, t) in enumerate(clips)]
             files += [("audio", (f"a{i}.wav", _wav(a))) for i, (_, a, _) in enumerate(clips)]
         t0 = time.perf_counter()
-        r = self.http.post(f"/v1/profiles/{pid}/enrolment", files=files)
+        data = {"neutral_seconds": str(neutral_seconds)} if neutral_seconds else None
+        r = self.http.post(f"/v1/profiles/{pid}/enrolment", files=files, data=data)
         if r.status_code != 202:
             raise RuntimeError(f"enrolment refused: {r.status_code} {r.text[:300]}")
         job_id = r.json()["job_id"]
@@ -172,20 +173,31 @@ class Client:
         return z["vertices"], z["template"]
 
 
-def _video_of(spk: Speaker, clip: Utt) -> bytes:
+HOLD_SECONDS = 1.0
+
+
+def _video_of(spk: Speaker, clip: Utt, hold_seconds: float = 0.0) -> bytes:
     """The joined reference clip as a talking video: the real astronaut photo (tests/support/video_fixture)
     warped by this speaker's motion, h264 + aac. The photo's face is the default template's, so the motion is
-    moved onto it; the smiling speaker keeps its parted lips (its neutral's offset rides along)."""
+    moved onto it; the smiling speaker keeps its parted lips (its neutral's offset rides along).
+    ``hold_seconds``: the video first shows the speaker's neutral face that long, in silence (a neutral hold;
+    the smiling speaker's holds its parted lips)."""
     from imitator.face.topology import default_topology
     from tests.support.video_fixture import Truth, make_fixture
     base = default_topology().template
-    truth = Truth(vertices=(clip.vertices - spk.motion_template[None] + base[None]).astype(np.float32),
-                  audio=clip.audio, template=base, text="", source=spk.id)
+    vertices, audio = clip.vertices, clip.audio
+    hold = int(round(hold_seconds * 30))
+    if hold:
+        vertices = np.concatenate([np.repeat(spk.template[None], hold, 0), vertices])
+        audio = np.concatenate([np.zeros(hold * 16000 // 30, np.float32), audio])
+    truth = Truth(vertices=(vertices - spk.motion_template[None] + base[None]).astype(np.float32),
+                  audio=audio, template=base, text="", source=spk.id)
     data, _ = make_fixture(truth=truth)
     return data
 
 
-def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[Path]) -> dict:
+def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[Path],
+                   neutral_seconds: float = 0.0) -> dict:
     """The tracked motion itself against the true motion (L2 lip, lip-sync; each on its own neutral): the worker's
     tracking (service.worker.track_video_clip) run again here, since the service does not return the tracked mesh.
     A profile learned from the video reproduces what the tracker saw, so its error lands near this one."""
@@ -197,7 +209,7 @@ def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[
         path = Path(tmp) / "clip.mp4"
         path.write_bytes(video)
         verts, _, tpl = track_video_clip(path, Path(model_dir or ROOT / "assets" / "default_model" / "export"),
-                                         lambda stage, frac: None)
+                                         lambda stage, frac: None, neutral_seconds=neutral_seconds)
     n = min(len(verts), len(joined.vertices))
     tracked = verts[:n] - tpl[None] + spk.template[None]
     truth = joined.vertices[:n]                      # the motion on the speaker's own (shown) neutral
@@ -285,9 +297,9 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
                               "references": (enr["result"] or {}).get("n_clips"),
                               "gain": (enr["result"] or {}).get("gain")})
                     row[label] = s
-                if video:
-                    vid = _video_of(spk, joined_utt)
-                    enr = client.enrol(spk.id + "-video", videos=[vid])
+                for label, hold in ((("video", 0.0), ("video_hold", HOLD_SECONDS)) if video else ()):
+                    vid = _video_of(spk, joined_utt, hold)
+                    enr = client.enrol(f"{spk.id}-{label}", videos=[vid], neutral_seconds=hold)
                     sc = score(client, spk, enr["profile_id"])
                     g = row["generic"]
                     sc.update({"l2_lip_cut": 1 - sc["l2_lip_mm"] / g["l2_lip_mm"],
@@ -296,11 +308,12 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
                                "references": (enr["result"] or {}).get("n_clips"),
                                "gain": (enr["result"] or {}).get("gain"),
                                "template_sealing": (enr["result"] or {}).get("template_sealing"),
+                               "neutral_face": (enr["result"] or {}).get("neutral_face"),
                                "ratio_to_mesh": sc["l2_lip_mm"] / row["joined"]["l2_lip_mm"],
-                               "tracking_floor": tracking_floor(spk, vid, joined_utt, model_dir)})
+                               "tracking_floor": tracking_floor(spk, vid, joined_utt, model_dir, hold)})
                     sc["tracking_floor"]["ratio_to_mesh"] = sc["tracking_floor"]["l2_lip_mm"] / row["joined"]["l2_lip_mm"]
-                    row["video"] = sc
-                    log(f"{spk.id} video: {sc['l2_lip_mm']:.3f} mm ({sc['l2_lip_cut']:+.0%}, {sc['ratio_to_mesh']:.2f}x "
+                    row[label] = sc
+                    log(f"{spk.id} {label}: {sc['l2_lip_mm']:.3f} mm ({sc['l2_lip_cut']:+.0%}, {sc['ratio_to_mesh']:.2f}x "
                         f"the mesh profile), closure {sc['closure_recall']:.2f}, ready {sc['upload_to_ready_s']} s")
                 rows.append(row)
                 log(f"{spk.id}: generic {row['generic']['l2_lip_mm']:.3f} mm, separate "
@@ -312,7 +325,7 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
         finally:
             stop_server(proc)
     summary = {}
-    for label in ("separate", "joined") + (("video",) if video else ()):
+    for label in ("separate", "joined") + (("video", "video_hold") if video else ()):
         summary[label] = {
             "mean_l2_lip_cut": float(np.mean([1 - np.mean([r[label]["l2_lip_mm"] for r in rows])
                                                / np.mean([r["generic"]["l2_lip_mm"] for r in rows])])),
@@ -325,13 +338,12 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
             "max_upload_to_ready_s_20s_clips": max([r[label]["upload_to_ready_s"] for r in rows
                                                     if r.get("ref_seconds", 0) <= 20.0] or [float("nan")]),
         }
-    if video:
-        mesh = float(np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
-        summary["video"]["mean_ratio_to_mesh"] = float(np.mean([r["video"]["l2_lip_mm"] for r in rows])) / mesh
-        if all("tracking_floor" in r["video"] for r in rows):
-            floor = float(np.mean([r["video"]["tracking_floor"]["l2_lip_mm"] for r in rows]))
-            summary["video"]["tracking_floor_mean_l2_lip_mm"] = floor
-            summary["video"]["tracking_floor_mean_ratio_to_mesh"] = floor / mesh
+    mesh = float(np.mean([r["joined"]["l2_lip_mm"] for r in rows]))
+    for label in (("video", "video_hold") if video else ()):
+        summary[label]["mean_ratio_to_mesh"] = float(np.mean([r[label]["l2_lip_mm"] for r in rows])) / mesh
+        floor = float(np.mean([r[label]["tracking_floor"]["l2_lip_mm"] for r in rows]))
+        summary[label]["tracking_floor_mean_l2_lip_mm"] = floor
+        summary[label]["tracking_floor_mean_ratio_to_mesh"] = floor / mesh
     result = {"benchmark": "enrol", "synthetic": True, "seed": seed, "refs": refs, "held_out": held_out,
               "rows": rows, "summary": summary, "targets": TARGETS,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
@@ -377,15 +389,19 @@ def markdown(r: dict) -> str:
                      f"{g['closure_recall']:.2f} / {s['closure_recall']:.2f} / {j['closure_recall']:.2f} | "
                      f"{row.get('ref_seconds', float('nan')):.1f} | "
                      f"{s['references']} / {j['references']} | {s['upload_to_ready_s']} / {j['upload_to_ready_s']} |")
-    if any("video" in row for row in r["rows"]):
-        lines += ["", "Video enrolment: the joined reference clip rendered as a talking video (the real astronaut photo "
-                  "warped by the speaker's motion; tests/support/video_fixture.py), tracked by the service's worker:", "",
+    captions = {"video": "Video enrolment: the joined reference clip rendered as a talking video (the real astronaut "
+                         "photo warped by the speaker's motion; tests/support/video_fixture.py), tracked by the service's "
+                         "worker; the neutral face is estimated:",
+                "video_hold": "Video enrolment with a neutral hold: the same video after 1 s of the speaker's neutral face "
+                              "in silence, enrolled with `neutral_seconds=1` (the hold's mean is the neutral face; docs/video.md):"}
+    for label in [k for k in captions if any(k in row for row in r["rows"])]:
+        lines += ["", captions[label], "",
                   "| speaker | L2 lip mm (cut) | lip-sync mm (cut) | ratio to the mesh profile | tracked motion itself: "
                   "L2 lip / lip-sync mm (ratio to the mesh profile) | closure recall | "
                   "tracked neutral inner gap before / after sealing mm | upload to ready s |",
                   "|---|---|---|---|---|---|---|---|"]
         for row in r["rows"]:
-            v = row["video"]
+            v = row[label]
             seal = (v.get("template_sealing") or [{}])[0]
             fl = v.get("tracking_floor")
             floor = (f"{fl['l2_lip_mm']:.3f} / {fl['lipsync_mm']:.3f} ({fl['ratio_to_mesh']:.2f})" if fl else "-")
@@ -393,17 +409,21 @@ def markdown(r: dict) -> str:
                          f"({v['lipsync_cut']:+.0%}) | {v['ratio_to_mesh']:.2f} | {floor} | {v['closure_recall']:.2f} | "
                          f"{seal.get('inner_gap_mm_before', float('nan')):.2f} / {seal.get('inner_gap_mm_after', float('nan')):.2f} | "
                          f"{v['upload_to_ready_s']} |")
-        sv = r["summary"].get("video", {})
+        sv = r["summary"].get(label, {})
         if "tracking_floor_mean_l2_lip_mm" in sv:
-            to_floor = [row["video"]["l2_lip_mm"] / row["video"]["tracking_floor"]["l2_lip_mm"] for row in r["rows"]]
+            to_floor = [row[label]["l2_lip_mm"] / row[label]["tracking_floor"]["l2_lip_mm"] for row in r["rows"]]
             lines += ["", f"The tracked motion is what a video profile learns from. Its own error against the true motion "
                       f"(mean {sv['tracking_floor_mean_l2_lip_mm']:.3f} mm L2 lip, "
                       f"{sv['tracking_floor_mean_ratio_to_mesh']:.2f}x the mesh profile's) is where the video profiles land: "
                       f"each is {min(to_floor):.2f}-{max(to_floor):.2f}x its tracked motion's error (mean ratio to the mesh "
                       f"profile {sv['mean_ratio_to_mesh']:.2f}x), whatever the generic style's error. Adaptation reproduces "
                       "what the tracker saw, so the 1.25x target needs tracked motion whose lip error is near the mesh "
-                      "profile's. Part of that error is not tracking: a speaking video never shows the neutral face, so "
-                      "how much of the face's constant posture is motion is estimated (docs/video.md, the neutral level)."]
+                      "profile's. "
+                      + ("Part of that error is not tracking: a speaking video never shows the neutral face, so how much "
+                         "of the face's constant posture is motion is estimated (docs/video.md, the neutral level)."
+                         if label == "video" else
+                         "The hold shows the neutral face's x/y, not its depth (a 2-D video): the lips' depth level is "
+                         "still the lift's estimate.")]
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
               "max upload to ready s: all / speakers with <= 20 s of clips |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():
