@@ -50,11 +50,12 @@ class JobOut(BaseModel):
     stage: str
     error: Optional[str] = None
     problem: Optional[dict] = Field(None, description="for a failed video enrolment whose video was unusable "
-                                    "(no-face, multiple-faces, face-lost, no-audio-track, clip-too-short, ...): "
+                                    "(no-face, multiple-faces, face-lost, no-audio-track, clip-too-short, speech-in-neutral-hold, ...): "
                                     "the RFC 9457 problem (status 422)")
     result: Optional[dict] = Field(None, description="a succeeded enrolment: {gain: {holdout_loss_generic, "
                                    "holdout_loss_profile, relative_change, basis, ...}, n_clips (references after "
-                                   "splitting at pauses), n_uploaded_clips, clip_seconds, template_sealing}")
+                                   "splitting at pauses), n_uploaded_clips, clip_seconds, template_sealing, neutral_face (videos: from "
+                                   "the neutral hold or estimated)}")
     created_at: str
     updated_at: str
 

@@ -64,7 +64,7 @@ $('create-profile').onclick = async () => {
 };
 
 // ------------------------------------------------------------------ recording
-function recorder(button, constraints, mime, filename, onDone, preview) {
+function recorder(button, constraints, mime, filename, onDone, preview, onStart) {
   let rec = null, stream = null;
   $(button).onclick = async () => {
     if (rec) { rec.stop(); return; }
@@ -84,14 +84,24 @@ function recorder(button, constraints, mime, filename, onDone, preview) {
     $(button).dataset.label = $(button).dataset.label || $(button).textContent;
     $(button).textContent = 'Stop recording';
     rec.start(250);
+    if (onStart) onStart();
   };
 }
 recorder('record-video', { video: { width: 640, height: 480 }, audio: true }, 'video/webm', 'enrolment.webm',
   (r, err) => { if (r) { state.enrol = r; say('job-status', `recorded ${(r.blob.size / 1e6).toFixed(1)} MB`); } else say('job-status', err, true); },
-  'camera-preview');
+  'camera-preview',
+  () => {
+    if (!$('enrol-hold').checked) { say('job-status', 'recording: speak naturally'); return; }
+    say('job-status', 'recording: keep a relaxed face, lips closed, in silence ...');
+    setTimeout(() => say('job-status', 'recording: now speak naturally'), 1500);
+  });
 recorder('record-audio', { audio: true }, 'audio/webm', 'speech.webm',
   (r, err) => { if (r) { state.speech = r; say('anim-status', 'recorded speech'); } else say('anim-status', err, true); });
-$('enrol-file').onchange = (ev) => { const f = ev.target.files[0]; if (f) state.enrol = { blob: f, name: f.name }; };
+// a chosen file is most likely a video without a neutral hold (the camera recording guides one): untick it
+$('enrol-file').onchange = (ev) => {
+  const f = ev.target.files[0];
+  if (f) { state.enrol = { blob: f, name: f.name }; $('enrol-hold').checked = false; }
+};
 $('speech-file').onchange = (ev) => { const f = ev.target.files[0]; if (f) state.speech = { blob: f, name: f.name }; };
 
 // ------------------------------------------------------------------ enrolment
@@ -101,6 +111,8 @@ $('upload-enrol').onclick = async () => {
   if (!state.enrol) { say('job-status', 'choose a video file or record one', true); return; }
   const fd = new FormData();
   fd.append('clip', state.enrol.blob, state.enrol.name);
+  // the first second: a neutral hold (docs/video.md); without it the neutral face is estimated from the speech
+  if ($('enrol-hold').checked) fd.append('neutral_seconds', '1');
   try {
     say('job-status', 'uploading...');
     const acc = await (await api(`/v1/profiles/${pid}/enrolment`, { method: 'POST', body: fd })).json();
