@@ -207,6 +207,7 @@ def back_project(points_2d: np.ndarray, pose: np.ndarray, depth: np.ndarray) -> 
 
 # ---------------------------------------------------------------- optical flow
 FLOW_LEVELS = 3      # Lucas-Kanade pyramid levels above the image
+DENSE_REFINEMENT_ITERATIONS = 2
 
 
 class FlowTracker:
@@ -317,6 +318,9 @@ class FlowTracker:
         import cv2
         if self._dense is None:
             self._dense = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+            # the preset's 5 variational refinement passes are most of its time; 2 track as well here (bench-enrol's
+            # 8 videos: time-varying lip error 0.652 / 0.650 / 0.659 / 0.721 mm with 5 / 2 / 1 / 0; 4.7 -> 3.4 ms a call)
+            self._dense.setVariationalRefinementIterations(DENSE_REFINEMENT_ITERATIONS)
         lips = LIP_CONTOUR
         margin = self.cfg.lip_box_margin * float(np.linalg.norm(ref_lm[mm.MOUTH_CORNERS[0]] - ref_lm[mm.MOUTH_CORNERS[1]]))
         both = np.concatenate([ref_lm[lips], lm[lips]])
