@@ -43,6 +43,7 @@ def encode_job_problem(slug: str, title: str, detail: str) -> str:
 
 
 MAX_NEUTRAL_SECONDS = 3.0
+MIN_SPEECH_AFTER_HOLD_S = 2.0   # what a video must have left after its neutral hold (the worker checks it too)
 
 
 def check_neutral_seconds(neutral_seconds: float) -> float:
@@ -81,10 +82,11 @@ def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenam
             raise ProblemError(422, "invalid-video", f"{where(i)}the video could not be read ({type(e).__name__})",
                                "Unreadable video")
         # a duration of 0: not in the header (browser recordings); the worker checks what is left after the hold
-        if neutral_seconds and 0 < info.duration_s < neutral_seconds + max(s.min_clip_seconds, 2.0):
+        speech_s = max(s.min_clip_seconds, MIN_SPEECH_AFTER_HOLD_S)
+        if neutral_seconds and 0 < info.duration_s < neutral_seconds + speech_s:
             raise ProblemError(422, "clip-too-short", f"{where(i)}the video is {info.duration_s:.1f} s long: after "
                                f"its {neutral_seconds:g} s neutral hold that leaves too little speech (at least "
-                               f"{max(s.min_clip_seconds, 2.0):g} s)", "Clip too short")
+                               f"{speech_s:g} s)", "Clip too short")
     job_id = new_id()
     names = [INPUT_NAME] + [f"input.{i}.video" for i in range(1, n)]
     for name, data in zip(names, videos):
@@ -96,19 +98,11 @@ def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenam
     return job_id
 
 
-def video_neutral_seconds(meta_json: Optional[bytes]) -> float:
-    """The job's neutral hold at the start of each video (jobs queued before holds existed: none)."""
+def read_video_meta(meta_json: Optional[bytes]) -> tuple[list[str], float]:
+    """The job's video file names, in upload order, and the neutral hold at the start of each video. Jobs queued
+    before several clips: one video; before holds: none."""
     try:
-        return float(json.loads(meta_json or b"{}").get("neutral_seconds") or 0.0)
+        meta = json.loads(meta_json) if meta_json else {}
+        return list(meta.get("inputs") or [INPUT_NAME]), float(meta.get("neutral_seconds") or 0.0)
     except (ValueError, AttributeError, TypeError):
-        return 0.0
-
-
-def video_inputs(meta_json: Optional[bytes]) -> list[str]:
-    """The job's video file names, in upload order (jobs queued before several clips: one)."""
-    if not meta_json:
-        return [INPUT_NAME]
-    try:
-        return list(json.loads(meta_json).get("inputs") or [INPUT_NAME])
-    except (ValueError, AttributeError):
-        return [INPUT_NAME]
+        return [INPUT_NAME], 0.0

@@ -238,10 +238,7 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
         raise VideoProblem(e.code, e.title, str(e))
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
     if neutral_seconds > 0:
-        try:
-            vertices, audio, neutral = neutral_from_hold(clip.vertices, clip.audio, neutral_seconds)
-        except NeutralHoldError as e:
-            raise VideoProblem(e.code, e.title, str(e))
+        vertices, audio, neutral = neutral_from_hold(clip.vertices, clip.audio, neutral_seconds)
         progress("tracking", 0.25)
         return vertices, audio, neutral
     neutral = clip.template
@@ -255,12 +252,6 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
     return clip.vertices, clip.audio, neutral
 
 
-class NeutralHoldError(ValueError):
-    def __init__(self, code: str, title: str, message: str):
-        super().__init__(message)
-        self.code, self.title = code, title
-
-
 HOLD_EDGE_SHARE = 1 / 6        # of the hold, left out at each end: the recording's start, the move to speech
 HOLD_SPEECH_RATIO = 0.25       # hold loudness over the speech's (90th percentiles of 20 ms RMS): speech heard
 
@@ -270,17 +261,19 @@ def neutral_from_hold(vertices: np.ndarray, audio: np.ndarray, seconds: float, f
     """A clip that starts with ``seconds`` of the person's relaxed, silent face -> (speech part's vertices, its
     audio, neutral face). A speaking video never shows the neutral face, and where it lies was estimated
     (tracking.lift's neutral level) with errors of about 1 mm on the lips; a calibration hold shows it, as
-    face-capture apps calibrate a neutral pose. Measured in docs/enrolment.md ("A neutral hold")."""
+    face-capture apps calibrate a neutral pose. Measured in docs/enrolment.md ("A neutral hold"). A hold that
+    cannot be used raises VideoProblem (the job's problem)."""
+    from .video_enrolment import MIN_SPEECH_AFTER_HOLD_S
     hold = int(round(seconds * fps))
     edge = max(2, int(round(hold * HOLD_EDGE_SHARE)))
     if hold - 2 * edge < 5:
-        raise NeutralHoldError("neutral-hold-too-short", "Neutral hold too short",
-                               f"a neutral hold of {seconds:g} s is too short to measure the face; hold it for "
-                               "at least 0.5 s")
-    if len(vertices) - hold < 2 * fps:
-        raise NeutralHoldError("clip-too-short", "Clip too short",
-                               f"after the {seconds:g} s neutral hold the video has "
-                               f"{max(0, len(vertices) - hold) / fps:.1f} s of speech; record more speech")
+        raise VideoProblem("neutral-hold-too-short", "Neutral hold too short",
+                           f"a neutral hold of {seconds:g} s is too short to measure the face; hold it for "
+                           "at least 0.5 s")
+    if len(vertices) - hold < MIN_SPEECH_AFTER_HOLD_S * fps:
+        raise VideoProblem("clip-too-short", "Clip too short",
+                           f"after the {seconds:g} s neutral hold the video has "
+                           f"{max(0, len(vertices) - hold) / fps:.1f} s of speech; record more speech")
     split = int(round(hold * sr / fps))
     frame = sr // 50
     rms = lambda x: np.sqrt(np.mean(x[: len(x) // frame * frame].reshape(-1, frame).astype(np.float64) ** 2, axis=1))  # noqa: E731
@@ -288,10 +281,10 @@ def neutral_from_hold(vertices: np.ndarray, audio: np.ndarray, seconds: float, f
     loud = float(np.percentile(spoken, 90)) if len(spoken) else 0.0
     if loud > 0 and len(held) and float(np.percentile(held, 90)) > HOLD_SPEECH_RATIO * loud:
         at = float(np.argmax(held > HOLD_SPEECH_RATIO * loud)) * frame / sr
-        raise NeutralHoldError("speech-in-neutral-hold", "Speech during the neutral hold",
-                               f"speech was heard at {at:.2f} s, inside the {seconds:g} s neutral hold at the "
-                               "start: hold a relaxed, closed mouth in silence that long before speaking, or "
-                               "send a shorter neutral_seconds (0: no hold)")
+        raise VideoProblem("speech-in-neutral-hold", "Speech during the neutral hold",
+                           f"speech was heard at {at:.2f} s, inside the {seconds:g} s neutral hold at the "
+                           "start: hold a relaxed, closed mouth in silence that long before speaking, or "
+                           "send a shorter neutral_seconds (0: no hold)")
     neutral = np.asarray(vertices[edge: hold - edge], np.float64).mean(0).astype(np.float32)
     return vertices[hold:], audio[split:], neutral
 
@@ -350,9 +343,8 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         # an expression basis never need it) and the new profile's smoke test
         runtime_animator = functools.cache(lambda: Animator(Path(model_dir), threads=1))
         if job.input_key.endswith("/input.video"):   # video enrolment: track the faces here, not in the API
-            from .video_enrolment import video_inputs, video_neutral_seconds
-            meta = blobs.get_bytes(f"jobs/{job_id}/input.json")
-            names, neutral_seconds = video_inputs(meta), video_neutral_seconds(meta)
+            from .video_enrolment import read_video_meta
+            names, neutral_seconds = read_video_meta(blobs.get_bytes(f"jobs/{job_id}/input.json"))
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))

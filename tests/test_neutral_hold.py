@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from imitator.service.worker import NeutralHoldError, neutral_from_hold
+from imitator.service.worker import VideoProblem, neutral_from_hold
 
 FPS, SR = 30, 16000
 
@@ -33,7 +33,7 @@ def test_the_hold_is_the_neutral_face_and_is_cut_from_the_clip():
 
 def test_speech_in_the_hold_is_refused_with_where_it_was_heard():
     vertices, audio, _ = _clip(speech_in_hold_at=0.6)
-    with pytest.raises(NeutralHoldError) as e:
+    with pytest.raises(VideoProblem) as e:
         neutral_from_hold(vertices, audio, 1.0)
     assert e.value.code == "speech-in-neutral-hold" and "0.60 s" in str(e.value), str(e.value)
     neutral_from_hold(vertices, audio, 0.5)                      # a shorter hold ends before it: accepted
@@ -43,6 +43,6 @@ def test_speech_in_the_hold_is_refused_with_where_it_was_heard():
                                                   (1.0, 1.0, "clip-too-short")])
 def test_a_hold_too_short_or_a_clip_without_enough_speech_is_refused(hold_s, speech_s, code):
     vertices, audio, _ = _clip(speech_s=speech_s)
-    with pytest.raises(NeutralHoldError) as e:
+    with pytest.raises(VideoProblem) as e:
         neutral_from_hold(vertices, audio, hold_s)
     assert e.value.code == code, str(e.value)
