@@ -214,17 +214,19 @@ class VideoProblem(Exception):
 
 
 def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_animator: Callable | None = None,
-                     neutral_seconds: float = 0.0):
+                     neutral_seconds: float = 0.0, lift_config=None):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
     (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
     Animator of model_dir, for the generic style's level; called only when the model has an expression basis
     (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed).
     ``neutral_seconds``: the clip starts with that long a hold of the person's relaxed, silent face
-    (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated."""
+    (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated.
+    ``lift_config``: tracking.lift.LiftConfig (None: its defaults)."""
     from imitator.face.topology import Topology
-    from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
+    from imitator.tracking.lift import LiftConfig, blend_neutral_level, depth_from_image_motion, load_basis
     from imitator.tracking.video import VideoError, track_video
 
+    lift_config = lift_config or LiftConfig()
     template = Topology.load(model_dir / "topology.npz").template
     basis = load_basis(model_dir)   # absent (older models): mediapipe's own 3-D landmarks are used
     progress("decoding", 0.02)
@@ -233,16 +235,20 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
         progress(stage, 0.02 + 0.22 * float(frac) if stage == "tracking" else 0.02)
 
     try:
-        clip = track_video(path, template=template, progress=on_progress, basis=basis)
+        clip = track_video(path, template=template, progress=on_progress, basis=basis, lift_config=lift_config)
     except VideoError as e:
         raise VideoProblem(e.code, e.title, str(e))
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
     if neutral_seconds > 0:
         vertices, audio, neutral = neutral_from_hold(clip.vertices, clip.audio, neutral_seconds)
+        if basis is not None and lift_config.depth_from_xy_sigma_mm > 0:
+            # against a seen neutral, the x/y motion predicts depth better than the lift did
+            vertices = depth_from_image_motion(vertices, neutral, basis, lift_config.components,
+                                               lift_config.depth_from_xy_sigma_mm)
         progress("tracking", 0.25)
         return vertices, audio, neutral
     neutral = clip.template
-    share = LiftConfig().generic_level_share
+    share = lift_config.generic_level_share
     if basis is not None and share > 0:
         # The video never shows the neutral face: part of where it lies is taken from what the generic style
         # does on this clip's speech (tracking.lift.LiftConfig.generic_level_share).

@@ -9,7 +9,8 @@ import pytest
 
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.topology import default_topology
-from imitator.tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, fit_expression_basis,
+from imitator.tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, depth_from_image_motion,
+                           fit_expression_basis,
                            fit_poses_2d, lift, upper_face_vertices)
 
 TOPO = default_topology()
@@ -132,6 +133,33 @@ def test_lift_recovers_depth_from_exact_landmarks(rig_motion):
     # the neutral face: x/y observed, depth from the prior template
     np.testing.assert_allclose(res.template[:, 2], TPL[:, 2], atol=1e-7)
     assert np.linalg.norm(res.template - TPL, axis=-1).mean() < 0.3e-3
+
+
+def test_depth_from_image_motion_recovers_depth_that_tracking_noise_spoilt(rig_motion):
+    """A frontal camera does not see depth: the lift's depth follows its expression coefficients, and noise in
+    them shows most in depth. Predicted again from the x/y motion against a known neutral face, depth comes back
+    close to the truth, and x/y stay as they were."""
+    train, test = rig_motion
+    basis = fit_expression_basis(train, components=20)
+    rng = np.random.default_rng(3)
+    neutral = TPL + rng.normal(0, 0.5e-3, TPL.shape)                # a neutral face other than the basis's own
+    truth = neutral[None] + test
+    tracked = truth.copy()
+    tracked[..., :2] += rng.normal(0, 0.2e-3, tracked[..., :2].shape)                  # x/y tracked well
+    # depth spoilt along the expression directions, as noisy coefficients do
+    tracked += np.einsum("kn,nvj->kvj", rng.normal(0, 1, (len(test), 20)) * basis.std[:20], basis.components[:20]) * [0, 0, 1]
+    got = depth_from_image_motion(tracked, neutral, basis, components=20, sigma_mm=0.5)
+
+    def lip_depth_error(x):
+        return np.abs(x[:, LIPS, 2] - truth[:, LIPS, 2]).mean()
+    assert lip_depth_error(got) < 0.3 * lip_depth_error(tracked), (lip_depth_error(got), lip_depth_error(tracked))
+    np.testing.assert_array_equal(got[..., :2], tracked[..., :2].astype(np.float32))
+    # a looser x/y noise trusts the x/y less: depth moves toward the prior mean's
+    loose = depth_from_image_motion(tracked, neutral, basis, components=20, sigma_mm=50.0)
+    mean_depth = neutral[None, :, 2] + basis.mean[None, :, 2]
+    assert np.abs(loose[..., 2] - mean_depth).mean() < np.abs(got[..., 2] - mean_depth).mean()
+    with pytest.raises(ValueError, match="depth_from_xy_sigma_mm"):
+        LiftConfig(depth_from_xy_sigma_mm=-1.0)
 
 
 def test_flow_points_correct_under_read_landmarks(rig_motion):

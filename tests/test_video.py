@@ -375,7 +375,8 @@ def hold_video(truth):
 
 def test_neutral_hold_is_the_neutral_face(tmp_path, hold_video, truth):
     """With neutral_seconds the worker's neutral face is the hold's and the clip is what follows it. Measured on
-    this fixture: the lips' motion error 1.84 mm with the neutral estimated, 1.21 mm from the hold."""
+    this fixture: the lips' motion error 1.85 mm with the neutral estimated, 1.22 mm from the hold with the lift's
+    depth, 0.84 mm with the depth predicted from the x/y motion (the default)."""
     from imitator.face.metrics import l2_lip_mm
     from imitator.tracking.lift import LIP_CONTOUR
     from imitator.service.worker import track_video_clip
@@ -394,6 +395,13 @@ def test_neutral_hold_is_the_neutral_face(tmp_path, hold_video, truth):
     assert len(est_verts) == len(verts) + HOLD_FRAMES
     held, estimated = motion_error(verts, neutral), motion_error(est_verts[HOLD_FRAMES:], est_neutral)
     assert held < 0.8 * estimated, (held, estimated)
+    # against the held neutral, depth is predicted from the x/y motion (tracking.lift.depth_from_image_motion)
+    from imitator.tracking.lift import LiftConfig
+    lift_verts, _, lift_neutral = track_video_clip(src, shipped, lambda s, f: None, neutral_seconds=1.0,
+                                                   lift_config=LiftConfig(depth_from_xy_sigma_mm=0.0))
+    np.testing.assert_array_equal(lift_neutral, neutral)
+    lift_depth = motion_error(lift_verts, lift_neutral)
+    assert held < 0.9 * lift_depth, (held, lift_depth)
 
 
 def test_service_neutral_hold_cuts_the_hold_and_refuses_speech_in_it(server, hold_video, video, truth):

@@ -70,12 +70,18 @@ class LiftConfig:
     # (blend_neutral_level; the enrolment worker applies it): two estimates of an unobservable quantity with
     # different errors. Measured in docs/enrolment.md ("The neutral level of a video").
     generic_level_share: float = 0.5
+    # With a neutral hold, the motion's depth is predicted again from its x/y (depth_from_image_motion) under the
+    # expression prior at this x/y noise; 0: the lift's own depth is kept. Measured in docs/enrolment.md
+    # ("Depth from the image motion").
+    depth_from_xy_sigma_mm: float = 0.7
 
     def __post_init__(self):
         if self.neutral_level not in ("closed", "prior"):
             raise ValueError(f"neutral_level must be 'closed' or 'prior', not {self.neutral_level!r}")
         if not 0.0 <= self.generic_level_share <= 1.0:
             raise ValueError(f"generic_level_share must be within [0, 1], not {self.generic_level_share}")
+        if self.depth_from_xy_sigma_mm < 0:
+            raise ValueError(f"depth_from_xy_sigma_mm must be >= 0, not {self.depth_from_xy_sigma_mm}")
 
 
 @dataclass
@@ -387,6 +393,31 @@ def blend_neutral_level(vertices: np.ndarray, template: np.ndarray, expected: np
         return np.asarray(template, np.float32)
     now = (np.asarray(vertices[:n], np.float64) - template).mean(0)
     return (template + share * (now - np.asarray(expected[:n], np.float64).mean(0))).astype(np.float32)
+
+
+def depth_from_image_motion(vertices: np.ndarray, neutral: np.ndarray, basis: ExpressionBasis, components: int,
+                            sigma_mm: float) -> np.ndarray:
+    """Tracked ``vertices`` (T,V,3) with each frame's depth predicted again from its x/y motion against
+    ``neutral`` (V,3): the MAP expression (first ``components`` basis directions, the basis prior) that explains
+    the x/y displacement at ``sigma_mm`` noise, whose depth replaces the lift's. x/y stay as tracked.
+
+    Why: a frontal camera does not see depth, so the lift's depth is whatever its expression coefficients imply;
+    they are fitted tightly to flow and landmarks, and the directions that move depth much but x/y little pick up
+    the tracking noise. Their depth error was the larger part of a held-neutral clip's motion error (bench-enrol's
+    8 videos: 0.83 mm with true x/y and tracked depth, 0.47 mm with tracked x/y and true depth). Predicted from
+    the true x/y motion, the same basis puts depth within 0.26 mm."""
+    n = min(components, len(basis.std))
+    C = basis.components[:n]                                   # (n,V,3)
+    B_xy = C[:, :, :2].reshape(n, -1).T                         # (2V,n)
+    inv_noise = 1.0 / (sigma_mm * 1e-3) ** 2
+    A = inv_noise * (B_xy.T @ B_xy) + np.diag(1.0 / basis.std[:n] ** 2)
+    motion = np.asarray(vertices, np.float64) - np.asarray(neutral, np.float64)[None]
+    rhs = inv_noise * ((motion - basis.mean[None])[:, :, :2].reshape(len(motion), -1) @ B_xy)   # (T,n)
+    coeffs = np.linalg.solve(A, rhs.T).T
+    depth = basis.mean[None, :, 2] + coeffs @ C[:, :, 2]
+    out = np.array(vertices, np.float32, copy=True)
+    out[:, :, 2] = (np.asarray(neutral, np.float64)[None, :, 2] + depth).astype(np.float32)
+    return out
 
 
 # ---------------------------------------------------------------- the fit
