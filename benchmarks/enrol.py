@@ -423,7 +423,8 @@ def markdown(r: dict) -> str:
                          "of the face's constant posture is motion is estimated (docs/video.md, the neutral level)."
                          if label == "video" else
                          "The hold shows the neutral face's x/y, not its depth (a 2-D video): the lips' depth level is "
-                         "still the lift's estimate.")]
+                         "still the lift's estimate, and the motion's depth is predicted from its x/y against the hold "
+                         "(tracking.lift.depth_from_image_motion; docs/enrolment.md).")]
     lines += ["", "| enrolment | mean L2 lip cut | mean lip-sync cut | speakers worse than generic | min closure recall | "
               "max upload to ready s: all / speakers with <= 20 s of clips |", "|---|---|---|---|---|---|"]
     for label, s in r["summary"].items():
