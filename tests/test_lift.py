@@ -9,9 +9,9 @@ import pytest
 
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.topology import default_topology
-from imitator.tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project, depth_from_image_motion,
-                           fit_expression_basis,
-                           fit_poses_2d, lift, upper_face_vertices)
+from imitator.tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project,
+                                    depth_from_image_motion, fit_expression_basis, fit_poses_2d, lift,
+                                    upper_face_vertices)
 
 TOPO = default_topology()
 TPL = TOPO.template.astype(np.float64)
