@@ -27,12 +27,15 @@ import traceback
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from .sql_store import open_store
 from .blobs import BlobConfig, BlobStore, open_blob_store
+
+if TYPE_CHECKING:   # the tracking imports OpenCV: loaded where a video job needs it
+    from imitator.tracking.lift import LiftConfig
 
 log = logging.getLogger("imitator.worker")
 
@@ -214,14 +217,14 @@ class VideoProblem(Exception):
 
 
 def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_animator: Callable | None = None,
-                     neutral_seconds: float = 0.0, lift_config=None):
+                     neutral_seconds: float = 0.0, lift_config: LiftConfig | None = None):
     """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
     (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
     Animator of model_dir, for the generic style's level; called only when the model has an expression basis
     (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed).
     ``neutral_seconds``: the clip starts with that long a hold of the person's relaxed, silent face
     (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated.
-    ``lift_config``: tracking.lift.LiftConfig (None: its defaults)."""
+    ``lift_config``: the tracking's settings (None: its defaults)."""
     from imitator.face.topology import Topology
     from imitator.tracking.lift import LiftConfig, blend_neutral_level, depth_from_image_motion, load_basis
     from imitator.tracking.video import VideoError, track_video

@@ -411,12 +411,12 @@ def depth_from_image_motion(vertices: np.ndarray, neutral: np.ndarray, basis: Ex
     B_xy = C[:, :, :2].reshape(n, -1).T                         # (2V,n)
     inv_noise = 1.0 / (sigma_mm * 1e-3) ** 2
     A = inv_noise * (B_xy.T @ B_xy) + np.diag(1.0 / basis.std[:n] ** 2)
-    motion = np.asarray(vertices, np.float64) - np.asarray(neutral, np.float64)[None]
+    neutral = np.asarray(neutral, np.float64)
+    motion = np.asarray(vertices, np.float64) - neutral[None]
     rhs = inv_noise * ((motion - basis.mean[None])[:, :, :2].reshape(len(motion), -1) @ B_xy)   # (T,n)
     coeffs = np.linalg.solve(A, rhs.T).T
-    depth = basis.mean[None, :, 2] + coeffs @ C[:, :, 2]
     out = np.array(vertices, np.float32, copy=True)
-    out[:, :, 2] = (np.asarray(neutral, np.float64)[None, :, 2] + depth).astype(np.float32)
+    out[:, :, 2] = neutral[None, :, 2] + (basis.mean[None, :, 2] + coeffs @ C[:, :, 2])
     return out
 
 
