@@ -188,6 +188,39 @@ def test_flow_points_correct_under_read_landmarks(rig_motion):
     assert abs(errors[0] - errors[1]) < 0.3 * without, errors
 
 
+def test_robust_flow_weights_discount_slipped_tracks(rig_motion):
+    """Exact flow for most accepted points, but a fifth of them slipped (a window straddling the opening mouth
+    follows the wrong texture: its track lags the motion and wanders by a few pixels). Counted fully, those
+    points drag every frame's expression; reweighted robustly (the default), the fit follows the points that agree."""
+    train, test = rig_motion
+    basis = fit_expression_basis(train, components=20)
+    motion = _closed_first(test)
+    pts_true, init, poses = _frames(motion)
+    rest = np.stack([_project(TPL, p) for p in poses])
+    rng = np.random.default_rng(5)
+    ok = rng.random(pts_true.shape[:2]) < 0.6
+    ok[:, INNER_LIP] = False
+    flow = pts_true.copy()
+    slipped = ok & (rng.random(ok.shape) < 0.2)
+    lagging = rest + 0.3 * (pts_true - rest) + rng.normal(0, 3.0, pts_true.shape)
+    flow[slipped] = lagging[slipped]
+
+    def lip_error(cfg, flow_points):
+        res = lift(pts_true, init, TPL, basis, flow_points, ok, 0, cfg)
+        return float(np.linalg.norm((res.vertices - res.template)[:, LIPS] - motion[:, LIPS], axis=-1).mean())
+
+    cfg = LiftConfig(neutral_level="closed")
+    plain = lip_error(replace(cfg, flow_robust_iterations=0), flow)
+    robust = lip_error(cfg, flow)
+    clean = lip_error(cfg, pts_true)
+    assert plain - clean > 2e-4, (plain, clean)            # the slipped tracks do harm when counted fully
+    assert robust - clean < 0.25 * (plain - clean), (robust, clean, plain)   # measured: 0.02 of it is left
+    # with nothing slipped the reweighting changes little
+    assert lip_error(cfg, pts_true) < 1.2 * lip_error(replace(cfg, flow_robust_iterations=0), pts_true) + 1e-5
+    with pytest.raises(ValueError, match="flow_robust"):
+        LiftConfig(flow_robust_scale=0.0)
+
+
 def test_neutral_level_from_the_expression_prior():
     """Speakers who never show their neutral face: they hold a rest posture (jaw a little open, lips rounded) while
     they talk, as the rig's speakers do. Taking the most closed frames as the neutral puts their posture into the

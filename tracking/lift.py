@@ -74,10 +74,18 @@ class LiftConfig:
     # expression prior at this x/y noise; 0: the lift's own depth is kept. Measured in docs/enrolment.md
     # ("Depth from the image motion").
     depth_from_xy_sigma_mm: float = 0.7
+    # Flow points are weighted robustly (Cauchy, iteratively reweighted): a point whose track disagrees with the
+    # expression that the others agree on (a window straddling the opening mouth, skin without texture, a track
+    # that slipped) is down-weighted, at this many flow sigmas of disagreement, over this many refits (0: every
+    # accepted point counts fully). Measured in docs/enrolment.md ("Robust flow weights").
+    flow_robust_scale: float = 2.0
+    flow_robust_iterations: int = 3
 
     def __post_init__(self):
         if self.neutral_level not in ("closed", "prior"):
             raise ValueError(f"neutral_level must be 'closed' or 'prior', not {self.neutral_level!r}")
+        if self.flow_robust_iterations < 0 or not self.flow_robust_scale > 0:
+            raise ValueError("flow_robust_iterations must be >= 0 and flow_robust_scale > 0")
         if not 0.0 <= self.generic_level_share <= 1.0:
             raise ValueError(f"generic_level_share must be within [0, 1], not {self.generic_level_share}")
         if self.depth_from_xy_sigma_mm < 0:
@@ -468,49 +476,17 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
     prior = np.diag(1.0 / basis.std[:n] ** 2)
     base = template + basis.mean
 
-    def normal_equations(k, flow_mask=None, flow_target=None, anchor=None):
-        """Per frame: landmark system (A, a) incl. the prior, and the flow system (F, b) for the
-        motion relative to the reference frame."""
-        M, o = proj[k]
-        J = np.einsum("ij,vjn->vin", M, B)                  # (V,2,n) pixels per unit coefficient
-        s2 = (cfg.landmark_sigma_mm * 1e-3 * px_per_m[k]) ** 2
-        r = points[k] - (base @ M.T + o)
-        A = np.einsum("vin,vim->nm", J, J) / s2 + prior
-        a = np.einsum("vin,vi->n", J, r) / s2
-        if flow_mask is None:
-            return A, a, None, None
-        m = flow_mask
-        f2 = (cfg.flow_sigma_mm * 1e-3 * px_per_m[k]) ** 2
-        rf = flow_target[m] - (anchor[m] @ M.T + o)
-        return A, a, np.einsum("vin,vim->nm", J[m], J[m]) / f2, np.einsum("vin,vi->n", J[m], rf) / f2
-
-    coeffs = np.zeros((K, n))
     if not use_flow:
-        for k in range(K):
-            A, a, _, _ = normal_equations(k)
-            coeffs[k] = np.linalg.solve(A, a)
+        coeffs = np.zeros((K, n))
+        for k in range(K):          # landmarks (loose) and the prior only
+            M, o = proj[k]
+            J = np.einsum("ij,vjn->vin", M, B)              # (V,2,n) pixels per unit coefficient
+            s2 = (cfg.landmark_sigma_mm * 1e-3 * px_per_m[k]) ** 2
+            r = points[k] - (base @ M.T + o)
+            coeffs[k] = np.linalg.solve(np.einsum("vin,vim->nm", J, J) / s2 + prior, np.einsum("vin,vi->n", J, r) / s2)
     else:
-        # A flow point is the texture under the reference frame's landmark: it starts where that landmark
-        # back-projects and moves by B (c_k - c_ref). c_ref (the reference frame's own expression) is
-        # solved jointly with the most closed frames (those the neutral face is made of) rather than from
-        # the reference's landmarks alone: one frame's landmark error would otherwise shift every frame's
-        # motion (measured: a bilabial-closure reference made the lip motion error 2.2x worse). Not from
-        # all frames either: mediapipe under-reads large motion, which would bias c_ref by the mean
-        # motion; near-closed frames have little motion to under-read.
         anchor = np.concatenate([back_project(points[reference], poses[reference], depth), depth[:, None]], 1)
-        U, G, lhs, rhs = np.zeros((K, n)), np.zeros((K, n, n)), np.zeros((n, n)), np.zeros(n)
-        eye = np.eye(n)
-        closed_set = set(closed.tolist())
-        for k in range(K):
-            A, a, Fk, bk = normal_equations(k, flow_ok[k], flow_points[k], anchor)
-            H = A + Fk
-            U[k] = np.linalg.solve(H, a + bk)                # c_k = U_k + G_k c_ref
-            G[k] = np.linalg.solve(H, Fk)
-            if k in closed_set:
-                lhs += Fk @ (G[k] - eye)
-                rhs += bk - Fk @ U[k]
-        c_ref = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
-        coeffs = U + np.einsum("knm,m->kn", G, c_ref)
+        coeffs = _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, prior, closed, cfg)
     verts = base[None] + np.einsum("vjn,kn->kvj", B, coeffs)
     if cfg.neutral_level == "prior":
         template = neutral_at_prior_level(verts, template, basis, n)
@@ -518,3 +494,69 @@ def lift(points: np.ndarray, init_poses: np.ndarray, prior_template: np.ndarray,
             "components": n, "neutral_level": cfg.neutral_level, "flow_accepted_share": float(np.mean(flow_ok)) if use_flow else 0.0,
             "basis_source": basis.source}
     return LiftResult(verts.astype(np.float32), template.astype(np.float32), poses, info)
+
+
+FLOW_FIT_CHUNK = 256   # frames per batched solve: bounded memory (each frame's Jacobian is V x 2 x components)
+
+
+def _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, prior, closed, cfg) -> np.ndarray:
+    """Per-frame expression coefficients (K,n) from landmarks (loose), accepted flow points (tight) and the prior.
+
+    A flow point is the texture under the reference frame's landmark: it starts where that landmark back-projects
+    and moves by B (c_k - c_ref). c_ref (the reference frame's own expression) is solved jointly with the most
+    closed frames (those the neutral face is made of) rather than from the reference's landmarks alone: one
+    frame's landmark error would otherwise shift every frame's motion (measured: a bilabial-closure reference
+    made the lip motion error 2.2x worse). Not from all frames either: mediapipe under-reads large motion, which
+    would bias c_ref by the mean motion; near-closed frames have little motion to under-read.
+
+    Then the flow points are reweighted (Cauchy at ``cfg.flow_robust_scale`` flow sigmas of residual) and the fit
+    is solved again, ``cfg.flow_robust_iterations`` times. Frames are solved in batches (numpy, no Python loop per
+    frame)."""
+    K, V = points.shape[:2]
+    n = B.shape[-1]
+    M_all = np.stack([M for M, _ in proj])                     # (K,2,3)
+    o_all = np.stack([o for _, o in proj])                     # (K,2)
+    s2 = (cfg.landmark_sigma_mm * 1e-3 * px_per_m) ** 2        # (K,) pixels^2
+    f2 = (cfg.flow_sigma_mm * 1e-3 * px_per_m) ** 2
+    is_closed = np.zeros(K, bool)
+    is_closed[closed] = True
+    eye = np.eye(n)
+
+    def chunk_systems(ks):
+        M, o = M_all[ks], o_all[ks]
+        J = np.einsum("kij,vjn->kvin", M, B).reshape(len(ks), 2 * V, n)      # pixels per unit coefficient
+        r = (points[ks] - (np.einsum("vj,kij->kvi", base, M) + o[:, None])).reshape(len(ks), -1)
+        rf = (flow_points[ks] - (np.einsum("vj,kij->kvi", anchor, M) + o[:, None])).reshape(len(ks), -1)
+        return J, r, rf
+
+    weights = flow_ok.astype(np.float64)
+    for iteration in range(cfg.flow_robust_iterations + 1):
+        U, G = np.zeros((K, n)), np.zeros((K, n, n))
+        lhs, rhs = np.zeros((n, n)), np.zeros(n)
+        for c0 in range(0, K, FLOW_FIT_CHUNK):
+            ks = np.arange(c0, min(K, c0 + FLOW_FIT_CHUNK))
+            J, r, rf = chunk_systems(ks)
+            w = np.repeat(weights[ks], 2, axis=1)                             # (c,2V)
+            Jt = J.transpose(0, 2, 1)
+            A = Jt @ J / s2[ks, None, None] + prior
+            a = np.einsum("kpn,kp->kn", J, r) / s2[ks, None]
+            F = (Jt * w[:, None, :]) @ J / f2[ks, None, None]
+            b = np.einsum("kpn,kp->kn", J, rf * w) / f2[ks, None]
+            H = A + F
+            U[ks] = np.linalg.solve(H, (a + b)[..., None])[..., 0]           # c_k = U_k + G_k c_ref
+            G[ks] = np.linalg.solve(H, F)
+            cl = is_closed[ks]
+            if cl.any():
+                lhs += np.einsum("knm,kml->nl", F[cl], G[ks][cl] - eye)
+                rhs += (b[cl] - np.einsum("knm,km->kn", F[cl], U[ks][cl])).sum(0)
+        c_ref = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+        coeffs = U + np.einsum("knm,m->kn", G, c_ref)
+        if iteration == cfg.flow_robust_iterations:
+            return coeffs
+        for c0 in range(0, K, FLOW_FIT_CHUNK):
+            ks = np.arange(c0, min(K, c0 + FLOW_FIT_CHUNK))
+            J, _, rf = chunk_systems(ks)
+            res = (rf - np.einsum("kpn,kn->kp", J, coeffs[ks] - c_ref)).reshape(len(ks), V, 2)
+            scaled = np.linalg.norm(res, axis=-1) / np.sqrt(f2[ks])[:, None] / cfg.flow_robust_scale
+            weights[ks] = flow_ok[ks] / (1.0 + scaled ** 2)
+    return coeffs
