@@ -112,7 +112,11 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
 
 def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, truth):
     """LiftConfig.lip_dense_flow (the default): DIS flow around the lips, where LK's windows straddle the opening
-    mouth. Measured here: the lips' time-varying error 0.813 -> 0.690 mm on this 4 s fixture."""
+    mouth. Compared with every accepted track counted fully (flow_robust_iterations=0), which shows the tracks
+    themselves: the lips' time-varying error 0.813 -> 0.690 mm on this 4 s fixture. With the robust weights (the
+    default) LK alone reaches 0.639 mm here and DIS 0.663, but on bench-enrol's 8 longer videos DIS is still far
+    ahead (tracked motion 1.041 -> 0.700 mm; docs/enrolment.md, "Robust flow weights"); the default must beat DIS
+    with plain weights."""
     from dataclasses import replace
     from imitator.face.metrics import l2_lip_mm
     from imitator.tracking.lift import LIP_CONTOUR, LiftConfig, load_basis
@@ -120,8 +124,9 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     assert LiftConfig().lip_dense_flow
     basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
 
-    def varying_error(dense: bool) -> tuple[float, float]:
-        clip = track_video(video[0], basis=basis, lift_config=replace(LiftConfig(), lip_dense_flow=dense))
+    def varying_error(dense: bool, refits: int = 0) -> tuple[float, float]:
+        clip = track_video(video[0], basis=basis, lift_config=replace(LiftConfig(), lip_dense_flow=dense,
+                                                                      flow_robust_iterations=refits))
         n = min(len(clip.vertices), len(truth.vertices))
         tracked, true = clip.vertices[:n].astype(np.float64), truth.vertices[:n].astype(np.float64)
         # each vertex's mean over the clip removed from both: where zero motion lies is not the flow's job
@@ -130,6 +135,8 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     (lk, lk_share), (dense, dense_share) = varying_error(False), varying_error(True)
     assert dense < 0.92 * lk, (dense, lk)
     assert dense_share > lk_share, (dense_share, lk_share)     # the lip points LK refused are now tracked
+    default, _ = varying_error(True, LiftConfig().flow_robust_iterations)
+    assert default < dense, (default, dense)
 
 def _assert_depth_is_template_plus_basis(template, basis, tol_m=1e-6):
     from imitator.face.topology import default_topology

@@ -530,6 +530,7 @@ def _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, pri
         return J, r, rf
 
     weights = flow_ok.astype(np.float64)
+    A_all, a_all = np.zeros((K, n, n)), np.zeros((K, n))      # landmarks + prior: the same in every refit
     for iteration in range(cfg.flow_robust_iterations + 1):
         U, G = np.zeros((K, n)), np.zeros((K, n, n))
         lhs, rhs = np.zeros((n, n)), np.zeros(n)
@@ -538,8 +539,10 @@ def _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, pri
             J, r, rf = chunk_systems(ks)
             w = np.repeat(weights[ks], 2, axis=1)                             # (c,2V)
             Jt = J.transpose(0, 2, 1)
-            A = Jt @ J / s2[ks, None, None] + prior
-            a = np.einsum("kpn,kp->kn", J, r) / s2[ks, None]
+            if iteration == 0:
+                A_all[ks] = Jt @ J / s2[ks, None, None] + prior
+                a_all[ks] = np.einsum("kpn,kp->kn", J, r) / s2[ks, None]
+            A, a = A_all[ks], a_all[ks]
             F = (Jt * w[:, None, :]) @ J / f2[ks, None, None]
             b = np.einsum("kpn,kp->kn", J, rf * w) / f2[ks, None]
             H = A + F
