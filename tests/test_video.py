@@ -97,7 +97,11 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
     from imitator.tracking.video import track_video
     basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
     assert basis is not None, "the shipped model has no expression_basis.npz (imitator expression-basis)"
-    plain, lifted = track_video(video[0]), track_video(video[0], basis=basis)
+    lift_inputs: dict = {}
+    plain, lifted = track_video(video[0]), track_video(video[0], basis=basis, lift_inputs=lift_inputs)
+    # the lift's inputs are kept on request (benchmarks/lift_flow.py runs the lift again on them)
+    assert lift_inputs["points"].shape == lift_inputs["flow_points"].shape == (len(lift_inputs["tracked_frames"]), 468, 2)
+    assert lift_inputs["flow_ok"].any() and 0 <= lift_inputs["reference"] < len(lift_inputs["points"])
     assert "optical flow" in lifted.info["geometry"]["method"] and lifted.info["geometry"]["flow_accepted_share"] > 0.3
     assert "mediapipe" in plain.info["geometry"]["method"]
     n = min(len(truth.vertices), len(lifted.vertices))

@@ -344,12 +344,14 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
 def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[Progress] = None,
                 min_seconds: float = 3.0, max_seconds: float = 300.0, smooth_sigma: float = 0.0,
                 pose_sigma: float = POSE_SIGMA, ipd_scale: bool = False, max_side: int = MAX_SIDE,
-                basis=None, lift_config=None) -> TrackedClip:
+                basis=None, lift_config=None, lift_inputs: Optional[dict] = None) -> TrackedClip:
     """Video bytes (or a path) -> TrackedClip in the model topology; raises VideoError.
 
     With an expression ``basis`` (tracking.lift.ExpressionBasis, shipped with the model) the 3-D motion
     is the model-based lift (2-D pose, optical flow, expression fit: tracking/lift.py); without one it
-    is mediapipe's own 3-D landmarks after pose removal (``info["geometry"]`` says which)."""
+    is mediapipe's own 3-D landmarks after pose removal (``info["geometry"]`` says which). ``lift_inputs``: a dict
+    that, with a basis, is filled with the lift's inputs (diagnostics: benchmarks/lift_flow.py runs the lift again
+    on them with parts replaced by a fixture's truth)."""
     if template is None:
         from imitator.face.topology import default_topology
         template = default_topology().template
@@ -412,8 +414,13 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
         flow_xy = np.stack([flow.points.get(int(i), own[k]) for k, i in enumerate(idx)])
         flow_ok = np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
         flip = np.array([1.0, -1.0])          # image y down -> model axes y up (as image_to_model_axes)
-        lifted = lift(pts[:, : mm.NUM_VERTICES, :2], poses, template, basis, flow_xy * flip, flow_ok,
-                      k_of.get(int(flow.reference[0])) if flow.reference is not None else None, lift_config)
+        reference = k_of.get(int(flow.reference[0])) if flow.reference is not None else None
+        if lift_inputs is not None:
+            lift_inputs.update(points=pts[:, : mm.NUM_VERTICES, :2], init_poses=poses, template=template,
+                               flow_points=flow_xy * flip, flow_ok=flow_ok, reference=reference,
+                               tracked_frames=idx, config=lift_config)
+        lifted = lift(pts[:, : mm.NUM_VERTICES, :2], poses, template, basis, flow_xy * flip, flow_ok, reference,
+                      lift_config)
         norm = lifted.vertices.astype(np.float64)
         stats["lift_s"] = time.perf_counter() - t_lift
     # 30 fps on the video's own clock (lost frames interpolated between their neighbours)
