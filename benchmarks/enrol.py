@@ -356,6 +356,16 @@ def run(out_dir: Path = ROOT / "benchmarks" / "results", speakers: int = 8, refs
     return result
 
 
+def speaker_bench_args(description: str, argv=None):
+    """The in-process benchmarks on bench-enrol's speakers (video_level, lift_flow): --speakers, --seed, --out."""
+    import argparse
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--speakers", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=7717, help="bench-enrol's speakers by default")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    return ap.parse_args(argv)
+
+
 def python_loop_seconds() -> float:
     """Seconds for a plain 10 M-step Python loop at module level (as the closing notes have timed it: 2.3-4.5 s
     in one session, 0.67 s in the next): how fast this VM ran, so that upload-to-ready times of runs on

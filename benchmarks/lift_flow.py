@@ -17,7 +17,6 @@ tracked motion against the truth per axis (1 = full amplitude). Synthetic data o
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import replace
@@ -181,11 +180,8 @@ def markdown(r: dict) -> str:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--speakers", type=int, default=8)
-    ap.add_argument("--seed", type=int, default=7717)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
-    a = ap.parse_args(argv)
+    from benchmarks.enrol import speaker_bench_args
+    a = speaker_bench_args(__doc__.splitlines()[0], argv)
     print(markdown(run(a.speakers, a.seed, out_dir=a.out)))
 
 

@@ -16,7 +16,6 @@ reported for each, and with the true level put in (an oracle: the bound for the 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import tempfile
 import time
@@ -129,11 +128,8 @@ def markdown(r: dict) -> str:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--speakers", type=int, default=8)
-    ap.add_argument("--seed", type=int, default=7717)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
-    a = ap.parse_args(argv)
+    from benchmarks.enrol import speaker_bench_args
+    a = speaker_bench_args(__doc__.splitlines()[0], argv)
     r = run(a.speakers, a.seed, out_dir=a.out)
     print(markdown(r))
 
