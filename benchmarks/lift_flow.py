@@ -32,18 +32,9 @@ AROUND_LIPS = [61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291, 185, 40, 39, 3
 
 
 def true_image_points(vertices: np.ndarray, template: np.ndarray) -> np.ndarray:
-    """(T,V,2) the fixture's image positions of each vertex (model axes: x right, y up, pixels), as
-    tests/support/video_fixture.render_frames projects them (its photo, similarity and head motion)."""
-    from imitator.face import mediapipe_mesh as mm
-    from tests.support.video_fixture import head_motion, photo, projection
-    _, lm = photo(512)
-    s, R, t = projection(template, lm)
-    centre = template[mm.RIGID_VERTICES].mean(0)
-    out = []
-    for (Rh, th), v in zip(head_motion(len(vertices), 0), vertices):
-        q = s * ((v - centre) @ Rh.T + centre) @ R.T + t
-        out.append(np.stack([q[:, 0] + th[0], q[:, 1] - th[1]], 1))
-    return np.asarray(out)
+    """(T,V,2) the fixture's image positions of each vertex in model axes (x right, y up, pixels)."""
+    from tests.support.video_fixture import image_points
+    return np.stack(list(image_points(vertices, template))) * np.array([1.0, -1.0])
 
 
 def texture_motion(points_ref: np.ndarray, true_pts: np.ndarray, ref: int) -> np.ndarray:

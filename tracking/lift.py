@@ -525,9 +525,8 @@ def _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, pri
     def chunk_systems(ks):
         M, o = M_all[ks], o_all[ks]
         J = np.einsum("kij,vjn->kvin", M, B).reshape(len(ks), 2 * V, n)      # pixels per unit coefficient
-        r = (points[ks] - (np.einsum("vj,kij->kvi", base, M) + o[:, None])).reshape(len(ks), -1)
         rf = (flow_points[ks] - (np.einsum("vj,kij->kvi", anchor, M) + o[:, None])).reshape(len(ks), -1)
-        return J, r, rf
+        return J, rf
 
     weights = flow_ok.astype(np.float64)
     A_all, a_all = np.zeros((K, n, n)), np.zeros((K, n))      # landmarks + prior: the same in every refit
@@ -536,10 +535,12 @@ def _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, pri
         lhs, rhs = np.zeros((n, n)), np.zeros(n)
         for c0 in range(0, K, FLOW_FIT_CHUNK):
             ks = np.arange(c0, min(K, c0 + FLOW_FIT_CHUNK))
-            J, r, rf = chunk_systems(ks)
+            J, rf = chunk_systems(ks)
             w = np.repeat(weights[ks], 2, axis=1)                             # (c,2V)
             Jt = J.transpose(0, 2, 1)
             if iteration == 0:
+                M, o = M_all[ks], o_all[ks]
+                r = (points[ks] - (np.einsum("vj,kij->kvi", base, M) + o[:, None])).reshape(len(ks), -1)
                 A_all[ks] = Jt @ J / s2[ks, None, None] + prior
                 a_all[ks] = np.einsum("kpn,kp->kn", J, r) / s2[ks, None]
             A, a = A_all[ks], a_all[ks]
@@ -558,7 +559,7 @@ def _flow_fit(proj, px_per_m, points, flow_points, flow_ok, anchor, base, B, pri
             return coeffs
         for c0 in range(0, K, FLOW_FIT_CHUNK):
             ks = np.arange(c0, min(K, c0 + FLOW_FIT_CHUNK))
-            J, _, rf = chunk_systems(ks)
+            J, rf = chunk_systems(ks)
             res = (rf - np.einsum("kpn,kn->kp", J, coeffs[ks] - c_ref)).reshape(len(ks), V, 2)
             scaled = np.linalg.norm(res, axis=-1) / np.sqrt(f2[ks])[:, None] / cfg.flow_robust_scale
             weights[ks] = flow_ok[ks] / (1.0 + scaled ** 2)

@@ -117,6 +117,21 @@ class Warper:
                          borderMode=cv2.BORDER_REFLECT)
 
 
+def image_points(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0, motion: bool = True):
+    """Yield each frame's (468,2) image pixels (x right, y down) of ``vertices`` (T,468,3) in the rendered video:
+    the photo's similarity and the head motion, as render_frames warps them (also the ground truth of where every
+    vertex is seen: benchmarks/lift_flow.py)."""
+    _, lm = photo(size)
+    s, R, t = projection(template, lm)
+    centre = template[mm.RIGID_VERTICES].mean(0)
+    moves = head_motion(len(vertices), seed) if motion else [(np.eye(3), np.zeros(2))] * len(vertices)
+    for k, v in enumerate(vertices):
+        Rh, th = moves[k]
+        vm = (v - centre) @ Rh.T + centre
+        q = s * vm @ R.T + t                               # model axes, pixel units
+        yield np.stack([q[:, 0] + th[0], -q[:, 1] + th[1]], axis=1)
+
+
 def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0,
                   motion: bool = True):
     """Yield RGB frames (size,size,3) uint8 of the photo performing ``vertices`` (T,468,3)."""
@@ -124,17 +139,10 @@ def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, s
     from imitator.face.topology import default_topology
 
     img, lm = photo(size)
-    s, R, t = projection(template, lm)
     warper = Warper(img, lm[: mm.NUM_VERTICES], default_topology().faces)
-    centre = template[mm.RIGID_VERTICES].mean(0)
-    moves = head_motion(len(vertices), seed) if motion else [(np.eye(3), np.zeros(2))] * len(vertices)
     src_xy = lm[: mm.NUM_VERTICES, :2]
     lip_poly = np.array(mm.INNER_UPPER + mm.INNER_LOWER[::-1][1:-1])
-    for k, v in enumerate(vertices):
-        Rh, th = moves[k]
-        vm = (v - centre) @ Rh.T + centre
-        q = s * vm @ R.T + t                               # model axes, pixel units
-        dst = np.stack([q[:, 0] + th[0], -q[:, 1] + th[1]], axis=1)
+    for dst in image_points(vertices, template, size, seed, motion):
         # global affine dst -> src for the background (least squares on all vertices)
         A = np.concatenate([dst, np.ones((len(dst), 1))], 1)
         bg = np.linalg.lstsq(A, src_xy, rcond=None)[0].T    # (2,3)
