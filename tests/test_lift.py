@@ -219,6 +219,8 @@ def test_robust_flow_weights_discount_slipped_tracks(rig_motion):
     assert lip_error(cfg, pts_true) < 1.2 * lip_error(replace(cfg, flow_robust_iterations=0), pts_true) + 1e-5
     with pytest.raises(ValueError, match="flow_robust"):
         LiftConfig(flow_robust_scale=0.0)
+    with pytest.raises(ValueError, match="lip_flow_finest_scale"):
+        LiftConfig(lip_flow_finest_scale=-1)
 
 
 def test_neutral_level_from_the_expression_prior():

@@ -116,21 +116,21 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
 
 def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, truth):
     """LiftConfig.lip_dense_flow (the default): DIS flow around the lips, where LK's windows straddle the opening
-    mouth. Compared with every accepted track counted fully (flow_robust_iterations=0), which shows the tracks
-    themselves: the lips' time-varying error 0.813 -> 0.690 mm on this 4 s fixture. With the robust weights (the
-    default) LK alone reaches 0.639 mm here and DIS 0.663, but on bench-enrol's 8 longer videos DIS is still far
-    ahead (tracked motion 1.041 -> 0.700 mm; docs/enrolment.md, "Robust flow weights"); the default must beat DIS
-    with plain weights."""
+    mouth, at the image's own resolution. Compared with every accepted track counted fully
+    (flow_robust_iterations=0), which shows the tracks themselves: the lips' time-varying error 0.912 -> 0.677 mm on
+    this 4 s fixture. The default (robust weights) reaches 0.594 mm, against 0.699 for LK alone with robust weights
+    and 0.687 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
+    bench-enrol's 8 videos: docs/enrolment.md, "Full-resolution lip flow")."""
     from dataclasses import replace
     from imitator.face.metrics import l2_lip_mm
     from imitator.tracking.lift import LIP_CONTOUR, LiftConfig, load_basis
     from imitator.tracking.video import track_video
-    assert LiftConfig().lip_dense_flow
+    assert LiftConfig().lip_dense_flow and LiftConfig().lip_flow_finest_scale == 0
     basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
 
-    def varying_error(dense: bool, refits: int = 0) -> tuple[float, float]:
-        clip = track_video(video[0], basis=basis, lift_config=replace(LiftConfig(), lip_dense_flow=dense,
-                                                                      flow_robust_iterations=refits))
+    def varying_error(dense: bool, refits: int = 0, finest_scale: int = 0) -> tuple[float, float]:
+        clip = track_video(video[0], basis=basis, lift_config=replace(
+            LiftConfig(), lip_dense_flow=dense, flow_robust_iterations=refits, lip_flow_finest_scale=finest_scale))
         n = min(len(clip.vertices), len(truth.vertices))
         tracked, true = clip.vertices[:n].astype(np.float64), truth.vertices[:n].astype(np.float64)
         # each vertex's mean over the clip removed from both: where zero motion lies is not the flow's job
@@ -139,8 +139,14 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     (lk, lk_share), (dense, dense_share) = varying_error(False), varying_error(True)
     assert dense < 0.92 * lk, (dense, lk)
     assert dense_share > lk_share, (dense_share, lk_share)     # the lip points LK refused are now tracked
-    default, _ = varying_error(True, LiftConfig().flow_robust_iterations)
+    refits = LiftConfig().flow_robust_iterations
+    default, _ = varying_error(True, refits)
     assert default < dense, (default, dense)
+    lk_robust, _ = varying_error(False, refits)
+    half_resolution, _ = varying_error(True, refits, finest_scale=1)
+    assert default < 0.95 * lk_robust, (default, lk_robust)
+    assert default < 0.95 * half_resolution, (default, half_resolution)
+
 
 def _assert_depth_is_template_plus_basis(template, basis, tol_m=1e-6):
     from imitator.face.topology import default_topology

@@ -18,7 +18,7 @@ tracker's errors as "style". This module treats the video the way a 3DMM face tr
    little with the jaw).
 4. **Expression fit.** Per frame, the coefficients of a linear expression basis (PCA of the training
    corpus's motion, shipped with the model as ``expression_basis.npz``) are the MAP fit to both the
-   landmarks (loose, sigma ~9 mm) and the accepted flow points (tight, ~0.35 mm) under a Gaussian
+   landmarks (loose, sigma ~9 mm) and the accepted flow points (tight, ~0.18 mm) under a Gaussian
    prior with the basis's variances. The output is template + basis motion: depth and the untracked
    inner lip come from what the basis has learned goes with the observed motion.
 
@@ -48,8 +48,11 @@ POSE_CHUNK = 1024   # frames per batched pose fit
 class LiftConfig:
     components: int = 20             # expression components used (99.99% of the corpus's motion variance)
     landmark_sigma_mm: float = 9.0   # mediapipe landmarks: loose (systematic errors of several mm)
-    flow_sigma_mm: float = 0.35      # accepted flow points: tight
-    flow_window_px: int = 15
+    # accepted flow points: tight. With the lips' dense flow at full resolution, tighter than the 0.35 mm that suited
+    # half-resolution flow (bench-enrol's 8 hold videos, video profiles: 0.35 / 0.25 / 0.18 / 0.12 mm gave 0.889 /
+    # 0.881 / 0.874 / 0.870 mm; docs/enrolment.md, "Full-resolution lip flow").
+    flow_sigma_mm: float = 0.18
+    flow_window_px: int = 11         # LK's window (15 before: 0.897 -> 0.889 mm, same measurement)
     flow_max_fb_px: float = 1.0      # forward-backward disagreement above this: the point is not used
     flow_min_eigen: float = 1e-3     # LK's texture test (cv2 minEigThreshold): flat skin is not tracked
     # Dense (DIS, OpenCV's medium preset) flow on a box around the lips, forward-backward checked like LK's, in
@@ -57,6 +60,10 @@ class LiftConfig:
     # of speech; measured on bench-enrol's 8 fixture videos (docs/enrolment.md, "Dense flow on the lips").
     lip_dense_flow: bool = True
     lip_box_margin: float = 0.45     # the dense box: the lips' extent plus this share of the mouth's width
+    # The dense flow's finest pyramid level (DIS's finest scale): 0 is the image's own resolution; the medium
+    # preset's 1 (half resolution) smoothed the lips' motion into the skin's and under-read it (same measurement:
+    # video profiles 0.943 -> 0.897 mm, tracked motion 0.700 -> 0.665 mm; the flow costs about 1.6x).
+    lip_flow_finest_scale: int = 0
     neutral_share: float = 0.15      # share of most-closed frames that make the neutral face
     reference_window: int = 30       # the flow reference is the most closed frame among the first ones
     pose_from_flow: bool = True      # head pose from the flow-tracked upper face where enough of it is tracked
@@ -84,6 +91,8 @@ class LiftConfig:
     def __post_init__(self):
         if self.neutral_level not in ("closed", "prior"):
             raise ValueError(f"neutral_level must be 'closed' or 'prior', not {self.neutral_level!r}")
+        if self.lip_flow_finest_scale < 0:
+            raise ValueError(f"lip_flow_finest_scale must be >= 0, not {self.lip_flow_finest_scale}")
         if self.flow_robust_iterations < 0 or not self.flow_robust_scale > 0:
             raise ValueError("flow_robust_iterations must be >= 0 and flow_robust_scale > 0")
         if not 0.0 <= self.generic_level_share <= 1.0:
@@ -335,6 +344,7 @@ class FlowTracker:
             # the preset's 5 variational refinement passes are most of its time; 2 track as well here (bench-enrol's
             # 8 videos: time-varying lip error 0.652 / 0.650 / 0.659 / 0.721 mm with 5 / 2 / 1 / 0; 4.7 -> 3.4 ms a call)
             self._dense.setVariationalRefinementIterations(DENSE_REFINEMENT_ITERATIONS)
+            self._dense.setFinestScale(self.cfg.lip_flow_finest_scale)
         lips = LIP_CONTOUR
         margin = self.cfg.lip_box_margin * float(np.linalg.norm(ref_lm[mm.MOUTH_CORNERS[0]] - ref_lm[mm.MOUTH_CORNERS[1]]))
         both = np.concatenate([ref_lm[lips], lm[lips]])
