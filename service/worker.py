@@ -135,6 +135,22 @@ def _watch_parent(parent_pid: int) -> None:
 ADAPT_STAGE_SPANS = {"visemes": (0.05, 0.10), "stage1": (0.10, 0.45), "stage2": (0.45, 0.80)}
 
 
+# A tracked video is a noisier reference than a captured mesh: its motion under-reads the lips' horizontal motion
+# and their depth (docs/enrolment.md, "Full-resolution lip flow"), and a profile learns what it is shown. So a video
+# enrolment moves the motion basis less from the generic one (the style code adapts as for meshes). Measured in
+# process on bench-enrol's 8 hold videos: video profiles 0.874 / 0.863 / 0.857 / 0.854 / 0.858 mm at a basis
+# learning rate of 2e-4 (the mesh default) / 1e-4 / 5e-5 / 2.5e-5 / 1e-5 (seed 7717); seed 4242: 1.034 / 1.028 /
+# 1.033 at 2e-4 / 5e-5 / 2.5e-5. For mesh references it is no better (joined clips: 0.681 -> 0.675 mm on seed 7717,
+# 0.810 -> 0.815 on 4242 at 2.5e-5), so they keep AdaptConfig's default.
+VIDEO_ADAPT_CONFIG = {"lr_basis": 5e-5}
+
+
+def adapt_config_for(video: bool, configured: dict | None) -> dict:
+    """The adaptation settings of a job: the service's (IMITATOR_ADAPT_CONFIG), over VIDEO_ADAPT_CONFIG for a video
+    enrolment (a setting the service names wins)."""
+    return {**(VIDEO_ADAPT_CONFIG if video else {}), **(configured or {})}
+
+
 def adapt_progress(stage: str, frac: float) -> float:
     lo, hi = ADAPT_STAGE_SPANS.get(stage, (0.05, 0.80))
     return lo + (hi - lo) * min(1.0, max(0.0, float(frac)))
@@ -376,7 +392,7 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
             raise JobCancelled()
         staging = blobs.new_staging_dir(job_id)   # named after the job: the dispatcher removes it if we are killed
         _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
-                                adapt_config=adapt_config or {})
+                                adapt_config=adapt_config_for(job.input_key.endswith("/input.video"), adapt_config))
         progress("verifying", 0.92)
         smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator)
         result = enrolment_result(staging)

@@ -51,3 +51,15 @@ def test_serve_refuses_a_bad_adapt_config(tmp_path):
                        timeout=60)
     assert r.returncode == 2, r.stderr
     assert "IMITATOR_ADAPT_CONFIG" in r.stderr and "stage1_step" in r.stderr and "stage1_steps" in r.stderr
+
+
+def test_video_enrolment_adapts_the_basis_less_unless_the_service_says_otherwise():
+    from imitator.model.config import AdaptConfig
+    from imitator.service.worker import VIDEO_ADAPT_CONFIG, adapt_config_for
+    assert adapt_config_for(False, None) == {}                                  # meshes: AdaptConfig's defaults
+    video = adapt_config_for(True, None)
+    assert video == VIDEO_ADAPT_CONFIG and video["lr_basis"] < AdaptConfig().lr_basis
+    assert AdaptConfig.from_dict(video).lr_basis == VIDEO_ADAPT_CONFIG["lr_basis"]   # a valid AdaptConfig
+    # the service's own settings win, and are kept whole
+    assert adapt_config_for(True, {"lr_basis": 1e-4, "stage2_steps": 5}) == {"lr_basis": 1e-4, "stage2_steps": 5}
+    assert adapt_config_for(True, {"stage2_steps": 5}) == {**VIDEO_ADAPT_CONFIG, "stage2_steps": 5}

@@ -267,6 +267,9 @@ def test_service_video_enrolment_tracks_in_worker(server, video, truth):
     j, seen = _wait(c, r.json()["job_id"])
     assert j["status"] == "failed" and "RECORDED" in j["error"], j     # the recording pipeline ran
     assert "ok=True" in j["error"] and f"frames={len(truth.vertices)}" in j["error"], j["error"]
+    # a video enrolment adapts with the video's settings (service.worker.VIDEO_ADAPT_CONFIG)
+    from imitator.service.worker import VIDEO_ADAPT_CONFIG
+    assert f"lr_basis={VIDEO_ADAPT_CONFIG['lr_basis']}" in j["error"], j["error"]
     assert j["problem"] is None
     stages = [s.split(":")[0] for s in seen]
     assert {"decoding", "tracking", "adapting"} <= set(stages), sorted(set(stages))

@@ -13,4 +13,6 @@ def record_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
              and c.template.shape == (468, 3) and np.isfinite(c.vertices).all() for c in clips)
     frames = ",".join(str(c.vertices.shape[0]) for c in clips)
     audio_frames = ",".join(str(int(round(c.audio.size / 16000 * 30))) for c in clips)
-    raise ValueError(f"RECORDED clips={len(clips)} frames={frames} audio_frames={audio_frames} ok={ok}")
+    lr_basis = (kw.get("adapt_config") or {}).get("lr_basis")
+    raise ValueError(f"RECORDED clips={len(clips)} frames={frames} audio_frames={audio_frames} ok={ok} "
+                     f"lr_basis={lr_basis}")
