@@ -95,7 +95,7 @@ def _error(vertices, neutral, truth, truth_neutral) -> dict:
             "xy_mm": float(np.linalg.norm(xy[:, lip], axis=-1).mean() * 1000), "slopes_xyz": slopes}
 
 
-ROWS = ("accepted tracks counted fully (before)", "robust weights (default)", "oracle: true vertex motion",
+ROWS = ("accepted tracks counted fully (no robust weights)", "robust weights (default)", "oracle: true vertex motion",
         "oracle: true vertex motion, lips only", "oracle: true texture motion under the landmarks")
 
 
