@@ -117,9 +117,9 @@ def test_lifted_geometry_follows_the_lips_better(video, truth):
 def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, truth):
     """LiftConfig.lip_dense_flow (the default): DIS flow around the lips, where LK's windows straddle the opening
     mouth, at the image's own resolution. Compared with every accepted track counted fully
-    (flow_robust_iterations=0), which shows the tracks themselves: the lips' time-varying error 0.912 -> 0.677 mm on
-    this 4 s fixture. The default (robust weights) reaches 0.594 mm, against 0.699 for LK alone with robust weights
-    and 0.687 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
+    (flow_robust_iterations=0), which shows the tracks themselves: the lips' time-varying error 0.912 -> 0.666 mm on
+    this 4 s fixture. The default (robust weights) reaches 0.591 mm, against 0.699 for LK alone with robust weights
+    and 0.647 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
     bench-enrol's 8 videos: docs/enrolment.md, "Full-resolution lip flow")."""
     from dataclasses import replace
     from imitator.face.metrics import l2_lip_mm

@@ -59,7 +59,9 @@ class LiftConfig:
     # place of LK's tracks there. LK's 15 px windows straddle the opening mouth and are refused in most frames
     # of speech; measured on bench-enrol's 8 fixture videos (docs/enrolment.md, "Dense flow on the lips").
     lip_dense_flow: bool = True
-    lip_box_margin: float = 0.45     # the dense box: the lips' extent plus this share of the mouth's width
+    # the dense box: the lips' extent plus this share of the mouth's width (0.45 before the full-resolution flow; then
+    # 0.3 measured better and cheaper: video profiles 0.857 -> 0.852 mm on seed 7717, 1.028 -> 1.022 on 4242; 0.2: 0.866)
+    lip_box_margin: float = 0.3
     # The dense flow's finest pyramid level (DIS's finest scale): 0 is the image's own resolution; the medium
     # preset's 1 (half resolution) smoothed the lips' motion into the skin's and under-read it (same measurement:
     # video profiles 0.943 -> 0.897 mm, tracked motion 0.700 -> 0.665 mm; tracking takes 1.4-1.6x as long).
