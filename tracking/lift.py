@@ -64,7 +64,8 @@ class LiftConfig:
     lip_box_margin: float = 0.3
     # The dense flow's finest pyramid level (DIS's finest scale): 0 is the image's own resolution; the medium
     # preset's 1 (half resolution) smoothed the lips' motion into the skin's and under-read it (same measurement:
-    # video profiles 0.943 -> 0.897 mm, tracked motion 0.700 -> 0.665 mm; tracking takes 1.4-1.6x as long).
+    # video profiles 0.943 -> 0.897 mm, tracked motion 0.700 -> 0.665 mm; tracking takes 1.1-1.25x as long with
+    # the 0.3 box, 1.4-1.6x with the 0.45 one).
     lip_flow_finest_scale: int = 0
     neutral_share: float = 0.15      # share of most-closed frames that make the neutral face
     reference_window: int = 30       # the flow reference is the most closed frame among the first ones
