@@ -102,8 +102,8 @@ ROWS = ("accepted tracks counted fully (no robust weights)", "robust weights (de
 def run(speakers: int = 8, seed: int = 7717, out_dir: Path = ROOT / "benchmarks" / "results", log=print) -> dict:
     from benchmarks.enrol import _join, _video_of, make_speakers
     from imitator.face.topology import default_topology
-    from imitator.service.worker import neutral_from_hold
-    from imitator.tracking.lift import LiftConfig, depth_from_image_motion, lift, load_basis
+    from imitator.service.worker import held_neutral_motion
+    from imitator.tracking.lift import LiftConfig, lift, load_basis
     from imitator.tracking.video import track_video
 
     t_start = time.time()
@@ -124,8 +124,7 @@ def run(speakers: int = 8, seed: int = 7717, out_dir: Path = ROOT / "benchmarks"
         def tracked(flow, ok, config):
             res = lift(inputs["points"], inputs["init_poses"], inputs["template"], basis, flow, ok,
                        inputs["reference"], config)
-            v, _, neutral = neutral_from_hold(res.vertices, clip.audio, HOLD_SECONDS)
-            v = depth_from_image_motion(v, neutral, basis, config.components, config.depth_from_xy_sigma_mm)
+            v, _, neutral = held_neutral_motion(res.vertices, clip.audio, HOLD_SECONDS, basis, config)
             return _error(v, neutral, joined.vertices, spk.template)
 
         oracles = _flow_variants(inputs, true_pts)

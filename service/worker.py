@@ -242,7 +242,7 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
     (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated.
     ``lift_config``: the tracking's settings (None: its defaults)."""
     from imitator.face.topology import Topology
-    from imitator.tracking.lift import LiftConfig, blend_neutral_level, depth_from_image_motion, load_basis
+    from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
     from imitator.tracking.video import VideoError, track_video
 
     lift_config = lift_config or LiftConfig()
@@ -259,11 +259,7 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
         raise VideoProblem(e.code, e.title, str(e))
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
     if neutral_seconds > 0:
-        vertices, audio, neutral = neutral_from_hold(clip.vertices, clip.audio, neutral_seconds)
-        if basis is not None and lift_config.depth_from_xy_sigma_mm > 0:
-            # against a seen neutral, the x/y motion predicts depth better than the lift did
-            vertices = depth_from_image_motion(vertices, neutral, basis, lift_config.components,
-                                               lift_config.depth_from_xy_sigma_mm)
+        vertices, audio, neutral = held_neutral_motion(clip.vertices, clip.audio, neutral_seconds, basis, lift_config)
         progress("tracking", 0.25)
         return vertices, audio, neutral
     neutral = clip.template
@@ -275,6 +271,20 @@ def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_an
         neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
     return clip.vertices, clip.audio, neutral
+
+
+def held_neutral_motion(vertices: np.ndarray, audio: np.ndarray, neutral_seconds: float, basis,
+                        lift_config: LiftConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A tracked clip that starts with a neutral hold -> (speech part's vertices, its audio, neutral face): the hold's
+    mean is the neutral (neutral_from_hold), and with an expression basis the motion's depth is predicted again from
+    its x/y against that seen neutral (tracking.lift.depth_from_image_motion), which predicts it better than the
+    lift did."""
+    from imitator.tracking.lift import depth_from_image_motion
+    vertices, audio, neutral = neutral_from_hold(vertices, audio, neutral_seconds)
+    if basis is not None and lift_config.depth_from_xy_sigma_mm > 0:
+        vertices = depth_from_image_motion(vertices, neutral, basis, lift_config.components,
+                                           lift_config.depth_from_xy_sigma_mm)
+    return vertices, audio, neutral
 
 
 HOLD_EDGE_SHARE = 1 / 6        # of the hold, left out at each end: the recording's start, the move to speech

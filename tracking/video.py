@@ -415,12 +415,11 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
         flow_ok = np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
         flip = np.array([1.0, -1.0])          # image y down -> model axes y up (as image_to_model_axes)
         reference = k_of.get(int(flow.reference[0])) if flow.reference is not None else None
+        landmarks_2d, flow_points = pts[:, : mm.NUM_VERTICES, :2], flow_xy * flip
         if lift_inputs is not None:
-            lift_inputs.update(points=pts[:, : mm.NUM_VERTICES, :2], init_poses=poses, template=template,
-                               flow_points=flow_xy * flip, flow_ok=flow_ok, reference=reference,
-                               tracked_frames=idx, config=lift_config)
-        lifted = lift(pts[:, : mm.NUM_VERTICES, :2], poses, template, basis, flow_xy * flip, flow_ok, reference,
-                      lift_config)
+            lift_inputs.update(points=landmarks_2d, init_poses=poses, template=template, flow_points=flow_points,
+                               flow_ok=flow_ok, reference=reference, tracked_frames=idx, config=lift_config)
+        lifted = lift(landmarks_2d, poses, template, basis, flow_points, flow_ok, reference, lift_config)
         norm = lifted.vertices.astype(np.float64)
         stats["lift_s"] = time.perf_counter() - t_lift
     # 30 fps on the video's own clock (lost frames interpolated between their neighbours)
