@@ -347,3 +347,71 @@ def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
     resid = (d - basis.mean.ravel()) - (d - basis.mean.ravel()) @ flat.T @ flat
     assert np.abs(resid).mean() < 0.25 * np.abs(d - basis.mean.ravel()).mean()
     assert load_basis(tmp_path) is None
+
+
+def _warped_lip_frames(seed: int = 6):
+    """A random texture warped piecewise-affinely by rig motion (jaw, smiles): (reference landmarks, true landmark
+    positions per frame, frames). Frame 0 is the unmoved, closed reference; the lips move up to ~20 px."""
+    import cv2
+    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+    from support.video_fixture import Warper
+    rng = np.random.default_rng(seed)
+    size = 256
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 1.5)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    scale = 1400.0                                        # pixels per metre: a ~70 px mouth
+    ref_lm = (TPL[:, :2] * np.array([1, -1]) * scale + np.array([size / 2, size / 2 + 20])).astype(np.float32)
+    c = np.zeros((6, len(CONTROLS)))
+    for k, (jaw, smile) in enumerate([(0, 0), (0.3, 0.0), (0.6, 0.2), (0.2, 0.6), (0.5, 0.0), (0.8, 0.3)]):
+        c[k, CONTROL_INDEX["jaw"]] = jaw
+        c[k, CONTROL_INDEX["smile_l"]] = c[k, CONTROL_INDEX["smile_r"]] = smile
+    motion = Rig(TOPO.template).deform(c).astype(np.float64) - TPL
+    true = ref_lm[None] + (motion[:, :, :2] * np.array([1, -1]) * scale).astype(np.float32)
+    warper = Warper(tex, ref_lm, mm.tessellation_triangles())
+    frames = [warper.warp(t, np.float64([[1, 0, 0], [0, 1, 0]])) for t in true]
+    return ref_lm, true, frames, rng
+
+
+def test_lip_flow_refined_against_the_fitted_motion_reads_what_the_first_pass_smoothed_away():
+    """FlowTracker.refine_lips: each frame warped back by a fitted motion, DIS on the rest. Given a fit that
+    under-reads the motion by 30 % (as a lift on smoothed flow does), the lip points' tracks land 2-3x closer to where
+    their texture went than the first pass's (median 0.41 / 0.91 / 0.30 / 0.65 / 1.15 px -> 0.14 / 0.30 / 0.14 /
+    0.25 / 0.42 here); given the true motion, on it."""
+    from imitator.tracking.lift import _LipWarp
+    ref_lm, true, frames, rng = _warped_lip_frames()
+    tracker = FlowTracker(LiftConfig(reference_window=1))
+    for k, img in enumerate(frames):        # the reference's landmarks exact, the others' 1 px noisy
+        tracker.push(k, img, true[k] + (rng.normal(0, 1.0, true[k].shape).astype(np.float32) if k else 0))
+    tracker.finish()
+    lips = _LipWarp(tracker.reference[1], tracker.reference[2], tracker.cfg).points
+    assert len(lips) > 50 and set(lips) <= set(np.setdiff1d(np.arange(mm.NUM_VERTICES), NO_FLOW))
+    first = {k: (tracker.points[k][lips].copy(), tracker.ok[k][lips].copy()) for k in range(len(frames))}
+
+    def median_error(points, ok, k):
+        return float(np.median(np.linalg.norm(points - true[k][lips], axis=1)[ok]))
+
+    info = tracker.refine_lips({k: ref_lm + 0.7 * (true[k] - ref_lm) for k in range(len(frames))})
+    assert info["frames"] == len(frames) and info["points"] == len(lips) and info["accepted_share"] > 0.9
+    assert np.array_equal(tracker.points[0][lips], ref_lm[lips])          # the reference stays where it is
+    for k in range(1, len(frames)):
+        before, after = median_error(*first[k], k), median_error(tracker.points[k][lips], tracker.ok[k][lips], k)
+        assert after < 0.5 * before and after < 0.5, (k, before, after)
+        assert tracker.ok[k][lips].mean() > 0.9
+    exact = FlowTracker(LiftConfig(reference_window=1))
+    for k, img in enumerate(frames):
+        exact.push(k, img, true[k])
+    exact.finish()
+    exact.refine_lips({k: true[k] for k in range(len(frames))})
+    for k in range(1, len(frames)):
+        assert median_error(exact.points[k][lips], exact.ok[k][lips], k) < 0.25   # measured 0.04-0.19 px
+
+
+def test_lip_flow_refinement_off_keeps_no_frames():
+    ref_lm, true, frames, _ = _warped_lip_frames()
+    tracker = FlowTracker(LiftConfig(reference_window=1, lip_refine_passes=0))
+    for k, img in enumerate(frames[:3]):
+        tracker.push(k, img, true[k])
+    tracker.finish()
+    assert tracker.crops == {} and tracker.refine_lips({k: true[k] for k in range(3)}) == {"frames": 0}
+    with pytest.raises(ValueError, match="lip_refine_passes"):
+        LiftConfig(lip_refine_passes=-1)

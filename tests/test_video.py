@@ -148,6 +148,48 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     assert default < 0.95 * half_resolution, (default, half_resolution)
 
 
+def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips_move_most(video, truth):
+    """LiftConfig.lip_refine_passes (1, the default): the lips' flow again on each frame warped back by the first
+    lift's fitted motion (FlowTracker.refine_lips), then the lift again. Lip motion after a 1 s neutral hold (the
+    worker's hold path), against one pass: on a sampled style that opens the mouth wide (tts_truth seed 1), 0.829 ->
+    0.592 mm; on this module's 4 s fixture, whose style moves less, the time-varying error 0.591 -> 0.578 mm
+    (bench-enrol's 8 hold videos: docs/enrolment.md, "Lip flow refined against the fitted motion")."""
+    from dataclasses import replace
+    from imitator.face.metrics import l2_lip_mm
+    from imitator.service.worker import held_neutral_motion
+    from imitator.tracking.lift import LIP_CONTOUR, LiftConfig, load_basis
+    from imitator.tracking.video import track_video
+    from support.video_fixture import Truth, make_fixture, tts_truth
+    assert LiftConfig().lip_refine_passes == 1
+    basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
+
+    def varying_error(passes: int) -> float:
+        clip = track_video(video[0], basis=basis, lift_config=replace(LiftConfig(), lip_refine_passes=passes))
+        n = min(len(clip.vertices), len(truth.vertices))
+        tracked, true = clip.vertices[:n].astype(np.float64), truth.vertices[:n].astype(np.float64)
+        return l2_lip_mm(tracked - tracked.mean(0) + true.mean(0), true, LIP_CONTOUR)
+
+    refined, one_pass = varying_error(1), varying_error(0)
+    assert refined < one_pass, (refined, one_pass)
+
+    wide = tts_truth(seed=1, seconds=6.0)
+    hold = 30
+    shown = Truth(np.concatenate([np.repeat(wide.template[None], hold, 0), wide.vertices]),
+                  np.concatenate([np.zeros(hold * 16000 // 30, np.float32), wide.audio]), wide.template, wide.text, "hold")
+    data, _ = make_fixture(truth=shown)
+
+    def held_error(passes: int) -> tuple[float, dict]:
+        cfg = replace(LiftConfig(), lip_refine_passes=passes)
+        clip = track_video(data, basis=basis, lift_config=cfg)
+        v, _, neutral = held_neutral_motion(clip.vertices, clip.audio, 1.0, basis, cfg)
+        n = min(len(v), len(wide.vertices))
+        return l2_lip_mm(v[:n] - neutral + wide.template, wide.vertices[:n], LIP_CONTOUR), clip.info["lip_refine"]
+
+    (refined, info), (one_pass, none) = held_error(1), held_error(0)
+    assert refined < 0.85 * one_pass, (refined, one_pass)
+    assert none is None and info["frames"] == len(shown.vertices) and info["accepted_share"] > 0.6, info
+
+
 def _assert_depth_is_template_plus_basis(template, basis, tol_m=1e-6):
     from imitator.face.topology import default_topology
     from imitator.tracking.lift import LiftConfig

@@ -67,6 +67,11 @@ class LiftConfig:
     # video profiles 0.943 -> 0.897 mm, tracked motion 0.700 -> 0.665 mm; tracking takes 1.1-1.25x as long with
     # the 0.3 box, 1.4-1.6x with the 0.45 one).
     lip_flow_finest_scale: int = 0
+    # Second passes of the lips' dense flow (FlowTracker.refine_lips): each frame's lips warped back to the reference
+    # by the first lift's fitted motion, DIS on what motion is left, the lift run again. Flow smooths a large motion
+    # into its surroundings and under-reads it; what is left after the model's warp is small. Measured in
+    # docs/enrolment.md ("Lip flow refined against the fitted motion"); 0: one pass, as before 2026-12-24.
+    lip_refine_passes: int = 1
     neutral_share: float = 0.15      # share of most-closed frames that make the neutral face
     reference_window: int = 30       # the flow reference is the most closed frame among the first ones
     pose_from_flow: bool = True      # head pose from the flow-tracked upper face where enough of it is tracked
@@ -94,6 +99,8 @@ class LiftConfig:
     def __post_init__(self):
         if self.neutral_level not in ("closed", "prior"):
             raise ValueError(f"neutral_level must be 'closed' or 'prior', not {self.neutral_level!r}")
+        if self.lip_refine_passes < 0:
+            raise ValueError(f"lip_refine_passes must be >= 0, not {self.lip_refine_passes}")
         if self.lip_flow_finest_scale < 0:
             raise ValueError(f"lip_flow_finest_scale must be >= 0, not {self.lip_flow_finest_scale}")
         if self.flow_robust_iterations < 0 or not self.flow_robust_scale > 0:
@@ -258,6 +265,9 @@ class FlowTracker:
         self._pending: deque = deque()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="imitator-flow") if background else None
         self._dense = None                           # the DIS object, made on first use (one thread uses it)
+        # each frame's grey lips (offset, crop), for the second passes (refine_lips); the reference keeps its frame
+        self.crops: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._keep_crops = config.lip_dense_flow and config.lip_refine_passes > 0
 
     def push(self, index: int, gray: np.ndarray, landmarks: Optional[np.ndarray]) -> None:
         if landmarks is None:
@@ -335,21 +345,18 @@ class FlowTracker:
         points[tracked] = p1.reshape(-1, 2) + off
         if self.cfg.lip_dense_flow:
             self._track_lips_densely(ref_gray, ref_lm, gray, lm, points, ok)
+        if self._keep_crops:
+            self.crops[index] = _lip_crop(gray, lm, self.cfg)
         self.points[index] = points
         self.ok[index] = ok
 
     def _track_lips_densely(self, ref_gray, ref_lm, gray, lm, points, ok) -> None:
         """DIS flow from the reference to this frame on a box around both frames' lips; its forward-backward
         checked tracks replace LK's at the flow points around the reference's lips."""
-        import cv2
         if self._dense is None:
-            self._dense = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-            # the preset's 5 variational refinement passes are most of its time; 2 track as well here (bench-enrol's
-            # 8 videos: time-varying lip error 0.652 / 0.650 / 0.659 / 0.721 mm with 5 / 2 / 1 / 0; 4.7 -> 3.4 ms a call)
-            self._dense.setVariationalRefinementIterations(DENSE_REFINEMENT_ITERATIONS)
-            self._dense.setFinestScale(self.cfg.lip_flow_finest_scale)
+            self._dense = _dense_flow(self.cfg)
         lips = LIP_CONTOUR
-        margin = self.cfg.lip_box_margin * float(np.linalg.norm(ref_lm[mm.MOUTH_CORNERS[0]] - ref_lm[mm.MOUTH_CORNERS[1]]))
+        margin = self.cfg.lip_box_margin * _mouth_width(ref_lm)
         both = np.concatenate([ref_lm[lips], lm[lips]])
         x0, y0 = np.maximum(np.floor(both.min(0) - margin).astype(int), 0)
         x1, y1 = np.minimum(np.ceil(both.max(0) + margin).astype(int) + 1, gray.shape[::-1])
@@ -365,17 +372,166 @@ class FlowTracker:
         if len(sel) == 0:
             return
 
-        def sample(flow, at):
-            xy = [cv2.remap(flow[..., c], at[:, :1], at[:, 1:], cv2.INTER_LINEAR).ravel() for c in (0, 1)]
-            return np.stack(xy, axis=1)
-
         start = np.ascontiguousarray(p0[sel], np.float32)
-        moved = start + sample(self._dense.calc(ref_c, cur_c, None), start)
-        back = sample(self._dense.calc(cur_c, ref_c, None), np.ascontiguousarray(moved, np.float32))
+        moved = start + _sample(self._dense.calc(ref_c, cur_c, None), start)
+        back = _sample(self._dense.calc(cur_c, ref_c, None), np.ascontiguousarray(moved, np.float32))
         inside = (moved >= 0).all(1) & (moved[:, 0] < x1 - x0 - 1) & (moved[:, 1] < y1 - y0 - 1)
         good = inside & (np.linalg.norm(moved + back - start, axis=1) < self.cfg.flow_max_fb_px)
         points[sel[good]] = moved[good] + off      # where DIS is refused, LK's track (if accepted) stays
         ok[sel[good]] = True
+
+    def refine_lips(self, predicted: dict[int, np.ndarray], threads: int = 2) -> dict:
+        """A second pass of the lips' dense flow, against the fitted motion. ``predicted``: frame index -> (468,2)
+        image pixels (x right, y down) of the first lift's fitted mesh in that frame (the reference's included).
+
+        Each frame's lips are warped back to the reference by the fitted mesh's motion (piecewise affine over the
+        reference's landmark triangles), and DIS measures the motion left between the reference and that warped
+        frame; a lip point's track is the model's motion plus that residual, forward-backward checked on the
+        residual. A point whose residual fails the check is no longer used (its first-pass track was no better).
+        Why: flow smooths a large motion into its surroundings and under-reads it (the lips' horizontal motion
+        most); the residual is small, so what it under-reads is small too. Frames are split between ``threads``
+        threads (OpenCV releases the GIL), each with its own DIS. Returns counts for the tracking's info."""
+        if self.reference is None or not self._keep_crops:
+            return {"frames": 0}
+        ref_index, ref_gray, ref_lm = self.reference
+        if ref_index not in predicted:
+            return {"frames": 0}
+        warp = _LipWarp(ref_gray, ref_lm, self.cfg)
+        if warp.points.size == 0:
+            return {"frames": 0}
+        frames = [i for i in self.crops if i in predicted and i in self.points]
+        base = np.asarray(predicted[ref_index], np.float64)
+
+        def run(chunk):
+            dis = _dense_flow(self.cfg)
+            accepted = 0
+            for i in chunk:
+                moved, good = warp.track(dis, self.crops[i], np.asarray(predicted[i], np.float64) - base)
+                self.points[i][warp.points[good]] = moved[good]
+                self.ok[i][warp.points] = good
+                accepted += int(good.sum())
+            return accepted
+
+        chunks = [frames[t::max(1, threads)] for t in range(max(1, threads))]
+        if threads > 1 and len(frames) > 1:
+            with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="imitator-refine") as pool:
+                accepted = sum(pool.map(run, chunks))
+        else:
+            accepted = sum(run(c) for c in chunks)
+        return {"frames": len(frames), "points": int(warp.points.size),
+                "accepted_share": accepted / max(1, len(frames) * warp.points.size)}
+
+
+def _dense_flow(cfg: LiftConfig):
+    """The lips' DIS: OpenCV's medium preset at the configured finest scale, with fewer refinement passes."""
+    import cv2
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    # the preset's 5 variational refinement passes are most of its time; 2 track as well here (bench-enrol's
+    # 8 videos: time-varying lip error 0.652 / 0.650 / 0.659 / 0.721 mm with 5 / 2 / 1 / 0; 4.7 -> 3.4 ms a call)
+    dis.setVariationalRefinementIterations(DENSE_REFINEMENT_ITERATIONS)
+    dis.setFinestScale(cfg.lip_flow_finest_scale)
+    return dis
+
+
+def _lip_box(lm: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) pixel corners of the lips' extent plus ``margin`` pixels."""
+    return lm[LIP_CONTOUR].min(0) - margin, lm[LIP_CONTOUR].max(0) + margin
+
+
+def _mouth_width(lm: np.ndarray) -> float:
+    return float(np.linalg.norm(lm[mm.MOUTH_CORNERS[0]] - lm[mm.MOUTH_CORNERS[1]]))
+
+
+LIP_CROP_EXTRA = 0.25    # of the mouth's width, beyond the dense box: where a frame's warp-back may sample
+
+
+def _lip_crop(gray: np.ndarray, lm: np.ndarray, cfg: LiftConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(offset (2,), grey crop) around a frame's own lips: what the second pass warps back."""
+    lo, hi = _lip_box(lm, (cfg.lip_box_margin + LIP_CROP_EXTRA) * _mouth_width(lm) + 8)
+    x0, y0 = np.maximum(np.floor(lo).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(hi).astype(int) + 1, gray.shape[::-1])
+    return np.array([x0, y0], np.float32), np.ascontiguousarray(gray[y0:y1, x0:x1])
+
+
+class _LipWarp:
+    """The reference's lip box, with each pixel's triangle and barycentric weights in the reference's landmark mesh:
+    a displacement per vertex becomes a displacement field over the box (piecewise affine, as the mesh moves)."""
+
+    def __init__(self, ref_gray: np.ndarray, ref_lm: np.ndarray, cfg: LiftConfig):
+        import cv2
+        self.cfg = cfg
+        width = _mouth_width(ref_lm)
+        margin = cfg.lip_box_margin * width
+        lo, hi = _lip_box(ref_lm, margin)
+        x0, y0 = np.maximum(np.floor(lo).astype(int) - 8, 0)
+        x1, y1 = np.minimum(np.ceil(hi).astype(int) + 9, ref_gray.shape[::-1])
+        self.offset = np.array([x0, y0], np.float64)
+        self.ref = np.ascontiguousarray(ref_gray[y0:y1, x0:x1])
+        if x1 - x0 < 16 or y1 - y0 < 16:      # a face too small for the dense flow (the first pass skipped it too)
+            self.points = np.zeros(0, int)
+            return
+        # the lip points the first pass's dense flow tracked (FlowTracker._track_lips_densely's selection)
+        near = ((ref_lm >= lo + margin / 2) & (ref_lm <= hi - margin / 2)).all(1)
+        self.points = np.intersect1d(np.flatnonzero(near), FLOW_POINTS)
+        self.start = np.ascontiguousarray(ref_lm[self.points] - self.offset, np.float32)
+        faces = mm.tessellation_triangles()
+        h, w = self.ref.shape
+        ids = np.zeros((h, w), np.int32)
+        corners = np.round((ref_lm[faces] - self.offset) * 16).astype(np.int32)
+        for k in range(len(faces)):
+            cv2.fillConvexPoly(ids, corners[k], k + 1, lineType=cv2.LINE_8, shift=4)
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        self.grid = np.stack([gx, gy], -1) + self.offset             # (h,w,2) image pixels
+        self.inside = ids > 0
+        self.corner_ids = faces[np.maximum(ids - 1, 0)]               # (h,w,3)
+        A, B, C = (ref_lm[self.corner_ids[..., j]].astype(np.float64) for j in range(3))
+        v0, v1, v2 = B - A, C - A, self.grid - A
+        den = v0[..., 0] * v1[..., 1] - v1[..., 0] * v0[..., 1]
+        den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+        a = (v2[..., 0] * v1[..., 1] - v1[..., 0] * v2[..., 1]) / den
+        b = (v0[..., 0] * v2[..., 1] - v2[..., 0] * v0[..., 1]) / den
+        self.weights = np.stack([1 - a - b, a, b], -1)                # (h,w,3)
+
+    def field(self, displacement: np.ndarray) -> np.ndarray:
+        """(h,w,2) the mesh's displacement over the box; outside the mesh (the mouth's opening), the lip points' mean."""
+        d = np.einsum("hwj,hwjc->hwc", self.weights, displacement[self.corner_ids])
+        d[~self.inside] = displacement[self.points].mean(0)
+        return d.astype(np.float32)
+
+    def track(self, dis, crop: tuple[np.ndarray, np.ndarray], displacement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One frame: (tracked pixels (P,2) of self.points, accepted (P,)) given its crop and the fitted mesh's
+        displacement (468,2) from the reference."""
+        import cv2
+        offset, image = crop
+        d = self.field(displacement)
+        at = self.grid.astype(np.float32) + d - offset
+        warped = cv2.remap(image, at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        forward, backward = dis.calc(self.ref, warped, None), dis.calc(warped, self.ref, None)
+        residual = _sample(forward, self.start)
+        moved = self.start + residual
+        back = _sample(backward, np.ascontiguousarray(moved, np.float32))
+        h, w = self.ref.shape
+        inside = (moved >= 0).all(1) & (moved[:, 0] < w - 1) & (moved[:, 1] < h - 1)
+        good = inside & (np.linalg.norm(moved + back - self.start, axis=1) < self.cfg.flow_max_fb_px)
+        # the residual's end point, carried on by the model's motion there
+        carried = _sample(d, np.ascontiguousarray(moved, np.float32))
+        return (moved + carried + self.offset).astype(np.float32), good
+
+
+def _sample(field: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """(P,2) bilinear samples of an (h,w,2) field at (P,2) pixel positions."""
+    import cv2
+    return np.stack([cv2.remap(np.ascontiguousarray(field[..., c]), at[:, :1], at[:, 1:], cv2.INTER_LINEAR).ravel()
+                     for c in (0, 1)], axis=1)
+
+
+def predicted_image_points(result: "LiftResult") -> np.ndarray:
+    """(K,468,2) the lift's fitted mesh in each frame's image, pixels in model axes (x right, y up)."""
+    out = np.empty(result.vertices.shape[:2] + (2,))
+    for k, (v, pose) in enumerate(zip(result.vertices, result.poses)):
+        M, o = _projection(pose)
+        out[k] = v.astype(np.float64) @ M.T + o
+    return out
 
 
 def _mesh_outline() -> np.ndarray:

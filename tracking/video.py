@@ -407,7 +407,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     norm = norm[:, : mm.NUM_VERTICES] * scale
     lifted = None
     if basis is not None:
-        from imitator.tracking.lift import lift
+        from imitator.tracking.lift import lift, predicted_image_points
         t_lift = time.perf_counter()
         k_of = {int(i): k for k, i in enumerate(idx)}
         own = [lms[i][: mm.NUM_VERTICES, :2] for i in idx]
@@ -416,10 +416,25 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
         flip = np.array([1.0, -1.0])          # image y down -> model axes y up (as image_to_model_axes)
         reference = k_of.get(int(flow.reference[0])) if flow.reference is not None else None
         landmarks_2d, flow_points = pts[:, : mm.NUM_VERTICES, :2], flow_xy * flip
-        if lift_inputs is not None:
-            lift_inputs.update(points=landmarks_2d, init_poses=poses, template=template, flow_points=flow_points,
-                               flow_ok=flow_ok, reference=reference, tracked_frames=idx, config=lift_config)
         lifted = lift(landmarks_2d, poses, template, basis, flow_points, flow_ok, reference, lift_config)
+        first_pass = (flow_points, flow_ok)
+        if reference is not None:
+            for _ in range(lift_config.lip_refine_passes):
+                # the lips' flow again, against the fitted motion (FlowTracker.refine_lips), then the lift again
+                t_refine = time.perf_counter()
+                fitted = predicted_image_points(lifted) * flip
+                stats["lip_refine"] = flow.refine_lips({int(i): fitted[k] for k, i in enumerate(idx)})
+                if not stats["lip_refine"]["frames"]:
+                    break
+                flow_xy = np.stack([flow.points.get(int(i), own[k]) for k, i in enumerate(idx)])
+                flow_ok = np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
+                flow_points = flow_xy * flip
+                stats["lip_refine"]["seconds"] = time.perf_counter() - t_refine
+                lifted = lift(landmarks_2d, poses, template, basis, flow_points, flow_ok, reference, lift_config)
+        if lift_inputs is not None:   # what the (last) lift used; the first pass's flow beside it
+            lift_inputs.update(points=landmarks_2d, init_poses=poses, template=template, flow_points=flow_points,
+                               flow_ok=flow_ok, reference=reference, tracked_frames=idx, config=lift_config,
+                               first_pass_flow_points=first_pass[0], first_pass_flow_ok=first_pass[1])
         norm = lifted.vertices.astype(np.float64)
         stats["lift_s"] = time.perf_counter() - t_lift
     # 30 fps on the video's own clock (lost frames interpolated between their neighbours)
@@ -448,6 +463,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
               "lost_share": lost,
               "geometry": lifted.info if lifted is not None else {"method": "mediapipe 3-D landmarks, pose removed"},
               "flow_ms_per_frame": stats.get("flow_ms", 0.0) / n, "lift_s": stats.get("lift_s", 0.0),
+              "lip_refine": stats.get("lip_refine"),
               "multi_face_share": multi, "metric_scale": scale, "ipd_ratio": ipd_ratio, "tracked_size": stats.get("size"),
               "track_ms_per_frame": stats["track_ms"] / n, "decode_ms_per_frame": stats["decode_ms"] / n,
               "total_s": time.perf_counter() - t_start}
