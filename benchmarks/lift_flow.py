@@ -4,7 +4,8 @@ benchmarks/results/lift_flow_<seed>.json and .md).
 
 For bench-enrol's fresh synthetic speakers (the same seed gives the same speakers), the joined reference clip is
 rendered as a talking video with a 1 s neutral hold (benchmarks.enrol._video_of) and tracked once by
-tracking.video.track_video, keeping the lift's inputs (landmarks, poses, flow tracks, which tracks were accepted).
+tracking.video.track_video, keeping the lift's inputs (landmarks, poses, flow tracks, which tracks were accepted;
+the tracks the last lift used, after the lips' second pass against the fitted motion, FlowTracker.refine_lips).
 The lift then runs again on those inputs, as the enrolment worker uses it (the hold's mean as the neutral, depth
 predicted from the x/y motion), with:
 - the flow weights: every accepted track counted fully (the lift before 2026-12-23), and robust (the default);

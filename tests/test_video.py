@@ -186,7 +186,7 @@ def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips
         return l2_lip_mm(v[:n] - neutral + wide.template, wide.vertices[:n], LIP_CONTOUR), clip.info["lip_refine"]
 
     (refined, info), (one_pass, none) = held_error(1), held_error(0)
-    assert refined < 0.85 * one_pass, (refined, one_pass)
+    assert refined < 0.85 * one_pass and refined < 0.65, (refined, one_pass)   # a floor: 0.592 measured
     assert none is None and info["frames"] == len(shown.vertices) and info["accepted_share"] > 0.6, info
 
 

@@ -21,12 +21,18 @@ tracker's errors as "style". This module treats the video the way a 3DMM face tr
    landmarks (loose, sigma ~9 mm) and the accepted flow points (tight, ~0.18 mm) under a Gaussian
    prior with the basis's variances. The output is template + basis motion: depth and the untracked
    inner lip come from what the basis has learned goes with the observed motion.
+5. **The lips' flow again, against the fit.** Each frame's lips are warped back to the reference by the fitted
+   mesh's motion and the dense flow measures only what is left (FlowTracker.refine_lips); the fit runs again on
+   those tracks. Flow smooths a large motion into its surroundings and under-reads it; a small residual's
+   under-read is small.
 
 Honest limits: the basis spans the *synthetic* corpus's rig motion. On the fixture (also rig motion)
 that is a perfect fit; a real person's motion outside that span is lost, and a FLAME-based model would
 ship FLAME's expression basis instead. Flow on the fixture (a pure image warp) is close to ideal; on
 real skin and lips (shading, lip rolling) it is noisier, and the forward-backward check drops what it
-cannot follow.
+cannot follow. The fixture is itself a piecewise-affine warp of one photo by a mesh, so step 5's warp-back (over
+mediapipe's triangles, not the fixture's) suits it better than it suits real lips, which roll, show teeth and
+shade: there the residual is larger and the gain likely smaller (unmeasured: no real talking video with 3-D truth).
 """
 from __future__ import annotations
 
