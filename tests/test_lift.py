@@ -406,6 +406,24 @@ def test_lip_flow_refined_against_the_fitted_motion_reads_what_the_first_pass_sm
         assert median_error(exact.points[k][lips], exact.ok[k][lips], k) < 0.25   # measured 0.04-0.19 px
 
 
+def test_lip_warp_field_stays_between_its_corners_even_in_a_closed_mouths_thin_triangles():
+    """The warp-back's displacement field over the reference's lip box: each pixel's displacement is a convex mix of
+    its triangle's corners' (a closed mouth's triangles between the lips have no area, and raw barycentric weights
+    there had sent a few tracks hundreds of pixels away)."""
+    from imitator.tracking.lift import _LipWarp
+    ref_lm, true, frames, rng = _warped_lip_frames()
+    warp = _LipWarp(frames[0], ref_lm, LiftConfig())
+    assert warp.points.size > 50 and np.allclose(warp.weights.sum(-1), 1.0) and (warp.weights >= 0).all()
+    for _ in range(5):
+        d = rng.normal(0, 5.0, (mm.NUM_VERTICES, 2))
+        field = warp.field(d)
+        corners = d[warp.corner_ids]                                    # (h,w,3,2)
+        inside = warp.inside
+        assert (field[inside] >= corners[inside].min(1) - 1e-4).all() and (field[inside] <= corners[inside].max(1) + 1e-4).all()
+        assert np.allclose(field[~inside], d[warp.points].mean(0), atol=1e-4)
+    assert np.abs(warp.field(true[5] - ref_lm)).max() <= np.abs(true[5] - ref_lm).max() + 1e-4
+
+
 def test_lip_flow_refinement_off_keeps_no_frames():
     ref_lm, true, frames, _ = _warped_lip_frames()
     tracker = FlowTracker(LiftConfig(reference_window=1, lip_refine_passes=0))

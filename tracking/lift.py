@@ -494,10 +494,16 @@ class _LipWarp:
         A, B, C = (ref_lm[self.corner_ids[..., j]].astype(np.float64) for j in range(3))
         v0, v1, v2 = B - A, C - A, self.grid - A
         den = v0[..., 0] * v1[..., 1] - v1[..., 0] * v0[..., 1]
-        den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+        thin = np.abs(den) < 1.0        # under half a pixel's area: a closed mouth's triangles between the lips
+        den = np.where(thin, 1.0, den)
         a = (v2[..., 0] * v1[..., 1] - v1[..., 0] * v2[..., 1]) / den
         b = (v0[..., 0] * v2[..., 1] - v2[..., 0] * v0[..., 1]) / den
-        self.weights = np.stack([1 - a - b, a, b], -1)                # (h,w,3)
+        # Rasterised pixels lie a little outside their triangle, and in a thin one the weights then explode: kept
+        # within the triangle, so a pixel's displacement stays between its corners'; a thin triangle's is their mean.
+        w = np.clip(np.stack([1 - a - b, a, b], -1), 0.0, None)
+        w = w / np.maximum(w.sum(-1, keepdims=True), 1e-12)
+        w[thin] = 1.0 / 3.0
+        self.weights = w                                              # (h,w,3)
 
     def field(self, displacement: np.ndarray) -> np.ndarray:
         """(h,w,2) the mesh's displacement over the box; outside the mesh (the mouth's opening), the lip points' mean."""
