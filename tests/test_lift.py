@@ -419,7 +419,8 @@ def test_lip_warp_field_stays_between_its_corners_even_in_a_closed_mouths_thin_t
         field = warp.field(d)
         corners = d[warp.corner_ids]                                    # (h,w,3,2)
         inside = warp.inside
-        assert (field[inside] >= corners[inside].min(1) - 1e-4).all() and (field[inside] <= corners[inside].max(1) + 1e-4).all()
+        assert (field[inside] >= corners[inside].min(1) - 1e-4).all()
+        assert (field[inside] <= corners[inside].max(1) + 1e-4).all()
         assert np.allclose(field[~inside], d[warp.points].mean(0), atol=1e-4)
     assert np.abs(warp.field(true[5] - ref_lm)).max() <= np.abs(true[5] - ref_lm).max() + 1e-4
 

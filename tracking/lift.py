@@ -259,8 +259,9 @@ class FlowTracker:
     With ``background=True`` the tracking runs in a thread of its own, beside the caller's face detection
     (OpenCV releases the GIL): each frame's flow depends only on that frame and the reference, so the result is
     the same, in about half the time on two cores (measured: a 24 s clip tracked in 23.8 s, 8.4 s of them
-    mediapipe and 8.0 s flow). At most ``max_pending`` frames wait for it (whole frames are never kept; the lip crops are ~35 KB each). ``finish``
-    waits for them (and raises what the thread raised); ``close`` stops the thread without waiting."""
+    mediapipe and 8.0 s flow). At most ``max_pending`` frames wait for it (whole frames are never kept; the lip
+    crops are ~35 KB each). ``finish`` waits for them (and raises what the thread raised); ``close`` stops the
+    thread without waiting."""
 
     def __init__(self, config: LiftConfig, background: bool = False, max_pending: int = 16):
         self.cfg = config
