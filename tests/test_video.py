@@ -118,7 +118,7 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     """LiftConfig.lip_dense_flow (the default): DIS flow around the lips, where LK's windows straddle the opening
     mouth, at the image's own resolution. Compared with every accepted track counted fully
     (flow_robust_iterations=0), which shows the tracks themselves: the lips' time-varying error 0.912 -> 0.666 mm on
-    this 4 s fixture. The default (robust weights) reaches 0.591 mm, against 0.699 for LK alone with robust weights
+    this 4 s fixture. The default first pass (robust weights) reaches 0.591 mm, against 0.699 for LK alone with robust weights
     and 0.647 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
     bench-enrol's 8 videos: docs/enrolment.md, "Full-resolution lip flow")."""
     from dataclasses import replace
@@ -129,8 +129,10 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
 
     def varying_error(dense: bool, refits: int = 0, finest_scale: int = 0) -> tuple[float, float]:
+        # the first pass only (lip_refine_passes=0): the second pass against the fitted motion is tested below
         clip = track_video(video[0], basis=basis, lift_config=replace(
-            LiftConfig(), lip_dense_flow=dense, flow_robust_iterations=refits, lip_flow_finest_scale=finest_scale))
+            LiftConfig(), lip_dense_flow=dense, flow_robust_iterations=refits, lip_flow_finest_scale=finest_scale,
+            lip_refine_passes=0))
         n = min(len(clip.vertices), len(truth.vertices))
         tracked, true = clip.vertices[:n].astype(np.float64), truth.vertices[:n].astype(np.float64)
         # each vertex's mean over the clip removed from both: where zero motion lies is not the flow's job
@@ -152,7 +154,7 @@ def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips
     """LiftConfig.lip_refine_passes (1, the default): the lips' flow again on each frame warped back by the first
     lift's fitted motion (FlowTracker.refine_lips), then the lift again. Lip motion after a 1 s neutral hold (the
     worker's hold path), against one pass: on a sampled style that opens the mouth wide (tts_truth seed 1), 0.829 ->
-    0.592 mm; on this module's 4 s fixture, whose style moves less, the time-varying error 0.591 -> 0.578 mm
+    0.582 mm; on this module's 4 s fixture, whose style moves less, the time-varying error 0.591 -> 0.588 mm
     (bench-enrol's 8 hold videos: docs/enrolment.md, "Lip flow refined against the fitted motion")."""
     from dataclasses import replace
     from imitator.face.metrics import l2_lip_mm
@@ -186,7 +188,7 @@ def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips
         return l2_lip_mm(v[:n] - neutral + wide.template, wide.vertices[:n], LIP_CONTOUR), clip.info["lip_refine"]
 
     (refined, info), (one_pass, none) = held_error(1), held_error(0)
-    assert refined < 0.85 * one_pass and refined < 0.65, (refined, one_pass)   # a floor: 0.592 measured
+    assert refined < 0.85 * one_pass and refined < 0.65, (refined, one_pass)   # a floor: 0.582 measured
     assert none is None and info["frames"] == len(shown.vertices) and info["accepted_share"] > 0.6, info
 
 
