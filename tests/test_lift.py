@@ -375,8 +375,8 @@ def _warped_lip_frames(seed: int = 6):
 def test_lip_flow_refined_against_the_fitted_motion_reads_what_the_first_pass_smoothed_away():
     """FlowTracker.refine_lips: each frame warped back by a fitted motion, DIS on the rest. Given a fit that
     under-reads the motion by 30 % (as a lift on smoothed flow does), the lip points' tracks land 2-3x closer to where
-    their texture went than the first pass's (median 0.41 / 0.91 / 0.30 / 0.65 / 1.15 px -> 0.14 / 0.30 / 0.14 /
-    0.25 / 0.42 here); given the true motion, on it."""
+    their texture went than the first pass's (median 0.41 / 0.91 / 0.29 / 0.65 / 1.15 px -> 0.14 / 0.33 / 0.14 /
+    0.26 / 0.38 here); given the true motion, on it."""
     from imitator.tracking.lift import _LipWarp
     ref_lm, true, frames, rng = _warped_lip_frames()
     tracker = FlowTracker(LiftConfig(reference_window=1))
