@@ -374,8 +374,7 @@ class FlowTracker:
         cur_c = np.ascontiguousarray(gray[y0:y1, x0:x1])
         off = np.array([x0, y0], np.float32)
         p0 = ref_lm - off
-        lo, hi = ref_lm[lips].min(0) - margin / 2, ref_lm[lips].max(0) + margin / 2
-        near = ((ref_lm >= lo) & (ref_lm <= hi)).all(1) & (p0 >= 0).all(1) & (p0[:, 0] < x1 - x0 - 1) & (p0[:, 1] < y1 - y0 - 1)
+        near = _near_lips(ref_lm, margin) & (p0 >= 0).all(1) & (p0[:, 0] < x1 - x0 - 1) & (p0[:, 1] < y1 - y0 - 1)
         sel = np.intersect1d(np.flatnonzero(near), FLOW_POINTS)
         if len(sel) == 0:
             return
@@ -446,6 +445,12 @@ def _lip_box(lm: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     return lm[LIP_CONTOUR].min(0) - margin, lm[LIP_CONTOUR].max(0) + margin
 
 
+def _near_lips(ref_lm: np.ndarray, margin: float) -> np.ndarray:
+    """(468,) the points within the reference's lips plus half the dense box's margin: those the dense flow tracks."""
+    lo, hi = _lip_box(ref_lm, margin / 2)
+    return ((ref_lm >= lo) & (ref_lm <= hi)).all(1)
+
+
 def _mouth_width(lm: np.ndarray) -> float:
     return float(np.linalg.norm(lm[mm.MOUTH_CORNERS[0]] - lm[mm.MOUTH_CORNERS[1]]))
 
@@ -479,8 +484,7 @@ class _LipWarp:
             self.points = np.zeros(0, int)
             return
         # the lip points the first pass's dense flow tracked (FlowTracker._track_lips_densely's selection)
-        near = ((ref_lm >= lo + margin / 2) & (ref_lm <= hi - margin / 2)).all(1)
-        self.points = np.intersect1d(np.flatnonzero(near), FLOW_POINTS)
+        self.points = np.intersect1d(np.flatnonzero(_near_lips(ref_lm, margin)), FLOW_POINTS)
         self.start = np.ascontiguousarray(ref_lm[self.points] - self.offset, np.float32)
         faces = mm.tessellation_triangles()
         h, w = self.ref.shape

@@ -411,11 +411,16 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
         t_lift = time.perf_counter()
         k_of = {int(i): k for k, i in enumerate(idx)}
         own = [lms[i][: mm.NUM_VERTICES, :2] for i in idx]
-        flow_xy = np.stack([flow.points.get(int(i), own[k]) for k, i in enumerate(idx)])
-        flow_ok = np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
         flip = np.array([1.0, -1.0])          # image y down -> model axes y up (as image_to_model_axes)
+
+        def flow_tracks() -> tuple[np.ndarray, np.ndarray]:
+            """(K,468,2) the flow's tracks in model axes (a frame it did not track: its landmarks), (K,468) accepted."""
+            xy = np.stack([flow.points.get(int(i), own[k]) for k, i in enumerate(idx)])
+            return xy * flip, np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
+
         reference = k_of.get(int(flow.reference[0])) if flow.reference is not None else None
-        landmarks_2d, flow_points = pts[:, : mm.NUM_VERTICES, :2], flow_xy * flip
+        landmarks_2d = pts[:, : mm.NUM_VERTICES, :2]
+        flow_points, flow_ok = flow_tracks()
         lifted = lift(landmarks_2d, poses, template, basis, flow_points, flow_ok, reference, lift_config)
         first_pass = (flow_points, flow_ok)
         if reference is not None:
@@ -426,9 +431,7 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
                 stats["lip_refine"] = flow.refine_lips({int(i): fitted[k] for k, i in enumerate(idx)})
                 if not stats["lip_refine"]["frames"]:
                     break
-                flow_xy = np.stack([flow.points.get(int(i), own[k]) for k, i in enumerate(idx)])
-                flow_ok = np.stack([flow.ok.get(int(i), np.zeros(mm.NUM_VERTICES, bool)) for i in idx])
-                flow_points = flow_xy * flip
+                flow_points, flow_ok = flow_tracks()
                 stats["lip_refine"]["seconds"] = time.perf_counter() - t_refine
                 lifted = lift(landmarks_2d, poses, template, basis, flow_points, flow_ok, reference, lift_config)
         if lift_inputs is not None:   # what the (last) lift used; the first pass's flow beside it
