@@ -183,7 +183,7 @@ def _video_of(spk: Speaker, clip: Utt, hold_seconds: float = 0.0) -> bytes:
     ``hold_seconds``: the video first shows the speaker's neutral face that long, in silence (a neutral hold;
     the smiling speaker's holds its parted lips)."""
     from imitator.face.topology import default_topology
-    from tests.support.video_fixture import Truth, make_fixture
+    from harness.video_fixture import Truth, make_fixture
     base = default_topology().template
     vertices, audio = clip.vertices, clip.audio
     hold = int(round(hold_seconds * 30))

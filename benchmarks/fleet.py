@@ -1,13 +1,13 @@
 """Fleet benchmark (issue 17): `python -m benchmarks.fleet` (or `imitator bench-fleet`) writes
 benchmarks/results/fleet.json and fleet.md.
 
-One fleet of real processes on this machine (benchmarks/fleet_harness.py): API replicas (`imitator serve`) and
+One fleet of real processes on this machine (harness/fleet.py): API replicas (`imitator serve`) and
 `imitator worker`s on one fresh PostgreSQL database, one RabbitMQ queue and one shared data directory. In one run:
 
 * animation throughput with 1 and then 2 API replicas: the same N POST /v1/animations (GLB, 2 s of speech), the
   same client concurrency, alternating over the replicas; requests per second, p50 / p99 latency;
 * enrolment throughput with 1 and then 2 workers: M enrolments on M fresh profiles submitted at once; jobs per
-  minute, submit-to-end p50 / p99. The workers run a stand-in for the adaptation (fleet_harness.cpu_pipeline:
+  minute, submit-to-end p50 / p99. The workers run a stand-in for the adaptation (harness.fleet.cpu_pipeline:
   a fixed amount of CPU time, then the generic decoder published), because the real torch adaptation takes
   minutes per job: this measures the queue, the claims and leases, the child processes and the cores, not the
   adaptation's own speed;
@@ -29,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .fleet_harness import Fleet, amqp_queue, pg_database, rabbitmq_start_app, wait_broker
+from harness.fleet import Fleet, amqp_queue, pg_database, rabbitmq_start_app, wait_broker
 from .fleet_load import FaultRun, animation_throughput, enrolment_throughput, verify
 
 OUT = Path(__file__).resolve().parent / "results"

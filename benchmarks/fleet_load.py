@@ -1,4 +1,4 @@
-"""The load a fleet (benchmarks/fleet_harness.py) is driven with, the fault run, and the checks made afterwards;
+"""The load a fleet (harness/fleet.py) is driven with, the fault run, and the checks made afterwards;
 shared by tests/test_fleet.py (small numbers) and benchmarks/fleet.py (the issue's 200 animations and 16 enrolments).
 
 Clients behave like a load balancer in front of the replicas: requests alternate between them, and a request whose
@@ -14,7 +14,7 @@ from typing import Optional
 import httpx
 import numpy as np
 
-from .fleet_harness import KEY, Fleet, clip, rabbitmq_start_app, rabbitmq_stop_app, speech, wait_broker, wav
+from harness.fleet import KEY, Fleet, clip, rabbitmq_start_app, rabbitmq_stop_app, speech, wait_broker, wav
 
 AUTH = {"Authorization": f"Bearer {KEY}"}
 TERMINAL = ("succeeded", "failed")

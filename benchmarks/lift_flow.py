@@ -34,7 +34,7 @@ AROUND_LIPS = [61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291, 185, 40, 39, 3
 
 def true_image_points(vertices: np.ndarray, template: np.ndarray) -> np.ndarray:
     """(T,V,2) the fixture's image positions of each vertex in model axes (x right, y up, pixels)."""
-    from tests.support.video_fixture import image_points
+    from harness.video_fixture import image_points
     return np.stack(list(image_points(vertices, template))) * np.array([1.0, -1.0])
 
 

@@ -22,7 +22,6 @@ is close to the maximum.
 from __future__ import annotations
 
 import asyncio
-import io
 import json
 import os
 import platform
@@ -32,7 +31,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import wave
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -45,6 +43,7 @@ P50_TARGET_MS = 200.0
 REQUEST_TIMEOUT_S = 300.0   # per request (a queued request may wait up to 120 s server-side)
 READY_TIMEOUT_S = 120.0
 from imitator.constants import SAMPLE_RATE
+from harness.audio import wav_bytes
 
 SENTENCES = [
     "The quick brown fox jumps over the lazy dog near the river bank.",
@@ -82,17 +81,6 @@ def speech_audio(seconds: float) -> tuple[np.ndarray, str]:
         _log_default(f"TTS unavailable ({type(e).__name__}: {e}); using a speech-like signal")
     from benchmarks.speed import speechlike
     return speechlike(seconds, sr=SAMPLE_RATE), "benchmarks.speed.speechlike (no TTS available)"
-
-
-def wav_bytes(x: np.ndarray, sr: int = SAMPLE_RATE) -> bytes:
-    pcm = (np.clip(x, -1, 1) * 32767).astype("<i2")
-    buf = io.BytesIO()
-    with wave.open(buf, "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(sr)
-        w.writeframes(pcm.tobytes())
-    return buf.getvalue()
 
 
 # --- process introspection ----------------------------------------------------------------------

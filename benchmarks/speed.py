@@ -365,7 +365,7 @@ def resolve_model(model_dir: Path | None, work: Path, log=print) -> dict:
             return {"model_dir": export_model(run, work / "model", progress=lambda *_: None), "run_dir": run,
                     "source": "shipped default model (assets/default_model), exported for the benchmark"}
         log("assets/default_model has no torch weights; using a random-init model of the same config")
-    from tests.support.random_run import make_random_run
+    from harness.random_run import make_random_run
     run = make_random_run(work / "run", seed=0)
     return {"model_dir": export_model(run, work / "model", progress=lambda *_: None), "run_dir": run,
             "source": "random-init model, default ModelConfig (no shipped default model found)"}

@@ -61,7 +61,7 @@ def bench_train_step(batch=4, seconds=4.0, V=468, n_styles=16, threads=2, steps=
 def bench_adapt(V=468, threads=2) -> dict:
     from imitator.model.adapt import adapt_profile, load_reference
     from imitator.model.config import AdaptConfig, TrainConfig
-    from tests.support.fake_corpus import make_fake_corpus
+    from harness.fake_corpus import make_fake_corpus
     from imitator.model.train import train
     d = Path(tempfile.mkdtemp())
     corpus = make_fake_corpus(d / "c", n_train=3, n_val=1, n_test=1, seqs_per_speaker=4, num_vertices=V,

@@ -62,7 +62,7 @@ def _profile_comparison(run: Path, clips: dict, truth, corpus: Path, speaker: st
     from imitator.model.adapt import ReferenceClip, adapt_profile
     from imitator.model.predict import Predictor
     from imitator.runtime.profile import Profile
-    from tests.support.video_fixture import corpus_truth
+    from harness.video_fixture import corpus_truth
 
     topo = default_topology()
     names = [n for n in cf.sequence_names(corpus, speaker) if n not in used][:n_eval]
@@ -200,7 +200,7 @@ def _model_dir(run: Path) -> Optional[Path]:
 def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" / "results", seconds: float = 20.0,
                   corpus: Path = CORPUS, n_eval: int = 8, log=print, adapt_config=None, speakers: int = 4) -> dict:
     from imitator.face.topology import default_topology
-    from tests.support.video_fixture import corpus_truth, make_fixture, tts_truth
+    from harness.video_fixture import corpus_truth, make_fixture, tts_truth
     from imitator.tracking.lift import load_basis
     from imitator.tracking.video import track_video
 

@@ -1,6 +1,8 @@
 """Shared test set-up.
 
-* `tests/support/` holds the helpers (fake corpora, tiny models, a real server in a thread); tests
+* `harness/` (repository root) holds what tests and benchmarks share (fake corpora, random runs, video
+  fixtures, fleet processes, test audio), imported as `harness.*`; `tests/support/` the test-only helpers (a
+  real server in a thread, test pipelines); tests
   import them as `support.*`. Subprocesses the tests start (enrolment workers, the CLI, tiny-model
   builds) get the same import path through PYTHONPATH, so a test pipeline such as
   `support.service:fail_pipeline` resolves in a worker too.

@@ -10,7 +10,7 @@ import torch
 from imitator.model.adapt import ReferenceClip, adapt_profile, estimate_template, load_reference
 from imitator.model.config import AdaptConfig, ModelConfig, TrainConfig
 from imitator.model.imitator import load_run
-from support.fake_corpus import make_fake_corpus
+from harness.fake_corpus import make_fake_corpus
 from imitator.model.train import train
 
 torch.set_num_threads(1)

@@ -14,7 +14,7 @@ from imitator.model.baselines.train import evaluate_baseline, train_baseline
 from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import CorpusData, collate
 from imitator.model.losses import imitator_loss
-from support.fake_corpus import make_fake_corpus
+from harness.fake_corpus import make_fake_corpus
 
 torch.set_num_threads(1)
 

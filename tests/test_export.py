@@ -11,7 +11,7 @@ onnx = pytest.importorskip("onnx")
 
 from imitator.export.model import export_model, model_files
 from imitator.export.wrappers import sha256_file  # noqa: E402
-from support.random_run import make_random_run  # noqa: E402
+from harness.random_run import make_random_run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_real_training_run_and_adapted_profile(tmp_path):
     from imitator.model.adapt import ReferenceClip, adapt_profile
     from imitator.model.config import AdaptConfig, ModelConfig, TrainConfig
     from imitator.model.imitator import load_run
-    from support.fake_corpus import make_fake_corpus
+    from harness.fake_corpus import make_fake_corpus
     from imitator.model.train import train
     from imitator.runtime.animator import Animator
 

@@ -23,8 +23,8 @@ import numpy as np
 import psycopg
 import pytest
 
-from benchmarks.fleet_harness import PG_ADMIN, Fleet, amqp_queue, rabbitmq_start_app, wait_broker
-from benchmarks.fleet_harness import pg_database as fresh_database
+from harness.fleet import PG_ADMIN, Fleet, amqp_queue, rabbitmq_start_app, wait_broker
+from harness.fleet import pg_database as fresh_database
 from benchmarks.fleet_load import FaultRun, verify
 from support.service import auth, clip_npz, running_server, speech_like, wav_bytes
 from test_queue import EXPORT, Workers, fleet_settings, pg_url, queue_name, wait_job  # noqa: F401  (fixtures)

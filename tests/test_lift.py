@@ -328,7 +328,7 @@ def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
 
     from imitator.corpus import format as cf
     from imitator.model.ship import add_expression_basis
-    from support.fake_corpus import make_fake_corpus
+    from harness.fake_corpus import make_fake_corpus
     from imitator.tracking.lift import BASIS_FILE, load_basis
 
     corpus = make_fake_corpus(tmp_path / "corpus", n_train=2, n_val=1, n_test=1, seqs_per_speaker=2)
@@ -354,7 +354,7 @@ def _warped_lip_frames(seed: int = 6):
     positions per frame, frames). Frame 0 is the unmoved, closed reference; the lips move up to ~20 px."""
     import cv2
     from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
-    from support.video_fixture import Warper
+    from harness.video_fixture import Warper
     rng = np.random.default_rng(seed)
     size = 256
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 1.5)

@@ -16,7 +16,7 @@ torch = pytest.importorskip("torch")
 
 from imitator.export.model import export_model
 from imitator.export.profile import export_profile  # noqa: E402
-from support.random_run import make_random_run  # noqa: E402
+from harness.random_run import make_random_run  # noqa: E402
 from imitator.runtime.animator import Animator  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

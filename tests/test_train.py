@@ -9,7 +9,7 @@ from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import CorpusData, batch_indices, collate
 from imitator.model.imitator import Imitator, load_run
 from imitator.model.losses import imitator_loss
-from support.fake_corpus import make_fake_corpus
+from harness.fake_corpus import make_fake_corpus
 from imitator.model.train import evaluate, train
 
 torch.set_num_threads(1)

@@ -20,13 +20,13 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def truth():
-    from support.video_fixture import default_truth
+    from harness.video_fixture import default_truth
     return default_truth(seconds=4.0)
 
 
 @pytest.fixture(scope="module")
 def video(truth):
-    from support.video_fixture import make_fixture
+    from harness.video_fixture import make_fixture
     t = time.perf_counter()
     data, _ = make_fixture(truth=truth)
     return data, time.perf_counter() - t
@@ -63,7 +63,7 @@ def test_tracking_recovers_lip_motion(video, truth):
 def test_high_frame_rate_video_is_tracked_at_30_fps(video, truth):
     """A 60 fps recording (phones offer it) is decoded whole but only every second frame is tracked: the
     clip is resampled to 30 fps anyway, and face tracking is most of an enrolment's time."""
-    from support.video_fixture import render_frames, write_video
+    from harness.video_fixture import render_frames, write_video
     from imitator.tracking.video import track_video
     T = len(truth.vertices)
     t60 = np.arange(2 * T) / 60.0
@@ -161,7 +161,7 @@ def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips
     from imitator.service.worker import held_neutral_motion
     from imitator.tracking.lift import LIP_CONTOUR, LiftConfig, load_basis
     from imitator.tracking.video import track_video
-    from support.video_fixture import Truth, make_fixture, tts_truth
+    from harness.video_fixture import Truth, make_fixture, tts_truth
     assert LiftConfig().lip_refine_passes == 1
     basis = load_basis(Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export")
 
@@ -245,7 +245,7 @@ def test_umeyama_exact():
 
 
 def _bad_video(truth, kind):
-    from support.video_fixture import make_fixture, write_video
+    from harness.video_fixture import make_fixture, write_video
     short = type(truth)(truth.vertices[:105], truth.audio[:56000], truth.template, truth.text, truth.source)
     if kind == "two_faces":
         return make_fixture(truth=short, faces=2)[0]
@@ -356,7 +356,7 @@ def test_service_garbage_video_and_npz_needs_audio(server):
 @pytest.mark.parametrize("container", ["webm", "mkv", "mov"])
 def test_other_containers(truth, container):
     """webm (vp8 + opus, what a browser's MediaRecorder writes), mkv and mov (h264 + aac)."""
-    from support.video_fixture import make_fixture
+    from harness.video_fixture import make_fixture
     from imitator.tracking.video import probe, track_video
     frames = min(105, len(truth.vertices))         # the truth's length depends on whether a corpus exists
     samples = frames * 16000 // 30
@@ -386,7 +386,7 @@ from pathlib import Path
 from starlette.testclient import TestClient
 from imitator.service.app import create_app
 from support.service import make_fake_model_dir, settings_for
-from support.video_fixture import write_video
+from harness.video_fixture import write_video
 tmp = Path({str(tmp_path)!r})
 app = create_app(settings_for(tmp, make_fake_model_dir(tmp, num_vertices=468), workers=0))
 t = np.arange(56000) / 16000
@@ -430,7 +430,7 @@ HOLD_FRAMES = 30
 @pytest.fixture(scope="module")
 def hold_video(truth):
     """1 s of the truth's neutral face in silence, then the 4 s clip: a user who holds a relaxed face first."""
-    from support.video_fixture import make_fixture
+    from harness.video_fixture import make_fixture
     held = type(truth)(np.concatenate([np.repeat(truth.template[None], HOLD_FRAMES, 0), truth.vertices]),
                        np.concatenate([np.zeros(HOLD_FRAMES * 16000 // 30, np.float32), truth.audio]),
                        truth.template, truth.text, truth.source)

@@ -85,7 +85,7 @@ def test_browser_create_profile_animate_play(tmp_path):
 
 def _small_video() -> bytes:
     """3.5 s of a grey frame with a tone (h264 + aac): enough for the API's probe."""
-    from support.video_fixture import write_video
+    from harness.video_fixture import write_video
     t = np.arange(56000) / 16000
     return write_video((np.full((64, 64, 3), 120, np.uint8) for _ in range(105)),
                        (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))

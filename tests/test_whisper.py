@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 from imitator.model.config import ModelConfig  # noqa: E402
 from imitator.model.whisper import WEIGHTS_SHA256, WhisperEncoder, default_weights_path, log_mel_torch, read_ct2  # noqa: E402
 from imitator.runtime.whisper_mel import log_mel, mel_filterbank  # noqa: E402
-from support.random_run import make_random_run  # noqa: E402
+from harness.random_run import make_random_run  # noqa: E402
 
 DEV = Path(__file__).resolve().parent.parent.parent / "shared" / "real-speech-dev"
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.service import wav_bytes  # noqa: E402,F401  (16-bit PCM WAV; shared with the service benchmark)
-from benchmarks.fleet_harness import speech as speech_like  # noqa: E402,F401  (speech-like audio; shared with the fleet benchmark)
+from harness.audio import wav_bytes  # noqa: F401  (16-bit PCM WAV; shared with the benchmarks)
+from harness.audio import speech as speech_like  # noqa: F401  (speech-like audio; shared with the benchmarks)
 
 SR = 16000
 KEY_A = "test-key-alpha"
@@ -25,7 +25,7 @@ FAKE_V = 30
 
 def make_fake_model_dir(root: Path, num_vertices: int = FAKE_V) -> Path:
     """metadata.json + topology.npz only: enough for enrolment validation; not loadable by the Animator."""
-    from .fake_corpus import fake_topology
+    from harness.fake_corpus import fake_topology
 
     d = Path(root) / "fake_model"
     d.mkdir(parents=True, exist_ok=True)
@@ -156,8 +156,8 @@ def build_tiny_model(root: Path, num_vertices: int = FAKE_V) -> tuple[Path, Path
     code = f"""
 from pathlib import Path
 from imitator.model.config import ModelConfig
-from support.fake_corpus import fake_topology
-from support.random_run import make_random_run
+from harness.fake_corpus import fake_topology
+from harness.random_run import make_random_run
 from imitator.export.model import export_model
 run = make_random_run(Path({str(root / 'run')!r}), ModelConfig(**{TINY_MODEL_CONFIG!r}),
                       topology=fake_topology({num_vertices}))

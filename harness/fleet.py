@@ -22,28 +22,19 @@ from typing import Iterator, Optional
 import httpx
 import numpy as np
 
+from .audio import speech, wav_bytes
+
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
 PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/test"
 AMQP = "amqp://guest:guest@127.0.0.1:5672/%2F"
 KEY = "fleet-bench-key"
 OWNER_SECRET = "fleet-bench-owner-secret"
-SR = 16000
 VERTICES = 468              # the shipped model's topology: enrolment clips must match it
 
 
 # ---------------------------------------------------------------- inputs
-def speech(seconds: float, seed: int = 0) -> np.ndarray:
-    """Speech-like audio (voiced harmonics under a syllable-rate envelope): the model needs no real words here."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(int(seconds * SR)) / SR
-    env = 0.5 + 0.5 * np.sin(2 * np.pi * 3 * t)
-    x = env * (np.sin(2 * np.pi * 150 * t) + 0.4 * np.sin(2 * np.pi * 450 * t)) + 0.02 * rng.standard_normal(t.size)
-    return (0.4 * x).astype(np.float32)
-
-
 def wav(samples: np.ndarray) -> bytes:
-    from benchmarks.service import wav_bytes
     return wav_bytes(samples)
 
 
@@ -158,7 +149,7 @@ class Fleet:
     """API replicas and workers on one shared database, queue and data directory."""
 
     def __init__(self, root: Path, database_url: str, queue_name: str, queue_url: str = AMQP, lease_s: float = 2.0,
-                 pipeline: str = "benchmarks.fleet_harness:cpu_pipeline", work_s: float = 1.0,
+                 pipeline: str = "harness.fleet:cpu_pipeline", work_s: float = 1.0,
                  threads: int = 1, extra_env: Optional[dict] = None):
         self.root = Path(root)
         self.data_dir = self.root / "shared-data"
