@@ -9,7 +9,7 @@ DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-s
 # Only for the tests: the web page is driven in a real headless browser.
 TEST_DEBS := chromium
 
-.PHONY: setup serve test test-fast bench debs clean
+.PHONY: setup serve test test-fast bench lint debs clean
 
 setup: $(STAMP) $(WHISPER_ONNX)
 
@@ -60,6 +60,17 @@ test-fast: setup
 
 bench: setup
 	$(BIN)/imitator bench
+
+# ruff (lint + format check) and mypy on the seams (pyproject.toml's [tool.mypy] packages). mypy cannot follow
+# setuptools' package-dir mapping, so the installed layout (imitator.runtime = runtime/, ...) is laid out as links
+# in build/typecheck/ from pyproject's package-dir table first.
+TYPECHECK := build/typecheck
+lint: setup
+	rm -rf $(TYPECHECK) && mkdir -p $(TYPECHECK)/imitator
+	ln -s $(CURDIR)/imitator/*.py $(TYPECHECK)/imitator/
+	sed -n 's/^"imitator\.\([a-z_]*\)" = "\([a-z_]*\)"$$/\1 \2/p' pyproject.toml \
+	  | while read name dir; do ln -s $(CURDIR)/$$dir $(TYPECHECK)/imitator/$$name; done
+	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) build *.egg-info
