@@ -45,6 +45,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Union
 
 import numpy as np
 
@@ -108,6 +109,10 @@ class VersionedProfile:
         return str(self.directory)
 
 
+# what names a style: a profile's exported directory, a served version of one, or None for the generic style
+ProfileRef = Union[Path, VersionedProfile, None]
+
+
 @dataclass
 class _Motion:
     session: object
@@ -116,6 +121,19 @@ class _Motion:
     template: np.ndarray    # (V,3)
     key: tuple
     base: np.ndarray | None = None   # template + bias, one object per motion (the GLB writer caches on it)
+
+
+@dataclass
+class DecoderState:
+    """The viseme decoder's state between two calls: its previous output (1,d) and the rolling KV cache
+    (1,heads,L,head_dim) each, L <= max_cache_frames once trimmed)."""
+    prev: np.ndarray
+    k: np.ndarray
+    v: np.ndarray
+
+    @property
+    def cache_bytes(self) -> int:
+        return int(self.k.nbytes + self.v.nbytes)
 
 
 class Animator:
@@ -178,6 +196,11 @@ class Animator:
         self._profile_cache_size = int(profile_cache_size)
         self._lock = threading.Lock()
 
+    @property
+    def streams(self) -> bool:
+        """Whether this model can stream (runtime/streaming.py needs the Whisper front end)."""
+        return self.frontend_kind == "whisper_mel"
+
     def whisper_stream(self):
         """The streaming step of the frozen Whisper encoder (runtime/whisper_stream.py), loaded on first use:
         only streams need it."""
@@ -202,7 +225,7 @@ class Animator:
         return _Motion(_session(onnx_path, self.threads), prof.basis, prof.bias, prof.template, key,
                        base=prof.template + prof.bias)
 
-    def motion_for(self, profile_dir: "Path | VersionedProfile | None") -> _Motion:
+    def motion_for(self, profile_dir: ProfileRef) -> _Motion:
         """The profile's motion decoder, from the LRU cache when nothing about its version changed. The cache key is
         (directory, version, the files' mtimes and sizes); the version is None for a plain directory."""
         if profile_dir is None:
@@ -293,14 +316,12 @@ class Animator:
         if self.max_source_frames and m1 - m0 > self.max_source_frames:
             raise ValueError(f"encoder window of {m1 - m0} source frames exceeds the model's {self.max_source_frames}: "
                              "use a smaller encoder_window_frames / context_frames")
-        x = np.ascontiguousarray(mel[None, :, m0 * k:m1 * k])
+        x = mel[:, m0 * k:m1 * k]
         rel = (pos - np.float32(m0)).astype(np.float32)
-        if self.whisper is not None:
-            outs = self.encoder.run(None, {"whisper": self.whisper.run(None, {"mel": x})[0], "positions": rel})
-        else:
-            outs = self.encoder.run(None, {"mel": x, "positions": rel})
-        feats = outs[0][0]
-        probs = outs[1][0] if len(outs) > 1 else np.zeros((feats.shape[0], 0), np.float32)   # older exports: none
+        source = self.whisper_features(x) if self.whisper is not None else np.ascontiguousarray(x[None])
+        feats, probs = self.audio_features(source, rel)
+        if probs is None:                                  # older exports: no phone head
+            probs = np.zeros((feats.shape[0], 0), np.float32)
         return np.concatenate([feats, probs], axis=1)[f0 - c0:f1 - c0]
 
     def encoder_windows(self, T: int) -> list[tuple[int, int]]:
@@ -335,37 +356,16 @@ class Animator:
                 feats[s + O:e] = f[O:]
         return feats, wins
 
-    def _trim(self, k: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rolling cache: keep the first `cache_sink` positions and the most recent ones, N in all."""
-        N, sink = self.max_cache_frames, self.cache_sink
-        L = k.shape[2]
-        if L <= N:
-            return k, v
-        keep = np.r_[0:sink, L - (N - sink):L]
-        return np.ascontiguousarray(k[:, :, keep]), np.ascontiguousarray(v[:, :, keep])
-
     def decode_visemes(self, feats: np.ndarray, progress=None) -> np.ndarray:
         """(T,64) audio features -> (T,64) visemes, from the start token, in chunks of
         `decoder_chunk_frames` with the rolling cache trimmed between chunks."""
         T = feats.shape[0]
         out = np.empty((T, self.d), np.float32)
-        k = np.zeros((1, self.heads, 0, self.head_dim), np.float32)
-        v = k.copy()
-        p = np.zeros((1, self.d), np.float32)
+        state = self.new_decoder_state()
         C = self.decoder_chunk_frames
         for c0 in range(0, T, C):
             c1 = min(T, c0 + C)
-            if self.decoder_mode == "loop":
-                vis, p, k, v = self.decoder.run(None, {
-                    "audio": np.ascontiguousarray(feats[None, c0:c1], np.float32), "prev": p, "k_cache": k,
-                    "v_cache": v, "start": np.array(c0, np.int64)})
-                out[c0:c1] = vis[0]
-            else:
-                for i in range(c0, c1):
-                    p, k, v = self.decoder.run(None, {"prev": p, "audio_t": feats[i:i + 1],
-                                                      "t": np.array(i, np.float32), "k_cache": k, "v_cache": v})
-                    out[i] = p[0]
-            k, v = self._trim(k, v)
+            out[c0:c1] = self.decode_step(state, feats[c0:c1], c0)
             if progress is not None:
                 progress("decoder", c1 / T)
         return out
@@ -390,8 +390,81 @@ class Animator:
             return None
         return self.run_motion(self.generic, vis)[1], self.generic.template
 
+    # -- the steps both paths share (animate below, runtime/streaming.py's blocks) -------------------
+    # Not the public interface (runtime/inference.py is): each is one model call, or one rule, that the
+    # offline clip and a stream's block must apply identically.
+    def whisper_features(self, mel: np.ndarray) -> np.ndarray:
+        """The frozen Whisper encoder: normalised log-mel (n_mels, M) -> (1, ceil(M/2), d_whisper)."""
+        return self.whisper.run(None, {"mel": np.ascontiguousarray(mel[None])})[0]
+
+    def audio_features(self, source: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The audio encoder at `positions` (source frames, relative to `source`'s first): source is Whisper's
+        output (1,n,d_whisper) or normalised log-mel (1,n_mels,n). -> features (T,64) and the phone head's
+        probabilities (T,P), None for exports without the head."""
+        key = "whisper" if self.frontend_kind == "whisper_mel" else "mel"
+        outs = self.encoder.run(None, {key: source, "positions": positions})
+        return outs[0][0], (outs[1][0] if len(outs) > 1 else None)
+
+    def new_decoder_state(self) -> DecoderState:
+        """The viseme decoder before the first frame: the start token and an empty cache."""
+        k = np.zeros((1, self.heads, 0, self.head_dim), np.float32)
+        return DecoderState(prev=np.zeros((1, self.d), np.float32), k=k, v=k.copy())
+
+    def decode_step(self, state: DecoderState, feats: np.ndarray, start: int) -> np.ndarray:
+        """Visemes (n,d) of frames [start, start+n) from their features (n,>=d), continuing `state` (updated in
+        place; its cache trimmed to the rolling window afterwards, so chunks and blocks follow the same rule)."""
+        audio = np.ascontiguousarray(feats[None, :, :self.d], np.float32)
+        if self.decoder_mode == "loop":
+            vis, state.prev, k, v = self.decoder.run(None, {
+                "audio": audio, "prev": state.prev, "k_cache": state.k, "v_cache": state.v,
+                "start": np.array(start, np.int64)})
+            out = vis[0]
+        else:
+            out = np.empty((audio.shape[1], self.d), np.float32)
+            p, k, v = state.prev, state.k, state.v
+            for i in range(audio.shape[1]):
+                p, k, v = self.decoder.run(None, {"prev": p, "audio_t": audio[0, i:i + 1],
+                                                  "t": np.array(start + i, np.float32), "k_cache": k, "v_cache": v})
+                out[i] = p[0]
+            state.prev = p
+        state.k, state.v = self._trim(k, v)
+        return out
+
+    def _trim(self, k: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rolling cache: keep the first `cache_sink` positions and the most recent ones, N in all."""
+        N, sink = self.max_cache_frames, self.cache_sink
+        L = k.shape[2]
+        if L <= N:
+            return k, v
+        keep = np.r_[0:sink, L - (N - sink):L]
+        return np.ascontiguousarray(k[:, :, keep]), np.ascontiguousarray(v[:, :, keep])
+
+    def compose(self, motion: _Motion, weights: np.ndarray, vertices: np.ndarray, visemes: np.ndarray,
+                phone_probs: np.ndarray | None, info: dict | None = None) -> Animation:
+        """The Animation of these frames in `motion`'s style, with the heard bilabials closed (and, for a profile,
+        the generic style's closures) when `close_heard_bilabials` is on (runtime/guide.py)."""
+        topo = self.topology
+        anim = Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
+                         template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
+                         phone_probs=phone_probs, phone_names=tuple(self.meta.get("phones", ())),
+                         info=info if info is not None else {})
+        if self.close_heard_bilabials:
+            # a profile also closes wherever the generic style does (runtime/guide.py: closures are content)
+            generic = self.generic_style_for(motion, visemes)
+            if anim.phone_probs is not None or generic is not None:
+                from .guide import close_heard_bilabials
+                anim = close_heard_bilabials(anim, topo.lip_vertices, generic=generic)
+        return anim
+
+    def streaming_encoder(self, cache_frames: int):
+        """A stream's incremental Whisper encoder (runtime/whisper_stream.py) keeping `cache_frames` source frames
+        of keys/values."""
+        from .whisper_stream import StreamingWhisper
+        return StreamingWhisper(self.whisper_stream(), n_ctx=int(self.max_source_frames or 1500),
+                                max_cache=cache_frames, rebase_keep=cache_frames // 2)
+
     # -- main entry ------------------------------------------------------------------------------
-    def animate(self, audio: np.ndarray, profile_dir: Path | None = None, progress=None) -> Animation:
+    def animate(self, audio: np.ndarray, profile_dir: ProfileRef = None, progress=None) -> Animation:
         """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length.
         progress: optional callable(stage, fraction) with stage "encoder" | "decoder" | "motion"."""
         t_start = time.perf_counter()
@@ -417,21 +490,11 @@ class Animator:
         t4 = time.perf_counter()
         timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
                        motion_ms=(t4 - t3) * 1e3)
-        topo = self.topology
-        anim = Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
-                         template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
-                         phone_probs=phone_probs if phone_probs.shape[1] else None,
-                         phone_names=tuple(self.meta.get("phones", ())),
-                         info={"timings": timings, "encoder_windows": wins, "frames": T,
-                               "exact": len(wins) == 1 and T <= self.max_cache_frames,
-                               "model_version": self.meta.get("model_version"),
-                               "profile": None if profile_dir is None else str(profile_dir),
-                               "decoder_mode": self.decoder_mode})
-        if self.close_heard_bilabials:
-            # a profile also closes wherever the generic style does (runtime/guide.py: closures are content)
-            generic = self.generic_style_for(motion, vis)
-            if anim.phone_probs is not None or generic is not None:
-                from .guide import close_heard_bilabials
-                anim = close_heard_bilabials(anim, topo.lip_vertices, generic=generic)
+        anim = self.compose(motion, weights, vertices, vis, phone_probs if phone_probs.shape[1] else None,
+                            info={"timings": timings, "encoder_windows": wins, "frames": T,
+                                  "exact": len(wins) == 1 and T <= self.max_cache_frames,
+                                  "model_version": self.meta.get("model_version"),
+                                  "profile": None if profile_dir is None else str(profile_dir),
+                                  "decoder_mode": self.decoder_mode})
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return anim

@@ -38,13 +38,15 @@ import numpy as np
 from imitator.constants import num_frames_for
 
 from . import whisper_mel as wm
+from .animator import Animator, ProfileRef
 
 SOURCE_HOP_S = 0.02          # Whisper encoder frames are 20 ms (two 10 ms mel frames each)
 ADAPTER_CONTEXT = 6          # motion frames of context each side for the adapter's convolutions (receptive field 4)
 
 
 @dataclass(frozen=True)
-class StreamConfig:
+class StreamOptions:
+    """How a stream trades latency against cost and closeness to the offline animation (docs/streaming.md)."""
     lookahead_ms: int = 300          # audio past a frame needed before the frame is final (the algorithmic latency)
     block_frames: int = 3            # frames finalised together (one encoder call); 3 = 100 ms at 30 fps
     max_seconds: float = 300.0       # longest stream
@@ -81,6 +83,9 @@ class FrameBlock:
         return int(self.weights.shape[0])
 
 
+StreamConfig = StreamOptions      # the earlier name (benchmarks/stream.py)
+
+
 class StreamTooLong(ValueError):
     pass
 
@@ -89,8 +94,8 @@ class AnimationStream:
     """One stream's state. Not thread-safe: one caller pushes at a time (the service runs each stream's
     steps one after another). `push` and `finish` return the blocks that became final."""
 
-    def __init__(self, animator, profile_dir: Path | None = None, config: StreamConfig = StreamConfig()):
-        if animator.frontend_kind != "whisper_mel":
+    def __init__(self, animator: Animator, profile_dir: ProfileRef = None, config: StreamOptions = StreamOptions()):
+        if not animator.streams:
             raise ValueError("streaming needs a model on the Whisper front end (metadata frontend=whisper_mel)")
         self.animator, self.config = animator, config
         self.motion = animator.motion_for(profile_dir)      # the style is fixed for the whole stream
@@ -105,10 +110,7 @@ class AnimationStream:
                                            / SOURCE_HOP_S)) + 2
         self._whisper = None
         if config.encoder == "cached":
-            from .whisper_stream import StreamingWhisper
-            cache = int(round(config.cache_ms / 1000.0 / SOURCE_HOP_S))
-            self._whisper = StreamingWhisper(animator.whisper_stream(), n_ctx=int(animator.max_source_frames or 1500),
-                                             max_cache=cache, rebase_keep=cache // 2)
+            self._whisper = animator.streaming_encoder(int(round(config.cache_ms / 1000.0 / SOURCE_HOP_S)))
         self.received = 0                                   # samples received
         self._audio = np.zeros(0, np.float32)               # samples [_audio_off, received)
         self._audio_off = 0
@@ -119,11 +121,18 @@ class AnimationStream:
         self._mel_next = 0
         self._max_so_far = -np.inf
         self.next_frame = 0                                 # the first frame not yet final
-        h, dh, d = animator.heads, animator.head_dim, animator.d
-        self._k = np.zeros((1, h, 0, dh), np.float32)
-        self._v = self._k.copy()
-        self._prev = np.zeros((1, d), np.float32)
+        self._decoder = animator.new_decoder_state()        # carried across blocks as across offline chunks
         self.finished = False
+
+    @property
+    def template(self) -> np.ndarray:
+        """(V,3) the neutral face of the stream's style (vertices minus it are the motion)."""
+        return self.motion.template
+
+    @property
+    def num_weights(self) -> int:
+        """K, the basis coefficients in each frame's `weights`."""
+        return int(self.motion.basis.shape[0])
 
     # -- audio in ----------------------------------------------------------------------------------
     def push(self, samples: np.ndarray) -> list[FrameBlock]:
@@ -226,7 +235,7 @@ class AnimationStream:
             s0 = max(-(-self._mel_off // 2), s_end - self.window_source)
             m0 = 2 * s0
             mel = wm.normalise(self._mel[:, m0 - self._mel_off:m1 - self._mel_off], clip_max=peak)
-            whisper = an.whisper.run(None, {"mel": np.ascontiguousarray(mel[None])})[0]
+            whisper = an.whisper_features(mel)
         # the adapter's frames: the block plus convolution context, within what the window covers
         n_src = whisper.shape[1]
         c0 = max(0, f0 - ADAPTER_CONTEXT)
@@ -236,39 +245,18 @@ class AnimationStream:
         c1 = max(f1, min(c1, int(math.floor((s0 + n_src - 1 - self.offset) / self.ratio)) + 1))
         pos = (np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset))
         rel = np.clip(pos - np.float32(s0), 0.0, float(n_src - 1)).astype(np.float32)
-        outs = an.encoder.run(None, {"whisper": whisper, "positions": rel})
-        feats = outs[0][0][f0 - c0:f1 - c0]
-        vis, self._prev, k, v = an.decoder.run(None, {
-            "audio": np.ascontiguousarray(feats[None, :, :an.d], np.float32), "prev": self._prev,
-            "k_cache": self._k, "v_cache": self._v, "start": np.array(f0, np.int64)})
-        self._k, self._v = an._trim(k, v)
-        coef, verts = self.motion.session.run(None, {"visemes": np.ascontiguousarray(vis)})
-        coef, verts = coef[0], verts[0]
-        if an.close_heard_bilabials:
-            probs = outs[1][0][f0 - c0:f1 - c0] if len(outs) > 1 else None
-            generic = an.generic_style_for(self.motion, vis[0])
-            if probs is not None or generic is not None:
-                coef, verts = self._close_heard_bilabials(coef, verts, probs, generic)
+        feats, probs = an.audio_features(whisper, rel)
+        vis = an.decode_step(self._decoder, feats[f0 - c0:f1 - c0], f0)
+        coef, verts = an.run_motion(self.motion, vis)
+        # the offline closures (runtime/guide.py) within this block: a closure across a block edge is judged on
+        # each side's frames alone, so it can differ there
+        block = an.compose(self.motion, coef, verts, vis, probs[f0 - c0:f1 - c0] if probs is not None else None)
         self.next_frame = f1
         if self._whisper is not None:
             self._forget_before(self._whisper.mel_needed_from() // 2)
         else:
             self._forget_before(max(0, self._source_end(f1 + cfg.block_frames) - self.window_source))
-        return FrameBlock(f0, coef, verts, int(needed))
-
-    def _close_heard_bilabials(self, coef: np.ndarray, verts: np.ndarray, probs: np.ndarray | None, generic=None):
-        """The offline runtime's closure of heard bilabials and, for a profile, of the generic style's closures
-        (runtime/guide.py), within this block: a closure across a block edge is judged on each side's frames
-        alone, so it can differ there."""
-        from .animation import Animation
-        from .guide import close_heard_bilabials
-        an, m = self.animator, self.motion
-        topo = an.topology
-        block = Animation(vertices=verts, weights=coef, basis=m.basis, base=m.base, template=m.template,
-                          faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=an.fps, phone_probs=probs,
-                          phone_names=tuple(an.meta.get("phones", ())))
-        block = close_heard_bilabials(block, topo.lip_vertices, generic=generic)
-        return block.weights, block.vertices
+        return FrameBlock(f0, block.weights, block.vertices, int(needed))
 
     def _forget_before(self, s0: int) -> None:
         """Drop mel frames and audio no later window needs (windows only move right)."""
@@ -286,5 +274,5 @@ class AnimationStream:
 
     @property
     def state_bytes(self) -> int:
-        return int(self._audio.nbytes + self._mel.nbytes + self._peak.nbytes + self._k.nbytes + self._v.nbytes
+        return int(self._audio.nbytes + self._mel.nbytes + self._peak.nbytes + self._decoder.cache_bytes
                    + self._head.nbytes + (self._whisper.state_bytes if self._whisper is not None else 0))
