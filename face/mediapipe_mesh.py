@@ -66,3 +66,20 @@ def one_ring(faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     vs = set(int(v) for v in vertices)
     mask = np.isin(faces, list(vs)).any(axis=1)
     return np.unique(np.concatenate([faces[mask].ravel(), np.asarray(list(vs))])).astype(np.int32)
+
+# Eyelid contours (MediaPipe's FACEMESH_LEFT_EYE / RIGHT_EYE), outer corner to inner corner; "RIGHT" = the
+# subject's right eye (image left, -x). The contours share their corners.
+RIGHT_EYE_UPPER = [33, 246, 161, 160, 159, 158, 157, 173, 133]
+RIGHT_EYE_LOWER = [33, 7, 163, 144, 145, 153, 154, 155, 133]
+LEFT_EYE_UPPER = [263, 466, 388, 387, 386, 385, 384, 398, 362]
+LEFT_EYE_LOWER = [263, 249, 390, 373, 374, 380, 381, 382, 362]
+RIGHT_EYELID_PAIR = (159, 145)   # upper / lower lid midpoints: the eyelid gap
+LEFT_EYELID_PAIR = (386, 374)
+# Brows (FACEMESH_RIGHT_EYEBROW / LEFT_EYEBROW), outer end to inner end: the upper and lower edge.
+RIGHT_BROW_UPPER = [70, 63, 105, 66, 107]
+RIGHT_BROW_LOWER = [46, 53, 52, 65, 55]
+LEFT_BROW_UPPER = [300, 293, 334, 296, 336]
+LEFT_BROW_LOWER = [276, 283, 282, 295, 285]
+# The nose wings (alae), subject's right then left.
+RIGHT_NOSE_WING = [48, 115, 220, 64, 98]
+LEFT_NOSE_WING = [278, 344, 440, 294, 327]

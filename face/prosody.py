@@ -1,0 +1,330 @@
+"""Prosody of speech audio per animation frame: energy, voicing, F0, pauses, phrase boundaries, accents, stress.
+
+numpy only (the torch-free runtime imports it). Input: 16 kHz mono float audio; output at the animation's
+frame rate, frame t centred at (t + 0.5) / fps.
+
+- energy: RMS over 40 ms, dB re full scale;
+- F0: YIN (de Cheveigne & Kawahara 2002) on 30 ms windows, 60-500 Hz, NaN where unvoiced (docs/gestures.md
+  has the measurement against Praat that chose it over praat-parselmouth);
+- events, each decided from the frames up to a bounded delay after it (`Event.known_at`), so a stream with that
+  much lookahead finds the same events as the whole clip: pauses (>= 150 ms under the speech threshold), phrase
+  starts / ends (speech after / before a pause), F0 accents (local F0 peaks >= 1.5 semitones over the preceding
+  trough, in semitones re a running per-speaker mean), loudness peaks, syllable nuclei and the stressed ones,
+  and word-onset candidates (energy onsets after a dip).
+
+Every level the detectors use (noise floor, speech level, speaker's mean F0) is a causal running statistic,
+so the same code run on a growing buffer (ProsodyStream) gives the same values as on the whole clip.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.fft as sfft
+
+SAMPLE_RATE = 16000
+F0_MIN, F0_MAX = 60.0, 500.0
+YIN_WINDOW = 480                       # 30 ms
+YIN_THRESHOLD = 0.15
+ENERGY_WINDOW = 640                    # 40 ms
+PAUSE_MIN_S = 0.150
+EVENT_KINDS = ("pause", "phrase_start", "phrase_end", "accent", "loud", "nucleus", "stressed", "word_onset")
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str          # one of EVENT_KINDS
+    frame: int         # where it happens (a pause: its first low frame; an accent: the F0 peak)
+    known_at: int      # the last frame whose features decided it (frame + the detector's delay)
+    strength: float = 1.0
+    end: int = -1      # a pause's one-past-last frame when known, else -1
+
+
+@dataclass
+class Prosody:
+    fps: int
+    energy_db: np.ndarray          # (T,) float32
+    voiced: np.ndarray             # (T,) bool
+    f0: np.ndarray                 # (T,) float32 Hz, NaN where unvoiced
+    speech: np.ndarray             # (T,) bool: above the running speech threshold
+    f0_st: np.ndarray              # (T,) float32 semitones re the running speaker mean, NaN unvoiced
+    events: list[Event] = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.energy_db.shape[0])
+
+    def frames(self, kind: str) -> np.ndarray:
+        return np.array([e.frame for e in self.events if e.kind == kind], np.int64)
+
+    def pauses(self) -> list[tuple[int, int]]:
+        return [(e.frame, e.end if e.end >= 0 else self.num_frames) for e in self.events if e.kind == "pause"]
+
+
+# ----------------------------------------------------------------------------- frame features
+
+def _segments(audio: np.ndarray, centres: np.ndarray, before: int, length: int) -> np.ndarray:
+    idx = centres[:, None] - before + np.arange(length)[None, :]
+    padded = np.concatenate([np.zeros(length, np.float64), audio, np.zeros(length, np.float64)])
+    return padded[idx + length]
+
+
+def frame_centres(num_frames: int, fps: int, sr: int = SAMPLE_RATE) -> np.ndarray:
+    return np.floor((np.arange(num_frames) + 0.5) * sr / fps).astype(np.int64)
+
+
+def samples_needed(num_frames: int, fps: int, sr: int = SAMPLE_RATE) -> int:
+    """Audio samples the first `num_frames` frames' features read (their windows end there)."""
+    if num_frames <= 0:
+        return 0
+    c = int(frame_centres(num_frames, fps, sr)[-1])
+    tau_max = int(sr / F0_MIN)
+    return c + max(ENERGY_WINDOW // 2, YIN_WINDOW + tau_max - YIN_WINDOW // 2)
+
+
+def energy_db(audio: np.ndarray, fps: int, num_frames: int, sr: int = SAMPLE_RATE) -> np.ndarray:
+    return _energy_at(np.asarray(audio, np.float64), frame_centres(num_frames, fps, sr))
+
+
+def yin_f0(audio: np.ndarray, fps: int, num_frames: int, sr: int = SAMPLE_RATE) -> tuple[np.ndarray, np.ndarray]:
+    """(f0 Hz, aperiodicity = the CMNDF minimum) per frame; voiced where aperiodicity < 0.3."""
+    return _yin_at(np.asarray(audio, np.float64), frame_centres(num_frames, fps, sr), sr)
+
+
+# ----------------------------------------------------------------------------- causal levels and events
+
+@dataclass
+class _Levels:
+    """Causal running statistics (their state is carried between stream chunks)."""
+    floor: float = -60.0
+    peak: float = -25.0
+    f0_mean: float = float("nan")
+    f0_count: int = 0
+
+
+class ProsodyStream:
+    """Prosody of a growing audio buffer. `push(samples)` appends audio; `prosody()` returns the features of
+    every frame whose window has been heard and the events decided so far. Run over a whole clip at once
+    (`analyse`) it gives the same frames and events as pushed in chunks."""
+
+    def __init__(self, fps: int = 30, sr: int = SAMPLE_RATE):
+        if sr != SAMPLE_RATE:
+            raise ValueError(f"prosody needs {SAMPLE_RATE} Hz audio, got {sr}")
+        self.fps, self.sr = int(fps), int(sr)
+        self.audio = np.zeros(0, np.float64)
+        self.final = False
+        self._lv = _Levels()
+        self._e = np.zeros(0, np.float32)
+        self._f0 = np.zeros(0, np.float32)
+        self._ap = np.zeros(0, np.float32)
+        self._speech = np.zeros(0, bool)
+        self._st = np.zeros(0, np.float32)
+        self._ref = np.zeros(0, np.float32)     # the running speech level per frame
+        self.events: list[Event] = []
+        self._scanned = 0                        # frames the event detectors have finished with
+        self._pause_start = -1
+        self._phrase_open = False
+
+    def push(self, samples: np.ndarray) -> None:
+        self.audio = np.concatenate([self.audio, np.asarray(samples, np.float64).reshape(-1)])
+        self._update()
+
+    def finish(self, total_frames: int | None = None) -> None:
+        """The audio has ended: frames up to its end (or `total_frames`) get features from the zero padding."""
+        self.final = True
+        self._update(total_frames)
+
+    def _ready_frames(self, total: int | None) -> int:
+        if self.final:
+            return int(total) if total is not None else int(round(len(self.audio) * self.fps / self.sr))
+        n = int(len(self.audio) * self.fps / self.sr) + 1
+        while n > 0 and samples_needed(n, self.fps, self.sr) > len(self.audio):
+            n -= 1
+        return n
+
+    def _update(self, total: int | None = None) -> None:
+        n = self._ready_frames(total)
+        have = len(self._e)
+        if n <= have:
+            if self.final:
+                self._detect(len(self._e))
+            return
+        cen = frame_centres(n, self.fps, self.sr)[have:]
+        a = self.audio
+        e = _energy_at(a, cen)
+        f0, ap = _yin_at(a, cen, self.sr)
+        self._e = np.concatenate([self._e, e])
+        self._f0 = np.concatenate([self._f0, f0])
+        self._ap = np.concatenate([self._ap, ap])
+        self._levels(have, n)
+        self._detect(n)
+
+    def _levels(self, a: int, b: int) -> None:
+        lv = self._lv
+        speech, st, ref = np.zeros(b - a, bool), np.full(b - a, np.nan, np.float32), np.zeros(b - a, np.float32)
+        for i, t in enumerate(range(a, b)):
+            e = float(self._e[t])
+            # floor: follows drops at once, rises 0.05 dB a frame; peak: follows rises at once, decays 0.02 dB a frame
+            lv.floor = min(e, lv.floor + 0.05)
+            lv.peak = max(e, lv.peak - 0.02)
+            thr = max(lv.peak - 30.0, lv.floor + 0.35 * (lv.peak - lv.floor), -62.0)
+            speech[i] = e > thr
+            ref[i] = lv.peak
+            f = float(self._f0[t])
+            if speech[i] and self._ap[t] < 0.3 and np.isfinite(f):
+                s = 12.0 * np.log2(f / 100.0)
+                if lv.f0_count < 20:
+                    lv.f0_mean = s if lv.f0_count == 0 else lv.f0_mean + (s - lv.f0_mean) / (lv.f0_count + 1)
+                else:
+                    lv.f0_mean += (s - lv.f0_mean) / 300.0     # ~10 s memory
+                lv.f0_count += 1
+                st[i] = s - lv.f0_mean
+        self._speech = np.concatenate([self._speech, speech])
+        self._st = np.concatenate([self._st, st])
+        self._ref = np.concatenate([self._ref, ref])
+
+    # Detector delays (frames after the event's frame whose features decide it); all <= MAX_DELAY.
+    PEAK_HALF = 3
+    MAX_DELAY = 5
+
+    def _detect(self, n: int) -> None:
+        """Scan frames [scanned, n - MAX_DELAY) (to n at the end of the audio), appending events in frame order."""
+        pause_len = int(round(PAUSE_MIN_S * self.fps))
+        stop = n if self.final else n - self.MAX_DELAY
+        sp, e, st = self._speech, self._e, self._st
+        for t in range(self._scanned, max(stop, self._scanned)):
+            ahead = min(t + self.MAX_DELAY, n - 1)
+            # pauses: a run of >= pause_len non-speech frames, known once pause_len frames are seen
+            if not sp[t]:
+                if self._pause_start < 0:
+                    self._pause_start = t
+                run_end = t + 1
+                if run_end - self._pause_start == pause_len:
+                    self.events.append(Event("pause", self._pause_start, t, 1.0))
+                    if self._phrase_open and self._pause_start > 0:
+                        self.events.append(Event("phrase_end", self._pause_start - 1, t, 1.0))
+                    self._phrase_open = False
+            else:
+                if self._pause_start >= 0:
+                    length = t - self._pause_start
+                    if length >= pause_len:
+                        self._close_pause(t)
+                    self._pause_start = -1
+                if not self._phrase_open:
+                    self.events.append(Event("phrase_start", t, t, 1.0))
+                    self._phrase_open = True
+            if not sp[t]:
+                continue
+            lo, hi = max(0, t - self.PEAK_HALF), min(n, t + self.PEAK_HALF + 1)
+            if hi - 1 > ahead:
+                hi = ahead + 1
+            # F0 accent: a local peak of semitones re the speaker mean, >= 1.5 st over the trough before it
+            s = st[lo:hi]
+            if np.isfinite(st[t]) and np.nanmax(s) == st[t] and np.sum(np.isfinite(s)) >= 3:
+                back = st[max(0, t - 10):t + 1]
+                rise = float(st[t] - np.nanmin(back)) if np.isfinite(back).any() else 0.0
+                if rise >= 1.5 and st[t] > -1.0:
+                    self.events.append(Event("accent", t, hi - 1, min(1.0, rise / 4.0)))
+            # syllable nucleus: a local energy peak >= 4 dB over the dip before it; loud / stressed if near the
+            # speech level or with an accent close by
+            w = e[lo:hi]
+            if e[t] == w.max() and (t == lo or e[t] > e[t - 1]):
+                dip = float(e[t] - e[max(0, t - 8):t + 1].min())
+                if dip >= 4.0:
+                    level = float(e[t] - self._ref[t])
+                    self.events.append(Event("nucleus", t, hi - 1, min(1.0, dip / 15.0)))
+                    accent_near = np.isfinite(st[lo:hi]).any() and np.nanmax(st[lo:hi]) > 1.0
+                    if level > -6.0 or accent_near:
+                        self.events.append(Event("stressed", t, hi - 1, min(1.0, (level + 12.0) / 12.0)))
+                    if level > -3.0:
+                        self.events.append(Event("loud", t, hi - 1, 1.0))
+            # word-onset candidate: speech rising >= 8 dB over the 3 frames before it (after a dip or a pause)
+            if t >= 4 and e[t] - e[t - 3] >= 8.0 and not e[t - 1] - e[t - 4] >= 8.0:
+                self.events.append(Event("word_onset", t, t, 1.0))
+        if stop > self._scanned:
+            self._scanned = stop
+        if self.final and self._pause_start >= 0 and n - self._pause_start >= pause_len:
+            self._close_pause(n)
+            self._pause_start = -1
+
+    def _close_pause(self, end: int) -> None:
+        for i in range(len(self.events) - 1, -1, -1):
+            ev = self.events[i]
+            if ev.kind == "pause" and ev.frame == self._pause_start:
+                self.events[i] = Event("pause", ev.frame, ev.known_at, ev.strength, end)
+                return
+
+    def prosody(self) -> Prosody:
+        f0 = np.where(self._ap < 0.3, self._f0, np.nan).astype(np.float32)
+        voiced = np.isfinite(f0) & self._speech
+        f0 = np.where(voiced, f0, np.nan).astype(np.float32)
+        return Prosody(fps=self.fps, energy_db=self._e.copy(), voiced=voiced, f0=f0, speech=self._speech.copy(),
+                       f0_st=self._st.copy(), events=list(self.events))
+
+
+def _energy_at(audio: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    h = ENERGY_WINDOW // 2
+    lo = np.clip(centres - h, 0, len(audio))
+    hi = np.clip(centres + h, 0, len(audio))
+    ms = np.array([float(np.dot(audio[a:b], audio[a:b])) for a, b in zip(lo, hi)]) / ENERGY_WINDOW
+    return (10.0 * np.log10(ms + 1e-10)).astype(np.float32)
+
+
+def _yin_at(audio: np.ndarray, centres: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
+    """YIN per frame centre, in blocks of 256 frames so a stream's chunks and a whole clip compute alike."""
+    outs_f, outs_a = [], []
+    for k in range(0, len(centres), 256):
+        f, a = _yin_block(audio, centres[k:k + 256], sr)
+        outs_f.append(f)
+        outs_a.append(a)
+    if not outs_f:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    return np.concatenate(outs_f), np.concatenate(outs_a)
+
+
+def _yin_block(audio, centres, sr):
+    W = YIN_WINDOW
+    tau_min, tau_max = int(sr / F0_MAX), int(sr / F0_MIN)
+    N = W + tau_max
+    x = _segments(audio, centres, W // 2, N)
+    return _yin_frames(x, sr, W, tau_min, tau_max)
+
+
+def _yin_frames(x, sr, W, tau_min, tau_max):
+    n_fft = sfft.next_fast_len(x.shape[1] + W, real=True)
+    X = sfft.rfft(x, n_fft, axis=1)
+    Y = sfft.rfft(x[:, :W], n_fft, axis=1)
+    r = sfft.irfft(X * np.conj(Y), n_fft, axis=1)[:, :tau_max + 1]
+    c = np.concatenate([np.zeros((len(x), 1)), np.cumsum(x * x, axis=1)], axis=1)
+    taus = np.arange(tau_max + 1)
+    d = np.maximum(c[:, W][:, None] + (c[:, taus + W] - c[:, taus]) - 2.0 * r, 0.0)
+    d[:, 0] = 0.0
+    cum = np.cumsum(d[:, 1:], axis=1) / taus[1:][None, :]
+    cmndf = np.ones_like(d)
+    cmndf[:, 1:] = d[:, 1:] / np.maximum(cum, 1e-12)
+    band = cmndf[:, tau_min:tau_max]
+    below = band < YIN_THRESHOLD
+    first = np.where(below.any(axis=1), np.argmax(below, axis=1), np.argmin(band, axis=1))
+    # from the first sub-threshold lag, on to that dip's minimum (the first lag where the curve turns up)
+    rows = np.arange(len(x))
+    cols = np.arange(band.shape[1] - 1)
+    rising = (band[:, 1:] >= band[:, :-1]) & (cols[None, :] >= first[:, None])
+    k = np.where(below.any(axis=1) & rising.any(axis=1), np.argmax(rising, axis=1), first)
+    aper = band[rows, k]
+    t = k + tau_min
+    tc = np.clip(t, 1, tau_max - 1)
+    a, b, cc = cmndf[rows, tc - 1], cmndf[rows, tc], cmndf[rows, tc + 1]
+    den = a - 2 * b + cc
+    shift = np.where(np.abs(den) > 1e-12, 0.5 * (a - cc) / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0)
+    tt = t + np.clip(shift, -1, 1)
+    silent = c[:, W] < 1e-9
+    aper = np.where(silent, 1.0, aper)
+    return (sr / tt).astype(np.float32), aper.astype(np.float32)
+
+
+def analyse(audio: np.ndarray, fps: int = 30, num_frames: int | None = None, sr: int = SAMPLE_RATE) -> Prosody:
+    """The prosody of a whole clip: `num_frames` frames (default: the audio's length at `fps`)."""
+    s = ProsodyStream(fps, sr)
+    s.audio = np.asarray(audio, np.float64).reshape(-1)
+    s.finish(num_frames)
+    return s.prosody()
