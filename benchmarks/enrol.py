@@ -199,11 +199,11 @@ def _video_of(spk: Speaker, clip: Utt, hold_seconds: float = 0.0) -> bytes:
 def tracking_floor(spk: Speaker, video: bytes, joined: Utt, model_dir: Optional[Path],
                    neutral_seconds: float = 0.0) -> dict:
     """The tracked motion itself against the true motion (L2 lip, lip-sync; each on its own neutral): the worker's
-    tracking (service.worker.track_video_clip) run again here, since the service does not return the tracked mesh.
+    tracking (enrolment.video.track_video_clip) run again here, since the service does not return the tracked mesh.
     A profile learned from the video reproduces what the tracker saw, so its error lands near this one."""
     from imitator.face import mediapipe_mesh as mm
     from imitator.face.metrics import l2_lip_mm, lipsync_mm
-    from imitator.service.worker import track_video_clip
+    from imitator.enrolment.video import track_video_clip
     lip = mm.lip_contour_vertices()
     with tempfile.TemporaryDirectory(prefix="imitator-bench-track-") as tmp:
         path = Path(tmp) / "clip.mp4"

@@ -103,7 +103,7 @@ ROWS = ("accepted tracks counted fully (no robust weights)", "robust weights (de
 def run(speakers: int = 8, seed: int = 7717, out_dir: Path = ROOT / "benchmarks" / "results", log=print) -> dict:
     from benchmarks.enrol import _join, _video_of, make_speakers
     from imitator.face.topology import default_topology
-    from imitator.service.worker import held_neutral_motion
+    from imitator.enrolment.video import held_neutral_motion
     from imitator.tracking.lift import LiftConfig, lift, load_basis
     from imitator.tracking.video import track_video
 

@@ -19,7 +19,7 @@ per test speaker (``speakers``: how many of the corpus's test speakers, default 
   ground-truth template (motion style only). A diagnostic profile, ``true_motion_on_video_template``,
   adapts from the *true* motion placed on the video's neutral-face estimate: how far the template
   estimate alone keeps any motion tracker from the target.
-* upload_to_ready_s for the first speaker's clip: the enrolment worker's own steps (service.worker:
+* upload_to_ready_s for the first speaker's clip: the enrolment worker's own steps (imitator.enrolment:
   tracking, adapt + export of the profile, runtime smoke test when an exported model exists).
 
 Without a trained run those fields say so; no numbers are made up.
@@ -158,29 +158,29 @@ def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
     res = json.loads(line[-1][7:])
     log(f"upload -> ready: {wall:.1f} s (process wall), {res['stages']}")
     return {"available": True, "seconds": wall, "target_s": 30.0, "meets_target": wall <= 30.0, **res,
-            "note": "the enrolment worker's steps (service.worker.track_video_clip, adapt_and_export, smoke_test_profile) in a "
+            "note": "the enrolment worker's steps (enrolment.video.track_video_clip, enrolment.pipeline.adapt_and_export, smoke_test_profile) in a "
                     "fresh Python process, wall clock including its imports; no HTTP upload / DB (milliseconds)"}
 
 
 def _worker_steps(run: Path, src: Path, adapt_config: dict | None) -> dict:
-    from imitator.service import worker
+    from imitator.enrolment import pipeline, video
     model_dir = _model_dir(run)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stages = {}
         t0 = time.perf_counter()
         topo_dir = model_dir if model_dir is not None else run
-        verts, audio, tpl = worker.track_video_clip(src, topo_dir, lambda s, f: None)
+        verts, audio, tpl = video.track_video_clip(src, topo_dir, lambda s, f: None)
         stages["tracking_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         out = tmp / "profile"
         out.mkdir()
-        worker.adapt_and_export(run, model_dir or run, [worker.EnrolmentClip(verts, audio, tpl)], out, lambda s, f: None,
-                                adapt_config=adapt_config)
+        pipeline.adapt_and_export(run, model_dir or run, [pipeline.EnrolmentClip(verts, audio, tpl)], out, lambda s, f: None,
+                                  adapt_config=adapt_config)
         stages["adapt_export_s"] = time.perf_counter() - t1
         if model_dir is not None:
             t2 = time.perf_counter()
-            worker.smoke_test_profile(model_dir, out, audio)
+            pipeline.smoke_test_profile(model_dir, out, audio)
             stages["smoke_test_s"] = time.perf_counter() - t2
         stages["steps_total_s"] = time.perf_counter() - t0
     return {"stages": stages, "smoke_test": model_dir is not None}

@@ -6,7 +6,7 @@ A speaking video never shows the neutral face, so how much of the face's constan
 be estimated. For bench-enrol's fresh synthetic speakers (the same seed gives the same speakers), the joined
 reference clip is rendered as a talking video (benchmarks.enrol._video_of) and tracked once by the
 worker's tracker with the most closed frames as the neutral. Each rule then places the neutral face, the
-worker's adaptation and export make a profile (service.worker.adapt_and_export), and the held-out sentences
+worker's adaptation and export make a profile (enrolment.pipeline.adapt_and_export), and the held-out sentences
 are animated by the runtime and scored as bench-enrol scores them. In process, no HTTP; synthetic data only.
 
 Rules: the most closed frames (the tracker before 2026-12-17), the expression prior's level
@@ -52,7 +52,7 @@ def run(speakers: int = 8, seed: int = 7717, refs: int = 4, held_out: int = 6,
 
     from benchmarks.enrol import _join, _video_of, make_speakers, score_in_process
     from imitator.runtime.animator import Animator
-    from imitator.service.worker import EnrolmentClip, adapt_and_export
+    from imitator.enrolment.pipeline import EnrolmentClip, adapt_and_export
     from imitator.tracking.lift import LiftConfig, load_basis
     from imitator.tracking.video import track_video
 

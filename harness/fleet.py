@@ -163,7 +163,7 @@ class Fleet:
                         IMITATOR_DATABASE_URL=database_url, IMITATOR_QUEUE_URL=queue_url,
                         IMITATOR_QUEUE_NAME=queue_name, IMITATOR_LEASE_S=str(lease_s),
                         IMITATOR_OWNER_SECRET=OWNER_SECRET, IMITATOR_API_KEYS=KEY, IMITATOR_MODEL_DIR=str(EXPORT),
-                        IMITATOR_RUN_DIR=str(run_dir), IMITATOR_ENROLMENT_PIPELINE=pipeline,
+                        IMITATOR_RUN_DIR=str(run_dir), IMITATOR_TEST_ENROLMENT_PIPELINE=pipeline,
                         IMITATOR_FLEET_WORK_S=str(work_s), IMITATOR_THREADS=str(threads),
                         IMITATOR_LOG_LEVEL="warning", IMITATOR_JOB_TIMEOUT_S="300")
         self.env.update(extra_env or {})

@@ -485,7 +485,7 @@ def ship(run: Path = typer.Argument(..., help="Trained run directory."),
          corpus: Path = typer.Option(..., "--corpus", help="The corpus it was trained on (its val speakers pick the generic style)."),
          out: Path = typer.Option(default_run_dir(), "--out", help="Where the shipped model goes.")):
     """Package a run as the shipped default model: slim checkpoint, generic style chosen on val, ONNX export."""
-    from imitator.model.ship import ship as run_ship
+    from imitator.shipping.ship import ship as run_ship
     run_ship(run, corpus, out, log=typer.echo)
 
 
@@ -494,7 +494,7 @@ def expression_basis(corpus: Path = typer.Option(..., "--corpus", help="Corpus w
                      model: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory to add expression_basis.npz to."),
                      components: int = typer.Option(40, min=1, help="Principal components kept.")):
     """Add the expression basis that video enrolment's 2-D -> 3-D lift uses to an exported model (`ship` does this)."""
-    from imitator.model.ship import add_expression_basis
+    from imitator.shipping.ship import add_expression_basis
     if not (model / "metadata.json").exists():
         raise typer.BadParameter(f"{model} is not an exported model directory (no metadata.json)")
     add_expression_basis(model, corpus, components, log=typer.echo)

@@ -36,8 +36,10 @@ def start_worker(settings, which: list[str], log_path: Path, stdin) -> subproces
     s = settings
     # --parent-pid: the worker stops itself when this process dies, even by SIGKILL (worker.stop_with_parent)
     cmd = [sys.executable, "-m", "imitator.service.worker", *which, "--data-dir", str(s.data_dir),
-           "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir), "--pipeline", s.enrolment_pipeline,
+           "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir),
            "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
+    if s.test_enrolment_pipeline:   # the tests' stand-in for the real pipeline (Settings.test_enrolment_pipeline)
+        cmd += ["--test-pipeline", s.test_enrolment_pipeline]
     # the worker opens this dispatcher's database: its URL in the environment (not argv: it may hold a password)
     env = {k: v for k, v in os.environ.items() if k != "IMITATOR_DATABASE_URL"}
     if s.database_url:

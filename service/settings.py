@@ -79,8 +79,9 @@ class Settings(BaseSettings):
     log_level: str = "info"
     # npm's node_modules with three.js for the web page (`make setup` / `npm ci` installs it in the checkout).
     node_modules_dir: Path = Path("node_modules")
-    # Advanced: "module:function" run by the enrolment worker (adapt + export). Tests swap in a fast one.
-    enrolment_pipeline: str = "imitator.service.worker:adapt_and_export"
+    # Test hook, never set in production: "module:function" the enrolment worker runs instead of
+    # imitator.enrolment.pipeline.adapt_and_export (same arguments), so tests can make a job fast, fail or crash.
+    test_enrolment_pipeline: Optional[str] = Field(None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
     # Advanced: model.config.AdaptConfig overrides as JSON, e.g. '{"stage1_steps": 100, "threads": 1}'.
     adapt_config: dict = Field(default_factory=dict)
 

@@ -1,10 +1,12 @@
 """Video enrolment in the API process: a cheap probe (container, streams, duration) and the job's input.
-Tracking itself (mediapipe) runs in the enrolment worker (service.worker -> tracking.video.track_video);
+Tracking itself (mediapipe) runs in the enrolment worker (service.worker -> enrolment.video.track_video_clip);
 nothing here imports mediapipe or torch."""
 from __future__ import annotations
 
 import json
 from typing import Optional
+
+from imitator.enrolment.video import MIN_SPEECH_AFTER_HOLD_S   # the worker checks it too
 
 from .jobs import queue_enrolment
 from .problems import ProblemError
@@ -43,7 +45,6 @@ def encode_job_problem(slug: str, title: str, detail: str) -> str:
 
 
 MAX_NEUTRAL_SECONDS = 3.0
-MIN_SPEECH_AFTER_HOLD_S = 2.0   # what a video must have left after its neutral hold (the worker checks it too)
 
 
 def check_neutral_seconds(neutral_seconds: float) -> float:

@@ -1,4 +1,4 @@
-"""Enrolment worker: ``python -m service.worker --job ID --data-dir D --run-dir R --model-dir M``
+"""Enrolment worker: ``python -m imitator.service.worker --job ID --data-dir D --run-dir R --model-dir M``
 (or ``--standby``: started ahead by the dispatcher, it does its imports, then reads the job id from stdin).
 
 Runs in its own process (started by service.jobs.JobDispatcher), so it is the only place torch is
@@ -25,25 +25,20 @@ import threading
 import time
 import traceback
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 
-from .sql_store import open_store
-from .blobs import BlobConfig, BlobStore, open_blob_store
+from imitator.enrolment.pipeline import (EnrolmentClip, UserFacingError, adapt_and_export, adapt_config_for,
+                                         smoke_test_profile)
+from imitator.enrolment.video import VideoProblem, track_video_clip
 
-if TYPE_CHECKING:   # the tracking imports OpenCV: loaded where a video job needs it
-    from imitator.tracking.lift import LiftConfig
+from .blobs import BlobStore, open_blob_store
+from .settings import Settings
+from .sql_store import open_store
 
 log = logging.getLogger("imitator.worker")
-
-Progress = Callable[[str, float], None]
-
-
-class UserFacingError(Exception):
-    """A failure whose message is safe and useful to show in GET /v1/jobs/{id}."""
 
 
 class JobCancelled(Exception):
@@ -131,77 +126,6 @@ def _watch_parent(parent_pid: int) -> None:
     os._exit(1)
 
 
-# adapt_profile reports each of its stages from 0 to 1; map them onto the job's overall 0.05..0.80.
-ADAPT_STAGE_SPANS = {"visemes": (0.05, 0.10), "stage1": (0.10, 0.45), "stage2": (0.45, 0.80)}
-
-
-# A tracked video is a noisier reference than a captured mesh: its motion under-reads the lips' horizontal motion
-# and their depth (docs/enrolment.md, "Full-resolution lip flow"), and a profile learns what it is shown. So a video
-# enrolment moves the motion basis less from the generic one (the style code adapts as for meshes). Measured in
-# process on bench-enrol's 8 hold videos: video profiles 0.874 / 0.863 / 0.857 / 0.854 / 0.858 mm at a basis
-# learning rate of 2e-4 (the mesh default) / 1e-4 / 5e-5 / 2.5e-5 / 1e-5 (seed 7717); seed 4242: 1.034 / 1.028 /
-# 1.033 at 2e-4 / 5e-5 / 2.5e-5. For mesh references it is no better (joined clips: 0.681 -> 0.675 mm on seed 7717,
-# 0.810 -> 0.815 on 4242 at 2.5e-5), so they keep AdaptConfig's default.
-VIDEO_ADAPT_CONFIG = {"lr_basis": 5e-5}
-
-
-def adapt_config_for(video: bool, configured: dict | None) -> dict:
-    """The adaptation settings of a job: the service's (IMITATOR_ADAPT_CONFIG), over VIDEO_ADAPT_CONFIG for a video
-    enrolment (a setting the service names wins)."""
-    return {**(VIDEO_ADAPT_CONFIG if video else {}), **(configured or {})}
-
-
-def adapt_progress(stage: str, frac: float) -> float:
-    lo, hi = ADAPT_STAGE_SPANS.get(stage, (0.05, 0.80))
-    return lo + (hi - lo) * min(1.0, max(0.0, float(frac)))
-
-
-@dataclass
-class EnrolmentClip:
-    """One validated reference clip of a job (numpy only): the worker's pipelines take a list of them."""
-    vertices: np.ndarray            # (T,V,3) m, 30 fps
-    audio: np.ndarray               # 16 kHz float32
-    template: np.ndarray | None = None
-
-
-def adapt_and_export(run_dir: Path, model_dir: Path, clips: list[EnrolmentClip], out_dir: Path,
-                     progress: Progress, adapt_config: dict | None = None) -> None:
-    """The real pipeline: torch adaptation, then ONNX export of the profile into out_dir."""
-    from imitator.model.adapt import ReferenceClip, adapt_profile  # torch
-    from imitator.model.config import AdaptConfig
-
-    refs = [ReferenceClip(vertices=c.vertices, audio=c.audio, template=c.template) for c in clips]
-    # adapt_profile writes the Profile (runtime/profile.py) into out_dir ...
-    cfg = AdaptConfig.from_dict(adapt_config) if adapt_config else None
-    adapt_profile(Path(run_dir), refs, out_dir, config=cfg,
-                  progress=lambda stage, frac: progress(f"adapting: {stage}", adapt_progress(stage, frac)))
-    progress("exporting", 0.82)
-    # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
-    from imitator.export.profile import export_profile  # torch
-    export_profile(Path(run_dir), out_dir)
-
-
-def _import_adaptation() -> None:
-    """What adapt_and_export and a video job import, done by a standby worker before its job arrives (torch alone
-    is ~1 s on a fast 2-core VM, 3 s on a slow one)."""
-    import imitator.export.profile  # noqa: F401  torch
-    import imitator.model.adapt  # noqa: F401
-    import imitator.tracking.lift  # noqa: F401
-    import imitator.tracking.video  # noqa: F401
-    try:   # video jobs only (tracking.video imports these where it uses them); a broken install fails those jobs
-        import av  # noqa: F401
-        import cv2  # noqa: F401
-        import mediapipe.python.solutions.face_mesh  # noqa: F401
-        import scipy.ndimage  # noqa: F401
-        import scipy.spatial.transform  # noqa: F401
-    except Exception:
-        log.warning("standby: the video tracking libraries could not be imported; video enrolments will fail",
-                    exc_info=True)
-
-
-adapt_and_export.warm_up = _import_adaptation
-
-
 def load_npz_clips(path: Path) -> list[EnrolmentClip]:
     """The API's validated job input: n_clips + vertices_i/audio_i[/template_i] (older jobs: one clip,
     vertices/audio[/template])."""
@@ -224,141 +148,25 @@ def enrolment_result(profile_dir: Path) -> dict | None:
     return {k: info[k] for k in keys if k in info} or None
 
 
-class VideoProblem(Exception):
-    """The uploaded video is unusable (no face, several faces, face lost, no audio, too short ...)."""
-
-    def __init__(self, code: str, title: str, message: str):
-        super().__init__(message)
-        self.code, self.title = code, title
-
-
-def track_video_clip(path: Path, model_dir: Path, progress: Progress, generic_animator: Callable | None = None,
-                     neutral_seconds: float = 0.0, lift_config: LiftConfig | None = None):
-    """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
-    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
-    Animator of model_dir, for the generic style's level; called only when the model has an expression basis
-    (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed).
-    ``neutral_seconds``: the clip starts with that long a hold of the person's relaxed, silent face
-    (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated.
-    ``lift_config``: the tracking's settings (None: its defaults)."""
-    from imitator.face.topology import Topology
-    from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
-    from imitator.tracking.video import VideoError, track_video
-
-    lift_config = lift_config or LiftConfig()
-    template = Topology.load(model_dir / "topology.npz").template
-    basis = load_basis(model_dir)   # absent (older models): mediapipe's own 3-D landmarks are used
-    progress("decoding", 0.02)
-
-    def on_progress(stage: str, frac: float) -> None:
-        progress(stage, 0.02 + 0.22 * float(frac) if stage == "tracking" else 0.02)
-
-    try:
-        clip = track_video(path, template=template, progress=on_progress, basis=basis, lift_config=lift_config)
-    except VideoError as e:
-        raise VideoProblem(e.code, e.title, str(e))
-    log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
-    if neutral_seconds > 0:
-        vertices, audio, neutral = held_neutral_motion(clip.vertices, clip.audio, neutral_seconds, basis, lift_config)
-        progress("tracking", 0.25)
-        return vertices, audio, neutral
-    neutral = clip.template
-    share = lift_config.generic_level_share
-    if basis is not None and share > 0:
-        # The video never shows the neutral face: part of where it lies is taken from what the generic style
-        # does on this clip's speech (tracking.lift.LiftConfig.generic_level_share).
-        generic = _runtime(model_dir, generic_animator).animate(clip.audio)
-        neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
-    progress("tracking", 0.25)
-    return clip.vertices, clip.audio, neutral
-
-
-def held_neutral_motion(vertices: np.ndarray, audio: np.ndarray, neutral_seconds: float, basis,
-                        lift_config: LiftConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A tracked clip that starts with a neutral hold -> (speech part's vertices, its audio, neutral face): the hold's
-    mean is the neutral (neutral_from_hold), and with an expression basis the motion's depth is predicted again from
-    its x/y against that seen neutral (tracking.lift.depth_from_image_motion), which predicts it better than the
-    lift did."""
-    from imitator.tracking.lift import depth_from_image_motion
-    vertices, audio, neutral = neutral_from_hold(vertices, audio, neutral_seconds)
-    if basis is not None and lift_config.depth_from_xy_sigma_mm > 0:
-        vertices = depth_from_image_motion(vertices, neutral, basis, lift_config.components,
-                                           lift_config.depth_from_xy_sigma_mm)
-    return vertices, audio, neutral
-
-
-HOLD_EDGE_SHARE = 1 / 6        # of the hold, left out at each end: the recording's start, the move to speech
-HOLD_SPEECH_RATIO = 0.25       # hold loudness over the speech's (90th percentiles of 20 ms RMS): speech heard
-
-
-def neutral_from_hold(vertices: np.ndarray, audio: np.ndarray, seconds: float, fps: int = 30,
-                      sr: int = 16000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A clip that starts with ``seconds`` of the person's relaxed, silent face -> (speech part's vertices, its
-    audio, neutral face). A speaking video never shows the neutral face, and where it lies was estimated
-    (tracking.lift's neutral level) with errors of about 1 mm on the lips; a calibration hold shows it, as
-    face-capture apps calibrate a neutral pose. Measured in docs/enrolment.md ("A neutral hold"). A hold that
-    cannot be used raises VideoProblem (the job's problem)."""
-    from .video_enrolment import MIN_SPEECH_AFTER_HOLD_S
-    hold = int(round(seconds * fps))
-    edge = max(2, int(round(hold * HOLD_EDGE_SHARE)))
-    if hold - 2 * edge < 5:
-        raise VideoProblem("neutral-hold-too-short", "Neutral hold too short",
-                           f"a neutral hold of {seconds:g} s is too short to measure the face; hold it for "
-                           "at least 0.5 s")
-    if len(vertices) - hold < MIN_SPEECH_AFTER_HOLD_S * fps:
-        raise VideoProblem("clip-too-short", "Clip too short",
-                           f"after the {seconds:g} s neutral hold the video has "
-                           f"{max(0, len(vertices) - hold) / fps:.1f} s of speech; record more speech")
-    split = int(round(hold * sr / fps))
-    frame = sr // 50
-    rms = lambda x: np.sqrt(np.mean(x[: len(x) // frame * frame].reshape(-1, frame).astype(np.float64) ** 2, axis=1))  # noqa: E731
-    held, spoken = rms(audio[:split]), rms(audio[split:])
-    loud = float(np.percentile(spoken, 90)) if len(spoken) else 0.0
-    if loud > 0 and len(held) and float(np.percentile(held, 90)) > HOLD_SPEECH_RATIO * loud:
-        at = float(np.argmax(held > HOLD_SPEECH_RATIO * loud)) * frame / sr
-        raise VideoProblem("speech-in-neutral-hold", "Speech during the neutral hold",
-                           f"speech was heard at {at:.2f} s, inside the {seconds:g} s neutral hold at the "
-                           "start: hold a relaxed, closed mouth in silence that long before speaking, or "
-                           "send a shorter neutral_seconds (0: no hold)")
-    neutral = np.asarray(vertices[edge: hold - edge], np.float64).mean(0).astype(np.float32)
-    return vertices[hold:], audio[split:], neutral
-
-
-def _load_pipeline(spec: str) -> Callable:
-    mod, _, fn = spec.partition(":")
+def resolve_pipeline(test_pipeline: str | None) -> Callable:
+    """The enrolment pipeline a job runs: imitator.enrolment's adapt_and_export, or the test hook's stand-in
+    ("module:function", Settings.test_enrolment_pipeline; never set in production)."""
+    if not test_pipeline:
+        return adapt_and_export
+    mod, _, fn = test_pipeline.partition(":")
     return getattr(importlib.import_module(mod), fn)
 
 
-def _runtime(model_dir: Path, provider: Callable | None):
-    """The job's runtime Animator of model_dir from ``provider`` (run_job's cached loader), or a new one."""
-    if provider is not None:
-        return provider()
-    from imitator.runtime.animator import Animator
-    return Animator(model_dir, threads=1)
-
-
-def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray, runtime: Callable | None = None) -> None:
-    """Load the new profile with the runtime and animate a second of the clip's audio. ``runtime``: returns the
-    job's runtime Animator of model_dir (None: one is loaded here)."""
-    from imitator.runtime.profile import BASIS_FILE, MOTION_FILE
-    for name in (MOTION_FILE, BASIS_FILE):
-        if not (profile_dir / name).exists():
-            raise UserFacingError(f"adaptation produced no {name}")
-    anim = _runtime(model_dir, runtime).animate(audio[:16000].astype(np.float32), profile_dir=profile_dir)
-    if not np.all(np.isfinite(anim.vertices)):
-        raise UserFacingError("the adapted profile produces non-finite vertices; try a different clip")
-
-
-def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipeline: str,
-            adapt_config: dict | None = None, lease_owner: str | None = None, attempt: int = 1,
+def run_job(job_id: str, settings: Settings, pipeline: Callable, lease_owner: str | None = None, attempt: int = 1,
             stop: StopSignal | None = None) -> int:
-    """lease_owner: fleet mode (service/fleet_worker.py started us for that worker's claim, attempt `attempt`).
+    """settings: the server's (its database and blob store reach us in the environment: processes.start_worker).
+    lease_owner: fleet mode (service/fleet_worker.py started us for that worker's claim, attempt `attempt`).
     Then a stop keeps the job's inputs (the job may be claimed again, by any worker) and every write to the job
     is conditional on still holding it. stop: the installed SIGTERM handler (stop_with_parent), if any."""
     stop = stop or StopSignal()
-    # the server's database: its IMITATOR_DATABASE_URL (the dispatcher sets it for us), else its SQLite file
-    store = stop.guard(open_store(os.environ.get("IMITATOR_DATABASE_URL"), Path(data_dir) / "imitator.sqlite3"))
-    blobs = stop.guard(open_blob_store(Path(data_dir), BlobConfig.from_env()))   # the server's (blobs.blob_env)
+    data_dir, run_dir, model_dir, adapt_config = settings.data_dir, settings.run_dir, settings.model_dir, settings.adapt_config
+    store = stop.guard(open_store(settings.database_url, settings.db_path))
+    blobs = stop.guard(open_blob_store(Path(data_dir), settings.blob_config))
     job = store.get_job(job_id)
     if job is None or job.status != "running" or (lease_owner is not None and job.lease_owner != lease_owner):
         log.error("job %s is not running (%s) for us; nothing to do", job_id, job and job.status)
@@ -401,8 +209,8 @@ def run_job(job_id: str, data_dir: Path, run_dir: Path, model_dir: Path, pipelin
         if previous is None:
             raise JobCancelled()
         staging = blobs.new_staging_dir(job_id)   # named after the job: the dispatcher removes it if we are killed
-        _load_pipeline(pipeline)(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
-                                adapt_config=adapt_config_for(job.input_key.endswith("/input.video"), adapt_config))
+        pipeline(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
+                 adapt_config=adapt_config_for(job.input_key.endswith("/input.video"), adapt_config))
         progress("verifying", 0.92)
         smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator)
         result = enrolment_result(staging)
@@ -466,11 +274,11 @@ def _prune_versions(blobs: BlobStore, profile_id: str, keep: set) -> None:
             blobs.delete(f"profiles/{profile_id}/versions/{name}")
 
 
-def wait_for_job(pipeline: str) -> tuple[str, int | None] | None:
+def wait_for_job(pipeline: Callable) -> tuple[str, int | None] | None:
     """Standby: do the imports the job will need, then wait for the job, one line on stdin (service/standby.py):
     "JOB_ID" or, from a fleet worker, "JOB_ID ATTEMPT". None when stdin closes first (the dispatcher stopped)."""
     from imitator.runtime.animator import Animator  # noqa: F401  onnxruntime, for every job
-    warm_up = getattr(_load_pipeline(pipeline), "warm_up", None)
+    warm_up = getattr(pipeline, "warm_up", None)
     if warm_up is not None:
         warm_up()
     parts = sys.stdin.readline().split()
@@ -480,7 +288,7 @@ def wait_for_job(pipeline: str) -> tuple[str, int | None] | None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m service.worker")
+    ap = argparse.ArgumentParser(prog="python -m imitator.service.worker")
     job = ap.add_mutually_exclusive_group(required=True)
     job.add_argument("--job")
     job.add_argument("--standby", action="store_true",
@@ -488,7 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data-dir", required=True, type=Path)
     ap.add_argument("--run-dir", required=True, type=Path)
     ap.add_argument("--model-dir", required=True, type=Path)
-    ap.add_argument("--pipeline", default="imitator.service.worker:adapt_and_export")
+    ap.add_argument("--test-pipeline", help="tests only: 'module:function' run instead of the real enrolment "
+                    "pipeline (Settings.test_enrolment_pipeline)")
     ap.add_argument("--adapt-config", default="{}", help="AdaptConfig overrides (JSON)")
     ap.add_argument("--parent-pid", type=int, help="stop when this process (the API server) dies")
     ap.add_argument("--lease-owner", help="fleet mode: the `imitator worker` whose claim this is")
@@ -498,10 +307,14 @@ def main(argv=None) -> int:
     stop = StopSignal()
     if a.parent_pid is not None:
         stop_with_parent(a.parent_pid, stop)
+    # the server's settings: these from its argv, its database and blob store from the environment it gave us
+    settings = Settings(data_dir=a.data_dir, run_dir=a.run_dir, model_dir=a.model_dir,
+                        adapt_config=json.loads(a.adapt_config), test_enrolment_pipeline=a.test_pipeline)
+    pipeline = resolve_pipeline(settings.test_enrolment_pipeline)
     job_id, attempt = a.job, a.attempt
     if a.standby:
         try:
-            handed = wait_for_job(a.pipeline)
+            handed = wait_for_job(pipeline)
         except Stopped:
             return 128 + signal.SIGTERM
         if handed is None:
@@ -509,8 +322,7 @@ def main(argv=None) -> int:
             return 0
         job_id, attempt = handed[0], handed[1] or a.attempt
         log.info("standby: took job %s", job_id)
-    return run_job(job_id, a.data_dir, a.run_dir, a.model_dir, a.pipeline, json.loads(a.adapt_config),
-                   lease_owner=a.lease_owner, attempt=attempt, stop=stop)
+    return run_job(job_id, settings, pipeline, lease_owner=a.lease_owner, attempt=attempt, stop=stop)
 
 
 if __name__ == "__main__":

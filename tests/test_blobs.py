@@ -395,7 +395,7 @@ def test_enrolment_and_animation_through_s3(aws_env, s3_endpoint, tmp_path):
     run_dir, model_dir = tiny_model()
     bucket = new_bucket(s3_endpoint)
     settings = settings_for(tmp_path, model_dir, run_dir=run_dir, workers=1,
-                            enrolment_pipeline="support.service:copy_generic_pipeline",
+                            test_enrolment_pipeline="support.service:copy_generic_pipeline",
                             blob_url=f"s3://{bucket}/fleet", s3_endpoint_url=s3_endpoint)
     s3 = boto3.client("s3", endpoint_url=s3_endpoint, region_name=REGION)
     objects = lambda: sorted(o["Key"] for o in s3.list_objects_v2(Bucket=bucket).get("Contents", ()))  # noqa: E731

@@ -55,7 +55,7 @@ def test_serve_refuses_a_bad_adapt_config(tmp_path):
 
 def test_video_enrolment_adapts_the_basis_less_unless_the_service_says_otherwise():
     from imitator.model.config import AdaptConfig
-    from imitator.service.worker import VIDEO_ADAPT_CONFIG, adapt_config_for
+    from imitator.enrolment.pipeline import VIDEO_ADAPT_CONFIG, adapt_config_for
     assert adapt_config_for(False, None) == {}                                  # meshes: AdaptConfig's defaults
     video = adapt_config_for(True, None)
     assert video == VIDEO_ADAPT_CONFIG and video["lr_basis"] < AdaptConfig().lr_basis

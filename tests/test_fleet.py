@@ -80,7 +80,7 @@ def _npz_base(c: httpx.Client, aid: str) -> np.ndarray:
 
 @pytest.mark.slow
 def test_replicas_see_each_others_versions_and_animations(tmp_path, pg_url, queue_name):  # noqa: F811
-    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline="test_fleet:offset_pipeline")
+    s = fleet_settings(tmp_path, pg_url, queue_name, test_enrolment_pipeline="test_fleet:offset_pipeline")
     run_dir = Path(s.run_dir)
     workers = Workers(s, tmp_path)
     audio = wav_bytes(speech_like(1.0, seed=3))

@@ -117,7 +117,7 @@ def test_store_failure_while_reaping_a_dead_worker_still_fails_the_job(tmp_path,
     """The reported bug: the worker died, the store failed once while the dispatcher recorded it, and the job
     stayed 'running' (409 on every new enrolment) until a restart."""
     raised = fail_once_in_dispatcher(monkeypatch, "fail_job")
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:crash_pipeline")
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:crash_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)
         job = wait_job(c, enrol(c, pid).json()["job_id"])
@@ -130,7 +130,7 @@ def test_store_failure_while_reaping_a_dead_worker_still_fails_the_job(tmp_path,
 def test_store_failure_right_after_a_claim_fails_the_orphaned_job(tmp_path, monkeypatch):
     """The claim committed (the job is 'running') but the store failed before a worker was started for it."""
     raised = fail_once_in_dispatcher(monkeypatch, "claim_next_job", after=True)
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:crash_pipeline")
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:crash_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)
         job = wait_job(c, enrol(c, pid).json()["job_id"])
@@ -176,7 +176,7 @@ def test_a_stop_waits_for_the_store_call_it_lands_in_and_is_raised_after():
 
 def test_worker_that_cannot_start_fails_its_job(tmp_path):
     # a worker started for the job (a standby, started before the log directory broke, would take it instead)
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:crash_pipeline",
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:crash_pipeline",
                      standby_worker=False)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         logs = Path(s.data_dir) / "logs"
@@ -193,7 +193,7 @@ def test_worker_that_cannot_start_fails_its_job(tmp_path):
 def test_timeout_kills_a_stubborn_worker_even_when_the_store_fails_once(tmp_path, monkeypatch):
     raised = fail_once_in_dispatcher(monkeypatch, "fail_job")
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), job_timeout_s=3,
-                     enrolment_pipeline="test_job_failures:stubborn_pipeline")
+                     test_enrolment_pipeline="test_job_failures:stubborn_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)
         t0 = time.time()
@@ -221,7 +221,7 @@ PIPELINE_ERROR = "reference clip too static to adapt (test pipeline)"
 
 
 def test_a_standby_worker_takes_the_next_job_and_another_starts_after_it(tmp_path):
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:fail_pipeline")
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         first = wait_for(lambda: standby_pids(s.data_dir))        # started while nothing runs
         assert len(first) == 1
@@ -238,7 +238,7 @@ def test_a_standby_worker_takes_the_next_job_and_another_starts_after_it(tmp_pat
 
 
 def test_a_standby_worker_that_died_does_not_cost_the_job(tmp_path):
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), enrolment_pipeline="support.service:fail_pipeline")
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         (standby,) = wait_for(lambda: standby_pids(s.data_dir))
         os.kill(standby, signal.SIGKILL)
@@ -294,7 +294,7 @@ def start_server(tmp_path: Path, pipeline: str):
     port = free_port()
     env = dict(os.environ, IMITATOR_DATA_DIR=str(s.data_dir), IMITATOR_API_KEYS=KEY_A, IMITATOR_HOST="127.0.0.1",
                IMITATOR_PORT=str(port), IMITATOR_MODEL_DIR=str(s.model_dir), IMITATOR_RUN_DIR=str(s.run_dir),
-               IMITATOR_ENROLMENT_PIPELINE=pipeline, IMITATOR_WORKERS="1", IMITATOR_LOG_LEVEL="warning")
+               IMITATOR_TEST_ENROLMENT_PIPELINE=pipeline, IMITATOR_WORKERS="1", IMITATOR_LOG_LEVEL="warning")
     log = open(tmp_path / "server.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "imitator", "serve"], stdout=log, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env=env, cwd=str(tmp_path))

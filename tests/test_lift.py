@@ -327,7 +327,7 @@ def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
     import json
 
     from imitator.corpus import format as cf
-    from imitator.model.ship import add_expression_basis
+    from imitator.shipping.ship import add_expression_basis
     from harness.fake_corpus import make_fake_corpus
     from imitator.tracking.lift import BASIS_FILE, load_basis
 

@@ -1,11 +1,11 @@
-"""The neutral hold of a video enrolment (service.worker.neutral_from_hold): the first seconds of the clip show
+"""The neutral hold of a video enrolment (enrolment.video.neutral_from_hold): the first seconds of the clip show
 the person's relaxed, silent face, which becomes the profile's neutral face; the rest is the clip."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from imitator.service.worker import VideoProblem, neutral_from_hold
+from imitator.enrolment.video import VideoProblem, neutral_from_hold
 
 FPS, SR = 30, 16000
 

@@ -1,6 +1,6 @@
 """An adapted profile closes at m/b/p on real speech at least as often as the generic style (issue 13).
 
-A profile is made the way the enrolment worker makes one (service.worker.adapt_and_export on the shipped
+A profile is made the way the enrolment worker makes one (enrolment.pipeline.adapt_and_export on the shipped
 model) from four synthetic sentences of a fresh speaker whose rest mouth is open (bench-enrol's smiling
 speaker: festival audio, rig motion; synthetic), then both styles animate the real-speech dev clips through the
 runtime. Closures are speech content: the profile closes wherever the generic style does (runtime/guide.py)."""
@@ -24,7 +24,7 @@ DEV = ROOT / "tests" / "data" / "real_speech_dev"
 @pytest.fixture(scope="module")
 def smiling_profile(tmp_path_factory):
     from benchmarks.enrol import _join, make_speakers
-    from imitator.service.worker import EnrolmentClip, adapt_and_export
+    from imitator.enrolment.pipeline import EnrolmentClip, adapt_and_export
     spk, = make_speakers(1, refs=4, held_out=0, seed=7717, log=lambda m: None)   # the one speaker is the smiling one
     assert spk.smiling
     joined = _join(spk.refs)

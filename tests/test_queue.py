@@ -108,7 +108,7 @@ def store(pg_url):
 
 def fleet_settings(tmp_path: Path, pg_url: str, queue_name: str, **kw) -> Settings:
     base = dict(database_url=pg_url, queue_url=AMQP, queue_name=queue_name, lease_s=2.0,
-                owner_secret="fleet-test-owner-secret", enrolment_pipeline="support.service:copy_generic_pipeline")
+                owner_secret="fleet-test-owner-secret", test_enrolment_pipeline="support.service:copy_generic_pipeline")
     base.update(kw)
     return settings_for(tmp_path, EXPORT, **base)
 
@@ -138,7 +138,7 @@ class Workers:
         env = dict(os.environ, IMITATOR_DATA_DIR=str(s.data_dir), IMITATOR_DATABASE_URL=s.database_url,
                    IMITATOR_QUEUE_URL=s.queue_url, IMITATOR_QUEUE_NAME=s.queue_name, IMITATOR_LEASE_S=str(s.lease_s),
                    IMITATOR_JOB_TIMEOUT_S=str(s.job_timeout_s), IMITATOR_MODEL_DIR=str(s.model_dir),
-                   IMITATOR_RUN_DIR=str(s.run_dir), IMITATOR_ENROLMENT_PIPELINE=s.enrolment_pipeline,
+                   IMITATOR_RUN_DIR=str(s.run_dir), IMITATOR_TEST_ENROLMENT_PIPELINE=s.test_enrolment_pipeline,
                    IMITATOR_LOG_LEVEL="info")
         log = self.tmp / f"worker{len(self.procs)}.log"
         with open(log, "wb") as f:
@@ -407,7 +407,7 @@ def test_an_enrolment_through_the_server_runs_on_an_imitator_worker(tmp_path, pg
 @pytest.mark.parametrize("pipeline", ["slow_first_attempt_pipeline", "broken_by_the_stop_pipeline"])
 def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_path, pg_url, queue_name, workers,
                                                                            pipeline):
-    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline=f"test_queue:{pipeline}")
+    s = fleet_settings(tmp_path, pg_url, queue_name, test_enrolment_pipeline=f"test_queue:{pipeline}")
     w = workers(s)
     first = w.start()
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
@@ -440,7 +440,7 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_p
 @pytest.mark.slow
 def test_the_same_job_delivered_twice_makes_one_version(tmp_path, pg_url, queue_name, workers):
     """Duplicates while the job runs (to an idle second worker) and after it ended: still one run, one version."""
-    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline="test_queue:three_second_pipeline")
+    s = fleet_settings(tmp_path, pg_url, queue_name, test_enrolment_pipeline="test_queue:three_second_pipeline")
     w = workers(s)
     w.start()
     w.start()
@@ -471,7 +471,7 @@ def test_the_same_job_delivered_twice_makes_one_version(tmp_path, pg_url, queue_
 
 @pytest.mark.slow
 def test_the_job_timeout_fires_in_fleet_mode(tmp_path, pg_url, queue_name, workers):
-    s = fleet_settings(tmp_path, pg_url, queue_name, job_timeout_s=3, enrolment_pipeline="test_queue:forever_pipeline")
+    s = fleet_settings(tmp_path, pg_url, queue_name, job_timeout_s=3, test_enrolment_pipeline="test_queue:forever_pipeline")
     w = workers(s)
     w.start()
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
@@ -507,7 +507,7 @@ def test_an_enrolment_submitted_while_the_broker_is_unreachable_stays_queued(tmp
 @pytest.mark.slow
 def test_a_worker_stopped_by_sigterm_hands_its_job_back(tmp_path, pg_url, queue_name, workers):
     """Scale-down: SIGTERM stops the child, the job is queued again at no attempt's cost, another worker runs it."""
-    s = fleet_settings(tmp_path, pg_url, queue_name, enrolment_pipeline="test_queue:slow_first_attempt_pipeline")
+    s = fleet_settings(tmp_path, pg_url, queue_name, test_enrolment_pipeline="test_queue:slow_first_attempt_pipeline")
     w = workers(s)
     first = w.start()
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:

@@ -370,7 +370,7 @@ def test_small_json_endpoint_limit(env):
 # ---------------------------------------------------------------- jobs: worker failure, restart
 def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monkeypatch):
     model_dir = make_fake_model_dir(tmp_path)
-    s = settings_for(tmp_path, model_dir, workers=1, enrolment_pipeline="support.service:fail_pipeline")
+    s = settings_for(tmp_path, model_dir, workers=1, test_enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)["id"]
         job_id = enrol(c, pid).json()["job_id"]
@@ -410,7 +410,7 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
 
 def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatch):
     model_dir = make_fake_model_dir(tmp_path)
-    s = settings_for(tmp_path, model_dir, enrolment_pipeline="support.service:crash_pipeline")
+    s = settings_for(tmp_path, model_dir, test_enrolment_pipeline="support.service:crash_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)["id"]
         job_id = enrol(c, pid).json()["job_id"]

@@ -107,7 +107,7 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         assert not np.allclose(profile_vertices, generic_vertices)   # the user's template + refined basis
 
     # a failing re-enrolment leaves version 1 serving
-    s2 = settings_for(tmp_path, model_dir, run_dir=run_dir, enrolment_pipeline="support.service:fail_pipeline")
+    s2 = settings_for(tmp_path, model_dir, run_dir=run_dir, test_enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s2) as url, httpx.Client(base_url=url, timeout=120) as c:
         r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
                    files={"clip": ("c.npz", clip), "audio": ("a.wav", wav_bytes(speech_like(4.0, seed=3)))})

@@ -383,7 +383,7 @@ def test_an_enrolment_through_the_server_with_postgresql(tmp_path, pg_database):
     """The API server and its enrolment worker process both on the PostgreSQL database; nothing in SQLite."""
     url = new_pg_schema(pg_database)
     s = settings_for(tmp_path, EXPORT, workers=1, database_url=url,
-                     enrolment_pipeline="support.service:copy_generic_pipeline")
+                     test_enrolment_pipeline="support.service:copy_generic_pipeline")
     files = {"clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),   # the shipped model's topology
              "audio": ("a.wav", wav_bytes(speech_like(4.0)))}
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:

@@ -158,7 +158,7 @@ def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips
     (bench-enrol's 8 hold videos: docs/enrolment.md, "Lip flow refined against the fitted motion")."""
     from dataclasses import replace
     from imitator.face.metrics import l2_lip_mm
-    from imitator.service.worker import held_neutral_motion
+    from imitator.enrolment.video import held_neutral_motion
     from imitator.tracking.lift import LIP_CONTOUR, LiftConfig, load_basis
     from imitator.tracking.video import track_video
     from harness.video_fixture import Truth, make_fixture, tts_truth
@@ -206,7 +206,7 @@ def test_worker_uses_the_models_expression_basis(tmp_path, video):
     import shutil
     from imitator.face.topology import default_topology
     from imitator.runtime.animator import Animator
-    from imitator.service.worker import track_video_clip
+    from imitator.enrolment.video import track_video_clip
     from imitator.tracking.lift import LiftConfig, load_basis
     from imitator.tracking.video import track_video
     shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
@@ -281,7 +281,7 @@ def server(tmp_path_factory):
     from support.service import make_fake_model_dir
     tmp = tmp_path_factory.mktemp("vid")
     model_dir = make_fake_model_dir(tmp, num_vertices=468)
-    s = settings_for(tmp, model_dir, enrolment_pipeline="support.video:record_pipeline", max_clip_seconds=30)
+    s = settings_for(tmp, model_dir, test_enrolment_pipeline="support.video:record_pipeline", max_clip_seconds=30)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=60) as c:
         yield c
 
@@ -311,8 +311,8 @@ def test_service_video_enrolment_tracks_in_worker(server, video, truth):
     j, seen = _wait(c, r.json()["job_id"])
     assert j["status"] == "failed" and "RECORDED" in j["error"], j     # the recording pipeline ran
     assert "ok=True" in j["error"] and f"frames={len(truth.vertices)}" in j["error"], j["error"]
-    # a video enrolment adapts with the video's settings (service.worker.VIDEO_ADAPT_CONFIG)
-    from imitator.service.worker import VIDEO_ADAPT_CONFIG
+    # a video enrolment adapts with the video's settings (enrolment.pipeline.VIDEO_ADAPT_CONFIG)
+    from imitator.enrolment.pipeline import VIDEO_ADAPT_CONFIG
     assert f"lr_basis={VIDEO_ADAPT_CONFIG['lr_basis']}" in j["error"], j["error"]
     assert j["problem"] is None
     stages = [s.split(":")[0] for s in seen]
@@ -443,7 +443,7 @@ def test_neutral_hold_is_the_neutral_face(tmp_path, hold_video, truth):
     depth, 0.84 mm with the depth predicted from the x/y motion (the default)."""
     from imitator.face.metrics import l2_lip_mm
     from imitator.tracking.lift import LIP_CONTOUR
-    from imitator.service.worker import track_video_clip
+    from imitator.enrolment.video import track_video_clip
     shipped = Path(__file__).resolve().parent.parent / "assets" / "default_model" / "export"
     src = tmp_path / "held.mp4"
     src.write_bytes(hold_video)

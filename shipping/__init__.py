@@ -1,0 +1,2 @@
+"""Shipping a trained run as the default model (`imitator ship`): it sits above model, export and tracking,
+which it composes; none of them imports it."""
