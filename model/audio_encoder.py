@@ -31,6 +31,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from imitator.model.config import ModelConfig
+from imitator.runtime.whisper_mel import HOP
+
+# Clips past Whisper's 30 s (WhisperAdapterEncoder.windowed): the runtime's encoder windows, in motion frames
+# (runtime/animator.py, Animator's defaults), and its margin of Whisper frames around a window's sampled range.
+WINDOW_FRAMES, OVERLAP_FRAMES, CONTEXT_FRAMES, SOURCE_MARGIN = 600, 30, 90, 16
 
 
 def resample_linear(x: torch.Tensor, num_frames: int | torch.Tensor, ratio: float | None = None,
@@ -51,6 +56,14 @@ def resample_linear(x: torch.Tensor, num_frames: int | torch.Tensor, ratio: floa
     i1 = torch.minimum(i0 + 1, last)
     w = (pos - i0.to(x.dtype)).view(1, -1, 1)
     return x[:, i0] * (1.0 - w) + x[:, i1] * w
+
+
+def sample_at(x: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+    """(B,N,C) -> (B,T,C): linear interpolation at fractional frame indices `positions` (T,), in [0, N-1]."""
+    xp = torch.cat([x, x[:, -1:]], dim=1)                               # so i0+1 is always valid (w=0 at the end)
+    i0 = positions.floor().long()
+    w = (positions - i0.to(x.dtype)).view(1, -1, 1)
+    return xp[:, i0] * (1.0 - w) + xp[:, i0 + 1] * w
 
 
 def mel_filterbank(n_mels: int, n_fft: int, sample_rate: int, fmin: float = 0.0, fmax: float | None = None) -> np.ndarray:
@@ -278,17 +291,23 @@ class WhisperAdapterEncoder(nn.Module):
         """(B,S) -> Whisper features (B,N,384) and valid lengths (B,): each item alone, unpadded."""
         from imitator.model.whisper import log_mel_torch
         lengths = audio_lengths if audio_lengths is not None else torch.full((audio.shape[0],), audio.shape[1])
-        feats = [self.whisper(log_mel_torch(audio[i, :int(n)])[None])[0] for i, n in enumerate(lengths.tolist())]
+        # encode: windowed past Whisper's 30 s (an enrolment clip may be 300 s long), as the runtime windows it
+        feats = [self.whisper.encode(log_mel_torch(audio[i, :int(n)])[None])[0] for i, n in enumerate(lengths.tolist())]
         n = torch.tensor([f.shape[0] for f in feats])
         out = torch.zeros(len(feats), int(n.max()), feats[0].shape[1])
         for i, f in enumerate(feats):
             out[i, :f.shape[0]] = f
         return out, n
 
-    def adapt(self, feats: torch.Tensor, num_frames: int, feature_lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """The trainable part: Whisper features (B,N,384) -> (B,T,64) at the motion rate."""
+    def adapt(self, feats: torch.Tensor, num_frames: int, feature_lengths: torch.Tensor | None = None,
+              positions: torch.Tensor | None = None) -> torch.Tensor:
+        """The trainable part: Whisper features (B,N,384) -> (B,T,64) at the motion rate. `positions` (T,):
+        the fractional feature-frame index each output frame samples, instead of the fixed grid from 0."""
         h = F.gelu(self.norm_in(self.proj_in(self.drop(feats))))        # (B,N,C)
-        h = resample_linear(h, num_frames, self.frames_per_motion_frame)  # (B,T,C)
+        if positions is None:
+            h = resample_linear(h, num_frames, self.frames_per_motion_frame)  # (B,T,C)
+        else:
+            h = sample_at(h, positions)
         pad = None
         if feature_lengths is not None:
             T = num_frames if isinstance(num_frames, int) else h.shape[1]
@@ -304,8 +323,59 @@ class WhisperAdapterEncoder(nn.Module):
         return self.proj(h)
 
     def forward(self, audio: torch.Tensor, num_frames: int, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        lengths = audio_lengths if audio_lengths is not None else torch.full((audio.shape[0],), audio.shape[1])
+        n_source = [-(-(int(n) // HOP) // 2) for n in lengths.tolist()]
+        if max(n_source) > self.whisper.n_ctx:
+            if audio.shape[0] != 1:
+                raise ValueError("audio longer than Whisper's 30 s is encoded one clip at a time, not in a batch")
+            return self.windowed(audio[0, :int(lengths[0])], num_frames)
         feats, n = self.whisper_features(audio, audio_lengths)
         return self.adapt(feats, num_frames, n if audio_lengths is not None else None)
+
+    @torch.no_grad()
+    def windowed(self, audio: torch.Tensor, num_frames: int, window: int = WINDOW_FRAMES,
+                 overlap: int = OVERLAP_FRAMES, context: int = CONTEXT_FRAMES) -> torch.Tensor:
+        """One clip longer than Whisper's 30 s (S,) -> (1,T,64), encoded as the runtime encodes it
+        (runtime/animator.py, encode / encode_all: the same windows, context, margins, sampling positions and
+        raised-cosine crossfade), since Whisper's positional table has no rows past 30 s. The phone head's
+        output is crossfaded as probabilities, as the runtime's is; last_phone_logits holds their log."""
+        from imitator.model.whisper import log_mel_torch
+        mel = log_mel_torch(audio)[None]                                  # floored at the whole clip's maximum
+        n_source = -(-mel.shape[-1] // 2)
+        T = int(num_frames)
+        t = torch.arange(T, dtype=torch.float32)
+        positions = torch.clamp(t * torch.tensor(self.frames_per_motion_frame, dtype=torch.float32), 0.0,
+                                float(n_source - 1))
+        ramp = (0.5 - 0.5 * torch.cos(math.pi * (torch.arange(overlap, dtype=torch.float64) + 0.5) / overlap)
+                ).to(torch.float32)[:, None]
+        feats = probs = None
+        s = 0
+        while True:
+            e = min(T, s + window)
+            c0, c1 = max(0, s - context), min(T, e + context)
+            pos = positions[c0:c1]
+            m0 = max(0, int(math.floor(float(pos[0]))) - SOURCE_MARGIN)
+            m1 = min(n_source, int(math.ceil(float(pos[-1]))) + SOURCE_MARGIN + 2)
+            f = self.adapt(self.whisper(mel[..., 2 * m0:2 * m1]), c1 - c0, None, pos - float(m0))[0, s - c0:e - c0]
+            p = (torch.softmax(self.last_phone_logits[0, s - c0:e - c0], -1)
+                 if self.last_phone_logits is not None else None)
+            if feats is None:
+                feats = f.new_empty(T, f.shape[1])
+                feats[s:e] = f
+                probs = None if p is None else p.new_empty(T, p.shape[1])
+                if p is not None:
+                    probs[s:e] = p
+            else:
+                feats[s:s + overlap] = (1 - ramp) * feats[s:s + overlap] + ramp * f[:overlap]
+                feats[s + overlap:e] = f[overlap:]
+                if p is not None:
+                    probs[s:s + overlap] = (1 - ramp) * probs[s:s + overlap] + ramp * p[:overlap]
+                    probs[s + overlap:e] = p[overlap:]
+            if e == T:
+                break
+            s = e - overlap
+        self.last_phone_logits = None if probs is None else torch.log(probs.clamp_min(1e-30))[None]
+        return feats[None]
 
 
 def build_audio_encoder(cfg: ModelConfig) -> nn.Module:

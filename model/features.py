@@ -73,7 +73,7 @@ def _encode(job: tuple) -> tuple[str, str, int]:
     rng = np.random.default_rng([seed, *(ord(c) for c in f"{speaker}/{name}")])
     clips = [audio] + [channel_augment(audio, rng, babble_pool=_WORKER["pool"]) for _ in range(variants)]
     with torch.no_grad():
-        feats = [_WORKER["encoder"](torch.from_numpy(log_mel(c))[None])[0].numpy() for c in clips]
+        feats = [_WORKER["encoder"].encode(torch.from_numpy(log_mel(c))[None])[0].numpy() for c in clips]
     arr = np.stack(feats).astype(np.float16)
     path = Path(out) / speaker / f"{name}.npy"
     path.parent.mkdir(parents=True, exist_ok=True)
