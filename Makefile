@@ -59,7 +59,7 @@ test-fast: setup
 	$(BIN)/python -m pytest -q -x -n 2 --dist loadfile -m "not slow and not browser and not tts" tests
 
 bench: setup
-	$(BIN)/imitator bench
+	$(BIN)/python -m benchmarks speed
 
 # ruff (lint + format check) and mypy on the seams (pyproject.toml's [tool.mypy] packages). mypy cannot follow
 # setuptools' package-dir mapping, so the installed layout (imitator.runtime = runtime/, ...) is laid out as links

@@ -1,4 +1,4 @@
-"""`imitator bench-arkit`: how well the ARKit-52 weights carry our motion, and how fast they solve.
+"""`python -m benchmarks arkit`: how well the ARKit-52 weights carry our motion, and how fast they solve.
 
 For the shipped model's animations of the corpus's test speakers (festival voices, unheard in training)
 and of the real dev clips: the weights are solved (runtime/blendshapes.py), the motion is rebuilt from them

@@ -1,4 +1,4 @@
-"""Enrolment benchmark (`imitator bench-enrol`): personalisation as a user gets it, through the real HTTP
+"""Enrolment benchmark (`python -m benchmarks enrol`): personalisation as a user gets it, through the real HTTP
 service. Writes benchmarks/results/enrol.json and enrol.md.
 
 Speakers: fresh synthetic speakers made here (their own seed, not the corpus's): a speaking style and an

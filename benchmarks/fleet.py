@@ -1,4 +1,4 @@
-"""Fleet benchmark (issue 17): `python -m benchmarks.fleet` (or `imitator bench-fleet`) writes
+"""Fleet benchmark (issue 17): `python -m benchmarks.fleet` (or `python -m benchmarks fleet`) writes
 benchmarks/results/fleet.json and fleet.md.
 
 One fleet of real processes on this machine (harness/fleet.py): API replicas (`imitator serve`) and

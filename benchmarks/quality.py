@@ -1,4 +1,4 @@
-"""`imitator evaluate`: the quality benchmark (paper Table 1 and the supplement's reference-count
+"""`python -m benchmarks quality`: the quality benchmark (paper Table 1 and the supplement's reference-count
 table), on the held-out test speakers of a corpus, whose voices and synthesiser family are
 unheard in training.
 

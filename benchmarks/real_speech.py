@@ -1,4 +1,4 @@
-"""`imitator evaluate-speech DIR`: do the lips close on m/b/p and open on open vowels, for real voices?
+"""`python -m benchmarks real-speech DIR`: do the lips close on m/b/p and open on open vowels, for real voices?
 
 Real speech has no ground-truth face, but it has phones: DIR holds clips `X.wav` with `X.json`
 (`{"text", "phones": [[ARPAbet, start_s, end_s], ...]}`, pocketsphinx forced alignment of the

@@ -1,4 +1,4 @@
-"""Service benchmark (`imitator bench-service`): writes benchmarks/results/service.json and service.md.
+"""Service benchmark (`python -m benchmarks service`): writes benchmarks/results/service.json and service.md.
 
 Runs the REAL service (`python -m imitator serve`, one uvicorn process) as a subprocess on a
 free loopback port, with a temporary IMITATOR_DATA_DIR and a generated IMITATOR_API_KEYS key, on the
@@ -318,7 +318,7 @@ def render_md(r: dict) -> str:
     la = r["machine"].get("loadavg_at_start")
     lines = [
         "# Service benchmark", "",
-        f"`imitator bench-service` on {r['started_utc']}: the real service (`python -m imitator serve`, "
+        f"`python -m benchmarks service` on {r['started_utc']}: the real service (`python -m imitator serve`, "
         f"1 uvicorn process) on loopback, {r['machine']['cpus']} CPUs (load average at start: {la}).",
         f"Model `{st['IMITATOR_MODEL_DIR']}`; IMITATOR_THREADS={st['IMITATOR_THREADS']}, "
         f"IMITATOR_MAX_CONCURRENT_ANIMATIONS={st['IMITATOR_MAX_CONCURRENT_ANIMATIONS']}, IMITATOR_WORKERS=0 "

@@ -1,4 +1,4 @@
-"""Speed benchmark (`imitator bench`): writes benchmarks/results/speed.json and speed.md.
+"""Speed benchmark (`python -m benchmarks speed`): writes benchmarks/results/speed.json and speed.md.
 
 * e2e_ms_10s: decode a 10 s audio file (16-bit WAV, 44.1 kHz stereo, as a recorder writes it), run the
   ONNX models (runtime.Animator) and write the GLB; median over repeats, with the per-stage split.

@@ -1,4 +1,4 @@
-"""`imitator bench-stream`: live streaming (`GET /v1/stream`) on this machine.
+"""`python -m benchmarks stream`: live streaming (`GET /v1/stream`) on this machine.
 
 * quality: on the real-speech dev set, the stream's frames against the offline animation of the same
   audio (mean lip-vertex difference, mm) and both animations' closure recall / open-vowel rate /
@@ -240,7 +240,7 @@ def run(model_dir: Path, speech_dir: Path, out_dir: Path = ROOT / "benchmarks" /
 def markdown(r: dict) -> str:
     q, lat, con, t = r["quality"], r["latency"], r["concurrency"], r["targets"]
     off = q["offline"]
-    lines = [f"# Live streaming (`imitator bench-stream`, {r['started_utc']}, commit {r['git_commit']})", "",
+    lines = [f"# Live streaming (`python -m benchmarks stream`, {r['started_utc']}, commit {r['git_commit']})", "",
              f"{r['machine']['cpus']} CPUs, no GPU; the shipped model; real speech: the {off['clips']} dev clips "
              f"({off['closures']} m/b/p). Server: `python -m imitator serve`, {r['stream_threads']} stream threads.", "",
              "## Quality: stream vs offline animation of the same audio", "",

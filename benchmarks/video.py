@@ -1,4 +1,4 @@
-"""Video-enrolment benchmark (`imitator bench-video`): writes benchmarks/results/video.json and video.md.
+"""Video-enrolment benchmark (`python -m benchmarks video`): writes benchmarks/results/video.json and video.md.
 
 Ground truth: tracking/fixture.py renders the real astronaut photo (skimage) performing a test speaker's
 sentences (the articulatory rig in that speaker's style, on the default template) with mild head motion,
@@ -262,7 +262,7 @@ def run_benchmark(run: Path = DEFAULT_RUN, out_dir: Path = ROOT / "benchmarks" /
         if adapt_config is not None:
             profile["adapt_config"] = ready["adapt_config"] = adapt_config.to_dict()
     else:
-        why = (f"no trained run at {run} (config.json + best.pt); train one and rerun `imitator bench-video --run RUN`"
+        why = (f"no trained run at {run} (config.json + best.pt); train one and rerun `python -m benchmarks video --run RUN`"
                if not _is_run(run) else "no corpus with a test speaker for held-out sentences")
         profile = {"available": False, "reason": why}
         ready = {"available": False, "reason": why, "target_s": 30.0}

@@ -17,7 +17,7 @@
 KV cache is exact. The bias depends only on i-j and the mask is causal; with one decoder layer the
 key/value of position j depend only on token x_j and PE(j mod p), which never change once x_j is
 produced. So the cached step (`step` / `generate`) gives the same outputs as the published inference,
-which re-runs the decoder over the whole prefix every frame (`generate_naive`, for `imitator bench`-style
+which re-runs the decoder over the whole prefix every frame (`generate_naive`, for `python -m benchmarks speed`-style
 timing comparisons); tests/test_baselines.py checks < 1e-5 in eval mode. Training uses the cached loop
 (O(T) per sequence instead of O(T^2)); with dropout active the two differ only in their dropout draws.
 """
