@@ -4,6 +4,9 @@
 * A chunked body is counted as it arrives; the moment it passes the limit the app sees a client
   disconnect, anything it tries to send is dropped, and the client gets 413 (uvicorn then closes the
   connection instead of draining the rest).
+* A request no route takes (unknown path, or a method the path does not take) goes straight to the
+  router's 404 / 405, whatever body it announces and with or without a key; its body is never read and
+  the connection is closed after the answer.
 """
 from __future__ import annotations
 
@@ -11,6 +14,8 @@ import asyncio
 import json
 import re
 from typing import Callable
+
+from starlette.routing import Match
 
 from .problems import PROBLEM_MEDIA_TYPE, problem_body
 
@@ -36,6 +41,8 @@ class BodyLimitMiddleware:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        if not _routed(scope):
+            return await self.app(scope, _no_body, _closing(send))
         limit = self.limit_for(scope["method"], scope["path"])
         declared = None
         for name, value in scope.get("headers", ()):
@@ -99,6 +106,30 @@ class BodyLimitMiddleware:
         elif state["timed_out"]:
             await _send_problem(send, 408, "request-timeout",
                                 f"the request body took longer than {self.total_timeout_s:g} s in all")
+
+
+def _routed(scope) -> bool:
+    """Whether a route of the app takes this method and path (scope["app"] is the Starlette app, set before
+    its middleware runs). Without one, the router answers 404 or 405 and never reads the body."""
+    router = getattr(scope.get("app"), "router", None)
+    if router is None:
+        return True
+    return any(route.matches(scope)[0] is Match.FULL for route in router.routes)
+
+
+async def _no_body():
+    return {"type": "http.request", "body": b"", "more_body": False}
+
+
+def _closing(send):
+    """`send` with `connection: close` on the response: uvicorn then closes the connection instead of
+    reading (and discarding) the rest of a body nobody asked for."""
+    async def closing_send(message):
+        if message["type"] == "http.response.start":
+            headers = [(k, v) for k, v in message.get("headers", ()) if k.lower() != b"connection"]
+            message = {**message, "headers": [*headers, (b"connection", b"close")]}
+        await send(message)
+    return closing_send
 
 
 async def _send_413(send, limit: int, declared: int | None) -> None:
