@@ -74,3 +74,13 @@ lint: setup
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+# Blender 4.2 LTS as a Python module (bpy, GPL-3.0-or-later; 350 MB wheel, 0.9 GB installed), only for the
+# Blender add-on's tests (tests/test_blender_addon.py, slow). Into .venv: its numpy requirement is met by ours.
+BPY_STAMP := $(VENV)/.bpy-4.2.23
+.PHONY: bpy
+bpy: $(BPY_STAMP)
+$(BPY_STAMP): | $(STAMP)
+	$(BIN)/pip install -q bpy==4.2.23 zstandard==0.26.0 cython==3.3.2
+	touch $@
+test: bpy
