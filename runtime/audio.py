@@ -18,11 +18,15 @@ import numpy as np
 
 from imitator.constants import SAMPLE_RATE
 
+from . import errors
+
 ACCEPTED_FORMATS = "WAV, FLAC, MP3, Ogg (Opus/Vorbis/FLAC), M4A/MP4 (AAC), raw AAC (ADTS), WebM/MKV (Opus/Vorbis), AIFF"
 # ffmpeg demuxer names (container.format.name is a comma-separated list of aliases).
 _ACCEPTED_DEMUXERS = {"wav", "w64", "flac", "mp3", "ogg", "mov", "mp4", "m4a", "3gp", "matroska", "webm", "aac",
                       "aiff"}
-SILENCE_PEAK = 1e-3          # -60 dBFS: a peak below this is treated as silence
+# -60 dBFS peak: below any speech take (speech peaks near -20..-3 dBFS), about a quiet room's noise floor. The one
+# silence threshold: the service's -80 dBFS (1e-4) fallback could never fire behind this check, so it went.
+SILENCE_PEAK = 1e-3
 SILENCE_RMS = 1e-4           # -80 dBFS RMS
 HARD_LIMIT_SECONDS = 3600.0  # absolute cap when no max_seconds is given (bounded memory on hostile input)
 MAX_DECODE_ERRORS = 50
@@ -31,28 +35,29 @@ AAC_ADTS_PRIMING = 1024      # encoder delay of AAC-LC in a raw ADTS stream (mp4
 
 
 class AudioError(ValueError):
-    """Base class: the audio cannot be used. `str(err)` is a message for the person who sent it."""
-    code = "audio_error"
+    """Base class: the audio cannot be used. `str(err)` is a message for the person who sent it, `err.code` its
+    slug in the error vocabulary (runtime/errors.py), the one the API answers with."""
+    code: str = errors.UNSUPPORTED_AUDIO.slug
 
 
 class CorruptAudio(AudioError):
-    code = "corrupt_audio"
+    code = errors.UNSUPPORTED_AUDIO.slug
 
 
 class EmptyAudio(AudioError):
-    code = "empty_audio"
+    code = errors.EMPTY_AUDIO.slug
 
 
 class NonFiniteAudio(AudioError):
-    code = "non_finite_audio"
+    code = errors.NON_FINITE_AUDIO.slug
 
 
 class SilentAudio(AudioError):
-    code = "silent_audio"
+    code = errors.SILENT_AUDIO.slug
 
 
 class TooLongAudio(AudioError):
-    code = "too_long_audio"
+    code = errors.AUDIO_TOO_LONG.slug
 
 
 def _too_long(seconds: float, limit: float) -> TooLongAudio:

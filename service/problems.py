@@ -14,6 +14,8 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from imitator.runtime.errors import ERRORS, ErrorCode
+
 log = logging.getLogger("imitator.service")
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
@@ -48,6 +50,12 @@ class ProblemError(Exception):
         self.title = title or _TITLES.get(status, "Error")
         self.headers = headers
         self.errors = errors
+
+
+def problem_for(code: ErrorCode | str, detail: str) -> ProblemError:
+    """The problem for an entry of the error vocabulary (runtime/errors.py): its status, slug and title."""
+    entry = ERRORS[code] if isinstance(code, str) else code
+    return ProblemError(entry.status, entry.slug, detail, entry.title)
 
 
 def problem_body(status: int, slug: str, detail: str, title: str | None = None,

@@ -11,58 +11,41 @@ from typing import Optional
 
 import numpy as np
 
-from imitator.constants import SAMPLE_RATE
+from imitator.constants import FPS, SAMPLE_RATE
+from imitator.runtime import errors as codes
 
-from .problems import ProblemError
+from .problems import ProblemError, problem_for
 
-MODEL_FPS = 30
-SILENCE_PEAK = 1e-4          # fallback check when the decoder does not flag silence itself
 MAX_PLAUSIBLE_METRES = 5.0   # a face larger than this is almost surely in millimetres/centimetres
 AUDIO_CLIP_TOLERANCE_S = 1.0
 
 
-def _unprocessable(slug: str, detail: str, title: str) -> ProblemError:
-    return ProblemError(422, slug, detail, title)
-
-
 # ---------------------------------------------------------------- audio
 def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -> np.ndarray:
-    """Decode with runtime.audio.decode_audio; map its errors (and NaN / silent output) to 4xx."""
+    """Decode with runtime.audio.decode_audio (which refuses empty, corrupt, non-finite, silent and too long
+    audio, each with its code); its errors become the 4xx of the same code."""
     if not data:
-        raise _unprocessable("empty-audio", f"the {what} upload is empty (0 bytes)", "Empty audio")
+        raise problem_for(codes.EMPTY_AUDIO, f"the {what} upload is empty (0 bytes)")
     from imitator.runtime import audio as rta  # numpy + PyAV only
 
     try:
         samples = rta.decode_audio(data, max_seconds=max_seconds)
-    except rta.TooLongAudio as e:
-        raise _unprocessable("audio-too-long", str(e), "Audio too long")
-    except rta.SilentAudio as e:
-        raise _unprocessable("silent-audio", str(e), "Silent audio")
-    except rta.EmptyAudio as e:
-        raise _unprocessable("empty-audio", str(e), "Empty audio")
-    except getattr(rta, "NonFiniteAudio", ()) as e:
-        raise _unprocessable("non-finite-audio", str(e), "Invalid audio samples")
-    except rta.CorruptAudio as e:
-        raise _unprocessable("unsupported-audio", str(e), "Unreadable audio")
     except rta.AudioError as e:
-        raise _unprocessable("unsupported-audio", str(e), "Unreadable audio")
+        raise problem_for(e.code, str(e))
     except (MemoryError, KeyboardInterrupt):
         raise
     except Exception as e:  # a decoder failure the runtime did not wrap: still the client's file
-        raise _unprocessable("unsupported-audio", f"The {what} could not be decoded ({type(e).__name__}). "
-                             f"Accepted formats: {getattr(rta, 'ACCEPTED_FORMATS', 'WAV, FLAC, MP3, Ogg, M4A')}.",
-                             "Unreadable audio")
+        raise problem_for(codes.UNSUPPORTED_AUDIO, f"The {what} could not be decoded ({type(e).__name__}). "
+                          f"Accepted formats: {rta.ACCEPTED_FORMATS}.")
     samples = np.asarray(samples, dtype=np.float32).reshape(-1)
+    # the decoder's own checks, restated at the API's edge (they cost one pass over the samples)
     if samples.size == 0:
-        raise _unprocessable("empty-audio", f"{what} contains no samples", "Empty audio")
+        raise problem_for(codes.EMPTY_AUDIO, f"{what} contains no samples")
     if not np.all(np.isfinite(samples)):
-        raise _unprocessable("non-finite-audio", f"{what} contains NaN or infinite samples", "Invalid audio")
+        raise problem_for(codes.NON_FINITE_AUDIO, f"{what} contains NaN or infinite samples")
     if samples.size > max_seconds * SAMPLE_RATE + SAMPLE_RATE // 10:
-        raise _unprocessable("audio-too-long", f"{what} is {samples.size / SAMPLE_RATE:.1f} s long; "
-                             f"the limit is {max_seconds:g} s", "Audio too long")
-    if float(np.max(np.abs(samples))) < SILENCE_PEAK:
-        raise _unprocessable("silent-audio", f"{what} is silent (no signal above -80 dBFS); "
-                             "send a recording of speech", "Silent audio")
+        raise problem_for(codes.AUDIO_TOO_LONG, f"{what} is {samples.size / SAMPLE_RATE:.1f} s long; "
+                          f"the limit is {max_seconds:g} s")
     return samples
 
 
@@ -88,11 +71,11 @@ class ValidatedClip:
 
 
 def _invalid(detail: str) -> ProblemError:
-    return _unprocessable("invalid-clip", detail, "Invalid reference clip")
+    return problem_for(codes.INVALID_CLIP, detail)
 
 
 def _too_large(detail: str) -> ProblemError:
-    return _unprocessable("clip-too-large", detail, "Clip too large")
+    return problem_for(codes.CLIP_TOO_LARGE, detail)
 
 
 def _open_zip(data: bytes) -> zipfile.ZipFile:
@@ -161,14 +144,14 @@ def inspect_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds
     """Every check that needs no vertex data (zip directory, headers, fps, duration, sizes): a bad
     clip fails here cheaply, and so can a wrong audio pairing (check_clip_audio) before load()."""
     if not data:
-        raise _unprocessable("empty-clip", "the clip upload is empty (0 bytes)", "Empty clip")
+        raise problem_for(codes.EMPTY_CLIP, "the clip upload is empty (0 bytes)")
     zf = _open_zip(data)
     infos = {}
     for info in zf.infolist():    # np.load's names: 'vertices.npy' (np.savez) or 'vertices'
         infos[info.filename[:-4] if info.filename.endswith(".npy") else info.filename] = info
     if "vertices" not in infos:
         raise _invalid(f"the clip NPZ has no 'vertices' array (found: {', '.join(sorted(infos)) or 'nothing'})")
-    fps = float(MODEL_FPS)
+    fps = float(FPS)
     if "fps" in infos:
         m = _Member(zf, infos["fps"], "fps")
         if math.prod(m.shape) != 1 or m.dtype.kind not in "iuf":
@@ -185,16 +168,16 @@ def inspect_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds
     if len(shape) != 3 or shape[2] != 3:
         raise _invalid(f"'vertices' must have shape (T, V, 3); got {shape}")
     if shape[1] != num_vertices:
-        raise _unprocessable("wrong-topology", f"'vertices' has {shape[1]} vertices per frame but the model's "
-                             f"topology has {num_vertices}; send the clip in the model topology", "Wrong topology")
+        raise problem_for(codes.WRONG_TOPOLOGY, f"'vertices' has {shape[1]} vertices per frame but the model's "
+                          f"topology has {num_vertices}; send the clip in the model topology")
     frames = shape[0]
     duration = frames / fps
     if frames == 0 or duration < min_seconds:
-        raise _unprocessable("clip-too-short", f"the clip is {duration:.2f} s long ({frames} frames at "
-                             f"{fps:g} fps); at least {min_seconds:g} s is needed", "Clip too short")
+        raise problem_for(codes.CLIP_TOO_SHORT, f"the clip is {duration:.2f} s long ({frames} frames at "
+                          f"{fps:g} fps); at least {min_seconds:g} s is needed")
     if duration > max_seconds:
-        raise _unprocessable("clip-too-long", f"the clip is {duration:.1f} s long ({frames} frames at {fps:g} "
-                             f"fps); the limit is {max_seconds:g} s", "Clip too long")
+        raise problem_for(codes.CLIP_TOO_LONG, f"the clip is {duration:.1f} s long ({frames} frames at {fps:g} "
+                          f"fps); the limit is {max_seconds:g} s")
     if m.nbytes > max_array_bytes:
         raise _too_large(f"the clip's 'vertices' declare {m.nbytes / 2**20:.1f} MB ({shape} {dtype}) once "
                          f"decompressed; the limit is {max_array_bytes / 2**20:.1f} MB (send float32, or fewer frames)")
@@ -202,8 +185,8 @@ def inspect_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds
     if "template" in infos:
         template = _Member(zf, infos["template"], "template")
         if template.shape != (num_vertices, 3) or template.dtype.kind != "f":
-            raise _unprocessable("wrong-topology", f"'template' must have shape ({num_vertices}, 3) floats; got "
-                                 f"{template.shape} {template.dtype}", "Invalid reference clip")
+            raise problem_for(codes.WRONG_TOPOLOGY, f"'template' must have shape ({num_vertices}, 3) floats; got "
+                              f"{template.shape} {template.dtype}")
     return ClipUpload(m, template, fps, duration)
 
 
@@ -220,8 +203,7 @@ class ClipUpload:
         if self.template is not None:
             template = self.template.array().astype(np.float32)
             if not np.all(np.isfinite(template)):
-                raise _unprocessable("non-finite-clip", "'template' contains NaN or infinite values",
-                                     "Invalid reference clip")
+                raise problem_for(codes.NON_FINITE_CLIP, "'template' contains NaN or infinite values")
         verts = _resampled(_checked_blocks(self.vertices), self.vertices.shape, self.fps)
         if self.vertices.f.read(1):   # cannot happen once the zip size matched the header; cheap to make sure
             raise _invalid("the clip's 'vertices' hold more data than their header declares")
@@ -251,21 +233,21 @@ def _checked_blocks(m: _Member):
         bad = ~np.isfinite(block)
         if bad.any():
             first = start + int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])
-            raise _unprocessable("non-finite-clip", f"'vertices' contains NaN or infinite values (first in "
-                                 f"frame {first})", "Invalid reference clip")
+            raise problem_for(codes.NON_FINITE_CLIP, f"'vertices' contains NaN or infinite values (first in "
+                              f"frame {first})")
         peak = float(np.max(np.abs(block)))
         if peak > MAX_PLAUSIBLE_METRES:
-            raise _unprocessable("invalid-units", f"'vertices' reaches {peak:g}; coordinates must be metres "
-                                 "(millimetre or centimetre data must be scaled)", "Invalid reference clip")
+            raise problem_for(codes.INVALID_UNITS, f"'vertices' reaches {peak:g}; coordinates must be metres "
+                              "(millimetre or centimetre data must be scaled)")
         yield start, block
 
 
 def _resampled(blocks, shape: tuple, fps_in: float) -> np.ndarray:
-    """Linear interpolation in time to MODEL_FPS, fed block by block: output frame j lies between
+    """Linear interpolation in time to FPS, fed block by block: output frame j lies between
     source frames i0[j] and i1[j] = i0[j] + 1, and is written once the block holding i1[j] is in."""
     t_in = shape[0]
-    t_out = max(1, int(round(t_in / fps_in * MODEL_FPS)))
-    pos = np.minimum(np.arange(t_out) * (fps_in / MODEL_FPS), t_in - 1)
+    t_out = max(1, int(round(t_in / fps_in * FPS)))
+    pos = np.minimum(np.arange(t_out) * (fps_in / FPS), t_in - 1)
     i0 = np.floor(pos).astype(np.int64)
     i1 = np.minimum(i0 + 1, t_in - 1)
     w = (pos - i0).astype(np.float32)[:, None, None]
@@ -287,8 +269,8 @@ def check_clip_audio(clip_seconds: float, audio: np.ndarray) -> None:
     """The audio belongs to the clip: their durations agree within AUDIO_CLIP_TOLERANCE_S."""
     audio_s = audio.size / SAMPLE_RATE
     if abs(audio_s - clip_seconds) > AUDIO_CLIP_TOLERANCE_S:
-        raise _unprocessable("clip-audio-mismatch", f"the audio is {audio_s:.2f} s long but the clip is "
-                             f"{clip_seconds:.2f} s; send the speech recorded with the clip", "Clip and audio disagree")
+        raise problem_for(codes.CLIP_AUDIO_MISMATCH, f"the audio is {audio_s:.2f} s long but the clip is "
+                          f"{clip_seconds:.2f} s; send the speech recorded with the clip")
 
 
 def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray,
@@ -296,10 +278,10 @@ def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray,
     """Check the audio belongs to the clip (durations agree within a second), then crop both to the
     common length so that frames = round(samples / 16000 * 30)."""
     audio_s = audio.size / SAMPLE_RATE
-    check_clip_audio(clip.vertices.shape[0] / MODEL_FPS, audio)
-    frames = min(clip.vertices.shape[0], int(audio_s * MODEL_FPS))
-    if frames / MODEL_FPS < min_seconds:
-        raise _unprocessable("clip-too-short", f"clip and audio overlap for only {frames / MODEL_FPS:.2f} s; "
-                             f"at least {min_seconds:g} s of speech with motion is needed", "Clip too short")
-    samples = int(round(frames / MODEL_FPS * SAMPLE_RATE))
+    check_clip_audio(clip.vertices.shape[0] / FPS, audio)
+    frames = min(clip.vertices.shape[0], int(audio_s * FPS))
+    if frames / FPS < min_seconds:
+        raise problem_for(codes.CLIP_TOO_SHORT, f"clip and audio overlap for only {frames / FPS:.2f} s; "
+                          f"at least {min_seconds:g} s of speech with motion is needed")
+    samples = int(round(frames / FPS * SAMPLE_RATE))
     return clip.vertices[:frames], audio[:samples]
