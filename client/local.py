@@ -29,12 +29,12 @@ class LocalStream:
 
     def _open(self):
         from imitator.assets import default_model_dir
-        from imitator.runtime.animator import Animator
         from imitator.runtime.blendshapes import ArkitSolver
+        from imitator.runtime.inference import Runtime
         from imitator.service.streams import LiveStream, StartMessage
-        animator = Animator(Path(self._model_dir or default_model_dir()), threads=self._threads)
+        runtime = Runtime.load(Path(self._model_dir or default_model_dir()), threads=self._threads)
         start = StartMessage(type="start", **self._opts)
-        return LiveStream(animator, ArkitSolver(), None, start, self._max_seconds), start
+        return LiveStream(runtime, ArkitSolver(), None, start, self._max_seconds), start
 
     async def __aenter__(self) -> "LocalStream":
         self._live, start = await asyncio.to_thread(self._open)

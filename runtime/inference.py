@@ -84,6 +84,11 @@ class Runtime:
         self._aligner: Any = None         # the transcript aligner (pocketsphinx), made on first use
         self._lock = threading.Lock()
 
+    @property
+    def fps(self) -> int:
+        """Frames per second of every animation and stream."""
+        return self.animator.fps
+
     @classmethod
     def load(cls, model_dir: Path, threads: int = 1, **animator_options: Any) -> "Runtime":
         return cls(Animator(model_dir, threads=threads, **animator_options))

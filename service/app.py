@@ -51,14 +51,14 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     blobs = open_blob_store(data_dir, settings.blob_config)   # files under DATA_DIR/blobs unless IMITATOR_BLOB_URL
     metrics = Metrics(store)
     engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,
-                    run_dir=settings.run_dir)
+                    run_dir=settings.run_dir, max_streams=settings.max_streams, on_streams=metrics.streams_active.set)
     fleet = bool(settings.queue_url)
     if fleet:   # fleet mode: jobs go to the queue; `imitator worker` processes run them (docs/fleet.md)
         from .leases import FleetDispatcher
         dispatcher = FleetDispatcher(settings, store, metrics, blobs=blobs)
     else:
         dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
-    streams = StreamHub(settings.max_streams, settings.stream_threads, metrics)
+    streams = StreamHub(settings.stream_threads)
 
     data_lock = DataDirLock(data_dir)
 

@@ -1,39 +1,153 @@
-"""The inference side of the service: loads the exported model with runtime.Animator (numpy +
-onnxruntime only) and runs animations with bounded concurrency."""
+"""The inference side of the service: the exported model behind runtime.inference.Runtime (numpy +
+onnxruntime only), what of its work may run at once, and a request's upload turned into output bytes.
+
+Admission is one path for both kinds of work (`Admission`), with a bound of its own for each:
+
+* an animation (POST /v1/animations) holds one of IMITATOR_MAX_CONCURRENT_ANIMATIONS slots while it computes,
+  seconds to minutes; a request waits up to `wait_s` for one, then gets 503 `busy`;
+* a stream (GET /v1/stream) holds one of IMITATOR_MAX_STREAMS slots for its whole life, which is mostly spent
+  waiting for audio spoken in real time, a few milliseconds of compute per block. Sharing the animations'
+  slots would let one long stream shut out every upload (or a few uploads starve every stream's next
+  block), so a stream counts against its own bound and is refused at once when it is full (nothing queues:
+  a live caller cannot wait), with its compute in the stream pool (service/streams.py).
+"""
 from __future__ import annotations
 
 import json
 import logging
 import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Callable, Iterator, Optional
 
 import numpy as np
 
+from imitator.constants import FPS, SAMPLE_RATE
+
 from .problems import ProblemError
-from imitator.constants import FPS
+
+if TYPE_CHECKING:
+    from imitator.runtime.animation import Animation
+    from imitator.runtime.animator import Animator, ProfileRef
+    from imitator.runtime.inference import Runtime
+    from imitator.runtime.streaming import AnimationStream, StreamOptions
+    from imitator.runtime.text_alignment import TextAlignment
 
 log = logging.getLogger("imitator.service")
 
+MAX_TEXT_CHARS = 5000
+
+
+class Busy(ProblemError):
+    """No slot for this work now: 503 with Retry-After (a stream turns it into its `busy` close)."""
+
+    def __init__(self, detail: str):
+        super().__init__(503, "busy", detail, headers={"Retry-After": "5"})
+
+
+class Admission:
+    """Bounded slots for animations and, separately, for streams (the module docstring says why two bounds).
+    `on_streams(n)` hears the running stream count (the metrics gauge)."""
+
+    def __init__(self, max_animations: int, max_streams: int, on_streams: Optional[Callable[[int], None]] = None):
+        self.max_animations, self.max_streams = int(max_animations), int(max_streams)
+        self._animations = threading.BoundedSemaphore(self.max_animations)
+        self._lock = threading.Lock()
+        self._streams = 0
+        self._on_streams = on_streams
+
+    @contextmanager
+    def animation(self, wait_s: float) -> Iterator[None]:
+        if not self._animations.acquire(timeout=wait_s):
+            raise Busy("all inference slots are busy; retry shortly")
+        try:
+            yield
+        finally:
+            self._animations.release()
+
+    def stream(self) -> "StreamSlot":
+        """A slot for one stream, held until its `release()` (a stream spans many awaits, so not a `with`
+        block); Busy at once when every slot is taken."""
+        with self._lock:
+            if self._streams >= self.max_streams:
+                raise Busy(f"{self._streams} streams are running, the most this server takes; retry shortly")
+            self._streams += 1
+            n = self._streams
+        self._streams_changed(n)
+        return StreamSlot(self)
+
+    def _release_stream(self) -> None:
+        with self._lock:
+            self._streams -= 1
+            n = self._streams
+        self._streams_changed(n)
+
+    @property
+    def streams_active(self) -> int:
+        return self._streams
+
+    def _streams_changed(self, n: int) -> None:
+        if self._on_streams is not None:
+            self._on_streams(n)
+
+
+class StreamSlot:
+    """One admitted stream; `release()` gives the slot back (once, however often it is called)."""
+
+    def __init__(self, admission: Admission):
+        self._admission: Optional[Admission] = admission
+
+    def release(self) -> None:
+        admission, self._admission = self._admission, None
+        if admission is not None:
+            admission._release_stream()
+
+
+@dataclass(frozen=True)
+class AnimationRequest:
+    """POST /v1/animations once its form is parsed: the audio file's bytes and what to make of them."""
+    audio: bytes
+    profile: "ProfileRef" = None
+    format: str = "glb"                 # runtime.outputs.FORMATS
+    targets: str = "basis"              # glb morph targets: basis | arkit
+    text: Optional[str] = None          # the transcript, if known
+
+
+@dataclass(frozen=True)
+class RenderedAnimation:
+    data: bytes                         # the file in the requested format
+    frames: int
+    fps: int
+    audio_seconds: float                # of the decoded audio
+    alignment: "TextAlignment | None"   # the transcript's, when one was sent (used or not)
+    animate_s: float                    # waiting for a slot plus animating (not decoding or rendering)
+
 
 class Engine:
-    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1, run_dir: Optional[Path] = None):
+    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1, run_dir: Optional[Path] = None,
+                 max_streams: int = 64, on_streams: Optional[Callable[[int], None]] = None):
         self.model_dir = Path(model_dir)
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.threads = threads
-        self.animator = None
+        self.runtime: "Runtime | None" = None
         self.num_vertices: Optional[int] = None
         self.fps = FPS
         self.model_version: Optional[str] = None
         self.error: Optional[str] = None
-        self._slots = threading.BoundedSemaphore(max_concurrent)
-        self._aligner = None          # the transcript aligner (pocketsphinx), made on first use
+        self.admission = Admission(max_concurrent, max_streams, on_streams)
         from imitator.runtime.blendshapes import ArkitSolver
         self.arkit_solver = ArkitSolver()   # caches the ARKit targets per template
 
     @property
     def ready(self) -> bool:
-        return self.animator is not None
+        return self.runtime is not None
+
+    @property
+    def animator(self) -> "Animator | None":
+        """The runtime's Animator: its profile-decoder cache (evict_profile) and model facts."""
+        return self.runtime.animator if self.runtime is not None else None
 
     def load(self) -> None:
         try:
@@ -46,17 +160,17 @@ class Engine:
             from imitator.face.topology import Topology
             self.num_vertices = Topology.load(self.model_dir / "topology.npz").num_vertices
         except Exception as e:
-            self.animator, self.num_vertices = None, None
+            self.runtime, self.num_vertices = None, None
             self.error = f"{type(e).__name__}: {e}"
             log.error("model not loaded: %s", self.error)
             return
         try:
-            from imitator.runtime.animator import Animator
-            self.animator = Animator(self.model_dir, threads=self.threads)
+            from imitator.runtime.inference import Runtime
+            self.runtime = Runtime.load(self.model_dir, threads=self.threads)
             self.error = None
             log.info("model %s loaded from %s (%d vertices)", self.model_version, self.model_dir, self.num_vertices)
         except Exception as e:  # the API still starts; /readyz says why it is not ready
-            self.animator = None
+            self.runtime = None
             self.error = f"{type(e).__name__}: {e}"
             log.error("model not loaded: %s", self.error)
 
@@ -76,39 +190,60 @@ class Engine:
                                "(set IMITATOR_RUN_DIR to the run the model was exported from)")
         return self.num_vertices
 
-    def require_ready(self) -> None:
-        if not self.ready:
+    def require_ready(self) -> "Runtime":
+        if self.runtime is None:
             raise ProblemError(503, "model-not-loaded", f"the animation model is not loaded: {self.error}",
                                headers={"Retry-After": "30"})
+        return self.runtime
 
-    def animate(self, audio: np.ndarray, profile_dir: Optional[Path], wait_s: float = 120.0, text: Optional[str] = None):
+    # -- offline animations ----------------------------------------------------------------------
+    def render(self, request: AnimationRequest, max_seconds: float, wait_s: float = 120.0) -> RenderedAnimation:
+        """The request's output file: decode (4xx for unusable audio), animate in an admitted slot, render."""
+        from .validation import decode_audio_checked
+        if request.text is not None and len(request.text) > MAX_TEXT_CHARS:      # before the audio is decoded
+            raise ProblemError(422, "invalid-text", f"text: the transcript has {len(request.text)} characters; at "
+                               f"most {MAX_TEXT_CHARS} are accepted", "Unusable transcript")
+        samples = decode_audio_checked(request.audio, max_seconds)
+        self.require_ready()
+        t0 = time.perf_counter()
+        anim, alignment = self.animate(samples, request.profile, wait_s, text=request.text)
+        animate_s = time.perf_counter() - t0
+        from imitator.runtime.outputs import FormatUnavailable, render
+        try:
+            data = render(request.format, anim, alignment, self.arkit_solver, request.targets)
+        except FormatUnavailable as e:
+            raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model")
+        return RenderedAnimation(data=data, frames=int(anim.vertices.shape[0]), fps=int(anim.fps),
+                                 audio_seconds=samples.size / SAMPLE_RATE, alignment=alignment, animate_s=animate_s)
+
+    def animate(self, audio: np.ndarray, profile_dir: "ProfileRef", wait_s: float = 120.0,
+                text: Optional[str] = None) -> "tuple[Animation, TextAlignment | None]":
         """-> (Animation, TextAlignment or None). With `text`, the transcript is aligned and, when it fits the
         audio, guides the lips (runtime/text_alignment.py); an unusable transcript is a 422."""
-        self.require_ready()
+        runtime = self.require_ready()
+        transcript_errors: tuple[type[Exception], ...] = ()
         if text is not None:
             from imitator.runtime.text_alignment import TranscriptError, transcript_words
+            transcript_errors = (TranscriptError,)
             try:
-                transcript_words(text)
+                transcript_words(text)           # before waiting for a slot
             except TranscriptError as e:
                 raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
-        if not self._slots.acquire(timeout=wait_s):
-            raise ProblemError(503, "busy", "all inference slots are busy; retry shortly",
-                               headers={"Retry-After": "5"})
-        try:
-            if text is None:
-                return self.animator.animate(audio, profile_dir=profile_dir), None
-            from imitator.runtime.text_alignment import TranscriptAligner, TranscriptError, animate_with_text
-            if self._aligner is None:
-                self._aligner = TranscriptAligner()
+        from imitator.runtime.inference import AnimateOptions, text_alignment_of
+        with self.admission.animation(wait_s):
             try:
-                return animate_with_text(self.animator, self._aligner, audio, text, profile_dir=profile_dir)
-            except TranscriptError as e:
+                anim = runtime.animate(audio, profile_dir, AnimateOptions(text=text))
+            except transcript_errors as e:
                 raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
-        except FileNotFoundError:
-            if profile_dir is not None and not Path(profile_dir).exists():
-                # the profile (or this version of it) was deleted after the request looked it up
-                raise ProblemError(404, "unknown-profile", "the profile was deleted while this animation was "
-                                   "being prepared", "Unknown profile") from None
-            raise
-        finally:
-            self._slots.release()
+            except FileNotFoundError:
+                if profile_dir is not None and not Path(profile_dir).exists():
+                    # the profile (or this version of it) was deleted after the request looked it up
+                    raise ProblemError(404, "unknown-profile", "the profile was deleted while this animation was "
+                                       "being prepared", "Unknown profile") from None
+                raise
+        return anim, text_alignment_of(anim)
+
+    # -- streams ---------------------------------------------------------------------------------
+    def open_stream(self, profile_dir: "ProfileRef", options: "StreamOptions") -> "AnimationStream":
+        """A stream session on the loaded model; the caller holds an `admission.stream()` slot around its life."""
+        return self.require_ready().open_stream(profile_dir, options)

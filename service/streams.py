@@ -1,6 +1,6 @@
 """Live streams behind `GET /v1/stream` (routes/stream.py): the start message's schema, the per-stream
-state (runtime.streaming.AnimationStream plus the outputs it sends) and the hub that bounds how many
-run and where their compute goes.
+state (a runtime stream session plus the outputs it sends) and the hub where their compute goes (how many
+may run is the Engine's admission, service/engine.py).
 
 Compute runs in the hub's own thread pool (`IMITATOR_STREAM_THREADS`, one onnxruntime thread per
 step), never on the event loop and never in the pool that request/response animations wait in, so a
@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import json
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
@@ -101,19 +99,21 @@ class StreamStats:
 
 
 class LiveStream:
-    """One client's stream: audio in, the frames it made final out (as JSON-ready dicts)."""
+    """One client's stream: audio in, the frames it made final out (as JSON-ready dicts). `runtime` opens the
+    session: the service's Engine (whose admission slot the route holds around the stream), or a
+    runtime.inference.Runtime in-process (client/local.py)."""
 
-    def __init__(self, animator, arkit_solver, profile_dir: Optional[Path], start: StartMessage, max_seconds: float,
+    def __init__(self, runtime, arkit_solver, profile_dir, start: StartMessage, max_seconds: float,
                  encoder: str = "cached"):
-        from imitator.runtime.streaming import AnimationStream, StreamConfig
+        from imitator.runtime.streaming import StreamOptions
         self.start = start
-        block_frames = max(1, round(start.block_ms * animator.fps / 1000))
-        self.stream = AnimationStream(animator, profile_dir,
-                                      StreamConfig(lookahead_ms=start.lookahead_ms, block_frames=block_frames,
-                                                   max_seconds=max_seconds, encoder=encoder))
-        self.fps = animator.fps
+        self.fps = int(runtime.fps)
+        self.options = StreamOptions(lookahead_ms=start.lookahead_ms,
+                                     block_frames=max(1, round(start.block_ms * self.fps / 1000)),
+                                     max_seconds=max_seconds, encoder=encoder)
+        self.stream = runtime.open_stream(profile_dir, self.options)
         # the ARKit solve against this profile's targets, prepared once for every block (runtime/blendshapes.py)
-        self._arkit = arkit_solver.fit(self.stream.motion.template) if "arkit" in start.outputs else None
+        self._arkit = arkit_solver.fit(self.stream.template) if "arkit" in start.outputs else None
 
     def names(self) -> dict:
         out = {}
@@ -121,7 +121,7 @@ class LiveStream:
             from imitator.face.arkit import ARKIT_NAMES
             out["arkit"] = list(ARKIT_NAMES)
         if "basis" in self.start.outputs:
-            out["basis"] = [f"basis_{k:02d}" for k in range(self.stream.motion.basis.shape[0])]
+            out["basis"] = [f"basis_{k:02d}" for k in range(self.stream.num_weights)]
         return out
 
     def push(self, samples: np.ndarray) -> list[dict]:
@@ -143,7 +143,7 @@ class LiveStream:
                "t": [round((block.start + i) / self.fps, 4) for i in range(n)],
                "audio_s": round(block.audio_samples / SAMPLE_RATE, 5)}     # the audio these frames waited for
         if self._arkit is not None:
-            d = block.vertices - self.stream.motion.template[None]
+            d = block.vertices - self.stream.template[None]
             msg["arkit"] = np.round(self._arkit.solve(d), 4).tolist()
         if "basis" in self.start.outputs:
             msg["basis"] = np.round(block.weights, 5).tolist()
@@ -151,27 +151,10 @@ class LiveStream:
 
 
 class StreamHub:
-    """Admission (at most `max_streams` at once) and the compute pool shared by every stream."""
+    """The compute pool shared by every stream (admission is the Engine's: service/engine.py)."""
 
-    def __init__(self, max_streams: int, threads: int, metrics):
-        self.max_streams = int(max_streams)
-        self.metrics = metrics
+    def __init__(self, threads: int):
         self._pool = ThreadPoolExecutor(max_workers=max(1, int(threads)), thread_name_prefix="imitator-stream")
-        self._lock = threading.Lock()
-        self.active = 0
-
-    def admit(self) -> None:
-        with self._lock:
-            if self.active >= self.max_streams:
-                raise StreamError("busy", f"{self.active} streams are running, the most this server takes; "
-                                  "retry shortly", close_code=1013)
-            self.active += 1
-        self.metrics.streams_active.set(self.active)
-
-    def release(self) -> None:
-        with self._lock:
-            self.active -= 1
-        self.metrics.streams_active.set(self.active)
 
     async def run(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)

@@ -12,7 +12,8 @@ from imitator.constants import num_frames_for
 from imitator.face.lip_phones import score_clip, summarise
 from imitator.face.topology import lip_distance
 from imitator.runtime.animator import Animator
-from imitator.runtime.streaming import AnimationStream, StreamConfig, StreamTooLong
+from imitator.runtime.inference import Runtime, StreamOptions, StreamTooLong
+from imitator.runtime.streaming import AnimationStream
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
@@ -29,8 +30,8 @@ def clips():
     return load_speech_dir(DEV)
 
 
-def stream_all(animator, audio, sizes, config=StreamConfig()):
-    st = AnimationStream(animator, None, config)
+def stream_all(animator, audio, sizes, config=StreamOptions()):
+    st = Runtime(animator).open_stream(None, config)
     blocks, i, k = [], 0, 0
     while i < audio.size:
         n = int(sizes[k % len(sizes)])
@@ -88,7 +89,7 @@ def test_the_streaming_encoder_step_is_the_offline_encoder_when_it_hears_everyth
 @pytest.mark.parametrize("encoder", ["cached", "window"])
 def test_stream_state_is_bounded(animator, encoder):
     rng = np.random.default_rng(1)
-    config = StreamConfig(block_frames=15, encoder=encoder)              # big blocks: a quick 90 s
+    config = StreamOptions(block_frames=15, encoder=encoder)              # big blocks: a quick 90 s
     st = AnimationStream(animator, None, config)
     sizes = []
     for second in range(90):          # three times past Whisper's 30 s positional table
@@ -116,7 +117,7 @@ def test_a_stream_past_whispers_positional_table_still_follows_offline(animator,
     assert audio.size > 40 * 16000
     lips = animator.topology.lip_vertices
     off = animator.animate(audio).vertices
-    blocks, st = stream_all(animator, audio, [4000], StreamConfig(block_frames=15))
+    blocks, st = stream_all(animator, audio, [4000], StreamOptions(block_frames=15))
     assert st._whisper.shift > 0
     diff = np.linalg.norm(np.concatenate([b.vertices for b in blocks]) - off, axis=-1)[:, lips].mean(axis=1) * 1000
     # (offline, a clip this long is itself encoded in overlapping 20 s windows; measured: 0.73 mm before the
@@ -126,7 +127,7 @@ def test_a_stream_past_whispers_positional_table_still_follows_offline(animator,
 
 
 def test_stream_refuses_what_it_cannot_take(animator):
-    st = AnimationStream(animator, None, StreamConfig(max_seconds=2.0))
+    st = AnimationStream(animator, None, StreamOptions(max_seconds=2.0))
     with pytest.raises(ValueError, match="NaN"):
         st.push(np.array([0.0, np.nan], np.float32))
     st.push(np.zeros(16000, np.float32))
@@ -138,7 +139,7 @@ def test_stream_refuses_what_it_cannot_take(animator):
     with pytest.raises(ValueError, match="too short"):
         AnimationStream(animator).finish()
     with pytest.raises(ValueError, match="lookahead"):
-        StreamConfig(lookahead_ms=-1)
+        StreamOptions(lookahead_ms=-1)
 
 
 @pytest.mark.slow
@@ -149,7 +150,7 @@ def test_stream_matches_offline_on_the_real_speech_dev_set(animator, clips):
     * 700 ms lookahead, 500 ms blocks: the issue's targets, <= 0.3 mm (measured 0.264) with closure recall
       within 0.03 of offline (measured 0.909)."""
     lips, pair = animator.topology.lip_vertices, animator.topology.inner_lip_pair
-    settings = {"default": StreamConfig(), "700ms": StreamConfig(lookahead_ms=700, block_frames=15)}
+    settings = {"default": StreamOptions(), "700ms": StreamOptions(lookahead_ms=700, block_frames=15)}
     off_scores, st_scores, diffs = [], {k: [] for k in settings}, {k: [] for k in settings}
     for c in clips:
         off = animator.animate(c.audio).vertices

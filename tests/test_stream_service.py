@@ -16,8 +16,7 @@ from websockets.sync.client import connect
 
 from benchmarks.real_speech import load_speech_dir
 from imitator.constants import num_frames_for
-from imitator.runtime.animator import Animator
-from imitator.runtime.streaming import AnimationStream
+from imitator.runtime.inference import Runtime, StreamOptions
 from support.service import KEY_A, KEY_B, auth, running_server, settings_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,7 +108,7 @@ def test_stream_protocol_and_frames(server, speech):
     jaw = arkit[:, header["names"]["arkit"].index("jawOpen")]
     assert jaw.max() > 0.05                       # the mouth moves with the speech
     # the very frames the engine makes, run directly
-    st = AnimationStream(Animator(EXPORT, threads=1))
+    st = Runtime.load(EXPORT, threads=1).open_stream(None, StreamOptions())
     heard = np.frombuffer(pcm(speech), "<i2").astype(np.float32) / 32768.0     # what the server received
     direct = st.push(heard) + st.finish()
     np.testing.assert_allclose(basis, np.concatenate([b.weights for b in direct]), atol=2e-5)

@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import json
-import time
 from typing import Literal, Optional
 
 from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
@@ -10,17 +9,15 @@ from fastapi.responses import FileResponse, StreamingResponse
 from ..auth import require_owner
 from ..blobs import BlobNotFound, LocalBlobStore
 from ..deps import Services, services
+from ..engine import AnimationRequest
 from ..problems import ProblemError, not_found, problem_responses
-from ..routes.profiles import _read_upload
 from ..schemas import AnimationOut
 from ..storage import AnimationRecord, new_id, now_iso
-from ..validation import SAMPLE_RATE, decode_audio_checked
+from ..uploads import read_upload
 
 router = APIRouter(prefix="/v1/animations", tags=["animations"], responses=problem_responses(401))
 
 from imitator.runtime.outputs import EXTENSIONS, MEDIA_TYPES  # noqa: E402  (numpy only)
-
-MAX_TEXT_CHARS = 5000
 
 
 def animation_out(a: AnimationRecord) -> AnimationOut:
@@ -51,7 +48,6 @@ def create_animation(response: Response,
                      targets: Literal["basis", "arkit"] = Form("basis", description="glb morph targets"),
                      text: Optional[str] = Form(None, description="the transcript (optional)"),
                      owner: str = Depends(require_owner), svc: Services = Depends(services)) -> AnimationOut:
-    s = svc.settings
     profile_dir, version, pid = None, 0, None
     if profile_id:
         found = svc.serving_profile(owner, profile_id)
@@ -59,30 +55,18 @@ def create_animation(response: Response,
             raise ProblemError(404, "unknown-profile", f"unknown profile {profile_id!r}", "Unknown profile")
         p, profile_dir = found
         pid, version = p.id, p.version
-    if text is not None and len(text) > MAX_TEXT_CHARS:      # before the audio is decoded
-        raise ProblemError(422, "invalid-text", f"text: the transcript has {len(text)} characters; at most "
-                           f"{MAX_TEXT_CHARS} are accepted", "Unusable transcript")
-    samples = decode_audio_checked(_read_upload(audio, s.max_audio_bytes, "audio"), s.max_audio_seconds)
-    svc.engine.require_ready()
-    t0 = time.perf_counter()
-    anim, alignment = svc.engine.animate(samples, profile_dir, text=text)
-    svc.metrics.animation_seconds.observe(time.perf_counter() - t0)
-    from imitator.runtime.outputs import FormatUnavailable, render
-    try:
-        data = render(format, anim, alignment, svc.engine.arkit_solver, targets)
-    except FormatUnavailable as e:
-        raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model")
+    out = svc.engine.render(AnimationRequest(read_upload(audio, svc.settings.max_audio_bytes, "audio"), profile_dir,
+                                             format, targets, text), svc.settings.max_audio_seconds)
+    svc.metrics.animation_seconds.observe(out.animate_s)
     aid = new_id()
     key = f"animations/{aid}.{EXTENSIONS[format]}"
-    svc.blobs.put_bytes(key, data)
-    frames = int(anim.vertices.shape[0])
-    fps = int(getattr(anim, "fps", 30))
+    svc.blobs.put_bytes(key, out.data)
     rec = svc.store.create_animation(AnimationRecord(
-        id=aid, owner=owner, profile_id=pid, profile_version=version, format=format, frames=frames, fps=fps,
-        duration_s=round(samples.size / SAMPLE_RATE, 4), blob_key=key, created_at=now_iso(),
-        info=json.dumps({"text_alignment": alignment.summary()}) if alignment is not None else None))
+        id=aid, owner=owner, profile_id=pid, profile_version=version, format=format, frames=out.frames, fps=out.fps,
+        duration_s=round(out.audio_seconds, 4), blob_key=key, created_at=now_iso(),
+        info=json.dumps({"text_alignment": out.alignment.summary()}) if out.alignment is not None else None))
     svc.metrics.animations.labels(format, "profile" if profile_dir else "generic").inc()
-    svc.metrics.audio_seconds.inc(samples.size / SAMPLE_RATE)
+    svc.metrics.audio_seconds.inc(out.audio_seconds)
     response.headers["Location"] = f"/v1/animations/{aid}"
     return animation_out(rec)
 

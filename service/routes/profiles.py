@@ -13,6 +13,7 @@ from ..jobs import queue_enrolment
 from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import EnrolmentAccepted, ProfileCreate, ProfileList, ProfileOut
 from ..storage import ProfileRecord, new_id
+from ..uploads import read_upload
 from ..validation import check_clip_audio, decode_audio_checked, inspect_clip, match_clip_and_audio
 
 router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_responses(401, 422))
@@ -60,13 +61,6 @@ def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Se
     return Response(status_code=204)
 
 
-def _read_upload(f: UploadFile, limit: int, what: str) -> bytes:
-    data = f.file.read(limit + 1)
-    if len(data) > limit:
-        raise ProblemError(413, "payload-too-large", f"the {what} is larger than {limit / 2**20:.2f} MB")
-    return data
-
-
 MAX_ENROLMENT_CLIPS = 16
 
 
@@ -112,7 +106,7 @@ def enrol(profile_id: str, response: Response,
     if n > MAX_ENROLMENT_CLIPS:
         raise ProblemError(422, "too-many-clips", f"{n} clips were sent; at most {MAX_ENROLMENT_CLIPS} per "
                            "enrolment", "Too many clips")
-    clips_bytes = [_read_upload(f, s.max_clip_bytes, "clip") for f in clip]
+    clips_bytes = [read_upload(f, s.max_clip_bytes, "clip") for f in clip]
     if sum(map(len, clips_bytes)) > s.max_clip_bytes:
         raise ProblemError(413, "payload-too-large", f"the clips together are larger than "
                            f"{s.max_clip_bytes / 2**20:.2f} MB")
@@ -141,7 +135,7 @@ def enrol(profile_id: str, response: Response,
     audio_total = 0
     for i, (clip_bytes, a) in enumerate(zip(clips_bytes, audio)):
         try:
-            audio_bytes = _read_upload(a, s.max_audio_bytes, "audio")
+            audio_bytes = read_upload(a, s.max_audio_bytes, "audio")
             audio_total += len(audio_bytes)
             if audio_total > s.max_audio_bytes:
                 raise ProblemError(413, "payload-too-large", f"the audio parts together are larger than "

@@ -19,6 +19,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from imitator.runtime.animator import ModelFileMissing
 
+from ..engine import Busy
 from ..streams import ENCODINGS, LiveStream, StreamError, StreamStats, decode_pcm, parse_start
 
 router = APIRouter(tags=["streaming"])
@@ -40,7 +41,7 @@ async def stream(websocket: WebSocket):
     svc = websocket.app.state.services
     settings, hub, metrics = svc.settings, svc.streams, svc.metrics
     await websocket.accept()
-    admitted = False
+    slot = None        # the Engine's admission slot for this stream, held until it ends
     try:
         keyring = websocket.app.state.keyring
         header = websocket.headers.get("authorization")
@@ -73,10 +74,12 @@ async def stream(websocket: WebSocket):
         if not svc.engine.ready:
             raise StreamError("model-not-loaded", f"the animation model is not loaded: {svc.engine.error}",
                               close_code=1013)
-        hub.admit()
-        admitted = True
         try:
-            live = await hub.run(LiveStream, svc.engine.animator, svc.engine.arkit_solver, profile_dir, start,
+            slot = svc.engine.admission.stream()
+        except Busy as e:
+            raise StreamError("busy", e.detail, close_code=1013) from None
+        try:
+            live = await hub.run(LiveStream, svc.engine, svc.engine.arkit_solver, profile_dir, start,
                                  settings.max_audio_seconds, settings.stream_encoder)
         except ModelFileMissing as e:                   # the model directory lacks the streaming encoder
             raise StreamError("model-not-loaded", str(e), close_code=1013) from None
@@ -84,7 +87,7 @@ async def stream(websocket: WebSocket):
             raise StreamError("unknown-profile", f"unknown profile {start.profile_id!r}", close_code=4404) from None
         await websocket.send_text(json.dumps({
             "type": "header", "fps": live.fps, "names": live.names(), "lookahead_ms": start.lookahead_ms,
-            "block_frames": live.stream.config.block_frames, "sample_rate": start.sample_rate,
+            "block_frames": live.options.block_frames, "sample_rate": start.sample_rate,
             "model_version": svc.engine.model_version, "profile_id": start.profile_id,
             "profile_version": version if start.profile_id else None}))
         await _run_stream(websocket, live, start, settings, hub, metrics)
@@ -96,8 +99,8 @@ async def stream(websocket: WebSocket):
         log.exception("stream failed")
         await _fail(websocket, StreamError("internal-error", "the stream failed on the server (logged)", 1011))
     finally:
-        if admitted:
-            hub.release()
+        if slot is not None:
+            slot.release()
 
 
 async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, hub, metrics) -> None:
