@@ -252,6 +252,18 @@ def test_blender_keys_through_the_service_and_reports_its_errors(tmp_path, serve
     assert np.median(pp[frames_of(CLOSURES)]) > np.median(pp[frames_of(OPEN_VOWELS)])
 
 
+@pytest.mark.slow
+def test_the_zip_is_a_valid_blender_extension(tmp_path):
+    """Blender 4.2's own extension checker (blender_ext.py validate) accepts the manifest and the zip."""
+    spec = importlib.util.find_spec("bpy")
+    if spec is None:
+        pytest.fail("bpy is not installed: `make bpy` installs Blender 4.2 as a Python module (make test does)")
+    cli = next(Path(spec.origin).parent.glob("4.*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    p = subprocess.run([sys.executable, str(cli), "validate", str(_zip_addon(tmp_path))], capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0 and "Success" in p.stdout, p.stdout + p.stderr
+
+
 # ---------------------------------------------------------------- the Blender side (run as a script)
 
 def _blender_main(spec_path: str, out_path: str) -> None:

@@ -109,7 +109,7 @@ METAHUMAN: dict[str, Source] = {_MH + k: v for k, v in {
 }.items()}
 
 # VRoid Studio's face keys are visemes and expressions, not ARKit shapes: these are approximations
-# (the vowel keys from the jaw and lip shapes; our model never moves the eyes, so the blinks stay 0).
+# (the vowel keys from the jaw and lip shapes).
 VROID: dict[str, Source] = {
     "Fcl_EYE_Close_L": _one("eyeBlinkLeft"), "Fcl_EYE_Close_R": _one("eyeBlinkRight"),
     "Fcl_EYE_Close": _both("eyeBlinkLeft", "eyeBlinkRight"),
