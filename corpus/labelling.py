@@ -33,12 +33,12 @@ import numpy as np
 
 from imitator.constants import SAMPLE_RATE
 from imitator.face.topology import lip_distance
+from imitator.runtime.text_alignment import force_align, pcm16, run_utterance
 
 BILABIALS = ("M", "B", "P")
 WINDOW_BEFORE_S = 0.100
 GAUSS_HALF_WIDTH = 2
 GAUSS_SIGMA = 1.0
-PS_FRAME_S = 0.01          # pocketsphinx frame rate 100/s
 
 _PHONE_MAP = {"AX": "AH", "AXR": "ER", "IX": "IH", "UX": "UW", "EL": "L", "EM": "M", "EN": "N", "NX": "N",
               "DX": "T", "PAU": "sil", "SIL": "sil", "H#": "sil", "SP": "sil", "<SIL>": "sil", "#": "sil"}
@@ -88,17 +88,6 @@ def _decoder(kind: str):
     return _DECODERS[kind]
 
 
-def _pcm16(audio: np.ndarray) -> bytes:
-    a = np.asarray(audio, dtype=np.float32).reshape(-1)
-    return (np.clip(a, -1.0, 1.0) * 32767.0).astype("<i2").tobytes()
-
-
-def _run(decoder, pcm: bytes) -> None:
-    decoder.start_utt()
-    decoder.process_raw(pcm, full_utt=True)
-    decoder.end_utt()
-
-
 def normalise_text(text: str, decoder=None) -> tuple[list[str], list[str]]:
     """Lower-case words the dictionary knows, plus the out-of-vocabulary words that were dropped."""
     decoder = decoder if decoder is not None else _decoder("align")
@@ -118,7 +107,7 @@ def recognise(audio: np.ndarray) -> str:
         return ""
     d = _decoder("asr")
     try:
-        _run(d, _pcm16(audio))
+        run_utterance(d, pcm16(audio))
         segs = list(d.seg() or [])
     except RuntimeError:
         return ""
@@ -141,35 +130,12 @@ class Alignment:
 
 
 def _force_align(pcm: bytes, words: str):
-    """Two-pass forced alignment, default beams first, then wider ones; None if all fail."""
+    """runtime.text_alignment.force_align, default beams first, then wider ones -> (phones, times); None if all fail."""
     for kind in ("align", "align_wide", "align_full"):
-        got = _force_align_with(_decoder(kind), pcm, words)
+        got = force_align(_decoder(kind), pcm, words)
         if got is not None:
-            return got
+            return got[:2]
     return None
-
-
-def _force_align_with(d, pcm: bytes, words: str):
-    try:
-        d.set_align_text(words)
-        _run(d, pcm)
-        if d.hyp() is None:
-            return None
-        d.set_alignment()
-        _run(d, pcm)
-        al = d.get_alignment()
-        if al is None:
-            return None
-        segs = list(al.phones())
-    except (RuntimeError, TypeError):
-        return None
-    phones, times = [], []
-    for p in segs:
-        phones.append(normalise_phone(p.name))
-        times.append((p.start * PS_FRAME_S, (p.start + p.duration) * PS_FRAME_S))
-    if not any(ph != "sil" for ph in phones):
-        return None
-    return phones, np.asarray(times, dtype=np.float64).reshape(-1, 2)
 
 
 def align(audio: np.ndarray, text: str | None) -> Alignment:
@@ -181,7 +147,7 @@ def align(audio: np.ndarray, text: str | None) -> Alignment:
     oov: list[str] = []
     if np.asarray(audio).size < SAMPLE_RATE // 10:      # under 100 ms: nothing to align
         return Alignment([], np.zeros((0, 2)), "", "none", oov)
-    pcm = _pcm16(audio)
+    pcm = pcm16(audio)
     if text and text.strip():
         words, oov = normalise_text(text, _decoder("align"))
         if words:
