@@ -35,7 +35,7 @@ EVENT_KINDS = ("pause", "phrase_start", "phrase_end", "accent", "loud", "nucleus
 class Event:
     kind: str          # one of EVENT_KINDS
     frame: int         # where it happens (a pause: its first low frame; an accent: the F0 peak)
-    known_at: int      # the last frame whose features decided it (frame + the detector's delay)
+    known_at: int      # the last frame the detector read before emitting it (frame + MAX_DELAY; a pause: + its 150 ms)
     strength: float = 1.0
     end: int = -1      # a pause's one-past-last frame when known, else -1
 
@@ -194,15 +194,18 @@ class ProsodyStream:
         sp, e, st = self._speech, self._e, self._st
         for t in range(self._scanned, max(stop, self._scanned)):
             ahead = min(t + self.MAX_DELAY, n - 1)
+            # every event found at this scan step is known once frame `ahead` is: the scan of frame t waits
+            # for it, so a stream cannot see the event any earlier than that
+            known = ahead
             # pauses: a run of >= pause_len non-speech frames, known once pause_len frames are seen
             if not sp[t]:
                 if self._pause_start < 0:
                     self._pause_start = t
                 run_end = t + 1
                 if run_end - self._pause_start == pause_len:
-                    self.events.append(Event("pause", self._pause_start, t, 1.0))
+                    self.events.append(Event("pause", self._pause_start, known, 1.0))
                     if self._phrase_open and self._pause_start > 0:
-                        self.events.append(Event("phrase_end", self._pause_start - 1, t, 1.0))
+                        self.events.append(Event("phrase_end", self._pause_start - 1, known, 1.0))
                     self._phrase_open = False
             else:
                 if self._pause_start >= 0:
@@ -211,7 +214,7 @@ class ProsodyStream:
                         self._close_pause(t)
                     self._pause_start = -1
                 if not self._phrase_open:
-                    self.events.append(Event("phrase_start", t, t, 1.0))
+                    self.events.append(Event("phrase_start", t, known, 1.0))
                     self._phrase_open = True
             if not sp[t]:
                 continue
@@ -224,7 +227,7 @@ class ProsodyStream:
                 back = st[max(0, t - 10):t + 1]
                 rise = float(st[t] - np.nanmin(back)) if np.isfinite(back).any() else 0.0
                 if rise >= 1.5 and st[t] > -1.0:
-                    self.events.append(Event("accent", t, hi - 1, min(1.0, rise / 4.0)))
+                    self.events.append(Event("accent", t, known, min(1.0, rise / 4.0)))
             # syllable nucleus: a local energy peak >= 4 dB over the dip before it; loud / stressed if near the
             # speech level or with an accent close by
             w = e[lo:hi]
@@ -232,15 +235,15 @@ class ProsodyStream:
                 dip = float(e[t] - e[max(0, t - 8):t + 1].min())
                 if dip >= 4.0:
                     level = float(e[t] - self._ref[t])
-                    self.events.append(Event("nucleus", t, hi - 1, min(1.0, dip / 15.0)))
+                    self.events.append(Event("nucleus", t, known, min(1.0, dip / 15.0)))
                     accent_near = np.isfinite(st[lo:hi]).any() and np.nanmax(st[lo:hi]) > 1.0
                     if level > -6.0 or accent_near:
-                        self.events.append(Event("stressed", t, hi - 1, min(1.0, (level + 12.0) / 12.0)))
+                        self.events.append(Event("stressed", t, known, min(1.0, (level + 12.0) / 12.0)))
                     if level > -3.0:
-                        self.events.append(Event("loud", t, hi - 1, 1.0))
+                        self.events.append(Event("loud", t, known, 1.0))
             # word-onset candidate: speech rising >= 8 dB over the 3 frames before it (after a dip or a pause)
             if t >= 4 and e[t] - e[t - 3] >= 8.0 and not e[t - 1] - e[t - 4] >= 8.0:
-                self.events.append(Event("word_onset", t, t, 1.0))
+                self.events.append(Event("word_onset", t, known, 1.0))
         if stop > self._scanned:
             self._scanned = stop
         if self.final and self._pause_start >= 0 and n - self._pause_start >= pause_len:
