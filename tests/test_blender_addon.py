@@ -91,6 +91,13 @@ def test_every_table_entry_reads_real_arkit_channels_and_no_two_rigs_collide():
     assert set(names.VISEME_KEYS) == set(__import__("imitator.runtime.blendshapes", fromlist=["x"]).OCULUS_VISEMES)
 
 
+def test_the_readme_lists_every_table_entry():
+    readme = (ADDON.parent / "README.md").read_text()
+    for rig, table in names.RIGS.items():
+        for key in table:
+            assert f"`{key.removeprefix('CTRL_expressions_')}`" in readme, (rig, key)
+
+
 def test_a_combined_key_is_clipped_to_one():
     index = {n: i for i, n in enumerate(names.ARKIT_NAMES)}
     frame = [0.0] * 52
@@ -166,10 +173,10 @@ def _cli_doc(tmp: Path) -> dict:
     return json.loads(out.read_text())
 
 
-def _segments(phones: tuple) -> list[range]:
+def _segments(phones: tuple, n_frames: int = 10**6) -> list[range]:
     """30 fps frame ranges of the clip's phones of these kinds (pocketsphinx alignment)."""
     al = json.loads((DEV / f"{CLIP}.json").read_text())["phones"]
-    return [range(int(s * 30), int(np.ceil(e * 30))) for ph, s, e in al if ph in phones]
+    return [range(int(s * 30), int(np.ceil(e * 30))) for ph, s, e in al if ph in phones and e * 30 < n_frames]
 
 
 @pytest.mark.slow
@@ -188,6 +195,7 @@ def test_blender_keys_a_real_clip_through_the_local_cli(tmp_path):
     assert "viseme_PP" not in rep["keyed"] and rep["visemes_not_keyed"] == ["viseme_PP"]   # ARKit drives the mouth
     assert set(r["keyframes"]) == set(SHAPE_KEYS) - {UNKNOWN, "viseme_PP"}
     assert all(n == T for n in r["keyframes"].values()), r["keyframes"]
+    assert r["interpolation"] == ["LINEAR"]
     # PyPI's bpy has no Audaspace, so no sound strip can be made there: the operator says so and still keys
     if r["audaspace"]:
         assert r["sound_strips"] == [f"{CLIP}.wav"] and rep["warnings"] == []
@@ -209,7 +217,7 @@ def test_blender_keys_a_real_clip_through_the_local_cli(tmp_path):
 
     jaw = got["jawOpen"]
     seal = np.maximum(got["mouthClose"], 0.5 * (got["MouthPressLeft"] + got["mouth_press_right"]))
-    vowels, closures = _segments(OPEN_VOWELS), _segments(CLOSURES)
+    vowels, closures = _segments(OPEN_VOWELS, T), _segments(CLOSURES, T)
     assert len(vowels) >= 3 and len(closures) >= 3
 
     def peak(x, segs):
@@ -248,7 +256,7 @@ def test_blender_keys_through_the_service_and_reports_its_errors(tmp_path, serve
     assert visemes["report"]["keyed"] == keyed
     pp, aa = np.array(visemes["values"]["viseme_PP"]), np.array(visemes["values"]["viseme_aa"])
     assert len(pp) == T and pp.max() > 0.3 and aa.max() > 0.3
-    frames_of = lambda phones: [f for s in _segments(phones) for f in s if f < T]  # noqa: E731
+    frames_of = lambda phones: [f for s in _segments(phones, T) for f in s]  # noqa: E731
     assert np.median(pp[frames_of(CLOSURES)]) > np.median(pp[frames_of(OPEN_VOWELS)])
 
 
@@ -307,6 +315,7 @@ def _blender_main(spec_path: str, out_path: str) -> None:
         row.update(fps=scene.render.fps, fps_base=scene.render.fps_base, frame_start=scene.frame_start,
                    frame_end=scene.frame_end, report=report,
                    keyframes={k: len(fc.keyframe_points) for k, fc in curves.items()},
+                   interpolation=sorted({kp.interpolation for fc in curves.values() for kp in fc.keyframe_points}),
                    values={k: [fc.evaluate(f) for f in frames] for k, fc in curves.items()},
                    sound_strips=[Path(st.sound.filepath).name for st in scene.sequence_editor.sequences
                                  if st.type == "SOUND"] if scene.sequence_editor else [])
