@@ -5,7 +5,7 @@ that were *running* when the server stopped are marked failed with ``INTERRUPTED
 worker process died with the server; adaptation is not resumable, so the honest answer is to ask
 for a resubmit, and the profile's previous version keeps serving).
 
-Each job runs in its own ``python -m service.worker`` subprocess (the only place torch is
+Each job runs in its own ``python -m imitator.service.worker`` subprocess (the only place torch is
 imported). The worker reports stage/progress straight into the store; the dispatcher only starts
 processes, enforces the timeout, stops workers whose job was cancelled (profile deleted), and
 marks a job failed if its worker exits without finishing it.

@@ -34,9 +34,10 @@ def test_wheel_installs_one_name(wheel):
     assert top == {"imitator"}, top
     for must in ("imitator/model/imitator.py", "imitator/service/app.py", "imitator/export/model.py",
                  "imitator/runtime/animator.py", "imitator/assets/default_model/export/metadata.json",
-                 "imitator/assets/topology_mediapipe.npz", "imitator/service/web/index.html"):
+                 "imitator/assets/topology_mediapipe.npz", "imitator/service/web/index.html",
+                 "imitator/cli/__init__.py", "imitator/enrolment/pipeline.py", "imitator/shipping/ship.py"):
         assert must in names, must
-    assert not any(n.startswith(("imitator/benchmarks", "benchmarks/", "tests/")) for n in names)
+    assert not any(n.startswith(("imitator/benchmarks", "benchmarks/", "harness/", "tests/")) for n in names)
 
 
 def test_wheel_animates_outside_the_checkout(wheel, tmp_path):
