@@ -216,4 +216,9 @@ def main(threads: Optional[int] = None) -> int:
         print("imitator worker: error: IMITATOR_QUEUE_URL is not set; without it the API runs enrolments itself "
               "(embedded mode) and needs no worker", file=sys.stderr)
         return 2
+    from .broker import missing_vhost
+    refusal = missing_vhost(settings.queue_url)     # dramatiq would retry a missing vhost forever, silently
+    if refusal:
+        print(f"imitator worker: error: {refusal}", file=sys.stderr)
+        return 2
     return FleetWorker(settings).run_forever(threads or max(1, settings.workers))

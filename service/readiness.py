@@ -29,7 +29,8 @@ def broker_error(queue_url: str) -> Optional[str]:
         pika.BlockingConnection(params).close()
         return None
     except Exception as e:
-        return f"broker unreachable: {_one_line(e) or type(e).__name__}"
+        from .broker import vhost_refusal
+        return vhost_refusal(queue_url, e) or f"broker unreachable: {_one_line(e) or type(e).__name__}"
 
 
 def _one_line(e: BaseException) -> str:

@@ -102,6 +102,8 @@ class Settings(BaseSettings):
             scheme = self.queue_url.split("://", 1)[0].lower() if "://" in self.queue_url else ""
             if scheme not in ("amqp", "amqps"):
                 raise ValueError("IMITATOR_QUEUE_URL must be a RabbitMQ URL (amqp://user:password@host:5672/vhost)")
+            from .broker import check_queue_url
+            check_queue_url(self.queue_url)        # `...:5672//` names the vhost '' to the client: refused, saying %2F
             # workers on other hosts share the jobs table: SQLite in one host's data directory cannot be it
             if not (self.database_url or "").lower().startswith(("postgresql", "postgres")):
                 raise ValueError("IMITATOR_QUEUE_URL (fleet mode) needs IMITATOR_DATABASE_URL=postgresql://...")
