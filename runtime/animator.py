@@ -45,7 +45,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Union
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -53,6 +53,9 @@ from imitator.constants import num_frames_for
 
 from .animation import Animation
 from .profile import BASIS_FILE, MOTION_FILE, Profile
+
+if TYPE_CHECKING:
+    from .whisper_stream import StreamingWhisper
 
 
 class ModelFileMissing(RuntimeError):
@@ -110,7 +113,7 @@ class VersionedProfile:
 
 
 # what names a style: a profile's exported directory, a served version of one, or None for the generic style
-ProfileRef = Union[Path, VersionedProfile, None]
+ProfileRef = Path | VersionedProfile | None
 
 
 @dataclass
@@ -395,6 +398,7 @@ class Animator:
     # offline clip and a stream's block must apply identically.
     def whisper_features(self, mel: np.ndarray) -> np.ndarray:
         """The frozen Whisper encoder: normalised log-mel (n_mels, M) -> (1, ceil(M/2), d_whisper)."""
+        assert self.whisper is not None, "a model on the Whisper front end"
         return self.whisper.run(None, {"mel": np.ascontiguousarray(mel[None])})[0]
 
     def audio_features(self, source: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -444,7 +448,8 @@ class Animator:
         """The Animation of these frames in `motion`'s style, with the heard bilabials closed (and, for a profile,
         the generic style's closures) when `close_heard_bilabials` is on (runtime/guide.py)."""
         topo = self.topology
-        anim = Animation(vertices=vertices, weights=weights, basis=motion.basis, base=motion.base,
+        base = motion.base if motion.base is not None else motion.template + motion.bias
+        anim = Animation(vertices=vertices, weights=weights, basis=motion.basis, base=base,
                          template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
                          phone_probs=phone_probs, phone_names=tuple(self.meta.get("phones", ())),
                          info=info if info is not None else {})
@@ -456,7 +461,7 @@ class Animator:
                 anim = close_heard_bilabials(anim, topo.lip_vertices, generic=generic)
         return anim
 
-    def streaming_encoder(self, cache_frames: int):
+    def streaming_encoder(self, cache_frames: int) -> StreamingWhisper:
         """A stream's incremental Whisper encoder (runtime/whisper_stream.py) keeping `cache_frames` source frames
         of keys/values."""
         from .whisper_stream import StreamingWhisper

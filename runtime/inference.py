@@ -14,9 +14,10 @@ decoder, lip closures) make both the offline clip and each stream block, so the 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Optional, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -41,8 +42,8 @@ class AnimateOptions:
     hears, every m/b/p closes on its aligned phones (runtime/text_alignment.py); an unusable transcript raises
     runtime.text_alignment.TranscriptError before any work. progress: optional callable(stage, fraction), stage
     "encoder" | "decoder" | "motion"."""
-    text: Optional[str] = None
-    progress: Optional[Callable[[str, float], None]] = None
+    text: str | None = None
+    progress: Callable[[str, float], None] | None = None
 
 
 @runtime_checkable
@@ -70,7 +71,7 @@ class Inference(Protocol):
     def open_stream(self, profile: ProfileRef, options: StreamOptions, /) -> StreamSession: ...
 
 
-def text_alignment_of(anim: Animation) -> "TextAlignment | None":
+def text_alignment_of(anim: Animation) -> TextAlignment | None:
     """The transcript's alignment `animate` made (None without a transcript)."""
     return anim.info.get(ALIGNMENT_INFO)
 
@@ -90,12 +91,13 @@ class Runtime:
         return self.animator.fps
 
     @classmethod
-    def load(cls, model_dir: Path, threads: int = 1, **animator_options: Any) -> "Runtime":
+    def load(cls, model_dir: Path, threads: int = 1, **animator_options: Any) -> Runtime:
         return cls(Animator(model_dir, threads=threads, **animator_options))
 
     def animate(self, audio: np.ndarray, profile: ProfileRef = None,
-                options: AnimateOptions = AnimateOptions()) -> Animation:
+                options: AnimateOptions | None = None) -> Animation:
         """audio: float32 mono 16 kHz (runtime.audio.decode_audio), any length."""
+        options = options if options is not None else AnimateOptions()
         if options.text is None:
             return self.animator.animate(audio, profile_dir=profile, progress=options.progress)
         from .text_alignment import animate_with_text
@@ -104,10 +106,10 @@ class Runtime:
         anim.info[ALIGNMENT_INFO] = alignment
         return anim
 
-    def open_stream(self, profile: ProfileRef = None, options: StreamOptions = StreamOptions()) -> AnimationStream:
+    def open_stream(self, profile: ProfileRef = None, options: StreamOptions | None = None) -> AnimationStream:
         """A stream in `profile`'s style, fixed for its whole length. ModelFileMissing when the model directory
         lacks the streaming encoder; ValueError for a model that cannot stream."""
-        return AnimationStream(self.animator, profile, options)
+        return AnimationStream(self.animator, profile, options if options is not None else StreamOptions())
 
     def _transcript_aligner(self):
         with self._lock:

@@ -17,10 +17,11 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterator, Optional
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -51,7 +52,7 @@ class Admission:
     """Bounded slots for animations and, separately, for streams (the module docstring says why two bounds).
     `on_streams(n)` hears the running stream count (the metrics gauge)."""
 
-    def __init__(self, max_animations: int, max_streams: int, on_streams: Optional[Callable[[int], None]] = None):
+    def __init__(self, max_animations: int, max_streams: int, on_streams: Callable[[int], None] | None = None):
         self.max_animations, self.max_streams = int(max_animations), int(max_streams)
         self._animations = threading.BoundedSemaphore(self.max_animations)
         self._lock = threading.Lock()
@@ -67,7 +68,7 @@ class Admission:
         finally:
             self._animations.release()
 
-    def stream(self) -> "StreamSlot":
+    def stream(self) -> StreamSlot:
         """A slot for one stream, held until its `release()` (a stream spans many awaits, so not a `with`
         block); Busy at once when every slot is taken."""
         with self._lock:
@@ -97,7 +98,7 @@ class StreamSlot:
     """One admitted stream; `release()` gives the slot back (once, however often it is called)."""
 
     def __init__(self, admission: Admission):
-        self._admission: Optional[Admission] = admission
+        self._admission: Admission | None = admission
 
     def release(self) -> None:
         admission, self._admission = self._admission, None
@@ -109,10 +110,10 @@ class StreamSlot:
 class AnimationRequest:
     """POST /v1/animations once its form is parsed: the audio file's bytes and what to make of them."""
     audio: bytes
-    profile: "ProfileRef" = None
+    profile: ProfileRef = None
     format: str = "glb"                 # runtime.outputs.FORMATS
     targets: str = "basis"              # glb morph targets: basis | arkit
-    text: Optional[str] = None          # the transcript, if known
+    text: str | None = None             # the transcript, if known
 
 
 @dataclass(frozen=True)
@@ -121,21 +122,21 @@ class RenderedAnimation:
     frames: int
     fps: int
     audio_seconds: float                # of the decoded audio
-    alignment: "TextAlignment | None"   # the transcript's, when one was sent (used or not)
+    alignment: TextAlignment | None     # the transcript's, when one was sent (used or not)
     animate_s: float                    # waiting for a slot plus animating (not decoding or rendering)
 
 
 class Engine:
-    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1, run_dir: Optional[Path] = None,
-                 max_streams: int = 64, on_streams: Optional[Callable[[int], None]] = None):
+    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1, run_dir: Path | None = None,
+                 max_streams: int = 64, on_streams: Callable[[int], None] | None = None):
         self.model_dir = Path(model_dir)
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.threads = threads
-        self.runtime: "Runtime | None" = None
-        self.num_vertices: Optional[int] = None
+        self.runtime: Runtime | None = None
+        self.num_vertices: int | None = None
         self.fps = FPS
-        self.model_version: Optional[str] = None
-        self.error: Optional[str] = None
+        self.model_version: str | None = None
+        self.error: str | None = None
         self.admission = Admission(max_concurrent, max_streams, on_streams)
         from imitator.runtime.blendshapes import ArkitSolver
         self.arkit_solver = ArkitSolver()   # caches the ARKit targets per template
@@ -145,7 +146,7 @@ class Engine:
         return self.runtime is not None
 
     @property
-    def animator(self) -> "Animator | None":
+    def animator(self) -> Animator | None:
         """The runtime's Animator: its profile-decoder cache (evict_profile) and model facts."""
         return self.runtime.animator if self.runtime is not None else None
 
@@ -190,7 +191,7 @@ class Engine:
                                "(set IMITATOR_RUN_DIR to the run the model was exported from)")
         return self.num_vertices
 
-    def require_ready(self) -> "Runtime":
+    def require_ready(self) -> Runtime:
         if self.runtime is None:
             raise ProblemError(503, "model-not-loaded", f"the animation model is not loaded: {self.error}",
                                headers={"Retry-After": "30"})
@@ -212,12 +213,12 @@ class Engine:
         try:
             data = render(request.format, anim, alignment, self.arkit_solver, request.targets)
         except FormatUnavailable as e:
-            raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model")
+            raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model") from None
         return RenderedAnimation(data=data, frames=int(anim.vertices.shape[0]), fps=int(anim.fps),
                                  audio_seconds=samples.size / SAMPLE_RATE, alignment=alignment, animate_s=animate_s)
 
-    def animate(self, audio: np.ndarray, profile_dir: "ProfileRef", wait_s: float = 120.0,
-                text: Optional[str] = None) -> "tuple[Animation, TextAlignment | None]":
+    def animate(self, audio: np.ndarray, profile_dir: ProfileRef, wait_s: float = 120.0,
+                text: str | None = None) -> tuple[Animation, TextAlignment | None]:
         """-> (Animation, TextAlignment or None). With `text`, the transcript is aligned and, when it fits the
         audio, guides the lips (runtime/text_alignment.py); an unusable transcript is a 422."""
         runtime = self.require_ready()
@@ -228,13 +229,13 @@ class Engine:
             try:
                 transcript_words(text)           # before waiting for a slot
             except TranscriptError as e:
-                raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
+                raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript") from None
         from imitator.runtime.inference import AnimateOptions, text_alignment_of
         with self.admission.animation(wait_s):
             try:
                 anim = runtime.animate(audio, profile_dir, AnimateOptions(text=text))
             except transcript_errors as e:
-                raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript")
+                raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript") from None
             except FileNotFoundError:
                 if profile_dir is not None and not Path(profile_dir).exists():
                     # the profile (or this version of it) was deleted after the request looked it up
@@ -244,6 +245,6 @@ class Engine:
         return anim, text_alignment_of(anim)
 
     # -- streams ---------------------------------------------------------------------------------
-    def open_stream(self, profile_dir: "ProfileRef", options: "StreamOptions") -> "AnimationStream":
+    def open_stream(self, profile_dir: ProfileRef, options: StreamOptions) -> AnimationStream:
         """A stream session on the loaded model; the caller holds an `admission.stream()` slot around its life."""
         return self.require_ready().open_stream(profile_dir, options)

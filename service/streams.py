@@ -13,12 +13,19 @@ import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import TYPE_CHECKING, Literal, Optional
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from imitator.constants import SAMPLE_RATE
+
+if TYPE_CHECKING:
+    from imitator.runtime.animator import ProfileRef
+    from imitator.runtime.blendshapes import ArkitSolver
+    from imitator.runtime.inference import Runtime
+
+    from .engine import Engine
 
 OUTPUTS = ("arkit", "basis")
 ENCODINGS = {"pcm_s16le": 2, "pcm_f32le": 4}     # bytes per sample
@@ -103,8 +110,8 @@ class LiveStream:
     session: the service's Engine (whose admission slot the route holds around the stream), or a
     runtime.inference.Runtime in-process (client/local.py)."""
 
-    def __init__(self, runtime, arkit_solver, profile_dir, start: StartMessage, max_seconds: float,
-                 encoder: str = "cached"):
+    def __init__(self, runtime: Engine | Runtime, arkit_solver: ArkitSolver, profile_dir: ProfileRef,
+                 start: StartMessage, max_seconds: float, encoder: str = "cached"):
         from imitator.runtime.streaming import StreamOptions
         self.start = start
         self.fps = int(runtime.fps)

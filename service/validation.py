@@ -31,12 +31,12 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
     try:
         samples = rta.decode_audio(data, max_seconds=max_seconds)
     except rta.AudioError as e:
-        raise problem_for(e.code, str(e))
+        raise problem_for(e.code, str(e)) from None
     except (MemoryError, KeyboardInterrupt):
         raise
     except Exception as e:  # a decoder failure the runtime did not wrap: still the client's file
         raise problem_for(codes.UNSUPPORTED_AUDIO, f"The {what} could not be decoded ({type(e).__name__}). "
-                          f"Accepted formats: {rta.ACCEPTED_FORMATS}.")
+                          f"Accepted formats: {rta.ACCEPTED_FORMATS}.") from e
     samples = np.asarray(samples, dtype=np.float32).reshape(-1)
     # the decoder's own checks, restated at the API's edge (they cost one pass over the samples)
     if samples.size == 0:

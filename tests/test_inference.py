@@ -11,8 +11,14 @@ import pytest
 
 from benchmarks.real_speech import load_speech_dir
 from imitator.runtime import errors
-from imitator.runtime.inference import (AnimateOptions, Inference, Runtime, StreamOptions, StreamSession,
-                                        text_alignment_of)
+from imitator.runtime.inference import (
+    AnimateOptions,
+    Inference,
+    Runtime,
+    StreamOptions,
+    StreamSession,
+    text_alignment_of,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
