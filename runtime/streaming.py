@@ -19,8 +19,10 @@ arrived, so three things change, each kept as close to the offline computation a
   that audio. So the frames do not depend on how the audio was chunked (10 ms or 1 s pieces give
   identical frames), only on the audio itself.
 
-The viseme decoder carries its state (previous output, KV cache, position) across blocks exactly as the
-offline Loop calls do (a rolling cache, runtime/animator.py), and the motion decoder is per frame. The
+Each block goes through the same Animator steps as the offline clip (whisper_features / audio_features,
+decode_step, run_motion, compose): the viseme decoder carries its state (previous output, KV cache, position)
+across blocks exactly as the offline chunks do (the same rolling-cache trim), and the motion decoder is per
+frame. The
 motion decoder (the profile's style) is fixed when the stream starts: a profile re-enrolled or deleted
 mid-stream does not change a stream already running.
 
@@ -90,8 +92,9 @@ class StreamTooLong(ValueError):
 
 
 class AnimationStream:
-    """One stream's state. Not thread-safe: one caller pushes at a time (the service runs each stream's
-    steps one after another). `push` and `finish` return the blocks that became final."""
+    """One stream's state (a runtime.inference.StreamSession; open it with Runtime.open_stream). Not
+    thread-safe: one caller pushes at a time (the service runs each stream's steps one after another).
+    `push` and `finish` return the blocks that became final."""
 
     def __init__(self, animator: Animator, profile_dir: ProfileRef = None, config: StreamOptions = StreamOptions()):
         if not animator.streams:
