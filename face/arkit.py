@@ -226,7 +226,8 @@ def gesture_targets(template: np.ndarray) -> dict[str, np.ndarray]:
     T = np.asarray(template, np.float64)
     x, y = T[:, 0], T[:, 1]
     out: dict[str, np.ndarray] = {}
-    for side, up, lo in (("Right", mm.RIGHT_EYE_UPPER, mm.RIGHT_EYE_LOWER), ("Left", mm.LEFT_EYE_UPPER, mm.LEFT_EYE_LOWER)):
+    for side, up, lo in (("Right", mm.RIGHT_EYE_UPPER, mm.RIGHT_EYE_LOWER),
+                         ("Left", mm.LEFT_EYE_UPPER, mm.LEFT_EYE_LOWER)):
         f = _lid_fields(T, up, lo)
         out["eyeBlink" + side], out["eyeSquint" + side], out["eyeWide" + side] = f["blink"], f["squint"], f["wide"]
     brows = {}

@@ -106,7 +106,8 @@ def _one(item, where: str) -> tuple[tuple[str, float], ...]:
     if isinstance(item, str):
         item = {"emotion": item}
     if not isinstance(item, dict):
-        raise EmotionError(where, f"must be an emotion name, an object or a list of keyframes, got {type(item).__name__}")
+        raise EmotionError(where, "must be an emotion name, an object or a list of keyframes, "
+                                  f"got {type(item).__name__}")
     if "valence" in item or "arousal" in item:
         extra = set(item) - {"valence", "arousal", "t"}
         if extra:

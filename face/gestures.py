@@ -51,7 +51,8 @@ class GestureConfigError(ValueError):
 
 
 def _check(name: str, value, lo: float, hi: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not lo <= value <= hi:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not lo <= value <= hi:
         raise GestureConfigError(name, f"must be a number within [{lo}, {hi}], got {value!r}")
 
 
@@ -94,7 +95,8 @@ class GestureConfig:
             raise GestureConfigError("gestures.style", "must be a NonverbalStyle")
         if isinstance(self.lookahead_frames, bool) or not isinstance(self.lookahead_frames, int) \
                 or not 0 <= self.lookahead_frames <= 60:
-            raise GestureConfigError("gestures.lookahead_frames", f"must be an integer within [0, 60], got {self.lookahead_frames!r}")
+            raise GestureConfigError("gestures.lookahead_frames",
+                                     f"must be an integer within [0, 60], got {self.lookahead_frames!r}")
 
 
 @dataclass(frozen=True)
@@ -117,7 +119,7 @@ class Gestures:
         return int(self.arkit.shape[0])
 
     @staticmethod
-    def empty(num_frames: int, fps: int) -> "Gestures":
+    def empty(num_frames: int, fps: int) -> Gestures:
         return Gestures(fps, np.zeros((num_frames, len(ARKIT_NAMES)), np.float32),
                         np.zeros((num_frames, 3), np.float32), np.zeros((num_frames, 4), np.float32), [])
 
@@ -175,7 +177,8 @@ class GestureStream:
         self.cfg, self.fps = config, int(fps)
         self.L = int(config.lookahead_frames)
         ss = np.random.SeedSequence(int(config.seed))
-        self._rng = {k: np.random.Generator(np.random.PCG64(s)) for k, s in zip(("blink", "gaze", "brow", "head", "idle"), ss.spawn(5))}
+        kinds = ("blink", "gaze", "brow", "head", "idle")
+        self._rng = {k: np.random.Generator(np.random.PCG64(s)) for k, s in zip(kinds, ss.spawn(5), strict=True)}
         st = config.style
         self._rate = st.blink_rate_per_min * config.blink_rate
         self._ibi = 60.0 * self.fps / self._rate if self._rate > 0 else math.inf
@@ -223,7 +226,8 @@ class GestureStream:
         elif since > int(0.5 * fps) and math.isfinite(self._due):
             strong = ("pause", t - 1) in ev or ("phrase_end", t) in ev
             weak = ("word_onset", t + 1) in ev or ("phrase_start", t + 1) in ev
-            peak_vowel = bool(P.voiced[t]) and float(P.energy_db[t]) > float(np.max(P.energy_db[max(0, t - 3):min(horizon, t + 4)])) - 1.5
+            local_peak = float(np.max(P.energy_db[max(0, t - 3):min(horizon, t + 4)]))
+            peak_vowel = bool(P.voiced[t]) and float(P.energy_db[t]) > local_peak - 1.5
             in_pause = not sp[t] and not sp[max(0, t - 4):t + 1].any()
             # an overdue blink waits for a pause the lookahead already sees coming
             pause_soon = any(("pause", k) in ev for k in range(t, horizon))

@@ -269,7 +269,7 @@ def _energy_at(audio: np.ndarray, centres: np.ndarray) -> np.ndarray:
     h = ENERGY_WINDOW // 2
     lo = np.clip(centres - h, 0, len(audio))
     hi = np.clip(centres + h, 0, len(audio))
-    ms = np.array([float(np.dot(audio[a:b], audio[a:b])) for a, b in zip(lo, hi)]) / ENERGY_WINDOW
+    ms = np.array([float(np.dot(audio[a:b], audio[a:b])) for a, b in zip(lo, hi, strict=True)]) / ENERGY_WINDOW
     return (10.0 * np.log10(ms + 1e-10)).astype(np.float32)
 
 

@@ -5,13 +5,20 @@ import pytest
 
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.arkit import ARKIT_NAMES
-from imitator.face.emotion import (EMOTIONS, EmotionError, apply_layer, emotion_weights, parse_emotion,
-                                   protected_targets, valence_arousal_mix)
+from imitator.face.emotion import (
+    EMOTIONS,
+    EmotionError,
+    apply_layer,
+    emotion_weights,
+    parse_emotion,
+    protected_targets,
+    valence_arousal_mix,
+)
 from imitator.face.rig import CONTROLS, Rig
 from imitator.face.topology import default_topology
 from imitator.runtime.animation import Animation
 
-I = ARKIT_NAMES.index
+IDX = ARKIT_NAMES.index
 
 
 def speech_animation(n=30):
@@ -67,7 +74,7 @@ def test_joy_still_smiles():
 def test_keyframes_blend_smoothly_and_neutral_is_zero():
     keys = [{"t": 0.0, "emotion": "joy", "intensity": 0.6}, {"t": 2.0, "emotion": "sadness", "intensity": 1.0}]
     w = emotion_weights(keys, 90, 30)
-    smile, inner = w[:, I("mouthSmileLeft")], w[:, I("browInnerUp")]
+    smile, inner = w[:, IDX("mouthSmileLeft")], w[:, IDX("browInnerUp")]
     assert abs(smile[0] - 0.42) < 1e-6 and inner[0] == 0
     assert smile[-1] == 0 and abs(inner[-1] - 0.8) < 1e-6
     assert np.abs(np.diff(inner)).max() < 0.1                            # no jump
@@ -82,7 +89,7 @@ def test_valence_arousal_maps_to_a_mix():
     assert max(mix, key=mix.get) == "sadness" and sum(mix.values()) <= 1.0 + 1e-9
     assert valence_arousal_mix(0.0, 0.0) == ()
     w = emotion_weights({"valence": 0.7, "arousal": 0.3}, 10, 30)
-    assert w[:, I("mouthSmileLeft")].min() > 0.3
+    assert w[:, IDX("mouthSmileLeft")].min() > 0.3
 
 
 @pytest.mark.parametrize("bad, field", [

@@ -7,15 +7,22 @@ import pytest
 
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.arkit import ARKIT_NAMES, MOVED, build_arkit_basis
-from imitator.face.gestures import (GestureConfig, GestureConfigError, GestureStream, NonverbalStyle,
-                                    gestures_for, gestures_from_prosody, head_rotations)
+from imitator.face.gestures import (
+    GestureConfig,
+    GestureConfigError,
+    GestureStream,
+    NonverbalStyle,
+    gestures_for,
+    gestures_from_prosody,
+    head_rotations,
+)
 from imitator.face.prosody import ProsodyStream, analyse
 from imitator.face.topology import default_topology
 from imitator.runtime.audio import decode_audio
 
 DEV = Path(__file__).resolve().parent / "data" / "real_speech_dev"
 SR, FPS = 16000, 30
-I = ARKIT_NAMES.index
+IDX = ARKIT_NAMES.index
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +48,7 @@ def test_same_seed_same_bytes_other_seed_differs(dev_audio):
     for x, y in ((g1.arkit, g2.arkit), (g1.head_pose, g2.head_pose), (g1.gaze, g2.gaze)):
         assert x.tobytes() == y.tobytes()
     assert g1.blinks == g2.blinks and g1.head_pose.tobytes() != g3.head_pose.tobytes()
-    mouth = [I(n) for n in MOVED if n.startswith(("mouth", "jaw", "cheek"))]
+    mouth = [IDX(n) for n in MOVED if n.startswith(("mouth", "jaw", "cheek"))]
     assert np.all(g1.arkit[:, mouth] == 0)                           # the layer leaves the speech channels alone
 
 
@@ -66,7 +73,7 @@ def test_blinks_close_the_meshs_lids_for_two_frames(dev_audio):
         for b in g.blinks:
             win = gap[b.frame:b.frame + int(b.duration_s * FPS) + 1]
             assert (win < 1.0).sum() >= 2, (side, b, win)
-            w = g.arkit[b.frame:b.frame + 12, I("eyeBlink" + side)]
+            w = g.arkit[b.frame:b.frame + 12, IDX("eyeBlink" + side)]
             k = int(np.argmax(w))
             assert w.max() > 0.95 and k <= 4 and len(w) - k > k       # fast close, slower open
 
@@ -96,8 +103,10 @@ def test_on_real_speech_blinks_sit_at_pauses_brows_at_accents_head_a_few_degrees
 def test_style_scales_the_behaviour(dev_audio):
     a = dev_audio[: 60 * SR]
     P = analyse(a, FPS, frames_of(a))
-    calm = gestures_from_prosody(P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=1.0, blink_rate_per_min=10)))
-    lively = gestures_from_prosody(P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=4.0, blink_rate_per_min=30)))
+    calm = gestures_from_prosody(P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=1.0,
+                                                                              blink_rate_per_min=10)))
+    lively = gestures_from_prosody(P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=4.0,
+                                                                                blink_rate_per_min=30)))
     assert calm.head_pose.std() < 0.5 * lively.head_pose.std()
     assert len(calm.blinks) < len(lively.blinks)
     assert not gestures_from_prosody(P, GestureConfig(seed=2, brows=0.0)).channel("browInnerUp").any()
@@ -130,9 +139,10 @@ def test_head_rotation_convention():
     assert np.allclose(R[2] @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-9)   # roll +: the left side lifts
 
 
-@pytest.mark.parametrize("kwargs, field", [({"seed": -1}, "gestures.seed"), ({"blink_rate": 5.0}, "gestures.blink_rate"),
-                                           ({"head": float("nan")}, "gestures.head"), ({"enabled": "yes"}, "gestures.enabled"),
-                                           ({"gaze": "lots"}, "gestures.gaze")])
+@pytest.mark.parametrize("kwargs, field", [
+    ({"seed": -1}, "gestures.seed"), ({"blink_rate": 5.0}, "gestures.blink_rate"),
+    ({"head": float("nan")}, "gestures.head"), ({"enabled": "yes"}, "gestures.enabled"),
+    ({"gaze": "lots"}, "gestures.gaze")])
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(GestureConfigError) as e:
         GestureConfig(**kwargs)
