@@ -11,7 +11,9 @@ import pytest
 
 from support.service import KEY_A, make_fake_model_dir, running_server, settings_for
 
-BIG = 300 << 20          # 300 MB announced; only the first 64 KB is ever sent
+# 300 MB announced and none of it sent: a server that waited for the body would not answer in time. (Bytes sent and
+# left unread would make the kernel answer the server's close with a reset, which can overtake the response.)
+BIG = 300 << 20
 
 
 @pytest.fixture(scope="module")
@@ -22,13 +24,12 @@ def url(tmp_path_factory):
 
 
 def _announce(url: str, request_line: str, key: str | None) -> tuple[str, dict, float]:
-    """Send headers announcing a BIG body and its first 64 KB; -> (status line, problem document, seconds)."""
+    """Send headers announcing a BIG body; -> (status line, problem document, seconds until the server closed)."""
     u = urlparse(url)
     auth = f"Authorization: Bearer {key}\r\n" if key else ""
     with socket.create_connection((u.hostname, u.port), timeout=10) as sock:
         sock.sendall((f"{request_line} HTTP/1.1\r\nHost: x\r\n{auth}Content-Length: {BIG}\r\n"
                       "Content-Type: application/octet-stream\r\n\r\n").encode())
-        sock.sendall(b"\0" * 65536)
         t0 = time.perf_counter()
         data = b""
         while True:                                   # the server answers and closes: nothing more is drained
