@@ -3,6 +3,7 @@
 Everything finds them here, through importlib.resources, so an installed wheel serves from outside
 the checkout exactly as the source tree does.
 """
+
 from __future__ import annotations
 
 from importlib.resources import files

@@ -1,4 +1,5 @@
 """Figures for docs and benchmarks (matplotlib, Agg backend)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,10 +7,12 @@ from pathlib import Path
 import numpy as np
 
 
-def plot_lip_distance(curves: dict[str, np.ndarray], fps: int, out: Path, phones=None, phone_times=None,
-                      title: str = "Inner-lip distance") -> Path:
+def plot_lip_distance(
+    curves: dict[str, np.ndarray], fps: int, out: Path, phones=None, phone_times=None, title: str = "Inner-lip distance"
+) -> Path:
     """Lip-distance curves (mm) over time, with phone marks and bilabials shaded."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -24,8 +27,15 @@ def plot_lip_distance(curves: dict[str, np.ndarray], fps: int, out: Path, phones
                 continue
             if p in ("M", "B", "P"):
                 ax.axvspan(a, b, color="tab:red", alpha=0.15, lw=0)
-            ax.text(0.5 * (a + b), top * 1.04, p, ha="center", va="bottom", fontsize=7,
-                    color="tab:red" if p in ("M", "B", "P") else "0.3")
+            ax.text(
+                0.5 * (a + b),
+                top * 1.04,
+                p,
+                ha="center",
+                va="bottom",
+                fontsize=7,
+                color="tab:red" if p in ("M", "B", "P") else "0.3",
+            )
         ax.set_ylim(top=top * 1.15)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("inner-lip distance (mm)")

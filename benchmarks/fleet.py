@@ -18,6 +18,7 @@ One fleet of real processes on this machine (harness/fleet.py): API replicas (`i
 
 Every process runs on the same cores (2 here, shared with other work): two replicas cannot double the throughput
 of one when one already keeps a core busy; the figures are what was measured, not a scaling claim."""
+
 from __future__ import annotations
 
 import argparse
@@ -30,6 +31,7 @@ import time
 from pathlib import Path
 
 from harness.fleet import Fleet, amqp_queue, pg_database, rabbitmq_start_app, wait_broker
+
 from .fleet_load import FaultRun, animation_throughput, enrolment_throughput, verify
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -39,13 +41,30 @@ def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def run(out_dir: Path = OUT, animations: int = 200, enrolments: int = 16, profiles: int = 8,
-        throughput_requests: int = 100, concurrency: int = 4, enrol_jobs: int = 8, work_s: float = 1.5,
-        rounds: int = 3) -> dict:
-    res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                             "load_avg_at_start": [round(x, 2) for x in os.getloadavg()]},
-                 "settings": {"lease_s": 2.0, "imitator_threads": 1, "max_concurrent_animations": 1,
-                              "stand_in_adaptation_cpu_s": work_s}}
+def run(
+    out_dir: Path = OUT,
+    animations: int = 200,
+    enrolments: int = 16,
+    profiles: int = 8,
+    throughput_requests: int = 100,
+    concurrency: int = 4,
+    enrol_jobs: int = 8,
+    work_s: float = 1.5,
+    rounds: int = 3,
+) -> dict:
+    res: dict = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_avg_at_start": [round(x, 2) for x in os.getloadavg()],
+        },
+        "settings": {
+            "lease_s": 2.0,
+            "imitator_threads": 1,
+            "max_concurrent_animations": 1,
+            "stand_in_adaptation_cpu_s": work_s,
+        },
+    }
     wait_broker(timeout_s=10)
     with tempfile.TemporaryDirectory(prefix="imitator-fleet-") as tmp, pg_database() as db, amqp_queue() as q:
         fleet = Fleet(Path(tmp), db, q, lease_s=2.0, work_s=work_s)
@@ -61,20 +80,28 @@ def run(out_dir: Path = OUT, animations: int = 200, enrolments: int = 16, profil
                 rounds_1.append(animation_throughput(fleet, [0], throughput_requests, concurrency))
                 rounds_2.append(animation_throughput(fleet, [0, 1], throughput_requests, concurrency))
             one, two = pooled(rounds_1), pooled(rounds_2)
-            res["animation_throughput"] = {"one_replica": one, "two_replicas": two,
-                                           "speedup": round(two["rps"] / one["rps"], 2),
-                                           "rounds": {"one_replica": rounds_1, "two_replicas": rounds_2}}
+            res["animation_throughput"] = {
+                "one_replica": one,
+                "two_replicas": two,
+                "speedup": round(two["rps"] / one["rps"], 2),
+                "rounds": {"one_replica": rounds_1, "two_replicas": rounds_2},
+            }
             log(json.dumps(res["animation_throughput"]))
-            log("enrolments, 1 worker")   # the second worker is started after this measurement
+            log("enrolments, 1 worker")  # the second worker is started after this measurement
             e1 = enrolment_throughput(fleet, enrol_jobs, "tp1")
             fleet.start_worker()
             log("enrolments, 2 workers")
             e2 = enrolment_throughput(fleet, enrol_jobs, "tp2")
-            res["enrolment_throughput"] = {"one_worker": e1, "two_workers": e2,
-                                           "speedup": round(e2["jobs_per_min"] / e1["jobs_per_min"], 2)}
+            res["enrolment_throughput"] = {
+                "one_worker": e1,
+                "two_workers": e2,
+                "speedup": round(e2["jobs_per_min"] / e1["jobs_per_min"], 2),
+            }
             log(json.dumps(res["enrolment_throughput"]))
             log(f"fault run: {animations} animations, {enrolments} enrolments")
-            fr = FaultRun(fleet, animations=animations, enrolments=enrolments, profiles=profiles, concurrency=concurrency)
+            fr = FaultRun(
+                fleet, animations=animations, enrolments=enrolments, profiles=profiles, concurrency=concurrency
+            )
             summary = fr.run()
             res["fault_run"] = {"run": summary, **verify(fr)}
             log(json.dumps(res["fault_run"]["checks"]))
@@ -96,6 +123,7 @@ def pooled(rounds: list[dict]) -> dict:
     """Rounds of one setting taken together: total requests over total wall time; the latency percentiles of the
     rounds' requests (from their per-round p50/p99, which is what is kept: the median of the rounds' values)."""
     import statistics
+
     out = dict(rounds[0])
     out["requests"] = sum(r["requests"] for r in rounds)
     out["ok"] = sum(r["ok"] for r in rounds)
@@ -138,10 +166,14 @@ def markdown(res: dict) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for r in (a["one_replica"], a["two_replicas"]):
-        lines.append(f"| {r['replicas']} | {r['ok']}/{r['requests']} | {r['rps']} | {r['rps_per_round']} | "
-                     f"{r['p50_ms']} | {r['p99_ms']} | {r['per_replica']} |")
+        lines.append(
+            f"| {r['replicas']} | {r['ok']}/{r['requests']} | {r['rps']} | {r['rps_per_round']} | "
+            f"{r['p50_ms']} | {r['p99_ms']} | {r['per_replica']} |"
+        )
     lines += [
-        "", f"2 replicas / 1 replica: **{a['speedup']}x** requests per second.", "",
+        "",
+        f"2 replicas / 1 replica: **{a['speedup']}x** requests per second.",
+        "",
         "## Enrolment throughput, 1 vs 2 workers",
         "",
         f"{e['one_worker']['jobs']} enrolments on fresh profiles submitted at once. The workers run a stand-in for the "
@@ -154,15 +186,19 @@ def markdown(res: dict) -> str:
         "|---|---|---|---|---|",
     ]
     for r in (e["one_worker"], e["two_workers"]):
-        lines.append(f"| {r['workers']} | {r['succeeded']}/{r['jobs']} | {r['jobs_per_min']} | "
-                     f"{r['p50_ms'] / 1000:.2f} | {r['p99_ms'] / 1000:.2f} |")
+        lines.append(
+            f"| {r['workers']} | {r['succeeded']}/{r['jobs']} | {r['jobs_per_min']} | "
+            f"{r['p50_ms'] / 1000:.2f} | {r['p99_ms'] / 1000:.2f} |"
+        )
     an, en = f["animations"], f["enrolments"]
     lines += [
-        "", f"2 workers / 1 worker: **{e['speedup']}x** jobs per minute. With 1 worker a job took "
+        "",
+        f"2 workers / 1 worker: **{e['speedup']}x** jobs per minute. With 1 worker a job took "
         f"{e['one_worker']['wall_s'] / e['one_worker']['jobs']:.2f} s of wall time, of which "
         f"{res['settings']['stand_in_adaptation_cpu_s']} s is the stand-in's CPU; the rest is the worker's child "
         "process (Python start-up, reading the clips, the smoke test that animates the clip with the new version "
-        "on onnxruntime), the publish and swap, and the queue.", "",
+        "on onnxruntime), the publish and swap, and the queue.",
+        "",
         "## Fault run",
         "",
         f"{an['requests']} animations and {en['submitted']} enrolments (on {f['profiles']['count']} profiles) "
@@ -219,8 +255,17 @@ def main(argv=None) -> int:
     ap.add_argument("--enrol-jobs", type=int, default=8)
     ap.add_argument("--work-s", type=float, default=1.5)
     a = ap.parse_args(argv)
-    res = run(a.out, a.animations, a.enrolments, a.profiles, a.throughput_requests, a.concurrency, a.enrol_jobs,
-              a.work_s, a.rounds)
+    res = run(
+        a.out,
+        a.animations,
+        a.enrolments,
+        a.profiles,
+        a.throughput_requests,
+        a.concurrency,
+        a.enrol_jobs,
+        a.work_s,
+        a.rounds,
+    )
     print(markdown(res))
     return 0 if all(res["fault_run"]["checks"].values()) else 1
 

@@ -17,6 +17,7 @@ Metrics (face/metrics.py) are averaged over every evaluation sequence of every t
 Viseme features depend only on the audio (the decoder is style-free), so they are computed
 once per model and sequence and reused by every row.
 """
+
 from __future__ import annotations
 
 import json
@@ -50,7 +51,7 @@ class EvalConfig:
     max_eval_per_speaker: int = 20
     threads: int = 2
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
-    baseline_runs: dict[str, Path] = field(default_factory=dict)   # {"voca": RUN, "faceformer": RUN}
+    baseline_runs: dict[str, Path] = field(default_factory=dict)  # {"voca": RUN, "faceformer": RUN}
 
 
 def _load_test_speakers(corpus: Path, pool: int, max_eval: int):
@@ -61,7 +62,7 @@ def _load_test_speakers(corpus: Path, pool: int, max_eval: int):
         items = seqs
         if len(items) < pool + 1:
             raise ValueError(f"test speaker {spk.id} has {len(items)} sequences; need more than the pool of {pool}")
-        speakers[spk.id] = (items[:pool], items[pool:pool + max_eval])
+        speakers[spk.id] = (items[:pool], items[pool : pool + max_eval])
     if not speakers:
         raise ValueError(f"{corpus} has no test speakers")
     return manifest, speakers
@@ -79,8 +80,9 @@ def _mean_rows(per_speaker: list[dict]) -> dict:
     return {m: float(np.nanmean([r[m] for r in per_speaker])) for m in METRICS}
 
 
-def _adapt_and_score(predictor: Predictor, run: Path, refs: list[Sequence], evals: list[Sequence], topo,
-                     cfg: AdaptConfig, workdir: Path) -> tuple[dict, dict, np.ndarray, np.ndarray, np.ndarray]:
+def _adapt_and_score(
+    predictor: Predictor, run: Path, refs: list[Sequence], evals: list[Sequence], topo, cfg: AdaptConfig, workdir: Path
+) -> tuple[dict, dict, np.ndarray, np.ndarray, np.ndarray]:
     clips = [ReferenceClip(vertices=r.vertices, audio=r.audio, template=r.template) for r in refs]
     prof = Profile.load(adapt_profile(run, clips, workdir, config=cfg))
     style = torch.from_numpy(prof.style)
@@ -92,8 +94,9 @@ def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
     lowest mean l2_lip_mm over the test set (the protocol of `generic-best-style`). Each sequence's
     audio is encoded once and all styles are decoded together."""
     from imitator.model.baselines import load_baseline
+
     bl = load_baseline(run)
-    per_style: list[list[dict]] = [[] for _ in range(bl.n_styles)]          # [style][speaker] -> scores
+    per_style: list[list[dict]] = [[] for _ in range(bl.n_styles)]  # [style][speaker] -> scores
     for _, evals in speakers.values():
         rows_k: list[list[dict]] = [[] for _ in range(bl.n_styles)]
         for s in evals:
@@ -104,8 +107,13 @@ def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
             per_style[k].append({m: float(np.nanmean([r[m] for r in rows_k[k]])) for m in METRICS})
     means = [_mean_rows(p) for p in per_style]
     best_k = int(np.argmin([r["l2_lip_mm"] for r in means]))
-    return {"method": f"{kind}-best-style", "refs": 0, **means[best_k],
-            "style": bl.styles[best_k] if bl.styles else best_k, "run": str(run)}
+    return {
+        "method": f"{kind}-best-style",
+        "refs": 0,
+        **means[best_k],
+        "style": bl.styles[best_k] if bl.styles else best_k,
+        "run": str(run),
+    }
 
 
 def add_baseline_rows(cfg: EvalConfig, log=print) -> dict:
@@ -147,8 +155,14 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
         sv = main.training_style(k)
         per_style.append(_mean_rows([_score(main, ev, topo, sv) for _, ev in speakers.values()]))
     best_k = int(np.argmin([r["l2_lip_mm"] for r in per_style]))
-    rows.append({"method": "generic-best-style", "refs": 0, **per_style[best_k],
-                 "style": main.meta.get("styles", [str(best_k)])[best_k] if main.meta.get("styles") else best_k})
+    rows.append(
+        {
+            "method": "generic-best-style",
+            "refs": 0,
+            **per_style[best_k],
+            "style": main.meta.get("styles", [str(best_k)])[best_k] if main.meta.get("styles") else best_k,
+        }
+    )
     log(f"generic-best-style: {rows[-1]}")
     for kind, brun in cfg.baseline_runs.items():
         rows.append(baseline_best_style_row(kind, Path(brun), speakers, topo))
@@ -161,24 +175,34 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
         style_only: list[dict] = []
         for si, (spk, (pool, evals)) in enumerate(speakers.items()):
             for n in cfg.ref_counts:
-                scores, info, style, W, b = _adapt_and_score(main, cfg.run, pool[:n], evals, topo, cfg.adapt,
-                                                             tmp / f"{spk}_{n}")
+                scores, info, style, W, b = _adapt_and_score(
+                    main, cfg.run, pool[:n], evals, topo, cfg.adapt, tmp / f"{spk}_{n}"
+                )
                 by_refs[n].append(scores)
                 adapt_seconds.setdefault(n, []).append(info["timings"]["total_s"])
-                log(f"{spk} {n} refs: l2_lip {scores['l2_lip_mm']:.3f} lipsync {scores['lipsync_mm']:.3f} "
-                    f"({info['timings']['total_s']:.1f} s)")
+                log(
+                    f"{spk} {n} refs: l2_lip {scores['l2_lip_mm']:.3f} lipsync {scores['lipsync_mm']:.3f} "
+                    f"({info['timings']['total_s']:.1f} s)"
+                )
                 if si == 0 and n == 4:
                     figure_curves["full adaptation (4 refs)"] = main.predict(evals[0], torch.from_numpy(style), W, b)
             so_cfg = AdaptConfig(**{**cfg.adapt.to_dict(), "stage2_steps": 0})
-            scores, info, style, W, b = _adapt_and_score(main, cfg.run, pool[:4], evals, topo, so_cfg,
-                                                         tmp / f"{spk}_styleonly")
+            scores, info, style, W, b = _adapt_and_score(
+                main, cfg.run, pool[:4], evals, topo, so_cfg, tmp / f"{spk}_styleonly"
+            )
             style_only.append(scores)
             if si == 0:
                 figure_curves["style code only (stage 1)"] = main.predict(evals[0], torch.from_numpy(style), W, b)
                 figure_curves["generic (best training style)"] = main.predict(evals[0], main.training_style(best_k))
         for n in cfg.ref_counts:
-            rows.append({"method": f"imitator-{n}ref", "refs": n, **_mean_rows(by_refs[n]),
-                         "adapt_seconds_mean": float(np.mean(adapt_seconds[n]))})
+            rows.append(
+                {
+                    "method": f"imitator-{n}ref",
+                    "refs": n,
+                    **_mean_rows(by_refs[n]),
+                    "adapt_seconds_mean": float(np.mean(adapt_seconds[n])),
+                }
+            )
         rows.append({"method": "imitator-4ref-style-only", "refs": 4, **_mean_rows(style_only)})
         if cfg.run_no_lip is not None:
             nolip = Predictor(cfg.run_no_lip)
@@ -192,17 +216,31 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     ev0 = speakers[first_spk][1][0]
     result = {
         "rows": rows,
-        "corpus": {"path": str(cfg.corpus), "synthetic": manifest.synthetic,
-                   "test_speakers": {s: {"voice": next(x.voice for x in manifest.speakers if x.id == s),
-                                         "n_reference_pool": len(p), "n_eval": len(e)}
-                                     for s, (p, e) in speakers.items()},
-                   "n_train_speakers": len(manifest.speakers_in("train"))},
-        "models": {"run": str(cfg.run), "run_no_lip": str(cfg.run_no_lip) if cfg.run_no_lip else None,
-                   **{kind: str(r) for kind, r in cfg.baseline_runs.items()}},
-        "protocol": {"pool": cfg.pool, "ref_counts": list(cfg.ref_counts),
-                     "generic_style_selection": "single training style with the lowest mean l2_lip_mm on the test set",
-                     "closure_recall": "share of labelled closures with predicted inner-lip distance <= 2 mm within +-2 frames",
-                     "units": "mm; lipsync = mean over frames of max lip-vertex L2 error (not squared)"},
+        "corpus": {
+            "path": str(cfg.corpus),
+            "synthetic": manifest.synthetic,
+            "test_speakers": {
+                s: {
+                    "voice": next(x.voice for x in manifest.speakers if x.id == s),
+                    "n_reference_pool": len(p),
+                    "n_eval": len(e),
+                }
+                for s, (p, e) in speakers.items()
+            },
+            "n_train_speakers": len(manifest.speakers_in("train")),
+        },
+        "models": {
+            "run": str(cfg.run),
+            "run_no_lip": str(cfg.run_no_lip) if cfg.run_no_lip else None,
+            **{kind: str(r) for kind, r in cfg.baseline_runs.items()},
+        },
+        "protocol": {
+            "pool": cfg.pool,
+            "ref_counts": list(cfg.ref_counts),
+            "generic_style_selection": "single training style with the lowest mean l2_lip_mm on the test set",
+            "closure_recall": "share of labelled closures with predicted inner-lip distance <= 2 mm within +-2 frames",
+            "units": "mm; lipsync = mean over frames of max lip-vertex L2 error (not squared)",
+        },
         "commit": _git_commit(),
         "seconds": round(time.time() - t0, 1),
     }
@@ -211,12 +249,19 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     (cfg.out_dir / "quality.md").write_text(_markdown(result))
     from benchmarks.figures import plot_lip_distance
     from imitator.face.metrics import lip_distance_curve_mm
+
     curves = {"ground truth": lip_distance_curve_mm(ev0.vertices, topo.inner_lip_pair)}
     for label in ("generic (best training style)", "style code only (stage 1)", "full adaptation (4 refs)"):
         if label in figure_curves:
             curves[label] = lip_distance_curve_mm(figure_curves[label], topo.inner_lip_pair)
-    plot_lip_distance(curves, 30, cfg.out_dir / "lip_distance_adaptation.png", ev0.phones, ev0.phone_times,
-                      title=f"Style adaptation, test speaker {first_spk} / {ev0.name} (synthetic corpus)")
+    plot_lip_distance(
+        curves,
+        30,
+        cfg.out_dir / "lip_distance_adaptation.png",
+        ev0.phones,
+        ev0.phone_times,
+        title=f"Style adaptation, test speaker {first_spk} / {ev0.name} (synthetic corpus)",
+    )
     return result
 
 
@@ -229,10 +274,15 @@ def _git_commit() -> str | None:
 
 def _markdown(result: dict) -> str:
     cols = ["l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall"]
-    lines = ["# Quality benchmark (synthetic corpus, held-out test speakers)", "",
-             "Lower is better except closure_recall. Units: mm. All numbers are on the project's synthetic "
-             "talking-face corpus, not on real faces.", "",
-             "| method | refs | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    lines = [
+        "# Quality benchmark (synthetic corpus, held-out test speakers)",
+        "",
+        "Lower is better except closure_recall. Units: mm. All numbers are on the project's synthetic "
+        "talking-face corpus, not on real faces.",
+        "",
+        "| method | refs | " + " | ".join(cols) + " |",
+        "|---|---|" + "---|" * len(cols),
+    ]
     for r in result["rows"]:
         lines.append(f"| {r['method']} | {r['refs']} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " |")
     lines += ["", f"commit: {result['commit']}", ""]

@@ -9,19 +9,19 @@ writes it, labelling/training/benchmarks read it.
                              phone_times (N,2) s, text, voice (synthetic: Voice.id), timing (phone-time source)
     CORPUS/<spk>/<seq>.labels.npz   (written by `imitator label`) weights (T,) float32, closure_frames (K,) int32
 """
+
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import soundfile as sf
 
 from imitator.constants import FPS, SAMPLE_RATE  # noqa: F401  (part of the format's contract)
 from imitator.face.topology import Topology
-
 
 
 @dataclass
@@ -45,36 +45,51 @@ class Manifest:
         return [s for s in self.speakers if s.split == split]
 
     def to_json(self) -> dict:
-        return {"fps": self.fps, "topology": self.topology, "sample_rate": self.sample_rate,
-                "synthetic": self.synthetic,
-                "speakers": [{"id": s.id, "voice": s.voice, "split": s.split, **s.extra} for s in self.speakers],
-                **self.extra}
+        return {
+            "fps": self.fps,
+            "topology": self.topology,
+            "sample_rate": self.sample_rate,
+            "synthetic": self.synthetic,
+            "speakers": [{"id": s.id, "voice": s.voice, "split": s.split, **s.extra} for s in self.speakers],
+            **self.extra,
+        }
 
     @classmethod
-    def from_json(cls, d: dict) -> "Manifest":
+    def from_json(cls, d: dict) -> Manifest:
         known = {"fps", "topology", "sample_rate", "synthetic", "speakers"}
-        speakers = [SpeakerInfo(id=s["id"], voice=s.get("voice", ""), split=s["split"],
-                                extra={k: v for k, v in s.items() if k not in ("id", "voice", "split")})
-                    for s in d["speakers"]]
-        return cls(fps=int(d["fps"]), topology=d["topology"], speakers=speakers,
-                   sample_rate=int(d.get("sample_rate", SAMPLE_RATE)), synthetic=bool(d.get("synthetic", True)),
-                   extra={k: v for k, v in d.items() if k not in known})
+        speakers = [
+            SpeakerInfo(
+                id=s["id"],
+                voice=s.get("voice", ""),
+                split=s["split"],
+                extra={k: v for k, v in s.items() if k not in ("id", "voice", "split")},
+            )
+            for s in d["speakers"]
+        ]
+        return cls(
+            fps=int(d["fps"]),
+            topology=d["topology"],
+            speakers=speakers,
+            sample_rate=int(d.get("sample_rate", SAMPLE_RATE)),
+            synthetic=bool(d.get("synthetic", True)),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
 
 
 @dataclass
 class Sequence:
     speaker: str
     name: str
-    vertices: np.ndarray     # (T,V,3) float32 metres
-    template: np.ndarray     # (V,3)
-    audio: np.ndarray        # (S,) float32 16 kHz
-    phones: np.ndarray       # (N,) str
+    vertices: np.ndarray  # (T,V,3) float32 metres
+    template: np.ndarray  # (V,3)
+    audio: np.ndarray  # (S,) float32 16 kHz
+    phones: np.ndarray  # (N,) str
     phone_times: np.ndarray  # (N,2) seconds
     text: str
-    lip_weights: np.ndarray | None = None      # (T,)
-    closure_frames: np.ndarray | None = None   # (K,)
-    voice: str = ""                            # the synthesiser voice id (Voice.id), for synthetic corpora
-    timing: str = ""                           # where phone_times come from (tts.voice.Utterance.timing)
+    lip_weights: np.ndarray | None = None  # (T,)
+    closure_frames: np.ndarray | None = None  # (K,)
+    voice: str = ""  # the synthesiser voice id (Voice.id), for synthetic corpora
+    timing: str = ""  # where phone_times come from (tts.voice.Utterance.timing)
 
     @property
     def num_frames(self) -> int:
@@ -116,15 +131,25 @@ def write_sequence(root: Path, seq: Sequence) -> None:
     wav_tmp = d / f"{seq.name}.tmp.wav"
     sf.write(wav_tmp, seq.audio.astype(np.float32), SAMPLE_RATE, subtype="PCM_16")
     wav_tmp.replace(d / f"{seq.name}.wav")
-    _atomic_write_npz(d / f"{seq.name}.npz", vertices=seq.vertices.astype(np.float32),
-                      template=seq.template.astype(np.float32), phones=np.asarray(seq.phones, dtype=str),
-                      phone_times=np.asarray(seq.phone_times, dtype=np.float64).reshape(-1, 2),
-                      text=np.array(seq.text), voice=np.array(seq.voice), timing=np.array(seq.timing))
+    _atomic_write_npz(
+        d / f"{seq.name}.npz",
+        vertices=seq.vertices.astype(np.float32),
+        template=seq.template.astype(np.float32),
+        phones=np.asarray(seq.phones, dtype=str),
+        phone_times=np.asarray(seq.phone_times, dtype=np.float64).reshape(-1, 2),
+        text=np.array(seq.text),
+        voice=np.array(seq.voice),
+        timing=np.array(seq.timing),
+    )
 
 
 def write_labels(root: Path, speaker: str, name: str, weights: np.ndarray, closure_frames: np.ndarray, **extra) -> None:
-    _atomic_write_npz(Path(root) / speaker / f"{name}.labels.npz", weights=weights.astype(np.float32),
-                      closure_frames=np.asarray(closure_frames, dtype=np.int32), **extra)
+    _atomic_write_npz(
+        Path(root) / speaker / f"{name}.labels.npz",
+        weights=weights.astype(np.float32),
+        closure_frames=np.asarray(closure_frames, dtype=np.int32),
+        **extra,
+    )
 
 
 def sequence_names(root: Path, speaker: str) -> list[str]:
@@ -151,9 +176,20 @@ def read_sequence(root: Path, speaker: str, name: str, load_audio: bool = True) 
     if lab.exists():
         with np.load(lab, allow_pickle=False) as z:
             weights, closure = z["weights"], z["closure_frames"]
-    return Sequence(speaker=speaker, name=name, vertices=vertices, template=template, audio=audio,
-                    phones=phones, phone_times=phone_times, text=text, lip_weights=weights, closure_frames=closure,
-                    voice=voice, timing=timing)
+    return Sequence(
+        speaker=speaker,
+        name=name,
+        vertices=vertices,
+        template=template,
+        audio=audio,
+        phones=phones,
+        phone_times=phone_times,
+        text=text,
+        lip_weights=weights,
+        closure_frames=closure,
+        voice=voice,
+        timing=timing,
+    )
 
 
 def iter_sequences(root: Path, split: str | None = None, load_audio: bool = True) -> Iterator[Sequence]:

@@ -3,30 +3,50 @@
 The ranges are wide on purpose: a generic average style must be visibly wrong for an
 individual, or personalisation has nothing to learn. See docs/corpus.md for the table.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from imitator.corpus.visemes import (BLEND_CONTROLS, blend_controls, closure_curve, closure_intervals, open_vowel_frames,
-                            open_vowel_jaw_floor)
+from imitator.corpus.visemes import (
+    BLEND_CONTROLS,
+    blend_controls,
+    closure_curve,
+    closure_intervals,
+    open_vowel_frames,
+    open_vowel_jaw_floor,
+)
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
 
 MM = 1e-3
 
 # (low, high) of each style parameter; gains are drawn log-uniformly.
-GAIN_RANGES = {"jaw": (0.7, 1.35), "round": (0.45, 1.7), "spread": (0.45, 1.7), "funnel": (0.5, 1.6),
-               "upper_raise": (0.3, 1.8), "lower_depress": (0.3, 1.8), "lower_tuck": (0.7, 1.3), "smile": (0.0, 1.0)}
-ASYMMETRY_RANGE = (-0.35, 0.35)          # left/right gain imbalance of lateral controls
-REST_RANGES = {"jaw": (0.0, 0.12), "smile": (-0.15, 0.35), "round": (-0.1, 0.25), "upper_raise": (-0.2, 0.4),
-               "lower_depress": (-0.2, 0.4)}
-WIDTH_RANGE = (0.7, 1.5)                 # coarticulation width (scales the dominance decay)
-LEAD_RANGE_S = (-0.01, 0.045)            # motion leads the audio by this much
-CORNER_PULL_RANGE = (0.3, 1.2)           # idiosyncrasy: one-sided corner pull per unit jaw
-RESIDUAL_GAP_RANGE = (0.1e-3, 0.5e-3)    # lip press: gap left when sealed
-UPPER_SHARE_RANGE = (0.2, 0.45)          # how much of a closure the upper lip does
+GAIN_RANGES = {
+    "jaw": (0.7, 1.35),
+    "round": (0.45, 1.7),
+    "spread": (0.45, 1.7),
+    "funnel": (0.5, 1.6),
+    "upper_raise": (0.3, 1.8),
+    "lower_depress": (0.3, 1.8),
+    "lower_tuck": (0.7, 1.3),
+    "smile": (0.0, 1.0),
+}
+ASYMMETRY_RANGE = (-0.35, 0.35)  # left/right gain imbalance of lateral controls
+REST_RANGES = {
+    "jaw": (0.0, 0.12),
+    "smile": (-0.15, 0.35),
+    "round": (-0.1, 0.25),
+    "upper_raise": (-0.2, 0.4),
+    "lower_depress": (-0.2, 0.4),
+}
+WIDTH_RANGE = (0.7, 1.5)  # coarticulation width (scales the dominance decay)
+LEAD_RANGE_S = (-0.01, 0.045)  # motion leads the audio by this much
+CORNER_PULL_RANGE = (0.3, 1.2)  # idiosyncrasy: one-sided corner pull per unit jaw
+RESIDUAL_GAP_RANGE = (0.1e-3, 0.5e-3)  # lip press: gap left when sealed
+UPPER_SHARE_RANGE = (0.2, 0.45)  # how much of a closure the upper lip does
 
 
 @dataclass
@@ -36,7 +56,7 @@ class SpeakingStyle:
     rest: dict
     width: float
     lead_s: float
-    corner_pull_side: str        # "l" | "r"
+    corner_pull_side: str  # "l" | "r"
     corner_pull_gain: float
     residual_gap: float
     upper_share: float
@@ -78,16 +98,20 @@ def sample_style(rng: np.random.Generator) -> SpeakingStyle:
 
 
 def sample_identity(rng: np.random.Generator) -> Identity:
-    return Identity(scale=float(rng.uniform(0.93, 1.07)), mouth_width=float(rng.uniform(0.9, 1.12)),
-                    lip_thickness=float(rng.uniform(0.8, 1.25)), jaw_length=float(rng.uniform(0.94, 1.07)),
-                    depth=float(rng.uniform(0.94, 1.06)))
+    return Identity(
+        scale=float(rng.uniform(0.93, 1.07)),
+        mouth_width=float(rng.uniform(0.9, 1.12)),
+        lip_thickness=float(rng.uniform(0.8, 1.25)),
+        jaw_length=float(rng.uniform(0.94, 1.07)),
+        depth=float(rng.uniform(0.94, 1.06)),
+    )
 
 
 def identity_template(template: np.ndarray, ident: Identity) -> np.ndarray:
     """A smooth per-speaker shape variation of the base template (the speaker's neutral face)."""
     t = template.astype(np.float64).copy()
     centre = 0.5 * (t[mm.INNER_LIP_PAIR[0]] + t[mm.INNER_LIP_PAIR[1]])
-    near = np.exp(-(np.linalg.norm((t - centre)[:, :2] / [1.4, 1.0], axis=1) / 0.03) ** 2)
+    near = np.exp(-((np.linalg.norm((t - centre)[:, :2] / [1.4, 1.0], axis=1) / 0.03) ** 2))
     # Mouth width: stretch x around the mouth centre, fading away from the mouth.
     t[:, 0] += (ident.mouth_width - 1.0) * (t[:, 0] - centre[0]) * near
     # Lip thickness: outer contours move away from the (closed) inner line.
@@ -131,8 +155,9 @@ def control_curves(phones, phone_times: np.ndarray, num_frames: int, fps: int, s
     return C
 
 
-def animate(rig: Rig, template: np.ndarray, phones, phone_times, num_frames: int, fps: int,
-            style: SpeakingStyle) -> np.ndarray:
+def animate(
+    rig: Rig, template: np.ndarray, phones, phone_times, num_frames: int, fps: int, style: SpeakingStyle
+) -> np.ndarray:
     """Vertices (T,V,3) for one utterance, speaker template + speaking style."""
     C = control_curves(phones, phone_times, num_frames, fps, style)
     return rig.deform(C, template=template, residual_gap=style.residual_gap, upper_share=style.upper_share)

@@ -10,6 +10,7 @@ dominance-weighted average of targets (Cohen & Massaro 1993):
 `close` is not blended: bilabial closure is a contact, so it is a hard constraint during the
 closure part of M/B/P (see `closure_curve`), with short anticipatory/release ramps.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,26 +22,52 @@ BLEND_CONTROLS = ("jaw", "round", "spread", "funnel", "upper_raise", "lower_depr
 
 _V = dict  # brevity
 TARGETS: dict[str, dict[str, float]] = {
-    "AA": _V(jaw=1.0, lower_depress=0.3), "AE": _V(jaw=0.8, spread=0.4, upper_raise=0.2),
-    "AH": _V(jaw=0.7), "AO": _V(jaw=0.85, round=0.45), "AW": _V(jaw=0.85, round=0.3),
-    "AY": _V(jaw=0.85, spread=0.2), "EH": _V(jaw=0.5, spread=0.4), "ER": _V(jaw=0.3, round=0.3, funnel=0.45),
-    "EY": _V(jaw=0.4, spread=0.55), "IH": _V(jaw=0.3, spread=0.5), "IY": _V(jaw=0.18, spread=0.85),
-    "OW": _V(jaw=0.5, round=0.8), "OY": _V(jaw=0.5, round=0.6), "UH": _V(jaw=0.3, round=0.6),
-    "UW": _V(jaw=0.18, round=1.0), "W": _V(jaw=0.1, round=1.0), "Y": _V(jaw=0.15, spread=0.5),
-    "R": _V(jaw=0.2, round=0.4, funnel=0.5), "L": _V(jaw=0.35, upper_raise=0.1),
-    "M": _V(jaw=0.08), "B": _V(jaw=0.08), "P": _V(jaw=0.08),
-    "F": _V(jaw=0.15, lower_tuck=1.0), "V": _V(jaw=0.15, lower_tuck=1.0),
-    "TH": _V(jaw=0.22), "DH": _V(jaw=0.22), "S": _V(jaw=0.1, spread=0.4), "Z": _V(jaw=0.1, spread=0.4),
-    "SH": _V(jaw=0.15, round=0.3, funnel=1.0), "ZH": _V(jaw=0.15, round=0.3, funnel=1.0),
-    "CH": _V(jaw=0.15, round=0.3, funnel=1.0), "JH": _V(jaw=0.15, round=0.3, funnel=1.0),
-    "T": _V(jaw=0.2), "D": _V(jaw=0.2), "N": _V(jaw=0.2), "K": _V(jaw=0.3), "G": _V(jaw=0.3),
-    "NG": _V(jaw=0.3), "HH": _V(jaw=0.4), "sil": _V(),
+    "AA": _V(jaw=1.0, lower_depress=0.3),
+    "AE": _V(jaw=0.8, spread=0.4, upper_raise=0.2),
+    "AH": _V(jaw=0.7),
+    "AO": _V(jaw=0.85, round=0.45),
+    "AW": _V(jaw=0.85, round=0.3),
+    "AY": _V(jaw=0.85, spread=0.2),
+    "EH": _V(jaw=0.5, spread=0.4),
+    "ER": _V(jaw=0.3, round=0.3, funnel=0.45),
+    "EY": _V(jaw=0.4, spread=0.55),
+    "IH": _V(jaw=0.3, spread=0.5),
+    "IY": _V(jaw=0.18, spread=0.85),
+    "OW": _V(jaw=0.5, round=0.8),
+    "OY": _V(jaw=0.5, round=0.6),
+    "UH": _V(jaw=0.3, round=0.6),
+    "UW": _V(jaw=0.18, round=1.0),
+    "W": _V(jaw=0.1, round=1.0),
+    "Y": _V(jaw=0.15, spread=0.5),
+    "R": _V(jaw=0.2, round=0.4, funnel=0.5),
+    "L": _V(jaw=0.35, upper_raise=0.1),
+    "M": _V(jaw=0.08),
+    "B": _V(jaw=0.08),
+    "P": _V(jaw=0.08),
+    "F": _V(jaw=0.15, lower_tuck=1.0),
+    "V": _V(jaw=0.15, lower_tuck=1.0),
+    "TH": _V(jaw=0.22),
+    "DH": _V(jaw=0.22),
+    "S": _V(jaw=0.1, spread=0.4),
+    "Z": _V(jaw=0.1, spread=0.4),
+    "SH": _V(jaw=0.15, round=0.3, funnel=1.0),
+    "ZH": _V(jaw=0.15, round=0.3, funnel=1.0),
+    "CH": _V(jaw=0.15, round=0.3, funnel=1.0),
+    "JH": _V(jaw=0.15, round=0.3, funnel=1.0),
+    "T": _V(jaw=0.2),
+    "D": _V(jaw=0.2),
+    "N": _V(jaw=0.2),
+    "K": _V(jaw=0.3),
+    "G": _V(jaw=0.3),
+    "NG": _V(jaw=0.3),
+    "HH": _V(jaw=0.4),
+    "sil": _V(),
 }
 VOWEL_DOMINANCE = 1.0
 CONSONANT_DOMINANCE = 0.7
 TRANSPARENT_DOMINANCE = 0.12
 SILENCE_DOMINANCE = 0.35
-BASE_WIDTH_S = 0.045       # dominance decay constant; a speaker's coarticulation width scales it
+BASE_WIDTH_S = 0.045  # dominance decay constant; a speaker's coarticulation width scales it
 CLOSURE_SHARE_STOP = 0.75  # share of a B/P interval that is the closure (the rest is the release)
 CLOSURE_RAMP_IN_S = 0.035
 CLOSURE_RAMP_OUT_S = 0.025
@@ -50,8 +77,9 @@ def _is_vowel(p: str) -> bool:
     return p in {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH", "UW"}
 
 
-def blend_controls(phones, phone_times: np.ndarray, times: np.ndarray, width_scale: float = 1.0,
-                   jaw_dominance_scale: float = 1.0) -> np.ndarray:
+def blend_controls(
+    phones, phone_times: np.ndarray, times: np.ndarray, width_scale: float = 1.0, jaw_dominance_scale: float = 1.0
+) -> np.ndarray:
     """(N phones, N x 2 times) -> (len(times), len(BLEND_CONTROLS)) control curves."""
     times = np.asarray(times, dtype=np.float64)
     C = len(BLEND_CONTROLS)
@@ -112,12 +140,13 @@ def closure_curve(intervals, times: np.ndarray) -> np.ndarray:
     return c
 
 
-OPEN_VOWEL_MIN_JAW = 0.42   # ~7 mm inner-lip gap: an open vowel opens the mouth even when it is short
+OPEN_VOWEL_MIN_JAW = 0.42  # ~7 mm inner-lip gap: an open vowel opens the mouth even when it is short
 
 
 def open_vowel_frames(phones, phone_times: np.ndarray, times: np.ndarray) -> list[tuple[int, float, float]]:
     """(frame nearest the vowel's middle, start, end) for each open vowel."""
     from imitator.corpus.phones import OPEN_VOWELS
+
     out = []
     for p, (t0, t1) in zip(phones, phone_times):
         if p in OPEN_VOWELS and len(times):
@@ -132,5 +161,5 @@ def open_vowel_jaw_floor(vowels, times: np.ndarray, fps: int) -> np.ndarray:
     for k, t0, t1 in vowels:
         a, b = min(t0, times[k]), max(t1, times[k])
         d = np.maximum(np.maximum(a - times, times - b), 0.0)
-        floor = np.maximum(floor, OPEN_VOWEL_MIN_JAW * np.exp(-(d / 0.03) ** 2))
+        floor = np.maximum(floor, OPEN_VOWEL_MIN_JAW * np.exp(-((d / 0.03) ** 2)))
     return floor

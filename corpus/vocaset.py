@@ -24,28 +24,43 @@ Security: the pickles read here are the dataset's own files on the user's disk, 
 restricted unpickler that only reconstructs numpy arrays/scalars/dtypes and basic containers.
 Uploads to the service are never unpickled.
 """
+
 from __future__ import annotations
 
 import io
 import pickle
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
-from imitator.corpus.format import FPS, SAMPLE_RATE, Manifest, Sequence, SpeakerInfo, write_manifest, write_sequence, \
-    write_topology
+from imitator.corpus.format import (
+    FPS,
+    SAMPLE_RATE,
+    Manifest,
+    Sequence,
+    SpeakerInfo,
+    write_manifest,
+    write_sequence,
+    write_topology,
+)
 from imitator.face.topology import Topology
 
 VOCASET_FPS = 60
 NUM_VERTICES = 5023
 
 TRAIN_SUBJECTS = [  # one-hot order
-    "FaceTalk_170728_03272_TA", "FaceTalk_170904_00128_TA", "FaceTalk_170725_00137_TA", "FaceTalk_170915_00223_TA",
-    "FaceTalk_170811_03274_TA", "FaceTalk_170913_03279_TA", "FaceTalk_170904_03276_TA", "FaceTalk_170912_03278_TA",
+    "FaceTalk_170728_03272_TA",
+    "FaceTalk_170904_00128_TA",
+    "FaceTalk_170725_00137_TA",
+    "FaceTalk_170915_00223_TA",
+    "FaceTalk_170811_03274_TA",
+    "FaceTalk_170913_03279_TA",
+    "FaceTalk_170904_03276_TA",
+    "FaceTalk_170912_03278_TA",
 ]
 VAL_SUBJECTS = ["FaceTalk_170811_03275_TA", "FaceTalk_170908_03277_TA"]
 TEST_SUBJECTS = ["FaceTalk_170809_00138_TA", "FaceTalk_170731_00024_TA"]
@@ -54,34 +69,59 @@ SPLIT_SENTENCES = {"train": range(1, 41), "val": range(21, 41), "test": range(21
 
 # ----------------------------------------------------------------------------- safe pickles
 
+
 class _RestrictedUnpickler(pickle.Unpickler):
     """Reconstructs only numpy arrays / scalars / dtypes and plain Python containers and scalars."""
 
     _NUMPY = {("multiarray", "_reconstruct"), ("multiarray", "scalar"), ("numeric", "_frombuffer")}
-    _BUILTINS = {"dict", "list", "tuple", "set", "frozenset", "int", "float", "complex", "str", "bytes",
-                 "bytearray", "bool", "slice", "range"}
+    _BUILTINS = {
+        "dict",
+        "list",
+        "tuple",
+        "set",
+        "frozenset",
+        "int",
+        "float",
+        "complex",
+        "str",
+        "bytes",
+        "bytearray",
+        "bool",
+        "slice",
+        "range",
+    }
 
     def find_class(self, module: str, name: str):
         if module in ("numpy", "numpy.core.multiarray", "numpy._core.multiarray") and name in ("ndarray", "dtype"):
             return getattr(np, name)
-        if (module.startswith(("numpy.core.", "numpy._core.")) and module.count(".") == 2
-                and (module.rsplit(".", 1)[1], name) in self._NUMPY):
+        if (
+            module.startswith(("numpy.core.", "numpy._core."))
+            and module.count(".") == 2
+            and (module.rsplit(".", 1)[1], name) in self._NUMPY
+        ):
             import importlib
+
             try:
                 mod = importlib.import_module(module)
             except ImportError:  # a numpy-2 pickle read by numpy 1.x, or the reverse
-                alt = (module.replace("numpy._core.", "numpy.core.") if "._core." in module
-                       else module.replace("numpy.core.", "numpy._core."))
+                alt = (
+                    module.replace("numpy._core.", "numpy.core.")
+                    if "._core." in module
+                    else module.replace("numpy.core.", "numpy._core.")
+                )
                 mod = importlib.import_module(alt)
             return getattr(mod, name)
         if module in ("builtins", "__builtin__") and name in self._BUILTINS:
             import builtins
+
             return getattr(builtins, name)
-        if module == "_codecs" and name == "encode":   # protocol-2 pickles of bytes: encode(str, 'latin1')
+        if module == "_codecs" and name == "encode":  # protocol-2 pickles of bytes: encode(str, 'latin1')
             import _codecs
+
             return _codecs.encode
         if module == "collections" and name == "OrderedDict":
             import collections
+
             return collections.OrderedDict
         raise pickle.UnpicklingError(f"refusing to unpickle {module}.{name} (only numpy arrays and basic types)")
 
@@ -96,6 +136,7 @@ def safe_load_pickle(path: Path):
 
 
 # ----------------------------------------------------------------------------- helpers
+
 
 def _key(subject: str) -> str:
     """'FaceTalk_170728_03272_TA' -> '170728_03272' (tolerant subject matching)."""
@@ -140,6 +181,7 @@ def resample_audio(audio: np.ndarray, sample_rate: int, target: int = SAMPLE_RAT
     a = a.reshape(-1)
     if int(sample_rate) != target:
         from scipy.signal import resample_poly
+
         fr = Fraction(target, int(sample_rate)).limit_denominator(1000)
         a = resample_poly(a, fr.numerator, fr.denominator).astype(np.float32)
     return a
@@ -160,9 +202,9 @@ def to_30fps(vertices: np.ndarray, src_fps: int = VOCASET_FPS) -> np.ndarray:
 class VocasetClip:
     subject: str
     sentence: str
-    vertices: np.ndarray   # (T, V, 3) float32 m, 30 fps
-    audio: np.ndarray      # float32 mono 16 kHz
-    template: np.ndarray   # (V, 3)
+    vertices: np.ndarray  # (T, V, 3) float32 m, 30 fps
+    audio: np.ndarray  # float32 mono 16 kHz
+    template: np.ndarray  # (V, 3)
 
 
 def detect_format(src: Path) -> str:
@@ -214,10 +256,16 @@ def iter_vocaset(src: Path, standard_only: bool = True, src_fps: int = VOCASET_F
             a = audio.get(subj, {}).get(sent) if isinstance(audio.get(subj), dict) else None
             if a is None:
                 continue
-            yield VocasetClip(subj, sent, to_30fps(verts[rows], src_fps),
-                              resample_audio(a["audio"], int(a["sample_rate"])), tmpl[_key(subj)])
+            yield VocasetClip(
+                subj,
+                sent,
+                to_30fps(verts[rows], src_fps),
+                resample_audio(a["audio"], int(a["sample_rate"])),
+                tmpl[_key(subj)],
+            )
     else:
         import soundfile as sf
+
         for subj, sent in pairs:
             wav = src / "wav" / f"{subj}_{sent}.wav"
             if not wav.exists():
@@ -228,6 +276,7 @@ def iter_vocaset(src: Path, standard_only: bool = True, src_fps: int = VOCASET_F
 
 
 # ----------------------------------------------------------------------------- topology
+
 
 def read_faces(mesh_path: Path | None) -> np.ndarray:
     """Triangles from an .obj (1-based 'f' lines, polygons fanned) or an .npz/.npy with 'faces'/'f'."""
@@ -270,8 +319,12 @@ def default_lip_vertices(template: np.ndarray) -> np.ndarray:
     y0, y1 = np.percentile(t[:, 1], [2, 98])
     h = y1 - y0
     front = t[:, 2].max()
-    sel = (t[:, 1] > y0 + 0.20 * h) & (t[:, 1] < y0 + 0.45 * h) & (np.abs(t[:, 0] - np.median(t[:, 0])) < 0.028) \
+    sel = (
+        (t[:, 1] > y0 + 0.20 * h)
+        & (t[:, 1] < y0 + 0.45 * h)
+        & (np.abs(t[:, 0] - np.median(t[:, 0])) < 0.028)
         & (t[:, 2] > front - 0.025)
+    )
     idx = np.flatnonzero(sel)
     return (idx if idx.size >= 2 else np.arange(min(2, t.shape[0]))).astype(np.int32)
 
@@ -289,33 +342,51 @@ def guess_inner_lip_pair(template: np.ndarray, lip_vertices: np.ndarray) -> np.n
     cx = 0.5 * (t[right, 0] + t[left, 0])
     cy = 0.5 * (t[right, 1] + t[left, 1])
     dx = np.abs(p[:, 0] - cx)
-    mid = np.argsort(dx)[:max(4, int(0.1 * lips.size))]
+    mid = np.argsort(dx)[: max(4, int(0.1 * lips.size))]
     up = [i for i in mid if p[i, 1] >= cy]
     lo = [i for i in mid if p[i, 1] < cy]
     if not up or not lo:  # degenerate: split the midline set by y
         order = mid[np.argsort(p[mid, 1])]
-        lo, up = list(order[: len(order) // 2]), list(order[len(order) // 2:])
+        lo, up = list(order[: len(order) // 2]), list(order[len(order) // 2 :])
     u = min(up, key=lambda i: (p[i, 1] - cy, dx[i]))
     low = min(lo, key=lambda i: (cy - p[i, 1], dx[i]))
     return np.array([lips[u], lips[low]], dtype=np.int32)
 
 
-def build_topology(template: np.ndarray, faces: np.ndarray, lip_vertices: np.ndarray | None,
-                   inner_lip_pair=None) -> Topology:
+def build_topology(
+    template: np.ndarray, faces: np.ndarray, lip_vertices: np.ndarray | None, inner_lip_pair=None
+) -> Topology:
     lips = default_lip_vertices(template) if lip_vertices is None else np.asarray(lip_vertices, np.int32)
-    pair = (guess_inner_lip_pair(template, lips) if inner_lip_pair is None
-            else np.asarray(inner_lip_pair, dtype=np.int32).reshape(2))
+    pair = (
+        guess_inner_lip_pair(template, lips)
+        if inner_lip_pair is None
+        else np.asarray(inner_lip_pair, dtype=np.int32).reshape(2)
+    )
     p = template[lips]
     corners = np.array([lips[np.argmin(p[:, 0])], lips[np.argmax(p[:, 0])]], dtype=np.int32)
-    return Topology(name="flame", template=np.asarray(template, np.float32), faces=np.asarray(faces, np.int32),
-                    lip_vertices=lips, inner_lip_pair=pair, mouth_corners=corners,
-                    rigid_vertices=np.zeros(0, np.int32))
+    return Topology(
+        name="flame",
+        template=np.asarray(template, np.float32),
+        faces=np.asarray(faces, np.int32),
+        lip_vertices=lips,
+        inner_lip_pair=pair,
+        mouth_corners=corners,
+        rigid_vertices=np.zeros(0, np.int32),
+    )
 
 
 # ----------------------------------------------------------------------------- conversion
 
-def convert_vocaset(src: Path, out: Path, lip_mask_path: Path | None = None, mesh_path: Path | None = None,
-                    inner_lip_pair=None, src_fps: int = VOCASET_FPS, progress: bool = True) -> Manifest:
+
+def convert_vocaset(
+    src: Path,
+    out: Path,
+    lip_mask_path: Path | None = None,
+    mesh_path: Path | None = None,
+    inner_lip_pair=None,
+    src_fps: int = VOCASET_FPS,
+    progress: bool = True,
+) -> Manifest:
     """Convert VOCASET (raw or processed) at SRC into a corpus at OUT; returns the written manifest.
 
     topology.npz: template = mean of the split subjects' templates, faces from ``mesh_path`` (FLAME .obj)
@@ -328,9 +399,13 @@ def convert_vocaset(src: Path, out: Path, lip_mask_path: Path | None = None, mes
         raise FileNotFoundError(f"{src}: no clips of the standard VOCASET split found")
     templates = load_templates(src)
     tmpl = {_key(k): v for k, v in templates.items()}
-    subjects = sorted({s for s, _ in pairs}, key=lambda s: (["train", "val", "test"].index(split_of(s)),
-                                                           [_key(x) for x in TRAIN_SUBJECTS + VAL_SUBJECTS
-                                                            + TEST_SUBJECTS].index(_key(s))))
+    subjects = sorted(
+        {s for s, _ in pairs},
+        key=lambda s: (
+            ["train", "val", "test"].index(split_of(s)),
+            [_key(x) for x in TRAIN_SUBJECTS + VAL_SUBJECTS + TEST_SUBJECTS].index(_key(s)),
+        ),
+    )
     mean_tpl = np.mean([tmpl[_key(s)] for s in subjects], axis=0).astype(np.float32)
     lips = read_lip_mask(lip_mask_path, mean_tpl.shape[0])
     topo = build_topology(mean_tpl, read_faces(mesh_path), lips, inner_lip_pair)
@@ -345,13 +420,19 @@ def convert_vocaset(src: Path, out: Path, lip_mask_path: Path | None = None, mes
             extra["onehot"] = onehot
             onehot += 1
         speakers.append(SpeakerInfo(id=s, voice="vocaset", split=sp, extra=extra))
-    manifest = Manifest(fps=FPS, topology=topo.name, speakers=speakers, synthetic=False,
-                        extra={"source": "vocaset", "source_fps": src_fps})
+    manifest = Manifest(
+        fps=FPS,
+        topology=topo.name,
+        speakers=speakers,
+        synthetic=False,
+        extra={"source": "vocaset", "source_fps": src_fps},
+    )
 
     it = iter_vocaset(src, standard_only=True, src_fps=src_fps)
     n = 0
     if progress:
         from rich.progress import Progress
+
         with Progress() as prog:
             bar = prog.add_task("converting VOCASET", total=len(pairs))
             for clip in it:
@@ -363,11 +444,21 @@ def convert_vocaset(src: Path, out: Path, lip_mask_path: Path | None = None, mes
             _write_clip(out, clip)
             n += 1
     manifest.extra["sequences"] = n
-    write_manifest(out, manifest)   # last: a corpus with a manifest is complete
+    write_manifest(out, manifest)  # last: a corpus with a manifest is complete
     return manifest
 
 
 def _write_clip(out: Path, clip: VocasetClip) -> None:
-    write_sequence(out, Sequence(speaker=clip.subject, name=clip.sentence, vertices=clip.vertices,
-                                 template=clip.template, audio=clip.audio, phones=np.zeros(0, dtype=str),
-                                 phone_times=np.zeros((0, 2)), text=""))
+    write_sequence(
+        out,
+        Sequence(
+            speaker=clip.subject,
+            name=clip.sentence,
+            vertices=clip.vertices,
+            template=clip.template,
+            audio=clip.audio,
+            phones=np.zeros(0, dtype=str),
+            phone_times=np.zeros((0, 2)),
+            text="",
+        ),
+    )

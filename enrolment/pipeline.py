@@ -1,10 +1,12 @@
 """A job's reference clips -> an adapted profile in a directory: adapt (model.adapt.adapt_profile), export
 (export.profile.export_profile), and check that the runtime animates the result."""
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 
@@ -27,8 +29,9 @@ class UserFacingError(Exception):
 @dataclass
 class EnrolmentClip:
     """One validated reference clip of a job (numpy only): the pipelines take a list of them."""
-    vertices: np.ndarray            # (T,V,3) m, 30 fps
-    audio: np.ndarray               # 16 kHz float32
+
+    vertices: np.ndarray  # (T,V,3) m, 30 fps
+    audio: np.ndarray  # 16 kHz float32
     template: np.ndarray | None = None
 
 
@@ -43,8 +46,14 @@ def adapt_progress(stage: str, frac: float) -> float:
     return lo + (hi - lo) * min(1.0, max(0.0, float(frac)))
 
 
-def adapt_and_export(run_dir: Path, model_dir: Path, clips: list[EnrolmentClip], out_dir: Path,
-                     progress: Progress, adapt_config: dict | None = None) -> None:
+def adapt_and_export(
+    run_dir: Path,
+    model_dir: Path,
+    clips: list[EnrolmentClip],
+    out_dir: Path,
+    progress: Progress,
+    adapt_config: dict | None = None,
+) -> None:
     """The real pipeline: torch adaptation, then ONNX export of the profile into out_dir."""
     from imitator.model.adapt import ReferenceClip, adapt_profile  # torch
     from imitator.model.config import AdaptConfig
@@ -52,11 +61,17 @@ def adapt_and_export(run_dir: Path, model_dir: Path, clips: list[EnrolmentClip],
     refs = [ReferenceClip(vertices=c.vertices, audio=c.audio, template=c.template) for c in clips]
     # adapt_profile writes the Profile (runtime/profile.py) into out_dir ...
     cfg = AdaptConfig.from_dict(adapt_config) if adapt_config else None
-    adapt_profile(Path(run_dir), refs, out_dir, config=cfg,
-                  progress=lambda stage, frac: progress(f"adapting: {stage}", adapt_progress(stage, frac)))
+    adapt_profile(
+        Path(run_dir),
+        refs,
+        out_dir,
+        config=cfg,
+        progress=lambda stage, frac: progress(f"adapting: {stage}", adapt_progress(stage, frac)),
+    )
     progress("exporting", 0.82)
     # ... and export_profile(run_dir, out_dir) adds the profile's motion_decoder.onnx beside them.
     from imitator.export.profile import export_profile  # torch
+
     export_profile(Path(run_dir), out_dir)
 
 
@@ -69,7 +84,8 @@ def import_adaptation() -> None:
     import imitator.model.adapt  # noqa: F401
     import imitator.tracking.lift  # noqa: F401
     import imitator.tracking.video  # noqa: F401
-    try:   # video jobs only (tracking.video imports these where it uses them); a broken install fails those jobs
+
+    try:  # video jobs only (tracking.video imports these where it uses them); a broken install fails those jobs
         import av  # noqa: F401
         import cv2  # noqa: F401
         import mediapipe.python.solutions.face_mesh  # noqa: F401
@@ -77,7 +93,8 @@ def import_adaptation() -> None:
         import scipy.spatial.transform  # noqa: F401
     except Exception:
         logging.getLogger("imitator.worker").warning(
-            "standby: the video tracking libraries could not be imported; video enrolments will fail", exc_info=True)
+            "standby: the video tracking libraries could not be imported; video enrolments will fail", exc_info=True
+        )
 
 
 adapt_and_export.warm_up = import_adaptation  # type: ignore[attr-defined]
@@ -88,6 +105,7 @@ def runtime_animator(model_dir: Path, provider: AnimatorProvider = None):
     if provider is not None:
         return provider()
     from imitator.runtime.animator import Animator
+
     return Animator(model_dir, threads=1)
 
 
@@ -95,6 +113,7 @@ def smoke_test_profile(model_dir: Path, profile_dir: Path, audio: np.ndarray, ru
     """Load the new profile with the runtime and animate a second of the clip's audio. ``runtime``: returns the
     job's runtime Animator of model_dir (None: one is loaded here)."""
     from imitator.runtime.profile import BASIS_FILE, MOTION_FILE
+
     for name in (MOTION_FILE, BASIS_FILE):
         if not (profile_dir / name).exists():
             raise UserFacingError(f"adaptation produced no {name}")

@@ -21,6 +21,7 @@ Files written to DIR (the runtime contract, docs/contracts.md "Runtime"):
 
 A user's profile gets its own motion_decoder.onnx + basis.npz from export/profile.py.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,16 +32,33 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from imitator.export.loop_graph import build_loop_model, loop_feeds
-from imitator.export.wrappers import (OPSET, EncoderBody, Frontend, PositionalEncoding, Step, WhisperAdapterBody,
-                                      check_mel_grid, export_motion, export_onnx, mel_grid,
-                                      model_version, sha256_file)
 from imitator.corpus.phones import PHONES
+from imitator.export.loop_graph import build_loop_model, loop_feeds
+from imitator.export.wrappers import (
+    OPSET,
+    EncoderBody,
+    Frontend,
+    PositionalEncoding,
+    Step,
+    WhisperAdapterBody,
+    check_mel_grid,
+    export_motion,
+    export_onnx,
+    mel_grid,
+    model_version,
+    sha256_file,
+)
 from imitator.runtime.animator import mel_positions
 from imitator.runtime.profile import Profile
 
-MODEL_FILES = ("audio_encoder.onnx", "viseme_step.onnx", "viseme_loop.onnx", "motion_decoder.onnx", "basis.npz",
-               "topology.npz")
+MODEL_FILES = (
+    "audio_encoder.onnx",
+    "viseme_step.onnx",
+    "viseme_loop.onnx",
+    "motion_decoder.onnx",
+    "basis.npz",
+    "topology.npz",
+)
 # the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graphs, offline and the streaming
 # step (then audio_encoder.onnx is the adapter; Whisper's front end is numpy in the runtime)
 FRONTEND_FILES = {"logmel": ("audio_frontend.onnx",), "whisper_mel": ("whisper_encoder.onnx", "whisper_stream.onnx")}
@@ -75,6 +93,7 @@ def generic_style(model, meta: dict, style: int | str | None = None) -> torch.Te
 
 def _session(path: Path, threads: int = 1):
     import onnxruntime as ort
+
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
@@ -94,8 +113,9 @@ def time_decoder_modes(out: Path, heads: int, head_dim: int, d: int, frames: int
         v = k.copy()
         p = np.zeros((1, d), np.float32)
         for i in range(frames):
-            p, k, v = step.run(None, {"prev": p, "audio_t": feats[:, i], "t": np.array(i, np.float32),
-                                      "k_cache": k, "v_cache": v})
+            p, k, v = step.run(
+                None, {"prev": p, "audio_t": feats[:, i], "t": np.array(i, np.float32), "k_cache": k, "v_cache": v}
+            )
 
     def med(fn):
         ts = []
@@ -105,12 +125,21 @@ def time_decoder_modes(out: Path, heads: int, head_dim: int, d: int, frames: int
             ts.append((time.perf_counter() - t0) * 1e3)
         return float(np.median(ts))
 
-    return {"frames": frames, "loop_ms": med(lambda: loop.run(None, loop_feeds(feats, heads, head_dim, d))),
-            "step_ms": med(run_step)}
+    return {
+        "frames": frames,
+        "loop_ms": med(lambda: loop.run(None, loop_feeds(feats, heads, head_dim, d))),
+        "step_ms": med(run_step),
+    }
 
 
-def export_model(run_dir: Path, out: Path, which: str = "best", style: int | str | None = None,
-                 decoder_mode: str | None = None, progress=print) -> Path:
+def export_model(
+    run_dir: Path,
+    out: Path,
+    which: str = "best",
+    style: int | str | None = None,
+    decoder_mode: str | None = None,
+    progress=print,
+) -> Path:
     """Export a run directory to an ONNX model directory `out`. Returns `out`."""
     with torch.no_grad():
         return _export_model(run_dir, out, which, style, decoder_mode, progress)
@@ -122,8 +151,9 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
     model, meta, topo = load_run_for_export(run_dir, which)
     cfg = model.cfg
     if cfg.encoder not in ("mel", "whisper"):
-        raise NotImplementedError(f"ONNX export supports the 'mel' and 'whisper' audio encoders (this run uses "
-                                  f"{cfg.encoder!r})")
+        raise NotImplementedError(
+            f"ONNX export supports the 'mel' and 'whisper' audio encoders (this run uses {cfg.encoder!r})"
+        )
     enc, dec, md = model.audio_encoder, model.viseme_decoder, model.motion_decoder
     H, dh, d = dec.h, dec.dh, dec.d
     t0 = time.perf_counter()
@@ -133,37 +163,64 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
     check_mel_grid(grid)
     if cfg.encoder == "mel":
         frontend = "logmel"
-        (out / "whisper_encoder.onnx").unlink(missing_ok=True)     # stale files must not look current
-        export_onnx(Frontend(enc), (audio,), out / "audio_frontend.onnx", ["audio"], ["logmel"],
-                    {"audio": {1: "S"}, "logmel": {2: "N"}})
+        (out / "whisper_encoder.onnx").unlink(missing_ok=True)  # stale files must not look current
+        export_onnx(
+            Frontend(enc),
+            (audio,),
+            out / "audio_frontend.onnx",
+            ["audio"],
+            ["logmel"],
+            {"audio": {1: "S"}, "logmel": {2: "N"}},
+        )
         mel = enc.features(audio)
         pos = torch.from_numpy(mel_positions(mel.shape[-1], 30, grid))
-        export_onnx(EncoderBody(enc), (mel, pos), out / "audio_encoder.onnx", ["mel", "positions"],
-                    ["features", "phone_probs"],
-                    {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
-    else:                      # Whisper's log-mel is computed by the runtime in numpy (runtime/whisper_mel.py)
+        export_onnx(
+            EncoderBody(enc),
+            (mel, pos),
+            out / "audio_encoder.onnx",
+            ["mel", "positions"],
+            ["features", "phone_probs"],
+            {"mel": {2: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}},
+        )
+    else:  # Whisper's log-mel is computed by the runtime in numpy (runtime/whisper_mel.py)
         from imitator.export.whisper import export_whisper_encoder
         from imitator.model.whisper import log_mel_torch
+
         frontend = "whisper_mel"
-        (out / "audio_frontend.onnx").unlink(missing_ok=True)     # a stale mel front end must not look current
+        (out / "audio_frontend.onnx").unlink(missing_ok=True)  # a stale mel front end must not look current
         mel = log_mel_torch(audio)
         export_whisper_encoder(out, enc.whisper)
         feats = enc.whisper(mel)
         pos = torch.from_numpy(mel_positions(feats.shape[1], 30, grid))
-        export_onnx(WhisperAdapterBody(enc), (feats, pos), out / "audio_encoder.onnx", ["whisper", "positions"],
-                    ["features", "phone_probs"],
-                    {"whisper": {1: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}})
+        export_onnx(
+            WhisperAdapterBody(enc),
+            (feats, pos),
+            out / "audio_encoder.onnx",
+            ["whisper", "positions"],
+            ["features", "phone_probs"],
+            {"whisper": {1: "N"}, "positions": {0: "T"}, "features": {1: "T"}, "phone_probs": {1: "T"}},
+        )
     progress(f"audio encoder exported ({time.perf_counter() - t0:.1f} s)")
 
     k = torch.randn(1, H, 3, dh)
-    export_onnx(Step(dec), (torch.randn(1, d), torch.randn(1, d), torch.tensor(3.0), k, torch.randn(1, H, 3, dh)),
-            out / "viseme_step.onnx", ["prev", "audio_t", "t", "k_cache", "v_cache"],
-            ["out", "k_cache_out", "v_cache_out"],
-            {"k_cache": {2: "L"}, "v_cache": {2: "L"}, "k_cache_out": {2: "L1"}, "v_cache_out": {2: "L1"}})
+    export_onnx(
+        Step(dec),
+        (torch.randn(1, d), torch.randn(1, d), torch.tensor(3.0), k, torch.randn(1, H, 3, dh)),
+        out / "viseme_step.onnx",
+        ["prev", "audio_t", "t", "k_cache", "v_cache"],
+        ["out", "k_cache_out", "v_cache_out"],
+        {"k_cache": {2: "L"}, "v_cache": {2: "L"}, "k_cache_out": {2: "L1"}, "v_cache_out": {2: "L1"}},
+    )
     with tempfile.TemporaryDirectory() as tmp:
         pe_path = Path(tmp) / "pe.onnx"
-        export_onnx(PositionalEncoding(d), (torch.arange(5, dtype=torch.float32),), pe_path, ["positions"], ["pe"],
-                {"positions": {0: "T"}, "pe": {0: "T"}})
+        export_onnx(
+            PositionalEncoding(d),
+            (torch.arange(5, dtype=torch.float32),),
+            pe_path,
+            ["positions"],
+            ["pe"],
+            {"positions": {0: "T"}, "pe": {0: "T"}},
+        )
         build_loop_model(out / "viseme_step.onnx", out / "viseme_loop.onnx", H, dh, d, pe_path=pe_path)
     progress(f"viseme decoder exported (step + loop) ({time.perf_counter() - t0:.1f} s)")
 
@@ -184,12 +241,18 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "topology": topo.name,
         "num_vertices": int(topo.num_vertices),
         "num_basis": int(md.basis.weight.shape[1]),
-        "d_model": int(d), "heads": int(H), "head_dim": int(dh),
-        "n_fft": int(cfg.n_fft), "hop": int(cfg.hop), "n_mels": int(cfg.n_mels) if frontend == "logmel" else 80,
+        "d_model": int(d),
+        "heads": int(H),
+        "head_dim": int(dh),
+        "n_fft": int(cfg.n_fft),
+        "hop": int(cfg.hop),
+        "n_mels": int(cfg.n_mels) if frontend == "logmel" else 80,
         "encoder": cfg.encoder,
         "frontend": frontend,
-        "phones": list(PHONES) if cfg.n_phones > 0 else [],   # audio_encoder.onnx's phone_probs columns                     # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
-        "max_source_frames": 1500 if frontend == "whisper_mel" else None,   # Whisper's positional table: 30 s
+        "phones": list(PHONES)
+        if cfg.n_phones > 0
+        else [],  # audio_encoder.onnx's phone_probs columns                     # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
+        "max_source_frames": 1500 if frontend == "whisper_mel" else None,  # Whisper's positional table: 30 s
         "mel_grid": grid,
         "decoder_mode": mode,
         "decoder_timing_ms": timing,
@@ -202,16 +265,19 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "files": {name: sha256_file(out / name) for name in model_files(frontend)},
     }
     (out / "metadata.json").write_text(json.dumps(metadata, indent=2))
-    progress(f"wrote {out} (decoder_mode={mode}: loop {timing['loop_ms']:.1f} ms vs step {timing['step_ms']:.1f} ms "
-             f"for {timing['frames']} frames)")
+    progress(
+        f"wrote {out} (decoder_mode={mode}: loop {timing['loop_ms']:.1f} ms vs step {timing['step_ms']:.1f} ms "
+        f"for {timing['frames']} frames)"
+    )
     return out
-
-
 
 
 def motion_profile(md, style_vec: torch.Tensor, template: np.ndarray, info: dict | None = None) -> Profile:
     """The motion decoder's final Linear (the basis), a style and a template as a Profile."""
-    return Profile(style=style_vec.detach().cpu().numpy().astype(np.float32).reshape(-1),
-                   weight=md.basis.weight.detach().cpu().numpy().astype(np.float32),
-                   bias=md.basis.bias.detach().cpu().numpy().astype(np.float32).reshape(-1, 3),
-                   template=np.asarray(template, np.float32), info=info or {})
+    return Profile(
+        style=style_vec.detach().cpu().numpy().astype(np.float32).reshape(-1),
+        weight=md.basis.weight.detach().cpu().numpy().astype(np.float32),
+        bias=md.basis.bias.detach().cpu().numpy().astype(np.float32).reshape(-1, 3),
+        template=np.asarray(template, np.float32),
+        info=info or {},
+    )

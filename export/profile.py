@@ -4,6 +4,7 @@ Writes motion_decoder.onnx (the profile's style and template baked in, its refin
 basis.npz into the profile directory, and records their sha256 and the model version in
 profile.json. The enrolment worker and `imitator export PROFILE` both call this.
 """
+
 from __future__ import annotations
 
 import copy
@@ -29,8 +30,15 @@ def export_profile(run_dir: Path, profile_dir: Path, which: str = "best") -> Pat
         style = torch.as_tensor(profile.style)
         export_motion(md, style, profile.template, profile_dir / MOTION_FILE)
     motion_profile(md, style, profile.template).save_basis(profile_dir)
-    profile.info.update({"exported_from": str(run_dir), "model_version": model_version(run_dir, which),
-                         "files": {**profile.info.get("files", {}),
-                                   **{n: sha256_file(profile_dir / n) for n in (MOTION_FILE, BASIS_FILE)}}})
+    profile.info.update(
+        {
+            "exported_from": str(run_dir),
+            "model_version": model_version(run_dir, which),
+            "files": {
+                **profile.info.get("files", {}),
+                **{n: sha256_file(profile_dir / n) for n in (MOTION_FILE, BASIS_FILE)},
+            },
+        }
+    )
     profile.save_info(profile_dir)
     return profile_dir

@@ -7,6 +7,7 @@ The files are 33 MB each and the same for every model trained on this encoder, s
 git: set-up (and the Docker build) make them with this command; `imitator export` / `ship` write them
 too. The export is deterministic: the same weights give the same bytes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,18 +27,38 @@ def export_whisper_encoder(out_dir: Path, encoder: torch.nn.Module | None = None
 
     from imitator.export.wrappers import WhisperFrozen, WhisperStreamStep, export_onnx
     from imitator.model.whisper import WhisperEncoder, log_mel_torch
+
     encoder = encoder if encoder is not None else WhisperEncoder.from_ct2()
     path = Path(out_dir) / WHISPER_FILE
     mel = log_mel_torch(torch.randn(1, 16000) * 0.1)
-    export_onnx(WhisperFrozen(SimpleNamespace(whisper=encoder)), (mel,), path, ["mel"], ["whisper"],
-                {"mel": {2: "N"}, "whisper": {1: "N2"}})
+    export_onnx(
+        WhisperFrozen(SimpleNamespace(whisper=encoder)),
+        (mel,),
+        path,
+        ["mel"],
+        ["whisper"],
+        {"mel": {2: "N"}, "whisper": {1: "N2"}},
+    )
     layers, heads = len(encoder.blocks), encoder.blocks[0].heads
     past = torch.zeros(5, layers, heads, encoder.d // heads)
     take = torch.arange(10, 40)
-    export_onnx(WhisperStreamStep(encoder), (mel[..., :84], take, take + 5, past, past), Path(out_dir) / WHISPER_STREAM_FILE,
-                ["mel", "take", "positions", "past_k", "past_v"], ["features", "keys", "values"],
-                {"mel": {2: "M"}, "take": {0: "n"}, "positions": {0: "n"}, "past_k": {0: "P"}, "past_v": {0: "P"},
-                 "features": {1: "n"}, "keys": {0: "n"}, "values": {0: "n"}})
+    export_onnx(
+        WhisperStreamStep(encoder),
+        (mel[..., :84], take, take + 5, past, past),
+        Path(out_dir) / WHISPER_STREAM_FILE,
+        ["mel", "take", "positions", "past_k", "past_v"],
+        ["features", "keys", "values"],
+        {
+            "mel": {2: "M"},
+            "take": {0: "n"},
+            "positions": {0: "n"},
+            "past_k": {0: "P"},
+            "past_v": {0: "P"},
+            "features": {1: "n"},
+            "keys": {0: "n"},
+            "values": {0: "n"},
+        },
+    )
     return path
 
 

@@ -1,5 +1,6 @@
 """Torch modules and helpers that turn the model's parts into ONNX graphs (eval mode, pure functions of
 tensors). export/model.py and export/profile.py call these; the runtime never sees them."""
+
 from __future__ import annotations
 
 import hashlib
@@ -46,8 +47,8 @@ def sampling_at(positions: torch.Tensor):
     indices, computed by the runtime's `mel_positions`), so a traced encoder takes them as an input."""
     import imitator.model.audio_encoder as ae
 
-    def gather(x, num_frames, *args, **kwargs):                        # x (B,N,C) -> (B,T,C)
-        xp = torch.cat([x, x[:, -1:]], dim=1)                           # so i0+1 is always valid (w=0 at the end)
+    def gather(x, num_frames, *args, **kwargs):  # x (B,N,C) -> (B,T,C)
+        xp = torch.cat([x, x[:, -1:]], dim=1)  # so i0+1 is always valid (w=0 at the end)
         i0 = positions.floor().long()
         w = (positions - i0.to(x.dtype)).view(1, -1, 1)
         return xp[:, i0] * (1.0 - w) + xp[:, i0 + 1] * w
@@ -99,7 +100,7 @@ class WhisperFrozen(nn.Module):
 
     def __init__(self, encoder):
         super().__init__()
-        self.whisper = encoder.whisper          # registered here, so its weights become the graph's initializers
+        self.whisper = encoder.whisper  # registered here, so its weights become the graph's initializers
 
     def forward(self, mel):
         return self.whisper(mel)
@@ -148,6 +149,7 @@ class PositionalEncoding(nn.Module):
 
     def forward(self, positions):
         from imitator.model.viseme_decoder import sinusoidal_pe
+
         return sinusoidal_pe(positions, self.d).to(torch.float32)
 
 
@@ -175,6 +177,7 @@ def mel_grid(encoder) -> dict:
 def check_mel_grid(grid: dict) -> None:
     """The runtime's positions must be the ones model.audio_encoder.resample_linear uses."""
     from imitator.model.audio_encoder import resample_linear
+
     for N, T in ((101, 30), (1001, 300), (997, 301), (55, 17)):
         ramp = torch.arange(N, dtype=torch.float32).view(1, N, 1)
         ref = resample_linear(ramp, T, grid["ratio"]) if grid["ratio"] is not None else resample_linear(ramp, T)
@@ -186,12 +189,21 @@ def check_mel_grid(grid: dict) -> None:
 def export_onnx(module: nn.Module, args: tuple, path: Path, input_names, output_names, dynamic_axes):
     module.eval()
     fast = torch.backends.mha.get_fastpath_enabled()
-    torch.backends.mha.set_fastpath_enabled(False)   # the fused encoder-layer kernel has no ONNX symbolic
+    torch.backends.mha.set_fastpath_enabled(False)  # the fused encoder-layer kernel has no ONNX symbolic
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
-            torch.onnx.export(module, args, str(path), dynamo=False, opset_version=OPSET, input_names=input_names,
-                              output_names=output_names, dynamic_axes=dynamic_axes, do_constant_folding=True)
+            torch.onnx.export(
+                module,
+                args,
+                str(path),
+                dynamo=False,
+                opset_version=OPSET,
+                input_names=input_names,
+                output_names=output_names,
+                dynamic_axes=dynamic_axes,
+                do_constant_folding=True,
+            )
     finally:
         torch.backends.mha.set_fastpath_enabled(fast)
     module.eval()  # export restores the wrapper's (train) mode on the children; keep everything in eval
@@ -199,5 +211,11 @@ def export_onnx(module: nn.Module, args: tuple, path: Path, input_names, output_
 
 def export_motion(md, style_vec: torch.Tensor, template: np.ndarray, out: Path) -> None:
     baked = BakedMotion(md, style_vec, torch.as_tensor(np.asarray(template, np.float32))).eval()
-    export_onnx(baked, (torch.zeros(1, 7, md.style.weight.shape[0]),), out, ["visemes"], ["coefficients", "vertices"],
-            {"visemes": {1: "T"}, "coefficients": {1: "T"}, "vertices": {1: "T"}})
+    export_onnx(
+        baked,
+        (torch.zeros(1, 7, md.style.weight.shape[0]),),
+        out,
+        ["visemes"],
+        ["coefficients", "vertices"],
+        {"visemes": {1: "T"}, "coefficients": {1: "T"}, "vertices": {1: "T"}},
+    )

@@ -46,6 +46,7 @@ falloff of their distance to that contour, confined to the lid's side of the eye
 The brow and nose fields fade to zero at the upper lid's contour, so a blink closes whatever the brows do.
 The gaze names (eyeLook*) and tongueOut stay zero: the mesh has no eyeballs and no tongue.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -54,40 +55,173 @@ from imitator.face import mediapipe_mesh as mm
 
 # Apple's order (ARFaceAnchor.BlendShapeLocation, as ARKit exporters list it).
 ARKIT_NAMES: tuple[str, ...] = (
-    "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",
-    "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight",
-    "eyeSquintRight", "eyeWideRight", "jawForward", "jawLeft", "jawRight", "jawOpen", "mouthClose", "mouthFunnel",
-    "mouthPucker", "mouthLeft", "mouthRight", "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft",
-    "mouthFrownRight", "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft", "mouthStretchRight",
-    "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper", "mouthPressLeft", "mouthPressRight",
-    "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft", "mouthUpperUpRight", "browDownLeft",
-    "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight", "cheekPuff", "cheekSquintLeft",
-    "cheekSquintRight", "noseSneerLeft", "noseSneerRight", "tongueOut",
+    "eyeBlinkLeft",
+    "eyeLookDownLeft",
+    "eyeLookInLeft",
+    "eyeLookOutLeft",
+    "eyeLookUpLeft",
+    "eyeSquintLeft",
+    "eyeWideLeft",
+    "eyeBlinkRight",
+    "eyeLookDownRight",
+    "eyeLookInRight",
+    "eyeLookOutRight",
+    "eyeLookUpRight",
+    "eyeSquintRight",
+    "eyeWideRight",
+    "jawForward",
+    "jawLeft",
+    "jawRight",
+    "jawOpen",
+    "mouthClose",
+    "mouthFunnel",
+    "mouthPucker",
+    "mouthLeft",
+    "mouthRight",
+    "mouthSmileLeft",
+    "mouthSmileRight",
+    "mouthFrownLeft",
+    "mouthFrownRight",
+    "mouthDimpleLeft",
+    "mouthDimpleRight",
+    "mouthStretchLeft",
+    "mouthStretchRight",
+    "mouthRollLower",
+    "mouthRollUpper",
+    "mouthShrugLower",
+    "mouthShrugUpper",
+    "mouthPressLeft",
+    "mouthPressRight",
+    "mouthLowerDownLeft",
+    "mouthLowerDownRight",
+    "mouthUpperUpLeft",
+    "mouthUpperUpRight",
+    "browDownLeft",
+    "browDownRight",
+    "browInnerUp",
+    "browOuterUpLeft",
+    "browOuterUpRight",
+    "cheekPuff",
+    "cheekSquintLeft",
+    "cheekSquintRight",
+    "noseSneerLeft",
+    "noseSneerRight",
+    "tongueOut",
 )
 # Live Link Face's CSV order (PascalCase; its jaw and mouth left/right pairs come right before left).
 LIVE_LINK_NAMES: tuple[str, ...] = (
-    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
-    "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight", "EyeLookOutRight", "EyeLookUpRight",
-    "EyeSquintRight", "EyeWideRight", "JawForward", "JawRight", "JawLeft", "JawOpen", "MouthClose", "MouthFunnel",
-    "MouthPucker", "MouthRight", "MouthLeft", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft",
-    "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
-    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft", "MouthPressRight",
-    "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft", "MouthUpperUpRight", "BrowDownLeft",
-    "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft",
-    "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut",
+    "EyeBlinkLeft",
+    "EyeLookDownLeft",
+    "EyeLookInLeft",
+    "EyeLookOutLeft",
+    "EyeLookUpLeft",
+    "EyeSquintLeft",
+    "EyeWideLeft",
+    "EyeBlinkRight",
+    "EyeLookDownRight",
+    "EyeLookInRight",
+    "EyeLookOutRight",
+    "EyeLookUpRight",
+    "EyeSquintRight",
+    "EyeWideRight",
+    "JawForward",
+    "JawRight",
+    "JawLeft",
+    "JawOpen",
+    "MouthClose",
+    "MouthFunnel",
+    "MouthPucker",
+    "MouthRight",
+    "MouthLeft",
+    "MouthSmileLeft",
+    "MouthSmileRight",
+    "MouthFrownLeft",
+    "MouthFrownRight",
+    "MouthDimpleLeft",
+    "MouthDimpleRight",
+    "MouthStretchLeft",
+    "MouthStretchRight",
+    "MouthRollLower",
+    "MouthRollUpper",
+    "MouthShrugLower",
+    "MouthShrugUpper",
+    "MouthPressLeft",
+    "MouthPressRight",
+    "MouthLowerDownLeft",
+    "MouthLowerDownRight",
+    "MouthUpperUpLeft",
+    "MouthUpperUpRight",
+    "BrowDownLeft",
+    "BrowDownRight",
+    "BrowInnerUp",
+    "BrowOuterUpLeft",
+    "BrowOuterUpRight",
+    "CheekPuff",
+    "CheekSquintLeft",
+    "CheekSquintRight",
+    "NoseSneerLeft",
+    "NoseSneerRight",
+    "TongueOut",
 )
-LIVE_LINK_EXTRA = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw",
-                   "RightEyePitch", "RightEyeRoll")
-MOVED = ("jawForward", "jawLeft", "jawRight", "jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthLeft",
-         "mouthRight", "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft", "mouthFrownRight", "mouthDimpleLeft",
-         "mouthDimpleRight", "mouthStretchLeft", "mouthStretchRight", "mouthRollLower", "mouthRollUpper",
-         "mouthShrugLower", "mouthShrugUpper", "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft",
-         "mouthLowerDownRight", "mouthUpperUpLeft", "mouthUpperUpRight", "cheekPuff", "cheekSquintLeft",
-         "cheekSquintRight")
+LIVE_LINK_EXTRA = (
+    "HeadYaw",
+    "HeadPitch",
+    "HeadRoll",
+    "LeftEyeYaw",
+    "LeftEyePitch",
+    "LeftEyeRoll",
+    "RightEyeYaw",
+    "RightEyePitch",
+    "RightEyeRoll",
+)
+MOVED = (
+    "jawForward",
+    "jawLeft",
+    "jawRight",
+    "jawOpen",
+    "mouthClose",
+    "mouthFunnel",
+    "mouthPucker",
+    "mouthLeft",
+    "mouthRight",
+    "mouthSmileLeft",
+    "mouthSmileRight",
+    "mouthFrownLeft",
+    "mouthFrownRight",
+    "mouthDimpleLeft",
+    "mouthDimpleRight",
+    "mouthStretchLeft",
+    "mouthStretchRight",
+    "mouthRollLower",
+    "mouthRollUpper",
+    "mouthShrugLower",
+    "mouthShrugUpper",
+    "mouthPressLeft",
+    "mouthPressRight",
+    "mouthLowerDownLeft",
+    "mouthLowerDownRight",
+    "mouthUpperUpLeft",
+    "mouthUpperUpRight",
+    "cheekPuff",
+    "cheekSquintLeft",
+    "cheekSquintRight",
+)
 # Targets the gesture / emotion layers drive (not solved from speech): the upper face and the nose.
-GESTURE_TARGETS = ("eyeBlinkLeft", "eyeSquintLeft", "eyeWideLeft", "eyeBlinkRight", "eyeSquintRight",
-                   "eyeWideRight", "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft",
-                   "browOuterUpRight", "noseSneerLeft", "noseSneerRight")
+GESTURE_TARGETS = (
+    "eyeBlinkLeft",
+    "eyeSquintLeft",
+    "eyeWideLeft",
+    "eyeBlinkRight",
+    "eyeSquintRight",
+    "eyeWideRight",
+    "browDownLeft",
+    "browDownRight",
+    "browInnerUp",
+    "browOuterUpLeft",
+    "browOuterUpRight",
+    "noseSneerLeft",
+    "noseSneerRight",
+)
 MM = 1e-3
 
 
@@ -101,6 +235,7 @@ def build_arkit_basis(template: np.ndarray, gestures: bool = False) -> np.ndarra
     speech solver fits the speech targets alone, so its weights do not depend on the gesture targets. See the
     module docstring for how each target is made."""
     from imitator.face.rig import CONTROLS, Rig
+
     T = np.asarray(template, np.float64)
     rig = Rig(T)
     g, f = rig.geo, rig.fields
@@ -113,7 +248,7 @@ def build_arkit_basis(template: np.ndarray, gestures: bool = False) -> np.ndarra
         return rig.deform(c[None])[0].astype(np.float64) - T
 
     left, right = g.left[:, None], 1.0 - g.left[:, None]
-    near = np.exp(-((np.hypot((T[:, 0] - g.centre[0]) / 1.4, T[:, 1] - g.centre[1])) / (26 * MM)) ** 2)[:, None]
+    near = np.exp(-(((np.hypot((T[:, 0] - g.centre[0]) / 1.4, T[:, 1] - g.centre[1])) / (26 * MM)) ** 2))[:, None]
     mouth = np.maximum(g.lip[:, None], near)
     upper_lip = (g.lip * (1.0 - g.lower))[:, None]
     cheek = g.cheek[:, None]
@@ -121,6 +256,7 @@ def build_arkit_basis(template: np.ndarray, gestures: bool = False) -> np.ndarra
     cheek_lift = np.zeros_like(T)
     cheek_lift[:, 1], cheek_lift[:, 2] = 2.5 * MM * g.cheek, 1.0 * MM * g.cheek
     corner = smile_corner - cheek_lift
+
     def dimple(pull: np.ndarray) -> np.ndarray:
         """corner_pull's corner field, pulled back (-z) instead of up."""
         d = pull.copy()
@@ -130,7 +266,7 @@ def build_arkit_basis(template: np.ndarray, gestures: bool = False) -> np.ndarra
 
     half_open = deform(jaw=0.5)
     close = deform(jaw=0.5, close=1.0) - half_open
-    squeeze = np.zeros_like(T)            # the neutral face is already closed: pressing squeezes the lips further
+    squeeze = np.zeros_like(T)  # the neutral face is already closed: pressing squeezes the lips further
     squeeze[:, 1] = 0.3 * MM * g.lip * (1.0 - 2.0 * g.lower)
     targets = {
         "jawOpen": deform(jaw=1.0),
@@ -142,20 +278,31 @@ def build_arkit_basis(template: np.ndarray, gestures: bool = False) -> np.ndarra
         "mouthPucker": deform(round_l=1.0, round_r=1.0),
         "mouthLeft": np.c_[4 * MM * mouth[:, 0], np.zeros(len(T)), np.zeros(len(T))],
         "mouthRight": np.c_[-4 * MM * mouth[:, 0], np.zeros(len(T)), np.zeros(len(T))],
-        "mouthSmileLeft": f["smile_l"], "mouthSmileRight": f["smile_r"],
-        "mouthFrownLeft": corner * [1, -1, 1] * left, "mouthFrownRight": corner * [1, -1, 1] * right,
-        "mouthDimpleLeft": dimple(f["corner_pull_l"]), "mouthDimpleRight": dimple(f["corner_pull_r"]),
-        "mouthStretchLeft": f["spread_l"], "mouthStretchRight": f["spread_r"],
+        "mouthSmileLeft": f["smile_l"],
+        "mouthSmileRight": f["smile_r"],
+        "mouthFrownLeft": corner * [1, -1, 1] * left,
+        "mouthFrownRight": corner * [1, -1, 1] * right,
+        "mouthDimpleLeft": dimple(f["corner_pull_l"]),
+        "mouthDimpleRight": dimple(f["corner_pull_r"]),
+        "mouthStretchLeft": f["spread_l"],
+        "mouthStretchRight": f["spread_r"],
         "mouthRollLower": f["lower_tuck"],
         "mouthRollUpper": np.c_[np.zeros(len(T)), -4.0 * MM * upper_lip[:, 0], -4.5 * MM * upper_lip[:, 0]]
-        * np.exp(-((T[:, 0] - g.centre[0]) / (22 * MM)) ** 2)[:, None],
+        * np.exp(-(((T[:, 0] - g.centre[0]) / (22 * MM)) ** 2))[:, None],
         "mouthShrugLower": -f["lower_depress"],
-        "mouthShrugUpper": 0.6 * f["upper_raise"] + np.c_[np.zeros(len(T)), np.zeros(len(T)), 1.0 * MM * upper_lip[:, 0]],
-        "mouthPressLeft": (close + squeeze) * left, "mouthPressRight": (close + squeeze) * right,
-        "mouthLowerDownLeft": f["lower_depress"] * left, "mouthLowerDownRight": f["lower_depress"] * right,
-        "mouthUpperUpLeft": f["upper_raise"] * left, "mouthUpperUpRight": f["upper_raise"] * right,
-        "cheekPuff": np.c_[3 * MM * np.sign(T[:, 0] - g.centre[0]) * cheek[:, 0], np.zeros(len(T)), 1 * MM * cheek[:, 0]],
-        "cheekSquintLeft": cheek_lift * left, "cheekSquintRight": cheek_lift * right,
+        "mouthShrugUpper": 0.6 * f["upper_raise"]
+        + np.c_[np.zeros(len(T)), np.zeros(len(T)), 1.0 * MM * upper_lip[:, 0]],
+        "mouthPressLeft": (close + squeeze) * left,
+        "mouthPressRight": (close + squeeze) * right,
+        "mouthLowerDownLeft": f["lower_depress"] * left,
+        "mouthLowerDownRight": f["lower_depress"] * right,
+        "mouthUpperUpLeft": f["upper_raise"] * left,
+        "mouthUpperUpRight": f["upper_raise"] * right,
+        "cheekPuff": np.c_[
+            3 * MM * np.sign(T[:, 0] - g.centre[0]) * cheek[:, 0], np.zeros(len(T)), 1 * MM * cheek[:, 0]
+        ],
+        "cheekSquintLeft": cheek_lift * left,
+        "cheekSquintRight": cheek_lift * right,
     }
     assert set(targets) == set(MOVED)
     if gestures:
@@ -205,17 +352,17 @@ def _lid_fields(T: np.ndarray, upper: list[int], lower: list[int]) -> dict[str, 
     out = {}
 
     def spread(disp_up: np.ndarray, disp_lo: np.ndarray, s_up: float, s_lo: float) -> np.ndarray:
-        f_up = _interp_nodes(x, U[:, 0], disp_up) * (np.exp(-(d_up / s_up) ** 2) * above)[:, None]
-        f_lo = _interp_nodes(x, L[:, 0], disp_lo) * (np.exp(-(d_lo / s_lo) ** 2) * (1.0 - above))[:, None]
-        f = (f_up + f_lo) * np.exp(-(beyond / (3 * MM)) ** 2)[:, None]
-        f[upper], f[lower] = disp_up, disp_lo                          # the contours themselves exactly
+        f_up = _interp_nodes(x, U[:, 0], disp_up) * (np.exp(-((d_up / s_up) ** 2)) * above)[:, None]
+        f_lo = _interp_nodes(x, L[:, 0], disp_lo) * (np.exp(-((d_lo / s_lo) ** 2)) * (1.0 - above))[:, None]
+        f = (f_up + f_lo) * np.exp(-((beyond / (3 * MM)) ** 2))[:, None]
+        f[upper], f[lower] = disp_up, disp_lo  # the contours themselves exactly
         return f
 
     # The contours pair up node by node (outer corner to inner corner), so each upper node meets its lower one.
-    gap_u = gap_l = U - L                                              # (N,3) the lid gap at each node pair
-    meet_u = meet_l = L + 0.2 * gap_u                                  # where the lids meet
+    gap_u = gap_l = U - L  # (N,3) the lid gap at each node pair
+    meet_u = meet_l = L + 0.2 * gap_u  # where the lids meet
     out["blink"] = spread(meet_u - U, meet_l - L, 5.0 * MM, 3.0 * MM)
-    lift = lambda g, k: np.c_[np.zeros(len(g)), k * g[:, 1], np.zeros(len(g))]   # noqa: E731
+    lift = lambda g, k: np.c_[np.zeros(len(g)), k * g[:, 1], np.zeros(len(g))]  # noqa: E731
     out["squint"] = spread(lift(gap_u, -0.08), lift(gap_l, 0.25), 4.0 * MM, 7.0 * MM)
     out["wide"] = spread(lift(gap_u, 0.25), lift(gap_l, -0.05), 5.0 * MM, 3.0 * MM)
     return out
@@ -226,19 +373,23 @@ def gesture_targets(template: np.ndarray) -> dict[str, np.ndarray]:
     T = np.asarray(template, np.float64)
     x, y = T[:, 0], T[:, 1]
     out: dict[str, np.ndarray] = {}
-    for side, up, lo in (("Right", mm.RIGHT_EYE_UPPER, mm.RIGHT_EYE_LOWER),
-                         ("Left", mm.LEFT_EYE_UPPER, mm.LEFT_EYE_LOWER)):
+    for side, up, lo in (
+        ("Right", mm.RIGHT_EYE_UPPER, mm.RIGHT_EYE_LOWER),
+        ("Left", mm.LEFT_EYE_UPPER, mm.LEFT_EYE_LOWER),
+    ):
         f = _lid_fields(T, up, lo)
         out["eyeBlink" + side], out["eyeSquint" + side], out["eyeWide" + side] = f["blink"], f["squint"], f["wide"]
     brows = {}
-    for side, bu, bl, eu in (("Right", mm.RIGHT_BROW_UPPER, mm.RIGHT_BROW_LOWER, mm.RIGHT_EYE_UPPER),
-                             ("Left", mm.LEFT_BROW_UPPER, mm.LEFT_BROW_LOWER, mm.LEFT_EYE_UPPER)):
+    for side, bu, bl, eu in (
+        ("Right", mm.RIGHT_BROW_UPPER, mm.RIGHT_BROW_LOWER, mm.RIGHT_EYE_UPPER),
+        ("Left", mm.LEFT_BROW_UPPER, mm.LEFT_BROW_LOWER, mm.LEFT_EYE_UPPER),
+    ):
         ids = bu + bl
-        near = np.exp(-(_nearest(T, ids) / (12 * MM)) ** 2)
+        near = np.exp(-((_nearest(T, ids) / (12 * MM)) ** 2))
         sign = 1.0 if side == "Left" else -1.0
-        half = 1.0 / (1.0 + np.exp(-sign * x / (4 * MM)))            # this side of the face
+        half = 1.0 / (1.0 + np.exp(-sign * x / (4 * MM)))  # this side of the face
         xin, xout = abs(T[bu[-1], 0]), abs(T[bu[0], 0])
-        u = _smoothstep((np.abs(x) - xin) / (xout - xin))             # 0 at the inner end, 1 at the outer
+        u = _smoothstep((np.abs(x) - xin) / (xout - xin))  # 0 at the inner end, 1 at the outer
         # zero at and below the upper lid, so the brows never hold a blink open
         lid_y = _interp_nodes(x, T[eu, 0], T[eu][:, 1:2])[:, 0]
         clear = _smoothstep((y - lid_y) / (8 * MM))
@@ -258,9 +409,9 @@ def gesture_targets(template: np.ndarray) -> dict[str, np.ndarray]:
     out["browInnerUp"] = inner
     for side, wing in (("Right", mm.RIGHT_NOSE_WING), ("Left", mm.LEFT_NOSE_WING)):
         sign = 1.0 if side == "Left" else -1.0
-        w = np.exp(-(_nearest(T, wing) / (7 * MM)) ** 2) / (1.0 + np.exp(-sign * x / (2 * MM)))
+        w = np.exp(-((_nearest(T, wing) / (7 * MM)) ** 2)) / (1.0 + np.exp(-sign * x / (2 * MM)))
         lip_y = T[mm.OUTER_UPPER, 1].max()
-        w = w * _smoothstep((y - lip_y) / (4 * MM))                   # the upper lip is the mouth's, not the nose's
+        w = w * _smoothstep((y - lip_y) / (4 * MM))  # the upper lip is the mouth's, not the nose's
         d = np.zeros_like(T)
         d[:, 1], d[:, 2] = 2.5 * MM * w, -0.5 * MM * w
         out["noseSneer" + side] = d

@@ -11,6 +11,7 @@
 5. Neutralise: the photo smiles with teeth showing, so we run our own rig backwards: remove
    the smile, narrow the corners, close the jaw and the lips, leaving a ~0.4 mm inner gap.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,6 +28,7 @@ INTERPUPILLARY_M = 0.063
 def detect_landmarks(image: np.ndarray) -> np.ndarray:
     """(478,3) landmarks in pixel units (x right, y down, z depth in x units)."""
     import mediapipe as mp  # heavy; only needed to rebuild the asset
+
     h, w = image.shape[:2]
     with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, refine_landmarks=True, max_num_faces=2) as fm:
         res = fm.process(image)
@@ -65,14 +67,16 @@ def frontalise(points: np.ndarray) -> np.ndarray:
 
 def neutralise(template: np.ndarray) -> np.ndarray:
     from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+
     out = template.astype(np.float64)
     for _ in range(3):  # the rig's fields depend on the shape; iterate to a fixed point
         rig = Rig(out)
         c = np.zeros(len(CONTROLS))
         # Corners: bring the smiling mouth width (~63 mm) towards a resting ~52 mm and down.
         half_w = 0.5 * abs(out[mm.MOUTH_CORNERS[1], 0] - out[mm.MOUTH_CORNERS[0], 0])
-        corner_lift = 0.5 * (out[mm.MOUTH_CORNERS[0], 1] + out[mm.MOUTH_CORNERS[1], 1]) \
-            - 0.5 * (out[mm.INNER_LIP_PAIR[0], 1] + out[mm.INNER_LIP_PAIR[1], 1])
+        corner_lift = 0.5 * (out[mm.MOUTH_CORNERS[0], 1] + out[mm.MOUTH_CORNERS[1], 1]) - 0.5 * (
+            out[mm.INNER_LIP_PAIR[0], 1] + out[mm.INNER_LIP_PAIR[1], 1]
+        )
         c[CONTROL_INDEX["smile_l"]] = c[CONTROL_INDEX["smile_r"]] = -np.clip(corner_lift / 4.5e-3, 0, 1.2) * 0.6
         c[CONTROL_INDEX["spread_l"]] = c[CONTROL_INDEX["spread_r"]] = -np.clip((half_w - 0.026) / 5.5e-3, 0, 1.5)
         gap = np.linalg.norm(out[mm.INNER_LIP_PAIR[0]] - out[mm.INNER_LIP_PAIR[1]])
@@ -85,6 +89,7 @@ def neutralise(template: np.ndarray) -> np.ndarray:
 def build_topology(image: np.ndarray | None = None) -> Topology:
     if image is None:
         import skimage.data
+
         image = skimage.data.astronaut()
     lm = detect_landmarks(image)
     pts = np.stack([lm[:, 0], -lm[:, 1], -lm[:, 2]], axis=1)  # -> +x right of image, +y up, +z to camera
@@ -92,7 +97,7 @@ def build_topology(image: np.ndarray | None = None) -> Topology:
     pts = pts[: mm.NUM_VERTICES]
     # Frontalise with the iris points carried along for the metric scale.
     allp = frontalise(np.concatenate([pts, iris]))
-    pts, iris = allp[: mm.NUM_VERTICES], allp[mm.NUM_VERTICES:]
+    pts, iris = allp[: mm.NUM_VERTICES], allp[mm.NUM_VERTICES :]
     pts = pts * (INTERPUPILLARY_M / np.linalg.norm(iris[0] - iris[1]))
     template = neutralise(pts)
     return Topology(
@@ -110,7 +115,9 @@ def build_and_save(out: Path) -> Topology:
     topo = build_topology()
     topo.save(out)
     t = topo.template
-    print(f"wrote {out}: {t.shape[0]} vertices, {topo.faces.shape[0]} triangles, "
-          f"mouth width {1000 * abs(t[291, 0] - t[61, 0]):.1f} mm, inner-lip gap "
-          f"{1000 * np.linalg.norm(t[13] - t[14]):.2f} mm")
+    print(
+        f"wrote {out}: {t.shape[0]} vertices, {topo.faces.shape[0]} triangles, "
+        f"mouth width {1000 * abs(t[291, 0] - t[61, 0]):.1f} mm, inner-lip gap "
+        f"{1000 * np.linalg.norm(t[13] - t[14]):.2f} mm"
+    )
     return topo

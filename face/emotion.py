@@ -24,6 +24,7 @@ speech motion is then kept exactly (closures at m/b/p stay closed, open vowels s
 does to the lips' shape and position. The layer is linear in its weights, so the result is the speech basis
 extended with the protected targets: morph-target players show the same motion.
 """
+
 from __future__ import annotations
 
 import math
@@ -45,18 +46,38 @@ PROTOTYPES: dict[str, dict[str, float]] = {
     "neutral": {},
     "joy": {**_both("cheekSquint", 0.7), **_both("mouthSmile", 0.7), **_both("eyeSquint", 0.3)},
     "sadness": {"browInnerUp": 0.8, **_both("browDown", 0.2), **_both("mouthFrown", 0.6), **_both("eyeBlink", 0.15)},
-    "anger": {**_both("browDown", 0.9), **_both("eyeSquint", 0.4), **_both("eyeWide", 0.2), **_both("noseSneer", 0.2),
-              **_both("mouthPress", 0.3)},
+    "anger": {
+        **_both("browDown", 0.9),
+        **_both("eyeSquint", 0.4),
+        **_both("eyeWide", 0.2),
+        **_both("noseSneer", 0.2),
+        **_both("mouthPress", 0.3),
+    },
     "surprise": {"browInnerUp": 0.9, **_both("browOuterUp", 0.9), **_both("eyeWide", 0.8), "jawOpen": 0.1},
-    "fear": {"browInnerUp": 0.8, **_both("browOuterUp", 0.3), **_both("browDown", 0.3), **_both("eyeWide", 0.7),
-             **_both("mouthStretch", 0.5)},
-    "disgust": {**_both("noseSneer", 0.8), **_both("mouthUpperUp", 0.4), **_both("browDown", 0.4),
-                **_both("cheekSquint", 0.3)},
+    "fear": {
+        "browInnerUp": 0.8,
+        **_both("browOuterUp", 0.3),
+        **_both("browDown", 0.3),
+        **_both("eyeWide", 0.7),
+        **_both("mouthStretch", 0.5),
+    },
+    "disgust": {
+        **_both("noseSneer", 0.8),
+        **_both("mouthUpperUp", 0.4),
+        **_both("browDown", 0.4),
+        **_both("cheekSquint", 0.3),
+    },
 }
 EMOTIONS = tuple(PROTOTYPES)
 # Russell's circumplex: (valence, arousal) of each prototype
-CIRCUMPLEX = {"joy": (0.8, 0.4), "surprise": (0.2, 0.9), "fear": (-0.5, 0.8), "anger": (-0.7, 0.6),
-              "disgust": (-0.8, 0.2), "sadness": (-0.7, -0.5)}
+CIRCUMPLEX = {
+    "joy": (0.8, 0.4),
+    "surprise": (0.2, 0.9),
+    "fear": (-0.5, 0.8),
+    "anger": (-0.7, 0.6),
+    "disgust": (-0.8, 0.2),
+    "sadness": (-0.7, -0.5),
+}
 BLEND_S = 0.5
 
 
@@ -70,7 +91,7 @@ class EmotionError(ValueError):
 
 @dataclass(frozen=True)
 class EmotionKey:
-    t: float                          # seconds
+    t: float  # seconds
     mix: tuple[tuple[str, float], ...]  # (emotion, intensity) pairs; intensities sum to <= 1
 
 
@@ -106,8 +127,9 @@ def _one(item, where: str) -> tuple[tuple[str, float], ...]:
     if isinstance(item, str):
         item = {"emotion": item}
     if not isinstance(item, dict):
-        raise EmotionError(where, "must be an emotion name, an object or a list of keyframes, "
-                                  f"got {type(item).__name__}")
+        raise EmotionError(
+            where, f"must be an emotion name, an object or a list of keyframes, got {type(item).__name__}"
+        )
     if "valence" in item or "arousal" in item:
         extra = set(item) - {"valence", "arousal", "t"}
         if extra:
@@ -136,7 +158,7 @@ def parse_emotion(spec) -> list[EmotionKey]:
         for i, item in enumerate(spec):
             where = f"emotion[{i}]"
             if not isinstance(item, dict) or "t" not in item:
-                raise EmotionError(where, "a keyframe needs a time \"t\" in seconds")
+                raise EmotionError(where, 'a keyframe needs a time "t" in seconds')
             t = _number(item["t"], f"{where}.t", 0.0, 86400.0)
             if t <= last:
                 raise EmotionError(f"{where}.t", f"keyframes must be in increasing time order ({t} after {last})")
@@ -174,29 +196,32 @@ def emotion_weights(spec, num_frames: int, fps: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- adding a layer to an animation
 
+
 def lip_protection(template: np.ndarray, upper_share: float = 0.5):
     """A linear map on (..,V,3) displacements removing their lip-parting part: at each inner-lip node pair
     (INNER_UPPER[i], INNER_LOWER[i]) both take the pair's mean, and each correction spreads over its lip with
     a Gaussian falloff in x and in the distance to the contour. Returns a function d -> protected d."""
     from imitator.face.rig import Rig
+
     T = np.asarray(template, np.float64)
     geo = Rig._geometry(T)
     up, lo = np.array(mm.INNER_UPPER[1:-1]), np.array(mm.INNER_LOWER[1:-1])
     xs = T[up, 0]
     sig = 5e-3
-    K = np.exp(-((xs[:, None] - xs[None, :]) ** 2) / (2 * sig ** 2))
-    Kv = np.exp(-((T[:, 0][:, None] - xs[None, :]) ** 2) / (2 * sig ** 2)) @ np.linalg.inv(K + 1e-9 * np.eye(len(xs)))
+    K = np.exp(-((xs[:, None] - xs[None, :]) ** 2) / (2 * sig**2))
+    Kv = np.exp(-((T[:, 0][:, None] - xs[None, :]) ** 2) / (2 * sig**2)) @ np.linalg.inv(K + 1e-9 * np.eye(len(xs)))
     d_up = np.min(np.linalg.norm(T[:, None] - T[None, up], axis=-1), axis=1)
     d_lo = np.min(np.linalg.norm(T[:, None] - T[None, lo], axis=-1), axis=1)
-    W_up = Kv * (np.exp(-(d_up / 8e-3) ** 2) * (1 - geo.lower))[:, None]
-    W_lo = Kv * (np.exp(-(d_lo / 8e-3) ** 2) * geo.lower)[:, None]
+    W_up = Kv * (np.exp(-((d_up / 8e-3) ** 2)) * (1 - geo.lower))[:, None]
+    W_lo = Kv * (np.exp(-((d_lo / 8e-3) ** 2)) * geo.lower)[:, None]
     W_up[up], W_lo[lo] = np.eye(len(xs)), np.eye(len(xs))
     W_up[lo], W_lo[up] = 0.0, 0.0
 
     def protect(d: np.ndarray) -> np.ndarray:
         d = np.asarray(d, np.float64)
-        sep = d[..., up, :] - d[..., lo, :]                 # (..,N,3) how the layer parts each pair
+        sep = d[..., up, :] - d[..., lo, :]  # (..,N,3) how the layer parts each pair
         return d - 0.5 * np.einsum("vn,...nk->...vk", W_up, sep) + 0.5 * np.einsum("vn,...nk->...vk", W_lo, sep)
+
     return protect
 
 
@@ -225,9 +250,13 @@ def apply_layer(anim, layer: np.ndarray, targets: np.ndarray | None = None):
     disp = (wa @ Ba.reshape(active.size, -1)).reshape(anim.num_frames, -1, 3)
     info = dict(anim.info)
     info["layer_channels"] = [ARKIT_NAMES[i] for i in active]
-    return replace(anim, vertices=(anim.vertices + disp).astype(np.float32),
-                   weights=np.concatenate([anim.weights, wa], axis=1).astype(np.float32),
-                   basis=np.concatenate([anim.basis, Ba], axis=0).astype(np.float32), info=info)
+    return replace(
+        anim,
+        vertices=(anim.vertices + disp).astype(np.float32),
+        weights=np.concatenate([anim.weights, wa], axis=1).astype(np.float32),
+        basis=np.concatenate([anim.basis, Ba], axis=0).astype(np.float32),
+        info=info,
+    )
 
 
 def combine_arkit(*layers: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ the subject's left), pitch about +x (positive tips the nose down), roll about +z
 left side); applied as R = Ry(yaw) Rx(pitch) Rz(roll). gaze (T,4) degrees [left yaw, left pitch, right yaw,
 right pitch] with the same signs (yaw positive towards the subject's left, pitch positive up).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,8 +39,8 @@ from imitator.face.prosody import Prosody, analyse
 _I = {n: i for i, n in enumerate(ARKIT_NAMES)}
 VERGENCE_DISTANCE_M = 1.0
 HALF_IPD_M = 0.031
-GAZE_FULL_YAW_DEG = 30.0      # an ARKit eyeLookIn/Out weight of 1
-GAZE_FULL_PITCH_DEG = 25.0    # an ARKit eyeLookUp/Down weight of 1
+GAZE_FULL_YAW_DEG = 30.0  # an ARKit eyeLookIn/Out weight of 1
+GAZE_FULL_PITCH_DEG = 25.0  # an ARKit eyeLookUp/Down weight of 1
 
 
 class GestureConfigError(ValueError):
@@ -51,19 +52,24 @@ class GestureConfigError(ValueError):
 
 
 def _check(name: str, value, lo: float, hi: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or not lo <= value <= hi:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or not lo <= value <= hi
+    ):
         raise GestureConfigError(name, f"must be a number within [{lo}, {hi}], got {value!r}")
 
 
 @dataclass(frozen=True)
 class NonverbalStyle:
     """A person's non-verbal style: generic values unless measured from their enrolment video."""
-    blink_rate_per_min: float = 20.0     # between Bentivoglio's rest (17) and conversation (26)
-    blink_duration_s: float = 0.33       # close + hold + open
-    head_rms_deg: float = 3.0            # angular RMS of the head rotation about its mean
-    head_frequency_hz: float = 0.35      # the idle sway's main frequency
-    brow_activity: float = 0.5           # the share of F0 accents that get a brow raise
+
+    blink_rate_per_min: float = 20.0  # between Bentivoglio's rest (17) and conversation (26)
+    blink_duration_s: float = 0.33  # close + hold + open
+    head_rms_deg: float = 3.0  # angular RMS of the head rotation about its mean
+    head_frequency_hz: float = 0.35  # the idle sway's main frequency
+    brow_activity: float = 0.5  # the share of F0 accents that get a brow raise
 
     def __post_init__(self):
         _check("style.blink_rate_per_min", self.blink_rate_per_min, 0.0, 60.0)
@@ -77,31 +83,35 @@ class NonverbalStyle:
 class GestureConfig:
     enabled: bool = True
     seed: int = 0
-    blink_rate: float = 1.0              # scales the style's blink rate
-    head: float = 1.0                    # scales head motion
-    brows: float = 1.0                   # scales brow raises and frowns
-    gaze: float = 1.0                    # scales saccade and glance amplitudes
+    blink_rate: float = 1.0  # scales the style's blink rate
+    head: float = 1.0  # scales head motion
+    brows: float = 1.0  # scales brow raises and frowns
+    gaze: float = 1.0  # scales saccade and glance amplitudes
     style: NonverbalStyle = field(default_factory=NonverbalStyle)
-    lookahead_frames: int = 9            # the stream's default lookahead (300 ms at 30 fps)
+    lookahead_frames: int = 9  # the stream's default lookahead (300 ms at 30 fps)
 
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
             raise GestureConfigError("gestures.enabled", f"must be true or false, got {self.enabled!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 63:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
             raise GestureConfigError("gestures.seed", f"must be an integer within [0, 2^63), got {self.seed!r}")
         for name in ("blink_rate", "head", "brows", "gaze"):
             _check(f"gestures.{name}", getattr(self, name), 0.0, 3.0)
         if not isinstance(self.style, NonverbalStyle):
             raise GestureConfigError("gestures.style", "must be a NonverbalStyle")
-        if isinstance(self.lookahead_frames, bool) or not isinstance(self.lookahead_frames, int) \
-                or not 0 <= self.lookahead_frames <= 60:
-            raise GestureConfigError("gestures.lookahead_frames",
-                                     f"must be an integer within [0, 60], got {self.lookahead_frames!r}")
+        if (
+            isinstance(self.lookahead_frames, bool)
+            or not isinstance(self.lookahead_frames, int)
+            or not 0 <= self.lookahead_frames <= 60
+        ):
+            raise GestureConfigError(
+                "gestures.lookahead_frames", f"must be an integer within [0, 60], got {self.lookahead_frames!r}"
+            )
 
 
 @dataclass(frozen=True)
 class Blink:
-    frame: int            # first frame of the close
+    frame: int  # first frame of the close
     duration_s: float
     double: bool = False  # the second of a double blink
 
@@ -109,9 +119,9 @@ class Blink:
 @dataclass
 class Gestures:
     fps: int
-    arkit: np.ndarray          # (T,52) float32 in ARKIT_NAMES order; zeros on the mouth, jaw and cheek channels
-    head_pose: np.ndarray      # (T,3) float32 degrees [yaw, pitch, roll] (module docstring)
-    gaze: np.ndarray           # (T,4) float32 degrees [left yaw, left pitch, right yaw, right pitch]
+    arkit: np.ndarray  # (T,52) float32 in ARKIT_NAMES order; zeros on the mouth, jaw and cheek channels
+    head_pose: np.ndarray  # (T,3) float32 degrees [yaw, pitch, roll] (module docstring)
+    gaze: np.ndarray  # (T,4) float32 degrees [left yaw, left pitch, right yaw, right pitch]
     blinks: list[Blink] = field(default_factory=list)
 
     @property
@@ -120,8 +130,13 @@ class Gestures:
 
     @staticmethod
     def empty(num_frames: int, fps: int) -> Gestures:
-        return Gestures(fps, np.zeros((num_frames, len(ARKIT_NAMES)), np.float32),
-                        np.zeros((num_frames, 3), np.float32), np.zeros((num_frames, 4), np.float32), [])
+        return Gestures(
+            fps,
+            np.zeros((num_frames, len(ARKIT_NAMES)), np.float32),
+            np.zeros((num_frames, 3), np.float32),
+            np.zeros((num_frames, 4), np.float32),
+            [],
+        )
 
     def channel(self, name: str) -> np.ndarray:
         return self.arkit[:, _I[name]]
@@ -139,6 +154,7 @@ def head_rotations(head_pose: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- kernels
+
 
 def _smooth(x):
     x = np.clip(x, 0.0, 1.0)
@@ -165,7 +181,7 @@ def _bump(t_s: np.ndarray, rise: float, fall: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- the generator
 
-BROW_LEAD, NOD_LEAD = 3, 2          # frames a raise / nod starts before its accent / stressed nucleus
+BROW_LEAD, NOD_LEAD = 3, 2  # frames a raise / nod starts before its accent / stressed nucleus
 
 
 class GestureStream:
@@ -185,7 +201,7 @@ class GestureStream:
         self._decided = 0
         self._emitted = 0
         self.blinks: list[Blink] = []
-        self._last_blink = -10 ** 9
+        self._last_blink = -(10**9)
         self._due = self._draw_due()
         self._double_at = -1
         self._gaze_target = np.zeros(2)
@@ -194,11 +210,11 @@ class GestureStream:
         self._next_saccade = int(self._rng["gaze"].uniform(0.4, 1.2) * self.fps)
         self._return_at = -1
         self._brow_onsets: list[tuple[int, float]] = []
-        self._last_brow = -10 ** 9
+        self._last_brow = -(10**9)
         self._frown = 0.0
         self._frown_track: list[float] = []
         self._nods: list[tuple[int, float]] = []
-        self._last_nod = -10 ** 9
+        self._last_nod = -(10**9)
         self._posture = np.zeros(3)
         self._posture_from = np.zeros(3)
         self._posture_at = 0
@@ -226,9 +242,9 @@ class GestureStream:
         elif since > int(0.5 * fps) and math.isfinite(self._due):
             strong = ("pause", t - 1) in ev or ("phrase_end", t) in ev
             weak = ("word_onset", t + 1) in ev or ("phrase_start", t + 1) in ev
-            local_peak = float(np.max(P.energy_db[max(0, t - 3):min(horizon, t + 4)]))
+            local_peak = float(np.max(P.energy_db[max(0, t - 3) : min(horizon, t + 4)]))
             peak_vowel = bool(P.voiced[t]) and float(P.energy_db[t]) > local_peak - 1.5
-            in_pause = not sp[t] and not sp[max(0, t - 4):t + 1].any()
+            in_pause = not sp[t] and not sp[max(0, t - 4) : t + 1].any()
             # an overdue blink waits for a pause the lookahead already sees coming
             pause_soon = any(("pause", k) in ev for k in range(t, horizon))
             if strong and since >= 0.6 * self._due and u < 0.95:
@@ -402,8 +418,13 @@ def _concat(parts: list[Gestures], fps: int) -> Gestures:
     blinks = []
     for p in parts:
         blinks += p.blinks
-    return Gestures(fps, np.concatenate([p.arkit for p in parts]), np.concatenate([p.head_pose for p in parts]),
-                    np.concatenate([p.gaze for p in parts]), blinks)
+    return Gestures(
+        fps,
+        np.concatenate([p.arkit for p in parts]),
+        np.concatenate([p.head_pose for p in parts]),
+        np.concatenate([p.gaze for p in parts]),
+        blinks,
+    )
 
 
 def gestures_from_prosody(prosody: Prosody, config: GestureConfig) -> Gestures:

@@ -9,10 +9,11 @@ For a clip's inner-lip gap curve (mm per motion frame) and its phones:
   same percentile;
 * contrast: median bilabial minimum over median open-vowel maximum (lower is better).
 """
+
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
 import numpy as np
 
@@ -48,8 +49,9 @@ def _frames(lo_s: float, hi_s: float, n: int, fps: int) -> np.ndarray:
     return idx
 
 
-def score_clip(name: str, gap_mm: np.ndarray, phones: Iterable[tuple[str, float, float]], fps: int = FPS,
-               meta: dict | None = None) -> ClipScore:
+def score_clip(
+    name: str, gap_mm: np.ndarray, phones: Iterable[tuple[str, float, float]], fps: int = FPS, meta: dict | None = None
+) -> ClipScore:
     """Score one clip's inner-lip gap curve (mm per frame) against its phones (definitions above)."""
     gap = np.asarray(gap_mm, np.float64).reshape(-1)
     p95 = float(np.percentile(gap, PERCENTILE)) if gap.size else 0.0
@@ -78,10 +80,13 @@ def summarise(scores: list[ClipScore]) -> dict:
     med_min = float(np.median(minima)) if minima else float("nan")
     med_max = float(np.median(maxima)) if maxima else float("nan")
     return {
-        "clips": len(scores), "closures": closures, "open_vowels": opens,
+        "clips": len(scores),
+        "closures": closures,
+        "open_vowels": opens,
         "closure_recall": sum(s.closures_hit for s in scores) / closures if closures else float("nan"),
         "open_vowel_rate": sum(s.open_vowels_hit for s in scores) / opens if opens else float("nan"),
-        "median_bilabial_min_mm": med_min, "median_open_max_mm": med_max,
+        "median_bilabial_min_mm": med_min,
+        "median_open_max_mm": med_max,
         "contrast": med_min / med_max if maxima and med_max > 0 else float("nan"),
         "median_p95_gap_mm": float(np.median([s.p95_mm for s in scores])) if scores else float("nan"),
     }

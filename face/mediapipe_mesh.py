@@ -5,6 +5,7 @@ FACEMESH_TESSELATION is written there as consecutive edge triplets (a,b),(b,c),(
 order the frozenset itself loses. We read the source with `ast`, so nothing is imported
 from mediapipe (and no protobuf) just to get the faces.
 """
+
 from __future__ import annotations
 
 import ast
@@ -24,8 +25,33 @@ INNER_LIP_PAIR = (13, 14)
 MOUTH_CORNERS = (61, 291)
 INNER_CORNERS = (78, 308)
 # Points that stay put while speaking: forehead, nose bridge, temples, upper eye sockets.
-RIGID_VERTICES = [10, 151, 9, 8, 168, 6, 197, 109, 338, 67, 297, 103, 332, 54, 284, 21, 251,
-                  71, 301, 139, 368, 162, 389, 127, 356]
+RIGID_VERTICES = [
+    10,
+    151,
+    9,
+    8,
+    168,
+    6,
+    197,
+    109,
+    338,
+    67,
+    297,
+    103,
+    332,
+    54,
+    284,
+    21,
+    251,
+    71,
+    301,
+    139,
+    368,
+    162,
+    389,
+    127,
+    356,
+]
 IRIS_CENTRES = (468, 473)  # with refine_landmarks=True: subject's right, subject's left
 
 
@@ -50,9 +76,9 @@ def tessellation_triangles() -> np.ndarray:
         raise RuntimeError(f"unexpected edge count {len(edges)} in FACEMESH_TESSELATION")
     tris = []
     for k in range(0, len(edges), 3):
-        (a, b), (b2, c), (c2, a2) = edges[k:k + 3]
+        (a, b), (b2, c), (c2, a2) = edges[k : k + 3]
         if not (b == b2 and c == c2 and a == a2):
-            raise RuntimeError(f"edges {k}..{k + 2} are not a triangle: {edges[k:k + 3]}")
+            raise RuntimeError(f"edges {k}..{k + 2} are not a triangle: {edges[k : k + 3]}")
         tris.append((a, b, c))
     return np.asarray(tris, dtype=np.int32)
 
@@ -67,13 +93,14 @@ def one_ring(faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     mask = np.isin(faces, list(vs)).any(axis=1)
     return np.unique(np.concatenate([faces[mask].ravel(), np.asarray(list(vs))])).astype(np.int32)
 
+
 # Eyelid contours (MediaPipe's FACEMESH_LEFT_EYE / RIGHT_EYE), outer corner to inner corner; "RIGHT" = the
 # subject's right eye (image left, -x). The contours share their corners.
 RIGHT_EYE_UPPER = [33, 246, 161, 160, 159, 158, 157, 173, 133]
 RIGHT_EYE_LOWER = [33, 7, 163, 144, 145, 153, 154, 155, 133]
 LEFT_EYE_UPPER = [263, 466, 388, 387, 386, 385, 384, 398, 362]
 LEFT_EYE_LOWER = [263, 249, 390, 373, 374, 380, 381, 382, 362]
-RIGHT_EYELID_PAIR = (159, 145)   # upper / lower lid midpoints: the eyelid gap
+RIGHT_EYELID_PAIR = (159, 145)  # upper / lower lid midpoints: the eyelid gap
 LEFT_EYELID_PAIR = (386, 374)
 # Brows (FACEMESH_RIGHT_EYEBROW / LEFT_EYEBROW), outer end to inner end: the upper and lower edge.
 RIGHT_BROW_UPPER = [70, 63, 105, 66, 107]

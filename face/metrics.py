@@ -31,9 +31,11 @@ Definitions (the field is inconsistent, so these are fixed here and used everywh
                    (default 2 mm: on both our rig and FLAME a closed mouth sits well below
                    1 mm and a just-open one above 3 mm).
 """
+
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -41,9 +43,21 @@ MM = 1000.0
 CLOSURE_THRESHOLD_MM = 2.0
 CLOSURE_TOLERANCE_FRAMES = 2
 
-__all__ = ["l2_face_mm", "l2_lip_mm", "lipsync_mm", "dtw_mm", "f_dtw_mm", "lip_dtw_mm", "fdd_mm",
-           "lip_distance_curve_mm", "lip_distance_error_mm", "closure_recall", "evaluate_sequence", "upper_face_vertices",
-           "CLOSURE_THRESHOLD_MM"]
+__all__ = [
+    "l2_face_mm",
+    "l2_lip_mm",
+    "lipsync_mm",
+    "dtw_mm",
+    "f_dtw_mm",
+    "lip_dtw_mm",
+    "fdd_mm",
+    "lip_distance_curve_mm",
+    "lip_distance_error_mm",
+    "closure_recall",
+    "evaluate_sequence",
+    "upper_face_vertices",
+    "CLOSURE_THRESHOLD_MM",
+]
 
 
 def _check(pred: np.ndarray, gt: np.ndarray, same_length: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -103,11 +117,11 @@ def _dtw_cost_matrix_mm(a: np.ndarray, b: np.ndarray, max_bytes: int = 64 << 20)
     for s in range(0, t1, rows):
         sq = None
         for k in range(3):
-            d = a[k][s:s + rows, None, :] - b[k][None, :, :]    # (r, T2, V)
+            d = a[k][s : s + rows, None, :] - b[k][None, :, :]  # (r, T2, V)
             np.square(d, out=d)
             sq = d if sq is None else np.add(sq, d, out=sq)
         np.sqrt(sq, out=sq)
-        cost[s:s + rows] = sq.mean(axis=2, dtype=np.float64)
+        cost[s : s + rows] = sq.mean(axis=2, dtype=np.float64)
     return cost
 
 
@@ -123,10 +137,10 @@ def dtw_path_cost(cost: np.ndarray) -> float:
     acc = np.full((t1 + 1, t2 + 1), np.inf)
     length = np.zeros((t1 + 1, t2 + 1), dtype=np.int64)
     acc[0, 0] = 0.0
-    for k in range(2, t1 + t2 + 1):          # k = i + j in 1-based indices
+    for k in range(2, t1 + t2 + 1):  # k = i + j in 1-based indices
         i = np.arange(max(1, k - t2), min(t1, k - 1) + 1)
         j = k - i
-        cand = np.stack([acc[i - 1, j - 1], acc[i - 1, j], acc[i, j - 1]])      # diag first: wins ties
+        cand = np.stack([acc[i - 1, j - 1], acc[i - 1, j], acc[i, j - 1]])  # diag first: wins ties
         lens = np.stack([length[i - 1, j - 1], length[i - 1, j], length[i, j - 1]])
         choice = np.argmin(cand, axis=0)
         cols = np.arange(i.size)
@@ -187,9 +201,13 @@ def lip_distance_error_mm(pred: np.ndarray, gt: np.ndarray, inner_lip_pair) -> f
     return float(np.abs(a[:t] - b[:t]).mean())
 
 
-def closure_recall(pred_verts: np.ndarray, closure_frames, inner_lip_pair,
-                   threshold_mm: float = CLOSURE_THRESHOLD_MM,
-                   tolerance_frames: int = CLOSURE_TOLERANCE_FRAMES) -> float:
+def closure_recall(
+    pred_verts: np.ndarray,
+    closure_frames,
+    inner_lip_pair,
+    threshold_mm: float = CLOSURE_THRESHOLD_MM,
+    tolerance_frames: int = CLOSURE_TOLERANCE_FRAMES,
+) -> float:
     """Share of labelled closures reproduced by the prediction.
 
     A closure at frame c counts when min(lip distance of ``pred_verts`` over frames
@@ -225,9 +243,13 @@ def upper_face_vertices(template: np.ndarray, lip_vertices) -> np.ndarray:
     return np.flatnonzero(template[:, 1] > top).astype(np.int64)
 
 
-def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, topo_like: Any,
-                      closure_frames: Sequence[int] | np.ndarray | None = None,
-                      threshold_mm: float = CLOSURE_THRESHOLD_MM) -> dict[str, float]:
+def evaluate_sequence(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    topo_like: Any,
+    closure_frames: Sequence[int] | np.ndarray | None = None,
+    threshold_mm: float = CLOSURE_THRESHOLD_MM,
+) -> dict[str, float]:
     """All metrics for one sequence.
 
     ``topo_like``: a face.topology.Topology or any object/dict with ``lip_vertices`` and ``inner_lip_pair``
@@ -253,6 +275,7 @@ def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, topo_like: Any,
         "lip_dtw_mm": lip_dtw_mm(pred, gt, lips),
         "lipsync_mm": lipsync_mm(p, g, lips),
         "fdd_mm": fdd_mm(pred, gt, upper, template),
-        "closure_recall": (closure_recall(pred, closure_frames, pair, threshold_mm)
-                           if closure_frames is not None else float("nan")),
+        "closure_recall": (
+            closure_recall(pred, closure_frames, pair, threshold_mm) if closure_frames is not None else float("nan")
+        ),
     }

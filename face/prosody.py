@@ -15,6 +15,7 @@ frame rate, frame t centred at (t + 0.5) / fps.
 Every level the detectors use (noise floor, speech level, speaker's mean F0) is a causal running statistic,
 so the same code run on a growing buffer (ProsodyStream) gives the same values as on the whole clip.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -24,30 +25,30 @@ import scipy.fft as sfft
 
 SAMPLE_RATE = 16000
 F0_MIN, F0_MAX = 60.0, 500.0
-YIN_WINDOW = 480                       # 30 ms
+YIN_WINDOW = 480  # 30 ms
 YIN_THRESHOLD = 0.15
-ENERGY_WINDOW = 640                    # 40 ms
+ENERGY_WINDOW = 640  # 40 ms
 PAUSE_MIN_S = 0.150
 EVENT_KINDS = ("pause", "phrase_start", "phrase_end", "accent", "loud", "nucleus", "stressed", "word_onset")
 
 
 @dataclass(frozen=True)
 class Event:
-    kind: str          # one of EVENT_KINDS
-    frame: int         # where it happens (a pause: its first low frame; an accent: the F0 peak)
-    known_at: int      # the last frame the detector read before emitting it (frame + MAX_DELAY; a pause: + its 150 ms)
+    kind: str  # one of EVENT_KINDS
+    frame: int  # where it happens (a pause: its first low frame; an accent: the F0 peak)
+    known_at: int  # the last frame the detector read before emitting it (frame + MAX_DELAY; a pause: + its 150 ms)
     strength: float = 1.0
-    end: int = -1      # a pause's one-past-last frame when known, else -1
+    end: int = -1  # a pause's one-past-last frame when known, else -1
 
 
 @dataclass
 class Prosody:
     fps: int
-    energy_db: np.ndarray          # (T,) float32
-    voiced: np.ndarray             # (T,) bool
-    f0: np.ndarray                 # (T,) float32 Hz, NaN where unvoiced
-    speech: np.ndarray             # (T,) bool: above the running speech threshold
-    f0_st: np.ndarray              # (T,) float32 semitones re the running speaker mean, NaN unvoiced
+    energy_db: np.ndarray  # (T,) float32
+    voiced: np.ndarray  # (T,) bool
+    f0: np.ndarray  # (T,) float32 Hz, NaN where unvoiced
+    speech: np.ndarray  # (T,) bool: above the running speech threshold
+    f0_st: np.ndarray  # (T,) float32 semitones re the running speaker mean, NaN unvoiced
     events: list[Event] = field(default_factory=list)
 
     @property
@@ -62,6 +63,7 @@ class Prosody:
 
 
 # ----------------------------------------------------------------------------- frame features
+
 
 def _segments(audio: np.ndarray, centres: np.ndarray, before: int, length: int) -> np.ndarray:
     idx = centres[:, None] - before + np.arange(length)[None, :]
@@ -93,9 +95,11 @@ def yin_f0(audio: np.ndarray, fps: int, num_frames: int, sr: int = SAMPLE_RATE) 
 
 # ----------------------------------------------------------------------------- causal levels and events
 
+
 @dataclass
 class _Levels:
     """Causal running statistics (their state is carried between stream chunks)."""
+
     floor: float = -60.0
     peak: float = -25.0
     f0_mean: float = float("nan")
@@ -119,9 +123,9 @@ class ProsodyStream:
         self._ap = np.zeros(0, np.float32)
         self._speech = np.zeros(0, bool)
         self._st = np.zeros(0, np.float32)
-        self._ref = np.zeros(0, np.float32)     # the running speech level per frame
+        self._ref = np.zeros(0, np.float32)  # the running speech level per frame
         self.events: list[Event] = []
-        self._scanned = 0                        # frames the event detectors have finished with
+        self._scanned = 0  # frames the event detectors have finished with
         self._pause_start = -1
         self._phrase_open = False
 
@@ -176,7 +180,7 @@ class ProsodyStream:
                 if lv.f0_count < 20:
                     lv.f0_mean = s if lv.f0_count == 0 else lv.f0_mean + (s - lv.f0_mean) / (lv.f0_count + 1)
                 else:
-                    lv.f0_mean += (s - lv.f0_mean) / 300.0     # ~10 s memory
+                    lv.f0_mean += (s - lv.f0_mean) / 300.0  # ~10 s memory
                 lv.f0_count += 1
                 st[i] = s - lv.f0_mean
         self._speech = np.concatenate([self._speech, speech])
@@ -224,7 +228,7 @@ class ProsodyStream:
             # F0 accent: a local peak of semitones re the speaker mean, >= 1.5 st over the trough before it
             s = st[lo:hi]
             if np.isfinite(st[t]) and np.nanmax(s) == st[t] and np.sum(np.isfinite(s)) >= 3:
-                back = st[max(0, t - 10):t + 1]
+                back = st[max(0, t - 10) : t + 1]
                 rise = float(st[t] - np.nanmin(back)) if np.isfinite(back).any() else 0.0
                 if rise >= 1.5 and st[t] > -1.0:
                     self.events.append(Event("accent", t, known, min(1.0, rise / 4.0)))
@@ -232,7 +236,7 @@ class ProsodyStream:
             # speech level or with an accent close by
             w = e[lo:hi]
             if e[t] == w.max() and (t == lo or e[t] > e[t - 1]):
-                dip = float(e[t] - e[max(0, t - 8):t + 1].min())
+                dip = float(e[t] - e[max(0, t - 8) : t + 1].min())
                 if dip >= 4.0:
                     level = float(e[t] - self._ref[t])
                     self.events.append(Event("nucleus", t, known, min(1.0, dip / 15.0)))
@@ -261,8 +265,15 @@ class ProsodyStream:
         f0 = np.where(self._ap < 0.3, self._f0, np.nan).astype(np.float32)
         voiced = np.isfinite(f0) & self._speech
         f0 = np.where(voiced, f0, np.nan).astype(np.float32)
-        return Prosody(fps=self.fps, energy_db=self._e.copy(), voiced=voiced, f0=f0, speech=self._speech.copy(),
-                       f0_st=self._st.copy(), events=list(self.events))
+        return Prosody(
+            fps=self.fps,
+            energy_db=self._e.copy(),
+            voiced=voiced,
+            f0=f0,
+            speech=self._speech.copy(),
+            f0_st=self._st.copy(),
+            events=list(self.events),
+        )
 
 
 def _energy_at(audio: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -277,7 +288,7 @@ def _yin_at(audio: np.ndarray, centres: np.ndarray, sr: int) -> tuple[np.ndarray
     """YIN per frame centre, in blocks of 256 frames so a stream's chunks and a whole clip compute alike."""
     outs_f, outs_a = [], []
     for k in range(0, len(centres), 256):
-        f, a = _yin_block(audio, centres[k:k + 256], sr)
+        f, a = _yin_block(audio, centres[k : k + 256], sr)
         outs_f.append(f)
         outs_a.append(a)
     if not outs_f:
@@ -297,7 +308,7 @@ def _yin_frames(x, sr, W, tau_min, tau_max):
     n_fft = sfft.next_fast_len(x.shape[1] + W, real=True)
     X = sfft.rfft(x, n_fft, axis=1)
     Y = sfft.rfft(x[:, :W], n_fft, axis=1)
-    r = sfft.irfft(X * np.conj(Y), n_fft, axis=1)[:, :tau_max + 1]
+    r = sfft.irfft(X * np.conj(Y), n_fft, axis=1)[:, : tau_max + 1]
     c = np.concatenate([np.zeros((len(x), 1)), np.cumsum(x * x, axis=1)], axis=1)
     taus = np.arange(tau_max + 1)
     d = np.maximum(c[:, W][:, None] + (c[:, taus + W] - c[:, taus]) - 2.0 * r, 0.0)

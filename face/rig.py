@@ -23,6 +23,7 @@ the inner lips by the fraction c of their current gap (minus a small residual ga
 speaker's "press"), and an exact Gaussian-RBF interpolation spreads those node moves over
 the lips. With c = 1 the inner-lip midpoints end at the residual gap (<= 0.5 mm).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,8 +32,22 @@ import numpy as np
 
 from imitator.face import mediapipe_mesh as mm
 
-CONTROLS = ("jaw", "close", "round_l", "round_r", "spread_l", "spread_r", "funnel", "upper_raise",
-            "lower_depress", "lower_tuck", "smile_l", "smile_r", "corner_pull_l", "corner_pull_r")
+CONTROLS = (
+    "jaw",
+    "close",
+    "round_l",
+    "round_r",
+    "spread_l",
+    "spread_r",
+    "funnel",
+    "upper_raise",
+    "lower_depress",
+    "lower_tuck",
+    "smile_l",
+    "smile_r",
+    "corner_pull_l",
+    "corner_pull_r",
+)
 CONTROL_INDEX = {c: i for i, c in enumerate(CONTROLS)}
 JAW_RADIANS_PER_UNIT = 0.22
 MM = 1e-3
@@ -46,13 +61,14 @@ def _smoothstep(x):
 @dataclass
 class RigGeometry:
     """Per-vertex weights derived once from a template."""
-    lower: np.ndarray        # (V,) 0 = upper face, 1 = moves with the jaw
-    lip: np.ndarray          # (V,) proximity to the lip contours (1 on them)
-    mouth_u: np.ndarray      # (V,) x relative to the mouth half-width (corners at +-1)
-    left: np.ndarray         # (V,) 0..1 share on the subject's left side
-    cheek: np.ndarray        # (V,) cheek region above/beside the corners
-    centre: np.ndarray       # (3,) mouth centre
-    jaw_pivot: np.ndarray    # (3,) a point on the jaw axis (axis is +x)
+
+    lower: np.ndarray  # (V,) 0 = upper face, 1 = moves with the jaw
+    lip: np.ndarray  # (V,) proximity to the lip contours (1 on them)
+    mouth_u: np.ndarray  # (V,) x relative to the mouth half-width (corners at +-1)
+    left: np.ndarray  # (V,) 0..1 share on the subject's left side
+    cheek: np.ndarray  # (V,) cheek region above/beside the corners
+    centre: np.ndarray  # (3,) mouth centre
+    jaw_pivot: np.ndarray  # (3,) a point on the jaw axis (axis is +x)
 
 
 class Rig:
@@ -88,20 +104,23 @@ class Rig:
         lower[list(mm.MOUTH_CORNERS + mm.INNER_CORNERS)] = 0.5
         contour = mm.lip_contour_vertices()
         d_lip = np.min(np.linalg.norm(T[:, None, :] - T[None, contour, :], axis=-1), axis=1)
-        lip = np.exp(-(d_lip / (9 * MM)) ** 2)
+        lip = np.exp(-((d_lip / (9 * MM)) ** 2))
         left = 1.0 / (1.0 + np.exp(-x / (4 * MM)))
-        cheek = np.exp(-(((np.abs(x) - half_width * 1.15) / (14 * MM)) ** 2 + ((y - (centre[1] + 12 * MM)) / (16 * MM)) ** 2))
+        cheek = np.exp(
+            -(((np.abs(x) - half_width * 1.15) / (14 * MM)) ** 2 + ((y - (centre[1] + 12 * MM)) / (16 * MM)) ** 2)
+        )
         # TMJ: about level with the nose base, ~8 cm behind the lips.
         jaw_pivot = np.array([centre[0], centre[1] + 28 * MM, centre[2] - 80 * MM])
-        return RigGeometry(lower=lower, lip=lip, mouth_u=mouth_u, left=left, cheek=cheek,
-                           centre=centre, jaw_pivot=jaw_pivot)
+        return RigGeometry(
+            lower=lower, lip=lip, mouth_u=mouth_u, left=left, cheek=cheek, centre=centre, jaw_pivot=jaw_pivot
+        )
 
     @staticmethod
     def _fields(T: np.ndarray, g: RigGeometry) -> dict[str, np.ndarray]:
         V = T.shape[0]
         x = T[:, 0] - g.centre[0]
         r = np.sqrt((x / 1.4) ** 2 + (T[:, 1] - g.centre[1]) ** 2)
-        near_mouth = np.exp(-(r / (26 * MM)) ** 2)
+        near_mouth = np.exp(-((r / (26 * MM)) ** 2))
         u = np.clip(g.mouth_u, -1.6, 1.6)
         side = np.sign(x)
         f = {}
@@ -127,27 +146,31 @@ class Rig:
             f[name + "_r"] = fld * (1 - g.left[:, None])
         # funnel: lips forward and part a little at the middle.
         fun = np.zeros((V, 3))
-        mid = np.exp(-(x / (14 * MM)) ** 2) * g.lip
+        mid = np.exp(-((x / (14 * MM)) ** 2)) * g.lip
         fun[:, 2] = 4.0 * MM * g.lip
         fun[:, 1] = 1.6 * MM * mid * (1 - 2 * g.lower)
         fun[:, 0] = -0.12 * x * g.lip
         f["funnel"] = fun
         upr = np.zeros((V, 3))
-        upr[:, 1] = 3.0 * MM * g.lip * (1 - g.lower) * np.exp(-(x / (20 * MM)) ** 2)
+        upr[:, 1] = 3.0 * MM * g.lip * (1 - g.lower) * np.exp(-((x / (20 * MM)) ** 2))
         upr[:, 2] = 0.8 * MM * g.lip * (1 - g.lower)
         f["upper_raise"] = upr
         dep = np.zeros((V, 3))
-        dep[:, 1] = -3.0 * MM * g.lip * g.lower * np.exp(-(x / (20 * MM)) ** 2)
+        dep[:, 1] = -3.0 * MM * g.lip * g.lower * np.exp(-((x / (20 * MM)) ** 2))
         dep[:, 2] = 1.2 * MM * g.lip * g.lower
         f["lower_depress"] = dep
         tuck = np.zeros((V, 3))
-        tuck[:, 1] = 4.0 * MM * g.lip * g.lower * np.exp(-(x / (22 * MM)) ** 2)
+        tuck[:, 1] = 4.0 * MM * g.lip * g.lower * np.exp(-((x / (22 * MM)) ** 2))
         tuck[:, 2] = -4.5 * MM * g.lip * g.lower
         f["lower_tuck"] = tuck
         for name, s in (("corner_pull_l", 1.0), ("corner_pull_r", -1.0)):
             cp = np.zeros((V, 3))
-            wc = np.exp(-(((x - s * 0.5 * abs(T[mm.MOUTH_CORNERS[1], 0] - T[mm.MOUTH_CORNERS[0], 0])) / (12 * MM)) ** 2
-                          + ((T[:, 1] - g.centre[1]) / (14 * MM)) ** 2))
+            wc = np.exp(
+                -(
+                    ((x - s * 0.5 * abs(T[mm.MOUTH_CORNERS[1], 0] - T[mm.MOUTH_CORNERS[0], 0])) / (12 * MM)) ** 2
+                    + ((T[:, 1] - g.centre[1]) / (14 * MM)) ** 2
+                )
+            )
             cp[:, 0] = s * 3.0 * MM * wc
             cp[:, 1] = 2.5 * MM * wc
             cp[:, 2] = -1.0 * MM * wc
@@ -160,14 +183,14 @@ class Rig:
         self._lo_nodes = np.array(mm.INNER_LOWER[1:-1])
         xs = T[self._up_nodes, 0]
         sig = 6.0 * MM
-        K = np.exp(-((xs[:, None] - xs[None, :]) ** 2) / (2 * sig ** 2))
+        K = np.exp(-((xs[:, None] - xs[None, :]) ** 2) / (2 * sig**2))
         self._K_inv = np.linalg.inv(K + 1e-9 * np.eye(len(xs)))
-        Kv = np.exp(-((T[:, 0][:, None] - xs[None, :]) ** 2) / (2 * sig ** 2))  # (V,N)
+        Kv = np.exp(-((T[:, 0][:, None] - xs[None, :]) ** 2) / (2 * sig**2))  # (V,N)
         # Vertical falloff from each lip: full on the lip body, fading over the chin / philtrum.
         d_up = np.min(np.linalg.norm(T[:, None] - T[None, self._up_nodes], axis=-1), axis=1)
         d_lo = np.min(np.linalg.norm(T[:, None] - T[None, self._lo_nodes], axis=-1), axis=1)
-        fall_up = np.exp(-(d_up / (14 * MM)) ** 2) * (1 - self.geo.lower)
-        fall_lo = np.exp(-(d_lo / (18 * MM)) ** 2) * self.geo.lower
+        fall_up = np.exp(-((d_up / (14 * MM)) ** 2)) * (1 - self.geo.lower)
+        fall_lo = np.exp(-((d_lo / (18 * MM)) ** 2)) * self.geo.lower
         self._W_up = (Kv @ self._K_inv) * fall_up[:, None]
         self._W_lo = (Kv @ self._K_inv) * fall_lo[:, None]
         # Make the nodes themselves exact (their falloff is 1 by construction, but be explicit).
@@ -177,8 +200,13 @@ class Rig:
         self._W_lo[self._up_nodes] = 0.0
 
     # ---------- deformation ----------
-    def deform(self, controls: np.ndarray, template: np.ndarray | None = None,
-               residual_gap: float = 0.3 * MM, upper_share: float = 0.3) -> np.ndarray:
+    def deform(
+        self,
+        controls: np.ndarray,
+        template: np.ndarray | None = None,
+        residual_gap: float = 0.3 * MM,
+        upper_share: float = 0.3,
+    ) -> np.ndarray:
         """controls (T,C) in CONTROLS order -> vertices (T,V,3).
 
         `template` lets a speaker's identity shape be animated with fields built on the
@@ -200,10 +228,10 @@ class Rig:
                 out += a[:, None, None] * fld[None]
         close = controls[:, CONTROL_INDEX["close"]]
         if np.any(close > 0):
-            gap = out[:, self._up_nodes] - out[:, self._lo_nodes]                      # (T,N,3)
+            gap = out[:, self._up_nodes] - out[:, self._lo_nodes]  # (T,N,3)
             norm = np.linalg.norm(gap, axis=-1, keepdims=True)
             target = gap / np.maximum(norm, 1e-9) * np.minimum(norm, residual_gap)
-            delta = np.clip(close, 0, 1)[:, None, None] * (gap - target)            # (T,N,3)
+            delta = np.clip(close, 0, 1)[:, None, None] * (gap - target)  # (T,N,3)
             out -= upper_share * np.einsum("vn,tnk->tvk", self._W_up, delta)
             out += (1 - upper_share) * np.einsum("vn,tnk->tvk", self._W_lo, delta)
         return out.astype(np.float32)

@@ -4,6 +4,7 @@ Everything downstream is topology-agnostic: a VOCASET/FLAME user builds a Topolo
 5023 vertices and FLAME's lip mask, and the same code runs. Axes: metres, +x towards the
 subject's left (viewer's right in a frontal view), +y up, +z out of the face towards the viewer.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,15 +13,14 @@ from pathlib import Path
 import numpy as np
 
 
-
 @dataclass(frozen=True)
 class Topology:
     name: str
-    template: np.ndarray        # (V, 3) float32, metres, neutral face
-    faces: np.ndarray           # (F, 3) int32 triangles
-    lip_vertices: np.ndarray    # (L,) int32
+    template: np.ndarray  # (V, 3) float32, metres, neutral face
+    faces: np.ndarray  # (F, 3) int32 triangles
+    lip_vertices: np.ndarray  # (L,) int32
     inner_lip_pair: np.ndarray  # (2,) int32: [upper inner-lip midpoint, lower inner-lip midpoint]
-    mouth_corners: np.ndarray   # (2,) int32: [subject's right corner, subject's left corner]
+    mouth_corners: np.ndarray  # (2,) int32: [subject's right corner, subject's left corner]
     rigid_vertices: np.ndarray  # (R,) int32: points that do not move with speech (pose alignment)
 
     @property
@@ -31,15 +31,20 @@ class Topology:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, name=np.array(self.name), template=self.template.astype(np.float32),
-                            faces=self.faces.astype(np.int32), lip_vertices=self.lip_vertices.astype(np.int32),
-                            inner_lip_pair=self.inner_lip_pair.astype(np.int32),
-                            mouth_corners=self.mouth_corners.astype(np.int32),
-                            rigid_vertices=self.rigid_vertices.astype(np.int32))
+        np.savez_compressed(
+            tmp,
+            name=np.array(self.name),
+            template=self.template.astype(np.float32),
+            faces=self.faces.astype(np.int32),
+            lip_vertices=self.lip_vertices.astype(np.int32),
+            inner_lip_pair=self.inner_lip_pair.astype(np.int32),
+            mouth_corners=self.mouth_corners.astype(np.int32),
+            rigid_vertices=self.rigid_vertices.astype(np.int32),
+        )
         tmp.replace(path)
 
     @classmethod
-    def load(cls, path: Path) -> "Topology":
+    def load(cls, path: Path) -> Topology:
         with np.load(path, allow_pickle=False) as z:
             return cls(
                 name=str(z["name"]) if "name" in z else Path(path).stem,
@@ -55,6 +60,7 @@ class Topology:
 def default_topology() -> Topology:
     """The shipped MediaPipe-topology template (468 vertices), built by `imitator build-template`."""
     from imitator.assets import default_topology_path
+
     path = default_topology_path()
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; run `imitator build-template`.")

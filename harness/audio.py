@@ -1,4 +1,5 @@
 """Test audio shared by the tests and the benchmarks: a speech-like signal and 16-bit PCM WAV bytes."""
+
 from __future__ import annotations
 
 import io

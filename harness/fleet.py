@@ -4,6 +4,7 @@ processes, all sharing one PostgreSQL database, one RabbitMQ queue, one data dir
 API key. Processes are killed with real signals; the broker is restarted with `rabbitmqctl`. Nothing is mocked.
 
 The load (animations and enrolments alternating across replicas) is in benchmarks/fleet_load.py."""
+
 from __future__ import annotations
 
 import io
@@ -15,14 +16,14 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Optional
 
 import httpx
 import numpy as np
 
-from .audio import speech, wav_bytes
+from .audio import wav_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
@@ -30,7 +31,7 @@ PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/test"
 AMQP = "amqp://guest:guest@127.0.0.1:5672/%2F"
 KEY = "fleet-bench-key"
 OWNER_SECRET = "fleet-bench-owner-secret"
-VERTICES = 468              # the shipped model's topology: enrolment clips must match it
+VERTICES = 468  # the shipped model's topology: enrolment clips must match it
 
 
 # ---------------------------------------------------------------- inputs
@@ -71,6 +72,7 @@ def cpu_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
 def pg_database(admin_url: str = PG_ADMIN) -> Iterator[str]:
     """A database of this run's own (dropped afterwards); yields its URL."""
     import psycopg
+
     admin = psycopg.connect(admin_url, autocommit=True, connect_timeout=5)
     name = f"imitator_fleet_{uuid.uuid4().hex[:10]}"
     admin.execute(f"CREATE DATABASE {name}")
@@ -85,6 +87,7 @@ def pg_database(admin_url: str = PG_ADMIN) -> Iterator[str]:
 def amqp_queue(url: str = AMQP) -> Iterator[str]:
     """A queue name of this run's own; the queue (and Dramatiq's delay / dead-letter queues) deleted afterwards."""
     import pika
+
     name = f"imitator-fleet-{uuid.uuid4().hex[:10]}"
     try:
         yield name
@@ -95,7 +98,7 @@ def amqp_queue(url: str = AMQP) -> Iterator[str]:
             for q in (name, f"{name}.DQ", f"{name}.XQ"):
                 ch.queue_delete(q)
             conn.close()
-        except Exception as e:   # the broker down at the very end: report, do not mask the run's own error
+        except Exception as e:  # the broker down at the very end: report, do not mask the run's own error
             print(f"could not delete queue {name}: {e}", file=sys.stderr)
 
 
@@ -110,6 +113,7 @@ def rabbitmq_start_app() -> None:
 def wait_broker(url: str = AMQP, timeout_s: float = 60.0) -> float:
     """Seconds until the broker accepts a connection again."""
     import pika
+
     t0 = time.monotonic()
     while True:
         try:
@@ -131,7 +135,7 @@ def free_port() -> int:
 
 # ---------------------------------------------------------------- the fleet's processes
 class Proc:
-    def __init__(self, name: str, popen: subprocess.Popen, log: Path, port: Optional[int] = None):
+    def __init__(self, name: str, popen: subprocess.Popen, log: Path, port: int | None = None):
         self.name, self.popen, self.log, self.port = name, popen, log, port
 
     @property
@@ -142,30 +146,51 @@ class Proc:
         return self.popen.poll() is None
 
     def tail(self, n: int = 3000) -> str:
-        return f"--- {self.name} ({self.log})\n" + (self.log.read_text(errors="replace")[-n:] if self.log.exists() else "")
+        return f"--- {self.name} ({self.log})\n" + (
+            self.log.read_text(errors="replace")[-n:] if self.log.exists() else ""
+        )
 
 
 class Fleet:
     """API replicas and workers on one shared database, queue and data directory."""
 
-    def __init__(self, root: Path, database_url: str, queue_name: str, queue_url: str = AMQP, lease_s: float = 2.0,
-                 pipeline: str = "harness.fleet:cpu_pipeline", work_s: float = 1.0,
-                 threads: int = 1, extra_env: Optional[dict] = None):
+    def __init__(
+        self,
+        root: Path,
+        database_url: str,
+        queue_name: str,
+        queue_url: str = AMQP,
+        lease_s: float = 2.0,
+        pipeline: str = "harness.fleet:cpu_pipeline",
+        work_s: float = 1.0,
+        threads: int = 1,
+        extra_env: dict | None = None,
+    ):
         self.root = Path(root)
         self.data_dir = self.root / "shared-data"
-        run_dir = self.root / "run"             # enrolment needs a training run dir; the stand-in pipeline never reads it
+        run_dir = self.root / "run"  # enrolment needs a training run dir; the stand-in pipeline never reads it
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text("{}")
         self.database_url, self.queue_url, self.queue_name = database_url, queue_url, queue_name
         pythonpath = [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("IMITATOR_")}
-        self.env.update(PYTHONPATH=os.pathsep.join(pythonpath), IMITATOR_DATA_DIR=str(self.data_dir),
-                        IMITATOR_DATABASE_URL=database_url, IMITATOR_QUEUE_URL=queue_url,
-                        IMITATOR_QUEUE_NAME=queue_name, IMITATOR_LEASE_S=str(lease_s),
-                        IMITATOR_OWNER_SECRET=OWNER_SECRET, IMITATOR_API_KEYS=KEY, IMITATOR_MODEL_DIR=str(EXPORT),
-                        IMITATOR_RUN_DIR=str(run_dir), IMITATOR_TEST_ENROLMENT_PIPELINE=pipeline,
-                        IMITATOR_FLEET_WORK_S=str(work_s), IMITATOR_THREADS=str(threads),
-                        IMITATOR_LOG_LEVEL="warning", IMITATOR_JOB_TIMEOUT_S="300")
+        self.env.update(
+            PYTHONPATH=os.pathsep.join(pythonpath),
+            IMITATOR_DATA_DIR=str(self.data_dir),
+            IMITATOR_DATABASE_URL=database_url,
+            IMITATOR_QUEUE_URL=queue_url,
+            IMITATOR_QUEUE_NAME=queue_name,
+            IMITATOR_LEASE_S=str(lease_s),
+            IMITATOR_OWNER_SECRET=OWNER_SECRET,
+            IMITATOR_API_KEYS=KEY,
+            IMITATOR_MODEL_DIR=str(EXPORT),
+            IMITATOR_RUN_DIR=str(run_dir),
+            IMITATOR_TEST_ENROLMENT_PIPELINE=pipeline,
+            IMITATOR_FLEET_WORK_S=str(work_s),
+            IMITATOR_THREADS=str(threads),
+            IMITATOR_LOG_LEVEL="warning",
+            IMITATOR_JOB_TIMEOUT_S="300",
+        )
         self.env.update(extra_env or {})
         self.apis: list[Proc] = []
         self.workers: list[Proc] = []
@@ -175,12 +200,18 @@ class Fleet:
         self._n += 1
         log = self.root / f"{name}.{self._n}.log"
         with open(log, "wb") as f:
-            p = subprocess.Popen([sys.executable, "-m", "imitator", *args], stdout=f, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, env=env, cwd=str(self.root))
+            p = subprocess.Popen(
+                [sys.executable, "-m", "imitator", *args],
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                cwd=str(self.root),
+            )
         return p, log
 
     # API replicas ---------------------------------------------------------------------------
-    def start_api(self, index: Optional[int] = None, port: Optional[int] = None, timeout_s: float = 120) -> Proc:
+    def start_api(self, index: int | None = None, port: int | None = None, timeout_s: float = 120) -> Proc:
         """Start replica `index` (a new one when None; the same port again when restarting it) and wait for /readyz."""
         if index is not None and index < len(self.apis):
             port = port or self.apis[index].port
@@ -209,7 +240,7 @@ class Fleet:
 
     # workers --------------------------------------------------------------------------------
     def start_worker(self, timeout_s: float = 60) -> Proc:
-        env = dict(self.env, IMITATOR_LOG_LEVEL="info")   # its "consuming" line says it is attached to the queue
+        env = dict(self.env, IMITATOR_LOG_LEVEL="info")  # its "consuming" line says it is attached to the queue
         popen, log = self._spawn(f"worker{len(self.workers)}", ["worker"], env)
         proc = Proc(f"worker:{popen.pid}", popen, log)
         self.workers.append(proc)

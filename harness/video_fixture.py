@@ -11,6 +11,7 @@ by PyAV: h264 + aac, 30 fps.
 
     video_bytes, truth = make_fixture(seconds=4.0)      # truth.vertices (T,468,3) m, truth.audio 16 kHz
 """
+
 from __future__ import annotations
 
 import io
@@ -18,7 +19,6 @@ from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -31,9 +31,9 @@ DEFAULT_CORPUS = Path(__file__).resolve().parent.parent / "data" / "corpus"
 
 @dataclass
 class Truth:
-    vertices: np.ndarray     # (T,468,3) float32 m, template space, pose-free
-    audio: np.ndarray        # (S,) float32 16 kHz
-    template: np.ndarray     # (468,3) the neutral face the motion was made on
+    vertices: np.ndarray  # (T,468,3) float32 m, template space, pose-free
+    audio: np.ndarray  # (S,) float32 16 kHz
+    template: np.ndarray  # (468,3) the neutral face the motion was made on
     text: str
     source: str
 
@@ -43,6 +43,7 @@ def photo(size: int = 512) -> tuple[np.ndarray, np.ndarray]:
     """(image (size,size,3) uint8, landmarks (478,3) pixels) of the astronaut's face, cropped and scaled."""
     import cv2
     import skimage.data
+
     from imitator.tracking.video import FaceTracker
 
     img = skimage.data.astronaut()
@@ -51,8 +52,12 @@ def photo(size: int = 512) -> tuple[np.ndarray, np.ndarray]:
     x0, x1 = lm[:, 0].min(), lm[:, 0].max()
     y0, y1 = lm[:, 1].min(), lm[:, 1].max()
     cx, cy, half = (x0 + x1) / 2, (y0 + y1) / 2 + 0.05 * (y1 - y0), 0.95 * max(x1 - x0, y1 - y0)
-    M = np.array([[size / (2 * half), 0, -(cx - half) * size / (2 * half)],
-                  [0, size / (2 * half), -(cy - half) * size / (2 * half)]])
+    M = np.array(
+        [
+            [size / (2 * half), 0, -(cx - half) * size / (2 * half)],
+            [0, size / (2 * half), -(cy - half) * size / (2 * half)],
+        ]
+    )
     crop = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
     with FaceTracker(static=True, max_faces=1) as tr:
         lm = tr.process(crop)[0]
@@ -98,23 +103,25 @@ class Warper:
     def warp(self, dst_points: np.ndarray, background: np.ndarray) -> np.ndarray:
         """dst_points (V,2) pixels; background (2,3) affine dst -> src for pixels outside the mesh."""
         import cv2
+
         h, w = self.image.shape[:2]
         dst = np.asarray(dst_points, dtype=np.float64)[:, :2]
-        tri_d = dst[self.faces]                                   # (F,3,2)
+        tri_d = dst[self.faces]  # (F,3,2)
         tri_s = self.src[self.faces]
-        D = np.concatenate([tri_d, np.ones(tri_d.shape[:2] + (1,))], axis=2)   # (F,3,3)
-        Mt = np.linalg.pinv(D) @ tri_s                            # (F,3,2): src = [x y 1] @ Mt
+        D = np.concatenate([tri_d, np.ones(tri_d.shape[:2] + (1,))], axis=2)  # (F,3,3)
+        Mt = np.linalg.pinv(D) @ tri_s  # (F,3,2): src = [x y 1] @ Mt
         ids = np.zeros((h, w), np.uint16)
         pts = np.round(tri_d * 16).astype(np.int32)
         for k in range(len(self.faces)):
             cv2.fillConvexPoly(ids, pts[k], k + 1, lineType=cv2.LINE_8, shift=4)
-        Mall = np.concatenate([np.asarray(background, np.float64).T[None], Mt], axis=0)   # (F+1,3,2)
-        M = Mall[ids]                                              # (h,w,3,2)
+        Mall = np.concatenate([np.asarray(background, np.float64).T[None], Mt], axis=0)  # (F+1,3,2)
+        M = Mall[ids]  # (h,w,3,2)
         g = self.grid
         mx = g[..., 0] * M[..., 0, 0] + g[..., 1] * M[..., 1, 0] + M[..., 2, 0]
         my = g[..., 0] * M[..., 0, 1] + g[..., 1] * M[..., 1, 1] + M[..., 2, 1]
-        return cv2.remap(self.image, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REFLECT)
+        return cv2.remap(
+            self.image, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        )
 
 
 def image_points(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0, motion: bool = True):
@@ -128,14 +135,14 @@ def image_points(vertices: np.ndarray, template: np.ndarray, size: int = 512, se
     for k, v in enumerate(vertices):
         Rh, th = moves[k]
         vm = (v - centre) @ Rh.T + centre
-        q = s * vm @ R.T + t                               # model axes, pixel units
+        q = s * vm @ R.T + t  # model axes, pixel units
         yield np.stack([q[:, 0] + th[0], -q[:, 1] + th[1]], axis=1)
 
 
-def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0,
-                  motion: bool = True):
+def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0, motion: bool = True):
     """Yield RGB frames (size,size,3) uint8 of the photo performing ``vertices`` (T,468,3)."""
     import cv2
+
     from imitator.face.topology import default_topology
 
     img, lm = photo(size)
@@ -145,17 +152,17 @@ def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, s
     for dst in image_points(vertices, template, size, seed, motion):
         # global affine dst -> src for the background (least squares on all vertices)
         A = np.concatenate([dst, np.ones((len(dst), 1))], 1)
-        bg = np.linalg.lstsq(A, src_xy, rcond=None)[0].T    # (2,3)
+        bg = np.linalg.lstsq(A, src_xy, rcond=None)[0].T  # (2,3)
         frame = warper.warp(dst, bg)
         cv2.fillPoly(frame, [np.round(dst[lip_poly] * 16).astype(np.int32)], MOUTH_COLOUR, cv2.LINE_AA, shift=4)
         yield frame
 
 
-def write_video(frames, audio: Optional[np.ndarray], fps: int = FPS, container: str = "mp4",
-                crf: int = 18) -> bytes:
+def write_video(frames, audio: np.ndarray | None, fps: int = FPS, container: str = "mp4", crf: int = 18) -> bytes:
     """Frames (iterable of HxWx3 uint8) + optional 16 kHz mono audio -> h264/aac (mp4, mov, mkv) or
     vp8... no: h264 + opus for webm is not allowed, so webm uses vp9 if available else vp8 (+ opus)."""
     import av
+
     buf = io.BytesIO()
     fmt = {"mp4": "mp4", "mov": "mov", "mkv": "matroska", "webm": "webm"}[container]
     out = av.open(buf, mode="w", format=fmt)
@@ -188,15 +195,19 @@ def write_video(frames, audio: Optional[np.ndarray], fps: int = FPS, container: 
         out.mux(p)
     if as_ is not None:
         from av.audio.resampler import AudioResampler
+
         a = np.clip(np.asarray(audio, np.float32), -1, 1).reshape(1, -1)
         src = av.AudioFrame.from_ndarray(a, format="flt", layout="mono")
         src.sample_rate = SAMPLE_RATE
         src.pts = 0
-        rs = AudioResampler(format=as_.codec_context.format.name if as_.codec_context.format else "fltp",
-                            layout="mono", rate=as_.codec_context.sample_rate)
+        rs = AudioResampler(
+            format=as_.codec_context.format.name if as_.codec_context.format else "fltp",
+            layout="mono",
+            rate=as_.codec_context.sample_rate,
+        )
         frames_a = rs.resample(src) + rs.resample(None)
         pos = 0
-        for fa in frames_a:      # explicit pts (samples): the encoder's priming is then signalled properly
+        for fa in frames_a:  # explicit pts (samples): the encoder's priming is then signalled properly
             fa.pts, fa.time_base = pos, Fraction(1, fa.sample_rate)
             pos += fa.samples
             for p in as_.encode(fa):
@@ -214,17 +225,25 @@ def photo_template() -> np.ndarray:
     neutralisation, i.e. smiling with the mouth slightly open. Animating this face makes the rest frame
     of the fixture the unwarped photo (no warp artefacts from closing a smiling mouth)."""
     import skimage.data
-    from imitator.face.build_template import INTERPUPILLARY_M as IPD, detect_landmarks, frontalise
+
+    from imitator.face.build_template import INTERPUPILLARY_M as IPD
+    from imitator.face.build_template import detect_landmarks, frontalise
+
     lm = detect_landmarks(skimage.data.astronaut())
     pts = np.stack([lm[:, 0], -lm[:, 1], -lm[:, 2]], axis=1)
     allp = frontalise(np.concatenate([pts[: mm.NUM_VERTICES], pts[list(mm.IRIS_CENTRES)]]))
-    p, iris = allp[: mm.NUM_VERTICES], allp[mm.NUM_VERTICES:]
+    p, iris = allp[: mm.NUM_VERTICES], allp[mm.NUM_VERTICES :]
     return (p * (IPD / np.linalg.norm(iris[0] - iris[1]))).astype(np.float32)
 
 
-def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, names: Optional[list] = None,
-                 seconds: Optional[float] = None, name: Optional[str] = None,
-                 template: Optional[np.ndarray] = None) -> Truth:
+def corpus_truth(
+    corpus: Path = DEFAULT_CORPUS,
+    speaker: str | None = None,
+    names: list | None = None,
+    seconds: float | None = None,
+    name: str | None = None,
+    template: np.ndarray | None = None,
+) -> Truth:
     """Corpus sentences' phones + speech, re-animated by the rig in their speaker's style on the default
     template (the photo's own face). Sentences (``names``, default seq000, seq001, ... of the speaker)
     are joined until ``seconds`` is reached, then cut to it."""
@@ -256,9 +275,11 @@ def corpus_truth(corpus: Path = DEFAULT_CORPUS, speaker: Optional[str] = None, n
     return Truth(v.astype(np.float32), a, tpl.astype(np.float32), " ".join(texts), f"{spk.id}/{'+'.join(used)}")
 
 
-def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the window, before Pam came back home.",
-              seed: int = 0,
-              seconds: Optional[float] = None) -> Truth:
+def tts_truth(
+    text: str = "Bob bought a big map of the moon and put it up by the window, before Pam came back home.",
+    seed: int = 0,
+    seconds: float | None = None,
+) -> Truth:
     """Without a corpus: synthesise the sentence (first available voice) and animate a sampled style."""
     from imitator.corpus.style import animate, sample_style
     from imitator.corpus.tts.synthesize import synthesize
@@ -277,15 +298,23 @@ def tts_truth(text: str = "Bob bought a big map of the moon and put it up by the
     return Truth(verts.astype(np.float32), audio, tpl.astype(np.float32), text, "tts")
 
 
-def default_truth(seconds: Optional[float] = 4.0, **kw) -> Truth:
+def default_truth(seconds: float | None = 4.0, **kw) -> Truth:
     if (DEFAULT_CORPUS / "manifest.json").exists():
         return corpus_truth(seconds=seconds, **kw)
     return tts_truth(seconds=seconds)
 
 
-def make_fixture(seconds: Optional[float] = 4.0, truth: Optional[Truth] = None, size: int = 512, seed: int = 0,
-                 motion: bool = True, audio: bool = True, container: str = "mp4", faces: int = 1,
-                 blank_share: float = 0.0) -> tuple[bytes, Truth]:
+def make_fixture(
+    seconds: float | None = 4.0,
+    truth: Truth | None = None,
+    size: int = 512,
+    seed: int = 0,
+    motion: bool = True,
+    audio: bool = True,
+    container: str = "mp4",
+    faces: int = 1,
+    blank_share: float = 0.0,
+) -> tuple[bytes, Truth]:
     """(video bytes, Truth). ``faces=2`` shows the face twice side by side; ``blank_share`` blanks that
     share of the frames (face lost); ``audio=False`` writes no audio track."""
     truth = truth or default_truth(seconds)
@@ -298,7 +327,7 @@ def make_fixture(seconds: Optional[float] = 4.0, truth: Optional[Truth] = None, 
             if k in blank:
                 f = np.full_like(f, 128)
             if faces == 2:
-                f = np.concatenate([f[:, size // 4: 3 * size // 4]] * 2, axis=1)
+                f = np.concatenate([f[:, size // 4 : 3 * size // 4]] * 2, axis=1)
             yield f
 
     data = write_video(post(frames), truth.audio if audio else None, container=container)

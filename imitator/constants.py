@@ -1,9 +1,10 @@
 """The project's fixed rates and the one frame-count formula, shared by training, the runtime, the
 service and the corpus tools (numpy-free, so anything may import it)."""
+
 from __future__ import annotations
 
-SAMPLE_RATE = 16000   # Hz: every waveform inside Imitator (decoders resample to it)
-FPS = 30              # motion frames per second (VOCASET at 30 fps, the corpus, every output)
+SAMPLE_RATE = 16000  # Hz: every waveform inside Imitator (decoders resample to it)
+FPS = 30  # motion frames per second (VOCASET at 30 fps, the corpus, every output)
 
 
 def num_frames_for(num_samples: int, sample_rate: int = SAMPLE_RATE, fps: int = FPS) -> int:

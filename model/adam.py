@@ -5,6 +5,7 @@ slow one, which is more than the whole style stage takes with model/basis_loss.p
 enrolment (each runs in a fresh worker process). The update is torch.optim.Adam's with its defaults
 (betas 0.9 / 0.999, eps 1e-8, no weight decay, no amsgrad); tests/test_adapt.py checks they agree step
 for step."""
+
 from __future__ import annotations
 
 import torch
@@ -28,7 +29,7 @@ class Adam:
     def step(self) -> None:
         self.steps += 1
         b1, b2 = self.betas
-        c1, c2 = 1 - b1 ** self.steps, 1 - b2 ** self.steps
+        c1, c2 = 1 - b1**self.steps, 1 - b2**self.steps
         for g in self.groups:
             for p in g["params"]:
                 if p.grad is None:
@@ -36,5 +37,5 @@ class Adam:
                 m, v = self._m[id(p)], self._v[id(p)]
                 m.lerp_(p.grad, 1 - b1)
                 v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
-                denom = (v.sqrt() / c2 ** 0.5).add_(self.eps)
+                denom = (v.sqrt() / c2**0.5).add_(self.eps)
                 p.addcdiv_(m, denom, value=-g["lr"] / c1)

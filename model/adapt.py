@@ -41,30 +41,31 @@ used (robust to the open-mouth frames, which are a minority in speech); profile.
 
 Output: a `runtime.profile.Profile` saved in PROFILE/ (style, refined basis, template, profile.json).
 """
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import soundfile as sf
 import torch
 
+from imitator.constants import SAMPLE_RATE
+from imitator.model.adam import Adam
+from imitator.model.basis_loss import BasisLoss
 from imitator.model.config import AdaptConfig
 from imitator.model.data import fit_audio
 from imitator.model.imitator import load_run
-from imitator.model.adam import Adam
-from imitator.model.basis_loss import BasisLoss
 from imitator.runtime.profile import Profile
-from imitator.constants import SAMPLE_RATE
 
 
 @dataclass
 class ReferenceClip:
-    vertices: np.ndarray               # (T,V,3) m, 30 fps, model topology
-    audio: np.ndarray                  # 16 kHz float32
+    vertices: np.ndarray  # (T,V,3) m, 30 fps, model topology
+    audio: np.ndarray  # 16 kHz float32
     template: np.ndarray | None = None
 
 
@@ -87,10 +88,13 @@ def load_reference(path: Path) -> ReferenceClip:
 
 def _inner_lip_pair(run_dir: Path):
     from imitator.face.topology import Topology
+
     topo = run_dir / "topology.npz"
     if not topo.exists():
-        raise ValueError(f"{run_dir} has no topology.npz; the adaptation lip term and the template sealing "
-                         "need the inner-lip pair (AdaptConfig w_lip=0, seal_template=False go without)")
+        raise ValueError(
+            f"{run_dir} has no topology.npz; the adaptation lip term and the template sealing "
+            "need the inner-lip pair (AdaptConfig w_lip=0, seal_template=False go without)"
+        )
     return Topology.load(topo).inner_lip_pair
 
 
@@ -107,22 +111,32 @@ def seal_template(template: np.ndarray, inner_lip_pair) -> tuple[np.ndarray, dic
     unsealed one would never close at m/b/p. Only for the MediaPipe mesh the rig is built on;
     other topologies keep their template."""
     from imitator.face import mediapipe_mesh as mm
+
     tpl = np.asarray(template, np.float32)
     gap_before = float(np.linalg.norm(tpl[inner_lip_pair[0]] - tpl[inner_lip_pair[1]]) * 1000)
     if tpl.shape[0] != mm.NUM_VERTICES:
-        return tpl, {"sealed": False, "reason": f"the rig is for the {mm.NUM_VERTICES}-vertex mesh",
-                     "inner_gap_mm": round(gap_before, 3)}
+        return tpl, {
+            "sealed": False,
+            "reason": f"the rig is for the {mm.NUM_VERTICES}-vertex mesh",
+            "inner_gap_mm": round(gap_before, 3),
+        }
     from imitator.face.build_template import neutralise
+
     sealed = neutralise(tpl)
     gap_after = float(np.linalg.norm(sealed[inner_lip_pair[0]] - sealed[inner_lip_pair[1]]) * 1000)
     moved = float(np.abs(sealed - tpl).max() * 1000)
-    return sealed, {"sealed": True, "inner_gap_mm_before": round(gap_before, 3),
-                    "inner_gap_mm_after": round(gap_after, 3), "max_vertex_shift_mm": round(moved, 3)}
+    return sealed, {
+        "sealed": True,
+        "inner_gap_mm_before": round(gap_before, 3),
+        "inner_gap_mm_after": round(gap_after, 3),
+        "max_vertex_shift_mm": round(moved, 3),
+    }
 
 
 def split_long_clip(clip: ReferenceClip, fps: int, sample_rate: int, rule=None) -> list[ReferenceClip]:
     """One long clip -> sentence-sized clips cut at its pauses (model/split.py); the template is shared."""
     from imitator.model.split import SplitRule, pause_centres, split_frames, split_points
+
     rule = rule or SplitRule()
     T = int(np.asarray(clip.vertices).shape[0])
     cuts = split_points(T / fps, pause_centres(clip.audio, sample_rate, rule), rule)
@@ -141,6 +155,7 @@ def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float =
     aligner is needed (the training labels come from pocketsphinx because the *prediction* must learn
     closures from audio; here the target is already there)."""
     from imitator.face.topology import lip_distance
+
     gap = lip_distance(np.asarray(vertices), tuple(int(i) for i in inner_lip_pair)) * 1000.0
     window_min = np.lib.stride_tricks.sliding_window_view(np.pad(gap, 2, mode="edge"), 5).min(axis=1)
     return np.flatnonzero((gap <= window_min) & (gap <= max_gap_mm))
@@ -149,13 +164,19 @@ def reference_closures(vertices: np.ndarray, inner_lip_pair, max_gap_mm: float =
 def enrolment_gain(generic_holdout: float, profile_holdout: float, holdout: str, adapted: bool) -> dict:
     """What the user gets from the enrolment, on the references' held-out part (the adaptation loss)."""
     change = (profile_holdout - generic_holdout) / generic_holdout if generic_holdout > 0 else 0.0
-    out = {"holdout_loss_generic": round(float(generic_holdout), 6),
-           "holdout_loss_profile": round(float(profile_holdout if adapted else generic_holdout), 6),
-           "relative_change": round(float(change if adapted else 0.0), 4), "holdout": holdout,
-           "adapted": bool(adapted), "basis": "adapted" if adapted else "generic"}
+    out = {
+        "holdout_loss_generic": round(float(generic_holdout), 6),
+        "holdout_loss_profile": round(float(profile_holdout if adapted else generic_holdout), 6),
+        "relative_change": round(float(change if adapted else 0.0), 4),
+        "holdout": holdout,
+        "adapted": bool(adapted),
+        "basis": "adapted" if adapted else "generic",
+    }
     if not adapted:
-        out["note"] = ("adaptation did not lower the held-out loss; the profile keeps the generic style and "
-                       "basis (its closest training style)")
+        out["note"] = (
+            "adaptation did not lower the held-out loss; the profile keeps the generic style and "
+            "basis (its closest training style)"
+        )
     return out
 
 
@@ -167,8 +188,8 @@ def _pad(segments):
     mask = torch.zeros(B, T, dtype=torch.bool)
     lip_w = torch.zeros(B, T)
     for i, (v, yy, _, w) in enumerate(segments):
-        vis[i, :len(v)], y[i, :len(v)], mask[i, :len(v)] = v, torch.as_tensor(yy), True
-        lip_w[i, :len(v)] = torch.as_tensor(w)
+        vis[i, : len(v)], y[i, : len(v)], mask[i, : len(v)] = v, torch.as_tensor(yy), True
+        lip_w[i, : len(v)] = torch.as_tensor(w)
     tpl = torch.stack([torch.as_tensor(s[2]) for s in segments])
     return vis, y, tpl, mask, lip_w
 
@@ -177,12 +198,18 @@ def _batch(padded, cfg: AdaptConfig) -> tuple[torch.Tensor, BasisLoss]:
     """(visemes, the loss of that batch's targets): imitator_loss in coefficient space (model/basis_loss.py),
     the same value without building the (B,T,V,3) prediction at every step."""
     vis, y, tpl, mask, lip_w = padded
-    return vis, BasisLoss(y, tpl, mask, lip_w if cfg.w_lip > 0 else None, cfg.w_mse, cfg.w_vel, cfg.w_lip,
-                          cfg.loss_scale)
+    return vis, BasisLoss(
+        y, tpl, mask, lip_w if cfg.w_lip > 0 else None, cfg.w_mse, cfg.w_vel, cfg.w_lip, cfg.loss_scale
+    )
 
 
-def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
-                  progress: Callable[[str, float], None] | None = None, config: AdaptConfig | None = None) -> Path:
+def adapt_profile(
+    run_dir: Path,
+    clips: list[ReferenceClip],
+    out_dir: Path,
+    progress: Callable[[str, float], None] | None = None,
+    config: AdaptConfig | None = None,
+) -> Path:
     cfg = config or AdaptConfig()
     progress = progress or (lambda stage, frac: None)
     if not clips:
@@ -202,6 +229,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
     n_uploaded = len(clips)
     if len(clips) == 1 and cfg.split_long_clip:
         from imitator.model.split import SplitRule
+
         clips = split_long_clip(clips[0], fps, sr, SplitRule(min_piece_s=cfg.split_min_piece_s))
     # 1. viseme features (once) and, with a lip term, the references' own closures
     inner_pair = _inner_lip_pair(run_dir) if (cfg.w_lip > 0 or cfg.seal_template) else None
@@ -218,7 +246,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             if cfg.seal_template and inner_pair is not None:
                 # The whole clip moves with its template, so its displacements (what adaptation fits)
                 # are unchanged; only the face they are added to now closes.
-                key = id(c.template) if c.template is not None else None   # pieces of a split clip share one
+                key = id(c.template) if c.template is not None else None  # pieces of a split clip share one
                 if key is None or key not in sealed_by_template:
                     sealed_by_template[key] = seal_template(tpl, inner_pair)
                 sealed, how = sealed_by_template[key]
@@ -228,6 +256,7 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
             lip_w = np.zeros(T, np.float32)
             if cfg.w_lip > 0:
                 from imitator.corpus.labelling import gaussian_weights
+
                 closures = reference_closures(verts, inner_pair, cfg.closure_gap_mm)
                 lip_w, n_closures = gaussian_weights(T, closures), n_closures + len(closures)
             segs.append((model.visemes(audio, T)[0], verts, tpl, lip_w))
@@ -285,51 +314,76 @@ def adapt_profile(run_dir: Path, clips: list[ReferenceClip], out_dir: Path,
                 break
         with torch.no_grad():
             fit_loss = float(loss_on(fit_b, *best[1]))
-        return best[1], {"fit": fit_loss, "holdout": best[0], "best_step": best[2], "steps_run": s + 1,
-                         "last_fit": last_fit}
+        return best[1], {
+            "fit": fit_loss,
+            "holdout": best[0],
+            "best_step": best[2],
+            "steps_run": s + 1,
+            "last_fit": last_fit,
+        }
 
     # 3. stage 1: style only
     t1 = time.time()
     style = style0.clone().requires_grad_(True)
-    (style_1, _, _), st1 = run_stage("stage1", [style, W0, b0], [{"params": [style], "lr": cfg.lr_style}],
-                                     cfg.stage1_steps)
+    (style_1, _, _), st1 = run_stage(
+        "stage1", [style, W0, b0], [{"params": [style], "lr": cfg.lr_style}], cfg.stage1_steps
+    )
     t_stage1 = time.time() - t1
     # 4. stage 2: style + basis
     t2 = time.time()
     style = style_1.clone().requires_grad_(True)
     W, b = W0.clone().requires_grad_(True), b0.clone().requires_grad_(True)
-    (style_2, W2, b2), st2 = run_stage("stage2", [style, W, b],
-                                       [{"params": [style], "lr": cfg.lr_style},
-                                        {"params": [W, b], "lr": cfg.lr_basis}], cfg.stage2_steps)
+    (style_2, W2, b2), st2 = run_stage(
+        "stage2",
+        [style, W, b],
+        [{"params": [style], "lr": cfg.lr_style}, {"params": [W, b], "lr": cfg.lr_basis}],
+        cfg.stage2_steps,
+    )
     t_stage2 = time.time() - t2
 
     # 5. the gain, on the held-out part: each stage keeps its best held-out state, so the profile is
     # never worse there than the generic style; when neither stage improved it, the profile *is* the
     # generic style (its basis untouched) and says so.
-    gain = enrolment_gain(generic["holdout"], st2["holdout"], holdout,
-                          adapted=st1["best_step"] > 0 or st2["best_step"] > 0)
+    gain = enrolment_gain(
+        generic["holdout"], st2["holdout"], holdout, adapted=st1["best_step"] > 0 or st2["best_step"] > 0
+    )
     if not gain["adapted"]:
         style_2, W2, b2 = style0, W0, b0
 
     styles = meta.get("styles", [])
     info = {
-        "source_model": str(run_dir.resolve()), "model_version": meta.get("model_version"),
-        "topology": meta.get("topology"), "num_vertices": V,
-        "n_clips": len(clips), "n_uploaded_clips": n_uploaded, "seconds": round(seconds, 3), "holdout": holdout,
+        "source_model": str(run_dir.resolve()),
+        "model_version": meta.get("model_version"),
+        "topology": meta.get("topology"),
+        "num_vertices": V,
+        "n_clips": len(clips),
+        "n_uploaded_clips": n_uploaded,
+        "seconds": round(seconds, 3),
+        "holdout": holdout,
         "clip_seconds": [round(s[0].shape[0] / fps, 3) for s in segs],
-        "template_source": template_source, "template_sealing": sealing or None,
+        "template_source": template_source,
+        "template_sealing": sealing or None,
         "gain": gain,
         "lip_term": {"weight": cfg.w_lip, "reference_closures": n_closures} if cfg.w_lip > 0 else None,
-        "init_style": {"index": k0, "name": styles[k0] if k0 < len(styles) else str(k0),
-                       "losses": init_losses},
-        "losses": {"generic": generic, "stage1": st1, "stage2": st2,
-                   "units": f"total = MSE + {cfg.w_vel:g} * velocity" + (f" + {cfg.w_lip:g} * lip" if cfg.w_lip > 0 else "")
-                            + ", errors in mm (mm^2)"},
-        "timings": {"visemes_s": round(t_vis, 3), "stage1_s": round(t_stage1, 3), "stage2_s": round(t_stage2, 3),
-                    "total_s": round(time.time() - t_start, 3)},
+        "init_style": {"index": k0, "name": styles[k0] if k0 < len(styles) else str(k0), "losses": init_losses},
+        "losses": {
+            "generic": generic,
+            "stage1": st1,
+            "stage2": st2,
+            "units": f"total = MSE + {cfg.w_vel:g} * velocity"
+            + (f" + {cfg.w_lip:g} * lip" if cfg.w_lip > 0 else "")
+            + ", errors in mm (mm^2)",
+        },
+        "timings": {
+            "visemes_s": round(t_vis, 3),
+            "stage1_s": round(t_stage1, 3),
+            "stage2_s": round(t_stage2, 3),
+            "total_s": round(time.time() - t_start, 3),
+        },
         "config": cfg.to_dict(),
     }
-    Profile(style=style_2.numpy(), weight=W2.numpy(), bias=b2.numpy().reshape(V, 3), template=segs[0][2],
-            info=info).save(out_dir)
+    Profile(
+        style=style_2.numpy(), weight=W2.numpy(), bias=b2.numpy().reshape(V, 3), template=segs[0][2], info=info
+    ).save(out_dir)
     progress("done", 1.0)
     return out_dir

@@ -20,10 +20,11 @@ Two encoders share one interface, `forward(audio, num_frames, audio_lengths=None
 `resample_linear` is a gather-based linear interpolation (align_corners=False semantics, like
 F.interpolate's default) with a data-dependent output length that exports to ONNX cleanly.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -38,8 +39,9 @@ from imitator.runtime.whisper_mel import HOP
 WINDOW_FRAMES, OVERLAP_FRAMES, CONTEXT_FRAMES, SOURCE_MARGIN = 600, 30, 90, 16
 
 
-def resample_linear(x: torch.Tensor, num_frames: int | torch.Tensor, ratio: float | None = None,
-                    offset: float = 0.0) -> torch.Tensor:
+def resample_linear(
+    x: torch.Tensor, num_frames: int | torch.Tensor, ratio: float | None = None, offset: float = 0.0
+) -> torch.Tensor:
     """(B,N,C) -> (B,T,C) by linear interpolation along time (clamped at the ends).
     ratio None: stretch to fit, position (t + 0.5) * N / T - 0.5 (= F.interpolate(mode='linear')).
     ratio r: fixed rate, position t * r + offset (source frames per output frame), so the
@@ -60,17 +62,24 @@ def resample_linear(x: torch.Tensor, num_frames: int | torch.Tensor, ratio: floa
 
 def sample_at(x: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
     """(B,N,C) -> (B,T,C): linear interpolation at fractional frame indices `positions` (T,), in [0, N-1]."""
-    xp = torch.cat([x, x[:, -1:]], dim=1)                               # so i0+1 is always valid (w=0 at the end)
+    xp = torch.cat([x, x[:, -1:]], dim=1)  # so i0+1 is always valid (w=0 at the end)
     i0 = positions.floor().long()
     w = (positions - i0.to(x.dtype)).view(1, -1, 1)
     return xp[:, i0] * (1.0 - w) + xp[:, i0 + 1] * w
 
 
-def mel_filterbank(n_mels: int, n_fft: int, sample_rate: int, fmin: float = 0.0, fmax: float | None = None) -> np.ndarray:
+def mel_filterbank(
+    n_mels: int, n_fft: int, sample_rate: int, fmin: float = 0.0, fmax: float | None = None
+) -> np.ndarray:
     """HTK-style triangular mel filterbank (n_mels, n_fft//2+1), Slaney-style area normalisation."""
     fmax = fmax or sample_rate / 2
-    def hz2mel(f): return 2595.0 * np.log10(1.0 + np.asarray(f) / 700.0)
-    def mel2hz(m): return 700.0 * (10 ** (np.asarray(m) / 2595.0) - 1.0)
+
+    def hz2mel(f):
+        return 2595.0 * np.log10(1.0 + np.asarray(f) / 700.0)
+
+    def mel2hz(m):
+        return 700.0 * (10 ** (np.asarray(m) / 2595.0) - 1.0)
+
     freqs = np.linspace(0, sample_rate / 2, n_fft // 2 + 1)
     edges = mel2hz(np.linspace(hz2mel(fmin), hz2mel(fmax), n_mels + 2))
     fb = np.zeros((n_mels, len(freqs)), np.float64)
@@ -90,7 +99,7 @@ class LogMel(nn.Module):
         self.n_fft, self.hop = n_fft, hop
         n_bins = n_fft // 2 + 1
         n = np.arange(n_fft)
-        window = 0.5 - 0.5 * np.cos(2 * np.pi * n / n_fft)            # periodic Hann
+        window = 0.5 - 0.5 * np.cos(2 * np.pi * n / n_fft)  # periodic Hann
         k = np.arange(n_bins)[:, None]
         ang = 2 * np.pi * k * n[None, :] / n_fft
         w = np.concatenate([np.cos(ang) * window, -np.sin(ang) * window], 0)[:, None, :]
@@ -99,10 +108,10 @@ class LogMel(nn.Module):
 
     def forward(self, audio: torch.Tensor) -> torch.Tensor:
         x = F.pad(audio.unsqueeze(1), (self.n_fft // 2, self.n_fft // 2))
-        spec = F.conv1d(x, self.dft, stride=self.hop)                    # (B, 2*bins, N)
+        spec = F.conv1d(x, self.dft, stride=self.hop)  # (B, 2*bins, N)
         re, im = spec.chunk(2, dim=1)
         power = re * re + im * im
-        mel = torch.matmul(self.fb, power)                               # (B, n_mels, N)
+        mel = torch.matmul(self.fb, power)  # (B, n_mels, N)
         return torch.log(mel + 1e-6)
 
 
@@ -129,7 +138,7 @@ class EncoderLayer(nn.Module):
     def forward(self, x: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
         B, d = x.shape[0], x.shape[2]
         q, k, v = self.qkv(self.norm1(x)).view(B, -1, 3, self.h, self.dh).permute(2, 0, 3, 1, 4)
-        s = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(self.dh)              # (B,H,T,T)
+        s = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(self.dh)  # (B,H,T,T)
         if pad is not None:
             s = s.masked_fill(pad[:, None, None, :], float("-inf"))
         a = torch.matmul(self.drop(torch.softmax(s, -1)), v).transpose(1, 2).reshape(B, -1, d)
@@ -145,16 +154,18 @@ class MelEncoder(nn.Module):
         self.logmel = LogMel(cfg.n_mels, cfg.n_fft, cfg.hop, cfg.sample_rate)
         self.convs = nn.ModuleList(
             nn.Conv1d(cfg.n_mels if i == 0 else c, c, cfg.mel_kernel, padding=cfg.mel_kernel // 2)
-            for i in range(cfg.mel_conv_layers))
-        self.conv_norms = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.mel_conv_layers))   # per frame
-        self.frames_per_motion_frame = cfg.sample_rate / cfg.hop / cfg.fps   # 100 Hz mel -> 30 fps
-        self.pos_conv = nn.Conv1d(c, c, 9, padding=4, groups=c)         # length-agnostic positional embedding
-        self.layers = nn.ModuleList(EncoderLayer(c, cfg.mel_heads, cfg.mel_ff, cfg.mel_dropout)
-                                    for _ in range(cfg.mel_transformer_layers))
+            for i in range(cfg.mel_conv_layers)
+        )
+        self.conv_norms = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.mel_conv_layers))  # per frame
+        self.frames_per_motion_frame = cfg.sample_rate / cfg.hop / cfg.fps  # 100 Hz mel -> 30 fps
+        self.pos_conv = nn.Conv1d(c, c, 9, padding=4, groups=c)  # length-agnostic positional embedding
+        self.layers = nn.ModuleList(
+            EncoderLayer(c, cfg.mel_heads, cfg.mel_ff, cfg.mel_dropout) for _ in range(cfg.mel_transformer_layers)
+        )
         self.norm = nn.LayerNorm(c)
         self.proj = nn.Linear(c, cfg.d_model)
         self.phone_head = nn.Linear(c, cfg.n_phones) if cfg.n_phones > 0 else None
-        self.spec_augment: Callable[[torch.Tensor], torch.Tensor] | None = None   # set by the trainer
+        self.spec_augment: Callable[[torch.Tensor], torch.Tensor] | None = None  # set by the trainer
         self.last_phone_logits: torch.Tensor | None = None
 
     def features(self, audio: torch.Tensor, audio_lengths: torch.Tensor | None = None) -> torch.Tensor:
@@ -180,12 +191,12 @@ class MelEncoder(nn.Module):
             mel = self.spec_augment(mel)
         fmask = _frame_mask(audio_lengths, mel.shape[-1], audio.shape[-1])
         h = mel
-        for conv, norm in zip(self.convs, self.conv_norms):              # local context at 100 Hz
+        for conv, norm in zip(self.convs, self.conv_norms):  # local context at 100 Hz
             h = F.gelu(norm(conv(h).transpose(1, 2))).transpose(1, 2)
-            if fmask is not None:                                        # keep padding at zero
+            if fmask is not None:  # keep padding at zero
                 h = h * fmask[:, None, :].to(h.dtype)
         # frame t (time t/fps) reads mel frame t * 100/30 (mel frame k is centred at k * 10 ms)
-        h = resample_linear(h.transpose(1, 2), num_frames, self.frames_per_motion_frame)   # (B,T,C)
+        h = resample_linear(h.transpose(1, 2), num_frames, self.frames_per_motion_frame)  # (B,T,C)
         pad = None
         if audio_lengths is not None:
             T = num_frames if isinstance(num_frames, int) else h.shape[1]
@@ -210,8 +221,9 @@ class Wav2Vec2Encoder(nn.Module):
     def __init__(self, cfg: ModelConfig, path: str | None = None):
         super().__init__()
         from transformers import Wav2Vec2Config, Wav2Vec2Model
+
         path = path or cfg.wav2vec2_path
-        if cfg.wav2vec2_config is not None:         # rebuilding a trained run: weights come from its checkpoint
+        if cfg.wav2vec2_config is not None:  # rebuilding a trained run: weights come from its checkpoint
             self.wav2vec2 = Wav2Vec2Model(Wav2Vec2Config.from_dict(cfg.wav2vec2_config))
         elif path is not None:
             self.wav2vec2 = Wav2Vec2Model.from_pretrained(str(path), local_files_only=True)
@@ -236,19 +248,21 @@ class Wav2Vec2Encoder(nn.Module):
         if audio_lengths is None:
             valid = torch.ones_like(audio)
         else:
-            valid = (torch.arange(audio.shape[1], device=audio.device)[None, :] < audio_lengths[:, None]).to(audio.dtype)
+            valid = (torch.arange(audio.shape[1], device=audio.device)[None, :] < audio_lengths[:, None]).to(
+                audio.dtype
+            )
         n = valid.sum(1, keepdim=True).clamp(min=1.0)
         mean = (audio * valid).sum(1, keepdim=True) / n
         var = (((audio - mean) * valid) ** 2).sum(1, keepdim=True) / n
         audio = (audio - mean) / torch.sqrt(var + 1e-7) * valid
-        feats = w.feature_extractor(audio).transpose(1, 2)               # (B, N50, 512), frozen CNN
+        feats = w.feature_extractor(audio).transpose(1, 2)  # (B, N50, 512), frozen CNN
         # CNN frame k covers samples [320k, 320k + 400): centre (320k + 200) / 16000 s
         feats = resample_linear(feats, num_frames, self.sample_rate / 320 / self.fps, -200 / 320)  # (B,T,512)
         hidden, _ = w.feature_projection(feats)
         mask = None
         if audio_lengths is not None:
             valid_frames = torch.round(audio_lengths.to(torch.float32) * self.fps / self.sample_rate).long()
-            mask = torch.arange(hidden.shape[1], device=audio.device)[None, :] < valid_frames[:, None]   # bool
+            mask = torch.arange(hidden.shape[1], device=audio.device)[None, :] < valid_frames[:, None]  # bool
         hidden = w.encoder(hidden, attention_mask=mask).last_hidden_state
         return self.proj(hidden)
 
@@ -264,46 +278,58 @@ class WhisperAdapterEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig, whisper: nn.Module | None = None):
         super().__init__()
         self.cfg = cfg
-        self._frozen = [whisper]          # a list, not a submodule: not in state_dict, never trained
+        self._frozen = [whisper]  # a list, not a submodule: not in state_dict, never trained
         c = cfg.adapter_channels
-        self.frames_per_motion_frame = 1.0 / (0.02 * cfg.fps)          # 50 Hz -> 30 fps: 5/3
+        self.frames_per_motion_frame = 1.0 / (0.02 * cfg.fps)  # 50 Hz -> 30 fps: 5/3
         self.drop = nn.Dropout(cfg.adapter_dropout)
         self.proj_in = nn.Linear(cfg.whisper_dim, c)
         self.norm_in = nn.LayerNorm(c)
-        self.convs = nn.ModuleList(nn.Conv1d(c, c, cfg.adapter_kernel, padding=cfg.adapter_kernel // 2)
-                                   for _ in range(cfg.adapter_layers))
+        self.convs = nn.ModuleList(
+            nn.Conv1d(c, c, cfg.adapter_kernel, padding=cfg.adapter_kernel // 2) for _ in range(cfg.adapter_layers)
+        )
         self.conv_norms = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.adapter_layers))
         self.norm = nn.LayerNorm(c)
         self.proj = nn.Linear(c, cfg.d_model)
         self.phone_head = nn.Linear(c, cfg.n_phones) if cfg.n_phones > 0 else None
-        self.spec_augment = None          # no spectrogram augmentation: the channel is augmented before caching
+        self.spec_augment = None  # no spectrogram augmentation: the channel is augmented before caching
         self.last_phone_logits: torch.Tensor | None = None
 
     @property
     def whisper(self) -> nn.Module:
-        if self._frozen[0] is None:        # loaded on first use: building a run from config.json needs no weights
+        if self._frozen[0] is None:  # loaded on first use: building a run from config.json needs no weights
             from imitator.model.whisper import WhisperEncoder
+
             self._frozen[0] = WhisperEncoder.from_ct2(self.cfg.whisper_path)
         return self._frozen[0]
 
     @torch.no_grad()
-    def whisper_features(self, audio: torch.Tensor, audio_lengths: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def whisper_features(
+        self, audio: torch.Tensor, audio_lengths: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,S) -> Whisper features (B,N,384) and valid lengths (B,): each item alone, unpadded."""
         from imitator.model.whisper import log_mel_torch
+
         lengths = audio_lengths if audio_lengths is not None else torch.full((audio.shape[0],), audio.shape[1])
         # encode: windowed past Whisper's 30 s (an enrolment clip may be 300 s long), as the runtime windows it
-        feats = [self.whisper.encode(log_mel_torch(audio[i, :int(n)])[None])[0] for i, n in enumerate(lengths.tolist())]
+        feats = [
+            self.whisper.encode(log_mel_torch(audio[i, : int(n)])[None])[0] for i, n in enumerate(lengths.tolist())
+        ]
         n = torch.tensor([f.shape[0] for f in feats])
         out = torch.zeros(len(feats), int(n.max()), feats[0].shape[1])
         for i, f in enumerate(feats):
-            out[i, :f.shape[0]] = f
+            out[i, : f.shape[0]] = f
         return out, n
 
-    def adapt(self, feats: torch.Tensor, num_frames: int, feature_lengths: torch.Tensor | None = None,
-              positions: torch.Tensor | None = None) -> torch.Tensor:
+    def adapt(
+        self,
+        feats: torch.Tensor,
+        num_frames: int,
+        feature_lengths: torch.Tensor | None = None,
+        positions: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """The trainable part: Whisper features (B,N,384) -> (B,T,64) at the motion rate. `positions` (T,):
         the fractional feature-frame index each output frame samples, instead of the fixed grid from 0."""
-        h = F.gelu(self.norm_in(self.proj_in(self.drop(feats))))        # (B,N,C)
+        h = F.gelu(self.norm_in(self.proj_in(self.drop(feats))))  # (B,N,C)
         if positions is None:
             h = resample_linear(h, num_frames, self.frames_per_motion_frame)  # (B,T,C)
         else:
@@ -328,26 +354,35 @@ class WhisperAdapterEncoder(nn.Module):
         if max(n_source) > self.whisper.n_ctx:
             if audio.shape[0] != 1:
                 raise ValueError("audio longer than Whisper's 30 s is encoded one clip at a time, not in a batch")
-            return self.windowed(audio[0, :int(lengths[0])], num_frames)
+            return self.windowed(audio[0, : int(lengths[0])], num_frames)
         feats, n = self.whisper_features(audio, audio_lengths)
         return self.adapt(feats, num_frames, n if audio_lengths is not None else None)
 
     @torch.no_grad()
-    def windowed(self, audio: torch.Tensor, num_frames: int, window: int = WINDOW_FRAMES,
-                 overlap: int = OVERLAP_FRAMES, context: int = CONTEXT_FRAMES) -> torch.Tensor:
+    def windowed(
+        self,
+        audio: torch.Tensor,
+        num_frames: int,
+        window: int = WINDOW_FRAMES,
+        overlap: int = OVERLAP_FRAMES,
+        context: int = CONTEXT_FRAMES,
+    ) -> torch.Tensor:
         """One clip longer than Whisper's 30 s (S,) -> (1,T,64), encoded as the runtime encodes it
         (runtime/animator.py, encode / encode_all: the same windows, context, margins, sampling positions and
         raised-cosine crossfade), since Whisper's positional table has no rows past 30 s. The phone head's
         output is crossfaded as probabilities, as the runtime's is; last_phone_logits holds their log."""
         from imitator.model.whisper import log_mel_torch
-        mel = log_mel_torch(audio)[None]                                  # floored at the whole clip's maximum
+
+        mel = log_mel_torch(audio)[None]  # floored at the whole clip's maximum
         n_source = -(-mel.shape[-1] // 2)
         T = int(num_frames)
         t = torch.arange(T, dtype=torch.float32)
-        positions = torch.clamp(t * torch.tensor(self.frames_per_motion_frame, dtype=torch.float32), 0.0,
-                                float(n_source - 1))
-        ramp = (0.5 - 0.5 * torch.cos(math.pi * (torch.arange(overlap, dtype=torch.float64) + 0.5) / overlap)
-                ).to(torch.float32)[:, None]
+        positions = torch.clamp(
+            t * torch.tensor(self.frames_per_motion_frame, dtype=torch.float32), 0.0, float(n_source - 1)
+        )
+        ramp = (0.5 - 0.5 * torch.cos(math.pi * (torch.arange(overlap, dtype=torch.float64) + 0.5) / overlap)).to(
+            torch.float32
+        )[:, None]
         feats = probs = None
         s = 0
         while True:
@@ -356,9 +391,12 @@ class WhisperAdapterEncoder(nn.Module):
             pos = positions[c0:c1]
             m0 = max(0, int(math.floor(float(pos[0]))) - SOURCE_MARGIN)
             m1 = min(n_source, int(math.ceil(float(pos[-1]))) + SOURCE_MARGIN + 2)
-            f = self.adapt(self.whisper(mel[..., 2 * m0:2 * m1]), c1 - c0, None, pos - float(m0))[0, s - c0:e - c0]
-            p = (torch.softmax(self.last_phone_logits[0, s - c0:e - c0], -1)
-                 if self.last_phone_logits is not None else None)
+            f = self.adapt(self.whisper(mel[..., 2 * m0 : 2 * m1]), c1 - c0, None, pos - float(m0))[0, s - c0 : e - c0]
+            p = (
+                torch.softmax(self.last_phone_logits[0, s - c0 : e - c0], -1)
+                if self.last_phone_logits is not None
+                else None
+            )
             if feats is None:
                 feats = f.new_empty(T, f.shape[1])
                 feats[s:e] = f
@@ -366,11 +404,11 @@ class WhisperAdapterEncoder(nn.Module):
                 if p is not None:
                     probs[s:e] = p
             else:
-                feats[s:s + overlap] = (1 - ramp) * feats[s:s + overlap] + ramp * f[:overlap]
-                feats[s + overlap:e] = f[overlap:]
+                feats[s : s + overlap] = (1 - ramp) * feats[s : s + overlap] + ramp * f[:overlap]
+                feats[s + overlap : e] = f[overlap:]
                 if p is not None:
-                    probs[s:s + overlap] = (1 - ramp) * probs[s:s + overlap] + ramp * p[:overlap]
-                    probs[s + overlap:e] = p[overlap:]
+                    probs[s : s + overlap] = (1 - ramp) * probs[s : s + overlap] + ramp * p[:overlap]
+                    probs[s + overlap : e] = p[overlap:]
             if e == T:
                 break
             s = e - overlap

@@ -21,18 +21,20 @@ valid:
   * telephone band (300-3400 Hz through 8 kHz, mu-law / A-law);
   * lossy codec round trips (MP3, AAC, Opus at low bitrates) with the encoder delay removed.
 """
+
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from math import gcd
-from typing import Sequence
 
 import numpy as np
 import torch
 from scipy import signal
-from imitator.constants import SAMPLE_RATE, FPS
+
+from imitator.constants import FPS, SAMPLE_RATE
 
 
 @dataclass
@@ -42,15 +44,17 @@ class ChannelConfig:
     clips are phone calls, rooms and background noise are common, and the recording level is never
     the synthesiser's. Bitrates are a few discrete values per codec because each (codec, bitrate)
     has its delay measured once and cached (`codec_delay`)."""
+
     p_codec: float = 0.5
-    codec_kbps: dict[str, tuple[int, ...]] = field(default_factory=lambda: {
-        "mp3": (16, 24, 32, 40, 48), "aac": (16, 24, 32, 48), "opus": (8, 12, 16, 24, 32)})
+    codec_kbps: dict[str, tuple[int, ...]] = field(
+        default_factory=lambda: {"mp3": (16, 24, 32, 40, 48), "aac": (16, 24, 32, 48), "opus": (8, 12, 16, 24, 32)}
+    )
     p_telephone: float = 0.1
     p_reverb: float = 0.35
     rt60: tuple[float, float] = (0.15, 0.8)
     drr_db: tuple[float, float] = (-3.0, 12.0)
     p_noise: float = 0.6
-    noise_kinds: tuple[str, ...] = ("white", "pink", "brown", "babble", "hum")   # babble needs a pool
+    noise_kinds: tuple[str, ...] = ("white", "pink", "brown", "babble", "hum")  # babble needs a pool
     snr_db: tuple[float, float] = (5.0, 30.0)
     p_eq: float = 0.4
     eq_db: float = 6.0
@@ -92,11 +96,11 @@ def coloured_noise(n: int, beta: float, rng: np.random.Generator) -> np.ndarray:
     f = np.fft.rfftfreq(n)
     f[0] = f[1] if n > 1 else 1.0
     x = np.fft.irfft(spec / f ** (beta / 2), n)
-    return (x / (np.sqrt(np.mean(x ** 2)) + 1e-12)).astype(np.float32)
+    return (x / (np.sqrt(np.mean(x**2)) + 1e-12)).astype(np.float32)
 
 
 def add_noise(audio: np.ndarray, snr_db: float, beta: float, rng) -> np.ndarray:
-    p = np.mean(audio ** 2) + 1e-10
+    p = np.mean(audio**2) + 1e-10
     return audio + coloured_noise(len(audio), beta, rng) * np.sqrt(p / 10 ** (snr_db / 10))
 
 
@@ -105,7 +109,7 @@ def reverb(audio: np.ndarray, rt60: float, wet: float, rng, sr: int = SAMPLE_RAT
     t = np.arange(n) / sr
     ir = rng.standard_normal(n) * np.exp(-6.9 * t / rt60)
     ir[0] = 0.0
-    ir = ir / (np.sqrt(np.sum(ir ** 2)) + 1e-12)
+    ir = ir / (np.sqrt(np.sum(ir**2)) + 1e-12)
     rev = signal.fftconvolve(audio, ir)[: len(audio)]
     out = (1 - wet) * audio + wet * rev
     peak = np.max(np.abs(audio)) + 1e-9
@@ -128,6 +132,7 @@ def band_limit(audio: np.ndarray, low_cut: float | None, high_cut: float | None,
 # impulse response starts with its direct path at lag 0, and codec round trips have their
 # encoder/decoder delay measured and removed.
 # ---------------------------------------------------------------------------------------------
+
 
 def _resample(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
     """Polyphase resampling; its FIR is linear-phase and centred, so it adds no delay."""
@@ -156,11 +161,12 @@ def _zero_phase(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
 _CODECS = {"mp3": ("libmp3lame", "mp3float"), "aac": ("aac", "aac"), "opus": ("libopus", "opus")}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def available_codecs() -> tuple[str, ...]:
     """The codecs of `_CODECS` this PyAV build can both encode and decode (wheels differ; the
     av 18 wheel has all three)."""
     from av.codec.codec import Codec, UnknownCodecError
+
     found = []
     for name, (enc, dec) in _CODECS.items():
         try:
@@ -183,6 +189,7 @@ def _encode_decode(audio: np.ndarray, codec: str, kbps: float, sr: int) -> np.nd
     its own, format-dependent handling of the priming samples). Returns the decoded signal at sr,
     still delayed by the codec."""
     import av
+
     enc_name, dec_name = _CODECS[codec]
     enc = av.CodecContext.create(enc_name, "w")
     rates = enc.codec.audio_rates or (sr,)
@@ -199,13 +206,13 @@ def _encode_decode(audio: np.ndarray, codec: str, kbps: float, sr: int) -> np.nd
 
     dec = av.CodecContext.create(dec_name, "r")
     dec.sample_rate, dec.layout = rate, "mono"
-    if enc.extradata:                     # AAC's AudioSpecificConfig, Opus's OpusHead
+    if enc.extradata:  # AAC's AudioSpecificConfig, Opus's OpusHead
         dec.extradata = enc.extradata
     chunks, out_rate = [], rate
     for packet in packets + [None]:
         for f in dec.decode(packet):
             chunks.append(_frame_to_float(f))
-            out_rate = f.sample_rate      # the Opus decoder always gives 48 kHz
+            out_rate = f.sample_rate  # the Opus decoder always gives 48 kHz
     y = np.concatenate(chunks) if chunks else np.zeros(0, np.float32)
     return _resample(y, out_rate, sr)
 
@@ -215,13 +222,15 @@ def _delay_probe(sr: int) -> np.ndarray:
     cross-correlation peak that survives every codec at its lowest bitrate."""
     rng = np.random.default_rng(1234)
     n = sr // 2
-    x = signal.sosfilt(signal.butter(4, min(3000.0, 0.4 * sr), "lowpass", fs=sr, output="sos"),
-                       rng.standard_normal(n)) * 0.1
+    x = (
+        signal.sosfilt(signal.butter(4, min(3000.0, 0.4 * sr), "lowpass", fs=sr, output="sos"), rng.standard_normal(n))
+        * 0.1
+    )
     x[(np.array([0.05, 0.13, 0.19, 0.31, 0.37, 0.44]) * n).astype(int)] += 0.6
     return x.astype(np.float32)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def codec_delay(codec: str, kbps: float, sr: int = SAMPLE_RATE) -> int:
     """Samples (at sr) by which a round trip through `codec` at `kbps` delays the signal.
 
@@ -284,7 +293,7 @@ def compand_quantise(x: np.ndarray, law: str = "mu", bits: int = 8) -> np.ndarra
     return (np.sign(x) * a).astype(np.float32)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _telephone_filter(sr: int, low: float, high: float) -> np.ndarray:
     """The voice band with a steep top edge like a G.712 channel filter (elliptic, about 60 dB down
     at 4 kHz once run forward and backward) so little is left near 4 kHz for the 8 kHz resampler
@@ -293,8 +302,9 @@ def _telephone_filter(sr: int, low: float, high: float) -> np.ndarray:
     return np.concatenate([top, signal.butter(2, low, "highpass", fs=sr, output="sos")])
 
 
-def telephone(audio: np.ndarray, sr: int = SAMPLE_RATE, law: str | None = "mu",
-              band: tuple[float, float] = (300.0, 3400.0)) -> np.ndarray:
+def telephone(
+    audio: np.ndarray, sr: int = SAMPLE_RATE, law: str | None = "mu", band: tuple[float, float] = (300.0, 3400.0)
+) -> np.ndarray:
     """A narrowband phone call: the 300-3400 Hz voice band, the signal carried at 8 kHz, optional
     8-bit mu-law / A-law companding, and back to sr; the band filter runs at both ends, as the
     send and receive filters of a real line do (the second one also removes the resampler's
@@ -305,16 +315,16 @@ def telephone(audio: np.ndarray, sr: int = SAMPLE_RATE, law: str | None = "mu",
     if n == 0:
         return x.copy()
     sos = _telephone_filter(sr, band[0], band[1])
-    nb = _resample(_zero_phase(sos, x), sr, 8000)            # send filter, 8 kHz line
+    nb = _resample(_zero_phase(sos, x), sr, 8000)  # send filter, 8 kHz line
     if law is not None:
         nb = compand_quantise(nb, law)
-    return _zero_phase(sos, _fit_length(_resample(nb, 8000, sr), n))   # receive filter
+    return _zero_phase(sos, _fit_length(_resample(nb, 8000, sr), n))  # receive filter
 
 
 # --- room ------------------------------------------------------------------------------------
 
-def room_impulse_response(rt60: float, drr_db: float, rng: np.random.Generator,
-                          sr: int = SAMPLE_RATE) -> np.ndarray:
+
+def room_impulse_response(rt60: float, drr_db: float, rng: np.random.Generator, sr: int = SAMPLE_RATE) -> np.ndarray:
     """A plausible small-room impulse response: the direct path (1 at lag 0, so the reverberant
     speech stays aligned with its labels), 3-8 discrete early reflections 5-50 ms later (desk,
     walls, ceiling), and a diffuse tail of noise that builds up over the first tens of ms and
@@ -334,20 +344,24 @@ def room_impulse_response(rt60: float, drr_db: float, rng: np.random.Generator,
     early = np.zeros(n)
     k = int(rng.integers(3, 9))
     times = rng.uniform(0.005, 0.05, k)
-    np.add.at(early, (times * sr).astype(int),
-              rng.choice([-1.0, 1.0], k) * rng.uniform(0.3, 1.0, k) * np.exp(-6.9 * times / rt60))
+    np.add.at(
+        early,
+        (times * sr).astype(int),
+        rng.choice([-1.0, 1.0], k) * rng.uniform(0.3, 1.0, k) * np.exp(-6.9 * times / rt60),
+    )
 
-    reverberant = 10 ** (-drr_db / 10)                       # energy, direct path = 1
+    reverberant = 10 ** (-drr_db / 10)  # energy, direct path = 1
     f_early = rng.uniform(0.2, 0.6)
-    early *= np.sqrt(f_early * reverberant / (np.sum(early ** 2) + 1e-12))
-    tail *= np.sqrt((1 - f_early) * reverberant / (np.sum(tail ** 2) + 1e-12))
+    early *= np.sqrt(f_early * reverberant / (np.sum(early**2) + 1e-12))
+    tail *= np.sqrt((1 - f_early) * reverberant / (np.sum(tail**2) + 1e-12))
     ir = np.clip(early, -0.8, 0.8) + tail
     ir[0] = 1.0
     return ir.astype(np.float32)
 
 
-def room_reverb(audio: np.ndarray, rng: np.random.Generator, rt60: float, drr_db: float,
-                sr: int = SAMPLE_RATE) -> np.ndarray:
+def room_reverb(
+    audio: np.ndarray, rng: np.random.Generator, rt60: float, drr_db: float, sr: int = SAMPLE_RATE
+) -> np.ndarray:
     """Convolve with `room_impulse_response`; the output keeps the input's length and peak (like
     `reverb`), so reverberation does not double as a gain change."""
     x = np.asarray(audio, np.float32).reshape(-1)
@@ -360,8 +374,10 @@ def room_reverb(audio: np.ndarray, rng: np.random.Generator, rt60: float, drr_db
 
 # --- noise -----------------------------------------------------------------------------------
 
-def babble_noise(n: int, pool: Sequence[np.ndarray], rng: np.random.Generator,
-                 talkers: tuple[int, int] = (3, 6)) -> np.ndarray | None:
+
+def babble_noise(
+    n: int, pool: Sequence[np.ndarray], rng: np.random.Generator, talkers: tuple[int, int] = (3, 6)
+) -> np.ndarray | None:
     """Cafe / office babble: 3-6 other utterances from `pool` (same sample rate), each started at
     a random point (wrapping round, so short ones repeat), at levels within +-3 dB of each other,
     summed. Unit RMS; None if the pool has nothing audible. The caller should leave the clip's own
@@ -376,8 +392,8 @@ def babble_noise(n: int, pool: Sequence[np.ndarray], rng: np.random.Generator,
     for i in chosen:
         u = usable[i]
         seg = u[(int(rng.integers(len(u))) + np.arange(n)) % len(u)]
-        out += seg / np.sqrt(np.mean(u ** 2)) * 10 ** (rng.uniform(-3, 3) / 20)
-    rms = np.sqrt(np.mean(out ** 2))
+        out += seg / np.sqrt(np.mean(u**2)) * 10 ** (rng.uniform(-3, 3) / 20)
+    rms = np.sqrt(np.mean(out**2))
     return (out / rms).astype(np.float32) if rms > 1e-9 else None
 
 
@@ -392,14 +408,15 @@ def mains_hum(n: int, rng: np.random.Generator, sr: int = SAMPLE_RATE) -> np.nda
     phase = rng.uniform(0, 2 * np.pi, len(k))
     t = np.arange(n) / sr
     x = (amp[:, None] * np.sin(2 * np.pi * f0 * k[:, None] * t[None, :] + phase[:, None])).sum(0)
-    return (x / (np.sqrt(np.mean(x ** 2)) + 1e-12)).astype(np.float32)
+    return (x / (np.sqrt(np.mean(x**2)) + 1e-12)).astype(np.float32)
 
 
 _BETA = {"white": 0.0, "pink": 1.0, "brown": 2.0}
 
 
-def make_noise(kind: str, n: int, rng: np.random.Generator, sr: int = SAMPLE_RATE,
-               babble_pool: Sequence[np.ndarray] | None = None) -> np.ndarray:
+def make_noise(
+    kind: str, n: int, rng: np.random.Generator, sr: int = SAMPLE_RATE, babble_pool: Sequence[np.ndarray] | None = None
+) -> np.ndarray:
     """Unit-RMS noise of `kind`: white, pink, brown, babble (pink if there is no usable pool) or hum."""
     if kind == "babble":
         b = babble_noise(n, babble_pool or (), rng)
@@ -423,6 +440,7 @@ def mix_at_snr(audio: np.ndarray, noise: np.ndarray, snr_db: float) -> np.ndarra
 
 # --- microphone and level --------------------------------------------------------------------
 
+
 def _biquad(kind: str, f0: float, gain_db: float, q: float, sr: int) -> np.ndarray:
     """RBJ audio-EQ-cookbook peaking / shelf biquad as one sos row."""
     A, w = 10 ** (gain_db / 40), 2 * np.pi * f0 / sr
@@ -431,17 +449,20 @@ def _biquad(kind: str, f0: float, gain_db: float, q: float, sr: int) -> np.ndarr
         b = [1 + alpha * A, -2 * c, 1 - alpha * A]
         a = [1 + alpha / A, -2 * c, 1 - alpha / A]
     else:
-        s = 1.0 if kind == "low" else -1.0              # the high shelf is the low shelf mirrored
+        s = 1.0 if kind == "low" else -1.0  # the high shelf is the low shelf mirrored
         r = 2 * np.sqrt(A) * alpha
-        b = [A * ((A + 1) - s * (A - 1) * c + r), s * 2 * A * ((A - 1) - s * (A + 1) * c),
-             A * ((A + 1) - s * (A - 1) * c - r)]
-        a = [(A + 1) + s * (A - 1) * c + r, -s * 2 * ((A - 1) + s * (A + 1) * c),
-             (A + 1) + s * (A - 1) * c - r]
+        b = [
+            A * ((A + 1) - s * (A - 1) * c + r),
+            s * 2 * A * ((A - 1) - s * (A + 1) * c),
+            A * ((A + 1) - s * (A - 1) * c - r),
+        ]
+        a = [(A + 1) + s * (A - 1) * c + r, -s * 2 * ((A - 1) + s * (A + 1) * c), (A + 1) + s * (A - 1) * c - r]
     return np.array(b + a) / a[0]
 
 
-def mic_colouration(audio: np.ndarray, rng: np.random.Generator, max_db: float = 6.0,
-                    sr: int = SAMPLE_RATE) -> np.ndarray:
+def mic_colouration(
+    audio: np.ndarray, rng: np.random.Generator, max_db: float = 6.0, sr: int = SAMPLE_RATE
+) -> np.ndarray:
     """A gentle random EQ: 1-2 peaking filters (200 Hz-5 kHz, Q 0.7-2) and, each half the time, a
     low shelf (100-400 Hz) and a high shelf (2-6 kHz), all within +-max_db. Real microphones, laptop
     chassis and phone ports are far from flat, and the model should not learn the synthesiser's
@@ -452,8 +473,10 @@ def mic_colouration(audio: np.ndarray, rng: np.random.Generator, max_db: float =
     def half_gain() -> float:
         return rng.uniform(-max_db, max_db) / 2
 
-    rows = [_biquad("peak", float(np.exp(rng.uniform(np.log(200), np.log(5000)))), half_gain(),
-                    rng.uniform(0.7, 2.0), sr) for _ in range(int(rng.integers(1, 3)))]
+    rows = [
+        _biquad("peak", float(np.exp(rng.uniform(np.log(200), np.log(5000)))), half_gain(), rng.uniform(0.7, 2.0), sr)
+        for _ in range(int(rng.integers(1, 3)))
+    ]
     if rng.random() < 0.5:
         rows.append(_biquad("low", rng.uniform(100, 400), half_gain(), 0.707, sr))
     if rng.random() < 0.5:
@@ -468,8 +491,14 @@ def apply_gain(audio: np.ndarray, gain_db: float) -> np.ndarray:
 
 # --- the chain -------------------------------------------------------------------------------
 
-def channel_augment(audio: np.ndarray, rng: np.random.Generator, cfg: ChannelConfig | None = None,
-                    sr: int = SAMPLE_RATE, babble_pool: Sequence[np.ndarray] | None = None) -> np.ndarray:
+
+def channel_augment(
+    audio: np.ndarray,
+    rng: np.random.Generator,
+    cfg: ChannelConfig | None = None,
+    sr: int = SAMPLE_RATE,
+    babble_pool: Sequence[np.ndarray] | None = None,
+) -> np.ndarray:
     """A random recording chain in physical order: room (reverb), background noise, microphone
     (EQ), level (gain + clipping, always), then transmission (telephone, codec). Each stage is
     drawn with its probability in cfg, and a clip that drew none of the degrading stages gets one
@@ -482,8 +511,13 @@ def channel_augment(audio: np.ndarray, rng: np.random.Generator, cfg: ChannelCon
     if n == 0:
         return x
     codecs = [c for c in cfg.codec_kbps if c in available_codecs() and cfg.codec_kbps[c]]
-    p = {"reverb": cfg.p_reverb, "noise": cfg.p_noise, "eq": cfg.p_eq,
-         "telephone": cfg.p_telephone, "codec": cfg.p_codec if codecs else 0.0}
+    p = {
+        "reverb": cfg.p_reverb,
+        "noise": cfg.p_noise,
+        "eq": cfg.p_eq,
+        "telephone": cfg.p_telephone,
+        "codec": cfg.p_codec if codecs else 0.0,
+    }
     on = {k: rng.random() < v for k, v in p.items()}
     if not any(on.values()) and sum(p.values()) > 0:
         names = list(p)
@@ -503,17 +537,23 @@ def channel_augment(audio: np.ndarray, rng: np.random.Generator, cfg: ChannelCon
         x = telephone(x, sr, law=("mu", "a", None)[int(rng.integers(3))])
     if on["codec"]:
         import av
+
         codec = codecs[int(rng.integers(len(codecs)))]
         kbps = cfg.codec_kbps[codec][int(rng.integers(len(cfg.codec_kbps[codec])))]
         try:
             x = codec_round_trip(x, codec, kbps, sr)
         except (av.FFmpegError, ValueError):
-            pass                          # an encoder that refuses this input: keep the step's input
+            pass  # an encoder that refuses this input: keep the step's input
     return np.clip(np.nan_to_num(x), -1.0, 1.0).astype(np.float32)
 
 
-def augment_waveform(audio: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig | None = None,
-                     sr: int = SAMPLE_RATE, babble_pool: Sequence[np.ndarray] | None = None) -> np.ndarray:
+def augment_waveform(
+    audio: np.ndarray,
+    rng: np.random.Generator,
+    cfg: AugmentConfig | None = None,
+    sr: int = SAMPLE_RATE,
+    babble_pool: Sequence[np.ndarray] | None = None,
+) -> np.ndarray:
     """Everything except speed (which also changes the motion): reverb, band limit, noise, gain;
     or, when cfg.channel is set, `channel_augment` with it instead."""
     cfg = cfg or AugmentConfig()
@@ -523,8 +563,12 @@ def augment_waveform(audio: np.ndarray, rng: np.random.Generator, cfg: AugmentCo
     if rng.random() < cfg.p_reverb:
         x = reverb(x, rng.uniform(0.1, 0.6), rng.uniform(0.2, 0.6), rng, sr)
     if rng.random() < cfg.p_band:
-        x = band_limit(x, rng.uniform(60, 400) if rng.random() < 0.7 else None,
-                       rng.uniform(3000, 7500) if rng.random() < 0.7 else None, sr)
+        x = band_limit(
+            x,
+            rng.uniform(60, 400) if rng.random() < 0.7 else None,
+            rng.uniform(3000, 7500) if rng.random() < 0.7 else None,
+            sr,
+        )
     if rng.random() < cfg.p_noise:
         x = add_noise(x, rng.uniform(*cfg.snr_db), float(rng.choice([0.0, 1.0, 2.0])), rng)
     if rng.random() < cfg.p_gain:
@@ -532,15 +576,20 @@ def augment_waveform(audio: np.ndarray, rng: np.random.Generator, cfg: AugmentCo
     return np.clip(x, -1.0, 1.0).astype(np.float32)
 
 
-def augment_example(ex: dict, rng: np.random.Generator, cfg: AugmentConfig | None = None,
-                    sr: int = SAMPLE_RATE, fps: int = FPS,
-                    babble_pool: Sequence[np.ndarray] | None = None) -> dict:
+def augment_example(
+    ex: dict,
+    rng: np.random.Generator,
+    cfg: AugmentConfig | None = None,
+    sr: int = SAMPLE_RATE,
+    fps: int = FPS,
+    babble_pool: Sequence[np.ndarray] | None = None,
+) -> dict:
     """ex: {'audio' (S,), 'vertices' (T,V,3), 'lip_weights' (T,), 'phones' (T,) int, ...} -> augmented copy.
     babble_pool: other utterances for babble noise (channel augmentation only)."""
     cfg = cfg or AugmentConfig()
     ex = dict(ex)
     if rng.random() < cfg.p_speed:
-        r = rng.uniform(*cfg.speed_range)                      # r > 1: faster, shorter
+        r = rng.uniform(*cfg.speed_range)  # r > 1: faster, shorter
         T = ex["vertices"].shape[0]
         T2 = max(2, int(round(T / r)))
         ex["vertices"] = resample_time(ex["vertices"], T2)
@@ -566,7 +615,7 @@ class SpecAugment:
         B, M, N = mel.shape
         c = self.cfg
         alpha = torch.where(self._u(B) < c.p_vtlp, self._u(B, *c.vtlp_range), torch.ones(B))
-        src = (torch.arange(M, dtype=mel.dtype)[None, :] * alpha[:, None]).clamp(0, M - 1)   # (B,M)
+        src = (torch.arange(M, dtype=mel.dtype)[None, :] * alpha[:, None]).clamp(0, M - 1)  # (B,M)
         i0 = src.floor().long()
         i1 = (i0 + 1).clamp(max=M - 1)
         w = (src - i0).unsqueeze(-1)

@@ -19,6 +19,7 @@ trained, the one (T x 3V) @ (3V x 64) product for U; with a fixed basis U is com
 
 Sums run in float64: the constant ||Y||^2 part is the same size as the loss, and float32 would lose
 digits to the cancellation."""
+
 from __future__ import annotations
 
 import torch
@@ -30,25 +31,34 @@ class BasisLoss:
     y (B,T,V,3) and tpl (B,V,3) in metres, mask (B,T) bool, lip_w (B,T) or None (no lip term). ``__call__(coef, W, b)``
     takes coefficients (B,T,K), basis weight (3V,K) and bias (3V,), and is differentiable in all three."""
 
-    def __init__(self, y: torch.Tensor, tpl: torch.Tensor, mask: torch.Tensor, lip_w: torch.Tensor | None,
-                 w_mse: float = 1.0, w_vel: float = 10.0, w_lip: float = 5.0, scale: float = 1.0):
+    def __init__(
+        self,
+        y: torch.Tensor,
+        tpl: torch.Tensor,
+        mask: torch.Tensor,
+        lip_w: torch.Tensor | None,
+        w_mse: float = 1.0,
+        w_vel: float = 10.0,
+        w_lip: float = 5.0,
+        scale: float = 1.0,
+    ):
         B, T = y.shape[:2]
-        per = y[0, 0].numel()                                   # 3V entries per frame, as losses._masked_mean
+        per = y[0, 0].numel()  # 3V entries per frame, as losses._masked_mean
         Y = (y - tpl.unsqueeze(1)).reshape(B, T, per).double()
         m = mask.double()
         a = m * (w_mse + (w_lip * lip_w.double() if lip_w is not None and w_lip > 0 else 0.0))
-        self.a = a * scale ** 2 / (m.sum() * per).clamp(min=1.0)                       # (B,T)
+        self.a = a * scale**2 / (m.sum() * per).clamp(min=1.0)  # (B,T)
         if T >= 2:
             m2 = m[:, 1:] * m[:, :-1]
-            self.beta = m2 * (w_vel * scale ** 2) / (m2.sum() * per).clamp(min=1.0)    # (B,T-1)
+            self.beta = m2 * (w_vel * scale**2) / (m2.sum() * per).clamp(min=1.0)  # (B,T-1)
         else:
             self.beta = torch.zeros(B, 0, dtype=torch.float64)
         dY = Y[:, 1:] - Y[:, :-1]
         self.Y = Y
         self.a_sum = self.a.sum()
-        self.aY = torch.einsum("bt,btd->d", self.a, Y)                                  # (3V,)
+        self.aY = torch.einsum("bt,btd->d", self.a, Y)  # (3V,)
         self.const = (self.a * (Y * Y).sum(-1)).sum() + (self.beta * (dY * dY).sum(-1)).sum()
-        self._fixed: tuple | None = None                                               # (W, U) for a basis held fixed
+        self._fixed: tuple | None = None  # (W, U) for a basis held fixed
 
     def _projected_targets(self, W: torch.Tensor) -> torch.Tensor:
         """U = Y W (B,T,K): a (T x 3V) product, reused while the basis does not train (stage 1, held-out checks)."""
@@ -62,10 +72,10 @@ class BasisLoss:
         c, Wd, bd = coef.double(), W.double(), b.double()
         U = self._projected_targets(W)
         G = Wd.T @ Wd
-        Wb = Wd.T @ bd                                                                   # (K,)
+        Wb = Wd.T @ bd  # (K,)
         dc, dU = c[:, 1:] - c[:, :-1], U[:, 1:] - U[:, :-1]
-        frame = ((c @ G) * c).sum(-1) - 2 * (c * U).sum(-1) + 2 * (c @ Wb)              # (B,T)
-        pair = ((dc @ G) * dc).sum(-1) - 2 * (dc * dU).sum(-1)                           # (B,T-1)
+        frame = ((c @ G) * c).sum(-1) - 2 * (c * U).sum(-1) + 2 * (c @ Wb)  # (B,T)
+        pair = ((dc @ G) * dc).sum(-1) - 2 * (dc * dU).sum(-1)  # (B,T-1)
         total = (self.a * frame).sum() + (self.beta * pair).sum()
         total = total + self.a_sum * (bd @ bd) - 2 * (bd @ self.aY) + self.const
         return total.to(coef.dtype)

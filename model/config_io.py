@@ -5,6 +5,7 @@ typo or a quoted number must be an error that names the key, never a silently ke
 Rules, by the field's annotation: int (not bool), float (int accepted), str, bool, dict, tuples
 (from JSON lists, with their length), and `X | None`. Numpy-free and torch-free.
 """
+
 from __future__ import annotations
 
 import dataclasses

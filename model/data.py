@@ -9,6 +9,7 @@ samples, so after padding a batch to the longest sequence every item keeps the s
 samples-per-frame ratio and the encoder's resampling to T_max frames stays aligned.
 Batches are length-bucketed (sorted within random chunks) to keep padding small.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,24 +17,24 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from imitator.constants import FPS, SAMPLE_RATE
 from imitator.corpus import format as cf
 from imitator.corpus.phones import IGNORE, frame_phones
 from imitator.model.features import load as load_features
-from imitator.constants import SAMPLE_RATE, FPS
 
 
 @dataclass
 class Example:
     speaker: str
     name: str
-    style: int                 # index among the training speakers; -1 for val/test speakers
-    audio: np.ndarray          # (S,) float32, S = round(T * sr / fps)
-    vertices: np.ndarray       # (T,V,3) float32 m
-    template: np.ndarray       # (V,3)
-    lip_weights: np.ndarray    # (T,) float32 (zeros when the sequence has no labels)
-    phones: np.ndarray         # (T,) int64 phone ids, IGNORE where unknown
+    style: int  # index among the training speakers; -1 for val/test speakers
+    audio: np.ndarray  # (S,) float32, S = round(T * sr / fps)
+    vertices: np.ndarray  # (T,V,3) float32 m
+    template: np.ndarray  # (V,3)
+    lip_weights: np.ndarray  # (T,) float32 (zeros when the sequence has no labels)
+    phones: np.ndarray  # (T,) int64 phone ids, IGNORE where unknown
     has_labels: bool
-    features: np.ndarray | None = None   # (1 + variants, N, 384) cached frozen-encoder features (model/features.py)
+    features: np.ndarray | None = None  # (1 + variants, N, 384) cached frozen-encoder features (model/features.py)
 
     @property
     def num_frames(self) -> int:
@@ -41,8 +42,14 @@ class Example:
 
     def as_dict(self, variant: int = 0) -> dict:
         """The example as collate's input; with cached features, those of channel variant `variant` (0: clean)."""
-        d = {"audio": self.audio, "vertices": self.vertices, "template": self.template,
-             "lip_weights": self.lip_weights, "phones": self.phones, "style": self.style}
+        d = {
+            "audio": self.audio,
+            "vertices": self.vertices,
+            "template": self.template,
+            "lip_weights": self.lip_weights,
+            "phones": self.phones,
+            "style": self.style,
+        }
         if self.features is not None:
             d["features"] = np.asarray(self.features[variant], np.float32)
         return d
@@ -67,8 +74,9 @@ class CorpusData:
         self.topology = cf.read_topology(root)
         self.fps, self.sample_rate = self.manifest.fps, self.manifest.sample_rate
         if exclude_families:
-            self.manifest.speakers = [s for s in self.manifest.speakers
-                                      if s.voice.split(":", 1)[0] not in set(exclude_families)]
+            self.manifest.speakers = [
+                s for s in self.manifest.speakers if s.voice.split(":", 1)[0] not in set(exclude_families)
+            ]
         self.style_names = [s.id for s in self.manifest.speakers_in("train")]
         style_of = {n: i for i, n in enumerate(self.style_names)}
         self.examples: dict[str, list[Example]] = {s: [] for s in splits}
@@ -81,13 +89,20 @@ class CorpusData:
                 w = seq.lip_weights if seq.lip_weights is not None else np.zeros(T, np.float32)
                 w = np.asarray(w, np.float32)[:T]
                 w = np.pad(w, (0, T - len(w)))
-                self.examples[spk.split].append(Example(
-                    speaker=spk.id, name=name, style=style_of.get(spk.id, -1),
-                    audio=fit_audio(seq.audio, T, self.sample_rate, self.fps),
-                    vertices=seq.vertices.astype(np.float32), template=seq.template.astype(np.float32),
-                    lip_weights=w, phones=frame_phones(seq.phones, seq.phone_times, T, self.fps),
-                    has_labels=seq.lip_weights is not None,
-                    features=None if features_dir is None else load_features(features_dir, spk.id, name)))
+                self.examples[spk.split].append(
+                    Example(
+                        speaker=spk.id,
+                        name=name,
+                        style=style_of.get(spk.id, -1),
+                        audio=fit_audio(seq.audio, T, self.sample_rate, self.fps),
+                        vertices=seq.vertices.astype(np.float32),
+                        template=seq.template.astype(np.float32),
+                        lip_weights=w,
+                        phones=frame_phones(seq.phones, seq.phone_times, T, self.fps),
+                        has_labels=seq.lip_weights is not None,
+                        features=None if features_dir is None else load_features(features_dir, spk.id, name),
+                    )
+                )
 
     @property
     def n_styles(self) -> int:
@@ -107,7 +122,7 @@ def random_crop(ex: dict, max_frames: int, rng: np.random.Generator, sr=SAMPLE_R
     a = int(rng.integers(0, T - max_frames + 1))
     ex = dict(ex)
     for k in ("vertices", "lip_weights", "phones"):
-        ex[k] = ex[k][a:a + max_frames]
+        ex[k] = ex[k][a : a + max_frames]
     s0 = int(round(a * sr / fps))
     ex["audio"] = fit_audio(ex["audio"][s0:], max_frames, sr, fps)
     return ex
@@ -128,7 +143,7 @@ def collate(items: list[dict], sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
     for i, it in enumerate(items):
         t = it["vertices"].shape[0]
         a = fit_audio(it["audio"], t, sr, fps)
-        audio[i, :len(a)] = a
+        audio[i, : len(a)] = a
         lengths[i] = len(a)
         verts[i, :t] = it["vertices"]
         verts[i, t:] = it["template"]
@@ -140,13 +155,20 @@ def collate(items: list[dict], sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
         n = np.array([it["features"].shape[0] for it in items])
         feats = np.zeros((B, int(n.max()), items[0]["features"].shape[1]), np.float32)
         for i, it in enumerate(items):
-            feats[i, :n[i]] = it["features"]
+            feats[i, : n[i]] = it["features"]
         extra = {"features": torch.from_numpy(feats), "feature_lengths": torch.from_numpy(n)}
-    return {**extra, "audio": torch.from_numpy(audio), "audio_lengths": torch.from_numpy(lengths),
-            "vertices": torch.from_numpy(verts), "mask": torch.from_numpy(mask),
-            "template": torch.from_numpy(np.stack([it["template"] for it in items]).astype(np.float32)),
-            "lip_weights": torch.from_numpy(lipw), "phones": torch.from_numpy(phones),
-            "style": torch.tensor([it["style"] for it in items], dtype=torch.long), "num_frames": T}
+    return {
+        **extra,
+        "audio": torch.from_numpy(audio),
+        "audio_lengths": torch.from_numpy(lengths),
+        "vertices": torch.from_numpy(verts),
+        "mask": torch.from_numpy(mask),
+        "template": torch.from_numpy(np.stack([it["template"] for it in items]).astype(np.float32)),
+        "lip_weights": torch.from_numpy(lipw),
+        "phones": torch.from_numpy(phones),
+        "style": torch.tensor([it["style"] for it in items], dtype=torch.long),
+        "num_frames": T,
+    }
 
 
 def batch_indices(lengths: list[int], batch_size: int, rng: np.random.Generator, chunk: int = 8) -> list[list[int]]:
@@ -155,7 +177,7 @@ def batch_indices(lengths: list[int], batch_size: int, rng: np.random.Generator,
     span = max(1, chunk * batch_size)
     batches = []
     for s in range(0, len(order), span):
-        part = sorted(order[s:s + span], key=lambda i: lengths[i])
-        batches += [list(part[j:j + batch_size]) for j in range(0, len(part), batch_size)]
+        part = sorted(order[s : s + span], key=lambda i: lengths[i])
+        batches += [list(part[j : j + batch_size]) for j in range(0, len(part), batch_size)]
     rng.shuffle(batches)
     return batches

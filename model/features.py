@@ -13,6 +13,7 @@ a 8 M-parameter frozen encoder cheap on 2 cores.
 the seed, the channel configuration), so a changed recipe gets a new cache instead of stale features.
 Audio is first fitted to the sequence's motion length (model.data.fit_audio) so frames line up.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,8 +22,8 @@ import json
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -30,14 +31,21 @@ from imitator.corpus import format as cf
 
 CACHE_DIR = ".features"
 FORMAT_VERSION = 1
-POOL_CLIPS = 24          # other utterances the babble noise is mixed from
+POOL_CLIPS = 24  # other utterances the babble noise is mixed from
 
 
 def cache_key(variants: int, seed: int) -> tuple[str, dict]:
     from imitator.model.augment import ChannelConfig
     from imitator.model.whisper import WEIGHTS_SHA256
-    recipe = {"format": FORMAT_VERSION, "encoder": "whisper-tiny.en", "weights_sha256": WEIGHTS_SHA256,
-              "variants": int(variants), "seed": int(seed), "channel": dataclasses.asdict(ChannelConfig())}
+
+    recipe = {
+        "format": FORMAT_VERSION,
+        "encoder": "whisper-tiny.en",
+        "weights_sha256": WEIGHTS_SHA256,
+        "variants": int(variants),
+        "seed": int(seed),
+        "channel": dataclasses.asdict(ChannelConfig()),
+    }
     key = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
     return key, recipe
 
@@ -57,16 +65,20 @@ _WORKER: dict = {}
 
 def _init_worker(threads: int, pool: list[np.ndarray]) -> None:
     import torch
+
     from imitator.model.whisper import WhisperEncoder
+
     torch.set_num_threads(threads)
     _WORKER.update(encoder=WhisperEncoder.from_ct2(), pool=pool)
 
 
 def _encode(job: tuple) -> tuple[str, str, int]:
     import torch
+
     from imitator.model.augment import channel_augment
     from imitator.model.data import fit_audio
     from imitator.runtime.whisper_mel import log_mel
+
     corpus, out, speaker, name, variants, seed = job
     seq = cf.read_sequence(corpus, speaker, name)
     audio = fit_audio(seq.audio, seq.num_frames)
@@ -77,7 +89,7 @@ def _encode(job: tuple) -> tuple[str, str, int]:
     arr = np.stack(feats).astype(np.float16)
     path = Path(out) / speaker / f"{name}.npy"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{name}.{os.getpid()}.tmp.npy")     # two builders of one cache never share a temp file
+    tmp = path.with_name(f"{name}.{os.getpid()}.tmp.npy")  # two builders of one cache never share a temp file
     np.save(tmp, arr)
     tmp.replace(path)
     return speaker, name, arr.shape[1]
@@ -92,17 +104,29 @@ def _babble_pool(corpus: Path, n: int, seed: int) -> list[np.ndarray]:
     return [cf.read_sequence(corpus, *names[i]).audio for i in pick]
 
 
-def build(corpus: Path, variants: int = 3, seed: int = 0, workers: int = 2, threads: int = 1,
-          progress: bool = True, log: Callable[[str], None] = print) -> Path:
+def build(
+    corpus: Path,
+    variants: int = 3,
+    seed: int = 0,
+    workers: int = 2,
+    threads: int = 1,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> Path:
     """Compute (or complete) the cache for every sequence of every split. Returns its directory."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
     corpus = Path(corpus)
     key, recipe = cache_key(variants, seed)
     out = corpus / CACHE_DIR / key
     out.mkdir(parents=True, exist_ok=True)
     manifest = cf.read_manifest(corpus)
-    todo = [(str(corpus), str(out), s.id, n, variants, seed) for s in manifest.speakers
-            for n in cf.sequence_names(corpus, s.id) if not (out / s.id / f"{n}.npy").exists()]
+    todo = [
+        (str(corpus), str(out), s.id, n, variants, seed)
+        for s in manifest.speakers
+        for n in cf.sequence_names(corpus, s.id)
+        if not (out / s.id / f"{n}.npy").exists()
+    ]
     meta_path = out / "meta.json"
     if not todo and meta_path.exists():
         return out
@@ -110,14 +134,22 @@ def build(corpus: Path, variants: int = 3, seed: int = 0, workers: int = 2, thre
     log(f"caching Whisper features of {len(todo)} sequences x {1 + variants} channel variants in {out}")
     pool = _babble_pool(corpus, POOL_CLIPS, seed)
     ctx = mp.get_context("fork")
-    with Progress(TextColumn("features"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  disable=not progress) as bar, \
-            ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(threads, pool)) as procs:
+    with (
+        Progress(
+            TextColumn("features"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), disable=not progress
+        ) as bar,
+        ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(threads, pool)) as procs,
+    ):
         task = bar.add_task("features", total=len(todo))
         for _ in procs.imap_unordered(_encode, todo, chunksize=4):
             bar.advance(task)
-    meta = {**recipe, "corpus": str(corpus), "sequences": sum(1 for p in out.glob("*/*.npy") if not p.name.endswith(".tmp.npy")),
-            "seconds": round(time.time() - t0, 1), "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    meta = {
+        **recipe,
+        "corpus": str(corpus),
+        "sequences": sum(1 for p in out.glob("*/*.npy") if not p.name.endswith(".tmp.npy")),
+        "seconds": round(time.time() - t0, 1),
+        "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     meta_path.write_text(json.dumps(meta, indent=2))
     log(f"feature cache ready: {meta['sequences']} sequences in {meta['seconds']} s")
     return out

@@ -1,8 +1,9 @@
 """The full Imitator model: audio encoder -> autoregressive viseme decoder -> motion decoder.
 
-    audio (B,S) 16 kHz --encoder--> a (B,T,64) --viseme decoder (style-free, KV cache)--> v (B,T,64)
-    [v ; style] --motion decoder--> coefficients (B,T,64) --basis--> template + displacement (B,T,V,3)
+audio (B,S) 16 kHz --encoder--> a (B,T,64) --viseme decoder (style-free, KV cache)--> v (B,T,64)
+[v ; style] --motion decoder--> coefficients (B,T,64) --basis--> template + displacement (B,T,V,3)
 """
+
 from __future__ import annotations
 
 import json
@@ -30,22 +31,41 @@ class Imitator(nn.Module):
     def style_vector(self, style: torch.Tensor) -> torch.Tensor:
         return self.motion_decoder.style_vector(style)
 
-    def encode(self, audio: torch.Tensor | None, num_frames: int, audio_lengths: torch.Tensor | None = None,
-               features: torch.Tensor | None = None, feature_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    def encode(
+        self,
+        audio: torch.Tensor | None,
+        num_frames: int,
+        audio_lengths: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
+        feature_lengths: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Audio features (B,T,64): from the waveform, or (Whisper encoder) from its cached frozen features."""
         if features is not None:
             return self.audio_encoder.adapt(features, num_frames, feature_lengths)
         return self.audio_encoder(audio, num_frames, audio_lengths)
 
-    def visemes(self, audio: torch.Tensor | None, num_frames: int, audio_lengths: torch.Tensor | None = None,
-                features: torch.Tensor | None = None, feature_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    def visemes(
+        self,
+        audio: torch.Tensor | None,
+        num_frames: int,
+        audio_lengths: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
+        feature_lengths: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Style-agnostic viseme features (B,T,64), cached incremental decoding."""
         return self.viseme_decoder.generate(self.encode(audio, num_frames, audio_lengths, features, feature_lengths))
 
-    def forward_autoregressive(self, audio: torch.Tensor | None, num_frames: int, style: torch.Tensor | None,
-                               template: torch.Tensor, audio_lengths: torch.Tensor | None = None,
-                               style_vec: torch.Tensor | None = None, features: torch.Tensor | None = None,
-                               feature_lengths: torch.Tensor | None = None) -> dict:
+    def forward_autoregressive(
+        self,
+        audio: torch.Tensor | None,
+        num_frames: int,
+        style: torch.Tensor | None,
+        template: torch.Tensor,
+        audio_lengths: torch.Tensor | None = None,
+        style_vec: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
+        feature_lengths: torch.Tensor | None = None,
+    ) -> dict:
         """audio (B,S) (or cached Whisper `features`); style: one-hot (B,n_styles) or ids (B,), or pass
         style_vec (B,64)/(64,) instead; template (B,V,3) or (V,3). No teacher forcing. Returns vertices,
         visemes, coefficients, phone_logits."""
@@ -56,8 +76,12 @@ class Imitator(nn.Module):
         disp = self.motion_decoder.displacement(coef)
         if template.dim() == 2:
             template = template.unsqueeze(0)
-        return {"vertices": template.unsqueeze(1) + disp, "visemes": vis, "coefficients": coef,
-                "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None)}
+        return {
+            "vertices": template.unsqueeze(1) + disp,
+            "visemes": vis,
+            "coefficients": coef,
+            "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None),
+        }
 
     @torch.no_grad()
     def generate(self, audio, template, style=None, style_vec=None, num_frames: int | None = None) -> np.ndarray:
@@ -83,8 +107,12 @@ class Imitator(nn.Module):
 
     def num_parameters(self) -> dict:
         count = lambda m: sum(p.numel() for p in m.parameters())
-        return {"audio_encoder": count(self.audio_encoder), "viseme_decoder": count(self.viseme_decoder),
-                "motion_decoder": count(self.motion_decoder), "total": count(self)}
+        return {
+            "audio_encoder": count(self.audio_encoder),
+            "viseme_decoder": count(self.viseme_decoder),
+            "motion_decoder": count(self.motion_decoder),
+            "total": count(self),
+        }
 
 
 def load_run(run_dir: Path, which: str = "best", map_location="cpu") -> tuple[Imitator, dict]:

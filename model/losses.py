@@ -8,6 +8,7 @@ All terms are means (not sums) so their size does not depend on sequence length 
 Errors are multiplied by `scale` first (1000: metres -> mm), a constant factor that keeps the
 gradients far above Adam's epsilon.
 """
+
 from __future__ import annotations
 
 import torch
@@ -28,7 +29,7 @@ def velocity_loss(pred, target, mask, scale: float = 1.0):
     if pred.shape[1] < 2:
         return pred.sum() * 0.0
     dv = ((pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])) * scale
-    return _masked_mean(dv ** 2, mask[:, 1:] & mask[:, :-1])
+    return _masked_mean(dv**2, mask[:, 1:] & mask[:, :-1])
 
 
 def lip_loss(pred, target, weights, mask, scale: float = 1.0):
@@ -36,8 +37,9 @@ def lip_loss(pred, target, weights, mask, scale: float = 1.0):
     return _masked_mean(w * ((pred - target) * scale) ** 2, mask)
 
 
-def imitator_loss(pred, target, mask=None, lip_weights=None, w_mse=1.0, w_vel=10.0, w_lip=5.0,
-                  scale: float = 1.0) -> dict:
+def imitator_loss(
+    pred, target, mask=None, lip_weights=None, w_mse=1.0, w_vel=10.0, w_lip=5.0, scale: float = 1.0
+) -> dict:
     """pred/target (B,T,V,3); mask (B,T) bool (None = all valid); lip_weights (B,T) or None.
     Returns dict with 'total', 'mse', 'vel', 'lip' (unweighted terms)."""
     if mask is None:

@@ -8,6 +8,7 @@ vertices         y = template + d                                     (metres)
 `coefficients` are what the export uses as glTF morph weights (basis columns = morph targets,
 basis bias folded into the base mesh).
 """
+
 from __future__ import annotations
 
 import torch

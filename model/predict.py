@@ -8,6 +8,7 @@ quality benchmark scores dozens of profiles on the same sentences this way).
     verts = p.predict(seq, p.training_style(0))            # a training style, the trained basis
     verts = p.predict_profile(seq, Profile.load(prof_dir))  # an adapted profile
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -50,8 +51,9 @@ class Predictor:
         return self._visemes[key]
 
     @torch.no_grad()
-    def predict(self, seq: Sequence, style_vec: torch.Tensor, weight=None, bias=None,
-                template: np.ndarray | None = None) -> np.ndarray:
+    def predict(
+        self, seq: Sequence, style_vec: torch.Tensor, weight=None, bias=None, template: np.ndarray | None = None
+    ) -> np.ndarray:
         """Vertices (T,V,3) on `template` (default: the sequence's own). weight/bias: a refined basis
         (Profile.weight (V*3,64), Profile.bias), default the trained one."""
         md = self.motion_decoder

@@ -11,6 +11,7 @@ speech (95th percentile window RMS), lasting at least ``MIN_PAUSE_S``. The clip 
 of pauses, greedily, so that every piece lasts ``MIN_PIECE_S`` or more; pieces longer than
 ``MAX_PIECE_S`` are kept whole (a long sentence is still one sentence).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ class SplitRule:
     min_pause_s: float = 0.15
     pause_db: float = 30.0
     min_piece_s: float = 2.0
-    only_longer_than_s: float = 6.0     # shorter clips are not split (one sentence already)
+    only_longer_than_s: float = 6.0  # shorter clips are not split (one sentence already)
 
 
 def pause_centres(audio: np.ndarray, sample_rate: int, rule: SplitRule = SplitRule()) -> np.ndarray:
@@ -35,7 +36,7 @@ def pause_centres(audio: np.ndarray, sample_rate: int, rule: SplitRule = SplitRu
     if n < 3:
         return np.zeros(0)
     frames = np.asarray(audio[: n * hop], np.float64).reshape(n, hop)
-    rms_db = 10 * np.log10(np.mean(frames ** 2, axis=1) + 1e-12)
+    rms_db = 10 * np.log10(np.mean(frames**2, axis=1) + 1e-12)
     quiet = rms_db < np.percentile(rms_db, 95) - rule.pause_db
     edges = np.diff(np.concatenate([[0], quiet.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)

@@ -17,6 +17,7 @@
 * Run directory: config.json, topology.npz, best.pt, last.pt (with optimizer state, for
   --resume), train_log.jsonl (one JSON line per validation).
 """
+
 from __future__ import annotations
 
 import json
@@ -28,38 +29,56 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from imitator.constants import FPS, SAMPLE_RATE
+from imitator.corpus.phones import IGNORE, PHONES
 from imitator.model.augment import AugmentConfig, SpecAugment, augment_example
 from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import CorpusData, batch_indices, collate, random_crop
 from imitator.model.imitator import Imitator
 from imitator.model.losses import imitator_loss
-from imitator.corpus.phones import IGNORE, PHONES
-from imitator.constants import SAMPLE_RATE, FPS
 
 
 def _progress(enabled: bool):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), disable=not enabled)
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        disable=not enabled,
+    )
 
 
 @torch.no_grad()
-def evaluate(model: Imitator, examples, batch_size: int = 4, scale: float = 1000.0, own_style: bool = False,
-             sr: int = SAMPLE_RATE, fps: int = FPS) -> dict:
+def evaluate(
+    model: Imitator,
+    examples,
+    batch_size: int = 4,
+    scale: float = 1000.0,
+    own_style: bool = False,
+    sr: int = SAMPLE_RATE,
+    fps: int = FPS,
+) -> dict:
     """Reconstruction MSE (mm^2) per sequence with the best-fitting training style (or its own style)."""
     model.eval()
     md = model.motion_decoder
     eye = torch.eye(md.n_styles)
     best, mean_style, chosen = [], [], []
     for s in range(0, len(examples), batch_size):
-        part = examples[s:s + batch_size]
+        part = examples[s : s + batch_size]
         b = collate([e.as_dict() for e in part], sr, fps)
-        vis = model.visemes(b["audio"], b["num_frames"], b["audio_lengths"], b.get("features"), b.get("feature_lengths"))
+        vis = model.visemes(
+            b["audio"], b["num_frames"], b["audio_lengths"], b.get("features"), b.get("feature_lengths")
+        )
         m = b["mask"].float()
+
         def per_seq(sv):
             y = md(vis, sv, b["template"])
             err = (((y - b["vertices"]) * scale) ** 2).mean(dim=(2, 3))
             return (err * m).sum(1) / m.sum(1)
+
         if own_style:
             errs = per_seq(md.style_vector(b["style"])).unsqueeze(1)
         else:
@@ -68,8 +87,12 @@ def evaluate(model: Imitator, examples, batch_size: int = 4, scale: float = 1000
         best += v.tolist()
         chosen += k.tolist()
         mean_style += per_seq(md.style.weight.mean(1).expand(len(part), -1)).tolist()
-    return {"val_recon": float(np.mean(best)), "val_recon_mean_style": float(np.mean(mean_style)),
-            "val_styles": chosen, "n_val": len(best)}
+    return {
+        "val_recon": float(np.mean(best)),
+        "val_recon_mean_style": float(np.mean(mean_style)),
+        "val_styles": chosen,
+        "n_val": len(best),
+    }
 
 
 def prepare_optimizer(model, cfg: TrainConfig, ckpt: dict | None, out: Path, log):
@@ -111,8 +134,9 @@ def _save(path: Path, **state):
     tmp.replace(path)
 
 
-def training_data(corpus: Path, model_cfg: ModelConfig | None, cfg: TrainConfig | None = None,
-                  log=print) -> tuple[CorpusData, ModelConfig]:
+def training_data(
+    corpus: Path, model_cfg: ModelConfig | None, cfg: TrainConfig | None = None, log=print
+) -> tuple[CorpusData, ModelConfig]:
     """The corpus's train and val splits, and the model config completed from them (vertices, styles,
     rates). With the frozen Whisper encoder, its features are cached first (once; model/features.py).
     Shared with the baselines."""
@@ -120,12 +144,18 @@ def training_data(corpus: Path, model_cfg: ModelConfig | None, cfg: TrainConfig 
     features_dir = None
     if model_cfg.encoder == "whisper":
         from imitator.model import features
+
         cfg = cfg or TrainConfig()
         # one cache whatever `augment` says: without augmentation training reads its clean variant (0)
-        features_dir = features.build(corpus, variants=cfg.feature_variants, seed=cfg.seed,
-                                      workers=max(1, cfg.threads), log=log)
-    data = CorpusData(corpus, splits=("train", "val"), features_dir=features_dir,
-                      exclude_families=tuple(cfg.exclude_families) if cfg is not None else ())
+        features_dir = features.build(
+            corpus, variants=cfg.feature_variants, seed=cfg.seed, workers=max(1, cfg.threads), log=log
+        )
+    data = CorpusData(
+        corpus,
+        splits=("train", "val"),
+        features_dir=features_dir,
+        exclude_families=tuple(cfg.exclude_families) if cfg is not None else (),
+    )
     if not data.examples["train"]:
         raise ValueError(f"{corpus} has no training sequences")
     model_cfg.num_vertices, model_cfg.n_styles = data.num_vertices, data.n_styles
@@ -138,11 +168,11 @@ def validation_examples(data: CorpusData, cfg: TrainConfig, log) -> tuple[list, 
     are validated with their own styles. Shared with the baselines."""
     train_ex, val_ex = data.examples["train"], data.examples["val"]
     if cfg.val_max_sequences > 0:
-        val_ex = val_ex[:cfg.val_max_sequences]
+        val_ex = val_ex[: cfg.val_max_sequences]
     own_style = not val_ex
     if own_style:
         log("no val speakers: validating on training sequences with their own styles")
-        val_ex = train_ex[:max(1, cfg.val_max_sequences or 16)]
+        val_ex = train_ex[: max(1, cfg.val_max_sequences or 16)]
     return train_ex, val_ex, own_style
 
 
@@ -155,9 +185,25 @@ def phone_loss(out_d: dict, batch: dict, cfg: TrainConfig):
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["phones"].reshape(-1), ignore_index=IGNORE)
 
 
-def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusData, train_ex, val_ex,
-               own_style: bool, rng, out: Path, counters: tuple, compute_loss, evaluate_fn, extra_state: dict,
-               progress: bool, log, name: str = "") -> dict:
+def run_epochs(
+    model,
+    opt,
+    aug: AugmentConfig,
+    cfg: TrainConfig,
+    data: CorpusData,
+    train_ex,
+    val_ex,
+    own_style: bool,
+    rng,
+    out: Path,
+    counters: tuple,
+    compute_loss,
+    evaluate_fn,
+    extra_state: dict,
+    progress: bool,
+    log,
+    name: str = "",
+) -> dict:
     """The training loop shared by Imitator and the baselines: length-bucketed batches with crops and
     augmentation, `compute_loss(model, batch) -> (total, losses to log)`, an optimizer step, and every
     `val_every` epochs (or when the wall-clock budget ends) validation with `evaluate_fn`, a
@@ -174,8 +220,16 @@ def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusDat
     prefix = f"{name} " if name else ""
 
     def checkpoint(best_val, best_epoch):
-        return dict(model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch, step=step,
-                    elapsed_s=time.time() - t_start, best_val=best_val, best_epoch=best_epoch, **extra_state)
+        return dict(
+            model=model.state_dict(),
+            optimizer=opt.state_dict(),
+            epoch=epoch,
+            step=step,
+            elapsed_s=time.time() - t_start,
+            best_val=best_val,
+            best_epoch=best_epoch,
+            **extra_state,
+        )
 
     def validate():
         return evaluate_fn(model, val_ex, cfg.batch_size, cfg.loss_scale, own_style, data.sample_rate, data.fps)
@@ -193,7 +247,7 @@ def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusDat
                 items = []
                 for i in idx:
                     e = train_ex[i]
-                    if e.features is not None:   # channel augmentation was done when the features were cached
+                    if e.features is not None:  # channel augmentation was done when the features were cached
                         items.append(e.as_dict(int(rng.integers(0, e.variants + 1)) if cfg.augment else 0))
                         continue
                     ex = random_crop(e.as_dict(), cfg.max_frames, rng, data.sample_rate, data.fps)
@@ -214,9 +268,15 @@ def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusDat
                 t0 = time.time()
                 ev = validate()
                 val_time = time.time() - t0
-                rec = {"epoch": epoch, "step": step, "elapsed_s": round(time.time() - t_start, 1),
-                       "partial_epoch": stop, "val_s": round(val_time, 1),
-                       **{f"train_{k}": v / max(n, 1) for k, v in sums.items()}, **ev}
+                rec = {
+                    "epoch": epoch,
+                    "step": step,
+                    "elapsed_s": round(time.time() - t_start, 1),
+                    "partial_epoch": stop,
+                    "val_s": round(val_time, 1),
+                    **{f"train_{k}": v / max(n, 1) for k, v in sums.items()},
+                    **ev,
+                }
                 improved = ev["val_recon"] < best_val
                 if improved:
                     best_val, best_epoch = ev["val_recon"], epoch
@@ -230,17 +290,25 @@ def run_epochs(model, opt, aug: AugmentConfig, cfg: TrainConfig, data: CorpusDat
                 (bar.console.log if progress else log)(
                     f"{prefix}epoch {epoch}{' + partial (time budget)' if stop else ''}: "
                     f"train {rec.get('train_total', float('nan')):.4f}  val_recon {ev['val_recon']:.4f} mm^2 "
-                    f"(best {best_val:.4f} @ {best_epoch})")
+                    f"(best {best_val:.4f} @ {best_epoch})"
+                )
                 summary = rec
-    if not (out / "best.pt").exists():          # budget ended before the first validation
+    if not (out / "best.pt").exists():  # budget ended before the first validation
         state = checkpoint(validate()["val_recon"], epoch)
         _save(out / "best.pt", **state)
         _save(out / "last.pt", **state)
     return summary
 
 
-def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: ModelConfig | None = None,
-          resume: bool = False, progress: bool = True, log=print) -> dict:
+def train(
+    corpus: Path,
+    out: Path,
+    cfg: TrainConfig | None = None,
+    model_cfg: ModelConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log=print,
+) -> dict:
     corpus, out = Path(corpus), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = cfg or TrainConfig()
@@ -263,10 +331,17 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
     opt, aug, counters = prepare_optimizer(model, cfg, ckpt, out, log)
 
     data.topology.save(out / "topology.npz")
-    meta = {"model": model_cfg.to_dict(), "train": cfg.to_dict(), "styles": data.style_names,
-            "phones": PHONES, "corpus": str(corpus), "topology": data.topology.name,
-            "fps": data.fps, "sample_rate": data.sample_rate,
-            "num_parameters": model.num_parameters()}
+    meta = {
+        "model": model_cfg.to_dict(),
+        "train": cfg.to_dict(),
+        "styles": data.style_names,
+        "phones": PHONES,
+        "corpus": str(corpus),
+        "topology": data.topology.name,
+        "fps": data.fps,
+        "sample_rate": data.sample_rate,
+        "num_parameters": model.num_parameters(),
+    }
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
     train_ex, val_ex, own_style = validation_examples(data, cfg, log)
@@ -275,20 +350,47 @@ def train(corpus: Path, out: Path, cfg: TrainConfig | None = None, model_cfg: Mo
         log("warning: no <seq>.labels.npz in the corpus; the lip loss is inactive (run `imitator label`)")
 
     def compute_loss(model, b):
-        out_d = model.forward_autoregressive(b["audio"], b["num_frames"], b["style"], b["template"],
-                                             audio_lengths=b["audio_lengths"], features=b.get("features"),
-                                             feature_lengths=b.get("feature_lengths"))
-        losses = imitator_loss(out_d["vertices"], b["vertices"], b["mask"],
-                               b["lip_weights"] if use_lip else None,
-                               cfg.w_mse, cfg.w_vel, cfg.w_lip if use_lip else 0.0, cfg.loss_scale)
-        total = losses["total"]           # logged as train_total: the motion loss, without the phone term
+        out_d = model.forward_autoregressive(
+            b["audio"],
+            b["num_frames"],
+            b["style"],
+            b["template"],
+            audio_lengths=b["audio_lengths"],
+            features=b.get("features"),
+            feature_lengths=b.get("feature_lengths"),
+        )
+        losses = imitator_loss(
+            out_d["vertices"],
+            b["vertices"],
+            b["mask"],
+            b["lip_weights"] if use_lip else None,
+            cfg.w_mse,
+            cfg.w_vel,
+            cfg.w_lip if use_lip else 0.0,
+            cfg.loss_scale,
+        )
+        total = losses["total"]  # logged as train_total: the motion loss, without the phone term
         phone = phone_loss(out_d, b, cfg)
         if phone is not None:
             losses["phone"] = phone
             total = total + cfg.w_phone * phone
         return total, losses
 
-    return run_epochs(model, opt, aug, cfg, data, train_ex, val_ex, own_style, rng, out,
-                      counters, compute_loss, evaluate,
-                      dict(model_config=model_cfg.to_dict(), train_config=cfg.to_dict(), styles=data.style_names),
-                      progress, log)
+    return run_epochs(
+        model,
+        opt,
+        aug,
+        cfg,
+        data,
+        train_ex,
+        val_ex,
+        own_style,
+        rng,
+        out,
+        counters,
+        compute_loss,
+        evaluate,
+        dict(model_config=model_cfg.to_dict(), train_config=cfg.to_dict(), styles=data.style_names),
+        progress,
+        log,
+    )

@@ -17,6 +17,7 @@ No style enters this module. Three equivalent ways to run it (equal in eval mode
   * `generate(audio)`: the autoregressive loop over `step` (used for training too);
   * `forward(inputs, audio)`: teacher-forced full-sequence pass given the fed-back inputs.
 """
+
 from __future__ import annotations
 
 import math
@@ -55,7 +56,7 @@ class VisemeDecoder(nn.Module):
         """Diagonal cross-attention for any number of frames: (...,d) -> (...,d)."""
         return self.cross_out(self.cross_v(audio))
 
-    def _heads(self, x: torch.Tensor) -> torch.Tensor:          # (B,L,d) -> (B,H,L,dh)
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:  # (B,L,d) -> (B,H,L,dh)
         return x.view(x.shape[0], x.shape[1], self.h, self.dh).transpose(1, 2)
 
     def _post(self, h: torch.Tensor, attn: torch.Tensor, cross: torch.Tensor) -> torch.Tensor:
@@ -64,19 +65,25 @@ class VisemeDecoder(nn.Module):
         return self.norm3(x + self.drop(self.ff2(self.drop(F.relu(self.ff1(x))))))
 
     # -- incremental step ------------------------------------------------------------------------
-    def step(self, prev: torch.Tensor, audio_t: torch.Tensor, t: torch.Tensor | int,
-             k_cache: torch.Tensor, v_cache: torch.Tensor):
+    def step(
+        self,
+        prev: torch.Tensor,
+        audio_t: torch.Tensor,
+        t: torch.Tensor | int,
+        k_cache: torch.Tensor,
+        v_cache: torch.Tensor,
+    ):
         """prev (B,d): previous output (zeros at t=0); audio_t (B,d); t: position;
         k_cache, v_cache (B,H,t,dh). Returns out (B,d), k_cache (B,H,t+1,dh), v_cache."""
         if not torch.is_tensor(t):
             t = torch.tensor(float(t))
-        h = prev + sinusoidal_pe(t, self.d).to(prev.dtype)                     # (B,d)
+        h = prev + sinusoidal_pe(t, self.d).to(prev.dtype)  # (B,d)
         hq = h.unsqueeze(1)
-        q = self._heads(self.q_proj(hq))                                       # (B,H,1,dh)
+        q = self._heads(self.q_proj(hq))  # (B,H,1,dh)
         k_cache = torch.cat([k_cache, self._heads(self.k_proj(hq))], dim=2)
         v_cache = torch.cat([v_cache, self._heads(self.v_proj(hq))], dim=2)
         w = torch.softmax(torch.matmul(q, k_cache.transpose(-1, -2)) / math.sqrt(self.dh), dim=-1)
-        a = torch.matmul(self.attn_drop(w), v_cache)                            # (B,H,1,dh)
+        a = torch.matmul(self.attn_drop(w), v_cache)  # (B,H,1,dh)
         a = a.transpose(1, 2).reshape(prev.shape[0], self.d)
         return self._post(h, a, self.cross(audio_t)), k_cache, v_cache
 
@@ -89,7 +96,7 @@ class VisemeDecoder(nn.Module):
         Differentiable, so it is also the training path (no teacher forcing)."""
         B, T, _ = audio.shape
         k, v = self.empty_cache(B, audio.device, audio.dtype)
-        prev = torch.zeros(B, self.d, device=audio.device, dtype=audio.dtype)    # zero start token
+        prev = torch.zeros(B, self.d, device=audio.device, dtype=audio.dtype)  # zero start token
         outs = []
         for t in range(T):
             prev, k, v = self.step(prev, audio[:, t], t, k, v)

@@ -1,5 +1,6 @@
 """The serving runtime (numpy + onnxruntime, no torch). Its public interface is runtime/inference.py:
 `Runtime.load(model_dir)`, then `animate(audio, profile, AnimateOptions)` or `open_stream(profile, StreamOptions)`."""
+
 from .inference import (
     AnimateOptions,
     Animation,
@@ -13,5 +14,15 @@ from .inference import (
     text_alignment_of,
 )
 
-__all__ = ["AnimateOptions", "Animation", "FrameBlock", "Inference", "ProfileRef", "Runtime", "StreamOptions",
-           "StreamSession", "StreamTooLong", "text_alignment_of"]
+__all__ = [
+    "AnimateOptions",
+    "Animation",
+    "FrameBlock",
+    "Inference",
+    "ProfileRef",
+    "Runtime",
+    "StreamOptions",
+    "StreamSession",
+    "StreamTooLong",
+    "text_alignment_of",
+]

@@ -1,4 +1,5 @@
 """The runtime's output: a mesh animation expressed both as per-frame vertices and as morph weights."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -8,17 +9,17 @@ import numpy as np
 
 @dataclass
 class Animation:
-    vertices: np.ndarray        # (T,V,3) float32 metres = base + weights @ basis
-    weights: np.ndarray         # (T,K) float32 basis coefficients = morph-target weights (K = 64)
-    basis: np.ndarray           # (K,V,3) float32 morph-target displacements
-    base: np.ndarray            # (V,3) float32 template + basis bias (the GLB base mesh)
-    template: np.ndarray        # (V,3) float32 neutral face
-    faces: np.ndarray           # (F,3) int32
+    vertices: np.ndarray  # (T,V,3) float32 metres = base + weights @ basis
+    weights: np.ndarray  # (T,K) float32 basis coefficients = morph-target weights (K = 64)
+    basis: np.ndarray  # (K,V,3) float32 morph-target displacements
+    base: np.ndarray  # (V,3) float32 template + basis bias (the GLB base mesh)
+    template: np.ndarray  # (V,3) float32 neutral face
+    faces: np.ndarray  # (F,3) int32
     inner_lip_pair: np.ndarray  # (2,) int32 [upper, lower] inner-lip midpoints
     fps: int = 30
     info: dict = field(default_factory=dict)  # timings and provenance (not serialised into the GLB geometry)
-    phone_probs: np.ndarray | None = None     # (T,P) the audio encoder's phone probabilities, when it has a head
-    phone_names: tuple[str, ...] = ()         # their columns (corpus.phones.PHONES)
+    phone_probs: np.ndarray | None = None  # (T,P) the audio encoder's phone probabilities, when it has a head
+    phone_names: tuple[str, ...] = ()  # their columns (corpus.phones.PHONES)
 
     @property
     def num_frames(self) -> int:
@@ -31,7 +32,7 @@ class Animation:
     def reconstruct(self) -> np.ndarray:
         """base + weights @ basis, (T,V,3) float32: what a morph-target player shows."""
         K = self.basis.shape[0]
-        d = (self.weights.astype(np.float32) @ self.basis.reshape(K, -1).astype(np.float32))
+        d = self.weights.astype(np.float32) @ self.basis.reshape(K, -1).astype(np.float32)
         return (self.base.reshape(1, -1) + d).reshape(self.weights.shape[0], -1, 3).astype(np.float32)
 
     def validate(self) -> None:

@@ -37,6 +37,7 @@ Long audio, bounded memory and time: encoder windows + a rolling KV cache
 Memory is O(window) for the models plus the O(T) feature/output arrays (300 s: 9000 x 468 x 3 float32
 vertices = 50 MB).
 """
+
 from __future__ import annotations
 
 import json
@@ -64,6 +65,7 @@ class ModelFileMissing(RuntimeError):
 
 def _session(path: Path, threads: int):
     import onnxruntime as ort
+
     so = ort.SessionOptions()
     so.intra_op_num_threads = max(1, int(threads))
     so.inter_op_num_threads = 1
@@ -93,7 +95,9 @@ def mel_positions(num_mel: int, num_frames: int, grid: dict | None = None) -> np
 
 
 def _file_stats(directory: Path) -> tuple:
-    return tuple(((directory / f).stat().st_mtime_ns, (directory / f).stat().st_size) for f in (MOTION_FILE, BASIS_FILE))
+    return tuple(
+        ((directory / f).stat().st_mtime_ns, (directory / f).stat().st_size) for f in (MOTION_FILE, BASIS_FILE)
+    )
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,7 @@ class VersionedProfile:
     swaps the version, and every replica reads the new number from the shared database on its next request, so
     its next animation loads the new decoder, even where file metadata is cached (NFS) and whatever the mtimes say.
     The profile id is the cache slot: a new version replaces the old one instead of sitting beside it."""
+
     directory: Path
     profile_id: str
     version: int
@@ -119,17 +124,18 @@ ProfileRef = Path | VersionedProfile | None
 @dataclass
 class _Motion:
     session: object
-    basis: np.ndarray       # (K,V,3)
-    bias: np.ndarray        # (V,3)
-    template: np.ndarray    # (V,3)
+    basis: np.ndarray  # (K,V,3)
+    bias: np.ndarray  # (V,3)
+    template: np.ndarray  # (V,3)
     key: tuple
-    base: np.ndarray | None = None   # template + bias, one object per motion (the GLB writer caches on it)
+    base: np.ndarray | None = None  # template + bias, one object per motion (the GLB writer caches on it)
 
 
 @dataclass
 class DecoderState:
     """The viseme decoder's state between two calls: its previous output (1,d) and the rolling KV cache
     (1,heads,L,head_dim) each, L <= max_cache_frames once trimmed)."""
+
     prev: np.ndarray
     k: np.ndarray
     v: np.ndarray
@@ -142,11 +148,22 @@ class DecoderState:
 class Animator:
     """Sessions are created once; `animate` is thread-safe (ORT sessions allow concurrent `run`)."""
 
-    def __init__(self, model_dir: Path, threads: int = 1, encoder_window_frames: int = 600,
-                 encoder_overlap_frames: int = 30, context_frames: int = 90, max_cache_frames: int = 1800,
-                 cache_sink: int = 4, decoder_chunk_frames: int = 300, motion_chunk_frames: int = 600,
-                 decoder_mode: str | None = None, profile_cache_size: int = 8, mel_chunk_frames: int = 6000,
-                 close_heard_bilabials: bool = True):
+    def __init__(
+        self,
+        model_dir: Path,
+        threads: int = 1,
+        encoder_window_frames: int = 600,
+        encoder_overlap_frames: int = 30,
+        context_frames: int = 90,
+        max_cache_frames: int = 1800,
+        cache_sink: int = 4,
+        decoder_chunk_frames: int = 300,
+        motion_chunk_frames: int = 600,
+        decoder_mode: str | None = None,
+        profile_cache_size: int = 8,
+        mel_chunk_frames: int = 6000,
+        close_heard_bilabials: bool = True,
+    ):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / "metadata.json"
         if not meta_path.exists():
@@ -161,12 +178,19 @@ class Animator:
         self.sample_rate = int(self.meta.get("sample_rate", 16000))
         self.hop = int(self.meta.get("hop", 160))
         self.n_fft = int(self.meta.get("n_fft", 400))
-        self.heads, self.head_dim, self.d = int(self.meta["heads"]), int(self.meta["head_dim"]), int(self.meta["d_model"])
+        self.heads, self.head_dim, self.d = (
+            int(self.meta["heads"]),
+            int(self.meta["head_dim"]),
+            int(self.meta["d_model"]),
+        )
         if not 0 < encoder_overlap_frames < encoder_window_frames // 2:
             raise ValueError("need 0 < encoder_overlap_frames < encoder_window_frames / 2")
         if not 0 <= cache_sink < max_cache_frames:
             raise ValueError("need 0 <= cache_sink < max_cache_frames")
-        self.encoder_window_frames, self.encoder_overlap_frames = int(encoder_window_frames), int(encoder_overlap_frames)
+        self.encoder_window_frames, self.encoder_overlap_frames = (
+            int(encoder_window_frames),
+            int(encoder_overlap_frames),
+        )
         self.context_frames = int(context_frames)
         self.max_cache_frames, self.cache_sink = int(max_cache_frames), int(cache_sink)
         self.decoder_chunk_frames, self.motion_chunk_frames = int(decoder_chunk_frames), int(motion_chunk_frames)
@@ -185,14 +209,19 @@ class Animator:
         # the frozen Whisper encoder is a graph of its own (the same file for every model on it)
         self.whisper = None
         if self.frontend_kind == "whisper_mel":
-            if not (d / "whisper_encoder.onnx").exists():   # not in git: set-up writes it from the pinned weights
-                raise FileNotFoundError(f"{d / 'whisper_encoder.onnx'} is missing: run `python -m "
-                                        f"imitator.export.whisper {d}` (make setup does)")
+            if not (d / "whisper_encoder.onnx").exists():  # not in git: set-up writes it from the pinned weights
+                raise FileNotFoundError(
+                    f"{d / 'whisper_encoder.onnx'} is missing: run `python -m "
+                    f"imitator.export.whisper {d}` (make setup does)"
+                )
             self.whisper = _session(d / "whisper_encoder.onnx", threads)
-        self._whisper_stream = None                 # whisper_stream.onnx, loaded by the first stream
-        self.decoder = _session(d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads)
+        self._whisper_stream = None  # whisper_stream.onnx, loaded by the first stream
+        self.decoder = _session(
+            d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads
+        )
         self.generic = self._load_motion(d)
         from imitator.face.topology import Topology
+
         self.topology = Topology.load(d / "topology.npz")
         # slot -> ((directory, version, file stats), motion): see motion_for
         self._profiles: OrderedDict[str, tuple[tuple, _Motion]] = OrderedDict()
@@ -210,9 +239,10 @@ class Animator:
         with self._lock:
             if self._whisper_stream is None:
                 path = self.model_dir / "whisper_stream.onnx"
-                if not path.exists():          # not in git: set-up writes it beside whisper_encoder.onnx
-                    raise ModelFileMissing(f"{path} is missing: run `python -m imitator.export.whisper "
-                                           f"{self.model_dir}` (make setup does)")
+                if not path.exists():  # not in git: set-up writes it beside whisper_encoder.onnx
+                    raise ModelFileMissing(
+                        f"{path} is missing: run `python -m imitator.export.whisper {self.model_dir}` (make setup does)"
+                    )
                 self._whisper_stream = _session(path, self.threads)
             return self._whisper_stream
 
@@ -225,8 +255,9 @@ class Animator:
                 raise FileNotFoundError(f"{p} not found (profile not exported? run export_profile)")
         key = _file_stats(directory)
         prof = Profile.load(directory)
-        return _Motion(_session(onnx_path, self.threads), prof.basis, prof.bias, prof.template, key,
-                       base=prof.template + prof.bias)
+        return _Motion(
+            _session(onnx_path, self.threads), prof.basis, prof.bias, prof.template, key, base=prof.template + prof.bias
+        )
 
     def motion_for(self, profile_dir: ProfileRef) -> _Motion:
         """The profile's motion decoder, from the LRU cache when nothing about its version changed. The cache key is
@@ -246,18 +277,23 @@ class Animator:
                     return m
         m = self._load_motion(Path(path))
         with self._lock:
-            self._profiles[slot] = ((path, version, m.key), m)   # replaces this profile's older version
+            self._profiles[slot] = ((path, version, m.key), m)  # replaces this profile's older version
             self._profiles.move_to_end(slot)
             while len(self._profiles) > self._profile_cache_size:
                 self._profiles.popitem(last=False)
         return m
 
-    def evict_profile(self, profile_dir: "Path | VersionedProfile") -> None:
+    def evict_profile(self, profile_dir: Path | VersionedProfile) -> None:
         """Drop a profile's cached decoder (it was deleted): by its slot, or by its directory."""
         path = str(Path(profile_dir).resolve())
         with self._lock:
-            for slot in [s for s, (ident, _) in self._profiles.items() if s == path or ident[0] == path
-                         or (isinstance(profile_dir, VersionedProfile) and s == f"profile:{profile_dir.profile_id}")]:
+            for slot in [
+                s
+                for s, (ident, _) in self._profiles.items()
+                if s == path
+                or ident[0] == path
+                or (isinstance(profile_dir, VersionedProfile) and s == f"profile:{profile_dir.profile_id}")
+            ]:
                 del self._profiles[slot]
 
     def cached_profiles(self) -> dict:
@@ -271,18 +307,18 @@ class Animator:
         S = audio.shape[0]
         N = S // self.hop + 1
         half = self.n_fft // 2
-        ctx = -(-half // self.hop)             # context in whole hops (>= n_fft/2 samples)
+        ctx = -(-half // self.hop)  # context in whole hops (>= n_fft/2 samples)
         out = None
         for n0 in range(0, N, self.mel_chunk_frames):
             n1 = min(N, n0 + self.mel_chunk_frames)
-            a = (n0 - ctx) * self.hop                      # first sample fed (may be < 0: zero padding)
-            b = (n1 - 1 + ctx) * self.hop + 1              # one past the last sample fed
+            a = (n0 - ctx) * self.hop  # first sample fed (may be < 0: zero padding)
+            b = (n1 - 1 + ctx) * self.hop + 1  # one past the last sample fed
             seg = np.zeros(b - a, np.float32)
             lo, hi = max(a, 0), min(b, S)
             if hi > lo:
-                seg[lo - a:hi - a] = audio[lo:hi]
-            mel = self.frontend.run(None, {"audio": seg[None]})[0][0]   # frames centred at a + j*hop
-            part = mel[:, ctx:ctx + (n1 - n0)]
+                seg[lo - a : hi - a] = audio[lo:hi]
+            mel = self.frontend.run(None, {"audio": seg[None]})[0][0]  # frames centred at a + j*hop
+            part = mel[:, ctx : ctx + (n1 - n0)]
             if out is None:
                 out = np.empty((part.shape[0], N), np.float32)
             out[:, n0:n1] = part
@@ -299,7 +335,8 @@ class Animator:
         number of source frames its positions index (mel frames, or Whisper's 50 Hz frames)."""
         if self.frontend_kind == "whisper_mel":
             from .whisper_mel import log_mel
-            mel = log_mel(audio)                           # floored at the whole clip's maximum
+
+            mel = log_mel(audio)  # floored at the whole clip's maximum
             return mel, -(-mel.shape[1] // 2)
         mel = self.normalise(self.logmel(audio))
         return mel, mel.shape[1]
@@ -311,21 +348,23 @@ class Animator:
         pos = positions[c0:c1]
         k = self.mel_per_source
         n_source = -(-mel.shape[1] // k)
-        margin = 16                                        # source frames beyond the sampled range (conv receptive field)
+        margin = 16  # source frames beyond the sampled range (conv receptive field)
         m0 = max(0, int(np.floor(pos[0])) - margin)
         m1 = min(n_source, int(np.ceil(pos[-1])) + margin + 2)
         if c0 == 0 and c1 == T:
-            m0, m1 = 0, n_source                           # whole clip: exactly the torch computation
+            m0, m1 = 0, n_source  # whole clip: exactly the torch computation
         if self.max_source_frames and m1 - m0 > self.max_source_frames:
-            raise ValueError(f"encoder window of {m1 - m0} source frames exceeds the model's {self.max_source_frames}: "
-                             "use a smaller encoder_window_frames / context_frames")
-        x = mel[:, m0 * k:m1 * k]
+            raise ValueError(
+                f"encoder window of {m1 - m0} source frames exceeds the model's {self.max_source_frames}: "
+                "use a smaller encoder_window_frames / context_frames"
+            )
+        x = mel[:, m0 * k : m1 * k]
         rel = (pos - np.float32(m0)).astype(np.float32)
         source = self.whisper_features(x) if self.whisper is not None else np.ascontiguousarray(x[None])
         feats, probs = self.audio_features(source, rel)
-        if probs is None:                                  # older exports: no phone head
+        if probs is None:  # older exports: no phone head
             probs = np.zeros((feats.shape[0], 0), np.float32)
-        return np.concatenate([feats, probs], axis=1)[f0 - c0:f1 - c0]
+        return np.concatenate([feats, probs], axis=1)[f0 - c0 : f1 - c0]
 
     def encoder_windows(self, T: int) -> list[tuple[int, int]]:
         W, O = self.encoder_window_frames, self.encoder_overlap_frames
@@ -339,7 +378,9 @@ class Animator:
                 return out
             s = e - O
 
-    def encode_all(self, mel: np.ndarray, positions: np.ndarray, progress=None) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    def encode_all(
+        self, mel: np.ndarray, positions: np.ndarray, progress=None
+    ) -> tuple[np.ndarray, list[tuple[int, int]]]:
         """(T, 64 + n_phones): features and the phone head's probabilities, windows with context,
         raised-cosine crossfade over the overlaps."""
         T = positions.shape[0]
@@ -355,8 +396,8 @@ class Animator:
                 feats = np.empty((T, f.shape[1]), np.float32)
                 feats[s:e] = f
             else:
-                feats[s:s + O] = (1 - ramp) * feats[s:s + O] + ramp * f[:O]
-                feats[s + O:e] = f[O:]
+                feats[s : s + O] = (1 - ramp) * feats[s : s + O] + ramp * f[:O]
+                feats[s + O : e] = f[O:]
         return feats, wins
 
     def decode_visemes(self, feats: np.ndarray, progress=None) -> np.ndarray:
@@ -417,18 +458,33 @@ class Animator:
     def decode_step(self, state: DecoderState, feats: np.ndarray, start: int) -> np.ndarray:
         """Visemes (n,d) of frames [start, start+n) from their features (n,>=d), continuing `state` (updated in
         place; its cache trimmed to the rolling window afterwards, so chunks and blocks follow the same rule)."""
-        audio = np.ascontiguousarray(feats[None, :, :self.d], np.float32)
+        audio = np.ascontiguousarray(feats[None, :, : self.d], np.float32)
         if self.decoder_mode == "loop":
-            vis, state.prev, k, v = self.decoder.run(None, {
-                "audio": audio, "prev": state.prev, "k_cache": state.k, "v_cache": state.v,
-                "start": np.array(start, np.int64)})
+            vis, state.prev, k, v = self.decoder.run(
+                None,
+                {
+                    "audio": audio,
+                    "prev": state.prev,
+                    "k_cache": state.k,
+                    "v_cache": state.v,
+                    "start": np.array(start, np.int64),
+                },
+            )
             out = vis[0]
         else:
             out = np.empty((audio.shape[1], self.d), np.float32)
             p, k, v = state.prev, state.k, state.v
             for i in range(audio.shape[1]):
-                p, k, v = self.decoder.run(None, {"prev": p, "audio_t": audio[0, i:i + 1],
-                                                  "t": np.array(start + i, np.float32), "k_cache": k, "v_cache": v})
+                p, k, v = self.decoder.run(
+                    None,
+                    {
+                        "prev": p,
+                        "audio_t": audio[0, i : i + 1],
+                        "t": np.array(start + i, np.float32),
+                        "k_cache": k,
+                        "v_cache": v,
+                    },
+                )
                 out[i] = p[0]
             state.prev = p
         state.k, state.v = self._trim(k, v)
@@ -440,24 +496,41 @@ class Animator:
         L = k.shape[2]
         if L <= N:
             return k, v
-        keep = np.r_[0:sink, L - (N - sink):L]
+        keep = np.r_[0:sink, L - (N - sink) : L]
         return np.ascontiguousarray(k[:, :, keep]), np.ascontiguousarray(v[:, :, keep])
 
-    def compose(self, motion: _Motion, weights: np.ndarray, vertices: np.ndarray, visemes: np.ndarray,
-                phone_probs: np.ndarray | None, info: dict | None = None) -> Animation:
+    def compose(
+        self,
+        motion: _Motion,
+        weights: np.ndarray,
+        vertices: np.ndarray,
+        visemes: np.ndarray,
+        phone_probs: np.ndarray | None,
+        info: dict | None = None,
+    ) -> Animation:
         """The Animation of these frames in `motion`'s style, with the heard bilabials closed (and, for a profile,
         the generic style's closures) when `close_heard_bilabials` is on (runtime/guide.py)."""
         topo = self.topology
         base = motion.base if motion.base is not None else motion.template + motion.bias
-        anim = Animation(vertices=vertices, weights=weights, basis=motion.basis, base=base,
-                         template=motion.template, faces=topo.faces, inner_lip_pair=topo.inner_lip_pair, fps=self.fps,
-                         phone_probs=phone_probs, phone_names=tuple(self.meta.get("phones", ())),
-                         info=info if info is not None else {})
+        anim = Animation(
+            vertices=vertices,
+            weights=weights,
+            basis=motion.basis,
+            base=base,
+            template=motion.template,
+            faces=topo.faces,
+            inner_lip_pair=topo.inner_lip_pair,
+            fps=self.fps,
+            phone_probs=phone_probs,
+            phone_names=tuple(self.meta.get("phones", ())),
+            info=info if info is not None else {},
+        )
         if self.close_heard_bilabials:
             # a profile also closes wherever the generic style does (runtime/guide.py: closures are content)
             generic = self.generic_style_for(motion, visemes)
             if anim.phone_probs is not None or generic is not None:
                 from .guide import close_heard_bilabials
+
                 anim = close_heard_bilabials(anim, topo.lip_vertices, generic=generic)
         return anim
 
@@ -465,8 +538,13 @@ class Animator:
         """A stream's incremental Whisper encoder (runtime/whisper_stream.py) keeping `cache_frames` source frames
         of keys/values."""
         from .whisper_stream import StreamingWhisper
-        return StreamingWhisper(self.whisper_stream(), n_ctx=int(self.max_source_frames or 1500),
-                                max_cache=cache_frames, rebase_keep=cache_frames // 2)
+
+        return StreamingWhisper(
+            self.whisper_stream(),
+            n_ctx=int(self.max_source_frames or 1500),
+            max_cache=cache_frames,
+            rebase_keep=cache_frames // 2,
+        )
 
     # -- main entry ------------------------------------------------------------------------------
     def animate(self, audio: np.ndarray, profile_dir: ProfileRef = None, progress=None) -> Animation:
@@ -487,19 +565,33 @@ class Animator:
         t1 = time.perf_counter()
         encoded, wins = self.encode_all(mel, positions, progress)
         del mel
-        feats, phone_probs = np.ascontiguousarray(encoded[:, :self.d]), encoded[:, self.d:]
+        feats, phone_probs = np.ascontiguousarray(encoded[:, : self.d]), encoded[:, self.d :]
         t2 = time.perf_counter()
         vis = self.decode_visemes(feats, progress)
         t3 = time.perf_counter()
         weights, vertices = self.run_motion(motion, vis, progress)
         t4 = time.perf_counter()
-        timings.update(frontend_ms=(t1 - t0) * 1e3, encoder_ms=(t2 - t1) * 1e3, decoder_ms=(t3 - t2) * 1e3,
-                       motion_ms=(t4 - t3) * 1e3)
-        anim = self.compose(motion, weights, vertices, vis, phone_probs if phone_probs.shape[1] else None,
-                            info={"timings": timings, "encoder_windows": wins, "frames": T,
-                                  "exact": len(wins) == 1 and T <= self.max_cache_frames,
-                                  "model_version": self.meta.get("model_version"),
-                                  "profile": None if profile_dir is None else str(profile_dir),
-                                  "decoder_mode": self.decoder_mode})
+        timings.update(
+            frontend_ms=(t1 - t0) * 1e3,
+            encoder_ms=(t2 - t1) * 1e3,
+            decoder_ms=(t3 - t2) * 1e3,
+            motion_ms=(t4 - t3) * 1e3,
+        )
+        anim = self.compose(
+            motion,
+            weights,
+            vertices,
+            vis,
+            phone_probs if phone_probs.shape[1] else None,
+            info={
+                "timings": timings,
+                "encoder_windows": wins,
+                "frames": T,
+                "exact": len(wins) == 1 and T <= self.max_cache_frames,
+                "model_version": self.meta.get("model_version"),
+                "profile": None if profile_dir is None else str(profile_dir),
+                "decoder_mode": self.decoder_mode,
+            },
+        )
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return anim

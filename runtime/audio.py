@@ -7,6 +7,7 @@ Decoding is bounded: the container must be one of the accepted formats, decoding
 the decoded audio exceeds the length limit (or `HARD_LIMIT_SECONDS`), after `MAX_DECODE_ERRORS`
 undecodable packets, or after `DECODE_DEADLINE_S` seconds of wall-clock time.
 """
+
 from __future__ import annotations
 
 import io
@@ -22,21 +23,21 @@ from . import errors
 
 ACCEPTED_FORMATS = "WAV, FLAC, MP3, Ogg (Opus/Vorbis/FLAC), M4A/MP4 (AAC), raw AAC (ADTS), WebM/MKV (Opus/Vorbis), AIFF"
 # ffmpeg demuxer names (container.format.name is a comma-separated list of aliases).
-_ACCEPTED_DEMUXERS = {"wav", "w64", "flac", "mp3", "ogg", "mov", "mp4", "m4a", "3gp", "matroska", "webm", "aac",
-                      "aiff"}
+_ACCEPTED_DEMUXERS = {"wav", "w64", "flac", "mp3", "ogg", "mov", "mp4", "m4a", "3gp", "matroska", "webm", "aac", "aiff"}
 # -60 dBFS peak: below any speech take (speech peaks near -20..-3 dBFS), about a quiet room's noise floor. The one
 # silence threshold: the service's -80 dBFS (1e-4) fallback could never fire behind this check, so it went.
 SILENCE_PEAK = 1e-3
-SILENCE_RMS = 1e-4           # -80 dBFS RMS
+SILENCE_RMS = 1e-4  # -80 dBFS RMS
 HARD_LIMIT_SECONDS = 3600.0  # absolute cap when no max_seconds is given (bounded memory on hostile input)
 MAX_DECODE_ERRORS = 50
 DECODE_DEADLINE_S = 120.0
-AAC_ADTS_PRIMING = 1024      # encoder delay of AAC-LC in a raw ADTS stream (mp4/m4a carry it in the edit list)
+AAC_ADTS_PRIMING = 1024  # encoder delay of AAC-LC in a raw ADTS stream (mp4/m4a carry it in the edit list)
 
 
 class AudioError(ValueError):
     """Base class: the audio cannot be used. `str(err)` is a message for the person who sent it, `err.code` its
     slug in the error vocabulary (runtime/errors.py), the one the API answers with."""
+
     code: str = errors.UNSUPPORTED_AUDIO.slug
 
 
@@ -61,8 +62,10 @@ class TooLongAudio(AudioError):
 
 
 def _too_long(seconds: float, limit: float) -> TooLongAudio:
-    return TooLongAudio(f"The audio is {seconds:.1f} s long; the limit is {limit:g} s. "
-                        f"Trim it or split it into parts of at most {limit:g} s.")
+    return TooLongAudio(
+        f"The audio is {seconds:.1f} s long; the limit is {limit:g} s. "
+        f"Trim it or split it into parts of at most {limit:g} s."
+    )
 
 
 def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds: float | None = None) -> np.ndarray:
@@ -86,23 +89,28 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
     limit = float(max_seconds) if max_seconds is not None else None
     hard_limit = min(limit + 1.0, HARD_LIMIT_SECONDS) if limit is not None else HARD_LIMIT_SECONDS
 
-    audio = _decode_pcm_wav(av, data, limit, hard_limit)       # fast path for plain PCM/float WAV
+    audio = _decode_pcm_wav(av, data, limit, hard_limit)  # fast path for plain PCM/float WAV
     if audio is None:
         audio = _decode_container(av, data, limit, hard_limit)
     if audio.shape[0] == 0:
-        raise EmptyAudio("The audio track contains no samples. Upload a recording with sound in one of: "
-                         + ACCEPTED_FORMATS + ".")
-    if not np.isfinite(np.sum(audio, dtype=np.float64)):   # NaN/inf anywhere makes the sum non-finite
-        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
-                             "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
+        raise EmptyAudio(
+            "The audio track contains no samples. Upload a recording with sound in one of: " + ACCEPTED_FORMATS + "."
+        )
+    if not np.isfinite(np.sum(audio, dtype=np.float64)):  # NaN/inf anywhere makes the sum non-finite
+        raise NonFiniteAudio(
+            "The audio contains invalid samples (NaN or infinity), which happens with broken "
+            "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3."
+        )
     seconds = audio.shape[0] / SAMPLE_RATE
     if limit is not None and seconds > limit + 0.01:
         raise _too_long(seconds, limit)
     peak = float(max(audio.max(), -audio.min()))
     rms = float(np.sqrt(np.dot(audio, audio) / audio.shape[0]))
     if peak < SILENCE_PEAK or rms < SILENCE_RMS:
-        raise SilentAudio(f"The audio is silent (peak level {20 * np.log10(max(peak, 1e-12)):.0f} dBFS). "
-                          "Check the microphone and upload a recording with audible speech.")
+        raise SilentAudio(
+            f"The audio is silent (peak level {20 * np.log10(max(peak, 1e-12)):.0f} dBFS). "
+            "Check the microphone and upload a recording with audible speech."
+        )
     return np.ascontiguousarray(audio, dtype=np.float32)
 
 
@@ -110,16 +118,21 @@ def _decode_container(av, data: bytes, limit: float | None, hard_limit: float) -
     try:
         container = av.open(io.BytesIO(data), mode="r", options={"probesize": "131072"})
     except Exception as e:  # av.error.FFmpegError and friends
-        raise CorruptAudio("The file could not be read as audio (it is damaged or not an audio file). "
-                           f"Accepted formats: {ACCEPTED_FORMATS}.") from e
+        raise CorruptAudio(
+            "The file could not be read as audio (it is damaged or not an audio file). "
+            f"Accepted formats: {ACCEPTED_FORMATS}."
+        ) from e
     try:
         demuxers = set(container.format.name.split(","))
         if not demuxers & _ACCEPTED_DEMUXERS:
-            raise CorruptAudio(f"Unsupported file type ({container.format.long_name or container.format.name}). "
-                               f"Accepted formats: {ACCEPTED_FORMATS}.")
+            raise CorruptAudio(
+                f"Unsupported file type ({container.format.long_name or container.format.name}). "
+                f"Accepted formats: {ACCEPTED_FORMATS}."
+            )
         if not container.streams.audio:
-            raise EmptyAudio("The file contains no audio track. Upload a recording with sound in one of: "
-                             + ACCEPTED_FORMATS + ".")
+            raise EmptyAudio(
+                "The file contains no audio track. Upload a recording with sound in one of: " + ACCEPTED_FORMATS + "."
+            )
         stream = container.streams.audio[0]
         # Declared length (may be missing or an estimate); used to trim encoder padding.
         declared = None
@@ -138,7 +151,7 @@ def _decode_container(av, data: bytes, limit: float | None, hard_limit: float) -
         container.close()
 
     if is_adts and stream.codec_context.name == "aac":
-        audio = audio[int(round(AAC_ADTS_PRIMING * SAMPLE_RATE / max(stream.rate or 44100, 1))):]
+        audio = audio[int(round(AAC_ADTS_PRIMING * SAMPLE_RATE / max(stream.rate or 44100, 1))) :]
     if declared is not None and declared > 0:
         n = int(round(declared * SAMPLE_RATE))
         if 0 < n < audio.shape[0]:
@@ -152,12 +165,12 @@ def _pcm_wav_info(data: bytes):
         return None
     pos, fmt = 12, None
     while pos + 8 <= len(data):
-        cid = data[pos:pos + 4]
+        cid = data[pos : pos + 4]
         size = struct.unpack_from("<I", data, pos + 4)[0]
         body = pos + 8
         if cid == b"fmt " and size >= 16:
             tag, ch, rate, _, _, bits = struct.unpack_from("<HHIIHH", data, body)
-            if tag == 0xFFFE and size >= 40:                      # WAVE_FORMAT_EXTENSIBLE: sub-format GUID
+            if tag == 0xFFFE and size >= 40:  # WAVE_FORMAT_EXTENSIBLE: sub-format GUID
                 tag = struct.unpack_from("<H", data, body + 24)[0]
             fmt = (tag, ch, rate, bits)
         elif cid == b"data":
@@ -188,19 +201,27 @@ def _decode_pcm_wav(av, data: bytes, limit: float | None, hard_limit: float) -> 
         if limit is not None:
             raise _too_long(seconds, limit)
         raise TooLongAudio(f"The audio is longer than {HARD_LIMIT_SECONDS:g} s, which is not supported.")
-    raw = memoryview(data)[off:off + nbytes]
+    raw = memoryview(data)[off : off + nbytes]
     if bits == 24:
         b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
-        x = (b[:, 0].astype(np.int32) | (b[:, 1].astype(np.int32) << 8) | (b[:, 2].astype(np.int8).astype(np.int32) << 16))
+        x = (
+            b[:, 0].astype(np.int32)
+            | (b[:, 1].astype(np.int32) << 8)
+            | (b[:, 2].astype(np.int8).astype(np.int32) << 16)
+        )
         x, scale, offset = x, 1 / 8388608.0, 0.0
     else:
-        dt = {(8, False): np.uint8, (16, False): "<i2", (32, False): "<i4", (32, True): "<f4", (64, True): "<f8"}[(bits, is_float)]
+        dt = {(8, False): np.uint8, (16, False): "<i2", (32, False): "<i4", (32, True): "<f4", (64, True): "<f8"}[
+            (bits, is_float)
+        ]
         x = np.frombuffer(raw, dt)
         scale = {8: 1 / 128.0, 16: 1 / 32768.0, 32: 1 / 2147483648.0}.get(bits, 1.0) if not is_float else 1.0
         offset = -128.0 if bits == 8 else 0.0
     if is_float and not np.isfinite(np.sum(x, dtype=np.float64)):
-        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
-                             "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
+        raise NonFiniteAudio(
+            "The audio contains invalid samples (NaN or infinity), which happens with broken "
+            "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3."
+        )
     x = x.reshape(-1, ch) if ch > 1 else x
     mono = x[:, 0].astype(np.float32) if ch > 1 else x.astype(np.float32)
     for c in range(1, ch):
@@ -214,23 +235,29 @@ def _decode_pcm_wav(av, data: bytes, limit: float | None, hard_limit: float) -> 
     n = 0
     resampler = av.AudioResampler(format="fltp", layout="mono", rate=SAMPLE_RATE)
     for i in range(0, frames, _BLOCK):
-        fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(mono[None, i:i + _BLOCK]), format="fltp", layout="mono")
+        fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(mono[None, i : i + _BLOCK]), format="fltp", layout="mono")
         fr.rate = rate
         for o in resampler.resample(fr):
             a = o.to_ndarray()[0]
-            out[n:n + a.shape[0]] = a
+            out[n : n + a.shape[0]] = a
             n += a.shape[0]
     for o in resampler.resample(None):
         a = o.to_ndarray()[0]
-        out[n:n + a.shape[0]] = a
+        out[n : n + a.shape[0]] = a
         n += a.shape[0]
-    return out[:min(n, int(round(frames * SAMPLE_RATE / rate)))]
+    return out[: min(n, int(round(frames * SAMPLE_RATE / rate)))]
 
 
-_SCALE = {"s16": 1 / 32768.0, "s16p": 1 / 32768.0, "s32": 1 / 2147483648.0, "s32p": 1 / 2147483648.0,
-          "s64": 1 / 9223372036854775808.0, "s64p": 1 / 9223372036854775808.0}
+_SCALE = {
+    "s16": 1 / 32768.0,
+    "s16p": 1 / 32768.0,
+    "s32": 1 / 2147483648.0,
+    "s32p": 1 / 2147483648.0,
+    "s64": 1 / 9223372036854775808.0,
+    "s64p": 1 / 9223372036854775808.0,
+}
 _FLOAT_FORMATS = ("flt", "fltp", "dbl", "dblp")
-_BLOCK = 1 << 17   # native-rate samples gathered before one resampler call (~3 s at 44.1 kHz)
+_BLOCK = 1 << 17  # native-rate samples gathered before one resampler call (~3 s at 44.1 kHz)
 
 
 def _frame_mono(frame) -> np.ndarray:
@@ -239,8 +266,10 @@ def _frame_mono(frame) -> np.ndarray:
     fmt = frame.format.name
     ch = max(1, frame.layout.nb_channels)
     if fmt in _FLOAT_FORMATS and not np.isfinite(np.sum(a, dtype=np.float64)):
-        raise NonFiniteAudio("The audio contains invalid samples (NaN or infinity), which happens with broken "
-                             "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3.")
+        raise NonFiniteAudio(
+            "The audio contains invalid samples (NaN or infinity), which happens with broken "
+            "floating-point WAV files. Re-export it as 16-bit PCM WAV, FLAC or MP3."
+        )
     if fmt in ("u8", "u8p"):
         scale, offset = 1 / 128.0, -128.0
     elif fmt in _SCALE:
@@ -253,7 +282,7 @@ def _frame_mono(frame) -> np.ndarray:
         chans = [a[c] for c in range(a.shape[0])]
     else:
         flat = a.reshape(-1)
-        chans = [flat[c::ch] for c in range(ch)]           # packed L R L R ... -> strided views
+        chans = [flat[c::ch] for c in range(ch)]  # packed L R L R ... -> strided views
     x = chans[0].astype(np.float32)
     for c in chans[1:]:
         x += c
@@ -263,8 +292,9 @@ def _frame_mono(frame) -> np.ndarray:
     return x
 
 
-def _decode_stream(av, container, stream, hard_limit: float, limit: float | None,
-                   expected_seconds: float | None = None) -> np.ndarray:
+def _decode_stream(
+    av, container, stream, hard_limit: float, limit: float | None, expected_seconds: float | None = None
+) -> np.ndarray:
     """Decode, downmix at the native rate (numpy channel average), then resample mono blocks to 16 kHz
     with one stateful ffmpeg resampler per input rate (seamless across blocks)."""
     # one growing output buffer (sized from the declared duration when known): peak memory ~1x the output
@@ -280,9 +310,9 @@ def _decode_stream(av, container, stream, hard_limit: float, limit: float | None
         n, buf = a.shape[0], out["buf"]
         if out["n"] + n > buf.shape[0]:
             grown = np.empty(max(out["n"] + n, int(buf.shape[0] * 1.5)), np.float32)
-            grown[:out["n"]] = buf[:out["n"]]
+            grown[: out["n"]] = buf[: out["n"]]
             out["buf"] = buf = grown
-        buf[out["n"]:out["n"] + n] = a
+        buf[out["n"] : out["n"] + n] = a
         out["n"] += n
 
     def flush(final: bool):
@@ -312,8 +342,10 @@ def _decode_stream(av, container, stream, hard_limit: float, limit: float | None
                 raise _too_long(secs, limit)
             raise TooLongAudio(f"The audio is longer than {HARD_LIMIT_SECONDS:g} s, which is not supported.")
         if time.monotonic() - t0 > DECODE_DEADLINE_S:
-            raise CorruptAudio(f"Decoding took longer than {DECODE_DEADLINE_S:g} s; the file is probably damaged. "
-                               f"Accepted formats: {ACCEPTED_FORMATS}.")
+            raise CorruptAudio(
+                f"Decoding took longer than {DECODE_DEADLINE_S:g} s; the file is probably damaged. "
+                f"Accepted formats: {ACCEPTED_FORMATS}."
+            )
 
     try:
         packets = container.demux(stream)
@@ -350,8 +382,10 @@ def _decode_stream(av, container, stream, hard_limit: float, limit: float | None
         raise
     except Exception as e:
         if not decoded_any:
-            raise CorruptAudio("The audio track could not be decoded (the file is damaged or uses an unsupported "
-                               f"codec). Accepted formats: {ACCEPTED_FORMATS}.") from e
+            raise CorruptAudio(
+                "The audio track could not be decoded (the file is damaged or uses an unsupported "
+                f"codec). Accepted formats: {ACCEPTED_FORMATS}."
+            ) from e
         flush(final=True)
     check_budget()
-    return out["buf"][:out["n"]]
+    return out["buf"][: out["n"]]

@@ -10,14 +10,21 @@ couples neighbouring frames, so all frames are solved together: ADMM on the box 
 step is diagonal after rotating by G's eigenvectors and a DCT along time (the smoothness term's path
 Laplacian is diagonal in the DCT-II basis). 300 s of audio (9000 frames) solves in a fraction of a second.
 """
+
 from __future__ import annotations
 
 import numpy as np
 from scipy.fft import dct, idct
 
 
-def solve_weights(displacements: np.ndarray, basis: np.ndarray, vertex_weights: np.ndarray | None = None,
-                  smooth: float = 0.02, iterations: int = 60, rho: float = 1.0) -> np.ndarray:
+def solve_weights(
+    displacements: np.ndarray,
+    basis: np.ndarray,
+    vertex_weights: np.ndarray | None = None,
+    smooth: float = 0.02,
+    iterations: int = 60,
+    rho: float = 1.0,
+) -> np.ndarray:
     """displacements (T,V,3) m, basis (K,V,3) m -> weights (T,K) in [0,1]. Targets that are all zero get 0.
     `smooth` is relative to the data term's scale (the mean diagonal of B S B^T)."""
     return WeightFit(basis, vertex_weights, smooth).solve(displacements, iterations, rho)
@@ -40,12 +47,12 @@ class WeightFit:
         if self.active.size == 0:
             return
         s = np.ones(B.shape[1]) if vertex_weights is None else np.asarray(vertex_weights, np.float64)
-        Ba = B[self.active].reshape(self.active.size, -1)                   # (k, 3V)
+        Ba = B[self.active].reshape(self.active.size, -1)  # (k, 3V)
         sw = np.repeat(s, 3)[None, :]
-        G = (Ba * sw) @ Ba.T                                                 # (k,k)
+        G = (Ba * sw) @ Ba.T  # (k,k)
         scale = float(np.mean(np.diag(G)))
-        self.G = G / scale                                                   # the data term's scale set to ~1
-        self.project = (Ba * sw).T / scale                                   # (3V,k): displacements -> H
+        self.G = G / scale  # the data term's scale set to ~1
+        self.project = (Ba * sw).T / scale  # (3V,k): displacements -> H
         self.evals, self.Q = np.linalg.eigh(self.G)
         k = self.active.size
         self.G_inv = np.linalg.lstsq(self.G + 1e-6 * np.eye(k), np.eye(k), rcond=None)[0]
@@ -62,21 +69,23 @@ class WeightFit:
         if step is not None:
             return step
         Q = self.Q
-        mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)                     # L_T's eigenvalues
-        denom = self.evals[None, :] + self.smooth * mu[:, None] + rho        # (T,k)
+        mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)  # L_T's eigenvalues
+        denom = self.evals[None, :] + self.smooth * mu[:, None] + rho  # (T,k)
         if T <= DENSE_DCT_MAX:
             n = np.arange(T)
-            C = np.cos(np.pi * (n[None, :] + 0.5) * n[:, None] / T) * np.sqrt(2.0 / T)   # the DCT as a matrix
+            C = np.cos(np.pi * (n[None, :] + 0.5) * n[:, None] / T) * np.sqrt(2.0 / T)  # the DCT as a matrix
             C[0] /= np.sqrt(2.0)
             inv_denom = 1.0 / denom
 
             def step(r: np.ndarray) -> np.ndarray:
                 return C.T @ ((C @ (r @ Q)) * inv_denom) @ Q.T
+
             self._steps[(T, rho)] = step
             return step
 
         def step(r: np.ndarray) -> np.ndarray:
             return idct(dct(r @ Q, type=2, norm="ortho", axis=0) / denom, type=2, norm="ortho", axis=0) @ Q.T
+
         return step
 
     def solve(self, displacements: np.ndarray, iterations: int = 60, rho: float = 1.0) -> np.ndarray:
@@ -85,7 +94,7 @@ class WeightFit:
         out = np.zeros((T, self.K), np.float32)
         if T == 0 or self.active.size == 0:
             return out
-        H = d.reshape(T, -1) @ self.project                                  # (T,k)
+        H = d.reshape(T, -1) @ self.project  # (T,k)
         solve = self._linear_step(T, float(rho))
         z = np.clip(H @ self.G_inv.T, 0.0, 1.0)
         u = np.zeros_like(z)
@@ -112,11 +121,46 @@ def rebuild(weights: np.ndarray, basis: np.ndarray) -> np.ndarray:
 OCULUS_VISEMES = ("sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh", "ou")
 # ARPAbet -> Oculus viseme (its documented groups; HH and NG, which it does not list, go with the velars)
 PHONE_VISEME = {
-    "sil": "sil", "P": "PP", "B": "PP", "M": "PP", "F": "FF", "V": "FF", "TH": "TH", "DH": "TH",
-    "T": "DD", "D": "DD", "K": "kk", "G": "kk", "NG": "kk", "HH": "kk", "CH": "CH", "JH": "CH", "SH": "CH",
-    "ZH": "CH", "S": "SS", "Z": "SS", "N": "nn", "L": "nn", "R": "RR", "ER": "RR", "AA": "aa", "AE": "aa",
-    "AH": "aa", "AY": "aa", "AW": "aa", "EH": "E", "EY": "E", "IH": "ih", "IY": "ih", "Y": "ih", "AO": "oh",
-    "OW": "oh", "OY": "oh", "UH": "ou", "UW": "ou", "W": "ou",
+    "sil": "sil",
+    "P": "PP",
+    "B": "PP",
+    "M": "PP",
+    "F": "FF",
+    "V": "FF",
+    "TH": "TH",
+    "DH": "TH",
+    "T": "DD",
+    "D": "DD",
+    "K": "kk",
+    "G": "kk",
+    "NG": "kk",
+    "HH": "kk",
+    "CH": "CH",
+    "JH": "CH",
+    "SH": "CH",
+    "ZH": "CH",
+    "S": "SS",
+    "Z": "SS",
+    "N": "nn",
+    "L": "nn",
+    "R": "RR",
+    "ER": "RR",
+    "AA": "aa",
+    "AE": "aa",
+    "AH": "aa",
+    "AY": "aa",
+    "AW": "aa",
+    "EH": "E",
+    "EY": "E",
+    "IH": "ih",
+    "IY": "ih",
+    "Y": "ih",
+    "AO": "oh",
+    "OW": "oh",
+    "OY": "oh",
+    "UH": "ou",
+    "UW": "ou",
+    "W": "ou",
 }
 
 
@@ -126,14 +170,16 @@ class ArkitSolver:
     def __init__(self, lip_weighted: bool = True, smooth: float = 0.02, cache_size: int = 8):
         import threading
         from collections import OrderedDict
+
         self.smooth, self.lip_weighted = smooth, lip_weighted
         self._cache: OrderedDict = OrderedDict()
         self._fits: OrderedDict = OrderedDict()
         self._size = cache_size
-        self._lock = threading.Lock()        # the service solves in several threads
+        self._lock = threading.Lock()  # the service solves in several threads
 
     def basis(self, template: np.ndarray) -> np.ndarray:
         from imitator.face.arkit import build_arkit_basis
+
         key = np.asarray(template, np.float32).tobytes()
         with self._lock:
             hit = self._cache.get(key)
@@ -149,6 +195,7 @@ class ArkitSolver:
         """The prepared solve against this template's targets (lip-weighted unless told not), cached beside
         them: a stream solves every block with it."""
         from imitator.face.arkit import fit_region
+
         key = np.asarray(template, np.float32).tobytes()
         with self._lock:
             hit = self._fits.get(key)

@@ -2,6 +2,7 @@
 service answers (the problem document's type, urn:imitator:problem:<slug>), with the HTTP status and title
 the API gives it. One list, so a new check cannot invent a second name for the same failure.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,7 +38,18 @@ INVALID_UNITS = ErrorCode("invalid-units", 422, "Invalid reference clip")
 CLIP_AUDIO_MISMATCH = ErrorCode("clip-audio-mismatch", 422, "Clip and audio disagree")
 
 ERRORS: dict[str, ErrorCode] = _codes(
-    EMPTY_AUDIO, SILENT_AUDIO, NON_FINITE_AUDIO, AUDIO_TOO_LONG, UNSUPPORTED_AUDIO,
-    EMPTY_CLIP, INVALID_CLIP, CLIP_TOO_LARGE, CLIP_TOO_SHORT, CLIP_TOO_LONG, WRONG_TOPOLOGY, NON_FINITE_CLIP,
-    INVALID_UNITS, CLIP_AUDIO_MISMATCH,
+    EMPTY_AUDIO,
+    SILENT_AUDIO,
+    NON_FINITE_AUDIO,
+    AUDIO_TOO_LONG,
+    UNSUPPORTED_AUDIO,
+    EMPTY_CLIP,
+    INVALID_CLIP,
+    CLIP_TOO_LARGE,
+    CLIP_TOO_SHORT,
+    CLIP_TOO_LONG,
+    WRONG_TOPOLOGY,
+    NON_FINITE_CLIP,
+    INVALID_UNITS,
+    CLIP_AUDIO_MISMATCH,
 )

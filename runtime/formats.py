@@ -3,6 +3,7 @@
 All come from the same animation: the ARKit weights are solved from its vertices (runtime/blendshapes.py),
 the visemes from the audio model's phone probabilities (or, with a used transcript, its aligned phones).
 """
+
 from __future__ import annotations
 
 import io
@@ -29,10 +30,14 @@ def arkit_document(weights: np.ndarray, fps: int) -> dict:
     w = np.asarray(weights, np.float32)
     if w.ndim != 2 or w.shape[1] != len(ARKIT_NAMES):
         raise ValueError(f"ARKit weights must be (T, {len(ARKIT_NAMES)}), got {w.shape}")
-    return {"names": list(ARKIT_NAMES), "fps": int(fps), "frame_count": int(w.shape[0]),
-            "frames": np.round(w, 5).tolist(),
-            "timecodes": [timecode(t, fps) for t in range(w.shape[0])],
-            "times": [round(t / fps, 5) for t in range(w.shape[0])]}
+    return {
+        "names": list(ARKIT_NAMES),
+        "fps": int(fps),
+        "frame_count": int(w.shape[0]),
+        "frames": np.round(w, 5).tolist(),
+        "timecodes": [timecode(t, fps) for t in range(w.shape[0])],
+        "times": [round(t / fps, 5) for t in range(w.shape[0])],
+    }
 
 
 def livelink_csv(weights: np.ndarray, fps: int) -> str:
@@ -65,8 +70,13 @@ def visemes_document(anim, phones=None, phone_times=None) -> dict:
         w, source = viseme_weights(anim.phone_probs, anim.phone_names), "audio model"
     else:
         raise ValueError("this model exports no phone probabilities (re-export it) and no transcript was given")
-    return {"names": list(OCULUS_VISEMES), "fps": int(fps), "source": source,
-            "frames": np.round(w, 4).tolist(), "segments": viseme_segments(w, fps)}
+    return {
+        "names": list(OCULUS_VISEMES),
+        "fps": int(fps),
+        "source": source,
+        "frames": np.round(w, 4).tolist(),
+        "segments": viseme_segments(w, fps),
+    }
 
 
 def to_json_bytes(doc: dict) -> bytes:

@@ -11,6 +11,7 @@ named as ARKit names them, and the animation drives their solved weights: a user
 The base mesh and every target carry NORMAL (vertex normals; for targets the normal deltas), so the mask
 renders smooth. The frame rate is in `asset.extras.fps` and the animation's name.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,7 +35,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     f = np.asarray(faces, np.int64).reshape(-1, 3)
     n = np.zeros_like(v)
     if f.size:
-        fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])      # (N,F,3), |.| = 2 area
+        fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (N,F,3), |.| = 2 area
         for k in range(3):
             np.add.at(n, (slice(None), f[:, k]), fn)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
@@ -60,8 +61,9 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
         while len(blob) % _ALIGN:
             blob.append(0)
         data = np.ascontiguousarray(arr).tobytes()
-        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target,
-                                  byteStride=stride))
+        views.append(
+            g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target, byteStride=stride)
+        )
         blob.extend(data)
         return len(views) - 1
 
@@ -78,11 +80,23 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
         idx = faces.astype(np.uint32).reshape(-1)
         ctype = g.UNSIGNED_INT
     iv = add_view(idx, g.ELEMENT_ARRAY_BUFFER)
-    ia = add_accessor(bufferView=iv, componentType=ctype, count=int(idx.size), type=g.SCALAR,
-                      min=[int(idx.min())] if idx.size else [0], max=[int(idx.max())] if idx.size else [0])
+    ia = add_accessor(
+        bufferView=iv,
+        componentType=ctype,
+        count=int(idx.size),
+        type=g.SCALAR,
+        min=[int(idx.min())] if idx.size else [0],
+        max=[int(idx.max())] if idx.size else [0],
+    )
     pv = add_view(base, g.ARRAY_BUFFER)
-    pa = add_accessor(bufferView=pv, componentType=g.FLOAT, count=V, type=g.VEC3,
-                      min=[float(x) for x in base.min(axis=0)], max=[float(x) for x in base.max(axis=0)])
+    pa = add_accessor(
+        bufferView=pv,
+        componentType=g.FLOAT,
+        count=V,
+        type=g.VEC3,
+        min=[float(x) for x in base.min(axis=0)],
+        max=[float(x) for x in base.max(axis=0)],
+    )
     base_n = vertex_normals(base, faces)
     nv = add_view(base_n, g.ARRAY_BUFFER)
     na = add_accessor(bufferView=nv, componentType=g.FLOAT, count=V, type=g.VEC3)
@@ -93,8 +107,15 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
     dv = add_view(dn, g.ARRAY_BUFFER, stride=12)
     targets = []
     for k in range(K):
-        a = add_accessor(bufferView=tv, byteOffset=k * V * 12, componentType=g.FLOAT, count=V, type=g.VEC3,
-                         min=[float(x) for x in tmin[k]], max=[float(x) for x in tmax[k]])
+        a = add_accessor(
+            bufferView=tv,
+            byteOffset=k * V * 12,
+            componentType=g.FLOAT,
+            count=V,
+            type=g.VEC3,
+            min=[float(x) for x in tmin[k]],
+            max=[float(x) for x in tmax[k]],
+        )
         b = add_accessor(bufferView=dv, byteOffset=k * V * 12, componentType=g.FLOAT, count=V, type=g.VEC3)
         targets.append({"POSITION": a, "NORMAL": b})
     while len(blob) % _ALIGN:
@@ -103,11 +124,16 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
     names = list(target_names) if target_names is not None else [f"basis_{k:02d}" for k in range(K)]
     if len(names) != K:
         raise ValueError(f"{len(names)} target names for {K} morph targets")
-    material = g.Material(name="skin", doubleSided=True,
-                          pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorFactor=[0.8, 0.62, 0.55, 1.0],
-                                                                      metallicFactor=0.0, roughnessFactor=0.7))
-    prim = g.Primitive(attributes=g.Attributes(POSITION=pa, NORMAL=na), indices=ia, material=0, mode=g.TRIANGLES,
-                       targets=targets)
+    material = g.Material(
+        name="skin",
+        doubleSided=True,
+        pbrMetallicRoughness=g.PbrMetallicRoughness(
+            baseColorFactor=[0.8, 0.62, 0.55, 1.0], metallicFactor=0.0, roughnessFactor=0.7
+        ),
+    )
+    prim = g.Primitive(
+        attributes=g.Attributes(POSITION=pa, NORMAL=na), indices=ia, material=0, mode=g.TRIANGLES, targets=targets
+    )
     mesh = g.Mesh(name=name, primitives=[prim], weights=[0.0] * K, extras={"targetNames": names})
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator="imitator runtime"),
@@ -124,7 +150,7 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
 
 
 # (base, basis, faces, name) -> static part; keyed by object identity, holding the arrays so ids stay valid.
-_STATIC_CACHE: "OrderedDict[tuple, tuple]" = OrderedDict()
+_STATIC_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
 _STATIC_CACHE_SIZE = 16
 _STATIC_LOCK = threading.Lock()
 
@@ -153,6 +179,7 @@ def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basi
         from dataclasses import replace
 
         from imitator.face.arkit import ARKIT_NAMES
+
         if arkit is None:
             raise ValueError('targets="arkit" needs arkit=(weights, targets)')
         w, B = arkit
@@ -170,23 +197,39 @@ def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basi
     doc["bufferViews"] = list(doc["bufferViews"])
     doc["accessors"] = list(doc["accessors"])
     doc["extras"] = {"fps": int(anim.fps), "frames": T, "units": "metres"}
-    doc["asset"] = {**doc.get("asset", {}), "extras": {"fps": int(anim.fps), "frames": T,
-                                                       "targets": "arkit" if names else "basis"}}
+    doc["asset"] = {
+        **doc.get("asset", {}),
+        "extras": {"fps": int(anim.fps), "frames": T, "targets": "arkit" if names else "basis"},
+    }
     parts = [static_blob]
     offset = len(static_blob)
     if T > 0 and K > 0:
         times = (np.arange(T, dtype=np.float64) / float(anim.fps)).astype(np.float32)
         tb, wb = times.tobytes(), weights.tobytes()
         nv = len(doc["bufferViews"])
-        doc["bufferViews"] += [{"buffer": 0, "byteOffset": offset, "byteLength": len(tb)},
-                               {"buffer": 0, "byteOffset": offset + len(tb), "byteLength": len(wb)}]
+        doc["bufferViews"] += [
+            {"buffer": 0, "byteOffset": offset, "byteLength": len(tb)},
+            {"buffer": 0, "byteOffset": offset + len(tb), "byteLength": len(wb)},
+        ]
         na = len(doc["accessors"])
-        doc["accessors"] += [{"bufferView": nv, "componentType": g.FLOAT, "count": T, "type": g.SCALAR,
-                              "min": [float(times[0])], "max": [float(times[-1])]},
-                             {"bufferView": nv + 1, "componentType": g.FLOAT, "count": T * K, "type": g.SCALAR}]
-        doc["animations"] = [{"name": f"speech@{int(anim.fps)}fps",
-                              "samplers": [{"input": na, "output": na + 1, "interpolation": "LINEAR"}],
-                              "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
+        doc["accessors"] += [
+            {
+                "bufferView": nv,
+                "componentType": g.FLOAT,
+                "count": T,
+                "type": g.SCALAR,
+                "min": [float(times[0])],
+                "max": [float(times[-1])],
+            },
+            {"bufferView": nv + 1, "componentType": g.FLOAT, "count": T * K, "type": g.SCALAR},
+        ]
+        doc["animations"] = [
+            {
+                "name": f"speech@{int(anim.fps)}fps",
+                "samplers": [{"input": na, "output": na + 1, "interpolation": "LINEAR"}],
+                "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+            }
+        ]
         parts += [tb, wb]
         offset += len(tb) + len(wb)
     blob = b"".join(parts)
@@ -195,8 +238,18 @@ def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basi
     js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     js += b" " * (-len(js) % 4)
     total = 12 + 8 + len(js) + 8 + len(blob)
-    return b"".join([b"glTF", struct.pack("<II", 2, total), struct.pack("<I", len(js)), b"JSON", js,
-                     struct.pack("<I", len(blob)), b"BIN\x00", blob])
+    return b"".join(
+        [
+            b"glTF",
+            struct.pack("<II", 2, total),
+            struct.pack("<I", len(js)),
+            b"JSON",
+            js,
+            struct.pack("<I", len(blob)),
+            b"BIN\x00",
+            blob,
+        ]
+    )
 
 
 def read_glb_animation(data: bytes) -> dict:
@@ -211,18 +264,31 @@ def read_glb_animation(data: bytes) -> dict:
         dt = {g.FLOAT: np.float32, g.UNSIGNED_SHORT: np.uint16, g.UNSIGNED_INT: np.uint32}[acc.componentType]
         n = {g.SCALAR: 1, g.VEC3: 3}[acc.type]
         off = (bv.byteOffset or 0) + (acc.byteOffset or 0)
-        return np.frombuffer(blob, dtype=dt, count=acc.count * n, offset=off).reshape(acc.count, n) if n > 1 else \
-            np.frombuffer(blob, dtype=dt, count=acc.count, offset=off)
+        return (
+            np.frombuffer(blob, dtype=dt, count=acc.count * n, offset=off).reshape(acc.count, n)
+            if n > 1
+            else np.frombuffer(blob, dtype=dt, count=acc.count, offset=off)
+        )
 
     mesh = gltf.meshes[0]
     prim = mesh.primitives[0]
     base = arr(prim.attributes.POSITION)
-    targets = np.stack([arr(t["POSITION"]) for t in prim.targets]) if prim.targets else np.zeros((0,) + base.shape, np.float32)
+    targets = (
+        np.stack([arr(t["POSITION"]) for t in prim.targets])
+        if prim.targets
+        else np.zeros((0,) + base.shape, np.float32)
+    )
     faces = arr(prim.indices).reshape(-1, 3).astype(np.int32)
     times = weights = None
     if gltf.animations:
         s = gltf.animations[0].samplers[0]
         times = arr(s.input)
         weights = arr(s.output).reshape(times.shape[0], -1)
-    return {"base": base, "targets": targets, "times": times, "weights": weights, "faces": faces,
-            "target_names": (mesh.extras or {}).get("targetNames")}
+    return {
+        "base": base,
+        "targets": targets,
+        "times": times,
+        "weights": weights,
+        "faces": faces,
+        "target_names": (mesh.extras or {}).get("targetNames"),
+    }

@@ -17,6 +17,7 @@ with closure recall with text still 1.000 on the real dev set (docs/transcripts.
     minimise  |L dw|^2 + eps |dw|^2   subject to   A (w + dw) + c = g_rest           (L: the lip vertices)
     dw = M^-1 A^T (A M^-1 A^T)^-1 r,   M = L^T L + eps I,   r = g_rest - d_t(w)
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -27,15 +28,16 @@ from .animation import Animation
 
 BILABIALS = frozenset({"M", "B", "P"})
 STOPS = frozenset({"B", "P"})
-M_CORE = (0.2, 0.8)       # share of an M's aligned span that is constrained
-STOP_CORE = (0.1, 0.6)    # a B/P: its lips part at the release (the rig closes the first 75 %); the core of that
-RAMP_FRAMES = 0           # blended in and out over this many frames on each side
-CLOSED_MM = 0.6           # a frame with the inner lips within this of the rest gap counts as closed already
-CLOSED_WINDOW_S = (0.04, 0.02)   # a bilabial the face already closes within [start - 40 ms, end + 20 ms] is left alone
+M_CORE = (0.2, 0.8)  # share of an M's aligned span that is constrained
+STOP_CORE = (0.1, 0.6)  # a B/P: its lips part at the release (the rig closes the first 75 %); the core of that
+RAMP_FRAMES = 0  # blended in and out over this many frames on each side
+CLOSED_MM = 0.6  # a frame with the inner lips within this of the rest gap counts as closed already
+CLOSED_WINDOW_S = (0.04, 0.02)  # a bilabial the face already closes within [start - 40 ms, end + 20 ms] is left alone
 
 
-def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int,
-                     closed: np.ndarray | None = None) -> np.ndarray:
+def bilabial_weights(
+    phones, phone_times: np.ndarray, num_frames: int, fps: int, closed: np.ndarray | None = None
+) -> np.ndarray:
     """(T,) in [0,1]: 1 on the frames inside the core of an M or a B/P (M_CORE, STOP_CORE), at least the
     nearest frame, raised-cosine ramps of RAMP_FRAMES on each side. With `closed` ((T,) bool: frames whose
     lips are closed already), a bilabial with a closed frame within CLOSED_WINDOW_S of it is skipped."""
@@ -55,7 +57,7 @@ def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int,
         if inside.size == 0:
             inside = np.array([int(np.clip(round((a + b) / 2 * fps), 0, num_frames - 1))])
         lo, hi = int(inside[0]), int(inside[-1])
-        w[lo:hi + 1] = 1.0
+        w[lo : hi + 1] = 1.0
         for k, r in enumerate(ramp[::-1]):
             for i in (lo - 1 - k, hi + 1 + k):
                 if 0 <= i < num_frames:
@@ -63,11 +65,16 @@ def bilabial_weights(phones, phone_times: np.ndarray, num_frames: int, fps: int,
     return w
 
 
-def close_bilabials(anim: Animation, phones, phone_times: np.ndarray, lip_vertices: np.ndarray,
-                    eps: float = 1e-6) -> Animation:
+def close_bilabials(
+    anim: Animation, phones, phone_times: np.ndarray, lip_vertices: np.ndarray, eps: float = 1e-6
+) -> Animation:
     """A copy of `anim` whose lips close at every M/B/P of the given phone timing (see the module docstring)."""
-    return _close(anim, lip_vertices, eps, lambda open_mm: bilabial_weights(
-        phones, phone_times, anim.num_frames, anim.fps, closed=open_mm <= CLOSED_MM))
+    return _close(
+        anim,
+        lip_vertices,
+        eps,
+        lambda open_mm: bilabial_weights(phones, phone_times, anim.num_frames, anim.fps, closed=open_mm <= CLOSED_MM),
+    )
 
 
 def close_frames(anim: Animation, frames: np.ndarray, lip_vertices: np.ndarray, eps: float = 1e-6) -> Animation:
@@ -81,26 +88,27 @@ def _close(anim: Animation, lip_vertices: np.ndarray, eps: float, weights_for) -
     u, lo = (int(i) for i in anim.inner_lip_pair)
     K = anim.basis.shape[0]
     basis = anim.basis.astype(np.float64)
-    A = (basis[:, u] - basis[:, lo]).T                                    # (3,K)
-    L = basis[:, np.asarray(lip_vertices, int)].reshape(K, -1)             # (K, 3*lips)
+    A = (basis[:, u] - basis[:, lo]).T  # (3,K)
+    L = basis[:, np.asarray(lip_vertices, int)].reshape(K, -1)  # (K, 3*lips)
     M = L @ L.T + eps * np.trace(L @ L.T) / K * np.eye(K)
-    Minv_At = np.linalg.solve(M, A.T)                                      # (K,3)
-    gain = Minv_At @ np.linalg.inv(A @ Minv_At)                            # (K,3): dw = gain @ r
+    Minv_At = np.linalg.solve(M, A.T)  # (K,3)
+    gain = Minv_At @ np.linalg.inv(A @ Minv_At)  # (K,3): dw = gain @ r
     base = anim.base.astype(np.float64)
     g_rest = anim.template[u].astype(np.float64) - anim.template[lo].astype(np.float64)
     w = anim.weights.astype(np.float64)
-    d = (base[u] - base[lo])[None, :] + w @ A.T                            # (T,3) current lip-pair offsets
+    d = (base[u] - base[lo])[None, :] + w @ A.T  # (T,3) current lip-pair offsets
     open_mm = (np.linalg.norm(d, axis=1) - np.linalg.norm(g_rest)) * 1000.0
     alpha = weights_for(open_mm)
-    alpha[open_mm <= CLOSED_MM] = 0.0                                      # already closed: untouched
+    alpha[open_mm <= CLOSED_MM] = 0.0  # already closed: untouched
     dw = ((g_rest[None, :] - d) @ gain.T) * alpha[:, None]
     weights = (w + dw).astype(np.float32)
     out = replace(anim, weights=weights, info={**anim.info, "guided_frames": int((alpha > 0).sum())})
     changed = np.flatnonzero(alpha > 0)
-    if changed.size:                                    # only those frames move: base + weights @ basis there
+    if changed.size:  # only those frames move: base + weights @ basis there
         vertices = anim.vertices.copy()
         vertices[changed] = (anim.base.reshape(1, -1) + weights[changed] @ anim.basis.reshape(K, -1)).reshape(
-            changed.size, -1, 3)
+            changed.size, -1, 3
+        )
         out.vertices = vertices
     return out
 
@@ -112,15 +120,16 @@ def _close(anim: Animation, lip_vertices: np.ndarray, eps: float, weights_for) -
 HEARD_BILABIAL_P = 0.7
 
 
-def heard_bilabials(phone_probs: np.ndarray, phone_names, fps: int,
-                    threshold: float = HEARD_BILABIAL_P) -> tuple[list[str], np.ndarray]:
+def heard_bilabials(
+    phone_probs: np.ndarray, phone_names, fps: int, threshold: float = HEARD_BILABIAL_P
+) -> tuple[list[str], np.ndarray]:
     """Runs of frames where the phone head hears a bilabial (P(M)+P(B)+P(P) >= threshold), as M segments."""
     names = list(phone_names)
     cols = [names.index(p) for p in sorted(BILABIALS) if p in names]
     if phone_probs is None or not cols:
         return [], np.zeros((0, 2))
     on = np.r_[False, phone_probs[:, cols].sum(axis=1) >= threshold, False]
-    edges = np.flatnonzero(on[1:] != on[:-1])              # starts and ends, alternating
+    edges = np.flatnonzero(on[1:] != on[:-1])  # starts and ends, alternating
     starts, ends = edges[0::2], edges[1::2]
     return ["M"] * len(starts), np.stack([starts / fps, ends / fps], axis=1).astype(np.float64).reshape(-1, 2)
 
@@ -139,8 +148,9 @@ def heard_bilabials(phone_probs: np.ndarray, phone_names, fps: int,
 GENERIC_CLOSED_MM = 1.0
 
 
-def generic_closed_frames(generic_vertices: np.ndarray, generic_template: np.ndarray, inner_lip_pair,
-                          threshold_mm: float = GENERIC_CLOSED_MM) -> np.ndarray:
+def generic_closed_frames(
+    generic_vertices: np.ndarray, generic_template: np.ndarray, inner_lip_pair, threshold_mm: float = GENERIC_CLOSED_MM
+) -> np.ndarray:
     """(T,) bool: the frames where the generic style's lips are within `threshold_mm` of its neutral's gap."""
     u, lo = (int(i) for i in inner_lip_pair)
     gap = np.linalg.norm(generic_vertices[:, u] - generic_vertices[:, lo], axis=1)
@@ -148,8 +158,12 @@ def generic_closed_frames(generic_vertices: np.ndarray, generic_template: np.nda
     return (gap - rest) * 1000.0 <= threshold_mm
 
 
-def close_heard_bilabials(anim: Animation, lip_vertices: np.ndarray, threshold: float = HEARD_BILABIAL_P,
-                          generic: tuple[np.ndarray, np.ndarray] | None = None) -> Animation:
+def close_heard_bilabials(
+    anim: Animation,
+    lip_vertices: np.ndarray,
+    threshold: float = HEARD_BILABIAL_P,
+    generic: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Animation:
     """`anim` with its lips closed (in the profile's own basis, like a transcript's) at the bilabials its audio
     model heard but its motion left open; the same object when there is nothing to close. `generic`: the
     generic style's (vertices, template) on the same audio, for a profile: the profile's lips also close on

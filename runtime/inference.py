@@ -11,6 +11,7 @@ spoken and final frames out.
 decoder, lip closures) make both the offline clip and each stream block, so the two cannot drift apart.
 `profile` is a profile's exported directory, a `VersionedProfile`, or None for the generic style.
 """
+
 from __future__ import annotations
 
 import threading
@@ -28,8 +29,18 @@ from .streaming import AnimationStream, FrameBlock, StreamOptions, StreamTooLong
 if TYPE_CHECKING:
     from .text_alignment import TextAlignment
 
-__all__ = ["AnimateOptions", "Animation", "FrameBlock", "Inference", "ProfileRef", "Runtime", "StreamOptions",
-           "StreamSession", "StreamTooLong", "text_alignment_of"]
+__all__ = [
+    "AnimateOptions",
+    "Animation",
+    "FrameBlock",
+    "Inference",
+    "ProfileRef",
+    "Runtime",
+    "StreamOptions",
+    "StreamSession",
+    "StreamTooLong",
+    "text_alignment_of",
+]
 
 # Animation.info key under which `animate` leaves the transcript's TextAlignment (used or not): the renderers
 # need its phones and words, and the API reports its summary
@@ -42,6 +53,7 @@ class AnimateOptions:
     hears, every m/b/p closes on its aligned phones (runtime/text_alignment.py); an unusable transcript raises
     runtime.text_alignment.TranscriptError before any work. progress: optional callable(stage, fraction), stage
     "encoder" | "decoder" | "motion"."""
+
     text: str | None = None
     progress: Callable[[str, float], None] | None = None
 
@@ -52,10 +64,10 @@ class StreamSession(Protocol):
     final; `finish` ends the audio and returns the rest. Not thread-safe: one caller at a time."""
 
     @property
-    def template(self) -> np.ndarray: ...          # (V,3) the style's neutral face
+    def template(self) -> np.ndarray: ...  # (V,3) the style's neutral face
 
     @property
-    def num_weights(self) -> int: ...              # K, columns of each block's `weights`
+    def num_weights(self) -> int: ...  # K, columns of each block's `weights`
 
     def push(self, pcm: np.ndarray, /) -> list[FrameBlock]: ...
 
@@ -81,8 +93,8 @@ class Runtime:
     concurrent runs; each stream holds its own state)."""
 
     def __init__(self, animator: Animator):
-        self.animator = animator          # its profile cache (evict_profile, cached_profiles) and model facts
-        self._aligner: Any = None         # the transcript aligner (pocketsphinx), made on first use
+        self.animator = animator  # its profile cache (evict_profile, cached_profiles) and model facts
+        self._aligner: Any = None  # the transcript aligner (pocketsphinx), made on first use
         self._lock = threading.Lock()
 
     @property
@@ -94,15 +106,23 @@ class Runtime:
     def load(cls, model_dir: Path, threads: int = 1, **animator_options: Any) -> Runtime:
         return cls(Animator(model_dir, threads=threads, **animator_options))
 
-    def animate(self, audio: np.ndarray, profile: ProfileRef = None,
-                options: AnimateOptions | None = None) -> Animation:
+    def animate(
+        self, audio: np.ndarray, profile: ProfileRef = None, options: AnimateOptions | None = None
+    ) -> Animation:
         """audio: float32 mono 16 kHz (runtime.audio.decode_audio), any length."""
         options = options if options is not None else AnimateOptions()
         if options.text is None:
             return self.animator.animate(audio, profile_dir=profile, progress=options.progress)
         from .text_alignment import animate_with_text
-        anim, alignment = animate_with_text(self.animator, self._transcript_aligner(), audio, options.text,
-                                            profile_dir=profile, progress=options.progress)
+
+        anim, alignment = animate_with_text(
+            self.animator,
+            self._transcript_aligner(),
+            audio,
+            options.text,
+            profile_dir=profile,
+            progress=options.progress,
+        )
         anim.info[ALIGNMENT_INFO] = alignment
         return anim
 
@@ -115,10 +135,12 @@ class Runtime:
         with self._lock:
             if self._aligner is None:
                 from .text_alignment import TranscriptAligner
+
                 self._aligner = TranscriptAligner()
             return self._aligner
 
 
-if TYPE_CHECKING:     # mypy checks that Runtime and AnimationStream implement the Protocols
+if TYPE_CHECKING:  # mypy checks that Runtime and AnimationStream implement the Protocols
+
     def _implements(rt: Runtime, st: AnimationStream) -> tuple[Inference, StreamSession]:
         return rt, st

@@ -1,4 +1,5 @@
 """Animation -> .npz bytes (numpy arrays for downstream tools)."""
+
 from __future__ import annotations
 
 import io
@@ -13,10 +14,17 @@ def write_npz(anim: Animation, phones=None, phone_times=None, arkit=None) -> byt
     weights (T,K) f32, basis (K,V,3) f32, inner_lip_pair (2,) i32; with a used transcript also phones (N,)
     str (ARPAbet, 'sil') and phone_times (N,2) f64 seconds; with `arkit` (T,52) also arkit and arkit_names."""
     buf = io.BytesIO()
-    extra = {} if phones is None else {"phones": np.asarray(list(phones), dtype=str),
-                                       "phone_times": np.asarray(phone_times, np.float64).reshape(-1, 2)}
+    extra = (
+        {}
+        if phones is None
+        else {
+            "phones": np.asarray(list(phones), dtype=str),
+            "phone_times": np.asarray(phone_times, np.float64).reshape(-1, 2),
+        }
+    )
     if arkit is not None:
         from imitator.face.arkit import ARKIT_NAMES
+
         extra.update(arkit=np.asarray(arkit, np.float32), arkit_names=np.asarray(ARKIT_NAMES, dtype=str))
     np.savez_compressed(
         buf,

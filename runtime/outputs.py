@@ -1,20 +1,27 @@
 """Every output format of an animation, from one place (the CLI and the service both call `render`).
 
-    glb       binary glTF: morph targets = our exact basis (default) or, targets="arkit", the 52 ARKit shapes
-    npz       arrays: vertices, weights, basis, ..., the ARKit weights, and (with a used transcript) phones
-    phones    JSON words and phones with times (transcript, else the audio model's phones)
-    arkit     JSON: the 52 ARKit names in Apple's order, fps, frames x 52 weights, timecodes
-    livelink  Live Link Face CSV
-    visemes   JSON: 15 Oculus visemes per frame and the dominant viseme's segments
+glb       binary glTF: morph targets = our exact basis (default) or, targets="arkit", the 52 ARKit shapes
+npz       arrays: vertices, weights, basis, ..., the ARKit weights, and (with a used transcript) phones
+phones    JSON words and phones with times (transcript, else the audio model's phones)
+arkit     JSON: the 52 ARKit names in Apple's order, fps, frames x 52 weights, timecodes
+livelink  Live Link Face CSV
+visemes   JSON: 15 Oculus visemes per frame and the dominant viseme's segments
 """
+
 from __future__ import annotations
 
 import json
 
 FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes")
 EXTENSIONS = {"glb": "glb", "npz": "npz", "phones": "json", "arkit": "json", "livelink": "csv", "visemes": "json"}
-MEDIA_TYPES = {"glb": "model/gltf-binary", "npz": "application/octet-stream", "phones": "application/json",
-               "arkit": "application/json", "livelink": "text/csv", "visemes": "application/json"}
+MEDIA_TYPES = {
+    "glb": "model/gltf-binary",
+    "npz": "application/octet-stream",
+    "phones": "application/json",
+    "arkit": "application/json",
+    "livelink": "text/csv",
+    "visemes": "application/json",
+}
 TARGETS = ("basis", "arkit")
 
 
@@ -25,6 +32,7 @@ class FormatUnavailable(ValueError):
 def arkit_available(anim) -> bool:
     """The ARKit targets are built on the 468-vertex MediaPipe mesh (face/arkit.py)."""
     from imitator.face import mediapipe_mesh as mm
+
     return anim.vertices.shape[1] == mm.NUM_VERTICES
 
 
@@ -38,30 +46,41 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
     used = alignment is not None and alignment.used
     needs_arkit = fmt in ("arkit", "livelink") or (fmt == "glb" and targets == "arkit")
     if needs_arkit and not arkit_available(anim):
-        raise FormatUnavailable(f"ARKit output needs the 468-vertex MediaPipe face mesh; this model's topology has "
-                                f"{anim.vertices.shape[1]} vertices (use format=glb, npz, phones or visemes)")
+        raise FormatUnavailable(
+            f"ARKit output needs the 468-vertex MediaPipe face mesh; this model's topology has "
+            f"{anim.vertices.shape[1]} vertices (use format=glb, npz, phones or visemes)"
+        )
     arkit = None
     if needs_arkit or (fmt == "npz" and arkit_available(anim)):
         from .blendshapes import ArkitSolver
+
         arkit = (solver or ArkitSolver()).weights(anim)
     if fmt == "glb":
         from .gltf import write_glb
+
         return write_glb(anim, targets=targets, arkit=arkit)
     if fmt == "npz":
         from .npz import write_npz
-        return write_npz(anim, phones=alignment.phones if used else None,
-                         phone_times=alignment.phone_times if used else None,
-                         arkit=arkit[0] if arkit is not None else None)
+
+        return write_npz(
+            anim,
+            phones=alignment.phones if used else None,
+            phone_times=alignment.phone_times if used else None,
+            arkit=arkit[0] if arkit is not None else None,
+        )
     if fmt == "phones":
         from .text_alignment import phones_document
+
         return json.dumps(phones_document(anim, alignment)).encode()
     from . import formats
+
     if fmt == "arkit":
         return formats.to_json_bytes(formats.arkit_document(arkit[0], anim.fps))
     if fmt == "livelink":
         return formats.livelink_csv(arkit[0], anim.fps).encode()
     try:
-        return formats.to_json_bytes(formats.visemes_document(anim, alignment.phones if used else None,
-                                                              alignment.phone_times if used else None))
+        return formats.to_json_bytes(
+            formats.visemes_document(anim, alignment.phones if used else None, alignment.phone_times if used else None)
+        )
     except ValueError as e:
         raise FormatUnavailable(str(e)) from None

@@ -3,6 +3,7 @@ voices (corpus/tts/kokoro.py, with Kokoro's per-token durations) and the runtime
 (letter to sound for words the dictionary lacks, runtime/text_alignment.py). Stress marks belong to the next
 vowel, spaces are split between neighbours, the length mark belongs to the previous phone; every symbol goes
 through the explicit ``IPA_TO_ARPA`` table and an unknown one raises ``UnknownPhoneme``."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,19 +13,59 @@ ARPA_VOWELS = frozenset("AA AE AH AO AW AY EH ER EY IH IY OW OY UH UW".split())
 # Misaki / Kokoro IPA -> CMU ARPAbet.  Only symbols listed here are accepted.
 IPA_TO_ARPA = {
     # vowels, American set
-    "æ": "AE", "ɑ": "AA", "ɔ": "AO", "ə": "AH", "ɐ": "AH", "ʌ": "AH", "ᵊ": "AH",
-    "ɛ": "EH", "ɪ": "IH", "ᵻ": "IH", "i": "IY", "ʊ": "UH", "u": "UW", "ɜ": "ER", "ɚ": "ER",
+    "æ": "AE",
+    "ɑ": "AA",
+    "ɔ": "AO",
+    "ə": "AH",
+    "ɐ": "AH",
+    "ʌ": "AH",
+    "ᵊ": "AH",
+    "ɛ": "EH",
+    "ɪ": "IH",
+    "ᵻ": "IH",
+    "i": "IY",
+    "ʊ": "UH",
+    "u": "UW",
+    "ɜ": "ER",
+    "ɚ": "ER",
     # diphthongs: misaki writes each as one capital letter
-    "A": "EY", "I": "AY", "O": "OW", "W": "AW", "Y": "OY",
+    "A": "EY",
+    "I": "AY",
+    "O": "OW",
+    "W": "AW",
+    "Y": "OY",
     # British additions (misaki en-GB): Q = əʊ (GOAT), ɒ = LOT
-    "Q": "OW", "ɒ": "AA",
+    "Q": "OW",
+    "ɒ": "AA",
     # consonants
-    "b": "B", "d": "D", "f": "F", "ɡ": "G", "h": "HH", "j": "Y", "k": "K", "l": "L",
-    "m": "M", "n": "N", "ŋ": "NG", "p": "P", "ɹ": "R", "s": "S", "ʃ": "SH", "t": "T",
-    "v": "V", "w": "W", "z": "Z", "ʒ": "ZH", "ð": "DH", "θ": "TH", "ʤ": "JH", "ʧ": "CH",
+    "b": "B",
+    "d": "D",
+    "f": "F",
+    "ɡ": "G",
+    "h": "HH",
+    "j": "Y",
+    "k": "K",
+    "l": "L",
+    "m": "M",
+    "n": "N",
+    "ŋ": "NG",
+    "p": "P",
+    "ɹ": "R",
+    "s": "S",
+    "ʃ": "SH",
+    "t": "T",
+    "v": "V",
+    "w": "W",
+    "z": "Z",
+    "ʒ": "ZH",
+    "ð": "DH",
+    "θ": "TH",
+    "ʤ": "JH",
+    "ʧ": "CH",
     # US flap: misaki rewrites ɾ as "T"; CMU writes the underlying /t/ (water W AO1 T ER0).
     # /d/-flaps (riding) therefore come out as T -- the same viseme as D.
-    "T": "T", "ɾ": "T",
+    "T": "T",
+    "ɾ": "T",
     # glottal stop: misaki rewrites ʔ as "t"; keep the raw symbol mapped the same way
     "ʔ": "T",
 }

@@ -13,6 +13,7 @@ benchmarks) holds:
 An exported model directory's basis.npz has the same keys (its style is the generic one), so
 `Profile.load` reads both. This is the only module that knows these file names.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,15 +23,15 @@ from pathlib import Path
 import numpy as np
 
 STYLE_FILE, TEMPLATE_FILE, BASIS_FILE, INFO_FILE = "style.npy", "template.npy", "basis.npz", "profile.json"
-MOTION_FILE = "motion_decoder.onnx"   # the exported motion decoder beside them (export/profile.py)
+MOTION_FILE = "motion_decoder.onnx"  # the exported motion decoder beside them (export/profile.py)
 
 
 @dataclass
 class Profile:
-    style: np.ndarray                 # (K,) float32
-    weight: np.ndarray                # (V*3, K) float32
-    bias: np.ndarray                  # (V, 3) float32
-    template: np.ndarray              # (V, 3) float32
+    style: np.ndarray  # (K,) float32
+    weight: np.ndarray  # (V*3, K) float32
+    bias: np.ndarray  # (V, 3) float32
+    template: np.ndarray  # (V, 3) float32
     info: dict = field(default_factory=dict)
 
     @property
@@ -47,7 +48,7 @@ class Profile:
         return (Path(directory) / STYLE_FILE).exists()
 
     @classmethod
-    def load(cls, directory: Path) -> "Profile":
+    def load(cls, directory: Path) -> Profile:
         d = Path(directory)
         path = d / BASIS_FILE
         if not path.exists():
@@ -84,9 +85,14 @@ class Profile:
         """basis.npz alone: what an exported model directory and the runtime need."""
         path = Path(directory) / BASIS_FILE
         tmp = path.with_name(BASIS_FILE + ".tmp.npz")
-        np.savez(tmp, basis=self.basis, bias=np.asarray(self.bias, np.float32).reshape(-1, 3),
-                 template=np.asarray(self.template, np.float32).reshape(-1, 3),
-                 style=np.asarray(self.style, np.float32).reshape(-1), weight=np.asarray(self.weight, np.float32))
+        np.savez(
+            tmp,
+            basis=self.basis,
+            bias=np.asarray(self.bias, np.float32).reshape(-1, 3),
+            template=np.asarray(self.template, np.float32).reshape(-1, 3),
+            style=np.asarray(self.style, np.float32).reshape(-1),
+            weight=np.asarray(self.weight, np.float32),
+        )
         tmp.replace(path)
         return path
 

@@ -29,6 +29,7 @@ mid-stream does not change a stream already running.
 Memory per stream is bounded: only the audio and mel frames the next step needs are kept, plus the
 viseme decoder's KV cache (at most `max_cache_frames` positions) and, cached, the encoder's (`cache_ms`).
 """
+
 from __future__ import annotations
 
 import math
@@ -41,21 +42,22 @@ from imitator.constants import num_frames_for
 from . import whisper_mel as wm
 from .animator import Animator, ProfileRef
 
-SOURCE_HOP_S = 0.02          # Whisper encoder frames are 20 ms (two 10 ms mel frames each)
-ADAPTER_CONTEXT = 6          # motion frames of context each side for the adapter's convolutions (receptive field 4)
+SOURCE_HOP_S = 0.02  # Whisper encoder frames are 20 ms (two 10 ms mel frames each)
+ADAPTER_CONTEXT = 6  # motion frames of context each side for the adapter's convolutions (receptive field 4)
 
 
 @dataclass(frozen=True)
 class StreamOptions:
     """How a stream trades latency against cost and closeness to the offline animation (docs/streaming.md)."""
-    lookahead_ms: int = 300          # audio past a frame needed before the frame is final (the algorithmic latency)
-    block_frames: int = 3            # frames finalised together (one encoder call); 3 = 100 ms at 30 fps
-    max_seconds: float = 300.0       # longest stream
+
+    lookahead_ms: int = 300  # audio past a frame needed before the frame is final (the algorithmic latency)
+    block_frames: int = 3  # frames finalised together (one encoder call); 3 = 100 ms at 30 fps
+    max_seconds: float = 300.0  # longest stream
     # "cached": the encoder keeps each layer's keys/values of the frames it has finalised and computes only
     # new frames (runtime/whisper_stream.py); "window": it re-runs on a sliding window of audio per block
     encoder: str = "cached"
-    cache_ms: int = 5000             # cached: how far back the kept keys/values reach (10 s measured no better)
-    left_context_ms: int = 1000      # window: audio before a block that the encoder still sees
+    cache_ms: int = 5000  # cached: how far back the kept keys/values reach (10 s measured no better)
+    left_context_ms: int = 1000  # window: audio before a block that the encoder still sees
 
     def __post_init__(self):
         if not 0 <= self.lookahead_ms <= 2000:
@@ -74,6 +76,7 @@ class StreamOptions:
 class FrameBlock:
     """Final frames [start, start + n): basis coefficients (n,K) and vertices (n,V,3) in metres, and how
     much audio (samples from the stream's start) they needed."""
+
     start: int
     weights: np.ndarray
     vertices: np.ndarray
@@ -84,7 +87,7 @@ class FrameBlock:
         return int(self.weights.shape[0])
 
 
-StreamConfig = StreamOptions      # the earlier name (benchmarks/stream.py)
+StreamConfig = StreamOptions  # the earlier name (benchmarks/stream.py)
 
 
 class StreamTooLong(ValueError):
@@ -100,7 +103,7 @@ class AnimationStream:
         if not animator.streams:
             raise ValueError("streaming needs a model on the Whisper front end (metadata frontend=whisper_mel)")
         self.animator, self.config = animator, config
-        self.motion = animator.motion_for(profile_dir)      # the style is fixed for the whole stream
+        self.motion = animator.motion_for(profile_dir)  # the style is fixed for the whole stream
         self.sr, self.fps = animator.sample_rate, animator.fps
         grid = animator.meta.get("mel_grid") or {}
         self.ratio = float(grid.get("ratio") or 1.0 / (SOURCE_HOP_S * self.fps))
@@ -108,22 +111,23 @@ class AnimationStream:
         self.lookahead_s = config.lookahead_ms / 1000.0
         B = config.block_frames
         # a fixed window length (in source frames) keeps every encoder call the same shape once warm
-        self.window_source = int(math.ceil((config.left_context_ms / 1000.0 + B / self.fps + self.lookahead_s)
-                                           / SOURCE_HOP_S)) + 2
+        self.window_source = (
+            int(math.ceil((config.left_context_ms / 1000.0 + B / self.fps + self.lookahead_s) / SOURCE_HOP_S)) + 2
+        )
         self._whisper = None
         if config.encoder == "cached":
             self._whisper = animator.streaming_encoder(int(round(config.cache_ms / 1000.0 / SOURCE_HOP_S)))
-        self.received = 0                                   # samples received
-        self._audio = np.zeros(0, np.float32)               # samples [_audio_off, received)
+        self.received = 0  # samples received
+        self._audio = np.zeros(0, np.float32)  # samples [_audio_off, received)
         self._audio_off = 0
-        self._head = np.zeros(0, np.float32)                # the first samples (the start's reflect padding)
-        self._mel = np.zeros((wm.N_MELS, 0), np.float32)    # log10 mel frames [_mel_off, _mel_next)
-        self._peak = np.zeros(0, np.float32)                # running maximum at each of those frames
+        self._head = np.zeros(0, np.float32)  # the first samples (the start's reflect padding)
+        self._mel = np.zeros((wm.N_MELS, 0), np.float32)  # log10 mel frames [_mel_off, _mel_next)
+        self._peak = np.zeros(0, np.float32)  # running maximum at each of those frames
         self._mel_off = 0
         self._mel_next = 0
         self._max_so_far = -np.inf
-        self.next_frame = 0                                 # the first frame not yet final
-        self._decoder = animator.new_decoder_state()        # carried across blocks as across offline chunks
+        self.next_frame = 0  # the first frame not yet final
+        self._decoder = animator.new_decoder_state()  # carried across blocks as across offline chunks
         self.finished = False
 
     @property
@@ -148,7 +152,7 @@ class AnimationStream:
         if (self.received + x.size) / self.sr > self.config.max_seconds:
             raise StreamTooLong(f"the stream is longer than {self.config.max_seconds:g} s")
         if self._head.size < wm.N_FFT:
-            self._head = np.concatenate([self._head, x[:wm.N_FFT - self._head.size]])
+            self._head = np.concatenate([self._head, x[: wm.N_FFT - self._head.size]])
         self._audio = np.concatenate([self._audio, x])
         self.received += x.size
         # mel frame j is centred on sample j*HOP and needs the samples up to j*HOP + N_FFT/2 - 1
@@ -196,16 +200,16 @@ class AnimationStream:
         if j1 <= j0:
             return
         half = wm.N_FFT // 2
-        a, b = j0 * wm.HOP - half, (j1 - 1) * wm.HOP + half     # samples [a, b) of the padded signal
+        a, b = j0 * wm.HOP - half, (j1 - 1) * wm.HOP + half  # samples [a, b) of the padded signal
         lo = max(a, 0)
-        seg = self._audio[lo - self._audio_off:min(b, self.received) - self._audio_off]
-        if a < 0:                                            # the clip's start: reflect, exactly as offline
-            seg = np.concatenate([self._head[1:1 - a][::-1], seg])
-        if b > self.received:                                # the clip's end (only when finishing)
+        seg = self._audio[lo - self._audio_off : min(b, self.received) - self._audio_off]
+        if a < 0:  # the clip's start: reflect, exactly as offline
+            seg = np.concatenate([self._head[1 : 1 - a][::-1], seg])
+        if b > self.received:  # the clip's end (only when finishing)
             assert at_end
-            tail = self._audio[-(b - self.received) - 1:-1][::-1]
+            tail = self._audio[-(b - self.received) - 1 : -1][::-1]
             seg = np.concatenate([seg, tail])
-        frames = np.lib.stride_tricks.sliding_window_view(seg, wm.N_FFT)[::wm.HOP][:j1 - j0]
+        frames = np.lib.stride_tricks.sliding_window_view(seg, wm.N_FFT)[:: wm.HOP][: j1 - j0]
         mel = wm.log10_frames(frames)
         peaks = np.maximum.accumulate(np.maximum(mel.max(axis=0), self._max_so_far)).astype(np.float32)
         self._max_so_far = float(peaks[-1])
@@ -227,8 +231,9 @@ class AnimationStream:
             # commit the encoder frames before the next block's first motion frame; the rest is lookahead
             s_commit = int(math.floor(f1 * self.ratio + self.offset)) - 1
             m0, m_end = self._whisper.mel_span(s_end)
-            mel = wm.normalise(self._mel[:, m0 - self._mel_off:min(m_end, self._mel_next) - self._mel_off],
-                               clip_max=peak)
+            mel = wm.normalise(
+                self._mel[:, m0 - self._mel_off : min(m_end, self._mel_next) - self._mel_off], clip_max=peak
+            )
             feats, s0 = self._whisper.step(mel, s_end, s_commit)
             whisper = feats[None]
         else:
@@ -236,7 +241,7 @@ class AnimationStream:
             # what an earlier block let go)
             s0 = max(-(-self._mel_off // 2), s_end - self.window_source)
             m0 = 2 * s0
-            mel = wm.normalise(self._mel[:, m0 - self._mel_off:m1 - self._mel_off], clip_max=peak)
+            mel = wm.normalise(self._mel[:, m0 - self._mel_off : m1 - self._mel_off], clip_max=peak)
             whisper = an.whisper_features(mel)
         # the adapter's frames: the block plus convolution context, within what the window covers
         n_src = whisper.shape[1]
@@ -245,14 +250,14 @@ class AnimationStream:
         if total is not None:
             c1 = min(c1, total)
         c1 = max(f1, min(c1, int(math.floor((s0 + n_src - 1 - self.offset) / self.ratio)) + 1))
-        pos = (np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset))
+        pos = np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset)
         rel = np.clip(pos - np.float32(s0), 0.0, float(n_src - 1)).astype(np.float32)
         feats, probs = an.audio_features(whisper, rel)
-        vis = an.decode_step(self._decoder, feats[f0 - c0:f1 - c0], f0)
+        vis = an.decode_step(self._decoder, feats[f0 - c0 : f1 - c0], f0)
         coef, verts = an.run_motion(self.motion, vis)
         # the offline closures (runtime/guide.py) within this block: a closure across a block edge is judged on
         # each side's frames alone, so it can differ there
-        block = an.compose(self.motion, coef, verts, vis, probs[f0 - c0:f1 - c0] if probs is not None else None)
+        block = an.compose(self.motion, coef, verts, vis, probs[f0 - c0 : f1 - c0] if probs is not None else None)
         self.next_frame = f1
         if self._whisper is not None:
             self._forget_before(self._whisper.mel_needed_from() // 2)
@@ -271,10 +276,16 @@ class AnimationStream:
         # needs one more sample before the last N_FFT/2
         keep_from = max(0, min(self._mel_next * wm.HOP - wm.N_FFT // 2, self.received - wm.N_FFT) - 1)
         if keep_from > self._audio_off:
-            self._audio = self._audio[keep_from - self._audio_off:]
+            self._audio = self._audio[keep_from - self._audio_off :]
             self._audio_off = keep_from
 
     @property
     def state_bytes(self) -> int:
-        return int(self._audio.nbytes + self._mel.nbytes + self._peak.nbytes + self._decoder.cache_bytes
-                   + self._head.nbytes + (self._whisper.state_bytes if self._whisper is not None else 0))
+        return int(
+            self._audio.nbytes
+            + self._mel.nbytes
+            + self._peak.nbytes
+            + self._decoder.cache_bytes
+            + self._head.nbytes
+            + (self._whisper.state_bytes if self._whisper is not None else 0)
+        )

@@ -9,6 +9,7 @@ below the clip's maximum, and (x + 4) / 4. Matches openai-whisper to ~1e-5.
 The floor depends on the maximum over the whole clip; `log_mel(..., floor_from=max)` lets the
 runtime compute a long clip in pieces and still normalise it as one clip.
 """
+
 from __future__ import annotations
 
 import math
@@ -19,7 +20,7 @@ import scipy.fft
 from imitator.constants import SAMPLE_RATE
 
 N_FFT, HOP, N_MELS = 400, 160, 80
-DYNAMIC_RANGE = 8.0          # log10 units kept below the clip's maximum
+DYNAMIC_RANGE = 8.0  # log10 units kept below the clip's maximum
 
 
 def _hz_to_mel(f):
@@ -47,7 +48,7 @@ def mel_filterbank(sr: int = SAMPLE_RATE, n_fft: int = N_FFT, n_mels: int = N_ME
 
 
 _FILTERS = mel_filterbank()
-_WINDOW = (0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(N_FFT) / N_FFT))
+_WINDOW = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(N_FFT) / N_FFT)
 _WINDOW32 = _WINDOW.astype(np.float32)
 
 
@@ -60,7 +61,7 @@ def log10_mel(audio: np.ndarray, chunk_frames: int = 6000) -> np.ndarray:
     if x.size <= half:
         raise ValueError(f"audio too short for the Whisper front end ({x.size} samples; need > {half})")
     xp = np.pad(x, (half, half), mode="reflect")
-    n = x.size // HOP                                   # frames kept (the last STFT frame is dropped)
+    n = x.size // HOP  # frames kept (the last STFT frame is dropped)
     frames = np.lib.stride_tricks.sliding_window_view(xp, N_FFT)[::HOP][:n]
     out = np.empty((N_MELS, n), np.float32)
     for f0 in range(0, n, chunk_frames):
@@ -74,7 +75,7 @@ def log10_frames(frames: np.ndarray) -> np.ndarray:
     frames as their samples arrive; runtime/streaming.py)."""
     # scipy's rfft keeps float32 (numpy 1.x's computes in float64): 3x faster, within 2e-6 log10 units
     spec = scipy.fft.rfft(frames * _WINDOW32, axis=-1)
-    power = spec.real ** 2 + spec.imag ** 2
+    power = spec.real**2 + spec.imag**2
     return np.log10(np.maximum(_FILTERS @ power.T, 1e-10))
 
 

@@ -22,6 +22,7 @@ every 25 s of audio), which is why the stream keeps their mel frames.
 Cost per second of audio: about the frames of a second plus the lookahead's recomputation, against the
 sliding window's whole window per block (measured in docs/streaming.md).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,7 +37,7 @@ class StreamingWhisper:
     def __init__(self, session, n_ctx: int = 1500, max_cache: int = 500, rebase_keep: int = 250, context: int = 16):
         if not 0 < rebase_keep < n_ctx - 200 or max_cache < rebase_keep:
             raise ValueError("need 0 < rebase_keep < n_ctx - 200 and max_cache >= rebase_keep")
-        _, layers, heads, head_dim = session.get_inputs()[3].shape      # past_k: (P, L, h, dh)
+        _, layers, heads, head_dim = session.get_inputs()[3].shape  # past_k: (P, L, h, dh)
         d = heads * head_dim
         self.session, self.n_ctx = session, int(n_ctx)
         self.max_cache, self.rebase_keep, self.context = int(max_cache), int(rebase_keep), int(context)
@@ -44,10 +45,10 @@ class StreamingWhisper:
         self._k = np.zeros((64, layers, heads, head_dim), np.float32)
         self._v = np.zeros_like(self._k)
         self._lo = self._hi = 0
-        self._out = np.zeros((0, d), np.float32)      # outputs of committed frames [_out_off, committed)
+        self._out = np.zeros((0, d), np.float32)  # outputs of committed frames [_out_off, committed)
         self._out_off = 0
-        self.committed = 0                            # source frames [0, committed) are final
-        self.shift = 0                                # a frame's positional row is its index - shift
+        self.committed = 0  # source frames [0, committed) are final
+        self.shift = 0  # a frame's positional row is its index - shift
 
     def mel_needed_from(self) -> int:
         """The first mel frame a later step may read (its convolution context, or a rebase)."""
@@ -74,26 +75,33 @@ class StreamingWhisper:
         -> (outputs (n, d) of source frames [first, s_end), first)."""
         s_commit = max(self.committed, min(s_commit, s_end))
         start = self._start(s_end)
-        if start < self.committed:                    # a rebase: recompute from positional row 0
+        if start < self.committed:  # a rebase: recompute from positional row 0
             self.shift, self._lo, self._hi = start, 0, 0
-        m_a = max(0, 2 * start - 4)                   # even, so conv output i is source frame m_a/2 + i
+        m_a = max(0, 2 * start - 4)  # even, so conv output i is source frame m_a/2 + i
         x = np.ascontiguousarray(mel[None], np.float32)
         take = np.arange(start - m_a // 2, s_end - m_a // 2, dtype=np.int64)
-        feats, k, v = self.session.run(None, {
-            "mel": x, "take": take, "positions": np.arange(start, s_end, dtype=np.int64) - self.shift,
-            "past_k": self._k[self._lo:self._hi], "past_v": self._v[self._lo:self._hi]})
+        feats, k, v = self.session.run(
+            None,
+            {
+                "mel": x,
+                "take": take,
+                "positions": np.arange(start, s_end, dtype=np.int64) - self.shift,
+                "past_k": self._k[self._lo : self._hi],
+                "past_v": self._v[self._lo : self._hi],
+            },
+        )
         feats = feats[0]
         n = s_commit - start
         self._keep(k[:n], v[:n])
         # outputs: committed ones before `start` stay as they were (a rebase recomputes and replaces them)
-        kept = self._out[:max(0, start - self._out_off)]
+        kept = self._out[: max(0, start - self._out_off)]
         out_from = self._out_off if kept.shape[0] else start
         self._out = np.concatenate([kept, feats[:n]])
         self._out_off = out_from
         self.committed = s_commit
         first = max(self._out_off, start - self.context)
-        result = np.concatenate([self._out[first - self._out_off:start - self._out_off], feats])
-        cut = max(0, self.committed - self.context - self._out_off)   # the next step's context only
+        result = np.concatenate([self._out[first - self._out_off : start - self._out_off], feats])
+        cut = max(0, self.committed - self.context - self._out_off)  # the next step's context only
         self._out, self._out_off = self._out[cut:], self._out_off + cut
         return result, first
 
@@ -102,17 +110,20 @@ class StreamingWhisper:
         if self._hi + n > self._k.shape[0]:
             m = self._hi - self._lo
             cap = self._k.shape[0]
-            if m + n > cap // 2 and cap < self.max_cache + SLACK:        # grow (doubling), up to a bound
+            if m + n > cap // 2 and cap < self.max_cache + SLACK:  # grow (doubling), up to a bound
                 cap = min(2 * cap + n, self.max_cache + SLACK)
             cap = max(cap, m + n)
             if cap > self._k.shape[0]:
                 k_buf = np.zeros((cap,) + self._k.shape[1:], np.float32)
                 v_buf = np.zeros_like(k_buf)
-            else:                                     # full size already: move the kept frames in place
+            else:  # full size already: move the kept frames in place
                 k_buf, v_buf = self._k, self._v
-            k_buf[:m], v_buf[:m] = self._k[self._lo:self._hi], self._v[self._lo:self._hi]   # the kept frames to the front
+            k_buf[:m], v_buf[:m] = (
+                self._k[self._lo : self._hi],
+                self._v[self._lo : self._hi],
+            )  # the kept frames to the front
             self._k, self._v, self._lo, self._hi = k_buf, v_buf, 0, m
-        self._k[self._hi:self._hi + n], self._v[self._hi:self._hi + n] = k, v
+        self._k[self._hi : self._hi + n], self._v[self._hi : self._hi + n] = k, v
         self._hi += n
         self._lo = max(self._lo, self._hi - self.max_cache)
 

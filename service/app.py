@@ -1,15 +1,16 @@
 """Application factory: ``create_app(settings)`` wires settings, storage, auth, engine, jobs and routes.
 Nothing is module-global, so tests can run several apps side by side."""
+
 from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Optional
 
 from fastapi import FastAPI
 
 from .auth import load_keyring
+from .blobs import open_blob_store
 from .datadir import DataDirLock
 from .deps import Services
 from .engine import Engine
@@ -20,7 +21,6 @@ from .problems import Problem, install_handlers
 from .routes import animations, health, jobs, profiles, stream
 from .settings import ConfigurationError, Settings
 from .sql_store import open_store
-from .blobs import open_blob_store
 from .streams import StreamHub
 from .webui import install_web
 
@@ -33,28 +33,37 @@ that created them. Errors are RFC 9457 problem details (`application/problem+jso
 """
 
 
-def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
+def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
     settings = settings or Settings()
     data_dir = Path(settings.data_dir)
     if not data_dir.exists():
         data_dir.mkdir(parents=True, exist_ok=True)
-        data_dir.chmod(0o700)   # profiles, speech, key hashes: not for other local users
+        data_dir.chmod(0o700)  # profiles, speech, key hashes: not for other local users
     if settings.queue_url and not settings.owner_secret:
         # replicas each making their own DATA_DIR/owner_secret (two first starts at once) would hash keys apart
-        raise ConfigurationError("fleet mode (IMITATOR_QUEUE_URL) needs IMITATOR_OWNER_SECRET, the same on every API "
-                                 "replica, so that they all map a key to the same owner")
+        raise ConfigurationError(
+            "fleet mode (IMITATOR_QUEUE_URL) needs IMITATOR_OWNER_SECRET, the same on every API "
+            "replica, so that they all map a key to the same owner"
+        )
     keyring = load_keyring(settings, announce=announce)  # raises ConfigurationError on unsafe setups
     store = open_store(settings.database_url, settings.db_path)
-    upgraded = keyring.upgrade_owners(store)      # databases from before keyed owner ids
+    upgraded = keyring.upgrade_owners(store)  # databases from before keyed owner ids
     if upgraded:
         log.info("moved %d stored rows to keyed owner ids", upgraded)
-    blobs = open_blob_store(data_dir, settings.blob_config)   # files under DATA_DIR/blobs unless IMITATOR_BLOB_URL
+    blobs = open_blob_store(data_dir, settings.blob_config)  # files under DATA_DIR/blobs unless IMITATOR_BLOB_URL
     metrics = Metrics(store)
-    engine = Engine(settings.model_dir, threads=settings.threads, max_concurrent=settings.max_concurrent_animations,
-                    run_dir=settings.run_dir, max_streams=settings.max_streams, on_streams=metrics.streams_active.set)
+    engine = Engine(
+        settings.model_dir,
+        threads=settings.threads,
+        max_concurrent=settings.max_concurrent_animations,
+        run_dir=settings.run_dir,
+        max_streams=settings.max_streams,
+        on_streams=metrics.streams_active.set,
+    )
     fleet = bool(settings.queue_url)
-    if fleet:   # fleet mode: jobs go to the queue; `imitator worker` processes run them (docs/fleet.md)
+    if fleet:  # fleet mode: jobs go to the queue; `imitator worker` processes run them (docs/fleet.md)
         from .leases import FleetDispatcher
+
         dispatcher = FleetDispatcher(settings, store, metrics, blobs=blobs)
     else:
         dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
@@ -69,7 +78,7 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
         # staging directories that a worker elsewhere is exporting into.
         if not fleet:
             try:
-                data_lock.acquire()              # before recovery touches another server's jobs
+                data_lock.acquire()  # before recovery touches another server's jobs
             except ConfigurationError as e:
                 log.error("%s", e)
                 raise
@@ -86,8 +95,9 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
             data_lock.release()
 
     # /docs is served from npm's swagger-ui-dist (service/webui.py), not FastAPI's CDN default
-    app = FastAPI(title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan,
-                  docs_url=None, redoc_url=None)
+    app = FastAPI(
+        title="Imitator", version="1", description=API_DESCRIPTION, lifespan=lifespan, docs_url=None, redoc_url=None
+    )
     app.state.settings = settings
     app.state.keyring = keyring
     app.state.services = Services(settings, store, blobs, engine, dispatcher, metrics, streams)
@@ -97,10 +107,14 @@ def create_app(settings: Optional[Settings] = None, announce=None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(animations.router)
     app.include_router(stream.router)
-    install_web(app, settings)   # the web page at / (static files)
-    app.add_middleware(BodyLimitMiddleware, limit_for=route_limits(settings),
-                       read_timeout_s=settings.body_read_timeout_s, total_timeout_s=settings.body_total_timeout_s,
-                       authorised=lambda header: keyring.owner_for_header(header) is not None)
+    install_web(app, settings)  # the web page at / (static files)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        limit_for=route_limits(settings),
+        read_timeout_s=settings.body_read_timeout_s,
+        total_timeout_s=settings.body_total_timeout_s,
+        authorised=lambda header: keyring.owner_for_header(header) is not None,
+    )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 
     original_openapi = app.openapi

@@ -1,5 +1,6 @@
 """Bearer API keys. Resources belong to the key that created them (stored as a SHA-256 hash);
 another key gets 404, never 403, so ids cannot be probed."""
+
 from __future__ import annotations
 
 import hmac
@@ -27,12 +28,16 @@ class KeyRing:
     secret: bytes
     hashes: tuple[str, ...]
     generated_key_file: Path | None = None
-    legacy: tuple[tuple[str, str], ...] = ()      # (unsalted id, keyed id) of each key, to upgrade old databases
+    legacy: tuple[tuple[str, str], ...] = ()  # (unsalted id, keyed id) of each key, to upgrade old databases
 
     @classmethod
-    def of(cls, keys, secret: bytes, generated_key_file: Path | None = None) -> "KeyRing":
-        return cls(secret, tuple(hash_key(k, secret) for k in keys), generated_key_file,
-                   tuple((legacy_hash_key(k), hash_key(k, secret)) for k in keys))
+    def of(cls, keys, secret: bytes, generated_key_file: Path | None = None) -> KeyRing:
+        return cls(
+            secret,
+            tuple(hash_key(k, secret) for k in keys),
+            generated_key_file,
+            tuple((legacy_hash_key(k), hash_key(k, secret)) for k in keys),
+        )
 
     def upgrade_owners(self, store) -> int:
         """Rows stored under the old unsalted owner ids move to the keyed ones (idempotent)."""
@@ -41,7 +46,7 @@ class KeyRing:
     def owner_for(self, presented: str) -> str | None:
         h = hash_key(presented, self.secret)
         ok = None
-        for known in self.hashes:   # constant-time compare against every key
+        for known in self.hashes:  # constant-time compare against every key
             if hmac.compare_digest(h, known):
                 ok = known
         return ok
@@ -76,7 +81,8 @@ def load_keyring(settings: Settings, announce=None) -> KeyRing:
     if not settings.host_is_loopback():
         raise ConfigurationError(
             f"refusing to listen on non-loopback host {settings.host!r} without API keys: "
-            "set IMITATOR_API_KEYS (comma-separated) or bind 127.0.0.1")
+            "set IMITATOR_API_KEYS (comma-separated) or bind 127.0.0.1"
+        )
     path = Path(settings.data_dir) / KEY_FILE_NAME
     if path.exists():
         key = path.read_text().strip()
@@ -86,8 +92,10 @@ def load_keyring(settings: Settings, announce=None) -> KeyRing:
     key = "imk_" + secrets.token_urlsafe(32)
     atomic_write_bytes(path, (key + "\n").encode(), mode=0o600)
     os.chmod(path, 0o600)
-    msg = (f"Generated an API key (shown once; stored in {path}, mode 0600):\n    {key}\n"
-           f"Use it as: Authorization: Bearer <key>. Set IMITATOR_API_KEYS to manage keys yourself.")
+    msg = (
+        f"Generated an API key (shown once; stored in {path}, mode 0600):\n    {key}\n"
+        f"Use it as: Authorization: Bearer <key>. Set IMITATOR_API_KEYS to manage keys yourself."
+    )
     (announce or (lambda m: print(m, file=sys.stderr, flush=True)))(msg)
     return KeyRing.of([key], load_owner_secret(settings), path)
 
@@ -110,8 +118,12 @@ def require_owner(request: Request, creds: HTTPAuthorizationCredentials | None =
     keyring: KeyRing = request.app.state.keyring
     token = bearer_token(request.headers.get("authorization"))
     if not token:
-        raise ProblemError(401, "unauthorized", "missing bearer API key (Authorization: Bearer <key>)",
-                           headers={"WWW-Authenticate": "Bearer"})
+        raise ProblemError(
+            401,
+            "unauthorized",
+            "missing bearer API key (Authorization: Bearer <key>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
     owner = keyring.owner_for(token)
     if owner is None:
         raise ProblemError(401, "unauthorized", "unknown API key", headers={"WWW-Authenticate": "Bearer"})

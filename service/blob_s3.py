@@ -17,6 +17,7 @@ How the contract maps onto objects:
 * the storage's own failures (endpoint unreachable, bucket missing, credentials refused, the server's 5xx) become
   ``StorageUnavailable`` (503 at the API); "no such key" is an absent blob; anything else (a bug) propagates.
 """
+
 from __future__ import annotations
 
 import json
@@ -27,7 +28,7 @@ import threading
 import uuid
 from contextlib import closing
 from pathlib import Path
-from typing import BinaryIO, Optional
+from typing import BinaryIO
 
 import boto3
 import botocore.exceptions as bex
@@ -37,28 +38,59 @@ from .blobs import STAGING, BlobNotFound, BlobStore, StorageUnavailable, check_k
 
 MANIFEST = ".imitator-dir.json"
 NOT_FOUND = {"NoSuchKey", "404", "NotFound"}
-DENIED = {"AccessDenied", "403", "InvalidAccessKeyId", "SignatureDoesNotMatch", "ExpiredToken", "InvalidToken",
-          "TokenRefreshRequired", "AuthorizationHeaderMalformed", "InvalidClientTokenId", "AllAccessDisabled"}
+DENIED = {
+    "AccessDenied",
+    "403",
+    "InvalidAccessKeyId",
+    "SignatureDoesNotMatch",
+    "ExpiredToken",
+    "InvalidToken",
+    "TokenRefreshRequired",
+    "AuthorizationHeaderMalformed",
+    "InvalidClientTokenId",
+    "AllAccessDisabled",
+}
 # the client's own failures to reach or authenticate with the server (not ParamValidationError & co: bugs)
-UNREACHABLE = (bex.ConnectionError, bex.HTTPClientError, bex.NoCredentialsError, bex.PartialCredentialsError,
-               bex.CredentialRetrievalError, bex.NoRegionError)
+UNREACHABLE = (
+    bex.ConnectionError,
+    bex.HTTPClientError,
+    bex.NoCredentialsError,
+    bex.PartialCredentialsError,
+    bex.CredentialRetrievalError,
+    bex.NoRegionError,
+)
 
 
 class S3BlobStore(BlobStore):
-    def __init__(self, bucket: str, prefix: str = "", cache_dir: Path = Path("blob-cache"),
-                 endpoint_url: Optional[str] = None, region: Optional[str] = None, client=None,
-                 connect_timeout_s: float = 5, read_timeout_s: float = 60, max_attempts: int = 3):
+    def __init__(
+        self,
+        bucket: str,
+        prefix: str = "",
+        cache_dir: Path = Path("blob-cache"),
+        endpoint_url: str | None = None,
+        region: str | None = None,
+        client=None,
+        connect_timeout_s: float = 5,
+        read_timeout_s: float = 60,
+        max_attempts: int = 3,
+    ):
         self.bucket = bucket
         self.prefix = prefix.strip("/")
         self.cache_dir = Path(cache_dir)
         self.endpoint_url = endpoint_url
         self._client = client
-        self._client_args = dict(endpoint_url=endpoint_url, region_name=region, config=Config(
-            # bounded, so a black-holed endpoint answers 503 in seconds, not after minutes of retries
-            connect_timeout=connect_timeout_s, read_timeout=read_timeout_s,
-            retries={"max_attempts": max_attempts, "mode": "standard"},
-            # MinIO and most S3-compatible servers want path-style URLs; AWS itself is fine with either
-            s3={"addressing_style": "path" if endpoint_url else "auto"}))
+        self._client_args = dict(
+            endpoint_url=endpoint_url,
+            region_name=region,
+            config=Config(
+                # bounded, so a black-holed endpoint answers 503 in seconds, not after minutes of retries
+                connect_timeout=connect_timeout_s,
+                read_timeout=read_timeout_s,
+                retries={"max_attempts": max_attempts, "mode": "standard"},
+                # MinIO and most S3-compatible servers want path-style URLs; AWS itself is fine with either
+                s3={"addressing_style": "path" if endpoint_url else "auto"},
+            ),
+        )
         self._lock = threading.Lock()
         self._bucket_ok = False
         (self.cache_dir / STAGING).mkdir(parents=True, exist_ok=True)
@@ -79,7 +111,7 @@ class S3BlobStore(BlobStore):
         return f"{self.prefix}/{key}" if self.prefix else key
 
     def _rel(self, obj: str) -> str:
-        return obj[len(self.prefix) + 1:] if self.prefix else obj
+        return obj[len(self.prefix) + 1 :] if self.prefix else obj
 
     def _call(self, op: str, **kw):
         """One S3 request; the store's failures as StorageUnavailable, a missing key as BlobNotFound."""
@@ -94,9 +126,11 @@ class S3BlobStore(BlobStore):
             if code == "NoSuchBucket":
                 raise StorageUnavailable(f"S3 bucket {self.bucket!r} does not exist{self._at()}") from e
             if code in DENIED:
-                raise StorageUnavailable(f"S3 refused access to bucket {self.bucket!r}{self._at()} ({code}): "
-                                         "check the credentials (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY) and "
-                                         "the bucket policy") from e
+                raise StorageUnavailable(
+                    f"S3 refused access to bucket {self.bucket!r}{self._at()} ({code}): "
+                    "check the credentials (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY) and "
+                    "the bucket policy"
+                ) from e
             if code == "PreconditionFailed":
                 raise FileExistsError(f"s3://{self.bucket}/{kw.get('Key', '')} already exists") from None
             if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError", "RequestTimeout"):
@@ -127,7 +161,7 @@ class S3BlobStore(BlobStore):
         except BlobNotFound:
             return False
 
-    def _list_objects(self, prefix_obj: str, delimiter: Optional[str] = None, limit: Optional[int] = None):
+    def _list_objects(self, prefix_obj: str, delimiter: str | None = None, limit: int | None = None):
         """(object keys, common prefixes) under a raw object-key prefix, every page."""
         self._ensure_bucket()
         keys, prefixes, token = [], [], None
@@ -155,7 +189,7 @@ class S3BlobStore(BlobStore):
         check_key(key)
         self._call("put_object", Key=self._obj(key), Body=data)
 
-    def get_bytes(self, key: str) -> Optional[bytes]:
+    def get_bytes(self, key: str) -> bytes | None:
         try:
             with closing(self.open(key)) as f:
                 return f.read()
@@ -181,17 +215,17 @@ class S3BlobStore(BlobStore):
     def children(self, prefix: str = "") -> list[str]:
         base = self._dir_prefix(prefix)
         keys, prefixes = self._list_objects(base, delimiter="/")
-        names = {k[len(base):] for k in keys} | {p[len(base):].rstrip("/") for p in prefixes}
+        names = {k[len(base) :] for k in keys} | {p[len(base) :].rstrip("/") for p in prefixes}
         return sorted(n for n in names if n and not n.startswith("."))
 
     def delete(self, key: str) -> None:
         check_key(key)
         base = self._obj(key) + "/"
-        self._call("delete_object", Key=base + MANIFEST)     # first: the directory is gone for readers at once
+        self._call("delete_object", Key=base + MANIFEST)  # first: the directory is gone for readers at once
         self._call("delete_object", Key=self._obj(key))
         keys, _ = self._list_objects(base)
-        for i in range(0, len(keys), 1000):                   # DeleteObjects takes up to 1000 keys
-            self._call("delete_objects", Delete={"Objects": [{"Key": k} for k in keys[i:i + 1000]], "Quiet": True})
+        for i in range(0, len(keys), 1000):  # DeleteObjects takes up to 1000 keys
+            self._call("delete_objects", Delete={"Objects": [{"Key": k} for k in keys[i : i + 1000]], "Quiet": True})
         shutil.rmtree(self._cached(key), ignore_errors=True)
         try:
             self._cached(key).unlink()
@@ -202,7 +236,7 @@ class S3BlobStore(BlobStore):
     def _cached(self, key: str) -> Path:
         return self.cache_dir / key
 
-    def _manifest(self, key: str) -> Optional[dict]:
+    def _manifest(self, key: str) -> dict | None:
         try:
             with closing(self._call("get_object", Key=self._obj(key) + "/" + MANIFEST)["Body"]) as body:
                 return json.loads(body.read())
@@ -212,7 +246,7 @@ class S3BlobStore(BlobStore):
     def local_path(self, key: str) -> Path:
         check_key(key)
         dest = self._cached(key)
-        if dest.is_dir():                 # a published directory: immutable, fetched once
+        if dest.is_dir():  # a published directory: immutable, fetched once
             return dest
         manifest = self._manifest(key)
         if manifest is not None:
@@ -221,7 +255,7 @@ class S3BlobStore(BlobStore):
         try:
             self._fetch_file(key, dest)
         except BlobNotFound:
-            pass                           # a path that does not exist, as the shared-directory store gives
+            pass  # a path that does not exist, as the shared-directory store gives
         return dest
 
     def _tmp_dir(self) -> Path:
@@ -238,7 +272,7 @@ class S3BlobStore(BlobStore):
         try:
             self._download(key, tmp / "blob")
             dest.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(tmp / "blob", dest)      # readers of dest see the previous copy or this one, whole
+            os.replace(tmp / "blob", dest)  # readers of dest see the previous copy or this one, whole
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 
@@ -252,7 +286,7 @@ class S3BlobStore(BlobStore):
             try:
                 os.replace(tmp, dest)
             except OSError:
-                if not dest.is_dir():       # another thread fetched it first: theirs is the same
+                if not dest.is_dir():  # another thread fetched it first: theirs is the same
                     raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -276,7 +310,7 @@ class S3BlobStore(BlobStore):
         dest = self._cached(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
         try:
-            os.replace(staging, dest)        # consumed, as on the shared directory; the copy this host will load
+            os.replace(staging, dest)  # consumed, as on the shared directory; the copy this host will load
         except OSError:
             shutil.rmtree(staging, ignore_errors=True)
 
@@ -290,7 +324,6 @@ class S3BlobStore(BlobStore):
         root.mkdir(parents=True, exist_ok=True)
 
     def check(self) -> None:
-        probe = f".probe/{uuid.uuid4().hex}"   # a dot name: never listed, never a key of ours
+        probe = f".probe/{uuid.uuid4().hex}"  # a dot name: never listed, never a key of ours
         self._call("put_object", Key=self._obj(probe), Body=b"ok")
         self._call("delete_object", Key=self._obj(probe))
-

@@ -13,6 +13,7 @@ whole directory or nothing, on both backends. A failure of the storage itself (a
 unreachable endpoint, a missing bucket, refused credentials) raises ``StorageUnavailable``, an ``OSError`` with
 errno EIO, so the service's storage handler (service/problems.py) answers 503 rather than 500.
 """
+
 from __future__ import annotations
 
 import abc
@@ -21,7 +22,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import BinaryIO, ClassVar, Optional
+from typing import BinaryIO, ClassVar
 
 from pydantic import BaseModel, field_validator
 
@@ -50,8 +51,13 @@ def check_key(key: str, allow_empty: bool = False) -> str:
     if k == "" and allow_empty:
         return ""
     parts = k.split("/")
-    if (not k or k.startswith("/") or "\\" in k or "\x00" in k
-            or any(p in ("", ".", "..") or p.startswith(".") for p in parts)):
+    if (
+        not k
+        or k.startswith("/")
+        or "\\" in k
+        or "\x00" in k
+        or any(p in ("", ".", "..") or p.startswith(".") for p in parts)
+    ):
         raise ValueError(f"bad blob key {key!r}")
     return k
 
@@ -60,39 +66,50 @@ class BlobStore(abc.ABC):
     @abc.abstractmethod
     def put_bytes(self, key: str, data: bytes) -> None:
         """Store data under key, replacing what was there; readers see the old bytes or the new, never a part."""
+
     @abc.abstractmethod
-    def get_bytes(self, key: str) -> Optional[bytes]:
+    def get_bytes(self, key: str) -> bytes | None:
         """The file's bytes; None when there is none."""
+
     @abc.abstractmethod
     def open(self, key: str) -> BinaryIO:
         """A binary stream to read the file in pieces (the caller closes it); BlobNotFound when there is none."""
+
     @abc.abstractmethod
     def exists(self, key: str) -> bool:
         """A file at key, or anything stored under key/."""
+
     @abc.abstractmethod
     def list(self, prefix: str = "") -> list[str]:
         """Every file key under the directory prefix (``"jobs"`` and ``"jobs/"`` alike), sorted."""
+
     @abc.abstractmethod
     def children(self, prefix: str = "") -> list[str]:
         """The names directly under the directory prefix (``children("jobs")`` -> job ids), sorted."""
+
     @abc.abstractmethod
     def local_path(self, key: str) -> Path:
         """A local filesystem path with key's content (file or published directory), for code that needs a
         path (onnxruntime, numpy, PyAV). Remote stores fetch it into a local cache; a missing key gives a
         path that does not exist."""
+
     @abc.abstractmethod
     def new_staging_dir(self, prefix: str) -> Path:
         """An empty local directory to fill and then publish with ``publish_dir``."""
+
     @abc.abstractmethod
     def publish_dir(self, staging: Path, key: str) -> None:
         """Make a finished staging directory visible under key, all at once; it is consumed. OSError when key
         already holds a directory (an attempt never publishes over another's)."""
+
     @abc.abstractmethod
     def delete(self, key: str) -> None:
         """Delete a file or everything under key/; missing keys are fine."""
+
     @abc.abstractmethod
     def clean_staging(self, prefix: str = "") -> None:
         """Remove the staging directories made with ``new_staging_dir(prefix)``; all of them without a prefix."""
+
     @abc.abstractmethod
     def check(self) -> None:
         """Raise StorageUnavailable unless a small object can be written and removed (a readiness probe)."""
@@ -136,7 +153,7 @@ class LocalBlobStore(BlobStore):
     def _path(self, key: str) -> Path:
         check_key(key)
         p = (self.root / key).resolve()
-        if self.root.resolve() not in p.parents:   # a symlink out of the root
+        if self.root.resolve() not in p.parents:  # a symlink out of the root
             raise ValueError(f"bad blob key {key!r}")
         return p
 
@@ -147,7 +164,7 @@ class LocalBlobStore(BlobStore):
     def put_bytes(self, key: str, data: bytes) -> None:
         atomic_write_bytes(self._path(key), data)
 
-    def get_bytes(self, key: str) -> Optional[bytes]:
+    def get_bytes(self, key: str) -> bytes | None:
         try:
             return self._path(key).read_bytes()
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
@@ -219,26 +236,33 @@ class LocalBlobStore(BlobStore):
 
 # ---------------------------------------------------------------- configuration
 
+
 class BlobConfig(BaseModel):
     """Which backend: ``url`` None -> files under DATA_DIR/blobs; ``s3://bucket[/prefix]`` -> S3BlobStore.
     Credentials are boto3's own chain (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_SESSION_TOKEN, AWS_PROFILE,
     an instance or pod role), never settings of ours."""
-    url: Optional[str] = None
-    s3_endpoint_url: Optional[str] = None    # MinIO, Ceph RGW, ...; None: AWS's endpoint for the region
-    s3_region: Optional[str] = None          # None: AWS_REGION / AWS_DEFAULT_REGION / the profile's
+
+    url: str | None = None
+    s3_endpoint_url: str | None = None  # MinIO, Ceph RGW, ...; None: AWS's endpoint for the region
+    s3_region: str | None = None  # None: AWS_REGION / AWS_DEFAULT_REGION / the profile's
 
     @field_validator("url")
     @classmethod
-    def _scheme(cls, v: Optional[str]) -> Optional[str]:
+    def _scheme(cls, v: str | None) -> str | None:
         if v is None or not v.strip():
             return None
         v = v.strip()
         if not v.startswith("s3://"):
-            raise ValueError("IMITATOR_BLOB_URL must be s3://bucket[/prefix] (leave it unset for files under "
-                             "IMITATOR_DATA_DIR/blobs)")
-        bucket, _, prefix = v[len("s3://"):].partition("/")
-        if not (3 <= len(bucket) <= 63) or not all(c.isalnum() or c in ".-" for c in bucket) \
-                or bucket != bucket.lower():
+            raise ValueError(
+                "IMITATOR_BLOB_URL must be s3://bucket[/prefix] (leave it unset for files under "
+                "IMITATOR_DATA_DIR/blobs)"
+            )
+        bucket, _, prefix = v[len("s3://") :].partition("/")
+        if (
+            not (3 <= len(bucket) <= 63)
+            or not all(c.isalnum() or c in ".-" for c in bucket)
+            or bucket != bucket.lower()
+        ):
             raise ValueError(f"IMITATOR_BLOB_URL: {bucket!r} is not an S3 bucket name")
         if prefix.strip("/"):
             check_key(prefix.strip("/"))
@@ -246,7 +270,7 @@ class BlobConfig(BaseModel):
 
     @field_validator("s3_endpoint_url")
     @classmethod
-    def _endpoint(cls, v: Optional[str]) -> Optional[str]:
+    def _endpoint(cls, v: str | None) -> str | None:
         if v is None or not v.strip():
             return None
         if not v.startswith(("http://", "https://")):
@@ -255,31 +279,41 @@ class BlobConfig(BaseModel):
 
     @property
     def bucket_and_prefix(self) -> tuple[str, str]:
-        bucket, _, prefix = (self.url or "")[len("s3://"):].partition("/")
+        bucket, _, prefix = (self.url or "")[len("s3://") :].partition("/")
         return bucket, prefix.strip("/")
 
     # the enrolment worker subprocesses get the server's choice through these (service/jobs.py, fleet_worker.py)
-    ENV: ClassVar[dict[str, str]] = {"url": "IMITATOR_BLOB_URL", "s3_endpoint_url": "IMITATOR_S3_ENDPOINT_URL", "s3_region": "IMITATOR_S3_REGION"}
+    ENV: ClassVar[dict[str, str]] = {
+        "url": "IMITATOR_BLOB_URL",
+        "s3_endpoint_url": "IMITATOR_S3_ENDPOINT_URL",
+        "s3_region": "IMITATOR_S3_REGION",
+    }
 
     def to_env(self) -> dict[str, str]:
         return {env: getattr(self, f) for f, env in self.ENV.items() if getattr(self, f)}
 
     @classmethod
-    def from_env(cls, environ=None) -> "BlobConfig":
+    def from_env(cls, environ=None) -> BlobConfig:
         environ = os.environ if environ is None else environ
         return cls(**{f: environ.get(env) for f, env in cls.ENV.items()})
 
 
-def open_blob_store(data_dir: Path, config: Optional[BlobConfig] = None) -> BlobStore:
+def open_blob_store(data_dir: Path, config: BlobConfig | None = None) -> BlobStore:
     """The configured backend. S3 keeps its local copies (profile versions the runtime loads by path, job inputs
     a worker reads) and its staging directories under DATA_DIR/blob-cache, which need not be shared."""
     config = config or BlobConfig()
     if config.url is None:
         return LocalBlobStore(Path(data_dir) / "blobs")
-    from .blob_s3 import S3BlobStore   # boto3: only when configured
+    from .blob_s3 import S3BlobStore  # boto3: only when configured
+
     bucket, prefix = config.bucket_and_prefix
-    return S3BlobStore(bucket, prefix, cache_dir=Path(data_dir) / "blob-cache",
-                       endpoint_url=config.s3_endpoint_url, region=config.s3_region)
+    return S3BlobStore(
+        bucket,
+        prefix,
+        cache_dir=Path(data_dir) / "blob-cache",
+        endpoint_url=config.s3_endpoint_url,
+        region=config.s3_region,
+    )
 
 
 def blob_env(env: dict, settings) -> dict:
@@ -289,7 +323,7 @@ def blob_env(env: dict, settings) -> dict:
     return env
 
 
-def leftover_job_ids(blobs: Optional[BlobStore]) -> list[str]:
+def leftover_job_ids(blobs: BlobStore | None) -> list[str]:
     """Jobs with inputs in the store, for start-up clean-up. An object store that is down must not keep the API
     from starting (requests answer 503 meanwhile): the next start cleans up instead."""
     if blobs is None:
@@ -298,6 +332,8 @@ def leftover_job_ids(blobs: Optional[BlobStore]) -> list[str]:
         return blobs.children("jobs")
     except StorageUnavailable as e:
         import logging
-        logging.getLogger("imitator.service").warning("blob store unavailable at start-up (%s): job inputs left "
-                                                      "by earlier runs are removed at a later start", e)
+
+        logging.getLogger("imitator.service").warning(
+            "blob store unavailable at start-up (%s): job inputs left by earlier runs are removed at a later start", e
+        )
         return []

@@ -1,30 +1,38 @@
 """`imitator serve`: run the API with uvicorn (one process; enrolment runs in worker subprocesses)."""
+
 from __future__ import annotations
 
 import logging
 import sys
 from pathlib import Path
-from typing import Optional
 
 from .settings import Settings
 
 
-def serve(host: Optional[str] = None, port: Optional[int] = None, data_dir: Optional[Path] = None,
-          model_dir: Optional[Path] = None) -> None:
+def serve(
+    host: str | None = None, port: int | None = None, data_dir: Path | None = None, model_dir: Path | None = None
+) -> None:
     import uvicorn
 
-    overrides = {k: v for k, v in dict(host=host, port=port, data_dir=data_dir, model_dir=model_dir).items()
-                 if v is not None}
+    overrides = {
+        k: v for k, v in dict(host=host, port=port, data_dir=data_dir, model_dir=model_dir).items() if v is not None
+    }
     try:
         settings = Settings(**overrides)
         logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
         from .app import create_app
+
         app = create_app(settings)
-    except Exception as e:  # ConfigurationError, invalid settings values (IMITATOR_ADAPT_CONFIG ...), unwritable data dir
+    except (
+        Exception
+    ) as e:  # ConfigurationError, invalid settings values (IMITATOR_ADAPT_CONFIG ...), unwritable data dir
         print(f"imitator serve: error: {e}", file=sys.stderr)
         raise SystemExit(2)
-    print(f"Imitator API on http://{settings.host}:{settings.port} (docs: /docs); data in {settings.data_dir}",
-          file=sys.stderr, flush=True)
+    print(
+        f"Imitator API on http://{settings.host}:{settings.port} (docs: /docs); data in {settings.data_dir}",
+        file=sys.stderr,
+        flush=True,
+    )
     uvicorn.Server(uvicorn_config(app, settings)).run()
 
 
@@ -32,8 +40,15 @@ def uvicorn_config(app, settings: Settings, **kw):
     """The server's uvicorn settings (also used by the tests' in-process server): one process, and
     request headers that must arrive within IMITATOR_HEADER_TIMEOUT_S (service/http_protocol.py)."""
     import uvicorn
+
     from .http_protocol import header_deadline_protocol
-    base = dict(host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
-                http=header_deadline_protocol(settings.header_timeout_s))
+
+    base = dict(
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        workers=1,
+        http=header_deadline_protocol(settings.header_timeout_s),
+    )
     base.update(kw)
     return uvicorn.Config(app, **base)

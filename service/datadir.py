@@ -1,6 +1,7 @@
 """One server per data directory (the embedded mode): an exclusive lock on DATA_DIR/server.lock, taken
 before start-up recovery. Without it a second server on the same directory took the first one's running
 enrolment for an interrupted one and failed it."""
+
 from __future__ import annotations
 
 import fcntl
@@ -29,12 +30,13 @@ class DataDirLock:
             os.close(fd)
             raise ConfigurationError(
                 f"the data directory {self.data_dir} is in use by another Imitator server (pid {holder}); "
-                "stop that server, or give this one another IMITATOR_DATA_DIR") from None
+                "stop that server, or give this one another IMITATOR_DATA_DIR"
+            ) from None
         self._fd = fd
-        with open(self.path, "w") as f:                            # the holder's pid, for the message above
+        with open(self.path, "w") as f:  # the holder's pid, for the message above
             f.write(f"{os.getpid()}\n")
 
     def release(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)                   # closing the descriptor drops the lock
+            os.close(self._fd)  # closing the descriptor drops the lock
             self._fd = None

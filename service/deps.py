@@ -1,4 +1,5 @@
 """Per-request access to the app's components (everything hangs off app.state, no module globals)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,12 +21,13 @@ class Services:
     store: MetadataStore
     blobs: BlobStore
     engine: Engine
-    dispatcher: JobDispatcher      # or, in fleet mode, service.leases.FleetDispatcher (same interface)
+    dispatcher: JobDispatcher  # or, in fleet mode, service.leases.FleetDispatcher (same interface)
     metrics: Metrics
     streams: StreamHub
 
-
-    def serving_profile(self, owner: str, profile_id: str) -> tuple[ProfileRecord, "Path | VersionedProfile | None"] | None:
+    def serving_profile(
+        self, owner: str, profile_id: str
+    ) -> tuple[ProfileRecord, Path | VersionedProfile | None] | None:
         """The key's profile and the directory of its serving version (None while it has none: the generic
         style serves); None when the key owns no such profile."""
         p = self.store.get_profile(owner, profile_id)
@@ -36,6 +38,7 @@ class Services:
         # the version read from the (shared) database on every request keys the replica's decoder cache: a version
         # another host published is used by this replica's next animation (runtime.animator.VersionedProfile)
         from imitator.runtime.animator import VersionedProfile
+
         return p, VersionedProfile(self.blobs.local_path(p.version_key), p.id, p.version)
 
 

@@ -11,6 +11,7 @@ Admission is one path for both kinds of work (`Admission`), with a bound of its 
   block), so a stream counts against its own bound and is refused at once when it is full (nothing queues:
   a live caller cannot wait), with its compute in the stream pool (service/streams.py).
 """
+
 from __future__ import annotations
 
 import json
@@ -109,26 +110,34 @@ class StreamSlot:
 @dataclass(frozen=True)
 class AnimationRequest:
     """POST /v1/animations once its form is parsed: the audio file's bytes and what to make of them."""
+
     audio: bytes
     profile: ProfileRef = None
-    format: str = "glb"                 # runtime.outputs.FORMATS
-    targets: str = "basis"              # glb morph targets: basis | arkit
-    text: str | None = None             # the transcript, if known
+    format: str = "glb"  # runtime.outputs.FORMATS
+    targets: str = "basis"  # glb morph targets: basis | arkit
+    text: str | None = None  # the transcript, if known
 
 
 @dataclass(frozen=True)
 class RenderedAnimation:
-    data: bytes                         # the file in the requested format
+    data: bytes  # the file in the requested format
     frames: int
     fps: int
-    audio_seconds: float                # of the decoded audio
-    alignment: TextAlignment | None     # the transcript's, when one was sent (used or not)
-    animate_s: float                    # waiting for a slot plus animating (not decoding or rendering)
+    audio_seconds: float  # of the decoded audio
+    alignment: TextAlignment | None  # the transcript's, when one was sent (used or not)
+    animate_s: float  # waiting for a slot plus animating (not decoding or rendering)
 
 
 class Engine:
-    def __init__(self, model_dir: Path, threads: int = 1, max_concurrent: int = 1, run_dir: Path | None = None,
-                 max_streams: int = 64, on_streams: Callable[[int], None] | None = None):
+    def __init__(
+        self,
+        model_dir: Path,
+        threads: int = 1,
+        max_concurrent: int = 1,
+        run_dir: Path | None = None,
+        max_streams: int = 64,
+        on_streams: Callable[[int], None] | None = None,
+    ):
         self.model_dir = Path(model_dir)
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.threads = threads
@@ -139,7 +148,8 @@ class Engine:
         self.error: str | None = None
         self.admission = Admission(max_concurrent, max_streams, on_streams)
         from imitator.runtime.blendshapes import ArkitSolver
-        self.arkit_solver = ArkitSolver()   # caches the ARKit targets per template
+
+        self.arkit_solver = ArkitSolver()  # caches the ARKit targets per template
 
     @property
     def ready(self) -> bool:
@@ -153,12 +163,15 @@ class Engine:
     def load(self) -> None:
         try:
             if not (self.model_dir / "metadata.json").exists():
-                raise FileNotFoundError(f"no exported model at {self.model_dir} (metadata.json missing); "
-                                        "set IMITATOR_MODEL_DIR or run `imitator export`")
+                raise FileNotFoundError(
+                    f"no exported model at {self.model_dir} (metadata.json missing); "
+                    "set IMITATOR_MODEL_DIR or run `imitator export`"
+                )
             meta = json.loads((self.model_dir / "metadata.json").read_text())
             self.fps = int(meta.get("fps", 30))
             self.model_version = str(meta.get("model_version", "unknown"))
             from imitator.face.topology import Topology
+
             self.num_vertices = Topology.load(self.model_dir / "topology.npz").num_vertices
         except Exception as e:
             self.runtime, self.num_vertices = None, None
@@ -167,6 +180,7 @@ class Engine:
             return
         try:
             from imitator.runtime.inference import Runtime
+
             self.runtime = Runtime.load(self.model_dir, threads=self.threads)
             self.error = None
             log.info("model %s loaded from %s (%d vertices)", self.model_version, self.model_dir, self.num_vertices)
@@ -183,54 +197,77 @@ class Engine:
     def require_enrolment(self) -> int:
         """Enrolment validation needs the model's vertex count; the worker needs the training run."""
         if self.num_vertices is None:
-            raise ProblemError(503, "model-not-loaded", f"the model is not loaded: {self.error}",
-                               headers={"Retry-After": "30"})
+            raise ProblemError(
+                503, "model-not-loaded", f"the model is not loaded: {self.error}", headers={"Retry-After": "30"}
+            )
         if not self.enrolment_available:
-            raise ProblemError(503, "enrolment-unavailable",
-                               f"enrolment is not available: no training run at {self.run_dir} "
-                               "(set IMITATOR_RUN_DIR to the run the model was exported from)")
+            raise ProblemError(
+                503,
+                "enrolment-unavailable",
+                f"enrolment is not available: no training run at {self.run_dir} "
+                "(set IMITATOR_RUN_DIR to the run the model was exported from)",
+            )
         return self.num_vertices
 
     def require_ready(self) -> Runtime:
         if self.runtime is None:
-            raise ProblemError(503, "model-not-loaded", f"the animation model is not loaded: {self.error}",
-                               headers={"Retry-After": "30"})
+            raise ProblemError(
+                503,
+                "model-not-loaded",
+                f"the animation model is not loaded: {self.error}",
+                headers={"Retry-After": "30"},
+            )
         return self.runtime
 
     # -- offline animations ----------------------------------------------------------------------
     def render(self, request: AnimationRequest, max_seconds: float, wait_s: float = 120.0) -> RenderedAnimation:
         """The request's output file: decode (4xx for unusable audio), animate in an admitted slot, render."""
         from .validation import decode_audio_checked
-        if request.text is not None and len(request.text) > MAX_TEXT_CHARS:      # before the audio is decoded
-            raise ProblemError(422, "invalid-text", f"text: the transcript has {len(request.text)} characters; at "
-                               f"most {MAX_TEXT_CHARS} are accepted", "Unusable transcript")
+
+        if request.text is not None and len(request.text) > MAX_TEXT_CHARS:  # before the audio is decoded
+            raise ProblemError(
+                422,
+                "invalid-text",
+                f"text: the transcript has {len(request.text)} characters; at most {MAX_TEXT_CHARS} are accepted",
+                "Unusable transcript",
+            )
         samples = decode_audio_checked(request.audio, max_seconds)
         self.require_ready()
         t0 = time.perf_counter()
         anim, alignment = self.animate(samples, request.profile, wait_s, text=request.text)
         animate_s = time.perf_counter() - t0
         from imitator.runtime.outputs import FormatUnavailable, render
+
         try:
             data = render(request.format, anim, alignment, self.arkit_solver, request.targets)
         except FormatUnavailable as e:
             raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model") from None
-        return RenderedAnimation(data=data, frames=int(anim.vertices.shape[0]), fps=int(anim.fps),
-                                 audio_seconds=samples.size / SAMPLE_RATE, alignment=alignment, animate_s=animate_s)
+        return RenderedAnimation(
+            data=data,
+            frames=int(anim.vertices.shape[0]),
+            fps=int(anim.fps),
+            audio_seconds=samples.size / SAMPLE_RATE,
+            alignment=alignment,
+            animate_s=animate_s,
+        )
 
-    def animate(self, audio: np.ndarray, profile_dir: ProfileRef, wait_s: float = 120.0,
-                text: str | None = None) -> tuple[Animation, TextAlignment | None]:
+    def animate(
+        self, audio: np.ndarray, profile_dir: ProfileRef, wait_s: float = 120.0, text: str | None = None
+    ) -> tuple[Animation, TextAlignment | None]:
         """-> (Animation, TextAlignment or None). With `text`, the transcript is aligned and, when it fits the
         audio, guides the lips (runtime/text_alignment.py); an unusable transcript is a 422."""
         runtime = self.require_ready()
         transcript_errors: tuple[type[Exception], ...] = ()
         if text is not None:
             from imitator.runtime.text_alignment import TranscriptError, transcript_words
+
             transcript_errors = (TranscriptError,)
             try:
-                transcript_words(text)           # before waiting for a slot
+                transcript_words(text)  # before waiting for a slot
             except TranscriptError as e:
                 raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript") from None
         from imitator.runtime.inference import AnimateOptions, text_alignment_of
+
         with self.admission.animation(wait_s):
             try:
                 anim = runtime.animate(audio, profile_dir, AnimateOptions(text=text))
@@ -239,8 +276,12 @@ class Engine:
             except FileNotFoundError:
                 if profile_dir is not None and not Path(profile_dir).exists():
                     # the profile (or this version of it) was deleted after the request looked it up
-                    raise ProblemError(404, "unknown-profile", "the profile was deleted while this animation was "
-                                       "being prepared", "Unknown profile") from None
+                    raise ProblemError(
+                        404,
+                        "unknown-profile",
+                        "the profile was deleted while this animation was being prepared",
+                        "Unknown profile",
+                    ) from None
                 raise
         return anim, text_alignment_of(anim)
 

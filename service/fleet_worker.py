@@ -17,6 +17,7 @@ Delivery is at least once and the store makes it safe:
   job that kills its worker is not handed to the next one;
 * SIGTERM (scale-down, deploy): the running job is handed back (queued again, the attempt not counted) and re-sent.
 """
+
 from __future__ import annotations
 
 import logging
@@ -29,22 +30,22 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Optional
 
 from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
-from .settings import Settings
 from .processes import start_worker, terminate
+from .settings import Settings
 from .standby import Standby
 
 log = logging.getLogger("imitator.fleet")
-ALIVE_FILE = Path("/tmp/imitator-worker.alive")   # touched on every reaper tick: the container's health check
+ALIVE_FILE = Path("/tmp/imitator-worker.alive")  # touched on every reaper tick: the container's health check
 
 
 class FleetWorker:
     def __init__(self, settings: Settings, store=None, blobs=None, broker=None):
+        from .blobs import open_blob_store
         from .broker import JobBroker
         from .sql_store import open_store
-        from .blobs import open_blob_store
+
         self.settings = settings
         self.store = store or open_store(settings.database_url, settings.db_path)
         # job inputs and profile versions: the shared data directory (an NFS / ReadWriteMany volume) or, with
@@ -71,7 +72,7 @@ class FleetWorker:
 
     def _claim(self, job_id: str):
         s = self.settings
-        seen_expiry: Optional[float] = None
+        seen_expiry: float | None = None
         while not self.stopping.is_set():
             state, job = self.store.claim_job(job_id, self.worker_id, s.lease_s, s.job_max_attempts)
             if state == "claimed":
@@ -81,7 +82,7 @@ class FleetWorker:
                 discard_inputs(self.blobs, job_id)
                 return None
             if state == "ended":
-                return None          # done, failed, cancelled, or not ours (another database): nothing to run
+                return None  # done, failed, cancelled, or not ours (another database): nothing to run
             # busy: another worker's lease holds. Renewed since we last looked: it is alive, this is a duplicate.
             if seen_expiry is not None and job.lease_expires > seen_expiry:
                 log.info("job %s: running on %s; duplicate delivery dropped", job_id, job.lease_owner)
@@ -99,10 +100,13 @@ class FleetWorker:
         if handed is not None:
             log.info("job %s: handed to the standby enrolment worker pid %d", job.id, handed[0].pid)
             return handed[0]
-        return self._start_child(["--job", job.id, "--lease-owner", self.worker_id, "--attempt", str(job.attempts)],
-                                 log_path, subprocess.DEVNULL)
+        return self._start_child(
+            ["--job", job.id, "--lease-owner", self.worker_id, "--attempt", str(job.attempts)],
+            log_path,
+            subprocess.DEVNULL,
+        )
 
-    def _run(self, job) -> tuple[Optional[str], bool]:
+    def _run(self, job) -> tuple[str | None, bool]:
         """Run the child, renewing the lease; returns (why we stopped it, or None; whether the job was handed back)."""
         with self._active_lock:
             self._active += 1
@@ -112,7 +116,7 @@ class FleetWorker:
             with self._active_lock:
                 self._active -= 1
 
-    def _run_child(self, job) -> tuple[Optional[str], bool]:
+    def _run_child(self, job) -> tuple[str | None, bool]:
         s = self.settings
         try:
             proc = self._spawn(job)
@@ -123,7 +127,7 @@ class FleetWorker:
         reason, released = None, False
         while proc.poll() is None:
             now = time.monotonic()
-            if now - started > s.job_timeout_s:            # before any store access: it always fires
+            if now - started > s.job_timeout_s:  # before any store access: it always fires
                 reason = timeout_error(s)
                 log.error("job %s exceeded %ss; stopping its worker", job.id, s.job_timeout_s)
                 terminate(proc)
@@ -139,7 +143,7 @@ class FleetWorker:
                         terminate(proc)
                         break
                     renewed = now
-                except Exception:       # a database outage: keep the child going and try again
+                except Exception:  # a database outage: keep the child going and try again
                     log.exception("job %s: could not renew its lease", job.id)
             self.stopping.wait(0.1)
         proc.wait()
@@ -147,7 +151,7 @@ class FleetWorker:
             reason = f"enrolment worker exited unexpectedly (exit code {proc.returncode})"
         return reason, released
 
-    def _settle(self, job, reason: Optional[str], released: bool, tries: int = 60) -> None:
+    def _settle(self, job, reason: str | None, released: bool, tries: int = 60) -> None:
         """Record how the attempt ended, retrying through a short storage outage; if it never gets through, the
         lease lapses and the reaper queues the job again."""
         for i in range(tries):
@@ -162,8 +166,9 @@ class FleetWorker:
                 elif reason is None:
                     # the child ended it (succeeded, or failed with its reason); a child that exited 0 without
                     # ending it (it was cancelled) leaves nothing to do
-                    self.store.fail_job(job.id, "enrolment worker exited without finishing the job",
-                                        lease_owner=self.worker_id)
+                    self.store.fail_job(
+                        job.id, "enrolment worker exited without finishing the job", lease_owner=self.worker_id
+                    )
                 current = self.store.get_job(job.id)
                 if current is None or current.status not in ("queued", "running"):
                     discard_inputs(self.blobs, job.id)
@@ -175,13 +180,15 @@ class FleetWorker:
     # ---------------------------------------------------------------- the process
     def run_forever(self, threads: int = 1) -> int:
         import dramatiq
+
         from .broker import ACTOR, rabbitmq
 
         broker = rabbitmq(self.settings.queue_url)
-        dramatiq.Actor(self.handle, broker=broker, actor_name=ACTOR, queue_name=self.settings.queue_name,
-                       priority=0, options={})
+        dramatiq.Actor(
+            self.handle, broker=broker, actor_name=ACTOR, queue_name=self.settings.queue_name, priority=0, options={}
+        )
         worker = dramatiq.Worker(broker, worker_threads=threads)
-        worker.queue_prefetch = threads   # no job waits prefetched behind a running one while another worker idles
+        worker.queue_prefetch = threads  # no job waits prefetched behind a running one while another worker idles
         reaper = ReaperThread(self.reaper, reap_every(self.settings), on_tick=lambda: ALIVE_FILE.touch())
 
         def on_signal(signum, frame):
@@ -196,16 +203,16 @@ class FleetWorker:
             if self.settings.standby_worker:
                 with self._active_lock:
                     idle = self._active == 0
-                self._standby.keep(idle)    # from the main thread: it lives as long as this process
+                self._standby.keep(idle)  # from the main thread: it lives as long as this process
         log.info("stopping: handing back running jobs")
         worker.stop(timeout=30_000)
-        self._standby.drop()            # idle: it exits at once (after the running jobs' hand-back, not before it)
+        self._standby.drop()  # idle: it exits at once (after the running jobs' hand-back, not before it)
         reaper.stop()
         broker.close()
         return 0
 
 
-def main(threads: Optional[int] = None) -> int:
+def main(threads: int | None = None) -> int:
     try:
         settings = Settings()
     except Exception as e:
@@ -213,11 +220,15 @@ def main(threads: Optional[int] = None) -> int:
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     if not settings.queue_url:
-        print("imitator worker: error: IMITATOR_QUEUE_URL is not set; without it the API runs enrolments itself "
-              "(embedded mode) and needs no worker", file=sys.stderr)
+        print(
+            "imitator worker: error: IMITATOR_QUEUE_URL is not set; without it the API runs enrolments itself "
+            "(embedded mode) and needs no worker",
+            file=sys.stderr,
+        )
         return 2
     from .broker import missing_vhost
-    refusal = missing_vhost(settings.queue_url)     # dramatiq would retry a missing vhost forever, silently
+
+    refusal = missing_vhost(settings.queue_url)  # dramatiq would retry a missing vhost forever, silently
     if refusal:
         print(f"imitator worker: error: {refusal}", file=sys.stderr)
         return 2

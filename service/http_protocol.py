@@ -7,6 +7,7 @@ slow-loris: 200 s and more were seen). Here every request's headers must be comp
 connection is closed. Bodies have their own limits (service/limits.py: an idle read timeout and a total
 deadline).
 """
+
 from __future__ import annotations
 
 import asyncio

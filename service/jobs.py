@@ -18,6 +18,7 @@ while reaping one (a short storage outage) is retried on the next tick instead o
 job, which would leave it ``running`` (and its profile refusing enrolments) until a restart. The
 user's inputs and the job's staging directory are deleted whenever a job ends, however it ends.
 """
+
 from __future__ import annotations
 
 import logging
@@ -26,12 +27,11 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
-from .problems import ProblemError, not_found
 from .blobs import leftover_job_ids
-from .settings import Settings
+from .problems import ProblemError, not_found
 from .processes import log_tail, start_worker, terminate
+from .settings import Settings
 from .standby import Standby
 from .storage import INTERRUPTED_ERROR, MetadataStore
 
@@ -48,16 +48,16 @@ def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: st
             raise not_found("profile")
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
     svc.metrics.jobs_submitted.inc()
-    svc.dispatcher.submit(job_id)   # embedded: wakes the dispatcher; fleet mode: sends it to the queue
+    svc.dispatcher.submit(job_id)  # embedded: wakes the dispatcher; fleet mode: sends it to the queue
 
 
 @dataclass
 class _Running:
     job_id: str
-    proc: Optional[subprocess.Popen]    # None: no worker process (it could not be started, or was lost)
+    proc: subprocess.Popen | None  # None: no worker process (it could not be started, or was lost)
     started: float
     log_path: Path
-    reason: Optional[str] = None        # why the dispatcher ended the job; None: the worker exited by itself
+    reason: str | None = None  # why the dispatcher ended the job; None: the worker exited by itself
 
 
 class JobDispatcher:
@@ -70,7 +70,7 @@ class JobDispatcher:
         self._running: dict[str, _Running] = {}
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self.log_dir = Path(settings.data_dir) / "logs"
         self._standby = Standby(self.log_dir, self._start_worker)
 
@@ -104,7 +104,7 @@ class JobDispatcher:
                     r.reason = r.reason or INTERRUPTED_ERROR
                     self._terminate(r, grace_s)
                 self._finish(r)
-            except Exception:   # the next start's recover() fails the job and deletes its inputs
+            except Exception:  # the next start's recover() fails the job and deletes its inputs
                 log.exception("job %s: could not end it at shutdown", r.job_id)
         self._running.clear()
         self._standby.drop()
@@ -113,7 +113,7 @@ class JobDispatcher:
         self._wake.set()
 
     def submit(self, job_id: str) -> None:
-        self._wake.set()   # the job is in the store: the loop claims it
+        self._wake.set()  # the job is in the store: the loop claims it
 
     # loop
     def _loop(self) -> None:
@@ -129,7 +129,7 @@ class JobDispatcher:
         for r in list(self._running.values()):
             try:
                 self._check(r)
-            except Exception:   # the job stays in _running: the next tick tries again
+            except Exception:  # the job stays in _running: the next tick tries again
                 log.exception("job %s: dispatcher check failed; retrying", r.job_id)
         self._adopt_orphans()
         while len(self._running) < self.settings.workers and not self._stop.is_set():
@@ -138,11 +138,11 @@ class JobDispatcher:
                 break
             self._spawn(job.id)
         if self.settings.standby_worker and self.settings.workers >= 1 and not self._stop.is_set():
-            self._standby.keep(idle=not self._running)   # from this long-lived thread (Standby.keep says why)
+            self._standby.keep(idle=not self._running)  # from this long-lived thread (Standby.keep says why)
 
     def _check(self, r: _Running) -> None:
         if self._alive(r):
-            if time.monotonic() - r.started > self.settings.job_timeout_s:   # before any store access: always fires
+            if time.monotonic() - r.started > self.settings.job_timeout_s:  # before any store access: always fires
                 r.reason = f"enrolment took longer than {self.settings.job_timeout_s:g} s"
                 log.error("job %s exceeded %ss; stopping its worker", r.job_id, self.settings.job_timeout_s)
                 self._terminate(r)
@@ -150,7 +150,7 @@ class JobDispatcher:
                 job = self.store.get_job(r.job_id)
                 if job is not None and job.status == "running":
                     return
-                self._terminate(r)   # cancelled, e.g. profile deleted
+                self._terminate(r)  # cancelled, e.g. profile deleted
         self._finish(r)
 
     def _finish(self, r: _Running) -> None:
@@ -169,13 +169,18 @@ class JobDispatcher:
         the worker started) is failed through _finish like any other."""
         for job_id in self.store.running_job_ids():
             if job_id not in self._running:
-                self._running[job_id] = _Running(job_id, None, time.monotonic(), self.log_dir / f"{job_id}.log",
-                                                 reason="the enrolment worker was lost; please resubmit")
+                self._running[job_id] = _Running(
+                    job_id,
+                    None,
+                    time.monotonic(),
+                    self.log_dir / f"{job_id}.log",
+                    reason="the enrolment worker was lost; please resubmit",
+                )
 
     def _discard_inputs(self, job_id: str) -> None:
         if self.blobs is not None:
-            self.blobs.delete(f"jobs/{job_id}")       # the user's clip and speech are not kept once a job has ended
-            self.blobs.clean_staging(job_id)          # what a killed worker was exporting
+            self.blobs.delete(f"jobs/{job_id}")  # the user's clip and speech are not kept once a job has ended
+            self.blobs.clean_staging(job_id)  # what a killed worker was exporting
 
     def _count_finished(self, job_id: str) -> None:
         if self.metrics is None:
@@ -196,10 +201,11 @@ class JobDispatcher:
             return
         try:
             proc = self._start_worker(["--job", job_id], log_path, subprocess.DEVNULL)
-        except Exception as e:   # the job is already claimed: record it without a worker, so _finish fails it
+        except Exception as e:  # the job is already claimed: record it without a worker, so _finish fails it
             log.exception("job %s: could not start its enrolment worker", job_id)
-            self._running[job_id] = _Running(job_id, None, time.monotonic(), log_path,
-                                             reason=f"could not start the enrolment worker: {e}"[:500])
+            self._running[job_id] = _Running(
+                job_id, None, time.monotonic(), log_path, reason=f"could not start the enrolment worker: {e}"[:500]
+            )
             return
         self._running[job_id] = _Running(job_id, proc, time.monotonic(), log_path)
         log.info("job %s: started enrolment worker pid %d", job_id, proc.pid)

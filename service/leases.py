@@ -5,11 +5,11 @@ stops); a queued job whose message never reached the broker (it was down) or was
 
 ``Reaper.tick`` runs in every API replica (``FleetDispatcher``) and every ``imitator worker``: any one of them is
 enough, and they never fight, because every change is a locked transaction that rechecks the row."""
+
 from __future__ import annotations
 
 import logging
 import threading
-from typing import Optional
 
 from .blobs import leftover_job_ids
 from .settings import Settings
@@ -22,7 +22,7 @@ def timeout_error(settings: Settings) -> str:
     return f"enrolment took longer than {settings.job_timeout_s:g} s"
 
 
-def discard_inputs(blobs: Optional[BlobStore], job_id: str) -> None:
+def discard_inputs(blobs: BlobStore | None, job_id: str) -> None:
     """An ended job's clip and speech, and any staging directory a killed worker left (shared data dir)."""
     if blobs is not None:
         blobs.delete(f"jobs/{job_id}")
@@ -32,7 +32,7 @@ def discard_inputs(blobs: Optional[BlobStore], job_id: str) -> None:
 
 
 class Reaper:
-    def __init__(self, settings: Settings, store, broker, blobs: Optional[BlobStore] = None):
+    def __init__(self, settings: Settings, store, broker, blobs: BlobStore | None = None):
         self.settings, self.store, self.broker, self.blobs = settings, store, broker, blobs
 
     def send(self, job_id: str) -> bool:
@@ -84,7 +84,7 @@ class ReaperThread:
                 self.reaper.tick()
                 if self.on_tick:
                     self.on_tick()
-            except Exception:   # a database outage: the next tick tries again
+            except Exception:  # a database outage: the next tick tries again
                 log.exception("reaper tick failed")
 
 
@@ -96,8 +96,9 @@ class FleetDispatcher:
     """What the API runs instead of service.jobs.JobDispatcher in fleet mode: it sends jobs and reaps, never runs one
     (the `imitator worker` processes do). Same interface: recover / start / stop / wake / submit."""
 
-    def __init__(self, settings: Settings, store, metrics=None, blobs: Optional[BlobStore] = None, broker=None):
+    def __init__(self, settings: Settings, store, metrics=None, blobs: BlobStore | None = None, broker=None):
         from .broker import JobBroker
+
         self.settings, self.store, self.metrics, self.blobs = settings, store, metrics, blobs
         self.broker = broker or JobBroker(settings.queue_url, settings.queue_name)
         self.reaper = Reaper(settings, store, self.broker, blobs)

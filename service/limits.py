@@ -8,12 +8,13 @@
   router's 404 / 405, whatever body it announces and with or without a key; its body is never read and
   the connection is closed after the answer.
 """
+
 from __future__ import annotations
 
 import asyncio
 import json
 import re
-from typing import Callable
+from collections.abc import Callable
 
 from starlette.routing import Match
 
@@ -26,8 +27,14 @@ class BodyLimitMiddleware:
     """Also bounds how long the server waits for the next piece of a body (``read_timeout_s``): a client
     that stalls mid-upload gets 408 instead of holding a worker thread forever."""
 
-    def __init__(self, app, limit_for: Callable[[str, str], int], read_timeout_s: float = 60.0,
-                 authorised: Callable[[str | None], bool] | None = None, total_timeout_s: float = 900.0):
+    def __init__(
+        self,
+        app,
+        limit_for: Callable[[str, str], int],
+        read_timeout_s: float = 60.0,
+        authorised: Callable[[str | None], bool] | None = None,
+        total_timeout_s: float = 900.0,
+    ):
         self.app = app
         self.limit_for = limit_for
         self.read_timeout_s = read_timeout_s
@@ -51,16 +58,23 @@ class BodyLimitMiddleware:
                     declared = int(value)
                 except ValueError:
                     declared = None
-        if (self.authorised is not None and scope["method"] in ("POST", "PUT", "PATCH")
-                and scope["path"].startswith("/v1/")):
+        if (
+            self.authorised is not None
+            and scope["method"] in ("POST", "PUT", "PATCH")
+            and scope["path"].startswith("/v1/")
+        ):
             auth = None
             for name, value in scope.get("headers", ()):
                 if name == b"authorization":
                     auth = value.decode("latin-1")
             if not self.authorised(auth):
-                return await _send_problem(send, 401, "unauthorized",
-                                           "missing or unknown bearer API key (Authorization: Bearer <key>)",
-                                           extra_headers=[(b"www-authenticate", b"Bearer")])
+                return await _send_problem(
+                    send,
+                    401,
+                    "unauthorized",
+                    "missing or unknown bearer API key (Authorization: Bearer <key>)",
+                    extra_headers=[(b"www-authenticate", b"Bearer")],
+                )
         if declared is not None and declared > limit:
             return await _send_413(send, limit, declared)
 
@@ -74,7 +88,7 @@ class BodyLimitMiddleware:
             left = deadline - loop.time()
             try:
                 message = await asyncio.wait_for(receive(), min(self.read_timeout_s, max(left, 0.0)))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 state["timed_out"] = "total" if left <= self.read_timeout_s else "idle"
                 return {"type": "http.disconnect"}
             if message["type"] == "http.request":
@@ -101,11 +115,13 @@ class BodyLimitMiddleware:
         if state["exceeded"]:
             await _send_413(send, limit, None)
         elif state["timed_out"] == "idle":
-            await _send_problem(send, 408, "request-timeout",
-                                f"the request body stalled for more than {self.read_timeout_s:g} s")
+            await _send_problem(
+                send, 408, "request-timeout", f"the request body stalled for more than {self.read_timeout_s:g} s"
+            )
         elif state["timed_out"]:
-            await _send_problem(send, 408, "request-timeout",
-                                f"the request body took longer than {self.total_timeout_s:g} s in all")
+            await _send_problem(
+                send, 408, "request-timeout", f"the request body took longer than {self.total_timeout_s:g} s in all"
+            )
 
 
 def _routed(scope) -> bool:
@@ -124,11 +140,13 @@ async def _no_body():
 def _closing(send):
     """`send` with `connection: close` on the response: uvicorn then closes the connection instead of
     reading (and discarding) the rest of a body nobody asked for."""
+
     async def closing_send(message):
         if message["type"] == "http.response.start":
             headers = [(k, v) for k, v in message.get("headers", ()) if k.lower() != b"connection"]
             message = {**message, "headers": [*headers, (b"connection", b"close")]}
         await send(message)
+
     return closing_send
 
 
@@ -142,10 +160,18 @@ async def _send_413(send, limit: int, declared: int | None) -> None:
 
 async def _send_problem(send, status: int, slug: str, detail: str, extra_headers=()) -> None:
     body = json.dumps(problem_body(status, slug, detail)).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", PROBLEM_MEDIA_TYPE.encode()),
-                            (b"content-length", str(len(body)).encode()), (b"connection", b"close"),
-                            *extra_headers]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
+                (b"content-length", str(len(body)).encode()),
+                (b"connection", b"close"),
+                *extra_headers,
+            ],
+        }
+    )
     await send({"type": "http.response.body", "body": body})
 
 

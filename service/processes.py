@@ -1,4 +1,5 @@
 """Helpers for the enrolment worker processes the dispatchers start (service/jobs.py, fleet_worker.py, standby.py)."""
+
 from __future__ import annotations
 
 import json
@@ -35,17 +36,37 @@ def start_worker(settings, which: list[str], log_path: Path, stdin) -> subproces
     dispatcher's settings, its output appended to log_path, in a session of its own."""
     s = settings
     # --parent-pid: the worker stops itself when this process dies, even by SIGKILL (worker.stop_with_parent)
-    cmd = [sys.executable, "-m", "imitator.service.worker", *which, "--data-dir", str(s.data_dir),
-           "--run-dir", str(s.run_dir), "--model-dir", str(s.model_dir),
-           "--adapt-config", json.dumps(s.adapt_config), "--parent-pid", str(os.getpid())]
-    if s.test_enrolment_pipeline:   # the tests' stand-in for the real pipeline (Settings.test_enrolment_pipeline)
+    cmd = [
+        sys.executable,
+        "-m",
+        "imitator.service.worker",
+        *which,
+        "--data-dir",
+        str(s.data_dir),
+        "--run-dir",
+        str(s.run_dir),
+        "--model-dir",
+        str(s.model_dir),
+        "--adapt-config",
+        json.dumps(s.adapt_config),
+        "--parent-pid",
+        str(os.getpid()),
+    ]
+    if s.test_enrolment_pipeline:  # the tests' stand-in for the real pipeline (Settings.test_enrolment_pipeline)
         cmd += ["--test-pipeline", s.test_enrolment_pipeline]
     # the worker opens this dispatcher's database: its URL in the environment (not argv: it may hold a password)
     env = {k: v for k, v in os.environ.items() if k != "IMITATOR_DATABASE_URL"}
     if s.database_url:
         env["IMITATOR_DATABASE_URL"] = s.database_url
-    env = blob_env(env, s)   # and its blob store (settings may come from a .env the child never reads)
+    env = blob_env(env, s)  # and its blob store (settings may come from a .env the child never reads)
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "ab") as logf:
-        return subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=stdin, cwd=str(s.data_dir),
-                                start_new_session=True, env=env)
+        return subprocess.Popen(
+            cmd,
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            stdin=stdin,
+            cwd=str(s.data_dir),
+            start_new_session=True,
+            env=env,
+        )

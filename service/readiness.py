@@ -4,24 +4,24 @@ the database; enrolments go to the broker), so the load balancer should route ar
 
 Each probe is bounded by its driver's own timeout (a black-holed host must not hold the probe for minutes) and
 returns None when fine, else a one-line reason."""
-from __future__ import annotations
 
-from typing import Optional
+from __future__ import annotations
 
 PROBE_TIMEOUT_S = 3.0
 
 
-def database_error(store) -> Optional[str]:
+def database_error(store) -> str | None:
     try:
         store.ping()
         return None
-    except Exception as e:   # any driver error: the reason goes to the probe's body and the log
+    except Exception as e:  # any driver error: the reason goes to the probe's body and the log
         return f"database unreachable: {_one_line(e)}"
 
 
-def broker_error(queue_url: str) -> Optional[str]:
+def broker_error(queue_url: str) -> str | None:
     """Open (and close) one AMQP connection: the broker is up and takes our credentials."""
     import pika
+
     try:
         params = pika.URLParameters(queue_url)
         params.connection_attempts, params.retry_delay = 1, 0
@@ -30,6 +30,7 @@ def broker_error(queue_url: str) -> Optional[str]:
         return None
     except Exception as e:
         from .broker import vhost_refusal
+
         return vhost_refusal(queue_url, e) or f"broker unreachable: {_one_line(e) or type(e).__name__}"
 
 

@@ -1,7 +1,8 @@
 """Request/response models (the public API's JSON shapes)."""
+
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -18,17 +19,22 @@ class ProfileCreate(BaseModel):
 class ProfileOut(BaseModel):
     id: str
     name: str
-    status: ProfileStatus = Field(description="generic: never enrolled (generic style); enrolling: a job is "
-                                  "queued or running; ready: an enrolment succeeded and its version serves (a "
-                                  "later failed attempt shows in last_enrolment); failed: no enrolment has "
-                                  "succeeded yet and the latest failed (the generic style serves)")
+    status: ProfileStatus = Field(
+        description="generic: never enrolled (generic style); enrolling: a job is "
+        "queued or running; ready: an enrolment succeeded and its version serves (a "
+        "later failed attempt shows in last_enrolment); failed: no enrolment has "
+        "succeeded yet and the latest failed (the generic style serves)"
+    )
     version: int = Field(description="serving version; 0 = generic style")
     created_at: str
     updated_at: str
-    last_enrolment: Optional[dict] = Field(None, description="the latest enrolment job: {job_id, status, error}")
-    gain: Optional[dict] = Field(None, description="the serving version's enrolment gain on the references' held-out "
-                                 "part: holdout_loss_generic, holdout_loss_profile, relative_change, basis "
-                                 "(adapted, or generic when adaptation did not help)")
+    last_enrolment: dict | None = Field(None, description="the latest enrolment job: {job_id, status, error}")
+    gain: dict | None = Field(
+        None,
+        description="the serving version's enrolment gain on the references' held-out "
+        "part: holdout_loss_generic, holdout_loss_profile, relative_change, basis "
+        "(adapted, or generic when adaptation did not help)",
+    )
 
 
 class ProfileList(BaseModel):
@@ -48,21 +54,27 @@ class JobOut(BaseModel):
     status: JobStatus
     progress: float = Field(ge=0, le=1)
     stage: str
-    error: Optional[str] = None
-    problem: Optional[dict] = Field(None, description="for a failed video enrolment whose video was unusable "
-                                    "(no-face, multiple-faces, face-lost, no-audio-track, clip-too-short, speech-in-neutral-hold, ...): "
-                                    "the RFC 9457 problem (status 422)")
-    result: Optional[dict] = Field(None, description="a succeeded enrolment: {gain: {holdout_loss_generic, "
-                                   "holdout_loss_profile, relative_change, basis, ...}, n_clips (references after "
-                                   "splitting at pauses), n_uploaded_clips, clip_seconds, template_sealing, neutral_face (videos: from "
-                                   "the neutral hold or estimated)}")
+    error: str | None = None
+    problem: dict | None = Field(
+        None,
+        description="for a failed video enrolment whose video was unusable "
+        "(no-face, multiple-faces, face-lost, no-audio-track, clip-too-short, speech-in-neutral-hold, ...): "
+        "the RFC 9457 problem (status 422)",
+    )
+    result: dict | None = Field(
+        None,
+        description="a succeeded enrolment: {gain: {holdout_loss_generic, "
+        "holdout_loss_profile, relative_change, basis, ...}, n_clips (references after "
+        "splitting at pauses), n_uploaded_clips, clip_seconds, template_sealing, neutral_face (videos: from "
+        "the neutral hold or estimated)}",
+    )
     created_at: str
     updated_at: str
 
 
 class AnimationOut(BaseModel):
     id: str
-    profile_id: Optional[str]
+    profile_id: str | None
     profile_version: int
     format: AnimationFormat
     frames: int
@@ -70,8 +82,11 @@ class AnimationOut(BaseModel):
     duration_s: float
     urls: dict[str, str]
     created_at: str
-    text_alignment: Optional[dict] = Field(None, description='with `text`: {"used": true, "phones": N, "score": s} '
-                                           'or {"used": false, "reason": "..."} (then the animation is audio-only)')
+    text_alignment: dict | None = Field(
+        None,
+        description='with `text`: {"used": true, "phones": N, "score": s} '
+        'or {"used": false, "reason": "..."} (then the animation is audio-only)',
+    )
 
 
 class Health(BaseModel):
@@ -82,10 +97,10 @@ class Ready(BaseModel):
     status: Literal["ready", "not ready"]
     model_loaded: bool
     model_dir: str
-    model_version: Optional[str] = None
+    model_version: str | None = None
     enrolment_available: bool = False
     storage_writable: bool = True
     # fleet mode / a database server: None where there is none to check (SQLite; embedded jobs)
-    database_reachable: Optional[bool] = None
-    broker_reachable: Optional[bool] = None
-    detail: Optional[str] = None
+    database_reachable: bool | None = None
+    broker_reachable: bool | None = None
+    detail: str | None = None

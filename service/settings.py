@@ -1,15 +1,16 @@
 """Service settings, read from the environment (prefix ``IMITATOR_``) or a ``.env`` file.
 
 Every value has a default that works for a local ``make serve`` on the shipped model."""
+
 from __future__ import annotations
 
 import ipaddress
 import os
 from pathlib import Path
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
-from typing import Annotated, Literal, Optional
 
 from imitator.assets import default_model_dir, default_run_dir
 
@@ -27,10 +28,10 @@ class Settings(BaseSettings):
     data_dir: Path = Field(default_factory=default_data_dir)
     # Metadata database, e.g. postgresql://user:pass@host/db (psycopg 3) for servers sharing one database.
     # None: SQLite in DATA_DIR/imitator.sqlite3 (no database server).
-    database_url: Optional[str] = None
+    database_url: str | None = None
     # Fleet mode (docs/fleet.md): enrolment jobs go to this RabbitMQ (amqp://user:pass@host:5672/vhost) and separate
     # `imitator worker` processes run them. None: the API runs them itself in worker subprocesses (embedded mode).
-    queue_url: Optional[str] = None
+    queue_url: str | None = None
     queue_name: str = Field("imitator-enrolment", min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:-]+$")
     # A worker renews its claim on a running job this often x3; one that stops renewing (killed, host lost) has its
     # job claimed again after this long, up to job_max_attempts claims, then the job fails with the reason.
@@ -41,13 +42,13 @@ class Settings(BaseSettings):
     # Blobs (job inputs, profile versions, animations; service/blobs.py). None: files under DATA_DIR/blobs (in fleet
     # mode a directory every replica and worker mounts). s3://bucket/prefix: an S3-compatible store through boto3,
     # credentials from the standard AWS variables; s3_endpoint_url for MinIO & co (docs/fleet.md).
-    blob_url: Optional[str] = None
-    s3_endpoint_url: Optional[str] = None
-    s3_region: Optional[str] = None
+    blob_url: str | None = None
+    s3_endpoint_url: str | None = None
+    s3_region: str | None = None
     # Comma-separated bearer keys. Empty: a key is generated at first start and kept in DATA_DIR/api_key.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # The key of the HMAC that turns API keys into stored owner ids. Empty: DATA_DIR/owner_secret, made once.
-    owner_secret: Optional[SecretStr] = None
+    owner_secret: SecretStr | None = None
     # Exported model directory served by the runtime (metadata.json, *.onnx, basis.npz, topology.npz).
     model_dir: Path = Field(default_factory=default_model_dir)
     # Training run directory the enrolment worker adapts from (torch checkpoint); only the worker reads it.
@@ -58,9 +59,12 @@ class Settings(BaseSettings):
     min_clip_seconds: float = Field(3, ge=0)
     max_clip_seconds: float = Field(300, gt=0)
     workers: int = Field(1, ge=0, description="Concurrent enrolment worker processes (0: jobs stay queued).")
-    standby_worker: bool = Field(True, description="Keep one enrolment worker started ahead, its imports (torch, "
-                                 "mediapipe) done, waiting for the next job: a few seconds less to ready per "
-                                 "enrolment, for ~350 MB of memory while idle.")
+    standby_worker: bool = Field(
+        True,
+        description="Keep one enrolment worker started ahead, its imports (torch, "
+        "mediapipe) done, waiting for the next job: a few seconds less to ready per "
+        "enrolment, for ~350 MB of memory while idle.",
+    )
     job_timeout_s: float = Field(3600, gt=0)
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)
@@ -69,11 +73,16 @@ class Settings(BaseSettings):
     header_timeout_s: float = Field(10, gt=0, description="longest time a request's headers may take to arrive")
     # Live streams (GET /v1/stream, a WebSocket): admission, compute pool, and when a silent client is dropped.
     max_streams: int = Field(64, ge=1, description="streams served at once (more get a 'busy' error)")
-    stream_threads: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
-                                description="threads computing stream frames (one onnxruntime thread each)")
+    stream_threads: int = Field(
+        default_factory=lambda: max(1, os.cpu_count() or 1),
+        ge=1,
+        description="threads computing stream frames (one onnxruntime thread each)",
+    )
     stream_encoder: Literal["cached", "window"] = Field(
-        "cached", description="how a stream runs the Whisper encoder: 'cached' keeps each layer's keys/values "
-        "(closer to offline, less compute, about 4 MB per stream); 'window' re-runs it on a sliding window per block")
+        "cached",
+        description="how a stream runs the Whisper encoder: 'cached' keeps each layer's keys/values "
+        "(closer to offline, less compute, about 4 MB per stream); 'window' re-runs it on a sliding window per block",
+    )
     stream_idle_timeout_s: float = Field(10, gt=0, description="longest wait for a stream's next message")
     stream_slow_timeout_s: float = Field(10, gt=0, description="how far behind real time a stream's audio may fall")
     log_level: str = "info"
@@ -81,15 +90,16 @@ class Settings(BaseSettings):
     node_modules_dir: Path = Path("node_modules")
     # Test hook, never set in production: "module:function" the enrolment worker runs instead of
     # imitator.enrolment.pipeline.adapt_and_export (same arguments), so tests can make a job fast, fail or crash.
-    test_enrolment_pipeline: Optional[str] = Field(None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+    test_enrolment_pipeline: str | None = Field(None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
     # Advanced: model.config.AdaptConfig overrides as JSON, e.g. '{"stage1_steps": 100, "threads": 1}'.
     adapt_config: dict = Field(default_factory=dict)
 
     @field_validator("adapt_config")
     @classmethod
     def _strict_adapt_config(cls, v):
-        from imitator.model.config import AdaptConfig   # a plain dataclass module: no torch
+        from imitator.model.config import AdaptConfig  # a plain dataclass module: no torch
         from imitator.model.config_io import ConfigError
+
         try:
             AdaptConfig.from_dict(v)
         except ConfigError as e:
@@ -103,7 +113,8 @@ class Settings(BaseSettings):
             if scheme not in ("amqp", "amqps"):
                 raise ValueError("IMITATOR_QUEUE_URL must be a RabbitMQ URL (amqp://user:password@host:5672/vhost)")
             from .broker import check_queue_url
-            check_queue_url(self.queue_url)        # `...:5672//` names the vhost '' to the client: refused, saying %2F
+
+            check_queue_url(self.queue_url)  # `...:5672//` names the vhost '' to the client: refused, saying %2F
             # workers on other hosts share the jobs table: SQLite in one host's data directory cannot be it
             if not (self.database_url or "").lower().startswith(("postgresql", "postgres")):
                 raise ValueError("IMITATOR_QUEUE_URL (fleet mode) needs IMITATOR_DATABASE_URL=postgresql://...")
@@ -111,12 +122,13 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _blob_config(self):
-        self.blob_config   # the URL's and endpoint's checks, at start-up rather than at the first upload
+        self.blob_config  # the URL's and endpoint's checks, at start-up rather than at the first upload
         return self
 
     @property
     def blob_config(self):
         from .blobs import BlobConfig
+
         return BlobConfig(url=self.blob_url, s3_endpoint_url=self.s3_endpoint_url, s3_region=self.s3_region)
 
     @field_validator("api_keys", mode="before")

@@ -9,14 +9,15 @@ Transactions keep the semantics the SQLite-only store had: on SQLite every write
 claiming skips rows another server holds, ``SKIP LOCKED``), always a profile before its jobs, so two transactions
 never wait on each other in a circle.
 """
+
 from __future__ import annotations
 
 import json
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Optional
 
 import sqlalchemy as sa
 from sqlalchemy.exc import DBAPIError, IntegrityError
@@ -33,39 +34,61 @@ ACTIVE = ("queued", "running")
 REAL = sa.Double().with_variant(sa.REAL(), "sqlite")
 metadata = sa.MetaData()
 profiles = sa.Table(
-    "profiles", metadata,
-    sa.Column("id", sa.Text, primary_key=True), sa.Column("owner", sa.Text, nullable=False),
-    sa.Column("name", sa.Text, nullable=False), sa.Column("status", sa.Text, nullable=False),
+    "profiles",
+    metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("name", sa.Text, nullable=False),
+    sa.Column("status", sa.Text, nullable=False),
     sa.Column("version", sa.Integer, nullable=False, server_default=sa.text("0")),
     sa.Column("version_key", sa.Text),
-    sa.Column("created_at", sa.Text, nullable=False), sa.Column("updated_at", sa.Text, nullable=False),
+    sa.Column("created_at", sa.Text, nullable=False),
+    sa.Column("updated_at", sa.Text, nullable=False),
     sa.Column("gain", sa.Text),
-    sa.Index("profiles_owner", "owner", "created_at"))
+    sa.Index("profiles_owner", "owner", "created_at"),
+)
 jobs = sa.Table(
-    "jobs", metadata,
-    sa.Column("id", sa.Text, primary_key=True), sa.Column("owner", sa.Text, nullable=False),
-    sa.Column("profile_id", sa.Text, nullable=False), sa.Column("kind", sa.Text, nullable=False),
+    "jobs",
+    metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("profile_id", sa.Text, nullable=False),
+    sa.Column("kind", sa.Text, nullable=False),
     sa.Column("status", sa.Text, nullable=False),
     sa.Column("progress", REAL, nullable=False, server_default=sa.text("0")),
-    sa.Column("stage", sa.Text, nullable=False, server_default="queued"), sa.Column("error", sa.Text),
-    sa.Column("input_key", sa.Text, nullable=False), sa.Column("created_at", sa.Text, nullable=False),
-    sa.Column("updated_at", sa.Text, nullable=False), sa.Column("result", sa.Text),
+    sa.Column("stage", sa.Text, nullable=False, server_default="queued"),
+    sa.Column("error", sa.Text),
+    sa.Column("input_key", sa.Text, nullable=False),
+    sa.Column("created_at", sa.Text, nullable=False),
+    sa.Column("updated_at", sa.Text, nullable=False),
+    sa.Column("result", sa.Text),
     # fleet mode (revision 0002): the lease of the worker running the job, its attempts, the version it made
     sa.Column("attempts", sa.Integer, nullable=False, server_default=sa.text("0")),
-    sa.Column("lease_owner", sa.Text), sa.Column("lease_expires", REAL), sa.Column("started_at", REAL),
-    sa.Column("enqueued_at", REAL), sa.Column("version", sa.Integer),
-    sa.Index("jobs_status", "status", "created_at"))
+    sa.Column("lease_owner", sa.Text),
+    sa.Column("lease_expires", REAL),
+    sa.Column("started_at", REAL),
+    sa.Column("enqueued_at", REAL),
+    sa.Column("version", sa.Integer),
+    sa.Index("jobs_status", "status", "created_at"),
+)
 # One queued or running enrolment per profile, enforced by the database (a second insert is an IntegrityError).
 _active = jobs.c.status.in_(ACTIVE)
 sa.Index("jobs_one_active_per_profile", jobs.c.profile_id, unique=True, sqlite_where=_active, postgresql_where=_active)
 animations = sa.Table(
-    "animations", metadata,
-    sa.Column("id", sa.Text, primary_key=True), sa.Column("owner", sa.Text, nullable=False),
-    sa.Column("profile_id", sa.Text), sa.Column("profile_version", sa.Integer, nullable=False),
-    sa.Column("format", sa.Text, nullable=False), sa.Column("frames", sa.Integer, nullable=False),
-    sa.Column("fps", sa.Integer, nullable=False), sa.Column("duration_s", REAL, nullable=False),
-    sa.Column("blob_key", sa.Text, nullable=False), sa.Column("created_at", sa.Text, nullable=False),
-    sa.Column("info", sa.Text))
+    "animations",
+    metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("profile_id", sa.Text),
+    sa.Column("profile_version", sa.Integer, nullable=False),
+    sa.Column("format", sa.Text, nullable=False),
+    sa.Column("frames", sa.Integer, nullable=False),
+    sa.Column("fps", sa.Integer, nullable=False),
+    sa.Column("duration_s", REAL, nullable=False),
+    sa.Column("blob_key", sa.Text, nullable=False),
+    sa.Column("created_at", sa.Text, nullable=False),
+    sa.Column("info", sa.Text),
+)
 
 
 def normalise_url(url: str | sa.URL) -> sa.URL:
@@ -85,7 +108,7 @@ def _sqlite_engine(url: sa.URL) -> sa.Engine:
 
     @sa.event.listens_for(engine, "connect")
     def _connect(dbapi_conn, _record):
-        dbapi_conn.isolation_level = None   # pysqlite must not begin transactions itself: _begin below does
+        dbapi_conn.isolation_level = None  # pysqlite must not begin transactions itself: _begin below does
         for pragma in ("journal_mode=WAL", "busy_timeout=30000", "synchronous=NORMAL"):
             dbapi_conn.execute(f"PRAGMA {pragma}")
 
@@ -114,9 +137,13 @@ class SqlStore(MetadataStore):
         u = normalise_url(url)
         # pre-ping: a pooled connection to a restarted or failed-over server is replaced, not handed out dead
         # connect_timeout: a database host that stopped answering fails a request (503) in seconds, not minutes
-        self.engine = (_sqlite_engine(u) if u.get_backend_name() == "sqlite" else
-                       sa.create_engine(u, pool_pre_ping=True,
-                                        connect_args={} if "connect_timeout" in u.query else {"connect_timeout": 10}))
+        self.engine = (
+            _sqlite_engine(u)
+            if u.get_backend_name() == "sqlite"
+            else sa.create_engine(
+                u, pool_pre_ping=True, connect_args={} if "connect_timeout" in u.query else {"connect_timeout": 10}
+            )
+        )
         self._writer = self.engine.execution_options(sqlite_immediate=True)
         self.migrate()
 
@@ -129,9 +156,9 @@ class SqlStore(MetadataStore):
         cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
         # Alembic's `context` and `op` are module globals: one migration at a time in this process
         with _MIGRATING, self._tx() as c:
-            if c.dialect.name == "postgresql":   # servers starting together migrate one after the other
+            if c.dialect.name == "postgresql":  # servers starting together migrate one after the other
                 c.execute(sa.text("SELECT pg_advisory_xact_lock(7310624471)"))
-            cfg.attributes["connection"] = c     # migrations/env.py runs on this connection, in this transaction
+            cfg.attributes["connection"] = c  # migrations/env.py runs on this connection, in this transaction
             command.upgrade(cfg, "head")
 
     def dispose(self) -> None:
@@ -158,102 +185,157 @@ class SqlStore(MetadataStore):
 
     def rename_owner(self, old: str, new: str) -> int:
         with self._tx() as c:
-            return sum(c.execute(sa.update(t).where(t.c.owner == old).values(owner=new)).rowcount
-                       for t in (profiles, jobs, animations))
+            return sum(
+                c.execute(sa.update(t).where(t.c.owner == old).values(owner=new)).rowcount
+                for t in (profiles, jobs, animations)
+            )
 
     # profiles
     def create_profile(self, owner: str, name: str) -> ProfileRecord:
         t = now_iso()
         rec = ProfileRecord(new_id(), owner, name, "generic", 0, None, t, t)
         with self._tx() as c:
-            c.execute(sa.insert(profiles).values(id=rec.id, owner=owner, name=name, status=rec.status, version=0,
-                                                 version_key=None, created_at=t, updated_at=t))
+            c.execute(
+                sa.insert(profiles).values(
+                    id=rec.id,
+                    owner=owner,
+                    name=name,
+                    status=rec.status,
+                    version=0,
+                    version_key=None,
+                    created_at=t,
+                    updated_at=t,
+                )
+            )
         return rec
 
-    def get_profile(self, owner: str, profile_id: str) -> Optional[ProfileRecord]:
+    def get_profile(self, owner: str, profile_id: str) -> ProfileRecord | None:
         with self._conn() as c:
-            return self._first(c, sa.select(profiles).where(profiles.c.id == profile_id, profiles.c.owner == owner),
-                               ProfileRecord)
+            return self._first(
+                c, sa.select(profiles).where(profiles.c.id == profile_id, profiles.c.owner == owner), ProfileRecord
+            )
 
     def list_profiles(self, owner: str) -> list[ProfileRecord]:
         with self._conn() as c:
-            rows = c.execute(sa.select(profiles).where(profiles.c.owner == owner)
-                             .order_by(profiles.c.created_at, profiles.c.id)).mappings().all()
+            rows = (
+                c.execute(
+                    sa.select(profiles).where(profiles.c.owner == owner).order_by(profiles.c.created_at, profiles.c.id)
+                )
+                .mappings()
+                .all()
+            )
         return [ProfileRecord(**r) for r in rows]
 
-    def delete_profile(self, owner: str, profile_id: str) -> Optional[ProfileRecord]:
+    def delete_profile(self, owner: str, profile_id: str) -> ProfileRecord | None:
         with self._tx() as c:
-            rec = self._first(c, sa.select(profiles).where(profiles.c.id == profile_id, profiles.c.owner == owner)
-                              .with_for_update(), ProfileRecord)
+            rec = self._first(
+                c,
+                sa.select(profiles).where(profiles.c.id == profile_id, profiles.c.owner == owner).with_for_update(),
+                ProfileRecord,
+            )
             if rec is None:
                 return None
             c.execute(sa.delete(profiles).where(profiles.c.id == profile_id))
-            c.execute(sa.update(jobs).where(jobs.c.profile_id == profile_id, jobs.c.status.in_(ACTIVE))
-                      .values(status="failed", error="profile deleted", stage="failed", updated_at=now_iso()))
+            c.execute(
+                sa.update(jobs)
+                .where(jobs.c.profile_id == profile_id, jobs.c.status.in_(ACTIVE))
+                .values(status="failed", error="profile deleted", stage="failed", updated_at=now_iso())
+            )
         return rec
 
     # jobs
-    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> Optional[JobRecord]:
+    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> JobRecord | None:
         t = now_iso()
         with self._tx() as c:
-            if c.execute(sa.select(profiles.c.id).where(profiles.c.id == profile_id, profiles.c.owner == owner)
-                         .with_for_update()).first() is None:
+            if (
+                c.execute(
+                    sa.select(profiles.c.id)
+                    .where(profiles.c.id == profile_id, profiles.c.owner == owner)
+                    .with_for_update()
+                ).first()
+                is None
+            ):
                 return None
             try:
                 # a savepoint: on PostgreSQL a failed statement spoils its whole transaction, not only itself
                 with c.begin_nested():
-                    c.execute(sa.insert(jobs).values(
-                        id=job_id, owner=owner, profile_id=profile_id, kind="enrolment", status="queued", progress=0.0,
-                        stage="queued", error=None, input_key=input_key, created_at=t, updated_at=t))
-            except IntegrityError:   # jobs_one_active_per_profile: one is already queued or running
+                    c.execute(
+                        sa.insert(jobs).values(
+                            id=job_id,
+                            owner=owner,
+                            profile_id=profile_id,
+                            kind="enrolment",
+                            status="queued",
+                            progress=0.0,
+                            stage="queued",
+                            error=None,
+                            input_key=input_key,
+                            created_at=t,
+                            updated_at=t,
+                        )
+                    )
+            except IntegrityError:  # jobs_one_active_per_profile: one is already queued or running
                 return None
             c.execute(sa.update(profiles).where(profiles.c.id == profile_id).values(status="enrolling", updated_at=t))
         return self.get_job(job_id)
 
-    def active_job_for_profile(self, profile_id: str) -> Optional[JobRecord]:
+    def active_job_for_profile(self, profile_id: str) -> JobRecord | None:
         with self._conn() as c:
-            return self._first(c, sa.select(jobs).where(jobs.c.profile_id == profile_id, jobs.c.status.in_(ACTIVE)),
-                               JobRecord)
+            return self._first(
+                c, sa.select(jobs).where(jobs.c.profile_id == profile_id, jobs.c.status.in_(ACTIVE)), JobRecord
+            )
 
-    def get_job(self, job_id: str, owner: Optional[str] = None) -> Optional[JobRecord]:
+    def get_job(self, job_id: str, owner: str | None = None) -> JobRecord | None:
         q = sa.select(jobs).where(jobs.c.id == job_id)
         if owner is not None:
             q = q.where(jobs.c.owner == owner)
         with self._conn() as c:
             return self._first(c, q, JobRecord)
 
-    def claim_next_job(self) -> Optional[JobRecord]:
+    def claim_next_job(self) -> JobRecord | None:
         with self._tx() as c:
             # SKIP LOCKED: another server claiming at the same moment takes the next job instead of waiting for
             # this one (SQLite ignores it: BEGIN IMMEDIATE already lets one claimer in at a time)
-            job_id = c.execute(sa.select(jobs.c.id).where(jobs.c.status == "queued")
-                               .order_by(jobs.c.created_at, jobs.c.id).limit(1)
-                               .with_for_update(skip_locked=True)).scalar()
+            job_id = c.execute(
+                sa.select(jobs.c.id)
+                .where(jobs.c.status == "queued")
+                .order_by(jobs.c.created_at, jobs.c.id)
+                .limit(1)
+                .with_for_update(skip_locked=True)
+            ).scalar()
             if job_id is None:
                 return None
-            c.execute(sa.update(jobs).where(jobs.c.id == job_id)
-                      .values(status="running", stage="starting", updated_at=now_iso()))
+            c.execute(
+                sa.update(jobs)
+                .where(jobs.c.id == job_id)
+                .values(status="running", stage="starting", updated_at=now_iso())
+            )
         return self.get_job(job_id)
 
     def update_job_progress(self, job_id: str, stage: str, progress: float) -> bool:
         progress = min(1.0, max(0.0, float(progress)))
         with self._tx() as c:
             never_back = sa.case((jobs.c.progress > progress, jobs.c.progress), else_=progress)  # MAX / GREATEST
-            cur = c.execute(sa.update(jobs).where(jobs.c.id == job_id, jobs.c.status == "running")
-                            .values(stage=stage, progress=never_back, updated_at=now_iso()))
+            cur = c.execute(
+                sa.update(jobs)
+                .where(jobs.c.id == job_id, jobs.c.status == "running")
+                .values(stage=stage, progress=never_back, updated_at=now_iso())
+            )
             return cur.rowcount == 1
 
-    def _lock_job(self, c: sa.Connection, job_id: str, statuses) -> Optional[JobRecord]:
+    def _lock_job(self, c: sa.Connection, job_id: str, statuses) -> JobRecord | None:
         """Lock a job's profile, then the job (the order every transaction keeps); None unless it is in statuses."""
         profile_id = c.execute(sa.select(jobs.c.profile_id).where(jobs.c.id == job_id)).scalar()
         if profile_id is None:
             return None
         c.execute(sa.select(profiles.c.id).where(profiles.c.id == profile_id).with_for_update())
-        return self._first(c, sa.select(jobs).where(jobs.c.id == job_id, jobs.c.status.in_(statuses))
-                           .with_for_update(), JobRecord)
+        return self._first(
+            c, sa.select(jobs).where(jobs.c.id == job_id, jobs.c.status.in_(statuses)).with_for_update(), JobRecord
+        )
 
-    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None,
-                           lease_owner: Optional[str] = None) -> Optional[int]:
+    def complete_enrolment(
+        self, job_id: str, version_key: str, result: dict | None = None, lease_owner: str | None = None
+    ) -> int | None:
         """Idempotent: a job that has already completed (a second delivery, a worker that lost its lease) makes no
         second version; with lease_owner, only the worker holding the job's lease completes it."""
         t = now_iso()
@@ -265,26 +347,49 @@ class SqlStore(MetadataStore):
                 return None
             version = c.execute(sa.select(profiles.c.version).where(profiles.c.id == j.profile_id)).scalar()
             if version is None:
-                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                    status="failed", stage="failed", error="profile deleted", updated_at=t))
+                c.execute(
+                    sa.update(jobs)
+                    .where(jobs.c.id == job_id)
+                    .values(status="failed", stage="failed", error="profile deleted", updated_at=t)
+                )
                 return None
             version = int(version) + 1
-            c.execute(sa.update(profiles).where(profiles.c.id == j.profile_id).values(
-                version=version, version_key=version_key, status="ready", gain=gain_json, updated_at=t))
-            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                status="succeeded", stage="done", progress=1.0, error=None, result=result_json, version=version,
-                lease_owner=None, lease_expires=None, updated_at=t))
+            c.execute(
+                sa.update(profiles)
+                .where(profiles.c.id == j.profile_id)
+                .values(version=version, version_key=version_key, status="ready", gain=gain_json, updated_at=t)
+            )
+            c.execute(
+                sa.update(jobs)
+                .where(jobs.c.id == job_id)
+                .values(
+                    status="succeeded",
+                    stage="done",
+                    progress=1.0,
+                    error=None,
+                    result=result_json,
+                    version=version,
+                    lease_owner=None,
+                    lease_expires=None,
+                    updated_at=t,
+                )
+            )
         return version
 
-    def fail_job(self, job_id: str, error: str, lease_owner: Optional[str] = None) -> bool:
+    def fail_job(self, job_id: str, error: str, lease_owner: str | None = None) -> bool:
         """With lease_owner: only while that worker holds the job (not one that took it over since)."""
         t = now_iso()
         with self._tx() as c:
             j = self._lock_job(c, job_id, ACTIVE)
             if j is None or (lease_owner is not None and j.lease_owner != lease_owner):
                 return False
-            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                status="failed", stage="failed", error=error, lease_owner=None, lease_expires=None, updated_at=t))
+            c.execute(
+                sa.update(jobs)
+                .where(jobs.c.id == job_id)
+                .values(
+                    status="failed", stage="failed", error=error, lease_owner=None, lease_expires=None, updated_at=t
+                )
+            )
             self._profile_after_failure(c, j.profile_id, t)
         return True
 
@@ -292,16 +397,26 @@ class SqlStore(MetadataStore):
     def _profile_after_failure(c: sa.Connection, profile_id: str, t: str) -> None:
         # A profile that has a version stays 'ready' and keeps serving it (the failed attempt shows in its
         # last_enrolment); one that never had a version is 'failed' (it serves the generic style).
-        c.execute(sa.update(profiles).where(profiles.c.id == profile_id).values(
-            status=sa.case((profiles.c.version > 0, "ready"), else_="failed"), updated_at=t))
+        c.execute(
+            sa.update(profiles)
+            .where(profiles.c.id == profile_id)
+            .values(status=sa.case((profiles.c.version > 0, "ready"), else_="failed"), updated_at=t)
+        )
 
     def latest_jobs(self, profile_ids: list[str]) -> dict[str, JobRecord]:
         """The most recent enrolment job of each profile (for its last_enrolment)."""
         if not profile_ids:
             return {}
         with self._conn() as c:
-            rows = c.execute(sa.select(jobs).where(jobs.c.profile_id.in_(list(profile_ids)))
-                             .order_by(jobs.c.created_at, jobs.c.id)).mappings().all()
+            rows = (
+                c.execute(
+                    sa.select(jobs)
+                    .where(jobs.c.profile_id.in_(list(profile_ids)))
+                    .order_by(jobs.c.created_at, jobs.c.id)
+                )
+                .mappings()
+                .all()
+            )
         return {r["profile_id"]: JobRecord(**r) for r in rows}
 
     def fail_running_jobs(self, error: str) -> list[str]:
@@ -309,13 +424,18 @@ class SqlStore(MetadataStore):
         with self._tx() as c:
             running = c.execute(sa.select(jobs.c.profile_id).where(jobs.c.status == "running")).scalars().all()
             # profiles first, in one order, then their jobs: the lock order of every other transaction
-            c.execute(sa.select(profiles.c.id).where(profiles.c.id.in_(running)).order_by(profiles.c.id)
-                      .with_for_update())
-            rows = c.execute(sa.select(jobs.c.id, jobs.c.profile_id).where(jobs.c.status == "running")
-                             .with_for_update()).all()
+            c.execute(
+                sa.select(profiles.c.id).where(profiles.c.id.in_(running)).order_by(profiles.c.id).with_for_update()
+            )
+            rows = c.execute(
+                sa.select(jobs.c.id, jobs.c.profile_id).where(jobs.c.status == "running").with_for_update()
+            ).all()
             for job_id, profile_id in rows:
-                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                    status="failed", stage="failed", error=error, updated_at=t))
+                c.execute(
+                    sa.update(jobs)
+                    .where(jobs.c.id == job_id)
+                    .values(status="failed", stage="failed", error=error, updated_at=t)
+                )
                 self._profile_after_failure(c, profile_id, t)
         return [r[0] for r in rows]
 
@@ -333,30 +453,48 @@ class SqlStore(MetadataStore):
     # animations
     def create_animation(self, rec: AnimationRecord) -> AnimationRecord:
         with self._tx() as c:
-            c.execute(sa.insert(animations).values(
-                id=rec.id, owner=rec.owner, profile_id=rec.profile_id, profile_version=rec.profile_version,
-                format=rec.format, frames=rec.frames, fps=rec.fps, duration_s=rec.duration_s, blob_key=rec.blob_key,
-                created_at=rec.created_at, info=rec.info))
+            c.execute(
+                sa.insert(animations).values(
+                    id=rec.id,
+                    owner=rec.owner,
+                    profile_id=rec.profile_id,
+                    profile_version=rec.profile_version,
+                    format=rec.format,
+                    frames=rec.frames,
+                    fps=rec.fps,
+                    duration_s=rec.duration_s,
+                    blob_key=rec.blob_key,
+                    created_at=rec.created_at,
+                    info=rec.info,
+                )
+            )
         return rec
 
-    def get_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]:
+    def get_animation(self, owner: str, animation_id: str) -> AnimationRecord | None:
         with self._conn() as c:
-            return self._first(c, sa.select(animations).where(animations.c.id == animation_id,
-                                                               animations.c.owner == owner), AnimationRecord)
+            return self._first(
+                c,
+                sa.select(animations).where(animations.c.id == animation_id, animations.c.owner == owner),
+                AnimationRecord,
+            )
 
-    def delete_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]:
+    def delete_animation(self, owner: str, animation_id: str) -> AnimationRecord | None:
         with self._tx() as c:
-            rec = self._first(c, sa.select(animations).where(animations.c.id == animation_id,
-                                                              animations.c.owner == owner).with_for_update(),
-                              AnimationRecord)
+            rec = self._first(
+                c,
+                sa.select(animations)
+                .where(animations.c.id == animation_id, animations.c.owner == owner)
+                .with_for_update(),
+                AnimationRecord,
+            )
             if rec is not None:
                 c.execute(sa.delete(animations).where(animations.c.id == animation_id))
         return rec
 
-
     # fleet mode: leases (service/leases.py drives these)
-    def claim_job(self, job_id: str, worker: str, lease_s: float, max_attempts: int,
-                  now: Optional[float] = None) -> tuple[str, Optional[JobRecord]]:
+    def claim_job(
+        self, job_id: str, worker: str, lease_s: float, max_attempts: int, now: float | None = None
+    ) -> tuple[str, JobRecord | None]:
         """Claim one delivered job for `worker`: ('claimed', job) for a queued job or one whose lease expired (its
         worker vanished), ('busy', job) while another worker's lease holds, ('failed', job) when a vanished worker's
         job has had its max_attempts, ('ended', job or None) when there is nothing to run."""
@@ -369,50 +507,90 @@ class SqlStore(MetadataStore):
             if j.status == "running" and j.lease_expires is not None and j.lease_expires > now:
                 return "busy", j
             if j.status == "running" and j.attempts >= max_attempts:
-                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                    status="failed", stage="failed", error=lost_error(j.attempts), lease_owner=None,
-                    lease_expires=None, updated_at=t))
+                c.execute(
+                    sa.update(jobs)
+                    .where(jobs.c.id == job_id)
+                    .values(
+                        status="failed",
+                        stage="failed",
+                        error=lost_error(j.attempts),
+                        lease_owner=None,
+                        lease_expires=None,
+                        updated_at=t,
+                    )
+                )
                 self._profile_after_failure(c, j.profile_id, t)
                 return "failed", None
-            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                status="running", stage="starting", attempts=j.attempts + 1, lease_owner=worker,
-                lease_expires=now + lease_s, started_at=now, updated_at=t))
+            c.execute(
+                sa.update(jobs)
+                .where(jobs.c.id == job_id)
+                .values(
+                    status="running",
+                    stage="starting",
+                    attempts=j.attempts + 1,
+                    lease_owner=worker,
+                    lease_expires=now + lease_s,
+                    started_at=now,
+                    updated_at=t,
+                )
+            )
         return "claimed", self.get_job(job_id)
 
     def renew_lease(self, job_id: str, worker: str, lease_s: float) -> bool:
         """False when the job is no longer this worker's (ended, cancelled, taken over): it must stop."""
         with self._tx() as c:
-            return c.execute(sa.update(jobs).where(jobs.c.id == job_id, jobs.c.status == "running",
-                                                   jobs.c.lease_owner == worker)
-                             .values(lease_expires=time.time() + lease_s)).rowcount == 1
+            return (
+                c.execute(
+                    sa.update(jobs)
+                    .where(jobs.c.id == job_id, jobs.c.status == "running", jobs.c.lease_owner == worker)
+                    .values(lease_expires=time.time() + lease_s)
+                ).rowcount
+                == 1
+            )
 
     def release_job(self, job_id: str, worker: str) -> bool:
         """A worker that stops (SIGTERM) hands its job back: queued again, for another worker, at no attempt's cost."""
         with self._tx() as c:
-            return c.execute(sa.update(jobs).where(jobs.c.id == job_id, jobs.c.status == "running",
-                                                   jobs.c.lease_owner == worker)
-                             .values(status="queued", stage="queued", attempts=jobs.c.attempts - 1, lease_owner=None,
-                                     lease_expires=None, enqueued_at=None, updated_at=now_iso())).rowcount == 1
+            return (
+                c.execute(
+                    sa.update(jobs)
+                    .where(jobs.c.id == job_id, jobs.c.status == "running", jobs.c.lease_owner == worker)
+                    .values(
+                        status="queued",
+                        stage="queued",
+                        attempts=jobs.c.attempts - 1,
+                        lease_owner=None,
+                        lease_expires=None,
+                        enqueued_at=None,
+                        updated_at=now_iso(),
+                    )
+                ).rowcount
+                == 1
+            )
 
-    def mark_enqueued(self, job_id: str, at: Optional[float] = None) -> None:
+    def mark_enqueued(self, job_id: str, at: float | None = None) -> None:
         with self._tx() as c:
             c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(enqueued_at=time.time() if at is None else at))
 
-    def expired_leases(self, now: Optional[float] = None) -> list[str]:
+    def expired_leases(self, now: float | None = None) -> list[str]:
         """Running jobs whose worker stopped renewing its lease."""
         now = time.time() if now is None else now
         with self._conn() as c:
-            return list(c.execute(sa.select(jobs.c.id).where(jobs.c.status == "running",
-                                                             jobs.c.lease_expires < now)).scalars())
+            return list(
+                c.execute(sa.select(jobs.c.id).where(jobs.c.status == "running", jobs.c.lease_expires < now)).scalars()
+            )
 
-    def overdue_jobs(self, timeout_s: float, now: Optional[float] = None) -> list[str]:
+    def overdue_jobs(self, timeout_s: float, now: float | None = None) -> list[str]:
         """Running jobs whose current attempt started more than timeout_s ago."""
         now = time.time() if now is None else now
         with self._conn() as c:
-            return list(c.execute(sa.select(jobs.c.id).where(jobs.c.status == "running",
-                                                             jobs.c.started_at < now - timeout_s)).scalars())
+            return list(
+                c.execute(
+                    sa.select(jobs.c.id).where(jobs.c.status == "running", jobs.c.started_at < now - timeout_s)
+                ).scalars()
+            )
 
-    def requeue_expired(self, job_id: str, max_attempts: int, now: Optional[float] = None) -> str:
+    def requeue_expired(self, job_id: str, max_attempts: int, now: float | None = None) -> str:
         """A job whose lease expired: back to 'queued' for another worker ('requeued'), or failed once it has had
         max_attempts ('failed'); 'skipped' when it no longer is expired (renewed, ended, taken over)."""
         now = time.time() if now is None else now
@@ -422,28 +600,55 @@ class SqlStore(MetadataStore):
             if j is None or j.lease_expires is None or j.lease_expires >= now:
                 return "skipped"
             if j.attempts >= max_attempts:
-                c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                    status="failed", stage="failed", error=lost_error(j.attempts), lease_owner=None,
-                    lease_expires=None, updated_at=t))
+                c.execute(
+                    sa.update(jobs)
+                    .where(jobs.c.id == job_id)
+                    .values(
+                        status="failed",
+                        stage="failed",
+                        error=lost_error(j.attempts),
+                        lease_owner=None,
+                        lease_expires=None,
+                        updated_at=t,
+                    )
+                )
                 self._profile_after_failure(c, j.profile_id, t)
                 return "failed"
-            c.execute(sa.update(jobs).where(jobs.c.id == job_id).values(
-                status="queued", stage="queued", lease_owner=None, lease_expires=None, enqueued_at=None, updated_at=t))
+            c.execute(
+                sa.update(jobs)
+                .where(jobs.c.id == job_id)
+                .values(
+                    status="queued",
+                    stage="queued",
+                    lease_owner=None,
+                    lease_expires=None,
+                    enqueued_at=None,
+                    updated_at=t,
+                )
+            )
         return "requeued"
 
-    def unsent_jobs(self, older_than_s: float, now: Optional[float] = None) -> list[str]:
+    def unsent_jobs(self, older_than_s: float, now: float | None = None) -> list[str]:
         """Queued jobs whose message never reached the broker, or did so more than older_than_s ago (lost there)."""
         now = time.time() if now is None else now
         with self._conn() as c:
-            return list(c.execute(sa.select(jobs.c.id).where(
-                jobs.c.status == "queued",
-                sa.or_(jobs.c.enqueued_at.is_(None), jobs.c.enqueued_at < now - older_than_s))
-                .order_by(jobs.c.created_at)).scalars())
+            return list(
+                c.execute(
+                    sa.select(jobs.c.id)
+                    .where(
+                        jobs.c.status == "queued",
+                        sa.or_(jobs.c.enqueued_at.is_(None), jobs.c.enqueued_at < now - older_than_s),
+                    )
+                    .order_by(jobs.c.created_at)
+                ).scalars()
+            )
 
 
 def lost_error(attempts: int) -> str:
-    return (f"the enrolment worker was lost {attempts} time{'s' if attempts != 1 else ''} "
-            "(its process or host stopped mid-job); please resubmit")
+    return (
+        f"the enrolment worker was lost {attempts} time{'s' if attempts != 1 else ''} "
+        "(its process or host stopped mid-job); please resubmit"
+    )
 
 
 class SQLiteStore(SqlStore):
@@ -454,6 +659,6 @@ class SQLiteStore(SqlStore):
         super().__init__(sa.URL.create("sqlite", database=str(self.path)))
 
 
-def open_store(url: Optional[str], sqlite_path: Path) -> SqlStore:
+def open_store(url: str | None, sqlite_path: Path) -> SqlStore:
     """The store for IMITATOR_DATABASE_URL when it is set, else the SQLite file at sqlite_path."""
     return SqlStore(url) if url else SQLiteStore(sqlite_path)

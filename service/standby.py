@@ -10,6 +10,7 @@ A standby is only started while idle: its imports take both cores, and a job run
 (measured: a video enrolment 11 s -> 14-18 s). One that exits by itself (a broken install?) is logged and
 replaced at most every ``RETRY_S``; a job that finds none gets a worker started for it, as before.
 """
+
 from __future__ import annotations
 
 import logging
@@ -17,8 +18,8 @@ import os
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 from .processes import log_tail, terminate
 
@@ -35,13 +36,13 @@ class Standby:
     """The standby worker of one dispatcher. ``keep`` must be called from a thread that lives as long as the
     dispatcher (the worker's parent-death signal is tied to the thread that started it); ``take`` from any."""
 
-    def __init__(self, log_dir: Path, start: StartWorker, args: Optional[list[str]] = None):
+    def __init__(self, log_dir: Path, start: StartWorker, args: list[str] | None = None):
         self.log_dir = Path(log_dir)
         self._start = start
         self._args = ["--standby"] + list(args or [])
         self._lock = threading.Lock()
-        self._proc: Optional[subprocess.Popen] = None
-        self._log: Optional[Path] = None
+        self._proc: subprocess.Popen | None = None
+        self._log: Path | None = None
         self._not_before = 0.0
 
     def keep(self, idle: bool) -> None:
@@ -50,8 +51,12 @@ class Standby:
             if self._proc is not None and self._proc.poll() is None:
                 return
             if self._proc is not None:
-                log.error("the standby enrolment worker exited by itself (code %s); next try in %g s\n%s",
-                          self._proc.returncode, RETRY_S, log_tail(self._log))
+                log.error(
+                    "the standby enrolment worker exited by itself (code %s); next try in %g s\n%s",
+                    self._proc.returncode,
+                    RETRY_S,
+                    log_tail(self._log),
+                )
                 self._forget_log()
                 self._proc, self._not_before = None, time.monotonic() + RETRY_S
             if not idle or time.monotonic() < self._not_before:
@@ -63,7 +68,7 @@ class Standby:
                 log.exception("could not start a standby enrolment worker; next try in %g s", RETRY_S)
                 self._not_before = time.monotonic() + RETRY_S
 
-    def take(self, line: str, log_path: Path) -> Optional[tuple[subprocess.Popen, Path]]:
+    def take(self, line: str, log_path: Path) -> tuple[subprocess.Popen, Path] | None:
         """Hand the job (``line`` on the standby's stdin) over: (its process, its log, renamed to ``log_path``),
         or None when there is no standby alive (the job then needs a worker of its own)."""
         with self._lock:
@@ -75,7 +80,7 @@ class Standby:
                     raise BrokenPipeError(f"exited with code {proc.returncode}")
                 proc.stdin.write(f"{line}\n".encode())
                 proc.stdin.close()
-            except (OSError, ValueError) as e:   # it died while idle
+            except (OSError, ValueError) as e:  # it died while idle
                 log.warning("the standby enrolment worker was gone (%s)\n%s", e, log_tail(path))
                 _end(proc)
                 self._forget_log(path)
@@ -100,7 +105,7 @@ class Standby:
         for stale in self.log_dir.glob(LOG_GLOB):
             stale.unlink(missing_ok=True)
 
-    def _forget_log(self, path: Optional[Path] = None) -> None:
+    def _forget_log(self, path: Path | None = None) -> None:
         path = path or self._log
         self._log = None
         if path is not None:
@@ -109,7 +114,7 @@ class Standby:
 
 def _end(proc: subprocess.Popen) -> None:
     try:
-        proc.stdin.close()                   # EOF: an idle standby exits by itself
+        proc.stdin.close()  # EOF: an idle standby exits by itself
     except OSError:
         pass
     terminate(proc)

@@ -8,6 +8,7 @@
 A profile version is a *directory* the runtime loads by path (``motion_decoder.onnx``, ``basis.npz``,
 ``profile.json``); ``BlobStore.local_path`` gives that path (the S3 backend keeps a local copy there).
 """
+
 from __future__ import annotations
 
 import abc
@@ -15,8 +16,7 @@ import hashlib
 import hmac
 import uuid
 from dataclasses import dataclass
-from datetime import datetime, timezone
-from typing import Optional
+from datetime import UTC, datetime
 
 from .blobs import BlobStore, LocalBlobStore, atomic_write_bytes  # noqa: F401  (their old home)
 
@@ -26,7 +26,7 @@ INTERRUPTED_ERROR = "interrupted by a server restart; please resubmit"
 
 
 def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def new_id() -> str:
@@ -50,11 +50,11 @@ class ProfileRecord:
     owner: str
     name: str
     status: str
-    version: int              # 0 = generic style (no enrolment has succeeded yet)
-    version_key: Optional[str]  # blob prefix of the serving version directory
+    version: int  # 0 = generic style (no enrolment has succeeded yet)
+    version_key: str | None  # blob prefix of the serving version directory
     created_at: str
     updated_at: str
-    gain: Optional[str] = None  # JSON: the serving version's enrolment gain (held-out losses), from its job
+    gain: str | None = None  # JSON: the serving version's enrolment gain (held-out losses), from its job
 
 
 @dataclass
@@ -66,25 +66,25 @@ class JobRecord:
     status: str
     progress: float
     stage: str
-    error: Optional[str]
+    error: str | None
     input_key: str
     created_at: str
     updated_at: str
-    result: Optional[str] = None    # JSON: what a finished enrolment reports (gain on the held-out references)
+    result: str | None = None  # JSON: what a finished enrolment reports (gain on the held-out references)
     # fleet mode (service/leases.py): claims by `imitator worker` processes
     attempts: int = 0
-    lease_owner: Optional[str] = None
-    lease_expires: Optional[float] = None   # epoch seconds
-    started_at: Optional[float] = None      # the current attempt's start, epoch seconds
-    enqueued_at: Optional[float] = None     # when its message last reached the broker
-    version: Optional[int] = None           # the profile version this job made (at most one)
+    lease_owner: str | None = None
+    lease_expires: float | None = None  # epoch seconds
+    started_at: float | None = None  # the current attempt's start, epoch seconds
+    enqueued_at: float | None = None  # when its message last reached the broker
+    version: int | None = None  # the profile version this job made (at most one)
 
 
 @dataclass
 class AnimationRecord:
     id: str
     owner: str
-    profile_id: Optional[str]
+    profile_id: str | None
     profile_version: int
     format: str
     frames: int
@@ -92,7 +92,7 @@ class AnimationRecord:
     duration_s: float
     blob_key: str
     created_at: str
-    info: Optional[str] = None      # JSON: what the request did beyond the audio (e.g. the transcript alignment)
+    info: str | None = None  # JSON: what the request did beyond the audio (e.g. the transcript alignment)
 
 
 class MetadataStore(abc.ABC):
@@ -104,34 +104,39 @@ class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def create_profile(self, owner: str, name: str) -> ProfileRecord: ...
     @abc.abstractmethod
-    def get_profile(self, owner: str, profile_id: str) -> Optional[ProfileRecord]: ...
+    def get_profile(self, owner: str, profile_id: str) -> ProfileRecord | None: ...
     @abc.abstractmethod
     def list_profiles(self, owner: str) -> list[ProfileRecord]: ...
     @abc.abstractmethod
-    def delete_profile(self, owner: str, profile_id: str) -> Optional[ProfileRecord]: ...
+    def delete_profile(self, owner: str, profile_id: str) -> ProfileRecord | None: ...
 
     # jobs
     @abc.abstractmethod
-    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> Optional[JobRecord]:
+    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> JobRecord | None:
         """Queue a job and mark the profile enrolling in one transaction; None if one is already active."""
+
     @abc.abstractmethod
-    def latest_jobs(self, profile_ids: list[str]) -> dict[str, "JobRecord"]: ...
+    def latest_jobs(self, profile_ids: list[str]) -> dict[str, JobRecord]: ...
     @abc.abstractmethod
-    def get_job(self, job_id: str, owner: Optional[str] = None) -> Optional[JobRecord]: ...
+    def get_job(self, job_id: str, owner: str | None = None) -> JobRecord | None: ...
     @abc.abstractmethod
-    def claim_next_job(self) -> Optional[JobRecord]:
+    def claim_next_job(self) -> JobRecord | None:
         """Atomically move the oldest queued job to running and return it."""
+
     @abc.abstractmethod
     def update_job_progress(self, job_id: str, stage: str, progress: float) -> bool:
         """False when the job is no longer running (deleted profile, failed): the worker should stop."""
+
     @abc.abstractmethod
-    def complete_enrolment(self, job_id: str, version_key: str, result: Optional[dict] = None,
-                           lease_owner: Optional[str] = None) -> Optional[int]:
+    def complete_enrolment(
+        self, job_id: str, version_key: str, result: dict | None = None, lease_owner: str | None = None
+    ) -> int | None:
         """Swap in the new version and mark the job succeeded, in one transaction. Returns the new
         version number, or None if the job is no longer running (so a second completion makes no second
         version), the profile is gone, or (with lease_owner) another worker holds the job now."""
+
     @abc.abstractmethod
-    def fail_job(self, job_id: str, error: str, lease_owner: Optional[str] = None) -> bool: ...
+    def fail_job(self, job_id: str, error: str, lease_owner: str | None = None) -> bool: ...
     @abc.abstractmethod
     def fail_running_jobs(self, error: str) -> list[str]: ...
     @abc.abstractmethod
@@ -143,14 +148,15 @@ class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def create_animation(self, rec: AnimationRecord) -> AnimationRecord: ...
     @abc.abstractmethod
-    def get_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]: ...
+    def get_animation(self, owner: str, animation_id: str) -> AnimationRecord | None: ...
     @abc.abstractmethod
-    def delete_animation(self, owner: str, animation_id: str) -> Optional[AnimationRecord]: ...
+    def delete_animation(self, owner: str, animation_id: str) -> AnimationRecord | None: ...
 
 
 def __getattr__(name: str):
     # The SQL stores moved to sql_store, which imports this module; `from .storage import SQLiteStore` still works.
     if name in ("SqlStore", "SQLiteStore", "open_store"):
         from . import sql_store
+
         return getattr(sql_store, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

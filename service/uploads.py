@@ -1,4 +1,5 @@
 """Reading a multipart upload into memory, bounded: every route that takes files reads them through here."""
+
 from __future__ import annotations
 
 from fastapi import UploadFile

@@ -1,5 +1,6 @@
 """Upload validation, done completely in the API process before anything is stored.
 Every rejection is a ProblemError (4xx) with a message a user can act on."""
+
 from __future__ import annotations
 
 import io
@@ -7,7 +8,6 @@ import math
 import struct
 import zipfile
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -16,7 +16,7 @@ from imitator.runtime import errors as codes
 
 from .problems import ProblemError, problem_for
 
-MAX_PLAUSIBLE_METRES = 5.0   # a face larger than this is almost surely in millimetres/centimetres
+MAX_PLAUSIBLE_METRES = 5.0  # a face larger than this is almost surely in millimetres/centimetres
 AUDIO_CLIP_TOLERANCE_S = 1.0
 
 
@@ -35,8 +35,10 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
     except (MemoryError, KeyboardInterrupt):
         raise
     except Exception as e:  # a decoder failure the runtime did not wrap: still the client's file
-        raise problem_for(codes.UNSUPPORTED_AUDIO, f"The {what} could not be decoded ({type(e).__name__}). "
-                          f"Accepted formats: {rta.ACCEPTED_FORMATS}.") from e
+        raise problem_for(
+            codes.UNSUPPORTED_AUDIO,
+            f"The {what} could not be decoded ({type(e).__name__}). Accepted formats: {rta.ACCEPTED_FORMATS}.",
+        ) from e
     samples = np.asarray(samples, dtype=np.float32).reshape(-1)
     # the decoder's own checks, restated at the API's edge (they cost one pass over the samples)
     if samples.size == 0:
@@ -44,8 +46,9 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
     if not np.all(np.isfinite(samples)):
         raise problem_for(codes.NON_FINITE_AUDIO, f"{what} contains NaN or infinite samples")
     if samples.size > max_seconds * SAMPLE_RATE + SAMPLE_RATE // 10:
-        raise problem_for(codes.AUDIO_TOO_LONG, f"{what} is {samples.size / SAMPLE_RATE:.1f} s long; "
-                          f"the limit is {max_seconds:g} s")
+        raise problem_for(
+            codes.AUDIO_TOO_LONG, f"{what} is {samples.size / SAMPLE_RATE:.1f} s long; the limit is {max_seconds:g} s"
+        )
     return samples
 
 
@@ -56,16 +59,16 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
 # must equal header + declared data (zipfile never inflates past it). The vertices are then inflated
 # a block at a time straight into the 30 fps float32 result: a request holds at most that result
 # (max_clip_seconds x 30 x V x 12 bytes, 50 MB at the defaults) whatever the source fps and dtype.
-MAX_NPZ_MEMBERS = 8              # a clip has vertices, fps and template; a few spare for tools' extras
-MAX_NPZ_DIRECTORY = 64 * 1024    # bytes of zip central directory zipfile may parse
+MAX_NPZ_MEMBERS = 8  # a clip has vertices, fps and template; a few spare for tools' extras
+MAX_NPZ_DIRECTORY = 64 * 1024  # bytes of zip central directory zipfile may parse
 MAX_FPS = 240.0
-READ_BLOCK = 4 * 2**20           # source bytes inflated per read
+READ_BLOCK = 4 * 2**20  # source bytes inflated per read
 
 
 @dataclass
 class ValidatedClip:
-    vertices: np.ndarray          # (T,V,3) float32, 30 fps
-    template: Optional[np.ndarray]
+    vertices: np.ndarray  # (T,V,3) float32, 30 fps
+    template: np.ndarray | None
     source_fps: float
     duration_s: float
 
@@ -85,11 +88,13 @@ def _open_zip(data: bytes) -> zipfile.ZipFile:
     if eocd < 0 or len(data) < eocd + 22:
         raise _invalid("the clip is not an NPZ file (np.savez / np.savez_compressed) with a 'vertices' array")
     members, directory = struct.unpack_from("<HI", data, eocd + 10)
-    zip64 = data[max(0, eocd - 20):eocd].startswith(b"PK\x06\x07")  # zipfile would take the counts from there
+    zip64 = data[max(0, eocd - 20) : eocd].startswith(b"PK\x06\x07")  # zipfile would take the counts from there
     if zip64 or members > MAX_NPZ_MEMBERS or directory > MAX_NPZ_DIRECTORY:
         what = "a ZIP64 directory" if zip64 else f"{members} members ({_size(directory)} of directory)"
-        raise _invalid(f"the clip NPZ lists {what}; a clip holds at most {MAX_NPZ_MEMBERS} arrays "
-                       "('vertices', optional 'fps' and 'template')")
+        raise _invalid(
+            f"the clip NPZ lists {what}; a clip holds at most {MAX_NPZ_MEMBERS} arrays "
+            "('vertices', optional 'fps' and 'template')"
+        )
     try:
         return zipfile.ZipFile(io.BytesIO(data))
     except Exception as e:
@@ -113,7 +118,7 @@ class _Member:
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             self.shape, self.fortran, self.dtype = read(self.f)
             self.shape = tuple(int(n) for n in self.shape)
-            self.nbytes = math.prod(self.shape) * self.dtype.itemsize   # Python ints: no overflow
+            self.nbytes = math.prod(self.shape) * self.dtype.itemsize  # Python ints: no overflow
             header = self.f.tell()
         except ProblemError:
             raise
@@ -121,13 +126,15 @@ class _Member:
             raise _invalid(f"the clip's '{key}' could not be read: {e}")
         # a header that lies about its data (object arrays are pickles of any size: refused by dtype)
         if info.file_size != header + self.nbytes and not self.dtype.hasobject:
-            raise _invalid(f"the clip's '{key}' holds {_size(info.file_size - header)} of data but its header "
-                           f"declares {_size(self.nbytes)} ({self.shape} {self.dtype}); write it with np.savez")
+            raise _invalid(
+                f"the clip's '{key}' holds {_size(info.file_size - header)} of data but its header "
+                f"declares {_size(self.nbytes)} ({self.shape} {self.dtype}); write it with np.savez"
+            )
 
     def read_exact(self, n: int) -> bytes:
         try:
             data = self.f.read(n)
-        except Exception as e:   # bad CRC, corrupt deflate stream
+        except Exception as e:  # bad CRC, corrupt deflate stream
             raise _invalid(f"the clip's '{self.key}' could not be read: {e}")
         if len(data) != n:
             raise _invalid(f"the clip's '{self.key}' is truncated ({_size(n)} expected, {_size(len(data))} there)")
@@ -139,15 +146,16 @@ class _Member:
         return data.reshape(self.shape, order="F" if self.fortran else "C")
 
 
-def inspect_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds: float,
-                 max_array_bytes: int) -> "ClipUpload":
+def inspect_clip(
+    data: bytes, num_vertices: int, min_seconds: float, max_seconds: float, max_array_bytes: int
+) -> ClipUpload:
     """Every check that needs no vertex data (zip directory, headers, fps, duration, sizes): a bad
     clip fails here cheaply, and so can a wrong audio pairing (check_clip_audio) before load()."""
     if not data:
         raise problem_for(codes.EMPTY_CLIP, "the clip upload is empty (0 bytes)")
     zf = _open_zip(data)
     infos = {}
-    for info in zf.infolist():    # np.load's names: 'vertices.npy' (np.savez) or 'vertices'
+    for info in zf.infolist():  # np.load's names: 'vertices.npy' (np.savez) or 'vertices'
         infos[info.filename[:-4] if info.filename.endswith(".npy") else info.filename] = info
     if "vertices" not in infos:
         raise _invalid(f"the clip NPZ has no 'vertices' array (found: {', '.join(sorted(infos)) or 'nothing'})")
@@ -168,33 +176,45 @@ def inspect_clip(data: bytes, num_vertices: int, min_seconds: float, max_seconds
     if len(shape) != 3 or shape[2] != 3:
         raise _invalid(f"'vertices' must have shape (T, V, 3); got {shape}")
     if shape[1] != num_vertices:
-        raise problem_for(codes.WRONG_TOPOLOGY, f"'vertices' has {shape[1]} vertices per frame but the model's "
-                          f"topology has {num_vertices}; send the clip in the model topology")
+        raise problem_for(
+            codes.WRONG_TOPOLOGY,
+            f"'vertices' has {shape[1]} vertices per frame but the model's "
+            f"topology has {num_vertices}; send the clip in the model topology",
+        )
     frames = shape[0]
     duration = frames / fps
     if frames == 0 or duration < min_seconds:
-        raise problem_for(codes.CLIP_TOO_SHORT, f"the clip is {duration:.2f} s long ({frames} frames at "
-                          f"{fps:g} fps); at least {min_seconds:g} s is needed")
+        raise problem_for(
+            codes.CLIP_TOO_SHORT,
+            f"the clip is {duration:.2f} s long ({frames} frames at {fps:g} fps); at least {min_seconds:g} s is needed",
+        )
     if duration > max_seconds:
-        raise problem_for(codes.CLIP_TOO_LONG, f"the clip is {duration:.1f} s long ({frames} frames at {fps:g} "
-                          f"fps); the limit is {max_seconds:g} s")
+        raise problem_for(
+            codes.CLIP_TOO_LONG,
+            f"the clip is {duration:.1f} s long ({frames} frames at {fps:g} fps); the limit is {max_seconds:g} s",
+        )
     if m.nbytes > max_array_bytes:
-        raise _too_large(f"the clip's 'vertices' declare {m.nbytes / 2**20:.1f} MB ({shape} {dtype}) once "
-                         f"decompressed; the limit is {max_array_bytes / 2**20:.1f} MB (send float32, or fewer frames)")
+        raise _too_large(
+            f"the clip's 'vertices' declare {m.nbytes / 2**20:.1f} MB ({shape} {dtype}) once "
+            f"decompressed; the limit is {max_array_bytes / 2**20:.1f} MB (send float32, or fewer frames)"
+        )
     template = None
     if "template" in infos:
         template = _Member(zf, infos["template"], "template")
         if template.shape != (num_vertices, 3) or template.dtype.kind != "f":
-            raise problem_for(codes.WRONG_TOPOLOGY, f"'template' must have shape ({num_vertices}, 3) floats; got "
-                              f"{template.shape} {template.dtype}")
+            raise problem_for(
+                codes.WRONG_TOPOLOGY,
+                f"'template' must have shape ({num_vertices}, 3) floats; got {template.shape} {template.dtype}",
+            )
     return ClipUpload(m, template, fps, duration)
 
 
 @dataclass
 class ClipUpload:
     """A clip whose headers passed inspect_clip; load() inflates and checks the data."""
+
     vertices: _Member
-    template: Optional[_Member]
+    template: _Member | None
     fps: float
     duration_s: float
 
@@ -205,7 +225,7 @@ class ClipUpload:
             if not np.all(np.isfinite(template)):
                 raise problem_for(codes.NON_FINITE_CLIP, "'template' contains NaN or infinite values")
         verts = _resampled(_checked_blocks(self.vertices), self.vertices.shape, self.fps)
-        if self.vertices.f.read(1):   # cannot happen once the zip size matched the header; cheap to make sure
+        if self.vertices.f.read(1):  # cannot happen once the zip size matched the header; cheap to make sure
             raise _invalid("the clip's 'vertices' hold more data than their header declares")
         return ValidatedClip(verts, template, self.fps, self.duration_s)
 
@@ -215,30 +235,40 @@ def _checked_blocks(m: _Member):
     NaN and for units as it arrives."""
     frames, v, _ = m.shape
     per_frame = v * 3
-    if m.fortran:   # frames are not contiguous in a Fortran-ordered file: gather all of them first, as
+    if m.fortran:  # frames are not contiguous in a Fortran-ordered file: gather all of them first, as
         # float32 (at most max_clip_seconds x fps x V x 12 bytes), read a block at a time
         flat = np.empty(frames * per_frame, np.float32)
         step = max(1, READ_BLOCK // m.dtype.itemsize)
         for i in range(0, flat.size, step):
             n = min(step, flat.size - i)
-            flat[i:i + n] = np.frombuffer(m.read_exact(n * m.dtype.itemsize), m.dtype)
+            flat[i : i + n] = np.frombuffer(m.read_exact(n * m.dtype.itemsize), m.dtype)
         whole = flat.reshape(3, v, frames).T
-        blocks = ((i, np.ascontiguousarray(whole[i:i + 256])) for i in range(0, frames, 256))
+        blocks = ((i, np.ascontiguousarray(whole[i : i + 256])) for i in range(0, frames, 256))
     else:
         step = max(1, READ_BLOCK // (per_frame * m.dtype.itemsize))
-        blocks = ((i, np.frombuffer(m.read_exact(min(step, frames - i) * per_frame * m.dtype.itemsize),
-                                    m.dtype).reshape(-1, v, 3).astype(np.float32))
-                  for i in range(0, frames, step))
+        blocks = (
+            (
+                i,
+                np.frombuffer(m.read_exact(min(step, frames - i) * per_frame * m.dtype.itemsize), m.dtype)
+                .reshape(-1, v, 3)
+                .astype(np.float32),
+            )
+            for i in range(0, frames, step)
+        )
     for start, block in blocks:
         bad = ~np.isfinite(block)
         if bad.any():
             first = start + int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])
-            raise problem_for(codes.NON_FINITE_CLIP, f"'vertices' contains NaN or infinite values (first in "
-                              f"frame {first})")
+            raise problem_for(
+                codes.NON_FINITE_CLIP, f"'vertices' contains NaN or infinite values (first in frame {first})"
+            )
         peak = float(np.max(np.abs(block)))
         if peak > MAX_PLAUSIBLE_METRES:
-            raise problem_for(codes.INVALID_UNITS, f"'vertices' reaches {peak:g}; coordinates must be metres "
-                              "(millimetre or centimetre data must be scaled)")
+            raise problem_for(
+                codes.INVALID_UNITS,
+                f"'vertices' reaches {peak:g}; coordinates must be metres "
+                "(millimetre or centimetre data must be scaled)",
+            )
         yield start, block
 
 
@@ -254,9 +284,9 @@ def _resampled(blocks, shape: tuple, fps_in: float) -> np.ndarray:
     out = np.empty((t_out,) + tuple(shape[1:]), np.float32)
     done, prev = 0, None
     for start, block in blocks:
-        src = block if prev is None else np.concatenate([prev, block])   # prev: the frame before start
+        src = block if prev is None else np.concatenate([prev, block])  # prev: the frame before start
         first = start - (prev is not None)
-        end = int(np.searchsorted(i1, start + len(block)))               # outputs whose i1 is in by now
+        end = int(np.searchsorted(i1, start + len(block)))  # outputs whose i1 is in by now
         if end > done:
             a, b = src[i0[done:end] - first], src[i1[done:end] - first]
             out[done:end] = a * (1 - w[done:end]) + b * w[done:end]
@@ -269,19 +299,26 @@ def check_clip_audio(clip_seconds: float, audio: np.ndarray) -> None:
     """The audio belongs to the clip: their durations agree within AUDIO_CLIP_TOLERANCE_S."""
     audio_s = audio.size / SAMPLE_RATE
     if abs(audio_s - clip_seconds) > AUDIO_CLIP_TOLERANCE_S:
-        raise problem_for(codes.CLIP_AUDIO_MISMATCH, f"the audio is {audio_s:.2f} s long but the clip is "
-                          f"{clip_seconds:.2f} s; send the speech recorded with the clip")
+        raise problem_for(
+            codes.CLIP_AUDIO_MISMATCH,
+            f"the audio is {audio_s:.2f} s long but the clip is "
+            f"{clip_seconds:.2f} s; send the speech recorded with the clip",
+        )
 
 
-def match_clip_and_audio(clip: ValidatedClip, audio: np.ndarray,
-                         min_seconds: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def match_clip_and_audio(
+    clip: ValidatedClip, audio: np.ndarray, min_seconds: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Check the audio belongs to the clip (durations agree within a second), then crop both to the
     common length so that frames = round(samples / 16000 * 30)."""
     audio_s = audio.size / SAMPLE_RATE
     check_clip_audio(clip.vertices.shape[0] / FPS, audio)
     frames = min(clip.vertices.shape[0], int(audio_s * FPS))
     if frames / FPS < min_seconds:
-        raise problem_for(codes.CLIP_TOO_SHORT, f"clip and audio overlap for only {frames / FPS:.2f} s; "
-                          f"at least {min_seconds:g} s of speech with motion is needed")
+        raise problem_for(
+            codes.CLIP_TOO_SHORT,
+            f"clip and audio overlap for only {frames / FPS:.2f} s; "
+            f"at least {min_seconds:g} s of speech with motion is needed",
+        )
     samples = int(round(frames / FPS * SAMPLE_RATE))
     return clip.vertices[:frames], audio[:samples]

@@ -1,12 +1,12 @@
 """Video enrolment in the API process: a cheap probe (container, streams, duration) and the job's input.
 Tracking itself (mediapipe) runs in the enrolment worker (service.worker -> enrolment.video.track_video_clip);
 nothing here imports mediapipe or torch."""
+
 from __future__ import annotations
 
 import json
-from typing import Optional
 
-from imitator.enrolment.video import MIN_SPEECH_AFTER_HOLD_S   # the worker checks it too
+from imitator.enrolment.video import MIN_SPEECH_AFTER_HOLD_S  # the worker checks it too
 
 from .jobs import queue_enrolment
 from .problems import ProblemError
@@ -17,8 +17,9 @@ INPUT_NAME = "input.video"
 MODEL_VERTICES = 468
 
 
-def is_video_upload(data: bytes, filename: Optional[str]) -> bool:
+def is_video_upload(data: bytes, filename: str | None) -> bool:
     from imitator.tracking.video import looks_like_video
+
     if data[:2] == b"PK":  # NPZ (zip)
         return False
     return looks_like_video(data) or (filename or "").lower().endswith(VIDEO_SUFFIXES)
@@ -28,7 +29,7 @@ def problem_from_video_error(e) -> ProblemError:
     return ProblemError(422, e.code, str(e), e.title)
 
 
-def job_problem(error: Optional[str]) -> tuple[Optional[str], Optional[dict]]:
+def job_problem(error: str | None) -> tuple[str | None, dict | None]:
     """A job error stored by the worker as JSON {"problem": {...}} -> (detail, problem body)."""
     if not error or not error.startswith('{"problem"'):
         return error, None
@@ -41,6 +42,7 @@ def job_problem(error: Optional[str]) -> tuple[Optional[str], Optional[dict]]:
 
 def encode_job_problem(slug: str, title: str, detail: str) -> str:
     from .problems import problem_body
+
     return json.dumps({"problem": problem_body(422, slug, detail, title)})
 
 
@@ -50,26 +52,49 @@ MAX_NEUTRAL_SECONDS = 3.0
 def check_neutral_seconds(neutral_seconds: float) -> float:
     """The enrolment's ``neutral_seconds`` form field: each video starts with that long a relaxed, silent face."""
     import math
+
     if not math.isfinite(neutral_seconds) or not 0.0 <= neutral_seconds <= MAX_NEUTRAL_SECONDS:
-        raise ProblemError(422, "validation-error", f"neutral_seconds: {neutral_seconds:g} is outside 0 to "
-                           f"{MAX_NEUTRAL_SECONDS:g} s (the relaxed face held at the start of each video; 0: none)",
-                           "Invalid request")
+        raise ProblemError(
+            422,
+            "validation-error",
+            f"neutral_seconds: {neutral_seconds:g} is outside 0 to "
+            f"{MAX_NEUTRAL_SECONDS:g} s (the relaxed face held at the start of each video; 0: none)",
+            "Invalid request",
+        )
     if 0.0 < neutral_seconds < 0.5:
-        raise ProblemError(422, "validation-error", f"neutral_seconds: {neutral_seconds:g} s is too short to measure "
-                           "the face; hold it for at least 0.5 s, or send 0 (no hold)", "Invalid request")
+        raise ProblemError(
+            422,
+            "validation-error",
+            f"neutral_seconds: {neutral_seconds:g} s is too short to measure "
+            "the face; hold it for at least 0.5 s, or send 0 (no hold)",
+            "Invalid request",
+        )
     return float(neutral_seconds)
 
 
-def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenames: list[Optional[str]],
-                          num_vertices: int, neutral_seconds: float = 0.0) -> str:
+def queue_video_enrolment(
+    svc,
+    owner: str,
+    profile,
+    videos: list[bytes],
+    filenames: list[str | None],
+    num_vertices: int,
+    neutral_seconds: float = 0.0,
+) -> str:
     """Probe every video (container, streams, duration) and queue one job for all of them. ``neutral_seconds``:
     each video starts with that long a hold of the person's relaxed, silent face (checked: 0 or 0.5-3 s)."""
     from imitator.tracking.video import VideoError, probe
+
     s = svc.settings
     if num_vertices != MODEL_VERTICES:
-        raise ProblemError(422, "wrong-topology", f"video enrolment tracks the {MODEL_VERTICES}-vertex MediaPipe "
-                           f"face mesh, but this model's topology has {num_vertices} vertices; send an NPZ clip "
-                           "in the model topology", "Wrong topology")
+        raise ProblemError(
+            422,
+            "wrong-topology",
+            f"video enrolment tracks the {MODEL_VERTICES}-vertex MediaPipe "
+            f"face mesh, but this model's topology has {num_vertices} vertices; send an NPZ clip "
+            "in the model topology",
+            "Wrong topology",
+        )
     n = len(videos)
     where = (lambda i: f"clip {i + 1} of {n}: ") if n > 1 else (lambda i: "")
     for i, data in enumerate(videos):
@@ -80,26 +105,36 @@ def queue_video_enrolment(svc, owner: str, profile, videos: list[bytes], filenam
         except VideoError as e:
             raise ProblemError(422, e.code, f"{where(i)}{e}", e.title)
         except Exception as e:  # anything PyAV did not wrap: still the client's file
-            raise ProblemError(422, "invalid-video", f"{where(i)}the video could not be read ({type(e).__name__})",
-                               "Unreadable video")
+            raise ProblemError(
+                422, "invalid-video", f"{where(i)}the video could not be read ({type(e).__name__})", "Unreadable video"
+            )
         # a duration of 0: not in the header (browser recordings); the worker checks what is left after the hold
         speech_s = max(s.min_clip_seconds, MIN_SPEECH_AFTER_HOLD_S)
         if neutral_seconds and 0 < info.duration_s < neutral_seconds + speech_s:
-            raise ProblemError(422, "clip-too-short", f"{where(i)}the video is {info.duration_s:.1f} s long: after "
-                               f"its {neutral_seconds:g} s neutral hold that leaves too little speech (at least "
-                               f"{speech_s:g} s)", "Clip too short")
+            raise ProblemError(
+                422,
+                "clip-too-short",
+                f"{where(i)}the video is {info.duration_s:.1f} s long: after "
+                f"its {neutral_seconds:g} s neutral hold that leaves too little speech (at least "
+                f"{speech_s:g} s)",
+                "Clip too short",
+            )
     job_id = new_id()
     names = [INPUT_NAME] + [f"input.{i}.video" for i in range(1, n)]
     for name, data in zip(names, videos):
         svc.blobs.put_bytes(f"jobs/{job_id}/{name}", data)
-    meta = {"kind": "video", "filenames": [f or "" for f in filenames], "inputs": names,
-            "neutral_seconds": float(neutral_seconds)}
+    meta = {
+        "kind": "video",
+        "filenames": [f or "" for f in filenames],
+        "inputs": names,
+        "neutral_seconds": float(neutral_seconds),
+    }
     svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
     queue_enrolment(svc, owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
     return job_id
 
 
-def read_video_meta(meta_json: Optional[bytes]) -> tuple[list[str], float]:
+def read_video_meta(meta_json: bytes | None) -> tuple[list[str], float]:
     """The job's video file names, in upload order, and the neutral hold at the start of each video. Jobs queued
     before several clips: one video; before holds: none."""
     try:

@@ -9,6 +9,7 @@ Until that transaction commits, the profile's previous version keeps serving; an
 leaves it untouched. Started with ``--parent-pid`` (as the dispatcher does), the worker stops when that
 process dies, even by SIGKILL, rather than run on without a server (``stop_with_parent``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,14 +25,19 @@ import sys
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from imitator.enrolment.pipeline import (EnrolmentClip, UserFacingError, adapt_and_export, adapt_config_for,
-                                         smoke_test_profile)
+from imitator.enrolment.pipeline import (
+    EnrolmentClip,
+    UserFacingError,
+    adapt_and_export,
+    adapt_config_for,
+    smoke_test_profile,
+)
 from imitator.enrolment.video import VideoProblem, track_video_clip
 
 from .blobs import BlobStore, open_blob_store
@@ -50,7 +56,7 @@ class Stopped(BaseException):
     and its next start does. Either way the worker only cleans up."""
 
 
-PR_SET_PDEATHSIG = 1   # linux/prctl.h
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class StopSignal:
@@ -68,7 +74,7 @@ class StopSignal:
         signal.signal(signal.SIGTERM, self._on_term)
 
     def _on_term(self, signum, frame) -> None:
-        if self.requested:          # one clean-up, not cut short by a second SIGTERM
+        if self.requested:  # one clean-up, not cut short by a second SIGTERM
             return
         self.requested = True
         if self._depth:
@@ -104,6 +110,7 @@ class _Shielded:
         def call(*args, **kwargs):
             with self._stop.shielded():
                 return attr(*args, **kwargs)
+
         return call
 
 
@@ -122,7 +129,7 @@ def _watch_parent(parent_pid: int) -> None:
     while os.getppid() == parent_pid:
         time.sleep(0.5)
     os.kill(os.getpid(), signal.SIGTERM)
-    time.sleep(10)   # a main thread stuck in native code never runs the clean-up: do not linger regardless
+    time.sleep(10)  # a main thread stuck in native code never runs the clean-up: do not linger regardless
     os._exit(1)
 
 
@@ -131,11 +138,21 @@ def load_npz_clips(path: Path) -> list[EnrolmentClip]:
     vertices/audio[/template])."""
     with np.load(path, allow_pickle=False) as z:
         if "n_clips" not in z.files:
-            return [EnrolmentClip(z["vertices"].astype(np.float32), z["audio"].astype(np.float32),
-                                  z["template"].astype(np.float32) if "template" in z.files else None)]
-        return [EnrolmentClip(z[f"vertices_{i}"].astype(np.float32), z[f"audio_{i}"].astype(np.float32),
-                              z[f"template_{i}"].astype(np.float32) if f"template_{i}" in z.files else None)
-                for i in range(int(z["n_clips"]))]
+            return [
+                EnrolmentClip(
+                    z["vertices"].astype(np.float32),
+                    z["audio"].astype(np.float32),
+                    z["template"].astype(np.float32) if "template" in z.files else None,
+                )
+            ]
+        return [
+            EnrolmentClip(
+                z[f"vertices_{i}"].astype(np.float32),
+                z[f"audio_{i}"].astype(np.float32),
+                z[f"template_{i}"].astype(np.float32) if f"template_{i}" in z.files else None,
+            )
+            for i in range(int(z["n_clips"]))
+        ]
 
 
 def enrolment_result(profile_dir: Path) -> dict | None:
@@ -157,14 +174,25 @@ def resolve_pipeline(test_pipeline: str | None) -> Callable:
     return getattr(importlib.import_module(mod), fn)
 
 
-def run_job(job_id: str, settings: Settings, pipeline: Callable, lease_owner: str | None = None, attempt: int = 1,
-            stop: StopSignal | None = None) -> int:
+def run_job(
+    job_id: str,
+    settings: Settings,
+    pipeline: Callable,
+    lease_owner: str | None = None,
+    attempt: int = 1,
+    stop: StopSignal | None = None,
+) -> int:
     """settings: the server's (its database and blob store reach us in the environment: processes.start_worker).
     lease_owner: fleet mode (service/fleet_worker.py started us for that worker's claim, attempt `attempt`).
     Then a stop keeps the job's inputs (the job may be claimed again, by any worker) and every write to the job
     is conditional on still holding it. stop: the installed SIGTERM handler (stop_with_parent), if any."""
     stop = stop or StopSignal()
-    data_dir, run_dir, model_dir, adapt_config = settings.data_dir, settings.run_dir, settings.model_dir, settings.adapt_config
+    data_dir, run_dir, model_dir, adapt_config = (
+        settings.data_dir,
+        settings.run_dir,
+        settings.model_dir,
+        settings.adapt_config,
+    )
     store = stop.guard(open_store(settings.database_url, settings.db_path))
     blobs = stop.guard(open_blob_store(Path(data_dir), settings.blob_config))
     job = store.get_job(job_id)
@@ -182,22 +210,33 @@ def run_job(job_id: str, settings: Settings, pipeline: Callable, lease_owner: st
         progress("loading input", 0.01)
         pipeline_progress = progress
         from imitator.runtime.animator import Animator
+
         # the runtime, loaded once on first use: the generic style's level of every video clip (models without
         # an expression basis never need it) and the new profile's smoke test
         runtime_animator = functools.cache(lambda: Animator(Path(model_dir), threads=1))
-        if job.input_key.endswith("/input.video"):   # video enrolment: track the faces here, not in the API
+        if job.input_key.endswith("/input.video"):  # video enrolment: track the faces here, not in the API
             from .video_enrolment import read_video_meta
+
             names, neutral_seconds = read_video_meta(blobs.get_bytes(f"jobs/{job_id}/input.json"))
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
                 clip_progress = lambda stage, frac, lo=span[0], hi=span[1]: progress(  # noqa: E731
                     stage if len(names) == 1 else f"{stage} (clip {i + 1} of {len(names)})",
-                    lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)))
+                    lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)),
+                )
                 try:
-                    clips.append(EnrolmentClip(*track_video_clip(blobs.local_path(f"jobs/{job_id}/{name}"),
-                                                                 Path(model_dir), clip_progress, runtime_animator,
-                                                                 neutral_seconds=neutral_seconds)))
+                    clips.append(
+                        EnrolmentClip(
+                            *track_video_clip(
+                                blobs.local_path(f"jobs/{job_id}/{name}"),
+                                Path(model_dir),
+                                clip_progress,
+                                runtime_animator,
+                                neutral_seconds=neutral_seconds,
+                            )
+                        )
+                    )
                 except VideoProblem as e:
                     if len(names) > 1:
                         raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}")
@@ -208,18 +247,28 @@ def run_job(job_id: str, settings: Settings, pipeline: Callable, lease_owner: st
         previous = store.get_profile(job.owner, job.profile_id)
         if previous is None:
             raise JobCancelled()
-        staging = blobs.new_staging_dir(job_id)   # named after the job: the dispatcher removes it if we are killed
-        pipeline(Path(run_dir), Path(model_dir), clips, staging, pipeline_progress,
-                 adapt_config=adapt_config_for(job.input_key.endswith("/input.video"), adapt_config))
+        staging = blobs.new_staging_dir(job_id)  # named after the job: the dispatcher removes it if we are killed
+        pipeline(
+            Path(run_dir),
+            Path(model_dir),
+            clips,
+            staging,
+            pipeline_progress,
+            adapt_config=adapt_config_for(job.input_key.endswith("/input.video"), adapt_config),
+        )
         progress("verifying", 0.92)
         smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator)
         result = enrolment_result(staging)
         if job.input_key.endswith("/input.video") and result is not None:
             # where each video's neutral face came from (docs/video.md, the neutral level)
-            result["neutral_face"] = (f"the first {neutral_seconds:g} s of each video (a neutral hold)"
-                                      if neutral_seconds > 0 else "estimated (the video shows no neutral hold)")
+            result["neutral_face"] = (
+                f"the first {neutral_seconds:g} s of each video (a neutral hold)"
+                if neutral_seconds > 0
+                else "estimated (the video shows no neutral hold)"
+            )
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
-            json.dumps({"profile_id": job.profile_id, "job_id": job_id}))
+            json.dumps({"profile_id": job.profile_id, "job_id": job_id})
+        )
         progress("publishing", 0.97)
         # one directory per attempt: a redelivered job never publishes over what an earlier attempt left
         key = f"profiles/{job.profile_id}/versions/{job_id}" + (f".{attempt}" if attempt > 1 else "")
@@ -239,7 +288,7 @@ def run_job(job_id: str, settings: Settings, pipeline: Callable, lease_owner: st
         log.info("job %s: worker stopped (SIGTERM)", job_id)
         return 128 + signal.SIGTERM
     except BaseException as e:
-        if stop.requested:   # whatever the stop broke on its way out is not the job's failure: the stopper records it
+        if stop.requested:  # whatever the stop broke on its way out is not the job's failure: the stopper records it
             log.info("job %s: worker stopped (SIGTERM; then %s)", job_id, type(e).__name__)
             return 128 + signal.SIGTERM
         return _fail_for(e, fail)
@@ -258,6 +307,7 @@ def _fail_for(e: BaseException, fail: Callable[[str], object]) -> int:
         return 0
     if isinstance(e, VideoProblem):
         from .video_enrolment import encode_job_problem
+
         fail(encode_job_problem(e.code, e.title, str(e)))
         return 0
     traceback.print_exc()
@@ -278,6 +328,7 @@ def wait_for_job(pipeline: Callable) -> tuple[str, int | None] | None:
     """Standby: do the imports the job will need, then wait for the job, one line on stdin (service/standby.py):
     "JOB_ID" or, from a fleet worker, "JOB_ID ATTEMPT". None when stdin closes first (the dispatcher stopped)."""
     from imitator.runtime.animator import Animator  # noqa: F401  onnxruntime, for every job
+
     warm_up = getattr(pipeline, "warm_up", None)
     if warm_up is not None:
         warm_up()
@@ -291,13 +342,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m imitator.service.worker")
     job = ap.add_mutually_exclusive_group(required=True)
     job.add_argument("--job")
-    job.add_argument("--standby", action="store_true",
-                     help="import what a job needs, then read its id from stdin (service.jobs.JobDispatcher)")
+    job.add_argument(
+        "--standby",
+        action="store_true",
+        help="import what a job needs, then read its id from stdin (service.jobs.JobDispatcher)",
+    )
     ap.add_argument("--data-dir", required=True, type=Path)
     ap.add_argument("--run-dir", required=True, type=Path)
     ap.add_argument("--model-dir", required=True, type=Path)
-    ap.add_argument("--test-pipeline", help="tests only: 'module:function' run instead of the real enrolment "
-                    "pipeline (Settings.test_enrolment_pipeline)")
+    ap.add_argument(
+        "--test-pipeline",
+        help="tests only: 'module:function' run instead of the real enrolment "
+        "pipeline (Settings.test_enrolment_pipeline)",
+    )
     ap.add_argument("--adapt-config", default="{}", help="AdaptConfig overrides (JSON)")
     ap.add_argument("--parent-pid", type=int, help="stop when this process (the API server) dies")
     ap.add_argument("--lease-owner", help="fleet mode: the `imitator worker` whose claim this is")
@@ -308,8 +365,13 @@ def main(argv=None) -> int:
     if a.parent_pid is not None:
         stop_with_parent(a.parent_pid, stop)
     # the server's settings: these from its argv, its database and blob store from the environment it gave us
-    settings = Settings(data_dir=a.data_dir, run_dir=a.run_dir, model_dir=a.model_dir,
-                        adapt_config=json.loads(a.adapt_config), test_enrolment_pipeline=a.test_pipeline)
+    settings = Settings(
+        data_dir=a.data_dir,
+        run_dir=a.run_dir,
+        model_dir=a.model_dir,
+        adapt_config=json.loads(a.adapt_config),
+        test_enrolment_pipeline=a.test_pipeline,
+    )
     pipeline = resolve_pipeline(settings.test_enrolment_pipeline)
     job_id, attempt = a.job, a.attempt
     if a.standby:

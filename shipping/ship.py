@@ -9,6 +9,7 @@ shipped default model.
 * The corpus's expression basis (PCA of the training speakers' motion, tracking/lift.py) goes beside
   the ONNX files: video enrolment lifts 2-D landmarks to 3-D with it.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,10 +30,11 @@ def generic_style_scores(run: Path, corpus: Path, max_sequences: int = 80) -> di
     (face/lip_phones.py, the real-speech benchmark's definitions)."""
     from imitator.face.lip_phones import score_clip, summarise
     from imitator.face.topology import lip_distance
+
     model, _ = load_run(run)
     data = CorpusData(corpus, splits=("val",))
     val = data.examples["val"]
-    examples = val[::max(1, len(val) // max_sequences)][:max_sequences]    # spread over every val speaker
+    examples = val[:: max(1, len(val) // max_sequences)][:max_sequences]  # spread over every val speaker
     if not examples:
         raise ValueError(f"{corpus} has no validation speakers to choose the generic style on")
     md = model.motion_decoder
@@ -41,6 +43,7 @@ def generic_style_scores(run: Path, corpus: Path, max_sequences: int = 80) -> di
     scores: list[list] = [[] for _ in range(md.n_styles)]
     pair = data.topology.inner_lip_pair
     from imitator.corpus import format as cf
+
     for ex in examples:
         seq = cf.read_sequence(corpus, ex.speaker, ex.name, load_audio=False)
         phones = [(p, float(a), float(b)) for p, (a, b) in zip(seq.phones, seq.phone_times)]
@@ -51,9 +54,12 @@ def generic_style_scores(run: Path, corpus: Path, max_sequences: int = 80) -> di
             errs[k] += float((((pred - gt) * 1000) ** 2).mean())
             scores[k].append(score_clip(ex.name, lip_distance(pred.numpy(), pair) * 1000.0, phones))
     sums = [summarise(sc) for sc in scores]
-    return {"val_mse_mm2": (errs / len(examples)).tolist(),
-            "val_closure_recall": [r["closure_recall"] for r in sums],
-            "val_open_vowel_rate": [r["open_vowel_rate"] for r in sums], "sequences": len(examples)}
+    return {
+        "val_mse_mm2": (errs / len(examples)).tolist(),
+        "val_closure_recall": [r["closure_recall"] for r in sums],
+        "val_open_vowel_rate": [r["open_vowel_rate"] for r in sums],
+        "sequences": len(examples),
+    }
 
 
 def best_generic_style(scores: dict, min_open_vowel_rate: float = 0.9) -> int:
@@ -62,8 +68,9 @@ def best_generic_style(scores: dict, min_open_vowel_rate: float = 0.9) -> int:
     `min_open_vowel_rate` of the open vowels; validation MSE breaks near-ties (within 0.005).
     (Measured: the lowest-MSE style closed 0.845 of the real dev set's m/b/p, this rule's 0.918;
     docs/real_speech.md.)"""
-    cr, ov, mse = (np.asarray(scores[k], np.float64) for k in ("val_closure_recall", "val_open_vowel_rate",
-                                                               "val_mse_mm2"))
+    cr, ov, mse = (
+        np.asarray(scores[k], np.float64) for k in ("val_closure_recall", "val_open_vowel_rate", "val_mse_mm2")
+    )
     ok = np.flatnonzero(ov >= min_open_vowel_rate)
     if ok.size == 0:
         return int(np.argmin(mse))
@@ -86,9 +93,11 @@ def add_expression_basis(model_dir: Path, corpus: Path, components: int = 40, lo
         md = json.loads(md_path.read_text())
         md.setdefault("files", {})[BASIS_FILE] = sha256_file(path)
         md_path.write_text(json.dumps(md, indent=2))
-    var = basis.std ** 2
-    log(f"expression basis: {len(var)} components from {corpus} (train split), first 20 explain "
-        f"{var[:20].sum() / var.sum():.5f} of their variance -> {path}")
+    var = basis.std**2
+    log(
+        f"expression basis: {len(var)} components from {corpus} (train split), first 20 explain "
+        f"{var[:20].sum() / var.sum():.5f} of their variance -> {path}"
+    )
     return path
 
 
@@ -101,8 +110,21 @@ def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     ckpt = torch.load(run / "best.pt", map_location="cpu", weights_only=False)
-    slim = {k: ckpt[k] for k in ("model", "epoch", "step", "elapsed_s", "best_val", "best_epoch",
-                                 "model_config", "train_config", "styles") if k in ckpt}
+    slim = {
+        k: ckpt[k]
+        for k in (
+            "model",
+            "epoch",
+            "step",
+            "elapsed_s",
+            "best_val",
+            "best_epoch",
+            "model_config",
+            "train_config",
+            "styles",
+        )
+        if k in ckpt
+    }
     torch.save(slim, tmp / "best.pt")
     for name in ("config.json", "topology.npz", "train_log.jsonl"):
         shutil.copy2(run / name, tmp / name)
@@ -110,20 +132,25 @@ def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
     k = best_generic_style(scores)
     errs = scores["val_mse_mm2"]
     meta = json.loads((tmp / "config.json").read_text())
-    meta["generic_style"] = {"index": k, "name": meta["styles"][k], **scores,
-                             "rule": "highest val closure recall among styles with val open-vowel rate >= 0.9; "
-                                     "val MSE breaks near-ties",
-                             "chosen_on": "validation speakers (unheard voices)"}
+    meta["generic_style"] = {
+        "index": k,
+        "name": meta["styles"][k],
+        **scores,
+        "rule": "highest val closure recall among styles with val open-vowel rate >= 0.9; val MSE breaks near-ties",
+        "chosen_on": "validation speakers (unheard voices)",
+    }
     meta["shipped_from"] = str(run)
     (tmp / "config.json").write_text(json.dumps(meta, indent=2))
-    log(f"generic style: {meta['styles'][k]} (val closure recall {scores['val_closure_recall'][k]:.3f}, open-vowel "
-        f"rate {scores['val_open_vowel_rate'][k]:.3f}, MSE {errs[k]:.3f} mm^2; mean MSE over styles {np.mean(errs):.3f})")
+    log(
+        f"generic style: {meta['styles'][k]} (val closure recall {scores['val_closure_recall'][k]:.3f}, open-vowel "
+        f"rate {scores['val_open_vowel_rate'][k]:.3f}, MSE {errs[k]:.3f} mm^2; mean MSE over styles {np.mean(errs):.3f})"
+    )
     export_model(tmp, tmp / "export", which="best", style=k, progress=log)
     add_expression_basis(tmp / "export", corpus, log=log)
     if out.exists():
         shutil.rmtree(out)
     tmp.replace(out)
-    md_path = out / "export" / "metadata.json"   # it named the staging directory
+    md_path = out / "export" / "metadata.json"  # it named the staging directory
     md = json.loads(md_path.read_text())
     md["source_run"] = str(out)
     md["model_version"] = str(md.get("model_version", "")).replace(tmp.name, out.name)

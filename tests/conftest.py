@@ -9,6 +9,7 @@
 * Markers: `slow` (a long model run), `browser` (headless Chromium), `tts` (a speech synthesiser or
   the aligner). `make test-fast` runs the unmarked tests; `make test` (CI) runs all of them.
 """
+
 from __future__ import annotations
 
 import os

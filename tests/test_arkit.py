@@ -1,5 +1,6 @@
 """ARKit-52 blendshapes, visemes and Live Link: the targets, the solver, every output format, and a real
 consumer (three.js's GLTFLoader in headless Chromium) reading our ARKit GLB by name."""
+
 from __future__ import annotations
 
 import csv
@@ -46,17 +47,17 @@ def test_targets_move_what_the_mesh_can_show(targets):
     tpl = default_topology()
     gap = lambda d: float(lip_distance((tpl.template + d)[None], tpl.inner_lip_pair)[0]) * 1000
     i = ARKIT_NAMES.index
-    assert gap(targets[i("jawOpen")]) > 10                                  # the mouth opens
+    assert gap(targets[i("jawOpen")]) > 10  # the mouth opens
     half = 0.5 * targets[i("jawOpen")]
-    assert gap(half + targets[i("mouthClose")]) < 0.5 * gap(half)          # mouthClose closes it again
+    assert gap(half + targets[i("mouthClose")]) < 0.5 * gap(half)  # mouthClose closes it again
     left = targets[i("mouthSmileLeft")][:, 0]
-    assert left[tpl.mouth_corners[1]] > 1e-3 > abs(left[tpl.mouth_corners[0]])   # the subject's left corner only
+    assert left[tpl.mouth_corners[1]] > 1e-3 > abs(left[tpl.mouth_corners[0]])  # the subject's left corner only
 
 
 def test_solver_recovers_known_weights_within_bounds():
     rng = np.random.default_rng(0)
     B = rng.normal(0, 1e-3, (20, 60, 3))
-    w = np.clip(rng.uniform(-0.3, 1.3, (1, 20)), 0, 1).repeat(50, 0)      # some weights sit on the bounds
+    w = np.clip(rng.uniform(-0.3, 1.3, (1, 20)), 0, 1).repeat(50, 0)  # some weights sit on the bounds
     got = solve_weights(rebuild(w, B), B, iterations=3000)
     assert got.shape == (50, 20) and got.min() >= 0 and got.max() <= 1
     assert np.abs(got - w).max() < 1e-3
@@ -68,6 +69,7 @@ def test_the_prepared_solve_gives_the_same_weights_with_either_dct(monkeypatch):
     """A stream's blocks (3-30 frames) take the DCT along time as a matrix product, long clips through
     scipy: the same transform, so the same weights; and a solver prepares each template's solve once."""
     import imitator.runtime.blendshapes as bs
+
     rng = np.random.default_rng(2)
     B = rng.normal(0, 1e-3, (12, 50, 3))
     fit_weights = rng.uniform(0.5, 2.0, 50)
@@ -76,7 +78,7 @@ def test_the_prepared_solve_gives_the_same_weights_with_either_dct(monkeypatch):
         d = rebuild(rng.uniform(0, 1, (T, 12)), B) + rng.normal(0, 2e-4, (T, 50, 3))
         dense = fit.solve(d)
         monkeypatch.setattr(bs, "DENSE_DCT_MAX", 0)
-        through_scipy = bs.WeightFit(B, fit_weights).solve(d)   # a fresh fit: the dense step is kept per length
+        through_scipy = bs.WeightFit(B, fit_weights).solve(d)  # a fresh fit: the dense step is kept per length
         monkeypatch.undo()
         assert dense.shape == (T, 12) and np.abs(dense - through_scipy).max() < 1e-6, T
         assert np.abs(dense).max() > 0.1
@@ -100,6 +102,7 @@ def test_solver_smooths_in_time():
 def animation():
     from imitator.runtime.animator import Animator
     from imitator.runtime.audio import decode_audio
+
     return Animator(default_model_dir()).animate(decode_audio(DEV / f"{CLIP}.wav", max_seconds=None))
 
 
@@ -139,11 +142,13 @@ def test_formats(animation):
 @pytest.mark.parametrize("targets_kind", ["basis", "arkit"])
 def test_glbs_have_normals_fps_and_pass_the_khronos_validator(animation, targets_kind, tmp_path):
     from imitator.runtime.gltf import read_glb_animation
+
     data = render("glb", animation, targets=targets_kind)
     g = read_glb_animation(data)
     names = g["target_names"]
     assert (names == list(ARKIT_NAMES)) if targets_kind == "arkit" else names[0] == "basis_00"
     import pygltflib
+
     gl = pygltflib.GLTF2.load_from_bytes(data)
     prim = gl.meshes[0].primitives[0]
     assert prim.attributes.NORMAL is not None and all("NORMAL" in t for t in prim.targets)
@@ -159,6 +164,7 @@ def test_glbs_have_normals_fps_and_pass_the_khronos_validator(animation, targets
 
 # ---------------------------------------------------------------- through the service, and into three.js
 
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = settings_for(tmp_path_factory.mktemp("arkit"), default_model_dir(), workers=0)
@@ -173,8 +179,10 @@ def post(c, **data):
     return r.json()
 
 
-@pytest.mark.parametrize("fmt, ext, media", [("arkit", "json", "application/json"), ("livelink", "csv", "text/csv"),
-                                             ("visemes", "json", "application/json")])
+@pytest.mark.parametrize(
+    "fmt, ext, media",
+    [("arkit", "json", "application/json"), ("livelink", "csv", "text/csv"), ("visemes", "json", "application/json")],
+)
 def test_api_formats(server, fmt, ext, media):
     _, c = server
     out = post(c, format=fmt)
@@ -203,8 +211,13 @@ def test_three_js_reads_the_arkit_glb_by_name(server, tmp_path):
     phones = json.loads((DEV / f"{CLIP}.json").read_text())["phones"]
     opens = [(a + b) / 2 for p, a, b in phones if p in ("AA", "AE", "AO", "AW", "AY") and b - a >= 0.06]
     closes = [a + 0.4 * (b - a) for p, a, b in phones if p in ("M", "B", "P")]
-    r = subprocess.run(["node", str(REPO / "tests" / "arkit_consumer.mjs"), url, str(glb), chromium,
-                        json.dumps(opens + closes)], capture_output=True, text=True, timeout=120, cwd=REPO)
+    r = subprocess.run(
+        ["node", str(REPO / "tests" / "arkit_consumer.mjs"), url, str(glb), chromium, json.dumps(opens + closes)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
     res = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1])
     assert res["error"] is None, res["error"]
     assert set(res["names"]) == set(ARKIT_NAMES) and res["hasNormals"] and res["morphNormals"] and res["fps"] == 30

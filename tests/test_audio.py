@@ -1,16 +1,23 @@
 """runtime.audio.decode_audio: every accepted format, any rate/channels, and each error case.
 Inputs are encoded here with PyAV itself (no fixtures on disk)."""
+
 from __future__ import annotations
 
 import io
-import math
 import struct
 
 import numpy as np
 import pytest
 
-from imitator.runtime.audio import (CorruptAudio, EmptyAudio, NonFiniteAudio, SilentAudio, TooLongAudio, AudioError,
-                           decode_audio)
+from imitator.runtime.audio import (
+    AudioError,
+    CorruptAudio,
+    EmptyAudio,
+    NonFiniteAudio,
+    SilentAudio,
+    TooLongAudio,
+    decode_audio,
+)
 
 av = pytest.importorskip("av")
 
@@ -35,7 +42,7 @@ def encode(fmt: str, codec: str, rate: int, signal: np.ndarray) -> bytes:
         s.layout = layout
         hop = 1024
         for i in range(0, signal.shape[1], hop):
-            fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(signal[:, i:i + hop]), format="fltp", layout=layout)
+            fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(signal[:, i : i + hop]), format="fltp", layout=layout)
             fr.rate = rate
             fr.pts = i
             for p in s.encode(fr):
@@ -49,8 +56,17 @@ def float_wav(x: np.ndarray, rate: int) -> bytes:
     """IEEE-float WAV written by hand (so it can hold NaN)."""
     data = x.astype("<f4").tobytes()
     fmt = struct.pack("<HHIIHH", 3, 1, rate, rate * 4, 4, 32)
-    return (b"RIFF" + struct.pack("<I", 4 + 8 + len(fmt) + 8 + len(data)) + b"WAVE" + b"fmt " + struct.pack("<I", len(fmt))
-            + fmt + b"data" + struct.pack("<I", len(data)) + data)
+    return (
+        b"RIFF"
+        + struct.pack("<I", 4 + 8 + len(fmt) + 8 + len(data))
+        + b"WAVE"
+        + b"fmt "
+        + struct.pack("<I", len(fmt))
+        + fmt
+        + b"data"
+        + struct.pack("<I", len(data))
+        + data
+    )
 
 
 FORMATS = [
@@ -58,9 +74,9 @@ FORMATS = [
     ("flac", "flac", 22050, 1, 0.002),
     ("mp3", "libmp3lame", 44100, 2, 0.03),
     ("ogg", "libopus", 48000, 2, 0.03),
-    ("ipod", "aac", 44100, 2, 0.03),     # .m4a
+    ("ipod", "aac", 44100, 2, 0.03),  # .m4a
     ("webm", "libopus", 48000, 1, 0.03),
-    ("adts", "aac", 32000, 1, 0.07),     # raw .aac: no container duration, tail padding remains
+    ("adts", "aac", 32000, 1, 0.07),  # raw .aac: no container duration, tail padding remains
     ("wav", "pcm_u8", 8000, 1, 0.002),
     ("wav", "pcm_s32le", 48000, 2, 0.002),
     ("wav", "pcm_f32le", 16000, 1, 0.0),  # already 16 kHz mono float: no resampling
@@ -78,7 +94,7 @@ def test_formats_decode_to_16k_mono(fmt, codec, rate, channels, tol_s):
     assert abs(y.shape[0] / 16000 - seconds) <= tol_s, y.shape[0] / 16000
     # level preserved (downmix is an average, not a sum)
     ref = sig.mean(axis=0)
-    assert 0.7 < np.sqrt(np.mean(y ** 2)) / np.sqrt(np.mean(ref ** 2)) < 1.3
+    assert 0.7 < np.sqrt(np.mean(y**2)) / np.sqrt(np.mean(ref**2)) < 1.3
 
 
 def test_wav_stereo_44k_alignment_and_path(tmp_path):
@@ -175,11 +191,20 @@ def test_too_long():
         decode_audio(data, max_seconds=2)
 
 
-@pytest.mark.parametrize("codec,rate,channels", [("pcm_u8", 8000, 1), ("pcm_s16le", 44100, 2), ("pcm_s24le", 48000, 2),
-                                                 ("pcm_s32le", 22050, 1), ("pcm_f32le", 16000, 2),
-                                                 ("pcm_f64le", 32000, 1)])
+@pytest.mark.parametrize(
+    "codec,rate,channels",
+    [
+        ("pcm_u8", 8000, 1),
+        ("pcm_s16le", 44100, 2),
+        ("pcm_s24le", 48000, 2),
+        ("pcm_s32le", 22050, 1),
+        ("pcm_f32le", 16000, 2),
+        ("pcm_f64le", 32000, 1),
+    ],
+)
 def test_wav_fast_path_matches_pyav_path(codec, rate, channels):
     from imitator.runtime import audio as ra
+
     data = encode("wav", codec, rate, speechlike(rate, 1.0, channels))
     assert ra._pcm_wav_info(data) is not None
     fast = decode_audio(data)

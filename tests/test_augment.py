@@ -4,6 +4,7 @@ degrades it, and holds up on silence and tiny clips. Real PyAV codecs throughout
 Timing is the property that matters most: the phone and motion labels are per video frame, so
 alignment is checked with sharp onsets (clicks and chirp bursts over a speech-like signal) and
 must be better than 1 ms for every codec at both ends of its bitrate range."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,9 +12,23 @@ import pytest
 from scipy import signal
 
 from imitator.model.augment import (
-    AugmentConfig, ChannelConfig, apply_gain, augment_example, available_codecs, babble_noise,
-    channel_augment, codec_delay, codec_round_trip, compand_quantise, make_noise, mains_hum,
-    mic_colouration, mix_at_snr, room_impulse_response, room_reverb, telephone,
+    AugmentConfig,
+    ChannelConfig,
+    apply_gain,
+    augment_example,
+    available_codecs,
+    babble_noise,
+    channel_augment,
+    codec_delay,
+    codec_round_trip,
+    compand_quantise,
+    mains_hum,
+    make_noise,
+    mic_colouration,
+    mix_at_snr,
+    room_impulse_response,
+    room_reverb,
+    telephone,
 )
 
 SR = 16000
@@ -45,7 +60,7 @@ def onset_signal(seconds: float = 3.0, seed: int = 0) -> tuple[np.ndarray, np.nd
     x[clicks] += 0.5
     t = np.arange(20 * MS) / SR
     for start in rng.choice(np.arange(2000, n - 2000, 500), 5, replace=False):
-        x[start:start + len(t)] += 0.3 * signal.chirp(t, 200, t[-1], 6000)
+        x[start : start + len(t)] += 0.3 * signal.chirp(t, 200, t[-1], 6000)
     return np.clip(x, -1, 1).astype(np.float32), clicks
 
 
@@ -59,8 +74,8 @@ def lag_samples(y: np.ndarray, x: np.ndarray) -> float:
 
 def local_lag(y: np.ndarray, x: np.ndarray, at: int, half: int = 20 * MS, search: int = 5 * MS) -> int:
     """Lag of y behind x over the 40 ms around sample `at` (searching +-5 ms)."""
-    ref = x[at - half:at + half].astype(np.float64)
-    scores = [np.dot(y[at - half + k:at + half + k], ref) for k in range(-search, search + 1)]
+    ref = x[at - half : at + half].astype(np.float64)
+    scores = [np.dot(y[at - half + k : at + half + k], ref) for k in range(-search, search + 1)]
     return int(np.argmax(scores)) - search
 
 
@@ -71,10 +86,11 @@ def band_energy(x: np.ndarray, lo: float, hi: float) -> float:
 
 def snr_db(clean: np.ndarray, noisy: np.ndarray) -> float:
     c = clean.astype(np.float64)
-    return 10 * np.log10(np.sum(c ** 2) / np.sum((noisy.astype(np.float64) - c) ** 2))
+    return 10 * np.log10(np.sum(c**2) / np.sum((noisy.astype(np.float64) - c) ** 2))
 
 
 # --- codecs ----------------------------------------------------------------------------------
+
 
 def test_pyav_offers_mp3_aac_and_opus():
     assert set(available_codecs()) == {"mp3", "aac", "opus"}
@@ -85,14 +101,14 @@ def test_codec_round_trip_is_aligned_and_degraded(codec, kbps):
     x, clicks = onset_signal()
     y = codec_round_trip(x, codec, kbps)
     assert y.dtype == np.float32 and y.shape == x.shape and np.isfinite(y).all()
-    assert abs(lag_samples(y, x)) < 1 * MS                   # whole-signal alignment < 1 ms
-    for c in clicks:                                         # and locally, at every click
+    assert abs(lag_samples(y, x)) < 1 * MS  # whole-signal alignment < 1 ms
+    for c in clicks:  # and locally, at every click
         assert abs(local_lag(y, x, c)) < 1 * MS
     # Really degraded, yet still the same signal: waveform SNR well below transparent.
     s = snr_db(x, y)
     assert -3.0 < s < 25.0, s
     assert np.corrcoef(x, y)[0, 1] > 0.5
-    if kbps == min(ChannelConfig().codec_kbps[codec]):        # lowest bitrates drop the top band
+    if kbps == min(ChannelConfig().codec_kbps[codec]):  # lowest bitrates drop the top band
         assert band_energy(y, 6500, 8000) < 0.01 * band_energy(x, 6500, 8000)
 
 
@@ -103,7 +119,7 @@ def test_codec_delay_is_the_known_priming_and_rejects_bad_arguments():
     assert codec_delay("mp3", 32) == 0
     assert abs(codec_delay("opus", 8)) <= 3 and codec_delay("opus", 32) == 0
     with pytest.raises(ValueError):
-        codec_round_trip(np.zeros(1600, np.float32), "mp3", 32000)       # bit/s, not kbit/s
+        codec_round_trip(np.zeros(1600, np.float32), "mp3", 32000)  # bit/s, not kbit/s
     with pytest.raises(ValueError):
         codec_round_trip(np.zeros(1600, np.float32), "vorbis", 32)
 
@@ -117,12 +133,13 @@ def test_codecs_on_tiny_and_silent_clips(n):
 
 # --- telephone -------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("law", ["mu", "a", None])
 def test_telephone_is_narrowband_and_aligned(law):
     noise = (np.random.default_rng(0).standard_normal(3 * SR) * 0.1).astype(np.float32)
     y = telephone(noise, SR, law=law)
     assert y.shape == noise.shape and y.dtype == np.float32
-    assert band_energy(y, 4000, 8000) < 1e-4 * band_energy(noise, 4000, 8000)      # > 40 dB down
+    assert band_energy(y, 4000, 8000) < 1e-4 * band_energy(noise, 4000, 8000)  # > 40 dB down
     assert band_energy(y, 0, 150) < 0.03 * band_energy(noise, 0, 150)
     assert 0.7 < band_energy(y, 500, 3000) / band_energy(noise, 500, 3000) < 1.3
     x, _ = onset_signal(seed=1)
@@ -136,20 +153,21 @@ def test_companding_keeps_quiet_speech_precise_with_8_bits():
             x = (amp * np.sin(2 * np.pi * 440 * t)).astype(np.float32)
             y = compand_quantise(x, law)
             assert len(np.unique(y)) <= 256
-            assert snr_db(x, y) > 25              # uniform 8-bit would give ~10 dB at 0.01
+            assert snr_db(x, y) > 25  # uniform 8-bit would give ~10 dB at 0.01
 
 
 # --- room ------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("rt60,drr", [(0.15, 12.0), (0.4, 3.0), (0.8, -3.0)])
 def test_room_impulse_response(rt60, drr):
     ir = room_impulse_response(rt60, drr, np.random.default_rng(3)).astype(np.float64)
-    assert ir[0] == 1.0 and np.abs(ir[1:]).max() < 1.0                # direct path first and loudest
-    assert not ir[1:5 * MS].any()                                      # nothing before 5 ms
+    assert ir[0] == 1.0 and np.abs(ir[1:]).max() < 1.0  # direct path first and loudest
+    assert not ir[1 : 5 * MS].any()  # nothing before 5 ms
     assert abs(10 * np.log10(1.0 / np.sum(ir[1:] ** 2)) - drr) < 1.0
-    tail = ir[60 * MS:]
-    edc = 10 * np.log10(np.cumsum(tail[::-1] ** 2)[::-1] / np.sum(tail ** 2))
-    rt60_est = 3 * (np.argmax(edc < -25) - np.argmax(edc < -5)) / SR   # T20 (Schroeder)
+    tail = ir[60 * MS :]
+    edc = 10 * np.log10(np.cumsum(tail[::-1] ** 2)[::-1] / np.sum(tail**2))
+    rt60_est = 3 * (np.argmax(edc < -25) - np.argmax(edc < -5)) / SR  # T20 (Schroeder)
     assert 0.8 * rt60 < rt60_est < 1.15 * rt60
 
 
@@ -160,11 +178,12 @@ def test_room_reverb_keeps_length_peak_and_timing():
         y = room_reverb(x, rng, rng.uniform(0.15, 0.8), rng.uniform(-3, 12))
         assert y.shape == x.shape and abs(np.abs(y).max() - np.abs(x).max()) < 1e-4
         assert abs(lag_samples(y, x)) < 1 * MS
-        assert snr_db(x, y) < 15                                       # audibly reverberant
+        assert snr_db(x, y) < 15  # audibly reverberant
     assert not room_reverb(np.zeros(100, np.float32), rng, 0.5, 0.0).any()
 
 
 # --- noise -----------------------------------------------------------------------------------
+
 
 def test_noise_is_mixed_at_exact_snr():
     rng = np.random.default_rng(0)
@@ -184,12 +203,12 @@ def test_noise_is_mixed_at_exact_snr():
 
 def test_babble_and_hum_are_what_they_claim():
     rng = np.random.default_rng(1)
-    pool = [speech_like(SR // 2, np.random.default_rng(i)) for i in range(3)]     # shorter than the clip
+    pool = [speech_like(SR // 2, np.random.default_rng(i)) for i in range(3)]  # shorter than the clip
     b = babble_noise(3 * SR, pool, rng)
     assert b is not None and b.shape == (3 * SR,) and np.isfinite(b).all()
     assert babble_noise(SR, [np.zeros(SR)], rng) is None
-    fallback = make_noise("babble", SR, rng, SR, None)                 # no pool: pink noise instead
-    assert np.isfinite(fallback).all() and abs(np.sqrt(np.mean(fallback ** 2)) - 1) < 1e-3
+    fallback = make_noise("babble", SR, rng, SR, None)  # no pool: pink noise instead
+    assert np.isfinite(fallback).all() and abs(np.sqrt(np.mean(fallback**2)) - 1) < 1e-3
     for s in range(4):
         hum = mains_hum(4 * SR, np.random.default_rng(s))
         f, p = signal.periodogram(hum, SR, window="hann")
@@ -199,6 +218,7 @@ def test_babble_and_hum_are_what_they_claim():
 
 
 # --- microphone and level --------------------------------------------------------------------
+
 
 def test_mic_colouration_is_gentle_and_zero_phase():
     imp = np.zeros(8193, np.float32)
@@ -232,13 +252,13 @@ def test_channel_augment_deterministic_aligned_and_always_degrading():
         assert y.dtype == np.float32 and y.shape == x.shape
         assert np.isfinite(y).all() and np.abs(y).max() <= 1.0
         assert abs(lag_samples(y, x)) < 1 * MS
-        scale = np.dot(y, x) / np.dot(x, x)                           # not just a gain change
-        assert np.sum((y - scale * x) ** 2) > 1e-4 * np.sum(y ** 2)
+        scale = np.dot(y, x) / np.dot(x, x)  # not just a gain change
+        assert np.sum((y - scale * x) ** 2) > 1e-4 * np.sum(y**2)
         outs.append(y)
     again = channel_augment(x, np.random.default_rng(7), babble_pool=pool)
     assert np.array_equal(again, outs[7])
     assert not np.array_equal(outs[7], outs[8])
-    for s in range(4):                                                 # codecs included
+    for s in range(4):  # codecs included
         a, b = (channel_augment(x, np.random.default_rng(s), ALL_ON, babble_pool=pool) for _ in range(2))
         assert np.array_equal(a, b)
 
@@ -267,8 +287,12 @@ def test_channel_augment_survives_nan_and_loud_input():
 def test_augment_example_with_channel_config_keeps_alignment():
     rng = np.random.default_rng(0)
     T = 60
-    ex = {"audio": speech_like(32000, rng), "vertices": np.zeros((T, 5, 3), np.float32),
-          "lip_weights": np.zeros(T, np.float32), "phones": np.zeros(T, np.int64)}
+    ex = {
+        "audio": speech_like(32000, rng),
+        "vertices": np.zeros((T, 5, 3), np.float32),
+        "lip_weights": np.zeros(T, np.float32),
+        "phones": np.zeros(T, np.int64),
+    }
     cfg = AugmentConfig(p_speed=1.0, channel=ChannelConfig())
     for _ in range(4):
         out = augment_example(ex, rng, cfg, babble_pool=[speech_like(SR, rng)])

@@ -1,5 +1,6 @@
 """Baselines (model/baselines): FaceFormer-style and VOCA-style shapes, zero-init, the periodic ALiBi
 bias, exact KV cache vs naive prefix recomputation, padding, training, loading, CLI, evaluate row."""
+
 import json
 import math
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from harness.fake_corpus import make_fake_corpus
 from imitator.model.baselines import Baseline, build_baseline, decode_styles, load_baseline
 from imitator.model.baselines.config import BaselineConfig
 from imitator.model.baselines.faceformer import FaceFormer, alibi_slopes, periodic_bias
@@ -14,7 +16,6 @@ from imitator.model.baselines.train import evaluate_baseline, train_baseline
 from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import CorpusData, collate
 from imitator.model.losses import imitator_loss
-from harness.fake_corpus import make_fake_corpus
 
 torch.set_num_threads(1)
 
@@ -56,11 +57,9 @@ def test_alibi_slopes_and_bias_by_hand():
     b = periodic_bias(torch.arange(5), torch.arange(5), slopes, period=2)
     inf = float("-inf")
     # B(i,j) = -floor((i-j)/2) for j <= i
-    want = torch.tensor([[0, inf, inf, inf, inf],
-                         [0, 0, inf, inf, inf],
-                         [-1, 0, 0, inf, inf],
-                         [-1, -1, 0, 0, inf],
-                         [-2, -1, -1, 0, 0]])
+    want = torch.tensor(
+        [[0, inf, inf, inf, inf], [0, 0, inf, inf, inf], [-1, 0, 0, inf, inf], [-1, -1, 0, 0, inf], [-2, -1, -1, 0, 0]]
+    )
     assert torch.equal(b[0], want) and torch.equal(b[1], want * 0.5)
     # FaceFormer's init_biased_mask construction (ported) gives the same matrix
     L, p, s4 = 7, 3, alibi_slopes(4)
@@ -68,19 +67,21 @@ def test_alibi_slopes_and_bias_by_hand():
     bias = -torch.flip(bias, dims=[0])
     alibi = torch.zeros(L, L)
     for i in range(L):
-        alibi[i, :i + 1] = bias[-(i + 1):]
+        alibi[i, : i + 1] = bias[-(i + 1) :]
     alibi = s4.view(-1, 1, 1) * alibi.unsqueeze(0)
     mask = (torch.triu(torch.ones(L, L)) == 1).transpose(0, 1)
     mask = mask.float().masked_fill(mask == 0, inf).masked_fill(mask == 1, 0.0)
     assert torch.equal(periodic_bias(torch.arange(L), torch.arange(L), s4, p), mask.unsqueeze(0) + alibi)
     # the cached step's row equals the full matrix's last row
-    assert torch.equal(periodic_bias(torch.tensor([6]), torch.arange(7), s4, p)[:, 0], (mask.unsqueeze(0) + alibi)[:, 6])
+    assert torch.equal(
+        periodic_bias(torch.tensor([6]), torch.arange(7), s4, p)[:, 0], (mask.unsqueeze(0) + alibi)[:, 6]
+    )
 
 
 def test_faceformer_cache_equals_naive_prefix_recompute():
     torch.manual_seed(0)
     m = FaceFormer(small_cfg(), BaselineConfig("faceformer", period=4)).eval()
-    torch.nn.init.normal_(m.out.weight, std=0.05)                 # make the fed-back motion matter
+    torch.nn.init.normal_(m.out.weight, std=0.05)  # make the fed-back motion matter
     torch.nn.init.normal_(m.out.bias, std=0.05)
     feats = torch.randn(2, 11, 64)
     sv = m.style_vector(torch.tensor([0, 2]))
@@ -100,11 +101,15 @@ def test_voca_padded_item_predicts_as_alone(batch):
     m = build_baseline(small_cfg(), BaselineConfig("voca")).eval()
     torch.nn.init.normal_(m.decoder.weight, std=0.05)
     with torch.no_grad():
-        y = m(batch["audio"], batch["num_frames"], batch["style"], batch["template"], batch["audio_lengths"])["vertices"]
+        y = m(batch["audio"], batch["num_frames"], batch["style"], batch["template"], batch["audio_lengths"])[
+            "vertices"
+        ]
         for i in range(3):
             T = int(batch["mask"][i].sum())
             S = int(batch["audio_lengths"][i])
-            yi = m(batch["audio"][i:i + 1, :S], T, batch["style"][i:i + 1], batch["template"][i:i + 1])["vertices"]
+            yi = m(batch["audio"][i : i + 1, :S], T, batch["style"][i : i + 1], batch["template"][i : i + 1])[
+                "vertices"
+            ]
             assert (y[i, :T] - yi[0]).abs().max() < 1e-5
         # all styles at once == one style at a time
         feats = m.features(batch["audio"], batch["num_frames"], batch["audio_lengths"])
@@ -159,13 +164,32 @@ def test_training_reduces_loss_writes_run_and_loads(kind, corpus, tmp_path):
 def test_cli_train_baseline_and_evaluate_row(corpus, tmp_path):
     from typer.testing import CliRunner
 
-    from imitator.corpus import format as cf
-    from imitator.cli import app
     from benchmarks.quality import _load_test_speakers, baseline_best_style_row
+    from imitator.cli import app
+    from imitator.corpus import format as cf
+
     run = tmp_path / "voca"
-    res = CliRunner().invoke(app, ["train-baseline", "voca", str(corpus), "--out", str(run), "--minutes", "0.2",
-                                   "--epochs", "1", "--threads", "1", "--lr", "1e-3", "--lr-final-ratio", "0.1",
-                                   "--no-progress"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "train-baseline",
+            "voca",
+            str(corpus),
+            "--out",
+            str(run),
+            "--minutes",
+            "0.2",
+            "--epochs",
+            "1",
+            "--threads",
+            "1",
+            "--lr",
+            "1e-3",
+            "--lr-final-ratio",
+            "0.1",
+            "--no-progress",
+        ],
+    )
     assert res.exit_code == 0, res.output
     meta = json.loads((run / "config.json").read_text())
     assert meta["kind"] == "voca" and meta["train"]["lr"] == 1e-3 and meta["train"]["lr_final_ratio"] == 0.1

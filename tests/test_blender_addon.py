@@ -9,6 +9,7 @@ local CLI, then through a real server) and read the keyframes back from Blender'
 Blender runs in a subprocess (this file, run as a script): bpy is one Blender per process, and its bundled
 libraries stay out of the test process.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -25,14 +26,26 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 ADDON = REPO / "integrations" / "blender" / "imitator_blender"
 DEV = REPO / "tests" / "data" / "real_speech_dev"
-CLIP = "common_voice_en_17770420"          # "We usually parked our motorcycles near to this building."
+CLIP = "common_voice_en_17770420"  # "We usually parked our motorcycles near to this building."
 OPEN_VOWELS = ("AA", "AE", "AO", "AW", "AY")
 CLOSURES = ("M", "B", "P")
 
 # The test character's shape keys: ARKit names in three spellings, CC4 names, Ready Player Me's extras and
 # visemes, and one name no table knows.
-SHAPE_KEYS = ["jawOpen", "mouthClose", "MouthPressLeft", "mouth_press_right", "eyeBlinkLeft", "mouthFunnel",
-              "Mouth_Smile_L", "Eye_Blink_R", "Mouth_Pucker_Up_L", "mouthOpen", "viseme_PP", "Tail_Wag"]
+SHAPE_KEYS = [
+    "jawOpen",
+    "mouthClose",
+    "MouthPressLeft",
+    "mouth_press_right",
+    "eyeBlinkLeft",
+    "mouthFunnel",
+    "Mouth_Smile_L",
+    "Eye_Blink_R",
+    "Mouth_Pucker_Up_L",
+    "mouthOpen",
+    "viseme_PP",
+    "Tail_Wag",
+]
 UNKNOWN = "Tail_Wag"
 
 
@@ -51,16 +64,33 @@ client = _load("client")
 
 # ---------------------------------------------------------------- name matching (no Blender)
 
+
 def test_the_add_ons_arkit_names_are_the_runtimes():
     from imitator.face.arkit import ARKIT_NAMES
+
     assert names.ARKIT_NAMES == tuple(ARKIT_NAMES)
 
 
 def test_names_match_case_insensitively_and_through_the_rig_tables():
-    p = names.plan(["Basis", "JawOpen", "mouth_close", "jawOpen.001", "blendShape1.mouthPressLeft",
-                    "Eye_Blink_L", "Mouth_Funnel_Down_R", "CTRL_expressions_mouthLipsTogetherUL",
-                    "CTRL_expressions_eyeLookLeftL", "Fcl_MTH_A", "Fcl_EYE_Close_R", "mouthSmile", "viseme_aa",
-                    "viseme_I", "Tail_Wag"])
+    p = names.plan(
+        [
+            "Basis",
+            "JawOpen",
+            "mouth_close",
+            "jawOpen.001",
+            "blendShape1.mouthPressLeft",
+            "Eye_Blink_L",
+            "Mouth_Funnel_Down_R",
+            "CTRL_expressions_mouthLipsTogetherUL",
+            "CTRL_expressions_eyeLookLeftL",
+            "Fcl_MTH_A",
+            "Fcl_EYE_Close_R",
+            "mouthSmile",
+            "viseme_aa",
+            "viseme_I",
+            "Tail_Wag",
+        ]
+    )
 
     def one(a):
         return ((a, 1.0),)
@@ -108,10 +138,12 @@ def test_a_combined_key_is_clipped_to_one():
 
 # ---------------------------------------------------------------- the HTTP client against a real server
 
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     from imitator.assets import default_model_dir
     from support.service import running_server, settings_for
+
     s = settings_for(tmp_path_factory.mktemp("blender"), default_model_dir(), workers=0)
     with running_server(s) as url:
         yield url
@@ -119,6 +151,7 @@ def server(tmp_path_factory):
 
 def test_client_gets_arkit_json_and_explains_4xx(server):
     from support.service import KEY_A
+
     audio = DEV / f"{CLIP}.wav"
     doc = client.from_service(server, KEY_A, client.Request(audio=audio))
     assert doc["names"] == list(names.ARKIT_NAMES) and doc["fps"] == 30 and len(doc["frames"]) == doc["frame_count"]
@@ -141,6 +174,7 @@ def test_cli_errors_are_reported():
 
 # ---------------------------------------------------------------- in real Blender
 
+
 def _zip_addon(dest: Path) -> Path:
     """What the README tells users to do: zip the imitator_blender folder."""
     z = dest / "imitator_blender.zip"
@@ -156,11 +190,16 @@ def _run_blender(tmp: Path, runs: list[dict]) -> list[dict]:
         pytest.fail("bpy is not installed: `make bpy` installs Blender 4.2 as a Python module (make test does)")
     spec, out = tmp / "spec.json", tmp / "out.json"
     spec.write_text(json.dumps({"zip": str(_zip_addon(tmp)), "runs": runs}))
-    user = tmp / "blender-user"          # the add-on installs here, not into the real ~/.config/blender
-    env = {**os.environ, "BLENDER_USER_RESOURCES": str(user), "BLENDER_USER_CONFIG": str(user / "config"),
-           "BLENDER_USER_SCRIPTS": str(user / "scripts")}
-    p = subprocess.run([sys.executable, __file__, str(spec), str(out)], capture_output=True, text=True,
-                       env=env, timeout=600)
+    user = tmp / "blender-user"  # the add-on installs here, not into the real ~/.config/blender
+    env = {
+        **os.environ,
+        "BLENDER_USER_RESOURCES": str(user),
+        "BLENDER_USER_CONFIG": str(user / "config"),
+        "BLENDER_USER_SCRIPTS": str(user / "scripts"),
+    }
+    p = subprocess.run(
+        [sys.executable, __file__, str(spec), str(out)], capture_output=True, text=True, env=env, timeout=600
+    )
     assert p.returncode == 0 and out.exists(), p.stdout[-3000:] + p.stderr[-3000:]
     return json.loads(out.read_text())
 
@@ -168,8 +207,19 @@ def _run_blender(tmp: Path, runs: list[dict]) -> list[dict]:
 def _cli_doc(tmp: Path) -> dict:
     """The reference: the project's runtime, through the same CLI the add-on calls."""
     out = tmp / "ref.json"
-    subprocess.run([str(REPO / ".venv" / "bin" / "imitator"), "animate", str(DEV / f"{CLIP}.wav"), "--out",
-                    str(out), "--format", "arkit"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            str(REPO / ".venv" / "bin" / "imitator"),
+            "animate",
+            str(DEV / f"{CLIP}.wav"),
+            "--out",
+            str(out),
+            "--format",
+            "arkit",
+        ],
+        check=True,
+        capture_output=True,
+    )
     return json.loads(out.read_text())
 
 
@@ -192,7 +242,7 @@ def test_blender_keys_a_real_clip_through_the_local_cli(tmp_path):
     assert rep["frames"] == T and rep["fps"] == 30
     assert rep["unmatched"] == [UNKNOWN]
     assert rep["keyed"]["Mouth_Smile_L"] == "cc4" and rep["keyed"]["jawOpen"] == "arkit"
-    assert "viseme_PP" not in rep["keyed"] and rep["visemes_not_keyed"] == ["viseme_PP"]   # ARKit drives the mouth
+    assert "viseme_PP" not in rep["keyed"] and rep["visemes_not_keyed"] == ["viseme_PP"]  # ARKit drives the mouth
     assert set(r["keyframes"]) == set(SHAPE_KEYS) - {UNKNOWN, "viseme_PP"}
     assert all(n == T for n in r["keyframes"].values()), r["keyframes"]
     assert r["interpolation"] == ["LINEAR"]
@@ -200,8 +250,9 @@ def test_blender_keys_a_real_clip_through_the_local_cli(tmp_path):
     if r["audaspace"]:
         assert r["sound_strips"] == [f"{CLIP}.wav"] and rep["warnings"] == []
     else:
-        assert r["sound_strips"] == [] and rep["warnings"] == ["no sound strip added: Error: Blender compiled "
-                                                              "without Audaspace support"], rep["warnings"]
+        assert r["sound_strips"] == [] and rep["warnings"] == [
+            "no sound strip added: Error: Blender compiled without Audaspace support"
+        ], rep["warnings"]
 
     # Blender's F-curves give back the runtime's weights, frame for frame (Blender frame t+1 = JSON frame t).
     got = {k: np.array(v) for k, v in r["values"].items()}
@@ -210,9 +261,15 @@ def test_blender_keys_a_real_clip_through_the_local_cli(tmp_path):
     def col(n):
         return w[:, ref["names"].index(n)]
 
-    for key, arkit in [("jawOpen", "jawOpen"), ("mouthClose", "mouthClose"), ("MouthPressLeft", "mouthPressLeft"),
-                       ("mouth_press_right", "mouthPressRight"), ("Mouth_Smile_L", "mouthSmileLeft"),
-                       ("Mouth_Pucker_Up_L", "mouthPucker"), ("mouthOpen", "jawOpen")]:
+    for key, arkit in [
+        ("jawOpen", "jawOpen"),
+        ("mouthClose", "mouthClose"),
+        ("MouthPressLeft", "mouthPressLeft"),
+        ("mouth_press_right", "mouthPressRight"),
+        ("Mouth_Smile_L", "mouthSmileLeft"),
+        ("Mouth_Pucker_Up_L", "mouthPucker"),
+        ("mouthOpen", "jawOpen"),
+    ]:
         assert np.abs(got[key] - col(arkit)).max() < 1e-4, key
 
     jaw = got["jawOpen"]
@@ -232,15 +289,23 @@ def test_blender_keys_a_real_clip_through_the_local_cli(tmp_path):
 @pytest.mark.slow
 def test_blender_keys_through_the_service_and_reports_its_errors(tmp_path, server):
     from support.service import KEY_A
+
     ref = _cli_doc(tmp_path)
     audio = str(DEV / f"{CLIP}.wav")
-    ok, bad_profile, bad_key, visemes = _run_blender(tmp_path, [
-        {"service_url": server, "api_key": KEY_A, "audio": audio, "frame_start": 10},
-        {"service_url": server, "api_key": KEY_A, "audio": audio, "profile": "nope"},
-        {"service_url": server, "api_key": "wrong", "audio": audio},
-        {"service_url": server, "api_key": KEY_A, "audio": audio,
-         "keys": ["Basis", "viseme_PP", "viseme_aa", "Fcl_EYE_Close_L"]},
-    ])
+    ok, bad_profile, bad_key, visemes = _run_blender(
+        tmp_path,
+        [
+            {"service_url": server, "api_key": KEY_A, "audio": audio, "frame_start": 10},
+            {"service_url": server, "api_key": KEY_A, "audio": audio, "profile": "nope"},
+            {"service_url": server, "api_key": "wrong", "audio": audio},
+            {
+                "service_url": server,
+                "api_key": KEY_A,
+                "audio": audio,
+                "keys": ["Basis", "viseme_PP", "viseme_aa", "Fcl_EYE_Close_L"],
+            },
+        ],
+    )
     assert ok["error"] is None, ok["error"]
     T = ref["frame_count"]
     # the scene started at frame 10: the animation starts there and the range is the clip's
@@ -267,24 +332,26 @@ def test_the_zip_is_a_valid_blender_extension(tmp_path):
     if spec is None:
         pytest.fail("bpy is not installed: `make bpy` installs Blender 4.2 as a Python module (make test does)")
     cli = next(Path(spec.origin).parent.glob("4.*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
-    p = subprocess.run([sys.executable, str(cli), "validate", str(_zip_addon(tmp_path))], capture_output=True,
-                       text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, str(cli), "validate", str(_zip_addon(tmp_path))], capture_output=True, text=True, timeout=120
+    )
     assert p.returncode == 0 and "Success" in p.stdout, p.stdout + p.stderr
 
 
 # ---------------------------------------------------------------- the Blender side (run as a script)
 
+
 def _blender_main(spec_path: str, out_path: str) -> None:
     import bpy
 
-    addon_utils = importlib.import_module("addon_utils")      # Blender's own module, there once bpy is
+    addon_utils = importlib.import_module("addon_utils")  # Blender's own module, there once bpy is
 
     spec = json.loads(Path(spec_path).read_text())
     bpy.ops.preferences.addon_install(filepath=spec["zip"], overwrite=True)
     installed = (Path(bpy.utils.user_resource("SCRIPTS", path="addons")) / "imitator_blender" / "__init__.py").exists()
     results = []
     for run in spec["runs"]:
-        bpy.ops.wm.read_factory_settings(use_empty=True)       # a fresh scene (24 fps) for each run
+        bpy.ops.wm.read_factory_settings(use_empty=True)  # a fresh scene (24 fps) for each run
         addon_utils.enable("imitator_blender", default_set=True)
         context = bpy.context
         p = context.preferences.addons["imitator_blender"].preferences
@@ -299,11 +366,15 @@ def _blender_main(spec_path: str, out_path: str) -> None:
         s.profile = run.get("profile", "")
         s.audio_path = run["audio"]
         context.scene.frame_start = run.get("frame_start", 1)
-        row = {"addon_installed_from_zip": installed, "panel_registered": hasattr(bpy.types, "IMITATOR_PT_panel"),
-               "audaspace": bpy.app.build_options.audaspace, "error": None}
+        row = {
+            "addon_installed_from_zip": installed,
+            "panel_registered": hasattr(bpy.types, "IMITATOR_PT_panel"),
+            "audaspace": bpy.app.build_options.audaspace,
+            "error": None,
+        }
         try:
             assert bpy.ops.imitator.animate() == {"FINISHED"}
-        except RuntimeError as e:                              # an ERROR report: the operator was cancelled
+        except RuntimeError as e:  # an ERROR report: the operator was cancelled
             row["error"] = str(e)
             results.append(row)
             continue
@@ -312,13 +383,19 @@ def _blender_main(spec_path: str, out_path: str) -> None:
         action = obj.data.shape_keys.animation_data.action
         curves = {fc.data_path.split('"')[1]: fc for fc in action.fcurves}
         frames = range(report["start"], report["end"] + 1)
-        row.update(fps=scene.render.fps, fps_base=scene.render.fps_base, frame_start=scene.frame_start,
-                   frame_end=scene.frame_end, report=report,
-                   keyframes={k: len(fc.keyframe_points) for k, fc in curves.items()},
-                   interpolation=sorted({kp.interpolation for fc in curves.values() for kp in fc.keyframe_points}),
-                   values={k: [fc.evaluate(f) for f in frames] for k, fc in curves.items()},
-                   sound_strips=[Path(st.sound.filepath).name for st in scene.sequence_editor.sequences
-                                 if st.type == "SOUND"] if scene.sequence_editor else [])
+        row.update(
+            fps=scene.render.fps,
+            fps_base=scene.render.fps_base,
+            frame_start=scene.frame_start,
+            frame_end=scene.frame_end,
+            report=report,
+            keyframes={k: len(fc.keyframe_points) for k, fc in curves.items()},
+            interpolation=sorted({kp.interpolation for fc in curves.values() for kp in fc.keyframe_points}),
+            values={k: [fc.evaluate(f) for f in frames] for k, fc in curves.items()},
+            sound_strips=[Path(st.sound.filepath).name for st in scene.sequence_editor.sequences if st.type == "SOUND"]
+            if scene.sequence_editor
+            else [],
+        )
         results.append(row)
     Path(out_path).write_text(json.dumps(results))
 

@@ -9,6 +9,7 @@
 cache, as a second replica would have. Storage faults are real where they can be caused here: a bucket that was
 never created, credentials refused by a moto server run with authentication on, an endpoint nobody listens on.
 """
+
 from __future__ import annotations
 
 import os
@@ -23,8 +24,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from imitator.service.blobs import (BlobConfig, BlobNotFound, LocalBlobStore, StorageUnavailable, blob_env,
-                                    open_blob_store)
+from imitator.service.blobs import (
+    BlobConfig,
+    BlobNotFound,
+    LocalBlobStore,
+    StorageUnavailable,
+    blob_env,
+    open_blob_store,
+)
 
 REGION = "us-east-1"
 
@@ -47,6 +54,7 @@ def aws_env():
 @pytest.fixture(scope="module")
 def s3_endpoint(aws_env):
     from moto.server import ThreadedMotoServer
+
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
     host, port = server.get_host_and_port()
@@ -58,6 +66,7 @@ def s3_endpoint(aws_env):
 
 def new_bucket(endpoint: str) -> str:
     import boto3
+
     name = f"imitator-{uuid.uuid4().hex[:12]}"
     boto3.client("s3", endpoint_url=endpoint, region_name=REGION).create_bucket(Bucket=name)
     return name
@@ -65,6 +74,7 @@ def new_bucket(endpoint: str) -> str:
 
 def s3_store(endpoint, bucket, cache: Path, prefix="imitator/test", **kw):
     from imitator.service.blob_s3 import S3BlobStore
+
     return S3BlobStore(bucket, prefix, cache_dir=cache, endpoint_url=endpoint, region=REGION, **kw)
 
 
@@ -107,7 +117,7 @@ def test_missing_keys(backend):
         a.open("animations/none.glb")
     assert a.list("jobs") == [] and a.children("jobs") == []
     assert not a.local_path("jobs/none/input.npz").exists()
-    a.delete("jobs/none")            # fine
+    a.delete("jobs/none")  # fine
 
 
 def test_open_streams_in_pieces(backend):
@@ -135,36 +145,45 @@ def test_delete_file_and_prefix(backend):
         a.put_bytes(k, k.encode())
     b.delete("jobs/a/clip0.video")
     assert a.list("jobs/a") == ["jobs/a/input.npz", "jobs/a/sub/x"]
-    b.delete("jobs/a")                       # everything under jobs/a/, not its sibling jobs/ab
+    b.delete("jobs/a")  # everything under jobs/a/, not its sibling jobs/ab
     assert a.list("jobs") == ["jobs/ab/input.npz", "jobs/b/input.npz"]
     assert not a.exists("jobs/a") and a.get_bytes("jobs/a/input.npz") is None
 
 
 def test_list_and_children(backend):
     a, b = backend
-    keys = ["animations/1.glb", "jobs/j1/input.json", "jobs/j1/clip0.video", "jobs/j2/input.npz",
-            "profiles/p/versions/v1/basis.npz"]
+    keys = [
+        "animations/1.glb",
+        "jobs/j1/input.json",
+        "jobs/j1/clip0.video",
+        "jobs/j2/input.npz",
+        "profiles/p/versions/v1/basis.npz",
+    ]
     for k in keys:
         a.put_bytes(k, b"x")
-    a.new_staging_dir("j9")                  # staging is never a blob
+    a.new_staging_dir("j9")  # staging is never a blob
     assert b.list() == sorted(keys)
     assert b.list("jobs") == b.list("jobs/") == ["jobs/j1/clip0.video", "jobs/j1/input.json", "jobs/j2/input.npz"]
-    assert b.list("job") == []               # a directory prefix, not a string prefix
+    assert b.list("job") == []  # a directory prefix, not a string prefix
     assert b.children() == ["animations", "jobs", "profiles"]
     assert b.children("jobs") == ["j1", "j2"] and b.children("jobs/j1") == ["clip0.video", "input.json"]
 
 
 def test_published_directory_is_whole_on_another_host(backend, tmp_path):
     a, b = backend
-    files = {"motion_decoder.onnx": b"onnx" * 1000, "basis.npz": b"basis", "profile.json": b"{}",
-             "sub/extra.bin": b"\x00\x01"}
+    files = {
+        "motion_decoder.onnx": b"onnx" * 1000,
+        "basis.npz": b"basis",
+        "profile.json": b"{}",
+        "sub/extra.bin": b"\x00\x01",
+    }
     d = staged(a, files)
     a.publish_dir(d, "profiles/p/versions/job1")
-    assert not d.exists()                    # consumed
+    assert not d.exists()  # consumed
     assert b.exists("profiles/p/versions/job1")
     assert b.list("profiles/p/versions/job1") == sorted(f"profiles/p/versions/job1/{k}" for k in files)
     assert b.children("profiles/p/versions") == ["job1"]
-    path = b.local_path("profiles/p/versions/job1")     # what the runtime loads by path
+    path = b.local_path("profiles/p/versions/job1")  # what the runtime loads by path
     assert path.is_dir()
     assert {str(p.relative_to(path)): p.read_bytes() for p in path.rglob("*") if p.is_file()} == files
     assert b.get_bytes("profiles/p/versions/job1/basis.npz") == b"basis"
@@ -249,11 +268,11 @@ def test_staging_is_local_and_cleaned(backend):
 def test_check_and_local_file_copy(backend):
     a, b = backend
     a.check()
-    assert a.list() == []                          # the probe leaves nothing
+    assert a.list() == []  # the probe leaves nothing
     a.put_bytes("jobs/j/input.npz", b"v1")
     p = b.local_path("jobs/j/input.npz")
     assert p.read_bytes() == b"v1"
-    a.put_bytes("jobs/j/input.npz", b"v2")         # a file is fetched again: never a stale copy
+    a.put_bytes("jobs/j/input.npz", b"v2")  # a file is fetched again: never a stale copy
     assert b.local_path("jobs/j/input.npz").read_bytes() == b"v2"
 
 
@@ -261,7 +280,7 @@ def test_check_and_local_file_copy(backend):
 def _unavailable(call, match: str):
     with pytest.raises(StorageUnavailable, match=match) as e:
         call()
-    assert isinstance(e.value, OSError)            # service/problems.py: an OSError with errno EIO -> 503
+    assert isinstance(e.value, OSError)  # service/problems.py: an OSError with errno EIO -> 503
     return e.value
 
 
@@ -269,10 +288,18 @@ def test_s3_missing_bucket_is_storage_unavailable(s3_endpoint, tmp_path):
     store = s3_store(s3_endpoint, "imitator-no-such-bucket", tmp_path / "c")
     d = store.new_staging_dir("j")
     (d / "basis.npz").write_bytes(b"x")
-    for call in (lambda: store.put_bytes("jobs/j/input.npz", b"x"), lambda: store.get_bytes("jobs/j/input.npz"),
-                 lambda: store.open("animations/a.glb"), lambda: store.exists("jobs/j"), lambda: store.list("jobs"),
-                 lambda: store.children("jobs"), lambda: store.delete("jobs/j"), lambda: store.check(),
-                 lambda: store.local_path("profiles/p/versions/v"), lambda: store.publish_dir(d, "profiles/p/versions/v")):
+    for call in (
+        lambda: store.put_bytes("jobs/j/input.npz", b"x"),
+        lambda: store.get_bytes("jobs/j/input.npz"),
+        lambda: store.open("animations/a.glb"),
+        lambda: store.exists("jobs/j"),
+        lambda: store.list("jobs"),
+        lambda: store.children("jobs"),
+        lambda: store.delete("jobs/j"),
+        lambda: store.check(),
+        lambda: store.local_path("profiles/p/versions/v"),
+        lambda: store.publish_dir(d, "profiles/p/versions/v"),
+    ):
         _unavailable(call, "does not exist")
 
 
@@ -287,9 +314,12 @@ def s3_with_auth(aws_env):
     """A second moto server with authentication enforced (INITIAL_NO_AUTH_ACTION_COUNT=0): it knows no access key,
     so every request is refused, as a real S3 refuses a wrong or revoked key."""
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            env=dict(os.environ, INITIAL_NO_AUTH_ACTION_COUNT="0"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+        env=dict(os.environ, INITIAL_NO_AUTH_ACTION_COUNT="0"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 60
     while True:
         try:
@@ -307,15 +337,21 @@ def s3_with_auth(aws_env):
 
 def test_s3_refused_credentials_are_storage_unavailable(s3_with_auth, tmp_path):
     store = s3_store(s3_with_auth, "imitator-bucket", tmp_path / "c")
-    for call in (lambda: store.put_bytes("jobs/j/input.npz", b"x"), lambda: store.get_bytes("jobs/j/input.npz"),
-                 lambda: store.exists("jobs/j"), lambda: store.list("jobs"), lambda: store.check()):
+    for call in (
+        lambda: store.put_bytes("jobs/j/input.npz", b"x"),
+        lambda: store.get_bytes("jobs/j/input.npz"),
+        lambda: store.exists("jobs/j"),
+        lambda: store.list("jobs"),
+        lambda: store.check(),
+    ):
         e = _unavailable(call, "refused access")
         assert "credentials" in str(e)
 
 
 def test_s3_unreachable_endpoint_is_storage_unavailable_quickly(aws_env, tmp_path):
-    store = s3_store(f"http://127.0.0.1:{_free_port()}", "imitator-bucket", tmp_path / "c",
-                     connect_timeout_s=1, max_attempts=2)
+    store = s3_store(
+        f"http://127.0.0.1:{_free_port()}", "imitator-bucket", tmp_path / "c", connect_timeout_s=1, max_attempts=2
+    )
     t0 = time.monotonic()
     _unavailable(lambda: store.put_bytes("animations/a.glb", b"x"), "unreachable")
     _unavailable(lambda: store.get_bytes("animations/a.glb"), "unreachable")
@@ -325,12 +361,18 @@ def test_s3_unreachable_endpoint_is_storage_unavailable_quickly(aws_env, tmp_pat
 # ---------------------------------------------------------------- configuration and wiring
 def test_config_and_factory(tmp_path):
     from imitator.service.settings import Settings
+
     s = Settings(_env_file=None, data_dir=tmp_path)
     assert s.blob_config.url is None
     store = open_blob_store(tmp_path, s.blob_config)
-    assert isinstance(store, LocalBlobStore) and store.root == tmp_path / "blobs"    # the default, as before
-    s3 = Settings(_env_file=None, data_dir=tmp_path, blob_url="s3://my-bucket/imitator/prod",
-                  s3_endpoint_url="http://127.0.0.1:9000", s3_region="eu-west-1")
+    assert isinstance(store, LocalBlobStore) and store.root == tmp_path / "blobs"  # the default, as before
+    s3 = Settings(
+        _env_file=None,
+        data_dir=tmp_path,
+        blob_url="s3://my-bucket/imitator/prod",
+        s3_endpoint_url="http://127.0.0.1:9000",
+        s3_region="eu-west-1",
+    )
     assert s3.blob_config.bucket_and_prefix == ("my-bucket", "imitator/prod")
     store = open_blob_store(tmp_path, s3.blob_config)
     assert (store.bucket, store.prefix, store.endpoint_url) == ("my-bucket", "imitator/prod", "http://127.0.0.1:9000")
@@ -359,25 +401,48 @@ create_app(Settings(_env_file=None, **dict(kw, data_dir=sys.argv[1] + '2'), blob
                     s3_endpoint_url='http://127.0.0.1:9'))
 print('boto3' in sys.modules, any(m == 'torch' or m.startswith('torch.') for m in sys.modules))
 """
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "d")], capture_output=True, text=True, timeout=120,
-                       cwd=str(Path(__file__).resolve().parent.parent))
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "d")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=str(Path(__file__).resolve().parent.parent),
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["False", "True", "False"], r.stdout
 
 
 def test_service_answers_503_when_the_bucket_is_missing(aws_env, s3_endpoint, tmp_path):
     import httpx
-    from support.service import auth, clip_npz, make_fake_model_dir, running_server, settings_for, speech_like, wav_bytes
-    settings = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0,
-                            blob_url="s3://imitator-missing-bucket/x", s3_endpoint_url=s3_endpoint)
+
+    from support.service import (
+        auth,
+        clip_npz,
+        make_fake_model_dir,
+        running_server,
+        settings_for,
+        speech_like,
+        wav_bytes,
+    )
+
+    settings = settings_for(
+        tmp_path,
+        make_fake_model_dir(tmp_path),
+        workers=0,
+        blob_url="s3://imitator-missing-bucket/x",
+        s3_endpoint_url=s3_endpoint,
+    )
     with running_server(settings) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth()).json()["id"]
-        r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
-                   files={"clip": ("clip.npz", clip_npz()), "audio": ("a.wav", wav_bytes(speech_like(4)))})
+        r = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(),
+            files={"clip": ("clip.npz", clip_npz()), "audio": ("a.wav", wav_bytes(speech_like(4)))},
+        )
         assert r.status_code == 503, r.text
         assert r.headers["content-type"].startswith("application/problem+json")
         assert r.json()["type"].endswith(":storage-unavailable") and r.headers.get("retry-after")
-        assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] != "enrolling"   # no job was made
+        assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] != "enrolling"  # no job was made
         assert c.get("/healthz").status_code == 200
 
 
@@ -387,30 +452,50 @@ def test_enrolment_and_animation_through_s3(aws_env, s3_endpoint, tmp_path):
     publishes the version there, the API animates with that version and streams the animation from the bucket;
     nothing lands in DATA_DIR/blobs, and the job's inputs are gone from the bucket afterwards."""
     import httpx
-    from support.service import (auth, clip_npz, running_server, runtime_available, settings_for, speech_like,
-                                 tiny_model, wav_bytes)
+
+    from support.service import (
+        auth,
+        clip_npz,
+        running_server,
+        runtime_available,
+        settings_for,
+        speech_like,
+        tiny_model,
+        wav_bytes,
+    )
+
     if not runtime_available():
         pytest.skip("needs the runtime and the training package (tiny model)")
     import boto3
+
     run_dir, model_dir = tiny_model()
     bucket = new_bucket(s3_endpoint)
-    settings = settings_for(tmp_path, model_dir, run_dir=run_dir, workers=1,
-                            test_enrolment_pipeline="support.service:copy_generic_pipeline",
-                            blob_url=f"s3://{bucket}/fleet", s3_endpoint_url=s3_endpoint)
+    settings = settings_for(
+        tmp_path,
+        model_dir,
+        run_dir=run_dir,
+        workers=1,
+        test_enrolment_pipeline="support.service:copy_generic_pipeline",
+        blob_url=f"s3://{bucket}/fleet",
+        s3_endpoint_url=s3_endpoint,
+    )
     s3 = boto3.client("s3", endpoint_url=s3_endpoint, region_name=REGION)
     objects = lambda: sorted(o["Key"] for o in s3.list_objects_v2(Bucket=bucket).get("Contents", ()))  # noqa: E731
     # (the worker subprocess finds support.service's pipeline through the PYTHONPATH tests/conftest.py sets)
     with running_server(settings) as url, httpx.Client(base_url=url, timeout=60) as c:
         pid = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth()).json()["id"]
-        r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
-                   files={"clip": ("clip.npz", clip_npz()), "audio": ("a.wav", wav_bytes(speech_like(4)))})
+        r = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(),
+            files={"clip": ("clip.npz", clip_npz()), "audio": ("a.wav", wav_bytes(speech_like(4)))},
+        )
         assert r.status_code == 202, r.text
         job_id = r.json()["job_id"]
         deadline = time.time() + 120
         while (j := c.get(f"/v1/jobs/{job_id}", headers=auth()).json())["status"] not in ("succeeded", "failed"):
             assert time.time() < deadline, j
             time.sleep(0.2)
-        log = (Path(settings.data_dir) / "logs" / f"{job_id}.log")
+        log = Path(settings.data_dir) / "logs" / f"{job_id}.log"
         assert j["status"] == "succeeded", (j, log.read_text()[-3000:] if log.exists() else "")
         # the inputs go once the job has ended (the worker marks it succeeded, then deletes them)
         deadline = time.time() + 15
@@ -422,8 +507,12 @@ def test_enrolment_and_animation_through_s3(aws_env, s3_endpoint, tmp_path):
             time.sleep(0.1)
         version = f"fleet/profiles/{pid}/versions/{job_id}"
         assert {f"{version}/motion_decoder.onnx", f"{version}/basis.npz", f"{version}/.imitator-dir.json"} <= set(keys)
-        r = c.post("/v1/animations", headers=auth(), data={"format": "npz", "profile_id": pid},
-                   files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))})
+        r = c.post(
+            "/v1/animations",
+            headers=auth(),
+            data={"format": "npz", "profile_id": pid},
+            files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
+        )
         assert r.status_code == 201, r.text
         a = r.json()
         assert a["profile_version"] == 1

@@ -2,6 +2,7 @@
 the default vhost, names the vhost '' to RabbitMQ's clients; `imitator worker` took it and never connected. Such a
 URL is refused at start-up, and a vhost the broker does not have is named as such, both saying to write %2F.
 Against the real RabbitMQ on 127.0.0.1:5672 (guest/guest)."""
+
 from __future__ import annotations
 
 import os
@@ -43,6 +44,7 @@ def test_settings_refuse_the_celery_style_default_vhost():
     from pydantic import ValidationError
 
     from imitator.service.settings import Settings
+
     with pytest.raises(ValidationError, match="%2F"):
         Settings(queue_url=BROKER + "//", database_url="postgresql://u:p@127.0.0.1:1/db", owner_secret="s" * 32)
     Settings(queue_url=BROKER + "/%2F", database_url="postgresql://u:p@127.0.0.1:1/db", owner_secret="s" * 32)
@@ -53,12 +55,13 @@ def test_a_vhost_the_broker_lacks_is_named():
     reason = missing_vhost(BROKER + "/no-such-vhost")
     assert reason is not None and "'no-such-vhost'" in reason and "%2F" in reason
     assert missing_vhost(BROKER + "/%2F") is None and missing_vhost(BROKER) is None
-    assert missing_vhost("amqp://guest:guest@127.0.0.1:1/%2F") is None       # unreachable: retried, not refused here
+    assert missing_vhost("amqp://guest:guest@127.0.0.1:1/%2F") is None  # unreachable: retried, not refused here
 
 
 @needs_broker
 def test_readyz_probe_says_to_write_2f_for_a_missing_vhost():
     from imitator.service.readiness import broker_error
+
     reason = broker_error(BROKER + "/no-such-vhost")
     assert reason is not None and "%2F" in reason
     assert broker_error(BROKER + "/%2F") is None
@@ -67,13 +70,19 @@ def test_readyz_probe_says_to_write_2f_for_a_missing_vhost():
 @needs_broker
 @pytest.mark.parametrize("path", ["//", "/no-such-vhost"])
 def test_imitator_worker_exits_saying_to_write_2f(tmp_path, path):
-    env = {**os.environ, "IMITATOR_QUEUE_URL": BROKER + path, "IMITATOR_DATABASE_URL": "postgresql://u:p@127.0.0.1:1/db",
-           "IMITATOR_OWNER_SECRET": "s" * 32, "IMITATOR_DATA_DIR": str(tmp_path / "data")}
+    env = {
+        **os.environ,
+        "IMITATOR_QUEUE_URL": BROKER + path,
+        "IMITATOR_DATABASE_URL": "postgresql://u:p@127.0.0.1:1/db",
+        "IMITATOR_OWNER_SECRET": "s" * 32,
+        "IMITATOR_DATA_DIR": str(tmp_path / "data"),
+    }
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "imitator", "worker"], env=env, capture_output=True, text=True,
-                       timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "imitator", "worker"], env=env, capture_output=True, text=True, timeout=60
+    )
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "%2F" in p.stderr and "Traceback" not in p.stderr, p.stderr[-2000:]
-    if path != "//":          # (a refused setting is printed as pydantic's three-line error, as for any setting)
+    if path != "//":  # (a refused setting is printed as pydantic's three-line error, as for any setting)
         assert len([line for line in p.stderr.splitlines() if line.strip()]) == 1, p.stderr[-2000:]
     assert time.perf_counter() - t0 < 30

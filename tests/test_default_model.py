@@ -4,6 +4,7 @@ The quality targets themselves live in the benchmark (benchmarks/results/quality
 regression guards on the shipped weights: a model that stopped closing on bilabials, or stopped
 opening on open vowels, fails here.
 """
+
 import hashlib
 import json
 from pathlib import Path
@@ -22,14 +23,16 @@ EXPORT = SHIPPED / "export"
 
 # Sentences written for this test (not in the corpus), spoken by the test-only festival family
 # and by an espeak accent/variant no training speaker uses.
-CASES = [(Voice("festival", "kal_diphone"), "My brother bought a bamboo lamp in Bombay."),
-         (Voice("festival", "cmu_us_slt_arctic_hts"), "Please pass me the map before the big parade begins."),
-         (Voice("espeak", "en-gb-x-rp+m3"), "Maybe Pam can pick up the bread by mid morning.")]
+CASES = [
+    (Voice("festival", "kal_diphone"), "My brother bought a bamboo lamp in Bombay."),
+    (Voice("festival", "cmu_us_slt_arctic_hts"), "Please pass me the map before the big parade begins."),
+    (Voice("espeak", "en-gb-x-rp+m3"), "Maybe Pam can pick up the bread by mid morning."),
+]
 
 
 def test_shipped_weights_are_small_and_match_their_hashes():
     total = sum(p.stat().st_size for p in SHIPPED.rglob("*") if p.is_file())
-    assert total < 100e6          # the project's budget for shipped weights (Whisper tiny.en's encoder is 33 MB of it)
+    assert total < 100e6  # the project's budget for shipped weights (Whisper tiny.en's encoder is 33 MB of it)
     meta = json.loads((EXPORT / "metadata.json").read_text())
     assert meta["files"], "metadata lists no files"
     for name, digest in meta["files"].items():
@@ -53,11 +56,11 @@ def test_shipped_model_closes_on_bilabials_and_opens_on_open_vowels(animator):
         for p, (a, b) in zip(utt.phones, utt.phone_times):
             c = int(round(0.5 * (a + b) * 30))
             if p in BILABIALS:
-                closures.append(d[max(0, c - 2):c + 3].min())
+                closures.append(d[max(0, c - 2) : c + 3].min())
             if p in OPEN_VOWELS:
-                openings.append(d[max(0, c - 1):c + 2].max())
+                openings.append(d[max(0, c - 1) : c + 2].max())
     closures, openings = np.array(closures), np.array(openings)
     assert len(closures) >= 25 and len(openings) >= 15
-    assert (openings > 5.0).mean() >= 0.9, openings            # the mouth opens on open vowels
-    assert (closures <= 2.0).mean() >= 0.6, closures            # and seals on most m/b/p (see quality.json)
+    assert (openings > 5.0).mean() >= 0.9, openings  # the mouth opens on open vowels
+    assert (closures <= 2.0).mean() >= 0.6, closures  # and seals on most m/b/p (see quality.json)
     assert np.median(closures) < 0.25 * np.median(openings)

@@ -2,6 +2,7 @@
 tests check the files against the project they package (Makefile DEBS, requirements-lock.txt pins,
 service settings, package.json) and fail when either side drifts. `docker compose config` (or the
 v1 `docker-compose config`) is run when a compose CLI is installed; skipped otherwise."""
+
 from __future__ import annotations
 
 import os
@@ -22,6 +23,7 @@ DOCKERIGNORE = ROOT / ".dockerignore"
 
 
 # --- helpers ------------------------------------------------------------------------------------
+
 
 def dockerfile_instructions(text: str) -> list[tuple[str, str]]:
     """(INSTRUCTION, arguments) in order; comment lines dropped (also inside continuations, as Docker
@@ -50,7 +52,7 @@ def final_stage(ins: list[tuple[str, str]]) -> list[tuple[str, str]]:
 def arg_value(ins, name: str) -> str:
     for k, v in ins:
         if k == "ARG" and v.startswith(name + "="):
-            return shlex.split(v[len(name) + 1:])[0]
+            return shlex.split(v[len(name) + 1 :])[0]
     raise AssertionError(f"no ARG {name}= in the Dockerfile")
 
 
@@ -91,10 +93,12 @@ def compose():
 
 def settings_fields() -> set[str]:
     from imitator.service.settings import Settings
+
     return {f"IMITATOR_{n.upper()}" for n in Settings.model_fields}
 
 
 # --- Dockerfile ---------------------------------------------------------------------------------
+
 
 def test_base_images_pinned(ins):
     froms = [v.split()[0] for k, v in ins if k == "FROM"]
@@ -124,10 +128,12 @@ def test_python_dependencies_from_the_lock(ins):
     assert torch == "2.13.0+cpu", f"the lock pins torch=={torch}; update the Dockerfile's index if that changed"
     if torch.endswith("+cpu"):  # local version: only on the PyTorch CPU index
         assert "--extra-index-url https://download.pytorch.org/whl/cpu" in pip
-    for pinned in re.findall(r"torch==(\S+)", pip):   # no second, different torch pin
+    for pinned in re.findall(r"torch==(\S+)", pip):  # no second, different torch pin
         assert pinned == torch
     mp = re.search(r"mediapipe==(\S+)", (ROOT / "Makefile").read_text()).group(1)
-    assert re.search(rf"--no-deps mediapipe=={re.escape(mp)}\b", pip), "mediapipe pin/--no-deps differs from the Makefile"
+    assert re.search(rf"--no-deps mediapipe=={re.escape(mp)}\b", pip), (
+        "mediapipe pin/--no-deps differs from the Makefile"
+    )
     assert re.search(r"pip install --no-deps (-e )?\.", pip), "the project itself is installed with --no-deps"
     copies = [v for k, v in final_stage(ins) if k == "COPY"]
     assert any(c.split()[0] == "requirements-lock.txt" for c in copies)
@@ -157,7 +163,10 @@ def test_service_settings_port_healthcheck_cmd(ins):
     assert env["IMITATOR_DATA_DIR"] == "/data"
     assert "IMITATOR_API_KEYS" not in env, "keys must come from the run time environment, not the image"
     workdir = [v for k, v in stage if k == "WORKDIR"][-1]
-    for var, rel in (("IMITATOR_MODEL_DIR", "assets/default_model/export"), ("IMITATOR_RUN_DIR", "assets/default_model")):
+    for var, rel in (
+        ("IMITATOR_MODEL_DIR", "assets/default_model/export"),
+        ("IMITATOR_RUN_DIR", "assets/default_model"),
+    ):
         assert env[var] == f"{workdir}/{rel}"
         assert (ROOT / rel).is_dir(), f"{rel} is missing from the repository"
     assert (ROOT / "assets/default_model/export/metadata.json").exists()
@@ -172,34 +181,49 @@ def test_service_settings_port_healthcheck_cmd(ins):
 
 def test_three_js_for_the_web_page(ins):
     import json
+
     pkg = json.loads((ROOT / "package.json").read_text())
     assert "three" in pkg.get("dependencies", {}), "three must stay a runtime (non-dev) dependency"
     from imitator.service.settings import Settings
+
     # the service serves three.js from ./node_modules (relative to its working directory, the image's WORKDIR)
     assert Settings(_env_file=None).node_modules_dir == Path("node_modules")
     assert any(k == "RUN" and "npm ci --omit=dev" in v for k, v in ins)
     workdir = [v for k, v in final_stage(ins) if k == "WORKDIR"][-1]
-    assert any(k == "COPY" and v.startswith("--from=") and v.split()[-1] in ("./node_modules", f"{workdir}/node_modules")
-               for k, v in final_stage(ins))
+    assert any(
+        k == "COPY" and v.startswith("--from=") and v.split()[-1] in ("./node_modules", f"{workdir}/node_modules")
+        for k, v in final_stage(ins)
+    )
 
 
 # --- .dockerignore ------------------------------------------------------------------------------
+
 
 def test_dockerignore():
     pats = [p.strip() for p in DOCKERIGNORE.read_text().splitlines() if p.strip() and not p.startswith("#")]
     for must in (".venv", "node_modules", "data", "runs", ".git", ".env"):
         assert must in pats, f".dockerignore must exclude {must}"
-    needed = ["assets", "requirements-lock.txt", "package.json", "package-lock.json", "pyproject.toml",
-              "service", "runtime", "imitator"]
+    needed = [
+        "assets",
+        "requirements-lock.txt",
+        "package.json",
+        "package-lock.json",
+        "pyproject.toml",
+        "service",
+        "runtime",
+        "imitator",
+    ]
     for p in pats:
         for n in needed:
-            assert p.lstrip("/").rstrip("/") != n and not n.startswith(p.rstrip("*").rstrip("/") + "/"), \
+            assert p.lstrip("/").rstrip("/") != n and not n.startswith(p.rstrip("*").rstrip("/") + "/"), (
                 f".dockerignore pattern {p!r} excludes {n}, which the image needs"
+            )
     for n in needed:
         assert (ROOT / n).exists()
 
 
 # --- docker-compose.yml -------------------------------------------------------------------------
+
 
 def _volume_targets(svc: dict) -> dict[str, str]:
     out = {}
@@ -264,7 +288,7 @@ def test_compose_scale_profile(compose):
     assert services["api-scale"]["deploy"]["replicas"] == 2 and services["worker"]["deploy"]["replicas"] == 2
     assert services["worker"]["command"] == ["imitator", "worker"]
     assert services["api-scale"]["command"] == ["imitator", "serve"]
-    assert "def worker(" in (ROOT / "imitator" / "cli.py").read_text()       # the command exists
+    assert "def worker(" in (ROOT / "imitator" / "cli" / "serving.py").read_text()  # the command exists
     fields = settings_fields()
     pg_user = services["postgres"]["environment"]["POSTGRES_USER"]
     mq_user = services["rabbitmq"]["environment"]["RABBITMQ_DEFAULT_USER"]
@@ -274,17 +298,20 @@ def test_compose_scale_profile(compose):
             assert k in fields, f"{name} sets {k}, which service.settings.Settings does not read"
         assert re.match(rf"postgresql://{pg_user}:[^@]+@postgres:5432/", env["IMITATOR_DATABASE_URL"]), env
         assert re.match(rf"amqp://{mq_user}:[^@]+@rabbitmq:5672/", env["IMITATOR_QUEUE_URL"]), env
-        assert svc["depends_on"] == {"postgres": {"condition": "service_healthy"},
-                                     "rabbitmq": {"condition": "service_healthy"}}
+        assert svc["depends_on"] == {
+            "postgres": {"condition": "service_healthy"},
+            "rabbitmq": {"condition": "service_healthy"},
+        }
         for image_name in (services["postgres"]["image"], services["rabbitmq"]["image"]):
             tag = image_name.partition(":")[2]
             assert tag and tag != "latest", image_name
     api_env = services["api-scale"]["environment"]
     assert re.fullmatch(r"\$\{IMITATOR_API_KEYS:\?[^}]+\}", api_env["IMITATOR_API_KEYS"])
-    assert "IMITATOR_OWNER_SECRET" in api_env                  # the replicas refuse fleet mode without it
+    assert "IMITATOR_OWNER_SECRET" in api_env  # the replicas refuse fleet mode without it
     assert "/healthz" in " ".join(services["api-scale"]["healthcheck"]["test"])
     # the worker's health check reads the file the worker touches
     from imitator.service.fleet_worker import ALIVE_FILE
+
     assert str(ALIVE_FILE) in " ".join(services["worker"]["healthcheck"]["test"])
     # RabbitMQ must not take a running job's message back before the job timeout (its default is 30 min)
     m = re.search(r"consumer_timeout (\d+)", services["rabbitmq"]["environment"]["RABBITMQ_SERVER_ADDITIONAL_ERL_ARGS"])
@@ -307,10 +334,15 @@ def test_compose_config_cli():
         pytest.skip("no docker compose / docker-compose CLI installed")
     base = cli + ["-f", str(COMPOSE), "--project-directory", str(ROOT)]
     env = {k: v for k, v in os.environ.items() if k != "IMITATOR_API_KEYS"}
-    r = subprocess.run(base + ["config", "-q"], capture_output=True, text=True, timeout=60,
-                       env={**env, "IMITATOR_API_KEYS": "test-key"})
+    r = subprocess.run(
+        base + ["config", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**env, "IMITATOR_API_KEYS": "test-key"},
+    )
     assert r.returncode == 0, r.stderr
-    if (ROOT / ".env").exists():   # a local .env may hold the key; the missing-key check would not apply
+    if (ROOT / ".env").exists():  # a local .env may hold the key; the missing-key check would not apply
         return
     r = subprocess.run(base + ["config", "-q"], capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode != 0 and "IMITATOR_API_KEYS" in (r.stderr + r.stdout)
@@ -343,13 +375,21 @@ def _container(dep: dict) -> dict:
 
 
 def _secret_refs(c: dict) -> dict[str, tuple[str, str]]:
-    return {e["name"]: (e["valueFrom"]["secretKeyRef"]["name"], e["valueFrom"]["secretKeyRef"]["key"])
-            for e in c.get("env", []) if "secretKeyRef" in e.get("valueFrom", {})}
+    return {
+        e["name"]: (e["valueFrom"]["secretKeyRef"]["name"], e["valueFrom"]["secretKeyRef"]["key"])
+        for e in c.get("env", [])
+        if "secretKeyRef" in e.get("valueFrom", {})
+    }
 
 
 def test_k8s_objects_and_namespace_agnostic(k8s):
-    assert set(k8s) == {("ConfigMap", "imitator-config"), ("PersistentVolumeClaim", "imitator-data"),
-                        ("Deployment", "imitator-api"), ("Deployment", "imitator-worker"), ("Service", "imitator-api")}
+    assert set(k8s) == {
+        ("ConfigMap", "imitator-config"),
+        ("PersistentVolumeClaim", "imitator-data"),
+        ("Deployment", "imitator-api"),
+        ("Deployment", "imitator-worker"),
+        ("Service", "imitator-api"),
+    }
     for key, doc in k8s.items():
         assert "namespace" not in doc["metadata"], f"{key}: `kubectl apply -n` picks the namespace"
     secret = yaml.safe_load((K8S / "examples" / "secret.yaml").read_text())
@@ -358,16 +398,17 @@ def test_k8s_objects_and_namespace_agnostic(k8s):
 
 def test_k8s_schema_validation(k8s):
     import kubernetes_validate
+
     version = "1.37.0"
     docs = list(k8s.values()) + [yaml.safe_load((K8S / "examples" / "secret.yaml").read_text())]
     for doc in docs:
-        kubernetes_validate.validate(doc, version, strict=True)     # raises ValidationError
+        kubernetes_validate.validate(doc, version, strict=True)  # raises ValidationError
     broken = yaml.safe_load((K8S / "api.yaml").read_text())
-    broken["spec"]["replicas"] = "two"                               # the validator does catch a bad manifest
+    broken["spec"]["replicas"] = "two"  # the validator does catch a bad manifest
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(broken, version, strict=True)
     broken = yaml.safe_load((K8S / "worker.yaml").read_text())
-    broken["spec"]["template"]["spec"]["containers"][0]["livenessprobe"] = {}   # a misspelt field (strict)
+    broken["spec"]["template"]["spec"]["containers"][0]["livenessprobe"] = {}  # a misspelt field (strict)
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(broken, version, strict=True)
 
@@ -379,8 +420,10 @@ def test_k8s_settings_and_secrets(k8s):
         assert k in fields, f"the ConfigMap sets {k}, which service.settings.Settings does not read"
     secret_keys = set(yaml.safe_load((K8S / "examples" / "secret.yaml").read_text())["stringData"])
     api, worker = (_container(k8s[("Deployment", n)]) for n in ("imitator-api", "imitator-worker"))
-    need = {"imitator-api": {"IMITATOR_DATABASE_URL", "IMITATOR_QUEUE_URL", "IMITATOR_OWNER_SECRET", "IMITATOR_API_KEYS"},
-            "imitator-worker": {"IMITATOR_DATABASE_URL", "IMITATOR_QUEUE_URL"}}
+    need = {
+        "imitator-api": {"IMITATOR_DATABASE_URL", "IMITATOR_QUEUE_URL", "IMITATOR_OWNER_SECRET", "IMITATOR_API_KEYS"},
+        "imitator-worker": {"IMITATOR_DATABASE_URL", "IMITATOR_QUEUE_URL"},
+    }
     for name, c in (("imitator-api", api), ("imitator-worker", worker)):
         assert c["envFrom"] == [{"configMapRef": {"name": "imitator-config"}}]
         refs = _secret_refs(c)
@@ -424,6 +467,7 @@ def test_k8s_worker_deployment(k8s, compose):
     assert c["image"] == compose["services"]["worker"]["image"]
     assert "ports" not in c and "readinessProbe" not in c
     from imitator.service.fleet_worker import ALIVE_FILE
+
     probe = " ".join(c["livenessProbe"]["exec"]["command"])
     assert str(ALIVE_FILE) in probe and "getmtime" in probe
     # the probe's own script works: fresh file -> 0, stale -> 1 (run here against a temp file)
@@ -431,6 +475,7 @@ def test_k8s_worker_deployment(k8s, compose):
     import sys
     import tempfile
     import time as _time
+
     with tempfile.NamedTemporaryFile() as f:
         probe_code = script.replace(str(ALIVE_FILE), f.name)
         assert subprocess.run([sys.executable, "-c", probe_code], timeout=30).returncode == 0
@@ -440,8 +485,10 @@ def test_k8s_worker_deployment(k8s, compose):
     src = (ROOT / "service" / "fleet_worker.py").read_text()
     stop_ms = int(re.search(r"worker\.stop\(timeout=([\d_]+)\)", src).group(1).replace("_", ""))
     import inspect
+
     from imitator.service.processes import terminate
-    assert "terminate(proc)" in src                                   # the children are stopped with its default grace
+
+    assert "terminate(proc)" in src  # the children are stopped with its default grace
     grace = float(inspect.signature(terminate).parameters["grace_s"].default)
     hand_back_s = stop_ms / 1000 + grace + 5
     assert dep["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > hand_back_s

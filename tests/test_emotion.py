@@ -1,5 +1,6 @@
 """The emotion layer: FACS prototypes from the ARKit targets, keyframe blending, validation, and speech first:
 an emotion never opens a closure nor closes an open vowel."""
+
 import numpy as np
 import pytest
 
@@ -30,9 +31,16 @@ def speech_animation(n=30):
     c[10:20, CONTROLS.index("jaw")] = 0.3
     c[10:20, CONTROLS.index("close")] = 1.0
     v = rig.deform(c)
-    basis = (v - tpl.template[None]).astype(np.float32)              # one morph target per frame: exact
-    return Animation(vertices=v, weights=np.eye(n, dtype=np.float32), basis=basis, base=tpl.template,
-                     template=tpl.template, faces=tpl.faces, inner_lip_pair=tpl.inner_lip_pair)
+    basis = (v - tpl.template[None]).astype(np.float32)  # one morph target per frame: exact
+    return Animation(
+        vertices=v,
+        weights=np.eye(n, dtype=np.float32),
+        basis=basis,
+        base=tpl.template,
+        template=tpl.template,
+        faces=tpl.faces,
+        inner_lip_pair=tpl.inner_lip_pair,
+    )
 
 
 def inner_gaps_mm(v):
@@ -46,16 +54,17 @@ def test_each_emotion_at_full_intensity_keeps_closures_and_openings(emotion):
     assert layer.max() > 0.5
     out = apply_layer(anim, layer)
     moved = np.linalg.norm(out.vertices - anim.vertices, axis=-1).max() * 1000
-    assert moved > 1.5, moved                                            # the face does change
+    assert moved > 1.5, moved  # the face does change
     before, after = inner_gaps_mm(anim.vertices), inner_gaps_mm(out.vertices)
-    assert before[10:20].max() < 1.0                                     # the closure is closed...
-    assert after[10:20].max() < 1.0 and np.abs(after - before).max() < 1e-3   # ...and stays so; vowels stay open
-    assert np.abs(out.reconstruct() - out.vertices).max() < 1e-5         # morph players show the same motion
+    assert before[10:20].max() < 1.0  # the closure is closed...
+    assert after[10:20].max() < 1.0 and np.abs(after - before).max() < 1e-3  # ...and stays so; vowels stay open
+    assert np.abs(out.reconstruct() - out.vertices).max() < 1e-5  # morph players show the same motion
 
 
 def test_without_protection_disgust_would_part_the_closure():
     """The protection is what keeps the closure: disgust's raw targets (upper lip up) part the lips."""
     from imitator.face.arkit import build_arkit_basis
+
     anim = speech_animation()
     layer = emotion_weights("disgust", anim.num_frames, anim.fps)
     raw = apply_layer(anim, layer, targets=build_arkit_basis(anim.template, gestures=True))
@@ -68,7 +77,7 @@ def test_joy_still_smiles():
     anim = speech_animation()
     prot = apply_layer(anim, emotion_weights("joy", anim.num_frames, anim.fps))
     corner = mm.MOUTH_CORNERS[1]
-    assert (prot.vertices[:, corner, 1] - anim.vertices[:, corner, 1]).min() > 2e-3   # the smile still lifts the corner
+    assert (prot.vertices[:, corner, 1] - anim.vertices[:, corner, 1]).min() > 2e-3  # the smile still lifts the corner
 
 
 def test_keyframes_blend_smoothly_and_neutral_is_zero():
@@ -77,14 +86,16 @@ def test_keyframes_blend_smoothly_and_neutral_is_zero():
     smile, inner = w[:, IDX("mouthSmileLeft")], w[:, IDX("browInnerUp")]
     assert abs(smile[0] - 0.42) < 1e-6 and inner[0] == 0
     assert smile[-1] == 0 and abs(inner[-1] - 0.8) < 1e-6
-    assert np.abs(np.diff(inner)).max() < 0.1                            # no jump
+    assert np.abs(np.diff(inner)).max() < 0.1  # no jump
     assert np.all(emotion_weights("neutral", 30, 30) == 0) and np.all(emotion_weights(None, 30, 30) == 0)
     assert w.shape == (90, 52) and w.min() >= 0 and w.max() <= 1
 
 
 def test_valence_arousal_maps_to_a_mix():
-    assert dict(valence_arousal_mix(0.8, 0.4)) == pytest.approx({"joy": 1.0}, abs=1e-6) or \
-        max(valence_arousal_mix(0.8, 0.4), key=lambda x: x[1])[0] == "joy"
+    assert (
+        dict(valence_arousal_mix(0.8, 0.4)) == pytest.approx({"joy": 1.0}, abs=1e-6)
+        or max(valence_arousal_mix(0.8, 0.4), key=lambda x: x[1])[0] == "joy"
+    )
     mix = dict(valence_arousal_mix(-0.6, -0.4))
     assert max(mix, key=mix.get) == "sadness" and sum(mix.values()) <= 1.0 + 1e-9
     assert valence_arousal_mix(0.0, 0.0) == ()
@@ -92,18 +103,21 @@ def test_valence_arousal_maps_to_a_mix():
     assert w[:, IDX("mouthSmileLeft")].min() > 0.3
 
 
-@pytest.mark.parametrize("bad, field", [
-    ("rage", "emotion.emotion"),
-    ({"emotion": "joy", "intensity": 1.5}, "emotion.intensity"),
-    ({"emotion": "joy", "intensity": "high"}, "emotion.intensity"),
-    ([{"t": 1.0, "emotion": "joy"}, {"t": 0.5, "emotion": "anger"}], "emotion[1].t"),
-    ([{"emotion": "joy"}], "emotion[0]"),
-    ([{"t": 0.0, "emotion": "fear", "intensity": -0.1}], "emotion[0].intensity"),
-    ({"valence": 2.0, "arousal": 0.0}, "emotion.valence"),
-    ({"valence": 0.5}, "emotion"),
-    ({"emotion": "joy", "colour": "red"}, "emotion"),
-    (3, "emotion"),
-])
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        ("rage", "emotion.emotion"),
+        ({"emotion": "joy", "intensity": 1.5}, "emotion.intensity"),
+        ({"emotion": "joy", "intensity": "high"}, "emotion.intensity"),
+        ([{"t": 1.0, "emotion": "joy"}, {"t": 0.5, "emotion": "anger"}], "emotion[1].t"),
+        ([{"emotion": "joy"}], "emotion[0]"),
+        ([{"t": 0.0, "emotion": "fear", "intensity": -0.1}], "emotion[0].intensity"),
+        ({"valence": 2.0, "arousal": 0.0}, "emotion.valence"),
+        ({"valence": 0.5}, "emotion"),
+        ({"emotion": "joy", "colour": "red"}, "emotion"),
+        (3, "emotion"),
+    ],
+)
 def test_bad_emotions_raise_naming_the_field(bad, field):
     with pytest.raises(EmotionError) as e:
         parse_emotion(bad)

@@ -1,4 +1,5 @@
 """export.model: the model directory's files, metadata and hashes."""
+
 from __future__ import annotations
 
 import json
@@ -9,9 +10,9 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
+from harness.random_run import make_random_run  # noqa: E402
 from imitator.export.model import export_model, model_files
 from imitator.export.wrappers import sha256_file  # noqa: E402
-from harness.random_run import make_random_run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +41,7 @@ def test_files_and_metadata(model_dir):
 def test_basis_is_the_final_linear(model_dir):
     run, out = model_dir
     from imitator.model.imitator import load_run
+
     model, _ = load_run(run)
     z = np.load(out / "basis.npz")
     W = model.motion_decoder.basis.weight.detach().numpy()
@@ -52,6 +54,7 @@ def test_basis_is_the_final_linear(model_dir):
 
 def test_dynamic_lengths(model_dir):
     import onnxruntime as ort
+
     _, out = model_dir
     s = ort.InferenceSession(str(out / "motion_decoder.onnx"), providers=["CPUExecutionProvider"])
     for T in (1, 5, 333):
@@ -67,24 +70,32 @@ def test_real_training_run_and_adapted_profile(tmp_path):
     """A (tiny) real model/train.py run and a real model/adapt.py profile export and run in the runtime."""
     from typer.testing import CliRunner
 
-    from imitator.corpus import format as cf
+    from harness.fake_corpus import make_fake_corpus
     from imitator.cli import app
+    from imitator.corpus import format as cf
     from imitator.model.adapt import ReferenceClip, adapt_profile
     from imitator.model.config import AdaptConfig, ModelConfig, TrainConfig
     from imitator.model.imitator import load_run
-    from harness.fake_corpus import make_fake_corpus
     from imitator.model.train import train
     from imitator.runtime.animator import Animator
 
     corpus = make_fake_corpus(tmp_path / "corpus", num_vertices=30)
     run = tmp_path / "run"
-    train(corpus, run, TrainConfig(epochs=1, minutes=1.0, threads=1, augment=False),
-          ModelConfig(encoder="mel", mel_transformer_layers=1, mel_channels=32), progress=False, log=lambda *a: None)
+    train(
+        corpus,
+        run,
+        TrainConfig(epochs=1, minutes=1.0, threads=1, augment=False),
+        ModelConfig(encoder="mel", mel_transformer_layers=1, mel_channels=32),
+        progress=False,
+        log=lambda *a: None,
+    )
     res = CliRunner().invoke(app, ["export", str(run), "--out", str(tmp_path / "model")])
     assert res.exit_code == 0, res.output
     seqs = [cf.read_sequence(corpus, "test0", f"seq{j:02d}") for j in range(2)]
     clips = [ReferenceClip(vertices=s.vertices, audio=s.audio, template=s.template) for s in seqs]
-    prof = adapt_profile(run, clips, tmp_path / "profile", config=AdaptConfig(stage1_steps=5, stage2_steps=5, threads=1))
+    prof = adapt_profile(
+        run, clips, tmp_path / "profile", config=AdaptConfig(stage1_steps=5, stage2_steps=5, threads=1)
+    )
     res = CliRunner().invoke(app, ["export", str(prof)])
     assert res.exit_code == 0, res.output
     info = json.loads((prof / "profile.json").read_text())

@@ -10,6 +10,7 @@ down.
 * the fleet run: 2 replicas, 2 workers, animations and enrolments alternating across the replicas, a worker and a
   replica killed and the broker restarted (benchmarks/fleet_load.py; benchmarks/fleet.py runs the issue's full
   200 animations and 16 enrolments, this test fewer to fit the CI budget, with every fault)."""
+
 from __future__ import annotations
 
 import io
@@ -22,13 +23,13 @@ import httpx
 import numpy as np
 import psycopg
 import pytest
-
-from harness.fleet import PG_ADMIN, Fleet, amqp_queue, rabbitmq_start_app, wait_broker
-from harness.fleet import pg_database as fresh_database
-from benchmarks.fleet_load import FaultRun, verify
-from support.service import auth, clip_npz, running_server, speech_like, wav_bytes
 from test_queue import EXPORT, Workers, fleet_settings, pg_url, queue_name, wait_job  # noqa: F401  (fixtures)
 from test_sql_store import pg_database  # noqa: F401  (the module's PostgreSQL database)
+
+from benchmarks.fleet_load import FaultRun, verify
+from harness.fleet import PG_ADMIN, Fleet, amqp_queue, rabbitmq_start_app, wait_broker
+from harness.fleet import pg_database as fresh_database
+from support.service import auth, clip_npz, running_server, speech_like, wav_bytes
 
 
 # ---------------------------------------------------------------- test pipelines (run in the worker's child)
@@ -49,23 +50,24 @@ def test_the_decoder_cache_keys_on_the_served_version(tmp_path):
     """Same directory and same file stats, another version number from the database: reloaded. A new version of a
     profile replaces the old one's slot instead of filling the cache beside it."""
     from imitator.runtime.animator import Animator, VersionedProfile
+
     a = Animator(EXPORT, threads=1, profile_cache_size=4)
     d = tmp_path / "v"
     d.mkdir()
     for f in ("motion_decoder.onnx", "basis.npz"):
         shutil.copy2(EXPORT / f, d / f)
     v1 = a.motion_for(VersionedProfile(d, "P", 1))
-    assert a.motion_for(VersionedProfile(d, "P", 1)) is v1                  # cached
-    v2 = a.motion_for(VersionedProfile(d, "P", 2))                          # another host swapped the version
+    assert a.motion_for(VersionedProfile(d, "P", 1)) is v1  # cached
+    v2 = a.motion_for(VersionedProfile(d, "P", 2))  # another host swapped the version
     assert v2 is not v1
-    assert a.cached_profiles() == {"profile:P": (str(d.resolve()), 2)}      # one slot per profile
+    assert a.cached_profiles() == {"profile:P": (str(d.resolve()), 2)}  # one slot per profile
     d3 = tmp_path / "v3"
     shutil.copytree(d, d3)
     assert a.motion_for(VersionedProfile(d3, "P", 3)) is not v2
     assert a.cached_profiles() == {"profile:P": (str(d3.resolve()), 3)}
     a.evict_profile(d3)
     assert a.cached_profiles() == {}
-    plain = a.motion_for(d)                                                  # a plain directory still works
+    plain = a.motion_for(d)  # a plain directory still works
     assert a.motion_for(d) is plain
 
 
@@ -86,46 +88,57 @@ def test_replicas_see_each_others_versions_and_animations(tmp_path, pg_url, queu
     audio = wav_bytes(speech_like(1.0, seed=3))
     try:
         workers.start()
-        with running_server(s) as url_a, running_server(s) as url_b, \
-                httpx.Client(base_url=url_a, timeout=60) as a, httpx.Client(base_url=url_b, timeout=60) as b:
+        with (
+            running_server(s) as url_a,
+            running_server(s) as url_b,
+            httpx.Client(base_url=url_a, timeout=60) as a,
+            httpx.Client(base_url=url_b, timeout=60) as b,
+        ):
             pid = a.post("/v1/profiles", json={"name": "Ada"}, headers=auth()).json()["id"]
 
             def enrol_through(c: httpx.Client, offset: float) -> dict:
                 (run_dir / "offset.txt").write_text(str(offset))
-                files = {"clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),
-                         "audio": ("a.wav", wav_bytes(speech_like(4.0)))}
+                files = {
+                    "clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),
+                    "audio": ("a.wav", wav_bytes(speech_like(4.0))),
+                }
                 r = c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth())
                 assert r.status_code == 202, r.text
                 return wait_job(c, r.json()["job_id"], logs=workers.logs)
 
             def animate_on(c: httpx.Client) -> dict:
-                r = c.post("/v1/animations", files={"audio": ("a.wav", audio)},
-                           data={"profile_id": pid, "format": "npz"}, headers=auth())
+                r = c.post(
+                    "/v1/animations",
+                    files={"audio": ("a.wav", audio)},
+                    data={"profile_id": pid, "format": "npz"},
+                    headers=auth(),
+                )
                 assert r.status_code == 201, r.text
                 return r.json()
 
             generic = _npz_base(a, animate_on(a)["id"])
             assert enrol_through(a, 0.01)["status"] == "succeeded"
-            first = animate_on(a)                          # replica A loads v1 into its cache
+            first = animate_on(a)  # replica A loads v1 into its cache
             assert first["profile_version"] == 1
             v1 = _npz_base(a, first["id"])
-            assert np.allclose(v1 - generic, 0.01, atol=1e-6)      # v1's bias, not the generic style
+            assert np.allclose(v1 - generic, 0.01, atol=1e-6)  # v1's bias, not the generic style
             # v2 published through replica B (a worker elsewhere swaps it in the shared database)
             assert enrol_through(b, 0.03)["status"] == "succeeded"
-            second = animate_on(a)                         # A's very next animation: v2, not its cached v1
+            second = animate_on(a)  # A's very next animation: v2, not its cached v1
             assert second["profile_version"] == 2
             v2 = _npz_base(a, second["id"])
-            assert np.allclose(v2 - generic, 0.03, atol=1e-6)      # v2's, though A had v1 cached
+            assert np.allclose(v2 - generic, 0.03, atol=1e-6)  # v2's, though A had v1 cached
             # an animation made on one replica downloads from the other, byte for byte, and its metadata too
             for made_on, other in ((a, b), (b, a)):
                 aid = animate_on(made_on)["id"]
                 assert other.get(f"/v1/animations/{aid}", headers=auth()).json()["profile_version"] == 2
-                assert (other.get(f"/v1/animations/{aid}.npz", headers=auth()).content
-                        == made_on.get(f"/v1/animations/{aid}.npz", headers=auth()).content)
+                assert (
+                    other.get(f"/v1/animations/{aid}.npz", headers=auth()).content
+                    == made_on.get(f"/v1/animations/{aid}.npz", headers=auth()).content
+                )
             # deleted through A: B answers 404 for it (it reads the database, not a cache)
             assert a.delete(f"/v1/profiles/{pid}", headers=auth()).status_code == 204
-            r = b.post("/v1/animations", files={"audio": ("a.wav", audio)}, data={"profile_id": pid},
-                       headers=auth())
+            r = b.post("/v1/animations", files={"audio": ("a.wav", audio)}, data={"profile_id": pid}, headers=auth())
             assert r.status_code == 404 and r.json()["type"].endswith("unknown-profile"), r.text
     finally:
         workers.stop()
@@ -159,7 +172,7 @@ def _database_outage(url: str, on: bool) -> None:
     name = url.rsplit("/", 1)[1]
     with psycopg.connect(PG_ADMIN, autocommit=True) as c:
         c.execute(f"ALTER DATABASE {name} ALLOW_CONNECTIONS {'false' if on else 'true'}")
-        if on:   # and cut the pooled connections the server holds
+        if on:  # and cut the pooled connections the server holds
             c.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (name,))
 
 
@@ -169,8 +182,11 @@ def test_a_database_outage_is_a_503_problem_and_not_ready(tmp_path, own_database
         assert c.post("/v1/profiles", json={"name": "x"}, headers=auth()).status_code == 201
         _database_outage(own_database, True)
         try:
-            for method, path, kw in (("GET", "/v1/profiles", {}), ("POST", "/v1/profiles", {"json": {"name": "y"}}),
-                                     ("GET", f"/v1/jobs/{uuid.uuid4().hex}", {})):
+            for method, path, kw in (
+                ("GET", "/v1/profiles", {}),
+                ("POST", "/v1/profiles", {"json": {"name": "y"}}),
+                ("GET", f"/v1/jobs/{uuid.uuid4().hex}", {}),
+            ):
                 r = c.request(method, path, headers=auth(), **kw)
                 assert r.status_code == 503, (path, r.status_code, r.text)
                 assert r.headers["content-type"].startswith("application/problem+json")
@@ -212,7 +228,7 @@ def test_the_fleet_survives_a_killed_worker_a_killed_replica_and_a_broker_restar
         finally:
             try:
                 wait_broker(timeout_s=5)
-            except Exception:          # the run stopped between stop_app and start_app
+            except Exception:  # the run stopped between stop_app and start_app
                 rabbitmq_start_app()
                 wait_broker(timeout_s=60)
             fleet.stop()
@@ -221,7 +237,7 @@ def test_the_fleet_survives_a_killed_worker_a_killed_replica_and_a_broker_restar
     (tmp_path / "fleet-test.json").write_text(json.dumps(report, indent=1))
     assert all(result["checks"].values()), json.dumps(report, indent=1)
     ev = summary["events"]
-    assert ev["worker_kill"]["job_status"] == "succeeded"          # taken over by the other worker, one version
+    assert ev["worker_kill"]["job_status"] == "succeeded"  # taken over by the other worker, one version
     assert result["enrolments"]["retried_after_a_lost_worker"] >= 1
     assert ev["replica_kill"]["restarted_ready_after_kill_s"] > 0
     outage = ev["broker_restart"]["readyz_during_outage"]

@@ -1,5 +1,6 @@
 """The gesture layer: determinism, off = zeros, blinks that close the mesh's lids, blink rate and timing on
 speech, brow raises at accents, head motion of a few degrees, and a stream matching the offline layer."""
+
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,7 @@ def test_same_seed_same_bytes_other_seed_differs(dev_audio):
         assert x.tobytes() == y.tobytes()
     assert g1.blinks == g2.blinks and g1.head_pose.tobytes() != g3.head_pose.tobytes()
     mouth = [IDX(n) for n in MOVED if n.startswith(("mouth", "jaw", "cheek"))]
-    assert np.all(g1.arkit[:, mouth] == 0)                           # the layer leaves the speech channels alone
+    assert np.all(g1.arkit[:, mouth] == 0)  # the layer leaves the speech channels alone
 
 
 def test_disabled_is_all_zero(dev_audio):
@@ -71,11 +72,11 @@ def test_blinks_close_the_meshs_lids_for_two_frames(dev_audio):
         rest = np.linalg.norm(tpl[up] - tpl[lo]) * 1000
         assert rest > 8
         for b in g.blinks:
-            win = gap[b.frame:b.frame + int(b.duration_s * FPS) + 1]
+            win = gap[b.frame : b.frame + int(b.duration_s * FPS) + 1]
             assert (win < 1.0).sum() >= 2, (side, b, win)
-            w = g.arkit[b.frame:b.frame + 12, IDX("eyeBlink" + side)]
+            w = g.arkit[b.frame : b.frame + 12, IDX("eyeBlink" + side)]
             k = int(np.argmax(w))
-            assert w.max() > 0.95 and k <= 4 and len(w) - k > k       # fast close, slower open
+            assert w.max() > 0.95 and k <= 4 and len(w) - k > k  # fast close, slower open
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -85,15 +86,21 @@ def test_on_real_speech_blinks_sit_at_pauses_brows_at_accents_head_a_few_degrees
     g = gestures_from_prosody(P, GestureConfig(seed=seed))
     minutes = T / FPS / 60
     rate = len(g.blinks) / minutes
-    assert 15 <= rate <= 32, rate                                     # Bentivoglio 1997: 17 rest, 26 conversation
-    bounds = np.array(sorted(set(P.frames("pause")) | set(P.frames("phrase_end")) | set(P.frames("phrase_start"))
-                             | {e for _, e in P.pauses()}))
-    share = near([b.frame for b in g.blinks], bounds, 6).mean()       # within 200 ms
+    assert 15 <= rate <= 32, rate  # Bentivoglio 1997: 17 rest, 26 conversation
+    bounds = np.array(
+        sorted(
+            set(P.frames("pause"))
+            | set(P.frames("phrase_end"))
+            | set(P.frames("phrase_start"))
+            | {e for _, e in P.pauses()}
+        )
+    )
+    share = near([b.frame for b in g.blinks], bounds, 6).mean()  # within 200 ms
     assert share >= 0.55, share
     brow = g.channel("browInnerUp")
     raises = np.flatnonzero((brow[1:] > 0.05) & (brow[:-1] <= 0.05)) + 1
     acc = np.array(sorted(set(P.frames("accent")) | set(P.frames("stressed"))))
-    assert len(raises) >= 20 and near(raises + 3, acc, 4).mean() >= 0.5   # the raise peaks at its accent
+    assert len(raises) >= 20 and near(raises + 3, acc, 4).mean() >= 0.5  # the raise peaks at its accent
     hp = g.head_pose
     rms = float(np.sqrt(((hp - hp.mean(0)) ** 2).sum(1).mean()))
     assert 1.5 <= rms <= 5.0, rms
@@ -103,10 +110,12 @@ def test_on_real_speech_blinks_sit_at_pauses_brows_at_accents_head_a_few_degrees
 def test_style_scales_the_behaviour(dev_audio):
     a = dev_audio[: 60 * SR]
     P = analyse(a, FPS, frames_of(a))
-    calm = gestures_from_prosody(P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=1.0,
-                                                                              blink_rate_per_min=10)))
-    lively = gestures_from_prosody(P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=4.0,
-                                                                                blink_rate_per_min=30)))
+    calm = gestures_from_prosody(
+        P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=1.0, blink_rate_per_min=10))
+    )
+    lively = gestures_from_prosody(
+        P, GestureConfig(seed=2, style=NonverbalStyle(head_rms_deg=4.0, blink_rate_per_min=30))
+    )
     assert calm.head_pose.std() < 0.5 * lively.head_pose.std()
     assert len(calm.blinks) < len(lively.blinks)
     assert not gestures_from_prosody(P, GestureConfig(seed=2, brows=0.0)).channel("browInnerUp").any()
@@ -118,8 +127,8 @@ def test_the_stream_gives_the_offline_blinks(dev_audio):
     cfg = GestureConfig(seed=3, lookahead_frames=9)
     offline = gestures_for(a, FPS, T, cfg)
     ps, gs, parts = ProsodyStream(FPS), GestureStream(cfg, FPS), []
-    for k in range(0, len(a), 2400):                                  # 150 ms chunks
-        ps.push(a[k:k + 2400])
+    for k in range(0, len(a), 2400):  # 150 ms chunks
+        ps.push(a[k : k + 2400])
         parts.append(gs.push(ps.prosody()))
     ps.finish(T)
     parts.append(gs.finish(ps.prosody()))
@@ -134,15 +143,21 @@ def test_the_stream_gives_the_offline_blinks(dev_audio):
 def test_head_rotation_convention():
     R = head_rotations(np.array([[90.0, 0, 0], [0, 90.0, 0], [0, 0, 90.0]]))
     nose = np.array([0, 0, 1.0])
-    assert np.allclose(R[0] @ nose, [1, 0, 0], atol=1e-9)             # yaw +: the face turns to the subject's left
-    assert np.allclose(R[1] @ nose, [0, -1, 0], atol=1e-9)            # pitch +: the nose tips down
-    assert np.allclose(R[2] @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-9)   # roll +: the left side lifts
+    assert np.allclose(R[0] @ nose, [1, 0, 0], atol=1e-9)  # yaw +: the face turns to the subject's left
+    assert np.allclose(R[1] @ nose, [0, -1, 0], atol=1e-9)  # pitch +: the nose tips down
+    assert np.allclose(R[2] @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-9)  # roll +: the left side lifts
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    ({"seed": -1}, "gestures.seed"), ({"blink_rate": 5.0}, "gestures.blink_rate"),
-    ({"head": float("nan")}, "gestures.head"), ({"enabled": "yes"}, "gestures.enabled"),
-    ({"gaze": "lots"}, "gestures.gaze")])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"seed": -1}, "gestures.seed"),
+        ({"blink_rate": 5.0}, "gestures.blink_rate"),
+        ({"head": float("nan")}, "gestures.head"),
+        ({"enabled": "yes"}, "gestures.enabled"),
+        ({"gaze": "lots"}, "gestures.gaze"),
+    ],
+)
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(GestureConfigError) as e:
         GestureConfig(**kwargs)
@@ -155,12 +170,15 @@ def test_bad_config_names_the_field(kwargs, field):
 @pytest.mark.tts
 def test_blink_rate_on_a_minute_of_synthetic_speech():
     from imitator.corpus.tts import Voice, synthesize
-    text = ["The weather was cold that morning, so we stayed inside and talked about the trip.",
-            "Nobody knew where the old map had gone, but Maria thought it was in the kitchen.",
-            "If you ask me, the best part of the journey was the long walk by the river.",
-            "We bought bread, cheese and apples, and then we waited for the evening train.",
-            "My brother says he will never travel by boat again, not even for a holiday.",
-            "In the end, it was a quiet week, and I think everyone needed the rest."]
+
+    text = [
+        "The weather was cold that morning, so we stayed inside and talked about the trip.",
+        "Nobody knew where the old map had gone, but Maria thought it was in the kitchen.",
+        "If you ask me, the best part of the journey was the long walk by the river.",
+        "We bought bread, cheese and apples, and then we waited for the evening train.",
+        "My brother says he will never travel by boat again, not even for a holiday.",
+        "In the end, it was a quiet week, and I think everyone needed the rest.",
+    ]
     parts = []
     for _ in range(2):
         for s in text:

@@ -2,6 +2,7 @@
 product module (lazy ones inside functions too), parsed with `ast`, against the layer table below; and no import
 cycle between top-level packages. Modelled on the torch-free API test (tests/test_service_api.py), which checks
 what the API process loads at run time; this one checks what the source may import at all."""
+
 from __future__ import annotations
 
 import ast
@@ -12,8 +13,21 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # package -> the packages it may import (itself, the standard library and third-party libraries always).
 # "base" is imitator/__init__.py and imitator/constants.py; "cli" the rest of imitator/ (the `imitator` command).
-PRODUCT = {"base", "assets", "face", "runtime", "client", "corpus", "tracking", "model", "export", "enrolment",
-           "shipping", "service", "cli"}
+PRODUCT = {
+    "base",
+    "assets",
+    "face",
+    "runtime",
+    "client",
+    "corpus",
+    "tracking",
+    "model",
+    "export",
+    "enrolment",
+    "shipping",
+    "service",
+    "cli",
+}
 MAY_IMPORT: dict[str, set[str]] = {
     "base": set(),
     "assets": {"base"},
@@ -68,9 +82,9 @@ def package_of_module(module: str, folders: dict[str, str]) -> str | None:
         return parts[0]
     if parts[0] in ("support", "tests"):
         return "tests.support" if "support" in parts[:2] else "tests"
-    if parts[0] in folders:         # a folder imported by its own name, outside the installed namespace
+    if parts[0] in folders:  # a folder imported by its own name, outside the installed namespace
         return f"unmapped:{parts[0]}"
-    return None                     # the standard library or a third-party library
+    return None  # the standard library or a third-party library
 
 
 def imports_of(source: str, module: str, is_package: bool) -> list[tuple[int, str]]:
@@ -137,7 +151,7 @@ def find_cycle(edges: set[tuple[str, str]]) -> list[str] | None:
         state[node] = 1
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                return path[path.index(nxt):] + [nxt] if nxt in path else path + [nxt]
+                return path[path.index(nxt) :] + [nxt] if nxt in path else path + [nxt]
             if not state.get(nxt):
                 found = visit(nxt, path + [nxt])
                 if found:
@@ -164,7 +178,7 @@ def test_every_installed_package_has_a_row_in_the_layer_table():
 def test_no_forbidden_imports_and_no_package_cycles():
     folders = installed_folders()
     files = source_files(folders)
-    assert len(files) > 150, len(files)   # the whole product was walked
+    assert len(files) > 150, len(files)  # the whole product was walked
     bad, edges = [], set()
     for path in files:
         b, e = violations(path, path.read_text(encoding="utf-8"), folders)
@@ -188,8 +202,11 @@ def test_the_checker_reports_a_forbidden_import():
     assert len(bad) == 1 and "may import only" in bad[0], bad
     bad, _ = violations(ROOT / "benchmarks" / "x.py", "from support.service import wav_bytes\n", folders)
     assert len(bad) == 1 and "benchmarks may not import tests.support" in bad[0], bad
-    bad, _ = violations(ROOT / "service" / "worker.py", "from .settings import Settings\nimport imitator.runtime\n",
-                        folders)
+    bad, _ = violations(
+        ROOT / "service" / "worker.py", "from .settings import Settings\nimport imitator.runtime\n", folders
+    )
     assert bad == []
-    assert find_cycle({("model", "export"), ("export", "model")}) in (["model", "export", "model"],
-                                                                      ["export", "model", "export"])
+    assert find_cycle({("model", "export"), ("export", "model")}) in (
+        ["model", "export", "model"],
+        ["export", "model", "export"],
+    )

@@ -1,5 +1,6 @@
 """The runtime's public interface (runtime/inference.py) on the shipped model, the service Engine's one admission
 path for animations and streams, and the one error vocabulary."""
+
 from __future__ import annotations
 
 import ast
@@ -48,6 +49,7 @@ def test_animate_is_the_animators_clip(runtime, speech):
 
 def test_a_transcript_leaves_its_alignment_on_the_animation(runtime):
     from imitator.runtime.text_alignment import TranscriptError
+
     sr = 16000
     t = np.arange(sr) / sr
     audio = (0.2 * np.sin(2 * np.pi * 180 * t)).astype(np.float32)
@@ -62,7 +64,7 @@ def test_a_stream_that_hears_everything_is_the_clip(runtime, speech):
     """Stream blocks and the clip go through the same steps (encoder, decode_step, motion, closures): a stream
     whose one block hears the whole second (lookahead past its end, the window encoder over all of it) makes
     the clip's frames."""
-    audio = speech[:16000]                                 # one block of 30 frames
+    audio = speech[:16000]  # one block of 30 frames
     st = runtime.open_stream(None, StreamOptions(block_frames=30, lookahead_ms=2000, encoder="window"))
     blocks = st.push(audio) + st.finish()
     assert [b.start for b in blocks] == [0]
@@ -75,16 +77,20 @@ def test_a_stream_that_hears_everything_is_the_clip(runtime, speech):
 def test_streaming_uses_only_the_animators_public_steps():
     """runtime/streaming.py calls Animator's named steps, never its sessions or private members."""
     tree = ast.parse((ROOT / "runtime" / "streaming.py").read_text())
-    used = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
-            and n.value.id in ("an", "animator")}
+    used = {
+        n.attr
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id in ("an", "animator")
+    }
     assert used, "no Animator use found: the test no longer reads the module"
     assert not {a for a in used if a.startswith("_")}, used
-    assert not used & {"encoder", "decoder", "whisper", "frontend"}, used       # the raw ORT sessions
+    assert not used & {"encoder", "decoder", "whisper", "frontend"}, used  # the raw ORT sessions
 
 
 # ---------------------------------------------------------------- the Engine's admission
 def test_streams_are_admitted_through_the_engine_with_their_own_bound():
     from imitator.service.engine import Admission, Busy
+
     seen = []
     adm = Admission(max_animations=1, max_streams=2, on_streams=seen.append)
     a, b = adm.stream(), adm.stream()
@@ -97,7 +103,7 @@ def test_streams_are_admitted_through_the_engine_with_their_own_bound():
             with adm.animation(wait_s=0.05):
                 pass
     a.release()
-    a.release()                                             # once, however often
+    a.release()  # once, however often
     c = adm.stream()
     assert adm.streams_active == 2
     b.release()
@@ -107,6 +113,7 @@ def test_streams_are_admitted_through_the_engine_with_their_own_bound():
 
 def test_animation_slots_wait_then_refuse():
     from imitator.service.engine import Admission, Busy
+
     adm = Admission(max_animations=1, max_streams=1)
     held, go = threading.Event(), threading.Event()
 
@@ -123,7 +130,7 @@ def test_animation_slots_wait_then_refuse():
             pass
     go.set()
     t.join(5)
-    with adm.animation(wait_s=1.0):                         # given back
+    with adm.animation(wait_s=1.0):  # given back
         pass
 
 
@@ -134,6 +141,7 @@ def test_engine_render_is_decode_animate_render(speech):
 
     from imitator.service.engine import AnimationRequest, Engine
     from imitator.service.problems import ProblemError
+
     engine = Engine(EXPORT)
     engine.load()
     assert engine.ready, engine.error
@@ -156,12 +164,17 @@ def test_engine_render_is_decode_animate_render(speech):
 # ---------------------------------------------------------------- one error vocabulary
 def test_every_audio_error_code_is_in_the_vocabulary():
     from imitator.runtime import audio as rta
-    classes = [rta.AudioError, rta.CorruptAudio, rta.EmptyAudio, rta.NonFiniteAudio, rta.SilentAudio,
-               rta.TooLongAudio]
+
+    classes = [rta.AudioError, rta.CorruptAudio, rta.EmptyAudio, rta.NonFiniteAudio, rta.SilentAudio, rta.TooLongAudio]
     for cls in classes:
         assert cls.code in errors.ERRORS, cls
-    assert {c.code for c in classes} == {"unsupported-audio", "empty-audio", "non-finite-audio", "silent-audio",
-                                         "audio-too-long"}
+    assert {c.code for c in classes} == {
+        "unsupported-audio",
+        "empty-audio",
+        "non-finite-audio",
+        "silent-audio",
+        "audio-too-long",
+    }
 
 
 def test_validation_answers_with_the_decoders_code():
@@ -171,6 +184,7 @@ def test_validation_answers_with_the_decoders_code():
 
     from imitator.service.problems import ProblemError
     from imitator.service.validation import decode_audio_checked
+
     buf = io.BytesIO()
     sf.write(buf, np.zeros(16000, np.float32), 16000, format="WAV", subtype="PCM_16")
     with pytest.raises(ProblemError) as e:

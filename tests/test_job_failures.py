@@ -4,6 +4,7 @@ reaped or claimed, a worker that cannot start, a timeout, a server stopped by SI
 The faults are real where they can be: workers that crash or hang (pipelines below and in support.service),
 a log directory replaced by a file, real signals to a real `python -m imitator serve`. Only a short storage
 outage is injected, by making one SQLiteStore method raise once in the dispatcher's thread."""
+
 from __future__ import annotations
 
 import os
@@ -19,8 +20,17 @@ from pathlib import Path
 import httpx
 import pytest
 
-from support.service import (KEY_A, auth, clip_npz, make_fake_model_dir, running_server, settings_for, speech_like,
-                             standby_pids, wav_bytes)
+from support.service import (
+    KEY_A,
+    auth,
+    clip_npz,
+    make_fake_model_dir,
+    running_server,
+    settings_for,
+    speech_like,
+    standby_pids,
+    wav_bytes,
+)
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
@@ -73,8 +83,9 @@ def wait_job(c, job_id, stage: str | None = None, timeout_s: float = 30.0) -> di
 def leftovers(data_dir: Path) -> list[str]:
     """Job inputs and staging directories still on disk."""
     blobs = Path(data_dir) / "blobs"
-    return sorted(str(p.relative_to(blobs)) for d in ("jobs", ".staging") if (blobs / d).exists()
-                  for p in (blobs / d).iterdir())
+    return sorted(
+        str(p.relative_to(blobs)) for d in ("jobs", ".staging") if (blobs / d).exists() for p in (blobs / d).iterdir()
+    )
 
 
 def alive(pid: int) -> bool:
@@ -82,7 +93,7 @@ def alive(pid: int) -> bool:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except (FileNotFoundError, ProcessLookupError):
         return False
-    return state != "Z"   # a zombie has exited; only its parent (maybe a non-reaping PID 1) has not waited
+    return state != "Z"  # a zombie has exited; only its parent (maybe a non-reaping PID 1) has not waited
 
 
 def wait_gone(pid: int, timeout_s: float) -> bool:
@@ -97,6 +108,7 @@ def fail_once_in_dispatcher(monkeypatch, method: str, after: bool = False) -> li
     calls it (with `after`: the first time it returns something, after doing its work). Returns a list that
     records the injected failure."""
     from imitator.service.storage import SQLiteStore
+
     original = getattr(SQLiteStore, method)
     raised = []
 
@@ -124,7 +136,7 @@ def test_store_failure_while_reaping_a_dead_worker_still_fails_the_job(tmp_path,
         assert raised == ["fail_job"]
         assert job["status"] == "failed" and "exit code 3" in job["error"], job
         assert leftovers(s.data_dir) == []
-        assert enrol(c, pid).status_code == 202          # the profile is not blocked
+        assert enrol(c, pid).status_code == 202  # the profile is not blocked
 
 
 def test_store_failure_right_after_a_claim_fails_the_orphaned_job(tmp_path, monkeypatch):
@@ -142,18 +154,20 @@ def test_store_failure_right_after_a_claim_fails_the_orphaned_job(tmp_path, monk
 
 class _SignalsItself:
     """Stands in for a store whose call is under way when SIGTERM arrives."""
+
     def __init__(self):
         self.calls_finished = 0
 
     def update(self):
         os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0.05)            # the handler runs in here
+        time.sleep(0.05)  # the handler runs in here
         self.calls_finished += 1
         return True
 
 
 def test_a_stop_waits_for_the_store_call_it_lands_in_and_is_raised_after():
-    from imitator.service.worker import StopSignal, Stopped
+    from imitator.service.worker import Stopped, StopSignal
+
     previous = signal.getsignal(signal.SIGTERM)
     try:
         stop = StopSignal()
@@ -161,7 +175,7 @@ def test_a_stop_waits_for_the_store_call_it_lands_in_and_is_raised_after():
         target = _SignalsItself()
         with pytest.raises(Stopped):
             stop.guard(target).update()
-        assert target.calls_finished == 1 and stop.requested   # the call ran to its end, then the stop came
+        assert target.calls_finished == 1 and stop.requested  # the call ran to its end, then the stop came
         # outside a store call the stop is immediate, and a second SIGTERM does not cut the clean-up short
         stop = StopSignal()
         stop.install()
@@ -176,12 +190,16 @@ def test_a_stop_waits_for_the_store_call_it_lands_in_and_is_raised_after():
 
 def test_worker_that_cannot_start_fails_its_job(tmp_path):
     # a worker started for the job (a standby, started before the log directory broke, would take it instead)
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:crash_pipeline",
-                     standby_worker=False)
+    s = settings_for(
+        tmp_path,
+        make_fake_model_dir(tmp_path),
+        test_enrolment_pipeline="support.service:crash_pipeline",
+        standby_worker=False,
+    )
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         logs = Path(s.data_dir) / "logs"
         logs.rmdir()
-        logs.write_text("")      # a file where the workers' log directory should be: the worker's log cannot open
+        logs.write_text("")  # a file where the workers' log directory should be: the worker's log cannot open
         pid = new_profile(c)
         job = wait_job(c, enrol(c, pid).json()["job_id"])
         assert job["status"] == "failed" and "could not start the enrolment worker" in job["error"], job
@@ -192,18 +210,22 @@ def test_worker_that_cannot_start_fails_its_job(tmp_path):
 @pytest.mark.slow
 def test_timeout_kills_a_stubborn_worker_even_when_the_store_fails_once(tmp_path, monkeypatch):
     raised = fail_once_in_dispatcher(monkeypatch, "fail_job")
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), job_timeout_s=3,
-                     test_enrolment_pipeline="test_job_failures:stubborn_pipeline")
+    s = settings_for(
+        tmp_path,
+        make_fake_model_dir(tmp_path),
+        job_timeout_s=3,
+        test_enrolment_pipeline="test_job_failures:stubborn_pipeline",
+    )
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         pid = new_profile(c)
         t0 = time.time()
-        job = wait_job(c, enrol(c, pid).json()["job_id"])   # 3 s, then SIGTERM (ignored), 5 s, SIGKILL
+        job = wait_job(c, enrol(c, pid).json()["job_id"])  # 3 s, then SIGTERM (ignored), 5 s, SIGKILL
         assert raised == ["fail_job"]
         assert job["status"] == "failed" and job["error"] == "enrolment took longer than 3 s", job
         assert time.time() - t0 < 15
-        worker = int((Path(s.run_dir) / "worker.pid").read_text())   # it ran: half an export was staged
+        worker = int((Path(s.run_dir) / "worker.pid").read_text())  # it ran: half an export was staged
         assert not alive(worker)
-        assert leftovers(s.data_dir) == []                # the killed worker's staging directory too
+        assert leftovers(s.data_dir) == []  # the killed worker's staging directory too
         assert enrol(c, pid).status_code == 202
 
 
@@ -223,17 +245,17 @@ PIPELINE_ERROR = "reference clip too static to adapt (test pipeline)"
 def test_a_standby_worker_takes_the_next_job_and_another_starts_after_it(tmp_path):
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
-        first = wait_for(lambda: standby_pids(s.data_dir))        # started while nothing runs
+        first = wait_for(lambda: standby_pids(s.data_dir))  # started while nothing runs
         assert len(first) == 1
         job_id = enrol(c, new_profile(c)).json()["job_id"]
         job = wait_job(c, job_id)
         assert job["status"] == "failed" and PIPELINE_ERROR in job["error"], job
         log = (Path(s.data_dir) / "logs" / f"{job_id}.log").read_text()
-        assert f"standby: took job {job_id}" in log                # it ran in the process started ahead ...
-        assert wait_gone(first[0], 10)                              # ... which ended with it, one process per job
+        assert f"standby: took job {job_id}" in log  # it ran in the process started ahead ...
+        assert wait_gone(first[0], 10)  # ... which ended with it, one process per job
         second = wait_for(lambda: standby_pids(s.data_dir))
-        assert second != first and len(second) == 1                # the next one waits already
-    assert wait_gone(second[0], 10)                                 # a stopped server leaves no idle worker behind
+        assert second != first and len(second) == 1  # the next one waits already
+    assert wait_gone(second[0], 10)  # a stopped server leaves no idle worker behind
     assert not list((Path(s.data_dir) / "logs").glob("standby-*.log"))
 
 
@@ -245,7 +267,7 @@ def test_a_standby_worker_that_died_does_not_cost_the_job(tmp_path):
         assert wait_gone(standby, 5)
         job_id = enrol(c, new_profile(c)).json()["job_id"]
         job = wait_job(c, job_id)
-        assert PIPELINE_ERROR in job["error"], job                  # it ran, in a worker started for it instead
+        assert PIPELINE_ERROR in job["error"], job  # it ran, in a worker started for it instead
         assert "standby: took job" not in (Path(s.data_dir) / "logs" / f"{job_id}.log").read_text()
 
 
@@ -267,18 +289,19 @@ def test_sigkill_of_the_server_takes_its_idle_standby_worker_with_it(tmp_path):
 # ---------------------------------------------------------------- restart: inputs of ended jobs go
 def test_start_up_deletes_inputs_of_jobs_that_will_not_run(tmp_path):
     from imitator.service.storage import SQLiteStore
+
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         running, failed, queued = (enrol(c, new_profile(c)).json()["job_id"] for _ in range(3))
     store = SQLiteStore(s.db_path)
-    assert store.claim_next_job().id == running           # as if the server died while it ran
-    store.fail_job(failed, "enrolment failed")            # as if it ended but its inputs could not be deleted
+    assert store.claim_next_job().id == running  # as if the server died while it ran
+    store.fail_job(failed, "enrolment failed")  # as if it ended but its inputs could not be deleted
     blobs = Path(s.data_dir) / "blobs"
-    (blobs / "jobs" / "upload-cut-short").mkdir()         # an upload the server died in, never queued
+    (blobs / "jobs" / "upload-cut-short").mkdir()  # an upload the server died in, never queued
     with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
         assert c.get(f"/v1/jobs/{running}", headers=auth()).json()["status"] == "failed"
         assert c.get(f"/v1/jobs/{queued}", headers=auth()).json()["status"] == "queued"
-        assert leftovers(s.data_dir) == [f"jobs/{queued}"]   # a queued job keeps its input: it will still run
+        assert leftovers(s.data_dir) == [f"jobs/{queued}"]  # a queued job keeps its input: it will still run
 
 
 # ---------------------------------------------------------------- the real server, stopped and killed
@@ -292,12 +315,27 @@ def start_server(tmp_path: Path, pipeline: str):
     """`python -m imitator serve` (as benchmarks/service.py starts it) with a fake model and a test pipeline."""
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path))
     port = free_port()
-    env = dict(os.environ, IMITATOR_DATA_DIR=str(s.data_dir), IMITATOR_API_KEYS=KEY_A, IMITATOR_HOST="127.0.0.1",
-               IMITATOR_PORT=str(port), IMITATOR_MODEL_DIR=str(s.model_dir), IMITATOR_RUN_DIR=str(s.run_dir),
-               IMITATOR_TEST_ENROLMENT_PIPELINE=pipeline, IMITATOR_WORKERS="1", IMITATOR_LOG_LEVEL="warning")
+    env = dict(
+        os.environ,
+        IMITATOR_DATA_DIR=str(s.data_dir),
+        IMITATOR_API_KEYS=KEY_A,
+        IMITATOR_HOST="127.0.0.1",
+        IMITATOR_PORT=str(port),
+        IMITATOR_MODEL_DIR=str(s.model_dir),
+        IMITATOR_RUN_DIR=str(s.run_dir),
+        IMITATOR_TEST_ENROLMENT_PIPELINE=pipeline,
+        IMITATOR_WORKERS="1",
+        IMITATOR_LOG_LEVEL="warning",
+    )
     log = open(tmp_path / "server.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "imitator", "serve"], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env, cwd=str(tmp_path))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "imitator", "serve"],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        cwd=str(tmp_path),
+    )
     log.close()
     base = f"http://127.0.0.1:{port}"
     deadline = time.time() + 60
@@ -326,7 +364,7 @@ def server_and_worker(tmp_path):
         yield s, proc, job_id, worker
     finally:
         for p in ([proc.pid] if proc.poll() is None else []) + ([worker] if worker and alive(worker) else []):
-            os.kill(p, signal.SIGKILL)   # whatever the test left running
+            os.kill(p, signal.SIGKILL)  # whatever the test left running
         proc.wait(timeout=10)
 
 
@@ -351,10 +389,10 @@ def test_sigkill_of_the_server_takes_its_worker_with_it(server_and_worker, tmp_p
     proc.kill()
     proc.wait(timeout=10)
     assert wait_gone(worker, 5), "the enrolment worker outlived its killed server"
-    assert leftovers(s.data_dir) == []                 # the worker cleaned up as it stopped
-    assert stored_job(s, job_id)[0] == "running"       # nobody left to say otherwise ...
+    assert leftovers(s.data_dir) == []  # the worker cleaned up as it stopped
+    assert stored_job(s, job_id)[0] == "running"  # nobody left to say otherwise ...
     s = settings_for(tmp_path, s.model_dir, workers=0)
-    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:   # ... until the next start
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:  # ... until the next start
         job = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
         assert job["status"] == "failed" and job["error"] == "interrupted by a server restart; please resubmit"
         assert enrol(c, job["profile_id"]).status_code == 202

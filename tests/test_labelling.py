@@ -1,4 +1,5 @@
 """Lip-closure labelling: pocketsphinx alignment on flite speech with exact phone timings."""
+
 import json
 import shutil
 import subprocess
@@ -19,8 +20,9 @@ FPS = 30
 
 def flite(text, tmp_path, voice="slt"):
     wav = tmp_path / "x.wav"
-    out = subprocess.run(["flite", "-voice", voice, "-psdur", "-t", text, "-o", str(wav)],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        ["flite", "-voice", voice, "-psdur", "-t", text, "-o", str(wav)], capture_output=True, text=True, check=True
+    ).stdout
     audio, sr = sf.read(wav, dtype="float32")
     assert sr == 16000
     phones, ends = [], []
@@ -67,8 +69,14 @@ def test_closure_window_stops_at_previous_bilabial():
 
 
 def test_normalise_phone():
-    assert [L.normalise_phone(p) for p in ["pau", "ax", "M", "AH1", "SIL", "+NSN+"]] == \
-        ["sil", "AH", "M", "AH", "sil", "sil"]
+    assert [L.normalise_phone(p) for p in ["pau", "ax", "M", "AH1", "SIL", "+NSN+"]] == [
+        "sil",
+        "AH",
+        "M",
+        "AH",
+        "sil",
+        "sil",
+    ]
 
 
 @needs_flite
@@ -76,7 +84,7 @@ def test_label_sequence_finds_flite_closures(tmp_path):
     audio, phones, times = flite(SENTENCE, tmp_path)
     t = int(round(len(audio) / 16000 * FPS))
     gt = true_closures(phones, times, t)
-    assert len(gt) == 7   # m, m, b, b, b, m, p
+    assert len(gt) == 7  # m, m, b, b, b, m, p
     res = L.label_sequence(fake_lips(t, gt), audio, SENTENCE, [0, 1], fps=FPS)
     assert res.source == "transcript"
     assert res.bilabial_frames.size == len(gt)
@@ -109,16 +117,37 @@ def test_label_sequence_without_transcript(tmp_path):
 
 @needs_flite
 def test_label_corpus_writes_labels_and_report(tmp_path):
-    from imitator.corpus.format import Manifest, Sequence, SpeakerInfo, write_manifest, write_sequence, write_topology, \
-        read_sequence
+    from imitator.corpus.format import (
+        Manifest,
+        Sequence,
+        SpeakerInfo,
+        read_sequence,
+        write_manifest,
+        write_sequence,
+        write_topology,
+    )
     from imitator.face.topology import Topology
 
     root = tmp_path / "corpus"
     tpl = np.array([[0, 0, 0], [0, -0.01, 0]], np.float32)
-    write_topology(root, Topology("two", tpl, np.zeros((0, 3), np.int32), np.array([0, 1], np.int32),
-                                  np.array([0, 1], np.int32), np.zeros(2, np.int32), np.zeros(0, np.int32)))
-    write_manifest(root, Manifest(fps=FPS, topology="two", synthetic=True, speakers=[
-        SpeakerInfo("s0", "flite:slt:r1.00:p+0.0", "train")]))
+    write_topology(
+        root,
+        Topology(
+            "two",
+            tpl,
+            np.zeros((0, 3), np.int32),
+            np.array([0, 1], np.int32),
+            np.array([0, 1], np.int32),
+            np.zeros(2, np.int32),
+            np.zeros(0, np.int32),
+        ),
+    )
+    write_manifest(
+        root,
+        Manifest(
+            fps=FPS, topology="two", synthetic=True, speakers=[SpeakerInfo("s0", "flite:slt:r1.00:p+0.0", "train")]
+        ),
+    )
     audio, phones, times = flite(SENTENCE, tmp_path)
     t = int(round(len(audio) / 16000 * FPS))
     verts = fake_lips(t, true_closures(phones, times, t))
@@ -130,7 +159,7 @@ def test_label_corpus_writes_labels_and_report(tmp_path):
     with np.load(root / "s0" / "seq000.labels.npz") as z:
         assert "phones" in z and "phone_times" in z and str(z["align_source"]) == "transcript"
     saved = json.loads((tmp_path / "report.json").read_text())
-    assert saved["overall"]["bilabials_found_share"] >= 0.8   # one sequence aligned from recognition
+    assert saved["overall"]["bilabials_found_share"] >= 0.8  # one sequence aligned from recognition
     assert set(saved["by_family"]) == {"flite"}
     assert report["overall"]["median_onset_err_ms"] < 25
     assert report["align_source"] == {"transcript": 1, "recognised": 1, "none": 0}
@@ -140,5 +169,5 @@ def test_label_sequence_degenerate_audio():
     v = np.zeros((15, 2, 3), np.float32)
     res = L.label_sequence(v, np.zeros(0, np.float32), "hello world", [0, 1])
     assert res.source == "none" and res.closure_frames.size == 0 and res.weights.shape == (15,)
-    res = L.label_sequence(v, np.zeros(8000, np.float32), None, [0, 1])   # silence, no transcript
+    res = L.label_sequence(v, np.zeros(8000, np.float32), None, [0, 1])  # silence, no transcript
     assert res.weights.shape == (15,) and np.all((res.weights >= 0) & (res.weights <= 1))

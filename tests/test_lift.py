@@ -1,5 +1,6 @@
 """tracking/lift.py: expression basis, 2-D pose, optical flow and the model-based lift, on data with
 known answers (rig motion projected into an image with a known pose)."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -9,9 +10,19 @@ import pytest
 
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.topology import default_topology
-from imitator.tracking.lift import (INNER_LIP, NO_FLOW, ExpressionBasis, FlowTracker, LiftConfig, back_project,
-                                    depth_from_image_motion, fit_expression_basis, fit_poses_2d, lift,
-                                    upper_face_vertices)
+from imitator.tracking.lift import (
+    INNER_LIP,
+    NO_FLOW,
+    ExpressionBasis,
+    FlowTracker,
+    LiftConfig,
+    back_project,
+    depth_from_image_motion,
+    fit_expression_basis,
+    fit_poses_2d,
+    lift,
+    upper_face_vertices,
+)
 
 TOPO = default_topology()
 TPL = TOPO.template.astype(np.float64)
@@ -20,6 +31,7 @@ LIPS = TOPO.lip_vertices
 
 def _rotation(yaw, pitch, roll):
     from scipy.spatial.transform import Rotation
+
     return Rotation.from_euler("yxz", [yaw, pitch, roll], degrees=True).as_matrix()
 
 
@@ -40,6 +52,7 @@ def _project(X, pose):
 def rig_motion():
     """Random articulations of the rig: a training set for the basis and a separate test sequence."""
     from imitator.face.rig import CONTROLS, Rig
+
     rng = np.random.default_rng(0)
     rig = Rig(TOPO.template)
 
@@ -53,7 +66,7 @@ def rig_motion():
 
 def test_expression_basis_is_the_pca_and_round_trips(tmp_path):
     rng = np.random.default_rng(1)
-    dirs = np.linalg.qr(rng.normal(size=(30, 3)))[0].T            # 3 orthonormal directions in R^30
+    dirs = np.linalg.qr(rng.normal(size=(30, 3)))[0].T  # 3 orthonormal directions in R^30
     coef = rng.normal(size=(500, 3)) * np.array([3.0, 2.0, 0.5])
     coef -= coef.mean(0)
     d = (coef @ dirs).reshape(500, 10, 3) + 0.1
@@ -79,12 +92,13 @@ def test_pose_from_2d_points_alone():
     assert 150 < len(up) < 400 and TPL[up, 1].min() > TPL[2, 1]
     rng = np.random.default_rng(2)
     pts = _project(TPL, truth) + rng.normal(0, 0.3, (len(TPL), 2))
-    init = _image_pose(_rotation(0, 0, 0), 1700.0, (240.0, -250.0))       # a rough start
+    init = _image_pose(_rotation(0, 0, 0), 1700.0, (240.0, -250.0))  # a rough start
     fitted = fit_poses_2d(pts[up][None], TPL[up], init[None])[0]
     reproj = np.linalg.norm(_project(TPL, fitted) - _project(TPL, truth), axis=-1)
-    assert reproj.max() < 0.5, reproj.max()                                  # pixels
+    assert reproj.max() < 0.5, reproj.max()  # pixels
     # many frames at once (chunked) give the same poses as one at a time
     import imitator.tracking.lift as lift_module
+
     many = np.repeat(pts[up][None], 5, axis=0)
     old_chunk = lift_module.POSE_CHUNK
     try:
@@ -108,7 +122,7 @@ def _frames(motion, seed=0):
         poses.append(pose)
         pts.append(_project(TPL + d, pose))
     init = [p.copy() for p in poses]
-    for p in init:   # the 3-D similarity fit the lift starts from is only roughly right
+    for p in init:  # the 3-D similarity fit the lift starts from is only roughly right
         p[:, 3] += rng.normal(0, 2e-4, 3)
     return np.stack(pts), np.stack(init), np.stack(poses)
 
@@ -127,9 +141,9 @@ def test_lift_recovers_depth_from_exact_landmarks(rig_motion):
     res = lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2, neutral_level="closed"))
     got = res.vertices - res.template
     err = np.linalg.norm(got[:, LIPS] - motion[:, LIPS], axis=-1).mean()
-    assert err < 0.3e-3, err                                   # < 0.3 mm, depth included
+    assert err < 0.3e-3, err  # < 0.3 mm, depth included
     z_true, z_got = motion[:, LIPS, 2].ravel(), got[:, LIPS, 2].ravel()
-    assert np.corrcoef(z_true, z_got)[0, 1] > 0.95              # depth motion came from 2-D evidence
+    assert np.corrcoef(z_true, z_got)[0, 1] > 0.95  # depth motion came from 2-D evidence
     # the neutral face: x/y observed, depth from the prior template
     np.testing.assert_allclose(res.template[:, 2], TPL[:, 2], atol=1e-7)
     assert np.linalg.norm(res.template - TPL, axis=-1).mean() < 0.3e-3
@@ -142,16 +156,21 @@ def test_depth_from_image_motion_recovers_depth_that_tracking_noise_spoilt(rig_m
     train, test = rig_motion
     basis = fit_expression_basis(train, components=20)
     rng = np.random.default_rng(3)
-    neutral = TPL + rng.normal(0, 0.5e-3, TPL.shape)                # a neutral face other than the basis's own
+    neutral = TPL + rng.normal(0, 0.5e-3, TPL.shape)  # a neutral face other than the basis's own
     truth = neutral[None] + test
     tracked = truth.copy()
-    tracked[..., :2] += rng.normal(0, 0.2e-3, tracked[..., :2].shape)                  # x/y tracked well
+    tracked[..., :2] += rng.normal(0, 0.2e-3, tracked[..., :2].shape)  # x/y tracked well
     # depth spoilt along the expression directions, as noisy coefficients do
-    tracked += np.einsum("kn,nvj->kvj", rng.normal(0, 1, (len(test), 20)) * basis.std[:20], basis.components[:20]) * [0, 0, 1]
+    tracked += np.einsum("kn,nvj->kvj", rng.normal(0, 1, (len(test), 20)) * basis.std[:20], basis.components[:20]) * [
+        0,
+        0,
+        1,
+    ]
     got = depth_from_image_motion(tracked, neutral, basis, components=20, sigma_mm=0.5)
 
     def lip_depth_error(x):
         return np.abs(x[:, LIPS, 2] - truth[:, LIPS, 2]).mean()
+
     assert lip_depth_error(got) < 0.3 * lip_depth_error(tracked), (lip_depth_error(got), lip_depth_error(tracked))
     np.testing.assert_array_equal(got[..., :2], tracked[..., :2].astype(np.float32))
     # a looser x/y noise trusts the x/y less: depth moves toward the prior mean's
@@ -174,15 +193,15 @@ def test_flow_points_correct_under_read_landmarks(rig_motion):
     rng = np.random.default_rng(3)
     ok = rng.random(pts_true.shape[:2]) < 0.6
     ok[:, INNER_LIP] = False
-    cfg = LiftConfig(neutral_level="closed")      # the motion starts from a closed rest frame
+    cfg = LiftConfig(neutral_level="closed")  # the motion starts from a closed rest frame
 
     def lip_error(res):
         return float(np.linalg.norm((res.vertices - res.template)[:, LIPS] - motion[:, LIPS], axis=-1).mean())
 
     without = lip_error(lift(under, init, TPL, basis, config=cfg))
     errors = []
-    for ref in (0, 30):      # a rest frame and an articulated one
-        flow = pts_true + (under[ref] - pts_true[ref])   # flow starts at the reference's (biased) landmarks
+    for ref in (0, 30):  # a rest frame and an articulated one
+        flow = pts_true + (under[ref] - pts_true[ref])  # flow starts at the reference's (biased) landmarks
         errors.append(lip_error(lift(under, init, TPL, basis, flow, ok, ref, cfg)))
     assert max(errors) < 0.35 * without, (errors, without)
     assert abs(errors[0] - errors[1]) < 0.3 * without, errors
@@ -213,8 +232,8 @@ def test_robust_flow_weights_discount_slipped_tracks(rig_motion):
     plain = lip_error(replace(cfg, flow_robust_iterations=0), flow)
     robust = lip_error(cfg, flow)
     clean = lip_error(cfg, pts_true)
-    assert plain - clean > 2e-4, (plain, clean)            # the slipped tracks do harm when counted fully
-    assert robust - clean < 0.25 * (plain - clean), (robust, clean, plain)   # measured: 0.02 of it is left
+    assert plain - clean > 2e-4, (plain, clean)  # the slipped tracks do harm when counted fully
+    assert robust - clean < 0.25 * (plain - clean), (robust, clean, plain)  # measured: 0.02 of it is left
     # with nothing slipped the reweighting changes little
     assert lip_error(cfg, pts_true) < 1.2 * lip_error(replace(cfg, flow_robust_iterations=0), pts_true) + 1e-5
     with pytest.raises(ValueError, match="flow_robust"):
@@ -230,6 +249,7 @@ def test_neutral_level_from_the_expression_prior():
     mean, the corpus's mean posture) keeps it. The vertices are the same either way: only their split into neutral
     face and motion differs."""
     from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+
     rng = np.random.default_rng(7)
     rig = Rig(TOPO.template)
     rest = np.zeros(len(CONTROLS))
@@ -240,11 +260,12 @@ def test_neutral_level_from_the_expression_prior():
         return rig.deform(c + rest).astype(np.float64) - TPL
 
     basis = fit_expression_basis(sample(400), components=20)
-    motion = sample(150)                       # a fresh clip of the same speakers' motion
+    motion = sample(150)  # a fresh clip of the same speakers' motion
     pts, init, _ = _frames(motion)
-    results = {level: lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2,
-                                                                  neutral_level=level))
-               for level in ("closed", "prior")}
+    results = {
+        level: lift(pts, init, TPL, basis, config=replace(LiftConfig(), landmark_sigma_mm=0.2, neutral_level=level))
+        for level in ("closed", "prior")
+    }
     np.testing.assert_allclose(results["closed"].vertices, results["prior"].vertices, atol=1e-9)
 
     def lip_error(res):
@@ -263,6 +284,7 @@ def test_neutral_level_from_the_expression_prior():
 
 def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():
     import cv2
+
     rng = np.random.default_rng(4)
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 2.0)
     tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -273,8 +295,8 @@ def test_flow_tracker_follows_texture_and_skips_inner_lip_and_outline():
     for k, (dx, dy) in enumerate(shifts):
         M = np.float32([[1, 0, dx], [0, 1, dy]])
         img = cv2.warpAffine(tex, M, (256, 256), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-        lm = base + np.float32([dx, dy]) + rng.normal(0, 1.0, base.shape).astype(np.float32)   # noisy landmarks
-        if k == 0:       # the most closed frame becomes the reference
+        lm = base + np.float32([dx, dy]) + rng.normal(0, 1.0, base.shape).astype(np.float32)  # noisy landmarks
+        if k == 0:  # the most closed frame becomes the reference
             lm[mm.INNER_LIP_PAIR[1]] = lm[mm.INNER_LIP_PAIR[0]]
         tr.push(k, img, lm)
     tr.finish()
@@ -293,6 +315,7 @@ def test_flow_in_its_own_thread_gives_the_same_tracks_and_raises_its_errors():
     """track_video runs the flow beside mediapipe (background=True): same points and acceptances as inline, with a
     backlog smaller than the clip; an error in the thread reaches finish() and leaves no thread running."""
     import cv2
+
     rng = np.random.default_rng(5)
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 2.0)
     tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -300,11 +323,18 @@ def test_flow_in_its_own_thread_gives_the_same_tracks_and_raises_its_errors():
     frames = []
     for k in range(12):
         d = rng.uniform(-3, 3, 2).astype(np.float32)
-        img = cv2.warpAffine(tex, np.float32([[1, 0, d[0]], [0, 1, d[1]]]), (256, 256), flags=cv2.INTER_CUBIC,
-                             borderMode=cv2.BORDER_REFLECT)
+        img = cv2.warpAffine(
+            tex,
+            np.float32([[1, 0, d[0]], [0, 1, d[1]]]),
+            (256, 256),
+            flags=cv2.INTER_CUBIC,
+            borderMode=cv2.BORDER_REFLECT,
+        )
         frames.append((k, img, base + d + rng.normal(0, 1.0, base.shape).astype(np.float32)))
-    inline, threaded = FlowTracker(LiftConfig(reference_window=3)), FlowTracker(LiftConfig(reference_window=3),
-                                                                                 background=True, max_pending=2)
+    inline, threaded = (
+        FlowTracker(LiftConfig(reference_window=3)),
+        FlowTracker(LiftConfig(reference_window=3), background=True, max_pending=2),
+    )
     for tr in (inline, threaded):
         for k, img, lm in frames:
             tr.push(k, img, lm)
@@ -314,7 +344,7 @@ def test_flow_in_its_own_thread_gives_the_same_tracks_and_raises_its_errors():
         assert np.array_equal(threaded.points[k], inline.points[k]) and np.array_equal(threaded.ok[k], inline.ok[k])
     broken = FlowTracker(LiftConfig(reference_window=1), background=True)
     broken.push(0, frames[0][1], frames[0][2])
-    broken.push(1, frames[1][1][:10, :10], frames[1][2])     # a frame of another size is refused
+    broken.push(1, frames[1][1][:10, :10], frames[1][2])  # a frame of another size is refused
     with pytest.raises(ValueError, match="one size"):
         broken.finish()
     assert broken._pool is None
@@ -326,9 +356,9 @@ def test_ship_step_adds_the_corpus_basis_to_a_model_dir(tmp_path):
     import hashlib
     import json
 
+    from harness.fake_corpus import make_fake_corpus
     from imitator.corpus import format as cf
     from imitator.shipping.ship import add_expression_basis
-    from harness.fake_corpus import make_fake_corpus
     from imitator.tracking.lift import BASIS_FILE, load_basis
 
     corpus = make_fake_corpus(tmp_path / "corpus", n_train=2, n_val=1, n_test=1, seqs_per_speaker=2)
@@ -353,13 +383,15 @@ def _warped_lip_frames(seed: int = 6):
     """A random texture warped piecewise-affinely by rig motion (jaw, smiles): (reference landmarks, true landmark
     positions per frame, frames). Frame 0 is the unmoved, closed reference; the lips move up to ~20 px."""
     import cv2
-    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+
     from harness.video_fixture import Warper
+    from imitator.face.rig import CONTROL_INDEX, CONTROLS, Rig
+
     rng = np.random.default_rng(seed)
     size = 256
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 1.5)
     tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    scale = 1400.0                                        # pixels per metre: a ~70 px mouth
+    scale = 1400.0  # pixels per metre: a ~70 px mouth
     ref_lm = (TPL[:, :2] * np.array([1, -1]) * scale + np.array([size / 2, size / 2 + 20])).astype(np.float32)
     c = np.zeros((6, len(CONTROLS)))
     for k, (jaw, smile) in enumerate([(0, 0), (0.3, 0.0), (0.6, 0.2), (0.2, 0.6), (0.5, 0.0), (0.8, 0.3)]):
@@ -378,9 +410,10 @@ def test_lip_flow_refined_against_the_fitted_motion_reads_what_the_first_pass_sm
     their texture went than the first pass's (median 0.41 / 0.91 / 0.29 / 0.65 / 1.15 px -> 0.14 / 0.33 / 0.14 /
     0.26 / 0.38 here); given the true motion, on it."""
     from imitator.tracking.lift import _LipWarp
+
     ref_lm, true, frames, rng = _warped_lip_frames()
     tracker = FlowTracker(LiftConfig(reference_window=1))
-    for k, img in enumerate(frames):        # the reference's landmarks exact, the others' 1 px noisy
+    for k, img in enumerate(frames):  # the reference's landmarks exact, the others' 1 px noisy
         tracker.push(k, img, true[k] + (rng.normal(0, 1.0, true[k].shape).astype(np.float32) if k else 0))
     tracker.finish()
     lips = _LipWarp(tracker.reference[1], tracker.reference[2], tracker.cfg).points
@@ -392,7 +425,7 @@ def test_lip_flow_refined_against_the_fitted_motion_reads_what_the_first_pass_sm
 
     info = tracker.refine_lips({k: ref_lm + 0.7 * (true[k] - ref_lm) for k in range(len(frames))})
     assert info["frames"] == len(frames) and info["points"] == len(lips) and info["accepted_share"] > 0.9
-    assert np.array_equal(tracker.points[0][lips], ref_lm[lips])          # the reference stays where it is
+    assert np.array_equal(tracker.points[0][lips], ref_lm[lips])  # the reference stays where it is
     for k in range(1, len(frames)):
         before, after = median_error(*first[k], k), median_error(tracker.points[k][lips], tracker.ok[k][lips], k)
         assert after < 0.5 * before and after < 0.5, (k, before, after)
@@ -403,7 +436,7 @@ def test_lip_flow_refined_against_the_fitted_motion_reads_what_the_first_pass_sm
     exact.finish()
     exact.refine_lips({k: true[k] for k in range(len(frames))})
     for k in range(1, len(frames)):
-        assert median_error(exact.points[k][lips], exact.ok[k][lips], k) < 0.25   # measured 0.04-0.19 px
+        assert median_error(exact.points[k][lips], exact.ok[k][lips], k) < 0.25  # measured 0.04-0.19 px
 
 
 def test_lip_warp_field_stays_between_its_corners_even_in_a_closed_mouths_thin_triangles():
@@ -411,13 +444,14 @@ def test_lip_warp_field_stays_between_its_corners_even_in_a_closed_mouths_thin_t
     its triangle's corners' (a closed mouth's triangles between the lips have no area, and raw barycentric weights
     there had sent a few tracks hundreds of pixels away)."""
     from imitator.tracking.lift import _LipWarp
+
     ref_lm, true, frames, rng = _warped_lip_frames()
     warp = _LipWarp(frames[0], ref_lm, LiftConfig())
     assert warp.points.size > 50 and np.allclose(warp.weights.sum(-1), 1.0) and (warp.weights >= 0).all()
     for _ in range(5):
         d = rng.normal(0, 5.0, (mm.NUM_VERTICES, 2))
         field = warp.field(d)
-        corners = d[warp.corner_ids]                                    # (h,w,3,2)
+        corners = d[warp.corner_ids]  # (h,w,3,2)
         inside = warp.inside
         assert (field[inside] >= corners[inside].min(1) - 1e-4).all()
         assert (field[inside] <= corners[inside].max(1) + 1e-4).all()

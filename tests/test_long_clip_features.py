@@ -1,6 +1,7 @@
 """Enrolment clips past Whisper's 30 s (issue 35, item 7: a 33.6 s clip with sound throughout failed with an
 IndexError, the positional table indexed past its end). The torch encoder now windows such a clip as the runtime
 does (model/audio_encoder.py, WhisperAdapterEncoder.windowed), and clips up to 30 s are encoded as before."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,6 +30,7 @@ def pauseless(seconds: float, seed: int = 0) -> np.ndarray:
 def whisper_model(tmp_path_factory):
     from imitator.export.model import export_model
     from imitator.model.imitator import load_run
+
     root = tmp_path_factory.mktemp("long")
     run = make_random_run(root / "run", ModelConfig(encoder="whisper"), seed=1)
     model_dir = export_model(run, root / "model", progress=lambda *_: None)
@@ -39,18 +41,19 @@ def whisper_model(tmp_path_factory):
 @pytest.fixture(scope="module")
 def clip60():
     from imitator.model.split import pause_centres
+
     audio = pauseless(60.0)
-    assert len(pause_centres(audio, SR)) == 0           # the adaptation cannot split it: one 60 s piece
+    assert len(pause_centres(audio, SR)) == 0  # the adaptation cannot split it: one 60 s piece
     return audio
 
 
 def test_clips_up_to_30s_are_encoded_exactly_as_before(whisper_model):
     _, _, model = whisper_model
     enc = model.audio_encoder
-    audio = pauseless(30.0, seed=2)                     # 3000 mel frames: Whisper's whole positional table
+    audio = pauseless(30.0, seed=2)  # 3000 mel frames: Whisper's whole positional table
     with torch.no_grad():
         mel = log_mel_torch(torch.from_numpy(audio))[None]
-        before = enc.adapt(enc.whisper(mel), 900)       # the single pass the encoder always made
+        before = enc.adapt(enc.whisper(mel), 900)  # the single pass the encoder always made
         now = model.encode(torch.from_numpy(audio)[None], 900)
         assert torch.equal(now, before)
         assert torch.equal(enc.whisper.encode(mel), enc.whisper(mel))
@@ -58,6 +61,7 @@ def test_clips_up_to_30s_are_encoded_exactly_as_before(whisper_model):
 
 def test_a_60s_pauseless_clip_matches_the_runtime_encoder(whisper_model, clip60):
     from imitator.runtime.animator import Animator, mel_positions
+
     _, model_dir, model = whisper_model
     T = 60 * FPS
     with torch.no_grad():
@@ -69,7 +73,7 @@ def test_a_60s_pauseless_clip_matches_the_runtime_encoder(whisper_model, clip60)
     assert len(wins) == 4 and np.isfinite(ours).all()
     d = anim.d
     assert ours.shape == theirs[:, :d].shape == (T, d)
-    assert np.abs(theirs[:, :d]).max() > 0.5           # real features, not zeros, are compared
+    assert np.abs(theirs[:, :d]).max() > 0.5  # real features, not zeros, are compared
     # measured: 5.1e-6 (features) and 3.1e-7 (phone probabilities), float32 ONNX against torch
     assert np.abs(ours - theirs[:, :d]).max() < 5e-5
     assert np.abs(ours_p - theirs[:, d:]).max() < 1e-5
@@ -83,7 +87,7 @@ def test_the_whisper_features_of_a_60s_clip_are_windowed(whisper_model, clip60):
         mel = log_mel_torch(torch.from_numpy(clip60))[None]
         f = w.encode(mel)
         assert f.shape == (1, 3000, 384) and torch.isfinite(f).all()
-        first = w(mel[..., :2 * 1166])                  # the first window with its context, in one pass
+        first = w(mel[..., : 2 * 1166])  # the first window with its context, in one pass
         assert torch.equal(f[:, :950], first[:, :950])
 
 
@@ -91,13 +95,18 @@ def test_adapt_profile_takes_a_60s_pauseless_clip(whisper_model, clip60, tmp_pat
     from imitator.face.topology import Topology
     from imitator.model.adapt import ReferenceClip, adapt_profile
     from imitator.runtime.profile import Profile
+
     run, _, _ = whisper_model
     tpl = Topology.load(run / "topology.npz").template.astype(np.float32)
     rng = np.random.default_rng(0)
     T = 60 * FPS
     wobble = np.sin(np.arange(T) / FPS * 2 * np.pi * 3)[:, None, None] * 1e-3
     verts = (tpl[None] + wobble * rng.standard_normal(tpl.shape).astype(np.float32)).astype(np.float32)
-    out = adapt_profile(run, [ReferenceClip(verts, clip60, template=tpl)], tmp_path / "p",
-                        config=AdaptConfig(threads=2, stage1_steps=5, stage2_steps=5))
+    out = adapt_profile(
+        run,
+        [ReferenceClip(verts, clip60, template=tpl)],
+        tmp_path / "p",
+        config=AdaptConfig(threads=2, stage1_steps=5, stage2_steps=5),
+    )
     info = Profile.load(out).info
     assert info["n_clips"] == 1 and abs(info["clip_seconds"][0] - 60.0) < 0.05

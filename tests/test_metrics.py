@@ -1,4 +1,5 @@
 """Hand-computed checks for face/metrics.py (inputs metres, outputs mm)."""
+
 import numpy as np
 import pytest
 
@@ -10,10 +11,10 @@ MMt = 1e-3  # one millimetre in metres
 def _pair():
     gt = np.zeros((2, 3, 3))
     pred = np.zeros((2, 3, 3))
-    pred[0, 0] = [1 * MMt, 0, 0]        # 1 mm
-    pred[0, 1] = [0, 2 * MMt, 0]        # 2 mm
+    pred[0, 0] = [1 * MMt, 0, 0]  # 1 mm
+    pred[0, 1] = [0, 2 * MMt, 0]  # 2 mm
     pred[1, 0] = [3 * MMt, 4 * MMt, 0]  # 5 mm
-    return pred, gt                     # per-vertex errors: [[1,2,0],[5,0,0]] mm
+    return pred, gt  # per-vertex errors: [[1,2,0],[5,0,0]] mm
 
 
 def test_l2_face_and_lip_not_diluted():
@@ -65,6 +66,7 @@ def test_dtw_time_shift_smaller_than_framewise():
 
 def test_dtw_unequal_lengths_and_speed():
     import time
+
     rng = np.random.default_rng(1)
     a = rng.normal(size=(300, 20, 3)) * MMt
     b = rng.normal(size=(280, 20, 3)) * MMt
@@ -75,8 +77,8 @@ def test_dtw_unequal_lengths_and_speed():
 
 
 def test_fdd_hand_computed():
-    gt = _x_seq([0, 2])      # magnitudes 0, 2 mm -> std 1
-    pred = _x_seq([0, 0])    # static -> std 0
+    gt = _x_seq([0, 2])  # magnitudes 0, 2 mm -> std 1
+    pred = _x_seq([0, 0])  # static -> std 0
     tpl = np.zeros((1, 3))
     assert M.fdd_mm(pred, gt, template=tpl) == pytest.approx(1.0)
     assert M.fdd_mm(gt, gt, template=tpl) == pytest.approx(0.0)
@@ -101,12 +103,11 @@ def test_lip_distance_curve_and_closure_recall():
 def test_evaluate_sequence_keys():
     rng = np.random.default_rng(2)
     gt = rng.normal(size=(12, 5, 3)) * MMt
-    gt[:, 4, 1] += 0.05   # an "upper face" vertex above the lips
+    gt[:, 4, 1] += 0.05  # an "upper face" vertex above the lips
     pred = gt + rng.normal(size=gt.shape) * 0.1 * MMt
     topo = {"lip_vertices": np.array([0, 1]), "inner_lip_pair": np.array([0, 1]), "template": gt.mean(0)}
     out = M.evaluate_sequence(pred, gt, topo, closure_frames=[3, 8])
-    assert set(out) == {"l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm",
-                        "closure_recall"}
+    assert set(out) == {"l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall"}
     assert out["f_dtw_mm"] <= out["l2_face_mm"] + 1e-12
     assert out["lip_dtw_mm"] <= out["l2_lip_mm"] + 1e-12
     assert out["l2_lip_mm"] <= out["lipsync_mm"] + 1e-12

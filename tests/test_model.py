@@ -1,4 +1,5 @@
 """Model-level tests: decoder equivalences, style-free visemes, zero-init basis, losses, encoders."""
+
 import numpy as np
 import pytest
 import torch
@@ -15,7 +16,15 @@ torch.set_num_threads(1)
 
 
 def small_cfg(**kw):
-    base = dict(encoder="mel", num_vertices=30, n_styles=3, mel_channels=32, mel_transformer_layers=1, mel_ff=64, mel_conv_layers=2)
+    base = dict(
+        encoder="mel",
+        num_vertices=30,
+        n_styles=3,
+        mel_channels=32,
+        mel_transformer_layers=1,
+        mel_ff=64,
+        mel_conv_layers=2,
+    )
     base.update(kw)
     return ModelConfig(**base)
 
@@ -36,7 +45,7 @@ def test_incremental_equals_full_and_naive_recompute():
     B, T = 2, 23
     audio = torch.randn(B, T, 64)
     with torch.no_grad():
-        gen = dec.generate(audio)                                    # cached incremental
+        gen = dec.generate(audio)  # cached incremental
         # explicit step API with tensor positions and explicit caches
         k, v = dec.empty_cache(B)
         prev, steps = torch.zeros(B, 64), []
@@ -46,11 +55,11 @@ def test_incremental_equals_full_and_naive_recompute():
         steps = torch.stack(steps, 1)
         assert k.shape == (B, 4, T, 16) and v.shape == (B, 4, T, 16)
         inputs = torch.cat([torch.zeros(B, 1, 64), gen[:, :-1]], 1)  # start token + fed-back outputs
-        full = dec(inputs, audio)                                    # teacher-forced full sequence
+        full = dec(inputs, audio)  # teacher-forced full sequence
         # naive: recompute the whole prefix every frame (the reference implementation's way)
         seq, naive = torch.zeros(B, 1, 64), []
         for t in range(T):
-            o = dec(seq, audio[:, :t + 1])[:, -1]
+            o = dec(seq, audio[:, : t + 1])[:, -1]
             naive.append(o)
             seq = torch.cat([seq, o.unsqueeze(1)], 1)
         naive = torch.stack(naive, 1)
@@ -63,7 +72,7 @@ def test_positional_encoding_is_indexed_by_time():
     pe = sinusoidal_pe(torch.arange(5), 64)
     assert pe.shape == (5, 64)
     assert torch.allclose(pe[0, 0::2], torch.zeros(32)) and torch.allclose(pe[0, 1::2], torch.ones(32))
-    assert (pe[1] - pe[0]).abs().max() > 0.1          # not the same vector on every frame
+    assert (pe[1] - pe[0]).abs().max() > 0.1  # not the same vector on every frame
     assert torch.allclose(pe[3, 0], torch.sin(torch.tensor(3.0)))
     # same input at every position gives different outputs because of PE
     dec = VisemeDecoder(ModelConfig()).eval()
@@ -78,9 +87,9 @@ def test_viseme_features_do_not_depend_on_style():
     torch.nn.init.normal_(m.motion_decoder.basis.weight, std=0.01)
     style = torch.eye(3)[[0, 1]].clone().requires_grad_(True)
     out = m.forward_autoregressive(torch.randn(2, 8000), 15, style, torch.zeros(30, 3))
-    g_vis, = torch.autograd.grad(out["visemes"].sum(), style, allow_unused=True, retain_graph=True)
+    (g_vis,) = torch.autograd.grad(out["visemes"].sum(), style, allow_unused=True, retain_graph=True)
     assert g_vis is None
-    g_y, = torch.autograd.grad(out["vertices"].sum(), style)
+    (g_y,) = torch.autograd.grad(out["vertices"].sum(), style)
     assert g_y.abs().sum() > 0
     assert not any("style" in n for n, _ in m.viseme_decoder.named_parameters())
 
@@ -115,8 +124,12 @@ def test_resample_linear_matches_interpolate():
 def test_logmel_matches_torch_stft():
     audio = torch.randn(1, 16000) * 0.1
     lm = LogMel()
-    spec = torch.stft(audio, 400, 160, window=torch.hann_window(400), center=True, pad_mode="constant",
-                      return_complex=True).abs() ** 2
+    spec = (
+        torch.stft(
+            audio, 400, 160, window=torch.hann_window(400), center=True, pad_mode="constant", return_complex=True
+        ).abs()
+        ** 2
+    )
     ref = torch.log(torch.matmul(lm.fb, spec) + 1e-6)
     ours = lm(audio)
     assert ours.shape == ref.shape == (1, 80, 101)
@@ -148,8 +161,16 @@ def test_mel_encoder_shapes_padding_and_onnx_export(tmp_path):
             return self.e(a, T)
 
     path = tmp_path / "enc.onnx"
-    torch.onnx.export(Wrap(enc).eval(), (audio[:1],), str(path), input_names=["audio"], output_names=["features"],
-                      dynamic_axes={"audio": {1: "S"}, "features": {1: "T"}}, opset_version=17, dynamo=False)
+    torch.onnx.export(
+        Wrap(enc).eval(),
+        (audio[:1],),
+        str(path),
+        input_names=["audio"],
+        output_names=["features"],
+        dynamic_axes={"audio": {1: "S"}, "features": {1: "T"}},
+        opset_version=17,
+        dynamo=False,
+    )
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     for S in (16000, 24000):
         a = torch.randn(1, S) * 0.1
@@ -162,10 +183,18 @@ def test_mel_encoder_shapes_padding_and_onnx_export(tmp_path):
 @pytest.mark.slow
 def test_wav2vec2_encoder_from_tiny_local_config(tmp_path):
     from transformers import Wav2Vec2Config, Wav2Vec2Model
+
     torch.manual_seed(0)
-    wcfg = Wav2Vec2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64,
-                          conv_dim=(16,) * 7, num_conv_pos_embeddings=16, num_conv_pos_embedding_groups=2,
-                          vocab_size=8)
+    wcfg = Wav2Vec2Config(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        conv_dim=(16,) * 7,
+        num_conv_pos_embeddings=16,
+        num_conv_pos_embedding_groups=2,
+        vocab_size=8,
+    )
     Wav2Vec2Model(wcfg).save_pretrained(tmp_path / "w2v")
     cfg = small_cfg(encoder="wav2vec2", wav2vec2_path=str(tmp_path / "w2v"))
     m = Imitator(cfg)
@@ -180,6 +209,7 @@ def test_wav2vec2_encoder_from_tiny_local_config(tmp_path):
     # a trained run rebuilds from config.json alone (the wav2vec2 directory is not needed any more)
     import json
     import shutil
+
     d = json.loads(json.dumps(cfg.to_dict()))
     shutil.rmtree(tmp_path / "w2v")
     m2 = Imitator(ModelConfig.from_dict(d))
@@ -193,8 +223,13 @@ def test_wav2vec2_encoder_from_tiny_local_config(tmp_path):
 def test_augmentation_keeps_alignment():
     rng = np.random.default_rng(0)
     T = 60
-    ex = {"audio": rng.standard_normal(32000).astype(np.float32) * 0.1, "vertices": np.zeros((T, 5, 3), np.float32),
-          "lip_weights": np.zeros(T, np.float32), "phones": np.zeros(T, np.int64), "template": np.zeros((5, 3))}
+    ex = {
+        "audio": rng.standard_normal(32000).astype(np.float32) * 0.1,
+        "vertices": np.zeros((T, 5, 3), np.float32),
+        "lip_weights": np.zeros(T, np.float32),
+        "phones": np.zeros(T, np.int64),
+        "template": np.zeros((5, 3)),
+    }
     cfg = AugmentConfig(p_speed=1.0, p_reverb=1.0, p_band=1.0, p_noise=1.0, p_gain=1.0)
     for _ in range(5):
         out = augment_example(ex, rng, cfg)

@@ -1,5 +1,6 @@
 """The neutral hold of a video enrolment (enrolment.video.neutral_from_hold): the first seconds of the clip show
 the person's relaxed, silent face, which becomes the profile's neutral face; the rest is the clip."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,7 @@ def _clip(hold_s: float = 1.0, speech_s: float = 4.0, speech_in_hold_at: float |
     audio = np.concatenate([rng.normal(0, 1e-3, hold * SR // FPS), 0.2 * np.sin(np.arange(speech * SR // FPS) * 0.05)])
     if speech_in_hold_at is not None:
         k = int(speech_in_hold_at * SR)
-        audio[k: k + SR // 5] = 0.2 * np.sin(np.arange(SR // 5) * 0.05)
+        audio[k : k + SR // 5] = 0.2 * np.sin(np.arange(SR // 5) * 0.05)
     return vertices.astype(np.float32), audio.astype(np.float32), neutral
 
 
@@ -27,8 +28,8 @@ def test_the_hold_is_the_neutral_face_and_is_cut_from_the_clip():
     vertices, audio, neutral = _clip()
     v, a, got = neutral_from_hold(vertices, audio, 1.0)
     assert len(v) == len(vertices) - FPS and len(a) == len(audio) - SR
-    np.testing.assert_array_equal(v, vertices[FPS:])            # the speech part, untouched
-    assert np.abs(got - neutral).max() < 1e-4                    # the hold's mean, not the speech's (3 mm off)
+    np.testing.assert_array_equal(v, vertices[FPS:])  # the speech part, untouched
+    assert np.abs(got - neutral).max() < 1e-4  # the hold's mean, not the speech's (3 mm off)
 
 
 def test_speech_in_the_hold_is_refused_with_where_it_was_heard():
@@ -36,11 +37,10 @@ def test_speech_in_the_hold_is_refused_with_where_it_was_heard():
     with pytest.raises(VideoProblem) as e:
         neutral_from_hold(vertices, audio, 1.0)
     assert e.value.code == "speech-in-neutral-hold" and "0.60 s" in str(e.value), str(e.value)
-    neutral_from_hold(vertices, audio, 0.5)                      # a shorter hold ends before it: accepted
+    neutral_from_hold(vertices, audio, 0.5)  # a shorter hold ends before it: accepted
 
 
-@pytest.mark.parametrize("hold_s,speech_s,code", [(0.2, 4.0, "neutral-hold-too-short"),
-                                                  (1.0, 1.0, "clip-too-short")])
+@pytest.mark.parametrize("hold_s,speech_s,code", [(0.2, 4.0, "neutral-hold-too-short"), (1.0, 1.0, "clip-too-short")])
 def test_a_hold_too_short_or_a_clip_without_enough_speech_is_refused(hold_s, speech_s, code):
     vertices, audio, _ = _clip(speech_s=speech_s)
     with pytest.raises(VideoProblem) as e:

@@ -4,6 +4,7 @@ must refuse a bad request (too big, lying header, wrong audio) before inflating 
 The server runs in a thread of this process, so its memory is this process's VmRSS. The model
 topology and limits are the shipped ones (468 vertices, 300 s clips) so that the reported zip bomb
 (786 KB inflating to 808 MB: 300 s at 240 fps, float64) fits the declared limits exactly."""
+
 from __future__ import annotations
 
 import io
@@ -26,8 +27,15 @@ PROBLEM = "application/problem+json"
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("npz")
-    settings = settings_for(tmp, make_fake_model_dir(tmp, V), workers=0, max_clip_seconds=300,
-                            max_audio_seconds=300, max_clip_mb=200, max_audio_mb=50)
+    settings = settings_for(
+        tmp,
+        make_fake_model_dir(tmp, V),
+        workers=0,
+        max_clip_seconds=300,
+        max_audio_seconds=300,
+        max_clip_mb=200,
+        max_audio_mb=50,
+    )
     with running_server(settings) as url, httpx.Client(base_url=url, timeout=120) as c:
         yield c, settings
 
@@ -43,7 +51,7 @@ def npy_member(zf: zipfile.ZipFile, name: str, shape: tuple, dtype="<f4", data_b
         np.lib.format.write_array_header_1_0(f, header)
         zeros = bytes(2**22)
         while data_bytes > 0:
-            f.write(zeros[:min(data_bytes, len(zeros))])
+            f.write(zeros[: min(data_bytes, len(zeros))])
             data_bytes -= len(zeros)
 
 
@@ -75,8 +83,11 @@ def enrol_measured(c, clip: bytes, audio: bytes) -> tuple[httpx.Response, float]
     t = threading.Thread(target=sample)
     t.start()
     try:
-        r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
-                   files={"clip": ("clip.npz", clip), "audio": ("a.wav", audio)})
+        r = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(),
+            files={"clip": ("clip.npz", clip), "audio": ("a.wav", audio)},
+        )
     finally:
         done.set()
         t.join()
@@ -99,7 +110,7 @@ def stored_inputs(settings) -> list:
 @pytest.mark.slow
 def test_bomb_declaring_over_the_limit_is_refused_unread(env):
     c, s = env
-    clip = zeros_npz((108_000, V, 3))           # an hour at 30 fps: 606 MB of zeros in ~600 KB
+    clip = zeros_npz((108_000, V, 3))  # an hour at 30 fps: 606 MB of zeros in ~600 KB
     assert len(clip) < 2**20
     before = stored_inputs(s)
     r, grew = enrol_measured(c, clip, wav_bytes(speech_like(4)))
@@ -112,12 +123,12 @@ def test_bomb_declaring_over_the_limit_is_refused_unread(env):
 @pytest.mark.slow
 def test_reported_bomb_fails_on_its_audio_before_inflating(env):
     c, s = env
-    clip = zeros_npz((72_000, V, 3), "<f8", fps=240)   # 300 s at 240 fps float64: 808 MB, within the limits
+    clip = zeros_npz((72_000, V, 3), "<f8", fps=240)  # 300 s at 240 fps float64: 808 MB, within the limits
     before = stored_inputs(s)
     r, grew = enrol_measured(c, clip, wav_bytes(speech_like(4)))
     detail = assert_problem(r, "clip-audio-mismatch")
     assert "300.00 s" in detail and "4.00 s" in detail, detail
-    assert grew < 100, f"server grew by {grew:.0f} MB"      # it took 1.16 GB before the fix
+    assert grew < 100, f"server grew by {grew:.0f} MB"  # it took 1.16 GB before the fix
     assert stored_inputs(s) == before
 
 
@@ -126,7 +137,7 @@ def test_reported_bomb_with_its_audio_holds_only_the_30fps_result(env):
     c, s = env
     clip = zeros_npz((72_000, V, 3), "<f8", fps=240)
     r, grew = enrol_measured(c, clip, wav_bytes(speech_like(300)))
-    assert r.status_code == 202, r.text                      # a static face is valid input here
+    assert r.status_code == 202, r.text  # a static face is valid input here
     # the 30 fps float32 result is 50 MB (plus the stored job built from it); inflating the whole
     # float64 source and converting it took 1.18 GB before
     assert grew < 400, f"server grew by {grew:.0f} MB"
@@ -137,7 +148,7 @@ def test_reported_bomb_with_its_audio_holds_only_the_30fps_result(env):
 # ---------------------------------------------------------------- lying members
 def test_header_declaring_less_than_its_data_is_refused(env):
     c, s = env
-    clip = zeros_npz((120, V, 3), data_bytes=90 * 2**20)    # header: 658 KB; data: 90 MB, under the 96 MB bound
+    clip = zeros_npz((120, V, 3), data_bytes=90 * 2**20)  # header: 658 KB; data: 90 MB, under the 96 MB bound
     before = stored_inputs(s)
     r, grew = enrol_measured(c, clip, wav_bytes(speech_like(4)))
     detail = assert_problem(r, "invalid-clip")
@@ -148,7 +159,7 @@ def test_header_declaring_less_than_its_data_is_refused(env):
 
 def test_header_declaring_more_than_its_data_is_refused(env):
     c, _ = env
-    clip = zeros_npz((9000, V, 3), data_bytes=2**20)          # 300 s declared (48 MB), 1 MB there
+    clip = zeros_npz((9000, V, 3), data_bytes=2**20)  # 300 s declared (48 MB), 1 MB there
     detail = assert_problem(enrol_measured(c, clip, wav_bytes(speech_like(300)))[0], "invalid-clip")
     assert "holds 1.0 MB of data but its header declares 48.2 MB" in detail, detail
 
@@ -158,8 +169,8 @@ def _set_zip_size(data: bytes, member: str, size: int) -> bytes:
     i = data.index(b"PK\x01\x02")
     while True:
         name_len = struct.unpack_from("<H", data, i + 28)[0]
-        if data[i + 46:i + 46 + name_len] == member.encode():
-            return data[:i + 24] + struct.pack("<I", size) + data[i + 28:]
+        if data[i + 46 : i + 46 + name_len] == member.encode():
+            return data[: i + 24] + struct.pack("<I", size) + data[i + 28 :]
         i = data.index(b"PK\x01\x02", i + 46)
 
 
@@ -167,9 +178,9 @@ def test_data_beyond_a_lying_header_and_zip_size_is_never_inflated(env):
     c, s = env
     declared = 120 * V * 3 * 4
     clip = zeros_npz((120, V, 3), data_bytes=declared + 100 * 2**20)
-    header = 128                                              # write_array_header_1_0 pads to 64-byte multiples
+    header = 128  # write_array_header_1_0 pads to 64-byte multiples
     clip = _set_zip_size(clip, "vertices.npy", header + declared)
-    with zipfile.ZipFile(io.BytesIO(clip)) as zf:             # the forgery agrees with the header ...
+    with zipfile.ZipFile(io.BytesIO(clip)) as zf:  # the forgery agrees with the header ...
         info = zf.getinfo("vertices.npy")
         assert info.file_size == header + declared
         with zf.open(info) as f:
@@ -178,7 +189,7 @@ def test_data_beyond_a_lying_header_and_zip_size_is_never_inflated(env):
             assert f.tell() == header
     before = stored_inputs(s)
     r, grew = enrol_measured(c, clip, wav_bytes(speech_like(4)))
-    detail = assert_problem(r, "invalid-clip")                # ... but the data's checksum does not
+    detail = assert_problem(r, "invalid-clip")  # ... but the data's checksum does not
     assert "'vertices' could not be read" in detail, detail
     assert grew < 100, f"server grew by {grew:.0f} MB"
     assert stored_inputs(s) == before
@@ -202,11 +213,13 @@ def _reference_30fps(verts: np.ndarray, fps: float) -> np.ndarray:
     pos = np.minimum(np.arange(max(1, round(t / fps * 30))) * (fps / 30), t - 1)
     flat = verts.reshape(t, -1).astype(np.float64)
     return np.stack([np.interp(pos, np.arange(t), flat[:, k]) for k in range(flat.shape[1])], 1).reshape(
-        -1, *verts.shape[1:])
+        -1, *verts.shape[1:]
+    )
 
 
-@pytest.mark.parametrize("fps,dtype,order", [(30, "<f4", "C"), (60, "<f4", "C"), (25, ">f8", "C"),
-                                             (60, "<f4", "F"), (24, "<f2", "C")])
+@pytest.mark.parametrize(
+    "fps,dtype,order", [(30, "<f4", "C"), (60, "<f4", "C"), (25, ">f8", "C"), (60, "<f4", "F"), (24, "<f2", "C")]
+)
 def test_valid_clip_is_accepted_and_resampled(env, fps, dtype, order):
     c, s = env
     rng = np.random.default_rng(fps)

@@ -4,6 +4,7 @@ A profile is made the way the enrolment worker makes one (enrolment.pipeline.ada
 model) from four synthetic sentences of a fresh speaker whose rest mouth is open (bench-enrol's smiling
 speaker: festival audio, rig motion; synthetic), then both styles animate the real-speech dev clips through the
 runtime. Closures are speech content: the profile closes wherever the generic style does (runtime/guide.py)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -25,19 +26,22 @@ DEV = ROOT / "tests" / "data" / "real_speech_dev"
 def smiling_profile(tmp_path_factory):
     from benchmarks.enrol import _join, make_speakers
     from imitator.enrolment.pipeline import EnrolmentClip, adapt_and_export
-    spk, = make_speakers(1, refs=4, held_out=0, seed=7717, log=lambda m: None)   # the one speaker is the smiling one
+
+    (spk,) = make_speakers(1, refs=4, held_out=0, seed=7717, log=lambda m: None)  # the one speaker is the smiling one
     assert spk.smiling
     joined = _join(spk.refs)
     out = tmp_path_factory.mktemp("smiling-profile")
-    adapt_and_export(RUN, EXPORT, [EnrolmentClip(joined.vertices, joined.audio, spk.template)], out,
-                     lambda stage, frac: None)
+    adapt_and_export(
+        RUN, EXPORT, [EnrolmentClip(joined.vertices, joined.audio, spk.template)], out, lambda stage, frac: None
+    )
     return out
 
 
 def _recall(animator, clips, profile_dir):
     anims = [animator.animate(c.audio, profile_dir=profile_dir) for c in clips]
-    scores = [score_clip(c.name, lip_distance(a.vertices, a.inner_lip_pair) * 1000, c.phones)
-              for c, a in zip(clips, anims)]
+    scores = [
+        score_clip(c.name, lip_distance(a.vertices, a.inner_lip_pair) * 1000, c.phones) for c, a in zip(clips, anims)
+    ]
     return summarise(scores), anims
 
 
@@ -46,6 +50,7 @@ def _recall(animator, clips, profile_dir):
 def test_a_profile_closes_on_real_speech_no_less_than_the_generic_style(smiling_profile):
     from imitator.runtime.animator import Animator
     from imitator.runtime.guide import CLOSED_MM, generic_closed_frames
+
     animator = Animator(EXPORT, threads=2)
     clips = load_speech_dir(DEV)
     generic, generic_anims = _recall(animator, clips, None)

@@ -1,5 +1,6 @@
 """Prosody per frame: YIN F0 on known tones, pauses where the aligner put silence, accents on an F0 rise, and a
 stream in chunks finding exactly what the whole clip gives."""
+
 import json
 from pathlib import Path
 
@@ -37,20 +38,21 @@ def test_pauses_fall_where_the_aligner_put_silence():
         sil = np.zeros(p.num_frames, bool)
         for ph, s, e in phones:
             if ph == "SIL":
-                sil[int(s * 30):int(np.ceil(e * 30))] = True
+                sil[int(s * 30) : int(np.ceil(e * 30))] = True
         for s, e in p.pauses():
             total += 1
             hits += sil[s:e].mean() > 0.7
-        assert p.pauses(), clip.name                 # every clip starts or ends with a silence of >= 150 ms
+        assert p.pauses(), clip.name  # every clip starts or ends with a silence of >= 150 ms
     assert hits / total >= 0.8, (hits, total)
 
 
 def test_an_f0_rise_is_an_accent():
-    f = np.concatenate([np.full(SR, 120.0), np.linspace(120, 170, SR // 5), np.linspace(170, 115, SR // 2),
-                        np.full(SR, 115.0)])
+    f = np.concatenate(
+        [np.full(SR, 120.0), np.linspace(120, 170, SR // 5), np.linspace(170, 115, SR // 2), np.full(SR, 115.0)]
+    )
     p = analyse(tone(f), 30)
     acc = p.frames("accent")
-    assert len(acc) >= 1 and np.min(np.abs(acc - 36)) <= 4, acc    # the peak is at 1.2 s = frame 36
+    assert len(acc) >= 1 and np.min(np.abs(acc - 36)) <= 4, acc  # the peak is at 1.2 s = frame 36
     assert all(e.known_at - e.frame <= 5 for e in p.events)
 
 
@@ -60,7 +62,7 @@ def test_a_stream_in_chunks_gives_the_clips_prosody():
     whole = analyse(a, 30, T)
     s = ProsodyStream(30)
     for k in range(0, len(a), 1234):
-        s.push(a[k:k + 1234])
+        s.push(a[k : k + 1234])
     s.finish(T)
     part = s.prosody()
     assert part.num_frames == T

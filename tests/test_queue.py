@@ -5,6 +5,7 @@ database made for this module; the tests fail, never skip, when a server cannot 
 
 The embedded mode (no IMITATOR_QUEUE_URL) is what test_job_failures.py, test_service_api.py and test_sql_store.py
 cover; they run unchanged."""
+
 from __future__ import annotations
 
 import os
@@ -19,13 +20,13 @@ from pathlib import Path
 import httpx
 import pika
 import pytest
+from test_sql_store import new_pg_schema, pg_database  # noqa: F401  (the module's PostgreSQL database)
 
 from imitator.service.broker import ACTOR, JobBroker
 from imitator.service.leases import Reaper
 from imitator.service.settings import Settings
 from imitator.service.sql_store import SqlStore
 from support.service import auth, clip_npz, running_server, settings_for, speech_like, standby_pids, wav_bytes
-from test_sql_store import new_pg_schema, pg_database  # noqa: F401  (the module's PostgreSQL database)
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
@@ -42,6 +43,7 @@ def slow_first_attempt_pipeline(run_dir, model_dir, clips, out_dir, progress, **
             progress("adapting: stage1", 0.2)
             time.sleep(0.1)
     from support.service import copy_generic_pipeline
+
     copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress)
 
 
@@ -58,6 +60,7 @@ def broken_by_the_stop_pipeline(run_dir, model_dir, clips, out_dir, progress, **
         except BaseException as e:
             raise RuntimeError("connection left in a bad state") from e
     from support.service import copy_generic_pipeline
+
     copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress)
 
 
@@ -66,6 +69,7 @@ def three_second_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
         progress("adapting: stage1", 0.3)
         time.sleep(0.1)
     from support.service import copy_generic_pipeline
+
     copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress)
 
 
@@ -82,8 +86,11 @@ def queue_name():
     try:
         conn = pika.BlockingConnection(pika.URLParameters(AMQP + "?connection_attempts=1&socket_timeout=5"))
     except Exception as e:
-        pytest.fail(f"RabbitMQ is not reachable on 127.0.0.1:5672 (guest/guest): {e}\n"
-                    "The fleet tests need it and never skip: start it (bash .ci/services) and rerun.", pytrace=False)
+        pytest.fail(
+            f"RabbitMQ is not reachable on 127.0.0.1:5672 (guest/guest): {e}\n"
+            "The fleet tests need it and never skip: start it (bash .ci/services) and rerun.",
+            pytrace=False,
+        )
     name = f"imitator-test-{uuid.uuid4().hex[:10]}"
     try:
         yield name
@@ -107,8 +114,14 @@ def store(pg_url):
 
 
 def fleet_settings(tmp_path: Path, pg_url: str, queue_name: str, **kw) -> Settings:
-    base = dict(database_url=pg_url, queue_url=AMQP, queue_name=queue_name, lease_s=2.0,
-                owner_secret="fleet-test-owner-secret", test_enrolment_pipeline="support.service:copy_generic_pipeline")
+    base = dict(
+        database_url=pg_url,
+        queue_url=AMQP,
+        queue_name=queue_name,
+        lease_s=2.0,
+        owner_secret="fleet-test-owner-secret",
+        test_enrolment_pipeline="support.service:copy_generic_pipeline",
+    )
     base.update(kw)
     return settings_for(tmp_path, EXPORT, **base)
 
@@ -135,15 +148,29 @@ class Workers:
 
     def start(self) -> subprocess.Popen:
         s = self.s
-        env = dict(os.environ, IMITATOR_DATA_DIR=str(s.data_dir), IMITATOR_DATABASE_URL=s.database_url,
-                   IMITATOR_QUEUE_URL=s.queue_url, IMITATOR_QUEUE_NAME=s.queue_name, IMITATOR_LEASE_S=str(s.lease_s),
-                   IMITATOR_JOB_TIMEOUT_S=str(s.job_timeout_s), IMITATOR_MODEL_DIR=str(s.model_dir),
-                   IMITATOR_RUN_DIR=str(s.run_dir), IMITATOR_TEST_ENROLMENT_PIPELINE=s.test_enrolment_pipeline,
-                   IMITATOR_LOG_LEVEL="info")
+        env = dict(
+            os.environ,
+            IMITATOR_DATA_DIR=str(s.data_dir),
+            IMITATOR_DATABASE_URL=s.database_url,
+            IMITATOR_QUEUE_URL=s.queue_url,
+            IMITATOR_QUEUE_NAME=s.queue_name,
+            IMITATOR_LEASE_S=str(s.lease_s),
+            IMITATOR_JOB_TIMEOUT_S=str(s.job_timeout_s),
+            IMITATOR_MODEL_DIR=str(s.model_dir),
+            IMITATOR_RUN_DIR=str(s.run_dir),
+            IMITATOR_TEST_ENROLMENT_PIPELINE=s.test_enrolment_pipeline,
+            IMITATOR_LOG_LEVEL="info",
+        )
         log = self.tmp / f"worker{len(self.procs)}.log"
         with open(log, "wb") as f:
-            p = subprocess.Popen([sys.executable, "-m", "imitator", "worker"], stdout=f, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, env=env, cwd=str(self.tmp))
+            p = subprocess.Popen(
+                [sys.executable, "-m", "imitator", "worker"],
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                cwd=str(self.tmp),
+            )
         p.log = log
         self.procs.append(p)
         deadline = time.time() + 60
@@ -185,8 +212,10 @@ def enrol(c: httpx.Client) -> tuple[str, str]:
     r = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth())
     assert r.status_code == 201, r.text
     pid = r.json()["id"]
-    files = {"clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),   # the shipped model's topology
-             "audio": ("a.wav", wav_bytes(speech_like(4.0)))}
+    files = {
+        "clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),  # the shipped model's topology
+        "audio": ("a.wav", wav_bytes(speech_like(4.0))),
+    }
     r = c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth())
     assert r.status_code == 202, r.text
     return pid, r.json()["job_id"]
@@ -209,8 +238,9 @@ def versions_on_disk(s: Settings, pid: str) -> list[str]:
 
 def leftovers(s: Settings) -> list[str]:
     blobs = Path(s.data_dir) / "blobs"
-    return sorted(str(p.relative_to(blobs)) for d in ("jobs", ".staging") if (blobs / d).exists()
-                  for p in (blobs / d).iterdir())
+    return sorted(
+        str(p.relative_to(blobs)) for d in ("jobs", ".staging") if (blobs / d).exists() for p in (blobs / d).iterdir()
+    )
 
 
 def no_leftovers(s: Settings, timeout_s: float = 10.0) -> list[str]:
@@ -238,12 +268,13 @@ def test_fleet_mode_needs_postgresql_and_a_rabbitmq_url():
         Settings(queue_url="redis://127.0.0.1:6379", database_url="postgresql://x/y")
     with pytest.raises(ValueError):
         Settings(queue_url=AMQP, database_url="postgresql://x/y", queue_name="no spaces please")
-    assert Settings().queue_url is None                         # embedded by default
+    assert Settings().queue_url is None  # embedded by default
 
 
 def test_api_replicas_must_share_an_owner_secret(tmp_path):
     from imitator.service.app import create_app
     from imitator.service.settings import ConfigurationError
+
     s = settings_for(tmp_path, EXPORT, database_url="postgresql://postgres@127.0.0.1:5432/test", queue_url=AMQP)
     with pytest.raises(ConfigurationError, match="IMITATOR_OWNER_SECRET"):
         create_app(s)
@@ -251,8 +282,14 @@ def test_api_replicas_must_share_an_owner_secret(tmp_path):
 
 def test_worker_command_without_a_queue_says_why(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("IMITATOR_")}
-    r = subprocess.run([sys.executable, "-m", "imitator", "worker"], capture_output=True, text=True, env=env,
-                       cwd=str(tmp_path), timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "imitator", "worker"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=60,
+    )
     assert r.returncode == 2 and "IMITATOR_QUEUE_URL is not set" in r.stderr, r
 
 
@@ -268,7 +305,7 @@ def test_a_job_is_claimed_by_one_worker_at_a_time_and_again_when_its_lease_lapse
     pid, job_id = queued_job(store)
     state, job = store.claim_job(job_id, "w1", lease_s=30, max_attempts=2)
     assert state == "claimed" and (job.status, job.attempts, job.lease_owner) == ("running", 1, "w1")
-    assert store.claim_job(job_id, "w2", 30, 2)[0] == "busy"          # w1's lease holds: a duplicate delivery
+    assert store.claim_job(job_id, "w2", 30, 2)[0] == "busy"  # w1's lease holds: a duplicate delivery
     assert store.renew_lease(job_id, "w1", 30) and not store.renew_lease(job_id, "w2", 30)
     # w1 vanished: once its lease has lapsed, w2 takes the job over (attempt 2), and w1 can no longer touch it
     later = time.time() + 31
@@ -295,7 +332,7 @@ def test_a_job_whose_workers_keep_vanishing_fails_with_the_reason(store):
     j = store.get_job(job_id)
     assert j.status == "failed" and "worker was lost 1 time" in j.error and "resubmit" in j.error
     assert store.get_profile("alice", pid).status == "failed"
-    assert store.create_enrolment_job("alice", pid, "again", "k") is not None    # the profile is not blocked
+    assert store.create_enrolment_job("alice", pid, "again", "k") is not None  # the profile is not blocked
 
 
 def test_a_sigterm_never_lands_inside_a_store_call(store):
@@ -306,7 +343,9 @@ def test_a_sigterm_never_lands_inside_a_store_call(store):
     keeps working. Real signals at random moments against the real PostgreSQL store."""
     import random
     import threading
-    from imitator.service.worker import StopSignal, Stopped
+
+    from imitator.service.worker import Stopped, StopSignal
+
     _, job_id = queued_job(store)
     store.claim_job(job_id, "w1", 600, 2)
     previous = signal.getsignal(signal.SIGTERM)
@@ -318,7 +357,7 @@ def test_a_sigterm_never_lands_inside_a_store_call(store):
             guarded = stop.guard(store)
             timer = threading.Timer(rng.uniform(0.001, 0.02), os.kill, (os.getpid(), signal.SIGTERM))
             try:
-                timer.start()      # a loaded machine can deliver the signal before start() returns: a Stopped too
+                timer.start()  # a loaded machine can deliver the signal before start() returns: a Stopped too
                 while True:
                     guarded.update_job_progress(job_id, "adapting: stage1", 0.2)
             except Stopped:
@@ -327,7 +366,7 @@ def test_a_sigterm_never_lands_inside_a_store_call(store):
                 outcomes.append(f"{type(e).__name__}: {e}")
             finally:
                 timer.join()
-            assert store.update_job_progress(job_id, "adapting: stage1", 0.2)   # the connection pool is sound
+            assert store.update_job_progress(job_id, "adapting: stage1", 0.2)  # the connection pool is sound
     finally:
         signal.signal(signal.SIGTERM, previous)
     assert set(outcomes) == {"Stopped"}, sorted(set(outcomes))
@@ -337,11 +376,11 @@ def test_a_sigterm_never_lands_inside_a_store_call(store):
 def test_a_stopping_worker_hands_its_job_back(store):
     _, job_id = queued_job(store)
     store.claim_job(job_id, "w1", 30, 3)
-    assert not store.release_job(job_id, "w2")                       # only the holder can
+    assert not store.release_job(job_id, "w2")  # only the holder can
     assert store.release_job(job_id, "w1")
     j = store.get_job(job_id)
     assert (j.status, j.attempts, j.lease_owner, j.enqueued_at) == ("queued", 0, None, None)
-    assert store.claim_job(job_id, "w2", 30, 3)[1].attempts == 1      # the hand-back cost no attempt
+    assert store.claim_job(job_id, "w2", 30, 3)[1].attempts == 1  # the hand-back cost no attempt
 
 
 def test_the_reaper_requeues_lost_jobs_fails_overdue_ones_and_sends_unsent_ones(store, queue_name, tmp_path):
@@ -351,10 +390,10 @@ def test_the_reaper_requeues_lost_jobs_fails_overdue_ones_and_sends_unsent_ones(
     broker.broker.declare_queue(queue_name)
     reaper = Reaper(s, store, broker)
     try:
-        _, lost = queued_job(store)        # its worker died: lease lapsed, attempts left
-        _, overdue = queued_job(store)     # running past the timeout, lease still renewed
-        _, unsent = queued_job(store)      # the broker was down when it was submitted
-        _, sent = queued_job(store)        # on the broker a moment ago: left alone
+        _, lost = queued_job(store)  # its worker died: lease lapsed, attempts left
+        _, overdue = queued_job(store)  # running past the timeout, lease still renewed
+        _, unsent = queued_job(store)  # the broker was down when it was submitted
+        _, sent = queued_job(store)  # on the broker a moment ago: left alone
         store.claim_job(lost, "w1", lease_s=0.01, max_attempts=2)
         store.claim_job(overdue, "w1", lease_s=600, max_attempts=2, now=time.time() - 61)
         store.renew_lease(overdue, "w1", 600)
@@ -367,10 +406,11 @@ def test_the_reaper_requeues_lost_jobs_fails_overdue_ones_and_sends_unsent_ones(
         assert (j.status, j.error) == ("failed", "enrolment took longer than 60 s")
         assert store.get_job(lost).status == "queued" and store.get_job(lost).enqueued_at is not None
         import json
+
         bodies = [json.loads(b) for b in messages(queue_name)]
         assert sorted(b["args"][0] for b in bodies) == sorted([lost, unsent])
         assert {b["actor_name"] for b in bodies} == {ACTOR}
-        assert reaper.tick() == {"timed_out": [], "requeued": [], "failed": [], "sent": []}   # nothing twice
+        assert reaper.tick() == {"timed_out": [], "requeued": [], "failed": [], "sent": []}  # nothing twice
     finally:
         broker.close()
 
@@ -382,7 +422,7 @@ def test_an_enrolment_through_the_server_runs_on_an_imitator_worker(tmp_path, pg
     w = workers(s)
     w.start()
     deadline = time.time() + 30
-    while not standby_pids(s.data_dir):            # the worker keeps a child started ahead while idle ...
+    while not standby_pids(s.data_dir):  # the worker keeps a child started ahead while idle ...
         assert time.time() < deadline, w.logs()
         time.sleep(0.1)
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
@@ -390,23 +430,28 @@ def test_an_enrolment_through_the_server_runs_on_an_imitator_worker(tmp_path, pg
         j = wait_job(c, job_id, logs=w.logs)
         assert j["status"] == "succeeded", (j, w.logs())
         child_log = (Path(s.data_dir) / "logs" / f"{job_id}.1.log").read_text()
-        assert f"standby: took job {job_id}" in child_log, child_log   # ... which ran the job, as attempt 1
+        assert f"standby: took job {job_id}" in child_log, child_log  # ... which ran the job, as attempt 1
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         assert (p["status"], p["version"]) == ("ready", 1), p
-        r = c.post("/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
-                   data={"profile_id": pid, "format": "npz"}, headers=auth())
-        assert r.status_code == 201 and r.json()["profile_version"] == 1, r.text   # the API serves what it made
-    assert f"job {job_id}: claimed (attempt 1)" in w.logs()            # the worker ran it ...
+        r = c.post(
+            "/v1/animations",
+            files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
+            data={"profile_id": pid, "format": "npz"},
+            headers=auth(),
+        )
+        assert r.status_code == 201 and r.json()["profile_version"] == 1, r.text  # the API serves what it made
+    assert f"job {job_id}: claimed (attempt 1)" in w.logs()  # the worker ran it ...
     assert not (Path(s.data_dir) / "logs" / f"{job_id}.log").exists()  # ... not an embedded dispatcher
     assert versions_on_disk(s, pid) == [job_id] and no_leftovers(s) == []
     w.stop()
-    assert standby_pids(s.data_dir) == []                              # a stopped worker leaves no idle child
+    assert standby_pids(s.data_dir) == []  # a stopped worker leaves no idle child
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("pipeline", ["slow_first_attempt_pipeline", "broken_by_the_stop_pipeline"])
-def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_path, pg_url, queue_name, workers,
-                                                                           pipeline):
+def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(
+    tmp_path, pg_url, queue_name, workers, pipeline
+):
     s = fleet_settings(tmp_path, pg_url, queue_name, test_enrolment_pipeline=f"test_queue:{pipeline}")
     w = workers(s)
     first = w.start()
@@ -416,15 +461,15 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_p
         child = int((Path(s.run_dir) / "first_attempt.pid").read_text())
         second = w.start()
         t_kill = time.time()
-        first.kill()                                                 # SIGKILL: no clean-up, no hand-back
+        first.kill()  # SIGKILL: no clean-up, no hand-back
         first.wait(timeout=10)
         j = wait_job(c, job_id, timeout_s=60, logs=w.logs)
         recovered_s = time.time() - t_kill
         print(f"killed worker's job succeeded {recovered_s:.1f} s after the kill (lease {s.lease_s:g} s)")
         assert j["status"] == "succeeded", (j, w.logs())
-        assert recovered_s < 30, recovered_s                         # lease 2 s, then the adaptation
+        assert recovered_s < 30, recovered_s  # lease 2 s, then the adaptation
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
-        assert (p["status"], p["version"]) == ("ready", 1), p        # exactly one new version
+        assert (p["status"], p["version"]) == ("ready", 1), p  # exactly one new version
     store = SqlStore(pg_url)
     try:
         job = store.get_job(job_id)
@@ -432,7 +477,7 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_makes_one_version(tmp_p
         assert store.get_profile(job.owner, pid).version_key == f"profiles/{pid}/versions/{job_id}.2"
     finally:
         store.dispose()
-    assert not alive(child)                                          # the killed worker's child stopped with it
+    assert not alive(child)  # the killed worker's child stopped with it
     assert f"job {job_id}: claimed (attempt 2)" in second.log.read_text()
     assert versions_on_disk(s, pid) == [f"{job_id}.2"] and no_leftovers(s) == []
 
@@ -449,11 +494,11 @@ def test_the_same_job_delivered_twice_makes_one_version(tmp_path, pg_url, queue_
         with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
             pid, job_id = enrol(c)
             wait_job(c, job_id, stage="adapting", logs=w.logs)
-            broker.send(job_id)                                      # the idle worker gets it while the job runs
+            broker.send(job_id)  # the idle worker gets it while the job runs
             j = wait_job(c, job_id, logs=w.logs)
             assert j["status"] == "succeeded", (j, w.logs())
-            broker.send(job_id)                                      # and once more after it succeeded
-            time.sleep(s.lease_s * 2 + 1)                            # long enough for a wrongful second run
+            broker.send(job_id)  # and once more after it succeeded
+            time.sleep(s.lease_s * 2 + 1)  # long enough for a wrongful second run
             p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
             assert (p["status"], p["version"]) == ("ready", 1), p
     finally:
@@ -471,7 +516,9 @@ def test_the_same_job_delivered_twice_makes_one_version(tmp_path, pg_url, queue_
 
 @pytest.mark.slow
 def test_the_job_timeout_fires_in_fleet_mode(tmp_path, pg_url, queue_name, workers):
-    s = fleet_settings(tmp_path, pg_url, queue_name, job_timeout_s=3, test_enrolment_pipeline="test_queue:forever_pipeline")
+    s = fleet_settings(
+        tmp_path, pg_url, queue_name, job_timeout_s=3, test_enrolment_pipeline="test_queue:forever_pipeline"
+    )
     w = workers(s)
     w.start()
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
@@ -482,23 +529,27 @@ def test_the_job_timeout_fires_in_fleet_mode(tmp_path, pg_url, queue_name, worke
         assert time.time() - t0 < 20
         assert no_leftovers(s) == []
         assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "failed"
-        enrol_again = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
-                             files={"clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),
-                                    "audio": ("a.wav", wav_bytes(speech_like(4.0)))})
-        assert enrol_again.status_code == 202                        # not stuck
+        enrol_again = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(),
+            files={
+                "clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),
+                "audio": ("a.wav", wav_bytes(speech_like(4.0))),
+            },
+        )
+        assert enrol_again.status_code == 202  # not stuck
 
 
 def test_an_enrolment_submitted_while_the_broker_is_unreachable_stays_queued(tmp_path, pg_url):
     """The job is stored (202) and the reaper sends it when the broker is back; nothing is a 500."""
-    s = fleet_settings(tmp_path, pg_url, "unreachable", queue_url="amqp://guest:guest@127.0.0.1:1/%2F",
-                       lease_s=600)
+    s = fleet_settings(tmp_path, pg_url, "unreachable", queue_url="amqp://guest:guest@127.0.0.1:1/%2F", lease_s=600)
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
         _, job_id = enrol(c)
         j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
         assert j["status"] == "queued", j
     store = SqlStore(pg_url)
     try:
-        assert store.unsent_jobs(900) == [job_id]                    # the reaper's next tick sends it
+        assert store.unsent_jobs(900) == [job_id]  # the reaper's next tick sends it
     finally:
         store.dispose()
     shutil.rmtree(Path(s.data_dir) / "blobs" / "jobs", ignore_errors=True)

@@ -2,6 +2,7 @@
 
 The model is randomly initialised (with a random, non-zero motion basis) and saved as a run
 directory in model/train.py's format, then exported with export.model."""
+
 from __future__ import annotations
 
 import subprocess
@@ -14,9 +15,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from harness.random_run import make_random_run  # noqa: E402
 from imitator.export.model import export_model
 from imitator.export.profile import export_profile  # noqa: E402
-from harness.random_run import make_random_run  # noqa: E402
 from imitator.runtime.animator import Animator  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def speechlike(seconds: float, seed: int = 0) -> np.ndarray:
     """The speed benchmark's speech-like test signal, at 16 kHz."""
     from benchmarks.speed import speechlike as bench_speechlike
+
     return bench_speechlike(seconds, sr=16000, seed=seed)
 
 
@@ -35,6 +37,7 @@ def exported(tmp_path_factory):
     run = make_random_run(root / "run", seed=0)
     model_dir = export_model(run, root / "model", progress=lambda *_: None)
     from imitator.model.imitator import load_run
+
     model, meta = load_run(run)
     return {"run": run, "model_dir": model_dir, "model": model, "root": root}
 
@@ -56,9 +59,9 @@ def test_ort_matches_torch_10s(exported, animator):
     sv = model.motion_decoder.style.weight.mean(1).detach().numpy()
     ref = torch_reference(model, audio, animator.generic.template, sv)
     assert anim.vertices.shape == ref.shape == (300, animator.generic.template.shape[0], 3)
-    assert np.abs(ref - ref[:1]).max() > 1e-4            # there is motion to compare
+    assert np.abs(ref - ref[:1]).max() > 1e-4  # there is motion to compare
     assert np.abs(anim.vertices - ref).max() <= 1e-5
-    assert np.abs(anim.reconstruct() - anim.vertices).max() <= 1e-5   # GLB morph weights reproduce vertices
+    assert np.abs(anim.reconstruct() - anim.vertices).max() <= 1e-5  # GLB morph weights reproduce vertices
     assert anim.info["encoder_windows"] == [(0, 300)] and anim.info["exact"]
 
 
@@ -70,14 +73,17 @@ def test_step_graph_equals_loop_graph_and_full_recompute(exported, animator):
     feats = rng.standard_normal((60, 64)).astype(np.float32)
     step = Animator(exported["model_dir"], decoder_mode="step")
     v_step = step.decode_visemes(feats)
-    v_loop = animator.decode_visemes(feats) if animator.decoder_mode == "loop" else \
-        Animator(exported["model_dir"], decoder_mode="loop").decode_visemes(feats)
+    v_loop = (
+        animator.decode_visemes(feats)
+        if animator.decoder_mode == "loop"
+        else Animator(exported["model_dir"], decoder_mode="loop").decode_visemes(feats)
+    )
     with torch.no_grad():
         a = torch.from_numpy(feats)[None]
         outs = torch.zeros(1, 0, 64)
-        for t in range(60):                                # the reference implementation's O(T^2) inference
+        for t in range(60):  # the reference implementation's O(T^2) inference
             inp = torch.cat([torch.zeros(1, 1, 64), outs], 1)
-            outs = torch.cat([outs, dec(inp, a[:, :t + 1])[:, -1:]], 1)
+            outs = torch.cat([outs, dec(inp, a[:, : t + 1])[:, -1:]], 1)
     full = outs[0].numpy()
     assert np.abs(v_step - full).max() <= 1e-5
     assert np.abs(v_loop - full).max() <= 1e-5
@@ -90,29 +96,31 @@ def test_rolling_cache_matches_torch_with_the_same_rule(exported):
     dec = model.viseme_decoder
     feats = np.random.default_rng(2).standard_normal((90, 64)).astype(np.float32)
     N, sink, C = 25, 4, 10
-    loop = Animator(exported["model_dir"], decoder_mode="loop", max_cache_frames=N, cache_sink=sink,
-                    decoder_chunk_frames=C)                 # chunks hand the state on
-    step = Animator(exported["model_dir"], decoder_mode="step", max_cache_frames=N, cache_sink=sink,
-                    decoder_chunk_frames=C)
+    loop = Animator(
+        exported["model_dir"], decoder_mode="loop", max_cache_frames=N, cache_sink=sink, decoder_chunk_frames=C
+    )  # chunks hand the state on
+    step = Animator(
+        exported["model_dir"], decoder_mode="step", max_cache_frames=N, cache_sink=sink, decoder_chunk_frames=C
+    )
     with torch.no_grad():
         k, v = dec.empty_cache(1)
         p = torch.zeros(1, 64)
         ref = []
         for t in range(90):
-            p, k, v = dec.step(p, torch.from_numpy(feats[t:t + 1]), t, k, v)
+            p, k, v = dec.step(p, torch.from_numpy(feats[t : t + 1]), t, k, v)
             if (t + 1) % C == 0 and k.shape[2] > N:
-                k = torch.cat([k[:, :, :sink], k[:, :, -(N - sink):]], 2)
-                v = torch.cat([v[:, :, :sink], v[:, :, -(N - sink):]], 2)
+                k = torch.cat([k[:, :, :sink], k[:, :, -(N - sink) :]], 2)
+                v = torch.cat([v[:, :, :sink], v[:, :, -(N - sink) :]], 2)
             ref.append(p[0].numpy())
     ref = np.stack(ref)
     assert np.abs(loop.decode_visemes(feats) - ref).max() <= 1e-5
     assert np.abs(step.decode_visemes(feats) - ref).max() <= 1e-5
     full = Animator(exported["model_dir"]).decode_visemes(feats)
-    assert np.abs(full[:N] - ref[:N]).max() <= 1e-5          # identical while the cache is not full
+    assert np.abs(full[:N] - ref[:N]).max() <= 1e-5  # identical while the cache is not full
 
 
 def _frame_jumps(v: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(np.diff(v, axis=0), axis=-1).max(axis=1)      # (T-1,) max vertex jump per frame
+    return np.linalg.norm(np.diff(v, axis=0), axis=-1).max(axis=1)  # (T-1,) max vertex jump per frame
 
 
 def test_no_seams_at_encoder_window_boundaries(exported):
@@ -125,7 +133,7 @@ def test_no_seams_at_encoder_window_boundaries(exported):
     jumps = _frame_jumps(anim.vertices)
     boundary = np.zeros_like(jumps, bool)
     for s, _ in wins[1:]:
-        boundary[[s - 1, s, s + O - 1, s + O]] = True    # where a window's contribution starts / is complete
+        boundary[[s - 1, s, s + O - 1, s + O]] = True  # where a window's contribution starts / is complete
     p99 = np.percentile(jumps[~boundary], 99)
     assert jumps[boundary].max() <= p99, (jumps[boundary].max(), p99)
     # the windowed result is close to the single-window (exact) one
@@ -145,8 +153,8 @@ def test_rolling_cache_is_continuous(exported):
     assert np.abs(anim.vertices[300:] - whole.vertices[300:]).max() > 0
     jumps = _frame_jumps(anim.vertices)
     at = np.zeros_like(jumps, bool)
-    for c0 in range(300, 600, C):                   # frames right after each trim
-        at[c0 - 1:c0 + 1] = True
+    for c0 in range(300, 600, C):  # frames right after each trim
+        at[c0 - 1 : c0 + 1] = True
     assert jumps[at].max() <= np.percentile(jumps[~at], 99)
 
 
@@ -180,10 +188,11 @@ def test_profile_export_and_lru(exported, tmp_path):
     (prof / "profile.json").write_text("{}")
     export_profile(exported["run"], prof)
     assert (prof / "motion_decoder.onnx").exists()
-    a = Animator(exported["model_dir"], profile_cache_size=1, close_heard_bilabials=False)   # the raw output
+    a = Animator(exported["model_dir"], profile_cache_size=1, close_heard_bilabials=False)  # the raw output
     audio = speechlike(3.0, seed=6)
     anim = a.animate(audio, profile_dir=prof)
     import copy
+
     m2 = copy.deepcopy(model)
     with torch.no_grad():
         m2.motion_decoder.basis.weight.copy_(torch.from_numpy(W))
@@ -191,7 +200,7 @@ def test_profile_export_and_lru(exported, tmp_path):
     assert np.abs(anim.vertices - ref).max() <= 1e-5
     assert np.abs(anim.template - template).max() == 0
     first = a.motion_for(prof)
-    assert a.motion_for(prof) is first                       # cached
+    assert a.motion_for(prof) is first  # cached
     generic = a.animate(audio)
     assert np.abs(generic.vertices - anim.vertices).max() > 1e-4
     # LRU of size 1: a second profile evicts the first
@@ -205,13 +214,16 @@ def test_profile_export_and_lru(exported, tmp_path):
 
 
 def test_runtime_never_imports_torch():
-    code = ("import sys; import runtime.animator, runtime.audio, runtime.gltf, runtime.npz; "
-            "assert 'torch' not in sys.modules, 'torch imported'")
+    code = (
+        "import sys; import runtime.animator, runtime.audio, runtime.gltf, runtime.npz; "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
 
 
 def test_concurrent_animate_is_consistent(animator):
     from concurrent.futures import ThreadPoolExecutor
+
     clips = [speechlike(2.0 + i, seed=10 + i) for i in range(4)]
     serial = [animator.animate(c).vertices for c in clips]
     with ThreadPoolExecutor(4) as ex:

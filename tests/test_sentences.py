@@ -33,6 +33,7 @@ def test_not_copied_from_harvard():
 @pytest.mark.skipif(not (glob.glob("/usr/lib/*/libespeak-ng.so*")), reason="espeak-ng not installed")
 def test_bilabial_phones_and_duration_through_espeak():
     from imitator.corpus.tts import Voice, synthesize
+
     s = generate_sentences(24, seed=11)
     durs, two = [], []
     for x in s:
@@ -47,5 +48,6 @@ def test_bilabial_phones_and_duration_through_espeak():
 @pytest.mark.skipif(shutil.which("flite") is None, reason="flite not installed")
 def test_duration_through_flite():
     from imitator.corpus.tts import Voice, synthesize
+
     durs = [synthesize(x, Voice("flite", "slt")).duration for x in generate_sentences(8, seed=5)]
     assert 3.0 <= np.mean(durs) <= 5.0, durs

@@ -1,4 +1,5 @@
 """REST service against a real uvicorn server (loopback, free port) with httpx."""
+
 from __future__ import annotations
 
 import os
@@ -13,8 +14,19 @@ import httpx
 import numpy as np
 import pytest
 
-from support.service import (KEY_A, KEY_B, FAKE_V, auth, clip_npz, float_wav_bytes, make_fake_model_dir,
-                                  running_server, settings_for, speech_like, wav_bytes)
+from support.service import (
+    FAKE_V,
+    KEY_A,
+    KEY_B,
+    auth,
+    clip_npz,
+    float_wav_bytes,
+    make_fake_model_dir,
+    running_server,
+    settings_for,
+    speech_like,
+    wav_bytes,
+)
 
 PROBLEM = "application/problem+json"
 
@@ -23,8 +35,16 @@ PROBLEM = "application/problem+json"
 def env(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("svc")
     model_dir = make_fake_model_dir(tmp)
-    settings = settings_for(tmp, model_dir, workers=0, max_clip_seconds=20, max_audio_seconds=20,
-                            max_audio_mb=1, max_clip_mb=2, body_read_timeout_s=1.0)
+    settings = settings_for(
+        tmp,
+        model_dir,
+        workers=0,
+        max_clip_seconds=20,
+        max_audio_seconds=20,
+        max_audio_mb=1,
+        max_clip_mb=2,
+        body_read_timeout_s=1.0,
+    )
     with running_server(settings) as url:
         with httpx.Client(base_url=url, timeout=30) as c:
             yield {"url": url, "client": c, "settings": settings}
@@ -49,6 +69,7 @@ def new_profile(c, key=KEY_A, name="Ada") -> dict:
 
 def stored_jobs(settings) -> list:
     import sqlite3
+
     with sqlite3.connect(settings.db_path) as con:
         return con.execute("SELECT id, status FROM jobs").fetchall()
 
@@ -62,7 +83,7 @@ def job_blobs(settings) -> list:
 def test_health_ready_metrics_docs(env):
     c = env["client"]
     assert c.get("/healthz").json() == {"status": "ok"}
-    r = c.get("/readyz")          # the fake model dir has no ONNX graphs: not ready, and says why
+    r = c.get("/readyz")  # the fake model dir has no ONNX graphs: not ready, and says why
     assert r.status_code == 503 and r.json()["model_loaded"] is False and r.json()["detail"]
     assert c.get("/docs").status_code == 200
     spec = c.get("/openapi.json").json()
@@ -101,16 +122,21 @@ def test_profiles_crud_and_isolation(env):
     assert_problem(c.delete(f"/v1/profiles/{p['id']}", headers=auth(KEY_B)), 404)
     files = {"clip": ("c.npz", clip_npz()), "audio": ("a.wav", wav_bytes(speech_like(4)))}
     assert_problem(c.post(f"/v1/profiles/{p['id']}/enrolment", files=files, headers=auth(KEY_B)), 404)
-    r = c.post("/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1)))},
-               data={"profile_id": p["id"]}, headers=auth(KEY_B))
+    r = c.post(
+        "/v1/animations",
+        files={"audio": ("a.wav", wav_bytes(speech_like(1)))},
+        data={"profile_id": p["id"]},
+        headers=auth(KEY_B),
+    )
     assert_problem(r, 404, "unknown-profile")
     # delete
     assert c.delete(f"/v1/profiles/{p['id']}", headers=auth()).status_code == 204
     assert_problem(c.get(f"/v1/profiles/{p['id']}", headers=auth()), 404)
 
 
-@pytest.mark.parametrize("body", [{}, {"name": ""}, {"name": "   "}, {"name": "x" * 201}, {"name": 3},
-                                  {"name": "a", "extra": 1}])
+@pytest.mark.parametrize(
+    "body", [{}, {"name": ""}, {"name": "   "}, {"name": "x" * 201}, {"name": 3}, {"name": "a", "extra": 1}]
+)
 def test_profile_bad_body(env, body):
     assert_problem(env["client"].post("/v1/profiles", json=body, headers=auth()), 422, "validation-error")
 
@@ -132,7 +158,7 @@ def test_generated_key_and_loopback_guard(tmp_path):
     key = key_file.read_text().strip()
     assert stat.S_IMODE(key_file.stat().st_mode) == 0o600
     assert len(said) == 1 and key in said[0]
-    create_app(s, announce=said.append)          # second start: same key, not printed again
+    create_app(s, announce=said.append)  # second start: same key, not printed again
     assert len(said) == 1 and key_file.read_text().strip() == key
     assert app.state.keyring.owner_for(key) is not None
     with pytest.raises(ConfigurationError, match="IMITATOR_API_KEYS"):
@@ -143,16 +169,24 @@ def test_generated_key_and_loopback_guard(tmp_path):
 def test_cli_refuses_public_bind_without_keys(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("IMITATOR_")}
     env.update(IMITATOR_HOST="0.0.0.0", IMITATOR_DATA_DIR=str(tmp_path))
-    r = subprocess.run([sys.executable, "-m", "imitator", "serve"], env=env, capture_output=True,
-                       text=True, timeout=60, cwd=str(Path(__file__).resolve().parent.parent))
+    r = subprocess.run(
+        [sys.executable, "-m", "imitator", "serve"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=str(Path(__file__).resolve().parent.parent),
+    )
     assert r.returncode == 2, r.stderr
     assert "non-loopback" in r.stderr and "IMITATOR_API_KEYS" in r.stderr
 
 
 # ---------------------------------------------------------------- enrolment validation
 def enrol(c, pid, clip=None, audio=None, key=KEY_A):
-    files = {"clip": ("clip.npz", clip if clip is not None else clip_npz()),
-             "audio": ("a.wav", audio if audio is not None else wav_bytes(speech_like(4)))}
+    files = {
+        "clip": ("clip.npz", clip if clip is not None else clip_npz()),
+        "audio": ("a.wav", audio if audio is not None else wav_bytes(speech_like(4))),
+    }
     return c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth(key))
 
 
@@ -177,6 +211,7 @@ SPECIAL = ("wrong-template", "int-vertices", "pickled-vertices", "garbage-member
 def _special(name):
     import io
     import zipfile
+
     buf = io.BytesIO()
     if name == "pickled-vertices":
         np.savez(buf, vertices=np.array([{"a": 1}] * 3, dtype=object))
@@ -210,8 +245,7 @@ BAD_AUDIO = {
     "corrupt": (b"\x00\x01garbage" * 100, "unsupported-audio"),
     "empty": (b"", "empty-audio"),
     "silent": (wav_bytes(np.zeros(4 * 16000, np.float32)), "silent-audio"),
-    "nan": (float_wav_bytes(np.where(np.arange(64000) % 100 == 0, np.nan, 0.1).astype(np.float32)),
-            "non-finite-audio"),
+    "nan": (float_wav_bytes(np.where(np.arange(64000) % 100 == 0, np.nan, 0.1).astype(np.float32)), "non-finite-audio"),
     "mismatch": (wav_bytes(speech_like(9.0)), "clip-audio-mismatch"),
     "too-long": (wav_bytes(speech_like(21.0)), "audio-too-long"),
 }
@@ -248,7 +282,7 @@ def test_enrolment_accepted_queued_conflict_and_delete(env):
     job_id = r.json()["job_id"]
     assert r.headers["location"] == f"/v1/jobs/{job_id}"
     j = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
-    assert j["status"] == "queued" and j["progress"] == 0 and j["error"] is None   # WORKERS=0 here
+    assert j["status"] == "queued" and j["progress"] == 0 and j["error"] is None  # WORKERS=0 here
     assert c.get(f"/v1/profiles/{pid}", headers=auth()).json()["status"] == "enrolling"
     assert_problem(c.get(f"/v1/jobs/{job_id}", headers=auth(KEY_B)), 404)
     assert_problem(enrol(c, pid), 409, "enrolment-in-progress")
@@ -264,10 +298,16 @@ def test_enrolment_accepted_queued_conflict_and_delete(env):
 def test_animation_input_errors(env):
     c = env["client"]
     good = wav_bytes(speech_like(1.0))
-    assert_problem(c.post("/v1/animations", files={"audio": ("a.wav", good)}, data={"format": "fbx"},
-                          headers=auth()), 422, "validation-error")
-    assert_problem(c.post("/v1/animations", files={"audio": ("a.wav", good)}, data={"profile_id": "nope"},
-                          headers=auth()), 404, "unknown-profile")
+    assert_problem(
+        c.post("/v1/animations", files={"audio": ("a.wav", good)}, data={"format": "fbx"}, headers=auth()),
+        422,
+        "validation-error",
+    )
+    assert_problem(
+        c.post("/v1/animations", files={"audio": ("a.wav", good)}, data={"profile_id": "nope"}, headers=auth()),
+        404,
+        "unknown-profile",
+    )
     for name, (data, slug) in BAD_AUDIO.items():
         if name == "mismatch":
             continue
@@ -302,7 +342,7 @@ def _raw_request(url: str, head: bytes, body_chunks, total_declared: int | None)
                 if got:
                     response += got
                     break
-            except socket.timeout:
+            except TimeoutError:
                 pass
         s.settimeout(10)
         try:
@@ -311,7 +351,7 @@ def _raw_request(url: str, head: bytes, body_chunks, total_declared: int | None)
                 if not got:
                     break
                 response += got
-        except (ConnectionResetError, socket.timeout):
+        except (TimeoutError, ConnectionResetError):
             pass
         return response, sent
     finally:
@@ -321,8 +361,10 @@ def _raw_request(url: str, head: bytes, body_chunks, total_declared: int | None)
 def test_declared_oversize_body_rejected_before_reading(env):
     url = env["url"]
     big = 500 * 1024 * 1024
-    head = (f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
-            f"Content-Type: multipart/form-data; boundary=b\r\nContent-Length: {big}\r\n\r\n").encode()
+    head = (
+        f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+        f"Content-Type: multipart/form-data; boundary=b\r\nContent-Length: {big}\r\n\r\n"
+    ).encode()
     t0 = time.time()
     resp, sent = _raw_request(url, head, [b"x" * 65536] * 4, big)
     assert resp.startswith(b"HTTP/1.1 413"), resp[:200]
@@ -331,21 +373,23 @@ def test_declared_oversize_body_rejected_before_reading(env):
 
 
 def test_chunked_oversize_body_cut_off_at_limit(env):
-    url = env["url"]                      # MAX_AUDIO_MB = 1 here: limit = 2 MB on /v1/animations
-    head = (f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
-            f"Content-Type: multipart/form-data; boundary=b\r\nTransfer-Encoding: chunked\r\n\r\n").encode()
+    url = env["url"]  # MAX_AUDIO_MB = 1 here: limit = 2 MB on /v1/animations
+    head = (
+        f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+        f"Content-Type: multipart/form-data; boundary=b\r\nTransfer-Encoding: chunked\r\n\r\n"
+    ).encode()
     piece = b"y" * 65536
     chunk = f"{len(piece):x}\r\n".encode() + piece + b"\r\n"
-    n_chunks = 400                         # 25 MB offered, as a well-formed multipart file part
+    n_chunks = 400  # 25 MB offered, as a well-formed multipart file part
     part = b'--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n'
     first = f"{len(part):x}\r\n".encode() + part + b"\r\n"
     resp, sent = _raw_request(url, head, [first] + [chunk] * n_chunks, None)
     assert resp.startswith(b"HTTP/1.1 413"), resp[:200]
-    assert sent < n_chunks * len(chunk) / 2, sent   # answered long before the body was all sent
+    assert sent < n_chunks * len(chunk) / 2, sent  # answered long before the body was all sent
 
 
 def test_oversize_part_within_body_limit_is_413(env):
-    big = b"RIFF" + b"\0" * int(1.2 * 1024 * 1024)     # MAX_AUDIO_MB = 1; body limit is audio + 1 MB
+    big = b"RIFF" + b"\0" * int(1.2 * 1024 * 1024)  # MAX_AUDIO_MB = 1; body limit is audio + 1 MB
     r = env["client"].post("/v1/animations", files={"audio": ("a.wav", big)}, headers=auth())
     assert_problem(r, 413, "payload-too-large")
 
@@ -353,8 +397,12 @@ def test_oversize_part_within_body_limit_is_413(env):
 def test_stalled_body_times_out_with_408(env):
     host, port = env["url"].removeprefix("http://").split(":")
     with socket.create_connection((host, int(port)), timeout=15) as s:
-        s.sendall((f"POST /v1/profiles HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
-                   "Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{\"name\": ").encode())
+        s.sendall(
+            (
+                f"POST /v1/profiles HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+                'Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"name": '
+            ).encode()
+        )
         t0 = time.time()
         resp = s.recv(65536)
     assert resp.startswith(b"HTTP/1.1 408"), resp[:200]
@@ -362,8 +410,11 @@ def test_stalled_body_times_out_with_408(env):
 
 
 def test_small_json_endpoint_limit(env):
-    r = env["client"].post("/v1/profiles", content=b'{"name": "' + b"a" * 200_000 + b'"}',
-                           headers={**auth(), "content-type": "application/json"})
+    r = env["client"].post(
+        "/v1/profiles",
+        content=b'{"name": "' + b"a" * 200_000 + b'"}',
+        headers={**auth(), "content-type": "application/json"},
+    )
     assert_problem(r, 413, "payload-too-large")
 
 
@@ -382,9 +433,9 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
             time.sleep(0.2)
         assert j["status"] == "failed" and "too static" in j["error"], j
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
-        assert p["status"] == "failed" and p["version"] == 0          # never enrolled: failed, generic style serves
+        assert p["status"] == "failed" and p["version"] == 0  # never enrolled: failed, generic style serves
         assert p["last_enrolment"]["status"] == "failed" and "too static" in p["last_enrolment"]["error"]
-        assert job_blobs(s) == []         # the user's clip/speech is not kept
+        assert job_blobs(s) == []  # the user's clip/speech is not kept
         assert "imitator_jobs_finished_total" in c.get("/metrics").text
 
     # a job left 'running' by a dead server is failed at the next start; queued jobs stay queued
@@ -395,6 +446,7 @@ def test_worker_failure_reported_and_restart_marks_running_failed(tmp_path, monk
         pid2 = new_profile(c)["id"]
         job2 = enrol(c, pid2).json()["job_id"]
     from imitator.service.storage import SQLiteStore
+
     store = SQLiteStore(s0.db_path)
     claimed = store.claim_next_job()
     assert claimed.id == job_id
@@ -431,6 +483,7 @@ def test_worker_crash_fails_job_and_enrolment_needs_run_dir(tmp_path, monkeypatc
 def test_service_never_imports_torch(tmp_path):
     """The API process (app, routes, runtime, a real animation when the runtime is installed) has no torch."""
     from support.service import runtime_available, tiny_model
+
     if runtime_available():
         run_dir, model_dir = tiny_model()
     else:
@@ -442,7 +495,7 @@ import sys
 from starlette.testclient import TestClient
 from imitator.service.app import create_app
 from imitator.service.settings import Settings
-app = create_app(Settings(data_dir={str(tmp_path / 'd')!r}, model_dir={str(model_dir)!r}, run_dir={str(run_dir)!r},
+app = create_app(Settings(data_dir={str(tmp_path / "d")!r}, model_dir={str(model_dir)!r}, run_dir={str(run_dir)!r},
                           api_keys=['k'], workers=0))
 h = {{'Authorization': 'Bearer k'}}
 with TestClient(app) as c:
@@ -458,8 +511,13 @@ import imitator.service.worker, imitator.service.cli
 bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))
 print('READY' if ready else 'NOT-READY', 'TORCH' if bad else 'CLEAN')
 """
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       cwd=str(Path(__file__).resolve().parent.parent))
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=str(Path(__file__).resolve().parent.parent),
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith("CLEAN"), r.stdout
     if runtime_available():
@@ -468,6 +526,7 @@ print('READY' if ready else 'NOT-READY', 'TORCH' if bad else 'CLEAN')
 
 def test_unexpected_error_is_logged_problem_500(tmp_path, caplog):
     from starlette.testclient import TestClient
+
     from imitator.service.app import create_app
 
     app = create_app(settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0))
@@ -479,15 +538,19 @@ def test_unexpected_error_is_logged_problem_500(tmp_path, caplog):
     with TestClient(app, raise_server_exceptions=False) as c:
         r = c.get("/boom")
     body = assert_problem(r, 500, "internal-error")
-    assert "kaboom" not in body["detail"]          # no internals leak to the client ...
-    assert "kaboom" in caplog.text                  # ... but they are logged
+    assert "kaboom" not in body["detail"]  # no internals leak to the client ...
+    assert "kaboom" in caplog.text  # ... but they are logged
 
 
 def test_enrolment_with_several_clips_pairs_clips_and_audio(env):
     c, s = env["client"], env["settings"]
     pid = new_profile(c)["id"]
-    files = [("clip", ("a.npz", clip_npz(seconds=4.0, seed=1))), ("clip", ("b.npz", clip_npz(seconds=5.0, seed=2))),
-             ("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(5))))]
+    files = [
+        ("clip", ("a.npz", clip_npz(seconds=4.0, seed=1))),
+        ("clip", ("b.npz", clip_npz(seconds=5.0, seed=2))),
+        ("audio", ("a.wav", wav_bytes(speech_like(4)))),
+        ("audio", ("b.wav", wav_bytes(speech_like(5)))),
+    ]
     r = c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth())
     assert r.status_code == 202, r.text
     job_id = r.json()["job_id"]
@@ -505,24 +568,38 @@ def test_enrolment_with_several_clips_rejects_mismatches_and_stores_nothing(env)
     before = set(jobs_dir.iterdir()) if jobs_dir.exists() else set()
     two_clips = [("clip", ("a.npz", clip_npz(seconds=4.0))), ("clip", ("b.npz", clip_npz(seconds=4.0)))]
     # one audio for two clips
-    r = c.post(f"/v1/profiles/{pid}/enrolment", files=two_clips + [("audio", ("a.wav", wav_bytes(speech_like(4))))],
-               headers=auth())
+    r = c.post(
+        f"/v1/profiles/{pid}/enrolment",
+        files=two_clips + [("audio", ("a.wav", wav_bytes(speech_like(4))))],
+        headers=auth(),
+    )
     assert_problem(r, 422, "validation-error")
     assert "2 clip(s) and 1 audio part(s)" in r.json()["detail"]
     # the second pair does not belong together: the error names the clip
-    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files=two_clips + [
-        ("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(9))))])
+    r = c.post(
+        f"/v1/profiles/{pid}/enrolment",
+        headers=auth(),
+        files=two_clips
+        + [("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(9))))],
+    )
     assert r.status_code == 422 and r.json()["detail"].startswith("clip 2 of 2: "), r.text
     # a broken second clip
-    r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(), files=[
-        ("clip", ("a.npz", clip_npz(seconds=4.0))), ("clip", ("b.npz", b"not a zip")),
-        ("audio", ("a.wav", wav_bytes(speech_like(4)))), ("audio", ("b.wav", wav_bytes(speech_like(4))))])
+    r = c.post(
+        f"/v1/profiles/{pid}/enrolment",
+        headers=auth(),
+        files=[
+            ("clip", ("a.npz", clip_npz(seconds=4.0))),
+            ("clip", ("b.npz", b"not a zip")),
+            ("audio", ("a.wav", wav_bytes(speech_like(4)))),
+            ("audio", ("b.wav", wav_bytes(speech_like(4)))),
+        ],
+    )
     assert_problem(r, 422, "invalid-clip")
     assert r.json()["detail"].startswith("clip 2 of 2: ")
     # too many clips
     many = [("clip", (f"{i}.npz", clip_npz(seconds=3.5))) for i in range(17)]
     assert_problem(c.post(f"/v1/profiles/{pid}/enrolment", files=many, headers=auth()), 422, "too-many-clips")
     after = set(jobs_dir.iterdir()) if jobs_dir.exists() else set()
-    assert after == before                                              # nothing stored half-way
+    assert after == before  # nothing stored half-way
     p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
     assert p["status"] == "generic" and p["last_enrolment"] is None

@@ -1,4 +1,5 @@
 """Failures found by probing the service (issue 17's list), each reproduced against a real server."""
+
 from __future__ import annotations
 
 import json
@@ -20,10 +21,17 @@ def test_keys_are_compared_exactly(tmp_path):
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
     with running_server(s) as url, httpx.Client(base_url=url, timeout=10) as c:
         assert c.get("/v1/profiles", headers=auth()).status_code == 200
-        assert c.get("/v1/profiles", headers={"Authorization": f"bearer {KEY_A}"}).status_code == 200   # scheme: any case
-        for header in (f"Bearer  {KEY_A}",                       # two spaces
-                       f"Bearer {KEY_A}".encode() + b"\xc2\xa0",  # a trailing non-breaking space
-                       f"Bearer {KEY_A}x", f"Bearer {KEY_A[:-1]}", f"Basic {KEY_A}", "Bearer"):
+        assert (
+            c.get("/v1/profiles", headers={"Authorization": f"bearer {KEY_A}"}).status_code == 200
+        )  # scheme: any case
+        for header in (
+            f"Bearer  {KEY_A}",  # two spaces
+            f"Bearer {KEY_A}".encode() + b"\xc2\xa0",  # a trailing non-breaking space
+            f"Bearer {KEY_A}x",
+            f"Bearer {KEY_A[:-1]}",
+            f"Basic {KEY_A}",
+            "Bearer",
+        ):
             r = c.get("/v1/profiles", headers={"Authorization": header})
             assert r.status_code == 401, (header, r.status_code)
             assert r.json()["type"] == "urn:imitator:problem:unauthorized"
@@ -82,19 +90,25 @@ def test_liveness_does_not_wait_behind_busy_animations(tmp_path):
     s = settings_for(tmp_path, EXPORT, workers=0, max_concurrent_animations=1)
     (tmp_path / "a.wav").write_bytes(wav_bytes(speech_like(10.0)))
     with running_server(s) as url:
-        clients = subprocess.Popen([sys.executable, "-c", _CLIENTS, url, KEY_A, str(tmp_path / "a.wav"), "48"],
-                                   stdout=subprocess.PIPE, text=True)
+        clients = subprocess.Popen(
+            [sys.executable, "-c", _CLIENTS, url, KEY_A, str(tmp_path / "a.wav"), "48"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         try:
             assert clients.stdout.readline().strip() == "started"
             time.sleep(2.0)
-            probe = json.loads(subprocess.run([sys.executable, "-c", _PROBE, url], capture_output=True, text=True,
-                                              timeout=120, check=True).stdout)
+            probe = json.loads(
+                subprocess.run(
+                    [sys.executable, "-c", _PROBE, url], capture_output=True, text=True, timeout=120, check=True
+                ).stdout
+            )
             out, _ = clients.communicate(timeout=300)
         finally:
             clients.kill()
     statuses = json.loads(out.strip().splitlines()[-1])
     assert probe["statuses"] == [200] * 6, probe
-    assert 48 - probe["done"] > 8, probe         # the probe really ran while the animations were queued
+    assert 48 - probe["done"] > 8, probe  # the probe really ran while the animations were queued
     assert max(probe["waits"]) < 1.0, probe
     assert statuses.count(201) + statuses.count(503) == 48, statuses
 
@@ -102,6 +116,7 @@ def test_liveness_does_not_wait_behind_busy_animations(tmp_path):
 def test_profile_deleted_mid_animation_is_a_404_not_a_500(tmp_path):
     from imitator.service.engine import Engine
     from imitator.service.problems import ProblemError
+
     engine = Engine(EXPORT)
     engine.load()
     assert engine.ready, engine.error
@@ -117,42 +132,62 @@ def test_unauthenticated_upload_is_refused_before_its_body(tmp_path):
     """Headers announcing a 245 MB upload and no key: 401 at once, without waiting for (or reading) a byte."""
     import socket
     from urllib.parse import urlparse
+
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, max_audio_mb=300)
     with running_server(s) as url:
         u = urlparse(url)
         for auth_line in ("", "Authorization: Bearer wrong-key\r\n"):
             with socket.create_connection((u.hostname, u.port), timeout=10) as sock:
-                sock.sendall((f"POST /v1/animations HTTP/1.1\r\nHost: x\r\n{auth_line}Content-Length: {245 << 20}\r\n"
-                              "Content-Type: multipart/form-data; boundary=b\r\n\r\n").encode())
-                sock.sendall(b"--b\r\n" + b"\0" * 65536)          # the first bit of the body, then nothing
+                sock.sendall(
+                    (
+                        f"POST /v1/animations HTTP/1.1\r\nHost: x\r\n{auth_line}Content-Length: {245 << 20}\r\n"
+                        "Content-Type: multipart/form-data; boundary=b\r\n\r\n"
+                    ).encode()
+                )
+                sock.sendall(b"--b\r\n" + b"\0" * 65536)  # the first bit of the body, then nothing
                 t0 = time.perf_counter()
                 head = sock.recv(65536).decode("latin-1")
                 assert time.perf_counter() - t0 < 5
             assert head.startswith("HTTP/1.1 401"), head[:200]
             assert "www-authenticate: bearer" in head.lower()
         # a whole (small) upload with a wrong key: the same problem document
-        r = httpx.post(url + "/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
-                       headers={"Authorization": "Bearer nope"}, timeout=10)
+        r = httpx.post(
+            url + "/v1/animations",
+            files={"audio": ("a.wav", wav_bytes(speech_like(1.0)))},
+            headers={"Authorization": "Bearer nope"},
+            timeout=10,
+        )
         assert r.status_code == 401 and r.json()["type"] == "urn:imitator:problem:unauthorized"
 
 
 def _raw(url):
     import socket
     from urllib.parse import urlparse
+
     u = urlparse(url)
     return socket.create_connection((u.hostname, u.port), timeout=15)
 
 
 @pytest.mark.slow
 def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
-    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0, body_read_timeout_s=1.0,
-                     body_total_timeout_s=2.5, header_timeout_s=1.5)
+    s = settings_for(
+        tmp_path,
+        make_fake_model_dir(tmp_path),
+        workers=0,
+        body_read_timeout_s=1.0,
+        body_total_timeout_s=2.5,
+        header_timeout_s=1.5,
+    )
     with running_server(s) as url:
         # a body that trickles in just inside the idle timeout: cut off by the total deadline
         with _raw(url) as sock:
-            sock.sendall((f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
-                          "Content-Length: 100000\r\nContent-Type: multipart/form-data; boundary=b\r\n\r\n"
-                          '--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n').encode())
+            sock.sendall(
+                (
+                    f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY_A}\r\n"
+                    "Content-Length: 100000\r\nContent-Type: multipart/form-data; boundary=b\r\n\r\n"
+                    '--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n'
+                ).encode()
+            )
             t0 = time.perf_counter()
             head = b""
             sock.settimeout(0.4)
@@ -166,7 +201,7 @@ def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
                     break
             took = time.perf_counter() - t0
             sock.settimeout(2.0)
-            while head and b"in all" not in head:       # the body can come in a later segment than the head
+            while head and b"in all" not in head:  # the body can come in a later segment than the head
                 try:
                     more = sock.recv(65536)
                 except OSError:
@@ -201,11 +236,12 @@ def test_slow_loris_bodies_and_headers_are_cut_off(tmp_path):
                 time.sleep(1.0)
         # nor is a WebSocket that stays open longer than the header deadline
         from websockets.sync.client import connect
+
         with connect(url.replace("http://", "ws://") + "/v1/stream", additional_headers=auth()) as ws:
             time.sleep(2.0)
             ws.send('{"type": "start"}')
             msg = ws.recv(timeout=10)
-        assert '"type": "error"' in msg and "model-not-loaded" in msg    # the fake model: a clean error, not a cut
+        assert '"type": "error"' in msg and "model-not-loaded" in msg  # the fake model: a clean error, not a cut
 
 
 @pytest.mark.slow
@@ -213,18 +249,34 @@ def test_a_second_server_on_the_same_data_dir_refuses_to_start(tmp_path):
     import os
     import subprocess
     import sys
+
     from benchmarks.service import free_port
+
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
-    env = dict(os.environ, IMITATOR_DATA_DIR=str(s.data_dir), IMITATOR_MODEL_DIR=str(s.model_dir),
-               IMITATOR_API_KEYS=KEY_A, IMITATOR_PORT=str(free_port()), IMITATOR_LOG_LEVEL="warning")
+    env = dict(
+        os.environ,
+        IMITATOR_DATA_DIR=str(s.data_dir),
+        IMITATOR_MODEL_DIR=str(s.model_dir),
+        IMITATOR_API_KEYS=KEY_A,
+        IMITATOR_PORT=str(free_port()),
+        IMITATOR_LOG_LEVEL="warning",
+    )
     with running_server(s) as url:
-        r = subprocess.run([sys.executable, "-m", "imitator", "serve"], env=env, capture_output=True, text=True,
-                           timeout=120, cwd=str(ROOT))
+        r = subprocess.run(
+            [sys.executable, "-m", "imitator", "serve"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=str(ROOT),
+        )
         assert r.returncode != 0
         assert "in use by another Imitator server" in r.stdout + r.stderr, (r.stdout + r.stderr)[-2000:]
-        assert f"pid {os.getpid()}" in r.stdout + r.stderr                 # it names the holder
-        assert httpx.get(url + "/v1/profiles", headers=auth(), timeout=10).status_code == 200   # the first one is unharmed
-    with running_server(s) as url:                                         # released on stop: a restart works
+        assert f"pid {os.getpid()}" in r.stdout + r.stderr  # it names the holder
+        assert (
+            httpx.get(url + "/v1/profiles", headers=auth(), timeout=10).status_code == 200
+        )  # the first one is unharmed
+    with running_server(s) as url:  # released on stop: a restart works
         assert httpx.get(url + "/healthz", timeout=10).status_code == 200
 
 
@@ -232,6 +284,7 @@ def test_owner_ids_are_keyed_and_old_databases_upgrade_in_place(tmp_path):
     import hashlib
     import hmac
     import sqlite3
+
     s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=0)
     with running_server(s) as url:
         pid = httpx.post(url + "/v1/profiles", json={"name": "a"}, headers=auth(), timeout=10).json()["id"]
@@ -251,10 +304,14 @@ def test_owner_ids_are_keyed_and_old_databases_upgrade_in_place(tmp_path):
     assert db.execute("SELECT owner FROM profiles WHERE id=?", (pid,)).fetchone()[0] == owner
     db.close()
     # the secret can come from the environment instead (servers sharing a database share it)
-    s2 = settings_for(tmp_path / "other", make_fake_model_dir(tmp_path / "other"), workers=0, owner_secret="shared-secret")
+    s2 = settings_for(
+        tmp_path / "other", make_fake_model_dir(tmp_path / "other"), workers=0, owner_secret="shared-secret"
+    )
     with running_server(s2) as url:
         httpx.post(url + "/v1/profiles", json={"name": "b"}, headers=auth(), timeout=10)
     assert not (s2.data_dir / "owner_secret").exists()
     with sqlite3.connect(s2.db_path) as db2:
-        assert db2.execute("SELECT owner FROM profiles").fetchone()[0] == \
-            hmac.new(b"shared-secret", KEY_A.encode(), hashlib.sha256).hexdigest()
+        assert (
+            db2.execute("SELECT owner FROM profiles").fetchone()[0]
+            == hmac.new(b"shared-secret", KEY_A.encode(), hashlib.sha256).hexdigest()
+        )

@@ -1,6 +1,7 @@
 """End to end with a real (tiny, random-init) exported model: generic animation in GLB/NPZ, enrolment
 through the real torch worker (adapt_profile + export_profile), the version swap, and a failed
 re-enrolment leaving the previous version serving."""
+
 from __future__ import annotations
 
 import io
@@ -11,8 +12,18 @@ import httpx
 import numpy as np
 import pytest
 
-from support.service import (KEY_B, TINY_ADAPT_CONFIG, auth, clip_npz, runtime_available,
-                                  running_server, settings_for, speech_like, tiny_model, wav_bytes)
+from support.service import (
+    KEY_B,
+    TINY_ADAPT_CONFIG,
+    auth,
+    clip_npz,
+    running_server,
+    runtime_available,
+    settings_for,
+    speech_like,
+    tiny_model,
+    wav_bytes,
+)
 
 pytestmark = pytest.mark.skipif(not runtime_available(), reason="runtime/export/adapt not installed")
 
@@ -73,13 +84,18 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         # enrolment through the real worker (torch adaptation + ONNX export); every stage it writes is logged by a
         # trigger in the server's own database (polling alone can miss stages that take a fraction of a second)
         with sqlite3.connect(s.db_path) as db:
-            db.executescript("CREATE TABLE stage_log (stage TEXT);"
-                             "CREATE TRIGGER log_stage AFTER UPDATE OF stage ON jobs "
-                             "BEGIN INSERT INTO stage_log VALUES (NEW.stage); END;")
+            db.executescript(
+                "CREATE TABLE stage_log (stage TEXT);"
+                "CREATE TRIGGER log_stage AFTER UPDATE OF stage ON jobs "
+                "BEGIN INSERT INTO stage_log VALUES (NEW.stage); END;"
+            )
         pid = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth()).json()["id"]
         clip = clip_npz(seconds=4.0, seed=3)
-        r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
-                   files={"clip": ("c.npz", clip), "audio": ("a.wav", wav_bytes(speech_like(4.0, seed=3)))})
+        r = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(),
+            files={"clip": ("c.npz", clip), "audio": ("a.wav", wav_bytes(speech_like(4.0, seed=3)))},
+        )
         assert r.status_code == 202, r.text
         j, seen = wait_job(c, r.json()["job_id"])
         assert j["status"] == "succeeded", j
@@ -90,11 +106,19 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         assert gain["basis"] in ("adapted", "generic") and j["result"]["n_uploaded_clips"] == 1
         with sqlite3.connect(s.db_path) as db:
             stages = [row[0] for row in db.execute("SELECT stage FROM stage_log ORDER BY rowid")]
-        order = ["loading input", "adapting: visemes", "adapting: stage1", "adapting: stage2", "exporting", "verifying",
-                 "publishing", "done"]
-        assert [st for st in order if st in stages] == order, stages             # each stage reported ...
+        order = [
+            "loading input",
+            "adapting: visemes",
+            "adapting: stage1",
+            "adapting: stage2",
+            "exporting",
+            "verifying",
+            "publishing",
+            "done",
+        ]
+        assert [st for st in order if st in stages] == order, stages  # each stage reported ...
         assert [st for st in stages if st in order] == sorted((st for st in stages if st in order), key=order.index)
-        assert [p for _, p in seen] == sorted(p for _, p in seen)                # ... in order, progress never back
+        assert [p for _, p in seen] == sorted(p for _, p in seen)  # ... in order, progress never back
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         assert p["status"] == "ready" and p["version"] == 1
         assert p["gain"] == gain
@@ -104,18 +128,21 @@ def test_generic_animation_and_enrolment(tiny, tmp_path, monkeypatch):
         with np.load(io.BytesIO(c.get(r.json()["urls"]["npz"], headers=auth()).content), allow_pickle=False) as z:
             profile_vertices = z["vertices"]
         assert profile_vertices.shape == generic_vertices.shape
-        assert not np.allclose(profile_vertices, generic_vertices)   # the user's template + refined basis
+        assert not np.allclose(profile_vertices, generic_vertices)  # the user's template + refined basis
 
     # a failing re-enrolment leaves version 1 serving
     s2 = settings_for(tmp_path, model_dir, run_dir=run_dir, test_enrolment_pipeline="support.service:fail_pipeline")
     with running_server(s2) as url, httpx.Client(base_url=url, timeout=120) as c:
-        r = c.post(f"/v1/profiles/{pid}/enrolment", headers=auth(),
-                   files={"clip": ("c.npz", clip), "audio": ("a.wav", wav_bytes(speech_like(4.0, seed=3)))})
+        r = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(),
+            files={"clip": ("c.npz", clip), "audio": ("a.wav", wav_bytes(speech_like(4.0, seed=3)))},
+        )
         j, _ = wait_job(c, r.json()["job_id"])
         assert j["status"] == "failed"
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         # a ready profile stays ready and serving; the failed attempt shows in last_enrolment
-        assert p["status"] == "ready" and p["version"] == 1 and p["gain"] == gain   # version 1's gain
+        assert p["status"] == "ready" and p["version"] == 1 and p["gain"] == gain  # version 1's gain
         assert p["last_enrolment"] == {"job_id": j["id"], "status": "failed", "error": j["error"]}
         listed = c.get("/v1/profiles", headers=auth()).json()["profiles"]
         assert [x["last_enrolment"]["status"] for x in listed if x["id"] == pid] == ["failed"]

@@ -1,6 +1,7 @@
 """Schemathesis pass over /openapi.json against a real server: no generated request (valid or
 invalid per the schema) may produce a 5xx, and every 4xx is problem+json. (503 'model not loaded'
 is the documented answer with the fake model dir and is allowed.)"""
+
 from __future__ import annotations
 
 import pytest
@@ -9,8 +10,15 @@ schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from schemathesis import GenerationMode  # noqa: E402
 
-from support.service import (KEY_A, auth, make_fake_model_dir, running_server, runtime_available,  # noqa: E402
-                                  settings_for, tiny_model)
+from support.service import (  # noqa: E402
+    KEY_A,
+    auth,
+    make_fake_model_dir,
+    running_server,
+    runtime_available,
+    settings_for,
+    tiny_model,
+)
 
 EXAMPLES = 25
 
@@ -44,9 +52,9 @@ def test_api_never_5xx(tmp_path):
         assert len(ops) >= 12
         for op in ops:
             for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
+
                 @given(case=op.as_strategy(generation_mode=mode))
-                @settings(max_examples=EXAMPLES, deadline=None, database=None,
-                          suppress_health_check=list(HealthCheck))
+                @settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=list(HealthCheck))
                 def run(case):
                     headers = dict(case.headers or {})
                     if mode == GenerationMode.POSITIVE or "Authorization" not in headers:

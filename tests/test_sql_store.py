@@ -5,6 +5,7 @@ metadata in PostgreSQL.
 
 The PostgreSQL cases fail, never skip, when the server cannot be reached. They run in a database made for this
 test run (dropped after it), each test in a schema of its own."""
+
 from __future__ import annotations
 
 import sqlite3
@@ -36,14 +37,17 @@ def pg_database():
     try:
         admin = psycopg.connect(f"{PG}/test", autocommit=True, connect_timeout=5)
     except psycopg.OperationalError as e:
-        pytest.fail(f"PostgreSQL is not reachable on 127.0.0.1:5432 (trust auth, database 'test'): {e}\n"
-                    "The store tests need it and never skip: start it (bash .ci/services) and rerun.", pytrace=False)
+        pytest.fail(
+            f"PostgreSQL is not reachable on 127.0.0.1:5432 (trust auth, database 'test'): {e}\n"
+            "The store tests need it and never skip: start it (bash .ci/services) and rerun.",
+            pytrace=False,
+        )
     name = f"imitator_test_{uuid.uuid4().hex[:12]}"
     admin.execute(f"CREATE DATABASE {name}")
     try:
         yield f"{PG}/{name}"
     finally:
-        admin.execute(f"DROP DATABASE {name} WITH (FORCE)")   # FORCE: pooled connections of the stores under test
+        admin.execute(f"DROP DATABASE {name} WITH (FORCE)")  # FORCE: pooled connections of the stores under test
         admin.close()
 
 
@@ -100,7 +104,7 @@ def test_profiles_crud_and_owner_isolation(store):
     store.create_profile("bob", "Cy")
     assert store.get_profile("alice", a.id) == a
     assert (a.status, a.version, a.version_key, a.gain) == ("generic", 0, None, None)
-    assert store.get_profile("bob", a.id) is None                       # another owner's profile: not there
+    assert store.get_profile("bob", a.id) is None  # another owner's profile: not there
     assert [p.id for p in store.list_profiles("alice")] == [a.id, b.id]  # in creation order
     assert [p.name for p in store.list_profiles("bob")] == ["Cy"]
     assert store.delete_profile("bob", a.id) is None
@@ -134,17 +138,17 @@ def test_job_claim_progress_and_completion(store):
     p2, j2 = queue(store, name="two")
     assert store.get_job(j1.id, owner="bob") is None and store.get_job(j1.id, owner="alice") == j1
     claimed = store.claim_next_job()
-    assert claimed.id == j1.id and (claimed.status, claimed.stage) == ("running", "starting")   # the oldest first
+    assert claimed.id == j1.id and (claimed.status, claimed.stage) == ("running", "starting")  # the oldest first
     assert store.running_job_ids() == [j1.id]
     assert store.update_job_progress(j1.id, "adapting", 0.5)
-    assert store.update_job_progress(j1.id, "adapting", 0.2)        # progress never goes back
+    assert store.update_job_progress(j1.id, "adapting", 0.2)  # progress never goes back
     assert store.get_job(j1.id).progress == 0.5 and store.get_job(j1.id).stage == "adapting"
-    assert store.update_job_progress(j1.id, "exporting", 7)          # clamped to 1
+    assert store.update_job_progress(j1.id, "exporting", 7)  # clamped to 1
     assert store.get_job(j1.id).progress == 1.0
-    assert not store.update_job_progress(j2.id, "adapting", 0.1)     # not running: the worker must stop
+    assert not store.update_job_progress(j2.id, "adapting", 0.1)  # not running: the worker must stop
     gain = {"held_out_l2": 0.25}
     assert store.complete_enrolment(j1.id, "profiles/p1/versions/j1", result={"gain": gain, "n_clips": 1}) == 1
-    assert store.complete_enrolment(j1.id, "profiles/p1/versions/again") is None   # not running any more
+    assert store.complete_enrolment(j1.id, "profiles/p1/versions/again") is None  # not running any more
     p = store.get_profile("alice", p1.id)
     assert (p.status, p.version, p.version_key) == ("ready", 1, "profiles/p1/versions/j1")
     assert p.gain == '{"held_out_l2": 0.25}'
@@ -177,8 +181,8 @@ def test_failures_keep_a_ready_profile_serving(store):
     assert (store.get_profile("alice", served.id).status, store.get_profile("alice", served.id).version) == ("ready", 1)
     assert store.get_job(queued_job.id).status == "queued"
     assert store.fail_running_jobs("interrupted") == []
-    assert not store.fail_job(j1.id, "again")                      # already ended
-    assert store.fail_job(queued_job.id, "could not start")        # a queued job can fail too
+    assert not store.fail_job(j1.id, "again")  # already ended
+    assert store.fail_job(queued_job.id, "could not start")  # a queued job can fail too
 
 
 def test_deleting_a_profile_fails_its_active_job(store):
@@ -195,7 +199,7 @@ def test_rename_owner(store):
     p, _ = queue(store, owner="old")
     store.create_animation(AnimationRecord("a1", "old", p.id, 0, "npz", 3, 30, 0.1, "k", now_iso()))
     store.create_profile("other", "x")
-    assert store.rename_owner("old", "new") == 3                   # a profile, a job, an animation
+    assert store.rename_owner("old", "new") == 3  # a profile, a job, an animation
     assert store.get_profile("old", p.id) is None and store.get_profile("new", p.id).owner == "new"
     assert store.get_animation("new", "a1") is not None
     assert store.rename_owner("old", "new") == 0
@@ -203,12 +207,23 @@ def test_rename_owner(store):
 
 
 def test_animations(store):
-    rec = AnimationRecord("a1", "alice", None, 0, "glb", 31, 30, 1.0333333333333334, "animations/a1", now_iso(),
-                          info='{"transcript": "hi"}')
+    rec = AnimationRecord(
+        "a1",
+        "alice",
+        None,
+        0,
+        "glb",
+        31,
+        30,
+        1.0333333333333334,
+        "animations/a1",
+        now_iso(),
+        info='{"transcript": "hi"}',
+    )
     assert store.create_animation(rec) == rec
-    assert store.get_animation("alice", "a1") == rec                # floats keep double precision (not PG's REAL)
+    assert store.get_animation("alice", "a1") == rec  # floats keep double precision (not PG's REAL)
     assert store.get_animation("bob", "a1") is None and store.delete_animation("bob", "a1") is None
-    with pytest.raises(Exception):                                  # the same id twice: the driver's error
+    with pytest.raises(Exception):  # the same id twice: the driver's error
         store.create_animation(rec)
     assert store.delete_animation("alice", "a1") == rec
     assert store.get_animation("alice", "a1") is None
@@ -241,7 +256,7 @@ def test_concurrent_claims_never_hand_out_a_job_twice(stores):
     with ThreadPoolExecutor(len(claimers)) as pool:
         results = list(pool.map(claim_all, claimers))
     claimed = [j for r in results for j in r]
-    assert sorted(claimed) == sorted(jobs)                          # every job once, none twice
+    assert sorted(claimed) == sorted(jobs)  # every job once, none twice
     assert first.job_counts()["running"] == 40
 
 
@@ -256,10 +271,10 @@ def test_a_claim_skips_a_job_another_server_is_claiming(pg_database):
             other.exec_driver_sql("SELECT id FROM jobs WHERE id = %(id)s FOR UPDATE", {"id": oldest.id})
             claim = pool.submit(store.claim_next_job)
             try:
-                assert claim.result(timeout=5).id == second.id     # a claim that waited would time out here
+                assert claim.result(timeout=5).id == second.id  # a claim that waited would time out here
             finally:
-                other.rollback()                                    # let a waiting claim finish either way
-        assert store.claim_next_job().id == oldest.id                # free again once the other one let go
+                other.rollback()  # let a waiting claim finish either way
+        assert store.claim_next_job().id == oldest.id  # free again once the other one let go
     finally:
         store.dispose()
 
@@ -274,6 +289,7 @@ def schema_differences(store: SqlStore) -> list:
     """What Alembic's autogenerate finds between the database and the store's tables (nothing, when migrated)."""
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
+
     with store.engine.connect() as c:
         return compare_metadata(MigrationContext.configure(c, opts={"compare_type": True}), metadata)
 
@@ -285,7 +301,7 @@ def test_a_fresh_database_is_migrated_to_head(url, stores):
     with s.engine.connect() as c:
         indexes = {i["name"]: i for i in sa.inspect(c).get_indexes("jobs")}
     assert indexes["jobs_one_active_per_profile"]["unique"]
-    stores()                                                        # opening it again changes nothing
+    stores()  # opening it again changes nothing
     assert alembic_versions(s) == [HEAD]
 
 
@@ -330,17 +346,26 @@ def old_database(path: Path, schema: str, added_columns: bool) -> None:
         for table, column, decl in OLD_ADDED_COLUMNS if added_columns else []:
             if column not in {r[1] for r in c.execute(f"PRAGMA table_info({table})")}:
                 c.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
-        c.execute("INSERT INTO profiles (id, owner, name, status, version, version_key, created_at, updated_at) "
-                  "VALUES ('p1', 'alice', 'Ada', 'enrolling', 1, 'profiles/p1/versions/j0', 't0', 't0')")
-        c.execute("INSERT INTO jobs (id, owner, profile_id, kind, status, progress, stage, error, input_key, "
-                  "created_at, updated_at) VALUES ('j1', 'alice', 'p1', 'enrolment', 'queued', 0, 'queued', NULL, "
-                  "'jobs/j1/input.npz', 't1', 't1')")
-        c.execute("INSERT INTO animations (id, owner, profile_id, profile_version, format, frames, fps, duration_s, "
-                  "blob_key, created_at) VALUES ('a1', 'alice', 'p1', 1, 'glb', 30, 30, 1.0, 'animations/a1', 't2')")
+        c.execute(
+            "INSERT INTO profiles (id, owner, name, status, version, version_key, created_at, updated_at) "
+            "VALUES ('p1', 'alice', 'Ada', 'enrolling', 1, 'profiles/p1/versions/j0', 't0', 't0')"
+        )
+        c.execute(
+            "INSERT INTO jobs (id, owner, profile_id, kind, status, progress, stage, error, input_key, "
+            "created_at, updated_at) VALUES ('j1', 'alice', 'p1', 'enrolment', 'queued', 0, 'queued', NULL, "
+            "'jobs/j1/input.npz', 't1', 't1')"
+        )
+        c.execute(
+            "INSERT INTO animations (id, owner, profile_id, profile_version, format, frames, fps, duration_s, "
+            "blob_key, created_at) VALUES ('a1', 'alice', 'p1', 1, 'glb', 30, 30, 1.0, 'animations/a1', 't2')"
+        )
 
 
-@pytest.mark.parametrize("schema, added_columns", [(OLD_SCHEMA_3301F0F, True), (OLDEST_SCHEMA, False)],
-                         ids=["release-3301f0f", "before-added-columns"])
+@pytest.mark.parametrize(
+    "schema, added_columns",
+    [(OLD_SCHEMA_3301F0F, True), (OLDEST_SCHEMA, False)],
+    ids=["release-3301f0f", "before-added-columns"],
+)
 def test_an_old_sqlite_database_upgrades_in_place(tmp_path, schema, added_columns):
     db = tmp_path / "imitator.sqlite3"
     old_database(db, schema, added_columns)
@@ -354,24 +379,27 @@ def test_an_old_sqlite_database_upgrades_in_place(tmp_path, schema, added_column
     p = store.get_profile("alice", "p1")
     assert (p.name, p.status, p.version, p.gain) == ("Ada", "enrolling", 1, None)
     assert store.get_animation("alice", "a1").info is None
-    assert store.create_enrolment_job("alice", "p1", "j2", "k") is None      # j1 is still the active one
+    assert store.create_enrolment_job("alice", "p1", "j2", "k") is None  # j1 is still the active one
     assert store.claim_next_job().id == "j1"
     assert store.complete_enrolment("j1", "profiles/p1/versions/j1", result={"gain": {"g": 1}}) == 2
     assert store.get_profile("alice", "p1").gain == '{"g": 1}'
     # only the declarations the old DDL wrote differently remain (a TEXT PRIMARY KEY SQLite lets be NULL)
-    assert all(d[0][0] == "modify_nullable" and d[0][3] == "id" for d in schema_differences(store)), \
-        schema_differences(store)
+    assert all(d[0][0] == "modify_nullable" and d[0][3] == "id" for d in schema_differences(store)), schema_differences(
+        store
+    )
     store.dispose()
-    assert alembic_versions(SQLiteStore(db)) == [HEAD]                      # and opening it again is a no-op
+    assert alembic_versions(SQLiteStore(db)) == [HEAD]  # and opening it again is a no-op
 
 
 def test_a_database_with_only_some_of_the_tables_gets_the_rest(tmp_path):
     """Only some of the tables (an old database made by hand or by a test): the missing ones are created."""
     db = tmp_path / "partial.sqlite3"
     with sqlite3.connect(db) as c:
-        c.execute("CREATE TABLE profiles (id TEXT PRIMARY KEY, owner TEXT NOT NULL, name TEXT NOT NULL, status TEXT "
-                  "NOT NULL, version INTEGER NOT NULL DEFAULT 0, version_key TEXT, created_at TEXT NOT NULL, "
-                  "updated_at TEXT NOT NULL)")
+        c.execute(
+            "CREATE TABLE profiles (id TEXT PRIMARY KEY, owner TEXT NOT NULL, name TEXT NOT NULL, status TEXT "
+            "NOT NULL, version INTEGER NOT NULL DEFAULT 0, version_key TEXT, created_at TEXT NOT NULL, "
+            "updated_at TEXT NOT NULL)"
+        )
     store = SQLiteStore(db)
     p, job = queue(store)
     assert store.claim_next_job().id == job.id and store.get_profile("alice", p.id).gain is None
@@ -382,10 +410,13 @@ def test_a_database_with_only_some_of_the_tables_gets_the_rest(tmp_path):
 def test_an_enrolment_through_the_server_with_postgresql(tmp_path, pg_database):
     """The API server and its enrolment worker process both on the PostgreSQL database; nothing in SQLite."""
     url = new_pg_schema(pg_database)
-    s = settings_for(tmp_path, EXPORT, workers=1, database_url=url,
-                     test_enrolment_pipeline="support.service:copy_generic_pipeline")
-    files = {"clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),   # the shipped model's topology
-             "audio": ("a.wav", wav_bytes(speech_like(4.0)))}
+    s = settings_for(
+        tmp_path, EXPORT, workers=1, database_url=url, test_enrolment_pipeline="support.service:copy_generic_pipeline"
+    )
+    files = {
+        "clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),  # the shipped model's topology
+        "audio": ("a.wav", wav_bytes(speech_like(4.0))),
+    }
     with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:
         pid = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth()).json()["id"]
         r = c.post(f"/v1/profiles/{pid}/enrolment", files=files, headers=auth())
@@ -397,7 +428,7 @@ def test_an_enrolment_through_the_server_with_postgresql(tmp_path, pg_database):
             assert time.time() < deadline, j
             time.sleep(0.2)
         assert j["status"] == "succeeded", (j, [p.read_text()[-3000:] for p in (Path(s.data_dir) / "logs").glob("*")])
-    with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:   # a restart reads it back
+    with running_server(s) as base, httpx.Client(base_url=base, timeout=60) as c:  # a restart reads it back
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()
         assert (p["status"], p["version"]) == ("ready", 1), p
     store = SqlStore(url)
@@ -405,4 +436,4 @@ def test_an_enrolment_through_the_server_with_postgresql(tmp_path, pg_database):
         assert store.get_job(job_id).status == "succeeded"
     finally:
         store.dispose()
-    assert not s.db_path.exists()                                   # the server never fell back to SQLite
+    assert not s.db_path.exists()  # the server never fell back to SQLite

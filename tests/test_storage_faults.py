@@ -1,6 +1,7 @@
 """A read-only or full data directory (a real tmpfs, really full or really remounted read-only): requests
 that must write get a 503 problem, not a 500, nothing is stored half-way, and /readyz says not ready
 until the storage is writable again."""
+
 from __future__ import annotations
 
 import os
@@ -52,7 +53,10 @@ def assert_storage_problem(r):
 
 def test_full_and_read_only_storage_are_503s_and_not_ready(small_disk):
     s = settings_for(small_disk, EXPORT, workers=0)
-    enrol = {"clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)), "audio": ("a.wav", wav_bytes(speech_like(4.0)))}
+    enrol = {
+        "clip": ("c.npz", clip_npz(seconds=4.0, num_vertices=468)),
+        "audio": ("a.wav", wav_bytes(speech_like(4.0))),
+    }
     with running_server(s) as url, httpx.Client(base_url=url, timeout=60) as c:
         assert c.get("/readyz").json()["storage_writable"] is True
         pid = c.post("/v1/profiles", json={"name": "a"}, headers=auth()).json()["id"]
@@ -63,7 +67,7 @@ def test_full_and_read_only_storage_are_503s_and_not_ready(small_disk):
         ready = c.get("/readyz")
         assert ready.status_code == 503 and ready.json()["storage_writable"] is False, ready.text
         assert "No space left" in ready.json()["detail"]
-        assert c.get("/healthz").status_code == 200              # the same keep-alive connection still works
+        assert c.get("/healthz").status_code == 200  # the same keep-alive connection still works
         os.unlink(filler)
         # nothing was stored half-way: the profile is untouched and a new enrolment is accepted (no 409)
         p = c.get(f"/v1/profiles/{pid}", headers=auth()).json()

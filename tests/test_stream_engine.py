@@ -1,5 +1,6 @@
 """The streaming engine (runtime/streaming.py) on the shipped model and real speech: frames that do not
 depend on chunking, that match the offline animation, and state that stays bounded."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,7 +36,7 @@ def stream_all(animator, audio, sizes, config=StreamOptions()):
     blocks, i, k = [], 0, 0
     while i < audio.size:
         n = int(sizes[k % len(sizes)])
-        blocks += st.push(audio[i:i + n])
+        blocks += st.push(audio[i : i + n])
         i, k = i + n, k + 1
     blocks += st.finish()
     return blocks, st
@@ -44,13 +45,13 @@ def stream_all(animator, audio, sizes, config=StreamOptions()):
 @pytest.mark.slow
 def test_chunk_size_does_not_change_the_frames(animator, clips):
     audio = clips[3].audio
-    ref, st = stream_all(animator, audio, [160])                          # 10 ms chunks
+    ref, st = stream_all(animator, audio, [160])  # 10 ms chunks
     starts = [b.start for b in ref]
     assert starts == list(range(0, num_frames_for(audio.size), st.config.block_frames))
     v_ref = np.concatenate([b.vertices for b in ref])
     assert v_ref.shape[0] == num_frames_for(audio.size)
     rng = np.random.default_rng(0)
-    for sizes in ([1600], [16000], list(rng.integers(1, 20000, 64))):   # 100 ms, 1 s, ragged
+    for sizes in ([1600], [16000], list(rng.integers(1, 20000, 64))):  # 100 ms, 1 s, ragged
         blocks, _ = stream_all(animator, audio, sizes)
         assert [b.start for b in blocks] == starts
         # the same computation; only BLAS summation order may differ (measured <= 2e-8 m)
@@ -58,7 +59,7 @@ def test_chunk_size_does_not_change_the_frames(animator, clips):
     # a block waits for its lookahead and no longer
     la = st.config.lookahead_ms / 1000
     for b in ref:
-        if b.audio_samples == audio.size:          # made at the end of the stream: all of the audio
+        if b.audio_samples == audio.size:  # made at the end of the stream: all of the audio
             continue
         last_t = (b.start + b.count - 1) / 30
         assert last_t + la <= b.audio_samples / 16000 <= last_t + la + 0.05
@@ -68,6 +69,7 @@ def test_the_streaming_encoder_step_is_the_offline_encoder_when_it_hears_everyth
     """whisper_stream.onnx with nothing kept and every frame taken is whisper_encoder.onnx; frames computed
     against the keys/values an earlier step kept are the one-pass frames when that step heard it all."""
     from imitator.runtime import whisper_mel as wm
+
     mel = wm.log_mel(clips[0].audio)[None].astype(np.float32)
     offline = animator.whisper.run(None, {"mel": mel})[0][0]
     step = animator.whisper_stream()
@@ -89,10 +91,10 @@ def test_the_streaming_encoder_step_is_the_offline_encoder_when_it_hears_everyth
 @pytest.mark.parametrize("encoder", ["cached", "window"])
 def test_stream_state_is_bounded(animator, encoder):
     rng = np.random.default_rng(1)
-    config = StreamOptions(block_frames=15, encoder=encoder)              # big blocks: a quick 90 s
+    config = StreamOptions(block_frames=15, encoder=encoder)  # big blocks: a quick 90 s
     st = AnimationStream(animator, None, config)
     sizes = []
-    for second in range(90):          # three times past Whisper's 30 s positional table
+    for second in range(90):  # three times past Whisper's 30 s positional table
         t = np.arange(16000) / 16000
         st.push((0.2 * np.sin(2 * np.pi * (150 + 40 * np.sin(second)) * t) * rng.uniform(0.2, 1.0)).astype(np.float32))
         sizes.append(st.state_bytes)
@@ -105,7 +107,7 @@ def test_stream_state_is_bounded(animator, encoder):
     assert max(sizes) < 2_000_000 + encoder_cache
     assert st.next_frame >= 90 * 30 - 30
     if encoder == "cached":
-        assert st._whisper.shift > 0                      # it rebased
+        assert st._whisper.shift > 0  # it rebased
         assert st._whisper.committed - st._whisper.shift <= 1500
 
 
@@ -113,7 +115,7 @@ def test_stream_state_is_bounded(animator, encoder):
 def test_a_stream_past_whispers_positional_table_still_follows_offline(animator, clips):
     """Past 30 s the streaming encoder rebases (runtime/whisper_stream.py): the frames after it follow the
     offline animation as closely as those before it."""
-    audio = np.concatenate([c.audio for c in clips[:12]])                # about 50 s of real speech
+    audio = np.concatenate([c.audio for c in clips[:12]])  # about 50 s of real speech
     assert audio.size > 40 * 16000
     lips = animator.topology.lip_vertices
     off = animator.animate(audio).vertices
@@ -122,7 +124,7 @@ def test_a_stream_past_whispers_positional_table_still_follows_offline(animator,
     diff = np.linalg.norm(np.concatenate([b.vertices for b in blocks]) - off, axis=-1)[:, lips].mean(axis=1) * 1000
     # (offline, a clip this long is itself encoded in overlapping 20 s windows; measured: 0.73 mm before the
     # rebase, 0.74 after, and the sliding-window stream 0.84 / 0.76)
-    before, after = diff[:30 * 30].mean(), diff[32 * 30:].mean()
+    before, after = diff[: 30 * 30].mean(), diff[32 * 30 :].mean()
     assert after <= 1.25 * before and after < 1.0, (before, after)
 
 

@@ -1,5 +1,6 @@
 """`GET /v1/stream` through a real uvicorn server and a real WebSocket client (websockets), on the shipped
 model: the protocol, chunking, auth and isolation, malformed input, disconnects and timeouts."""
+
 from __future__ import annotations
 
 import contextlib
@@ -30,8 +31,9 @@ def speech():
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = settings_for(tmp_path_factory.mktemp("stream"), EXPORT, max_streams=3, stream_idle_timeout_s=2.0,
-                     stream_slow_timeout_s=1.0)
+    s = settings_for(
+        tmp_path_factory.mktemp("stream"), EXPORT, max_streams=3, stream_idle_timeout_s=2.0, stream_slow_timeout_s=1.0
+    )
     with running_server(s) as url:
         yield url
 
@@ -45,8 +47,14 @@ def pcm(x: np.ndarray) -> bytes:
 
 
 def start_msg(**kw) -> str:
-    m = {"type": "start", "profile_id": None, "sample_rate": 16000, "encoding": "pcm_s16le",
-         "outputs": ["arkit", "basis"], "lookahead_ms": 300}
+    m = {
+        "type": "start",
+        "profile_id": None,
+        "sample_rate": 16000,
+        "encoding": "pcm_s16le",
+        "outputs": ["arkit", "basis"],
+        "lookahead_ms": 300,
+    }
     m.update(kw)
     return json.dumps(m)
 
@@ -60,7 +68,7 @@ def run_stream(url, audio, chunk, key=KEY_A, token_in_message=False, **start):
         assert header["type"] == "header", header
         data = pcm(audio)
         for i in range(0, len(data), 2 * chunk):
-            ws.send(data[i:i + 2 * chunk])
+            ws.send(data[i : i + 2 * chunk])
         ws.send(json.dumps({"type": "end"}))
         msgs = [json.loads(m) for m in ws]
     return header, msgs
@@ -74,12 +82,12 @@ def expect_error(url, messages, code, close_code, headers=None):
             try:
                 for m in messages:
                     ws.send(m)
-            except ConnectionClosed:           # the server may close before the last message goes out
+            except ConnectionClosed:  # the server may close before the last message goes out
                 pass
             with pytest.raises(ConnectionClosed) as e:
                 while True:
                     got.append(json.loads(ws.recv(timeout=30)))
-    except ConnectionClosed:                   # leaving the block after a non-1000 close
+    except ConnectionClosed:  # leaving the block after a non-1000 close
         pass
     errors = [g for g in got if g["type"] == "error"]
     assert errors and errors[-1]["code"] == code and errors[-1]["detail"], got
@@ -106,18 +114,18 @@ def test_stream_protocol_and_frames(server, speech):
     assert basis.shape == (T, len(header["names"]["basis"])) and arkit.shape == (T, 52)
     assert arkit.min() >= 0 and arkit.max() <= 1
     jaw = arkit[:, header["names"]["arkit"].index("jawOpen")]
-    assert jaw.max() > 0.05                       # the mouth moves with the speech
+    assert jaw.max() > 0.05  # the mouth moves with the speech
     # the very frames the engine makes, run directly
     st = Runtime.load(EXPORT, threads=1).open_stream(None, StreamOptions())
-    heard = np.frombuffer(pcm(speech), "<i2").astype(np.float32) / 32768.0     # what the server received
+    heard = np.frombuffer(pcm(speech), "<i2").astype(np.float32) / 32768.0  # what the server received
     direct = st.push(heard) + st.finish()
     np.testing.assert_allclose(basis, np.concatenate([b.weights for b in direct]), atol=2e-5)
 
 
 @pytest.mark.slow
 def test_chunk_sizes_give_the_same_frames_over_the_wire(server, speech):
-    _, ref = run_stream(server, speech, 16000, outputs=["basis"])        # 1 s chunks
-    for chunk in (160, 3200):                                           # 10 ms, 200 ms
+    _, ref = run_stream(server, speech, 16000, outputs=["basis"])  # 1 s chunks
+    for chunk in (160, 3200):  # 10 ms, 200 ms
         _, got = run_stream(server, speech, chunk, outputs=["basis"])
         a = np.concatenate([m["basis"] for m in ref if m["type"] == "frames"])
         b = np.concatenate([m["basis"] for m in got if m["type"] == "frames"])
@@ -126,34 +134,37 @@ def test_chunk_sizes_give_the_same_frames_over_the_wire(server, speech):
 
 def test_auth_and_isolation(server, speech):
     expect_error(server, [start_msg()], "unauthorized", 4401, headers={"Authorization": "Bearer nope"})
-    expect_error(server, [start_msg()], "unauthorized", 4401, headers={})          # no key anywhere
+    expect_error(server, [start_msg()], "unauthorized", 4401, headers={})  # no key anywhere
     expect_error(server, [start_msg(token="nope")], "unauthorized", 4401, headers={})
-    header, msgs = run_stream(server, speech[:16000], 1600, token_in_message=True)    # the browser way
+    header, msgs = run_stream(server, speech[:16000], 1600, token_in_message=True)  # the browser way
     assert msgs[-1]["type"] == "end"
     with httpx.Client(base_url=server, timeout=30) as c:
         pid = c.post("/v1/profiles", json={"name": "alice"}, headers=auth(KEY_A)).json()["id"]
     expect_error(server, [start_msg(profile_id=pid)], "unknown-profile", 4404, headers=auth(KEY_B))
     expect_error(server, [start_msg(profile_id="nope")], "unknown-profile", 4404)
-    header, msgs = run_stream(server, speech[:16000], 1600, profile_id=pid)          # the owner may
+    header, msgs = run_stream(server, speech[:16000], 1600, profile_id=pid)  # the owner may
     assert header["profile_id"] == pid and msgs[-1]["type"] == "end"
 
 
-@pytest.mark.parametrize("messages, code", [
-    ([b"\x00\x01" * 100], "bad-message"),                                    # audio before the start message
-    (["not json"], "bad-message"),
-    ([json.dumps({"type": "hello"})], "bad-message"),
-    ([start_msg(sample_rate=44100)], "unsupported-sample-rate"),
-    ([start_msg(encoding="mp3")], "bad-start"),
-    ([start_msg(outputs=["vertices"])], "bad-start"),
-    ([start_msg(outputs=[])], "bad-start"),
-    ([start_msg(lookahead_ms=5)], "bad-start"),
-    ([start_msg(surprise=1)], "bad-start"),
-    ([start_msg(), b"\x00\x01\x02"], "bad-audio"),                           # half a sample
-    ([start_msg(), b"\x00" * 64000], "chunk-too-large"),                      # 2 s in one frame
-    ([start_msg(), json.dumps({"type": "pause"})], "bad-message"),
-    ([start_msg(), json.dumps({"type": "end"})], "audio-too-short"),          # nothing to animate
-    ([start_msg(encoding="pcm_f32le"), np.array([np.nan] * 8, "<f4").tobytes()], "bad-audio"),
-])
+@pytest.mark.parametrize(
+    "messages, code",
+    [
+        ([b"\x00\x01" * 100], "bad-message"),  # audio before the start message
+        (["not json"], "bad-message"),
+        ([json.dumps({"type": "hello"})], "bad-message"),
+        ([start_msg(sample_rate=44100)], "unsupported-sample-rate"),
+        ([start_msg(encoding="mp3")], "bad-start"),
+        ([start_msg(outputs=["vertices"])], "bad-start"),
+        ([start_msg(outputs=[])], "bad-start"),
+        ([start_msg(lookahead_ms=5)], "bad-start"),
+        ([start_msg(surprise=1)], "bad-start"),
+        ([start_msg(), b"\x00\x01\x02"], "bad-audio"),  # half a sample
+        ([start_msg(), b"\x00" * 64000], "chunk-too-large"),  # 2 s in one frame
+        ([start_msg(), json.dumps({"type": "pause"})], "bad-message"),
+        ([start_msg(), json.dumps({"type": "end"})], "audio-too-short"),  # nothing to animate
+        ([start_msg(encoding="pcm_f32le"), np.array([np.nan] * 8, "<f4").tobytes()], "bad-audio"),
+    ],
+)
 def test_malformed_messages_get_error_frames(server, messages, code):
     expect_error(server, messages, code, 1008)
     assert httpx.get(server + "/healthz", timeout=10).status_code == 200
@@ -165,13 +176,13 @@ def active_streams(url) -> float:
 
 
 def test_disconnect_mid_stream_frees_the_stream(server, speech):
-    for _ in range(4):                             # more than max_streams: each must be given back
+    for _ in range(4):  # more than max_streams: each must be given back
         try:
             with connect(ws_url(server), additional_headers=auth(), max_size=None) as ws:
                 ws.send(start_msg())
                 assert json.loads(ws.recv())["type"] == "header"
                 ws.send(pcm(speech[:8000]))
-                ws.socket.close()                  # gone without a close handshake
+                ws.socket.close()  # gone without a close handshake
         except (ConnectionClosed, OSError):
             pass
     deadline = time.time() + 20
@@ -185,7 +196,7 @@ def test_disconnect_mid_stream_frees_the_stream(server, speech):
 @pytest.mark.slow
 def test_busy_idle_and_slow_streams(server, speech):
     with contextlib.ExitStack() as held:
-        for _ in range(3):                          # max_streams = 3
+        for _ in range(3):  # max_streams = 3
             ws = held.enter_context(connect(ws_url(server), additional_headers=auth(), max_size=None))
             ws.send(start_msg())
             assert json.loads(ws.recv())["type"] == "header"
@@ -201,7 +212,7 @@ def test_busy_idle_and_slow_streams(server, speech):
         ws.recv()
         try:
             for i in range(40):
-                ws.send(pcm(speech[i * 160:(i + 1) * 160]))
+                ws.send(pcm(speech[i * 160 : (i + 1) * 160]))
                 time.sleep(0.25)
         except ConnectionClosed:
             pass
@@ -223,11 +234,15 @@ def test_the_example_client_streams_at_the_setting_closest_to_offline(server, sp
     offline-match targets, docs/streaming.md): the header says so, and every frame comes back once, in order."""
     import asyncio
     import importlib.util
+
     spec = importlib.util.spec_from_file_location("stream_wav", ROOT / "examples" / "stream_wav.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    r = asyncio.run(example.stream_file(ws_url(server), KEY_A, speech, chunk_ms=100, speed=0.0, lookahead_ms=700,
-                                        block_ms=500, quiet=True))
+    r = asyncio.run(
+        example.stream_file(
+            ws_url(server), KEY_A, speech, chunk_ms=100, speed=0.0, lookahead_ms=700, block_ms=500, quiet=True
+        )
+    )
     assert r["header"]["lookahead_ms"] == 700 and r["header"]["block_frames"] == 15
     starts = [m["start"] for m in r["frames"]]
     assert starts == list(range(0, num_frames_for(speech.size), 15))
@@ -246,8 +261,13 @@ def test_a_model_without_the_streaming_encoder_says_how_to_make_it(tmp_path, spe
     with running_server(settings_for(tmp_path / "data", model)) as url:
         err = expect_error(url, [start_msg()], "model-not-loaded", 1013)
         assert "imitator.export.whisper" in err["detail"], err
-        r = httpx.post(url + "/v1/animations", headers=auth(), data={"format": "npz"},
-                       files={"audio": ("a.wav", _wav_bytes(speech[:16000]), "audio/wav")}, timeout=60)
+        r = httpx.post(
+            url + "/v1/animations",
+            headers=auth(),
+            data={"format": "npz"},
+            files={"audio": ("a.wav", _wav_bytes(speech[:16000]), "audio/wav")},
+            timeout=60,
+        )
         assert r.status_code == 201 and r.json()["frames"] == 30, r.text
 
 
@@ -255,6 +275,7 @@ def _wav_bytes(x: np.ndarray) -> bytes:
     import io
 
     import soundfile as sf
+
     buf = io.BytesIO()
     sf.write(buf, x, 16000, format="WAV", subtype="PCM_16")
     return buf.getvalue()

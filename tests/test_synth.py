@@ -1,4 +1,5 @@
 """`imitator synth` end to end: real synthesisers, the rig, the on-disk contract."""
+
 import json
 import subprocess
 import sys
@@ -10,7 +11,8 @@ import pytest
 import soundfile as sf
 
 from imitator.corpus import format as cf
-from imitator.corpus.phones import BILABIALS, OPEN_VOWELS, PHONE_SET as PHONES
+from imitator.corpus.phones import BILABIALS, OPEN_VOWELS
+from imitator.corpus.phones import PHONE_SET as PHONES
 from imitator.corpus.synth import assign_voices, split_counts
 from imitator.corpus.tts.voice import Voice
 from imitator.corpus.visemes import CLOSURE_SHARE_STOP
@@ -24,9 +26,27 @@ ROOT = Path(__file__).resolve().parent.parent
 def small_corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("corpus")
     t0 = time.time()
-    subprocess.run([sys.executable, "-m", "imitator", "synth", str(out), "--speakers", "2",
-                    "--sequences", "3", "--seed", "1", "--kokoro-speakers", "1", "--kokoro-val-speakers", "0"],
-                   check=True, cwd=ROOT)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "imitator",
+            "synth",
+            str(out),
+            "--speakers",
+            "2",
+            "--sequences",
+            "3",
+            "--seed",
+            "1",
+            "--kokoro-speakers",
+            "1",
+            "--kokoro-val-speakers",
+            "0",
+        ],
+        check=True,
+        cwd=ROOT,
+    )
     return out, time.time() - t0
 
 
@@ -57,7 +77,7 @@ def test_small_corpus_is_fast_and_in_format(small_corpus):
             seq = cf.read_sequence(root, spk["id"], n, load_audio=False)
             family, _, _ = seq.voice.partition(":")
             assert family == spk["voice"].split(":")[0]
-            if spk["split"] == "train":          # training rates are drawn from 0.6x-1.5x
+            if spk["split"] == "train":  # training rates are drawn from 0.6x-1.5x
                 assert 0.6 <= Voice.from_id(seq.voice).rate <= 1.5
             # Kokoro's phone times come from pocketsphinx (its own spans run late), the others' from the synthesiser
             assert seq.timing == ("pocketsphinx" if family == "kokoro" else "synthesiser"), (spk["id"], seq.timing)

@@ -1,15 +1,16 @@
 """Training tests on a tiny fake corpus: data/batching, loss decreases, run files, resume, CLI."""
+
 import json
 
 import numpy as np
 import pytest
 import torch
 
+from harness.fake_corpus import make_fake_corpus
 from imitator.model.config import ModelConfig, TrainConfig
 from imitator.model.data import CorpusData, batch_indices, collate
 from imitator.model.imitator import Imitator, load_run
 from imitator.model.losses import imitator_loss
-from harness.fake_corpus import make_fake_corpus
 from imitator.model.train import evaluate, train
 
 torch.set_num_threads(1)
@@ -47,8 +48,9 @@ def test_training_reduces_loss_and_writes_run(corpus, tmp_path):
         model.eval()
         b = collate([e.as_dict() for e in data.examples["train"]])
         with torch.no_grad():
-            out = model.forward_autoregressive(b["audio"], b["num_frames"], b["style"], b["template"],
-                                               audio_lengths=b["audio_lengths"])
+            out = model.forward_autoregressive(
+                b["audio"], b["num_frames"], b["style"], b["template"], audio_lengths=b["audio_lengths"]
+            )
         return float(imitator_loss(out["vertices"], b["vertices"], b["mask"], b["lip_weights"], scale=1000.0)["total"])
 
     torch.manual_seed(cfg.seed)
@@ -79,8 +81,14 @@ def test_training_reduces_loss_and_writes_run(corpus, tmp_path):
 
 @pytest.mark.slow
 def test_time_budget_stops_training(corpus, tmp_path):
-    train(corpus, tmp_path / "run", TrainConfig(epochs=1000, minutes=0.05, threads=1), ModelConfig(**SMALL),
-          progress=False, log=lambda *a: None)
+    train(
+        corpus,
+        tmp_path / "run",
+        TrainConfig(epochs=1000, minutes=0.05, threads=1),
+        ModelConfig(**SMALL),
+        progress=False,
+        log=lambda *a: None,
+    )
     last = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
     assert last["epoch"] < 1000 and (tmp_path / "run" / "best.pt").exists()
 
@@ -105,8 +113,24 @@ def test_cli_train(corpus, tmp_path):
     from typer.testing import CliRunner
 
     from imitator.cli import app
-    res = CliRunner().invoke(app, ["train", str(corpus), "--out", str(tmp_path / "run"), "--minutes", "0.1",
-                                   "--epochs", "1", "--no-lip-loss", "--threads", "1", "--no-progress"])
+
+    res = CliRunner().invoke(
+        app,
+        [
+            "train",
+            str(corpus),
+            "--out",
+            str(tmp_path / "run"),
+            "--minutes",
+            "0.1",
+            "--epochs",
+            "1",
+            "--no-lip-loss",
+            "--threads",
+            "1",
+            "--no-progress",
+        ],
+    )
     assert res.exit_code == 0, res.output
     meta = json.loads((tmp_path / "run" / "config.json").read_text())
     assert meta["train"]["use_lip_loss"] is False

@@ -1,6 +1,7 @@
 """Transcript-assisted animation: the text is force-aligned to the audio (pocketsphinx, letter to sound for
 unknown words), a transcript that does not fit is refused, and a fitting one closes every m/b/p on time,
 in the profile's own basis. Real speech from the dev set, the shipped model, a real HTTP server."""
+
 from __future__ import annotations
 
 import io
@@ -17,13 +18,23 @@ from imitator.face.topology import lip_distance
 from imitator.runtime.animator import Animator
 from imitator.runtime.audio import decode_audio
 from imitator.runtime.guide import bilabial_weights, close_bilabials, close_heard_bilabials, heard_bilabials
-from imitator.runtime.text_alignment import (MAX_MISMATCH, MIN_FIT, MIN_SPEECH_FIT, TranscriptAligner, TranscriptError,
-                                             animate_with_text, edit_distance, letter_to_sound, phones_document,
-                                             transcript_words, viseme_mismatch)
+from imitator.runtime.text_alignment import (
+    MAX_MISMATCH,
+    MIN_FIT,
+    MIN_SPEECH_FIT,
+    TranscriptAligner,
+    TranscriptError,
+    animate_with_text,
+    edit_distance,
+    letter_to_sound,
+    phones_document,
+    transcript_words,
+    viseme_mismatch,
+)
 from support.service import KEY_A, auth, running_server, settings_for
 
 DEV = Path(__file__).resolve().parent / "data" / "real_speech_dev"
-CLIP = "common_voice_en_17770420"            # "We usually parked our motorcycles near to this building."
+CLIP = "common_voice_en_17770420"  # "We usually parked our motorcycles near to this building."
 OTHER = "common_voice_en_20227393"
 
 
@@ -41,10 +52,18 @@ def aligner():
     return TranscriptAligner()
 
 
-@pytest.mark.parametrize("text, msg", [
-    ("", "no words"), ("  ?!… -- ", "no words"), ("你好世界", "only English"), ("Привет", "only English"),
-    ("bad\x00byte", "control characters"), ("x" * 5001, "at most 5000"), (42, "must be text"),
-])
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        ("", "no words"),
+        ("  ?!… -- ", "no words"),
+        ("你好世界", "only English"),
+        ("Привет", "only English"),
+        ("bad\x00byte", "control characters"),
+        ("x" * 5001, "at most 5000"),
+        (42, "must be text"),
+    ],
+)
 def test_unusable_text_is_refused_with_a_reason(text, msg):
     with pytest.raises(TranscriptError, match=msg):
         transcript_words(text)
@@ -66,10 +85,10 @@ def test_correct_transcript_aligns_and_closes_every_bilabial(animator, aligner):
     rest = float(lip_distance(plain.template[None], plain.inner_lip_pair)[0]) * 1000
     gap = lip_distance(guided.vertices, guided.inner_lip_pair) * 1000
     w = bilabial_weights(al.phones, al.phone_times, guided.num_frames, guided.fps)
-    assert (gap[w >= 1.0] <= rest + 0.61).all(), gap[w >= 1.0]          # closed at every bilabial frame
-    assert np.array_equal(guided.weights[w == 0], plain.weights[w == 0])     # untouched elsewhere
+    assert (gap[w >= 1.0] <= rest + 0.61).all(), gap[w >= 1.0]  # closed at every bilabial frame
+    assert np.array_equal(guided.weights[w == 0], plain.weights[w == 0])  # untouched elsewhere
     assert np.allclose(guided.vertices[w == 0], plain.vertices[w == 0], atol=1e-6)
-    assert np.allclose(guided.vertices, guided.reconstruct(), atol=1e-6)     # still base + weights @ basis
+    assert np.allclose(guided.vertices, guided.reconstruct(), atol=1e-6)  # still base + weights @ basis
     doc = phones_document(guided, al)
     assert doc["source"] == "transcript" and [x["word"] for x in doc["words"]] == transcript_words(text)
 
@@ -94,47 +113,63 @@ def test_closure_constraint_uses_the_profiles_own_basis():
     """Any basis: the inner lips end where the template has them, with the smallest lip-region change."""
     rng = np.random.default_rng(0)
     from imitator.runtime.animation import Animation
+
     V, K, T = 12, 6, 10
     template = rng.normal(0, 0.01, (V, 3)).astype(np.float32)
     template[1] = template[0] + [0, -0.0002, 0]
     basis = rng.normal(0, 0.002, (K, V, 3)).astype(np.float32)
     weights = rng.normal(0, 1, (T, K)).astype(np.float32)
     base = template.copy()
-    a = Animation(vertices=(base + np.einsum("tk,kvc->tvc", weights, basis)).astype(np.float32), weights=weights,
-                  basis=basis, base=base, template=template, faces=np.zeros((0, 3), np.int32),
-                  inner_lip_pair=np.array([0, 1], np.int32))
+    a = Animation(
+        vertices=(base + np.einsum("tk,kvc->tvc", weights, basis)).astype(np.float32),
+        weights=weights,
+        basis=basis,
+        base=base,
+        template=template,
+        faces=np.zeros((0, 3), np.int32),
+        inner_lip_pair=np.array([0, 1], np.int32),
+    )
     g = close_bilabials(a, ["sil", "M", "sil"], np.array([[0, 0.1], [0.1, 0.2], [0.2, 0.34]]), np.arange(4))
     closed = bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) >= 1.0
     assert closed.sum() >= 1
     d = g.vertices[:, 0] - g.vertices[:, 1]
     assert np.allclose(d[closed], template[0] - template[1], atol=1e-6)
-    assert np.array_equal(g.weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)],
-                          weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)])
-
+    assert np.array_equal(
+        g.weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)],
+        weights[~closed & (bilabial_weights(["M"], np.array([[0.1, 0.2]]), T, 30) == 0)],
+    )
 
 
 def _random_animation(T=12, V=12, K=6, seed=0, phone_probs=None, phone_names=()):
     from imitator.runtime.animation import Animation
+
     rng = np.random.default_rng(seed)
     template = rng.normal(0, 0.01, (V, 3)).astype(np.float32)
     template[1] = template[0] + [0, -0.0002, 0]
     basis = rng.normal(0, 0.002, (K, V, 3)).astype(np.float32)
     weights = rng.normal(0, 1, (T, K)).astype(np.float32)
-    return Animation(vertices=(template + np.einsum("tk,kvc->tvc", weights, basis)).astype(np.float32),
-                     weights=weights, basis=basis, base=template.copy(), template=template,
-                     faces=np.zeros((0, 3), np.int32), inner_lip_pair=np.array([0, 1], np.int32),
-                     phone_probs=phone_probs, phone_names=phone_names)
+    return Animation(
+        vertices=(template + np.einsum("tk,kvc->tvc", weights, basis)).astype(np.float32),
+        weights=weights,
+        basis=basis,
+        base=template.copy(),
+        template=template,
+        faces=np.zeros((0, 3), np.int32),
+        inner_lip_pair=np.array([0, 1], np.int32),
+        phone_probs=phone_probs,
+        phone_names=phone_names,
+    )
 
 
 def test_heard_bilabials_are_runs_of_confident_frames():
     names = ("sil", "AA", "B", "M", "P")
     probs = np.zeros((10, 5), np.float32)
     probs[:, 1] = 1.0
-    probs[3:6] = [0, 0.2, 0.3, 0.3, 0.2]          # M+B+P = 0.8: heard
-    probs[8] = [0, 0.4, 0.2, 0.2, 0.2]            # 0.6: below HEARD_BILABIAL_P
+    probs[3:6] = [0, 0.2, 0.3, 0.3, 0.2]  # M+B+P = 0.8: heard
+    probs[8] = [0, 0.4, 0.2, 0.2, 0.2]  # 0.6: below HEARD_BILABIAL_P
     phones, times = heard_bilabials(probs, names, 30)
     assert phones == ["M"] and np.allclose(times, [[3 / 30, 6 / 30]])
-    assert heard_bilabials(probs, ("sil", "AA", "X", "Y", "Z"), 30)[0] == []      # a head without bilabials
+    assert heard_bilabials(probs, ("sil", "AA", "X", "Y", "Z"), 30)[0] == []  # a head without bilabials
 
 
 def test_close_heard_bilabials_closes_only_what_the_phone_head_hears():
@@ -150,36 +185,43 @@ def test_close_heard_bilabials_closes_only_what_the_phone_head_hears():
     assert np.array_equal(g.weights[~core], a.weights[~core]) and np.array_equal(g.vertices[~core], a.vertices[~core])
     assert np.allclose(g.vertices, g.reconstruct(), atol=1e-6)
     assert g.info["closed_bilabial_frames"] == int(core.sum())
-    plain = _random_animation()                                          # no phone head: untouched
+    plain = _random_animation()  # no phone head: untouched
     assert close_heard_bilabials(plain, np.arange(4)) is plain
 
 
 def test_a_profile_also_closes_where_the_generic_style_closes():
     from imitator.runtime.guide import CLOSED_MM, GENERIC_CLOSED_MM, generic_closed_frames
+
     a = _random_animation(T=20)
     gen_template = a.template.copy()
     gen = np.repeat(gen_template[None], 20, axis=0)
-    gen[:, 1, 1] -= 0.005                                  # the generic style's lips 5 mm apart ...
-    gen[8:13, 1, 1] = gen_template[1, 1] - GENERIC_CLOSED_MM * 0.5e-3   # ... except frames 8-12: closed
+    gen[:, 1, 1] -= 0.005  # the generic style's lips 5 mm apart ...
+    gen[8:13, 1, 1] = gen_template[1, 1] - GENERIC_CLOSED_MM * 0.5e-3  # ... except frames 8-12: closed
     frames = generic_closed_frames(gen, gen_template, a.inner_lip_pair)
     assert np.array_equal(np.flatnonzero(frames), np.arange(8, 13))
     g = close_heard_bilabials(a, np.arange(4), generic=(gen, gen_template))
     rest = a.template[0] - a.template[1]
     before = (np.linalg.norm(a.vertices[:, 0] - a.vertices[:, 1], axis=1) - np.linalg.norm(rest)) * 1000
-    moved = frames & (before > CLOSED_MM)                  # closed frames of the profile are left alone
+    moved = frames & (before > CLOSED_MM)  # closed frames of the profile are left alone
     assert moved.sum() >= 3
     assert np.allclose(g.vertices[moved, 0] - g.vertices[moved, 1], rest, atol=1e-6)
-    assert np.array_equal(g.vertices[~moved], a.vertices[~moved]) and np.array_equal(g.weights[~moved], a.weights[~moved])
+    assert np.array_equal(g.vertices[~moved], a.vertices[~moved]) and np.array_equal(
+        g.weights[~moved], a.weights[~moved]
+    )
     assert np.allclose(g.vertices, g.reconstruct(), atol=1e-6)
-    assert g.info["closed_frames"] == {"generic_style": int(moved.sum())} and g.info["closed_bilabial_frames"] == moved.sum()
+    assert (
+        g.info["closed_frames"] == {"generic_style": int(moved.sum())}
+        and g.info["closed_bilabial_frames"] == moved.sum()
+    )
     open_generic = gen.copy()
-    open_generic[8:13, 1, 1] = gen_template[1, 1] - 2 * GENERIC_CLOSED_MM * 1e-3   # 2 mm: not a closure
+    open_generic[8:13, 1, 1] = gen_template[1, 1] - 2 * GENERIC_CLOSED_MM * 1e-3  # 2 mm: not a closure
     assert close_heard_bilabials(a, np.arange(4), generic=(open_generic, gen_template)) is a
 
 
 def test_the_runtime_closes_heard_bilabials_unless_asked_for_the_raw_output(animator):
     from imitator.runtime.animator import Animator
-    audio, _ = clip("common_voice_en_19691296")     # its raw motion leaves 2 heard-bilabial frames open
+
+    audio, _ = clip("common_voice_en_19691296")  # its raw motion leaves 2 heard-bilabial frames open
     raw = Animator(animator.model_dir, close_heard_bilabials=False).animate(audio)
     got = animator.animate(audio)
     assert animator.close_heard_bilabials
@@ -189,6 +231,7 @@ def test_the_runtime_closes_heard_bilabials_unless_asked_for_the_raw_output(anim
 
 
 # ---------------------------------------------------------------- through the service
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
@@ -212,7 +255,7 @@ def test_api_text_used_reported_persisted_and_in_the_npz(server):
     assert c.get(f"/v1/animations/{r.json()['id']}", headers=auth(KEY_A)).json()["text_alignment"] == ta
     z = np.load(io.BytesIO(c.get(r.json()["urls"]["npz"], headers=auth(KEY_A)).content))
     assert "phones" in z and z["phone_times"].shape == (len(z["phones"]), 2) and "M" in list(z["phones"])
-    r = post(c, CLIP, format="npz")                      # no text: no phones, no text_alignment
+    r = post(c, CLIP, format="npz")  # no text: no phones, no text_alignment
     assert r.json()["text_alignment"] is None
     assert "phones" not in np.load(io.BytesIO(c.get(r.json()["urls"]["npz"], headers=auth(KEY_A)).content))
 
@@ -239,12 +282,20 @@ def test_api_phones_format(server):
 
 def test_api_empty_text_field_is_no_transcript(server):
     c, _ = server
-    r = post(c, CLIP, text="")          # an empty form field is an absent one: the audio-only animation
+    r = post(c, CLIP, text="")  # an empty form field is an absent one: the audio-only animation
     assert r.status_code == 201 and r.json()["text_alignment"] is None
 
 
-@pytest.mark.parametrize("text, msg", [("   ", "no words"), ("!!!", "no words"), ("日本語です", "only English"),
-                                       ("a\x07b", "control"), ("word " * 20000, "at most 5000")])
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        ("   ", "no words"),
+        ("!!!", "no words"),
+        ("日本語です", "only English"),
+        ("a\x07b", "control"),
+        ("word " * 20000, "at most 5000"),
+    ],
+)
 def test_api_bad_text_is_a_422(server, text, msg):
     c, s = server
     r = post(c, CLIP, text=text)
@@ -254,11 +305,14 @@ def test_api_bad_text_is_a_422(server, text, msg):
 
 def test_an_old_database_gains_the_info_column(tmp_path):
     from imitator.service.storage import AnimationRecord, SQLiteStore
+
     db = tmp_path / "old.sqlite3"
-    with sqlite3.connect(db) as c:           # the animations table as the previous release made it
-        c.execute("CREATE TABLE animations (id TEXT PRIMARY KEY, owner TEXT NOT NULL, profile_id TEXT, "
-                  "profile_version INTEGER NOT NULL, format TEXT NOT NULL, frames INTEGER NOT NULL, fps INTEGER NOT "
-                  "NULL, duration_s REAL NOT NULL, blob_key TEXT NOT NULL, created_at TEXT NOT NULL)")
+    with sqlite3.connect(db) as c:  # the animations table as the previous release made it
+        c.execute(
+            "CREATE TABLE animations (id TEXT PRIMARY KEY, owner TEXT NOT NULL, profile_id TEXT, "
+            "profile_version INTEGER NOT NULL, format TEXT NOT NULL, frames INTEGER NOT NULL, fps INTEGER NOT "
+            "NULL, duration_s REAL NOT NULL, blob_key TEXT NOT NULL, created_at TEXT NOT NULL)"
+        )
         c.execute("INSERT INTO animations VALUES ('a1','o',NULL,0,'glb',30,30,1.0,'k','t')")
     store = SQLiteStore(db)
     assert store.get_animation("o", "a1").info is None
@@ -269,8 +323,11 @@ def test_an_old_database_gains_the_info_column(tmp_path):
 def _levenshtein_by_definition(a, b):
     if not a or not b:
         return max(len(a), len(b))
-    return min(_levenshtein_by_definition(a[1:], b) + 1, _levenshtein_by_definition(a, b[1:]) + 1,
-               _levenshtein_by_definition(a[1:], b[1:]) + (a[0] != b[0]))
+    return min(
+        _levenshtein_by_definition(a[1:], b) + 1,
+        _levenshtein_by_definition(a, b[1:]) + 1,
+        _levenshtein_by_definition(a[1:], b[1:]) + (a[0] != b[0]),
+    )
 
 
 def test_edit_distance_is_levenshtein():

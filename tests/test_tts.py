@@ -1,4 +1,5 @@
 """Real synthesisers (espeak-ng, festival, flite): audio format, ARPAbet phones, exact contiguous timings."""
+
 import glob
 import shutil
 import subprocess
@@ -13,9 +14,11 @@ from imitator.corpus.tts.synthesize import pitch_shift
 
 pytestmark = pytest.mark.tts
 
-HAVE = {"espeak": bool(glob.glob("/usr/lib/*/libespeak-ng.so*") or glob.glob("/usr/lib/libespeak-ng.so*")),
-        "festival": shutil.which("festival") is not None,
-        "flite": shutil.which("flite") is not None}
+HAVE = {
+    "espeak": bool(glob.glob("/usr/lib/*/libespeak-ng.so*") or glob.glob("/usr/lib/libespeak-ng.so*")),
+    "festival": shutil.which("festival") is not None,
+    "flite": shutil.which("flite") is not None,
+}
 
 
 def need(family):
@@ -23,21 +26,25 @@ def need(family):
 
 
 MBP = "Maybe Bob kept the big map of the empire in a paper box."
-SAMPLES = [MBP,
-           "Judge Thompson measured the pleasure of the vision, though she hung back.",
-           "Why would you choose the yellow azure treasure near the huge zoo?",
-           "The awkward thief hid ninety oily coins; the church bell rang at noon."]
+SAMPLES = [
+    MBP,
+    "Judge Thompson measured the pleasure of the vision, though she hung back.",
+    "Why would you choose the yellow azure treasure near the huge zoo?",
+    "The awkward thief hid ninety oily coins; the church bell rang at noon.",
+]
 
-VOICES = ([Voice("espeak", n) for n in ("en-us", "en+f2", "en-gb-scotland+m3")]
-          + [Voice("festival", n) for n in ("kal_diphone", "cmu_us_slt_arctic_hts")]
-          + [Voice("flite", n) for n in ("kal", "kal16", "awb", "rms", "slt")])
+VOICES = (
+    [Voice("espeak", n) for n in ("en-us", "en+f2", "en-gb-scotland+m3")]
+    + [Voice("festival", n) for n in ("kal_diphone", "cmu_us_slt_arctic_hts")]
+    + [Voice("flite", n) for n in ("kal", "kal16", "awb", "rms", "slt")]
+)
 
 
 def f0_median(a, sr=16000):
     f0 = []
     for i in range(0, len(a) - 1024, 256):
-        x = a[i:i + 1024]
-        if np.sqrt((x ** 2).mean()) < 0.08 * np.abs(a).max():
+        x = a[i : i + 1024]
+        if np.sqrt((x**2).mean()) < 0.08 * np.abs(a).max():
             continue
         x = x - x.mean()
         c = np.correlate(x, x, "full")[1023:]
@@ -63,14 +70,54 @@ def check_utterance(u: Utterance):
 
 # -- phones ------------------------------------------------------------------------------------------
 
+
 def test_phone_order_is_pinned():
     """The phone head's class order lives in every trained checkpoint: it must never change silently."""
-    assert P.PHONES == ("sil", "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY", "F",
-                        "G", "HH", "IH", "IY", "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R", "S", "SH", "T",
-                        "TH", "UH", "UW", "V", "W", "Y", "Z", "ZH")
+    assert P.PHONES == (
+        "sil",
+        "AA",
+        "AE",
+        "AH",
+        "AO",
+        "AW",
+        "AY",
+        "B",
+        "CH",
+        "D",
+        "DH",
+        "EH",
+        "ER",
+        "EY",
+        "F",
+        "G",
+        "HH",
+        "IH",
+        "IY",
+        "JH",
+        "K",
+        "L",
+        "M",
+        "N",
+        "NG",
+        "OW",
+        "OY",
+        "P",
+        "R",
+        "S",
+        "SH",
+        "T",
+        "TH",
+        "UH",
+        "UW",
+        "V",
+        "W",
+        "Y",
+        "Z",
+        "ZH",
+    )
     assert [P.phone_id(p) for p in P.PHONES[1:]] == list(range(1, 40))
     assert P.phone_id("AH0") == P.PHONE_INDEX["AH"] and P.phone_id("XX") == P.IGNORE
-    assert P.phone_id("SIL") == P.phone_id("sil") == P.phone_id("pau") == 0      # the corpus's own silence too
+    assert P.phone_id("SIL") == P.phone_id("sil") == P.phone_id("pau") == 0  # the corpus's own silence too
 
 
 def test_canonical_set():
@@ -86,7 +133,7 @@ def test_mapping_rules():
     assert P.to_arpabet("ah0", "radio") == "AH" and P.to_arpabet("EY1", "arpabet") == "EY"
     assert P.to_arpabet("pau", "cmu") == "sil" and P.to_arpabet("_:", "espeak") == "sil"
     assert P.to_arpabet("em", "radio") == "M" and P.to_arpabet("ax", "radio") == "AH"
-    assert P.to_arpabet("uh", "mrpa") == "AH" and P.to_arpabet("uh", "radio") == "UH"   # per phone set
+    assert P.to_arpabet("uh", "mrpa") == "AH" and P.to_arpabet("uh", "radio") == "UH"  # per phone set
     assert P.to_arpabet("T", "espeak") == "TH" and P.to_arpabet("aI3", "espeak") == "AY"
     with pytest.raises(P.UnknownPhoneError):
         P.to_arpabet("qq", "radio")
@@ -99,6 +146,7 @@ def test_mapping_rules():
 @need("espeak")
 def test_every_espeak_symbol_maps():
     from imitator.corpus.tts import espeak
+
     text = " ".join(SAMPLES)
     for acc in espeak.ACCENTS:
         _, _, events = espeak._raw(text, Voice("espeak", acc))
@@ -110,8 +158,11 @@ def test_every_espeak_symbol_maps():
 @need("flite")
 @pytest.mark.parametrize("name", ["kal", "awb", "rms", "slt"])
 def test_every_flite_symbol_maps(name):
-    out = subprocess.run(["flite", "-voice", name, "-psdur", "-t", " ".join(SAMPLES), "-o", "none"],  # "none": no audio file
-                         capture_output=True, timeout=30).stdout.decode()
+    out = subprocess.run(
+        ["flite", "-voice", name, "-psdur", "-t", " ".join(SAMPLES), "-o", "none"],  # "none": no audio file
+        capture_output=True,
+        timeout=30,
+    ).stdout.decode()
     syms = [tok.rpartition(":")[0] for tok in out.split() if ":" in tok]
     assert len(syms) > 100
     for s in syms:
@@ -119,6 +170,7 @@ def test_every_flite_symbol_maps(name):
 
 
 # -- synthesis per family ------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("voice", VOICES, ids=lambda v: v.id)
 def test_synthesize_mbp(voice):
@@ -134,14 +186,15 @@ def test_synthesize_mbp(voice):
     d = u.phone_times[:, 1] - u.phone_times[:, 0]
     assert d[[p != "sil" for p in u.phones]].max() < 0.5
     # timings line up with the audio: pauses are quieter than vowels
-    rms = lambda a, b: float(np.sqrt(np.mean(u.audio[int(a * 16000):int(b * 16000)] ** 2) + 1e-12))
+    rms = lambda a, b: float(np.sqrt(np.mean(u.audio[int(a * 16000) : int(b * 16000)] ** 2) + 1e-12))
     vow = np.median([rms(a, b) for p, (a, b) in zip(u.phones, u.phone_times) if p in P.VOWELS])
     sil = [rms(a, b) for p, (a, b) in zip(u.phones, u.phone_times) if p == "sil" and b - a > 0.05]
     assert all(s < 0.3 * vow for s in sil)
 
 
-@pytest.mark.parametrize("voice", [Voice("espeak", "en-us+m3"), Voice("festival", "kal_diphone"),
-                                   Voice("flite", "slt")], ids=lambda v: v.id)
+@pytest.mark.parametrize(
+    "voice", [Voice("espeak", "en-us+m3"), Voice("festival", "kal_diphone"), Voice("flite", "slt")], ids=lambda v: v.id
+)
 def test_deterministic_and_clean(voice, tmp_path, monkeypatch):
     if not HAVE[voice.family]:
         pytest.skip(f"{voice.family} not installed")
@@ -151,12 +204,19 @@ def test_deterministic_and_clean(voice, tmp_path, monkeypatch):
     a, b = synthesize(MBP, voice), synthesize(MBP, voice)
     assert np.array_equal(a.audio, b.audio) and a.phones == b.phones
     assert np.array_equal(a.phone_times, b.phone_times)
-    assert list(private.iterdir()) == []     # temp dirs cleaned up
+    assert list(private.iterdir()) == []  # temp dirs cleaned up
 
 
-@pytest.mark.parametrize("family,name", [("espeak", "en-us"), ("festival", "kal_diphone"),
-                                         ("festival", "cmu_us_slt_arctic_hts"), ("flite", "slt"),
-                                         ("flite", "rms")])
+@pytest.mark.parametrize(
+    "family,name",
+    [
+        ("espeak", "en-us"),
+        ("festival", "kal_diphone"),
+        ("festival", "cmu_us_slt_arctic_hts"),
+        ("flite", "slt"),
+        ("flite", "rms"),
+    ],
+)
 def test_rate_and_pitch(family, name):
     if not HAVE[family]:
         pytest.skip(f"{family} not installed")
@@ -168,7 +228,7 @@ def test_rate_and_pitch(family, name):
     assert fast.duration < 0.88 * base.duration
     assert abs(high.duration - base.duration) < 0.05
     ratio = f0_median(high.audio) / f0_median(base.audio)
-    assert 1.10 < ratio < 1.28, ratio          # +3 st = x1.189
+    assert 1.10 < ratio < 1.28, ratio  # +3 st = x1.189
     assert high.phones == base.phones
 
 
@@ -176,15 +236,15 @@ def test_rate_and_pitch(family, name):
 def test_espeak_stop_onsets_cover_closure():
     u = synthesize("Pam kept a tip; a cap, a pipe, a top and a kite pack.", Voice("espeak", "en-us"))
     a = u.audio
-    peak = np.sqrt(np.convolve(a ** 2, np.ones(160) / 160, "same")).max()
+    peak = np.sqrt(np.convolve(a**2, np.ones(160) / 160, "same")).max()
     n_checked = 0
     for i, (p, (s, e)) in enumerate(zip(u.phones, u.phone_times)):
         if p in ("P", "T", "K") and i > 0 and u.phones[i - 1] != "sil":
-            seg = a[int(s * 16000):int(e * 16000)]
-            head = seg[:int(0.015 * 16000)]
+            seg = a[int(s * 16000) : int(e * 16000)]
+            head = seg[: int(0.015 * 16000)]
             # the interval starts with the closure (near-silence), and the burst comes later inside it
-            assert np.sqrt(np.mean(head ** 2)) < 0.02 * peak, (i, p, s)
-            assert np.abs(seg).max() > max(0.02, 10 * np.sqrt(np.mean(head ** 2)))
+            assert np.sqrt(np.mean(head**2)) < 0.02 * peak, (i, p, s)
+            assert np.abs(seg).max() > max(0.02, 10 * np.sqrt(np.mean(head**2)))
             assert e - s > 0.03
             n_checked += 1
     assert n_checked >= 8
@@ -193,10 +253,10 @@ def test_espeak_stop_onsets_cover_closure():
 def test_pitch_shift_keeps_length_and_time():
     sr = 16000
     t = np.arange(sr) / sr
-    x = (np.sin(2 * np.pi * 150 * t) * (t > 0.5)).astype(np.float32)   # tone starts at 0.5 s
+    x = (np.sin(2 * np.pi * 150 * t) * (t > 0.5)).astype(np.float32)  # tone starts at 0.5 s
     y = pitch_shift(x, sr, 4.0)
     assert len(y) == len(x)
-    spec = np.abs(np.fft.rfft(y[int(0.6 * sr):int(0.95 * sr)] * np.hanning(int(0.35 * sr))))
+    spec = np.abs(np.fft.rfft(y[int(0.6 * sr) : int(0.95 * sr)] * np.hanning(int(0.35 * sr))))
     f = np.fft.rfftfreq(int(0.35 * sr), 1 / sr)[np.argmax(spec)]
     assert abs(f - 150 * 2 ** (4 / 12)) < 6
     onset = np.argmax(np.abs(y) > 0.3) / sr

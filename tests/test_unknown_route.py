@@ -1,5 +1,6 @@
 """An unknown route answers 404 whatever the body it announces, and without reading it (issue 35, item 6: a large
 body to an unknown route was answered 413). A known path with a method it does not take answers 405 the same way."""
+
 from __future__ import annotations
 
 import json
@@ -28,11 +29,15 @@ def _announce(url: str, request_line: str, key: str | None) -> tuple[str, dict, 
     u = urlparse(url)
     auth = f"Authorization: Bearer {key}\r\n" if key else ""
     with socket.create_connection((u.hostname, u.port), timeout=10) as sock:
-        sock.sendall((f"{request_line} HTTP/1.1\r\nHost: x\r\n{auth}Content-Length: {BIG}\r\n"
-                      "Content-Type: application/octet-stream\r\n\r\n").encode())
+        sock.sendall(
+            (
+                f"{request_line} HTTP/1.1\r\nHost: x\r\n{auth}Content-Length: {BIG}\r\n"
+                "Content-Type: application/octet-stream\r\n\r\n"
+            ).encode()
+        )
         t0 = time.perf_counter()
         data = b""
-        while True:                                   # the server answers and closes: nothing more is drained
+        while True:  # the server answers and closes: nothing more is drained
             chunk = sock.recv(65536)
             if not chunk:
                 break

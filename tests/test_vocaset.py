@@ -1,4 +1,5 @@
 """VOCASET reader/converter on tiny fixtures in both on-disk layouts."""
+
 import os
 import pickle
 
@@ -10,10 +11,14 @@ from imitator.corpus import vocaset as VS
 from imitator.corpus.format import iter_sequences, read_manifest, read_sequence, read_topology, sequence_names
 
 V = 50
-N60 = 20                     # frames per clip at 60 fps
-SUBJECTS = ["FaceTalk_170904_00128_TA", "FaceTalk_170728_03272_TA",   # train (one-hot order is reversed)
-            "FaceTalk_170811_03275_TA", "FaceTalk_170809_00138_TA",   # val, test
-            "FaceTalk_999999_99999_TA"]                               # not in the split: skipped
+N60 = 20  # frames per clip at 60 fps
+SUBJECTS = [
+    "FaceTalk_170904_00128_TA",
+    "FaceTalk_170728_03272_TA",  # train (one-hot order is reversed)
+    "FaceTalk_170811_03275_TA",
+    "FaceTalk_170809_00138_TA",  # val, test
+    "FaceTalk_999999_99999_TA",
+]  # not in the split: skipped
 SENTENCES = ["sentence01", "sentence21"]
 LIPS = np.arange(10, 18)
 
@@ -21,9 +26,17 @@ LIPS = np.arange(10, 18)
 def _template(k):
     t = np.zeros((V, 3), np.float32)
     t[:, 0] = np.linspace(-0.07, 0.07, V)
-    t[:, 1] = 0.05 + 0.001 * k          # everything else above the mouth
-    lips = {10: (-0.025, 0, 0), 11: (0.025, 0, 0), 12: (0, 0.001, 0.01), 13: (0, -0.001, 0.01),
-            14: (0, 0.008, 0.012), 15: (0, -0.008, 0.012), 16: (-0.012, 0.005, 0.008), 17: (0.012, -0.005, 0.008)}
+    t[:, 1] = 0.05 + 0.001 * k  # everything else above the mouth
+    lips = {
+        10: (-0.025, 0, 0),
+        11: (0.025, 0, 0),
+        12: (0, 0.001, 0.01),
+        13: (0, -0.001, 0.01),
+        14: (0, 0.008, 0.012),
+        15: (0, -0.008, 0.012),
+        16: (-0.012, 0.005, 0.008),
+        17: (0.012, -0.005, 0.008),
+    }
     for i, p in lips.items():
         t[i] = p
     return t
@@ -54,8 +67,11 @@ def raw(tmp_path):
             idx[s][q] = {f: start + f for f in range(N60)}
             audio[s][q] = {"audio": (_audio(22000 * N60 // 60, 22000) * 32767).astype(np.int16), "sample_rate": 22000}
     np.save(src / "data_verts.npy", np.concatenate(rows).astype(np.float64))
-    for name, obj in [("subj_seq_to_idx.pkl", idx), ("raw_audio_fixed.pkl", audio),
-                      ("templates.pkl", {s: _template(i) for i, s in enumerate(SUBJECTS)})]:
+    for name, obj in [
+        ("subj_seq_to_idx.pkl", idx),
+        ("raw_audio_fixed.pkl", audio),
+        ("templates.pkl", {s: _template(i) for i, s in enumerate(SUBJECTS)}),
+    ]:
         with open(src / name, "wb") as f:
             pickle.dump(obj, f, protocol=2)
     return src
@@ -87,8 +103,12 @@ def _check_corpus(out):
     m = read_manifest(out)
     assert m.synthetic is False and m.fps == 30 and m.sample_rate == 16000
     ids = [s.id for s in m.speakers]
-    assert ids == ["FaceTalk_170728_03272_TA", "FaceTalk_170904_00128_TA", "FaceTalk_170811_03275_TA",
-                   "FaceTalk_170809_00138_TA"]
+    assert ids == [
+        "FaceTalk_170728_03272_TA",
+        "FaceTalk_170904_00128_TA",
+        "FaceTalk_170811_03275_TA",
+        "FaceTalk_170809_00138_TA",
+    ]
     assert [s.split for s in m.speakers] == ["train", "train", "val", "test"]
     assert [s.extra.get("onehot") for s in m.speakers] == [0, 1, None, None]
     assert sequence_names(out, ids[0]) == ["sentence01", "sentence21"]
@@ -97,9 +117,9 @@ def _check_corpus(out):
     seq = read_sequence(out, ids[0], "sentence21")
     assert seq.vertices.shape == (N60 // 2, V, 3) and seq.vertices.dtype == np.float32
     np.testing.assert_allclose(seq.vertices[:, 0, 0], np.arange(0, N60, 2) * 1e-3, atol=1e-7)  # every 2nd frame
-    assert seq.vertices[0, 1, 1] == pytest.approx(si * 10 + 1)                                # right clip
+    assert seq.vertices[0, 1, 1] == pytest.approx(si * 10 + 1)  # right clip
     np.testing.assert_allclose(seq.template, _template(si), atol=1e-7)
-    assert seq.audio.dtype == np.float32 and abs(len(seq.audio) - 16000 * N60 / 60) <= 2       # 16 kHz
+    assert seq.audio.dtype == np.float32 and abs(len(seq.audio) - 16000 * N60 / 60) <= 2  # 16 kHz
     assert 0.2 < np.abs(seq.audio).max() < 0.4
     assert sum(1 for _ in iter_sequences(out)) == 6
     return m
@@ -144,6 +164,7 @@ def test_restricted_unpickler_refuses_code(tmp_path):
     class Evil:
         def __reduce__(self):
             return (os.system, ("echo pwned",))
+
     p = tmp_path / "evil.pkl"
     p.write_bytes(pickle.dumps({"lips": Evil()}))
     with pytest.raises(pickle.UnpicklingError):
@@ -158,9 +179,11 @@ def test_cli_vocaset(raw, lip_mask, tmp_path):
     from typer.testing import CliRunner
 
     from imitator.cli import app
+
     out = tmp_path / "cli_out"
-    r = CliRunner().invoke(app, ["vocaset", str(raw), str(out), "--lip-mask", str(lip_mask),
-                                 "--inner-lip-pair", "14,15"])
+    r = CliRunner().invoke(
+        app, ["vocaset", str(raw), str(out), "--lip-mask", str(lip_mask), "--inner-lip-pair", "14,15"]
+    )
     assert r.exit_code == 0, r.output
     assert read_topology(out).inner_lip_pair.tolist() == [14, 15]
     assert len(read_manifest(out).speakers) == 4

@@ -17,13 +17,13 @@
 
 Errors are ``VideoError`` with a stable ``code`` (= the service's problem slug) and a user message.
 """
+
 from __future__ import annotations
 
 import io
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -35,7 +35,7 @@ MAX_LOST_SHARE = 0.20
 MAX_MULTI_FACE_SHARE = 0.10
 MAX_SIDE = 720
 NEUTRAL_SHARE = 0.15
-POSE_SIGMA = 0.0     # frames (source rate) of temporal smoothing of the head-pose fit (measured: no gain on the fixture)
+POSE_SIGMA = 0.0  # frames (source rate) of temporal smoothing of the head-pose fit (measured: no gain on the fixture)
 # Frames closer than this to the last tracked one are decoded but not tracked: the clip is resampled to 30 fps,
 # so a 60 fps phone video would cost twice the face tracking (most of an enrolment's time) for nothing.
 # 0.75 / FPS keeps every frame of a 30 fps video with timestamp jitter (browser recordings) and every
@@ -75,9 +75,9 @@ class VideoInfo:
 
 @dataclass
 class TrackedClip:
-    vertices: np.ndarray      # (T,468,3) float32 m, 30 fps, pose removed
-    audio: np.ndarray         # (S,) float32 16 kHz, S ~ T/30*16000
-    template: np.ndarray      # (468,3) float32 neutral face estimate
+    vertices: np.ndarray  # (T,468,3) float32 m, 30 fps, pose removed
+    audio: np.ndarray  # (S,) float32 16 kHz, S ~ T/30*16000
+    template: np.ndarray  # (468,3) float32 neutral face estimate
     info: dict = field(default_factory=dict)
 
 
@@ -89,17 +89,22 @@ def looks_like_video(data: bytes) -> bool:
 
 def _open(data):
     import av
+
     src = io.BytesIO(data) if isinstance(data, (bytes, bytearray, memoryview)) else str(data)
     try:
         c = av.open(src, mode="r", metadata_errors="ignore")
     except Exception as e:
-        raise VideoError("invalid-video", f"the video could not be opened ({type(e).__name__}); send an mp4, "
-                         "mov, webm or mkv file", "Unreadable video")
+        raise VideoError(
+            "invalid-video",
+            f"the video could not be opened ({type(e).__name__}); send an mp4, mov, webm or mkv file",
+            "Unreadable video",
+        )
     fmt = c.format.name or ""
     if not any(d in fmt.split(",") for d in _ACCEPTED_DEMUXERS):
         c.close()
-        raise VideoError("invalid-video", f"unsupported container '{fmt}'; send an mp4, mov, webm or mkv file",
-                         "Unreadable video")
+        raise VideoError(
+            "invalid-video", f"unsupported container '{fmt}'; send an mp4, mov, webm or mkv file", "Unreadable video"
+        )
     return c
 
 
@@ -118,23 +123,37 @@ def probe(data, min_seconds: float = 3.0, max_seconds: float = 300.0) -> VideoIn
         if not c.streams.video:
             raise VideoError("invalid-video", "the file has no video stream", "No video")
         if not c.streams.audio:
-            raise VideoError("no-audio-track", "the video has no audio track; record the clip with sound "
-                             "(the speech is needed to learn how you articulate)", "No audio track")
+            raise VideoError(
+                "no-audio-track",
+                "the video has no audio track; record the clip with sound "
+                "(the speech is needed to learn how you articulate)",
+                "No audio track",
+            )
         v, a = c.streams.video[0], c.streams.audio[0]
         dur = _duration(c, v)
         if not np.isfinite(dur):  # live-recorded webm often has no duration in the header
             dur = _duration(c, a)
         if np.isfinite(dur):
             if dur < min_seconds:
-                raise VideoError("clip-too-short", f"the video is {dur:.2f} s long; at least {min_seconds:g} s "
-                                 "of speech is needed", "Clip too short")
+                raise VideoError(
+                    "clip-too-short",
+                    f"the video is {dur:.2f} s long; at least {min_seconds:g} s of speech is needed",
+                    "Clip too short",
+                )
             if dur > max_seconds + 1.0:
-                raise VideoError("clip-too-long", f"the video is {dur:.1f} s long; the limit is {max_seconds:g} s",
-                                 "Clip too long")
+                raise VideoError(
+                    "clip-too-long", f"the video is {dur:.1f} s long; the limit is {max_seconds:g} s", "Clip too long"
+                )
         rate = float(v.average_rate) if v.average_rate else float("nan")
-        return VideoInfo(container=c.format.name, duration_s=dur, width=int(v.codec_context.width or 0),
-                         height=int(v.codec_context.height or 0), fps=rate, video_codec=v.codec_context.name,
-                         audio_codec=a.codec_context.name)
+        return VideoInfo(
+            container=c.format.name,
+            duration_s=dur,
+            width=int(v.codec_context.width or 0),
+            height=int(v.codec_context.height or 0),
+            fps=rate,
+            video_codec=v.codec_context.name,
+            audio_codec=a.codec_context.name,
+        )
 
 
 # ---------------------------------------------------------------- geometry
@@ -148,7 +167,7 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nda
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         D[2, 2] = -1
     R = U @ D @ Vt
-    var_s = (xs ** 2).sum() / len(src)
+    var_s = (xs**2).sum() / len(src)
     s = float(np.trace(np.diag(S) @ D) / var_s)
     t = mu_d - s * R @ mu_s
     return s, R, t
@@ -216,9 +235,16 @@ class FaceTracker(_Graph):
 
     def __init__(self, static: bool = False, max_faces: int = 1):
         import mediapipe as mp  # heavy: imported only where tracking runs (the enrolment worker)
-        super().__init__(mp.solutions.face_mesh.FaceMesh(static_image_mode=static, refine_landmarks=True,
-                                                         max_num_faces=max_faces, min_detection_confidence=0.5,
-                                                         min_tracking_confidence=0.5))
+
+        super().__init__(
+            mp.solutions.face_mesh.FaceMesh(
+                static_image_mode=static,
+                refine_landmarks=True,
+                max_num_faces=max_faces,
+                min_detection_confidence=0.5,
+                min_tracking_confidence=0.5,
+            )
+        )
 
     def process(self, rgb: np.ndarray) -> list[np.ndarray]:
         h, w = rgb.shape[:2]
@@ -234,8 +260,10 @@ class FaceCounter(_Graph):
 
     def __init__(self, min_confidence: float = 0.5):
         import mediapipe as mp
-        super().__init__(mp.solutions.face_detection.FaceDetection(model_selection=0,
-                                                                  min_detection_confidence=min_confidence))
+
+        super().__init__(
+            mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=min_confidence)
+        )
 
     def count(self, rgb: np.ndarray) -> int:
         return len(self._graph.process(np.ascontiguousarray(rgb)).detections or [])
@@ -246,9 +274,15 @@ def _scaled_size(w: int, h: int, max_side: int) -> tuple[int, int]:
     return max(2, int(round(w * s / 2)) * 2), max(2, int(round(h * s / 2)) * 2)
 
 
-def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = MAX_SIDE,
-                     max_seconds: float = 300.0, expected_duration: float = float("nan"), flow=None,
-                     min_interval_s: float = MIN_TRACKED_INTERVAL_S):
+def decode_and_track(
+    data,
+    progress: Progress | None = None,
+    max_side: int = MAX_SIDE,
+    max_seconds: float = 300.0,
+    expected_duration: float = float("nan"),
+    flow=None,
+    min_interval_s: float = MIN_TRACKED_INTERVAL_S,
+):
     """One pass over the file: (times (N,), landmarks list (None where no face), faces counted on every
     FACE_COUNT_EVERY-th tracked frame, audio 16 kHz (from the video's first frame), stats). ``flow`` (a
     tracking.lift.FlowTracker) is fed every tracked frame's grey image and landmarks, so optical flow needs no
@@ -265,8 +299,9 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
         if not c.streams.video:
             raise VideoError("invalid-video", "the file has no video stream", "No video")
         if not c.streams.audio:
-            raise VideoError("no-audio-track", "the video has no audio track; record the clip with sound",
-                             "No audio track")
+            raise VideoError(
+                "no-audio-track", "the video has no audio track; record the clip with sound", "No audio track"
+            )
         vs, as_ = c.streams.video[0], c.streams.audio[0]
         vs.thread_type = "AUTO"
         resampler = AudioResampler(format="flt", layout="mono", rate=SAMPLE_RATE)
@@ -289,8 +324,9 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                         stats["skipped_frames"] += 1
                         continue
                     if t - (times[0] if times else t) > max_seconds + 1.0:
-                        raise VideoError("clip-too-long", f"the video is longer than {max_seconds:g} s",
-                                         "Clip too long")
+                        raise VideoError(
+                            "clip-too-long", f"the video is longer than {max_seconds:g} s", "Clip too long"
+                        )
                     if size is None:
                         size = _scaled_size(frame.width, frame.height, max_side)
                     rgb = frame.to_ndarray(format="rgb24", width=size[0], height=size[1])
@@ -300,7 +336,7 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
                         face_counts.append(counter.count(rgb))
                     stats["track_ms"] += 1000 * (time.perf_counter() - t1)
                     times.append(float(t))
-                    lms.append(faces[0] if faces else None)     # FaceTracker(max_faces=1): one at most
+                    lms.append(faces[0] if faces else None)  # FaceTracker(max_faces=1): one at most
                     if flow is not None:
                         t2 = time.perf_counter()
                         flow.push(len(times) - 1, _grey(rgb), lms[-1])
@@ -338,13 +374,24 @@ def decode_and_track(data, progress: Optional[Progress] = None, max_side: int = 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
     import cv2
+
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[Progress] = None,
-                min_seconds: float = 3.0, max_seconds: float = 300.0, smooth_sigma: float = 0.0,
-                pose_sigma: float = POSE_SIGMA, ipd_scale: bool = False, max_side: int = MAX_SIDE,
-                basis=None, lift_config=None, lift_inputs: Optional[dict] = None) -> TrackedClip:
+def track_video(
+    data,
+    template: np.ndarray | None = None,
+    progress: Progress | None = None,
+    min_seconds: float = 3.0,
+    max_seconds: float = 300.0,
+    smooth_sigma: float = 0.0,
+    pose_sigma: float = POSE_SIGMA,
+    ipd_scale: bool = False,
+    max_side: int = MAX_SIDE,
+    basis=None,
+    lift_config=None,
+    lift_inputs: dict | None = None,
+) -> TrackedClip:
     """Video bytes (or a path) -> TrackedClip in the model topology; raises VideoError.
 
     With an expression ``basis`` (tracking.lift.ExpressionBasis, shipped with the model) the 3-D motion
@@ -354,11 +401,16 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     on them with parts replaced by a fixture's truth)."""
     if template is None:
         from imitator.face.topology import default_topology
+
         template = default_topology().template
     template = np.asarray(template, dtype=np.float64)
     if template.shape != (mm.NUM_VERTICES, 3):
-        raise VideoError("wrong-topology", f"video enrolment needs a model in the MediaPipe topology "
-                         f"({mm.NUM_VERTICES} vertices); this model has {template.shape[0]}", "Wrong topology")
+        raise VideoError(
+            "wrong-topology",
+            f"video enrolment needs a model in the MediaPipe topology "
+            f"({mm.NUM_VERTICES} vertices); this model has {template.shape[0]}",
+            "Wrong topology",
+        )
     t_start = time.perf_counter()
     if progress:
         progress("decoding", 0.0)
@@ -366,37 +418,49 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     flow = None
     if basis is not None:
         from imitator.tracking.lift import FlowTracker, LiftConfig
+
         lift_config = lift_config or LiftConfig()
-        flow = FlowTracker(lift_config, background=True)   # beside mediapipe, on the other core
+        flow = FlowTracker(lift_config, background=True)  # beside mediapipe, on the other core
     try:
-        times, lms, face_counts, audio, stats = decode_and_track(data, progress, max_side=max_side,
-                                                            max_seconds=max_seconds, expected_duration=info.duration_s,
-                                                            flow=flow)
+        times, lms, face_counts, audio, stats = decode_and_track(
+            data, progress, max_side=max_side, max_seconds=max_seconds, expected_duration=info.duration_s, flow=flow
+        )
     finally:
         if flow is not None:
-            flow.close()      # a failed decoding leaves no thread behind; after finish() this does nothing
+            flow.close()  # a failed decoding leaves no thread behind; after finish() this does nothing
     n = len(times)
     if n == 0:
         raise VideoError("invalid-video", "the video has no decodable frames", "Unreadable video")
     found = np.array([lm is not None for lm in lms])
     if not found.any():
-        raise VideoError("no-face", "no face was found in the video; film your face from the front, well lit, "
-                         "filling a good part of the frame", "No face")
+        raise VideoError(
+            "no-face",
+            "no face was found in the video; film your face from the front, well lit, filling a good part of the frame",
+            "No face",
+        )
     multi = float(np.mean(face_counts >= 2)) if face_counts.size else 0.0
     if multi > MAX_MULTI_FACE_SHARE:
-        raise VideoError("multiple-faces", f"more than one face is visible in {100 * multi:.0f}% of the frames; "
-                         "only the person enrolling may be in the picture", "More than one face")
+        raise VideoError(
+            "multiple-faces",
+            f"more than one face is visible in {100 * multi:.0f}% of the frames; "
+            "only the person enrolling may be in the picture",
+            "More than one face",
+        )
     lost = 1.0 - float(found.mean())
     if lost > MAX_LOST_SHARE:
-        raise VideoError("face-lost", f"the face was lost in {100 * lost:.0f}% of the frames (at most "
-                         f"{100 * MAX_LOST_SHARE:.0f}% may be); keep your face in view, frontal and well lit",
-                         "Face lost")
+        raise VideoError(
+            "face-lost",
+            f"the face was lost in {100 * lost:.0f}% of the frames (at most "
+            f"{100 * MAX_LOST_SHARE:.0f}% may be); keep your face in view, frontal and well lit",
+            "Face lost",
+        )
     # pose removal per frame (468 mesh + 10 iris points), metric scale once per clip
     idx = np.flatnonzero(found)
-    pts = np.stack([image_to_model_axes(lms[i]) for i in idx])                       # (K,478,3)
-    poses = np.stack([pose_matrix(p, template) for p in pts])                      # (K,3,4)
+    pts = np.stack([image_to_model_axes(lms[i]) for i in idx])  # (K,478,3)
+    poses = np.stack([pose_matrix(p, template) for p in pts])  # (K,3,4)
     if pose_sigma > 0 and len(idx) > 3:  # head pose changes slowly; the per-frame fit jitters with the landmarks
         from scipy.ndimage import gaussian_filter1d
+
         poses = gaussian_filter1d(poses, pose_sigma, axis=0, mode="nearest")
     norm = np.einsum("kvj,kij->kvi", pts, poses[:, :, :3]) + poses[:, None, :, 3]
     iris = np.linalg.norm(norm[:, mm.IRIS_CENTRES[0]] - norm[:, mm.IRIS_CENTRES[1]], axis=-1)
@@ -408,10 +472,11 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     lifted = None
     if basis is not None:
         from imitator.tracking.lift import lift, predicted_image_points
+
         t_lift = time.perf_counter()
         k_of = {int(i): k for k, i in enumerate(idx)}
         own = [lms[i][: mm.NUM_VERTICES, :2] for i in idx]
-        flip = np.array([1.0, -1.0])          # image y down -> model axes y up (as image_to_model_axes)
+        flip = np.array([1.0, -1.0])  # image y down -> model axes y up (as image_to_model_axes)
 
         def flow_tracks() -> tuple[np.ndarray, np.ndarray]:
             """(K,468,2) the flow's tracks in model axes (a frame it did not track: its landmarks), (K,468) accepted."""
@@ -434,10 +499,19 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
                 flow_points, flow_ok = flow_tracks()
                 stats["lip_refine"]["seconds"] = time.perf_counter() - t_refine
                 lifted = lift(landmarks_2d, poses, template, basis, flow_points, flow_ok, reference, lift_config)
-        if lift_inputs is not None:   # what the (last) lift used; the first pass's flow beside it
-            lift_inputs.update(points=landmarks_2d, init_poses=poses, template=template, flow_points=flow_points,
-                               flow_ok=flow_ok, reference=reference, tracked_frames=idx, config=lift_config,
-                               first_pass_flow_points=first_pass[0], first_pass_flow_ok=first_pass[1])
+        if lift_inputs is not None:  # what the (last) lift used; the first pass's flow beside it
+            lift_inputs.update(
+                points=landmarks_2d,
+                init_poses=poses,
+                template=template,
+                flow_points=flow_points,
+                flow_ok=flow_ok,
+                reference=reference,
+                tracked_frames=idx,
+                config=lift_config,
+                first_pass_flow_points=first_pass[0],
+                first_pass_flow_ok=first_pass[1],
+            )
         norm = lifted.vertices.astype(np.float64)
         stats["lift_s"] = time.perf_counter() - t_lift
     # 30 fps on the video's own clock (lost frames interpolated between their neighbours)
@@ -447,29 +521,44 @@ def track_video(data, template: Optional[np.ndarray] = None, progress: Optional[
     if audio.size:
         frames = min(frames, int(audio.size / SAMPLE_RATE * FPS))
     if frames / FPS < min_seconds:
-        raise VideoError("clip-too-short", f"the clip has {frames / FPS:.2f} s of video with sound; at least "
-                         f"{min_seconds:g} s is needed", "Clip too short")
+        raise VideoError(
+            "clip-too-short",
+            f"the clip has {frames / FPS:.2f} s of video with sound; at least {min_seconds:g} s is needed",
+            "Clip too short",
+        )
     out_t = t0 + np.arange(frames) / FPS
     verts = resample_times(norm, times[idx], out_t)
     if smooth_sigma > 0:
         from scipy.ndimage import gaussian_filter1d
+
         verts = gaussian_filter1d(verts, smooth_sigma, axis=0, mode="nearest")
     verts = verts.astype(np.float32)
     if audio.size == 0 or float(np.max(np.abs(audio))) < 1e-4:
-        raise VideoError("no-audio-track", "the video's audio track is empty or silent; record the clip with "
-                         "sound", "No audio")
+        raise VideoError(
+            "no-audio-track", "the video's audio track is empty or silent; record the clip with sound", "No audio"
+        )
     audio = audio[: int(round(frames / FPS * SAMPLE_RATE))]
     if audio.size < frames / FPS * SAMPLE_RATE:
         audio = np.pad(audio, (0, int(round(frames / FPS * SAMPLE_RATE)) - audio.size))
     tpl = lifted.template if lifted is not None else neutral_template(verts)
-    info_d = {"source": info.__dict__, "frames_in": n, "frames_skipped": stats["skipped_frames"], "frames_out": frames,
-              "lost_share": lost,
-              "geometry": lifted.info if lifted is not None else {"method": "mediapipe 3-D landmarks, pose removed"},
-              "flow_ms_per_frame": stats.get("flow_ms", 0.0) / n, "lift_s": stats.get("lift_s", 0.0),
-              "lip_refine": stats.get("lip_refine"),
-              "multi_face_share": multi, "metric_scale": scale, "ipd_ratio": ipd_ratio, "tracked_size": stats.get("size"),
-              "track_ms_per_frame": stats["track_ms"] / n, "decode_ms_per_frame": stats["decode_ms"] / n,
-              "total_s": time.perf_counter() - t_start}
+    info_d = {
+        "source": info.__dict__,
+        "frames_in": n,
+        "frames_skipped": stats["skipped_frames"],
+        "frames_out": frames,
+        "lost_share": lost,
+        "geometry": lifted.info if lifted is not None else {"method": "mediapipe 3-D landmarks, pose removed"},
+        "flow_ms_per_frame": stats.get("flow_ms", 0.0) / n,
+        "lift_s": stats.get("lift_s", 0.0),
+        "lip_refine": stats.get("lip_refine"),
+        "multi_face_share": multi,
+        "metric_scale": scale,
+        "ipd_ratio": ipd_ratio,
+        "tracked_size": stats.get("size"),
+        "track_ms_per_frame": stats["track_ms"] / n,
+        "decode_ms_per_frame": stats["decode_ms"] / n,
+        "total_s": time.perf_counter() - t_start,
+    }
     if "truncated" in stats:
         info_d["truncated"] = stats["truncated"]
     return TrackedClip(vertices=verts, audio=audio.astype(np.float32), template=tpl, info=info_d)

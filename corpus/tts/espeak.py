@@ -28,6 +28,7 @@ Each synthesis runs the library in a fresh ``python -I -S`` worker process (abou
 keeps global state that cannot be reset (probably the pitch-flutter phase; espeak_Terminate followed by
 espeak_Initialize hangs), which made repeated in-process syntheses differ by up to ~20 samples.  With a fresh process the output is bit-identical.
 """
+
 from __future__ import annotations
 
 import json
@@ -41,8 +42,7 @@ from imitator.corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_f
 
 SAMPLE_RATE = 22050
 DEFAULT_WPM = 175
-ACCENTS = ("en-us", "en", "en-gb-scotland", "en-gb-x-rp", "en-gb-x-gbclan", "en-gb-x-gbcwmd", "en-029",
-           "en-us-nyc")
+ACCENTS = ("en-us", "en", "en-gb-scotland", "en-gb-x-rp", "en-gb-x-gbclan", "en-gb-x-gbcwmd", "en-029", "en-us-nyc")
 VARIANTS = ("", "m1", "m2", "m3", "m4", "m5", "m6", "m7", "f1", "f2", "f3", "f4", "f5")
 
 _P_RATE, _P_VOLUME, _P_PITCH, _P_RANGE, _P_PUNCT, _P_WORDGAP = 1, 2, 3, 4, 5, 7
@@ -110,17 +110,32 @@ def pitch_param(semitones: float) -> int:
 
 def _raw(text: str, voice: Voice) -> tuple[np.ndarray, int, list[tuple[int, str]]]:
     """Run one synthesis in a fresh worker; returns (float32 audio, sample rate, [(sample, mnemonic)])."""
-    req = {"voice": voice.name, "text": text,
-           "params": [[_P_RATE, int(round(DEFAULT_WPM * voice.rate))], [_P_PITCH, pitch_param(voice.pitch)],
-                      [_P_RANGE, 50], [_P_VOLUME, 100], [_P_WORDGAP, 0]]}
+    req = {
+        "voice": voice.name,
+        "text": text,
+        "params": [
+            [_P_RATE, int(round(DEFAULT_WPM * voice.rate))],
+            [_P_PITCH, pitch_param(voice.pitch)],
+            [_P_RANGE, 50],
+            [_P_VOLUME, 100],
+            [_P_WORDGAP, 0],
+        ],
+    }
     try:
-        proc = subprocess.run([sys.executable, "-I", "-S", "-c", _WORKER], input=json.dumps(req).encode(),
-                              capture_output=True, timeout=TIMEOUT_S, check=False)
+        proc = subprocess.run(
+            [sys.executable, "-I", "-S", "-c", _WORKER],
+            input=json.dumps(req).encode(),
+            capture_output=True,
+            timeout=TIMEOUT_S,
+            check=False,
+        )
     except subprocess.TimeoutExpired as e:
         raise TTSError(f"espeak-ng: synthesis timed out after {TIMEOUT_S:.0f} s (voice {voice.name!r})") from e
     if proc.returncode != 0:
-        raise TTSError(f"espeak-ng: synthesis failed (voice {voice.name!r}, rc {proc.returncode}): "
-                       f"{proc.stderr.decode(errors='replace').strip()}")
+        raise TTSError(
+            f"espeak-ng: synthesis failed (voice {voice.name!r}, rc {proc.returncode}): "
+            f"{proc.stderr.decode(errors='replace').strip()}"
+        )
     head, _, body = proc.stdout.partition(b"\n")
     meta = json.loads(head)
     audio = np.frombuffer(body, dtype="<i2").astype(np.float32) / 32768.0
@@ -153,14 +168,14 @@ def move_stop_onsets(audio: np.ndarray, sr: int, phones: list[str], onsets: np.n
         if phones[i - 1] == "sil":
             new = max(burst - int(CLOSURE_DEFAULT_S * sr), earliest)
         else:
-            f_prev = db[prev_start // hop: max(prev_start // hop + 1, burst // hop)]
+            f_prev = db[prev_start // hop : max(prev_start // hop + 1, burst // hop)]
             thr = min(f_prev.max() - 12.0, peak - 18.0)
             f = burst // hop - 1
             while f >= 0 and f * hop >= earliest and db[f] < thr:
                 f -= 1
             cand = max((f + 1) * hop, earliest)
             if burst - cand < int(0.010 * sr):
-                continue   # no closure before the event: it already marks the closure onset
+                continue  # no closure before the event: it already marks the closure onset
             new = cand
         onsets[i] = new
     return onsets
@@ -181,7 +196,7 @@ def synth(text: str, voice: Voice) -> RawSynthesis:
         if onsets and s < onsets[-1]:
             s = onsets[-1]
         if p == "sil" and phones and phones[-1] == "sil":
-            continue   # merge '_:' '_' etc. into one pause
+            continue  # merge '_:' '_' etc. into one pause
         phones.append(p)
         onsets.append(s)
     on = move_stop_onsets(audio, sr, phones, np.asarray(onsets, dtype=np.int64))
@@ -194,11 +209,15 @@ def voices() -> list[str]:
     """English accent x variant names that exist on this machine."""
     import glob
     import os
+
     data_dirs = glob.glob("/usr/lib/*/espeak-ng-data") + glob.glob("/usr/share/espeak-ng-data")
     have_variants = set()
     for d in data_dirs:
-        have_variants |= set(os.listdir(os.path.join(d, "voices", "!v"))) if os.path.isdir(
-            os.path.join(d, "voices", "!v")) else set()
+        have_variants |= (
+            set(os.listdir(os.path.join(d, "voices", "!v")))
+            if os.path.isdir(os.path.join(d, "voices", "!v"))
+            else set()
+        )
     out = []
     for acc in ACCENTS:
         for v in VARIANTS:

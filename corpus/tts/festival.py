@@ -19,6 +19,7 @@ target_f0_std scaled by 2**(pitch/12)).  The festival build's HTS module only ac
 (no half-tone shift), so for cmu_us_slt_arctic_hts ``pitch_applied`` is False and
 :func:`corpus.tts.synthesize.synthesize` applies its timing-preserving DSP pitch shift.
 """
+
 from __future__ import annotations
 
 import os
@@ -55,14 +56,18 @@ _SCRIPT_TAIL = """
 def _voice_setup(voice: Voice) -> str:
     if voice.name == "kal_diphone":
         k = 2.0 ** (voice.pitch / 12.0)
-        return (f"(voice_kal_diphone)\n"
-                f"(Parameter.set 'Duration_Stretch {_KAL_STRETCH / voice.rate:.6f})\n"
-                f"(set! int_lr_params '((target_f0_mean {_KAL_F0[0] * k:.3f}) (target_f0_std {_KAL_F0[1] * k:.3f})"
-                f" (model_f0_mean 170) (model_f0_std 34)))\n")
+        return (
+            f"(voice_kal_diphone)\n"
+            f"(Parameter.set 'Duration_Stretch {_KAL_STRETCH / voice.rate:.6f})\n"
+            f"(set! int_lr_params '((target_f0_mean {_KAL_F0[0] * k:.3f}) (target_f0_std {_KAL_F0[1] * k:.3f})"
+            f" (model_f0_mean 170) (model_f0_std 34)))\n"
+        )
     if voice.name == "cmu_us_slt_arctic_hts":
-        return ("(voice_cmu_us_slt_arctic_hts)\n"
-                "(set! hts_engine_params (append cmu_us_slt_arctic_hts::hts_engine_params "
-                f"(list (list \"-r\" {voice.rate:.6f}))))\n")
+        return (
+            "(voice_cmu_us_slt_arctic_hts)\n"
+            "(set! hts_engine_params (append cmu_us_slt_arctic_hts::hts_engine_params "
+            f'(list (list "-r" {voice.rate:.6f}))))\n'
+        )
     raise TTSError(f"festival: unknown voice {voice.name!r}; known: {VOICES}")
 
 
@@ -76,14 +81,22 @@ def synth(text: str, voice: Voice) -> RawSynthesis:
         script.write_text(_SCRIPT_HEAD + _voice_setup(voice) + _SCRIPT_TAIL)
         env = dict(os.environ, IMITATOR_TEXT=" ".join(text.split()), IMITATOR_WAV=str(wav))
         try:
-            proc = subprocess.run(["festival", "--batch", str(script)], capture_output=True, env=env, cwd=tmp,
-                                  timeout=TIMEOUT_S, check=False)
+            proc = subprocess.run(
+                ["festival", "--batch", str(script)],
+                capture_output=True,
+                env=env,
+                cwd=tmp,
+                timeout=TIMEOUT_S,
+                check=False,
+            )
         except subprocess.TimeoutExpired as e:
             raise TTSError(f"festival: synthesis timed out after {TIMEOUT_S:.0f} s (voice {voice.name})") from e
         out = proc.stdout.decode(errors="replace")
         if proc.returncode != 0 or "IMIDONE" not in out or not wav.exists():
-            raise TTSError(f"festival: synthesis failed (voice {voice.name}, rc {proc.returncode}): "
-                           f"{proc.stderr.decode(errors='replace').strip()[-500:]}")
+            raise TTSError(
+                f"festival: synthesis failed (voice {voice.name}, rc {proc.returncode}): "
+                f"{proc.stderr.decode(errors='replace').strip()[-500:]}"
+            )
         audio, sr = sf.read(wav, dtype="float32", always_2d=False)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -98,8 +111,13 @@ def synth(text: str, voice: Voice) -> RawSynthesis:
     if not names or audio.size == 0:
         raise TTSError(f"festival: no segments/audio for {text!r} (voice {voice.name})")
     phones, times = intervals_from_ends(names, ends, len(audio) / sr)
-    return RawSynthesis(audio=audio.astype(np.float32), sample_rate=int(sr), phones=phones, phone_times=times,
-                        pitch_applied=(voice.name == "kal_diphone" or voice.pitch == 0.0))
+    return RawSynthesis(
+        audio=audio.astype(np.float32),
+        sample_rate=int(sr),
+        phones=phones,
+        phone_times=times,
+        pitch_applied=(voice.name == "kal_diphone" or voice.pitch == 0.0),
+    )
 
 
 def voices() -> list[str]:

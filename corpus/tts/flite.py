@@ -12,6 +12,7 @@ and slt (172 Hz) -- defaults found the same way.  rms ignores the f0 target (its
 for rms ``pitch_applied`` is False and :func:`corpus.tts.synthesize.synthesize` applies its DSP pitch shift.
 kal is an 8 kHz voice (upsampled to 16 kHz downstream, so it has no energy above 4 kHz).
 """
+
 from __future__ import annotations
 
 import shutil
@@ -27,7 +28,7 @@ from imitator.corpus.tts.voice import RawSynthesis, TTSError, Voice, intervals_f
 
 VOICES = ("kal", "kal16", "awb", "rms", "slt")
 DEFAULT_STRETCH = {"kal": 1.1, "kal16": 1.1, "awb": 1.0, "rms": 1.0, "slt": 1.0}
-DEFAULT_F0_MEAN = {"kal": 95.0, "kal16": 95.0, "awb": 132.0, "slt": 172.0}   # rms: no f0 control
+DEFAULT_F0_MEAN = {"kal": 95.0, "kal16": 95.0, "awb": 132.0, "slt": 172.0}  # rms: no f0 control
 TIMEOUT_S = 30.0
 
 
@@ -40,7 +41,13 @@ def synth(text: str, voice: Voice) -> RawSynthesis:
     tmp = Path(tempfile.mkdtemp(prefix="imitator-flite-"))
     try:
         wav = tmp / "out.wav"
-        cmd = ["flite", "-voice", voice.name, "--setf", f"duration_stretch={DEFAULT_STRETCH[voice.name] / voice.rate:.6f}"]
+        cmd = [
+            "flite",
+            "-voice",
+            voice.name,
+            "--setf",
+            f"duration_stretch={DEFAULT_STRETCH[voice.name] / voice.rate:.6f}",
+        ]
         pitch_applied = voice.pitch == 0.0
         if voice.pitch != 0.0 and voice.name in DEFAULT_F0_MEAN:
             cmd += ["--setf", f"int_f0_target_mean={DEFAULT_F0_MEAN[voice.name] * 2.0 ** (voice.pitch / 12.0):.4f}"]
@@ -51,8 +58,10 @@ def synth(text: str, voice: Voice) -> RawSynthesis:
         except subprocess.TimeoutExpired as e:
             raise TTSError(f"flite: synthesis timed out after {TIMEOUT_S:.0f} s (voice {voice.name})") from e
         if proc.returncode != 0 or not wav.exists():
-            raise TTSError(f"flite: synthesis failed (voice {voice.name}, rc {proc.returncode}): "
-                           f"{proc.stderr.decode(errors='replace').strip()[-500:]}")
+            raise TTSError(
+                f"flite: synthesis failed (voice {voice.name}, rc {proc.returncode}): "
+                f"{proc.stderr.decode(errors='replace').strip()[-500:]}"
+            )
         audio, sr = sf.read(wav, dtype="float32", always_2d=False)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -70,8 +79,13 @@ def synth(text: str, voice: Voice) -> RawSynthesis:
     if not names or audio.size == 0:
         raise TTSError(f"flite: no phones/audio for {text!r} (voice {voice.name})")
     phones, times = intervals_from_ends(names, ends, len(audio) / sr)
-    return RawSynthesis(audio=np.asarray(audio, np.float32), sample_rate=int(sr), phones=phones,
-                        phone_times=times, pitch_applied=pitch_applied)
+    return RawSynthesis(
+        audio=np.asarray(audio, np.float32),
+        sample_rate=int(sr),
+        phones=phones,
+        phone_times=times,
+        pitch_applied=pitch_applied,
+    )
 
 
 def voices() -> list[str]:

@@ -10,6 +10,7 @@ audio is peak-normalised to 0.9.
 signal gets shorter), then WSOLA time-stretch back to the exact original length.  WSOLA frames follow a
 linear time map with at most +-8 ms local deviation, so phone times stay valid.  It is deterministic.
 """
+
 from __future__ import annotations
 
 from fractions import Fraction
@@ -67,15 +68,15 @@ def wsola_stretch(x: np.ndarray, out_len: int, frame: int = 512, tol: int = 128)
             pos = ideal
         else:
             nat = prev + hs
-            target = xp[nat:nat + frame]
-            region = xp[ideal - tol: ideal + tol + frame]
+            target = xp[nat : nat + frame]
+            region = xp[ideal - tol : ideal + tol + frame]
             if np.dot(target, target) < 1e-12:
                 pos = ideal
             else:
                 corr = np.correlate(region, target, mode="valid")
                 pos = ideal - tol + int(np.argmax(corr))
-        y[m * hs: m * hs + frame] += xp[pos:pos + frame] * win
-        wsum[m * hs: m * hs + frame] += win
+        y[m * hs : m * hs + frame] += xp[pos : pos + frame] * win
+        wsum[m * hs : m * hs + frame] += win
         prev = pos
     y = y / np.maximum(wsum, 1e-3)
     return y[:out_len].astype(np.float32)

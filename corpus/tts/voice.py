@@ -1,9 +1,11 @@
 """Voice and Utterance: the TTS contract (docs/contracts.md, section TTS)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
 from imitator.constants import SAMPLE_RATE
 
 FAMILIES = ("espeak", "festival", "flite", "kokoro")
@@ -12,9 +14,10 @@ FAMILIES = ("espeak", "festival", "flite", "kokoro")
 @dataclass(frozen=True)
 class Voice:
     """One synthetic speaker's voice configuration."""
-    family: str         # "espeak" | "festival" | "flite" | "kokoro"
-    name: str           # e.g. "en-us+m3", "kal_diphone", "slt"
-    rate: float = 1.0   # speaking-rate factor (1.0 = synthesiser default; >1 is faster)
+
+    family: str  # "espeak" | "festival" | "flite" | "kokoro"
+    name: str  # e.g. "en-us+m3", "kal_diphone", "slt"
+    rate: float = 1.0  # speaking-rate factor (1.0 = synthesiser default; >1 is faster)
     pitch: float = 0.0  # pitch shift in semitones
 
     def __post_init__(self):
@@ -30,7 +33,7 @@ class Voice:
         return f"{self.family}:{self.name}:r{self.rate:.2f}:p{self.pitch:+.1f}"
 
     @classmethod
-    def from_id(cls, voice_id: str) -> "Voice":
+    def from_id(cls, voice_id: str) -> Voice:
         family, rest = voice_id.split(":", 1)
         name, r, p = rest.rsplit(":", 2)
         if not (r.startswith("r") and p.startswith("p")):
@@ -40,9 +43,9 @@ class Voice:
 
 @dataclass
 class Utterance:
-    audio: np.ndarray          # float32 mono, 16 kHz, peak-normalised to ~0.9
-    phones: list[str]          # ARPAbet, 'sil' for silence
-    phone_times: np.ndarray    # (N,2) seconds, contiguous, covering the whole audio
+    audio: np.ndarray  # float32 mono, 16 kHz, peak-normalised to ~0.9
+    phones: list[str]  # ARPAbet, 'sil' for silence
+    phone_times: np.ndarray  # (N,2) seconds, contiguous, covering the whole audio
     timing: str = "synthesiser"  # where phone_times come from: "synthesiser" | "pocketsphinx" | "kokoro-shifted"
 
     @property
@@ -57,11 +60,12 @@ class TTSError(RuntimeError):
 @dataclass
 class RawSynthesis:
     """What a family backend returns before resampling / normalisation (native sample rate)."""
-    audio: np.ndarray          # float32 mono at sample_rate
+
+    audio: np.ndarray  # float32 mono at sample_rate
     sample_rate: int
-    phones: list[str]          # ARPAbet
-    phone_times: np.ndarray    # (N,2) s, contiguous, covering audio
-    pitch_applied: bool        # True when the backend applied voice.pitch natively
+    phones: list[str]  # ARPAbet
+    phone_times: np.ndarray  # (N,2) s, contiguous, covering audio
+    pitch_applied: bool  # True when the backend applied voice.pitch natively
     timing: str = "synthesiser"  # see Utterance.timing
 
 

@@ -2,6 +2,7 @@
 export, ship), serving (the API and fleet worker) and offline animation. Each command imports its heavy modules
 lazily, so `imitator --help` stays fast and commands that only need the runtime never import torch. The benchmarks
 have their own entry point, `python -m benchmarks` (they live in the source checkout and are not installed)."""
+
 from __future__ import annotations
 
 import typer
@@ -10,8 +11,9 @@ from imitator import __version__
 
 from . import animate, data, serving, training
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Imitator: personalised speech-driven 3D facial animation.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="Imitator: personalised speech-driven 3D facial animation."
+)
 
 
 def _version(value: bool) -> None:
@@ -21,12 +23,15 @@ def _version(value: bool) -> None:
 
 
 @app.callback()
-def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                      help="Print the version and exit.")) -> None:
+def main(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
     """Imitator: personalised speech-driven 3D facial animation."""
 
 
-for _group in (data, training, serving, animate):   # the order `imitator --help` lists them in
+for _group in (data, training, serving, animate):  # the order `imitator --help` lists them in
     app.registered_commands += _group.app.registered_commands
 
 if __name__ == "__main__":

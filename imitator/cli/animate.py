@@ -1,8 +1,8 @@
 """`imitator animate`: audio -> 3D face animation offline, on the service's onnxruntime runtime (no torch)."""
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -14,21 +14,34 @@ OUTPUT_FORMATS = {".glb": "glb", ".npz": "npz", ".json": "phones", ".csv": "live
 
 
 @app.command()
-def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
-            out: Path = typer.Option(..., "--out", help="Output file: .glb, .npz, .json (phones and words with times) or .csv (Live Link Face)."),
-            fmt: Optional[str] = typer.Option(None, "--format", help="glb | npz | phones | arkit | livelink | visemes (default: from --out's extension)."),
-            targets: str = typer.Option("basis", "--targets", help="GLB morph targets: basis (exact) or arkit (the 52 ARKit-named shapes)."),
-            profile: Optional[Path] = typer.Option(None, "--profile", help="Exported profile directory (default: the generic style)."),
-            text: Optional[str] = typer.Option(None, "--text", help="The transcript: every m/b/p then closes on its aligned phones."),
-            text_file: Optional[Path] = typer.Option(None, "--text-file", help="Read the transcript from this UTF-8 file."),
-            model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
-            threads: int = typer.Option(1, help="onnxruntime threads.")):
+def animate(
+    audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus, mp3, m4a/aac or webm."),
+    out: Path = typer.Option(
+        ..., "--out", help="Output file: .glb, .npz, .json (phones and words with times) or .csv (Live Link Face)."
+    ),
+    fmt: str | None = typer.Option(
+        None, "--format", help="glb | npz | phones | arkit | livelink | visemes (default: from --out's extension)."
+    ),
+    targets: str = typer.Option(
+        "basis", "--targets", help="GLB morph targets: basis (exact) or arkit (the 52 ARKit-named shapes)."
+    ),
+    profile: Path | None = typer.Option(
+        None, "--profile", help="Exported profile directory (default: the generic style)."
+    ),
+    text: str | None = typer.Option(
+        None, "--text", help="The transcript: every m/b/p then closes on its aligned phones."
+    ),
+    text_file: Path | None = typer.Option(None, "--text-file", help="Read the transcript from this UTF-8 file."),
+    model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),
+    threads: int = typer.Option(1, help="onnxruntime threads."),
+):
     """Audio -> 3D face animation offline, on the same onnxruntime runtime as the service (no torch)."""
     import json as _json
 
     from imitator.runtime.animator import Animator
     from imitator.runtime.audio import AudioError, decode_audio
     from imitator.runtime.outputs import FORMATS, TARGETS, render
+
     fmt = fmt or OUTPUT_FORMATS.get(out.suffix.lower())
     if fmt not in FORMATS:
         raise typer.BadParameter(f"--out must end in .glb, .npz, .json or .csv, or pass --format {'|'.join(FORMATS)}")
@@ -42,9 +55,13 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
         except (OSError, UnicodeDecodeError) as e:
             raise typer.BadParameter(f"--text-file: {e}") from None
     if not (model_dir / "metadata.json").exists():
-        raise typer.BadParameter(f"{model_dir} is not an exported model (no metadata.json); run `imitator export RUN --out DIR`")
+        raise typer.BadParameter(
+            f"{model_dir} is not an exported model (no metadata.json); run `imitator export RUN --out DIR`"
+        )
     if profile is not None and not (profile / "motion_decoder.onnx").exists():
-        raise typer.BadParameter(f"{profile} has no motion_decoder.onnx; run `imitator export {profile} --run RUN` first")
+        raise typer.BadParameter(
+            f"{profile} has no motion_decoder.onnx; run `imitator export {profile} --run RUN` first"
+        )
     try:
         samples = decode_audio(audio, max_seconds=None)
     except AudioError as e:
@@ -56,11 +73,13 @@ def animate(audio: Path = typer.Argument(..., help="Speech: wav, flac, ogg/opus,
         anim = animator.animate(samples, profile_dir=profile)
     else:
         from imitator.runtime.text_alignment import TranscriptAligner, TranscriptError, animate_with_text
+
         try:
             anim, alignment = animate_with_text(animator, TranscriptAligner(), samples, text, profile_dir=profile)
         except TranscriptError as e:
             raise typer.BadParameter(f"--text: {e}") from None
     from imitator.runtime.outputs import FormatUnavailable
+
     try:
         data = render(fmt, anim, alignment, targets=targets)
     except FormatUnavailable as e:

@@ -1,4 +1,5 @@
 """What the command groups share: option defaults read from the typed configs."""
+
 from __future__ import annotations
 
 import dataclasses

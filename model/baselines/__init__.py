@@ -2,6 +2,7 @@
 FaceFormer-style (`faceformer.py`, autoregressive transformer over motion) and VOCA-style
 (`voca.py`, windowed conv encoder, not autoregressive). Trained by `train.py`
 (`imitator train-baseline faceformer|voca CORPUS --out RUN`), loaded by `load_baseline(RUN)`."""
+
 from __future__ import annotations
 
 import json
@@ -17,16 +18,19 @@ from imitator.model.config import ModelConfig
 def build_baseline(cfg: ModelConfig, bcfg: BaselineConfig) -> torch.nn.Module:
     if bcfg.kind == "faceformer":
         from imitator.model.baselines.faceformer import FaceFormer
+
         return FaceFormer(cfg, bcfg)
     if bcfg.kind == "voca":
         from imitator.model.baselines.voca import VOCA
+
         return VOCA(cfg, bcfg)
     raise ValueError(f"unknown baseline kind {bcfg.kind!r} (expected one of {KINDS})")
 
 
 @torch.no_grad()
-def decode_styles(model, feats: torch.Tensor, template: torch.Tensor, styles, frame_mask=None,
-                  max_batch: int = 64) -> torch.Tensor:
+def decode_styles(
+    model, feats: torch.Tensor, template: torch.Tensor, styles, frame_mask=None, max_batch: int = 64
+) -> torch.Tensor:
     """Every requested training style for a batch of encoded sequences at once (the encoder runs once).
     feats (B,T,d), template (B,V,3), styles: list of style indices -> (K,B,T,V,3)."""
     B = feats.shape[0]
@@ -34,7 +38,7 @@ def decode_styles(model, feats: torch.Tensor, template: torch.Tensor, styles, fr
     per = max(1, max_batch // B)
     outs = []
     for s in range(0, len(styles), per):
-        ks = torch.tensor(styles[s:s + per])
+        ks = torch.tensor(styles[s : s + per])
         K = len(ks)
         fm = None if frame_mask is None else frame_mask.repeat(K, 1)
         y = model.decode(feats.repeat(K, 1, 1), ks.repeat_interleave(B), template.repeat(K, 1, 1), fm)
@@ -54,9 +58,11 @@ class Baseline:
 
     def _inputs(self, audio, template, num_frames):
         from imitator.constants import num_frames_for
+
         a = torch.as_tensor(np.asarray(audio, np.float32)).reshape(1, -1)
         T = num_frames or num_frames_for(a.shape[1], self.sample_rate, self.fps)
         from imitator.model.data import fit_audio
+
         a = torch.from_numpy(fit_audio(a[0].numpy(), T, self.sample_rate, self.fps))[None]
         return a, torch.as_tensor(np.asarray(template, np.float32))[None], T
 

@@ -21,6 +21,7 @@ which re-runs the decoder over the whole prefix every frame (`generate_naive`, f
 timing comparisons); tests/test_baselines.py checks < 1e-5 in eval mode. Training uses the cached loop
 (O(T) per sequence instead of O(T^2)); with dropout active the two differ only in their dropout draws.
 """
+
 from __future__ import annotations
 
 import math
@@ -37,13 +38,13 @@ from imitator.model.viseme_decoder import sinusoidal_pe
 
 def alibi_slopes(heads: int) -> torch.Tensor:
     """FaceFormer's get_slopes for a power-of-two head count: start = 2^(-2^-(log2 n - 3)), geometric."""
-    start = 2 ** (-2 ** -(math.log2(heads) - 3))
-    return torch.tensor([start * start ** i for i in range(heads)], dtype=torch.float32)
+    start = 2 ** (-(2 ** -(math.log2(heads) - 3)))
+    return torch.tensor([start * start**i for i in range(heads)], dtype=torch.float32)
 
 
 def periodic_bias(q_pos: torch.Tensor, k_pos: torch.Tensor, slopes: torch.Tensor, period: int) -> torch.Tensor:
     """(H, Lq, Lk): -floor((i-j)/p) * m_h where j <= i, -inf where j > i."""
-    dist = q_pos[:, None] - k_pos[None, :]                                  # i - j
+    dist = q_pos[:, None] - k_pos[None, :]  # i - j
     b = -torch.div(dist.clamp(min=0), period, rounding_mode="floor").to(torch.float32)
     b = slopes.view(-1, 1, 1) * b.unsqueeze(0)
     return b.masked_fill((dist < 0).unsqueeze(0), float("-inf"))
@@ -56,19 +57,19 @@ class FaceFormer(nn.Module):
         d, self.h = cfg.d_model, cfg.heads
         self.d, self.dh, self.p = d, d // self.h, self.bcfg.period
         self.n_styles, self.V = cfg.n_styles, cfg.num_vertices
-        self.audio_encoder = build_audio_encoder(cfg)                      # (B,T,d)
-        self.motion_map = nn.Linear(self.V * 3, d)                         # FaceFormer's vertice_map
-        self.style = nn.Linear(cfg.n_styles, d, bias=False)                # obj_vector
+        self.audio_encoder = build_audio_encoder(cfg)  # (B,T,d)
+        self.motion_map = nn.Linear(self.V * 3, d)  # FaceFormer's vertice_map
+        self.style = nn.Linear(cfg.n_styles, d, bias=False)  # obj_vector
         self.q_proj, self.k_proj, self.v_proj, self.out_proj = (nn.Linear(d, d) for _ in range(4))
         self.cross_v, self.cross_out = nn.Linear(d, d), nn.Linear(d, d)
         self.ff1, self.ff2 = nn.Linear(d, cfg.ff), nn.Linear(cfg.ff, d)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop, self.attn_drop, self.pe_drop = (nn.Dropout(cfg.dropout) for _ in range(3))
-        self.out = nn.Linear(d, self.V * 3)                                # vertice_map_r, zero-initialised
+        self.out = nn.Linear(d, self.V * 3)  # vertice_map_r, zero-initialised
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
         self.register_buffer("slopes", alibi_slopes(self.h), persistent=False)
-        self.register_buffer("ppe", sinusoidal_pe(torch.arange(self.p), d), persistent=False)   # (p, d)
+        self.register_buffer("ppe", sinusoidal_pe(torch.arange(self.p), d), persistent=False)  # (p, d)
 
     # -- pieces -----------------------------------------------------------------------------------
     def style_vector(self, style: torch.Tensor) -> torch.Tensor:
@@ -101,7 +102,7 @@ class FaceFormer(nn.Module):
         q = self._heads(self.q_proj(hq))
         k_cache = torch.cat([k_cache, self._heads(self.k_proj(hq))], 2)
         v_cache = torch.cat([v_cache, self._heads(self.v_proj(hq))], 2)
-        s = torch.matmul(q, k_cache.transpose(-1, -2)) / math.sqrt(self.dh)     # (B,H,1,t+1)
+        s = torch.matmul(q, k_cache.transpose(-1, -2)) / math.sqrt(self.dh)  # (B,H,1,t+1)
         s = s + periodic_bias(torch.tensor([t]), torch.arange(t + 1), self.slopes, self.p).unsqueeze(0)
         a = torch.matmul(self.attn_drop(torch.softmax(s, -1)), v_cache).transpose(1, 2).reshape(B, self.d)
         return self.out(self._post(h, a, cross_t)), k_cache, v_cache
@@ -137,7 +138,7 @@ class FaceFormer(nn.Module):
         tokens = style_vec.unsqueeze(1)
         outs = []
         for t in range(T):
-            y = self.decode_full(tokens, cross[:, :t + 1])[:, -1]
+            y = self.decode_full(tokens, cross[:, : t + 1])[:, -1]
             outs.append(y)
             tokens = torch.cat([tokens, (self.motion_map(y) + style_vec).unsqueeze(1)], 1)
         return torch.stack(outs, 1).view(B, T, self.V, 3)
@@ -150,8 +151,10 @@ class FaceFormer(nn.Module):
 
     def forward(self, audio, num_frames: int, style, template, audio_lengths=None) -> dict:
         feats = self.features(audio, num_frames, audio_lengths)
-        return {"vertices": self.decode(feats, style, template.unsqueeze(0) if template.dim() == 2 else template),
-                "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None)}
+        return {
+            "vertices": self.decode(feats, style, template.unsqueeze(0) if template.dim() == 2 else template),
+            "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None),
+        }
 
     def num_parameters(self) -> dict:
         enc = sum(p.numel() for p in self.audio_encoder.parameters())

@@ -15,6 +15,7 @@ Loss: position MSE + 10 x velocity MSE (VOCA's weights: position 1.0, velocity 1
 (`TrainConfig.loss_scale`), the same scale as Imitator's losses. Padded frames are zeroed before
 windowing, so a padded item predicts exactly as it would alone.
 """
+
 from __future__ import annotations
 
 import torch
@@ -57,8 +58,8 @@ class VOCA(nn.Module):
         if frame_mask is not None:
             feats = feats * frame_mask.unsqueeze(-1).to(feats.dtype)
         left = self.W // 2
-        x = F.pad(feats.transpose(1, 2), (left, self.W - 1 - left))           # (B,d,T+W-1)
-        win = x.unfold(2, self.W, 1)                                           # (B,d,T,W): frames t-8..t+7
+        x = F.pad(feats.transpose(1, 2), (left, self.W - 1 - left))  # (B,d,T+W-1)
+        win = x.unfold(2, self.W, 1)  # (B,d,T,W): frames t-8..t+7
         oh = self._onehot(style).to(feats.dtype)
         win = torch.cat([win, oh.view(B, -1, 1, 1).expand(B, self.n_styles, T, self.W)], 1)
         h = win.permute(0, 2, 1, 3).reshape(B * T, d + self.n_styles, self.W)
@@ -78,8 +79,10 @@ class VOCA(nn.Module):
             valid = torch.round(audio_lengths.to(torch.float32) * self.cfg.fps / self.cfg.sample_rate).long()
             mask = torch.arange(num_frames)[None, :] < valid[:, None]
         tpl = template.unsqueeze(0) if template.dim() == 2 else template
-        return {"vertices": self.decode(feats, style, tpl, mask),
-                "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None)}
+        return {
+            "vertices": self.decode(feats, style, tpl, mask),
+            "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None),
+        }
 
     def num_parameters(self) -> dict:
         enc = sum(p.numel() for p in self.audio_encoder.parameters())

@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import json
-from typing import Literal, Optional
+from typing import Literal
 
 from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 from fastapi.responses import FileResponse, StreamingResponse
@@ -23,31 +23,47 @@ from imitator.runtime.outputs import EXTENSIONS, MEDIA_TYPES  # noqa: E402  (num
 def animation_out(a: AnimationRecord) -> AnimationOut:
     info = json.loads(a.info) if a.info else {}
     ext = EXTENSIONS[a.format]
-    return AnimationOut(id=a.id, profile_id=a.profile_id, profile_version=a.profile_version, format=a.format,
-                        frames=a.frames, fps=a.fps, duration_s=a.duration_s,
-                        urls={a.format: f"/v1/animations/{a.id}.{ext}"}, created_at=a.created_at,
-                        text_alignment=info.get("text_alignment"))
+    return AnimationOut(
+        id=a.id,
+        profile_id=a.profile_id,
+        profile_version=a.profile_version,
+        format=a.format,
+        frames=a.frames,
+        fps=a.fps,
+        duration_s=a.duration_s,
+        urls={a.format: f"/v1/animations/{a.id}.{ext}"},
+        created_at=a.created_at,
+        text_alignment=info.get("text_alignment"),
+    )
 
 
-@router.post("", status_code=201, response_model=AnimationOut, summary="Animate speech audio",
-             description="`audio`: any format the decoder reads (WAV, FLAC, MP3, OGG, M4A, ...), at most "
-                         "MAX_AUDIO_SECONDS. `profile_id`: omit for the shipped generic style. `format`: glb "
-                         "(morph-target animation; `targets=arkit` for the 52 ARKit-named shapes instead of the "
-                         "exact basis), npz (vertices, weights, basis, ARKit weights; with `text`, the aligned "
-                         "phones), phones (JSON words and phones with times), arkit (JSON ARKit-52 weights per "
-                         "frame), livelink (Live Link Face CSV) or visemes (15 Oculus visemes per frame and "
-                         "segments). `text`: the transcript, if known "
-                         "(English, up to 5000 characters): it is force-aligned to the audio and every m/b/p "
-                         "closes on its phones; a transcript that does not match the audio is not used (the "
-                         "response's `text_alignment` says so) and the animation is the audio-only one.",
-             responses=problem_responses(404, 413, 422, 503))
-def create_animation(response: Response,
-                     audio: UploadFile = File(..., description="speech audio"),
-                     profile_id: Optional[str] = Form(None, description="profile; omit for the generic style"),
-                     format: Literal["glb", "npz", "phones", "arkit", "livelink", "visemes"] = Form("glb"),
-                     targets: Literal["basis", "arkit"] = Form("basis", description="glb morph targets"),
-                     text: Optional[str] = Form(None, description="the transcript (optional)"),
-                     owner: str = Depends(require_owner), svc: Services = Depends(services)) -> AnimationOut:
+@router.post(
+    "",
+    status_code=201,
+    response_model=AnimationOut,
+    summary="Animate speech audio",
+    description="`audio`: any format the decoder reads (WAV, FLAC, MP3, OGG, M4A, ...), at most "
+    "MAX_AUDIO_SECONDS. `profile_id`: omit for the shipped generic style. `format`: glb "
+    "(morph-target animation; `targets=arkit` for the 52 ARKit-named shapes instead of the "
+    "exact basis), npz (vertices, weights, basis, ARKit weights; with `text`, the aligned "
+    "phones), phones (JSON words and phones with times), arkit (JSON ARKit-52 weights per "
+    "frame), livelink (Live Link Face CSV) or visemes (15 Oculus visemes per frame and "
+    "segments). `text`: the transcript, if known "
+    "(English, up to 5000 characters): it is force-aligned to the audio and every m/b/p "
+    "closes on its phones; a transcript that does not match the audio is not used (the "
+    "response's `text_alignment` says so) and the animation is the audio-only one.",
+    responses=problem_responses(404, 413, 422, 503),
+)
+def create_animation(
+    response: Response,
+    audio: UploadFile = File(..., description="speech audio"),
+    profile_id: str | None = Form(None, description="profile; omit for the generic style"),
+    format: Literal["glb", "npz", "phones", "arkit", "livelink", "visemes"] = Form("glb"),
+    targets: Literal["basis", "arkit"] = Form("basis", description="glb morph targets"),
+    text: str | None = Form(None, description="the transcript (optional)"),
+    owner: str = Depends(require_owner),
+    svc: Services = Depends(services),
+) -> AnimationOut:
     profile_dir, version, pid = None, 0, None
     if profile_id:
         found = svc.serving_profile(owner, profile_id)
@@ -55,16 +71,29 @@ def create_animation(response: Response,
             raise ProblemError(404, "unknown-profile", f"unknown profile {profile_id!r}", "Unknown profile")
         p, profile_dir = found
         pid, version = p.id, p.version
-    out = svc.engine.render(AnimationRequest(read_upload(audio, svc.settings.max_audio_bytes, "audio"), profile_dir,
-                                             format, targets, text), svc.settings.max_audio_seconds)
+    out = svc.engine.render(
+        AnimationRequest(read_upload(audio, svc.settings.max_audio_bytes, "audio"), profile_dir, format, targets, text),
+        svc.settings.max_audio_seconds,
+    )
     svc.metrics.animation_seconds.observe(out.animate_s)
     aid = new_id()
     key = f"animations/{aid}.{EXTENSIONS[format]}"
     svc.blobs.put_bytes(key, out.data)
-    rec = svc.store.create_animation(AnimationRecord(
-        id=aid, owner=owner, profile_id=pid, profile_version=version, format=format, frames=out.frames, fps=out.fps,
-        duration_s=round(out.audio_seconds, 4), blob_key=key, created_at=now_iso(),
-        info=json.dumps({"text_alignment": out.alignment.summary()}) if out.alignment is not None else None))
+    rec = svc.store.create_animation(
+        AnimationRecord(
+            id=aid,
+            owner=owner,
+            profile_id=pid,
+            profile_version=version,
+            format=format,
+            frames=out.frames,
+            fps=out.fps,
+            duration_s=round(out.audio_seconds, 4),
+            blob_key=key,
+            created_at=now_iso(),
+            info=json.dumps({"text_alignment": out.alignment.summary()}) if out.alignment is not None else None,
+        )
+    )
     svc.metrics.animations.labels(format, "profile" if profile_dir else "generic").inc()
     svc.metrics.audio_seconds.inc(out.audio_seconds)
     response.headers["Location"] = f"/v1/animations/{aid}"
@@ -76,17 +105,20 @@ def _download(animation_id: str, fmt: str, owner: str, svc: Services):
     if a is None or a.format != fmt:
         raise not_found(f"{fmt} animation")
     filename = f"animation-{a.id}.{EXTENSIONS[fmt]}"
-    if isinstance(svc.blobs, LocalBlobStore):   # a file on this host (or the shared directory): sendfile, ranges
+    if isinstance(svc.blobs, LocalBlobStore):  # a file on this host (or the shared directory): sendfile, ranges
         path = svc.blobs.local_path(a.blob_key)
         if not path.exists():
             raise not_found(f"{fmt} animation")
         return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=filename)
-    try:                                         # an object store: streamed through, nothing kept on this replica
+    try:  # an object store: streamed through, nothing kept on this replica
         body = svc.blobs.open(a.blob_key)
     except BlobNotFound:
         raise not_found(f"{fmt} animation")
-    return StreamingResponse(_chunks(body), media_type=MEDIA_TYPES[fmt],
-                             headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+    return StreamingResponse(
+        _chunks(body),
+        media_type=MEDIA_TYPES[fmt],
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
 
 
 def _chunks(body, size: int = 1 << 20):
@@ -95,27 +127,43 @@ def _chunks(body, size: int = 1 << 20):
             yield chunk
 
 
-@router.get("/{animation_id}.glb", response_class=FileResponse, summary="Download a GLB animation",
-            responses={**problem_responses(404), 200: {"content": {"model/gltf-binary": {}}}})
+@router.get(
+    "/{animation_id}.glb",
+    response_class=FileResponse,
+    summary="Download a GLB animation",
+    responses={**problem_responses(404), 200: {"content": {"model/gltf-binary": {}}}},
+)
 def get_glb(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
     return _download(animation_id, "glb", owner, svc)
 
 
-@router.get("/{animation_id}.npz", response_class=FileResponse, summary="Download an NPZ animation",
-            responses={**problem_responses(404), 200: {"content": {"application/octet-stream": {}}}})
+@router.get(
+    "/{animation_id}.npz",
+    response_class=FileResponse,
+    summary="Download an NPZ animation",
+    responses={**problem_responses(404), 200: {"content": {"application/octet-stream": {}}}},
+)
 def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
     return _download(animation_id, "npz", owner, svc)
 
 
-@router.get("/{animation_id}.json", response_class=FileResponse, summary="Download a JSON animation (phones, arkit, visemes)",
-            responses={**problem_responses(404), 200: {"content": {"application/json": {}}}})
+@router.get(
+    "/{animation_id}.json",
+    response_class=FileResponse,
+    summary="Download a JSON animation (phones, arkit, visemes)",
+    responses={**problem_responses(404), 200: {"content": {"application/json": {}}}},
+)
 def get_json(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
     a = svc.store.get_animation(owner, animation_id)
     return _download(animation_id, a.format if a is not None and EXTENSIONS[a.format] == "json" else "json", owner, svc)
 
 
-@router.get("/{animation_id}.csv", response_class=FileResponse, summary="Download a Live Link Face CSV",
-            responses={**problem_responses(404), 200: {"content": {"text/csv": {}}}})
+@router.get(
+    "/{animation_id}.csv",
+    response_class=FileResponse,
+    summary="Download a Live Link Face CSV",
+    responses={**problem_responses(404), 200: {"content": {"text/csv": {}}}},
+)
 def get_csv(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
     return _download(animation_id, "livelink", owner, svc)
 

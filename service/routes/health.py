@@ -4,7 +4,6 @@ import os
 from pathlib import Path
 
 import anyio
-
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -23,9 +22,12 @@ async def healthz() -> Health:
     return Health()
 
 
-@router.get("/readyz", response_model=Ready, summary="Readiness: the model is loaded, storage is writable, and the "
-            "database and broker (fleet mode) answer",
-            responses={503: {"model": Ready, "description": "not ready (the reason is in detail)"}})
+@router.get(
+    "/readyz",
+    response_model=Ready,
+    summary="Readiness: the model is loaded, storage is writable, and the database and broker (fleet mode) answer",
+    responses={503: {"model": Ready, "description": "not ready (the reason is in detail)"}},
+)
 async def readyz(svc: Services = Depends(services)):
     e = svc.engine
     # its own one-thread limiter: a stalled disk holds the probe, not the pool animations run in
@@ -36,15 +38,22 @@ async def readyz(svc: Services = Depends(services)):
     if svc.settings.database_url:
         db_error = await anyio.to_thread.run_sync(readiness.database_error, svc.store, limiter=_PROBE_LIMITER)
     if svc.settings.queue_url:
-        broker_error = await anyio.to_thread.run_sync(readiness.broker_error, svc.settings.queue_url,
-                                                      limiter=_PROBE_LIMITER)
+        broker_error = await anyio.to_thread.run_sync(
+            readiness.broker_error, svc.settings.queue_url, limiter=_PROBE_LIMITER
+        )
     ready = e.ready and storage_error is None and db_error is None and broker_error is None
     reasons = "; ".join(r for r in (e.error, storage_error, db_error, broker_error) if r) or None
-    body = Ready(status="ready" if ready else "not ready", model_loaded=e.ready, model_dir=str(e.model_dir),
-                 model_version=e.model_version, enrolment_available=e.enrolment_available,
-                 storage_writable=storage_error is None,
-                 database_reachable=None if not svc.settings.database_url else db_error is None,
-                 broker_reachable=None if not svc.settings.queue_url else broker_error is None, detail=reasons)
+    body = Ready(
+        status="ready" if ready else "not ready",
+        model_loaded=e.ready,
+        model_dir=str(e.model_dir),
+        model_version=e.model_version,
+        enrolment_available=e.enrolment_available,
+        storage_writable=storage_error is None,
+        database_reachable=None if not svc.settings.database_url else db_error is None,
+        broker_reachable=None if not svc.settings.queue_url else broker_error is None,
+        detail=reasons,
+    )
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 
@@ -68,8 +77,12 @@ def _storage_error(data_dir: Path) -> str | None:
         return f"storage not writable: {os.strerror(exc.errno) if exc.errno else exc}"
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
-            responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}})
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+)
 def metrics(svc: Services = Depends(services)) -> Response:
     svc.metrics.model_loaded.set(1 if svc.engine.ready else 0)
     return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)

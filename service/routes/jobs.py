@@ -15,10 +15,21 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=problem_responses
 
 def job_out(j: JobRecord) -> JobOut:
     from ..video_enrolment import job_problem
+
     error, problem = job_problem(j.error)
-    return JobOut(id=j.id, profile_id=j.profile_id, kind=j.kind, status=j.status, progress=j.progress,
-                  stage=j.stage, error=error, problem=problem, result=json.loads(j.result) if j.result else None,
-                  created_at=j.created_at, updated_at=j.updated_at)
+    return JobOut(
+        id=j.id,
+        profile_id=j.profile_id,
+        kind=j.kind,
+        status=j.status,
+        progress=j.progress,
+        stage=j.stage,
+        error=error,
+        problem=problem,
+        result=json.loads(j.result) if j.result else None,
+        created_at=j.created_at,
+        updated_at=j.updated_at,
+    )
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="Enrolment job status")

@@ -2,7 +2,6 @@ from __future__ import annotations
 
 import io
 import json
-from typing import Optional
 
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
@@ -21,14 +20,22 @@ router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_r
 
 def profile_out(p: ProfileRecord, job=None) -> ProfileOut:
     last = None if job is None else {"job_id": job.id, "status": job.status, "error": job.error}
-    return ProfileOut(id=p.id, name=p.name, status=p.status, version=p.version,
-                      created_at=p.created_at, updated_at=p.updated_at, last_enrolment=last,
-                      gain=json.loads(p.gain) if p.gain else None)
+    return ProfileOut(
+        id=p.id,
+        name=p.name,
+        status=p.status,
+        version=p.version,
+        created_at=p.created_at,
+        updated_at=p.updated_at,
+        last_enrolment=last,
+        gain=json.loads(p.gain) if p.gain else None,
+    )
 
 
 @router.post("", status_code=201, response_model=ProfileOut, summary="Create a profile (generic style until enrolled)")
-def create_profile(body: ProfileCreate, response: Response, owner: str = Depends(require_owner),
-                   svc: Services = Depends(services)) -> ProfileOut:
+def create_profile(
+    body: ProfileCreate, response: Response, owner: str = Depends(require_owner), svc: Services = Depends(services)
+) -> ProfileOut:
     p = svc.store.create_profile(owner, body.name.strip())
     response.headers["Location"] = f"/v1/profiles/{p.id}"
     return profile_out(p, svc.store.latest_jobs([p.id]).get(p.id))
@@ -71,29 +78,44 @@ def _for_clip(i: int, n: int, e: ProblemError) -> ProblemError:
     return e
 
 
-@router.post("/{profile_id}/enrolment", status_code=202, response_model=EnrolmentAccepted,
-             summary="Enrol a profile from reference clips and their speech",
-             description="`clip` (repeatable, up to 16): NPZ with `vertices` (T,V,3) metres in the model topology, "
-                         "optional `fps` (default 30; other rates are resampled) and `template` (V,3); `audio` "
-                         "(repeatable): each NPZ clip's speech, any format the decoder reads, paired with the clips "
-                         "in order. Or every `clip` a talking-head video with its audio track (mp4, mov, webm, mkv; "
-                         "no `audio` parts). Several clips of one person adapt better than one; one long clip is "
-                         "split at its pauses into sentence-sized references. Everything is validated before "
-                         "anything is stored; the adaptation runs in a background job (poll GET /v1/jobs/{job_id}; "
-                         "video stages decoding, tracking, adapting, exporting; face problems fail the job with a "
-                         "`problem`). The finished job reports the held-out loss of the generic style and of the "
-                         "profile (`result.gain`).",
-             responses=problem_responses(404, 409, 413, 503))
-def enrol(profile_id: str, response: Response,
-          clip: list[UploadFile] = File(..., description="NPZ reference clips, or videos with sound (mp4, mov, webm, "
-                                        "mkv); repeat the field for several clips"),
-          audio: Optional[list[UploadFile]] = File(None, description="each NPZ clip's speech, in the clips' order "
-                                                  "(a video's own audio track is used)"),
-          neutral_seconds: float = Form(0.0, description="videos only: each video starts with this many seconds "
-                                        "(0.5-3) of the person's relaxed face, lips closed, silent, before speaking; "
-                                        "its mean is the profile's neutral face. 0 (default): no hold, the neutral "
-                                        "face is estimated from the speech, less accurately"),
-          owner: str = Depends(require_owner), svc: Services = Depends(services)) -> EnrolmentAccepted:
+@router.post(
+    "/{profile_id}/enrolment",
+    status_code=202,
+    response_model=EnrolmentAccepted,
+    summary="Enrol a profile from reference clips and their speech",
+    description="`clip` (repeatable, up to 16): NPZ with `vertices` (T,V,3) metres in the model topology, "
+    "optional `fps` (default 30; other rates are resampled) and `template` (V,3); `audio` "
+    "(repeatable): each NPZ clip's speech, any format the decoder reads, paired with the clips "
+    "in order. Or every `clip` a talking-head video with its audio track (mp4, mov, webm, mkv; "
+    "no `audio` parts). Several clips of one person adapt better than one; one long clip is "
+    "split at its pauses into sentence-sized references. Everything is validated before "
+    "anything is stored; the adaptation runs in a background job (poll GET /v1/jobs/{job_id}; "
+    "video stages decoding, tracking, adapting, exporting; face problems fail the job with a "
+    "`problem`). The finished job reports the held-out loss of the generic style and of the "
+    "profile (`result.gain`).",
+    responses=problem_responses(404, 409, 413, 503),
+)
+def enrol(
+    profile_id: str,
+    response: Response,
+    clip: list[UploadFile] = File(
+        ...,
+        description="NPZ reference clips, or videos with sound (mp4, mov, webm, "
+        "mkv); repeat the field for several clips",
+    ),
+    audio: list[UploadFile] | None = File(
+        None, description="each NPZ clip's speech, in the clips' order (a video's own audio track is used)"
+    ),
+    neutral_seconds: float = Form(
+        0.0,
+        description="videos only: each video starts with this many seconds "
+        "(0.5-3) of the person's relaxed face, lips closed, silent, before speaking; "
+        "its mean is the profile's neutral face. 0 (default): no hold, the neutral "
+        "face is estimated from the speech, less accurately",
+    ),
+    owner: str = Depends(require_owner),
+    svc: Services = Depends(services),
+) -> EnrolmentAccepted:
     s = svc.settings
     p = svc.store.get_profile(owner, profile_id)
     if p is None:
@@ -104,32 +126,47 @@ def enrol(profile_id: str, response: Response,
     audio = audio or []
     n = len(clip)
     if n > MAX_ENROLMENT_CLIPS:
-        raise ProblemError(422, "too-many-clips", f"{n} clips were sent; at most {MAX_ENROLMENT_CLIPS} per "
-                           "enrolment", "Too many clips")
+        raise ProblemError(
+            422, "too-many-clips", f"{n} clips were sent; at most {MAX_ENROLMENT_CLIPS} per enrolment", "Too many clips"
+        )
     clips_bytes = [read_upload(f, s.max_clip_bytes, "clip") for f in clip]
     if sum(map(len, clips_bytes)) > s.max_clip_bytes:
-        raise ProblemError(413, "payload-too-large", f"the clips together are larger than "
-                           f"{s.max_clip_bytes / 2**20:.2f} MB")
+        raise ProblemError(
+            413, "payload-too-large", f"the clips together are larger than {s.max_clip_bytes / 2**20:.2f} MB"
+        )
     from ..video_enrolment import check_neutral_seconds, is_video_upload, queue_video_enrolment  # numpy + PyAV
+
     is_video = [is_video_upload(b, f.filename) for b, f in zip(clips_bytes, clip)]
     if any(is_video):
         if not all(is_video):
-            raise ProblemError(422, "mixed-clips", "send either videos or NPZ clips in one enrolment, not both",
-                               "Mixed clip kinds")
+            raise ProblemError(
+                422, "mixed-clips", "send either videos or NPZ clips in one enrolment, not both", "Mixed clip kinds"
+            )
         if audio:
-            raise ProblemError(422, "validation-error", "audio: video clips carry their own audio track; send "
-                               "no `audio` parts with videos", "Invalid request")
-        job_id = queue_video_enrolment(svc, owner, p, clips_bytes, [f.filename for f in clip], num_vertices,
-                                       check_neutral_seconds(neutral_seconds))
+            raise ProblemError(
+                422,
+                "validation-error",
+                "audio: video clips carry their own audio track; send no `audio` parts with videos",
+                "Invalid request",
+            )
+        job_id = queue_video_enrolment(
+            svc, owner, p, clips_bytes, [f.filename for f in clip], num_vertices, check_neutral_seconds(neutral_seconds)
+        )
         response.headers["Location"] = f"/v1/jobs/{job_id}"
         return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
     if neutral_seconds != 0:
-        raise ProblemError(422, "validation-error", "neutral_seconds: only video clips have a neutral hold; an NPZ "
-                           "clip gives its neutral face as `template`", "Invalid request")
+        raise ProblemError(
+            422,
+            "validation-error",
+            "neutral_seconds: only video clips have a neutral hold; an NPZ clip gives its neutral face as `template`",
+            "Invalid request",
+        )
     if len(audio) != n:
-        what = "the clip's speech is required with an NPZ clip (send a video with sound to use its own audio track)" \
-            if not audio and n == 1 else f"each NPZ clip needs its own audio, paired in order: got {n} clip(s) " \
-                                         f"and {len(audio)} audio part(s)"
+        what = (
+            "the clip's speech is required with an NPZ clip (send a video with sound to use its own audio track)"
+            if not audio and n == 1
+            else f"each NPZ clip needs its own audio, paired in order: got {n} clip(s) and {len(audio)} audio part(s)"
+        )
         raise ProblemError(422, "validation-error", f"audio: {what}", "Invalid request")
     arrays: dict[str, np.ndarray] = {"n_clips": np.int32(n)}
     audio_total = 0
@@ -138,12 +175,20 @@ def enrol(profile_id: str, response: Response,
             audio_bytes = read_upload(a, s.max_audio_bytes, "audio")
             audio_total += len(audio_bytes)
             if audio_total > s.max_audio_bytes:
-                raise ProblemError(413, "payload-too-large", f"the audio parts together are larger than "
-                                   f"{s.max_audio_bytes / 2**20:.2f} MB")
+                raise ProblemError(
+                    413,
+                    "payload-too-large",
+                    f"the audio parts together are larger than {s.max_audio_bytes / 2**20:.2f} MB",
+                )
             # headers first, then the (bounded) audio, and only then the vertices are inflated:
             # a clip too long, too large or not matching its audio fails before costing memory
-            clip_upload = inspect_clip(clip_bytes, num_vertices, s.min_clip_seconds, s.max_clip_seconds,
-                                       max_array_bytes=4 * s.max_clip_bytes + 2**26)
+            clip_upload = inspect_clip(
+                clip_bytes,
+                num_vertices,
+                s.min_clip_seconds,
+                s.max_clip_seconds,
+                max_array_bytes=4 * s.max_clip_bytes + 2**26,
+            )
             samples = decode_audio_checked(audio_bytes, s.max_audio_seconds, what="audio")
             check_clip_audio(clip_upload.duration_s, samples)
             vc = clip_upload.load()

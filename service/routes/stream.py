@@ -8,6 +8,7 @@ Errors are an `{"type": "error", "code", "detail"}` frame, then a close: 4401 fo
 4404 for a profile the key does not own, 1008 for a protocol error, 1009 for a stream over the audio
 limit, 1013 when the server is full.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -32,7 +33,7 @@ async def _fail(websocket: WebSocket, err: StreamError) -> None:
     try:
         await websocket.send_text(json.dumps({"type": "error", "code": err.code, "detail": err.detail}))
         await websocket.close(code=err.close_code, reason=err.code[:120])
-    except (WebSocketDisconnect, RuntimeError):      # the client is already gone
+    except (WebSocketDisconnect, RuntimeError):  # the client is already gone
         pass
 
 
@@ -41,7 +42,7 @@ async def stream(websocket: WebSocket):
     svc = websocket.app.state.services
     settings, hub, metrics = svc.settings, svc.streams, svc.metrics
     await websocket.accept()
-    slot = None        # the Engine's admission slot for this stream, held until it ends
+    slot = None  # the Engine's admission slot for this stream, held until it ends
     try:
         keyring = websocket.app.state.keyring
         header = websocket.headers.get("authorization")
@@ -50,17 +51,21 @@ async def stream(websocket: WebSocket):
             raise StreamError("unauthorized", "unknown API key", close_code=4401)
         try:
             raw = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise StreamError("timeout", f"no start message within {settings.stream_idle_timeout_s:g} s") from None
         if raw["type"] == "websocket.disconnect":
             return
         if raw.get("text") is None:
-            raise StreamError("bad-message", 'the first message must be the JSON start message, not audio')
+            raise StreamError("bad-message", "the first message must be the JSON start message, not audio")
         start = parse_start(raw["text"])
-        if owner is None:                       # no header: the browser way, a token in the start message
+        if owner is None:  # no header: the browser way, a token in the start message
             if not start.token:
-                raise StreamError("unauthorized", "missing API key: send the Authorization: Bearer header with the "
-                                  "upgrade request, or a \"token\" field in the start message", close_code=4401)
+                raise StreamError(
+                    "unauthorized",
+                    "missing API key: send the Authorization: Bearer header with the "
+                    'upgrade request, or a "token" field in the start message',
+                    close_code=4401,
+                )
             owner = keyring.owner_for(start.token)
             if owner is None:
                 raise StreamError("unauthorized", "unknown API key", close_code=4401)
@@ -72,30 +77,48 @@ async def stream(websocket: WebSocket):
             p, profile_dir = found
             version = p.version
         if not svc.engine.ready:
-            raise StreamError("model-not-loaded", f"the animation model is not loaded: {svc.engine.error}",
-                              close_code=1013)
+            raise StreamError(
+                "model-not-loaded", f"the animation model is not loaded: {svc.engine.error}", close_code=1013
+            )
         try:
             slot = svc.engine.admission.stream()
         except Busy as e:
             raise StreamError("busy", e.detail, close_code=1013) from None
         try:
-            live = await hub.run(LiveStream, svc.engine, svc.engine.arkit_solver, profile_dir, start,
-                                 settings.max_audio_seconds, settings.stream_encoder)
-        except ModelFileMissing as e:                   # the model directory lacks the streaming encoder
+            live = await hub.run(
+                LiveStream,
+                svc.engine,
+                svc.engine.arkit_solver,
+                profile_dir,
+                start,
+                settings.max_audio_seconds,
+                settings.stream_encoder,
+            )
+        except ModelFileMissing as e:  # the model directory lacks the streaming encoder
             raise StreamError("model-not-loaded", str(e), close_code=1013) from None
-        except FileNotFoundError:                       # deleted between the lookup and the load
+        except FileNotFoundError:  # deleted between the lookup and the load
             raise StreamError("unknown-profile", f"unknown profile {start.profile_id!r}", close_code=4404) from None
-        await websocket.send_text(json.dumps({
-            "type": "header", "fps": live.fps, "names": live.names(), "lookahead_ms": start.lookahead_ms,
-            "block_frames": live.options.block_frames, "sample_rate": start.sample_rate,
-            "model_version": svc.engine.model_version, "profile_id": start.profile_id,
-            "profile_version": version if start.profile_id else None}))
+        await websocket.send_text(
+            json.dumps(
+                {
+                    "type": "header",
+                    "fps": live.fps,
+                    "names": live.names(),
+                    "lookahead_ms": start.lookahead_ms,
+                    "block_frames": live.options.block_frames,
+                    "sample_rate": start.sample_rate,
+                    "model_version": svc.engine.model_version,
+                    "profile_id": start.profile_id,
+                    "profile_version": version if start.profile_id else None,
+                }
+            )
+        )
         await _run_stream(websocket, live, start, settings, hub, metrics)
     except StreamError as e:
         await _fail(websocket, e)
     except WebSocketDisconnect:
         pass
-    except Exception:                       # a bug, not the client's fault: say so, never hang
+    except Exception:  # a bug, not the client's fault: say so, never hang
         log.exception("stream failed")
         await _fail(websocket, StreamError("internal-error", "the stream failed on the server (logged)", 1011))
     finally:
@@ -110,17 +133,22 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
     while True:
         try:
             msg = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
-        except asyncio.TimeoutError:
-            raise StreamError("timeout", f"no audio for {settings.stream_idle_timeout_s:g} s; "
-                              'send {"type": "end"} to finish a stream') from None
+        except TimeoutError:
+            raise StreamError(
+                "timeout",
+                f'no audio for {settings.stream_idle_timeout_s:g} s; send {{"type": "end"}} to finish a stream',
+            ) from None
         if msg["type"] == "websocket.disconnect":
             raise WebSocketDisconnect(msg.get("code", 1000))
         arrived = time.perf_counter()
         if msg.get("bytes") is not None:
             data = msg["bytes"]
             if len(data) > max_bytes:
-                raise StreamError("chunk-too-large", f"an audio frame of {len(data)} bytes is over {MAX_CHUNK_S:g} s "
-                                  f"({max_bytes} bytes); send smaller frames")
+                raise StreamError(
+                    "chunk-too-large",
+                    f"an audio frame of {len(data)} bytes is over {MAX_CHUNK_S:g} s "
+                    f"({max_bytes} bytes); send smaller frames",
+                )
             samples = decode_pcm(data, start.encoding)
             if stats.first_audio is None:
                 stats.first_audio = arrived
@@ -128,8 +156,10 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
             # the client must keep up with real time (after a grace period): a stalled sender is dropped
             behind = (arrived - stats.first_audio) - stats.audio_samples / start.sample_rate
             if behind > settings.stream_slow_timeout_s:
-                raise StreamError("too-slow", f"audio is arriving {behind:.1f} s behind real time (limit "
-                                  f"{settings.stream_slow_timeout_s:g} s)")
+                raise StreamError(
+                    "too-slow",
+                    f"audio is arriving {behind:.1f} s behind real time (limit {settings.stream_slow_timeout_s:g} s)",
+                )
             frames = await hub.run(live.push, samples)
             await _send_frames(websocket, frames, arrived, stats, metrics)
             continue
@@ -154,7 +184,7 @@ async def _send_frames(websocket, frames: list[dict], arrived: float, stats, met
         metrics.stream_frames.inc(n)
     ms = (time.perf_counter() - arrived) * 1e3
     stats.compute_ms.append(ms)
-    if frames and ms > 100.0:           # final frames that left more than 100 ms after their audio came
+    if frames and ms > 100.0:  # final frames that left more than 100 ms after their audio came
         late = sum(len(f["t"]) for f in frames)
         stats.late_frames += late
         metrics.stream_late_frames.inc(late)

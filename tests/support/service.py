@@ -1,5 +1,6 @@
 """Shared helpers for the service tests (no tests here): a real uvicorn server on a free loopback
 port in a background thread, a fake exported-model directory, and audio/clip generators."""
+
 from __future__ import annotations
 
 import io
@@ -14,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.audio import wav_bytes  # noqa: F401  (16-bit PCM WAV; shared with the benchmarks)
 from harness.audio import speech as speech_like  # noqa: F401  (speech-like audio; shared with the benchmarks)
+from harness.audio import wav_bytes  # noqa: F401  (16-bit PCM WAV; shared with the benchmarks)
 
 SR = 16000
 KEY_A = "test-key-alpha"
@@ -30,15 +31,18 @@ def make_fake_model_dir(root: Path, num_vertices: int = FAKE_V) -> Path:
     d = Path(root) / "fake_model"
     d.mkdir(parents=True, exist_ok=True)
     fake_topology(num_vertices).save(d / "topology.npz")
-    (d / "metadata.json").write_text(json.dumps({"model_version": "fake", "fps": 30, "sample_rate": SR,
-                                                 "topology": "fake", "num_basis": 64, "files": {}}))
+    (d / "metadata.json").write_text(
+        json.dumps(
+            {"model_version": "fake", "fps": 30, "sample_rate": SR, "topology": "fake", "num_basis": 64, "files": {}}
+        )
+    )
     return d
 
 
 def settings_for(tmp: Path, model_dir: Path, **kw):
     from imitator.service.settings import Settings
 
-    run_dir = Path(tmp) / "fake_run"      # enrolment needs a training run dir; the test pipelines never read it
+    run_dir = Path(tmp) / "fake_run"  # enrolment needs a training run dir; the test pipelines never read it
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text("{}")
     base = dict(data_dir=tmp / "data", model_dir=model_dir, api_keys=[KEY_A, KEY_B], workers=1, run_dir=run_dir)
@@ -50,6 +54,7 @@ def settings_for(tmp: Path, model_dir: Path, **kw):
 def running_server(settings, announce=None):
     """Start the real app under uvicorn on 127.0.0.1:<free port>; yields the base URL."""
     import uvicorn
+
     from imitator.service.app import create_app
 
     app = create_app(settings, announce=announce or (lambda m: None))
@@ -58,6 +63,7 @@ def running_server(settings, announce=None):
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     from imitator.service.cli import uvicorn_config
+
     server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning", lifespan="on"))
     t = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     t.start()
@@ -86,8 +92,17 @@ def float_wav_bytes(samples: np.ndarray, sr: int = SR) -> bytes:
     return b"RIFF" + struct.pack("<I", len(body)) + body
 
 
-def clip_npz(seconds: float = 4.0, fps: float = 30, num_vertices: int = FAKE_V, template: bool = True,
-             scale: float = 1.0, nan: bool = False, seed: int = 0, drop=(), **extra) -> bytes:
+def clip_npz(
+    seconds: float = 4.0,
+    fps: float = 30,
+    num_vertices: int = FAKE_V,
+    template: bool = True,
+    scale: float = 1.0,
+    nan: bool = False,
+    seed: int = 0,
+    drop=(),
+    **extra,
+) -> bytes:
     rng = np.random.default_rng(seed)
     T = int(round(seconds * fps))
     tpl = (rng.standard_normal((num_vertices, 3)) * 0.03).astype(np.float32)
@@ -121,14 +136,28 @@ def crash_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
 def copy_generic_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
     """Enrolment pipeline for tests: 'adapts' by copying the generic motion decoder and basis."""
     import shutil
+
     progress("adapting: stage1", 0.5)
     for name in ("motion_decoder.onnx", "basis.npz"):
         shutil.copy(Path(model_dir) / name, Path(out_dir) / name)
     progress("exporting", 0.9)
 
 
-TINY_MODEL_CONFIG = dict(encoder="mel", n_styles=2, d_model=32, heads=2, ff=32, n_motion_layers=1, n_mels=40, mel_channels=32,
-                         mel_conv_layers=1, mel_transformer_layers=1, mel_heads=2, mel_ff=32, n_phones=0)
+TINY_MODEL_CONFIG = dict(
+    encoder="mel",
+    n_styles=2,
+    d_model=32,
+    heads=2,
+    ff=32,
+    n_motion_layers=1,
+    n_mels=40,
+    mel_channels=32,
+    mel_conv_layers=1,
+    mel_transformer_layers=1,
+    mel_heads=2,
+    mel_ff=32,
+    n_phones=0,
+)
 TINY_ADAPT_CONFIG = {"stage1_steps": 6, "stage2_steps": 6, "threads": 1, "patience": 100}
 
 
@@ -141,6 +170,7 @@ def tiny_model() -> tuple[Path, Path]:
         import atexit
         import shutil
         import tempfile
+
         root = Path(tempfile.mkdtemp(prefix="imitator-tiny-model-"))
         atexit.register(shutil.rmtree, root, True)
         _TINY["paths"] = build_tiny_model(root)
@@ -152,6 +182,7 @@ def build_tiny_model(root: Path, num_vertices: int = FAKE_V) -> tuple[Path, Path
     Built in a subprocess so the test process itself does not need torch loaded."""
     import subprocess
     import sys
+
     root = Path(root)
     code = f"""
 from pathlib import Path
@@ -159,9 +190,9 @@ from imitator.model.config import ModelConfig
 from harness.fake_corpus import fake_topology
 from harness.random_run import make_random_run
 from imitator.export.model import export_model
-run = make_random_run(Path({str(root / 'run')!r}), ModelConfig(**{TINY_MODEL_CONFIG!r}),
+run = make_random_run(Path({str(root / "run")!r}), ModelConfig(**{TINY_MODEL_CONFIG!r}),
                       topology=fake_topology({num_vertices}))
-export_model(run, Path({str(root / 'export')!r}), progress=lambda *a, **k: None)
+export_model(run, Path({str(root / "export")!r}), progress=lambda *a, **k: None)
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     if r.returncode != 0:
@@ -171,8 +202,11 @@ export_model(run, Path({str(root / 'export')!r}), progress=lambda *a, **k: None)
 
 def runtime_available() -> bool:
     import importlib.util
-    return all(importlib.util.find_spec(m) is not None
-               for m in ("imitator.runtime.animator", "imitator.export.model", "imitator.model.adapt"))
+
+    return all(
+        importlib.util.find_spec(m) is not None
+        for m in ("imitator.runtime.animator", "imitator.export.model", "imitator.model.adapt")
+    )
 
 
 def standby_pids(data_dir: Path) -> list[int]:
@@ -184,7 +218,11 @@ def standby_pids(data_dir: Path) -> list[int]:
             state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
         except (OSError, IndexError):
             continue
-        if b"imitator.service.worker" in argv and b"--standby" in argv and str(data_dir).encode() in argv \
-                and state != "Z":
+        if (
+            b"imitator.service.worker" in argv
+            and b"--standby" in argv
+            and str(data_dir).encode() in argv
+            and state != "Z"
+        ):
             found.append(int(proc.name))
     return found

@@ -3,6 +3,7 @@
 One panel in the 3D view's sidebar (N panel, "Imitator" tab). GPL-3.0-or-later like every Blender add-on
 that uses bpy (see README.md).
 """
+
 from __future__ import annotations
 
 bl_info = {
@@ -12,7 +13,7 @@ bl_info = {
     "blender": (4, 2, 0),
     "location": "3D Viewport > Sidebar > Imitator",
     "description": "Animates the active object's ARKit-named (or CC4 / VRoid / MetaHuman / Ready Player Me) "
-                   "shape keys from speech audio, through the Imitator service or the local imitator CLI",
+    "shape keys from speech audio, through the Imitator service or the local imitator CLI",
     "category": "Animation",
 }
 

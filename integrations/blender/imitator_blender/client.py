@@ -3,6 +3,7 @@ Blender), or the local `imitator` CLI. Both return the parsed `format=arkit` (or
 
 No bpy here, so the transport is tested outside Blender too.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,21 +27,23 @@ class ImitatorError(Exception):
 @dataclass(frozen=True)
 class Request:
     audio: Path
-    format: str = "arkit"                 # "arkit" or "visemes"
-    profile: str = ""                     # service: a profile id; CLI: an exported profile directory
-    text: str = ""                        # the transcript, optional
+    format: str = "arkit"  # "arkit" or "visemes"
+    profile: str = ""  # service: a profile id; CLI: an exported profile directory
+    text: str = ""  # the transcript, optional
 
 
 def _multipart(fields: dict, files: dict) -> tuple[bytes, str]:
     boundary = "imitator-" + uuid.uuid4().hex
     out = bytearray()
     for name, value in fields.items():
-        out += (f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n").encode()
+        out += (f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n').encode()
         out += str(value).encode("utf-8") + b"\r\n"
     for name, path in files.items():
         ctype = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
-        out += (f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; "
-                f"filename=\"{path.name}\"\r\nContent-Type: {ctype}\r\n\r\n").encode()
+        out += (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; '
+            f'filename="{path.name}"\r\nContent-Type: {ctype}\r\n\r\n'
+        ).encode()
         out += path.read_bytes() + b"\r\n"
     out += f"--{boundary}--\r\n".encode()
     return bytes(out), f"multipart/form-data; boundary={boundary}"
@@ -52,9 +55,12 @@ def _problem_message(e: urllib.error.HTTPError) -> str:
     try:
         doc = json.loads(body)
         detail = doc.get("detail") or ""
-        if doc.get("errors"):          # request validation: name the fields
-            detail += " (" + "; ".join(f"{'.'.join(map(str, x.get('loc', [])))}: {x.get('msg', '')}"
-                                       for x in doc["errors"]) + ")"
+        if doc.get("errors"):  # request validation: name the fields
+            detail += (
+                " ("
+                + "; ".join(f"{'.'.join(map(str, x.get('loc', [])))}: {x.get('msg', '')}" for x in doc["errors"])
+                + ")"
+            )
         return f"HTTP {e.code} {doc.get('title', e.reason)}: {detail}".strip()
     except (ValueError, AttributeError):
         return f"HTTP {e.code} {e.reason}: {body[:300].decode('utf-8', 'replace')}"
@@ -84,9 +90,17 @@ def from_service(base_url: str, api_key: str, r: Request, timeout: float = 300.0
         fields["text"] = r.text
     body, ctype = _multipart(fields, {"audio": r.audio})
     auth = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-    created = json.loads(_open(urllib.request.Request(
-        base + "/v1/animations", data=body, method="POST",
-        headers={"Content-Type": ctype, "Accept": "application/json", **auth}), timeout))
+    created = json.loads(
+        _open(
+            urllib.request.Request(
+                base + "/v1/animations",
+                data=body,
+                method="POST",
+                headers={"Content-Type": ctype, "Accept": "application/json", **auth},
+            ),
+            timeout,
+        )
+    )
     url = urllib.parse.urljoin(base + "/", created["urls"][r.format].lstrip("/"))
     return json.loads(_open(urllib.request.Request(url, headers=auth), timeout))
 
@@ -106,8 +120,10 @@ def from_cli(command: str, r: Request, timeout: float = 600.0) -> dict:
         try:
             p = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
         except FileNotFoundError:
-            raise ImitatorError(f"the imitator CLI was not found ({argv[0]!r}): set its path in the add-on's "
-                                "preferences, or set a service URL") from None
+            raise ImitatorError(
+                f"the imitator CLI was not found ({argv[0]!r}): set its path in the add-on's "
+                "preferences, or set a service URL"
+            ) from None
         except subprocess.TimeoutExpired:
             raise ImitatorError(f"the imitator CLI did not finish within {timeout:.0f} s") from None
         if p.returncode != 0:
@@ -116,8 +132,9 @@ def from_cli(command: str, r: Request, timeout: float = 600.0) -> dict:
         return json.loads(out.read_text())
 
 
-def fetch(r: Request, service_url: str = "", api_key: str = "", cli: str = "imitator",
-          timeout: float | None = None) -> dict:
+def fetch(
+    r: Request, service_url: str = "", api_key: str = "", cli: str = "imitator", timeout: float | None = None
+) -> dict:
     """The service when a URL is set, else the local CLI."""
     if service_url.strip():
         return from_service(service_url.strip(), api_key.strip(), r, timeout or 300.0)

@@ -1,4 +1,5 @@
 """Keys an ARKit (and optionally visemes) document onto an object's shape keys, as one action."""
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -41,13 +42,21 @@ def _key(fc, start: int, values: list) -> None:
     co[0::2] = [float(start + t) for t in range(len(values))]
     co[1::2] = values
     pts.foreach_set("co", co)
-    pts.foreach_set("interpolation", [bpy.types.Keyframe.bl_rna.properties["interpolation"]
-                                      .enum_items["LINEAR"].value] * len(values))
+    pts.foreach_set(
+        "interpolation",
+        [bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["LINEAR"].value] * len(values),
+    )
     fc.update()
 
 
-def apply(obj, arkit: dict, scene, start: int = 1, visemes: dict | None = None,
-          progress: Callable[[int, int], None] | None = None) -> dict:
+def apply(
+    obj,
+    arkit: dict,
+    scene,
+    start: int = 1,
+    visemes: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
     """Keys every matched shape key of `obj` from frame `start`; returns the report
     {frames, fps, start, keyed: {key: rig}, unmatched, arkit_unused, action}."""
     keys = getattr(obj.data, "shape_keys", None) if obj is not None else None
@@ -76,7 +85,15 @@ def apply(obj, arkit: dict, scene, start: int = 1, visemes: dict | None = None,
         if progress is not None:
             progress(i + 1, len(jobs))
     keyed = {k: p.rig[k] for k, _ in jobs}
-    not_keyed = [k for k in p.visemes if k not in keyed]       # viseme keys while ARKit drives the mouth
-    return {"frames": len(frames), "fps": fps, "start": start, "end": start + len(frames) - 1,
-            "keyed": keyed, "unmatched": p.unmatched, "visemes_not_keyed": not_keyed,
-            "arkit_unused": p.arkit_unused, "action": action.name}
+    not_keyed = [k for k in p.visemes if k not in keyed]  # viseme keys while ARKit drives the mouth
+    return {
+        "frames": len(frames),
+        "fps": fps,
+        "start": start,
+        "end": start + len(frames) - 1,
+        "keyed": keyed,
+        "unmatched": p.unmatched,
+        "visemes_not_keyed": not_keyed,
+        "arkit_unused": p.arkit_unused,
+        "action": action.name,
+    }

@@ -1,4 +1,5 @@
 """Preferences (service URL, key, CLI), the scene's settings, the operator and the sidebar panel."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,7 +9,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 from . import client, keying, names
 
-ADDON = __package__           # "imitator_blender", or "bl_ext.<repo>.imitator_blender" as an extension
+ADDON = __package__  # "imitator_blender", or "bl_ext.<repo>.imitator_blender" as an extension
 
 
 def prefs(context):
@@ -18,13 +19,18 @@ def prefs(context):
 class ImitatorPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON
 
-    service_url: StringProperty(name="Service URL", default="",
-                                description="e.g. http://127.0.0.1:8000; empty: run the local imitator CLI")
-    api_key: StringProperty(name="API key", default="", subtype="PASSWORD",
-                            description="Sent as 'Authorization: Bearer <key>'")
-    cli: StringProperty(name="CLI command", default="imitator",
-                        description="The imitator command (a path, or a command line such as "
-                                    "'/path/.venv/bin/imitator'), used when no service URL is set")
+    service_url: StringProperty(
+        name="Service URL", default="", description="e.g. http://127.0.0.1:8000; empty: run the local imitator CLI"
+    )
+    api_key: StringProperty(
+        name="API key", default="", subtype="PASSWORD", description="Sent as 'Authorization: Bearer <key>'"
+    )
+    cli: StringProperty(
+        name="CLI command",
+        default="imitator",
+        description="The imitator command (a path, or a command line such as "
+        "'/path/.venv/bin/imitator'), used when no service URL is set",
+    )
     timeout: FloatProperty(name="Timeout (s)", default=300.0, min=5.0, max=3600.0)
 
     def draw(self, context):
@@ -36,20 +42,31 @@ class ImitatorPreferences(bpy.types.AddonPreferences):
 
 
 class ImitatorSceneSettings(bpy.types.PropertyGroup):
-    source: EnumProperty(name="Audio", items=[("FILE", "File", "An audio file"),
-                                              ("STRIP", "Sound strip", "The sequencer's active sound strip")])
+    source: EnumProperty(
+        name="Audio",
+        items=[("FILE", "File", "An audio file"), ("STRIP", "Sound strip", "The sequencer's active sound strip")],
+    )
     audio_path: StringProperty(name="Audio file", subtype="FILE_PATH", default="")
-    profile: StringProperty(name="Profile", default="",
-                            description="Service: a profile id; local CLI: an exported profile directory. "
-                                        "Empty: the generic style")
-    text: StringProperty(name="Transcript", default="",
-                         description="Optional: the words spoken; every m/b/p then closes on its phones")
-    visemes: EnumProperty(name="Visemes", default="AUTO", items=[
-        ("AUTO", "Auto", "Key viseme_* shape keys only when no ARKit mouth key is matched"),
-        ("ON", "On", "Also key viseme_* shape keys"),
-        ("OFF", "Off", "Never key viseme_* shape keys")])
-    add_sound: BoolProperty(name="Add sound strip", default=True,
-                            description="Put the audio file in the sequencer, so playback has sound")
+    profile: StringProperty(
+        name="Profile",
+        default="",
+        description="Service: a profile id; local CLI: an exported profile directory. Empty: the generic style",
+    )
+    text: StringProperty(
+        name="Transcript", default="", description="Optional: the words spoken; every m/b/p then closes on its phones"
+    )
+    visemes: EnumProperty(
+        name="Visemes",
+        default="AUTO",
+        items=[
+            ("AUTO", "Auto", "Key viseme_* shape keys only when no ARKit mouth key is matched"),
+            ("ON", "On", "Also key viseme_* shape keys"),
+            ("OFF", "Off", "Never key viseme_* shape keys"),
+        ],
+    )
+    add_sound: BoolProperty(
+        name="Add sound strip", default=True, description="Put the audio file in the sequencer, so playback has sound"
+    )
 
 
 def _audio(context, s) -> tuple[Path, int]:
@@ -85,8 +102,14 @@ def animate(context, obj=None) -> dict:
     wm = context.window_manager
     wm.progress_begin(0, 100)
     try:
-        report = keying.apply(obj, arkit, context.scene, start=start, visemes=visemes,
-                              progress=lambda i, n: wm.progress_update(int(100 * i / max(n, 1))))
+        report = keying.apply(
+            obj,
+            arkit,
+            context.scene,
+            start=start,
+            visemes=visemes,
+            progress=lambda i, n: wm.progress_update(int(100 * i / max(n, 1))),
+        )
     finally:
         wm.progress_end()
     report["warnings"] = []
@@ -96,13 +119,14 @@ def animate(context, obj=None) -> dict:
         if not any(st.type == "SOUND" and Path(bpy.path.abspath(st.sound.filepath)) == audio for st in ed.sequences):
             try:
                 ed.sequences.new_sound(audio.name, str(audio), channel=1, frame_start=start)
-            except RuntimeError as e:      # e.g. the PyPI bpy module, built without Audaspace: keys stay valid
+            except RuntimeError as e:  # e.g. the PyPI bpy module, built without Audaspace: keys stay valid
                 report["warnings"].append(f"no sound strip added: {e}".strip())
     return report
 
 
 class IMITATOR_OT_animate(bpy.types.Operator):
     """Animate the active object's shape keys from speech"""
+
     bl_idname = "imitator.animate"
     bl_label = "Animate from speech"
     bl_options = {"REGISTER", "UNDO"}
@@ -118,13 +142,16 @@ class IMITATOR_OT_animate(bpy.types.Operator):
         except (client.ImitatorError, ValueError, OSError) as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"keyed {len(r['keyed'])} shape keys, {r['frames']} frames at {r['fps']} fps "
-                              f"(frames {r['start']}-{r['end']})")
+        self.report(
+            {"INFO"},
+            f"keyed {len(r['keyed'])} shape keys, {r['frames']} frames at {r['fps']} fps "
+            f"(frames {r['start']}-{r['end']})",
+        )
         if r["unmatched"]:
             self.report({"WARNING"}, "not driven (unknown names): " + ", ".join(r["unmatched"]))
         for w in r["warnings"]:
             self.report({"WARNING"}, w)
-        context.scene["imitator_last_report"] = r      # for scripts and the panel
+        context.scene["imitator_last_report"] = r  # for scripts and the panel
         return {"FINISHED"}
 
 
