@@ -176,7 +176,11 @@ class Stream:
         except websockets.InvalidStatus as e:
             raise StreamError("connect-failed", f"the server refused the WebSocket upgrade: HTTP "
                               f"{e.response.status_code}") from None
-        await self._ws.send(json.dumps(self._start))
+        from websockets.exceptions import ConnectionClosed
+        try:
+            await self._ws.send(json.dumps(self._start))
+        except ConnectionClosed:          # refused before the start went out (a bad key): its error frame follows
+            pass
         first = await self._recv()
         if first.get("type") != "header":
             raise StreamError("bad-header", f"expected the header, got {first.get('type')!r}")
