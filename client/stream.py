@@ -61,6 +61,7 @@ class Frame:
     received_at: float
     audio_sent_at: Optional[float] = None
     extra: dict = field(default_factory=dict)
+    batch_start: int = 0               # the first frame of the message this one came in (frames come in blocks)
 
     @property
     def arkit(self) -> Optional[np.ndarray]:
@@ -92,8 +93,9 @@ def frames_from_message(m: dict, received_at: float, sent_at=None) -> list[Frame
     extra = {k: v for k, v in m.items() if k not in FRAME_KEYS and k not in per_frame}
     audio_s = float(m.get("audio_s", 0.0))
     when = sent_at(audio_s) if sent_at is not None else None
-    return [Frame(int(m["start"]) + i, float(ts[i]), audio_s, {k: v[i] for k, v in per_frame.items()},
-                  received_at, when, extra) for i in range(n)]
+    start = int(m["start"])
+    return [Frame(start + i, float(ts[i]), audio_s, {k: v[i] for k, v in per_frame.items()},
+                  received_at, when, extra, start) for i in range(n)]
 
 
 def to_pcm16(x: Chunk) -> bytes:

@@ -7,8 +7,8 @@
 The file is decoded with soundfile and must be mono or stereo at 16 kHz (resample it first otherwise,
 e.g. `ffmpeg -i in.mp3 -ac 1 -ar 16000 out.wav`). Each audio chunk is sent when its audio would have been
 spoken (`--speed 0` sends as fast as possible). For every frames message the script prints the frame
-range and its latency: how long after the audio that made the frames final was sent. Uses the
-`websockets` client (installed with the service).
+range and its latency: how long after the audio that made the frames final was sent. Uses
+`imitator.client` (`AsyncClient.stream`).
 """
 from __future__ import annotations
 
@@ -16,59 +16,43 @@ import argparse
 import asyncio
 import json
 import sys
-import time
+from dataclasses import asdict
 
 import numpy as np
+
+from imitator.client import AsyncClient
+
+
+def base_url(url: str) -> str:
+    """http(s)://host:port from a ws(s)://host:port/v1/stream URL (or an http one)."""
+    url = url.replace("wss://", "https://", 1).replace("ws://", "http://", 1).rstrip("/")
+    return url[:-len("/v1/stream")] if url.endswith("/v1/stream") else url
 
 
 async def stream_file(url: str, key: str, samples: np.ndarray, chunk_ms: int = 100, speed: float = 1.0,
                       outputs=("basis",), profile_id=None, lookahead_ms: int = 300, quiet: bool = False,
                       block_ms: int = 100) -> dict:
-    """Send `samples` (float32 16 kHz) in chunks, paced at `speed` x real time; returns the frames and timings."""
-    import websockets
-    sr = 16000
-    chunk = max(1, int(sr * chunk_ms / 1000))
-    pcm = (np.clip(samples, -1.0, 1.0) * 32767.0).astype("<i2").tobytes()
-    sent_at: list[float] = []            # when the audio up to sample (i+1)*chunk was sent
-    frames, lat_ms = [], []
-    async with websockets.connect(url, additional_headers={"Authorization": f"Bearer {key}"},
-                                  max_size=None) as ws:
-        await ws.send(json.dumps({"type": "start", "profile_id": profile_id, "sample_rate": sr,
-                                  "encoding": "pcm_s16le", "outputs": list(outputs), "lookahead_ms": lookahead_ms,
-                                  "block_ms": block_ms}))
-        header = json.loads(await ws.recv())
-        if header.get("type") != "header":
-            raise RuntimeError(f"server refused the stream: {header}")
-
-        async def send():
-            t0 = time.perf_counter()
-            for i, s in enumerate(range(0, len(samples), chunk)):
-                if speed > 0:
-                    await asyncio.sleep(max(0.0, t0 + (s + chunk) / sr / speed - time.perf_counter()))
-                await ws.send(pcm[2 * s:2 * (s + chunk)])
-                sent_at.append(time.perf_counter())
-            await ws.send(json.dumps({"type": "end"}))
-
-        sender = asyncio.create_task(send())
-        end = None
-        async for raw in ws:
-            msg = json.loads(raw)
-            now = time.perf_counter()
-            if msg["type"] == "frames":
-                last = msg["start"] + len(msg["t"]) - 1
-                # the chunk whose arrival made these frames final (the server says how much audio they needed)
-                need = int(np.ceil(msg["audio_s"] * sr / chunk - 1e-6))
-                ref = sent_at[min(need, len(sent_at)) - 1] if sent_at else now
-                lat_ms.append((now - ref) * 1e3)
-                frames.append(msg)
-                if not quiet:
-                    print(f"frames {msg['start']:5d}..{last:5d}  t={msg['t'][-1]:7.3f} s  latency {lat_ms[-1]:7.1f} ms")
-            elif msg["type"] == "end":
-                end = msg
-            elif msg["type"] == "error":
-                raise RuntimeError(f"stream error {msg['code']}: {msg['detail']}")
-        await sender
-    return {"header": header, "frames": frames, "end": end, "latency_ms": lat_ms}
+    """Send `samples` (float32 16 kHz) in chunks, paced at `speed` x real time; returns the frames messages
+    (regrouped as the server sent them), the header, the end and each message's latency in ms."""
+    messages, lat_ms = [], []
+    async with AsyncClient(base_url(url), key) as client:
+        async with client.stream(samples, profile_id=profile_id, outputs=list(outputs), lookahead_ms=lookahead_ms,
+                                 block_ms=block_ms, chunk_ms=chunk_ms, speed=speed) as s:
+            async for f in s:
+                if messages and messages[-1]["start"] == f.batch_start:
+                    m = messages[-1]
+                else:
+                    m = {"type": "frames", "start": f.batch_start, "t": [], "audio_s": f.audio_s}
+                    messages.append(m)
+                    lat_ms.append((f.latency_s or 0.0) * 1e3)
+                m["t"].append(f.t)
+                for k, v in f.values.items():
+                    m.setdefault(k, []).append(v.tolist())
+                if not quiet and f.index == f.batch_start:
+                    print(f"frames from {f.index:5d}  t={f.t:7.3f} s  latency {lat_ms[-1]:7.1f} ms")
+    header = {k: v for k, v in asdict(s.header).items() if k != "extra"} | s.header.extra
+    return {"header": header, "frames": messages, "end": {"type": "end", "frames": s.end.frames, "stats": s.end.stats},
+            "latency_ms": lat_ms}
 
 
 def main() -> int:
