@@ -27,7 +27,7 @@ debs:
 	  (apt-get update -q || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $(DEBS) $(TEST_DEBS); \
 	fi
 
-$(STAMP): pyproject.toml requirements-lock.txt package.json package-lock.json
+$(STAMP): pyproject.toml requirements-lock.txt integrations/pipecat/requirements.txt package.json package-lock.json
 	@$(MAKE) --no-print-directory debs
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
@@ -35,6 +35,8 @@ $(STAMP): pyproject.toml requirements-lock.txt package.json package-lock.json
 	$(BIN)/pip install -q -r requirements-lock.txt
 	# mediapipe 0.10.14 needs protobuf<5 and pulls jax; install it without deps (its real deps are in the lock).
 	$(BIN)/pip install -q --no-deps mediapipe==0.10.14
+	# tests/test_pipecat.py: pipecat-ai 1.14 and the modules its core imports, without its conflicting pins (see the file).
+	$(BIN)/pip install -q --no-deps -r integrations/pipecat/requirements.txt
 	$(BIN)/pip install -q --no-deps -e .
 	# The Khronos glTF validator (tests check every GLB we write) and, later, three.js for the web page.
 	npm ci --no-audit --no-fund --loglevel=error
