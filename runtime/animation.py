@@ -20,6 +20,12 @@ class Animation:
     info: dict = field(default_factory=dict)  # timings and provenance (not serialised into the GLB geometry)
     phone_probs: np.ndarray | None = None  # (T,P) the audio encoder's phone probabilities, when it has a head
     phone_names: tuple[str, ...] = ()  # their columns (corpus.phones.PHONES)
+    # the living face (runtime/living.py), all None for a speech-only animation, so its outputs are today's bytes:
+    layer: np.ndarray | None = None  # (T,52) ARKit weights added to the speech (gestures + emotion), in the vertices
+    speech_vertices: np.ndarray | None = None  # (T,V,3) the vertices before `layer` (the ARKit solve reads them)
+    head_pose: np.ndarray | None = None  # (T,3) float32 degrees [yaw, pitch, roll] (docs/gestures.md), not in vertices
+    gaze: np.ndarray | None = None  # (T,4) float32 degrees [left yaw, left pitch, right yaw, right pitch]
+    blinks: list | None = None  # face.gestures.Blink events (first frame of each close)
 
     @property
     def num_frames(self) -> int:

@@ -191,6 +191,22 @@ class ArkitSolver:
                     self._cache.popitem(last=False)
         return hit
 
+    def gesture_basis(self, template: np.ndarray) -> np.ndarray:
+        """The 52 targets with the eye, brow and nose shapes (face.arkit.build_arkit_basis(gestures=True)): what
+        the ARKit outputs play a living face's weights on. Cached beside `basis`; the solve never uses them."""
+        from imitator.face.arkit import build_arkit_basis
+
+        key = b"gestures:" + np.asarray(template, np.float32).tobytes()
+        with self._lock:
+            hit = self._cache.get(key)
+        if hit is None:
+            hit = build_arkit_basis(template, gestures=True)
+            with self._lock:
+                self._cache[key] = hit
+                while len(self._cache) > self._size:
+                    self._cache.popitem(last=False)
+        return hit
+
     def fit(self, template: np.ndarray) -> WeightFit:
         """The prepared solve against this template's targets (lip-weighted unless told not), cached beside
         them: a stream solves every block with it."""

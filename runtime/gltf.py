@@ -170,11 +170,54 @@ def _cached_static(anim: Animation, name: str, target_names: list[str] | None = 
     return doc, blob
 
 
+def head_pivot(template: np.ndarray) -> np.ndarray:
+    """(3,) metres: the point the head pose turns about, roughly the top of the neck: the face's mid x, 30 % of
+    its height up from the chin, 10 cm behind its most forward point (the mesh is a face mask, not a head)."""
+    T = np.asarray(template, np.float64)
+    lo, hi = T.min(axis=0), T.max(axis=0)
+    return np.array([(lo[0] + hi[0]) / 2, lo[1] + 0.3 * (hi[1] - lo[1]), hi[2] - 0.10])
+
+
+def head_quaternions(head_pose: np.ndarray) -> np.ndarray:
+    """(T,3) degrees [yaw, pitch, roll] -> (T,4) glTF quaternions [x, y, z, w] of R = Ry(yaw) Rx(pitch) Rz(roll)."""
+    h = np.radians(np.asarray(head_pose, np.float64)) / 2
+    T = h.shape[0]
+    axes = np.eye(3)[[1, 0, 2]]  # yaw about y, pitch about x, roll about z
+
+    def mul(a, b):  # Hamilton product of [x, y, z, w] arrays
+        ax, ay, az, aw = a.T
+        bx, by, bz, bw = b.T
+        return np.stack(
+            [
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+                aw * bw - ax * bx - ay * by - az * bz,
+            ],
+            axis=1,
+        )
+
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (T, 1))
+    for k in range(3):
+        qk = np.concatenate([np.sin(h[:, k])[:, None] * axes[k][None], np.cos(h[:, k])[:, None]], axis=1)
+        q = mul(q, qk)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
 def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basis", arkit=None) -> bytes:
     """GLB bytes: the static mesh part (pygltflib, cached per base/basis/faces) plus this clip's
     `weights` animation (LINEAR, times in seconds). targets="arkit": `arkit` = (weights (T,52), targets
-    (52,V,3)) from runtime.blendshapes.ArkitSolver, on the template as the base mesh."""
+    (52,V,3)) from runtime.blendshapes.ArkitSolver, on the template as the base mesh.
+
+    A living face (anim.layer): with basis targets, the layer's ARKit channels are appended to the basis and named
+    by their ARKit names (the speech targets keep basis_NN). With a head pose, the same animation also drives the
+    node's rotation (quaternions, LINEAR) and translation, turning the mesh about `head_pivot` (translation =
+    pivot - R pivot): a rigid track beside the morph weights, which a user can drop."""
     names = None
+    if anim.layer is not None and targets == "basis":
+        added = list(anim.info.get("layer_channels", []))
+        K = int(anim.basis.shape[0])
+        names = [f"basis_{k:02d}" for k in range(K - len(added))] + added
     if targets == "arkit":
         from dataclasses import replace
 
@@ -199,7 +242,7 @@ def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basi
     doc["extras"] = {"fps": int(anim.fps), "frames": T, "units": "metres"}
     doc["asset"] = {
         **doc.get("asset", {}),
-        "extras": {"fps": int(anim.fps), "frames": T, "targets": "arkit" if names else "basis"},
+        "extras": {"fps": int(anim.fps), "frames": T, "targets": targets},
     }
     parts = [static_blob]
     offset = len(static_blob)
@@ -232,6 +275,34 @@ def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basi
         ]
         parts += [tb, wb]
         offset += len(tb) + len(wb)
+        if anim.head_pose is not None:
+            from imitator.face.gestures import head_rotations
+
+            q = np.ascontiguousarray(head_quaternions(anim.head_pose), np.float32)
+            p = head_pivot(anim.template)
+            tr = np.ascontiguousarray(p[None] - head_rotations(anim.head_pose) @ p, np.float32)
+            qb, trb = q.tobytes(), tr.tobytes()
+            nv = len(doc["bufferViews"])
+            doc["bufferViews"] += [
+                {"buffer": 0, "byteOffset": offset, "byteLength": len(qb)},
+                {"buffer": 0, "byteOffset": offset + len(qb), "byteLength": len(trb)},
+            ]
+            nq = len(doc["accessors"])
+            doc["accessors"] += [
+                {"bufferView": nv, "componentType": g.FLOAT, "count": T, "type": g.VEC4},
+                {"bufferView": nv + 1, "componentType": g.FLOAT, "count": T, "type": g.VEC3},
+            ]
+            doc["animations"][0]["samplers"] += [
+                {"input": na, "output": nq, "interpolation": "LINEAR"},
+                {"input": na, "output": nq + 1, "interpolation": "LINEAR"},
+            ]
+            doc["animations"][0]["channels"] += [
+                {"sampler": 1, "target": {"node": 0, "path": "rotation"}},
+                {"sampler": 2, "target": {"node": 0, "path": "translation"}},
+            ]
+            doc["extras"]["head_pivot"] = [round(float(x), 6) for x in p]
+            parts += [qb, trb]
+            offset += len(qb) + len(trb)
     blob = b"".join(parts)
     blob += b"\x00" * (-len(blob) % 4)
     doc["buffers"] = [{"byteLength": len(blob)}]

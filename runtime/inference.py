@@ -15,6 +15,7 @@ decoder, lip closures) make both the offline clip and each stream block, so the 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,9 +25,13 @@ import numpy as np
 
 from .animation import Animation
 from .animator import Animator, ProfileRef
+from .living import FaceLayers
 from .streaming import AnimationStream, FrameBlock, StreamOptions, StreamTooLong
 
 if TYPE_CHECKING:
+    from imitator.face.emotion import EmotionKey
+    from imitator.face.gestures import GestureConfig
+
     from .text_alignment import TextAlignment
 
 __all__ = [
@@ -56,6 +61,13 @@ class AnimateOptions:
 
     text: str | None = None
     progress: Callable[[str, float], None] | None = None
+    # The living face (runtime/living.py, docs/gestures.md). gestures: blinks, gaze, brows and head motion timed to
+    # the speech, deterministic under its seed; with a profile its measured non-verbal style (face/nonverbal.py)
+    # replaces the generic one unless the config names a style. emotion: face.emotion.parse_emotion's keyframes.
+    # None (the library default) and a disabled config / [] give today's speech-only animation, byte for byte;
+    # the API and the CLI default to gestures on (seed 0) and a neutral emotion.
+    gestures: GestureConfig | None = None
+    emotion: list[EmotionKey] | None = None
 
 
 @runtime_checkable
@@ -94,6 +106,7 @@ class Runtime:
 
     def __init__(self, animator: Animator):
         self.animator = animator  # its profile cache (evict_profile, cached_profiles) and model facts
+        self.layers = FaceLayers()  # the living face's gestures and emotion (runtime/living.py)
         self._aligner: Any = None  # the transcript aligner (pocketsphinx), made on first use
         self._lock = threading.Lock()
 
@@ -112,18 +125,26 @@ class Runtime:
         """audio: float32 mono 16 kHz (runtime.audio.decode_audio), any length."""
         options = options if options is not None else AnimateOptions()
         if options.text is None:
-            return self.animator.animate(audio, profile_dir=profile, progress=options.progress)
-        from .text_alignment import animate_with_text
+            anim = self.animator.animate(audio, profile_dir=profile, progress=options.progress)
+        else:
+            from .text_alignment import animate_with_text
 
-        anim, alignment = animate_with_text(
-            self.animator,
-            self._transcript_aligner(),
-            audio,
-            options.text,
-            profile_dir=profile,
-            progress=options.progress,
-        )
-        anim.info[ALIGNMENT_INFO] = alignment
+            anim, alignment = animate_with_text(
+                self.animator,
+                self._transcript_aligner(),
+                audio,
+                options.text,
+                profile_dir=profile,
+                progress=options.progress,
+            )
+            anim.info[ALIGNMENT_INFO] = alignment
+        if (options.gestures is None or not options.gestures.enabled) and not options.emotion:
+            return anim
+        t0 = time.perf_counter()
+        anim = self.layers.apply(anim, audio, options.gestures, options.emotion, profile)
+        timings = anim.info.get("timings")
+        if isinstance(timings, dict):
+            timings["living_face_ms"] = (time.perf_counter() - t0) * 1e3
         return anim
 
     def open_stream(self, profile: ProfileRef = None, options: StreamOptions | None = None) -> AnimationStream:

@@ -12,7 +12,18 @@ from .animation import Animation
 def write_npz(anim: Animation, phones=None, phone_times=None, arkit=None) -> bytes:
     """Keys: vertices (T,V,3) f32, faces (F,3) i32, fps (int), template (V,3) f32, base (V,3) f32,
     weights (T,K) f32, basis (K,V,3) f32, inner_lip_pair (2,) i32; with a used transcript also phones (N,)
-    str (ARPAbet, 'sil') and phone_times (N,2) f64 seconds; with `arkit` (T,52) also arkit and arkit_names."""
+    str (ARPAbet, 'sil') and phone_times (N,2) f64 seconds; with `arkit` (T,52) also arkit and arkit_names.
+
+    With gestures (a living face, runtime/living.py) also:
+      head_pose (T,3) f32 degrees [yaw, pitch, roll], a rigid rotation NOT applied to `vertices`: right-handed
+        about the mesh axes (+x the subject's left, +y up, +z towards the viewer), yaw about +y (positive turns
+        the face to the subject's left), pitch about +x (positive tips the nose down), roll about +z (positive
+        lifts the subject's left side), R = Ry(yaw) Rx(pitch) Rz(roll) (face.gestures.head_rotations), about
+        `head_pivot` (3,) f32 metres: posed = (v - pivot) @ R.T + pivot;
+      gaze (T,4) f32 degrees [left yaw, left pitch, right yaw, right pitch], yaw positive towards the subject's
+        left, pitch positive up (the mesh has no eyeballs; the lids in `vertices` follow it a little);
+      blink_frames (N,) i32 the first frame of each blink's close.
+    The blinks, brows and emotion are in `vertices` (and `weights`/`basis`: the layer's channels appended)."""
     buf = io.BytesIO()
     extra = (
         {}
@@ -22,6 +33,16 @@ def write_npz(anim: Animation, phones=None, phone_times=None, arkit=None) -> byt
             "phone_times": np.asarray(phone_times, np.float64).reshape(-1, 2),
         }
     )
+    if anim.head_pose is not None:
+        from .gltf import head_pivot
+
+        extra.update(
+            head_pose=np.asarray(anim.head_pose, np.float32), head_pivot=head_pivot(anim.template).astype(np.float32)
+        )
+    if anim.gaze is not None:
+        extra["gaze"] = np.asarray(anim.gaze, np.float32)
+    if anim.blinks is not None:
+        extra["blink_frames"] = np.asarray([b.frame for b in anim.blinks], np.int32)
     if arkit is not None:
         from imitator.face.arkit import ARKIT_NAMES
 

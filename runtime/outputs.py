@@ -1,10 +1,12 @@
 """Every output format of an animation, from one place (the CLI and the service both call `render`).
 
 glb       binary glTF: morph targets = our exact basis (default) or, targets="arkit", the 52 ARKit shapes
-npz       arrays: vertices, weights, basis, ..., the ARKit weights, and (with a used transcript) phones
+npz       arrays: vertices, weights, basis, ..., the ARKit weights, and (with a used transcript) phones; with
+          gestures also head_pose, gaze, blink_frames
 phones    JSON words and phones with times (transcript, else the audio model's phones)
-arkit     JSON: the 52 ARKit names in Apple's order, fps, frames x 52 weights, timecodes
-livelink  Live Link Face CSV
+arkit     JSON: the 52 ARKit names in Apple's order, fps, frames x 52 weights, timecodes; with gestures also
+          head_pose and gaze
+livelink  Live Link Face CSV (with gestures: head and eye rotations in radians)
 visemes   JSON: 15 Oculus visemes per frame and the dominant viseme's segments
 """
 
@@ -53,8 +55,10 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
     arkit = None
     if needs_arkit or (fmt == "npz" and arkit_available(anim)):
         from .blendshapes import ArkitSolver
+        from .living import arkit_weights
 
-        arkit = (solver or ArkitSolver()).weights(anim)
+        # speech-only: the solve of the vertices; a living face: the speech's solve plus its layer
+        arkit = arkit_weights(anim, solver or ArkitSolver())
     if fmt == "glb":
         from .gltf import write_glb
 
@@ -75,9 +79,9 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
     from . import formats
 
     if fmt == "arkit":
-        return formats.to_json_bytes(formats.arkit_document(arkit[0], anim.fps))
+        return formats.to_json_bytes(formats.arkit_document(arkit[0], anim.fps, anim.head_pose, anim.gaze))
     if fmt == "livelink":
-        return formats.livelink_csv(arkit[0], anim.fps).encode()
+        return formats.livelink_csv(arkit[0], anim.fps, anim.head_pose, anim.gaze).encode()
     try:
         return formats.to_json_bytes(
             formats.visemes_document(anim, alignment.phones if used else None, alignment.phone_times if used else None)

@@ -1,0 +1,149 @@
+"""The living face over an offline animation: the gesture layer (blinks, gaze, brows, head) and the emotion layer.
+
+    layers = FaceLayers()
+    anim = layers.apply(speech_anim, audio, gestures=GestureConfig(seed=0), emotion=parse_emotion("joy:0.6"))
+
+The speech animation comes first and is not changed: the layers' ARKit weights go into the vertices through
+lip-protected targets (face.emotion.apply_layer: the inner-lip gaps stay the speech's), the head pose and gaze
+ride beside them (`Animation.head_pose`, `.gaze`, `.blinks`), and `Animation.speech_vertices` keeps the speech
+alone so the ARKit/Live Link weights are the speech solve plus the layer (`arkit_weights`). With neither layer
+the animation is returned as it came, so every output format gives the speech-only bytes.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import OrderedDict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from imitator.face.arkit import ARKIT_NAMES
+from imitator.face.emotion import EmotionKey, apply_layer, combine_arkit, emotion_weights, protected_targets
+from imitator.face.gestures import GestureConfig, NonverbalStyle, gestures_for
+
+from .animation import Animation
+
+# Speech-closure guard for the ARKit output: between these inner-lip gaps (mm) of the speech animation a layer's
+# lip-parting channels fade out (closed lips) and its lip-closing ones fade in (open lips keep open).
+CLOSED_GAP_MM, OPEN_GAP_MM = 1.0, 3.0
+# a channel parts (or closes) the lips when its target moves the inner-lip pairs apart (together) by this much
+LIP_EFFECT_MM = 0.05
+
+
+def style_for(profile) -> NonverbalStyle | None:
+    """The profile's measured non-verbal style (face/nonverbal.py), None for no profile or no measurement."""
+    if profile is None:
+        return None
+    from imitator.face.nonverbal import load_style
+
+    return load_style(Path(os.fspath(profile)))
+
+
+def with_style(config: GestureConfig, profile) -> GestureConfig:
+    """`config` with the profile's measured style, unless the caller set a style of their own (any style other
+    than the generic default wins: an explicit choice)."""
+    if config.style != NonverbalStyle():
+        return config
+    style = style_for(profile)
+    return config if style is None else replace(config, style=style)
+
+
+def has_mediapipe_topology(anim: Animation) -> bool:
+    from imitator.face import mediapipe_mesh as mm
+
+    return anim.vertices.shape[1] == mm.NUM_VERTICES
+
+
+class FaceLayers:
+    """Adds the layers to animations of one model; caches the protected targets per template (17 ms to build)."""
+
+    def __init__(self, cache_size: int = 8):
+        self._targets: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._size = cache_size
+        self._lock = threading.Lock()
+
+    def targets(self, template: np.ndarray) -> np.ndarray:
+        key = np.asarray(template, np.float32).tobytes()
+        with self._lock:
+            hit = self._targets.get(key)
+        if hit is None:
+            hit = protected_targets(template)
+            with self._lock:
+                self._targets[key] = hit
+                while len(self._targets) > self._size:
+                    self._targets.popitem(last=False)
+        return hit
+
+    def apply(
+        self,
+        anim: Animation,
+        audio: np.ndarray,
+        gestures: GestureConfig | None = None,
+        emotion: list[EmotionKey] | None = None,
+        profile=None,
+    ) -> Animation:
+        """`anim` with the gesture layer (None or disabled: none) and the emotion layer (None or []: none)."""
+        on = gestures is not None and gestures.enabled
+        if not on and not emotion:
+            return anim
+        T, fps = anim.num_frames, anim.fps
+        layer = np.zeros((T, len(ARKIT_NAMES)), np.float32)
+        fields: dict = {}
+        if on:
+            assert gestures is not None
+            g = gestures_for(audio, fps, T, with_style(gestures, profile))
+            layer += g.arkit
+            fields.update(head_pose=g.head_pose, gaze=g.gaze, blinks=list(g.blinks))
+        if emotion:
+            layer += emotion_weights(emotion, T, fps)
+        layer = np.clip(layer, 0.0, 1.0).astype(np.float32)
+        # the ARKit targets exist on the MediaPipe mesh only: another topology keeps its vertices and gets the
+        # head pose, gaze and the layer's weights (for nothing to play them on, they are not in the mesh)
+        out = apply_layer(anim, layer, self.targets(anim.template)) if has_mediapipe_topology(anim) else anim
+        info = dict(out.info)
+        info["living_face"] = {
+            "gestures": on,
+            "seed": gestures.seed if on and gestures is not None else None,
+            "emotion": bool(emotion),
+            "blinks": len(fields.get("blinks", [])),
+        }
+        return replace(out, layer=layer, speech_vertices=anim.vertices, info=info, **fields)
+
+
+def lip_effects(targets: np.ndarray, inner_upper: np.ndarray, inner_lower: np.ndarray) -> np.ndarray:
+    """(52,) mm: how far each ARKit target at weight 1 moves the inner-lip pairs apart (vertically, mean)."""
+    B = np.asarray(targets, np.float64)
+    return (B[:, inner_upper, 1] - B[:, inner_lower, 1]).mean(axis=1) * 1e3
+
+
+def guard_closures(layer: np.ndarray, speech_gap_mm: np.ndarray, effects_mm: np.ndarray) -> np.ndarray:
+    """The layer's ARKit weights with their lip-parting channels faded out where the speech closes the lips and
+    their lip-closing channels faded out where it opens them, so adding the layer to the speech solve keeps
+    the m/b/p closures and the open vowels of the ARKit output (the mesh is guarded by apply_layer itself)."""
+    closed = np.clip((OPEN_GAP_MM - np.asarray(speech_gap_mm, np.float64)) / (OPEN_GAP_MM - CLOSED_GAP_MM), 0, 1)
+    w = np.asarray(layer, np.float64).copy()
+    parting, closing = effects_mm > LIP_EFFECT_MM, effects_mm < -LIP_EFFECT_MM
+    w[:, parting] *= (1.0 - closed)[:, None]
+    w[:, closing] *= closed[:, None]
+    return w.astype(np.float32)
+
+
+def arkit_weights(anim: Animation, solver) -> tuple[np.ndarray, np.ndarray]:
+    """(weights (T,52), targets (52,V,3)) of the animation's ARKit outputs: the speech-only solve
+    (runtime.blendshapes.ArkitSolver) for a speech-only animation; with a layer, that solve on the speech
+    vertices plus the guarded layer, on the targets with the eye, brow and nose shapes."""
+    if anim.layer is None:
+        return solver.weights(anim)
+    from imitator.face import mediapipe_mesh as mm
+
+    speech = anim.speech_vertices if anim.speech_vertices is not None else anim.vertices
+    tpl = np.asarray(anim.template, np.float32)
+    w_speech = solver.fit(anim.template).solve(np.asarray(speech, np.float32) - tpl[None])
+    B = solver.gesture_basis(anim.template)
+    up, lo = np.array(mm.INNER_UPPER[1:-1]), np.array(mm.INNER_LOWER[1:-1])
+    pair = np.asarray(anim.inner_lip_pair)
+    gap_mm = np.abs(speech[:, pair[0], 1] - speech[:, pair[1], 1]) * 1e3
+    return combine_arkit(w_speech, guard_closures(anim.layer, gap_mm, lip_effects(B, up, lo))), B
