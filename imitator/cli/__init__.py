@@ -34,5 +34,10 @@ def main(
 for _group in (data, training, serving, animate):  # the order `imitator --help` lists them in
     app.registered_commands += _group.app.registered_commands
 
+# `imitator livelink`: the Live Link Face bridge lives with the client it streams through
+from imitator.client.livelink import register as _register_livelink  # noqa: E402
+
+_register_livelink(app)
+
 if __name__ == "__main__":
     app()
