@@ -37,6 +37,10 @@ NON_FINITE_CLIP = ErrorCode("non-finite-clip", 422, "Invalid reference clip")
 INVALID_UNITS = ErrorCode("invalid-units", 422, "Invalid reference clip")
 CLIP_AUDIO_MISMATCH = ErrorCode("clip-audio-mismatch", 422, "Clip and audio disagree")
 
+# the living face's request fields (runtime/living.py parses them; the detail names the field, e.g. gestures.head)
+INVALID_GESTURES = ErrorCode("invalid-gestures", 422, "Invalid gestures")
+INVALID_EMOTION = ErrorCode("invalid-emotion", 422, "Invalid emotion")
+
 ERRORS: dict[str, ErrorCode] = _codes(
     EMPTY_AUDIO,
     SILENT_AUDIO,
@@ -52,4 +56,6 @@ ERRORS: dict[str, ErrorCode] = _codes(
     NON_FINITE_CLIP,
     INVALID_UNITS,
     CLIP_AUDIO_MISMATCH,
+    INVALID_GESTURES,
+    INVALID_EMOTION,
 )

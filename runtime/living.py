@@ -147,3 +147,69 @@ def arkit_weights(anim: Animation, solver) -> tuple[np.ndarray, np.ndarray]:
     pair = np.asarray(anim.inner_lip_pair)
     gap_mm = np.abs(speech[:, pair[0], 1] - speech[:, pair[1], 1]) * 1e3
     return combine_arkit(w_speech, guard_closures(anim.layer, gap_mm, lip_effects(B, up, lo))), B
+
+
+# ----------------------------------------------------------------------------- request fields (API and CLI)
+
+GESTURE_FIELDS = ("enabled", "seed", "blink_rate", "head", "brows", "gaze")
+_ON, _OFF = ("on", "true", "1", "yes"), ("off", "false", "0", "no", "none")
+
+
+def gestures_from_field(value: str | dict | None) -> GestureConfig:
+    """A request's `gestures` -> GestureConfig. None/"" -> the default (on, seed 0, scales 1); "on"/"off"; or
+    a JSON object (or dict) with any of GESTURE_FIELDS. GestureConfigError (`.field`) for anything else."""
+    from imitator.face.gestures import GestureConfigError
+
+    if value is None:
+        return GestureConfig()
+    if isinstance(value, str):
+        text = value.strip()
+        if text.lower() in _ON or text == "":
+            return GestureConfig()
+        if text.lower() in _OFF:
+            return GestureConfig(enabled=False)
+        import json
+
+        try:
+            value = json.loads(text)
+        except ValueError:
+            raise GestureConfigError(
+                "gestures", 'must be "on", "off" or a JSON object {"enabled", "seed", "blink_rate", ...}'
+            ) from None
+    if not isinstance(value, dict):
+        raise GestureConfigError("gestures", f"must be a JSON object, got {type(value).__name__}")
+    unknown = sorted(set(value) - set(GESTURE_FIELDS))
+    if unknown:
+        raise GestureConfigError(f"gestures.{unknown[0]}", f"unknown field; the fields are {list(GESTURE_FIELDS)}")
+    return GestureConfig(**value)  # its __post_init__ checks each value and names the field
+
+
+def emotion_from_field(value: str | list | dict | None) -> list[EmotionKey]:
+    """A request's `emotion` -> keyframes ([] = neutral). None/"" -> neutral; "joy" or "joy:0.6"; or JSON: an object
+    {"emotion", "intensity"} or {"valence", "arousal"}, or a keyframe list [{"t", "emotion", "intensity"}, ...].
+    EmotionError (`.field`) for anything else."""
+    from imitator.face.emotion import EmotionError, parse_emotion
+
+    if value is None:
+        return []
+    if isinstance(value, str):
+        text = value.strip()
+        if not text:
+            return []
+        if text[0] in "[{":
+            import json
+
+            try:
+                value = json.loads(text)
+            except ValueError:
+                raise EmotionError("emotion", "is not valid JSON") from None
+        elif ":" in text:
+            name, _, level = text.partition(":")
+            try:
+                intensity = float(level)
+            except ValueError:
+                raise EmotionError("emotion.intensity", f"must be a number, got {level!r}") from None
+            value = {"emotion": name.strip(), "intensity": intensity}
+        else:
+            value = text
+    return parse_emotion(value)

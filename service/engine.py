@@ -31,6 +31,8 @@ from imitator.constants import FPS, SAMPLE_RATE
 from .problems import ProblemError
 
 if TYPE_CHECKING:
+    from imitator.face.emotion import EmotionKey
+    from imitator.face.gestures import GestureConfig
     from imitator.runtime.animation import Animation
     from imitator.runtime.animator import Animator, ProfileRef
     from imitator.runtime.inference import Runtime
@@ -116,6 +118,10 @@ class AnimationRequest:
     format: str = "glb"  # runtime.outputs.FORMATS
     targets: str = "basis"  # glb morph targets: basis | arkit
     text: str | None = None  # the transcript, if known
+    # the living face (runtime/living.py); None: speech only. The API route always sends its parsed fields
+    # (default: gestures on, seed 0; neutral emotion)
+    gestures: GestureConfig | None = None
+    emotion: list[EmotionKey] | None = None
 
 
 @dataclass(frozen=True)
@@ -234,7 +240,9 @@ class Engine:
         samples = decode_audio_checked(request.audio, max_seconds)
         self.require_ready()
         t0 = time.perf_counter()
-        anim, alignment = self.animate(samples, request.profile, wait_s, text=request.text)
+        anim, alignment = self.animate(
+            samples, request.profile, wait_s, text=request.text, gestures=request.gestures, emotion=request.emotion
+        )
         animate_s = time.perf_counter() - t0
         from imitator.runtime.outputs import FormatUnavailable, render
 
@@ -252,7 +260,13 @@ class Engine:
         )
 
     def animate(
-        self, audio: np.ndarray, profile_dir: ProfileRef, wait_s: float = 120.0, text: str | None = None
+        self,
+        audio: np.ndarray,
+        profile_dir: ProfileRef,
+        wait_s: float = 120.0,
+        text: str | None = None,
+        gestures: GestureConfig | None = None,
+        emotion: list[EmotionKey] | None = None,
     ) -> tuple[Animation, TextAlignment | None]:
         """-> (Animation, TextAlignment or None). With `text`, the transcript is aligned and, when it fits the
         audio, guides the lips (runtime/text_alignment.py); an unusable transcript is a 422."""
@@ -270,7 +284,9 @@ class Engine:
 
         with self.admission.animation(wait_s):
             try:
-                anim = runtime.animate(audio, profile_dir, AnimateOptions(text=text))
+                anim = runtime.animate(
+                    audio, profile_dir, AnimateOptions(text=text, gestures=gestures, emotion=emotion)
+                )
             except transcript_errors as e:
                 raise ProblemError(422, "invalid-text", f"text: {e}", "Unusable transcript") from None
             except FileNotFoundError:

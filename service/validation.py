@@ -98,7 +98,7 @@ def _open_zip(data: bytes) -> zipfile.ZipFile:
     try:
         return zipfile.ZipFile(io.BytesIO(data))
     except Exception as e:
-        raise _invalid(f"the clip NPZ could not be read: {e}")
+        raise _invalid(f"the clip NPZ could not be read: {e}") from None
 
 
 def _size(n: int) -> str:
@@ -123,7 +123,7 @@ class _Member:
         except ProblemError:
             raise
         except Exception as e:
-            raise _invalid(f"the clip's '{key}' could not be read: {e}")
+            raise _invalid(f"the clip's '{key}' could not be read: {e}") from None
         # a header that lies about its data (object arrays are pickles of any size: refused by dtype)
         if info.file_size != header + self.nbytes and not self.dtype.hasobject:
             raise _invalid(
@@ -135,7 +135,7 @@ class _Member:
         try:
             data = self.f.read(n)
         except Exception as e:  # bad CRC, corrupt deflate stream
-            raise _invalid(f"the clip's '{self.key}' could not be read: {e}")
+            raise _invalid(f"the clip's '{self.key}' could not be read: {e}") from None
         if len(data) != n:
             raise _invalid(f"the clip's '{self.key}' is truncated ({_size(n)} expected, {_size(len(data))} there)")
         return data
@@ -322,3 +322,34 @@ def match_clip_and_audio(
         )
     samples = int(round(frames / FPS * SAMPLE_RATE))
     return clip.vertices[:frames], audio[:samples]
+
+
+# the living face's form fields (POST /v1/animations): parsed before the audio is decoded, 422 naming the field
+MAX_LIVING_FIELD_CHARS = 20000
+
+
+def living_face_fields(gestures: str | None, emotion: str | None):
+    """(GestureConfig, emotion keyframes) of the request's `gestures` and `emotion` fields (runtime/living.py);
+    a bad value is a 422 invalid-gestures / invalid-emotion whose detail and `errors` name the field."""
+    from imitator.face.emotion import EmotionError
+    from imitator.face.gestures import GestureConfigError
+    from imitator.runtime.living import emotion_from_field, gestures_from_field
+
+    def bad(code: codes.ErrorCode, e: ValueError, field: str) -> ProblemError:
+        p = problem_for(code, str(e))
+        p.errors = [{"field": field, "message": str(e)}]
+        return p
+
+    for name, value in (("gestures", gestures), ("emotion", emotion)):
+        if value is not None and len(value) > MAX_LIVING_FIELD_CHARS:
+            code = codes.INVALID_GESTURES if name == "gestures" else codes.INVALID_EMOTION
+            raise bad(code, ValueError(f"{name}: at most {MAX_LIVING_FIELD_CHARS} characters"), name)
+    try:
+        config = gestures_from_field(gestures)
+    except GestureConfigError as e:
+        raise bad(codes.INVALID_GESTURES, e, e.field) from None
+    try:
+        keys = emotion_from_field(emotion)
+    except EmotionError as e:
+        raise bad(codes.INVALID_EMOTION, e, e.field) from None
+    return config, keys

@@ -14,6 +14,7 @@ from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import AnimationOut
 from ..storage import AnimationRecord, new_id, now_iso
 from ..uploads import read_upload
+from ..validation import living_face_fields
 
 router = APIRouter(prefix="/v1/animations", tags=["animations"], responses=problem_responses(401))
 
@@ -47,23 +48,42 @@ def animation_out(a: AnimationRecord) -> AnimationOut:
     "(morph-target animation; `targets=arkit` for the 52 ARKit-named shapes instead of the "
     "exact basis), npz (vertices, weights, basis, ARKit weights; with `text`, the aligned "
     "phones), phones (JSON words and phones with times), arkit (JSON ARKit-52 weights per "
-    "frame), livelink (Live Link Face CSV) or visemes (15 Oculus visemes per frame and "
-    "segments). `text`: the transcript, if known "
+    "frame), livelink (Live Link Face CSV), visemes (15 Oculus visemes per frame and "
+    "segments) or vrma (a VRM Animation: VRM expression presets and the head bone, docs/vrm.md). "
+    "`text`: the transcript, if known "
     "(English, up to 5000 characters): it is force-aligned to the audio and every m/b/p "
     "closes on its phones; a transcript that does not match the audio is not used (the "
-    "response's `text_alignment` says so) and the animation is the audio-only one.",
+    "response's `text_alignment` says so) and the animation is the audio-only one. `gestures` (default on) "
+    "and `emotion` (default neutral): the living face, deterministic (the same request gives the same bytes); "
+    "a bad value is a 422 (invalid-gestures / invalid-emotion) naming the field.",
     responses=problem_responses(404, 413, 422, 503),
 )
 def create_animation(
     response: Response,
     audio: UploadFile = File(..., description="speech audio"),
     profile_id: str | None = Form(None, description="profile; omit for the generic style"),
-    format: Literal["glb", "npz", "phones", "arkit", "livelink", "visemes"] = Form("glb"),
+    format: Literal["glb", "npz", "phones", "arkit", "livelink", "visemes", "vrma"] = Form("glb"),
     targets: Literal["basis", "arkit"] = Form("basis", description="glb morph targets"),
     text: str | None = Form(None, description="the transcript (optional)"),
+    gestures: str | None = Form(
+        None,
+        description='blinks, gaze, brows and head motion timed to the speech: "on" (the default: seed 0, every '
+        'scale 1), "off" (speech only: the bytes of the speech-only output), or a JSON object '
+        '{"enabled": true, "seed": 0, "blink_rate": 1.0, "head": 1.0, "brows": 1.0, "gaze": 1.0} (any subset; '
+        "seed an integer in [0, 2^63), scales in [0, 3]). With a profile, its measured blink rate, head motion "
+        "and brow activity.",
+    ),
+    emotion: str | None = Form(
+        None,
+        description="an expression layer over the speech: a name (neutral, the default; joy, sadness, anger, "
+        'surprise, fear, disgust), "name:intensity" (intensity in [0, 1]), a JSON object {"emotion": "joy", '
+        '"intensity": 0.6} or {"valence": v, "arousal": a} (each in [-1, 1]), or a JSON keyframe list '
+        '[{"t": 0.0, "emotion": "joy", "intensity": 0.6}, ...] (increasing t in seconds, blended over 0.5 s)',
+    ),
     owner: str = Depends(require_owner),
     svc: Services = Depends(services),
 ) -> AnimationOut:
+    gesture_config, emotion_keys = living_face_fields(gestures, emotion)  # a 422 before the audio is decoded
     profile_dir, version, pid = None, 0, None
     if profile_id:
         found = svc.serving_profile(owner, profile_id)
@@ -72,7 +92,15 @@ def create_animation(
         p, profile_dir = found
         pid, version = p.id, p.version
     out = svc.engine.render(
-        AnimationRequest(read_upload(audio, svc.settings.max_audio_bytes, "audio"), profile_dir, format, targets, text),
+        AnimationRequest(
+            read_upload(audio, svc.settings.max_audio_bytes, "audio"),
+            profile_dir,
+            format,
+            targets,
+            text,
+            gestures=gesture_config,
+            emotion=emotion_keys,
+        ),
         svc.settings.max_audio_seconds,
     )
     svc.metrics.animation_seconds.observe(out.animate_s)
@@ -113,7 +141,7 @@ def _download(animation_id: str, fmt: str, owner: str, svc: Services):
     try:  # an object store: streamed through, nothing kept on this replica
         body = svc.blobs.open(a.blob_key)
     except BlobNotFound:
-        raise not_found(f"{fmt} animation")
+        raise not_found(f"{fmt} animation") from None
     return StreamingResponse(
         _chunks(body),
         media_type=MEDIA_TYPES[fmt],
@@ -166,6 +194,16 @@ def get_json(animation_id: str, owner: str = Depends(require_owner), svc: Servic
 )
 def get_csv(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
     return _download(animation_id, "livelink", owner, svc)
+
+
+@router.get(
+    "/{animation_id}.vrma",
+    response_class=FileResponse,
+    summary="Download a VRM Animation (VRMA)",
+    responses={**problem_responses(404), 200: {"content": {"model/gltf-binary": {}}}},
+)
+def get_vrma(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    return _download(animation_id, "vrma", owner, svc)
 
 
 @router.get("/{animation_id}", response_model=AnimationOut, responses=problem_responses(404))
