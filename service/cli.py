@@ -23,11 +23,9 @@ def serve(
         from .app import create_app
 
         app = create_app(settings)
-    except (
-        Exception
-    ) as e:  # ConfigurationError, invalid settings values (IMITATOR_ADAPT_CONFIG ...), unwritable data dir
+    except Exception as e:  # ConfigurationError, invalid settings (IMITATOR_ADAPT_CONFIG ...), unwritable data dir
         print(f"imitator serve: error: {e}", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(2) from None
     print(
         f"Imitator API on http://{settings.host}:{settings.port} (docs: /docs); data in {settings.data_dir}",
         file=sys.stderr,
@@ -37,11 +35,13 @@ def serve(
 
 
 def uvicorn_config(app, settings: Settings, **kw):
-    """The server's uvicorn settings (also used by the tests' in-process server): one process, and
-    request headers that must arrive within IMITATOR_HEADER_TIMEOUT_S (service/http_protocol.py)."""
+    """The server's uvicorn settings (also used by the tests' in-process server): one process, request headers
+    that must arrive within IMITATOR_HEADER_TIMEOUT_S (service/http_protocol.py), WebSocket messages of at most
+    limits.WS_MAX_MESSAGE_BYTES."""
     import uvicorn
 
     from .http_protocol import header_deadline_protocol
+    from .limits import WS_MAX_MESSAGE_BYTES
 
     base = dict(
         host=settings.host,
@@ -49,6 +49,7 @@ def uvicorn_config(app, settings: Settings, **kw):
         log_level=settings.log_level,
         workers=1,
         http=header_deadline_protocol(settings.header_timeout_s),
+        ws_max_size=WS_MAX_MESSAGE_BYTES,  # uvicorn's default, 16 MiB, was read whole before the key check
     )
     base.update(kw)
     return uvicorn.Config(app, **base)

@@ -22,6 +22,14 @@ from .problems import PROBLEM_MEDIA_TYPE, problem_body
 
 MULTIPART_OVERHEAD = 1024 * 1024  # form boundaries, small fields
 
+# WebSocket (/v1/stream) message cap, enforced by the transport (uvicorn's ws_max_size) from the frame header,
+# before any payload is buffered: the largest message the protocol has is a 1 s pcm_f32le chunk (64,000 bytes);
+# a start message is under 1 KB. A bigger message closes the connection with 1009. It bounds what a client
+# without a key can make the server hold (the token comes in the first message) to this much per connection.
+WS_MAX_MESSAGE_BYTES = 256 * 1024
+# the JSON text messages (start, end) are parsed only up to this size: a longer one is a protocol error (1008)
+WS_MAX_TEXT_BYTES = 8 * 1024
+
 
 class BodyLimitMiddleware:
     """Also bounds how long the server waits for the next piece of a body (``read_timeout_s``): a client

@@ -315,3 +315,37 @@ def test_owner_ids_are_keyed_and_old_databases_upgrade_in_place(tmp_path):
             db2.execute("SELECT owner FROM profiles").fetchone()[0]
             == hmac.new(b"shared-secret", KEY_A.encode(), hashlib.sha256).hexdigest()
         )
+
+
+# ---------------------------------------------------------------- issue 35: hostile clients of the new surfaces
+def _chaos_server(tmp_path, **env):
+    from benchmarks.reliability import Server
+
+    return Server(tmp_path, model_dir=make_fake_model_dir(tmp_path), env=env)
+
+
+def test_keyless_stream_clients_cannot_make_the_server_hold_their_frames(tmp_path):
+    """Issue 35 (1): 90 clients without a key each send one 16 MiB text frame on /v1/stream. The server reads at
+    most the frame cap (service/limits.py WS_MAX_MESSAGE_BYTES) of each: its RSS (the real server process, from
+    /proc) grows by under 100 MB (it was 1.7 GB), and every client gets a close, none a hang."""
+    from benchmarks.reliability import bad_key_ws, deep_json_start, keyless_ws_flood, run_attack
+
+    srv = _chaos_server(tmp_path)
+    srv.start()
+    try:
+        flood = run_attack(srv, "keyless-16MiB-frames", keyless_ws_flood(clients=90, frame_mb=16))
+        assert flood.tried == 90 and flood.hangs == 0, flood
+        assert set(flood.status) <= {"ws 1009", "closed"}, flood  # the transport's "message too big", or a reset
+        assert flood.peak_rss_mb - flood.rss_before_mb < 100, flood
+        # a wrong key on the upgrade request: an error frame and 4401 at once, before a message is read
+        bad = run_attack(srv, "bad-key-upgrade", bad_key_ws(clients=10))
+        assert bad.status == {"ws 4401": 10}, bad
+        # start messages nested deeper than the JSON parser goes: a protocol error (1008), not 1011 and a traceback
+        for with_key in (False, True):
+            for depth in (200_000, 5_000):  # over the start message's byte cap, and under it
+                deep = run_attack(srv, "deep-json", deep_json_start(depth, with_key=with_key))
+                assert deep.status == {"ws 1008": 2}, (depth, with_key, deep)
+        assert "Traceback" not in srv.tail(100_000), srv.tail()
+        assert srv.alive()
+    finally:
+        srv.stop()

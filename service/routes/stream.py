@@ -7,6 +7,11 @@ they are final (docs/streaming.md has the protocol).
 Errors are an `{"type": "error", "code", "detail"}` frame, then a close: 4401 for a missing or bad key,
 4404 for a profile the key does not own, 1008 for a protocol error, 1009 for a stream over the audio
 limit, 1013 when the server is full.
+
+What a client without a key can cost is bounded: a bearer header is checked before anything is read (a bad
+one gets 4401 at once); without one, the first message (which carries the `token`) must come within
+IMITATOR_STREAM_IDLE_TIMEOUT_S, the transport reads no message over limits.WS_MAX_MESSAGE_BYTES (1009), and
+a text message over limits.WS_MAX_TEXT_BYTES, or nested deeper than the JSON parser goes, is a 1008.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from imitator.runtime.animator import ModelFileMissing
 
 from ..engine import Busy
+from ..limits import WS_MAX_TEXT_BYTES
 from ..streams import ENCODINGS, LiveStream, StreamError, StreamStats, decode_pcm, parse_start
 
 router = APIRouter(tags=["streaming"])
@@ -41,13 +47,13 @@ async def _fail(websocket: WebSocket, err: StreamError) -> None:
 async def stream(websocket: WebSocket):
     svc = websocket.app.state.services
     settings, hub, metrics = svc.settings, svc.streams, svc.metrics
+    keyring = websocket.app.state.keyring
+    header = websocket.headers.get("authorization")
+    owner = keyring.owner_for_header(header) if header is not None else None
     await websocket.accept()
     slot = None  # the Engine's admission slot for this stream, held until it ends
     try:
-        keyring = websocket.app.state.keyring
-        header = websocket.headers.get("authorization")
-        owner = keyring.owner_for_header(header) if header is not None else None
-        if header is not None and owner is None:
+        if header is not None and owner is None:  # refused before any message of the client's is read
             raise StreamError("unauthorized", "unknown API key", close_code=4401)
         try:
             raw = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
@@ -57,7 +63,7 @@ async def stream(websocket: WebSocket):
             return
         if raw.get("text") is None:
             raise StreamError("bad-message", "the first message must be the JSON start message, not audio")
-        start = parse_start(raw["text"])
+        start = _parse_start(raw["text"])
         if owner is None:  # no header: the browser way, a token in the start message
             if not start.token:
                 raise StreamError(
@@ -163,10 +169,7 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
             frames = await hub.run(live.push, samples)
             await _send_frames(websocket, frames, arrived, stats, metrics)
             continue
-        try:
-            body = json.loads(msg.get("text") or "")
-        except ValueError:
-            body = None
+        body = _json_text(msg.get("text") or "")
         if not isinstance(body, dict) or body.get("type") != "end":
             raise StreamError("bad-message", 'expected binary audio frames or {"type": "end"}')
         frames = await hub.run(live.finish)
@@ -174,6 +177,27 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
         await websocket.send_text(json.dumps({"type": "end", "frames": stats.frames_sent, "stats": stats.summary()}))
         await websocket.close(code=1000)
         return
+
+
+def _parse_start(text: str):
+    if len(text) > WS_MAX_TEXT_BYTES:
+        raise StreamError(
+            "bad-message", f"the start message is {len(text)} characters; at most {WS_MAX_TEXT_BYTES} are read"
+        )
+    try:
+        return parse_start(text)
+    except RecursionError:  # nested deeper than json's parser goes: the client's error, not the server's
+        raise StreamError("bad-message", "the start message is nested too deeply to be a start message") from None
+
+
+def _json_text(text: str):
+    """A later text message as JSON, or None when it is too long, not JSON, or nested too deeply."""
+    if len(text) > WS_MAX_TEXT_BYTES:
+        return None
+    try:
+        return json.loads(text)
+    except (ValueError, RecursionError):
+        return None
 
 
 async def _send_frames(websocket, frames: list[dict], arrived: float, stats, metrics) -> None:
