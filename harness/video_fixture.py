@@ -10,12 +10,16 @@ mouth opening (not triangulated) is painted as a dark mouth interior. Muxed with
 by PyAV: h264 + aac, 30 fps.
 
     video_bytes, truth = make_fixture(seconds=4.0)      # truth.vertices (T,468,3) m, truth.audio 16 kHz
+
+Non-verbal truth (tests/test_nonverbal.py): ``with_blinks(truth, rate_per_min, seed)`` adds blinks at known frames
+(the eyeBlink targets of face.arkit's gesture basis, shaped by face.gestures.blink_curve), and ``head_degrees``
+sets the head motion's amplitude; ``truth.head_pose_deg`` is the rendered head rotation [yaw, pitch, roll].
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from functools import lru_cache
 from pathlib import Path
@@ -36,6 +40,8 @@ class Truth:
     template: np.ndarray  # (468,3) the neutral face the motion was made on
     text: str
     source: str
+    blinks: list = field(default_factory=list)  # (first frame, duration s) of each blink added by with_blinks
+    head_pose_deg: np.ndarray | None = None  # (T,3) [yaw, pitch, roll] degrees rendered (make_fixture with motion)
 
 
 @lru_cache(maxsize=4)
@@ -79,15 +85,56 @@ def _rot(yaw, pitch, roll):
     return Rz @ Ry @ Rx
 
 
-def head_motion(num_frames: int, seed: int = 0, degrees: float = 3.0, pixels: float = 6.0):
-    """Per-frame (R (3,3), t (2,) px): slow sinusoids, a few degrees and pixels."""
+def _head_waves(num_frames: int, seed: int, degrees: float, pixels: float) -> tuple[np.ndarray, np.ndarray]:
+    """((T,3) radians [yaw, pitch, roll], (T,2) px): slow sinusoids; pitch and roll at 0.7 of the yaw's amplitude."""
     rng = np.random.default_rng(seed)
     f = rng.uniform(0.15, 0.5, 5)
     ph = rng.uniform(0, 2 * np.pi, 5)
     t = np.arange(num_frames) / FPS
     a = np.deg2rad(degrees) * np.sin(2 * np.pi * f[:3, None] * t + ph[:3, None])
     tr = pixels * np.sin(2 * np.pi * f[3:, None] * t + ph[3:, None])
-    return [(_rot(a[0, k], 0.7 * a[1, k], 0.7 * a[2, k]), tr[:, k]) for k in range(num_frames)]
+    return (a * np.array([1.0, 0.7, 0.7])[:, None]).T, tr.T
+
+
+def head_angles(num_frames: int, seed: int = 0, degrees: float = 3.0) -> np.ndarray:
+    """(T,3) degrees [yaw, pitch, roll] of head_motion's rotations (R = Rz(roll) Ry(yaw) Rx(pitch): for a few
+    degrees the order changes the angles by under 1 %, so these are face.gestures' yaw/pitch/roll)."""
+    return np.rad2deg(_head_waves(num_frames, seed, degrees, 0.0)[0])
+
+
+def head_motion(num_frames: int, seed: int = 0, degrees: float = 3.0, pixels: float = 6.0):
+    """Per-frame (R (3,3), t (2,) px): slow sinusoids, a few degrees and pixels."""
+    a, tr = _head_waves(num_frames, seed, degrees, pixels)
+    return [(_rot(a[k, 0], a[k, 1], a[k, 2]), tr[k]) for k in range(num_frames)]
+
+
+def blink_frames(num_frames: int, rate_per_min: float, seed: int = 0, fps: int = FPS) -> list[int]:
+    """First frames of blinks at ``rate_per_min``: intervals of 60/rate s jittered by +-30 %, none in the first or
+    last half second (a blink cut by the clip's ends is not a whole one)."""
+    rng = np.random.default_rng(seed)
+    mean = 60.0 / rate_per_min
+    frames, t = [], rng.uniform(0.5, 0.5 + mean)
+    while t < num_frames / fps - 0.5 - 0.5:
+        frames.append(int(round(t * fps)))
+        t += mean * rng.uniform(0.7, 1.3)
+    return frames
+
+
+def with_blinks(truth: Truth, rate_per_min: float, seed: int = 0, duration_s: float = 0.3) -> Truth:
+    """``truth`` with blinks at ``rate_per_min`` (blink_frames) added: both lids by face.arkit's eyeBlink targets
+    (they meet at weight 1), each shaped by face.gestures.blink_curve."""
+    from imitator.face.arkit import ARKIT_NAMES, build_arkit_basis
+    from imitator.face.gestures import blink_curve
+
+    T = len(truth.vertices)
+    basis = build_arkit_basis(truth.template, gestures=True)
+    lids = basis[ARKIT_NAMES.index("eyeBlinkLeft")] + basis[ARKIT_NAMES.index("eyeBlinkRight")]
+    starts = blink_frames(T, rate_per_min, seed)
+    w = np.zeros(T)
+    for f0 in starts:
+        w = np.maximum(w, blink_curve((np.arange(T) - f0) / FPS, duration_s))
+    verts = truth.vertices + (w[:, None, None] * lids[None]).astype(np.float32)
+    return replace(truth, vertices=verts, blinks=[(f, duration_s) for f in starts])
 
 
 class Warper:
@@ -124,14 +171,21 @@ class Warper:
         )
 
 
-def image_points(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0, motion: bool = True):
+def image_points(
+    vertices: np.ndarray,
+    template: np.ndarray,
+    size: int = 512,
+    seed: int = 0,
+    motion: bool = True,
+    head_degrees: float = 3.0,
+):
     """Yield each frame's (468,2) image pixels (x right, y down) of ``vertices`` (T,468,3) in the rendered video:
     the photo's similarity and the head motion, as render_frames warps them (also the ground truth of where every
     vertex is seen: benchmarks/lift_flow.py)."""
     _, lm = photo(size)
     s, R, t = projection(template, lm)
     centre = template[mm.RIGID_VERTICES].mean(0)
-    moves = head_motion(len(vertices), seed) if motion else [(np.eye(3), np.zeros(2))] * len(vertices)
+    moves = head_motion(len(vertices), seed, head_degrees) if motion else [(np.eye(3), np.zeros(2))] * len(vertices)
     for k, v in enumerate(vertices):
         Rh, th = moves[k]
         vm = (v - centre) @ Rh.T + centre
@@ -139,8 +193,16 @@ def image_points(vertices: np.ndarray, template: np.ndarray, size: int = 512, se
         yield np.stack([q[:, 0] + th[0], -q[:, 1] + th[1]], axis=1)
 
 
-def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, seed: int = 0, motion: bool = True):
-    """Yield RGB frames (size,size,3) uint8 of the photo performing ``vertices`` (T,468,3)."""
+def render_frames(
+    vertices: np.ndarray,
+    template: np.ndarray,
+    size: int = 512,
+    seed: int = 0,
+    motion: bool = True,
+    head_degrees: float = 3.0,
+):
+    """Yield RGB frames (size,size,3) uint8 of the photo performing ``vertices`` (T,468,3), the head turning by
+    head_motion(T, seed, head_degrees) when ``motion``."""
     import cv2
 
     from imitator.face.topology import default_topology
@@ -149,7 +211,7 @@ def render_frames(vertices: np.ndarray, template: np.ndarray, size: int = 512, s
     warper = Warper(img, lm[: mm.NUM_VERTICES], default_topology().faces)
     src_xy = lm[: mm.NUM_VERTICES, :2]
     lip_poly = np.array(mm.INNER_UPPER + mm.INNER_LOWER[::-1][1:-1])
-    for dst in image_points(vertices, template, size, seed, motion):
+    for dst in image_points(vertices, template, size, seed, motion, head_degrees):
         # global affine dst -> src for the background (least squares on all vertices)
         A = np.concatenate([dst, np.ones((len(dst), 1))], 1)
         bg = np.linalg.lstsq(A, src_xy, rcond=None)[0].T  # (2,3)
@@ -314,12 +376,17 @@ def make_fixture(
     container: str = "mp4",
     faces: int = 1,
     blank_share: float = 0.0,
+    head_degrees: float = 3.0,
 ) -> tuple[bytes, Truth]:
     """(video bytes, Truth). ``faces=2`` shows the face twice side by side; ``blank_share`` blanks that
-    share of the frames (face lost); ``audio=False`` writes no audio track."""
+    share of the frames (face lost); ``audio=False`` writes no audio track; ``head_degrees``: the head motion's
+    yaw amplitude (pitch and roll 0.7 of it), recorded in the returned truth's head_pose_deg."""
     truth = truth or default_truth(seconds)
-    frames = render_frames(truth.vertices, truth.template, size=size, seed=seed, motion=motion)
     T = len(truth.vertices)
+    truth = replace(truth, head_pose_deg=head_angles(T, seed, head_degrees) if motion else np.zeros((T, 3)))
+    frames = render_frames(
+        truth.vertices, truth.template, size=size, seed=seed, motion=motion, head_degrees=head_degrees
+    )
     blank = set(range(int(T * 0.3), int(T * 0.3) + int(round(blank_share * T)))) if blank_share > 0 else set()
 
     def post(it):

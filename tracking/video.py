@@ -79,6 +79,12 @@ class TrackedClip:
     audio: np.ndarray  # (S,) float32 16 kHz, S ~ T/30*16000
     template: np.ndarray  # (468,3) float32 neutral face estimate
     info: dict = field(default_factory=dict)
+    # mediapipe's own per-frame tracks at the same 30 fps (the lift's `vertices` are refit to the model's basis and
+    # lose the eyelids): "landmarks" (T,468,3) float32 pose removed, metric; "poses" (T,3,4) float32 [sR | t]
+    # taking each frame's model-axis landmarks onto the template (pose_matrix: 3-D, mediapipe's depth); "head_poses"
+    # the pose the non-verbal style reads: with a basis the lift's (fitted to the flow-tracked upper face), else
+    # tracking.lift.fit_poses_2d on mediapipe's upper-face landmarks ("head_pose_method" says which).
+    raw: dict = field(default_factory=dict)
 
 
 def looks_like_video(data: bytes) -> bool:
@@ -469,6 +475,7 @@ def track_video(
     # recorded but only applied on request: mediapipe's iris depth is biased by ~5% on our fixture.
     scale = ipd_ratio if ipd_scale and 0.75 < ipd_ratio < 1.33 else 1.0
     norm = norm[:, : mm.NUM_VERTICES] * scale
+    raw_landmarks = norm
     lifted = None
     if basis is not None:
         from imitator.tracking.lift import lift, predicted_image_points
@@ -528,6 +535,20 @@ def track_video(
         )
     out_t = t0 + np.arange(frames) / FPS
     verts = resample_times(norm, times[idx], out_t)
+    if lifted is not None:
+        head_poses, head_method = lifted.poses, "the lift's 2-D pose (flow-tracked upper face)"
+    else:
+        from imitator.tracking.lift import fit_poses_2d, upper_face_vertices
+
+        upper = upper_face_vertices(template)
+        head_poses = fit_poses_2d(pts[:, upper, :2], template[upper], poses)
+        head_method = "2-D pose of mediapipe's upper-face landmarks"
+    raw = {
+        "landmarks": resample_times(raw_landmarks, times[idx], out_t).astype(np.float32),
+        "poses": resample_times(poses, times[idx], out_t).astype(np.float32),
+        "head_poses": resample_times(head_poses, times[idx], out_t).astype(np.float32),
+        "head_pose_method": head_method,
+    }
     if smooth_sigma > 0:
         from scipy.ndimage import gaussian_filter1d
 
@@ -561,4 +582,4 @@ def track_video(
     }
     if "truncated" in stats:
         info_d["truncated"] = stats["truncated"]
-    return TrackedClip(vertices=verts, audio=audio.astype(np.float32), template=tpl, info=info_d)
+    return TrackedClip(vertices=verts, audio=audio.astype(np.float32), template=tpl, info=info_d, raw=raw)
