@@ -130,7 +130,8 @@ def tracks_from_video(raw: dict, audio: np.ndarray | None, fps: int = FPS) -> No
         brow_height(lm),
         head_angles_about_mean(head),
         audio,
-        source=f"video: eyelids and brows from mediapipe's landmarks, head from {raw.get('head_pose_method', 'its pose')}",
+        source="video: eyelids and brows from mediapipe's landmarks, head from "
+        + str(raw.get("head_pose_method", "its pose")),
     )
 
 
@@ -368,6 +369,27 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
     if brow is not None:
         values["brow_activity"] = brow
     return replace(base, **values), prov
+
+
+def clip_tracks(clip) -> NonverbalTracks:
+    """An enrolment.pipeline.EnrolmentClip's tracks: a video's (measured when it was tracked), else its mesh's."""
+    if getattr(clip, "nonverbal", None) is not None:
+        return clip.nonverbal
+    return tracks_from_mesh(clip.vertices, clip.audio)
+
+
+def save_profile_style(profile_dir, clips: list) -> dict:
+    """Measure a job's clips (EnrolmentClip) and write profile_dir/nonverbal.json; returns the written document
+    (what the job reports as `nonverbal`)."""
+    from imitator.face.nonverbal import save_style, style_document
+
+    tracks = [clip_tracks(c) for c in clips]
+    style, prov = measure_style(tracks)
+    for name in prov:
+        if prov[name]["source"] == "measured":
+            prov[name]["clips"] = sorted({t.source for t in tracks})
+    save_style(profile_dir, style, prov)
+    return style_document(style, prov)
 
 
 def _brow_activity(clips: list[NonverbalTracks]) -> tuple[dict, float | None]:

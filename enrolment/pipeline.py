@@ -33,6 +33,9 @@ class EnrolmentClip:
     vertices: np.ndarray  # (T,V,3) m, 30 fps
     audio: np.ndarray  # 16 kHz float32
     template: np.ndarray | None = None
+    # a video's non-verbal tracks (enrolment.nonverbal.NonverbalTracks, from the tracker's raw landmarks and head
+    # pose); None: measured from `vertices` (a mesh clip)
+    nonverbal: object | None = None
 
 
 def adapt_config_for(video: bool, configured: dict | None) -> dict:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .pipeline import AnimatorProvider, Progress, runtime_animator
+from .pipeline import AnimatorProvider, EnrolmentClip, Progress, runtime_animator
 
 if TYPE_CHECKING:  # the tracking imports OpenCV: loaded where a video job needs it
     from imitator.tracking.lift import LiftConfig
@@ -37,8 +37,22 @@ def track_video_clip(
     neutral_seconds: float = 0.0,
     lift_config: LiftConfig | None = None,
 ):
-    """Video file -> (vertices (T,468,3) 30 fps, audio 16 kHz, neutral template) with tracking.video
-    (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
+    """(vertices, audio, neutral) of track_video_enrolment's clip."""
+    clip = track_video_enrolment(path, model_dir, progress, generic_animator, neutral_seconds, lift_config)
+    return clip.vertices, clip.audio, clip.template
+
+
+def track_video_enrolment(
+    path: Path,
+    model_dir: Path,
+    progress: Progress,
+    generic_animator: AnimatorProvider = None,
+    neutral_seconds: float = 0.0,
+    lift_config: LiftConfig | None = None,
+) -> EnrolmentClip:
+    """Video file -> EnrolmentClip: vertices (T,468,3) 30 fps, audio 16 kHz, neutral template, and the non-verbal
+    tracks (enrolment.nonverbal, from the tracker's raw landmarks and head pose of the speech part), with
+    tracking.video (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
     Animator of model_dir, for the generic style's level; called only when the model has an expression basis
     (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed).
     ``neutral_seconds``: the clip starts with that long a hold of the person's relaxed, silent face
@@ -47,6 +61,8 @@ def track_video_clip(
     from imitator.face.topology import Topology
     from imitator.tracking.lift import LiftConfig, blend_neutral_level, load_basis
     from imitator.tracking.video import VideoError, track_video
+
+    from .nonverbal import tracks_from_video
 
     lift_config = lift_config or LiftConfig()
     template = Topology.load(model_dir / "topology.npz").template
@@ -63,8 +79,10 @@ def track_video_clip(
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
     if neutral_seconds > 0:
         vertices, audio, neutral = held_neutral_motion(clip.vertices, clip.audio, neutral_seconds, basis, lift_config)
+        cut = len(clip.vertices) - len(vertices)  # the hold: the style is measured on the speech after it
+        raw = {k: v[cut:] if isinstance(v, np.ndarray) else v for k, v in clip.raw.items()}
         progress("tracking", 0.25)
-        return vertices, audio, neutral
+        return EnrolmentClip(vertices, audio, neutral, tracks_from_video(raw, audio))
     neutral = clip.template
     share = lift_config.generic_level_share
     if basis is not None and share > 0:
@@ -73,7 +91,7 @@ def track_video_clip(
         generic = runtime_animator(model_dir, generic_animator).animate(clip.audio)
         neutral = blend_neutral_level(clip.vertices, clip.template, generic.vertices - generic.template[None], share)
     progress("tracking", 0.25)
-    return clip.vertices, clip.audio, neutral
+    return EnrolmentClip(clip.vertices, clip.audio, neutral, tracks_from_video(clip.raw, clip.audio))
 
 
 def held_neutral_motion(

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from imitator.enrolment.nonverbal import save_profile_style
 from imitator.enrolment.pipeline import (
     EnrolmentClip,
     UserFacingError,
@@ -38,7 +39,7 @@ from imitator.enrolment.pipeline import (
     adapt_config_for,
     smoke_test_profile,
 )
-from imitator.enrolment.video import VideoProblem, track_video_clip
+from imitator.enrolment.video import VideoProblem, track_video_enrolment
 
 from .blobs import BlobStore, open_blob_store
 from .settings import Settings
@@ -227,14 +228,12 @@ def run_job(
                 )
                 try:
                     clips.append(
-                        EnrolmentClip(
-                            *track_video_clip(
-                                blobs.local_path(f"jobs/{job_id}/{name}"),
-                                Path(model_dir),
-                                clip_progress,
-                                runtime_animator,
-                                neutral_seconds=neutral_seconds,
-                            )
+                        track_video_enrolment(
+                            blobs.local_path(f"jobs/{job_id}/{name}"),
+                            Path(model_dir),
+                            clip_progress,
+                            runtime_animator,
+                            neutral_seconds=neutral_seconds,
                         )
                     )
                 except VideoProblem as e:
@@ -258,6 +257,8 @@ def run_job(
         )
         progress("verifying", 0.92)
         smoke_test_profile(Path(model_dir), staging, clips[0].audio, runtime_animator)
+        # the person's blinks, head motion and brows, in every version (docs/gestures.md, "The person's own style")
+        nonverbal = save_profile_style(staging, clips)
         result = enrolment_result(staging)
         if job.input_key.endswith("/input.video") and result is not None:
             # where each video's neutral face came from (docs/video.md, the neutral level)
@@ -266,6 +267,7 @@ def run_job(
                 if neutral_seconds > 0
                 else "estimated (the video shows no neutral hold)"
             )
+        result = {**(result or {}), "nonverbal": nonverbal}
         (staging / "profile.json").exists() or (staging / "profile.json").write_text(
             json.dumps({"profile_id": job.profile_id, "job_id": job_id})
         )
