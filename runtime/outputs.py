@@ -8,14 +8,23 @@ arkit     JSON: the 52 ARKit names in Apple's order, fps, frames x 52 weights, t
           head_pose and gaze
 livelink  Live Link Face CSV (with gestures: head and eye rotations in radians)
 visemes   JSON: 15 Oculus visemes per frame and the dominant viseme's segments
+vrma      VRM Animation (VRMC_vrm_animation GLB): VRM expression presets and the head bone (runtime/vrma.py)
 """
 
 from __future__ import annotations
 
 import json
 
-FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes")
-EXTENSIONS = {"glb": "glb", "npz": "npz", "phones": "json", "arkit": "json", "livelink": "csv", "visemes": "json"}
+FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes", "vrma")
+EXTENSIONS = {
+    "glb": "glb",
+    "npz": "npz",
+    "phones": "json",
+    "arkit": "json",
+    "livelink": "csv",
+    "visemes": "json",
+    "vrma": "vrma",
+}
 MEDIA_TYPES = {
     "glb": "model/gltf-binary",
     "npz": "application/octet-stream",
@@ -23,6 +32,7 @@ MEDIA_TYPES = {
     "arkit": "application/json",
     "livelink": "text/csv",
     "visemes": "application/json",
+    "vrma": "model/gltf-binary",
 }
 TARGETS = ("basis", "arkit")
 
@@ -53,7 +63,7 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
             f"{anim.vertices.shape[1]} vertices (use format=glb, npz, phones or visemes)"
         )
     arkit = None
-    if needs_arkit or (fmt == "npz" and arkit_available(anim)):
+    if needs_arkit or (fmt in ("npz", "vrma") and arkit_available(anim)):
         from .blendshapes import ArkitSolver
         from .living import arkit_weights
 
@@ -72,6 +82,10 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
             phone_times=alignment.phone_times if used else None,
             arkit=arkit[0] if arkit is not None else None,
         )
+    if fmt == "vrma":
+        from .vrma import vrma_for_animation
+
+        return vrma_for_animation(anim, arkit[0] if arkit is not None else None, alignment)
     if fmt == "phones":
         from .text_alignment import phones_document
 
