@@ -25,7 +25,7 @@ import numpy as np
 
 from .animation import Animation
 from .animator import Animator, ProfileRef
-from .living import FaceLayers
+from .living import FaceLayers, layers_on
 from .streaming import AnimationStream, FrameBlock, StreamOptions, StreamTooLong
 
 if TYPE_CHECKING:
@@ -138,7 +138,7 @@ class Runtime:
                 progress=options.progress,
             )
             anim.info[ALIGNMENT_INFO] = alignment
-        if (options.gestures is None or not options.gestures.enabled) and not options.emotion:
+        if not layers_on(options.gestures, options.emotion):
             return anim
         t0 = time.perf_counter()
         anim = self.layers.apply(anim, audio, options.gestures, options.emotion, profile)

@@ -57,6 +57,11 @@ def has_mediapipe_topology(anim: Animation) -> bool:
     return anim.vertices.shape[1] == mm.NUM_VERTICES
 
 
+def layers_on(gestures: GestureConfig | None, emotion: list[EmotionKey] | None) -> bool:
+    """Whether either layer does anything: enabled gestures, or an emotion keyframe that is not neutral."""
+    return (gestures is not None and gestures.enabled) or any(k.mix for k in emotion or ())
+
+
 class FaceLayers:
     """Adds the layers to animations of one model; caches the protected targets per template (17 ms to build)."""
 
@@ -86,9 +91,10 @@ class FaceLayers:
         profile=None,
     ) -> Animation:
         """`anim` with the gesture layer (None or disabled: none) and the emotion layer (None or []: none)."""
-        on = gestures is not None and gestures.enabled
-        if not on and not emotion:
+        if not layers_on(gestures, emotion):
             return anim
+        on = gestures is not None and gestures.enabled
+        emotion = emotion if any(k.mix for k in emotion or ()) else None
         T, fps = anim.num_frames, anim.fps
         layer = np.zeros((T, len(ARKIT_NAMES)), np.float32)
         fields: dict = {}
@@ -113,40 +119,42 @@ class FaceLayers:
         return replace(out, layer=layer, speech_vertices=anim.vertices, info=info, **fields)
 
 
-def lip_effects(targets: np.ndarray, inner_upper: np.ndarray, inner_lower: np.ndarray) -> np.ndarray:
-    """(52,) mm: how far each ARKit target at weight 1 moves the inner-lip pairs apart (vertically, mean)."""
-    B = np.asarray(targets, np.float64)
-    return (B[:, inner_upper, 1] - B[:, inner_lower, 1]).mean(axis=1) * 1e3
-
-
-def guard_closures(layer: np.ndarray, speech_gap_mm: np.ndarray, effects_mm: np.ndarray) -> np.ndarray:
-    """The layer's ARKit weights with their lip-parting channels faded out where the speech closes the lips and
-    their lip-closing channels faded out where it opens them, so adding the layer to the speech solve keeps
-    the m/b/p closures and the open vowels of the ARKit output (the mesh is guarded by apply_layer itself)."""
+def guard_closures(
+    layer: np.ndarray, speech_gap_mm: np.ndarray, rig_gap_mm: np.ndarray, effects_mm: np.ndarray
+) -> np.ndarray:
+    """The layer's ARKit weights made safe to add to the speech solve at the lips:
+    - lip-parting channels (effects_mm > 0: the target moves the inner lips apart) fade out where the speech
+      animation closes the lips (speech_gap_mm under OPEN_GAP_MM, gone under CLOSED_GAP_MM): m/b/p stay closed;
+    - lip-closing channels (mouthPress, mouthClose) fade out where the speech opens the lips, and never close
+      the rig's lips past contact (rig_gap_mm: the speech weights' signed gap on the ARKit targets): the targets
+      press through each other beyond it, which reads as parted lips.
+    The mesh needs none of this: apply_layer keeps the speech's inner-lip gaps exactly."""
     closed = np.clip((OPEN_GAP_MM - np.asarray(speech_gap_mm, np.float64)) / (OPEN_GAP_MM - CLOSED_GAP_MM), 0, 1)
     w = np.asarray(layer, np.float64).copy()
     parting, closing = effects_mm > LIP_EFFECT_MM, effects_mm < -LIP_EFFECT_MM
     w[:, parting] *= (1.0 - closed)[:, None]
-    w[:, closing] *= closed[:, None]
+    if closing.any():
+        shut = -(w[:, closing] @ effects_mm[closing])  # mm the layer would close
+        room = np.clip(np.asarray(rig_gap_mm, np.float64), 0, None)
+        w[:, closing] *= (closed * np.clip(room / np.maximum(shut, 1e-9), 0, 1))[:, None]
     return w.astype(np.float32)
 
 
 def arkit_weights(anim: Animation, solver) -> tuple[np.ndarray, np.ndarray]:
     """(weights (T,52), targets (52,V,3)) of the animation's ARKit outputs: the speech-only solve
     (runtime.blendshapes.ArkitSolver) for a speech-only animation; with a layer, that solve on the speech
-    vertices plus the guarded layer, on the targets with the eye, brow and nose shapes."""
+    vertices plus the guarded layer (guard_closures), on the targets with the eye, brow and nose shapes."""
     if anim.layer is None:
         return solver.weights(anim)
-    from imitator.face import mediapipe_mesh as mm
-
-    speech = anim.speech_vertices if anim.speech_vertices is not None else anim.vertices
+    speech = np.asarray(anim.speech_vertices if anim.speech_vertices is not None else anim.vertices, np.float32)
     tpl = np.asarray(anim.template, np.float32)
-    w_speech = solver.fit(anim.template).solve(np.asarray(speech, np.float32) - tpl[None])
+    w_speech = solver.fit(anim.template).solve(speech - tpl[None])
     B = solver.gesture_basis(anim.template)
-    up, lo = np.array(mm.INNER_UPPER[1:-1]), np.array(mm.INNER_LOWER[1:-1])
-    pair = np.asarray(anim.inner_lip_pair)
-    gap_mm = np.abs(speech[:, pair[0], 1] - speech[:, pair[1], 1]) * 1e3
-    return combine_arkit(w_speech, guard_closures(anim.layer, gap_mm, lip_effects(B, up, lo))), B
+    up, lo = (int(i) for i in anim.inner_lip_pair)
+    effects = (np.asarray(B[:, up, 1], np.float64) - B[:, lo, 1]) * 1e3  # (52,) mm of inner-lip gap per unit weight
+    rig_gap = (float(tpl[up, 1]) - float(tpl[lo, 1])) * 1e3 + w_speech.astype(np.float64) @ effects
+    speech_gap = np.linalg.norm(speech[:, up] - speech[:, lo], axis=-1) * 1e3
+    return combine_arkit(w_speech, guard_closures(anim.layer, speech_gap, rig_gap, effects)), B
 
 
 # ----------------------------------------------------------------------------- request fields (API and CLI)
@@ -212,4 +220,5 @@ def emotion_from_field(value: str | list | dict | None) -> list[EmotionKey]:
             value = {"emotion": name.strip(), "intensity": intensity}
         else:
             value = text
-    return parse_emotion(value)
+    keys = parse_emotion(value)
+    return keys if any(k.mix for k in keys) else []  # all neutral: no layer
