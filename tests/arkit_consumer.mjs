@@ -1,6 +1,6 @@
 // A real consumer of our ARKit GLB: three.js's GLTFLoader in headless Chromium (tests/test_arkit.py).
 // node tests/arkit_consumer.mjs URL GLB_PATH CHROMIUM TIMES_JSON -> one JSON line:
-// {names: [...morphTargetDictionary keys], values: {time: {name: weight}}, error}
+// {names: [...morphTargetDictionary keys], values: {time: {name: weight, quaternion: [x, y, z, w]}}, error}
 import { chromium } from 'playwright-core';
 import { readFileSync } from 'node:fs';
 
@@ -27,8 +27,9 @@ try {
     for (const t of times) {
       mixer.setTime(t);
       values[t] = {};
-      for (const n of ['jawOpen', 'mouthClose', 'mouthPressLeft', 'mouthPressRight'])
+      for (const n of ['jawOpen', 'mouthClose', 'mouthPressLeft', 'mouthPressRight', 'eyeBlinkLeft', 'eyeBlinkRight'])
         values[t][n] = mesh.morphTargetInfluences[mesh.morphTargetDictionary[n]];
+      values[t].quaternion = mesh.quaternion.toArray();  // the head track turns the mesh's node
     }
     return { names, values, hasNormals: !!mesh.geometry.attributes.normal,
              morphNormals: !!(mesh.geometry.morphAttributes.normal && mesh.geometry.morphAttributes.normal.length),

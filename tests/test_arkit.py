@@ -42,10 +42,13 @@ def test_names_are_arkits_52_in_apples_order():
 
 def test_targets_move_what_the_mesh_can_show(targets):
     moved = np.abs(targets).reshape(52, -1).max(1) > 0
-    assert [n for n, m in zip(ARKIT_NAMES, moved) if m] == [n for n in ARKIT_NAMES if n in MOVED]
+    assert [n for n, m in zip(ARKIT_NAMES, moved, strict=True) if m] == [n for n in ARKIT_NAMES if n in MOVED]
     assert not any(moved[i] for i, n in enumerate(ARKIT_NAMES) if n.startswith(("eye", "brow", "nose", "tongue")))
     tpl = default_topology()
-    gap = lambda d: float(lip_distance((tpl.template + d)[None], tpl.inner_lip_pair)[0]) * 1000
+
+    def gap(d):
+        return float(lip_distance((tpl.template + d)[None], tpl.inner_lip_pair)[0]) * 1000
+
     i = ARKIT_NAMES.index
     assert gap(targets[i("jawOpen")]) > 10  # the mouth opens
     half = 0.5 * targets[i("jawOpen")]
@@ -94,7 +97,10 @@ def test_solver_smooths_in_time():
     w = (0.5 + 0.3 * np.sin(np.linspace(0, 6, 200)))[:, None].repeat(6, 1)
     noisy = rebuild(w, B) + rng.normal(0, 3e-4, (200, 40, 3))
     rough, smooth = solve_weights(noisy, B, smooth=0.0), solve_weights(noisy, B, smooth=0.5)
-    tv = lambda x: np.abs(np.diff(x, axis=0)).sum()
+
+    def tv(x):
+        return np.abs(np.diff(x, axis=0)).sum()
+
     assert tv(smooth) < 0.5 * tv(rough) and np.abs(smooth - w).mean() < np.abs(rough - w).mean()
 
 
@@ -134,7 +140,8 @@ def test_formats(animation):
     assert f.shape == (animation.num_frames, 15) and np.allclose(f.sum(1), 1, atol=1e-3)
     segs = v["segments"]
     assert segs[0]["start"] == 0 and abs(segs[-1]["end"] - animation.duration) < 1e-3
-    assert all(a["end"] == b["start"] for a, b in zip(segs, segs[1:])) and any(s["viseme"] == "PP" for s in segs)
+    assert all(a["end"] == b["start"] for a, b in zip(segs, segs[1:], strict=False))
+    assert any(s["viseme"] == "PP" for s in segs)
     z = np.load(io.BytesIO(render("npz", animation)))
     assert z["arkit"].shape == (animation.num_frames, 52) and list(z["arkit_names"]) == list(ARKIT_NAMES)
 
@@ -222,7 +229,10 @@ def test_three_js_reads_the_arkit_glb_by_name(server, tmp_path):
     assert res["error"] is None, res["error"]
     assert set(res["names"]) == set(ARKIT_NAMES) and res["hasNormals"] and res["morphNormals"] and res["fps"] == 30
     vals = res["values"]
-    at = lambda t: vals[str(t) if str(t) in vals else repr(t)]
+
+    def at(t):
+        return vals[str(t) if str(t) in vals else repr(t)]
+
     open_jaw = [at(t)["jawOpen"] for t in opens]
     assert max(open_jaw) > 0.2
     for t in closes:
@@ -231,3 +241,39 @@ def test_three_js_reads_the_arkit_glb_by_name(server, tmp_path):
         # coarticulates: a closure between open vowels keeps about half their jaw opening)
         assert max(v["mouthClose"], v["mouthPressLeft"], v["mouthPressRight"]) > 0.2, (t, v)
         assert v["jawOpen"] < 0.5 and v["jawOpen"] < 0.6 * max(open_jaw), (t, v, max(open_jaw))
+
+
+@pytest.mark.browser
+def test_three_js_sees_blinks_a_turning_head_and_closures_under_an_emotion(server, tmp_path):
+    url, c = server
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None or not (REPO / "node_modules" / "playwright-core").exists():
+        pytest.fail("chromium and playwright-core are part of the test set-up (make setup)")
+    out = post(c, format="glb", targets="arkit", gestures='{"seed": 0}', emotion="joy:1")
+    glb = tmp_path / "living.glb"
+    glb.write_bytes(c.get(out["urls"]["glb"], headers=auth(KEY_A)).content)
+    phones = json.loads((DEV / f"{CLIP}.json").read_text())["phones"]
+    closes = [a + 0.4 * (b - a) for p, a, b in phones if p in ("M", "B", "P")]
+    frames = [round(k / 30, 4) for k in range(out["frames"])]
+    r = subprocess.run(
+        ["node", str(REPO / "tests" / "arkit_consumer.mjs"), url, str(glb), chromium, json.dumps(frames + closes)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    res = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1])
+    assert res["error"] is None, res["error"]
+    vals = {round(float(k), 4): v for k, v in res["values"].items()}  # JS writes 0.0 as "0"
+
+    def at(t):
+        return vals[round(t, 4)]
+
+    blink = [at(t)["eyeBlinkLeft"] for t in frames]
+    assert max(blink) > 0.8 and min(blink) < 0.3, (max(blink), min(blink))  # the lids close, and open again
+    q = np.array([at(t)["quaternion"] for t in frames])
+    angle = np.degrees(2 * np.arccos(np.clip(np.abs(q @ q[0]), 0, 1)))
+    assert angle.max() > 0.5, angle.max()  # the head node turns over the clip
+    for t in closes:
+        v = at(t)
+        assert max(v["mouthClose"], v["mouthPressLeft"], v["mouthPressRight"]) > 0.2, (t, v)
