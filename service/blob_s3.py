@@ -189,6 +189,12 @@ class S3BlobStore(BlobStore):
         check_key(key)
         self._call("put_object", Key=self._obj(key), Body=data)
 
+    def put_file(self, key: str, path: Path) -> None:
+        check_key(key)
+        with open(path, "rb") as f:  # streamed from the file, not read into memory
+            self._call("put_object", Key=self._obj(key), Body=f)
+        os.unlink(path)
+
     def get_bytes(self, key: str) -> bytes | None:
         try:
             with closing(self.open(key)) as f:

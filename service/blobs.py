@@ -67,6 +67,13 @@ class BlobStore(abc.ABC):
     def put_bytes(self, key: str, data: bytes) -> None:
         """Store data under key, replacing what was there; readers see the old bytes or the new, never a part."""
 
+    def put_file(self, key: str, path: Path) -> None:
+        """Store the file at path under key (as put_bytes); the file is consumed. Backends override this to
+        move or stream it instead of reading it into memory."""
+        path = Path(path)
+        self.put_bytes(key, path.read_bytes())
+        path.unlink()
+
     @abc.abstractmethod
     def get_bytes(self, key: str) -> bytes | None:
         """The file's bytes; None when there is none."""
@@ -163,6 +170,18 @@ class LocalBlobStore(BlobStore):
 
     def put_bytes(self, key: str, data: bytes) -> None:
         atomic_write_bytes(self._path(key), data)
+
+    def put_file(self, key: str, path: Path) -> None:
+        dest = self._path(key)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(path, dest)  # a staging file: the same filesystem, so an atomic rename
+        except OSError as e:
+            if e.errno != errno.EXDEV:
+                raise
+            shutil.copyfile(path, dest.with_name(f".{dest.name}.tmp"))
+            os.replace(dest.with_name(f".{dest.name}.tmp"), dest)
+            os.unlink(path)
 
     def get_bytes(self, key: str) -> bytes | None:
         try:

@@ -33,17 +33,57 @@ from .problems import ProblemError, not_found
 from .processes import log_tail, start_worker, terminate
 from .settings import Settings
 from .standby import Standby
-from .storage import INTERRUPTED_ERROR, MetadataStore
+from .storage import INTERRUPTED_ERROR, MetadataStore, OwnerQueueFull
 
 log = logging.getLogger("imitator.service")
+
+
+QUEUE_FULL_RETRY_S = 60  # an enrolment takes minutes: a minute is the soonest a slot is likely to free
+
+
+def queue_full(limit: int) -> ProblemError:
+    return ProblemError(
+        429,
+        "too-many-jobs",
+        f"this API key already has {limit} enrolments queued or running (the limit, "
+        "IMITATOR_MAX_QUEUED_JOBS_PER_KEY); retry when one has finished",
+        "Too many jobs",
+        headers={"Retry-After": str(QUEUE_FULL_RETRY_S)},
+    )
+
+
+def check_owner_queue(svc, owner: str) -> None:
+    """429 before an enrolment's uploads are decoded when the key's queue is already full (queue_enrolment
+    checks again, in the transaction that queues the job)."""
+    limit = svc.settings.max_queued_jobs_per_key
+    if svc.store.active_job_count(owner) >= limit:
+        raise queue_full(limit)
+
+
+def discard_job_input(blobs, job_id: str) -> None:
+    """Delete a job's inputs; a storage failure is logged, not raised (the orphan reaper removes them later), so
+    it never hides the error that made the job fail."""
+    try:
+        blobs.delete(f"jobs/{job_id}")
+    except OSError as e:
+        log.warning("job %s: could not delete its inputs (%s); the blob reaper will", job_id, e)
 
 
 def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: str) -> None:
     """Queue an enrolment job whose input is already stored under jobs/<job_id>/, and wake the
     dispatcher. Nothing is left behind on refusal: the input is deleted, then 404 (the profile is
-    gone) or 409 (it already has a queued or running enrolment)."""
-    if svc.store.create_enrolment_job(owner, profile_id, job_id, input_key) is None:
-        svc.blobs.delete(f"jobs/{job_id}")
+    gone), 409 (it already has a queued or running enrolment) or 429 (the key has its limit of them)."""
+    limit = svc.settings.max_queued_jobs_per_key
+    try:
+        created = svc.store.create_enrolment_job(owner, profile_id, job_id, input_key, max_active_per_owner=limit)
+    except OwnerQueueFull:
+        discard_job_input(svc.blobs, job_id)
+        raise queue_full(limit) from None
+    except BaseException:  # the database failed: the input must not outlive the job that never was
+        discard_job_input(svc.blobs, job_id)
+        raise
+    if created is None:
+        discard_job_input(svc.blobs, job_id)
         if svc.store.get_profile(owner, profile_id) is None:
             raise not_found("profile")
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")

@@ -66,6 +66,9 @@ class Settings(BaseSettings):
         "enrolment, for ~350 MB of memory while idle.",
     )
     job_timeout_s: float = Field(3600, gt=0)
+    max_queued_jobs_per_key: int = Field(
+        4, ge=1, description="enrolments one API key may have queued or running (more: 429 with Retry-After)"
+    )
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")

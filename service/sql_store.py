@@ -17,12 +17,22 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import sqlalchemy as sa
 from sqlalchemy.exc import DBAPIError, IntegrityError
 
-from .storage import JOB_STATUSES, AnimationRecord, JobRecord, MetadataStore, ProfileRecord, new_id, now_iso
+from .storage import (
+    JOB_STATUSES,
+    AnimationRecord,
+    JobRecord,
+    MetadataStore,
+    OwnerQueueFull,
+    ProfileRecord,
+    new_id,
+    now_iso,
+)
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 _MIGRATING = threading.Lock()
@@ -89,6 +99,31 @@ animations = sa.Table(
     sa.Column("created_at", sa.Text, nullable=False),
     sa.Column("info", sa.Text),
 )
+
+# the user's own characters (revision 0003; routes/characters.py)
+characters = sa.Table(
+    "characters",
+    metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("owner", sa.Text, nullable=False),
+    sa.Column("name", sa.Text, nullable=False),
+    sa.Column("size_bytes", sa.Integer, nullable=False),
+    sa.Column("blob_key", sa.Text, nullable=False),
+    sa.Column("info", sa.Text, nullable=False),
+    sa.Column("created_at", sa.Text, nullable=False),
+    sa.Index("characters_owner", "owner", "created_at"),
+)
+
+
+@dataclass
+class CharacterRecord:
+    id: str
+    owner: str
+    name: str
+    size_bytes: int
+    blob_key: str
+    info: str  # JSON: runtime.character.CharacterInfo.summary()
+    created_at: str
 
 
 def normalise_url(url: str | sa.URL) -> sa.URL:
@@ -187,7 +222,7 @@ class SqlStore(MetadataStore):
         with self._tx() as c:
             return sum(
                 c.execute(sa.update(t).where(t.c.owner == old).values(owner=new)).rowcount
-                for t in (profiles, jobs, animations)
+                for t in (profiles, jobs, animations, characters)
             )
 
     # profiles
@@ -244,7 +279,9 @@ class SqlStore(MetadataStore):
         return rec
 
     # jobs
-    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> JobRecord | None:
+    def create_enrolment_job(
+        self, owner: str, profile_id: str, job_id: str, input_key: str, max_active_per_owner: int | None = None
+    ) -> JobRecord | None:
         t = now_iso()
         with self._tx() as c:
             if (
@@ -256,6 +293,10 @@ class SqlStore(MetadataStore):
                 is None
             ):
                 return None
+            # the count and the insert in one transaction (on PostgreSQL two of an owner's profiles enrolling at
+            # the same moment can each see the other's job missing: the limit may be passed by one there)
+            if max_active_per_owner is not None and self._active_count(c, owner) >= max_active_per_owner:
+                raise OwnerQueueFull(owner)
             try:
                 # a savepoint: on PostgreSQL a failed statement spoils its whole transaction, not only itself
                 with c.begin_nested():
@@ -278,6 +319,15 @@ class SqlStore(MetadataStore):
                 return None
             c.execute(sa.update(profiles).where(profiles.c.id == profile_id).values(status="enrolling", updated_at=t))
         return self.get_job(job_id)
+
+    @staticmethod
+    def _active_count(c: sa.Connection, owner: str) -> int:
+        q = sa.select(sa.func.count()).select_from(jobs).where(jobs.c.owner == owner, jobs.c.status.in_(ACTIVE))
+        return int(c.execute(q).scalar_one())
+
+    def active_job_count(self, owner: str) -> int:
+        with self._conn() as c:
+            return self._active_count(c, owner)
 
     def active_job_for_profile(self, profile_id: str) -> JobRecord | None:
         with self._conn() as c:
@@ -489,6 +539,46 @@ class SqlStore(MetadataStore):
             )
             if rec is not None:
                 c.execute(sa.delete(animations).where(animations.c.id == animation_id))
+        return rec
+
+    # characters (routes/characters.py)
+    def create_character(self, rec: CharacterRecord) -> CharacterRecord:
+        with self._tx() as c:
+            c.execute(sa.insert(characters).values(**vars(rec)))
+        return rec
+
+    def get_character(self, owner: str, character_id: str) -> CharacterRecord | None:
+        with self._conn() as c:
+            return self._first(
+                c,
+                sa.select(characters).where(characters.c.id == character_id, characters.c.owner == owner),
+                CharacterRecord,
+            )
+
+    def list_characters(self, owner: str) -> list[CharacterRecord]:
+        with self._conn() as c:
+            rows = (
+                c.execute(
+                    sa.select(characters)
+                    .where(characters.c.owner == owner)
+                    .order_by(characters.c.created_at, characters.c.id)
+                )
+                .mappings()
+                .all()
+            )
+        return [CharacterRecord(**r) for r in rows]
+
+    def delete_character(self, owner: str, character_id: str) -> CharacterRecord | None:
+        with self._tx() as c:
+            rec = self._first(
+                c,
+                sa.select(characters)
+                .where(characters.c.id == character_id, characters.c.owner == owner)
+                .with_for_update(),
+                CharacterRecord,
+            )
+            if rec is not None:
+                c.execute(sa.delete(characters).where(characters.c.id == character_id))
         return rec
 
     # fleet mode: leases (service/leases.py drives these)

@@ -95,6 +95,10 @@ class AnimationRecord:
     info: str | None = None  # JSON: what the request did beyond the audio (e.g. the transcript alignment)
 
 
+class OwnerQueueFull(Exception):
+    """create_enrolment_job: the owner already has its limit of queued or running jobs."""
+
+
 class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def rename_owner(self, old: str, new: str) -> int:
@@ -112,8 +116,15 @@ class MetadataStore(abc.ABC):
 
     # jobs
     @abc.abstractmethod
-    def create_enrolment_job(self, owner: str, profile_id: str, job_id: str, input_key: str) -> JobRecord | None:
-        """Queue a job and mark the profile enrolling in one transaction; None if one is already active."""
+    def create_enrolment_job(
+        self, owner: str, profile_id: str, job_id: str, input_key: str, max_active_per_owner: int | None = None
+    ) -> JobRecord | None:
+        """Queue a job and mark the profile enrolling in one transaction; None if one is already active, or the
+        profile is gone. OwnerQueueFull when the owner has max_active_per_owner jobs queued or running."""
+
+    @abc.abstractmethod
+    def active_job_count(self, owner: str) -> int:
+        """The owner's queued and running jobs."""
 
     @abc.abstractmethod
     def latest_jobs(self, profile_ids: list[str]) -> dict[str, JobRecord]: ...

@@ -8,7 +8,8 @@ import json
 
 from imitator.enrolment.video import MIN_SPEECH_AFTER_HOLD_S  # the worker checks it too
 
-from .jobs import queue_enrolment
+from .enrolment_input import check_total_seconds
+from .jobs import discard_job_input, queue_enrolment
 from .problems import ProblemError
 from .storage import new_id
 
@@ -97,17 +98,18 @@ def queue_video_enrolment(
         )
     n = len(videos)
     where = (lambda i: f"clip {i + 1} of {n}: ") if n > 1 else (lambda i: "")
+    durations = []
     for i, data in enumerate(videos):
         if not data:
             raise ProblemError(422, "empty-clip", f"{where(i)}the clip upload is empty (0 bytes)", "Empty clip")
         try:
             info = probe(data, min_seconds=s.min_clip_seconds, max_seconds=s.max_clip_seconds)
         except VideoError as e:
-            raise ProblemError(422, e.code, f"{where(i)}{e}", e.title)
+            raise ProblemError(422, e.code, f"{where(i)}{e}", e.title) from None
         except Exception as e:  # anything PyAV did not wrap: still the client's file
             raise ProblemError(
                 422, "invalid-video", f"{where(i)}the video could not be read ({type(e).__name__})", "Unreadable video"
-            )
+            ) from None
         # a duration of 0: not in the header (browser recordings); the worker checks what is left after the hold
         speech_s = max(s.min_clip_seconds, MIN_SPEECH_AFTER_HOLD_S)
         if neutral_seconds and 0 < info.duration_s < neutral_seconds + speech_s:
@@ -119,17 +121,23 @@ def queue_video_enrolment(
                 f"{speech_s:g} s)",
                 "Clip too short",
             )
+        durations.append(info.duration_s)  # 0 when the header has none: the worker's tracking bounds those
+    check_total_seconds(durations, s.max_clip_seconds)
     job_id = new_id()
     names = [INPUT_NAME] + [f"input.{i}.video" for i in range(1, n)]
-    for name, data in zip(names, videos):
-        svc.blobs.put_bytes(f"jobs/{job_id}/{name}", data)
     meta = {
         "kind": "video",
         "filenames": [f or "" for f in filenames],
         "inputs": names,
         "neutral_seconds": float(neutral_seconds),
     }
-    svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
+    try:
+        for name, data in zip(names, videos, strict=True):
+            svc.blobs.put_bytes(f"jobs/{job_id}/{name}", data)
+        svc.blobs.put_bytes(f"jobs/{job_id}/input.json", json.dumps(meta).encode())
+    except BaseException:  # a part stored and the rest refused: nothing of the job may stay
+        discard_job_input(svc.blobs, job_id)
+        raise
     queue_enrolment(svc, owner, profile.id, job_id, f"jobs/{job_id}/{INPUT_NAME}")
     return job_id
 

@@ -349,3 +349,90 @@ def test_keyless_stream_clients_cannot_make_the_server_hold_their_frames(tmp_pat
         assert srv.alive()
     finally:
         srv.stop()
+
+
+def _still_clip(seconds: float, num_vertices: int) -> bytes:
+    """An NPZ clip of a still face: deflates to almost nothing, inflates to seconds x 30 x V x 12 bytes."""
+    import io
+
+    import numpy as np
+
+    tpl = (np.random.default_rng(0).standard_normal((num_vertices, 3)) * 0.03).astype(np.float32)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, vertices=np.repeat(tpl[None], int(seconds * 30), 0), template=tpl)
+    return buf.getvalue()
+
+
+def _enrol_files(n: int, seconds: float, num_vertices: int) -> list:
+    clip = _still_clip(seconds, num_vertices)
+    audio = wav_bytes(speech_like(seconds))
+    return [("clip", (f"c{i}.npz", clip)) for i in range(n)] + [("audio", (f"a{i}.wav", audio)) for i in range(n)]
+
+
+def test_one_enrolment_request_is_bounded_as_a_whole(tmp_path):
+    """Issue 35 (2): clips each within the per-clip limit, but many of them. Their total length is bounded (a 422
+    before anything is inflated: it cost 2 GB), and an accepted request holds about one decoded clip at a time."""
+    from benchmarks.reliability import KEY, RssSampler, Server
+
+    v = 2000
+    srv = Server(tmp_path, model_dir=make_fake_model_dir(tmp_path, num_vertices=v))
+    srv.start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=120, headers=auth(KEY)) as c:
+            pid = c.post("/v1/profiles", json={"name": "a"}).json()["id"]
+            files = _enrol_files(16, 60.0, v)  # 16 x 60 s: 960 s in all, each clip under the 300 s limit
+            with RssSampler(srv.pid) as rss:
+                r = c.post(f"/v1/profiles/{pid}/enrolment", files=files)
+            assert r.status_code == 422 and r.json()["type"].endswith(":clip-too-long"), r.text
+            assert "together" in r.json()["detail"], r.text
+            assert rss.peak - rss.base < 150, (rss.base, rss.peak)
+            # 10 x 25 s (250 s, within the bound): accepted, decoded one clip at a time (each 18 MB here;
+            # all ten held at once, twice over for the npz, were 360 MB and more)
+            files = _enrol_files(10, 25.0, v)
+            with RssSampler(srv.pid) as rss:
+                r = c.post(f"/v1/profiles/{pid}/enrolment", files=files)
+            assert r.status_code == 202, r.text
+            assert rss.peak - rss.base < 150, (rss.base, rss.peak)
+            job = r.json()["job_id"]
+            import numpy as np
+
+            with np.load(srv.data_dir / "blobs" / "jobs" / job / "input.npz") as z:  # what the worker reads
+                assert int(z["n_clips"]) == 10 and z["vertices_9"].shape == (750, v, 3)
+                assert z["audio_9"].shape == (750 * 16000 // 30,)
+    finally:
+        srv.stop()
+
+
+def test_queued_enrolments_per_key_are_limited_and_deleted_with_their_profile(tmp_path):
+    """Issue 35 (2): a key may have IMITATOR_MAX_QUEUED_JOBS_PER_KEY enrolments queued or running; the next is a
+    429 with Retry-After (another key is not affected). Deleting a profile whose job is queued deletes the job's
+    input with it (it stayed on disk until a restart)."""
+    from benchmarks.reliability import KEY, Server
+
+    srv = Server(tmp_path, model_dir=make_fake_model_dir(tmp_path), env={"IMITATOR_API_KEYS": f"{KEY},{KEY_A}"})
+    srv.start()
+    jobs_dir = srv.data_dir / "blobs" / "jobs"
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as c:
+            files = _enrol_files(1, 4.0, 30)
+
+            def enrol(key):
+                p = c.post("/v1/profiles", json={"name": "p"}, headers=auth(key)).json()["id"]
+                return p, c.post(f"/v1/profiles/{p}/enrolment", files=files, headers=auth(key))
+
+            accepted = [enrol(KEY) for _ in range(4)]
+            assert [r.status_code for _, r in accepted] == [202] * 4, [r.text for _, r in accepted]
+            _, refused = enrol(KEY)
+            assert refused.status_code == 429, refused.text
+            assert refused.json()["type"].endswith(":too-many-jobs") and int(refused.headers["retry-after"]) > 0
+            assert enrol(KEY_A)[1].status_code == 202  # another key's queue
+            assert len(list(jobs_dir.iterdir())) == 5  # the refused one stored nothing
+            pid, r = accepted[0]
+            job = r.json()["job_id"]
+            assert (jobs_dir / job / "input.npz").exists()
+            assert c.delete(f"/v1/profiles/{pid}", headers=auth(KEY)).status_code == 204
+            assert not (jobs_dir / job).exists()
+            assert c.get(f"/v1/jobs/{job}", headers=auth(KEY)).json()["status"] == "failed"
+            assert enrol(KEY)[1].status_code == 202  # the deleted profile's job no longer counts
+    finally:
+        srv.stop()

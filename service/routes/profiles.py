@@ -1,19 +1,18 @@
 from __future__ import annotations
 
-import io
 import json
+import shutil
 
-import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 
 from ..auth import require_owner
 from ..deps import Services, services
-from ..jobs import queue_enrolment
+from ..enrolment_input import write_npz_input
+from ..jobs import check_owner_queue, queue_enrolment
 from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import EnrolmentAccepted, ProfileCreate, ProfileList, ProfileOut
 from ..storage import ProfileRecord, new_id
 from ..uploads import read_upload
-from ..validation import check_clip_audio, decode_audio_checked, inspect_clip, match_clip_and_audio
 
 router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_responses(401, 422))
 
@@ -58,9 +57,12 @@ def get_profile(profile_id: str, owner: str = Depends(require_owner), svc: Servi
 
 @router.delete("/{profile_id}", status_code=204, response_class=Response, responses=problem_responses(404))
 def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+    active = svc.store.active_job_for_profile(profile_id)  # its input goes with the profile (the job is failed)
     p = svc.store.delete_profile(owner, profile_id)
     if p is None:
         raise not_found("profile")
+    if active is not None and active.owner == owner:
+        svc.blobs.delete(f"jobs/{active.id}")
     if p.version_key and svc.engine.animator is not None and hasattr(svc.engine.animator, "evict_profile"):
         svc.engine.animator.evict_profile(svc.blobs.local_path(p.version_key))
     svc.blobs.delete(f"profiles/{p.id}")
@@ -69,13 +71,6 @@ def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Se
 
 
 MAX_ENROLMENT_CLIPS = 16
-
-
-def _for_clip(i: int, n: int, e: ProblemError) -> ProblemError:
-    """Name the clip in the detail when there are several."""
-    if n > 1:
-        e.detail = f"clip {i + 1} of {n}: {e.detail}"
-    return e
 
 
 @router.post(
@@ -93,7 +88,7 @@ def _for_clip(i: int, n: int, e: ProblemError) -> ProblemError:
     "video stages decoding, tracking, adapting, exporting; face problems fail the job with a "
     "`problem`). The finished job reports the held-out loss of the generic style and of the "
     "profile (`result.gain`).",
-    responses=problem_responses(404, 409, 413, 503),
+    responses=problem_responses(404, 409, 413, 429, 503),
 )
 def enrol(
     profile_id: str,
@@ -123,6 +118,7 @@ def enrol(
     num_vertices = svc.engine.require_enrolment()
     if svc.store.active_job_for_profile(p.id) is not None:
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
+    check_owner_queue(svc, owner)  # 429 before the uploads are decoded
     audio = audio or []
     n = len(clip)
     if n > MAX_ENROLMENT_CLIPS:
@@ -136,7 +132,7 @@ def enrol(
         )
     from ..video_enrolment import check_neutral_seconds, is_video_upload, queue_video_enrolment  # numpy + PyAV
 
-    is_video = [is_video_upload(b, f.filename) for b, f in zip(clips_bytes, clip)]
+    is_video = [is_video_upload(b, f.filename) for b, f in zip(clips_bytes, clip, strict=True)]
     if any(is_video):
         if not all(is_video):
             raise ProblemError(
@@ -168,42 +164,14 @@ def enrol(
             else f"each NPZ clip needs its own audio, paired in order: got {n} clip(s) and {len(audio)} audio part(s)"
         )
         raise ProblemError(422, "validation-error", f"audio: {what}", "Invalid request")
-    arrays: dict[str, np.ndarray] = {"n_clips": np.int32(n)}
-    audio_total = 0
-    for i, (clip_bytes, a) in enumerate(zip(clips_bytes, audio)):
-        try:
-            audio_bytes = read_upload(a, s.max_audio_bytes, "audio")
-            audio_total += len(audio_bytes)
-            if audio_total > s.max_audio_bytes:
-                raise ProblemError(
-                    413,
-                    "payload-too-large",
-                    f"the audio parts together are larger than {s.max_audio_bytes / 2**20:.2f} MB",
-                )
-            # headers first, then the (bounded) audio, and only then the vertices are inflated:
-            # a clip too long, too large or not matching its audio fails before costing memory
-            clip_upload = inspect_clip(
-                clip_bytes,
-                num_vertices,
-                s.min_clip_seconds,
-                s.max_clip_seconds,
-                max_array_bytes=4 * s.max_clip_bytes + 2**26,
-            )
-            samples = decode_audio_checked(audio_bytes, s.max_audio_seconds, what="audio")
-            check_clip_audio(clip_upload.duration_s, samples)
-            vc = clip_upload.load()
-            verts, samples = match_clip_and_audio(vc, samples, s.min_clip_seconds)
-        except ProblemError as e:
-            raise _for_clip(i, n, e)
-        clips_bytes[i] = b""
-        arrays.update({f"vertices_{i}": verts, f"audio_{i}": samples, f"source_fps_{i}": np.float32(vc.source_fps)})
-        if vc.template is not None:
-            arrays[f"template_{i}"] = vc.template
     job_id = new_id()
     input_key = f"jobs/{job_id}/input.npz"
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    svc.blobs.put_bytes(input_key, buf.getvalue())
+    staging = svc.blobs.new_staging_dir(f"upload-{job_id}")
+    try:
+        write_npz_input(staging / "input.npz", clips_bytes, audio, num_vertices, s)
+        svc.blobs.put_file(input_key, staging / "input.npz")
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     queue_enrolment(svc, owner, p.id, job_id, input_key)
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return EnrolmentAccepted(job_id=job_id, profile_id=p.id, status="queued")
