@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 KOKORO_JS := kokoro-js-1.2.1
-WHISPER_ONNX := assets/default_model/export/whisper_encoder.onnx assets/default_model/export/whisper_stream.onnx
+WHISPER_ONNX := assets/default_model/export/whisper_encoder.onnx assets/default_model/export/whisper_stream.onnx assets/default_model/export/whisper_stream_batch.onnx
 DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-slt-hts
 # Only for the tests: the web page is driven in a real headless browser.
 TEST_DEBS := chromium

@@ -61,7 +61,10 @@ MODEL_FILES = (
 )
 # the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graphs, offline and the streaming
 # step (then audio_encoder.onnx is the adapter; Whisper's front end is numpy in the runtime)
-FRONTEND_FILES = {"logmel": ("audio_frontend.onnx",), "whisper_mel": ("whisper_encoder.onnx", "whisper_stream.onnx")}
+FRONTEND_FILES = {
+    "logmel": ("audio_frontend.onnx",),
+    "whisper_mel": ("whisper_encoder.onnx", "whisper_stream.onnx", "whisper_stream_batch.onnx"),
+}
 
 
 def model_files(frontend: str) -> tuple[str, ...]:

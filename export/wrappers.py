@@ -118,6 +118,51 @@ class WhisperStreamStep(nn.Module):
         return self.whisper.forward_cached(mel, take, positions, past_k, past_v)
 
 
+class WhisperStreamBatchStep(nn.Module):
+    """WhisperStreamStep for a batch of streams in one call (runtime/stream_batch.py): the same weights and
+    the same arithmetic as WhisperEncoder.forward_cached, with a batch axis and each stream's own number of
+    kept frames.
+
+    mel (B,80,M), take (n,): the same frames of every stream's convolution output (a batch groups blocks of
+    one shape); positions (B,n): each stream's positional rows; past_k/past_v (B,P,L,h,dh): each stream's
+    kept keys/values, left-aligned and zero-padded to the longest; past_len (B,): how many of the P are
+    that stream's. Padded keys get a softmax weight of exactly 0, so a stream's frames are its own
+    forward_cached's, but for summation order. -> features (B,n,d), keys and values (B,n,L,h,dh)."""
+
+    def __init__(self, whisper):
+        super().__init__()
+        self.whisper = whisper
+
+    def forward(self, mel, take, positions, past_k, past_v, past_len):
+        import math
+
+        import torch.nn.functional as F
+
+        w = self.whisper
+        x = F.gelu(w.conv1(mel))
+        x = F.gelu(w.conv2(x)).transpose(1, 2)
+        x = x[:, take] + w.pos[positions]  # (B,n,d)
+        b, _, d = x.shape
+        P = past_k.shape[1]
+        kept = torch.arange(P, device=x.device)[None, :] < past_len[:, None]  # (B,P)
+        keep = torch.cat([kept, torch.ones_like(x[:, :, 0], dtype=torch.bool)], 1)  # the new frames: all kept
+        bias = torch.zeros(keep.shape, dtype=x.dtype).masked_fill(~keep, float("-inf"))[:, None, None, :]
+        ks, vs = [], []
+        for i, blk in enumerate(w.blocks):
+            h = blk.heads
+            dh = d // h
+            pk = past_k[:, :, i].permute(0, 2, 1, 3)  # (B,h,P,dh)
+            pv = past_v[:, :, i].permute(0, 2, 1, 3)
+            q, k, v = blk.qkv(blk.attn_ln(x)).view(b, -1, 3, h, dh).permute(2, 0, 3, 1, 4)
+            keys, values = torch.cat([pk, k], 2), torch.cat([pv, v], 2)
+            a = torch.softmax(torch.matmul(q, keys.transpose(-1, -2)) / math.sqrt(dh) + bias, -1)
+            x = x + blk.out(torch.matmul(a, values).transpose(1, 2).reshape(b, -1, d))
+            x = x + blk.fc2(F.gelu(blk.fc1(blk.ffn_ln(x))))
+            ks.append(k.permute(0, 2, 1, 3))  # (B,n,h,dh)
+            vs.append(v.permute(0, 2, 1, 3))
+        return w.ln_post(x), torch.stack(ks, 2), torch.stack(vs, 2)
+
+
 class WhisperAdapterBody(nn.Module):
     """The trainable adapter: Whisper features (1,N,384), positions (T,) (fractional Whisper-frame
     indices) -> features (1,T,64), phone probabilities (1,T,P); the encoder's own `adapt`, traced."""

@@ -216,6 +216,7 @@ class Animator:
                 )
             self.whisper = _session(d / "whisper_encoder.onnx", threads)
         self._whisper_stream = None  # whisper_stream.onnx, loaded by the first stream
+        self._whisper_batch: object | bool | None = None  # whisper_stream_batch.onnx (False: not there)
         self.decoder = _session(
             d / ("viseme_loop.onnx" if self.decoder_mode == "loop" else "viseme_step.onnx"), threads
         )
@@ -245,6 +246,15 @@ class Animator:
                     )
                 self._whisper_stream = _session(path, self.threads)
             return self._whisper_stream
+
+    def whisper_stream_batch(self):
+        """The streaming step for a batch of streams (whisper_stream_batch.onnx, runtime/stream_batch.py), loaded
+        on first use; None where set-up has not written it (then each stream's step runs alone)."""
+        with self._lock:
+            if self._whisper_batch is None:
+                path = self.model_dir / "whisper_stream_batch.onnx"
+                self._whisper_batch = _session(path, self.threads) if path.exists() else False
+            return self._whisper_batch or None
 
     # -- motion decoders (generic + LRU of profiles) -----------------------------------------------
     def _load_motion(self, directory: Path) -> _Motion:

@@ -77,6 +77,7 @@ class WeightFit:
             C[0] /= np.sqrt(2.0)
             inv_denom = 1.0 / denom
 
+            # r may be a stack (N,T,k) of blocks: matmul broadcasts C over them
             def step(r: np.ndarray) -> np.ndarray:
                 return C.T @ ((C @ (r @ Q)) * inv_denom) @ Q.T
 
@@ -84,7 +85,8 @@ class WeightFit:
             return step
 
         def step(r: np.ndarray) -> np.ndarray:
-            return idct(dct(r @ Q, type=2, norm="ortho", axis=0) / denom, type=2, norm="ortho", axis=0) @ Q.T
+            ax = r.ndim - 2  # time
+            return idct(dct(r @ Q, type=2, norm="ortho", axis=ax) / denom, type=2, norm="ortho", axis=ax) @ Q.T
 
         return step
 
@@ -107,6 +109,40 @@ class WeightFit:
             if done:
                 break
         out[:, self.active] = z.astype(np.float32)
+        return out
+
+    def solve_batch(self, displacements: list[np.ndarray], iterations: int = 60, rho: float = 1.0) -> list[np.ndarray]:
+        """`solve` for many blocks (each (T_i,V,3)) at once: blocks of one length are stacked and take each
+        matrix product together (the service solves a batch of streams' blocks this way). A block stops
+        iterating when `solve` would stop it, so each gets `solve`'s weights (but for summation order)."""
+        out: list[np.ndarray] = [np.zeros((0, self.K), np.float32)] * len(displacements)
+        by_length: dict[int, list[int]] = {}
+        for i, d in enumerate(displacements):
+            by_length.setdefault(int(d.shape[0]), []).append(i)
+        for T, idx in by_length.items():
+            if T == 0 or self.active.size == 0:
+                for i in idx:
+                    out[i] = np.zeros((T, self.K), np.float32)
+                continue
+            d = np.stack([np.asarray(displacements[i], np.float64) for i in idx])  # (N,T,V,3)
+            H = d.reshape(len(idx), T, -1) @ self.project  # (N,T,k)
+            solve = self._linear_step(T, float(rho))
+            z = np.clip(H @ self.G_inv.T, 0.0, 1.0)
+            u = np.zeros_like(z)
+            live = np.arange(len(idx))  # blocks still iterating
+            for _ in range(iterations):
+                x = solve(H[live] + rho * (z[live] - u[live]))
+                z_new = np.clip(x + u[live], 0.0, 1.0)
+                u[live] += x - z_new
+                done = np.abs(z_new - z[live]).reshape(live.size, -1).max(1) < 1e-7
+                z[live] = z_new
+                live = live[~done]
+                if live.size == 0:
+                    break
+            for j, i in enumerate(idx):
+                w = np.zeros((T, self.K), np.float32)
+                w[:, self.active] = z[j].astype(np.float32)
+                out[i] = w
         return out
 
 

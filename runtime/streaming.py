@@ -14,17 +14,17 @@ arrived, so three things change, each kept as close to the offline computation a
   sliding window, `left_context_ms` of audio before the block and `lookahead_ms` after it: more compute
   per block, and farther from offline (docs/streaming.md). In both the convolutions are exact but at the
   right edge, and the attention is what is truncated;
-* frames are finalised in blocks of `block_frames` on a fixed grid: block j (frames [jB, (j+1)B)) is
-  final once the audio `lookahead_ms` past its last frame has arrived, and is computed from exactly
-  that audio. So the frames do not depend on how the audio was chunked (10 ms or 1 s pieces give
-  identical frames), only on the audio itself.
+* frames are finalised in blocks of `block_frames` on a fixed grid: block j (frames [jB, (j+1)B)), or
+  with a phase p the blocks ending at frames = p (mod B), is final once the audio `lookahead_ms` past
+  its last frame has arrived, and is computed from exactly that audio. So the frames do not depend on
+  how the audio was chunked (10 ms or 1 s pieces give identical frames), only on the audio and the grid.
 
-Each block goes through the same Animator steps as the offline clip (whisper_features / audio_features,
-decode_step, run_motion, compose): the viseme decoder carries its state (previous output, KV cache, position)
-across blocks exactly as the offline chunks do (the same rolling-cache trim), and the motion decoder is per
-frame. The
-motion decoder (the profile's style) is fixed when the stream starts: a profile re-enrolled or deleted
-mid-stream does not change a stream already running.
+A block is computed in stages (BlockPlan; runtime/stream_batch.py runs each stage for a batch of streams'
+blocks in one call). Each block goes through the same Animator steps as the offline clip (whisper_features /
+audio_features, decode_step, run_motion, compose): the viseme decoder carries its state (previous output, KV
+cache, position) across blocks exactly as the offline chunks do (the same rolling-cache trim), and the motion
+decoder is per frame. The motion decoder (the profile's style) is fixed when the stream starts: a profile
+re-enrolled or deleted mid-stream does not change a stream already running.
 
 Memory per stream is bounded: only the audio and mel frames the next step needs are kept, plus the
 viseme decoder's KV cache (at most `max_cache_frames` positions) and, cached, the encoder's (`cache_ms`).
@@ -33,7 +33,8 @@ viseme decoder's KV cache (at most `max_cache_frames` positions) and, cached, th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,6 +42,9 @@ from imitator.constants import num_frames_for
 
 from . import whisper_mel as wm
 from .animator import Animator, ProfileRef
+
+if TYPE_CHECKING:
+    from .whisper_stream import WhisperCall
 
 SOURCE_HOP_S = 0.02  # Whisper encoder frames are 20 ms (two 10 ms mel frames each)
 ADAPTER_CONTEXT = 6  # motion frames of context each side for the adapter's convolutions (receptive field 4)
@@ -58,6 +62,10 @@ class StreamOptions:
     encoder: str = "cached"
     cache_ms: int = 5000  # cached: how far back the kept keys/values reach (10 s measured no better)
     left_context_ms: int = 1000  # window: audio before a block that the encoder still sees
+    # where the block grid starts: blocks end at frames = phase_frames (mod block_frames), so a stream with
+    # phase p > 0 has a first block of p frames (docs/streaming.md, "Block grid"). A server gives its streams
+    # different phases so that their blocks do not all fall due at once.
+    phase_frames: int = 0
 
     def __post_init__(self):
         if not 0 <= self.lookahead_ms <= 2000:
@@ -70,21 +78,51 @@ class StreamOptions:
             raise ValueError("encoder must be 'cached' or 'window'")
         if not 5000 <= self.cache_ms <= 29000:
             raise ValueError("cache_ms must be within 5000..29000")
+        if not 0 <= self.phase_frames < self.block_frames:
+            raise ValueError("phase_frames must be within 0..block_frames-1")
 
 
 @dataclass
 class FrameBlock:
     """Final frames [start, start + n): basis coefficients (n,K) and vertices (n,V,3) in metres, and how
-    much audio (samples from the stream's start) they needed."""
+    much audio (samples from the stream's start) they needed. `extra` holds further per-frame channels
+    that later stages attach (each an array with n rows, e.g. a head pose), keyed by name."""
 
     start: int
     weights: np.ndarray
     vertices: np.ndarray
     audio_samples: int
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def count(self) -> int:
         return int(self.weights.shape[0])
+
+
+@dataclass
+class BlockPlan:
+    """One block on its way through the stages (runtime/stream_batch.py fills it in, stage by stage, for
+    a batch of streams' blocks at once): the frames [f0, f1), the encoder frames it may see [.., s_end),
+    and each stage's output."""
+
+    stream: AnimationStream
+    f0: int
+    f1: int
+    s_end: int
+    total: int | None  # the stream's frame count when it has ended, else None
+    needed: int  # samples the block waited for
+    whisper_call: WhisperCall | None = None  # cached encoder: the step's input
+    window_mel: np.ndarray | None = None  # window encoder: its mel window
+    whisper: np.ndarray | None = None  # (1, n_src, d_whisper) encoder output from source frame s0
+    s0: int = 0
+    c0: int = 0  # the adapter's frames [c0, c1) (the block and its convolution context)
+    c1: int = 0
+    rel: np.ndarray | None = None  # their positions in `whisper`'s frames
+    feats: np.ndarray | None = None  # (c1-c0, 64) adapter features
+    probs: np.ndarray | None = None  # (c1-c0, P) phone probabilities, None without the head
+    visemes: np.ndarray | None = None  # (f1-f0, 64)
+    coef: np.ndarray | None = None  # (f1-f0, K)
+    verts: np.ndarray | None = None  # (f1-f0, V, 3)
 
 
 StreamConfig = StreamOptions  # the earlier name (benchmarks/stream.py)
@@ -97,7 +135,8 @@ class StreamTooLong(ValueError):
 class AnimationStream:
     """One stream's state (a runtime.inference.StreamSession; open it with Runtime.open_stream). Not
     thread-safe: one caller pushes at a time (the service runs each stream's steps one after another).
-    `push` and `finish` return the blocks that became final."""
+    `push` and `finish` return the blocks that became final; `feed` / `end` take audio only, and
+    runtime/stream_batch.run_blocks computes the due blocks of many streams together."""
 
     def __init__(self, animator: Animator, profile_dir: ProfileRef = None, config: StreamOptions = StreamOptions()):
         if not animator.streams:
@@ -129,6 +168,7 @@ class AnimationStream:
         self.next_frame = 0  # the first frame not yet final
         self._decoder = animator.new_decoder_state()  # carried across blocks as across offline chunks
         self.finished = False
+        self._total: int | None = None  # frames in all, once the audio has ended
 
     @property
     def template(self) -> np.ndarray:
@@ -142,11 +182,28 @@ class AnimationStream:
 
     # -- audio in ----------------------------------------------------------------------------------
     def push(self, samples: np.ndarray) -> list[FrameBlock]:
+        self.feed(samples)
+        from .stream_batch import run_blocks
+
+        return run_blocks([self])[0]
+
+    def finish(self) -> list[FrameBlock]:
+        """The end of the audio: every remaining frame, the clip's end padded as offline."""
+        if self.finished:
+            return []
+        self.end()
+        from .stream_batch import run_blocks
+
+        return run_blocks([self])[0]
+
+    def feed(self, samples: np.ndarray) -> None:
+        """Take audio without computing a block (runtime/stream_batch.py runs the blocks it made due, batched
+        with other streams'); `push` is `feed` and then this stream's blocks alone."""
         if self.finished:
             raise RuntimeError("the stream has ended")
         x = np.ascontiguousarray(np.asarray(samples, np.float32).reshape(-1))
         if x.size == 0:
-            return []
+            return
         if not np.all(np.isfinite(x)):
             raise ValueError("audio contains NaN or infinite samples")
         if (self.received + x.size) / self.sr > self.config.max_seconds:
@@ -159,35 +216,96 @@ class AnimationStream:
         # (the first frame also needs sample N_FFT/2, its reflection)
         ready = (self.received - wm.N_FFT // 2) // wm.HOP + 1 if self.received > wm.N_FFT // 2 else 0
         self._extend_mel(min(ready, self.received // wm.HOP), at_end=False)
-        out = []
-        while True:
-            f0 = self.next_frame
-            f1 = f0 + self.config.block_frames
+
+    def end(self) -> None:
+        """Mark the end of the audio (the remaining blocks become due, the clip's end padded as offline)."""
+        if self.finished:
+            return
+        if self.received <= wm.N_FFT // 2:
+            self.finished = True
+            raise ValueError(f"the stream is too short ({self.received} samples; need > {wm.N_FFT // 2})")
+        self.finished = True
+        self._extend_mel(self.received // wm.HOP, at_end=True)
+        self._total = num_frames_for(self.received, self.sr, self.fps)
+
+    # -- the block grid ----------------------------------------------------------------------------
+    def block_end(self, f0: int) -> int:
+        """One past the last frame of the block starting at f0: blocks end at frames = phase (mod B)
+        (with phase 0 the default grid [jB, (j+1)B); otherwise a first block of `phase` frames)."""
+        B, ph = self.config.block_frames, self.config.phase_frames
+        return ((f0 - ph) // B + 1) * B + ph
+
+    def next_plan(self) -> BlockPlan | None:
+        """The next block if it is due (its audio is all here), with its encoder input; else None."""
+        f0 = self.next_frame
+        if self._total is None:
+            f1 = self.block_end(f0)
             s_end = self._source_end(f1)
             if 2 * s_end > self._mel_next:
-                break
-            out.append(self._block(f0, f1, s_end, None, self._samples_for(s_end)))
-        return out
+                return None
+            total, needed = None, self._samples_for(s_end)
+        else:
+            T = self._total
+            if f0 >= T:
+                if self._audio.size:  # the stream's last block is done: drop what is left of the audio
+                    self._audio = self._audio[:0]
+                    self._mel = self._mel[:, :0]
+                return None
+            f1 = min(T, self.block_end(f0))
+            s_end = min(-(-(self.received // wm.HOP) // 2), self._source_end(f1))
+            total, needed = T, self.received
+        plan = BlockPlan(self, f0, f1, s_end, total, int(needed))
+        m1 = min(2 * s_end, self._mel_next)
+        # the floor: 8 below the loudest frame heard up to this block's audio (offline: the whole clip's)
+        peak = float(self._peak[m1 - 1 - self._mel_off])
+        if self._whisper is not None:
+            # commit the encoder frames before the next block's first motion frame; the rest is lookahead
+            s_commit = int(math.floor(f1 * self.ratio + self.offset)) - 1
+            m0, m_end = self._whisper.mel_span(s_end)
+            mel = wm.normalise(
+                self._mel[:, m0 - self._mel_off : min(m_end, self._mel_next) - self._mel_off], clip_max=peak
+            )
+            plan.whisper_call = self._whisper.request(mel, s_end, s_commit)
+        else:
+            # (at the clip's end s_end is clipped to the last frame; the window never reaches back past
+            # what an earlier block let go)
+            plan.s0 = max(-(-self._mel_off // 2), s_end - self.window_source)
+            m0 = 2 * plan.s0
+            plan.window_mel = wm.normalise(self._mel[:, m0 - self._mel_off : m1 - self._mel_off], clip_max=peak)
+        return plan
 
-    def finish(self) -> list[FrameBlock]:
-        """The end of the audio: every remaining frame, the clip's end padded as offline."""
-        if self.finished:
-            return []
-        self.finished = True
-        if self.received <= wm.N_FFT // 2:
-            raise ValueError(f"the stream is too short ({self.received} samples; need > {wm.N_FFT // 2})")
-        n_mel = self.received // wm.HOP
-        self._extend_mel(n_mel, at_end=True)
-        T = num_frames_for(self.received, self.sr, self.fps)
-        n_source = -(-n_mel // 2)
-        out = []
-        while self.next_frame < T:
-            f0 = self.next_frame
-            f1 = min(T, f0 + self.config.block_frames)
-            out.append(self._block(f0, f1, min(n_source, self._source_end(f1)), T, self.received))
-        self._audio = self._audio[:0]
-        self._mel = self._mel[:, :0]
-        return out
+    def adapter_input(self, plan: BlockPlan) -> None:
+        """The adapter's frames: the block plus convolution context, within what the encoder output covers."""
+        n_src = plan.whisper.shape[1]
+        f0, f1 = plan.f0, plan.f1
+        c0 = max(0, f0 - ADAPTER_CONTEXT)
+        c1 = f1 + ADAPTER_CONTEXT
+        if plan.total is not None:
+            c1 = min(c1, plan.total)
+        c1 = max(f1, min(c1, int(math.floor((plan.s0 + n_src - 1 - self.offset) / self.ratio)) + 1))
+        pos = np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset)
+        plan.c0, plan.c1 = c0, c1
+        plan.rel = np.clip(pos - np.float32(plan.s0), 0.0, float(n_src - 1)).astype(np.float32)
+
+    def decode(self, plan: BlockPlan) -> None:
+        """The viseme decoder on the block's features, continuing this stream's decoder state."""
+        plan.visemes = self.animator.decode_step(
+            self._decoder, plan.feats[plan.f0 - plan.c0 : plan.f1 - plan.c0], plan.f0
+        )
+
+    def complete(self, plan: BlockPlan) -> FrameBlock:
+        """The block's frames from its motion output (the last stage), and the state moved past it."""
+        an = self.animator
+        probs = plan.probs[plan.f0 - plan.c0 : plan.f1 - plan.c0] if plan.probs is not None else None
+        # the offline closures (runtime/guide.py) within this block: a closure across a block edge is judged on
+        # each side's frames alone, so it can differ there
+        block = an.compose(self.motion, plan.coef, plan.verts, plan.visemes, probs)
+        self.next_frame = plan.f1
+        if self._whisper is not None:
+            self._forget_before(self._whisper.mel_needed_from() // 2)
+        else:
+            self._forget_before(max(0, self._source_end(self.block_end(plan.f1)) - self.window_source))
+        return FrameBlock(plan.f0, block.weights, block.vertices, plan.needed)
 
     # -- internals ---------------------------------------------------------------------------------
     def _source_end(self, f1: int) -> int:
@@ -221,49 +339,6 @@ class AnimationStream:
     def _samples_for(s_end: int) -> int:
         """Samples needed before encoder frames [.., s_end) can be computed (their last mel frame's window)."""
         return (2 * s_end - 1) * wm.HOP + wm.N_FFT // 2
-
-    def _block(self, f0: int, f1: int, s_end: int, total: int | None, needed: int) -> FrameBlock:
-        an, cfg = self.animator, self.config
-        m1 = min(2 * s_end, self._mel_next)
-        # the floor: 8 below the loudest frame heard up to this block's audio (offline: the whole clip's)
-        peak = float(self._peak[m1 - 1 - self._mel_off])
-        if self._whisper is not None:
-            # commit the encoder frames before the next block's first motion frame; the rest is lookahead
-            s_commit = int(math.floor(f1 * self.ratio + self.offset)) - 1
-            m0, m_end = self._whisper.mel_span(s_end)
-            mel = wm.normalise(
-                self._mel[:, m0 - self._mel_off : min(m_end, self._mel_next) - self._mel_off], clip_max=peak
-            )
-            feats, s0 = self._whisper.step(mel, s_end, s_commit)
-            whisper = feats[None]
-        else:
-            # (at the clip's end s_end is clipped to the last frame; the window never reaches back past
-            # what an earlier block let go)
-            s0 = max(-(-self._mel_off // 2), s_end - self.window_source)
-            m0 = 2 * s0
-            mel = wm.normalise(self._mel[:, m0 - self._mel_off : m1 - self._mel_off], clip_max=peak)
-            whisper = an.whisper_features(mel)
-        # the adapter's frames: the block plus convolution context, within what the window covers
-        n_src = whisper.shape[1]
-        c0 = max(0, f0 - ADAPTER_CONTEXT)
-        c1 = f1 + ADAPTER_CONTEXT
-        if total is not None:
-            c1 = min(c1, total)
-        c1 = max(f1, min(c1, int(math.floor((s0 + n_src - 1 - self.offset) / self.ratio)) + 1))
-        pos = np.arange(c0, c1, dtype=np.float32) * np.float32(self.ratio) + np.float32(self.offset)
-        rel = np.clip(pos - np.float32(s0), 0.0, float(n_src - 1)).astype(np.float32)
-        feats, probs = an.audio_features(whisper, rel)
-        vis = an.decode_step(self._decoder, feats[f0 - c0 : f1 - c0], f0)
-        coef, verts = an.run_motion(self.motion, vis)
-        # the offline closures (runtime/guide.py) within this block: a closure across a block edge is judged on
-        # each side's frames alone, so it can differ there
-        block = an.compose(self.motion, coef, verts, vis, probs[f0 - c0 : f1 - c0] if probs is not None else None)
-        self.next_frame = f1
-        if self._whisper is not None:
-            self._forget_before(self._whisper.mel_needed_from() // 2)
-        else:
-            self._forget_before(max(0, self._source_end(f1 + cfg.block_frames) - self.window_source))
-        return FrameBlock(f0, block.weights, block.vertices, int(needed))
 
     def _forget_before(self, s0: int) -> None:
         """Drop mel frames and audio no later window needs (windows only move right)."""

@@ -25,10 +25,43 @@ sliding window's whole window per block (measured in docs/streaming.md).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 # room past `max_cache` before the kept frames are moved to the front (a copy every SLACK committed frames)
 SLACK = 64
+
+
+@dataclass
+class WhisperCall:
+    """One stream's step input: the mel frames (80,M), which convolution outputs are the new frames (n,),
+    their positional rows (n,), and the kept keys/values (P,L,h,dh) they attend to (views, not copies)."""
+
+    owner: StreamingWhisper
+    mel: np.ndarray
+    take: np.ndarray
+    positions: np.ndarray
+    past_k: np.ndarray
+    past_v: np.ndarray
+    start: int
+    s_commit: int
+    rebase: bool
+
+    def feeds(self) -> dict[str, np.ndarray]:
+        """The inputs of whisper_stream.onnx (one stream)."""
+        return {
+            "mel": self.mel[None],
+            "take": self.take,
+            "positions": self.positions,
+            "past_k": self.past_k,
+            "past_v": self.past_v,
+        }
+
+    def shape_key(self) -> tuple[int, int, int]:
+        """Blocks with equal keys run in one call of whisper_stream_batch.onnx (their kept frames may differ
+        in number: padded and masked)."""
+        return (int(self.mel.shape[1]), int(self.take[0]) if self.take.size else 0, int(self.take.size))
 
 
 class StreamingWhisper:
@@ -72,25 +105,38 @@ class StreamingWhisper:
     def step(self, mel: np.ndarray, s_end: int, s_commit: int) -> tuple[np.ndarray, int]:
         """mel: the normalised mel frames of `mel_span(s_end)` (fewer at the clip's end); s_end: one past
         the last source frame wanted; s_commit: frames before it become final.
-        -> (outputs (n, d) of source frames [first, s_end), first)."""
+        -> (outputs (n, d) of source frames [first, s_end), first). One stream's step alone: `request`,
+        the graph, then `complete` (runtime/stream_batch.py runs many streams' requests in one call)."""
+        call = self.request(mel, s_end, s_commit)
+        feats, k, v = self.session.run(None, call.feeds())
+        return self.complete(call, feats[0], k, v)
+
+    def request(self, mel: np.ndarray, s_end: int, s_commit: int) -> WhisperCall:
+        """The step's input (arguments as `step`'s); nothing changes until `complete`."""
         s_commit = max(self.committed, min(s_commit, s_end))
         start = self._start(s_end)
-        if start < self.committed:  # a rebase: recompute from positional row 0
-            self.shift, self._lo, self._hi = start, 0, 0
+        rebase = start < self.committed
+        shift = start if rebase else self.shift
         m_a = max(0, 2 * start - 4)  # even, so conv output i is source frame m_a/2 + i
-        x = np.ascontiguousarray(mel[None], np.float32)
-        take = np.arange(start - m_a // 2, s_end - m_a // 2, dtype=np.int64)
-        feats, k, v = self.session.run(
-            None,
-            {
-                "mel": x,
-                "take": take,
-                "positions": np.arange(start, s_end, dtype=np.int64) - self.shift,
-                "past_k": self._k[self._lo : self._hi],
-                "past_v": self._v[self._lo : self._hi],
-            },
+        past = slice(0, 0) if rebase else slice(self._lo, self._hi)
+        return WhisperCall(
+            self,
+            np.ascontiguousarray(mel, np.float32),
+            np.arange(start - m_a // 2, s_end - m_a // 2, dtype=np.int64),
+            np.arange(start, s_end, dtype=np.int64) - shift,
+            self._k[past],
+            self._v[past],
+            start,
+            s_commit,
+            rebase,
         )
-        feats = feats[0]
+
+    def complete(self, call: WhisperCall, feats: np.ndarray, k: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, int]:
+        """Take the step's outputs for `call`: feats (n,d), keys/values (n,L,h,dh) of its new frames.
+        -> as `step`."""
+        start, s_commit = call.start, call.s_commit
+        if call.rebase:  # a rebase: recompute from positional row 0
+            self.shift, self._lo, self._hi = start, 0, 0
         n = s_commit - start
         self._keep(k[:n], v[:n])
         # outputs: committed ones before `start` stay as they were (a rebase recomputes and replaces them)
