@@ -218,6 +218,9 @@ def detect_blinks(opening: np.ndarray, fps: int = FPS) -> list[DetectedBlink]:
     return out
 
 
+SHORTEST_BLINK_S = 2.5 * BLINK_CLOSE_S + BLINK_HOLD_S  # blink_curve's open phase is at least 1.5 closes
+
+
 def _model_half_width(duration_s: float, fps: float = 1000.0) -> float:
     t = np.arange(0.0, duration_s + 0.2, 1.0 / fps)
     return float(np.count_nonzero(blink_curve(t, duration_s) >= 0.5)) / fps
@@ -225,8 +228,9 @@ def _model_half_width(duration_s: float, fps: float = 1000.0) -> float:
 
 def blink_duration_from_half_width(half_width_s: float) -> float:
     """The duration of face.gestures.blink_curve's blink whose width at half closure is `half_width_s`: the
-    generator's blink shape, so the profile's duration means what the animation's does."""
-    lo, hi = BLINK_CLOSE_S + BLINK_HOLD_S, 0.8
+    generator's blink shape, so the profile's duration means what the animation's does. The shape's open phase
+    lasts at least 1.5 closes, so its blinks are never shorter than SHORTEST_BLINK_S: a narrower one reads as that."""
+    lo, hi = SHORTEST_BLINK_S, 0.8
     if half_width_s <= _model_half_width(lo):
         return lo
     for _ in range(30):  # the half width grows with the duration: bisection

@@ -12,6 +12,7 @@ import pytest
 
 from imitator.enrolment.nonverbal import (
     MIN_BLINK_RATE_S,
+    SHORTEST_BLINK_S,
     NonverbalTracks,
     blink_duration_from_half_width,
     detect_blinks,
@@ -68,6 +69,7 @@ def test_blink_duration_from_half_width_inverts_the_generators_shape():
         t = np.arange(0, d + 0.2, 1e-3)
         half = np.count_nonzero(blink_curve(t, d) >= 0.5) * 1e-3
         assert abs(blink_duration_from_half_width(half) - d) < 0.01
+    assert blink_duration_from_half_width(0.05) == pytest.approx(SHORTEST_BLINK_S)
 
 
 def test_head_rms_and_main_frequency_on_known_angles():
@@ -255,3 +257,45 @@ def test_fixture_rates_and_amplitudes_recovered_through_the_tracker(fixture_resu
         r[4].blink_rate_per_min for r in fixture_results
     )
     assert [r[4].head_rms_deg for r in fixture_results] == sorted(r[4].head_rms_deg for r in fixture_results)
+
+
+def test_the_enrolment_job_stores_and_reports_the_style(tmp_path):
+    """Through the real server and worker (the adaptation replaced by support.service's copy of the generic
+    decoder): the published version holds nonverbal.json and the job's result reports it."""
+    import io
+    import time
+
+    import httpx
+
+    from harness.audio import speech, wav_bytes
+    from support.service import KEY_A, auth, running_server, settings_for
+
+    verts, blinks, _ = _mesh_clip(12.0, 30.0, 2.0)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, vertices=verts, fps=np.float32(FPS), template=verts[0])
+    settings = settings_for(tmp_path, SHIPPED, test_enrolment_pipeline="support.service:copy_generic_pipeline")
+    with running_server(settings) as url, httpx.Client(base_url=url, timeout=60) as c:
+        pid = c.post("/v1/profiles", json={"name": "Ada"}, headers=auth(KEY_A)).json()["id"]
+        r = c.post(
+            f"/v1/profiles/{pid}/enrolment",
+            headers=auth(KEY_A),
+            files={"clip": ("clip.npz", buf.getvalue()), "audio": ("a.wav", wav_bytes(speech(12.0)))},
+        )
+        assert r.status_code == 202, r.text
+        deadline = time.time() + 120
+        while (j := c.get(f"/v1/jobs/{r.json()['job_id']}", headers=auth(KEY_A)).json())["status"] not in (
+            "succeeded",
+            "failed",
+        ):
+            assert time.time() < deadline, j
+            time.sleep(0.2)
+    assert j["status"] == "succeeded", j
+    nv = j["result"]["nonverbal"]
+    assert nv["provenance"]["blink_rate_per_min"] == {
+        "source": "measured",
+        **{k: nv["provenance"]["blink_rate_per_min"][k] for k in ("method", "blinks", "seconds", "clips")},
+    }
+    assert nv["provenance"]["blink_rate_per_min"]["blinks"] == blinks
+    assert nv["style"]["blink_rate_per_min"] == pytest.approx(60 * blinks / 12.0, rel=0.05)
+    versions = list((Path(settings.data_dir) / "blobs" / "profiles" / pid / "versions").iterdir())
+    assert len(versions) == 1 and load_document(versions[0]) == nv
