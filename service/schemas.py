@@ -66,7 +66,8 @@ class JobOut(BaseModel):
         description="a succeeded enrolment: {gain: {holdout_loss_generic, "
         "holdout_loss_profile, relative_change, basis, ...}, n_clips (references after "
         "splitting at pauses), n_uploaded_clips, clip_seconds, template_sealing, neutral_face (videos: from "
-        "the neutral hold or estimated)}",
+        "the neutral hold or estimated), nonverbal (the person's measured blink rate, head motion and brows: {style, "
+        "provenance: measured or generic with the reason per field})}",
     )
     created_at: str
     updated_at: str
