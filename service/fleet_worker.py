@@ -31,6 +31,7 @@ import time
 import uuid
 from pathlib import Path
 
+from .jobs import exit_reason
 from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
 from .processes import start_worker, terminate
 from .settings import Settings
@@ -94,17 +95,18 @@ class FleetWorker:
     def _start_child(self, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
         return start_worker(self.settings, which, log_path, stdin)
 
-    def _spawn(self, job) -> subprocess.Popen:
+    def _spawn(self, job) -> tuple[subprocess.Popen, Path]:
         log_path = self.log_dir / f"{job.id}.{job.attempts}.log"
         handed = self._standby.take(f"{job.id} {job.attempts}", log_path)
         if handed is not None:
             log.info("job %s: handed to the standby enrolment worker pid %d", job.id, handed[0].pid)
-            return handed[0]
-        return self._start_child(
+            return handed
+        child = self._start_child(
             ["--job", job.id, "--lease-owner", self.worker_id, "--attempt", str(job.attempts)],
             log_path,
             subprocess.DEVNULL,
         )
+        return child, log_path
 
     def _run(self, job) -> tuple[str | None, bool]:
         """Run the child, renewing the lease; returns (why we stopped it, or None; whether the job was handed back)."""
@@ -119,7 +121,7 @@ class FleetWorker:
     def _run_child(self, job) -> tuple[str | None, bool]:
         s = self.settings
         try:
-            proc = self._spawn(job)
+            proc, log_path = self._spawn(job)
         except Exception as e:
             log.exception("job %s: could not start its enrolment worker", job.id)
             return f"could not start the enrolment worker: {e}"[:500], False
@@ -148,7 +150,7 @@ class FleetWorker:
             self.stopping.wait(0.1)
         proc.wait()
         if reason is None and not released and proc.returncode != 0:
-            reason = f"enrolment worker exited unexpectedly (exit code {proc.returncode})"
+            reason = exit_reason(proc.returncode, log_path)
         return reason, released
 
     def _settle(self, job, reason: str | None, released: bool, tries: int = 60) -> None:

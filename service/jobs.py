@@ -22,6 +22,7 @@ user's inputs and the job's staging directory are deleted whenever a job ends, h
 from __future__ import annotations
 
 import logging
+import re
 import subprocess
 import threading
 import time
@@ -89,6 +90,45 @@ def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: st
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
     svc.metrics.jobs_submitted.inc()
     svc.dispatcher.submit(job_id)  # embedded: wakes the dispatcher; fleet mode: sends it to the queue
+
+
+_PATH = re.compile(r"(?<![\w:/.])(?:/[^\s'\":,)/]+)+/?")  # absolute paths in a message (not URLs): not for users
+_CREDENTIALS = re.compile(r"(\w+://)[^/@\s]+@")  # user:password@ in a URL
+
+
+def exit_reason(returncode: int | None, log_path: Path) -> str:
+    """Why a worker exited without ending its job: the exit code, and the exception its log ends with (class and a
+    short message, paths and URL credentials removed), e.g. "exit code 1: ModuleNotFoundError: No module ..."."""
+    cause = last_exception(log_tail(log_path, 8000))
+    return f"enrolment worker exited unexpectedly (exit code {returncode}{': ' + cause if cause else ''})"
+
+
+def last_exception(log_text: str) -> str | None:
+    """The "Class: message" line that ends the log's last Python traceback; None without one."""
+    lines = log_text.splitlines()
+    starts = [i for i, line in enumerate(lines) if line.startswith("Traceback (most recent call last):")]
+    if not starts:
+        return None
+    for line in lines[starts[-1] + 1 :]:
+        if line and not line[0].isspace() and not line.startswith("^"):
+            cls, sep, msg = line.partition(": ")
+            cls = cls.rsplit(".", 1)[-1]  # psycopg.errors.OperationalError -> OperationalError
+            if not cls.isidentifier():
+                return None
+            msg = scrub(msg)
+            return f"{cls}: {msg}" if sep and msg else cls
+    return None
+
+
+def scrub(message: str, limit: int = 200) -> str:
+    """An error message fit for a job's reason: no absolute paths or URL credentials, at most `limit` characters."""
+    return _PATH.sub("<path>", _CREDENTIALS.sub(r"\1", message.strip()))[:limit]
+
+
+def describe_exception(e: BaseException) -> str:
+    """ "Class: short message" of an exception, scrubbed (the worker's reason for a failure it did not foresee)."""
+    msg = scrub(str(e))
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
 @dataclass
@@ -198,7 +238,7 @@ class JobDispatcher:
         unless it ended itself, forget it. Each step can be repeated, so when the store raises half-way the
         next tick simply runs this again."""
         self._discard_inputs(r.job_id)
-        reason = r.reason or f"enrolment worker exited unexpectedly (exit code {r.proc.returncode})"
+        reason = r.reason or exit_reason(r.proc.returncode, r.log_path)
         if self.store.fail_job(r.job_id, reason):
             log.error("job %s failed: %s\n%s", r.job_id, reason, log_tail(r.log_path))
         self._count_finished(r.job_id)

@@ -313,10 +313,12 @@ def _fail_for(e: BaseException, fail: Callable[[str], object]) -> int:
         fail(encode_job_problem(e.code, e.title, str(e)))
         return 0
     traceback.print_exc()
+    from .jobs import describe_exception, scrub  # messages without paths or URL credentials
+
     if isinstance(e, (ValueError, RuntimeError)):
-        fail(f"enrolment failed: {e}"[:500])
+        fail(f"enrolment failed: {scrub(str(e), 500)}")
         return 0
-    fail(f"enrolment failed with an internal error ({type(e).__name__}); see the server log")
+    fail(f"enrolment failed with an internal error ({describe_exception(e)}); see the server log")
     return 1
 
 

@@ -396,3 +396,45 @@ def test_sigkill_of_the_server_takes_its_worker_with_it(server_and_worker, tmp_p
         job = c.get(f"/v1/jobs/{job_id}", headers=auth()).json()
         assert job["status"] == "failed" and job["error"] == "interrupted by a server restart; please resubmit"
         assert enrol(c, job["profile_id"]).status_code == 202
+
+
+# ---------------------------------------------------------------- issue 35 (6): a failure's reason names its cause
+def test_a_worker_that_dies_on_an_exception_names_it_without_paths(tmp_path, monkeypatch):
+    """A worker that exits on an exception before it could record the failure itself (here: its pipeline's module
+    raises when imported) used to fail the job with "exit code 1" only. The reason names the exception's class and
+    message, with paths left out."""
+    mods = tmp_path / "mods"
+    mods.mkdir()
+    secret = tmp_path / "secret-dir" / "weights.onnx"
+    (mods / "leaky_pipeline_mod.py").write_text(
+        f"raise FileNotFoundError(2, 'No such file or directory', {str(secret)!r})\n"
+    )
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(mods), os.environ.get("PYTHONPATH", "")]))
+    s = settings_for(
+        tmp_path,
+        make_fake_model_dir(tmp_path),
+        test_enrolment_pipeline="leaky_pipeline_mod:pipeline",
+        standby_worker=False,
+    )
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
+        job = wait_job(c, enrol(c, new_profile(c)).json()["job_id"])
+    assert job["status"] == "failed", job
+    assert "exit code 1: FileNotFoundError: [Errno 2] No such file or directory" in job["error"], job
+    assert str(tmp_path) not in job["error"] and "secret-dir" not in job["error"], job
+    assert leftovers(s.data_dir) == []
+
+
+def path_leaking_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
+    """Fails as a bug would, with the job's own paths in the message."""
+    raise IndexError(f"index 900 is out of bounds for {out_dir}/features.npy")
+
+
+def test_an_unforeseen_pipeline_error_is_named_without_paths(tmp_path):
+    s = settings_for(
+        tmp_path, make_fake_model_dir(tmp_path), test_enrolment_pipeline="test_job_failures:path_leaking_pipeline"
+    )
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30) as c:
+        job = wait_job(c, enrol(c, new_profile(c)).json()["job_id"])
+    assert job["status"] == "failed", job
+    assert "internal error (IndexError: index 900 is out of bounds for <path>" in job["error"], job
+    assert str(tmp_path) not in job["error"], job
