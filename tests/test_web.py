@@ -94,6 +94,35 @@ def test_browser_create_profile_animate_play(tmp_path):
     assert "topology" in res["enrol_status"], res["enrol_status"]
 
 
+def test_browser_living_face_controls_blink_the_lids_and_turn_the_head(tmp_path):
+    """The page's gesture toggle and emotion picker reach the API, and the GLB it plays (the shipped model's
+    MediaPipe mesh) closes an eyelid (eyeBlinkLeft > 0.8 at some frame) and turns the face's node."""
+    from imitator.assets import default_model_dir
+
+    s = settings_for(tmp_path, default_model_dir(), workers=0)
+    audio = REPO / "tests" / "data" / "real_speech_dev" / "common_voice_en_17770420.wav"
+    with running_server(s) as url:
+        r = subprocess.run(
+            ["node", str(REPO / "tests" / "web_living.mjs"), url, KEY_A, str(audio), CHROMIUM],
+            capture_output=True,
+            text=True,
+            timeout=240,
+            cwd=str(REPO),
+        )
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+    assert lines, f"no result: {r.stdout[-2000:]} {r.stderr[-2000:]}"
+    res = json.loads(lines[-1])
+    assert res["ok"] and res["error"] is None, res
+    assert res["sent"] == {"gestures": '{"enabled":true,"seed":0}', "emotion": "joy:1.00"}, res["sent"]
+    assert res["intensityLabel"] == "1.00"
+    assert "eyeBlinkLeft" in res["names"] and "mouthSmileLeft" in res["names"]
+    blink = [b for b in res["blink"] if b is not None]
+    assert max(blink) > 0.8 and min(blink) < 0.3, (max(blink), min(blink))  # the lids close and open again
+    q = np.array(res["quaternion"])
+    turn = np.degrees(2 * np.arccos(np.clip(np.abs(q @ q[0]), 0, 1)))
+    assert turn.max() > 0.5, turn.max()  # the head node rotates over the clip
+
+
 def _small_video() -> bytes:
     """3.5 s of a grey frame with a tone (h264 + aac): enough for the API's probe."""
     from harness.video_fixture import write_video

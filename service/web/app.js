@@ -218,12 +218,27 @@ $('play').onclick = async () => {
 };
 
 // ------------------------------------------------------------------ animation
+// the living face: gestures on/off with a seed, and an emotion with an intensity (POST /v1/animations fields)
+function livingFields(fd) {
+  const seed = Math.max(0, Math.floor(Number($('gesture-seed').value) || 0));
+  state.living = {
+    gestures: $('gestures-on').checked ? JSON.stringify({ enabled: true, seed }) : 'off',
+    emotion: `${$('emotion').value}:${Number($('emotion-intensity').value).toFixed(2)}`,
+  };
+  fd.append('gestures', state.living.gestures);
+  fd.append('emotion', state.living.emotion);
+}
+$('emotion-intensity').oninput = () => {
+  $('emotion-intensity-value').textContent = Number($('emotion-intensity').value).toFixed(2);
+};
+
 function speechForm(format) {
   const fd = new FormData();
   fd.append('audio', state.speech.blob, state.speech.name);
   fd.append('format', format);
   const pid = $('profile-select').value;
   if (pid) fd.append('profile_id', pid);
+  livingFields(fd);
   return fd;
 }
 
