@@ -20,11 +20,13 @@ class GlbError(ValueError):
 
 
 def pack_glb(doc: dict, blob: bytes) -> bytes:
-    """doc + blob -> GLB bytes; doc["buffers"] is set to the one (padded) binary buffer."""
+    """doc + blob -> GLB bytes; doc["buffers"] is set to the one (padded) binary buffer (keeping the first
+    buffer's other fields, e.g. its name)."""
     blob = bytes(blob) + b"\x00" * (-len(blob) % 4)
     doc = dict(doc)
     if blob:
-        doc["buffers"] = [{"byteLength": len(blob)}]
+        first = (doc.get("buffers") or [{}])[0]
+        doc["buffers"] = [{**first, "byteLength": len(blob)}]
     else:
         doc.pop("buffers", None)
     js = json.dumps(doc, separators=(",", ":")).encode("utf-8")

@@ -18,7 +18,7 @@ from .jobs import JobDispatcher
 from .limits import BodyLimitMiddleware, route_limits
 from .metrics import Metrics, MetricsMiddleware
 from .problems import Problem, install_handlers
-from .routes import animations, health, jobs, profiles, stream
+from .routes import animations, characters, health, jobs, profiles, stream
 from .settings import ConfigurationError, Settings
 from .sql_store import open_store
 from .streams import StreamHub
@@ -106,6 +106,7 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
     app.include_router(profiles.router)
     app.include_router(jobs.router)
     app.include_router(animations.router)
+    app.include_router(characters.router)
     app.include_router(stream.router)
     install_web(app, settings)  # the web page at / (static files)
     app.add_middleware(

@@ -122,6 +122,7 @@ class AnimationRequest:
     # (default: gestures on, seed 0; neutral emotion)
     gestures: GestureConfig | None = None
     emotion: list[EmotionKey] | None = None
+    character: bytes | None = None  # the user's character GLB (routes/characters.py): the output is it, animated
 
 
 @dataclass(frozen=True)
@@ -132,6 +133,7 @@ class RenderedAnimation:
     audio_seconds: float  # of the decoded audio
     alignment: TextAlignment | None  # the transcript's, when one was sent (used or not)
     animate_s: float  # waiting for a slot plus animating (not decoding or rendering)
+    living_face: dict | None = None  # what the gesture/emotion layers did (runtime/living.py), None: speech only
 
 
 class Engine:
@@ -247,7 +249,12 @@ class Engine:
         from imitator.runtime.outputs import FormatUnavailable, render
 
         try:
-            data = render(request.format, anim, alignment, self.arkit_solver, request.targets)
+            if request.character is not None:
+                from imitator.runtime.character import render_character
+
+                data = render_character(request.character, anim, self.arkit_solver)
+            else:
+                data = render(request.format, anim, alignment, self.arkit_solver, request.targets)
         except FormatUnavailable as e:
             raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model") from None
         return RenderedAnimation(
@@ -257,6 +264,7 @@ class Engine:
             audio_seconds=samples.size / SAMPLE_RATE,
             alignment=alignment,
             animate_s=animate_s,
+            living_face=anim.info.get("living_face"),
         )
 
     def animate(

@@ -197,6 +197,10 @@ def route_limits(settings) -> Callable[[str, str], int]:
                 return enrol
             if path.rstrip("/") == "/v1/animations":
                 return anim
+            if path.rstrip("/") == "/v1/characters":
+                from imitator.runtime.character import CharacterLimits
+
+                return CharacterLimits().max_bytes + MULTIPART_OVERHEAD
         return small
 
     return limit_for

@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 ProfileStatus = Literal["generic", "enrolling", "ready", "failed"]
 JobStatus = Literal["queued", "running", "succeeded", "failed"]
-AnimationFormat = Literal["glb", "npz", "phones", "arkit", "livelink", "visemes"]
+AnimationFormat = Literal["glb", "npz", "phones", "arkit", "livelink", "visemes", "vrma"]
 
 
 class ProfileCreate(BaseModel):
@@ -87,6 +87,11 @@ class AnimationOut(BaseModel):
         None,
         description='with `text`: {"used": true, "phones": N, "score": s} '
         'or {"used": false, "reason": "..."} (then the animation is audio-only)',
+    )
+    living_face: dict | None = Field(
+        None,
+        description='with gestures or an emotion: {"gestures": true, "seed": 0, "emotion": false, "blinks": 4} '
+        "(what the layers did); absent for a speech-only animation",
     )
 
 

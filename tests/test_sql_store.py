@@ -27,7 +27,7 @@ from support.service import auth, clip_npz, running_server, settings_for, speech
 ROOT = Path(__file__).resolve().parent.parent
 EXPORT = ROOT / "assets" / "default_model" / "export"
 PG = "postgresql://postgres@127.0.0.1:5432"
-HEAD = "0002"
+HEAD = "0003"
 
 
 # ---------------------------------------------------------------- the two backends

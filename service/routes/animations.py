@@ -35,6 +35,7 @@ def animation_out(a: AnimationRecord) -> AnimationOut:
         urls={a.format: f"/v1/animations/{a.id}.{ext}"},
         created_at=a.created_at,
         text_alignment=info.get("text_alignment"),
+        living_face=info.get("living_face"),
     )
 
 
@@ -80,10 +81,22 @@ def create_animation(
         '"intensity": 0.6} or {"valence": v, "arousal": a} (each in [-1, 1]), or a JSON keyframe list '
         '[{"t": 0.0, "emotion": "joy", "intensity": 0.6}, ...] (increasing t in seconds, blended over 0.5 s)',
     ),
+    character_id: str | None = Form(
+        None,
+        description="one of your characters (POST /v1/characters): the output is its GLB with our ARKit "
+        "weights on its morph targets and the head pose on its head node (format must be glb)",
+    ),
     owner: str = Depends(require_owner),
     svc: Services = Depends(services),
 ) -> AnimationOut:
     gesture_config, emotion_keys = living_face_fields(gestures, emotion)  # a 422 before the audio is decoded
+    character = None
+    if character_id:
+        if format != "glb":
+            raise ProblemError(422, "format-unavailable", "character_id: a character is returned as format=glb")
+        from .characters import load_character
+
+        character = load_character(svc, owner, character_id)
     profile_dir, version, pid = None, 0, None
     if profile_id:
         found = svc.serving_profile(owner, profile_id)
@@ -100,6 +113,7 @@ def create_animation(
             text,
             gestures=gesture_config,
             emotion=emotion_keys,
+            character=character,
         ),
         svc.settings.max_audio_seconds,
     )
@@ -119,13 +133,22 @@ def create_animation(
             duration_s=round(out.audio_seconds, 4),
             blob_key=key,
             created_at=now_iso(),
-            info=json.dumps({"text_alignment": out.alignment.summary()}) if out.alignment is not None else None,
+            info=_record_info(out),
         )
     )
     svc.metrics.animations.labels(format, "profile" if profile_dir else "generic").inc()
     svc.metrics.audio_seconds.inc(out.audio_seconds)
     response.headers["Location"] = f"/v1/animations/{aid}"
     return animation_out(rec)
+
+
+def _record_info(out) -> str | None:
+    info = {}
+    if out.alignment is not None:
+        info["text_alignment"] = out.alignment.summary()
+    if out.living_face is not None:
+        info["living_face"] = out.living_face
+    return json.dumps(info) if info else None
 
 
 def _download(animation_id: str, fmt: str, owner: str, svc: Services):

@@ -1,8 +1,12 @@
-"""Which ARKit channel drives which shape key: ARKit names in any case, and tables for common rigs.
+"""Which ARKit channel drives which shape key / morph target: ARKit names in any case, and tables for common rigs.
 
-Pure Python (no bpy), so the matching is tested without Blender. A rig name maps to a sum of ARKit
+Pure Python (no bpy, no numpy), so the matching is tested without Blender. A rig name maps to a sum of ARKit
 channels with weights (clipped to [0, 1]); several rig keys may read the same channel (CC4 splits
-mouthFunnel into four). README.md lists the tables and where each name comes from.
+mouthFunnel into four). integrations/blender/README.md lists the tables and where each name comes from.
+
+One table, two places: this is runtime/rig_names.py (the service's user characters, runtime/character.py), and
+the Blender add-on ships the same bytes as imitator_blender/names.py, because Blender's Python has no imitator
+package to import it from. tests/test_characters.py checks the two files are identical.
 """
 
 from __future__ import annotations
