@@ -180,7 +180,7 @@ def gestures_from_field(value: str | dict | None) -> GestureConfig:
 
         try:
             value = json.loads(text)
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: absurdly deep nesting
             raise GestureConfigError(
                 "gestures", 'must be "on", "off" or a JSON object {"enabled", "seed", "blink_rate", ...}'
             ) from None
@@ -209,7 +209,7 @@ def emotion_from_field(value: str | list | dict | None) -> list[EmotionKey]:
 
             try:
                 value = json.loads(text)
-            except ValueError:
+            except (ValueError, RecursionError):
                 raise EmotionError("emotion", "is not valid JSON") from None
         elif ":" in text:
             name, _, level = text.partition(":")

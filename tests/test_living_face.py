@@ -364,7 +364,15 @@ def test_api_default_is_gestures_on_off_is_speech_only_and_requests_repeat_bytes
     for fmt in FORMATS:
         off = fetch(c, post(c, format=fmt, gestures="off"))
         assert off == render(fmt, base), fmt
-    default = fetch(c, post(c, format="npz"))
+    r = post(c, format="npz")
+    assert r.json()["living_face"] == {
+        "gestures": True,
+        "seed": 0,
+        "emotion": False,
+        "blinks": r.json()["living_face"]["blinks"],
+    }
+    assert post(c, format="visemes", gestures="off").json()["living_face"] is None
+    default = fetch(c, r)
     z = np.load(io.BytesIO(default))
     assert "head_pose" in z and z["blink_frames"].size >= 1
     expected = runtime.animate(samples, None, AnimateOptions(gestures=GestureConfig(seed=0)))
