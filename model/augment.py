@@ -321,6 +321,17 @@ def telephone(
     return _zero_phase(sos, _fit_length(_resample(nb, 8000, sr), n))  # receive filter
 
 
+def narrowband(audio: np.ndarray, sr: int = SAMPLE_RATE, rate: int = 8000) -> np.ndarray:
+    """The signal carried at `rate` (8 kHz) as 16-bit linear PCM and back to sr: nothing above rate/2 survives
+    (the resampler's own anti-alias filter), but unlike `telephone` the low band is kept and nothing is
+    companded, as a narrowband VoIP leg or an old voice recorder gives."""
+    x = np.asarray(audio, np.float32).reshape(-1)
+    if len(x) == 0:
+        return x.copy()
+    nb = np.round(np.clip(_resample(x, sr, rate), -1.0, 1.0) * 32767.0) / 32767.0
+    return _fit_length(_resample(nb.astype(np.float32), rate, sr), len(x))
+
+
 # --- room ------------------------------------------------------------------------------------
 
 
@@ -487,6 +498,30 @@ def mic_colouration(
 def apply_gain(audio: np.ndarray, gain_db: float) -> np.ndarray:
     """Recording level, with the hard clipping a too-hot input gets at the converter."""
     return np.clip(np.asarray(audio, np.float32) * np.float32(10 ** (gain_db / 20)), -1.0, 1.0)
+
+
+def laptop_microphone(audio: np.ndarray, rng: np.random.Generator, sr: int = SAMPLE_RATE) -> np.ndarray:
+    """A laptop's built-in microphone at arm's length, in physical order and with fixed settings (rng draws only
+    the room's and the noise's fine structure):
+    1. a small office: `room_reverb`, RT60 0.35 s, direct-to-reverberant ratio +4 dB;
+    2. the laptop's fan and the room: 1/f^1.5 noise at 20 dB SNR;
+    3. the capsule and its chassis port: high-pass at 200 Hz (a tiny capsule has no bass; 2nd order run both
+       ways), +6 dB resonance at 3.5 kHz (Q 1.5, the port), -3 dB at 800 Hz (Q 1);
+    4. the band of the built-in DSP: low-pass at 7 kHz (3rd order run both ways);
+    5. 16-bit PCM.
+    Every filter is zero-phase (the speech stays where its labels are)."""
+    x = np.asarray(audio, np.float32).reshape(-1)
+    if len(x) == 0:
+        return x.copy()
+    y = room_reverb(x, rng, rt60=0.35, drr_db=4.0, sr=sr)
+    y = mix_at_snr(y, coloured_noise(len(y), 1.5, rng), 20.0)
+    rows = [
+        signal.butter(2, 200.0, "highpass", fs=sr, output="sos")[0],
+        _biquad("peak", 3500.0, 3.0, 1.5, sr),  # half the gain each way: zero phase gives +6 dB
+        _biquad("peak", 800.0, -1.5, 1.0, sr),
+    ]
+    y = _zero_phase(np.concatenate([np.array(rows), signal.butter(3, 7000.0, "lowpass", fs=sr, output="sos")]), y)
+    return (np.round(np.clip(y, -1.0, 1.0) * 32767.0) / 32767.0).astype(np.float32)
 
 
 # --- the chain -------------------------------------------------------------------------------

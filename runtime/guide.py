@@ -44,7 +44,7 @@ def bilabial_weights(
     w = np.zeros(num_frames)
     t = np.arange(num_frames) / fps
     ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, RAMP_FRAMES + 1) / (RAMP_FRAMES + 1))
-    for p, (a, b) in zip(phones, np.asarray(phone_times).reshape(-1, 2)):
+    for p, (a, b) in zip(phones, np.asarray(phone_times).reshape(-1, 2), strict=True):
         if str(p) not in BILABIALS:
             continue
         if closed is not None:
@@ -117,21 +117,61 @@ def _close(anim: Animation, lip_vertices: np.ndarray, eps: float, weights_for) -
 # bilabial heard. On the real-speech dev set, closing the heard bilabials the motion left open raised closure
 # recall from 0.900 to 0.927 while the lips closed on 52 instead of 51 of 3290 frames away from any m/b/p
 # (0.5: 0.936 and 62; 0.3: 0.964 and 85). The synthetic test speakers' L2 lip did not change (2.4695 mm).
+# Re-checked on the `tune` half alone (issue 33): 0.5 and 0.4 add 4 and 9 false-closure frames there for 1 and
+# 2 more of its 55 m/b/p, so 0.7 stays.
 HEARD_BILABIAL_P = 0.7
+# A short bilabial (< 50 ms, about one motion frame) rarely keeps the phone head at 0.7 for a whole frame, but its
+# mass shows over a short window. With `short`, a frame where the M+B+P probability summed over SHORT_WINDOW frames
+# (100 ms) is a local maximum (over +-2 frames) and at least SHORT_MASS, outside the heard runs above and with no
+# closed frame from 2 frames before to 1 after, gets one closed frame. Chosen on the `tune` half of the dev set
+# among windows of 2-5 frames and masses 0.5-3: the largest gain with no more false closures there (0.909 ->
+# 0.927, 26 false-closure frames before and after). Not on by default: on the `confirm` half it closed no more
+# m/b/p (0.945) and added 5 false-closure frames (26 -> 31), so the gain did not transfer (docs/real_speech.md).
+SHORT_WINDOW = 3
+SHORT_MASS = 1.0
+SHORT_PEAK_RADIUS = 2
+SHORT_CLOSED_NEAR = (2, 1)  # frames before / after a peak in which a closed frame means it is closed already
 
 
 def heard_bilabials(
     phone_probs: np.ndarray, phone_names, fps: int, threshold: float = HEARD_BILABIAL_P
 ) -> tuple[list[str], np.ndarray]:
     """Runs of frames where the phone head hears a bilabial (P(M)+P(B)+P(P) >= threshold), as M segments."""
-    names = list(phone_names)
-    cols = [names.index(p) for p in sorted(BILABIALS) if p in names]
-    if phone_probs is None or not cols:
+    mass = _bilabial_mass(phone_probs, phone_names)
+    if mass is None:
         return [], np.zeros((0, 2))
-    on = np.r_[False, phone_probs[:, cols].sum(axis=1) >= threshold, False]
+    on = np.r_[False, mass >= threshold, False]
     edges = np.flatnonzero(on[1:] != on[:-1])  # starts and ends, alternating
     starts, ends = edges[0::2], edges[1::2]
     return ["M"] * len(starts), np.stack([starts / fps, ends / fps], axis=1).astype(np.float64).reshape(-1, 2)
+
+
+def _bilabial_mass(phone_probs: np.ndarray | None, phone_names) -> np.ndarray | None:
+    """(T,) P(M)+P(B)+P(P) per frame, None without a phone head."""
+    names = list(phone_names)
+    cols = [names.index(p) for p in sorted(BILABIALS) if p in names]
+    if phone_probs is None or not cols:
+        return None
+    return phone_probs[:, cols].sum(axis=1)
+
+
+def short_bilabial_peaks(
+    phone_probs: np.ndarray | None,
+    phone_names,
+    threshold: float = HEARD_BILABIAL_P,
+    window: int = SHORT_WINDOW,
+    mass: float = SHORT_MASS,
+) -> np.ndarray:
+    """(T,) bool: the frames where a short bilabial is heard (see SHORT_MASS): local maxima of the bilabial mass
+    summed over `window` frames reaching `mass`, outside the frames at or above `threshold`."""
+    m = _bilabial_mass(phone_probs, phone_names)
+    if m is None:
+        return np.zeros(0 if phone_probs is None else len(phone_probs), bool)
+    summed = np.convolve(m, np.ones(window), "same")
+    r = SHORT_PEAK_RADIUS
+    padded = np.pad(summed, r, constant_values=-np.inf)
+    local_max = np.max(np.stack([padded[k : k + len(m)] for k in range(2 * r + 1)]), axis=0)
+    return (summed >= mass) & (summed >= local_max) & (m < threshold)
 
 
 # The generic style's closures are speech content, not style. The viseme transformer is style-agnostic, and the
@@ -163,16 +203,29 @@ def close_heard_bilabials(
     lip_vertices: np.ndarray,
     threshold: float = HEARD_BILABIAL_P,
     generic: tuple[np.ndarray, np.ndarray] | None = None,
+    short: bool = False,
 ) -> Animation:
     """`anim` with its lips closed (in the profile's own basis, like a transcript's) at the bilabials its audio
-    model heard but its motion left open; the same object when there is nothing to close. `generic`: the
-    generic style's (vertices, template) on the same audio, for a profile: the profile's lips also close on
-    every frame where the generic lips are closed (GENERIC_CLOSED_MM)."""
+    model heard but its motion left open, and (`short`) one frame at each short bilabial heard
+    (short_bilabial_peaks); the same object when there is nothing to close. `generic`: the generic style's
+    (vertices, template) on the same audio, for a profile: the profile's lips also close on every frame where
+    the generic lips are closed (GENERIC_CLOSED_MM)."""
     phones, times = heard_bilabials(anim.phone_probs, anim.phone_names, anim.fps, threshold)
     out, closed = anim, {}
     if phones:
         out = close_bilabials(anim, phones, times, lip_vertices)
         closed["heard"] = out.info.pop("guided_frames")
+    if short and anim.phone_probs is not None:
+        peaks = short_bilabial_peaks(anim.phone_probs, anim.phone_names, threshold)
+        if peaks.any():
+            is_closed = _open_mm(out) <= CLOSED_MM
+            before, after = SHORT_CLOSED_NEAR
+            for t in np.flatnonzero(peaks):
+                if is_closed[max(0, t - before) : t + after + 1].any():
+                    peaks[t] = False
+            if peaks.any():
+                out = close_frames(out, peaks, lip_vertices)
+                closed["short"] = out.info.pop("guided_frames")
     if generic is not None:
         frames = generic_closed_frames(generic[0], generic[1], anim.inner_lip_pair)
         if frames.any():
@@ -186,3 +239,11 @@ def close_heard_bilabials(
     if generic is not None:
         out.info["closed_frames"] = closed
     return out
+
+
+def _open_mm(anim: Animation) -> np.ndarray:
+    """(T,) mm by which the inner-lip midpoints are further apart than in the neutral face."""
+    u, lo = (int(i) for i in anim.inner_lip_pair)
+    gap = np.linalg.norm(anim.vertices[:, u].astype(np.float64) - anim.vertices[:, lo], axis=1)
+    rest = np.linalg.norm(anim.template[u].astype(np.float64) - anim.template[lo])
+    return (gap - rest) * 1000.0

@@ -29,18 +29,22 @@ from imitator.constants import SAMPLE_RATE
 MAX_CHARS = 5000
 PS_FRAME_S = 0.01
 # Fit thresholds on the mean log-probability of the aligned viseme classes, over all frames and over the frames
-# whose aligned phone is speech (silence matches any transcript, so it dilutes the first score). Chosen with the
-# shipped model on the real-speech dev set, aligned with ds=2, together with MAX_MISMATCH below: of 205 wrong
-# transcripts (each clip with 5 other clips' texts) 111 fail to align and none of the other 94 passes all three
-# checks; 40 of the 41 correct ones are used. The single score at -1.7 let 3 wrong ones through
-# (docs/transcripts.md).
-MIN_FIT = -2.0
-MIN_SPEECH_FIT = -3.4
+# whose aligned phone is speech (silence matches any transcript, so it dilutes the first score), and on the order
+# of mouth shapes (MAX_MISMATCH below). Chosen together on the `tune` half of the real-speech dev set
+# (../shared/real-speech-dev/split.json) with its correct transcripts, its near misses (one word wrong, one word
+# missing, numbers as digits: benchmarks/real_speech.py) and its wrong ones (each clip with 5 other clips' texts):
+# every rule that refuses all 100 wrong pairs of `tune` and uses the most of its 57 correct and near-miss ones
+# (56) has a mismatch limit of 0.58-0.62, a speech-fit limit of -4.6..-3.3 and a fit limit of -3.4..-2.4; these
+# are the middle of that box. On `confirm`: 0 of 105 wrong pairs used, 21 of 21 correct and 62 of 63 correct or
+# near-miss ones used (docs/transcripts.md).
+MIN_FIT = -2.9
+MIN_SPEECH_FIT = -4.0
 # Order check, independent of timing: the aligned phones' viseme classes against the classes the audio model
 # hears (its own phone segments, `model_phones`), runs collapsed, silence dropped; edit distance over the
-# transcript's length. On the dev set the correct transcripts score 0.09 .. 0.67 (median 0.38; all but one
-# <= 0.5) and the 94 wrong ones that align 0.64 .. 1.6 (median 0.95).
-MAX_MISMATCH = 0.6
+# transcript's run count. A mouth shape heard but not in the transcript costs HEARD_EXTRA_COST, not 1: a word left
+# out of a script (a near miss) leaves heard shapes over, while a wrong script mostly substitutes them.
+MAX_MISMATCH = 0.58
+HEARD_EXTRA_COST = 0.5
 
 # Viseme classes for the fit score: phones that look alike on the lips are one class, so the score asks
 # "is this the mouth shape the words need?", not "is this exactly that phone?".
@@ -109,6 +113,47 @@ def number_words(n: int) -> list[str]:
     return number_words(n // 1000) + ["thousand"] + (number_words(n % 1000) if n % 1000 else [])
 
 
+_ORDINAL_WORDS = {
+    "one": "first",
+    "two": "second",
+    "three": "third",
+    "five": "fifth",
+    "eight": "eighth",
+    "nine": "ninth",
+    "twelve": "twelfth",
+}
+
+
+def ordinal_words(n: int) -> list[str]:
+    """1st, 22nd, 103rd as words: the cardinal with its last word made ordinal ("twenty second")."""
+    words = number_words(n)
+    last = words[-1]
+    words[-1] = _ORDINAL_WORDS.get(last, last[:-1] + "ieth" if last.endswith("y") else last + "th")
+    return words
+
+
+def year_words(n: int) -> list[str]:
+    """A year as people say it: 1990 "nineteen ninety", 1905 "nineteen oh five", 1900 "nineteen hundred",
+    2021 "twenty twenty one" (for 1100-1999 and 2010-2099; others as numbers)."""
+    hi, lo = divmod(n, 100)
+    if lo == 0:
+        return number_words(hi) + ["hundred"]
+    return number_words(hi) + (["oh"] if lo < 10 else []) + number_words(lo)
+
+
+def _spoken_number(m: re.Match) -> str:
+    digits, suffix = m.group(1), (m.group(2) or "").lower()
+    if len(digits) > 6:
+        return " "
+    n = int(digits)
+    if suffix in ("st", "nd", "rd", "th"):
+        return " " + " ".join(ordinal_words(n)) + " "
+    words = year_words(n) if len(digits) == 4 and (1100 <= n <= 1999 or 2010 <= n <= 2099) else number_words(n)
+    if suffix == "s":  # the 1990s, in the 80s
+        words[-1] = words[-1][:-1] + "ies" if words[-1].endswith("y") else words[-1] + "s"
+    return " " + " ".join(words) + " "
+
+
 def transcript_words(text) -> list[str]:
     """The words to align (lower case a-z and apostrophes), or TranscriptError with a reason a person can act on."""
     if not isinstance(text, str):
@@ -119,7 +164,8 @@ def transcript_words(text) -> list[str]:
     if bad:
         raise TranscriptError(f"the transcript contains control characters ({', '.join(bad[:5])})")
     t = unicodedata.normalize("NFKC", text).lower().replace("\u2019", "'").replace("\u2018", "'")
-    t = re.sub(r"\d+", lambda m: " " + " ".join(number_words(int(m.group()))) + " " if len(m.group()) <= 6 else " ", t)
+    # numbers written as digits are spoken: "3" three, "21st" twenty first, "1990s" nineteen nineties
+    t = re.sub(r"(\d+)((?:st|nd|rd|th|s)(?![a-z]))?", _spoken_number, t)
     words = re.findall(r"[a-z]+(?:'[a-z]+)*", t)
     if not words:
         if any(unicodedata.category(c).startswith("L") for c in t):
@@ -298,28 +344,30 @@ def _viseme_runs(phones) -> list[str]:
     return out
 
 
-def edit_distance(a: list, b: list) -> int:
-    """Levenshtein distance, one numpy row per element of `a` (insertions along the row are a running
-    minimum: cur[j] = min_k<=j (sub_del[k] + j - k))."""
+def edit_distance(a: list, b: list, insert_cost: float = 1.0) -> float:
+    """Levenshtein distance from `a` to `b`, an element of `b` missing from `a` (an insertion) costing
+    `insert_cost` (1: the plain distance); one numpy row per element of `a` (insertions along the row are a running
+    minimum: cur[j] = min_k<=j (sub_del[k] + insert_cost (j - k)))."""
     if not a or not b:
-        return max(len(a), len(b))
+        return float(len(a) + insert_cost * len(b))
     codes = {x: i for i, x in enumerate(dict.fromkeys([*a, *b]))}
     bb = np.array([codes[x] for x in b])
-    idx = np.arange(len(b) + 1)
+    idx = np.arange(len(b) + 1) * float(insert_cost)
     prev = idx.copy()
     for i, x in enumerate(a, 1):
-        sub_del = np.empty(len(b) + 1, np.int64)
+        sub_del = np.empty(len(b) + 1, np.float64)
         sub_del[0] = i
         sub_del[1:] = np.minimum(prev[1:] + 1, prev[:-1] + (bb != codes[x]))
         prev = np.minimum.accumulate(sub_del - idx) + idx
-    return int(prev[-1])
+    return float(prev[-1])
 
 
-def viseme_mismatch(aligned_phones, heard_phones) -> float:
+def viseme_mismatch(aligned_phones, heard_phones, heard_extra_cost: float = HEARD_EXTRA_COST) -> float:
     """Edit distance between the viseme-class runs of the aligned phones and of the phones the audio model
-    heard, over the aligned runs' count (0: the same mouth-shape sequence)."""
+    heard (a heard run the transcript lacks costs `heard_extra_cost`), over the aligned runs' count (0: the same
+    mouth-shape sequence)."""
     want, heard = _viseme_runs(aligned_phones), _viseme_runs(heard_phones)
-    return edit_distance(want, heard) / max(len(want), 1)
+    return edit_distance(want, heard, heard_extra_cost) / max(len(want), 1)
 
 
 def animate_with_text(
@@ -394,7 +442,7 @@ def phones_document(anim, alignment: TextAlignment | None) -> dict:
         "words": [{"word": w, "start": round(float(a), 3), "end": round(float(b), 3)} for w, a, b in words],
         "phones": [
             {"phone": p, "start": round(float(a), 3), "end": round(float(b), 3)}
-            for p, (a, b) in zip(phones, np.asarray(times).reshape(-1, 2))
+            for p, (a, b) in zip(phones, np.asarray(times).reshape(-1, 2), strict=True)
         ],
         "text_alignment": alignment.summary() if alignment is not None else None,
     }

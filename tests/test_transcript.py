@@ -71,6 +71,14 @@ def test_unusable_text_is_refused_with_a_reason(text, msg):
 
 def test_words_are_normalised():
     assert transcript_words("It’s 23 o'clock, Bob!") == ["it's", "twenty", "three", "o'clock", "bob"]
+    # numbers as people write them in scripts: ordinals, years, decades (a near miss must still align)
+    assert transcript_words("the 1st, 2nd, 3rd and 21st") == "the first second third and twenty first".split()
+    assert transcript_words("the 12th and 40th") == ["the", "twelfth", "and", "fortieth"]
+    assert transcript_words("in 1990, 1905, 1900 and 2021") == (
+        "in nineteen ninety nineteen oh five nineteen hundred and twenty twenty one".split()
+    )
+    assert transcript_words("the 1980s and 2000 cats") == "the nineteen eighties and two thousand cats".split()
+    assert transcript_words("abc123def") == ["abc", "one", "hundred", "twenty", "three", "def"]
     assert letter_to_sound("zorblax")[:2] == ["Z", "AO"] and "B" in letter_to_sound("zorblax")
 
 
@@ -170,6 +178,26 @@ def test_heard_bilabials_are_runs_of_confident_frames():
     phones, times = heard_bilabials(probs, names, 30)
     assert phones == ["M"] and np.allclose(times, [[3 / 30, 6 / 30]])
     assert heard_bilabials(probs, ("sil", "AA", "X", "Y", "Z"), 30)[0] == []  # a head without bilabials
+
+
+def test_short_bilabial_peaks_are_local_maxima_of_the_windowed_mass():
+    from imitator.runtime.guide import SHORT_MASS, short_bilabial_peaks
+
+    names = ("sil", "AA", "M")
+    probs = np.zeros((20, 3), np.float32)
+    probs[:, 1] = 1.0
+    probs[5] = [0, 0.4, 0.6]  # a short bilabial: under 0.7 in every frame, 0.6 + 0.25 + 0.25 over three frames
+    probs[4] = probs[6] = [0, 0.75, 0.25]
+    probs[14] = [0, 0.5, 0.5]  # alone: 0.5 over the window, under SHORT_MASS
+    peaks = short_bilabial_peaks(probs, names)
+    assert np.flatnonzero(peaks).tolist() == [5] and 1.1 >= SHORT_MASS
+    a = _random_animation(T=20, phone_probs=probs, phone_names=names)
+    assert close_heard_bilabials(a, np.arange(4)) is a  # off by default: nothing reaches 0.7
+    g = close_heard_bilabials(a, np.arange(4), short=True)
+    d = g.vertices[:, 0] - g.vertices[:, 1]
+    assert np.allclose(d[5], a.template[0] - a.template[1], atol=1e-6)  # one frame closed, at the peak
+    others = np.arange(20) != 5
+    assert np.array_equal(g.vertices[others], a.vertices[others]) and g.info["closed_bilabial_frames"] == 1
 
 
 def test_close_heard_bilabials_closes_only_what_the_phone_head_hears():
@@ -339,7 +367,30 @@ def test_edit_distance_is_levenshtein():
     assert edit_distance(list("kitten"), list("sitting")) == 3
 
 
+def _weighted_by_definition(a, b, ins):
+    if not a or not b:
+        return len(a) + ins * len(b)
+    return min(
+        _weighted_by_definition(a[1:], b, ins) + 1,
+        _weighted_by_definition(a, b[1:], ins) + ins,
+        _weighted_by_definition(a[1:], b[1:], ins) + (a[0] != b[0]),
+    )
+
+
+def test_edit_distance_with_a_cheaper_insertion():
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        a = list(rng.choice(list("abc"), rng.integers(0, 6)))
+        b = list(rng.choice(list("abc"), rng.integers(0, 6)))
+        assert abs(edit_distance(a, b, 0.5) - _weighted_by_definition(a, b, 0.5)) < 1e-9, (a, b)
+    assert edit_distance(list("ac"), list("abc"), 0.5) == 0.5  # one element of b missing from a
+    assert edit_distance(list("abc"), list("ac"), 0.5) == 1.0  # one element of a missing from b
+
+
 def test_viseme_mismatch_compares_mouth_shapes_not_phones():
     # B and M look alike (one class), silence and repeats are ignored: the same mouth-shape sequence
     assert viseme_mismatch(["sil", "M", "AA", "AA", "P", "sil"], ["B", "sil", "AA", "M"]) == 0.0
     assert viseme_mismatch(["M", "AA", "P"], ["F", "IY", "S"]) == 1.0
+    # a mouth shape heard but missing from the transcript (a word left out) costs half a substituted one
+    assert viseme_mismatch(["M", "AA"], ["M", "F", "AA"]) == 0.25
+    assert viseme_mismatch(["M", "IY"], ["M", "AA"]) == 0.5
