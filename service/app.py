@@ -4,6 +4,7 @@ Nothing is module-global, so tests can run several apps side by side."""
 from __future__ import annotations
 
 import logging
+import threading
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -101,6 +102,15 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
     app.state.settings = settings
     app.state.keyring = keyring
     app.state.services = Services(settings, store, blobs, engine, dispatcher, metrics, streams)
+    app.state.draining = threading.Event()  # SIGTERM came: take no new enrolment job (routes/profiles.py)
+
+    def begin_shutdown() -> None:  # called from the signal handler (service/cli.py): sets flags, nothing more
+        app.state.draining.set()
+        drain = getattr(dispatcher, "drain", None)  # embedded mode; a fleet API runs no jobs itself
+        if drain is not None:
+            drain()
+
+    app.state.begin_shutdown = begin_shutdown
     install_handlers(app)
     app.include_router(health.router)
     app.include_router(profiles.router)

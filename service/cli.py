@@ -31,13 +31,20 @@ def serve(
         file=sys.stderr,
         flush=True,
     )
-    uvicorn.Server(uvicorn_config(app, settings)).run()
+
+    class StoppingServer(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:
+            # at the signal, not once the requests in flight have drained: no new enrolment job starts meanwhile
+            app.state.begin_shutdown()
+            super().handle_exit(sig, frame)
+
+    StoppingServer(uvicorn_config(app, settings)).run()
 
 
 def uvicorn_config(app, settings: Settings, **kw):
     """The server's uvicorn settings (also used by the tests' in-process server): one process, request headers
     that must arrive within IMITATOR_HEADER_TIMEOUT_S (service/http_protocol.py), WebSocket messages of at most
-    limits.WS_MAX_MESSAGE_BYTES."""
+    limits.WS_MAX_MESSAGE_BYTES, and requests in flight cut off IMITATOR_SHUTDOWN_TIMEOUT_S after SIGTERM."""
     import uvicorn
 
     from .http_protocol import header_deadline_protocol
@@ -50,6 +57,8 @@ def uvicorn_config(app, settings: Settings, **kw):
         workers=1,
         http=header_deadline_protocol(settings.header_timeout_s),
         ws_max_size=WS_MAX_MESSAGE_BYTES,  # uvicorn's default, 16 MiB, was read whole before the key check
+        # without it a client trickling a body held a stopping server until the body's own deadline (15 min)
+        timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
     base.update(kw)
     return uvicorn.Config(app, **base)

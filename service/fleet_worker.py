@@ -234,4 +234,27 @@ def main(threads: int | None = None) -> int:
     if refusal:
         print(f"imitator worker: error: {refusal}", file=sys.stderr)
         return 2
-    return FleetWorker(settings).run_forever(threads or max(1, settings.workers))
+    try:
+        worker = FleetWorker(settings)  # opens (and migrates) the database, the blob store, the broker's sender
+    except Exception as e:  # an unreachable database or store: one line and exit, as `imitator serve` does
+        print(f"imitator worker: error: cannot start: {_startup_error(e)}", file=sys.stderr)
+        return 2
+    return worker.run_forever(threads or max(1, settings.workers))
+
+
+def _startup_error(e: BaseException) -> str:
+    from .jobs import describe_exception
+
+    what = "the database (IMITATOR_DATABASE_URL)" if _is_database_error(e) else "its stores"
+    return f"could not open {what}: {describe_exception(e)}"
+
+
+def _is_database_error(e: BaseException) -> bool:
+    import sqlalchemy.exc
+
+    chain = [e, e.__cause__, e.__context__]
+    return any(
+        isinstance(x, sqlalchemy.exc.DBAPIError) or type(x).__module__.startswith(("psycopg", "sqlite3"))
+        for x in chain
+        if x is not None
+    )

@@ -121,8 +121,10 @@ def last_exception(log_text: str) -> str | None:
 
 
 def scrub(message: str, limit: int = 200) -> str:
-    """An error message fit for a job's reason: no absolute paths or URL credentials, at most `limit` characters."""
-    return _PATH.sub("<path>", _CREDENTIALS.sub(r"\1", message.strip()))[:limit]
+    """An error message fit for a job's reason: its first line, no absolute paths or URL credentials, at most `limit`
+    characters."""
+    first = message.strip().split("\n", 1)[0].strip()  # psycopg adds hints on further lines
+    return _PATH.sub("<path>", _CREDENTIALS.sub(r"\1", first))[:limit]
 
 
 def describe_exception(e: BaseException) -> str:
@@ -150,6 +152,7 @@ class JobDispatcher:
         self._running: dict[str, _Running] = {}
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._draining = threading.Event()  # the server is stopping: claim no new job (running ones go on)
         self._thread: threading.Thread | None = None
         self.log_dir = Path(settings.data_dir) / "logs"
         self._standby = Standby(self.log_dir, self._start_worker)
@@ -192,6 +195,10 @@ class JobDispatcher:
     def wake(self) -> None:
         self._wake.set()
 
+    def drain(self) -> None:
+        """From SIGTERM on, no queued job is started (it stays queued for the next start); stop() ends the rest."""
+        self._draining.set()
+
     def submit(self, job_id: str) -> None:
         self._wake.set()  # the job is in the store: the loop claims it
 
@@ -212,12 +219,16 @@ class JobDispatcher:
             except Exception:  # the job stays in _running: the next tick tries again
                 log.exception("job %s: dispatcher check failed; retrying", r.job_id)
         self._adopt_orphans()
-        while len(self._running) < self.settings.workers and not self._stop.is_set():
+        while len(self._running) < self.settings.workers and not (self._stop.is_set() or self._draining.is_set()):
             job = self.store.claim_next_job()
             if job is None:
                 break
             self._spawn(job.id)
-        if self.settings.standby_worker and self.settings.workers >= 1 and not self._stop.is_set():
+        if (
+            self.settings.standby_worker
+            and self.settings.workers >= 1
+            and not (self._stop.is_set() or self._draining.is_set())
+        ):
             self._standby.keep(idle=not self._running)  # from this long-lived thread (Standby.keep says why)
 
     def _check(self, r: _Running) -> None:

@@ -74,6 +74,9 @@ class Settings(BaseSettings):
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
     body_total_timeout_s: float = Field(900, gt=0, description="longest time a whole request body may take")
     header_timeout_s: float = Field(10, gt=0, description="longest time a request's headers may take to arrive")
+    shutdown_timeout_s: float = Field(
+        10, gt=0, description="on SIGTERM, how long requests in flight may take before they are cut off"
+    )
     # Live streams (GET /v1/stream, a WebSocket): admission, compute pool, and when a silent client is dropped.
     max_streams: int = Field(64, ge=1, description="streams served at once (more get a 'busy' error)")
     stream_threads: int = Field(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -436,3 +437,129 @@ def test_queued_enrolments_per_key_are_limited_and_deleted_with_their_profile(tm
             assert enrol(KEY)[1].status_code == 202  # the deleted profile's job no longer counts
     finally:
         srv.stop()
+
+
+def _trickle(url: str, stop, every_s: float = 0.3) -> None:
+    """A client sending an animation's body a byte at a time, just inside the idle timeout, until `stop`."""
+    import socket
+    from urllib.parse import urlparse
+
+    from benchmarks.reliability import KEY
+
+    u = urlparse(url)
+    try:
+        with socket.create_connection((u.hostname, u.port), timeout=5) as sock:
+            sock.sendall(
+                (
+                    f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY}\r\n"
+                    "Content-Length: 100000\r\nContent-Type: multipart/form-data; boundary=b\r\n\r\n"
+                    '--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n'
+                ).encode()
+            )
+            while not stop.is_set():
+                sock.sendall(b"x")
+                time.sleep(every_s)
+    except OSError:
+        pass  # the server cut it off
+
+
+def test_sigterm_stops_the_server_within_its_deadline_and_starts_no_new_job(tmp_path):
+    """Issue 35 (5): SIGTERM with a client trickling a body took 712 s (the body's own deadline), and a queued
+    enrolment was started after the signal. Now the server exits within IMITATOR_SHUTDOWN_TIMEOUT_S (+ its own
+    stopping), and the job queued behind the running one stays queued for the next start."""
+    import signal
+    import sqlite3
+    import threading
+
+    from benchmarks.reliability import KEY, Server
+
+    srv = Server(
+        tmp_path,
+        model_dir=make_fake_model_dir(tmp_path),
+        env={
+            "IMITATOR_WORKERS": "1",
+            "IMITATOR_STANDBY_WORKER": "false",
+            "IMITATOR_SHUTDOWN_TIMEOUT_S": "3",
+            "IMITATOR_TEST_ENROLMENT_PIPELINE": "harness.fleet:cpu_pipeline",
+            "IMITATOR_FLEET_WORK_S": "4",  # the running job ends a few seconds after the signal
+        },
+    )
+    srv.start()
+    stop = threading.Event()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30, headers=auth(KEY)) as c:
+            jobs = []
+            for _ in range(2):
+                pid = c.post("/v1/profiles", json={"name": "p"}).json()["id"]
+                r = c.post(f"/v1/profiles/{pid}/enrolment", files=_enrol_files(1, 4.0, 30))
+                assert r.status_code == 202, r.text
+                jobs.append(r.json()["job_id"])
+            deadline = time.time() + 30
+            while c.get(f"/v1/jobs/{jobs[0]}").json()["status"] != "running":
+                assert time.time() < deadline
+                time.sleep(0.1)
+        trickler = threading.Thread(target=_trickle, args=(srv.url, stop), daemon=True)
+        trickler.start()
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        srv.proc.send_signal(signal.SIGTERM)
+        try:
+            srv.proc.wait(40)
+        except subprocess.TimeoutExpired:
+            pass
+        took = time.monotonic() - t0
+        assert srv.proc.returncode is not None, f"still running {took:.0f} s after SIGTERM"
+        assert took < 3 + 10, took
+        with sqlite3.connect(srv.data_dir / "imitator.sqlite3") as db:
+            status = dict(db.execute("SELECT id, status FROM jobs").fetchall())
+        assert status[jobs[1]] == "queued", status  # not started after the signal
+    finally:
+        stop.set()
+        srv.stop()
+
+
+def test_fleet_worker_with_an_unreachable_database_exits_with_one_line(tmp_path):
+    """Issue 35 (5): `imitator worker` with IMITATOR_DATABASE_URL on a dead port spun in rich's traceback printer
+    for minutes. It exits non-zero at once with one line, as `serve` does."""
+    from benchmarks.reliability import free_port
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IMITATOR_")}
+    env.update(
+        IMITATOR_QUEUE_URL="amqp://guest:guest@127.0.0.1:5672/%2F",
+        IMITATOR_DATABASE_URL=f"postgresql://imitator:s3cret-pw@127.0.0.1:{free_port()}/imitator",
+        IMITATOR_OWNER_SECRET="x" * 32,
+        IMITATOR_DATA_DIR=str(tmp_path / "data"),
+    )
+    t0 = time.monotonic()
+    r = subprocess.run(
+        [sys.executable, "-m", "imitator", "worker"], env=env, capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
+    took = time.monotonic() - t0
+    assert r.returncode != 0 and took < 30, (r.returncode, took, r.stderr[-2000:])
+    import re
+
+    # what is not a log record (those start with their time): the one line, no traceback
+    lines = [line for line in r.stderr.splitlines() if line.strip() and not re.match(r"\d{4}-\d\d-\d\d ", line)]
+    assert len(lines) == 1 and lines[0].startswith("imitator worker: error:"), r.stderr[-3000:]
+    assert "database" in lines[0] and "s3cret-pw" not in lines[0], lines
+
+
+def test_after_the_stop_signal_an_enrolment_is_refused_and_no_job_is_claimed(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from imitator.service.app import create_app
+
+    s = settings_for(tmp_path, make_fake_model_dir(tmp_path), workers=1, standby_worker=False)
+    app = create_app(s, announce=lambda m: None)
+    with TestClient(app) as c:
+        pid = c.post("/v1/profiles", json={"name": "a"}, headers=auth()).json()["id"]
+        app.state.begin_shutdown()  # what `imitator serve` calls from its SIGTERM handler
+        r = c.post(f"/v1/profiles/{pid}/enrolment", files=_enrol_files(1, 4.0, 30), headers=auth())
+        assert r.status_code == 503 and r.json()["type"].endswith(":shutting-down"), r.text
+        assert r.headers["retry-after"]
+        # a job already queued stays queued: the dispatcher claims nothing once draining
+        store = app.state.services.store
+        assert store.create_enrolment_job(app.state.keyring.owner_for(KEY_A), pid, "j1", "jobs/j1/input.npz")
+        app.state.services.dispatcher.wake()
+        time.sleep(1.0)
+        assert store.get_job("j1").status == "queued"

@@ -3,7 +3,7 @@ from __future__ import annotations
 import json
 import shutil
 
-from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
 
 from ..auth import require_owner
 from ..deps import Services, services
@@ -92,6 +92,7 @@ MAX_ENROLMENT_CLIPS = 16
 )
 def enrol(
     profile_id: str,
+    request: Request,
     response: Response,
     clip: list[UploadFile] = File(
         ...,
@@ -118,6 +119,10 @@ def enrol(
     num_vertices = svc.engine.require_enrolment()
     if svc.store.active_job_for_profile(p.id) is not None:
         raise ProblemError(409, "enrolment-in-progress", "this profile already has an enrolment queued or running")
+    if request.app.state.draining.is_set():
+        raise ProblemError(
+            503, "shutting-down", "the server is stopping; send the enrolment again", headers={"Retry-After": "10"}
+        )
     check_owner_queue(svc, owner)  # 429 before the uploads are decoded
     audio = audio or []
     n = len(clip)
