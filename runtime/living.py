@@ -17,6 +17,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,10 @@ from imitator.face.gestures import GestureConfig, NonverbalStyle, gestures_for
 
 from .animation import Animation
 
+if TYPE_CHECKING:
+    from .animator import ProfileRef
+    from .blendshapes import ArkitSolver
+
 # Speech-closure guard for the ARKit output: between these inner-lip gaps (mm) of the speech animation a layer's
 # lip-parting channels fade out (closed lips) and its lip-closing ones fade in (open lips keep open).
 CLOSED_GAP_MM, OPEN_GAP_MM = 1.0, 3.0
@@ -33,7 +38,7 @@ CLOSED_GAP_MM, OPEN_GAP_MM = 1.0, 3.0
 LIP_EFFECT_MM = 0.05
 
 
-def style_for(profile) -> NonverbalStyle | None:
+def style_for(profile: ProfileRef) -> NonverbalStyle | None:
     """The profile's measured non-verbal style (face/nonverbal.py), None for no profile or no measurement."""
     if profile is None:
         return None
@@ -42,7 +47,7 @@ def style_for(profile) -> NonverbalStyle | None:
     return load_style(Path(os.fspath(profile)))
 
 
-def with_style(config: GestureConfig, profile) -> GestureConfig:
+def with_style(config: GestureConfig, profile: ProfileRef) -> GestureConfig:
     """`config` with the profile's measured style, unless the caller set a style of their own (any style other
     than the generic default wins: an explicit choice)."""
     if config.style != NonverbalStyle():
@@ -88,7 +93,7 @@ class FaceLayers:
         audio: np.ndarray,
         gestures: GestureConfig | None = None,
         emotion: list[EmotionKey] | None = None,
-        profile=None,
+        profile: ProfileRef = None,
     ) -> Animation:
         """`anim` with the gesture layer (None or disabled: none) and the emotion layer (None or []: none)."""
         if not layers_on(gestures, emotion):
@@ -140,7 +145,7 @@ def guard_closures(
     return w.astype(np.float32)
 
 
-def arkit_weights(anim: Animation, solver) -> tuple[np.ndarray, np.ndarray]:
+def arkit_weights(anim: Animation, solver: ArkitSolver) -> tuple[np.ndarray, np.ndarray]:
     """(weights (T,52), targets (52,V,3)) of the animation's ARKit outputs: the speech-only solve
     (runtime.blendshapes.ArkitSolver) for a speech-only animation; with a layer, that solve on the speech
     vertices plus the guarded layer (guard_closures), on the targets with the eye, brow and nose shapes."""
