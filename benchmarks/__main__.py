@@ -40,6 +40,18 @@ def speed(
     )
 
 
+@app.command("formats")
+def bench_formats(
+    model_dir: Path | None = typer.Option(None, "--model", help="Exported model directory (default: the shipped)."),
+    speech_dir: Path = typer.Option(Path("tests/data/real_speech_dev"), "--speech", help="Real clips (X.wav)."),
+    out: Path = typer.Option(Path("benchmarks/results"), help="Directory for formats.json and formats.md."),
+):
+    """Output sizes: bytes per second of animation for every format, GLB compressions and their vertex error."""
+    from benchmarks import formats as mod
+
+    typer.echo(mod.markdown(mod.run(model_dir or default_model_dir(), speech_dir, out, log=typer.echo)))
+
+
 @app.command("stream")
 def bench_stream(
     model_dir: Path = typer.Option(default_model_dir(), "--model", help="Exported model directory."),

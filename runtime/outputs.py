@@ -48,11 +48,14 @@ def arkit_available(anim) -> bool:
     return anim.vertices.shape[1] == mm.NUM_VERTICES
 
 
-def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") -> bytes:
+def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis", compress: bool = False) -> bytes:
     """The animation in `fmt`. `alignment`: a runtime.text_alignment.TextAlignment (or None); `solver`: a
-    runtime.blendshapes.ArkitSolver (made here when None; reuse one to cache its targets)."""
+    runtime.blendshapes.ArkitSolver (made here when None; reuse one to cache its targets); `compress`: a glb's
+    mesh with KHR_mesh_quantization (runtime/compress.py)."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    if compress and fmt != "glb":
+        raise ValueError("compress applies to format glb only")
     if targets not in TARGETS:
         raise ValueError(f"targets must be one of {', '.join(TARGETS)}")
     used = alignment is not None and alignment.used
@@ -72,7 +75,12 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis") 
     if fmt == "glb":
         from .gltf import write_glb
 
-        return write_glb(anim, targets=targets, arkit=arkit)
+        data = write_glb(anim, targets=targets, arkit=arkit)
+        if compress:
+            from .compress import quantize_glb
+
+            return quantize_glb(data)
+        return data
     if fmt == "npz":
         from .npz import write_npz
 

@@ -123,6 +123,7 @@ class AnimationRequest:
     gestures: GestureConfig | None = None
     emotion: list[EmotionKey] | None = None
     character: bytes | None = None  # the user's character GLB (routes/characters.py): the output is it, animated
+    compress: bool = False  # glb: KHR_mesh_quantization (runtime/compress.py)
 
 
 @dataclass(frozen=True)
@@ -254,7 +255,7 @@ class Engine:
 
                 data = render_character(request.character, anim, self.arkit_solver)
             else:
-                data = render(request.format, anim, alignment, self.arkit_solver, request.targets)
+                data = render(request.format, anim, alignment, self.arkit_solver, request.targets, request.compress)
         except FormatUnavailable as e:
             raise ProblemError(422, "format-unavailable", str(e), "Format unavailable for this model") from None
         return RenderedAnimation(

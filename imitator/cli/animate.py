@@ -13,7 +13,7 @@ from .options import config_default
 
 app = typer.Typer()
 
-OUTPUT_FORMATS = {".glb": "glb", ".npz": "npz", ".json": "phones", ".csv": "livelink"}
+OUTPUT_FORMATS = {".glb": "glb", ".npz": "npz", ".json": "phones", ".csv": "livelink", ".vrma": "vrma"}
 
 
 @app.command()
@@ -23,7 +23,12 @@ def animate(
         ..., "--out", help="Output file: .glb, .npz, .json (phones and words with times) or .csv (Live Link Face)."
     ),
     fmt: str | None = typer.Option(
-        None, "--format", help="glb | npz | phones | arkit | livelink | visemes (default: from --out's extension)."
+        None,
+        "--format",
+        help="glb | npz | phones | arkit | livelink | visemes | vrma (default: from --out's extension).",
+    ),
+    compress: bool = typer.Option(
+        False, "--compress", help="GLB: the mesh with KHR_mesh_quantization (about half the bytes)."
     ),
     targets: str = typer.Option(
         "basis", "--targets", help="GLB morph targets: basis (exact) or arkit (the 52 ARKit-named shapes)."
@@ -73,6 +78,8 @@ def animate(
         raise typer.BadParameter(f"--out must end in .glb, .npz, .json or .csv, or pass --format {'|'.join(FORMATS)}")
     if targets not in TARGETS:
         raise typer.BadParameter(f"--targets must be one of {', '.join(TARGETS)}")
+    if compress and fmt != "glb":
+        raise typer.BadParameter("--compress applies to GLB output only")
     if text is not None and text_file is not None:
         raise typer.BadParameter("give --text or --text-file, not both")
     if text_file is not None:
@@ -130,7 +137,7 @@ def animate(
     from imitator.runtime.outputs import FormatUnavailable
 
     try:
-        data = render(fmt, anim, alignment, targets=targets)
+        data = render(fmt, anim, alignment, targets=targets, compress=compress)
     except FormatUnavailable as e:
         raise typer.BadParameter(str(e)) from None
     tmp = out.with_name(out.name + ".tmp")

@@ -86,10 +86,17 @@ def create_animation(
         description="one of your characters (POST /v1/characters): the output is its GLB with our ARKit "
         "weights on its morph targets and the head pose on its head node (format must be glb)",
     ),
+    compress: bool = Form(
+        False,
+        description="glb: the mesh with KHR_mesh_quantization (16-bit positions and targets, 8-bit normals; about "
+        "half the bytes, vertex error under 10 um; three.js and Blender read it; docs/integrations.md)",
+    ),
     owner: str = Depends(require_owner),
     svc: Services = Depends(services),
 ) -> AnimationOut:
     gesture_config, emotion_keys = living_face_fields(gestures, emotion)  # a 422 before the audio is decoded
+    if compress and (format != "glb" or character_id):
+        raise ProblemError(422, "format-unavailable", "compress: applies to format=glb without a character_id")
     character = None
     if character_id:
         if format != "glb":
@@ -114,6 +121,7 @@ def create_animation(
             gestures=gesture_config,
             emotion=emotion_keys,
             character=character,
+            compress=compress,
         ),
         svc.settings.max_audio_seconds,
     )
