@@ -76,18 +76,18 @@ def _encoder(plans: list[BlockPlan], batch: bool, stats: BatchStats) -> None:
     session = cached[0].stream.animator.whisper_stream_batch() if batch else None
     groups: dict[tuple, list[BlockPlan]] = defaultdict(list)
     for p in cached:
-        groups[p.whisper_call.shape_key() if session is not None else (id(p),)].append(p)
+        key = p.whisper_call.shape_key() if session is not None and p.whisper_call is not None else (id(p),)
+        groups[key].append(p)
     for group in groups.values():
         stats.whisper.append(len(group))
+        calls = [p.whisper_call for p in group if p.whisper_call is not None]
         if session is None:
-            p = group[0]
-            call = p.whisper_call
-            feats, k, v = call.owner.session.run(None, call.feeds())
+            feats, k, v = calls[0].owner.session.run(None, calls[0].feeds())
             results = [(feats[0], k, v)]
         else:
-            results = _whisper_batch(session, [p.whisper_call for p in group])
-        for p, (feats, k, v) in zip(group, results, strict=True):
-            out, p.s0 = p.whisper_call.owner.complete(p.whisper_call, feats, k, v)
+            results = _whisper_batch(session, calls)
+        for p, call, (feats, k, v) in zip(group, calls, results, strict=True):
+            out, p.s0 = call.owner.complete(call, feats, k, v)
             p.whisper = out[None]
 
 
@@ -127,7 +127,7 @@ def _adapter(plans: list[BlockPlan], batch: bool, stats: BatchStats) -> None:
         return
     stats.adapter.append(len(joinable))
     an = joinable[0].stream.animator
-    offsets = np.cumsum([0] + [p.whisper.shape[1] for p in joinable])
+    offsets = np.cumsum(np.array([0] + [p.whisper.shape[1] for p in joinable], np.int64))
     source = np.concatenate([p.whisper for p in joinable], axis=1)
     # each block's positions in the concatenated frames; its last frame's interpolation weight on the next
     # block's first frame is 0

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -103,7 +103,7 @@ class FrameBlock:
 class BlockPlan:
     """One block on its way through the stages (runtime/stream_batch.py fills it in, stage by stage, for
     a batch of streams' blocks at once): the frames [f0, f1), the encoder frames it may see [.., s_end),
-    and each stage's output."""
+    and each stage's output (arrays; Any because each is None until its stage has run)."""
 
     stream: AnimationStream
     f0: int
@@ -112,17 +112,17 @@ class BlockPlan:
     total: int | None  # the stream's frame count when it has ended, else None
     needed: int  # samples the block waited for
     whisper_call: WhisperCall | None = None  # cached encoder: the step's input
-    window_mel: np.ndarray | None = None  # window encoder: its mel window
-    whisper: np.ndarray | None = None  # (1, n_src, d_whisper) encoder output from source frame s0
+    window_mel: Any = None  # window encoder: its mel window
+    whisper: Any = None  # (1, n_src, d_whisper) encoder output from source frame s0
     s0: int = 0
     c0: int = 0  # the adapter's frames [c0, c1) (the block and its convolution context)
     c1: int = 0
-    rel: np.ndarray | None = None  # their positions in `whisper`'s frames
-    feats: np.ndarray | None = None  # (c1-c0, 64) adapter features
+    rel: Any = None  # their positions in `whisper`'s frames
+    feats: Any = None  # (c1-c0, 64) adapter features
     probs: np.ndarray | None = None  # (c1-c0, P) phone probabilities, None without the head
-    visemes: np.ndarray | None = None  # (f1-f0, 64)
-    coef: np.ndarray | None = None  # (f1-f0, K)
-    verts: np.ndarray | None = None  # (f1-f0, V, 3)
+    visemes: Any = None  # (f1-f0, 64)
+    coef: Any = None  # (f1-f0, K)
+    verts: Any = None  # (f1-f0, V, 3)
 
 
 StreamConfig = StreamOptions  # the earlier name (benchmarks/stream.py)

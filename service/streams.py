@@ -1,20 +1,26 @@
 """Live streams behind `GET /v1/stream` (routes/stream.py): the start message's schema, the per-stream
-state (a runtime stream session plus the outputs it sends) and the hub where their compute goes (how many
-may run is the Engine's admission, service/engine.py).
+state (a runtime stream session plus the outputs it sends), the frame messages (JSON, or the binary `f16`
+layout) and the hub where their compute goes (how many may run is the Engine's admission, service/engine.py).
 
 Compute runs in the hub's own thread pool (`IMITATOR_STREAM_THREADS`, one onnxruntime thread per
 step), never on the event loop and never in the pool that request/response animations wait in, so a
-stream's frames do not queue behind a 5-minute upload.
+stream's frames do not queue behind a 5-minute upload. The hub batches: the audio messages of all streams
+that arrive while its threads are busy, or within `batch_window_ms` of each other, are computed as one
+batch (runtime/stream_batch.py: one model call per stage for all of them), and it gives each new stream the
+block phase that puts its blocks farthest from the running streams' (docs/streaming.md).
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
+import struct
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -25,6 +31,7 @@ if TYPE_CHECKING:
     from imitator.runtime.animator import ProfileRef
     from imitator.runtime.blendshapes import ArkitSolver
     from imitator.runtime.inference import Runtime
+    from imitator.runtime.streaming import FrameBlock
 
     from .engine import Engine
 
@@ -52,6 +59,10 @@ class StartMessage(BaseModel):
     # audio (more streams per core) and add up to one block of latency
     block_ms: int = Field(100, ge=33, le=1000)
     token: str | None = Field(None, max_length=512)
+    # "json" (default): frames messages as JSON text; "f16": binary messages, float16 weights (FRAME_LAYOUT)
+    frame_format: Literal["json", "f16"] = "json"
+    # where this stream's block grid starts, in frames (0 .. block frames - 1); null: the server picks one
+    block_phase: int | None = Field(None, ge=0, le=29)
 
 
 def parse_start(raw: str) -> StartMessage:
@@ -82,6 +93,72 @@ def parse_start(raw: str) -> StartMessage:
     return msg
 
 
+def block_frames_for(start: StartMessage, fps: int) -> int:
+    return max(1, round(start.block_ms * fps / 1000))
+
+
+# ----------------------------------------------------------------------------- the binary frame layout
+
+F16_MAGIC = b"IMF1"
+# little-endian: magic, layout version, flags (bit 0: ARKit follows, bit 1: basis follows), frames n,
+# first frame index, audio_s (float32), ARKit channels, basis channels; then float16 ARKit (n, A) and
+# float16 basis (n, K), row-major
+F16_HEADER = struct.Struct("<4sBBHIfHH")
+F16_VERSION = 1
+
+
+def encode_f16(start: int, audio_s: float, arkit: np.ndarray | None, basis: np.ndarray | None) -> bytes:
+    """One `frames` message in the binary layout (docs/streaming.md, "Binary frames")."""
+    rows = arkit if arkit is not None else basis
+    if rows is None:
+        raise ValueError("a frames message holds ARKit weights, basis weights or both")
+    n = int(rows.shape[0])
+    flags = (1 if arkit is not None else 0) | (2 if basis is not None else 0)
+    head = F16_HEADER.pack(
+        F16_MAGIC,
+        F16_VERSION,
+        flags,
+        n,
+        int(start),
+        float(audio_s),
+        arkit.shape[1] if arkit is not None else 0,
+        basis.shape[1] if basis is not None else 0,
+    )
+    body = b"".join(np.ascontiguousarray(a, "<f2").tobytes() for a in (arkit, basis) if a is not None)
+    return head + body
+
+
+def decode_f16(data: bytes, fps: int = 30) -> dict[str, Any]:
+    """A binary `frames` message -> the dict its JSON twin holds (t from the stream's fps)."""
+    if len(data) < F16_HEADER.size:
+        raise ValueError(f"a binary frames message is at least {F16_HEADER.size} bytes; got {len(data)}")
+    magic, version, flags, n, start, audio_s, a, k = F16_HEADER.unpack_from(data)
+    if magic != F16_MAGIC or version != F16_VERSION:
+        raise ValueError(f"not a frames message of layout {F16_VERSION} (magic {magic!r}, version {version})")
+    sizes = [(name, ch) for name, bit, ch in (("arkit", 1, a), ("basis", 2, k)) if flags & bit]
+    if len(data) != F16_HEADER.size + 2 * n * sum(ch for _, ch in sizes):
+        raise ValueError("the binary frames message's length does not match its header")
+    out: dict[str, Any] = {
+        "type": "frames",
+        "start": start,
+        "t": [round((start + i) / fps, 4) for i in range(n)],
+        "audio_s": audio_s,
+    }
+    at = F16_HEADER.size
+    for name, ch in sizes:
+        out[name] = np.frombuffer(data, "<f2", n * ch, at).reshape(n, ch).astype(np.float32)
+        at += 2 * n * ch
+    return out
+
+
+@dataclass
+class Outgoing:
+    """A frames message ready to send: JSON text or binary, and how many frames it holds."""
+
+    payload: str | bytes
+    frames: int
+
+
 def decode_pcm(data: bytes, encoding: str) -> np.ndarray:
     width = ENCODINGS[encoding]
     if len(data) % width:
@@ -103,24 +180,42 @@ class StreamStats:
     audio_samples: int = 0
     frames_sent: int = 0
     late_frames: int = 0
-    compute_ms: list = field(default_factory=list)  # per audio message: push + outputs
+    compute_ms: list = field(default_factory=list)  # per audio message: arrival to frames sent
+    cpu_ms: float = 0.0  # this stream's share of its batches' CPU time
+    batch_streams: list = field(default_factory=list)  # per message that made frames: streams in its batch
+    queued_ms: list = field(default_factory=list)  # per audio message: the wait for a compute thread
+
+    def add(self, share: BatchShare, made_frames: bool) -> None:
+        self.cpu_ms += share.cpu_ms
+        self.queued_ms.append(share.queued_ms)
+        if made_frames:
+            self.batch_streams.append(share.batch_streams)
 
     def summary(self) -> dict:
         c = np.asarray(self.compute_ms or [0.0])
+        q = np.asarray(self.queued_ms or [0.0])
+        audio_s = self.audio_samples / SAMPLE_RATE
+        sizes = np.bincount(np.asarray(self.batch_streams, np.int64)) if self.batch_streams else np.zeros(0)
         return {
-            "audio_s": round(self.audio_samples / SAMPLE_RATE, 3),
+            "audio_s": round(audio_s, 3),
             "frames": self.frames_sent,
             "late_frames": self.late_frames,
             "compute_ms_p50": round(float(np.percentile(c, 50)), 2),
             "compute_ms_p99": round(float(np.percentile(c, 99)), 2),
+            "queued_ms_p99": round(float(np.percentile(q, 99)), 2),
+            "cpu_ms": round(self.cpu_ms, 1),
+            "cpu_ms_per_audio_s": round(self.cpu_ms / audio_s, 2) if audio_s > 0 else None,
+            # how many streams the batches that made this stream's frames held: {size: messages}
+            "batch_streams": {str(k): int(v) for k, v in enumerate(sizes) if v},
             "wall_s": round(time.perf_counter() - self.started, 3),
         }
 
 
 class LiveStream:
-    """One client's stream: audio in, the frames it made final out (as JSON-ready dicts). `runtime` opens the
-    session: the service's Engine (whose admission slot the route holds around the stream), or a
-    runtime.inference.Runtime in-process (client/local.py)."""
+    """One client's stream: audio in, the frames it made final out. `runtime` opens the session: the service's
+    Engine (whose admission slot the route holds around the stream), or a runtime.inference.Runtime in-process
+    (client/local.py). `push` / `finish` compute this stream alone and return JSON-ready dicts; the hub feeds
+    many streams (`feed` / `end`) and computes their blocks together (StreamHub)."""
 
     def __init__(
         self,
@@ -130,16 +225,22 @@ class LiveStream:
         start: StartMessage,
         max_seconds: float,
         encoder: str = "cached",
+        phase_frames: int | None = None,
     ):
         from imitator.runtime.streaming import StreamOptions
 
         self.start = start
         self.fps = int(runtime.fps)
+        block = block_frames_for(start, self.fps)
+        phase = start.block_phase if start.block_phase is not None else (phase_frames or 0)
+        if phase >= block:
+            raise StreamError("bad-start", f"start message: block_phase: must be below the block's {block} frames")
         self.options = StreamOptions(
             lookahead_ms=start.lookahead_ms,
-            block_frames=max(1, round(start.block_ms * self.fps / 1000)),
+            block_frames=block,
             max_seconds=max_seconds,
             encoder=encoder,
+            phase_frames=phase,
         )
         self.stream = runtime.open_stream(profile_dir, self.options)
         # the ARKit solve against this profile's targets, prepared once for every block (runtime/blendshapes.py)
@@ -169,7 +270,38 @@ class LiveStream:
         except ValueError as e:
             raise StreamError("audio-too-short", str(e)) from None
 
-    def _message(self, block) -> dict:
+    def feed(self, samples: np.ndarray) -> None:
+        from imitator.runtime.streaming import StreamTooLong
+
+        try:
+            self.stream.feed(samples)
+        except StreamTooLong as e:
+            raise StreamError("audio-too-long", f"{e}; end it and start another", close_code=1009) from None
+
+    def end(self) -> None:
+        try:
+            self.stream.end()
+        except ValueError as e:
+            raise StreamError("audio-too-short", str(e)) from None
+
+    @property
+    def arkit_fit(self):
+        """The prepared ARKit solve (runtime.blendshapes.WeightFit), None without the ARKit output."""
+        return self._arkit
+
+    def outgoing(self, blocks: list[FrameBlock], arkit: list[np.ndarray] | None) -> list[Outgoing]:
+        """The blocks as messages in the stream's frame format; `arkit`: their solved weights (or None)."""
+        out = []
+        for i, b in enumerate(blocks):
+            w = arkit[i] if arkit is not None else None
+            if self.start.frame_format == "f16":
+                basis = b.weights if "basis" in self.start.outputs else None
+                out.append(Outgoing(encode_f16(b.start, b.audio_samples / SAMPLE_RATE, w, basis), b.count))
+            else:
+                out.append(Outgoing(json.dumps(self._message(b, w), separators=(",", ":")), b.count))
+        return out
+
+    def _message(self, block, arkit: np.ndarray | None = None) -> dict:
         n = block.count
         msg = {
             "type": "frames",
@@ -178,21 +310,179 @@ class LiveStream:
             "audio_s": round(block.audio_samples / SAMPLE_RATE, 5),
         }  # the audio these frames waited for
         if self._arkit is not None:
-            d = block.vertices - self.stream.template[None]
-            msg["arkit"] = np.round(self._arkit.solve(d), 4).tolist()
+            if arkit is None:
+                arkit = self._arkit.solve(block.vertices - self.stream.template[None])
+            msg["arkit"] = np.round(arkit, 4).tolist()
         if "basis" in self.start.outputs:
             msg["basis"] = np.round(block.weights, 5).tolist()
         return msg
 
 
-class StreamHub:
-    """The compute pool shared by every stream (admission is the Engine's: service/engine.py)."""
+@dataclass
+class _Job:
+    live: LiveStream
+    samples: np.ndarray | None  # None: the end of the stream
+    future: asyncio.Future
+    queued: float = field(default_factory=time.perf_counter)
 
-    def __init__(self, threads: int):
-        self._pool = ThreadPoolExecutor(max_workers=max(1, int(threads)), thread_name_prefix="imitator-stream")
+
+@dataclass
+class BatchShare:
+    """What one audio message's batch did for its stream: the stream's share of the batch's CPU time, the
+    number of streams in the batch, and how long the message waited for a thread."""
+
+    cpu_ms: float
+    batch_streams: int
+    queued_ms: float
+
+
+class StreamHub:
+    """The compute pool shared by every stream (admission is the Engine's: service/engine.py), batching their
+    audio messages (module docstring) and spreading their block phases."""
+
+    def __init__(self, threads: int, batch: bool = True, batch_window_ms: float = 2.0, spread_phases: bool = True):
+        from .blas import limit_blas_threads
+
+        limit_blas_threads(1)  # the pools below are the parallelism; BLAS's own would oversubscribe (service/blas.py)
+        self.threads = max(1, int(threads))
+        self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="imitator-stream")
+        self.batch, self.window_s = bool(batch), max(0.0, float(batch_window_ms)) / 1000.0
+        self.spread_phases = bool(spread_phases)
+        self._pending: list[_Job] = []
+        self._busy = 0  # batches computing now (at most `threads`)
+        self._timer: asyncio.TimerHandle | None = None
+        self._phases: dict[int, tuple[float, float]] = {}  # id(live) -> (block period s, due-time offset s)
+        self._lock = threading.Lock()
 
     async def run(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
+    # -- phases ------------------------------------------------------------------------------------
+    def pick_phase(self, block_frames: int, fps: int, lookahead_ms: int) -> int:
+        """The phase whose blocks fall due farthest (on the block period's circle) from the blocks of the
+        streams running now with the same period; 0 when there are none (so a lone stream's frames are the
+        default grid's)."""
+        if not self.spread_phases or block_frames <= 1:
+            return 0
+        period = block_frames / fps
+        now = time.perf_counter()
+        with self._lock:
+            others = [off for per, off in self._phases.values() if abs(per - period) < 1e-9]
+        if not others:
+            return 0
+        best, best_gap = 0, -1.0
+        for phase in range(block_frames):
+            off = self._offset(now, phase, fps, lookahead_ms, period)
+            gap = min(min(abs(off - o), period - abs(off - o)) for o in others)
+            if gap > best_gap + 1e-9:
+                best, best_gap = phase, gap
+        return best
+
+    @staticmethod
+    def _offset(t0: float, phase: int, fps: int, lookahead_ms: int, period: float) -> float:
+        """When (mod the period) a stream started at t0 has a block fall due: blocks end at frames = phase
+        (mod B), and one is due `lookahead` after its last frame's time."""
+        return (t0 + (phase - 1) / fps + lookahead_ms / 1000.0) % period
+
+    def track(self, live: LiveStream) -> None:
+        o = live.options
+        period = o.block_frames / live.fps
+        off = self._offset(time.perf_counter(), o.phase_frames, live.fps, o.lookahead_ms, period)
+        with self._lock:
+            self._phases[id(live)] = (period, off)
+
+    def untrack(self, live: LiveStream) -> None:
+        with self._lock:
+            self._phases.pop(id(live), None)
+
+    # -- batched compute ---------------------------------------------------------------------------
+    async def push(self, live: LiveStream, samples: np.ndarray) -> tuple[list[Outgoing], BatchShare]:
+        """This stream's new frames messages for an audio message (computed in a batch with other streams')."""
+        return await self._submit(live, samples)
+
+    async def finish(self, live: LiveStream) -> tuple[list[Outgoing], BatchShare]:
+        return await self._submit(live, None)
+
+    async def _submit(self, live: LiveStream, samples: np.ndarray | None):
+        loop = asyncio.get_running_loop()
+        job = _Job(live, samples, loop.create_future())
+        self._pending.append(job)
+        if self._busy < self.threads and self._timer is None:
+            # a few ms for blocks falling due together to join; while every thread is busy, messages queue
+            # and the next free thread takes them all
+            self._timer = loop.call_later(self.window_s, self._flush, loop)
+        return await job.future
+
+    def _flush(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._timer = None
+        while self._pending and self._busy < self.threads:
+            jobs = self._pending if self.batch else self._pending[:1]
+            self._pending = self._pending[len(jobs) :]
+            self._busy += 1
+            fut = loop.run_in_executor(self._pool, self._compute, jobs)
+            fut.add_done_callback(functools.partial(self._done, loop, jobs))
+
+    def _done(self, loop, jobs: list[_Job], fut) -> None:
+        self._busy -= 1
+        exc = fut.exception()
+        for i, job in enumerate(jobs):
+            if job.future.done():
+                continue
+            if exc is not None:
+                job.future.set_exception(exc)
+                continue
+            result = fut.result()[i]
+            if isinstance(result, BaseException):
+                job.future.set_exception(result)
+            else:
+                job.future.set_result(result)
+        if self._pending:
+            self._flush(loop)
+
+    def _compute(self, jobs: list[_Job]) -> list:
+        """In a pool thread: feed each job's audio, compute every due block of the batch together, solve their
+        ARKit weights per prepared solve, and make the messages."""
+        from imitator.runtime.stream_batch import run_blocks
+
+        t_cpu = time.thread_time()
+        started = time.perf_counter()
+        results: list = [None] * len(jobs)
+        ok = []
+        for i, job in enumerate(jobs):
+            try:
+                job.live.feed(job.samples) if job.samples is not None else job.live.end()
+                ok.append(i)
+            except StreamError as e:
+                results[i] = e
+        blocks = run_blocks([jobs[i].live.stream for i in ok], batch=self.batch) if ok else []
+        arkit = _solve_arkit([jobs[i].live for i in ok], blocks)
+        cpu_ms = (time.thread_time() - t_cpu) * 1e3
+        frames = sum(b.count for bl in blocks for b in bl) or 1
+        for j, i in enumerate(ok):
+            live, mine = jobs[i].live, blocks[j]
+            share = cpu_ms * (sum(b.count for b in mine) / frames if blocks else 1.0 / len(ok))
+            results[i] = (
+                live.outgoing(mine, arkit[j]),
+                BatchShare(share, len(ok), (started - jobs[i].queued) * 1e3),
+            )
+        return results
+
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _solve_arkit(lives: list[LiveStream], blocks: list[list]) -> list[list[np.ndarray] | None]:
+    """The ARKit weights of every block, blocks that share a prepared solve stacked (WeightFit.solve_batch)."""
+    out: list[list[np.ndarray] | None] = [None if lv.arkit_fit is None else [] for lv in lives]
+    groups: dict[int, list[tuple[int, int]]] = {}
+    for j, lv in enumerate(lives):
+        if lv.arkit_fit is not None:
+            for k in range(len(blocks[j])):
+                groups.setdefault(id(lv.arkit_fit), []).append((j, k))
+    for members in groups.values():
+        fit = lives[members[0][0]].arkit_fit
+        d = [blocks[j][k].vertices - lives[j].stream.template[None] for j, k in members]
+        solved = fit.solve_batch(d)
+        for (j, _), w in zip(members, solved, strict=True):
+            out[j].append(w)  # type: ignore[union-attr]
+    return out

@@ -279,3 +279,101 @@ def _wav_bytes(x: np.ndarray) -> bytes:
     buf = io.BytesIO()
     sf.write(buf, x, 16000, format="WAV", subtype="PCM_16")
     return buf.getvalue()
+
+
+def test_binary_f16_frames_round_trip():
+    """The documented little-endian layout: header fields and float16 rows come back as they went in."""
+    import struct
+
+    from imitator.service.streams import F16_HEADER, decode_f16, encode_f16
+
+    rng = np.random.default_rng(0)
+    arkit, basis = rng.uniform(0, 1, (15, 52)), rng.normal(0, 2, (15, 64))
+    data = encode_f16(45, 2.2125, arkit, basis)
+    assert len(data) == 20 + 2 * 15 * (52 + 64) and F16_HEADER.size == 20
+    magic, version, flags, n, start, audio_s, a, k = struct.unpack_from("<4sBBHIfHH", data)
+    assert (magic, version, flags, n, start, a, k) == (b"IMF1", 1, 3, 15, 45, 52, 64)
+    assert audio_s == pytest.approx(2.2125, abs=1e-6)
+    first = np.frombuffer(data, "<f2", 52, 20)  # row 0 of the ARKit weights, right after the header
+    np.testing.assert_array_equal(first, arkit[0].astype("<f2"))
+    back = decode_f16(data, fps=30)
+    assert back["start"] == 45 and back["t"][0] == 1.5 and len(back["t"]) == 15
+    np.testing.assert_allclose(back["arkit"], arkit, rtol=0, atol=2.5e-4)  # float16: 11 significant bits
+    np.testing.assert_allclose(back["basis"], basis, rtol=1e-3, atol=1e-4)
+    only = decode_f16(encode_f16(0, 0.5, None, basis[:3]))
+    assert "arkit" not in only and only["basis"].shape == (3, 64)
+    with pytest.raises(ValueError, match="length"):
+        decode_f16(data[:-2])
+    with pytest.raises(ValueError, match="layout"):
+        decode_f16(b"JSON" + data[4:])
+
+
+def run_stream_f16(url, audio, chunk, **start):
+    from imitator.service.streams import decode_f16
+
+    with connect(ws_url(url), additional_headers=auth(), max_size=None) as ws:
+        ws.send(start_msg(frame_format="f16", **start))
+        header = json.loads(ws.recv())
+        assert header["type"] == "header" and header["frame_format"] == "f16", header
+        data = pcm(audio)
+        for i in range(0, len(data), 2 * chunk):
+            ws.send(data[i : i + 2 * chunk])
+        ws.send(json.dumps({"type": "end"}))
+        msgs = [decode_f16(m, header["fps"]) if isinstance(m, bytes) else json.loads(m) for m in ws]
+    return header, msgs
+
+
+def test_f16_frames_over_the_wire_are_the_json_frames(server, speech):
+    _, js = run_stream(server, speech, 1600)
+    header, bins = run_stream_f16(server, speech, 1600)
+    assert [m["type"] for m in bins] == [m["type"] for m in js]  # frames as binary messages, the end as JSON
+    frames_j = [m for m in js if m["type"] == "frames"]
+    frames_b = [m for m in bins if m["type"] == "frames"]
+    assert [m["start"] for m in frames_b] == [m["start"] for m in frames_j]
+    assert [m["t"] for m in frames_b] == [m["t"] for m in frames_j]
+    np.testing.assert_allclose([m["audio_s"] for m in frames_b], [m["audio_s"] for m in frames_j], atol=1e-5)
+    for name, tol in (("arkit", 3e-4), ("basis", 5e-3)):
+        np.testing.assert_allclose(
+            np.concatenate([m[name] for m in frames_b]), np.concatenate([m[name] for m in frames_j]), atol=tol
+        )
+    assert bins[-1]["type"] == "end" and bins[-1]["frames"] == js[-1]["frames"]
+    expect_error(server, [start_msg(frame_format="msgpack")], "bad-start", 1008)
+
+
+def test_concurrent_streams_are_batched_get_their_own_phases_and_their_engine_frames(server, speech):
+    """Three streams at once (max_streams = 3) at 500 ms blocks: the server spreads their block phases, batches
+    their blocks, and each stream's frames are what the engine gives that audio on that grid alone."""
+    import threading
+
+    audios = [speech, speech[::-1].copy(), 0.5 * speech]
+    results: list = [None] * 3
+
+    def go(i):
+        results[i] = run_stream(server, audios[i], 1600, lookahead_ms=700, block_ms=500, outputs=["basis"])
+
+    threads = [threading.Thread(target=go, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+        time.sleep(0.05)
+    for t in threads:
+        t.join(120)
+    phases = [h["block_phase_frames"] for h, _ in results]
+    assert len(set(phases)) == 3 and all(0 <= p < 15 for p in phases), phases
+    batched = []
+    runtime = Runtime.load(EXPORT, threads=1)
+    for (header, msgs), audio in zip(results, audios, strict=True):
+        frames = [m for m in msgs if m["type"] == "frames"]
+        phase = header["block_phase_frames"]
+        starts = [f["start"] for f in frames]
+        assert starts == ([0] if phase else []) + list(range(phase, num_frames_for(audio.size), 15))
+        st = runtime.open_stream(None, StreamOptions(lookahead_ms=700, block_frames=15, phase_frames=phase))
+        heard = np.frombuffer(pcm(audio), "<i2").astype(np.float32) / 32768.0
+        direct = st.push(heard) + st.finish()
+        np.testing.assert_allclose(
+            np.concatenate([f["basis"] for f in frames]), np.concatenate([b.weights for b in direct]), atol=2e-5
+        )
+        stats = msgs[-1]["stats"]
+        assert stats["cpu_ms"] > 0 and stats["cpu_ms_per_audio_s"] > 0
+        batched.append(max(int(k) for k in stats["batch_streams"]))
+    # all three sent 100 ms chunks together: some of their messages were computed in one batch
+    assert max(batched) >= 2, [m[-1]["stats"] for _, m in results]

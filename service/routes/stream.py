@@ -27,7 +27,16 @@ from imitator.runtime.animator import ModelFileMissing
 
 from ..engine import Busy
 from ..limits import WS_MAX_TEXT_BYTES
-from ..streams import ENCODINGS, LiveStream, StreamError, StreamStats, decode_pcm, parse_start
+from ..streams import (
+    ENCODINGS,
+    LiveStream,
+    Outgoing,
+    StreamError,
+    StreamStats,
+    block_frames_for,
+    decode_pcm,
+    parse_start,
+)
 
 router = APIRouter(tags=["streaming"])
 log = logging.getLogger("imitator.service")
@@ -52,6 +61,7 @@ async def stream(websocket: WebSocket):
     owner = keyring.owner_for_header(header) if header is not None else None
     await websocket.accept()
     slot = None  # the Engine's admission slot for this stream, held until it ends
+    live = None
     try:
         if header is not None and owner is None:  # refused before any message of the client's is read
             raise StreamError("unauthorized", "unknown API key", close_code=4401)
@@ -90,6 +100,8 @@ async def stream(websocket: WebSocket):
             slot = svc.engine.admission.stream()
         except Busy as e:
             raise StreamError("busy", e.detail, close_code=1013) from None
+        fps = svc.engine.fps
+        phase = hub.pick_phase(block_frames_for(start, fps), fps, start.lookahead_ms)
         try:
             live = await hub.run(
                 LiveStream,
@@ -99,6 +111,7 @@ async def stream(websocket: WebSocket):
                 start,
                 settings.max_audio_seconds,
                 settings.stream_encoder,
+                phase,
             )
         except ModelFileMissing as e:  # the model directory lacks the streaming encoder
             raise StreamError("model-not-loaded", str(e), close_code=1013) from None
@@ -112,6 +125,8 @@ async def stream(websocket: WebSocket):
                     "names": live.names(),
                     "lookahead_ms": start.lookahead_ms,
                     "block_frames": live.options.block_frames,
+                    "block_phase_frames": live.options.phase_frames,
+                    "frame_format": start.frame_format,
                     "sample_rate": start.sample_rate,
                     "model_version": svc.engine.model_version,
                     "profile_id": start.profile_id,
@@ -119,6 +134,7 @@ async def stream(websocket: WebSocket):
                 }
             )
         )
+        hub.track(live)
         await _run_stream(websocket, live, start, settings, hub, metrics)
     except StreamError as e:
         await _fail(websocket, e)
@@ -128,6 +144,8 @@ async def stream(websocket: WebSocket):
         log.exception("stream failed")
         await _fail(websocket, StreamError("internal-error", "the stream failed on the server (logged)", 1011))
     finally:
+        if live is not None:
+            hub.untrack(live)
         if slot is not None:
             slot.release()
 
@@ -166,13 +184,15 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
                     "too-slow",
                     f"audio is arriving {behind:.1f} s behind real time (limit {settings.stream_slow_timeout_s:g} s)",
                 )
-            frames = await hub.run(live.push, samples)
+            frames, share = await hub.push(live, samples)
+            stats.add(share, bool(frames))
             await _send_frames(websocket, frames, arrived, stats, metrics)
             continue
         body = _json_text(msg.get("text") or "")
         if not isinstance(body, dict) or body.get("type") != "end":
             raise StreamError("bad-message", 'expected binary audio frames or {"type": "end"}')
-        frames = await hub.run(live.finish)
+        frames, share = await hub.finish(live)
+        stats.add(share, bool(frames))
         await _send_frames(websocket, frames, arrived, stats, metrics)
         await websocket.send_text(json.dumps({"type": "end", "frames": stats.frames_sent, "stats": stats.summary()}))
         await websocket.close(code=1000)
@@ -200,15 +220,17 @@ def _json_text(text: str):
         return None
 
 
-async def _send_frames(websocket, frames: list[dict], arrived: float, stats, metrics) -> None:
+async def _send_frames(websocket, frames: list[Outgoing], arrived: float, stats, metrics) -> None:
     for f in frames:
-        await websocket.send_text(json.dumps(f, separators=(",", ":")))
-        n = len(f["t"])
-        stats.frames_sent += n
-        metrics.stream_frames.inc(n)
+        if isinstance(f.payload, bytes):
+            await websocket.send_bytes(f.payload)
+        else:
+            await websocket.send_text(f.payload)
+        stats.frames_sent += f.frames
+        metrics.stream_frames.inc(f.frames)
     ms = (time.perf_counter() - arrived) * 1e3
     stats.compute_ms.append(ms)
     if frames and ms > 100.0:  # final frames that left more than 100 ms after their audio came
-        late = sum(len(f["t"]) for f in frames)
+        late = sum(f.frames for f in frames)
         stats.late_frames += late
         metrics.stream_late_frames.inc(late)
