@@ -26,6 +26,7 @@ class Animation:
     head_pose: np.ndarray | None = None  # (T,3) float32 degrees [yaw, pitch, roll] (docs/gestures.md), not in vertices
     gaze: np.ndarray | None = None  # (T,4) float32 degrees [left yaw, left pitch, right yaw, right pitch]
     blinks: list | None = None  # face.gestures.Blink events (first frame of each close)
+    emotion: list | None = None  # face.emotion.EmotionKey keyframes of the emotion layer (VRMA's expression tracks)
 
     @property
     def num_frames(self) -> int:

@@ -110,6 +110,7 @@ class FaceLayers:
             fields.update(head_pose=g.head_pose, gaze=g.gaze, blinks=list(g.blinks))
         if emotion:
             layer += emotion_weights(emotion, T, fps)
+            fields["emotion"] = list(emotion)
         layer = np.clip(layer, 0.0, 1.0).astype(np.float32)
         # the ARKit targets exist on the MediaPipe mesh only: another topology keeps its vertices and gets the
         # head pose, gaze and the layer's weights (for nothing to play them on, they are not in the mesh)

@@ -175,6 +175,11 @@ def test_render_carries_the_living_faces_head_and_blinks():
     blink = v["expressions"]["blink"]
     assert living.blinks and blink.max() > 0.8  # the gesture layer's blinks reach the blink preset
     assert max(b.frame for b in living.blinks) < len(blink)
+    assert "happy" not in v["expressions"] or float(np.max(v["expressions"]["happy"])) == 0.0
+    # the request's emotion rides on the Animation, so the VRMA's emotion presets follow it
+    joyful = rt.animate(audio, None, AnimateOptions(emotion=parse_emotion({"emotion": "joy", "intensity": 0.7})))
+    happy = vrma.read_vrma(render("vrma", joyful))["expressions"]["happy"]
+    assert np.allclose(happy, 0.7, atol=1e-4)
 
 
 # ---------------------------------------------------------------- through the service, into three-vrm
