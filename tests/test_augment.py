@@ -22,10 +22,12 @@ from imitator.model.augment import (
     codec_delay,
     codec_round_trip,
     compand_quantise,
+    laptop_microphone,
     mains_hum,
     make_noise,
     mic_colouration,
     mix_at_snr,
+    narrowband,
     room_impulse_response,
     room_reverb,
     telephone,
@@ -144,6 +146,34 @@ def test_telephone_is_narrowband_and_aligned(law):
     assert 0.7 < band_energy(y, 500, 3000) / band_energy(noise, 500, 3000) < 1.3
     x, _ = onset_signal(seed=1)
     assert abs(lag_samples(telephone(x, SR, law=law), x)) < 1 * MS
+
+
+def test_narrowband_keeps_the_low_band_and_cuts_above_4_khz():
+    noise = (np.random.default_rng(0).standard_normal(3 * SR) * 0.1).astype(np.float32)
+    y = narrowband(noise, SR)
+    assert y.shape == noise.shape and y.dtype == np.float32
+    assert band_energy(y, 4300, 8000) < 1e-3 * band_energy(noise, 4300, 8000)  # the 8 kHz resampler's edge
+    assert 0.8 < band_energy(y, 50, 250) / band_energy(noise, 50, 250) < 1.2  # unlike the telephone: no 300 Hz edge
+    assert 0.8 < band_energy(y, 500, 3000) / band_energy(noise, 500, 3000) < 1.2
+    x, _ = onset_signal(seed=2)
+    assert abs(lag_samples(narrowband(x, SR), x)) < 1 * MS
+    assert narrowband(np.zeros(0, np.float32)).size == 0
+
+
+def test_laptop_microphone_is_the_documented_chain():
+    rng = np.random.default_rng(0)
+    noise = (rng.standard_normal(3 * SR) * 0.1).astype(np.float32)
+    y = laptop_microphone(noise, np.random.default_rng(1), SR)
+    assert y.shape == noise.shape and y.dtype == np.float32
+    gain = {b: band_energy(y, *b) / band_energy(noise, *b) for b in [(50, 120), (700, 900), (3200, 3800), (7600, 8000)]}
+    assert gain[(50, 120)] < 0.1  # no bass from a tiny capsule
+    assert gain[(3200, 3800)] > 2.0 * gain[(700, 900)]  # the port resonance over the 800 Hz dip
+    assert gain[(7600, 8000)] < 1e-2  # the DSP's 7 kHz band
+    x, _ = onset_signal(seed=3)
+    assert abs(lag_samples(laptop_microphone(x, np.random.default_rng(2), SR), x)) < 1 * MS  # labels stay aligned
+    y2 = laptop_microphone(noise, np.random.default_rng(1), SR)
+    assert np.array_equal(y, y2)  # seeded
+    assert np.array_equal(np.round(y * 32767) / 32767, y.astype(np.float64))  # 16-bit
 
 
 def test_companding_keeps_quiet_speech_precise_with_8_bits():
