@@ -156,36 +156,51 @@ class ProsodyStream:
         cen = frame_centres(n, self.fps, self.sr)[have:]
         a = self.audio
         e = _energy_at(a, cen)
-        f0, ap = _yin_at(a, cen, self.sr)
         self._e = np.concatenate([self._e, e])
+        speech = self._speech_levels(have, n)
+        # F0 is only ever read on speech frames (the levels and prosody() mask the rest): YIN skips the others
+        f0, ap = np.full(n - have, np.nan, np.float32), np.ones(n - have, np.float32)
+        on = np.flatnonzero(speech)
+        if len(on):
+            f0[on], ap[on] = _yin_at(a, cen[on], self.sr)
         self._f0 = np.concatenate([self._f0, f0])
         self._ap = np.concatenate([self._ap, ap])
-        self._levels(have, n)
+        self._f0_levels(have, n)
         self._detect(n)
 
-    def _levels(self, a: int, b: int) -> None:
+    def _speech_levels(self, a: int, b: int) -> np.ndarray:
         lv = self._lv
-        speech, st, ref = np.zeros(b - a, bool), np.full(b - a, np.nan, np.float32), np.zeros(b - a, np.float32)
-        for i, t in enumerate(range(a, b)):
-            e = float(self._e[t])
+        speech, ref = np.zeros(b - a, bool), np.zeros(b - a, np.float32)
+        floor, peak = lv.floor, lv.peak
+        for i, e in enumerate(self._e[a:b].tolist()):
             # floor: follows drops at once, rises 0.05 dB a frame; peak: follows rises at once, decays 0.02 dB a frame
-            lv.floor = min(e, lv.floor + 0.05)
-            lv.peak = max(e, lv.peak - 0.02)
-            thr = max(lv.peak - 30.0, lv.floor + 0.35 * (lv.peak - lv.floor), -62.0)
+            floor = min(e, floor + 0.05)
+            peak = max(e, peak - 0.02)
+            thr = max(peak - 30.0, floor + 0.35 * (peak - floor), -62.0)
             speech[i] = e > thr
-            ref[i] = lv.peak
-            f = float(self._f0[t])
-            if speech[i] and self._ap[t] < 0.3 and np.isfinite(f):
-                s = 12.0 * np.log2(f / 100.0)
-                if lv.f0_count < 20:
-                    lv.f0_mean = s if lv.f0_count == 0 else lv.f0_mean + (s - lv.f0_mean) / (lv.f0_count + 1)
-                else:
-                    lv.f0_mean += (s - lv.f0_mean) / 300.0  # ~10 s memory
-                lv.f0_count += 1
-                st[i] = s - lv.f0_mean
+            ref[i] = peak
+        lv.floor, lv.peak = floor, peak
         self._speech = np.concatenate([self._speech, speech])
-        self._st = np.concatenate([self._st, st])
         self._ref = np.concatenate([self._ref, ref])
+        return speech
+
+    def _f0_levels(self, a: int, b: int) -> None:
+        lv = self._lv
+        st = np.full(b - a, np.nan, np.float32)
+        f = self._f0[a:b]
+        use = self._speech[a:b] & (self._ap[a:b] < 0.3) & np.isfinite(f)
+        idx = np.flatnonzero(use)
+        semis = (12.0 * np.log2(f[idx].astype(np.float64) / 100.0)).tolist()
+        mean, count = lv.f0_mean, lv.f0_count
+        for i, s in zip(idx.tolist(), semis, strict=True):
+            if count < 20:
+                mean = s if count == 0 else mean + (s - mean) / (count + 1)
+            else:
+                mean += (s - mean) / 300.0  # ~10 s memory
+            count += 1
+            st[i] = s - mean
+        lv.f0_mean, lv.f0_count = mean, count
+        self._st = np.concatenate([self._st, st])
 
     # Detector delays (frames after the event's frame whose features decide it); all <= MAX_DELAY.
     PEAK_HALF = 3
@@ -195,64 +210,96 @@ class ProsodyStream:
         """Scan frames [scanned, n - MAX_DELAY) (to n at the end of the audio), appending events in frame order."""
         pause_len = int(round(PAUSE_MIN_S * self.fps))
         stop = n if self.final else n - self.MAX_DELAY
-        sp, e, st = self._speech, self._e, self._st
-        for t in range(self._scanned, max(stop, self._scanned)):
-            ahead = min(t + self.MAX_DELAY, n - 1)
-            # every event found at this scan step is known once frame `ahead` is: the scan of frame t waits
-            # for it, so a stream cannot see the event any earlier than that
-            known = ahead
-            # pauses: a run of >= pause_len non-speech frames, known once pause_len frames are seen
-            if not sp[t]:
-                if self._pause_start < 0:
-                    self._pause_start = t
-                run_end = t + 1
-                if run_end - self._pause_start == pause_len:
-                    self.events.append(Event("pause", self._pause_start, known, 1.0))
-                    if self._phrase_open and self._pause_start > 0:
-                        self.events.append(Event("phrase_end", self._pause_start - 1, known, 1.0))
-                    self._phrase_open = False
-            else:
+        a = self._scanned
+        if stop > a:
+            found = self._candidates(a, stop, n)
+            sp = self._speech[a:stop].tolist()
+            for t in range(a, stop):
+                # every event found at this scan step is known once frame `ahead` is: the scan of frame t waits
+                # for it, so a stream cannot see the event any earlier than that
+                known = min(t + self.MAX_DELAY, n - 1)
+                # pauses: a run of >= pause_len non-speech frames, known once pause_len frames are seen
+                if not sp[t - a]:
+                    if self._pause_start < 0:
+                        self._pause_start = t
+                    if t + 1 - self._pause_start == pause_len:
+                        self.events.append(Event("pause", self._pause_start, known, 1.0))
+                        if self._phrase_open and self._pause_start > 0:
+                            self.events.append(Event("phrase_end", self._pause_start - 1, known, 1.0))
+                        self._phrase_open = False
+                    continue
                 if self._pause_start >= 0:
-                    length = t - self._pause_start
-                    if length >= pause_len:
+                    if t - self._pause_start >= pause_len:
                         self._close_pause(t)
                     self._pause_start = -1
                 if not self._phrase_open:
                     self.events.append(Event("phrase_start", t, known, 1.0))
                     self._phrase_open = True
-            if not sp[t]:
-                continue
-            lo, hi = max(0, t - self.PEAK_HALF), min(n, t + self.PEAK_HALF + 1)
-            if hi - 1 > ahead:
-                hi = ahead + 1
-            # F0 accent: a local peak of semitones re the speaker mean, >= 1.5 st over the trough before it
-            s = st[lo:hi]
-            if np.isfinite(st[t]) and np.nanmax(s) == st[t] and np.sum(np.isfinite(s)) >= 3:
-                back = st[max(0, t - 10) : t + 1]
-                rise = float(st[t] - np.nanmin(back)) if np.isfinite(back).any() else 0.0
-                if rise >= 1.5 and st[t] > -1.0:
-                    self.events.append(Event("accent", t, known, min(1.0, rise / 4.0)))
-            # syllable nucleus: a local energy peak >= 4 dB over the dip before it; loud / stressed if near the
-            # speech level or with an accent close by
-            w = e[lo:hi]
-            if e[t] == w.max() and (t == lo or e[t] > e[t - 1]):
-                dip = float(e[t] - e[max(0, t - 8) : t + 1].min())
-                if dip >= 4.0:
-                    level = float(e[t] - self._ref[t])
-                    self.events.append(Event("nucleus", t, known, min(1.0, dip / 15.0)))
-                    accent_near = np.isfinite(st[lo:hi]).any() and np.nanmax(st[lo:hi]) > 1.0
-                    if level > -6.0 or accent_near:
-                        self.events.append(Event("stressed", t, known, min(1.0, (level + 12.0) / 12.0)))
-                    if level > -3.0:
-                        self.events.append(Event("loud", t, known, 1.0))
-            # word-onset candidate: speech rising >= 8 dB over the 3 frames before it (after a dip or a pause)
-            if t >= 4 and e[t] - e[t - 3] >= 8.0 and not e[t - 1] - e[t - 4] >= 8.0:
-                self.events.append(Event("word_onset", t, known, 1.0))
-        if stop > self._scanned:
+                for kind, strength in found.get(t, ()):
+                    self.events.append(Event(kind, t, known, strength))
             self._scanned = stop
         if self.final and self._pause_start >= 0 and n - self._pause_start >= pause_len:
             self._close_pause(n)
             self._pause_start = -1
+
+    def _candidates(self, a: int, b: int, n: int) -> dict[int, list[tuple[str, float]]]:
+        """The frame events of speech frames [a, b) (accent, nucleus, stressed, loud, word_onset, in that order
+        within a frame), each decided from frames max(0, t - 10) .. min(n, t + PEAK_HALF + 1) - 1 (<= MAX_DELAY
+        ahead), computed for all frames at once."""
+        H = self.PEAK_HALF
+        t = np.arange(a, b)
+        sp, e, st, ref = self._speech, self._e, self._st, self._ref
+        # windows read frames [t - back, t + H] clipped to [0, n): pad with NaN (st) / -inf / +inf (e)
+        pad = 10
+        lo = max(0, a - pad)
+        hi = min(n, b + H)
+        off = pad - (a - lo)
+
+        def padded(x, fill, dtype):
+            out = np.full(pad + (b - a) + H, fill, dtype)
+            out[off : off + hi - lo] = x[lo:hi]
+            return out
+
+        def win(x, back, fwd):  # rows: frames t; columns: t - back .. t + fwd
+            return np.lib.stride_tricks.sliding_window_view(x, back + fwd + 1)[pad - back : pad - back + (b - a)]
+
+        stp = padded(st, np.nan, np.float32)
+        st_t = st[a:b]
+        fin = np.isfinite(stp)
+        w_st = win(np.where(fin, stp, -np.inf), H, H)
+        nfin = win(fin, H, H).sum(1)
+        wmax = w_st.max(1)
+        back = win(np.where(fin, stp, np.inf), 10, 0).min(1)
+        with np.errstate(invalid="ignore"):
+            rise = (st_t - back).astype(np.float32)
+        accent = sp[a:b] & np.isfinite(st_t) & (wmax == st_t) & (nfin >= 3) & (rise >= 1.5) & (st_t > -1.0)
+        ep_lo = padded(e, np.inf, np.float32)
+        ep_hi = padded(e, -np.inf, np.float32)
+        e_t = e[a:b]
+        emax = win(ep_hi, H, H).max(1)
+        prev = win(ep_hi, 1, 0)[:, 0]  # -inf at t == 0
+        dip = (e_t - win(ep_lo, 8, 0).min(1)).astype(np.float32)
+        level = (e_t - ref[a:b]).astype(np.float32)
+        nucleus = sp[a:b] & (e_t == emax) & ((t == 0) | (e_t > prev)) & (dip >= 4.0)
+        accent_near = (nfin > 0) & (wmax > 1.0)
+        e3 = win(ep_hi, 4, 0)  # e[t-4], e[t-3], e[t-2], e[t-1], e[t]
+        with np.errstate(invalid="ignore"):
+            onset = sp[a:b] & (t >= 4) & (e_t - e3[:, 1] >= 8.0) & ~(e3[:, 3] - e3[:, 0] >= 8.0)
+        found: dict[int, list[tuple[str, float]]] = {}
+        for i in np.flatnonzero(accent | nucleus | onset).tolist():
+            evs = found.setdefault(a + i, [])
+            if accent[i]:
+                evs.append(("accent", min(1.0, float(rise[i]) / 4.0)))
+            if nucleus[i]:
+                lv, dp = float(level[i]), float(dip[i])
+                evs.append(("nucleus", min(1.0, dp / 15.0)))
+                if lv > -6.0 or accent_near[i]:
+                    evs.append(("stressed", min(1.0, (lv + 12.0) / 12.0)))
+                if lv > -3.0:
+                    evs.append(("loud", 1.0))
+            if onset[i]:
+                evs.append(("word_onset", 1.0))
+        return found
 
     def _close_pause(self, end: int) -> None:
         for i in range(len(self.events) - 1, -1, -1):
@@ -278,9 +325,8 @@ class ProsodyStream:
 
 def _energy_at(audio: np.ndarray, centres: np.ndarray) -> np.ndarray:
     h = ENERGY_WINDOW // 2
-    lo = np.clip(centres - h, 0, len(audio))
-    hi = np.clip(centres + h, 0, len(audio))
-    ms = np.array([float(np.dot(audio[a:b], audio[a:b])) for a, b in zip(lo, hi, strict=True)]) / ENERGY_WINDOW
+    x = _segments(audio, centres, h, ENERGY_WINDOW)  # zeros outside the audio, as the clipped windows
+    ms = np.einsum("ij,ij->i", x, x) / ENERGY_WINDOW
     return (10.0 * np.log10(ms + 1e-10)).astype(np.float32)
 
 
@@ -305,25 +351,32 @@ def _yin_block(audio, centres, sr):
 
 
 def _yin_frames(x, sr, W, tau_min, tau_max):
-    n_fft = sfft.next_fast_len(x.shape[1] + W, real=True)
+    # r[tau] = sum_{j<W} x[j] x[j + tau] reads x up to W - 1 + tau_max < len(x): a transform of len(x) points
+    # has no wrap-around, so no longer one is needed
+    n_fft = sfft.next_fast_len(x.shape[1], real=True)
     X = sfft.rfft(x, n_fft, axis=1)
     Y = sfft.rfft(x[:, :W], n_fft, axis=1)
     r = sfft.irfft(X * np.conj(Y), n_fft, axis=1)[:, : tau_max + 1]
-    c = np.concatenate([np.zeros((len(x), 1)), np.cumsum(x * x, axis=1)], axis=1)
+    c = np.empty((len(x), x.shape[1] + 1))
+    c[:, 0] = 0.0
+    np.cumsum(x * x, axis=1, out=c[:, 1:])
     taus = np.arange(tau_max + 1)
-    d = np.maximum(c[:, W][:, None] + (c[:, taus + W] - c[:, taus]) - 2.0 * r, 0.0)
+    d = (c[:, W : W + tau_max + 1] - c[:, : tau_max + 1]) + c[:, W][:, None]
+    d -= 2.0 * r
+    np.maximum(d, 0.0, out=d)
     d[:, 0] = 0.0
     cum = np.cumsum(d[:, 1:], axis=1) / taus[1:][None, :]
     cmndf = np.ones_like(d)
     cmndf[:, 1:] = d[:, 1:] / np.maximum(cum, 1e-12)
     band = cmndf[:, tau_min:tau_max]
     below = band < YIN_THRESHOLD
-    first = np.where(below.any(axis=1), np.argmax(below, axis=1), np.argmin(band, axis=1))
+    any_below = below.any(axis=1)
+    first = np.where(any_below, np.argmax(below, axis=1), np.argmin(band, axis=1))
     # from the first sub-threshold lag, on to that dip's minimum (the first lag where the curve turns up)
     rows = np.arange(len(x))
     cols = np.arange(band.shape[1] - 1)
     rising = (band[:, 1:] >= band[:, :-1]) & (cols[None, :] >= first[:, None])
-    k = np.where(below.any(axis=1) & rising.any(axis=1), np.argmax(rising, axis=1), first)
+    k = np.where(any_below & rising.any(axis=1), np.argmax(rising, axis=1), first)
     aper = band[rows, k]
     t = k + tau_min
     tc = np.clip(t, 1, tau_max - 1)
