@@ -79,7 +79,10 @@ class Server:
     def start(self, timeout_s: float = 120.0) -> float:
         cmd = [sys.executable, "-m", "imitator", "serve"]
         if self.user:  # a non-root user, for whom file permissions are enforced
-            cmd = ["setpriv", f"--reuid={self.user}", f"--regid={self.user}", "--clear-groups", *cmd]
+            import pwd
+
+            pw = pwd.getpwnam(self.user)
+            cmd = ["setpriv", f"--reuid={pw.pw_uid}", f"--regid={pw.pw_gid}", "--clear-groups", *cmd]
         with open(self.log, "ab") as f:
             self.proc = subprocess.Popen(
                 cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env, cwd=str(self.root)

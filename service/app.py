@@ -11,6 +11,7 @@ from pathlib import Path
 from fastapi import FastAPI
 
 from .auth import load_keyring
+from .blob_reaper import BlobReaper, ReaperThread
 from .blobs import open_blob_store
 from .datadir import DataDirLock
 from .deps import Services
@@ -71,6 +72,8 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
     streams = StreamHub(settings.stream_threads)
 
     data_lock = DataDirLock(data_dir)
+    reaper = BlobReaper(store, blobs, settings.orphan_blob_age_s)
+    reaper_thread = ReaperThread(reaper, interval_s=settings.orphan_blob_age_s / 4)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -85,6 +88,11 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
                 raise
             blobs.clean_staging()
         dispatcher.recover()
+        try:  # embedded: this server alone writes here and serves nothing yet, so every orphan can go now
+            reaper.sweep(now=not fleet)
+        except Exception as e:  # a store that is down must not keep the API from starting (503s meanwhile)
+            log.warning("blob reaper: start-up sweep skipped: %s", e)
+        reaper_thread.start()
         engine.load()
         metrics.model_loaded.set(1 if engine.ready else 0)
         dispatcher.start()
@@ -92,6 +100,7 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
             yield
         finally:
             dispatcher.stop()
+            reaper_thread.stop()
             streams.close()
             data_lock.release()
 

@@ -18,9 +18,12 @@ from __future__ import annotations
 
 import abc
 import errno
+import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, ClassVar
 
@@ -144,6 +147,25 @@ def atomic_write_bytes(path: Path, data: bytes, mode: int = 0o644) -> None:
         raise
 
 
+def _missing_is_fine(function, path, exc_info) -> None:
+    if not isinstance(exc_info[1], FileNotFoundError):  # removed by someone else meanwhile: fine
+        raise exc_info[1]
+
+
+@contextmanager
+def stored_before_row(blobs: BlobStore, key: str) -> Iterator[None]:
+    """Around a blob's write and then the insert of the row that names it: when either fails, the blob is deleted
+    again, so a refused request leaves no file without a row (a failure to delete it is left to the reaper)."""
+    try:
+        yield
+    except BaseException:
+        try:
+            blobs.delete(key)
+        except OSError as e:
+            logging.getLogger("imitator.service").warning("could not delete %s after a failed write: %s", key, e)
+        raise
+
+
 class LocalBlobStore(BlobStore):
     """Files under root. Every write is a temp file in the same directory + ``os.replace``, and a published
     directory is renamed into place, so readers never see a half-written file or directory (also on NFS, where
@@ -228,8 +250,8 @@ class LocalBlobStore(BlobStore):
 
     def delete(self, key: str) -> None:
         p = self._path(key)
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
+        if p.is_dir():  # a file it cannot remove raises (was ignored: the row went, the files stayed)
+            shutil.rmtree(p, onerror=_missing_is_fine)
         else:
             try:
                 p.unlink()
@@ -244,13 +266,22 @@ class LocalBlobStore(BlobStore):
         shutil.rmtree(self.root / STAGING, ignore_errors=True)
         (self.root / STAGING).mkdir(exist_ok=True)
 
+    # the directories writes go to: each can be unwritable on its own (a volume restored with the wrong owner)
+    PROBED = ("", STAGING, "animations", "jobs", "profiles")
+
     def check(self) -> None:
+        where = self.root
         try:
-            probe = self.root / STAGING / f".probe-{os.getpid()}"
-            atomic_write_bytes(probe, b"ok")
-            probe.unlink()
+            atomic_write_bytes(self.root / STAGING / f".probe-{os.getpid()}", b"ok")  # a write that reaches the disk
+            (self.root / STAGING / f".probe-{os.getpid()}").unlink()
+            for sub in self.PROBED:
+                where = self.root / sub
+                if where.is_dir():
+                    fd = os.open(where / f".probe-{os.getpid()}", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                    os.close(fd)
+                    os.unlink(where / f".probe-{os.getpid()}")
         except OSError as e:
-            raise StorageUnavailable(f"blob directory {self.root}: {e.strerror or e}") from e
+            raise StorageUnavailable(f"blob directory {where}: {e.strerror or e}") from e
 
 
 # ---------------------------------------------------------------- configuration

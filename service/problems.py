@@ -115,8 +115,19 @@ def problem_response(
     )
 
 
-# A read-only or full data directory, or a failing disk: the server's storage, not the request, is at fault
-STORAGE_ERRNOS = {errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.EIO}
+# A read-only, full or unwritable data directory (a volume mounted with the wrong owner: EACCES, EPERM), a failing
+# disk or NFS server, no file descriptors left: the server's storage, not the request, is at fault
+STORAGE_ERRNOS = {
+    errno.EROFS,
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.EIO,
+    errno.EACCES,
+    errno.EPERM,
+    errno.ESTALE,
+    errno.EMFILE,
+    errno.ENFILE,
+}
 SQLITE_STORAGE_MESSAGES = ("readonly", "disk is full", "disk i/o error", "unable to open database")
 
 

@@ -74,6 +74,9 @@ class Settings(BaseSettings):
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
     body_total_timeout_s: float = Field(900, gt=0, description="longest time a whole request body may take")
     header_timeout_s: float = Field(10, gt=0, description="longest time a request's headers may take to arrive")
+    orphan_blob_age_s: float = Field(
+        3600, gt=0, description="a blob no row names for this long is deleted (service/blob_reaper.py)"
+    )
     shutdown_timeout_s: float = Field(
         10, gt=0, description="on SIGTERM, how long requests in flight may take before they are cut off"
     )

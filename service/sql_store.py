@@ -541,6 +541,15 @@ class SqlStore(MetadataStore):
                 c.execute(sa.delete(animations).where(animations.c.id == animation_id))
         return rec
 
+    # the orphan reaper's view (service/blob_reaper.py): one query each, the whole table's ids
+    def profile_ids(self) -> set[str]:
+        with self._conn() as c:
+            return set(c.execute(sa.select(profiles.c.id)).scalars())
+
+    def animation_blob_keys(self) -> set[str]:
+        with self._conn() as c:
+            return set(c.execute(sa.select(animations.c.blob_key)).scalars())
+
     # characters (routes/characters.py)
     def create_character(self, rec: CharacterRecord) -> CharacterRecord:
         with self._tx() as c:

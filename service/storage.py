@@ -163,6 +163,15 @@ class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def delete_animation(self, owner: str, animation_id: str) -> AnimationRecord | None: ...
 
+    # what the orphan reaper (service/blob_reaper.py) compares the blobs with
+    @abc.abstractmethod
+    def profile_ids(self) -> set[str]:
+        """Every profile's id, of every owner."""
+
+    @abc.abstractmethod
+    def animation_blob_keys(self) -> set[str]:
+        """Every animation row's blob key."""
+
 
 def __getattr__(name: str):
     # The SQL stores moved to sql_store, which imports this module; `from .storage import SQLiteStore` still works.

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 from fastapi.responses import FileResponse, StreamingResponse
 
 from ..auth import require_owner
-from ..blobs import BlobNotFound, LocalBlobStore
+from ..blobs import BlobNotFound, LocalBlobStore, stored_before_row
 from ..deps import Services, services
 from ..engine import AnimationRequest
 from ..problems import ProblemError, not_found, problem_responses
@@ -128,22 +128,23 @@ def create_animation(
     svc.metrics.animation_seconds.observe(out.animate_s)
     aid = new_id()
     key = f"animations/{aid}.{EXTENSIONS[format]}"
-    svc.blobs.put_bytes(key, out.data)
-    rec = svc.store.create_animation(
-        AnimationRecord(
-            id=aid,
-            owner=owner,
-            profile_id=pid,
-            profile_version=version,
-            format=format,
-            frames=out.frames,
-            fps=out.fps,
-            duration_s=round(out.audio_seconds, 4),
-            blob_key=key,
-            created_at=now_iso(),
-            info=_record_info(out),
+    with stored_before_row(svc.blobs, key):  # the row's insert fails (a database outage): the file goes too
+        svc.blobs.put_bytes(key, out.data)
+        rec = svc.store.create_animation(
+            AnimationRecord(
+                id=aid,
+                owner=owner,
+                profile_id=pid,
+                profile_version=version,
+                format=format,
+                frames=out.frames,
+                fps=out.fps,
+                duration_s=round(out.audio_seconds, 4),
+                blob_key=key,
+                created_at=now_iso(),
+                info=_record_info(out),
+            )
         )
-    )
     svc.metrics.animations.labels(format, "profile" if profile_dir else "generic").inc()
     svc.metrics.audio_seconds.inc(out.audio_seconds)
     response.headers["Location"] = f"/v1/animations/{aid}"
@@ -247,8 +248,10 @@ def get_animation(animation_id: str, owner: str = Depends(require_owner), svc: S
 
 @router.delete("/{animation_id}", status_code=204, response_class=Response, responses=problem_responses(404))
 def delete_animation(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
-    a = svc.store.delete_animation(owner, animation_id)
+    a = svc.store.get_animation(owner, animation_id)
     if a is None:
         raise not_found("animation")
-    svc.blobs.delete(a.blob_key)
+    svc.blobs.delete(a.blob_key)  # the file first: when it cannot go (503) the row stays, and a retry finishes
+    if svc.store.delete_animation(owner, animation_id) is None:
+        raise not_found("animation")
     return Response(status_code=204)

@@ -32,6 +32,10 @@ async def readyz(svc: Services = Depends(services)):
     e = svc.engine
     # its own one-thread limiter: a stalled disk holds the probe, not the pool animations run in
     storage_error = await anyio.to_thread.run_sync(_storage_error, Path(svc.settings.data_dir), limiter=_PROBE_LIMITER)
+    # and the blob store requests write to (its own directory, which can be unwritable while DATA_DIR is not; or
+    # S3: one small put and delete), so a replica that would answer every animation with 503 is not "ready"
+    blob_error = await anyio.to_thread.run_sync(_blob_error, svc.blobs, limiter=_PROBE_LIMITER)
+    storage_error = "; ".join(r for r in (storage_error, blob_error) if r) or None
     # a database server (IMITATOR_DATABASE_URL) and, in fleet mode, the broker: a replica that cannot reach them
     # cannot serve, so it is taken out of the load balancer until they are back (service/readiness.py)
     db_error = broker_error = None
@@ -75,6 +79,14 @@ def _storage_error(data_dir: Path) -> str | None:
         return None
     except OSError as exc:
         return f"storage not writable: {os.strerror(exc.errno) if exc.errno else exc}"
+
+
+def _blob_error(blobs) -> str | None:
+    try:
+        blobs.check()
+        return None
+    except OSError as exc:  # StorageUnavailable and any other I/O error of the store
+        return f"blob store not writable: {exc}"
 
 
 @router.get(

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 
 from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
@@ -14,6 +15,7 @@ from ..schemas import EnrolmentAccepted, ProfileCreate, ProfileList, ProfileOut
 from ..storage import ProfileRecord, new_id
 from ..uploads import read_upload
 
+log = logging.getLogger("imitator.service")
 router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_responses(401, 422))
 
 
@@ -61,11 +63,15 @@ def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Se
     p = svc.store.delete_profile(owner, profile_id)
     if p is None:
         raise not_found("profile")
-    if active is not None and active.owner == owner:
-        svc.blobs.delete(f"jobs/{active.id}")
     if p.version_key and svc.engine.animator is not None and hasattr(svc.engine.animator, "evict_profile"):
         svc.engine.animator.evict_profile(svc.blobs.local_path(p.version_key))
-    svc.blobs.delete(f"profiles/{p.id}")
+    # the row is gone: the profile is deleted whatever the files do. What cannot be removed now (an unwritable
+    # store) has no row left and goes with the orphan reaper's next sweep (service/blob_reaper.py)
+    for key in ([f"jobs/{active.id}"] if active is not None and active.owner == owner else []) + [f"profiles/{p.id}"]:
+        try:
+            svc.blobs.delete(key)
+        except OSError as e:
+            log.warning("profile %s deleted; %s stays until the blob reaper's sweep: %s", p.id, key, e)
     svc.dispatcher.wake()  # stops a running enrolment worker for this profile
     return Response(status_code=204)
 
