@@ -12,8 +12,9 @@ from .errors import ApiError, ImitatorError, JobFailed, StreamError
 from .api import AsyncClient, Client
 from .retry import RetryPolicy
 from .stream import Frame, Stream, StreamEnd, StreamHeader
-from .types import Animation, AnimationResult, ArkitAnimation, Job, LiveLinkTable, Profile, VisemeAnimation
+from .types import (Animation, AnimationResult, ArkitAnimation, Character, Job, LiveLinkTable, Profile,
+                    VisemeAnimation)
 
 __all__ = ["Client", "AsyncClient", "RetryPolicy", "ApiError", "ImitatorError", "JobFailed", "StreamError", "Profile",
-           "Job", "Animation", "AnimationResult", "ArkitAnimation", "VisemeAnimation", "LiveLinkTable", "Frame",
+           "Job", "Animation", "Character", "AnimationResult", "ArkitAnimation", "VisemeAnimation", "LiveLinkTable", "Frame",
            "Stream", "StreamHeader", "StreamEnd"]

@@ -3,16 +3,17 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Callable, Optional, Sequence
+from pathlib import Path
+from typing import Callable, Optional, Sequence, Union
 
 import httpx
 
 from . import calls
-from .calls import Call, FileLike
+from .calls import Call, Emotion, FileLike, Gestures
 from .errors import ApiError, JobFailed
 from .retry import RetryPolicy
 from .stream import AudioSource, Stream
-from .types import Animation, AnimationResult, Job, Profile, parse_output
+from .types import Animation, AnimationResult, Character, Job, Profile, parse_output
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 Progress = Callable[[Job], None]
@@ -107,9 +108,17 @@ class Client:
         return self.wait_job(accepted["job_id"], progress, poll_s, timeout_s)
 
     def animate(self, audio: FileLike, *, profile_id: Optional[str] = None, format: str = "arkit",
-                targets: str = "basis", text: Optional[str] = None) -> AnimationResult:
-        """Animate speech (a path, file bytes, or float samples at 16 kHz) and return the parsed output."""
-        a = self._run(calls.create_animation(audio, profile_id, format, targets, text))
+                targets: str = "basis", text: Optional[str] = None, gestures: Gestures = None,
+                emotion: Emotion = None, compress: bool = False,
+                character_id: Optional[str] = None) -> AnimationResult:
+        """Animate speech (a path, file bytes, or float samples at 16 kHz) and return the parsed output.
+
+        `gestures`: None (the server's default, on), True/False, or a dict of enabled, seed, blink_rate, head,
+        brows, gaze. `emotion`: None (neutral), "joy" / "joy:0.6", {"emotion", "intensity"} or {"valence",
+        "arousal"}, or a keyframe list [{"t", "emotion", "intensity"}, ...]. `compress`: glb with
+        KHR_mesh_quantization. `character_id`: one of your characters, returned animated (format glb)."""
+        a = self._run(calls.create_animation(audio, profile_id, format, targets, text, gestures, emotion, compress,
+                                             character_id))
         data = self._run(calls.download(a))
         return AnimationResult(a, data, parse_output(a.format, data))
 
@@ -121,6 +130,19 @@ class Client:
 
     def delete_animation(self, animation_id: str) -> None:
         self._run(calls.delete_animation(animation_id))
+
+    def create_character(self, glb: Union[str, Path, bytes], name: Optional[str] = None) -> Character:
+        """Upload a GLB whose morph targets have ARKit (or CC4, MetaHuman, VRoid, RPM) names; a 422 says why not."""
+        return self._run(calls.create_character(glb, name))
+
+    def list_characters(self) -> list[Character]:
+        return self._run(calls.list_characters())
+
+    def get_character(self, character_id: str) -> Character:
+        return self._run(calls.get_character(character_id))
+
+    def delete_character(self, character_id: str) -> None:
+        self._run(calls.delete_character(character_id))
 
 
 class AsyncClient:
@@ -192,8 +214,11 @@ class AsyncClient:
         return await self.wait_job(accepted["job_id"], progress, poll_s, timeout_s)
 
     async def animate(self, audio: FileLike, *, profile_id: Optional[str] = None, format: str = "arkit",
-                      targets: str = "basis", text: Optional[str] = None) -> AnimationResult:
-        a = await self._run(calls.create_animation(audio, profile_id, format, targets, text))
+                      targets: str = "basis", text: Optional[str] = None, gestures: Gestures = None,
+                      emotion: Emotion = None, compress: bool = False,
+                      character_id: Optional[str] = None) -> AnimationResult:
+        a = await self._run(calls.create_animation(audio, profile_id, format, targets, text, gestures, emotion,
+                                                   compress, character_id))
         data = await self._run(calls.download(a))
         return AnimationResult(a, data, parse_output(a.format, data))
 
@@ -206,14 +231,30 @@ class AsyncClient:
     async def delete_animation(self, animation_id: str) -> None:
         await self._run(calls.delete_animation(animation_id))
 
+    async def create_character(self, glb: Union[str, Path, bytes], name: Optional[str] = None) -> Character:
+        return await self._run(calls.create_character(glb, name))
+
+    async def list_characters(self) -> list[Character]:
+        return await self._run(calls.list_characters())
+
+    async def get_character(self, character_id: str) -> Character:
+        return await self._run(calls.get_character(character_id))
+
+    async def delete_character(self, character_id: str) -> None:
+        await self._run(calls.delete_character(character_id))
+
     @property
     def stream_url(self) -> str:
         return self.base_url.replace("https://", "wss://", 1).replace("http://", "ws://", 1) + "/v1/stream"
 
     def stream(self, audio: AudioSource, *, profile_id: Optional[str] = None, outputs: Sequence[str] = ("arkit",),
-               lookahead_ms: int = 300, block_ms: int = 100, chunk_ms: int = 100, speed: float = 1.0) -> Stream:
+               lookahead_ms: int = 300, block_ms: int = 100, chunk_ms: int = 100, speed: float = 1.0,
+               start_options: Optional[dict] = None) -> Stream:
         """A live stream: `async for frame in client.stream(samples)` (or `async with ... as s` for its header
         and end). `audio`: float samples at 16 kHz or s16le bytes, sent in `chunk_ms` pieces at `speed` x real
-        time (0: at once), or any (async) iterable of such chunks, sent as they come."""
+        time (0: at once), or any (async) iterable of such chunks, sent as they come. `start_options`: more
+        fields of the start message, sent as given (docs/streaming.md: block_phase, and what a newer server
+        takes); the server refuses one it does not know (StreamError bad-start)."""
         return Stream(self.stream_url, self._key, audio, profile_id=profile_id, outputs=outputs,
-                      lookahead_ms=lookahead_ms, block_ms=block_ms, chunk_ms=chunk_ms, speed=speed)
+                      lookahead_ms=lookahead_ms, block_ms=block_ms, chunk_ms=chunk_ms, speed=speed,
+                      start_options=start_options)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import json
 import wave
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -9,10 +10,15 @@ from typing import Any, Callable, Optional, Sequence, Union
 
 import numpy as np
 
-from .types import Animation, Job, Profile
+from .types import Animation, Character, Job, Profile
 
 FileLike = Union[str, Path, bytes, np.ndarray]
-FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes")
+FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes", "vrma")
+GESTURE_FIELDS = ("enabled", "seed", "blink_rate", "head", "brows", "gaze")
+# gestures: None (the server's default: on), True/False, a dict of GESTURE_FIELDS, or the field's own text
+Gestures = Union[None, bool, dict, str]
+# emotion: None (neutral), "joy" / "joy:0.6", {"emotion", "intensity"} / {"valence", "arousal"}, or keyframes
+Emotion = Union[None, str, dict, list]
 
 
 @dataclass(frozen=True)
@@ -79,8 +85,29 @@ def get_job(job_id: str) -> Call:
     return Call("GET", f"/v1/jobs/{job_id}", (200,), lambda r: Job.from_json(r.json()))
 
 
+def gestures_field(gestures: Gestures) -> Optional[str]:
+    """The `gestures` form field; None sends nothing (the server's default). The server checks the values."""
+    if gestures is None or isinstance(gestures, str):
+        return gestures
+    if isinstance(gestures, bool):
+        return "on" if gestures else "off"
+    if isinstance(gestures, dict):  # any of GESTURE_FIELDS; an unknown one is the server's 422, naming it
+        return json.dumps(gestures)
+    raise TypeError(f"gestures: None, a bool, a dict or a str, not {type(gestures).__name__}")
+
+
+def emotion_field(emotion: Emotion) -> Optional[str]:
+    """The `emotion` form field; None sends nothing (neutral). The server checks names and ranges."""
+    if emotion is None or isinstance(emotion, str):
+        return emotion
+    if isinstance(emotion, (dict, list, tuple)):
+        return json.dumps(list(emotion) if isinstance(emotion, tuple) else emotion)
+    raise TypeError(f"emotion: None, a str, a dict or a list of keyframes, not {type(emotion).__name__}")
+
+
 def create_animation(audio: FileLike, profile_id: Optional[str], format: str, targets: str,
-                     text: Optional[str]) -> Call:
+                     text: Optional[str], gestures: Gestures = None, emotion: Emotion = None,
+                     compress: bool = False, character_id: Optional[str] = None) -> Call:
     if format not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, not {format!r}")
     data = {"format": format, "targets": targets}
@@ -88,6 +115,13 @@ def create_animation(audio: FileLike, profile_id: Optional[str], format: str, ta
         data["profile_id"] = profile_id
     if text is not None:
         data["text"] = text
+    for name, value in (("gestures", gestures_field(gestures)), ("emotion", emotion_field(emotion))):
+        if value is not None:
+            data[name] = value
+    if compress:
+        data["compress"] = "true"
+    if character_id:
+        data["character_id"] = character_id
     return Call("POST", "/v1/animations", (201,), lambda r: Animation.from_json(r.json()),
                 {"files": [("audio", file_part(audio, "audio.wav"))], "data": data})
 
@@ -102,6 +136,26 @@ def download(animation: Animation) -> Call:
 
 def delete_animation(animation_id: str) -> Call:
     return Call("DELETE", f"/v1/animations/{animation_id}", (204,), lambda r: None)
+
+
+def create_character(glb: Union[str, Path, bytes], name: Optional[str] = None) -> Call:
+    if isinstance(glb, np.ndarray):
+        raise TypeError("glb: a path or the GLB's bytes")
+    data = {"name": name} if name is not None else {}
+    return Call("POST", "/v1/characters", (201,), lambda r: Character.from_json(r.json()),
+                {"files": [("glb", file_part(glb, "character.glb"))], "data": data})
+
+
+def list_characters() -> Call:
+    return Call("GET", "/v1/characters", (200,), lambda r: [Character.from_json(c) for c in r.json()["characters"]])
+
+
+def get_character(character_id: str) -> Call:
+    return Call("GET", f"/v1/characters/{character_id}", (200,), lambda r: Character.from_json(r.json()))
+
+
+def delete_character(character_id: str) -> Call:
+    return Call("DELETE", f"/v1/characters/{character_id}", (204,), lambda r: None)
 
 
 def ready() -> Call:

@@ -98,6 +98,19 @@ def frames_from_message(m: dict, received_at: float, sent_at=None) -> list[Frame
                   received_at, when, extra, start) for i in range(n)]
 
 
+def start_fields(options: Optional[dict]) -> dict:
+    """Extra start-message fields, passed through as given so a server's new fields need no client change;
+    the ones this client's own framing depends on are refused here."""
+    options = dict(options or {})
+    for key, why in (("type", "the message type is the client's"), ("encoding", "the client sends pcm_s16le"),
+                     ("sample_rate", "the client sends 16 kHz")):
+        if key in options:
+            raise ValueError(f"start_options: {key!r} cannot be set ({why})")
+    if options.get("frame_format", "json") != "json":
+        raise ValueError("start_options: this client reads JSON frames (frame_format 'json')")
+    return options
+
+
 def to_pcm16(x: Chunk) -> bytes:
     if isinstance(x, (bytes, bytearray, memoryview)):
         return bytes(x)
@@ -157,11 +170,12 @@ class Stream:
 
     def __init__(self, url: str, api_key: Optional[str], audio: AudioSource, *, profile_id: Optional[str] = None,
                  outputs: Sequence[str] = ("arkit",), lookahead_ms: int = 300, block_ms: int = 100,
-                 chunk_ms: int = 100, speed: float = 1.0, open_timeout: float = 30.0):
+                 chunk_ms: int = 100, speed: float = 1.0, open_timeout: float = 30.0,
+                 start_options: Optional[dict] = None):
         self.url, self._key, self._audio = url, api_key, audio
         self._start = {"type": "start", "profile_id": profile_id, "sample_rate": SAMPLE_RATE,
                        "encoding": "pcm_s16le", "outputs": list(outputs), "lookahead_ms": int(lookahead_ms),
-                       "block_ms": int(block_ms)}
+                       "block_ms": int(block_ms), **start_fields(start_options)}
         self._chunk_ms, self._speed, self._open_timeout = chunk_ms, speed, open_timeout
         self.header: Optional[StreamHeader] = None
         self.end: Optional[StreamEnd] = None

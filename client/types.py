@@ -70,6 +70,24 @@ class Animation(_FromJson):
     urls: dict
     created_at: str
     text_alignment: Optional[dict] = None
+    # {"gestures": bool, "seed": int, "emotion": bool, "blinks": int}: what the living face did; None: speech only
+    living_face: Optional[dict] = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Character(_FromJson):
+    """One of your characters (POST /v1/characters): its morph targets and which rig table drives each."""
+    id: str
+    name: str
+    size_bytes: int
+    created_at: str
+    meshes: int = 0                   # nodes whose mesh has morph targets
+    targets: list = field(default_factory=list)
+    driven: dict = field(default_factory=dict)      # target -> the table that matched it (arkit, cc4, ...)
+    unmatched: list = field(default_factory=list)   # targets nothing drives
+    head_node: Optional[str] = None   # the node that takes the head rotation
+    vertices: int = 0
     extra: dict = field(default_factory=dict)
 
 
@@ -112,7 +130,7 @@ Output = Union[ArkitAnimation, VisemeAnimation, LiveLinkTable, dict, bytes]
 @dataclass(frozen=True)
 class AnimationResult:
     """`animate()`'s answer: the stored animation's metadata, the file's bytes and the file parsed (`output`:
-    ArkitAnimation for arkit, a dict of arrays for npz, bytes for glb, VisemeAnimation, LiveLinkTable, or the
+    ArkitAnimation for arkit, a dict of arrays for npz, bytes for glb and vrma, VisemeAnimation, LiveLinkTable, or the
     JSON document for phones)."""
     animation: Animation
     data: bytes
@@ -120,7 +138,7 @@ class AnimationResult:
 
 
 def parse_output(fmt: str, data: bytes) -> Output:
-    if fmt == "glb":
+    if fmt in ("glb", "vrma"):      # binary glTF both (a VRMA is a GLB with VRMC_vrm_animation)
         return data
     if fmt == "npz":
         with np.load(io.BytesIO(data), allow_pickle=False) as z:

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from benchmarks.real_speech import load_speech_dir
-from imitator.client import (ApiError, ArkitAnimation, AsyncClient, Client, JobFailed, LiveLinkTable, RetryPolicy,
-                             StreamError, VisemeAnimation)
+from imitator.client import (ApiError, ArkitAnimation, AsyncClient, Character, Client, JobFailed, LiveLinkTable,
+                             RetryPolicy, StreamError, VisemeAnimation)
 from imitator.client.retry import parse_retry_after
 from imitator.client.stream import frames_from_message
 from imitator.constants import num_frames_for
 from imitator.runtime.animator import Animator
+from imitator.runtime.glb_io import pack_glb, unpack_glb
 from imitator.runtime.streaming import AnimationStream
 from support.service import KEY_A, KEY_B, clip_npz, running_server, settings_for, wav_bytes
 
@@ -167,3 +168,146 @@ def test_stream_errors_and_unknown_fields(server, speech):
     fs = frames_from_message(msg, 1.0)
     assert [f.index for f in fs] == [6, 7] and fs[1].values["head"].tolist() == pytest.approx([0.0, 0.2, 0.3])
     assert fs[0].extra == {"note": "x"} and fs[0].arkit.shape == (52,)
+
+
+# ---------------------------------------------------------------- the living face, vrma, compress, characters
+
+
+def _blink(arkit) -> np.ndarray:
+    return np.stack([arkit.weight("eyeBlinkLeft"), arkit.weight("eyeBlinkRight")], 1)
+
+
+def test_animate_gestures_and_emotion(server, speech):
+    with Client(server, KEY_A) as c:
+        off = c.animate(speech, format="arkit", gestures=False)
+        on = c.animate(speech, format="arkit", gestures=True)
+        default = c.animate(speech, format="arkit")
+        seeded = c.animate(speech, format="arkit", gestures={"seed": 7, "blink_rate": 2.0})
+        joy = c.animate(speech, format="arkit", gestures=False, emotion="joy:0.8")
+        keyed = c.animate(speech, format="arkit", gestures=False,
+                          emotion=[{"t": 0.0, "emotion": "joy", "intensity": 0.6}, {"t": 2.0, "emotion": "sadness"}])
+        with pytest.raises(ApiError) as e:
+            c.animate(speech, emotion={"emotion": "rage", "intensity": 0.5})
+        with pytest.raises(ApiError) as g:
+            c.animate(speech, gestures={"seed": 0, "wobble": 1.0})
+        with pytest.raises(TypeError):
+            c.animate(speech, gestures=1)
+    assert off.animation.living_face is None and not _blink(off.output).any()      # speech only: eyes untouched
+    lf = on.animation.living_face
+    assert lf["gestures"] is True and lf["emotion"] is False and lf["blinks"] > 0
+    assert _blink(on.output).max() > 0.5                                            # the eyes close on a blink
+    assert default.animation.living_face == lf and default.data == on.data          # on is the server's default
+    assert seeded.animation.living_face["seed"] == 7 and seeded.data != on.data
+    assert joy.animation.living_face["emotion"] is True and joy.animation.living_face["gestures"] is False
+    assert joy.output.weight("mouthSmileLeft").mean() > off.output.weight("mouthSmileLeft").mean() + 0.05
+    assert keyed.animation.living_face["emotion"] is True and keyed.data != joy.data
+    err = e.value
+    assert err.status == 422 and err.slug == "invalid-emotion" and "emotion.emotion" in err.detail
+    assert err.errors == [{"field": "emotion.emotion", "message": err.detail}]
+    assert g.value.status == 422 and g.value.slug == "invalid-gestures" and "gestures.wobble" in g.value.detail
+
+
+def test_animate_vrma_and_compressed_glb(server, speech):
+    with Client(server, KEY_A) as c:
+        vrma = c.animate(speech, format="vrma")
+        plain = c.animate(speech, format="glb", gestures=False)
+        small = c.animate(speech, format="glb", gestures=False, compress=True)
+        with pytest.raises(ApiError) as e:
+            c.animate(speech, format="arkit", compress=True)
+    assert isinstance(vrma.output, bytes) and vrma.output[:4] == b"glTF" and vrma.animation.urls["vrma"]
+    doc, _ = unpack_glb(vrma.output)
+    assert "VRMC_vrm_animation" in doc["extensionsUsed"]
+    assert plain.output[:4] == b"glTF" and small.output[:4] == b"glTF"
+    assert len(small.output) < 0.7 * len(plain.output)
+    assert "KHR_mesh_quantization" in unpack_glb(small.output)[0]["extensionsRequired"]
+    assert e.value.status == 422 and "compress" in e.value.detail
+
+
+def tiny_character() -> bytes:
+    """A quad (not our topology) under a "Head" node, with morph targets jawOpen, eyeBlinkLeft and one no rig
+    table knows: the smallest GLB the upload checks (runtime/character.py) accept, built without Blender."""
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32) * 0.1
+    idx = np.array([0, 1, 2, 2, 1, 3], np.uint16)
+    names = ["jawOpen", "eyeBlinkLeft", "custom_wrinkle"]
+    deltas = [np.array([[0, -0.02, 0]] * 2 + [[0, 0, 0]] * 2, np.float32),
+              np.array([[0, 0, 0]] * 2 + [[0, -0.01, 0]] * 2, np.float32),
+              np.full((4, 3), 0.001, np.float32)]
+    parts = [pos.tobytes(), idx.tobytes()] + [d.tobytes() for d in deltas]
+    views, accessors, off = [], [], 0
+    for i, (b, arr) in enumerate(zip(parts, [pos, idx, *deltas], strict=True)):
+        views.append({"buffer": 0, "byteOffset": off, "byteLength": len(b), "target": 34963 if i == 1 else 34962})
+        if i == 1:
+            accessors.append({"bufferView": i, "componentType": 5123, "count": 6, "type": "SCALAR"})
+        else:
+            accessors.append({"bufferView": i, "componentType": 5126, "count": 4, "type": "VEC3",
+                              "min": arr.min(0).tolist(), "max": arr.max(0).tolist()})
+        off += len(b)
+    doc = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"name": "Head", "children": [1], "translation": [0, 1.6, 0]}, {"name": "Face", "mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1,
+                                    "targets": [{"POSITION": 2 + k} for k in range(len(names))]}],
+                    "weights": [0.0] * len(names), "extras": {"targetNames": names}}],
+        "bufferViews": views,
+        "accessors": accessors,
+        "buffers": [{"byteLength": off}],
+    }
+    return pack_glb(doc, b"".join(parts))
+
+
+def test_characters(server, speech, tmp_path):
+    glb = tiny_character()
+    path = tmp_path / "quad.glb"
+    path.write_bytes(glb)
+    with Client(server, KEY_A) as c:
+        ch = c.create_character(path)
+        named = c.create_character(glb, name="me")
+        assert isinstance(ch, Character) and ch.name == "quad.glb" and named.name == "me"
+        assert ch.size_bytes == len(glb) and ch.vertices == 4 and ch.head_node == "Head" and ch.meshes == 1
+        assert ch.driven == {"jawOpen": "arkit", "eyeBlinkLeft": "arkit"} and ch.unmatched == ["custom_wrinkle"]
+        assert sorted(ch.targets) == ["custom_wrinkle", "eyeBlinkLeft", "jawOpen"] and ch.extra == {}
+        assert c.get_character(ch.id) == ch
+        assert {x.id for x in c.list_characters()} == {ch.id, named.id}
+        r = c.animate(speech, format="glb", character_id=ch.id)
+        with pytest.raises(ApiError) as bad:
+            c.create_character(b"hello")
+        with pytest.raises(ApiError) as npz:
+            c.animate(speech, format="npz", character_id=ch.id)
+        c.delete_character(named.id)
+        assert [x.id for x in c.list_characters()] == [ch.id]
+        with pytest.raises(ApiError) as gone:
+            c.get_character(named.id)
+    # their GLB, every byte kept, plus our animation on their targets and their head
+    before, blob0 = unpack_glb(glb)
+    after, blob1 = unpack_glb(r.output)
+    assert r.animation.format == "glb" and after["meshes"] == before["meshes"] and blob1[: len(blob0)] == blob0
+    (anim,) = after["animations"]
+    assert {(ch_["target"]["node"], ch_["target"]["path"]) for ch_ in anim["channels"]} == {(1, "weights"), (0, "rotation")}
+    assert bad.value.status == 422 and bad.value.slug == "invalid-character" and "magic" in bad.value.detail
+    assert npz.value.status == 422 and "format=glb" in npz.value.detail
+    assert gone.value.status == 404
+    with Client(server, KEY_B) as other:
+        assert other.list_characters() == []
+        for call in (lambda: other.get_character(ch.id), lambda: other.animate(speech, format="glb", character_id=ch.id)):
+            with pytest.raises(ApiError) as e:
+                call()
+            assert e.value.status == 404
+        assert e.value.slug == "unknown-character"
+
+
+def test_stream_start_options_reach_the_server(server, speech):
+    async def go(**kw):
+        async with AsyncClient(server, KEY_A) as c:
+            async with c.stream(speech[:16000], speed=0, **kw) as s:
+                frames = [f async for f in s]
+            return s, frames
+    s, frames = asyncio.run(go(start_options={"block_phase": 2}))
+    assert s.header.extra["block_phase_frames"] == 2 and frames[0].index == 0
+    with pytest.raises(StreamError) as e:                 # passed as given: the server names what it does not take
+        asyncio.run(go(start_options={"no_such_field": 1}))
+    assert e.value.code == "bad-start" and "no_such_field" in e.value.detail and e.value.close_code == 1008
+    for bad in ({"type": "end"}, {"encoding": "pcm_f32le"}, {"frame_format": "f16"}):
+        with pytest.raises(ValueError):
+            asyncio.run(go(start_options=bad))
