@@ -194,13 +194,13 @@ def detect_blinks(opening: np.ndarray, fps: int = FPS) -> list[DetectedBlink]:
     closure = 1.0 - o / np.maximum(level, 1e-9)
     out, k, T = [], 0, len(o)
     while k < T:
-        if closure[k] < 1.0 - CLOSE_FRACTION:
+        if not closure[k] >= 1.0 - CLOSE_FRACTION:  # NaN (a frame without a measure) is no blink either
             k += 1
             continue
         start = k
         while k < T and closure[k] > 1.0 - REOPEN_FRACTION:
             k += 1
-        end = k
+        end = k = max(k, start + 1)
         if end >= T:  # still closed at the end: not a whole blink
             break
         lo = start
@@ -294,11 +294,21 @@ def _generic(reason: str) -> dict:
     return {"source": "generic", "reason": reason}
 
 
+def _finite(c: NonverbalTracks) -> NonverbalTracks:
+    """The tracks without a non-finite signal (degenerate geometry), each then with its reason."""
+    if c.opening is not None and not np.isfinite(c.opening).all():
+        c = replace(c, opening=None, lid_reason="the eyelid tracks are not finite (degenerate eye geometry)")
+    if c.head_deg is not None and not np.isfinite(c.head_deg).all():
+        c = replace(c, head_deg=None, head_reason="the head pose is not finite (degenerate rigid vertices)")
+    return c
+
+
 def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = None) -> tuple[NonverbalStyle, dict]:
     """Pool a job's clips -> (NonverbalStyle, provenance per field). Each measure a clip set cannot show keeps
     `base`'s (generic) value with the reason."""
     base = base or NonverbalStyle()
     values, prov = {}, {}
+    clips = [_finite(c) for c in clips]
     lid = [c for c in clips if c.opening is not None]
     lid_s = sum(c.seconds for c in lid)
     blinks = [b for c in lid for b in detect_blinks(c.opening, c.fps)]
@@ -372,6 +382,10 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
     prov["brow_activity"], brow = _brow_activity(clips)
     if brow is not None:
         values["brow_activity"] = brow
+    for name, value in list(values.items()):  # degenerate tracks (e.g. coincident eye corners) measure nothing
+        if not math.isfinite(value):
+            del values[name]
+            prov[name] = _generic(f"the measurement was not finite ({value}): degenerate tracks")
     return replace(base, **values), prov
 
 

@@ -299,3 +299,11 @@ def test_the_enrolment_job_stores_and_reports_the_style(tmp_path):
     assert nv["style"]["blink_rate_per_min"] == pytest.approx(60 * blinks / 12.0, rel=0.05)
     versions = list((Path(settings.data_dir) / "blobs" / "profiles" / pid / "versions").iterdir())
     assert len(versions) == 1 and load_document(versions[0]) == nv
+
+
+def test_degenerate_tracks_keep_the_generic_value():
+    tr = NonverbalTracks(FPS, 600, np.full(600, np.nan), None, np.full((600, 3), np.nan))
+    style, prov = measure_style([tr])
+    assert style == NonverbalStyle()
+    assert prov["head_rms_deg"]["source"] == "generic" and "not finite" in prov["head_rms_deg"]["reason"]
+    assert prov["blink_rate_per_min"]["source"] == "generic" and "not finite" in prov["blink_rate_per_min"]["reason"]
