@@ -28,6 +28,7 @@ right pitch] with the same signs (yaw positive towards the subject's left, pitch
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -199,14 +200,13 @@ class GestureStream:
         self._rate = st.blink_rate_per_min * config.blink_rate
         self._ibi = 60.0 * self.fps / self._rate if self._rate > 0 else math.inf
         self._decided = 0
-        self._emitted = 0
         self.blinks: list[Blink] = []
         self._last_blink = -(10**9)
         self._due = self._draw_due()
         self._double_at = -1
-        self._gaze_target = np.zeros(2)
-        self._gaze_from = np.zeros(2)
-        self._saccade_at, self._saccade_len = 0, 1
+        # gaze and posture are piecewise: each saccade / posture shift starts a segment (frame, ...) that holds
+        # until the next one, so a frame's value is computed from the segment it falls in
+        self._saccades: list[tuple[int, int, np.ndarray, np.ndarray]] = [(0, 1, np.zeros(2), np.zeros(2))]
         self._next_saccade = int(self._rng["gaze"].uniform(0.4, 1.2) * self.fps)
         self._return_at = -1
         self._brow_onsets: list[tuple[int, float]] = []
@@ -215,14 +215,15 @@ class GestureStream:
         self._frown_track: list[float] = []
         self._nods: list[tuple[int, float]] = []
         self._last_nod = -(10**9)
-        self._posture = np.zeros(3)
-        self._posture_from = np.zeros(3)
-        self._posture_at = 0
+        self._postures: list[tuple[int, np.ndarray, np.ndarray]] = [(0, np.zeros(3), np.zeros(3))]
         # idle sway: three partials per axis around the main frequency, random phases
         f0 = st.head_frequency_hz
         self._idle_f = np.array([0.55, 1.0, 1.7]) * f0
         self._idle_ph = self._rng["idle"].uniform(0, 2 * np.pi, (3, 3))
-        self._gaze_track: list[np.ndarray] = []
+        # the first event of each (kind, frame) seen so far: the frame it is known at, and its strength
+        self._events_seen = 0
+        self._known = {k: np.full(0, _NEVER, np.int64) for k in _USED_KINDS}
+        self._strength = {k: np.zeros(0) for k in _USED_KINDS}
 
     # ------------------------------------------------------------------ decisions (read frames <= t + L)
 
@@ -231,65 +232,130 @@ class GestureStream:
             return math.inf
         return float(self._rng["blink"].gamma(4.0, self._ibi / 4.0))
 
-    def _decide(self, t: int, P: Prosody, ev: dict, horizon: int) -> None:
+    def _take_events(self, P: Prosody, size: int) -> None:
+        """Index the prosody's new events (P grows between pushes: only those after the last push are new)."""
+        for k in _USED_KINDS:
+            if len(self._known[k]) < size:
+                grow = max(size, 2 * len(self._known[k]))
+                self._known[k] = np.concatenate([self._known[k], np.full(grow - len(self._known[k]), _NEVER)])
+                self._strength[k] = np.concatenate([self._strength[k], np.zeros(grow - len(self._strength[k]))])
+        for e in P.events[self._events_seen :]:
+            known = self._known.get(e.kind)
+            if known is not None and known[e.frame] == _NEVER:
+                known[e.frame] = e.known_at
+                self._strength[e.kind][e.frame] = e.strength
+        self._events_seen = len(P.events)
+
+    def _features(self, P: Prosody, a: int, b: int) -> dict:
+        """What each frame t in [a, b) may know with its lookahead (frames < horizon = min(n, t + L + 1)), for
+        all frames at once: the event flags and strengths and the prosody windows the decisions read."""
+        n, L = P.num_frames, self.L
+        t = np.arange(a, b)
+        horizon = np.minimum(n, t + L + 1)
+        self._take_events(P, b + max(L, BROW_LEAD, NOD_LEAD) + 2)
+        K, S = self._known, self._strength
+
+        def seen(kind, frames):  # the event (kind, frame) is decided before the horizon (False off the clip)
+            ok = frames >= 0
+            return ok & (K[kind][np.maximum(frames, 0)] < horizon)
+
+        def window(x, fill, back, fwd):  # rows t: x[t - back .. t + fwd], `fill` off [0, n) and past t + L
+            pad = np.full(back + (b - a) + fwd, fill, dtype=x.dtype)
+            lo, hi = max(0, a - back), min(n, b + fwd)
+            pad[lo - (a - back) : hi - (a - back)] = x[lo:hi]
+            w = np.lib.stride_tricks.sliding_window_view(pad, back + fwd + 1).copy()
+            if fwd > L:
+                w[:, back + L + 1 :] = fill
+            return w
+
+        E = P.energy_db
+        local_peak = window(E, -np.inf, 3, 3).max(1).astype(np.float64)
+        peak_vowel = P.voiced[a:b] & (E[a:b].astype(np.float64) > local_peak - 1.5)
+        sp_back = window(P.speech, False, 4, 0)
+        in_pause = ~sp_back.any(1)
+        kp = window(K["pause"], _NEVER, 0, L)
+        pause_soon = (kp < horizon[:, None]).any(1)
+        # the frown's window: frames max(0, t - 5) .. min(horizon, t + 6) - 1
+        st = window(P.f0_st, np.float32(np.nan), 5, 5)
+        inside = window(np.ones(n, bool), False, 5, 5)
+        spw = window(P.speech, False, 5, 5)
+        count = inside.sum(1)
+        fin = np.isfinite(st)
+        nfin = fin.sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(fin, st, 0).astype(np.float64).sum(1) / nfin
+        low = (nfin >= 0.6 * count) & (spw.sum(1) / count > 0.8)
+        # float32 nanmean rounds differently: where it could matter (a mean within 1e-3 of the cut) take it
+        for i in np.flatnonzero(low & (np.abs(mean + 2.0) < 1e-3)).tolist():
+            lo, hi = max(0, a + i - 5), int(min(horizon[i], a + i + 6))
+            mean[i] = np.nanmean(P.f0_st[lo:hi])
+        low &= mean < -2.0
+        acc_f, nuc_f = t + BROW_LEAD, t + NOD_LEAD
+        return {
+            "strong": (seen("pause", t - 1) | seen("phrase_end", t)).tolist(),
+            "weak": (seen("word_onset", t + 1) | seen("phrase_start", t + 1)).tolist(),
+            "peak_vowel": peak_vowel.tolist(),
+            "in_pause": in_pause.tolist(),
+            "pause_soon": pause_soon.tolist(),
+            "phrase_start": seen("phrase_start", t).tolist(),
+            "accent": np.where(seen("accent", acc_f), S["accent"][acc_f], np.nan).tolist(),
+            "stressed": np.where(seen("stressed", nuc_f), S["stressed"][nuc_f], np.nan).tolist(),
+            "low": low.tolist(),
+        }
+
+    def _decide_all(self, P: Prosody, a: int, b: int) -> None:
+        f = self._features(P, a, b)
         fps = self.fps
-        u = self._rng["blink"].random()
-        since = t - self._last_blink
-        sp = P.speech
-        # --- blinks
-        if self._double_at == t:
-            self._add_blink(t, double=True)
-        elif since > int(0.5 * fps) and math.isfinite(self._due):
-            strong = ("pause", t - 1) in ev or ("phrase_end", t) in ev
-            weak = ("word_onset", t + 1) in ev or ("phrase_start", t + 1) in ev
-            local_peak = float(np.max(P.energy_db[max(0, t - 3) : min(horizon, t + 4)]))
-            peak_vowel = bool(P.voiced[t]) and float(P.energy_db[t]) > local_peak - 1.5
-            in_pause = not sp[t] and not sp[max(0, t - 4) : t + 1].any()
-            # an overdue blink waits for a pause the lookahead already sees coming
-            pause_soon = any(("pause", k) in ev for k in range(t, horizon))
-            if strong and since >= 0.6 * self._due and u < 0.95:
-                self._add_blink(t)
-            elif weak and since >= 1.1 * self._due and u < 0.5:
-                self._add_blink(t)
-            elif in_pause and since >= self._due:
-                self._add_blink(t)
-            elif since >= 1.8 * self._due and not pause_soon and (not peak_vowel or since >= 2.5 * self._due):
-                self._add_blink(t)
-        # --- gaze
-        g = self._rng["gaze"]
+        rb, g, rbrow, h = self._rng["blink"], self._rng["gaze"], self._rng["brow"], self._rng["head"]
         amp = self.cfg.gaze
-        if ("phrase_start", t) in ev and g.random() < 0.6:
-            side = 1.0 if g.random() < 0.5 else -1.0
-            self._saccade(t, np.array([side * g.uniform(5, 11), g.uniform(-5, 3)]) * amp)
-            self._return_at = t + int(g.uniform(0.5, 1.2) * fps)
-        elif t == self._return_at:
-            self._saccade(t, g.normal(0, 1.0, 2) * amp)
-            self._return_at = -1
-        elif t >= self._next_saccade and self._return_at < 0:
-            self._saccade(t, np.clip(g.normal(0, 1.5, 2), -4, 4) * amp)
-        # --- brows: a raise starting BROW_LEAD frames before an accent
-        b = self._rng["brow"]
-        acc = ev.get(("accent", t + BROW_LEAD))
-        if acc is not None and t - self._last_brow > int(0.4 * fps):
-            if b.random() < self.cfg.style.brow_activity:
-                self._brow_onsets.append((t, (0.45 + 0.45 * acc.strength) * self.cfg.brows))
-                self._last_brow = t
-        lo, hi = max(0, t - 5), min(horizon, t + 6)
-        st = P.f0_st[lo:hi]
-        low = np.isfinite(st).sum() >= 0.6 * (hi - lo) and np.nanmean(st) < -2.0 and sp[lo:hi].mean() > 0.8
-        target = 0.25 * self.cfg.brows if low else 0.0
-        self._frown += (target - self._frown) * 0.12
-        self._frown_track.append(self._frown)
-        # --- head: nods on stressed nuclei, posture shifts at phrase starts
-        h = self._rng["head"]
-        nuc = ev.get(("stressed", t + NOD_LEAD))
-        if nuc is not None and t - self._last_nod > int(0.35 * fps) and h.random() < 0.7:
-            self._nods.append((t, (0.8 + 1.2 * nuc.strength)))
-            self._last_nod = t
-        if ("phrase_start", t) in ev:
-            self._posture_from = self._posture_now(t)
-            self._posture = np.clip(self._posture * 0.5 + h.normal(0, [2.0, 1.0, 1.2]), -5, 5)
-            self._posture_at = t
+        brow_activity, brows = self.cfg.style.brow_activity, self.cfg.brows
+        half_s, brow_gap, nod_gap = int(0.5 * fps), int(0.4 * fps), int(0.35 * fps)
+        frown_target = 0.25 * brows
+        for i, t in enumerate(range(a, b)):
+            u = rb.random()
+            since = t - self._last_blink
+            # --- blinks
+            if self._double_at == t:
+                self._add_blink(t, double=True)
+            elif since > half_s and math.isfinite(self._due):
+                due = self._due
+                if f["strong"][i] and since >= 0.6 * due and u < 0.95:
+                    self._add_blink(t)
+                elif f["weak"][i] and since >= 1.1 * due and u < 0.5:
+                    self._add_blink(t)
+                elif f["in_pause"][i] and since >= due:
+                    self._add_blink(t)
+                elif since >= 1.8 * due and not f["pause_soon"][i] and (not f["peak_vowel"][i] or since >= 2.5 * due):
+                    # an overdue blink waits for a pause the lookahead already sees coming
+                    self._add_blink(t)
+            # --- gaze
+            if f["phrase_start"][i] and g.random() < 0.6:
+                side = 1.0 if g.random() < 0.5 else -1.0
+                self._saccade(t, np.array([side * g.uniform(5, 11), g.uniform(-5, 3)]) * amp)
+                self._return_at = t + int(g.uniform(0.5, 1.2) * fps)
+            elif t == self._return_at:
+                self._saccade(t, g.normal(0, 1.0, 2) * amp)
+                self._return_at = -1
+            elif t >= self._next_saccade and self._return_at < 0:
+                self._saccade(t, np.clip(g.normal(0, 1.5, 2), -4, 4) * amp)
+            # --- brows: a raise starting BROW_LEAD frames before an accent
+            acc = f["accent"][i]
+            if acc == acc and t - self._last_brow > brow_gap:  # acc == acc: an accent is seen (not NaN)
+                if rbrow.random() < brow_activity:
+                    self._brow_onsets.append((t, (0.45 + 0.45 * acc) * brows))
+                    self._last_brow = t
+            target = frown_target if f["low"][i] else 0.0
+            self._frown += (target - self._frown) * 0.12
+            self._frown_track.append(self._frown)
+            # --- head: nods on stressed nuclei, posture shifts at phrase starts
+            nuc = f["stressed"][i]
+            if nuc == nuc and t - self._last_nod > nod_gap and h.random() < 0.7:
+                self._nods.append((t, (0.8 + 1.2 * nuc)))
+                self._last_nod = t
+            if f["phrase_start"][i]:
+                frm = self._posture_now(t)
+                _, _, target_pose = self._postures[-1]
+                self._postures.append((t, frm, np.clip(target_pose * 0.5 + h.normal(0, [2.0, 1.0, 1.2]), -5, 5)))
 
     def _add_blink(self, t: int, double: bool = False) -> None:
         r = self._rng["blink"]
@@ -301,36 +367,29 @@ class GestureStream:
         self._due = self._draw_due()
 
     def _saccade(self, t: int, target: np.ndarray) -> None:
-        self._gaze_from = self._gaze_at(t)
-        amp = float(np.linalg.norm(target - self._gaze_from))
-        self._saccade_at, self._saccade_len = t, max(1, int(math.ceil((0.021 + 0.0022 * amp) * self.fps)))
-        self._gaze_target = target
+        frm = self._gaze_at(t)
+        amp = float(np.linalg.norm(target - frm))
+        self._saccades.append((t, max(1, int(math.ceil((0.021 + 0.0022 * amp) * self.fps))), frm, target))
         self._next_saccade = t + int(self._rng["gaze"].uniform(0.4, 1.5) * self.fps)
 
     def _gaze_at(self, t: int) -> np.ndarray:
-        x = (t - self._saccade_at + 1) / self._saccade_len
-        return self._gaze_from + (self._gaze_target - self._gaze_from) * float(_smooth(x))
+        at, length, frm, target = self._saccades[-1]
+        x = (t - at + 1) / length
+        return frm + (target - frm) * float(_smooth(x))
 
     def _posture_now(self, t: int) -> np.ndarray:
-        x = (t - self._posture_at) / (0.6 * self.fps)
-        return self._posture_from + (self._posture - self._posture_from) * float(_smooth(x))
+        at, frm, target = self._postures[-1]
+        x = (t - at) / (0.6 * self.fps)
+        return frm + (target - frm) * float(_smooth(x))
 
     # ------------------------------------------------------------------ the stream
 
     def _advance(self, P: Prosody, limit: int) -> Gestures:
-        n = P.num_frames
-        ev = {}
-        for e in P.events:
-            ev.setdefault((e.kind, e.frame), e)
-        postures = []
-        for t in range(self._decided, limit):
-            horizon = min(n, t + self.L + 1)
-            self._decide(t, P, _Visible(ev, horizon), horizon)
-            self._gaze_track.append(self._gaze_at(t))
-            postures.append(self._posture_now(t))
         start = self._decided
+        if limit > start:
+            self._decide_all(P, start, limit)
         self._decided = max(self._decided, limit)
-        return self._render(start, self._decided, postures)
+        return self._render(start, self._decided)
 
     def push(self, prosody: Prosody) -> Gestures:
         if not self.cfg.enabled:
@@ -346,18 +405,54 @@ class GestureStream:
         start, self._decided = self._decided, max(self._decided, upto)
         return Gestures.empty(self._decided - start, self.fps)
 
-    def _render(self, a: int, b: int, postures: list) -> Gestures:
+    def _segments_over(self, segs: list, a: int, b: int, value) -> np.ndarray:
+        """A piecewise track over frames [a, b): each segment (frame, ...) from its frame to the next one's."""
+        starts = [s[0] for s in segs]
+        k = max(0, bisect.bisect_right(starts, a) - 1)
+        parts = []
+        for j in range(k, len(segs)):
+            lo = max(a, segs[j][0])
+            hi = min(b, segs[j + 1][0]) if j + 1 < len(segs) else b
+            if lo >= b:
+                break
+            if hi > lo:
+                parts.append(value(segs[j], np.arange(lo, hi)))
+        return np.concatenate(parts)
+
+    def _gaze_track(self, a: int, b: int) -> np.ndarray:
+        def value(seg, ts):
+            at, length, frm, target = seg
+            s = _smooth((ts - at + 1) / length)
+            return frm[None] + (target - frm)[None] * s[:, None]
+
+        return self._segments_over(self._saccades, a, b, value)
+
+    def _posture_track(self, a: int, b: int) -> np.ndarray:
+        def value(seg, ts):
+            at, frm, target = seg
+            s = _smooth((ts - at) / (0.6 * self.fps))
+            return frm[None] + (target - frm)[None] * s[:, None]
+
+        return self._segments_over(self._postures, a, b, value)
+
+    def _render(self, a: int, b: int) -> Gestures:
         fps, T = self.fps, b - a
         out = Gestures.empty(T, fps)
         if T <= 0:
             return out
-        out.blinks = [bl for bl in self.blinks if a <= bl.frame < b]
-        ts = np.arange(a, b)
+        # each kernel lasts under a second: only the events starting within [a - fps, b] touch these frames,
+        # and each is evaluated on its own frames only (zero elsewhere, as on the whole range)
+        out.blinks = [bl for bl in self.blinks[_first_from(self.blinks, a, lambda x: x.frame) :] if bl.frame < b]
         blink = np.zeros(T)
-        for bl in self.blinks:
-            if bl.frame <= b and bl.frame + 1.0 * fps >= a:
-                blink = np.maximum(blink, blink_curve((ts - bl.frame + 0.5) / fps, bl.duration_s))
-        gaze = np.array(self._gaze_track[a:b]).reshape(T, 2)
+        for bl in self.blinks[_first_from(self.blinks, a - fps, lambda x: x.frame) :]:
+            if bl.frame > b:
+                break
+            lo, hi = max(a, bl.frame), min(b, bl.frame + fps + 1)
+            if hi > lo:
+                ts = np.arange(lo, hi)
+                seg = blink[lo - a : hi - a]
+                np.maximum(seg, blink_curve((ts - bl.frame + 0.5) / fps, bl.duration_s), out=seg)
+        gaze = self._gaze_track(a, b)
         verge = math.degrees(math.atan2(HALF_IPD_M, VERGENCE_DISTANCE_M))
         out.gaze[:] = np.c_[gaze[:, 0] - verge, gaze[:, 1], gaze[:, 0] + verge, gaze[:, 1]]
         # lids follow vertical gaze: looking down lowers the upper lid, looking up lifts it
@@ -373,9 +468,13 @@ class GestureStream:
             out.arkit[:, _I["eyeLookUp" + side]] = np.clip(gaze[:, 1] / GAZE_FULL_PITCH_DEG, 0, 1)
             out.arkit[:, _I["eyeLookDown" + side]] = np.clip(-gaze[:, 1] / GAZE_FULL_PITCH_DEG, 0, 1)
         brow = np.zeros(T)
-        for t0, amp in self._brow_onsets:
-            if t0 <= b and t0 + fps >= a:
-                brow = np.maximum(brow, amp * _bump((ts - t0) / fps, 0.12, 0.35))
+        for t0, amp in self._brow_onsets[_first_from(self._brow_onsets, a - fps, lambda x: x[0]) :]:
+            if t0 > b:
+                break
+            lo, hi = max(a, t0), min(b, t0 + fps + 1)
+            if hi > lo:
+                seg = brow[lo - a : hi - a]
+                np.maximum(seg, amp * _bump((np.arange(lo, hi) - t0) / fps, 0.12, 0.35), out=seg)
         brow = np.minimum(brow, 1.0)
         out.arkit[:, _I["browInnerUp"]] = brow
         out.arkit[:, _I["browOuterUpLeft"]] = out.arkit[:, _I["browOuterUpRight"]] = 0.8 * brow
@@ -384,34 +483,32 @@ class GestureStream:
         # head: idle sway + nods + posture, scaled to the style's RMS (the gains are calibrated so the sum's
         # RMS on speech is about head_rms_deg; docs/gestures.md has the measurement)
         scale = self.cfg.style.head_rms_deg * self.cfg.head / 3.0
+        ts = np.arange(a, b)
         tt = (ts + 0.5) / fps
         idle = np.zeros((T, 3))
         for k, (axis_amp) in enumerate((1.4, 1.0, 0.6)):
             for j, f in enumerate(self._idle_f):
                 idle[:, k] += axis_amp * (0.6, 1.0, 0.4)[j] * np.sin(2 * np.pi * f * tt + self._idle_ph[k, j])
         nod = np.zeros(T)
-        for t0, amp in self._nods:
-            if t0 <= b and t0 + fps >= a:
-                nod += amp * _bump((ts - t0) / fps, 0.15, 0.3)
-        posture = np.array(postures).reshape(T, 3) if postures else np.zeros((T, 3))
-        head = idle + posture
+        for t0, amp in self._nods[_first_from(self._nods, a - fps, lambda x: x[0]) :]:
+            if t0 > b:
+                break
+            lo, hi = max(a, t0), min(b, t0 + fps + 1)
+            if hi > lo:
+                nod[lo - a : hi - a] += amp * _bump((np.arange(lo, hi) - t0) / fps, 0.15, 0.3)
+        head = idle + self._posture_track(a, b)
         head[:, 1] += nod
         out.head_pose[:] = head * scale
         return out
 
 
-class _Visible:
-    """The events decided by frame horizon - 1: what frame t may know with its lookahead."""
+_NEVER = np.iinfo(np.int64).max  # an event not (yet) seen
+_USED_KINDS = ("pause", "phrase_end", "phrase_start", "word_onset", "accent", "stressed")
 
-    def __init__(self, events: dict, horizon: int):
-        self.events, self.horizon = events, horizon
 
-    def get(self, key):
-        e = self.events.get(key)
-        return e if e is not None and e.known_at < self.horizon else None
-
-    def __contains__(self, key) -> bool:
-        return self.get(key) is not None
+def _first_from(items: list, frame: int, key) -> int:
+    """The index of the first of `items` (in frame order) whose frame is >= `frame`."""
+    return bisect.bisect_left(items, frame, key=key)
 
 
 def _concat(parts: list[Gestures], fps: int) -> Gestures:
