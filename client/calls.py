@@ -1,24 +1,26 @@
 """Each endpoint as a request description (no I/O), shared by the sync and the async client."""
+
 from __future__ import annotations
 
 import io
 import json
 import wave
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import Any
 
 import numpy as np
 
 from .types import Animation, Character, Job, Profile
 
-FileLike = Union[str, Path, bytes, np.ndarray]
+FileLike = str | Path | bytes | np.ndarray
 FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes", "vrma")
 GESTURE_FIELDS = ("enabled", "seed", "blink_rate", "head", "brows", "gaze")
 # gestures: None (the server's default: on), True/False, a dict of GESTURE_FIELDS, or the field's own text
-Gestures = Union[None, bool, dict, str]
+Gestures = bool | dict | str | None
 # emotion: None (neutral), "joy" / "joy:0.6", {"emotion", "intensity"} / {"valence", "arousal"}, or keyframes
-Emotion = Union[None, str, dict, list]
+Emotion = str | dict | list | None
 
 
 @dataclass(frozen=True)
@@ -71,8 +73,9 @@ def delete_profile(profile_id: str) -> Call:
     return Call("DELETE", f"/v1/profiles/{profile_id}", (204,), lambda r: None)
 
 
-def start_enrolment(profile_id: str, clips: Sequence[FileLike], audio: Optional[Sequence[FileLike]] = None,
-                    neutral_seconds: float = 0.0) -> Call:
+def start_enrolment(
+    profile_id: str, clips: Sequence[FileLike], audio: Sequence[FileLike] | None = None, neutral_seconds: float = 0.0
+) -> Call:
     if isinstance(clips, (str, Path, bytes, np.ndarray)):
         raise TypeError("clips: a list of clips (paths or bytes), even for one")
     files = [("clip", file_part(c, f"clip{i}.npz")) for i, c in enumerate(clips)]
@@ -85,7 +88,7 @@ def get_job(job_id: str) -> Call:
     return Call("GET", f"/v1/jobs/{job_id}", (200,), lambda r: Job.from_json(r.json()))
 
 
-def gestures_field(gestures: Gestures) -> Optional[str]:
+def gestures_field(gestures: Gestures) -> str | None:
     """The `gestures` form field; None sends nothing (the server's default). The server checks the values."""
     if gestures is None or isinstance(gestures, str):
         return gestures
@@ -96,7 +99,7 @@ def gestures_field(gestures: Gestures) -> Optional[str]:
     raise TypeError(f"gestures: None, a bool, a dict or a str, not {type(gestures).__name__}")
 
 
-def emotion_field(emotion: Emotion) -> Optional[str]:
+def emotion_field(emotion: Emotion) -> str | None:
     """The `emotion` form field; None sends nothing (neutral). The server checks names and ranges."""
     if emotion is None or isinstance(emotion, str):
         return emotion
@@ -105,9 +108,17 @@ def emotion_field(emotion: Emotion) -> Optional[str]:
     raise TypeError(f"emotion: None, a str, a dict or a list of keyframes, not {type(emotion).__name__}")
 
 
-def create_animation(audio: FileLike, profile_id: Optional[str], format: str, targets: str,
-                     text: Optional[str], gestures: Gestures = None, emotion: Emotion = None,
-                     compress: bool = False, character_id: Optional[str] = None) -> Call:
+def create_animation(
+    audio: FileLike,
+    profile_id: str | None,
+    format: str,
+    targets: str,
+    text: str | None,
+    gestures: Gestures = None,
+    emotion: Emotion = None,
+    compress: bool = False,
+    character_id: str | None = None,
+) -> Call:
     if format not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, not {format!r}")
     data = {"format": format, "targets": targets}
@@ -122,8 +133,13 @@ def create_animation(audio: FileLike, profile_id: Optional[str], format: str, ta
         data["compress"] = "true"
     if character_id:
         data["character_id"] = character_id
-    return Call("POST", "/v1/animations", (201,), lambda r: Animation.from_json(r.json()),
-                {"files": [("audio", file_part(audio, "audio.wav"))], "data": data})
+    return Call(
+        "POST",
+        "/v1/animations",
+        (201,),
+        lambda r: Animation.from_json(r.json()),
+        {"files": [("audio", file_part(audio, "audio.wav"))], "data": data},
+    )
 
 
 def get_animation(animation_id: str) -> Call:
@@ -138,12 +154,17 @@ def delete_animation(animation_id: str) -> Call:
     return Call("DELETE", f"/v1/animations/{animation_id}", (204,), lambda r: None)
 
 
-def create_character(glb: Union[str, Path, bytes], name: Optional[str] = None) -> Call:
+def create_character(glb: str | Path | bytes, name: str | None = None) -> Call:
     if isinstance(glb, np.ndarray):
         raise TypeError("glb: a path or the GLB's bytes")
     data = {"name": name} if name is not None else {}
-    return Call("POST", "/v1/characters", (201,), lambda r: Character.from_json(r.json()),
-                {"files": [("glb", file_part(glb, "character.glb"))], "data": data})
+    return Call(
+        "POST",
+        "/v1/characters",
+        (201,),
+        lambda r: Character.from_json(r.json()),
+        {"files": [("glb", file_part(glb, "character.glb"))], "data": data},
+    )
 
 
 def list_characters() -> Call:

@@ -1,7 +1,8 @@
 """The client's exceptions: one per way a call can fail, each carrying what the server said."""
+
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 PROBLEM_PREFIX = "urn:imitator:problem:"
 
@@ -13,8 +14,16 @@ class ImitatorError(Exception):
 class ApiError(ImitatorError):
     """An HTTP error answer: the RFC 9457 problem the service sends (`type`, `title`, `status`, `detail`)."""
 
-    def __init__(self, status: int, type: str = "about:blank", title: str = "", detail: str = "",
-                 errors: Optional[list] = None, body: Any = None, retry_after: Optional[str] = None):
+    def __init__(
+        self,
+        status: int,
+        type: str = "about:blank",
+        title: str = "",
+        detail: str = "",
+        errors: list | None = None,
+        body: Any = None,
+        retry_after: str | None = None,
+    ):
         self.status, self.type, self.title, self.detail = int(status), type, title, detail
         self.errors, self.body, self.retry_after = errors, body, retry_after
         super().__init__(f"{self.status} {self.slug}: {detail or title}")
@@ -22,21 +31,29 @@ class ApiError(ImitatorError):
     @property
     def slug(self) -> str:
         """`unknown-profile` for `urn:imitator:problem:unknown-profile` (the type itself otherwise)."""
-        return self.type[len(PROBLEM_PREFIX):] if self.type.startswith(PROBLEM_PREFIX) else self.type
+        return self.type[len(PROBLEM_PREFIX) :] if self.type.startswith(PROBLEM_PREFIX) else self.type
 
     @classmethod
-    def from_response(cls, status: int, content: bytes, headers) -> "ApiError":
+    def from_response(cls, status: int, content: bytes, headers) -> ApiError:
         import json
+
         retry_after = headers.get("retry-after") if headers is not None else None
         try:
             body = json.loads(content) if content else None
         except ValueError:
             body = None
-        if not isinstance(body, dict):          # not a problem document (a proxy's page, say): keep the text
+        if not isinstance(body, dict):  # not a problem document (a proxy's page, say): keep the text
             text = content.decode("utf-8", "replace")[:500] if content else ""
             return cls(status, detail=text, body=text, retry_after=retry_after)
-        return cls(status, str(body.get("type", "about:blank")), str(body.get("title", "")),
-                   str(body.get("detail", "")), body.get("errors"), body, retry_after)
+        return cls(
+            status,
+            str(body.get("type", "about:blank")),
+            str(body.get("title", "")),
+            str(body.get("detail", "")),
+            body.get("errors"),
+            body,
+            retry_after,
+        )
 
 
 class JobFailed(ImitatorError):
@@ -50,6 +67,6 @@ class JobFailed(ImitatorError):
 class StreamError(ImitatorError):
     """A `/v1/stream` error frame (`code`, `detail`) and the close code that followed it."""
 
-    def __init__(self, code: str, detail: str, close_code: Optional[int] = None):
+    def __init__(self, code: str, detail: str, close_code: int | None = None):
         self.code, self.detail, self.close_code = code, detail, close_code
         super().__init__(f"stream error {code}: {detail}" + (f" (close {close_code})" if close_code else ""))

@@ -2,6 +2,7 @@
 (or the model in this process when no URL is given), out to Unreal as Live Link Face UDP packets, one per
 frame, paced at the frame rate. Unreal's "Apple ARKit / Live Link Face" source receives them (docs/livelink.md).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -9,15 +10,15 @@ import datetime
 import socket
 import sys
 import time
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator, Callable, Optional
 
 import numpy as np
 
 from . import livelink_packet as llp
 
-DEFAULT_PORT = 11111          # Live Link Face's default UDP port
+DEFAULT_PORT = 11111  # Live Link Face's default UDP port
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,7 @@ class LiveLinkTarget:
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
     subject: str = "Imitator"
-    fps: Optional[int] = None                     # packets per second; None: the stream's frame rate
+    fps: int | None = None  # packets per second; None: the stream's frame rate
     device_id: str = field(default_factory=llp.new_device_id)
 
     def __post_init__(self):
@@ -49,25 +50,30 @@ def parse_target(text: str) -> tuple[str, int]:
 @dataclass
 class BridgeStats:
     packets: int = 0
-    first_frame_number: Optional[int] = None
+    first_frame_number: int | None = None
     fps: int = 0
-    latency_ms: list = field(default_factory=list)     # per packet: sent minus when its audio had been sent
+    latency_ms: list = field(default_factory=list)  # per packet: sent minus when its audio had been sent
 
     def summary(self) -> dict:
         lat = np.asarray(self.latency_ms or [np.nan])
-        return {"packets": self.packets, "fps": self.fps, "latency_ms_p50": round(float(np.percentile(lat, 50)), 1),
-                "latency_ms_p99": round(float(np.percentile(lat, 99)), 1)}
+        return {
+            "packets": self.packets,
+            "fps": self.fps,
+            "latency_ms_p50": round(float(np.percentile(lat, 50)), 1),
+            "latency_ms_p99": round(float(np.percentile(lat, 99)), 1),
+        }
 
 
-def frames_since_midnight(fps: int, now: Optional[datetime.datetime] = None) -> int:
+def frames_since_midnight(fps: int, now: datetime.datetime | None = None) -> int:
     """The wall clock as a frame number at `fps` (Live Link Face stamps frames with the device's time of day)."""
     now = now or datetime.datetime.now()
     s = now.hour * 3600 + now.minute * 60 + now.second + now.microsecond / 1e6
     return int(s * fps)
 
 
-async def send_stream(stream, target: LiveLinkTarget, sock: Optional[socket.socket] = None,
-                      clock: Callable[[], float] = time.perf_counter) -> BridgeStats:
+async def send_stream(
+    stream, target: LiveLinkTarget, sock: socket.socket | None = None, clock: Callable[[], float] = time.perf_counter
+) -> BridgeStats:
     """Send an opened stream's frames (`stream.Stream` or `local.LocalStream`, entered) as packets. Output frame k
     (time k/fps) is the stream's ARKit weights at that time, linearly interpolated when the rates differ, sent
     when it is final but not before the playout clock (started at the first packet) reaches it."""
@@ -92,15 +98,17 @@ async def send_stream(stream, target: LiveLinkTarget, sock: Optional[socket.sock
                     t0, frame0 = clock(), frames_since_midnight(fps_out)
                     stats.first_frame_number = frame0
                 await asyncio.sleep(max(0.0, t0 + tau - clock()))
-                sock.sendto(llp.encode(target.device_id, target.subject, llp.FrameTime(frame0 + k, fps_out), values),
-                            (target.host, target.port))
+                sock.sendto(
+                    llp.encode(target.device_id, target.subject, llp.FrameTime(frame0 + k, fps_out), values),
+                    (target.host, target.port),
+                )
                 sent = clock()
                 heard = stream.log.sent_at(tau)
                 if heard is not None:
                     stats.latency_ms.append((sent - heard) * 1e3)
                 stats.packets += 1
                 k += 1
-            del buf[:-2]                   # interpolation needs the frames either side of the next time only
+            del buf[:-2]  # interpolation needs the frames either side of the next time only
     finally:
         if own:
             sock.close()
@@ -108,7 +116,7 @@ async def send_stream(stream, target: LiveLinkTarget, sock: Optional[socket.sock
 
 
 def _at(buf: list[tuple[float, np.ndarray]], tau: float) -> np.ndarray:
-    for (ta, va), (tb, vb) in zip(buf, buf[1:]):
+    for (ta, va), (tb, vb) in zip(buf, buf[1:], strict=False):  # neighbours: buf[1:] is one shorter
         if ta <= tau <= tb:
             w = 0.0 if tb == ta else (tau - ta) / (tb - ta)
             return (1 - w) * va + w * vb
@@ -125,7 +133,7 @@ async def stdin_chunks(chunk_ms: int = 20, stream=None) -> AsyncIterator[bytes]:
         if not data:
             break
         pending += data
-        cut = len(pending) - len(pending) % 2          # whole samples only
+        cut = len(pending) - len(pending) % 2  # whole samples only
         if cut:
             yield pending[:cut]
             pending = pending[cut:]
@@ -135,41 +143,77 @@ async def microphone_chunks(chunk_ms: int = 20, device=None) -> AsyncIterator[by
     """The default (or `device`) microphone at 16 kHz mono, until cancelled (needs the sounddevice package)."""
     try:
         import sounddevice as sd
-    except (ImportError, OSError) as e:              # OSError: sounddevice without the PortAudio library
-        raise RuntimeError("microphone input needs the sounddevice package and PortAudio: "
-                           "pip install sounddevice (and apt-get install libportaudio2); "
-                           f"or pass an audio file or '-' for PCM on stdin ({e})") from None
+    except (ImportError, OSError) as e:  # OSError: sounddevice without the PortAudio library
+        raise RuntimeError(
+            "microphone input needs the sounddevice package and PortAudio: "
+            "pip install sounddevice (and apt-get install libportaudio2); "
+            f"or pass an audio file or '-' for PCM on stdin ({e})"
+        ) from None
     loop = asyncio.get_running_loop()
     q: asyncio.Queue[bytes] = asyncio.Queue()
 
     def callback(indata, frames, time_info, status):
         loop.call_soon_threadsafe(q.put_nowait, bytes(indata))
 
-    with sd.RawInputStream(samplerate=16000, channels=1, dtype="int16", blocksize=int(16000 * chunk_ms / 1000),
-                           device=device, callback=callback):
+    with sd.RawInputStream(
+        samplerate=16000,
+        channels=1,
+        dtype="int16",
+        blocksize=int(16000 * chunk_ms / 1000),
+        device=device,
+        callback=callback,
+    ):
         while True:
             yield await q.get()
 
 
-def open_stream(audio, url: Optional[str], api_key: Optional[str], *, profile_id: Optional[str] = None,
-                lookahead_ms: int = 300, block_ms: int = 100, chunk_ms: int = 20, speed: float = 1.0,
-                model_dir: Optional[Path] = None):
+def open_stream(
+    audio,
+    url: str | None,
+    api_key: str | None,
+    *,
+    profile_id: str | None = None,
+    lookahead_ms: int = 300,
+    block_ms: int = 100,
+    chunk_ms: int = 20,
+    speed: float = 1.0,
+    model_dir: Path | None = None,
+):
     """A stream over the service at `url`, or in this process when `url` is None."""
     if url:
         from .stream import Stream
+
         ws = url.replace("https://", "wss://", 1).replace("http://", "ws://", 1).rstrip("/")
         ws = ws if ws.endswith("/v1/stream") else ws + "/v1/stream"
-        return Stream(ws, api_key, audio, profile_id=profile_id, outputs=["arkit"], lookahead_ms=lookahead_ms,
-                      block_ms=block_ms, chunk_ms=chunk_ms, speed=speed)
+        return Stream(
+            ws,
+            api_key,
+            audio,
+            profile_id=profile_id,
+            outputs=["arkit"],
+            lookahead_ms=lookahead_ms,
+            block_ms=block_ms,
+            chunk_ms=chunk_ms,
+            speed=speed,
+        )
     if profile_id:
         raise ValueError("a profile needs the service (--url): the in-process stream uses the generic style")
     from .local import LocalStream
-    return LocalStream(audio, model_dir=model_dir, outputs=["arkit"], lookahead_ms=lookahead_ms, block_ms=block_ms,
-                       chunk_ms=chunk_ms, speed=speed)
+
+    return LocalStream(
+        audio,
+        model_dir=model_dir,
+        outputs=["arkit"],
+        lookahead_ms=lookahead_ms,
+        block_ms=block_ms,
+        chunk_ms=chunk_ms,
+        speed=speed,
+    )
 
 
-async def bridge(audio, target: LiveLinkTarget, url: Optional[str] = None, api_key: Optional[str] = None,
-                 **stream_options) -> tuple[BridgeStats, object]:
+async def bridge(
+    audio, target: LiveLinkTarget, url: str | None = None, api_key: str | None = None, **stream_options
+) -> tuple[BridgeStats, object]:
     """Stream `audio` and send its frames to `target`; returns the packet stats and the stream (header, end)."""
     async with open_stream(audio, url, api_key, **stream_options) as s:
         stats = await send_stream(s, target)
@@ -182,20 +226,24 @@ def register(app) -> None:
 
     @app.command("livelink")
     def livelink(
-        audio: Optional[str] = typer.Argument(None, help="Audio file (any format; decoded to 16 kHz), or '-' for "
-                                              "16 kHz mono s16le PCM on stdin. Omit with --mic."),
+        audio: str | None = typer.Argument(
+            None,
+            help="Audio file (any format; decoded to 16 kHz), or '-' for "
+            "16 kHz mono s16le PCM on stdin. Omit with --mic.",
+        ),
         mic: bool = typer.Option(False, "--mic", help="Stream the default microphone (needs sounddevice)."),
-        url: Optional[str] = typer.Option(None, "--url", help="The service, e.g. http://127.0.0.1:8000 (default: "
-                                          "the model in this process)."),
-        key: Optional[str] = typer.Option(None, "--key", envvar="IMITATOR_API_KEY", help="API key (with --url)."),
-        profile: Optional[str] = typer.Option(None, "--profile", help="Profile id (with --url)."),
+        url: str | None = typer.Option(
+            None, "--url", help="The service, e.g. http://127.0.0.1:8000 (default: the model in this process)."
+        ),
+        key: str | None = typer.Option(None, "--key", envvar="IMITATOR_API_KEY", help="API key (with --url)."),
+        profile: str | None = typer.Option(None, "--profile", help="Profile id (with --url)."),
         subject: str = typer.Option("Imitator", "--subject", help="Live Link subject name shown in Unreal."),
         target: str = typer.Option(f"127.0.0.1:{DEFAULT_PORT}", "--target", help="Unreal's host:port (UDP)."),
-        fps: Optional[int] = typer.Option(None, "--fps", help="Packets per second (default: the stream's 30)."),
+        fps: int | None = typer.Option(None, "--fps", help="Packets per second (default: the stream's 30)."),
         lookahead_ms: int = typer.Option(300, "--lookahead-ms", help="Audio past a frame heard before it is final."),
         block_ms: int = typer.Option(100, "--block-ms", help="Frames are finalised in blocks this long."),
         speed: float = typer.Option(1.0, "--speed", help="A file's pace: 1 = real time."),
-        model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Exported model (in-process only)."),
+        model_dir: Path | None = typer.Option(None, "--model-dir", help="Exported model (in-process only)."),
     ) -> None:
         """Drive an Unreal character live over Live Link Face (UDP) from speech."""
         if mic == (audio is not None):
@@ -208,14 +256,27 @@ def register(app) -> None:
             source = stdin_chunks()
         else:
             from imitator.runtime.audio import decode_audio
+
             source = decode_audio(Path(audio))
-        stats, s = asyncio.run(bridge(source, t, url, key, profile_id=profile, lookahead_ms=lookahead_ms,
-                                      block_ms=block_ms, speed=speed, model_dir=model_dir))
+        stats, s = asyncio.run(
+            bridge(
+                source,
+                t,
+                url,
+                key,
+                profile_id=profile,
+                lookahead_ms=lookahead_ms,
+                block_ms=block_ms,
+                speed=speed,
+                model_dir=model_dir,
+            )
+        )
         typer.echo(f"sent {stats.packets} packets to {host}:{port} as subject {subject!r}: {stats.summary()}")
 
 
 def main() -> None:
     import typer
+
     app = typer.Typer(add_completion=False)
     register(app)
     app()

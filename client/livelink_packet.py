@@ -8,31 +8,84 @@ order, as FNboSerializeToBuffer writes it):
     uint8   blendshape count (61), then 61 float32: the 52 ARKit shapes in Unreal's EARFaceBlendShape order,
             then head yaw/pitch/roll and each eye's yaw/pitch/roll
 """
+
 from __future__ import annotations
 
 import struct
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 PACKET_VERSION = 6
 # Unreal's EARFaceBlendShape order (the ARKit names in Apple's order, PascalCase), then the rotations.
 ARKIT_ORDER = (
-    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
-    "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight", "EyeLookOutRight", "EyeLookUpRight",
-    "EyeSquintRight", "EyeWideRight", "JawForward", "JawLeft", "JawRight", "JawOpen", "MouthClose", "MouthFunnel",
-    "MouthPucker", "MouthLeft", "MouthRight", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft",
-    "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
-    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft", "MouthPressRight",
-    "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft", "MouthUpperUpRight", "BrowDownLeft",
-    "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft",
-    "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut",
+    "EyeBlinkLeft",
+    "EyeLookDownLeft",
+    "EyeLookInLeft",
+    "EyeLookOutLeft",
+    "EyeLookUpLeft",
+    "EyeSquintLeft",
+    "EyeWideLeft",
+    "EyeBlinkRight",
+    "EyeLookDownRight",
+    "EyeLookInRight",
+    "EyeLookOutRight",
+    "EyeLookUpRight",
+    "EyeSquintRight",
+    "EyeWideRight",
+    "JawForward",
+    "JawLeft",
+    "JawRight",
+    "JawOpen",
+    "MouthClose",
+    "MouthFunnel",
+    "MouthPucker",
+    "MouthLeft",
+    "MouthRight",
+    "MouthSmileLeft",
+    "MouthSmileRight",
+    "MouthFrownLeft",
+    "MouthFrownRight",
+    "MouthDimpleLeft",
+    "MouthDimpleRight",
+    "MouthStretchLeft",
+    "MouthStretchRight",
+    "MouthRollLower",
+    "MouthRollUpper",
+    "MouthShrugLower",
+    "MouthShrugUpper",
+    "MouthPressLeft",
+    "MouthPressRight",
+    "MouthLowerDownLeft",
+    "MouthLowerDownRight",
+    "MouthUpperUpLeft",
+    "MouthUpperUpRight",
+    "BrowDownLeft",
+    "BrowDownRight",
+    "BrowInnerUp",
+    "BrowOuterUpLeft",
+    "BrowOuterUpRight",
+    "CheekPuff",
+    "CheekSquintLeft",
+    "CheekSquintRight",
+    "NoseSneerLeft",
+    "NoseSneerRight",
+    "TongueOut",
 )
-ROTATIONS = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw",
-             "RightEyePitch", "RightEyeRoll")
-SLOTS = ARKIT_ORDER + ROTATIONS          # 61
+ROTATIONS = (
+    "HeadYaw",
+    "HeadPitch",
+    "HeadRoll",
+    "LeftEyeYaw",
+    "LeftEyePitch",
+    "LeftEyeRoll",
+    "RightEyeYaw",
+    "RightEyePitch",
+    "RightEyeRoll",
+)
+SLOTS = ARKIT_ORDER + ROTATIONS  # 61
 
 
 @dataclass(frozen=True)
@@ -70,10 +123,15 @@ def encode(device_id: str, subject: str, time: FrameTime, values: Sequence[float
     v = np.asarray(values, np.float32).reshape(-1)
     if v.size != len(SLOTS):
         raise ValueError(f"a Live Link Face packet carries {len(SLOTS)} values, got {v.size}")
-    if len(device_id) != 36:          # Live Link Face's ids are UUID strings; receivers rely on the length
+    if len(device_id) != 36:  # Live Link Face's ids are UUID strings; receivers rely on the length
         raise ValueError(f"device_id must be a 36-character UUID string, got {device_id!r}")
     if not subject:
         raise ValueError("the subject name must not be empty")
-    return (struct.pack("!B", PACKET_VERSION) + _string(device_id) + _string(subject)
-            + struct.pack("!ifii", int(time.frame), float(time.subframe), int(time.fps), int(time.denominator))
-            + struct.pack("!B", len(SLOTS)) + v.astype(">f4").tobytes())
+    return (
+        struct.pack("!B", PACKET_VERSION)
+        + _string(device_id)
+        + _string(subject)
+        + struct.pack("!ifii", int(time.frame), float(time.subframe), int(time.fps), int(time.denominator))
+        + struct.pack("!B", len(SLOTS))
+        + v.astype(">f4").tobytes()
+    )

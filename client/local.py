@@ -1,11 +1,12 @@
 """The stream in this process, without a server: the same frames as `/v1/stream` gives (the service's own
 LiveStream over runtime.streaming), behind the same interface as `stream.Stream`."""
+
 from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import AsyncIterator, Sequence
 from pathlib import Path
-from typing import AsyncIterator, Optional, Sequence
 
 import numpy as np
 
@@ -16,14 +17,24 @@ class LocalStream:
     """`async with LocalStream(samples) as s: async for frame in s: ...`. Compute runs in a worker thread,
     so a consumer on the event loop (packet pacing) is not held up by a block's encoder run."""
 
-    def __init__(self, audio: AudioSource, *, model_dir: Optional[Path] = None, outputs: Sequence[str] = ("arkit",),
-                 lookahead_ms: int = 300, block_ms: int = 100, chunk_ms: int = 100, speed: float = 1.0,
-                 threads: int = 1, max_seconds: float = 3600.0):
+    def __init__(
+        self,
+        audio: AudioSource,
+        *,
+        model_dir: Path | None = None,
+        outputs: Sequence[str] = ("arkit",),
+        lookahead_ms: int = 300,
+        block_ms: int = 100,
+        chunk_ms: int = 100,
+        speed: float = 1.0,
+        threads: int = 1,
+        max_seconds: float = 3600.0,
+    ):
         self._audio, self._chunk_ms, self._speed = audio, chunk_ms, speed
         self._model_dir, self._threads, self._max_seconds = model_dir, threads, max_seconds
         self._opts = dict(outputs=list(outputs), lookahead_ms=int(lookahead_ms), block_ms=int(block_ms))
-        self.header: Optional[StreamHeader] = None
-        self.end: Optional[StreamEnd] = None
+        self.header: StreamHeader | None = None
+        self.end: StreamEnd | None = None
         self.log = SendLog()
         self._live = None
 
@@ -32,15 +43,21 @@ class LocalStream:
         from imitator.runtime.blendshapes import ArkitSolver
         from imitator.runtime.inference import Runtime
         from imitator.service.streams import LiveStream, StartMessage
+
         runtime = Runtime.load(Path(self._model_dir or default_model_dir()), threads=self._threads)
         start = StartMessage(type="start", **self._opts)
         return LiveStream(runtime, ArkitSolver(), None, start, self._max_seconds), start
 
-    async def __aenter__(self) -> "LocalStream":
+    async def __aenter__(self) -> LocalStream:
         self._live, start = await asyncio.to_thread(self._open)
-        self.header = StreamHeader(fps=self._live.fps, names=self._live.names(), lookahead_ms=start.lookahead_ms,
-                                   block_frames=self._live.stream.config.block_frames, sample_rate=SAMPLE_RATE,
-                                   model_version=None)
+        self.header = StreamHeader(
+            fps=self._live.fps,
+            names=self._live.names(),
+            lookahead_ms=start.lookahead_ms,
+            block_frames=self._live.stream.config.block_frames,
+            sample_rate=SAMPLE_RATE,
+            model_version=None,
+        )
         return self
 
     async def __aexit__(self, *exc) -> None:
@@ -57,7 +74,7 @@ class LocalStream:
     async def _frames(self) -> AsyncIterator[Frame]:
         total, count = 0, 0
         async for pcm in _chunks(self._audio, self._chunk_ms, self._speed):
-            samples = np.frombuffer(pcm, "<i2").astype(np.float32) / 32768.0   # what a server would hear
+            samples = np.frombuffer(pcm, "<i2").astype(np.float32) / 32768.0  # what a server would hear
             total += samples.size
             self.log.add(total, time.perf_counter())
             for m in await asyncio.to_thread(self._live.push, samples):
@@ -69,5 +86,6 @@ class LocalStream:
             for f in frames_from_message(m, time.perf_counter(), self.log.sent_at):
                 count += 1
                 yield f
-        self.end = StreamEnd(count, {"audio_s": round(total / SAMPLE_RATE, 3),
-                                     "finish_ms": round((time.perf_counter() - t0) * 1e3, 2)})
+        self.end = StreamEnd(
+            count, {"audio_s": round(total / SAMPLE_RATE, 3), "finish_ms": round((time.perf_counter() - t0) * 1e3, 2)}
+        )

@@ -9,43 +9,56 @@
 Unknown message fields are kept (per-frame lists in `Frame.values`, the rest in `Frame.extra`), and
 unknown message types are skipped, so a server that sends more (head pose, ...) does not break a client.
 """
+
 from __future__ import annotations
 
 import asyncio
 import bisect
 import json
 import time
+from collections.abc import AsyncIterable, AsyncIterator, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import AsyncIterable, AsyncIterator, Iterable, Optional, Sequence, Union
 
 import numpy as np
 
 from .errors import StreamError
 
 SAMPLE_RATE = 16000
-MAX_CHUNK = SAMPLE_RATE            # the server takes at most 1 s per audio message
+MAX_CHUNK = SAMPLE_RATE  # the server takes at most 1 s per audio message
 FRAME_KEYS = ("type", "start", "t", "audio_s")
 
-Chunk = Union[np.ndarray, bytes]
-AudioSource = Union[np.ndarray, bytes, Iterable[Chunk], AsyncIterable[Chunk]]
+Chunk = np.ndarray | bytes
+AudioSource = np.ndarray | bytes | Iterable[Chunk] | AsyncIterable[Chunk]
 
 
 @dataclass(frozen=True)
 class StreamHeader:
     fps: int
-    names: dict                        # output -> its names, e.g. {"arkit": [52 names], "basis": [...]}
+    names: dict  # output -> its names, e.g. {"arkit": [52 names], "basis": [...]}
     lookahead_ms: int
     block_frames: int
     sample_rate: int
-    model_version: Optional[str] = None
-    profile_id: Optional[str] = None
-    profile_version: Optional[int] = None
+    model_version: str | None = None
+    profile_id: str | None = None
+    profile_version: int | None = None
     extra: dict = field(default_factory=dict)
 
     @classmethod
-    def from_message(cls, m: dict) -> "StreamHeader":
-        known = {k: m[k] for k in ("fps", "names", "lookahead_ms", "block_frames", "sample_rate", "model_version",
-                                   "profile_id", "profile_version") if k in m}
+    def from_message(cls, m: dict) -> StreamHeader:
+        known = {
+            k: m[k]
+            for k in (
+                "fps",
+                "names",
+                "lookahead_ms",
+                "block_frames",
+                "sample_rate",
+                "model_version",
+                "profile_id",
+                "profile_version",
+            )
+            if k in m
+        }
         return cls(**known, extra={k: v for k, v in m.items() if k not in known and k != "type"})
 
 
@@ -54,25 +67,26 @@ class Frame:
     """One final animation frame. `values`: each output's weights (`arkit`, `basis`, and whatever per-frame
     lists a newer server adds); `audio_s`: how much audio it waited for; `audio_sent_at` / `received_at`:
     time.perf_counter() when that audio had been sent and when the frame came."""
+
     index: int
     t: float
     audio_s: float
     values: dict
     received_at: float
-    audio_sent_at: Optional[float] = None
+    audio_sent_at: float | None = None
     extra: dict = field(default_factory=dict)
-    batch_start: int = 0               # the first frame of the message this one came in (frames come in blocks)
+    batch_start: int = 0  # the first frame of the message this one came in (frames come in blocks)
 
     @property
-    def arkit(self) -> Optional[np.ndarray]:
+    def arkit(self) -> np.ndarray | None:
         return self.values.get("arkit")
 
     @property
-    def basis(self) -> Optional[np.ndarray]:
+    def basis(self) -> np.ndarray | None:
         return self.values.get("basis")
 
     @property
-    def latency_s(self) -> Optional[float]:
+    def latency_s(self) -> float | None:
         """From the moment the audio that made this frame final had been sent, to its arrival."""
         return None if self.audio_sent_at is None else self.received_at - self.audio_sent_at
 
@@ -88,22 +102,32 @@ def frames_from_message(m: dict, received_at: float, sent_at=None) -> list[Frame
     """The frames of one `frames` message; `sent_at(seconds)` gives when that much audio had been sent."""
     ts = list(m["t"])
     n = len(ts)
-    per_frame = {k: np.asarray(v, np.float32) for k, v in m.items()
-                 if k not in FRAME_KEYS and isinstance(v, list) and len(v) == n}
+    per_frame = {
+        k: np.asarray(v, np.float32)
+        for k, v in m.items()
+        if k not in FRAME_KEYS and isinstance(v, list) and len(v) == n
+    }
     extra = {k: v for k, v in m.items() if k not in FRAME_KEYS and k not in per_frame}
     audio_s = float(m.get("audio_s", 0.0))
     when = sent_at(audio_s) if sent_at is not None else None
     start = int(m["start"])
-    return [Frame(start + i, float(ts[i]), audio_s, {k: v[i] for k, v in per_frame.items()},
-                  received_at, when, extra, start) for i in range(n)]
+    return [
+        Frame(
+            start + i, float(ts[i]), audio_s, {k: v[i] for k, v in per_frame.items()}, received_at, when, extra, start
+        )
+        for i in range(n)
+    ]
 
 
-def start_fields(options: Optional[dict]) -> dict:
+def start_fields(options: dict | None) -> dict:
     """Extra start-message fields, passed through as given so a server's new fields need no client change;
     the ones this client's own framing depends on are refused here."""
     options = dict(options or {})
-    for key, why in (("type", "the message type is the client's"), ("encoding", "the client sends pcm_s16le"),
-                     ("sample_rate", "the client sends 16 kHz")):
+    for key, why in (
+        ("type", "the message type is the client's"),
+        ("encoding", "the client sends pcm_s16le"),
+        ("sample_rate", "the client sends 16 kHz"),
+    ):
         if key in options:
             raise ValueError(f"start_options: {key!r} cannot be set ({why})")
     if options.get("frame_format", "json") != "json":
@@ -129,7 +153,7 @@ class SendLog:
         self.samples.append(total_samples)
         self.times.append(at)
 
-    def sent_at(self, seconds: float) -> Optional[float]:
+    def sent_at(self, seconds: float) -> float | None:
         need = int(round(seconds * SAMPLE_RATE))
         i = bisect.bisect_left(self.samples, need)
         if not self.times:
@@ -148,17 +172,17 @@ async def _chunks(audio: AudioSource, chunk_ms: int, speed: float) -> AsyncItera
             if speed > 0:
                 due = t0 + (i + step) / 2 / SAMPLE_RATE / speed
                 await asyncio.sleep(max(0.0, due - time.perf_counter()))
-            yield pcm[i:i + step]
+            yield pcm[i : i + step]
         return
     if hasattr(audio, "__aiter__"):
-        async for c in audio:           # type: ignore[union-attr]
+        async for c in audio:  # type: ignore[union-attr]
             for i in range(0, len(p := to_pcm16(c)), 2 * MAX_CHUNK):
-                yield p[i:i + 2 * MAX_CHUNK]
+                yield p[i : i + 2 * MAX_CHUNK]
         return
-    for c in audio:                     # type: ignore[union-attr]
+    for c in audio:  # type: ignore[union-attr]
         p = to_pcm16(c)
         for i in range(0, len(p), 2 * MAX_CHUNK):
-            yield p[i:i + 2 * MAX_CHUNK]
+            yield p[i : i + 2 * MAX_CHUNK]
         await asyncio.sleep(0)
 
 
@@ -168,34 +192,56 @@ class Stream:
     `header` is set once connected, `end` once the server has sent its last frame. Iterating without
     `async with` opens and closes the connection itself."""
 
-    def __init__(self, url: str, api_key: Optional[str], audio: AudioSource, *, profile_id: Optional[str] = None,
-                 outputs: Sequence[str] = ("arkit",), lookahead_ms: int = 300, block_ms: int = 100,
-                 chunk_ms: int = 100, speed: float = 1.0, open_timeout: float = 30.0,
-                 start_options: Optional[dict] = None):
+    def __init__(
+        self,
+        url: str,
+        api_key: str | None,
+        audio: AudioSource,
+        *,
+        profile_id: str | None = None,
+        outputs: Sequence[str] = ("arkit",),
+        lookahead_ms: int = 300,
+        block_ms: int = 100,
+        chunk_ms: int = 100,
+        speed: float = 1.0,
+        open_timeout: float = 30.0,
+        start_options: dict | None = None,
+    ):
         self.url, self._key, self._audio = url, api_key, audio
-        self._start = {"type": "start", "profile_id": profile_id, "sample_rate": SAMPLE_RATE,
-                       "encoding": "pcm_s16le", "outputs": list(outputs), "lookahead_ms": int(lookahead_ms),
-                       "block_ms": int(block_ms), **start_fields(start_options)}
+        self._start = {
+            "type": "start",
+            "profile_id": profile_id,
+            "sample_rate": SAMPLE_RATE,
+            "encoding": "pcm_s16le",
+            "outputs": list(outputs),
+            "lookahead_ms": int(lookahead_ms),
+            "block_ms": int(block_ms),
+            **start_fields(start_options),
+        }
         self._chunk_ms, self._speed, self._open_timeout = chunk_ms, speed, open_timeout
-        self.header: Optional[StreamHeader] = None
-        self.end: Optional[StreamEnd] = None
+        self.header: StreamHeader | None = None
+        self.end: StreamEnd | None = None
         self.log = SendLog()
         self._ws = None
-        self._sender: Optional[asyncio.Task] = None
+        self._sender: asyncio.Task | None = None
 
-    async def __aenter__(self) -> "Stream":
+    async def __aenter__(self) -> Stream:
         import websockets
+
         headers = {"Authorization": f"Bearer {self._key}"} if self._key else {}
         try:
-            self._ws = await websockets.connect(self.url, additional_headers=headers, max_size=None,
-                                                open_timeout=self._open_timeout)
+            self._ws = await websockets.connect(
+                self.url, additional_headers=headers, max_size=None, open_timeout=self._open_timeout
+            )
         except websockets.InvalidStatus as e:
-            raise StreamError("connect-failed", f"the server refused the WebSocket upgrade: HTTP "
-                              f"{e.response.status_code}") from None
+            raise StreamError(
+                "connect-failed", f"the server refused the WebSocket upgrade: HTTP {e.response.status_code}"
+            ) from None
         from websockets.exceptions import ConnectionClosed
+
         try:
             await self._ws.send(json.dumps(self._start))
-        except ConnectionClosed:          # refused before the start went out (a bad key): its error frame follows
+        except ConnectionClosed:  # refused before the start went out (a bad key): its error frame follows
             pass
         first = await self._recv()
         if first.get("type") != "header":
@@ -212,6 +258,7 @@ class Stream:
 
     async def _recv(self) -> dict:
         from websockets.exceptions import ConnectionClosed
+
         try:
             raw = await self._ws.recv()
         except ConnectionClosed as e:
@@ -220,10 +267,10 @@ class Stream:
         m = json.loads(raw)
         if m.get("type") == "error":
             code = None
-            try:                                    # the close that follows names the class of error
+            try:  # the close that follows names the class of error
                 await asyncio.wait_for(self._ws.wait_closed(), 5)
                 code = self._ws.close_code
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
             raise StreamError(str(m.get("code")), str(m.get("detail")), code)
         return m
@@ -266,6 +313,9 @@ class Stream:
                 for f in frames_from_message(m, time.perf_counter(), self.log.sent_at):
                     yield f
             elif kind == "end":
-                self.end = StreamEnd(int(m.get("frames", 0)), dict(m.get("stats", {})),
-                                     {k: v for k, v in m.items() if k not in ("type", "frames", "stats")})
+                self.end = StreamEnd(
+                    int(m.get("frames", 0)),
+                    dict(m.get("stats", {})),
+                    {k: v for k, v in m.items() if k not in ("type", "frames", "stats")},
+                )
         await self._sender

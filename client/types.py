@@ -2,13 +2,14 @@
 
 Every `from_json` keeps the fields it knows and puts the rest in `extra`, so a newer server's added fields
 do not break an older client."""
+
 from __future__ import annotations
 
 import csv
 import io
 import json
 from dataclasses import dataclass, field, fields
-from typing import Any, Optional, Union
+from typing import Any
 
 import numpy as np
 
@@ -29,12 +30,12 @@ class _FromJson:
 class Profile(_FromJson):
     id: str
     name: str
-    status: str                       # generic | enrolling | ready | failed
+    status: str  # generic | enrolling | ready | failed
     version: int
     created_at: str
     updated_at: str
-    last_enrolment: Optional[dict] = None
-    gain: Optional[dict] = None
+    last_enrolment: dict | None = None
+    gain: dict | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -43,14 +44,14 @@ class Job(_FromJson):
     id: str
     profile_id: str
     kind: str
-    status: str                       # queued | running | succeeded | failed
+    status: str  # queued | running | succeeded | failed
     progress: float
     stage: str
     created_at: str
     updated_at: str
-    error: Optional[str] = None
-    problem: Optional[dict] = None
-    result: Optional[dict] = None
+    error: str | None = None
+    problem: dict | None = None
+    result: dict | None = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -61,7 +62,7 @@ class Job(_FromJson):
 @dataclass(frozen=True)
 class Animation(_FromJson):
     id: str
-    profile_id: Optional[str]
+    profile_id: str | None
     profile_version: int
     format: str
     frames: int
@@ -69,24 +70,25 @@ class Animation(_FromJson):
     duration_s: float
     urls: dict
     created_at: str
-    text_alignment: Optional[dict] = None
+    text_alignment: dict | None = None
     # {"gestures": bool, "seed": int, "emotion": bool, "blinks": int}: what the living face did; None: speech only
-    living_face: Optional[dict] = None
+    living_face: dict | None = None
     extra: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class Character(_FromJson):
     """One of your characters (POST /v1/characters): its morph targets and which rig table drives each."""
+
     id: str
     name: str
     size_bytes: int
     created_at: str
-    meshes: int = 0                   # nodes whose mesh has morph targets
+    meshes: int = 0  # nodes whose mesh has morph targets
     targets: list = field(default_factory=list)
-    driven: dict = field(default_factory=dict)      # target -> the table that matched it (arkit, cc4, ...)
-    unmatched: list = field(default_factory=list)   # targets nothing drives
-    head_node: Optional[str] = None   # the node that takes the head rotation
+    driven: dict = field(default_factory=dict)  # target -> the table that matched it (arkit, cc4, ...)
+    unmatched: list = field(default_factory=list)  # targets nothing drives
+    head_node: str | None = None  # the node that takes the head rotation
     vertices: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -94,6 +96,7 @@ class Character(_FromJson):
 @dataclass(frozen=True)
 class ArkitAnimation:
     """`format=arkit`: the 52 ARKit weights per frame (T, 52), in [0, 1], in `names`' order."""
+
     names: tuple[str, ...]
     fps: int
     frames: np.ndarray
@@ -109,6 +112,7 @@ class ArkitAnimation:
 @dataclass(frozen=True)
 class VisemeAnimation:
     """`format=visemes`: 15 Oculus viseme weights per frame (T, 15) and the dominant viseme's segments."""
+
     names: tuple[str, ...]
     fps: int
     frames: np.ndarray
@@ -119,12 +123,13 @@ class VisemeAnimation:
 @dataclass(frozen=True)
 class LiveLinkTable:
     """`format=livelink`: Live Link Face's CSV as columns (`names`, after Timecode and BlendShapeCount) and values."""
+
     names: tuple[str, ...]
     timecodes: tuple[str, ...]
     values: np.ndarray
 
 
-Output = Union[ArkitAnimation, VisemeAnimation, LiveLinkTable, dict, bytes]
+Output = ArkitAnimation | VisemeAnimation | LiveLinkTable | dict | bytes
 
 
 @dataclass(frozen=True)
@@ -132,13 +137,14 @@ class AnimationResult:
     """`animate()`'s answer: the stored animation's metadata, the file's bytes and the file parsed (`output`:
     ArkitAnimation for arkit, a dict of arrays for npz, bytes for glb and vrma, VisemeAnimation, LiveLinkTable, or the
     JSON document for phones)."""
+
     animation: Animation
     data: bytes
     output: Output
 
 
 def parse_output(fmt: str, data: bytes) -> Output:
-    if fmt in ("glb", "vrma"):      # binary glTF both (a VRMA is a GLB with VRMC_vrm_animation)
+    if fmt in ("glb", "vrma"):  # binary glTF both (a VRMA is a GLB with VRMC_vrm_animation)
         return data
     if fmt == "npz":
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
@@ -146,15 +152,26 @@ def parse_output(fmt: str, data: bytes) -> Output:
     if fmt == "livelink":
         rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
         head, body = rows[0], [r for r in rows[1:] if r]
-        return LiveLinkTable(tuple(head[2:]), tuple(r[0] for r in body),
-                             np.asarray([[float(v) for v in r[2:]] for r in body], np.float32).reshape(len(body), -1))
+        return LiveLinkTable(
+            tuple(head[2:]),
+            tuple(r[0] for r in body),
+            np.asarray([[float(v) for v in r[2:]] for r in body], np.float32).reshape(len(body), -1),
+        )
     doc: dict[str, Any] = json.loads(data)
     if fmt == "arkit":
-        return ArkitAnimation(tuple(doc["names"]), int(doc["fps"]),
-                              np.asarray(doc["frames"], np.float32).reshape(-1, len(doc["names"])),
-                              np.asarray(doc.get("times", []), np.float64), tuple(doc.get("timecodes", [])))
+        return ArkitAnimation(
+            tuple(doc["names"]),
+            int(doc["fps"]),
+            np.asarray(doc["frames"], np.float32).reshape(-1, len(doc["names"])),
+            np.asarray(doc.get("times", []), np.float64),
+            tuple(doc.get("timecodes", [])),
+        )
     if fmt == "visemes":
-        return VisemeAnimation(tuple(doc["names"]), int(doc["fps"]),
-                               np.asarray(doc["frames"], np.float32).reshape(-1, len(doc["names"])),
-                               list(doc.get("segments", [])), str(doc.get("source", "")))
-    return doc                               # phones, and any format this client does not know yet
+        return VisemeAnimation(
+            tuple(doc["names"]),
+            int(doc["fps"]),
+            np.asarray(doc["frames"], np.float32).reshape(-1, len(doc["names"])),
+            list(doc.get("segments", [])),
+            str(doc.get("source", "")),
+        )
+    return doc  # phones, and any format this client does not know yet

@@ -10,6 +10,7 @@ spoken (`--speed 0` sends as fast as possible). For every frames message the scr
 range and its latency: how long after the audio that made the frames final was sent. Uses
 `imitator.client` (`AsyncClient.stream`).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,18 +27,34 @@ from imitator.client import AsyncClient
 def base_url(url: str) -> str:
     """http(s)://host:port from a ws(s)://host:port/v1/stream URL (or an http one)."""
     url = url.replace("wss://", "https://", 1).replace("ws://", "http://", 1).rstrip("/")
-    return url[:-len("/v1/stream")] if url.endswith("/v1/stream") else url
+    return url[: -len("/v1/stream")] if url.endswith("/v1/stream") else url
 
 
-async def stream_file(url: str, key: str, samples: np.ndarray, chunk_ms: int = 100, speed: float = 1.0,
-                      outputs=("basis",), profile_id=None, lookahead_ms: int = 300, quiet: bool = False,
-                      block_ms: int = 100) -> dict:
+async def stream_file(
+    url: str,
+    key: str,
+    samples: np.ndarray,
+    chunk_ms: int = 100,
+    speed: float = 1.0,
+    outputs=("basis",),
+    profile_id=None,
+    lookahead_ms: int = 300,
+    quiet: bool = False,
+    block_ms: int = 100,
+) -> dict:
     """Send `samples` (float32 16 kHz) in chunks, paced at `speed` x real time; returns the frames messages
     (regrouped as the server sent them), the header, the end and each message's latency in ms."""
     messages, lat_ms = [], []
     async with AsyncClient(base_url(url), key) as client:
-        async with client.stream(samples, profile_id=profile_id, outputs=list(outputs), lookahead_ms=lookahead_ms,
-                                 block_ms=block_ms, chunk_ms=chunk_ms, speed=speed) as s:
+        async with client.stream(
+            samples,
+            profile_id=profile_id,
+            outputs=list(outputs),
+            lookahead_ms=lookahead_ms,
+            block_ms=block_ms,
+            chunk_ms=chunk_ms,
+            speed=speed,
+        ) as s:
             async for f in s:
                 if messages and messages[-1]["start"] == f.batch_start:
                     m = messages[-1]
@@ -51,8 +68,12 @@ async def stream_file(url: str, key: str, samples: np.ndarray, chunk_ms: int = 1
                 if not quiet and f.index == f.batch_start:
                     print(f"frames from {f.index:5d}  t={f.t:7.3f} s  latency {lat_ms[-1]:7.1f} ms")
     header = {k: v for k, v in asdict(s.header).items() if k != "extra"} | s.header.extra
-    return {"header": header, "frames": messages, "end": {"type": "end", "frames": s.end.frames, "stats": s.end.stats},
-            "latency_ms": lat_ms}
+    return {
+        "header": header,
+        "frames": messages,
+        "end": {"type": "end", "frames": s.end.frames, "stats": s.end.stats},
+        "latency_ms": lat_ms,
+    }
 
 
 def main() -> int:
@@ -68,15 +89,22 @@ def main() -> int:
     ap.add_argument("--outputs", nargs="+", default=["basis"], choices=["arkit", "basis"])
     a = ap.parse_args()
     import soundfile as sf
+
     x, sr = sf.read(a.wav, dtype="float32", always_2d=True)
     if sr != 16000:
         print(f"{a.wav} is {sr} Hz; resample it to 16000 Hz first", file=sys.stderr)
         return 2
-    r = asyncio.run(stream_file(a.url, a.key, x.mean(axis=1), a.chunk_ms, a.speed, a.outputs, a.profile,
-                                a.lookahead_ms, block_ms=a.block_ms))
+    r = asyncio.run(
+        stream_file(
+            a.url, a.key, x.mean(axis=1), a.chunk_ms, a.speed, a.outputs, a.profile, a.lookahead_ms, block_ms=a.block_ms
+        )
+    )
     lat = np.asarray(r["latency_ms"] or [0.0])
-    print(f"{r['end']['frames']} frames; latency after the audio that completed them: p50 {np.percentile(lat, 50):.1f} ms, "
-          f"p99 {np.percentile(lat, 99):.1f} ms (plus the {r['header']['lookahead_ms']} ms lookahead itself)")
+    print(
+        f"{r['end']['frames']} frames; latency after the audio that completed them: "
+        f"p50 {np.percentile(lat, 50):.1f} ms, "
+        f"p99 {np.percentile(lat, 99):.1f} ms (plus the {r['header']['lookahead_ms']} ms lookahead itself)"
+    )
     print("server stats:", json.dumps(r["end"]["stats"]))
     return 0
 

@@ -1,5 +1,6 @@
 """`imitator.client` against the real server on the shipped model: typed results per format, problem+json
 errors, retries honouring Retry-After, enrol() with progress, and the async stream of frames."""
+
 from __future__ import annotations
 
 import asyncio
@@ -9,8 +10,17 @@ import numpy as np
 import pytest
 
 from benchmarks.real_speech import load_speech_dir
-from imitator.client import (ApiError, ArkitAnimation, AsyncClient, Character, Client, JobFailed, LiveLinkTable,
-                             RetryPolicy, StreamError, VisemeAnimation)
+from imitator.client import (
+    ApiError,
+    ArkitAnimation,
+    AsyncClient,
+    Character,
+    Client,
+    LiveLinkTable,
+    RetryPolicy,
+    StreamError,
+    VisemeAnimation,
+)
 from imitator.client.retry import parse_retry_after
 from imitator.client.stream import frames_from_message
 from imitator.constants import num_frames_for
@@ -26,13 +36,14 @@ V = 468
 
 @pytest.fixture(scope="module")
 def speech():
-    return load_speech_dir(ROOT / "tests" / "data" / "real_speech_dev")[3].audio[:3 * 16000]
+    return load_speech_dir(ROOT / "tests" / "data" / "real_speech_dev")[3].audio[: 3 * 16000]
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = settings_for(tmp_path_factory.mktemp("client"), EXPORT,
-                     test_enrolment_pipeline="support.service:copy_generic_pipeline")
+    s = settings_for(
+        tmp_path_factory.mktemp("client"), EXPORT, test_enrolment_pipeline="support.service:copy_generic_pipeline"
+    )
     with running_server(s) as url:
         yield url
 
@@ -86,12 +97,14 @@ def test_retries_follow_retry_after_within_bounds(tmp_path, speech):
     # a server whose model directory is missing answers 503 model-not-loaded with Retry-After: 30
     s = settings_for(tmp_path, tmp_path / "no-model")
     waits = []
-    with running_server(s) as url, Client(url, KEY_A, retry=RetryPolicy(retries=2, max_wait_s=0.05),
-                                          sleep=waits.append) as c:
+    with (
+        running_server(s) as url,
+        Client(url, KEY_A, retry=RetryPolicy(retries=2, max_wait_s=0.05), sleep=waits.append) as c,
+    ):
         with pytest.raises(ApiError) as e:
             c.animate(speech)
     assert e.value.status == 503 and e.value.slug == "model-not-loaded" and e.value.retry_after == "30"
-    assert waits == [0.05, 0.05]                       # Retry-After 30 s, capped at max_wait_s; 2 retries
+    assert waits == [0.05, 0.05]  # Retry-After 30 s, capped at max_wait_s; 2 retries
     p = RetryPolicy(backoff_s=0.5, max_wait_s=10)
     assert p.delay(0, "3") == 3 and p.delay(0, "120") == 10 and p.delay(2, None) == 2.0
     assert p.should_retry(429, 0) and p.should_retry(503, 2) and not p.should_retry(503, 3)
@@ -106,13 +119,19 @@ def test_enrol_waits_for_the_job_with_progress(server, speech):
         p = c.create_profile("Ada")
         assert p.status == "generic" and p.version == 0
         # (the test pipeline copies the generic decoder: the job takes a fraction of a second)
-        job = c.enrol(p.id, [clip_npz(seconds=4.0, num_vertices=V)], [wav_bytes(np.tile(speech, 2)[:4 * 16000])],
-                      progress=seen.append, poll_s=0.05, timeout_s=180)
+        job = c.enrol(
+            p.id,
+            [clip_npz(seconds=4.0, num_vertices=V)],
+            [wav_bytes(np.tile(speech, 2)[: 4 * 16000])],
+            progress=seen.append,
+            poll_s=0.05,
+            timeout_s=180,
+        )
         assert job.status == "succeeded" and job.progress == 1.0 and job.error is None
-        assert seen and seen[-1] == job                        # called on each change, last with the end
+        assert seen and seen[-1] == job  # called on each change, last with the end
         progress = [j.progress for j in seen]
         assert progress == sorted(progress)
-        assert len(seen) == len({(j.status, j.stage, j.progress) for j in seen})    # only on changes
+        assert len(seen) == len({(j.status, j.stage, j.progress) for j in seen})  # only on changes
         ready = c.get_profile(p.id)
         assert ready.status == "ready" and ready.version == 1 and p.id in {q.id for q in c.list_profiles()}
         r = c.animate(speech, profile_id=p.id, format="arkit")
@@ -132,8 +151,9 @@ def test_async_client_streams_frames_in_order(server, speech):
             offline = (await c.animate(speech, format="arkit")).output
             async with c.stream(speech, outputs=["arkit", "basis"], chunk_ms=50, speed=0) as s:
                 frames = [f async for f in s]
-            bare = [f async for f in c.stream(speech[:16000], speed=0)]     # no `async with`
+            bare = [f async for f in c.stream(speech[:16000], speed=0)]  # no `async with`
             return offline, s, frames, bare
+
     offline, s, frames, bare = asyncio.run(go())
     T = num_frames_for(speech.size)
     assert s.header.fps == 30 and len(s.header.names["arkit"]) == 52 and s.end.frames == T
@@ -156,6 +176,7 @@ def test_stream_errors_and_unknown_fields(server, speech):
     async def refused(**kw):
         async with AsyncClient(server, kw.pop("key", KEY_A)) as c:
             return [f async for f in c.stream(speech[:8000], speed=0, **kw)]
+
     with pytest.raises(StreamError) as e:
         asyncio.run(refused(key="nope"))
     assert e.value.code == "unauthorized" and e.value.close_code == 4401
@@ -163,8 +184,15 @@ def test_stream_errors_and_unknown_fields(server, speech):
         asyncio.run(refused(lookahead_ms=5))
     assert e.value.code == "bad-start" and e.value.close_code == 1008
     # a newer server's extra fields: per-frame lists become values, the rest extra; nothing breaks
-    msg = {"type": "frames", "start": 6, "t": [0.2, 0.2333], "audio_s": 0.5, "arkit": [[0.1] * 52, [0.2] * 52],
-           "head": [[0.0, 0.1, 0.2], [0.0, 0.2, 0.3]], "note": "x"}
+    msg = {
+        "type": "frames",
+        "start": 6,
+        "t": [0.2, 0.2333],
+        "audio_s": 0.5,
+        "arkit": [[0.1] * 52, [0.2] * 52],
+        "head": [[0.0, 0.1, 0.2], [0.0, 0.2, 0.3]],
+        "note": "x",
+    }
     fs = frames_from_message(msg, 1.0)
     assert [f.index for f in fs] == [6, 7] and fs[1].values["head"].tolist() == pytest.approx([0.0, 0.2, 0.3])
     assert fs[0].extra == {"note": "x"} and fs[0].arkit.shape == (52,)
@@ -184,19 +212,23 @@ def test_animate_gestures_and_emotion(server, speech):
         default = c.animate(speech, format="arkit")
         seeded = c.animate(speech, format="arkit", gestures={"seed": 7, "blink_rate": 2.0})
         joy = c.animate(speech, format="arkit", gestures=False, emotion="joy:0.8")
-        keyed = c.animate(speech, format="arkit", gestures=False,
-                          emotion=[{"t": 0.0, "emotion": "joy", "intensity": 0.6}, {"t": 2.0, "emotion": "sadness"}])
+        keyed = c.animate(
+            speech,
+            format="arkit",
+            gestures=False,
+            emotion=[{"t": 0.0, "emotion": "joy", "intensity": 0.6}, {"t": 2.0, "emotion": "sadness"}],
+        )
         with pytest.raises(ApiError) as e:
             c.animate(speech, emotion={"emotion": "rage", "intensity": 0.5})
         with pytest.raises(ApiError) as g:
             c.animate(speech, gestures={"seed": 0, "wobble": 1.0})
         with pytest.raises(TypeError):
             c.animate(speech, gestures=1)
-    assert off.animation.living_face is None and not _blink(off.output).any()      # speech only: eyes untouched
+    assert off.animation.living_face is None and not _blink(off.output).any()  # speech only: eyes untouched
     lf = on.animation.living_face
     assert lf["gestures"] is True and lf["emotion"] is False and lf["blinks"] > 0
-    assert _blink(on.output).max() > 0.5                                            # the eyes close on a blink
-    assert default.animation.living_face == lf and default.data == on.data          # on is the server's default
+    assert _blink(on.output).max() > 0.5  # the eyes close on a blink
+    assert default.animation.living_face == lf and default.data == on.data  # on is the server's default
     assert seeded.animation.living_face["seed"] == 7 and seeded.data != on.data
     assert joy.animation.living_face["emotion"] is True and joy.animation.living_face["gestures"] is False
     assert joy.output.weight("mouthSmileLeft").mean() > off.output.weight("mouthSmileLeft").mean() + 0.05
@@ -229,9 +261,11 @@ def tiny_character() -> bytes:
     pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32) * 0.1
     idx = np.array([0, 1, 2, 2, 1, 3], np.uint16)
     names = ["jawOpen", "eyeBlinkLeft", "custom_wrinkle"]
-    deltas = [np.array([[0, -0.02, 0]] * 2 + [[0, 0, 0]] * 2, np.float32),
-              np.array([[0, 0, 0]] * 2 + [[0, -0.01, 0]] * 2, np.float32),
-              np.full((4, 3), 0.001, np.float32)]
+    deltas = [
+        np.array([[0, -0.02, 0]] * 2 + [[0, 0, 0]] * 2, np.float32),
+        np.array([[0, 0, 0]] * 2 + [[0, -0.01, 0]] * 2, np.float32),
+        np.full((4, 3), 0.001, np.float32),
+    ]
     parts = [pos.tobytes(), idx.tobytes()] + [d.tobytes() for d in deltas]
     views, accessors, off = [], [], 0
     for i, (b, arr) in enumerate(zip(parts, [pos, idx, *deltas], strict=True)):
@@ -239,17 +273,35 @@ def tiny_character() -> bytes:
         if i == 1:
             accessors.append({"bufferView": i, "componentType": 5123, "count": 6, "type": "SCALAR"})
         else:
-            accessors.append({"bufferView": i, "componentType": 5126, "count": 4, "type": "VEC3",
-                              "min": arr.min(0).tolist(), "max": arr.max(0).tolist()})
+            accessors.append(
+                {
+                    "bufferView": i,
+                    "componentType": 5126,
+                    "count": 4,
+                    "type": "VEC3",
+                    "min": arr.min(0).tolist(),
+                    "max": arr.max(0).tolist(),
+                }
+            )
         off += len(b)
     doc = {
         "asset": {"version": "2.0"},
         "scene": 0,
         "scenes": [{"nodes": [0]}],
         "nodes": [{"name": "Head", "children": [1], "translation": [0, 1.6, 0]}, {"name": "Face", "mesh": 0}],
-        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1,
-                                    "targets": [{"POSITION": 2 + k} for k in range(len(names))]}],
-                    "weights": [0.0] * len(names), "extras": {"targetNames": names}}],
+        "meshes": [
+            {
+                "primitives": [
+                    {
+                        "attributes": {"POSITION": 0},
+                        "indices": 1,
+                        "targets": [{"POSITION": 2 + k} for k in range(len(names))],
+                    }
+                ],
+                "weights": [0.0] * len(names),
+                "extras": {"targetNames": names},
+            }
+        ],
         "bufferViews": views,
         "accessors": accessors,
         "buffers": [{"byteLength": off}],
@@ -284,13 +336,19 @@ def test_characters(server, speech, tmp_path):
     after, blob1 = unpack_glb(r.output)
     assert r.animation.format == "glb" and after["meshes"] == before["meshes"] and blob1[: len(blob0)] == blob0
     (anim,) = after["animations"]
-    assert {(ch_["target"]["node"], ch_["target"]["path"]) for ch_ in anim["channels"]} == {(1, "weights"), (0, "rotation")}
+    assert {(ch_["target"]["node"], ch_["target"]["path"]) for ch_ in anim["channels"]} == {
+        (1, "weights"),
+        (0, "rotation"),
+    }
     assert bad.value.status == 422 and bad.value.slug == "invalid-character" and "magic" in bad.value.detail
     assert npz.value.status == 422 and "format=glb" in npz.value.detail
     assert gone.value.status == 404
     with Client(server, KEY_B) as other:
         assert other.list_characters() == []
-        for call in (lambda: other.get_character(ch.id), lambda: other.animate(speech, format="glb", character_id=ch.id)):
+        for call in (
+            lambda: other.get_character(ch.id),
+            lambda: other.animate(speech, format="glb", character_id=ch.id),
+        ):
             with pytest.raises(ApiError) as e:
                 call()
             assert e.value.status == 404
@@ -303,9 +361,10 @@ def test_stream_start_options_reach_the_server(server, speech):
             async with c.stream(speech[:16000], speed=0, **kw) as s:
                 frames = [f async for f in s]
             return s, frames
+
     s, frames = asyncio.run(go(start_options={"block_phase": 2}))
     assert s.header.extra["block_phase_frames"] == 2 and frames[0].index == 0
-    with pytest.raises(StreamError) as e:                 # passed as given: the server names what it does not take
+    with pytest.raises(StreamError) as e:  # passed as given: the server names what it does not take
         asyncio.run(go(start_options={"no_such_field": 1}))
     assert e.value.code == "bad-start" and "no_such_field" in e.value.detail and e.value.close_code == 1008
     for bad in ({"type": "end"}, {"encoding": "pcm_f32le"}, {"frame_format": "f16"}):

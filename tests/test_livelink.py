@@ -1,5 +1,6 @@
 """`imitator livelink`: Live Link Face UDP packets from a live stream, decoded on 127.0.0.1 by pylivelinkface
 (someone else's decoder of the protocol), against the real server and the in-process stream."""
+
 from __future__ import annotations
 
 import asyncio
@@ -27,7 +28,7 @@ EXPORT = ROOT / "assets" / "default_model" / "export"
 
 @pytest.fixture(scope="module")
 def speech():
-    return load_speech_dir(ROOT / "tests" / "data" / "real_speech_dev")[3].audio[:3 * 16000]
+    return load_speech_dir(ROOT / "tests" / "data" / "real_speech_dev")[3].audio[: 3 * 16000]
 
 
 @pytest.fixture(scope="module")
@@ -53,12 +54,12 @@ class Receiver:
         while not self._stop.is_set():
             try:
                 data, _ = self.sock.recvfrom(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             self.packets.append((time.perf_counter(), data))
 
     def close(self) -> list:
-        time.sleep(0.2)                      # the last datagrams on loopback
+        time.sleep(0.2)  # the last datagrams on loopback
         self._stop.set()
         self._thread.join(5)
         self.sock.close()
@@ -87,6 +88,7 @@ def run_bridge(audio, target, url=None, **kw):
             rec = Recording(s)
             stats = await send_stream(rec, target)
         return stats, rec
+
     return asyncio.run(go())
 
 
@@ -119,20 +121,21 @@ def test_packet_layout_decodes_with_pylivelinkface():
 def test_bridge_over_the_server_sends_each_frame_as_a_packet(server, speech):
     rx = Receiver()
     wall_before = frames_since_midnight(30)
-    stats, rec = run_bridge(speech, LiveLinkTarget("127.0.0.1", rx.port, "ImitatorTest"), url=server,
-                            chunk_ms=20, speed=1.0)
+    stats, rec = run_bridge(
+        speech, LiveLinkTarget("127.0.0.1", rx.port, "ImitatorTest"), url=server, chunk_ms=20, speed=1.0
+    )
     got = rx.close()
     T = num_frames_for(speech.size)
     assert len(rec.frames) == T and stats.packets == T and len(got) == T
     names = rec.header.names["arkit"]
-    for (_, (ok, face)), frame in zip(got, rec.frames):
+    for (_, (ok, face)), frame in zip(got, rec.frames, strict=True):
         assert ok and face.name == "ImitatorTest" and face.fps == 30 and face._denominator == 1
         for name in ("JawOpen", "MouthClose", "MouthFunnel", "MouthPucker", "MouthSmileLeft"):
             want = frame.arkit[[n.lower() for n in names].index(name.lower())]
             assert face.get_blendshape(FaceBlendShape[name]) == pytest.approx(float(want), abs=1e-6)
         assert all(face.get_blendshape(FaceBlendShape[r]) == 0.0 for r in llp.ROTATIONS)
     jaw = np.array([f.get_blendshape(FaceBlendShape.JawOpen) for _, (_, f) in got])
-    assert jaw.max() > 0.05                               # the mouth moves
+    assert jaw.max() > 0.05  # the mouth moves
     # timecodes: consecutive frames from the time of day the first packet left
     numbers = np.array([f._frames for _, (_, f) in got])
     np.testing.assert_array_equal(np.diff(numbers), 1)
@@ -147,7 +150,7 @@ def test_bridge_over_the_server_sends_each_frame_as_a_packet(server, speech):
 
 
 def test_in_process_bridge_matches_the_server_and_resamples_to_60fps(server, speech):
-    clip = speech[:int(1.5 * 16000)]
+    clip = speech[: int(1.5 * 16000)]
     rx = Receiver()
     _, served = run_bridge(clip, LiveLinkTarget("127.0.0.1", rx.port), url=server, speed=0)
     rx.close()
@@ -156,13 +159,13 @@ def test_in_process_bridge_matches_the_server_and_resamples_to_60fps(server, spe
     got = rx.close()
     a = np.stack([f.arkit for f in served.frames])
     b = np.stack([f.arkit for f in local.frames])
-    np.testing.assert_allclose(a, b, atol=2e-4)           # the same engine; the server rounds to 4 decimals
+    np.testing.assert_allclose(a, b, atol=2e-4)  # the same engine; the server rounds to 4 decimals
     T = len(local.frames)
     assert stats.packets == len(got) == 2 * T - 1 and all(f.fps == 60 for _, (_, f) in got)
     jaw = np.array([f.get_blendshape(FaceBlendShape.JawOpen) for _, (_, f) in got])
     k = [n.lower() for n in local.header.names["arkit"]].index("jawopen")
-    np.testing.assert_allclose(jaw[::2], b[:, k], atol=1e-6)                   # the frames themselves
-    np.testing.assert_allclose(jaw[1::2], (b[:-1, k] + b[1:, k]) / 2, atol=1e-6)   # and halfway between
+    np.testing.assert_allclose(jaw[::2], b[:, k], atol=1e-6)  # the frames themselves
+    np.testing.assert_allclose(jaw[1::2], (b[:-1, k] + b[1:, k]) / 2, atol=1e-6)  # and halfway between
     arrivals = np.array([t for t, _ in got])
     assert np.median(np.diff(arrivals)) == pytest.approx(1 / 60, rel=0.2)
 
@@ -172,14 +175,14 @@ def test_cli_streams_stdin_pcm(speech, tmp_path):
     from typer.testing import CliRunner
 
     from imitator.client.livelink import register
+
     app = typer.Typer()
     register(app)
-    app.command("noop")(lambda: None)        # a second command keeps typer's subcommand layout
+    app.command("noop")(lambda: None)  # a second command keeps typer's subcommand layout
     clip = speech[:16000]
     pcm = (np.clip(clip, -1, 1) * 32767).astype("<i2").tobytes()
     rx = Receiver()
-    r = CliRunner().invoke(app, ["livelink", "-", "--target", f"127.0.0.1:{rx.port}", "--subject", "Piped"],
-                           input=pcm)
+    r = CliRunner().invoke(app, ["livelink", "-", "--target", f"127.0.0.1:{rx.port}", "--subject", "Piped"], input=pcm)
     got = rx.close()
     assert r.exit_code == 0, r.output
     assert len(got) == num_frames_for(clip.size) and {f.name for _, (_, f) in got} == {"Piped"}
@@ -191,6 +194,7 @@ def test_cli_streams_stdin_pcm(speech, tmp_path):
 def test_microphone_without_portaudio_is_a_clear_error():
     try:
         import sounddevice  # noqa: F401
+
         pytest.skip("sounddevice works here; no microphone in the test")
     except (ImportError, OSError):
         pass
@@ -199,5 +203,6 @@ def test_microphone_without_portaudio_is_a_clear_error():
     async def first():
         async for c in microphone_chunks():
             return c
+
     with pytest.raises(RuntimeError, match="sounddevice"):
         asyncio.run(first())
