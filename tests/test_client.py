@@ -370,3 +370,24 @@ def test_stream_start_options_reach_the_server(server, speech):
     for bad in ({"type": "end"}, {"encoding": "pcm_f32le"}, {"frame_format": "f16"}):
         with pytest.raises(ValueError):
             asyncio.run(go(start_options=bad))
+
+
+def test_async_client_has_the_same_new_arguments(server, speech):
+    async def go():
+        async with AsyncClient(server, KEY_A) as c:
+            off = await c.animate(speech, format="arkit", gestures=False)
+            joy = await c.animate(speech, format="arkit", gestures={"enabled": False}, emotion={"emotion": "joy"})
+            ch = await c.create_character(tiny_character(), name="async")
+            listed = await c.list_characters()
+            got = await c.get_character(ch.id)
+            r = await c.animate(speech, format="glb", character_id=ch.id)
+            await c.delete_character(ch.id)
+            with pytest.raises(ApiError) as e:
+                await c.get_character(ch.id)
+            return off, joy, ch, listed, got, r, e.value
+
+    off, joy, ch, listed, got, r, err = asyncio.run(go())
+    assert off.animation.living_face is None and not _blink(off.output).any()
+    assert joy.animation.living_face["emotion"] is True and not _blink(joy.output).any()
+    assert ch.name == "async" and got == ch and ch.id in {x.id for x in listed}
+    assert unpack_glb(r.output)[0]["meshes"] == unpack_glb(tiny_character())[0]["meshes"] and err.status == 404
