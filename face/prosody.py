@@ -65,10 +65,18 @@ class Prosody:
 # ----------------------------------------------------------------------------- frame features
 
 
-def _segments(audio: np.ndarray, centres: np.ndarray, before: int, length: int) -> np.ndarray:
-    idx = centres[:, None] - before + np.arange(length)[None, :]
-    padded = np.concatenate([np.zeros(length, np.float64), audio, np.zeros(length, np.float64)])
-    return padded[idx + length]
+def _segments(audio: np.ndarray, centres: np.ndarray, before: int, length: int, base: int = 0) -> np.ndarray:
+    """Rows audio[c - before : c - before + length] for ascending centres c (absolute sample indices; `audio`
+    starts at sample `base`), zeros outside the audio."""
+    if len(centres) == 0:
+        return np.zeros((0, length), np.float64)
+    start = int(centres[0]) - before
+    stop = int(centres[-1]) - before + length
+    buf = np.zeros(stop - start, np.float64)
+    lo, hi = max(start, base), min(stop, base + len(audio))
+    if hi > lo:
+        buf[lo - start : hi - start] = audio[lo - base : hi - base]
+    return np.lib.stride_tricks.sliding_window_view(buf, length)[centres - before - start]
 
 
 def frame_centres(num_frames: int, fps: int, sr: int = SAMPLE_RATE) -> np.ndarray:
@@ -116,6 +124,7 @@ class ProsodyStream:
             raise ValueError(f"prosody needs {SAMPLE_RATE} Hz audio, got {sr}")
         self.fps, self.sr = int(fps), int(sr)
         self.audio = np.zeros(0, np.float64)
+        self.base = 0  # the sample index of audio[0]: a stream drops the audio no frame to come reads
         self.final = False
         self._lv = _Levels()
         self._e = np.zeros(0, np.float32)
@@ -132,6 +141,11 @@ class ProsodyStream:
     def push(self, samples: np.ndarray) -> None:
         self.audio = np.concatenate([self.audio, np.asarray(samples, np.float64).reshape(-1)])
         self._update()
+        # the next frame's windows start at its centre - ENERGY_WINDOW / 2 (YIN's at - YIN_WINDOW / 2)
+        keep = int(frame_centres(len(self._e) + 1, self.fps, self.sr)[-1]) - ENERGY_WINDOW // 2
+        if keep - self.base > len(self.audio) // 2 and keep > self.base:
+            self.audio = self.audio[keep - self.base :].copy()
+            self.base = keep
 
     def finish(self, total_frames: int | None = None) -> None:
         """The audio has ended: frames up to its end (or `total_frames`) get features from the zero padding."""
@@ -139,10 +153,11 @@ class ProsodyStream:
         self._update(total_frames)
 
     def _ready_frames(self, total: int | None) -> int:
+        heard = self.base + len(self.audio)
         if self.final:
-            return int(total) if total is not None else int(round(len(self.audio) * self.fps / self.sr))
-        n = int(len(self.audio) * self.fps / self.sr) + 1
-        while n > 0 and samples_needed(n, self.fps, self.sr) > len(self.audio):
+            return int(total) if total is not None else int(round(heard * self.fps / self.sr))
+        n = int(heard * self.fps / self.sr) + 1
+        while n > 0 and samples_needed(n, self.fps, self.sr) > heard:
             n -= 1
         return n
 
@@ -154,15 +169,15 @@ class ProsodyStream:
                 self._detect(len(self._e))
             return
         cen = frame_centres(n, self.fps, self.sr)[have:]
-        a = self.audio
-        e = _energy_at(a, cen)
+        a, base = self.audio, self.base
+        e = _energy_at(a, cen, base)
         self._e = np.concatenate([self._e, e])
         speech = self._speech_levels(have, n)
         # F0 is only ever read on speech frames (the levels and prosody() mask the rest): YIN skips the others
         f0, ap = np.full(n - have, np.nan, np.float32), np.ones(n - have, np.float32)
         on = np.flatnonzero(speech)
         if len(on):
-            f0[on], ap[on] = _yin_at(a, cen[on], self.sr)
+            f0[on], ap[on] = _yin_at(a, cen[on], self.sr, base)
         self._f0 = np.concatenate([self._f0, f0])
         self._ap = np.concatenate([self._ap, ap])
         self._f0_levels(have, n)
@@ -323,18 +338,18 @@ class ProsodyStream:
         )
 
 
-def _energy_at(audio: np.ndarray, centres: np.ndarray) -> np.ndarray:
+def _energy_at(audio: np.ndarray, centres: np.ndarray, base: int = 0) -> np.ndarray:
     h = ENERGY_WINDOW // 2
-    x = _segments(audio, centres, h, ENERGY_WINDOW)  # zeros outside the audio, as the clipped windows
+    x = _segments(audio, centres, h, ENERGY_WINDOW, base)  # zeros outside the audio, as the clipped windows
     ms = np.einsum("ij,ij->i", x, x) / ENERGY_WINDOW
     return (10.0 * np.log10(ms + 1e-10)).astype(np.float32)
 
 
-def _yin_at(audio: np.ndarray, centres: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
+def _yin_at(audio: np.ndarray, centres: np.ndarray, sr: int, base: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """YIN per frame centre, in blocks of 256 frames so a stream's chunks and a whole clip compute alike."""
     outs_f, outs_a = [], []
     for k in range(0, len(centres), 256):
-        f, a = _yin_block(audio, centres[k : k + 256], sr)
+        f, a = _yin_block(audio, centres[k : k + 256], sr, base)
         outs_f.append(f)
         outs_a.append(a)
     if not outs_f:
@@ -342,11 +357,11 @@ def _yin_at(audio: np.ndarray, centres: np.ndarray, sr: int) -> tuple[np.ndarray
     return np.concatenate(outs_f), np.concatenate(outs_a)
 
 
-def _yin_block(audio, centres, sr):
+def _yin_block(audio, centres, sr, base=0):
     W = YIN_WINDOW
     tau_min, tau_max = int(sr / F0_MAX), int(sr / F0_MIN)
     N = W + tau_max
-    x = _segments(audio, centres, W // 2, N)
+    x = _segments(audio, centres, W // 2, N, base)
     return _yin_frames(x, sr, W, tau_min, tau_max)
 
 

@@ -149,22 +149,32 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
     return json.loads(gltf.gltf_to_json()), bytes(blob)
 
 
-# (base, basis, faces, name) -> static part; keyed by object identity, holding the arrays so ids stay valid.
+# (base, faces, name, target names, basis shape) -> static part; keyed by object identity, holding the arrays
+# so ids stay valid. A living face's basis is a new array each clip (the speech basis plus the layer's channels):
+# equal contents count as a hit (comparing is ~1 ms, rebuilding the static part ~45 ms).
 _STATIC_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
 _STATIC_CACHE_SIZE = 16
 _STATIC_LOCK = threading.Lock()
 
 
 def _cached_static(anim: Animation, name: str, target_names: list[str] | None = None) -> tuple[dict, bytes]:
-    key = (id(anim.base), id(anim.basis), id(anim.faces), name, tuple(target_names or ()))
+    basis = anim.basis
+    key = (id(anim.base), id(anim.faces), name, tuple(target_names or ()), np.shape(basis))
     with _STATIC_LOCK:
         hit = _STATIC_CACHE.get(key)
-        if hit is not None and hit[0] is anim.base and hit[1] is anim.basis and hit[2] is anim.faces:
-            _STATIC_CACHE.move_to_end(key)
-            return hit[3], hit[4]
+    if (
+        hit is not None
+        and hit[0] is anim.base
+        and hit[2] is anim.faces
+        and (hit[1] is basis or np.array_equal(hit[1], basis))
+    ):
+        with _STATIC_LOCK:
+            if key in _STATIC_CACHE:
+                _STATIC_CACHE.move_to_end(key)
+        return hit[3], hit[4]
     doc, blob = _static_part(anim, name, target_names)
     with _STATIC_LOCK:
-        _STATIC_CACHE[key] = (anim.base, anim.basis, anim.faces, doc, blob)
+        _STATIC_CACHE[key] = (anim.base, basis, anim.faces, doc, blob)
         while len(_STATIC_CACHE) > _STATIC_CACHE_SIZE:
             _STATIC_CACHE.popitem(last=False)
     return doc, blob

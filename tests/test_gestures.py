@@ -192,3 +192,30 @@ def test_blink_rate_on_a_minute_of_synthetic_speech():
     assert 15 <= rate <= 30, rate
     bounds = np.array(sorted(set(P.frames("pause")) | set(P.frames("phrase_end")) | {e for _, e in P.pauses()}))
     assert near([b.frame for b in g.blinks], bounds, 6).mean() >= 0.6
+
+
+def test_a_layered_glb_reuses_its_static_part_with_the_same_bytes():
+    """A living face's basis is a new array per clip: the GLB's static part is found by content, and a hit
+    writes exactly the bytes a cold cache writes."""
+    from imitator.assets import default_model_dir
+    from imitator.runtime import gltf
+    from imitator.runtime.inference import Runtime
+
+    rt = Runtime.load(default_model_dir(), threads=1)
+    clips = [decode_audio(c, max_seconds=None) for c in sorted(DEV.glob("*.wav"))[:2]]
+    anims = [rt.layers.apply(rt.animate(a), a, GestureConfig(seed=1, brows=0.0)) for a in clips]
+    assert anims[0].basis is not anims[1].basis and anims[0].basis.shape == anims[1].basis.shape
+    gltf._STATIC_CACHE.clear()
+    first = gltf.write_glb(anims[0])
+    assert len(gltf._STATIC_CACHE) == 1
+    warm = gltf.write_glb(anims[1])
+    assert len(gltf._STATIC_CACHE) == 1  # the second clip hit the first one's entry
+    gltf._STATIC_CACHE.clear()
+    assert gltf.write_glb(anims[1]) == warm and gltf.write_glb(anims[0]) == first and first != warm
+    # another basis of the same shape and names is not taken for it
+    other = anims[1].basis.copy()
+    other[-1] *= 2.0
+    from dataclasses import replace
+
+    changed = gltf.write_glb(replace(anims[1], basis=other))
+    assert changed != warm and len(gltf._STATIC_CACHE) == 1

@@ -70,3 +70,18 @@ def test_a_stream_in_chunks_gives_the_clips_prosody():
     assert part.events == whole.events and len(whole.events) > 20
     again = analyse(a, 30, T)
     assert again.events == whole.events and np.array_equal(again.f0_st, whole.f0_st, equal_nan=True)
+
+
+def test_a_long_stream_keeps_only_the_audio_its_next_frames_read():
+    a = np.concatenate([decode_audio(c, max_seconds=None) for c in sorted(DEV.glob("*.wav"))[:6]])
+    T = int(len(a) * 30 / SR)
+    s = ProsodyStream(30)
+    longest = 0
+    for k in range(0, len(a), 1600):  # 100 ms chunks
+        s.push(a[k : k + 1600])
+        longest = max(longest, len(s.audio))
+    s.finish(T)
+    assert len(a) > 20 * SR and longest < 2 * SR and s.base > len(a) - 2 * SR
+    whole = analyse(a, 30, T)
+    part = s.prosody()
+    assert np.array_equal(part.f0, whole.f0, equal_nan=True) and part.events == whole.events
