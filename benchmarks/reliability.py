@@ -331,3 +331,145 @@ def deep_json_start(depth: int = 200_000, with_key: bool = False) -> Callable[[S
             out.count(asyncio.run(ws_session(srv.port, body, headers=hdr, deadline_s=30.0)))
 
     return attack
+
+
+# ------------------------------------------------------------------ transcript alignment beside a live stream
+TRANSCRIPT = "the quick brown fox jumps over the lazy dog near the river bank while we wait for the train "
+
+
+def _speech_wav(seconds: float) -> bytes:
+    from harness.audio import speech, wav_bytes
+
+    return wav_bytes(speech(seconds))
+
+
+def live_stream(url: str, seconds: float, result: dict, started: threading.Event) -> None:
+    """A real-time client: 100 ms pcm_s16le chunks for `seconds`, then end. result: the largest gap between two
+    frames messages (s), frames received, the end message's stats."""
+    import json
+
+    import numpy as np
+    from websockets.sync.client import connect
+
+    from harness.audio import speech
+
+    pcm = (np.clip(speech(seconds), -1, 1) * 32767).astype("<i2").tobytes()
+    chunk = 3200  # 100 ms of 16-bit samples
+    arrivals: list[float] = []
+    with connect(
+        url.replace("http://", "ws://") + "/v1/stream",
+        additional_headers={"Authorization": f"Bearer {KEY}"},
+        max_size=None,
+    ) as ws:
+        ws.send(json.dumps({"type": "start"}))
+        assert json.loads(ws.recv(timeout=30))["type"] == "header"
+
+        def reader() -> None:
+            while True:
+                msg = json.loads(ws.recv(timeout=60))
+                if msg["type"] == "frames":
+                    arrivals.append(time.monotonic())
+                if msg["type"] in ("end", "error"):
+                    result["end"] = msg
+                    return
+
+        t = threading.Thread(target=reader, daemon=True)
+        t.start()
+        t0 = time.monotonic()
+        started.set()
+        for i in range(0, len(pcm), chunk):
+            time.sleep(max(0.0, t0 + i / 32000 - time.monotonic()))  # real time
+            ws.send(pcm[i : i + chunk])
+        ws.send(json.dumps({"type": "end"}))
+        t.join(60)
+    gaps = np.diff(arrivals) if len(arrivals) > 1 else np.zeros(1)
+    result.update(max_gap_s=float(gaps.max()), frames_messages=len(arrivals))
+
+
+def text_animation_beside_stream(audio_s: float = 120.0, stream_s: float = 12.0) -> Callable[[Server, Outcome], None]:
+    """Issue 35 (3): one long animation with a long transcript while a live stream runs and /healthz is probed."""
+
+    def attack(srv: Server, out: Outcome) -> None:
+        import httpx
+
+        wav = _speech_wav(audio_s)
+        text = (TRANSCRIPT * 200)[: int(audio_s * 15)]
+        stream: dict = {}
+        started = threading.Event()
+        st = threading.Thread(target=live_stream, args=(srv.url, stream_s, stream, started), daemon=True)
+        st.start()
+        started.wait(30)
+        time.sleep(1.0)
+        anim: dict = {}
+
+        def animate() -> None:
+            try:
+                r = httpx.post(
+                    srv.url + "/v1/animations",
+                    files={"audio": ("a.wav", wav)},
+                    data={"format": "npz", "text": text},
+                    headers={"Authorization": f"Bearer {KEY}"},
+                    timeout=300,
+                )
+                anim["status"] = r.status_code
+            except httpx.HTTPError as e:
+                anim["status"] = repr(e)
+
+        at = threading.Thread(target=animate, daemon=True)
+        at.start()
+        waits = []
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            while at.is_alive() or st.is_alive():
+                t0 = time.monotonic()
+                try:
+                    c.get("/healthz")
+                except httpx.HTTPError:
+                    waits.append(30.0)
+                    out.count("hang")
+                else:
+                    waits.append(time.monotonic() - t0)
+                time.sleep(0.1)
+        at.join(300)
+        st.join(60)
+        out.tried += 1 + 1 + len(waits)
+        out.count(f"http {anim.get('status')}")
+        out.count("stream " + str(stream.get("end", {}).get("type")))
+        out.status["healthz_max_s"] = round(max(waits), 3)
+        out.status["stream_max_gap_s"] = round(stream.get("max_gap_s", 99.0), 3)
+        out.status["stream_late_frames"] = stream.get("end", {}).get("stats", {}).get("late_frames")
+
+    return attack
+
+
+def concurrent_text_animations(n: int = 32, audio_s: float = 2.0) -> Callable[[Server, Outcome], None]:
+    """Issue 35 (3): `n` short text animations at once (each request thread used to keep its own aligner)."""
+
+    def attack(srv: Server, out: Outcome) -> None:
+        import httpx
+
+        wav = _speech_wav(audio_s)
+
+        async def all_of_them() -> list:
+            async with httpx.AsyncClient(base_url=srv.url, timeout=300) as c:
+
+                async def one():
+                    try:
+                        r = await c.post(
+                            "/v1/animations",
+                            files={"audio": ("a.wav", wav)},
+                            data={"format": "npz", "text": TRANSCRIPT[:40]},
+                            headers={"Authorization": f"Bearer {KEY}"},
+                        )
+                        return f"http {r.status_code}"
+                    except httpx.TimeoutException:
+                        return "hang"
+                    except httpx.HTTPError:
+                        return "closed"
+
+                return await asyncio.gather(*(one() for _ in range(n)))
+
+        for what in asyncio.run(all_of_them()):
+            out.tried += 1
+            out.count(what)
+
+    return attack

@@ -104,10 +104,12 @@ class Runtime:
     """`Inference` on one Animator. Thread-safe: clips and streams may run in parallel (ORT sessions allow
     concurrent runs; each stream holds its own state)."""
 
-    def __init__(self, animator: Animator):
+    def __init__(self, animator: Animator, aligner: Any = None):
         self.animator = animator  # its profile cache (evict_profile, cached_profiles) and model facts
         self.layers = FaceLayers()  # the living face's gestures and emotion (runtime/living.py)
-        self._aligner: Any = None  # the transcript aligner (pocketsphinx), made on first use
+        # the transcript aligner (align(audio, text) -> TextAlignment): the caller's (the service runs it in worker
+        # processes, service/alignment_pool.py), else a TranscriptAligner made on first use
+        self._aligner: Any = aligner
         self._lock = threading.Lock()
 
     @property
@@ -116,8 +118,8 @@ class Runtime:
         return self.animator.fps
 
     @classmethod
-    def load(cls, model_dir: Path, threads: int = 1, **animator_options: Any) -> Runtime:
-        return cls(Animator(model_dir, threads=threads, **animator_options))
+    def load(cls, model_dir: Path, threads: int = 1, aligner: Any = None, **animator_options: Any) -> Runtime:
+        return cls(Animator(model_dir, threads=threads, **animator_options), aligner=aligner)
 
     def animate(
         self, audio: np.ndarray, profile: ProfileRef = None, options: AnimateOptions | None = None

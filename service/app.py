@@ -10,6 +10,7 @@ from pathlib import Path
 
 from fastapi import FastAPI
 
+from .alignment_pool import ProcessAligner
 from .auth import load_keyring
 from .blob_reaper import BlobReaper, ReaperThread
 from .blobs import open_blob_store
@@ -61,6 +62,7 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
         run_dir=settings.run_dir,
         max_streams=settings.max_streams,
         on_streams=metrics.streams_active.set,
+        aligner=ProcessAligner(settings.alignment_workers) if settings.alignment_workers else None,
     )
     fleet = bool(settings.queue_url)
     if fleet:  # fleet mode: jobs go to the queue; `imitator worker` processes run them (docs/fleet.md)
@@ -101,6 +103,8 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
         finally:
             dispatcher.stop()
             reaper_thread.stop()
+            if engine.aligner is not None:
+                engine.aligner.close()
             streams.close()
             data_lock.release()
 

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -146,7 +146,9 @@ class Engine:
         run_dir: Path | None = None,
         max_streams: int = 64,
         on_streams: Callable[[int], None] | None = None,
+        aligner: Any = None,
     ):
+        self.aligner = aligner  # transcript alignment (service/alignment_pool.py); None: the runtime's own
         self.model_dir = Path(model_dir)
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.threads = threads
@@ -190,7 +192,7 @@ class Engine:
         try:
             from imitator.runtime.inference import Runtime
 
-            self.runtime = Runtime.load(self.model_dir, threads=self.threads)
+            self.runtime = Runtime.load(self.model_dir, threads=self.threads, aligner=self.aligner)
             self.error = None
             log.info("model %s loaded from %s (%d vertices)", self.model_version, self.model_dir, self.num_vertices)
         except Exception as e:  # the API still starts; /readyz says why it is not ready

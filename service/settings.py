@@ -71,6 +71,12 @@ class Settings(BaseSettings):
     )
     threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per animation.")
     max_concurrent_animations: int = Field(1, ge=1)
+    alignment_workers: int = Field(
+        1,
+        ge=0,
+        description="processes aligning transcripts (pocketsphinx, which holds the GIL: in the API process it "
+        "stalls every request and stream); 0: in the request's thread",
+    )
     body_read_timeout_s: float = Field(60, gt=0, description="longest wait for the next piece of a request body")
     body_total_timeout_s: float = Field(900, gt=0, description="longest time a whole request body may take")
     header_timeout_s: float = Field(10, gt=0, description="longest time a request's headers may take to arrive")

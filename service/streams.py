@@ -177,9 +177,10 @@ def decode_pcm(data: bytes, encoding: str) -> np.ndarray:
 class StreamStats:
     started: float = field(default_factory=time.perf_counter)
     first_audio: float | None = None
+    audio_origin: float | None = None  # when sample 0 left a real-time client: first_audio - the first chunk's length
     audio_samples: int = 0
     frames_sent: int = 0
-    late_frames: int = 0
+    late_frames: int = 0  # frames sent over 100 ms after their audio arrived, or was due from a real-time client
     compute_ms: list = field(default_factory=list)  # per audio message: arrival to frames sent
     cpu_ms: float = 0.0  # this stream's share of its batches' CPU time
     batch_streams: list = field(default_factory=list)  # per message that made frames: streams in its batch

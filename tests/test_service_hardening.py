@@ -563,3 +563,52 @@ def test_after_the_stop_signal_an_enrolment_is_refused_and_no_job_is_claimed(tmp
         app.state.services.dispatcher.wake()
         time.sleep(1.0)
         assert store.get_job("j1").status == "queued"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 0])
+def test_transcript_alignment_stalls_neither_the_server_nor_a_stream(tmp_path, workers):
+    """Issue 35 (3): pocketsphinx holds the GIL, so a long text animation aligned in the request's thread stalled
+    /healthz and a live stream's frames for seconds, and the stream's late_frames said 0. In the alignment
+    processes (IMITATOR_ALIGNMENT_WORKERS=1, the default) /healthz answers within 0.5 s and the stream's frames
+    keep coming; aligned in-thread (0) the stall is there, and late_frames now counts it."""
+    from benchmarks.reliability import Server, run_attack, text_animation_beside_stream
+
+    srv = Server(tmp_path, model_dir=EXPORT, env={"IMITATOR_ALIGNMENT_WORKERS": str(workers)})
+    srv.start()
+    try:
+        out = run_attack(srv, "text-animation-beside-stream", text_animation_beside_stream(audio_s=120.0))
+    finally:
+        srv.stop()
+    assert out.status.get("http 201") == 1 and out.status.get("stream end") == 1 and out.hangs == 0, out
+    if workers:
+        assert out.status["healthz_max_s"] < 0.5 and out.status["stream_max_gap_s"] < 1.0, out
+    else:  # the stall, and the frames it made late counted as late
+        assert out.status["stream_max_gap_s"] > 1.0, out
+        # every frame due during the stall (30 fps) was late; measured from when the server read the audio
+        # (the old count) a 2.9 s stall made 3 late frames
+        assert out.status["stream_late_frames"] >= 30 * (out.status["stream_max_gap_s"] - 0.5), out
+
+
+@pytest.mark.slow
+def test_concurrent_text_animations_keep_memory_bounded(tmp_path):
+    """Issue 35 (3): 32 short text animations at once took RSS from 0.8 to 2.55 GB (a pocketsphinx aligner per
+    request thread, kept). With one alignment process the server grows by under 300 MB, and the pool's one
+    process holds one aligner."""
+    from benchmarks.reliability import Server, concurrent_text_animations, rss_mb, run_attack
+
+    srv = Server(tmp_path, model_dir=EXPORT)
+    srv.start()
+    try:
+        out = run_attack(srv, "32-text-animations", concurrent_text_animations(32))
+        # the pool is started from a request's thread: its processes are that thread's children
+        children = {
+            int(p) for t in Path(f"/proc/{srv.pid}/task").iterdir() for p in (t / "children").read_text().split()
+        }
+        child_rss = [rss_mb(p)[0] for p in children]
+    finally:
+        srv.stop()
+    assert out.tried == 32 and out.server_5xx == 0 and out.hangs == 0, out
+    assert set(out.status) <= {"http 201", "http 503"} and out.status.get("http 201", 0) >= 1, out
+    assert out.peak_rss_mb - out.rss_before_mb < 300, out
+    assert 1 <= len(children) <= 2 and all(r < 400 for r in child_rss), child_rss  # the aligner (+ spawn's tracker)

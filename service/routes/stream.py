@@ -23,6 +23,7 @@ import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
+from imitator.constants import SAMPLE_RATE
 from imitator.runtime.animator import ModelFileMissing
 
 from ..engine import Busy
@@ -61,7 +62,6 @@ async def stream(websocket: WebSocket):
     owner = keyring.owner_for_header(header) if header is not None else None
     await websocket.accept()
     slot = None  # the Engine's admission slot for this stream, held until it ends
-    live = None
     try:
         if header is not None and owner is None:  # refused before any message of the client's is read
             raise StreamError("unauthorized", "unknown API key", close_code=4401)
@@ -101,7 +101,7 @@ async def stream(websocket: WebSocket):
         except Busy as e:
             raise StreamError("busy", e.detail, close_code=1013) from None
         fps = svc.engine.fps
-        phase = hub.pick_phase(block_frames_for(start, fps), fps, start.lookahead_ms)
+        phase = hub.claim_phase(websocket, block_frames_for(start, fps), fps, start.lookahead_ms)
         try:
             live = await hub.run(
                 LiveStream,
@@ -134,7 +134,6 @@ async def stream(websocket: WebSocket):
                 }
             )
         )
-        hub.track(live)
         await _run_stream(websocket, live, start, settings, hub, metrics)
     except StreamError as e:
         await _fail(websocket, e)
@@ -144,8 +143,7 @@ async def stream(websocket: WebSocket):
         log.exception("stream failed")
         await _fail(websocket, StreamError("internal-error", "the stream failed on the server (logged)", 1011))
     finally:
-        if live is not None:
-            hub.untrack(live)
+        hub.release_phase(websocket)
         if slot is not None:
             slot.release()
 
@@ -176,6 +174,7 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
             samples = decode_pcm(data, start.encoding)
             if stats.first_audio is None:
                 stats.first_audio = arrived
+                stats.audio_origin = arrived - samples.size / start.sample_rate
             stats.audio_samples += samples.size
             # the client must keep up with real time (after a grace period): a stalled sender is dropped
             behind = (arrived - stats.first_audio) - stats.audio_samples / start.sample_rate
@@ -228,9 +227,14 @@ async def _send_frames(websocket, frames: list[Outgoing], arrived: float, stats,
             await websocket.send_text(f.payload)
         stats.frames_sent += f.frames
         metrics.stream_frames.inc(f.frames)
-    ms = (time.perf_counter() - arrived) * 1e3
-    stats.compute_ms.append(ms)
-    if frames and ms > 100.0:  # final frames that left more than 100 ms after their audio came
+    now = time.perf_counter()
+    stats.compute_ms.append((now - arrived) * 1e3)
+    # late against real time too: a server whose loop stalled (the GIL held elsewhere) reads a real-time client's
+    # messages late, and measured from that read its frames looked on time
+    due = arrived
+    if stats.audio_origin is not None:
+        due = min(arrived, stats.audio_origin + stats.audio_samples / SAMPLE_RATE)
+    if frames and (now - due) * 1e3 > 100.0:  # final frames that left more than 100 ms after their audio came
         late = sum(f.frames for f in frames)
         stats.late_frames += late
         metrics.stream_late_frames.inc(late)
