@@ -176,13 +176,14 @@ def _vector(mix) -> np.ndarray:
     return w
 
 
-def emotion_weights(spec, num_frames: int, fps: int) -> np.ndarray:
-    """(T,52) float32 ARKit weights of the emotion layer (zeros without an emotion)."""
+def emotion_weights(spec, num_frames: int, fps: int, start: int = 0) -> np.ndarray:
+    """(T,52) float32 ARKit weights of the emotion layer (zeros without an emotion) for frames [start, start + T):
+    a frame's weights depend on its time only, so a stream's blocks get the rows of the whole clip."""
     keys = spec if isinstance(spec, list) and all(isinstance(k, EmotionKey) for k in spec) else parse_emotion(spec)
     out = np.zeros((num_frames, len(ARKIT_NAMES)), np.float64)
     if not keys or num_frames == 0:
         return out.astype(np.float32)
-    t = (np.arange(num_frames) + 0.5) / fps
+    t = (np.arange(start, start + num_frames) + 0.5) / fps
     vecs = [_vector(k.mix) for k in keys]
     out[:] = vecs[0]
     for k in range(1, len(keys)):

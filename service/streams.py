@@ -63,6 +63,9 @@ class StartMessage(BaseModel):
     frame_format: Literal["json", "f16"] = "json"
     # where this stream's block grid starts, in frames (0 .. block frames - 1); null: the server picks one
     block_phase: int | None = Field(None, ge=0, le=29)
+    # the living face (service/stream_face.py): the REST API's values; absent: a speech-only stream, as before
+    gestures: Any = None
+    emotion: Any = None
 
 
 def parse_start(raw: str) -> StartMessage:
@@ -90,6 +93,9 @@ def parse_start(raw: str) -> StartMessage:
         )
     if len(set(msg.outputs)) != len(msg.outputs):
         raise StreamError("bad-start", "start message: outputs: each output at most once")
+    from .stream_face import face_config
+
+    face_config(msg.gestures, msg.emotion)  # a bad value ends the stream here, naming the field
     return msg
 
 
@@ -246,6 +252,9 @@ class LiveStream:
         self.stream = runtime.open_stream(profile_dir, self.options)
         # the ARKit solve against this profile's targets, prepared once for every block (runtime/blendshapes.py)
         self._arkit = arkit_solver.fit(self.stream.template) if "arkit" in start.outputs else None
+        from .stream_face import open_face
+
+        self.face = open_face(start, self.stream, arkit_solver, profile_dir, runtime)  # None: speech only
 
     def names(self) -> dict:
         out = {}
@@ -255,19 +264,31 @@ class LiveStream:
             out["arkit"] = list(ARKIT_NAMES)
         if "basis" in self.start.outputs:
             out["basis"] = [f"basis_{k:02d}" for k in range(self.stream.num_weights)]
+        if self.face is not None:
+            from .stream_face import face_names
+
+            return face_names(self.face, out)
         return out
 
     def push(self, samples: np.ndarray) -> list[dict]:
         from imitator.runtime.streaming import StreamTooLong
 
         try:
-            return [self._message(b) for b in self.stream.push(samples)]
+            blocks = self.stream.push(samples)
+            if self.face is not None:
+                self.face.feed(samples)
+                return self._face_messages(blocks)
+            return [self._message(b) for b in blocks]
         except StreamTooLong as e:
             raise StreamError("audio-too-long", f"{e}; end it and start another", close_code=1009) from None
 
     def finish(self) -> list[dict]:
         try:
-            return [self._message(b) for b in self.stream.finish()]
+            blocks = self.stream.finish()
+            if self.face is not None:
+                self.face.end()
+                return self._face_messages(blocks)
+            return [self._message(b) for b in blocks]
         except ValueError as e:
             raise StreamError("audio-too-short", str(e)) from None
 
@@ -278,12 +299,16 @@ class LiveStream:
             self.stream.feed(samples)
         except StreamTooLong as e:
             raise StreamError("audio-too-long", f"{e}; end it and start another", close_code=1009) from None
+        if self.face is not None:
+            self.face.feed(samples)
 
     def end(self) -> None:
         try:
             self.stream.end()
         except ValueError as e:
             raise StreamError("audio-too-short", str(e)) from None
+        if self.face is not None:
+            self.face.end()
 
     @property
     def arkit_fit(self):
@@ -292,6 +317,8 @@ class LiveStream:
 
     def outgoing(self, blocks: list[FrameBlock], arkit: list[np.ndarray] | None) -> list[Outgoing]:
         """The blocks as messages in the stream's frame format; `arkit`: their solved weights (or None)."""
+        if self.face is not None:
+            return self._face_outgoing(blocks, arkit)
         out = []
         for i, b in enumerate(blocks):
             w = arkit[i] if arkit is not None else None
@@ -301,6 +328,34 @@ class LiveStream:
             else:
                 out.append(Outgoing(json.dumps(self._message(b, w), separators=(",", ":")), b.count))
         return out
+
+    # -- the living face (service/stream_face.py): blocks held until their layer rows are decided ------------
+    def _face_messages(self, blocks: list[FrameBlock], arkit: list[np.ndarray] | None = None) -> list[dict]:
+        from .stream_face import face_message
+
+        assert self.face is not None
+        if arkit is None and self._arkit is not None:
+            arkit = [self._arkit.solve(b.vertices - self.stream.template[None]) for b in blocks]
+        ready = self.face.release(blocks, arkit)
+        return [face_message(fb, self.fps, SAMPLE_RATE, self.start.outputs) for fb in ready]
+
+    def _face_outgoing(self, blocks: list[FrameBlock], arkit: list[np.ndarray] | None) -> list[Outgoing]:
+        assert self.face is not None
+        if self.start.frame_format == "f16":  # emotion only (open_face refuses gestures with f16)
+            ready = self.face.release(blocks, arkit)
+            return [
+                Outgoing(
+                    encode_f16(
+                        fb.block.start,
+                        fb.block.audio_samples / SAMPLE_RATE,
+                        fb.arkit,
+                        fb.basis if "basis" in self.start.outputs else None,
+                    ),
+                    fb.block.count,
+                )
+                for fb in ready
+            ]
+        return [Outgoing(json.dumps(m, separators=(",", ":")), len(m["t"])) for m in self._face_messages(blocks, arkit)]
 
     def _message(self, block, arkit: np.ndarray | None = None) -> dict:
         n = block.count
