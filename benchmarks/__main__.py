@@ -60,11 +60,34 @@ def bench_stream(
     ),
     out: Path = typer.Option(Path("benchmarks/results"), help="Directory for stream.json and stream.md."),
     threads: int = typer.Option(2, min=1, help="The server's stream threads."),
+    parts: str = typer.Option("quality,compute,latency,capacity", help="Which parts to run (comma-separated)."),
+    cores: str = typer.Option("1,2", help="Capacity: the core counts to pin server and clients to (taskset)."),
+    settings: str = typer.Option("quick,match", help="quick (300/100) and/or match (700/500)."),
+    arrivals: str = typer.Option("random,simultaneous", help="Capacity: how the streams start."),
+    levels: str = typer.Option("", help="Capacity: stream counts to try (default: per setting, up to 30 / 48)."),
+    repeats: int = typer.Option(3, min=1, help="Capacity: runs per level; a level holds when all of them do."),
+    seconds: float = typer.Option(8.0, help="Capacity: audio per stream."),
+    clips: int = typer.Option(0, help="Use only the first N clips (0: all; for a smoke run)."),
 ):
-    """Live streaming: stream-vs-offline quality on real speech, latency per chunk size, concurrent real-time streams, memory."""
+    """Live streaming: quality vs offline on real speech, per-stream compute, latency, capacity on 1 and 2 cores."""
     from benchmarks import stream as mod
 
-    res = mod.run(model_dir, speech_dir, out_dir=out, threads=threads, log=typer.echo)
+    split = lambda s: [x for x in s.split(",") if x]  # noqa: E731
+    res = mod.run(
+        model_dir,
+        speech_dir,
+        out_dir=out,
+        threads=threads,
+        parts=split(parts),
+        cores=[int(x) for x in split(cores)],
+        settings=split(settings),
+        arrivals=split(arrivals),
+        levels=[int(x) for x in split(levels)] or None,
+        repeats=repeats,
+        seconds=seconds,
+        clips_limit=clips or None,
+        log=typer.echo,
+    )
     typer.echo(mod.markdown(res))
 
 
@@ -330,6 +353,18 @@ def evaluate_speech(
         corpus=corpus,
     )
     typer.echo((out / f"{name}.md").read_text())
+
+
+@app.command("reliability")
+def bench_reliability(
+    out: Path = typer.Option(Path("benchmarks/results"), help="Directory for reliability.json and reliability.md."),
+):
+    """Chaos suite: issue 17's and issue 35's attacks against a real server (tries, 5xx, hangs, peak RSS, recovery)."""
+    from benchmarks import reliability as mod
+
+    res = mod.run_suite(log=typer.echo)
+    mod.write(res, out)
+    typer.echo(mod.markdown(res))
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ def _encoder(plans: list[BlockPlan], batch: bool, stats: BatchStats) -> None:
     for group in groups.values():
         stats.whisper.append(len(group))
         calls = [p.whisper_call for p in group if p.whisper_call is not None]
-        if session is None:
+        if session is None or len(calls) == 1:  # alone: the single-stream graph reads the kept frames in place
             feats, k, v = calls[0].owner.session.run(None, calls[0].feeds())
             results = [(feats[0], k, v)]
         else:

@@ -71,7 +71,7 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
         dispatcher = FleetDispatcher(settings, store, metrics, blobs=blobs)
     else:
         dispatcher = JobDispatcher(settings, store, metrics, blobs=blobs)
-    streams = StreamHub(settings.stream_threads)
+    streams = StreamHub(settings.stream_threads, batch=settings.stream_batch)
 
     data_lock = DataDirLock(data_dir)
     reaper = BlobReaper(store, blobs, settings.orphan_blob_age_s)

@@ -98,6 +98,11 @@ class Settings(BaseSettings):
         description="how a stream runs the Whisper encoder: 'cached' keeps each layer's keys/values "
         "(closer to offline, less compute, about 4 MB per stream); 'window' re-runs it on a sliding window per block",
     )
+    stream_batch: bool = Field(
+        True,
+        description="compute the blocks of streams that fall due together in one batch (docs/streaming.md); "
+        "false: each stream's blocks alone",
+    )
     stream_idle_timeout_s: float = Field(10, gt=0, description="longest wait for a stream's next message")
     stream_slow_timeout_s: float = Field(10, gt=0, description="how far behind real time a stream's audio may fall")
     log_level: str = "info"

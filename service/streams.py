@@ -392,6 +392,13 @@ class BatchShare:
     queued_ms: float
 
 
+def phase_step(block_frames: int) -> int:
+    """The server's phases are multiples of 3 frames (100 ms: 5 encoder frames) for blocks of 6 frames and more,
+    so that every phase's blocks have the same encoder-step shape and streams on different phases still share
+    a batch when their blocks fall due together; shorter blocks take any phase."""
+    return 3 if block_frames >= 6 and block_frames % 3 == 0 else 1
+
+
 class StreamHub:
     """The compute pool shared by every stream (admission is the Engine's: service/engine.py), batching their
     audio messages (module docstring) and spreading their block phases."""
@@ -414,24 +421,23 @@ class StreamHub:
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
     # -- phases ------------------------------------------------------------------------------------
-    def pick_phase(self, block_frames: int, fps: int, lookahead_ms: int) -> int:
-        """The phase whose blocks fall due farthest (on the block period's circle) from the blocks of the
-        streams running now with the same period; 0 when there are none (so a lone stream's frames are the
-        default grid's)."""
-        if not self.spread_phases or block_frames <= 1:
-            return 0
+    def claim_phase(self, token: object, block_frames: int, fps: int, lookahead_ms: int) -> int:
+        """A phase for a new stream, held under `token` until `release_phase(token)`: the phase (a multiple of
+        phase_step) whose blocks fall due farthest, on the block period's circle, from those of the streams
+        holding one with the same period; 0 when there are none (so a lone stream's frames are the default
+        grid's). Chosen and recorded under one lock, so streams that start together get different phases."""
         period = block_frames / fps
         now = time.perf_counter()
         with self._lock:
             others = [off for per, off in self._phases.values() if abs(per - period) < 1e-9]
-        if not others:
-            return 0
-        best, best_gap = 0, -1.0
-        for phase in range(block_frames):
-            off = self._offset(now, phase, fps, lookahead_ms, period)
-            gap = min(min(abs(off - o), period - abs(off - o)) for o in others)
-            if gap > best_gap + 1e-9:
-                best, best_gap = phase, gap
+            best, best_gap = 0, -1.0
+            if self.spread_phases and others:
+                for phase in range(0, block_frames, phase_step(block_frames)):
+                    off = self._offset(now, phase, fps, lookahead_ms, period)
+                    gap = min(min(abs(off - o), period - abs(off - o)) for o in others)
+                    if gap > best_gap + 1e-9:
+                        best, best_gap = phase, gap
+            self._phases[id(token)] = (period, self._offset(now, best, fps, lookahead_ms, period))
         return best
 
     @staticmethod
@@ -440,16 +446,9 @@ class StreamHub:
         (mod B), and one is due `lookahead` after its last frame's time."""
         return (t0 + (phase - 1) / fps + lookahead_ms / 1000.0) % period
 
-    def track(self, live: LiveStream) -> None:
-        o = live.options
-        period = o.block_frames / live.fps
-        off = self._offset(time.perf_counter(), o.phase_frames, live.fps, o.lookahead_ms, period)
+    def release_phase(self, token: object) -> None:
         with self._lock:
-            self._phases[id(live)] = (period, off)
-
-    def untrack(self, live: LiveStream) -> None:
-        with self._lock:
-            self._phases.pop(id(live), None)
+            self._phases.pop(id(token), None)
 
     # -- batched compute ---------------------------------------------------------------------------
     async def push(self, live: LiveStream, samples: np.ndarray) -> tuple[list[Outgoing], BatchShare]:

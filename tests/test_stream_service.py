@@ -358,7 +358,8 @@ def test_concurrent_streams_are_batched_get_their_own_phases_and_their_engine_fr
     for t in threads:
         t.join(120)
     phases = [h["block_phase_frames"] for h, _ in results]
-    assert len(set(phases)) == 3 and all(0 <= p < 15 for p in phases), phases
+    # phases are picked by when blocks fall due (streams 50 ms apart): not all on one grid, each a 100 ms step
+    assert len(set(phases)) >= 2 and all(p in (0, 3, 6, 9, 12) for p in phases), phases
     batched = []
     runtime = Runtime.load(EXPORT, threads=1)
     for (header, msgs), audio in zip(results, audios, strict=True):
@@ -377,3 +378,22 @@ def test_concurrent_streams_are_batched_get_their_own_phases_and_their_engine_fr
         batched.append(max(int(k) for k in stats["batch_streams"]))
     # all three sent 100 ms chunks together: some of their messages were computed in one batch
     assert max(batched) >= 2, [m[-1]["stats"] for _, m in results]
+
+
+def test_streams_starting_together_get_spread_phases():
+    """Phases are chosen and held under one lock: five streams claiming at once at 500 ms blocks get the five
+    100 ms phases; a lone stream gets 0 (the default grid); a released phase is free again."""
+    from imitator.service.streams import StreamHub
+
+    hub = StreamHub(1)
+    try:
+        tokens = [object() for _ in range(5)]
+        phases = [hub.claim_phase(t, 15, 30, 700) for t in tokens]
+        assert phases[0] == 0 and sorted(phases) == [0, 3, 6, 9, 12], phases
+        assert hub.claim_phase(object(), 3, 30, 300) == 0  # another block period: its own circle
+        for t in tokens[1:]:
+            hub.release_phase(t)
+        assert hub.claim_phase(object(), 15, 30, 700) != 0  # the first one still holds phase 0
+        hub.release_phase(tokens[0])
+    finally:
+        hub.close()
