@@ -120,6 +120,9 @@ class WeightFit:
         for i, d in enumerate(displacements):
             by_length.setdefault(int(d.shape[0]), []).append(i)
         for T, idx in by_length.items():
+            if len(idx) == 1:  # nothing to stack
+                out[idx[0]] = self.solve(displacements[idx[0]], iterations, rho)
+                continue
             if T == 0 or self.active.size == 0:
                 for i in idx:
                     out[i] = np.zeros((T, self.K), np.float32)
@@ -131,11 +134,18 @@ class WeightFit:
             u = np.zeros_like(z)
             live = np.arange(len(idx))  # blocks still iterating
             for _ in range(iterations):
-                x = solve(H[live] + rho * (z[live] - u[live]))
-                z_new = np.clip(x + u[live], 0.0, 1.0)
-                u[live] += x - z_new
-                done = np.abs(z_new - z[live]).reshape(live.size, -1).max(1) < 1e-7
-                z[live] = z_new
+                if live.size == len(idx):  # all still iterating: whole arrays, no gathers
+                    x = solve(H + rho * (z - u))
+                    z_new = np.clip(x + u, 0.0, 1.0)
+                    u += x - z_new
+                    done = np.abs(z_new - z).reshape(live.size, -1).max(1) < 1e-7
+                    z = z_new
+                else:
+                    x = solve(H[live] + rho * (z[live] - u[live]))
+                    z_new = np.clip(x + u[live], 0.0, 1.0)
+                    u[live] += x - z_new
+                    done = np.abs(z_new - z[live]).reshape(live.size, -1).max(1) < 1e-7
+                    z[live] = z_new
                 live = live[~done]
                 if live.size == 0:
                     break
