@@ -16,8 +16,8 @@
 3. Lip-loss weights: w_t = exp(-(t - c)^2 / 2) (sigma 1 frame) for |t - c| <= 2 around every
    closure frame c, i.e. {1, 0.6065, 0.1353}; max over overlapping closures, 0 elsewhere.
 
-``label_sequence`` works on one (vertices, audio, text) triple (for a single clip, e.g. a user's own VOCASET-format data);
-``label_corpus`` labels a whole corpus directory in parallel, writes ``<spk>/<seq>.labels.npz``
+``label_sequence`` works on one (vertices, audio, text) triple (for a single clip, e.g. a user's own
+VOCASET-format data); ``label_corpus`` labels a whole corpus directory in parallel, writes ``<spk>/<seq>.labels.npz``
 and an aligner-accuracy report against the corpus's own ground-truth phone timings.
 """
 
@@ -294,7 +294,7 @@ def compare_to_truth(
     pairs = match_phones(ref, result.phones)
     onset_err = [abs(result.phone_times[j, 0] - true_times[i, 0]) * 1000.0 for i, j in pairs]
     bil_err = [abs(result.phone_times[j, 0] - true_times[i, 0]) * 1000.0 for i, j in pairs if ref[i] in BILABIALS]
-    hyp2frame = {int(j): int(f) for j, f in zip(result.bilabial_index, result.bilabial_frames)}
+    hyp2frame = {int(j): int(f) for j, f in zip(result.bilabial_index, result.bilabial_frames, strict=True)}
     ref2hyp = {i: j for i, j in pairs}
     t = int(lip_dist.shape[0])
     n_bil = found = frame_ok = 0

@@ -350,6 +350,6 @@ def frame_phones(phones, phone_times, num_frames: int, fps: int = 30) -> np.ndar
     if len(phones) == 0:
         return out
     t = np.arange(num_frames) / fps
-    for p, (a, b) in zip(phones, phone_times):
+    for p, (a, b) in zip(phones, phone_times, strict=True):
         out[(t >= a) & (t < b)] = phone_id(p)
     return out

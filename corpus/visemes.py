@@ -85,7 +85,7 @@ def blend_controls(
     C = len(BLEND_CONTROLS)
     num = np.zeros((len(times), C))
     den = np.full((len(times), C), 1e-6)
-    for p, (t0, t1) in zip(phones, phone_times):
+    for p, (t0, t1) in zip(phones, phone_times, strict=True):
         tgt = TARGETS.get(p)
         if tgt is None:
             raise KeyError(f"no articulatory target for phone {p!r}")
@@ -113,7 +113,7 @@ def blend_controls(
 def closure_intervals(phones, phone_times: np.ndarray) -> list[tuple[float, float, str]]:
     """Where the lips are sealed: all of M, the closure part of B and P."""
     out = []
-    for p, (t0, t1) in zip(phones, phone_times):
+    for p, (t0, t1) in zip(phones, phone_times, strict=True):
         if p in BILABIALS:
             end = t1 if p == "M" else t0 + CLOSURE_SHARE_STOP * (t1 - t0)
             out.append((float(t0), float(end), p))
@@ -148,7 +148,7 @@ def open_vowel_frames(phones, phone_times: np.ndarray, times: np.ndarray) -> lis
     from imitator.corpus.phones import OPEN_VOWELS
 
     out = []
-    for p, (t0, t1) in zip(phones, phone_times):
+    for p, (t0, t1) in zip(phones, phone_times, strict=True):
         if p in OPEN_VOWELS and len(times):
             out.append((int(np.argmin(np.abs(times - 0.5 * (t0 + t1)))), float(t0), float(t1)))
     return out

@@ -6,13 +6,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 Progress = Callable[[str, float], None]
 # returns a runtime Animator of the model directory (a job's cached loader); None: one is loaded where needed
-AnimatorProvider = Optional[Callable[[], object]]
+AnimatorProvider = Callable[[], object] | None
 
 # adapt_profile reports each of its stages from 0 to 1; map them onto the job's overall 0.05..0.80.
 ADAPT_STAGE_SPANS = {"visemes": (0.05, 0.10), "stage1": (0.10, 0.45), "stage2": (0.45, 0.80)}

@@ -52,8 +52,8 @@ def track_video_enrolment(
 ) -> EnrolmentClip:
     """Video file -> EnrolmentClip: vertices (T,468,3) 30 fps, audio 16 kHz, neutral template, and the non-verbal
     tracks (enrolment.nonverbal, from the tracker's raw landmarks and head pose of the speech part), with
-    tracking.video (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a runtime
-    Animator of model_dir, for the generic style's level; called only when the model has an expression basis
+    tracking.video (PyAV + mediapipe). Progress: decoding 0.02, tracking 0.02..0.24. ``generic_animator``: returns a
+    runtime Animator of model_dir, for the generic style's level; called only when the model has an expression basis
     (a job with several clips passes one cached provider, so the model loads once; None: loaded here if needed).
     ``neutral_seconds``: the clip starts with that long a hold of the person's relaxed, silent face
     (neutral_from_hold): its mean is the neutral face and the rest is the clip; 0: the neutral is estimated.
@@ -75,7 +75,7 @@ def track_video_enrolment(
     try:
         clip = track_video(path, template=template, progress=on_progress, basis=basis, lift_config=lift_config)
     except VideoError as e:
-        raise VideoProblem(e.code, e.title, str(e))
+        raise VideoProblem(e.code, e.title, str(e)) from e
     log.info("tracked video: %s", {k: v for k, v in clip.info.items() if k != "source"})
     if neutral_seconds > 0:
         vertices, audio, neutral = held_neutral_motion(clip.vertices, clip.audio, neutral_seconds, basis, lift_config)

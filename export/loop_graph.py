@@ -44,7 +44,10 @@ def build_loop_model(
     g = step.graph
     P = "step/"
     inits = {i.name for i in g.initializer}
-    rn = lambda x: x if (x == "" or x in inits) else P + x
+
+    def rn(x):
+        return x if (x == "" or x in inits) else P + x
+
     # Hoist the audio-only part of the step (the diagonal cross-attention, Gemms on audio_t) out of the
     # loop: it is computed for all frames at once and gathered per iteration.
     cone, known = [], {"audio_t"}

@@ -251,10 +251,8 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
         "hop": int(cfg.hop),
         "n_mels": int(cfg.n_mels) if frontend == "logmel" else 80,
         "encoder": cfg.encoder,
-        "frontend": frontend,
-        "phones": list(PHONES)
-        if cfg.n_phones > 0
-        else [],  # audio_encoder.onnx's phone_probs columns                     # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
+        "frontend": frontend,  # "logmel": audio_frontend.onnx; "whisper_mel": runtime/whisper_mel.py
+        "phones": list(PHONES) if cfg.n_phones > 0 else [],  # audio_encoder.onnx's phone_probs columns
         "max_source_frames": 1500 if frontend == "whisper_mel" else None,  # Whisper's positional table: 30 s
         "mel_grid": grid,
         "decoder_mode": mode,

@@ -10,7 +10,7 @@ retarget our motion onto their own character by name:
 | jawOpen | jaw rotation 1.0 (0.22 rad about the TMJ axis) |
 | jawForward | the jaw-driven region moved 4 mm forward |
 | jawLeft / jawRight | the jaw-driven region moved 4 mm to the subject's left / right |
-| mouthClose | the lips closed while the jaw is half open, minus the half-open jaw (ARKit's mouthClose is relative to jawOpen) |
+| mouthClose | the lips closed at a half-open jaw, minus the half-open jaw (ARKit's mouthClose is relative to jawOpen) |
 | mouthFunnel | funnel 1 |
 | mouthPucker | round_l + round_r 1 |
 | mouthLeft / mouthRight | the lips and mouth region shifted 4 mm to the subject's left / right |
@@ -35,8 +35,8 @@ falloff of their distance to that contour, confined to the lid's side of the eye
 
 | ARKit name | how the target is made |
 |---|---|
-| eyeBlinkLeft / Right | each upper-lid contour node comes down to the point 20 % of the way up from its lower-lid partner, which rises to it: the lids meet (eyelid gap 0 at weight 1) |
-| eyeSquintLeft / Right | the lower lid rises by 25 % of the lid gap at each node pair, the skin below it with a wider falloff; the upper lid drops 8 % |
+| eyeBlinkLeft / Right | upper-lid nodes come down to 20 % up from their lower-lid partners, which rise to meet them |
+| eyeSquintLeft / Right | lower lid up 25 % of the lid gap per node pair (wider falloff below it); upper lid down 8 % |
 | eyeWideLeft / Right | the upper lid rises by 25 % of the local gap, the lower lid drops 5 % |
 | browInnerUp | the inner halves of both brows 4 mm up, the forehead above them following |
 | browOuterUpLeft / Right | the outer half of one brow 4 mm up |

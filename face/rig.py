@@ -85,11 +85,14 @@ class Rig:
         centre = 0.5 * (up + lo)
         rc, lc = T[mm.MOUTH_CORNERS[0]], T[mm.MOUTH_CORNERS[1]]
         half_width = 0.5 * abs(lc[0] - rc[0])
-        x, y, z = T[:, 0] - centre[0], T[:, 1], T[:, 2]
+        x, y = T[:, 0] - centre[0], T[:, 1]
         mouth_u = x / half_width
         # The mouth line: the inner contours' midline, interpolated in x; flat beyond the corners.
-        xs = np.array([0.5 * (T[a, 0] + T[b, 0]) for a, b in zip(mm.INNER_UPPER, mm.INNER_LOWER)]) - centre[0]
-        ys = np.array([0.5 * (T[a, 1] + T[b, 1]) for a, b in zip(mm.INNER_UPPER, mm.INNER_LOWER)])
+        xs = (
+            np.array([0.5 * (T[a, 0] + T[b, 0]) for a, b in zip(mm.INNER_UPPER, mm.INNER_LOWER, strict=True)])
+            - centre[0]
+        )
+        ys = np.array([0.5 * (T[a, 1] + T[b, 1]) for a, b in zip(mm.INNER_UPPER, mm.INNER_LOWER, strict=True)])
         y_line = np.interp(x, xs, ys)
         # Below-the-mouth share: sharp inside the mouth width, softer over the cheeks.
         beyond = np.clip(np.abs(mouth_u) - 1.0, 0.0, None)

@@ -52,9 +52,10 @@ def clip(seconds: float = 4.0, seed: int = 0) -> bytes:
 
 # ---------------------------------------------------------------- the enrolment pipeline the workers run
 def cpu_pipeline(run_dir, model_dir, clips, out_dir, progress, **kw):
-    """A stand-in for the adaptation (about 5-20 s of torch per job here, benchmarks/results/enrol.md): IMITATOR_FLEET_WORK_S seconds of this
-    process's CPU time (matrix products, so two workers really compete for the cores), then the generic decoder
-    and basis are published as the profile's version. Runs in the worker's child, like the real pipeline."""
+    """A stand-in for the adaptation (about 5-20 s of torch per job here, benchmarks/results/enrol.md):
+    IMITATOR_FLEET_WORK_S seconds of this process's CPU time (matrix products, so two workers really compete for the
+    cores), then the generic decoder and basis are published as the profile's version. Runs in the worker's child,
+    like the real pipeline."""
     work_s = float(os.environ.get("IMITATOR_FLEET_WORK_S", "1.0"))
     a = np.random.default_rng(0).random((160, 160))
     t0 = time.process_time()

@@ -191,7 +191,7 @@ class MelEncoder(nn.Module):
             mel = self.spec_augment(mel)
         fmask = _frame_mask(audio_lengths, mel.shape[-1], audio.shape[-1])
         h = mel
-        for conv, norm in zip(self.convs, self.conv_norms):  # local context at 100 Hz
+        for conv, norm in zip(self.convs, self.conv_norms, strict=True):  # local context at 100 Hz
             h = F.gelu(norm(conv(h).transpose(1, 2))).transpose(1, 2)
             if fmask is not None:  # keep padding at zero
                 h = h * fmask[:, None, :].to(h.dtype)
@@ -340,7 +340,7 @@ class WhisperAdapterEncoder(nn.Module):
             valid = torch.ceil(feature_lengths.to(torch.float32) / self.frames_per_motion_frame).long()
             pad = torch.arange(T, device=h.device)[None, :] >= valid[:, None]
             h = h.masked_fill(pad.unsqueeze(-1), 0.0)
-        for conv, norm in zip(self.convs, self.conv_norms):
+        for conv, norm in zip(self.convs, self.conv_norms, strict=True):
             h = h + F.gelu(norm(conv(self.drop(h).transpose(1, 2)).transpose(1, 2)))
             if pad is not None:
                 h = h.masked_fill(pad.unsqueeze(-1), 0.0)

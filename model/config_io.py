@@ -57,7 +57,7 @@ def _check(cls_name: str, key: str, tp, value):
             return tuple(_check(cls_name, key, args[0], v) for v in value)
         if args and len(args) != len(value):
             raise ConfigError(f"{cls_name}.{key}: expected {len(args)} values, got {len(value)}")
-        return tuple(_check(cls_name, key, a, v) for a, v in zip(args, value)) if args else tuple(value)
+        return tuple(_check(cls_name, key, a, v) for a, v in zip(args, value, strict=True)) if args else tuple(value)
     if origin is dict or tp is dict:
         if not isinstance(value, dict):
             raise bad

@@ -106,7 +106,9 @@ class Imitator(nn.Module):
         return out["vertices"][0].numpy()
 
     def num_parameters(self) -> dict:
-        count = lambda m: sum(p.numel() for p in m.parameters())
+        def count(m):
+            return sum(p.numel() for p in m.parameters())
+
         return {
             "audio_encoder": count(self.audio_encoder),
             "viseme_decoder": count(self.viseme_decoder),

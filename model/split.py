@@ -60,4 +60,4 @@ def split_points(duration_s: float, pauses_s: np.ndarray, rule: SplitRule = Spli
 def split_frames(n_frames: int, fps: int, cuts_s: list[float]) -> list[tuple[int, int]]:
     """Frame ranges [start, end) of the pieces for cut times in seconds."""
     bounds = [0] + [int(round(t * fps)) for t in cuts_s] + [n_frames]
-    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]

@@ -74,7 +74,7 @@ def evaluate(
         )
         m = b["mask"].float()
 
-        def per_seq(sv):
+        def per_seq(sv, *, vis=vis, b=b, m=m):
             y = md(vis, sv, b["template"])
             err = (((y - b["vertices"]) * scale) ** 2).mean(dim=(2, 3))
             return (err * m).sum(1) / m.sum(1)

@@ -192,7 +192,10 @@ class WhisperEncoder(nn.Module):
         d, n_mels = t["encoder/conv1/weight"].shape[:2]
         heads = int(t["encoder/num_heads"]) if "encoder/num_heads" in t else max(1, d // 64)
         m = cls(n_mels, d, layers, heads, t["encoder/position_encodings/encodings"].shape[0])
-        g = lambda k: torch.from_numpy(np.ascontiguousarray(t["encoder/" + k], np.float32))
+
+        def g(k):
+            return torch.from_numpy(np.ascontiguousarray(t["encoder/" + k], np.float32))
+
         sd = {
             "conv1.weight": g("conv1/weight"),
             "conv1.bias": g("conv1/bias"),

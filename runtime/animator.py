@@ -377,7 +377,7 @@ class Animator:
         return np.concatenate([feats, probs], axis=1)[f0 - c0 : f1 - c0]
 
     def encoder_windows(self, T: int) -> list[tuple[int, int]]:
-        W, O = self.encoder_window_frames, self.encoder_overlap_frames
+        W, overlap = self.encoder_window_frames, self.encoder_overlap_frames
         if T <= W:
             return [(0, T)]
         out, s = [], 0
@@ -386,7 +386,7 @@ class Animator:
             out.append((s, e))
             if e == T:
                 return out
-            s = e - O
+            s = e - overlap
 
     def encode_all(
         self, mel: np.ndarray, positions: np.ndarray, progress=None
@@ -396,8 +396,8 @@ class Animator:
         T = positions.shape[0]
         feats = None
         wins = self.encoder_windows(T)
-        O = self.encoder_overlap_frames
-        ramp = (0.5 - 0.5 * np.cos(np.pi * (np.arange(O) + 0.5) / O)).astype(np.float32)[:, None]
+        overlap = self.encoder_overlap_frames
+        ramp = (0.5 - 0.5 * np.cos(np.pi * (np.arange(overlap) + 0.5) / overlap)).astype(np.float32)[:, None]
         for i, (s, e) in enumerate(wins):
             f = self.encode(mel, positions, s, e)
             if progress is not None:
@@ -406,8 +406,8 @@ class Animator:
                 feats = np.empty((T, f.shape[1]), np.float32)
                 feats[s:e] = f
             else:
-                feats[s : s + O] = (1 - ramp) * feats[s : s + O] + ramp * f[:O]
-                feats[s + O : e] = f[O:]
+                feats[s : s + overlap] = (1 - ramp) * feats[s : s + overlap] + ramp * f[:overlap]
+                feats[s + overlap : e] = f[overlap:]
         return feats, wins
 
     def decode_visemes(self, feats: np.ndarray, progress=None) -> np.ndarray:

@@ -160,7 +160,8 @@ def _decode_container(av, data: bytes, limit: float | None, hard_limit: float) -
 
 
 def _pcm_wav_info(data: bytes):
-    """(channels, rate, bits, is_float, data_offset, data_bytes) for a plain RIFF/WAVE PCM or IEEE-float file, else None."""
+    """(channels, rate, bits, is_float, data_offset, data_bytes) for a plain RIFF/WAVE PCM or IEEE-float file,
+    else None."""
     if len(data) < 44 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
         return None
     pos, fmt = 12, None

@@ -146,7 +146,7 @@ def tokens_to_phones(symbols: list[str], frames: np.ndarray) -> tuple[list[str],
     # 2. Spaces: half to each neighbour.
     merged: list[list] = []
     carry = 0.0
-    for k, (lab, d) in enumerate(units):
+    for lab, d in units:
         if lab == SPACE:
             if merged:
                 merged[-1][1] += d / 2.0

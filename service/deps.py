@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fastapi import Request
 
@@ -13,6 +14,9 @@ from .metrics import Metrics
 from .settings import Settings
 from .storage import BlobStore, MetadataStore, ProfileRecord
 from .streams import StreamHub
+
+if TYPE_CHECKING:  # annotations only: the runtime's animator module is loaded with the engine
+    from imitator.runtime.animator import VersionedProfile
 
 
 @dataclass

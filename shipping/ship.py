@@ -46,7 +46,7 @@ def generic_style_scores(run: Path, corpus: Path, max_sequences: int = 80) -> di
 
     for ex in examples:
         seq = cf.read_sequence(corpus, ex.speaker, ex.name, load_audio=False)
-        phones = [(p, float(a), float(b)) for p, (a, b) in zip(seq.phones, seq.phone_times)]
+        phones = [(p, float(a), float(b)) for p, (a, b) in zip(seq.phones, seq.phone_times, strict=True)]
         vis = model.visemes(torch.from_numpy(ex.audio)[None], ex.num_frames)
         gt = torch.from_numpy(ex.vertices)
         for k in range(md.n_styles):
@@ -143,7 +143,8 @@ def ship(run: Path, corpus: Path, out: Path, log=print) -> Path:
     (tmp / "config.json").write_text(json.dumps(meta, indent=2))
     log(
         f"generic style: {meta['styles'][k]} (val closure recall {scores['val_closure_recall'][k]:.3f}, open-vowel "
-        f"rate {scores['val_open_vowel_rate'][k]:.3f}, MSE {errs[k]:.3f} mm^2; mean MSE over styles {np.mean(errs):.3f})"
+        f"rate {scores['val_open_vowel_rate'][k]:.3f}, MSE {errs[k]:.3f} mm^2; mean MSE over styles "
+        f"{np.mean(errs):.3f})"
     )
     export_model(tmp, tmp / "export", which="best", style=k, progress=log)
     add_expression_basis(tmp / "export", corpus, log=log)

@@ -65,8 +65,9 @@ class LiftConfig:
     # place of LK's tracks there. LK's 15 px windows straddle the opening mouth and are refused in most frames
     # of speech; measured on bench-enrol's 8 fixture videos (docs/enrolment.md, "Dense flow on the lips").
     lip_dense_flow: bool = True
-    # the dense box: the lips' extent plus this share of the mouth's width (0.45 before the full-resolution flow; then
-    # 0.3 measured better and cheaper: video profiles 0.857 -> 0.852 mm on seed 7717, 1.028 -> 1.022 on 4242; 0.2: 0.866)
+    # the dense box: the lips' extent plus this share of the mouth's width (0.45 before the full-resolution flow;
+    # then 0.3 measured better and cheaper: video profiles 0.857 -> 0.852 mm on seed 7717, 1.028 -> 1.022 on 4242;
+    # 0.2: 0.866)
     lip_box_margin: float = 0.3
     # The dense flow's finest pyramid level (DIS's finest scale): 0 is the image's own resolution; the medium
     # preset's 1 (half resolution) smoothed the lips' motion into the skin's and under-read it (same measurement:
@@ -562,7 +563,8 @@ class _LipWarp:
         self.weights = w  # (h,w,3)
 
     def field(self, displacement: np.ndarray) -> np.ndarray:
-        """(h,w,2) the mesh's displacement over the box; outside the mesh (the mouth's opening), the lip points' mean."""
+        """(h,w,2) the mesh's displacement over the box; outside the mesh (the mouth's opening), the lip points'
+        mean."""
         d = np.einsum("hwj,hwjc->hwc", self.weights, displacement[self.corner_ids])
         d[~self.inside] = displacement[self.points].mean(0)
         return d.astype(np.float32)
@@ -606,7 +608,7 @@ def _sample(field: np.ndarray, at: np.ndarray) -> np.ndarray:
 def predicted_image_points(result: LiftResult) -> np.ndarray:
     """(K,468,2) the lift's fitted mesh in each frame's image, pixels in model axes (x right, y up)."""
     out = np.empty(result.vertices.shape[:2] + (2,))
-    for k, (v, pose) in enumerate(zip(result.vertices, result.poses)):
+    for k, (v, pose) in enumerate(zip(result.vertices, result.poses, strict=True)):
         M, o = _projection(pose)
         out[k] = v.astype(np.float64) @ M.T + o
     return out

@@ -104,7 +104,7 @@ def _open(data):
             "invalid-video",
             f"the video could not be opened ({type(e).__name__}); send an mp4, mov, webm or mkv file",
             "Unreadable video",
-        )
+        ) from e
     fmt = c.format.name or ""
     if not any(d in fmt.split(",") for d in _ACCEPTED_DEMUXERS):
         c.close()
@@ -360,7 +360,7 @@ def decode_and_track(
             raise
         except av.error.FFmpegError as e:
             if not times:
-                raise VideoError("invalid-video", f"the video could not be decoded ({e})", "Unreadable video")
+                raise VideoError("invalid-video", f"the video could not be decoded ({e})", "Unreadable video") from e
             # a truncated tail (e.g. an interrupted browser recording): keep what decoded
             stats["truncated"] = str(e)
         if flow is not None:

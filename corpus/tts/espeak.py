@@ -26,7 +26,8 @@ to 0 (-7.0 st) and 100 (+8.6 st); shifts beyond that range are clamped (the nati
 
 Each synthesis runs the library in a fresh ``python -I -S`` worker process (about 30-60 ms): libespeak-ng
 keeps global state that cannot be reset (probably the pitch-flutter phase; espeak_Terminate followed by
-espeak_Initialize hangs), which made repeated in-process syntheses differ by up to ~20 samples.  With a fresh process the output is bit-identical.
+espeak_Initialize hangs), which made repeated in-process syntheses differ by up to ~20 samples.  With a fresh
+process the output is bit-identical.
 """
 
 from __future__ import annotations

@@ -110,7 +110,7 @@ def synthesize(text: str, voice: Voice) -> Utterance:
     times = np.minimum(times, total)
     keep = times[:, 1] > times[:, 0]
     keep[-1] = True
-    times, phones = times[keep], [p for p, k in zip(phones, keep) if k]
+    times, phones = times[keep], [p for p, k in zip(phones, keep, strict=True) if k]
     times[1:, 0] = times[:-1, 1]
     times[0, 0] = 0.0
     times[-1, 1] = total

@@ -75,7 +75,7 @@ def intervals_from_ends(phones: list[str], ends: list[float], total: float) -> t
     out_p: list[str] = []
     out_t: list[list[float]] = []
     start = 0.0
-    for p, e in zip(phones, ends):
+    for p, e in zip(phones, ends, strict=True):
         e = min(float(e), total)
         if e <= start + 1e-9:
             continue

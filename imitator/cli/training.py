@@ -57,7 +57,10 @@ def train(
     ),
     encoder: str = typer.Option(
         _default(ModelConfig, "encoder"),
-        help="Audio encoder: whisper (frozen Whisper tiny.en + adapter; features cached once) | mel (from scratch) | wav2vec2 (needs --wav2vec2-path).",
+        help=(
+            "Audio encoder: whisper (frozen Whisper tiny.en + adapter; features cached once) | mel (from scratch) | "
+            "wav2vec2 (needs --wav2vec2-path)."
+        ),
     ),
     wav2vec2_path: Path | None = typer.Option(None, help="Local wav2vec2 model directory (no download)."),
     augment: bool = typer.Option(

@@ -34,7 +34,9 @@ class VOCA(nn.Module):
         self.n_styles, self.V, self.W = cfg.n_styles, cfg.num_vertices, self.bcfg.window
         self.audio_encoder = build_audio_encoder(cfg)
         chans = [cfg.d_model + cfg.n_styles, *self.bcfg.voca_channels]
-        self.convs = nn.ModuleList(nn.Conv1d(a, b, 3, stride=2, padding=1) for a, b in zip(chans[:-1], chans[1:]))
+        self.convs = nn.ModuleList(
+            nn.Conv1d(a, b, 3, stride=2, padding=1) for a, b in zip(chans[:-1], chans[1:], strict=True)
+        )
         L = self.W
         for _ in self.convs:
             L = (L + 2 - 3) // 2 + 1
