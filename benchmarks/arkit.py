@@ -47,7 +47,8 @@ def run(
         ]
         seqs = seqs[:: max(1, len(seqs) // max_sequences)][:max_sequences]
         sets["synthetic test speakers (festival)"] = [
-            (s.audio, [(p, float(a), float(b)) for p, (a, b) in zip(s.phones, s.phone_times)]) for s in seqs
+            (s.audio, [(p, float(a), float(b)) for p, (a, b) in zip(s.phones, s.phone_times, strict=True)])
+            for s in seqs
         ]
     if dev_dir is not None:
         from benchmarks.real_speech import load_speech_dir
@@ -99,7 +100,8 @@ def markdown(r: dict) -> str:
         "The weights are solved per frame (bounded least squares on the lips, jaw and cheeks, smoothed in "
         "time; runtime/blendshapes.py); the motion rebuilt from them is compared with the predicted motion.",
         "",
-        "| clips | n | lip vertex error (mm) | closure recall predicted / rebuilt | open-vowel rate predicted / rebuilt | solve ms per audio s |",
+        "| clips | n | lip vertex error (mm) | closure recall predicted / rebuilt | open-vowel rate predicted / "
+        "rebuilt | solve ms per audio s |",
         "|---|---|---|---|---|---|",
     ]
     for name, s in r["sets"].items():

@@ -112,7 +112,7 @@ def make_speakers(n: int, refs: int, held_out: int, seed: int, log: Callable[[st
                 Utt(
                     verts.astype(np.float32),
                     u.audio.astype(np.float32),
-                    [(p, float(a), float(b)) for p, (a, b) in zip(u.phones, u.phone_times)],
+                    [(p, float(a), float(b)) for p, (a, b) in zip(u.phones, u.phone_times, strict=True)],
                 )
             )
         sid = f"enrol{i:02d}_{fam}" + ("_smiling" if smiling else "")
@@ -406,8 +406,9 @@ def run(
                     )
                     row[label] = sc
                     log(
-                        f"{spk.id} {label}: {sc['l2_lip_mm']:.3f} mm ({sc['l2_lip_cut']:+.0%}, {sc['ratio_to_mesh']:.2f}x "
-                        f"the mesh profile), closure {sc['closure_recall']:.2f}, ready {sc['upload_to_ready_s']} s"
+                        f"{spk.id} {label}: {sc['l2_lip_mm']:.3f} mm ({sc['l2_lip_cut']:+.0%}, "
+                        f"{sc['ratio_to_mesh']:.2f}x the mesh profile), closure {sc['closure_recall']:.2f}, "
+                        f"ready {sc['upload_to_ready_s']} s"
                     )
                 rows.append(row)
                 log(
@@ -558,7 +559,8 @@ def markdown(r: dict) -> str:
             lines.append(
                 f"| {row['speaker']} | {v['l2_lip_mm']:.3f} ({v['l2_lip_cut']:+.0%}) | {v['lipsync_mm']:.3f} "
                 f"({v['lipsync_cut']:+.0%}) | {v['ratio_to_mesh']:.2f} | {floor} | {v['closure_recall']:.2f} | "
-                f"{seal.get('inner_gap_mm_before', float('nan')):.2f} / {seal.get('inner_gap_mm_after', float('nan')):.2f} | "
+                f"{seal.get('inner_gap_mm_before', float('nan')):.2f} / "
+                f"{seal.get('inner_gap_mm_after', float('nan')):.2f} | "
                 f"{v['upload_to_ready_s']} |"
             )
         sv = r["summary"].get(label, {})

@@ -22,7 +22,7 @@ def plot_lip_distance(
         ax.plot(t, mm_curve, label=label, lw=1.6)
     if phones is not None:
         top = max(float(np.max(c)) for c in curves.values())
-        for p, (a, b) in zip(phones, phone_times):
+        for p, (a, b) in zip(phones, phone_times, strict=True):
             if p == "sil":
                 continue
             if p in ("M", "B", "P"):

@@ -154,7 +154,8 @@ def markdown(res: dict) -> str:
         "",
         "## Animation throughput, 1 vs 2 API replicas (same run, same client)",
         "",
-        f"{a['rounds']['one_replica'][0]['requests']} `POST /v1/animations` per round (GLB, {a['one_replica']['audio_s']:g} s of speech), "
+        f"{a['rounds']['one_replica'][0]['requests']} `POST /v1/animations` per round (GLB, "
+        f"{a['one_replica']['audio_s']:g} s of speech), "
         f"{a['one_replica']['concurrency']} concurrent clients, alternating over the replicas; each replica "
         "`IMITATOR_THREADS=1`, `IMITATOR_MAX_CONCURRENT_ANIMATIONS=1`.",
         "",
@@ -220,7 +221,8 @@ def markdown(res: dict) -> str:
         f"| downloads checked (each 201 from both replicas, bytes equal) | {an['downloads_checked']} |",
         f"| enrolments | {en['status_counts']} |",
         f"| enrolments taken over after a lost worker (attempts > 1) | {en['retried_after_a_lost_worker']} |",
-        f"| enrolments submitted while the broker was down (202, sent when it was back) | {en['submitted_during_broker_outage']} |",
+        "| enrolments submitted while the broker was down (202, sent when it was back) | "
+        f"{en['submitted_during_broker_outage']} |",
         f"| failure reasons | {en['failed_reasons'] or 'none'} |",
         f"| profile versions at the end | {f['profiles']['versions']} |",
         "",

@@ -461,7 +461,7 @@ def verify(run: FaultRun) -> dict:
     """Counts and the checks of the issue, read back from the database, the disk and both replicas."""
     import psycopg
 
-    fleet, client = run.fleet, Client(run.fleet)
+    fleet = run.fleet
     with psycopg.connect(fleet.database_url, autocommit=True) as c:
         jobs = c.execute("SELECT id, profile_id, status, error, attempts, version, stage FROM jobs").fetchall()
         profs = {r[0]: (r[1], r[2]) for r in c.execute("SELECT id, version, version_key FROM profiles").fetchall()}

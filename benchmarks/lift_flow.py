@@ -140,7 +140,7 @@ def run(speakers: int = 8, seed: int = 7717, out_dir: Path = ROOT / "benchmarks"
         shown = np.concatenate([np.repeat(spk.template[None], hold, 0), joined.vertices])
         true_pts = true_image_points(shown - spk.motion_template[None] + base[None], base)[: len(clip.vertices)]
 
-        def tracked(flow, ok, config):
+        def tracked(flow, ok, config, *, inputs=inputs, clip=clip, joined=joined, spk=spk):
             res = lift(
                 inputs["points"], inputs["init_poses"], inputs["template"], basis, flow, ok, inputs["reference"], config
             )

@@ -37,14 +37,15 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.audio import wav_bytes
+from imitator.constants import SAMPLE_RATE
+
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL_DIR = ROOT / "assets" / "default_model" / "export"
 RSS_TARGET_MB = 300.0
 P50_TARGET_MS = 200.0
 REQUEST_TIMEOUT_S = 300.0  # per request (a queued request may wait up to 120 s server-side)
 READY_TIMEOUT_S = 120.0
-from harness.audio import wav_bytes
-from imitator.constants import SAMPLE_RATE
 
 SENTENCES = [
     "The quick brown fox jumps over the lazy dog near the river bank.",
@@ -264,7 +265,6 @@ def run_benchmark(
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         log_path = tmp / "server.log"
         cmd = [sys.executable, "-m", "imitator", "serve"]
-        t_spawn = time.perf_counter()
         with open(log_path, "wb") as logf:
             proc = subprocess.Popen(
                 cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=str(ROOT)
@@ -307,7 +307,7 @@ def run_benchmark(
                 )
 
                 posts, gets = [], []
-                for i in range(requests):
+                for _ in range(requests):
                     tp, tg, _ = one(download=True)
                     posts.append(tp)
                     gets.append(tg)
@@ -315,7 +315,7 @@ def run_benchmark(
                     "requests": requests,
                     "post_ms": pct(posts),
                     "glb_get_ms": pct(gets),
-                    "post_plus_get_ms": pct([a + b for a, b in zip(posts, gets)]),
+                    "post_plus_get_ms": pct([a + b for a, b in zip(posts, gets, strict=True)]),
                 }
                 res["sequential"] = seq
                 log(
@@ -362,8 +362,8 @@ def run_benchmark(
             res["rss"] = rss
             log(
                 f"concurrent x{concurrency}: ok {conc['ok']} non-2xx {conc['non_2xx']} transport errors "
-                f"{conc['transport_errors']}; p50 {conc['latency_ms'].get('p50')} p99 {conc['latency_ms'].get('p99')} ms; "
-                f"wall {conc['wall_s']} s"
+                f"{conc['transport_errors']}; p50 {conc['latency_ms'].get('p50')} p99 {conc['latency_ms'].get('p99')} "
+                f"ms; wall {conc['wall_s']} s"
             )
         finally:
             res.setdefault("server", {})["exit_code"] = stop_server(proc)
@@ -396,24 +396,33 @@ def render_md(r: dict) -> str:
         f"Model `{st['IMITATOR_MODEL_DIR']}`; IMITATOR_THREADS={st['IMITATOR_THREADS']}, "
         f"IMITATOR_MAX_CONCURRENT_ANIMATIONS={st['IMITATOR_MAX_CONCURRENT_ANIMATIONS']}, IMITATOR_WORKERS=0 "
         f"(no enrolment), start-up to ready {r['startup_s']} s.",
-        f"Audio: {r['audio']['seconds']} s, {r['audio']['format']} ({r['audio']['bytes'] / 1e6:.2f} MB), {r['audio']['source']}.",
+        f"Audio: {r['audio']['seconds']} s, {r['audio']['format']} ({r['audio']['bytes'] / 1e6:.2f} MB), "
+        f"{r['audio']['source']}.",
         "",
         "| measure | value | target | ok |",
         "|---|---|---|---|",
         f"| API RSS after start-up | {rss['after_startup']['rss_mb']} MB | | |",
-        f"| API RSS after a warm-up request (idle) | {rss['after_warmup']['rss_mb']} MB | <= {r['targets']['idle_rss_mb_max']:g} MB | {ok(r['checks']['idle_rss_ok'])} |",
-        f"| API RSS after the load test (peak {rss['after_load']['peak_rss_mb']} MB) | {rss['after_load']['rss_mb']} MB | | |",
-        f"| torch mapped in the API process | {r['torch_check']['torch_loaded']} (onnxruntime: {r['torch_check']['onnxruntime_loaded']}) | False | {ok(r['checks']['torch_not_loaded'])} |",
-        f"| sequential POST /v1/animations -> GLB, p50 / p90 / p99 (n={s['requests']}) | {s['post_ms']['p50']} / {s['post_ms']['p90']} / {s['post_ms']['p99']} ms | p50 <= {r['targets']['sequential_p50_ms_max']:g} ms | {ok(r['checks']['sequential_p50_ok'])} |",
-        f"| GET the GLB ({r['animation']['glb_bytes'] / 1e6:.2f} MB), p50 / p99 | {s['glb_get_ms']['p50']} / {s['glb_get_ms']['p99']} ms | | |",
+        f"| API RSS after a warm-up request (idle) | {rss['after_warmup']['rss_mb']} MB | <= "
+        f"{r['targets']['idle_rss_mb_max']:g} MB | {ok(r['checks']['idle_rss_ok'])} |",
+        f"| API RSS after the load test (peak {rss['after_load']['peak_rss_mb']} MB) | "
+        f"{rss['after_load']['rss_mb']} MB | | |",
+        f"| torch mapped in the API process | {r['torch_check']['torch_loaded']} (onnxruntime: "
+        f"{r['torch_check']['onnxruntime_loaded']}) | False | {ok(r['checks']['torch_not_loaded'])} |",
+        f"| sequential POST /v1/animations -> GLB, p50 / p90 / p99 (n={s['requests']}) | {s['post_ms']['p50']} / "
+        f"{s['post_ms']['p90']} / {s['post_ms']['p99']} ms | p50 <= {r['targets']['sequential_p50_ms_max']:g} ms | "
+        f"{ok(r['checks']['sequential_p50_ok'])} |",
+        f"| GET the GLB ({r['animation']['glb_bytes'] / 1e6:.2f} MB), p50 / p99 | {s['glb_get_ms']['p50']} / "
+        f"{s['glb_get_ms']['p99']} ms | | |",
         f"| POST + GET, p50 / p99 | {s['post_plus_get_ms']['p50']} / {s['post_plus_get_ms']['p99']} ms | | |",
-        f"| {c['requests']} concurrent POSTs: 2xx / non-2xx / transport errors | {c['ok']} / {c['non_2xx']} / {c['transport_errors']} | all 2xx | {ok(r['checks']['concurrent_all_ok'])} |",
-        f"| concurrent latency p50 / p99, wall time | {c['latency_ms'].get('p50')} / {c['latency_ms'].get('p99')} ms, {c['wall_s']} s ({c['throughput_rps']} req/s) | | |",
+        f"| {c['requests']} concurrent POSTs: 2xx / non-2xx / transport errors | {c['ok']} / {c['non_2xx']} / "
+        f"{c['transport_errors']} | all 2xx | {ok(r['checks']['concurrent_all_ok'])} |",
+        f"| concurrent latency p50 / p99, wall time | {c['latency_ms'].get('p50')} / {c['latency_ms'].get('p99')} ms, "
+        f"{c['wall_s']} s ({c['throughput_rps']} req/s) | | |",
         "",
-        f"Under concurrency the service runs {st['IMITATOR_MAX_CONCURRENT_ANIMATIONS']} animation(s) at once and queues "
-        "the rest (service/engine.py; a queued request waits up to 120 s for a slot, then 503), so concurrent latency "
-        "is mostly queueing. RSS is VmRSS from /proc/PID/status of the API process; the torch check reads "
-        "/proc/PID/maps. Percentiles: numpy linear interpolation.",
+        f"Under concurrency the service runs {st['IMITATOR_MAX_CONCURRENT_ANIMATIONS']} animation(s) at once and "
+        "queues the rest (service/engine.py; a queued request waits up to 120 s for a slot, then 503), so "
+        "concurrent latency is mostly queueing. RSS is VmRSS from /proc/PID/status of the API process; the torch "
+        "check reads /proc/PID/maps. Percentiles: numpy linear interpolation.",
         "",
     ]
     return "\n".join(lines)

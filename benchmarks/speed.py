@@ -101,7 +101,7 @@ def child_e2e(model_dir: Path, threads: int, seconds_list: list[float], repeats:
         data = (audio_dir / f"{seconds:g}.wav").read_bytes()
         reps = repeats if seconds <= 10 else max(1, repeats // 3 if seconds <= 60 else 1)
         rows = []
-        for r in range(reps + 1):  # first run is a warm-up
+        for _ in range(reps + 1):  # first run is a warm-up
             c0 = time.process_time()
             t0 = time.perf_counter()
             audio = decode_audio(data)
@@ -216,7 +216,7 @@ def reference_inference(ref, feats, d: int, heads: int = 4, max_seq_len: int = 6
     pe = torch.zeros(n, d)
     pe[:, 0::2], pe[:, 1::2] = torch.sin(pos * div), torch.cos(pos * div)
     emb = torch.zeros(1, 1, d)  # start token
-    for i in range(T):
+    for _ in range(T):
         L = emb.shape[1]
         x = emb + pe[:L].unsqueeze(0)
         tgt_mask = causal[:, :L, :L].clone()
@@ -381,9 +381,9 @@ def baseline_costs(runs: dict[str, Path], threads: int, seconds: float = 10.0, r
                 ts.append((time.perf_counter() - t0) * 1e3)
             return _median(ts)
 
-        row = {"torch_ms_10s": timed(lambda: b.predict(audio, tpl, 0))}
+        row = {"torch_ms_10s": timed(lambda b=b, tpl=tpl: b.predict(audio, tpl, 0))}
         if kind == "faceformer":
-            row["torch_naive_ms_10s"] = timed(lambda: b.predict_naive(audio, tpl, 0))
+            row["torch_naive_ms_10s"] = timed(lambda b=b, tpl=tpl: b.predict_naive(audio, tpl, 0))
             row["note"] = (
                 "torch_ms_10s uses the KV cache, which is exact for FaceFormer (causal mask, ALiBi bias "
                 "depends only on i-j, one layer); torch_naive_ms_10s recomputes the prefix as published"
@@ -506,7 +506,9 @@ def run_benchmark(
         ),
         "naive_reproduces_model_max_abs_diff": naive["max_abs_diff_vs_model"],
         "naive_light_decoder_ms_10s": naive["light_decoder_ms"],
-        "naive_light_note": "decoder only: our decoder's teacher-forced forward over the prefix at every frame (O(T^2), no mask loops)",
+        "naive_light_note": (
+            "decoder only: our decoder's teacher-forced forward over the prefix at every frame (O(T^2), no mask loops)"
+        ),
         "speedup_vs_naive": naive["total_ms"] / e2e["total_ms"],
         "e2e_cpu_ms_10s": e2e["cpu_ms"],
         "naive_cpu_ms_10s": naive["cpu_ms"],
@@ -572,7 +574,8 @@ def render_md(r: dict) -> str:
         f"| CPU time: end to end / naive / speedup | {r['e2e_cpu_ms_10s']:.1f} / {r['naive_cpu_ms_10s']:.1f} / "
         f"{r['speedup_vs_naive_cpu']:.1f}x |",
         f"| torch with KV cache (`Imitator.generate`, models only) | {r['torch_kv_cache_ms_10s']:.1f} |",
-        f"| decoder only, lighter O(T^2) variant (own forward over the prefix per frame) | {r['naive_light_decoder_ms_10s']:.1f} |",
+        "| decoder only, lighter O(T^2) variant (own forward over the prefix per frame) | "
+        f"{r['naive_light_decoder_ms_10s']:.1f} |",
     ]
     if r.get("wav2vec2_base_10s") and "torch_eager_ms" in r["wav2vec2_base_10s"]:
         w = r["wav2vec2_base_10s"]
@@ -583,11 +586,13 @@ def render_md(r: dict) -> str:
     for kind, row in (r.get("baselines_10s") or {}).items():
         if "torch_ms_10s" in row:
             lines.append(
-                f"| peer baseline {kind} (torch{', KV cache' if kind == 'faceformer' else ''}) | {row['torch_ms_10s']:.1f} |"
+                f"| peer baseline {kind} (torch{', KV cache' if kind == 'faceformer' else ''}) | "
+                f"{row['torch_ms_10s']:.1f} |"
             )
         if "torch_naive_ms_10s" in row:
             lines.append(
-                f"| peer baseline {kind}, whole prefix recomputed per frame (as published) | {row['torch_naive_ms_10s']:.1f} |"
+                f"| peer baseline {kind}, whole prefix recomputed per frame (as published) | "
+                f"{row['torch_naive_ms_10s']:.1f} |"
             )
     lines += [
         "",

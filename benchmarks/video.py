@@ -202,8 +202,9 @@ def _upload_to_ready(run: Path, video: bytes, log, adapt_config=None) -> dict:
         "target_s": 30.0,
         "meets_target": wall <= 30.0,
         **res,
-        "note": "the enrolment worker's steps (enrolment.video.track_video_clip, enrolment.pipeline.adapt_and_export, smoke_test_profile) in a "
-        "fresh Python process, wall clock including its imports; no HTTP upload / DB (milliseconds)",
+        "note": "the enrolment worker's steps (enrolment.video.track_video_clip, enrolment.pipeline.adapt_and_export, "
+        "smoke_test_profile) in a fresh Python process, wall clock including its imports; no HTTP upload / DB "
+        "(milliseconds)",
     }
 
 
@@ -298,8 +299,9 @@ def run_benchmark(
         tracking = {k: _tracking_metrics(c, truth, lips) for k, c in tracked.items()}
         for k, t in tracking.items():
             log(
-                f"  tracking ({k}): lip-gap r {t['lip_gap_correlation']:.3f}, lip error {t['lip_vertex_error_mm']:.2f} mm, "
-                f"motion error {t['lip_displacement_error_mm']:.2f} mm, template lips {t['template_lip_error_mm']:.2f} mm"
+                f"  tracking ({k}): lip-gap r {t['lip_gap_correlation']:.3f}, "
+                f"lip error {t['lip_vertex_error_mm']:.2f} mm, motion error {t['lip_displacement_error_mm']:.2f} mm, "
+                f"template lips {t['template_lip_error_mm']:.2f} mm"
             )
         row = {"speaker": spk, "source": truth.source, "tracking": tracking}
         if trained:
@@ -355,7 +357,8 @@ def run_benchmark(
             profile["adapt_config"] = ready["adapt_config"] = adapt_config.to_dict()
     else:
         why = (
-            f"no trained run at {run} (config.json + best.pt); train one and rerun `python -m benchmarks video --run RUN`"
+            f"no trained run at {run} (config.json + best.pt); train one and rerun "
+            "`python -m benchmarks video --run RUN`"
             if not _is_run(run)
             else "no corpus with a test speaker for held-out sentences"
         )
@@ -394,7 +397,8 @@ def _markdown(r: dict) -> str:
         f"{r['machine']['cpus']} CPUs, load {r['machine']['loadavg_1m']}. The fixture is a 2-D warp: depth is not "
         "visible in it, and its motion is the same rig family the expression basis was learned from.",
         "",
-        "| speaker | geometry | lip-gap r | lip error mm | motion error mm | template lips mm | x slope | y slope | z slope | mediapipe ms/f | flow ms/f |",
+        "| speaker | geometry | lip-gap r | lip error mm | motion error mm | template lips mm | x slope | y slope | z "
+        "slope | mediapipe ms/f | flow ms/f |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in r["per_speaker"]:
@@ -418,7 +422,8 @@ def _markdown(r: dict) -> str:
                 f"Profiles, predictions on {title}; mean over {p['speakers']} speakers, {n_sent} held-out "
                 "sentences each:",
                 "",
-                "| profile learned from | l2_lip_mm | lipsync_mm | ratio to ground truth (l2 / lipsync) | closure recall |",
+                "| profile learned from | l2_lip_mm | lipsync_mm | ratio to ground truth (l2 / lipsync) | closure "
+                "recall |",
                 "|---|---|---|---|---|",
             ]
             for lab, m in s["mean_rows"].items():

@@ -110,7 +110,7 @@ def run(
         summary[rule] = {
             "l2_lip_mm": float(prof.mean()),
             "lipsync_mm": float(np.mean([r["rules"][rule]["lipsync_mm"] for r in rows])),
-            "speakers_worse_than_generic": [r["speaker"] for r, p, g in zip(rows, prof, gen) if p > g],
+            "speakers_worse_than_generic": [r["speaker"] for r, p, g in zip(rows, prof, gen, strict=True) if p > g],
             "min_closure_recall": float(min(r["rules"][rule]["closure_recall"] for r in rows)),
             "tracked_motion_mm": float(np.mean([r["rules"][rule]["tracked_motion_mm"] for r in rows])),
         }
