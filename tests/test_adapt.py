@@ -214,7 +214,7 @@ def test_pauses_found_and_long_clip_split_into_sentences():
     sr, fps = 16000, 30
     pauses = pause_centres(audio, sr)
     assert len(pauses) == 2  # between the sentences; not leading/trailing, not word gaps
-    for p, nxt in zip(pauses, starts[1:]):
+    for p, nxt in zip(pauses, starts[1:], strict=True):
         assert nxt - 0.4 < p < nxt  # inside the pause before the next sentence
     T = int(round(len(audio) / sr * fps))
     verts = np.random.default_rng(1).standard_normal((T, 5, 3)).astype(np.float32)
@@ -336,7 +336,7 @@ def test_basis_loss_equals_the_loss_on_the_built_prediction(w_lip):
     got = loss(coef, W, b)
     grads_got = torch.autograd.grad(got, [coef, W, b])
     assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
-    for gw, gg in zip(grads_want, grads_got):
+    for gw, gg in zip(grads_want, grads_got, strict=True):
         assert torch.allclose(gg, gw, rtol=1e-4, atol=1e-6 * float(gw.abs().max()))
     # a basis that is not trained (stage 1) reuses its projection and still gives the same loss
     W_fixed, b_fixed = W.detach().clone(), b.detach().clone()
@@ -364,6 +364,7 @@ def test_adaptation_adam_matches_torch_adam():
             opt.zero_grad()
             (((params[0] + params[1]) - target) ** 4).sum().backward()
             opt.step()
-    assert all(float((p - p0).abs().max()) > 1e-3 for p, p0 in zip(ours, start))  # the steps did something ...
-    for a, b in zip(ours, theirs):
+    # the steps did something ...
+    assert all(float((p - p0).abs().max()) > 1e-3 for p, p0 in zip(ours, start, strict=True))
+    for a, b in zip(ours, theirs, strict=True):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-7)  # ... and the same thing

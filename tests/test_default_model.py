@@ -53,7 +53,7 @@ def test_shipped_model_closes_on_bilabials_and_opens_on_open_vowels(animator):
         anim = animator.animate(utt.audio)
         assert anim.vertices.shape[1:] == (468, 3) and np.isfinite(anim.vertices).all()
         d = lip_distance_curve_mm(anim.vertices, anim.inner_lip_pair)
-        for p, (a, b) in zip(utt.phones, utt.phone_times):
+        for p, (a, b) in zip(utt.phones, utt.phone_times, strict=True):
             c = int(round(0.5 * (a + b) * 30))
             if p in BILABIALS:
                 closures.append(d[max(0, c - 2) : c + 3].min())

@@ -10,8 +10,9 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
+# after the importorskips: these import torch and onnx, and without them the module is skipped rather than failing
 from harness.random_run import make_random_run  # noqa: E402
-from imitator.export.model import export_model, model_files
+from imitator.export.model import export_model, model_files  # noqa: E402
 from imitator.export.wrappers import sha256_file  # noqa: E402
 
 

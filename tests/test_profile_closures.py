@@ -40,7 +40,8 @@ def smiling_profile(tmp_path_factory):
 def _recall(animator, clips, profile_dir):
     anims = [animator.animate(c.audio, profile_dir=profile_dir) for c in clips]
     scores = [
-        score_clip(c.name, lip_distance(a.vertices, a.inner_lip_pair) * 1000, c.phones) for c, a in zip(clips, anims)
+        score_clip(c.name, lip_distance(a.vertices, a.inner_lip_pair) * 1000, c.phones)
+        for c, a in zip(clips, anims, strict=True)
     ]
     return summarise(scores), anims
 
@@ -59,7 +60,7 @@ def test_a_profile_closes_on_real_speech_no_less_than_the_generic_style(smiling_
     assert profile["closure_recall"] >= generic["closure_recall"], (profile, generic)
     assert profile["open_vowel_rate"] >= 0.95, profile
     # the mechanism: on every frame where the generic style's lips are closed, the profile's are too
-    for g, p in zip(generic_anims, profile_anims):
+    for g, p in zip(generic_anims, profile_anims, strict=True):
         frames = generic_closed_frames(g.vertices, g.template, g.inner_lip_pair)
         gap = lip_distance(p.vertices, p.inner_lip_pair) - lip_distance(p.template[None], p.inner_lip_pair)[0]
         assert np.all(gap[frames] * 1000 <= CLOSED_MM + 1e-3), gap[frames] * 1000

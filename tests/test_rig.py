@@ -70,7 +70,7 @@ def test_bilabials_close_and_open_vowels_open_in_every_style(rig, topo):
         style = sample_style(rng)
         tpl = identity_template(topo.template, sample_identity(rng))
         gap = rig.inner_gap(animate(rig, tpl, phones, times, T, 30, style))
-        for p, (a, b) in zip(phones, times):
+        for p, (a, b) in zip(phones, times, strict=True):
             frames = np.arange(int(np.ceil(a * 30)), int(np.floor(b * 30)) + 1)
             if p in ("M", "B", "P"):
                 end = b if p == "M" else a + 0.75 * (b - a)

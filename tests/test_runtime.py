@@ -15,8 +15,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+# after the importorskip: these import torch, and without it the module is skipped rather than failing
 from harness.random_run import make_random_run  # noqa: E402
-from imitator.export.model import export_model
+from imitator.export.model import export_model  # noqa: E402
 from imitator.export.profile import export_profile  # noqa: E402
 from imitator.runtime.animator import Animator  # noqa: E402
 
@@ -124,8 +125,8 @@ def _frame_jumps(v: np.ndarray) -> np.ndarray:
 
 
 def test_no_seams_at_encoder_window_boundaries(exported):
-    O = 30
-    a = Animator(exported["model_dir"], encoder_window_frames=150, encoder_overlap_frames=O, context_frames=60)
+    overlap = 30
+    a = Animator(exported["model_dir"], encoder_window_frames=150, encoder_overlap_frames=overlap, context_frames=60)
     audio = speechlike(20.0, seed=3)
     anim = a.animate(audio)
     wins = anim.info["encoder_windows"]
@@ -133,7 +134,7 @@ def test_no_seams_at_encoder_window_boundaries(exported):
     jumps = _frame_jumps(anim.vertices)
     boundary = np.zeros_like(jumps, bool)
     for s, _ in wins[1:]:
-        boundary[[s - 1, s, s + O - 1, s + O]] = True  # where a window's contribution starts / is complete
+        boundary[[s - 1, s, s + overlap - 1, s + overlap]] = True  # where a window's contribution starts / is complete
     p99 = np.percentile(jumps[~boundary], 99)
     assert jumps[boundary].max() <= p99, (jumps[boundary].max(), p99)
     # the windowed result is close to the single-window (exact) one
@@ -228,5 +229,5 @@ def test_concurrent_animate_is_consistent(animator):
     serial = [animator.animate(c).vertices for c in clips]
     with ThreadPoolExecutor(4) as ex:
         parallel = list(ex.map(lambda c: animator.animate(c).vertices, clips))
-    for a, b in zip(serial, parallel):
+    for a, b in zip(serial, parallel, strict=True):
         assert np.array_equal(a, b)

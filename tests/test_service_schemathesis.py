@@ -57,7 +57,8 @@ def test_api_never_5xx(tmp_path):
                 @settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=list(HealthCheck))
                 def run(case):
                     headers = dict(case.headers or {})
-                    if mode == GenerationMode.POSITIVE or "Authorization" not in headers:
+                    # run() is called in this same iteration (below), so `mode` is this iteration's
+                    if mode == GenerationMode.POSITIVE or "Authorization" not in headers:  # noqa: B023
                         headers["Authorization"] = auth(KEY_A)["Authorization"]
                     response = case.call(base_url=url, headers=headers, timeout=30)
                     calls["n"] += 1

@@ -223,7 +223,7 @@ def test_animations(store):
     assert store.create_animation(rec) == rec
     assert store.get_animation("alice", "a1") == rec  # floats keep double precision (not PG's REAL)
     assert store.get_animation("bob", "a1") is None and store.delete_animation("bob", "a1") is None
-    with pytest.raises(Exception):  # the same id twice: the driver's error
+    with pytest.raises((sqlite3.IntegrityError, psycopg.IntegrityError)):  # the same id twice: the driver's error
         store.create_animation(rec)
     assert store.delete_animation("alice", "a1") == rec
     assert store.get_animation("alice", "a1") is None

@@ -91,7 +91,7 @@ def test_ground_truth_bilabials_close_and_open_vowels_open(small_corpus):
     n_bilabial = n_open = 0
     for seq in cf.iter_sequences(root, load_audio=False):
         gap_mm = 1000 * np.linalg.norm(seq.vertices[:, 13] - seq.vertices[:, 14], axis=-1)
-        for p, (a, b) in zip(seq.phones, seq.phone_times):
+        for p, (a, b) in zip(seq.phones, seq.phone_times, strict=True):
             if p in BILABIALS:
                 end = b if p == "M" else a + CLOSURE_SHARE_STOP * (b - a)
                 fr = np.arange(int(np.ceil(a * 30)), int(np.floor(end * 30)) + 1)

@@ -1,6 +1,7 @@
 """Real synthesisers (espeak-ng, festival, flite): audio format, ARPAbet phones, exact contiguous timings."""
 
 import glob
+import itertools
 import shutil
 import subprocess
 import tempfile
@@ -65,7 +66,7 @@ def check_utterance(u: Utterance):
     assert np.allclose(t[1:, 0], t[:-1, 1])
     assert (t[:, 1] > t[:, 0]).all()
     assert set(u.phones) <= P.PHONE_SET
-    assert not any(a == b == "sil" for a, b in zip(u.phones, u.phones[1:]))
+    assert not any(a == b == "sil" for a, b in itertools.pairwise(u.phones))
 
 
 # -- phones ------------------------------------------------------------------------------------------
@@ -185,10 +186,13 @@ def test_synthesize_mbp(voice):
     # phone durations plausible: no phone (other than pauses) longer than 0.5 s
     d = u.phone_times[:, 1] - u.phone_times[:, 0]
     assert d[[p != "sil" for p in u.phones]].max() < 0.5
+
     # timings line up with the audio: pauses are quieter than vowels
-    rms = lambda a, b: float(np.sqrt(np.mean(u.audio[int(a * 16000) : int(b * 16000)] ** 2) + 1e-12))
-    vow = np.median([rms(a, b) for p, (a, b) in zip(u.phones, u.phone_times) if p in P.VOWELS])
-    sil = [rms(a, b) for p, (a, b) in zip(u.phones, u.phone_times) if p == "sil" and b - a > 0.05]
+    def rms(a, b):
+        return float(np.sqrt(np.mean(u.audio[int(a * 16000) : int(b * 16000)] ** 2) + 1e-12))
+
+    vow = np.median([rms(a, b) for p, (a, b) in zip(u.phones, u.phone_times, strict=True) if p in P.VOWELS])
+    sil = [rms(a, b) for p, (a, b) in zip(u.phones, u.phone_times, strict=True) if p == "sil" and b - a > 0.05]
     assert all(s < 0.3 * vow for s in sil)
 
 
@@ -238,7 +242,7 @@ def test_espeak_stop_onsets_cover_closure():
     a = u.audio
     peak = np.sqrt(np.convolve(a**2, np.ones(160) / 160, "same")).max()
     n_checked = 0
-    for i, (p, (s, e)) in enumerate(zip(u.phones, u.phone_times)):
+    for i, (p, (s, e)) in enumerate(zip(u.phones, u.phone_times, strict=True)):
         if p in ("P", "T", "K") and i > 0 and u.phones[i - 1] != "sil":
             seg = a[int(s * 16000) : int(e * 16000)]
             head = seg[: int(0.015 * 16000)]

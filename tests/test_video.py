@@ -127,8 +127,8 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     """LiftConfig.lip_dense_flow (the default): DIS flow around the lips, where LK's windows straddle the opening
     mouth, at the image's own resolution. Compared with every accepted track counted fully
     (flow_robust_iterations=0), which shows the tracks themselves: the lips' time-varying error 0.912 -> 0.666 mm on
-    this 4 s fixture. The default first pass (robust weights) reaches 0.591 mm, against 0.699 for LK alone with robust weights
-    and 0.647 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
+    this 4 s fixture. The default first pass (robust weights) reaches 0.591 mm, against 0.699 for LK alone with robust
+    weights and 0.647 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
     bench-enrol's 8 videos: docs/enrolment.md, "Full-resolution lip flow")."""
     from dataclasses import replace
 
@@ -443,7 +443,8 @@ from harness.video_fixture import write_video
 tmp = Path({str(tmp_path)!r})
 app = create_app(settings_for(tmp, make_fake_model_dir(tmp, num_vertices=468), workers=0))
 t = np.arange(56000) / 16000
-vid = write_video((np.full((64, 64, 3), 120, np.uint8) for _ in range(105)), (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))
+frames = (np.full((64, 64, 3), 120, np.uint8) for _ in range(105))
+vid = write_video(frames, (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32))
 with TestClient(app) as c:
     h = {{'Authorization': 'Bearer test-key-alpha'}}
     pid = c.post('/v1/profiles', json={{'name': 'x'}}, headers=h).json()['id']
