@@ -367,5 +367,26 @@ def bench_reliability(
     typer.echo(mod.markdown(res))
 
 
+
+@app.command("face")
+def bench_face(
+    model_dir: Path | None = typer.Option(None, "--model", help="Exported model directory (default: the shipped)."),
+    speech_dir: Path = typer.Option(
+        Path("../shared/real-speech-dev"), "--speech", help="Real clips with phones and split.json (X.wav + X.json)."
+    ),
+    out: Path = typer.Option(Path("benchmarks/results"), help="Directory for face.json and face.md."),
+    festival: int = typer.Option(12, help="Synthetic sentences (festival voices); 0: none."),
+    repeats: int = typer.Option(7, min=1, help="Cost: timed repeats (each with a same-run speech-only baseline)."),
+    parts: str = typer.Option("behaviour,lips,cost", help="Which parts to run (comma-separated)."),
+):
+    """The living face (issue 31): blinks at pauses, brows and nods at stress, head/gaze ranges, lips unchanged
+    with gestures and each emotion, the layers' cost offline and in the stream."""
+    from benchmarks import face as mod
+
+    chosen = tuple(x for x in parts.split(",") if x)
+    mod.run(model_dir or default_model_dir(), speech_dir, out, festival, repeats, chosen, log=typer.echo)
+    typer.echo((out / "face.md").read_text())
+
+
 if __name__ == "__main__":
     app(prog_name="python -m benchmarks")

@@ -219,3 +219,16 @@ def test_a_layered_glb_reuses_its_static_part_with_the_same_bytes():
 
     changed = gltf.write_glb(replace(anims[1], basis=other))
     assert changed != warm and len(gltf._STATIC_CACHE) == 1
+
+
+def test_the_face_benchmark_reads_the_blinks_and_pauses_from_the_tracks(dev_audio):
+    from benchmarks.face import blink_starts, brow_raises, pauses_of, saccades
+
+    a = dev_audio[: 40 * SR]
+    g = gestures_for(a, FPS, frames_of(a), GestureConfig(seed=2))
+    found = blink_starts(g.channel("eyeBlinkLeft"))
+    assert len(found) == len(g.blinks) >= 8
+    assert np.abs(found - np.array([b.frame for b in g.blinks])).max() <= 1
+    assert len(brow_raises(g.channel("browInnerUp"))) >= 5 and len(saccades(g.gaze)) >= 20
+    phones = [("SIL", 0.0, 0.1), ("SIL", 0.1, 0.3), ("AH", 0.3, 0.5), ("SIL", 0.5, 0.6), ("M", 0.6, 0.7)]
+    assert pauses_of(phones) == [(0.0, 0.3)]  # adjacent silences merge; 100 ms is no pause
