@@ -181,7 +181,9 @@ class Outcome:
 
     def count(self, what: str) -> None:
         self.status[what] = self.status.get(what, 0) + 1
-        if what.startswith("http 5") or what in ("ws 1011",):
+        # a 503 (with Retry-After) is the answer for a full server or storage that is down; any other 5xx, and a
+        # stream's 1011, is a failure of the server
+        if (what.startswith("http 5") and what != "http 503") or what == "ws 1011":
             self.server_5xx += 1
         if what == "hang":
             self.hangs += 1
@@ -473,3 +475,564 @@ def concurrent_text_animations(n: int = 32, audio_s: float = 2.0) -> Callable[[S
             out.count(what)
 
     return attack
+
+
+# ------------------------------------------------------------------ the earlier probe's cases (issue 17) and more
+def _http(c, method: str, path: str, out: Outcome, **kw) -> None:
+    import httpx
+
+    out.tried += 1
+    try:
+        r = c.request(method, path, **kw)
+    except httpx.TimeoutException:
+        out.count("hang")
+        return
+    except httpx.HTTPError:
+        out.count("closed")
+        return
+    out.count(f"http {r.status_code}")
+
+
+def _auth(key: str = KEY) -> dict:
+    return {"Authorization": f"Bearer {key}"}
+
+
+def _npz_bomb(frames: int = 108_000, v: int = 468) -> bytes:
+    """Deflated zeros declaring (frames, v, 3) float32: an hour at 30 fps, 606 MB inflated, ~600 KB sent."""
+    import io
+    import zipfile
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        shape, n = (frames, v, 3), frames * v * 3 * 4
+        header = {"descr": "<f4", "fortran_order": False, "shape": shape}
+        with zf.open("vertices.npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array_header_1_0(f, header)
+            zeros = bytes(1 << 22)
+            while n > 0:
+                f.write(zeros[: min(n, len(zeros))])
+                n -= len(zeros)
+    return buf.getvalue()
+
+
+def zip_bomb(srv: Server, out: Outcome) -> None:
+    import httpx
+
+    bomb = _npz_bomb()
+    with httpx.Client(base_url=srv.url, timeout=60, headers=_auth()) as c:
+        pid = c.post("/v1/profiles", json={"name": "bomb"}).json()["id"]
+        for _ in range(3):
+            _http(
+                c,
+                "POST",
+                f"/v1/profiles/{pid}/enrolment",
+                out,
+                files={"clip": ("c.npz", bomb), "audio": ("a.wav", _speech_wav(4.0))},
+            )
+
+
+def unauthenticated_upload(srv: Server, out: Outcome) -> None:
+    """Headers announcing 245 MB and no (or a wrong) key: 401 before a byte of the body is read."""
+    import socket
+
+    for auth_line in ("", "Authorization: Bearer wrong\r\n") * 5:
+        out.tried += 1
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as sock:
+            sock.sendall(
+                (
+                    f"POST /v1/animations HTTP/1.1\r\nHost: x\r\n{auth_line}Content-Length: {245 << 20}\r\n"
+                    "Content-Type: multipart/form-data; boundary=b\r\n\r\n"
+                ).encode()
+            )
+            try:
+                head = sock.recv(65536).decode("latin-1")
+            except TimeoutError:
+                out.count("hang")
+                continue
+        out.count(f"http {head.split(' ', 2)[1]}" if head.startswith("HTTP/1.1") else "closed")
+
+
+def slow_headers(srv: Server, out: Outcome, clients: int = 8) -> None:
+    """Headers a byte a second: closed after IMITATOR_HEADER_TIMEOUT_S."""
+    import socket
+
+    def one() -> str:
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as sock:
+            t0 = time.monotonic()
+            for ch in "GET /healthz HTTP/1.1\r\nX-Slow: " + "a" * 100:
+                try:
+                    sock.sendall(ch.encode())
+                    sock.settimeout(0.5)
+                    if sock.recv(1024) == b"":
+                        return "closed"
+                except TimeoutError:
+                    pass
+                except OSError:
+                    return "closed"
+                if time.monotonic() - t0 > 20:
+                    return "hang"
+        return "hang"
+
+    results: list[str] = []
+    threads = [threading.Thread(target=lambda: results.append(one())) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    for what in results:
+        out.tried += 1
+        out.count(what)
+
+
+def slow_body(srv: Server, out: Outcome, clients: int = 8) -> None:
+    """An animation body a byte every 0.3 s: 408 at the body's total deadline."""
+    import socket
+
+    def one() -> str:
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as sock:
+            sock.sendall(
+                (
+                    f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY}\r\n"
+                    "Content-Length: 100000\r\nContent-Type: multipart/form-data; boundary=b\r\n\r\n"
+                    '--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n'
+                ).encode()
+            )
+            sock.settimeout(0.3)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 20:
+                try:
+                    sock.sendall(b"x")
+                    head = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return "closed"
+                return f"http {head.split(b' ', 2)[1].decode()}" if head.startswith(b"HTTP/1.1") else "closed"
+        return "hang"
+
+    results: list[str] = []
+    threads = [threading.Thread(target=lambda: results.append(one())) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    for what in results:
+        out.tried += 1
+        out.count(what)
+
+
+def second_server_same_data_dir(srv: Server, out: Outcome) -> None:
+    """A second `imitator serve` on the same data directory refuses to start; the first is unharmed."""
+    import httpx
+
+    env = dict(srv.env, IMITATOR_PORT=str(free_port()))
+    out.tried += 1
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "imitator", "serve"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=str(srv.root),
+        )
+        out.count(
+            "refused" if r.returncode != 0 and "in use by another" in r.stderr + r.stdout else f"exit {r.returncode}"
+        )
+    except subprocess.TimeoutExpired:
+        out.count("hang")
+    with httpx.Client(base_url=srv.url, timeout=30, headers=_auth()) as c:
+        _http(c, "GET", "/v1/profiles", out)
+
+
+def delete_during_animation(srv: Server, out: Outcome, rounds: int = 4) -> None:
+    """An animation in a profile's style while the profile is deleted: a 201 or a 404, never a 5xx."""
+    import httpx
+
+    wav = _speech_wav(20.0)
+    with httpx.Client(base_url=srv.url, timeout=120, headers=_auth()) as c:
+        for _ in range(rounds):
+            pid = c.post("/v1/profiles", json={"name": "gone"}).json()["id"]
+            t = threading.Thread(
+                target=_http,
+                args=(c, "POST", "/v1/animations", out),
+                kwargs=dict(files={"audio": ("a.wav", wav)}, data={"profile_id": pid, "format": "npz"}),
+            )
+            t.start()
+            time.sleep(0.2)
+            _http(c, "DELETE", f"/v1/profiles/{pid}", out)
+            t.join(120)
+
+
+def cross_key(srv: Server, out: Outcome) -> None:
+    """Key B asks for key A's profile, job and animation in every way: 404 each (ids cannot be probed)."""
+    import httpx
+
+    with httpx.Client(base_url=srv.url, timeout=60) as c:
+        pid = c.post("/v1/profiles", json={"name": "a"}, headers=_auth()).json()["id"]
+        aid = c.post(
+            "/v1/animations", files={"audio": ("a.wav", _speech_wav(1.0))}, data={"format": "npz"}, headers=_auth()
+        ).json()["id"]
+        other = _auth(OTHER_KEY)
+        for _ in range(8):
+            for method, path in (
+                ("GET", f"/v1/profiles/{pid}"),
+                ("DELETE", f"/v1/profiles/{pid}"),
+                ("GET", f"/v1/animations/{aid}"),
+                ("DELETE", f"/v1/animations/{aid}"),
+                ("GET", f"/v1/animations/{aid}/npz"),
+                ("GET", f"/v1/jobs/{pid}"),
+                ("GET", f"/v1/animations/{aid}/glb"),
+            ):
+                _http(c, method, path, out, headers=other)
+        _http(c, "GET", f"/v1/animations/{aid}", out, headers=_auth())  # still there for its owner
+
+
+def wrong_keys(srv: Server, out: Outcome) -> None:
+    import httpx
+
+    with httpx.Client(base_url=srv.url, timeout=30) as c:
+        for header in (f"Bearer  {KEY}", f"Bearer {KEY}x", f"Bearer {KEY[:-1]}", f"Basic {KEY}", "Bearer", ""):
+            _http(c, "GET", "/v1/profiles", out, headers={"Authorization": header})
+
+
+def bad_audio(srv: Server, out: Outcome) -> None:
+    """Empty, 8-sample, NaN and not-audio uploads, JSON nested past the parser: 4xx each."""
+    import struct
+
+    import httpx
+    import numpy as np
+
+    wav = _speech_wav(1.0)
+    nan = np.full(16000, np.nan, "<f4").tobytes()
+    fmt = struct.pack("<HHIIHH", 3, 1, 16000, 64000, 4, 32)
+    body = b"WAVE" + b"fmt " + struct.pack("<I", len(fmt)) + fmt + b"data" + struct.pack("<I", len(nan)) + nan
+    nan_wav = b"RIFF" + struct.pack("<I", len(body)) + body
+    with httpx.Client(base_url=srv.url, timeout=60, headers=_auth()) as c:
+        for data in (b"", wav[:60], nan_wav, b"\x00" * 5000, b"<html>" * 100):  # wav[:60]: 8 samples
+            _http(c, "POST", "/v1/animations", out, files={"audio": ("a.wav", data)}, data={"format": "npz"})
+        _http(c, "POST", "/v1/profiles", out, content=b"{" * 100_000, headers={"Content-Type": "application/json"})
+        _http(c, "POST", "/v1/profiles", out, content=b"[" * 60_000, headers={"Content-Type": "application/json"})
+
+
+def healthz_under_overload(srv: Server, out: Outcome, n: int = 24) -> None:
+    """`n` 5 s animations queue for one inference slot; /healthz keeps answering (its latency is reported)."""
+    import httpx
+
+    wav = _speech_wav(5.0)
+    done: list[str] = []
+
+    def post() -> None:
+        o = Outcome("x")
+        with httpx.Client(base_url=srv.url, timeout=300, headers=_auth()) as c:
+            _http(c, "POST", "/v1/animations", o, files={"audio": ("a.wav", wav)}, data={"format": "npz"})
+        done.extend(o.status)
+
+    threads = [threading.Thread(target=post) for _ in range(n)]
+    for t in threads:
+        t.start()
+    time.sleep(1.0)
+    waits = []
+    with httpx.Client(base_url=srv.url, timeout=30) as c:
+        while any(t.is_alive() for t in threads):
+            t0 = time.monotonic()
+            _http(c, "GET", "/healthz", out)
+            waits.append(time.monotonic() - t0)
+            time.sleep(0.2)
+    for t in threads:
+        t.join(300)
+    for what in done:
+        out.tried += 1
+        out.count(what)
+    out.status["healthz_max_s"] = round(max(waits or [0.0]), 3)
+
+
+def unknown_route_big_body(srv: Server, out: Outcome) -> None:
+    import socket
+
+    for path in ("/nope", "/v1/nope", "/v1/profiles/x/y/z") * 3:
+        out.tried += 1
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as sock:
+            sock.sendall(
+                (
+                    f"POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY}\r\n"
+                    f"Content-Length: {300 << 20}\r\n\r\n"
+                ).encode()
+            )
+            try:
+                head = sock.recv(65536).decode("latin-1")
+            except TimeoutError:
+                out.count("hang")
+                continue
+        out.count(f"http {head.split(' ', 2)[1]}" if head.startswith("HTTP/1.1") else "closed")
+
+
+def enrolment_too_large(srv: Server, out: Outcome) -> None:
+    """Issue 35 (2): 16 clips of 60 s each (within the per-clip bound, 960 s in all): refused whole."""
+    import io
+
+    import httpx
+    import numpy as np
+
+    tpl = (np.random.default_rng(0).standard_normal((468, 3)) * 0.03).astype(np.float32)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, vertices=np.repeat(tpl[None], 1800, 0), template=tpl)
+    wav = _speech_wav(60.0)
+    files = [("clip", (f"c{i}.npz", buf.getvalue())) for i in range(16)]
+    files += [("audio", (f"a{i}.wav", wav)) for i in range(16)]
+    with httpx.Client(base_url=srv.url, timeout=120, headers=_auth()) as c:
+        pid = c.post("/v1/profiles", json={"name": "big"}).json()["id"]
+        _http(c, "POST", f"/v1/profiles/{pid}/enrolment", out, files=files)
+
+
+def job_flood(srv: Server, out: Outcome, n: int = 8) -> None:
+    """Issue 35 (2): one key queues `n` enrolments (its limit is 4): the rest are 429; then the profiles go, with
+    their queued jobs' inputs."""
+    import httpx
+
+    from harness.fleet import clip
+
+    files = {"clip": ("c.npz", clip(4.0)), "audio": ("a.wav", _speech_wav(4.0))}
+    with httpx.Client(base_url=srv.url, timeout=60, headers=_auth()) as c:
+        pids = [c.post("/v1/profiles", json={"name": f"p{i}"}).json()["id"] for i in range(n)]
+        for pid in pids:
+            _http(c, "POST", f"/v1/profiles/{pid}/enrolment", out, files=files)
+        for pid in pids:
+            _http(c, "DELETE", f"/v1/profiles/{pid}", out)
+    left = list((srv.data_dir / "blobs" / "jobs").glob("*"))
+    out.status["job_inputs_left"] = len(left)
+
+
+def lock_dirs(dirs: list[Path], lock: bool) -> None:
+    """Directories the server cannot write to: immutable (chattr +i: EPERM, for root too) when this runs as root,
+    else mode 0555 (EACCES for a server run as this same non-root user)."""
+    for d in dirs:
+        if os.geteuid() == 0:
+            subprocess.run(["chattr", "+i" if lock else "-i", str(d)], check=True)
+        else:
+            d.chmod(0o555 if lock else 0o755)
+
+
+def unwritable_blobs(srv: Server, out: Outcome) -> None:
+    """Issue 35 (4): DATA_DIR/blobs unwritable to the server (run as `nobody`): 503s and not ready, then back."""
+    import httpx
+
+    blobs = srv.data_dir / "blobs"
+    locked = [d for d in (blobs, blobs / "animations", blobs / ".staging", blobs / "jobs") if d.is_dir()]
+    wav = _speech_wav(1.0)
+    with httpx.Client(base_url=srv.url, timeout=60, headers=_auth()) as c:
+        lock_dirs(locked, True)
+        try:
+            for _ in range(3):
+                _http(c, "POST", "/v1/animations", out, files={"audio": ("a.wav", wav)}, data={"format": "npz"})
+                _http(c, "GET", "/readyz", out)
+        finally:
+            lock_dirs(locked, False)
+        t0 = time.monotonic()
+        while c.get("/readyz").status_code != 200 and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        out.status["ready_again_s"] = round(time.monotonic() - t0, 3)
+        _http(c, "POST", "/v1/animations", out, files={"audio": ("a.wav", wav)}, data={"format": "npz"})
+
+
+def sigterm_with_trickler(srv: Server, out: Outcome) -> None:
+    """Issue 35 (5), last (it stops the server): SIGTERM while a client trickles a body (a live request, within its
+    body timeouts); the exit time is noted (IMITATOR_SHUTDOWN_TIMEOUT_S is 3 s here)."""
+    import signal
+
+    stop = threading.Event()
+
+    def trickle() -> None:
+        import socket
+
+        try:
+            with socket.create_connection(("127.0.0.1", srv.port), timeout=5) as sock:
+                sock.sendall(
+                    (
+                        f"POST /v1/animations HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {KEY}\r\n"
+                        "Content-Length: 100000\r\nContent-Type: multipart/form-data; boundary=b\r\n\r\n"
+                        '--b\r\nContent-Disposition: form-data; name="audio"; filename="a.wav"\r\n\r\n'
+                    ).encode()
+                )
+                while not stop.is_set():
+                    sock.sendall(b"x")
+                    time.sleep(0.3)
+        except OSError:
+            pass
+
+    t = threading.Thread(target=trickle, daemon=True)
+    t.start()
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    srv.proc.send_signal(signal.SIGTERM)
+    out.tried += 1
+    try:
+        srv.proc.wait(60)
+        out.count(f"exit {srv.proc.returncode}")
+    except subprocess.TimeoutExpired:
+        out.count("hang")
+    out.status["exit_s"] = round(time.monotonic() - t0, 3)
+    stop.set()
+
+
+OTHER_KEY = "reliability-key-" + "b" * 16
+SUITE_ENV = {
+    "IMITATOR_API_KEYS": f"{KEY},{OTHER_KEY}",
+    "IMITATOR_HEADER_TIMEOUT_S": "2",
+    "IMITATOR_BODY_READ_TIMEOUT_S": "2",
+    "IMITATOR_BODY_TOTAL_TIMEOUT_S": "4",
+    "IMITATOR_SHUTDOWN_TIMEOUT_S": "3",
+    "IMITATOR_WORKERS": "0",  # enrolment jobs stay queued: the job attacks are about the API
+}
+# (name, attack, what the tries may end with, the most RSS it may add in MB)
+ATTACKS: list[tuple[str, Callable[[Server, Outcome], None], set, float]] = [
+    ("zip bomb (issue 17)", zip_bomb, {"http 422"}, 150),
+    ("unauthenticated 245 MB upload (17)", unauthenticated_upload, {"http 401"}, 50),
+    ("slow-loris headers (17)", slow_headers, {"closed"}, 50),
+    ("slow-loris body (17)", slow_body, {"http 408", "closed"}, 50),
+    ("second server on the data dir (17)", second_server_same_data_dir, {"refused", "http 200"}, 50),
+    ("profile deleted mid-animation (17)", delete_during_animation, {"http 201", "http 204", "http 404"}, 300),
+    ("cross-key access (17)", cross_key, {"http 404", "http 200"}, 100),
+    ("inexact keys (17)", wrong_keys, {"http 401"}, 50),
+    ("bad audio and JSON (17)", bad_audio, {"http 400", "http 413", "http 415", "http 422"}, 100),
+    ("healthz under overload (17)", healthz_under_overload, {"http 200", "http 201", "http 503"}, 400),
+    ("unknown route, big body (35.6)", unknown_route_big_body, {"http 404"}, 50),
+    ("keyless 16 MiB WebSocket frames (35.1)", keyless_ws_flood(90, 16), {"ws 1009", "closed"}, 100),
+    ("bad key on the upgrade (35.1)", bad_key_ws(10), {"ws 4401"}, 50),
+    ("start message 200,000 deep (35.1)", deep_json_start(200_000, with_key=True), {"ws 1008"}, 50),
+    ("16 x 60 s enrolment clips (35.2)", enrolment_too_large, {"http 422"}, 150),
+    ("enrolment job flood (35.2)", job_flood, {"http 202", "http 429", "http 204"}, 150),
+    (
+        "text animation beside a stream (35.3)",
+        text_animation_beside_stream(90.0, 10.0),
+        {"http 201", "stream end", "http 200"},
+        700,
+    ),
+    ("32 text animations at once (35.3)", concurrent_text_animations(32), {"http 201", "http 503"}, 300),
+    ("blobs unwritable (35.4)", unwritable_blobs, {"http 503", "http 201", "http 200"}, 100),
+    # uvicorn re-raises the signal once it has shut down: -15 is its clean exit on SIGTERM
+    ("SIGTERM with a trickling client (35.5)", sigterm_with_trickler, {"exit 0", "exit -15"}, 100),
+]
+
+
+def check(out: Outcome, allowed: set, max_rss_mb: float) -> list[str]:
+    """What is wrong with an attack's outcome (empty: nothing)."""
+    ends = {
+        k
+        for k in out.status
+        if k.startswith(("http ", "ws ", "stream ", "exit ")) or k in ("closed", "refused", "hang")
+    }
+    bad = []
+    if out.hangs:
+        bad.append(f"{out.hangs} hung")
+    if out.server_5xx:
+        bad.append(f"{out.server_5xx} server errors")
+    if ends - allowed:
+        bad.append(f"unexpected {sorted(ends - allowed)}")
+    if out.peak_rss_mb - out.rss_before_mb > max_rss_mb:
+        bad.append(f"RSS +{out.peak_rss_mb - out.rss_before_mb:.0f} MB > {max_rss_mb:g}")
+    if out.status.get("healthz_max_s", 0) > 1.0:
+        bad.append(f"/healthz took {out.status['healthz_max_s']} s")
+    if out.status.get("stream_max_gap_s", 0) > 1.0:
+        bad.append(f"stream frames stopped for {out.status['stream_max_gap_s']} s")
+    if out.status.get("job_inputs_left"):
+        bad.append(f"{out.status['job_inputs_left']} job inputs left")
+    if out.status.get("exit_s", 0) > 15:
+        bad.append(f"exit took {out.status['exit_s']} s")
+    return bad
+
+
+def run_suite(log: Callable[[str], None] = lambda m: None) -> dict:
+    """Every attack, in order, against one server (as the current user) in a new temporary directory."""
+    import shutil
+
+    root = Path(tempfile.mkdtemp(prefix="imitator-chaos-"))
+    try:
+        return _run_suite(root, None, log)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _run_suite(root: Path, user: str | None, log: Callable[[str], None]) -> dict:
+    srv = Server(root, model_dir=EXPORT, env=SUITE_ENV, user=user)
+    t0 = time.monotonic()
+    srv.start()
+    srv_ready = srv.wait_healthy()
+    rows = []
+    try:
+        import httpx
+
+        deadline = time.monotonic() + 60
+        while httpx.get(srv.url + "/readyz", timeout=10).status_code != 200:
+            assert time.monotonic() < deadline, srv.tail()
+            time.sleep(0.1)
+        for name, attack, allowed, max_rss in ATTACKS:
+            a0 = time.monotonic()
+            if name.startswith("SIGTERM"):
+                out = Outcome(name)
+                out.rss_before_mb = out.peak_rss_mb = round(rss_mb(srv.pid)[0], 1)
+                attack(srv, out)
+            else:
+                out = run_attack(srv, name, attack)
+            row = out.row()
+            row["seconds"] = round(time.monotonic() - a0, 1)
+            row["problems"] = check(out, allowed, max_rss)
+            rows.append(row)
+            log(
+                f"{name}: {row['tried']} tried, {row['server_5xx']} 5xx, {row['hangs']} hangs, "
+                f"peak {row['peak_rss_mb']} MB, {row['problems'] or 'ok'}"
+            )
+    finally:
+        srv.stop()
+    traceback_lines = srv.tail(1_000_000).count("Traceback")
+    return {
+        "attacks": rows,
+        "tried": sum(r["tried"] for r in rows),
+        "server_5xx": sum(r["server_5xx"] for r in rows),
+        "hangs": sum(r["hangs"] for r in rows),
+        "failed": [r["attack"] for r in rows if r["problems"]],
+        "server_tracebacks": traceback_lines,
+        "run_as": user or "the current user",
+        "seconds": round(time.monotonic() - t0, 1),
+        "startup_s": round(srv_ready, 2),
+        "cpus": os.cpu_count(),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def markdown(res: dict) -> str:
+    lines = [
+        "# Reliability (chaos) suite",
+        "",
+        "`python -m benchmarks reliability` (tests/test_reliability.py asserts the same): each attack against one real "
+        "`imitator serve` (the shipped model, run as "
+        f"{res['run_as']}; storage made unwritable with chattr +i as root, mode 0555 otherwise), "
+        "in order. 5xx counts server errors (a 503 with Retry-After is the answer for a full "
+        "server or storage that is down, not one); a hang is a try with no answer within its deadline; peak RSS is "
+        "the server process's VmRSS sampled every 20 ms during the attack; recover is the time /healthz then "
+        "took to answer 200.",
+        "",
+        f"{res['tried']} tries, {res['server_5xx']} 5xx, {res['hangs']} hangs, {len(res['failed'])} attacks failing"
+        f" their bounds, {res['server_tracebacks']} tracebacks in the server log; {res['seconds']} s in all on "
+        f"{res['cpus']} CPUs (load {res['load_avg']}).",
+        "",
+        "| attack | tried | 5xx | hangs | RSS before -> peak (MB) | recover (s) | outcomes | bounds |",
+        "|---|---:|---:|---:|---|---:|---|---|",
+    ]
+    for r in res["attacks"]:
+        outcomes = ", ".join(f"{k}: {v}" for k, v in r["status"].items())
+        lines.append(
+            f"| {r['attack']} | {r['tried']} | {r['server_5xx']} | {r['hangs']} | {r['rss_before_mb']} -> "
+            f"{r['peak_rss_mb']} | {r['recover_s']} | {outcomes} | {'; '.join(r['problems']) or 'ok'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write(res: dict, out_dir: Path) -> None:
+    import json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "reliability.json").write_text(json.dumps(res, indent=2) + "\n")
+    (out_dir / "reliability.md").write_text(markdown(res))

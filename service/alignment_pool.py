@@ -59,7 +59,12 @@ class ProcessAligner:
         if not self._slots.acquire(blocking=False):
             raise Busy("every transcript aligner is busy and its queue is full; retry shortly")
         try:
-            future = self._executor().submit(_align, np.asarray(audio, np.float32), text)
+            try:
+                future = self._executor().submit(_align, np.asarray(audio, np.float32), text)
+            except (OSError, RuntimeError) as e:  # no process could be started (exec refused, no pipes left)
+                log.error("transcript aligner process could not start: %s", e)
+                self._reset()
+                raise Busy("the transcript aligner could not start; retry later") from None
             try:
                 return future.result(timeout=ALIGN_TIMEOUT_S)
             except (BrokenProcessPool, TimeoutError):  # a worker died or hangs: a new pool for the next request

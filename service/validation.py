@@ -45,6 +45,14 @@ def decode_audio_checked(data: bytes, max_seconds: float, what: str = "audio") -
         raise problem_for(codes.EMPTY_AUDIO, f"{what} contains no samples")
     if not np.all(np.isfinite(samples)):
         raise problem_for(codes.NON_FINITE_AUDIO, f"{what} contains NaN or infinite samples")
+    if samples.size < SAMPLE_RATE // FPS:  # less than one frame: the audio model's front end has nothing to read
+        raise ProblemError(
+            422,
+            "audio-too-short",
+            f"{what} holds {samples.size} samples ({samples.size / SAMPLE_RATE * 1000:.1f} ms); at least one frame "
+            f"({SAMPLE_RATE // FPS} samples, 1/{FPS} s) is needed",
+            "Audio too short",
+        )
     if samples.size > max_seconds * SAMPLE_RATE + SAMPLE_RATE // 10:
         raise problem_for(
             codes.AUDIO_TOO_LONG, f"{what} is {samples.size / SAMPLE_RATE:.1f} s long; the limit is {max_seconds:g} s"

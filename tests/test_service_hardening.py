@@ -612,3 +612,17 @@ def test_concurrent_text_animations_keep_memory_bounded(tmp_path):
     assert set(out.status) <= {"http 201", "http 503"} and out.status.get("http 201", 0) >= 1, out
     assert out.peak_rss_mb - out.rss_before_mb < 300, out
     assert 1 <= len(children) <= 2 and all(r < 400 for r in child_rss), child_rss  # the aligner (+ spawn's tracker)
+
+
+def test_audio_shorter_than_one_frame_is_a_422(tmp_path):
+    """Found by the chaos suite: a WAV of 8 samples reached the Whisper front end and was a 500 (which also reset
+    the keep-alive connection it came on)."""
+    s = settings_for(tmp_path, EXPORT, workers=0)
+    with running_server(s) as url, httpx.Client(base_url=url, timeout=30, headers=auth()) as c:
+        loud = speech_like(1.0)[4000:]  # not the silent first sample
+        for n in (1, 8, 532):
+            r = c.post("/v1/animations", files={"audio": ("a.wav", wav_bytes(loud[:n]))})
+            assert r.status_code == 422 and r.json()["type"].endswith(":audio-too-short"), (n, r.text)
+        assert (
+            c.post("/v1/animations", files={"audio": ("a.wav", wav_bytes(speech_like(1.0)[:534]))}).status_code == 201
+        )
