@@ -587,8 +587,38 @@ def run(
                     server.stop()
                     os.sched_setaffinity(0, own)
     out_dir.mkdir(parents=True, exist_ok=True)
+    res = _merged_with_earlier(out_dir / "stream.json", res)
     (out_dir / "stream.json").write_text(json.dumps(res, indent=2))
     (out_dir / "stream.md").write_text(markdown(res))
+    return res
+
+
+def _merged_with_earlier(path: Path, res: dict) -> dict:
+    """The parts this run did not measure are kept from the earlier results file, each with the commit and time
+    it was measured at (a capacity rerun on a quiet machine must not drop the quality rows)."""
+    if not path.exists():
+        return res
+    try:
+        earlier = json.loads(path.read_text())
+    except ValueError:
+        return res
+    kept = {}
+    for key in ("quality", "state", "exactness", "compute", "latency", "capacity", "text"):
+        if key not in res and key in earlier:
+            res[key] = earlier[key]
+            kept[key] = earlier.get("parts_measured_at", {}).get(key) or {
+                "git_commit": earlier.get("git_commit"),
+                "started_utc": earlier.get("started_utc"),
+            }
+    now = {"git_commit": res.get("git_commit"), "started_utc": res.get("started_utc")}
+    res["parts_measured_at"] = {
+        **kept,
+        **{
+            k: now
+            for k in res
+            if k in ("quality", "state", "exactness", "compute", "latency", "capacity", "text") and k not in kept
+        },
+    }
     return res
 
 
