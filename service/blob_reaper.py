@@ -5,6 +5,7 @@ stored_before_row, routes), so a failure leaves a blob without a row at worst, n
 orphans (a crash between the two steps, a store that refused a delete) are what this removes:
 
 * ``animations/<id>.<ext>`` with no animation row naming it;
+* ``characters/<id>.glb`` with no character row naming it;
 * ``profiles/<id>/`` with no profile row of that id;
 * ``jobs/<id>/`` whose job is missing or has ended (the dispatcher normally deletes those at once).
 
@@ -36,6 +37,8 @@ class BlobReaper:
         found = []
         named = self.store.animation_blob_keys()
         found += [k for k in self.blobs.list("animations") if k not in named]
+        characters = self.store.character_blob_keys()
+        found += [k for k in self.blobs.list("characters") if k not in characters]
         profiles = self.store.profile_ids()
         found += [f"profiles/{p}" for p in self.blobs.children("profiles") if p not in profiles]
         for job_id in self.blobs.children("jobs"):

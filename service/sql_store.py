@@ -550,6 +550,10 @@ class SqlStore(MetadataStore):
         with self._conn() as c:
             return set(c.execute(sa.select(animations.c.blob_key)).scalars())
 
+    def character_blob_keys(self) -> set[str]:
+        with self._conn() as c:
+            return set(c.execute(sa.select(characters.c.blob_key)).scalars())
+
     # characters (routes/characters.py)
     def create_character(self, rec: CharacterRecord) -> CharacterRecord:
         with self._tx() as c:

@@ -172,6 +172,10 @@ class MetadataStore(abc.ABC):
     def animation_blob_keys(self) -> set[str]:
         """Every animation row's blob key."""
 
+    @abc.abstractmethod
+    def character_blob_keys(self) -> set[str]:
+        """Every character row's blob key."""
+
 
 def __getattr__(name: str):
     # The SQL stores moved to sql_store, which imports this module; `from .storage import SQLiteStore` still works.

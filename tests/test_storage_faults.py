@@ -207,11 +207,12 @@ def test_the_reaper_takes_an_orphan_only_after_it_stayed_one_for_its_age(tmp_pat
     blobs.put_bytes("animations/a.npz", b"in flight")
     blobs.put_bytes("animations/b.npz", b"orphan")
     blobs.put_bytes("jobs/j/input.npz", b"no such job")
+    blobs.put_bytes("characters/c.glb", b"orphan character")
     assert reaper.sweep() == []  # first seen
     store.create_animation(AnimationRecord("a", "o", None, 0, "npz", 1, 30, 0.1, "animations/a.npz", now_iso()))
     now[0] = 30.0
     assert reaper.sweep() == []  # not old enough yet
     now[0] = 61.0
-    assert reaper.sweep() == ["animations/b.npz", "jobs/j"]
+    assert reaper.sweep() == ["animations/b.npz", "characters/c.glb", "jobs/j"]
     assert blobs.list() == ["animations/a.npz"]
     assert reaper.sweep(now=True) == []  # a row names the one left

@@ -14,6 +14,7 @@ from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 from pydantic import BaseModel, Field
 
 from ..auth import require_owner
+from ..blobs import stored_before_row
 from ..deps import Services, services
 from ..problems import ProblemError, not_found, problem_responses
 from ..sql_store import CharacterRecord
@@ -83,18 +84,19 @@ def create_character(
         raise ProblemError(422, "invalid-character", f"glb: {e}", "Unusable character") from None
     cid = new_id()
     key = f"characters/{cid}.glb"
-    svc.blobs.put_bytes(key, data)
-    rec = svc.store.create_character(
-        CharacterRecord(
-            id=cid,
-            owner=owner,
-            name=(name or glb.filename or "character").strip()[:200] or "character",
-            size_bytes=len(data),
-            blob_key=key,
-            info=json.dumps(info.summary()),
-            created_at=now_iso(),
+    with stored_before_row(svc.blobs, key):  # the row's insert fails (a database outage): the file goes too
+        svc.blobs.put_bytes(key, data)
+        rec = svc.store.create_character(
+            CharacterRecord(
+                id=cid,
+                owner=owner,
+                name=(name or glb.filename or "character").strip()[:200] or "character",
+                size_bytes=len(data),
+                blob_key=key,
+                info=json.dumps(info.summary()),
+                created_at=now_iso(),
+            )
         )
-    )
     response.headers["Location"] = f"/v1/characters/{cid}"
     return character_out(rec)
 
@@ -114,8 +116,10 @@ def get_character(character_id: str, owner: str = Depends(require_owner), svc: S
 
 @router.delete("/{character_id}", status_code=204, response_class=Response, responses=problem_responses(404))
 def delete_character(character_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
-    rec = svc.store.delete_character(owner, character_id)
+    rec = svc.store.get_character(owner, character_id)
     if rec is None:
         raise not_found("character")
-    svc.blobs.delete(rec.blob_key)
+    svc.blobs.delete(rec.blob_key)  # the file first: when it cannot go (503) the row stays, and a retry finishes
+    if svc.store.delete_character(owner, character_id) is None:
+        raise not_found("character")
     return Response(status_code=204)
