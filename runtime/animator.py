@@ -44,9 +44,10 @@ import json
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -59,11 +60,15 @@ if TYPE_CHECKING:
     from .whisper_stream import StreamingWhisper
 
 
+# progress(stage, fraction): stage "encoder" | "decoder" | "motion", fraction in 0..1
+Progress = Callable[[str, float], None]
+
+
 class ModelFileMissing(RuntimeError):
     """A file the model directory should hold is not there (a set-up step was skipped)."""
 
 
-def _session(path: Path, threads: int):
+def _session(path: Path, threads: int) -> Any:  # an onnxruntime.InferenceSession (onnxruntime ships no types)
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -123,7 +128,7 @@ ProfileRef = Path | VersionedProfile | None
 
 @dataclass
 class _Motion:
-    session: object
+    session: Any  # onnxruntime.InferenceSession
     basis: np.ndarray  # (K,V,3)
     bias: np.ndarray  # (V,3)
     template: np.ndarray  # (V,3)
@@ -275,9 +280,12 @@ class Animator:
         if profile_dir is None:
             return self.generic
         path = str(Path(profile_dir).resolve())
-        versioned = isinstance(profile_dir, VersionedProfile)
-        slot = f"profile:{profile_dir.profile_id}" if versioned else path
-        version = profile_dir.version if versioned else None
+        slot: str
+        version: int | None
+        if isinstance(profile_dir, VersionedProfile):
+            slot, version = f"profile:{profile_dir.profile_id}", profile_dir.version
+        else:
+            slot, version = path, None
         with self._lock:
             hit = self._profiles.get(slot)
             if hit is not None:
@@ -318,6 +326,7 @@ class Animator:
         N = S // self.hop + 1
         half = self.n_fft // 2
         ctx = -(-half // self.hop)  # context in whole hops (>= n_fft/2 samples)
+        assert self.frontend is not None, "logmel needs the logmel front end (frontend_kind 'logmel')"
         out = None
         for n0 in range(0, N, self.mel_chunk_frames):
             n1 = min(N, n0 + self.mel_chunk_frames)
@@ -332,6 +341,7 @@ class Animator:
             if out is None:
                 out = np.empty((part.shape[0], N), np.float32)
             out[:, n0:n1] = part
+        assert out is not None  # N >= 1: the loop ran
         return out
 
     @staticmethod
@@ -389,28 +399,29 @@ class Animator:
             s = e - overlap
 
     def encode_all(
-        self, mel: np.ndarray, positions: np.ndarray, progress=None
+        self, mel: np.ndarray, positions: np.ndarray, progress: Progress | None = None
     ) -> tuple[np.ndarray, list[tuple[int, int]]]:
         """(T, 64 + n_phones): features and the phone head's probabilities, windows with context,
         raised-cosine crossfade over the overlaps."""
         T = positions.shape[0]
-        feats = None
+        feats: np.ndarray | None = None  # sized by the first window's width
         wins = self.encoder_windows(T)
         overlap = self.encoder_overlap_frames
         ramp = (0.5 - 0.5 * np.cos(np.pi * (np.arange(overlap) + 0.5) / overlap)).astype(np.float32)[:, None]
-        for i, (s, e) in enumerate(wins):
+        for s, e in wins:
             f = self.encode(mel, positions, s, e)
             if progress is not None:
                 progress("encoder", e / T)
-            if i == 0:
+            if feats is None:  # the first window
                 feats = np.empty((T, f.shape[1]), np.float32)
                 feats[s:e] = f
             else:
                 feats[s : s + overlap] = (1 - ramp) * feats[s : s + overlap] + ramp * f[:overlap]
                 feats[s + overlap : e] = f[overlap:]
+        assert feats is not None  # T >= 1: at least one window
         return feats, wins
 
-    def decode_visemes(self, feats: np.ndarray, progress=None) -> np.ndarray:
+    def decode_visemes(self, feats: np.ndarray, progress: Progress | None = None) -> np.ndarray:
         """(T,64) audio features -> (T,64) visemes, from the start token, in chunks of
         `decoder_chunk_frames` with the rolling cache trimmed between chunks."""
         T = feats.shape[0]
@@ -424,7 +435,9 @@ class Animator:
                 progress("decoder", c1 / T)
         return out
 
-    def run_motion(self, motion: _Motion, vis: np.ndarray, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    def run_motion(
+        self, motion: _Motion, vis: np.ndarray, progress: Progress | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(T,64) visemes -> coefficients (T,K) and vertices (T,V,3) of one motion decoder, in chunks."""
         T = vis.shape[0]
         weights = np.empty((T, motion.basis.shape[0]), np.float32)
@@ -557,7 +570,7 @@ class Animator:
         )
 
     # -- main entry ------------------------------------------------------------------------------
-    def animate(self, audio: np.ndarray, profile_dir: ProfileRef = None, progress=None) -> Animation:
+    def animate(self, audio: np.ndarray, profile_dir: ProfileRef = None, progress: Progress | None = None) -> Animation:
         """audio: float32 mono 16 kHz (see runtime.audio.decode_audio). Any length.
         progress: optional callable(stage, fraction) with stage "encoder" | "decoder" | "motion"."""
         t_start = time.perf_counter()

@@ -13,9 +13,13 @@ from __future__ import annotations
 import io
 import struct
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from imitator.constants import SAMPLE_RATE
 
@@ -114,7 +118,7 @@ def decode_audio(data: bytes | bytearray | memoryview | str | Path, max_seconds:
     return np.ascontiguousarray(audio, dtype=np.float32)
 
 
-def _decode_container(av, data: bytes, limit: float | None, hard_limit: float) -> np.ndarray:
+def _decode_container(av: ModuleType, data: bytes, limit: float | None, hard_limit: float) -> np.ndarray:
     try:
         container = av.open(io.BytesIO(data), mode="r", options={"probesize": "131072"})
     except Exception as e:  # av.error.FFmpegError and friends
@@ -159,7 +163,7 @@ def _decode_container(av, data: bytes, limit: float | None, hard_limit: float) -
     return audio
 
 
-def _pcm_wav_info(data: bytes):
+def _pcm_wav_info(data: bytes) -> tuple[int, int, int, bool, int, int] | None:
     """(channels, rate, bits, is_float, data_offset, data_bytes) for a plain RIFF/WAVE PCM or IEEE-float file,
     else None."""
     if len(data) < 44 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
@@ -189,7 +193,17 @@ def _pcm_wav_info(data: bytes):
     return None
 
 
-def _decode_pcm_wav(av, data: bytes, limit: float | None, hard_limit: float) -> np.ndarray | None:
+# (bits, is_float) -> the samples' dtype, for the formats _pcm_wav_info accepts
+_WAV_DTYPES: dict[tuple[int, bool], DTypeLike] = {
+    (8, False): np.uint8,
+    (16, False): "<i2",
+    (32, False): "<i4",
+    (32, True): "<f4",
+    (64, True): "<f8",
+}
+
+
+def _decode_pcm_wav(av: ModuleType, data: bytes, limit: float | None, hard_limit: float) -> np.ndarray | None:
     """Plain PCM / float WAV without PyAV's per-packet overhead (numpy view of the samples; PyAV's resampler).
     None when the file is anything else (then the general PyAV path decodes it)."""
     info = _pcm_wav_info(data)
@@ -212,10 +226,7 @@ def _decode_pcm_wav(av, data: bytes, limit: float | None, hard_limit: float) -> 
         )
         x, scale, offset = x, 1 / 8388608.0, 0.0
     else:
-        dt = {(8, False): np.uint8, (16, False): "<i2", (32, False): "<i4", (32, True): "<f4", (64, True): "<f8"}[
-            (bits, is_float)
-        ]
-        x = np.frombuffer(raw, dt)
+        x = np.frombuffer(raw, _WAV_DTYPES[(bits, is_float)])
         scale = {8: 1 / 128.0, 16: 1 / 32768.0, 32: 1 / 2147483648.0}.get(bits, 1.0) if not is_float else 1.0
         offset = -128.0 if bits == 8 else 0.0
     if is_float and not np.isfinite(np.sum(x, dtype=np.float64)):
@@ -261,7 +272,7 @@ _FLOAT_FORMATS = ("flt", "fltp", "dbl", "dblp")
 _BLOCK = 1 << 17  # native-rate samples gathered before one resampler call (~3 s at 44.1 kHz)
 
 
-def _frame_mono(frame) -> np.ndarray:
+def _frame_mono(frame: Any) -> np.ndarray:  # an av.AudioFrame (PyAV ships no types)
     """A decoded frame -> float32 mono at its native rate (channel average)."""
     a = frame.to_ndarray()
     fmt = frame.format.name
@@ -293,50 +304,67 @@ def _frame_mono(frame) -> np.ndarray:
     return x
 
 
+@dataclass
+class _Decoding:
+    """_decode_stream's state: the growing 16 kHz output and the native-rate block waiting for the resampler."""
+
+    buf: np.ndarray  # float32 output, valid up to n
+    n: int = 0
+    rate: int | None = None  # native rate of the pending block
+    resampler: Any = None  # av.AudioResampler for that rate (PyAV ships no types)
+    pending: list[np.ndarray] = field(default_factory=list)
+    pending_n: int = 0
+
+
 def _decode_stream(
-    av, container, stream, hard_limit: float, limit: float | None, expected_seconds: float | None = None
+    av: ModuleType,
+    container: Any,
+    stream: Any,
+    hard_limit: float,
+    limit: float | None,
+    expected_seconds: float | None = None,
 ) -> np.ndarray:
     """Decode, downmix at the native rate (numpy channel average), then resample mono blocks to 16 kHz
-    with one stateful ffmpeg resampler per input rate (seamless across blocks)."""
+    with one stateful ffmpeg resampler per input rate (seamless across blocks). ``container`` and ``stream``
+    are PyAV's (untyped)."""
     # one growing output buffer (sized from the declared duration when known): peak memory ~1x the output
     cap = int(((expected_seconds if expected_seconds else 30.0) + 1.0) * SAMPLE_RATE)
-    out = {"buf": np.empty(min(cap, int(hard_limit * SAMPLE_RATE) + SAMPLE_RATE), np.float32), "n": 0}
+    st = _Decoding(np.empty(min(cap, int(hard_limit * SAMPLE_RATE) + SAMPLE_RATE), np.float32))
     errors = 0
     decoded_any = False
     t0 = time.monotonic()
     max_samples = int(hard_limit * SAMPLE_RATE)
-    state = {"rate": None, "resampler": None, "pending": [], "pending_n": 0, "native_total": 0}
 
-    def append(a: np.ndarray):
-        n, buf = a.shape[0], out["buf"]
-        if out["n"] + n > buf.shape[0]:
-            grown = np.empty(max(out["n"] + n, int(buf.shape[0] * 1.5)), np.float32)
-            grown[: out["n"]] = buf[: out["n"]]
-            out["buf"] = buf = grown
-        buf[out["n"] : out["n"] + n] = a
-        out["n"] += n
+    def append(a: np.ndarray) -> None:
+        n, buf = a.shape[0], st.buf
+        if st.n + n > buf.shape[0]:
+            grown = np.empty(max(st.n + n, int(buf.shape[0] * 1.5)), np.float32)
+            grown[: st.n] = buf[: st.n]
+            st.buf = buf = grown
+        buf[st.n : st.n + n] = a
+        st.n += n
 
-    def flush(final: bool):
-        rate = state["rate"]
-        if state["pending"]:
-            x = np.concatenate(state["pending"]) if len(state["pending"]) > 1 else state["pending"][0]
-            state["pending"], state["pending_n"] = [], 0
+    def flush(final: bool) -> None:
+        rate = st.rate
+        if st.pending:
+            x = np.concatenate(st.pending) if len(st.pending) > 1 else st.pending[0]
+            st.pending, st.pending_n = [], 0
             if rate == SAMPLE_RATE:
                 append(x)
             else:
-                if state["resampler"] is None:
-                    state["resampler"] = av.AudioResampler(format="fltp", layout="mono", rate=SAMPLE_RATE)
+                if st.resampler is None:
+                    st.resampler = av.AudioResampler(format="fltp", layout="mono", rate=SAMPLE_RATE)
                 fr = av.AudioFrame.from_ndarray(x[None], format="fltp", layout="mono")
                 fr.rate = rate
-                for o in state["resampler"].resample(fr):
+                for o in st.resampler.resample(fr):
                     append(o.to_ndarray()[0])
-        if final and state["resampler"] is not None:
-            for o in state["resampler"].resample(None):
+        if final and st.resampler is not None:
+            for o in st.resampler.resample(None):
                 append(o.to_ndarray()[0])
-            state["resampler"] = None
+            st.resampler = None
 
-    def check_budget():
-        total = out["n"] + state["pending_n"] * SAMPLE_RATE / max(state["rate"] or SAMPLE_RATE, 1)
+    def check_budget() -> None:
+        total = st.n + st.pending_n * SAMPLE_RATE / max(st.rate or SAMPLE_RATE, 1)
         if total > max_samples:
             secs = total / SAMPLE_RATE
             if limit is not None:
@@ -369,13 +397,13 @@ def _decode_stream(
                 continue
             for frame in frames:
                 decoded_any = True
-                if frame.rate != state["rate"]:
+                if frame.rate != st.rate:
                     flush(final=True)
-                    state["rate"] = frame.rate
+                    st.rate = frame.rate
                 x = _frame_mono(frame)
-                state["pending"].append(x)
-                state["pending_n"] += x.shape[0]
-                if state["pending_n"] >= _BLOCK:
+                st.pending.append(x)
+                st.pending_n += x.shape[0]
+                if st.pending_n >= _BLOCK:
                     flush(final=False)
             check_budget()
         flush(final=True)
@@ -389,4 +417,4 @@ def _decode_stream(
             ) from e
         flush(final=True)
     check_budget()
-    return out["buf"][: out["n"]]
+    return st.buf[: st.n]

@@ -13,11 +13,18 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import rig_names
 from .glb_io import BlobWriter, GlbError, unpack_glb
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
+
+    from .animation import Animation
+    from .blendshapes import ArkitSolver
 
 
 class CharacterError(ValueError):
@@ -201,7 +208,7 @@ def _node_trs(node: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
-def _parent_world_rotation(doc: dict, node_index: int):
+def _parent_world_rotation(doc: dict, node_index: int) -> Rotation:
     from scipy.spatial.transform import Rotation
 
     nodes = doc.get("nodes") or []
@@ -288,7 +295,7 @@ def animate_character(
     return w.glb()
 
 
-def render_character(data: bytes, anim, solver=None) -> bytes:
+def render_character(data: bytes, anim: Animation, solver: ArkitSolver | None = None) -> bytes:
     """POST /v1/animations with a character: the animation's ARKit weights (runtime/living.arkit_weights: the
     speech solve plus the living face's layer) and head pose on the character's GLB."""
     from .blendshapes import ArkitSolver

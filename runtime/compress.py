@@ -52,7 +52,7 @@ def quantize_glb(data: bytes) -> bytes:
     # one scale for the base and the displacements (the node's scale applies to the morphed position)
     scale = np.maximum.reduce([(hi - lo) / 2] + [np.abs(d).max(0) for d in disp] + [np.full(3, 1e-9)])
 
-    def add(arr: np.ndarray, component: int, gltf_type: str, stride: int, **extra) -> int:
+    def add(arr: np.ndarray, component: int, gltf_type: str, stride: int, **extra: object) -> int:
         while len(out) % 4:
             out.append(0)
         n = arr.shape[1]
@@ -105,8 +105,8 @@ def quantize_glb(data: bytes) -> bytes:
     _drop_unused(doc)
     doc["extensionsUsed"] = sorted(set(doc.get("extensionsUsed", [])) | {EXTENSION})
     doc["extensionsRequired"] = sorted(set(doc.get("extensionsRequired", [])) | {EXTENSION})
-    doc, out = _compact(doc, bytes(out))
-    return pack_glb(doc, out)
+    doc, packed = _compact(doc, bytes(out))
+    return pack_glb(doc, packed)
 
 
 def _drop_unused(doc: dict) -> None:
@@ -140,7 +140,8 @@ def _compact(doc: dict, blob: bytes) -> tuple[dict, bytes]:
     """Keep only the buffer views the accessors use, packed one after another."""
     used = sorted({a["bufferView"] for a in doc["accessors"] if "bufferView" in a})
     out = bytearray()
-    views, remap = [], {}
+    views: list[dict] = []
+    remap: dict[int, int] = {}
     for old in used:
         v = dict(doc["bufferViews"][old])
         while len(out) % 4:

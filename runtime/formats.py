@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from imitator.face.arkit import ARKIT_NAMES, LIVE_LINK_EXTRA, LIVE_LINK_NAMES
 
 from .blendshapes import OCULUS_VISEMES, PHONE_VISEME, viseme_segments, viseme_weights
+
+if TYPE_CHECKING:
+    from .animation import Animation
 
 
 def timecode(frame: int, fps: int) -> str:
@@ -96,7 +101,9 @@ def livelink_csv(
     return buf.getvalue()
 
 
-def visemes_document(anim, phones=None, phone_times=None) -> dict:
+def visemes_document(
+    anim: Animation, phones: Sequence[str] | None = None, phone_times: np.ndarray | None = None
+) -> dict:
     """`format=visemes`: the 15 Oculus visemes per frame and the dominant viseme's segments. From the
     aligned phones when a transcript was used (one-hot per frame), else the audio model's phone probabilities."""
     T, fps = anim.num_frames, anim.fps

@@ -18,6 +18,7 @@ import json
 import struct
 import threading
 from collections import OrderedDict
+from typing import Any
 
 import numpy as np
 import pygltflib as g
@@ -37,7 +38,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if f.size:
         fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (N,F,3), |.| = 2 area
         for k in range(3):
-            np.add.at(n, (slice(None), f[:, k]), fn)
+            # numpy's stubs type ufunc.at's index as an integer array only; numpy takes a tuple of them
+            np.add.at(n, (slice(None), f[:, k]), fn)  # type: ignore[arg-type]
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
     out = np.where(norm > 0, n / np.maximum(norm, 1e-30), 0.0).astype(np.float32)
     return out[0] if single else out
@@ -69,10 +71,11 @@ def _static_part(anim: Animation, name: str, target_names: list[str] | None = No
 
     accessors: list[g.Accessor] = []
 
-    def add_accessor(**kw) -> int:
+    def add_accessor(**kw: Any) -> int:
         accessors.append(g.Accessor(**kw))
         return len(accessors) - 1
 
+    idx: np.ndarray
     if V <= 65535:
         idx = faces.astype(np.uint16).reshape(-1)
         ctype = g.UNSIGNED_SHORT
@@ -214,7 +217,12 @@ def head_quaternions(head_pose: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def write_glb(anim: Animation, name: str = "imitator_face", targets: str = "basis", arkit=None) -> bytes:
+def write_glb(
+    anim: Animation,
+    name: str = "imitator_face",
+    targets: str = "basis",
+    arkit: tuple[np.ndarray, np.ndarray] | None = None,
+) -> bytes:
     """GLB bytes: the static mesh part (pygltflib, cached per base/basis/faces) plus this clip's
     `weights` animation (LINEAR, times in seconds). targets="arkit": `arkit` = (weights (T,52), targets
     (52,V,3)) from runtime.blendshapes.ArkitSolver, on the template as the base mesh.

@@ -20,6 +20,7 @@ with closure recall with text still 1.000 on the real dev set (docs/transcripts.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -36,7 +37,7 @@ CLOSED_WINDOW_S = (0.04, 0.02)  # a bilabial the face already closes within [sta
 
 
 def bilabial_weights(
-    phones, phone_times: np.ndarray, num_frames: int, fps: int, closed: np.ndarray | None = None
+    phones: Sequence[str], phone_times: np.ndarray, num_frames: int, fps: int, closed: np.ndarray | None = None
 ) -> np.ndarray:
     """(T,) in [0,1]: 1 on the frames inside the core of an M or a B/P (M_CORE, STOP_CORE), at least the
     nearest frame, raised-cosine ramps of RAMP_FRAMES on each side. With `closed` ((T,) bool: frames whose
@@ -66,7 +67,7 @@ def bilabial_weights(
 
 
 def close_bilabials(
-    anim: Animation, phones, phone_times: np.ndarray, lip_vertices: np.ndarray, eps: float = 1e-6
+    anim: Animation, phones: Sequence[str], phone_times: np.ndarray, lip_vertices: np.ndarray, eps: float = 1e-6
 ) -> Animation:
     """A copy of `anim` whose lips close at every M/B/P of the given phone timing (see the module docstring)."""
     return _close(
@@ -82,7 +83,9 @@ def close_frames(anim: Animation, frames: np.ndarray, lip_vertices: np.ndarray, 
     return _close(anim, lip_vertices, eps, lambda open_mm: np.asarray(frames, bool).astype(np.float64))
 
 
-def _close(anim: Animation, lip_vertices: np.ndarray, eps: float, weights_for) -> Animation:
+def _close(
+    anim: Animation, lip_vertices: np.ndarray, eps: float, weights_for: Callable[[np.ndarray], np.ndarray]
+) -> Animation:
     """The closure constraint on the frames weights_for(open_mm) -> (T,) in [0,1] asks for; frames whose lips are
     within CLOSED_MM of the rest gap already are left as they are."""
     u, lo = (int(i) for i in anim.inner_lip_pair)
@@ -134,7 +137,7 @@ SHORT_CLOSED_NEAR = (2, 1)  # frames before / after a peak in which a closed fra
 
 
 def heard_bilabials(
-    phone_probs: np.ndarray, phone_names, fps: int, threshold: float = HEARD_BILABIAL_P
+    phone_probs: np.ndarray | None, phone_names: Iterable[str], fps: int, threshold: float = HEARD_BILABIAL_P
 ) -> tuple[list[str], np.ndarray]:
     """Runs of frames where the phone head hears a bilabial (P(M)+P(B)+P(P) >= threshold), as M segments."""
     mass = _bilabial_mass(phone_probs, phone_names)
@@ -146,7 +149,7 @@ def heard_bilabials(
     return ["M"] * len(starts), np.stack([starts / fps, ends / fps], axis=1).astype(np.float64).reshape(-1, 2)
 
 
-def _bilabial_mass(phone_probs: np.ndarray | None, phone_names) -> np.ndarray | None:
+def _bilabial_mass(phone_probs: np.ndarray | None, phone_names: Iterable[str]) -> np.ndarray | None:
     """(T,) P(M)+P(B)+P(P) per frame, None without a phone head."""
     names = list(phone_names)
     cols = [names.index(p) for p in sorted(BILABIALS) if p in names]
@@ -157,7 +160,7 @@ def _bilabial_mass(phone_probs: np.ndarray | None, phone_names) -> np.ndarray | 
 
 def short_bilabial_peaks(
     phone_probs: np.ndarray | None,
-    phone_names,
+    phone_names: Iterable[str],
     threshold: float = HEARD_BILABIAL_P,
     window: int = SHORT_WINDOW,
     mass: float = SHORT_MASS,
@@ -189,7 +192,10 @@ GENERIC_CLOSED_MM = 1.0
 
 
 def generic_closed_frames(
-    generic_vertices: np.ndarray, generic_template: np.ndarray, inner_lip_pair, threshold_mm: float = GENERIC_CLOSED_MM
+    generic_vertices: np.ndarray,
+    generic_template: np.ndarray,
+    inner_lip_pair: Sequence[int] | np.ndarray,
+    threshold_mm: float = GENERIC_CLOSED_MM,
 ) -> np.ndarray:
     """(T,) bool: the frames where the generic style's lips are within `threshold_mm` of its neutral's gap."""
     u, lo = (int(i) for i in inner_lip_pair)

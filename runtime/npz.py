@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 
 import numpy as np
 
 from .animation import Animation
 
 
-def write_npz(anim: Animation, phones=None, phone_times=None, arkit=None) -> bytes:
+def write_npz(
+    anim: Animation,
+    phones: Sequence[str] | None = None,
+    phone_times: np.ndarray | None = None,
+    arkit: np.ndarray | None = None,
+) -> bytes:
     """Keys: vertices (T,V,3) f32, faces (F,3) i32, fps (int), template (V,3) f32, base (V,3) f32,
     weights (T,K) f32, basis (K,V,3) f32, inner_lip_pair (2,) i32; with a used transcript also phones (N,)
     str (ARPAbet, 'sil') and phone_times (N,2) f64 seconds; with `arkit` (T,52) also arkit and arkit_names.

@@ -14,6 +14,12 @@ vrma      VRM Animation (VRMC_vrm_animation GLB): VRM expression presets and the
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .animation import Animation
+    from .blendshapes import ArkitSolver
+    from .text_alignment import TextAlignment
 
 FORMATS = ("glb", "npz", "phones", "arkit", "livelink", "visemes", "vrma")
 EXTENSIONS = {
@@ -41,14 +47,21 @@ class FormatUnavailable(ValueError):
     """This model cannot give that format (e.g. ARKit targets need the MediaPipe face mesh)."""
 
 
-def arkit_available(anim) -> bool:
+def arkit_available(anim: Animation) -> bool:
     """The ARKit targets are built on the 468-vertex MediaPipe mesh (face/arkit.py)."""
     from imitator.face import mediapipe_mesh as mm
 
     return anim.vertices.shape[1] == mm.NUM_VERTICES
 
 
-def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis", compress: bool = False) -> bytes:
+def render(
+    fmt: str,
+    anim: Animation,
+    alignment: TextAlignment | None = None,
+    solver: ArkitSolver | None = None,
+    targets: str = "basis",
+    compress: bool = False,
+) -> bytes:
     """The animation in `fmt`. `alignment`: a runtime.text_alignment.TextAlignment (or None); `solver`: a
     runtime.blendshapes.ArkitSolver (made here when None; reuse one to cache its targets); `compress`: a glb's
     mesh with KHR_mesh_quantization (runtime/compress.py)."""
@@ -58,7 +71,7 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis", 
         raise ValueError("compress applies to format glb only")
     if targets not in TARGETS:
         raise ValueError(f"targets must be one of {', '.join(TARGETS)}")
-    used = alignment is not None and alignment.used
+    used = alignment if alignment is not None and alignment.used else None  # the transcript's, when it was used
     needs_arkit = fmt in ("arkit", "livelink") or (fmt == "glb" and targets == "arkit")
     if needs_arkit and not arkit_available(anim):
         raise FormatUnavailable(
@@ -86,8 +99,8 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis", 
 
         return write_npz(
             anim,
-            phones=alignment.phones if used else None,
-            phone_times=alignment.phone_times if used else None,
+            phones=used.phones if used is not None else None,
+            phone_times=used.phone_times if used is not None else None,
             arkit=arkit[0] if arkit is not None else None,
         )
     if fmt == "vrma":
@@ -101,12 +114,16 @@ def render(fmt: str, anim, alignment=None, solver=None, targets: str = "basis", 
     from . import formats
 
     if fmt == "arkit":
+        assert arkit is not None  # needs_arkit: solved above
         return formats.to_json_bytes(formats.arkit_document(arkit[0], anim.fps, anim.head_pose, anim.gaze))
     if fmt == "livelink":
+        assert arkit is not None  # needs_arkit: solved above
         return formats.livelink_csv(arkit[0], anim.fps, anim.head_pose, anim.gaze).encode()
     try:
         return formats.to_json_bytes(
-            formats.visemes_document(anim, alignment.phones if used else None, alignment.phone_times if used else None)
+            formats.visemes_document(
+                anim, used.phones if used is not None else None, used.phone_times if used is not None else None
+            )
         )
     except ValueError as e:
         raise FormatUnavailable(str(e)) from None

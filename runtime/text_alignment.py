@@ -20,11 +20,17 @@ from __future__ import annotations
 import re
 import threading
 import unicodedata
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from imitator.constants import SAMPLE_RATE
+
+if TYPE_CHECKING:
+    from .animation import Animation
+    from .animator import Animator, ProfileRef, Progress
 
 MAX_CHARS = 5000
 PS_FRAME_S = 0.01
@@ -154,7 +160,7 @@ def _spoken_number(m: re.Match) -> str:
     return " " + " ".join(words) + " "
 
 
-def transcript_words(text) -> list[str]:
+def transcript_words(text: object) -> list[str]:
     """The words to align (lower case a-z and apostrophes), or TranscriptError with a reason a person can act on."""
     if not isinstance(text, str):
         raise TranscriptError("the transcript must be text")
@@ -265,7 +271,7 @@ def pcm16(audio: np.ndarray) -> bytes:
     return (np.clip(a, -1.0, 1.0) * 32767.0).astype("<i2").tobytes()
 
 
-def force_align(d, pcm: bytes, words: str):
+def force_align(d: Any, pcm: bytes, words: str) -> tuple[list[str], np.ndarray, list[tuple[str, float, float]]] | None:
     """Two-pass pocketsphinx forced alignment of ``words`` to ``pcm`` with decoder ``d`` (word alignment with
     ``set_align_text``, then phone alignment with ``set_alignment``) -> (phones, (N,2) phone times in s, [(word,
     start, end)]), or None when no path is found. The one forced alignment of the project: corpus labelling
@@ -297,7 +303,7 @@ def force_align(d, pcm: bytes, words: str):
     return phones, times, [(re.sub(r"\(\d+\)$", "", w), a, b) for w, a, b in wsegs]
 
 
-def run_utterance(d, pcm: bytes) -> None:
+def run_utterance(d: Any, pcm: bytes) -> None:  # d: a pocketsphinx.Decoder (untyped)
     """Decode ``pcm`` as one utterance with decoder ``d``."""
     d.start_utt()
     d.process_raw(pcm, full_utt=True)
@@ -319,7 +325,9 @@ def letter_to_sound(word: str) -> list[str]:
     return [p for p in phones if p != "sil"]
 
 
-def viseme_fit(alignment: TextAlignment, phone_probs: np.ndarray, phone_names, fps: int) -> tuple[float, float]:
+def viseme_fit(
+    alignment: TextAlignment, phone_probs: np.ndarray, phone_names: Iterable[str], fps: int
+) -> tuple[float, float]:
     """Mean over frames of log p(aligned phone's viseme class), from the audio model's phone probabilities:
     over all frames, and over the frames whose aligned phone is speech (all frames when there are none)."""
     names = list(phone_names)
@@ -335,7 +343,7 @@ def viseme_fit(alignment: TextAlignment, phone_probs: np.ndarray, phone_names, f
     return float(logp.mean()), float(logp[speech].mean() if speech.any() else logp.mean())
 
 
-def _viseme_runs(phones) -> list[str]:
+def _viseme_runs(phones: Iterable[str]) -> list[str]:
     out: list[str] = []
     for p in phones:
         c = VISEME_CLASSES.get(p, "sil")
@@ -362,7 +370,9 @@ def edit_distance(a: list, b: list, insert_cost: float = 1.0) -> float:
     return float(prev[-1])
 
 
-def viseme_mismatch(aligned_phones, heard_phones, heard_extra_cost: float = HEARD_EXTRA_COST) -> float:
+def viseme_mismatch(
+    aligned_phones: Iterable[str], heard_phones: Iterable[str], heard_extra_cost: float = HEARD_EXTRA_COST
+) -> float:
     """Edit distance between the viseme-class runs of the aligned phones and of the phones the audio model
     heard (a heard run the transcript lacks costs `heard_extra_cost`), over the aligned runs' count (0: the same
     mouth-shape sequence)."""
@@ -370,9 +380,20 @@ def viseme_mismatch(aligned_phones, heard_phones, heard_extra_cost: float = HEAR
     return edit_distance(want, heard, heard_extra_cost) / max(len(want), 1)
 
 
+class Aligner(Protocol):
+    """What aligns a transcript: TranscriptAligner in this thread, or the service's worker-process pool."""
+
+    def align(self, audio: np.ndarray, text: str) -> TextAlignment: ...
+
+
 def animate_with_text(
-    animator, aligner: TranscriptAligner, audio: np.ndarray, text: str, profile_dir=None, progress=None
-):
+    animator: Animator,
+    aligner: Aligner,
+    audio: np.ndarray,
+    text: str,
+    profile_dir: ProfileRef = None,
+    progress: Progress | None = None,
+) -> tuple[Animation, TextAlignment]:
     """The audio-only animation, then, if the transcript aligns and fits, its m/b/p closed on the aligned
     phones (runtime/guide.py). Returns (Animation, TextAlignment); TranscriptError for unusable text."""
     from .guide import close_bilabials
@@ -404,7 +425,7 @@ def animate_with_text(
     return anim, alignment
 
 
-def model_phones(anim, min_frames: int = 2) -> tuple[list[str], np.ndarray]:
+def model_phones(anim: Animation, min_frames: int = 2) -> tuple[list[str], np.ndarray]:
     """Phone segments from the audio model's own phone probabilities (argmax per frame, runs shorter than
     `min_frames` merged into their neighbours): the phone timing when no transcript is given."""
     if anim.phone_probs is None:
@@ -428,7 +449,7 @@ def model_phones(anim, min_frames: int = 2) -> tuple[list[str], np.ndarray]:
     return phones, times
 
 
-def phones_document(anim, alignment: TextAlignment | None) -> dict:
+def phones_document(anim: Animation, alignment: TextAlignment | None) -> dict:
     """`format=phones`: words and phones with times, from the transcript when it was used, else from the
     audio model's phone predictions (then there are no words)."""
     if alignment is not None and alignment.used:

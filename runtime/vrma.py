@@ -15,12 +15,18 @@ rotations onto the loaded avatar. We write:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from imitator.face.arkit import ARKIT_NAMES
 
 from .blendshapes import OCULUS_VISEMES
 from .glb_io import BlobWriter
+
+if TYPE_CHECKING:
+    from .animation import Animation
+    from .text_alignment import TextAlignment
 
 _I = {n: i for i, n in enumerate(ARKIT_NAMES)}
 _V = {n: i for i, n in enumerate(OCULUS_VISEMES)}
@@ -102,7 +108,7 @@ def blink_presets(arkit: np.ndarray) -> dict[str, np.ndarray]:
     return {"blink": both, "blinkLeft": left - both, "blinkRight": right - both}
 
 
-def emotion_intensities(spec, num_frames: int, fps: int) -> dict[str, np.ndarray]:
+def emotion_intensities(spec: object, num_frames: int, fps: int) -> dict[str, np.ndarray]:
     """Each emotion's (T,) intensity under `spec` (a request's emotion value or parsed keys), blended between
     keyframes exactly as face.emotion.emotion_weights blends their ARKit vectors."""
     from imitator.face.emotion import BLEND_S, EMOTIONS, EmotionKey, parse_emotion
@@ -141,7 +147,7 @@ def expression_tracks(
     arkit: np.ndarray,
     fps: int,
     visemes: np.ndarray | None = None,
-    emotion=None,
+    emotion: object = None,
     lip_gap_mm: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(preset tracks, custom tracks): expression name -> (T,) weight in [0, 1]."""
@@ -162,7 +168,7 @@ def write_vrma(
     fps: int,
     visemes: np.ndarray | None = None,
     head_pose: np.ndarray | None = None,
-    emotion=None,
+    emotion: object = None,
     lip_gap_mm: np.ndarray | None = None,
     name: str = "imitator_speech",
 ) -> bytes:
@@ -253,7 +259,7 @@ def read_vrma(data: bytes) -> dict:
     return out
 
 
-def vrma_for_animation(anim, arkit: np.ndarray | None, alignment=None) -> bytes:
+def vrma_for_animation(anim: Animation, arkit: np.ndarray | None, alignment: TextAlignment | None = None) -> bytes:
     """`render("vrma", ...)`: the VRMA of an Animation. `arkit` (T,52) solved weights (None on a topology
     without ARKit targets: no blinks, the mouth from the lip gap and visemes alone); the visemes from the
     transcript's phones or the audio model's (none: the aperture goes to `aa`); the head pose and the emotion
@@ -262,9 +268,11 @@ def vrma_for_animation(anim, arkit: np.ndarray | None, alignment=None) -> bytes:
 
     from .formats import visemes_document
 
-    used = alignment is not None and alignment.used
+    used = alignment if alignment is not None and alignment.used else None  # the transcript's, when it was used
     try:
-        doc = visemes_document(anim, alignment.phones if used else None, alignment.phone_times if used else None)
+        doc = visemes_document(
+            anim, used.phones if used is not None else None, used.phone_times if used is not None else None
+        )
         visemes = np.asarray(doc["frames"], np.float32)
     except ValueError:
         visemes = None

@@ -12,6 +12,7 @@ package to import it from. tests/test_characters.py checks the two files are ide
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 # Apple's 52 names, in Apple's order (the order of `names` in our ARKit JSON; a test checks it
@@ -295,7 +296,7 @@ class Plan:
         return any(a.startswith(("jaw", "mouth")) for src in self.arkit.values() for a, _ in src)
 
 
-def plan(key_names) -> Plan:
+def plan(key_names: Iterable[str]) -> Plan:
     p = Plan()
     for key in key_names:
         n = normalise(key)
