@@ -14,12 +14,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from imitator.constants import FPS
 from imitator.face import mediapipe_mesh as mm
 from imitator.face.gestures import BLINK_CLOSE_S, BLINK_HOLD_S, NonverbalStyle, blink_curve
+
+if TYPE_CHECKING:
+    from .pipeline import EnrolmentClip
 
 # The shortest clip (all of a job's clips together) each measure is taken from; below it the generic value stays.
 # A blink rate over 10 s counts ~3 blinks at 20/min; shorter, one blink more or less moves the rate by > 30 %.
@@ -148,15 +153,19 @@ def tracks_from_mesh(vertices: np.ndarray, audio: np.ndarray | None, fps: int = 
     rigid = np.asarray(mm.RIGID_VERTICES)
     ref = v[:, rigid].mean(0)
     rot = np.stack([umeyama(ref, f[rigid])[1] for f in v])  # reference head -> frame
-    head = head_angles_about_mean(rot)
-    rms = head_rms(head)
+    angles = head_angles_about_mean(rot)
+    rms = head_rms(angles)
+    head: np.ndarray | None = angles
     head_reason = ""
     if rms < POSE_NORMALISED_DEG:
         head, head_reason = None, f"the clip is pose-normalised (its rigid vertices turn by {rms:.2f} deg RMS)"
     # eyelids and brows in the head's frame: the pose taken out by the same fits
     norm = np.einsum("tvj,tjk->tvk", v - v[:, rigid].mean(1, keepdims=True), rot)
-    opening, brow, lid_reason = eye_opening(norm), brow_height(norm), ""
-    if float(opening.max() - opening.min()) < STILL_LIDS:
+    lids = eye_opening(norm)
+    opening: np.ndarray | None = lids
+    brow: np.ndarray | None = brow_height(norm)
+    lid_reason = ""
+    if float(lids.max() - lids.min()) < STILL_LIDS:
         opening, brow = None, None
         lid_reason = "the clip's eyelids do not move (its motion does not animate them)"
     return NonverbalTracks(fps, T, opening, brow, head, audio, lid_reason, head_reason, source="mesh clip")
@@ -245,7 +254,9 @@ def head_rms(head_deg: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.var(h, axis=0))))
 
 
-def head_main_frequency(head_deg: np.ndarray, fps: int = FPS, band=HEAD_BAND_HZ) -> tuple[float, float]:
+def head_main_frequency(
+    head_deg: np.ndarray, fps: int = FPS, band: tuple[float, float] = HEAD_BAND_HZ
+) -> tuple[float, float]:
     """(frequency Hz, share of the band's power in its peak bin +- 1) of the linearly detrended angles' summed
     power spectrum (Hann window, zero-padded to 0.01 Hz)."""
     h = np.asarray(head_deg, np.float64)
@@ -275,7 +286,8 @@ def detect_brow_raises(brow: np.ndarray, fps: int = FPS) -> list[int]:
     if sd <= 0:
         return []
     hi, lo = BROW_RAISE_SD * sd, 0.5 * BROW_RAISE_SD * sd
-    peaks, k, T = [], 0, len(d)
+    peaks: list[int] = []
+    k, T = 0, len(d)
     while k < T:
         if d[k] < hi:
             k += 1
@@ -311,7 +323,7 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
     clips = [_finite(c) for c in clips]
     lid = [c for c in clips if c.opening is not None]
     lid_s = sum(c.seconds for c in lid)
-    blinks = [b for c in lid for b in detect_blinks(c.opening, c.fps)]
+    blinks = [b for c in lid if c.opening is not None for b in detect_blinks(c.opening, c.fps)]
     why_lids = "; ".join(sorted({c.lid_reason for c in clips if c.opening is None})) or "no clip"
     if not lid:
         prov["blink_rate_per_min"] = _generic(f"no clip shows the eyelids: {why_lids}")
@@ -352,7 +364,9 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
         prov["head_frequency_hz"] = _generic(why_head)
     else:
         # pooled about each clip's own mean (a clip is filmed apart from the others)
-        var = sum(c.num_frames * head_rms(c.head_deg) ** 2 for c in heads) / sum(c.num_frames for c in heads)
+        var = sum(c.num_frames * head_rms(c.head_deg) ** 2 for c in heads if c.head_deg is not None) / sum(
+            c.num_frames for c in heads
+        )
         rms = math.sqrt(var)
         if head_s < MIN_HEAD_RMS_S:
             prov["head_rms_deg"] = _generic(f"{head_s:.1f} s of head pose; the RMS needs {MIN_HEAD_RMS_S:g} s")
@@ -362,7 +376,10 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
                 "source": "measured",
                 "method": "sqrt of the summed yaw/pitch/roll variances about each clip's mean pose",
                 "seconds": round(head_s, 2),
-                "sd_deg": [round(float(x), 3) for x in np.sqrt(np.mean([np.var(c.head_deg, 0) for c in heads], 0))],
+                "sd_deg": [
+                    round(float(x), 3)
+                    for x in np.sqrt(np.mean([np.var(c.head_deg, 0) for c in heads if c.head_deg is not None], 0))
+                ],
             }
         longest = max(heads, key=lambda c: c.num_frames)
         if longest.seconds < MIN_HEAD_FREQUENCY_S:
@@ -371,6 +388,7 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
                 f"a frequency needs {MIN_HEAD_FREQUENCY_S:g} s"
             )
         else:
+            assert longest.head_deg is not None  # heads are the clips with a head pose
             f, share = head_main_frequency(longest.head_deg, longest.fps)
             values["head_frequency_hz"] = float(np.clip(f, 0.05, 3.0))
             prov["head_frequency_hz"] = {
@@ -389,14 +407,15 @@ def measure_style(clips: list[NonverbalTracks], base: NonverbalStyle | None = No
     return replace(base, **values), prov
 
 
-def clip_tracks(clip) -> NonverbalTracks:
+def clip_tracks(clip: EnrolmentClip) -> NonverbalTracks:
     """An enrolment.pipeline.EnrolmentClip's tracks: a video's (measured when it was tracked), else its mesh's."""
-    if getattr(clip, "nonverbal", None) is not None:
-        return clip.nonverbal
+    tracks = getattr(clip, "nonverbal", None)
+    if tracks is not None:
+        return tracks
     return tracks_from_mesh(clip.vertices, clip.audio)
 
 
-def save_profile_style(profile_dir, clips: list) -> dict:
+def save_profile_style(profile_dir: Path, clips: list[EnrolmentClip]) -> dict:
     """Measure a job's clips (EnrolmentClip) and write profile_dir/nonverbal.json; returns the written document
     (what the job reports as `nonverbal`)."""
     from imitator.face.nonverbal import save_style, style_document
@@ -424,6 +443,7 @@ def _brow_activity(clips: list[NonverbalTracks]) -> tuple[dict, float | None]:
 
     raises = accents = 0
     for c in usable:
+        assert c.brow is not None and c.audio is not None  # usable: both present
         raises += len(detect_brow_raises(c.brow, c.fps))
         p = analyse(c.audio, c.fps, c.num_frames)
         accents += len(p.frames("accent"))

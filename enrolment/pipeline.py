@@ -6,12 +6,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from imitator.runtime.animator import Animator
+
+    from .nonverbal import NonverbalTracks
+
 Progress = Callable[[str, float], None]
 # returns a runtime Animator of the model directory (a job's cached loader); None: one is loaded where needed
-AnimatorProvider = Callable[[], object] | None
+AnimatorProvider = Callable[[], "Animator"] | None
 
 # adapt_profile reports each of its stages from 0 to 1; map them onto the job's overall 0.05..0.80.
 ADAPT_STAGE_SPANS = {"visemes": (0.05, 0.10), "stage1": (0.10, 0.45), "stage2": (0.45, 0.80)}
@@ -34,7 +40,7 @@ class EnrolmentClip:
     template: np.ndarray | None = None
     # a video's non-verbal tracks (enrolment.nonverbal.NonverbalTracks, from the tracker's raw landmarks and head
     # pose); None: measured from `vertices` (a mesh clip)
-    nonverbal: object | None = None
+    nonverbal: NonverbalTracks | None = None
 
 
 def adapt_config_for(video: bool, configured: dict | None) -> dict:
@@ -102,7 +108,7 @@ def import_adaptation() -> None:
 adapt_and_export.warm_up = import_adaptation  # type: ignore[attr-defined]
 
 
-def runtime_animator(model_dir: Path, provider: AnimatorProvider = None):
+def runtime_animator(model_dir: Path, provider: AnimatorProvider = None) -> Animator:
     """The job's runtime Animator of model_dir from ``provider`` (a cached loader), or a new one."""
     if provider is not None:
         return provider()

@@ -12,7 +12,7 @@ import numpy as np
 from .pipeline import AnimatorProvider, EnrolmentClip, Progress, runtime_animator
 
 if TYPE_CHECKING:  # the tracking imports OpenCV: loaded where a video job needs it
-    from imitator.tracking.lift import LiftConfig
+    from imitator.tracking.lift import ExpressionBasis, LiftConfig
 
 log = logging.getLogger("imitator.worker")
 
@@ -36,7 +36,7 @@ def track_video_clip(
     generic_animator: AnimatorProvider = None,
     neutral_seconds: float = 0.0,
     lift_config: LiftConfig | None = None,
-):
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """(vertices, audio, neutral) of track_video_enrolment's clip."""
     clip = track_video_enrolment(path, model_dir, progress, generic_animator, neutral_seconds, lift_config)
     return clip.vertices, clip.audio, clip.template
@@ -95,7 +95,11 @@ def track_video_enrolment(
 
 
 def held_neutral_motion(
-    vertices: np.ndarray, audio: np.ndarray, neutral_seconds: float, basis, lift_config: LiftConfig
+    vertices: np.ndarray,
+    audio: np.ndarray,
+    neutral_seconds: float,
+    basis: ExpressionBasis | None,
+    lift_config: LiftConfig,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A tracked clip that starts with a neutral hold -> (speech part's vertices, its audio, neutral face): the hold's
     mean is the neutral (neutral_from_hold), and with an expression basis the motion's depth is predicted again from
