@@ -44,6 +44,7 @@ from . import whisper_mel as wm
 from .animator import Animator, ProfileRef
 
 if TYPE_CHECKING:
+    from .stream_text import Lexicon, StreamText
     from .whisper_stream import WhisperCall
 
 SOURCE_HOP_S = 0.02  # Whisper encoder frames are 20 ms (two 10 ms mel frames each)
@@ -169,6 +170,7 @@ class AnimationStream:
         self._decoder = animator.new_decoder_state()  # carried across blocks as across offline chunks
         self.finished = False
         self._total: int | None = None  # frames in all, once the audio has ended
+        self.text: StreamText | None = None  # the transcript, once a first piece arrives (runtime/stream_text.py)
 
     @property
     def template(self) -> np.ndarray:
@@ -179,6 +181,22 @@ class AnimationStream:
     def num_weights(self) -> int:
         """K, the basis coefficients in each frame's `weights`."""
         return int(self.motion.basis.shape[0])
+
+    def add_text(self, text: object, lexicon: Lexicon | None = None) -> int:
+        """Append a piece of the transcript (whole words): the blocks made final from now on close its aligned
+        m/b/p (runtime/stream_text.py). Returns the words added; TranscriptError for unusable text."""
+        from .stream_text import Lexicon, StreamText
+
+        if self.text is None:
+            words = StreamText.check(text)  # refuse bad text before loading a dictionary
+            if not words:
+                return 0
+            an = self.animator
+            self.text = StreamText(
+                an.meta.get("phones", ()), self.fps, an.topology.lip_vertices, lexicon or Lexicon()
+            )
+            self.text.next_frame = self.next_frame  # text that starts mid-stream is aligned from here on
+        return self.text.add(text)
 
     # -- audio in ----------------------------------------------------------------------------------
     def push(self, samples: np.ndarray) -> list[FrameBlock]:
@@ -300,6 +318,8 @@ class AnimationStream:
         # the offline closures (runtime/guide.py) within this block: a closure across a block edge is judged on
         # each side's frames alone, so it can differ there
         block = an.compose(self.motion, plan.coef, plan.verts, plan.visemes, probs)
+        if self.text is not None:  # the transcript's m/b/p, as the offline text path closes them
+            block = self.text.close(block, plan.f0, plan.f1, plan.probs, plan.c0)
         self.next_frame = plan.f1
         if self._whisper is not None:
             self._forget_before(self._whisper.mel_needed_from() // 2)
@@ -363,4 +383,5 @@ class AnimationStream:
             + self._decoder.cache_bytes
             + self._head.nbytes
             + (self._whisper.state_bytes if self._whisper is not None else 0)
+            + (self.text.state_bytes if self.text is not None else 0)
         )
