@@ -48,12 +48,17 @@ MAX_STREAM_CHARS = 20000  # a stream's text in all (each message at most text_al
 
 @dataclass(frozen=True)
 class StreamTextConfig:
-    """The refusal checks (module docstring); chosen on the dev set's `tune` half (docs/streaming.md)."""
+    """The refusal checks (module docstring). Chosen on the dev set's `tune` half at 700/500 (its 20 clips with
+    their own, near-miss and 5 other clips' texts): every rule that lets none of the 100 wrong pairs close a lip
+    and uses the most correct and near-miss texts (42 of 57) needs 12-14 runs and a speech fit of -1.1 (-1.15
+    lets a wrong pair through: a thin margin); the fit (-0.9) and mismatch (0.8) limits cost nothing there and
+    are kept as the offline checks' counterparts. On `confirm`: 0 of 105 wrong pairs close anything
+    (docs/streaming.md)."""
 
-    min_runs: int = 6  # mouth-shape runs of the transcript aligned before its closures may start
-    min_fit: float = -2.9
-    min_speech_fit: float = -4.0
-    max_mismatch: float = 0.58
+    min_runs: int = 14  # mouth-shape runs of the transcript aligned before its closures may start
+    min_fit: float = -0.9
+    min_speech_fit: float = -1.1
+    max_mismatch: float = 0.8
 
 
 class Lexicon:
@@ -158,7 +163,9 @@ class StreamText:
         self.closed_frames = 0
         self.closed_bilabials = 0
         self._finished: set[int] = set()  # bilabial states whose core is closed (or judged) for good
-        self.last_fit: tuple[float, float, float] | None = None
+        self.last_fit: tuple[float, float, float] | None = None  # the checks' scores at the last block
+        self.last_runs = 0  # mouth-shape runs of the transcript aligned by then
+        self.opened_at: int | None = None  # the first frame of the first block the checks let close lips
 
     # -- words in ----------------------------------------------------------------------------------
     @staticmethod
@@ -254,7 +261,7 @@ class StreamText:
         aligned = self.phones[: k + 1]
         runs = _runs(aligned)
         mismatch = viseme_mismatch(aligned, _heard_phones(heard, self._phone_names))
-        self.last_fit = (fit, speech_fit, mismatch)
+        self.last_fit, self.last_runs = (fit, speech_fit, mismatch), runs
         if self.refused is not None or runs < self.config.min_runs:
             return anim
         c = self.config
@@ -264,6 +271,8 @@ class StreamText:
                 f"{mismatch:.2f}; needed {c.min_fit}, {c.min_speech_fit} and at most {c.max_mismatch})"
             )
             return anim
+        if self.opened_at is None:
+            self.opened_at = f0
         path = self._trace(back, k, steps, max(0, f0 - BACK_FRAMES) * SUBFRAMES)
         return self._close_block(anim, f0, f1, path)
 
@@ -329,7 +338,12 @@ class StreamText:
 
     def summary(self) -> dict:
         """What the end message reports: {"used": ..., "words": N, "closed_bilabials": ..., scores, reason}."""
-        out: dict = {"used": self.refused is None, "words": len(self.words), "closed_bilabials": self.closed_bilabials}
+        out: dict = {
+            "used": self.refused is None and self.opened_at is not None,
+            "words": len(self.words),
+            "closed_bilabials": self.closed_bilabials,
+            "from_s": None if self.opened_at is None else round(self.opened_at / self.fps, 3),
+        }
         if self.last_fit is not None:
             out.update(
                 score=round(self.last_fit[0], 3),

@@ -192,9 +192,7 @@ class AnimationStream:
             if not words:
                 return 0
             an = self.animator
-            self.text = StreamText(
-                an.meta.get("phones", ()), self.fps, an.topology.lip_vertices, lexicon or Lexicon()
-            )
+            self.text = StreamText(an.meta.get("phones", ()), self.fps, an.topology.lip_vertices, lexicon or Lexicon())
             self.text.next_frame = self.next_frame  # text that starts mid-stream is aligned from here on
         return self.text.add(text)
 

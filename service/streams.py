@@ -66,6 +66,8 @@ class StartMessage(BaseModel):
     # the living face (service/stream_face.py): the REST API's values; absent: a speech-only stream, as before
     gestures: Any = None
     emotion: Any = None
+    # the transcript, or its first words (more may follow in {"type": "text"} messages): runtime/stream_text.py
+    text: Any = None
 
 
 def parse_start(raw: str) -> StartMessage:
@@ -96,7 +98,20 @@ def parse_start(raw: str) -> StartMessage:
     from .stream_face import face_config
 
     face_config(msg.gestures, msg.emotion)  # a bad value ends the stream here, naming the field
+    if msg.text is not None:
+        check_text(msg.text, "start message")
     return msg
+
+
+def check_text(text: Any, where: str) -> list[str]:
+    """The words of a `text` field; StreamError invalid-text (1008) naming the field for unusable text."""
+    from imitator.runtime.stream_text import text_words
+    from imitator.runtime.text_alignment import TranscriptError
+
+    try:
+        return text_words(text)
+    except TranscriptError as e:
+        raise StreamError("invalid-text", f"{where}: text: {e}") from None
 
 
 def block_frames_for(start: StartMessage, fps: int) -> int:
@@ -233,6 +248,7 @@ class LiveStream:
         max_seconds: float,
         encoder: str = "cached",
         phase_frames: int | None = None,
+        lexicon: Any = None,
     ):
         from imitator.runtime.streaming import StreamOptions
 
@@ -255,6 +271,23 @@ class LiveStream:
         from .stream_face import open_face
 
         self.face = open_face(start, self.stream, arkit_solver, profile_dir, runtime)  # None: speech only
+        self._lexicon = lexicon  # the hub's shared dictionary (runtime/stream_text.py Lexicon); None: its own
+        if start.text is not None:
+            self.add_text(start.text, "start message")
+
+    def add_text(self, text: Any, where: str = "text message") -> int:
+        """Append transcript words (runtime/stream_text.py); StreamError invalid-text naming the field."""
+        from imitator.runtime.text_alignment import TranscriptError
+
+        check_text(text, where)
+        try:
+            return self.stream.add_text(text, self._lexicon)
+        except TranscriptError as e:
+            raise StreamError("invalid-text", f"{where}: text: {e}") from None
+
+    def text_summary(self) -> dict | None:
+        """The end message's `text_alignment`, None for a stream without text."""
+        return self.stream.text.summary() if self.stream.text is not None else None
 
     def names(self) -> dict:
         out = {}
@@ -416,6 +449,9 @@ class StreamHub:
         self._timer: asyncio.TimerHandle | None = None
         self._phases: dict[int, tuple[float, float]] = {}  # id(live) -> (block period s, due-time offset s)
         self._lock = threading.Lock()
+        from imitator.runtime.stream_text import Lexicon
+
+        self.lexicon = Lexicon()  # the streams' transcript pronunciations, read on the first text
 
     async def run(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)

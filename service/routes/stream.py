@@ -17,6 +17,7 @@ a text message over limits.WS_MAX_TEXT_BYTES, or nested deeper than the JSON par
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import time
@@ -104,7 +105,7 @@ async def stream(websocket: WebSocket):
         phase = hub.claim_phase(websocket, block_frames_for(start, fps), fps, start.lookahead_ms)
         try:
             live = await hub.run(
-                LiveStream,
+                functools.partial(LiveStream, lexicon=hub.lexicon),
                 svc.engine,
                 svc.engine.arkit_solver,
                 profile_dir,
@@ -188,12 +189,21 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
             await _send_frames(websocket, frames, arrived, stats, metrics)
             continue
         body = _json_text(msg.get("text") or "")
+        if isinstance(body, dict) and body.get("type") == "text" and set(body) <= {"type", "text"}:
+            # more of the transcript: in order with the audio, so it applies to the blocks not yet final
+            await hub.run(live.add_text, body.get("text"))
+            continue
         if not isinstance(body, dict) or body.get("type") != "end":
-            raise StreamError("bad-message", 'expected binary audio frames or {"type": "end"}')
+            raise StreamError(
+                "bad-message", 'expected binary audio frames, {"type": "text", "text": "..."} or {"type": "end"}'
+            )
         frames, share = await hub.finish(live)
         stats.add(share, bool(frames))
         await _send_frames(websocket, frames, arrived, stats, metrics)
-        await websocket.send_text(json.dumps({"type": "end", "frames": stats.frames_sent, "stats": stats.summary()}))
+        end = {"type": "end", "frames": stats.frames_sent, "stats": stats.summary()}
+        if (text := live.text_summary()) is not None:
+            end["text_alignment"] = text
+        await websocket.send_text(json.dumps(end))
         await websocket.close(code=1000)
         return
 
