@@ -256,6 +256,14 @@ class Stream:
         if self._ws is not None:
             await self._ws.close()
 
+    async def send_text(self, text: str) -> None:
+        """More of the transcript (whole words; docs/streaming.md, "The transcript"): send it before its audio.
+        The first words can go in `start_options={"text": ...}`; the end's `extra["text_alignment"]` says
+        whether the text was used."""
+        if self._ws is None:
+            raise RuntimeError("send_text needs an open stream (async with client.stream(...) as s)")
+        await self._ws.send(json.dumps({"type": "text", "text": text}))
+
     async def _recv(self) -> dict:
         from websockets.exceptions import ConnectionClosed
 

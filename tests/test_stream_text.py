@@ -4,6 +4,7 @@ no frame; text sent mid-stream in {"type": "text"} messages works; a bad text fi
 
 from __future__ import annotations
 
+import asyncio
 import json
 from pathlib import Path
 
@@ -198,6 +199,7 @@ def test_over_the_wire(tmp_path, clips):
         assert "text_alignment" not in runs["none"][1]
         np.testing.assert_allclose(runs["messages"][0], runs["start"][0], atol=2e-5)
         assert np.abs(runs["start"][0] - runs["none"][0]).max() > 0.01
+        asyncio.run(_client_with_text(url, c, words))
         err = expect_error(
             url,
             [start_msg(), json.dumps({"type": "text", "text": "\u65e5\u672c\u8a9e"})],
@@ -207,3 +209,19 @@ def test_over_the_wire(tmp_path, clips):
         assert err["detail"].startswith("text message: text: "), err["detail"]
         err = expect_error(url, [start_msg(text=7)], "invalid-text", 1008)
         assert err["detail"].startswith("start message: text: "), err["detail"]
+
+
+async def _client_with_text(url, clip, words):
+    """imitator.client: the first words in start_options, the rest with send_text; the end says they were used."""
+    from imitator.client import AsyncClient
+    from support.service import KEY_A
+
+    half = len(words) // 2
+    async with AsyncClient(url, KEY_A) as client:
+        opts = {"text": " ".join(words[:half])}
+        async with client.stream(clip.audio, lookahead_ms=700, block_ms=500, speed=0, start_options=opts) as s:
+            await s.send_text(" ".join(words[half:]))
+            frames = [f async for f in s]
+    assert frames and s.end is not None
+    info = s.end.extra["text_alignment"]
+    assert info["words"] == len(words) and info["used"] is True and info["closed_bilabials"] > 0, info
