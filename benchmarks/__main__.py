@@ -60,7 +60,9 @@ def bench_stream(
     ),
     out: Path = typer.Option(Path("benchmarks/results"), help="Directory for stream.json and stream.md."),
     threads: int = typer.Option(2, min=1, help="The server's stream threads."),
-    parts: str = typer.Option("quality,compute,latency,capacity", help="Which parts to run (comma-separated)."),
+    parts: str = typer.Option(
+        "quality,compute,latency,capacity", help="Which parts to run (comma-separated; also: text)."
+    ),
     cores: str = typer.Option("1,2", help="Capacity: the core counts to pin server and clients to (taskset)."),
     settings: str = typer.Option("quick,match", help="quick (300/100) and/or match (700/500)."),
     arrivals: str = typer.Option("random,simultaneous", help="Capacity: how the streams start."),

@@ -153,6 +153,98 @@ def quality(
     return out
 
 
+def text_quality(
+    model_dir: Path,
+    clips,
+    split: dict[str, list[str]],
+    wrong_offsets: tuple[int, ...] = (7, 3, 13, 20, 29),
+    log: Callable[[str], None] = print,
+) -> dict:
+    """The transcript in a stream (runtime/stream_text.py) at 700/500 beside offline (runtime/text_alignment.py):
+    closure recall, open-vowel rate and false closures with and without the clip's own text; near misses of it
+    (benchmarks/real_speech.py near_miss_transcripts: used or not); other clips' texts (they must change no
+    frame of the stream). benchmarks/real_speech.py's scoring (score / summary), per split.json half."""
+    from benchmarks.real_speech import near_miss_transcripts, score
+    from benchmarks.real_speech import summary as speech_summary
+    from imitator.face.topology import lip_distance
+    from imitator.runtime.animator import Animator
+    from imitator.runtime.stream_text import Lexicon
+    from imitator.runtime.streaming import AnimationStream, StreamOptions
+    from imitator.runtime.text_alignment import TranscriptAligner, animate_with_text
+
+    an = Animator(model_dir, threads=1)
+    pair = an.topology.inner_lip_pair
+    aligner, lexicon = TranscriptAligner(), Lexicon()
+    la, block_ms = SETTINGS["match"]
+    cfg = StreamOptions(lookahead_ms=la, block_frames=max(1, round(block_ms * an.fps / 1000)))
+    loaded = {c.name for c in clips}
+    halves = {"whole": sorted(loaded), **{h: [n for n in names if n in loaded] for h, names in split.items()}}
+
+    def stream(audio, text=None):
+        st = AnimationStream(an, None, cfg)
+        if text is not None:
+            st.add_text(text, lexicon)
+        blocks = []
+        for i in range(0, audio.size, 1600):
+            blocks += st.push(audio[i : i + 1600])
+        blocks += st.finish()
+        return np.concatenate([b.vertices for b in blocks]), st
+
+    rows: dict[str, list] = {"offline": [], "offline_text": [], "stream": [], "stream_text": []}
+    used = {"correct": {h: [0, 0] for h in halves}, "near_miss": {h: [0, 0] for h in halves}}
+    wrong = {h: {"pairs": 0, "changed_a_frame": 0, "used": 0} for h in halves}
+    text_ms, seconds = 0.0, 0.0
+    for i, c in enumerate(clips):
+        hs = [h for h, names in halves.items() if c.name in names]
+        gap = lambda v: lip_distance(v, pair) * 1000  # noqa: E731
+        rows["offline"].append(score(c, gap(an.animate(c.audio).vertices)))
+        rows["offline_text"].append(score(c, gap(animate_with_text(an, aligner, c.audio, c.meta["text"])[0].vertices)))
+        t0 = time.process_time()
+        alone, _ = stream(c.audio)
+        t1 = time.process_time()
+        v, st = stream(c.audio, c.meta["text"])
+        text_ms += (time.process_time() - t1 - (t1 - t0)) * 1000
+        seconds += c.audio.size / 16000
+        rows["stream"].append(score(c, gap(alone)))
+        rows["stream_text"].append(score(c, gap(v)))
+        for h in hs:
+            used["correct"][h][0] += st.text.summary()["used"]
+            used["correct"][h][1] += 1
+        for text in near_miss_transcripts(c.name, c.meta["text"]).values():
+            _, nst = stream(c.audio, text)
+            for h in hs:
+                used["near_miss"][h][0] += nst.text.summary()["used"]
+                used["near_miss"][h][1] += 1
+        for off in wrong_offsets:
+            w, wst = stream(c.audio, clips[(i + off) % len(clips)].meta["text"])
+            for h in hs:
+                wrong[h]["pairs"] += 1
+                wrong[h]["changed_a_frame"] += not np.array_equal(w, alone)
+                wrong[h]["used"] += wst.text.summary()["used"]
+    out: dict = {"lookahead_ms": la, "block_ms": block_ms, "halves": {h: len(n) for h, n in halves.items()}}
+    for name, scored in rows.items():
+        out[name] = {}
+        for h, names in halves.items():
+            sm = speech_summary([s for s, c in zip(scored, clips, strict=True) if c.name in set(names)])
+            out[name][h] = {
+                k: sm.get(k) for k in ("closure_recall", "open_vowel_rate", "false_closure_frames", "away_frames")
+            }
+    out["used"] = {k: {h: {"used": u, "clips": n} for h, (u, n) in v.items()} for k, v in used.items()}
+    out["wrong_transcript"] = wrong | {
+        "rule": "clip i gets clip i+k's text, k in " + ", ".join(map(str, wrong_offsets))
+    }
+    out["text_ms_per_audio_s_1_thread"] = round(text_ms / seconds, 1)
+    log(
+        "text at 700/500: closure recall "
+        + ", ".join(
+            f"{h} {out['stream'][h]['closure_recall']:.3f} -> {out['stream_text'][h]['closure_recall']:.3f}"
+            for h in halves
+        )
+        + f"; wrong pairs that changed a frame: {wrong['whole']['changed_a_frame']} of {wrong['whole']['pairs']}"
+    )
+    return out
+
+
 def state_per_stream(model_dir: Path, clips, log: Callable[[str], None] = print) -> dict:
     """Bytes one stream holds at the offline-match setting, after 10 s and after 25 s of speech (the kept
     keys/values are full from 5 s on)."""
@@ -561,6 +653,8 @@ def run(
         res["exactness"] = batching_exactness(model_dir, clips, log=log)
     if "compute" in parts:
         res["compute"] = batched_compute(model_dir, clips, log=log)
+    if "text" in parts:
+        res["text"] = text_quality(model_dir, clips, split, log=log)
     own = os.sched_getaffinity(0)
     with tempfile.TemporaryDirectory(prefix="imitator-bench-stream-") as tmp:
         if "latency" in parts:
@@ -698,6 +792,9 @@ def markdown(r: dict) -> str:
                 f"| {k.split('_')[0]} | {row['streams']} | {row['cpu_ms_per_audio_s_per_stream']} | {alone.get('cpu_ms_per_audio_s_per_stream')} | {row['mean_whisper_batch']} |"
             )
         lines.append("")
+    tx = r.get("text")
+    if tx:
+        lines += text_markdown(tx)
     lat = r.get("latency")
     if lat:
         lines += [
@@ -748,6 +845,50 @@ def markdown(r: dict) -> str:
                     )
         lines += ["", scaling_note(cap), ""]
     return "\n".join(lines)
+
+
+def text_markdown(tx: dict) -> list[str]:
+    """The transcript part's table (`--parts text`)."""
+    halves = list(tx["halves"])
+    lines = [
+        f"## The transcript in a stream ({tx['lookahead_ms']}/{tx['block_ms']} ms, runtime/stream_text.py)",
+        "",
+        "Closure recall / open-vowel rate / false-closure frames (closed away from any m/b/p), per half ("
+        + ", ".join(f"{h}: {n} clips" for h, n in tx["halves"].items())
+        + "). Offline with text: pocketsphinx forced alignment (runtime/text_alignment.py).",
+        "",
+        "| animation | " + " | ".join(halves) + " |",
+        "|---|" + "---|" * len(halves),
+    ]
+    names = {
+        "offline": "offline, audio only",
+        "offline_text": "offline, with the text",
+        "stream": "stream, audio only",
+        "stream_text": "stream, with the text",
+    }
+    for k, label in names.items():
+        cells = [
+            f"{_f(v['closure_recall'])} / {_f(v['open_vowel_rate'])} / {v['false_closure_frames']}"
+            for v in (tx[k][h] for h in halves)
+        ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    u, w = tx["used"], tx["wrong_transcript"]
+    lines += [
+        "| stream: correct texts used | "
+        + " | ".join(f"{u['correct'][h]['used']} of {u['correct'][h]['clips']}" for h in halves)
+        + " |",
+        "| stream: near misses used | "
+        + " | ".join(f"{u['near_miss'][h]['used']} of {u['near_miss'][h]['clips']}" for h in halves)
+        + " |",
+        "| stream: wrong texts that changed a frame | "
+        + " | ".join(f"{w[h]['changed_a_frame']} of {w[h]['pairs']}" for h in halves)
+        + " |",
+        "",
+        f"Wrong texts: {w['rule']}. The text's added compute: {tx['text_ms_per_audio_s_1_thread']} ms per s of "
+        "audio (1 thread).",
+        "",
+    ]
+    return lines
 
 
 def scaling_note(cap: dict) -> str:
