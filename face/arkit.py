@@ -397,9 +397,9 @@ def gesture_targets(template: np.ndarray) -> dict[str, np.ndarray]:
         brows[side] = (w, u)
     for side in ("Right", "Left"):
         w, u = brows[side]
-        up = np.zeros_like(T)
-        up[:, 1] = 4 * MM * w * u
-        out["browOuterUp" + side] = up
+        outer_up = np.zeros_like(T)
+        outer_up[:, 1] = 4 * MM * w * u
+        out["browOuterUp" + side] = outer_up
         down = np.zeros_like(T)
         down[:, 1] = -3 * MM * w * (0.6 + 0.4 * (1 - u))
         down[:, 0] = (1.5 * MM if side == "Right" else -1.5 * MM) * w * (1 - u)

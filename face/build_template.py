@@ -80,7 +80,7 @@ def neutralise(template: np.ndarray) -> np.ndarray:
         c[CONTROL_INDEX["smile_l"]] = c[CONTROL_INDEX["smile_r"]] = -np.clip(corner_lift / 4.5e-3, 0, 1.2) * 0.6
         c[CONTROL_INDEX["spread_l"]] = c[CONTROL_INDEX["spread_r"]] = -np.clip((half_w - 0.026) / 5.5e-3, 0, 1.5)
         gap = np.linalg.norm(out[mm.INNER_LIP_PAIR[0]] - out[mm.INNER_LIP_PAIR[1]])
-        c[CONTROL_INDEX["jaw"]] = -min(gap * 0.5 / (0.22 * 0.08), 0.45)
+        c[CONTROL_INDEX["jaw"]] = -min(float(gap) * 0.5 / (0.22 * 0.08), 0.45)
         c[CONTROL_INDEX["close"]] = 1.0
         out = rig.deform(c[None], residual_gap=0.4e-3, upper_share=0.4)[0].astype(np.float64)
     return out.astype(np.float32)

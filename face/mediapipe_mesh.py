@@ -69,7 +69,9 @@ def tessellation_triangles() -> np.ndarray:
     edges = None
     for node in tree.body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "FACEMESH_TESSELATION":
-            edges = [tuple(ast.literal_eval(e)) for e in node.value.args[0].elts]
+            call = node.value  # frozenset([(a, b), ...])
+            assert isinstance(call, ast.Call) and isinstance(call.args[0], (ast.List, ast.Tuple, ast.Set))
+            edges = [tuple(ast.literal_eval(e)) for e in call.args[0].elts]
     if edges is None:
         raise RuntimeError("FACEMESH_TESSELATION not found in mediapipe source")
     if len(edges) % 3:

@@ -108,18 +108,19 @@ def lipsync_mm(pred: np.ndarray, gt: np.ndarray, lip_vertices) -> float:
 def _dtw_cost_matrix_mm(a: np.ndarray, b: np.ndarray, max_bytes: int = 64 << 20) -> np.ndarray:
     """C[i, j] = mean_v ||a_i,v - b_j,v|| in mm, computed in row chunks to bound memory."""
     # float32 mm values, coordinates split into contiguous (T, V) planes: ~1e-7 relative error, ~2x faster
-    a = [np.ascontiguousarray(a[..., k] * MM, dtype=np.float32) for k in range(3)]
-    b = [np.ascontiguousarray(b[..., k] * MM, dtype=np.float32) for k in range(3)]
-    t1, v = a[0].shape
-    t2 = b[0].shape[0]
+    pa = [np.ascontiguousarray(a[..., k] * MM, dtype=np.float32) for k in range(3)]
+    pb = [np.ascontiguousarray(b[..., k] * MM, dtype=np.float32) for k in range(3)]
+    t1, v = pa[0].shape
+    t2 = pb[0].shape[0]
     cost = np.empty((t1, t2), dtype=np.float64)
     rows = max(1, int(max_bytes // max(1, t2 * v * 4 * 2)))
     for s in range(0, t1, rows):
         sq = None
         for k in range(3):
-            d = a[k][s : s + rows, None, :] - b[k][None, :, :]  # (r, T2, V)
+            d = pa[k][s : s + rows, None, :] - pb[k][None, :, :]  # (r, T2, V)
             np.square(d, out=d)
             sq = d if sq is None else np.add(sq, d, out=sq)
+        assert sq is not None  # the three planes were summed
         np.sqrt(sq, out=sq)
         cost[s : s + rows] = sq.mean(axis=2, dtype=np.float64)
     return cost
