@@ -35,6 +35,8 @@ def env(tmp_path_factory):
         max_audio_seconds=300,
         max_clip_mb=200,
         max_audio_mb=50,
+        # workers=0: every accepted enrolment stays queued, and this module sends more than the default 4 per key
+        max_queued_jobs_per_key=100,
     )
     with running_server(settings) as url, httpx.Client(base_url=url, timeout=120) as c:
         yield c, settings
