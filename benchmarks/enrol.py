@@ -581,7 +581,7 @@ def markdown(r: dict) -> str:
                     if label == "video"
                     else "The hold shows the neutral face's x/y, not its depth (a 2-D video): the lips' depth level is "
                     "still the lift's estimate, and the motion's depth is predicted from its x/y against the hold "
-                    "(tracking.lift.depth_from_image_motion; docs/enrolment.md)."
+                    "(tracking.lift.depth_from_image_motion; docs/results/enrolment-history.md)."
                 ),
             ]
     lines += [

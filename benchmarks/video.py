@@ -1,6 +1,6 @@
 """Video-enrolment benchmark (`python -m benchmarks video`): writes benchmarks/results/video.json and video.md.
 
-Ground truth: tracking/fixture.py renders the real astronaut photo (skimage) performing a test speaker's
+Ground truth: harness/video_fixture.py renders the real astronaut photo (skimage) performing a test speaker's
 sentences (the articulatory rig in that speaker's style, on the default template) with mild head motion,
 h264 + aac, 30 fps, 512 px, muxed with the sentences' synthesised speech. A 20 s clip (sentences joined)
 per test speaker (``speakers``: how many of the corpus's test speakers, default all four).

@@ -121,7 +121,8 @@ def neutral_from_hold(
     """A clip that starts with ``seconds`` of the person's relaxed, silent face -> (speech part's vertices, its
     audio, neutral face). A speaking video never shows the neutral face, and where it lies was estimated
     (tracking.lift's neutral level) with errors of about 1 mm on the lips; a calibration hold shows it, as
-    face-capture apps calibrate a neutral pose. Measured in docs/enrolment.md ("A neutral hold"). A hold that
+    face-capture apps calibrate a neutral pose. Measured in docs/results/enrolment-history.md
+    ("A neutral hold"). A hold that
     cannot be used raises VideoProblem (the job's problem)."""
     hold = int(round(seconds * fps))
     edge = max(2, int(round(hold * HOLD_EDGE_SHARE)))

@@ -26,7 +26,7 @@ reference clips of a new person (`imitator adapt --model RUN --reference SEQ.npz
 5. Before all this, one long clip is split at its pauses into sentence-sized references (model/split.py),
    and every clip's neutral is sealed (seal_template; the clip moves with it, so its displacements stay).
 6. The gain (enrolment_gain): held-out loss of the generic start and of the profile; when adaptation did
-   not lower it, the profile is the generic style and basis. See docs/enrolment.md.
+   not lower it, the profile is the generic style and basis. See docs/results/enrolment-history.md.
 
 Learning rates and steps: the paper uses 1e-4 for both stages over 300 epochs of batch-1 steps. We
 take full-batch steps, where 1e-4 moves a style code of magnitude ~0.3 by at most 0.03 in 300 steps.
@@ -34,7 +34,7 @@ The defaults are 60 style steps at 5e-3, then 100 style + basis steps with the b
 weights are metres per unit coefficient, ~1e-3), the held-out loss checked every 5 steps. Through
 bench-enrol's 8 speakers this gives the same held-out L2 lip as 300 + 300 steps at 1e-3 / 1e-4 checked
 every step (separate clips 0.674 vs 0.670 mm, video 1.903 vs 1.904) and halves upload-to-ready
-(docs/enrolment.md).
+(docs/results/enrolment-history.md).
 
 Missing templates: if a clip has no neutral template, the per-vertex median over its frames is
 used (robust to the open-mouth frames, which are a minority in speech); profile.json records it.

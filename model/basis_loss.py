@@ -15,7 +15,7 @@ velocity term (s^2 w_vel / (N_pairs * 3V)) -- exactly ``model/losses.py``'s mean
 with G = W'W (64 x 64) and U = Y W (T x 64). The frame sums of the terms that do not depend on the
 coefficients or the basis are taken once. A step then costs O(T * 64^2) plus, when the basis is
 trained, the one (T x 3V) @ (3V x 64) product for U; with a fixed basis U is computed once. Measured on a
-20 s enrolment: 30 ms -> under 2 ms per style step, about 3x less per basis step (docs/enrolment.md).
+20 s enrolment: 30 ms -> under 2 ms per style step, about 3x less per basis step (docs/results/enrolment-history.md).
 
 Sums run in float64: the constant ||Y||^2 part is the same size as the loss, and float32 would lose
 digits to the cancellation."""

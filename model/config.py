@@ -82,7 +82,8 @@ class TrainConfig(JsonConfig):
 
 @dataclass
 class AdaptConfig(JsonConfig):
-    # The paper: 300 + 300 epochs at lr 1e-4 for both. Measured through bench-enrol's 8 speakers (docs/enrolment.md):
+    # The paper: 300 + 300 epochs at lr 1e-4 for both. Measured through bench-enrol's 8 speakers
+    # (docs/results/enrolment-history.md):
     # 300 + 300 steps at 1e-3 / 1e-4 and 60 + 100 at 5e-3 / 2e-4 give the same held-out L2 lip (0.670 vs 0.674 mm
     # for separate clips; video 1.904 vs 1.903) in under half the time.
     stage1_steps: int = 60  # the style code ...
@@ -97,11 +98,11 @@ class AdaptConfig(JsonConfig):
     loss_scale: float = 1000.0  # errors in mm, like training
     holdout_fraction: float = 0.25  # with a single unsplit clip: last 25% of its frames are held out
     split_long_clip: bool = True  # one long clip -> sentence-sized references cut at pauses (model/split.py)
-    split_min_piece_s: float = 2.0  # shortest reference a split makes (measured: docs/enrolment.md)
+    split_min_piece_s: float = 2.0  # shortest reference a split makes (measured: docs/results/enrolment-history.md)
     seal_template: bool = True  # the profile's neutral gets closed, relaxed lips (adapt.seal_template)
     patience: int = 60  # early-stopping patience (steps without held-out improvement)
     holdout_every: int = 5  # steps between held-out evaluations (early stopping, the best state): each
-    # costs a forward pass; every step gave the same profiles (docs/enrolment.md)
+    # costs a forward pass; every step gave the same profiles (docs/results/enrolment-history.md)
     threads: int = 1  # measured (before model/basis_loss.py): 26 ms per step on 1 thread, 330 ms on 2
     # when the cores are busy (an API animating beside the worker); now 3 ms per style
     # step and 7-10 ms per basis step on 1 thread, 3 / 7 ms on 2 of an idle machine

@@ -4,7 +4,7 @@ Why: adaptation holds out part of the references for early stopping and fits ful
 clips. A single long clip leaves one choice, its last quarter, which is one arbitrary stretch of
 speech cut mid-word; sentence-sized pieces give a held-out piece that is a whole utterance and let
 the batch see several starts and ends of speech, as separate clips do. The rule (pause length,
-threshold, piece length) was chosen by measurement: see docs/enrolment.md.
+threshold, piece length) was chosen by measurement: see docs/results/enrolment-history.md.
 
 A pause is a run of 20 ms audio windows whose RMS is at least ``PAUSE_DB`` below the clip's loud
 speech (95th percentile window RMS), lasting at least ``MIN_PAUSE_S``. The clip is cut in the middle

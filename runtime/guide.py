@@ -187,7 +187,7 @@ def short_bilabial_peaks(
 # lips closed away from any m/b/p on 54.0 and 59.0 of 3290 speech frames (41.3 and 46.8 before; the generic
 # style: 52); on synthetic speech the profiles' held-out lip-sync rose 0.6-1.1 % and L2 lip did not move.
 # Constraining only the core of each such run, as for an aligned phone, left 1 and 3 under (by one frame at a
-# scoring window's edge). 1 mm is the closure metric's own floor. docs/enrolment.md has the numbers.
+# scoring window's edge). 1 mm is the closure metric's own floor. docs/results/enrolment-history.md has the numbers.
 GENERIC_CLOSED_MM = 1.0
 
 

@@ -129,7 +129,7 @@ def test_dense_lip_flow_follows_the_lips_better_than_lucas_kanade_alone(video, t
     (flow_robust_iterations=0), which shows the tracks themselves: the lips' time-varying error 0.912 -> 0.666 mm on
     this 4 s fixture. The default first pass (robust weights) reaches 0.591 mm, against 0.699 for LK alone with robust
     weights and 0.647 with the dense flow at half resolution (DIS's medium preset, the default before 2026-12-24; on
-    bench-enrol's 8 videos: docs/enrolment.md, "Full-resolution lip flow")."""
+    bench-enrol's 8 videos: docs/results/enrolment-history.md, "Full-resolution lip flow")."""
     from dataclasses import replace
 
     from imitator.face.metrics import l2_lip_mm
@@ -176,7 +176,7 @@ def test_lip_flow_refined_against_the_fitted_motion_pays_off_most_where_the_lips
     lift's fitted motion (FlowTracker.refine_lips), then the lift again. Lip motion after a 1 s neutral hold (the
     worker's hold path), against one pass: on a sampled style that opens the mouth wide (tts_truth seed 1), 0.829 ->
     0.582 mm; on this module's 4 s fixture, whose style moves less, the time-varying error 0.591 -> 0.588 mm
-    (bench-enrol's 8 hold videos: docs/enrolment.md, "Lip flow refined against the fitted motion")."""
+    (bench-enrol's 8 hold videos: docs/results/enrolment-history.md, "Lip flow refined against the fitted motion")."""
     from dataclasses import replace
 
     from harness.video_fixture import Truth, make_fixture, tts_truth

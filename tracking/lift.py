@@ -56,14 +56,15 @@ class LiftConfig:
     landmark_sigma_mm: float = 9.0  # mediapipe landmarks: loose (systematic errors of several mm)
     # accepted flow points: tight. With the lips' dense flow at full resolution, tighter than the 0.35 mm that suited
     # half-resolution flow (bench-enrol's 8 hold videos, video profiles: 0.35 / 0.25 / 0.18 / 0.12 mm gave 0.889 /
-    # 0.881 / 0.874 / 0.870 mm; docs/enrolment.md, "Full-resolution lip flow").
+    # 0.881 / 0.874 / 0.870 mm; docs/results/enrolment-history.md, "Full-resolution lip flow").
     flow_sigma_mm: float = 0.18
     flow_window_px: int = 11  # LK's window (15 before: 0.897 -> 0.889 mm, same measurement)
     flow_max_fb_px: float = 1.0  # forward-backward disagreement above this: the point is not used
     flow_min_eigen: float = 1e-3  # LK's texture test (cv2 minEigThreshold): flat skin is not tracked
     # Dense (DIS, OpenCV's medium preset) flow on a box around the lips, forward-backward checked like LK's, in
     # place of LK's tracks there. LK's 15 px windows straddle the opening mouth and are refused in most frames
-    # of speech; measured on bench-enrol's 8 fixture videos (docs/enrolment.md, "Dense flow on the lips").
+    # of speech; measured on bench-enrol's 8 fixture videos (docs/results/enrolment-history.md,
+    # "Dense flow on the lips").
     lip_dense_flow: bool = True
     # the dense box: the lips' extent plus this share of the mouth's width (0.45 before the full-resolution flow;
     # then 0.3 measured better and cheaper: video profiles 0.857 -> 0.852 mm on seed 7717, 1.028 -> 1.022 on 4242;
@@ -77,7 +78,8 @@ class LiftConfig:
     # Second passes of the lips' dense flow (FlowTracker.refine_lips): each frame's lips warped back to the reference
     # by the first lift's fitted motion, DIS on what motion is left, the lift run again. Flow smooths a large motion
     # into its surroundings and under-reads it; what is left after the model's warp is small. Measured in
-    # docs/enrolment.md ("Lip flow refined against the fitted motion"); 0: one pass, as before 2026-12-24.
+    # docs/results/enrolment-history.md ("Lip flow refined against the fitted motion"); 0: one pass, as before
+    # 2026-12-24.
     lip_refine_passes: int = 1
     neutral_share: float = 0.15  # share of most-closed frames that make the neutral face
     reference_window: int = 30  # the flow reference is the most closed frame among the first ones
@@ -90,16 +92,16 @@ class LiftConfig:
     neutral_level: str = "prior"
     # Share of that level then taken from what the generic style does on the clip's own speech instead
     # (blend_neutral_level; the enrolment worker applies it): two estimates of an unobservable quantity with
-    # different errors. Measured in docs/enrolment.md ("The neutral level of a video").
+    # different errors. Measured in docs/results/enrolment-history.md ("The neutral level of a video").
     generic_level_share: float = 0.5
     # With a neutral hold, the motion's depth is predicted again from its x/y (depth_from_image_motion) under the
-    # expression prior at this x/y noise; 0: the lift's own depth is kept. Measured in docs/enrolment.md
+    # expression prior at this x/y noise; 0: the lift's own depth is kept. Measured in docs/results/enrolment-history.md
     # ("Depth from the image motion").
     depth_from_xy_sigma_mm: float = 0.7
     # Flow points are weighted robustly (Cauchy, iteratively reweighted): a point whose track disagrees with the
     # expression that the others agree on (a window straddling the opening mouth, skin without texture, a track
     # that slipped) is down-weighted, at this many flow sigmas of disagreement, over this many refits (0: every
-    # accepted point counts fully). Measured in docs/enrolment.md ("Robust flow weights").
+    # accepted point counts fully). Measured in docs/results/enrolment-history.md ("Robust flow weights").
     flow_robust_scale: float = 2.0
     flow_robust_iterations: int = 3
 
