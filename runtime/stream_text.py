@@ -44,6 +44,13 @@ from .text_alignment import (
 SUBFRAMES = 3  # Viterbi steps per motion frame (11 ms at 30 fps)
 BACK_FRAMES = 12  # how far before a block the path is traced back (a bilabial's start may lie there)
 MAX_STREAM_CHARS = 20000  # a stream's text in all (each message at most text_alignment.MAX_CHARS)
+# The order check compares the last MISMATCH_WINDOW_S of heard phones with the transcript's phones aligned in them,
+# so that its cost per block does not grow with the stream (over the whole stream it was 2 -> 12 ms per s of audio
+# from 5 s to 124 s streams); the dev clips (<= 10 s) see the whole stream, as the thresholds were chosen.
+MISMATCH_WINDOW_S = 20.0
+# States whose score is this far (log-probability) under the best are dropped: at most 9.2 a step apart (the
+# emission floor, log 1e-4), so one would need over 100 steps (1.2 s) of the best path at the floor to come back
+BEAM = 1000.0
 
 
 @dataclass(frozen=True)
@@ -157,7 +164,12 @@ class StreamText:
         self._C = np.zeros(1)
         self._steps = 0  # committed Viterbi steps
         self._back: deque[np.ndarray] = deque()  # the committed steps' choices (0 stay, 1 advance, 2 skip a silence)
-        self._heard: list[int] = []  # the phone head's argmax per committed frame
+        self._heard: list[int] = []  # the phone head's argmax per committed frame from _heard_from on
+        self._heard_from = 0  # the frame of _heard[0]
+        self._k_from = 0  # the path's best state at that frame (the order check's transcript starts there)
+        self._last_class: str | None = None
+        self._best_at: deque[tuple[int, int]] = deque()  # (block end frame, the path's best state then)
+        self._run_count = np.zeros(1, np.int64)  # mouth-shape runs of the states up to each one
         self.next_frame = 0
         self.refused: str | None = None
         self.closed_frames = 0
@@ -195,6 +207,14 @@ class StreamText:
         n = len(phones)
         self._cls = np.concatenate([self._cls, [self._classes.index(VISEME_CLASSES.get(p, "sil")) for p in phones]])
         self._opt = np.concatenate([self._opt, opt])
+        counts, total = [], int(self._run_count[-1])
+        for p in phones:  # runs as text_alignment counts them: silences skipped, a repeated class one run
+            c = VISEME_CLASSES.get(p, "sil")
+            if c != "sil" and c != self._last_class:
+                total += 1
+                self._last_class = c
+            counts.append(total)
+        self._run_count = np.concatenate([self._run_count, np.asarray(counts, np.int64)])
         # states appended now cannot have been reached by the steps already taken
         self._D = np.concatenate([self._D, np.full(n, -np.inf)])
         self._S = np.concatenate([self._S, np.zeros(n)])
@@ -209,32 +229,45 @@ class StreamText:
         return np.repeat(cls, SUBFRAMES, axis=0)
 
     def _run(self, D, S, C, steps: int, logp: np.ndarray, keep: list | None):
-        K = D.shape[0]
-        speech = self._cls != self._sil
-        skip_ok = np.zeros(K, bool)
-        skip_ok[2:] = self._opt[1:-1]
+        """`logp`'s steps from the scores (D, S, C) after `steps` steps; the choices appended to `keep`. Only the
+        band of states a path can be in is computed: from the lowest within BEAM of the best to the highest
+        reachable in these steps (a text sent far ahead, or a long stream, costs no more per step)."""
+        K, n = D.shape[0], len(logp)
+        if steps == 0:
+            lo, hi = 0, min(K, 2 + 2 * n)
+        else:
+            live = np.flatnonzero(D >= D.max() - BEAM)
+            lo, hi = int(live[0]), min(K, int(live[-1]) + 1 + 2 * n)
+        cls, speech = self._cls[lo:hi], self._cls[lo:hi] != self._sil
+        skip_ok = np.zeros(hi - lo, bool)
+        skip_ok[2:] = self._opt[lo + 1 : hi - 1]
+        d, sp, cn = D[lo:hi], S[lo:hi], C[lo:hi]
+        m, at = hi - lo, np.arange(hi - lo)
         for e in logp:
-            ek = e[self._cls]
+            ek = e[cls]
             if steps == 0:  # the start: the leading silence or the first phone
-                new = np.full(K, -np.inf)
-                new[: min(2, K)] = ek[: min(2, K)]
-                choice = np.zeros(K, np.uint8)
-                S = np.where(speech, ek, 0.0) * np.isfinite(new)
-                C = speech.astype(np.float64) * np.isfinite(new)
-                D = new
+                d = np.full(m, -np.inf)
+                d[: min(2, m)] = ek[: min(2, m)]
+                choice = np.zeros(m, np.uint8)
+                reached = np.isfinite(d)
+                sp, cn = np.where(speech, ek, 0.0) * reached, speech * reached.astype(np.float64)
             else:
-                cand = np.full((3, K), -np.inf)
-                cand[0] = D
-                cand[1, 1:] = D[:-1]
-                cand[2, 2:] = np.where(skip_ok[2:], D[:-2], -np.inf)
+                cand = np.full((3, m), -np.inf)
+                cand[0] = d
+                cand[1, 1:] = d[:-1]
+                cand[2, 2:] = np.where(skip_ok[2:], d[:-2], -np.inf)
                 choice = np.argmax(cand, axis=0).astype(np.uint8)
-                src = np.arange(K) - choice
-                D = cand[choice, np.arange(K)] + ek
-                S = S[src] + np.where(speech, ek, 0.0)
-                C = C[src] + speech
+                src = at - choice
+                d = cand[choice, at] + ek
+                sp = sp[src] + np.where(speech, ek, 0.0)
+                cn = cn[src] + speech
             steps += 1
             if keep is not None:
-                keep.append(choice)
+                row = np.zeros(K, np.uint8)
+                row[lo:hi] = choice
+                keep.append(row)
+        D, S, C = np.full(K, -np.inf), np.zeros(K), np.zeros(K)
+        D[lo:hi], S[lo:hi], C[lo:hi] = d, sp, cn
         return D, S, C, steps
 
     # -- a final block -----------------------------------------------------------------------------
@@ -244,6 +277,8 @@ class StreamText:
         if probs is None or f0 != self.next_frame:
             return anim
         committed = probs[f0 - c0 : f1 - c0]
+        if self._steps == 0:
+            self._heard_from = f0
         self._heard += [int(i) for i in np.argmax(committed, axis=1)]
         self.next_frame = f1
         if len(self.phones) == 1:  # no words yet: keep stepping so that words sent later find their place
@@ -258,9 +293,10 @@ class StreamText:
             return anim
         fit, speech_fit = float(D[k] / steps), float(S[k] / max(C[k], 1.0))
         heard = self._heard + [int(i) for i in np.argmax(ahead, axis=1)]
-        aligned = self.phones[: k + 1]
-        runs = _runs(aligned)
+        aligned = self.phones[self._k_from : k + 1]
+        runs = int(self._run_count[k])
         mismatch = viseme_mismatch(aligned, _heard_phones(heard, self._phone_names))
+        self._window(f1, k)
         self.last_fit, self.last_runs = (fit, speech_fit, mismatch), runs
         if self.refused is not None or runs < self.config.min_runs:
             return anim
@@ -275,6 +311,18 @@ class StreamText:
             self.opened_at = f0
         path = self._trace(back, k, steps, max(0, f0 - BACK_FRAMES) * SUBFRAMES)
         return self._close_block(anim, f0, f1, path)
+
+    def _window(self, f1: int, k: int) -> None:
+        """Keep the heard phones of the last MISMATCH_WINDOW_S, and the best state at the window's start."""
+        self._best_at.append((f1, k))
+        start = f1 - int(MISMATCH_WINDOW_S * self.fps)
+        while len(self._best_at) > 1 and self._best_at[1][0] <= start:
+            self._best_at.popleft()
+        cut = self._best_at[0][0] - self._heard_from if self._best_at[0][0] <= start else 0
+        if cut > 0:
+            self._heard = self._heard[cut:]
+            self._heard_from += cut
+            self._k_from = self._best_at[0][1]
 
     def _commit(self, probs: np.ndarray) -> None:
         keep: list = []
@@ -362,18 +410,8 @@ class StreamText:
             + self._opt.nbytes
             + sum(b.nbytes for b in self._back)
             + 8 * len(self._heard)
+            + self._run_count.nbytes
         )
-
-
-def _runs(phones) -> int:
-    out, last = 0, None
-    for p in phones:
-        c = VISEME_CLASSES.get(p, "sil")
-        if c != "sil" and c != last:
-            out += 1
-        if c != "sil":
-            last = c
-    return out
 
 
 def _heard_phones(ids: list[int], names: list[str], min_frames: int = 2) -> list[str]:
