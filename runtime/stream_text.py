@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import re
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,7 +140,7 @@ class StreamText:
 
     def __init__(
         self,
-        phone_names,
+        phone_names: Sequence[str],
         fps: int,
         lip_vertices: np.ndarray,
         lexicon: Lexicon,
@@ -228,7 +229,9 @@ class StreamText:
         cls = np.log(probs.astype(np.float64) @ self._to_class + 1e-4)
         return np.repeat(cls, SUBFRAMES, axis=0)
 
-    def _run(self, D, S, C, steps: int, logp: np.ndarray, keep: list | None):
+    def _run(
+        self, D: np.ndarray, S: np.ndarray, C: np.ndarray, steps: int, logp: np.ndarray, keep: list | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """`logp`'s steps from the scores (D, S, C) after `steps` steps; the choices appended to `keep`. Only the
         band of states a path can be in is computed: from the lowest within BEAM of the best to the highest
         reachable in these steps (a text sent far ahead, or a long stream, costs no more per step)."""
@@ -348,7 +351,7 @@ class StreamText:
             s -= 1
         return [(a, b, c) for a, b, c in reversed(segs)]
 
-    def _close_block(self, anim: Animation, f0: int, f1: int, path) -> Animation:
+    def _close_block(self, anim: Animation, f0: int, f1: int, path: list[tuple[int, int, int]]) -> Animation:
         n = f1 - f0
         t = (f0 + np.arange(n)) / self.fps
         open_mm = _open_mm(anim)
