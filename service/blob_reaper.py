@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from .blobs import BlobStore, StorageUnavailable
 from .storage import MetadataStore
@@ -28,7 +29,9 @@ ENDED = ("succeeded", "failed")
 
 
 class BlobReaper:
-    def __init__(self, store: MetadataStore, blobs: BlobStore, min_age_s: float, clock=time.monotonic):
+    def __init__(
+        self, store: MetadataStore, blobs: BlobStore, min_age_s: float, clock: Callable[[], float] = time.monotonic
+    ):
         self.store, self.blobs, self.min_age_s, self.clock = store, blobs, float(min_age_s), clock
         self._seen: dict[str, float] = {}  # orphan key -> when a sweep first found it orphaned
 

@@ -20,6 +20,7 @@ How the contract maps onto objects:
 
 from __future__ import annotations
 
+import builtins
 import json
 import os
 import shutil
@@ -28,7 +29,7 @@ import threading
 import uuid
 from contextlib import closing
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import boto3
 import botocore.exceptions as bex
@@ -62,6 +63,7 @@ UNREACHABLE = (
 
 
 class S3BlobStore(BlobStore):
+    # the method ``list`` shadows the builtin in the class body, so annotations here spell ``builtins.list``
     def __init__(
         self,
         bucket: str,
@@ -69,7 +71,7 @@ class S3BlobStore(BlobStore):
         cache_dir: Path = Path("blob-cache"),
         endpoint_url: str | None = None,
         region: str | None = None,
-        client=None,
+        client: Any = None,  # a boto3 S3 client (tests pass one); None: made on first use
         connect_timeout_s: float = 5,
         read_timeout_s: float = 60,
         max_attempts: int = 3,
@@ -101,7 +103,7 @@ class S3BlobStore(BlobStore):
 
     # ------------------------------------------------------------ plumbing
     @property
-    def client(self):
+    def client(self) -> Any:
         with self._lock:
             if self._client is None:
                 self._client = boto3.session.Session().client("s3", **self._client_args)
@@ -113,7 +115,7 @@ class S3BlobStore(BlobStore):
     def _rel(self, obj: str) -> str:
         return obj[len(self.prefix) + 1 :] if self.prefix else obj
 
-    def _call(self, op: str, **kw):
+    def _call(self, op: str, **kw: Any) -> Any:
         """One S3 request; the store's failures as StorageUnavailable, a missing key as BlobNotFound."""
         try:
             return getattr(self.client, op)(Bucket=self.bucket, **kw)
@@ -161,12 +163,16 @@ class S3BlobStore(BlobStore):
         except BlobNotFound:
             return False
 
-    def _list_objects(self, prefix_obj: str, delimiter: str | None = None, limit: int | None = None):
+    def _list_objects(
+        self, prefix_obj: str, delimiter: str | None = None, limit: int | None = None
+    ) -> tuple[builtins.list[str], builtins.list[str]]:
         """(object keys, common prefixes) under a raw object-key prefix, every page."""
         self._ensure_bucket()
-        keys, prefixes, token = [], [], None
+        keys: builtins.list[str] = []
+        prefixes: builtins.list[str] = []
+        token: str | None = None
         while True:
-            kw = {"Prefix": prefix_obj}
+            kw: dict[str, str | int] = {"Prefix": prefix_obj}
             if delimiter:
                 kw["Delimiter"] = delimiter
             if token:
@@ -214,11 +220,11 @@ class S3BlobStore(BlobStore):
         keys, prefixes = self._list_objects(self._obj(key) + "/", limit=1)
         return bool(keys or prefixes)
 
-    def list(self, prefix: str = "") -> list[str]:
+    def list(self, prefix: str = "") -> builtins.list[str]:
         keys, _ = self._list_objects(self._dir_prefix(prefix))
         return sorted(self._rel(k) for k in keys if not k.rsplit("/", 1)[-1].startswith("."))
 
-    def children(self, prefix: str = "") -> list[str]:
+    def children(self, prefix: str = "") -> builtins.list[str]:
         base = self._dir_prefix(prefix)
         keys, prefixes = self._list_objects(base, delimiter="/")
         names = {k[len(base) :] for k in keys} | {p[len(base) :].rstrip("/") for p in prefixes}
@@ -242,7 +248,7 @@ class S3BlobStore(BlobStore):
     def _cached(self, key: str) -> Path:
         return self.cache_dir / key
 
-    def _manifest(self, key: str) -> dict | None:
+    def _manifest(self, key: str) -> dict[str, Any] | None:
         try:
             with closing(self._call("get_object", Key=self._obj(key) + "/" + MANIFEST)["Body"]) as body:
                 return json.loads(body.read())
@@ -282,7 +288,7 @@ class S3BlobStore(BlobStore):
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 
-    def _fetch_dir(self, key: str, files: list[str], dest: Path) -> None:
+    def _fetch_dir(self, key: str, files: builtins.list[str], dest: Path) -> None:
         tmp = self._tmp_dir()
         try:
             for rel in files:

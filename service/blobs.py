@@ -17,17 +17,21 @@ errno EIO, so the service's storage handler (service/problems.py) answers 503 ra
 from __future__ import annotations
 
 import abc
+import builtins
 import errno
 import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO, ClassVar
+from typing import TYPE_CHECKING, BinaryIO, ClassVar
 
 from pydantic import BaseModel, field_validator
+
+if TYPE_CHECKING:
+    from .settings import Settings
 
 STAGING = ".staging"
 
@@ -66,6 +70,7 @@ def check_key(key: str, allow_empty: bool = False) -> str:
 
 
 class BlobStore(abc.ABC):
+    # the method ``list`` shadows the builtin in the class body, so annotations here spell ``builtins.list``
     @abc.abstractmethod
     def put_bytes(self, key: str, data: bytes) -> None:
         """Store data under key, replacing what was there; readers see the old bytes or the new, never a part."""
@@ -90,11 +95,11 @@ class BlobStore(abc.ABC):
         """A file at key, or anything stored under key/."""
 
     @abc.abstractmethod
-    def list(self, prefix: str = "") -> list[str]:
+    def list(self, prefix: str = "") -> builtins.list[str]:
         """Every file key under the directory prefix (``"jobs"`` and ``"jobs/"`` alike), sorted."""
 
     @abc.abstractmethod
-    def children(self, prefix: str = "") -> list[str]:
+    def children(self, prefix: str = "") -> builtins.list[str]:
         """The names directly under the directory prefix (``children("jobs")`` -> job ids), sorted."""
 
     @abc.abstractmethod
@@ -147,7 +152,7 @@ def atomic_write_bytes(path: Path, data: bytes, mode: int = 0o644) -> None:
         raise
 
 
-def _missing_is_fine(function, path, exc_info) -> None:
+def _missing_is_fine(function: object, path: str, exc_info: tuple[type[BaseException], BaseException, object]) -> None:
     if not isinstance(exc_info[1], FileNotFoundError):  # removed by someone else meanwhile: fine
         raise exc_info[1]
 
@@ -220,9 +225,9 @@ class LocalBlobStore(BlobStore):
     def exists(self, key: str) -> bool:
         return self._path(key).exists()
 
-    def list(self, prefix: str = "") -> list[str]:
+    def list(self, prefix: str = "") -> builtins.list[str]:
         base = self._dir(prefix)
-        out = []
+        out: builtins.list[str] = []
         for dirpath, dirnames, filenames in os.walk(base):
             # staging directories, and temp files of writes in progress, are not blobs
             dirnames[:] = [d for d in dirnames if not d.startswith(".")]
@@ -230,7 +235,7 @@ class LocalBlobStore(BlobStore):
             out.extend(str(rel / f) if str(rel) != "." else f for f in filenames if not f.startswith("."))
         return sorted(out)
 
-    def children(self, prefix: str = "") -> list[str]:
+    def children(self, prefix: str = "") -> builtins.list[str]:
         base = self._dir(prefix)
         try:
             return sorted(p.name for p in base.iterdir() if not p.name.startswith("."))
@@ -343,7 +348,7 @@ class BlobConfig(BaseModel):
         return {env: getattr(self, f) for f, env in self.ENV.items() if getattr(self, f)}
 
     @classmethod
-    def from_env(cls, environ=None) -> BlobConfig:
+    def from_env(cls, environ: Mapping[str, str] | None = None) -> BlobConfig:
         environ = os.environ if environ is None else environ
         return cls(**{f: environ.get(env) for f, env in cls.ENV.items()})
 
@@ -366,7 +371,7 @@ def open_blob_store(data_dir: Path, config: BlobConfig | None = None) -> BlobSto
     )
 
 
-def blob_env(env: dict, settings) -> dict:
+def blob_env(env: Mapping[str, str], settings: Settings) -> dict[str, str]:
     """env for an enrolment worker subprocess, carrying exactly this server's blob store choice."""
     env = {k: v for k, v in env.items() if k not in BlobConfig.ENV.values()}
     env.update(settings.blob_config.to_env())

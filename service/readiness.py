@@ -7,10 +7,15 @@ returns None when fine, else a one-line reason."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .storage import MetadataStore
+
 PROBE_TIMEOUT_S = 3.0
 
 
-def database_error(store) -> str | None:
+def database_error(store: MetadataStore) -> str | None:
     try:
         store.ping()
         return None

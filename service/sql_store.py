@@ -15,10 +15,10 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
+from typing import TypeVar
 
 import sqlalchemy as sa
 from sqlalchemy.exc import DBAPIError, IntegrityError
@@ -26,6 +26,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError
 from .storage import (
     JOB_STATUSES,
     AnimationRecord,
+    CharacterRecord,
     JobRecord,
     MetadataStore,
     OwnerQueueFull,
@@ -36,12 +37,13 @@ from .storage import (
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 _MIGRATING = threading.Lock()
+_R = TypeVar("_R")  # the record class a row is read into
 ACTIVE = ("queued", "running")
 
 # The schema as of the newest migration (the migrations keep their own frozen copies; tests compare the two).
 # Times are ISO-8601 text, as the SQLite store always stored them. REAL on SQLite as before; double precision on
 # PostgreSQL, whose REAL is single precision.
-REAL = sa.Double().with_variant(sa.REAL(), "sqlite")
+REAL: sa.types.TypeEngine[float] = sa.Double().with_variant(sa.REAL(), "sqlite")
 metadata = sa.MetaData()
 profiles = sa.Table(
     "profiles",
@@ -115,17 +117,6 @@ characters = sa.Table(
 )
 
 
-@dataclass
-class CharacterRecord:
-    id: str
-    owner: str
-    name: str
-    size_bytes: int
-    blob_key: str
-    info: str  # JSON: runtime.character.CharacterInfo.summary()
-    created_at: str
-
-
 def normalise_url(url: str | sa.URL) -> sa.URL:
     """``postgresql://`` means psycopg 3 here (SQLAlchemy's default driver for it, psycopg2, is not installed)."""
     u = sa.make_url(url)
@@ -157,13 +148,15 @@ def _sqlite_engine(url: sa.URL) -> sa.Engine:
 
 
 @contextmanager
-def _driver_errors(open_connection) -> Iterator[sa.Connection]:
+def _driver_errors(open_connection: Callable[[], AbstractContextManager[sa.Connection]]) -> Iterator[sa.Connection]:
     """The connection `open_connection()` gives, with SQLAlchemy's DBAPIError unwrapped to the driver's own
     exception (opening it included: connect() is eager, and a full disk can fail it)."""
     try:
         with open_connection() as c:
             yield c
     except DBAPIError as e:
+        if e.orig is None:  # always set for an error the driver raised; nothing to unwrap otherwise
+            raise
         raise e.orig from e
 
 
@@ -207,14 +200,14 @@ class SqlStore(MetadataStore):
     # A connection per operation (SQLite: a new one; PostgreSQL: from the pool). Driver errors reach the callers
     # unwrapped (sqlite3.OperationalError, psycopg's errors), as they did from the SQLite-only store:
     # problems.storage_failure turns the storage faults among them (a read-only or full disk) into 503s.
-    def _conn(self):
+    def _conn(self) -> AbstractContextManager[sa.Connection]:
         return _driver_errors(self.engine.connect)
 
-    def _tx(self):
+    def _tx(self) -> AbstractContextManager[sa.Connection]:
         return _driver_errors(self._writer.begin)
 
     @staticmethod
-    def _first(c: sa.Connection, stmt, record):
+    def _first(c: sa.Connection, stmt: sa.Executable, record: Callable[..., _R]) -> _R | None:
         r = c.execute(stmt).mappings().first()
         return record(**r) if r else None
 
@@ -373,7 +366,7 @@ class SqlStore(MetadataStore):
             )
             return cur.rowcount == 1
 
-    def _lock_job(self, c: sa.Connection, job_id: str, statuses) -> JobRecord | None:
+    def _lock_job(self, c: sa.Connection, job_id: str, statuses: Sequence[str]) -> JobRecord | None:
         """Lock a job's profile, then the job (the order every transaction keeps); None unless it is in statuses."""
         profile_id = c.execute(sa.select(jobs.c.profile_id).where(jobs.c.id == job_id)).scalar()
         if profile_id is None:

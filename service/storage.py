@@ -95,11 +95,26 @@ class AnimationRecord:
     info: str | None = None  # JSON: what the request did beyond the audio (e.g. the transcript alignment)
 
 
+@dataclass
+class CharacterRecord:
+    id: str
+    owner: str
+    name: str
+    size_bytes: int
+    blob_key: str
+    info: str  # JSON: runtime.character.CharacterInfo.summary()
+    created_at: str
+
+
 class OwnerQueueFull(Exception):
     """create_enrolment_job: the owner already has its limit of queued or running jobs."""
 
 
 class MetadataStore(abc.ABC):
+    @abc.abstractmethod
+    def ping(self) -> None:
+        """One round trip to the database (the readiness probe); raises the driver's error when it is unreachable."""
+
     @abc.abstractmethod
     def rename_owner(self, old: str, new: str) -> int:
         """Give everything `old` owns to `new` (the owner-id upgrade); returns the rows changed."""
@@ -125,6 +140,10 @@ class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def active_job_count(self, owner: str) -> int:
         """The owner's queued and running jobs."""
+
+    @abc.abstractmethod
+    def active_job_for_profile(self, profile_id: str) -> JobRecord | None:
+        """The profile's queued or running job, if any."""
 
     @abc.abstractmethod
     def latest_jobs(self, profile_ids: list[str]) -> dict[str, JobRecord]: ...
@@ -163,6 +182,16 @@ class MetadataStore(abc.ABC):
     @abc.abstractmethod
     def delete_animation(self, owner: str, animation_id: str) -> AnimationRecord | None: ...
 
+    # characters (routes/characters.py)
+    @abc.abstractmethod
+    def create_character(self, rec: CharacterRecord) -> CharacterRecord: ...
+    @abc.abstractmethod
+    def get_character(self, owner: str, character_id: str) -> CharacterRecord | None: ...
+    @abc.abstractmethod
+    def list_characters(self, owner: str) -> list[CharacterRecord]: ...
+    @abc.abstractmethod
+    def delete_character(self, owner: str, character_id: str) -> CharacterRecord | None: ...
+
     # what the orphan reaper (service/blob_reaper.py) compares the blobs with
     @abc.abstractmethod
     def profile_ids(self) -> set[str]:
@@ -177,7 +206,7 @@ class MetadataStore(abc.ABC):
         """Every character row's blob key."""
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> object:
     # The SQL stores moved to sql_store, which imports this module; `from .storage import SQLiteStore` still works.
     if name in ("SqlStore", "SQLiteStore", "open_store"):
         from . import sql_store

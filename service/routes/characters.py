@@ -17,8 +17,7 @@ from ..auth import require_owner
 from ..blobs import stored_before_row
 from ..deps import Services, services
 from ..problems import ProblemError, not_found, problem_responses
-from ..sql_store import CharacterRecord
-from ..storage import new_id, now_iso
+from ..storage import CharacterRecord, new_id, now_iso
 from ..uploads import read_upload
 
 router = APIRouter(prefix="/v1/characters", tags=["characters"], responses=problem_responses(401))
@@ -107,7 +106,9 @@ def list_characters(owner: str = Depends(require_owner), svc: Services = Depends
 
 
 @router.get("/{character_id}", response_model=CharacterOut, responses=problem_responses(404))
-def get_character(character_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_character(
+    character_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)
+) -> CharacterOut:
     rec = svc.store.get_character(owner, character_id)
     if rec is None:
         raise not_found("character")
@@ -115,7 +116,9 @@ def get_character(character_id: str, owner: str = Depends(require_owner), svc: S
 
 
 @router.delete("/{character_id}", status_code=204, response_class=Response, responses=problem_responses(404))
-def delete_character(character_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def delete_character(
+    character_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)
+) -> Response:
     rec = svc.store.get_character(owner, character_id)
     if rec is None:
         raise not_found("character")

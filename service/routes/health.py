@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from .. import readiness
+from ..blobs import BlobStore
 from ..deps import Services, services
 from ..schemas import Health, Ready
 
@@ -28,7 +29,7 @@ async def healthz() -> Health:
     summary="Readiness: the model is loaded, storage is writable, and the database and broker (fleet mode) answer",
     responses={503: {"model": Ready, "description": "not ready (the reason is in detail)"}},
 )
-async def readyz(svc: Services = Depends(services)):
+async def readyz(svc: Services = Depends(services)) -> JSONResponse:
     e = svc.engine
     # its own one-thread limiter: a stalled disk holds the probe, not the pool animations run in
     storage_error = await anyio.to_thread.run_sync(_storage_error, Path(svc.settings.data_dir), limiter=_PROBE_LIMITER)
@@ -81,7 +82,7 @@ def _storage_error(data_dir: Path) -> str | None:
         return f"storage not writable: {os.strerror(exc.errno) if exc.errno else exc}"
 
 
-def _blob_error(blobs) -> str | None:
+def _blob_error(blobs: BlobStore) -> str | None:
     try:
         blobs.check()
         return None

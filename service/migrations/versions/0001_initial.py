@@ -17,7 +17,7 @@ branch_labels = None
 depends_on = None
 
 # A frozen copy: later revisions change the schema with ops of their own, never by editing these tables.
-REAL = sa.Double().with_variant(sa.REAL(), "sqlite")
+REAL: sa.types.TypeEngine[float] = sa.Double().with_variant(sa.REAL(), "sqlite")
 _meta = sa.MetaData()
 _profiles = sa.Table(
     "profiles",
