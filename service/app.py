@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -17,7 +19,7 @@ from .blobs import open_blob_store
 from .datadir import DataDirLock
 from .deps import Services
 from .engine import Engine
-from .jobs import JobDispatcher
+from .jobs import Dispatcher, JobDispatcher
 from .limits import BodyLimitMiddleware, route_limits
 from .metrics import Metrics, MetricsMiddleware
 from .problems import Problem, install_handlers
@@ -36,7 +38,7 @@ that created them. Errors are RFC 9457 problem details (`application/problem+jso
 """
 
 
-def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
+def create_app(settings: Settings | None = None, announce: Callable[[str], object] | None = None) -> FastAPI:
     settings = settings or Settings()
     data_dir = Path(settings.data_dir)
     if not data_dir.exists():
@@ -65,6 +67,7 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
         aligner=ProcessAligner(settings.alignment_workers) if settings.alignment_workers else None,
     )
     fleet = bool(settings.queue_url)
+    dispatcher: Dispatcher
     if fleet:  # fleet mode: jobs go to the queue; `imitator worker` processes run them (docs/fleet.md)
         from .leases import FleetDispatcher
 
@@ -78,7 +81,7 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
     reaper_thread = ReaperThread(reaper, interval_s=settings.orphan_blob_age_s / 4)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Embedded: one server per data directory, which owns every job in it. Fleet mode: replicas and workers share
         # the data directory by design; leases in the database say who runs what, so no lock, and no sweep of
         # staging directories that a worker elsewhere is exporting into.
@@ -143,13 +146,15 @@ def create_app(settings: Settings | None = None, announce=None) -> FastAPI:
 
     original_openapi = app.openapi
 
-    def openapi():
+    def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            schema = original_openapi()
+            schema = original_openapi()  # which also keeps it in app.openapi_schema
             schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = Problem.model_json_schema()
+            return schema
         return app.openapi_schema
 
-    app.openapi = openapi
+    # FastAPI's documented way to extend the generated schema is to replace this method on the instance
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 

@@ -9,6 +9,7 @@ No Dramatiq middleware: its retries and time limits would compete with the job's
 
 from __future__ import annotations
 
+from typing import Any
 from urllib.parse import unquote, urlsplit
 
 ACTOR = "imitator.enrol"
@@ -70,7 +71,7 @@ def vhost_refusal(url: str, error: BaseException) -> str | None:
     return f"IMITATOR_QUEUE_URL: the broker has no virtual host {vhost!r}: {VHOST_HINT}"
 
 
-def rabbitmq(url: str):
+def rabbitmq(url: str) -> Any:  # a dramatiq RabbitmqBroker (dramatiq ships no types)
     from dramatiq.brokers.rabbitmq import RabbitmqBroker
 
     return RabbitmqBroker(url=url, middleware=[])

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 from fastapi import Request
 
 from .engine import Engine
-from .jobs import JobDispatcher
+from .jobs import Dispatcher
 from .metrics import Metrics
 from .settings import Settings
 from .storage import BlobStore, MetadataStore, ProfileRecord
@@ -25,7 +25,7 @@ class Services:
     store: MetadataStore
     blobs: BlobStore
     engine: Engine
-    dispatcher: JobDispatcher  # or, in fleet mode, service.leases.FleetDispatcher (same interface)
+    dispatcher: Dispatcher  # service.jobs.JobDispatcher, or in fleet mode service.leases.FleetDispatcher
     metrics: Metrics
     streams: StreamHub
 

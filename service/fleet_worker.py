@@ -30,19 +30,33 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING
 
 from .jobs import exit_reason
-from .leases import Reaper, ReaperThread, discard_inputs, reap_every, timeout_error
+from .leases import Reaper, ReaperThread, discard_inputs, fleet_queue_url, reap_every, timeout_error
 from .processes import start_worker, terminate
 from .settings import Settings
 from .standby import Standby
+
+if TYPE_CHECKING:
+    from .blobs import BlobStore
+    from .broker import JobBroker
+    from .sql_store import SqlStore
+    from .storage import JobRecord
 
 log = logging.getLogger("imitator.fleet")
 ALIVE_FILE = Path("/tmp/imitator-worker.alive")  # touched on every reaper tick: the container's health check
 
 
 class FleetWorker:
-    def __init__(self, settings: Settings, store=None, blobs=None, broker=None):
+    def __init__(
+        self,
+        settings: Settings,
+        store: SqlStore | None = None,
+        blobs: BlobStore | None = None,
+        broker: JobBroker | None = None,
+    ):
         from .blobs import open_blob_store
         from .broker import JobBroker
         from .sql_store import open_store
@@ -52,7 +66,7 @@ class FleetWorker:
         # job inputs and profile versions: the shared data directory (an NFS / ReadWriteMany volume) or, with
         # IMITATOR_BLOB_URL=s3://..., an object store (service/blobs.py)
         self.blobs = blobs or open_blob_store(Path(settings.data_dir), settings.blob_config)
-        self.sender = broker or JobBroker(settings.queue_url, settings.queue_name)
+        self.sender = broker or JobBroker(fleet_queue_url(settings), settings.queue_name)
         self.reaper = Reaper(settings, self.store, self.sender, self.blobs)
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.stopping = threading.Event()
@@ -71,7 +85,7 @@ class FleetWorker:
         reason, released = self._run(job)
         self._settle(job, reason, released)
 
-    def _claim(self, job_id: str):
+    def _claim(self, job_id: str) -> JobRecord | None:
         s = self.settings
         seen_expiry: float | None = None
         while not self.stopping.is_set():
@@ -85,6 +99,7 @@ class FleetWorker:
             if state == "ended":
                 return None  # done, failed, cancelled, or not ours (another database): nothing to run
             # busy: another worker's lease holds. Renewed since we last looked: it is alive, this is a duplicate.
+            assert job is not None and job.lease_expires is not None  # claim_job's "busy": a running job's lease
             if seen_expiry is not None and job.lease_expires > seen_expiry:
                 log.info("job %s: running on %s; duplicate delivery dropped", job_id, job.lease_owner)
                 return None
@@ -92,10 +107,10 @@ class FleetWorker:
             self.stopping.wait(max(0.05, job.lease_expires - time.time() + 0.05))
         return None
 
-    def _start_child(self, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
+    def _start_child(self, which: list[str], log_path: Path, stdin: int) -> subprocess.Popen:
         return start_worker(self.settings, which, log_path, stdin)
 
-    def _spawn(self, job) -> tuple[subprocess.Popen, Path]:
+    def _spawn(self, job: JobRecord) -> tuple[subprocess.Popen, Path]:
         log_path = self.log_dir / f"{job.id}.{job.attempts}.log"
         handed = self._standby.take(f"{job.id} {job.attempts}", log_path)
         if handed is not None:
@@ -108,7 +123,7 @@ class FleetWorker:
         )
         return child, log_path
 
-    def _run(self, job) -> tuple[str | None, bool]:
+    def _run(self, job: JobRecord) -> tuple[str | None, bool]:
         """Run the child, renewing the lease; returns (why we stopped it, or None; whether the job was handed back)."""
         with self._active_lock:
             self._active += 1
@@ -118,7 +133,7 @@ class FleetWorker:
             with self._active_lock:
                 self._active -= 1
 
-    def _run_child(self, job) -> tuple[str | None, bool]:
+    def _run_child(self, job: JobRecord) -> tuple[str | None, bool]:
         s = self.settings
         try:
             proc, log_path = self._spawn(job)
@@ -153,7 +168,7 @@ class FleetWorker:
             reason = exit_reason(proc.returncode, log_path)
         return reason, released
 
-    def _settle(self, job, reason: str | None, released: bool, tries: int = 60) -> None:
+    def _settle(self, job: JobRecord, reason: str | None, released: bool, tries: int = 60) -> None:
         """Record how the attempt ended, retrying through a short storage outage; if it never gets through, the
         lease lapses and the reaper queues the job again."""
         for i in range(tries):
@@ -185,7 +200,7 @@ class FleetWorker:
 
         from .broker import ACTOR, rabbitmq
 
-        broker = rabbitmq(self.settings.queue_url)
+        broker = rabbitmq(fleet_queue_url(self.settings))
         dramatiq.Actor(
             self.handle, broker=broker, actor_name=ACTOR, queue_name=self.settings.queue_name, priority=0, options={}
         )
@@ -193,7 +208,7 @@ class FleetWorker:
         worker.queue_prefetch = threads  # no job waits prefetched behind a running one while another worker idles
         reaper = ReaperThread(self.reaper, reap_every(self.settings), on_tick=lambda: ALIVE_FILE.touch())
 
-        def on_signal(signum, frame):
+        def on_signal(signum: int, frame: FrameType | None) -> None:
             self.stopping.set()
 
         signal.signal(signal.SIGTERM, on_signal)

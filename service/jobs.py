@@ -28,13 +28,18 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 from .blobs import leftover_job_ids
 from .problems import ProblemError, not_found
 from .processes import log_tail, start_worker, terminate
 from .settings import Settings
 from .standby import Standby
-from .storage import INTERRUPTED_ERROR, MetadataStore, OwnerQueueFull
+from .storage import INTERRUPTED_ERROR, BlobStore, MetadataStore, OwnerQueueFull
+
+if TYPE_CHECKING:
+    from .deps import Services
+    from .metrics import Metrics
 
 log = logging.getLogger("imitator.service")
 
@@ -53,7 +58,7 @@ def queue_full(limit: int) -> ProblemError:
     )
 
 
-def check_owner_queue(svc, owner: str) -> None:
+def check_owner_queue(svc: Services, owner: str) -> None:
     """429 before an enrolment's uploads are decoded when the key's queue is already full (queue_enrolment
     checks again, in the transaction that queues the job)."""
     limit = svc.settings.max_queued_jobs_per_key
@@ -61,7 +66,7 @@ def check_owner_queue(svc, owner: str) -> None:
         raise queue_full(limit)
 
 
-def discard_job_input(blobs, job_id: str) -> None:
+def discard_job_input(blobs: BlobStore, job_id: str) -> None:
     """Delete a job's inputs; a storage failure is logged, not raised (the orphan reaper removes them later), so
     it never hides the error that made the job fail."""
     try:
@@ -70,7 +75,7 @@ def discard_job_input(blobs, job_id: str) -> None:
         log.warning("job %s: could not delete its inputs (%s); the blob reaper will", job_id, e)
 
 
-def queue_enrolment(svc, owner: str, profile_id: str, job_id: str, input_key: str) -> None:
+def queue_enrolment(svc: Services, owner: str, profile_id: str, job_id: str, input_key: str) -> None:
     """Queue an enrolment job whose input is already stored under jobs/<job_id>/, and wake the
     dispatcher. Nothing is left behind on refusal: the input is deleted, then 404 (the profile is
     gone), 409 (it already has a queued or running enrolment) or 429 (the key has its limit of them)."""
@@ -142,8 +147,25 @@ class _Running:
     reason: str | None = None  # why the dispatcher ended the job; None: the worker exited by itself
 
 
+class Dispatcher(Protocol):
+    """What the API drives: JobDispatcher (embedded) or service.leases.FleetDispatcher (fleet mode)."""
+
+    def recover(self) -> list[str]: ...
+    def start(self) -> None: ...
+    def stop(self, grace_s: float = 5.0) -> None: ...
+    def wake(self) -> None: ...
+    def submit(self, job_id: str) -> None: ...
+
+
 class JobDispatcher:
-    def __init__(self, settings: Settings, store: MetadataStore, metrics=None, blobs=None, poll_s: float = 0.25):
+    def __init__(
+        self,
+        settings: Settings,
+        store: MetadataStore,
+        metrics: Metrics | None = None,
+        blobs: BlobStore | None = None,
+        poll_s: float = 0.25,
+    ):
         self.settings = settings
         self.store = store
         self.metrics = metrics
@@ -249,7 +271,8 @@ class JobDispatcher:
         unless it ended itself, forget it. Each step can be repeated, so when the store raises half-way the
         next tick simply runs this again."""
         self._discard_inputs(r.job_id)
-        reason = r.reason or exit_reason(r.proc.returncode, r.log_path)
+        # (no process: r.reason is always set; see _adopt_orphans and _spawn)
+        reason = r.reason or exit_reason(r.proc.returncode if r.proc is not None else None, r.log_path)
         if self.store.fail_job(r.job_id, reason):
             log.error("job %s failed: %s\n%s", r.job_id, reason, log_tail(r.log_path))
         self._count_finished(r.job_id)
@@ -280,7 +303,7 @@ class JobDispatcher:
         if job is not None:
             self.metrics.jobs_finished.labels(job.status).inc()
 
-    def _start_worker(self, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
+    def _start_worker(self, which: list[str], log_path: Path, stdin: int) -> subprocess.Popen:
         return start_worker(self.settings, which, log_path, stdin)
 
     def _spawn(self, job_id: str) -> None:

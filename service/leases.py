@@ -10,16 +10,29 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from .blobs import leftover_job_ids
 from .settings import Settings
 from .storage import BlobStore
+
+if TYPE_CHECKING:  # annotations only: the broker module (dramatiq) is loaded in fleet mode alone
+    from .broker import JobBroker
+    from .metrics import Metrics
+    from .sql_store import SqlStore
 
 log = logging.getLogger("imitator.leases")
 
 
 def timeout_error(settings: Settings) -> str:
     return f"enrolment took longer than {settings.job_timeout_s:g} s"
+
+
+def fleet_queue_url(settings: Settings) -> str:
+    """IMITATOR_QUEUE_URL, which fleet mode's classes are only built with (app.py and fleet_worker.main check)."""
+    assert settings.queue_url, "fleet mode without IMITATOR_QUEUE_URL"
+    return settings.queue_url
 
 
 def discard_inputs(blobs: BlobStore | None, job_id: str) -> None:
@@ -32,7 +45,7 @@ def discard_inputs(blobs: BlobStore | None, job_id: str) -> None:
 
 
 class Reaper:
-    def __init__(self, settings: Settings, store, broker, blobs: BlobStore | None = None):
+    def __init__(self, settings: Settings, store: SqlStore, broker: JobBroker, blobs: BlobStore | None = None):
         self.settings, self.store, self.broker, self.blobs = settings, store, broker, blobs
 
     def send(self, job_id: str) -> bool:
@@ -45,8 +58,9 @@ class Reaper:
         self.store.mark_enqueued(job_id)
         return True
 
-    def tick(self) -> dict:
-        s, done = self.settings, {"timed_out": [], "requeued": [], "failed": [], "sent": []}
+    def tick(self) -> dict[str, list[str]]:
+        s = self.settings
+        done: dict[str, list[str]] = {"timed_out": [], "requeued": [], "failed": [], "sent": []}
         for job_id in self.store.overdue_jobs(s.job_timeout_s):
             if self.store.fail_job(job_id, timeout_error(s)):
                 done["timed_out"].append(job_id)
@@ -66,7 +80,9 @@ class Reaper:
 
 
 class ReaperThread:
-    def __init__(self, reaper: Reaper, every_s: float, name: str = "imitator-reaper", on_tick=None):
+    def __init__(
+        self, reaper: Reaper, every_s: float, name: str = "imitator-reaper", on_tick: Callable[[], object] | None = None
+    ):
         self.reaper, self.every_s, self.on_tick = reaper, every_s, on_tick
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
@@ -96,11 +112,18 @@ class FleetDispatcher:
     """What the API runs instead of service.jobs.JobDispatcher in fleet mode: it sends jobs and reaps, never runs one
     (the `imitator worker` processes do). Same interface: recover / start / stop / wake / submit."""
 
-    def __init__(self, settings: Settings, store, metrics=None, blobs: BlobStore | None = None, broker=None):
+    def __init__(
+        self,
+        settings: Settings,
+        store: SqlStore,
+        metrics: Metrics | None = None,
+        blobs: BlobStore | None = None,
+        broker: JobBroker | None = None,
+    ):
         from .broker import JobBroker
 
         self.settings, self.store, self.metrics, self.blobs = settings, store, metrics, blobs
-        self.broker = broker or JobBroker(settings.queue_url, settings.queue_name)
+        self.broker = broker or JobBroker(fleet_queue_url(settings), settings.queue_name)
         self.reaper = Reaper(settings, store, self.broker, blobs)
         self._thread = ReaperThread(self.reaper, reap_every(settings))
 

@@ -7,8 +7,12 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .blobs import blob_env
+
+if TYPE_CHECKING:
+    from .settings import Settings
 
 
 def terminate(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
@@ -31,7 +35,7 @@ def log_tail(path: Path, n: int = 800) -> str:
         return ""
 
 
-def start_worker(settings, which: list[str], log_path: Path, stdin) -> subprocess.Popen:
+def start_worker(settings: Settings, which: list[str], log_path: Path, stdin: int) -> subprocess.Popen:
     """``python -m imitator.service.worker`` with ``which`` (``--job ID ...`` or ``--standby ...``) for this
     dispatcher's settings, its output appended to log_path, in a session of its own."""
     s = settings

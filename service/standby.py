@@ -51,6 +51,7 @@ class Standby:
             if self._proc is not None and self._proc.poll() is None:
                 return
             if self._proc is not None:
+                assert self._log is not None  # set together with _proc
                 log.error(
                     "the standby enrolment worker exited by itself (code %s); next try in %g s\n%s",
                     self._proc.returncode,
@@ -75,6 +76,7 @@ class Standby:
             proc, path, self._proc = self._proc, self._log, None
             if proc is None:
                 return None
+            assert path is not None and proc.stdin is not None  # set with _proc; started with stdin=PIPE
             try:
                 if proc.poll() is not None:
                     raise BrokenPipeError(f"exited with code {proc.returncode}")
@@ -114,7 +116,8 @@ class Standby:
 
 def _end(proc: subprocess.Popen) -> None:
     try:
-        proc.stdin.close()  # EOF: an idle standby exits by itself
+        if proc.stdin is not None:  # always (stdin=PIPE)
+            proc.stdin.close()  # EOF: an idle standby exits by itself
     except OSError:
         pass
     terminate(proc)

@@ -25,9 +25,11 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +76,7 @@ class StopSignal:
     def install(self) -> None:
         signal.signal(signal.SIGTERM, self._on_term)
 
-    def _on_term(self, signum, frame) -> None:
+    def _on_term(self, signum: int, frame: FrameType | None) -> None:
         if self.requested:  # one clean-up, not cut short by a second SIGTERM
             return
         self.requested = True
@@ -84,7 +86,7 @@ class StopSignal:
         raise Stopped()
 
     @contextmanager
-    def shielded(self):
+    def shielded(self) -> Iterator[None]:
         self._depth += 1
         try:
             yield
@@ -100,10 +102,10 @@ class StopSignal:
 
 
 class _Shielded:
-    def __init__(self, target, stop: StopSignal) -> None:
+    def __init__(self, target: Any, stop: StopSignal) -> None:
         self._target, self._stop = target, stop
 
-    def __getattr__(self, name):
+    def __getattr__(self, name: str) -> Any:
         attr = getattr(self._target, name)
         if not callable(attr):
             return attr
@@ -222,10 +224,15 @@ def run_job(
             clips = []
             for i, name in enumerate(names):
                 span = (0.25 * i / len(names), 0.25 * (i + 1) / len(names))
-                clip_progress = lambda stage, frac, lo=span[0], hi=span[1]: progress(  # noqa: E731
-                    stage if len(names) == 1 else f"{stage} (clip {i + 1} of {len(names)})",
-                    lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)),
-                )
+
+                def clip_progress(
+                    stage: str, frac: float, lo: float = span[0], hi: float = span[1], clip: int = i + 1
+                ) -> None:
+                    progress(
+                        stage if len(names) == 1 else f"{stage} (clip {clip} of {len(names)})",
+                        lo + (hi - lo) * min(1.0, max(0.0, (frac - 0.02) / 0.23)),
+                    )
+
                 try:
                     clips.append(
                         track_video_enrolment(
@@ -238,7 +245,7 @@ def run_job(
                     )
                 except VideoProblem as e:
                     if len(names) > 1:
-                        raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}")
+                        raise VideoProblem(e.code, e.title, f"clip {i + 1} of {len(names)}: {e}") from e
                     raise
             pipeline_progress = lambda stage, frac: progress(stage, min(0.9, 0.25 + 0.7 * float(frac)))  # noqa: E731
         else:
@@ -342,7 +349,7 @@ def wait_for_job(pipeline: Callable) -> tuple[str, int | None] | None:
     return parts[0], int(parts[1]) if len(parts) > 1 else None
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m imitator.service.worker")
     job = ap.add_mutually_exclusive_group(required=True)
     job.add_argument("--job")
