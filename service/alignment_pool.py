@@ -15,9 +15,12 @@ import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from imitator.runtime.text_alignment import TextAlignment
 
 log = logging.getLogger("imitator.service")
 ALIGN_TIMEOUT_S = 300.0  # a 300 s clip aligns in about 5 s on one core; beyond this the worker is stuck
@@ -32,7 +35,7 @@ def _init_worker() -> None:
     _worker_aligner = TranscriptAligner()
 
 
-def _align(audio: np.ndarray, text: str):
+def _align(audio: np.ndarray, text: str) -> TextAlignment:
     return _worker_aligner.align(audio, text)
 
 
@@ -53,7 +56,7 @@ class ProcessAligner:
                 )
             return self._pool
 
-    def align(self, audio: np.ndarray, text: str):
+    def align(self, audio: np.ndarray, text: str) -> TextAlignment:
         from .engine import Busy
 
         if not self._slots.acquire(blocking=False):

@@ -8,6 +8,7 @@ import logging
 import os
 import secrets
 import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from .problems import ProblemError
 from .settings import ConfigurationError, Settings
-from .storage import atomic_write_bytes, hash_key, legacy_hash_key
+from .storage import MetadataStore, atomic_write_bytes, hash_key, legacy_hash_key
 
 log = logging.getLogger("imitator.service")
 KEY_FILE_NAME = "api_key"
@@ -31,7 +32,7 @@ class KeyRing:
     legacy: tuple[tuple[str, str], ...] = ()  # (unsalted id, keyed id) of each key, to upgrade old databases
 
     @classmethod
-    def of(cls, keys, secret: bytes, generated_key_file: Path | None = None) -> KeyRing:
+    def of(cls, keys: Sequence[str], secret: bytes, generated_key_file: Path | None = None) -> KeyRing:
         return cls(
             secret,
             tuple(hash_key(k, secret) for k in keys),
@@ -39,7 +40,7 @@ class KeyRing:
             tuple((legacy_hash_key(k), hash_key(k, secret)) for k in keys),
         )
 
-    def upgrade_owners(self, store) -> int:
+    def upgrade_owners(self, store: MetadataStore) -> int:
         """Rows stored under the old unsalted owner ids move to the keyed ones (idempotent)."""
         return sum(store.rename_owner(old, new) for old, new in self.legacy)
 
@@ -73,7 +74,7 @@ def load_owner_secret(settings: Settings) -> bytes:
     return secret.encode("ascii")
 
 
-def load_keyring(settings: Settings, announce=None) -> KeyRing:
+def load_keyring(settings: Settings, announce: Callable[[str], object] | None = None) -> KeyRing:
     """Keys from IMITATOR_API_KEYS; if none, the key in DATA_DIR/api_key, generated (0600) and
     announced once on first start. A non-loopback host without configured keys is refused."""
     if settings.api_keys:

@@ -5,8 +5,14 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Any
 
 from .settings import Settings
+
+if TYPE_CHECKING:
+    import uvicorn
+    from fastapi import FastAPI
 
 
 def serve(
@@ -14,7 +20,8 @@ def serve(
 ) -> None:
     import uvicorn
 
-    overrides = {
+    # values of several types, each checked by Settings' own validation (mypy cannot follow a **dict)
+    overrides: dict[str, Any] = {
         k: v for k, v in dict(host=host, port=port, data_dir=data_dir, model_dir=model_dir).items() if v is not None
     }
     try:
@@ -33,7 +40,7 @@ def serve(
     )
 
     class StoppingServer(uvicorn.Server):
-        def handle_exit(self, sig, frame) -> None:
+        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
             # at the signal, not once the requests in flight have drained: no new enrolment job starts meanwhile
             app.state.begin_shutdown()
             super().handle_exit(sig, frame)
@@ -41,7 +48,7 @@ def serve(
     StoppingServer(uvicorn_config(app, settings)).run()
 
 
-def uvicorn_config(app, settings: Settings, **kw):
+def uvicorn_config(app: FastAPI, settings: Settings, **kw: Any) -> uvicorn.Config:
     """The server's uvicorn settings (also used by the tests' in-process server): one process, request headers
     that must arrive within IMITATOR_HEADER_TIMEOUT_S (service/http_protocol.py), WebSocket messages of at most
     limits.WS_MAX_MESSAGE_BYTES, and requests in flight cut off IMITATOR_SHUTDOWN_TIMEOUT_S after SIGTERM."""
@@ -50,7 +57,8 @@ def uvicorn_config(app, settings: Settings, **kw):
     from .http_protocol import header_deadline_protocol
     from .limits import WS_MAX_MESSAGE_BYTES
 
-    base = dict(
+    # uvicorn.Config's keyword arguments, which **kw may override (the tests' quieter log level)
+    base: dict[str, Any] = dict(
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,

@@ -10,14 +10,21 @@ from __future__ import annotations
 
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from imitator.runtime import errors as codes
 
 from .problems import ProblemError, problem_for
 from .uploads import read_upload
 from .validation import check_clip_audio, decode_audio_checked, inspect_clip, match_clip_and_audio
+
+if TYPE_CHECKING:
+    from fastapi import UploadFile
+
+    from .settings import Settings
 
 
 class NpzWriter:
@@ -27,7 +34,7 @@ class NpzWriter:
         self.path = Path(path)
         self._zf = zipfile.ZipFile(self.path, "w", zipfile.ZIP_STORED, allowZip64=True)
 
-    def add(self, name: str, array) -> None:
+    def add(self, name: str, array: npt.ArrayLike) -> None:
         with self._zf.open(name + ".npy", "w", force_zip64=True) as f:
             np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
@@ -53,7 +60,9 @@ def for_clip(i: int, n: int, e: ProblemError) -> ProblemError:
     return e
 
 
-def write_npz_input(path: Path, clips_bytes: list[bytes], audio_uploads: list, num_vertices: int, s) -> None:
+def write_npz_input(
+    path: Path, clips_bytes: list[bytes], audio_uploads: list[UploadFile], num_vertices: int, s: Settings
+) -> None:
     """Validate the clips (bytes; each entry is released once written) and their audio (UploadFiles, read one at a
     time) and write the job input the worker reads: n_clips, vertices_i, audio_i, source_fps_i, template_i."""
     n = len(clips_bytes)

@@ -35,7 +35,8 @@ def header_deadline_protocol(header_timeout_s: float) -> type:
                 self.logger.info("closing a connection whose request headers took over %.0f s", header_timeout_s)
                 self.transport.close()
 
-        def connection_made(self, transport) -> None:  # type: ignore[override]
+        # as uvicorn's own H11Protocol: a stream Transport (narrower than BaseProtocol's BaseTransport)
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             self._arm_header_deadline()
 
@@ -44,7 +45,7 @@ def header_deadline_protocol(header_timeout_s: float) -> type:
             if not self.transport.is_closing():
                 self._arm_header_deadline()
 
-        def connection_lost(self, exc) -> None:
+        def connection_lost(self, exc: Exception | None) -> None:
             if self._header_timer is not None:
                 self._header_timer.cancel()
                 self._header_timer = None

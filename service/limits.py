@@ -14,11 +14,16 @@ from __future__ import annotations
 import asyncio
 import json
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 from starlette.routing import Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .problems import PROBLEM_MEDIA_TYPE, problem_body
+
+if TYPE_CHECKING:
+    from .settings import Settings
 
 MULTIPART_OVERHEAD = 1024 * 1024  # form boundaries, small fields
 
@@ -37,7 +42,7 @@ class BodyLimitMiddleware:
 
     def __init__(
         self,
-        app,
+        app: ASGIApp,
         limit_for: Callable[[str, str], int],
         read_timeout_s: float = 60.0,
         authorised: Callable[[str | None], bool] | None = None,
@@ -53,7 +58,7 @@ class BodyLimitMiddleware:
         # read (an anonymous 245 MB upload must not be spooled to disk first)
         self.authorised = authorised
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         if not _routed(scope):
@@ -86,11 +91,11 @@ class BodyLimitMiddleware:
         if declared is not None and declared > limit:
             return await _send_413(send, limit, declared)
 
-        state = {"received": 0, "exceeded": False, "started": False, "timed_out": None}
+        state: dict[str, Any] = {"received": 0, "exceeded": False, "started": False, "timed_out": None}
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.total_timeout_s
 
-        async def limited_receive():
+        async def limited_receive() -> Message:
             if state["exceeded"] or state["timed_out"]:
                 return {"type": "http.disconnect"}
             left = deadline - loop.time()
@@ -106,7 +111,7 @@ class BodyLimitMiddleware:
                     return {"type": "http.disconnect"}
             return message
 
-        async def guarded_send(message):
+        async def guarded_send(message: Message) -> None:
             if state["exceeded"] or state["timed_out"]:
                 return
             if message["type"] == "http.response.start":
@@ -132,7 +137,7 @@ class BodyLimitMiddleware:
             )
 
 
-def _routed(scope) -> bool:
+def _routed(scope: Scope) -> bool:
     """Whether a route of the app takes this method and path (scope["app"] is the Starlette app, set before
     its middleware runs). Without one, the router answers 404 or 405 and never reads the body."""
     router = getattr(scope.get("app"), "router", None)
@@ -141,15 +146,15 @@ def _routed(scope) -> bool:
     return any(route.matches(scope)[0] is Match.FULL for route in router.routes)
 
 
-async def _no_body():
+async def _no_body() -> Message:
     return {"type": "http.request", "body": b"", "more_body": False}
 
 
-def _closing(send):
+def _closing(send: Send) -> Send:
     """`send` with `connection: close` on the response: uvicorn then closes the connection instead of
     reading (and discarding) the rest of a body nobody asked for."""
 
-    async def closing_send(message):
+    async def closing_send(message: Message) -> None:
         if message["type"] == "http.response.start":
             headers = [(k, v) for k, v in message.get("headers", ()) if k.lower() != b"connection"]
             message = {**message, "headers": [*headers, (b"connection", b"close")]}
@@ -158,7 +163,7 @@ def _closing(send):
     return closing_send
 
 
-async def _send_413(send, limit: int, declared: int | None) -> None:
+async def _send_413(send: Send, limit: int, declared: int | None) -> None:
     mb = limit / (1024 * 1024)
     detail = f"request body is larger than this endpoint's limit of {mb:.2f} MB"
     if declared is not None:
@@ -166,7 +171,9 @@ async def _send_413(send, limit: int, declared: int | None) -> None:
     await _send_problem(send, 413, "payload-too-large", detail)
 
 
-async def _send_problem(send, status: int, slug: str, detail: str, extra_headers=()) -> None:
+async def _send_problem(
+    send: Send, status: int, slug: str, detail: str, extra_headers: Sequence[tuple[bytes, bytes]] = ()
+) -> None:
     body = json.dumps(problem_body(status, slug, detail)).encode()
     await send(
         {
@@ -186,7 +193,7 @@ async def _send_problem(send, status: int, slug: str, detail: str, extra_headers
 _ENROL = re.compile(r"^/v1/profiles/[^/]+/enrolment/?$")
 
 
-def route_limits(settings) -> Callable[[str, str], int]:
+def route_limits(settings: Settings) -> Callable[[str, str], int]:
     small = 64 * 1024
     enrol = settings.max_clip_bytes + settings.max_audio_bytes + MULTIPART_OVERHEAD
     anim = settings.max_audio_bytes + MULTIPART_OVERHEAD

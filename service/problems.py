@@ -7,6 +7,7 @@ import errno
 import logging
 import os
 import sqlite3
+from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -176,7 +177,7 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     }
 
 
-def _jsonable_errors(errors) -> list[dict[str, Any]]:
+def _jsonable_errors(errors: Sequence[Any]) -> list[dict[str, Any]]:
     out = []
     for e in errors:
         out.append(
@@ -200,13 +201,13 @@ def _unavailable_or_internal(
 
 def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ProblemError)
-    async def _problem(request: Request, exc: ProblemError):
+    async def _problem(request: Request, exc: ProblemError) -> JSONResponse:
         return problem_response(
             exc.status, exc.slug, exc.detail, exc.title, exc.headers, instance=request.url.path, errors=exc.errors
         )
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError):
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = _jsonable_errors(exc.errors())
         parts = ["{}: {}".format(".".join(e["loc"]), e["msg"]) for e in errors[:5]]
         return problem_response(
@@ -219,7 +220,7 @@ def install_handlers(app: FastAPI) -> None:
         )
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(request: Request, exc: StarletteHTTPException):
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         slug = {404: "not-found", 405: "method-not-allowed", 401: "unauthorized"}.get(exc.status_code, "http-error")
         detail = exc.detail if isinstance(exc.detail, str) else _TITLES.get(exc.status_code, "error")
         return problem_response(
@@ -230,7 +231,7 @@ def install_handlers(app: FastAPI) -> None:
     # runs in its outermost middleware and then re-raises, resetting a keep-alive connection)
     @app.exception_handler(OSError)
     @app.exception_handler(sqlite3.Error)
-    async def _storage(request: Request, exc: Exception):
+    async def _storage(request: Request, exc: Exception) -> JSONResponse:
         why = storage_failure(exc)
         return _unavailable_or_internal(
             request,
@@ -255,7 +256,7 @@ def install_handlers(app: FastAPI) -> None:
     for cls in db_errors:
 
         @app.exception_handler(cls)
-        async def _database(request: Request, exc: Exception):
+        async def _database(request: Request, exc: Exception) -> JSONResponse:
             why = database_failure(exc)
             return _unavailable_or_internal(
                 request,
@@ -268,7 +269,7 @@ def install_handlers(app: FastAPI) -> None:
             )
 
     @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception):
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return problem_response(
             500, "internal-error", "an unexpected error occurred; it has been logged", instance=request.url.path

@@ -142,7 +142,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _blob_config(self):
-        self.blob_config  # the URL's and endpoint's checks, at start-up rather than at the first upload
+        _ = self.blob_config  # built for its URL and endpoint checks: at start-up rather than at the first upload
         return self
 
     @property

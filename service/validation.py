@@ -7,7 +7,9 @@ import io
 import math
 import struct
 import zipfile
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -15,6 +17,10 @@ from imitator.constants import FPS, SAMPLE_RATE
 from imitator.runtime import errors as codes
 
 from .problems import ProblemError, problem_for
+
+if TYPE_CHECKING:
+    from imitator.face.emotion import EmotionKey
+    from imitator.face.gestures import GestureConfig
 
 MAX_PLAUSIBLE_METRES = 5.0  # a face larger than this is almost surely in millimetres/centimetres
 AUDIO_CLIP_TOLERANCE_S = 1.0
@@ -238,7 +244,7 @@ class ClipUpload:
         return ValidatedClip(verts, template, self.fps, self.duration_s)
 
 
-def _checked_blocks(m: _Member):
+def _checked_blocks(m: _Member) -> Iterator[tuple[int, np.ndarray]]:
     """(first frame, float32 block) of the vertices, a few MB of source at a time, each checked for
     NaN and for units as it arrives."""
     frames, v, _ = m.shape
@@ -280,7 +286,7 @@ def _checked_blocks(m: _Member):
         yield start, block
 
 
-def _resampled(blocks, shape: tuple, fps_in: float) -> np.ndarray:
+def _resampled(blocks: Iterable[tuple[int, np.ndarray]], shape: tuple, fps_in: float) -> np.ndarray:
     """Linear interpolation in time to FPS, fed block by block: output frame j lies between
     source frames i0[j] and i1[j] = i0[j] + 1, and is written once the block holding i1[j] is in."""
     t_in = shape[0]
@@ -336,7 +342,7 @@ def match_clip_and_audio(
 MAX_LIVING_FIELD_CHARS = 20000
 
 
-def living_face_fields(gestures: str | None, emotion: str | None):
+def living_face_fields(gestures: str | None, emotion: str | None) -> tuple[GestureConfig, list[EmotionKey]]:
     """(GestureConfig, emotion keyframes) of the request's `gestures` and `emotion` fields (runtime/living.py);
     a bad value is a 422 invalid-gestures / invalid-emotion whose detail and `errors` name the field."""
     from imitator.face.emotion import EmotionError

@@ -5,13 +5,20 @@ nothing here imports mediapipe or torch."""
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
 
 from imitator.enrolment.video import MIN_SPEECH_AFTER_HOLD_S  # the worker checks it too
 
 from .enrolment_input import check_total_seconds
 from .jobs import discard_job_input, queue_enrolment
 from .problems import ProblemError
-from .storage import new_id
+from .storage import ProfileRecord, new_id
+
+if TYPE_CHECKING:
+    from imitator.enrolment.video import VideoProblem
+    from imitator.tracking.video import VideoError
+
+    from .deps import Services
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".webm", ".mkv", ".m4v")
 INPUT_NAME = "input.video"
@@ -26,7 +33,7 @@ def is_video_upload(data: bytes, filename: str | None) -> bool:
     return looks_like_video(data) or (filename or "").lower().endswith(VIDEO_SUFFIXES)
 
 
-def problem_from_video_error(e) -> ProblemError:
+def problem_from_video_error(e: VideoError | VideoProblem) -> ProblemError:
     return ProblemError(422, e.code, str(e), e.title)
 
 
@@ -74,9 +81,9 @@ def check_neutral_seconds(neutral_seconds: float) -> float:
 
 
 def queue_video_enrolment(
-    svc,
+    svc: Services,
     owner: str,
-    profile,
+    profile: ProfileRecord,
     videos: list[bytes],
     filenames: list[str | None],
     num_vertices: int,

@@ -1,5 +1,6 @@
 """The web page at ``/`` (service/web/) and the three.js modules it imports, served from the repository's
-node_modules (IMITATOR_NODE_MODULES_DIR, default ./node_modules; installed by ``make setup`` / ``npm install``; nothing is fetched from a CDN)."""
+node_modules (IMITATOR_NODE_MODULES_DIR, default ./node_modules; installed by ``make setup`` / ``npm install``;
+nothing is fetched from a CDN)."""
 
 from __future__ import annotations
 
@@ -37,11 +38,13 @@ def install_web(app: FastAPI, settings: Settings) -> None:
         from fastapi.openapi.docs import get_swagger_ui_html
 
         app.mount("/vendor/swagger", StaticFiles(directory=swagger_dir), name="swagger")
+        openapi_url = app.openapi_url
+        assert openapi_url is not None  # create_app keeps FastAPI's default schema URL, /openapi.json
 
         @app.get("/docs", include_in_schema=False)
         def docs():
             return get_swagger_ui_html(
-                openapi_url=app.openapi_url,
+                openapi_url=openapi_url,
                 title="Imitator API",
                 swagger_js_url="/vendor/swagger/swagger-ui-bundle.js",
                 swagger_css_url="/vendor/swagger/swagger-ui.css",

@@ -1,7 +1,8 @@
 from __future__ import annotations
 
 import json
-from typing import Literal
+from collections.abc import Iterator
+from typing import BinaryIO, Literal
 
 from fastapi import APIRouter, Depends, File, Form, Response, UploadFile
 from fastapi.responses import FileResponse, StreamingResponse
@@ -9,7 +10,7 @@ from fastapi.responses import FileResponse, StreamingResponse
 from ..auth import require_owner
 from ..blobs import BlobNotFound, LocalBlobStore, stored_before_row
 from ..deps import Services, services
-from ..engine import AnimationRequest
+from ..engine import AnimationRequest, RenderedAnimation
 from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import AnimationOut
 from ..storage import AnimationRecord, new_id, now_iso
@@ -151,8 +152,8 @@ def create_animation(
     return animation_out(rec)
 
 
-def _record_info(out) -> str | None:
-    info = {}
+def _record_info(out: RenderedAnimation) -> str | None:
+    info: dict[str, object] = {}
     if out.alignment is not None:
         info["text_alignment"] = out.alignment.summary()
     if out.living_face is not None:
@@ -160,7 +161,7 @@ def _record_info(out) -> str | None:
     return json.dumps(info) if info else None
 
 
-def _download(animation_id: str, fmt: str, owner: str, svc: Services):
+def _download(animation_id: str, fmt: str, owner: str, svc: Services) -> Response:
     a = svc.store.get_animation(owner, animation_id)
     if a is None or a.format != fmt:
         raise not_found(f"{fmt} animation")
@@ -181,7 +182,7 @@ def _download(animation_id: str, fmt: str, owner: str, svc: Services):
     )
 
 
-def _chunks(body, size: int = 1 << 20):
+def _chunks(body: BinaryIO, size: int = 1 << 20) -> Iterator[bytes]:
     with body:
         while chunk := body.read(size):
             yield chunk
@@ -193,7 +194,7 @@ def _chunks(body, size: int = 1 << 20):
     summary="Download a GLB animation",
     responses={**problem_responses(404), 200: {"content": {"model/gltf-binary": {}}}},
 )
-def get_glb(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_glb(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)) -> Response:
     return _download(animation_id, "glb", owner, svc)
 
 
@@ -203,7 +204,7 @@ def get_glb(animation_id: str, owner: str = Depends(require_owner), svc: Service
     summary="Download an NPZ animation",
     responses={**problem_responses(404), 200: {"content": {"application/octet-stream": {}}}},
 )
-def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)) -> Response:
     return _download(animation_id, "npz", owner, svc)
 
 
@@ -213,7 +214,7 @@ def get_npz(animation_id: str, owner: str = Depends(require_owner), svc: Service
     summary="Download a JSON animation (phones, arkit, visemes)",
     responses={**problem_responses(404), 200: {"content": {"application/json": {}}}},
 )
-def get_json(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_json(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)) -> Response:
     a = svc.store.get_animation(owner, animation_id)
     return _download(animation_id, a.format if a is not None and EXTENSIONS[a.format] == "json" else "json", owner, svc)
 
@@ -224,7 +225,7 @@ def get_json(animation_id: str, owner: str = Depends(require_owner), svc: Servic
     summary="Download a Live Link Face CSV",
     responses={**problem_responses(404), 200: {"content": {"text/csv": {}}}},
 )
-def get_csv(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_csv(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)) -> Response:
     return _download(animation_id, "livelink", owner, svc)
 
 
@@ -234,12 +235,14 @@ def get_csv(animation_id: str, owner: str = Depends(require_owner), svc: Service
     summary="Download a VRM Animation (VRMA)",
     responses={**problem_responses(404), 200: {"content": {"model/gltf-binary": {}}}},
 )
-def get_vrma(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_vrma(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)) -> Response:
     return _download(animation_id, "vrma", owner, svc)
 
 
 @router.get("/{animation_id}", response_model=AnimationOut, responses=problem_responses(404))
-def get_animation(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def get_animation(
+    animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)
+) -> AnimationOut:
     a = svc.store.get_animation(owner, animation_id)
     if a is None:
         raise not_found("animation")
@@ -247,7 +250,9 @@ def get_animation(animation_id: str, owner: str = Depends(require_owner), svc: S
 
 
 @router.delete("/{animation_id}", status_code=204, response_class=Response, responses=problem_responses(404))
-def delete_animation(animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def delete_animation(
+    animation_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)
+) -> Response:
     a = svc.store.get_animation(owner, animation_id)
     if a is None:
         raise not_found("animation")

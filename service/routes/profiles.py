@@ -12,14 +12,14 @@ from ..enrolment_input import write_npz_input
 from ..jobs import check_owner_queue, queue_enrolment
 from ..problems import ProblemError, not_found, problem_responses
 from ..schemas import EnrolmentAccepted, ProfileCreate, ProfileList, ProfileOut
-from ..storage import ProfileRecord, new_id
+from ..storage import JobRecord, ProfileRecord, new_id
 from ..uploads import read_upload
 
 log = logging.getLogger("imitator.service")
 router = APIRouter(prefix="/v1/profiles", tags=["profiles"], responses=problem_responses(401, 422))
 
 
-def profile_out(p: ProfileRecord, job=None) -> ProfileOut:
+def profile_out(p: ProfileRecord, job: JobRecord | None = None) -> ProfileOut:
     last = None if job is None else {"job_id": job.id, "status": job.status, "error": job.error}
     return ProfileOut(
         id=p.id,
@@ -58,7 +58,7 @@ def get_profile(profile_id: str, owner: str = Depends(require_owner), svc: Servi
 
 
 @router.delete("/{profile_id}", status_code=204, response_class=Response, responses=problem_responses(404))
-def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)):
+def delete_profile(profile_id: str, owner: str = Depends(require_owner), svc: Services = Depends(services)) -> Response:
     active = svc.store.active_job_for_profile(profile_id)  # its input goes with the profile (the job is failed)
     p = svc.store.delete_profile(owner, profile_id)
     if p is None:
