@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 KOKORO_JS := kokoro-js-1.2.1
-WHISPER_ONNX := assets/default_model/export/whisper_encoder.onnx assets/default_model/export/whisper_stream.onnx assets/default_model/export/whisper_stream_batch.onnx
+WHISPER_ONNX := $(addprefix assets/default_model/export/,whisper_encoder.onnx whisper_stream.onnx whisper_stream_batch.onnx whisper_tiny_en.weights.bin)
 DEBS    := espeak-ng libespeak-ng1 festival flite festvox-kallpc16k festvox-us-slt-hts
 # Only for the tests: the web page is driven in a real headless browser.
 TEST_DEBS := chromium
@@ -13,8 +13,8 @@ TEST_DEBS := chromium
 
 setup: $(STAMP) $(WHISPER_ONNX)
 
-# The frozen Whisper encoder's ONNX files (33 MB each: offline, and the streaming step) are not in git: made from
-# the pinned weights (same bytes each time).
+# The frozen Whisper encoder's ONNX graphs (offline, the streaming step, the batched step; under 1 MB each) and
+# their one shared weights file (33 MB) are not in git: made from the pinned weights (same bytes each time).
 $(WHISPER_ONNX): | $(STAMP)
 	$(BIN)/python -m imitator.export.whisper $(dir $@)
 

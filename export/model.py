@@ -4,6 +4,8 @@ Files written to DIR (the runtime contract, docs/contracts.md "Runtime"):
 
     audio_frontend.onnx   audio (1,S) float32 16 kHz -> log-mel (1,n_mels,N), N = S//hop + 1 (un-normalised;
                           a fixed-DFT Conv, local, so the runtime can run it in exact chunks)
+    whisper_*.onnx        instead of audio_frontend.onnx for a Whisper run: the frozen encoder's three graphs and
+    whisper_tiny_en.weights.bin  their one shared weights file (export/whisper.py)
     audio_encoder.onnx    normalised log-mel (1,n_mels,N), positions (T,) float32 -> features (1,T,64).
                           `positions` are the fractional mel-frame indices the motion frames sample
                           (metadata mel_grid: t*ratio+offset, or (t+0.5)*N/T-0.5; clamped), so a window of
@@ -34,6 +36,7 @@ import torch
 
 from imitator.corpus.phones import PHONES
 from imitator.export.loop_graph import build_loop_model, loop_feeds
+from imitator.export.whisper import WHISPER_FILES
 from imitator.export.wrappers import (
     OPSET,
     EncoderBody,
@@ -59,11 +62,12 @@ MODEL_FILES = (
     "basis.npz",
     "topology.npz",
 )
-# the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graphs, offline and the streaming
-# step (then audio_encoder.onnx is the adapter; Whisper's front end is numpy in the runtime)
+# the mel encoder has its ONNX front end; the Whisper encoder its frozen encoder graphs (offline, the streaming
+# step, the step for a batch of streams) and their one shared weights file (then audio_encoder.onnx is the
+# adapter; Whisper's front end is numpy in the runtime)
 FRONTEND_FILES = {
     "logmel": ("audio_frontend.onnx",),
-    "whisper_mel": ("whisper_encoder.onnx", "whisper_stream.onnx", "whisper_stream_batch.onnx"),
+    "whisper_mel": WHISPER_FILES,
 }
 
 
@@ -166,7 +170,8 @@ def _export_model(run_dir, out, which, style, decoder_mode, progress) -> Path:
     check_mel_grid(grid)
     if cfg.encoder == "mel":
         frontend = "logmel"
-        (out / "whisper_encoder.onnx").unlink(missing_ok=True)  # stale files must not look current
+        for name in WHISPER_FILES:  # stale files must not look current
+            (out / name).unlink(missing_ok=True)
         export_onnx(
             Frontend(enc),
             (audio,),

@@ -68,6 +68,29 @@ class ModelFileMissing(RuntimeError):
     """A file the model directory should hold is not there (a set-up step was skipped)."""
 
 
+# The frozen Whisper encoder's graphs keep their weights in this one file beside them (ONNX external data,
+# export/shared_weights.py); onnxruntime finds it relative to the graph's directory.
+WHISPER_WEIGHTS_FILE = "whisper_tiny_en.weights.bin"
+
+
+def _whisper_session(path: Path, threads: int, missing: type[Exception]) -> Any:
+    """A Whisper graph's session; `missing` (naming the command that writes them) when the graph or the weights
+    file it points to is not there: neither is kept in git, set-up writes them from the pinned weights."""
+
+    def hint(p: Path) -> Exception:
+        return missing(f"{p} is missing: run `python -m imitator.export.whisper {p.parent}` (make setup does)")
+
+    if not path.exists():
+        raise hint(path)
+    try:
+        return _session(path, threads)
+    except Exception as e:  # onnxruntime's own error names neither the file nor the fix
+        weights = path.with_name(WHISPER_WEIGHTS_FILE)
+        if not weights.exists():  # a graph exported inline (before the shared file) still loads above
+            raise hint(weights) from e
+        raise
+
+
 def _session(path: Path, threads: int) -> Any:  # an onnxruntime.InferenceSession (onnxruntime ships no types)
     import onnxruntime as ort
 
@@ -214,12 +237,7 @@ class Animator:
         # the frozen Whisper encoder is a graph of its own (the same file for every model on it)
         self.whisper = None
         if self.frontend_kind == "whisper_mel":
-            if not (d / "whisper_encoder.onnx").exists():  # not in git: set-up writes it from the pinned weights
-                raise FileNotFoundError(
-                    f"{d / 'whisper_encoder.onnx'} is missing: run `python -m "
-                    f"imitator.export.whisper {d}` (make setup does)"
-                )
-            self.whisper = _session(d / "whisper_encoder.onnx", threads)
+            self.whisper = _whisper_session(d / "whisper_encoder.onnx", threads, FileNotFoundError)
         self._whisper_stream = None  # whisper_stream.onnx, loaded by the first stream
         self._whisper_batch: object | bool | None = None  # whisper_stream_batch.onnx (False: not there)
         self.decoder = _session(
@@ -245,11 +263,7 @@ class Animator:
         with self._lock:
             if self._whisper_stream is None:
                 path = self.model_dir / "whisper_stream.onnx"
-                if not path.exists():  # not in git: set-up writes it beside whisper_encoder.onnx
-                    raise ModelFileMissing(
-                        f"{path} is missing: run `python -m imitator.export.whisper {self.model_dir}` (make setup does)"
-                    )
-                self._whisper_stream = _session(path, self.threads)
+                self._whisper_stream = _whisper_session(path, self.threads, ModelFileMissing)
             return self._whisper_stream
 
     def whisper_stream_batch(self):
@@ -258,7 +272,8 @@ class Animator:
         with self._lock:
             if self._whisper_batch is None:
                 path = self.model_dir / "whisper_stream_batch.onnx"
-                self._whisper_batch = _session(path, self.threads) if path.exists() else False
+                there = path.exists()
+                self._whisper_batch = _whisper_session(path, self.threads, ModelFileMissing) if there else False
             return self._whisper_batch or None
 
     # -- motion decoders (generic + LRU of profiles) -----------------------------------------------

@@ -5,6 +5,7 @@ the onnxruntime runtime (parity with torch, windows for long audio)."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -93,13 +94,15 @@ def test_export_has_no_frontend_and_no_frozen_weights_in_the_checkpoint(whisper_
     assert meta["frontend"] == "whisper_mel" and meta["encoder"] == "whisper"
     assert abs(meta["mel_grid"]["ratio"] - 5 / 3) < 1e-9 and meta["max_source_frames"] == 1500
     assert not (model_dir / "audio_frontend.onnx").exists() and "audio_frontend.onnx" not in meta["files"]
-    # the frozen encoder is a file of its own, identical for every model on this encoder; the adapter is small
-    assert (
-        (model_dir / "whisper_encoder.onnx").stat().st_size
-        > 30e6
-        > (model_dir / "audio_encoder.onnx").stat().st_size * 20
-    )
-    assert (model_dir / "whisper_stream.onnx").stat().st_size > 30e6 and "whisper_stream.onnx" in meta["files"]
+    # the frozen encoder's weights are a file of their own, identical for every model on this encoder, shared by
+    # its three graphs (stored once: 33 MB, not 3 x 33); the adapter is small
+    from imitator.export.whisper import WHISPER_FILES, WHISPER_GRAPHS
+    from imitator.runtime.animator import WHISPER_WEIGHTS_FILE
+
+    weights = (model_dir / WHISPER_WEIGHTS_FILE).stat().st_size
+    assert 40e6 > weights > 30e6 > (model_dir / "audio_encoder.onnx").stat().st_size * 20
+    assert all((model_dir / g).stat().st_size < 1e6 for g in WHISPER_GRAPHS)
+    assert set(WHISPER_FILES) <= set(meta["files"])
     state = torch.load(run / "best.pt", weights_only=False)["model"]
     assert not any("whisper" in k or k.startswith("audio_encoder.blocks") for k in state)
     assert sum(v.numel() for k, v in state.items() if k.startswith("audio_encoder.")) < 400_000
@@ -127,6 +130,93 @@ def test_runtime_matches_torch(whisper_model):
         model.visemes(torch.from_numpy(audio)[None], 180)
         ref_p = torch.softmax(model.audio_encoder.last_phone_logits[0], -1).numpy()
     assert np.abs(got.phone_probs - ref_p).max() < 1e-4
+
+
+def _sha256s(d: Path) -> dict[str, str]:
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+
+
+def test_the_graphs_share_one_weights_file_deterministically_and_compute_what_the_inline_graphs_do(encoder, tmp_path):
+    import onnx
+    import onnxruntime as ort
+
+    from imitator.export.shared_weights import MIN_BYTES
+    from imitator.export.whisper import WHISPER_FILES, WHISPER_GRAPHS, _export_inline, export_whisper_encoder
+    from imitator.runtime.animator import WHISPER_WEIGHTS_FILE
+
+    one, two, inline = tmp_path / "one", tmp_path / "two", tmp_path / "inline"
+    for d in (one, two, inline):
+        d.mkdir()
+    export_whisper_encoder(one, encoder)
+    export_whisper_encoder(two, encoder)
+    _export_inline(inline, encoder)
+    assert sorted(WHISPER_FILES) == sorted(p.name for p in one.iterdir())  # no temporary file left behind
+    assert _sha256s(one) == _sha256s(two)  # the same weights give the same bytes, all four files
+    stored = (one / WHISPER_WEIGHTS_FILE).stat().st_size
+    for name in WHISPER_GRAPHS:
+        inits = onnx.load(str(inline / name), load_external_data=False).graph.initializer
+        assert sum(len(t.raw_data) for t in inits) > 30e6  # each graph holds every weight: stored once below
+        shared = onnx.load(str(one / name), load_external_data=False).graph.initializer
+        for t, t0 in zip(shared, inits, strict=True):
+            where = {e.key: e.value for e in t.external_data}
+            if len(t0.raw_data) < MIN_BYTES:
+                assert t.raw_data == t0.raw_data and not where
+                continue
+            assert t.data_location == onnx.TensorProto.EXTERNAL and where["location"] == WHISPER_WEIGHTS_FILE
+            offset, length = int(where["offset"]), int(where["length"])
+            assert length == len(t0.raw_data) and offset + length <= stored and offset % 4096 == 0
+            with open(one / WHISPER_WEIGHTS_FILE, "rb") as f:
+                f.seek(offset)
+                assert f.read(length) == t0.raw_data, t.name
+    assert stored < 1.01 * sum(len(t.raw_data) for t in inits)
+    # onnxruntime resolves the weights beside the graph: outputs bit-identical to the inline graphs
+    mel = log_mel_torch(torch.from_numpy(speech(2.0, seed=5))).numpy()[None]
+    layers, heads = len(encoder.blocks), encoder.blocks[0].heads
+    past = np.random.default_rng(0).standard_normal((7, layers, heads, encoder.d // heads)).astype(np.float32)
+    take = np.arange(20, 40)
+    feeds = {
+        "whisper_encoder.onnx": {"mel": mel},
+        "whisper_stream.onnx": {
+            "mel": mel[..., :84],
+            "take": take,
+            "positions": take + 7,
+            "past_k": past,
+            "past_v": past,
+        },
+        "whisper_stream_batch.onnx": {
+            "mel": np.repeat(mel[..., :84], 2, 0),
+            "take": take,
+            "positions": np.stack([take + 7, take + 3]),
+            "past_k": np.stack([past, past[::-1]]),
+            "past_v": np.stack([past, past]),
+            "past_len": np.array([7, 3]),
+        },
+    }
+    for name, feed in feeds.items():
+        got = ort.InferenceSession(str(one / name), providers=["CPUExecutionProvider"]).run(None, feed)
+        ref = ort.InferenceSession(str(inline / name), providers=["CPUExecutionProvider"]).run(None, feed)
+        assert len(got) == len(ref) and all(np.array_equal(g, r) for g, r in zip(got, ref, strict=True)), name
+        assert np.abs(got[0]).max() > 0.1, name
+
+
+def test_a_model_without_the_weights_file_says_how_to_make_it(whisper_model, tmp_path):
+    from imitator.runtime.animator import WHISPER_WEIGHTS_FILE, Animator, ModelFileMissing
+
+    _, model_dir, _ = whisper_model
+    for f in model_dir.iterdir():
+        (tmp_path / f.name).symlink_to(f)
+    anim = Animator(tmp_path)
+    (tmp_path / WHISPER_WEIGHTS_FILE).unlink()
+    said = f"{tmp_path / WHISPER_WEIGHTS_FILE} is missing: run `python -m imitator.export.whisper {tmp_path}`"
+    with pytest.raises(FileNotFoundError, match=re.escape(said)):
+        Animator(tmp_path)
+    # gone after start-up: the streaming steps, loaded by the first stream, say the same
+    with pytest.raises(ModelFileMissing, match=re.escape(said)):
+        anim.whisper_stream()
+    with pytest.raises(ModelFileMissing, match=re.escape(said)):
+        anim.whisper_stream_batch()
 
 
 @pytest.mark.slow
