@@ -47,13 +47,17 @@ class StreamError(Exception):
         self.code, self.detail, self.close_code = code, detail, close_code
 
 
+def _basis_only() -> list[Literal["arkit", "basis"]]:
+    return ["basis"]  # (a def, not a lambda: mypy reads a lambda's list as list[str])
+
+
 class StartMessage(BaseModel):
     model_config = ConfigDict(extra="forbid")
     type: Literal["start"]
     profile_id: str | None = Field(None, max_length=64)
     sample_rate: int = SAMPLE_RATE
     encoding: Literal["pcm_s16le", "pcm_f32le"] = "pcm_s16le"
-    outputs: list[Literal["arkit", "basis"]] = Field(default_factory=lambda: ["basis"], min_length=1, max_length=2)
+    outputs: list[Literal["arkit", "basis"]] = Field(default_factory=_basis_only, min_length=1, max_length=2)
     lookahead_ms: int = Field(300, ge=100, le=1000)
     # frames are finalised in blocks: one encoder run per block, so larger blocks cost less per second of
     # audio (more streams per core) and add up to one block of latency
@@ -390,7 +394,7 @@ class LiveStream:
             ]
         return [Outgoing(json.dumps(m, separators=(",", ":")), len(m["t"])) for m in self._face_messages(blocks, arkit)]
 
-    def _message(self, block, arkit: np.ndarray | None = None) -> dict:
+    def _message(self, block: FrameBlock, arkit: np.ndarray | None = None) -> dict:
         n = block.count
         msg = {
             "type": "frames",
@@ -494,7 +498,7 @@ class StreamHub:
     async def finish(self, live: LiveStream) -> tuple[list[Outgoing], BatchShare]:
         return await self._submit(live, None)
 
-    async def _submit(self, live: LiveStream, samples: np.ndarray | None):
+    async def _submit(self, live: LiveStream, samples: np.ndarray | None) -> tuple[list[Outgoing], BatchShare]:
         loop = asyncio.get_running_loop()
         job = _Job(live, samples, loop.create_future())
         self._pending.append(job)
@@ -513,7 +517,7 @@ class StreamHub:
             fut = loop.run_in_executor(self._pool, self._compute, jobs)
             fut.add_done_callback(functools.partial(self._done, loop, jobs))
 
-    def _done(self, loop, jobs: list[_Job], fut) -> None:
+    def _done(self, loop: asyncio.AbstractEventLoop, jobs: list[_Job], fut: asyncio.Future) -> None:
         self._busy -= 1
         exc = fut.exception()
         for i, job in enumerate(jobs):

@@ -21,6 +21,7 @@ import functools
 import json
 import logging
 import time
+from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
@@ -33,12 +34,18 @@ from ..streams import (
     ENCODINGS,
     LiveStream,
     Outgoing,
+    StartMessage,
     StreamError,
+    StreamHub,
     StreamStats,
     block_frames_for,
     decode_pcm,
     parse_start,
 )
+
+if TYPE_CHECKING:
+    from ..metrics import Metrics
+    from ..settings import Settings
 
 router = APIRouter(tags=["streaming"])
 log = logging.getLogger("imitator.service")
@@ -55,7 +62,7 @@ async def _fail(websocket: WebSocket, err: StreamError) -> None:
 
 
 @router.websocket("/v1/stream")
-async def stream(websocket: WebSocket):
+async def stream(websocket: WebSocket) -> None:
     svc = websocket.app.state.services
     settings, hub, metrics = svc.settings, svc.streams, svc.metrics
     keyring = websocket.app.state.keyring
@@ -149,7 +156,9 @@ async def stream(websocket: WebSocket):
             slot.release()
 
 
-async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, hub, metrics) -> None:
+async def _run_stream(
+    websocket: WebSocket, live: LiveStream, start: StartMessage, settings: Settings, hub: StreamHub, metrics: Metrics
+) -> None:
     stats = StreamStats()
     width = ENCODINGS[start.encoding]
     max_bytes = int(MAX_CHUNK_S * start.sample_rate * width)
@@ -208,7 +217,7 @@ async def _run_stream(websocket: WebSocket, live: LiveStream, start, settings, h
         return
 
 
-def _parse_start(text: str):
+def _parse_start(text: str) -> StartMessage:
     if len(text) > WS_MAX_TEXT_BYTES:
         raise StreamError(
             "bad-message", f"the start message is {len(text)} characters; at most {WS_MAX_TEXT_BYTES} are read"
@@ -219,7 +228,7 @@ def _parse_start(text: str):
         raise StreamError("bad-message", "the start message is nested too deeply to be a start message") from None
 
 
-def _json_text(text: str):
+def _json_text(text: str) -> Any:
     """A later text message as JSON, or None when it is too long, not JSON, or nested too deeply."""
     if len(text) > WS_MAX_TEXT_BYTES:
         return None
@@ -229,7 +238,9 @@ def _json_text(text: str):
         return None
 
 
-async def _send_frames(websocket, frames: list[Outgoing], arrived: float, stats, metrics) -> None:
+async def _send_frames(
+    websocket: WebSocket, frames: list[Outgoing], arrived: float, stats: StreamStats, metrics: Metrics
+) -> None:
     for f in frames:
         if isinstance(f.payload, bytes):
             await websocket.send_bytes(f.payload)
