@@ -1,16 +1,18 @@
 """`imitator livelink`: speech in (a file, the microphone, or 16 kHz s16le PCM on stdin), through `/v1/stream`
 (or the model in this process when no URL is given), out to Unreal as Live Link Face UDP packets, one per
 frame, paced at the frame rate. Unreal's "Apple ARKit / Live Link Face" source receives them (docs/livelink.md).
+With gestures (the default) the stream's head pose and eye layer fill the packet's head and eye rotations.
 """
 
 from __future__ import annotations
 
 import asyncio
 import datetime
+import importlib
 import socket
 import sys
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,18 +73,56 @@ def frames_since_midnight(fps: int, now: datetime.datetime | None = None) -> int
     return int(s * fps)
 
 
+def gaze_from_eye_looks(arkit: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """(T,4) gaze in degrees, [left yaw, left pitch, right yaw, right pitch] in docs/gestures.md's convention (yaw
+    positive towards the subject's left, pitch positive up), back from the ARKit eyeLook channels: the inverse of
+    face/gestures.py's eyeLookOut/In = yaw / 30 deg and eyeLookUp/Down = pitch / 25 deg. The left eye looks out
+    towards the subject's left, the right eye in. Missing channels count as 0."""
+    from imitator.face.gestures import GAZE_FULL_PITCH_DEG, GAZE_FULL_YAW_DEG
+
+    a = np.atleast_2d(np.asarray(arkit, np.float64))
+    index = {n.lower(): i for i, n in enumerate(names)}
+
+    def channel(name: str) -> np.ndarray:
+        i = index.get(name.lower())
+        return a[:, i] if i is not None else np.zeros(a.shape[0])
+
+    out = np.zeros((a.shape[0], 4))
+    for k, side, towards_left in ((0, "Left", 1.0), (2, "Right", -1.0)):
+        out[:, k] = towards_left * (channel("eyeLookOut" + side) - channel("eyeLookIn" + side)) * GAZE_FULL_YAW_DEG
+        out[:, k + 1] = (channel("eyeLookUp" + side) - channel("eyeLookDown" + side)) * GAZE_FULL_PITCH_DEG
+    return out
+
+
+def frame_rotations(frame, arkit_names: Sequence[str], livelink_rotations: Callable) -> np.ndarray:
+    """The packet's 9 rotation slots (llp.ROTATIONS) of one frame: its `head` [yaw, pitch, roll] degrees and the
+    gaze read back from its eyeLook channels, through `livelink_rotations` (runtime/formats.py), the function the
+    Live Link CSV is written with, so the packets and `format=livelink` share units (radians) and signs."""
+    head = frame.values.get("head")
+    head = None if head is None else np.asarray(head, np.float64).reshape(1, 3)
+    gaze = gaze_from_eye_looks(frame.arkit, arkit_names)
+    return livelink_rotations(head, gaze, 1)[0]
+
+
 async def send_stream(
     stream, target: LiveLinkTarget, sock: socket.socket | None = None, clock: Callable[[], float] = time.perf_counter
 ) -> BridgeStats:
     """Send an opened stream's frames (`stream.Stream` or `local.LocalStream`, entered) as packets. Output frame k
     (time k/fps) is the stream's ARKit weights at that time, linearly interpolated when the rates differ, sent
-    when it is final but not before the playout clock (started at the first packet) reaches it."""
+    when it is final but not before the playout clock (started at the first packet) reaches it. A stream with
+    gestures (its header names `head`) also fills the head and eye rotations; without, they stay 0."""
     header = stream.header
     if "arkit" not in header.names:
         raise ValueError("the stream must include the arkit output")
     fps_in = int(header.fps)
     fps_out = int(target.fps or fps_in)
-    slots = llp.slot_map(header.names["arkit"])
+    arkit_names = list(header.names["arkit"])
+    slots = llp.slot_map(arkit_names)
+    rotations = None
+    if "head" in header.names:
+        # imported off the event loop: the runtime's imports take a few hundred ms and would hold up the audio sender
+        rotations = (await asyncio.to_thread(importlib.import_module, "imitator.runtime.formats")).livelink_rotations
+    first_rotation = len(llp.ARKIT_ORDER)
     own = sock is None
     sock = sock or socket.socket(socket.AF_INET6 if ":" in target.host else socket.AF_INET, socket.SOCK_DGRAM)
     stats = BridgeStats(fps=fps_out)
@@ -90,7 +130,10 @@ async def send_stream(
     k, t0, frame0 = 0, None, None
     try:
         async for f in stream:
-            buf.append((f.index / fps_in, llp.to_slots(f.arkit, slots)))
+            row = llp.to_slots(f.arkit, slots)
+            if rotations is not None:
+                row[first_rotation:] = frame_rotations(f, arkit_names, rotations)
+            buf.append((f.index / fps_in, row))
             while buf[-1][0] >= k / fps_out - 1e-9:
                 tau = k / fps_out
                 values = _at(buf, tau)
@@ -178,8 +221,14 @@ def open_stream(
     chunk_ms: int = 20,
     speed: float = 1.0,
     model_dir: Path | None = None,
+    gestures: bool = True,
+    seed: int = 0,
+    emotion: str | None = None,
 ):
-    """A stream over the service at `url`, or in this process when `url` is None."""
+    """A stream over the service at `url`, or in this process when `url` is None. With `gestures` (the default) it
+    asks for the living face (docs/gestures.md: blinks, gaze, brows, head), seeded by `seed`; `emotion` is the
+    REST API's value ("joy", "joy:0.6", JSON). Without either the stream is speech only."""
+    options = living_face_options(gestures, seed, emotion)
     if url:
         from .stream import Stream
 
@@ -195,6 +244,7 @@ def open_stream(
             block_ms=block_ms,
             chunk_ms=chunk_ms,
             speed=speed,
+            start_options=options,
         )
     if profile_id:
         raise ValueError("a profile needs the service (--url): the in-process stream uses the generic style")
@@ -208,7 +258,37 @@ def open_stream(
         block_ms=block_ms,
         chunk_ms=chunk_ms,
         speed=speed,
+        start_options=options,
     )
+
+
+def living_face_options(gestures: bool, seed: int = 0, emotion: str | None = None) -> dict:
+    """The start message's `gestures` / `emotion` fields (service/stream_face.py). Gestures off sends no field, so
+    the stream is today's speech-only one (and a server without the fields still takes it)."""
+    options: dict = {}
+    if gestures:
+        options["gestures"] = {"enabled": True, "seed": int(seed)}
+    if emotion:
+        options["emotion"] = emotion
+    return options
+
+
+def check_living_face(gestures: bool, seed: int, emotion: str | None) -> None:
+    """The CLI's --seed / --emotion checked here, by the parsers the server uses (runtime/living.py), so a bad value
+    is a usage error naming the field before anything is opened."""
+    import typer
+
+    from imitator.face.emotion import EmotionError
+    from imitator.face.gestures import GestureConfigError
+    from imitator.runtime.living import emotion_from_field, gestures_from_field
+
+    try:
+        if gestures:
+            gestures_from_field(living_face_options(gestures, seed)["gestures"])
+        if emotion:
+            emotion_from_field(emotion)
+    except (GestureConfigError, EmotionError) as e:
+        raise typer.BadParameter(str(e)) from None
 
 
 async def bridge(
@@ -244,12 +324,20 @@ def register(app) -> None:
         block_ms: int = typer.Option(100, "--block-ms", help="Frames are finalised in blocks this long."),
         speed: float = typer.Option(1.0, "--speed", help="A file's pace: 1 = real time."),
         model_dir: Path | None = typer.Option(None, "--model-dir", help="Exported model (in-process only)."),
+        gestures: bool = typer.Option(
+            True, "--gestures/--no-gestures", help="Blinks, gaze, brows and head motion (head and eye rotations)."
+        ),
+        seed: int = typer.Option(0, "--seed", help="The gestures' random seed (the same seed, the same gestures)."),
+        emotion: str | None = typer.Option(
+            None, "--emotion", help="An emotion, e.g. joy or joy:0.6 (the API's emotion field; default neutral)."
+        ),
     ) -> None:
         """Drive an Unreal character live over Live Link Face (UDP) from speech."""
         if mic == (audio is not None):
             raise typer.BadParameter("give an audio file, '-' for stdin, or --mic (one of them)")
         host, port = parse_target(target)
         t = LiveLinkTarget(host, port, subject, fps)
+        check_living_face(gestures, seed, emotion)
         if mic:
             source = microphone_chunks()
         elif audio == "-":
@@ -269,6 +357,9 @@ def register(app) -> None:
                 block_ms=block_ms,
                 speed=speed,
                 model_dir=model_dir,
+                gestures=gestures,
+                seed=seed,
+                emotion=emotion,
             )
         )
         typer.echo(f"sent {stats.packets} packets to {host}:{port} as subject {subject!r}: {stats.summary()}")

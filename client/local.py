@@ -10,7 +10,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .stream import SAMPLE_RATE, AudioSource, Frame, SendLog, StreamEnd, StreamHeader, _chunks, frames_from_message
+from .stream import (
+    SAMPLE_RATE,
+    AudioSource,
+    Frame,
+    SendLog,
+    StreamEnd,
+    StreamHeader,
+    _chunks,
+    frames_from_message,
+    start_fields,
+)
 
 
 class LocalStream:
@@ -29,10 +39,17 @@ class LocalStream:
         speed: float = 1.0,
         threads: int = 1,
         max_seconds: float = 3600.0,
+        start_options: dict | None = None,
     ):
         self._audio, self._chunk_ms, self._speed = audio, chunk_ms, speed
         self._model_dir, self._threads, self._max_seconds = model_dir, threads, max_seconds
-        self._opts = dict(outputs=list(outputs), lookahead_ms=int(lookahead_ms), block_ms=int(block_ms))
+        # the start message's other fields (gestures, emotion, text, ...), checked as stream.Stream checks them
+        self._opts = {
+            "outputs": list(outputs),
+            "lookahead_ms": int(lookahead_ms),
+            "block_ms": int(block_ms),
+            **start_fields(start_options),
+        }
         self.header: StreamHeader | None = None
         self.end: StreamEnd | None = None
         self.log = SendLog()
