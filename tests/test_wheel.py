@@ -50,6 +50,12 @@ def test_wheel_installs_one_name(wheel):
         "imitator/shipping/ship.py",
     ):
         assert must in names, must
+    # the frozen Whisper encoder (made at set-up, not in git): its graphs and their one shared weights file, so the
+    # installed model animates (test_wheel_animates_outside_the_checkout)
+    from imitator.export.whisper import WHISPER_FILES
+
+    for name in WHISPER_FILES:
+        assert f"imitator/assets/default_model/export/{name}" in names, name
     assert not any(n.startswith(("imitator/benchmarks", "benchmarks/", "harness/", "tests/")) for n in names)
 
 
