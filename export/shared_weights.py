@@ -38,7 +38,7 @@ def share_weights(
     sources: Sequence[Path], targets: Sequence[Path], weights: Path, min_bytes: int = MIN_BYTES
 ) -> dict[str, int]:
     """Read each inline graph `sources[i]`, write it to `targets[i]` with its large tensors in `weights` (a file
-    name in the targets' directory, which onnxruntime resolves relative to the graph). Each file is written
+    in the targets' directory: onnxruntime resolves the location relative to the graph). Each file is written
     under a temporary name and renamed, so an interrupted run leaves no half-written file under a final name.
     Returns counts: tensors moved, unique tensors stored, bytes in the weights file."""
     weights = Path(weights)
@@ -46,10 +46,29 @@ def share_weights(
         raise ValueError("the graphs and their weights file must share one directory")
     if len(sources) != len(targets):
         raise ValueError("one target per source graph")
-    stored: dict[tuple[str, int, tuple[int, ...]], tuple[int, int]] = {}  # content key -> (offset, length)
-    models, moved, size = [], 0, 0
     tmp_weights = weights.with_name(weights.name + ".tmp")
-    with open(tmp_weights, "wb") as out:
+    try:
+        models, stored, size = _move_tensors(sources, tmp_weights, weights.name, min_bytes)
+    except BaseException:
+        tmp_weights.unlink(missing_ok=True)
+        raise
+    os.replace(tmp_weights, weights)  # first: the graphs point into it
+    for model, target in zip(models, targets, strict=True):
+        tmp = Path(target).with_name(Path(target).name + ".tmp")
+        tmp.write_bytes(model.SerializeToString())
+        os.replace(tmp, target)
+    moved = sum(1 for m in models for t in _initializers(m.graph) if t.data_location == TensorProto.EXTERNAL)
+    return {"moved": moved, "stored": stored, "bytes": size}
+
+
+def _move_tensors(
+    sources: Sequence[Path], path: Path, location: str, min_bytes: int
+) -> tuple[list[onnx.ModelProto], int, int]:
+    """The source graphs with every large tensor pointing at its one copy in `path` (written here, named
+    `location` in the graphs); -> (graphs, unique tensors, bytes written)."""
+    stored: dict[tuple[str, int, tuple[int, ...]], tuple[int, int]] = {}  # content key -> (offset, length)
+    models, size = [], 0
+    with open(path, "wb") as out:
         for src in sources:
             model = onnx.load(str(src), load_external_data=False)
             for t in _initializers(model.graph):
@@ -65,13 +84,7 @@ def share_weights(
                     stored[key] = (offset, len(t.raw_data))
                     size = offset + len(t.raw_data)
                 offset, length = stored[key]
-                set_external_data(t, weights.name, offset, length)
+                set_external_data(t, location, offset, length)
                 t.ClearField("raw_data")
-                moved += 1
             models.append(model)
-    os.replace(tmp_weights, weights)  # first: the graphs point into it
-    for model, target in zip(models, targets, strict=True):
-        tmp = Path(target).with_name(Path(target).name + ".tmp")
-        tmp.write_bytes(model.SerializeToString())
-        os.replace(tmp, target)
-    return {"moved": moved, "stored": len(stored), "bytes": size}
+    return models, len(stored), size
