@@ -50,9 +50,11 @@ $(STAMP): pyproject.toml requirements-lock.txt integrations/pipecat/requirements
 serve: setup
 	$(BIN)/imitator serve
 
-# The servers the tests use (PostgreSQL) are checked first, and started when down (.ci/services).
+# The servers the tests use (PostgreSQL) are checked first, and started when down (.ci/services); then `make lint`
+# (ruff and mypy), so CI fails on a lint finding as on a failing test.
 test: setup
 	bash .ci/services
+	@$(MAKE) --no-print-directory lint
 	$(BIN)/python -m pytest -q -x tests
 
 # The edit loop (< 90 s): everything but the tests marked slow, browser or tts (tests/conftest.py), on both
@@ -69,7 +71,7 @@ bench: setup
 TYPECHECK := build/typecheck
 lint: setup
 	rm -rf $(TYPECHECK) && mkdir -p $(TYPECHECK)/imitator
-	ln -s $(CURDIR)/imitator/*.py $(TYPECHECK)/imitator/
+	ln -s $(CURDIR)/imitator/*.py $(CURDIR)/imitator/cli $(TYPECHECK)/imitator/
 	sed -n 's/^"imitator\.\([a-z_]*\)" = "\([a-z_]*\)"$$/\1 \2/p' pyproject.toml \
 	  | while read name dir; do ln -s $(CURDIR)/$$dir $(TYPECHECK)/imitator/$$name; done
 	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
