@@ -307,7 +307,8 @@ def keyless_ws_flood(clients: int = 90, frame_mb: int = 16) -> Callable[[Server,
 
 
 def bad_key_ws(clients: int = 10) -> Callable[[Server, Outcome], None]:
-    """A wrong bearer key on the upgrade, then a 64 KiB frame: closed with 4401 without the frame being read."""
+    """A wrong bearer key on the upgrade, at once from `clients`: refused with HTTP 403 before the upgrade, so no
+    WebSocket opens and the 64 KiB frame that would follow is never sent."""
 
     def attack(srv: Server, out: Outcome) -> None:
         async def all_of_them() -> list[str]:
@@ -900,7 +901,7 @@ ATTACKS: list[tuple[str, Callable[[Server, Outcome], None], set, float]] = [
     ("healthz under overload (17)", healthz_under_overload, {"http 200", "http 201", "http 503"}, 400),
     ("unknown route, big body (35.6)", unknown_route_big_body, {"http 404"}, 50),
     ("keyless 16 MiB WebSocket frames (35.1)", keyless_ws_flood(90, 16), {"ws 1009", "closed"}, 100),
-    ("bad key on the upgrade (35.1)", bad_key_ws(10), {"ws 4401"}, 50),
+    ("bad key on the upgrade (35.1)", bad_key_ws(90), {"http 403"}, 50),
     ("start message 200,000 deep (35.1)", deep_json_start(200_000, with_key=True), {"ws 1008"}, 50),
     ("16 x 60 s enrolment clips (35.2)", enrolment_too_large, {"http 422"}, 150),
     ("enrolment job flood (35.2)", job_flood, {"http 202", "http 429", "http 204"}, 150),

@@ -234,14 +234,18 @@ class Stream:
                 self.url, additional_headers=headers, max_size=None, open_timeout=self._open_timeout
             )
         except websockets.InvalidStatus as e:
-            raise StreamError(
-                "connect-failed", f"the server refused the WebSocket upgrade: HTTP {e.response.status_code}"
-            ) from None
+            status = e.response.status_code
+            if status == 403 and self._key:  # the server answers a bad bearer key with 403, before any WebSocket
+                raise StreamError(
+                    "unauthorized",
+                    "the server refused the key (HTTP 403): the Authorization header's API key is not one of its keys",
+                ) from None
+            raise StreamError("connect-failed", f"the server refused the WebSocket upgrade: HTTP {status}") from None
         from websockets.exceptions import ConnectionClosed
 
         try:
             await self._ws.send(json.dumps(self._start))
-        except ConnectionClosed:  # refused before the start went out (a bad key): its error frame follows
+        except ConnectionClosed:  # closed before the start went out: its error frame, if any, follows
             pass
         first = await self._recv()
         if first.get("type") != "header":

@@ -177,9 +177,10 @@ def test_stream_errors_and_unknown_fields(server, speech):
         async with AsyncClient(server, kw.pop("key", KEY_A)) as c:
             return [f async for f in c.stream(speech[:8000], speed=0, **kw)]
 
-    with pytest.raises(StreamError) as e:
+    with pytest.raises(StreamError) as e:  # refused before the upgrade: no WebSocket, no close code
         asyncio.run(refused(key="nope"))
-    assert e.value.code == "unauthorized" and e.value.close_code == 4401
+    assert e.value.code == "unauthorized" and e.value.close_code is None
+    assert "the server refused the key (HTTP 403)" in str(e.value), e.value
     with pytest.raises(StreamError) as e:
         asyncio.run(refused(lookahead_ms=5))
     assert e.value.code == "bad-start" and e.value.close_code == 1008

@@ -338,9 +338,11 @@ def test_keyless_stream_clients_cannot_make_the_server_hold_their_frames(tmp_pat
         assert flood.tried == 90 and flood.hangs == 0, flood
         assert set(flood.status) <= {"ws 1009", "closed"}, flood  # the transport's "message too big", or a reset
         assert flood.peak_rss_mb - flood.rss_before_mb < 100, flood
-        # a wrong key on the upgrade request: an error frame and 4401 at once, before a message is read
-        bad = run_attack(srv, "bad-key-upgrade", bad_key_ws(clients=10))
-        assert bad.status == {"ws 4401": 10}, bad
+        # a wrong key on the upgrade request, 90 at once: each refused with HTTP 403 before the upgrade (no
+        # WebSocket is opened, so nothing of the client's is read), and the server holds next to nothing for them
+        bad = run_attack(srv, "bad-key-upgrade", bad_key_ws(clients=90))
+        assert bad.tried == 90 and bad.status == {"http 403": 90}, bad
+        assert bad.peak_rss_mb - bad.rss_before_mb < 10, bad
         # start messages nested deeper than the JSON parser goes: a protocol error (1008), not 1011 and a traceback
         for with_key in (False, True):
             for depth in (200_000, 5_000):  # over the start message's byte cap, and under it

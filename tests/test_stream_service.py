@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from benchmarks.real_speech import load_speech_dir
@@ -132,8 +132,17 @@ def test_chunk_sizes_give_the_same_frames_over_the_wire(server, speech):
         np.testing.assert_allclose(a, b, atol=2e-5)
 
 
+def refused_upgrade(url, headers) -> int:
+    """The HTTP status of an upgrade the server refuses (no WebSocket is opened)."""
+    with pytest.raises(InvalidStatus) as e:
+        connect(ws_url(url), additional_headers=headers, max_size=None).close()
+    return e.value.response.status_code
+
+
 def test_auth_and_isolation(server, speech):
-    expect_error(server, [start_msg()], "unauthorized", 4401, headers={"Authorization": "Bearer nope"})
+    # a bad Authorization header is refused before the upgrade: HTTP 403, whatever the start message would say
+    for bad in ("Bearer nope", "Bearer  " + KEY_A, "Basic " + KEY_A, ""):
+        assert refused_upgrade(server, {"Authorization": bad}) == 403, bad
     expect_error(server, [start_msg()], "unauthorized", 4401, headers={})  # no key anywhere
     expect_error(server, [start_msg(token="nope")], "unauthorized", 4401, headers={})
     header, msgs = run_stream(server, speech[:16000], 1600, token_in_message=True)  # the browser way

@@ -4,14 +4,15 @@ they are final (docs/streaming.md has the protocol).
     client: {"type": "start", ...}  then binary PCM frames (10 ms .. 1 s)  then {"type": "end"}
     server: {"type": "header", ...} then {"type": "frames", ...} ...       then {"type": "end", ...}
 
-Errors are an `{"type": "error", "code", "detail"}` frame, then a close: 4401 for a missing or bad key,
-4404 for a profile the key does not own, 1008 for a protocol error, 1009 for a stream over the audio
+A bad `Authorization` header is refused before the upgrade: HTTP 403, no WebSocket is opened. Other errors
+are an `{"type": "error", "code", "detail"}` frame, then a close: 4401 for a missing key or a bad start-message
+`token`, 4404 for a profile the key does not own, 1008 for a protocol error, 1009 for a stream over the audio
 limit, 1013 when the server is full.
 
-What a client without a key can cost is bounded: a bearer header is checked before anything is read (a bad
-one gets 4401 at once); without one, the first message (which carries the `token`) must come within
-IMITATOR_STREAM_IDLE_TIMEOUT_S, the transport reads no message over limits.WS_MAX_MESSAGE_BYTES (1009), and
-a text message over limits.WS_MAX_TEXT_BYTES, or nested deeper than the JSON parser goes, is a 1008.
+What a client without a key can cost is bounded: a bearer header is checked before the upgrade is accepted;
+without one (browsers cannot set it on a WebSocket), the first message (which carries the `token`) must come
+within IMITATOR_STREAM_IDLE_TIMEOUT_S, the transport reads no message over limits.WS_MAX_MESSAGE_BYTES (1009),
+and a text message over limits.WS_MAX_TEXT_BYTES, or nested deeper than the JSON parser goes, is a 1008.
 """
 
 from __future__ import annotations
@@ -68,11 +69,13 @@ async def stream(websocket: WebSocket) -> None:
     keyring = websocket.app.state.keyring
     header = websocket.headers.get("authorization")
     owner = keyring.owner_for_header(header) if header is not None else None
+    if header is not None and owner is None:
+        # a close before accept() is uvicorn's HTTP 403 to the upgrade request: no WebSocket, nothing read
+        await websocket.close(code=1008)
+        return
     await websocket.accept()
     slot = None  # the Engine's admission slot for this stream, held until it ends
     try:
-        if header is not None and owner is None:  # refused before any message of the client's is read
-            raise StreamError("unauthorized", "unknown API key", close_code=4401)
         try:
             raw = await asyncio.wait_for(websocket.receive(), settings.stream_idle_timeout_s)
         except TimeoutError:
