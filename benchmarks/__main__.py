@@ -98,7 +98,8 @@ def bench_video(
     run: Path = typer.Option(
         default_run_dir(),
         "--run",
-        help="Trained run (config.json + best.pt) for the profile comparison and the upload-to-ready time; skipped (and said so) when missing.",
+        help="Trained run (config.json + best.pt) for the profile comparison and the upload-to-ready time; "
+        "skipped (and said so) when missing.",
     ),
     out: Path = typer.Option(Path("benchmarks/results"), help="Directory for video.json and video.md."),
     seconds: float = typer.Option(20.0, help="Length of the synthetic enrolment clip."),
@@ -322,7 +323,8 @@ def evaluate_speech(
     text: bool = typer.Option(
         False,
         "--text",
-        help="Also score transcript-assisted animation (each clip's .txt / json text; and another clip's, which must be refused).",
+        help="Also score transcript-assisted animation (each clip's .txt / json text; "
+        "and another clip's, which must be refused).",
     ),
     corpus: Path | None = typer.Option(
         None,
@@ -367,7 +369,6 @@ def bench_reliability(
     res = mod.run_suite(log=typer.echo)
     mod.write(res, out)
     typer.echo(mod.markdown(res))
-
 
 
 @app.command("face")

@@ -145,7 +145,8 @@ def quality(
             }
             out[f"{name}_{grid}"] = row
             log(
-                f"quality {name} ({la}/{block_ms}) {grid}: lip diff {row['lip_vertex_diff_mm_mean']} mm, closure recall "
+                f"quality {name} ({la}/{block_ms}) {grid}: lip diff {row['lip_vertex_diff_mm_mean']} mm, "
+                "closure recall "
                 + ", ".join(
                     f"{h} {v:.3f} (offline {out['offline'][h]['closure_recall']:.3f})" for h, v in row["recall"].items()
                 )
@@ -317,7 +318,9 @@ def batched_compute(
                 }
                 out[f"{name}_{n}_{'batched' if batch else 'alone'}"] = row
                 log(
-                    f"compute {name} {n} streams {'batched' if batch else 'one by one'}: {row['cpu_ms_per_audio_s_per_stream']} ms per s of audio per stream, mean Whisper batch {row['mean_whisper_batch']}"
+                    f"compute {name} {n} streams {'batched' if batch else 'one by one'}: "
+                    f"{row['cpu_ms_per_audio_s_per_stream']} ms per s of audio per stream, "
+                    f"mean Whisper batch {row['mean_whisper_batch']}"
                 )
     return out
 
@@ -502,7 +505,8 @@ def latency(server: Server, audio: np.ndarray, chunks=(20, 100, 500), log=print)
             "frames": r["frames"],
         }
         log(
-            f"chunks of {c} ms: latency p50 {out[f'{c}ms']['latency_ms']['p50']} ms, p99 {out[f'{c}ms']['latency_ms']['p99']} ms"
+            f"chunks of {c} ms: latency p50 {out[f'{c}ms']['latency_ms']['p50']} ms, "
+            f"p99 {out[f'{c}ms']['latency_ms']['p99']} ms"
         )
     return out
 
@@ -585,9 +589,11 @@ def capacity(
             r["rss_per_stream_mb"] = round((r["rss_mb"] - rss_idle) / n, 2) if r["rss_mb"] is not None else None
             runs.append(r)
             log(
-                f"{setting} {arrivals} {n} streams: lateness p50 {r['lateness_ms'].get('p50')} p99 {r['lateness_ms'].get('p99')} ms, "
+                f"{setting} {arrivals} {n} streams: lateness p50 {r['lateness_ms'].get('p50')} "
+                f"p99 {r['lateness_ms'].get('p99')} ms, "
                 f"errors {r['n_errors']}, server {r['server_cpu_cores']} cores, clients {r['client_cpu_cores']}, "
-                f"{r['server_cpu_ms_per_audio_s_per_stream']} ms/s per stream, batches {r['batch_streams']} -> {'on time' if r['on_time'] else 'LATE'}"
+                f"{r['server_cpu_ms_per_audio_s_per_stream']} ms/s per stream, batches {r['batch_streams']} -> "
+                f"{'on time' if r['on_time'] else 'LATE'}"
             )
             if not r["on_time"]:
                 break
@@ -738,7 +744,8 @@ def markdown(r: dict) -> str:
             "",
             "Closure recall on split.json's halves and the whole set ("
             + ", ".join(f"{h}: {n} clips" for h, n in q["halves"].items())
-            + "). *phases*: clip i streamed on phase i*step mod B (step 3 frames for 500 ms blocks, 1 for 100 ms), as a server's concurrent streams are.",
+            + "). *phases*: clip i streamed on phase i*step mod B (step 3 frames for 500 ms blocks, 1 for 100 ms), "
+            "as a server's concurrent streams are.",
             "",
             "| animation | "
             + " | ".join(f"closure recall, {h}" for h in halves)
@@ -752,11 +759,13 @@ def markdown(r: dict) -> str:
             lines.append(
                 f"| stream {s['lookahead_ms']}/{s['block_ms']} ms, {s['grid']} grid | "
                 + " | ".join(_f(s["recall"].get(h)) for h in halves)
-                + f" | {s['lip_vertex_diff_mm_mean']:.3f} / {s['lip_vertex_diff_mm_max_clip']:.3f} | {s['compute_ms_per_audio_s_1_thread']:.0f} ms |"
+                + f" | {s['lip_vertex_diff_mm_mean']:.3f} / {s['lip_vertex_diff_mm_max_clip']:.3f} "
+                f"| {s['compute_ms_per_audio_s_1_thread']:.0f} ms |"
             )
         lines += [
             "",
-            f"Targets: lip-vertex difference <= {t['lip_vertex_diff_mm_max']} mm at 700/500, closure recall within {t['closure_recall_within']} of offline.",
+            f"Targets: lip-vertex difference <= {t['lip_vertex_diff_mm_max']} mm at 700/500, "
+            f"closure recall within {t['closure_recall_within']} of offline.",
             "",
         ]
     if r.get("exactness"):
@@ -789,7 +798,8 @@ def markdown(r: dict) -> str:
                 continue
             alone = c.get(k.replace("_batched", "_alone"), {})
             lines.append(
-                f"| {k.split('_')[0]} | {row['streams']} | {row['cpu_ms_per_audio_s_per_stream']} | {alone.get('cpu_ms_per_audio_s_per_stream')} | {row['mean_whisper_batch']} |"
+                f"| {k.split('_')[0]} | {row['streams']} | {row['cpu_ms_per_audio_s_per_stream']} "
+                f"| {alone.get('cpu_ms_per_audio_s_per_stream')} | {row['mean_whisper_batch']} |"
             )
         lines.append("")
     tx = r.get("text")
@@ -805,7 +815,8 @@ def markdown(r: dict) -> str:
         ]
         for s in lat.values():
             lines.append(
-                f"| {s['chunk_ms']} ms | {s['latency_ms']['p50']} ms | {s['latency_ms']['p99']} ms | {s['server_compute_ms_p50']} / {s['server_compute_ms_p99']} ms |"
+                f"| {s['chunk_ms']} ms | {s['latency_ms']['p50']} ms | {s['latency_ms']['p99']} ms "
+                f"| {s['server_compute_ms_p50']} / {s['server_compute_ms_p99']} ms |"
             )
         lines.append("")
     cap = r.get("capacity")
@@ -813,9 +824,11 @@ def markdown(r: dict) -> str:
         lines += [
             "## Capacity (paced streams, 100 ms chunks, ARKit + basis, clients pinned to the server's cores)",
             "",
-            f"A level holds when all {r['repeats']} runs have p99 lateness < {t['lateness_p99_ms_max']:.0f} ms and no errors; the verdict is the highest level that holds.",
+            f"A level holds when all {r['repeats']} runs have p99 lateness < {t['lateness_p99_ms_max']:.0f} ms "
+            "and no errors; the verdict is the highest level that holds.",
             "",
-            "| cores | setting | arrivals | verdict | at the verdict: lateness p50 / p99 | server / client CPU (cores) | server ms per s of audio per stream | batches (streams: messages) |",
+            "| cores | setting | arrivals | verdict | at the verdict: lateness p50 / p99 | server / client CPU (cores) "
+            "| server ms per s of audio per stream | batches (streams: messages) |",
             "|---|---|---|---|---|---|---|---|",
         ]
         for v in cap.values():
@@ -825,14 +838,17 @@ def markdown(r: dict) -> str:
                 continue
             p = last["lateness_ms"]
             lines.append(
-                f"| {v['cores']} | {v['setting']} {SETTINGS[v['setting']][0]}/{SETTINGS[v['setting']][1]} | {v['arrivals']} | **{v['verdict']}** | "
-                f"{p.get('p50')} / {p.get('p99')} ms | {last['server_cpu_cores']} / {last['client_cpu_cores']} | {last['server_cpu_ms_per_audio_s_per_stream']} | {last['batch_streams']} |"
+                f"| {v['cores']} | {v['setting']} {SETTINGS[v['setting']][0]}/{SETTINGS[v['setting']][1]} "
+                f"| {v['arrivals']} | **{v['verdict']}** | "
+                f"{p.get('p50')} / {p.get('p99')} ms | {last['server_cpu_cores']} / {last['client_cpu_cores']} "
+                f"| {last['server_cpu_ms_per_audio_s_per_stream']} | {last['batch_streams']} |"
             )
         lines += [
             "",
             "Every run:",
             "",
-            "| cores | setting | arrivals | streams | run | p50 | p99 | worst stream p99 | errors | server / client cores | ms/s per stream | RSS per stream | batches |",
+            "| cores | setting | arrivals | streams | run | p50 | p99 | worst stream p99 | errors "
+            "| server / client cores | ms/s per stream | RSS per stream | batches |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for v in cap.values():
@@ -840,8 +856,11 @@ def markdown(r: dict) -> str:
                 for i, run_ in enumerate(lv["runs"]):
                     p = run_["lateness_ms"]
                     lines.append(
-                        f"| {v['cores']} | {v['setting']} | {v['arrivals']} | {lv['streams']} | {i + 1} | {p.get('p50')} | {p.get('p99')} | {run_['worst_stream_p99_ms']} | {run_['n_errors']} | "
-                        f"{run_['server_cpu_cores']} / {run_['client_cpu_cores']} | {run_['server_cpu_ms_per_audio_s_per_stream']} | {run_['rss_per_stream_mb']} MB | {run_['batch_streams']} |"
+                        f"| {v['cores']} | {v['setting']} | {v['arrivals']} | {lv['streams']} | {i + 1} "
+                        f"| {p.get('p50')} | {p.get('p99')} | {run_['worst_stream_p99_ms']} | {run_['n_errors']} | "
+                        f"{run_['server_cpu_cores']} / {run_['client_cpu_cores']} "
+                        f"| {run_['server_cpu_ms_per_audio_s_per_stream']} | {run_['rss_per_stream_mb']} MB "
+                        f"| {run_['batch_streams']} |"
                     )
         lines += ["", scaling_note(cap), ""]
     return "\n".join(lines)
@@ -907,7 +926,8 @@ def scaling_note(cap: dict) -> str:
                 + (f" (x{two['verdict'] / one['verdict']:.2f})" if one["verdict"] else "")
                 + f"; N cores should give about {per_core:.0f} x N"
                 + (
-                    f" (the arithmetic bound at {ms} ms per s of audio per stream, clients elsewhere: {1000 / ms:.0f} x N)"
+                    f" (the arithmetic bound at {ms} ms per s of audio per stream, "
+                    f"clients elsewhere: {1000 / ms:.0f} x N)"
                     if ms
                     else ""
                 )

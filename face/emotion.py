@@ -111,7 +111,7 @@ def valence_arousal_mix(valence: float, arousal: float) -> tuple[tuple[str, floa
     if r < 1e-6:
         return ()
     ang = {k: math.atan2(y, x) % (2 * math.pi) for k, (x, y) in CIRCUMPLEX.items()}
-    names = sorted(ang, key=ang.get)
+    names = sorted(ang, key=ang.__getitem__)
     th = math.atan2(a, v) % (2 * math.pi)
     for i, n in enumerate(names):
         m = names[(i + 1) % len(names)]

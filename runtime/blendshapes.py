@@ -13,8 +13,17 @@ Laplacian is diagonal in the DCT-II basis). 300 s of audio (9000 frames) solves 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.fft import dct, idct
+
+if TYPE_CHECKING:
+    from .animation import Animation
+
+# ADMM's linear step: r (T,k), or a stack (N,T,k), -> x of the same shape
+LinearStep = Callable[[np.ndarray], np.ndarray]
 
 
 def solve_weights(
@@ -56,18 +65,18 @@ class WeightFit:
         self.evals, self.Q = np.linalg.eigh(self.G)
         k = self.active.size
         self.G_inv = np.linalg.lstsq(self.G + 1e-6 * np.eye(k), np.eye(k), rcond=None)[0]
-        self._steps: dict[tuple[int, float], object] = {}
+        self._steps: dict[tuple[int, float], LinearStep] = {}
 
-    def _linear_step(self, T: int, rho: float):
+    def _linear_step(self, T: int, rho: float) -> LinearStep:
         """ADMM's linear step for T frames, r (T,k) -> x (T,k). Short ones (a stream's blocks, all of one
         length) are kept per (T, rho); long clips' are not (each would keep a (T,k) array).
 
         It solves (I_T (x) G + lam L_T (x) I_k + rho I) x = r. L_T, the path graph's Laplacian (the
         smoothness term), is diagonalised by the orthonormal DCT-II along time, and G by its eigenvectors Q,
         so the solve is: rotate by Q, DCT, divide by the eigenvalues, invert both."""
-        step = self._steps.get((T, rho))
-        if step is not None:
-            return step
+        cached = self._steps.get((T, rho))
+        if cached is not None:
+            return cached
         Q = self.Q
         mu = 2.0 - 2.0 * np.cos(np.pi * np.arange(T) / T)  # L_T's eigenvalues
         denom = self.evals[None, :] + self.smooth * mu[:, None] + rho  # (T,k)
@@ -78,17 +87,17 @@ class WeightFit:
             inv_denom = 1.0 / denom
 
             # r may be a stack (N,T,k) of blocks: matmul broadcasts C over them
-            def step(r: np.ndarray) -> np.ndarray:
+            def dense_step(r: np.ndarray) -> np.ndarray:
                 return C.T @ ((C @ (r @ Q)) * inv_denom) @ Q.T
 
-            self._steps[(T, rho)] = step
-            return step
+            self._steps[(T, rho)] = dense_step
+            return dense_step
 
-        def step(r: np.ndarray) -> np.ndarray:
+        def dct_step(r: np.ndarray) -> np.ndarray:
             ax = r.ndim - 2  # time
             return idct(dct(r @ Q, type=2, norm="ortho", axis=ax) / denom, type=2, norm="ortho", axis=ax) @ Q.T
 
-        return step
+        return dct_step
 
     def solve(self, displacements: np.ndarray, iterations: int = 60, rho: float = 1.0) -> np.ndarray:
         d = np.asarray(displacements, np.float64)
@@ -270,13 +279,13 @@ class ArkitSolver:
                     self._fits.popitem(last=False)
         return hit
 
-    def weights(self, anim) -> tuple[np.ndarray, np.ndarray]:
+    def weights(self, anim: Animation) -> tuple[np.ndarray, np.ndarray]:
         """(weights (T,52), targets (52,V,3)) rebuilding anim.vertices from anim.template."""
         d = np.asarray(anim.vertices, np.float32) - np.asarray(anim.template, np.float32)[None]
         return self.fit(anim.template).solve(d), self.basis(anim.template)
 
 
-def viseme_weights(phone_probs: np.ndarray, phone_names) -> np.ndarray:
+def viseme_weights(phone_probs: np.ndarray, phone_names: Iterable[str]) -> np.ndarray:
     """(T,15) Oculus viseme probabilities from the audio model's phone probabilities."""
     cols = np.array([OCULUS_VISEMES.index(PHONE_VISEME.get(p, "sil")) for p in phone_names])
     out = np.zeros((phone_probs.shape[0], len(OCULUS_VISEMES)), np.float32)

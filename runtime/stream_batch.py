@@ -25,10 +25,12 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from .streaming import ADAPTER_CONTEXT, AnimationStream, BlockPlan, FrameBlock
+from .whisper_stream import WhisperCall
 
 
 @dataclass
@@ -91,7 +93,7 @@ def _encoder(plans: list[BlockPlan], batch: bool, stats: BatchStats) -> None:
             p.whisper = out[None]
 
 
-def _whisper_batch(session, calls) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _whisper_batch(session: Any, calls: list[WhisperCall]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """One call of whisper_stream_batch.onnx for steps of one shape; their kept frames padded to the longest."""
     B = len(calls)
     lens = np.array([c.past_k.shape[0] for c in calls], np.int64)

@@ -26,6 +26,7 @@ sliding window's whole window per block (measured in docs/streaming.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -67,7 +68,14 @@ class WhisperCall:
 class StreamingWhisper:
     """One stream's encoder state. `step` returns the encoder outputs for source frames [first, s_end)."""
 
-    def __init__(self, session, n_ctx: int = 1500, max_cache: int = 500, rebase_keep: int = 250, context: int = 16):
+    def __init__(
+        self,
+        session: Any,  # an onnxruntime.InferenceSession of whisper_stream.onnx (onnxruntime ships no types)
+        n_ctx: int = 1500,
+        max_cache: int = 500,
+        rebase_keep: int = 250,
+        context: int = 16,
+    ) -> None:
         if not 0 < rebase_keep < n_ctx - 200 or max_cache < rebase_keep:
             raise ValueError("need 0 < rebase_keep < n_ctx - 200 and max_cache >= rebase_keep")
         _, layers, heads, head_dim = session.get_inputs()[3].shape  # past_k: (P, L, h, dh)
