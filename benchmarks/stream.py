@@ -703,6 +703,8 @@ def _merged_with_earlier(path: Path, res: dict) -> dict:
     except ValueError:
         return res
     kept = {}
+    if "capacity" in res and "capacity" in earlier:  # a slice of the capacity grid keeps the other slices
+        res["capacity"] = {**earlier["capacity"], **res["capacity"]}
     for key in ("quality", "state", "exactness", "compute", "latency", "capacity", "text"):
         if key not in res and key in earlier:
             res[key] = earlier[key]
