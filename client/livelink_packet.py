@@ -18,73 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from imitator.face.arkit import ARKIT_NAMES, LIVE_LINK_EXTRA, pascal
+
 PACKET_VERSION = 6
-# Unreal's EARFaceBlendShape order (the ARKit names in Apple's order, PascalCase), then the rotations.
-ARKIT_ORDER = (
-    "EyeBlinkLeft",
-    "EyeLookDownLeft",
-    "EyeLookInLeft",
-    "EyeLookOutLeft",
-    "EyeLookUpLeft",
-    "EyeSquintLeft",
-    "EyeWideLeft",
-    "EyeBlinkRight",
-    "EyeLookDownRight",
-    "EyeLookInRight",
-    "EyeLookOutRight",
-    "EyeLookUpRight",
-    "EyeSquintRight",
-    "EyeWideRight",
-    "JawForward",
-    "JawLeft",
-    "JawRight",
-    "JawOpen",
-    "MouthClose",
-    "MouthFunnel",
-    "MouthPucker",
-    "MouthLeft",
-    "MouthRight",
-    "MouthSmileLeft",
-    "MouthSmileRight",
-    "MouthFrownLeft",
-    "MouthFrownRight",
-    "MouthDimpleLeft",
-    "MouthDimpleRight",
-    "MouthStretchLeft",
-    "MouthStretchRight",
-    "MouthRollLower",
-    "MouthRollUpper",
-    "MouthShrugLower",
-    "MouthShrugUpper",
-    "MouthPressLeft",
-    "MouthPressRight",
-    "MouthLowerDownLeft",
-    "MouthLowerDownRight",
-    "MouthUpperUpLeft",
-    "MouthUpperUpRight",
-    "BrowDownLeft",
-    "BrowDownRight",
-    "BrowInnerUp",
-    "BrowOuterUpLeft",
-    "BrowOuterUpRight",
-    "CheekPuff",
-    "CheekSquintLeft",
-    "CheekSquintRight",
-    "NoseSneerLeft",
-    "NoseSneerRight",
-    "TongueOut",
-)
-ROTATIONS = (
-    "HeadYaw",
-    "HeadPitch",
-    "HeadRoll",
-    "LeftEyeYaw",
-    "LeftEyePitch",
-    "LeftEyeRoll",
-    "RightEyeYaw",
-    "RightEyePitch",
-    "RightEyeRoll",
-)
+# Unreal's EARFaceBlendShape order is Apple's (face/arkit.py's ARKIT_NAMES, PascalCase; unlike Live Link's CSV, its
+# jaw/mouth left-right pairs are not swapped), then the head and eye rotations in the CSV's order.
+ARKIT_ORDER = tuple(pascal(n) for n in ARKIT_NAMES)
+ROTATIONS = LIVE_LINK_EXTRA
 SLOTS = ARKIT_ORDER + ROTATIONS  # 61
 
 
