@@ -546,7 +546,8 @@ def trial(server: Server, audios, n: int, setting: str, arrivals: str, rng, seco
         "worst_stream_p99_ms": round(max(per_stream_p99), 1) if per_stream_p99 else None,
         "errors": errors[:3],
         "n_errors": len(errors),
-        "on_time": not errors and p.get("p99", 1e9) < TARGETS["lateness_p99_ms_max"],
+        # the bar is every stream's p99, not the pooled one (one slow stream hides in a pooled p99)
+        "on_time": not errors and bool(per_stream_p99) and max(per_stream_p99) < TARGETS["lateness_p99_ms_max"],
         "server_cpu_cores": round((s1 - s0) / wall, 2),
         "client_cpu_cores": round((c1 - c0) / wall, 2),
         "rss_mb": rss if not isinstance(rss, BaseException) else None,
@@ -826,8 +827,8 @@ def markdown(r: dict) -> str:
         lines += [
             "## Capacity (paced streams, 100 ms chunks, ARKit + basis, clients pinned to the server's cores)",
             "",
-            f"A level holds when all {r['repeats']} runs have p99 lateness < {t['lateness_p99_ms_max']:.0f} ms "
-            "and no errors; the verdict is the highest level that holds.",
+            f"A level holds when in all {r['repeats']} runs every stream's p99 lateness is < "
+            f"{t['lateness_p99_ms_max']:.0f} ms and no stream failed; the verdict is the highest level that holds.",
             "",
             "| cores | setting | arrivals | verdict | at the verdict: lateness p50 / p99 | server / client CPU (cores) "
             "| server ms per s of audio per stream | batches (streams: messages) |",
