@@ -13,6 +13,13 @@ reference pool for adaptation, the remaining ones are the evaluation sentences (
 - `voca-best-style` / `faceformer-best-style` (with `baseline_runs`): the baselines of
   model/baselines/, each with its single best training style by mean L2 lip, like the generic row.
 
+Every row names its model's training (`training`: the run's wall-clock budget, the minutes it used, its
+epochs and steps, from config.json and train_log.jsonl), so rows trained on unequal budgets show it, and the
+markdown states whether the paper's two claims hold on this table (`paper_claims`): Imitator (4 refs) beats
+both baselines on every lip column, and the lip loss raises closure recall.
+
+The whole table, training included, is `make quality-table` (Makefile; README, "Reproducing the shipped model").
+
 Metrics (face/metrics.py) are averaged over every evaluation sequence of every test speaker.
 Viseme features depend only on the audio (the decoder is style-free), so they are computed
 once per model and sequence and reused by every row.
@@ -38,6 +45,25 @@ from imitator.model.predict import Predictor
 from imitator.runtime.profile import Profile
 
 METRICS = ("l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall")
+LIP_COLUMNS = {"l2_lip_mm": "lower", "lip_dtw_mm": "lower", "lipsync_mm": "lower", "closure_recall": "higher"}
+
+
+def training_budget(run: Path) -> dict:
+    """How a run was trained: {"minutes": budget, "minutes_used", "epochs", "steps"} from its config.json and
+    the last line of its train_log.jsonl; {} for a run without a training log (e.g. harness/random_run.py)."""
+    run = Path(run)
+    log_path = run / "train_log.jsonl"
+    lines = log_path.read_text().splitlines() if log_path.exists() else []
+    if not lines:
+        return {}
+    last = json.loads(lines[-1])
+    train = json.loads((run / "config.json").read_text()).get("train", {})
+    return {
+        "minutes": train.get("minutes"),
+        "minutes_used": round(float(last["elapsed_s"]) / 60.0, 1),
+        "epochs": int(last["epoch"]),
+        "steps": int(last["step"]),
+    }
 
 
 @dataclass
@@ -113,6 +139,7 @@ def baseline_best_style_row(kind: str, run: Path, speakers: dict, topo) -> dict:
         **means[best_k],
         "style": bl.styles[best_k] if bl.styles else best_k,
         "run": str(run),
+        "training": training_budget(run),
     }
 
 
@@ -146,6 +173,7 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
     manifest, speakers = _load_test_speakers(cfg.corpus, cfg.pool, cfg.max_eval_per_speaker)
     topo = cf.read_topology(cfg.corpus)
     main = Predictor(cfg.run)
+    main_training = training_budget(cfg.run)
     rows: list[dict] = []
     adapt_seconds: dict[int, list[float]] = {}
 
@@ -161,6 +189,7 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
             "refs": 0,
             **per_style[best_k],
             "style": main.meta.get("styles", [str(best_k)])[best_k] if main.meta.get("styles") else best_k,
+            "training": main_training,
         }
     )
     log(f"generic-best-style: {rows[-1]}")
@@ -201,16 +230,26 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict:
                     "refs": n,
                     **_mean_rows(by_refs[n]),
                     "adapt_seconds_mean": float(np.mean(adapt_seconds[n])),
+                    "training": main_training,
                 }
             )
-        rows.append({"method": "imitator-4ref-style-only", "refs": 4, **_mean_rows(style_only)})
+        rows.append(
+            {"method": "imitator-4ref-style-only", "refs": 4, **_mean_rows(style_only), "training": main_training}
+        )
         if cfg.run_no_lip is not None:
             nolip = Predictor(cfg.run_no_lip)
             scores = []
             for spk, (pool, evals) in speakers.items():
                 s, *_ = _adapt_and_score(nolip, cfg.run_no_lip, pool[:4], evals, topo, cfg.adapt, tmp / f"{spk}_nolip")
                 scores.append(s)
-            rows.append({"method": "imitator-4ref-no-lip-loss", "refs": 4, **_mean_rows(scores)})
+            rows.append(
+                {
+                    "method": "imitator-4ref-no-lip-loss",
+                    "refs": 4,
+                    **_mean_rows(scores),
+                    "training": training_budget(cfg.run_no_lip),
+                }
+            )
 
     first_spk = next(iter(speakers))
     ev0 = speakers[first_spk][1][0]
@@ -272,18 +311,59 @@ def _git_commit() -> str | None:
         return None
 
 
+def _training_cell(t: dict) -> str:
+    if not t:
+        return "-"
+    budget = "?" if t.get("minutes") is None else f"{t['minutes']:g}"
+    return f"{budget} / {t['minutes_used']:.1f} min, {t['epochs']} ep"
+
+
+def paper_claims(rows: list[dict]) -> list[str]:
+    """The paper's two claims checked on the table's rows, one line each (or why it cannot be checked):
+    Imitator with 4 references beats each baseline on every lip column (LIP_COLUMNS), and the run trained with
+    the lip-contact loss has a higher closure recall than the one trained without it (both adapted on 4 refs)."""
+    by = {r["method"]: r for r in rows}
+    im = by.get("imitator-4ref")
+    lines = []
+    for kind in ("voca", "faceformer"):
+        bl = by.get(f"{kind}-best-style")
+        if im is None or bl is None:
+            lines.append(f"- Imitator (4 refs) vs {kind}: not measured (no `{kind}-best-style` row).")
+            continue
+        lost = [c for c, better in LIP_COLUMNS.items() if not (im[c] < bl[c] if better == "lower" else im[c] > bl[c])]
+        cells = ", ".join(f"{c} {im[c]:.3f} vs {bl[c]:.3f}" for c in LIP_COLUMNS)
+        verdict = "holds" if not lost else f"does not hold (not better on {', '.join(lost)})"
+        lines.append(f"- Imitator (4 refs) beats {kind} on every lip column: {verdict}; {cells}.")
+    nolip = by.get("imitator-4ref-no-lip-loss")
+    if im is None or nolip is None:
+        lines.append("- The lip-contact loss raises closure recall: not measured (no `imitator-4ref-no-lip-loss` row).")
+    else:
+        a, b = im["closure_recall"], nolip["closure_recall"]
+        lines.append(
+            f"- The lip-contact loss raises closure recall: {'holds' if a > b else 'does not hold'} "
+            f"({a:.3f} with it vs {b:.3f} without, 4 refs)."
+        )
+    budgets = {r["training"].get("minutes") for r in rows if r.get("training")}
+    if len(budgets) > 1:
+        lines.append(f"- The rows' training budgets differ ({', '.join(sorted(f'{m:g}' for m in budgets))} min).")
+    return lines
+
+
 def _markdown(result: dict) -> str:
     cols = ["l2_face_mm", "l2_lip_mm", "f_dtw_mm", "lip_dtw_mm", "lipsync_mm", "fdd_mm", "closure_recall"]
     lines = [
         "# Quality benchmark (synthetic corpus, held-out test speakers)",
         "",
         "Lower is better except closure_recall. Units: mm. All numbers are on the project's synthetic "
-        "talking-face corpus, not on real faces.",
+        "talking-face corpus, not on real faces. training: the run's wall-clock budget / the minutes it used, "
+        "and its epochs (one row's model may have stopped early at its budget).",
         "",
-        "| method | refs | " + " | ".join(cols) + " |",
-        "|---|---|" + "---|" * len(cols),
+        "| method | refs | " + " | ".join(cols) + " | training |",
+        "|---|---|" + "---|" * len(cols) + "---|",
     ]
     for r in result["rows"]:
-        lines.append(f"| {r['method']} | {r['refs']} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " |")
+        cells = " | ".join(f"{r[c]:.3f}" for c in cols)
+        lines.append(f"| {r['method']} | {r['refs']} | {cells} | {_training_cell(r.get('training', {}))} |")
+    lines += ["", "The paper's claims on this table:", "", *paper_claims(result["rows"])]
     lines += ["", f"commit: {result['commit']}", ""]
     return "\n".join(lines)

@@ -199,3 +199,175 @@ def test_cli_train_baseline_and_evaluate_row(corpus, tmp_path):
     row = baseline_best_style_row("voca", run, speakers, cf.read_topology(corpus))
     assert row["method"] == "voca-best-style" and row["style"] in meta["styles"]
     assert math.isfinite(row["l2_lip_mm"]) and math.isfinite(row["l2_face_mm"])
+
+
+# -- the shipped encoder: frozen Whisper features read from the corpus's cache (model/features.py) -------------
+
+WHISPER_SMALL = dict(encoder="whisper", adapter_channels=32, adapter_layers=1)
+
+
+@pytest.fixture(scope="module")
+def whisper_corpus(tmp_path_factory):
+    """A fake corpus with its Whisper feature cache built (clean + 1 channel variant), as `imitator features` does."""
+    from imitator.model import features
+
+    root = make_fake_corpus(tmp_path_factory.mktemp("wcorpus"), n_train=2, n_val=1, n_test=1, seqs_per_speaker=6)
+    cache = features.build(root, variants=1, seed=0, workers=1, progress=False, log=lambda *a: None)
+    return root, cache, _cache_files(cache)
+
+
+@pytest.fixture(scope="module")
+def whisper_runs(whisper_corpus, tmp_path_factory):
+    """Imitator, its no-lip-loss ablation and both baselines, 2 epochs each from the feature cache. The runs'
+    Whisper weights path does not exist, so any Whisper call while training would raise WhisperWeightsError."""
+    from imitator.model.train import train
+
+    corpus = whisper_corpus[0]
+    root = tmp_path_factory.mktemp("wruns")
+    absent = str(root / "absent" / "model.bin")
+    cfg = dict(epochs=2, minutes=1, threads=1, lr=1e-3, batch_size=4, feature_variants=1, seed=0)
+    quiet = dict(progress=False, log=lambda *a: None)
+    runs = {}
+    for kind in ("voca", "faceformer"):
+        runs[kind] = root / kind
+        train_baseline(
+            kind, corpus, runs[kind], TrainConfig(**cfg), ModelConfig(**WHISPER_SMALL, whisper_path=absent), **quiet
+        )
+    for name, lip in (("imitator", True), ("nolip", False)):
+        runs[name] = root / name
+        tcfg = TrainConfig(**cfg, use_lip_loss=lip)
+        train(corpus, runs[name], tcfg, ModelConfig(**WHISPER_SMALL, whisper_path=absent), **quiet)
+    return runs
+
+
+def _cache_files(cache):
+    return {p.relative_to(cache): p.stat().st_mtime_ns for p in sorted(cache.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("kind", ["faceformer", "voca"])
+def test_whisper_baseline_trains_from_the_feature_cache_without_the_encoder(kind, whisper_corpus, whisper_runs):
+    from imitator.model.whisper import WhisperWeightsError
+
+    corpus, cache, before = whisper_corpus
+    run = whisper_runs[kind]
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["kind"] == kind and meta["model"]["encoder"] == "whisper"
+    assert meta["train"]["feature_variants"] == 1 and meta["train"]["augment"] is True
+    # the weights really are absent: the encoder cannot have been built while training
+    with pytest.raises(WhisperWeightsError):
+        _ = load_baseline(run).model.audio_encoder.whisper
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    # 12 training sequences in batches of 4: 3 steps per epoch
+    assert [r["epoch"] for r in log] == [1, 2] and log[-1]["step"] == 6
+    assert all(np.isfinite(r["val_recon"]) and np.isfinite(r["train_mse"]) for r in log)
+    assert log[0]["train_phone"] > 0  # the adapter's phone head is trained, as in model/train.py
+    # the cache `imitator features` wrote is the one read: no new cache, no file rewritten
+    assert [p.name for p in (corpus / ".features").iterdir()] == [cache.name]
+    assert _cache_files(cache) == before and len(before) == 1 + 24  # meta.json + one file per sequence
+
+
+@pytest.mark.parametrize("kind", ["faceformer", "voca"])
+def test_cached_features_decode_as_the_live_encoder(kind, whisper_corpus, whisper_runs):
+    """Training's view (the cached clean features) and evaluation's (Whisper on the waveform) agree, up to the
+    cache's float16, so a baseline is trained on what it is scored on."""
+    from imitator.model import features
+
+    corpus, cache, _ = whisper_corpus
+    bl = load_baseline(whisper_runs[kind])
+    bl.model.cfg.whisper_path = None  # evaluation encodes the audio live: the installed weights
+    e = CorpusData(corpus, splits=("test",)).examples["test"][0]
+    live = bl.predict(e.audio, e.template, 1, num_frames=e.num_frames)
+    f = torch.from_numpy(np.asarray(features.load(cache, e.speaker, e.name)[0], np.float32))[None]
+    with torch.no_grad():
+        y = bl.model.decode(
+            bl.model.features(None, e.num_frames, features=f), torch.tensor([1]), torch.from_numpy(e.template)[None]
+        )
+    motion = np.abs(live - e.template[None]).max()
+    assert motion > 1e-5  # the trained decoder moves the face: the comparison is not template vs template
+    assert np.abs(y[0].numpy() - live).max() < 1e-3 * motion  # measured ~5e-5; a channel variant: ~0.1
+
+
+def test_cached_features_need_the_whisper_encoder():
+    m = build_baseline(small_cfg(), BaselineConfig("voca"))
+    with pytest.raises(ValueError, match="Whisper"):
+        m.features(None, 10, features=torch.zeros(1, 17, 384))
+
+
+# -- the quality table: every row from one call, each with its training --------------------------------------
+
+ALL_ROWS = [
+    "generic-best-style",
+    "voca-best-style",
+    "faceformer-best-style",
+    "imitator-1ref",
+    "imitator-4ref",
+    "imitator-4ref-style-only",
+    "imitator-4ref-no-lip-loss",
+]
+
+
+def _with_installed_weights(run, dst):
+    """A copy of a run trained without the weights, pointed at the installed ones: evaluation encodes audio live."""
+    import shutil
+
+    shutil.copytree(run, dst)
+    meta = json.loads((dst / "config.json").read_text())
+    meta["model"]["whisper_path"] = None
+    (dst / "config.json").write_text(json.dumps(meta))
+    return dst
+
+
+def test_quality_table_has_every_row_with_its_training(whisper_corpus, whisper_runs, tmp_path):
+    from benchmarks.quality import EvalConfig, run_evaluation, training_budget
+    from imitator.model.config import AdaptConfig
+
+    runs = {k: _with_installed_weights(r, tmp_path / k) for k, r in whisper_runs.items()}
+    out = tmp_path / "results"
+    cfg = EvalConfig(
+        corpus=whisper_corpus[0],
+        run=runs["imitator"],
+        run_no_lip=runs["nolip"],
+        baseline_runs={"voca": runs["voca"], "faceformer": runs["faceformer"]},
+        out_dir=out,
+        pool=4,
+        ref_counts=(1, 4),
+        threads=1,
+        adapt=AdaptConfig(stage1_steps=3, stage2_steps=3, holdout_every=1),
+    )
+    res = run_evaluation(cfg, log=lambda *a: None)
+    assert [r["method"] for r in res["rows"]] == ALL_ROWS
+    source = {"voca-best-style": "voca", "faceformer-best-style": "faceformer", "imitator-4ref-no-lip-loss": "nolip"}
+    for r in res["rows"]:
+        assert r["training"] == training_budget(runs[source.get(r["method"], "imitator")]), r["method"]
+        assert r["training"]["minutes"] == 1 and r["training"]["epochs"] == 2 and r["training"]["steps"] == 6
+        assert all(np.isfinite(r[m]) for m in ("l2_lip_mm", "lipsync_mm", "closure_recall"))
+    assert json.loads((out / "quality.json").read_text())["rows"] == res["rows"]
+    md = (out / "quality.md").read_text()
+    table = [line for line in md.splitlines() if line.startswith("| ") and not line.startswith("| method")]
+    assert [line.split(" | ")[0][2:] for line in table] == ALL_ROWS
+    assert all(line.endswith("| 1 / 0.0 min, 2 ep |") for line in table), table
+    assert "beats voca on every lip column" in md and "beats faceformer on every lip column" in md
+    assert "The lip-contact loss raises closure recall" in md and "not measured" not in md
+    assert (out / "lip_distance_adaptation.png").stat().st_size > 0
+
+
+def test_paper_claims_on_the_mel_era_table():
+    from pathlib import Path
+
+    from benchmarks.quality import paper_claims
+
+    rows = json.loads(Path("benchmarks/results/quality_mel_era.json").read_text())["rows"]
+    voca, faceformer, lip = paper_claims(rows)
+    assert voca.startswith("- Imitator (4 refs) beats voca on every lip column: holds;")
+    assert faceformer.startswith("- Imitator (4 refs) beats faceformer on every lip column: holds;")
+    assert lip == "- The lip-contact loss raises closure recall: holds (0.747 with it vs 0.701 without, 4 refs)."
+    # a baseline that closes the lips more often than Imitator breaks the first claim on that column only
+    worse = [dict(r, closure_recall=0.8) if r["method"] == "voca-best-style" else r for r in rows]
+    assert "does not hold (not better on closure_recall)" in paper_claims(worse)[0]
+    assert paper_claims(worse)[1] == faceformer
+    # rows that are missing are said to be missing, and unequal budgets are named
+    partial = [dict(r, training={"minutes": 40 if "imitator" in r["method"] else 45}) for r in rows[:1] + rows[3:8]]
+    lines = paper_claims(partial)
+    assert lines[0].endswith("not measured (no `voca-best-style` row).")
+    assert lines[2].endswith("not measured (no `imitator-4ref-no-lip-loss` row).")
+    assert lines[3] == "- The rows' training budgets differ (40, 45 min)."

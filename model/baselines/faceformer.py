@@ -1,6 +1,6 @@
-"""FaceFormer-style baseline (Fan et al. 2022), rebuilt on the project's mel audio encoder.
+"""FaceFormer-style baseline (Fan et al. 2022), rebuilt on the project's audio encoder type.
 
-    audio (B,S) --mel encoder (same type as Imitator's)--> a (B,T,d)
+    audio (B,S) --audio encoder (Imitator's type: frozen Whisper + adapter, or mel)--> a (B,T,d)
     tokens: x_0 = s, x_i = motion_map(y_{i-1}) + s   (s = style(one-hot), y = displacement from the template)
     one post-norm transformer decoder layer over x + PPE, causal self-attention with the periodic
     ALiBi bias, diagonal cross-attention on a, then y_i = out(h_i) (zero-initialised) -> template + y
@@ -32,6 +32,7 @@ import torch.nn.functional as F
 
 from imitator.model.audio_encoder import build_audio_encoder
 from imitator.model.baselines.config import BaselineConfig
+from imitator.model.baselines.encoding import encode
 from imitator.model.config import ModelConfig
 from imitator.model.viseme_decoder import sinusoidal_pe
 
@@ -78,8 +79,9 @@ class FaceFormer(nn.Module):
             style = F.one_hot(style, self.n_styles).to(self.style.weight.dtype)
         return self.style(style)
 
-    def features(self, audio, num_frames: int, audio_lengths=None) -> torch.Tensor:
-        return self.audio_encoder(audio, num_frames, audio_lengths)
+    def features(self, audio, num_frames: int, audio_lengths=None, features=None, feature_lengths=None) -> torch.Tensor:
+        """(B,T,d) from the waveform, or from cached Whisper `features` (baselines/encoding.py)."""
+        return encode(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
 
     def _heads(self, x):
         return x.view(x.shape[0], x.shape[1], self.h, self.dh).transpose(1, 2)
@@ -149,8 +151,10 @@ class FaceFormer(nn.Module):
         frame_mask is unused: decoding is causal, so trailing padding cannot reach valid frames."""
         return template.unsqueeze(1) + self.generate(feats, self.style_vector(style_onehot))
 
-    def forward(self, audio, num_frames: int, style, template, audio_lengths=None) -> dict:
-        feats = self.features(audio, num_frames, audio_lengths)
+    def forward(
+        self, audio, num_frames: int, style, template, audio_lengths=None, features=None, feature_lengths=None
+    ) -> dict:
+        feats = self.features(audio, num_frames, audio_lengths, features, feature_lengths)
         return {
             "vertices": self.decode(feats, style, template.unsqueeze(0) if template.dim() == 2 else template),
             "phone_logits": getattr(self.audio_encoder, "last_phone_logits", None),

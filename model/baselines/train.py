@@ -1,11 +1,18 @@
 """Training of the baselines (`imitator train-baseline faceformer|voca CORPUS --out RUN`).
 
 Same recipe as model/train.py wherever the method allows, so comparisons measure the decoders:
-the same audio-encoder type (`build_audio_encoder`, mel by default) with the same auxiliary phone
-cross-entropy (`w_phone`, an encoder-level aid, not part of the motion loss), the same corpus
-batching (length-bucketed, masked, batch 4), waveform augmentation + SpecAugment, Adam with the same
+the same audio-encoder type (`build_audio_encoder`; the shipped frozen Whisper + adapter by default) with
+the same auxiliary phone cross-entropy (`w_phone`, an encoder-level aid, not part of the motion loss), the
+same corpus batching (length-bucketed, masked, batch 4), the same augmentation, Adam with the same
 lr / cosine-decay options, gradient clipping, wall-clock budget across resumes, validation with the
 best-fitting training style per val sequence (`val_recon`, mm^2) and the best checkpoint by it.
+
+With the Whisper encoder, training reads the corpus's feature cache (model/features.py, built first if
+missing, the one `imitator features` and `imitator train` use) exactly as model/train.py does: every
+epoch draws one of each sequence's cached channel variants (`augment`; `feature_variants`), validation
+reads the clean one, and only the adapter runs, so the frozen encoder is never built while training.
+With the mel encoder (`ModelConfig(encoder="mel")`, the mel-era rows) the waveform is augmented per
+batch and SpecAugment runs on the mel, as before.
 
 Motion losses (errors in mm, `loss_scale` 1000):
   * faceformer: MSE only (FaceFormer's loss); trained autoregressively through the KV-cached loop.
@@ -52,13 +59,16 @@ def evaluate_baseline(
     fps: int = FPS,
 ) -> dict:
     """Reconstruction MSE (mm^2) per sequence with the best-fitting training style (or its own style).
-    The encoder runs once per batch; all styles are decoded together (`decode_styles`)."""
+    The encoder runs once per batch (on the cached clean features when the examples carry them); all styles
+    are decoded together (`decode_styles`)."""
     model.eval()
     best, chosen = [], []
     for s in range(0, len(examples), batch_size):
         part = examples[s : s + batch_size]
         b = collate([e.as_dict() for e in part], sr, fps)
-        feats = model.features(b["audio"], b["num_frames"], b["audio_lengths"])
+        feats = model.features(
+            b["audio"], b["num_frames"], b["audio_lengths"], b.get("features"), b.get("feature_lengths")
+        )
         fm = frame_mask(b["audio_lengths"], b["num_frames"], sr, fps)
         m = b["mask"].float()
         if own_style:
@@ -131,7 +141,15 @@ def train_baseline(
     train_ex, val_ex, own_style = validation_examples(data, cfg, log)
 
     def compute_loss(model, b):
-        out_d = model(b["audio"], b["num_frames"], b["style"], b["template"], audio_lengths=b["audio_lengths"])
+        out_d = model(
+            b["audio"],
+            b["num_frames"],
+            b["style"],
+            b["template"],
+            audio_lengths=b["audio_lengths"],
+            features=b.get("features"),
+            feature_lengths=b.get("feature_lengths"),
+        )
         losses = imitator_loss(
             out_d["vertices"], b["vertices"], b["mask"], None, cfg.w_mse, cfg.w_vel, 0.0, cfg.loss_scale
         )

@@ -1,6 +1,7 @@
-"""VOCA-style baseline (Cudeiro et al. 2019), rebuilt on the project's mel audio encoder. Not autoregressive.
+"""VOCA-style baseline (Cudeiro et al. 2019), rebuilt on the project's audio encoder type. Not autoregressive.
 
-    audio (B,S) --mel encoder (same type as Imitator's)--> a (B,T,64), zeroed on padded frames
+    audio (B,S) --audio encoder (Imitator's type: frozen Whisper + adapter, or mel)--> a (B,T,64), zeroed on padded
+    frames
     for each frame t: window a[t-8 .. t+7] (16 frames, zeros beyond the sequence), subject one-hot
     concatenated to every window frame -> 4 x [Conv1d(k3, stride 2) + LeakyReLU] (16 -> 1)
     -> [flat ; one-hot] -> fc 128 (tanh) -> fc 50 (linear) -> decoder Linear(50 -> V*3), zero-initialised
@@ -9,7 +10,7 @@
 As in VOCA: the subject condition enters the encoder input and again before the fully connected
 layers; the decoder is linear (VOCA initialises it from PCA of the training meshes; here it starts at
 zero, so the first prediction is the template). Deviation: VOCA windows DeepSpeech features, here the
-window is over the (contextual) mel-encoder features, so both baselines and Imitator share one encoder type.
+window is over the (contextual) encoder features, so both baselines and Imitator share one encoder type.
 
 Loss: position MSE + 10 x velocity MSE (VOCA's weights: position 1.0, velocity 10.0), both on errors in mm
 (`TrainConfig.loss_scale`), the same scale as Imitator's losses. Padded frames are zeroed before
@@ -24,6 +25,7 @@ import torch.nn.functional as F
 
 from imitator.model.audio_encoder import build_audio_encoder
 from imitator.model.baselines.config import BaselineConfig
+from imitator.model.baselines.encoding import encode
 from imitator.model.config import ModelConfig
 
 
@@ -46,8 +48,9 @@ class VOCA(nn.Module):
         nn.init.zeros_(self.decoder.weight)
         nn.init.zeros_(self.decoder.bias)
 
-    def features(self, audio, num_frames: int, audio_lengths=None) -> torch.Tensor:
-        return self.audio_encoder(audio, num_frames, audio_lengths)
+    def features(self, audio, num_frames: int, audio_lengths=None, features=None, feature_lengths=None) -> torch.Tensor:
+        """(B,T,d) from the waveform, or from cached Whisper `features` (baselines/encoding.py)."""
+        return encode(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
 
     def _onehot(self, style: torch.Tensor) -> torch.Tensor:
         if style.dtype in (torch.long, torch.int32, torch.int64):
@@ -74,8 +77,10 @@ class VOCA(nn.Module):
     def decode(self, feats, style, template, frame_mask=None) -> torch.Tensor:
         return template.unsqueeze(1) + self.offsets(feats, style, frame_mask)
 
-    def forward(self, audio, num_frames: int, style, template, audio_lengths=None) -> dict:
-        feats = self.features(audio, num_frames, audio_lengths)
+    def forward(
+        self, audio, num_frames: int, style, template, audio_lengths=None, features=None, feature_lengths=None
+    ) -> dict:
+        feats = self.features(audio, num_frames, audio_lengths, features, feature_lengths)
         mask = None
         if audio_lengths is not None:
             valid = torch.round(audio_lengths.to(torch.float32) * self.cfg.fps / self.cfg.sample_rate).long()
