@@ -92,14 +92,17 @@ test: bpy
 # The whole quality table (benchmarks/results/quality.md; README, "Reproducing the shipped model") on a corpus
 # made and labelled as the README says: the shared Whisper feature cache, then the shipped model's run and the
 # three runs it is compared with (no-lip-loss ablation, VOCA- and FaceFormer-style baselines), each on the shipped
-# budget and 1 thread, then the benchmark. Restartable: a run finished here gets RUN/.trained and is kept; an
-# unfinished one continues (--resume, the budget counted across resumes). `make -j2 quality-table` trains two
-# runs side by side, as the shipped model and its ablation were.
+# budget and 1 thread, then the benchmark. Restartable: a run finished here gets RUN/.trained, one interrupted here
+# (RUN/.training) continues (--resume, the budget counted across resumes), and a run trained before, outside make
+# (e.g. runs/whisper by the README's command), is kept as it is. `make -j2 quality-table` trains two runs side by
+# side, as the shipped model and its ablation were.
 QUALITY_CORPUS ?= data/corpus
 QUALITY_RUNS ?= runs
 QUALITY_MINUTES ?= 40
 QUALITY_OUT ?= benchmarks/results
 QUALITY_TRAIN = --resume --minutes $(QUALITY_MINUTES) --threads 1 --lr-final-ratio 0.1 --no-progress
+QUALITY_STEP = if test -f $(@D)/best.pt && ! test -f $(@D)/.training; then echo "$(@D): trained before, kept"; \
+	  else mkdir -p $(@D) && touch $(@D)/.training && $(1); fi && rm -f $(@D)/.training && touch $@
 QUALITY_DONE = $(addprefix $(QUALITY_RUNS)/,$(addsuffix /.trained,whisper nolip voca faceformer))
 .PHONY: quality-table quality-features
 quality-table: $(QUALITY_DONE)
@@ -109,11 +112,11 @@ quality-features: setup
 	@test -f $(QUALITY_CORPUS)/manifest.json || { echo "no corpus at $(QUALITY_CORPUS): imitator synth + imitator label first (README)"; exit 1; }
 	$(BIN)/imitator features $(QUALITY_CORPUS)
 $(QUALITY_RUNS)/whisper/.trained: | quality-features
-	$(BIN)/imitator train $(QUALITY_CORPUS) --out $(@D) --lr 5e-4 $(QUALITY_TRAIN) && touch $@
+	$(call QUALITY_STEP,$(BIN)/imitator train $(QUALITY_CORPUS) --out $(@D) --lr 5e-4 $(QUALITY_TRAIN))
 $(QUALITY_RUNS)/nolip/.trained: | quality-features
-	$(BIN)/imitator train $(QUALITY_CORPUS) --out $(@D) --lr 5e-4 --no-lip-loss $(QUALITY_TRAIN) && touch $@
+	$(call QUALITY_STEP,$(BIN)/imitator train $(QUALITY_CORPUS) --out $(@D) --lr 5e-4 --no-lip-loss $(QUALITY_TRAIN))
 # FaceFormer at its published lr 1e-4 (5e-4 diverged on a toy corpus), VOCA at 5e-4, as in the mel-era table
 $(QUALITY_RUNS)/voca/.trained: | quality-features
-	$(BIN)/imitator train-baseline voca $(QUALITY_CORPUS) --out $(@D) --lr 5e-4 $(QUALITY_TRAIN) && touch $@
+	$(call QUALITY_STEP,$(BIN)/imitator train-baseline voca $(QUALITY_CORPUS) --out $(@D) --lr 5e-4 $(QUALITY_TRAIN))
 $(QUALITY_RUNS)/faceformer/.trained: | quality-features
-	$(BIN)/imitator train-baseline faceformer $(QUALITY_CORPUS) --out $(@D) --lr 1e-4 $(QUALITY_TRAIN) && touch $@
+	$(call QUALITY_STEP,$(BIN)/imitator train-baseline faceformer $(QUALITY_CORPUS) --out $(@D) --lr 1e-4 $(QUALITY_TRAIN))
