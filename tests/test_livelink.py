@@ -140,6 +140,7 @@ def test_packet_layout_decodes_with_pylivelinkface():
         LiveLinkTarget(port=0)
 
 
+@pytest.mark.slow
 def test_bridge_over_the_server_sends_each_frame_as_a_packet(server, speech):
     rx = Receiver()
     wall_before = frames_since_midnight(30)
@@ -246,6 +247,7 @@ def test_no_gestures_sends_zero_rotations_and_a_speech_only_stream(server, speec
     assert all(f.arkit[names.index("eyeblinkleft")] == 0.0 for f in rec.frames)  # no gesture layer at all
 
 
+@pytest.mark.slow
 def test_cli_streams_stdin_pcm(speech, tmp_path):
     import typer
     from typer.testing import CliRunner

@@ -381,6 +381,7 @@ def test_api_default_is_gestures_on_off_is_speech_only_and_requests_repeat_bytes
     assert fetch(c, post(c, **req)) == fetch(c, post(c, **req))
 
 
+@pytest.mark.slow
 def test_cli_flags(tmp_path):
     wav = DEV / f"{CLIP}.wav"
     cli = [sys.executable, "-m", "imitator", "animate", str(wav)]

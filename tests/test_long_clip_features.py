@@ -59,6 +59,7 @@ def test_clips_up_to_30s_are_encoded_exactly_as_before(whisper_model):
         assert torch.equal(enc.whisper.encode(mel), enc.whisper(mel))
 
 
+@pytest.mark.slow
 def test_a_60s_pauseless_clip_matches_the_runtime_encoder(whisper_model, clip60):
     from imitator.runtime.animator import Animator, mel_positions
 
@@ -79,6 +80,7 @@ def test_a_60s_pauseless_clip_matches_the_runtime_encoder(whisper_model, clip60)
     assert np.abs(ours_p - theirs[:, d:]).max() < 1e-5
 
 
+@pytest.mark.slow
 def test_the_whisper_features_of_a_60s_clip_are_windowed(whisper_model, clip60):
     """The feature cache's path (model/features.py): past 30 s, windows with 3 s of context, crossfaded."""
     _, _, model = whisper_model
@@ -91,6 +93,7 @@ def test_the_whisper_features_of_a_60s_clip_are_windowed(whisper_model, clip60):
         assert torch.equal(f[:, :950], first[:, :950])
 
 
+@pytest.mark.slow
 def test_adapt_profile_takes_a_60s_pauseless_clip(whisper_model, clip60, tmp_path):
     from imitator.face.topology import Topology
     from imitator.model.adapt import ReferenceClip, adapt_profile

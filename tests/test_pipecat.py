@@ -49,6 +49,7 @@ class Sink(FrameProcessor):
         await self.push_frame(frame, direction)
 
 
+@pytest.mark.slow
 def test_tts_audio_becomes_animation_frames_in_a_pipeline(tmp_path):
     clips = load_speech_dir(ROOT / "tests" / "data" / "real_speech_dev")
     utterances = [clips[3].audio[: int(2.5 * 16000)], clips[5].audio[: int(1.5 * 16000)]]

@@ -465,6 +465,7 @@ def _trickle(url: str, stop, every_s: float = 0.3) -> None:
         pass  # the server cut it off
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_server_within_its_deadline_and_starts_no_new_job(tmp_path):
     """Issue 35 (5): SIGTERM with a client trickling a body took 712 s (the body's own deadline), and a queued
     enrolment was started after the signal. Now the server exits within IMITATOR_SHUTDOWN_TIMEOUT_S (+ its own

@@ -111,6 +111,7 @@ def _chown_tree(path: Path) -> None:
     subprocess.run(["chown", "-R", "65534:65534", str(path)], check=True)
 
 
+@pytest.mark.slow
 def test_unwritable_blobs_and_database_are_503s_not_ready_and_leave_no_drift(nobody_root):
     """The server as a non-root user with DATA_DIR/blobs made unwritable (EACCES): animations, enrolments and a
     DELETE were 500s and /readyz said ready. Now each is a 503 problem, /readyz is 503, a failed DELETE keeps both

@@ -167,6 +167,7 @@ def test_a_bad_text_field_is_a_1008_naming_it(runtime, text):
     assert e.value.code == "invalid-text" and e.value.detail.startswith("text message: text: "), e.value.detail
 
 
+@pytest.mark.slow
 def test_over_the_wire(tmp_path, clips):
     """The real server: the start field and {"type": "text"} messages, the end's text_alignment, and a bad text
     message is an error frame + 1008."""

@@ -94,6 +94,7 @@ def test_browser_create_profile_animate_play(tmp_path):
     assert "topology" in res["enrol_status"], res["enrol_status"]
 
 
+@pytest.mark.browser
 def test_browser_living_face_controls_blink_the_lids_and_turn_the_head(tmp_path):
     """The page's gesture toggle and emotion picker reach the API, and the GLB it plays (the shipped model's
     MediaPipe mesh) closes an eyelid (eyeBlinkLeft > 0.8 at some frame) and turns the face's node."""
