@@ -21,6 +21,7 @@ alignment of the text):
 from __future__ import annotations
 
 import json
+import os
 import platform
 import re
 import time
@@ -401,8 +402,8 @@ def run(
     }
     stress = _load_stress(words)
     res: dict = {
-        "machine": f"{platform.node()}: {platform.processor() or platform.machine()}, shared with other work "
-        "(timings are noisy: see cost's repeats)",
+        "machine": f"{platform.node()}: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load "
+        f"average at the start {[round(x, 2) for x in os.getloadavg()]} (timings are noisy: see cost's repeats)",
         "seed": 0,
         "style": "generic (NonverbalStyle defaults)",
         "references": {
@@ -607,7 +608,7 @@ def markdown(r: dict) -> str:
         c, s = r["cost"], r["stream_cost"]
         lines += [
             "",
-            "## Cost (shared machine: medians of repeats, each against the same run's speech-only work)",
+            "## Cost (medians of repeats, each against the same run's speech-only work; the load is in the header)",
             "",
             f"- offline, per 10 s of audio: the layers add {c['layers_added_ms_per_10s_median']} ms (min "
             f"{c['layers_added_ms_per_10s_min']}; prosody {c['prosody_ms_per_10s_median']}, gesture decisions "
