@@ -522,16 +522,16 @@ class SqlStore(MetadataStore):
             )
 
     def delete_animation(self, owner: str, animation_id: str) -> AnimationRecord | None:
+        return self._delete_owned(animations, AnimationRecord, owner, animation_id)
+
+    def _delete_owned(self, table: sa.Table, record: Callable[..., _R], owner: str, row_id: str) -> _R | None:
+        """Delete one row of `owner`'s by id, locked first; returns it as it was (None: no such row of theirs)."""
         with self._tx() as c:
             rec = self._first(
-                c,
-                sa.select(animations)
-                .where(animations.c.id == animation_id, animations.c.owner == owner)
-                .with_for_update(),
-                AnimationRecord,
+                c, sa.select(table).where(table.c.id == row_id, table.c.owner == owner).with_for_update(), record
             )
             if rec is not None:
-                c.execute(sa.delete(animations).where(animations.c.id == animation_id))
+                c.execute(sa.delete(table).where(table.c.id == row_id))
         return rec
 
     # the orphan reaper's view (service/blob_reaper.py): one query each, the whole table's ids
@@ -575,17 +575,7 @@ class SqlStore(MetadataStore):
         return [CharacterRecord(**r) for r in rows]
 
     def delete_character(self, owner: str, character_id: str) -> CharacterRecord | None:
-        with self._tx() as c:
-            rec = self._first(
-                c,
-                sa.select(characters)
-                .where(characters.c.id == character_id, characters.c.owner == owner)
-                .with_for_update(),
-                CharacterRecord,
-            )
-            if rec is not None:
-                c.execute(sa.delete(characters).where(characters.c.id == character_id))
-        return rec
+        return self._delete_owned(characters, CharacterRecord, owner, character_id)
 
     # fleet mode: leases (service/leases.py drives these)
     def claim_job(
