@@ -59,6 +59,25 @@ class ChannelConfig:
     p_eq: float = 0.4
     eq_db: float = 6.0
     gain_db: tuple[float, float] = (-18.0, 6.0)
+    # stages only the "wide" preset turns on (0 leaves the default chain's random draws as they were)
+    p_device: float = 0.0  # a small built-in microphone with random capsule, port and DSP band
+    p_narrowband: float = 0.0  # linear PCM at a low sample rate (VoIP leg, voice recorder)
+    narrowband_rates: tuple[int, ...] = (8000, 11025, 12000)
+
+
+CHANNEL_PRESETS = ("default", "wide")
+
+
+def channel_preset(name: str) -> ChannelConfig:
+    """A named recording-chain recipe (`imitator features --channel`, `TrainConfig.feature_channel`).
+    "wide" adds more and longer rooms, lower SNRs, small-device microphones and narrowband carriage:
+    the channels real-speech closure recall was weakest on. Its stages are randomised; they are not the
+    fixed benchmark channels (`laptop_microphone`, `narrowband` at 8 kHz)."""
+    if name == "default":
+        return ChannelConfig()
+    if name == "wide":
+        return ChannelConfig(p_reverb=0.5, rt60=(0.15, 1.0), snr_db=(3.0, 30.0), p_device=0.25, p_narrowband=0.1)
+    raise ValueError(f"unknown channel preset {name!r}: one of {', '.join(CHANNEL_PRESETS)}")
 
 
 @dataclass
@@ -524,6 +543,22 @@ def laptop_microphone(audio: np.ndarray, rng: np.random.Generator, sr: int = SAM
     return (np.round(np.clip(y, -1.0, 1.0) * 32767.0) / 32767.0).astype(np.float32)
 
 
+def device_microphone(audio: np.ndarray, rng: np.random.Generator, sr: int = SAMPLE_RATE) -> np.ndarray:
+    """A random small built-in microphone (laptop, phone, webcam): a capsule with no bass (high-pass
+    100-350 Hz), a chassis-port resonance (+2..+8 dB at 2-5 kHz), a mid dip (0..-4 dB at 600-1200 Hz) and
+    the band of its DSP (low-pass 5-8 kHz). Zero phase, like every filter here."""
+    x = np.asarray(audio, np.float32).reshape(-1)
+    if len(x) == 0:
+        return x.copy()
+    rows = [
+        signal.butter(1, rng.uniform(100.0, 350.0), "highpass", fs=sr, output="sos")[0],
+        _biquad("peak", rng.uniform(2000.0, 5000.0), rng.uniform(1.0, 4.0), rng.uniform(1.0, 2.5), sr),
+        _biquad("peak", rng.uniform(600.0, 1200.0), -rng.uniform(0.0, 2.0), 1.0, sr),
+    ]
+    low_pass = signal.butter(2, min(rng.uniform(5000.0, 8000.0), 0.45 * sr), "lowpass", fs=sr, output="sos")
+    return _zero_phase(np.concatenate([np.array(rows), low_pass]), x)
+
+
 # --- the chain -------------------------------------------------------------------------------
 
 
@@ -553,6 +588,7 @@ def channel_augment(
         "telephone": cfg.p_telephone,
         "codec": cfg.p_codec if codecs else 0.0,
     }
+    p.update({k: v for k, v in (("device", cfg.p_device), ("narrowband", cfg.p_narrowband)) if v > 0})
     on = {k: rng.random() < v for k, v in p.items()}
     if not any(on.values()) and sum(p.values()) > 0:
         names = list(p)
@@ -567,9 +603,13 @@ def channel_augment(
         x = mix_at_snr(x, make_noise(kind, n, rng, sr, babble_pool), rng.uniform(*cfg.snr_db))
     if on["eq"]:
         x = mic_colouration(x, rng, cfg.eq_db, sr)
+    if on.get("device"):
+        x = device_microphone(x, rng, sr)
     x = apply_gain(x, rng.uniform(*cfg.gain_db))
     if on["telephone"]:
         x = telephone(x, sr, law=("mu", "a", None)[int(rng.integers(3))])
+    elif on.get("narrowband"):
+        x = narrowband(x, sr, rate=cfg.narrowband_rates[int(rng.integers(len(cfg.narrowband_rates)))])
     if on["codec"]:
         import av
 

@@ -73,6 +73,7 @@ class TrainConfig(JsonConfig):
     threads: int = 2
     augment: bool = True  # audio augmentation (model/augment.py) for transfer to real voices
     feature_variants: int = 3  # whisper encoder: channel-augmented copies cached per sequence (model/features.py)
+    feature_channel: str = "default"  # their recording-chain preset (model.augment.channel_preset)
     exclude_families: tuple[str, ...] = ()  # leave out train/val speakers of these synthesiser families (ablations)
     speed_range: tuple[float, float] = (0.9, 1.1)
     max_frames: int = 0  # >0: random crop of longer training sequences (frames); 0 = whole sequences

@@ -10,7 +10,7 @@ a 8 M-parameter frozen encoder cheap on 2 cores.
     CORPUS/.features/<key>/<speaker>/<seq>.npy      (1 + variants, N, 384) float16; [0] = clean audio
 
 `key` hashes everything the features depend on (the pinned Whisper weights, the number of variants,
-the seed, the channel configuration), so a changed recipe gets a new cache instead of stale features.
+the seed, the channel preset's configuration: `model.augment.channel_preset`), so a changed recipe gets a new cache instead of stale features.
 Audio is first fitted to the sequence's motion length (model.data.fit_audio) so frames line up.
 """
 
@@ -34,8 +34,8 @@ FORMAT_VERSION = 1
 POOL_CLIPS = 24  # other utterances the babble noise is mixed from
 
 
-def cache_key(variants: int, seed: int) -> tuple[str, dict]:
-    from imitator.model.augment import ChannelConfig
+def cache_key(variants: int, seed: int, channel: str = "default") -> tuple[str, dict]:
+    from imitator.model.augment import channel_preset
     from imitator.model.whisper import WEIGHTS_SHA256
 
     recipe = {
@@ -44,14 +44,19 @@ def cache_key(variants: int, seed: int) -> tuple[str, dict]:
         "weights_sha256": WEIGHTS_SHA256,
         "variants": int(variants),
         "seed": int(seed),
-        "channel": dataclasses.asdict(ChannelConfig()),
+        "channel": dataclasses.asdict(channel_preset(channel)),
     }
+    if channel == "default":  # its key stays what it was before presets existed: these stages are off in it
+        for name in ("p_device", "p_narrowband", "narrowband_rates"):
+            recipe["channel"].pop(name)
+    else:
+        recipe["channel_preset"] = channel
     key = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
     return key, recipe
 
 
-def cache_dir(corpus: Path, variants: int, seed: int) -> Path:
-    return Path(corpus) / CACHE_DIR / cache_key(variants, seed)[0]
+def cache_dir(corpus: Path, variants: int, seed: int, channel: str = "default") -> Path:
+    return Path(corpus) / CACHE_DIR / cache_key(variants, seed, channel)[0]
 
 
 def load(directory: Path, speaker: str, name: str) -> np.ndarray:
@@ -75,15 +80,16 @@ def _init_worker(threads: int, pool: list[np.ndarray]) -> None:
 def _encode(job: tuple) -> tuple[str, str, int]:
     import torch
 
-    from imitator.model.augment import channel_augment
+    from imitator.model.augment import channel_augment, channel_preset
     from imitator.model.data import fit_audio
     from imitator.runtime.whisper_mel import log_mel
 
-    corpus, out, speaker, name, variants, seed = job
+    corpus, out, speaker, name, variants, seed, channel = job
+    cfg = channel_preset(channel)
     seq = cf.read_sequence(corpus, speaker, name)
     audio = fit_audio(seq.audio, seq.num_frames)
     rng = np.random.default_rng([seed, *(ord(c) for c in f"{speaker}/{name}")])
-    clips = [audio] + [channel_augment(audio, rng, babble_pool=_WORKER["pool"]) for _ in range(variants)]
+    clips = [audio] + [channel_augment(audio, rng, cfg, babble_pool=_WORKER["pool"]) for _ in range(variants)]
     with torch.no_grad():
         feats = [_WORKER["encoder"].encode(torch.from_numpy(log_mel(c))[None])[0].numpy() for c in clips]
     arr = np.stack(feats).astype(np.float16)
@@ -109,6 +115,7 @@ def build(
     variants: int = 3,
     seed: int = 0,
     workers: int = 2,
+    channel: str = "default",
     threads: int = 1,
     progress: bool = True,
     log: Callable[[str], None] = print,
@@ -117,12 +124,12 @@ def build(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     corpus = Path(corpus)
-    key, recipe = cache_key(variants, seed)
+    key, recipe = cache_key(variants, seed, channel)
     out = corpus / CACHE_DIR / key
     out.mkdir(parents=True, exist_ok=True)
     manifest = cf.read_manifest(corpus)
     todo = [
-        (str(corpus), str(out), s.id, n, variants, seed)
+        (str(corpus), str(out), s.id, n, variants, seed, channel)
         for s in manifest.speakers
         for n in cf.sequence_names(corpus, s.id)
         if not (out / s.id / f"{n}.npy").exists()

@@ -148,7 +148,12 @@ def training_data(
         cfg = cfg or TrainConfig()
         # one cache whatever `augment` says: without augmentation training reads its clean variant (0)
         features_dir = features.build(
-            corpus, variants=cfg.feature_variants, seed=cfg.seed, workers=max(1, cfg.threads), log=log
+            corpus,
+            variants=cfg.feature_variants,
+            seed=cfg.seed,
+            workers=max(1, cfg.threads),
+            channel=cfg.feature_channel,
+            log=log,
         )
     data = CorpusData(
         corpus,

@@ -13,6 +13,7 @@ from scipy import signal
 
 from imitator.model.augment import (
     AugmentConfig,
+    CHANNEL_PRESETS,
     ChannelConfig,
     apply_gain,
     augment_example,
@@ -21,7 +22,9 @@ from imitator.model.augment import (
     channel_augment,
     codec_delay,
     codec_round_trip,
+    channel_preset,
     compand_quantise,
+    device_microphone,
     laptop_microphone,
     mains_hum,
     make_noise,
@@ -329,3 +332,58 @@ def test_augment_example_with_channel_config_keeps_alignment():
         T2 = out["vertices"].shape[0]
         assert len(out["audio"]) == round(T2 * SR / 30) and out["audio"].dtype == np.float32
         assert np.isfinite(out["audio"]).all() and np.abs(out["audio"]).max() <= 1.0
+
+
+def test_device_microphone_has_no_bass_no_top_band_and_keeps_timing():
+    noise = (np.random.default_rng(0).standard_normal(3 * SR) * 0.1).astype(np.float32)
+    x, _ = onset_signal(seed=4)
+    outs = []
+    for s in range(5):
+        y = device_microphone(noise, np.random.default_rng(s), SR)
+        assert y.shape == noise.shape and y.dtype == np.float32
+        assert band_energy(y, 20, 60) < 0.3 * band_energy(noise, 20, 60)  # a capsule with no bass
+        assert band_energy(y, 7800, 8000) < 0.5 * band_energy(noise, 7800, 8000)  # the DSP's band
+        assert 0.3 < band_energy(y, 1500, 2500) / band_energy(noise, 1500, 2500) < 3.0  # the voice band stays
+        assert abs(lag_samples(device_microphone(x, np.random.default_rng(s), SR), x)) < 1 * MS
+        outs.append(y)
+    assert not np.array_equal(outs[0], outs[1])  # randomised, unlike the fixed benchmark channel
+    assert device_microphone(np.zeros(0, np.float32), np.random.default_rng(0)).size == 0
+
+
+def test_channel_presets_default_is_the_plain_config_and_wide_runs_its_stages():
+    assert CHANNEL_PRESETS == ("default", "wide")
+    assert channel_preset("default") == ChannelConfig()
+    with pytest.raises(ValueError, match="unknown channel preset"):
+        channel_preset("studio")
+    x, _ = onset_signal(seconds=2.0, seed=5)
+    pool = [speech_like(SR, np.random.default_rng(30))]
+    only = {
+        "device": ChannelConfig(p_codec=0, p_telephone=0, p_reverb=0, p_noise=0, p_eq=0, p_device=1),
+        "narrowband": ChannelConfig(p_codec=0, p_telephone=0, p_reverb=0, p_noise=0, p_eq=0, p_narrowband=1),
+    }
+    for stage, cfg in only.items():
+        y = channel_augment(x, np.random.default_rng(0), cfg, babble_pool=pool)
+        assert y.shape == x.shape and abs(lag_samples(y, x)) < 1 * MS, stage
+        scale = np.dot(y, x) / np.dot(x, x)
+        assert np.sum((y - scale * x) ** 2) > 1e-4 * np.sum(y**2), stage  # the stage ran
+    y = channel_augment(x, np.random.default_rng(0), only["narrowband"])
+
+    def top_over_voice(z: np.ndarray) -> float:  # a ratio, so the chain's random gain drops out
+        return band_energy(z, 6500, 8000) / band_energy(z, 500, 3000)
+
+    assert top_over_voice(y) < 0.1 * top_over_voice(x)  # carried at 12 kHz or less
+    wide = channel_preset("wide")
+    for s in range(20):
+        y = channel_augment(x, np.random.default_rng(s), wide, babble_pool=pool)
+        assert y.shape == x.shape and np.isfinite(y).all() and abs(lag_samples(y, x)) < 1 * MS
+
+
+def test_the_default_chain_draws_as_before_presets_existed():
+    """The wide preset's stages are off in the default: its draws, hence the shipped feature cache, are unchanged."""
+    x, _ = onset_signal(seconds=1.0, seed=6)
+    pool = [speech_like(SR, np.random.default_rng(31))]
+    off = dict(p_device=0.0, p_narrowband=0.0)
+    for s in range(6):
+        a = channel_augment(x, np.random.default_rng(s), ChannelConfig(**off), babble_pool=pool)
+        b = channel_augment(x, np.random.default_rng(s), babble_pool=pool)
+        assert np.array_equal(a, b)

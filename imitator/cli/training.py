@@ -15,6 +15,14 @@ from .options import config_default as _default
 app = typer.Typer()
 
 
+def _check_channel(name: str) -> str:
+    from imitator.model.augment import CHANNEL_PRESETS
+
+    if name not in CHANNEL_PRESETS:
+        raise typer.BadParameter(f"unknown channel preset {name!r}: one of {', '.join(CHANNEL_PRESETS)}")
+    return name
+
+
 @app.command()
 def features(
     corpus: Path = typer.Argument(..., help="Corpus directory."),
@@ -23,6 +31,11 @@ def features(
         min=0,
         help="Channel-augmented copies per sequence (codecs, telephone, reverb, noise, gain).",
     ),
+    channel: str = typer.Option(
+        _default(TrainConfig, "feature_channel"),
+        "--channel",
+        help="Recording-chain preset of the augmented copies: default | wide (model.augment.channel_preset).",
+    ),
     seed: int = typer.Option(_default(TrainConfig, "seed"), help="Augmentation seed (part of the cache key)."),
     workers: int = typer.Option(2, min=1, help="Parallel worker processes (one torch thread each)."),
 ):
@@ -30,7 +43,8 @@ def features(
     builds the cache itself when it is missing)."""
     from imitator.model.features import build
 
-    build(corpus, variants=variants, seed=seed, workers=workers, log=typer.echo)
+    _check_channel(channel)
+    build(corpus, variants=variants, seed=seed, workers=workers, channel=channel, log=typer.echo)
 
 
 @app.command()
@@ -72,6 +86,10 @@ def train(
         min=0,
         help="Whisper encoder: channel-augmented copies per sequence in the feature cache.",
     ),
+    feature_channel: str = typer.Option(
+        _default(TrainConfig, "feature_channel"),
+        help="Whisper encoder: recording-chain preset of those copies (default | wide).",
+    ),
     exclude_family: list[str] | None = typer.Option(
         None, "--exclude-family", help="Leave out speakers of this synthesiser family (e.g. kokoro); repeatable."
     ),
@@ -92,6 +110,7 @@ def train(
         augment=augment,
         seed=seed,
         feature_variants=feature_variants,
+        feature_channel=_check_channel(feature_channel),
         exclude_families=tuple(exclude_family or ()),
     )
     mcfg = ModelConfig(encoder=encoder, wav2vec2_path=str(wav2vec2_path) if wav2vec2_path else None)
@@ -120,6 +139,12 @@ def train_baseline_cmd(
         _default(TrainConfig, "augment"), "--augment/--no-augment", help="Audio augmentation (as imitator train)."
     ),
     seed: int = typer.Option(_default(TrainConfig, "seed"), help="Random seed."),
+    feature_variants: int = typer.Option(
+        _default(TrainConfig, "feature_variants"), min=0, help="As imitator train: cached channel-augmented copies."
+    ),
+    feature_channel: str = typer.Option(
+        _default(TrainConfig, "feature_channel"), help="As imitator train: their recording-chain preset."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the rich progress bar."),
 ):
     """Train a FaceFormer-style or VOCA-style baseline on the same audio encoder type and recipe (model/baselines)."""
@@ -138,6 +163,8 @@ def train_baseline_cmd(
         lr_final_ratio=lr_final_ratio,
         augment=augment,
         seed=seed,
+        feature_variants=feature_variants,
+        feature_channel=_check_channel(feature_channel),
     )
     train_baseline(kind, corpus, out, cfg, resume=resume, progress=progress, w_vel=w_vel)
 
