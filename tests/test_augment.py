@@ -387,3 +387,23 @@ def test_the_default_chain_draws_as_before_presets_existed():
         a = channel_augment(x, np.random.default_rng(s), ChannelConfig(**off), babble_pool=pool)
         b = channel_augment(x, np.random.default_rng(s), babble_pool=pool)
         assert np.array_equal(a, b)
+
+
+def test_feature_cache_keys_per_preset_and_the_cli_refuses_an_unknown_one(tmp_path):
+    from typer.testing import CliRunner
+
+    from imitator.cli import app
+    from imitator.model.features import cache_key
+
+    # the default's key is the one the shipped run's cache had before presets existed
+    assert cache_key(3, 0)[0] == cache_key(3, 0, "default")[0] == "a0242a4ee42e9cbf"
+    wide, recipe = cache_key(3, 0, "wide")
+    assert wide != cache_key(3, 0)[0] and recipe["channel_preset"] == "wide" and recipe["channel"]["p_device"] > 0
+    for args in (
+        ["features", str(tmp_path), "--channel", "studio"],
+        ["train", str(tmp_path), "--out", str(tmp_path / "r"), "--feature-channel", "studio"],
+    ):
+        res = CliRunner().invoke(app, args)
+        said = " ".join(res.output.replace("│", " ").split())  # however rich wraps its box
+        assert res.exit_code == 2 and "unknown channel preset 'studio'" in said, res.output
+    assert not (tmp_path / "r").exists() and not (tmp_path / ".features").exists()  # nothing made
