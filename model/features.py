@@ -9,8 +9,9 @@ a 8 M-parameter frozen encoder cheap on 2 cores.
     CORPUS/.features/<key>/meta.json               what the cache holds and how it was made
     CORPUS/.features/<key>/<speaker>/<seq>.npy      (1 + variants, N, 384) float16; [0] = clean audio
 
-`key` hashes everything the features depend on (the pinned Whisper weights, the number of variants,
-the seed, the channel preset's configuration: `model.augment.channel_preset`), so a changed recipe gets a new cache instead of stale features.
+`key` hashes everything the features depend on (the pinned Whisper weights, the number of variants, the seed,
+the channel preset's configuration: `model.augment.channel_preset`), so a changed recipe gets a new cache instead
+of stale features.
 Audio is first fitted to the sequence's motion length (model.data.fit_audio) so frames line up.
 """
 

@@ -12,17 +12,17 @@ import pytest
 from scipy import signal
 
 from imitator.model.augment import (
-    AugmentConfig,
     CHANNEL_PRESETS,
+    AugmentConfig,
     ChannelConfig,
     apply_gain,
     augment_example,
     available_codecs,
     babble_noise,
     channel_augment,
+    channel_preset,
     codec_delay,
     codec_round_trip,
-    channel_preset,
     compand_quantise,
     device_microphone,
     laptop_microphone,
