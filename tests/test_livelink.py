@@ -193,6 +193,7 @@ def test_bridge_over_the_server_sends_each_frame_as_a_packet(server, speech):
     assert lat.size == T and np.percentile(lat, 50) < 300 + 100 + 150, stats.summary()
 
 
+@pytest.mark.slow  # 4 s; make test runs it
 def test_in_process_bridge_matches_the_server_and_resamples_to_60fps(server, speech):
     clip = speech[: int(1.5 * 16000)]
     rx = Receiver()

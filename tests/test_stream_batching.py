@@ -71,7 +71,8 @@ def together(animator, audios, config, delays, stats):
     return out
 
 
-@pytest.mark.parametrize("lookahead_ms,block_frames", [(700, 15), (300, 3)])
+# the 300/100 case (5-6 s) runs in make test only, to keep make test-fast under 90 s
+@pytest.mark.parametrize("lookahead_ms,block_frames", [(700, 15), pytest.param(300, 3, marks=pytest.mark.slow)])
 def test_batched_streams_get_the_frames_they_get_alone(animator, clips, lookahead_ms, block_frames):
     config = StreamOptions(lookahead_ms=lookahead_ms, block_frames=block_frames)
     # 8-14 s each, so that streams started up to 3.5 s apart overlap for a while
