@@ -424,3 +424,21 @@ def build_audio_encoder(cfg: ModelConfig) -> nn.Module:
     if cfg.encoder == "wav2vec2":
         return Wav2Vec2Encoder(cfg)
     raise ValueError(f"unknown encoder {cfg.encoder!r} (expected 'mel', 'whisper' or 'wav2vec2')")
+
+
+def encode_audio(
+    audio_encoder: nn.Module,
+    audio: torch.Tensor | None,
+    num_frames: int,
+    audio_lengths: torch.Tensor | None = None,
+    features: torch.Tensor | None = None,
+    feature_lengths: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """(B,T,d) motion-rate features, for Imitator and the baselines alike: from the waveform `audio` (B,S), or,
+    with the frozen Whisper encoder, by its trainable adapter alone from cached features (B,N,384;
+    model/features.py), so training pays only the adapter's cost per step."""
+    if features is None:
+        return audio_encoder(audio, num_frames, audio_lengths)
+    if not hasattr(audio_encoder, "adapt"):
+        raise ValueError(f"cached encoder features need the Whisper encoder, not {type(audio_encoder).__name__}")
+    return audio_encoder.adapt(features, num_frames, feature_lengths)

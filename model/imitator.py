@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 
 from imitator.constants import num_frames_for
-from imitator.model.audio_encoder import build_audio_encoder
+from imitator.model.audio_encoder import build_audio_encoder, encode_audio
 from imitator.model.config import ModelConfig
 from imitator.model.motion_decoder import MotionDecoder
 from imitator.model.viseme_decoder import VisemeDecoder
@@ -40,9 +40,7 @@ class Imitator(nn.Module):
         feature_lengths: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Audio features (B,T,64): from the waveform, or (Whisper encoder) from its cached frozen features."""
-        if features is not None:
-            return self.audio_encoder.adapt(features, num_frames, feature_lengths)
-        return self.audio_encoder(audio, num_frames, audio_lengths)
+        return encode_audio(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
 
     def visemes(
         self,

@@ -30,9 +30,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from imitator.model.audio_encoder import build_audio_encoder
+from imitator.model.audio_encoder import build_audio_encoder, encode_audio
 from imitator.model.baselines.config import BaselineConfig
-from imitator.model.baselines.encoding import encode
 from imitator.model.config import ModelConfig
 from imitator.model.viseme_decoder import sinusoidal_pe
 
@@ -80,8 +79,8 @@ class FaceFormer(nn.Module):
         return self.style(style)
 
     def features(self, audio, num_frames: int, audio_lengths=None, features=None, feature_lengths=None) -> torch.Tensor:
-        """(B,T,d) from the waveform, or from cached Whisper `features` (baselines/encoding.py)."""
-        return encode(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
+        """(B,T,d) from the waveform, or from cached Whisper `features` (model.audio_encoder.encode_audio)."""
+        return encode_audio(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
 
     def _heads(self, x):
         return x.view(x.shape[0], x.shape[1], self.h, self.dh).transpose(1, 2)

@@ -23,9 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from imitator.model.audio_encoder import build_audio_encoder
+from imitator.model.audio_encoder import build_audio_encoder, encode_audio
 from imitator.model.baselines.config import BaselineConfig
-from imitator.model.baselines.encoding import encode
 from imitator.model.config import ModelConfig
 
 
@@ -49,8 +48,8 @@ class VOCA(nn.Module):
         nn.init.zeros_(self.decoder.bias)
 
     def features(self, audio, num_frames: int, audio_lengths=None, features=None, feature_lengths=None) -> torch.Tensor:
-        """(B,T,d) from the waveform, or from cached Whisper `features` (baselines/encoding.py)."""
-        return encode(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
+        """(B,T,d) from the waveform, or from cached Whisper `features` (model.audio_encoder.encode_audio)."""
+        return encode_audio(self.audio_encoder, audio, num_frames, audio_lengths, features, feature_lengths)
 
     def _onehot(self, style: torch.Tensor) -> torch.Tensor:
         if style.dtype in (torch.long, torch.int32, torch.int64):
